@@ -1,0 +1,123 @@
+"""Build frozen dataclasses from TOML tables, refusing unknown keys by name.
+
+Types are taken from each dataclass's annotations: ``float`` accepts ints and floats,
+``int``, ``bool`` and ``str`` must match, ``tuple[float, ...]``-like annotations accept
+lists of numbers, nested dataclasses accept tables. Every error names the dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from typing import Any
+
+from .errors import ConfigError
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def coerce(value: Any, tp, key: str):
+    """Check/convert ``value`` to annotation ``tp``; raise ConfigError naming ``key``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+        if value is None and type(None) in args:
+            return None
+        others = [a for a in args if a is not type(None)]
+        last = None
+        for a in others:
+            try:
+                return coerce(value, a, key)
+            except ConfigError as exc:
+                last = exc
+        raise last if last else ConfigError(f"{key}={value!r} has the wrong type")
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}={value!r} must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}={value!r} must be finite")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}={value!r} must be a whole number")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}={value!r} must be true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}={value!r} must be a string")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}={value!r} must be a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(coerce(v, args[0], f"{key}[{k}]") for k, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key}={value!r} must have {len(args)} entries")
+        return tuple(coerce(v, a, f"{key}[{k}]") for k, (v, a) in enumerate(zip(value, args)))
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, key)
+    raise ConfigError(f"{key}: unsupported setting type {_type_name(tp)}")  # pragma: no cover
+
+
+def build(cls, table: Any, prefix: str):
+    """Instantiate dataclass ``cls`` from dict ``table``; unknown keys are refused by name."""
+    if isinstance(table, cls):
+        return table
+    if not isinstance(table, dict):
+        raise ConfigError(f"{prefix} must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(f'{prefix}.{k}' for k in unknown)}; "
+            f"accepted in [{prefix}]: {', '.join(sorted(fields))}")
+    kwargs = {k: coerce(v, hints[k], f"{prefix}.{k}") for k, v in table.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"[{prefix}]: {exc}") from exc
+
+
+def parse_value(text: str):
+    """Parse a ``--set`` value as a TOML value; bare words become strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def set_dotted(table: dict, dotted: str, value) -> None:
+    """``set_dotted(d, 'formation.radius', 2.0)`` creating sub-tables as needed."""
+    parts = dotted.split(".")
+    if not all(parts):
+        raise ConfigError(f"--set key {dotted!r} is not a dotted name like formation.radius")
+    cur = table
+    for p in parts[:-1]:
+        nxt = cur.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {dotted}: {p} is a value, not a table")
+        cur = nxt
+    cur[parts[-1]] = value
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """Return ``base`` with ``over`` merged in (tables merged key by key, values replaced)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out

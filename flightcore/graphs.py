@@ -1,0 +1,204 @@
+"""Information graphs: topologies, weighted Laplacians and the linear-zone stability verdict.
+
+Convention: ``edges`` are directed pairs ``(i, j)`` meaning *vehicle i hears vehicle j*
+(j's state enters i's consensus sum, the paper's j in N_i). Vehicles are 0-based here;
+user-facing text and scenario files are 1-based (vehicle 1 is the leader by default).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError, UnstableTopology
+
+TOPOLOGY_KINDS = ("chain", "cyclic", "complete", "star", "custom")
+
+
+@dataclass(frozen=True)
+class Graph:
+    """A directed information graph over ``n`` vehicles (0-based)."""
+
+    n: int
+    edges: tuple[tuple[int, int], ...]
+    kind: str = "custom"
+
+    def __post_init__(self):
+        if self.n < 1:
+            raise ConfigError(f"vehicles.count={self.n} must be at least 1")
+        seen = set()
+        for i, j in self.edges:
+            if not (0 <= i < self.n and 0 <= j < self.n):
+                raise ConfigError(
+                    f"topology edge ({i + 1}, {j + 1}) names a vehicle outside 1..{self.n}")
+            if i == j:
+                raise ConfigError(f"topology edge ({i + 1}, {j + 1}) is a self-loop")
+            if (i, j) in seen:
+                raise ConfigError(f"topology edge ({i + 1}, {j + 1}) is listed twice")
+            seen.add((i, j))
+
+    def adjacency(self) -> np.ndarray:
+        """(n, n) 0/1 matrix, A[i, j] = 1 when i hears j."""
+        a = np.zeros((self.n, self.n))
+        for i, j in self.edges:
+            a[i, j] = 1.0
+        return a
+
+    def in_degree(self) -> np.ndarray:
+        return self.adjacency().sum(axis=1)
+
+    def neighbours(self, i: int) -> list[int]:
+        return sorted(j for (a, j) in self.edges if a == i)
+
+    def weights(self, gain: float = 1.0, normalise: bool = False) -> np.ndarray:
+        """(n, n) consensus weights w_ij: ``gain`` per edge, divided by in-degree if normalised."""
+        a = self.adjacency() * gain
+        if normalise:
+            deg = self.adjacency().sum(axis=1)
+            a = a / np.where(deg > 0, deg, 1.0)[:, None]
+        return a
+
+    def laplacian(self, gain: float = 1.0, normalise: bool = False) -> np.ndarray:
+        """Weighted Laplacian L = D - W of the consensus term (row sums zero)."""
+        w = self.weights(gain, normalise)
+        return np.diag(w.sum(axis=1)) - w
+
+    def csr(self, gain: float = 1.0, normalise: bool = False):
+        """(indptr, indices, weights) arrays of the weighted graph, row i = who i hears."""
+        w = self.weights(gain, normalise)
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        indices, vals = [], []
+        for i in range(self.n):
+            js = np.nonzero(w[i])[0]
+            indices.extend(js.tolist())
+            vals.extend(w[i, js].tolist())
+            indptr[i + 1] = len(indices)
+        return indptr, np.asarray(indices, dtype=np.int64), np.asarray(vals, dtype=np.float64)
+
+    def reaches_all_from(self, root: int) -> list[int]:
+        """Vehicles that information from ``root`` never reaches (empty when all are reached)."""
+        heard_by: dict[int, list[int]] = {k: [] for k in range(self.n)}
+        for i, j in self.edges:
+            heard_by[j].append(i)
+        seen = {root}
+        stack = [root]
+        while stack:
+            v = stack.pop()
+            for w in heard_by[v]:
+                if w not in seen:
+                    seen.add(w)
+                    stack.append(w)
+        return [k for k in range(self.n) if k not in seen]
+
+
+def make_topology(kind: str, n: int, edges=None, undirected: bool = False, leader: int = 0) -> Graph:
+    """Build a named topology over ``n`` vehicles.
+
+    chain (Definition 2): i and i+1 hear each other. cyclic (Definition 3): i hears
+    (i+1) mod n. complete: everyone hears everyone. star: the leader and each follower
+    hear each other. custom: ``edges`` as 1-based (i, j) pairs "i hears j"; with
+    ``undirected`` each pair is added both ways.
+    """
+    if kind == "chain":
+        e = [(i, i + 1) for i in range(n - 1)] + [(i + 1, i) for i in range(n - 1)]
+    elif kind == "cyclic":
+        e = [(i, (i + 1) % n) for i in range(n)] if n > 1 else []
+    elif kind == "complete":
+        e = [(i, j) for i in range(n) for j in range(n) if i != j]
+    elif kind == "star":
+        e = [(i, leader) for i in range(n) if i != leader] + [(leader, i) for i in range(n) if i != leader]
+    elif kind == "custom":
+        if edges is None:
+            raise ConfigError("topology.kind='custom' needs topology.edges = [[i, j], ...] (1-based, i hears j)")
+        e = []
+        for pair in edges:
+            if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(v, int) for v in pair)):
+                raise ConfigError(f"topology.edges entry {pair!r} must be a pair of vehicle numbers [i, j]")
+            i, j = pair[0] - 1, pair[1] - 1
+            e.append((i, j))
+            if undirected and (j, i) not in e:
+                e.append((j, i))
+    else:
+        raise ConfigError(f"topology.kind={kind!r} is not one of {', '.join(TOPOLOGY_KINDS)}")
+    # keep order stable but drop duplicates from undirected expansion
+    uniq = list(dict.fromkeys(e))
+    return Graph(n=n, edges=tuple(uniq), kind=kind)
+
+
+# ---------------------------------------------------------------- stability verdict
+
+@dataclass(frozen=True)
+class StabilityReport:
+    """Linear-zone verdict for a topology with its gains.
+
+    ``max_real_part`` is the largest real part over every closed-loop root (1/s); the
+    formation is stable when it is negative. ``settling_time_s`` ~ 4 / |max_real_part|.
+    """
+
+    stable: bool
+    max_real_part: float
+    eigenvalues: tuple[complex, ...]
+    worst_eigenvalue: complex
+    settling_time_s: float
+    unreached: tuple[int, ...]
+    reason: str
+
+    def describe(self) -> str:
+        return self.reason
+
+
+def mode_polynomial_roots(lam: complex) -> np.ndarray:
+    """Roots of s^4 + 4 s^3 + 6 s^2 + 4 s + lambda: one Laplacian mode of laws (41)/(42)."""
+    return np.roots([1.0, 4.0, 6.0, 4.0, lam])
+
+
+def horizontal_closed_loop_matrix(graph: Graph, leader: int, gain: float, normalise: bool,
+                                  cm_gain_k: float) -> np.ndarray:
+    """Matrix M with linear-zone horizontal dynamics x'''' + 4x''' + 6x'' + 4x' + M x = const.
+
+    M = L_w + k b 1^T: the weighted Laplacian plus the leader's CM-tracking term of (58)
+    (u1 = N k (x_cm^d - x_cm) enters only the leader's row, b = e_leader).
+    """
+    m = graph.laplacian(gain, normalise).astype(complex)
+    m[leader, :] += cm_gain_k
+    return m
+
+
+def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
+                     cm_gain_k: float = 1.5, margin: float = 1e-6) -> StabilityReport:
+    """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES)."""
+    unreached = tuple(graph.reaches_all_from(leader))
+    m = horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k)
+    eig = np.linalg.eigvals(m)
+    worst_re, worst_lam = -np.inf, 0j
+    for lam in eig:
+        re = float(np.max(mode_polynomial_roots(lam).real))
+        if re > worst_re:
+            worst_re, worst_lam = re, complex(lam)
+    stable = worst_re < -margin and not unreached
+    settle = 4.0 / abs(worst_re) if worst_re < 0 else float("inf")
+    norm = "in-degree normalised" if normalise else "unit"
+    if unreached:
+        reason = (f"vehicles {', '.join(str(v + 1) for v in unreached)} never hear the leader "
+                  f"(vehicle {leader + 1}) through the {graph.kind} graph")
+    elif not stable:
+        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
+                  f"is unstable in the linear zone: Laplacian mode lambda={worst_lam.real:.3g}"
+                  f"{worst_lam.imag:+.3g}j gives a root with real part {worst_re:+.3f} 1/s "
+                  f"(s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5); "
+                  f"use normalised consensus gains or a lower consensus_gain")
+    else:
+        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}: stable, "
+                  f"slowest mode real part {worst_re:.3f} 1/s, settling ~{settle:.0f} s")
+    return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig), worst_lam, settle,
+                           unreached, reason)
+
+
+def check_stable(graph: Graph, leader: int, gain: float, normalise: bool, cm_gain_k: float,
+                 force: bool = False) -> StabilityReport:
+    """Refuse an unstable combination with :class:`UnstableTopology` unless ``force``."""
+    rep = stability_report(graph, leader, gain, normalise, cm_gain_k)
+    if not rep.stable and not force:
+        raise UnstableTopology(rep.reason + " (set topology.force = true to fly it anyway)")
+    return rep

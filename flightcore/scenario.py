@@ -1,0 +1,442 @@
+"""Scenarios: TOML files with a documented schema (docs/scenarios.md), resolved to a Mission.
+
+A scenario file is a TOML document with the sections below; every key is optional and
+falls back to the defaults of the dataclasses here, or to the built-in scenario named by
+``base = "NAME"``. Unknown keys are refused by name. :func:`load` returns the raw merged
+table plus the typed :class:`Scenario`; :meth:`Scenario.resolve` checks the formation
+(consistency, separation) and the topology (stability) and returns a :class:`Mission` of
+numpy arrays that every runner (batch, companion, bridge) uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import graphs, shapes
+from .config import build, deep_merge, parse_value, set_dotted
+from .errors import ConfigError
+from .params import LawParams, SaturationLevels
+
+BUILTIN_DIR = "scenarios"
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    """[vehicles]: count, 1-based leader, initial positions [x, y, z] m (paper frame, z up)."""
+
+    count: int = 3
+    leader: int = 1
+    initial_positions: tuple[tuple[float, ...], ...] = ()
+    initial_yaw: tuple[float, ...] = ()
+    grid_spacing: float = 1.5  # m, spacing of extra vehicles beyond initial_positions
+
+    def __post_init__(self):
+        if self.count < 1:
+            raise ConfigError(f"vehicles.count={self.count} must be at least 1")
+        if self.count > 100_000:
+            raise ConfigError(f"vehicles.count={self.count} is more than 100000")
+        if not 1 <= self.leader <= self.count:
+            raise ConfigError(f"vehicles.leader={self.leader} must be in 1..{self.count}")
+        for k, p in enumerate(self.initial_positions):
+            if len(p) not in (2, 3):
+                raise ConfigError(f"vehicles.initial_positions[{k}]={list(p)} must be [x, y] or [x, y, z]")
+        if self.grid_spacing <= 0:
+            raise ConfigError(f"vehicles.grid_spacing={self.grid_spacing} must be positive")
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """[formation]: shape and size; altitude (m) of the formation; minimum slot separation (m)."""
+
+    shape: str = "triangle"
+    radius: float = 1.0
+    spacing: float = 1.0
+    angle_deg: float = 35.0
+    slots: tuple[tuple[float, ...], ...] | None = None
+    offsets: tuple[Any, ...] | None = None
+    altitude: float = 1.0
+    min_separation: float = 0.3
+
+    def __post_init__(self):
+        if self.shape not in shapes.SHAPES:
+            raise ConfigError(f"formation.shape={self.shape!r} is not one of {', '.join(shapes.SHAPES)}")
+        if self.altitude <= 0:
+            raise ConfigError(f"formation.altitude={self.altitude} must be positive (metres above ground)")
+        if self.min_separation < 0:
+            raise ConfigError(f"formation.min_separation={self.min_separation} must be >= 0")
+
+
+@dataclass(frozen=True)
+class TopologyConfig:
+    """[topology]: kind, custom edges [[i, j], ...] (1-based, i hears j), force flying an unstable one."""
+
+    kind: str = "cyclic"
+    edges: tuple[tuple[int, int], ...] | None = None
+    undirected: bool = False
+    force: bool = False
+
+    def __post_init__(self):
+        if self.kind not in graphs.TOPOLOGY_KINDS:
+            raise ConfigError(f"topology.kind={self.kind!r} is not one of {', '.join(graphs.TOPOLOGY_KINDS)}")
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One entry of [[reference.waypoints]]: from time t (s) the CM reference is (x, y) m;
+    z is the formation altitude (m) and yaw the leader's heading (rad). Omitted values
+    carry over from the previous entry."""
+
+    t: float = 0.0
+    x: float | None = None
+    y: float | None = None
+    z: float | None = None
+    yaw: float | None = None
+
+
+@dataclass(frozen=True)
+class YawSteps:
+    """[reference.yaw_steps]: R/C-like heading profile, +amplitude/-amplitude rad held hold_s seconds."""
+
+    amplitude: float = 0.5
+    hold_s: float = 20.0
+    start_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    waypoints: tuple[Waypoint, ...] = (Waypoint(0.0, 0.0, 0.0),)
+    yaw_steps: YawSteps | None = None
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """[dynamics]: model 'paper' (normalised eqs (1)-(6)) or 'si' (physical quadrotor)."""
+
+    model: str = "paper"
+    mass_kg: float = 0.5
+    inertia_kgm2: tuple[float, float, float] = (2.3e-3, 2.3e-3, 4.0e-3)
+    gravity_mps2: float = 9.80665
+    arm_m: float = 0.17
+    yaw_moment_coeff_m: float = 0.016
+    thrust_to_weight: float = 2.0
+    drag_n_per_mps: float = 0.05
+
+    def __post_init__(self):
+        if self.model not in ("paper", "si"):
+            raise ConfigError(f"dynamics.model={self.model!r} must be 'paper' or 'si'")
+        for name in ("mass_kg", "gravity_mps2", "arm_m", "yaw_moment_coeff_m"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"dynamics.{name}={getattr(self, name)} must be positive")
+        if any(j <= 0 for j in self.inertia_kgm2):
+            raise ConfigError(f"dynamics.inertia_kgm2={list(self.inertia_kgm2)} must be positive")
+        if self.thrust_to_weight <= 1.0:
+            raise ConfigError(f"dynamics.thrust_to_weight={self.thrust_to_weight} must exceed 1 to fly")
+        if self.drag_n_per_mps < 0:
+            raise ConfigError(f"dynamics.drag_n_per_mps={self.drag_n_per_mps} must be >= 0")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """[sim]: physics step dt (s), controller rate (Hz), seed, number of independent runs."""
+
+    dt: float = 0.001
+    control_rate_hz: float = 100.0
+    seed: int = 0
+    runs: int = 1
+
+    def __post_init__(self):
+        if not (0 < self.dt <= 0.05):
+            raise ConfigError(f"sim.dt={self.dt} must be in (0, 0.05] seconds")
+        if self.control_rate_hz <= 0:
+            raise ConfigError(f"sim.control_rate_hz={self.control_rate_hz} must be positive")
+        ratio = 1.0 / (self.control_rate_hz * self.dt)
+        if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(
+                f"sim.control_rate_hz={self.control_rate_hz} must divide the physics rate 1/sim.dt="
+                f"{1 / self.dt:g} Hz into a whole number of steps")
+        if self.runs < 1:
+            raise ConfigError(f"sim.runs={self.runs} must be at least 1")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """[output]: sample rate of trajectory.csv and inputs.csv (Hz)."""
+
+    rate_hz: float = 20.0
+
+    def __post_init__(self):
+        if self.rate_hz <= 0:
+            raise ConfigError(f"output.rate_hz={self.rate_hz} must be positive")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """[noise]: white measurement noise on what the controller sees (standard deviations)."""
+
+    position_m: float = 0.0
+    velocity_mps: float = 0.0
+    attitude_rad: float = 0.0
+    rate_radps: float = 0.0
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """[wind]: mean wind (m/s, paper frame) plus first-order (Ornstein-Uhlenbeck) gusts.
+
+    Wind acts through the SI model's drag; the paper model has no drag and ignores it."""
+
+    mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std_mps: float = 0.0
+    gust_tau_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "custom"
+    description: str = ""
+    duration: float = 60.0
+    vehicles: VehiclesConfig = field(default_factory=VehiclesConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
+    topology: TopologyConfig = field(default_factory=TopologyConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    law: LawParams = field(default_factory=LawParams)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    wind: WindConfig = field(default_factory=WindConfig)
+    radio: dict = field(default_factory=dict)
+    companion: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not (self.duration > 0 and math.isfinite(self.duration)):
+            raise ConfigError(f"duration={self.duration} must be a positive number of seconds")
+
+    def resolve(self) -> "Mission":
+        return resolve(self)
+
+
+# ------------------------------------------------------------------ loading
+
+def builtin_names() -> list[str]:
+    d = resources.files("flightcore") / BUILTIN_DIR
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_toml(text: str, origin: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{origin} is not valid TOML: {exc}") from exc
+
+
+def _raw_builtin(name: str) -> dict:
+    if name not in builtin_names():
+        raise ConfigError(f"scenario {name!r} is neither a file nor a built-in; built-ins: {', '.join(builtin_names())}")
+    text = (resources.files("flightcore") / BUILTIN_DIR / f"{name}.toml").read_text()
+    return _read_toml(text, f"built-in scenario {name}")
+
+
+def raw_table(name_or_path: str, _depth: int = 0) -> dict:
+    """The merged raw table of a built-in name or a file path, following ``base``."""
+    if _depth > 8:
+        raise ConfigError(f"scenario base chain is too deep at {name_or_path!r} (a cycle?)")
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"scenario file {name_or_path!r} does not exist")
+        table = _read_toml(p.read_text(), f"scenario file {name_or_path}")
+        table.setdefault("name", p.stem)
+    else:
+        table = _raw_builtin(name_or_path)
+    base = table.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(f"base={base!r} must be the name of a built-in scenario or a file")
+        table = deep_merge(raw_table(base, _depth + 1), table)
+    return table
+
+
+def _law_from_table(t: dict) -> LawParams:
+    t = dict(t)
+    profile = t.pop("saturation_profile", "uniform")
+    if profile not in ("uniform", "halved"):
+        raise ConfigError(f"law.saturation_profile={profile!r} must be 'uniform' or 'halved'")
+    levels = {}
+    for axis, default in (("longitudinal", 0.75), ("lateral", 0.5)):
+        v = t.pop(axis, default)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if v <= 0:
+                raise ConfigError(f"law.{axis}={v!r} must be positive")
+            levels[axis] = (SaturationLevels.uniform(float(v)) if profile == "uniform"
+                            else SaturationLevels.halved(float(v)))
+        elif isinstance(v, (list, tuple)) and len(v) == 4:
+            levels[axis] = build(SaturationLevels, dict(zip(("m1", "m2", "m3", "m4"), v)), f"law.{axis}")
+        else:
+            raise ConfigError(f"law.{axis}={v!r} must be one level or a list [M1, M2, M3, M4]")
+    base = build(LawParams, t, "law")
+    return dataclasses.replace(base, **levels)
+
+
+def from_table(table: dict) -> Scenario:
+    """Typed scenario from a raw (merged) table."""
+    t = dict(table)
+    law_t = t.pop("law", {})
+    if not isinstance(law_t, dict):
+        raise ConfigError(f"law must be a table, got {law_t!r}")
+    for key in ("radio", "companion"):
+        if key in t and not isinstance(t[key], dict):
+            raise ConfigError(f"{key} must be a table, got {t[key]!r}")
+    ref = t.get("reference")
+    if isinstance(ref, dict) and "waypoints" in ref:
+        wps = ref["waypoints"]
+        if not isinstance(wps, list) or not wps:
+            raise ConfigError("reference.waypoints must be a non-empty list of {t, x, y} tables")
+    sc = build(Scenario, t, "scenario")
+    return dataclasses.replace(sc, law=_law_from_table(law_t))
+
+
+def apply_overrides(table: dict, overrides: list[str]) -> dict:
+    """Apply ``KEY=VALUE`` strings (``--set``) to a raw table, in order."""
+    out = deep_merge(table, {})
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r} must look like KEY=VALUE, e.g. formation.radius=2")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        set_dotted(out, key, parse_value(value.strip()))
+    return out
+
+
+def load(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
+    """Load a built-in scenario or a file, apply ``--set`` overrides, return the typed Scenario."""
+    table = apply_overrides(raw_table(name_or_path), overrides or [])
+    return from_table(table)
+
+
+# ------------------------------------------------------------------ resolution
+
+@dataclass(frozen=True)
+class Mission:
+    """A resolved, checked scenario: everything a runner needs as arrays.
+
+    slots : (N, 4) absolute formation slots (x, y, z offset m, yaw offset rad), CM at 0.
+    initial_states : (N, 12) paper-frame states at t = 0.
+    ref_t, ref_x, ref_y, ref_z, ref_yaw : piecewise-constant reference schedule.
+    """
+
+    scenario: Scenario
+    n: int
+    leader: int  # 0-based
+    graph: graphs.Graph
+    stability: graphs.StabilityReport
+    slots: np.ndarray
+    initial_states: np.ndarray
+    ref_t: np.ndarray
+    ref_x: np.ndarray
+    ref_y: np.ndarray
+    ref_z: np.ndarray
+    ref_yaw: np.ndarray
+    law: LawParams
+
+    def csr(self):
+        return self.graph.csr(self.law.consensus_gain, self.law.normalise_consensus)
+
+
+def _initial_positions(v: VehiclesConfig) -> np.ndarray:
+    n = v.count
+    given = [tuple(p) + (0.0,) * (3 - len(p)) for p in v.initial_positions[:n]]
+    pos = np.zeros((n, 3))
+    if given:
+        pos[:len(given)] = given
+    extra = n - len(given)
+    if extra > 0:
+        cols = int(math.ceil(math.sqrt(extra)))
+        if given:
+            g = np.array(given)
+            x0, y0 = g[:, 0].min() - v.grid_spacing, g[:, 1].min()
+        else:
+            x0 = (int(math.ceil(extra / cols)) - 1) * v.grid_spacing / 2
+            y0 = -(cols - 1) * v.grid_spacing / 2
+        k = np.arange(extra)
+        pos[len(given):, 0] = x0 - (k // cols) * v.grid_spacing
+        pos[len(given):, 1] = y0 + (k % cols) * v.grid_spacing
+    return pos
+
+
+def _schedule(ref: ReferenceConfig, altitude: float, duration: float):
+    times, xs, ys, zs, yaws = [], [], [], [], []
+    x = y = 0.0
+    z = altitude
+    yaw = 0.0
+    for k, w in enumerate(sorted(ref.waypoints, key=lambda w: w.t)):
+        if w.t < 0:
+            raise ConfigError(f"reference.waypoints[{k}].t={w.t} must be >= 0")
+        x = w.x if w.x is not None else x
+        y = w.y if w.y is not None else y
+        z = w.z if w.z is not None else z
+        yaw = w.yaw if w.yaw is not None else yaw
+        times.append(w.t)
+        xs.append(x)
+        ys.append(y)
+        zs.append(z)
+        yaws.append(yaw)
+    if ref.yaw_steps is not None:
+        s = ref.yaw_steps
+        if s.hold_s <= 0:
+            raise ConfigError(f"reference.yaw_steps.hold_s={s.hold_s} must be positive")
+        # merge the step profile into the schedule (positions carry over)
+        t = s.start_s
+        sign = 1.0
+        step_times = []
+        while t < duration:
+            step_times.append((t, sign * s.amplitude))
+            t += s.hold_s
+            sign = -sign
+        merged = sorted(set(times) | {st for st, _ in step_times})
+        out = []
+        for tm in merged:
+            k = max(i for i, tt in enumerate(times) if tt <= tm) if any(tt <= tm for tt in times) else 0
+            yv = [v for st, v in step_times if st <= tm]
+            out.append((tm, xs[k], ys[k], zs[k], yv[-1] if yv else yaws[k]))
+        times, xs, ys, zs, yaws = map(list, zip(*out))
+    if min(zs) <= 0:
+        raise ConfigError(f"reference altitude z={min(zs)} must be positive")
+    return tuple(np.asarray(a, dtype=float) for a in (times, xs, ys, zs, yaws))
+
+
+def resolve(sc: Scenario) -> Mission:
+    """Check formation and topology and build arrays. Raises FormationError subclasses."""
+    n = sc.vehicles.count
+    f = sc.formation
+    slots = shapes.make_shape(
+        f.shape, n, radius_m=f.radius, spacing_m=f.spacing,
+        slots=[list(s) for s in f.slots] if f.slots is not None else None,
+        offsets=list(f.offsets) if f.offsets is not None else None, angle_deg=f.angle_deg)
+    shapes.check_separation(slots, f.min_separation)
+    leader = sc.vehicles.leader - 1
+    t = sc.topology
+    graph = graphs.make_topology(t.kind, n, edges=[list(e) for e in t.edges] if t.edges else None,
+                                 undirected=t.undirected, leader=leader)
+    rep = graphs.check_stable(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus,
+                              sc.law.cm_gain_k, force=t.force)
+    law = sc.law
+    if sc.dynamics.model == "si":
+        law = dataclasses.replace(law, gravity_mps2=sc.dynamics.gravity_mps2)
+    states = np.zeros((n, 12))
+    states[:, 0:3] = _initial_positions(sc.vehicles)
+    if sc.vehicles.initial_yaw:
+        yaw = np.zeros(n)
+        k = min(n, len(sc.vehicles.initial_yaw))
+        yaw[:k] = sc.vehicles.initial_yaw[:k]
+        states[:, 5] = yaw
+    sched = _schedule(sc.reference, f.altitude, sc.duration)
+    return Mission(sc, n, leader, graph, rep, slots, states, *sched, law=law)

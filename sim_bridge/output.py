@@ -1,0 +1,133 @@
+"""Writers for a run directory: trajectory.csv, inputs.csv, summary.json.
+
+Column sets are public interfaces (see docs/scenarios.md):
+``trajectory.csv``: t,vehicle,x,y,z,roll,pitch,yaw,vx,vy,vz (paper frame, vehicle 1..N);
+``inputs.csv``: t,vehicle,thrust,tau_roll,tau_pitch,tau_yaw,u1x,u1y.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from flightcore import metrics
+from flightcore.scenario import Mission
+
+TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz")
+INPUT_COLUMNS = ("t", "vehicle", "thrust", "tau_roll", "tau_pitch", "tau_yaw", "u1x", "u1y")
+
+
+def _write_csv(path: Path, header, rows: np.ndarray) -> None:
+    fmt = ["%.4f", "%d"] + ["%.6g"] * (rows.shape[1] - 2)
+    tmp = path.with_suffix(path.suffix + ".part")
+    with open(tmp, "w") as fh:
+        fh.write(",".join(header) + "\n")
+        np.savetxt(fh, rows, fmt=fmt, delimiter=",")
+    tmp.replace(path)
+
+
+def trajectory_rows(t: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(S,) and (S, N, 12) -> rows of TRAJECTORY_COLUMNS, ordered by t then vehicle."""
+    s, n = states.shape[:2]
+    rows = np.empty((s, n, 11))
+    rows[..., 0] = t[:, None]
+    rows[..., 1] = np.arange(1, n + 1)[None, :]
+    rows[..., 2:11] = states[..., 0:9]
+    return rows.reshape(s * n, 11)
+
+
+def input_rows(t, inputs, u1, leader) -> np.ndarray:
+    s, n = inputs.shape[:2]
+    rows = np.zeros((s, n, 8))
+    rows[..., 0] = t[:, None]
+    rows[..., 1] = np.arange(1, n + 1)[None, :]
+    rows[..., 2:6] = inputs
+    rows[:, leader, 6:8] = u1
+    return rows.reshape(s * n, 8)
+
+
+def checkpoints(mission: Mission, t: np.ndarray, states: np.ndarray) -> list[dict]:
+    """Formation and CM errors just before each reference change and at the end (run 0).
+
+    states : (S, N, 12)."""
+    times = [float(x) for x in mission.ref_t[1:]] + [float(t[-1])]
+    out = []
+    for k, tc in enumerate(times):
+        i = int(np.searchsorted(t, tc - 1e-9, side="right")) - 1
+        i = max(0, min(i, len(t) - 1))
+        ref_k = int(np.searchsorted(mission.ref_t, t[i], side="right")) - 1
+        pos = states[i, :, 0:2]
+        cm = metrics.centre_of_mass(pos)
+        ref = np.array([mission.ref_x[ref_k], mission.ref_y[ref_k]])
+        out.append({
+            "t": float(t[i]),
+            "cm": cm.tolist(),
+            "cm_reference": ref.tolist(),
+            "cm_error_m": float(np.hypot(*(cm - ref))),
+            "distance_error_m": float(metrics.distance_error(pos, mission.slots[:, :2])),
+            "slot_error_m": float(metrics.slot_error(pos, mission.slots[:, :2])),
+            "altitude_error_m": float(np.abs(states[i, :, 2] - mission.ref_z[ref_k]
+                                             - mission.slots[:, 2]).max()),
+        })
+    return out
+
+
+def summary(result, extra: dict | None = None) -> dict:
+    m = result.mission
+    sc = m.scenario
+    st = result.states[:, 0]
+    u = result.inputs[:, 0]
+    law = m.law
+    return {
+        "scenario": sc.name,
+        "description": sc.description,
+        "duration": float(result.t[-1]),
+        "n_vehicles": m.n,
+        "leader": m.leader + 1,
+        "runs": int(result.states.shape[1]),
+        "dynamics": sc.dynamics.model,
+        "dt": sc.sim.dt,
+        "control_rate_hz": sc.sim.control_rate_hz,
+        "output_rate_hz": sc.output.rate_hz,
+        "slots": m.slots.tolist(),
+        "references": [{"t": float(a), "x": float(b), "y": float(c), "z": float(d), "yaw": float(e)}
+                       for a, b, c, d, e in zip(m.ref_t, m.ref_x, m.ref_y, m.ref_z, m.ref_yaw)],
+        "topology": {"kind": m.graph.kind, "edges": [[i + 1, j + 1] for i, j in m.graph.edges],
+                     "normalised": law.normalise_consensus, "consensus_gain": law.consensus_gain,
+                     "stable": m.stability.stable, "verdict": m.stability.reason,
+                     "slowest_real_part": m.stability.max_real_part},
+        "saturation": {"longitudinal": list(law.longitudinal.as_tuple()),
+                       "lateral": list(law.lateral.as_tuple()),
+                       "torque_bound_pitch": law.longitudinal.torque_bound,
+                       "torque_bound_roll": law.lateral.torque_bound,
+                       "cm_gain_k": law.cm_gain_k, "cm_saturation": law.cm_saturation},
+        "checkpoints": checkpoints(m, result.t, st),
+        "max_abs_roll_rad": float(np.abs(st[..., 3]).max()),
+        "max_abs_pitch_rad": float(np.abs(st[..., 4]).max()),
+        "max_abs_tau_roll": float(np.abs(u[..., 1]).max()),
+        "max_abs_tau_pitch": float(np.abs(u[..., 2]).max()),
+        "thrust_range": [float(u[..., 0].min()), float(u[..., 0].max())],
+        "finite": bool(np.all(np.isfinite(result.states))),
+        "wall_time_s": result.wall_s,
+        "vehicle_steps": result.vehicle_steps,
+        "vehicle_steps_per_s": result.vehicle_steps / result.wall_s if result.wall_s > 0 else math.inf,
+        **(extra or {}),
+    }
+
+
+def write_run(out_dir: Path, result, extra: dict | None = None) -> dict:
+    """Write the three files of a run directory (run 0 of the batch) and return the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    m = result.mission
+    _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(result.t, result.states[:, 0]))
+    _write_csv(out_dir / "inputs.csv", INPUT_COLUMNS,
+               input_rows(result.t, result.inputs[:, 0], result.u1[:, 0], m.leader))
+    summ = summary(result, extra)
+    tmp = out_dir / "summary.json.part"
+    tmp.write_text(json.dumps(summ, indent=2))
+    tmp.replace(out_dir / "summary.json")
+    return summ
