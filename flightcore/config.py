@@ -76,18 +76,22 @@ def build(cls, table: Any, prefix: str):
         raise ConfigError(f"{prefix} must be a table, got {table!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    def dotted(k):
+        return f"{prefix}.{k}" if prefix else k
+
     unknown = [k for k in table if k not in fields]
     if unknown:
+        where = f"[{prefix}]" if prefix else "at the top level"
         raise ConfigError(
-            f"unknown key(s) {', '.join(f'{prefix}.{k}' for k in unknown)}; "
-            f"accepted in [{prefix}]: {', '.join(sorted(fields))}")
-    kwargs = {k: coerce(v, hints[k], f"{prefix}.{k}") for k, v in table.items()}
+            f"unknown key(s) {', '.join(dotted(k) for k in unknown)}; "
+            f"accepted {where}: {', '.join(sorted(fields))}")
+    kwargs = {k: coerce(v, hints[k], dotted(k)) for k, v in table.items()}
     try:
         return cls(**kwargs)
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"[{prefix}]: {exc}") from exc
+        raise ConfigError(f"[{prefix or 'scenario'}]: {exc}") from exc
 
 
 def parse_value(text: str):

@@ -300,7 +300,7 @@ def from_table(table: dict) -> Scenario:
         wps = ref["waypoints"]
         if not isinstance(wps, list) or not wps:
             raise ConfigError("reference.waypoints must be a non-empty list of {t, x, y} tables")
-    sc = build(Scenario, t, "scenario")
+    sc = build(Scenario, t, "")
     return dataclasses.replace(sc, law=_law_from_table(law_t))
 
 

@@ -1,0 +1,120 @@
+"""``sim-bridge``: batch simulation, figures, and (see sub-commands) the SITL bridge.
+
+Exit status: 0 on success, 2 for a bad flag, scenario or value (the message names it),
+1 for a run that failed at run time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse already exits 2; keep its format
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _progress_printer(stream):
+    if not stream.isatty():
+        return None
+    width = 30
+
+    def show(t, total):
+        frac = min(1.0, t / total) if total > 0 else 1.0
+        bar = "#" * int(frac * width)
+        stream.write(f"\r  [{bar:<{width}}] {t:7.1f}/{total:.1f} s simulated")
+        if frac >= 1.0:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+def cmd_batch(args) -> int:
+    from flightcore import scenario as scen
+    from flightcore.errors import FormationError
+
+    from . import batch, output
+
+    overrides = list(args.set or [])
+    if args.duration is not None:
+        overrides.append(f"duration={args.duration!r}")
+    if args.seed is not None:
+        overrides.append(f"sim.seed={args.seed}")
+    try:
+        sc = scen.load(args.scenario, overrides)
+        mission = sc.resolve()
+    except FormationError as exc:
+        print(f"sim-bridge batch: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    result = batch.simulate(mission, progress=_progress_printer(sys.stderr))
+    summ = output.write_run(Path(args.out), result)
+    if not summ["finite"]:
+        print("sim-bridge batch: the simulation diverged (non-finite states)", file=sys.stderr)
+        return 1
+    print(f"{sc.name}: {mission.n} vehicles, {summ['duration']:.1f} s simulated in "
+          f"{result.wall_s:.2f} s ({summ['vehicle_steps_per_s'] / 1e6:.1f} M vehicle-steps/s)")
+    print(f"  topology: {mission.stability.reason}")
+    for c in summ["checkpoints"]:
+        print(f"  t={c['t']:7.2f} s  CM=({c['cm'][0]:.3f}, {c['cm'][1]:.3f}) m  CM error {c['cm_error_m']:.4f} m  "
+              f"distance error {c['distance_error_m']:.4f} m")
+    print(f"  wrote {args.out}/trajectory.csv, inputs.csv, summary.json")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from . import plotting
+
+    try:
+        paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
+    except plotting.RunDirError as exc:
+        print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for p in paths:
+        print(p)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="sim-bridge", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    b = sub.add_parser("batch", help="run a scenario in-process and write trajectory.csv, inputs.csv, summary.json")
+    b.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, paper-chain, ...) or a .toml file")
+    b.add_argument("--out", required=True, help="output directory")
+    b.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
+    b.add_argument("--seed", type=int, help="random seed for noise and gusts")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. formation.radius=2 (repeatable)")
+    b.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("plot", help="write the paper's Figs. 4-12 as PNGs from a run directory")
+    p.add_argument("dir", help="run directory written by batch or up")
+    p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
+    p.set_defaults(func=cmd_plot)
+
+    sc = sub.add_parser("scenarios", help="list the built-in scenarios")
+    sc.set_defaults(func=cmd_scenarios)
+    return ap
+
+
+def cmd_scenarios(args) -> int:
+    from flightcore import scenario as scen
+
+    for name in scen.builtin_names():
+        print(f"{name:16s} {scen.load(name).description}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
