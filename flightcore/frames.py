@@ -1,0 +1,25 @@
+"""Named frame conversions between the paper frame and MAVLink's local NED frame.
+
+Paper frame: x north, y east, z up (altitude), with roll/pitch/yaw in the NED/FRD sign
+convention (this is the frame in which eqs (1)-(6) hold literally: positive pitch
+accelerates towards -x, positive roll towards +y). MAVLink LOCAL_NED: x north, y east,
+z down. So the conversion only flips z and its rate; angles and body rates are shared.
+"""
+
+from __future__ import annotations
+
+
+def position_paper_to_ned(x: float, y: float, z_up: float) -> tuple[float, float, float]:
+    return x, y, -z_up
+
+
+def position_ned_to_paper(x: float, y: float, z_down: float) -> tuple[float, float, float]:
+    return x, y, -z_down
+
+
+def velocity_paper_to_ned(vx: float, vy: float, vz_up: float) -> tuple[float, float, float]:
+    return vx, vy, -vz_up
+
+
+def velocity_ned_to_paper(vx: float, vy: float, vz_down: float) -> tuple[float, float, float]:
+    return vx, vy, -vz_down
