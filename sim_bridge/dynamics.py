@@ -182,3 +182,18 @@ def step(state: np.ndarray, control: np.ndarray, dt: float, model: int = MODEL_P
     scratch = [np.zeros(12) for _ in range(5)]
     rk4_step(model, s, np.asarray(control, dtype=float), vp, wd, float(dt), *scratch, np.zeros(4))
     return s
+
+
+@jit
+def integrate_fleet(states, inputs, n_steps, dt, model, vp, wind):
+    """Advance every vehicle of ``states`` (N, 12) in place by ``n_steps`` RK4 steps of ``dt``
+    with its inputs (N, 4) held (zero-order hold); wind (N, 3) m/s for the SI model."""
+    k1 = np.zeros(12)
+    k2 = np.zeros(12)
+    k3 = np.zeros(12)
+    k4 = np.zeros(12)
+    tmp = np.zeros(12)
+    w = np.zeros(4)
+    for i in range(states.shape[0]):
+        for _ in range(n_steps):
+            rk4_step(model, states[i], inputs[i], vp, wind[i], dt, k1, k2, k3, k4, tmp, w)
