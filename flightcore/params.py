@@ -76,7 +76,7 @@ class LawParams:
     longitudinal: SaturationLevels = field(default_factory=lambda: SaturationLevels.uniform(0.75))
     lateral: SaturationLevels = field(default_factory=lambda: SaturationLevels.uniform(0.5))
     cm_gain_k: float = 1.5
-    cm_saturation: float = 1.0
+    cm_saturation: float = 0.8
     altitude_kd: float = 2.0
     altitude_kp: float = 1.0
     yaw_kd: float = 2.0

@@ -142,7 +142,7 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
             names = " -> ".join(str(v + 1) for v in cycle + [cycle[0]])
             raise InconsistentFormation(
                 f"formation.offsets are inconsistent around the cycle {names}: offsets along it "
-                f"sum to ({resid[0]:+.4f}, {resid[1]:+.4f}) m instead of zero (offset {i + 1}-{j + 1} "
+                f"sum to ({resid[0] + 0.0:+.4f}, {resid[1] + 0.0:+.4f}) m (residual {np.linalg.norm(resid):.4f} m) instead of zero (offset {i + 1}-{j + 1} "
                 f"disagrees with the others); no positions satisfy them")
     xy = np.array([pos[k] for k in range(n)])
     return _centred(xy)

@@ -1,0 +1,84 @@
+"""`sim-bridge batch` and `sim-bridge plot` as a user runs them."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim_bridge import cli
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "sim_bridge.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_batch_writes_the_three_files(tmp_path):
+    out = tmp_path / "run"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "10",
+                   "--set", "output.rate_hz=20"])
+    assert rc == 0
+    with open(out / "trajectory.csv") as fh:
+        header = next(csv.reader(fh))
+    assert header == ["t", "vehicle", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz"]
+    with open(out / "inputs.csv") as fh:
+        header = next(csv.reader(fh))
+    assert header[:6] == ["t", "vehicle", "thrust", "tau_roll", "tau_pitch", "tau_yaw"]
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert data.shape == (201 * 3, 11)
+    np.testing.assert_array_equal(data[:3, 1], [1, 2, 3])
+    np.testing.assert_allclose(np.diff(data[::3, 0]), 0.05, atol=1e-9)  # 20 Hz
+    np.testing.assert_allclose(data[:3, 2:5], [[3, 2, 0], [1, 0.5, 0], [-1, -2, 0]])
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["n_vehicles"] == 3 and summ["leader"] == 1 and summ["finite"]
+    assert summ["saturation"]["longitudinal"] == [0.75] * 4
+
+
+def test_set_vehicle_count_and_sample_rate(tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["batch", "--scenario", "paper-chain", "--out", str(out), "--duration", "2",
+                     "--set", "vehicles.count=5", "--set", "formation.shape=polygon",
+                     "--set", "output.rate_hz=50", "--set", "sim.dt=0.0005"]) == 0
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert data.shape == (101 * 5, 11)
+    assert set(data[:, 1].astype(int)) == {1, 2, 3, 4, 5}
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--scenario", "nope"], "neither a file nor a built-in"),
+    (["--scenario", "paper-cyclic", "--set", "formation.shape=hexagon"], "formation.shape='hexagon'"),
+    (["--scenario", "paper-cyclic", "--set", "vehicles.count=6", "--set", "topology.kind=complete",
+      "--set", "formation.shape=polygon"], "unstable"),
+    (["--scenario", "paper-cyclic", "--set", "noequals"], "KEY=VALUE"),
+    (["--scenario", "paper-cyclic", "--duration", "abc"], "invalid float value: 'abc'"),
+    (["--scenario", "paper-cyclic", "--set", "sim.dt=0.0007"], "sim.control_rate_hz"),
+])
+def test_bad_input_exits_2_naming_the_problem(tmp_path, args, needle):
+    r = run_cli("batch", "--out", str(tmp_path / "x"), *args)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr
+    assert not (tmp_path / "x" / "trajectory.csv").exists()
+
+
+def test_plot_writes_figures(tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "5"]) == 0
+    assert cli.main(["plot", str(out)]) == 0
+    for name in ("fig04_paths", "fig07_cm", "fig08_coordination", "fig11_tau_pitch", "fig12_tau_roll"):
+        p = out / f"{name}.png"
+        assert p.read_bytes()[:4] == b"\x89PNG"
+    r = run_cli("plot", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "missing" in r.stderr
+
+
+def test_flightcore_imports_no_adapters():
+    """Layering: the maths never imports pymavlink or textual."""
+    code = ("import sys, flightcore.law, flightcore.graphs, flightcore.shapes, flightcore.scenario, "
+            "flightcore.metrics, sim_bridge.dynamics, sim_bridge.kernel, sim_bridge.batch; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('pymavlink', 'textual', 'serial')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr

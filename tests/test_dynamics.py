@@ -1,0 +1,133 @@
+"""Dynamics: the paper model (1)-(6), RK4 accuracy, the ground plane, SI -> normalised reduction."""
+
+import math
+
+import numpy as np
+import pytest
+
+from flightcore import law
+from flightcore.params import LawParams
+from sim_bridge import dynamics
+
+
+def si_unit_vehicle(fmax=100.0, drag=0.0):
+    vp = np.zeros(dynamics.N_VEHICLE)
+    vp[dynamics.MASS] = 1.0
+    vp[dynamics.JX] = vp[dynamics.JY] = vp[dynamics.JZ] = 1.0
+    vp[dynamics.GRAV] = 1.0
+    vp[dynamics.ARM] = 4.0  # long arms so unit-inertia torques need no negative rotor force
+    vp[dynamics.YAWC] = 2.0
+    vp[dynamics.FMAX] = fmax
+    vp[dynamics.DRAG] = drag
+    return vp
+
+
+def test_paper_model_equations():
+    s = np.zeros(12)
+    s[3], s[4] = 0.1, -0.2
+    u = np.array([1.3, 0.4, -0.5, 0.6])
+    ds = np.zeros(12)
+    dynamics.deriv_paper(s, u, ds)
+    assert ds[6] == pytest.approx(-1.3 * math.sin(-0.2))  # (1)
+    assert ds[7] == pytest.approx(1.3 * math.cos(-0.2) * math.sin(0.1))  # (2)
+    assert ds[8] == pytest.approx(1.3 * math.cos(-0.2) * math.cos(0.1) - 1)  # (3)
+    np.testing.assert_allclose(ds[9:12], u[1:])  # (4)-(6)
+
+
+def test_hover_is_an_equilibrium():
+    s = np.zeros(12)
+    s[2] = 1.0
+    out = dynamics.step(s, np.array([1.0, 0, 0, 0]), 0.01)
+    np.testing.assert_allclose(out, s, atol=1e-14)
+
+
+def test_rk4_is_fourth_order():
+    """Halving dt divides the global error by ~16 on a smooth manoeuvre (constant tilt and thrust)."""
+    s0 = np.zeros(12)
+    s0[2] = 5.0
+    u = np.array([1.2, 0.05, -0.03, 0.02])
+
+    def run(dt, t=2.0):
+        s = s0.copy()
+        for _ in range(int(round(t / dt))):
+            s = dynamics.step(s, u, dt)
+        return s
+
+    ref = run(0.0005)
+    e1 = np.abs(run(0.02) - ref).max()
+    e2 = np.abs(run(0.01) - ref).max()
+    assert 12 < e1 / e2 < 20
+
+
+def test_ground_holds_vehicle_until_thrust_exceeds_weight():
+    s = np.zeros(12)
+    s[3] = 0.1
+    for _ in range(100):
+        s = dynamics.step(s, np.array([0.8, 0.5, 0.5, 0.0]), 0.01)
+    assert s[2] == 0.0 and np.all(s[6:9] == 0.0) and s[3] == 0.0
+    for _ in range(100):
+        s = dynamics.step(s, np.array([1.5, 0.0, 0.0, 0.0]), 0.01)
+    assert s[2] == pytest.approx(0.5 * 0.5 * 1.0 ** 2, rel=1e-6)  # z = a t^2 / 2 with a = 0.5
+
+
+def test_landing_stops_on_the_ground():
+    s = np.zeros(12)
+    s[2], s[8] = 0.5, -1.0
+    for _ in range(200):
+        s = dynamics.step(s, np.array([0.5, 0, 0, 0]), 0.01)
+    assert s[2] == 0.0 and s[8] == 0.0
+
+
+def test_mixer_reproduces_unclipped_command_and_clips():
+    vp = si_unit_vehicle()
+    w = np.zeros(4)
+    dynamics.mix_x(np.array([1.1, 0.2, -0.1, 0.05]), vp, w)
+    np.testing.assert_allclose(w, [1.1, 0.2, -0.1, 0.05], atol=1e-12)
+    vp = si_unit_vehicle(fmax=0.3)
+    dynamics.mix_x(np.array([2.0, 0.0, 0.0, 0.0]), vp, w)
+    assert w[0] == pytest.approx(1.2)  # four rotors at 0.3
+
+
+def _closed_loop(model, vp, t=6.0, dt=0.001, ctrl_every=10):
+    """One vehicle flying to a lateral/longitudinal offset under the law, heading held at 0
+    (the paper model leaves yaw out of eqs (1)-(2); the SI model rotates thrust with yaw)."""
+    p = LawParams().packed()
+    s = np.zeros(12)
+    s[2] = 1.0
+    out = np.zeros(4)
+    traj = []
+    for k in range(int(round(t / dt))):
+        if k % ctrl_every == 0:
+            err = np.array([s[0] - 0.3, s[1] + 0.2, 0.0, s[5]])
+            law.vehicle_law(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out)
+        s = dynamics.step(s, out, dt, model=model, vehicle=vp)
+        traj.append(s.copy())
+    return np.array(traj)
+
+
+def test_si_model_reduces_to_the_paper_model():
+    """m = 1, g = 1, J = I, no drag, wide rotor limits: the SI model flies like eqs (1)-(6)."""
+    a = _closed_loop(dynamics.MODEL_PAPER, np.zeros(dynamics.N_VEHICLE))
+    b = _closed_loop(dynamics.MODEL_SI, si_unit_vehicle())
+    assert np.abs(a[:, 0:3] - b[:, 0:3]).max() < 2e-3  # metres, over a 0.36 m manoeuvre
+    assert np.abs(a[:, 3:6] - b[:, 3:6]).max() < 5e-3  # radians
+    # and both actually moved towards the offsets
+    assert a[-1, 0] == pytest.approx(0.3, abs=0.05) and a[-1, 1] == pytest.approx(-0.2, abs=0.05)
+
+
+def test_si_vehicle_with_earth_gravity_converges_with_normalised_law():
+    """With g = 9.81 the law normalises lengths by g and still converges."""
+    vp = si_unit_vehicle()
+    vp[dynamics.MASS], vp[dynamics.GRAV] = 0.5, 9.80665
+    vp[dynamics.JX] = vp[dynamics.JY] = 2.3e-3
+    vp[dynamics.JZ] = 4e-3
+    vp[dynamics.FMAX] = 2 * 0.5 * 9.80665 / 4
+    p = LawParams(gravity_mps2=9.80665).packed()
+    s = np.zeros(12)
+    out = np.zeros(4)
+    for k in range(20000):
+        if k % 10 == 0:
+            err = np.array([s[0] - 2.0, s[1] - 1.0, 0.0, s[5] - 0.5])
+            law.vehicle_law(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out)
+        s = dynamics.step(s, out, 0.001, model=dynamics.MODEL_SI, vehicle=vp)
+    np.testing.assert_allclose(s[[0, 1, 2, 5]], [2.0, 1.0, 1.0, 0.5], atol=0.02)

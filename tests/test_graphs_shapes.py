@@ -1,0 +1,155 @@
+"""Topologies, Laplacians, the stability verdict, and formation shapes."""
+
+import math
+
+import numpy as np
+import pytest
+
+from flightcore import graphs, shapes
+from flightcore.errors import ConfigError, InconsistentFormation, SeparationError, UnstableTopology
+
+
+@pytest.mark.parametrize("kind", ["chain", "cyclic", "complete", "star"])
+@pytest.mark.parametrize("n", [2, 3, 7])
+def test_laplacian_rows_sum_to_zero(kind, n):
+    g = graphs.make_topology(kind, n)
+    for norm in (False, True):
+        lap = g.laplacian(1.0, norm)
+        np.testing.assert_allclose(lap.sum(axis=1), 0.0, atol=1e-12)
+        assert np.all(np.diag(lap) > 0)
+
+
+def test_definitions_2_and_3():
+    chain = graphs.make_topology("chain", 4)
+    assert set(chain.edges) == {(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)}
+    cyc = graphs.make_topology("cyclic", 3)  # agent i hears agent (i+1) mod n
+    assert set(cyc.edges) == {(0, 1), (1, 2), (2, 0)}
+
+
+def test_csr_matches_dense_weights():
+    g = graphs.make_topology("custom", 4, edges=[[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]])
+    indptr, idx, w = g.csr(0.5, True)
+    dense = np.zeros((4, 4))
+    for i in range(4):
+        dense[i, idx[indptr[i]:indptr[i + 1]]] = w[indptr[i]:indptr[i + 1]]
+    np.testing.assert_allclose(dense, g.weights(0.5, True))
+    np.testing.assert_allclose(dense.sum(axis=1), 0.5)
+
+
+def test_mode_polynomial_routh_bound():
+    """s^4+4s^3+6s^2+4s+lambda is Hurwitz for real 0 < lambda < 5 only."""
+    for lam in (0.1, 1.0, 4.9):
+        assert graphs.mode_polynomial_roots(lam).real.max() < 0
+    assert graphs.mode_polynomial_roots(5.0).real.max() == pytest.approx(0.0, abs=1e-7)
+    assert graphs.mode_polynomial_roots(5.5).real.max() > 0
+
+
+@pytest.mark.parametrize("n,expected", [(6, 0.057), (10, 0.225)])
+def test_complete_graph_unit_gains_unstable(n, expected):
+    """PAPER_NOTES: largest real part +0.06 at n = 6 and +0.23 at n = 10."""
+    rep = graphs.stability_report(graphs.make_topology("complete", n), 0, 1.0, False, 1.5)
+    assert not rep.stable
+    assert rep.max_real_part == pytest.approx(expected, abs=0.01)
+    with pytest.raises(UnstableTopology, match="unstable"):
+        graphs.check_stable(graphs.make_topology("complete", n), 0, 1.0, False, 1.5)
+    # forcing is explicit
+    assert not graphs.check_stable(graphs.make_topology("complete", n), 0, 1.0, False, 1.5, force=True).stable
+
+
+def test_complete_graph_normalised_is_stable():
+    for n in (6, 10, 30):
+        rep = graphs.stability_report(graphs.make_topology("complete", n), 0, 1.0, True, 1.5)
+        assert rep.stable, rep.reason
+        lam = np.linalg.eigvals(graphs.make_topology("complete", n).laplacian(1.0, True))
+        assert np.abs(lam).max() <= 2 + 1e-9
+
+
+@pytest.mark.parametrize("kind,n,expected", [("cyclic", 3, -0.134), ("cyclic", 10, -0.012), ("cyclic", 20, -0.003)])
+def test_long_cycles_settle_slowly(kind, n, expected):
+    """PAPER_NOTES: slowest real part ~ -0.13 (n=3), -0.012 (n=10), -0.003 (n=20)."""
+    rep = graphs.stability_report(graphs.make_topology(kind, n), 0, 1.0, False, 1.5)
+    assert rep.stable
+    assert rep.max_real_part == pytest.approx(expected, rel=0.1)
+    assert rep.settling_time_s == pytest.approx(4 / abs(rep.max_real_part))
+
+
+def test_unreachable_vehicle_is_reported():
+    g = graphs.make_topology("custom", 3, edges=[[2, 1]])  # vehicle 3 hears nobody
+    rep = graphs.stability_report(g, 0, 1.0, False, 1.5)
+    assert not rep.stable and rep.unreached == (2,)
+    assert "vehicles 3 never hear the leader" in rep.reason
+
+
+def test_bad_topology_inputs():
+    with pytest.raises(ConfigError, match="topology.kind='ring'"):
+        graphs.make_topology("ring", 3)
+    with pytest.raises(ConfigError, match=r"edge \(1, 4\)"):
+        graphs.make_topology("custom", 3, edges=[[1, 4]])
+    with pytest.raises(ConfigError, match="self-loop"):
+        graphs.make_topology("custom", 3, edges=[[2, 2]])
+
+
+# ------------------------------------------------------------------ shapes
+
+def test_triangle_is_equilateral_with_side_r_sqrt3():
+    s = shapes.make_shape("triangle", 3, radius_m=1.0)
+    d = [np.hypot(*(s[a, :2] - s[b, :2])) for a, b in ((0, 1), (1, 2), (0, 2))]
+    np.testing.assert_allclose(d, math.sqrt(3), atol=1e-12)
+    np.testing.assert_allclose(s[:, :2].mean(axis=0), 0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", ["line-x", "line-y", "polygon", "v", "grid"])
+@pytest.mark.parametrize("n", [2, 5, 9])
+def test_shapes_are_centred_and_separated(shape, n):
+    s = shapes.make_shape(shape, n, radius_m=2.0, spacing_m=1.0)
+    assert s.shape == (n, 4)
+    np.testing.assert_allclose(s[:, :2].mean(axis=0), 0, atol=1e-12)
+    shapes.check_separation(s, 0.5)
+
+
+def test_line_spacing():
+    s = shapes.make_shape("line-y", 4, spacing_m=1.5)
+    np.testing.assert_allclose(np.diff(s[:, 1]), -1.5)
+    np.testing.assert_allclose(s[:, 0], 0)
+
+
+def test_paper_cyclic_offsets_are_refused_naming_the_cycle():
+    with pytest.raises(InconsistentFormation) as exc:
+        shapes.pairwise(3, shapes.paper_cyclic_offsets(1.0))
+    msg = str(exc.value)
+    assert "cycle" in msg and "1 ->" in msg
+    assert "residual 1.0000 m" in msg  # the y offsets sum to r = 1 around the cycle
+
+
+def test_paper_chain_offsets_give_the_isosceles_triangle():
+    s = shapes.pairwise(3, shapes.paper_chain_offsets())
+    d = sorted(np.hypot(*(s[a, :2] - s[b, :2])) for a, b in ((0, 1), (1, 2), (0, 2)))
+    np.testing.assert_allclose(d, [1.0, 1.0, math.sqrt(3)], atol=1e-12)
+
+
+def test_pairwise_consistent_cycle_accepted():
+    offs = [{"i": 1, "j": 2, "dx": 1.0, "dy": 0.0}, {"i": 2, "j": 3, "dx": 0.0, "dy": 1.0},
+            {"i": 3, "j": 1, "dx": -1.0, "dy": -1.0}]
+    s = shapes.pairwise(3, offs)
+    np.testing.assert_allclose(s[0, :2] - s[1, :2], [1, 0], atol=1e-12)
+
+
+def test_pairwise_errors():
+    with pytest.raises(ConfigError, match="unconnected"):
+        shapes.pairwise(3, [{"i": 1, "j": 2, "dx": 1, "dy": 0}])
+    with pytest.raises(ConfigError, match="unknown key"):
+        shapes.pairwise(2, [{"i": 1, "j": 2, "dx": 1, "dz": 0}])
+
+
+def test_slots_too_close_are_refused():
+    with pytest.raises(SeparationError, match="vehicles 1 and 2 are 0.100 m apart"):
+        shapes.check_separation(shapes.make_shape("line-x", 3, spacing_m=0.1), 0.3)
+
+
+def test_custom_slots_and_errors():
+    s = shapes.make_shape("custom", 2, slots=[[1, 0], [-1, 0, 0.5]])
+    np.testing.assert_allclose(s[:, :3], [[1, 0, 0], [-1, 0, 0.5]])
+    with pytest.raises(ConfigError, match="must list 3 positions"):
+        shapes.make_shape("custom", 3, slots=[[0, 0]])
+    with pytest.raises(ConfigError, match="formation.radius"):
+        shapes.make_shape("triangle", 3, radius_m=-1)
