@@ -134,6 +134,7 @@ class StabilityReport:
 
     ``max_real_part`` is the largest real part over every closed-loop root (1/s); the
     formation is stable when it is negative. ``settling_time_s`` ~ 4 / |max_real_part|.
+    ``eigenvalues`` holds (at most the first 64) eigenvalues of L_w + k b 1^T.
     """
 
     stable: bool
@@ -153,35 +154,111 @@ def mode_polynomial_roots(lam: complex) -> np.ndarray:
     return np.roots([1.0, 4.0, 6.0, 4.0, lam])
 
 
+def mode_max_real_parts(lams) -> np.ndarray:
+    """Largest root real part of s^4+4s^3+6s^2+4s+lambda for each lambda (vectorised)."""
+    lams = np.asarray(lams, dtype=complex).ravel()
+    comp = np.zeros((lams.size, 4, 4), dtype=complex)
+    comp[:, 0, 0:3] = [-4.0, -6.0, -4.0]
+    comp[:, 0, 3] = -lams
+    comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
+    return np.linalg.eigvals(comp).real.max(axis=1)
+
+
+def is_balanced_kind(kind: str, normalise: bool) -> bool:
+    """Named topologies that are balanced (1^T L = 0) by construction."""
+    return kind in ("cyclic", "complete") or (kind in ("chain", "star") and not normalise)
+
+
+def leader_scale(graph: Graph, leader: int, gain: float = 1.0, normalise: bool = False) -> float:
+    """The factor that replaces N in eq (58): 1 / pi_leader, pi the left null vector of L_w.
+
+    For a balanced graph pi = 1/N and this is the paper's N. For an unbalanced one (a
+    normalised star or chain, a leader that hears nobody) N would put the CM-tracking mode
+    at N k pi_leader instead of k; 1 / pi_leader keeps it at k for every graph.
+    """
+    n = graph.n
+    if n == 1 or is_balanced_kind(graph.kind, normalise):
+        return float(n)
+    lap = graph.laplacian(gain, normalise)
+    a = np.vstack([lap.T, np.ones((1, n))])
+    b = np.zeros(n + 1)
+    b[-1] = 1.0
+    pi = np.linalg.lstsq(a, b, rcond=None)[0]
+    if not np.allclose(a @ pi, b, atol=1e-8) or pi[leader] <= 1e-9:
+        return float(n)  # no unique left null vector (the leader does not reach everyone)
+    return float(1.0 / pi[leader])
+
+
 def horizontal_closed_loop_matrix(graph: Graph, leader: int, gain: float, normalise: bool,
                                   cm_gain_k: float) -> np.ndarray:
     """Matrix M with linear-zone horizontal dynamics x'''' + 4x''' + 6x'' + 4x' + M x = const.
 
-    M = L_w + k b 1^T: the weighted Laplacian plus the leader's CM-tracking term of (58)
-    (u1 = N k (x_cm^d - x_cm) enters only the leader's row, b = e_leader).
+    M = L_w + (c k / N) b 1^T: the weighted Laplacian plus the leader's CM-tracking term of
+    (58) (u1 = c k (x_cm^d - x_cm) enters only the leader's row, b = e_leader), with
+    c = leader_scale (the paper's N for balanced graphs).
     """
     m = graph.laplacian(gain, normalise).astype(complex)
-    m[leader, :] += cm_gain_k
+    m[leader, :] += cm_gain_k * leader_scale(graph, leader, gain, normalise) / graph.n
     return m
+
+
+DENSE_LIMIT = 600  # vehicles; above it named topologies use their closed-form spectra
+
+
+def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float):
+    """Closed-form Laplacian spectrum of a balanced named topology, its zero mode replaced by
+    the CM-tracking mode k; None where no closed form applies.
+
+    For a balanced graph 1^T L = 0, so 1^T is a left eigenvector of L + k b 1^T with
+    eigenvalue k and the other modes are the Laplacian's. In-degree normalisation unbalances
+    the chain and the star (the leader's share of the left null vector grows), so those
+    go through the dense computation."""
+    n = graph.n
+    k = np.arange(1, n)
+    if not is_balanced_kind(graph.kind, normalise):
+        return None
+    if graph.kind == "chain":
+        lam = 2 - 2 * np.cos(np.pi * k / n)
+    elif graph.kind == "cyclic":
+        lam = 1 - np.exp(2j * np.pi * k / n)
+    elif graph.kind == "complete":
+        lam = np.full(n - 1, n / (n - 1) if normalise else float(n))
+    elif graph.kind == "star":
+        lam = np.concatenate([np.ones(n - 2), [float(n)]])
+    else:
+        return None
+    return np.concatenate([[cm_gain_k], gain * np.asarray(lam, dtype=complex)])
 
 
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
                      cm_gain_k: float = 1.5, margin: float = 1e-6) -> StabilityReport:
-    """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES)."""
+    """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES).
+
+    Up to ``DENSE_LIMIT`` vehicles (and for custom graphs up to 4x that) the eigenvalues
+    of L_w + k b 1^T are computed numerically; larger named topologies use closed forms.
+    """
     unreached = tuple(graph.reaches_all_from(leader))
-    m = horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k)
-    eig = np.linalg.eigvals(m)
-    worst_re, worst_lam = -np.inf, 0j
-    for lam in eig:
-        re = float(np.max(mode_polynomial_roots(lam).real))
-        if re > worst_re:
-            worst_re, worst_lam = re, complex(lam)
+    eig = _named_spectrum(graph, gain, normalise, cm_gain_k) if graph.n > DENSE_LIMIT else None
+    if eig is None:
+        if graph.n > 4 * DENSE_LIMIT:
+            raise UnstableTopology(
+                f"{graph.kind} topology of {graph.n} vehicles{' with normalised gains' if normalise else ''} "
+                f"is too large to check (limit {4 * DENSE_LIMIT}); set topology.force = true to fly it unchecked")
+        eig = np.linalg.eigvals(horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k))
+    reals = mode_max_real_parts(eig)
+    worst = int(np.argmax(reals))
+    worst_re, worst_lam = float(reals[worst]), complex(eig[worst])
     stable = worst_re < -margin and not unreached
     settle = 4.0 / abs(worst_re) if worst_re < 0 else float("inf")
     norm = "in-degree normalised" if normalise else "unit"
     if unreached:
         reason = (f"vehicles {', '.join(str(v + 1) for v in unreached)} never hear the leader "
                   f"(vehicle {leader + 1}) through the {graph.kind} graph")
+    elif -margin <= worst_re <= 0:
+        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
+                  f"is only marginally stable: its slowest mode (lambda={worst_lam.real:.3g}"
+                  f"{worst_lam.imag:+.3g}j) has real part {worst_re:+.2e} 1/s and would take "
+                  f"~{4 / max(abs(worst_re), 1e-300):.2g} s to settle")
     elif not stable:
         reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
                   f"is unstable in the linear zone: Laplacian mode lambda={worst_lam.real:.3g}"
@@ -191,7 +268,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
     else:
         reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}: stable, "
                   f"slowest mode real part {worst_re:.3f} 1/s, settling ~{settle:.0f} s")
-    return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig), worst_lam, settle,
+    return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
                            unreached, reason)
 
 

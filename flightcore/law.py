@@ -113,7 +113,8 @@ def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, 
     alt_ref_m : absolute altitude reference of this vehicle (altitude + slot z), metres.
     yaw_ref_err : wrapped (yaw - yaw_ref) if this vehicle tracks an absolute heading
         reference (the leader), else 0.
-    lead_n : N for the leader (eq (58): u1 = N k sigma(.)), 0 for a follower.
+    lead_n : the factor N of eq (58) for the leader (u1 = N k sigma(.); see
+        ``flightcore.graphs.leader_scale`` for unbalanced graphs), 0 for a follower.
     cm_err_x, cm_err_y : x_CM^d - x_CM as this vehicle estimates it, metres.
     p : packed parameters (``LawParams.packed()``).
     out : (4,) receives thrust (weights), tau_roll, tau_pitch, tau_yaw (rad/s^2).
@@ -154,13 +155,13 @@ def reference_at(t, times, values):
 
 
 @jit
-def vehicle_inputs(i, meas, slots, indptr, indices, weights, leader, n_active,
+def vehicle_inputs(i, meas, slots, indptr, indices, weights, leader, lead_n,
                    cm_ref_x, cm_ref_y, cm_est_x, cm_est_y, altitude_m, yaw_ref, p, out, err, own, nbr):
     """Inputs of vehicle ``i`` from a snapshot of measured states of its fleet.
 
     meas : (N, 12) measured states; slots : (N, 4) absolute slots (x, y, z, yaw);
     (indptr, indices, weights) : CSR of the weighted information graph, row i lists the
-    neighbours vehicle i hears; leader : index of the leader; n_active : N in eq (58);
+    neighbours vehicle i hears; leader : index of the leader; lead_n : N in eq (58);
     cm_ref_* / cm_est_* : CM reference and the leader's CM estimate, metres;
     altitude_m : formation altitude; yaw_ref : leader heading reference, rad;
     out : (4,) receives thrust, tau_roll, tau_pitch, tau_yaw; err, own, nbr : (4,) scratch.
@@ -179,20 +180,20 @@ def vehicle_inputs(i, meas, slots, indptr, indices, weights, leader, n_active,
         accumulate_pair_error(own, slots[i], nbr, slots[j], weights[k], err)
     if i == leader:
         vehicle_law(meas[i], err, altitude_m + slots[i, 2],
-                    wrap_pi(meas[i, YAW] - yaw_ref - slots[i, 3]), float(n_active),
+                    wrap_pi(meas[i, YAW] - yaw_ref - slots[i, 3]), lead_n,
                     cm_ref_x - cm_est_x, cm_ref_y - cm_est_y, p, out)
     else:
         vehicle_law(meas[i], err, altitude_m + slots[i, 2], 0.0, 0.0, 0.0, 0.0, p, out)
 
 
 @jit
-def fleet_control(meas, slots, indptr, indices, weights, leader, n_active,
+def fleet_control(meas, slots, indptr, indices, weights, leader, lead_n,
                   cm_ref_x, cm_ref_y, cm_est_x, cm_est_y, altitude_m, yaw_ref, p, out):
     """:func:`vehicle_inputs` for every vehicle; out is (N, 4)."""
     err = np.zeros(4)
     own = np.zeros(4)
     nbr = np.zeros(4)
     for i in range(meas.shape[0]):
-        vehicle_inputs(i, meas, slots, indptr, indices, weights, leader, n_active,
+        vehicle_inputs(i, meas, slots, indptr, indices, weights, leader, lead_n,
                        cm_ref_x, cm_ref_y, cm_est_x, cm_est_y, altitude_m, yaw_ref, p, out[i],
                        err, own, nbr)

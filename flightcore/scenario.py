@@ -346,6 +346,7 @@ class Mission:
     ref_z: np.ndarray
     ref_yaw: np.ndarray
     law: LawParams
+    lead_scale: float  # N of eq (58), generalised (graphs.leader_scale)
 
     def csr(self):
         return self.graph.csr(self.law.consensus_gain, self.law.normalise_consensus)
@@ -439,4 +440,5 @@ def resolve(sc: Scenario) -> Mission:
         yaw[:k] = sc.vehicles.initial_yaw[:k]
         states[:, 5] = yaw
     sched = _schedule(sc.reference, f.altitude, sc.duration)
-    return Mission(sc, n, leader, graph, rep, slots, states, *sched, law=law)
+    scale = graphs.leader_scale(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus)
+    return Mission(sc, n, leader, graph, rep, slots, states, *sched, law=law, lead_scale=scale)

@@ -67,7 +67,7 @@ def leader_u1(mission: Mission, states: np.ndarray, t: np.ndarray) -> np.ndarray
     p = mission.law.packed()
     out = np.empty_like(err)
     for idx in np.ndindex(err.shape):
-        out[idx] = law.leader_input(float(mission.n), float(err[idx]), p)
+        out[idx] = law.leader_input(mission.lead_scale, float(err[idx]), p)
     return out
 
 
@@ -134,7 +134,7 @@ def simulate(mission: Mission, duration: float | None = None, runs: int | None =
         else:
             wind = empty_wind
         kernel.advance(states, inputs, meas, noise, wind, tick, m, steps_per_tick, dt, model, vp,
-                       mission.slots, indptr, indices, weights, mission.leader, active,
+                       mission.slots, indptr, indices, weights, mission.leader, mission.lead_scale, active,
                        mission.ref_t, mission.ref_x, mission.ref_y, mission.ref_z, mission.ref_yaw,
                        p, out_every, 0, out_states, out_inputs)
         tick += m

@@ -19,14 +19,15 @@ from . import dynamics
 
 @jit(parallel=True)
 def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, dt, model, vp,
-            slots, indptr, indices, weights, leader, active, ref_t, ref_x, ref_y, ref_z, ref_yaw,
+            slots, indptr, indices, weights, leader, lead_scale, active, ref_t, ref_x, ref_y, ref_z, ref_yaw,
             p, out_every, sample0, out_states, out_inputs):
     """Advance ``states`` (R, N, 12) in place by ``n_ticks`` controller periods.
 
     inputs : (R, N, 4) held inputs (updated each tick); meas : (R, N, 12) scratch for the
     measured states; noise : (n_ticks, R, N, 12) measurement noise or shape (0, ...) for
     none; wind : (n_ticks, R, N, 3) wind, or shape (0, ...); tick0 : global index of the
-    first tick; active : (R, N) 1 where the vehicle flies under control (0: motors off);
+    first tick; lead_scale : N of eq (58) for the whole fleet (graphs.leader_scale), scaled
+    by the live fraction when vehicles drop out; active : (R, N) 1 where the vehicle flies under control (0: motors off);
     ref_* : piecewise-constant reference schedule (CM x, y; altitude; leader yaw);
     out_every : physics steps between output samples; sample0 : global index of
     out_states[0]; out_states (S, R, N, 12) / out_inputs (S, R, N, 4) receive samples.
@@ -75,7 +76,8 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
             err = np.zeros(4)
             own = np.zeros(4)
             nbr = np.zeros(4)
-            law.vehicle_inputs(i, meas[r], slots, indptr, indices, weights, leader, n_act,
+            law.vehicle_inputs(i, meas[r], slots, indptr, indices, weights, leader,
+                               lead_scale * n_act / n_veh,
                                cx, cy, cmx, cmy, alt, yref, p, inputs[r, i], err, own, nbr)
         for idx in prange(total):
             r = idx // n_veh

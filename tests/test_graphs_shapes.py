@@ -153,3 +153,37 @@ def test_custom_slots_and_errors():
         shapes.make_shape("custom", 3, slots=[[0, 0]])
     with pytest.raises(ConfigError, match="formation.radius"):
         shapes.make_shape("triangle", 3, radius_m=-1)
+
+
+@pytest.mark.parametrize("kind", ["chain", "cyclic", "complete", "star"])
+@pytest.mark.parametrize("normalise", [False, True])
+def test_closed_form_spectra_match_dense(kind, normalise, monkeypatch):
+    """The closed forms used above DENSE_LIMIT agree with the dense computation."""
+    g = graphs.make_topology(kind, 40)
+    dense = graphs.stability_report(g, 0, 0.7, normalise, 1.5)
+    monkeypatch.setattr(graphs, "DENSE_LIMIT", 10)
+    closed = graphs.stability_report(g, 0, 0.7, normalise, 1.5)
+    assert closed.max_real_part == pytest.approx(dense.max_real_part, abs=1e-6)
+    assert closed.stable == dense.stable
+
+
+def test_large_chain_verdict_is_fast_and_slow_to_settle():
+    rep = graphs.stability_report(graphs.make_topology("chain", 1000), 0, 1.0, False, 1.5)
+    assert rep.stable and rep.settling_time_s > 1e5
+    rep = graphs.stability_report(graphs.make_topology("chain", 10_000), 0, 1.0, False, 1.5)
+    assert not rep.stable and "marginally stable" in rep.reason
+
+
+def test_leader_scale_generalises_n_for_unbalanced_graphs():
+    """u1 = N k sigma(.) assumes a balanced graph. A normalised star gives the leader half the
+    left null vector, so with N the CM mode sits at N k / 2 (unstable for N >= 7); the
+    generalised factor 1 / pi_leader = 2 puts it back at k."""
+    star = graphs.make_topology("star", 40)
+    assert graphs.leader_scale(star, 0, 1.0, True) == pytest.approx(2.0)
+    assert graphs.leader_scale(star, 0, 1.0, False) == pytest.approx(40.0)  # balanced: the paper's N
+    assert graphs.stability_report(star, 0, 1.0, True, 1.5).stable
+    m = star.laplacian(1.0, True).astype(complex)
+    m[0, :] += 1.5  # the paper's N k / N
+    assert graphs.mode_max_real_parts(np.linalg.eigvals(m)).max() > 0
+    lead_only = graphs.make_topology("custom", 2, edges=[[2, 1]])  # the leader hears nobody
+    assert graphs.leader_scale(lead_only, 0) == pytest.approx(1.0)

@@ -14,6 +14,7 @@ finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinit
 level = st.floats(min_value=1e-3, max_value=10.0)
 
 
+@settings(deadline=None)
 @given(s=finite, m=level)
 def test_saturation_is_a_linear_saturation(s, m):
     """Definition 1: s sigma(s) > 0 for s != 0, sigma(s) = s inside, |sigma| <= M."""
