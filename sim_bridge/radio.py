@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
+import numbers
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -61,8 +62,10 @@ def _valid(value, rule: str) -> bool:
     if isinstance(value, bool):
         return False
     if rule in (_POS_INT, _NONNEG_INT):
-        return isinstance(value, int) and (value > 0 if rule == _POS_INT else value >= 0)
-    if not isinstance(value, (int, float)) or not math.isfinite(value):
+        if not isinstance(value, numbers.Integral):
+            return False
+        return value > 0 if rule == _POS_INT else value >= 0
+    if not isinstance(value, numbers.Real) or not math.isfinite(value):
         return False
     return 0.0 <= value <= 1.0 if rule == _PROB else value > 0
 
@@ -183,7 +186,8 @@ def mavlink2_frame_bytes(payload_bytes: int, signed: bool = False) -> int:
 
 
 def _check_size(payload_bytes, what: str = "payload_bytes") -> None:
-    if isinstance(payload_bytes, bool) or not isinstance(payload_bytes, int) or payload_bytes < 1:
+    if (isinstance(payload_bytes, bool) or not isinstance(payload_bytes, numbers.Integral)
+            or payload_bytes < 1):
         raise RadioError(f"{what}={payload_bytes!r} must be a positive integer")
 
 
@@ -213,6 +217,18 @@ def airtime_s(payload_bytes: int, config: RadioConfig) -> float:
             / config.bitrate_bps)
 
 
+def stationary_loss(config: RadioConfig) -> float:
+    """Long-run per-link frame loss of the independent and Gilbert-Elliott models combined.
+
+    The chain spends pi_bad = p_gb / (p_gb + p_bg) of frames in the bad state; the two
+    models draw independently, so loss = 1 - (1 - loss) (1 - pi_good l_good - pi_bad l_bad).
+    """
+    p_gb, p_bg = config.burst_p_good_to_bad, config.burst_p_bad_to_good
+    pi_bad = p_gb / (p_gb + p_bg) if p_gb + p_bg > 0 else 0.0  # links start good
+    burst = (1 - pi_bad) * config.burst_loss_good + pi_bad * config.burst_loss_bad
+    return 1.0 - (1.0 - config.loss) * (1.0 - burst)
+
+
 def ifs_s(payload_bytes: int, config: RadioConfig) -> float:
     """Interframe space a transmitter leaves after a frame of ``payload_bytes``, s (LIFS/SIFS)."""
     mpdu = config.mac_overhead_bytes + payload_bytes
@@ -221,7 +237,8 @@ def ifs_s(payload_bytes: int, config: RadioConfig) -> float:
     return sym * config.symbol_s
 
 
-def frame_channel_time_s(payload_bytes: int, config: RadioConfig, include_access: bool = True) -> float:
+def frame_channel_time_s(payload_bytes: int, config: RadioConfig,
+                         include_access: bool = True) -> float:
     """Channel time one frame costs, s: airtime, plus (``include_access``) the mean first CSMA
     backoff (2^macMinBE - 1)/2 unit periods, CCA, turnaround and the interframe space."""
     t = airtime_s(payload_bytes, config)
@@ -243,12 +260,12 @@ def channel_budget(message_sizes_bytes: Mapping[str, int], rates_hz: Mapping[str
     if set(message_sizes_bytes) != set(rates_hz):
         raise RadioError(f"message_sizes_bytes keys {sorted(message_sizes_bytes)} and rates_hz "
                          f"keys {sorted(rates_hz)} must name the same messages")
-    if isinstance(n_nodes, bool) or not isinstance(n_nodes, int) or n_nodes < 0:
+    if isinstance(n_nodes, bool) or not isinstance(n_nodes, numbers.Integral) or n_nodes < 0:
         raise RadioError(f"n_nodes={n_nodes!r} must be a non-negative integer")
     per_node = 0.0
     for name, size in message_sizes_bytes.items():
         rate = rates_hz[name]
-        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate >= 0):
+        if not (isinstance(rate, numbers.Real) and math.isfinite(rate) and rate >= 0):
             raise RadioError(f"rates_hz[{name!r}]={rate!r} must be a non-negative finite number")
         _check_size(size, f"message_sizes_bytes[{name!r}]")
         if not config.fragment and size > config.max_payload_bytes:
@@ -329,6 +346,10 @@ class RadioStatus:
                 ("rssi", "remrssi", "txbuf", "noise", "remnoise", "rxerrors", "fixed")}
 
 
+_COUNTERS = ("sent", "frames_sent", "fragments", "delivered", "lost_independent", "lost_burst",
+             "lost_collision", "dropped_queue_full", "dropped_channel_access", "refused_oversize")
+
+
 @dataclass(slots=True)
 class _Frame:
     src: int
@@ -358,9 +379,7 @@ class _Node:
     ifs_until_s: float = 0.0
     next_seq: int = 0
     xyz_m: tuple = (0.0, 0.0, 0.0)
-    counts: dict = field(default_factory=lambda: dict.fromkeys(
-        ("sent", "frames_sent", "fragments", "delivered", "lost_independent", "lost_burst",
-         "lost_collision", "dropped_queue_full", "dropped_channel_access", "refused_oversize"), 0))
+    counts: dict = field(default_factory=lambda: dict.fromkeys(_COUNTERS, 0))
     rx_ok: deque = field(init=False)  # inbound frame outcomes (True: received)
     tx_frac: deque = field(init=False)  # fraction of in-range receivers per own frame
     cca_busy: deque = field(init=False)  # own CCA outcomes (True: busy)
@@ -389,10 +408,12 @@ class RadioMedium:
         ids = list(node_ids)
         if not ids or len(set(ids)) != len(ids):
             raise RadioError(f"node_ids={ids!r} must be a non-empty list of distinct ids")
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+            raise RadioError(f"seed={seed!r} must be a non-negative integer (runs are seeded)")
         self.config = config
         self._ids = sorted(ids)
         self._nodes = {i: _Node(config.status_window_frames) for i in self._ids}
-        mac_ss, link_ss = np.random.SeedSequence(seed).spawn(2)
+        mac_ss, link_ss = np.random.SeedSequence(int(seed)).spawn(2)
         self._mac_rng = np.random.default_rng(mac_ss)   # backoff draws
         self._link_rng = np.random.default_rng(link_ss)  # loss draws
         self._bad = {(s, d): False for s in self._ids for d in self._ids if s != d}
@@ -491,8 +512,7 @@ class RadioMedium:
             raise RadioError(f"node {node!r} is not on this medium; nodes: {self._ids}") from None
 
     def _advance(self, t_s: float) -> None:
-        if (isinstance(t_s, bool) or not isinstance(t_s, (int, float))
-                or not math.isfinite(t_s)):
+        if isinstance(t_s, bool) or not isinstance(t_s, numbers.Real) or not math.isfinite(t_s):
             raise RadioError(f"t_s={t_s!r} must be a finite number of seconds")
         if t_s < self._now_s:
             raise RadioError(f"t_s={t_s!r} is earlier than the medium's time {self._now_s!r} s; "
@@ -571,7 +591,10 @@ class RadioMedium:
             d = self._nodes[dst]
             u = self._link_rng.random(3)
             bad = self._bad[(src, dst)]
-            bad = bool(u[0] >= cfg.burst_p_bad_to_good) if bad else bool(u[0] < cfg.burst_p_good_to_bad)
+            if bad:
+                bad = bool(u[0] >= cfg.burst_p_bad_to_good)
+            else:
+                bad = bool(u[0] < cfg.burst_p_good_to_bad)
             self._bad[(src, dst)] = bad
             if any(o.src == dst or self._in_range(o.src, dst) for o in overlapping):
                 d.counts["lost_collision"] += 1
@@ -612,24 +635,41 @@ class RadioMedium:
 
 # ---------------------------------------------------------------- budget table (docs/radio.md)
 
+def _formation_set(rate_hz: float, signed: bool) -> tuple[dict, dict]:
+    names = ("LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT")
+    sizes = {k: mavlink2_frame_bytes(MAVLINK2_PAYLOAD_BYTES[k], signed) for k in names}
+    return sizes, {"LOCAL_POSITION_NED": rate_hz, "ATTITUDE": rate_hz, "HEARTBEAT": 1.0}
+
+
 def budget_table(rates_hz: Sequence[float] = (1, 2, 5, 10, 20, 25, 50),
-                 config: RadioConfig | None = None) -> list[tuple[float, float, int, int]]:
-    """Rows (R Hz, per-node budget, max nodes with access overhead, max nodes airtime only)
-    for LOCAL_POSITION_NED + ATTITUDE at R plus HEARTBEAT at 1 Hz, unsigned MAVLink 2."""
+                 config: RadioConfig | None = None, signed: bool = False) -> list[tuple]:
+    """Rows (R Hz, per-node budget, max nodes, max nodes on airtime alone) for
+    LOCAL_POSITION_NED + ATTITUDE at R plus HEARTBEAT at 1 Hz from every node."""
     config = config or RadioConfig()
-    sizes = {k: mavlink2_frame_bytes(MAVLINK2_PAYLOAD_BYTES[k])
-             for k in ("LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT")}
     rows = []
     for r in rates_hz:
-        rates = {"LOCAL_POSITION_NED": r, "ATTITUDE": r, "HEARTBEAT": 1.0}
+        sizes, rates = _formation_set(r, signed)
         rows.append((r, channel_budget(sizes, rates, 1, config),
                      max_nodes_at_rate(sizes, rates, config),
                      max_nodes_at_rate(sizes, rates, config, include_access=False)))
     return rows
 
 
+def max_rate_hz(n_nodes: int, config: RadioConfig | None = None, signed: bool = False) -> float:
+    """Largest R (Hz) at which ``n_nodes`` fit the channel with that message set (budget 1)."""
+    config = config or RadioConfig()
+    fixed = channel_budget(*_formation_set(0.0, signed), n_nodes, config)
+    per_hz = channel_budget(*_formation_set(1.0, signed), n_nodes, config) - fixed
+    return max(0.0, (1.0 - fixed) / per_hz)
+
+
 if __name__ == "__main__":
-    print("| R (Hz) | budget per node | max nodes (with CSMA access) | max nodes (airtime only) |")
-    print("|---:|---:|---:|---:|")
-    for r, b, n_acc, n_air in budget_table():
-        print(f"| {r:g} | {b:.4f} | {n_acc} | {n_air} |")
+    for signed in (False, True):
+        print(f"\nLOCAL_POSITION_NED + ATTITUDE at R, HEARTBEAT at 1 Hz, signed={signed}\n")
+        print("| R (Hz) | channel_budget per node | max nodes | max nodes, airtime only |")
+        print("|---:|---:|---:|---:|")
+        for r, b, n_acc, n_air in budget_table(signed=signed):
+            print(f"| {r:g} | {b:.4f} | {n_acc} | {n_air} |")
+    print("\n| nodes | max R (Hz), unsigned | max R (Hz), signed |\n|---:|---:|---:|")
+    for n in (2, 3, 4, 6, 8, 10, 12, 16, 20):
+        print(f"| {n} | {max_rate_hz(n):.1f} | {max_rate_hz(n, signed=True):.1f} |")
