@@ -38,3 +38,25 @@ if _numba is not None:
     prange = _numba.prange
 else:  # pragma: no cover
     prange = range
+
+
+class threads:
+    """Context manager: run compiled parallel kernels with ``n`` threads (no-op without numba).
+
+    Small fleets run faster on one thread: a parallel region's barrier costs more than the
+    work, and far more when the machine is loaded (other processes, a SITL stack)."""
+
+    def __init__(self, n: int | None):
+        self.n = n
+        self._old = None
+
+    def __enter__(self):
+        if _numba is not None and self.n is not None:
+            self._old = _numba.get_num_threads()
+            _numba.set_num_threads(max(1, min(int(self.n), _numba.config.NUMBA_NUM_THREADS)))
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            _numba.set_num_threads(self._old)
+        return False

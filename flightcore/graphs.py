@@ -46,7 +46,8 @@ class Graph:
         return a
 
     def in_degree(self) -> np.ndarray:
-        return self.adjacency().sum(axis=1)
+        e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+        return np.bincount(e[:, 0], minlength=self.n).astype(float)
 
     def neighbours(self, i: int) -> list[int]:
         return sorted(j for (a, j) in self.edges if a == i)
@@ -65,16 +66,19 @@ class Graph:
         return np.diag(w.sum(axis=1)) - w
 
     def csr(self, gain: float = 1.0, normalise: bool = False):
-        """(indptr, indices, weights) arrays of the weighted graph, row i = who i hears."""
-        w = self.weights(gain, normalise)
+        """(indptr, indices, weights) arrays of the weighted graph, row i = who i hears.
+
+        Built from the edge list (no dense matrix), so it scales to 10^5 vehicles."""
+        e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+        order = np.lexsort((e[:, 1], e[:, 0]))
+        e = e[order]
+        deg = np.bincount(e[:, 0], minlength=self.n).astype(np.int64)
         indptr = np.zeros(self.n + 1, dtype=np.int64)
-        indices, vals = [], []
-        for i in range(self.n):
-            js = np.nonzero(w[i])[0]
-            indices.extend(js.tolist())
-            vals.extend(w[i, js].tolist())
-            indptr[i + 1] = len(indices)
-        return indptr, np.asarray(indices, dtype=np.int64), np.asarray(vals, dtype=np.float64)
+        np.cumsum(deg, out=indptr[1:])
+        w = np.full(e.shape[0], float(gain))
+        if normalise:
+            w = w / deg[e[:, 0]]
+        return indptr, e[:, 1].copy(), w
 
     def reaches_all_from(self, root: int) -> list[int]:
         """Vehicles that information from ``root`` never reaches (empty when all are reached)."""

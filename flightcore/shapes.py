@@ -149,14 +149,31 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
 
 
 def check_separation(slots: np.ndarray, min_separation_m: float) -> None:
-    """Refuse slots closer than ``min_separation_m`` in the horizontal plane."""
+    """Refuse slots closer than ``min_separation_m`` in the horizontal plane.
+
+    Hashes slots into cells of the separation's size, so only neighbouring cells are
+    compared: linear in the number of vehicles."""
     n = slots.shape[0]
-    for a in range(n):
-        for b in range(a + 1, n):
-            d = float(np.hypot(*(slots[a, :2] - slots[b, :2])))
-            if d < min_separation_m:
+    if n < 2 or min_separation_m <= 0:
+        return
+    xy = slots[:, :2]
+    cells: dict[tuple[int, int], list[int]] = {}
+    keys = np.floor(xy / min_separation_m).astype(np.int64)
+    for idx, (cx, cy) in enumerate(keys.tolist()):
+        cells.setdefault((cx, cy), []).append(idx)
+    for (cx, cy), members in cells.items():
+        near = [j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in cells.get((cx + dx, cy + dy), ())]
+        near_arr = np.asarray(near)
+        for a in members:
+            others = near_arr[near_arr > a]
+            if others.size == 0:
+                continue
+            d = np.hypot(*(xy[others] - xy[a]).T)
+            k = int(np.argmin(d))
+            if d[k] < min_separation_m:
+                b = int(others[k])
                 raise SeparationError(
-                    f"formation slots of vehicles {a + 1} and {b + 1} are {d:.3f} m apart, closer than "
+                    f"formation slots of vehicles {a + 1} and {b + 1} are {d[k]:.3f} m apart, closer than "
                     f"formation.min_separation={min_separation_m:g} m")
 
 

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from flightcore import law
+from flightcore._compile import threads
 from flightcore.scenario import Mission
 
 from . import dynamics, kernel
@@ -38,6 +39,9 @@ class BatchResult:
     u1: np.ndarray
     wall_s: float
     vehicle_steps: int
+
+
+PARALLEL_MIN_VEHICLES = 256  # below this (runs x vehicles) the kernel runs on one thread
 
 
 def vehicle_vector(mission: Mission) -> np.ndarray:
@@ -121,25 +125,26 @@ def simulate(mission: Mission, duration: float | None = None, runs: int | None =
     empty_wind = np.zeros((0, n_runs, n, 3))
     wall0 = time.perf_counter()
     tick = 0
-    while tick < n_ticks:
-        m = min(ticks_per_chunk, n_ticks - tick)
-        noise = rng.normal(size=(m, n_runs, n, 12)) * noise_std if have_noise else empty_noise
-        if have_wind:
-            wind = np.empty((m, n_runs, n, 3))
-            a = math.exp(-tick_s / w.gust_tau_s)
-            b = w.gust_std_mps * math.sqrt(1 - a * a)
-            for k in range(m):
-                gust = a * gust + b * rng.normal(size=gust.shape)
-                wind[k] = np.asarray(w.mean_mps) + gust
-        else:
-            wind = empty_wind
-        kernel.advance(states, inputs, meas, noise, wind, tick, m, steps_per_tick, dt, model, vp,
-                       mission.slots, indptr, indices, weights, mission.leader, mission.lead_scale, active,
-                       mission.ref_t, mission.ref_x, mission.ref_y, mission.ref_z, mission.ref_yaw,
-                       p, out_every, 0, out_states, out_inputs)
-        tick += m
-        if progress is not None:
-            progress(tick * tick_s, n_ticks * tick_s)
+    with threads(1 if n_runs * n < PARALLEL_MIN_VEHICLES else None):
+        while tick < n_ticks:
+            m = min(ticks_per_chunk, n_ticks - tick)
+            noise = rng.normal(size=(m, n_runs, n, 12)) * noise_std if have_noise else empty_noise
+            if have_wind:
+                wind = np.empty((m, n_runs, n, 3))
+                a = math.exp(-tick_s / w.gust_tau_s)
+                b = w.gust_std_mps * math.sqrt(1 - a * a)
+                for k in range(m):
+                    gust = a * gust + b * rng.normal(size=gust.shape)
+                    wind[k] = np.asarray(w.mean_mps) + gust
+            else:
+                wind = empty_wind
+            kernel.advance(states, inputs, meas, noise, wind, tick, m, steps_per_tick, dt, model, vp,
+                           mission.slots, indptr, indices, weights, mission.leader, mission.lead_scale, active,
+                           mission.ref_t, mission.ref_x, mission.ref_y, mission.ref_z, mission.ref_yaw,
+                           p, out_every, 0, out_states, out_inputs)
+            tick += m
+            if progress is not None:
+                progress(tick * tick_s, n_ticks * tick_s)
     wall = time.perf_counter() - wall0
     if record:
         # the kernel records before each step; the final state closes the record
