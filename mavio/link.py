@@ -9,6 +9,8 @@
 from __future__ import annotations
 
 import os
+import select
+from collections import deque
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing everywhere
@@ -36,13 +38,20 @@ class LinkCounters:
 
 
 class Link:
-    """A MAVLink 2 endpoint: ``send(msg)``, ``recv(timeout_s)`` and raw-frame access."""
+    """A MAVLink 2 endpoint: ``send(msg)``, ``recv(timeout_s)`` and raw-frame access.
 
-    def __init__(self, conn, url: str):
+    With ``whole_datagrams`` (UDP links only) every datagram is parsed on its own: a frame
+    cut at a datagram's end is dropped (counted in ``bad_frames``) instead of swallowing
+    the start of the next datagram, so one garbage datagram costs no valid frame.
+    """
+
+    def __init__(self, conn, url: str, whole_datagrams: bool = False):
         self.conn = conn
         self.url = url
         self.mav = conn.mav
         self.counters = LinkCounters()
+        self.whole_datagrams = bool(whole_datagrams) and isinstance(conn, mavutil.mavudp)
+        self._queue: deque = deque()
 
     # -- sending
     def send(self, msg) -> None:
@@ -55,7 +64,10 @@ class Link:
     # -- receiving
     def recv(self, timeout_s: float = 0.0):
         """The next decoded message, or None after ``timeout_s`` (0: do not wait)."""
-        msg = self.conn.recv_match(blocking=timeout_s > 0, timeout=timeout_s if timeout_s > 0 else None)
+        if self.whole_datagrams:
+            msg = self._recv_datagram(timeout_s)
+        else:
+            msg = self.conn.recv_match(blocking=timeout_s > 0, timeout=timeout_s if timeout_s > 0 else None)
         if msg is None:
             return None
         if msg.get_type() == "BAD_DATA":
@@ -79,9 +91,40 @@ class Link:
             out.append(m)
         return out
 
+    def _recv_datagram(self, timeout_s: float):
+        if not self._queue:
+            if timeout_s > 0:
+                select.select([self.fileno()], [], [], timeout_s)
+            data = self.conn.recv()
+            if data:
+                self._parse_datagram(data)
+        return self._queue.popleft() if self._queue else None
+
+    def _parse_datagram(self, data) -> None:
+        if self.conn.first_byte:
+            self.conn.auto_mavlink_version(data)
+        mav = self.conn.mav
+        msgs = mav.parse_buffer(data) or []
+        if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
+            self.counters.bad_frames += 1
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        for m in msgs:
+            if m.get_type() != "BAD_DATA":
+                self.conn.post_message(m)
+            self._queue.append(m)
+
     def _pending(self) -> bool:
+        if self._queue:
+            return True
         buf = getattr(self.conn.mav, "buf", b"")
         return len(buf) - getattr(self.conn.mav, "buf_index", 0) >= 12
+
+    def pending(self) -> bool:
+        """True when pymavlink holds received bytes that may parse into more messages
+        (a datagram with several frames): read on before waiting on the descriptor."""
+        return self._pending()
 
     def fileno(self) -> int:
         return self.conn.fd if getattr(self.conn, "fd", None) is not None else self.conn.port.fileno()
@@ -93,8 +136,11 @@ class Link:
             pass
 
 
-def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool = True) -> Link:
-    """Open ``url`` as a MAVLink 2 link sending as (sysid, compid)."""
+def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool = True,
+              whole_datagrams: bool = False) -> Link:
+    """Open ``url`` as a MAVLink 2 link sending as (sysid, compid).
+
+    ``whole_datagrams``: parse each UDP datagram on its own (see :class:`Link`)."""
     if not isinstance(url, str) or not url:
         raise LinkError(f"connection string {url!r} is empty")
     try:
@@ -103,4 +149,4 @@ def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool 
     except Exception as exc:  # pymavlink raises many types here
         raise LinkError(f"cannot open connection string {url!r}: {exc}") from exc
     conn.mav.robust_parsing = True
-    return Link(conn, url)
+    return Link(conn, url, whole_datagrams=whole_datagrams)

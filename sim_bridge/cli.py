@@ -100,6 +100,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
     sc.set_defaults(func=cmd_scenarios)
+
+    from . import launcher, serve
+
+    s = sub.add_parser("serve", help="play every vehicle's flight controller for companion processes "
+                                     "(lockstep or real time), hosting the radio")
+    serve.add_serve_arguments(s)
+    s.set_defaults(func=serve.cmd_serve)
+
+    r = sub.add_parser("radio", help="stand-alone radio hub on the wall clock (bench / separate hosts)")
+    serve.add_radio_arguments(r)
+    r.set_defaults(func=serve.cmd_radio)
+
+    u = sub.add_parser("up", help="start the bridge and N companion processes; stop them all together")
+    launcher.add_up_arguments(u)
+    u.set_defaults(func=launcher.cmd_up)
     return ap
 
 

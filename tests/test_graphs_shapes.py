@@ -176,7 +176,7 @@ def test_large_chain_verdict_is_fast_and_slow_to_settle():
 
 def test_leader_scale_generalises_n_for_unbalanced_graphs():
     """u1 = N k sigma(.) assumes a balanced graph. A normalised star gives the leader half the
-    left null vector, so with N the CM mode sits at N k / 2 (unstable for N >= 7); the
+    left null vector, so with N the CM mode sits near N k / 2 (unstable for N >= 4); the
     generalised factor 1 / pi_leader = 2 puts it back at k."""
     star = graphs.make_topology("star", 40)
     assert graphs.leader_scale(star, 0, 1.0, True) == pytest.approx(2.0)
