@@ -37,6 +37,10 @@ def coerce(value: Any, tp, key: str):
         raise last if last else ConfigError(f"{key}={value!r} has the wrong type")
     if tp is Any:
         return value
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} must be a table, got {value!r}")
+        return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}={value!r} must be a number")

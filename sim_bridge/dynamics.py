@@ -173,6 +173,83 @@ def rk4_step(model, s, u, vp, wind, dt, k1, k2, k3, k4, tmp, w):
     ground_contact(s, lift, weight)
 
 
+@jit
+def _sincos_small(d):
+    """(sin d, cos d) by Taylor series for |d| <= 0.25 (error below 1e-16), else libm."""
+    if abs(d) > 0.25:
+        return math.sin(d), math.cos(d)
+    d2 = d * d
+    s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
+    c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+    return s, c
+
+
+@jit
+def paper_trig(s, trig):
+    """trig <- (sin roll, cos roll, sin pitch, cos pitch) of state s, exactly."""
+    trig[0] = math.sin(s[3])
+    trig[1] = math.cos(s[3])
+    trig[2] = math.sin(s[4])
+    trig[3] = math.cos(s[4])
+
+
+@jit
+def rk4_step_paper(s, u, dt, trig):
+    """One classical RK4 step of eqs (1)-(6), in closed form; ``trig`` carries the sines and
+    cosines of roll and pitch from step to step (refresh with :func:`paper_trig`).
+
+    With the input held, the attitude is a double integrator: RK4 is exact on it, and the
+    stage angles are phi + d_k with small d_k (d2 = h w / 2, d3 = h w / 2 + h^2 tau / 4,
+    d4 = h w + h^2 tau / 2). Their sines and cosines come from the angle-addition formulas
+    with a short series for the small d_k, so a step needs no libm call. The
+    translational stages depend only on the stage attitude, so
+    v' = v + h/6 (a1 + 2 a2 + 2 a3 + a4) and p' = p + h v + h^2/6 (a1 + a2 + a3): the same
+    numbers as :func:`rk4_step` up to rounding (tests check 1e-12).
+    Returns False when the ground plane altered the attitude (refresh ``trig``).
+    """
+    f = u[0]
+    h = dt
+    sr, cr, sp, cp = trig[0], trig[1], trig[2], trig[3]
+    wr, wp = s[9], s[10]
+    tr, tp = u[1], u[2]
+    # stage 1
+    a1x = -f * sp
+    a1y = f * cp * sr
+    a1z = f * cp * cr - 1.0
+    # stages 2..4 via angle addition
+    ds, dc = _sincos_small(0.5 * h * wr)
+    sr2, cr2 = sr * dc + cr * ds, cr * dc - sr * ds
+    ds, dc = _sincos_small(0.5 * h * wp)
+    sp2, cp2 = sp * dc + cp * ds, cp * dc - sp * ds
+    ds, dc = _sincos_small(0.5 * h * wr + 0.25 * h * h * tr)
+    sr3, cr3 = sr * dc + cr * ds, cr * dc - sr * ds
+    ds, dc = _sincos_small(0.5 * h * wp + 0.25 * h * h * tp)
+    sp3, cp3 = sp * dc + cp * ds, cp * dc - sp * ds
+    ds, dc = _sincos_small(h * wr + 0.5 * h * h * tr)
+    sr4, cr4 = sr * dc + cr * ds, cr * dc - sr * ds
+    ds, dc = _sincos_small(h * wp + 0.5 * h * h * tp)
+    sp4, cp4 = sp * dc + cp * ds, cp * dc - sp * ds
+    a2x, a2y, a2z = -f * sp2, f * cp2 * sr2, f * cp2 * cr2 - 1.0
+    a3x, a3y, a3z = -f * sp3, f * cp3 * sr3, f * cp3 * cr3 - 1.0
+    a4x, a4y, a4z = -f * sp4, f * cp4 * sr4, f * cp4 * cr4 - 1.0
+    hh6 = h * h / 6.0
+    s[0] += h * s[6] + hh6 * (a1x + a2x + a3x)
+    s[1] += h * s[7] + hh6 * (a1y + a2y + a3y)
+    s[2] += h * s[8] + hh6 * (a1z + a2z + a3z)
+    s[6] += h / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x)
+    s[7] += h / 6.0 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y)
+    s[8] += h / 6.0 * (a1z + 2.0 * a2z + 2.0 * a3z + a4z)
+    for k in range(3):
+        s[3 + k] += h * s[9 + k] + 0.5 * h * h * u[1 + k]
+        s[9 + k] += h * u[1 + k]
+    trig[0], trig[1], trig[2], trig[3] = sr4, cr4, sp4, cp4
+    lift = f * cr * cp
+    if s[2] <= 0.0:
+        ground_contact(s, lift, 1.0)
+        return False
+    return True
+
+
 def step(state: np.ndarray, control: np.ndarray, dt: float, model: int = MODEL_PAPER,
          vehicle: np.ndarray | None = None, wind: np.ndarray | None = None) -> np.ndarray:
     """Pure ``step(state, control, dt) -> new state`` for one vehicle (convenience wrapper)."""

@@ -37,6 +37,10 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     have_noise = noise.shape[0] > 0
     have_wind = wind.shape[0] > 0
     n_samples = out_states.shape[0]
+    # per-vehicle scratch, allocated once per call: no allocation inside the tick loop
+    scratch = np.zeros((total, 5, 12))
+    small = np.zeros((total, 4, 4))
+    wd_all = np.zeros((total, 3))
     for tk in range(n_ticks):
         gtick = tick0 + tk
         t = gtick * steps_per_tick * dt
@@ -73,28 +77,29 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                         n_act += 1
                 cmx /= max(n_act, 1)
                 cmy /= max(n_act, 1)
-            err = np.zeros(4)
-            own = np.zeros(4)
-            nbr = np.zeros(4)
             law.vehicle_inputs(i, meas[r], slots, indptr, indices, weights, leader,
                                lead_scale * n_act / n_veh,
-                               cx, cy, cmx, cmy, alt, yref, p, inputs[r, i], err, own, nbr)
+                               cx, cy, cmx, cmy, alt, yref, p, inputs[r, i],
+                               small[idx, 0], small[idx, 1], small[idx, 2])
         for idx in prange(total):
             r = idx // n_veh
             i = idx % n_veh
-            k1 = np.zeros(12)
-            k2 = np.zeros(12)
-            k3 = np.zeros(12)
-            k4 = np.zeros(12)
-            tmp = np.zeros(12)
-            w = np.zeros(4)
-            wd = np.zeros(3)
+            k1 = scratch[idx, 0]
+            k2 = scratch[idx, 1]
+            k3 = scratch[idx, 2]
+            k4 = scratch[idx, 3]
+            tmp = scratch[idx, 4]
+            w = small[idx, 3]
+            wd = wd_all[idx]
             if have_wind:
                 wd[0] = wind[tk, r, i, 0]
                 wd[1] = wind[tk, r, i, 1]
                 wd[2] = wind[tk, r, i, 2]
             s = states[r, i]
             u = inputs[r, i]
+            trig = small[idx, 2]  # (sin, cos) of roll and pitch for the paper fast path
+            if model == dynamics.MODEL_PAPER:
+                dynamics.paper_trig(s, trig)
             for st in range(steps_per_tick):
                 gstep = gtick * steps_per_tick + st
                 if gstep % out_every == 0:
@@ -104,4 +109,8 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                             out_states[smp, r, i, k] = s[k]
                         for k in range(4):
                             out_inputs[smp, r, i, k] = u[k]
-                dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
+                if model == dynamics.MODEL_PAPER:
+                    if not dynamics.rk4_step_paper(s, u, dt, trig):
+                        dynamics.paper_trig(s, trig)
+                else:
+                    dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)

@@ -131,3 +131,31 @@ def test_si_vehicle_with_earth_gravity_converges_with_normalised_law():
             law.vehicle_law(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out)
         s = dynamics.step(s, out, 0.001, model=dynamics.MODEL_SI, vehicle=vp)
     np.testing.assert_allclose(s[[0, 1, 2, 5]], [2.0, 1.0, 1.0, 0.5], atol=0.02)
+
+
+def test_closed_form_paper_step_equals_generic_rk4():
+    """rk4_step_paper (angle-addition trig, closed-form stages) gives the classical RK4 numbers."""
+    rng = np.random.default_rng(1)
+    k = [np.zeros(12) for _ in range(5)]
+    for _ in range(50):
+        s = rng.normal(size=12) * np.array([3, 3, 3, 0.4, 0.4, 2, 1, 1, 1, 2, 2, 2])
+        s[2] = abs(s[2]) + 1.0
+        u = np.array([rng.uniform(0.5, 2.0), *rng.normal(size=3)])
+        a = s.copy()
+        b = s.copy()
+        trig = np.zeros(4)
+        dynamics.paper_trig(b, trig)
+        for _ in range(10):
+            dynamics.rk4_step(dynamics.MODEL_PAPER, a, u, np.zeros(9), np.zeros(3), 0.001, *k, np.zeros(4))
+            dynamics.rk4_step_paper(b, u, 0.001, trig)
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(trig, [np.sin(b[3]), np.cos(b[3]), np.sin(b[4]), np.cos(b[4])], atol=1e-13)
+    # a fast spin takes the libm branch and still agrees
+    s = np.zeros(12)
+    s[2], s[9] = 1.0, 400.0
+    a, b = s.copy(), s.copy()
+    trig = np.zeros(4)
+    dynamics.paper_trig(b, trig)
+    dynamics.rk4_step(dynamics.MODEL_PAPER, a, np.array([1.0, 0, 0, 0]), np.zeros(9), np.zeros(3), 0.001, *k, np.zeros(4))
+    dynamics.rk4_step_paper(b, np.array([1.0, 0, 0, 0]), 0.001, trig)
+    np.testing.assert_allclose(b, a, atol=1e-12)

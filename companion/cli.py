@@ -1,0 +1,119 @@
+"""``companion``: vehicle N's companion process (runs the formation law over MAVLink 2).
+
+Exit status: 0 after SIGINT/SIGTERM, 2 for a bad flag, scenario, value or connection
+string (the message names it).
+
+Example, vehicle 2 of the paper's cyclic scenario against a bridge on loopback::
+
+    companion --sysid 2 --autopilot udpin:127.0.0.1:14602 --radio udpout:127.0.0.1:15602 \\
+        --scenario paper-cyclic
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+
+EXIT_USAGE = 2
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse exits 2 already; keep its format
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
+    return v
+
+
+def _sysid(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number 1..254") from None
+    if not 1 <= v <= 254:
+        raise argparse.ArgumentTypeError(f"{v} must be in 1..254 (255 is the ground station)")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="companion", description=__doc__.splitlines()[0],
+                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                 epilog="URLs are pymavlink connection strings: udpin:HOST:PORT, udpout:HOST:PORT, "
+                        "tcp:HOST:PORT, or a serial DEVICE,BAUD.")
+    ap.add_argument("--sysid", type=_sysid, required=True, help="this vehicle's MAVLink system id (1..N)")
+    ap.add_argument("--autopilot", required=True, metavar="URL", help="link to the flight controller / bridge")
+    ap.add_argument("--radio", required=True, metavar="URL", help="link to the broadcast radio")
+    ap.add_argument("--gcs", metavar="URL", help="optional direct link to a ground station")
+    ap.add_argument("--scenario", default="paper-cyclic", metavar="NAME|FILE",
+                    help="built-in scenario name or a .toml file (default: paper-cyclic)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key, e.g. formation.radius=2 (repeatable)")
+    ap.add_argument("--failsafe-timeout", type=_positive_seconds, default=2.0, metavar="S",
+                    help="wall seconds without a state before the companion reports the autopilot lost (2)")
+    ap.add_argument("--no-autostart", action="store_true",
+                    help="start disarmed and wait for ARM + TAKEOFF (default: companion.autostart)")
+    ap.add_argument("--no-lockstep", action="store_true",
+                    help="do not set the lockstep flag in HIL_ACTUATOR_CONTROLS (real flight controller)")
+    ap.add_argument("--log-level", default="info", type=str.lower, choices=LOG_LEVELS)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from flightcore.errors import FormationError
+    from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkError, open_link
+
+    from .runner import Runner
+    from .vehicle import Companion
+
+    overrides = list(args.set)
+    if args.no_autostart:
+        overrides.append("companion.autostart=false")
+    if args.no_lockstep:
+        overrides.append("companion.lockstep=false")
+    try:
+        comp = Companion.from_scenario(args.sysid, args.scenario, overrides)
+    except FormationError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    links = []
+    try:
+        for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
+            if url is None:
+                links.append(None)
+                continue
+            try:
+                links.append(open_link(url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True))
+            except LinkError as exc:
+                print(f"companion: error: {flag}: {exc}", file=sys.stderr)
+                return EXIT_USAGE
+        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout)
+
+        def _stop(signum, frame):
+            runner.stop()
+
+        signal.signal(signal.SIGINT, _stop)
+        signal.signal(signal.SIGTERM, _stop)
+        return runner.run()
+    finally:
+        for link in links:
+            if link is not None:
+                link.close()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

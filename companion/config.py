@@ -1,0 +1,101 @@
+"""The companion's settings: the scenario's ``[companion]`` table and the resolved Setup.
+
+:class:`CompanionConfig` is the typed ``[companion]`` table (unknown keys refused by name).
+:class:`Setup` bundles the raw scenario table, the typed Scenario, the resolved Mission and
+the CompanionConfig; a parameter change builds a new Setup from an edited table, so a
+change is accepted only if the whole scenario still loads and resolves.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+
+from flightcore import scenario as scen
+from flightcore.config import build, set_dotted
+from flightcore.errors import ConfigError
+from flightcore.scenario import Mission, Scenario
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    """``[companion]`` settings of a scenario.
+
+    Attributes
+    ----------
+    autostart : arm and take off on the first state (no ground station needed).
+    lockstep : the state stream is lockstep SITL: set bit 0 of HIL_ACTUATOR_CONTROLS.flags.
+    broadcast_rate_hz : rate of the LOCAL_POSITION_NED + ATTITUDE radio broadcasts, Hz.
+    heartbeat_rate_hz : HEARTBEAT rate on every link, Hz.
+    target_rate_hz : POSITION_TARGET_LOCAL_NED rate on the radio, Hz.
+    neighbour_timeout_s : a vehicle unheard this long (companion clock, s) leaves the consensus.
+    yaw_stick_rate_radps : leader heading rate at full yaw stick (r = 1000), rad/s.
+    stick_timeout_s : a yaw stick input older than this (companion clock, s) counts as centred.
+    land_descent_rate_mps : descent rate of the altitude reference when landing, m/s.
+    state_pair_window_ms : an ATTITUDE at most this much older than a LOCAL_POSITION_NED
+        completes a state with it, ms (0: same time_boot_ms, as the SITL bridge sends them).
+    """
+
+    autostart: bool = True
+    lockstep: bool = True
+    broadcast_rate_hz: float = 10.0
+    heartbeat_rate_hz: float = 1.0
+    target_rate_hz: float = 1.0
+    neighbour_timeout_s: float = 1.0
+    yaw_stick_rate_radps: float = 0.5
+    stick_timeout_s: float = 1.0
+    land_descent_rate_mps: float = 0.3
+    state_pair_window_ms: int = 0
+
+    def __post_init__(self):
+        for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),
+                             ("target_rate_hz", 0.1, 50.0), ("neighbour_timeout_s", 0.01, 600.0),
+                             ("stick_timeout_s", 0.01, 60.0), ("land_descent_rate_mps", 0.01, 10.0)):
+            v = getattr(self, name)
+            if not (lo <= v <= hi):
+                raise ConfigError(f"companion.{name}={v!r} must be in [{lo:g}, {hi:g}]")
+        if not (0 <= self.state_pair_window_ms <= 1000):
+            raise ConfigError(f"companion.state_pair_window_ms={self.state_pair_window_ms!r} must be in 0..1000")
+        if not (0.0 <= self.yaw_stick_rate_radps <= 10.0):
+            raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
+
+
+@dataclass(frozen=True)
+class Setup:
+    """A scenario as the companion flies it: raw table, typed scenario, mission, config."""
+
+    table: dict
+    scenario: Scenario
+    mission: Mission
+    config: CompanionConfig
+
+    @classmethod
+    def from_table(cls, table: dict) -> "Setup":
+        """Build and resolve; raises FormationError subclasses naming the bad value.
+
+        The free-form ``[radio]`` and ``[companion]`` tables are set aside while the typed
+        part is built (flightcore's builder has no plain-dict field type) and put back.
+        """
+        typed = dict(table)
+        free = {}
+        for key in ("radio", "companion"):
+            if key in typed:
+                free[key] = typed.pop(key)
+                if not isinstance(free[key], dict):
+                    raise ConfigError(f"{key} must be a table, got {free[key]!r}")
+        sc = dataclasses.replace(scen.from_table(typed), **free)
+        cfg = build(CompanionConfig, sc.companion, "companion")
+        return cls(table, sc, sc.resolve(), cfg)
+
+    @classmethod
+    def load(cls, name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> "Setup":
+        """A built-in scenario name or a TOML file, with ``--set KEY=VALUE`` overrides."""
+        table = scen.apply_overrides(scen.raw_table(name_or_file), list(overrides))
+        return cls.from_table(table)
+
+    def with_value(self, key: str, value) -> "Setup":
+        """A new Setup with the dotted scenario ``key`` set to ``value`` (self is unchanged)."""
+        table = copy.deepcopy(self.table)
+        set_dotted(table, key, value)
+        return Setup.from_table(table)

@@ -1,0 +1,318 @@
+"""Messages from the radio and the ground-station link: neighbour broadcasts and commands.
+
+``handle(companion, port, msg)`` dispatches one message and returns the replies, sent back
+on the port it came from (docs/protocol.md):
+
+* other vehicles' LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT -> the neighbour table;
+  the leader's POSITION_TARGET_LOCAL_NED -> the followers' copy of the formation reference;
+* COMMAND_LONG ARM_DISARM / NAV_TAKEOFF / NAV_LAND -> COMMAND_ACK (UNSUPPORTED otherwise);
+* PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused);
+* to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
+
+Non-finite values in a field that would be used drop the message (counted in
+``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import TYPE_CHECKING
+
+from flightcore.errors import FormationError
+from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
+
+from . import messages, params
+from .model import FlightState as FS
+from .model import Outgoing, Port
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .vehicle import Companion
+
+log = logging.getLogger("companion")
+
+FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces a disarm in flight
+AIRBORNE_ALT_M = 0.1
+MAX_ALTITUDE_M = 1000.0
+RC_CENTRE_US, RC_HALF_US = 1500, 500
+INT16_MAX = 32767
+
+_MASK_X = mav.POSITION_TARGET_TYPEMASK_X_IGNORE
+_MASK_Y = mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
+_MASK_Z = mav.POSITION_TARGET_TYPEMASK_Z_IGNORE
+_MASK_YAW = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+
+
+def _for_me(c: "Companion", target_system: int, target_component: int | None = None) -> bool:
+    if target_system not in (0, c.sysid):
+        return False
+    return target_component is None or target_component in (0, MAV_COMP_ID_ONBOARD_COMPUTER)
+
+
+def handle(c: "Companion", port: Port, msg) -> list[Outgoing]:
+    t = msg.get_type()
+    src = msg.get_srcSystem()
+    if src == c.sysid:
+        c.counters.ignored += 1  # our own broadcast echoed back
+        return []
+    if 1 <= src <= c.mission.n and msg.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
+        if t in _VEHICLE:
+            _VEHICLE[t](c, src, msg)
+            return []
+    fn = _GROUND.get(t)
+    if fn is None:
+        c.counters.ignored += 1
+        return []
+    return fn(c, port, msg)
+
+
+# ------------------------------------------------------------------ other vehicles
+
+def _stamp(c: "Companion") -> float | None:
+    """Receive stamp: the companion clock of the last completed step (None before the first).
+
+    Frames drained at a step are stamped with the previous step's time, whether they were
+    read between steps or at the step, so a lockstep run does not depend on arrival order.
+    """
+    return c.clock_s
+
+
+def _on_position(c, src, m) -> None:
+    t = _stamp(c)
+    if t is None:
+        c.counters.ignored += 1
+        return
+    if not all(math.isfinite(v) for v in (m.x, m.y, m.z, m.vx, m.vy, m.vz)):
+        c.counters.nan_dropped += 1
+        return
+    c.neighbours.on_position(src, m.x, m.y, m.z, m.vx, m.vy, m.vz, t)
+
+
+def _on_attitude(c, src, m) -> None:
+    t = _stamp(c)
+    if t is None:
+        c.counters.ignored += 1
+        return
+    if not (math.isfinite(m.yaw) and math.isfinite(m.yawspeed)):
+        c.counters.nan_dropped += 1
+        return
+    c.neighbours.on_attitude(src, m.yaw, m.yawspeed, t)
+
+
+def _on_heartbeat(c, src, m) -> None:
+    armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    c.neighbours.on_heartbeat(src, armed and m.custom_mode == FS.FLYING)
+
+
+def _on_target(c, src, m) -> None:
+    """The leader's own target carries the formation reference (CM, altitude, heading) to
+    the followers; it is taken only while the leader flies the formation, so a landing
+    leader's descending target does not bring the followers down."""
+    if src != c.leader_sysid or not c.neighbours.participating(src):
+        return
+    if m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
+        c.counters.ignored += 1
+        return
+    if not all(math.isfinite(v) for v in (m.x, m.y, m.z, m.yaw)):
+        c.counters.nan_dropped += 1
+        return
+    c.leader_target = (src, m.x, m.y, m.z, m.yaw)
+
+
+_VEHICLE = {"LOCAL_POSITION_NED": _on_position, "ATTITUDE": _on_attitude, "HEARTBEAT": _on_heartbeat,
+            "POSITION_TARGET_LOCAL_NED": _on_target}
+
+
+# ------------------------------------------------------------------ commands
+
+def _command_long(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component):
+        c.counters.ignored += 1
+        return []
+    c.counters.commands += 1
+    out = []
+    result, why = mav.MAV_RESULT_UNSUPPORTED, None
+    cmd = m.command
+    if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+        result, why = _arm_disarm(c, m)
+    elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
+        result, why = _takeoff(c, m)
+    elif cmd == mav.MAV_CMD_NAV_LAND:
+        result, why = _land(c)
+    else:  # only the ACK: ground stations probe many commands, the radio is shared
+        log.debug("vehicle %d: command %d unsupported", c.sysid, cmd)
+    if why:
+        out += c.status(mav.MAV_SEVERITY_WARNING, why)
+    out.append(Outgoing(port, messages.command_ack(cmd, result, m.get_srcSystem(), m.get_srcComponent())))
+    return out
+
+
+def _airborne(c) -> bool:
+    s = c.state
+    return c.clock_s is not None and (s[2] > AIRBORNE_ALT_M or abs(s[8]) > 0.2)
+
+
+def _arm_disarm(c, m):
+    if not (math.isfinite(m.param1) and math.isfinite(m.param2)):
+        c.counters.nan_dropped += 1
+        return mav.MAV_RESULT_DENIED, "ARM_DISARM refused: param1/param2 not finite"
+    if m.param1 == 1.0:
+        if c.flight == FS.DISARMED:
+            c.set_flight(FS.ARMED)
+        return mav.MAV_RESULT_ACCEPTED, None
+    if m.param1 == 0.0:
+        if c.flight in (FS.FLYING, FS.LANDING) and _airborne(c) and int(m.param2) != FORCE_DISARM_MAGIC:
+            return mav.MAV_RESULT_DENIED, f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})"
+        c.set_flight(FS.DISARMED)
+        return mav.MAV_RESULT_ACCEPTED, None
+    return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)"
+
+
+def _takeoff(c, m):
+    alt = m.param7
+    if not math.isfinite(alt):
+        c.counters.nan_dropped += 1
+        return mav.MAV_RESULT_DENIED, "takeoff refused: param7 (altitude) not finite"
+    if not (0.0 <= alt <= MAX_ALTITUDE_M):
+        return mav.MAV_RESULT_DENIED, f"takeoff refused: altitude {alt:g} m not in [0, {MAX_ALTITUDE_M:g}] (0: scenario)"
+    if c.flight == FS.DISARMED:
+        return mav.MAV_RESULT_DENIED, "takeoff refused: disarmed, arm first"
+    if alt > 0.0:
+        c.ovr_alt = float(alt)
+    c.set_flight(FS.FLYING)
+    return mav.MAV_RESULT_ACCEPTED, None
+
+
+def _land(c):
+    if c.flight == FS.DISARMED:
+        return mav.MAV_RESULT_DENIED, "land refused: disarmed (already on the ground)"
+    if c.flight == FS.ARMED:
+        c.set_flight(FS.DISARMED)
+    elif c.flight == FS.FLYING:
+        talt = c.own_target()[2]
+        c.land_alt = min(talt, float(c.state[2])) if c.clock_s is not None else talt
+        c.set_flight(FS.LANDING)
+    return mav.MAV_RESULT_ACCEPTED, None
+
+
+# ------------------------------------------------------------------ parameters
+
+def _param_value(c, index: int):
+    p = params.PARAMS[index]
+    return messages.param_value(p.name, params.value(c.setup, index), params.count(), index)
+
+
+def _param_request_list(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component):
+        c.counters.ignored += 1
+        return []
+    return [Outgoing(port, _param_value(c, k)) for k in range(params.count())]
+
+
+def _param_request_read(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component):
+        c.counters.ignored += 1
+        return []
+    index = m.param_index if 0 <= m.param_index < params.count() else params.find(m.param_id)
+    if index is None:
+        log.info("vehicle %d: PARAM_REQUEST_READ of unknown %r / index %d", c.sysid, m.param_id, m.param_index)
+        c.counters.ignored += 1
+        return []
+    return [Outgoing(port, _param_value(c, index))]
+
+
+def _param_set(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component):
+        c.counters.ignored += 1
+        return []
+    index = params.find(m.param_id)
+    if index is None:
+        c.counters.params_refused += 1
+        return c.status(mav.MAV_SEVERITY_WARNING,
+                        f"PARAM_SET {m.param_id!r} refused: unknown parameter")
+    try:
+        new = params.apply(c.setup, index, m.param_value)
+        c.install(new)
+    except (params.ParamRefused, FormationError) as exc:
+        c.counters.params_refused += 1
+        if not math.isfinite(m.param_value):
+            c.counters.nan_dropped += 1
+        return [Outgoing(port, _param_value(c, index))] + c.status(
+            mav.MAV_SEVERITY_WARNING, f"{params.PARAMS[index].name} refused: {exc}")
+    name = params.PARAMS[index].name
+    if name == "FORM_ALT":
+        c.ovr_alt = None  # the new formation altitude takes effect
+    log.info("vehicle %d: %s = %g", c.sysid, name, params.value(c.setup, index))
+    return [Outgoing(port, _param_value(c, index))]
+
+
+# ------------------------------------------------------------------ leader inputs
+
+def _set_position_target(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component):
+        c.counters.ignored += 1
+        return []
+    if not c.is_leader:
+        c.counters.ignored += 1
+        if m.target_system == 0:
+            return []
+        return c.status(mav.MAV_SEVERITY_WARNING,
+                        f"vehicle {c.sysid} is not the leader ({c.leader_sysid}): target ignored")
+    if m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
+        return c.status(mav.MAV_SEVERITY_WARNING,
+                        f"SET_POSITION_TARGET frame {m.coordinate_frame} refused: only LOCAL_NED (1)")
+    mask = m.type_mask
+    used = {"x": not mask & _MASK_X, "y": not mask & _MASK_Y, "z": not mask & _MASK_Z, "yaw": not mask & _MASK_YAW}
+    if not all(math.isfinite(getattr(m, k)) for k, on in used.items() if on):
+        c.counters.nan_dropped += 1
+        return []
+    if used["z"] and not (0.0 < -m.z <= MAX_ALTITUDE_M):
+        return c.status(mav.MAV_SEVERITY_WARNING,
+                        f"SET_POSITION_TARGET z={m.z:g} refused: altitude -z must be in (0, {MAX_ALTITUDE_M:g}] m")
+    ref = c.reference()
+    if used["x"] or used["y"]:
+        c.ovr_x = float(m.x) if used["x"] else ref.x
+        c.ovr_y = float(m.y) if used["y"] else ref.y
+    if used["z"]:
+        c.ovr_alt = float(-m.z)
+    if used["yaw"]:
+        c.ovr_yaw = float(m.yaw)
+    log.info("vehicle %d: reference set to %s", c.sysid, c.reference())
+    return c.target_messages()
+
+
+def _stick_input(c, r: float) -> None:
+    c.stick = max(-1.0, min(1.0, r / 1000.0))
+    c.stick_t = c.clock_s if c.clock_s is not None else 0.0
+
+
+def _manual_control(c, port, m):
+    if m.target != c.sysid or not c.is_leader or m.r == INT16_MAX:  # INT16_MAX: axis not used
+        c.counters.ignored += 1
+        return []
+    _stick_input(c, float(m.r))
+    return []
+
+
+def _rc_override(c, port, m):
+    if not _for_me(c, m.target_system, m.target_component) or not c.is_leader:
+        c.counters.ignored += 1
+        return []
+    ch = m.chan4_raw
+    if ch in (0, 65535):  # 0 / UINT16_MAX: channel released or not overridden
+        _stick_input(c, 0.0)
+        return []
+    ch = max(RC_CENTRE_US - RC_HALF_US, min(RC_CENTRE_US + RC_HALF_US, ch))
+    _stick_input(c, (ch - RC_CENTRE_US) * 1000.0 / RC_HALF_US)
+    return []
+
+
+_GROUND = {
+    "COMMAND_LONG": _command_long,
+    "PARAM_REQUEST_LIST": _param_request_list,
+    "PARAM_REQUEST_READ": _param_request_read,
+    "PARAM_SET": _param_set,
+    "SET_POSITION_TARGET_LOCAL_NED": _set_position_target,
+    "MANUAL_CONTROL": _manual_control,
+    "RC_CHANNELS_OVERRIDE": _rc_override,
+}

@@ -1,0 +1,192 @@
+"""The companion's I/O loop: links in, :class:`~companion.vehicle.Companion` in the middle.
+
+One thread, one ``select`` over the links' file descriptors with a timeout of at most
+``max_wait_s`` (0.1 s), so the loop never blocks for longer whatever the links do.
+Each pass:
+
+1. wait until a link is readable (or pymavlink still holds parsed bytes, or the timeout);
+2. drain the radio and ground-station links into the companion;
+3. read the autopilot link message by message; before a LOCAL_POSITION_NED (the message
+   that completes a state) drain the radio and ground-station links again, so the step
+   sees every radio frame delivered before the state (lockstep order, docs/protocol.md);
+4. wall-clock timers: while no state arrives, HEARTBEATs at the heartbeat rate on every
+   link (presence, and a udpout peer learns our address); after ``failsafe_timeout_s``
+   without a state the companion is told once (STATUSTEXT, log) and goes on waiting.
+
+Malformed frames are counted (the links' ``bad_frames`` and ``decode_errors`` here) and
+skipped; a message that makes the companion raise is logged with its traceback, counted
+in ``handler_errors`` and skipped: one bad frame must not take a vehicle's companion down.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import time
+from typing import Callable
+
+from .model import Outgoing, Port
+from .vehicle import Companion
+
+log = logging.getLogger("companion")
+
+DRAIN_LIMIT = 1000  # messages per link per pass, so no link can starve the others
+
+
+class Runner:
+    """Runs ``companion`` over ``autopilot``, ``radio`` and optional ``gcs`` links (opened by the caller)."""
+
+    def __init__(self, companion: Companion, autopilot, radio, gcs=None, failsafe_timeout_s: float = 2.0,
+                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1):
+        if not (failsafe_timeout_s > 0 and math.isfinite(failsafe_timeout_s)):
+            raise ValueError(f"failsafe_timeout_s={failsafe_timeout_s!r} must be a positive number of seconds")
+        self.companion = companion
+        self.links = {p: link for p, link in ((Port.AUTOPILOT, autopilot), (Port.RADIO, radio), (Port.GCS, gcs))
+                      if link is not None}
+        self.failsafe_timeout_s = float(failsafe_timeout_s)
+        self.max_wait_s = float(max_wait_s)
+        self._clock = clock
+        self._stop = False
+        self._start = clock()
+        self._last_state: float | None = None  # wall time of the last state message
+        self._last_idle_hb = -math.inf
+        self._silence_reported = False
+        self.decode_errors = 0
+        self.handler_errors = 0
+        self.send_errors = 0
+
+    # ------------------------------------------------------------ control
+
+    def stop(self) -> None:
+        """Ask the loop to return (safe from a signal handler or another thread)."""
+        self._stop = True
+
+    def run(self) -> int:
+        """Loop until :meth:`stop`; returns the exit status (0)."""
+        log.info("vehicle %d: companion running (%s)", self.companion.sysid,
+                 ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()))
+        while not self._stop:
+            self.run_once()
+        c = self.companion
+        log.info("vehicle %d: stopping after %d steps (nan dropped %d, decode errors %d, handler errors %d)",
+                 c.sysid, c.counters.steps, c.counters.nan_dropped, self.decode_errors, self.handler_errors)
+        return 0
+
+    def run_once(self) -> None:
+        """One pass of the loop (see the module docstring); waits at most ``max_wait_s``."""
+        ready = self._wait(0.0 if self._any_pending() else self._wait_s())
+        for port in (Port.RADIO, Port.GCS):
+            if port in ready or self._pending(port):
+                self._drain(port)
+        if Port.AUTOPILOT in ready or self._pending(Port.AUTOPILOT):
+            self._drain_autopilot()
+        self._timers()
+
+    # ------------------------------------------------------------ waiting
+
+    def _wait_s(self) -> float:
+        now = self._clock()
+        hb = 1.0 / self.companion.config.heartbeat_rate_hz
+        nxt = [now + self.max_wait_s, self._last_idle_hb + hb]
+        if not self._silence_reported:
+            nxt.append((self._last_state if self._last_state is not None else self._start) + self.failsafe_timeout_s)
+        return min(self.max_wait_s, max(0.0, min(nxt) - now))
+
+    def _wait(self, timeout_s: float) -> set:
+        fds = {}
+        for port, link in self.links.items():
+            try:
+                fds[link.fileno()] = port
+            except (OSError, AttributeError, ValueError):
+                continue  # a closed or fd-less link is polled through _pending only
+        if not fds:
+            time.sleep(timeout_s)
+            return set()
+        try:
+            r, _, _ = select.select(list(fds), [], [], timeout_s)
+        except (OSError, ValueError) as exc:  # a descriptor went bad: do not spin
+            log.warning("select failed: %s", exc)
+            time.sleep(min(timeout_s, 0.05) or 0.01)
+            return set()
+        return {fds[fd] for fd in r}
+
+    def _pending(self, port: Port) -> bool:
+        link = self.links.get(port)
+        return link is not None and bool(getattr(link, "pending", lambda: False)())
+
+    def _any_pending(self) -> bool:
+        return any(self._pending(p) for p in self.links)
+
+    # ------------------------------------------------------------ reading
+
+    def _recv(self, port: Port):
+        try:
+            return self.links[port].recv(0.0)
+        except Exception as exc:  # noqa: BLE001 - a malformed frame must not stop the companion
+            self.decode_errors += 1
+            log.debug("%s link: undecodable input dropped: %s", port.name.lower(), exc)
+            return None
+
+    def _messages(self, port: Port):
+        if port not in self.links:
+            return
+        for _ in range(DRAIN_LIMIT):
+            msg = self._recv(port)
+            if msg is None:
+                if not self._pending(port):
+                    return
+                continue
+            yield msg
+
+    def _drain(self, port: Port) -> None:
+        for msg in self._messages(port):
+            self._dispatch(port, msg)
+
+    def _drain_autopilot(self) -> None:
+        for msg in self._messages(Port.AUTOPILOT):
+            t = msg.get_type()
+            if t == "LOCAL_POSITION_NED":
+                self._drain(Port.RADIO)
+                self._drain(Port.GCS)
+            if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
+                self._last_state = self._clock()
+                self._silence_reported = False
+            self._dispatch(Port.AUTOPILOT, msg)
+
+    def _dispatch(self, port: Port, msg) -> None:
+        try:
+            out = self.companion.receive(port, msg)
+        except Exception:  # noqa: BLE001 - logged with traceback and counted, never silent
+            self.handler_errors += 1
+            log.exception("vehicle %d: error handling %s from the %s link", self.companion.sysid,
+                          msg.get_type(), port.name.lower())
+            return
+        self.send(out)
+
+    # ------------------------------------------------------------ writing
+
+    def send(self, out: list[Outgoing]) -> None:
+        for o in out:
+            link = self.links.get(o.port)
+            if link is None:
+                continue
+            try:
+                link.send(o.msg)
+            except OSError as exc:
+                self.send_errors += 1
+                log.debug("%s link: send failed: %s", o.port.name.lower(), exc)
+
+    # ------------------------------------------------------------ wall-clock timers
+
+    def _timers(self) -> None:
+        now = self._clock()
+        hb = 1.0 / self.companion.config.heartbeat_rate_hz
+        since = self._last_state if self._last_state is not None else self._start
+        silent = now - since
+        if (self._last_state is None or silent >= hb) and now - self._last_idle_hb >= hb:
+            self._last_idle_hb = now
+            self.send(self.companion.heartbeats())
+        if silent >= self.failsafe_timeout_s and not self._silence_reported:
+            self._silence_reported = True
+            self.send(self.companion.autopilot_silent(silent))

@@ -1,0 +1,367 @@
+"""The companion state machine: messages and the state clock in, messages out.
+
+:class:`Companion` owns no link and reads no clock. The runner (or a test) feeds it every
+decoded message with the port it came from; it returns :class:`Outgoing` messages to send.
+Its clock is the ``time_boot_ms`` of the autopilot's states (simulated time in SITL).
+
+Each complete state (ATTITUDE, then LOCAL_POSITION_NED with the same ``time_boot_ms``)
+runs one step: neighbour freshness events, reference update (schedule, ground-station
+overrides, yaw stick), the law (:func:`flightcore.law.vehicle_law` over the consensus error
+of the live neighbours, :func:`flightcore.law.accumulate_pair_error`), the radio broadcasts
+that are due, then ``HIL_ACTUATOR_CONTROLS`` stamped with the state's time. Ground-station
+messages (commands, parameters, targets, sticks) are handled in :mod:`companion.ground`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from flightcore import frames, law
+from flightcore.errors import ConfigError
+from mavio.link import mavlink2 as mav
+
+from . import ground, messages
+from .config import Setup
+from .model import GROUND_PORTS, Counters, FlightState, Outgoing, Port, Reference
+from .neighbours import NeighbourTable
+
+log = logging.getLogger("companion")
+
+CLOCK_JUMP_BACK_MS = 1000  # a state this much older than the clock means the FC restarted
+LAND_FLOOR_M = -0.3  # the landing altitude reference ramps down to this (below the ground)
+ON_GROUND_ALT_M = 0.05
+ON_GROUND_SPEED_MPS = 0.1
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class Companion:
+    """Vehicle ``sysid``'s companion flying ``setup`` (see the module docstring)."""
+
+    def __init__(self, sysid: int, setup: Setup):
+        if not (1 <= sysid <= setup.mission.n):
+            raise ConfigError(f"--sysid {sysid} must be in 1..{setup.mission.n} (vehicles.count of the scenario)")
+        self.sysid = sysid
+        self.index = sysid - 1
+        self.counters = Counters()
+        self.neighbours = NeighbourTable(sysid, setup.config.neighbour_timeout_s)
+        self.flight = FlightState.FLYING if setup.config.autostart else FlightState.DISARMED
+        self.failsafe = False
+        self._clock_ms: int | None = None
+        self._att = None  # pending ATTITUDE (time_boot_ms, values or None if non-finite)
+        self._state = np.zeros(12)
+        self._u = np.zeros(4)
+        self._err = np.zeros(4)
+        self._own = np.zeros(4)
+        self._nbr = np.zeros(4)
+        self._next: dict[str, int | None] = {}
+        self._chunk_id = 0
+        # ground-station overrides of the reference (None: follow the schedule)
+        self.ovr_x: float | None = None
+        self.ovr_y: float | None = None
+        self.ovr_alt: float | None = None
+        self.ovr_yaw: float | None = None
+        self.stick = 0.0  # yaw stick in [-1, 1]
+        self.stick_t: float | None = None  # companion time of the last stick input, s
+        self.leader_target: tuple[int, float, float, float, float] | None = None  # (sysid, NED x, y, z, yaw)
+        self.land_alt = 0.0
+        self._landed_now = False
+        self._install(setup)
+
+    @classmethod
+    def from_scenario(cls, sysid: int, name_or_file: str = "paper-cyclic", overrides=()) -> "Companion":
+        """App factory: the companion of vehicle ``sysid`` for a scenario and ``--set`` overrides."""
+        return cls(sysid, Setup.load(name_or_file, overrides))
+
+    # ------------------------------------------------------------ setup
+
+    def _install(self, setup: Setup) -> None:
+        m = setup.mission
+        self.setup = setup
+        self.mission = m
+        self.leader_sysid = m.leader + 1
+        self._p = m.law.packed()
+        self._slots = m.slots
+        self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
+        self._gain = m.law.consensus_gain
+        self._normalise = m.law.normalise_consensus
+        self.neighbours.timeout_s = setup.config.neighbour_timeout_s
+        cfg = setup.config
+        self._period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
+                           (("bcast", cfg.broadcast_rate_hz), ("hb", cfg.heartbeat_rate_hz),
+                            ("target", cfg.target_rate_hz))}
+
+    def install(self, setup: Setup) -> None:
+        """Fly a new Setup from the next step (parameter change)."""
+        if not (1 <= self.sysid <= setup.mission.n):
+            raise ConfigError(f"sysid {self.sysid} is not a vehicle of a {setup.mission.n}-vehicle scenario")
+        self._install(setup)
+
+    @property
+    def config(self):
+        return self.setup.config
+
+    @property
+    def is_leader(self) -> bool:
+        return self.sysid == self.leader_sysid
+
+    @property
+    def armed(self) -> bool:
+        return self.flight != FlightState.DISARMED
+
+    @property
+    def clock_s(self) -> float | None:
+        return None if self._clock_ms is None else self._clock_ms / 1000.0
+
+    @property
+    def state(self) -> np.ndarray:
+        """Last measured state (12,), paper frame."""
+        return self._state.copy()
+
+    @property
+    def command(self) -> np.ndarray:
+        """Last actuator command (4,): thrust (weights), tau_roll, tau_pitch, tau_yaw."""
+        return self._u.copy()
+
+    # ------------------------------------------------------------ reference
+
+    def schedule_at(self, t_s: float) -> Reference:
+        m = self.mission
+        return Reference(float(law.reference_at(t_s, m.ref_t, m.ref_x)), float(law.reference_at(t_s, m.ref_t, m.ref_y)),
+                         float(law.reference_at(t_s, m.ref_t, m.ref_z)), float(law.reference_at(t_s, m.ref_t, m.ref_yaw)))
+
+    def reference(self) -> Reference:
+        """The formation reference now: overrides > (followers) the leader's broadcast > schedule."""
+        ref = self.schedule_at(self.clock_s or 0.0)
+        lt = self.leader_target  # followers: the leader's last target while it flew the formation
+        if not self.is_leader and lt is not None and lt[0] == self.leader_sysid:
+            s = self._slots[self.mission.leader]
+            lx, ly, lz = frames.position_ned_to_paper(lt[1], lt[2], lt[3])
+            return Reference(lx - s[0], ly - s[1], lz - s[2], lt[4] - s[3])
+        return Reference(ref.x if self.ovr_x is None else self.ovr_x,
+                         ref.y if self.ovr_y is None else self.ovr_y,
+                         ref.alt if self.ovr_alt is None else self.ovr_alt,
+                         ref.yaw if self.ovr_yaw is None else self.ovr_yaw)
+
+    def own_target(self) -> tuple[float, float, float, float]:
+        """This vehicle's target: CM reference + its slot; (x, y, altitude up, yaw)."""
+        ref = self.reference()
+        s = self._slots[self.index]
+        alt = self.land_alt if self.flight == FlightState.LANDING else ref.alt + s[2]
+        return ref.x + s[0], ref.y + s[1], alt, ref.yaw + s[3]
+
+    # ------------------------------------------------------------ input
+
+    def receive(self, port: Port, msg) -> list[Outgoing]:
+        """Handle one decoded message from ``port``; returns what to send."""
+        if port == Port.AUTOPILOT:
+            t = msg.get_type()
+            if t == "ATTITUDE":
+                return self._on_attitude(msg)
+            if t == "LOCAL_POSITION_NED":
+                return self._on_local_position(msg)
+            self.counters.ignored += 1
+            return []
+        return ground.handle(self, port, msg)
+
+    def _on_attitude(self, m) -> list[Outgoing]:
+        vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
+        if not _finite(*vals):
+            self.counters.nan_dropped += 1
+            vals = None
+        self._att = (m.time_boot_ms, vals)
+        return []
+
+    def _on_local_position(self, m) -> list[Outgoing]:
+        att, self._att = self._att, None
+        age_ms = None if att is None else m.time_boot_ms - att[0]
+        if age_ms is None or not (0 <= age_ms <= self.config.state_pair_window_ms):
+            self.counters.unpaired_states += 1
+            return self._hold(m.time_boot_ms) if self._clock_ms is not None else []
+        pos = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
+        ok = _finite(*pos)
+        if not ok:
+            self.counters.nan_dropped += 1
+        if not ok or att[1] is None:
+            return self._hold(m.time_boot_ms)
+        return self._step(m.time_boot_ms, pos, att[1])
+
+    def _hold(self, t_ms: int) -> list[Outgoing]:
+        """A dropped state is answered with the held command, so a lockstep bridge goes on."""
+        return [Outgoing(Port.AUTOPILOT, messages.actuator(t_ms, self._u, self.armed, self.config.lockstep))]
+
+    # ------------------------------------------------------------ step
+
+    def _step(self, t_ms: int, pos, att) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        prev = self._clock_ms
+        if prev is not None and t_ms + CLOCK_JUMP_BACK_MS < prev:
+            self.counters.clock_resets += 1
+            self.neighbours.clear()
+            self._next.clear()
+            self.stick_t = None
+            out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
+            prev = None
+        dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0
+        self._clock_ms = t_ms
+        t = t_ms / 1000.0
+        if self.failsafe:
+            self.failsafe = False
+            self._next["hb"] = None
+            out += self.status(mav.MAV_SEVERITY_NOTICE, "autopilot link restored")
+        s = self._state
+        s[0:3] = frames.position_ned_to_paper(pos[0], pos[1], pos[2])
+        s[6:9] = frames.velocity_ned_to_paper(pos[3], pos[4], pos[5])
+        s[3:6] = att[0:3]
+        s[9:12] = att[3:6]
+        self.counters.steps += 1
+        out += self._neighbour_events(t)
+        self._integrate_stick(t, dt)
+        self._control(t, dt)
+        if self._landed_now:
+            self._landed_now = False
+            out += self.status(mav.MAV_SEVERITY_NOTICE, "landed: disarmed")
+        out += self._due_broadcasts(t_ms)
+        out.append(Outgoing(Port.AUTOPILOT, messages.actuator(t_ms, self._u, self.armed, self.config.lockstep)))
+        return out
+
+    def _neighbour_events(self, t: float) -> list[Outgoing]:
+        watched = (range(1, self.mission.n + 1) if self.is_leader
+                   else [j + 1 for j in self._hears])
+        out = []
+        for sysid, fresh, age in self.neighbours.refresh(t, [w for w in watched if w != self.sysid]):
+            if fresh:
+                out += self.status(mav.MAV_SEVERITY_INFO, f"neighbour {sysid} restored")
+            else:
+                out += self.status(mav.MAV_SEVERITY_WARNING,
+                                   f"neighbour {sysid} lost: silent {age:.1f} s, out of the consensus")
+        return out
+
+    def _integrate_stick(self, t: float, dt: float) -> None:
+        if not self.is_leader or self.stick_t is None or self.stick == 0.0:
+            return
+        if t - self.stick_t > self.config.stick_timeout_s:
+            self.stick = 0.0
+            return
+        if self.ovr_yaw is None:
+            self.ovr_yaw = self.schedule_at(t).yaw
+        self.ovr_yaw += self.stick * self.config.yaw_stick_rate_radps * dt
+
+    def _control(self, t: float, dt: float) -> None:
+        """The law for this vehicle (eqs (38), (39), (41), (42), (58)-(60)) into ``self._u``."""
+        u = self._u
+        if self.flight in (FlightState.DISARMED, FlightState.ARMED):
+            u[:] = 0.0
+            return
+        s, i = self._state, self.index
+        slots = self._slots
+        own, nbr, err = self._own, self._nbr, self._err
+        own[0], own[1], own[2], own[3] = s[law.X], s[law.Y], s[law.Z], s[law.YAW]
+        err[:] = 0.0
+        live = [j for j in self._hears if self.neighbours.live(j + 1, t)]
+        if live:
+            w = self._gain / len(live) if self._normalise else self._gain
+            for j in live:
+                self.neighbours.pose_at(j + 1, t, nbr)
+                law.accumulate_pair_error(own, slots[i], nbr, slots[j], w, err)
+        ref = self.reference()
+        if self.flight == FlightState.LANDING:
+            self.land_alt = max(LAND_FLOOR_M, self.land_alt - self.config.land_descent_rate_mps * dt)
+            err[2] = 0.0  # the z consensus would hold a landing vehicle up
+            alt_ref = self.land_alt
+        else:
+            alt_ref = ref.alt + slots[i, 2]
+        lead_n, cmx, cmy, yaw_err = 0.0, 0.0, 0.0, 0.0
+        if self.is_leader:
+            n, ex, ey = self.cm_estimate(t)
+            # N of eq (58) over the n vehicles included (graphs.leader_scale: N when balanced)
+            lead_n = self.mission.lead_scale * n / self.mission.n
+            cmx, cmy = ref.x - ex, ref.y - ey
+            yaw_err = law.wrap_pi(s[law.YAW] - ref.yaw - slots[i, 3])
+        law.vehicle_law(s, err, alt_ref, yaw_err, lead_n, cmx, cmy, self._p, u)
+        if (self.flight == FlightState.LANDING and self.land_alt <= 0.0 and s[law.Z] < ON_GROUND_ALT_M
+                and abs(s[law.VZ]) < ON_GROUND_SPEED_MPS):
+            self.set_flight(FlightState.DISARMED)
+            u[:] = 0.0
+            self._landed_now = True
+
+    def cm_estimate(self, t: float) -> tuple[int, float, float]:
+        """Leader's CM estimate: N included and the mean (x, y) of itself and every live vehicle."""
+        x, y, n = self._state[law.X], self._state[law.Y], 1
+        for sysid in self.neighbours.live_sysids(t):
+            if sysid != self.sysid and 1 <= sysid <= self.mission.n:
+                self.neighbours.pose_at(sysid, t, self._nbr)
+                x += self._nbr[0]
+                y += self._nbr[1]
+                n += 1
+        return n, x / n, y / n
+
+    # ------------------------------------------------------------ output
+
+    def _due(self, name: str, t_ms: int) -> bool:
+        nxt = self._next.get(name)
+        if nxt is not None and t_ms < nxt:
+            return False
+        period = self._period_ms[name]
+        self._next[name] = nxt + period if nxt is not None and nxt + period > t_ms else t_ms + period
+        return True
+
+    def _due_broadcasts(self, t_ms: int) -> list[Outgoing]:
+        out = []
+        if self._due("hb", t_ms):
+            out += self.heartbeats()
+        if self._due("bcast", t_ms):
+            for port in GROUND_PORTS:
+                out.append(Outgoing(port, messages.local_position(t_ms, self._state)))
+                out.append(Outgoing(port, messages.attitude(t_ms, self._state)))
+        if self._due("target", t_ms):
+            out += self.target_messages()
+        return out
+
+    def target_messages(self) -> list[Outgoing]:
+        x, y, alt, yaw = self.own_target()
+        msg = messages.position_target(self._clock_ms or 0, x, y, alt, yaw)
+        return [Outgoing(p, msg) for p in GROUND_PORTS]
+
+    def system_status(self) -> int:
+        if self.failsafe:
+            return mav.MAV_STATE_CRITICAL
+        if self._clock_ms is None:
+            return mav.MAV_STATE_BOOT
+        return mav.MAV_STATE_STANDBY if self.flight == FlightState.DISARMED else mav.MAV_STATE_ACTIVE
+
+    def heartbeats(self) -> list[Outgoing]:
+        """One HEARTBEAT per port."""
+        st = self.system_status()
+        return [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, self.flight, self.armed, st))] + [
+            Outgoing(p, messages.heartbeat(True, self.flight, self.armed, st)) for p in GROUND_PORTS]
+
+    def status(self, severity: int, text: str) -> list[Outgoing]:
+        """STATUSTEXT on the radio and GCS links (and the log)."""
+        log.log(logging.WARNING if severity <= mav.MAV_SEVERITY_WARNING else logging.INFO,
+                "vehicle %d: %s", self.sysid, text)
+        self._chunk_id = self._chunk_id % 65535 + 1
+        msgs = messages.statustext(severity, text, self._chunk_id)
+        return [Outgoing(p, m) for p in GROUND_PORTS for m in msgs]
+
+    def set_flight(self, new: FlightState) -> None:
+        if new != self.flight:
+            log.info("vehicle %d: %s -> %s", self.sysid, self.flight.name, new.name)
+            self.flight = new
+            self._next["hb"] = None  # announce the change with the next step
+
+    # ------------------------------------------------------------ no states
+
+    def autopilot_silent(self, silent_s: float) -> list[Outgoing]:
+        """The runner saw no state for ``silent_s`` wall seconds (past the failsafe timeout)."""
+        if self._clock_ms is None:
+            return self.status(mav.MAV_SEVERITY_NOTICE, f"waiting for the autopilot: no state for {silent_s:.1f} s")
+        self.failsafe = True
+        return self.status(mav.MAV_SEVERITY_CRITICAL,
+                           f"autopilot link silent {silent_s:.1f} s: failsafe, waiting") + self.heartbeats()
+

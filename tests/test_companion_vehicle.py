@@ -1,0 +1,423 @@
+"""The Companion state machine with synthetic MAVLink messages (no sockets).
+
+Every message goes through a :class:`mavio.codec.FrameCodec`, so the companion sees what
+it would see on a wire: the sender's ids and float32 fields. Expected actuator commands are
+computed with flightcore.law from the same decoded values.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from companion import messages
+from companion.config import Setup
+from companion.model import FlightState, Port
+from companion.vehicle import Companion
+from flightcore import law
+from mavio.codec import FrameCodec
+from mavio.link import mavlink2 as mav
+
+TICK_MS = 10
+
+
+def _state(x, y, z, yaw=0.0, vx=0.0, vy=0.0, vz=0.0, roll=0.0, pitch=0.0, rates=(0.0, 0.0, 0.0)):
+    s = np.zeros(12)
+    s[0:3] = x, y, z
+    s[3:6] = roll, pitch, yaw
+    s[6:9] = vx, vy, vz
+    s[9:12] = rates
+    return s
+
+
+class Bench:
+    """One companion with codecs for its autopilot, a ground station and the other vehicles."""
+
+    def __init__(self, sysid=1, scenario="paper-cyclic", overrides=()):
+        self.c = Companion(sysid, Setup.load(scenario, list(overrides)))
+        self.fc = FrameCodec(sysid, mav.MAV_COMP_ID_AUTOPILOT1)
+        self.gcs = FrameCodec(255, 190)
+        self.peers = {}
+        self.t_ms = 0
+
+    def state(self, s, t_ms=None):
+        """ATTITUDE + LOCAL_POSITION_NED of paper-frame state ``s``; returns the outputs."""
+        t_ms = self.t_ms if t_ms is None else t_ms
+        out = self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.attitude(t_ms, s)))
+        out += self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.local_position(t_ms, s)))
+        self.t_ms = t_ms + TICK_MS
+        return out
+
+    def peer(self, sysid, s, t_ms=0):
+        """Vehicle ``sysid``'s radio broadcast of state ``s``; returns the decoded (float32) state."""
+        codec = self.peers.setdefault(sysid, FrameCodec(sysid, mav.MAV_COMP_ID_ONBOARD_COMPUTER))
+        lp = codec.relay(messages.local_position(t_ms, s))
+        at = codec.relay(messages.attitude(t_ms, s))
+        self.c.receive(Port.RADIO, lp)
+        self.c.receive(Port.RADIO, at)
+        return _decoded(lp, at)
+
+    def peer_msg(self, sysid, msg):
+        codec = self.peers.setdefault(sysid, FrameCodec(sysid, mav.MAV_COMP_ID_ONBOARD_COMPUTER))
+        return self.c.receive(Port.RADIO, codec.relay(msg))
+
+    def ground(self, msg, port=Port.RADIO):
+        return self.c.receive(port, self.gcs.relay(msg))
+
+
+def _decoded(lp, at) -> np.ndarray:
+    return _state(lp.x, lp.y, -lp.z, at.yaw, lp.vx, lp.vy, -lp.vz, at.roll, at.pitch,
+                  (at.rollspeed, at.pitchspeed, at.yawspeed))
+
+
+def _own_decoded(bench, s):
+    """The state as the companion decodes it (float32 fields)."""
+    return _decoded(bench.fc.relay(messages.local_position(0, s)), bench.fc.relay(messages.attitude(0, s)))
+
+
+def _of(out, mtype, port=None):
+    return [o.msg for o in out if o.msg.get_type() == mtype and (port is None or o.port == port)]
+
+
+def _texts(out):
+    """STATUSTEXT texts on the radio, chunked ones (id != 0) joined."""
+    texts, chunks = [], {}
+    for m in _of(out, "STATUSTEXT", Port.RADIO):
+        if m.id == 0:
+            texts.append(m.text)
+        else:
+            if m.id not in chunks:
+                texts.append(m.id)
+            chunks.setdefault(m.id, []).append(m.text)
+    return [t if isinstance(t, str) else "".join(chunks[t]) for t in texts]
+
+
+def _expected(bench, own, nbrs, weight, alt=1.0, yaw_ref=0.0, lead=None):
+    """vehicle_law for ``own`` with consensus over ``nbrs`` = [(j0, decoded state)]."""
+    c = bench.c
+    slots = c.mission.slots
+    i = c.index
+    err = np.zeros(4)
+    for j, s in nbrs:
+        law.accumulate_pair_error(own[[0, 1, 2, 5]], slots[i], s[[0, 1, 2, 5]], slots[j], weight, err)
+    out = np.zeros(4)
+    if lead is None:
+        law.vehicle_law(own, err, alt + slots[i, 2], 0.0, 0.0, 0.0, 0.0, c.mission.law.packed(), out)
+    else:
+        n, cmx, cmy = lead
+        law.vehicle_law(own, err, alt + slots[i, 2], law.wrap_pi(own[5] - yaw_ref - slots[i, 3]), float(n),
+                        cmx, cmy, c.mission.law.packed(), out)
+    return out
+
+
+# ------------------------------------------------------------------ the law
+
+def test_follower_command_equals_vehicle_law():
+    b = Bench(sysid=2)  # cyclic: vehicle 2 hears vehicle 3
+    own = _state(1.0, 0.5, 0.8, yaw=0.1, vx=0.2, vy=-0.1, vz=0.05, roll=0.02, pitch=-0.03, rates=(0.01, 0.02, 0.03))
+    b.state(own)
+    nb = b.peer(3, _state(-1.0, -2.0, 0.9, yaw=-0.2))
+    b.peer(1, _state(3.0, 2.0, 1.1))  # heard, but not a graph neighbour of 2
+    out = b.state(own)
+    expected = _expected(b, _own_decoded(b, own), [(2, nb)], weight=1.0)
+    assert_allclose(b.c.command, expected, rtol=0, atol=1e-12)
+    hil = _of(out, "HIL_ACTUATOR_CONTROLS", Port.AUTOPILOT)
+    assert len(hil) == 1 and hil[0].time_usec == (b.t_ms - TICK_MS) * 1000
+    assert_allclose(hil[0].controls[:4], expected, rtol=1e-6, atol=1e-7)  # float32 on the wire
+    assert hil[0].flags & mav.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+    assert hil[0].mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_leader_command_equals_fleet_snapshot_law():
+    """The leader's command equals flightcore.law.vehicle_inputs on the same snapshot (batch path)."""
+    b = Bench(sysid=1)
+    own = _state(3.0, 2.0, 0.7, yaw=0.2, vx=0.1)
+    b.state(own)
+    s2 = b.peer(2, _state(1.0, 0.5, 0.9, yaw=-0.1))
+    s3 = b.peer(3, _state(-1.0, -2.0, 1.2, yaw=0.05))
+    b.state(own)
+    meas = np.stack([_own_decoded(b, own), s2, s3])
+    m = b.c.mission
+    indptr, indices, weights = m.csr()
+    ref = b.c.schedule_at(0.0)
+    cm = meas[:, :2].mean(axis=0)
+    expected = np.zeros(4)
+    law.vehicle_inputs(0, meas, m.slots, indptr, indices, weights, m.leader, m.lead_scale, ref.x, ref.y, cm[0], cm[1],
+                       ref.alt, ref.yaw, m.law.packed(), expected, np.zeros(4), np.zeros(4), np.zeros(4))
+    assert_allclose(b.c.command, expected, rtol=0, atol=1e-12)
+    assert b.c.cm_estimate(b.c.clock_s)[0] == 3
+
+
+def test_neighbour_is_dead_reckoned_from_its_velocity():
+    b = Bench(sysid=2)
+    own = _state(1.0, 0.5, 1.0)
+    b.state(own, t_ms=0)
+    nb = b.peer(3, _state(-1.0, -2.0, 1.0, vx=0.5, vy=-0.25, vz=0.1))  # stamped t = 0
+    b.state(own, t_ms=100)
+    moved = nb.copy()
+    moved[0:3] += 0.1 * nb[6:9]
+    assert_allclose(b.c.command, _expected(b, _own_decoded(b, own), [(2, moved)], 1.0), atol=1e-12)
+
+
+def test_disarmed_companion_commands_zero_thrust():
+    b = Bench(sysid=1, overrides=["companion.autostart=false"])
+    out = b.state(_state(0.0, 0.0, 0.0))
+    assert b.c.flight == FlightState.DISARMED
+    hil = _of(out, "HIL_ACTUATOR_CONTROLS")[0]
+    assert list(hil.controls[:4]) == [0.0, 0.0, 0.0, 0.0]
+    assert not hil.mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+# ------------------------------------------------------------------ neighbours
+
+def test_neighbour_timeout_drops_and_restores():
+    b = Bench(sysid=2)
+    own = _state(1.0, 0.5, 1.0)
+    b.state(own, t_ms=0)
+    nb = b.peer(3, _state(-1.0, -2.0, 1.0))
+    b.state(own, t_ms=500)
+    with_nbr = _expected(b, _own_decoded(b, own), [(2, nb)], 1.0)
+    assert_allclose(b.c.command, with_nbr, atol=1e-12)
+    out = b.state(own, t_ms=1000)  # age exactly the timeout: still in
+    assert not any("lost" in t for t in _texts(out))
+    out = b.state(own, t_ms=1010)
+    assert any(t.startswith("neighbour 3 lost") for t in _texts(out))
+    assert_allclose(b.c.command, _expected(b, _own_decoded(b, own), [], 1.0), atol=1e-12)
+    nb = b.peer(3, _state(-1.0, -2.0, 1.0))
+    out = b.state(own, t_ms=1020)
+    assert "neighbour 3 restored" in _texts(out)
+    assert_allclose(b.c.command, with_nbr, atol=1e-12)
+
+
+def test_normalised_weights_renormalise_over_live_neighbours():
+    b = Bench(sysid=2, overrides=["topology.kind='complete'", "law.normalise_consensus=true"])
+    own = _state(1.0, 0.5, 1.0)
+    b.state(own, t_ms=0)
+    n1 = b.peer(1, _state(3.0, 2.0, 1.0))
+    n3 = b.peer(3, _state(-1.0, -2.0, 1.0))
+    b.state(own, t_ms=10)
+    own_d = _own_decoded(b, own)
+    assert_allclose(b.c.command, _expected(b, own_d, [(0, n1), (2, n3)], 0.5), atol=1e-12)
+    for t in range(20, 1100, 10):  # vehicle 1 keeps broadcasting, 3 falls silent
+        n1 = b.peer(1, _state(3.0, 2.0, 1.0))
+        b.state(own, t_ms=t)
+    assert_allclose(b.c.command, _expected(b, own_d, [(0, n1)], 1.0), atol=1e-12)
+
+
+def test_landing_neighbour_leaves_the_consensus():
+    b = Bench(sysid=2)
+    own = _state(1.0, 0.5, 1.0)
+    b.state(own, t_ms=0)
+    b.peer(3, _state(-1.0, -2.0, 0.4))
+    b.peer_msg(3, messages.heartbeat(True, FlightState.LANDING, True, mav.MAV_STATE_ACTIVE))
+    b.state(own, t_ms=10)
+    assert_allclose(b.c.command, _expected(b, _own_decoded(b, own), [], 1.0), atol=1e-12)
+
+
+def test_follower_takes_the_formation_altitude_from_the_leader_target():
+    b = Bench(sysid=2)
+    b.state(_state(1.0, 0.5, 1.0))
+    s1 = b.c.mission.slots[0]
+    b.peer_msg(1, messages.position_target(0, 7.0 + s1[0], -1.0 + s1[1], 2.5 + s1[2], 0.4))
+    ref = b.c.reference()
+    assert (ref.x, ref.y, ref.alt, ref.yaw) == pytest.approx((7.0, -1.0, 2.5, 0.4), abs=1e-6)
+
+
+# ------------------------------------------------------------------ leader inputs
+
+def _target(out):
+    t = _of(out, "POSITION_TARGET_LOCAL_NED", Port.RADIO)
+    assert t, "no POSITION_TARGET_LOCAL_NED on the radio"
+    return t[-1]
+
+
+def test_set_position_target_moves_the_reported_target():
+    b = Bench(sysid=1)
+    first = _target(b.state(_state(3.0, 2.0, 1.0)))
+    s = b.c.mission.slots[0]
+    assert (first.x, first.y, first.z) == pytest.approx((3.0 + s[0], 0.0 + s[1], -1.0), abs=1e-6)
+    msg = mav.MAVLink_set_position_target_local_ned_message(
+        0, 1, 191, mav.MAV_FRAME_LOCAL_NED, messages.TARGET_MASK_POSITION_YAW, 5.0, -2.0, -2.0,
+        0, 0, 0, 0, 0, 0, 0.3, 0)
+    echo = _target(b.ground(msg))
+    assert (echo.x, echo.y, echo.z, echo.yaw) == pytest.approx((5.0 + s[0], -2.0 + s[1], -2.0, 0.3), abs=1e-6)
+    # yaw and z masked: only x, y move
+    msg = mav.MAVLink_set_position_target_local_ned_message(
+        0, 1, 0, mav.MAV_FRAME_LOCAL_NED, mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_Z_IGNORE,
+        6.0, 1.0, float("nan"), 0, 0, 0, 0, 0, 0, float("nan"), 0)
+    echo = _target(b.ground(msg))
+    assert (echo.x, echo.y, echo.z, echo.yaw) == pytest.approx((6.0 + s[0], 1.0 + s[1], -2.0, 0.3), abs=1e-6)
+    for t in range(10, 1010, 10):  # the 1 Hz broadcast carries the new target too
+        out = b.state(_state(3.0, 2.0, 1.0), t_ms=t)
+        if _of(out, "POSITION_TARGET_LOCAL_NED"):
+            break
+    assert (_target(out).x, _target(out).y) == pytest.approx((6.0 + s[0], 1.0 + s[1]), abs=1e-6)
+    # a NaN in a used field drops the message
+    before = b.c.counters.nan_dropped
+    msg = mav.MAVLink_set_position_target_local_ned_message(
+        0, 1, 0, mav.MAV_FRAME_LOCAL_NED, 0, float("nan"), 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+    assert b.ground(msg) == []
+    assert b.c.counters.nan_dropped == before + 1
+    assert b.c.reference().x == pytest.approx(6.0)
+
+
+def test_set_position_target_to_a_follower_is_refused():
+    b = Bench(sysid=2)
+    b.state(_state(1.0, 0.5, 1.0))
+    msg = mav.MAVLink_set_position_target_local_ned_message(
+        0, 2, 191, mav.MAV_FRAME_LOCAL_NED, 0, 5.0, -2.0, -2.0, 0, 0, 0, 0, 0, 0, 0.3, 0)
+    out = b.ground(msg)
+    assert any("not the leader" in t for t in _texts(out))
+    assert b.c.reference().x == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("kind", ["manual_control", "rc_override"])
+def test_yaw_stick_moves_the_heading_reference_at_the_set_rate(kind):
+    b = Bench(sysid=1, overrides=["companion.yaw_stick_rate_radps=0.4"])
+    b.state(_state(3.0, 2.0, 1.0), t_ms=0)
+    yaw0 = b.c.reference().yaw
+    for k in range(1, 201):  # 2 s at 100 Hz, stick at +50 % sent at 10 Hz
+        if k % 10 == 1:
+            if kind == "manual_control":
+                b.ground(mav.MAVLink_manual_control_message(1, 0, 0, 500, 500, 0))
+            else:
+                b.ground(mav.MAVLink_rc_channels_override_message(1, 191, 0, 0, 0, 1750, 0, 0, 0, 0))
+        b.state(_state(3.0, 2.0, 1.0), t_ms=10 * k)
+    assert b.c.reference().yaw - yaw0 == pytest.approx(0.5 * 0.4 * 2.0, abs=0.005)
+    # last input at t = 1.91 s: it holds for stick_timeout_s (1 s), then counts as centred
+    for k in range(201, 501):
+        b.state(_state(3.0, 2.0, 1.0), t_ms=10 * k)
+    assert b.c.reference().yaw - yaw0 == pytest.approx(0.5 * 0.4 * (2.91 - 0.01), abs=0.005)
+
+
+def test_stick_to_a_follower_is_ignored():
+    b = Bench(sysid=2)
+    b.state(_state(1.0, 0.5, 1.0), t_ms=0)
+    b.ground(mav.MAVLink_manual_control_message(2, 0, 0, 500, 1000, 0))
+    b.state(_state(1.0, 0.5, 1.0), t_ms=500)
+    assert b.c.reference().yaw == 0.0
+
+
+# ------------------------------------------------------------------ commands
+
+def _ack(out):
+    acks = _of(out, "COMMAND_ACK")
+    assert len(acks) == 1
+    return acks[0]
+
+
+def _cmd(command, p1=0.0, p2=0.0, p7=0.0, target=1):
+    return mav.MAVLink_command_long_message(target, 191, command, 0, p1, p2, 0, 0, 0, 0, p7)
+
+
+def test_commands_are_acknowledged():
+    b = Bench(sysid=1, overrides=["companion.autostart=false"])
+    ground = _state(3.0, 2.0, 0.0)
+    b.state(ground)
+    a = _ack(b.ground(_cmd(mav.MAV_CMD_NAV_TAKEOFF)))
+    assert (a.command, a.result) == (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)  # disarmed
+    assert (a.target_system, a.target_component) == (255, 190)
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=1))).result == mav.MAV_RESULT_ACCEPTED
+    assert b.c.flight == FlightState.ARMED
+    out = b.state(ground)
+    assert _of(out, "HEARTBEAT", Port.RADIO)[0].base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED  # announced at once
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_TAKEOFF, p7=2.0))).result == mav.MAV_RESULT_ACCEPTED
+    assert b.c.flight == FlightState.FLYING and b.c.reference().alt == 2.0
+    b.state(_state(3.0, 2.0, 1.5))
+    a = _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0)))
+    assert a.result == mav.MAV_RESULT_DENIED  # airborne
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_LAND), port=Port.GCS)).result == mav.MAV_RESULT_ACCEPTED
+    assert b.c.flight == FlightState.LANDING
+    out = b.ground(_cmd(mav.MAV_CMD_DO_SET_MODE))
+    assert _ack(out).result == mav.MAV_RESULT_UNSUPPORTED
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_TAKEOFF, p7=float("nan")))).result == mav.MAV_RESULT_DENIED
+    assert b.ground(_cmd(mav.MAV_CMD_NAV_LAND, target=2)) == []  # not for this vehicle
+    forced = _cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196)
+    assert _ack(b.ground(forced)).result == mav.MAV_RESULT_ACCEPTED and b.c.flight == FlightState.DISARMED
+
+
+def test_replies_go_back_on_the_port_of_the_request():
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0))
+    out = b.ground(_cmd(mav.MAV_CMD_NAV_LAND), port=Port.GCS)
+    assert [o.port for o in out if o.msg.get_type() == "COMMAND_ACK"] == [Port.GCS]
+
+
+# ------------------------------------------------------------------ robustness
+
+def test_nan_state_frames_are_dropped_and_counted():
+    b = Bench(sysid=1)
+    good = _state(3.0, 2.0, 1.0)
+    b.state(good, t_ms=0)
+    u0 = b.c.command
+    bad = good.copy()
+    bad[5] = math.nan
+    out = b.state(bad, t_ms=10)
+    assert b.c.counters.nan_dropped == 1 and b.c.counters.steps == 1
+    hil = _of(out, "HIL_ACTUATOR_CONTROLS")  # answered with the held command: lockstep goes on
+    assert len(hil) == 1 and hil[0].time_usec == 10_000
+    assert_allclose(hil[0].controls[:4], u0, rtol=1e-6, atol=1e-7)
+    bad = good.copy()
+    bad[0] = math.inf
+    b.state(bad, t_ms=20)
+    assert b.c.counters.nan_dropped == 2 and b.c.counters.steps == 1
+    b.peer(2, _state(math.nan, 0.0, 1.0))
+    assert b.c.counters.nan_dropped == 3 and not b.c.neighbours.fresh(2, b.c.clock_s)
+    b.state(good, t_ms=30)
+    assert b.c.counters.steps == 2 and np.all(np.isfinite(b.c.command))
+
+
+def test_position_without_matching_attitude_does_not_step():
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0), t_ms=0)
+    b.c.receive(Port.AUTOPILOT, b.fc.relay(messages.attitude(10, _state(3.0, 2.0, 1.0))))
+    b.c.receive(Port.AUTOPILOT, b.fc.relay(messages.local_position(20, _state(3.0, 2.0, 1.0))))
+    assert b.c.counters.unpaired_states == 1 and b.c.counters.steps == 1
+
+
+def test_clock_going_back_resets_neighbours():
+    b = Bench(sysid=2)
+    b.state(_state(1.0, 0.5, 1.0), t_ms=50_000)
+    b.peer(3, _state(-1.0, -2.0, 1.0))
+    out = b.state(_state(1.0, 0.5, 1.0), t_ms=10)
+    assert any("clock went back" in t for t in _texts(out))
+    assert 3 not in b.c.neighbours and b.c.counters.clock_resets == 1
+
+
+def test_broadcast_rates_follow_the_companion_clock():
+    b = Bench(sysid=1, overrides=["companion.broadcast_rate_hz=20"])
+    counts = {"HEARTBEAT": 0, "LOCAL_POSITION_NED": 0, "ATTITUDE": 0, "POSITION_TARGET_LOCAL_NED": 0}
+    for k in range(300):  # 3 s
+        out = b.state(_state(3.0, 2.0, 1.0), t_ms=10 * k)
+        for mtype in counts:
+            counts[mtype] += len(_of(out, mtype, Port.RADIO))
+    assert counts == {"HEARTBEAT": 3, "LOCAL_POSITION_NED": 60, "ATTITUDE": 60, "POSITION_TARGET_LOCAL_NED": 3}
+
+
+def test_long_statustext_is_chunked():
+    msgs = messages.statustext(mav.MAV_SEVERITY_WARNING, "x" * 120, 7)
+    assert [len(m.text) for m in msgs] == [50, 50, 20]
+    assert {m.id for m in msgs} == {7} and [m.chunk_seq for m in msgs] == [0, 1, 2]
+    assert len(messages.statustext(mav.MAV_SEVERITY_WARNING, "short", 8)) == 1
+
+
+def test_autopilot_silence_reports_failsafe_then_recovery():
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0), t_ms=0)
+    out = b.c.autopilot_silent(2.5)
+    assert any("failsafe" in t for t in _texts(out))
+    hb = _of(out, "HEARTBEAT", Port.RADIO)[0]
+    assert hb.system_status == mav.MAV_STATE_CRITICAL
+    out = b.state(_state(3.0, 2.0, 1.0), t_ms=10)
+    assert "autopilot link restored" in _texts(out)
+    assert _of(out, "HEARTBEAT", Port.RADIO)[0].system_status == mav.MAV_STATE_ACTIVE
+
+
+def test_sysid_outside_the_fleet_is_refused():
+    from flightcore.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--sysid 4 must be in 1..3"):
+        Companion(4, Setup.load("paper-cyclic"))
