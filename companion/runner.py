@@ -88,7 +88,9 @@ class Runner:
     def _wait_s(self) -> float:
         now = self._clock()
         hb = 1.0 / self.companion.config.heartbeat_rate_hz
-        nxt = [now + self.max_wait_s, self._last_idle_hb + hb]
+        # the idle heartbeat is due only once states have stopped for a heartbeat period
+        last_state = self._last_state if self._last_state is not None else -math.inf
+        nxt = [now + self.max_wait_s, max(self._last_idle_hb, last_state) + hb]
         if not self._silence_reported:
             nxt.append((self._last_state if self._last_state is not None else self._start) + self.failsafe_timeout_s)
         return min(self.max_wait_s, max(0.0, min(nxt) - now))

@@ -1,0 +1,345 @@
+"""The SITL bridge loop: every vehicle's flight controller, in lockstep or in real time.
+
+:class:`Bridge` owns no sockets: it is given one MAVLink :class:`~mavio.link.Link` per
+vehicle (sysid *i*, compid 1), an optional :class:`~sim_bridge.hub.RadioHub` and a
+:class:`~sim_bridge.fleet.FleetSim`, and runs the protocol of docs/protocol.md:
+
+tick *k* (t_k = k / control_rate_hz)
+    1. the radio delivers every frame due by t_k (and RADIO_STATUS at 1 Hz);
+    2. each vehicle's FC sends ATTITUDE then LOCAL_POSITION_NED stamped t_k (NED);
+       HEARTBEAT at 1 Hz;
+    3. lockstep: wait until every live companion has answered HIL_ACTUATOR_CONTROLS with
+       time_usec = t_k; a companion silent for ``failsafe_timeout_s`` (wall) is lost and
+       its vehicle flies the failsafe; real time: take each vehicle's latest command,
+       the failsafe if it is older than ``failsafe_timeout_s``;
+    4. radio frames received during the tick go on the air at t_k (node order);
+    5. the physics advances one control period.
+
+Every wait is a ``select`` with a timeout, so the loop never hangs.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned
+from mavio.link import Link, mavlink2
+
+from .fleet import FleetSim, failsafe_input
+from .hub import RadioHub
+
+MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags again
+LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
+
+
+@dataclass(frozen=True)
+class BridgeOptions:
+    """lockstep: True for lockstep, False for real time; duration_s: simulated seconds;
+    failsafe_timeout_s: wall seconds of silence before a companion is lost;
+    startup_timeout_s: wall seconds to wait for first HEARTBEATs, and for each companion's
+    first answer (its law may still be compiling); heartbeat_period_s: FC HEARTBEAT period."""
+
+    lockstep: bool = True
+    duration_s: float = 60.0
+    failsafe_timeout_s: float = 2.0
+    startup_timeout_s: float = 30.0
+    heartbeat_period_s: float = 1.0
+
+    def __post_init__(self):
+        for name in ("duration_s", "failsafe_timeout_s", "startup_timeout_s", "heartbeat_period_s"):
+            v = getattr(self, name)
+            if not v > 0:
+                raise ValueError(f"{name}={v!r} must be a positive number of seconds")
+
+
+@dataclass
+class VehicleFC:
+    """Bridge-side state of one vehicle's flight controller link."""
+
+    sysid: int
+    link: Link
+    heard: bool = False  # a HEARTBEAT from the companion arrived
+    lost: bool = False
+    answered_tick: int = -1  # lockstep: last tick answered
+    answers: int = 0
+    stale: int = 0  # answers for a tick other than the current one
+    foreign: int = 0  # frames from another sysid on this link
+    controls: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    last_answer_wall: float | None = None
+    rejoined_wall: float = 0.0  # lockstep: a rejoined companion's wait restarts here
+    armed: bool = False
+    failsafe_ticks: int = 0
+    events: list = field(default_factory=list)  # (t_s, "lost" | "rejoined")
+
+
+class Bridge:
+    """Flight controllers of a fleet (see module docstring). ``log`` takes one-line messages."""
+
+    def __init__(self, fleet: FleetSim, links: Mapping[int, Link], hub: RadioHub | None,
+                 options: BridgeOptions, clock: Callable[[], float] = time.monotonic,
+                 log: Callable[[str], None] | None = None):
+        if sorted(links) != list(range(1, fleet.n + 1)):
+            raise ValueError(f"links for sysids {sorted(links)}; expected 1..{fleet.n}")
+        self.fleet = fleet
+        self.fc = {i: VehicleFC(i, links[i]) for i in sorted(links)}
+        self.hub = hub
+        self.opt = options
+        self.clock = clock
+        self.log = log or (lambda msg: None)
+        self.n_ticks = int(round(options.duration_s / fleet.tick_s))
+        self.inputs = np.zeros((fleet.n, 4))
+        self.stop_signal: int | None = None
+        self.wall_s = 0.0
+        self.slips = 0
+        self._fds = [v.link.fileno() for v in self.fc.values()] + (hub.fds() if hub else [])
+        self._next_hb_sim = 0.0
+        self._next_hb_wall = 0.0
+        self._rt_wall0 = 0.0
+        self._running = False  # real time: radio frames go on the air as they arrive once running
+
+    # ------------------------------------------------------------ public
+    def request_stop(self, signum: int) -> None:
+        """Ask the loop to stop at its next look (safe from a signal handler)."""
+        self.stop_signal = signum
+
+    def wait_for_companions(self, timeout_s: float | None = None, settle_s: float = 0.2) -> list[int]:
+        """Wait for every companion's first HEARTBEAT on its FC link and (with a hub) for a
+        first frame on its radio link, so the hub knows where to deliver; then ``settle_s``
+        more, so first-contact frames that race the start are not replayed as tick-0 traffic.
+        Returns the sysids with no FC HEARTBEAT (a missing radio peer is only logged)."""
+        limit = self.opt.startup_timeout_s if timeout_s is None else timeout_s
+        end = self.clock() + limit
+        settle_end = None
+        while self.stop_signal is None:
+            self._service(0.0)
+            missing = [i for i, v in self.fc.items() if not v.heard]
+            no_radio = [i for i in self.fc if self.hub is not None and i in self.hub.endpoints
+                        and self.hub.endpoints[i].peer is None]
+            now = self.clock()
+            if not missing and not no_radio and settle_end is None:
+                settle_end = now + settle_s
+            if settle_end is not None and now >= settle_end:
+                return []
+            if now >= end:
+                if not missing and no_radio:
+                    self.log(f"no radio traffic yet from companion(s) {', '.join(map(str, no_radio))}; "
+                             "their radio deliveries start when they first send")
+                    return []
+                return missing
+            if now >= self._next_hb_wall:
+                self._send_heartbeats()
+                self._next_hb_wall = now + self.opt.heartbeat_period_s
+            self._select(min(end - now, MAX_SELECT_S))
+        return [i for i, v in self.fc.items() if not v.heard]
+
+    def run(self) -> str:
+        """Fly until the duration ends ("duration") or a stop is requested ("signal")."""
+        if self.hub is not None:
+            self.hub.read()
+            self.hub.drop_pending()  # traffic from before the start is not replayed
+            self.hub.time_anchor_s = time.time()  # tlog stamps: sim time from the wall-clock start
+        wall0 = self.clock()
+        self._next_hb_wall = wall0
+        self._rt_wall0 = wall0
+        self._running = True
+        try:
+            while self.fleet.tick < self.n_ticks and self.stop_signal is None:
+                self._tick()
+        finally:
+            self._running = False
+            self.wall_s = self.clock() - wall0
+            if self.hub is not None:
+                self.hub.flush()
+        return "duration" if self.fleet.tick >= self.n_ticks else "signal"
+
+    @property
+    def sim_speed(self) -> float:
+        """Simulated seconds per wall second of the last run."""
+        return self.fleet.t_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    # ------------------------------------------------------------ one tick
+    def _tick(self) -> None:
+        f = self.fleet
+        k = f.tick
+        t = f.t_s
+        if not self.opt.lockstep:
+            self._sleep_until(self._rt_wall0 + t)
+            if self.clock() - (self._rt_wall0 + t) > LATE_SLIP_S:
+                self._rt_wall0 = self.clock() - t
+                self.slips += 1
+                self.log(f"real time: the loop fell more than {LATE_SLIP_S} s behind at t={t:.2f} s; "
+                         "restarting the schedule")
+        self._service(0.0)
+        if self.hub is not None:
+            self.hub.submit(self._radio_time(t))
+            for i in self.fc:
+                self.hub.set_position(i, f.states[i - 1, 0:3])
+            self.hub.deliver(self._radio_time(t))
+        meas = f.measured()
+        ms = int(round(t * 1000.0))
+        for i, v in self.fc.items():
+            self._send_state(v, meas[i - 1], ms)
+        self._maybe_heartbeat(t)
+        if self.opt.lockstep:
+            self._await_answers(k)
+            if self.hub is not None:
+                self.hub.read()
+                self.hub.submit(t)
+        self._choose_inputs(k, t)
+        if self.hub is not None:
+            self.hub.maybe_flush()
+        f.record(self.inputs)
+        f.advance(self.inputs)
+
+    def _radio_time(self, t: float) -> float:
+        """Real time: the medium runs on the wall clock, never behind itself."""
+        if self.hub is None:
+            return t
+        return max(t, self.hub.medium.now_s)
+
+    def _await_answers(self, k: int) -> None:
+        """Lockstep: service the links until every live companion has answered tick k."""
+        start = self.clock()
+        while self.stop_signal is None:
+            pending = [v for v in self.fc.values() if not v.lost and v.answered_tick != k]
+            if not pending:
+                return
+            now = self.clock()
+            wake = now + MAX_SELECT_S
+            for v in pending:
+                limit = self.opt.failsafe_timeout_s if v.answers else self.opt.startup_timeout_s
+                since = max(start, v.rejoined_wall)
+                if now - since >= limit:
+                    self._declare_lost(v, self.fleet.t_s, now - since)
+                else:
+                    wake = min(wake, since + limit)
+            if all(v.lost or v.answered_tick == k for v in pending):
+                return
+            self._select(max(0.0, wake - now))
+            self._service(0.0)
+            if self.hub is not None:
+                self.hub.maybe_flush()
+
+    def _choose_inputs(self, k: int, t: float) -> None:
+        now = self.clock()
+        for i, v in self.fc.items():
+            row = self.inputs[i - 1]
+            if self.opt.lockstep:
+                ok = not v.lost and v.answered_tick == k
+            else:
+                fresh = v.last_answer_wall is not None and now - v.last_answer_wall <= self.opt.failsafe_timeout_s
+                if not fresh and v.answers and not v.lost:
+                    self._declare_lost(v, t, now - v.last_answer_wall)
+                elif fresh and v.lost:
+                    self._rejoin(v, t)
+                ok = fresh
+            if ok:
+                row[:] = v.controls
+            else:
+                failsafe_input(self.fleet.states[i - 1], row)
+                v.failsafe_ticks += 1
+
+    def _declare_lost(self, v: VehicleFC, t: float, silent_s: float) -> None:
+        v.lost = True
+        v.events.append((round(t, 6), "lost"))
+        self.log(f"vehicle {v.sysid}: companion silent for {silent_s:.2f} s at t={t:.2f} s; "
+                 "failsafe (level, thrust 0.9 weights)")
+
+    def _rejoin(self, v: VehicleFC, t: float) -> None:
+        v.lost = False
+        v.rejoined_wall = self.clock()
+        v.events.append((round(t, 6), "rejoined"))
+        self.log(f"vehicle {v.sysid}: companion answered again at t={t:.2f} s; rejoined")
+
+    # ------------------------------------------------------------ links
+    def _select(self, timeout_s: float) -> None:
+        for v in self.fc.values():  # frames pymavlink already holds need no wait
+            if v.link.pending():
+                return
+        try:
+            select.select(self._fds, [], [], max(0.0, min(timeout_s, MAX_SELECT_S)))
+        except InterruptedError:  # pragma: no cover - PEP 475 retries; a signal sets a flag
+            pass
+
+    def _sleep_until(self, deadline: float) -> None:
+        while self.stop_signal is None:
+            now = self.clock()
+            if now >= deadline:
+                return
+            self._select(deadline - now)
+            self._service(0.0)
+
+    def _service(self, timeout_s: float) -> None:
+        """Read every link and the radio sockets (waiting at most ``timeout_s``)."""
+        if timeout_s > 0:
+            self._select(timeout_s)
+        for v in self.fc.values():
+            for msg in v.link.drain():
+                self._handle(v, msg)
+        if self.hub is not None and self.hub.read() and self._running and not self.opt.lockstep:
+            t = self._radio_time(self.clock() - self._rt_wall0)
+            self.hub.submit(t)
+            self.hub.deliver(t)
+
+    def _handle(self, v: VehicleFC, msg) -> None:
+        if msg.get_srcSystem() != v.sysid:
+            v.foreign += 1
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            v.heard = True
+        elif kind == "HIL_ACTUATOR_CONTROLS":
+            v.controls = np.array(msg.controls[0:4], dtype=float)
+            v.armed = bool(msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.last_answer_wall = self.clock()
+            v.answers += 1
+            if self.opt.lockstep:
+                k = self.fleet.tick
+                if msg.time_usec == int(round(self.fleet.t_s * 1000.0)) * 1000:
+                    v.answered_tick = k
+                else:
+                    v.stale += 1
+                if v.lost:
+                    self._rejoin(v, self.fleet.t_s)
+
+    def _send_state(self, v: VehicleFC, s: np.ndarray, time_boot_ms: int) -> None:
+        mav = v.link.mav
+        # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
+        v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], s[5], s[9], s[10], s[11]))
+        x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
+        vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
+        v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))
+
+    def _maybe_heartbeat(self, t: float) -> None:
+        now = self.clock()
+        if t + 1e-9 >= self._next_hb_sim or now >= self._next_hb_wall:
+            self._send_heartbeats()
+            while self._next_hb_sim <= t + 1e-9:
+                self._next_hb_sim += self.opt.heartbeat_period_s
+            self._next_hb_wall = now + self.opt.heartbeat_period_s
+
+    def _send_heartbeats(self) -> None:
+        for v in self.fc.values():
+            base = mavlink2.MAV_MODE_FLAG_HIL_ENABLED
+            if v.armed:
+                base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+            state = (mavlink2.MAV_STATE_CRITICAL if v.lost else
+                     mavlink2.MAV_STATE_ACTIVE if v.armed else mavlink2.MAV_STATE_STANDBY)
+            v.link.send(v.link.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR,
+                                                    mavlink2.MAV_AUTOPILOT_GENERIC, base, 0, state))
+
+    # ------------------------------------------------------------ report
+    def report(self) -> dict:
+        """Per-vehicle link statistics and events for summary.json."""
+        return {str(i): {"answers": v.answers, "stale_answers": v.stale, "foreign_frames": v.foreign,
+                         "failsafe_ticks": v.failsafe_ticks, "lost_at_end": v.lost,
+                         "events": [{"t": t, "event": e} for t, e in v.events],
+                         "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
+                         "bad_frames": v.link.counters.bad_frames}
+                for i, v in self.fc.items()}
+

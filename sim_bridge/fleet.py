@@ -1,0 +1,122 @@
+"""The bridge's physics: a fleet advanced one control period at a time, and its record.
+
+:class:`FleetSim` holds the true states (N, 12) (paper frame, layout of
+:mod:`flightcore.law`), integrates them with :func:`sim_bridge.dynamics.integrate_fleet`
+at ``sim.dt`` with the inputs held for one control period (1 / ``sim.control_rate_hz``),
+adds the scenario's measurement noise to what the flight controllers report, draws the
+scenario's wind gusts (SI model), and samples states and applied inputs at
+``output.rate_hz`` exactly as the batch engine does, so :func:`result` is a
+:class:`~sim_bridge.batch.BatchResult` that :func:`sim_bridge.output.write_run` writes.
+
+:func:`failsafe_input` is the bridge's failsafe when a companion is lost: a PD that levels
+roll and pitch and stops the yaw rate, with thrust 0.9 weights (a slow descent; the ground
+plane then holds the vehicle).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightcore.scenario import Mission
+
+from . import batch, dynamics
+
+FAILSAFE_THRUST_WEIGHTS = 0.9
+FAILSAFE_KP = 4.0  # 1/s^2 on roll and pitch, rad -> rad/s^2 (critically damped with KD = 4)
+FAILSAFE_KD = 4.0  # 1/s on the angular rates
+FAILSAFE_TAU_MAX = 2.0  # rad/s^2
+
+
+def failsafe_input(state: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Failsafe inputs for one vehicle: ``out`` (4,) = (0.9 weights, tau_roll, tau_pitch,
+    tau_yaw rad/s^2) with tau = -KP angle - KD rate for roll/pitch, -KD rate for yaw."""
+    lim = FAILSAFE_TAU_MAX
+    out[0] = FAILSAFE_THRUST_WEIGHTS
+    out[1] = min(lim, max(-lim, -FAILSAFE_KP * state[3] - FAILSAFE_KD * state[9]))
+    out[2] = min(lim, max(-lim, -FAILSAFE_KP * state[4] - FAILSAFE_KD * state[10]))
+    out[3] = min(lim, max(-lim, -FAILSAFE_KD * state[11]))
+    return out
+
+
+class FleetSim:
+    """True states of ``mission``'s fleet, advanced by :meth:`advance` one control period."""
+
+    def __init__(self, mission: Mission, seed: int = 0):
+        sc = mission.scenario
+        self.mission = mission
+        self.n = mission.n
+        self.states = mission.initial_states.astype(float).copy()
+        self.dt = sc.sim.dt
+        self.steps_per_tick = int(round(1.0 / (sc.sim.control_rate_hz * self.dt)))
+        self.tick_s = self.steps_per_tick * self.dt
+        out_every = max(1, int(round(1.0 / (sc.output.rate_hz * self.dt))))
+        self.ticks_per_sample = max(1, int(round(out_every / self.steps_per_tick)))
+        self.model = batch.model_id(mission)
+        self.vp = batch.vehicle_vector(mission)
+        self.tick = 0
+        self._rng = np.random.default_rng(seed)
+        nz = sc.noise
+        self._noise_std = np.array([nz.position_m] * 3 + [nz.attitude_rad] * 3
+                                   + [nz.velocity_mps] * 3 + [nz.rate_radps] * 3)
+        self._have_noise = bool(np.any(self._noise_std > 0))
+        w = sc.wind
+        self._have_wind = self.model == dynamics.MODEL_SI and (w.gust_std_mps > 0 or any(w.mean_mps))
+        self._gust = np.zeros((self.n, 3))
+        self.wind = np.zeros((self.n, 3))
+        self._t: list[float] = []
+        self._s: list[np.ndarray] = []
+        self._u: list[np.ndarray] = []
+        self.vehicle_steps = 0
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time of the current tick, s."""
+        return self.tick * self.tick_s
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the integrator on a throw-away copy."""
+        s = self.states.copy()
+        dynamics.integrate_fleet(s, np.zeros((self.n, 4)), 1, self.dt, self.model, self.vp,
+                                 np.zeros((self.n, 3)))
+
+    def measured(self) -> np.ndarray:
+        """What the flight controllers report: true states plus the scenario's noise."""
+        if not self._have_noise:
+            return self.states.copy()
+        return self.states + self._rng.normal(size=self.states.shape) * self._noise_std
+
+    def record(self, inputs: np.ndarray) -> None:
+        """Sample (t, states, inputs held over the coming period) if this tick is a sample tick."""
+        if self.tick % self.ticks_per_sample == 0:
+            self._t.append(self.t_s)
+            self._s.append(self.states.copy())
+            self._u.append(np.array(inputs, dtype=float))
+
+    def advance(self, inputs: np.ndarray) -> None:
+        """Integrate one control period with ``inputs`` (N, 4) held; tick += 1."""
+        if self._have_wind:
+            w = self.mission.scenario.wind
+            a = math.exp(-self.tick_s / w.gust_tau_s)
+            b = w.gust_std_mps * math.sqrt(1 - a * a)
+            self._gust = a * self._gust + b * self._rng.normal(size=self._gust.shape)
+            self.wind = np.asarray(w.mean_mps) + self._gust
+        u = np.ascontiguousarray(inputs, dtype=float)
+        dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
+                                 self.vp, self.wind)
+        self.tick += 1
+        self.vehicle_steps += self.steps_per_tick * self.n
+
+    def result(self, last_inputs: np.ndarray, wall_s: float) -> batch.BatchResult:
+        """The record so far closed by the current state, as a one-run BatchResult."""
+        t, s, u = list(self._t), list(self._s), list(self._u)
+        if not t or self.t_s > t[-1] + 1e-12:
+            t.append(self.t_s)
+            s.append(self.states.copy())
+            u.append(np.array(last_inputs, dtype=float))
+        t_arr = np.asarray(t)
+        states = np.stack(s)[:, None]
+        inputs = np.stack(u)[:, None]
+        u1 = batch.leader_u1(self.mission, states, t_arr)
+        return batch.BatchResult(self.mission, t_arr, states, inputs, u1, wall_s, self.vehicle_steps)

@@ -1,0 +1,167 @@
+"""Radio hub: one UDP socket per radio node around the pure :class:`~sim_bridge.radio.RadioMedium`.
+
+The same class serves the bridge's hosted radio (driven by simulated time, lockstep or real
+time) and the stand-alone ``sim-bridge radio`` (driven by the wall clock). The hub never
+reads a clock: callers pass times in seconds on the medium's time line.
+
+Per cycle a caller does, in this order::
+
+    hub.read()          # take every waiting datagram, cut it into MAVLink frames, buffer them
+    hub.submit(t_s)     # put the buffered frames on the air at t_s, ordered by node then arrival
+    hub.deliver(t_s)    # write every delivery due by t_s to its destination, RADIO_STATUS at 1 Hz
+
+Ordering frames by node before submitting makes a lockstep run independent of the order
+in which datagrams from different processes happened to arrive within a tick.
+
+Every frame put on the air, and every RADIO_STATUS, is appended to the tlog with the
+timestamp ``time_anchor_s + t_s`` (UNIX seconds), so mavlogdump shows wall-clock-like times.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2
+from mavio.tlog import TlogWriter
+
+from .radio import RadioMedium
+from .udp import UdpEndpoint, split_frames
+
+GCS_NODE = GCS_SYSID  # the ground station's node id on the medium
+
+
+@dataclass
+class HubCounters:
+    frames_in: int = 0  # frames cut from received datagrams
+    frames_on_air: int = 0  # frames the medium accepted
+    frames_refused: int = 0  # frames the medium refused (queue full, oversize)
+    garbage_bytes: int = 0  # bytes outside any MAVLink frame
+    deliveries: int = 0  # frames written to a destination socket
+    status_sent: int = 0
+
+
+class RadioHub:
+    """UDP front end of a radio medium. ``endpoints`` maps node id -> open endpoint; every
+    node id must be on ``medium``. ``tlog`` may be None (no log)."""
+
+    def __init__(self, medium: RadioMedium, endpoints: Mapping[int, UdpEndpoint],
+                 tlog: TlogWriter | None, time_anchor_s: float, status_period_s: float = 1.0):
+        self.medium = medium
+        self.endpoints = dict(endpoints)
+        self.tlog = tlog
+        self.time_anchor_s = float(time_anchor_s)
+        self.status_period_s = float(status_period_s)
+        self.counters = HubCounters()
+        self._pending: list[tuple[int, int, bytes]] = []  # (node, arrival, frame)
+        self._arrival = 0
+        self._next_status_s = 0.0
+        # one encoder per node: each node's own radio numbers its RADIO_STATUS frames
+        self._status_mav = {n: mavlink2.MAVLink(None, srcSystem=RADIO_SYSID,
+                                                srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
+                            for n in self.endpoints}
+
+    # -- sockets
+    def fds(self) -> list[int]:
+        return [ep.fileno() for ep in self.endpoints.values()]
+
+    def read(self) -> int:
+        """Buffer every frame waiting on every socket; returns the number of frames."""
+        n = 0
+        for node, ep in self.endpoints.items():
+            for data in ep.recv_all():
+                frames, skipped = split_frames(data)
+                self.counters.garbage_bytes += skipped
+                for f in frames:
+                    self._pending.append((node, self._arrival, f))
+                    self._arrival += 1
+                    n += 1
+        self.counters.frames_in += n
+        return n
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def drop_pending(self) -> int:
+        """Forget the buffered frames (e.g. traffic from before a run starts); returns how many."""
+        n = len(self._pending)
+        self._pending = []
+        return n
+
+    def submit(self, t_s: float) -> int:
+        """Put the buffered frames on the air at ``t_s`` (node order, then arrival order)."""
+        if not self._pending:
+            return 0
+        batch = sorted(self._pending)
+        self._pending = []
+        accepted = 0
+        for node, _, frame in batch:
+            if self.medium.send(node, frame, t_s):
+                accepted += 1
+                self._log(frame, t_s)
+            else:
+                self.counters.frames_refused += 1
+        self.counters.frames_on_air += accepted
+        return accepted
+
+    def deliver(self, t_s: float) -> int:
+        """Write the deliveries due by ``t_s``; send RADIO_STATUS to every node when due."""
+        n = 0
+        for d in self.medium.poll(t_s):
+            ep = self.endpoints.get(d.dst)
+            if ep is not None and ep.send(d.payload):
+                n += 1
+        self.counters.deliveries += n
+        if t_s + 1e-9 >= self._next_status_s:
+            self.send_status(t_s)
+            while self._next_status_s <= t_s + 1e-9:
+                self._next_status_s += self.status_period_s
+        return n
+
+    def send_status(self, t_s: float) -> None:
+        for node, ep in self.endpoints.items():
+            mav = self._status_mav[node]
+            msg = mav.radio_status_encode(**self.medium.status(node).mavlink_fields())
+            frame = bytes(msg.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            ep.send(frame)
+            self._log(frame, t_s)
+            self.counters.status_sent += 1
+
+    def set_position(self, node: int, xyz_m, t_s: float | None = None) -> None:
+        self.medium.set_position(node, xyz_m, t_s)
+
+    # -- bookkeeping
+    def _log(self, frame: bytes, t_s: float) -> None:
+        if self.tlog is not None:
+            self.tlog.write(frame, self.time_anchor_s + t_s)
+
+    def flush(self) -> None:
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    def maybe_flush(self) -> None:
+        """Flush the tlog if its flush period has passed (call at least once a second)."""
+        if self.tlog is not None:
+            self.tlog.maybe_flush()
+
+    def stats(self) -> dict:
+        """Hub counters and, per node, the medium's status and the socket counters."""
+        nodes = {}
+        for node, ep in self.endpoints.items():
+            st = self.medium.status(node)
+            nodes[str(node)] = {
+                **{k: getattr(st, k) for k in st.__dataclass_fields__},
+                "url": ep.url, "peer": list(ep.peer) if ep.peer else None,
+                "datagrams_in": ep.received, "datagrams_out": ep.sent,
+                "undeliverable": ep.undeliverable, "send_errors": ep.send_errors,
+            }
+        return {**self.counters.__dict__, "tlog_records": self.tlog.records if self.tlog else 0,
+                "nodes": nodes}
+
+    def close(self) -> None:
+        if self.tlog is not None:
+            self.tlog.close()
+        for ep in self.endpoints.values():
+            ep.close()

@@ -1,0 +1,349 @@
+"""``sim-bridge serve`` and ``sim-bridge radio``: open the links, run the loops, write the run.
+
+``serve`` plays every vehicle's flight controller (:class:`~sim_bridge.bridge.Bridge`) and,
+unless ``--no-radio``, hosts the radio (:class:`~sim_bridge.hub.RadioHub` on simulated
+time). ``radio`` runs the same hub alone on the wall clock, for a bench where the bridge,
+the companions and the ground station run on different hosts.
+
+Files written to ``--out``: ``trajectory.csv``, ``inputs.csv``, ``summary.json`` (the batch
+writers, run 0 = this run, plus a ``sitl`` section), and ``radio.tlog``.
+Exit status: 0 at the end of the duration, 2 for a bad flag/scenario/value, 1 for a run-time
+failure (a port in use, a companion that never said HEARTBEAT, diverged states),
+128 + signal number when stopped by SIGINT/SIGTERM (after writing the files).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import sys
+import time
+from pathlib import Path
+
+from flightcore import scenario as scen
+from flightcore.errors import FormationError
+from mavio.link import (MAV_COMP_ID_AUTOPILOT1, LinkError, open_link)
+from mavio.tlog import TlogWriter
+
+from .bridge import Bridge, BridgeOptions
+from .fleet import FleetSim
+from .hub import GCS_NODE, RadioHub
+from .radio import RadioConfig, RadioError, RadioMedium
+from .udp import EndpointError, open_udp, parse_udp_url, udp_port_free
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+DEFAULT_FC_TEMPLATE = "udpin:127.0.0.1:{port}"
+DEFAULT_BASE_PORT = 14600
+DEFAULT_RADIO_BASE_PORT = 14700
+DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
+
+
+class UsageError(ValueError):
+    """A flag value the user can fix; the message names it."""
+
+
+# ------------------------------------------------------------------ flags
+
+def add_serve_arguments(p) -> None:
+    p.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's vehicles.count)")
+    p.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, ...) or a .toml file")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                   help="override a scenario key, e.g. radio.loss=0.3 (repeatable)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="advance only when every live companion has answered (default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="tick by the wall clock")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", default="runs/sitl", help="run directory (default runs/sitl)")
+    p.add_argument("--fc-url-template", default=DEFAULT_FC_TEMPLATE,
+                   help="flight-controller link of vehicle i; {port} = base port + i, {sysid} = i "
+                        f"(default {DEFAULT_FC_TEMPLATE})")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                   help=f"vehicle i's FC link is on base + i (default {DEFAULT_BASE_PORT})")
+    add_radio_socket_arguments(p)
+    p.add_argument("--no-radio", action="store_true", help="do not host the radio (run `sim-bridge radio` instead)")
+    p.add_argument("--failsafe-timeout", type=float, default=2.0,
+                   help="wall seconds of companion silence before its vehicle flies the failsafe (default 2)")
+    p.add_argument("--startup-timeout", type=float, default=30.0,
+                   help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
+    p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
+
+
+def add_radio_socket_arguments(p) -> None:
+    p.add_argument("--radio-base-port", type=int, default=DEFAULT_RADIO_BASE_PORT,
+                   help=f"companion i's radio link is udpin on base + i (default {DEFAULT_RADIO_BASE_PORT})")
+    p.add_argument("--radio-host", default="127.0.0.1", help="address the radio sockets bind (default 127.0.0.1)")
+    p.add_argument("--gcs-url", default=DEFAULT_GCS_URL,
+                   help=f"the ground-station node (sysid {GCS_NODE}): udpout:HOST:PORT or udpin:HOST:PORT, "
+                        f"'none' for no ground station (default {DEFAULT_GCS_URL})")
+
+
+def add_radio_arguments(p) -> None:
+    p.add_argument("--nodes", required=True, help="comma-separated companion sysids, e.g. 1,2,3")
+    p.add_argument("--scenario", help="take the [radio] table of this scenario (default: radio defaults)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                   help="override a scenario key, e.g. radio.loss=0.3 (repeatable)")
+    add_radio_socket_arguments(p)
+    p.add_argument("--duration", type=float, help="wall seconds to run (default: until Ctrl-C)")
+    p.add_argument("--out", help="directory for radio.tlog (default: no log)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the radio medium (default 0)")
+
+
+# ------------------------------------------------------------------ helpers
+
+def load_mission(name: str, overrides: list[str], vehicles: int | None = None,
+                 duration: float | None = None, seed: int | None = None):
+    """Scenario + resolved Mission with the bridge's flags applied as overrides."""
+    extra = []
+    if vehicles is not None:
+        extra.append(f"vehicles.count={vehicles}")
+    if duration is not None:
+        extra.append(f"duration={duration!r}")
+    if seed is not None:
+        extra.append(f"sim.seed={seed}")
+    sc = load_scenario(name, list(overrides) + extra)
+    return sc, sc.resolve()
+
+
+def load_scenario(name: str | None, overrides: list[str]):
+    """:func:`flightcore.scenario.load`, or the defaults with ``overrides`` when ``name`` is None."""
+    if name is None:
+        return scen.from_table(scen.apply_overrides({}, overrides))
+    return scen.load(name, overrides)
+
+
+def fc_urls(template: str, base_port: int, n: int) -> dict[int, str]:
+    """Vehicle sysid -> FC connection string from the template."""
+    try:
+        return {i: template.format(port=base_port + i, sysid=i) for i in range(1, n + 1)}
+    except (KeyError, IndexError, ValueError) as exc:
+        raise UsageError(f"--fc-url-template {template!r} may use only {{port}} and {{sysid}}: {exc}") from None
+
+
+def radio_node_urls(nodes, host: str, base_port: int) -> dict[int, str]:
+    return {i: f"udpin:{host}:{base_port + i}" for i in nodes}
+
+
+def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config: RadioConfig,
+                   seed: int, tlog_path: Path | None) -> RadioHub:
+    """Open one udpin socket per node on base_port + node, the ground-station socket, the
+    tlog (truncated), and the medium; returns the hub (anchored at now)."""
+    urls = radio_node_urls(nodes, host, base_port)
+    if gcs_url:
+        urls[GCS_NODE] = gcs_url
+    endpoints = {}
+    try:
+        for node, url in urls.items():
+            endpoints[node] = open_udp(url)
+    except EndpointError:
+        for ep in endpoints.values():
+            ep.close()
+        raise
+    medium = RadioMedium(config, list(endpoints), seed)
+    tlog = None
+    if tlog_path is not None:
+        tlog_path.parent.mkdir(parents=True, exist_ok=True)
+        tlog_path.unlink(missing_ok=True)
+        tlog = TlogWriter(tlog_path)
+    return RadioHub(medium, endpoints, tlog, time.time())
+
+
+def _gcs(url: str) -> str | None:
+    if url.lower() == "none":
+        return None
+    parse_udp_url(url)
+    return url
+
+
+class _Stopper:
+    """SIGINT/SIGTERM handler: remembers the signal and tells the running loop."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.target = None
+
+    def __call__(self, signum, frame):
+        self.signum = signum
+        if self.target is not None:
+            self.target.request_stop(signum)
+
+    def install(self) -> None:
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+
+
+def _err(cmd: str, msg: str) -> None:
+    print(f"sim-bridge {cmd}: error: {msg}", file=sys.stderr, flush=True)
+
+
+def _note(cmd: str):
+    def log(msg: str) -> None:
+        print(f"sim-bridge {cmd}: {msg}", file=sys.stderr, flush=True)
+    return log
+
+
+# ------------------------------------------------------------------ serve
+
+def cmd_serve(args) -> int:
+    stopper = _Stopper()
+    stopper.install()
+    try:
+        if args.vehicles is not None and args.vehicles < 1:
+            raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
+        for flag, v in (("--failsafe-timeout", args.failsafe_timeout), ("--startup-timeout", args.startup_timeout)):
+            if not (v > 0 and math.isfinite(v)):
+                raise UsageError(f"{flag} {v:g} must be a positive number of wall seconds")
+        sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
+        seed = sc.sim.seed
+        opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
+                             failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout)
+        radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
+        fleet = FleetSim(mission, seed)
+        period_ms = fleet.tick_s * 1000.0
+        if args.lockstep and abs(period_ms - round(period_ms)) > 1e-6:
+            raise UsageError(f"sim.control_rate_hz={sc.sim.control_rate_hz} gives a control period of "
+                             f"{period_ms:g} ms; lockstep stamps states in whole milliseconds "
+                             "(time_boot_ms), so use a rate like 50, 100, 200 or 250 Hz")
+        urls = fc_urls(args.fc_url_template, args.base_port, mission.n)
+        gcs_url = None if args.no_radio else _gcs(args.gcs_url)
+        for port in (args.base_port, args.radio_base_port):
+            if not (0 < port and port + mission.n < 65536):
+                raise UsageError(f"port base {port} leaves no room for {mission.n} vehicles below 65536")
+    except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
+        _err("serve", str(exc))
+        return EXIT_USAGE
+    log = _note("serve")
+    out = Path(args.out)
+    fleet.warm_up()
+    links, hub = {}, None
+    try:
+        try:
+            for i, url in urls.items():
+                if url.startswith(("udpin:", "udp:")):
+                    _, host, port = parse_udp_url(url)
+                    if not udp_port_free(host, port):
+                        raise EndpointError(f"FC link of vehicle {i}: UDP {host}:{port} is in use "
+                                            "(another bridge? pick another --base-port)")
+                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1)
+            if radio_cfg is not None:
+                hub = open_radio_hub(range(1, mission.n + 1), args.radio_host, args.radio_base_port,
+                                     gcs_url, radio_cfg, seed, out / "radio.tlog")
+        except (EndpointError, LinkError) as exc:
+            _err("serve", str(exc))
+            return EXIT_FAIL
+        bridge = Bridge(fleet, links, hub, opts, log=log)
+        stopper.target = bridge
+        if stopper.signum is not None:
+            bridge.request_stop(stopper.signum)
+        mode = "lockstep" if opts.lockstep else "real time"
+        print(f"sim-bridge serve: {sc.name}, {mission.n} vehicles, {mode}, {sc.duration:g} s; "
+              f"FC links {urls[1]} .. {urls[mission.n]}"
+              + (f"; radio udpin:{args.radio_host}:{args.radio_base_port + 1} .. "
+                 f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio"),
+              flush=True)
+        if opts.lockstep:
+            missing = bridge.wait_for_companions()
+            if missing and bridge.stop_signal is None:
+                _err("serve", f"no HEARTBEAT from companion(s) {', '.join(map(str, missing))} within "
+                              f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)}; "
+                              "is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
+                return EXIT_FAIL
+        reason = bridge.run() if bridge.stop_signal is None else "signal"
+        summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
+        _print_summary(sc, mission, bridge, summ, mode, out)
+        if reason == "signal":
+            return 128 + (bridge.stop_signal or signal.SIGTERM)
+        if not summ["finite"]:
+            _err("serve", "the simulation diverged (non-finite states)")
+            return EXIT_FAIL
+        return EXIT_OK
+    finally:
+        for link in links.values():
+            link.close()
+        if hub is not None:
+            hub.close()
+
+
+def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dict:
+    from . import output
+
+    extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
+                      "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
+                      "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
+                      "vehicles": bridge.report(), "radio": hub.stats() if hub else None}}
+    return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)
+
+
+def _print_summary(sc, mission, bridge, summ, mode, out) -> None:
+    print(f"{sc.name}: {mission.n} vehicles, {bridge.fleet.t_s:.1f} s simulated in {bridge.wall_s:.2f} s "
+          f"({mode}, {bridge.sim_speed:.2f} x real time)")
+    for c in summ["checkpoints"]:
+        print(f"  t={c['t']:7.2f} s  CM=({c['cm'][0]:.3f}, {c['cm'][1]:.3f}) m  CM error {c['cm_error_m']:.4f} m  "
+              f"distance error {c['distance_error_m']:.4f} m")
+    for i, v in summ["sitl"]["vehicles"].items():
+        if v["events"] or v["failsafe_ticks"]:
+            print(f"  vehicle {i}: {v['failsafe_ticks']} failsafe ticks, events {v['events']}")
+    print(f"  wrote {out}/trajectory.csv, inputs.csv, summary.json" + (", radio.tlog" if bridge.hub else ""),
+          flush=True)
+
+
+# ------------------------------------------------------------------ radio
+
+def parse_nodes(text: str) -> list[int]:
+    try:
+        nodes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--nodes {text!r} must be comma-separated sysids like 1,2,3") from None
+    if not nodes or len(set(nodes)) != len(nodes) or not all(1 <= n <= 250 for n in nodes):
+        raise UsageError(f"--nodes {text!r} must list distinct sysids in 1..250")
+    return nodes
+
+
+def cmd_radio(args) -> int:
+    stopper = _Stopper()
+    stopper.install()
+    try:
+        nodes = parse_nodes(args.nodes)
+        sc = load_scenario(args.scenario, args.set)
+        cfg = RadioConfig.from_dict(sc.radio)
+        gcs_url = _gcs(args.gcs_url)
+        if args.duration is not None and not args.duration > 0:
+            raise UsageError(f"--duration {args.duration} must be positive")
+    except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
+        _err("radio", str(exc))
+        return EXIT_USAGE
+    try:
+        hub = open_radio_hub(nodes, args.radio_host, args.radio_base_port, gcs_url, cfg, args.seed,
+                             Path(args.out) / "radio.tlog" if args.out else None)
+    except EndpointError as exc:
+        _err("radio", str(exc))
+        return EXIT_FAIL
+    print(f"sim-bridge radio: nodes {', '.join(f'{n}@udpin:{args.radio_host}:{args.radio_base_port + n}' for n in nodes)}"
+          f"; ground station {gcs_url}", flush=True)
+    try:
+        run_hub_realtime(hub, args.duration, lambda: stopper.signum is not None)
+        st = hub.stats()
+        print(f"sim-bridge radio: {st['frames_on_air']} frames on the air, {st['deliveries']} delivered, "
+              f"{st['frames_refused']} refused", flush=True)
+    finally:
+        hub.close()
+    return 128 + stopper.signum if stopper.signum is not None else EXIT_OK
+
+
+def run_hub_realtime(hub: RadioHub, duration_s: float | None, stopped, tick_s: float = 0.002,
+                     clock=time.monotonic) -> None:
+    """Drive ``hub`` by the wall clock: times are seconds since the call; the anchor is now."""
+    t0 = clock()
+    hub.time_anchor_s = time.time()
+    fds = hub.fds()
+    while not stopped():
+        t = clock() - t0
+        if duration_s is not None and t >= duration_s:
+            break
+        select.select(fds, [], [], tick_s)
+        t = max(clock() - t0, hub.medium.now_s)
+        hub.read()
+        hub.submit(t)
+        hub.deliver(t)
+        hub.maybe_flush()

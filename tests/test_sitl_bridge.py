@@ -1,0 +1,219 @@
+"""The bridge's lockstep and real-time semantics against fake companions over loopback UDP.
+
+The bridge runs in a thread of the test process (its loop is the real one: real UDP links,
+real selects); the companions are :class:`sitl_fakes.FakeCompanion` driven by the test.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
+from sim_bridge import dynamics
+from sim_bridge.bridge import Bridge, BridgeOptions
+from sim_bridge.fleet import FAILSAFE_THRUST_WEIGHTS, FleetSim, failsafe_input
+from sim_bridge.serve import load_mission
+from sim_bridge.udp import pick_port_block
+
+from sitl_fakes import FakeCompanion, hover  # tests/ is on sys.path (pytest rootdir-relative import)
+
+pytestmark = pytest.mark.sitl
+N = 3
+
+
+@pytest.fixture
+def fc_base():
+    return pick_port_block("127.0.0.1", 21000 + (os.getpid() % 200) * 40, range(1, N + 1))
+
+
+@pytest.fixture
+def rig(fc_base):
+    """make(options) -> (bridge, fakes, thread); everything is closed and joined afterwards."""
+    made = []
+
+    def make(**opts):
+        sc, mission = load_mission("paper-cyclic", [], duration=opts.get("duration_s", 60.0))
+        fleet = FleetSim(mission)
+        fleet.warm_up()
+        links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1) for i in range(1, N + 1)}
+        bridge = Bridge(fleet, links, None, BridgeOptions(**opts))
+        fakes = {i: FakeCompanion(i, fc_base + i) for i in range(1, N + 1)}
+        out = {}
+
+        def body():
+            out["missing"] = bridge.wait_for_companions()
+            out["reason"] = bridge.run() if not out["missing"] else None
+
+        th = threading.Thread(target=body, daemon=True)
+        made.append((bridge, fakes, links, th))
+        for f in fakes.values():
+            f.heartbeat()
+        th.start()
+        return bridge, fakes, th, out
+
+    yield make
+    for bridge, fakes, links, th in made:
+        bridge.request_stop(15)
+        th.join(5.0)
+        assert not th.is_alive(), "the bridge loop did not stop within 5 s"
+        for f in fakes.values():
+            f.close()
+        for link in links.values():
+            link.close()
+
+
+def test_physics_waits_for_every_actuator_of_the_current_tick(rig):
+    bridge, fakes, th, out = rig(lockstep=True, duration_s=60.0, failsafe_timeout_s=30.0, startup_timeout_s=30.0)
+    for f in fakes.values():
+        s = f.wait_state(10.0)
+        assert s is not None and s[0] == 0
+    time.sleep(0.3)
+    assert bridge.fleet.tick == 0
+    assert all(f.poll() == [] for f in fakes.values()), "a state for t > 0 was sent before any answer"
+    fakes[1].answer(0)
+    fakes[2].answer(0)
+    fakes[3].answer(10)  # an answer for another tick does not count
+    time.sleep(0.3)
+    assert bridge.fleet.tick == 0
+    assert all(f.poll() == [] for f in fakes.values())
+    fakes[3].answer(0)
+    for f in fakes.values():
+        s = f.wait_state(2.0)
+        assert s is not None and s[0] == 10
+    assert bridge.fleet.tick == 1
+    assert bridge.fc[3].stale == 1
+    # climb at 1.3 weights for 49 more ticks; the reported altitude is the reference integration
+    thrust = np.float32(1.3)
+    for k in range(1, 50):
+        for f in fakes.values():
+            f.answer(10 * k, (float(thrust), 0.0, 0.0, 0.0))
+        for f in fakes.values():
+            s = f.wait_state(2.0)
+            assert s is not None and s[0] == 10 * (k + 1)
+    ref = FleetSim(bridge.fleet.mission)
+    u = np.zeros((N, 4))
+    u[:, 0] = 1.0  # tick 0 answered with hover
+    dynamics.integrate_fleet(ref.states, u, ref.steps_per_tick, ref.dt, ref.model, ref.vp, np.zeros((N, 3)))
+    u[:, 0] = float(thrust)
+    dynamics.integrate_fleet(ref.states, u, 49 * ref.steps_per_tick, ref.dt, ref.model, ref.vp, np.zeros((N, 3)))
+    for i, f in fakes.items():
+        ms, att, pos = f.states[-1]
+        assert ms == 500
+        assert -pos.z == pytest.approx(ref.states[i - 1, 2], abs=1e-5)  # NED z is down
+        assert -pos.vz == pytest.approx(ref.states[i - 1, 8], abs=1e-5)
+        assert ref.states[i - 1, 2] == pytest.approx(0.5 * 0.3 * 0.49 ** 2, rel=0.01)  # a = 0.3 g_norm
+
+
+def _serve_fakes(fakes, bridge, th, policy, limit_s=20.0):
+    """Answer states by ``policy(sysid, ms) -> controls | None`` until the bridge ends."""
+    start = time.monotonic()
+    while th.is_alive() and time.monotonic() - start < limit_s:
+        busy = False
+        for i, f in fakes.items():
+            for ms, att, pos in f.poll():
+                busy = True
+                c = policy(i, ms, att, pos)
+                if c is not None:
+                    f.answer(ms, c)
+        if not busy:
+            time.sleep(0.0003)
+    return time.monotonic() - start
+
+
+def test_silent_companion_gets_the_failsafe_and_does_not_stall_the_others(rig):
+    timeout = 0.5
+    bridge, fakes, th, out = rig(lockstep=True, duration_s=3.0, failsafe_timeout_s=timeout, startup_timeout_s=10.0)
+
+    def policy(i, ms, att, pos):
+        if i == 3 and 500 <= ms < 2000:
+            return None  # companion 3 goes silent from t = 0.5 s to t = 2.0 s
+        return hover(att, pos)
+
+    wall = _serve_fakes(fakes, bridge, th, policy)
+    th.join(2.0)
+    assert out["reason"] == "duration"
+    assert wall < timeout + 8.0  # bounded: one failsafe timeout plus 300 quick ticks
+    v3 = bridge.fc[3]
+    assert [e for _, e in v3.events] == ["lost", "rejoined"]
+    t_lost, t_back = v3.events[0][0], v3.events[1][0]
+    assert t_lost == pytest.approx(0.5, abs=0.011)
+    assert 2.0 <= t_back <= 2.1
+    assert 140 <= v3.failsafe_ticks <= 160
+    assert bridge.fc[1].failsafe_ticks == 0 and bridge.fc[2].failsafe_ticks == 0
+    assert bridge.fc[1].answers == 300 and bridge.fc[2].answers == 300
+    res = bridge.fleet.result(bridge.inputs, bridge.wall_s)
+    t = res.t
+    k_lost, k_back = np.searchsorted(t, 0.6), np.searchsorted(t, 1.95)
+    u3 = res.inputs[k_lost:k_back, 0, 2]
+    assert np.allclose(u3[:, 0], FAILSAFE_THRUST_WEIGHTS)
+    vz3 = res.states[:, 0, 2, 8]  # 0.9 weights: vz falls at 0.1 (normalised g) per second
+    assert vz3[k_back] - vz3[k_lost] == pytest.approx(-0.1 * (t[k_back] - t[k_lost]), abs=0.01)
+    assert np.all(np.abs(res.states[k_lost:k_back, 0, 2, 3:5]) < 0.05)  # level
+
+
+def test_realtime_uses_the_latest_command_and_fails_safe_when_stale(rig):
+    bridge, fakes, th, out = rig(lockstep=False, duration_s=1.5, failsafe_timeout_s=0.3, startup_timeout_s=5.0)
+
+    def policy(i, ms, att, pos):
+        if i == 3:
+            return None  # never answers: flies the failsafe throughout
+        if i == 2 and ms >= 700:
+            return None  # goes stale at 0.7 s
+        return (1.2, 0.0, 0.0, 0.0)
+
+    wall = _serve_fakes(fakes, bridge, th, policy)
+    th.join(2.0)
+    assert out["reason"] == "duration"
+    assert 1.4 <= wall <= 3.5  # real time
+    assert bridge.fc[3].failsafe_ticks == 150 and bridge.fc[3].events == []
+    assert [e for _, e in bridge.fc[2].events] == ["lost"]
+    assert bridge.fc[2].events[0][0] == pytest.approx(1.0, abs=0.1)
+    res = bridge.fleet.result(bridge.inputs, bridge.wall_s)
+    assert res.states[-1, 0, 0, 2] > 0.2  # vehicle 1 climbed on its commands
+    assert res.states[-1, 0, 2, 2] == 0.0  # vehicle 3 never left the ground
+
+
+def test_failsafe_levels_and_stops_rotation():
+    s = np.zeros(12)
+    s[3], s[4], s[11] = 0.3, -0.2, 0.5
+    out = failsafe_input(s, np.zeros(4))
+    assert out[0] == FAILSAFE_THRUST_WEIGHTS
+    assert out[1] < 0 and out[2] > 0 and out[3] < 0
+    for _ in range(3000):  # 3 s of the paper model under the failsafe
+        s = dynamics.step(s, failsafe_input(s, np.zeros(4)), 0.001)
+    assert np.all(np.abs(s[[3, 4, 9, 10, 11]]) < 1e-2)
+
+
+def _bridge_cmd(*args):
+    return [sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic", *args]
+
+
+def test_serve_exits_1_naming_companions_that_never_said_heartbeat(tmp_path, fc_base):
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(1, N + 1))
+    p = subprocess.run(_bridge_cmd("--startup-timeout", "1", "--base-port", str(fc_base),
+                                   "--radio-base-port", str(radio_base), "--gcs-url", "none",
+                                   "--out", str(tmp_path)), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1, p.stderr
+    assert "no HEARTBEAT from companion(s) 1, 2, 3" in p.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--set", "radio.bogus=1"], "radio.bogus"),
+    (["--set", "radio.loss=2"], "radio.loss=2"),
+    (["--vehicles", "0"], "--vehicles 0"),
+    (["--fc-url-template", "udpin:127.0.0.1:{nope}"], "--fc-url-template"),
+    (["--gcs-url", "tcp:1.2.3.4"], "tcp:1.2.3.4"),
+    (["--failsafe-timeout", "0"], "--failsafe-timeout 0"),
+    (["--set", "sim.control_rate_hz=300", "--set", "sim.dt=0.0003333333333333333"], "whole milliseconds"),
+])
+def test_serve_refuses_bad_values_with_exit_2(tmp_path, args, needle):
+    p = subprocess.run(_bridge_cmd(*args, "--out", str(tmp_path)), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert needle in p.stderr

@@ -1,0 +1,195 @@
+"""The radio hub over loopback UDP: frames in one node's socket come out of the others',
+RADIO_STATUS reaches every node, the tlog reads back with pymavlink; the stand-alone
+``sim-bridge radio`` does the same on the wall clock."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mavio.link import mavlink2
+from sim_bridge.radio import RadioConfig
+from sim_bridge.serve import open_radio_hub
+from sim_bridge.udp import frame_header, pick_port_block, split_frames
+
+pytestmark = pytest.mark.sitl
+NODES = (1, 2, 3)
+HOST = "127.0.0.1"
+
+
+def encoder(sysid, compid=191):
+    return mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+
+def heartbeat_frame(sysid, compid=191) -> bytes:
+    mav = encoder(sysid, compid)
+    return bytes(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                      0, 0, mavlink2.MAV_STATE_ACTIVE).pack(mav))
+
+
+def position_frame(sysid, ms=0) -> bytes:
+    mav = encoder(sysid)
+    return bytes(mav.local_position_ned_encode(ms, 1.0 * sysid, 2.0, -1.0, 0.0, 0.0, 0.0).pack(mav))
+
+
+def recv_messages(sock, timeout_s=0.5) -> list:
+    """Decoded messages arriving on ``sock`` within ``timeout_s``."""
+    parser = mavlink2.MAVLink(None)
+    out = []
+    end = time.monotonic() + timeout_s
+    while True:
+        left = end - time.monotonic()
+        if left <= 0 or not select.select([sock], [], [], left)[0]:
+            return out
+        data, _ = sock.recvfrom(65535)
+        out.extend(parser.parse_buffer(data) or [])
+
+
+@pytest.fixture
+def ports():
+    base = pick_port_block(HOST, 23000 + (os.getpid() % 200) * 40, range(0, 4))
+    return base, base  # nodes on base + i, the ground station listens on base + 0
+
+
+@pytest.fixture
+def clients(ports):
+    """One UDP socket per companion (ephemeral port) and the ground station bound on base."""
+    base, gcs_port = ports
+    socks = {}
+    for n in NODES:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((HOST, 0))
+        socks[n] = s
+    g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    g.bind((HOST, gcs_port))
+    socks[255] = g
+    yield socks
+    for s in socks.values():
+        s.close()
+
+
+def make_hub(ports, tmp_path, **radio):
+    base, gcs_port = ports
+    return open_radio_hub(NODES, HOST, base, f"udpout:{HOST}:{gcs_port}", RadioConfig(**radio), 7,
+                          tmp_path / "radio.tlog")
+
+
+def cycle(hub, t):
+    time.sleep(0.05)  # loopback datagrams have landed
+    hub.read()
+    hub.submit(t)
+    return hub.deliver(t + 0.05)
+
+
+def test_frames_from_one_node_reach_every_other_node_and_the_ground_station(ports, clients, tmp_path):
+    base, _ = ports
+    hub = make_hub(ports, tmp_path)
+    try:
+        for n in NODES:  # first contact: the hub learns each companion's address
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        got = {n: recv_messages(s) for n, s in clients.items()}
+        for n, msgs in got.items():
+            hb = sorted(m.get_srcSystem() for m in msgs if m.get_type() == "HEARTBEAT")
+            assert hb == [m for m in NODES if m != n], f"node {n} heard {hb}"
+            rs = [m for m in msgs if m.get_type() == "RADIO_STATUS"]
+            assert len(rs) == 1 and rs[0].get_srcSystem() == 51 and rs[0].get_srcComponent() == 68
+        # a datagram carrying two frames plus garbage: two deliveries per receiver
+        clients[1].sendto(b"\x00\x01" + position_frame(1, 10) + position_frame(1, 20), (HOST, base + 1))
+        clients[255].sendto(heartbeat_frame(255, 190), (HOST, hub.endpoints[255].local[1]))
+        cycle(hub, 0.2)
+        for n in (2, 3):
+            msgs = recv_messages(clients[n])
+            assert [m.time_boot_ms for m in msgs if m.get_type() == "LOCAL_POSITION_NED"] == [10, 20]
+            assert [m.get_srcSystem() for m in msgs if m.get_type() == "HEARTBEAT"] == [255]
+        assert hub.counters.garbage_bytes == 2
+        # RADIO_STATUS again one second later, not before
+        cycle(hub, 0.5)
+        assert not [m for m in recv_messages(clients[1]) if m.get_type() == "RADIO_STATUS"]
+        cycle(hub, 1.0)
+        rs = [m for m in recv_messages(clients[1]) if m.get_type() == "RADIO_STATUS"]
+        assert len(rs) == 1 and rs[0].rssi == 254 and rs[0].rxerrors == 0  # every frame heard
+        anchor = hub.time_anchor_s
+    finally:
+        hub.close()
+    log = __import__("pymavlink.mavutil", fromlist=["mavutil"]).mavlink_connection(str(tmp_path / "radio.tlog"))
+    seen = []
+    while (m := log.recv_match()) is not None:
+        seen.append((m.get_type(), m.get_srcSystem(), m._timestamp))
+    assert {s for k, s, _ in seen if k == "HEARTBEAT"} == {1, 2, 3, 255}
+    assert sum(k == "LOCAL_POSITION_NED" for k, _, _ in seen) == 2
+    assert sum(k == "RADIO_STATUS" for k, _, _ in seen) == 2 * 4  # 4 nodes at t = 0.05 and t = 1.05
+    assert all(anchor - 1e-3 <= ts <= anchor + 2.0 for _, _, ts in seen)
+
+
+def test_a_lossy_medium_drops_frames(ports, clients, tmp_path):
+    base, _ = ports
+    hub = make_hub(ports, tmp_path, loss=1.0)
+    try:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        msgs = recv_messages(clients[2])
+        assert [m.get_type() for m in msgs] == ["RADIO_STATUS"]
+        assert hub.medium.status(2).lost_independent == 2
+    finally:
+        hub.close()
+
+
+def test_split_frames_cuts_v1_v2_and_signed_frames():
+    v2 = heartbeat_frame(4)
+    mav1 = encoder(5)
+    v1 = bytes(mav1.heartbeat_encode(2, 0, 0, 0, 4).pack(mav1, force_mavlink1=True))
+    signed = bytearray(position_frame(6))
+    signed[2] |= 0x01  # flag as signed and append a 13-byte signature
+    signed = bytes(signed) + bytes(13)
+    frames, skipped = split_frames(b"\x55" + v2 + v1 + signed + v2[:7])
+    assert frames == [v2, v1, signed] and skipped == 1 + 7
+    assert [frame_header(f) for f in frames] == [(4, 191, 0), (5, 191, 0), (6, 191, 32)]
+
+
+@pytest.fixture
+def procs():
+    started = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
+def test_standalone_radio_relays_on_the_wall_clock(ports, clients, tmp_path, procs):
+    base, gcs_port = ports
+    p = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "radio", "--nodes", "1,2,3",
+                          "--radio-base-port", str(base), "--gcs-url", f"udpout:{HOST}:{gcs_port}",
+                          "--set", "radio.loss=0", "--out", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs.append(p)
+    heard = []
+    end = time.monotonic() + 20.0
+    while time.monotonic() < end and not heard:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        heard = [m for m in recv_messages(clients[2], 0.2) if m.get_type() == "HEARTBEAT"]
+    assert heard, "no frame crossed the stand-alone radio within 20 s"
+    msgs = recv_messages(clients[255], 1.5)
+    assert {m.get_srcSystem() for m in msgs if m.get_type() == "HEARTBEAT"} <= {1, 2, 3}
+    assert [m for m in msgs if m.get_type() == "RADIO_STATUS"], "no RADIO_STATUS within 1.5 s"
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=10)
+    assert p.returncode == 128 + signal.SIGTERM, err
+    assert "frames on the air" in out
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tmp_path / "radio.tlog"))
+    kinds = set()
+    while (m := log.recv_match()) is not None:
+        kinds.add((m.get_type(), m.get_srcSystem()))
+    assert ("HEARTBEAT", 1) in kinds and ("RADIO_STATUS", 51) in kinds
