@@ -75,6 +75,9 @@ class VehicleFC:
     armed: bool = False
     failsafe_ticks: int = 0
     events: list = field(default_factory=list)  # (t_s, "lost" | "rejoined")
+    last_stamp_us: int = -1  # time_usec of the last actuator command
+    on_time: int = 0  # real time: ticks whose state was answered before the next tick
+    missed: int = 0  # real time: ticks not answered by the next tick (control deadline missed)
 
 
 class Bridge:
@@ -169,6 +172,8 @@ class Bridge:
         t = f.t_s
         if not self.opt.lockstep:
             self._sleep_until(self._rt_wall0 + t)
+            if k > 0:
+                self._score_deadlines(k - 1)
             if self.clock() - (self._rt_wall0 + t) > LATE_SLIP_S:
                 self._rt_wall0 = self.clock() - t
                 self.slips += 1
@@ -195,6 +200,17 @@ class Bridge:
             self.hub.maybe_flush()
         f.record(self.inputs)
         f.advance(self.inputs)
+
+    def _score_deadlines(self, k_prev: int) -> None:
+        """Real time: did each live companion answer tick ``k_prev`` before this tick?"""
+        stamp = int(round(k_prev * self.fleet.tick_s * 1000.0)) * 1000
+        for v in self.fc.values():
+            if v.lost or not v.answers:
+                continue
+            if v.last_stamp_us == stamp:
+                v.on_time += 1
+            else:
+                v.missed += 1
 
     def _radio_time(self, t: float) -> float:
         """Real time: the medium runs on the wall clock, never behind itself."""
@@ -297,6 +313,7 @@ class Bridge:
             v.controls = np.array(msg.controls[0:4], dtype=float)
             v.armed = bool(msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             v.last_answer_wall = self.clock()
+            v.last_stamp_us = int(msg.time_usec)
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick
@@ -338,6 +355,7 @@ class Bridge:
         """Per-vehicle link statistics and events for summary.json."""
         return {str(i): {"answers": v.answers, "stale_answers": v.stale, "foreign_frames": v.foreign,
                          "failsafe_ticks": v.failsafe_ticks, "lost_at_end": v.lost,
+                         "deadline_on_time": v.on_time, "deadline_missed": v.missed,
                          "events": [{"t": t, "event": e} for t, e in v.events],
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
                          "bad_frames": v.link.counters.bad_frames}

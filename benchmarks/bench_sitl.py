@@ -1,0 +1,130 @@
+"""SITL benchmarks over loopback UDP: lockstep speed, the real-time control deadline, and
+formation error / settling time against radio loss and broadcast rate.
+
+Run: ``.venv/bin/python benchmarks/bench_sitl.py [deadline|loss|rate|speed ...]``. Prints
+Markdown tables that docs/performance.md and docs/radio.md quote. Not a test.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from flightcore import metrics  # noqa: E402
+
+SQRT3 = 3 ** 0.5
+
+
+def up(args: list[str], out: Path, timeout_s: float = 900) -> dict:
+    exe = Path(sys.executable).with_name("sim-bridge")
+    cmd = [str(exe), "up", "--out", str(out), *args]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {r.returncode}:\n{r.stderr[-2000:]}")
+    summ = json.loads((out / "summary.json").read_text())
+    summ["_wall_s"] = wall
+    return summ
+
+
+def formation_figures(out: Path, summ: dict) -> dict:
+    d = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    n = summ["n_vehicles"]
+    t = d[::n, 0]
+    pos = d[:, 2:4].reshape(-1, n, 2)
+    slots = np.array(summ["slots"])[:, :2]
+    derr = metrics.distance_error(pos, slots)
+    cps = summ["checkpoints"]
+    return {
+        "d60": cps[0]["distance_error_m"], "d120": cps[-1]["distance_error_m"],
+        "cm120": cps[-1]["cm_error_m"],
+        "settle2": metrics.settling_time(t, derr, 0.05, 60.0, 120.0) - 60.0,
+        "max2": float(derr[t > 60].max()),
+    }
+
+
+def bench_speed(tmp: Path) -> None:
+    print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s)\n")
+    walls = []
+    for k in range(3):
+        s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120"], tmp / f"speed{k}")
+        walls.append((s["sitl"]["sim_speed"], s["_wall_s"]))
+    speeds = sorted(w[0] for w in walls)
+    print(f"sim speed (bridge loop) median {speeds[1]:.1f}x real time (runs: {', '.join(f'{x:.1f}' for x in speeds)}); "
+          f"`up` wall time median {sorted(w[1] for w in walls)[1]:.1f} s incl. process start")
+
+
+def bench_loss(tmp: Path) -> None:
+    print("\n### Formation against radio loss (paper-cyclic, lockstep, 10 Hz broadcasts)\n")
+    print("| loss model | mean loss | dist. error @60 s | @120 s | max during 2nd leg | settling after t=60 s (0.05 m) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for model in ("independent", "bursty"):
+        for loss in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5):
+            if model == "bursty" and loss == 0.0:
+                continue
+            if model == "independent":
+                sets = [f"radio.loss={loss}"]
+            else:  # Gilbert-Elliott: bad state drops all, mean burst 5 frames
+                p_bg = 0.2
+                p_gb = loss * p_bg / (1 - loss)
+                sets = [f"radio.burst_p_good_to_bad={p_gb:.6f}", f"radio.burst_p_bad_to_good={p_bg}",
+                        "radio.burst_loss_bad=1.0", "radio.burst_loss_good=0.0"]
+            out = tmp / f"loss-{model}-{loss}"
+            args = ["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120"]
+            for s_ in sets:
+                args += ["--set", s_]
+            summ = up(args, out)
+            f = formation_figures(out, summ)
+            print(f"| {model} | {loss:.0%} | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m | {f['settle2']:.1f} s |")
+
+
+def bench_rate(tmp: Path) -> None:
+    print("\n### Formation against broadcast rate (paper-cyclic, lockstep, no loss)\n")
+    print("| broadcast rate | dist. error @60 s | @120 s | max during 2nd leg | settling after t=60 s (0.05 m) |")
+    print("|---:|---:|---:|---:|---:|")
+    for rate in (1, 2, 5, 10, 20, 50):
+        out = tmp / f"rate-{rate}"
+        summ = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120",
+                   "--set", f"companion.broadcast_rate_hz={rate}"], out)
+        f = formation_figures(out, summ)
+        print(f"| {rate} Hz | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m | {f['settle2']:.1f} s |")
+
+
+def bench_deadline(tmp: Path) -> None:
+    print("\n### Real-time control deadline (100 Hz controller, 20 s flights)\n")
+    print("| vehicles | ticks answered before the next tick (all vehicles) | worst vehicle | schedule slips |")
+    print("|---:|---:|---:|---:|")
+    for n in (3, 5, 10, 15, 20):
+        out = tmp / f"rt-{n}"
+        args = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--realtime", "--duration", "20"]
+        if n != 3:
+            args += ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
+                     "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
+        summ = up(args, out, timeout_s=300)
+        vs = summ["sitl"]["vehicles"].values()
+        on = sum(v["deadline_on_time"] for v in vs)
+        miss = sum(v["deadline_missed"] for v in vs)
+        worst = min(v["deadline_on_time"] / max(1, v["deadline_on_time"] + v["deadline_missed"]) for v in vs)
+        print(f"| {n} | {on / max(1, on + miss):.2%} | {worst:.2%} | {summ['sitl']['schedule_slips']} |")
+
+
+def main() -> None:
+    which = sys.argv[1:] or ["speed", "deadline", "loss", "rate"]
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        for w in which:
+            {"speed": bench_speed, "loss": bench_loss, "rate": bench_rate, "deadline": bench_deadline}[w](tmp)
+
+
+if __name__ == "__main__":
+    main()
