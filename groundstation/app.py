@@ -1,0 +1,221 @@
+"""The Textual ground station: :func:`make_app` builds it around any source (live link,
+tlog replay, in-memory) so tests run the real app without a network.
+
+The app owns the :class:`~groundstation.fleet.FleetModel`, the
+:class:`~groundstation.worker.LinkWorker` (run as a Textual thread worker) and the
+:class:`~groundstation.controls.Controls`; key bindings call the console, the screen routes
+widget messages here, and a timer redraws the widgets from the model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from textual import on
+from textual.app import App
+from textual.binding import Binding
+from textual.css.query import NoMatches
+
+from mavio.tlog import TlogWriter
+
+from .controls import Controls
+from .fleet import FleetModel
+from .formation import FormationContext, FormationSettings, Plan, Verdict
+from .screens import HelpScreen, MainScreen, ReplayScreen
+from .source import ReplaySource
+from .widgets import ErrorPlot, FleetTable, FormationPanel, HeadingPlot, SourceState
+from .worker import LinkWorker
+
+
+class GroundStationApp(App):
+    TITLE = "groundstation"
+    BINDINGS = [
+        Binding("a", "arm(False)", "Arm"),
+        Binding("A", "arm(True)", "Arm all", show=False),
+        Binding("d", "disarm(False)", "Disarm", show=False),
+        Binding("D", "disarm(True)", "Disarm all", show=False),
+        Binding("t", "takeoff(False)", "Take off"),
+        Binding("T", "takeoff(True)", "Take off all", show=False),
+        Binding("l", "land(False)", "Land"),
+        Binding("L", "land(True)", "Land all", show=False),
+        Binding("left_square_bracket", "stick(-1)", "Yaw <"),
+        Binding("right_square_bracket", "stick(1)", "Yaw >"),
+        Binding("backslash", "stick_centre", "Centre"),
+        Binding("left_curly_bracket", "stick_hold(-1)", "Hold yaw <", show=False),
+        Binding("right_curly_bracket", "stick_hold(1)", "Hold yaw >", show=False),
+        Binding("escape", "focus_fleet", "Fleet", show=False),
+        Binding("f1", "help", "Help"),
+        Binding("question_mark", "help", "Help", show=False),
+        Binding("q", "quit", "Quit"),
+    ]
+
+    def __init__(self, source, *, scenario: str = "paper-cyclic", overrides=(), vehicles: int | None = None,
+                 tlog_path: str | Path | None = None, exit_at_end: bool = False, refresh_hz: float = 5.0,
+                 stale_s: float = 2.0, heartbeat: bool = True, on_exit=None, plot_redraw_s: float = 1.0):
+        super().__init__()
+        self.source = source
+        self.replay = isinstance(source, ReplaySource)
+        self.exit_at_end = exit_at_end
+        self.refresh_hz = refresh_hz
+        self.stale_s = stale_s
+        self.plot_redraw_s = plot_redraw_s
+        self.tlog_path = Path(tlog_path) if tlog_path else None
+        self._on_exit = on_exit
+        ctx = FormationContext(scenario, tuple(overrides), vehicles)
+        slots = leader = None
+        try:
+            from flightcore import scenario as scen
+
+            mission = scen.load(scenario, list(overrides)
+                                + ([f"vehicles.count={vehicles}"] if vehicles else [])).resolve()
+            slots, leader = mission.slots[:, :2], mission.leader + 1
+        except Exception:  # noqa: BLE001 - the CLI reports a bad scenario; the console still runs
+            pass
+        self.model = FleetModel(leader_sysid=leader or 1, slots_xy=slots)
+        tlog = TlogWriter(self.tlog_path, clock=source.now) if self.tlog_path and not self.replay else None
+        self.link = LinkWorker(source, target=self, tlog=tlog, heartbeat_period_s=1.0 if heartbeat else None)
+        self.controls = Controls(self.model, self.link, ctx, source.now)
+        self.main: MainScreen | None = None
+        self.updates = 0  # redraws done (benchmarks)
+        self.replayed = 0  # records of a replay ingested so far
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_mount(self) -> None:
+        self.push_screen(ReplayScreen(self.stale_s) if self.replay else MainScreen(self.stale_s))
+        self.run_worker(self.link.run, thread=True, name="link", exit_on_error=True)
+        self.set_interval(1.0 / self.refresh_hz, self.refresh_views)
+        self.set_interval(0.05, self._tick)
+
+    def screen_ready(self, screen: MainScreen) -> None:
+        self.main = screen
+        for plot in (ErrorPlot, HeadingPlot):
+            screen.query_one(plot).min_redraw_s = self.plot_redraw_s
+        screen.query_one(FormationPanel).set_settings(self.controls.current_settings())
+        self.refresh_views()
+
+    def on_unmount(self) -> None:
+        self.link.close()
+        self.source.close()
+        if self._on_exit is not None:
+            self._on_exit()
+
+    @on(LinkWorker.Received)
+    def _received(self, event: LinkWorker.Received) -> None:
+        if event.reset:
+            self.model.clear()
+            self.replayed = 0
+        self.model.ingest_many(event.items)
+        self.replayed += len(event.items)
+        if not self.replay:
+            self.controls.request_params()
+
+    @on(LinkWorker.Stopped)
+    def _stopped(self, event: LinkWorker.Stopped) -> None:
+        if event.error:
+            self.notify(f"link stopped: {event.error}", severity="error")
+
+    def _tick(self) -> None:
+        if not self.replay:
+            self.controls.tick()
+        elif (self.exit_at_end and self.source.finished and self.replayed >= len(self.source.records)
+              and not self.link.stopping):
+            self.refresh_views()
+            self.link.stop()
+            self.exit(return_code=0)
+
+    def source_state(self) -> SourceState:
+        src = self.source
+        tlog = self.tlog_path.name if self.tlog_path and not self.replay else None
+        if self.replay:
+            return SourceState(src.label, None, src.elapsed_s, src.duration_s, src.speed, src.paused, src.finished)
+        return SourceState(getattr(src, "label", "link"), tlog)
+
+    def refresh_views(self) -> None:
+        if self.main is None or not self.main.is_attached:
+            return
+        now = self.source.now()
+        try:
+            self.main.show(self.model, now, self.source_state(), self.controls.stick.value(now),
+                           self.controls.stick_rate_radps())
+        except NoMatches:  # the screen is being torn down (the app is exiting)
+            return
+        self.updates += 1
+
+    # ------------------------------------------------------------------ routed from the screen
+    def select_vehicle(self, sysid: int) -> None:
+        self.controls.selected = sysid
+
+    def preview_formation(self, settings: FormationSettings) -> Verdict:
+        return self.controls.preview(settings)
+
+    def apply_formation(self, settings: FormationSettings) -> Plan:
+        if self.replay:
+            return Plan(Verdict(False, "replay: nothing is sent"))
+        return self.controls.apply_formation(settings)
+
+    def send_waypoint(self, x_m: float, y_m: float, altitude_m: float | None) -> None:
+        self.controls.waypoint(x_m, y_m, altitude_m)
+
+    def send_heading(self, yaw_rad: float) -> None:
+        self.controls.heading(yaw_rad)
+
+    # ------------------------------------------------------------------ actions
+    def _after_command(self, ids: list[int], what: str) -> None:
+        if not ids:
+            self.notify(f"{what}: select a vehicle in the fleet table first", severity="warning")
+        self.refresh_views()
+
+    def action_arm(self, all_vehicles: bool) -> None:
+        self._after_command(self.controls.arm(all_vehicles, True), "arm")
+
+    def action_disarm(self, all_vehicles: bool) -> None:
+        self._after_command(self.controls.arm(all_vehicles, False), "disarm")
+
+    def action_takeoff(self, all_vehicles: bool) -> None:
+        self._after_command(self.controls.takeoff(all_vehicles), "take off")
+
+    def action_land(self, all_vehicles: bool) -> None:
+        self._after_command(self.controls.land(all_vehicles), "land")
+
+    def action_stick(self, direction: int) -> None:
+        self.controls.stick_step(direction)
+        self.controls.stick_tick()
+        self.refresh_views()
+
+    def action_stick_hold(self, direction: int) -> None:
+        self.controls.stick_spring(direction)
+        self.controls.stick_tick()
+        self.refresh_views()
+
+    def action_stick_centre(self) -> None:
+        self.controls.stick_centre()
+        self.controls.stick_tick()
+        self.refresh_views()
+
+    def action_help(self) -> None:
+        if not isinstance(self.screen, HelpScreen):
+            self.push_screen(HelpScreen())
+
+    def action_focus_fleet(self) -> None:
+        if self.main is not None and self.screen is self.main:
+            self.main.query_one(FleetTable).focus()
+
+    def action_replay_pause(self) -> None:
+        self.source.toggle_pause()
+        self.refresh_views()
+
+    def action_replay_seek(self, delta_s: float) -> None:
+        self.source.seek(float(delta_s))
+
+    def action_replay_speed(self, factor: float) -> None:
+        self.source.set_speed(self.source.speed * float(factor))
+        self.refresh_views()
+
+
+def make_app(source, **kw) -> GroundStationApp:
+    """The ground station around ``source`` (see :mod:`groundstation.source`). Keywords:
+    ``scenario``, ``overrides``, ``vehicles`` (formation verdicts and the leader),
+    ``tlog_path`` (record everything; None: no tlog), ``exit_at_end`` (replay),
+    ``refresh_hz``, ``stale_s``, ``heartbeat``, ``on_exit`` (called when the app ends),
+    ``plot_redraw_s`` (shortest time between two redraws of a plot; 0 in snapshot tests)."""
+    return GroundStationApp(source, **kw)

@@ -1,0 +1,286 @@
+"""``groundstation``: the Textual ground station for the formation (docs/groundstation.md).
+
+    groundstation [--connect URL]                  attach to a running system (udpin:127.0.0.1:14550)
+    groundstation --sitl N [--scenario S]          start sim-bridge up with N vehicles, attach, stop it on exit
+    groundstation replay FILE.tlog [--speed X]     drive the console from a log
+    groundstation experiment yaw [--duration D]    the paper's Fig. 13 experiment, headless
+    groundstation keygen FILE                      a fresh MAVLink 2 signing key
+
+Exit status: 0 on success, 2 for a bad flag or value (the message names it), 1 when a run
+fails at run time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shlex
+import signal
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
+DEFAULT_SCENARIO = "paper-cyclic"
+INTERACTIVE_SITL_DURATION_S = 86_400.0  # an interactive SITL runs until the console quits
+
+
+class UsageError(ValueError):
+    """A flag's value is unusable; the message names it."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse exits 2; keep its format
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _positive(kind: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of {kind}") from None
+        if not (v > 0 and math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of {kind}")
+        return v
+    return parse
+
+
+def _vehicles(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of vehicles") from None
+    if not 1 <= v <= 250:
+        raise argparse.ArgumentTypeError(f"{v} vehicles: must be in 1..250")
+    return v
+
+
+def _timestamp() -> str:
+    return time.strftime("%Y%m%d-%H%M%S")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="groundstation", description=__doc__.splitlines()[0],
+                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog="\n".join(__doc__.splitlines()[2:8]))
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--connect", metavar="URL",
+                       help=f"pymavlink connection string to listen on (default {DEFAULT_CONNECT})")
+    where.add_argument("--sitl", type=_vehicles, metavar="N", help="start `sim-bridge up` with N vehicles and attach")
+    ap.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME|FILE",
+                    help=f"scenario of the fleet (verdicts, leader; --sitl runs it) (default {DEFAULT_SCENARIO})")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key (repeatable; passed to the SITL stack too)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=False, help="--sitl in lockstep")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="--sitl in real time (default)")
+    ap.add_argument("--duration", type=_positive("seconds"), metavar="S", help="--sitl: simulated seconds (default: until quit)")
+    ap.add_argument("--out", metavar="DIR", help="--sitl: run directory (default runs/gcs-<time>-sitl)")
+    ap.add_argument("--tlog", metavar="PATH", help="record everything to PATH (default runs/gcs-<time>.tlog)")
+    sig = ap.add_mutually_exclusive_group()
+    sig.add_argument("--key", metavar="FILE", help="MAVLink 2 signing key file (32 bytes or 64 hex); "
+                                                   "--sitl default: a fresh key in the run directory")
+    sig.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
+    sig.add_argument("--no-signing", action="store_true", help="--sitl: run the stack without signing")
+    ap.add_argument("--stale", type=_positive("seconds"), default=2.0, metavar="S", help="age at which a vehicle turns red (2)")
+    ap.add_argument("--sim-command", metavar="CMD", help=argparse.SUPPRESS)  # tests: a fake `sim-bridge up`
+    ap.add_argument("--headless", action="store_true", help=argparse.SUPPRESS)  # tests: no terminal
+    ap.add_argument("--exit-after", type=_positive("seconds"), help=argparse.SUPPRESS)  # tests: quit after S
+    sub = ap.add_subparsers(dest="command", parser_class=_Parser, metavar="{replay,experiment,keygen}")
+
+    r = sub.add_parser("replay", help="drive the console from a tlog (space pause, left/right seek, +/- speed)")
+    r.add_argument("file", metavar="FILE.tlog")
+    r.add_argument("--speed", type=_positive("x real time"), default=1.0, metavar="X", help="replay speed factor (1)")
+    r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
+    r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE", help="scenario of the logged fleet")
+    r.add_argument("--headless", dest="replay_headless", action="store_true", help=argparse.SUPPRESS)
+
+    e = sub.add_parser("experiment", help="headless experiments (yaw: the paper's Fig. 13)")
+    e.add_argument("name", choices=["yaw"], help="which experiment")
+    e.add_argument("--duration", dest="exp_duration", type=_positive("seconds"), default=100.0, metavar="S",
+                   help="simulated seconds (100)")
+    e.add_argument("--profile", default="steps", metavar="steps|FILE",
+                   help="leader heading profile: 'steps' (+-0.5 rad held 20 s) or a CSV t,yaw_ref")
+    e.add_argument("--from-tlog", metavar="FILE", help="replay the heading commands a GCS sent in FILE")
+    e.add_argument("--out", dest="exp_out", metavar="DIR", help="output directory (default runs/yaw-<time>)")
+    e.add_argument("--no-signing", dest="exp_no_signing", action="store_true",
+                   help="run the stack without MAVLink 2 signing (default: a fresh key for the run)")
+    e.add_argument("--sim-command", dest="exp_sim_command", metavar="CMD", help=argparse.SUPPRESS)
+
+    k = sub.add_parser("keygen", help="write a fresh MAVLink 2 signing key (64 hex characters, mode 0600)")
+    k.add_argument("file", metavar="FILE")
+    k.add_argument("--force", action="store_true", help="replace an existing file")
+    return ap
+
+
+# ---------------------------------------------------------------------- checks
+
+def _check_scenario(name: str, sets: list[str], vehicles: int | None = None):
+    from flightcore import scenario as scen
+    from flightcore.errors import FormationError
+
+    try:
+        over = list(sets) + ([f"vehicles.count={vehicles}"] if vehicles else [])
+        return scen.load(name, over).resolve()
+    except FormationError as exc:
+        raise UsageError(f"--scenario {name}: {exc}") from None
+
+
+def _tlog_path(args) -> Path:
+    return Path(args.tlog) if args.tlog else Path("runs") / f"gcs-{_timestamp()}.tlog"
+
+
+# ---------------------------------------------------------------------- commands
+
+def _run_app(app, headless: bool, exit_after: float | None) -> int:
+    """Run ``app``; SIGTERM / SIGHUP quit it like ``q`` so every finally runs."""
+    def _quit(signum, frame):
+        app.call_later(app.exit, 128 + signum)
+
+    old = {s: signal.signal(s, _quit) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        if exit_after:
+            app.call_after_refresh(lambda: app.set_timer(exit_after, lambda: app.exit(0)))
+        app.run(headless=headless)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    rc = app.return_code
+    return EXIT_OK if rc is None else rc
+
+
+def _key(args) -> bytes | None:
+    from mavio.signing import SigningKeyError, resolve_key
+
+    try:
+        return resolve_key(args.key, args.passphrase)
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _write_key(path: Path, key: bytes) -> Path:
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.write(fd, (key.hex() + "\n").encode("ascii"))
+    finally:
+        os.close(fd)
+    return path
+
+
+def cmd_console(args) -> int:
+    from mavio.link import GCS_SYSID, LinkError, open_link
+
+    from .app import make_app
+    from .sitl import SitlStack, pick_udp_port
+    from .source import GCS_COMPID, LinkSource, sign_link
+
+    stack = None
+    _check_scenario(args.scenario, args.set, args.sitl)
+    if args.no_signing and not args.sitl:
+        raise UsageError("--no-signing applies to --sitl only (without --key the console does not sign)")
+    key = _key(args)
+    url = args.connect or DEFAULT_CONNECT
+    try:
+        if args.sitl:
+            port = pick_udp_port()  # never 14550: other stacks on this host may send there
+            out = Path(args.out) if args.out else Path("runs") / f"gcs-{_timestamp()}-sitl"
+            key_path = Path(args.key).resolve() if args.key else (
+                _write_key(out / "signing.key", key) if key is not None else None)
+            stack = SitlStack(args.sitl, args.scenario, out, port, lockstep=args.lockstep,
+                              duration_s=args.duration or INTERACTIVE_SITL_DURATION_S, sets=tuple(args.set),
+                              command=shlex.split(args.sim_command) if args.sim_command else None,
+                              signing=not args.no_signing, key_path=key_path)
+            url = stack.gcs_url
+            key = stack.key()
+        try:
+            link = open_link(url, GCS_SYSID, GCS_COMPID, whole_datagrams=url.startswith("udp"))
+        except LinkError as exc:
+            raise UsageError(f"--connect: {exc}") from None
+        sign_link(link, key)
+        if stack is not None:
+            stack.start()
+        tlog = _tlog_path(args)
+        app = make_app(LinkSource(link), scenario=args.scenario, overrides=tuple(args.set),
+                       vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale)
+        rc = _run_app(app, args.headless, args.exit_after)
+        print(f"groundstation: {app.model.messages} messages from {len(app.model.vehicles)} vehicles; "
+              f"tlog {tlog} ({app.link.sent} frames sent)")
+        return rc
+    finally:
+        if stack is not None:
+            src = stack.stop()
+            print(f"groundstation: SITL stack stopped (status {src}); its files are in {stack.out}")
+
+
+def cmd_replay(args) -> int:
+    from .app import make_app
+    from .source import ReplaySource
+
+    path = Path(args.file)
+    if not path.is_file():
+        raise UsageError(f"replay: {str(path)!r} does not exist")
+    scenario = args.replay_scenario or args.scenario
+    _check_scenario(scenario, args.set)
+    try:
+        src = ReplaySource(path, speed=args.speed)
+    except ValueError as exc:
+        raise UsageError(f"replay: {exc}") from None
+    app = make_app(src, scenario=scenario, overrides=tuple(args.set), exit_at_end=args.exit_at_end,
+                   stale_s=args.stale)
+    return _run_app(app, args.replay_headless or args.headless, args.exit_after)
+
+
+def cmd_experiment(args) -> int:
+    from .experiment import profile as prof
+    from .experiment.yaw import YawExperiment, run
+
+    if args.from_tlog and args.profile != "steps":
+        raise UsageError(f"--from-tlog {args.from_tlog} and --profile {args.profile} exclude each other")
+    try:
+        if args.from_tlog:
+            profile = prof.from_tlog(args.from_tlog)
+        elif args.profile == "steps":
+            profile = prof.steps(args.exp_duration)
+        else:
+            profile = prof.from_csv(args.profile)
+    except prof.ProfileError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.exp_out) if args.exp_out else Path("runs") / f"yaw-{_timestamp()}"
+    cmd = shlex.split(args.exp_sim_command) if args.exp_sim_command else None
+    return run(YawExperiment(out, args.exp_duration, profile, command=cmd, signing=not args.exp_no_signing),
+               log=lambda s: print(s, flush=True))
+
+
+def cmd_keygen(args) -> int:
+    from mavio.signing import fingerprint, keygen, load_key
+
+    try:
+        path = keygen(args.file, force=args.force)
+    except FileExistsError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"keygen: cannot write {args.file!r}: {exc.strerror or exc}") from None
+    print(f"groundstation keygen: wrote {path} (key {fingerprint(load_key(path))}, mode 0600); give it to "
+          f"`sim-bridge up --key {path}` and `groundstation --key {path}`")
+    return EXIT_OK
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    handler = {"replay": cmd_replay, "experiment": cmd_experiment, "keygen": cmd_keygen}.get(args.command,
+                                                                                               cmd_console)
+    try:
+        return handler(args)
+    except UsageError as exc:
+        print(f"groundstation: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

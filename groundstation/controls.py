@@ -1,0 +1,273 @@
+"""Controls: what the operator's keys and entries do, without any UI.
+
+It owns the yaw stick and turns requests into the messages of :mod:`groundstation.commands`,
+sent through a sender (``send(msg) -> bool``: the :class:`~groundstation.worker.LinkWorker`)
+and noted in the :class:`~groundstation.fleet.FleetModel`'s event log. The Textual app calls
+it from key bindings and widget messages, and :meth:`Controls.tick` every 50 ms; tests call
+it directly.
+
+Bursts (a formation change is one PARAM_SET per parameter per vehicle; the parameter
+requests at first contact are eight per vehicle) go through an outbox drained at
+``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds 16 frames
+(docs/radio.md), so a burst sent at once would be cut. A PARAM_SET not echoed within
+``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so is a
+COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
+counting the retransmissions, as the MAVLink command protocol asks).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from . import commands
+from .fleet import FleetModel
+from .formation import PARAM_KEYS, FormationContext, FormationSettings, Plan, Verdict, check, plan
+
+STICK_STEP = 0.25  # latch step of [ and ], fraction of full deflection
+STICK_PERIOD_S = 0.1  # MANUAL_CONTROL at 10 Hz while the stick is off centre
+STICK_RELEASE_FRAMES = 3  # r = 0 frames sent after centring
+SPRING_HOLD_S = 0.6  # { and } deflect fully until this long after the last (auto-repeated) press
+DEFAULT_STICK_RATE_RADPS = 0.5  # YAW_STICK_RATE until the leader echoes its own
+REQUESTED_PARAMS = tuple(PARAM_KEYS) + ("YAW_STICK_RATE", "LEADER_SYSID")
+OUTBOX_PER_TICK = 3  # frames per 50 ms tick: 60 frames/s, well inside the radio's budget
+OUTBOX_PER_TICK_LOW_TXBUF = 1  # when the radio reports txbuf below 50 %
+PARAM_RETRY_S = 2.0
+PARAM_ATTEMPTS = 3
+REQUEST_RETRY_S = 5.0
+COMMAND_RETRY_S = 1.5
+COMMAND_ATTEMPTS = 3
+
+
+@dataclass
+class PendingCommand:
+    msg: object
+    sent_s: float
+    attempts: int = 1
+
+
+@dataclass
+class YawStick:
+    """The virtual yaw stick: ``latched`` in [-1, 1] (moved by [ ]) plus a spring deflection."""
+
+    latched: float = 0.0
+    spring: float = 0.0
+    spring_until_s: float = -math.inf
+    release_left: int = 0
+    next_send_s: float = -math.inf
+
+    def value(self, now_s: float) -> float:
+        if now_s < self.spring_until_s:
+            return max(-1.0, min(1.0, self.spring))
+        return self.latched
+
+
+class Controls:
+    """Operator actions on ``model`` through ``sender``. ``clock()`` is the source's clock."""
+
+    def __init__(self, model: FleetModel, sender, context: FormationContext, clock):
+        self.model = model
+        self.sender = sender
+        self.context_base = context
+        self.clock = clock
+        self.stick = YawStick()
+        self.selected: int | None = None
+        self.outbox: deque = deque()
+        self.pending_commands: dict[tuple[int, int], PendingCommand] = {}
+        self._requested: dict[int, float] = {}  # sysid -> when its parameters were requested
+        try:
+            self.base_settings = context.base()
+        except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
+            self.base_settings = FormationSettings()
+
+    # ------------------------------------------------------------------ helpers
+    def _send(self, msg, what: str | None = None) -> bool:
+        ok = self.sender.send(msg)
+        if what is not None:
+            self.model.log(self.clock(), f"sent {what}" if ok else f"not sent (no link): {what}")
+        return ok
+
+    def sim_ms(self) -> int:
+        """The fleet's simulated time (ms) to stamp commands with; 0 before any is heard."""
+        t = self.model.sim_time_s
+        return 0 if t is None else int(round(t * 1000))
+
+    def vehicle_ids(self) -> list[int]:
+        """Every vehicle heard, or the scenario's 1..N before any is."""
+        if self.model.vehicles:
+            return sorted(self.model.vehicles)
+        n = self.context_base.vehicles
+        if n is None:
+            try:
+                from flightcore import scenario as scen
+
+                n = scen.load(self.context_base.scenario, list(self.context_base.overrides)).vehicles.count
+            except Exception:  # noqa: BLE001
+                n = 1
+        return list(range(1, n + 1))
+
+    def targets(self, all_vehicles: bool) -> list[int]:
+        if all_vehicles:
+            return self.vehicle_ids()
+        return [self.selected] if self.selected is not None else []
+
+    @property
+    def leader(self) -> int:
+        return self.model.leader_sysid
+
+    def context(self) -> FormationContext:
+        n = max(self.model.vehicles) if self.model.vehicles else self.context_base.vehicles
+        return FormationContext(self.context_base.scenario, self.context_base.overrides, n)
+
+    # ------------------------------------------------------------------ per-vehicle commands
+    def _command(self, msg, what: str) -> None:
+        self._send(msg, what)
+        self.pending_commands[(msg.target_system, msg.command)] = PendingCommand(msg, self.clock())
+
+    def _retry_commands(self, now: float) -> None:
+        for key, pc in list(self.pending_commands.items()):
+            ack = self.model.acks.get(key)
+            if ack is not None and ack[1] >= pc.sent_s:
+                del self.pending_commands[key]
+            elif now - pc.sent_s > COMMAND_RETRY_S:
+                if pc.attempts >= COMMAND_ATTEMPTS:
+                    del self.pending_commands[key]
+                    self.model.log(now, f"no COMMAND_ACK from {key[0]} for command {key[1]} after "
+                                        f"{pc.attempts} attempts", severity=4)
+                    continue
+                pc.msg.confirmation = pc.attempts
+                pc.attempts += 1
+                pc.sent_s = now
+                self.outbox.append(pc.msg)
+
+    def arm(self, all_vehicles: bool = False, armed: bool = True) -> list[int]:
+        ids = self.targets(all_vehicles)
+        for i in ids:
+            self._command(commands.arm(i, armed), f"{'ARM' if armed else 'DISARM'} -> {i}")
+        return ids
+
+    def takeoff(self, all_vehicles: bool = False, altitude_m: float = 0.0) -> list[int]:
+        ids = self.targets(all_vehicles)
+        for i in ids:
+            self._command(commands.takeoff(i, altitude_m), f"TAKEOFF -> {i}")
+        return ids
+
+    def land(self, all_vehicles: bool = False) -> list[int]:
+        ids = self.targets(all_vehicles)
+        for i in ids:
+            self._command(commands.land(i), f"LAND -> {i}")
+        return ids
+
+    def request_params(self) -> None:
+        """Ask each newly heard vehicle for its formation parameters (PARAM_REQUEST_READ),
+        and again every ``REQUEST_RETRY_S`` until it has answered for FORM_SHAPE."""
+        now = self.clock()
+        for sysid, v in self.model.vehicles.items():
+            asked = self._requested.get(sysid)
+            if asked is None or ("FORM_SHAPE" not in v.params and now - asked > REQUEST_RETRY_S):
+                self._requested[sysid] = now
+                for name in REQUESTED_PARAMS:
+                    if name not in v.params:
+                        self.outbox.append(commands.param_request_read(sysid, name))
+
+    def tick(self) -> int:
+        """Every 50 ms: the yaw stick, parameter retries, then up to OUTBOX_PER_TICK queued
+        frames. Returns the number of frames sent."""
+        sent = int(self.stick_tick())
+        now = self.clock()
+        self._retry_commands(now)
+        for req in self.model.params.values() if not self.outbox else ():
+            if req.status == "pending" and now - req.sent_s > PARAM_RETRY_S and req.attempts < PARAM_ATTEMPTS:
+                req.attempts += 1
+                req.sent_s = now
+                self.outbox.append(commands.param_set(req.sysid, req.name, req.value))
+        budget = OUTBOX_PER_TICK if self.model.radio.txbuf >= 50 else OUTBOX_PER_TICK_LOW_TXBUF
+        while self.outbox and budget > 0:
+            self._send(self.outbox.popleft())
+            budget -= 1
+            sent += 1
+        return sent
+
+    # ------------------------------------------------------------------ leader inputs
+    def waypoint(self, x_m: float, y_m: float, altitude_m: float | None = None) -> bool:
+        """CM reference (x, y) paper frame; altitude (up) or None to keep the current one."""
+        alt = "" if altitude_m is None else f", alt {altitude_m:g} m"
+        return self._send(commands.cm_waypoint(self.leader, x_m, y_m, altitude_m, self.sim_ms()),
+                          f"CM waypoint ({x_m:g}, {y_m:g}){alt} -> {self.leader}")
+
+    def heading(self, yaw_rad: float) -> bool:
+        return self._send(commands.heading(self.leader, yaw_rad, self.sim_ms()),
+                          f"heading {yaw_rad:+.3f} rad ({math.degrees(yaw_rad):+.1f} deg) -> {self.leader}")
+
+    def stick_rate_radps(self) -> float:
+        v = self.model.leader()
+        return v.params.get("YAW_STICK_RATE", DEFAULT_STICK_RATE_RADPS) if v else DEFAULT_STICK_RATE_RADPS
+
+    def stick_step(self, direction: int) -> float:
+        """Move the latched stick one step left (-1) or right (+1); returns the new value."""
+        s = self.stick
+        s.latched = max(-1.0, min(1.0, round((s.latched + direction * STICK_STEP) / STICK_STEP) * STICK_STEP))
+        s.next_send_s = -math.inf
+        if s.latched == 0.0:
+            s.release_left = STICK_RELEASE_FRAMES
+        return s.latched
+
+    def stick_spring(self, direction: int) -> None:
+        """Full deflection while the key is held (auto-repeat); back to the latch after."""
+        s = self.stick
+        s.spring = float(direction)
+        s.spring_until_s = self.clock() + SPRING_HOLD_S
+        s.next_send_s = -math.inf
+
+    def stick_centre(self) -> None:
+        s = self.stick
+        s.latched, s.spring_until_s = 0.0, -math.inf
+        s.release_left = STICK_RELEASE_FRAMES
+        s.next_send_s = -math.inf
+
+    def stick_tick(self) -> bool:
+        """Called often (>= 10 Hz): sends MANUAL_CONTROL when due; True if it sent."""
+        s, now = self.stick, self.clock()
+        r = s.value(now)
+        if now < s.next_send_s:
+            return False
+        if r == 0.0:
+            if s.release_left <= 0:
+                return False
+            s.release_left -= 1
+        else:
+            s.release_left = STICK_RELEASE_FRAMES
+        # drift-free 10 Hz on a coarser tick: the next slot follows the last one, not now
+        s.next_send_s = s.next_send_s + STICK_PERIOD_S if now - s.next_send_s < STICK_PERIOD_S else now + STICK_PERIOD_S
+        return self._send(commands.manual_control(self.leader, r))
+
+    # ------------------------------------------------------------------ formation
+    def current_settings(self) -> FormationSettings:
+        """The scenario's formation with the parameters the leader echoed applied."""
+        s = self.base_settings
+        v = self.model.leader() or (self.model.sorted_vehicles()[0] if self.model.vehicles else None)
+        if v is not None:
+            for name in PARAM_KEYS:
+                if name in v.params:
+                    s = s.with_param(name, v.params[name])
+        return s
+
+    def preview(self, settings: FormationSettings) -> Verdict:
+        return check(self.context(), settings)
+
+    def apply_formation(self, settings: FormationSettings) -> Plan:
+        """Send the change to every vehicle if the verdict allows; nothing otherwise."""
+        p = plan(self.context(), self.current_settings(), settings)
+        now = self.clock()
+        if not p.ok:
+            self.model.log(now, f"formation change not sent: {p.verdict.text if not p.verdict.ok else p.note}")
+            return p
+        ids = self.vehicle_ids()
+        for name, value in p.sets:  # parameter by parameter: every vehicle passes the same states
+            for i in ids:
+                self.model.expect_param(i, name, value, now)
+                self.outbox.append(commands.param_set(i, name, value))
+        self.model.log(now, f"formation change queued for {len(ids)} vehicles: "
+                            + ", ".join(f"{k}={v:g}" for k, v in p.sets))
+        return p

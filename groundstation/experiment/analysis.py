@@ -1,0 +1,93 @@
+"""Metrics of the yaw experiment (pure numpy): tracking errors, lag, per-hold final errors.
+
+Inputs are samples at simulated times ``t`` (s): the reference the GCS had sent, the
+leader's and the follower's heading (rad). Angle differences are wrapped to [-pi, pi).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+TOLERANCE_RAD = 0.02  # acceptance: heading errors at the end of every hold
+MAX_LAG_S = 5.0
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def xcorr_lag(t: np.ndarray, a: np.ndarray, b: np.ndarray, max_lag_s: float = MAX_LAG_S) -> float:
+    """Delay (s) of ``b`` behind ``a`` maximising their cross-correlation (resampled on a
+    uniform grid, means removed, parabolic refinement); nan without variation."""
+    if t.size < 4:
+        return math.nan
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        return math.nan
+    grid = np.arange(t[0], t[-1], dt)
+    x = np.interp(grid, t, a) - np.mean(np.interp(grid, t, a))
+    y = np.interp(grid, t, b) - np.mean(np.interp(grid, t, b))
+    if not (np.any(x) and np.any(y)):
+        return math.nan
+    kmax = min(int(max_lag_s / dt), grid.size - 2)
+    lags = np.arange(0, kmax + 1)
+    c = np.array([np.dot(x[: x.size - k], y[k:]) for k in lags])
+    k = int(np.argmax(c))
+    frac = 0.0
+    if 0 < k < lags.size - 1:
+        den = c[k - 1] - 2 * c[k] + c[k + 1]
+        if den != 0:
+            frac = 0.5 * (c[k - 1] - c[k + 1]) / den
+    return float((k + frac) * dt)
+
+
+@dataclass(frozen=True)
+class HoldResult:
+    """One hold of the profile and the errors at its last sample (rad)."""
+
+    start_s: float
+    end_s: float
+    ref_rad: float
+    sample_t_s: float
+    leader_rad: float
+    follower_rad: float
+    leader_error_rad: float  # leader - reference
+    follower_error_rad: float  # follower - leader
+    ok: bool
+
+
+def analyse(t, ref, leader, follower, holds: list[tuple[float, float, float]],
+            tol_rad: float = TOLERANCE_RAD) -> dict:
+    """metrics.json content: RMS errors, lags, per-hold final errors, the acceptance verdict."""
+    t, ref, leader, follower = (np.asarray(a, dtype=float) for a in (t, ref, leader, follower))
+    good = np.isfinite(ref) & np.isfinite(leader) & np.isfinite(follower)
+    t, ref, leader, follower = t[good], ref[good], leader[good], follower[good]
+    if t.size == 0:
+        return {"samples": 0, "pass": False, "reason": "no samples with a reference and both headings"}
+    e_fl = wrap(follower - leader)
+    e_lr = wrap(leader - ref)
+    results = []
+    for start, end, value in holds:
+        idx = np.nonzero((t >= start) & (t < end))[0]
+        if idx.size == 0:
+            continue
+        k = int(idx[-1])
+        ok = bool(abs(e_fl[k]) <= tol_rad and abs(e_lr[k]) <= tol_rad)
+        results.append(HoldResult(start, end, value, float(t[k]), float(leader[k]), float(follower[k]),
+                                  float(e_lr[k]), float(e_fl[k]), ok))
+    return {
+        "samples": int(t.size),
+        "t_first_s": float(t[0]),
+        "t_last_s": float(t[-1]),
+        "rms_follower_leader_rad": float(np.sqrt(np.mean(e_fl ** 2))),
+        "rms_leader_ref_rad": float(np.sqrt(np.mean(e_lr ** 2))),
+        "max_abs_follower_leader_rad": float(np.max(np.abs(e_fl))),
+        "lag_follower_behind_leader_s": xcorr_lag(t, leader, follower),
+        "lag_leader_behind_ref_s": xcorr_lag(t, ref, leader),
+        "tolerance_rad": tol_rad,
+        "holds": [asdict(r) for r in results],
+        "pass": bool(results) and all(r.ok for r in results),
+    }

@@ -1,0 +1,387 @@
+"""FleetModel: what the console knows about every vehicle, fed with (receive time, message).
+
+No UI and no link here: :meth:`FleetModel.ingest` takes a decoded pymavlink message and the
+time it was received (seconds on the caller's clock: wall time live, tlog time in a replay)
+and updates plain dataclasses the widgets read. Positions are shown in the paper's frame
+(x north, y east, z up = altitude): every NED value is converted with
+:mod:`flightcore.frames` on the way in.
+
+Per vehicle (sysid 1..250): role from the leader's sysid, armed / flight mode from
+HEARTBEAT (``custom_mode`` is the companion's flight state, docs/protocol.md), failsafe from
+HEARTBEAT ``system_status`` CRITICAL / EMERGENCY, position from LOCAL_POSITION_NED, heading
+and tilt from ATTITUDE, the active target (slot + CM reference) from
+POSITION_TARGET_LOCAL_NED, link quality from sequence-number gaps, parameter echoes from
+PARAM_VALUE. STATUSTEXT (chunks reassembled) and COMMAND_ACK go to the event log; the
+radio's RADIO_STATUS (sysid 51) is kept as is. Coordination and CM error are sampled on the
+fleet's simulated clock (``time_boot_ms``) for the plots.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightcore import frames, metrics
+from mavio.link import GCS_SYSID, RADIO_SYSID, mavlink2 as mav
+
+from .linkstats import LinkStats
+
+MODE_NAMES = {0: "DISARMED", 1: "ARMED", 2: "FLYING", 3: "LANDING"}  # companion FlightState
+FAILSAFE_STATES = (mav.MAV_STATE_CRITICAL, mav.MAV_STATE_EMERGENCY)
+COMMAND_NAMES = {mav.MAV_CMD_COMPONENT_ARM_DISARM: "ARM_DISARM", mav.MAV_CMD_NAV_TAKEOFF: "TAKEOFF",
+                 mav.MAV_CMD_NAV_LAND: "LAND"}
+SEVERITY_NAMES = {k: v.name.replace("MAV_SEVERITY_", "") for k, v in mav.enums["MAV_SEVERITY"].items()}
+STATUSTEXT_CHARS = 50
+MAX_VEHICLE_SYSID = 250
+SIM_CLOCK_RESET_S = 5.0  # a simulated clock jumping back this much starts a new run
+
+
+def _result_name(result: int) -> str:
+    e = mav.enums["MAV_RESULT"].get(result)
+    return e.name.replace("MAV_RESULT_", "") if e else str(result)
+
+
+@dataclass
+class Vehicle:
+    """One vehicle as last heard. Positions (x, y, alt) in metres, paper frame; angles rad."""
+
+    sysid: int
+    role: str = "follower"
+    armed: bool | None = None
+    mode: str = "?"
+    system_status: int | None = None
+    position: tuple[float, float, float] | None = None
+    velocity: tuple[float, float, float] | None = None
+    heading: float | None = None
+    tilt: float | None = None
+    target: tuple[float, float, float, float] | None = None  # x, y, alt, yaw
+    first_heard_s: float = 0.0
+    last_heard_s: float = 0.0
+    time_boot_s: float | None = None
+    params: dict = field(default_factory=dict)
+
+    @property
+    def failsafe(self) -> bool:
+        return self.system_status in FAILSAFE_STATES
+
+
+@dataclass(frozen=True)
+class Event:
+    """One line of the event log. ``kind``: status, ack, param, gcs, info."""
+
+    t_s: float
+    sysid: int
+    kind: str
+    severity: int
+    text: str
+
+
+@dataclass
+class ParamRequest:
+    """A PARAM_SET the console sent and what became of it."""
+
+    sysid: int
+    name: str
+    value: float
+    sent_s: float
+    status: str = "pending"  # pending, accepted, refused
+    attempts: int = 1
+    echo: float | None = None
+    reason: str = ""
+
+
+@dataclass
+class RadioInfo:
+    """The ground station's own radio as reported in RADIO_STATUS (docs/radio.md)."""
+
+    rssi: int = 255
+    remrssi: int = 255
+    txbuf: int = 100
+    rxerrors: int = 0
+    t_s: float | None = None
+
+
+class Series:
+    """Bounded, aligned time series for the plots: t (sim s), errors (m), headings (rad)."""
+
+    def __init__(self, maxlen: int):
+        self.maxlen = maxlen
+        self.t: deque = deque(maxlen=maxlen)
+        self.coordination_m: deque = deque(maxlen=maxlen)
+        self.cm_error_m: deque = deque(maxlen=maxlen)
+        self.heading: dict[int, deque] = {}
+
+    def append(self, t: float, coord: float, cm: float, headings: dict[int, float]) -> None:
+        self.t.append(t)
+        self.coordination_m.append(coord)
+        self.cm_error_m.append(cm)
+        for sysid, yaw in headings.items():
+            d = self.heading.get(sysid)
+            if d is None:  # a newcomer's history starts with NaN for the samples before it
+                d = self.heading[sysid] = deque([math.nan] * (len(self.t) - 1), maxlen=self.maxlen)
+            d.append(yaw)
+        for sysid, d in self.heading.items():
+            if sysid not in headings:
+                d.append(math.nan)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+class FleetModel:
+    """Everything the console shows, updated message by message.
+
+    ``leader_sysid``: the scenario's leader (a LEADER_SYSID echo updates it).
+    ``slots_xy``: (N, 2) scenario slots used for the coordination error until targets arrive.
+    ``sample_period_s``: simulated seconds between plot samples; ``history`` samples are kept.
+    """
+
+    def __init__(self, leader_sysid: int = 1, slots_xy: np.ndarray | None = None,
+                 sample_period_s: float = 0.2, history: int = 600, max_events: int = 500):
+        self.leader_sysid = leader_sysid
+        self.slots_xy = None if slots_xy is None else np.asarray(slots_xy, dtype=float)
+        self.sample_period_s = sample_period_s
+        self.history = history
+        self.max_events = max_events
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget everything heard (a replay seeking backwards starts again from here)."""
+        self.vehicles: dict[int, Vehicle] = {}
+        self.links = LinkStats()
+        self.events: deque[Event] = deque(maxlen=self.max_events)
+        self.params: dict[tuple[int, str], ParamRequest] = {}
+        self.acks: dict[tuple[int, int], tuple[int, float]] = {}  # (sysid, command) -> (result, t)
+        self.radio = RadioInfo()
+        self.series = Series(self.history)
+        self.sim_time_s: float | None = None
+        self.messages = 0
+        self.last_rx_s: float | None = None
+        self._next_sample_s: float | None = None
+        self._chunks: dict[tuple[int, int], list[str]] = {}
+        self.revision = 0  # bumped by every ingested message: widgets redraw only on change
+        self.events_total = 0  # events ever appended (the log shows those it has not yet)
+        self.epoch = getattr(self, "epoch", -1) + 1  # bumped by clear()
+        self.t0_s: float | None = None  # receive time of the first message
+
+    # ------------------------------------------------------------------ queries
+    def sorted_vehicles(self) -> list[Vehicle]:
+        return [self.vehicles[k] for k in sorted(self.vehicles)]
+
+    def age_s(self, sysid: int, now_s: float) -> float:
+        return max(0.0, now_s - self.vehicles[sysid].last_heard_s)
+
+    def is_stale(self, sysid: int, now_s: float, limit_s: float = 2.0) -> bool:
+        return self.age_s(sysid, now_s) > limit_s
+
+    def link_quality(self, sysid: int) -> float | None:
+        return self.links.quality(sysid)
+
+    def leader(self) -> Vehicle | None:
+        return self.vehicles.get(self.leader_sysid)
+
+    def cm_reference(self) -> tuple[float, float] | None:
+        """Mean of the vehicles' targets (their slots are centred on the CM reference)."""
+        tg = [v.target for v in self.vehicles.values() if v.target is not None]
+        if not tg:
+            return None
+        return float(np.mean([t[0] for t in tg])), float(np.mean([t[1] for t in tg]))
+
+    def centre_of_mass(self) -> tuple[float, float] | None:
+        ps = [v.position for v in self.vehicles.values() if v.position is not None]
+        if not ps:
+            return None
+        return float(np.mean([p[0] for p in ps])), float(np.mean([p[1] for p in ps]))
+
+    def errors(self) -> tuple[float, float]:
+        """(coordination error m, CM error m) now; NaN where unknown."""
+        vs = [v for v in self.sorted_vehicles() if v.position is not None]
+        if len(vs) < 1:
+            return math.nan, math.nan
+        pos = np.array([v.position[:2] for v in vs])
+        with_t = [v for v in vs if v.target is not None]
+        if len(with_t) == len(vs):
+            slots = np.array([v.target[:2] for v in vs])
+            cm_err = float(np.hypot(*(pos.mean(axis=0) - slots.mean(axis=0))))
+        elif self.slots_xy is not None and all(v.sysid <= len(self.slots_xy) for v in vs):
+            slots = self.slots_xy[[v.sysid - 1 for v in vs]]
+            cm_err = math.nan
+        else:
+            return math.nan, math.nan
+        coord = float(metrics.coordination_error(pos, slots)) if len(vs) > 1 else 0.0
+        return coord, cm_err
+
+    # ------------------------------------------------------------------ commands sent
+    def expect_param(self, sysid: int, name: str, value: float, t_s: float) -> None:
+        self.params[(sysid, name)] = ParamRequest(sysid, name, float(value), t_s)
+
+    def log(self, t_s: float, text: str, sysid: int = GCS_SYSID, kind: str = "gcs",
+            severity: int = mav.MAV_SEVERITY_INFO) -> None:
+        if self.t0_s is None:
+            self.t0_s = t_s
+        self._event(Event(t_s, sysid, kind, severity, text))
+
+    def _event(self, ev: Event) -> None:
+        self.events.append(ev)
+        self.events_total += 1
+        self.revision += 1
+
+    def new_events(self, seen_total: int) -> list[Event]:
+        """Events appended after the first ``seen_total`` (at most the ones still kept)."""
+        k = min(len(self.events), self.events_total - seen_total)
+        return list(self.events)[len(self.events) - k:] if k > 0 else []
+
+    # ------------------------------------------------------------------ ingest
+    def ingest_many(self, items) -> None:
+        for t_s, msg in items:
+            self.ingest(msg, t_s)
+
+    def ingest(self, msg, t_s: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        self.messages += 1
+        self.revision += 1
+        self.last_rx_s = t_s
+        if self.t0_s is None:
+            self.t0_s = t_s
+        if sysid == RADIO_SYSID and kind == "RADIO_STATUS":
+            self.radio = RadioInfo(msg.rssi, msg.remrssi, msg.txbuf, msg.rxerrors, t_s)
+            return
+        if sysid == GCS_SYSID:  # our own commands, seen when replaying a console tlog
+            if kind not in ("HEARTBEAT", "MANUAL_CONTROL"):
+                self.log(t_s, f"sent {_describe_sent(msg)}")
+            return
+        if not 1 <= sysid <= MAX_VEHICLE_SYSID:
+            return
+        self.links.on_frame(sysid, compid, msg.get_seq())
+        v = self.vehicles.get(sysid)
+        if v is None:
+            v = self.vehicles[sysid] = Vehicle(sysid, role=self._role(sysid), first_heard_s=t_s)
+        v.last_heard_s = t_s
+        handler = _HANDLERS.get(kind)
+        if handler is not None:
+            handler(self, v, msg, t_s)
+
+    def _role(self, sysid: int) -> str:
+        return "leader" if sysid == self.leader_sysid else "follower"
+
+    def set_leader(self, sysid: int) -> None:
+        self.leader_sysid = sysid
+        for v in self.vehicles.values():
+            v.role = self._role(v.sysid)
+
+    def _clock(self, v: Vehicle, time_boot_ms: int, t_s: float) -> None:
+        tb = time_boot_ms / 1000.0
+        v.time_boot_s = tb
+        if v.sysid != self.leader_sysid and self.leader_sysid in self.vehicles:
+            return  # the leader's clock drives the plots once it is heard
+        if self.sim_time_s is not None and tb < self.sim_time_s - SIM_CLOCK_RESET_S:
+            self.series = Series(self.history)  # a new run: the clock went back
+            self._next_sample_s = None
+        if self.sim_time_s is None or tb > self.sim_time_s or tb < self.sim_time_s - SIM_CLOCK_RESET_S:
+            self.sim_time_s = tb
+        if self._next_sample_s is None:
+            self._next_sample_s = tb
+        if tb >= self._next_sample_s:
+            self._sample(tb)
+            self._next_sample_s = tb + self.sample_period_s
+
+    def _sample(self, t: float) -> None:
+        coord, cm = self.errors()
+        headings = {s: (v.heading if v.heading is not None else math.nan) for s, v in self.vehicles.items()}
+        self.series.append(t, coord, cm, headings)
+
+    # ------------------------------------------------------------------ per message
+    def _on_heartbeat(self, v, m, t_s):
+        v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        v.mode = MODE_NAMES.get(m.custom_mode, str(m.custom_mode))
+        was = v.failsafe
+        v.system_status = m.system_status
+        if v.failsafe and not was:
+            self.log(t_s, f"vehicle {v.sysid} in FAILSAFE ({_state_name(m.system_status)})", v.sysid,
+                     "info", mav.MAV_SEVERITY_CRITICAL)
+        elif was and not v.failsafe:
+            self.log(t_s, f"vehicle {v.sysid} left failsafe ({_state_name(m.system_status)})", v.sysid, "info")
+
+    def _on_local_position(self, v, m, t_s):
+        v.position = frames.position_ned_to_paper(m.x, m.y, m.z)
+        v.velocity = frames.velocity_ned_to_paper(m.vx, m.vy, m.vz)
+        self._clock(v, m.time_boot_ms, t_s)
+
+    def _on_attitude(self, v, m, t_s):
+        v.heading = m.yaw
+        v.tilt = math.acos(max(-1.0, min(1.0, math.cos(m.roll) * math.cos(m.pitch))))
+        self._clock(v, m.time_boot_ms, t_s)
+
+    def _on_target(self, v, m, t_s):
+        x, y, alt = frames.position_ned_to_paper(m.x, m.y, m.z)
+        v.target = (x, y, alt, m.yaw)
+
+    def _on_statustext(self, v, m, t_s):
+        text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
+        text = text.rstrip("\x00")
+        chunk_id = getattr(m, "id", 0) or 0
+        if chunk_id:
+            parts = self._chunks.setdefault((v.sysid, chunk_id), [])
+            parts.append(text)
+            if len(text) >= STATUSTEXT_CHARS:
+                return  # more chunks follow
+            text = "".join(self._chunks.pop((v.sysid, chunk_id)))
+        self._event(Event(t_s, v.sysid, "status", m.severity, text))
+        for (sysid, name), req in self.params.items():
+            if sysid == v.sysid and text.startswith(f"{name} refused"):
+                req.status, req.reason = "refused", text
+
+    def _on_ack(self, v, m, t_s):
+        name = COMMAND_NAMES.get(m.command, str(m.command))
+        self.acks[(v.sysid, m.command)] = (m.result, t_s)
+        sev = mav.MAV_SEVERITY_INFO if m.result == mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_WARNING
+        self._event(Event(t_s, v.sysid, "ack", sev, f"{name}: {_result_name(m.result)}"))
+
+    def _on_param_value(self, v, m, t_s):
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        v.params[name] = float(m.param_value)
+        if name == "LEADER_SYSID" and v.sysid == self.leader_sysid and int(m.param_value) != self.leader_sysid:
+            self.set_leader(int(m.param_value))
+        req = self.params.get((v.sysid, name))
+        if req is not None and req.status != "accepted":
+            req.echo = float(m.param_value)
+            if abs(req.echo - req.value) <= 1e-6 * max(1.0, abs(req.value)):
+                req.status, req.reason = "accepted", ""
+            else:
+                req.status = "refused"
+                req.reason = req.reason or f"{name} echoed {req.echo:g}, not {req.value:g}"
+
+
+def _state_name(state: int) -> str:
+    e = mav.enums["MAV_STATE"].get(state)
+    return e.name.replace("MAV_STATE_", "") if e else str(state)
+
+
+def _describe_sent(m) -> str:
+    kind = m.get_type()
+    if kind == "COMMAND_LONG":
+        return f"{COMMAND_NAMES.get(m.command, m.command)} -> {m.target_system} (p1={m.param1:g})"
+    if kind == "PARAM_SET":
+        pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode("ascii", "replace")
+        return f"PARAM_SET {pid.rstrip(chr(0))}={m.param_value:g} -> {m.target_system}"
+    if kind == "SET_POSITION_TARGET_LOCAL_NED":
+        return f"target -> {m.target_system} (x={m.x:g}, y={m.y:g}, z={m.z:g}, yaw={m.yaw:.3f}, mask={m.type_mask})"
+    return kind
+
+
+_HANDLERS = {
+    "HEARTBEAT": FleetModel._on_heartbeat,
+    "LOCAL_POSITION_NED": FleetModel._on_local_position,
+    "ATTITUDE": FleetModel._on_attitude,
+    "POSITION_TARGET_LOCAL_NED": FleetModel._on_target,
+    "STATUSTEXT": FleetModel._on_statustext,
+    "COMMAND_ACK": FleetModel._on_ack,
+    "PARAM_VALUE": FleetModel._on_param_value,
+}

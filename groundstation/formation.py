@@ -1,0 +1,190 @@
+"""Formation changes: the verdict before sending, and the PARAM_SETs that make the change.
+
+A change is the six formation parameters of docs/parameters.md. :func:`check` applies them
+to the console's scenario as ``--set`` overrides and resolves it with flightcore (shape
+consistency, slot separation, topology stability); a :class:`~flightcore.errors.FormationError`
+becomes a refusing :class:`Verdict` that names the reason. Each companion refuses any
+PARAM_SET after which its own formation would not resolve, and the console sends one
+parameter at a time, so :func:`plan` also finds an order in which every intermediate
+formation resolves (a search over the subsets of changed parameters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from flightcore import graphs, scenario as scen, shapes
+from flightcore.errors import (ConfigError, FormationError, InconsistentFormation, SeparationError,
+                               UnstableTopology)
+
+#: PARAM name -> scenario key, in the order the console tries them
+PARAM_KEYS = {
+    "FORM_SHAPE": "formation.shape",
+    "FORM_RADIUS": "formation.radius",
+    "FORM_SPACING": "formation.spacing",
+    "TOPO_KIND": "topology.kind",
+    "TOPO_NORM": "law.normalise_consensus",
+    "CONS_GAIN": "law.consensus_gain",
+}
+
+_ERROR_LABELS = ((InconsistentFormation, "inconsistent formation"), (UnstableTopology, "unstable topology"),
+                 (SeparationError, "slots too close"), (ConfigError, "invalid"))
+
+
+@dataclass(frozen=True)
+class FormationSettings:
+    """The formation parameters the console can change (metres, unitless gain)."""
+
+    shape: str = "triangle"
+    radius_m: float = 1.0
+    spacing_m: float = 1.0
+    topology: str = "cyclic"
+    normalise: bool = False
+    consensus_gain: float = 1.0
+
+    @classmethod
+    def from_scenario(cls, sc: scen.Scenario) -> "FormationSettings":
+        return cls(sc.formation.shape, sc.formation.radius, sc.formation.spacing, sc.topology.kind,
+                   bool(sc.law.normalise_consensus), sc.law.consensus_gain)
+
+    def param_values(self) -> dict[str, float]:
+        """PARAM name -> the REAL32 value a companion expects (indices for the enumerations)."""
+        return {"FORM_SHAPE": float(shapes.SHAPES.index(self.shape)), "FORM_RADIUS": float(self.radius_m),
+                "FORM_SPACING": float(self.spacing_m), "TOPO_KIND": float(graphs.TOPOLOGY_KINDS.index(self.topology)),
+                "TOPO_NORM": 1.0 if self.normalise else 0.0, "CONS_GAIN": float(self.consensus_gain)}
+
+    def with_param(self, name: str, value: float) -> "FormationSettings":
+        """These settings with one PARAM value (as echoed by a companion) applied."""
+        if not math.isfinite(value):
+            return self
+        if name == "FORM_SHAPE" and 0 <= int(value) < len(shapes.SHAPES):
+            return dataclasses.replace(self, shape=shapes.SHAPES[int(value)])
+        if name == "TOPO_KIND" and 0 <= int(value) < len(graphs.TOPOLOGY_KINDS):
+            return dataclasses.replace(self, topology=graphs.TOPOLOGY_KINDS[int(value)])
+        if name == "FORM_RADIUS":
+            return dataclasses.replace(self, radius_m=float(value))
+        if name == "FORM_SPACING":
+            return dataclasses.replace(self, spacing_m=float(value))
+        if name == "TOPO_NORM":
+            return dataclasses.replace(self, normalise=bool(value))
+        if name == "CONS_GAIN":
+            return dataclasses.replace(self, consensus_gain=float(value))
+        return self
+
+    def overrides(self) -> list[str]:
+        return [f'formation.shape="{self.shape}"', f"formation.radius={self.radius_m!r}",
+                f"formation.spacing={self.spacing_m!r}", f"topology.kind=\"{self.topology}\"",
+                f"law.normalise_consensus={'true' if self.normalise else 'false'}",
+                f"law.consensus_gain={self.consensus_gain!r}"]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Whether a formation resolves; ``text`` says why (stability reason or the error)."""
+
+    ok: bool
+    text: str
+    settling_s: float = math.inf
+
+
+@dataclass(frozen=True)
+class FormationContext:
+    """What the verdict is computed against: the console's scenario and the fleet size."""
+
+    scenario: str = "paper-cyclic"
+    overrides: tuple[str, ...] = ()
+    vehicles: int | None = None  # None: the scenario's count
+
+    def all_overrides(self, settings: FormationSettings) -> list[str]:
+        out = list(self.overrides)
+        if self.vehicles is not None:
+            out.append(f"vehicles.count={self.vehicles}")
+        return out + settings.overrides()
+
+    def base(self) -> FormationSettings:
+        sc = scen.load(self.scenario, list(self.overrides))
+        return FormationSettings.from_scenario(sc)
+
+
+def check(ctx: FormationContext, settings: FormationSettings) -> Verdict:
+    """Resolve the scenario with ``settings``; never raises for a user's bad choice."""
+    try:
+        mission = scen.load(ctx.scenario, ctx.all_overrides(settings)).resolve()
+    except FormationError as exc:
+        label = next((lab for cls, lab in _ERROR_LABELS if isinstance(exc, cls)), "refused")
+        return Verdict(False, f"{label}: {exc}")
+    n = mission.n
+    shape = f"{settings.shape} of {n}"
+    return Verdict(True, f"consistent {shape}; {mission.stability.reason}", mission.stability.settling_time_s)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The verdict on the target settings and, if it is ok, the PARAM_SETs in a safe order."""
+
+    verdict: Verdict
+    sets: tuple[tuple[str, float], ...] = ()
+    note: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict.ok and bool(self.sets)
+
+
+def plan(ctx: FormationContext, current: FormationSettings, target: FormationSettings) -> Plan:
+    """PARAM_SETs taking every vehicle from ``current`` to ``target`` one parameter at a time,
+    each intermediate formation resolving; nothing to send when the verdict refuses."""
+    verdict = check(ctx, target)
+    if not verdict.ok:
+        return Plan(verdict, (), "nothing sent")
+    now, want = current.param_values(), target.param_values()
+    changed = [k for k in PARAM_KEYS if now[k] != want[k]]
+    if not changed:
+        return Plan(verdict, (), "no parameter changes")
+    order = _safe_order(ctx, current, target, changed)
+    if order is None:
+        return Plan(Verdict(False, f"{verdict.text}; but no order of single-parameter changes keeps every "
+                                   f"intermediate formation valid: change {', '.join(changed)} in smaller steps"),
+                    (), "nothing sent")
+    return Plan(verdict, tuple((k, want[k]) for k in order), f"order {' > '.join(order)}")
+
+
+def _apply(settings: FormationSettings, names, want: dict) -> FormationSettings:
+    for k in names:
+        settings = settings.with_param(k, want[k])
+    return settings
+
+
+def _safe_order(ctx, current, target, changed) -> list[str] | None:
+    """Depth-first over subsets of ``changed``: each prefix must resolve. Memoised."""
+    want = target.param_values()
+    ok_cache: dict[frozenset, bool] = {frozenset(changed): True}
+
+    def valid(done: frozenset) -> bool:
+        if done not in ok_cache:
+            ok_cache[done] = check(ctx, _apply(current, sorted(done, key=list(PARAM_KEYS).index), want)).ok
+        return ok_cache[done]
+
+    dead: set[frozenset] = set()
+
+    def search(done: frozenset, path: list[str]) -> list[str] | None:
+        if len(done) == len(changed):
+            return path
+        for k in changed:
+            if k in done:
+                continue
+            nxt = done | {k}
+            if nxt in dead or not valid(nxt):
+                continue
+            got = search(nxt, path + [k])
+            if got is not None:
+                return got
+            dead.add(nxt)
+        return None
+
+    return search(frozenset(), [])
+
+
+__all__ = ["PARAM_KEYS", "FormationSettings", "FormationContext", "Verdict", "Plan", "check", "plan"]

@@ -1,0 +1,6 @@
+"""Screens compose widgets and route their messages to the app; they hold no state."""
+
+from .help import HelpScreen
+from .main import MainScreen, ReplayScreen
+
+__all__ = ["HelpScreen", "MainScreen", "ReplayScreen"]

@@ -1,0 +1,218 @@
+"""Starting and stopping the SITL stack (``sim-bridge up``) from the ground station.
+
+:class:`SitlStack` runs ``sim-bridge up`` in its own session (so its process group can be
+signalled as a whole) with a parent-death signal (so it cannot outlive a killed ground
+station), its output in a log file. :meth:`SitlStack.stop` sends SIGTERM to the group, then
+SIGKILL after a timeout, and finally kills any process still alive that the launcher listed
+in ``endpoints.json`` (the launcher starts each child in a session of its own). Use it as a
+context manager, or call ``stop()`` in a ``finally``.
+
+MAVLink 2 signing: ``sim-bridge up`` signs every link by default. With ``signing`` (the
+default) the stack is given ``--key KEY`` where KEY is ``key_path`` or, if None, a fresh key
+written to ``OUT/signing.key`` (mode 0600) before the stack starts, so the ground station
+holds the run's key from the first frame (:meth:`SitlStack.key`). ``signing=False`` passes
+``--no-signing``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HOST = "127.0.0.1"
+DEFAULT_GCS_PORT = 14550
+PR_SET_PDEATHSIG = 1
+STOP_TIMEOUT_S = 20.0  # the launcher stops the bridge (which writes its files) then the companions
+
+
+def udp_port_free(port: int, host: str = HOST) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((host, port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_udp_port(preferred: int = DEFAULT_GCS_PORT, host: str = HOST) -> int:
+    """``preferred`` if nobody listens on it, else a port the OS picks."""
+    if preferred and udp_port_free(preferred, host):
+        return preferred
+    return pick_udp_port(host)
+
+
+def pick_udp_port(host: str = HOST) -> int:
+    """A UDP port nobody uses now, picked by the OS."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((host, 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def default_command() -> list[str]:
+    """``sim-bridge up`` run by this interpreter."""
+    return [sys.executable, "-m", "sim_bridge.cli", "up"]
+
+
+def _set_pdeathsig() -> None:  # in the child, between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:  # pragma: no cover - not glibc
+        pass
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return not stat.parent.exists()
+
+
+@dataclass
+class SitlStack:
+    """``sim-bridge up`` with the ground station at ``udpout:127.0.0.1:gcs_port``.
+
+    ``duration_s`` None: the scenario's. ``sets``: ``--set KEY=VALUE`` overrides.
+    ``command``: the program to run instead of ``sim-bridge up`` (tests use a fake)."""
+
+    vehicles: int
+    scenario: str
+    out: Path
+    gcs_port: int
+    lockstep: bool = False
+    duration_s: float | None = None
+    sets: tuple[str, ...] = ()
+    command: list[str] | None = None
+    signing: bool = True
+    key_path: Path | None = None
+    proc: subprocess.Popen | None = field(default=None, init=False)
+    log_path: Path | None = field(default=None, init=False)
+
+    @property
+    def gcs_url(self) -> str:
+        """Where the GCS listens: the stack sends to it and takes replies from it."""
+        return f"udpin:{HOST}:{self.gcs_port}"
+
+    def argv(self) -> list[str]:
+        cmd = list(self.command) if self.command else default_command()
+        cmd += ["--vehicles", str(self.vehicles), "--scenario", self.scenario,
+                "--lockstep" if self.lockstep else "--realtime", "--out", str(self.out),
+                "--gcs-url", f"udpout:{HOST}:{self.gcs_port}"]
+        if self.duration_s is not None:
+            cmd += ["--duration", repr(float(self.duration_s))]
+        for kv in self.sets:
+            cmd += ["--set", kv]
+        if not self.signing:
+            cmd += ["--no-signing"]
+        elif self.key_path is not None:
+            cmd += ["--key", str(self.key_path)]
+        return cmd
+
+    def ensure_key(self) -> Path | None:
+        """The run's key file (written now if the stack is to sign and none was given)."""
+        if self.signing and self.key_path is None:
+            from mavio.signing import keygen
+
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.key_path = keygen(self.out / "signing.key", force=True).resolve()
+        return self.key_path if self.signing else None
+
+    def key(self) -> bytes | None:
+        """The 32-byte signing key of the run, or None without signing."""
+        path = self.ensure_key()
+        if path is None:
+            return None
+        from mavio.signing import load_key
+
+        return load_key(path)
+
+    def start(self) -> "SitlStack":
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ensure_key()
+        self.log_path = self.out / "sim-bridge-up.log"
+        with open(self.log_path, "wb") as log:
+            log.write(f"$ {shlex.join(self.argv())}\n".encode())
+            log.flush()
+            self.proc = subprocess.Popen(
+                self.argv(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
+                preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+        return self
+
+    def poll(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def wait(self, timeout_s: float) -> int | None:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def recorded_pids(self) -> list[int]:
+        ep = self.out / "endpoints.json"
+        try:
+            return [int(r["pid"]) for r in json.loads(ep.read_text()) if r.get("pid")]
+        except (OSError, ValueError, KeyError, TypeError):
+            return []
+
+    def tail(self, lines: int = 15) -> str:
+        if self.log_path is None or not self.log_path.exists():
+            return ""
+        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
+        """Stop the stack and everything it started; returns the launcher's exit status."""
+        if self.proc is None:
+            return None
+        p = self.proc
+        if p.poll() is None:
+            _killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                _killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+        deadline = time.monotonic() + 5.0
+        for pid in self.recorded_pids():
+            while alive(pid) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if alive(pid):
+                _killpg(pid, signal.SIGKILL)
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                end = time.monotonic() + 2.0
+                while alive(pid) and time.monotonic() < end:
+                    time.sleep(0.02)
+        return p.returncode
+
+    def __enter__(self) -> "SitlStack":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _killpg(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass

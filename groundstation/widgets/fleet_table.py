@@ -1,0 +1,85 @@
+"""FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rich.text import Text
+from textual.message import Message
+from textual.widgets import DataTable
+
+from ..fleet import FleetModel, Vehicle
+
+COLUMNS = (("sysid", "sysid"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
+           ("alt", "alt m"), ("hdg", "hdg deg"), ("tilt", "tilt deg"), ("link", "link %"), ("age", "age s"),
+           ("fs", "failsafe"))
+STALE_STYLE = "bold red"
+
+
+def _num(v: float | None, fmt: str = "{:+.2f}") -> str:
+    return "-" if v is None or not math.isfinite(v) else fmt.format(v)
+
+
+def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> list[Text]:
+    """The row of ``v`` as styled cells, in the order of :data:`COLUMNS`."""
+    stale = model.is_stale(v.sysid, now_s, stale_s)
+    pos = v.position or (None, None, None)
+    armed = "-" if v.armed is None else ("ARMED" if v.armed else "safe")
+    q = model.link_quality(v.sysid)
+    values = [str(v.sysid), v.role, f"{armed}/{v.mode}", _num(pos[0]), _num(pos[1]), _num(pos[2]),
+              _num(None if v.heading is None else math.degrees(v.heading), "{:+.1f}"),
+              _num(None if v.tilt is None else math.degrees(v.tilt), "{:.1f}"),
+              "-" if q is None else f"{100 * q:.0f}", f"{model.age_s(v.sysid, now_s):.1f}",
+              "FAILSAFE" if v.failsafe else "ok"]
+    base = STALE_STYLE if stale else ("bold" if v.role == "leader" else "")
+    cells = [Text(s, style=base) for s in values]
+    if v.failsafe:
+        cells[-1] = Text("FAILSAFE", style="bold white on red")
+    return cells
+
+
+class FleetTable(DataTable):
+    """The fleet, one row per sysid; the cursor row is the vehicle per-vehicle keys act on."""
+
+    DEFAULT_CSS = """
+    FleetTable { height: 1fr; }
+    """
+
+    @dataclass
+    class VehicleSelected(Message):
+        sysid: int
+
+    def __init__(self, stale_s: float = 2.0, **kw):
+        super().__init__(cursor_type="row", zebra_stripes=False, **kw)
+        self.stale_s = stale_s
+        self._shown: dict[int, list[str]] = {}
+
+    def on_mount(self) -> None:
+        for key, label in COLUMNS:
+            self.add_column(label, key=key)
+        self.border_title = "fleet"
+
+    def show(self, model: FleetModel, now_s: float) -> None:
+        """Add rows for new vehicles and update the cells that changed."""
+        if not model.vehicles and self._shown:
+            self.clear()
+            self._shown.clear()
+        for v in model.sorted_vehicles():
+            cells = row_cells(model, v, now_s, self.stale_s)
+            sig = [f"{c.plain}|{c.style}" for c in cells]
+            key = str(v.sysid)
+            if v.sysid not in self._shown:
+                self.add_row(*cells, key=key)
+                if len(self._shown) == 0:
+                    self.post_message(self.VehicleSelected(v.sysid))
+            else:
+                old = self._shown[v.sysid]
+                for (col, _), c, s_new, s_old in zip(COLUMNS, cells, sig, old):
+                    if s_new != s_old:
+                        self.update_cell(key, col, c)
+            self._shown[v.sysid] = sig
+
+    def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        if event.row_key is not None and event.row_key.value is not None:
+            self.post_message(self.VehicleSelected(int(event.row_key.value)))

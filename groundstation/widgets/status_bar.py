@@ -1,0 +1,53 @@
+"""StatusBar: source, simulated time, message count, radio, tlog and replay state in one line."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rich.text import Text
+from textual.widgets import Static
+
+from ..fleet import FleetModel
+
+
+@dataclass(frozen=True)
+class SourceState:
+    """What the status bar says about the source (filled in by the app)."""
+
+    label: str
+    tlog: str | None = None
+    replay_pos_s: float | None = None
+    replay_len_s: float | None = None
+    speed: float | None = None
+    paused: bool = False
+    ended: bool = False
+
+
+def status_text(model: FleetModel, src: SourceState) -> Text:
+    sim = "-" if model.sim_time_s is None else f"{model.sim_time_s:.1f}"
+    t = Text()
+    t.append(f" {src.label} ", style="bold reverse")
+    if src.replay_pos_s is not None:
+        state = "ENDED" if src.ended else ("PAUSED" if src.paused else f"x{src.speed:g}")
+        t.append(f" {src.replay_pos_s:.1f}/{src.replay_len_s:.1f} s {state} ", style="bold yellow")
+    t.append(f" sim {sim} s  msgs {model.messages}  vehicles {len(model.vehicles)}  leader {model.leader_sysid}")
+    r = model.radio
+    if r.t_s is not None:
+        t.append(f"  radio rssi {r.rssi} rem {r.remrssi} txbuf {r.txbuf}% rxerr {r.rxerrors}")
+    if src.tlog:
+        t.append(f"  tlog {src.tlog}", style="dim")
+    return t
+
+
+class StatusBar(Static):
+    DEFAULT_CSS = """
+    StatusBar { height: 1; background: $panel; }
+    """
+
+    _shown: str | None = None
+
+    def show(self, model: FleetModel, src: SourceState) -> None:
+        text = status_text(model, src)
+        if text.markup != self._shown:  # one line: no layout needed
+            self._shown = text.markup
+            self.update(text, layout=False)

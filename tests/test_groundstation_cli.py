@@ -1,0 +1,103 @@
+"""``groundstation`` on the command line: bad flags exit 2 naming the value, replay
+--exit-at-end exits 0, and a smoke test in a real terminal (tmux) when tmux is present."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from groundstation.cli import main
+from groundstation.synthetic import SyntheticFleet, write_tlog
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--sitl", "0"], "0 vehicles"),
+    (["--sitl", "many"], "'many'"),
+    (["--connect", "bogus:xyz"], "bogus:xyz"),
+    (["--scenario", "no-such-scenario"], "no-such-scenario"),
+    (["--sitl", "4"], "vehicles.count=3, got 4"),
+    (["replay", "/no/such.tlog"], "/no/such.tlog"),
+    (["replay", "x.tlog", "--speed", "-2"], "'-2'"),
+    (["experiment", "yaw", "--duration", "abc"], "'abc'"),
+    (["experiment", "yaw", "--profile", "/no/profile.csv"], "/no/profile.csv"),
+    (["experiment", "yaw", "--from-tlog", "/no/run.tlog"], "/no/run.tlog"),
+    (["experiment", "roll"], "'roll'"),
+    (["--key", "/no/key.file"], "/no/key.file"),
+    (["--no-signing"], "--no-signing"),
+])
+def test_bad_flags_exit_2_naming_the_value(argv, needle, capsys):
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's own errors
+        rc = exc.code
+    assert rc == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_bad_profile_csv_names_the_line(tmp_path, capsys):
+    f = tmp_path / "bad.csv"
+    f.write_text("t,yaw_ref\n0,0.5\n20,half\n")
+    assert main(["experiment", "yaw", "--profile", str(f)]) == 2
+    assert "line 3" in capsys.readouterr().err
+
+
+def test_keygen_writes_a_private_key_and_refuses_to_overwrite(tmp_path, capsys):
+    key = tmp_path / "gcs.key"
+    assert main(["keygen", str(key)]) == 0
+    text = key.read_text().strip()
+    assert len(text) == 64 and int(text, 16) >= 0 and key.stat().st_mode & 0o777 == 0o600
+    assert main(["keygen", str(key)]) == 2 and "exists" in capsys.readouterr().err
+    assert main(["keygen", str(key), "--force"]) == 0 and key.read_text().strip() != text
+
+
+def test_replay_exit_at_end_exits_0(tmp_path):
+    path = tmp_path / "run.tlog"
+    write_tlog(path, SyntheticFleet(3), 10.0)
+    start = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "groundstation.cli", "replay", str(path), "--speed", "20",
+                        "--exit-at-end", "--headless"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert time.monotonic() - start < 30
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+def test_real_terminal_smoke_under_tmux(tmp_path):
+    """The console in a real 120x40 terminal: it draws the panels and quits on q."""
+    path = tmp_path / "run.tlog"
+    write_tlog(path, SyntheticFleet(3), 30.0)
+    session = f"gcs-test-{time.monotonic_ns()}"
+    cmd = f"{sys.executable} -m groundstation.cli replay {path} --speed 2; echo EXITED=$? > {tmp_path}/rc"
+    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "120", "-y", "40", "-c", str(ROOT), cmd],
+                   check=True)
+    try:
+        screen = ""
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], capture_output=True,
+                                    text=True).stdout
+            if "follower" in screen and "replay" in screen:
+                break
+            time.sleep(0.3)
+        assert "fleet" in screen and "formation" in screen and "follower" in screen, screen
+        subprocess.run(["tmux", "send-keys", "-t", session, "f1"], check=True)
+        time.sleep(1.0)
+        help_screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], capture_output=True,
+                                     text=True).stdout
+        assert "Ground station keys" in help_screen
+        subprocess.run(["tmux", "send-keys", "-t", session, "Escape"], check=True)
+        time.sleep(0.5)
+        subprocess.run(["tmux", "send-keys", "-t", session, "q"], check=True)
+        rc_file = tmp_path / "rc"
+        end = time.monotonic() + 15
+        while not rc_file.exists() and time.monotonic() < end:
+            time.sleep(0.2)
+        assert rc_file.read_text().strip() == "EXITED=0"
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)

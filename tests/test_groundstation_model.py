@@ -1,0 +1,210 @@
+"""The console's pure parts: FleetModel, link quality, commands, formation plans, yaw
+profiles and metrics. No UI, no network."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from groundstation import commands
+from groundstation.experiment import analysis, profile
+from groundstation.fleet import FleetModel
+from groundstation.formation import FormationContext, FormationSettings, check, plan
+from groundstation.linkstats import StreamStats
+from groundstation.source import stamp
+from groundstation.synthetic import SyntheticFleet, write_tlog
+from mavio.tlog import TlogWriter
+
+
+def test_ned_is_converted_to_the_paper_frame_and_roles_follow_the_leader():
+    m = FleetModel(leader_sysid=2)
+    m.ingest(stamp(mav.MAVLink_local_position_ned_message(1500, 1.0, -2.0, -3.5, 0.1, 0.2, -0.3), 1), 10.0)
+    m.ingest(stamp(mav.MAVLink_local_position_ned_message(1500, 0.0, 0.0, -1.0, 0, 0, 0), 2), 10.0)
+    m.ingest(stamp(mav.MAVLink_attitude_message(1500, 0.3, 0.4, 1.2, 0, 0, 0), 1), 10.0)
+    m.ingest(stamp(mav.MAVLink_position_target_local_ned_message(
+        1500, 1, 2552, 4.0, 5.0, -1.5, 0, 0, 0, 0, 0, 0, 0.7, 0), 1), 10.0)
+    v = m.vehicles[1]
+    assert v.position == pytest.approx((1.0, -2.0, 3.5))  # altitude up
+    assert v.velocity == pytest.approx((0.1, 0.2, 0.3))
+    assert v.target == pytest.approx((4.0, 5.0, 1.5, 0.7))
+    assert v.heading == pytest.approx(1.2)
+    assert v.tilt == pytest.approx(math.acos(math.cos(0.3) * math.cos(0.4)), abs=1e-6)
+    assert (v.role, m.vehicles[2].role) == ("follower", "leader")
+    m.ingest(stamp(mav.MAVLink_param_value_message(b"LEADER_SYSID", 1.0, 9, 25, 24), 2), 11.0)
+    assert (m.vehicles[1].role, m.vehicles[2].role) == ("leader", "follower")
+
+
+def test_heartbeat_mode_armed_failsafe_and_age():
+    m = FleetModel()
+    hb = mav.MAVLink_heartbeat_message(2, 0, mav.MAV_MODE_FLAG_SAFETY_ARMED, 2, mav.MAV_STATE_ACTIVE, 3)
+    m.ingest(stamp(hb, 1), 100.0)
+    v = m.vehicles[1]
+    assert (v.armed, v.mode, v.failsafe) == (True, "FLYING", False)
+    m.ingest(stamp(mav.MAVLink_heartbeat_message(2, 0, 0, 3, mav.MAV_STATE_EMERGENCY, 3), 1), 101.0)
+    assert (v.armed, v.mode, v.failsafe) == (False, "LANDING", True)
+    assert m.age_s(1, 103.5) == pytest.approx(2.5) and m.is_stale(1, 103.5) and not m.is_stale(1, 102.9)
+    assert any("FAILSAFE (EMERGENCY)" in e.text for e in m.events)
+
+
+@pytest.mark.parametrize("seqs, lost", [([0, 1, 2, 3], 0), ([0, 2, 3], 1), ([250, 255, 0, 4], 7),
+                                        ([10, 9, 11], 0)])
+def test_sequence_gaps_count_lost_frames_across_the_wrap(seqs, lost):
+    s = StreamStats()
+    for q in seqs:
+        s.on_frame(q)
+    assert s.lost == lost
+    assert s.quality == pytest.approx(len(seqs) / (len(seqs) + lost))
+
+
+def test_link_quality_of_a_vehicle_from_its_stream():
+    m = FleetModel()
+    for k, seq in enumerate([0, 1, 2, 5, 6, 7, 8, 9]):  # 2 lost of 10
+        m.ingest(stamp(mav.MAVLink_attitude_message(k, 0, 0, 0, 0, 0, 0), 3, seq=seq), float(k))
+    assert m.link_quality(3) == pytest.approx(0.8)
+    assert m.link_quality(4) is None
+
+
+def test_statustext_chunks_are_reassembled_and_mark_refusals():
+    m = FleetModel()
+    m.expect_param(2, "TOPO_KIND", 2.0, 0.0)
+    text = "TOPO_KIND refused: complete topology of 6 vehicles with unit consensus gain 1 is unstable"
+    parts = [text[k:k + 50] for k in range(0, len(text), 50)]
+    for k, p in enumerate(parts):
+        m.ingest(stamp(mav.MAVLink_statustext_message(4, p.encode(), 7, k), 2), 1.0)
+    assert [e.text for e in m.events if e.kind == "status"] == [text]
+    m.ingest(stamp(mav.MAVLink_param_value_message(b"TOPO_KIND", 1.0, 9, 25, 4), 2), 1.1)
+    req = m.params[(2, "TOPO_KIND")]
+    assert req.status == "refused" and req.reason == text and req.echo == 1.0
+
+
+def test_param_echo_accepts_float32_rounding():
+    m = FleetModel()
+    m.expect_param(1, "FORM_SPACING", 1.2, 0.0)
+    m.ingest(stamp(mav.MAVLink_param_value_message(b"FORM_SPACING", 1.2, 9, 25, 2), 1), 0.5)
+    assert m.params[(1, "FORM_SPACING")].status == "accepted"
+
+
+def test_coordination_and_cm_error_from_targets():
+    m = FleetModel()
+    fleet = SyntheticFleet(3, wobble_m=0.0, cm=(2.0, 1.0))
+    for msg in fleet.messages_at(0.0, full=True):
+        m.ingest(msg, 0.0)
+    coord, cm = m.errors()
+    assert coord == pytest.approx(0.0, abs=1e-6) and cm == pytest.approx(0.0, abs=1e-6)
+    m.vehicles[1].position = (m.vehicles[1].position[0] + 0.3, m.vehicles[1].position[1], 1.0)
+    coord, cm = m.errors()
+    assert cm == pytest.approx(0.1, abs=1e-6)
+    assert coord > 0.1
+    assert m.cm_reference() == pytest.approx((2.0, 1.0), abs=1e-6)
+
+
+def test_series_are_sampled_on_the_simulated_clock():
+    m = FleetModel(sample_period_s=0.5)
+    fleet = SyntheticFleet(2)
+    for k in range(31):
+        for msg in fleet.messages_at(k / 10):
+            m.ingest(msg, 1000.0 + k)
+    assert list(m.series.t) == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
+    assert set(m.series.heading) == {1, 2}
+
+
+def test_commands_convert_paper_to_ned_and_mask_what_they_do_not_set():
+    wp = commands.cm_waypoint(1, 3.0, -2.0, 1.5, t_ms=1234)
+    assert (wp.x, wp.y, wp.z, wp.time_boot_ms) == (3.0, -2.0, -1.5, 1234)
+    assert wp.type_mask & commands.MASK_YAW and not wp.type_mask & (commands.MASK_X | commands.MASK_Z)
+    keep_alt = commands.cm_waypoint(1, 3.0, -2.0, None)
+    assert keep_alt.type_mask & commands.MASK_Z
+    hd = commands.heading(1, 4.0)
+    assert hd.yaw == pytest.approx(4.0 - 2 * math.pi) and commands.is_heading_command(hd)
+    assert hd.type_mask == 2559 and not commands.is_heading_command(wp)
+    assert commands.manual_control(1, 2.0).r == 1000 and commands.manual_control(1, -0.25).r == -250
+    arm = commands.arm(3)
+    assert (arm.command, arm.param1, arm.target_system, arm.target_component) == (400, 1.0, 3, 191)
+    assert commands.takeoff(2, 1.5).param7 == 1.5 and commands.land(2).command == 21
+
+
+def test_formation_plan_refuses_unstable_and_orders_a_safe_change():
+    ctx = FormationContext("paper-cyclic", (), 6)
+    cur = FormationSettings("polygon", 1.0, 1.0, "cyclic", False, 1.0)
+    bad = plan(ctx, cur, FormationSettings("polygon", 1.0, 1.0, "complete", False, 1.0))
+    assert not bad.ok and bad.sets == () and "unstable topology" in bad.verdict.text
+    good = plan(ctx, cur, FormationSettings("polygon", 1.5, 1.0, "complete", True, 1.0))
+    assert good.ok
+    names = [k for k, _ in good.sets]
+    assert set(names) == {"FORM_RADIUS", "TOPO_NORM", "TOPO_KIND"}
+    assert names.index("TOPO_NORM") < names.index("TOPO_KIND"), "complete before normalising is unstable"
+    assert not check(FormationContext("paper-cyclic"), FormationSettings(shape="triangle", radius_m=0.1)).ok
+
+
+def test_settings_round_trip_through_param_values():
+    s = FormationSettings("v", 2.0, 1.5, "star", True, 0.7)
+    back = FormationSettings()
+    for k, v in s.param_values().items():
+        back = back.with_param(k, v)
+    assert back == s
+
+
+def test_step_profile_and_holds():
+    p = profile.steps(100.0)
+    assert p.times == (0.0, 20.0, 40.0, 60.0, 80.0) and p.values == (0.5, -0.5, 0.5, -0.5, 0.5)
+    assert p.value_at(-1) is None and p.value_at(39.9) == -0.5
+    assert p.holds(100.0)[-1] == (80.0, 100.0, 0.5)
+
+
+def test_csv_profile_errors_name_the_file(tmp_path):
+    f = tmp_path / "p.csv"
+    f.write_text("t,yaw_ref\n0,0.1\n10,0.3\n")
+    assert profile.from_csv(f).values == (0.1, 0.3)
+    f.write_text("time,yaw\n0,1\n")
+    with pytest.raises(profile.ProfileError, match="p.csv"):
+        profile.from_csv(f)
+    with pytest.raises(profile.ProfileError, match="nope.csv"):
+        profile.from_csv(tmp_path / "nope.csv")
+
+
+def test_profile_from_a_console_tlog_integrates_the_yaw_stick(tmp_path):
+    """Absolute headings take their stamped sim time; stick messages are integrated."""
+    path = tmp_path / "console.tlog"
+    w = TlogWriter(path)
+    gcs = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    lead = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    t_wall = 1000.0
+    for k in range(0, 61):  # 6 s of leader broadcasts at 10 Hz, sim time 10.0 .. 16.0 s
+        t = 10.0 + k / 10
+        w.write(mav.MAVLink_attitude_message(int(t * 1000), 0, 0, 0.2, 0, 0, 0).pack(lead), t_wall + k / 10)
+        if k == 5:
+            w.write(commands.heading(1, 0.3, int(t * 1000)).pack(gcs), t_wall + k / 10)
+        if 20 <= k <= 30:  # full right stick for 1 s (11 frames at 10 Hz)
+            w.write(commands.manual_control(1, 1.0).pack(gcs), t_wall + k / 10 + 0.01)
+    w.close()
+    p = profile.from_tlog(path)
+    assert p.times[0] == pytest.approx(10.5) and p.values[0] == pytest.approx(0.3)
+    assert p.values[-1] == pytest.approx(0.3 + 1.0 * 0.5, abs=1e-6)  # 1 s at 0.5 rad/s
+    assert p.times[-1] == pytest.approx(13.01, abs=1e-6)
+
+
+def test_profile_from_tlog_without_commands_is_an_error(tmp_path):
+    path = tmp_path / "empty.tlog"
+    write_tlog(path, SyntheticFleet(2), 1.0)
+    with pytest.raises(profile.ProfileError, match="no heading command"):
+        profile.from_tlog(path)
+
+
+def test_lag_by_cross_correlation_finds_a_known_delay():
+    t = np.arange(0, 60, 0.1)
+    a = np.sign(np.sin(2 * np.pi * t / 20)) * 0.5
+    b = np.interp(t - 1.3, t, a, left=a[0])
+    assert analysis.xcorr_lag(t, a, b) == pytest.approx(1.3, abs=0.06)
+
+
+def test_analysis_checks_every_hold_end():
+    t = np.arange(0, 40, 0.1)
+    ref = np.where(t < 20, 0.5, -0.5)
+    leader = ref + 0.005
+    follower = leader - np.where(t < 20, 0.0, 0.05)
+    m = analysis.analyse(t, ref, leader, follower, [(0, 20, 0.5), (20, 40, -0.5)])
+    assert [h["ok"] for h in m["holds"]] == [True, False] and not m["pass"]
+    assert m["holds"][1]["follower_error_rad"] == pytest.approx(-0.05)

@@ -1,0 +1,92 @@
+"""Snapshots of the console's screens at 120 x 40 from synthetic fleets with frozen clocks.
+
+Regenerate after an intended change with ``pytest tests/test_groundstation_snapshots.py
+--snapshot-update`` and look at the SVGs (snapshot_report.html) before keeping them.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import common as mav
+from textual.widgets import Input, Select
+
+from groundstation.app import make_app
+from groundstation.source import ReplaySource
+from groundstation.synthetic import SyntheticFleet, write_tlog
+from groundstation.widgets import FormationPanel
+
+from gcs_support import loaded_source, settle, wait_until
+
+SIZE = (120, 40)
+
+
+def test_main_screen_three_vehicles(snap_compare):
+    src, fleet, n = loaded_source(3, seconds=8.0)
+    src.push(fleet.statustext(2, "neighbour 3 heard again", mav.MAV_SEVERITY_INFO))
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n + 1)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_stale_vehicle_and_failsafe(snap_compare):
+    src, fleet, n = loaded_source(3, seconds=6.0, silent_after={3: 3.0})
+    fleet.system_status[1] = mav.MAV_STATE_CRITICAL
+    extra = [m for m in fleet.messages_at(6.0, full=True) if m.get_srcSystem() == 2]
+    src.push_many([(src.t, m) for m in extra])
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n + len(extra))
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_formation_verdict_refuses_unstable_change(snap_compare):
+    src, _, n = loaded_source(6, seconds=4.0, fleet=SyntheticFleet(6, radius_m=1.5))
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+        panel = app.screen.query_one(FormationPanel)
+        panel.query_one("#fp-shape", Select).value = "polygon"
+        panel.query_one("#fp-topo", Select).value = "complete"
+        panel.query_one("#fp-gain", Input).value = "1"
+        await pilot.pause(0.1)
+        app.refresh_views()
+        await pilot.pause()
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_help_screen(snap_compare):
+    src, _, n = loaded_source(3, seconds=2.0)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+        await pilot.press("f1")
+        await pilot.pause(0.1)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_replay_screen_after_seek(snap_compare, tmp_path):
+    path = tmp_path / "synthetic.tlog"
+    write_tlog(path, SyntheticFleet(3), 20.0)
+    wall = [100.0]
+    src = ReplaySource(path, speed=1.0, wall=lambda: wall[0])  # frozen wall clock
+    app = make_app(src, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await pilot.pause(0.1)
+        await pilot.press("right")  # +10 s
+        await pilot.press("space")  # pause
+        await wait_until(pilot, lambda: app.model.sim_time_s is not None and app.model.sim_time_s >= 9.9,
+                         what="replay at 10 s")
+        await pilot.pause(0.2)
+        app.refresh_views()
+        await pilot.pause()
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
