@@ -57,7 +57,8 @@ class FleetTable(DataTable):
 
     def on_mount(self) -> None:
         for key, label in COLUMNS:
-            self.add_column(label, key=key)
+            # numbers such as "+10.25" must fit: a column is as wide as its label otherwise
+            self.add_column(label, key=key, width=max(len(label), 7))
         self.border_title = "fleet"
 
     def show(self, model: FleetModel, now_s: float) -> None:
