@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench clean
+.PHONY: run paper test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,8 +13,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The main job on built-in defaults.
+# The main job on built-in defaults: the console on a simulated 3-vehicle formation
+# (bridge + radio + 3 companion processes, real time); q quits and stops them all.
 run: $(STAMP)
+	$(BIN)/groundstation --sitl 3
+
+# The paper's Section 4.1 scenario in the batch simulator, with Figs. 4-12 as PNGs.
+paper: $(STAMP)
 	$(BIN)/sim-bridge batch --scenario paper-cyclic --out runs/paper-cyclic
 	$(BIN)/sim-bridge plot runs/paper-cyclic
 
@@ -22,7 +27,9 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/run_all.py
+	$(BIN)/python benchmarks/bench_batch.py
+	$(BIN)/python benchmarks/bench_sitl.py
+	$(BIN)/python benchmarks/bench_groundstation.py
 
 clean:
 	rm -rf $(VENV) runs
