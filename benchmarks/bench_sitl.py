@@ -118,12 +118,34 @@ def bench_deadline(tmp: Path) -> None:
         print(f"| {n} | {on / max(1, on + miss):.2%} | {worst:.2%} | {summ['sitl']['schedule_slips']} |")
 
 
+def bench_channel(tmp: Path) -> None:
+    print("\n### Measured channel saturation (lockstep, 20 s, no loss configured)\n")
+    print("| vehicles | broadcast rate | frames offered | delivered / (sent x receivers) | dropped: CSMA failure | dropped: queue full |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for rate in (10, 20):
+        for n in (3, 6, 9, 12, 15):
+            out = tmp / f"ch-{n}-{rate}"
+            args = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--lockstep", "--duration", "20",
+                    "--set", f"companion.broadcast_rate_hz={rate}"]
+            if n != 3:
+                args += ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
+                         "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
+            summ = up(args, out, timeout_s=600)
+            nodes = {k: v for k, v in summ["sitl"]["radio"]["nodes"].items() if k != "255"}
+            sent = sum(v["sent"] for v in nodes.values())
+            delivered = sum(v["delivered"] for v in summ["sitl"]["radio"]["nodes"].values())
+            csma = sum(v["dropped_channel_access"] for v in nodes.values())
+            queue = sum(v["dropped_queue_full"] for v in nodes.values())
+            print(f"| {n} | {rate} Hz | {sent} | {delivered / max(1, sent * n):.1%} | {csma} | {queue} |")
+
+
 def main() -> None:
-    which = sys.argv[1:] or ["speed", "deadline", "loss", "rate"]
+    which = sys.argv[1:] or ["speed", "deadline", "loss", "rate", "channel"]
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for w in which:
-            {"speed": bench_speed, "loss": bench_loss, "rate": bench_rate, "deadline": bench_deadline}[w](tmp)
+            {"speed": bench_speed, "loss": bench_loss, "rate": bench_rate, "deadline": bench_deadline,
+             "channel": bench_channel}[w](tmp)
 
 
 if __name__ == "__main__":

@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="companion", description=__doc__.splitlines()[0],
                  formatter_class=argparse.RawDescriptionHelpFormatter,
                  epilog="URLs are pymavlink connection strings: udpin:HOST:PORT, udpout:HOST:PORT, "
-                        "tcp:HOST:PORT, or a serial DEVICE,BAUD.")
+                        "tcp:HOST:PORT, a serial DEVICE,BAUD (/dev/ttyUSB0,57600) or a pyserial URL "
+                        "(socket://HOST:PORT, rfc2217://HOST:PORT, loop://); serial ports reconnect.")
     ap.add_argument("--sysid", type=_sysid, required=True, help="this vehicle's MAVLink system id (1..N)")
     ap.add_argument("--autopilot", required=True, metavar="URL", help="link to the flight controller / bridge")
     ap.add_argument("--radio", required=True, metavar="URL", help="link to the broadcast radio")
@@ -66,8 +67,29 @@ def build_parser() -> argparse.ArgumentParser:
                     help="start disarmed and wait for ARM + TAKEOFF (default: companion.autostart)")
     ap.add_argument("--no-lockstep", action="store_true",
                     help="do not set the lockstep flag in HIL_ACTUATOR_CONTROLS (real flight controller)")
+    sig = ap.add_mutually_exclusive_group()
+    sig.add_argument("--key", metavar="FILE",
+                     help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters): sign every "
+                          "frame and drop unsigned, badly signed and replayed ones on every link")
+    sig.add_argument("--passphrase", metavar="TEXT",
+                     help="signing key = SHA-256 of TEXT (MAVProxy `signing setup`); visible in ps, "
+                          "prefer --key")
     ap.add_argument("--log-level", default="info", type=str.lower, choices=LOG_LEVELS)
     return ap
+
+
+# link ids stamped in our signatures, one per link (MAVLink 2 signing streams)
+LINK_IDS = {"--autopilot": 0, "--radio": 1, "--gcs": 2}
+
+
+def _signer(key: bytes | None, flag: str):
+    """The signer of one link: RADIO_STATUS may come unsigned from a radio modem on the radio
+    and GCS links; the autopilot link accepts only signed frames."""
+    if key is None:
+        return None
+    from mavio.signing import DEFAULT_UNSIGNED_OK, Signer
+
+    return Signer(key, LINK_IDS[flag], unsigned_ok=() if flag == "--autopilot" else DEFAULT_UNSIGNED_OK)
 
 
 def main(argv=None) -> int:
@@ -76,6 +98,7 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from flightcore.errors import FormationError
     from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkError, open_link
+    from mavio.signing import SigningKeyError, fingerprint, key_file_warning, resolve_key
 
     from .runner import Runner
     from .vehicle import Companion
@@ -90,6 +113,17 @@ def main(argv=None) -> int:
     except FormationError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    try:
+        key = resolve_key(args.key, args.passphrase)
+    except SigningKeyError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    log = logging.getLogger("companion")
+    if key is not None:
+        log.info("vehicle %d: MAVLink 2 signing on (key %s)", args.sysid, fingerprint(key))
+        warning = key_file_warning(args.key) if args.key else None
+        if warning:
+            log.warning("vehicle %d: %s", args.sysid, warning)
     links = []
     try:
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
@@ -97,7 +131,8 @@ def main(argv=None) -> int:
                 links.append(None)
                 continue
             try:
-                links.append(open_link(url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True))
+                links.append(open_link(url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True,
+                                       signer=_signer(key, flag)))
             except LinkError as exc:
                 print(f"companion: error: {flag}: {exc}", file=sys.stderr)
                 return EXIT_USAGE

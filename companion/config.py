@@ -35,6 +35,17 @@ class CompanionConfig:
     land_descent_rate_mps : descent rate of the altitude reference when landing, m/s.
     state_pair_window_ms : an ATTITUDE at most this much older than a LOCAL_POSITION_NED
         completes a state with it, ms (0: same time_boot_ms, as the SITL bridge sends them).
+    health_rate_hz : rate of the NAMED_VALUE_INT drop counters on the radio, Hz.
+    gcs_timeout_s : wall seconds without a ground-station HEARTBEAT (after one was heard)
+        before the ground station counts as lost and the vehicle holds.
+    gcs_loss_land_s : seconds of hold (companion clock) after a ground-station loss before
+        the vehicle lands; 0: hold, never land.
+    leader_failover : when the leader is lost, the lowest live sysid tracks the CM (false:
+        the followers hold their positions).
+    broadcast_slots : stagger the radio broadcasts by sysid (vehicle i of N starts (i-1)/N
+        of a broadcast period late, its 1 Hz messages in other periods;
+        companion/ratecontrol.py), so that transparent-mode modems do not interleave the
+        vehicles' packets (docs/hardware.md).
     """
 
     autostart: bool = True
@@ -47,11 +58,18 @@ class CompanionConfig:
     stick_timeout_s: float = 1.0
     land_descent_rate_mps: float = 0.3
     state_pair_window_ms: int = 0
+    health_rate_hz: float = 1.0
+    gcs_timeout_s: float = 5.0
+    gcs_loss_land_s: float = 30.0
+    leader_failover: bool = False
+    broadcast_slots: bool = False
 
     def __post_init__(self):
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),
                              ("target_rate_hz", 0.1, 50.0), ("neighbour_timeout_s", 0.01, 600.0),
-                             ("stick_timeout_s", 0.01, 60.0), ("land_descent_rate_mps", 0.01, 10.0)):
+                             ("stick_timeout_s", 0.01, 60.0), ("land_descent_rate_mps", 0.01, 10.0),
+                             ("health_rate_hz", 0.01, 50.0), ("gcs_timeout_s", 0.1, 3600.0),
+                             ("gcs_loss_land_s", 0.0, 36000.0)):
             v = getattr(self, name)
             if not (lo <= v <= hi):
                 raise ConfigError(f"companion.{name}={v!r} must be in [{lo:g}, {hi:g}]")

@@ -10,7 +10,10 @@ on the port it came from (docs/protocol.md):
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
 
 Non-finite values in a field that would be used drop the message (counted in
-``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED.
+``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED. Finite
+values no vehicle can have (a neighbour 10 km away or at 100 m/s, a target beyond
+``MAX_RANGE_M``) are refused too (``counters.out_of_range``). A ground station's HEARTBEAT
+(MAV_TYPE_GCS) is counted in ``companion.gcs_heartbeats`` for the loss watch (faults.py).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from flightcore.errors import FormationError
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
 from . import messages, params
+from .checks import plausible_attitude, plausible_position
 from .model import FlightState as FS
 from .model import Outgoing, Port
 
@@ -34,6 +38,8 @@ log = logging.getLogger("companion")
 FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces a disarm in flight
 AIRBORNE_ALT_M = 0.1
 MAX_ALTITUDE_M = 1000.0
+MAX_RANGE_M = 1000.0  # |x|, |y| of a SET_POSITION_TARGET_LOCAL_NED
+MAX_YAW_RAD = 2 * math.pi
 RC_CENTRE_US, RC_HALF_US = 1500, 500
 INT16_MAX = 32767
 
@@ -85,6 +91,9 @@ def _on_position(c, src, m) -> None:
     if not all(math.isfinite(v) for v in (m.x, m.y, m.z, m.vx, m.vy, m.vz)):
         c.counters.nan_dropped += 1
         return
+    if not plausible_position(m.x, m.y, m.z, m.vx, m.vy, m.vz):
+        c.counters.out_of_range += 1
+        return
     c.neighbours.on_position(src, m.x, m.y, m.z, m.vx, m.vy, m.vz, t)
 
 
@@ -95,6 +104,9 @@ def _on_attitude(c, src, m) -> None:
         return
     if not (math.isfinite(m.yaw) and math.isfinite(m.yawspeed)):
         c.counters.nan_dropped += 1
+        return
+    if not plausible_attitude(m.yaw, m.yawspeed):
+        c.counters.out_of_range += 1
         return
     c.neighbours.on_attitude(src, m.yaw, m.yawspeed, t)
 
@@ -108,13 +120,16 @@ def _on_target(c, src, m) -> None:
     """The leader's own target carries the formation reference (CM, altitude, heading) to
     the followers; it is taken only while the leader flies the formation, so a landing
     leader's descending target does not bring the followers down."""
-    if src != c.leader_sysid or not c.neighbours.participating(src):
+    if src != c.acting_leader or not c.neighbours.participating(src):
         return
     if m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
         c.counters.ignored += 1
         return
     if not all(math.isfinite(v) for v in (m.x, m.y, m.z, m.yaw)):
         c.counters.nan_dropped += 1
+        return
+    if not plausible_position(m.x, m.y, m.z, 0.0, 0.0, 0.0) or abs(m.yaw) > MAX_YAW_RAD:
+        c.counters.out_of_range += 1
         return
     c.leader_target = (src, m.x, m.y, m.z, m.yaw)
 
@@ -266,6 +281,11 @@ def _set_position_target(c, port, m):
     if not all(math.isfinite(getattr(m, k)) for k, on in used.items() if on):
         c.counters.nan_dropped += 1
         return []
+    far = [k for k in ("x", "y") if used[k] and abs(getattr(m, k)) > MAX_RANGE_M]
+    if far or (used["yaw"] and abs(m.yaw) > MAX_YAW_RAD):
+        c.counters.out_of_range += 1
+        what = f"{far[0]}={getattr(m, far[0]):g} beyond {MAX_RANGE_M:g} m" if far else f"yaw={m.yaw:g} beyond 2 pi"
+        return c.status(mav.MAV_SEVERITY_WARNING, f"SET_POSITION_TARGET {what}: refused")
     if used["z"] and not (0.0 < -m.z <= MAX_ALTITUDE_M):
         return c.status(mav.MAV_SEVERITY_WARNING,
                         f"SET_POSITION_TARGET z={m.z:g} refused: altitude -z must be in (0, {MAX_ALTITUDE_M:g}] m")
@@ -279,6 +299,15 @@ def _set_position_target(c, port, m):
         c.ovr_yaw = float(m.yaw)
     log.info("vehicle %d: reference set to %s", c.sysid, c.reference())
     return c.target_messages()
+
+
+def _heartbeat(c, port, m):
+    """A ground station's HEARTBEAT (anything else that is not a vehicle is ignored)."""
+    if m.type == mav.MAV_TYPE_GCS:
+        c.gcs_heartbeats += 1
+    else:
+        c.counters.ignored += 1
+    return []
 
 
 def _stick_input(c, r: float) -> None:
@@ -315,4 +344,5 @@ _GROUND = {
     "SET_POSITION_TARGET_LOCAL_NED": _set_position_target,
     "MANUAL_CONTROL": _manual_control,
     "RC_CHANNELS_OVERRIDE": _rc_override,
+    "HEARTBEAT": _heartbeat,
 }

@@ -80,6 +80,12 @@ def actuator(t_ms: int, u, armed: bool, lockstep: bool) -> object:
     return mav.MAVLink_hil_actuator_controls_message(int(t_ms) * 1000, controls, mode, flags)
 
 
+def named_value_int(t_ms: int, name: str, value: int) -> object:
+    """NAMED_VALUE_INT ``name`` (<= 10 characters) = ``value`` (clamped to int32)."""
+    v = max(-2**31, min(2**31 - 1, int(value)))
+    return mav.MAVLink_named_value_int_message(int(t_ms) & 0xFFFFFFFF, name.encode("ascii")[:10], v)
+
+
 def param_value(name: str, value: float, count: int, index: int) -> object:
     return mav.MAVLink_param_value_message(name.encode("ascii"), float(value), mav.MAV_PARAM_TYPE_REAL32,
                                            count, index)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 
@@ -56,3 +56,17 @@ class Counters:
     params_refused: int = 0
     commands: int = 0
     clock_resets: int = 0
+    out_of_range: int = 0  # finite values outside what a vehicle can do (positions, speeds, targets)
+
+
+@dataclass
+class LinkHealth:
+    """Frames the companion's links dropped, over every link (the runner fills it in).
+
+    sig_drop : unsigned, badly signed, replayed or future-stamped frames;
+    bad_frames : malformed frames (bad CRC, prefix, length, flags, unknown id, truncated);
+    by_reason : NAMED_VALUE_INT name -> count for the per-reason signing counters."""
+
+    sig_drop: int = 0
+    bad_frames: int = 0
+    by_reason: dict = field(default_factory=dict)

@@ -79,6 +79,10 @@ class NeighbourTable:
         self._entry(sysid).participating = participating
 
     # -- queries
+    def entry(self, sysid: int) -> Heard | None:
+        """What is known of ``sysid`` (None if never heard)."""
+        return self._heard.get(sysid)
+
     def fresh(self, sysid: int, t: float) -> bool:
         h = self._heard.get(sysid)
         return h is not None and h.age(t) <= self.timeout_s

@@ -11,10 +11,14 @@ Each pass:
    sees every radio frame delivered before the state (lockstep order, docs/protocol.md);
 4. wall-clock timers: while no state arrives, HEARTBEATs at the heartbeat rate on every
    link (presence, and a udpout peer learns our address); after ``failsafe_timeout_s``
-   without a state the companion is told once (STATUSTEXT, log) and goes on waiting.
+   without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
+   once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
+   one tells the companion the GCS is lost (faults.py), and its return that it is back;
+   every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed.
 
-Malformed frames are counted (the links' ``bad_frames`` and ``decode_errors`` here) and
-skipped; a message that makes the companion raise is logged with its traceback, counted
+Malformed frames are counted (the links' ``bad_frames`` / ``drops`` by reason, the
+signers' counters, and ``decode_errors`` here) and skipped; the totals reach the companion
+(:attr:`Companion.health`) before each step, which reports them as NAMED_VALUE_INT; a message that makes the companion raise is logged with its traceback, counted
 in ``handler_errors`` and skipped: one bad frame must not take a vehicle's companion down.
 """
 
@@ -26,12 +30,18 @@ import select
 import time
 from typing import Callable
 
+from mavio import guard
+
+from . import faults
 from .model import Outgoing, Port
 from .vehicle import Companion
 
 log = logging.getLogger("companion")
 
 DRAIN_LIMIT = 1000  # messages per link per pass, so no link can starve the others
+REPORT_PERIOD_S = 10.0  # wall seconds between link-health log lines (when something changed)
+SIGNING_NAMES = {"unsigned": "SIG_UNSGN", "bad_signature": "SIG_BADSIG", "replay": "SIG_REPLAY",
+                 "future": "SIG_FUTURE"}  # NAMED_VALUE_INT names (<= 10 characters)
 
 
 class Runner:
@@ -55,6 +65,10 @@ class Runner:
         self.decode_errors = 0
         self.handler_errors = 0
         self.send_errors = 0
+        self._gcs_count = 0
+        self._gcs_last: float | None = None
+        self._next_report = self._start + REPORT_PERIOD_S
+        self._reported: dict | None = None
 
     # ------------------------------------------------------------ control
 
@@ -69,8 +83,9 @@ class Runner:
         while not self._stop:
             self.run_once()
         c = self.companion
-        log.info("vehicle %d: stopping after %d steps (nan dropped %d, decode errors %d, handler errors %d)",
-                 c.sysid, c.counters.steps, c.counters.nan_dropped, self.decode_errors, self.handler_errors)
+        log.info("vehicle %d: stopping after %d steps (nan dropped %d, out of range %d, decode errors %d, "
+                 "handler errors %d); links %s", c.sysid, c.counters.steps, c.counters.nan_dropped,
+                 c.counters.out_of_range, self.decode_errors, self.handler_errors, self.link_report())
         return 0
 
     def run_once(self) -> None:
@@ -151,6 +166,7 @@ class Runner:
             if t == "LOCAL_POSITION_NED":
                 self._drain(Port.RADIO)
                 self._drain(Port.GCS)
+                self.sync_health()
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False
@@ -192,3 +208,57 @@ class Runner:
         if silent >= self.failsafe_timeout_s and not self._silence_reported:
             self._silence_reported = True
             self.send(self.companion.autopilot_silent(silent))
+        self._watch_gcs(now)
+        if now >= self._next_report:
+            self._next_report = now + REPORT_PERIOD_S
+            rep = self.link_report()
+            if rep != self._reported:
+                self._reported = rep
+                log.info("vehicle %d: link health %s", self.companion.sysid, rep)
+
+    def _watch_gcs(self, now: float) -> None:
+        """Ground-station presence on the wall clock (a GCS times its HEARTBEATs by it)."""
+        c = self.companion
+        if c.gcs_heartbeats != self._gcs_count:
+            self._gcs_count = c.gcs_heartbeats
+            self._gcs_last = now
+            if c.gcs_lost_t is not None:
+                self.send(faults.gcs_restored(c))
+        elif (self._gcs_last is not None and c.gcs_lost_t is None
+              and now - self._gcs_last >= c.config.gcs_timeout_s):
+            self.send(faults.gcs_lost(c, now - self._gcs_last))
+            self._gcs_last = now  # declared once per silence; a HEARTBEAT re-arms it
+
+    # ------------------------------------------------------------ link health
+
+    def link_report(self) -> dict:
+        """Per link: frames dropped by reason (malformed and signing), e.g. for the log."""
+        rep = {}
+        for port, link in self.links.items():
+            counters = getattr(link, "counters", None)
+            drops = dict(getattr(counters, "drops", {}) or {})
+            drops.pop(guard.SIGNATURE, None)
+            signer = getattr(link, "signer", None)
+            if signer is not None:
+                drops.update({k: v for k, v in signer.counters.as_dict().items()
+                              if v and k not in ("accepted", "unsigned_allowed")})
+            rep[port.name.lower()] = {k: v for k, v in sorted(drops.items()) if v}
+        return rep
+
+    def sync_health(self) -> None:
+        """Copy the links' drop totals into the companion (reported as NAMED_VALUE_INT)."""
+        h = self.companion.health
+        bad = sig = 0
+        by = dict.fromkeys(SIGNING_NAMES.values(), 0)
+        for link in self.links.values():
+            counters = getattr(link, "counters", None)
+            drops = getattr(counters, "drops", None) or {}
+            bad += sum(v for k, v in drops.items() if k != guard.SIGNATURE)
+            signer = getattr(link, "signer", None)
+            if signer is not None:
+                sig += signer.counters.dropped
+                for k, name in SIGNING_NAMES.items():
+                    by[name] += getattr(signer.counters, k)
+        h.bad_frames = bad + self.decode_errors
+        h.sig_drop = sig
+        h.by_reason = by if sig else {}

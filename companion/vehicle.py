@@ -15,7 +15,6 @@ messages (commands, parameters, targets, sticks) are handled in :mod:`companion.
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 
@@ -23,9 +22,10 @@ from flightcore import frames, law
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
-from . import ground, messages
+from . import faults, ground, messages, ratecontrol
+from .checks import plausible_attitude, plausible_position
 from .config import Setup
-from .model import GROUND_PORTS, Counters, FlightState, Outgoing, Port, Reference
+from .model import GROUND_PORTS, Counters, FlightState, LinkHealth, Outgoing, Port, Reference
 from .neighbours import NeighbourTable
 
 log = logging.getLogger("companion")
@@ -34,10 +34,6 @@ CLOCK_JUMP_BACK_MS = 1000  # a state this much older than the clock means the FC
 LAND_FLOOR_M = -0.3  # the landing altitude reference ramps down to this (below the ground)
 ON_GROUND_ALT_M = 0.05
 ON_GROUND_SPEED_MPS = 0.1
-
-
-def _finite(*values) -> bool:
-    return all(math.isfinite(v) for v in values)
 
 
 class Companion:
@@ -71,6 +67,16 @@ class Companion:
         self.leader_target: tuple[int, float, float, float, float] | None = None  # (sysid, NED x, y, z, yaw)
         self.land_alt = 0.0
         self._landed_now = False
+        # faults (companion/faults.py)
+        self.first_step_s: float | None = None
+        self.gcs_heartbeats = 0  # GCS HEARTBEATs heard (the runner watches it on the wall clock)
+        self.gcs_lost_t: float | None = None  # companion time the GCS was declared lost
+        self.gcs_landed = False
+        self.hold_point: tuple[float, float, float] | None = None  # (x, y, yaw) held
+        self.hold_reason: str | None = None
+        self.health = LinkHealth()  # what the links dropped, filled in by the runner
+        self.bcast_rate = ratecontrol.BroadcastRate()  # RADIO_STATUS.txbuf slowdown (ratecontrol.py)
+        self._health_sent: dict[str, int] = {}
         self._install(setup)
 
     @classmethod
@@ -85,16 +91,19 @@ class Companion:
         self.setup = setup
         self.mission = m
         self.leader_sysid = m.leader + 1
+        self.acting_leader = self.leader_sysid  # faults.step: another sysid on leader failover
         self._p = m.law.packed()
         self._slots = m.slots
+        self._slot_mean = (float(m.slots[:, 0].mean()), float(m.slots[:, 1].mean()))
         self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
+        self.row = list(self._hears)  # the row flown: lost vehicles contracted (faults.consensus_row)
         self._gain = m.law.consensus_gain
         self._normalise = m.law.normalise_consensus
         self.neighbours.timeout_s = setup.config.neighbour_timeout_s
         cfg = setup.config
         self._period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                            (("bcast", cfg.broadcast_rate_hz), ("hb", cfg.heartbeat_rate_hz),
-                            ("target", cfg.target_rate_hz))}
+                            ("target", cfg.target_rate_hz), ("health", cfg.health_rate_hz))}
 
     def install(self, setup: Setup) -> None:
         """Fly a new Setup from the next step (parameter change)."""
@@ -108,7 +117,13 @@ class Companion:
 
     @property
     def is_leader(self) -> bool:
-        return self.sysid == self.leader_sysid
+        """True while this vehicle tracks the CM (the leader, or its stand-in on failover)."""
+        return self.sysid == self.acting_leader
+
+    @property
+    def hears(self) -> list[int]:
+        """0-based indices of the vehicles in this vehicle's row of the graph."""
+        return self._hears
 
     @property
     def armed(self) -> bool:
@@ -139,7 +154,7 @@ class Companion:
         """The formation reference now: overrides > (followers) the leader's broadcast > schedule."""
         ref = self.schedule_at(self.clock_s or 0.0)
         lt = self.leader_target  # followers: the leader's last target while it flew the formation
-        if not self.is_leader and lt is not None and lt[0] == self.leader_sysid:
+        if not self.is_leader and lt is not None and lt[0] == self.acting_leader:
             s = self._slots[self.mission.leader]
             lx, ly, lz = frames.position_ned_to_paper(lt[1], lt[2], lt[3])
             return Reference(lx - s[0], ly - s[1], lz - s[2], lt[4] - s[3])
@@ -167,11 +182,13 @@ class Companion:
                 return self._on_local_position(msg)
             self.counters.ignored += 1
             return []
+        if port == Port.RADIO and msg.get_type() == "RADIO_STATUS":
+            return ratecontrol.on_radio_status(self, msg)
         return ground.handle(self, port, msg)
 
     def _on_attitude(self, m) -> list[Outgoing]:
         vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
-        if not _finite(*vals):
+        if not plausible_attitude(*vals):
             self.counters.nan_dropped += 1
             vals = None
         self._att = (m.time_boot_ms, vals)
@@ -184,7 +201,7 @@ class Companion:
             self.counters.unpaired_states += 1
             return self._hold(m.time_boot_ms) if self._clock_ms is not None else []
         pos = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
-        ok = _finite(*pos)
+        ok = plausible_position(*pos)
         if not ok:
             self.counters.nan_dropped += 1
         if not ok or att[1] is None:
@@ -205,11 +222,15 @@ class Companion:
             self.neighbours.clear()
             self._next.clear()
             self.stick_t = None
+            self.first_step_s = None
+            self.hold_point, self.hold_reason = None, None
             out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
             prev = None
         dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0
         self._clock_ms = t_ms
         t = t_ms / 1000.0
+        if self.first_step_s is None:
+            self.first_step_s = t
         if self.failsafe:
             self.failsafe = False
             self._next["hb"] = None
@@ -221,6 +242,7 @@ class Companion:
         s[9:12] = att[3:6]
         self.counters.steps += 1
         out += self._neighbour_events(t)
+        out += faults.step(self, t)
         self._integrate_stick(t, dt)
         self._control(t, dt)
         if self._landed_now:
@@ -232,7 +254,7 @@ class Companion:
 
     def _neighbour_events(self, t: float) -> list[Outgoing]:
         watched = (range(1, self.mission.n + 1) if self.is_leader
-                   else [j + 1 for j in self._hears])
+                   else sorted({j + 1 for j in self._hears} | {self.leader_sysid}))
         out = []
         for sysid, fresh, age in self.neighbours.refresh(t, [w for w in watched if w != self.sysid]):
             if fresh:
@@ -263,12 +285,13 @@ class Companion:
         own, nbr, err = self._own, self._nbr, self._err
         own[0], own[1], own[2], own[3] = s[law.X], s[law.Y], s[law.Z], s[law.YAW]
         err[:] = 0.0
-        live = [j for j in self._hears if self.neighbours.live(j + 1, t)]
+        live = [j for j in self.row if self.neighbours.live(j + 1, t)]
         if live:
             w = self._gain / len(live) if self._normalise else self._gain
             for j in live:
                 self.neighbours.pose_at(j + 1, t, nbr)
                 law.accumulate_pair_error(own, slots[i], nbr, slots[j], w, err)
+        held = faults.add_hold(self, own, err)
         ref = self.reference()
         if self.flight == FlightState.LANDING:
             self.land_alt = max(LAND_FLOOR_M, self.land_alt - self.config.land_descent_rate_mps * dt)
@@ -277,10 +300,12 @@ class Companion:
         else:
             alt_ref = ref.alt + slots[i, 2]
         lead_n, cmx, cmy, yaw_err = 0.0, 0.0, 0.0, 0.0
-        if self.is_leader:
+        if self.is_leader and not held:
             n, ex, ey = self.cm_estimate(t)
             # N of eq (58) over the n vehicles included (graphs.leader_scale: N when balanced)
-            lead_n = self.mission.lead_scale * n / self.mission.n
+            # a stand-in leader (failover) uses N: lead_scale belongs to the configured leader
+            scale = self.mission.lead_scale if self.sysid == self.leader_sysid else self.mission.n
+            lead_n = scale * n / self.mission.n
             cmx, cmy = ref.x - ex, ref.y - ey
             yaw_err = law.wrap_pi(s[law.YAW] - ref.yaw - slots[i, 3])
         law.vehicle_law(s, err, alt_ref, yaw_err, lead_n, cmx, cmy, self._p, u)
@@ -291,23 +316,37 @@ class Companion:
             self._landed_now = True
 
     def cm_estimate(self, t: float) -> tuple[int, float, float]:
-        """Leader's CM estimate: N included and the mean (x, y) of itself and every live vehicle."""
-        x, y, n = self._state[law.X], self._state[law.Y], 1
+        """Leader's CM estimate from itself and every live vehicle: (N included, x, y).
+
+        Each vehicle j heard stands for the formation centre ``p_j - s_j`` (s_j its slot); the
+        estimate is their mean plus the mean slot. With every vehicle included this is the
+        plain mean of the positions; with one missing (lost, or a failed-over leader) it
+        still estimates the centre of the whole formation, not of the vehicles heard."""
+        slots = self._slots
+        i = self.index
+        x, y, n = self._state[law.X] - slots[i, 0], self._state[law.Y] - slots[i, 1], 1
         for sysid in self.neighbours.live_sysids(t):
             if sysid != self.sysid and 1 <= sysid <= self.mission.n:
                 self.neighbours.pose_at(sysid, t, self._nbr)
-                x += self._nbr[0]
-                y += self._nbr[1]
+                x += self._nbr[0] - slots[sysid - 1, 0]
+                y += self._nbr[1] - slots[sysid - 1, 1]
                 n += 1
-        return n, x / n, y / n
+        return n, x / n + self._slot_mean[0], y / n + self._slot_mean[1]
 
     # ------------------------------------------------------------ output
 
     def _due(self, name: str, t_ms: int) -> bool:
         nxt = self._next.get(name)
+        if nxt is None and self.config.broadcast_slots:  # first time: wait for this vehicle's slot
+            off = ratecontrol.slot_offset_ms(name, self.sysid, self.mission.n, self._period_ms["bcast"])
+            if off:
+                self._next[name] = t_ms + off
+                return False
         if nxt is not None and t_ms < nxt:
             return False
         period = self._period_ms[name]
+        if name == "bcast":
+            period = self.bcast_rate.interval_ms(period)
         self._next[name] = nxt + period if nxt is not None and nxt + period > t_ms else t_ms + period
         return True
 
@@ -321,6 +360,24 @@ class Companion:
                 out.append(Outgoing(port, messages.attitude(t_ms, self._state)))
         if self._due("target", t_ms):
             out += self.target_messages()
+        if self._due("health", t_ms):
+            out += self.health_messages(t_ms)
+        return out
+
+    def health_messages(self, t_ms: int) -> list[Outgoing]:
+        """NAMED_VALUE_INT drop counters (docs/protocol.md, Link health): SIG_DROP, BAD_FRM and
+        VAL_DROP every time; the per-reason signing counters only when they changed."""
+        h = self.health
+        values = {"SIG_DROP": h.sig_drop, "BAD_FRM": h.bad_frames,
+                  "VAL_DROP": self.counters.nan_dropped + self.counters.out_of_range}
+        for name, v in h.by_reason.items():
+            if self._health_sent.get(name) != v:
+                values[name] = v
+        out = []
+        for name, v in values.items():
+            self._health_sent[name] = v
+            msg = messages.named_value_int(t_ms, name, v)
+            out += [Outgoing(p, msg) for p in GROUND_PORTS]
         return out
 
     def target_messages(self) -> list[Outgoing]:

@@ -8,17 +8,26 @@ sender's ids, float32 rounding and every quirk of the wire format.
 
 from __future__ import annotations
 
+from . import guard
 from .link import mavlink2
 
 
 class FrameCodec:
-    """Packs as ``(sysid, compid)`` with its own sequence counter; parses robustly."""
+    """Packs as ``(sysid, compid)`` with its own sequence counter; parses robustly.
 
-    def __init__(self, sysid: int, compid: int):
+    With a ``signer`` (:class:`mavio.signing.Signer`) it signs what it encodes and decodes
+    only frames signed with the same key; ``drops`` counts rejected frames by reason."""
+
+    def __init__(self, sysid: int, compid: int, signer=None):
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
-        self._rx.robust_parsing = True
+        guard.harden(self._rx)
         self.bad_frames = 0
+        self.drops: dict = {}
+        self.signer = signer
+        if signer is not None:
+            signer.attach(self._tx)
+            signer.attach(self._rx)
 
     @property
     def sysid(self) -> int:
@@ -26,6 +35,8 @@ class FrameCodec:
 
     def encode(self, msg) -> bytes:
         """One MAVLink 2 frame of ``msg`` stamped with this codec's ids and next sequence."""
+        if self.signer is not None:
+            self.signer.stamp(self._tx)
         frame = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         return frame
@@ -35,7 +46,10 @@ class FrameCodec:
         out = []
         for m in self._rx.parse_buffer(data) or []:
             if m.get_type() == "BAD_DATA":
-                self.bad_frames += 1
+                reason = guard.classify(m)
+                guard.count(self.drops, reason)
+                if reason != guard.SIGNATURE:
+                    self.bad_frames += 1
             else:
                 out.append(m)
         return out

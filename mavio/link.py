@@ -8,15 +8,22 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import select
-from collections import deque
+import socket
+import time
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing everywhere
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from . import guard  # noqa: E402
+from . import serialport  # noqa: E402
 
 MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
@@ -35,6 +42,8 @@ class LinkCounters:
     bad_frames: int = 0
     sent: int = 0
     by_type: dict = field(default_factory=dict)
+    drops: dict = field(default_factory=dict)  # reason (mavio.guard.REASONS) -> frames dropped
+    peers_refused: int = 0  # udpin datagrams without a valid frame: their sender was not learnt
 
 
 class Link:
@@ -42,8 +51,15 @@ class Link:
 
     With ``whole_datagrams`` (UDP links only) every datagram is parsed on its own: a frame
     cut at a datagram's end is dropped (counted in ``bad_frames``) instead of swallowing
-    the start of the next datagram, so one garbage datagram costs no valid frame.
+    the start of the next datagram, so one garbage datagram costs no valid frame. A
+    ``udpin`` link in that mode learns a peer (where it sends) only from a datagram that
+    held a valid frame (signed, when signing is on), at most ``MAX_UDP_PEERS`` of them.
+
+    Unknown message ids and undecodable frames are dropped and counted by reason in
+    ``counters.drops`` (:mod:`mavio.guard`); :meth:`enable_signing` signs and verifies.
     """
+
+    MAX_UDP_PEERS = 4
 
     def __init__(self, conn, url: str, whole_datagrams: bool = False):
         self.conn = conn
@@ -52,11 +68,35 @@ class Link:
         self.counters = LinkCounters()
         self.whole_datagrams = bool(whole_datagrams) and isinstance(conn, mavutil.mavudp)
         self._queue: deque = deque()
+        self.signer = None  # mavio.signing.Signer once enable_signing() is called
+        self._from = None  # sender of the datagram being parsed (udpin)
+        guard.harden(conn.mav)
+        conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
+
+    def enable_signing(self, signer) -> None:
+        """Sign every frame sent and accept only frames signed with ``signer``'s key
+        (:class:`mavio.signing.Signer`; its counters say what was dropped and why)."""
+        self.signer = signer
+        signer.attach(self.conn.mav)
 
     # -- sending
     def send(self, msg) -> None:
         self.conn.mav.send(msg)
         self.counters.sent += 1
+
+    @contextlib.contextmanager
+    def batch(self):
+        """Messages sent inside go out in one write on a serial link (a pseudo-terminal write
+        costs far more than a UDP send); a no-op on other links."""
+        cork = getattr(self.conn, "cork", None)
+        if cork is None:
+            yield
+            return
+        cork(True)
+        try:
+            yield
+        finally:
+            cork(False)
 
     def write_raw(self, frame: bytes) -> None:
         self.conn.write(frame)
@@ -71,7 +111,10 @@ class Link:
         if msg is None:
             return None
         if msg.get_type() == "BAD_DATA":
-            self.counters.bad_frames += 1
+            reason = guard.classify(msg)
+            guard.count(self.counters.drops, reason)
+            if reason != guard.SIGNATURE:
+                self.counters.bad_frames += 1
             return None
         self.counters.received += 1
         t = msg.get_type()
@@ -95,29 +138,67 @@ class Link:
         if not self._queue:
             if timeout_s > 0:
                 select.select([self.fileno()], [], [], timeout_s)
-            data = self.conn.recv()
+            data = self._read_datagram()
             if data:
                 self._parse_datagram(data)
         return self._queue.popleft() if self._queue else None
 
+    def _read_datagram(self):
+        """One datagram; a udpin link notes its sender but does not learn it yet (pymavlink
+        would add every sender, garbage included, to the peers it writes to)."""
+        conn = self.conn
+        if not conn.udp_server:
+            return conn.recv()
+        try:
+            data, self._from = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError as exc:  # ICMP errors of earlier sends are reported here
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED, errno.ECONNRESET):
+                return b""
+            raise
+        return data
+
+    def _learn_peer(self, addr) -> None:
+        conn = self.conn
+        peers = getattr(self, "_peers", None)
+        if peers is None:
+            peers = self._peers = OrderedDict()
+        peers[addr] = True
+        peers.move_to_end(addr)
+        while len(peers) > self.MAX_UDP_PEERS:
+            peers.popitem(last=False)
+        conn.clients = set(peers)
+        conn.clients_last_alive = {a: time.time() for a in peers}
+
     def _parse_datagram(self, data) -> None:
-        if self.conn.first_byte:
-            self.conn.auto_mavlink_version(data)
         mav = self.conn.mav
         msgs = mav.parse_buffer(data) or []
         if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
             self.counters.bad_frames += 1
+            guard.count(self.counters.drops, guard.TRUNCATED)
             mav.buf = bytearray()
             mav.buf_index = 0
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        good = False
         for m in msgs:
             if m.get_type() != "BAD_DATA":
                 self.conn.post_message(m)
+                good = good or self.signer is None or m.get_signed()
             self._queue.append(m)
+        if self._from is not None:
+            if good:
+                self._learn_peer(self._from)
+            else:
+                self.counters.peers_refused += 1
+            self._from = None
 
     def _pending(self) -> bool:
         if self._queue:
             return True
+        stream = getattr(self.conn, "stream_pending", None)  # serial: a whole frame buffered?
+        if stream is not None:
+            return stream()
         buf = getattr(self.conn.mav, "buf", b"")
         return len(buf) - getattr(self.conn.mav, "buf_index", 0) >= 12
 
@@ -136,17 +217,39 @@ class Link:
             pass
 
 
+RECEIVE_BUFFER_BYTES = 1 << 20  # a burst of hostile datagrams should not push out genuine ones
+
+
+def enlarge_receive_buffer(sock, size: int = RECEIVE_BUFFER_BYTES) -> None:
+    """Ask for a ``size``-byte socket receive buffer (the kernel caps it at rmem_max)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    except OSError:  # pragma: no cover - not permitted: keep the default
+        pass
+
+
 def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool = True,
-              whole_datagrams: bool = False) -> Link:
+              whole_datagrams: bool = False, signer=None) -> Link:
     """Open ``url`` as a MAVLink 2 link sending as (sysid, compid).
 
-    ``whole_datagrams``: parse each UDP datagram on its own (see :class:`Link`)."""
+    ``whole_datagrams``: parse each UDP datagram on its own (see :class:`Link`);
+    ``signer``: a :class:`mavio.signing.Signer` to sign and verify with (None: unsigned)."""
     if not isinstance(url, str) or not url:
         raise LinkError(f"connection string {url!r} is empty")
     try:
-        conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid,
-                                          baud=baud, input=input, autoreconnect=True, dialect="common")
+        # serial devices, pyserial URLs and fd:N (mavio/serialport.py); the rest is pymavlink's
+        conn = serialport.mavlink_serial(url, sysid, compid, baud)
+        if conn is None:
+            conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid,
+                                              baud=baud, input=input, autoreconnect=True, dialect="common")
+    except serialport.SerialOpenError as exc:
+        raise LinkError(str(exc)) from None
     except Exception as exc:  # pymavlink raises many types here
         raise LinkError(f"cannot open connection string {url!r}: {exc}") from exc
     conn.mav.robust_parsing = True
-    return Link(conn, url, whole_datagrams=whole_datagrams)
+    if isinstance(conn, mavutil.mavudp):
+        enlarge_receive_buffer(conn.port)
+    link = Link(conn, url, whole_datagrams=whole_datagrams)
+    if signer is not None:
+        link.enable_signing(signer)
+    return link

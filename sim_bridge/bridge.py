@@ -20,6 +20,7 @@ Every wait is a ``select`` with a timeout, so the loop never hangs.
 
 from __future__ import annotations
 
+import contextlib
 import select
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from .fleet import FleetSim, failsafe_input
 from .hub import RadioHub
 
 MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags again
+MAX_ABS_CONTROL = 100.0  # |thrust| (weights) and |tau| (rad/s^2) beyond this are refused
 LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
 
 
@@ -69,6 +71,7 @@ class VehicleFC:
     answers: int = 0
     stale: int = 0  # answers for a tick other than the current one
     foreign: int = 0  # frames from another sysid on this link
+    bad_controls: int = 0  # HIL_ACTUATOR_CONTROLS with non-finite or absurd controls: not an answer
     controls: np.ndarray = field(default_factory=lambda: np.zeros(4))
     last_answer_wall: float | None = None
     rejoined_wall: float = 0.0  # lockstep: a rejoined companion's wait restarts here
@@ -104,6 +107,7 @@ class Bridge:
         self._next_hb_wall = 0.0
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
+        self.sample_sink: Callable[[float, np.ndarray], None] | None = None  # (t_s, states (N, 12))
 
     # ------------------------------------------------------------ public
     def request_stop(self, signum: int) -> None:
@@ -198,7 +202,8 @@ class Bridge:
         self._choose_inputs(k, t)
         if self.hub is not None:
             self.hub.maybe_flush()
-        f.record(self.inputs)
+        if f.record(self.inputs) and self.sample_sink is not None:
+            self.sample_sink(t, f.states)
         f.advance(self.inputs)
 
     def _score_deadlines(self, k_prev: int) -> None:
@@ -310,7 +315,11 @@ class Bridge:
         if kind == "HEARTBEAT":
             v.heard = True
         elif kind == "HIL_ACTUATOR_CONTROLS":
-            v.controls = np.array(msg.controls[0:4], dtype=float)
+            controls = np.array(msg.controls[0:4], dtype=float)
+            if not (np.all(np.isfinite(controls)) and np.all(np.abs(controls) <= MAX_ABS_CONTROL)):
+                v.bad_controls += 1  # refused: the vehicle keeps waiting / flies the failsafe
+                return
+            v.controls = controls
             v.armed = bool(msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             v.last_answer_wall = self.clock()
             v.last_stamp_us = int(msg.time_usec)
@@ -326,11 +335,13 @@ class Bridge:
 
     def _send_state(self, v: VehicleFC, s: np.ndarray, time_boot_ms: int) -> None:
         mav = v.link.mav
-        # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
-        v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], s[5], s[9], s[10], s[11]))
-        x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
-        vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
-        v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))
+        batch = getattr(v.link, "batch", contextlib.nullcontext)  # serial: one write for both
+        with batch():
+            # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
+            v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], s[5], s[9], s[10], s[11]))
+            x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
+            vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
+            v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))
 
     def _maybe_heartbeat(self, t: float) -> None:
         now = self.clock()
@@ -358,6 +369,9 @@ class Bridge:
                          "deadline_on_time": v.on_time, "deadline_missed": v.missed,
                          "events": [{"t": t, "event": e} for t, e in v.events],
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
-                         "bad_frames": v.link.counters.bad_frames}
+                         "bad_frames": v.link.counters.bad_frames, "bad_controls": v.bad_controls,
+                         "drops": dict(getattr(v.link.counters, "drops", {})),
+                         "signing": (v.link.signer.counters.as_dict()
+                                     if getattr(v.link, "signer", None) is not None else None)}
                 for i, v in self.fc.items()}
 

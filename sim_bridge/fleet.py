@@ -87,12 +87,15 @@ class FleetSim:
             return self.states.copy()
         return self.states + self._rng.normal(size=self.states.shape) * self._noise_std
 
-    def record(self, inputs: np.ndarray) -> None:
-        """Sample (t, states, inputs held over the coming period) if this tick is a sample tick."""
+    def record(self, inputs: np.ndarray) -> bool:
+        """Sample (t, states, inputs held over the coming period) if this tick is a sample
+        tick; True if it was."""
         if self.tick % self.ticks_per_sample == 0:
             self._t.append(self.t_s)
             self._s.append(self.states.copy())
             self._u.append(np.array(inputs, dtype=float))
+            return True
+        return False
 
     def advance(self, inputs: np.ndarray) -> None:
         """Integrate one control period with ``inputs`` (N, 4) held; tick += 1."""

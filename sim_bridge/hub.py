@@ -15,20 +15,32 @@ in which datagrams from different processes happened to arrive within a tick.
 
 Every frame put on the air, and every RADIO_STATUS, is appended to the tlog with the
 timestamp ``time_anchor_s + t_s`` (UNIX seconds), so mavlogdump shows wall-clock-like times.
+
+Hostile input. The hub is the ether: it forwards frames as bytes and needs no key. Like a
+MAVLink-framing radio it puts on the air only whole frames with a common.xml message id and
+a good CRC (:func:`mavio.guard.frame_problem`); the rest is dropped and counted by reason in
+``counters.frames_dropped``, as is anything beyond ``max_pending_per_node`` frames from one
+node between two submits (a flood cannot grow memory). A ``udpin`` socket learns its peer
+(where deliveries go) only from a datagram holding a valid frame from that node's sysid
+(any sysid on the ground-station socket) and, with a ``signer``, a correctly signed one, so
+garbage or forged datagrams cannot redirect a node's deliveries.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
+from mavio import guard
 from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2
 from mavio.tlog import TlogWriter
 
 from .radio import RadioMedium
-from .udp import UdpEndpoint, split_frames
+from .udp import UdpEndpoint, frame_header, split_frames
 
 GCS_NODE = GCS_SYSID  # the ground station's node id on the medium
+MAX_PENDING_PER_NODE = 512  # frames buffered per node between two submits
+FLOOD = "flood"  # frames_dropped reason: over max_pending_per_node
 
 
 @dataclass
@@ -39,6 +51,9 @@ class HubCounters:
     garbage_bytes: int = 0  # bytes outside any MAVLink frame
     deliveries: int = 0  # frames written to a destination socket
     status_sent: int = 0
+    frames_dropped: dict = field(default_factory=dict)  # reason (mavio.guard, "flood") -> frames
+    peers_refused: int = 0  # udpin datagrams whose sender was not learnt as the node's peer
+    warnings: int = 0  # STATUSTEXT warnings the radio sent (e.g. radio.tlog write failed)
 
 
 class RadioHub:
@@ -46,7 +61,8 @@ class RadioHub:
     node id must be on ``medium``. ``tlog`` may be None (no log)."""
 
     def __init__(self, medium: RadioMedium, endpoints: Mapping[int, UdpEndpoint],
-                 tlog: TlogWriter | None, time_anchor_s: float, status_period_s: float = 1.0):
+                 tlog: TlogWriter | None, time_anchor_s: float, status_period_s: float = 1.0,
+                 signer=None, max_pending_per_node: int = MAX_PENDING_PER_NODE):
         self.medium = medium
         self.endpoints = dict(endpoints)
         self.tlog = tlog
@@ -54,6 +70,9 @@ class RadioHub:
         self.status_period_s = float(status_period_s)
         self.counters = HubCounters()
         self._pending: list[tuple[int, int, bytes]] = []  # (node, arrival, frame)
+        self._pending_by_node: dict[int, int] = {}
+        self.max_pending_per_node = int(max_pending_per_node)
+        self.signer = signer  # mavio.signing.Signer: authenticates peers only, forwards everything
         self._arrival = 0
         self._next_status_s = 0.0
         # one encoder per node: each node's own radio numbers its RADIO_STATUS frames
@@ -68,16 +87,43 @@ class RadioHub:
     def read(self) -> int:
         """Buffer every frame waiting on every socket; returns the number of frames."""
         n = 0
+        drops = self.counters.frames_dropped
         for node, ep in self.endpoints.items():
-            for data in ep.recv_all():
+            for data, addr in ep.recv_from_all():
                 frames, skipped = split_frames(data)
                 self.counters.garbage_bytes += skipped
+                peer_ok, learns = False, ep.mode == "in"
                 for f in frames:
+                    problem = guard.frame_problem(f)
+                    if problem is not None:
+                        guard.count(drops, problem)
+                        continue
+                    queued = self._pending_by_node.get(node, 0)
+                    if queued >= self.max_pending_per_node:
+                        guard.count(drops, FLOOD)
+                        continue
+                    self._pending_by_node[node] = queued + 1
                     self._pending.append((node, self._arrival, f))
                     self._arrival += 1
                     n += 1
+                    peer_ok = peer_ok or (learns and self._authentic(node, f))
+                if learns:
+                    if peer_ok:
+                        ep.learn(addr)
+                    elif addr != ep.peer:
+                        self.counters.peers_refused += 1
         self.counters.frames_in += n
         return n
+
+    def _authentic(self, node: int, frame: bytes) -> bool:
+        """May this frame's sender become ``node``'s peer? Its sysid is the node's (any on the
+        ground-station socket) and, with a signer, it is signed with the key and new."""
+        sysid, _, _ = frame_header(frame)
+        if node != GCS_NODE and sysid != node:
+            return False
+        if self.signer is None:
+            return True
+        return frame[0] == 0xFD and bool(frame[2] & 0x01) and self.signer.check_frame(frame) is None
 
     @property
     def pending(self) -> int:
@@ -87,6 +133,7 @@ class RadioHub:
         """Forget the buffered frames (e.g. traffic from before a run starts); returns how many."""
         n = len(self._pending)
         self._pending = []
+        self._pending_by_node.clear()
         return n
 
     def submit(self, t_s: float) -> int:
@@ -95,6 +142,7 @@ class RadioHub:
             return 0
         batch = sorted(self._pending)
         self._pending = []
+        self._pending_by_node.clear()
         accepted = 0
         for node, _, frame in batch:
             if self.medium.send(node, frame, t_s):
@@ -128,6 +176,17 @@ class RadioHub:
             ep.send(frame)
             self._log(frame, t_s)
             self.counters.status_sent += 1
+
+    def warn(self, text: str, t_s: float | None = None) -> None:
+        """A STATUSTEXT (WARNING) from the radio to every node and the ground station, e.g.
+        the tlog's disk is full; ``text`` is cut to 50 characters."""
+        for node, ep in self.endpoints.items():
+            mav = self._status_mav[node]
+            msg = mav.statustext_encode(mavlink2.MAV_SEVERITY_WARNING, text.encode("ascii", "replace")[:50])
+            frame = bytes(msg.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            ep.send(frame)
+        self.counters.warnings += 1
 
     def set_position(self, node: int, xyz_m, t_s: float | None = None) -> None:
         self.medium.set_position(node, xyz_m, t_s)

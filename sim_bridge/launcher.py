@@ -8,7 +8,16 @@ that exits while the bridge is still running is an error: the rest are stopped a
 launcher exits 1 naming it. Every stop is SIGTERM, then SIGKILL after a timeout.
 
 ``DIR/endpoints.json`` lists every process started: role, sysid, pid, command line, the
-endpoints it listens on and the ones it sends to, and its log file.
+endpoints it listens on and the ones it sends to, its log file, and the signing key file.
+
+Signing is on by default: a fresh 32-byte key for the run is written to ``DIR/signing.key``
+(mode 0600) and given to the bridge and every companion with ``--key``; ``--key FILE``
+uses a given key, ``--passphrase TEXT`` derives one (written to ``DIR/signing.key`` so no
+child has it on its command line), ``--no-signing`` turns signing off.
+
+``--companion-exit``: what a companion's exit does while the bridge runs: ``stop`` (the
+default: stop everything, exit 1), ``continue`` (log it; its vehicle flies the bridge's
+failsafe) or ``restart`` (start it again after ``RESTART_DELAY_S``; it rejoins).
 """
 
 from __future__ import annotations
@@ -26,7 +35,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flightcore.errors import FormationError
+from mavio.signing import SigningKeyError, fingerprint, key_from_passphrase, keygen, load_key
 
+from . import hil, ptys
 from .radio import RadioConfig, RadioError
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, EXIT_FAIL, EXIT_OK,
                     EXIT_USAGE, UsageError, load_mission)
@@ -37,6 +48,10 @@ TERM_TIMEOUT_S = 5.0  # SIGTERM -> SIGKILL
 BRIDGE_STOP_TIMEOUT_S = 15.0  # a stopping bridge writes its files first
 POLL_S = 0.1
 PR_SET_PDEATHSIG = 1
+RESTART_DELAY_S = 1.0
+MAX_RESTARTS = 10  # per companion and run; then the run stops as for `stop`
+COMPANION_EXIT = ("stop", "continue", "restart")
+KEY_FILE = "signing.key"
 
 
 def add_up_arguments(p) -> None:
@@ -59,6 +74,15 @@ def add_up_arguments(p) -> None:
     p.add_argument("--companion-command", metavar="CMD",
                    help="command that starts a companion, before its --sysid ... flags "
                         "(default: the `companion` console script)")
+    p.add_argument("--companion-exit", choices=COMPANION_EXIT, default="stop",
+                   help="when a companion exits mid-run: stop everything (default), continue without "
+                        "it (its vehicle flies the failsafe), or restart it (it rejoins)")
+    sig = p.add_mutually_exclusive_group()
+    sig.add_argument("--key", metavar="FILE", help="signing key file for every link (default: a fresh key "
+                                                   f"in DIR/{KEY_FILE})")
+    sig.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
+    sig.add_argument("--no-signing", action="store_true", help="run without MAVLink 2 signing")
+    hil.add_up_serial_arguments(p)  # --serial, --baud, --fc-baud, --xbee (sim_bridge/hil.py, ptys.py)
 
 
 @dataclass
@@ -71,6 +95,7 @@ class ProcessSpec:
     listens: list[str] = field(default_factory=list)
     sends_to: list[str] = field(default_factory=list)
     log: Path | None = None  # None: inherit the launcher's stdout/stderr
+    pass_fds: tuple = ()  # descriptors the child inherits (--serial: the bridge's pty masters)
 
     @property
     def name(self) -> str:
@@ -100,15 +125,17 @@ def companion_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main())"]
 
 
-def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path) -> list[ProcessSpec]:
+def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
+                key_path: Path | None = None) -> list[ProcessSpec]:
     common = ["--scenario", args.scenario]
+    keys = ["--key", str(key_path)] if key_path is not None else []
     sets = [x for kv in args.set for x in ("--set", kv)]
     # the bridge takes the fleet size as --vehicles; a companion as a scenario override
     companion_sets = sets + (["--set", f"vehicles.count={n}"] if args.vehicles is not None else [])
     bridge = [sys.executable, "-m", "sim_bridge.cli", "serve", "--vehicles", str(n), *common, *sets,
               "--lockstep" if args.lockstep else "--realtime", "--out", str(out),
               "--base-port", str(fc_base), "--radio-base-port", str(radio_base),
-              "--gcs-url", args.gcs_url, "--failsafe-timeout", repr(args.failsafe_timeout)]
+              "--gcs-url", args.gcs_url, "--failsafe-timeout", repr(args.failsafe_timeout), *keys]
     if args.duration is not None:
         bridge += ["--duration", repr(args.duration)]
     if args.seed is not None:
@@ -122,7 +149,7 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path) -> list[
     for i in range(1, n + 1):
         ap, radio = f"udpout:{HOST}:{fc_base + i}", f"udpout:{HOST}:{radio_base + i}"
         specs.append(ProcessSpec("companion", i, cmd + [
-            "--sysid", str(i), "--autopilot", ap, "--radio", radio, *common, *companion_sets],
+            "--sysid", str(i), "--autopilot", ap, "--radio", radio, *common, *companion_sets, *keys],
             listens=[], sends_to=[ap, radio], log=out / f"companion-{i}.log"))
     return specs
 
@@ -130,20 +157,25 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path) -> list[
 class Launcher:
     """Starts processes, watches them, and always stops every one it started."""
 
-    def __init__(self, log=None):
+    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None):
         self.children: list[Child] = []
         self.log = log or (lambda msg: print(f"sim-bridge up: {msg}", file=sys.stderr, flush=True))
         self.stop_signal: int | None = None
+        self.companion_exit = companion_exit
+        self.on_restart = on_restart  # called after a companion was restarted (endpoints.json)
+        self.restarts: dict[str, int] = {}
+        self.exits: list[tuple[str, int, int]] = []  # (name, pid, status) of companions that exited
+        self._restart_at: dict[int, float] = {}  # id(child) -> monotonic time to restart it
         atexit.register(self.stop_all)
 
-    def start(self, spec: ProcessSpec) -> Child:
+    def start(self, spec: ProcessSpec, append_log: bool = False) -> Child:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         fh = None
         if spec.log is not None:
             spec.log.parent.mkdir(parents=True, exist_ok=True)
-            fh = open(spec.log, "wb")
+            fh = open(spec.log, "ab" if append_log else "wb")
         proc = subprocess.Popen(spec.argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT if fh else None,
-                                env=env, start_new_session=True,
+                                env=env, start_new_session=True, pass_fds=spec.pass_fds,
                                 preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
         child = Child(spec, proc, fh, time.monotonic())
         self.children.append(child)
@@ -165,13 +197,43 @@ class Launcher:
                     return EXIT_OK
                 self.log(f"the bridge (pid {bridge.proc.pid}) exited with status {rc}; stopping the companions")
                 return EXIT_FAIL
-            for c in self.children:
-                if c is not bridge and c.proc.poll() is not None:
-                    self.log(f"{c.spec.name} (pid {c.proc.pid}) exited with status {c.proc.returncode} "
-                             f"after {time.monotonic() - c.started_wall:.1f} s; stopping the rest"
-                             + _tail(c.spec.log))
+            for c in list(self.children):
+                if c is not bridge and c.proc.poll() is not None and self._companion_exited(c):
                     return EXIT_FAIL
             time.sleep(POLL_S)
+
+    def _companion_exited(self, c: Child) -> bool:
+        """Handle a companion that exited; True if the run must stop."""
+        if id(c) not in self._restart_at and (c.spec.name, c.proc.pid, c.proc.returncode) not in self.exits:
+            self.exits.append((c.spec.name, c.proc.pid, c.proc.returncode))
+            n = self.restarts.get(c.spec.name, 0)
+            policy = self.companion_exit
+            if policy == "restart" and n >= MAX_RESTARTS:
+                self.log(f"{c.spec.name} exited {n + 1} times; stopping the rest")
+                return True
+            what = {"stop": "stopping the rest", "continue": "going on without it (its vehicle flies the failsafe)",
+                    "restart": f"restarting it in {RESTART_DELAY_S:g} s"}[policy]
+            self.log(f"{c.spec.name} (pid {c.proc.pid}) exited with status {c.proc.returncode} "
+                     f"after {time.monotonic() - c.started_wall:.1f} s; {what}"
+                     + (_tail(c.spec.log) if policy == "stop" else ""))
+            if policy == "stop":
+                return True
+            if policy == "restart":
+                self._restart_at[id(c)] = time.monotonic() + RESTART_DELAY_S
+            return False
+        due = self._restart_at.get(id(c))
+        if due is not None and time.monotonic() >= due:
+            del self._restart_at[id(c)]
+            if c.log_fh is not None:
+                c.log_fh.close()
+                c.log_fh = None
+            self.children.remove(c)
+            new = self.start(c.spec, append_log=True)
+            self.restarts[c.spec.name] = self.restarts.get(c.spec.name, 0) + 1
+            self.log(f"{c.spec.name} restarted (pid {new.proc.pid})")
+            if self.on_restart is not None:
+                self.on_restart()
+        return False
 
     def _stop(self, child: Child, timeout_s: float = TERM_TIMEOUT_S) -> None:
         p = child.proc
@@ -214,10 +276,38 @@ def _tail(path: Path | None, lines: int = 12) -> str:
     return f". Last lines of {path}:\n    " + "\n    ".join(text) if text else f" ({path} is empty)"
 
 
-def _endpoint_record(c: Child) -> dict:
+def _endpoint_record(c: Child, key_path: Path | None = None) -> dict:
     s = c.spec
     return {"role": s.role, "sysid": s.sysid, "pid": c.proc.pid, "argv": s.argv, "command": shlex.join(s.argv),
-            "listens": s.listens, "sends_to": s.sends_to, "log": str(s.log) if s.log else None}
+            "listens": s.listens, "sends_to": s.sends_to, "log": str(s.log) if s.log else None,
+            "signing_key": str(key_path) if key_path is not None else None}
+
+
+def _write_endpoints(out: Path, children: list[Child], key_path: Path | None) -> None:
+    records = [_endpoint_record(c, key_path) for c in children]
+    tmp = out / "endpoints.json.part"
+    tmp.write_text(json.dumps(records, indent=2))
+    tmp.replace(out / "endpoints.json")
+
+
+def run_key(args, out: Path) -> Path | None:
+    """The key file every process of the run uses (see the module docstring), or None."""
+    if args.no_signing:
+        return None
+    if args.key:
+        load_key(args.key)  # a bad file is a usage error now, not a dead child later
+        return Path(args.key).resolve()
+    path = (out / KEY_FILE).resolve()
+    if args.passphrase is not None:
+        key = key_from_passphrase(args.passphrase)
+        path.unlink(missing_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, (key.hex() + "\n").encode("ascii"))
+        finally:
+            os.close(fd)
+        return path
+    return keygen(path, force=True)
 
 
 def cmd_up(args) -> int:
@@ -238,17 +328,35 @@ def cmd_up(args) -> int:
         return EXIT_USAGE
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    launcher = Launcher()
-    old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        specs = build_specs(args, n, fc_base, radio_base, out)
+        key_path = run_key(args, out)
+    except (SigningKeyError, OSError) as exc:
+        print(f"sim-bridge up: error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USAGE
+    launcher = Launcher(companion_exit=args.companion_exit,
+                        on_restart=lambda: _write_endpoints(out, launcher.children, key_path))
+    old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    pty_set = None
+    try:
+        specs = build_specs(args, n, fc_base, radio_base, out, key_path)
+        if args.serial:  # every companion link over a pseudo-terminal pair (sim_bridge/ptys.py)
+            pty_set = ptys.open_ptys(n)
+            ptys.apply_serial(specs, pty_set, args.baud, args.fc_baud)
+            specs[0].argv += [x for kv in args.xbee for x in ("--xbee", kv)]
+            ptys.default_broadcast_slots(specs, args.set)
+            launcher.log(hil.budget_note(n, args.baud, float(sc.companion.get("broadcast_rate_hz", 10.0)),
+                                         signed=key_path is not None))
         bridge = launcher.start(specs[0])
+        if pty_set is not None:
+            pty_set.close_masters()
         for spec in specs[1:]:
             launcher.start(spec)
-        records = [_endpoint_record(c) for c in launcher.children]
-        tmp = out / "endpoints.json.part"
-        tmp.write_text(json.dumps(records, indent=2))
-        tmp.replace(out / "endpoints.json")
+        _write_endpoints(out, launcher.children, key_path)
+        if key_path is not None:
+            launcher.log(f"MAVLink 2 signing on: key {key_path} (id {fingerprint(load_key(key_path))}); "
+                         "a ground station needs it (endpoints.json: signing_key)")
+        else:
+            launcher.log("MAVLink 2 signing off (--no-signing)")
         if fc_base != args.base_port or radio_base != args.radio_base_port:
             launcher.log(f"default ports busy: FC links on {fc_base}+i, radio on {radio_base}+i")
         gcs = args.gcs_url
@@ -257,10 +365,13 @@ def cmd_up(args) -> int:
             hint = (f"connect MAVProxy with mavproxy.py --master udpin:{host}:{port}" if mode == "out"
                     else f"connect MAVProxy with mavproxy.py --master udpout:{host}:{port}")
             print(f"sim-bridge up: {n} vehicles ({'lockstep' if args.lockstep else 'real time'}); ground station "
-                  f"endpoint udp {host}:{port}: {hint}; processes in {out / 'endpoints.json'}", flush=True)
+                  f"endpoint udp {host}:{port}: {hint}; processes in {out / 'endpoints.json'}"
+                  + (f"; signing key {key_path}" if key_path is not None else "; signing off"), flush=True)
         rc = launcher.watch(bridge)
     finally:
         launcher.stop_all()
+        if pty_set is not None:
+            pty_set.close()
         for s, h in old.items():
             signal.signal(s, h)
     if rc == EXIT_OK:

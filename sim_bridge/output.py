@@ -29,6 +29,80 @@ def _write_csv(path: Path, header, rows: np.ndarray) -> None:
     tmp.replace(path)
 
 
+class TrajectoryStream:
+    """trajectory.csv written as the run goes: the header, then whole rows appended every
+    ``flush_s`` wall seconds with one unbuffered write, so a killed bridge leaves a file of
+    complete rows at most about ``flush_s`` behind (the end-of-run :func:`write_run` then
+    replaces it atomically with the same rows and the final state).
+
+    A write error (full disk) never raises: ``on_error(text)`` is told once, the rows that
+    could not be written are counted in ``lost_rows`` and the flight goes on."""
+
+    def __init__(self, path: Path, flush_s: float = 1.0, on_error=None, clock=None):
+        import time
+
+        self.path = Path(path)
+        self._clock = clock or time.monotonic
+        self.flush_s = float(flush_s)
+        self.on_error = on_error
+        self.errors = 0
+        self.rows = 0
+        self.lost_rows = 0
+        self._failing = False
+        self._fmt = ",".join(["%.4f", "%d"] + ["%.6g"] * (len(TRAJECTORY_COLUMNS) - 2)) + "\n"
+        self._pending: list[str] = [",".join(TRAJECTORY_COLUMNS) + "\n"]
+        self._pending_rows = 0
+        self._fh = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "wb", buffering=0)
+        except OSError as exc:
+            self._failed(exc)
+        self.flush()
+
+    def _failed(self, exc: OSError) -> None:
+        self.errors += 1
+        if not self._failing:
+            self._failing = True
+            if self.on_error is not None:
+                self.on_error(f"{self.path}: write failed: {exc.strerror or exc}; the flight goes on "
+                              "(the run files are written at the end if the disk allows)")
+
+    def __call__(self, t_s: float, states: np.ndarray) -> None:
+        """Queue the rows of one sample: ``states`` (N, 12), paper frame."""
+        rows = trajectory_rows(np.array([t_s]), states[None])
+        self._pending.append("".join(self._fmt % tuple(r) for r in rows))
+        self._pending_rows += len(rows)
+        if self._clock() - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        self._last_flush = self._clock()
+        data, n = "".join(self._pending).encode("ascii"), self._pending_rows
+        self._pending, self._pending_rows = [], 0
+        if self._fh is None:
+            self.lost_rows += n
+            return
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[self._fh.write(view):]
+            self.rows += n
+            self._failing = False
+        except OSError as exc:
+            self.lost_rows += n
+            self._failed(exc)
+
+    def close(self) -> None:
+        self.flush()
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            except OSError as exc:
+                self._failed(exc)
+            self._fh = None
+
+
 def trajectory_rows(t: np.ndarray, states: np.ndarray) -> np.ndarray:
     """(S,) and (S, N, 12) -> rows of TRAJECTORY_COLUMNS, ordered by t then vehicle."""
     s, n = states.shape[:2]

@@ -6,7 +6,12 @@ time). ``radio`` runs the same hub alone on the wall clock, for a bench where th
 the companions and the ground station run on different hosts.
 
 Files written to ``--out``: ``trajectory.csv``, ``inputs.csv``, ``summary.json`` (the batch
-writers, run 0 = this run, plus a ``sitl`` section), and ``radio.tlog``.
+writers, run 0 = this run, plus a ``sitl`` section), and ``radio.tlog``. ``trajectory.csv``
+is also streamed during the run (flushed every second), so a killed bridge leaves it.
+
+Signing (``--key FILE`` / ``--passphrase``): the FC links sign what they send and take
+only signed frames (HIL_ACTUATOR_CONTROLS, HEARTBEAT); the hosted radio forwards every
+frame as bytes and uses the key only to authenticate which address is a node's peer.
 Exit status: 0 at the end of the duration, 2 for a bad flag/scenario/value, 1 for a run-time
 failure (a port in use, a companion that never said HEARTBEAT, diverged states),
 128 + signal number when stopped by SIGINT/SIGTERM (after writing the files).
@@ -24,8 +29,10 @@ from pathlib import Path
 from flightcore import scenario as scen
 from flightcore.errors import FormationError
 from mavio.link import (MAV_COMP_ID_AUTOPILOT1, LinkError, open_link)
+from mavio.signing import Signer, SigningKeyError, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
+from . import hil, output
 from .bridge import Bridge, BridgeOptions
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
@@ -68,6 +75,24 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--startup-timeout", type=float, default=30.0,
                    help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
     p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
+    add_signing_arguments(p)
+    hil.add_serial_arguments(p)  # --fc-link, --fc-baud, --radio-link, --baud, --xbee (sim_bridge/hil.py)
+
+
+def add_signing_arguments(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--key", metavar="FILE",
+                   help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters; "
+                        "`python -m mavio.signing keygen FILE` makes one)")
+    g.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
+
+
+def signing_key(args) -> bytes | None:
+    """The key of ``--key`` / ``--passphrase``, None without either; UsageError if unusable."""
+    try:
+        return resolve_key(getattr(args, "key", None), getattr(args, "passphrase", None))
+    except SigningKeyError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def add_radio_socket_arguments(p) -> None:
@@ -88,6 +113,8 @@ def add_radio_arguments(p) -> None:
     p.add_argument("--duration", type=float, help="wall seconds to run (default: until Ctrl-C)")
     p.add_argument("--out", help="directory for radio.tlog (default: no log)")
     p.add_argument("--seed", type=int, default=0, help="seed of the radio medium (default 0)")
+    add_signing_arguments(p)
+    hil.add_serial_arguments(p, fc=False)  # --radio-link, --baud, --xbee (sim_bridge/hil.py)
 
 
 # ------------------------------------------------------------------ helpers
@@ -126,9 +153,11 @@ def radio_node_urls(nodes, host: str, base_port: int) -> dict[int, str]:
 
 
 def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config: RadioConfig,
-                   seed: int, tlog_path: Path | None) -> RadioHub:
+                   seed: int, tlog_path: Path | None, key: bytes | None = None, log=None) -> RadioHub:
     """Open one udpin socket per node on base_port + node, the ground-station socket, the
-    tlog (truncated), and the medium; returns the hub (anchored at now)."""
+    tlog (truncated), and the medium; returns the hub (anchored at now). ``key``: signing
+    key that authenticates the nodes' peers (frames are forwarded either way); ``log``
+    takes one-line warnings (a tlog write error, also sent as STATUSTEXT by the radio)."""
     urls = radio_node_urls(nodes, host, base_port)
     if gcs_url:
         urls[GCS_NODE] = gcs_url
@@ -146,7 +175,14 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
         tlog_path.parent.mkdir(parents=True, exist_ok=True)
         tlog_path.unlink(missing_ok=True)
         tlog = TlogWriter(tlog_path)
-    return RadioHub(medium, endpoints, tlog, time.time())
+    hub = RadioHub(medium, endpoints, tlog, time.time(), signer=Signer(key) if key is not None else None)
+    if tlog is not None:
+        def tlog_failed(text: str) -> None:
+            if log is not None:
+                log(f"warning: {text}")
+            hub.warn(f"radio.tlog: {tlog.last_error.rsplit(': ', 1)[-1]}"[:50])
+        tlog.on_error = tlog_failed
+    return hub
 
 
 def _gcs(url: str) -> str | None:
@@ -206,17 +242,22 @@ def cmd_serve(args) -> int:
                              f"{period_ms:g} ms; lockstep stamps states in whole milliseconds "
                              "(time_boot_ms), so use a rate like 50, 100, 200 or 250 Hz")
         urls = fc_urls(args.fc_url_template, args.base_port, mission.n)
+        urls.update(hil.link_flags(args.fc_link, mission.n, "--fc-link"))
+        radio_links = hil.radio_link_flags(args.radio_link, mission.n)
+        xbee_cfg = hil.modem_config(args)
         gcs_url = None if args.no_radio else _gcs(args.gcs_url)
         for port in (args.base_port, args.radio_base_port):
             if not (0 < port and port + mission.n < 65536):
                 raise UsageError(f"port base {port} leaves no room for {mission.n} vehicles below 65536")
+        key = signing_key(args)
+        hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
         _err("serve", str(exc))
         return EXIT_USAGE
     log = _note("serve")
     out = Path(args.out)
     fleet.warm_up()
-    links, hub = {}, None
+    links, hub, stream = {}, None, None
     try:
         try:
             for i, url in urls.items():
@@ -225,14 +266,20 @@ def cmd_serve(args) -> int:
                     if not udp_port_free(host, port):
                         raise EndpointError(f"FC link of vehicle {i}: UDP {host}:{port} is in use "
                                             "(another bridge? pick another --base-port)")
-                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1)
+                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
+                                     signer=Signer(key, unsigned_ok=()) if key is not None else None)
             if radio_cfg is not None:
-                hub = open_radio_hub(range(1, mission.n + 1), args.radio_host, args.radio_base_port,
-                                     gcs_url, radio_cfg, seed, out / "radio.tlog")
+                hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
+                                     args.radio_host, args.radio_base_port,
+                                     gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log)
+                if radio_links:  # serial radio nodes behind emulated XBee modems
+                    hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, seed)
         except (EndpointError, LinkError) as exc:
             _err("serve", str(exc))
             return EXIT_FAIL
         bridge = Bridge(fleet, links, hub, opts, log=log)
+        stream = bridge.sample_sink = output.TrajectoryStream(out / "trajectory.csv",
+                                                              on_error=lambda text: log(f"warning: {text}"))
         stopper.target = bridge
         if stopper.signum is not None:
             bridge.request_stop(stopper.signum)
@@ -240,7 +287,8 @@ def cmd_serve(args) -> int:
         print(f"sim-bridge serve: {sc.name}, {mission.n} vehicles, {mode}, {sc.duration:g} s; "
               f"FC links {urls[1]} .. {urls[mission.n]}"
               + (f"; radio udpin:{args.radio_host}:{args.radio_base_port + 1} .. "
-                 f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio"),
+                 f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio")
+              + (f"; signing on (key {fingerprint(key)})" if key is not None else "; signing off"),
               flush=True)
         if opts.lockstep:
             missing = bridge.wait_for_companions()
@@ -250,7 +298,13 @@ def cmd_serve(args) -> int:
                               "is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
                 return EXIT_FAIL
         reason = bridge.run() if bridge.stop_signal is None else "signal"
-        summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
+        stream.close()
+        try:
+            summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
+        except OSError as exc:
+            _err("serve", f"could not write the run files to {out}: {exc.strerror or exc} "
+                          f"(trajectory.csv as streamed during the run is kept)")
+            return EXIT_FAIL
         _print_summary(sc, mission, bridge, summ, mode, out)
         if reason == "signal":
             return 128 + (bridge.stop_signal or signal.SIGTERM)
@@ -259,6 +313,8 @@ def cmd_serve(args) -> int:
             return EXIT_FAIL
         return EXIT_OK
     finally:
+        if stream is not None:
+            stream.close()
         for link in links.values():
             link.close()
         if hub is not None:
@@ -266,12 +322,11 @@ def cmd_serve(args) -> int:
 
 
 def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dict:
-    from . import output
-
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
-                      "vehicles": bridge.report(), "radio": hub.stats() if hub else None}}
+                      "vehicles": bridge.report(), "radio": hub.stats() if hub else None,
+                      "serial": hil.serial_report({i: v.link for i, v in bridge.fc.items()}, hub, fleet.t_s)}}
     return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)
 
 
@@ -310,16 +365,28 @@ def cmd_radio(args) -> int:
         gcs_url = _gcs(args.gcs_url)
         if args.duration is not None and not args.duration > 0:
             raise UsageError(f"--duration {args.duration} must be positive")
+        key = signing_key(args)
+        radio_links = hil.radio_links_for_nodes(args.radio_link, nodes)
+        xbee_cfg = hil.modem_config(args)
     except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
         _err("radio", str(exc))
         return EXIT_USAGE
     try:
-        hub = open_radio_hub(nodes, args.radio_host, args.radio_base_port, gcs_url, cfg, args.seed,
-                             Path(args.out) / "radio.tlog" if args.out else None)
+        hub = open_radio_hub([n for n in nodes if n not in radio_links], args.radio_host, args.radio_base_port, gcs_url, cfg, args.seed,
+                             Path(args.out) / "radio.tlog" if args.out else None, key=key,
+                             log=_note("radio"))
     except EndpointError as exc:
         _err("radio", str(exc))
         return EXIT_FAIL
-    print(f"sim-bridge radio: nodes {', '.join(f'{n}@udpin:{args.radio_host}:{args.radio_base_port + n}' for n in nodes)}"
+    if radio_links:  # serial nodes behind emulated XBee modems, on the wall clock
+        try:
+            hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, args.seed)
+        except EndpointError as exc:
+            hub.close()
+            _err("radio", str(exc))
+            return EXIT_FAIL
+    where = {n: radio_links.get(n, f"udpin:{args.radio_host}:{args.radio_base_port + n}") for n in nodes}
+    print(f"sim-bridge radio: nodes {', '.join(f'{n}@{where[n]}' for n in nodes)}"
           f"; ground station {gcs_url}", flush=True)
     try:
         run_hub_realtime(hub, args.duration, lambda: stopper.signum is not None)

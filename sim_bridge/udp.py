@@ -18,6 +18,7 @@ MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD
 MAVLINK2_IFLAG_SIGNED = 0x01
 UDP_MAX_DATAGRAM = 65535
+RECEIVE_BUFFER_BYTES = 1 << 20
 
 
 class EndpointError(ValueError):
@@ -56,7 +57,17 @@ class UdpEndpoint:
         return self.sock.fileno()
 
     def recv_all(self, limit: int = 1000) -> list[bytes]:
-        """Every datagram waiting (non-blocking), at most ``limit``; learns the peer of udpin."""
+        """Every datagram waiting (non-blocking), at most ``limit``; learns the peer of udpin
+        from every datagram (see :meth:`recv_from_all` to choose)."""
+        out = []
+        for data, addr in self.recv_from_all(limit):
+            self.learn(addr)
+            out.append(data)
+        return out
+
+    def recv_from_all(self, limit: int = 1000) -> list[tuple[bytes, tuple]]:
+        """Every datagram waiting (non-blocking), at most ``limit``, with its sender; learns
+        nothing (the caller decides with :meth:`learn` which sender is the peer)."""
         out = []
         for _ in range(limit):
             try:
@@ -67,11 +78,14 @@ class UdpEndpoint:
                 if exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
                     continue
                 raise
-            if self.mode == "in":
-                self.peer = addr
             self.received += 1
-            out.append(data)
+            out.append((data, addr))
         return out
+
+    def learn(self, addr) -> None:
+        """A udpin endpoint sends to ``addr`` from now on (udpout: fixed peer, no-op)."""
+        if self.mode == "in":
+            self.peer = addr
 
     def send(self, data: bytes) -> bool:
         if self.peer is None:
@@ -104,6 +118,10 @@ def open_udp(url: str) -> UdpEndpoint:
         sock.close()
         raise EndpointError(f"cannot open {url!r}: {exc.strerror or exc}") from exc
     sock.setblocking(False)
+    try:  # room for a burst of hostile datagrams next to the genuine ones (capped by rmem_max)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+    except OSError:  # pragma: no cover
+        pass
     return UdpEndpoint(sock, url, mode, peer, local=sock.getsockname())
 
 

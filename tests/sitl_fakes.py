@@ -4,7 +4,8 @@
 vehicle (HEARTBEAT, states in, HIL_ACTUATOR_CONTROLS out) under the test's control.
 Run as a script it takes the companion's flags (``--sysid --autopilot --radio --scenario
 --set``) and hovers every vehicle at 1 m, broadcasting its position on the radio; with
-``--crash-sysid N --crash-after S`` companion N exits 3 after S seconds (launcher tests).
+``--crash-sysid N --crash-after S`` companion N exits 3 after S seconds (launcher tests);
+``--key FILE`` signs its frames (MAVLink 2 signing, as the launcher passes by default).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ COMPANION_COMPID = 191
 class FakeCompanion:
     """One vehicle's companion: ``udpout`` to the bridge's FC port as (sysid, 191)."""
 
-    def __init__(self, sysid: int, fc_port: int, radio_port: int | None = None):
+    def __init__(self, sysid: int, fc_port: int, radio_port: int | None = None, key: bytes | None = None):
         self.sysid = sysid
         self.fc = mavutil.mavlink_connection(f"udpout:127.0.0.1:{fc_port}", source_system=sysid,
                                              source_component=COMPANION_COMPID, dialect="common")
@@ -31,6 +32,12 @@ class FakeCompanion:
         if radio_port is not None:
             self.radio = mavutil.mavlink_connection(f"udpout:127.0.0.1:{radio_port}", source_system=sysid,
                                                     source_component=COMPANION_COMPID, dialect="common")
+        if key is not None:
+            from mavio.signing import Signer
+
+            for k, conn in enumerate((self.fc, self.radio)):
+                if conn is not None:
+                    Signer(key, link_id=k).attach(conn.mav)
         self._att = {}
         self.states = []  # (time_boot_ms, ATTITUDE, LOCAL_POSITION_NED)
         self.other = []
@@ -99,8 +106,14 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--crash-sysid", type=int)
     ap.add_argument("--crash-after", type=float, default=1.0)
+    ap.add_argument("--key")
     a = ap.parse_args(argv)
-    fake = FakeCompanion(a.sysid, _port(a.autopilot), _port(a.radio) if a.radio else None)
+    key = None
+    if a.key:
+        from mavio.signing import load_key
+
+        key = load_key(a.key)
+    fake = FakeCompanion(a.sysid, _port(a.autopilot), _port(a.radio) if a.radio else None, key=key)
     start = last_hb = time.monotonic()
     fake.heartbeat()
     while True:

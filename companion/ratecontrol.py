@@ -1,0 +1,124 @@
+"""Broadcast rate adapted to the radio's transmit buffer, the way ArduPilot adapts its streams.
+
+The radio modem reports RADIO_STATUS (sysid 51, compid 68) about once a second; ``txbuf``
+is the free part of its serial input buffer, percent (docs/hardware.md). ArduPilot's
+``GCS_MAVLINK::handle_radio_status`` (libraries/GCS_MAVLink/GCS_Common.cpp) keeps a
+``stream_slowdown_ms`` that it adds to the interval of every telemetry stream:
+
+==========================================  ================================
+txbuf < 20 and slowdown < 2000 ms           slowdown += 60 (slow down a lot)
+txbuf < 50 and slowdown < 2000 ms           slowdown += 20 (slow down)
+txbuf > 95 and slowdown > 200 ms            slowdown -= 40 (speed up a lot)
+txbuf > 90 and slowdown > 0                 slowdown -= 20, not below 0
+==========================================  ================================
+
+:class:`BroadcastRate` applies the same rules to the companion's LOCAL_POSITION_NED +
+ATTITUDE broadcast: its interval is ``1000 / BCAST_RATE + slowdown_ms``. :func:`on_radio_status`
+is the companion's handler: it updates the slowdown and says so: a log line at every change,
+a STATUSTEXT when the broadcasts become slowed or return to full rate, at most every
+``REPORT_PERIOD_S`` (10 s of companion clock), so the report itself does not load a
+congested radio; a change it held back is reported at the first RADIO_STATUS after that.
+
+:func:`slot_offset_ms` staggers the broadcasts by sysid (``companion.broadcast_slots``):
+with broadcast period P, vehicle i of N sends LOCAL_POSITION_NED + ATTITUDE and HEARTBEAT
+(i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that and the
+health counters 6.5 P later, each then at its own rate. Transparent-mode modems then carry
+one vehicle's burst at a time, each burst within one or two RF packets, instead of N
+simultaneous bursts interleaved in every receiver's UART (docs/hardware.md, Measured). A
+HEARTBEAT that announces a state change waits for the vehicle's slot (at most P).
+
+Pure: no clock (the companion clock is passed in), no link.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .vehicle import Companion
+
+log = logging.getLogger("companion")
+
+MAX_SLOWDOWN_MS = 2000  # ArduPilot stops slowing down beyond this
+REPORT_PERIOD_S = 10.0  # companion-clock seconds between STATUSTEXTs while the slowdown changes
+
+
+@dataclass
+class BroadcastRate:
+    """ArduPilot's stream slowdown (see the module docstring); ``slowdown_ms`` >= 0."""
+
+    slowdown_ms: int = 0
+    updates: int = 0
+    last_txbuf: int | None = None
+    last_report_s: float | None = None  # companion clock of the last STATUSTEXT about it
+    reported_slowed: bool = False  # the state that STATUSTEXT announced
+
+    def update(self, txbuf: int) -> int:
+        """Apply one RADIO_STATUS ``txbuf`` (percent free); returns the change in ms."""
+        old = self.slowdown_ms
+        s = old
+        if txbuf < 20 and s < MAX_SLOWDOWN_MS:
+            s += 60
+        elif txbuf < 50 and s < MAX_SLOWDOWN_MS:
+            s += 20
+        elif txbuf > 95 and s > 200:
+            s -= 40
+        elif txbuf > 90 and s != 0:
+            s = max(0, s - 20)
+        self.slowdown_ms = s
+        self.updates += 1
+        self.last_txbuf = int(txbuf)
+        return s - old
+
+    def interval_ms(self, base_ms: int) -> int:
+        """The broadcast interval for a nominal ``base_ms`` (1000 / BCAST_RATE)."""
+        return int(base_ms) + self.slowdown_ms
+
+    def rate_hz(self, base_ms: int) -> float:
+        return 1000.0 / self.interval_ms(base_ms)
+
+
+def on_radio_status(c: "Companion", msg) -> list:
+    """RADIO_STATUS from the radio link: adapt the broadcast rate; log every change and send a
+    STATUSTEXT when the state (slowed / full rate) differs from the last one reported, at most
+    every REPORT_PERIOD_S (the first congestion at once)."""
+    if msg.get_srcSystem() != RADIO_SYSID or msg.get_srcComponent() != MAV_COMP_ID_TELEMETRY_RADIO:
+        c.counters.ignored += 1
+        return []
+    txbuf = int(msg.txbuf)
+    if not 0 <= txbuf <= 100:  # 255 and other values: unknown
+        c.counters.ignored += 1
+        return []
+    rate = c.bcast_rate
+    before = rate.slowdown_ms
+    base = c._period_ms["bcast"]
+    if rate.update(txbuf):
+        log.info("vehicle %d: radio txbuf %d %%: broadcast interval %d -> %d ms (%.1f Hz)", c.sysid, txbuf,
+                 base + before, rate.interval_ms(base), rate.rate_hz(base))
+    slowed = rate.slowdown_ms > 0
+    t = c.clock_s if c.clock_s is not None else 0.0
+    if slowed == rate.reported_slowed:
+        return []
+    if rate.last_report_s is not None and t - rate.last_report_s < REPORT_PERIOD_S:
+        return []
+    rate.last_report_s = t
+    rate.reported_slowed = slowed
+    hz = rate.rate_hz(base)
+    if not slowed:  # texts fit one STATUSTEXT (50 characters)
+        return c.status(mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
+    return c.status(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
+
+
+SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5}  # name -> extra offset, broadcast periods
+
+
+def slot_offset_ms(name: str, sysid: int, n: int, bcast_period_ms: int) -> int:
+    """Delay of the first ``name`` broadcast of vehicle ``sysid`` of ``n``, ms (0: not slotted)."""
+    if name not in SLOTTED or n < 1:
+        return 0
+    frac = ((sysid - 1) % n) / n + SLOTTED[name]
+    return int(round(frac * bcast_period_ms))

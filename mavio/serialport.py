@@ -1,0 +1,411 @@
+"""Serial byte ports for MAVLink links: devices, pyserial URLs and inherited descriptors.
+
+Connection strings (:func:`parse_serial_url`):
+
+``DEVICE[,BAUD]``  a serial device: ``/dev/ttyUSB0,57600``, ``/dev/pts/3,921600``, ``COM3,57600``
+``URL[,BAUD]``     a pyserial URL: ``loop://``, ``socket://HOST:PORT``, ``rfc2217://HOST:PORT``,
+                   ``spy://DEVICE`` (``serial.serial_for_url``)
+``fd:N``           an already-open, inherited descriptor (the master side of a pseudo-terminal
+                   that ``sim-bridge up --serial`` created); never reopened
+
+:class:`SerialPort` is non-blocking and reconnects: when a read or write fails (the device
+was unplugged, the TCP server behind ``socket://`` went away, the pty's other side hung up)
+it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the next read or
+write on. Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
+``dup2`` points at the open port, or at the read end of a pipe nobody writes while the port
+is down, so a ``select`` list built once stays valid and does not spin on a dead port.
+
+:class:`MavSerialPort` is a ``pymavlink.mavutil.mavfile`` over a SerialPort, so pymavlink's
+parser, ``mav.send`` and :class:`mavio.link.Link` work on it unchanged.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import re
+import select
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import serial  # noqa: E402  (pyserial)
+from pymavlink import mavutil  # noqa: E402
+
+log = logging.getLogger("mavio")
+
+DEFAULT_RETRY_S = 0.5
+READ_CHUNK_BYTES = 4096
+MAX_PENDING_BYTES = 65536  # bytes a port keeps for a reader that is not reading (then it drops)
+_COM = re.compile(r"^COM\d+$", re.IGNORECASE)
+
+
+class SerialOpenError(OSError):
+    """A serial connection string is malformed or its port cannot be opened."""
+
+
+@dataclass(frozen=True)
+class SerialSpec:
+    """What a serial connection string names. kind: "device", "url" or "fd"."""
+
+    url: str  # the connection string as given
+    kind: str
+    port: str  # device path, pyserial URL, or the descriptor number as text
+    baud: int | None  # None: not given (the caller's default applies)
+
+    @property
+    def fd(self) -> int | None:
+        return int(self.port) if self.kind == "fd" else None
+
+
+def parse_serial_url(url: str) -> SerialSpec | None:
+    """The :class:`SerialSpec` of a serial connection string, or None if ``url`` is not one
+    (``udpin:...``, ``tcp:...`` and the like are left to pymavlink). Raises SerialOpenError
+    naming the bad part for a malformed serial string (``/dev/ttyUSB0,fast``)."""
+    if not isinstance(url, str) or not url:
+        return None
+    if url.startswith("fd:"):
+        body, baud = _split_baud(url, url[3:])
+        if not body.isdigit():
+            raise SerialOpenError(f"serial connection string {url!r}: fd:N needs a descriptor number, got {body!r}")
+        return SerialSpec(url, "fd", body, baud)
+    if "://" in url:
+        body, baud = _split_baud(url, url)
+        return SerialSpec(url, "url", body, baud)
+    if url.startswith("/dev/") or _COM.match(url.split(",")[0]):
+        body, baud = _split_baud(url, url)
+        return SerialSpec(url, "device", body, baud)
+    return None
+
+
+def _split_baud(url: str, body: str) -> tuple[str, int | None]:
+    if "," not in body:
+        return body, None
+    head, tail = body.rsplit(",", 1)
+    if not tail.isdigit() or int(tail) <= 0:
+        raise SerialOpenError(f"serial connection string {url!r}: baud {tail!r} must be a positive "
+                              "whole number of bit/s, e.g. /dev/ttyUSB0,57600")
+    return head, int(tail)
+
+
+@dataclass
+class PortCounters:
+    bytes_in: int = 0
+    bytes_out: int = 0
+    dropped_out: int = 0  # bytes not written: port down, or the reader left MAX_PENDING_BYTES unread
+    disconnects: int = 0
+    reconnects: int = 0
+    last_error: str = ""
+
+
+class _FdIO:
+    """Read/write on a non-blocking descriptor (an inherited pty master, or a pyserial posix
+    port's own descriptor: pyserial's non-blocking write spins on EAGAIN, os.write does not)."""
+
+    def __init__(self, fd: int, owner=None, close_fd: bool = True):
+        self.fd = fd
+        self.owner = owner  # the pyserial object that owns fd, if any
+        self.close_fd = close_fd
+        os.set_blocking(fd, False)
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def read(self, n: int) -> bytes:
+        # a tty in raw mode with VMIN=0 reads 0 bytes when it has none; 0 bytes from a
+        # descriptor that select calls readable is the hang-up (as pyserial decides)
+        if not select.select([self.fd], [], [], 0)[0]:
+            return b""
+        try:
+            data = os.read(self.fd, n)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        if not data:
+            raise OSError(errno.EIO, "end of file (the other side hung up)")
+        return data
+
+    def write(self, data: bytes) -> int:
+        try:
+            return os.write(self.fd, data)
+        except (BlockingIOError, InterruptedError):
+            return 0
+
+    def waiting(self) -> int:
+        return 0
+
+    def close(self) -> None:
+        if self.owner is not None:
+            self.owner.close()
+        elif self.close_fd:
+            os.close(self.fd)
+
+
+class _PyserialIO:
+    """Read/write through a pyserial object without a usable descriptor of its own
+    (``socket://``, ``rfc2217://``, ``loop://``)."""
+
+    def __init__(self, port):
+        self.port = port
+
+    def fileno(self) -> int | None:
+        for obj in (self.port, getattr(self.port, "_socket", None)):
+            try:
+                return obj.fileno() if obj is not None else None
+            except Exception:  # noqa: BLE001 - pyserial raises several types here
+                continue
+        return None
+
+    def read(self, n: int) -> bytes:
+        return self.port.read(n)
+
+    def write(self, data: bytes) -> int:
+        n = self.port.write(data)
+        return len(data) if n is None else n
+
+    def waiting(self) -> int:
+        try:
+            return int(self.port.in_waiting)
+        except Exception:  # noqa: BLE001
+            return 0
+
+    def close(self) -> None:
+        sock = getattr(self.port, "_socket", None)
+        try:
+            self.port.close()
+        finally:  # pyserial skips close() when shutdown() fails on a socket its peer has closed
+            if sock is not None:
+                sock.close()
+
+
+def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
+    """Open the port ``spec`` names; returns an I/O object (read/write/fileno/waiting/close)."""
+    if spec.kind == "fd":
+        try:
+            os.fstat(spec.fd)
+        except OSError as exc:
+            raise SerialOpenError(f"{spec.url!r}: descriptor {spec.fd} is not open ({exc.strerror})") from None
+        return _FdIO(spec.fd, close_fd=True)
+    baud = spec.baud or default_baud
+    try:
+        # write_timeout=0 is pyserial's non-blocking write for sockets; loop:// and rfc2217://
+        # treat 0 as "already timed out", so they block (they only ever write to memory / TCP)
+        wt = 0 if spec.port.startswith("socket://") else None
+        port = serial.serial_for_url(spec.port, baudrate=baud, timeout=0, write_timeout=wt,
+                                     rtscts=rtscts, dsrdtr=False, xonxoff=False)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise SerialOpenError(f"cannot open serial port {spec.url!r}: {exc}") from None
+    if isinstance(port, serial.Serial) and getattr(port, "fd", None) is not None:
+        return _FdIO(port.fd, owner=port)
+    return _PyserialIO(port)
+
+
+class SerialPort:
+    """Non-blocking, reconnecting byte port with a stable descriptor (see the module docstring).
+
+    ``opener(spec, baud)`` opens the underlying I/O (tests pass fakes); ``clock`` is the wall
+    clock the retry period is measured on. The first open raises SerialOpenError."""
+
+    def __init__(self, spec: SerialSpec, default_baud: int = 57600, retry_s: float = DEFAULT_RETRY_S,
+                 opener: Callable = open_io, clock: Callable[[], float] = time.monotonic):
+        self.spec = spec
+        self.baud = spec.baud or default_baud
+        self.retry_s = float(retry_s)
+        self.counters = PortCounters()
+        self._opener = opener
+        self._clock = clock
+        self._pending = bytearray()
+        self._quiet_r, self._quiet_w = os.pipe()  # nobody writes: select never fires on it
+        self._fd = os.dup(self._quiet_r)
+        self._io = None
+        self._kept = None  # fd: kind, while down
+        self._down_since: float | None = None  # wall time the link went down (None: up)
+        self._retry_at = 0.0
+        self._closed = False
+        self._corked = False
+        try:
+            self._attach(self._opener(spec, self.baud))
+        except BaseException:
+            self.close()
+            raise
+
+    # -- state
+    @property
+    def url(self) -> str:
+        return self.spec.url
+
+    @property
+    def connected(self) -> bool:
+        return self._io is not None
+
+    def fileno(self) -> int:
+        """A descriptor that stays the same across reconnects (readable when the port is)."""
+        return self._fd
+
+    def bytes_waiting(self) -> int:
+        """Bytes a descriptor-less port (``loop://``) holds: poll it, select cannot."""
+        return self._io.waiting() if self._io is not None else 0
+
+    # -- I/O
+    def read(self, limit: int = READ_CHUNK_BYTES) -> bytes:
+        """The bytes waiting now (never blocks); b"" when none or the port is down."""
+        self._maybe_reconnect()
+        if self._io is None:
+            return b""
+        try:
+            self._flush()
+            data = self._io.read(limit)
+        except (OSError, serial.SerialException) as exc:
+            self._lost(exc)
+            return b""
+        if data:
+            self.counters.bytes_in += len(data)
+            self._up()
+        return data
+
+    def write(self, data: bytes) -> int:
+        """Queue ``data`` and write what the port takes now; returns the bytes accepted
+        (queued or written). Bytes that find the port down are dropped and counted."""
+        self._maybe_reconnect()
+        data = bytes(data)
+        if self._io is None:
+            self.counters.dropped_out += len(data)
+            return 0
+        if len(self._pending) + len(data) > MAX_PENDING_BYTES:
+            self.counters.dropped_out += len(data)
+            return 0
+        self._pending += data
+        if self._corked:
+            return len(data)
+        try:
+            self._flush()
+        except (OSError, serial.SerialException) as exc:
+            self._lost(exc)
+        return len(data)
+
+    def cork(self, on: bool) -> None:
+        """While corked, writes only queue; uncorking writes the queue at once."""
+        self._corked = bool(on)
+        if not on and self._io is not None and self._pending:
+            try:
+                self._flush()
+            except (OSError, serial.SerialException) as exc:
+                self._lost(exc)
+
+    def _flush(self) -> None:
+        while self._pending:
+            n = self._io.write(bytes(self._pending))
+            if not n:
+                return
+            self.counters.bytes_out += n
+            del self._pending[:n]
+            self._up()
+
+    # -- connection management
+    def _attach(self, io) -> None:
+        self._io = io
+        fd = io.fileno()
+        os.dup2(fd if fd is not None else self._quiet_r, self._fd, inheritable=False)
+
+    def _lost(self, exc) -> None:
+        exc = str(exc)  # not the exception: its traceback would keep the dead port alive
+        self.counters.last_error = exc
+        self.counters.dropped_out += len(self._pending)
+        self._pending.clear()
+        io, self._io = self._io, None
+        os.dup2(self._quiet_r, self._fd, inheritable=False)
+        if self.spec.kind == "fd":
+            self._kept = io  # an inherited descriptor cannot be reopened: it is re-tried as it is
+        elif io is not None:
+            try:
+                io.close()
+            except Exception:  # noqa: BLE001 - a dead port may fail to close
+                pass
+        self._retry_at = self._clock() + self.retry_s
+        if self._down_since is None:  # a re-try that fails again is not a new disconnection
+            self._down_since = self._clock()
+            self.counters.disconnects += 1
+            log.warning("serial %s: link lost (%s); retrying every %.1f s", self.url, exc, self.retry_s)
+
+    def _up(self) -> None:
+        if self._down_since is not None:
+            down = self._clock() - self._down_since
+            self._down_since = None
+            self.counters.reconnects += 1
+            log.warning("serial %s: link recovered after %.1f s (reconnect %d)", self.url, down,
+                        self.counters.reconnects)
+
+    def _maybe_reconnect(self) -> None:
+        if self._io is not None or self._closed or self._clock() < self._retry_at:
+            return
+        self._retry_at = self._clock() + self.retry_s
+        if self.spec.kind == "fd":
+            io, self._kept = self._kept, None  # a pty master still hung up fails the next read again
+        else:
+            try:
+                io = self._opener(self.spec, self.baud)
+            except SerialOpenError:
+                return
+        if io is not None:
+            self._attach(io)
+
+    def close(self) -> None:
+        self._closed = True
+        for io in (self._io, self._kept):
+            if io is not None:
+                try:
+                    io.close()
+                except Exception:  # noqa: BLE001
+                    pass
+        self._io = self._kept = None
+        for fd in (self._fd, self._quiet_r, self._quiet_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._fd = self._quiet_r = self._quiet_w = -1
+
+
+class MavSerialPort(mavutil.mavfile):
+    """pymavlink connection over a :class:`SerialPort` (stream parsing, any amount per read)."""
+
+    def __init__(self, port: SerialPort, source_system: int, source_component: int):
+        self.port = port
+        self.baud = port.baud
+        self.autoreconnect = True
+        mavutil.mavfile.__init__(self, port.fileno(), port.url, source_system=source_system,
+                                 source_component=source_component, input=False)
+
+    def recv(self, n=None):
+        return self.port.read()
+
+    def write(self, buf):
+        return self.port.write(bytes(buf))
+
+    def bytes_waiting(self) -> int:
+        return self.port.bytes_waiting()
+
+    def cork(self, on: bool) -> None:
+        """Hold writes (True) and write them at once (False): :meth:`mavio.link.Link.batch`."""
+        self.port.cork(on)
+
+    def stream_pending(self) -> bool:
+        """A whole frame is buffered (parse on before waiting), or a descriptor-less port
+        (``loop://``) holds bytes. A partial frame is not pending: its rest comes later."""
+        mav = self.mav
+        return mav.buf_len() >= max(mav.expected_length, 8) or self.port.bytes_waiting() > 0
+
+    def close(self):
+        self.port.close()
+
+
+def mavlink_serial(url: str, sysid: int, compid: int, baud: int) -> MavSerialPort | None:
+    """A MavSerialPort for a serial connection string (``baud`` if it names none), or None
+    if ``url`` is not a serial string. Raises SerialOpenError naming what is wrong."""
+    spec = parse_serial_url(url)
+    if spec is None:
+        return None
+    mavutil.set_dialect("common")  # as open_link asks pymavlink for its other links
+    return MavSerialPort(SerialPort(spec, default_baud=baud), sysid, compid)

@@ -1,0 +1,195 @@
+"""Serial (hardware-in-the-loop) options of ``sim-bridge serve`` / ``radio``: per-vehicle serial
+links, the XBee modem settings, the FC-link baud check and the bytes/s report.
+
+``--fc-link SYSID=URL`` replaces vehicle SYSID's flight-controller link (any connection
+string: ``fd:N`` from ``sim-bridge up --serial``, ``/dev/ttyUSB0,921600``, ``socket://...``).
+``--radio-link SYSID=URL`` puts radio node SYSID on a serial port behind an emulated XBee
+(:mod:`sim_bridge.modemhub`); ``--baud`` is that modem's UART rate and ``--xbee KEY=VALUE``
+its other settings (:class:`sim_bridge.xbee.XBeeConfig`). ``--fc-baud`` is the rate of the
+serial FC links: the FC link's bytes per control period must fit it (:func:`check_fc_baud`);
+the pty transport itself is instantaneous and the FC link is not delayed in simulated time.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from mavio.serialport import SerialOpenError, parse_serial_url
+
+from .modemhub import ModemHub, open_serial_endpoint
+from .uart_budget import fc_link_bytes_per_s, fc_min_baud, uart_bytes_per_s
+from .xbee import XBeeConfig, XBeeConfigError
+
+DEFAULT_BAUD = 57600  # radio modem UARTs (XBee BD=6)
+DEFAULT_FC_BAUD = 921600  # companion <-> flight controller UART (e.g. a Pixhawk TELEM2 at 921600)
+
+
+class SerialUsageError(ValueError):
+    """A serial flag the user can fix; the message names it."""
+
+
+def _positive_baud(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of bit/s") from None
+    if not 300 <= v <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"{v} must be in 300..10000000 bit/s (e.g. 57600)")
+    return v
+
+
+def add_serial_arguments(p, fc: bool = True) -> None:
+    """The serial flags (``fc``: also the flight-controller ones, for ``serve``)."""
+    if fc:
+        p.add_argument("--fc-link", action="append", default=[], metavar="SYSID=URL",
+                       help="vehicle SYSID's FC link instead of the template: fd:N, DEVICE,BAUD or a "
+                            "pyserial URL (repeatable)")
+        p.add_argument("--fc-baud", type=_positive_baud, default=DEFAULT_FC_BAUD,
+                       help=f"baud of serial FC links; the FC traffic must fit it (default {DEFAULT_FC_BAUD})")
+    p.add_argument("--radio-link", action="append", default=[], metavar="SYSID=URL",
+                   help="radio node SYSID on a serial port behind an emulated XBee modem (repeatable)")
+    p.add_argument("--baud", type=_positive_baud, default=DEFAULT_BAUD,
+                   help=f"UART baud of the emulated XBee modems (default {DEFAULT_BAUD}, 8N1)")
+    p.add_argument("--xbee", action="append", default=[], metavar="KEY=VALUE",
+                   help="an XBee modem setting, e.g. ro_chars=3, di_buffer_bytes=202 (repeatable)")
+
+
+def link_flags(values, n: int, flag: str) -> dict[int, str]:
+    """``["2=fd:7", ...]`` -> {2: "fd:7"}; sysids in 1..n, each once."""
+    out = {}
+    for text in values or []:
+        sysid, sep, url = text.partition("=")
+        if not sep or not sysid.strip().isdigit() or not url:
+            raise SerialUsageError(f"{flag} {text!r} must look like SYSID=URL, e.g. {flag} 1=/dev/ttyUSB0,57600")
+        i = int(sysid)
+        if not 1 <= i <= n:
+            raise SerialUsageError(f"{flag} {text!r}: sysid {i} is not a vehicle (1..{n})")
+        if i in out:
+            raise SerialUsageError(f"{flag} given twice for vehicle {i}")
+        out[i] = url
+    return out
+
+
+def radio_link_flags(values, n: int) -> dict[int, str]:
+    """Like :func:`link_flags`, and every URL must be a serial connection string."""
+    links = link_flags(values, n, "--radio-link")
+    for i, url in links.items():
+        try:
+            spec = parse_serial_url(url)
+        except SerialOpenError as exc:
+            raise SerialUsageError(f"--radio-link {i}={url}: {exc}") from None
+        if spec is None:
+            raise SerialUsageError(f"--radio-link {i}={url}: not a serial port; use fd:N, DEVICE,BAUD or a "
+                                   "pyserial URL (UDP radio nodes are the default)")
+    return links
+
+
+def modem_config(args) -> XBeeConfig:
+    """``--baud`` and ``--xbee KEY=VALUE`` as an XBeeConfig (unknown keys refused by name)."""
+    table = {"baud": args.baud}
+    for text in getattr(args, "xbee", []) or []:
+        key, sep, value = text.partition("=")
+        if not sep:
+            raise SerialUsageError(f"--xbee {text!r} must look like KEY=VALUE, e.g. --xbee ro_chars=3")
+        try:
+            table[key.strip()] = int(value)
+        except ValueError:
+            raise SerialUsageError(f"--xbee {text!r}: {value!r} is not a whole number") from None
+    try:
+        return XBeeConfig.from_dict(table)
+    except XBeeConfigError as exc:
+        raise SerialUsageError(str(exc)) from None
+
+
+def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, signed: bool) -> None:
+    """Refuse serial FC links whose UART cannot carry one control period's traffic."""
+    serial = [i for i, u in urls.items() if _is_serial(u)]
+    if not serial:
+        return
+    need = fc_min_baud(control_rate_hz, signed)
+    if fc_baud < need:
+        down, up = fc_link_bytes_per_s(control_rate_hz, signed)
+        raise SerialUsageError(
+            f"--fc-baud {fc_baud}: the FC link at sim.control_rate_hz={control_rate_hz:g} carries "
+            f"{down:.0f} B/s down and {up:.0f} B/s up{' (signed)' if signed else ''}, more than the "
+            f"{uart_bytes_per_s(fc_baud):.0f} B/s of a {fc_baud}-baud UART (8N1); use --fc-baud >= {need} "
+            "(e.g. 921600) or a lower control rate")
+
+
+def _is_serial(url: str) -> bool:
+    try:
+        return parse_serial_url(url) is not None
+    except SerialOpenError:
+        return True
+
+
+def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed: int) -> ModemHub:
+    """Open the serial radio nodes and turn ``hub`` (the UDP nodes) into a ModemHub; on an
+    EndpointError the serial ports opened so far are closed (``hub`` is the caller's)."""
+    eps = {}
+    try:
+        for node, url in sorted(radio_links.items()):
+            eps[node] = open_serial_endpoint(url, config.baud)
+        return ModemHub.from_hub(hub, eps, config, seed)
+    except Exception:
+        for ep in eps.values():
+            ep.close()
+        raise
+
+
+def serial_report(links: dict, hub, sim_s: float) -> dict | None:
+    """Bytes and bytes/s (over simulated time) of every serial FC link and radio UART."""
+    rows = {}
+    span = sim_s if sim_s > 0 else None
+    for i, link in links.items():
+        port = getattr(getattr(link, "conn", None), "port", None)
+        counters = getattr(port, "counters", None)
+        if counters is None or not hasattr(counters, "bytes_in"):
+            continue
+        rows.setdefault(str(i), {})["fc"] = _rates(counters, span)
+    for node, ep in getattr(hub, "serial", {}).items():
+        rows.setdefault(str(node), {})["radio"] = _rates(ep.port.counters, span)
+    return rows or None
+
+
+def _rates(c, span: float | None) -> dict:
+    """Bytes each way and bytes per simulated second (None before any simulated time)."""
+    return {"bytes_to_bridge": c.bytes_in, "bytes_from_bridge": c.bytes_out,
+            "to_bridge_Bps": round(c.bytes_in / span, 1) if span else None,
+            "from_bridge_Bps": round(c.bytes_out / span, 1) if span else None,
+            "dropped": c.dropped_out, "disconnects": c.disconnects, "reconnects": c.reconnects}
+
+
+def add_up_serial_arguments(p) -> None:
+    """``sim-bridge up --serial [--baud B] [--fc-baud F] [--xbee KEY=VALUE]``."""
+    p.add_argument("--serial", action="store_true",
+                   help="run every companion link over pseudo-terminals: FC links at --fc-baud, radio links "
+                        "through emulated XBee modems at --baud (docs/hardware.md)")
+    p.add_argument("--baud", type=_positive_baud, default=DEFAULT_BAUD,
+                   help=f"with --serial: UART baud of the radio modems (default {DEFAULT_BAUD})")
+    p.add_argument("--fc-baud", type=_positive_baud, default=DEFAULT_FC_BAUD,
+                   help=f"with --serial: baud of the FC links (default {DEFAULT_FC_BAUD})")
+    p.add_argument("--xbee", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --serial: an XBee modem setting for the bridge, e.g. ro_chars=3 (repeatable)")
+
+
+def budget_note(n: int, baud: int, rate_hz: float, signed: bool) -> str:
+    """One line: the radio UART and channel loads of this run (docs/hardware.md, Budget)."""
+    from .uart_budget import budget, max_broadcast_rate_hz
+
+    b = budget(baud, n, rate_hz, signed=signed)
+    rmax, why = max_broadcast_rate_hz(baud, n, signed=signed)
+    return (f"radio modems at {baud} baud ({b.uart_bytes_per_s:.0f} B/s per UART): each companion sends "
+            f"{b.tx_bytes_per_s:.0f} B/s ({b.tx_load:.0%}) and receives {b.rx_bytes_per_s:.0f} B/s "
+            f"({b.rx_load:.0%}); 802.15.4 channel {b.channel_load:.0%}; broadcasts at {rate_hz:g} Hz "
+            f"(at most {rmax:.1f} Hz for {n} vehicles, {why}{', signed' if signed else ''})")
+
+
+def radio_links_for_nodes(values, nodes) -> dict[int, str]:
+    """``sim-bridge radio --radio-link``: like :func:`radio_link_flags`, for the listed nodes."""
+    links = radio_link_flags(values, max(nodes))
+    stray = sorted(set(links) - set(nodes))
+    if stray:
+        raise SerialUsageError(f"--radio-link for node(s) {', '.join(map(str, stray))}, not in --nodes "
+                               f"{','.join(map(str, nodes))}")
+    return links

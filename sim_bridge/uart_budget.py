@@ -1,0 +1,181 @@
+"""Bandwidth budget of the serial links: radio-modem UARTs, the shared 802.15.4 channel, the FC UART.
+
+Pure arithmetic (stdlib + :mod:`sim_bridge.radio`). Frame sizes are the full (untruncated)
+MAVLink 2 frames of docs/protocol.md, unsigned unless ``signed``; MAVLink 2 trims trailing
+zero bytes, so real frames may be shorter and these budgets are on the safe side.
+
+Radio, per vehicle (docs/protocol.md, Radio): LOCAL_POSITION_NED (40 B) + ATTITUDE (40 B)
+at the broadcast rate R, HEARTBEAT (21 B) + POSITION_TARGET_LOCAL_NED (63 B) at 1 Hz; its
+modem sends it RADIO_STATUS (21 B) at 1 Hz. With N vehicles each broadcasting at R:
+
+* **tx UART** (companion -> modem): ``80 R + 84`` B/s must fit ``baud / 10`` (8N1);
+* **rx UART** (modem -> companion): ``(N - 1)(80 R + 84) + 21`` B/s, the same capacity;
+* **channel**: every vehicle's RF packets share 802.15.4. The messages of one broadcast step
+  leave the companion back to back, so the modem cuts them into packets of at most 100
+  bytes: one packet of 80 B per step, 100 + 64 B on the step that also carries the 1 Hz
+  messages. Each packet costs :func:`sim_bridge.radio.frame_channel_time_s` (airtime plus
+  mean CSMA access and IFS); the sum over N vehicles must stay within 1.
+
+:func:`max_broadcast_rate_hz` is the largest R meeting all three; ``python -m
+sim_bridge.uart_budget [--signed]`` prints the tables of docs/hardware.md.
+
+Flight-controller link (docs/protocol.md, FC link), per control period: ATTITUDE +
+LOCAL_POSITION_NED down (80 B), HIL_ACTUATOR_CONTROLS up (93 B), HEARTBEAT (21 B) each way at
+1 Hz: :func:`fc_link_bytes_per_s`, :func:`fc_min_baud`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .radio import RadioConfig, frame_channel_time_s, mavlink2_frame_bytes
+
+BITS_PER_CHAR = 10  # 8N1
+PAYLOAD_BYTES = {"HEARTBEAT": 9, "ATTITUDE": 28, "LOCAL_POSITION_NED": 28, "POSITION_TARGET_LOCAL_NED": 51,
+                 "RADIO_STATUS": 9, "HIL_ACTUATOR_CONTROLS": 81}
+BAUDS = (9600, 19200, 38400, 57600, 115200)
+XBEE_PACKET_BYTES = 100
+
+
+def frame_bytes(name: str, signed: bool = False) -> int:
+    """Full MAVLink 2 frame of message ``name``, bytes."""
+    return mavlink2_frame_bytes(PAYLOAD_BYTES[name], signed)
+
+
+def uart_bytes_per_s(baud: int, bits_per_char: int = BITS_PER_CHAR) -> float:
+    """One direction of a UART, bytes/s (5760 at 57600 baud, 8N1)."""
+    return baud / bits_per_char
+
+
+def broadcast_bytes(signed: bool = False) -> tuple[int, int]:
+    """(bytes of one broadcast step, bytes of the 1 Hz messages): (80, 84) unsigned."""
+    step = frame_bytes("LOCAL_POSITION_NED", signed) + frame_bytes("ATTITUDE", signed)
+    once = frame_bytes("HEARTBEAT", signed) + frame_bytes("POSITION_TARGET_LOCAL_NED", signed)
+    return step, once
+
+
+def vehicle_bytes_per_s(rate_hz: float, signed: bool = False) -> float:
+    """What one companion writes to its modem, bytes/s, broadcasting at ``rate_hz``."""
+    step, once = broadcast_bytes(signed)
+    return step * rate_hz + once
+
+
+def _packets(nbytes: int, packet_bytes: int = XBEE_PACKET_BYTES) -> list[int]:
+    full, rest = divmod(nbytes, packet_bytes)
+    return [packet_bytes] * full + ([rest] if rest else [])
+
+
+def vehicle_channel_s_per_s(rate_hz: float, radio: RadioConfig | None = None, signed: bool = False,
+                            packet_bytes: int = XBEE_PACKET_BYTES) -> float:
+    """802.15.4 channel time one vehicle's packets take per second (access included)."""
+    radio = radio or RadioConfig()
+    step, once = broadcast_bytes(signed)
+
+    def cost(n: int) -> float:
+        return sum(frame_channel_time_s(p, radio) for p in _packets(n, packet_bytes))
+
+    if rate_hz >= 1.0:  # the 1 Hz messages ride on one of the steps
+        return rate_hz * cost(step) + cost(step + once) - cost(step)
+    return rate_hz * cost(step) + cost(once)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Loads of one configuration: fractions of capacity (1.0 = saturated)."""
+
+    baud: int
+    vehicles: int
+    rate_hz: float
+    uart_bytes_per_s: float  # capacity of one UART direction
+    tx_bytes_per_s: float  # companion -> modem
+    rx_bytes_per_s: float  # modem -> companion
+    tx_load: float
+    rx_load: float
+    channel_load: float
+
+    @property
+    def worst(self) -> tuple[str, float]:
+        return max((("tx UART", self.tx_load), ("rx UART", self.rx_load), ("channel", self.channel_load)),
+                   key=lambda kv: kv[1])
+
+
+def budget(baud: int, vehicles: int, rate_hz: float, radio: RadioConfig | None = None,
+           signed: bool = False) -> Budget:
+    """Loads of ``vehicles`` companions broadcasting at ``rate_hz`` over modems at ``baud``."""
+    if vehicles < 1 or baud <= 0 or rate_hz < 0:
+        raise ValueError(f"budget(baud={baud}, vehicles={vehicles}, rate_hz={rate_hz}): need baud > 0, "
+                         "vehicles >= 1, rate_hz >= 0")
+    cap = uart_bytes_per_s(baud)
+    tx = vehicle_bytes_per_s(rate_hz, signed)
+    rx = (vehicles - 1) * tx + frame_bytes("RADIO_STATUS", signed)
+    ch = vehicles * vehicle_channel_s_per_s(rate_hz, radio, signed)
+    return Budget(baud, vehicles, rate_hz, cap, tx, rx, tx / cap, rx / cap, ch)
+
+
+def max_broadcast_rate_hz(baud: int, vehicles: int, radio: RadioConfig | None = None, signed: bool = False,
+                          limit: float = 1.0) -> tuple[float, str]:
+    """Largest broadcast rate (Hz, to 0.01) with every load within ``limit``, and the name of
+    the constraint that binds ("tx UART", "rx UART", "channel"); (0.0, name) if even the
+    1 Hz messages do not fit."""
+    def ok(r: float) -> bool:
+        return budget(baud, vehicles, r, radio, signed).worst[1] <= limit
+
+    if not ok(0.0):
+        return 0.0, budget(baud, vehicles, 0.0, radio, signed).worst[0]
+    lo, hi = 0.0, 1.0
+    while ok(hi) and hi < 1e4:
+        lo, hi = hi, hi * 2
+    while hi - lo > 0.005:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return math.floor(lo * 100) / 100, budget(baud, vehicles, hi, radio, signed).worst[0]
+
+
+def fc_link_bytes_per_s(control_rate_hz: float, signed: bool = False) -> tuple[float, float]:
+    """(FC -> companion, companion -> FC) bytes/s of the flight-controller link."""
+    hb = frame_bytes("HEARTBEAT", signed)
+    down = (frame_bytes("ATTITUDE", signed) + frame_bytes("LOCAL_POSITION_NED", signed)) * control_rate_hz + hb
+    up = frame_bytes("HIL_ACTUATOR_CONTROLS", signed) * control_rate_hz + hb
+    return down, up
+
+
+def fc_min_baud(control_rate_hz: float, signed: bool = False) -> int:
+    """Smallest baud (8N1) whose UART carries the FC link at ``control_rate_hz``."""
+    return int(math.ceil(max(fc_link_bytes_per_s(control_rate_hz, signed)) * BITS_PER_CHAR))
+
+
+def markdown_tables(vehicles=range(2, 11), bauds=BAUDS, rate_hz: float = 10.0, signed: bool = False) -> str:
+    """The tables of docs/hardware.md."""
+    ns = list(vehicles)
+    kind = "signed" if signed else "unsigned"
+    lines = [f"Largest broadcast rate R (Hz) for N vehicles, {kind} frames; the binding constraint in "
+             f"brackets (tx = companion->modem UART, rx = modem->companion UART, ch = 802.15.4 channel):", "",
+             "| baud | " + " | ".join(f"N={n}" for n in ns) + " |",
+             "|---:|" + "---:|" * len(ns)]
+    short = {"tx UART": "tx", "rx UART": "rx", "channel": "ch"}
+    for b in bauds:
+        cells = []
+        for n in ns:
+            r, why = max_broadcast_rate_hz(b, n, signed=signed)
+            cells.append(f"{r:.1f} ({short[why]})")
+        lines.append(f"| {b} | " + " | ".join(cells) + " |")
+    lines += ["", f"Loads at the default R = {rate_hz:g} Hz (fractions of capacity):", "",
+              "| baud | UART B/s | tx B/s | tx load | " + " | ".join(f"rx load N={n}" for n in (3, 5, 10))
+              + " | channel N=3 | channel N=10 |",
+              "|---:|---:|---:|---:|" + "---:|" * 5]
+    for b in bauds:
+        b3, b5, b10 = (budget(b, n, rate_hz, signed=signed) for n in (3, 5, 10))
+        lines.append(f"| {b} | {b3.uart_bytes_per_s:.0f} | {b3.tx_bytes_per_s:.0f} | {b3.tx_load:.2f} | "
+                     f"{b3.rx_load:.2f} | {b5.rx_load:.2f} | {b10.rx_load:.2f} | {b3.channel_load:.2f} | "
+                     f"{b10.channel_load:.2f} |")
+    down, up = fc_link_bytes_per_s(100.0, signed)
+    lines += ["", f"Flight-controller link at 100 Hz, {kind}: {down:.0f} B/s down, {up:.0f} B/s up; "
+              f"needs at least {fc_min_baud(100.0, signed)} baud (8N1)."]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(markdown_tables(signed="--signed" in sys.argv[1:]))

@@ -1,0 +1,140 @@
+"""Broadcast rate adaptation from RADIO_STATUS.txbuf (companion/ratecontrol.py) and the
+broadcast slots for transparent-mode modems, on a Companion fed synthetic messages."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion import messages, ratecontrol
+from companion.config import Setup
+from companion.model import Port
+from companion.ratecontrol import MAX_SLOWDOWN_MS, REPORT_PERIOD_S, BroadcastRate
+from companion.vehicle import Companion
+from mavio.codec import FrameCodec
+from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
+
+
+@pytest.mark.parametrize("start, txbuf, after", [
+    (0, 10, 60), (0, 19, 60), (0, 20, 20), (0, 49, 20), (0, 50, 0), (0, 90, 0), (0, 100, 0),
+    (100, 96, 80), (300, 96, 260), (201, 100, 161), (200, 100, 180), (100, 91, 80), (10, 91, 0),
+    (1990, 10, 2050), (2000, 10, 2000), (2000, 40, 2000), (500, 70, 500),
+])
+def test_slowdown_follows_ardupilot_rules(start, txbuf, after):
+    r = BroadcastRate(slowdown_ms=start)
+    assert r.update(txbuf) == after - start
+    assert r.slowdown_ms == after
+
+
+def test_slowdown_is_bounded_and_returns_to_zero():
+    r = BroadcastRate()
+    for _ in range(100):
+        r.update(0)
+    assert 2000 <= r.slowdown_ms < 2000 + 60
+    assert r.interval_ms(100) == 100 + r.slowdown_ms
+    for _ in range(200):
+        r.update(100)
+    assert r.slowdown_ms == 0 and r.rate_hz(100) == pytest.approx(10.0)
+
+
+def _state():
+    s = np.zeros(12)
+    s[2] = 1.0
+    return s
+
+
+class Vehicle:
+    def __init__(self, sysid=2, overrides=()):
+        self.c = Companion(sysid, Setup.load("paper-cyclic", list(overrides)))
+        self.fc = FrameCodec(sysid, mav.MAV_COMP_ID_AUTOPILOT1)
+        self.radio = FrameCodec(RADIO_SYSID, MAV_COMP_ID_TELEMETRY_RADIO)
+        self.t_ms = 0
+
+    def step(self):
+        s = _state()
+        out = self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.attitude(self.t_ms, s)))
+        out += self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.local_position(self.t_ms, s)))
+        self.t_ms += 10
+        return out
+
+    def radio_status(self, txbuf):
+        msg = mav.MAVLink_radio_status_message(254, 254, txbuf, 0, 0, 0, 0)
+        return self.c.receive(Port.RADIO, self.radio.relay(msg))
+
+    def fly(self, seconds, txbuf=None):
+        """Step for ``seconds`` with a RADIO_STATUS each second; (LOCAL_POSITION_NED count, texts)."""
+        n, texts = 0, []
+        for k in range(int(round(seconds * 100))):
+            out = self.step()
+            if txbuf is not None and k % 100 == 0:
+                out += self.radio_status(txbuf)
+            n += sum(1 for o in out if o.port == Port.RADIO and o.msg.get_type() == "LOCAL_POSITION_NED")
+            texts += [o.msg.text for o in out if o.port == Port.RADIO and o.msg.get_type() == "STATUSTEXT"
+                      and o.msg.text.startswith("radio")]
+        return n, texts
+
+
+def test_a_full_radio_buffer_slows_the_broadcasts_and_says_so():
+    v = Vehicle()
+    n_free, texts = v.fly(5.0, txbuf=100)
+    assert n_free == 50 and not texts
+    n_busy, texts = v.fly(20.0, txbuf=10)  # +60 ms per RADIO_STATUS
+    assert v.c.bcast_rate.slowdown_ms == 20 * 60
+    assert n_busy < 0.5 * 200
+    assert texts[0].startswith("radio congested: txbuf 10%, broadcasts ")
+    assert len(texts) == 1  # one report: the state did not change again
+
+
+def test_the_radio_clearing_is_reported_and_the_rate_recovers():
+    v = Vehicle()
+    v.fly(5.0, txbuf=30)  # +20 ms each: 100 ms
+    assert v.c.bcast_rate.slowdown_ms == 100
+    n, texts = v.fly(REPORT_PERIOD_S + 5.0, txbuf=100)
+    assert v.c.bcast_rate.slowdown_ms == 0
+    assert "radio clear: txbuf 100%, broadcasts 10.0 Hz" in texts
+    n_after, _ = v.fly(5.0, txbuf=100)
+    assert n_after == 50
+
+
+def test_reports_are_rate_limited_when_the_buffer_flaps():
+    v = Vehicle()
+    texts = []
+    for k in range(30):  # congested / clear every other second
+        out = v.fly(1.0, txbuf=30 if k % 2 == 0 else 100)[1]
+        texts += out
+    assert 1 <= len(texts) <= 30 / REPORT_PERIOD_S + 1
+
+
+def test_radio_status_from_another_sender_or_unknown_txbuf_is_ignored():
+    v = Vehicle()
+    v.step()
+    fake = FrameCodec(3, 191).relay(mav.MAVLink_radio_status_message(254, 254, 0, 0, 0, 0, 0))
+    assert v.c.receive(Port.RADIO, fake) == []
+    v.radio_status(255)  # 255: unknown
+    assert v.c.bcast_rate.slowdown_ms == 0 and v.c.bcast_rate.updates == 0
+
+
+@pytest.mark.parametrize("sysid, first_bcast_ms, first_target_ms", [(1, 0, 300), (2, 33, 333), (3, 67, 367)])
+def test_broadcast_slots_stagger_the_vehicles(sysid, first_bcast_ms, first_target_ms):
+    v = Vehicle(sysid, ["companion.broadcast_slots=true"])
+    first = {}
+    for _ in range(120):
+        t = v.t_ms
+        for o in v.step():
+            if o.port == Port.RADIO:
+                first.setdefault(o.msg.get_type(), t)
+    step = lambda ms: 10 * -(-ms // 10)  # noqa: E731 - the first 10 ms step at or after ms
+    assert first["LOCAL_POSITION_NED"] == step(first_bcast_ms)
+    assert first["HEARTBEAT"] == step(first_bcast_ms)
+    assert first["POSITION_TARGET_LOCAL_NED"] == step(first_target_ms)
+
+
+def test_slots_off_by_default():
+    assert ratecontrol.slot_offset_ms("bcast", 2, 3, 100) == 33
+    v = Vehicle(2)
+    out = v.step()
+    assert any(o.msg.get_type() == "LOCAL_POSITION_NED" for o in out if o.port == Port.RADIO)
+
+
+def test_max_slowdown_constant_is_ardupilots():
+    assert MAX_SLOWDOWN_MS == 2000

@@ -1,0 +1,249 @@
+"""Serial links (mavio/serialport.py): connection strings, MAVLink over pseudo-terminals and
+pyserial URLs, hang-ups and reconnects, and no descriptor left behind."""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import threading
+import time
+import tty
+
+import pytest
+
+from mavio.link import LinkError, open_link
+from mavio.serialport import SerialOpenError, SerialPort, parse_serial_url
+
+
+def open_fds() -> set[str]:
+    return set(os.listdir("/proc/self/fd"))
+
+
+@pytest.fixture
+def pty_pair():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    path = os.ttyname(slave)
+    os.close(slave)
+    yield master, path
+    try:
+        os.close(master)
+    except OSError:
+        pass
+
+
+@pytest.mark.parametrize("url, kind, port, baud", [
+    ("/dev/ttyUSB0,57600", "device", "/dev/ttyUSB0", 57600),
+    ("/dev/ttyAMA0", "device", "/dev/ttyAMA0", None),
+    ("COM3,115200", "device", "COM3", 115200),
+    ("socket://127.0.0.1:5760", "url", "socket://127.0.0.1:5760", None),
+    ("rfc2217://host:2217,57600", "url", "rfc2217://host:2217", 57600),
+    ("loop://", "url", "loop://", None),
+    ("fd:7", "fd", "7", None),
+])
+def test_serial_connection_strings(url, kind, port, baud):
+    spec = parse_serial_url(url)
+    assert (spec.kind, spec.port, spec.baud) == (kind, port, baud)
+
+
+@pytest.mark.parametrize("url", ["udpin:127.0.0.1:14550", "udpout:1.2.3.4:5", "tcp:h:1", "", "log.tlog"])
+def test_other_strings_are_left_to_pymavlink(url):
+    assert parse_serial_url(url) is None
+
+
+@pytest.mark.parametrize("url, words", [("/dev/ttyUSB0,fast", "baud 'fast'"), ("fd:x", "descriptor number")])
+def test_bad_serial_strings_name_the_bad_part(url, words):
+    with pytest.raises(SerialOpenError, match=words):
+        parse_serial_url(url)
+
+
+def test_open_link_reports_a_missing_device():
+    with pytest.raises(LinkError, match="/dev/does-not-exist"):
+        open_link("/dev/does-not-exist,57600", 1, 191)
+
+
+def test_mavlink_both_ways_over_a_pseudo_terminal(pty_pair):
+    master, path = pty_pair
+    before = open_fds()
+    bridge = open_link(f"fd:{os.dup(master)}", 1, 1)
+    companion = open_link(f"{path},921600", 1, 191)
+    try:
+        for k in range(20):
+            bridge.send(bridge.mav.attitude_encode(k, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+        companion.send(companion.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        got, end = [], time.monotonic() + 2.0
+        while len(got) < 20 and time.monotonic() < end:
+            select.select([companion.fileno()], [], [], 0.05)
+            got += companion.drain()
+        assert [m.time_boot_ms for m in got] == list(range(20))
+        end = time.monotonic() + 2.0
+        hb = []
+        while not hb and time.monotonic() < end:
+            select.select([bridge.fileno()], [], [], 0.05)
+            hb = [m for m in bridge.drain() if m.get_type() == "HEARTBEAT"]
+        assert hb and hb[0].get_srcComponent() == 191
+    finally:
+        bridge.close()
+        companion.close()
+    assert open_fds() == before
+
+
+def test_a_partial_frame_is_not_pending(pty_pair):
+    master, path = pty_pair
+    link = open_link(f"{path},57600", 1, 191)
+    try:
+        frame = bytes(link.mav.heartbeat_encode(18, 8, 0, 0, 4).pack(link.mav))
+        os.write(master, frame[:7])
+        time.sleep(0.05)
+        assert link.drain() == [] and not link.pending()
+        os.write(master, frame[7:])
+        time.sleep(0.05)
+        assert [m.get_type() for m in link.drain()] == ["HEARTBEAT"]
+    finally:
+        link.close()
+
+
+def test_loop_url_has_no_descriptor_but_is_polled():
+    link = open_link("loop://", 4, 191)
+    try:
+        link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        assert link.pending()
+        assert [m.get_srcSystem() for m in link.drain()] == [4]
+    finally:
+        link.close()
+
+
+def test_pty_hang_up_is_survived_and_the_port_recovers_when_reopened(pty_pair):
+    """The companion closes its end and opens it again: the bridge's side sees EIO, goes quiet
+    (no busy select), and carries bytes again once the other side is back."""
+    master, path = pty_pair
+    bridge = SerialPort(parse_serial_url(f"fd:{os.dup(master)}"), retry_s=0.05)
+    os.close(master)
+    comp = SerialPort(parse_serial_url(f"{path},57600"))
+    try:
+        comp.write(b"one")
+        time.sleep(0.05)
+        assert bridge.read() == b"one"
+        comp.close()
+        time.sleep(0.05)
+        assert bridge.read() == b"" and not bridge.connected
+        assert bridge.counters.disconnects == 1
+        assert select.select([bridge.fileno()], [], [], 0.05)[0] == []  # quiet while down
+        comp = SerialPort(parse_serial_url(f"{path},57600"))
+        comp.write(b"two")
+        end, got = time.monotonic() + 2.0, b""
+        while not got and time.monotonic() < end:
+            time.sleep(0.06)
+            got = bridge.read()
+        assert got == b"two"
+        assert bridge.counters.reconnects == 1 and bridge.counters.disconnects == 1
+        bridge.write(b"back")
+        time.sleep(0.05)
+        assert comp.read() == b"back"
+    finally:
+        bridge.close()
+        comp.close()
+
+
+class DroppingServer:
+    """A TCP server for ``socket://`` that echoes bytes back, and can drop its client and stop
+    listening for a while (a serial-over-IP adapter rebooting)."""
+
+    def __init__(self):
+        self.port = self._free_port()
+        self.sock = None
+        self.conn = None
+        self._stop = False
+        self.listen()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    @staticmethod
+    def _free_port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    def listen(self):
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", self.port))
+        s.listen(1)
+        s.settimeout(0.02)
+        self.sock = s
+
+    def drop(self):
+        for s in (self.conn, self.sock):
+            if s is not None:
+                s.close()
+        self.conn = self.sock = None
+
+    def _loop(self):
+        while not self._stop:
+            sock, conn = self.sock, self.conn
+            if sock is not None and conn is None:
+                try:
+                    c, _ = sock.accept()
+                    c.settimeout(0.02)
+                    self.conn = c
+                except (OSError, socket.timeout):
+                    pass
+            elif conn is not None:
+                try:
+                    data = conn.recv(4096)
+                    if data:
+                        conn.sendall(data)
+                except (OSError, socket.timeout):
+                    pass
+            else:
+                time.sleep(0.01)
+
+    def close(self):
+        self._stop = True
+        self.thread.join(2)
+        self.drop()
+
+
+def test_socket_url_reconnects_after_the_server_drops_and_comes_back():
+    before = open_fds()
+    server = DroppingServer()
+    link = open_link(f"socket://127.0.0.1:{server.port}", 5, 191)
+    try:
+        def exchange(k, timeout_s=3.0):
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                link.send(link.mav.heartbeat_encode(18, 8, 0, k, 4))
+                select.select([link.fileno()], [], [], 0.1)
+                if [m for m in link.drain() if m.get_type() == "HEARTBEAT" and m.custom_mode == k]:
+                    return True
+            return False
+
+        assert exchange(1)
+        server.drop()
+        time.sleep(0.3)
+        assert not exchange(2, timeout_s=0.5)  # down: sends are dropped, nothing comes back
+        port = link.conn.port
+        assert port.counters.disconnects == 1 and not port.connected
+        server.listen()
+        assert exchange(3)  # reopened within the retry period, messages flow again
+        assert port.counters.reconnects == 1 and port.counters.dropped_out > 0
+    finally:
+        link.close()
+        server.close()
+    left = {f: os.readlink(f"/proc/self/fd/{f}") for f in open_fds() - before}
+    assert open_fds() == before, left
+
+
+def test_closing_ports_leaves_no_descriptor(pty_pair):
+    master, path = pty_pair
+    before = open_fds()
+    for _ in range(20):
+        p = SerialPort(parse_serial_url(f"{path},57600"))
+        p.write(b"x")
+        p.close()
+    assert open_fds() == before
+    with pytest.raises(SerialOpenError):
+        SerialPort(parse_serial_url("/dev/does-not-exist,57600"))
+    assert open_fds() == before

@@ -1,0 +1,390 @@
+"""The emulated XBee modem (sim_bridge/xbee.py), the serial-node radio hub (sim_bridge/modemhub.py)
+and the bandwidth budget (sim_bridge/uart_budget.py): pure, no processes, no ports.
+
+Times are checked in character times c = 10 bits / baud; a byte written at t is in the DI
+buffer at t + c, an RF packet forms RO = 3 c after the last byte or when 100 bytes are in.
+"""
+
+from __future__ import annotations
+
+import ast
+import collections
+import os
+from pathlib import Path
+
+import pytest
+
+from sim_bridge import uart_budget
+from sim_bridge.modemhub import FrameStream, ModemHub
+from sim_bridge.radio import RadioConfig, RadioMedium
+from sim_bridge.xbee import XBeeConfig, XBeeConfigError, XBeeModem
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _modem(**kw) -> tuple[XBeeModem, float]:
+    cfg = XBeeConfig(baud=9600, **kw)
+    return XBeeModem(cfg), cfg.char_s
+
+
+def _packets(m: XBeeModem, mac_sends: bool = True) -> list[tuple[float, int]]:
+    """Every packet the modem forms, (time in s, size); the MAC sends each at once."""
+    out = []
+    while (t := m.next_packet_s()) is not None:
+        p = m.take_packet(t)
+        if mac_sends:
+            m.mac_queue(0)
+        out.append((t, len(p)))
+    return out
+
+
+# ------------------------------------------------------------------ UART timing
+
+def test_a_character_is_ten_bits_at_the_baud_rate():
+    assert XBeeConfig(baud=57600).char_s == pytest.approx(10 / 57600)
+    assert XBeeConfig(baud=57600).bytes_per_s == pytest.approx(5760.0)
+    assert XBeeConfig(baud=9600, ro_chars=3).ro_s == pytest.approx(3 * 10 / 9600)
+
+
+def test_serial_output_leaves_one_byte_per_character_time():
+    m, c = _modem()
+    assert m.rf_receive(bytes(range(10)), 1.0)
+    assert m.serial_output(1.0 + 0.5 * c) == b""
+    assert m.serial_output(1.0 + 1.0 * c) == bytes([0])
+    assert m.serial_output(1.0 + 4.0 * c) == bytes([1, 2, 3])
+    assert m.do_bytes(1.0 + 4.0 * c) == 6
+    assert m.serial_output(1.0 + 100 * c) == bytes(range(4, 10))
+    assert m.counters.uart_out_bytes == 10
+
+
+def test_back_to_back_rf_packets_queue_on_the_uart():
+    m, c = _modem()
+    m.rf_receive(b"a" * 5, 0.0)
+    m.rf_receive(b"b" * 5, 1 * c)  # arrives while the first is still going out
+    assert m.serial_output(5 * c) == b"aaaaa"
+    assert m.serial_output(9 * c) == b"bbbb"  # the second starts when the first ends, not at 1 c
+    assert m.serial_output(10 * c) == b"b"
+
+
+def test_host_bytes_reach_the_modem_at_the_baud_rate():
+    m, c = _modem()
+    m.host_write(bytes(40), 0.0)
+    assert m.txbuf_percent(0.0) == 100
+    assert m.txbuf_percent(20 * c) == (100 * (202 - 20)) // 202
+    assert m.txbuf_percent(40 * c) == (100 * (202 - 40)) // 202
+    assert m.next_packet_s() == pytest.approx(43 * c)  # 40 characters + RO
+
+
+# ------------------------------------------------------------------ packetization
+
+def test_packet_forms_after_ro_character_times_of_silence():
+    m, c = _modem()
+    m.host_write(bytes(20), 0.0)
+    m.host_write(bytes(20), 22 * c)  # a gap of 2 characters after the 20th byte: under RO = 3
+    assert _packets(m) == [(pytest.approx(45 * c), 40)]
+    assert m.counters.packets_timeout == 1 and m.counters.packets_full == 0
+
+
+def test_a_gap_longer_than_ro_cuts_the_stream():
+    m, c = _modem()
+    m.host_write(bytes(20), 0.0)
+    m.host_write(bytes(20), 24 * c)  # gap of 4 characters > RO
+    assert _packets(m) == [(pytest.approx(23 * c), 20), (pytest.approx(47 * c), 20)]
+
+
+def test_ro_setting_changes_the_timeout():
+    m, c = _modem(ro_chars=10)
+    m.host_write(bytes(20), 0.0)
+    m.host_write(bytes(20), 24 * c)  # now under RO
+    assert _packets(m) == [(pytest.approx(54 * c), 40)]
+
+
+def test_a_packet_is_cut_at_100_payload_bytes():
+    m, c = _modem()
+    m.host_write(bytes(range(250)), 0.0)
+    assert _packets(m) == [(pytest.approx(100 * c), 100), (pytest.approx(200 * c), 100),
+                           (pytest.approx(253 * c), 50)]
+    assert m.counters.packets_full == 2 and m.counters.packets_timeout == 1
+
+
+def test_packets_keep_the_byte_stream_in_order():
+    m, c = _modem()
+    data = bytes(range(256)) * 2
+    m.host_write(data, 0.0)
+    got = b""
+    while (t := m.next_packet_s()) is not None:
+        got += m.take_packet(t)
+        m.mac_queue(0)
+    assert got == data
+
+
+def test_take_packet_waits_for_its_time():
+    m, c = _modem()
+    m.host_write(bytes(10), 0.0)
+    assert m.take_packet(12 * c) is None  # due at 13 c
+    assert len(m.take_packet(13 * c)) == 10
+
+
+def test_ro_zero_sends_every_byte_on_its_own():
+    m, c = _modem(ro_chars=0)
+    m.host_write(b"abc", 0.0)
+    assert _packets(m) == [(pytest.approx(1 * c), 1), (pytest.approx(2 * c), 1), (pytest.approx(3 * c), 1)]
+
+
+# ------------------------------------------------------------------ buffers
+
+def test_di_overflow_drops_and_counts_bytes_while_the_mac_holds_packets():
+    m, c = _modem()
+    m.host_write(bytes(400), 0.0)
+    sizes = [n for _, n in _packets(m, mac_sends=False)]  # the MAC never gets to send
+    assert sizes == [100, 100, 2]  # 202 bytes of DI buffer, then every byte is lost
+    assert m.counters.di_overflow == 198
+    assert m.counters.di_bytes == 202
+    assert m.txbuf_percent(1.0) == 0
+    m.mac_queue(0)
+    assert m.txbuf_percent(1.0) == 100
+
+
+def test_txbuf_counts_packets_until_the_mac_has_sent_them():
+    m, c = _modem()
+    m.host_write(bytes(150), 0.0)
+    assert m.txbuf_percent(50 * c) == (100 * 152) // 202
+    assert len(m.take_packet(100 * c)) == 100
+    assert m.txbuf_percent(150 * c) == (100 * (202 - 150)) // 202  # 100 in the MAC + 50 arrived
+    m.mac_queue(1)
+    assert m.txbuf_percent(150 * c) == (100 * (202 - 150)) // 202
+    m.mac_queue(0)  # sent
+    assert m.txbuf_percent(150 * c) == (100 * (202 - 50)) // 202
+
+
+def test_a_refused_packet_leaves_the_di_buffer():
+    m, c = _modem()
+    m.host_write(bytes(100), 0.0)
+    m.take_packet(1.0)
+    m.handed(False)
+    assert m.counters.mac_refused == 1
+    assert m.txbuf_percent(1.0) == 100
+
+
+def test_do_overflow_drops_whole_rf_packets():
+    m, c = _modem()
+    assert m.rf_receive(bytes(100), 0.0)
+    assert m.rf_receive(bytes(100), 0.0)
+    assert not m.rf_receive(bytes(100), 0.0)  # 300 > 202
+    assert m.counters.do_overflow_packets == 1 and m.counters.do_overflow_bytes == 100
+    assert m.rf_receive(bytes(100), 100 * c)  # 100 bytes drained by then
+    assert m.counters.rf_packets_in == 4
+
+
+def test_host_driver_buffer_limit_drops_the_excess():
+    m, c = _modem(host_buffer_bytes=64)
+    assert m.host_write(bytes(100), 0.0) == 64
+    assert m.counters.host_dropped == 36
+    assert m.host_write(bytes(10), 10 * c) == 10  # 10 characters have left the buffer since
+
+
+def test_config_refuses_unknown_keys_and_bad_values_by_name():
+    with pytest.raises(XBeeConfigError, match="xbee.RO is not an XBee setting; accepted: baud"):
+        XBeeConfig.from_dict({"RO": 3})
+    with pytest.raises(XBeeConfigError, match=r"xbee.max_payload_bytes=200 must be a whole number in 1..116"):
+        XBeeConfig(max_payload_bytes=200)
+    with pytest.raises(XBeeConfigError, match="di_buffer_bytes=50 must hold one packet"):
+        XBeeConfig(di_buffer_bytes=50)
+    assert XBeeConfig.from_dict({"ro_chars": 5}).ro_chars == 5
+
+
+def test_xbee_model_is_pure():
+    tree = ast.parse((ROOT / "sim_bridge" / "xbee.py").read_text())
+    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert mods <= {"__future__", "dataclasses", "math", "numbers", "collections", "typing"}, mods
+
+
+# ------------------------------------------------------------------ the hub with serial nodes
+
+class FakeEndpoint:
+    """A serial radio node's port in memory: ``inbox`` is what the companion wrote."""
+
+    mode = "serial"
+
+    def __init__(self, name):
+        self.url = name
+        self.peer = None
+        self.inbox = bytearray()
+        self.out = bytearray()
+        self.port = type("Port", (), {"counters": type("C", (), {
+            "bytes_in": 0, "bytes_out": 0, "dropped_out": 0, "disconnects": 0, "reconnects": 0})()})()
+
+    def fileno(self):
+        return -1
+
+    def read_all(self):
+        data, self.inbox = bytes(self.inbox), bytearray()
+        return data
+
+    def send(self, data):
+        self.out += data
+        return True
+
+    def close(self):
+        pass
+
+
+class FakeUdp(FakeEndpoint):
+    """A UDP node (the ground station) that sends nothing and keeps every datagram."""
+
+    mode = "out"
+
+    def __init__(self, name):
+        super().__init__(name)
+        self.out = []  # datagrams
+
+    def recv_from_all(self, limit=1000):
+        return []
+
+    def send(self, data):
+        self.out.append(bytes(data))
+        return True
+
+
+def _encoder(sysid, signed=False):
+    m = mav.MAVLink(None, srcSystem=sysid, srcComponent=191)
+    if signed:
+        m.signing.secret_key = b"k" * 32
+        m.signing.sign_outgoing = True
+        m.signing.timestamp = 1
+    return m
+
+
+def _hub(n, gcs=False, baud=57600):
+    eps = {i: FakeEndpoint(f"fake{i}") for i in range(1, n + 1)}
+    udp = {}
+    if gcs:
+        udp[255] = FakeUdp("gcs")
+    medium = RadioMedium(RadioConfig(), sorted(list(eps) + list(udp)), 0)
+    return ModemHub(medium, udp, eps, XBeeConfig(baud=baud), None, 0.0), eps, udp
+
+
+def _parse(data: bytes, signed=False) -> list:
+    p = mav.MAVLink(None)
+    p.robust_parsing = True
+    if signed:
+        p.signing.secret_key = b"k" * 32
+    return [m for m in p.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+
+
+def _run(hub, eps, schedule, duration_s, tick_s=0.01):
+    """schedule(k, t) -> {node: bytes} written by the companions at tick k."""
+    for k in range(int(round(duration_s / tick_s))):
+        t = k * tick_s
+        for node, data in schedule(k, t).items():
+            eps[node].inbox += data
+        hub.read()
+        hub.submit(t)
+        hub.deliver(t)
+    hub.deliver(duration_s + 1.0)
+
+
+def test_frames_split_across_rf_packets_are_put_back_together():
+    hub, eps, udp = _hub(2, gcs=True)
+    enc = _encoder(1)
+    frames = [bytes(mav.MAVLink_local_position_ned_message(k, 1.0, 2.0, -1.0, 0.1, 0.2, 0.3).pack(enc))
+              for k in range(6)]
+    assert sum(map(len, frames)) > 200  # at least three RF packets, frames cut across them
+    _run(hub, eps, lambda k, t: {1: b"".join(frames)} if k == 0 else {}, 0.2)
+    assert hub.modems[1].counters.packets >= 3
+    got = [m for m in _parse(bytes(eps[2].out)) if m.get_type() == "LOCAL_POSITION_NED"]
+    assert [m.time_boot_ms for m in got] == list(range(6))
+    gcs_frames = udp[255].out  # the ground station's UDP socket gets whole frames, one per datagram
+    assert [bytes(f) for f in gcs_frames if f[7] == 32] == frames
+
+
+def test_radio_status_reaches_a_serial_node_with_the_modem_txbuf():
+    hub, eps, _ = _hub(2)
+    _run(hub, eps, lambda k, t: {}, 0.05)
+    rs = [m for m in _parse(bytes(eps[1].out)) if m.get_type() == "RADIO_STATUS"]
+    assert rs and rs[0].txbuf == 100 and rs[0].get_srcSystem() == 51
+    stats = hub.stats()["nodes"]["1"]
+    assert stats["modem"]["local_frames"] >= 1 and stats["serial"]["last_txbuf"] == 100
+
+
+def _broadcasts(n, signed, stagger, duration_s=5.0):
+    hub, eps, _ = _hub(n)
+    enc = {i: _encoder(i, signed) for i in eps}
+    sent = collections.Counter()
+
+    def schedule(k, t):
+        out = {}
+        for i in eps:
+            phase = (i - 1) * 10 // n if stagger else 0
+            if (k - phase) % 10 == 0:
+                msgs = [mav.MAVLink_local_position_ned_message(k, 1.0, 2.0, -1.0, 0.1, 0.2, 0.3),
+                        mav.MAVLink_attitude_message(k, 0.01, 0.02, 0.5, 0.1, 0.1, 0.1)]
+                out[i] = b"".join(bytes(m.pack(enc[i])) for m in msgs)
+                sent[i] += len(msgs)
+        return out
+
+    _run(hub, eps, schedule, duration_s)
+    got = sum(len([m for m in _parse(bytes(ep.out), signed) if m.get_srcSystem() != 51]) for ep in eps.values())
+    return got / (sum(sent.values()) * (n - 1))
+
+
+def test_simultaneous_signed_bursts_interleave_and_staggered_ones_do_not():
+    """Signed LOCAL_POSITION_NED + ATTITUDE is 106 bytes: two RF packets per burst. When every
+    vehicle bursts at once, a receiver's UART gets the packets interleaved and loses the
+    frames cut between them; staggered bursts (companion.broadcast_slots) lose nothing."""
+    together = _broadcasts(3, signed=True, stagger=False)
+    apart = _broadcasts(3, signed=True, stagger=True)
+    assert together < 0.9, together
+    assert apart == 1.0
+
+
+def test_frame_stream_skips_garbage_and_mangled_frames():
+    enc = _encoder(3)
+    good = bytes(mav.MAVLink_heartbeat_message(2, 0, 1, 2, 3, 3).pack(enc))
+    bad = bytearray(good)
+    bad[12] ^= 0xFF  # CRC no longer matches
+    s = FrameStream()
+    assert s.feed(b"\x00\x01" + bytes(bad) + good[:5]) == []
+    assert s.feed(good[5:]) == [good]
+    assert s.skipped_bytes >= 2
+
+
+# ------------------------------------------------------------------ budget
+
+def test_payload_sizes_match_pymavlink():
+    for name, size in uart_budget.PAYLOAD_BYTES.items():
+        cls = getattr(mav, f"MAVLink_{name.lower()}_message")
+        assert cls.unpacker.size == size, name
+
+
+def test_budget_at_57600_baud():
+    b = uart_budget.budget(57600, 3, 10.0)
+    assert b.uart_bytes_per_s == 5760.0
+    assert b.tx_bytes_per_s == 80 * 10 + 21 + 63
+    assert b.rx_bytes_per_s == 2 * 884 + 21
+    assert b.tx_load == pytest.approx(884 / 5760)
+    r, why = uart_budget.max_broadcast_rate_hz(57600, 3)
+    assert why == "rx UART" and r == pytest.approx(((5760 - 21) / 2 - 84) / 80, abs=0.01)
+    assert uart_budget.budget(57600, 3, r + 0.02).worst[1] > 1.0
+
+
+def test_channel_binds_when_the_uart_is_fast():
+    r, why = uart_budget.max_broadcast_rate_hz(115200, 2)
+    assert why == "channel"
+    assert uart_budget.budget(115200, 2, r).channel_load <= 1.0 < uart_budget.budget(115200, 2, r + 0.05).channel_load
+
+
+def test_fc_link_needs_more_than_57600_baud_at_100_hz():
+    down, up = uart_budget.fc_link_bytes_per_s(100.0)
+    assert down == 80 * 100 + 21 and up == 93 * 100 + 21
+    assert uart_budget.fc_min_baud(100.0) == 93210
+    assert uart_budget.fc_min_baud(100.0, signed=True) > 115200 * 0.9
+
+
+def test_budget_table_prints():
+    text = uart_budget.markdown_tables()
+    assert "| 57600 |" in text and "N=10" in text

@@ -1,0 +1,220 @@
+"""Faults, in process (companions + paper dynamics, lockstep; see test_companion_closed_loop):
+a silent neighbour leaves and rejoins the consensus, a vehicle that hears no one holds its
+position, a lost ground station means hold then land (never when no GCS was heard), a lost
+leader means hold or, with ``companion.leader_failover``, the lowest live sysid tracks the
+CM; every event is a STATUSTEXT."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion import faults
+from companion.config import Setup
+from companion.model import FlightState, Port
+from companion.runner import Runner
+from companion.vehicle import Companion
+from mavio.link import mavlink2 as mav
+
+from test_companion_closed_loop import Fleet, _distances
+
+SIDE = math.sqrt(3.0)
+
+
+class EventFleet(Fleet):
+    """The closed-loop fleet, keeping every STATUSTEXT each companion sent: (t, sysid, text)."""
+
+    def __init__(self, setup):
+        super().__init__(setup)
+        self.events: list[tuple[float, int, str]] = []
+        for i, c in enumerate(self.comps):
+            c.status = self._recording(c.status, i + 1)
+
+    def _recording(self, status, sysid):
+        def wrapped(severity, text):
+            self.events.append((self.t, sysid, text))
+            return status(severity, text)
+        return wrapped
+
+    def texts(self, sysid=None):
+        return [e[2] for e in self.events if sysid is None or e[1] == sysid]
+
+    def gcs_heartbeat(self):
+        hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+        for c in self.comps:
+            c.receive(Port.RADIO, self.gcs.relay(hb))
+
+
+def fleet(*overrides):
+    return EventFleet(Setup.load("paper-cyclic", list(overrides)))
+
+
+def virtual_cm(f: Fleet, sysids) -> np.ndarray:
+    """Mean of p_j - s_j over ``sysids``: the formation centre those vehicles stand for."""
+    s = f.mission.slots
+    return np.mean([f.states[j - 1, :2] - s[j - 1, :2] for j in sysids], axis=0)
+
+
+def test_silent_neighbour_leaves_the_consensus_and_rejoins_with_events():
+    f = fleet()
+    f.run(30.0)
+    f.muted.append((3, 30.0, 35.0))
+    f.run(10.0)
+    assert any(t.startswith("neighbour 3 lost") for t in f.texts(1))  # the leader watches everyone
+    assert "neighbour 3 restored" in f.texts(1)
+    f.run(80.0)  # the reference jumps at 60 s; converged again at 120 s
+    assert np.all(np.abs(_distances(f.states[:, :2]) - SIDE) < 0.05)
+
+
+def test_a_vehicle_that_hears_no_one_holds_its_position():
+    f = fleet()
+    f.run(66.0)  # the formation is moving towards (10, 0) since t = 60 s
+    f.muted += [(1, 66.0, 1e9), (3, 66.0, 1e9)]
+    f.run(2.0)
+    c2 = f.comps[1]
+    assert c2.hold_reason == "hears no one" and "hears no one: holding position" in f.texts(2)
+    hold = np.array(c2.hold_point[:2])
+    assert np.linalg.norm(f.states[1, 6:8]) > 0.05  # it was moving when the hold began
+    f.run(25.0)
+    assert np.linalg.norm(f.states[1, :2] - hold) < 0.05, (f.states[1, :2], hold)
+    assert abs(f.states[1, 2] - 1.0) < 0.05
+    f.muted.clear()
+    f.run(1.0)
+    assert "hears no one no more: formation resumed" in f.texts(2) and c2.hold_point is None
+
+
+def test_ground_station_loss_holds_then_lands_after_the_timeout():
+    f = fleet("companion.gcs_loss_land_s=10")
+    for _ in range(40):  # a GCS heard at 1 Hz for 40 s
+        f.gcs_heartbeat()
+        f.run(1.0)
+    for c in f.comps:
+        f.events += [(f.t, c.sysid, "runner: gcs lost")]
+        faults.gcs_lost(c, 5.0)
+    cm0 = f.states[:, :2].mean(axis=0)
+    f.run(9.0)  # hold: the reference no longer follows the schedule
+    assert np.linalg.norm(f.states[:, :2].mean(axis=0) - cm0) < 0.05
+    assert all(c.flight == FlightState.FLYING for c in f.comps)
+    assert any(t.startswith("ground station lost (5.0 s): holding, landing in 10 s") for t in f.texts(1))
+    f.run(25.0)  # passes t = 60 s, when the schedule would move the CM to (10, 0)
+    assert all(c.flight == FlightState.DISARMED for c in f.comps)
+    assert np.all(f.states[:, 2] < 0.05)
+    assert np.linalg.norm(f.states[:, :2].mean(axis=0) - cm0) < 0.1
+    assert "ground station lost 10 s: landing" in f.texts(2)
+
+
+def test_ground_station_back_cancels_the_landing_and_no_gcs_means_no_failsafe():
+    f = fleet("companion.gcs_loss_land_s=5")
+    f.run(5.0)
+    c = f.comps[0]
+    faults.gcs_lost(c, 5.0)
+    f.run(2.0)
+    faults.gcs_restored(c)
+    f.run(10.0)
+    assert c.flight == FlightState.FLYING and "ground station back: holding, landing cancelled" in f.texts(1)
+
+
+class _Link:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def recv(self, timeout_s=0.0):
+        return None
+
+    def pending(self):
+        return False
+
+    def fileno(self):
+        raise OSError
+
+
+def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one():
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic", ["companion.gcs_timeout_s=3"]))
+    r = Runner(c, _Link(), _Link(), clock=lambda: now[0], failsafe_timeout_s=100)
+    for _ in range(100):  # 10 s with no GCS at all: nothing
+        now[0] += 0.1
+        r._timers()
+    assert c.gcs_lost_t is None
+    c.gcs_heartbeats += 1
+    r._timers()
+    now[0] += 2.9
+    r._timers()
+    assert c.gcs_lost_t is None
+    now[0] += 0.2
+    r._timers()
+    assert c.gcs_lost_t is not None
+    c.gcs_heartbeats += 1
+    r._timers()
+    assert c.gcs_lost_t is None
+
+
+def test_leader_loss_makes_the_followers_hold():
+    f = fleet()
+    f.run(61.0)
+    f.muted.append((1, 61.0, 1e9))
+    f.run(2.0)
+    assert "leader 1 lost: holding position" in f.texts(2)
+    holds = {i: np.array(f.comps[i - 1].hold_point[:2]) for i in (2, 3)}
+    f.run(20.0)
+    for i in (2, 3):
+        assert np.linalg.norm(f.states[i - 1, :2] - holds[i]) < 0.05, i
+    assert abs(np.linalg.norm(f.states[1, :2] - f.states[2, :2]) - SIDE) < 0.05
+
+
+def test_leader_failover_hands_cm_tracking_to_the_lowest_live_sysid():
+    f = fleet("companion.leader_failover=true")
+    f.run(20.0)
+    f.muted.append((1, 20.0, 1e9))
+    f.run(90.0)  # the schedule moves the CM to (10, 0) at t = 60 s
+    assert f.comps[1].acting_leader == 2 and f.comps[2].acting_leader == 2
+    assert "leader 1 lost: vehicle 2 takes over CM tracking" in f.texts(2)
+    cm = virtual_cm(f, (2, 3))
+    assert np.linalg.norm(cm - np.array([10.0, 0.0])) < 0.05, cm
+    assert abs(np.linalg.norm(f.states[1, :2] - f.states[2, :2]) - SIDE) < 0.05
+    f.muted.clear()  # the leader is heard again
+    f.run(2.0)
+    assert f.comps[1].acting_leader == 1 and "leader 1 back: CM tracking by 1" in f.texts(2)
+
+
+@pytest.mark.parametrize("key, bad", [("gcs_loss_land_s", -1), ("gcs_timeout_s", 0)])
+def test_fault_settings_are_checked(key, bad):
+    from flightcore.errors import FormationError
+
+    with pytest.raises(FormationError, match=key):
+        Setup.load("paper-cyclic", [f"companion.{key}={bad}"])
+
+
+def test_a_lost_vehicle_is_contracted_out_of_the_graph():
+    """Cyclic graph of 4 (i hears i + 1): when 3 falls silent, 2 listens to 4, 3's neighbour;
+    when 4 falls silent as well, to 1."""
+    from companion import messages
+    from mavio.codec import FrameCodec
+
+    c = Companion(2, Setup.load("paper-cyclic", ["vehicles.count=4", "formation.shape='polygon'",
+                                                 "vehicles.initial_positions=[[0,0,0],[1,0,0],[2,0,0],[3,0,0]]"]))
+    fc, peers = FrameCodec(2, 1), {j: FrameCodec(j, 191) for j in (1, 3, 4)}
+    s = np.zeros(12)
+    s[2] = 1.0
+
+    def step(t_ms, talking):
+        for j in talking:
+            for m in (messages.local_position(t_ms, s), messages.attitude(t_ms, s)):
+                c.receive(Port.RADIO, peers[j].relay(m))
+        c.receive(Port.AUTOPILOT, fc.relay(messages.attitude(t_ms, s)))
+        c.receive(Port.AUTOPILOT, fc.relay(messages.local_position(t_ms, s)))
+
+    for k in range(50):
+        step(k * 10, (1, 3, 4))
+    assert c.row == [2]  # 0-based: vehicle 3
+    for k in range(50, 200):
+        step(k * 10, (1, 4))
+    assert c.row == [3]  # vehicle 4
+    for k in range(200, 350):
+        step(k * 10, (1,))
+    assert c.row == [0] and c.hold_reason is None  # vehicle 1, and it is heard: no hold
