@@ -14,6 +14,7 @@ from ..fleet import FleetModel, Vehicle
 COLUMNS = (("sysid", "sysid"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
            ("alt", "alt m"), ("hdg", "hdg deg"), ("tilt", "tilt deg"), ("link", "link %"), ("age", "age s"),
            ("fs", "failsafe"))
+COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "fs": 8}
 STALE_STYLE = "bold red"
 
 
@@ -57,8 +58,9 @@ class FleetTable(DataTable):
 
     def on_mount(self) -> None:
         for key, label in COLUMNS:
-            # numbers such as "+10.25" must fit: a column is as wide as its label otherwise
-            self.add_column(label, key=key, width=max(len(label), 7))
+            # fixed widths: a column is otherwise as wide as its label and "+10.25",
+            # "follower" or "ARMED/FLYING" would be cut
+            self.add_column(label, key=key, width=max(len(label), COLUMN_WIDTHS.get(key, 7)))
         self.border_title = "fleet"
 
     def show(self, model: FleetModel, now_s: float) -> None:
