@@ -35,14 +35,10 @@ STOP_TIMEOUT_S = 20.0  # the launcher stops the bridge (which writes its files) 
 
 
 def udp_port_free(port: int, host: str = HOST) -> bool:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind((host, port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
+    """True if a UDP socket can bind ``host:port`` now."""
+    from sim_bridge.udp import udp_port_free as _free
+
+    return _free(host, port)
 
 
 def free_udp_port(preferred: int = DEFAULT_GCS_PORT, host: str = HOST) -> int:

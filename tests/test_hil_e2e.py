@@ -32,6 +32,7 @@ import pytest
 
 from sim_bridge import cli, launcher
 from sim_bridge.udp import pick_port_block
+from procs import alive  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 HOST = "127.0.0.1"
@@ -39,13 +40,6 @@ SIDE = math.sqrt(3.0)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
 def open_fds() -> set[str]:

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.udp import pick_port_block
+from procs import alive  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,13 +39,6 @@ HOST = "127.0.0.1"
 SIDE = math.sqrt(3.0)  # triangle of circumradius 1 m
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
 def run_up(out: Path, *args, timeout_s: float = 400.0) -> tuple[subprocess.CompletedProcess, float]:

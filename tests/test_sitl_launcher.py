@@ -16,19 +16,13 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.udp import pick_port_block
+from procs import alive  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
 HOST = "127.0.0.1"
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
 @pytest.fixture

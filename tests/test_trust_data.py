@@ -25,6 +25,7 @@ from sim_bridge.output import TRAJECTORY_COLUMNS, TrajectoryStream
 from sim_bridge.radio import RadioConfig
 from sim_bridge.serve import open_radio_hub
 from sim_bridge.udp import pick_port_block
+from procs import alive  # noqa: E402
 
 HOST = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,13 +36,6 @@ def frame(k=0):
     return FrameCodec(1, 191).encode(messages.heartbeat(True, 2, True, 4))
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
 def last_stamp(path: Path) -> float:

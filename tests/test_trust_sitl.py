@@ -31,6 +31,7 @@ from mavio.fuzz import KINDS, Fuzzer
 from mavio.link import mavlink2 as mav
 from mavio.signing import Signer, keygen, load_key
 from sim_bridge.udp import pick_port_block
+from procs import alive  # noqa: E402
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -38,13 +39,6 @@ SIDE = math.sqrt(3.0)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
 class Up:
