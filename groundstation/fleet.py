@@ -62,6 +62,15 @@ class Vehicle:
     last_heard_s: float = 0.0
     time_boot_s: float | None = None
     params: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)  # NAMED_VALUE_INT drop counters (docs/protocol.md)
+
+    @property
+    def drops(self) -> int | None:
+        """Frames and values this vehicle refused (signing + malformed + bad values), or None."""
+        keys = ("SIG_DROP", "BAD_FRM", "VAL_DROP")
+        if not any(k in self.counters for k in keys):
+            return None
+        return sum(int(self.counters.get(k, 0)) for k in keys)
 
     @property
     def failsafe(self) -> bool:
@@ -376,8 +385,22 @@ def _describe_sent(m) -> str:
     return kind
 
 
+def _on_named_value_int(self, v, m, t_s):
+    """Drop counters the companion reports at 1 Hz (running totals); log an increase."""
+    name = m.name.decode("ascii", "replace") if isinstance(m.name, (bytes, bytearray)) else str(m.name)
+    name = name.rstrip("\x00")
+    old = v.counters.get(name)
+    v.counters[name] = int(m.value)
+    if old is not None and m.value > old and name in ("SIG_DROP", "BAD_FRM", "VAL_DROP"):
+        self.log(t_s, f"vehicle {v.sysid} dropped {m.value - old} more frame(s)/value(s): {name} = {m.value}",
+                 v.sysid, "counters", mav.MAV_SEVERITY_WARNING)
+
+
+FleetModel._on_named_value_int = _on_named_value_int
+
 _HANDLERS = {
     "HEARTBEAT": FleetModel._on_heartbeat,
+    "NAMED_VALUE_INT": FleetModel._on_named_value_int,
     "LOCAL_POSITION_NED": FleetModel._on_local_position,
     "ATTITUDE": FleetModel._on_attitude,
     "POSITION_TARGET_LOCAL_NED": FleetModel._on_target,

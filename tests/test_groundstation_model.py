@@ -208,3 +208,26 @@ def test_analysis_checks_every_hold_end():
     m = analysis.analyse(t, ref, leader, follower, [(0, 20, 0.5), (20, 40, -0.5)])
     assert [h["ok"] for h in m["holds"]] == [True, False] and not m["pass"]
     assert m["holds"][1]["follower_error_rad"] == pytest.approx(-0.05)
+
+
+def test_drop_counters_from_named_value_int_reach_the_model():
+    """The companion's NAMED_VALUE_INT drop counters (docs/protocol.md) are shown per vehicle."""
+    from pymavlink.dialects.v20 import common as mav2
+
+    from groundstation.fleet import FleetModel
+
+    m = FleetModel()
+    enc = mav2.MAVLink(None, srcSystem=2, srcComponent=191)
+
+    def nvi(name, value, t):
+        msg = enc.named_value_int_encode(0, name.encode(), value)
+        msg.pack(enc)
+        frame = mav2.MAVLink(None).parse_char(msg.get_msgbuf())
+        m.ingest(frame, t)
+
+    nvi("SIG_DROP", 0, 1.0)
+    nvi("BAD_FRM", 3, 1.0)
+    assert m.vehicles[2].drops == 3
+    nvi("SIG_DROP", 5, 2.0)
+    assert m.vehicles[2].drops == 8
+    assert any("SIG_DROP = 5" in e.text for e in m.events)

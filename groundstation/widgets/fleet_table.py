@@ -13,7 +13,7 @@ from ..fleet import FleetModel, Vehicle
 
 COLUMNS = (("sysid", "sysid"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
            ("alt", "alt m"), ("hdg", "hdg deg"), ("tilt", "tilt deg"), ("link", "link %"), ("age", "age s"),
-           ("fs", "failsafe"))
+           ("fs", "failsafe"), ("drops", "drops"))
 COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "fs": 8}
 STALE_STYLE = "bold red"
 
@@ -32,11 +32,14 @@ def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> li
               _num(None if v.heading is None else math.degrees(v.heading), "{:+.1f}"),
               _num(None if v.tilt is None else math.degrees(v.tilt), "{:.1f}"),
               "-" if q is None else f"{100 * q:.0f}", f"{model.age_s(v.sysid, now_s):.1f}",
-              "FAILSAFE" if v.failsafe else "ok"]
+              "FAILSAFE" if v.failsafe else "ok",
+              "-" if v.drops is None else str(v.drops)]
     base = STALE_STYLE if stale else ("bold" if v.role == "leader" else "")
     cells = [Text(s, style=base) for s in values]
     if v.failsafe:
-        cells[-1] = Text("FAILSAFE", style="bold white on red")
+        cells[-2] = Text("FAILSAFE", style="bold white on red")
+    if v.drops:
+        cells[-1] = Text(str(v.drops), style="bold yellow")
     return cells
 
 
