@@ -2,32 +2,14 @@
 
 from __future__ import annotations
 
-import math
-
-import time
-
-from textual_plotext import PlotextPlot
-
 from ..fleet import Series
+from .series_plot import SeriesPlot, finite_pairs
 
 
-def finite_pairs(t, y) -> tuple[list[float], list[float]]:
-    """(t, y) with the NaN samples dropped (plotext draws NaN as garbage)."""
-    pairs = [(a, b) for a, b in zip(t, y) if b is not None and math.isfinite(b)]
-    return [p[0] for p in pairs], [p[1] for p in pairs]
-
-
-class ErrorPlot(PlotextPlot):
-    min_redraw_s = 1.0  # plotext is slow (tens of ms a frame): a plot redraws at most 1 Hz
-
+class ErrorPlot(SeriesPlot):
     DEFAULT_CSS = """
     ErrorPlot { height: 1fr; }
     """
-
-    def __init__(self, **kw):
-        super().__init__(**kw)
-        self._drawn: tuple | None = None
-        self._drawn_at = -1e9
 
     def on_mount(self) -> None:
         super().on_mount()
@@ -35,10 +17,8 @@ class ErrorPlot(PlotextPlot):
 
     def show(self, series: Series | None) -> None:
         key = None if series is None or not len(series) else (len(series), series.t[-1])
-        if series is not None and self._drawn is not None and (
-                key == self._drawn or time.monotonic() - self._drawn_at < self.min_redraw_s):
+        if not self.should_redraw(key, series is not None):
             return
-        self._drawn, self._drawn_at = key, time.monotonic()
         p = self.plt
         p.clear_data()
         p.title("errors (m) vs sim s")
