@@ -19,6 +19,7 @@ import sys
 
 EXIT_USAGE = 2
 LOG_LEVELS = ("debug", "info", "warning", "error")
+DEFAULT_SPIN_S = 0.001  # companion.runner.Runner spin_s
 
 
 class _Parser(argparse.ArgumentParser):
@@ -34,6 +35,16 @@ def _positive_seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
     if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
+    return v
+
+
+def _spin_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not 0.0 <= v <= 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be in [0, 0.1] seconds")
     return v
 
 
@@ -63,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. formation.radius=2 (repeatable)")
     ap.add_argument("--failsafe-timeout", type=_positive_seconds, default=2.0, metavar="S",
                     help="wall seconds without a state before the companion reports the autopilot lost (2)")
+    ap.add_argument("--spin-wait", type=_spin_seconds, default=DEFAULT_SPIN_S, metavar="S",
+                    help="while states arrive sooner than S wall seconds after each answer (lockstep "
+                         "SITL), poll for the next one for up to S instead of sleeping "
+                         f"(default {DEFAULT_SPIN_S:g}; 0: always sleep)")
     ap.add_argument("--no-autostart", action="store_true",
                     help="start disarmed and wait for ARM + TAKEOFF (default: companion.autostart)")
     ap.add_argument("--no-lockstep", action="store_true",
@@ -136,7 +151,7 @@ def main(argv=None) -> int:
             except LinkError as exc:
                 print(f"companion: error: {flag}: {exc}", file=sys.stderr)
                 return EXIT_USAGE
-        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout)
+        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout, spin_s=args.spin_wait)
 
         def _stop(signum, frame):
             runner.stop()

@@ -5,6 +5,8 @@ One thread, one ``select`` over the links' file descriptors with a timeout of at
 Each pass:
 
 1. wait until a link is readable (or pymavlink still holds parsed bytes, or the timeout);
+   while states come back within ``spin_s`` of each answer (lockstep SITL), poll for up
+   to ``spin_s`` before sleeping (:mod:`mavio.loop`: a wake-up from sleep costs more);
 2. drain the radio and ground-station links into the companion;
 3. read the autopilot link message by message; before a LOCAL_POSITION_NED (the message
    that completes a state) drain the radio and ground-station links again, so the step
@@ -15,6 +17,10 @@ Each pass:
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
    every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed.
+
+Garbage collection: the start-up objects are frozen out of the collector before the loop
+and again after the first step (:func:`mavio.loop.settle_gc`), so a full collection does
+not stop the loop for a hundred milliseconds.
 
 Malformed frames are counted (the links' ``bad_frames`` / ``drops`` by reason, the
 signers' counters, and ``decode_errors`` here) and skipped; the totals reach the companion
@@ -31,6 +37,7 @@ import time
 from typing import Callable
 
 from mavio import guard
+from mavio.loop import settle_gc, spin_ready
 
 from . import faults
 from .model import Outgoing, Port
@@ -48,9 +55,14 @@ class Runner:
     """Runs ``companion`` over ``autopilot``, ``radio`` and optional ``gcs`` links (opened by the caller)."""
 
     def __init__(self, companion: Companion, autopilot, radio, gcs=None, failsafe_timeout_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1):
+                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1, spin_s: float = 0.0):
         if not (failsafe_timeout_s > 0 and math.isfinite(failsafe_timeout_s)):
             raise ValueError(f"failsafe_timeout_s={failsafe_timeout_s!r} must be a positive number of seconds")
+        if not (0.0 <= spin_s <= 0.1):
+            raise ValueError(f"spin_s={spin_s!r} must be in [0, 0.1] seconds")
+        self.spin_s = float(spin_s)
+        self._answered: float | None = None  # wall time the last state was answered
+        self._state_gap_s: float | None = None  # from that answer to the next state
         self.companion = companion
         self.links = {p: link for p, link in ((Port.AUTOPILOT, autopilot), (Port.RADIO, radio), (Port.GCS, gcs))
                       if link is not None}
@@ -80,6 +92,7 @@ class Runner:
         """Loop until :meth:`stop`; returns the exit status (0)."""
         log.info("vehicle %d: companion running (%s)", self.companion.sysid,
                  ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()))
+        settle_gc()
         while not self._stop:
             self.run_once()
         c = self.companion
@@ -121,12 +134,19 @@ class Runner:
             time.sleep(timeout_s)
             return set()
         try:
-            r, _, _ = select.select(list(fds), [], [], timeout_s)
+            r = spin_ready(list(fds), min(timeout_s, self.spin_s)) if timeout_s > 0 and self._spinning() else []
+            if not r:
+                r, _, _ = select.select(list(fds), [], [], timeout_s)
         except (OSError, ValueError) as exc:  # a descriptor went bad: do not spin
             log.warning("select failed: %s", exc)
             time.sleep(min(timeout_s, 0.05) or 0.01)
             return set()
         return {fds[fd] for fd in r}
+
+    def _spinning(self) -> bool:
+        """Poll before sleeping? Only while the last state came within ``spin_s`` of the
+        answer before it: lockstep, where the next state is due in well under 1 ms."""
+        return self.spin_s > 0 and self._state_gap_s is not None and self._state_gap_s <= self.spin_s
 
     def _pending(self, port: Port) -> bool:
         link = self.links.get(port)
@@ -161,16 +181,26 @@ class Runner:
             self._dispatch(port, msg)
 
     def _drain_autopilot(self) -> None:
+        stepped = False
         for msg in self._messages(Port.AUTOPILOT):
             t = msg.get_type()
             if t == "LOCAL_POSITION_NED":
-                self._drain(Port.RADIO)
-                self._drain(Port.GCS)
+                stepped = True
+                if self._answered is not None:
+                    self._state_gap_s = self._clock() - self._answered
+                ready = self._wait(0.0)  # one readiness check, not a read attempt per idle link
+                for port in (Port.RADIO, Port.GCS):
+                    if port in ready or self._pending(port):
+                        self._drain(port)
                 self.sync_health()
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False
             self._dispatch(Port.AUTOPILOT, msg)
+        if stepped:
+            if self._answered is None:  # the first step loaded the compiled law: settle now
+                settle_gc()
+            self._answered = self._clock()
 
     def _dispatch(self, port: Port, msg) -> None:
         try:

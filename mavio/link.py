@@ -46,6 +46,18 @@ class LinkCounters:
     peers_refused: int = 0  # udpin datagrams without a valid frame: their sender was not learnt
 
 
+class _Gather:
+    """Stands in for a connection's ``file`` inside :meth:`Link.batch`: collects frames."""
+
+    __slots__ = ("parts",)
+
+    def __init__(self):
+        self.parts: list[bytes] = []
+
+    def write(self, buf) -> None:
+        self.parts.append(bytes(buf))
+
+
 class Link:
     """A MAVLink 2 endpoint: ``send(msg)``, ``recv(timeout_s)`` and raw-frame access.
 
@@ -86,20 +98,29 @@ class Link:
 
     @contextlib.contextmanager
     def batch(self):
-        """Messages sent inside go out in one write on a serial link (a pseudo-terminal write
-        costs far more than a UDP send); a no-op on other links."""
+        """Messages sent inside go out in one write: one datagram on a UDP link (a receiver
+        wakes once for them all; pymavlink and MAVProxy parse several frames per datagram,
+        as ArduPilot sends them), one write on a serial link (a pseudo-terminal write costs
+        far more than a UDP send). Other links send each message as it comes."""
         cork = getattr(self.conn, "cork", None)
-        if cork is None:
-            yield
+        if cork is not None:
+            cork(True)
+            try:
+                yield
+            finally:
+                cork(False)
             return
-        cork(True)
+        if not isinstance(self.conn, mavutil.mavudp) or isinstance(self.mav.file, _Gather):
+            yield  # not UDP, or already inside a batch
+            return
+        gather = _Gather()
+        self.mav.file = gather
         try:
             yield
         finally:
-            cork(False)
-
-    def write_raw(self, frame: bytes) -> None:
-        self.conn.write(frame)
+            self.mav.file = self.conn
+            if gather.parts:
+                self.conn.write(b"".join(gather.parts))
 
     # -- receiving
     def recv(self, timeout_s: float = 0.0):
@@ -164,6 +185,9 @@ class Link:
         peers = getattr(self, "_peers", None)
         if peers is None:
             peers = self._peers = OrderedDict()
+        elif next(reversed(peers), None) == addr:
+            conn.clients_last_alive[addr] = time.time()
+            return  # the newest peer again: nothing to reorder
         peers[addr] = True
         peers.move_to_end(addr)
         while len(peers) > self.MAX_UDP_PEERS:

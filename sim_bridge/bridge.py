@@ -11,7 +11,8 @@ tick *k* (t_k = k / control_rate_hz)
     3. lockstep: wait until every live companion has answered HIL_ACTUATOR_CONTROLS with
        time_usec = t_k; a companion silent for ``failsafe_timeout_s`` (wall) is lost and
        its vehicle flies the failsafe; real time: take each vehicle's latest command,
-       the failsafe if it is older than ``failsafe_timeout_s``;
+       the failsafe if it is older than ``failsafe_timeout_s``, and score the control
+       deadline: a state answered within one control period of being sent is on time;
     4. radio frames received during the tick go on the air at t_k (node order);
     5. the physics advances one control period.
 
@@ -21,6 +22,7 @@ Every wait is a ``select`` with a timeout, so the loop never hangs.
 from __future__ import annotations
 
 import contextlib
+import math
 import select
 import time
 from dataclasses import dataclass, field
@@ -30,6 +32,7 @@ import numpy as np
 
 from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned
 from mavio.link import Link, mavlink2
+from mavio.loop import settle_gc, spin_ready
 
 from .fleet import FleetSim, failsafe_input
 from .hub import RadioHub
@@ -44,19 +47,24 @@ class BridgeOptions:
     """lockstep: True for lockstep, False for real time; duration_s: simulated seconds;
     failsafe_timeout_s: wall seconds of silence before a companion is lost;
     startup_timeout_s: wall seconds to wait for first HEARTBEATs, and for each companion's
-    first answer (its law may still be compiling); heartbeat_period_s: FC HEARTBEAT period."""
+    first answer (its law may still be compiling); heartbeat_period_s: FC HEARTBEAT period;
+    spin_s: lockstep: wall seconds to poll for the companions' answers before sleeping
+    (:mod:`mavio.loop`; 0: always sleep)."""
 
     lockstep: bool = True
     duration_s: float = 60.0
     failsafe_timeout_s: float = 2.0
     startup_timeout_s: float = 30.0
     heartbeat_period_s: float = 1.0
+    spin_s: float = 0.002
 
     def __post_init__(self):
         for name in ("duration_s", "failsafe_timeout_s", "startup_timeout_s", "heartbeat_period_s"):
             v = getattr(self, name)
             if not v > 0:
                 raise ValueError(f"{name}={v!r} must be a positive number of seconds")
+        if not (0.0 <= self.spin_s <= 0.1):
+            raise ValueError(f"spin_s={self.spin_s!r} must be in [0, 0.1] seconds")
 
 
 @dataclass
@@ -79,8 +87,9 @@ class VehicleFC:
     failsafe_ticks: int = 0
     events: list = field(default_factory=list)  # (t_s, "lost" | "rejoined")
     last_stamp_us: int = -1  # time_usec of the last actuator command
-    on_time: int = 0  # real time: ticks whose state was answered before the next tick
-    missed: int = 0  # real time: ticks not answered by the next tick (control deadline missed)
+    on_time: int = 0  # real time: states answered within one control period of being sent
+    missed: int = 0  # real time: states answered later than that, or never (deadline missed)
+    awaiting: dict = field(default_factory=dict)  # real time: time_usec -> wall time the state was sent
 
 
 class Bridge:
@@ -102,7 +111,13 @@ class Bridge:
         self.stop_signal: int | None = None
         self.wall_s = 0.0
         self.slips = 0
+        self.late_ticks = 0  # real time: ticks that started more than one control period late
+        self.max_late_s = 0.0  # real time: the latest a tick started, wall s behind the schedule
         self._fds = [v.link.fileno() for v in self.fc.values()] + (hub.fds() if hub else [])
+        self._poll = select.poll()  # readiness without a read attempt on every idle socket
+        for fd in self._fds:
+            self._poll.register(fd, select.POLLIN)
+        self._link_fds = [(v.link.fileno(), v) for v in self.fc.values()]
         self._next_hb_sim = 0.0
         self._next_hb_wall = 0.0
         self._rt_wall0 = 0.0
@@ -150,6 +165,7 @@ class Bridge:
             self.hub.read()
             self.hub.drop_pending()  # traffic from before the start is not replayed
             self.hub.time_anchor_s = time.time()  # tlog stamps: sim time from the wall-clock start
+        settle_gc()  # no full collection of the start-up objects mid-run (mavio.loop)
         wall0 = self.clock()
         self._next_hb_wall = wall0
         self._rt_wall0 = wall0
@@ -176,9 +192,12 @@ class Bridge:
         t = f.t_s
         if not self.opt.lockstep:
             self._sleep_until(self._rt_wall0 + t)
-            if k > 0:
-                self._score_deadlines(k - 1)
-            if self.clock() - (self._rt_wall0 + t) > LATE_SLIP_S:
+            self._score_deadlines()
+            late = self.clock() - (self._rt_wall0 + t)
+            self.max_late_s = max(self.max_late_s, late)
+            if late > f.tick_s:
+                self.late_ticks += 1
+            if late > LATE_SLIP_S:
                 self._rt_wall0 = self.clock() - t
                 self.slips += 1
                 self.log(f"real time: the loop fell more than {LATE_SLIP_S} s behind at t={t:.2f} s; "
@@ -193,6 +212,8 @@ class Bridge:
         ms = int(round(t * 1000.0))
         for i, v in self.fc.items():
             self._send_state(v, meas[i - 1], ms)
+            if not self.opt.lockstep:
+                v.awaiting[ms * 1000] = self.clock()
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
             self._await_answers(k)
@@ -206,16 +227,28 @@ class Bridge:
             self.sample_sink(t, f.states)
         f.advance(self.inputs)
 
-    def _score_deadlines(self, k_prev: int) -> None:
-        """Real time: did each live companion answer tick ``k_prev`` before this tick?"""
-        stamp = int(round(k_prev * self.fleet.tick_s * 1000.0)) * 1000
+    def _score_deadlines(self) -> None:
+        """Real time: a state still unanswered one control period after it was sent missed
+        its deadline (answers are scored as they arrive, in :meth:`_handle`)."""
+        limit = self.clock() - self.fleet.tick_s
         for v in self.fc.values():
-            if v.lost or not v.answers:
-                continue
-            if v.last_stamp_us == stamp:
-                v.on_time += 1
-            else:
-                v.missed += 1
+            if v.awaiting and min(v.awaiting.values()) < limit:
+                for stamp in [s for s, sent in v.awaiting.items() if sent < limit]:
+                    del v.awaiting[stamp]
+                    if v.answers and not v.lost:
+                        v.missed += 1
+
+    def _score_answer(self, v: VehicleFC, stamp_us: int) -> None:
+        """Real time: the control deadline of one state is met when its answer arrives
+        within one control period of the state being sent (start-up and lost spells
+        are not scored)."""
+        sent = v.awaiting.pop(stamp_us, None)
+        if sent is None or not v.answers or v.lost:
+            return
+        if self.clock() - sent <= self.fleet.tick_s:
+            v.on_time += 1
+        else:
+            v.missed += 1
 
     def _radio_time(self, t: float) -> float:
         """Real time: the medium runs on the wall clock, never behind itself."""
@@ -241,7 +274,7 @@ class Bridge:
                     wake = min(wake, since + limit)
             if all(v.lost or v.answered_tick == k for v in pending):
                 return
-            self._select(max(0.0, wake - now))
+            self._select(max(0.0, wake - now), spin_s=self.opt.spin_s)
             self._service(0.0)
             if self.hub is not None:
                 self.hub.maybe_flush()
@@ -278,10 +311,14 @@ class Bridge:
         self.log(f"vehicle {v.sysid}: companion answered again at t={t:.2f} s; rejoined")
 
     # ------------------------------------------------------------ links
-    def _select(self, timeout_s: float) -> None:
+    def _select(self, timeout_s: float, spin_s: float = 0.0) -> None:
+        """Wait until a link or radio socket is readable, at most ``timeout_s``; poll for
+        the first ``spin_s`` of it instead of sleeping (:func:`mavio.loop.spin_ready`)."""
         for v in self.fc.values():  # frames pymavlink already holds need no wait
             if v.link.pending():
                 return
+        if spin_s > 0 and timeout_s > 0 and spin_ready(self._fds, min(timeout_s, spin_s)):
+            return
         try:
             select.select(self._fds, [], [], max(0.0, min(timeout_s, MAX_SELECT_S)))
         except InterruptedError:  # pragma: no cover - PEP 475 retries; a signal sets a flag
@@ -296,13 +333,15 @@ class Bridge:
             self._service(0.0)
 
     def _service(self, timeout_s: float) -> None:
-        """Read every link and the radio sockets (waiting at most ``timeout_s``)."""
+        """Read every link and radio socket with data waiting (waiting at most ``timeout_s``)."""
         if timeout_s > 0:
             self._select(timeout_s)
-        for v in self.fc.values():
-            for msg in v.link.drain():
-                self._handle(v, msg)
-        if self.hub is not None and self.hub.read() and self._running and not self.opt.lockstep:
+        ready = {fd for fd, _ in self._poll.poll(0)}
+        for fd, v in self._link_fds:
+            if fd in ready or v.link.pending():
+                for msg in v.link.drain():
+                    self._handle(v, msg)
+        if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:
             t = self._radio_time(self.clock() - self._rt_wall0)
             self.hub.submit(t)
             self.hub.deliver(t)
@@ -315,14 +354,16 @@ class Bridge:
         if kind == "HEARTBEAT":
             v.heard = True
         elif kind == "HIL_ACTUATOR_CONTROLS":
-            controls = np.array(msg.controls[0:4], dtype=float)
-            if not (np.all(np.isfinite(controls)) and np.all(np.abs(controls) <= MAX_ABS_CONTROL)):
+            controls = msg.controls[0:4]
+            if not all(math.isfinite(c) and abs(c) <= MAX_ABS_CONTROL for c in controls):
                 v.bad_controls += 1  # refused: the vehicle keeps waiting / flies the failsafe
                 return
-            v.controls = controls
+            v.controls[:] = controls
             v.armed = bool(msg.mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             v.last_answer_wall = self.clock()
             v.last_stamp_us = int(msg.time_usec)
+            if not self.opt.lockstep:
+                self._score_answer(v, v.last_stamp_us)
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick

@@ -39,6 +39,7 @@ from .radio import RadioMedium
 from .udp import UdpEndpoint, frame_header, split_frames
 
 GCS_NODE = GCS_SYSID  # the ground station's node id on the medium
+MAX_DELIVERY_DATAGRAM = 1400  # bytes: frames due together to one node share datagrams up to this
 MAX_PENDING_PER_NODE = 512  # frames buffered per node between two submits
 FLOOD = "flood"  # frames_dropped reason: over max_pending_per_node
 
@@ -84,11 +85,15 @@ class RadioHub:
     def fds(self) -> list[int]:
         return [ep.fileno() for ep in self.endpoints.values()]
 
-    def read(self) -> int:
-        """Buffer every frame waiting on every socket; returns the number of frames."""
+    def read(self, ready=None) -> int:
+        """Buffer every frame waiting on every socket (only those whose descriptor is in
+        ``ready``, when given: a caller that polled knows the rest are empty); returns the
+        number of frames."""
         n = 0
         drops = self.counters.frames_dropped
         for node, ep in self.endpoints.items():
+            if ready is not None and ep.fileno() not in ready:
+                continue
             for data, addr in ep.recv_from_all():
                 frames, skipped = split_frames(data)
                 self.counters.garbage_bytes += skipped
@@ -154,12 +159,17 @@ class RadioHub:
         return accepted
 
     def deliver(self, t_s: float) -> int:
-        """Write the deliveries due by ``t_s``; send RADIO_STATUS to every node when due."""
+        """Write the deliveries due by ``t_s``; send RADIO_STATUS to every node when due.
+        The frames due to one node go out together, in time order, as few datagrams as
+        ``MAX_DELIVERY_DATAGRAM`` allows: one wake-up of the receiver, not one per frame."""
         n = 0
+        by_dst: dict[int, list[bytes]] = {}
         for d in self.medium.poll(t_s):
-            ep = self.endpoints.get(d.dst)
-            if ep is not None and ep.send(d.payload):
-                n += 1
+            by_dst.setdefault(d.dst, []).append(d.payload)
+        for dst, frames in by_dst.items():
+            ep = self.endpoints.get(dst)
+            if ep is not None:
+                n += send_frames(ep, frames)
         self.counters.deliveries += n
         if t_s + 1e-9 >= self._next_status_s:
             self.send_status(t_s)
@@ -224,3 +234,20 @@ class RadioHub:
             self.tlog.close()
         for ep in self.endpoints.values():
             ep.close()
+
+
+def send_frames(ep: UdpEndpoint, frames: list[bytes], limit: int = MAX_DELIVERY_DATAGRAM) -> int:
+    """Send ``frames`` (in order) to ``ep`` packed into datagrams of at most ``limit`` bytes
+    (a longer frame goes alone); returns the number of frames in datagrams that were sent."""
+    sent = 0
+    batch: list[bytes] = []
+    size = 0
+    for f in frames:
+        if batch and size + len(f) > limit:
+            sent += len(batch) if ep.send(b"".join(batch)) else 0
+            batch, size = [], 0
+        batch.append(f)
+        size += len(f)
+    if batch:
+        sent += len(batch) if ep.send(b"".join(batch)) else 0
+    return sent

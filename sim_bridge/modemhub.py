@@ -186,9 +186,11 @@ class ModemHub(RadioHub):
         return super().fds() + [ep.fileno() for ep in self.serial.values()]
 
     # ------------------------------------------------------------ cycle
-    def read(self) -> int:
-        n = super().read()
+    def read(self, ready=None) -> int:
+        n = super().read(ready)
         for node, ep in self.serial.items():
+            if ready is not None and ep.fileno() not in ready:
+                continue
             data = ep.read_all()
             if not data:
                 continue

@@ -75,6 +75,9 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--startup-timeout", type=float, default=30.0,
                    help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
     p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
+    p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
+                   help="lockstep: wall seconds to poll for the companions' answers before sleeping "
+                        f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
     add_signing_arguments(p)
     hil.add_serial_arguments(p)  # --fc-link, --fc-baud, --radio-link, --baud, --xbee (sim_bridge/hil.py)
 
@@ -230,10 +233,13 @@ def cmd_serve(args) -> int:
         for flag, v in (("--failsafe-timeout", args.failsafe_timeout), ("--startup-timeout", args.startup_timeout)):
             if not (v > 0 and math.isfinite(v)):
                 raise UsageError(f"{flag} {v:g} must be a positive number of wall seconds")
+        if not (0.0 <= args.spin_wait <= 0.1):
+            raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
         sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
         seed = sc.sim.seed
         opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
-                             failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout)
+                             failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
+                             spin_s=args.spin_wait)
         radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
         fleet = FleetSim(mission, seed)
         period_ms = fleet.tick_s * 1000.0
@@ -325,6 +331,7 @@ def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dic
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
+                      "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,
                       "vehicles": bridge.report(), "radio": hub.stats() if hub else None,
                       "serial": hil.serial_report({i: v.link for i, v in bridge.fc.items()}, hub, fleet.t_s)}}
     return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)

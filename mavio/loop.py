@@ -1,0 +1,48 @@
+"""Helpers for the fixed-rate loops of the bridge and the companion.
+
+:func:`settle_gc`: Python's cyclic garbage collector stops the process while it scans every
+tracked object. With numba, numpy and pymavlink's dialect loaded a process holds ~128,000
+of them, and a full collection stopped the bridge for up to 128 ms and a companion for up
+to 218 ms on this machine: 7 to 22 missed 100 Hz deadlines at once, for objects that live
+as long as the process. Called once the loop is set up, it collects and then freezes what
+is alive (``gc.freeze``), so later collections scan only what the loop itself allocates.
+
+:func:`spin_ready`: waiting on descriptors when the answer is due within a millisecond.
+
+A process asleep in ``select`` costs the process that wakes it, and itself, a wake-up from
+an idle CPU. On the 2-core KVM guests we run on, a loopback UDP ping-pong between two
+processes takes 87-93 us (median) when the waiter sleeps and 21-30 us when it polls
+(``benchmarks/bench_wait.py``). Lockstep SITL is such a ping-pong every control period: the
+bridge waits for the companions' answers and each companion for the next state, both well
+under a millisecond away. :func:`spin_ready` polls for a short, bounded while, giving the
+CPU to any runnable process between looks (``sched_yield``), before the caller falls back to
+a sleeping ``select``. A waiter that has nothing due soon should not spin: the callers spin
+only in lockstep (the bridge) or while states arrive sooner than the spin window (the
+companion), so real-time runs sleep as before.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import select
+import time
+
+_yield = getattr(os, "sched_yield", lambda: None)
+
+
+def spin_ready(fds: list[int], spin_s: float) -> list[int]:
+    """The readable descriptors among ``fds``, polling for at most ``spin_s`` wall seconds
+    (yielding the CPU between looks); an empty list if none became readable in time."""
+    end = time.monotonic() + spin_s
+    while True:
+        r, _, _ = select.select(fds, [], [], 0)
+        if r or time.monotonic() >= end:
+            return r
+        _yield()
+
+
+def settle_gc() -> None:
+    """Collect, then move every object alive now to the collector's permanent generation."""
+    gc.collect()
+    gc.freeze()
