@@ -53,15 +53,19 @@ def formation_figures(out: Path, summ: dict) -> dict:
     }
 
 
-def bench_speed(tmp: Path) -> None:
-    print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s)\n")
-    walls = []
-    for k in range(3):
-        s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120"], tmp / f"speed{k}")
-        walls.append((s["sitl"]["sim_speed"], s["_wall_s"]))
-    speeds = sorted(w[0] for w in walls)
-    print(f"sim speed (bridge loop) median {speeds[1]:.1f}x real time (runs: {', '.join(f'{x:.1f}' for x in speeds)}); "
-          f"`up` wall time median {sorted(w[1] for w in walls)[1]:.1f} s incl. process start")
+def bench_speed(tmp: Path, repeats: int = 5) -> None:
+    print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s, signed links)\n")
+    print("| waiting | sim speed, median | runs | `up` wall time, median (incl. process start) |")
+    print("|---|---:|---|---:|")
+    for label, extra in (("poll, then sleep (default)", []), ("always sleep (`--spin-wait 0`)", ["--spin-wait", "0"])):
+        walls = []
+        for k in range(repeats):
+            s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120", *extra],
+                   tmp / f"speed{len(extra)}-{k}")
+            walls.append((s["sitl"]["sim_speed"], s["_wall_s"]))
+        speeds = sorted(w[0] for w in walls)
+        print(f"| {label} | {speeds[len(speeds) // 2]:.1f}x | {', '.join(f'{x:.1f}' for x in speeds)} "
+              f"| {sorted(w[1] for w in walls)[len(walls) // 2]:.1f} s |")
 
 
 def bench_loss(tmp: Path) -> None:
@@ -100,22 +104,33 @@ def bench_rate(tmp: Path) -> None:
         print(f"| {rate} Hz | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m | {f['settle2']:.1f} s |")
 
 
-def bench_deadline(tmp: Path) -> None:
+def bench_deadline(tmp: Path, sizes=(3, 5, 10, 15, 20), repeats: int = 3) -> None:
     print("\n### Real-time control deadline (100 Hz controller, 20 s flights)\n")
-    print("| vehicles | ticks answered before the next tick (all vehicles) | worst vehicle | schedule slips |")
-    print("|---:|---:|---:|---:|")
-    for n in (3, 5, 10, 15, 20):
-        out = tmp / f"rt-{n}"
-        args = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--realtime", "--duration", "20"]
-        if n != 3:
-            args += ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
-                     "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
-        summ = up(args, out, timeout_s=300)
-        vs = summ["sitl"]["vehicles"].values()
-        on = sum(v["deadline_on_time"] for v in vs)
-        miss = sum(v["deadline_missed"] for v in vs)
-        worst = min(v["deadline_on_time"] / max(1, v["deadline_on_time"] + v["deadline_missed"]) for v in vs)
-        print(f"| {n} | {on / max(1, on + miss):.2%} | {worst:.2%} | {summ['sitl']['schedule_slips']} |")
+    print("A state's deadline is met when its answer reaches the bridge (kernel receive time)")
+    print(f"within one control period of the state being sent. {repeats} runs per size; the")
+    print("median run is shown, with the range of the fleet figure.\n")
+    print("| vehicles | states answered in time (all vehicles) | range over runs | worst vehicle "
+          "| bridge ticks started > 1 period late | latest tick start |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for n in sizes:
+        rows = []
+        for r in range(repeats):
+            out = tmp / f"rt-{n}-{r}"
+            args = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--realtime", "--duration", "20"]
+            if n != 3:
+                args += ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
+                         "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
+            summ = up(args, out, timeout_s=300)
+            vs = summ["sitl"]["vehicles"].values()
+            on = sum(v["deadline_on_time"] for v in vs)
+            miss = sum(v["deadline_missed"] for v in vs)
+            worst = min(v["deadline_on_time"] / max(1, v["deadline_on_time"] + v["deadline_missed"]) for v in vs)
+            rows.append((on / max(1, on + miss), worst, summ["sitl"]["schedule_late_ticks"],
+                         summ["sitl"]["schedule_max_late_s"]))
+        rows.sort()
+        frac, worst, late, max_late = rows[len(rows) // 2]
+        print(f"| {n} | {frac:.2%} | {rows[0][0]:.2%} - {rows[-1][0]:.2%} | {worst:.2%} | {late} "
+              f"| {max_late * 1e3:.0f} ms |")
 
 
 def bench_channel(tmp: Path) -> None:

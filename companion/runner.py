@@ -9,8 +9,9 @@ Each pass:
    to ``spin_s`` before sleeping (:mod:`mavio.loop`: a wake-up from sleep costs more);
 2. drain the radio and ground-station links into the companion;
 3. read the autopilot link message by message; before a LOCAL_POSITION_NED (the message
-   that completes a state) drain the radio and ground-station links again, so the step
-   sees every radio frame delivered before the state (lockstep order, docs/protocol.md);
+   that completes a state) drain the radio and ground-station links again if they are
+   readable, so the step sees every radio frame delivered before the state (lockstep
+   order, docs/protocol.md); what a step sends goes out as one write per link;
 4. wall-clock timers: while no state arrives, HEARTBEATs at the heartbeat rate on every
    link (presence, and a udpout peer learns our address); after ``failsafe_timeout_s``
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
@@ -18,18 +19,20 @@ Each pass:
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
    every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed.
 
-Garbage collection: the start-up objects are frozen out of the collector before the loop
-and again after the first step (:func:`mavio.loop.settle_gc`), so a full collection does
-not stop the loop for a hundred milliseconds.
+Before the loop the compiled law is loaded (:meth:`Companion.warm_up`) and the start-up
+objects are frozen out of the garbage collector (:func:`mavio.loop.settle_gc`), so neither
+stops the loop for a hundred milliseconds mid-flight.
 
 Malformed frames are counted (the links' ``bad_frames`` / ``drops`` by reason, the
 signers' counters, and ``decode_errors`` here) and skipped; the totals reach the companion
-(:attr:`Companion.health`) before each step, which reports them as NAMED_VALUE_INT; a message that makes the companion raise is logged with its traceback, counted
-in ``handler_errors`` and skipped: one bad frame must not take a vehicle's companion down.
+(:attr:`Companion.health`) whenever it reports them as NAMED_VALUE_INT. A message that
+makes the companion raise is logged with its traceback, counted in ``handler_errors`` and
+skipped: one bad frame must not take a vehicle's companion down.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import select
@@ -64,6 +67,7 @@ class Runner:
         self._answered: float | None = None  # wall time the last state was answered
         self._state_gap_s: float | None = None  # from that answer to the next state
         self.companion = companion
+        companion.health_source = self.sync_health  # the drop totals, when they are reported
         self.links = {p: link for p, link in ((Port.AUTOPILOT, autopilot), (Port.RADIO, radio), (Port.GCS, gcs))
                       if link is not None}
         self.failsafe_timeout_s = float(failsafe_timeout_s)
@@ -92,6 +96,7 @@ class Runner:
         """Loop until :meth:`stop`; returns the exit status (0)."""
         log.info("vehicle %d: companion running (%s)", self.companion.sysid,
                  ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()))
+        self.companion.warm_up()
         settle_gc()
         while not self._stop:
             self.run_once()
@@ -192,14 +197,11 @@ class Runner:
                 for port in (Port.RADIO, Port.GCS):
                     if port in ready or self._pending(port):
                         self._drain(port)
-                self.sync_health()
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False
             self._dispatch(Port.AUTOPILOT, msg)
         if stepped:
-            if self._answered is None:  # the first step loaded the compiled law: settle now
-                settle_gc()
             self._answered = self._clock()
 
     def _dispatch(self, port: Port, msg) -> None:
@@ -215,15 +217,27 @@ class Runner:
     # ------------------------------------------------------------ writing
 
     def send(self, out: list[Outgoing]) -> None:
+        """Send ``out``, one write per link (a UDP link sends one datagram: one wake-up of
+        the receiver); the autopilot link last, so that in lockstep the radio frames of a
+        step are with the radio before the bridge hears the answer."""
+        if not out:
+            return
+        by_port: dict[Port, list] = {}
         for o in out:
-            link = self.links.get(o.port)
+            by_port.setdefault(o.port, []).append(o.msg)
+        if Port.AUTOPILOT in by_port:
+            by_port[Port.AUTOPILOT] = by_port.pop(Port.AUTOPILOT)
+        for port, msgs in by_port.items():
+            link = self.links.get(port)
             if link is None:
                 continue
             try:
-                link.send(o.msg)
+                with getattr(link, "batch", contextlib.nullcontext)():
+                    for msg in msgs:
+                        link.send(msg)
             except OSError as exc:
                 self.send_errors += 1
-                log.debug("%s link: send failed: %s", o.port.name.lower(), exc)
+                log.debug("%s link: send failed: %s", port.name.lower(), exc)
 
     # ------------------------------------------------------------ wall-clock timers
 

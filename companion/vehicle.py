@@ -75,6 +75,7 @@ class Companion:
         self.hold_point: tuple[float, float, float] | None = None  # (x, y, yaw) held
         self.hold_reason: str | None = None
         self.health = LinkHealth()  # what the links dropped, filled in by the runner
+        self.health_source = None  # called to refresh ``health`` before it is reported (runner)
         self.bcast_rate = ratecontrol.BroadcastRate()  # RADIO_STATUS.txbuf slowdown (ratecontrol.py)
         self._health_sent: dict[str, int] = {}
         self._install(setup)
@@ -104,6 +105,15 @@ class Companion:
         self._period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                            (("bcast", cfg.broadcast_rate_hz), ("hb", cfg.heartbeat_rate_hz),
                             ("target", cfg.target_rate_hz), ("health", cfg.health_rate_hz))}
+
+    def warm_up(self) -> None:
+        """Load the compiled law (numba's cache) now rather than on the first state: one
+        throw-away call of each law function the step uses, on scratch arrays."""
+        i = self.index
+        own, nbr, err, u = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4)
+        law.accumulate_pair_error(own, self._slots[i], nbr, self._slots[i], 1.0, err)
+        law.vehicle_law(np.zeros(12), err, 0.0, law.wrap_pi(0.0), 0.0, 0.0, 0.0, self._p, u)
+        self.schedule_at(0.0)
 
     def install(self, setup: Setup) -> None:
         """Fly a new Setup from the next step (parameter change)."""
@@ -361,6 +371,8 @@ class Companion:
         if self._due("target", t_ms):
             out += self.target_messages()
         if self._due("health", t_ms):
+            if self.health_source is not None:
+                self.health_source()
             out += self.health_messages(t_ms)
         return out
 

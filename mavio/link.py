@@ -13,6 +13,8 @@ import errno
 import os
 import select
 import socket
+import struct
+import sys
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
@@ -29,6 +31,8 @@ MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_COMP_ID_TELEMETRY_RADIO = mavlink2.MAV_COMP_ID_TELEMETRY_RADIO
 GCS_SYSID = 255
+# the kernel's receive time of a datagram (struct timespec, CLOCK_REALTIME); Linux only
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 RADIO_SYSID = 51  # SiK-style radios report RADIO_STATUS as sysid '3' (51)
 
 
@@ -82,6 +86,8 @@ class Link:
         self._queue: deque = deque()
         self.signer = None  # mavio.signing.Signer once enable_signing() is called
         self._from = None  # sender of the datagram being parsed (udpin)
+        self._rx_stamps = False  # enable_rx_timestamps(): recvmsg with SO_TIMESTAMPNS
+        self._rx_time: float | None = None  # kernel receive time of the datagram being parsed
         guard.harden(conn.mav)
         conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
 
@@ -90,6 +96,21 @@ class Link:
         (:class:`mavio.signing.Signer`; its counters say what was dropped and why)."""
         self.signer = signer
         signer.attach(self.conn.mav)
+
+    def enable_rx_timestamps(self) -> bool:
+        """Stamp every message's ``_timestamp`` (pymavlink's receive time, UNIX seconds)
+        with the kernel's arrival time of its datagram instead of the time it was parsed,
+        so a reader that was busy or descheduled still knows when a frame came. UDP
+        ``udpin`` links with ``whole_datagrams`` on Linux; returns whether it is on."""
+        conn = self.conn
+        if not (self.whole_datagrams and getattr(conn, "udp_server", False) and SO_TIMESTAMPNS is not None):
+            return False
+        try:
+            conn.port.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:
+            return False
+        self._rx_stamps = True
+        return True
 
     # -- sending
     def send(self, msg) -> None:
@@ -171,7 +192,11 @@ class Link:
         if not conn.udp_server:
             return conn.recv()
         try:
-            data, self._from = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            if self._rx_stamps:
+                data, anc, _, self._from = conn.port.recvmsg(mavutil.UDP_MAX_PACKET_LEN, 64)
+                self._rx_time = _kernel_time(anc)
+            else:
+                data, self._from = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError as exc:  # ICMP errors of earlier sends are reported here
@@ -208,6 +233,8 @@ class Link:
         for m in msgs:
             if m.get_type() != "BAD_DATA":
                 self.conn.post_message(m)
+                if self._rx_time is not None:
+                    m._timestamp = self._rx_time
                 good = good or self.signer is None or m.get_signed()
             self._queue.append(m)
         if self._from is not None:
@@ -216,6 +243,7 @@ class Link:
             else:
                 self.counters.peers_refused += 1
             self._from = None
+        self._rx_time = None
 
     def _pending(self) -> bool:
         if self._queue:
@@ -250,6 +278,15 @@ def enlarge_receive_buffer(sock, size: int = RECEIVE_BUFFER_BYTES) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
     except OSError:  # pragma: no cover - not permitted: keep the default
         pass
+
+
+def _kernel_time(ancillary) -> float | None:
+    """The SO_TIMESTAMPNS receive time in ``recvmsg``'s ancillary data, UNIX seconds."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack_from("qq", data)
+            return sec + nsec * 1e-9
+    return None
 
 
 def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool = True,

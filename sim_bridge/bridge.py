@@ -211,9 +211,9 @@ class Bridge:
         meas = f.measured()
         ms = int(round(t * 1000.0))
         for i, v in self.fc.items():
+            if not self.opt.lockstep:  # before the send: the answer may come before it returns
+                v.awaiting[ms * 1000] = time.time()
             self._send_state(v, meas[i - 1], ms)
-            if not self.opt.lockstep:
-                v.awaiting[ms * 1000] = self.clock()
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
             self._await_answers(k)
@@ -229,8 +229,11 @@ class Bridge:
 
     def _score_deadlines(self) -> None:
         """Real time: a state still unanswered one control period after it was sent missed
-        its deadline (answers are scored as they arrive, in :meth:`_handle`)."""
-        limit = self.clock() - self.fleet.tick_s
+        its deadline (answers are scored as they arrive, in :meth:`_handle`). Deadline
+        times are UNIX seconds: the answers carry their kernel receive time
+        (:meth:`mavio.link.Link.enable_rx_timestamps`), so a bridge that reads late does
+        not count its own delay against the companion."""
+        limit = time.time() - self.fleet.tick_s
         for v in self.fc.values():
             if v.awaiting and min(v.awaiting.values()) < limit:
                 for stamp in [s for s, sent in v.awaiting.items() if sent < limit]:
@@ -238,14 +241,14 @@ class Bridge:
                     if v.answers and not v.lost:
                         v.missed += 1
 
-    def _score_answer(self, v: VehicleFC, stamp_us: int) -> None:
+    def _score_answer(self, v: VehicleFC, stamp_us: int, arrived_s: float) -> None:
         """Real time: the control deadline of one state is met when its answer arrives
         within one control period of the state being sent (start-up and lost spells
         are not scored)."""
         sent = v.awaiting.pop(stamp_us, None)
         if sent is None or not v.answers or v.lost:
             return
-        if self.clock() - sent <= self.fleet.tick_s:
+        if arrived_s - sent <= self.fleet.tick_s:
             v.on_time += 1
         else:
             v.missed += 1
@@ -363,7 +366,7 @@ class Bridge:
             v.last_answer_wall = self.clock()
             v.last_stamp_us = int(msg.time_usec)
             if not self.opt.lockstep:
-                self._score_answer(v, v.last_stamp_us)
+                self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or time.time())
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick

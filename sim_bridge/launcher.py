@@ -71,6 +71,9 @@ def add_up_arguments(p) -> None:
     p.add_argument("--gcs-url", default=DEFAULT_GCS_URL, help=f"ground-station node (default {DEFAULT_GCS_URL})")
     p.add_argument("--failsafe-timeout", type=float, default=2.0, help="passed to the bridge (default 2 s)")
     p.add_argument("--seed", type=int, help="passed to the bridge")
+    p.add_argument("--spin-wait", type=float, metavar="S",
+                   help="passed to the bridge and every companion: lockstep polling window before "
+                        "sleeping, wall seconds (default: theirs, 0.002 and 0.001; 0: always sleep)")
     p.add_argument("--companion-command", metavar="CMD",
                    help="command that starts a companion, before its --sysid ... flags "
                         "(default: the `companion` console script)")
@@ -140,6 +143,9 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
         bridge += ["--duration", repr(args.duration)]
     if args.seed is not None:
         bridge += ["--seed", str(args.seed)]
+    spin_wait = getattr(args, "spin_wait", None)
+    spin = [] if spin_wait is None else ["--spin-wait", repr(spin_wait)]
+    bridge += spin
     gcs = [] if args.gcs_url.lower() == "none" else [args.gcs_url]
     cmd = shlex.split(args.companion_command) if args.companion_command else companion_command()
     specs = [ProcessSpec("bridge", None, bridge,
@@ -149,7 +155,7 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
     for i in range(1, n + 1):
         ap, radio = f"udpout:{HOST}:{fc_base + i}", f"udpout:{HOST}:{radio_base + i}"
         specs.append(ProcessSpec("companion", i, cmd + [
-            "--sysid", str(i), "--autopilot", ap, "--radio", radio, *common, *companion_sets, *keys],
+            "--sysid", str(i), "--autopilot", ap, "--radio", radio, *common, *companion_sets, *keys, *spin],
             listens=[], sends_to=[ap, radio], log=out / f"companion-{i}.log"))
     return specs
 
@@ -314,6 +320,8 @@ def cmd_up(args) -> int:
     try:
         if args.vehicles is not None and args.vehicles < 1:
             raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
+        if args.spin_wait is not None and not 0.0 <= args.spin_wait <= 0.1:
+            raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
         sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
         RadioConfig.from_dict(sc.radio)
         if args.gcs_url.lower() != "none":

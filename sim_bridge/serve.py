@@ -274,6 +274,7 @@ def cmd_serve(args) -> int:
                                             "(another bridge? pick another --base-port)")
                 links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
                                      signer=Signer(key, unsigned_ok=()) if key is not None else None)
+                links[i].enable_rx_timestamps()  # real-time deadlines use the kernel's arrival times
             if radio_cfg is not None:
                 hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
                                      args.radio_host, args.radio_base_port,

@@ -211,9 +211,41 @@ def test_serve_exits_1_naming_companions_that_never_said_heartbeat(tmp_path, fc_
     (["--fc-url-template", "udpin:127.0.0.1:{nope}"], "--fc-url-template"),
     (["--gcs-url", "tcp:1.2.3.4"], "tcp:1.2.3.4"),
     (["--failsafe-timeout", "0"], "--failsafe-timeout 0"),
+    (["--spin-wait", "0.5"], "--spin-wait 0.5"),
     (["--set", "sim.control_rate_hz=300", "--set", "sim.dt=0.0003333333333333333"], "whole milliseconds"),
 ])
 def test_serve_refuses_bad_values_with_exit_2(tmp_path, args, needle):
     p = subprocess.run(_bridge_cmd(*args, "--out", str(tmp_path)), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     assert needle in p.stderr
+
+
+def test_realtime_scores_each_answer_against_one_control_period(rig):
+    """Vehicle 1 answers at once, vehicle 2 answers every state 25 ms late, vehicle 3 answers
+    every other state: the deadline (answer within 10 ms of the state) is met by 1, missed
+    by 2, and half met by 3."""
+    bridge, fakes, th, out = rig(lockstep=False, duration_s=1.5, failsafe_timeout_s=1.0, startup_timeout_s=5.0)
+    delayed = []  # (due wall time, ms) of vehicle 2's answers
+    start = time.monotonic()
+    while th.is_alive() and time.monotonic() - start < 20.0:
+        now = time.monotonic()
+        for i, f in fakes.items():
+            for ms, att, pos in f.poll():
+                if i == 2:
+                    delayed.append((now + 0.025, ms))
+                elif i == 1 or (ms // 10) % 2 == 0:
+                    f.answer(ms, (1.0, 0.0, 0.0, 0.0))
+        while delayed and delayed[0][0] <= now:
+            fakes[2].answer(delayed.pop(0)[1], (1.0, 0.0, 0.0, 0.0))
+        time.sleep(0.0003)
+    th.join(2.0)
+    assert out["reason"] == "duration"
+    score = {i: (v.on_time, v.missed) for i, v in bridge.fc.items()}
+    assert all(on + miss >= 100 for on, miss in score.values()), score  # ~150 ticks, start-up unscored
+    on1, miss1 = score[1]
+    assert on1 / (on1 + miss1) >= 0.8, score
+    on2, miss2 = score[2]
+    assert on2 / (on2 + miss2) <= 0.1, score
+    on3, miss3 = score[3]
+    assert 0.3 <= on3 / (on3 + miss3) <= 0.6, score
+    assert all(not v.awaiting or max(v.awaiting) >= 1_400_000 for v in bridge.fc.values())  # nothing piles up

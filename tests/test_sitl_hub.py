@@ -193,3 +193,55 @@ def test_standalone_radio_relays_on_the_wall_clock(ports, clients, tmp_path, pro
     while (m := log.recv_match()) is not None:
         kinds.add((m.get_type(), m.get_srcSystem()))
     assert ("HEARTBEAT", 1) in kinds and ("RADIO_STATUS", 51) in kinds
+
+
+def recv_datagrams(sock, timeout_s=0.3) -> list[bytes]:
+    out = []
+    end = time.monotonic() + timeout_s
+    while (left := end - time.monotonic()) > 0 and select.select([sock], [], [], left)[0]:
+        out.append(sock.recvfrom(65535)[0])
+    return out
+
+
+def test_frames_due_together_reach_a_node_in_one_datagram_in_order(ports, clients, tmp_path):
+    base, _ = ports
+    hub = make_hub(ports, tmp_path)
+    try:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        for sock in clients.values():  # first contact and RADIO_STATUS
+            recv_datagrams(sock)
+        for ms in (10, 20, 30):  # three datagrams from node 1 within one cycle
+            clients[1].sendto(position_frame(1, ms), (HOST, base + 1))
+        assert cycle(hub, 0.2) == 3 * 3  # to nodes 2, 3 and the ground station
+        for n in (2, 3, 255):
+            grams = recv_datagrams(clients[n])
+            assert len(grams) == 1, f"node {n} got {len(grams)} datagrams"
+            msgs = mavlink2.MAVLink(None).parse_buffer(grams[0])
+            assert [m.time_boot_ms for m in msgs] == [10, 20, 30]
+    finally:
+        hub.close()
+
+
+class _Endpoint:
+    def __init__(self, ok=True):
+        self.grams, self.ok = [], ok
+
+    def send(self, data):
+        self.grams.append(data)
+        return self.ok
+
+
+def test_send_frames_packs_up_to_the_datagram_limit_and_counts_what_was_sent():
+    from sim_bridge.hub import send_frames
+
+    ep = _Endpoint()
+    frames = [bytes([k]) * 40 for k in range(5)]
+    assert send_frames(ep, frames, limit=100) == 5
+    assert [len(g) for g in ep.grams] == [80, 80, 40]
+    assert b"".join(ep.grams) == b"".join(frames)
+    big = _Endpoint()
+    assert send_frames(big, [b"x" * 300, b"y" * 10], limit=100) == 2  # an oversized frame goes alone
+    assert [len(g) for g in big.grams] == [300, 10]
+    assert send_frames(_Endpoint(ok=False), frames, limit=100) == 0
