@@ -13,7 +13,8 @@ Signing (``--key FILE`` / ``--passphrase``): the FC links sign what they send an
 only signed frames (HIL_ACTUATOR_CONTROLS, HEARTBEAT); the hosted radio forwards every
 frame as bytes and uses the key only to authenticate which address is a node's peer.
 Exit status: 0 at the end of the duration, 2 for a bad flag/scenario/value, 1 for a run-time
-failure (a port in use, a companion that never said HEARTBEAT, diverged states),
+failure (a port in use, in lockstep a companion that never said HEARTBEAT, diverged
+states),
 128 + signal number when stopped by SIGINT/SIGTERM (after writing the files).
 """
 
@@ -297,13 +298,16 @@ def cmd_serve(args) -> int:
                  f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio")
               + (f"; signing on (key {fingerprint(key)})" if key is not None else "; signing off"),
               flush=True)
-        if opts.lockstep:
-            missing = bridge.wait_for_companions()
-            if missing and bridge.stop_signal is None:
-                _err("serve", f"no HEARTBEAT from companion(s) {', '.join(map(str, missing))} within "
-                              f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)}; "
-                              "is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
+        # both clocks start once every companion is there (real time: no vehicle flies its
+        # first second on the failsafe because its companion was still loading)
+        missing = bridge.wait_for_companions()
+        if missing and bridge.stop_signal is None:
+            where = (f"no HEARTBEAT from companion(s) {', '.join(map(str, missing))} within "
+                     f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)}")
+            if opts.lockstep:
+                _err("serve", f"{where}; is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
                 return EXIT_FAIL
+            log(f"{where}; starting the clock anyway: those vehicles fly the failsafe until they answer")
         reason = bridge.run() if bridge.stop_signal is None else "signal"
         stream.close()
         try:
