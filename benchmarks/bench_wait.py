@@ -5,8 +5,9 @@ Markdown that docs/performance.md quotes. Not a test.
 
 pingpong
     A loopback UDP round trip between two processes, 3,000 times, with the waiter asleep in
-    ``select`` and with it polling (:func:`mavio.loop.spin_ready`): the wake-up cost that
-    lockstep SITL pays twice per control period.
+    ``select`` and with it polling (:func:`mavio.loop.spin_ready`), the two pinned to
+    different CPUs and to the same one: the wake-up cost that lockstep SITL pays twice per
+    control period (the scheduler decides where our processes run; both cases happen).
 jitter
     A bare 100 Hz loop (``select`` timeouts to each 10 ms deadline) for 20 s: how late the
     wake-ups come. Nothing else runs in it, so it bounds the real-time deadline figures of
@@ -43,32 +44,38 @@ def _echo(sock: socket.socket) -> None:
 
 def pingpong(n: int = 3000) -> None:
     print("\n### Loopback UDP round trip between two processes (3,000 each)\n")
-    print("| waiter | median | p90 |")
-    print("|---|---:|---:|")
-    for mode in ("sleeps in select", "polls (spin_ready, 2 ms)"):
-        a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        a.bind(("127.0.0.1", 0))
-        b.bind(("127.0.0.1", 0))
-        pid = os.fork()
-        if pid == 0:
+    print("| processes on | waiter | median | p90 |")
+    print("|---|---|---:|---:|")
+    cpus = sorted(os.sched_getaffinity(0))
+    placements = [("different CPUs", cpus[0], cpus[-1]), ("the same CPU", cpus[0], cpus[0])]
+    for where, cpu_a, cpu_b in (placements if len(cpus) > 1 else placements[1:]):
+        for mode in ("sleeps in select", "polls (spin_ready, 2 ms)"):
+            a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            a.bind(("127.0.0.1", 0))
+            b.bind(("127.0.0.1", 0))
+            pid = os.fork()
+            if pid == 0:
+                os.sched_setaffinity(0, {cpu_b})
+                a.close()
+                _echo(b)
+            os.sched_setaffinity(0, {cpu_a})
+            b_addr = b.getsockname()
+            b.close()
+            rtt = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                a.sendto(b"x" * 64, b_addr)
+                if mode.startswith("polls"):
+                    spin_ready([a.fileno()], 0.002)
+                select.select([a], [], [], 1.0)
+                a.recv(2048)
+                rtt.append(time.perf_counter() - t0)
             a.close()
-            _echo(b)
-        b_addr = b.getsockname()
-        b.close()
-        rtt = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            a.sendto(b"x" * 64, b_addr)
-            if mode.startswith("polls"):
-                spin_ready([a.fileno()], 0.002)
-            select.select([a], [], [], 1.0)
-            a.recv(2048)
-            rtt.append(time.perf_counter() - t0)
-        a.close()
-        os.waitpid(pid, 0)
-        rtt.sort()
-        print(f"| {mode} | {rtt[n // 2] * 1e6:.0f} us | {rtt[int(n * 0.9)] * 1e6:.0f} us |")
+            os.waitpid(pid, 0)
+            os.sched_setaffinity(0, set(cpus))
+            rtt.sort()
+            print(f"| {where} | {mode} | {rtt[n // 2] * 1e6:.0f} us | {rtt[int(n * 0.9)] * 1e6:.0f} us |")
 
 
 def jitter(seconds: float = 20.0, period: float = 0.01) -> None:

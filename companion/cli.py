@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import signal
 import sys
+
+from mavio.argtypes import checked, positive_number
 
 EXIT_USAGE = 2
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -28,34 +29,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def _positive_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
-    return v
-
-
-def _spin_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not 0.0 <= v <= 0.1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be in [0, 0.1] seconds")
-    return v
-
-
-def _sysid(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number 1..254") from None
-    if not 1 <= v <= 254:
-        raise argparse.ArgumentTypeError(f"{v} must be in 1..254 (255 is the ground station)")
-    return v
+_positive_seconds = positive_number("seconds")
+_spin_seconds = checked(float, lambda v: 0.0 <= v <= 0.1, "{text!r} is not a number of seconds",
+                        "{text!r} must be in [0, 0.1] seconds")
+_sysid = checked(int, lambda v: 1 <= v <= 254, "{text!r} is not a whole number 1..254",
+                 "{v} must be in 1..254 (255 is the ground station)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,12 +13,13 @@ fails at run time.
 from __future__ import annotations
 
 import argparse
-import math
 import shlex
 import signal
 import sys
 import time
 from pathlib import Path
+
+from mavio.argtypes import checked, positive_number
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
@@ -36,26 +37,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def _positive(kind: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number of {kind}") from None
-        if not (v > 0 and math.isfinite(v)):
-            raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of {kind}")
-        return v
-    return parse
-
-
-def _vehicles(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of vehicles") from None
-    if not 1 <= v <= 250:
-        raise argparse.ArgumentTypeError(f"{v} vehicles: must be in 1..250")
-    return v
+_positive = positive_number
+_vehicles = checked(int, lambda v: 1 <= v <= 250, "{text!r} is not a whole number of vehicles",
+                    "{v} vehicles: must be in 1..250")
 
 
 def _timestamp() -> str:

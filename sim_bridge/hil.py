@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 
+from mavio.argtypes import checked
 from mavio.serialport import SerialOpenError, parse_serial_url
 
 from .modemhub import ModemHub, open_serial_endpoint
@@ -28,14 +29,8 @@ class SerialUsageError(ValueError):
     """A serial flag the user can fix; the message names it."""
 
 
-def _positive_baud(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of bit/s") from None
-    if not 300 <= v <= 10_000_000:
-        raise argparse.ArgumentTypeError(f"{v} must be in 300..10000000 bit/s (e.g. 57600)")
-    return v
+_positive_baud = checked(int, lambda v: 300 <= v <= 10_000_000, "{text!r} is not a whole number of bit/s",
+                         "{v} must be in 300..10000000 bit/s (e.g. 57600)")
 
 
 def add_serial_arguments(p, fc: bool = True) -> None:

@@ -1,0 +1,34 @@
+"""argparse value types shared by the command-line apps: convert, check, name the bad value.
+
+``checked(convert, ok, not_a, bad)`` makes a ``type=`` callable: ``convert(text)`` (a
+``ValueError`` gives the message ``not_a``), then ``ok(value)`` (False gives ``bad``). The
+messages are format strings with ``{text}`` (what the user typed) and ``{v}`` (the
+converted value), so every flag's error names the value that was refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Callable
+
+
+def checked(convert: Callable[[str], object], ok: Callable[[object], bool], not_a: str, bad: str):
+    """An argparse ``type=`` converting with ``convert`` and accepting what ``ok`` accepts."""
+
+    def parse(text: str):
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(not_a.format(text=text)) from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(bad.format(text=text, v=v))
+        return v
+
+    return parse
+
+
+def positive_number(kind: str):
+    """A finite float > 0, e.g. ``positive_number("seconds")``."""
+    return checked(float, lambda v: v > 0 and math.isfinite(v), f"{{text!r}} is not a number of {kind}",
+                   f"{{text!r}} must be a positive number of {kind}")
