@@ -44,8 +44,10 @@ class CompanionConfig:
         the followers hold their positions).
     broadcast_slots : stagger the radio broadcasts by sysid (vehicle i of N starts (i-1)/N
         of a broadcast period late, its 1 Hz messages in other periods;
-        companion/ratecontrol.py), so that transparent-mode modems do not interleave the
-        vehicles' packets (docs/hardware.md).
+        companion/ratecontrol.py), as unsynchronised real radios are: in SITL the
+        companions share one clock, and unstaggered they would all contend for the channel
+        at the same instant (docs/radio.md); transparent-mode modems would also interleave
+        their packets (docs/hardware.md). false: every vehicle broadcasts from its first state.
     """
 
     autostart: bool = True
@@ -62,7 +64,7 @@ class CompanionConfig:
     gcs_timeout_s: float = 5.0
     gcs_loss_land_s: float = 30.0
     leader_failover: bool = False
-    broadcast_slots: bool = False
+    broadcast_slots: bool = True
 
     def __post_init__(self):
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),

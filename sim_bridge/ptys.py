@@ -102,13 +102,3 @@ def apply_serial(specs, ptys: PtySet, baud: int, fc_baud: int) -> None:
 def _replace_value(argv: list[str], flag: str, value: str) -> None:
     k = argv.index(flag)
     argv[k + 1] = value
-
-
-def default_broadcast_slots(specs, sets) -> None:
-    """``--serial`` staggers the companions' broadcasts (``companion.broadcast_slots=true``)
-    unless ``--set companion.broadcast_slots=...`` says otherwise: transparent-mode modems
-    interleave simultaneous bursts (docs/hardware.md, Measured)."""
-    if any(kv.split("=", 1)[0].strip() == "companion.broadcast_slots" for kv in sets):
-        return
-    for spec in specs[1:]:
-        spec.argv += ["--set", "companion.broadcast_slots=true"]

@@ -235,7 +235,7 @@ def _target(out):
 
 
 def test_set_position_target_moves_the_reported_target():
-    b = Bench(sysid=1)
+    b = Bench(sysid=1, overrides=["companion.broadcast_slots=false"])  # the target in every 1 Hz slot from t = 0
     first = _target(b.state(_state(3.0, 2.0, 1.0)))
     s = b.c.mission.slots[0]
     assert (first.x, first.y, first.z) == pytest.approx((3.0 + s[0], 0.0 + s[1], -1.0), abs=1e-6)

@@ -129,11 +129,11 @@ def test_broadcast_slots_stagger_the_vehicles(sysid, first_bcast_ms, first_targe
     assert first["POSITION_TARGET_LOCAL_NED"] == step(first_target_ms)
 
 
-def test_slots_off_by_default():
+def test_slots_on_by_default_and_off_on_request():
     assert ratecontrol.slot_offset_ms("bcast", 2, 3, 100) == 33
-    v = Vehicle(2)
-    out = v.step()
-    assert any(o.msg.get_type() == "LOCAL_POSITION_NED" for o in out if o.port == Port.RADIO)
+    radio_lpn = lambda out: any(o.msg.get_type() == "LOCAL_POSITION_NED" for o in out if o.port == Port.RADIO)  # noqa: E731
+    assert not radio_lpn(Vehicle(2).step())  # vehicle 2 of 3 waits a third of a period
+    assert radio_lpn(Vehicle(2, ["companion.broadcast_slots=false"]).step())
 
 
 def test_max_slowdown_constant_is_ardupilots():

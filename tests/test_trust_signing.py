@@ -265,7 +265,7 @@ class _Quiet:
 
 
 def test_companion_reports_drop_counters_as_named_value_int_at_1_hz():
-    c = Companion(2, Setup.load("paper-cyclic"))
+    c = Companion(2, Setup.load("paper-cyclic", ["companion.broadcast_slots=false"]))  # reports at t = 0, 1 s
     radio = _Quiet(Signer(KEY))
     radio.counters.drops.update({"bad_crc": 4, "unknown_id": 3, "signature": 9})
     radio.signer.counters.unsigned, radio.signer.counters.replay = 7, 2

@@ -165,7 +165,9 @@ def run(exp: YawExperiment, log=print) -> int:
     out.mkdir(parents=True, exist_ok=True)
     port = pick_udp_port()
     stack = SitlStack(2, SCENARIO, out / "sitl", port, lockstep=True, duration_s=exp.duration_s,
-                      sets=("reference.yaw_steps.amplitude=0.0",) + tuple(exp.extra_sets), command=exp.command,
+                      # both vehicles broadcast at the same instants: one row pairs the two headings
+                      sets=("reference.yaw_steps.amplitude=0.0", "companion.broadcast_slots=false")
+                      + tuple(exp.extra_sets), command=exp.command,
                       signing=exp.signing)
     try:
         link = open_link(f"udpin:{HOST}:{port}", GCS_SYSID, GCS_COMPID, whole_datagrams=True)
@@ -212,6 +214,8 @@ def run(exp: YawExperiment, log=print) -> int:
 
 def _write_results(r: _Run, out: Path, log) -> int:
     st, exp = r.st, r.exp
+    for ms in sorted(st.groups):  # pairs still incomplete at the end: fill from the last heading
+        r._row(ms, st.groups.pop(ms))
     rows = sorted(st.rows)
     if not rows:
         log(f"groundstation experiment: error: no ATTITUDE of vehicles {exp.leader} and {exp.follower} received "
