@@ -379,15 +379,21 @@ def test_medium_refuses_bad_calls_by_name():
         RadioMedium(RadioConfig(), [1, 2], seed=None)
 
 
-def test_radio_module_is_pure():
-    """The maths layer: stdlib and numpy only (no sockets, no pymavlink)."""
-    tree = ast.parse(Path(radio.__file__).read_text())
-    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
-            for a in n.names}
-    mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+def test_radio_modules_are_pure():
+    """The maths layer: stdlib and numpy only (no sockets, no pymavlink); the medium and its
+    channel budget import only each other besides."""
+    from sim_bridge import radio_budget
+
     allowed = {"__future__", "collections", "dataclasses", "heapq", "math", "numbers", "typing",
                "numpy"}
-    assert mods <= allowed
+    for module in (radio, radio_budget):
+        tree = ast.parse(Path(module.__file__).read_text())
+        mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+                for a in n.names}
+        mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level}
+        local = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level}
+        assert mods <= allowed, (module.__name__, mods - allowed)
+        assert local <= {"radio", "radio_budget"}, (module.__name__, local)
 
 
 def test_delivery_is_frozen():
