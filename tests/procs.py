@@ -1,9 +1,13 @@
-"""Process helpers shared by the multi-process tests."""
+"""Process and run-directory helpers shared by the multi-process tests."""
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 from pathlib import Path
+
+import numpy as np
 
 
 def alive(pid: int) -> bool:
@@ -14,3 +18,39 @@ def alive(pid: int) -> bool:
         return False
     stat = Path(f"/proc/{pid}/stat")
     return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
+
+
+def reap(popens, wait_s: float = 10.0) -> None:
+    """Kill every process of ``popens`` still running and wait for it."""
+    for p in popens:
+        if p.poll() is None:
+            p.kill()
+            p.wait(wait_s)
+
+
+def kill_run(out: Path) -> None:
+    """SIGKILL every process of ``out/endpoints.json`` that is still alive."""
+    ep = Path(out) / "endpoints.json"
+    if ep.exists():
+        for rec in json.loads(ep.read_text()):
+            if rec["pid"] and alive(rec["pid"]):
+                os.kill(rec["pid"], signal.SIGKILL)
+
+
+def open_fds() -> set[str]:
+    """This process's open file descriptors (names in /proc/self/fd)."""
+    return set(os.listdir("/proc/self/fd"))
+
+
+def positions_at(out: Path, t: float, n: int | None = None) -> np.ndarray:
+    """(N, 3) positions (x, y, z) of the vehicles in sysid order at the sample of
+    ``out/trajectory.csv`` nearest ``t`` (within 0.06 s); with ``n``, exactly vehicles 1..n."""
+    d = np.loadtxt(Path(out) / "trajectory.csv", delimiter=",", skiprows=1)
+    ts = np.unique(d[:, 0])
+    tk = ts[np.argmin(np.abs(ts - t))]
+    assert abs(tk - t) < 0.06, f"no sample near t={t} (nearest {tk})"
+    rows = d[d[:, 0] == tk]
+    rows = rows[np.argsort(rows[:, 1])]
+    if n is not None:
+        assert rows[:, 1].tolist() == list(range(1, n + 1))
+    return rows[:, 2:5]

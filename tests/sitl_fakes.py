@@ -6,6 +6,8 @@ Run as a script it takes the companion's flags (``--sysid --autopilot --radio --
 --set``) and hovers every vehicle at 1 m, broadcasting its position on the radio; with
 ``--crash-sysid N --crash-after S`` companion N exits 3 after S seconds (launcher tests);
 ``--key FILE`` signs its frames (MAVLink 2 signing, as the launcher passes by default).
+:class:`QuietLink` stands in for a companion's link where a test drives the companion
+in-process: it records what is sent and has nothing to read.
 """
 
 from __future__ import annotations
@@ -19,6 +21,29 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 COMPANION_COMPID = 191
+
+
+class QuietLink:
+    """A link stand-in with counters, an optional signer and nothing to read."""
+
+    def __init__(self, signer=None):
+        from mavio.link import LinkCounters
+
+        self.counters = LinkCounters()
+        self.signer = signer
+        self.sent = []
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def recv(self, timeout_s=0.0):
+        return None
+
+    def pending(self):
+        return False
+
+    def fileno(self):
+        raise OSError("no descriptor")
 
 
 class FakeCompanion:

@@ -32,7 +32,7 @@ import pytest
 
 from sim_bridge import cli, launcher
 from sim_bridge.udp import pick_port_block
-from procs import alive  # noqa: E402
+from procs import alive, open_fds, positions_at, reap  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 HOST = "127.0.0.1"
@@ -40,20 +40,6 @@ SIDE = math.sqrt(3.0)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-
-
-def open_fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd"))
-
-
-def positions_at(out: Path, t: float) -> np.ndarray:
-    d = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
-    ts = np.unique(d[:, 0])
-    tk = ts[np.argmin(np.abs(ts - t))]
-    assert abs(tk - t) < 0.06, f"no sample near t={t} (nearest {tk})"
-    rows = d[d[:, 0] == tk]
-    rows = rows[np.argsort(rows[:, 1])]
-    return rows[:, 2:5]
 
 
 def pairwise(p: np.ndarray) -> list[float]:
@@ -304,10 +290,7 @@ class Relay:
 def procs():
     started = []
     yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
+    reap(started)
 
 
 def test_a_serial_radio_link_that_drops_and_comes_back(tmp_path, procs):

@@ -15,9 +15,9 @@ import pytest
 from mavio.link import LinkError, open_link
 from mavio.serialport import SerialOpenError, SerialPort, parse_serial_url
 
+from procs import open_fds  # tests/ is on sys.path (pytest rootdir-relative import)
 
-def open_fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd"))
+
 
 
 @pytest.fixture

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from sim_bridge.udp import pick_port_block
-from procs import alive  # noqa: E402
+import procs  # noqa: E402
+from procs import alive, kill_run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,24 +61,13 @@ def run_up(out: Path, *args, timeout_s: float = 400.0) -> tuple[subprocess.Compl
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(10)
-        ep = out / "endpoints.json"
-        if ep.exists():
-            for rec in json.loads(ep.read_text()):
-                if rec["pid"] and alive(rec["pid"]):
-                    os.kill(rec["pid"], signal.SIGKILL)
+        kill_run(out)
     return subprocess.CompletedProcess(cmd, p.returncode, stdout, stderr), time.monotonic() - start
 
 
 def positions_at(out: Path, t: float) -> np.ndarray:
     """(3, 3) positions of vehicles 1..3 at the trajectory sample nearest ``t``."""
-    d = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
-    ts = np.unique(d[:, 0])
-    tk = ts[np.argmin(np.abs(ts - t))]
-    assert abs(tk - t) < 0.06, f"no sample near t={t} (nearest {tk})"
-    rows = d[d[:, 0] == tk]
-    rows = rows[np.argsort(rows[:, 1])]
-    assert rows[:, 1].tolist() == [1, 2, 3]
-    return rows[:, 2:5]
+    return procs.positions_at(out, t, n=3)
 
 
 def pairwise(p: np.ndarray) -> list[float]:

@@ -19,6 +19,8 @@ from sim_bridge.radio import RadioConfig
 from sim_bridge.serve import open_radio_hub
 from sim_bridge.udp import frame_header, pick_port_block, split_frames
 
+from procs import reap  # tests/ is on sys.path (pytest rootdir-relative import)
+
 pytestmark = pytest.mark.sitl
 NODES = (1, 2, 3)
 HOST = "127.0.0.1"
@@ -159,10 +161,7 @@ def test_split_frames_cuts_v1_v2_and_signed_frames():
 def procs():
     started = []
     yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait(5)
+    reap(started, 5.0)
 
 
 def test_standalone_radio_relays_on_the_wall_clock(ports, clients, tmp_path, procs):

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.udp import pick_port_block
-from procs import alive  # noqa: E402
+from procs import alive, kill_run, reap  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
@@ -43,14 +43,8 @@ def launched():
 
     yield start
     for p, out in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-        ep = out / "endpoints.json"
-        if ep.exists():
-            for rec in json.loads(ep.read_text()):
-                if rec["pid"] and alive(rec["pid"]):
-                    os.kill(rec["pid"], signal.SIGKILL)
+        reap([p])
+        kill_run(out)
 
 
 def wait_for(path: Path, timeout_s: float = 20.0) -> None:

@@ -18,6 +18,7 @@ from companion.runner import Runner
 from companion.vehicle import Companion
 from mavio.link import mavlink2 as mav
 
+from sitl_fakes import QuietLink  # tests/ is on sys.path (pytest rootdir-relative import)
 from test_companion_closed_loop import Fleet, _distances
 
 SIDE = math.sqrt(3.0)
@@ -116,27 +117,10 @@ def test_ground_station_back_cancels_the_landing_and_no_gcs_means_no_failsafe():
     assert c.flight == FlightState.FLYING and "ground station back: holding, landing cancelled" in f.texts(1)
 
 
-class _Link:
-    def __init__(self):
-        self.sent = []
-
-    def send(self, msg):
-        self.sent.append(msg)
-
-    def recv(self, timeout_s=0.0):
-        return None
-
-    def pending(self):
-        return False
-
-    def fileno(self):
-        raise OSError
-
-
 def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one():
     now = [0.0]
     c = Companion(1, Setup.load("paper-cyclic", ["companion.gcs_timeout_s=3"]))
-    r = Runner(c, _Link(), _Link(), clock=lambda: now[0], failsafe_timeout_s=100)
+    r = Runner(c, QuietLink(), QuietLink(), clock=lambda: now[0], failsafe_timeout_s=100)
     for _ in range(100):  # 10 s with no GCS at all: nothing
         now[0] += 0.1
         r._timers()

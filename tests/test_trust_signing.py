@@ -23,6 +23,7 @@ from mavio.codec import FrameCodec
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, mavlink2 as mav, open_link
 from mavio.signing import FUTURE, REPLAY, Signer, SigningKeyError, TICKS_PER_S
 from sim_bridge.udp import pick_port_block
+from sitl_fakes import QuietLink  # tests/ is on sys.path (pytest rootdir-relative import)
 
 KEY = bytes(range(32))
 OTHER = bytes(range(1, 33))
@@ -241,35 +242,13 @@ def test_signed_udp_links_drop_unsigned_and_foreign_keys_and_count_per_reason(po
 
 # ------------------------------------------------------------------ companion report
 
-class _Quiet:
-    """A link stand-in with counters, a signer and nothing to read."""
-
-    def __init__(self, signer=None):
-        from mavio.link import LinkCounters
-
-        self.counters = LinkCounters()
-        self.signer = signer
-        self.sent = []
-
-    def send(self, msg):
-        self.sent.append(msg)
-
-    def recv(self, timeout_s=0.0):
-        return None
-
-    def pending(self):
-        return False
-
-    def fileno(self):
-        raise OSError("no descriptor")
-
 
 def test_companion_reports_drop_counters_as_named_value_int_at_1_hz():
     c = Companion(2, Setup.load("paper-cyclic", ["companion.broadcast_slots=false"]))  # reports at t = 0, 1 s
-    radio = _Quiet(Signer(KEY))
+    radio = QuietLink(Signer(KEY))
     radio.counters.drops.update({"bad_crc": 4, "unknown_id": 3, "signature": 9})
     radio.signer.counters.unsigned, radio.signer.counters.replay = 7, 2
-    ap = _Quiet()
+    ap = QuietLink()
     runner = Runner(c, ap, radio)
     runner.sync_health()
     fc = FrameCodec(2, 1)

@@ -31,7 +31,7 @@ from mavio.fuzz import KINDS, Fuzzer
 from mavio.link import mavlink2 as mav
 from mavio.signing import Signer, keygen, load_key
 from sim_bridge.udp import pick_port_block
-from procs import alive  # noqa: E402
+from procs import alive, positions_at  # noqa: E402
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -114,15 +114,6 @@ def up(tmp_path):
     yield start
     for u in started:
         u.close()
-
-
-def positions_at(out: Path, t: float) -> np.ndarray:
-    d = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
-    ts = np.unique(d[:, 0])
-    tk = ts[np.argmin(np.abs(ts - t))]
-    assert abs(tk - t) < 0.06
-    rows = d[d[:, 0] == tk]
-    return rows[np.argsort(rows[:, 1])][:, 2:5]
 
 
 def pairwise(p: np.ndarray) -> np.ndarray:
