@@ -33,6 +33,7 @@ skipped: one bad frame must not take a vehicle's companion down.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
 import select
@@ -96,10 +97,18 @@ class Runner:
         """Loop until :meth:`stop`; returns the exit status (0)."""
         log.info("vehicle %d: companion running (%s)", self.companion.sysid,
                  ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()))
-        self.companion.warm_up()
+        try:
+            self.companion.warm_up()
+        except Exception:  # noqa: BLE001 - the first state loads the law instead
+            log.exception("vehicle %d: could not load the compiled law ahead of the first state",
+                          self.companion.sysid)
         settle_gc()
-        while not self._stop:
-            self.run_once()
+        self._start = self._clock()  # the autopilot-silence timer starts with the loop
+        try:
+            while not self._stop:
+                self.run_once()
+        finally:
+            gc.unfreeze()  # what settle_gc froze is collectable again (in-process runs, tests)
         c = self.companion
         log.info("vehicle %d: stopping after %d steps (nan dropped %d, out of range %d, decode errors %d, "
                  "handler errors %d); links %s", c.sysid, c.counters.steps, c.counters.nan_dropped,
@@ -139,7 +148,11 @@ class Runner:
             time.sleep(timeout_s)
             return set()
         try:
-            r = spin_ready(list(fds), min(timeout_s, self.spin_s)) if timeout_s > 0 and self._spinning() else []
+            r = []
+            if timeout_s > 0 and self._spinning():
+                t0 = time.monotonic()
+                r = spin_ready(list(fds), min(timeout_s, self.spin_s))
+                timeout_s = max(0.0, timeout_s - (time.monotonic() - t0))
             if not r:
                 r, _, _ = select.select(list(fds), [], [], timeout_s)
         except (OSError, ValueError) as exc:  # a descriptor went bad: do not spin

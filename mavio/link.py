@@ -76,6 +76,7 @@ class Link:
     """
 
     MAX_UDP_PEERS = 4
+    MAX_BATCH_DATAGRAM = 1400  # bytes: a UDP batch longer than this goes out in several datagrams
 
     def __init__(self, conn, url: str, whole_datagrams: bool = False):
         self.conn = conn
@@ -134,14 +135,14 @@ class Link:
         if not isinstance(self.conn, mavutil.mavudp) or isinstance(self.mav.file, _Gather):
             yield  # not UDP, or already inside a batch
             return
-        gather = _Gather()
+        gather, saved = _Gather(), self.mav.file
         self.mav.file = gather
         try:
-            yield
+            yield  # frames sent before an exception inside still go out
         finally:
-            self.mav.file = self.conn
-            if gather.parts:
-                self.conn.write(b"".join(gather.parts))
+            self.mav.file = saved
+            for group in pack_datagrams(gather.parts, self.MAX_BATCH_DATAGRAM):
+                self.conn.write(b"".join(group))
 
     # -- receiving
     def recv(self, timeout_s: float = 0.0):
@@ -211,8 +212,10 @@ class Link:
         if peers is None:
             peers = self._peers = OrderedDict()
         elif next(reversed(peers), None) == addr:
+            # the newest peer again: nothing to reorder. Only its liveness is refreshed, which
+            # matters only with a pymavlink udp_timeout (open_link leaves it at 0: no expiry)
             conn.clients_last_alive[addr] = time.time()
-            return  # the newest peer again: nothing to reorder
+            return
         peers[addr] = True
         peers.move_to_end(addr)
         while len(peers) > self.MAX_UDP_PEERS:
@@ -278,6 +281,20 @@ def enlarge_receive_buffer(sock, size: int = RECEIVE_BUFFER_BYTES) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
     except OSError:  # pragma: no cover - not permitted: keep the default
         pass
+
+
+def pack_datagrams(frames: list[bytes], limit: int) -> list[list[bytes]]:
+    """Whole frames, in order, grouped into datagrams of at most ``limit`` bytes (a longer
+    frame goes alone): join each group to send it."""
+    out: list[list[bytes]] = []
+    size = limit + 1
+    for f in frames:
+        if size + len(f) > limit:
+            out.append([])
+            size = 0
+        out[-1].append(f)
+        size += len(f)
+    return out
 
 
 def _kernel_time(ancillary) -> float | None:

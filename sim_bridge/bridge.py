@@ -22,6 +22,7 @@ Every wait is a ``select`` with a timeout, so the loop never hangs.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import select
 import time
@@ -175,6 +176,7 @@ class Bridge:
                 self._tick()
         finally:
             self._running = False
+            gc.unfreeze()  # what settle_gc froze is collectable again (in-process runs, tests)
             self.wall_s = self.clock() - wall0
             if self.hub is not None:
                 self.hub.flush()
@@ -192,6 +194,7 @@ class Bridge:
         t = f.t_s
         if not self.opt.lockstep:
             self._sleep_until(self._rt_wall0 + t)
+            self._service(0.0)  # answers already waiting are scored by their arrival, not missed
             self._score_deadlines()
             late = self.clock() - (self._rt_wall0 + t)
             self.max_late_s = max(self.max_late_s, late)
@@ -320,8 +323,11 @@ class Bridge:
         for v in self.fc.values():  # frames pymavlink already holds need no wait
             if v.link.pending():
                 return
-        if spin_s > 0 and timeout_s > 0 and spin_ready(self._fds, min(timeout_s, spin_s)):
-            return
+        if spin_s > 0 and timeout_s > 0:
+            t0 = time.monotonic()
+            if spin_ready(self._fds, min(timeout_s, spin_s)):
+                return
+            timeout_s -= time.monotonic() - t0
         try:
             select.select(self._fds, [], [], max(0.0, min(timeout_s, MAX_SELECT_S)))
         except InterruptedError:  # pragma: no cover - PEP 475 retries; a signal sets a flag

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from mavio import guard
-from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2
+from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2, pack_datagrams
 from mavio.tlog import TlogWriter
 
 from .radio import RadioMedium
@@ -239,15 +239,4 @@ class RadioHub:
 def send_frames(ep: UdpEndpoint, frames: list[bytes], limit: int = MAX_DELIVERY_DATAGRAM) -> int:
     """Send ``frames`` (in order) to ``ep`` packed into datagrams of at most ``limit`` bytes
     (a longer frame goes alone); returns the number of frames in datagrams that were sent."""
-    sent = 0
-    batch: list[bytes] = []
-    size = 0
-    for f in frames:
-        if batch and size + len(f) > limit:
-            sent += len(batch) if ep.send(b"".join(batch)) else 0
-            batch, size = [], 0
-        batch.append(f)
-        size += len(f)
-    if batch:
-        sent += len(batch) if ep.send(b"".join(batch)) else 0
-    return sent
+    return sum(len(group) for group in pack_datagrams(frames, limit) if ep.send(b"".join(group)))

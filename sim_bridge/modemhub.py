@@ -188,9 +188,9 @@ class ModemHub(RadioHub):
     # ------------------------------------------------------------ cycle
     def read(self, ready=None) -> int:
         n = super().read(ready)
+        # serial ports are read every pass: a pyserial port may hold bytes its descriptor
+        # does not show (loop://, rfc2217's reader thread)
         for node, ep in self.serial.items():
-            if ready is not None and ep.fileno() not in ready:
-                continue
             data = ep.read_all()
             if not data:
                 continue

@@ -569,7 +569,16 @@ class RadioMedium:
         self._out.append(Delivery(dst, frame.src, b"".join(parts), frame.t_sent_s, t))
 
 
-# The channel budget lives in sim_bridge/radio_budget.py; its names stay importable from here.
-from .radio_budget import (MAVLINK2_CRC_BYTES, MAVLINK2_HEADER_BYTES, MAVLINK2_PAYLOAD_BYTES,  # noqa: E402,F401
-                           MAVLINK2_SIGNATURE_BYTES, budget_table, channel_budget, frame_channel_time_s,
-                           max_nodes_at_rate, max_rate_hz, mavlink2_frame_bytes)
+# The channel budget lives in sim_bridge/radio_budget.py; its names stay importable from here
+# (looked up on first use, so either module can be imported first).
+_BUDGET_NAMES = frozenset({"MAVLINK2_CRC_BYTES", "MAVLINK2_HEADER_BYTES", "MAVLINK2_PAYLOAD_BYTES",
+                           "MAVLINK2_SIGNATURE_BYTES", "budget_table", "channel_budget",
+                           "frame_channel_time_s", "max_nodes_at_rate", "max_rate_hz", "mavlink2_frame_bytes"})
+
+
+def __getattr__(name: str):
+    if name in _BUDGET_NAMES:
+        from . import radio_budget
+
+        return getattr(radio_budget, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

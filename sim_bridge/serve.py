@@ -275,7 +275,10 @@ def cmd_serve(args) -> int:
                                             "(another bridge? pick another --base-port)")
                 links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
                                      signer=Signer(key, unsigned_ok=()) if key is not None else None)
-                links[i].enable_rx_timestamps()  # real-time deadlines use the kernel's arrival times
+                stamped = links[i].enable_rx_timestamps()  # real-time deadlines: the kernel's arrival times
+                if not stamped and not args.lockstep and i == 1:
+                    log("note: no kernel receive times on the FC links; real-time deadlines include "
+                        "the bridge's own reading delay")
             if radio_cfg is not None:
                 hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
                                      args.radio_host, args.radio_base_port,

@@ -208,3 +208,23 @@ def test_bridge_and_companion_refuse_a_bad_spin_window():
     p = subprocess.run([sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", "udpout:127.0.0.1:9",
                         "--radio", "udpout:127.0.0.1:9", "--spin-wait", "-1"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "'-1' must be in [0, 0.1] seconds" in p.stderr
+
+
+def test_a_long_udp_batch_is_split_into_datagrams_of_whole_frames():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    link = open_link(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 7, 1)
+    try:
+        with link.batch():
+            for k in range(60):  # 60 x 40-byte frames: 2,400 bytes
+                link.send(link.mav.local_position_ned_encode(k, 1, 2, -3, 0, 0, 0))
+        grams = []
+        while select.select([rx], [], [], 0.5)[0]:
+            grams.append(rx.recv(65535))
+        assert len(grams) == 2 and all(len(g) <= link.MAX_BATCH_DATAGRAM for g in grams)
+        msgs = [m for g in grams for m in mavlink2.MAVLink(None).parse_buffer(g)]
+        assert [m.time_boot_ms for m in msgs] == list(range(60))
+        assert link.mav.file is link.conn
+    finally:
+        link.close()
+        rx.close()

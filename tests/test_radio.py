@@ -391,7 +391,8 @@ def test_radio_modules_are_pure():
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
                 for a in n.names}
         mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level}
-        local = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level}
+        local = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level
+                 for a in n.names}
         assert mods <= allowed, (module.__name__, mods - allowed)
         assert local <= {"radio", "radio_budget"}, (module.__name__, local)
 
@@ -401,3 +402,17 @@ def test_delivery_is_frozen():
     assert d.latency_s == pytest.approx(0.001, abs=1e-15)
     with pytest.raises(AttributeError):
         d.dst = 3
+
+
+def test_the_budget_module_imports_on_its_own():
+    """sim_bridge.radio_budget imports the medium; the medium re-exports the budget lazily."""
+    import subprocess
+    import sys
+
+    code = ("from sim_bridge.radio_budget import channel_budget, max_rate_hz\n"
+            "from sim_bridge import radio\n"
+            "assert radio.channel_budget is channel_budget\n"
+            "print(round(max_rate_hz(10), 1))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "12.4"

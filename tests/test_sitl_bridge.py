@@ -249,3 +249,32 @@ def test_realtime_scores_each_answer_against_one_control_period(rig):
     on3, miss3 = score[3]
     assert 0.3 <= on3 / (on3 + miss3) <= 0.6, score
     assert all(not v.awaiting or max(v.awaiting) >= 1_400_000 for v in bridge.fc.values())  # nothing piles up
+
+
+def test_a_late_bridge_scores_answers_by_their_arrival_not_by_when_it_reads_them(fc_base):
+    """The bridge falls 40 ms behind while an answer sits unread: the kernel's receive time
+    says it came within the control period, so it is on time, not missed."""
+    sc, mission = load_mission("paper-cyclic", ["formation.shape=polygon"], vehicles=1, duration=1.0)
+    fleet = FleetSim(mission)
+    fleet.warm_up()
+    link = open_link(f"udpin:127.0.0.1:{fc_base + 1}", 1, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True)
+    fake = FakeCompanion(1, fc_base + 1)
+    try:
+        link.enable_rx_timestamps()
+        bridge = Bridge(fleet, {1: link}, None, BridgeOptions(lockstep=False, duration_s=1.0))
+        fake.heartbeat()
+        assert bridge.wait_for_companions(timeout_s=5.0, settle_s=0.05) == []
+        bridge._rt_wall0, bridge._running = bridge.clock(), True
+        for k in range(3):
+            bridge._tick()  # sends the state of tick k
+            got = fake.wait_state(2.0)
+            assert got is not None and got[0] == 10 * k
+            fake.answer(got[0])
+            time.sleep(0.04 if k == 1 else 0.002)  # the bridge is busy elsewhere after tick 1
+        bridge._tick()
+        v = bridge.fc[1]
+        assert v.answers == 3
+        assert (v.on_time, v.missed) == (2, 0), (v.on_time, v.missed)  # the first answer is not scored
+    finally:
+        fake.close()
+        link.close()
