@@ -55,19 +55,29 @@ def test_settle_gc_freezes_what_is_alive():
         gc.unfreeze()
 
 
-def test_a_udp_batch_is_one_datagram_that_pymavlink_reads_as_every_frame():
+def _receiver_and_link():
+    """A bound UDP socket and a udpout link (sysid 7) sending to it."""
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
-    link = open_link(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 7, 1)
+    return rx, open_link(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 7, 1)
+
+
+def _datagrams(rx) -> list[bytes]:
+    grams = []
+    while select.select([rx], [], [], 0.5)[0]:
+        grams.append(rx.recv(65535))
+    return grams
+
+
+def test_a_udp_batch_is_one_datagram_that_pymavlink_reads_as_every_frame():
+    rx, link = _receiver_and_link()
     try:
         with link.batch():
             link.send(link.mav.attitude_encode(10, 0.1, 0.2, 0.3, 0, 0, 0))
             with link.batch():  # nested: still the same datagram
                 link.send(link.mav.local_position_ned_encode(10, 1, 2, -3, 0, 0, 0))
         link.send(link.mav.heartbeat_encode(2, 0, 0, 0, 0))  # outside: a datagram of its own
-        grams = []
-        while select.select([rx], [], [], 0.5)[0]:
-            grams.append(rx.recv(65535))
+        grams = _datagrams(rx)
         assert len(grams) == 2
         msgs = mavlink2.MAVLink(None).parse_buffer(grams[0])
         assert [m.get_type() for m in msgs] == ["ATTITUDE", "LOCAL_POSITION_NED"]
@@ -211,16 +221,12 @@ def test_bridge_and_companion_refuse_a_bad_spin_window():
 
 
 def test_a_long_udp_batch_is_split_into_datagrams_of_whole_frames():
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
-    link = open_link(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 7, 1)
+    rx, link = _receiver_and_link()
     try:
         with link.batch():
             for k in range(60):  # 60 x 40-byte frames: 2,400 bytes
                 link.send(link.mav.local_position_ned_encode(k, 1, 2, -3, 0, 0, 0))
-        grams = []
-        while select.select([rx], [], [], 0.5)[0]:
-            grams.append(rx.recv(65535))
+        grams = _datagrams(rx)
         assert len(grams) == 2 and all(len(g) <= link.MAX_BATCH_DATAGRAM for g in grams)
         msgs = [m for g in grams for m in mavlink2.MAVLink(None).parse_buffer(g)]
         assert [m.time_boot_ms for m in msgs] == list(range(60))
