@@ -145,16 +145,10 @@ def _key(args) -> bytes | None:
 
 
 def _write_key(path: Path, key: bytes) -> Path:
-    import os
+    from mavio.signing import write_key
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.unlink(missing_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    try:
-        os.write(fd, (key.hex() + "\n").encode("ascii"))
-    finally:
-        os.close(fd)
-    return path
+    return write_key(path, key, force=True)
 
 
 def cmd_console(args) -> int:

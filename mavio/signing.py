@@ -111,8 +111,15 @@ def keygen(path: str | Path, force: bool = False) -> Path:
     """Write a fresh random key to ``path`` as 64 hex characters, mode 0600.
 
     Refuses (FileExistsError) to replace an existing file unless ``force``."""
+    return write_key(path, os.urandom(KEY_BYTES), force)
+
+
+def write_key(path: str | Path, key: bytes, force: bool = False) -> Path:
+    """Write ``key`` (32 bytes) to ``path`` as 64 hex characters, mode 0600, atomically.
+
+    Refuses (FileExistsError) to replace an existing file unless ``force``."""
     p = Path(path)
-    text = (os.urandom(KEY_BYTES).hex() + "\n").encode("ascii")
+    text = (parse_key(key).hex() + "\n").encode("ascii")
     if p.exists() and not force:
         raise FileExistsError(f"{p} exists; not overwriting a signing key (use --force)")
     tmp = p.with_name(p.name + ".part")

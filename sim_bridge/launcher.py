@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flightcore.errors import FormationError
-from mavio.signing import SigningKeyError, fingerprint, key_from_passphrase, keygen, load_key
+from mavio.signing import SigningKeyError, fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, ptys
 from .radio import RadioConfig, RadioError
@@ -305,14 +305,7 @@ def run_key(args, out: Path) -> Path | None:
         return Path(args.key).resolve()
     path = (out / KEY_FILE).resolve()
     if args.passphrase is not None:
-        key = key_from_passphrase(args.passphrase)
-        path.unlink(missing_ok=True)
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.write(fd, (key.hex() + "\n").encode("ascii"))
-        finally:
-            os.close(fd)
-        return path
+        return write_key(path, key_from_passphrase(args.passphrase), force=True)
     return keygen(path, force=True)
 
 
