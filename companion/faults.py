@@ -9,25 +9,29 @@ returns the STATUSTEXT events to send (docs/companion.md, Faults):
   clock; 0: never) it lands. Nothing happens if no GCS was ever heard, so a run without a
   ground station flies its scenario. :func:`gcs_restored` cancels a pending landing (the
   hold stays until the operator sends a new target).
-* **a vehicle lost** (heard before, silent for ``NBR_TIMEOUT`` now) leaves the consensus and
-  is *contracted* out of the graph: who listened to it listens to the vehicles it listened
-  to (:func:`consensus_row`), so the survivors keep a connected graph (a cyclic graph stays
-  a cycle) instead of a vehicle left with an empty row pulling against the others.
+* **a vehicle lost** (heard before and silent for ``NBR_TIMEOUT`` now, or never heard
+  after the first ``NBR_TIMEOUT`` of flight) leaves the consensus and is *contracted* out
+  of the graph: who listened to it listens to the vehicles it listened to, so the
+  survivors keep a connected graph (a cyclic graph stays a cycle) instead of a vehicle left
+  with an empty row pulling against the others.
 * **leader lost** (a follower no longer hears the leader, after having heard it): the
   followers hold their positions; with ``companion.leader_failover`` the lowest live sysid
   takes over CM tracking (:attr:`Companion.acting_leader`) until the leader is heard again.
 * **nobody heard** (no other vehicle live), after the first ``NBR_TIMEOUT`` of flight: hold
   position.
 
-Holding a position adds ``gain * (p - p_hold)`` (x, y, heading) to the consensus error, an
-anchor at the point where the hold began; the altitude loop is absolute already.
+The decisions are :func:`flightcore.step.update_mode` and the contraction and hold anchor
+:func:`flightcore.step.control_step`, the per-vehicle law step the batch engine flies too;
+this module turns their changes into events. Holding a position adds ``gain * (p -
+p_hold)`` (x, y, heading) to the consensus error, an anchor at the point where the hold
+began; the altitude loop is absolute already.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from flightcore import law
+from flightcore import step as fstep
 from mavio.link import mavlink2 as mav
 
 from .model import FlightState, Outgoing
@@ -74,21 +78,13 @@ def _gcs_land_due(c: "Companion", t: float) -> list[Outgoing]:
 
 # ------------------------------------------------------------------ leader and neighbours
 
-def _leader_lost(c: "Companion", t: float) -> bool:
-    """The configured leader was heard and is not live any more (never heard: not lost)."""
-    lead = c.leader_sysid
-    if lead == c.sysid:
-        return False
-    h = c.neighbours.entry(lead)
-    return h is not None and h.ever_fresh and not c.neighbours.live(lead, t)
-
-
-def _choose_acting_leader(c: "Companion", t: float) -> int:
-    if not (c.config.leader_failover and _leader_lost(c, t)):
-        return c.leader_sysid
-    live = [s for s in range(1, c.mission.n + 1)
-            if s != c.leader_sysid and (s == c.sysid or c.neighbours.live(s, t))]
-    return min(live)
+def hold_text(c: "Companion", reason: int) -> str | None:
+    """The words of a hold reason code of :mod:`flightcore.step` (None: no hold)."""
+    if reason == fstep.HOLD_ALONE:
+        return "hears no one"
+    if reason == fstep.HOLD_LEADER:
+        return f"leader {c.leader_sysid} lost"
+    return None
 
 
 def _take_over(c: "Companion") -> None:
@@ -100,81 +96,31 @@ def _take_over(c: "Companion") -> None:
         c.ovr_x, c.ovr_y, c.ovr_alt, c.ovr_yaw = ref.x, ref.y, ref.alt, ref.yaw
 
 
-def _lost(c: "Companion", j: int, t: float) -> bool:
-    """0-based vehicle ``j`` was heard and is not live now (never heard: not lost)."""
-    h = c.neighbours.entry(j + 1)
-    heard = h is not None and (h.t_pos is not None or h.t_att is not None)
-    return heard and not c.neighbours.live(j + 1, t)
-
-
-def consensus_row(c: "Companion", t: float) -> list[int]:
-    """The 0-based vehicles this one's consensus sums over at time ``t``: its row of the
-    graph with every lost vehicle replaced by that vehicle's own row (repeatedly, never
-    this vehicle itself): node contraction of the graph over the survivors."""
-    graph = c.mission.graph
-    row, seen = set(c.hears), set()
-    todo = [j for j in row if _lost(c, j, t)]
-    while todo:
-        j = todo.pop()
-        if j in seen:
-            continue
-        seen.add(j)
-        row.discard(j)
-        for k in graph.neighbours(j):
-            if k != c.index and k not in row and k not in seen:
-                row.add(k)
-                if _lost(c, k, t):
-                    todo.append(k)
-    return sorted(row - seen)
-
-
-def _alone(c: "Companion", t: float) -> bool:
-    """No other vehicle of the fleet is live."""
-    others = [s for s in range(1, c.mission.n + 1) if s != c.sysid]
-    return bool(others) and not any(c.neighbours.live(s, t) for s in others)
-
-
 def step(c: "Companion", t: float) -> list[Outgoing]:
-    """Once per control step, after the neighbour events: leader choice, holds, GCS landing."""
+    """Once per control step, after the neighbour events: the acting leader and the hold
+    (:func:`flightcore.step.update_mode`, the batch engine's too), their STATUSTEXTs, and
+    the ground-station landing."""
     out: list[Outgoing] = []
-    acting = _choose_acting_leader(c, t)
-    if acting != c.acting_leader:
-        old = c.acting_leader
+    mode = c.mode
+    old_acting, old_hold = c.acting_leader, int(mode[fstep.MD_HOLD])
+    nb = c.neighbours
+    fstep.update_mode(c.index, t, c.state, nb.ids, nb.table, 0, nb.n, mode, c._fp)
+    acting = c.acting_leader
+    if acting != old_acting:
         if acting == c.leader_sysid:
             out += c.status(mav.MAV_SEVERITY_NOTICE, f"leader {acting} back: CM tracking by {acting}")
         else:
             if acting == c.sysid:
+                mode[fstep.MD_ACTING] = old_acting - 1  # decide on the reference followed so far
                 _take_over(c)
+                mode[fstep.MD_ACTING] = acting - 1
             out += c.status(mav.MAV_SEVERITY_WARNING,
-                            f"leader {old} lost: vehicle {acting} takes over CM tracking")
-        c.acting_leader = acting
-    c.row = consensus_row(c, t)
-    reason = None
-    if t - (c.first_step_s if c.first_step_s is not None else t) > c.config.neighbour_timeout_s:
-        if _alone(c, t):
-            reason = "hears no one"
-        elif not c.is_leader and _leader_lost(c, t) and acting == c.leader_sysid:
-            reason = f"leader {c.leader_sysid} lost"
-    if reason != c.hold_reason:
-        if reason is None:
-            c.hold_point = None
-            out += c.status(mav.MAV_SEVERITY_NOTICE, f"{c.hold_reason} no more: formation resumed")
+                            f"leader {old_acting} lost: vehicle {acting} takes over CM tracking")
+    hold = int(mode[fstep.MD_HOLD])
+    if hold != old_hold:
+        if hold == fstep.HOLD_NONE:
+            out += c.status(mav.MAV_SEVERITY_NOTICE, f"{hold_text(c, old_hold)} no more: formation resumed")
         else:
-            s = c.state
-            c.hold_point = (float(s[law.X]), float(s[law.Y]), float(s[law.YAW]))
-            out += c.status(mav.MAV_SEVERITY_WARNING, f"{reason}: holding position")
-        c.hold_reason = reason
+            out += c.status(mav.MAV_SEVERITY_WARNING, f"{hold_text(c, hold)}: holding position")
     out += _gcs_land_due(c, t)
     return out
-
-
-def add_hold(c: "Companion", own, err) -> bool:
-    """Add the hold anchor to the consensus error ``err`` (4,) at pose ``own``; True if held."""
-    hp = c.hold_point
-    if hp is None:
-        return False
-    g = c.mission.law.consensus_gain
-    err[0] += g * (own[0] - hp[0])
-    err[1] += g * (own[1] - hp[1])
-    err[3] += g * law.wrap_pi(own[3] - hp[2])
-    return True

@@ -2,7 +2,9 @@
 
 Each vehicle broadcasts LOCAL_POSITION_NED + ATTITUDE (docs/protocol.md). The table keeps
 the latest of each per sysid, stamped with the receive time on *this* vehicle's clock
-(the companion clock, seconds), converted to the paper frame (z up). A vehicle is
+(the companion clock, seconds), converted to the paper frame (z up), in the array layout
+of :mod:`flightcore.step` (one row per vehicle of the fleet, row ``sysid - 1``), so the
+per-vehicle law step reads it as it is. A vehicle is
 
 * **fresh** while both its position and attitude are younger than the timeout;
 * **participating** unless its last HEARTBEAT says it is disarmed or not flying the
@@ -19,95 +21,107 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from flightcore import frames
-from flightcore.law import wrap_pi
+import numpy as np
+
+from flightcore import frames, step
 
 
-@dataclass
+@dataclass(frozen=True)
 class Heard:
-    """What is known of one vehicle; times in seconds of the companion clock (None: never)."""
+    """A read-only view of what is known of one vehicle (times: companion clock, s; None: never)."""
 
     sysid: int
-    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)  # paper frame, m
-    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)  # paper frame, m/s
-    t_pos: float | None = None
-    yaw: float = 0.0  # rad
-    yaw_rate: float = 0.0  # rad/s
-    t_att: float | None = None
-    participating: bool = True
-    was_fresh: bool = False  # freshness at the last refresh(), for lost/restored events
-    ever_fresh: bool = False  # the first time a vehicle is heard is not a "restored" event
+    pos: tuple[float, float, float]
+    vel: tuple[float, float, float]
+    t_pos: float | None
+    yaw: float
+    yaw_rate: float
+    t_att: float | None
+    participating: bool
+    ever_fresh: bool
 
-    def age(self, t: float) -> float:
-        """Age of the older of position and attitude, s (inf if either was never heard)."""
-        if self.t_pos is None or self.t_att is None:
-            return math.inf
-        return max(t - self.t_pos, t - self.t_att, 0.0)
+
+def _time(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
 
 
 class NeighbourTable:
-    """Latest broadcast state per sysid with freshness, participation and dead reckoning."""
+    """Latest broadcast state per sysid (1..``n``) with freshness, participation and dead
+    reckoning. ``ids`` / ``table`` are the :mod:`flightcore.step` arrays."""
 
-    def __init__(self, own_sysid: int, timeout_s: float):
+    def __init__(self, own_sysid: int, timeout_s: float, n: int):
         self.own_sysid = own_sysid
         self.timeout_s = float(timeout_s)
-        self._heard: dict[int, Heard] = {}
+        self.resize(n)
 
-    def _entry(self, sysid: int) -> Heard:
-        h = self._heard.get(sysid)
-        if h is None:
-            h = self._heard[sysid] = Heard(sysid)
-        return h
+    def resize(self, n: int) -> None:
+        """A fleet of ``n`` vehicles; what was heard of sysids 1..n is kept."""
+        old = getattr(self, "table", None)
+        self.n = int(n)
+        self.ids = np.arange(self.n, dtype=np.int64)
+        self.table = step.new_table(self.n)
+        self._was_fresh = np.zeros(self.n, dtype=bool)
+        if old is not None:
+            k = min(self.n, old.shape[0])
+            self.table[:k] = old[:k]
+
+    def _row(self, sysid: int) -> np.ndarray | None:
+        return self.table[sysid - 1] if 1 <= sysid <= self.n else None
 
     # -- updates (values already checked finite by the caller)
     def on_position(self, sysid: int, x: float, y: float, z_ned: float, vx: float, vy: float,
                     vz_ned: float, t: float) -> None:
         """LOCAL_POSITION_NED heard at companion time ``t`` (s)."""
-        h = self._entry(sysid)
-        h.pos = frames.position_ned_to_paper(x, y, z_ned)
-        h.vel = frames.velocity_ned_to_paper(vx, vy, vz_ned)
-        h.t_pos = t
+        r = self._row(sysid)
+        if r is None:
+            return
+        r[step.NB_X], r[step.NB_Y], r[step.NB_Z] = frames.position_ned_to_paper(x, y, z_ned)
+        r[step.NB_VX], r[step.NB_VY], r[step.NB_VZ] = frames.velocity_ned_to_paper(vx, vy, vz_ned)
+        r[step.NB_TPOS] = t
 
     def on_attitude(self, sysid: int, yaw: float, yaw_rate: float, t: float) -> None:
         """ATTITUDE heard at companion time ``t`` (s)."""
-        h = self._entry(sysid)
-        h.yaw = yaw
-        h.yaw_rate = yaw_rate
-        h.t_att = t
+        r = self._row(sysid)
+        if r is None:
+            return
+        r[step.NB_YAW] = yaw
+        r[step.NB_YAWRATE] = yaw_rate
+        r[step.NB_TATT] = t
 
     def on_heartbeat(self, sysid: int, participating: bool) -> None:
-        self._entry(sysid).participating = participating
+        r = self._row(sysid)
+        if r is not None:
+            r[step.NB_PART] = 1.0 if participating else 0.0
 
     # -- queries
     def entry(self, sysid: int) -> Heard | None:
         """What is known of ``sysid`` (None if never heard)."""
-        return self._heard.get(sysid)
+        r = self._row(sysid)
+        if r is None or sysid not in self:
+            return None
+        return Heard(sysid, (r[step.NB_X], r[step.NB_Y], r[step.NB_Z]), (r[step.NB_VX], r[step.NB_VY], r[step.NB_VZ]),
+                     _time(r[step.NB_TPOS]), float(r[step.NB_YAW]), float(r[step.NB_YAWRATE]),
+                     _time(r[step.NB_TATT]), r[step.NB_PART] > 0.5, r[step.NB_EVER] > 0.5)
 
     def fresh(self, sysid: int, t: float) -> bool:
-        h = self._heard.get(sysid)
-        return h is not None and h.age(t) <= self.timeout_s
+        r = self._row(sysid)
+        return r is not None and bool(step.entry_fresh(r, t, self.timeout_s))
 
     def live(self, sysid: int, t: float) -> bool:
-        h = self._heard.get(sysid)
-        return h is not None and h.participating and h.age(t) <= self.timeout_s
+        r = self._row(sysid)
+        return r is not None and bool(step.entry_live(r, t, self.timeout_s))
 
     def participating(self, sysid: int) -> bool:
         """False once the vehicle's HEARTBEAT said it is not flying the formation."""
-        h = self._heard.get(sysid)
-        return h is None or h.participating
+        r = self._row(sysid)
+        return r is None or r[step.NB_PART] > 0.5
 
     def live_sysids(self, t: float) -> list[int]:
-        return sorted(s for s in self._heard if self.live(s, t))
+        return [s for s in range(1, self.n + 1) if s != self.own_sysid and self.live(s, t)]
 
     def pose_at(self, sysid: int, t: float, out) -> None:
         """Dead-reckoned pose (x, y, z up, yaw) of ``sysid`` at time ``t`` into ``out`` (4,)."""
-        h = self._heard[sysid]
-        dt_p = max(t - h.t_pos, 0.0)
-        dt_a = max(t - h.t_att, 0.0)
-        out[0] = h.pos[0] + h.vel[0] * dt_p
-        out[1] = h.pos[1] + h.vel[1] * dt_p
-        out[2] = h.pos[2] + h.vel[2] * dt_p
-        out[3] = wrap_pi(h.yaw + h.yaw_rate * dt_a)
+        step.dead_reckon(self.table[sysid - 1], t, out)
 
     def refresh(self, t: float, watched) -> list[tuple[int, bool, float]]:
         """Freshness transitions since the last call among ``watched`` sysids.
@@ -117,19 +131,24 @@ class NeighbourTable:
         """
         events = []
         for s in watched:
-            h = self._heard.get(s)
-            if h is None:
+            r = self._row(s)
+            if r is None or s not in self:
                 continue
-            now = h.age(t) <= self.timeout_s
-            if now != h.was_fresh:
-                h.was_fresh = now
-                if h.ever_fresh:
-                    events.append((s, now, h.age(t)))
-                h.ever_fresh = h.ever_fresh or now
+            now = self.fresh(s, t)
+            if now != self._was_fresh[s - 1]:
+                self._was_fresh[s - 1] = now
+                if r[step.NB_EVER] > 0.5:
+                    age = max(t - np.nan_to_num(r[step.NB_TPOS], nan=-math.inf),
+                              t - np.nan_to_num(r[step.NB_TATT], nan=-math.inf), 0.0)
+                    events.append((s, now, float(age)))
+                if now:
+                    r[step.NB_EVER] = 1.0
         return events
 
     def clear(self) -> None:
-        self._heard.clear()
+        self.table = step.new_table(self.n)
+        self._was_fresh[:] = False
 
     def __contains__(self, sysid: int) -> bool:
-        return sysid in self._heard
+        r = self._row(sysid)
+        return r is not None and bool(step.entry_heard(r))

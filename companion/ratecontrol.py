@@ -36,6 +36,7 @@ import logging
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from flightcore.companion_settings import SLOTTED, slot_offset_ms  # noqa: F401  (re-exported)
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -112,13 +113,3 @@ def on_radio_status(c: "Companion", msg) -> list:
         return c.status(mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
     return c.status(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
 
-
-SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5}  # name -> extra offset, broadcast periods
-
-
-def slot_offset_ms(name: str, sysid: int, n: int, bcast_period_ms: int) -> int:
-    """Delay of the first ``name`` broadcast of vehicle ``sysid`` of ``n``, ms (0: not slotted)."""
-    if name not in SLOTTED or n < 1:
-        return 0
-    frac = ((sysid - 1) % n) / n + SLOTTED[name]
-    return int(round(frac * bcast_period_ms))

@@ -18,7 +18,7 @@ import logging
 
 import numpy as np
 
-from flightcore import frames, law
+from flightcore import frames, law, step
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
@@ -45,7 +45,7 @@ class Companion:
         self.sysid = sysid
         self.index = sysid - 1
         self.counters = Counters()
-        self.neighbours = NeighbourTable(sysid, setup.config.neighbour_timeout_s)
+        self.neighbours = NeighbourTable(sysid, setup.config.neighbour_timeout_s, setup.mission.n)
         self.flight = FlightState.FLYING if setup.config.autostart else FlightState.DISARMED
         self.failsafe = False
         self._clock_ms: int | None = None
@@ -55,6 +55,8 @@ class Companion:
         self._err = np.zeros(4)
         self._own = np.zeros(4)
         self._nbr = np.zeros(4)
+        self._ref = np.zeros(4)
+        self._n_row = 0
         self._next: dict[str, int | None] = {}
         self._chunk_id = 0
         # ground-station overrides of the reference (None: follow the schedule)
@@ -67,13 +69,10 @@ class Companion:
         self.leader_target: tuple[int, float, float, float, float] | None = None  # (sysid, NED x, y, z, yaw)
         self.land_alt = 0.0
         self._landed_now = False
-        # faults (companion/faults.py)
-        self.first_step_s: float | None = None
+        # faults (companion/faults.py); the acting leader and the hold live in self.mode
         self.gcs_heartbeats = 0  # GCS HEARTBEATs heard (the runner watches it on the wall clock)
         self.gcs_lost_t: float | None = None  # companion time the GCS was declared lost
         self.gcs_landed = False
-        self.hold_point: tuple[float, float, float] | None = None  # (x, y, yaw) held
-        self.hold_reason: str | None = None
         self.health = LinkHealth()  # what the links dropped, filled in by the runner
         self.health_source = None  # called to refresh ``health`` before it is reported (runner)
         self.bcast_rate = ratecontrol.BroadcastRate()  # RADIO_STATUS.txbuf slowdown (ratecontrol.py)
@@ -92,16 +91,21 @@ class Companion:
         self.setup = setup
         self.mission = m
         self.leader_sysid = m.leader + 1
-        self.acting_leader = self.leader_sysid  # faults.step: another sysid on leader failover
         self._p = m.law.packed()
         self._slots = m.slots
-        self._slot_mean = (float(m.slots[:, 0].mean()), float(m.slots[:, 1].mean()))
         self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
-        self.row = list(self._hears)  # the row flown: lost vehicles contracted (faults.consensus_row)
-        self._gain = m.law.consensus_gain
-        self._normalise = m.law.normalise_consensus
-        self.neighbours.timeout_s = setup.config.neighbour_timeout_s
+        self._indptr, self._indices, _ = m.csr()
         cfg = setup.config
+        self._fp = step.fleet_params(m, cfg.neighbour_timeout_s, cfg.leader_failover)
+        old = getattr(self, "mode", None)
+        self.mode = step.new_mode(m.leader)  # acting leader, hold, first step (flightcore.step)
+        if old is not None:  # a parameter change keeps the flight's clock and hold
+            self.mode[step.MD_FIRST_T:] = old[step.MD_FIRST_T:]
+            self.mode[step.MD_HOLD:step.MD_FIRST_T] = old[step.MD_HOLD:step.MD_FIRST_T]
+        self._rowbuf = np.zeros(3 * m.n, dtype=np.int64)
+        self._n_row = 0
+        self.neighbours.timeout_s = cfg.neighbour_timeout_s
+        self.neighbours.resize(m.n)
         self._period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                            (("bcast", cfg.broadcast_rate_hz), ("hb", cfg.heartbeat_rate_hz),
                             ("target", cfg.target_rate_hz), ("health", cfg.health_rate_hz))}
@@ -109,10 +113,16 @@ class Companion:
     def warm_up(self) -> None:
         """Load the compiled law (numba's cache) now rather than on the first state: one
         throw-away call of each law function the step uses, on scratch arrays."""
-        i = self.index
-        own, nbr, err, u = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4)
-        law.accumulate_pair_error(own, self._slots[i], nbr, self._slots[i], 1.0, err)
-        law.vehicle_law(np.zeros(12), err, 0.0, law.wrap_pi(0.0), 0.0, 0.0, 0.0, self._p, u)
+        nb = self.neighbours
+        mode, table = self.mode.copy(), nb.table.copy()
+        step.update_mode(self.index, 0.0, np.zeros(12), nb.ids, table, 0, nb.n, mode, self._fp)
+        step.control_step(self.index, 0.0, np.zeros(12), np.zeros(4), 0.0, 0, self._slots, self._indptr,
+                          self._indices, nb.ids, table, 0, nb.n, mode, self._fp, self._p, np.zeros(4),
+                          self._rowbuf.copy(), np.zeros(4), np.zeros(4), np.zeros(4))
+        row = table[0]  # the neighbour table's own queries (events, console)
+        step.entry_fresh(row, 0.0, 1.0), step.entry_live(row, 0.0, 1.0), step.entry_heard(row)
+        step.dead_reckon(row, 0.0, np.zeros(4))
+        law.wrap_pi(0.0)
         self.schedule_at(0.0)
 
     def install(self, setup: Setup) -> None:
@@ -126,9 +136,42 @@ class Companion:
         return self.setup.config
 
     @property
+    def acting_leader(self) -> int:
+        """Sysid tracking the CM: the leader, or its stand-in on failover (flightcore.step)."""
+        return int(self.mode[step.MD_ACTING]) + 1
+
+    @property
     def is_leader(self) -> bool:
         """True while this vehicle tracks the CM (the leader, or its stand-in on failover)."""
         return self.sysid == self.acting_leader
+
+    @property
+    def first_step_s(self) -> float | None:
+        """Companion time of the first step since start or a clock reset, s."""
+        t = float(self.mode[step.MD_FIRST_T])
+        return None if t != t else t
+
+    @property
+    def hold_reason(self) -> str | None:
+        """Why the vehicle holds its position (None: it does not)."""
+        return faults.hold_text(self, int(self.mode[step.MD_HOLD]))
+
+    @property
+    def hold_point(self) -> tuple[float, float, float] | None:
+        """(x, y, yaw) anchor of the hold, paper frame (None: no hold)."""
+        if int(self.mode[step.MD_HOLD]) == step.HOLD_NONE:
+            return None
+        return tuple(float(v) for v in self.mode[step.MD_HOLD_X:step.MD_HOLD_YAW + 1])
+
+    @property
+    def row(self) -> list[int]:
+        """0-based vehicles of the last step's consensus row, lost vehicles contracted."""
+        return [int(j) for j in self._rowbuf[:self._n_row]]
+
+    @property
+    def cm_vehicles(self) -> int:
+        """Vehicles in the last step's CM estimate (0 when not tracking the CM)."""
+        return int(self.mode[step.MD_NCM])
 
     @property
     def hears(self) -> list[int]:
@@ -232,15 +275,12 @@ class Companion:
             self.neighbours.clear()
             self._next.clear()
             self.stick_t = None
-            self.first_step_s = None
-            self.hold_point, self.hold_reason = None, None
+            self.mode[:] = step.new_mode(self.mission.leader)
             out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
             prev = None
         dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0
         self._clock_ms = t_ms
         t = t_ms / 1000.0
-        if self.first_step_s is None:
-            self.first_step_s = t
         if self.failsafe:
             self.failsafe = False
             self._next["hb"] = None
@@ -285,63 +325,33 @@ class Companion:
         self.ovr_yaw += self.stick * self.config.yaw_stick_rate_radps * dt
 
     def _control(self, t: float, dt: float) -> None:
-        """The law for this vehicle (eqs (38), (39), (41), (42), (58)-(60)) into ``self._u``."""
+        """The per-vehicle law step (:func:`flightcore.step.control_step`: the contracted
+        consensus row, the CM estimate, eqs (38), (39), (41), (42), (58)-(60)) into ``self._u``,
+        with the mode :func:`flightcore.step.update_mode` set this step."""
         u = self._u
         if self.flight in (FlightState.DISARMED, FlightState.ARMED):
             u[:] = 0.0
             return
         s, i = self._state, self.index
-        slots = self._slots
-        own, nbr, err = self._own, self._nbr, self._err
-        own[0], own[1], own[2], own[3] = s[law.X], s[law.Y], s[law.Z], s[law.YAW]
-        err[:] = 0.0
-        live = [j for j in self.row if self.neighbours.live(j + 1, t)]
-        if live:
-            w = self._gain / len(live) if self._normalise else self._gain
-            for j in live:
-                self.neighbours.pose_at(j + 1, t, nbr)
-                law.accumulate_pair_error(own, slots[i], nbr, slots[j], w, err)
-        held = faults.add_hold(self, own, err)
         ref = self.reference()
+        flags = 0
         if self.flight == FlightState.LANDING:
             self.land_alt = max(LAND_FLOOR_M, self.land_alt - self.config.land_descent_rate_mps * dt)
-            err[2] = 0.0  # the z consensus would hold a landing vehicle up
             alt_ref = self.land_alt
+            flags = step.FLAG_LANDING
         else:
-            alt_ref = ref.alt + slots[i, 2]
-        lead_n, cmx, cmy, yaw_err = 0.0, 0.0, 0.0, 0.0
-        if self.is_leader and not held:
-            n, ex, ey = self.cm_estimate(t)
-            # N of eq (58) over the n vehicles included (graphs.leader_scale: N when balanced)
-            # a stand-in leader (failover) uses N: lead_scale belongs to the configured leader
-            scale = self.mission.lead_scale if self.sysid == self.leader_sysid else self.mission.n
-            lead_n = scale * n / self.mission.n
-            cmx, cmy = ref.x - ex, ref.y - ey
-            yaw_err = law.wrap_pi(s[law.YAW] - ref.yaw - slots[i, 3])
-        law.vehicle_law(s, err, alt_ref, yaw_err, lead_n, cmx, cmy, self._p, u)
+            alt_ref = ref.alt + self._slots[i, 2]
+        r = self._ref
+        r[0], r[1], r[2], r[3] = ref.x, ref.y, ref.alt, ref.yaw
+        nb = self.neighbours
+        self._n_row = step.control_step(i, t, s, r, alt_ref, flags, self._slots, self._indptr, self._indices,
+                                        nb.ids, nb.table, 0, nb.n, self.mode, self._fp, self._p, u,
+                                        self._rowbuf, self._err, self._own, self._nbr)
         if (self.flight == FlightState.LANDING and self.land_alt <= 0.0 and s[law.Z] < ON_GROUND_ALT_M
                 and abs(s[law.VZ]) < ON_GROUND_SPEED_MPS):
             self.set_flight(FlightState.DISARMED)
             u[:] = 0.0
             self._landed_now = True
-
-    def cm_estimate(self, t: float) -> tuple[int, float, float]:
-        """Leader's CM estimate from itself and every live vehicle: (N included, x, y).
-
-        Each vehicle j heard stands for the formation centre ``p_j - s_j`` (s_j its slot); the
-        estimate is their mean plus the mean slot. With every vehicle included this is the
-        plain mean of the positions; with one missing (lost, or a failed-over leader) it
-        still estimates the centre of the whole formation, not of the vehicles heard."""
-        slots = self._slots
-        i = self.index
-        x, y, n = self._state[law.X] - slots[i, 0], self._state[law.Y] - slots[i, 1], 1
-        for sysid in self.neighbours.live_sysids(t):
-            if sysid != self.sysid and 1 <= sysid <= self.mission.n:
-                self.neighbours.pose_at(sysid, t, self._nbr)
-                x += self._nbr[0] - slots[sysid - 1, 0]
-                y += self._nbr[1] - slots[sysid - 1, 1]
-                n += 1
-        return n, x / n + self._slot_mean[0], y / n + self._slot_mean[1]
 
     # ------------------------------------------------------------ output
 

@@ -1,15 +1,39 @@
-"""Optional ahead-of-time compilation of the pure maths.
+"""Just-in-time compilation of the pure maths, with a disk cache.
 
 The control law and the dynamics are written once, in a numpy subset that numba can
 compile. ``jit`` compiles them with numba when it is installed and
 ``QUADFORMATION_NO_JIT`` is not set; otherwise the same functions run as plain Python.
 Either way the maths is the same source: the companion, the batch engine and the tests
 all call these functions.
+
+Compiled code is cached on disk. numba keys a cached function by its own file only, so a
+kernel cached before an edit of a function it calls in another module would run the old
+callee. The cache therefore lives in a directory named by a hash of every source file
+with compiled code (:data:`CACHE_DIR`; ``NUMBA_CACHE_DIR`` overrides it): an edit
+anywhere starts a fresh cache.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parent.parent
+_SOURCES = sorted((_ROOT / "flightcore").glob("*.py")) + [
+    _ROOT / "sim_bridge" / "dynamics.py", _ROOT / "sim_bridge" / "kernel.py"]
+
+
+def _cache_dir() -> str:
+    h = hashlib.sha256()
+    for p in _SOURCES:
+        try:
+            h.update(p.name.encode() + p.read_bytes())
+        except OSError:  # pragma: no cover - a partial install: numba's default cache
+            return ""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return str(base / "quadformation" / "numba" / h.hexdigest()[:16])
+
 
 try:  # numba is a declared dependency, but the maths must not depend on it
     if os.environ.get("QUADFORMATION_NO_JIT"):
@@ -17,6 +41,10 @@ try:  # numba is a declared dependency, but the maths must not depend on it
     import numba as _numba
 except ImportError:  # pragma: no cover - exercised with QUADFORMATION_NO_JIT=1
     _numba = None
+
+CACHE_DIR = os.environ.get("NUMBA_CACHE_DIR") or _cache_dir()
+if _numba is not None and CACHE_DIR and not os.environ.get("NUMBA_CACHE_DIR"):
+    _numba.config.CACHE_DIR = CACHE_DIR
 
 JIT_ENABLED = _numba is not None
 

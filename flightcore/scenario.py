@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from . import graphs, shapes
+from .companion_settings import CompanionConfig
 from .config import build, deep_merge, parse_value, set_dotted
 from .errors import ConfigError
 from .params import LawParams, SaturationLevels
@@ -143,14 +144,22 @@ class DynamicsConfig:
             raise ConfigError(f"dynamics.drag_n_per_mps={self.drag_n_per_mps} must be >= 0")
 
 
+LINK_MODELS = ("auto", "ideal", "radio")
+
+
 @dataclass(frozen=True)
 class SimConfig:
-    """[sim]: physics step dt (s), controller rate (Hz), seed, number of independent runs."""
+    """[sim]: physics step dt (s), controller rate (Hz), seed, number of independent runs,
+    and the batch engine's link model: ``ideal`` (every vehicle knows the measured state of
+    every vehicle it tracks at every control period, the paper's assumption), ``radio``
+    (the companions' broadcasts over the emulated 802.15.4 channel, as in SITL), or
+    ``auto``: radio when the scenario has a ``[radio]`` table or ``[[faults]]``, else ideal."""
 
     dt: float = 0.001
     control_rate_hz: float = 100.0
     seed: int = 0
     runs: int = 1
+    link: str = "auto"
 
     def __post_init__(self):
         if not (0 < self.dt <= 0.05):
@@ -164,6 +173,8 @@ class SimConfig:
                 f"{1 / self.dt:g} Hz into a whole number of steps")
         if self.runs < 1:
             raise ConfigError(f"sim.runs={self.runs} must be at least 1")
+        if self.link not in LINK_MODELS:
+            raise ConfigError(f"sim.link={self.link!r} is not one of {', '.join(LINK_MODELS)}")
 
 
 @dataclass(frozen=True)
@@ -198,6 +209,35 @@ class WindConfig:
     gust_tau_s: float = 2.0
 
 
+FAULT_KINDS = ("companion-lost", "radio-silent", "motor-off")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One entry of [[faults]]: from time ``t`` (s) until ``until`` (s; none: the end of the
+    run), vehicle ``vehicle`` (1-based) suffers ``kind``:
+
+    * ``companion-lost``: its companion is gone; the flight controller flies the bridge's
+      failsafe (level, sink slowly) and nothing is broadcast for it;
+    * ``radio-silent``: it flies its law and hears the others, nobody hears it;
+    * ``motor-off``: zero thrust and torques; its companion runs on and broadcasts.
+
+    ``t = 0`` with ``companion-lost`` is a vehicle never heard."""
+
+    vehicle: int = 1
+    t: float = 0.0
+    kind: str = "companion-lost"
+    until: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ConfigError(f"faults.kind={self.kind!r} is not one of {', '.join(FAULT_KINDS)}")
+        if self.t < 0:
+            raise ConfigError(f"faults.t={self.t} must be >= 0 seconds")
+        if self.until is not None and not self.until > self.t:
+            raise ConfigError(f"faults.until={self.until} must be later than faults.t={self.t}")
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str = "custom"
@@ -214,11 +254,23 @@ class Scenario:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     wind: WindConfig = field(default_factory=WindConfig)
     radio: dict = field(default_factory=dict)
-    companion: dict = field(default_factory=dict)
+    companion: CompanionConfig = field(default_factory=CompanionConfig)
+    faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
             raise ConfigError(f"duration={self.duration} must be a positive number of seconds")
+        for k, f in enumerate(self.faults):
+            if not 1 <= f.vehicle <= self.vehicles.count:
+                raise ConfigError(f"faults[{k}].vehicle={f.vehicle} must be in 1..{self.vehicles.count} "
+                                  "(vehicles.count)")
+
+    @property
+    def link(self) -> str:
+        """The batch engine's link model after ``auto`` (see SimConfig): 'ideal' or 'radio'."""
+        if self.sim.link != "auto":
+            return self.sim.link
+        return "radio" if (self.radio or self.faults) else "ideal"
 
     def resolve(self) -> "Mission":
         return resolve(self)
@@ -292,9 +344,10 @@ def from_table(table: dict) -> Scenario:
     law_t = t.pop("law", {})
     if not isinstance(law_t, dict):
         raise ConfigError(f"law must be a table, got {law_t!r}")
-    for key in ("radio", "companion"):
-        if key in t and not isinstance(t[key], dict):
-            raise ConfigError(f"{key} must be a table, got {t[key]!r}")
+    if "radio" in t and not isinstance(t["radio"], dict):
+        raise ConfigError(f"radio must be a table, got {t['radio']!r}")
+    if "faults" in t and not isinstance(t["faults"], list):
+        raise ConfigError(f"faults must be an array of tables ([[faults]]), got {t['faults']!r}")
     ref = t.get("reference")
     if isinstance(ref, dict) and "waypoints" in ref:
         wps = ref["waypoints"]

@@ -1,9 +1,26 @@
 """In-process batch simulation of a Mission: many runs x vehicles through the fused kernel.
 
-:func:`simulate` returns a :class:`BatchResult` (samples of states and inputs) that the
-writers (:mod:`sim_bridge.output`) and plots consume. Sensor noise and wind gusts are
-drawn from a seeded ``numpy.random.Generator`` per chunk, so a run is reproducible from
-its seed regardless of threading.
+:func:`simulate` returns a :class:`BatchResult` (samples of states and inputs, radio
+counters) that the writers (:mod:`sim_bridge.output`) and plots consume;
+:func:`simulate_variants` runs variants of one mission structure (different radio, noise,
+wind or seed per run) in one kernel call. Each run draws its sensor noise and gusts from
+its own seeded ``numpy.random.Generator`` and its radio from a counter-based generator
+keyed by its seed (:mod:`sim_bridge.kernel`), so a run is reproducible from its seed
+regardless of threading, chunking or the other runs in the call.
+
+Every vehicle flies :func:`flightcore.step.vehicle_step` from its own neighbour table. The
+link model (``sim.link``; see :class:`flightcore.scenario.SimConfig`) fills the tables:
+
+* **ideal**: every tracked vehicle's measured state at every control period, age 0;
+* **radio**: the companions' broadcasts (``[companion]`` rate, slots, timeout), each frame
+  on air with its sender's channel-access probability (:mod:`sim_bridge.channel`), lost per
+  link by the ``[radio]`` loss models, out of ``range_m`` not heard; receivers dead-reckon
+  the last delivered state and drop it after the neighbour timeout, as the companion does.
+
+Which vehicles each vehicle tracks: every other one up to :data:`DENSE_WATCH` vehicles
+(as a companion does, which keeps whatever it hears); beyond that its graph row, the rows
+of those (so one lost neighbour can be contracted out), and the leader, while the leader
+tracks everyone (its CM estimate). Memory is O(N) for sparse graphs.
 """
 
 from __future__ import annotations
@@ -11,15 +28,22 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-from flightcore import law
+from flightcore import law, step
 from flightcore._compile import threads
+from flightcore.companion_settings import slot_offset_ms
+from flightcore.errors import ConfigError
 from flightcore.scenario import Mission
 
-from . import dynamics, kernel
+from . import channel, dynamics, kernel
+
+DENSE_WATCH = 64  # fleets up to this size: every vehicle tracks every other one
+PARALLEL_MIN_VEHICLES = 256  # below this (runs x vehicles) the kernel runs on one thread
+BROADCAST_SETTINGS = ("broadcast_rate_hz", "broadcast_slots", "neighbour_timeout_s", "leader_failover",
+                      "heartbeat_rate_hz", "target_rate_hz", "health_rate_hz")
 
 
 @dataclass(frozen=True)
@@ -29,7 +53,10 @@ class BatchResult:
     t : (S,) seconds; states : (S, R, N, 12) paper-frame states; inputs : (S, R, N, 4)
     (thrust weights, tau_roll, tau_pitch, tau_yaw rad/s^2) held at each sample;
     u1 : (S, R, 2) the leader's CM-tracking input of eq (58) in normalised units;
-    wall_s : wall time of the integration; vehicle_steps : physics steps x vehicles x runs.
+    wall_s : wall time of the integration; vehicle_steps : physics steps x vehicles x runs;
+    link : 'ideal' or 'radio'; radio : (R, N, 4) counters per vehicle (frames offered,
+    frames on air, frames addressed to it in range, frames it received; zeros on the ideal
+    link); seeds : (R,) the runs' seeds.
     """
 
     mission: Mission
@@ -39,9 +66,21 @@ class BatchResult:
     u1: np.ndarray
     wall_s: float
     vehicle_steps: int
+    link: str = "ideal"
+    radio: np.ndarray | None = None
+    seeds: tuple[int, ...] = ()
 
-
-PARALLEL_MIN_VEHICLES = 256  # below this (runs x vehicles) the kernel runs on one thread
+    def radio_summary(self, run: int = 0) -> dict:
+        """Frames offered / on air / delivered of run ``run`` (the radio link)."""
+        if self.radio is None or self.link != "radio":
+            return {"link": self.link}
+        c = self.radio[run].sum(axis=0)
+        return {"link": self.link,
+                "frames_offered": int(c[kernel.CNT_OFFERED]), "frames_on_air": int(c[kernel.CNT_ON_AIR]),
+                "channel_access": float(c[kernel.CNT_ON_AIR] / c[kernel.CNT_OFFERED]) if c[kernel.CNT_OFFERED] else 1.0,
+                "receptions_in_range": int(c[kernel.CNT_IN_RANGE]), "received": int(c[kernel.CNT_DELIVERED]),
+                "delivered_fraction": (float(c[kernel.CNT_DELIVERED] / c[kernel.CNT_IN_RANGE])
+                                       if c[kernel.CNT_IN_RANGE] else 1.0)}
 
 
 def vehicle_vector(mission: Mission) -> np.ndarray:
@@ -69,32 +108,183 @@ def leader_u1(mission: Mission, states: np.ndarray, t: np.ndarray) -> np.ndarray
     ref = np.stack([mission.ref_x[k], mission.ref_y[k]], axis=-1)[:, None, :]
     err = ref - cm
     p = mission.law.packed()
-    out = np.empty_like(err)
-    for idx in np.ndindex(err.shape):
-        out[idx] = law.leader_input(mission.lead_scale, float(err[idx]), p)
-    return out
+    g, lvl = p[law.G], p[law.CM_SAT]
+    return mission.lead_scale * p[law.K_CM] * np.clip(err / g, -lvl, lvl)
 
+
+# ------------------------------------------------------------------ structure
+
+def link_model(mission: Mission) -> str:
+    """'ideal' or 'radio' (``sim.link``, ``auto`` resolved; see SimConfig). ``auto`` also
+    picks the radio when a broadcast setting of [companion] differs from its default;
+    ``ideal`` with such a setting is refused by name (the ideal link has no broadcasts)."""
+    sc = mission.scenario
+    from flightcore.companion_settings import CompanionConfig
+
+    changed = [k for k in BROADCAST_SETTINGS if getattr(sc.companion, k) != getattr(CompanionConfig(), k)
+               and k != "leader_failover"]
+    if sc.sim.link == "ideal" and (sc.radio or changed):
+        what = f"radio.{next(iter(sc.radio))}" if sc.radio else f"companion.{changed[0]}"
+        raise ConfigError(f"{what} is set but sim.link='ideal' has no radio: remove it or set sim.link='radio'")
+    if sc.sim.link == "auto" and changed:
+        return "radio"
+    return sc.link
+
+
+def watch_lists(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[np.ndarray, np.ndarray]:
+    """(wptr (N+1,), wids (E,)): the vehicles each vehicle tracks, ascending (module docstring)."""
+    n, leader = mission.n, mission.leader
+    if n <= dense_max:
+        ids = np.array([j for i in range(n) for j in range(n) if j != i], dtype=np.int64)
+        return np.arange(0, n * (n - 1) + 1, max(n - 1, 1), dtype=np.int64)[:n + 1], ids
+    indptr, indices, _ = mission.csr()
+    deg = np.diff(indptr)
+    src = np.repeat(np.arange(n, dtype=np.int64), deg)
+    dst = indices.astype(np.int64)
+    lens = deg[dst]
+    starts = indptr[dst]
+    offs = np.repeat(starts - np.concatenate(([0], np.cumsum(lens)[:-1])), lens)
+    two_k = indices[offs + np.arange(lens.sum())].astype(np.int64)
+    two_i = np.repeat(src, lens)
+    every = np.arange(n, dtype=np.int64)
+    i_all = np.concatenate([src, two_i, every, np.full(n, leader, dtype=np.int64)])
+    k_all = np.concatenate([dst, two_k, np.full(n, leader, dtype=np.int64), every])
+    keep = i_all != k_all
+    key = np.unique(i_all[keep] * n + k_all[keep])
+    wi, wk = key // n, key % n
+    wptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(wi, minlength=n), out=wptr[1:])
+    return wptr, wk.astype(np.int64)
+
+
+def _row_cap(mission: Mission) -> int:
+    n = mission.n
+    if n <= DENSE_WATCH:
+        return max(n, 1)
+    d = int(np.diff(mission.csr()[0]).max(initial=0))
+    return int(min(n, max(8, d + d * d + d * d * d)))
+
+
+def fault_arrays(mission: Mission):
+    """CSR of the scenario's [[faults]] by vehicle: (fptr (N+1,), t0, t1, kind bits)."""
+    fl = sorted(mission.scenario.faults, key=lambda f: (f.vehicle, f.t))
+    fptr = np.zeros(mission.n + 1, dtype=np.int64)
+    for f in fl:
+        fptr[f.vehicle] += 1
+    np.cumsum(fptr, out=fptr)
+    t0 = np.array([f.t for f in fl], dtype=float)
+    t1 = np.array([math.inf if f.until is None else f.until for f in fl], dtype=float)
+    kind = np.array([kernel.FAULT_KINDS[f.kind] for f in fl], dtype=np.int64)
+    return fptr, t0, t1, kind
+
+
+def structure_key(mission: Mission) -> tuple:
+    """Missions with equal keys can share one kernel call (:func:`simulate_variants`):
+    everything but the radio loss/range settings, the noise, the wind and the seed."""
+    sc = mission.scenario
+    return (mission.n, mission.leader, tuple(map(tuple, mission.graph.edges)), mission.slots.tobytes(),
+            mission.initial_states.tobytes(), mission.law.packed().tobytes(), mission.lead_scale,
+            mission.ref_t.tobytes(), mission.ref_x.tobytes(), mission.ref_y.tobytes(),
+            mission.ref_z.tobytes(), mission.ref_yaw.tobytes(), sc.duration, sc.sim.dt,
+            sc.sim.control_rate_hz, sc.output.rate_hz, sc.dynamics, sc.companion, sc.faults,
+            link_model(mission))
+
+
+@dataclass(frozen=True)
+class _RunRadio:
+    rp: np.ndarray  # (RP_LEN,)
+    cfg: object  # RadioConfig
+    budget: float
+
+
+def _run_radio(mission: Mission) -> _RunRadio:
+    sc = mission.scenario
+    cfg = channel.check_config(sc.radio)
+    rp = np.zeros(kernel.RP_LEN)
+    rp[kernel.RP_LOSS] = cfg.loss
+    if cfg.burst_p_good_to_bad > 0:
+        rp[kernel.RP_PGB] = cfg.burst_p_good_to_bad
+        rp[kernel.RP_PBG] = cfg.burst_p_bad_to_good
+        rp[kernel.RP_LGOOD] = cfg.burst_loss_good
+        rp[kernel.RP_LBAD] = cfg.burst_loss_bad
+    rp[kernel.RP_RANGE] = cfg.range_m or 0.0
+    c = sc.companion
+    budget = channel.node_budget(cfg, c.broadcast_rate_hz, c.heartbeat_rate_hz, c.target_rate_hz, c.health_rate_hz)
+    return _RunRadio(rp, cfg, budget)
+
+
+def _schedule(mission: Mission) -> tuple[np.ndarray, np.ndarray]:
+    """The companion's broadcast periods (BC_LEN,) and first-slot offsets (N, BC_LEN), ms."""
+    c = mission.scenario.companion
+    per = {"bcast": c.broadcast_rate_hz, "hb": c.heartbeat_rate_hz, "target": c.target_rate_hz,
+           "health": c.health_rate_hz}
+    names = ("bcast", "hb", "target", "health")  # kernel.BC_POS, BC_HB, BC_TARGET, BC_HEALTH
+    periods = np.array([max(1, int(round(1000.0 / per[k]))) for k in names], dtype=np.int64)
+    offs = np.zeros((mission.n, kernel.BC_LEN), dtype=np.int64)
+    if c.broadcast_slots:
+        for i in range(mission.n):
+            for k, name in enumerate(names):
+                offs[i, k] = slot_offset_ms(name, i + 1, mission.n, int(periods[0]))
+    return periods, offs
+
+
+# ------------------------------------------------------------------ running
 
 def simulate(mission: Mission, duration: float | None = None, runs: int | None = None,
              initial_states: np.ndarray | None = None, seed: int | None = None,
              progress: Callable[[float, float], None] | None = None,
-             chunk_s: float = 2.0, record: bool = True) -> BatchResult:
+             chunk_s: float = 2.0, record: bool = True, seeds: Sequence[int] | None = None) -> BatchResult:
     """Simulate ``mission`` for ``duration`` s (default: the scenario's).
 
-    initial_states : (R, N, 12) to start independent runs from different states; default
-    repeats the scenario's initial states ``runs`` times. ``progress(t, duration)`` is
-    called after each chunk. With ``record=False`` only the final state is kept.
-    """
+    Runs: ``seeds`` (one per run), else ``runs`` (default ``sim.runs``) with seeds
+    ``seed, seed + 1, ...`` (default ``sim.seed``); run r with seed s is the same whatever
+    else runs beside it. initial_states : (R, N, 12) to start runs from different states.
+    ``progress(t, duration)`` is called after each chunk. With ``record=False`` only the
+    final state is kept."""
     sc = mission.scenario
-    duration = sc.duration if duration is None else float(duration)
-    seed = sc.sim.seed if seed is None else seed
-    if initial_states is None:
-        runs = sc.sim.runs if runs is None else runs
-        states = np.repeat(mission.initial_states[None], runs, axis=0).copy()
-    else:
+    seed = sc.sim.seed if seed is None else int(seed)
+    if initial_states is not None:
         states = np.array(initial_states, dtype=float, copy=True)
         if states.ndim != 3 or states.shape[1:] != (mission.n, 12):
             raise ValueError(f"initial_states has shape {states.shape}; expected (runs, {mission.n}, 12)")
+        n_runs = states.shape[0]
+    else:
+        n_runs = len(seeds) if seeds is not None else (sc.sim.runs if runs is None else int(runs))
+        states = np.repeat(mission.initial_states[None], n_runs, axis=0).copy()
+    if seeds is None:
+        seeds = [seed + r for r in range(n_runs)]
+    if len(seeds) != n_runs:
+        raise ValueError(f"{len(seeds)} seeds for {n_runs} runs")
+    return _simulate([mission] * n_runs, list(seeds), states, duration, progress, chunk_s, record)
+
+
+def simulate_variants(missions: Sequence[Mission], seeds: Sequence[int], duration: float | None = None,
+                      progress: Callable[[float, float], None] | None = None, chunk_s: float = 2.0,
+                      record: bool = True) -> BatchResult:
+    """One kernel call for runs of missions of one structure (:func:`structure_key`) that
+    differ in radio, noise, wind or seed; run r flies ``missions[r]`` with ``seeds[r]``.
+    The result's ``mission`` is ``missions[0]``."""
+    if len(missions) != len(seeds) or not missions:
+        raise ValueError(f"{len(missions)} missions for {len(seeds)} seeds")
+    key = structure_key(missions[0])
+    for k, m in enumerate(missions[1:], 1):
+        if structure_key(m) != key:
+            raise ValueError(f"missions[{k}] ({m.scenario.name}) differs from missions[0] in more than "
+                             "radio, noise, wind or seed: it needs its own call")
+    states = np.stack([m.initial_states for m in missions]).astype(float)
+    return _simulate(list(missions), [int(s) for s in seeds], states, duration, progress, chunk_s, record)
+
+
+def _noise_std(mission: Mission) -> np.ndarray:
+    nz = mission.scenario.noise
+    return np.array([nz.position_m] * 3 + [nz.attitude_rad] * 3 + [nz.velocity_mps] * 3 + [nz.rate_radps] * 3)
+
+
+def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, duration, progress,
+              chunk_s: float, record: bool) -> BatchResult:
+    mission = missions[0]
+    sc = mission.scenario
+    duration = sc.duration if duration is None else float(duration)
     n_runs, n = states.shape[0], mission.n
     dt = sc.sim.dt
     steps_per_tick = int(round(1.0 / (sc.sim.control_rate_hz * dt)))
@@ -107,41 +297,78 @@ def simulate(mission: Mission, duration: float | None = None, runs: int | None =
     out_inputs = np.zeros((n_samples if record else 0, n_runs, n, 4))
     inputs = np.zeros((n_runs, n, 4))
     meas = np.zeros_like(states)
-    active = np.ones((n_runs, n), dtype=np.int64)
-    indptr, indices, weights = mission.csr()
+    indptr, indices, _ = mission.csr()
     p = mission.law.packed()
     vp = vehicle_vector(mission)
     model = model_id(mission)
-    rng = np.random.default_rng(seed)
-    nz = sc.noise
-    noise_std = np.array([nz.position_m] * 3 + [nz.attitude_rad] * 3 + [nz.velocity_mps] * 3
-                         + [nz.rate_radps] * 3)
-    have_noise = bool(np.any(noise_std > 0))
-    w = sc.wind
-    have_wind = model == dynamics.MODEL_SI and (w.gust_std_mps > 0 or any(w.mean_mps))
+    c = sc.companion
+    fp = step.fleet_params(mission, c.neighbour_timeout_s, c.leader_failover)
+    link = link_model(mission)
+    radio_on = 1 if link == "radio" else 0
+    # neighbour tables
+    wptr, wids = watch_lists(mission)
+    n_e = wids.shape[0]
+    table = np.repeat(step.new_table(n_e)[None], n_runs, axis=0)
+    mode = np.repeat(step.new_mode(mission.leader)[None, None], n_runs, axis=0).repeat(n, axis=1)
+    rowbuf = np.zeros((n_runs * n, 3 * _row_cap(mission)), dtype=np.int64)
+    # the radio, per run
+    periods, offs = _schedule(mission)
+    periods_r = np.repeat(periods[None], n_runs, axis=0)
+    offs_r = np.repeat(offs[None], n_runs, axis=0)
+    bc = np.full((n_runs, n, kernel.BC_LEN), kernel.BC_UNSET, dtype=np.int64)
+    radios = [_run_radio(m) for m in missions] if radio_on else []
+    rp = np.array([r.rp for r in radios]) if radio_on else np.zeros((n_runs, kernel.RP_LEN))
+    pacc = np.ones((n_runs, n))
+    ranged = radio_on and any(r.cfg.range_m is not None for r in radios)
+    ge = np.zeros((n_runs, n_e), dtype=np.int8)
+    counters = np.zeros((n_runs, n, kernel.CNT_LEN), dtype=np.int64)
+    seeds_arr = np.array(seeds, dtype=np.int64)
+    fptr, ft0, ft1, fkind = fault_arrays(mission)
+    # noise and wind, per run
+    gens = [np.random.default_rng(s) for s in seeds]
+    stds = [_noise_std(m) for m in missions]
+    have_noise = any(bool(np.any(s > 0)) for s in stds)
+    winds = [m.scenario.wind for m in missions]
+    have_wind = model == dynamics.MODEL_SI and any(w.gust_std_mps > 0 or any(w.mean_mps) for w in winds)
     gust = np.zeros((n_runs, n, 3))
     ticks_per_chunk = max(1, int(round(chunk_s / tick_s)))
     empty_noise = np.zeros((0, n_runs, n, 12))
     empty_wind = np.zeros((0, n_runs, n, 3))
+
+    def update_access():
+        for r, rr in enumerate(radios):
+            pacc[r] = channel.access_probability(states[r, :, 0:3], rr.cfg, rr.budget, c.broadcast_slots)
+
+    if radio_on:
+        update_access()
     wall0 = time.perf_counter()
     tick = 0
     with threads(1 if n_runs * n < PARALLEL_MIN_VEHICLES else None):
         while tick < n_ticks:
             m = min(ticks_per_chunk, n_ticks - tick)
-            noise = rng.normal(size=(m, n_runs, n, 12)) * noise_std if have_noise else empty_noise
-            if have_wind:
-                wind = np.empty((m, n_runs, n, 3))
-                a = math.exp(-tick_s / w.gust_tau_s)
-                b = w.gust_std_mps * math.sqrt(1 - a * a)
-                for k in range(m):
-                    gust = a * gust + b * rng.normal(size=gust.shape)
-                    wind[k] = np.asarray(w.mean_mps) + gust
-            else:
-                wind = empty_wind
+            noise = empty_noise
+            if have_noise:
+                noise = np.empty((m, n_runs, n, 12))
+            wind = np.empty((m, n_runs, n, 3)) if have_wind else empty_wind
+            for r in range(n_runs):
+                g = gens[r]
+                if have_noise:
+                    noise[:, r] = g.normal(size=(m, n, 12)) * stds[r]
+                if have_wind:
+                    w = winds[r]
+                    a = math.exp(-tick_s / w.gust_tau_s)
+                    b = w.gust_std_mps * math.sqrt(1 - a * a)
+                    for k in range(m):
+                        gust[r] = a * gust[r] + b * g.normal(size=(n, 3))
+                        wind[k, r] = np.asarray(w.mean_mps) + gust[r]
+            if ranged and tick > 0:
+                update_access()
             kernel.advance(states, inputs, meas, noise, wind, tick, m, steps_per_tick, dt, model, vp,
-                           mission.slots, indptr, indices, weights, mission.leader, mission.lead_scale, active,
+                           mission.slots, indptr, indices, wptr, wids, table, mode, rowbuf, radio_on,
+                           1 if c.broadcast_slots else 0, periods_r, offs_r, bc, rp, pacc, ge, seeds_arr,
+                           counters, fptr, ft0, ft1, fkind,
                            mission.ref_t, mission.ref_x, mission.ref_y, mission.ref_z, mission.ref_yaw,
-                           p, out_every, 0, out_states, out_inputs)
+                           p, fp, out_every, 0, out_states, out_inputs)
             tick += m
             if progress is not None:
                 progress(tick * tick_s, n_ticks * tick_s)
@@ -156,4 +383,5 @@ def simulate(mission: Mission, duration: float | None = None, runs: int | None =
         out_inputs = inputs[None].copy()
         t = np.array([n_ticks * tick_s])
     u1 = leader_u1(mission, out_states, t)
-    return BatchResult(mission, t, out_states, out_inputs, u1, wall, total_steps * n * n_runs)
+    return BatchResult(mission, t, out_states, out_inputs, u1, wall, total_steps * n * n_runs,
+                       link, counters, tuple(seeds))

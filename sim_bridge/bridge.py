@@ -16,6 +16,11 @@ tick *k* (t_k = k / control_rate_hz)
     4. radio frames received during the tick go on the air at t_k (node order);
     5. the physics advances one control period.
 
+The scenario's ``[[faults]]`` are the bridge's to play, as in the batch engine
+(:mod:`sim_bridge.kernel`): ``companion-lost`` gets no states, is not waited for, flies the
+failsafe and its radio node is silent; ``radio-silent`` only silences the node;
+``motor-off`` zeroes the vehicle's inputs.
+
 Every wait is a ``select`` with a timeout, so the loop never hangs.
 """
 
@@ -35,6 +40,8 @@ from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned
 from mavio.link import Link, mavlink2
 from mavio.loop import settle_gc, spin_ready
 
+from . import kernel
+from .batch import fault_arrays
 from .fleet import FleetSim, failsafe_input
 from .hub import RadioHub
 
@@ -124,6 +131,12 @@ class Bridge:
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
         self.sample_sink: Callable[[float, np.ndarray], None] | None = None  # (t_s, states (N, 12))
+        self._faults = fault_arrays(fleet.mission)
+        self._faulty = [i for i in self.fc if self._faults[0][i] > self._faults[0][i - 1]]
+        self.fault_bits: dict[int, int] = {}  # sysid -> kernel.FAULT_* bits active this tick
+        if hub is None and any(f.kind != "motor-off" for f in fleet.mission.scenario.faults):
+            raise ValueError("faults of kind companion-lost or radio-silent need the bridge's radio "
+                             "(no --no-radio): an external radio cannot be silenced")
 
     # ------------------------------------------------------------ public
     def request_stop(self, signum: int) -> None:
@@ -206,6 +219,7 @@ class Bridge:
                 self.log(f"real time: the loop fell more than {LATE_SLIP_S} s behind at t={t:.2f} s; "
                          "restarting the schedule")
         self._service(0.0)
+        self._update_faults(t)
         if self.hub is not None:
             self.hub.submit(self._radio_time(t))
             for i in self.fc:
@@ -214,6 +228,8 @@ class Bridge:
         meas = f.measured()
         ms = int(round(t * 1000.0))
         for i, v in self.fc.items():
+            if self._cut_off(i):
+                continue
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
                 v.awaiting[ms * 1000] = time.time()
             self._send_state(v, meas[i - 1], ms)
@@ -229,6 +245,30 @@ class Bridge:
         if f.record(self.inputs) and self.sample_sink is not None:
             self.sample_sink(t, f.states)
         f.advance(self.inputs)
+
+    def _cut_off(self, sysid: int) -> bool:
+        """The vehicle's companion is lost by a [[faults]] entry now."""
+        return bool(self.fault_bits.get(sysid, 0) & kernel.FAULT_COMPANION_LOST)
+
+    def _update_faults(self, t: float) -> None:
+        """The [[faults]] active at ``t``; log and record each change; silence radio nodes."""
+        if not self._faulty:
+            return
+        fptr, t0, t1, kind = self._faults
+        names = {b: k for k, b in kernel.FAULT_KINDS.items()}
+        for i in self._faulty:
+            bits = int(kernel.fault_flags(i - 1, t, fptr, t0, t1, kind))
+            old = self.fault_bits.get(i, 0)
+            if bits != old:
+                for b, name in names.items():
+                    if (bits ^ old) & b:
+                        what = "starts" if bits & b else "ends"
+                        self.fc[i].events.append((round(t, 6), f"fault {name} {what}"))
+                        self.log(f"vehicle {i}: fault {name} {what} at t={t:.2f} s")
+                self.fault_bits[i] = bits
+        if self.hub is not None:
+            self.hub.muted = {i for i, b in self.fault_bits.items()
+                              if b & (kernel.FAULT_COMPANION_LOST | kernel.FAULT_RADIO_SILENT)}
 
     def _score_deadlines(self) -> None:
         """Real time: a state still unanswered one control period after it was sent missed
@@ -266,7 +306,8 @@ class Bridge:
         """Lockstep: service the links until every live companion has answered tick k."""
         start = self.clock()
         while self.stop_signal is None:
-            pending = [v for v in self.fc.values() if not v.lost and v.answered_tick != k]
+            pending = [v for v in self.fc.values()
+                       if not v.lost and v.answered_tick != k and not self._cut_off(v.sysid)]
             if not pending:
                 return
             now = self.clock()
@@ -289,6 +330,14 @@ class Bridge:
         now = self.clock()
         for i, v in self.fc.items():
             row = self.inputs[i - 1]
+            bits = self.fault_bits.get(i, 0)
+            if bits & kernel.FAULT_COMPANION_LOST:
+                failsafe_input(self.fleet.states[i - 1], row)
+                v.failsafe_ticks += 1
+                continue
+            if bits & kernel.FAULT_MOTOR_OFF:
+                row[:] = 0.0
+                continue
             if self.opt.lockstep:
                 ok = not v.lost and v.answered_tick == k
             else:

@@ -39,7 +39,8 @@ def cmd_batch(args) -> int:
     from flightcore import scenario as scen
     from flightcore.errors import FormationError
 
-    from . import batch, output
+    from . import batch, channel, output
+    from .radio import RadioError
 
     overrides = list(args.set or [])
     if args.duration is not None:
@@ -49,17 +50,28 @@ def cmd_batch(args) -> int:
     try:
         sc = scen.load(args.scenario, overrides)
         mission = sc.resolve()
-    except FormationError as exc:
+        link = batch.link_model(mission)
+        if link == "radio":
+            channel.check_config(sc.radio)
+    except (FormationError, RadioError) as exc:
         print(f"sim-bridge batch: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     result = batch.simulate(mission, progress=_progress_printer(sys.stderr))
-    summ = output.write_run(Path(args.out), result)
+    extra = {"link": result.radio_summary(),
+             "faults": [{"vehicle": f.vehicle, "t": f.t, "kind": f.kind, "until": f.until} for f in sc.faults]}
+    summ = output.write_run(Path(args.out), result, extra)
     if not summ["finite"]:
         print("sim-bridge batch: the simulation diverged (non-finite states)", file=sys.stderr)
         return 1
     print(f"{sc.name}: {mission.n} vehicles, {summ['duration']:.1f} s simulated in "
           f"{result.wall_s:.2f} s ({summ['vehicle_steps_per_s'] / 1e6:.1f} M vehicle-steps/s)")
     print(f"  topology: {mission.stability.reason}")
+    lk = summ["link"]
+    if lk["link"] == "radio":
+        print(f"  radio: {lk['channel_access']:.1%} of frames got on the air, {lk['delivered_fraction']:.1%} of "
+              f"those reached their receivers in range")
+    else:
+        print("  link: ideal (every vehicle knows the others' states at every control period)")
     for c in summ["checkpoints"]:
         print(f"  t={c['t']:7.2f} s  CM=({c['cm'][0]:.3f}, {c['cm'][1]:.3f}) m  CM error {c['cm_error_m']:.4f} m  "
               f"distance error {c['distance_error_m']:.4f} m")

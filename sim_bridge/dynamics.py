@@ -250,6 +250,26 @@ def rk4_step_paper(s, u, dt, trig):
     return True
 
 
+FAILSAFE_THRUST_WEIGHTS = 0.9
+FAILSAFE_KP = 4.0  # 1/s^2 on roll and pitch, rad -> rad/s^2 (critically damped with KD = 4)
+FAILSAFE_KD = 4.0  # 1/s on the angular rates
+FAILSAFE_TAU_MAX = 2.0  # rad/s^2
+
+
+@jit
+def failsafe_input(state, out):
+    """The bridge's failsafe when a companion is lost, for one vehicle: ``out`` (4,) =
+    (0.9 weights, tau_roll, tau_pitch, tau_yaw rad/s^2) with tau = -KP angle - KD rate for
+    roll/pitch, -KD rate for yaw: it levels, stops turning and sinks slowly (the ground
+    plane then holds it). Returns ``out``."""
+    lim = FAILSAFE_TAU_MAX
+    out[0] = FAILSAFE_THRUST_WEIGHTS
+    out[1] = min(lim, max(-lim, -FAILSAFE_KP * state[3] - FAILSAFE_KD * state[9]))
+    out[2] = min(lim, max(-lim, -FAILSAFE_KP * state[4] - FAILSAFE_KD * state[10]))
+    out[3] = min(lim, max(-lim, -FAILSAFE_KD * state[11]))
+    return out
+
+
 def step(state: np.ndarray, control: np.ndarray, dt: float, model: int = MODEL_PAPER,
          vehicle: np.ndarray | None = None, wind: np.ndarray | None = None) -> np.ndarray:
     """Pure ``step(state, control, dt) -> new state`` for one vehicle (convenience wrapper)."""

@@ -8,9 +8,8 @@ scenario's wind gusts (SI model), and samples states and applied inputs at
 ``output.rate_hz`` exactly as the batch engine does, so :func:`result` is a
 :class:`~sim_bridge.batch.BatchResult` that :func:`sim_bridge.output.write_run` writes.
 
-:func:`failsafe_input` is the bridge's failsafe when a companion is lost: a PD that levels
-roll and pitch and stops the yaw rate, with thrust 0.9 weights (a slow descent; the ground
-plane then holds the vehicle).
+:func:`failsafe_input` (:func:`sim_bridge.dynamics.failsafe_input`) is the bridge's failsafe
+when a companion is lost.
 """
 
 from __future__ import annotations
@@ -23,21 +22,7 @@ from flightcore.scenario import Mission
 
 from . import batch, dynamics
 
-FAILSAFE_THRUST_WEIGHTS = 0.9
-FAILSAFE_KP = 4.0  # 1/s^2 on roll and pitch, rad -> rad/s^2 (critically damped with KD = 4)
-FAILSAFE_KD = 4.0  # 1/s on the angular rates
-FAILSAFE_TAU_MAX = 2.0  # rad/s^2
-
-
-def failsafe_input(state: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Failsafe inputs for one vehicle: ``out`` (4,) = (0.9 weights, tau_roll, tau_pitch,
-    tau_yaw rad/s^2) with tau = -KP angle - KD rate for roll/pitch, -KD rate for yaw."""
-    lim = FAILSAFE_TAU_MAX
-    out[0] = FAILSAFE_THRUST_WEIGHTS
-    out[1] = min(lim, max(-lim, -FAILSAFE_KP * state[3] - FAILSAFE_KD * state[9]))
-    out[2] = min(lim, max(-lim, -FAILSAFE_KP * state[4] - FAILSAFE_KD * state[10]))
-    out[3] = min(lim, max(-lim, -FAILSAFE_KD * state[11]))
-    return out
+failsafe_input = dynamics.failsafe_input  # the bridge's failsafe (kernel and bridge share it)
 
 
 class FleetSim:

@@ -49,6 +49,7 @@ class HubCounters:
     frames_in: int = 0  # frames cut from received datagrams
     frames_on_air: int = 0  # frames the medium accepted
     frames_refused: int = 0  # frames the medium refused (queue full, oversize)
+    frames_muted: int = 0  # frames of a silent node ([[faults]] radio-silent, companion-lost)
     garbage_bytes: int = 0  # bytes outside any MAVLink frame
     deliveries: int = 0  # frames written to a destination socket
     status_sent: int = 0
@@ -70,6 +71,7 @@ class RadioHub:
         self.time_anchor_s = float(time_anchor_s)
         self.status_period_s = float(status_period_s)
         self.counters = HubCounters()
+        self.muted: set[int] = set()  # nodes whose frames never go on the air (faults)
         self._pending: list[tuple[int, int, bytes]] = []  # (node, arrival, frame)
         self._pending_by_node: dict[int, int] = {}
         self.max_pending_per_node = int(max_pending_per_node)
@@ -150,7 +152,9 @@ class RadioHub:
         self._pending_by_node.clear()
         accepted = 0
         for node, _, frame in batch:
-            if self.medium.send(node, frame, t_s):
+            if node in self.muted:
+                self.counters.frames_muted += 1
+            elif self.medium.send(node, frame, t_s):
                 accepted += 1
                 self._log(frame, t_s)
             else:

@@ -1,54 +1,224 @@
-"""Fused batch kernel: digital controller (ZOH) + RK4 physics for many runs x vehicles.
+"""Fused batch kernel: digital controllers (ZOH), their radio, and RK4 physics, for many
+runs x vehicles.
 
-One call advances ``n_ticks`` controller periods. Each period: (1) every vehicle of every
-run computes its inputs from a snapshot of the measured states with
-:func:`flightcore.law.vehicle_inputs` (the one control law), in parallel; (2) every
-vehicle integrates ``steps_per_tick`` RK4 physics steps with its inputs held, in
-parallel, writing output samples as it goes.
+One call advances ``n_ticks`` controller periods. Each period:
+
+1. measured states = true states + sensor noise;
+2. with the ideal link, every vehicle's neighbour table receives the measured state of
+   every vehicle it tracks, stamped now (the paper's assumption);
+3. every vehicle computes its inputs with :func:`flightcore.step.vehicle_step` (the one
+   per-vehicle law step, also the companion's) from its own neighbour table; faults
+   replace them (the bridge's failsafe, motors off);
+4. with the radio link, each vehicle's companion broadcasts what is due (the companion's
+   schedule: LOCAL_POSITION_NED + ATTITUDE at ``BCAST_RATE`` in its slot, HEARTBEAT,
+   POSITION_TARGET and health at 1 Hz), each frame goes on air with the channel-access
+   probability of its sender, and reaches each tracking receiver in range unless lost
+   (independent and Gilbert-Elliott per link); a delivered broadcast is stamped with the
+   receiver's clock as the companion stamps it;
+5. every vehicle integrates ``steps_per_tick`` RK4 steps with its inputs held, writing
+   output samples as it goes.
+
+Parallel over vehicles within each phase; every random draw of the radio comes from a
+counter-based generator keyed by (run seed, link, frame), so a run's result depends on its
+seed only, not on threads, chunking or which other runs share the call.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from flightcore import law
-from flightcore._compile import jit, prange
+from flightcore import law, step
+from flightcore._compile import JIT_ENABLED, jit, prange
 
 from . import dynamics
+
+# ---- fault kinds (scenario [[faults]] kind -> code)
+FAULT_COMPANION_LOST = 1  # the bridge's failsafe flies the vehicle; it broadcasts nothing
+FAULT_RADIO_SILENT = 2  # it flies its law, nobody hears it
+FAULT_MOTOR_OFF = 4  # zero thrust and torques; its companion runs on
+FAULT_KINDS = {"companion-lost": FAULT_COMPANION_LOST, "radio-silent": FAULT_RADIO_SILENT,
+               "motor-off": FAULT_MOTOR_OFF}
+
+# ---- per-run radio parameters rp (R, RP_LEN)
+RP_LOSS, RP_PGB, RP_PBG, RP_LGOOD, RP_LBAD, RP_RANGE = range(6)
+RP_LEN = 6
+
+# ---- broadcast schedule: message kinds and their state bc (R, N, BC_LEN), next due ms
+BC_POS, BC_HB, BC_TARGET, BC_HEALTH = range(4)
+BC_LEN = 4
+BC_UNSET = -1  # not yet scheduled (before the companion's first step)
+HEALTH_FRAMES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP
+
+# ---- transmissions of a tick, tx (R, N): bits for the frames receivers read, and the
+# count of the others (POSITION_TARGET, health) from bit TX_OTHER_SHIFT on; those only
+# step the receivers' loss chains, as they do on the emulated medium
+TX_LPN, TX_ATT, TX_HB = 1, 2, 4
+TX_OTHER_SHIFT = 4
+FRAMES_PER_TICK = 16  # frame ids per sender and tick for the generator keys
+
+# ---- radio counters (R, N, CNT_LEN)
+CNT_OFFERED, CNT_ON_AIR, CNT_IN_RANGE, CNT_DELIVERED = range(4)
+CNT_LEN = 4
+
+# counter-based generator streams
+_S_ACCESS, _S_GE, _S_GE_LOSS, _S_LOSS = 1, 2, 3, 4
+_GOLDEN = 0x9E3779B97F4A7C15
+_M1 = 0xBF58476D1CE4E5B9
+_M2 = 0x94D049BB133111EB
+_MASK = (1 << 64) - 1
+_TO_UNIT = 1.0 / 9007199254740992.0  # 2^-53
+
+
+def _uniform_py(seed, stream, a, b):
+    """Uniform [0, 1) from (seed, stream, a, b): splitmix64 finalisers, Python ints."""
+    def mix(z):
+        z = ((z ^ (z >> 30)) * _M1) & _MASK
+        z = ((z ^ (z >> 27)) * _M2) & _MASK
+        return z ^ (z >> 31)
+
+    z = mix((int(seed) + _GOLDEN * (int(stream) + 1)) & _MASK)
+    z = mix(z ^ (int(a) & _MASK))
+    z = mix(z ^ (int(b) & _MASK))
+    return (z >> 11) * _TO_UNIT
+
+
+def _uniform_nb(seed, stream, a, b):  # pragma: no cover - compiled
+    z = np.uint64(seed) + np.uint64(_GOLDEN) * np.uint64(stream + 1)
+    for v in (np.uint64(0), np.uint64(a), np.uint64(b)):
+        z = z ^ v
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(_M1)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(_M2)
+        z = z ^ (z >> np.uint64(31))
+    return float(z >> np.uint64(11)) * _TO_UNIT
+
+
+uniform = jit(_uniform_nb) if JIT_ENABLED else _uniform_py
+
+
+@jit
+def fault_flags(i, t, fptr, ft0, ft1, fkind):
+    """Bits of the faults active on vehicle ``i`` at ``t`` (CSR of faults by vehicle)."""
+    f = 0
+    for k in range(fptr[i], fptr[i + 1]):
+        if ft0[k] <= t < ft1[k]:
+            f |= fkind[k]
+    return f
+
+
+@jit
+def _due(bc, k, t_ms, period_ms, offset_ms, slots_on):
+    """The companion's broadcast schedule (``Companion._due``): True if message kind ``k``
+    goes out at ``t_ms``; updates ``bc[k]`` (next due time, ms)."""
+    nxt = bc[k]
+    if nxt == BC_UNSET and slots_on and offset_ms > 0:
+        bc[k] = t_ms + offset_ms
+        return False
+    if nxt != BC_UNSET and t_ms < nxt:
+        return False
+    if nxt != BC_UNSET and nxt + period_ms > t_ms:
+        bc[k] = nxt + period_ms
+    else:
+        bc[k] = t_ms + period_ms
+    return True
+
+
+@jit
+def _reset_companion(r, i, wptr, table, mode, bc, leader):
+    """A lost companion: its table, mode and broadcast schedule start again when it is back."""
+    for e in range(wptr[i], wptr[i + 1]):
+        for c in range(step.NB_LEN):
+            table[r, e, c] = 0.0
+        table[r, e, step.NB_TPOS] = np.nan
+        table[r, e, step.NB_TATT] = np.nan
+        table[r, e, step.NB_PART] = 1.0
+    for c in range(step.MD_LEN):
+        mode[r, i, c] = 0.0
+    mode[r, i, step.MD_ACTING] = leader
+    mode[r, i, step.MD_FIRST_T] = np.nan
+    for c in range(BC_LEN):
+        bc[r, i, c] = BC_UNSET
+
+
+@jit
+def _write_pose(row, s, t, lpn, att):
+    if lpn:
+        row[step.NB_X] = s[0]
+        row[step.NB_Y] = s[1]
+        row[step.NB_Z] = s[2]
+        row[step.NB_VX] = s[6]
+        row[step.NB_VY] = s[7]
+        row[step.NB_VZ] = s[8]
+        row[step.NB_TPOS] = t
+    if att:
+        row[step.NB_YAW] = s[5]
+        row[step.NB_YAWRATE] = s[11]
+        row[step.NB_TATT] = t
+
+
+@jit
+def _frame_lost(rp, seed, ge, e, frame):
+    """Per-link fate of one frame on entry ``e``'s link: Gilbert-Elliott chain stepped first
+    (``ge`` its state, 1 = bad), then the independent draw. True if lost."""
+    lost = False
+    if rp[RP_PGB] > 0.0:
+        u = uniform(seed, _S_GE, e, frame)
+        if ge[e] == 0:
+            if u < rp[RP_PGB]:
+                ge[e] = 1
+        elif u < rp[RP_PBG]:
+            ge[e] = 0
+        lvl = rp[RP_LBAD] if ge[e] == 1 else rp[RP_LGOOD]
+        if lvl > 0.0 and uniform(seed, _S_GE_LOSS, e, frame) < lvl:
+            lost = True
+    if rp[RP_LOSS] > 0.0 and uniform(seed, _S_LOSS, e, frame) < rp[RP_LOSS]:
+        lost = True
+    return lost
 
 
 @jit(parallel=True)
 def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, dt, model, vp,
-            slots, indptr, indices, weights, leader, lead_scale, active, ref_t, ref_x, ref_y, ref_z, ref_yaw,
-            p, out_every, sample0, out_states, out_inputs):
+            slots, indptr, indices, wptr, wids, table, mode, rowbuf, radio_on, slots_on,
+            periods_ms, offsets_ms, bc, rp, pacc, ge, seeds, counters,
+            fptr, ft0, ft1, fkind, ref_t, ref_x, ref_y, ref_z, ref_yaw,
+            p, fp, out_every, sample0, out_states, out_inputs):
     """Advance ``states`` (R, N, 12) in place by ``n_ticks`` controller periods.
 
-    inputs : (R, N, 4) held inputs (updated each tick); meas : (R, N, 12) scratch for the
-    measured states; noise : (n_ticks, R, N, 12) measurement noise or shape (0, ...) for
-    none; wind : (n_ticks, R, N, 3) wind, or shape (0, ...); tick0 : global index of the
-    first tick; lead_scale : N of eq (58) for the whole fleet (graphs.leader_scale), scaled
-    by the live fraction when vehicles drop out; active : (R, N) 1 where the vehicle flies under control (0: motors off);
-    ref_* : piecewise-constant reference schedule (CM x, y; altitude; leader yaw);
-    out_every : physics steps between output samples; sample0 : global index of
-    out_states[0]; out_states (S, R, N, 12) / out_inputs (S, R, N, 4) receive samples.
+    inputs : (R, N, 4) held inputs; meas : (R, N, 12) scratch; noise : (n_ticks, R, N, 12)
+    or shape (0, ...); wind : (n_ticks, R, N, 3) or (0, ...); tick0 : global index of the
+    first tick. slots (N, 4), (indptr, indices) : the mission's slots and graph CSR.
+    Neighbour tables (:mod:`flightcore.step`): ``wptr`` (N+1,) / ``wids`` (E,) the vehicles
+    each vehicle tracks (ascending per vehicle), ``table`` (R, E, NB_LEN), ``mode`` (R, N,
+    MD_LEN); ``rowbuf`` (R N, 3 cap) int64 scratch. radio_on : 0 ideal link, 1 radio;
+    slots_on : broadcast slots; periods_ms, offsets_ms : (R, BC_LEN) / (R, N, BC_LEN) the
+    schedule; bc : (R, N, BC_LEN) next due ms; rp : (R, RP_LEN) loss settings; pacc :
+    (R, N) each sender's channel-access probability; ge : (R, E) int8 link states; seeds :
+    (R,) int64; counters : (R, N, CNT_LEN). Faults: CSR by vehicle ``fptr`` with windows
+    [ft0, ft1) and kinds. ref_* : reference schedule; p : packed law; fp :
+    :func:`flightcore.step.fleet_params`; out_every : physics steps between samples;
+    sample0 : global index of out_states[0]; out_states (S, R, N, 12) / out_inputs
+    (S, R, N, 4) receive samples.
     """
     n_runs, n_veh = states.shape[0], states.shape[1]
     total = n_runs * n_veh
     have_noise = noise.shape[0] > 0
     have_wind = wind.shape[0] > 0
     n_samples = out_states.shape[0]
-    # per-vehicle scratch, allocated once per call: no allocation inside the tick loop
+    leader = int(fp[step.FP_LEADER])
     scratch = np.zeros((total, 5, 12))
-    small = np.zeros((total, 4, 4))
+    small = np.zeros((total, 6, 4))
     wd_all = np.zeros((total, 3))
+    tx = np.zeros((n_runs, n_veh), dtype=np.int64)
+    refs = np.zeros(4)
     for tk in range(n_ticks):
         gtick = tick0 + tk
         t = gtick * steps_per_tick * dt
-        cx = law.reference_at(t, ref_t, ref_x)
-        cy = law.reference_at(t, ref_t, ref_y)
-        alt = law.reference_at(t, ref_t, ref_z)
-        yref = law.reference_at(t, ref_t, ref_yaw)
-        # measured states (sensor noise) and the leader's CM estimate per run
+        t_ms = int(round(t * 1000.0))
+        refs[0] = law.reference_at(t, ref_t, ref_x)
+        refs[1] = law.reference_at(t, ref_t, ref_y)
+        refs[2] = law.reference_at(t, ref_t, ref_z)
+        refs[3] = law.reference_at(t, ref_t, ref_yaw)
         for idx in prange(total):
             r = idx // n_veh
             i = idx % n_veh
@@ -56,31 +226,109 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                 meas[r, i, k] = states[r, i, k]
                 if have_noise:
                     meas[r, i, k] += noise[tk, r, i, k]
+        if radio_on == 0:
+            # the ideal link: every tracked state, as measured now
+            for idx in prange(total):
+                r = idx // n_veh
+                i = idx % n_veh
+                for e in range(wptr[i], wptr[i + 1]):
+                    j = wids[e]
+                    if fault_flags(j, t, fptr, ft0, ft1, fkind) & (FAULT_COMPANION_LOST | FAULT_RADIO_SILENT):
+                        continue
+                    _write_pose(table[r, e], meas[r, j], t, True, True)
+        # the law, from each vehicle's own table
         for idx in prange(total):
             r = idx // n_veh
             i = idx % n_veh
-            if active[r, i] == 0:
-                inputs[r, i, 0] = 0.0
-                inputs[r, i, 1] = 0.0
-                inputs[r, i, 2] = 0.0
-                inputs[r, i, 3] = 0.0
-                continue
-            cmx = 0.0
-            cmy = 0.0
-            n_act = 0
-            if i == leader:
-                # the leader averages the broadcast positions of every live vehicle
-                for j in range(n_veh):
-                    if active[r, j] != 0:
-                        cmx += meas[r, j, 0]
-                        cmy += meas[r, j, 1]
-                        n_act += 1
-                cmx /= max(n_act, 1)
-                cmy /= max(n_act, 1)
-            law.vehicle_inputs(i, meas[r], slots, indptr, indices, weights, leader,
-                               lead_scale * n_act / n_veh,
-                               cx, cy, cmx, cmy, alt, yref, p, inputs[r, i],
-                               small[idx, 0], small[idx, 1], small[idx, 2])
+            u = inputs[r, i]
+            flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
+            if flags & FAULT_COMPANION_LOST:
+                _reset_companion(r, i, wptr, table, mode, bc, leader)
+                dynamics.failsafe_input(states[r, i], u)
+            else:
+                step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
+                                  indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
+                                  mode[r, i], fp, p, u, rowbuf[idx],
+                                  small[idx, 0], small[idx, 1], small[idx, 2])
+            if flags & FAULT_MOTOR_OFF:
+                u[0] = 0.0
+                u[1] = 0.0
+                u[2] = 0.0
+                u[3] = 0.0
+        if radio_on != 0:
+            # what each companion puts on the air this tick
+            for idx in prange(total):
+                r = idx // n_veh
+                j = idx % n_veh
+                bits = 0
+                flags = fault_flags(j, t, fptr, ft0, ft1, fkind)
+                if not (flags & FAULT_COMPANION_LOST):
+                    b = bc[r, j]
+                    frame0 = gtick * FRAMES_PER_TICK
+                    seed = seeds[r]
+                    n_other = 0
+                    for k in range(BC_LEN):
+                        if _due(b, k, t_ms, periods_ms[r, k], offsets_ms[r, j, k], slots_on):
+                            if k == BC_POS:
+                                n_fr = 2
+                            elif k == BC_HEALTH:
+                                n_fr = HEALTH_FRAMES
+                            else:
+                                n_fr = 1
+                            counters[r, j, CNT_OFFERED] += n_fr
+                            if flags & FAULT_RADIO_SILENT:
+                                continue
+                            for f in range(n_fr):
+                                if uniform(seed, _S_ACCESS, j, frame0 + 2 * k + f) < pacc[r, j]:
+                                    counters[r, j, CNT_ON_AIR] += 1
+                                    if k == BC_POS:
+                                        bits |= TX_LPN if f == 0 else TX_ATT
+                                    elif k == BC_HB:
+                                        bits |= TX_HB
+                                    else:
+                                        n_other += 1
+                    bits |= n_other << TX_OTHER_SHIFT
+                tx[r, j] = bits
+            # ... and what each receiver gets of it
+            for idx in prange(total):
+                r = idx // n_veh
+                i = idx % n_veh
+                if fault_flags(i, t, fptr, ft0, ft1, fkind) & FAULT_COMPANION_LOST:
+                    continue
+                seed = seeds[r]
+                rpr = rp[r]
+                frame0 = gtick * FRAMES_PER_TICK
+                ger = ge[r]
+                for e in range(wptr[i], wptr[i + 1]):
+                    j = wids[e]
+                    bits = tx[r, j]
+                    if bits == 0:
+                        continue
+                    if rpr[RP_RANGE] > 0.0:
+                        dx = states[r, i, 0] - states[r, j, 0]
+                        dy = states[r, i, 1] - states[r, j, 1]
+                        dz = states[r, i, 2] - states[r, j, 2]
+                        if dx * dx + dy * dy + dz * dz > rpr[RP_RANGE] * rpr[RP_RANGE]:
+                            continue
+                    lpn = False
+                    att = False
+                    n_frames = 3 + (bits >> TX_OTHER_SHIFT)
+                    for f in range(n_frames):
+                        if f < 3 and bits & (1 << f) == 0:
+                            continue
+                        counters[r, i, CNT_IN_RANGE] += 1
+                        if _frame_lost(rpr, seed, ger, e, frame0 + f):
+                            continue
+                        counters[r, i, CNT_DELIVERED] += 1
+                        if f == 0:
+                            lpn = True
+                        elif f == 1:
+                            att = True
+                        elif f == 2:
+                            table[r, e, step.NB_PART] = 1.0
+                    if lpn or att:
+                        _write_pose(table[r, e], meas[r, j], t, lpn, att)
+        # physics
         for idx in prange(total):
             r = idx // n_veh
             i = idx % n_veh
@@ -97,7 +345,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                 wd[2] = wind[tk, r, i, 2]
             s = states[r, i]
             u = inputs[r, i]
-            trig = small[idx, 2]  # (sin, cos) of roll and pitch for the paper fast path
+            trig = small[idx, 4]  # (sin, cos) of roll and pitch for the paper fast path
             if model == dynamics.MODEL_PAPER:
                 dynamics.paper_trig(s, trig)
             for st in range(steps_per_tick):

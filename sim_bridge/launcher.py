@@ -344,7 +344,7 @@ def cmd_up(args) -> int:
             pty_set = ptys.open_ptys(n)
             ptys.apply_serial(specs, pty_set, args.baud, args.fc_baud)
             specs[0].argv += [x for kv in args.xbee for x in ("--xbee", kv)]
-            launcher.log(hil.budget_note(n, args.baud, float(sc.companion.get("broadcast_rate_hz", 10.0)),
+            launcher.log(hil.budget_note(n, args.baud, sc.companion.broadcast_rate_hz,
                                          signed=key_path is not None))
         bridge = launcher.start(specs[0])
         if pty_set is not None:

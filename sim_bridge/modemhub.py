@@ -211,9 +211,11 @@ class ModemHub(RadioHub):
     def submit(self, t_s: float) -> int:
         sent = self._run_modems(t_s)
         for node, buf in self._host_in.items():
-            if buf:
+            if buf and node in self.muted:
+                self.counters.frames_muted += 1
+            elif buf:
                 self.modems[node].host_write(bytes(buf), t_s)
-                buf.clear()
+            buf.clear()
         return sent + super().submit(t_s)
 
     def deliver(self, t_s: float) -> int:

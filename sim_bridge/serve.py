@@ -242,6 +242,13 @@ def cmd_serve(args) -> int:
                              failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
                              spin_s=args.spin_wait)
         radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
+        if sc.sim.link == "ideal":
+            raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
+                             "the radio (leave sim.link out, or set it to 'radio')")
+        silencing = [f.kind for f in sc.faults if f.kind != "motor-off"]
+        if args.no_radio and silencing:
+            raise UsageError(f"faults of kind {silencing[0]} need the bridge's radio to silence the vehicle; "
+                             "--no-radio leaves the radio outside the bridge")
         fleet = FleetSim(mission, seed)
         period_ms = fleet.tick_s * 1000.0
         if args.lockstep and abs(period_ms - round(period_ms)) > 1e-6:

@@ -22,7 +22,7 @@ def pytest_configure(config):
 def warm_jit_cache():
     """Compile the numba kernels once, in this process, before any test starts a subprocess.
 
-    numba caches compiled code in __pycache__, so companions and bridges started by the
+    numba caches compiled code on disk (flightcore._compile.CACHE_DIR), so companions and bridges started by the
     tests load it instead of each compiling for several seconds on a fresh clone (which
     would eat into their start-up timeouts)."""
     import numpy as np

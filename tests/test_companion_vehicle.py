@@ -131,26 +131,6 @@ def test_follower_command_equals_vehicle_law():
     assert hil[0].mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def test_leader_command_equals_fleet_snapshot_law():
-    """The leader's command equals flightcore.law.vehicle_inputs on the same snapshot (batch path)."""
-    b = Bench(sysid=1)
-    own = _state(3.0, 2.0, 0.7, yaw=0.2, vx=0.1)
-    b.state(own)
-    s2 = b.peer(2, _state(1.0, 0.5, 0.9, yaw=-0.1))
-    s3 = b.peer(3, _state(-1.0, -2.0, 1.2, yaw=0.05))
-    b.state(own)
-    meas = np.stack([_own_decoded(b, own), s2, s3])
-    m = b.c.mission
-    indptr, indices, weights = m.csr()
-    ref = b.c.schedule_at(0.0)
-    cm = meas[:, :2].mean(axis=0)
-    expected = np.zeros(4)
-    law.vehicle_inputs(0, meas, m.slots, indptr, indices, weights, m.leader, m.lead_scale, ref.x, ref.y, cm[0], cm[1],
-                       ref.alt, ref.yaw, m.law.packed(), expected, np.zeros(4), np.zeros(4), np.zeros(4))
-    assert_allclose(b.c.command, expected, rtol=0, atol=1e-12)
-    assert b.c.cm_estimate(b.c.clock_s)[0] == 3
-
-
 def test_neighbour_is_dead_reckoned_from_its_velocity():
     b = Bench(sysid=2)
     own = _state(1.0, 0.5, 1.0)

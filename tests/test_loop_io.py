@@ -163,13 +163,19 @@ WARM_FLIGHT = r"""
 from companion.model import Port
 from companion.vehicle import Companion
 from companion import messages
-from flightcore import law
+from flightcore import law, step
 from mavio.codec import FrameCodec
-names = ("vehicle_law", "accumulate_pair_error", "reference_at", "wrap_pi")
+names = ("law.vehicle_law", "law.accumulate_pair_error", "law.reference_at", "law.wrap_pi",
+         "step.update_mode", "step.control_step", "step.entry_live", "step.entry_fresh", "step.entry_heard",
+         "step.dead_reckon")
+mods = {"law": law, "step": step}
+def fn(n):
+    m, f = n.split(".")
+    return getattr(mods[m], f)
 c = Companion.from_scenario(1, "paper-cyclic")
-assert all(not getattr(law, n).signatures for n in names), "loaded before warm_up"
+assert all(not fn(n).signatures for n in names), "loaded before warm_up"
 c.warm_up()
-before = {n: list(getattr(law, n).signatures) for n in names}
+before = {n: list(fn(n).signatures) for n in names}
 fc, peer = FrameCodec(1, 1), FrameCodec(2, 191)
 s = [0.0] * 12
 s[2] = 1.0
@@ -178,7 +184,7 @@ for k in range(60):
         c.receive(Port.RADIO, peer.relay(m))
         c.receive(Port.AUTOPILOT, fc.relay(m))
 assert c.counters.steps == 60
-after = {n: list(getattr(law, n).signatures) for n in names}
+after = {n: list(fn(n).signatures) for n in names}
 assert after == before, (before, after)
 print("ok", sum(map(len, before.values())))
 """
@@ -190,7 +196,7 @@ def test_warm_up_loads_every_law_signature_a_flight_uses():
 
     p = subprocess.run([sys.executable, "-c", WARM_FLIGHT], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.split() == ["ok", "4"]
+    assert p.stdout.split() == ["ok", "8"]
 
 
 def test_the_companion_spins_only_while_states_come_back_within_its_window():

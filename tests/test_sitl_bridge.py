@@ -18,7 +18,8 @@ import pytest
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
 from sim_bridge import dynamics
 from sim_bridge.bridge import Bridge, BridgeOptions
-from sim_bridge.fleet import FAILSAFE_THRUST_WEIGHTS, FleetSim, failsafe_input
+from sim_bridge.dynamics import FAILSAFE_THRUST_WEIGHTS, failsafe_input
+from sim_bridge.fleet import FleetSim
 from sim_bridge.serve import load_mission
 from sim_bridge.udp import pick_port_block
 

@@ -1,0 +1,380 @@
+"""One control step of one vehicle, from what it has heard: the per-vehicle law assembly.
+
+The law (:mod:`flightcore.law`) maps a consensus error and a CM error to bounded inputs.
+Around it, every vehicle decides, from its neighbour table, *which* vehicles enter the
+sum and what the leader believes the centre of mass is. That assembly is this module,
+written once in the numba subset; the batch kernel (``sim_bridge/kernel.py``) and the
+companion process (``companion/vehicle.py``) both call :func:`vehicle_step`.
+
+What one step does, at companion time ``t`` (s):
+
+1. **Liveness.** A neighbour is *fresh* while both its last position and attitude are at
+   most ``timeout`` old, *live* when fresh and participating (its HEARTBEAT says it flies
+   the formation). Poses are dead-reckoned to ``t``: ``p + v age``, ``yaw + rate age``.
+2. **Lost neighbours are contracted out of the graph.** A vehicle is *lost* when it is not
+   live and was heard before, or was never heard although this vehicle has flown longer
+   than ``timeout``. Who listened to a lost vehicle listens to the vehicles it listened to
+   (repeatedly, never to itself), so the survivors keep a connected graph.
+3. **Acting leader.** With failover on, a lost configured leader (heard fresh once, not
+   live now) is replaced by the lowest live index among the vehicles this one tracks.
+4. **Hold.** After the first ``timeout`` of flight, a vehicle that hears no one, or a
+   follower whose leader is lost without failover, holds: ``gain (p - p_hold)`` (x, y,
+   heading) joins its consensus error, anchored where the hold began.
+5. **Consensus sum** over the live vehicles of the contracted row, each weighted by
+   ``gain`` (or ``gain / n_live`` with normalised consensus), eqs (36)-(42) with slots.
+6. **Leader CM estimate** (eq (58) needs x_CM): the mean over itself and every live
+   vehicle of ``p_j - s_j`` (the formation centre vehicle j stands for) plus the mean
+   slot, so a missing vehicle does not bias it; N of eq (58) scaled by the fraction
+   included (``lead_scale`` for the configured leader, N for a stand-in).
+7. :func:`flightcore.law.vehicle_law`.
+
+Array layouts
+-------------
+Neighbour table: ``ids`` (K,) int64 vehicle indices (0-based, ascending within a
+vehicle's slice ``lo:hi``) and ``table`` (K, NB_LEN) float64 rows (paper frame)::
+
+    NB_X, NB_Y, NB_Z, NB_YAW, NB_VX, NB_VY, NB_VZ, NB_YAWRATE, NB_TPOS, NB_TATT, NB_PART, NB_EVER
+
+``NB_TPOS``/``NB_TATT`` are the companion-clock receive times of the last position and
+attitude (NaN: never), ``NB_PART`` 1.0 while participating, ``NB_EVER`` 1.0 once the
+entry was found fresh (set by the step; the first time a vehicle is heard is no "restored").
+
+Mode (MD_LEN,) float64, carried from step to step: ``MD_ACTING`` acting leader index,
+``MD_HOLD`` hold reason (``HOLD_NONE``, ``HOLD_ALONE``, ``HOLD_LEADER``), ``MD_HOLD_X``,
+``MD_HOLD_Y``, ``MD_HOLD_YAW`` the anchor, ``MD_FIRST_T`` time of the first step (NaN
+before), and two outputs: ``MD_NLIVE`` vehicles in the consensus sum, ``MD_NCM`` vehicles
+in the CM estimate (0 when this vehicle is not tracking the CM).
+
+Fleet parameters ``fp`` (FP_LEN,): see :func:`fleet_params`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import law
+from ._compile import jit
+
+NB_X, NB_Y, NB_Z, NB_YAW, NB_VX, NB_VY, NB_VZ, NB_YAWRATE, NB_TPOS, NB_TATT, NB_PART, NB_EVER = range(12)
+NB_LEN = 12
+
+MD_ACTING, MD_HOLD, MD_HOLD_X, MD_HOLD_Y, MD_HOLD_YAW, MD_FIRST_T, MD_NLIVE, MD_NCM = range(8)
+MD_LEN = 8
+
+HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
+
+FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
+FP_LEN = 9
+
+FLAG_LANDING = 1  # the altitude consensus is off (it would hold a landing vehicle up)
+
+
+def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray:
+    """Packed fleet parameters of a resolved Mission for :func:`vehicle_step`.
+
+    timeout_s : neighbour timeout (``companion.neighbour_timeout_s``), s;
+    leader_failover : ``companion.leader_failover``."""
+    fp = np.zeros(FP_LEN)
+    fp[FP_GAIN] = mission.law.consensus_gain
+    fp[FP_NORM] = 1.0 if mission.law.normalise_consensus else 0.0
+    fp[FP_TIMEOUT] = float(timeout_s)
+    fp[FP_FAILOVER] = 1.0 if leader_failover else 0.0
+    fp[FP_LEAD_SCALE] = mission.lead_scale
+    fp[FP_N] = mission.n
+    fp[FP_LEADER] = mission.leader
+    fp[FP_SLOT_MX] = float(mission.slots[:, 0].mean())
+    fp[FP_SLOT_MY] = float(mission.slots[:, 1].mean())
+    return fp
+
+
+def new_table(k: int) -> np.ndarray:
+    """A neighbour table of ``k`` rows, nothing heard (times NaN), everyone participating."""
+    t = np.zeros((k, NB_LEN))
+    t[:, NB_TPOS] = np.nan
+    t[:, NB_TATT] = np.nan
+    t[:, NB_PART] = 1.0
+    return t
+
+
+def new_mode(leader: int) -> np.ndarray:
+    m = np.zeros(MD_LEN)
+    m[MD_ACTING] = leader
+    m[MD_FIRST_T] = np.nan
+    return m
+
+
+@jit
+def find_entry(ids, lo, hi, j):
+    """Row of vehicle ``j`` in ``ids[lo:hi]`` (ascending), or -1."""
+    a, b = lo, hi
+    while a < b:
+        m = (a + b) // 2
+        v = ids[m]
+        if v == j:
+            return m
+        if v < j:
+            a = m + 1
+        else:
+            b = m
+    return -1
+
+
+@jit
+def entry_fresh(row, t, timeout):
+    """Both position and attitude heard, the older at most ``timeout`` s before ``t``."""
+    tp = row[NB_TPOS]
+    ta = row[NB_TATT]
+    if math.isnan(tp) or math.isnan(ta):
+        return False
+    age = max(t - tp, t - ta, 0.0)
+    return age <= timeout
+
+
+@jit
+def entry_live(row, t, timeout):
+    return row[NB_PART] > 0.5 and entry_fresh(row, t, timeout)
+
+
+@jit
+def entry_heard(row):
+    return not (math.isnan(row[NB_TPOS]) and math.isnan(row[NB_TATT]))
+
+
+@jit
+def dead_reckon(row, t, pose):
+    """Pose (x, y, z up, yaw) of an entry dead-reckoned to ``t`` into ``pose`` (4,)."""
+    dtp = max(t - row[NB_TPOS], 0.0)
+    dta = max(t - row[NB_TATT], 0.0)
+    pose[0] = row[NB_X] + row[NB_VX] * dtp
+    pose[1] = row[NB_Y] + row[NB_VY] * dtp
+    pose[2] = row[NB_Z] + row[NB_VZ] * dtp
+    pose[3] = law.wrap_pi(row[NB_YAW] + row[NB_YAWRATE] * dta)
+
+
+@jit
+def _lost(ids, table, lo, hi, j, t, timeout, flown_s):
+    """Vehicle ``j`` is lost: tracked, not live, and heard before or overdue. A vehicle
+    this one does not track is unknown, not lost (the contraction stops there)."""
+    e = find_entry(ids, lo, hi, j)
+    if e < 0:
+        return False
+    row = table[e]
+    if entry_live(row, t, timeout):
+        return False
+    return entry_heard(row) or flown_s > timeout
+
+
+@jit
+def _contains(buf, a, b, v):
+    for k in range(a, b):
+        if buf[k] == v:
+            return True
+    return False
+
+
+@jit
+def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, buf):
+    """The vehicles ``i``'s consensus sums over at ``t``, into ``buf[0:n]``; returns n.
+
+    Its row of the graph with every lost vehicle replaced by that vehicle's own row
+    (repeatedly, never ``i`` itself): node contraction over the survivors. ``buf`` (3 cap,)
+    int64 scratch holds the row, the lost vehicles seen and a work stack; at most ``cap``
+    lost vehicles are contracted and a row that would outgrow ``cap`` keeps its first
+    ``cap`` members, so a step's work is bounded whatever the fleet size. Ascending order."""
+    cap = buf.shape[0] // 3
+    n = 0
+    any_lost = False
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        if n < cap:
+            buf[n] = j
+            n += 1
+        if not any_lost and _lost(ids, table, lo, hi, j, t, timeout, flown_s):
+            any_lost = True
+    if any_lost:
+        seen0 = cap
+        n_seen = 0
+        todo0 = 2 * cap
+        n_todo = 0
+        for k in range(n):
+            j = buf[k]
+            if _lost(ids, table, lo, hi, j, t, timeout, flown_s) and n_todo < cap:
+                buf[todo0 + n_todo] = j
+                n_todo += 1
+        while n_todo > 0:
+            n_todo -= 1
+            j = buf[todo0 + n_todo]
+            if _contains(buf, seen0, seen0 + n_seen, j):
+                continue
+            if n_seen == cap:
+                break  # bounded work: at most cap lost vehicles are contracted
+            buf[seen0 + n_seen] = j
+            n_seen += 1
+            for k in range(indptr[j], indptr[j + 1]):
+                v = indices[k]
+                if v == i or _contains(buf, 0, n, v) or _contains(buf, seen0, seen0 + n_seen, v):
+                    continue
+                if n < cap:
+                    buf[n] = v
+                    n += 1
+                if _lost(ids, table, lo, hi, v, t, timeout, flown_s) and n_todo < cap:
+                    buf[todo0 + n_todo] = v
+                    n_todo += 1
+        # drop the lost vehicles from the row
+        m = 0
+        for k in range(n):
+            v = buf[k]
+            if not _contains(buf, seen0, seen0 + n_seen, v):
+                buf[m] = v
+                m += 1
+        n = m
+    # ascending (insertion sort: rows are short)
+    for a in range(1, n):
+        v = buf[a]
+        b = a - 1
+        while b >= 0 and buf[b] > v:
+            buf[b + 1] = buf[b]
+            b -= 1
+        buf[b + 1] = v
+    return n
+
+
+@jit
+def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
+    """The configured leader was heard fresh once and is not live now (never: not lost)."""
+    if leader == i:
+        return False
+    e = find_entry(ids, lo, hi, leader)
+    if e < 0:
+        return False
+    row = table[e]
+    return row[NB_EVER] > 0.5 and not entry_live(row, t, timeout)
+
+
+@jit
+def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
+    """Steps 3-4 of the module docstring: the acting leader and the hold, into ``mode``.
+
+    Also stamps ``MD_FIRST_T`` on the first step and ``NB_EVER`` on fresh entries. The
+    companion calls it before it computes its reference (which depends on who leads),
+    then :func:`control_step`; :func:`vehicle_step` is the two in one."""
+    timeout = fp[FP_TIMEOUT]
+    leader = int(fp[FP_LEADER])
+    if math.isnan(mode[MD_FIRST_T]):
+        mode[MD_FIRST_T] = t
+    flown_s = t - mode[MD_FIRST_T]
+    for e in range(lo, hi):
+        if table[e, NB_EVER] < 0.5 and entry_fresh(table[e], t, timeout):
+            table[e, NB_EVER] = 1.0
+    leader_lost = _leader_lost(i, leader, ids, table, lo, hi, t, timeout)
+    acting = leader
+    if fp[FP_FAILOVER] > 0.5 and leader_lost:
+        acting = i
+        for e in range(lo, hi):
+            j = ids[e]
+            if j != leader and j != i and j < acting and entry_live(table[e], t, timeout):
+                acting = j
+    mode[MD_ACTING] = acting
+    reason = HOLD_NONE
+    if flown_s > timeout:
+        alone = True
+        for e in range(lo, hi):
+            if ids[e] != i and entry_live(table[e], t, timeout):
+                alone = False
+                break
+        if alone and int(fp[FP_N]) > 1:
+            reason = HOLD_ALONE
+        elif acting != i and leader_lost and acting == leader:
+            reason = HOLD_LEADER
+    if reason != int(mode[MD_HOLD]):
+        if reason != HOLD_NONE:
+            mode[MD_HOLD_X] = state[law.X]
+            mode[MD_HOLD_Y] = state[law.Y]
+            mode[MD_HOLD_YAW] = state[law.YAW]
+        mode[MD_HOLD] = reason
+
+
+@jit
+def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
+                 ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose):
+    """Steps 2, 5-7 of the module docstring, with the mode of :func:`update_mode`.
+
+    state : (12,) measured state, paper frame; ref : (4,) CM reference x, y (m),
+    formation altitude (m), leader heading reference (rad), as this vehicle knows them;
+    alt_ref_m : its own absolute altitude reference (altitude + slot z, or a landing
+    ramp), m; flags : FLAG_LANDING or 0; slots : (N, 4); (indptr, indices) : CSR of the
+    information graph (row i = who i hears); ids, table, lo, hi : its neighbour table
+    (module docstring); mode : (MD_LEN,); fp : :func:`fleet_params`; p : packed law
+    parameters; out : (4,) receives thrust, tau_roll, tau_pitch, tau_yaw. Scratch: buf
+    (3 cap,) int64, err, own, pose (4,) float64. Returns the length n of the contracted
+    row left in ``buf[0:n]``.
+    """
+    timeout = fp[FP_TIMEOUT]
+    leader = int(fp[FP_LEADER])
+    n_fleet = int(fp[FP_N])
+    acting = int(mode[MD_ACTING])
+    flown_s = t - mode[MD_FIRST_T]
+    n_row = contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, buf)
+    own[0] = state[law.X]
+    own[1] = state[law.Y]
+    own[2] = state[law.Z]
+    own[3] = state[law.YAW]
+    err[:] = 0.0
+    n_live = 0
+    for k in range(n_row):
+        e = find_entry(ids, lo, hi, buf[k])
+        if e >= 0 and entry_live(table[e], t, timeout):
+            n_live += 1
+    mode[MD_NLIVE] = n_live
+    if n_live > 0:
+        w = fp[FP_GAIN] / n_live if fp[FP_NORM] > 0.5 else fp[FP_GAIN]
+        for k in range(n_row):
+            j = buf[k]
+            e = find_entry(ids, lo, hi, j)
+            if e >= 0 and entry_live(table[e], t, timeout):
+                dead_reckon(table[e], t, pose)
+                law.accumulate_pair_error(own, slots[i], pose, slots[j], w, err)
+    held = int(mode[MD_HOLD]) != HOLD_NONE
+    if held:
+        g = fp[FP_GAIN]
+        err[0] += g * (own[0] - mode[MD_HOLD_X])
+        err[1] += g * (own[1] - mode[MD_HOLD_Y])
+        err[3] += g * law.wrap_pi(own[3] - mode[MD_HOLD_YAW])
+    if flags & FLAG_LANDING:
+        err[2] = 0.0
+    lead_n = 0.0
+    cmx = 0.0
+    cmy = 0.0
+    yaw_err = 0.0
+    mode[MD_NCM] = 0
+    if acting == i and not held:
+        sx = state[law.X] - slots[i, 0]
+        sy = state[law.Y] - slots[i, 1]
+        n_cm = 1
+        for e in range(lo, hi):
+            j = ids[e]
+            if j != i and j < n_fleet and entry_live(table[e], t, timeout):
+                dead_reckon(table[e], t, pose)
+                sx += pose[0] - slots[j, 0]
+                sy += pose[1] - slots[j, 1]
+                n_cm += 1
+        mode[MD_NCM] = n_cm
+        scale = fp[FP_LEAD_SCALE] if i == leader else fp[FP_N]
+        lead_n = scale * n_cm / fp[FP_N]
+        cmx = ref[0] - (sx / n_cm + fp[FP_SLOT_MX])
+        cmy = ref[1] - (sy / n_cm + fp[FP_SLOT_MY])
+        yaw_err = law.wrap_pi(state[law.YAW] - ref[3] - slots[i, 3])
+    law.vehicle_law(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out)
+    return n_row
+
+
+@jit
+def vehicle_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
+                 ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose):
+    """:func:`update_mode` then :func:`control_step` (same arguments); returns the
+    contracted row's length."""
+    update_mode(i, t, state, ids, table, lo, hi, mode, fp)
+    return control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
+                        ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose)

@@ -1,0 +1,127 @@
+"""One per-vehicle law step: the batch kernel and the companion give the same inputs.
+
+The kernel (``sim_bridge/kernel.py``) is run one control period at a time over the radio
+link with loss and faults; a :class:`companion.vehicle.Companion` for one vehicle is fed
+what that vehicle had: its own state from the autopilot and, as MAVLink broadcasts, every
+neighbour state the kernel delivered to it, when it delivered it. Its command must equal
+the kernel's input for that vehicle at every period, through losses, a vehicle never
+heard, a vehicle lost mid-run (contraction) and a lost leader (hold), up to the float32
+rounding of MAVLink fields.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion import messages
+from companion.config import Setup
+from companion.model import Port
+from companion.vehicle import Companion
+from flightcore import step
+from mavio.codec import FrameCodec
+from sim_bridge import batch, kernel
+
+ATOL = 1e-5  # float32 positions and velocities on the wire (measured: about 1e-7)
+
+
+class Replay:
+    """Feeds a Companion the autopilot states and radio deliveries one kernel vehicle saw."""
+
+    def __init__(self, setup, sysid):
+        self.c = Companion(sysid, setup)
+        self.i = sysid - 1
+        self.fc = FrameCodec(sysid, 1)
+        self.peers = {j: FrameCodec(j, 191) for j in range(1, setup.mission.n + 1)}
+
+    def state(self, t_ms, s):
+        self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.attitude(t_ms, s)))
+        self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.local_position(t_ms, s)))
+
+    def broadcast(self, sysid, t_ms, s, lpn, att):
+        if lpn:
+            self.c.receive(Port.RADIO, self.peers[sysid].relay(messages.local_position(t_ms, s)))
+        if att:
+            self.c.receive(Port.RADIO, self.peers[sysid].relay(messages.attitude(t_ms, s)))
+
+
+def _compare(overrides, sysid, ticks, expect=None):
+    """Run both, return the per-period largest |companion - kernel| input difference and
+    the companion (for checks on its mode)."""
+    setup = Setup.load("paper-cyclic", overrides)
+    m = setup.mission
+    rep = Replay(setup, sysid)
+    i = sysid - 1
+    seen = {}
+    worst = 0.0
+    orig = kernel.advance
+    diffs = []
+
+    def spy(*a):
+        nonlocal worst
+        states_before = a[0].copy()
+        table = a[16]
+        wptr, wids = a[14], a[15]
+        before = table[0, wptr[i]:wptr[i + 1]].copy()
+        tick = a[5]
+        t_ms = int(round(tick * 10))
+        # the companion's step at this period, from its table as of the last period
+        rep.state(t_ms, states_before[0, i])
+        r = orig(*a)
+        kernel_u = a[1][0, i].copy()
+        d = float(np.abs(rep.c.command - kernel_u).max())
+        diffs.append((tick, d))
+        worst = max(worst, d)
+        # what the kernel delivered to vehicle i at this period
+        after = table[0, wptr[i]:wptr[i + 1]]
+        meas = a[2][0]
+        for k, j in enumerate(wids[wptr[i]:wptr[i + 1]]):
+            lpn = after[k, step.NB_TPOS] != before[k, step.NB_TPOS] and not np.isnan(after[k, step.NB_TPOS])
+            att = after[k, step.NB_TATT] != before[k, step.NB_TATT] and not np.isnan(after[k, step.NB_TATT])
+            if lpn or att:
+                seen[j] = seen.get(j, 0) + 1
+                rep.broadcast(int(j) + 1, t_ms, meas[j], lpn, att)
+        return r
+
+    kernel.advance = spy
+    try:
+        batch.simulate(m, duration=ticks * 0.01, chunk_s=0.01, record=False)
+    finally:
+        kernel.advance = orig
+    return worst, rep.c, seen, diffs
+
+
+@pytest.mark.parametrize("sysid", [1, 2])
+def test_lossy_radio_same_inputs(sysid):
+    worst, c, seen, _ = _compare(["radio.loss=0.3", "radio.burst_p_good_to_bad=0.1",
+                                  "radio.burst_p_bad_to_good=0.3", "radio.burst_loss_bad=1.0"], sysid, 400)
+    assert len(seen) == 2 and min(seen.values()) > 20  # both neighbours were heard, lossily
+    assert c.cm_vehicles == (3 if sysid == 1 else 0)
+    assert worst < ATOL
+
+
+def test_neighbours_never_heard_and_lost_same_inputs():
+    """4 vehicles on a cycle: vehicle 3's companion is gone from the start (never heard) and
+    vehicle 4's from t = 1.5 s (lost); vehicle 2 hears 3, so its row is contracted to 4,
+    then to 1."""
+    ov = ["vehicles.count=4", "formation.shape='polygon'",
+          "vehicles.initial_positions=[[3,2,0],[1,0.5,0],[-1,-2,0],[0,-3,0]]",
+          "faults=[{vehicle=3, t=0.0, kind='companion-lost'}, {vehicle=4, t=1.5, kind='companion-lost'}]"]
+    worst, c, seen, diffs = _compare(ov, 2, 400)
+    assert 2 not in seen and 3 in seen  # 0-based: vehicle 3 never heard, vehicle 4 heard
+    assert c.row == [0]  # 3 and 4 both contracted out: vehicle 2 hears vehicle 1
+    assert worst < ATOL, max(diffs, key=lambda x: x[1])
+
+
+def test_lost_leader_hold_same_inputs():
+    """The leader falls radio-silent at t = 1 s: follower 2 holds where it was."""
+    worst, c, seen, _ = _compare(["faults=[{vehicle=1, t=1.0, kind='radio-silent'}]"], 2, 350)
+    assert c.hold_reason == "leader 1 lost"
+    assert worst < ATOL
+
+
+def test_failover_same_inputs():
+    worst, c, seen, _ = _compare(["companion.leader_failover=true",
+                                  "faults=[{vehicle=1, t=1.0, kind='radio-silent'}]"], 2, 350)
+    assert c.acting_leader == 2 and c.hold_reason is None
+    assert worst < ATOL
