@@ -104,12 +104,10 @@ class NeighbourTable:
                      _time(r[step.NB_TATT]), r[step.NB_PART] > 0.5, r[step.NB_EVER] > 0.5)
 
     def fresh(self, sysid: int, t: float) -> bool:
-        r = self._row(sysid)
-        return r is not None and bool(step.entry_fresh(r, t, self.timeout_s))
+        return 1 <= sysid <= self.n and bool(step.entry_fresh(self.table, sysid - 1, t, self.timeout_s))
 
     def live(self, sysid: int, t: float) -> bool:
-        r = self._row(sysid)
-        return r is not None and bool(step.entry_live(r, t, self.timeout_s))
+        return 1 <= sysid <= self.n and bool(step.entry_live(self.table, sysid - 1, t, self.timeout_s))
 
     def participating(self, sysid: int) -> bool:
         """False once the vehicle's HEARTBEAT said it is not flying the formation."""
@@ -121,7 +119,7 @@ class NeighbourTable:
 
     def pose_at(self, sysid: int, t: float, out) -> None:
         """Dead-reckoned pose (x, y, z up, yaw) of ``sysid`` at time ``t`` into ``out`` (4,)."""
-        step.dead_reckon(self.table[sysid - 1], t, out)
+        step.dead_reckon(self.table, sysid - 1, t, out)
 
     def refresh(self, t: float, watched) -> list[tuple[int, bool, float]]:
         """Freshness transitions since the last call among ``watched`` sysids.
@@ -150,5 +148,4 @@ class NeighbourTable:
         self._was_fresh[:] = False
 
     def __contains__(self, sysid: int) -> bool:
-        r = self._row(sysid)
-        return r is not None and bool(step.entry_heard(r))
+        return 1 <= sysid <= self.n and bool(step.entry_heard(self.table, sysid - 1))

@@ -119,9 +119,9 @@ class Companion:
         step.control_step(self.index, 0.0, np.zeros(12), np.zeros(4), 0.0, 0, self._slots, self._indptr,
                           self._indices, nb.ids, table, 0, nb.n, mode, self._fp, self._p, np.zeros(4),
                           self._rowbuf.copy(), np.zeros(4), np.zeros(4), np.zeros(4))
-        row = table[0]  # the neighbour table's own queries (events, console)
-        step.entry_fresh(row, 0.0, 1.0), step.entry_live(row, 0.0, 1.0), step.entry_heard(row)
-        step.dead_reckon(row, 0.0, np.zeros(4))
+        # the neighbour table's own queries (events, console)
+        step.entry_fresh(table, 0, 0.0, 1.0), step.entry_live(table, 0, 0.0, 1.0), step.entry_heard(table, 0)
+        step.dead_reckon(table, 0, 0.0, np.zeros(4))
         law.wrap_pi(0.0)
         self.schedule_at(0.0)
 

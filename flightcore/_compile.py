@@ -49,13 +49,18 @@ if _numba is not None and CACHE_DIR and not os.environ.get("NUMBA_CACHE_DIR"):
 JIT_ENABLED = _numba is not None
 
 
-def jit(fn=None, *, parallel: bool = False):
-    """Compile ``fn`` with ``numba.njit(cache=True, fastmath=False)`` if available."""
+def jit(fn=None, *, parallel: bool = False, inline: bool = False):
+    """Compile ``fn`` with ``numba.njit(cache=True)`` if available.
+
+    ``inline=True`` inlines it into its compiled callers at numba's IR level. Use it for
+    the small helpers of the inner loops: a call between separately compiled functions
+    costs about 12 ns (measured), more than a helper's work."""
 
     def wrap(f):
         if _numba is None:
             return f
-        return _numba.njit(cache=True, parallel=parallel, nogil=True)(f)
+        return _numba.njit(cache=True, parallel=parallel, nogil=True,
+                           inline="always" if inline else "never")(f)
 
     if fn is None:
         return wrap

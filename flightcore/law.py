@@ -49,7 +49,7 @@ N_PACKED = 19
 X, Y, Z, ROLL, PITCH, YAW, VX, VY, VZ, P, Q, R = range(12)
 
 
-@jit
+@jit(inline=True)
 def sat(s, m):
     """Linear saturation of Definition 1: s inside [-m, m], clipped outside."""
     if s > m:
@@ -59,13 +59,24 @@ def sat(s, m):
     return s
 
 
-@jit
+@jit(inline=True)
+def clamp(x, lo, hi):
+    """x limited to [lo, hi]. (Explicit comparisons: numba's min/max builtins on floats cost
+    ten times more in the step's inner loops.)"""
+    if x > hi:
+        return hi
+    if x < lo:
+        return lo
+    return x
+
+
+@jit(inline=True)
 def wrap_pi(a):
     """Wrap an angle in radians to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@jit
+@jit(inline=True)
 def separated_saturations(rate, angle, vel, pos, m1, m2, m3, m4):
     """Separated-saturation law for four integrators in cascade, eq (25).
 
@@ -82,7 +93,7 @@ def separated_saturations(rate, angle, vel, pos, m1, m2, m3, m4):
     )
 
 
-@jit
+@jit(inline=True)
 def accumulate_pair_error(own, own_slot, nbr, nbr_slot, weight, err):
     """Add one neighbour's consensus term to ``err`` (4,), eqs (36)-(42) with slots.
 
@@ -96,7 +107,7 @@ def accumulate_pair_error(own, own_slot, nbr, nbr_slot, weight, err):
     err[3] += weight * wrap_pi((own[3] - nbr[3]) - (own_slot[3] - nbr_slot[3]))
 
 
-@jit
+@jit(inline=True)
 def leader_input(lead_n, cm_err_m, p):
     """Eq (58): u1 = N k sigma(x_CM^d - x_CM), normalised units; cm_err_m in metres."""
     return lead_n * p[K_CM] * sat(cm_err_m / p[G], p[CM_SAT])
@@ -138,7 +149,7 @@ def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, 
     if tilt < 0.2:
         tilt = 0.2
     thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(p[A2] * ez, p[ALT_SAT])) / tilt
-    out[0] = min(max(thrust, p[THRUST_MIN]), p[THRUST_MAX])
+    out[0] = clamp(thrust, p[THRUST_MIN], p[THRUST_MAX])
     # heading, eqs (8)/(39)
     tau_yaw = -p[A3] * state[R] - p[A4] * (err[3] + yaw_ref_err)
     out[3] = sat(tau_yaw, p[YAW_TAU_MAX])

@@ -105,9 +105,16 @@ def new_mode(leader: int) -> np.ndarray:
     return m
 
 
-@jit
+@jit(inline=True)
 def find_entry(ids, lo, hi, j):
-    """Row of vehicle ``j`` in ``ids[lo:hi]`` (ascending), or -1."""
+    """Row of vehicle ``j`` in ``ids[lo:hi]`` (ascending, distinct), or -1. Dense tables
+    (every vehicle, or every vehicle but one) are found at once, others by bisection."""
+    g = lo + j
+    if g < hi and ids[g] == j:
+        return g
+    g -= 1
+    if lo <= g < hi and ids[g] == j:
+        return g
     a, b = lo, hi
     while a < b:
         m = (a + b) // 2
@@ -121,52 +128,56 @@ def find_entry(ids, lo, hi, j):
     return -1
 
 
-@jit
-def entry_fresh(row, t, timeout):
-    """Both position and attitude heard, the older at most ``timeout`` s before ``t``."""
-    tp = row[NB_TPOS]
-    ta = row[NB_TATT]
+@jit(inline=True)
+def entry_fresh(table, e, t, timeout):
+    """Entry ``e``: position and attitude both heard, the older at most ``timeout`` s
+    before ``t``. (Entries are addressed as (table, row) rather than by a row view: a view
+    costs a reference count in compiled code, and a step reads dozens.)"""
+    tp = table[e, NB_TPOS]
+    ta = table[e, NB_TATT]
     if math.isnan(tp) or math.isnan(ta):
         return False
-    age = max(t - tp, t - ta, 0.0)
-    return age <= timeout
+    return t - tp <= timeout and t - ta <= timeout  # a future stamp (age < 0) is fresh
 
 
-@jit
-def entry_live(row, t, timeout):
-    return row[NB_PART] > 0.5 and entry_fresh(row, t, timeout)
+@jit(inline=True)
+def entry_live(table, e, t, timeout):
+    return table[e, NB_PART] > 0.5 and entry_fresh(table, e, t, timeout)
 
 
-@jit
-def entry_heard(row):
-    return not (math.isnan(row[NB_TPOS]) and math.isnan(row[NB_TATT]))
+@jit(inline=True)
+def entry_heard(table, e):
+    return not (math.isnan(table[e, NB_TPOS]) and math.isnan(table[e, NB_TATT]))
 
 
-@jit
-def dead_reckon(row, t, pose):
-    """Pose (x, y, z up, yaw) of an entry dead-reckoned to ``t`` into ``pose`` (4,)."""
-    dtp = max(t - row[NB_TPOS], 0.0)
-    dta = max(t - row[NB_TATT], 0.0)
-    pose[0] = row[NB_X] + row[NB_VX] * dtp
-    pose[1] = row[NB_Y] + row[NB_VY] * dtp
-    pose[2] = row[NB_Z] + row[NB_VZ] * dtp
-    pose[3] = law.wrap_pi(row[NB_YAW] + row[NB_YAWRATE] * dta)
+@jit(inline=True)
+def dead_reckon(table, e, t, pose):
+    """Pose (x, y, z up, yaw) of entry ``e`` dead-reckoned to ``t`` into ``pose`` (4,)."""
+    dtp = t - table[e, NB_TPOS]
+    dta = t - table[e, NB_TATT]
+    if dtp < 0.0:
+        dtp = 0.0
+    if dta < 0.0:
+        dta = 0.0
+    pose[0] = table[e, NB_X] + table[e, NB_VX] * dtp
+    pose[1] = table[e, NB_Y] + table[e, NB_VY] * dtp
+    pose[2] = table[e, NB_Z] + table[e, NB_VZ] * dtp
+    pose[3] = law.wrap_pi(table[e, NB_YAW] + table[e, NB_YAWRATE] * dta)
 
 
-@jit
+@jit(inline=True)
 def _lost(ids, table, lo, hi, j, t, timeout, flown_s):
     """Vehicle ``j`` is lost: tracked, not live, and heard before or overdue. A vehicle
     this one does not track is unknown, not lost (the contraction stops there)."""
     e = find_entry(ids, lo, hi, j)
     if e < 0:
         return False
-    row = table[e]
-    if entry_live(row, t, timeout):
+    if entry_live(table, e, t, timeout):
         return False
-    return entry_heard(row) or flown_s > timeout
+    return entry_heard(table, e) or flown_s > timeout
 
 
-@jit
+@jit(inline=True)
 def _contains(buf, a, b, v):
     for k in range(a, b):
         if buf[k] == v:
@@ -182,7 +193,8 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
     (repeatedly, never ``i`` itself): node contraction over the survivors. ``buf`` (3 cap,)
     int64 scratch holds the row, the lost vehicles seen and a work stack; at most ``cap``
     lost vehicles are contracted and a row that would outgrow ``cap`` keeps its first
-    ``cap`` members, so a step's work is bounded whatever the fleet size. Ascending order."""
+    ``cap`` members, so a step's work is bounded whatever the fleet size. Ascending order;
+    ``buf[cap:cap + n]`` holds the members' table rows (-1: not tracked)."""
     cap = buf.shape[0] // 3
     n = 0
     any_lost = False
@@ -230,18 +242,21 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
                 buf[m] = v
                 m += 1
         n = m
-    # ascending (insertion sort: rows are short)
-    for a in range(1, n):
-        v = buf[a]
-        b = a - 1
-        while b >= 0 and buf[b] > v:
-            buf[b + 1] = buf[b]
-            b -= 1
-        buf[b + 1] = v
+        # ascending (insertion sort: rows are short); a graph row is sorted already
+        for a in range(1, n):
+            v = buf[a]
+            b = a - 1
+            while b >= 0 and buf[b] > v:
+                buf[b + 1] = buf[b]
+                b -= 1
+            buf[b + 1] = v
+    # the table rows of the members, for the caller
+    for k in range(n):
+        buf[cap + k] = find_entry(ids, lo, hi, buf[k])
     return n
 
 
-@jit
+@jit(inline=True)
 def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     """The configured leader was heard fresh once and is not live now (never: not lost)."""
     if leader == i:
@@ -249,8 +264,7 @@ def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     e = find_entry(ids, lo, hi, leader)
     if e < 0:
         return False
-    row = table[e]
-    return row[NB_EVER] > 0.5 and not entry_live(row, t, timeout)
+    return table[e, NB_EVER] > 0.5 and not entry_live(table, e, t, timeout)
 
 
 @jit
@@ -266,7 +280,7 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
         mode[MD_FIRST_T] = t
     flown_s = t - mode[MD_FIRST_T]
     for e in range(lo, hi):
-        if table[e, NB_EVER] < 0.5 and entry_fresh(table[e], t, timeout):
+        if table[e, NB_EVER] < 0.5 and entry_fresh(table, e, t, timeout):
             table[e, NB_EVER] = 1.0
     leader_lost = _leader_lost(i, leader, ids, table, lo, hi, t, timeout)
     acting = leader
@@ -274,14 +288,14 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
         acting = i
         for e in range(lo, hi):
             j = ids[e]
-            if j != leader and j != i and j < acting and entry_live(table[e], t, timeout):
+            if j != leader and j != i and j < acting and entry_live(table, e, t, timeout):
                 acting = j
     mode[MD_ACTING] = acting
     reason = HOLD_NONE
     if flown_s > timeout:
         alone = True
         for e in range(lo, hi):
-            if ids[e] != i and entry_live(table[e], t, timeout):
+            if ids[e] != i and entry_live(table, e, t, timeout):
                 alone = False
                 break
         if alone and int(fp[FP_N]) > 1:
@@ -317,6 +331,8 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     acting = int(mode[MD_ACTING])
     flown_s = t - mode[MD_FIRST_T]
     n_row = contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, buf)
+    cap = buf.shape[0] // 3
+    live0 = 2 * cap  # the live members, after the contraction's scratch is done with
     own[0] = state[law.X]
     own[1] = state[law.Y]
     own[2] = state[law.Z]
@@ -324,18 +340,17 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     err[:] = 0.0
     n_live = 0
     for k in range(n_row):
-        e = find_entry(ids, lo, hi, buf[k])
-        if e >= 0 and entry_live(table[e], t, timeout):
+        e = buf[cap + k]
+        if e >= 0 and entry_live(table, e, t, timeout):
+            buf[live0 + n_live] = k
             n_live += 1
     mode[MD_NLIVE] = n_live
     if n_live > 0:
         w = fp[FP_GAIN] / n_live if fp[FP_NORM] > 0.5 else fp[FP_GAIN]
-        for k in range(n_row):
-            j = buf[k]
-            e = find_entry(ids, lo, hi, j)
-            if e >= 0 and entry_live(table[e], t, timeout):
-                dead_reckon(table[e], t, pose)
-                law.accumulate_pair_error(own, slots[i], pose, slots[j], w, err)
+        for m in range(n_live):
+            k = buf[live0 + m]
+            dead_reckon(table, buf[cap + k], t, pose)
+            law.accumulate_pair_error(own, slots[i], pose, slots[buf[k]], w, err)
     held = int(mode[MD_HOLD]) != HOLD_NONE
     if held:
         g = fp[FP_GAIN]
@@ -355,8 +370,8 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
         n_cm = 1
         for e in range(lo, hi):
             j = ids[e]
-            if j != i and j < n_fleet and entry_live(table[e], t, timeout):
-                dead_reckon(table[e], t, pose)
+            if j != i and j < n_fleet and entry_live(table, e, t, timeout):
+                dead_reckon(table, e, t, pose)
                 sx += pose[0] - slots[j, 0]
                 sy += pose[1] - slots[j, 1]
                 n_cm += 1

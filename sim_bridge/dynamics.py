@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from flightcore import law
 from flightcore._compile import jit
 
 MODEL_PAPER = 0
@@ -173,7 +174,7 @@ def rk4_step(model, s, u, vp, wind, dt, k1, k2, k3, k4, tmp, w):
     ground_contact(s, lift, weight)
 
 
-@jit
+@jit(inline=True)
 def _sincos_small(d):
     """(sin d, cos d) by Taylor series for |d| <= 0.25 (error below 1e-16), else libm."""
     if abs(d) > 0.25:
@@ -184,7 +185,7 @@ def _sincos_small(d):
     return s, c
 
 
-@jit
+@jit(inline=True)
 def paper_trig(s, trig):
     """trig <- (sin roll, cos roll, sin pitch, cos pitch) of state s, exactly."""
     trig[0] = math.sin(s[3])
@@ -193,7 +194,7 @@ def paper_trig(s, trig):
     trig[3] = math.cos(s[4])
 
 
-@jit
+@jit(inline=True)
 def rk4_step_paper(s, u, dt, trig):
     """One classical RK4 step of eqs (1)-(6), in closed form; ``trig`` carries the sines and
     cosines of roll and pitch from step to step (refresh with :func:`paper_trig`).
@@ -264,9 +265,9 @@ def failsafe_input(state, out):
     plane then holds it). Returns ``out``."""
     lim = FAILSAFE_TAU_MAX
     out[0] = FAILSAFE_THRUST_WEIGHTS
-    out[1] = min(lim, max(-lim, -FAILSAFE_KP * state[3] - FAILSAFE_KD * state[9]))
-    out[2] = min(lim, max(-lim, -FAILSAFE_KP * state[4] - FAILSAFE_KD * state[10]))
-    out[3] = min(lim, max(-lim, -FAILSAFE_KD * state[11]))
+    out[1] = law.clamp(-FAILSAFE_KP * state[3] - FAILSAFE_KD * state[9], -lim, lim)
+    out[2] = law.clamp(-FAILSAFE_KP * state[4] - FAILSAFE_KD * state[10], -lim, lim)
+    out[3] = law.clamp(-FAILSAFE_KD * state[11], -lim, lim)
     return out
 
 

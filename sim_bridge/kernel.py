@@ -97,7 +97,7 @@ def _uniform_nb(seed, stream, a, b):  # pragma: no cover - compiled
 uniform = jit(_uniform_nb) if JIT_ENABLED else _uniform_py
 
 
-@jit
+@jit(inline=True)
 def fault_flags(i, t, fptr, ft0, ft1, fkind):
     """Bits of the faults active on vehicle ``i`` at ``t`` (CSR of faults by vehicle)."""
     f = 0
@@ -107,7 +107,7 @@ def fault_flags(i, t, fptr, ft0, ft1, fkind):
     return f
 
 
-@jit
+@jit(inline=True)
 def _due(bc, k, t_ms, period_ms, offset_ms, slots_on):
     """The companion's broadcast schedule (``Companion._due``): True if message kind ``k``
     goes out at ``t_ms``; updates ``bc[k]`` (next due time, ms)."""
@@ -124,40 +124,24 @@ def _due(bc, k, t_ms, period_ms, offset_ms, slots_on):
     return True
 
 
-@jit
-def _reset_companion(r, i, wptr, table, mode, bc, leader):
-    """A lost companion: its table, mode and broadcast schedule start again when it is back."""
-    for e in range(wptr[i], wptr[i + 1]):
-        for c in range(step.NB_LEN):
-            table[r, e, c] = 0.0
-        table[r, e, step.NB_TPOS] = np.nan
-        table[r, e, step.NB_TATT] = np.nan
-        table[r, e, step.NB_PART] = 1.0
-    for c in range(step.MD_LEN):
-        mode[r, i, c] = 0.0
-    mode[r, i, step.MD_ACTING] = leader
-    mode[r, i, step.MD_FIRST_T] = np.nan
-    for c in range(BC_LEN):
-        bc[r, i, c] = BC_UNSET
-
-
-@jit
-def _write_pose(row, s, t, lpn, att):
+@jit(inline=True)
+def _write_pose(table, r, e, meas, j, t, lpn, att):
+    """Entry ``e`` of run ``r`` receives vehicle ``j``'s measured state, stamped ``t``."""
     if lpn:
-        row[step.NB_X] = s[0]
-        row[step.NB_Y] = s[1]
-        row[step.NB_Z] = s[2]
-        row[step.NB_VX] = s[6]
-        row[step.NB_VY] = s[7]
-        row[step.NB_VZ] = s[8]
-        row[step.NB_TPOS] = t
+        table[r, e, step.NB_X] = meas[r, j, 0]
+        table[r, e, step.NB_Y] = meas[r, j, 1]
+        table[r, e, step.NB_Z] = meas[r, j, 2]
+        table[r, e, step.NB_VX] = meas[r, j, 6]
+        table[r, e, step.NB_VY] = meas[r, j, 7]
+        table[r, e, step.NB_VZ] = meas[r, j, 8]
+        table[r, e, step.NB_TPOS] = t
     if att:
-        row[step.NB_YAW] = s[5]
-        row[step.NB_YAWRATE] = s[11]
-        row[step.NB_TATT] = t
+        table[r, e, step.NB_YAW] = meas[r, j, 5]
+        table[r, e, step.NB_YAWRATE] = meas[r, j, 11]
+        table[r, e, step.NB_TATT] = t
 
 
-@jit
+@jit(inline=True)
 def _frame_lost(rp, seed, ge, e, frame):
     """Per-link fate of one frame on entry ``e``'s link: Gilbert-Elliott chain stepped first
     (``ge`` its state, 1 = bad), then the independent draw. True if lost."""
@@ -175,6 +159,165 @@ def _frame_lost(rp, seed, ge, e, frame):
     if rp[RP_LOSS] > 0.0 and uniform(seed, _S_LOSS, e, frame) < rp[RP_LOSS]:
         lost = True
     return lost
+
+
+@jit
+def _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms, offsets_ms,
+           bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t):
+    """Phase 1 of a tick for vehicle ``i`` of run ``r``: its measured state, its true
+    position (the radio's range), and what its companion puts on the air this tick."""
+    for k in range(12):
+        meas[r, i, k] = states[r, i, k]
+        if noise.shape[0] > 0:
+            meas[r, i, k] += noise[tk, r, i, k]
+    for k in range(3):
+        pos0[r, i, k] = states[r, i, k]
+    if radio_on == 0:
+        return
+    bits = 0
+    flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
+    if not (flags & FAULT_COMPANION_LOST):
+        b = bc[r, i]
+        frame0 = gtick * FRAMES_PER_TICK
+        seed = seeds[r]
+        n_other = 0
+        for k in range(BC_LEN):
+            if _due(b, k, t_ms, periods_ms[r, k], offsets_ms[r, i, k], slots_on):
+                if k == BC_POS:
+                    n_fr = 2
+                elif k == BC_HEALTH:
+                    n_fr = HEALTH_FRAMES
+                else:
+                    n_fr = 1
+                counters[r, i, CNT_OFFERED] += n_fr
+                if flags & FAULT_RADIO_SILENT:
+                    continue
+                for f in range(n_fr):
+                    if uniform(seed, _S_ACCESS, i, frame0 + 2 * k + f) < pacc[r, i]:
+                        counters[r, i, CNT_ON_AIR] += 1
+                        if k == BC_POS:
+                            bits |= TX_LPN if f == 0 else TX_ATT
+                        elif k == BC_HB:
+                            bits |= TX_HB
+                        else:
+                            n_other += 1
+        bits |= n_other << TX_OTHER_SHIFT
+    tx[r, i] = bits
+
+
+@jit
+def _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx):
+    """Radio deliveries of this tick to vehicle ``i`` of run ``r``, stamped ``t``."""
+    seed = seeds[r]
+    rpr = rp[r]
+    frame0 = gtick * FRAMES_PER_TICK
+    ger = ge[r]
+    rng = rpr[RP_RANGE]
+    for e in range(wptr[i], wptr[i + 1]):
+        j = wids[e]
+        bits = tx[r, j]
+        if bits == 0:
+            continue
+        if rng > 0.0:
+            dx = pos0[r, i, 0] - pos0[r, j, 0]
+            dy = pos0[r, i, 1] - pos0[r, j, 1]
+            dz = pos0[r, i, 2] - pos0[r, j, 2]
+            if dx * dx + dy * dy + dz * dz > rng * rng:
+                continue
+        lpn = False
+        att = False
+        n_frames = 3 + (bits >> TX_OTHER_SHIFT)
+        for f in range(n_frames):
+            if f < 3 and bits & (1 << f) == 0:
+                continue
+            counters[r, i, CNT_IN_RANGE] += 1
+            if _frame_lost(rpr, seed, ger, e, frame0 + f):
+                continue
+            counters[r, i, CNT_DELIVERED] += 1
+            if f == 0:
+                lpn = True
+            elif f == 1:
+                att = True
+            elif f == 2:
+                table[r, e, step.NB_PART] = 1.0
+        if lpn or att:
+            _write_pose(table, r, e, meas, j, t, lpn, att)
+
+
+@jit
+def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
+         slots, indptr, indices, wptr, wids, table, mode, rowbuf, radio_on, rp, ge, seeds, counters, tx,
+         fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, scratch, small, wd_all):
+    """Phase 2 of a tick for vehicle ``i`` of run ``r`` (every vehicle's phase 1 is done):
+    the ideal link's deliveries, the law from its table (or a fault's inputs), the radio's
+    deliveries of this tick, then the physics of one control period."""
+    u = inputs[r, i]
+    flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
+    if radio_on == 0:
+        for e in range(wptr[i], wptr[i + 1]):
+            j = wids[e]
+            if fault_flags(j, t, fptr, ft0, ft1, fkind) & (FAULT_COMPANION_LOST | FAULT_RADIO_SILENT):
+                continue
+            _write_pose(table, r, e, meas, j, t, True, True)
+    if flags & FAULT_COMPANION_LOST:
+        dynamics.failsafe_input(states[r, i], u)
+    else:
+        step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
+                          indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
+                          mode[r, i], fp, p, u, rowbuf[idx],
+                          small[idx, 0], small[idx, 1], small[idx, 2])
+        if radio_on != 0:
+            _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx)
+    if flags & FAULT_MOTOR_OFF:
+        u[0] = 0.0
+        u[1] = 0.0
+        u[2] = 0.0
+        u[3] = 0.0
+    # physics: steps_per_tick RK4 steps with u held, sampling on the way
+    k1 = scratch[idx, 0]
+    k2 = scratch[idx, 1]
+    k3 = scratch[idx, 2]
+    k4 = scratch[idx, 3]
+    tmp = scratch[idx, 4]
+    w = small[idx, 3]
+    wd = wd_all[idx]
+    if wind.shape[0] > 0:
+        wd[0] = wind[tk, r, i, 0]
+        wd[1] = wind[tk, r, i, 1]
+        wd[2] = wind[tk, r, i, 2]
+    s = states[r, i]
+    trig = small[idx, 4]  # (sin, cos) of roll and pitch for the paper fast path
+    if model == dynamics.MODEL_PAPER:
+        dynamics.paper_trig(s, trig)
+    n_samples = out_states.shape[0]
+    g0 = gtick * steps_per_tick
+    nxt = ((g0 + out_every - 1) // out_every) * out_every  # next sampled step
+    for st in range(steps_per_tick):
+        gstep = g0 + st
+        if gstep == nxt:
+            nxt += out_every
+            smp = gstep // out_every - sample0
+            if 0 <= smp < n_samples:
+                for k in range(12):
+                    out_states[smp, r, i, k] = s[k]
+                for k in range(4):
+                    out_inputs[smp, r, i, k] = u[k]
+        if model == dynamics.MODEL_PAPER:
+            if not dynamics.rk4_step_paper(s, u, dt, trig):
+                dynamics.paper_trig(s, trig)
+        else:
+            dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
+
+
+@jit
+def _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs):
+    refs[0] = law.reference_at(t, ref_t, ref_x)
+    refs[1] = law.reference_at(t, ref_t, ref_y)
+    refs[2] = law.reference_at(t, ref_t, ref_z)
+    refs[3] = law.reference_at(t, ref_t, ref_yaw)
+
+
+RUNS_PARALLEL_MIN = 4  # this many runs or more: threads take whole runs (no per-tick barrier)
 
 
 @jit(parallel=True)
@@ -199,166 +342,46 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     :func:`flightcore.step.fleet_params`; out_every : physics steps between samples;
     sample0 : global index of out_states[0]; out_states (S, R, N, 12) / out_inputs
     (S, R, N, 4) receive samples.
+
+    Many runs (``RUNS_PARALLEL_MIN`` or more) are spread over the threads whole, each run
+    advancing all its ticks on one thread; otherwise the vehicles of every tick are, with
+    two barriers per tick (after every vehicle's phase 1, and at the end of the tick).
     """
     n_runs, n_veh = states.shape[0], states.shape[1]
     total = n_runs * n_veh
-    have_noise = noise.shape[0] > 0
-    have_wind = wind.shape[0] > 0
-    n_samples = out_states.shape[0]
-    leader = int(fp[step.FP_LEADER])
     scratch = np.zeros((total, 5, 12))
     small = np.zeros((total, 6, 4))
     wd_all = np.zeros((total, 3))
     tx = np.zeros((n_runs, n_veh), dtype=np.int64)
+    pos0 = np.zeros((n_runs, n_veh, 3))
+    if n_runs >= RUNS_PARALLEL_MIN:
+        for r in prange(n_runs):
+            refs = np.zeros(4)
+            for tk in range(n_ticks):
+                gtick = tick0 + tk
+                t = gtick * steps_per_tick * dt
+                t_ms = int(round(t * 1000.0))
+                _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
+                for i in range(n_veh):
+                    _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms,
+                           offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
+                for i in range(n_veh):
+                    _act(r, i, r * n_veh + i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                         steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
+                         rowbuf, radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
+                         out_every, sample0, out_states, out_inputs, scratch, small, wd_all)
+        return
     refs = np.zeros(4)
     for tk in range(n_ticks):
         gtick = tick0 + tk
         t = gtick * steps_per_tick * dt
         t_ms = int(round(t * 1000.0))
-        refs[0] = law.reference_at(t, ref_t, ref_x)
-        refs[1] = law.reference_at(t, ref_t, ref_y)
-        refs[2] = law.reference_at(t, ref_t, ref_z)
-        refs[3] = law.reference_at(t, ref_t, ref_yaw)
+        _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
         for idx in prange(total):
-            r = idx // n_veh
-            i = idx % n_veh
-            for k in range(12):
-                meas[r, i, k] = states[r, i, k]
-                if have_noise:
-                    meas[r, i, k] += noise[tk, r, i, k]
-        if radio_on == 0:
-            # the ideal link: every tracked state, as measured now
-            for idx in prange(total):
-                r = idx // n_veh
-                i = idx % n_veh
-                for e in range(wptr[i], wptr[i + 1]):
-                    j = wids[e]
-                    if fault_flags(j, t, fptr, ft0, ft1, fkind) & (FAULT_COMPANION_LOST | FAULT_RADIO_SILENT):
-                        continue
-                    _write_pose(table[r, e], meas[r, j], t, True, True)
-        # the law, from each vehicle's own table
+            _sense(idx // n_veh, idx % n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on,
+                   periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
         for idx in prange(total):
-            r = idx // n_veh
-            i = idx % n_veh
-            u = inputs[r, i]
-            flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
-            if flags & FAULT_COMPANION_LOST:
-                _reset_companion(r, i, wptr, table, mode, bc, leader)
-                dynamics.failsafe_input(states[r, i], u)
-            else:
-                step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
-                                  indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
-                                  mode[r, i], fp, p, u, rowbuf[idx],
-                                  small[idx, 0], small[idx, 1], small[idx, 2])
-            if flags & FAULT_MOTOR_OFF:
-                u[0] = 0.0
-                u[1] = 0.0
-                u[2] = 0.0
-                u[3] = 0.0
-        if radio_on != 0:
-            # what each companion puts on the air this tick
-            for idx in prange(total):
-                r = idx // n_veh
-                j = idx % n_veh
-                bits = 0
-                flags = fault_flags(j, t, fptr, ft0, ft1, fkind)
-                if not (flags & FAULT_COMPANION_LOST):
-                    b = bc[r, j]
-                    frame0 = gtick * FRAMES_PER_TICK
-                    seed = seeds[r]
-                    n_other = 0
-                    for k in range(BC_LEN):
-                        if _due(b, k, t_ms, periods_ms[r, k], offsets_ms[r, j, k], slots_on):
-                            if k == BC_POS:
-                                n_fr = 2
-                            elif k == BC_HEALTH:
-                                n_fr = HEALTH_FRAMES
-                            else:
-                                n_fr = 1
-                            counters[r, j, CNT_OFFERED] += n_fr
-                            if flags & FAULT_RADIO_SILENT:
-                                continue
-                            for f in range(n_fr):
-                                if uniform(seed, _S_ACCESS, j, frame0 + 2 * k + f) < pacc[r, j]:
-                                    counters[r, j, CNT_ON_AIR] += 1
-                                    if k == BC_POS:
-                                        bits |= TX_LPN if f == 0 else TX_ATT
-                                    elif k == BC_HB:
-                                        bits |= TX_HB
-                                    else:
-                                        n_other += 1
-                    bits |= n_other << TX_OTHER_SHIFT
-                tx[r, j] = bits
-            # ... and what each receiver gets of it
-            for idx in prange(total):
-                r = idx // n_veh
-                i = idx % n_veh
-                if fault_flags(i, t, fptr, ft0, ft1, fkind) & FAULT_COMPANION_LOST:
-                    continue
-                seed = seeds[r]
-                rpr = rp[r]
-                frame0 = gtick * FRAMES_PER_TICK
-                ger = ge[r]
-                for e in range(wptr[i], wptr[i + 1]):
-                    j = wids[e]
-                    bits = tx[r, j]
-                    if bits == 0:
-                        continue
-                    if rpr[RP_RANGE] > 0.0:
-                        dx = states[r, i, 0] - states[r, j, 0]
-                        dy = states[r, i, 1] - states[r, j, 1]
-                        dz = states[r, i, 2] - states[r, j, 2]
-                        if dx * dx + dy * dy + dz * dz > rpr[RP_RANGE] * rpr[RP_RANGE]:
-                            continue
-                    lpn = False
-                    att = False
-                    n_frames = 3 + (bits >> TX_OTHER_SHIFT)
-                    for f in range(n_frames):
-                        if f < 3 and bits & (1 << f) == 0:
-                            continue
-                        counters[r, i, CNT_IN_RANGE] += 1
-                        if _frame_lost(rpr, seed, ger, e, frame0 + f):
-                            continue
-                        counters[r, i, CNT_DELIVERED] += 1
-                        if f == 0:
-                            lpn = True
-                        elif f == 1:
-                            att = True
-                        elif f == 2:
-                            table[r, e, step.NB_PART] = 1.0
-                    if lpn or att:
-                        _write_pose(table[r, e], meas[r, j], t, lpn, att)
-        # physics
-        for idx in prange(total):
-            r = idx // n_veh
-            i = idx % n_veh
-            k1 = scratch[idx, 0]
-            k2 = scratch[idx, 1]
-            k3 = scratch[idx, 2]
-            k4 = scratch[idx, 3]
-            tmp = scratch[idx, 4]
-            w = small[idx, 3]
-            wd = wd_all[idx]
-            if have_wind:
-                wd[0] = wind[tk, r, i, 0]
-                wd[1] = wind[tk, r, i, 1]
-                wd[2] = wind[tk, r, i, 2]
-            s = states[r, i]
-            u = inputs[r, i]
-            trig = small[idx, 4]  # (sin, cos) of roll and pitch for the paper fast path
-            if model == dynamics.MODEL_PAPER:
-                dynamics.paper_trig(s, trig)
-            for st in range(steps_per_tick):
-                gstep = gtick * steps_per_tick + st
-                if gstep % out_every == 0:
-                    smp = gstep // out_every - sample0
-                    if 0 <= smp < n_samples:
-                        for k in range(12):
-                            out_states[smp, r, i, k] = s[k]
-                        for k in range(4):
-                            out_inputs[smp, r, i, k] = u[k]
-                if model == dynamics.MODEL_PAPER:
-                    if not dynamics.rk4_step_paper(s, u, dt, trig):
-                        dynamics.paper_trig(s, trig)
-                else:
-                    dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
+            _act(idx // n_veh, idx % n_veh, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                 steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode, rowbuf,
+                 radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
+                 out_states, out_inputs, scratch, small, wd_all)
