@@ -27,16 +27,27 @@ class Graph:
     def __post_init__(self):
         if self.n < 1:
             raise ConfigError(f"vehicles.count={self.n} must be at least 1")
-        seen = set()
-        for i, j in self.edges:
-            if not (0 <= i < self.n and 0 <= j < self.n):
-                raise ConfigError(
-                    f"topology edge ({i + 1}, {j + 1}) names a vehicle outside 1..{self.n}")
-            if i == j:
-                raise ConfigError(f"topology edge ({i + 1}, {j + 1}) is a self-loop")
-            if (i, j) in seen:
-                raise ConfigError(f"topology edge ({i + 1}, {j + 1}) is listed twice")
-            seen.add((i, j))
+        if not self.edges:
+            return
+        # vectorised (10^5 edges in milliseconds); reports the first bad edge in list order
+        e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+        i, j = e[:, 0], e[:, 1]
+        outside = (i < 0) | (i >= self.n) | (j < 0) | (j >= self.n)
+        loop = i == j
+        code = i * self.n + j
+        order = np.argsort(code, kind="stable")
+        repeat = np.zeros(len(e), dtype=bool)
+        repeat[order[1:][code[order][1:] == code[order][:-1]]] = True
+        bad = outside | loop | repeat
+        if not bad.any():
+            return
+        k = int(np.argmax(bad))
+        a, b = int(i[k]) + 1, int(j[k]) + 1
+        if outside[k]:
+            raise ConfigError(f"topology edge ({a}, {b}) names a vehicle outside 1..{self.n}")
+        if loop[k]:
+            raise ConfigError(f"topology edge ({a}, {b}) is a self-loop")
+        raise ConfigError(f"topology edge ({a}, {b}) is listed twice")
 
     def adjacency(self) -> np.ndarray:
         """(n, n) 0/1 matrix, A[i, j] = 1 when i hears j."""
@@ -82,18 +93,20 @@ class Graph:
 
     def reaches_all_from(self, root: int) -> list[int]:
         """Vehicles that information from ``root`` never reaches (empty when all are reached)."""
-        heard_by: dict[int, list[int]] = {k: [] for k in range(self.n)}
-        for i, j in self.edges:
-            heard_by[j].append(i)
-        seen = {root}
+        e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+        order = np.argsort(e[:, 1], kind="stable")  # group listeners i by the vehicle j they hear
+        listeners = e[order, 0].tolist()
+        start = np.searchsorted(e[order, 1], np.arange(self.n + 1)).tolist()
+        seen = bytearray(self.n)
+        seen[root] = 1
         stack = [root]
         while stack:
             v = stack.pop()
-            for w in heard_by[v]:
-                if w not in seen:
-                    seen.add(w)
+            for w in listeners[start[v]:start[v + 1]]:
+                if not seen[w]:
+                    seen[w] = 1
                     stack.append(w)
-        return [k for k in range(self.n) if k not in seen]
+        return [k for k in range(self.n) if not seen[k]] if seen.count(0) else []
 
 
 def make_topology(kind: str, n: int, edges=None, undirected: bool = False, leader: int = 0) -> Graph:
@@ -159,13 +172,16 @@ def mode_polynomial_roots(lam: complex) -> np.ndarray:
 
 
 def mode_max_real_parts(lams) -> np.ndarray:
-    """Largest root real part of s^4+4s^3+6s^2+4s+lambda for each lambda (vectorised)."""
+    """Largest root real part of s^4+4s^3+6s^2+4s+lambda for each lambda (vectorised).
+
+    The polynomial is (s + 1)^4 - (1 - lambda), so its roots are -1 + (1 - lambda)^(1/4)
+    i^k and the largest real part is -1 + |1 - lambda|^(1/4) cos(arg(1 - lambda) / 4),
+    evaluated as expm1(x) cos y - 2 sin^2(y / 2) to keep small lambdas precise: O(N)."""
     lams = np.asarray(lams, dtype=complex).ravel()
-    comp = np.zeros((lams.size, 4, 4), dtype=complex)
-    comp[:, 0, 0:3] = [-4.0, -6.0, -4.0]
-    comp[:, 0, 3] = -lams
-    comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
-    return np.linalg.eigvals(comp).real.max(axis=1)
+    with np.errstate(divide="ignore"):
+        x = 0.125 * np.log1p(np.abs(lams) ** 2 - 2.0 * lams.real)  # log |1 - lambda| / 4
+    y = 0.25 * np.angle(1.0 - lams)
+    return np.expm1(x) * np.cos(y) - 2.0 * np.sin(0.5 * y) ** 2
 
 
 def is_balanced_kind(kind: str, normalise: bool) -> bool:

@@ -149,32 +149,20 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
 
 
 def check_separation(slots: np.ndarray, min_separation_m: float) -> None:
-    """Refuse slots closer than ``min_separation_m`` in the horizontal plane.
-
-    Hashes slots into cells of the separation's size, so only neighbouring cells are
-    compared: linear in the number of vehicles."""
+    """Refuse slots closer than ``min_separation_m`` in the horizontal plane, naming the
+    closest pair: every pair for small fleets, else a k-d tree's nearest neighbours
+    (:func:`flightcore.metrics.min_separation`), O(N log N)."""
     n = slots.shape[0]
     if n < 2 or min_separation_m <= 0:
         return
-    xy = slots[:, :2]
-    cells: dict[tuple[int, int], list[int]] = {}
-    keys = np.floor(xy / min_separation_m).astype(np.int64)
-    for idx, (cx, cy) in enumerate(keys.tolist()):
-        cells.setdefault((cx, cy), []).append(idx)
-    for (cx, cy), members in cells.items():
-        near = [j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in cells.get((cx + dx, cy + dy), ())]
-        near_arr = np.asarray(near)
-        for a in members:
-            others = near_arr[near_arr > a]
-            if others.size == 0:
-                continue
-            d = np.hypot(*(xy[others] - xy[a]).T)
-            k = int(np.argmin(d))
-            if d[k] < min_separation_m:
-                b = int(others[k])
-                raise SeparationError(
-                    f"formation slots of vehicles {a + 1} and {b + 1} are {d[k]:.3f} m apart, closer than "
-                    f"formation.min_separation={min_separation_m:g} m")
+    from .metrics import min_separation
+
+    d, a, b = (float(v[0]) if k == 0 else int(v[0])
+               for k, v in enumerate(min_separation(np.asarray(slots, dtype=float)[None, :, :2])))
+    if d < min_separation_m:
+        raise SeparationError(
+            f"formation slots of vehicles {a + 1} and {b + 1} are {d:.3f} m apart, closer than "
+            f"formation.min_separation={min_separation_m:g} m")
 
 
 def paper_cyclic_offsets(radius_m: float = 1.0) -> list[dict]:

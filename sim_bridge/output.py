@@ -13,19 +13,22 @@ from pathlib import Path
 
 import numpy as np
 
-from flightcore import metrics
 from flightcore.scenario import Mission
+
+from . import csvfast, runmetrics
 
 TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz")
 INPUT_COLUMNS = ("t", "vehicle", "thrust", "tau_roll", "tau_pitch", "tau_yaw", "u1x", "u1y")
 
 
 def _write_csv(path: Path, header, rows: np.ndarray) -> None:
+    """Header, then ``rows`` as np.savetxt(fmt=["%.4f", "%d", "%.6g", ...]) writes them
+    (the same bytes, formatted in compiled code: :mod:`sim_bridge.csvfast`)."""
     fmt = ["%.4f", "%d"] + ["%.6g"] * (rows.shape[1] - 2)
     tmp = path.with_suffix(path.suffix + ".part")
-    with open(tmp, "w") as fh:
-        fh.write(",".join(header) + "\n")
-        np.savetxt(fh, rows, fmt=fmt, delimiter=",")
+    with open(tmp, "wb") as fh:
+        fh.write((",".join(header) + "\n").encode("ascii"))
+        csvfast.write_rows(fh, rows, fmt)
     tmp.replace(path)
 
 
@@ -126,27 +129,8 @@ def input_rows(t, inputs, u1, leader) -> np.ndarray:
 def checkpoints(mission: Mission, t: np.ndarray, states: np.ndarray) -> list[dict]:
     """Formation and CM errors just before each reference change and at the end (run 0).
 
-    states : (S, N, 12)."""
-    times = [float(x) for x in mission.ref_t[1:]] + [float(t[-1])]
-    out = []
-    for k, tc in enumerate(times):
-        i = int(np.searchsorted(t, tc - 1e-9, side="right")) - 1
-        i = max(0, min(i, len(t) - 1))
-        ref_k = int(np.searchsorted(mission.ref_t, t[i], side="right")) - 1
-        pos = states[i, :, 0:2]
-        cm = metrics.centre_of_mass(pos)
-        ref = np.array([mission.ref_x[ref_k], mission.ref_y[ref_k]])
-        out.append({
-            "t": float(t[i]),
-            "cm": cm.tolist(),
-            "cm_reference": ref.tolist(),
-            "cm_error_m": float(np.hypot(*(cm - ref))),
-            "distance_error_m": float(metrics.distance_error(pos, mission.slots[:, :2])),
-            "slot_error_m": float(metrics.slot_error(pos, mission.slots[:, :2])),
-            "altitude_error_m": float(np.abs(states[i, :, 2] - mission.ref_z[ref_k]
-                                             - mission.slots[:, 2]).max()),
-        })
-    return out
+    states : (S, N, 12). See :func:`sim_bridge.runmetrics.checkpoints`."""
+    return runmetrics.checkpoints(mission, t, states, runmetrics.mission_pairs(mission))
 
 
 def summary(result, extra: dict | None = None) -> dict:
@@ -155,6 +139,7 @@ def summary(result, extra: dict | None = None) -> dict:
     st = result.states[:, 0]
     u = result.inputs[:, 0]
     law = m.law
+    ev = runmetrics.evaluate(m, result.t, st, u)
     return {
         "scenario": sc.name,
         "description": sc.description,
@@ -178,7 +163,7 @@ def summary(result, extra: dict | None = None) -> dict:
                        "torque_bound_pitch": law.longitudinal.torque_bound,
                        "torque_bound_roll": law.lateral.torque_bound,
                        "cm_gain_k": law.cm_gain_k, "cm_saturation": law.cm_saturation},
-        "checkpoints": checkpoints(m, result.t, st),
+        "checkpoints": ev["checkpoints"],
         "max_abs_roll_rad": float(np.abs(st[..., 3]).max()),
         "max_abs_pitch_rad": float(np.abs(st[..., 4]).max()),
         "max_abs_tau_roll": float(np.abs(u[..., 1]).max()),
@@ -188,6 +173,7 @@ def summary(result, extra: dict | None = None) -> dict:
         "wall_time_s": result.wall_s,
         "vehicle_steps": result.vehicle_steps,
         "vehicle_steps_per_s": result.vehicle_steps / result.wall_s if result.wall_s > 0 else math.inf,
+        **runmetrics.summary_fields(ev),
         **(extra or {}),
     }
 
@@ -202,6 +188,29 @@ def write_run(out_dir: Path, result, extra: dict | None = None) -> dict:
                input_rows(result.t, result.inputs[:, 0], result.u1[:, 0], m.leader))
     summ = summary(result, extra)
     tmp = out_dir / "summary.json.part"
-    tmp.write_text(json.dumps(summ, indent=2))
+    tmp.write_text(dumps_summary(summ))
     tmp.replace(out_dir / "summary.json")
     return summ
+
+
+LONG_LIST = 1000  # entries; longer lists are written on one line by the C encoder
+
+
+def dumps_summary(summ: dict) -> str:
+    """``json.dumps(summ, indent=2)``, except that lists longer than ``LONG_LIST`` (slots,
+    edges of a large fleet) sit on one line: indented output goes through the pure-Python
+    encoder, 0.4 s for 10,000 vehicles; the parsed document is the same."""
+    long: list[str] = []
+
+    def strip(v):
+        if isinstance(v, dict):
+            return {k: strip(x) for k, x in v.items()}
+        if isinstance(v, list) and len(v) > LONG_LIST:
+            long.append(json.dumps(v))
+            return f"\0LONG{len(long) - 1}\0"
+        return v
+
+    text = json.dumps(strip(summ), indent=2)
+    for k, blob in enumerate(long):
+        text = text.replace(f'"\\u0000LONG{k}\\u0000"', blob, 1)
+    return text
