@@ -80,7 +80,12 @@ def cmd_plot(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Sub-commands that need neither the SITL bridge nor pymavlink: main() leaves serve and
+# launcher out of the parser for them (their imports cost ~0.3 s of a batch run's start).
+LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
+
+
+def build_parser(light: bool = False) -> argparse.ArgumentParser:
     ap = _Parser(prog="sim-bridge", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -101,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
     sc.set_defaults(func=cmd_scenarios)
 
+    if light:
+        return ap
     from . import launcher, serve
 
     s = sub.add_parser("serve", help="play every vehicle's flight controller for companion processes "
@@ -127,7 +134,8 @@ def cmd_scenarios(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(light=bool(argv) and argv[0] in LIGHT_COMMANDS).parse_args(argv)
     return args.func(args)
 
 
