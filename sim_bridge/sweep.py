@@ -1,0 +1,272 @@
+"""Parameter sweeps: a grid of scenario keys x seeds, one row of metrics per run.
+
+A sweep spec is a TOML file (docs/sweeps.md)::
+
+    scenario = "paper-cyclic"        # built-in name or scenario file (relative to the spec)
+    seeds = 8                        # seeds 0..7 (or a list of seeds)
+    [set]                            # fixed overrides, any --set key
+    duration = 60.0
+    [grid]                           # dotted keys -> lists; every combination is run
+    "radio.loss" = [0, 0.1, 0.3]
+    "topology.kind" = ["chain", "cyclic"]
+
+:func:`load_spec` checks the spec, :func:`plan` expands and validates every grid point's
+scenario (before anything runs) and groups the runs into tasks, :func:`run_task` runs one
+task (locally or on a Dask worker, :mod:`sim_bridge.sweep_exec`), and
+:mod:`sim_bridge.sweep_io` writes runs.csv and sweep.json.
+
+**Groups.** Runs whose resolved Missions differ only in their seed, ``[radio]``,
+``[noise]`` and ``[wind]`` settings (:func:`group_key`) share a mission structure: the same
+fleet, slots, graph, law, dynamics, time steps, duration and references. A task holds runs
+of one group, and :func:`simulate_group` simulates them together: today one
+``batch.simulate`` per run; a batched kernel can replace its body, one call for the
+whole group, under the contract that each run's randomness depends only on its own seed
+(so rows do not depend on how runs are split into tasks or which worker runs them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flightcore.config import deep_merge, set_dotted
+from flightcore.errors import ConfigError, FormationError
+
+SPEC_KEYS = ("scenario", "seeds", "set", "grid")
+RESERVED_KEYS = {"sim.seed": "each run's seed comes from the spec's seeds",
+                 "sim.runs": "a sweep run is one run; use seeds for repeats"}
+MAX_SEEDS = 100_000
+MAX_RUNS = 1_000_000
+MAX_TASK_RUNS = 64  # runs of one group per task (a batched kernel may want more)
+
+
+class SpecError(ConfigError):
+    """A bad sweep spec; the message names the key. The CLI exits 2."""
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A checked sweep spec. ``fixed`` and ``grid`` keep the file's key order."""
+
+    scenario: str
+    seeds: tuple[int, ...]
+    fixed: tuple[tuple[str, Any], ...] = ()
+    grid: tuple[tuple[str, tuple], ...] = ()
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _ in self.grid)
+
+    def points(self) -> list[tuple]:
+        """Every combination of grid values, the first key varying slowest."""
+        return list(itertools.product(*(v for _, v in self.grid)))
+
+    def as_dict(self) -> dict:
+        return {"scenario": self.scenario, "seeds": list(self.seeds), "set": dict(self.fixed),
+                "grid": {k: list(v) for k, v in self.grid}}
+
+
+def _flatten(table: dict, prefix: str, leaf) -> list[tuple[str, Any]]:
+    """Nested tables -> dotted keys ("radio.loss" quoted or radio.loss as a sub-table)."""
+    out = []
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict) and not leaf(v):
+            out.extend(_flatten(v, key, leaf))
+        else:
+            out.append((key, v))
+    return out
+
+
+def _check_key(section: str, key: str) -> None:
+    if key in RESERVED_KEYS:
+        raise SpecError(f"[{section}] {key}: not allowed in a sweep ({RESERVED_KEYS[key]})")
+    if not all(key.split(".")):
+        raise SpecError(f"[{section}] key {key!r} is not a dotted name like formation.radius")
+
+
+def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
+    """Check a parsed spec; raise :class:`SpecError` naming the bad key or value."""
+    unknown = [k for k in table if k not in SPEC_KEYS]
+    if unknown:
+        raise SpecError(f"unknown sweep spec key(s) {', '.join(unknown)}; accepted: {', '.join(SPEC_KEYS)}")
+    scen = table.get("scenario")
+    if not isinstance(scen, str) or not scen:
+        raise SpecError(f"scenario={scen!r} must name a built-in scenario or a scenario file")
+    if base_dir is not None and (base_dir / scen).is_file():
+        scen = str(base_dir / scen)
+    seeds = table.get("seeds", 1)
+    if isinstance(seeds, bool) or not isinstance(seeds, (int, list)):
+        raise SpecError(f"seeds={seeds!r} must be a number of seeds or a list of seeds")
+    if isinstance(seeds, int):
+        if not 1 <= seeds <= MAX_SEEDS:
+            raise SpecError(f"seeds={seeds} must be in 1..{MAX_SEEDS}")
+        seeds = list(range(seeds))
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds) \
+            or len(set(seeds)) != len(seeds):
+        raise SpecError(f"seeds={seeds!r} must be a non-empty list of distinct non-negative integers")
+    for section in ("set", "grid"):
+        if not isinstance(table.get(section, {}), dict):
+            raise SpecError(f"[{section}] must be a table of dotted keys, got {table[section]!r}")
+    fixed = _flatten(table.get("set", {}), "", leaf=lambda v: False)
+    grid = _flatten(table.get("grid", {}), "", leaf=lambda v: False)
+    for k, _ in fixed:
+        _check_key("set", k)
+    for k, v in grid:
+        _check_key("grid", k)
+        if not isinstance(v, list):
+            raise SpecError(f"[grid] {k} = {v!r} must be a list of values, e.g. {k} = [{v!r}]")
+        if not v:
+            raise SpecError(f"[grid] {k} is an empty list; give at least one value")
+        if len({json.dumps(x, sort_keys=True) for x in v}) != len(v):
+            raise SpecError(f"[grid] {k} = {v!r} lists a value twice")
+    both = sorted({k for k, _ in fixed} & {k for k, _ in grid})
+    if both:
+        raise SpecError(f"key(s) {', '.join(both)} are both in [set] and in [grid]")
+    n_runs = len(seeds) * math.prod(len(v) for _, v in grid)
+    if n_runs > MAX_RUNS:
+        raise SpecError(f"the grid x seeds is {n_runs} runs, more than {MAX_RUNS}")
+    return SweepSpec(scen, tuple(seeds), tuple(fixed), tuple((k, tuple(v)) for k, v in grid))
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"sweep spec {str(path)!r} does not exist")
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"sweep spec {path} is not valid TOML: {exc}") from exc
+    return spec_from_table(table, path.parent)
+
+
+# ------------------------------------------------------------------ scenarios of a point
+
+def point_table(raw: dict, spec: SweepSpec, values: tuple) -> dict:
+    """The raw scenario table of one grid point: base, then [set], then the grid values."""
+    table = deep_merge(raw, {})
+    for key, value in list(spec.fixed) + list(zip(spec.keys, values)):
+        set_dotted(table, key, value)
+    return table
+
+
+def point_scenario(raw: dict, spec: SweepSpec, values: tuple):
+    from flightcore import scenario as scen
+
+    return scen.from_table(point_table(raw, spec, values))
+
+
+def check_scenario(sc) -> None:
+    """What ``sim-bridge batch`` and ``up`` refuse: the scenario checks, the radio section."""
+    from .radio import RadioConfig, RadioError
+
+    sc.resolve()
+    try:
+        RadioConfig.from_dict(sc.radio)
+    except (RadioError, TypeError) as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def group_key(sc) -> str:
+    """Canonical text of a scenario without the settings a batched kernel varies per run
+    (seed, radio, noise, wind, and the name): equal keys share a mission structure."""
+    from flightcore.scenario import NoiseConfig, WindConfig
+
+    base = dataclasses.replace(sc, name="", description="", radio={}, noise=NoiseConfig(),
+                               wind=WindConfig(), sim=dataclasses.replace(sc.sim, seed=0))
+    return json.dumps(dataclasses.asdict(base), sort_keys=True, default=repr)
+
+
+def _label(keys, values) -> str:
+    return ", ".join(f"{k}={json.dumps(v)}" for k, v in zip(keys, values)) or "(no grid)"
+
+
+@dataclass(frozen=True)
+class Task:
+    """Runs of one group: ``runs`` are (row index, grid point index, seed)."""
+
+    group: int
+    runs: tuple[tuple[int, int, int], ...]
+
+
+@dataclass(frozen=True)
+class Plan:
+    spec: SweepSpec
+    raw: dict                  # the scenario's raw table (sent to workers: no file access there)
+    points: list[tuple]        # grid values per point
+    rows: list[tuple[int, int]]  # (point index, seed) per row, in output order
+    groups: list[list[int]]    # point indices per group
+    tasks: list[Task]
+    validate_s: float
+
+
+def plan(spec: SweepSpec, workers: int = 1) -> Plan:
+    """Expand the grid, check every point's scenario (raising :class:`SpecError` naming the
+    point and the key), group the points and split the runs into tasks."""
+    from flightcore import scenario as scen
+
+    t0 = time.perf_counter()
+    try:
+        raw = scen.raw_table(spec.scenario)
+    except ConfigError as exc:
+        raise SpecError(f"scenario: {exc}") from exc
+    points = spec.points()
+    keys: dict[str, int] = {}
+    point_group = []
+    for p, values in enumerate(points):
+        try:
+            sc = point_scenario(raw, spec, values)
+            check_scenario(sc)
+        except (ConfigError, FormationError) as exc:
+            raise SpecError(f"grid point {_label(spec.keys, values)}: {exc}") from exc
+        point_group.append(keys.setdefault(group_key(sc), len(keys)))
+    groups = [[p for p, g in enumerate(point_group) if g == k] for k in range(len(keys))]
+    rows = [(p, s) for p in range(len(points)) for s in spec.seeds]
+    per_group: list[list[tuple[int, int, int]]] = [[] for _ in groups]
+    for r, (p, s) in enumerate(rows):
+        per_group[point_group[p]].append((r, p, s))
+    size = max(1, min(MAX_TASK_RUNS, math.ceil(len(rows) / max(1, 2 * workers))))
+    tasks = [Task(g, tuple(runs[a:a + size])) for g, runs in enumerate(per_group)
+             for a in range(0, len(runs), size)]
+    return Plan(spec, raw, points, rows, groups, tasks, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------ running
+
+def simulate_group(missions: list, seeds: list[int]) -> list[dict]:
+    """Simulate runs that share a mission structure (see the module docstring) and return
+    each run's metrics (:data:`sim_bridge.runmetrics.DEFINITIONS`), in order.
+
+    missions[k] is run k's resolved Mission (only seed, radio, noise and wind may differ
+    between them), seeds[k] its seed. Today: one ``batch.simulate(mission, seed=s)`` per
+    run; a batched kernel may replace this body with one call for the group, as long as
+    each run's randomness depends only on its own seed."""
+    from . import batch, runmetrics
+
+    out = []
+    for m, s in zip(missions, seeds, strict=True):
+        r = batch.simulate(m, seed=s, runs=1)
+        out.append(runmetrics.evaluate(m, r.t, r.states[:, 0], r.inputs[:, 0])["scalars"])
+    return out
+
+
+def run_task(raw: dict, spec: SweepSpec, points: list[tuple], task: Task,
+             numba_threads: int | None = None) -> tuple[list[tuple[int, dict]], float]:
+    """Run one task: ([(row index, metrics), ...], wall seconds). Picklable for Dask."""
+    from flightcore._compile import threads
+
+    t0 = time.perf_counter()
+    missions = {}
+    for _, p, _ in task.runs:
+        if p not in missions:
+            missions[p] = point_scenario(raw, spec, points[p]).resolve()
+    with threads(numba_threads):
+        res = simulate_group([missions[p] for _, p, _ in task.runs], [s for _, _, s in task.runs])
+    return [(r, m) for (r, _, _), m in zip(task.runs, res)], time.perf_counter() - t0

@@ -1,0 +1,109 @@
+"""A sweep directory: runs.csv (one row per run) and sweep.json (spec, grid, versions, timing).
+
+runs.csv columns: one per swept key, named by the key (``radio.loss``), then ``seed``,
+then the metrics of :data:`sim_bridge.runmetrics.DEFINITIONS` in that order (a
+``distance_error_at_<T>s`` column per reference change inside the runs). Numbers are
+written with ``repr`` (they read back exactly), booleans as true/false, lists and tables
+as JSON, a metric a run does not have as an empty cell.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import platform
+import re
+from importlib import metadata
+from pathlib import Path
+
+from . import runmetrics
+from .sweep import Plan
+
+RUNS_FILE = "runs.csv"
+SWEEP_FILE = "sweep.json"
+_AT = re.compile(r"^distance_error_at_(.+)s$")
+
+
+def metric_columns(rows: list[dict]) -> list[str]:
+    """Metric names present in ``rows``, in DEFINITIONS order, checkpoints by time."""
+    present = {k for r in rows for k in r}
+    at = sorted((k for k in present if _AT.match(k)), key=lambda k: float(_AT.match(k).group(1)))
+    out = []
+    for k in runmetrics.DEFINITIONS:
+        if k == "distance_error_at_<T>s":
+            out.extend(at)
+        elif k in present:
+            out.append(k)
+    return out + sorted(present - set(out))
+
+
+def cell(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, (int, str)):
+        return str(v)
+    return json.dumps(v)
+
+
+def runs_csv(plan: Plan, metrics: list[dict]) -> str:
+    cols = metric_columns(metrics)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*plan.spec.keys, "seed", *cols])
+    for (p, seed), m in zip(plan.rows, metrics):
+        w.writerow([*(cell(v) for v in plan.points[p]), seed, *(cell(m.get(c)) for c in cols)])
+    return buf.getvalue()
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for dist in ("quadformation", "numpy", "numba", "scipy", "dask", "distributed"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def _atomic(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".part")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec_path: str | None) -> dict:
+    """Write runs.csv and sweep.json into ``out_dir``; return the sweep.json content."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cols = metric_columns(metrics)
+    doc = {
+        "spec_file": spec_path,
+        "spec": plan.spec.as_dict(),
+        "scenario": plan.spec.scenario,
+        "grid": {k: list(v) for k, v in plan.spec.grid},
+        "seeds": list(plan.spec.seeds),
+        "n_points": len(plan.points),
+        "n_runs": len(plan.rows),
+        "groups": [{"points": len(g), "runs": len(g) * len(plan.spec.seeds)} for g in plan.groups],
+        "columns": [*plan.spec.keys, "seed", *cols],
+        "metrics": {c: runmetrics.DEFINITIONS.get(c, runmetrics.DEFINITIONS["distance_error_at_<T>s"])
+                    for c in cols},
+        "versions": versions(),
+        **info,
+    }
+    _atomic(out_dir / RUNS_FILE, runs_csv(plan, metrics))
+    _atomic(out_dir / SWEEP_FILE, json.dumps(doc, indent=2))
+    return doc
+
+
+def read_runs(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as fh:
+        r = csv.reader(fh)
+        header = next(r, None)
+        return header or [], [row for row in r]

@@ -1,0 +1,197 @@
+"""Metrics that scale: the pair sets, the k-d tree and the closed forms against brute force,
+and no N x N temporaries for large fleets."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from flightcore import graphs, metrics, scenario, shapes
+from flightcore.errors import ConfigError, SeparationError
+from sim_bridge import runmetrics
+
+
+def brute_distance_error(pos, slots, pairs=None):
+    """The pre-scaling definition: every pair of the N x N matrices (or the given pairs)."""
+    n = pos.shape[-2]
+    i, j = np.triu_indices(n, 1) if pairs is None else (pairs.i, pairs.j)
+    err = metrics.pairwise_distances(pos)[..., i, j] - metrics.pairwise_distances(slots)[i, j]
+    return np.abs(err).max(axis=-1)
+
+
+def brute_min_separation(p):
+    d = metrics.pairwise_distances(p)
+    d[np.arange(len(p)), np.arange(len(p))] = np.inf
+    k = int(np.argmin(d))
+    return d.flat[k], k // len(p), k % len(p)
+
+
+@pytest.mark.parametrize("n", [2, 3, 7, 40])
+def test_all_pairs_below_the_threshold_are_exactly_the_old_numbers(n):
+    rng = np.random.default_rng(n)
+    slots = rng.normal(size=(n, 2)) * 3
+    pos = slots + rng.normal(size=(5, n, 2)) * 0.2 + 10.0
+    pairs = metrics.metric_pairs(slots)
+    assert pairs.method == "all" and len(pairs) == n * (n - 1) // 2
+    np.testing.assert_array_equal(metrics.distance_error(pos, slots), brute_distance_error(pos, slots))
+    np.testing.assert_array_equal(metrics.distance_error(pos, slots, pairs), brute_distance_error(pos, slots))
+
+
+def test_edges_plus_knn_pair_set_holds_every_edge_and_each_slots_k_nearest():
+    n, k = 60, 5
+    slots = shapes.make_shape("grid", n, spacing_m=2.0)[:, :2]
+    g = graphs.make_topology("cyclic", n)
+    pairs = metrics.metric_pairs(slots, edges=np.array(g.edges), k=k, threshold_n=10)
+    assert pairs.method == "edges+knn" and pairs.describe() == {
+        "pairs": "edges+knn", "k": k, "threshold_n": 10, "n_pairs": len(pairs)}
+    have = set(zip(pairs.i.tolist(), pairs.j.tolist()))
+    assert all(a < b for a, b in have) and len(have) == len(pairs)
+    for a, b in g.edges:
+        assert (min(a, b), max(a, b)) in have
+    d = metrics.pairwise_distances(slots)
+    np.fill_diagonal(d, np.inf)
+    for a in range(n):
+        kth = np.sort(d[a])[k - 1]  # every slot nearer than the k-th nearest must be paired
+        for b in np.nonzero(d[a] < kth - 1e-9)[0]:
+            assert (min(a, b), max(a, b)) in have
+    assert len(pairs) < n * (n - 1) // 2 / 3
+
+
+def test_edges_plus_knn_distance_error_is_the_max_over_its_pairs_and_bounded_by_all_pairs():
+    rng = np.random.default_rng(1)
+    n = 120
+    slots = shapes.make_shape("grid", n, spacing_m=2.0)[:, :2]
+    pairs = metrics.metric_pairs(slots, k=8, threshold_n=50)
+    pos = slots + rng.normal(size=(4, n, 2)) * 0.1
+    got = metrics.distance_error(pos, slots, pairs)
+    np.testing.assert_allclose(got, brute_distance_error(pos, slots, pairs), rtol=0, atol=1e-12)
+    assert np.all(got <= brute_distance_error(pos, slots) + 1e-12)
+
+
+def test_one_displaced_vehicle_is_measured_the_same_by_both_pair_sets():
+    n = 100
+    slots = shapes.make_shape("grid", n, spacing_m=2.0)[:, :2]
+    pos = slots + np.array([5.0, -3.0])  # translated: no shape error
+    pos[37, 0] += 0.05  # along a grid axis: a neighbour sees the whole displacement
+    pairs = metrics.metric_pairs(slots, k=8, threshold_n=10)
+    exact = float(brute_distance_error(pos, slots))
+    assert exact == pytest.approx(0.05, abs=1e-9)
+    assert float(metrics.distance_error(pos, slots, pairs)) == pytest.approx(exact, abs=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, 30, 300])
+def test_coordination_closed_form_equals_the_pairwise_rms(n):
+    rng = np.random.default_rng(n)
+    slots = rng.normal(size=(n, 2)) * 2
+    pos = slots + rng.normal(size=(3, n, 2)) * 0.3 + 50.0
+    pairwise = metrics.coordination_error(pos, slots, threshold_n=10_000)
+    closed = metrics.coordination_error(pos, slots, threshold_n=1)
+    np.testing.assert_allclose(closed, pairwise, rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize("n", [2, 5, 50, 400, 2000])
+def test_min_separation_from_the_kd_tree_equals_brute_force(n):
+    rng = np.random.default_rng(n)
+    p = rng.uniform(-20, 20, size=(3, n, 3))
+    p[1, n - 1] = p[1, 0] + [1e-3, 0, 0]  # one near collision
+    d_tree, i_tree, j_tree = metrics.min_separation(p, threshold_n=1)
+    d_all, i_all, j_all = metrics.min_separation(p, threshold_n=10_000)
+    for s in range(3):
+        ref, a, b = brute_min_separation(p[s])
+        assert d_tree[s] == pytest.approx(ref, rel=1e-12)
+        assert d_all[s] == pytest.approx(ref, rel=1e-12)
+        assert i_tree[s] < j_tree[s] and i_all[s] < j_all[s]
+        assert np.linalg.norm(p[s, i_tree[s]] - p[s, j_tree[s]]) == pytest.approx(ref, rel=1e-12)
+    assert d_tree[1] == pytest.approx(1e-3, rel=1e-9) and (i_tree[1], j_tree[1]) == (0, n - 1)
+
+
+def test_min_separation_skips_non_finite_vehicles_and_needs_two():
+    p = np.array([[[0, 0, 0], [np.nan, 0, 0], [3, 4, 0]]], dtype=float)
+    for thr in (1, 100):
+        d, i, j = metrics.min_separation(p, threshold_n=thr)
+        assert d[0] == pytest.approx(5.0) and (i[0], j[0]) == (0, 2)
+    d, i, j = metrics.min_separation(np.zeros((2, 1, 3)))
+    assert np.all(np.isinf(d)) and np.all(i == -1)
+
+
+def test_tilt_is_the_angle_from_vertical():
+    r = np.array([0.0, 0.3, 0.0, 0.2, 1e-9])
+    p = np.array([0.0, 0.0, -0.4, 0.1, 0.0])
+    body_z = np.stack([np.cos(r) * np.sin(p), -np.sin(r), np.cos(r) * np.cos(p)], axis=-1)
+    want = np.arccos(np.clip(body_z[:, 2], -1, 1))
+    np.testing.assert_allclose(metrics.tilt(r, p)[:4], want[:4], rtol=1e-12, atol=1e-15)
+    assert metrics.tilt(r, p)[4] == pytest.approx(1e-9, rel=1e-9)  # acos would give 0
+
+
+def test_settling_time():
+    t = np.arange(11.0)
+    err = np.array([1, 1, 0.01, 1, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
+    assert metrics.settling_time(t, err, 0.05) == 4.0
+    assert metrics.settling_time(t, err, 0.05, t_from=5.0) == 5.0
+    assert np.isnan(metrics.settling_time(t, np.append(err[:-1], np.nan), 0.05))
+
+
+def test_mode_real_parts_closed_form_equals_polynomial_roots():
+    rng = np.random.default_rng(3)
+    lam = np.concatenate([rng.normal(size=300) * 3 + 1j * rng.normal(size=300) * 3,
+                          rng.uniform(0, 6, 100), [0.0, 1e-9, 5.0, 2 + 2j]])
+    lam = lam[np.abs(lam - 1) > 1e-2]  # a 4-fold root at lambda = 1 is ill-conditioned for np.roots
+    ref = np.array([np.roots([1, 4, 6, 4, x]).real.max() for x in lam])
+    np.testing.assert_allclose(graphs.mode_max_real_parts(lam), ref, rtol=0, atol=1e-9)
+    assert graphs.mode_max_real_parts([1e-9])[0] == pytest.approx(-2.5e-10, rel=1e-6)
+    assert graphs.mode_max_real_parts([1.0])[0] == pytest.approx(-1.0, abs=1e-15)
+
+
+@pytest.mark.parametrize("edges,needle", [
+    (((0, 1), (1, 3), (2, 2)), r"edge \(2, 4\) names a vehicle outside 1..3"),
+    (((0, 1), (2, 2), (1, 3)), r"edge \(3, 3\) is a self-loop"),
+    (((0, 1), (1, 0), (0, 1), (2, 2)), r"edge \(1, 2\) is listed twice"),
+])
+def test_graph_reports_the_first_bad_edge(edges, needle):
+    with pytest.raises(ConfigError, match=needle):
+        graphs.Graph(3, edges)
+
+
+def test_reachability_on_a_large_graph():
+    g = graphs.Graph(5000, tuple((i + 1, i) for i in range(4998)))  # 5000th vehicle hears nobody
+    assert g.reaches_all_from(0) == [4999]
+    assert graphs.make_topology("chain", 5000).reaches_all_from(17) == []
+
+
+def test_separation_check_on_a_large_fleet_names_the_closest_pair():
+    slots = shapes.make_shape("grid", 2500, spacing_m=1.0)
+    shapes.check_separation(slots, 0.99)
+    slots = slots.copy()
+    slots[1234, :2] = slots[77, :2] + [0.1, 0.0]
+    with pytest.raises(SeparationError, match="vehicles 78 and 1235 are 0.100 m apart"):
+        shapes.check_separation(slots, 0.3)
+
+
+def test_no_n_by_n_temporaries_at_20000_vehicles():
+    """Every summary metric on 20,000 vehicles stays within tens of MB (an N x N float64
+    array alone would be 3.2 GB)."""
+    n = 20_000
+    m = scenario.load("paper-cyclic", [f"vehicles.count={n}", "formation.shape=grid", "formation.spacing=2",
+                                       "topology.kind=chain", "topology.force=true"]).resolve()
+    rng = np.random.default_rng(0)
+    s = 3
+    states = np.zeros((s, n, 12))
+    states[..., 0:2] = m.slots[:, :2] + rng.normal(size=(s, n, 2)) * 0.05
+    states[..., 2] = 1.0
+    states[..., 3:5] = rng.normal(size=(s, n, 2)) * 0.05
+    inputs = rng.normal(size=(s, n, 4))
+    t = np.arange(s) * 1.0
+    tracemalloc.start()
+    try:
+        ev = runmetrics.evaluate(m, t, states, inputs)
+        metrics.coordination_error(states[..., 0:2], m.slots[:, :2])
+        metrics.distance_error(states[..., 0:2], m.slots[:, :2])
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 80e6, f"peak {peak / 1e6:.0f} MB"
+    assert ev["method"]["pairs"] == "edges+knn" and ev["method"]["k"] == metrics.KNN_K
+    assert 0 < ev["scalars"]["distance_error_end"] < 0.5
+    assert ev["scalars"]["min_separation_m"] > 1.0
