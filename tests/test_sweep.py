@@ -1,0 +1,194 @@
+"""`sim-bridge sweep` in one process: specs, validation, grouping, runs.csv, sweep.json, plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flightcore import scenario
+from sim_bridge import batch, cli, runmetrics, sweep, sweep_exec
+
+SPEC = """
+scenario = "paper-cyclic"
+seeds = 2
+[set]
+duration = 4.0
+"output.rate_hz" = 10
+"noise.position_m" = 0.01
+[grid]
+"radio.loss" = [0.0, 0.3]
+"vehicles.count" = [3, 4]
+"formation.shape" = ["polygon"]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "sim_bridge.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def read_rows(path: Path) -> tuple[list[str], list[dict]]:
+    with open(path, newline="") as fh:
+        r = csv.DictReader(fh)
+        return list(r.fieldnames), list(r)
+
+
+def test_sweep_in_process_writes_one_sorted_row_per_run(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 0
+    header, rows = read_rows(out / "runs.csv")
+    assert header[:4] == ["radio.loss", "vehicles.count", "formation.shape", "seed"]
+    for col in ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m", "max_tilt_rad",
+                "max_abs_tau", "finite", "slot_error_end", "coordination_error_end"):
+        assert col in header
+    assert [(r["radio.loss"], r["vehicles.count"], r["seed"]) for r in rows] == [
+        ("0.0", "3", "0"), ("0.0", "3", "1"), ("0.0", "4", "0"), ("0.0", "4", "1"),
+        ("0.3", "3", "0"), ("0.3", "3", "1"), ("0.3", "4", "0"), ("0.3", "4", "1")]
+    assert all(r["finite"] == "true" for r in rows)
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["n_runs"] == 8 and doc["n_points"] == 4 and doc["seeds"] == [0, 1]
+    assert doc["grid"] == {"radio.loss": [0.0, 0.3], "vehicles.count": [3, 4], "formation.shape": ["polygon"]}
+    assert doc["columns"] == header
+    assert set(doc["metrics"]) == set(header[4:])
+    assert doc["executor"]["kind"] == "in-process" and doc["versions"]["numpy"]
+    assert doc["timing"]["runs"] == 8 and doc["timing"]["run_s"] > 0
+    # radio.loss does not change the mission structure: two groups (3 and 4 vehicles)
+    assert [g["runs"] for g in doc["groups"]] == [4, 4]
+    err = capsys.readouterr().err
+    assert "sweep: 8/8 runs (100%)" in err  # plain progress lines off a terminal
+
+
+def test_rows_are_the_metrics_of_each_seeded_run(tmp_path):
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 0
+    _, rows = read_rows(out / "runs.csv")
+    row = next(r for r in rows if r["vehicles.count"] == "4" and r["seed"] == "1" and r["radio.loss"] == "0.3")
+    m = scenario.load("paper-cyclic", ["duration=4.0", "output.rate_hz=10", "noise.position_m=0.01",
+                                       "radio.loss=0.3", "vehicles.count=4", "formation.shape='polygon'"]).resolve()
+    r = batch.simulate(m, seed=1)
+    want = runmetrics.evaluate(m, r.t, r.states[:, 0], r.inputs[:, 0])["scalars"]
+    for k in ("distance_error_end", "cm_error_end", "min_separation_m", "max_tilt_rad", "max_abs_tau"):
+        assert float(row[k]) == want[k]  # repr round-trips: bit-identical
+    other = next(r for r in rows if r["vehicles.count"] == "4" and r["seed"] == "0" and r["radio.loss"] == "0.3")
+    assert float(other["distance_error_end"]) != want["distance_error_end"]  # the seed matters (noise)
+
+
+def test_settling_and_checkpoint_columns(tmp_path):
+    spec = """
+scenario = "paper-cyclic"
+seeds = 1
+[set]
+duration = 120.0
+[grid]
+"law.cm_gain_k" = [1.5]
+"""
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(write(tmp_path, spec)), "--out", str(out), "--workers", "0"]) == 0
+    header, rows = read_rows(out / "runs.csv")
+    assert "distance_error_at_60s" in header
+    summ_dir = tmp_path / "batch"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(summ_dir)]) == 0
+    summ = json.loads((summ_dir / "summary.json").read_text())
+    assert float(rows[0]["settling_s"]) == pytest.approx(summ["settling_s"], abs=1e-12)
+    assert 40 < float(rows[0]["settling_s"]) < 60  # docs/performance.md: 52.4 s in SITL
+    assert float(rows[0]["distance_error_at_60s"]) == pytest.approx(summ["checkpoints"][0]["distance_error_m"], abs=1e-12)
+    assert float(rows[0]["min_separation_m"]) == pytest.approx(summ["min_separation_m"], abs=1e-12)
+
+
+def test_group_key_ignores_only_seed_radio_noise_wind():
+    base = scenario.load("paper-cyclic")
+    same = scenario.load("paper-cyclic", ["radio.loss=0.5", "noise.position_m=0.1", "wind.gust_std_mps=1",
+                                          "sim.seed=7", "name='x'"])
+    assert sweep.group_key(base) == sweep.group_key(same)
+    for ov in ("vehicles.count=4", "topology.kind=chain", "duration=30", "law.cm_gain_k=1.0", "sim.dt=0.0005"):
+        other = scenario.load("paper-cyclic", ["formation.shape=polygon", ov] if "count" in ov else [ov])
+        assert sweep.group_key(other) != sweep.group_key(base), ov
+
+
+def test_tasks_split_groups_and_cover_every_run_once():
+    spec = sweep.spec_from_table({"scenario": "paper-cyclic", "seeds": 10, "set": {"duration": 1.0},
+                                  "grid": {"radio": {"loss": [0.0, 0.1, 0.2]}}})
+    assert spec.keys == ("radio.loss",)  # an unquoted dotted key is a sub-table: the same key
+    p = sweep.plan(spec, workers=2)
+    assert len(p.groups) == 1 and len(p.tasks) >= 2
+    runs = sorted(r for t in p.tasks for r, _, _ in t.runs)
+    assert runs == list(range(30))
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('scenario = "paper-cyclic"\nseed = 3\n', "unknown sweep spec key(s) seed"),
+    ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = 0.3\n', "[grid] radio.loss = 0.3 must be a list"),
+    ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = []\n', "[grid] radio.loss is an empty list"),
+    ('scenario = "paper-cyclic"\n[grid]\n"formation.radiuss" = [1.0, 2.0]\n',
+     "grid point formation.radiuss=1.0: unknown key(s) formation.radiuss"),
+    ('scenario = "paper-cyclic"\n[grid]\n"vehicles.count" = [3, 5]\n',
+     "grid point vehicles.count=5: formation.shape='triangle' needs vehicles.count=3"),
+    ('scenario = "paper-cyclic"\n[grid]\n"radio.losss" = [0.1]\n', "radio.losss is not a radio setting"),
+    ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = [0.1, 2.0]\n', "grid point radio.loss=2.0: radio.loss"),
+    ('scenario = "paper-cyclic"\n[set]\n"sim.seed" = 3\n', "[set] sim.seed: not allowed"),
+    ('scenario = "paper-cyclic"\nseeds = 0\n', "seeds=0 must be in 1.."),
+    ('scenario = "nope"\n', "scenario: scenario 'nope' is neither a file nor a built-in"),
+    ('scenario = "paper-cyclic"\n[set]\nduration = 5.0\n[grid]\nduration = [1.0]\n', "both in [set] and in [grid]"),
+    ('scenario = "paper-cyclic"\n[grid\n', "is not valid TOML"),
+])
+def test_bad_specs_exit_2_naming_the_key(tmp_path, text, needle):
+    r = run_cli("sweep", str(write(tmp_path, text)), "--out", str(tmp_path / "o"), "--workers", "0")
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_scenario_file_is_found_beside_the_spec(tmp_path):
+    (tmp_path / "five.toml").write_text('base = "paper-cyclic"\n[vehicles]\ncount = 5\n[formation]\nshape = "polygon"\n'
+                                        '[law]\nnormalise_consensus = true\n')
+    spec = sweep.load_spec(write(tmp_path, 'scenario = "five.toml"\nseeds = 1\n[set]\nduration = 1.0\n'))
+    assert spec.scenario == str(tmp_path / "five.toml")
+    rows, _ = sweep_exec.execute(sweep.plan(spec), workers=0, stream=io.StringIO())
+    assert len(rows) == 1 and rows[0]["finite"]
+
+
+def test_plot_of_a_sweep_directory(tmp_path):
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 0
+    assert cli.main(["plot", str(out)]) == 0
+    for key in ("radio_loss", "vehicles_count", "formation_shape"):
+        for metric in ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m", "max_tilt_rad"):
+            png = out / f"sweep_{key}__{metric}.png"
+            assert png.read_bytes()[:4] == b"\x89PNG", png
+    (out / "runs.csv").unlink()
+    r = run_cli("plot", str(out))
+    assert r.returncode == 2 and "runs.csv" in r.stderr
+
+
+def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
+    def boom(missions, seeds):
+        raise FloatingPointError("kernel blew up\nsecond line")
+
+    monkeypatch.setattr(sweep, "simulate_group", boom)
+    rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(tmp_path / "o"), "--workers", "0"])
+    assert rc == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "sim-bridge sweep: error: a sweep run failed: FloatingPointError: kernel blew up"
+    assert not (tmp_path / "o" / "runs.csv").exists()
+
+
+def test_progress_lines_and_math():
+    buf = io.StringIO()
+    p = sweep_exec.Progress(4, buf, every_s=math.inf)
+    p.advance(2)
+    p.advance(2)
+    assert buf.getvalue().startswith("sweep: 4/4 runs (100%)")
