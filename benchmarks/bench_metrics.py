@@ -15,6 +15,7 @@ Prints medians and ratios (docs/performance.md quotes them). Not a test: nothing
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import statistics
 import subprocess
@@ -64,12 +65,13 @@ for line in sys.stdin:
 """
 
 
-def interleaved(n: int, duration: float, repeats: int) -> tuple[list[float], list[float], int]:
-    """Alternate one simulate() in a warm helper process and one end-to-end command."""
+def interleaved(n: int, duration: float, repeats: int) -> tuple[list[float], list[float], list[float], int]:
+    """Alternate one simulate() in a warm helper process and one end-to-end command; also
+    return simulate()'s own wall time inside each command (summary.json wall_time_s)."""
     sets = [a for a in FLEET if a != "--set"] + [f"vehicles.count={n}", f"duration={duration}"]
     helper = subprocess.Popen([sys.executable, "-c", SIMULATE, *sets], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    sims, e2e, steps = [], [], 0
+    sims, e2e, inside, steps = [], [], [], 0
     try:
         with tempfile.TemporaryDirectory() as d:
             run_command(command(n, duration, d))  # warm the page cache and numba's cache
@@ -80,10 +82,11 @@ def interleaved(n: int, duration: float, repeats: int) -> tuple[list[float], lis
                 sims.append(float(wall))
                 steps = int(steps_s)
                 e2e.append(run_command(command(n, duration, d))[0])
+                inside.append(json.loads((Path(d) / "summary.json").read_text())["wall_time_s"])
     finally:
         helper.stdin.close()
         helper.wait(timeout=60)
-    return sims, e2e, steps
+    return sims, e2e, inside, steps
 
 
 def main() -> None:
@@ -94,14 +97,19 @@ def main() -> None:
     ap.add_argument("--big", type=int, default=100_000, help="vehicles of the memory run (0: skip)")
     args = ap.parse_args()
     print(f"machine: {machine()}\n")
-    sims, e2e, steps = interleaved(args.n, args.duration, args.repeats)
-    ms, me = statistics.median(sims), statistics.median(e2e)
+    sims, e2e, inside, steps = interleaved(args.n, args.duration, args.repeats)
+    ms, me, mi = statistics.median(sims), statistics.median(e2e), statistics.median(inside)
     print(f"{args.n:,} vehicles, {args.duration:g} s at 1 kHz ({steps:,} vehicle-steps), {args.repeats} interleaved runs:")
     print(f"  simulate() warm:     median {ms:.3f} s  ({steps / ms / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in sims)}")
+    print(f"  simulate() in the command (cold: loads the compiled kernel): median {mi:.3f} s "
+          f"({steps / mi / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in inside)}")
     print(f"  sim-bridge batch:    median {me:.3f} s  ({steps / me / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in e2e)}")
     ratios = [s / e for s, e in zip(sims, e2e)]
-    print(f"  end to end / simulate() rate: {ms / me:.1%} of medians; per pair median {statistics.median(ratios):.1%}"
-          f"; overhead median {statistics.median(e - s for s, e in zip(sims, e2e)):.3f} s")
+    print(f"  end to end / warm simulate() rate: {ms / me:.1%} of medians; per pair median "
+          f"{statistics.median(ratios):.1%}; overhead median {statistics.median(e - s for s, e in zip(sims, e2e)):.3f} s")
+    own = [i / e for i, e in zip(inside, e2e)]
+    print(f"  end to end / the command's own simulate() rate: per run median {statistics.median(own):.1%}; "
+          f"time outside simulate() median {statistics.median(e - i for i, e in zip(inside, e2e)):.3f} s")
     if args.big:
         with tempfile.TemporaryDirectory() as d:
             wall, rss = run_command(command(args.big, 1.0, d))

@@ -67,6 +67,8 @@ def _figure(key: str, metric: str, xs: list[str], col: np.ndarray, keycol: list[
     if numeric:
         ax.fill_between(pos, lo, hi, color="C0", alpha=0.25, label="10-90% of runs")
         ax.plot(pos, med, "o-", color="C0", lw=1.5, label=label)
+        if len(pos) <= 12:
+            ax.set_xticks(pos, order)  # every swept value, also where no run has a value
     else:
         ax.errorbar(pos, med, yerr=[med - lo, hi - med], fmt="o", color="C0", capsize=5,
                     label=f"{label}, bars 10-90%")
