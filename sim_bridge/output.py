@@ -154,7 +154,8 @@ def summary(result, extra: dict | None = None) -> dict:
         "slots": m.slots.tolist(),
         "references": [{"t": float(a), "x": float(b), "y": float(c), "z": float(d), "yaw": float(e)}
                        for a, b, c, d, e in zip(m.ref_t, m.ref_x, m.ref_y, m.ref_z, m.ref_yaw)],
-        "topology": {"kind": m.graph.kind, "edges": [[i + 1, j + 1] for i, j in m.graph.edges],
+        "topology": {"kind": m.graph.kind,
+                     "edges": (np.asarray(m.graph.edges, dtype=np.int64).reshape(-1, 2) + 1).tolist(),
                      "normalised": law.normalise_consensus, "consensus_gain": law.consensus_gain,
                      "stable": m.stability.stable, "verdict": m.stability.reason,
                      "slowest_real_part": m.stability.max_real_part},
