@@ -90,6 +90,7 @@ LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
 # ------------------------------------------------------------------ sweeps (docs/sweeps.md)
 
 def cmd_sweep(args) -> int:
+    import os
     import time
 
     from . import sweep, sweep_exec, sweep_io
@@ -104,7 +105,8 @@ def cmd_sweep(args) -> int:
             if not v > 0:
                 raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
         spec = sweep.load_spec(args.spec)
-        plan = sweep.plan(spec, workers=args.workers or 1)
+        # tasks per worker: the local count, or a guess for a cluster of unknown size
+        plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))
     except sweep.SpecError as exc:
         print(f"sim-bridge sweep: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -270,7 +270,8 @@ def format_rows(rows: np.ndarray, fmt: list[str]) -> bytes:
     return b"".join(parts)
 
 
-def write_rows(fh, rows: np.ndarray, fmt: list[str], chunk_rows: int = 1 << 18) -> None:
-    """Write ``rows`` to the binary file ``fh`` in chunks (bounded memory)."""
+def write_rows(fh, rows: np.ndarray, fmt: list[str], chunk_rows: int = 1 << 16) -> None:
+    """Write ``rows`` to the binary file ``fh`` in chunks (a buffer of at most
+    ``chunk_rows x columns x FIELD_BYTES`` bytes: 20 MB for eleven columns)."""
     for a in range(0, rows.shape[0], chunk_rows):
         fh.write(format_rows(rows[a:a + chunk_rows], fmt))

@@ -73,13 +73,13 @@ class SweepSpec:
                 "grid": {k: list(v) for k, v in self.grid}}
 
 
-def _flatten(table: dict, prefix: str, leaf) -> list[tuple[str, Any]]:
+def _flatten(table: dict, prefix: str = "") -> list[tuple[str, Any]]:
     """Nested tables -> dotted keys ("radio.loss" quoted or radio.loss as a sub-table)."""
     out = []
     for k, v in table.items():
         key = f"{prefix}.{k}" if prefix else k
-        if isinstance(v, dict) and not leaf(v):
-            out.extend(_flatten(v, key, leaf))
+        if isinstance(v, dict):
+            out.extend(_flatten(v, key))
         else:
             out.append((key, v))
     return out
@@ -115,8 +115,8 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
     for section in ("set", "grid"):
         if not isinstance(table.get(section, {}), dict):
             raise SpecError(f"[{section}] must be a table of dotted keys, got {table[section]!r}")
-    fixed = _flatten(table.get("set", {}), "", leaf=lambda v: False)
-    grid = _flatten(table.get("grid", {}), "", leaf=lambda v: False)
+    fixed = _flatten(table.get("set", {}))
+    grid = _flatten(table.get("grid", {}))
     for k, _ in fixed:
         _check_key("set", k)
     for k, v in grid:
@@ -209,7 +209,8 @@ class Plan:
 
 def plan(spec: SweepSpec, workers: int = 1) -> Plan:
     """Expand the grid, check every point's scenario (raising :class:`SpecError` naming the
-    point and the key), group the points and split the runs into tasks."""
+    point and the key), group the points and split the runs into tasks: at most
+    ``MAX_TASK_RUNS`` runs of one group each, and at least about two tasks per worker."""
     from flightcore import scenario as scen
 
     t0 = time.perf_counter()

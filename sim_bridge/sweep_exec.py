@@ -86,7 +86,7 @@ def _dask(plan: sweep.Plan, progress: Progress, workers: int | None, scheduler: 
           timeout_s: float, connect_timeout_s: float):
     from distributed import Client, as_completed
 
-    cluster = None
+    cluster = client = None
     try:
         if scheduler:
             client = Client(scheduler, timeout=connect_timeout_s)
@@ -97,11 +97,19 @@ def _dask(plan: sweep.Plan, progress: Progress, workers: int | None, scheduler: 
             client = Client(cluster, timeout=connect_timeout_s)
             threads = max(1, (os.cpu_count() or 1) // workers)
     except (OSError, TimeoutError) as exc:
-        where = scheduler or f"a local cluster of {workers} workers"
+        if client is not None:
+            client.close(timeout=CLOSE_TIMEOUT_S)
         if cluster is not None:
             cluster.close(timeout=CLOSE_TIMEOUT_S)
-        raise SweepRunError(f"cannot reach the Dask scheduler at {where} within "
-                            f"{connect_timeout_s:g} s: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if scheduler and client is not None:
+            raise SweepRunError(f"the Dask scheduler at {scheduler} has no workers after "
+                                f"{connect_timeout_s:g} s") from exc
+        if scheduler:
+            raise SweepRunError(f"cannot reach the Dask scheduler at {scheduler} within "
+                                f"{connect_timeout_s:g} s: {first}") from exc
+        raise SweepRunError(f"cannot start a local Dask cluster of {workers} workers within "
+                            f"{connect_timeout_s:g} s: {first}") from exc
     try:
         raw_f = client.scatter(plan.raw, broadcast=True)
         futs = [client.submit(sweep.run_task, raw_f, plan.spec, plan.points, task, threads, pure=False)
