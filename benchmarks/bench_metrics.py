@@ -8,6 +8,9 @@ Run: ``.venv/bin/python benchmarks/bench_metrics.py [--repeats 5] [--big 100000]
    by run so that a busy host slows both alike. Rate = vehicle-steps per wall second;
    the ratio end-to-end / simulate() is what the issue's 80% target is about.
 2. 100,000 vehicles for 1 s: peak resident memory of the command (``ru_maxrss``).
+3. ``--sweep``: a sweep of paper-cyclic (120 s, position noise, ``radio.loss`` x seeds)
+   through each executor (in-process, a local Dask cluster of 2 workers), wall time of
+   the whole command.
 
 Prints medians and ratios (docs/performance.md quotes them). Not a test: nothing asserts.
 """
@@ -89,17 +92,52 @@ def interleaved(n: int, duration: float, repeats: int) -> tuple[list[float], lis
     return sims, e2e, inside, steps
 
 
+SWEEP_SPEC = """
+scenario = "paper-cyclic"
+seeds = {seeds}
+[set]
+"noise.position_m" = 0.01
+[grid]
+"radio.loss" = [0.0, 0.1, 0.3, 0.5]
+"""
+
+
+def sweep_timings(seeds: int, repeats: int) -> None:
+    exe = Path(sys.executable).with_name("sim-bridge")
+    head = [str(exe)] if exe.exists() else [sys.executable, "-m", "sim_bridge.cli"]
+    with tempfile.TemporaryDirectory() as d:
+        spec = Path(d) / "spec.toml"
+        spec.write_text(SWEEP_SPEC.format(seeds=seeds))
+        for label, flags in (("in-process (--workers 0)", ["--workers", "0"]),
+                             ("local Dask, 2 workers", ["--workers", "2"])):
+            walls, inner = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                subprocess.run(head + ["sweep", str(spec), "--out", d, *flags], check=True, capture_output=True)
+                walls.append(time.perf_counter() - t0)
+                inner.append(json.loads((Path(d) / "sweep.json").read_text())["timing"]["run_s"])
+            runs = 4 * seeds
+            print(f"  {label}: {runs} runs, command median {statistics.median(walls):.2f} s, running the runs "
+                  f"median {statistics.median(inner):.2f} s ({runs / statistics.median(inner):.1f} runs/s)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats-e2e", type=int, default=None, help="repeats of the end-to-end comparison "
+                    "(default --repeats; 0 skips it and the memory run)")
     ap.add_argument("--n", type=int, default=10_000, help="vehicles of the end-to-end comparison")
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--big", type=int, default=100_000, help="vehicles of the memory run (0: skip)")
+    ap.add_argument("--sweep", type=int, default=0, metavar="SEEDS", help="also time a sweep of 4 x SEEDS runs")
     args = ap.parse_args()
+    args.repeats_e2e = args.repeats if args.repeats_e2e is None else args.repeats_e2e
     print(f"machine: {machine()}\n")
-    sims, e2e, inside, steps = interleaved(args.n, args.duration, args.repeats)
+    if args.repeats_e2e == 0:
+        return sweep_timings(args.sweep, args.repeats) if args.sweep else None
+    sims, e2e, inside, steps = interleaved(args.n, args.duration, args.repeats_e2e)
     ms, me, mi = statistics.median(sims), statistics.median(e2e), statistics.median(inside)
-    print(f"{args.n:,} vehicles, {args.duration:g} s at 1 kHz ({steps:,} vehicle-steps), {args.repeats} interleaved runs:")
+    print(f"{args.n:,} vehicles, {args.duration:g} s at 1 kHz ({steps:,} vehicle-steps), {args.repeats_e2e} interleaved runs:")
     print(f"  simulate() warm:     median {ms:.3f} s  ({steps / ms / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in sims)}")
     print(f"  simulate() in the command (cold: loads the compiled kernel): median {mi:.3f} s "
           f"({steps / mi / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in inside)}")
@@ -114,6 +152,9 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             wall, rss = run_command(command(args.big, 1.0, d))
         print(f"\n{args.big:,} vehicles, 1 s: wall {wall:.1f} s, peak RSS {rss / 1024:.0f} MiB")
+    if args.sweep:
+        print(f"\nsweep of paper-cyclic (120 s) over radio.loss x {args.sweep} seeds, {args.repeats} repeats:")
+        sweep_timings(args.sweep, args.repeats)
 
 
 if __name__ == "__main__":

@@ -172,16 +172,24 @@ def _nearest_brute(p: np.ndarray):
     return dist, np.minimum(i, j), np.maximum(i, j)
 
 
+def _neighbours(tree, points: np.ndarray, own: np.ndarray):
+    """Nearest other point of each of ``points`` (indices ``own`` in the tree):
+    (distance, index). The point itself comes back first, unless a duplicate does."""
+    dist, idx = tree.query(points, k=2)
+    first_is_self = idx[:, 0] == own
+    return np.where(first_is_self, dist[:, 1], dist[:, 0]), np.where(first_is_self, idx[:, 1], idx[:, 0])
+
+
 def _nearest_tree(p: np.ndarray):
     """(N, D) -> (distance, i, j) of the closest pair from each point's nearest neighbour."""
     ok = np.nonzero(np.isfinite(p).all(axis=1))[0]
     if ok.size < 2:
         return np.inf, -1, -1
     q = p[ok]
-    dist, idx = _kdtree(q).query(q, k=2)
-    a = int(np.argmin(dist[:, 1]))
-    i, j = int(ok[a]), int(ok[idx[a, 1]])
-    return float(dist[a, 1]), min(i, j), max(i, j)
+    dist, idx = _neighbours(_kdtree(q), q, np.arange(ok.size))
+    a = int(np.argmin(dist))
+    i, j = int(ok[a]), int(ok[idx[a]])
+    return float(dist[a]), min(i, j), max(i, j)
 
 
 def min_separation(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
@@ -207,6 +215,56 @@ def min_separation(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
         for s in range(flat.shape[0]):
             dist[s], i[s], j[s] = _nearest_tree(flat[s])
     return dist.reshape(lead), i.reshape(lead), j.reshape(lead)
+
+
+def closest_approach(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
+    """Closest approach of two vehicles over every sample: (distance, sample, i, j), exact
+    (inf, -1, -1, -1 without two finite vehicles). positions : (S, N, D).
+
+    Above ``threshold_n`` vehicles, a full nearest-neighbour pass (k-d tree) at an anchor
+    sample gives each vehicle's clearance r_i. Distances do not change under a common
+    translation c, so with m_i = |moved_i - c| no pair (i, j) is closer than
+    r_i - m_i - m_j later on. With tau the 99th percentile of m, a vehicle is queried when
+    m_i > tau or r_i - m_i - tau is below the best distance so far: every pair closer than
+    that has a queried member, whose nearest neighbour the query finds. The anchor moves
+    when more than an eighth of the fleet needs a query."""
+    positions = np.asarray(positions, dtype=float)
+    n_s, n = positions.shape[:2]
+    none = (np.inf, -1, -1, -1)
+    if n < 2 or n_s == 0:
+        return none
+    if n <= threshold_n:
+        d, i, j = min_separation(positions, threshold_n)
+        s = int(np.argmin(d))
+        return (float(d[s]), s, int(i[s]), int(j[s])) if np.isfinite(d[s]) else none
+    best = none
+    anchor = clearance = None
+    for s in range(n_s):
+        p = positions[s]
+        if anchor is not None:
+            delta = p - anchor
+            moved = np.sqrt(((delta - np.median(delta, axis=0)) ** 2).sum(axis=1))
+            tau = np.partition(moved, (99 * n) // 100)[(99 * n) // 100]
+            active = np.nonzero((moved > tau) | ~(clearance - moved - tau >= best[0]))[0]  # nan: query
+            if active.size <= n // 8:
+                if active.size:
+                    d, j = _neighbours(_kdtree(p), p[active], active)
+                    a = int(np.argmin(d))
+                    if d[a] < best[0]:
+                        i, jj = int(active[a]), int(j[a])
+                        best = (float(d[a]), s, min(i, jj), max(i, jj))
+                continue
+        if not np.isfinite(p).all():  # a diverged vehicle: this sample alone, no anchor
+            d, i, j = _nearest_tree(p)
+            anchor = None
+        else:
+            clearance, nn = _neighbours(_kdtree(p), p, np.arange(n))
+            anchor = p.copy()
+            a = int(np.argmin(clearance))
+            d, i, j = float(clearance[a]), min(a, int(nn[a])), max(a, int(nn[a]))
+        if d < best[0]:
+            best = (d, s, i, j)
+    return best
 
 
 def tilt(roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:

@@ -101,8 +101,7 @@ def evaluate(mission: Mission, t: np.ndarray, states: np.ndarray, inputs: np.nda
     pairs = mission_pairs(mission) if pairs is None else pairs
     derr = metrics.distance_error(states[..., 0:2], mission.slots[:, :2], pairs)
     cps = checkpoints(mission, t, states, pairs, derr)
-    sep, si, sj = metrics.min_separation(states[..., 0:3])
-    k = int(np.argmin(sep)) if sep.size else 0
+    sep, k, si, sj = metrics.closest_approach(states[..., 0:3])
     changes = [float(x) for x in mission.ref_t[1:] if float(x) < float(t[-1])]
     t_from = changes[-1] if changes else 0.0
     settle = metrics.settling_time(t, derr, SETTLING_TOL_M, t_from)
@@ -120,14 +119,14 @@ def evaluate(mission: Mission, t: np.ndarray, states: np.ndarray, inputs: np.nda
         scalars[f"distance_error_at_{tc:g}s"] = float(derr[_sample_before(t, tc)])
     scalars.update({
         "settling_s": settle - t_from if math.isfinite(settle) else math.nan,
-        "min_separation_m": float(sep[k]) if sep.size and math.isfinite(sep[k]) else math.nan,
-        "min_separation_t": float(t[k]) if sep.size and math.isfinite(sep[k]) else math.nan,
+        "min_separation_m": sep if math.isfinite(sep) else math.nan,
+        "min_separation_t": float(t[k]) if k >= 0 else math.nan,
         "max_tilt_rad": float(np.max(tilt)),
         "max_abs_tau": float(np.abs(inputs[..., 1:3]).max()),
         "max_abs_tau_yaw": float(np.abs(inputs[..., 3]).max()),
         "finite": bool(np.all(np.isfinite(states))),
     })
-    pair = [int(si[k]) + 1, int(sj[k]) + 1] if sep.size and si[k] >= 0 else None
+    pair = [si + 1, sj + 1] if si >= 0 else None
     method = {**pairs.describe(),
               "min_separation": "all pairs" if mission.n <= pairs.threshold_n else "k-d tree nearest neighbour (exact)",
               "settling_tolerance_m": SETTLING_TOL_M, "settling_from_s": t_from}

@@ -195,3 +195,28 @@ def test_no_n_by_n_temporaries_at_20000_vehicles():
     assert ev["method"]["pairs"] == "edges+knn" and ev["method"]["k"] == metrics.KNN_K
     assert 0 < ev["scalars"]["distance_error_end"] < 0.5
     assert ev["scalars"]["min_separation_m"] > 1.0
+
+
+@pytest.mark.parametrize("case", ["coherent", "random-walk", "collision", "duplicate", "nan"])
+def test_closest_approach_over_samples_equals_brute_force(case):
+    rng = np.random.default_rng(hash(case) % 2**32)
+    n, s = 300, 40
+    base = np.zeros((n, 3))
+    base[:, :2] = shapes.make_shape("grid", n, spacing_m=2.0)[:, :2]
+    steps = rng.normal(size=(s, n, 3)) * (0.01 if case == "coherent" else 0.08)
+    steps[..., 2] *= 0.1
+    p = base + np.cumsum(steps, axis=0) + np.linspace(0, 30, s)[:, None, None]  # the fleet flies along
+    if case == "collision":
+        p[25:, 17] = p[25:, 18] + [0.02, 0.0, 0.0]
+        p[5, 200] = 50.0  # one outlier jumps far
+    if case == "duplicate":
+        p[10:, 5] = p[10:, 6]
+    if case == "nan":
+        p[12:, 40] = np.nan
+    want = [brute_min_separation(np.where(np.isfinite(q).all(axis=1)[:, None], q, 1e9)) for q in p]
+    k = int(np.argmin([w[0] for w in want]))
+    d, sample, i, j = metrics.closest_approach(p, threshold_n=1)
+    assert d == pytest.approx(want[k][0], rel=1e-12, abs=1e-15)
+    assert np.linalg.norm(p[sample, i] - p[sample, j]) == pytest.approx(d, rel=1e-12, abs=1e-15)
+    assert i < j
+    assert metrics.closest_approach(p)[0] == pytest.approx(d, rel=1e-12, abs=1e-15)  # all-pairs path
