@@ -28,6 +28,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py
+	$(BIN)/python benchmarks/bench_metrics.py --sweep 8
 	$(BIN)/python benchmarks/bench_sitl.py
 	$(BIN)/python benchmarks/bench_groundstation.py
 

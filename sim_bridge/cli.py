@@ -71,6 +71,8 @@ def cmd_plot(args) -> int:
     from . import plotting
 
     if (Path(args.dir) / "sweep.json").is_file():
+        from .sweep_cli import cmd_plot_sweep
+
         return cmd_plot_sweep(args)
     try:
         paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
@@ -85,71 +87,6 @@ def cmd_plot(args) -> int:
 # Sub-commands that need neither the SITL bridge nor pymavlink: main() leaves serve and
 # launcher out of the parser for them (their imports cost ~0.3 s of a batch run's start).
 LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
-
-
-# ------------------------------------------------------------------ sweeps (docs/sweeps.md)
-
-def cmd_sweep(args) -> int:
-    import os
-    import time
-
-    from . import sweep, sweep_exec, sweep_io
-
-    t0 = time.perf_counter()
-    try:
-        if args.workers is not None and args.workers < 0:
-            raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
-        if args.workers is not None and args.scheduler:
-            raise sweep.SpecError("--workers and --scheduler exclude each other")
-        for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
-            if not v > 0:
-                raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
-        spec = sweep.load_spec(args.spec)
-        # tasks per worker: the local count, or a guess for a cluster of unknown size
-        plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))
-    except sweep.SpecError as exc:
-        print(f"sim-bridge sweep: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    print(f"sweep: {len(plan.rows)} runs ({len(plan.points)} grid points x {len(spec.seeds)} seeds) "
-          f"in {len(plan.groups)} group(s), {len(plan.tasks)} task(s); every point checked in "
-          f"{plan.validate_s:.2f} s", file=sys.stderr, flush=True)
-    try:
-        metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
-                                           timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
-    except sweep_exec.SweepRunError as exc:
-        print(f"sim-bridge sweep: error: {exc}", file=sys.stderr)
-        return 1
-    info["timing"]["total_s"] = time.perf_counter() - t0
-    sweep_io.write_sweep(Path(args.out), plan, metrics, info, str(args.spec))
-    bad = sum(1 for m in metrics if not m.get("finite", True))
-    t = info["timing"]
-    print(f"{len(metrics)} runs in {t['run_s']:.1f} s ({info['executor']['kind']}); "
-          f"wrote {args.out}/runs.csv, sweep.json" + (f"; {bad} run(s) diverged" if bad else ""))
-    return 0
-
-
-def cmd_plot_sweep(args) -> int:
-    from . import plotting, sweep_plot
-
-    try:
-        paths = sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None)
-    except plotting.RunDirError as exc:
-        print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    for p in paths:
-        print(p)
-    return 0
-
-
-def add_sweep_arguments(w) -> None:
-    w.add_argument("spec", help="sweep spec (TOML: scenario, seeds, [set], [grid]; docs/sweeps.md)")
-    w.add_argument("--out", required=True, help="output directory for runs.csv and sweep.json")
-    w.add_argument("--workers", type=int, help="local Dask worker processes (default: the CPU count); "
-                                               "0 runs everything in this process without Dask")
-    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster")
-    w.add_argument("--timeout", type=float, default=24 * 3600.0, help="seconds the whole sweep may take")
-    w.add_argument("--connect-timeout", type=float, default=10.0,
-                   help="seconds to reach the scheduler (or start the local cluster)")
 
 
 def build_parser(light: bool = False) -> argparse.ArgumentParser:
@@ -171,9 +108,11 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
     p.set_defaults(func=cmd_plot)
 
+    from . import sweep_cli
+
     w = sub.add_parser("sweep", help="run a grid of scenario keys x seeds (Dask) and write runs.csv, sweep.json")
-    add_sweep_arguments(w)
-    w.set_defaults(func=cmd_sweep)
+    sweep_cli.add_sweep_arguments(w)
+    w.set_defaults(func=sweep_cli.cmd_sweep)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
     sc.set_defaults(func=cmd_scenarios)
