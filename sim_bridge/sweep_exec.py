@@ -111,7 +111,7 @@ def _dask(plan: sweep.Plan, progress: Progress, workers: int | None, scheduler: 
         raise SweepRunError(f"cannot start a local Dask cluster of {workers} workers within "
                             f"{connect_timeout_s:g} s: {first}") from exc
     try:
-        raw_f = client.scatter(plan.raw, broadcast=True)
+        raw_f = client.scatter(plan.raw, broadcast=True, timeout=connect_timeout_s)
         futs = [client.submit(sweep.run_task, raw_f, plan.spec, plan.points, task, threads, pure=False)
                 for task in plan.tasks]
         try:
