@@ -18,6 +18,8 @@ import re
 from importlib import metadata
 from pathlib import Path
 
+from flightcore import metrics as fm
+
 from . import runmetrics
 from .sweep import Plan
 
@@ -94,6 +96,8 @@ def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec
         "columns": [*plan.spec.keys, "seed", *cols],
         "metrics": {c: runmetrics.DEFINITIONS.get(c, runmetrics.DEFINITIONS["distance_error_at_<T>s"])
                     for c in cols},
+        "metric_pairs": {"all_pairs_up_to_n": fm.ALL_PAIRS_MAX_N, "above": "graph edges + k nearest slots",
+                         "k": fm.KNN_K, "settling_tolerance_m": runmetrics.SETTLING_TOL_M},
         "versions": versions(),
         **info,
     }
