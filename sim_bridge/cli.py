@@ -82,6 +82,10 @@ def cmd_batch(args) -> int:
 def cmd_plot(args) -> int:
     from . import plotting
 
+    if (Path(args.dir) / "sweep.json").is_file():
+        from .sweep_cli import cmd_plot_sweep
+
+        return cmd_plot_sweep(args)
     try:
         paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
     except plotting.RunDirError as exc:
@@ -92,7 +96,12 @@ def cmd_plot(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Sub-commands that need neither the SITL bridge nor pymavlink: main() leaves serve and
+# launcher out of the parser for them (their imports cost ~0.3 s of a batch run's start).
+LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
+
+
+def build_parser(light: bool = False) -> argparse.ArgumentParser:
     ap = _Parser(prog="sim-bridge", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -105,14 +114,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scenario key, e.g. formation.radius=2 (repeatable)")
     b.set_defaults(func=cmd_batch)
 
-    p = sub.add_parser("plot", help="write the paper's Figs. 4-12 as PNGs from a run directory")
-    p.add_argument("dir", help="run directory written by batch or up")
+    p = sub.add_parser("plot", help="write the paper's Figs. 4-12 as PNGs from a run directory "
+                                    "(or each metric against each swept key from a sweep directory)")
+    p.add_argument("dir", help="run directory written by batch or up, or a sweep directory (sweep.json)")
     p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
     p.set_defaults(func=cmd_plot)
+
+    from . import sweep_cli
+
+    w = sub.add_parser("sweep", help="run a grid of scenario keys x seeds (Dask) and write runs.csv, sweep.json")
+    sweep_cli.add_sweep_arguments(w)
+    w.set_defaults(func=sweep_cli.cmd_sweep)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
     sc.set_defaults(func=cmd_scenarios)
 
+    if light:
+        return ap
     from . import launcher, serve
 
     s = sub.add_parser("serve", help="play every vehicle's flight controller for companion processes "
@@ -139,7 +157,8 @@ def cmd_scenarios(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(light=bool(argv) and argv[0] in LIGHT_COMMANDS).parse_args(argv)
     return args.func(args)
 
 
