@@ -49,18 +49,22 @@ if _numba is not None and CACHE_DIR and not os.environ.get("NUMBA_CACHE_DIR"):
 JIT_ENABLED = _numba is not None
 
 
-def jit(fn=None, *, parallel: bool = False, inline: bool = False):
+def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool = False):
     """Compile ``fn`` with ``numba.njit(cache=True)`` if available.
 
-    ``inline=True`` inlines it into its compiled callers at numba's IR level. Use it for
-    the small helpers of the inner loops: a call between separately compiled functions
-    costs about 12 ns (measured), more than a helper's work."""
+    Functions that allocate no array are compiled without numba's reference counting
+    (``nrt=False``, the default unless ``parallel``): with it, every array argument costs
+    a pair of atomic counter updates per call, about 15 ns (measured), more than most of
+    the step's helpers do. A function that allocates (or returns) an array needs
+    ``nrt=True``. ``fma=True`` lets LLVM fuse multiply-adds (``fastmath={"contract"}``:
+    one rounding instead of two, never less accurate) for the physics' arithmetic."""
+    use_nrt = parallel if nrt is None else nrt
+    fastmath = {"contract"} if fma else False
 
     def wrap(f):
         if _numba is None:
             return f
-        return _numba.njit(cache=True, parallel=parallel, nogil=True,
-                           inline="always" if inline else "never")(f)
+        return _numba.njit(cache=True, parallel=parallel, nogil=True, _nrt=use_nrt, fastmath=fastmath)(f)
 
     if fn is None:
         return wrap

@@ -45,11 +45,13 @@ YAW_TAU_MAX = 17  # bound on |tau_psi|, rad/s^2
 G = 18  # gravity of the model being flown, m/s^2 (1.0 for the paper's normalised model)
 N_PACKED = 19
 
+TWO_PI = 2.0 * math.pi
+
 # state indices
 X, Y, Z, ROLL, PITCH, YAW, VX, VY, VZ, P, Q, R = range(12)
 
 
-@jit(inline=True)
+@jit
 def sat(s, m):
     """Linear saturation of Definition 1: s inside [-m, m], clipped outside."""
     if s > m:
@@ -59,7 +61,7 @@ def sat(s, m):
     return s
 
 
-@jit(inline=True)
+@jit
 def clamp(x, lo, hi):
     """x limited to [lo, hi]. (Explicit comparisons: numba's min/max builtins on floats cost
     ten times more in the step's inner loops.)"""
@@ -70,13 +72,14 @@ def clamp(x, lo, hi):
     return x
 
 
-@jit(inline=True)
+@jit
 def wrap_pi(a):
-    """Wrap an angle in radians to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    """Wrap an angle in radians to [-pi, pi). (By floor, not the float modulo: that is a
+    libm call, ten times the cost in the step's inner loops, and far more on NaN.)"""
+    return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
 
 
-@jit(inline=True)
+@jit
 def separated_saturations(rate, angle, vel, pos, m1, m2, m3, m4):
     """Separated-saturation law for four integrators in cascade, eq (25).
 
@@ -93,7 +96,7 @@ def separated_saturations(rate, angle, vel, pos, m1, m2, m3, m4):
     )
 
 
-@jit(inline=True)
+@jit
 def accumulate_pair_error(own, own_slot, nbr, nbr_slot, weight, err):
     """Add one neighbour's consensus term to ``err`` (4,), eqs (36)-(42) with slots.
 
@@ -107,7 +110,7 @@ def accumulate_pair_error(own, own_slot, nbr, nbr_slot, weight, err):
     err[3] += weight * wrap_pi((own[3] - nbr[3]) - (own_slot[3] - nbr_slot[3]))
 
 
-@jit(inline=True)
+@jit
 def leader_input(lead_n, cm_err_m, p):
     """Eq (58): u1 = N k sigma(x_CM^d - x_CM), normalised units; cm_err_m in metres."""
     return lead_n * p[K_CM] * sat(cm_err_m / p[G], p[CM_SAT])

@@ -105,7 +105,7 @@ def new_mode(leader: int) -> np.ndarray:
     return m
 
 
-@jit(inline=True)
+@jit
 def find_entry(ids, lo, hi, j):
     """Row of vehicle ``j`` in ``ids[lo:hi]`` (ascending, distinct), or -1. Dense tables
     (every vehicle, or every vehicle but one) are found at once, others by bisection."""
@@ -128,7 +128,7 @@ def find_entry(ids, lo, hi, j):
     return -1
 
 
-@jit(inline=True)
+@jit
 def entry_fresh(table, e, t, timeout):
     """Entry ``e``: position and attitude both heard, the older at most ``timeout`` s
     before ``t``. (Entries are addressed as (table, row) rather than by a row view: a view
@@ -140,17 +140,17 @@ def entry_fresh(table, e, t, timeout):
     return t - tp <= timeout and t - ta <= timeout  # a future stamp (age < 0) is fresh
 
 
-@jit(inline=True)
+@jit
 def entry_live(table, e, t, timeout):
     return table[e, NB_PART] > 0.5 and entry_fresh(table, e, t, timeout)
 
 
-@jit(inline=True)
+@jit
 def entry_heard(table, e):
     return not (math.isnan(table[e, NB_TPOS]) and math.isnan(table[e, NB_TATT]))
 
 
-@jit(inline=True)
+@jit
 def dead_reckon(table, e, t, pose):
     """Pose (x, y, z up, yaw) of entry ``e`` dead-reckoned to ``t`` into ``pose`` (4,)."""
     dtp = t - table[e, NB_TPOS]
@@ -165,7 +165,7 @@ def dead_reckon(table, e, t, pose):
     pose[3] = law.wrap_pi(table[e, NB_YAW] + table[e, NB_YAWRATE] * dta)
 
 
-@jit(inline=True)
+@jit
 def _lost(ids, table, lo, hi, j, t, timeout, flown_s):
     """Vehicle ``j`` is lost: tracked, not live, and heard before or overdue. A vehicle
     this one does not track is unknown, not lost (the contraction stops there)."""
@@ -177,7 +177,7 @@ def _lost(ids, table, lo, hi, j, t, timeout, flown_s):
     return entry_heard(table, e) or flown_s > timeout
 
 
-@jit(inline=True)
+@jit
 def _contains(buf, a, b, v):
     for k in range(a, b):
         if buf[k] == v:
@@ -256,7 +256,7 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
     return n
 
 
-@jit(inline=True)
+@jit
 def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     """The configured leader was heard fresh once and is not live now (never: not lost)."""
     if leader == i:

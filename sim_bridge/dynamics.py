@@ -174,18 +174,25 @@ def rk4_step(model, s, u, vp, wind, dt, k1, k2, k3, k4, tmp, w):
     ground_contact(s, lift, weight)
 
 
-@jit(inline=True)
+@jit(fma=True)
 def _sincos_small(d):
-    """(sin d, cos d) by Taylor series for |d| <= 0.25 (error below 1e-16), else libm."""
-    if abs(d) > 0.25:
-        return math.sin(d), math.cos(d)
+    """(sin d, cos d) by Taylor series: three terms for |d| <= 0.01 (truncation below 1e-18,
+    the usual case: d is a rate times a 1 ms step), six for |d| <= 0.25 (below 1e-16),
+    else libm."""
     d2 = d * d
-    s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
-    c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+    if d2 <= 1e-4:
+        s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0))
+        c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0))
+    elif d2 <= 0.0625:
+        s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
+        c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+    else:
+        s = math.sin(d)
+        c = math.cos(d)
     return s, c
 
 
-@jit(inline=True)
+@jit
 def paper_trig(s, trig):
     """trig <- (sin roll, cos roll, sin pitch, cos pitch) of state s, exactly."""
     trig[0] = math.sin(s[3])
@@ -194,7 +201,7 @@ def paper_trig(s, trig):
     trig[3] = math.cos(s[4])
 
 
-@jit(inline=True)
+@jit(fma=True)
 def rk4_step_paper(s, u, dt, trig):
     """One classical RK4 step of eqs (1)-(6), in closed form; ``trig`` carries the sines and
     cosines of roll and pitch from step to step (refresh with :func:`paper_trig`).
@@ -282,7 +289,7 @@ def step(state: np.ndarray, control: np.ndarray, dt: float, model: int = MODEL_P
     return s
 
 
-@jit
+@jit(nrt=True)
 def integrate_fleet(states, inputs, n_steps, dt, model, vp, wind):
     """Advance every vehicle of ``states`` (N, 12) in place by ``n_steps`` RK4 steps of ``dt``
     with its inputs (N, 4) held (zero-order hold); wind (N, 3) m/s for the SI model."""

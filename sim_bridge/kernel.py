@@ -97,7 +97,7 @@ def _uniform_nb(seed, stream, a, b):  # pragma: no cover - compiled
 uniform = jit(_uniform_nb) if JIT_ENABLED else _uniform_py
 
 
-@jit(inline=True)
+@jit
 def fault_flags(i, t, fptr, ft0, ft1, fkind):
     """Bits of the faults active on vehicle ``i`` at ``t`` (CSR of faults by vehicle)."""
     f = 0
@@ -107,7 +107,7 @@ def fault_flags(i, t, fptr, ft0, ft1, fkind):
     return f
 
 
-@jit(inline=True)
+@jit
 def _due(bc, k, t_ms, period_ms, offset_ms, slots_on):
     """The companion's broadcast schedule (``Companion._due``): True if message kind ``k``
     goes out at ``t_ms``; updates ``bc[k]`` (next due time, ms)."""
@@ -124,7 +124,7 @@ def _due(bc, k, t_ms, period_ms, offset_ms, slots_on):
     return True
 
 
-@jit(inline=True)
+@jit
 def _write_pose(table, r, e, meas, j, t, lpn, att):
     """Entry ``e`` of run ``r`` receives vehicle ``j``'s measured state, stamped ``t``."""
     if lpn:
@@ -141,7 +141,7 @@ def _write_pose(table, r, e, meas, j, t, lpn, att):
         table[r, e, step.NB_TATT] = t
 
 
-@jit(inline=True)
+@jit
 def _frame_lost(rp, seed, ge, e, frame):
     """Per-link fate of one frame on entry ``e``'s link: Gilbert-Elliott chain stepped first
     (``ge`` its state, 1 = bad), then the independent draw. True if lost."""

@@ -245,16 +245,21 @@ def simulate_group(missions: list, seeds: list[int]) -> list[dict]:
     """Simulate runs that share a mission structure (see the module docstring) and return
     each run's metrics (:data:`sim_bridge.runmetrics.DEFINITIONS`), in order.
 
-    missions[k] is run k's resolved Mission (only seed, radio, noise and wind may differ
-    between them), seeds[k] its seed. Today: one ``batch.simulate(mission, seed=s)`` per
-    run; a batched kernel may replace this body with one call for the group, as long as
-    each run's randomness depends only on its own seed."""
+    missions[k] is run k's resolved Mission, seeds[k] its seed. Runs of one kernel
+    structure (:func:`sim_bridge.batch.structure_key`: the group key also has to agree on
+    the link model, which an empty ``[radio]`` can change) go through one
+    :func:`sim_bridge.batch.simulate_variants` call; each run's randomness depends only on
+    its own seed, so a row is the same whichever task or worker computes it."""
     from . import batch, runmetrics
 
-    out = []
-    for m, s in zip(missions, seeds, strict=True):
-        r = batch.simulate(m, seed=s, runs=1)
-        out.append(runmetrics.evaluate(m, r.t, r.states[:, 0], r.inputs[:, 0])["scalars"])
+    by_key: dict = {}
+    for k, m in enumerate(missions):
+        by_key.setdefault(batch.structure_key(m), []).append(k)
+    out: list = [None] * len(missions)
+    for idx in by_key.values():
+        r = batch.simulate_variants([missions[k] for k in idx], [seeds[k] for k in idx])
+        for col, k in enumerate(idx):
+            out[k] = runmetrics.evaluate(missions[k], r.t, r.states[:, col], r.inputs[:, col])["scalars"]
     return out
 
 
