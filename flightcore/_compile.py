@@ -20,8 +20,9 @@ import os
 from pathlib import Path
 
 _ROOT = Path(__file__).resolve().parent.parent
+# every module with compiled code (a test checks the list against the tree)
 _SOURCES = sorted((_ROOT / "flightcore").glob("*.py")) + [
-    _ROOT / "sim_bridge" / "dynamics.py", _ROOT / "sim_bridge" / "kernel.py"]
+    _ROOT / "sim_bridge" / name for name in ("csvfast.py", "dynamics.py", "kernel.py")]
 
 
 def _cache_dir() -> str:

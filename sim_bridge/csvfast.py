@@ -203,7 +203,7 @@ def _put_fixed(buf, pos, x, p):
     return pos, True
 
 
-@jit
+@jit(nrt=True)
 def _format_kernel(rows, kinds, precs, buf, ends, bad):
     """Write every row into ``buf``; ends[r] is the end offset of row r, bad[r] = 1 where
     the row must be formatted by Python instead (its bytes are then left out)."""

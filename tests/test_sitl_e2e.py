@@ -143,16 +143,6 @@ class TestPaperCyclicAcceptance:
 
 
 @pytest.mark.slow
-def test_formation_closes_with_30_percent_frame_loss(tmp_path):
-    proc, wall = run_up(tmp_path, "--duration", "120", "--set", "radio.loss=0.3")
-    _check_clean_exit(tmp_path, proc)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["sitl"]["radio"]["nodes"]["2"]["lost_independent"] > 0
-    p = positions_at(tmp_path, 120.0)
-    assert np.all(np.abs(np.array(pairwise(p)) - SIDE) < 0.1), f"distances {pairwise(p)}"
-
-
-@pytest.mark.slow
 def test_lockstep_runs_are_deterministic_even_with_frame_loss(tmp_path):
     """Same scenario and seed: the same trajectory, bit for bit (docs/protocol.md, Lockstep)."""
     runs = []

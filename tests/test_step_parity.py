@@ -125,3 +125,22 @@ def test_failover_same_inputs():
                                   "faults=[{vehicle=1, t=1.0, kind='radio-silent'}]"], 2, 350)
     assert c.acting_leader == 2 and c.hold_reason is None
     assert worst < ATOL
+
+
+def test_every_module_with_compiled_code_keys_the_compile_cache():
+    """flightcore._compile names its cache by a hash of the sources with compiled code, so
+    an edit of a callee cannot leave a stale caller in numba's cache."""
+    import ast
+    from pathlib import Path
+
+    from flightcore import _compile
+
+    root = Path(_compile.__file__).resolve().parent.parent
+    listed = {p.resolve() for p in _compile._SOURCES}
+    for pkg in ("flightcore", "sim_bridge", "companion", "mavio", "groundstation"):
+        for path in (root / pkg).rglob("*.py"):
+            tree = ast.parse(path.read_text())
+            uses = any(isinstance(n, ast.ImportFrom) and n.module and n.module.endswith("_compile")
+                       and any(a.name == "jit" for a in n.names) for n in ast.walk(tree))
+            if uses:
+                assert path.resolve() in listed, f"{path} compiles with jit but is not in _compile._SOURCES"
