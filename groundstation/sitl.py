@@ -86,7 +86,9 @@ class SitlStack:
     """``sim-bridge up`` with the ground station at ``udpout:127.0.0.1:gcs_port``.
 
     ``duration_s`` None: the scenario's. ``sets``: ``--set KEY=VALUE`` overrides.
-    ``command``: the program to run instead of ``sim-bridge up`` (tests use a fake)."""
+    ``command``: the program to run instead of ``sim-bridge up`` (tests use a fake).
+    ``gcs_lockstep``: ``--gcs-lockstep`` (the ground station answers TIMESYNC each tick the
+    radio delivers to it, and the lockstep clock waits for it)."""
 
     vehicles: int
     scenario: str
@@ -98,6 +100,7 @@ class SitlStack:
     command: list[str] | None = None
     signing: bool = True
     key_path: Path | None = None
+    gcs_lockstep: bool = False
     proc: subprocess.Popen | None = field(default=None, init=False)
     log_path: Path | None = field(default=None, init=False)
 
@@ -115,6 +118,8 @@ class SitlStack:
             cmd += ["--duration", repr(float(self.duration_s))]
         for kv in self.sets:
             cmd += ["--set", kv]
+        if self.gcs_lockstep:
+            cmd += ["--gcs-lockstep"]
         if not self.signing:
             cmd += ["--no-signing"]
         elif self.key_path is not None:

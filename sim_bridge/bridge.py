@@ -10,7 +10,9 @@ tick *k* (t_k = k / control_rate_hz)
        HEARTBEAT at 1 Hz;
     3. lockstep: wait until every live companion has answered HIL_ACTUATOR_CONTROLS with
        time_usec = t_k; a companion silent for ``failsafe_timeout_s`` (wall) is lost and
-       its vehicle flies the failsafe; real time: take each vehicle's latest command,
+       its vehicle flies the failsafe; with ``gcs_lockstep``, wait too for the ground
+       station's TIMESYNC answer when the radio delivered to it (:mod:`sim_bridge.hub`;
+       silent for ``failsafe_timeout_s``: it leaves the lockstep); real time: take each vehicle's latest command,
        the failsafe if it is older than ``failsafe_timeout_s``, and score the control
        deadline: a state answered within one control period of being sent is on time;
     4. radio frames received during the tick go on the air at t_k (node order);
@@ -50,7 +52,8 @@ class BridgeOptions:
     startup_timeout_s: wall seconds to wait for first HEARTBEATs, and for each companion's
     first answer (its law may still be compiling); heartbeat_period_s: FC HEARTBEAT period;
     spin_s: lockstep: wall seconds to poll for the companions' answers before sleeping
-    (:mod:`mavio.loop`; 0: always sleep)."""
+    (:mod:`mavio.loop`; 0: always sleep); gcs_lockstep: lockstep: the ground station
+    answers every tick at which the radio delivers to it (:mod:`sim_bridge.hub`)."""
 
     lockstep: bool = True
     duration_s: float = 60.0
@@ -58,6 +61,7 @@ class BridgeOptions:
     startup_timeout_s: float = 30.0
     heartbeat_period_s: float = 1.0
     spin_s: float = 0.002
+    gcs_lockstep: bool = False
 
     def __post_init__(self):
         for name in ("duration_s", "failsafe_timeout_s", "startup_timeout_s", "heartbeat_period_s"):
@@ -105,6 +109,10 @@ class Bridge:
         self.fc = {i: VehicleFC(i, links[i]) for i in sorted(links)}
         self.hub = hub
         self.opt = options
+        if hub is not None:  # wall-clock traffic stays off the simulated air (sim_bridge/hub.py)
+            hub.lockstep = options.lockstep
+            hub.gcs_lockstep = options.lockstep and options.gcs_lockstep
+        self.gcs_left_at: float | None = None  # gcs_lockstep: simulated time the GCS left the lockstep
         self.clock = clock
         self.log = log or (lambda msg: None)
         self.n_ticks = int(round(options.duration_s / fleet.tick_s))
@@ -265,9 +273,11 @@ class Bridge:
     def _await_answers(self, k: int) -> None:
         """Lockstep: service the links until every live companion has answered tick k."""
         start = self.clock()
+        hub = self.hub
         while self.stop_signal is None:
             pending = [v for v in self.fc.values() if not v.lost and v.answered_tick != k]
-            if not pending:
+            gcs = hub is not None and hub.gcs_lockstep and hub.gcs_awaiting is not None
+            if not pending and not gcs:
                 return
             now = self.clock()
             wake = now + MAX_SELECT_S
@@ -278,7 +288,18 @@ class Bridge:
                     self._declare_lost(v, self.fleet.t_s, now - since)
                 else:
                     wake = min(wake, since + limit)
-            if all(v.lost or v.answered_tick == k for v in pending):
+            if gcs:
+                limit = self.opt.failsafe_timeout_s if hub.counters.gcs_answers else self.opt.startup_timeout_s
+                if now - start >= limit:
+                    hub.gcs_lockstep, hub.gcs_awaiting = False, None
+                    self.gcs_left_at = self.fleet.t_s
+                    self.log(f"ground station: no TIMESYNC answer for {now - start:.2f} s at "
+                             f"t={self.fleet.t_s:.2f} s; it leaves the lockstep (its frames go on the air "
+                             "as they arrive)")
+                    gcs = False
+                else:
+                    wake = min(wake, start + limit)
+            if all(v.lost or v.answered_tick == k for v in pending) and not gcs:
                 return
             self._select(max(0.0, wake - now), spin_s=self.opt.spin_s)
             self._service(0.0)

@@ -13,6 +13,21 @@ Per cycle a caller does, in this order::
 Ordering frames by node before submitting makes a lockstep run independent of the order
 in which datagrams from different processes happened to arrive within a tick.
 
+Lockstep (``lockstep = True``, set by the bridge): two kinds of traffic are timed by the
+wall clock, not by a tick, and would land on whichever tick was being waited on when
+they arrived (and shift every random backoff drawn after them):
+
+* a companion's HEARTBEAT in ``MAV_STATE_BOOT``: sent before its first state (presence, so
+  this hub learns its address). It teaches the peer but is not put on the air
+  (``counters.boot_heartbeats``).
+* the ground station's frames. With ``gcs_lockstep`` the ground station is part of the
+  lockstep: after every tick's deliveries to it the hub sends it a TIMESYNC request
+  (tc1 = 0, ts1 = the tick's simulated time in ns, from the radio, sysid 51, signed with
+  the run's key when there is one), and the bridge waits (:attr:`gcs_awaiting`) for its
+  TIMESYNC answer (tc1 != 0, the same ts1) before the tick's frames go on the air. So
+  what the ground station sends in answer to a tick's deliveries goes on the air at that
+  tick. The answer itself is not put on the air.
+
 Every frame put on the air, and every RADIO_STATUS, is appended to the tlog with the
 timestamp ``time_anchor_s + t_s`` (UNIX seconds), so mavlogdump shows wall-clock-like times.
 
@@ -36,12 +51,32 @@ from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavl
 from mavio.tlog import TlogWriter
 
 from .radio import RadioMedium
-from .udp import UdpEndpoint, frame_header, split_frames
+from .udp import MAVLINK2_STX, UdpEndpoint, frame_header, split_frames
 
 GCS_NODE = GCS_SYSID  # the ground station's node id on the medium
 MAX_DELIVERY_DATAGRAM = 1400  # bytes: frames due together to one node share datagrams up to this
 MAX_PENDING_PER_NODE = 512  # frames buffered per node between two submits
 FLOOD = "flood"  # frames_dropped reason: over max_pending_per_node
+MSG_HEARTBEAT, MSG_TIMESYNC = 0, 111
+
+
+def is_boot_heartbeat(frame: bytes) -> bool:
+    """A HEARTBEAT whose system_status is MAV_STATE_BOOT (a companion before its first state)."""
+    if frame_header(frame)[2] != MSG_HEARTBEAT:
+        return False
+    start = 10 if frame[0] == MAVLINK2_STX else 6
+    payload = frame[start:start + frame[1]]
+    status = payload[7] if len(payload) > 7 else 0  # MAVLink 2 trims trailing zero bytes
+    return status == mavlink2.MAV_STATE_BOOT
+
+
+def timesync_fields(frame: bytes) -> tuple[int, int] | None:
+    """(tc1, ts1) of a TIMESYNC frame, None for any other message."""
+    if frame_header(frame)[2] != MSG_TIMESYNC:
+        return None
+    start = 10 if frame[0] == MAVLINK2_STX else 6
+    payload = frame[start:start + frame[1]].ljust(16, b"\0")
+    return int.from_bytes(payload[0:8], "little", signed=True), int.from_bytes(payload[8:16], "little", signed=True)
 
 
 @dataclass
@@ -55,6 +90,9 @@ class HubCounters:
     frames_dropped: dict = field(default_factory=dict)  # reason (mavio.guard, "flood") -> frames
     peers_refused: int = 0  # udpin datagrams whose sender was not learnt as the node's peer
     warnings: int = 0  # STATUSTEXT warnings the radio sent (e.g. radio.tlog write failed)
+    boot_heartbeats: int = 0  # lockstep: companions' HEARTBEATs before their first state, not put on the air
+    gcs_syncs: int = 0  # gcs_lockstep: TIMESYNC requests sent to the ground station
+    gcs_answers: int = 0  # ... and the answers that matched
 
 
 class RadioHub:
@@ -80,6 +118,11 @@ class RadioHub:
         self._status_mav = {n: mavlink2.MAVLink(None, srcSystem=RADIO_SYSID,
                                                 srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
                             for n in self.endpoints}
+        self.lockstep = False  # see the module docstring
+        self.gcs_lockstep = False
+        self.gcs_awaiting: int | None = None  # ts1 (ns) of the TIMESYNC request not answered yet
+        self._gcs_sent_mark = 0
+        self._sync_mav = None
 
     # -- sockets
     def fds(self) -> list[int]:
@@ -103,6 +146,9 @@ class RadioHub:
                     if problem is not None:
                         guard.count(drops, problem)
                         continue
+                    if self.lockstep and self._held_back(node, f):
+                        peer_ok = peer_ok or (learns and self._authentic(node, f))
+                        continue
                     queued = self._pending_by_node.get(node, 0)
                     if queued >= self.max_pending_per_node:
                         guard.count(drops, FLOOD)
@@ -119,6 +165,24 @@ class RadioHub:
                         self.counters.peers_refused += 1
         self.counters.frames_in += n
         return n
+
+    def _held_back(self, node: int, frame: bytes) -> bool:
+        """Lockstep: a frame timed by the wall clock that does not go on the air (module
+        docstring): a companion's boot HEARTBEAT, the ground station's TIMESYNC answer."""
+        if node == GCS_NODE:
+            if not self.gcs_lockstep:
+                return False
+            ts = timesync_fields(frame)
+            if ts is None or ts[0] == 0:
+                return False
+            if ts[1] == self.gcs_awaiting and (self.signer is None or self._authentic(node, frame)):
+                self.gcs_awaiting = None
+                self.counters.gcs_answers += 1
+            return True
+        if is_boot_heartbeat(frame):
+            self.counters.boot_heartbeats += 1
+            return True
+        return False
 
     def _authentic(self, node: int, frame: bytes) -> bool:
         """May this frame's sender become ``node``'s peer? Its sysid is the node's (any on the
@@ -175,7 +239,32 @@ class RadioHub:
             self.send_status(t_s)
             while self._next_status_s <= t_s + 1e-9:
                 self._next_status_s += self.status_period_s
+        if self.gcs_lockstep:
+            self._sync_gcs(t_s)
         return n
+
+    def _sync_gcs(self, t_s: float) -> None:
+        """gcs_lockstep: a TIMESYNC request after whatever this tick sent the ground station."""
+        ep = self.endpoints.get(GCS_NODE)
+        if ep is None or ep.sent == self._gcs_sent_mark:
+            return
+        if self._sync_mav is None:
+            self._sync_mav = mavlink2.MAVLink(None, srcSystem=RADIO_SYSID, srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
+            if self.signer is not None:
+                from mavio.signing import Signer
+
+                self._sync_signer = Signer(self.signer.key, link_id=RADIO_SYSID)
+                self._sync_signer.attach(self._sync_mav)
+        ts1 = int(round(t_s * 1e9))
+        mav = self._sync_mav
+        if self.signer is not None:
+            self._sync_signer.stamp(mav)  # signature timestamps follow the wall clock, never backwards
+        frame = bytes(mav.timesync_encode(0, ts1).pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+        if ep.send(frame):
+            self.gcs_awaiting = ts1
+            self.counters.gcs_syncs += 1
+        self._gcs_sent_mark = ep.sent
 
     def send_status(self, t_s: float) -> None:
         for node, ep in self.endpoints.items():

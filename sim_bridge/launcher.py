@@ -70,6 +70,9 @@ def add_up_arguments(p) -> None:
                    help=f"radio links on base + i; a busy block moves up (default {DEFAULT_RADIO_BASE_PORT})")
     p.add_argument("--gcs-url", default=DEFAULT_GCS_URL, help=f"ground-station node (default {DEFAULT_GCS_URL})")
     p.add_argument("--failsafe-timeout", type=float, default=2.0, help="passed to the bridge (default 2 s)")
+    p.add_argument("--gcs-lockstep", action="store_true",
+                   help="passed to the bridge: the ground station answers TIMESYNC at every tick the radio "
+                        "delivers to it and the clock waits for it (lockstep only; docs/sitl.md, Determinism)")
     p.add_argument("--seed", type=int, help="passed to the bridge")
     p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
@@ -143,6 +146,8 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
         bridge += ["--duration", repr(args.duration)]
     if args.seed is not None:
         bridge += ["--seed", str(args.seed)]
+    if getattr(args, "gcs_lockstep", False):
+        bridge += ["--gcs-lockstep"]
     spin_wait = getattr(args, "spin_wait", None)
     spin = [] if spin_wait is None else ["--spin-wait", repr(spin_wait)]
     bridge += spin
@@ -315,6 +320,10 @@ def cmd_up(args) -> int:
             raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
         if args.spin_wait is not None and not 0.0 <= args.spin_wait <= 0.1:
             raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
+        if args.gcs_lockstep and not args.lockstep:
+            raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+        if args.gcs_lockstep and args.gcs_url.lower() == "none":
+            raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
         sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
         RadioConfig.from_dict(sc.radio)
         if args.gcs_url.lower() != "none":

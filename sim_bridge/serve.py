@@ -79,8 +79,17 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
                    help="lockstep: wall seconds to poll for the companions' answers before sleeping "
                         f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
+    add_gcs_lockstep_argument(p)
     add_signing_arguments(p)
     hil.add_serial_arguments(p)  # --fc-link, --fc-baud, --radio-link, --baud, --xbee (sim_bridge/hil.py)
+
+
+def add_gcs_lockstep_argument(p) -> None:
+    p.add_argument("--gcs-lockstep", action="store_true",
+                   help="lockstep: the ground station is part of the lockstep: after each tick's radio "
+                        "deliveries to it the bridge sends it TIMESYNC (ts1 = simulated ns) and waits for "
+                        "its answer, so what it sends goes on the air at that tick (for a ground station "
+                        "that answers TIMESYNC: `groundstation experiment yaw`)")
 
 
 def add_signing_arguments(p) -> None:
@@ -238,9 +247,13 @@ def cmd_serve(args) -> int:
             raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
         sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
         seed = sc.sim.seed
+        if args.gcs_lockstep and not args.lockstep:
+            raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+        if args.gcs_lockstep and (args.no_radio or args.gcs_url.lower() == "none"):
+            raise UsageError("--gcs-lockstep needs the hosted radio and a ground station (--gcs-url)")
         opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
                              failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
-                             spin_s=args.spin_wait)
+                             spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep)
         radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
         fleet = FleetSim(mission, seed)
         period_ms = fleet.tick_s * 1000.0
@@ -340,6 +353,7 @@ def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dic
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
                       "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,
+                      "gcs_lockstep": bridge.opt.gcs_lockstep, "gcs_left_lockstep_at_s": bridge.gcs_left_at,
                       "vehicles": bridge.report(), "radio": hub.stats() if hub else None,
                       "serial": hil.serial_report({i: v.link for i, v in bridge.fc.items()}, hub, fleet.t_s)}}
     return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)

@@ -172,6 +172,7 @@ def main(argv=None) -> int:
     ap.add_argument("--speed", type=float)
     ap.add_argument("--key")
     ap.add_argument("--no-signing", action="store_true")
+    ap.add_argument("--gcs-lockstep", action="store_true")  # accepted; the fake sends no TIMESYNC
     a = ap.parse_args(argv)
     _, host, port = a.gcs_url.split(":")
     out = Path(a.out)

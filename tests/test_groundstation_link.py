@@ -143,7 +143,7 @@ def test_yaw_experiment_against_the_fake_stack_and_replay_from_its_tlog(tmp_path
     out = tmp_path / "exp"
     assert main(["experiment", "yaw", "--duration", "60", "--out", str(out), "--sim-command", FAKE_CMD]) == 0
     rows = list(csv.DictReader(open(out / "yaw.csv")))
-    assert list(rows[0].keys()) == ["t", "leader_ref", "leader_yaw", "follower_yaw"]
+    assert list(rows[0].keys()) == ["t", "leader_ref", "leader_yaw", "follower_yaw", "filled"]
     t = [float(r["t"]) for r in rows]
     assert t == sorted(t) and t[-1] >= 59.8
     for end in (20.0, 40.0, 60.0):  # last sample of every 20 s hold

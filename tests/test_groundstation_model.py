@@ -231,3 +231,27 @@ def test_drop_counters_from_named_value_int_reach_the_model():
     nvi("SIG_DROP", 5, 2.0)
     assert m.vehicles[2].drops == 8
     assert any("SIG_DROP = 5" in e.text for e in m.events)
+
+
+def test_headings_are_paired_by_simulated_time_never_with_a_later_heading_alone():
+    leader = {0: 0.0, 100: 0.10, 200: 0.20, 300: 0.30, 400: 0.40}
+    # slotted follower (50 ms after the leader), its 250 ms broadcast lost, nothing after 350 ms
+    follower = {50: 1.0, 150: 2.0, 350: 3.0}
+    rows = analysis.pair_headings(leader, follower)
+    assert [r[0] for r in rows] == [0.0, 0.1, 0.2, 0.3, 0.4]
+    assert [r[1] for r in rows] == [0.0, 0.10, 0.20, 0.30, 0.40]
+    t, yl, yf, filled = zip(*rows)
+    assert math.isnan(yf[0])  # nothing at or before t = 0: no heading, not the one of 50 ms
+    assert yf[1] == pytest.approx(1.5, abs=1e-12)  # halfway between 50 and 150 ms
+    assert yf[2] == pytest.approx(2.0 + 1.0 * 50 / 200, abs=1e-12)  # across the lost frame
+    assert yf[3] == pytest.approx(2.0 + 1.0 * 150 / 200, abs=1e-12)
+    assert yf[4] == 3.0  # after the last broadcast: held, never extrapolated
+    assert filled == ("follower",) * 5
+    # broadcasts at the same instants need no filling; the interpolation takes the short way round
+    same = analysis.pair_headings({0: 0.1, 100: 0.2}, {0: -0.1, 100: -0.2})
+    assert same == [(0.0, 0.1, -0.1, "none"), (0.1, 0.2, -0.2, "none")]
+    wrap = analysis.pair_headings({50: 0.0}, {0: math.pi - 0.1, 100: -math.pi + 0.1})
+    assert abs(abs(wrap[0][2]) - math.pi) < 1e-9
+    # the order in which the broadcasts arrived does not matter
+    shuffled = dict(reversed(list(follower.items())))
+    assert analysis.pair_headings(dict(reversed(list(leader.items()))), shuffled)[1:] == rows[1:]

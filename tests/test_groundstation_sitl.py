@@ -42,7 +42,7 @@ def test_yaw_experiment_fig13_acceptance(tmp_path):
     out = tmp_path / "yaw"
     assert main(["experiment", "yaw", "--duration", "100", "--out", str(out)]) == 0
     rows = list(csv.DictReader(open(out / "yaw.csv")))
-    assert list(rows[0]) == ["t", "leader_ref", "leader_yaw", "follower_yaw"]
+    assert list(rows[0]) == ["t", "leader_ref", "leader_yaw", "follower_yaw", "filled"]
     assert float(rows[-1]["t"]) >= 99.8
     for end in (20.0, 40.0, 60.0, 80.0, 100.0):
         r = [r for r in rows if float(r["t"]) < end][-1]
@@ -57,6 +57,47 @@ def test_yaw_experiment_fig13_acceptance(tmp_path):
     assert dump.returncode == 0 and dump.stdout.count("SET_POSITION_TARGET_LOCAL_NED") >= 5  # + any resend
     for rec in json.loads((out / "sitl" / "endpoints.json").read_text()):
         assert not alive(rec["pid"]), f"{rec['role']} {rec['sysid']} (pid {rec['pid']}) left running"
+
+
+FIGURES = ("rms_follower_leader_rad", "rms_leader_ref_rad", "max_abs_follower_leader_rad",
+           "lag_follower_behind_leader_s", "lag_leader_behind_ref_s", "samples", "commands_sent")
+
+
+def test_yaw_experiment_is_repeatable_and_pairs_headings_by_simulated_time(tmp_path):
+    """Two lockstep runs give the same figures (to 1e-6, as docs/groundstation.md promises) and
+    the same yaw.csv; each row's follower heading is the follower's heading at that
+    simulated time (interpolated between its slotted broadcasts), checked against the
+    bridge's true states."""
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"yaw{k}"
+        assert main(["experiment", "yaw", "--duration", "25", "--out", str(out)]) == 0
+        runs.append(out)
+    m = [json.loads((out / "metrics.json").read_text()) for out in runs]
+    for key in FIGURES:
+        assert m[1][key] == pytest.approx(m[0][key], abs=1e-6), key
+    assert len(m[0]["holds"]) == len(m[1]["holds"]) == 2
+    for h0, h1 in zip(m[0]["holds"], m[1]["holds"]):
+        for key in ("sample_t_s", "leader_error_rad", "follower_error_rad"):
+            assert h1[key] == pytest.approx(h0[key], abs=1e-6), key
+    rows = [list(csv.DictReader(open(out / "yaw.csv"))) for out in runs]
+    assert rows[0] == rows[1]
+    summ = json.loads((runs[0] / "sitl" / "summary.json").read_text())["sitl"]
+    assert summ["gcs_lockstep"] and summ["gcs_left_lockstep_at_s"] is None
+    argv = json.loads((runs[0] / "sitl" / "endpoints.json").read_text())[0]["argv"]
+    assert "--gcs-lockstep" in argv and not any("broadcast_slots" in a for a in argv)
+    truth = {}
+    for r in csv.DictReader(open(runs[0] / "sitl" / "trajectory.csv")):  # true states at 20 Hz
+        truth[(round(float(r["t"]) * 1000), int(r["vehicle"]))] = float(r["yaw"])
+    checked = 0
+    for r in rows[0][1:]:
+        ms = round(float(r["t"]) * 1000)
+        assert r["filled"] == "follower"  # slotted: the follower broadcasts 50 ms after the leader
+        if (ms, 2) in truth:
+            assert abs(float(r["follower_yaw"]) - truth[(ms, 2)]) < 1e-3, r
+            assert abs(float(r["leader_yaw"]) - truth[(ms, 1)]) < 1e-5, r
+            checked += 1
+    assert checked >= 240
 
 
 @run_async

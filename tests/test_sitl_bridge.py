@@ -278,3 +278,70 @@ def test_a_late_bridge_scores_answers_by_their_arrival_not_by_when_it_reads_them
     finally:
         fake.close()
         link.close()
+
+
+def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_base, tmp_path):
+    """--gcs-lockstep: the clock waits at a tick until the ground station has answered the
+    radio's TIMESYNC request; a ground station silent for failsafe_timeout_s leaves the
+    lockstep and the run goes on."""
+    import socket
+
+    from mavio.link import mavlink2
+    from sim_bridge.radio import RadioConfig
+    from sim_bridge.serve import open_radio_hub
+
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", radio_base))
+    gcs.settimeout(5.0)
+    sc, mission = load_mission("paper-cyclic", [], duration=3.0)
+    fleet = FleetSim(mission)
+    fleet.warm_up()
+    links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1) for i in range(1, N + 1)}
+    hub = open_radio_hub(range(1, N + 1), "127.0.0.1", radio_base, f"udpout:127.0.0.1:{radio_base}",
+                         RadioConfig(), 0, tmp_path / "radio.tlog")
+    logs = []
+    bridge = Bridge(fleet, links, hub, BridgeOptions(lockstep=True, duration_s=3.0, failsafe_timeout_s=0.5,
+                                                     startup_timeout_s=10.0, gcs_lockstep=True), log=logs.append)
+    fakes = {i: FakeCompanion(i, fc_base + i, radio_base + i) for i in range(1, N + 1)}
+    out = {}
+
+    def body():
+        out["missing"] = bridge.wait_for_companions()
+        out["reason"] = bridge.run()
+
+    th = threading.Thread(target=body, daemon=True)
+    serving = threading.Thread(target=_serve_fakes, args=(fakes, bridge, th, lambda i, ms, a, p: hover(a, p)),
+                               daemon=True)
+    try:
+        for f in fakes.values():
+            f.heartbeat()  # FC and radio: the hub learns every companion's address
+        th.start()
+        serving.start()
+        parser = mavlink2.MAVLink(None)
+        enc = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        requests = []
+        while len(requests) < 3:  # what reaches the GCS here: RADIO_STATUS at t = 0, 1, 2 s
+            for m in parser.parse_buffer(gcs.recvfrom(65535)[0]) or []:
+                if m.get_type() == "TIMESYNC":
+                    requests.append(m.ts1)
+                    if len(requests) < 3:
+                        gcs.sendto(bytes(enc.timesync_encode(1, m.ts1).pack(enc)), ("127.0.0.1", hub.endpoints[255].local[1]))
+        tick = bridge.fleet.tick
+        time.sleep(0.3)  # the third request is not answered yet: the clock stays at its tick
+        assert bridge.fleet.tick == tick and hub.gcs_awaiting == requests[-1]
+        assert requests == [0, 1_000_000_000, 2_000_000_000]  # ts1: the tick's simulated time, ns
+        th.join(20.0)
+        assert out == {"missing": [], "reason": "duration"}
+        assert hub.counters.gcs_answers == 2 and bridge.gcs_left_at == pytest.approx(requests[-1] / 1e9, abs=0.011)
+        assert any("leaves the lockstep" in line for line in logs), logs
+        assert all(v.failsafe_ticks == 0 for v in bridge.fc.values())
+    finally:
+        bridge.request_stop(15)
+        th.join(5.0)
+        for f in fakes.values():
+            f.close()
+        for link in links.values():
+            link.close()
+        hub.close()
+        gcs.close()

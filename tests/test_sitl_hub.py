@@ -244,3 +244,75 @@ def test_send_frames_packs_up_to_the_datagram_limit_and_counts_what_was_sent():
     assert send_frames(big, [b"x" * 300, b"y" * 10], limit=100) == 2  # an oversized frame goes alone
     assert [len(g) for g in big.grams] == [300, 10]
     assert send_frames(_Endpoint(ok=False), frames, limit=100) == 0
+
+
+def boot_heartbeat_frame(sysid) -> bytes:
+    mav = encoder(sysid)
+    return bytes(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                      0, 0, mavlink2.MAV_STATE_BOOT).pack(mav))
+
+
+def test_lockstep_keeps_boot_heartbeats_off_the_air_but_learns_the_peer(ports, clients, tmp_path):
+    base, _ = ports
+    hub = make_hub(ports, tmp_path)
+    hub.lockstep = True  # what the lockstep bridge sets
+    try:
+        for n in NODES:  # a companion before its first state: wall-clock presence only
+            clients[n].sendto(boot_heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        assert hub.counters.boot_heartbeats == 3 and hub.counters.frames_on_air == 0
+        assert all(hub.endpoints[n].peer is not None for n in NODES)  # deliveries can start
+        for n in NODES:
+            assert [m.get_type() for m in recv_messages(clients[n])] == ["RADIO_STATUS"]
+        clients[1].sendto(heartbeat_frame(1), (HOST, base + 1))  # ACTIVE: on the air as before
+        cycle(hub, 0.2)
+        assert [m.get_srcSystem() for m in recv_messages(clients[2]) if m.get_type() == "HEARTBEAT"] == [1]
+    finally:
+        hub.close()
+    hub = make_hub(ports, tmp_path)  # real time: a boot HEARTBEAT is a frame like any other
+    try:
+        clients[1].sendto(boot_heartbeat_frame(1), (HOST, base + 1))
+        cycle(hub, 0.0)
+        assert hub.counters.boot_heartbeats == 0 and hub.counters.frames_on_air == 1
+    finally:
+        hub.close()
+
+
+def test_gcs_lockstep_timesync_request_after_deliveries_and_the_answer_stays_off_the_air(ports, clients, tmp_path):
+    base, gcs_port = ports
+    hub = make_hub(ports, tmp_path)
+    hub.lockstep = hub.gcs_lockstep = True
+    gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    hub_gcs = (HOST, hub.endpoints[255].local[1])
+    try:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)  # deliveries at 0.05 s: then the request, ts1 = 0.05 s in ns
+        msgs = recv_messages(clients[255])
+        assert [m.get_type() for m in msgs][-1] == "TIMESYNC"
+        req = msgs[-1]
+        assert (req.get_srcSystem(), req.tc1, req.ts1) == (51, 0, 50_000_000)
+        assert hub.gcs_awaiting == 50_000_000 and hub.counters.gcs_syncs == 1
+        assert not any(m.get_type() == "TIMESYNC" for n in NODES for m in recv_messages(clients[n], 0.1))
+        # the GCS answers what the tick brought: a command, then the answer (ts1 echoed)
+        cmd = bytes(gcs.command_long_encode(1, 191, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs))
+        wrong = bytes(gcs.timesync_encode(123, 49_000_000).pack(gcs))  # another tick: no match
+        answer = bytes(gcs.timesync_encode(123, 50_000_000).pack(gcs))
+        clients[255].sendto(cmd + wrong + answer, hub_gcs)
+        time.sleep(0.05)
+        hub.read()
+        assert hub.gcs_awaiting is None and hub.counters.gcs_answers == 1
+        hub.submit(0.1)
+        hub.deliver(0.15)
+        got = recv_messages(clients[1])
+        assert [m.get_type() for m in got if m.get_srcSystem() == 255] == ["COMMAND_LONG"]  # no TIMESYNC
+        assert hub.counters.frames_on_air == 3 + 1
+        # a tick that delivered nothing to the ground station sends it no request
+        assert hub.counters.gcs_syncs == 1 and hub.gcs_awaiting is None
+        assert not recv_messages(clients[255], 0.1)
+        clients[2].sendto(position_frame(2, 400), (HOST, base + 2))
+        cycle(hub, 0.4)
+        assert [m.get_type() for m in recv_messages(clients[255])] == ["LOCAL_POSITION_NED", "TIMESYNC"]
+        assert hub.counters.gcs_syncs == 2 and hub.gcs_awaiting == 450_000_000
+    finally:
+        hub.close()

@@ -2,12 +2,15 @@
 
 Inputs are samples at simulated times ``t`` (s): the reference the GCS had sent, the
 leader's and the follower's heading (rad). Angle differences are wrapped to [-pi, pi).
+:func:`pair_headings` makes those samples from the two vehicles' broadcasts.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import asdict, dataclass
+from typing import Mapping
 
 import numpy as np
 
@@ -17,6 +20,47 @@ MAX_LAG_S = 5.0
 
 def wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+FILLED_NONE, FILLED_FOLLOWER = "none", "follower"
+
+
+def _wrap1(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def heading_at(samples: Mapping[int, float], times: list[int], t_ms: int) -> tuple[float, bool]:
+    """A vehicle's heading at ``t_ms`` from its broadcasts ``samples`` (time_boot_ms -> yaw,
+    ``times`` their sorted keys): (yaw, filled). The broadcast at ``t_ms`` itself if there is
+    one (filled False); else the linear interpolation between the last broadcast before and
+    the first after (the wrapped difference); else the last one before (held, at the end of
+    a run); nan if there is none at or before ``t_ms``. Never a later heading alone."""
+    if t_ms in samples:
+        return float(samples[t_ms]), False
+    k = bisect.bisect_left(times, t_ms)
+    if k == 0:
+        return math.nan, True
+    t0 = times[k - 1]
+    y0 = float(samples[t0])
+    if k == len(times):
+        return y0, True
+    t1 = times[k]
+    y1 = float(samples[t1])
+    return _wrap1(y0 + _wrap1(y1 - y0) * (t_ms - t0) / (t1 - t0)), True
+
+
+def pair_headings(leader: Mapping[int, float], follower: Mapping[int, float]) -> list[tuple[float, float, float, str]]:
+    """Rows (t s, leader yaw, follower yaw, filled) at every time the leader broadcast its
+    ATTITUDE (``time_boot_ms`` -> yaw, rad). The follower's heading is its broadcast at that
+    simulated time or, when it broadcast at other times (broadcast slots, a lost frame), the
+    :func:`heading_at` value; ``filled`` says which (``none`` / ``follower``). Only simulated
+    times are used, so the rows do not depend on when the frames arrived."""
+    f_times = sorted(follower)
+    rows = []
+    for ms in sorted(leader):
+        yf, filled = heading_at(follower, f_times, ms)
+        rows.append((ms / 1000.0, float(leader[ms]), yf, FILLED_FOLLOWER if filled else FILLED_NONE))
+    return rows
 
 
 def xcorr_lag(t: np.ndarray, a: np.ndarray, b: np.ndarray, max_lag_s: float = MAX_LAG_S) -> float:

@@ -1,7 +1,7 @@
 """The paper's yaw-coordination experiment (Section 4.2, Fig. 13), driven by the ground station.
 
 ``run(YawExperiment(...))`` starts ``sim-bridge up --vehicles 2 --scenario yaw-experiment
---lockstep`` with the scenario's own heading steps switched off
+--lockstep --gcs-lockstep`` with the scenario's own heading steps switched off
 (``--set reference.yaw_steps.amplitude=0.0``), listens as the ground station (sysid 255,
 compid 190) on the endpoint it passes as ``--gcs-url``, and plays the profile as the
 leader's R/C: at the first leader broadcast whose simulated time (``time_boot_ms``) reaches
@@ -10,13 +10,25 @@ SET_POSITION_TARGET_LOCAL_NED to vehicle 1 with only yaw used (type_mask 2559),
 ``time_boot_ms`` = the simulated time it was sent at. A reference the leader has not echoed
 in its POSITION_TARGET_LOCAL_NED 2.5 s later is sent again.
 
+Lockstep, and the same figures run after run: with ``--gcs-lockstep`` the radio sends this
+ground station a TIMESYNC request after each tick's deliveries and the bridge waits for the
+answer (:mod:`sim_bridge.hub`). The answer goes out after whatever those deliveries made the
+ground station send, so its commands go on the air at the tick of the broadcast they answer,
+and its HEARTBEAT is timed by simulated time (one a simulated second, sent before an answer).
+Nothing this ground station sends in lockstep is timed by the wall clock; the broadcasts are
+paired by simulated time only (:func:`~groundstation.experiment.analysis.pair_headings`).
+The vehicles broadcast in their slots (``companion.broadcast_slots``, the default): the
+follower's heading at the leader's broadcast times is interpolated between its own.
+
 Every link is signed (MAVLink 2) with a fresh key the GCS writes to ``out/sitl/signing.key``
 and gives the stack, unless ``signing`` is off.
 
 Writes into ``out``: experiment.tlog (everything received and sent, stamped with the run's
-start time + simulated time), yaw.csv (``t,leader_ref,leader_yaw,follower_yaw``: the
-reference the GCS had sent and both vehicles' broadcast ATTITUDE.yaw at the same simulated
-time), metrics.json and fig13_yaw.png; the stack's own run directory is ``out/sitl``.
+start time + simulated time), yaw.csv (``t,leader_ref,leader_yaw,follower_yaw,filled``: at
+every leader broadcast, the reference the GCS had sent by then, the leader's heading and the
+follower's heading at that simulated time, and which of them was not broadcast at that time
+but interpolated), metrics.json and fig13_yaw.png; the stack's own run directory is
+``out/sitl``.
 """
 
 from __future__ import annotations
@@ -25,17 +37,18 @@ import bisect
 import csv
 import json
 import math
+import shlex
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mavio.link import GCS_SYSID, LinkError, open_link
+from mavio.link import GCS_SYSID, RADIO_SYSID, LinkError, open_link
 from mavio.tlog import TlogWriter
 
 from .. import commands
 from ..sitl import HOST, SitlStack, pick_udp_port
 from ..source import GCS_COMPID, sign_link
-from .analysis import TOLERANCE_RAD, analyse
+from .analysis import TOLERANCE_RAD, analyse, pair_headings
 from .figure import plot_yaw
 from .profile import Profile
 
@@ -43,8 +56,11 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 SCENARIO = "yaw-experiment"
 RESEND_AFTER_S = 2.5  # simulated seconds without the leader's 1 Hz echo before a resend (one may be lost)
 ECHO_TOL_RAD = 1e-3
-GROUP_WAIT_MS = 1000  # an ATTITUDE pair incomplete this long is filled from the last heading
+HEARTBEAT_S = 1.0  # the GCS HEARTBEAT period (simulated seconds while the stack paces us)
+UNPACED_AFTER_S = 2.0  # wall seconds without a TIMESYNC request: the bridge no longer paces us
 DRAIN_S = 1.0  # wall seconds of listening after the stack has exited
+# what the stack runs with besides the flags: the scenario's own steps off (the GCS moves the heading)
+STACK_SETS = ("reference.yaw_steps.amplitude=0.0",)
 
 
 def wrap(a: float) -> float:
@@ -73,10 +89,12 @@ class _State:
     sent: list = field(default_factory=list)  # (sim s, value), in order
     last_send_s: float = -math.inf
     echoed: bool = True
-    groups: dict = field(default_factory=dict)  # time_boot_ms -> {sysid: yaw}
-    latest: dict = field(default_factory=dict)  # sysid -> yaw
-    rows: list = field(default_factory=list)  # (t, ref, leader, follower)
+    headings: dict = field(default_factory=dict)  # sysid -> {time_boot_ms: yaw}
     received: int = 0
+    sync: int | None = None  # ts1 of a TIMESYNC request to answer once its batch is handled
+    syncs: int = 0  # TIMESYNC requests answered
+    last_sync_wall: float | None = None
+    next_hb_sim: float = 0.0
 
 
 class _Run:
@@ -93,10 +111,33 @@ class _Run:
         self.tlog.write(bytes(msg.get_msgbuf()), self.stamp())
 
     def heartbeat(self) -> None:
+        """Wall-clock HEARTBEAT, only once the bridge has stopped pacing us (it sent TIMESYNC
+        requests and then none for UNPACED_AFTER_S): a lockstep GCS times it by simulated
+        time (:meth:`answer_sync`), never by the wall clock, which would put it on the air
+        at whichever tick happened to be running."""
+        st = self.st
         now = time.monotonic()
+        if st.last_sync_wall is None or now - st.last_sync_wall < UNPACED_AFTER_S:
+            return
         if now >= self._next_hb:
             self._next_hb = now + 1.0
             self.send(commands.heartbeat())
+
+    def answer_sync(self) -> None:
+        """After the batch a TIMESYNC request closed: the HEARTBEAT if one is due in simulated
+        time, then the answer (tc1 = our clock, ts1 echoed), last, so the bridge has read
+        everything this tick made us send when it sees the answer."""
+        st = self.st
+        if st.sync is None:
+            return
+        if st.sim_s is not None and st.sim_s + 1e-9 >= st.next_hb_sim:
+            self.send(commands.heartbeat())
+            while st.next_hb_sim <= st.sim_s + 1e-9:
+                st.next_hb_sim += HEARTBEAT_S
+        ts1, st.sync = st.sync, None
+        self.send(self.link.mav.timesync_encode(max(1, time.time_ns()), ts1))
+        st.syncs += 1
+        st.last_sync_wall = time.monotonic()
 
     def ref_at(self, t: float) -> float:
         st = self.st
@@ -114,13 +155,9 @@ class _Run:
         if kind == "ATTITUDE" and src in (exp.leader, exp.follower):
             if src == exp.leader:
                 st.sim_s = max(st.sim_s or 0.0, m.time_boot_ms / 1000.0)
-            st.latest[src] = m.yaw
-            g = st.groups.setdefault(m.time_boot_ms, {})
-            g[src] = m.yaw
-            if len(g) == 2:
-                self._row(m.time_boot_ms, st.groups.pop(m.time_boot_ms))
-            for ms in [k for k in st.groups if k < m.time_boot_ms - GROUP_WAIT_MS]:
-                self._row(ms, st.groups.pop(ms))
+            st.headings.setdefault(src, {})[m.time_boot_ms] = m.yaw
+        elif kind == "TIMESYNC" and src == RADIO_SYSID and m.tc1 == 0:
+            st.sync = m.ts1
         elif kind == "LOCAL_POSITION_NED" and src == exp.leader:
             st.sim_s = max(st.sim_s or 0.0, m.time_boot_ms / 1000.0)
         elif kind == "POSITION_TARGET_LOCAL_NED" and src == exp.leader and st.sent:
@@ -130,12 +167,12 @@ class _Run:
         elif kind == "STATUSTEXT" and src in (exp.leader, exp.follower):
             self.log(f"vehicle {src}: {m.text}")
 
-    def _row(self, ms: int, g: dict) -> None:
+    def rows(self) -> list[tuple[float, float, float, float, str]]:
+        """(t, reference, leader, follower, filled) at every leader broadcast (pair_headings)."""
         st, exp = self.st, self.exp
-        t = ms / 1000.0
-        yl = g.get(exp.leader, st.latest.get(exp.leader, math.nan))
-        yf = g.get(exp.follower, st.latest.get(exp.follower, math.nan))
-        st.rows.append((t, self.ref_at(t), yl, yf))
+        return [(t, self.ref_at(t), yl, yf, filled)
+                for t, yl, yf, filled in pair_headings(st.headings.get(exp.leader, {}),
+                                                       st.headings.get(exp.follower, {}))]
 
     def drive(self) -> None:
         """Send the profile's next change point when the leader's clock reaches it."""
@@ -165,10 +202,8 @@ def run(exp: YawExperiment, log=print) -> int:
     out.mkdir(parents=True, exist_ok=True)
     port = pick_udp_port()
     stack = SitlStack(2, SCENARIO, out / "sitl", port, lockstep=True, duration_s=exp.duration_s,
-                      # both vehicles broadcast at the same instants: one row pairs the two headings
-                      sets=("reference.yaw_steps.amplitude=0.0", "companion.broadcast_slots=false")
-                      + tuple(exp.extra_sets), command=exp.command,
-                      signing=exp.signing)
+                      sets=STACK_SETS + tuple(exp.extra_sets), command=exp.command,
+                      signing=exp.signing, gcs_lockstep=True)
     try:
         link = open_link(f"udpin:{HOST}:{port}", GCS_SYSID, GCS_COMPID, whole_datagrams=True)
     except LinkError as exc:
@@ -184,6 +219,7 @@ def run(exp: YawExperiment, log=print) -> int:
         stack.start()
         log(f"groundstation experiment: yaw, {exp.duration_s:g} s lockstep, profile {exp.profile.source}; "
             f"stack log {stack.log_path}; GCS on udpin:{HOST}:{port}")
+        log(f"groundstation experiment: $ {shlex.join(stack.argv())}")
         start = time.monotonic()
         exited_at = None
         while True:
@@ -192,8 +228,8 @@ def run(exp: YawExperiment, log=print) -> int:
             while m is not None:
                 r.on_message(m)
                 r.drive()
+                r.answer_sync()
                 m = link.recv(0.0)
-            r.drive()
             tlog.maybe_flush()
             if exited_at is None and stack.poll() is not None:
                 exited_at = time.monotonic()
@@ -214,23 +250,22 @@ def run(exp: YawExperiment, log=print) -> int:
 
 def _write_results(r: _Run, out: Path, log) -> int:
     st, exp = r.st, r.exp
-    for ms in sorted(st.groups):  # pairs still incomplete at the end: fill from the last heading
-        r._row(ms, st.groups.pop(ms))
-    rows = sorted(st.rows)
+    rows = r.rows()
     if not rows:
         log(f"groundstation experiment: error: no ATTITUDE of vehicles {exp.leader} and {exp.follower} received "
             f"({st.received} messages)")
         return EXIT_FAIL
     with open(out / "yaw.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["t", "leader_ref", "leader_yaw", "follower_yaw"])
-        for t, ref, yl, yf in rows:
-            w.writerow([f"{t:.3f}", repr(float(ref)), repr(float(yl)), repr(float(yf))])
-    t, ref, yl, yf = (list(c) for c in zip(*rows))
+        w.writerow(["t", "leader_ref", "leader_yaw", "follower_yaw", "filled"])
+        for t, ref, yl, yf, filled in rows:
+            w.writerow([f"{t:.3f}", repr(float(ref)), repr(float(yl)), repr(float(yf)), filled])
+    t, ref, yl, yf, filled = (list(c) for c in zip(*rows))
     holds = exp.profile.holds(t[-1] + 1e-6)
     metrics = analyse(t, ref, yl, yf, holds, TOLERANCE_RAD)
     metrics.update({"duration_s": exp.duration_s, "profile": exp.profile.source,
-                    "commands_sent": len(st.sent), "messages_received": st.received})
+                    "commands_sent": len(st.sent), "messages_received": st.received,
+                    "follower_filled": sum(f != "none" for f in filled), "timesync_answered": st.syncs})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     plot_yaw(out / "fig13_yaw.png", t, ref, yl, yf, metrics)
     log(f"groundstation experiment: {metrics['samples']} samples to t={t[-1]:.1f} s; RMS follower-leader "
