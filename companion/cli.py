@@ -1,6 +1,7 @@
 """``companion``: vehicle N's companion process (runs the formation law over MAVLink 2).
 
-Exit status: 0 after SIGINT/SIGTERM, 2 for a bad flag, scenario, value or connection
+Exit status: 0 after SIGINT/SIGTERM or, with ``--exit-after-silent S``, once the autopilot
+link has been silent for S wall seconds; 2 for a bad flag, scenario, value or connection
 string (the message names it).
 
 Example, vehicle 2 of the paper's cyclic scenario against a bridge on loopback::
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. formation.radius=2 (repeatable)")
     ap.add_argument("--failsafe-timeout", type=_positive_seconds, default=2.0, metavar="S",
                     help="wall seconds without a state before the companion reports the autopilot lost (2)")
+    ap.add_argument("--exit-after-silent", type=_positive_seconds, metavar="S",
+                    help="exit (status 0) once the autopilot link has been silent for S wall seconds: "
+                         "no state since the last one, or since start (default: run until SIGINT/SIGTERM)")
     ap.add_argument("--spin-wait", type=_spin_seconds, default=DEFAULT_SPIN_S, metavar="S",
                     help="while states arrive sooner than S wall seconds after each answer (lockstep "
                          "SITL), poll for the next one for up to S instead of sleeping "
@@ -129,7 +133,8 @@ def main(argv=None) -> int:
             except LinkError as exc:
                 print(f"companion: error: {flag}: {exc}", file=sys.stderr)
                 return EXIT_USAGE
-        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout, spin_s=args.spin_wait)
+        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout, spin_s=args.spin_wait,
+                        exit_after_silent_s=args.exit_after_silent)
 
         def _stop(signum, frame):
             runner.stop()

@@ -17,7 +17,9 @@ Each pass:
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
-   every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed.
+   every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed;
+   with ``exit_after_silent_s``, the loop ends once the autopilot link has been silent
+   that long (no state since the last one, or since the loop started).
 
 Before the loop the compiled law is loaded (:meth:`Companion.warm_up`) and the start-up
 objects are frozen out of the garbage collector (:func:`mavio.loop.settle_gc`), so neither
@@ -59,12 +61,17 @@ class Runner:
     """Runs ``companion`` over ``autopilot``, ``radio`` and optional ``gcs`` links (opened by the caller)."""
 
     def __init__(self, companion: Companion, autopilot, radio, gcs=None, failsafe_timeout_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1, spin_s: float = 0.0):
+                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1, spin_s: float = 0.0,
+                 exit_after_silent_s: float | None = None):
         if not (failsafe_timeout_s > 0 and math.isfinite(failsafe_timeout_s)):
             raise ValueError(f"failsafe_timeout_s={failsafe_timeout_s!r} must be a positive number of seconds")
         if not (0.0 <= spin_s <= 0.1):
             raise ValueError(f"spin_s={spin_s!r} must be in [0, 0.1] seconds")
+        if exit_after_silent_s is not None and not (exit_after_silent_s > 0 and math.isfinite(exit_after_silent_s)):
+            raise ValueError(f"exit_after_silent_s={exit_after_silent_s!r} must be a positive number of seconds")
         self.spin_s = float(spin_s)
+        self.exit_after_silent_s = exit_after_silent_s
+        self.exited_silent = False  # the loop ended because the autopilot link was silent
         self._answered: float | None = None  # wall time the last state was answered
         self._state_gap_s: float | None = None  # from that answer to the next state
         self.companion = companion
@@ -133,8 +140,11 @@ class Runner:
         # the idle heartbeat is due only once states have stopped for a heartbeat period
         last_state = self._last_state if self._last_state is not None else -math.inf
         nxt = [now + self.max_wait_s, max(self._last_idle_hb, last_state) + hb]
+        since = self._last_state if self._last_state is not None else self._start
         if not self._silence_reported:
-            nxt.append((self._last_state if self._last_state is not None else self._start) + self.failsafe_timeout_s)
+            nxt.append(since + self.failsafe_timeout_s)
+        if self.exit_after_silent_s is not None:
+            nxt.append(since + self.exit_after_silent_s)
         return min(self.max_wait_s, max(0.0, min(nxt) - now))
 
     def _wait(self, timeout_s: float) -> set:
@@ -265,6 +275,11 @@ class Runner:
         if silent >= self.failsafe_timeout_s and not self._silence_reported:
             self._silence_reported = True
             self.send(self.companion.autopilot_silent(silent))
+        if self.exit_after_silent_s is not None and silent >= self.exit_after_silent_s and not self._stop:
+            log.warning("vehicle %d: autopilot link silent for %.1f s (--exit-after-silent %g): exiting",
+                        self.companion.sysid, silent, self.exit_after_silent_s)
+            self.exited_silent = True
+            self._stop = True
         self._watch_gcs(now)
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD_S

@@ -206,6 +206,48 @@ def test_sigterm_exits_cleanly(proc):
     assert p.wait(timeout=10) == 0
 
 
+@pytest.mark.sitl
+def test_exit_after_silent_ends_a_companion_whose_autopilot_is_gone():
+    """Started by hand with no bridge, it exits 0 once the autopilot link has been silent for
+    --exit-after-silent; states keep it running, and their end starts the count again."""
+    silent_s = 1.5
+    nobody = _free_udp_port()  # nothing listens here: no bridge
+    cmd = [sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", f"udpout:{HOST}:{nobody}",
+           "--radio", f"udpout:{HOST}:{_free_udp_port()}", "--exit-after-silent", str(silent_s), *SCENARIO]
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=STARTUP_S + 30)
+    wall = time.monotonic() - t0
+    assert p.returncode == 0, p.stderr
+    assert "autopilot link silent for" in p.stderr and "(--exit-after-silent 1.5): exiting" in p.stderr
+    assert wall >= silent_s
+    # with a flight controller sending states it runs on, and exits silent_s after they stop
+    ap = _free_udp_port()
+    p = subprocess.Popen([*cmd[:6], f"udpin:{HOST}:{ap}", *cmd[7:]], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    fc = _client(ap, 1, mav.MAV_COMP_ID_AUTOPILOT1)
+    try:
+        got = _recv(fc, "HIL_ACTUATOR_CONTROLS", STARTUP_S,
+                    poke=lambda: (fc.mav.attitude_send(0, 0, 0, 0, 0, 0, 0),
+                                  fc.mav.local_position_ned_send(0, 0, 0, -1, 0, 0, 0)))
+        assert got is not None, "no answer to the first state"
+        start = time.monotonic()
+        ms = 0
+        while time.monotonic() - start < 2 * silent_s:  # states at 100 Hz for twice the limit
+            ms += 10
+            fc.mav.attitude_send(ms, 0, 0, 0, 0, 0, 0)
+            fc.mav.local_position_ned_send(ms, 0, 0, -1, 0, 0, 0)
+            time.sleep(0.01)
+        assert p.poll() is None, "exited although states were arriving"
+        stopped = time.monotonic()
+        assert p.wait(timeout=silent_s + 10) == 0
+        assert time.monotonic() - stopped >= silent_s - 0.1
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.communicate()
+        fc.close()
+
+
 # ------------------------------------------------------------------ flags (in process)
 
 @pytest.mark.parametrize("argv, named", [
@@ -218,6 +260,7 @@ def test_sigterm_exits_cleanly(proc):
     (["--failsafe-timeout", "nan"], "nan"),
     (["--radio", "udpin:127.0.0.1:notaport"], "udpin:127.0.0.1:notaport"),
     (["--log-level", "loud"], "loud"),
+    (["--exit-after-silent", "0"], "'0' must be a positive number of seconds"),
 ])
 def test_bad_flags_exit_2_naming_the_value(capsys, argv, named):
     base = {"--sysid": "1", "--autopilot": f"udpin:{HOST}:0", "--radio": f"udpin:{HOST}:0"}
