@@ -1,13 +1,20 @@
 """SITL benchmarks over loopback UDP: lockstep speed, the real-time control deadline, and
 formation error / settling time against radio loss and broadcast rate.
 
-Run: ``.venv/bin/python benchmarks/bench_sitl.py [deadline|loss|rate|speed ...]``. Prints
-Markdown tables that docs/performance.md and docs/radio.md quote. Not a test.
+Run: ``.venv/bin/python benchmarks/bench_sitl.py [speed|deadline|loss|rate|channel ...]``
+(all five without an argument). Prints Markdown tables that docs/performance.md and
+docs/radio.md quote. Not a test.
+
+Every run sends its ground-station traffic to a UDP port nobody listens on (not 14550,
+where another stack's console on this host may be listening and answering): a ground
+station's replies are timed by the wall clock and would make the lockstep tables vary.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import socket
 import subprocess
 import sys
 import tempfile
@@ -24,9 +31,16 @@ from flightcore import metrics  # noqa: E402
 SQRT3 = 3 ** 0.5
 
 
+def quiet_gcs_url() -> str:
+    """udpout to a port the OS just handed out and nobody listens on."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"udpout:127.0.0.1:{s.getsockname()[1]}"
+
+
 def up(args: list[str], out: Path, timeout_s: float = 900) -> dict:
     exe = Path(sys.executable).with_name("sim-bridge")
-    cmd = [str(exe), "up", "--out", str(out), *args]
+    cmd = [str(exe), "up", "--out", str(out), "--gcs-url", quiet_gcs_url(), *args]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     wall = time.perf_counter() - t0
@@ -154,13 +168,28 @@ def bench_channel(tmp: Path) -> None:
             print(f"| {n} | {rate} Hz | {sent} | {delivered / max(1, sent * n):.1%} | {csma} | {queue} |")
 
 
-def main() -> None:
-    which = sys.argv[1:] or ["speed", "deadline", "loss", "rate", "channel"]
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
+BENCHES = {"speed": bench_speed, "deadline": bench_deadline, "loss": bench_loss, "rate": bench_rate,
+           "channel": bench_channel}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="bench_sitl.py", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("which", nargs="*", metavar="BENCH", help=f"which tables: {', '.join(BENCHES)} (default: all)")
+    ap.add_argument("--keep", metavar="DIR", help="keep the run directories in DIR (default: a temporary one)")
+    a = ap.parse_args(argv)
+    for w in a.which:
+        if w not in BENCHES:
+            ap.error(f"unknown benchmark {w!r}; choose from {', '.join(BENCHES)}")
+    which = a.which or list(BENCHES)
+    if a.keep:
+        Path(a.keep).mkdir(parents=True, exist_ok=True)
         for w in which:
-            {"speed": bench_speed, "loss": bench_loss, "rate": bench_rate, "deadline": bench_deadline,
-             "channel": bench_channel}[w](tmp)
+            BENCHES[w](Path(a.keep))
+        return
+    with tempfile.TemporaryDirectory() as d:
+        for w in which:
+            BENCHES[w](Path(d))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ gaps
 
 from __future__ import annotations
 
+import argparse
 import os
 import select
 import socket
@@ -112,8 +113,14 @@ def gaps(seconds: float = 10.0, threshold: float = 0.002) -> None:
           f"| {sum(found) / seconds:.1%} |")
 
 
-def main() -> None:
-    which = sys.argv[1:] or ["pingpong", "jitter", "gaps"]
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="bench_wait.py", description=__doc__.split("\n\n")[0],
+                                 epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("which", nargs="*", metavar="BENCH", help="pingpong, jitter, gaps (default: all three)")
+    which = ap.parse_args(argv).which or ["pingpong", "jitter", "gaps"]
+    for w in which:
+        if w not in ("pingpong", "jitter", "gaps"):
+            ap.error(f"unknown benchmark {w!r}; choose from pingpong, jitter, gaps")
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start")
     for name in which:
         {"pingpong": pingpong, "jitter": jitter, "gaps": gaps}[name]()
