@@ -355,9 +355,10 @@ def cmd_up(args) -> int:
             specs[0].argv += [x for kv in args.xbee for x in ("--xbee", kv)]
             launcher.log(hil.budget_note(n, args.baud, float(sc.companion.get("broadcast_rate_hz", 10.0)),
                                          signed=key_path is not None))
+        # --serial: the launcher keeps its copies of the pty masters until the companions are
+        # stopped, so the bridge's exit at the end of a run is not a hang-up ("link lost")
+        # on every companion's ports (sim_bridge/ptys.py)
         bridge = launcher.start(specs[0])
-        if pty_set is not None:
-            pty_set.close_masters()
         for spec in specs[1:]:
             launcher.start(spec)
         _write_endpoints(out, launcher.children, key_path)
@@ -373,6 +374,7 @@ def cmd_up(args) -> int:
             mode, host, port = parse_udp_url(gcs)
             hint = (f"connect MAVProxy with mavproxy.py --master udpin:{host}:{port}" if mode == "out"
                     else f"connect MAVProxy with mavproxy.py --master udpout:{host}:{port}")
+            hint += " (not installed with this project: pip install MAVProxy), or groundstation --connect"
             print(f"sim-bridge up: {n} vehicles ({'lockstep' if args.lockstep else 'real time'}); ground station "
                   f"endpoint udp {host}:{port}: {hint}; processes in {out / 'endpoints.json'}"
                   + (f"; signing key {key_path}" if key_path is not None else "; signing off"), flush=True)

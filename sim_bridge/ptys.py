@@ -8,10 +8,12 @@ each side: no echo, no line editing, no CR/LF translation, 8 bits):
 * the radio pair: the bridge's hub gets the master as ``--radio-link i=fd:N`` behind an
   emulated XBee at ``--baud``, the companion opens ``--radio /dev/pts/M,BAUD``.
 
-The launcher closes its copies of the masters once the bridge has them, and holds every
-slave open until the end of the run, so the bridge's master never sees a hang-up (EIO)
-while a companion closes and reopens its port (a restart, a test). :meth:`PtySet.close`
-closes whatever is left; the pairs vanish once the bridge and the companions are gone.
+The launcher holds every slave open until the end of the run, so the bridge's master never
+sees a hang-up (EIO) while a companion closes and reopens its port (a restart, a test), and
+keeps its copies of the masters until it has stopped the companions, so the bridge's exit
+at the end of a run is not a hang-up of every companion's ports either (a clean end is not
+a lost link). :meth:`PtySet.close` closes everything; the pairs vanish once the bridge and
+the companions are gone.
 """
 
 from __future__ import annotations

@@ -198,6 +198,21 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
     return hub
 
 
+def radio_banner(n: int, host: str, base_port: int, serial_links: dict[int, str], baud: int) -> str:
+    """Where the radio nodes 1..n are: the UDP ones by port, the serial ones by URL (only the
+    links in use: under ``up --serial`` every node is serial and no UDP radio port is open)."""
+    udp = [i for i in range(1, n + 1) if i not in serial_links]
+    parts = []
+    if udp == list(range(1, n + 1)):
+        parts.append(f"radio udpin:{host}:{base_port + 1} .. {base_port + n}")
+    elif udp:
+        parts.append("radio " + ", ".join(f"{i}=udpin:{host}:{base_port + i}" for i in udp))
+    if serial_links:
+        parts.append(("radio " if not udp else "") + "XBee-emulated serial "
+                     + ", ".join(f"{i}={serial_links[i]}" for i in sorted(serial_links)) + f" ({baud} baud)")
+    return ", ".join(parts)
+
+
 def _gcs(url: str) -> str | None:
     if url.lower() == "none":
         return None
@@ -310,8 +325,8 @@ def cmd_serve(args) -> int:
         mode = "lockstep" if opts.lockstep else "real time"
         print(f"sim-bridge serve: {sc.name}, {mission.n} vehicles, {mode}, {sc.duration:g} s; "
               f"FC links {urls[1]} .. {urls[mission.n]}"
-              + (f"; radio udpin:{args.radio_host}:{args.radio_base_port + 1} .. "
-                 f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio")
+              + (f"; {radio_banner(mission.n, args.radio_host, args.radio_base_port, radio_links, args.baud)}"
+                 f", ground station {gcs_url}" if hub else "; no radio")
               + (f"; signing on (key {fingerprint(key)})" if key is not None else "; signing off"),
               flush=True)
         # both clocks start once every companion is there (real time: no vehicle flies its

@@ -103,6 +103,16 @@ class TestPaperCyclicOverSerial:
         assert len(paths) == 6
         assert not [p for p in paths if os.path.exists(p)], "a pseudo-terminal outlived the run"
 
+    def test_a_clean_end_is_not_a_lost_link(self, run):
+        """The bridge's exit at the end of the run does not hang up the companions' ports:
+        the launcher holds the pty masters until it has stopped them."""
+        out, rc, *_ = run
+        assert rc == 0
+        for i in (1, 2, 3):
+            log = (out / f"companion-{i}.log").read_text()
+            assert "stopping after" in log
+            assert "link lost" not in log and "autopilot link silent" not in log, log[-2000:]
+
     def test_every_link_was_serial(self, run):
         out, *_ = run
         recs = json.loads((out / "endpoints.json").read_text())

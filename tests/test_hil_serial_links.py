@@ -247,3 +247,16 @@ def test_closing_ports_leaves_no_descriptor(pty_pair):
     with pytest.raises(SerialOpenError):
         SerialPort(parse_serial_url("/dev/does-not-exist,57600"))
     assert open_fds() == before
+
+
+def test_serve_banner_names_the_radio_links_in_use():
+    """Under `up --serial` every radio node is a pty: the banner lists no UDP radio port."""
+    from sim_bridge.serve import radio_banner
+
+    serial = radio_banner(3, "127.0.0.1", 14700, {1: "fd:5", 2: "fd:9", 3: "fd:14"}, 57600)
+    assert serial == "radio XBee-emulated serial 1=fd:5, 2=fd:9, 3=fd:14 (57600 baud)"
+    assert "udpin" not in serial
+    assert radio_banner(3, "127.0.0.1", 14700, {}, 57600) == "radio udpin:127.0.0.1:14701 .. 14703"
+    mixed = radio_banner(3, "0.0.0.0", 14700, {2: "socket://10.0.0.7:4001"}, 57600)
+    assert mixed == ("radio 1=udpin:0.0.0.0:14701, 3=udpin:0.0.0.0:14703, "
+                     "XBee-emulated serial 2=socket://10.0.0.7:4001 (57600 baud)")
