@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -35,6 +36,34 @@ def _progress_printer(stream):
     return show
 
 
+class _ChunkClock:
+    """``simulate``'s progress callback: the wall time at the end of every chunk, so the
+    rate can leave out the first chunk, which also loads the compiled kernels (or compiles
+    them: seconds on a fresh clone) and would otherwise dominate a short run's rate."""
+
+    def __init__(self, show=None):
+        self.show = show
+        self.t0 = time.perf_counter()
+        self.marks: list[tuple[float, float]] = []  # (simulated s, wall s since start)
+
+    def __call__(self, t, total):
+        self.marks.append((t, time.perf_counter() - self.t0))
+        if self.show is not None:
+            self.show(t, total)
+
+    def rate_text(self, vehicle_steps: int) -> str:
+        """The rate over the chunks after the first, and the first chunk's extra wall time."""
+        if len(self.marks) < 2:
+            return "one chunk, which includes loading or compiling the kernels: no rate measured"
+        (t1, w1), (tn, wn) = self.marks[0], self.marks[-1]
+        if not (tn > t1 and wn > w1):
+            return "no rate measured"
+        rate = vehicle_steps * (tn - t1) / tn / (wn - w1)
+        extra = max(0.0, w1 - vehicle_steps * t1 / tn / rate)
+        return (f"{rate / 1e6:.1f} M vehicle-steps/s after the first chunk; "
+                f"{extra:.2f} s loading or compiling the kernels")
+
+
 def cmd_batch(args) -> int:
     from flightcore import scenario as scen
     from flightcore.errors import FormationError
@@ -52,15 +81,16 @@ def cmd_batch(args) -> int:
     except FormationError as exc:
         print(f"sim-bridge batch: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    result = batch.simulate(mission, progress=_progress_printer(sys.stderr))
+    chunks = _ChunkClock(_progress_printer(sys.stderr))
+    result = batch.simulate(mission, progress=chunks)
     summ = output.write_run(Path(args.out), result)
     if not summ["finite"]:
         print("sim-bridge batch: the simulation diverged (non-finite states)", file=sys.stderr)
         return 1
     print(f"{sc.name}: {mission.n} vehicles, {summ['duration']:.1f} s simulated in "
-          f"{result.wall_s:.2f} s ({summ['vehicle_steps_per_s'] / 1e6:.1f} M vehicle-steps/s)")
+          f"{result.wall_s:.2f} s ({chunks.rate_text(result.vehicle_steps)})")
     print(f"  topology: {mission.stability.reason}")
-    for c in summ["checkpoints"]:
+    for c in sorted(summ["checkpoints"], key=lambda c: c["t"]):
         print(f"  t={c['t']:7.2f} s  CM=({c['cm'][0]:.3f}, {c['cm'][1]:.3f}) m  CM error {c['cm_error_m']:.4f} m  "
               f"distance error {c['distance_error_m']:.4f} m")
     print(f"  wrote {args.out}/trajectory.csv, inputs.csv, summary.json")

@@ -37,6 +37,24 @@ def test_batch_writes_the_three_files(tmp_path):
     assert summ["saturation"]["longitudinal"] == [0.75] * 4
 
 
+def test_batch_prints_checkpoints_in_time_order_and_a_rate_without_the_kernel_load(tmp_path):
+    """A run shorter than the scenario's reference change: its checkpoints (the change at
+    60 s falls on the last sample) still print in time order; the rate leaves out the first
+    chunk, which loads the compiled kernels in a fresh process."""
+    p = run_cli("batch", "--scenario", "paper-chain", "--out", str(tmp_path / "r"), "--duration", "10")
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    head = lines[0]
+    assert " M vehicle-steps/s after the first chunk; " in head and "loading or compiling the kernels" in head
+    rate = float(head.split("(")[1].split(" M vehicle-steps/s")[0])
+    assert rate > 0.05  # the old figure counted the kernel load: 0.0 M
+    times = [float(x.split("t=")[1].split(" s")[0]) for x in lines if x.strip().startswith("t=")]
+    assert len(times) == 2 and times == sorted(times)
+    one = run_cli("batch", "--scenario", "paper-chain", "--out", str(tmp_path / "s"), "--duration", "1")
+    assert one.returncode == 0 and "one chunk, which includes loading or compiling the kernels: no rate measured" \
+        in one.stdout.splitlines()[0]
+
+
 def test_set_vehicle_count_and_sample_rate(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["batch", "--scenario", "paper-chain", "--out", str(out), "--duration", "2",
