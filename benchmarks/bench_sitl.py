@@ -6,14 +6,16 @@ Run: ``.venv/bin/python benchmarks/bench_sitl.py [speed|deadline|loss|rate|chann
 docs/radio.md quote. Not a test.
 
 Every run sends its ground-station traffic to a UDP port nobody listens on (not 14550,
-where another stack's console on this host may be listening and answering): a ground
-station's replies are timed by the wall clock and would make the lockstep tables vary.
+where another stack's console on this host may be listening and answering: a ground
+station's replies are timed by the wall clock and would make the lockstep tables vary),
+and its FC and radio links use a port block of its own, away from the defaults.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -38,9 +40,17 @@ def quiet_gcs_url() -> str:
         return f"udpout:127.0.0.1:{s.getsockname()[1]}"
 
 
+def own_ports() -> list[str]:
+    """FC and radio port blocks away from the defaults (14600, 14700), which other stacks on
+    this host use: a datagram from another run is counted by the companion that gets it and
+    reported on the air (NAMED_VALUE_INT), which changes the lockstep tables."""
+    base = 30000 + (os.getpid() % 400) * 60
+    return ["--base-port", str(base), "--radio-base-port", str(base + 30)]
+
+
 def up(args: list[str], out: Path, timeout_s: float = 900) -> dict:
     exe = Path(sys.executable).with_name("sim-bridge")
-    cmd = [str(exe), "up", "--out", str(out), "--gcs-url", quiet_gcs_url(), *args]
+    cmd = [str(exe), "up", "--out", str(out), "--gcs-url", quiet_gcs_url(), *own_ports(), *args]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     wall = time.perf_counter() - t0
