@@ -13,6 +13,7 @@ fails at run time.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import signal
 import sys
@@ -53,8 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--connect", metavar="URL",
                        help=f"pymavlink connection string to listen on (default {DEFAULT_CONNECT})")
     where.add_argument("--sitl", type=_vehicles, metavar="N", help="start `sim-bridge up` with N vehicles and attach")
-    ap.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME|FILE",
-                    help=f"scenario of the fleet (verdicts, leader; --sitl runs it) (default {DEFAULT_SCENARIO})")
+    ap.add_argument("--scenario", metavar="NAME|FILE",
+                    help=f"scenario of the fleet (verdicts, leader; --sitl runs it) (default {DEFAULT_SCENARIO}; "
+                         "replay: the run directory's, see replay --help)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key (repeatable; passed to the SITL stack too)")
     mode = ap.add_mutually_exclusive_group()
@@ -78,7 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("file", metavar="FILE.tlog")
     r.add_argument("--speed", type=_positive("x real time"), default=1.0, metavar="X", help="replay speed factor (1)")
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
-    r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE", help="scenario of the logged fleet")
+    r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE",
+                   help="scenario of the logged fleet (default: the one the run was flown with when the tlog "
+                        f"is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; else {DEFAULT_SCENARIO})")
     r.add_argument("--headless", dest="replay_headless", action="store_true", help=argparse.SUPPRESS)
 
     e = sub.add_parser("experiment", help="headless experiments (yaw: the paper's Fig. 13)")
@@ -151,6 +155,30 @@ def _write_key(path: Path, key: bytes) -> Path:
     return write_key(path, key, force=True)
 
 
+def run_dir_scenario(tlog: Path) -> tuple[str, list[str], Path] | None:
+    """(scenario, overrides, endpoints.json) of the run a tlog was recorded in: ``radio.tlog``
+    of a SITL run sits beside its ``endpoints.json``, ``experiment.tlog`` of the yaw
+    experiment beside ``sitl/endpoints.json``. The bridge's command line there names the
+    scenario, its ``--set`` overrides and ``--vehicles``. None if there is no run directory."""
+    for ep in (tlog.parent / "endpoints.json", tlog.parent / "sitl" / "endpoints.json"):
+        try:
+            records = json.loads(ep.read_text())
+            argv = next(r["argv"] for r in records if r.get("role") == "bridge")
+        except (OSError, ValueError, KeyError, TypeError, StopIteration):
+            continue
+        scenario, sets = None, []
+        for flag, value in zip(argv, argv[1:]):
+            if flag == "--scenario":
+                scenario = value
+            elif flag == "--set":
+                sets.append(value)
+            elif flag == "--vehicles":
+                sets.append(f"vehicles.count={value}")
+        if scenario is not None:
+            return scenario, sets, ep
+    return None
+
+
 def cmd_console(args) -> int:
     from mavio.link import GCS_SYSID, LinkError, open_link
 
@@ -159,6 +187,7 @@ def cmd_console(args) -> int:
     from .source import GCS_COMPID, LinkSource, sign_link
 
     stack = None
+    args.scenario = args.scenario or DEFAULT_SCENARIO
     _check_scenario(args.scenario, args.set, args.sitl)
     if args.no_signing and not args.sitl:
         raise UsageError("--no-signing applies to --sitl only (without --key the console does not sign)")
@@ -203,13 +232,22 @@ def cmd_replay(args) -> int:
     path = Path(args.file)
     if not path.is_file():
         raise UsageError(f"replay: {str(path)!r} does not exist")
-    scenario = args.replay_scenario or args.scenario
-    _check_scenario(scenario, args.set)
+    scenario, sets = args.replay_scenario or args.scenario, list(args.set)
+    if scenario is None:
+        found = run_dir_scenario(path)
+        if found is not None:
+            scenario, run_sets, where = found
+            sets = run_sets + sets
+            print(f"groundstation replay: scenario {scenario} {' '.join('--set ' + kv for kv in run_sets)} "
+                  f"(from {where})".replace("  ", " "), flush=True)
+        else:
+            scenario = DEFAULT_SCENARIO
+    _check_scenario(scenario, sets)
     try:
         src = ReplaySource(path, speed=args.speed)
     except ValueError as exc:
         raise UsageError(f"replay: {exc}") from None
-    app = make_app(src, scenario=scenario, overrides=tuple(args.set), exit_at_end=args.exit_at_end,
+    app = make_app(src, scenario=scenario, overrides=tuple(sets), exit_at_end=args.exit_at_end,
                    stale_s=args.stale)
     return _run_app(app, args.replay_headless or args.headless, args.exit_after)
 

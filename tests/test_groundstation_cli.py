@@ -101,3 +101,79 @@ def test_real_terminal_smoke_under_tmux(tmp_path):
         assert rc_file.read_text().strip() == "EXITED=0"
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+
+
+def _experiment_dir(tmp_path: Path) -> Path:
+    """The layout `groundstation experiment yaw` leaves: experiment.tlog beside sitl/endpoints.json."""
+    import json
+
+    d = tmp_path / "yaw"
+    (d / "sitl").mkdir(parents=True)
+    write_tlog(d / "experiment.tlog", SyntheticFleet(2), 5.0)
+    argv = [sys.executable, "-m", "sim_bridge.cli", "serve", "--vehicles", "2", "--scenario", "yaw-experiment",
+            "--set", "reference.yaw_steps.amplitude=0.0", "--lockstep", "--out", str(d / "sitl")]
+    (d / "sitl" / "endpoints.json").write_text(json.dumps([{"role": "bridge", "sysid": None, "pid": 1, "argv": argv}]))
+    return d
+
+
+def test_replay_takes_the_scenario_from_the_run_directory(tmp_path, monkeypatch, capsys):
+    from groundstation import app as app_module
+    from groundstation.cli import run_dir_scenario
+
+    d = _experiment_dir(tmp_path)
+    assert run_dir_scenario(d / "experiment.tlog") == (
+        "yaw-experiment", ["vehicles.count=2", "reference.yaw_steps.amplitude=0.0"], d / "sitl" / "endpoints.json")
+    lone = tmp_path / "lone.tlog"
+    write_tlog(lone, SyntheticFleet(2), 1.0)
+    assert run_dir_scenario(lone) is None
+    seen = []
+
+    class _App:  # stands in for the console: records what replay built it with
+        return_code = 0
+
+        def __init__(self, src, **kw):
+            seen.append(kw)
+
+        def run(self, headless=False):
+            pass
+
+    monkeypatch.setattr(app_module, "make_app", _App)
+    assert main(["replay", str(d / "experiment.tlog")]) == 0
+    assert "scenario yaw-experiment" in capsys.readouterr().out
+    assert main(["--set", "vehicles.count=2", "replay", str(d / "experiment.tlog"), "--scenario", "line-x"]) == 0
+    assert main(["--set", "vehicles.count=3", "replay", str(lone)]) == 0
+    assert [(k["scenario"], k["overrides"]) for k in seen] == [
+        ("yaw-experiment", ("vehicles.count=2", "reference.yaw_steps.amplitude=0.0")),
+        ("line-x", ("vehicles.count=2",)),  # an explicit --scenario wins
+        ("paper-cyclic", ("vehicles.count=3",)),  # no run directory: the default
+    ]
+
+
+def test_replay_of_an_experiment_tlog_shows_no_refusal(tmp_path):
+    """The formation panel of the yaw experiment's replay: OK with the run's scenario, where
+    the default (the paper's triangle of 3) refused the 2 vehicles heard."""
+    from textual.widgets import Static
+
+    from groundstation.app import make_app
+    from groundstation.cli import run_dir_scenario
+    from groundstation.source import ReplaySource
+    from groundstation.widgets import FormationPanel
+
+    from gcs_support import run_async, wait_until
+
+    d = _experiment_dir(tmp_path)
+    scenario, sets, _ = run_dir_scenario(d / "experiment.tlog")
+
+    @run_async
+    async def verdict(scenario, overrides):
+        app = make_app(ReplaySource(d / "experiment.tlog", speed=1000.0), scenario=scenario, overrides=overrides)
+        async with app.run_test(size=(120, 40)) as pilot:
+            await wait_until(pilot, lambda: len(app.model.vehicles) == 2, timeout_s=20, what="2 vehicles")
+            await pilot.pause(0.5)
+            app.refresh_views()
+            await pilot.pause()
+            return str(app.screen.query_one(FormationPanel).query_one("#fp-verdict", Static).render())
+
+    ok = verdict(scenario, tuple(sets))
+    assert ok.startswith("OK") and "REFUSED" not in ok, ok
+    assert "REFUSED" in verdict("paper-cyclic", ())
