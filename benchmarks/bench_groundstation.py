@@ -89,17 +89,21 @@ async def bench_replay(path: Path, speed: float, timeout_s: float) -> dict:
     n = len(src.records)
     app = make_app(src, exit_at_end=True)
     lags = []
+    # look often enough to get samples of a fast replay too (x1000: a 10-minute log in 0.6 s)
+    every_s = min(0.25, max(0.005, src.duration_s / speed / 50))
     t0 = time.perf_counter()
     async with app.run_test(size=SIZE) as pilot:
-        while not (src.finished and app.model.messages >= n) and time.perf_counter() - t0 < timeout_s:
-            await pilot.pause(0.25)
-            if app.model.last_rx_s is not None:
+        while time.perf_counter() - t0 < timeout_s:
+            if app.model.last_rx_s is not None and not src.finished:
                 lags.append(src.position() - app.model.last_rx_s)
+            if src.finished and app.model.messages >= n:
+                break
+            await pilot.pause(every_s)
         wall = time.perf_counter() - t0
     return {"records": n, "log_s": src.duration_s, "speed": speed, "wall_s": wall,
             "ideal_wall_s": src.duration_s / speed, "ingested": app.model.messages,
             "lag_s_median": sorted(lags)[len(lags) // 2] if lags else float("nan"),
-            "lag_s_max": max(lags) if lags else float("nan"), "redraws": app.updates}
+            "lag_s_max": max(lags) if lags else float("nan"), "lag_samples": len(lags), "redraws": app.updates}
 
 
 def main() -> int:
@@ -121,9 +125,11 @@ def main() -> int:
         for speed in (10.0, 1000.0):
             r = asyncio.run(bench_replay(path, speed, timeout_s=minutes * 60.0 / speed * 3 + 60))
             keeps = r["wall_s"] <= r["ideal_wall_s"] * 1.05 + 2.0 and r["ingested"] == r["records"]
+            behind = (f"console behind the replay clock median {r['lag_s_median']:.2f} s, max {r['lag_s_max']:.2f} s "
+                      f"(log time, {r['lag_samples']} samples)" if r["lag_samples"] else
+                      "console lag not measured (the replay ended before the first sample)")
             print(f"replay x{speed:g}: {r['wall_s']:.1f} s wall for {r['log_s']:.0f} s of log (ideal "
-                  f"{r['ideal_wall_s']:.1f} s; {r['records'] / r['wall_s']:,.0f} records/s); console behind the "
-                  f"replay clock median {r['lag_s_median']:.2f} s, max {r['lag_s_max']:.2f} s (log time); "
+                  f"{r['ideal_wall_s']:.1f} s; {r['records'] / r['wall_s']:,.0f} records/s); {behind}; "
                   f"{'keeps up' if keeps else 'does NOT keep up'}; {r['redraws']} redraws")
     return 0
 
