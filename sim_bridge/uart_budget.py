@@ -175,7 +175,16 @@ def markdown_tables(vehicles=range(2, 11), bauds=BAUDS, rate_hz: float = 10.0, s
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    import sys
+def main(argv=None) -> int:
+    """``python -m sim_bridge.uart_budget [--signed]``: the tables of docs/hardware.md."""
+    import argparse
 
-    print(markdown_tables(signed="--signed" in sys.argv[1:]))
+    ap = argparse.ArgumentParser(prog="python -m sim_bridge.uart_budget",
+                                 description="Print the serial-link budget tables of docs/hardware.md (Markdown).")
+    ap.add_argument("--signed", action="store_true", help="MAVLink 2 signed frames (the `up` default)")
+    print(markdown_tables(signed=ap.parse_args(argv).signed))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
