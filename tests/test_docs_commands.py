@@ -141,6 +141,8 @@ def test_documented_flags_exist():
         if got is None:
             continue
         prog, args = got
+        if args and args[0].endswith(":"):
+            continue  # a quoted message (`sim-bridge serve: error: ...`), not a command
         flags = {f.split("=")[0] for a in args for f in re.findall(r"(?<![\w-])--[A-Za-z0-9][\w-]*(?:=\S*)?", a)}
         if prog in parsers:
             p = parsers[prog]
