@@ -18,6 +18,8 @@ Each pass:
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
    every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed;
+   after the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (a bridge at the end of its
+   run) its silence is logged at INFO and not reported, and a serial hang-up is no lost link;
    with ``exit_after_silent_s``, the loop ends once the autopilot link has been silent
    that long (no state since the last one, or since the loop started).
 
@@ -43,6 +45,7 @@ import time
 from typing import Callable
 
 from mavio import guard
+from mavio.link import mavlink2
 from mavio.loop import settle_gc, spin_ready
 
 from . import faults
@@ -89,6 +92,7 @@ class Runner:
         self.decode_errors = 0
         self.handler_errors = 0
         self.send_errors = 0
+        self.autopilot_off = False  # the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (the run ended)
         self._gcs_count = 0
         self._gcs_last: float | None = None
         self._next_report = self._start + REPORT_PERIOD_S
@@ -223,9 +227,27 @@ class Runner:
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False
+                if self.autopilot_off:
+                    self._powering_off(False)
+            elif t == "HEARTBEAT" and getattr(msg, "system_status", None) == mavlink2.MAV_STATE_POWEROFF:
+                self._powering_off(True)
             self._dispatch(Port.AUTOPILOT, msg)
         if stepped:
             self._answered = self._clock()
+
+    def _powering_off(self, off: bool) -> None:
+        """The autopilot announced its end (HEARTBEAT system_status MAV_STATE_POWEROFF: the
+        bridge at the end of a run): the silence and the serial hang-ups that follow are the
+        end of the run, logged at INFO, not a lost autopilot. A state clears it."""
+        if off == self.autopilot_off:
+            return
+        self.autopilot_off = off
+        if off:
+            log.info("vehicle %d: the autopilot is powering off (the end of the run)", self.companion.sysid)
+        for link in self.links.values():
+            port = getattr(getattr(link, "conn", None), "port", None)
+            if hasattr(port, "expect_hangup"):
+                port.expect_hangup = off
 
     def _dispatch(self, port: Port, msg) -> None:
         try:
@@ -274,7 +296,11 @@ class Runner:
             self.send(self.companion.heartbeats())
         if silent >= self.failsafe_timeout_s and not self._silence_reported:
             self._silence_reported = True
-            self.send(self.companion.autopilot_silent(silent))
+            if self.autopilot_off:
+                log.info("vehicle %d: no state for %.1f s since the autopilot powered off", self.companion.sysid,
+                         silent)
+            else:
+                self.send(self.companion.autopilot_silent(silent))
         if self.exit_after_silent_s is not None and silent >= self.exit_after_silent_s and not self._stop:
             log.warning("vehicle %d: autopilot link silent for %.1f s (--exit-after-silent %g): exiting",
                         self.companion.sysid, silent, self.exit_after_silent_s)

@@ -14,6 +14,9 @@ it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the nex
 write on. Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
 ``dup2`` points at the open port, or at the read end of a pipe nobody writes while the port
 is down, so a ``select`` list built once stays valid and does not spin on a dead port.
+A loss is logged as a WARNING (``link lost``), unless the owner set ``expect_hangup``
+because the other side announced its end (the companion does when its autopilot's
+HEARTBEAT says MAV_STATE_POWEROFF): then it is an INFO line.
 
 :class:`MavSerialPort` is a ``pymavlink.mavutil.mavfile`` over a SerialPort, so pymavlink's
 parser, ``mav.send`` and :class:`mavio.link.Link` work on it unchanged.
@@ -225,6 +228,7 @@ class SerialPort:
         self._retry_at = 0.0
         self._closed = False
         self._corked = False
+        self.expect_hangup = False  # the other side said it is ending: a hang-up is logged at INFO
         try:
             self._attach(self._opener(spec, self.baud))
         except BaseException:
@@ -327,7 +331,10 @@ class SerialPort:
         if self._down_since is None:  # a re-try that fails again is not a new disconnection
             self._down_since = self._clock()
             self.counters.disconnects += 1
-            log.warning("serial %s: link lost (%s); retrying every %.1f s", self.url, exc, self.retry_s)
+            if self.expect_hangup:
+                log.info("serial %s: closed by the other side at its end (%s)", self.url, exc)
+            else:
+                log.warning("serial %s: link lost (%s); retrying every %.1f s", self.url, exc, self.retry_s)
 
     def _up(self) -> None:
         if self._down_since is not None:

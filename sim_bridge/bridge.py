@@ -422,6 +422,18 @@ class Bridge:
                 self._next_hb_sim += self.opt.heartbeat_period_s
             self._next_hb_wall = now + self.opt.heartbeat_period_s
 
+    def announce_end(self) -> None:
+        """One HEARTBEAT in MAV_STATE_POWEROFF on every FC link: the run is over, so the
+        companions do not take the links' silence (or a serial hang-up) that follows for a
+        lost autopilot (companion/runner.py)."""
+        for v in self.fc.values():
+            try:
+                v.link.send(v.link.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                                        mavlink2.MAV_MODE_FLAG_HIL_ENABLED, 0,
+                                                        mavlink2.MAV_STATE_POWEROFF))
+            except OSError:
+                pass
+
     def _send_heartbeats(self) -> None:
         for v in self.fc.values():
             base = mavlink2.MAV_MODE_FLAG_HIL_ENABLED

@@ -340,6 +340,7 @@ def cmd_serve(args) -> int:
                 return EXIT_FAIL
             log(f"{where}; starting the clock anyway: those vehicles fly the failsafe until they answer")
         reason = bridge.run() if bridge.stop_signal is None else "signal"
+        bridge.announce_end()  # the companions take what follows for the end, not a lost autopilot
         stream.close()
         try:
             summ = _write_outputs(out, fleet, bridge, hub, mode, reason)

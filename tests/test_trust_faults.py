@@ -202,3 +202,78 @@ def test_a_lost_vehicle_is_contracted_out_of_the_graph():
     for k in range(200, 350):
         step(k * 10, (1,))
     assert c.row == [0] and c.hold_reason is None  # vehicle 1, and it is heard: no hold
+
+
+class _Feed(QuietLink):
+    """QuietLink that hands out queued messages, over a stand-in serial port."""
+
+    def __init__(self):
+        super().__init__()
+        self.queue = []
+
+        class _Conn:
+            port = type("Port", (), {"expect_hangup": False})()
+
+        self.conn = _Conn()
+
+    def recv(self, timeout_s=0.0):
+        return self.queue.pop(0) if self.queue else None
+
+    def pending(self):
+        return bool(self.queue)
+
+
+def test_an_autopilot_powering_off_is_the_end_of_the_run_not_a_lost_link(caplog):
+    """The bridge's last HEARTBEAT says MAV_STATE_POWEROFF: the silence that follows is not
+    reported (no STATUSTEXT, no WARNING) and the serial ports take a hang-up for the end."""
+    import logging
+
+    from mavio.link import mavlink2
+
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic"))
+    ap, radio = _Feed(), _Feed()
+    r = Runner(c, ap, radio, clock=lambda: now[0], failsafe_timeout_s=2.0)
+    hb = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0,
+                                            mavlink2.MAV_STATE_POWEROFF, 3)
+    ap.queue.append(hb)
+    with caplog.at_level(logging.INFO, logger="companion"):
+        r._drain_autopilot()
+        assert r.autopilot_off and ap.conn.port.expect_hangup and radio.conn.port.expect_hangup
+        now[0] += 5.0
+        r._timers()
+    assert not [m for m in radio.sent if m.get_type() == "STATUSTEXT"]
+    assert "powering off (the end of the run)" in caplog.text and "since the autopilot powered off" in caplog.text
+    assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
+    # without the announcement, the same silence is a lost autopilot, as before
+    c2, radio2 = Companion(1, Setup.load("paper-cyclic")), _Feed()
+    r2 = Runner(c2, _Feed(), radio2, clock=lambda: now[0], failsafe_timeout_s=2.0)
+    now[0] += 5.0
+    r2._timers()
+    assert [m for m in radio2.sent if m.get_type() == "STATUSTEXT"]
+
+
+def test_a_serial_hang_up_announced_is_logged_at_info(caplog):
+    import logging
+    import os
+    import tty
+
+    from mavio.serialport import SerialPort, parse_serial_url
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    port = SerialPort(parse_serial_url(f"{os.ttyname(slave)},57600"), retry_s=60.0)
+    os.close(slave)
+    try:
+        port.expect_hangup = True
+        os.close(master)
+        with caplog.at_level(logging.INFO, logger="mavio"):
+            for _ in range(50):
+                port.read()
+                if not port.connected:
+                    break
+        assert not port.connected
+        assert "closed by the other side at its end" in caplog.text
+        assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
+    finally:
+        port.close()
