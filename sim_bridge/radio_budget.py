@@ -108,13 +108,7 @@ def max_rate_hz(n_nodes: int, config: RadioConfig | None = None, signed: bool = 
     return max(0.0, (1.0 - fixed) / per_hz)
 
 
-def main(argv=None) -> int:
-    """``python -m sim_bridge.radio_budget``: the channel-budget tables of docs/radio.md."""
-    import argparse
-
-    argparse.ArgumentParser(prog="python -m sim_bridge.radio_budget",
-                            description="Print the 802.15.4 channel-budget tables of docs/radio.md "
-                                        "(Markdown).").parse_args(argv)
+if __name__ == "__main__":
     for signed in (False, True):
         print(f"\nLOCAL_POSITION_NED + ATTITUDE at R, HEARTBEAT at 1 Hz, signed={signed}\n")
         print("| R (Hz) | channel_budget per node | max nodes | max nodes, airtime only |")
@@ -124,8 +118,3 @@ def main(argv=None) -> int:
     print("\n| nodes | max R (Hz), unsigned | max R (Hz), signed |\n|---:|---:|---:|")
     for n in (2, 3, 4, 6, 8, 10, 12, 16, 20):
         print(f"| {n} | {max_rate_hz(n):.1f} | {max_rate_hz(n, signed=True):.1f} |")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
