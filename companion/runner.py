@@ -17,7 +17,11 @@ Each pass:
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
-   every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed.
+   every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed;
+   after the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (a bridge at the end of its
+   run) its silence is logged at INFO and not reported, and a serial hang-up is no lost link;
+   with ``exit_after_silent_s``, the loop ends once the autopilot link has been silent
+   that long (no state since the last one, or since the loop started).
 
 Before the loop the compiled law is loaded (:meth:`Companion.warm_up`) and the start-up
 objects are frozen out of the garbage collector (:func:`mavio.loop.settle_gc`), so neither
@@ -41,6 +45,7 @@ import time
 from typing import Callable
 
 from mavio import guard
+from mavio.link import mavlink2
 from mavio.loop import settle_gc, spin_ready
 
 from . import faults
@@ -59,12 +64,17 @@ class Runner:
     """Runs ``companion`` over ``autopilot``, ``radio`` and optional ``gcs`` links (opened by the caller)."""
 
     def __init__(self, companion: Companion, autopilot, radio, gcs=None, failsafe_timeout_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1, spin_s: float = 0.0):
+                 clock: Callable[[], float] = time.monotonic, max_wait_s: float = 0.1, spin_s: float = 0.0,
+                 exit_after_silent_s: float | None = None):
         if not (failsafe_timeout_s > 0 and math.isfinite(failsafe_timeout_s)):
             raise ValueError(f"failsafe_timeout_s={failsafe_timeout_s!r} must be a positive number of seconds")
         if not (0.0 <= spin_s <= 0.1):
             raise ValueError(f"spin_s={spin_s!r} must be in [0, 0.1] seconds")
+        if exit_after_silent_s is not None and not (exit_after_silent_s > 0 and math.isfinite(exit_after_silent_s)):
+            raise ValueError(f"exit_after_silent_s={exit_after_silent_s!r} must be a positive number of seconds")
         self.spin_s = float(spin_s)
+        self.exit_after_silent_s = exit_after_silent_s
+        self.exited_silent = False  # the loop ended because the autopilot link was silent
         self._answered: float | None = None  # wall time the last state was answered
         self._state_gap_s: float | None = None  # from that answer to the next state
         self.companion = companion
@@ -82,6 +92,7 @@ class Runner:
         self.decode_errors = 0
         self.handler_errors = 0
         self.send_errors = 0
+        self.autopilot_off = False  # the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (the run ended)
         self._gcs_count = 0
         self._gcs_last: float | None = None
         self._next_report = self._start + REPORT_PERIOD_S
@@ -133,8 +144,11 @@ class Runner:
         # the idle heartbeat is due only once states have stopped for a heartbeat period
         last_state = self._last_state if self._last_state is not None else -math.inf
         nxt = [now + self.max_wait_s, max(self._last_idle_hb, last_state) + hb]
+        since = self._last_state if self._last_state is not None else self._start
         if not self._silence_reported:
-            nxt.append((self._last_state if self._last_state is not None else self._start) + self.failsafe_timeout_s)
+            nxt.append(since + self.failsafe_timeout_s)
+        if self.exit_after_silent_s is not None:
+            nxt.append(since + self.exit_after_silent_s)
         return min(self.max_wait_s, max(0.0, min(nxt) - now))
 
     def _wait(self, timeout_s: float) -> set:
@@ -213,9 +227,27 @@ class Runner:
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False
+                if self.autopilot_off:
+                    self._powering_off(False)
+            elif t == "HEARTBEAT" and getattr(msg, "system_status", None) == mavlink2.MAV_STATE_POWEROFF:
+                self._powering_off(True)
             self._dispatch(Port.AUTOPILOT, msg)
         if stepped:
             self._answered = self._clock()
+
+    def _powering_off(self, off: bool) -> None:
+        """The autopilot announced its end (HEARTBEAT system_status MAV_STATE_POWEROFF: the
+        bridge at the end of a run): the silence and the serial hang-ups that follow are the
+        end of the run, logged at INFO, not a lost autopilot. A state clears it."""
+        if off == self.autopilot_off:
+            return
+        self.autopilot_off = off
+        if off:
+            log.info("vehicle %d: the autopilot is powering off (the end of the run)", self.companion.sysid)
+        for link in self.links.values():
+            port = getattr(getattr(link, "conn", None), "port", None)
+            if hasattr(port, "expect_hangup"):
+                port.expect_hangup = off
 
     def _dispatch(self, port: Port, msg) -> None:
         try:
@@ -264,7 +296,16 @@ class Runner:
             self.send(self.companion.heartbeats())
         if silent >= self.failsafe_timeout_s and not self._silence_reported:
             self._silence_reported = True
-            self.send(self.companion.autopilot_silent(silent))
+            if self.autopilot_off:
+                log.info("vehicle %d: no state for %.1f s since the autopilot powered off", self.companion.sysid,
+                         silent)
+            else:
+                self.send(self.companion.autopilot_silent(silent))
+        if self.exit_after_silent_s is not None and silent >= self.exit_after_silent_s and not self._stop:
+            log.warning("vehicle %d: autopilot link silent for %.1f s (--exit-after-silent %g): exiting",
+                        self.companion.sysid, silent, self.exit_after_silent_s)
+            self.exited_silent = True
+            self._stop = True
         self._watch_gcs(now)
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD_S

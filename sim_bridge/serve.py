@@ -79,8 +79,17 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
                    help="lockstep: wall seconds to poll for the companions' answers before sleeping "
                         f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
+    add_gcs_lockstep_argument(p)
     add_signing_arguments(p)
     hil.add_serial_arguments(p)  # --fc-link, --fc-baud, --radio-link, --baud, --xbee (sim_bridge/hil.py)
+
+
+def add_gcs_lockstep_argument(p) -> None:
+    p.add_argument("--gcs-lockstep", action="store_true",
+                   help="lockstep: the ground station is part of the lockstep: after each tick's radio "
+                        "deliveries to it the bridge sends it TIMESYNC (ts1 = simulated ns) and waits for "
+                        "its answer, so what it sends goes on the air at that tick (for a ground station "
+                        "that answers TIMESYNC: `groundstation experiment yaw`)")
 
 
 def add_signing_arguments(p) -> None:
@@ -189,6 +198,21 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
     return hub
 
 
+def radio_banner(n: int, host: str, base_port: int, serial_links: dict[int, str], baud: int) -> str:
+    """Where the radio nodes 1..n are: the UDP ones by port, the serial ones by URL (only the
+    links in use: under ``up --serial`` every node is serial and no UDP radio port is open)."""
+    udp = [i for i in range(1, n + 1) if i not in serial_links]
+    parts = []
+    if udp == list(range(1, n + 1)):
+        parts.append(f"radio udpin:{host}:{base_port + 1} .. {base_port + n}")
+    elif udp:
+        parts.append("radio " + ", ".join(f"{i}=udpin:{host}:{base_port + i}" for i in udp))
+    if serial_links:
+        parts.append(("radio " if not udp else "") + "XBee-emulated serial "
+                     + ", ".join(f"{i}={serial_links[i]}" for i in sorted(serial_links)) + f" ({baud} baud)")
+    return ", ".join(parts)
+
+
 def _gcs(url: str) -> str | None:
     if url.lower() == "none":
         return None
@@ -238,9 +262,13 @@ def cmd_serve(args) -> int:
             raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
         sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
         seed = sc.sim.seed
+        if args.gcs_lockstep and not args.lockstep:
+            raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+        if args.gcs_lockstep and (args.no_radio or args.gcs_url.lower() == "none"):
+            raise UsageError("--gcs-lockstep needs the hosted radio and a ground station (--gcs-url)")
         opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
                              failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
-                             spin_s=args.spin_wait)
+                             spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep)
         radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
         if sc.sim.link == "ideal":
             raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
@@ -304,8 +332,8 @@ def cmd_serve(args) -> int:
         mode = "lockstep" if opts.lockstep else "real time"
         print(f"sim-bridge serve: {sc.name}, {mission.n} vehicles, {mode}, {sc.duration:g} s; "
               f"FC links {urls[1]} .. {urls[mission.n]}"
-              + (f"; radio udpin:{args.radio_host}:{args.radio_base_port + 1} .. "
-                 f"{args.radio_base_port + mission.n}, ground station {gcs_url}" if hub else "; no radio")
+              + (f"; {radio_banner(mission.n, args.radio_host, args.radio_base_port, radio_links, args.baud)}"
+                 f", ground station {gcs_url}" if hub else "; no radio")
               + (f"; signing on (key {fingerprint(key)})" if key is not None else "; signing off"),
               flush=True)
         # both clocks start once every companion is there (real time: no vehicle flies its
@@ -319,6 +347,7 @@ def cmd_serve(args) -> int:
                 return EXIT_FAIL
             log(f"{where}; starting the clock anyway: those vehicles fly the failsafe until they answer")
         reason = bridge.run() if bridge.stop_signal is None else "signal"
+        bridge.announce_end()  # the companions take what follows for the end, not a lost autopilot
         stream.close()
         try:
             summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
@@ -347,6 +376,7 @@ def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dic
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
                       "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,
+                      "gcs_lockstep": bridge.opt.gcs_lockstep, "gcs_left_lockstep_at_s": bridge.gcs_left_at,
                       "vehicles": bridge.report(), "radio": hub.stats() if hub else None,
                       "serial": hil.serial_report({i: v.link for i, v in bridge.fc.items()}, hub, fleet.t_s)}}
     return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)
