@@ -9,13 +9,11 @@ change is accepted only if the whole scenario still loads and resolves.
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
 
 from flightcore import scenario as scen
 from flightcore.companion_settings import CompanionConfig
 from flightcore.config import set_dotted
-from flightcore.errors import ConfigError
 from flightcore.scenario import Mission, Scenario
 
 __all__ = ["CompanionConfig", "Setup"]

@@ -13,25 +13,32 @@ Non-finite values in a field that would be used drop the message (counted in
 ``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED. Finite
 values no vehicle can have (a neighbour 10 km away or at 100 m/s, a target beyond
 ``MAX_RANGE_M``) are refused too (``counters.out_of_range``). A ground station's HEARTBEAT
-(MAV_TYPE_GCS) is counted in ``companion.gcs_heartbeats`` for the loss watch (faults.py).
+(MAV_TYPE_GCS) is counted in ``companion.faults.gcs_heartbeats`` for the loss watch (faults.py).
+
+The handlers see a companion through :class:`Vehicle`: its owned states (neighbour table,
+reference, flight state, faults, counters) and a few queries.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol
+
+import numpy as np
 
 from flightcore.errors import FormationError
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
 from . import messages, params
 from .checks import plausible_attitude, plausible_position
+from .config import Setup
+from .faults import FaultMonitor
+from .flight import FlightControl
+from .model import Counters, Outgoing, Port, Reference
 from .model import FlightState as FS
-from .model import Outgoing, Port
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .vehicle import Companion
+from .neighbours import NeighbourTable
+from .reference import ReferenceState
 
 log = logging.getLogger("companion")
 
@@ -49,13 +56,41 @@ _MASK_Z = mav.POSITION_TARGET_TYPEMASK_Z_IGNORE
 _MASK_YAW = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 
 
-def _for_me(c: "Companion", target_system: int, target_component: int | None = None) -> bool:
+class Vehicle(Protocol):
+    """What the handlers here use of a companion (``companion.vehicle.Companion``): its
+    owned states and a few queries; nothing else of it is read or written."""
+
+    sysid: int
+    counters: Counters
+    neighbours: NeighbourTable
+    ref: ReferenceState
+    flight: FlightControl
+    faults: FaultMonitor
+    setup: Setup
+    leader_sysid: int
+
+    @property
+    def clock_s(self) -> float | None: ...
+    @property
+    def state(self) -> np.ndarray: ...
+    @property
+    def is_leader(self) -> bool: ...
+    @property
+    def acting_leader(self) -> int: ...
+    def reference(self) -> Reference: ...
+    def own_target(self) -> tuple[float, float, float, float]: ...
+    def install(self, setup: Setup) -> None: ...
+    def status(self, severity: int, text: str) -> list[Outgoing]: ...
+    def target_messages(self) -> list[Outgoing]: ...
+
+
+def _for_me(c: Vehicle, target_system: int, target_component: int | None = None) -> bool:
     if target_system not in (0, c.sysid):
         return False
     return target_component is None or target_component in (0, MAV_COMP_ID_ONBOARD_COMPUTER)
 
 
-def handle(c: "Companion", port: Port, msg) -> list[Outgoing]:
+def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
     t = msg.get_type()
     src = msg.get_srcSystem()
     if src == c.sysid:
@@ -74,7 +109,7 @@ def handle(c: "Companion", port: Port, msg) -> list[Outgoing]:
 
 # ------------------------------------------------------------------ other vehicles
 
-def _stamp(c: "Companion") -> float | None:
+def _stamp(c: Vehicle) -> float | None:
     """Receive stamp: the companion clock of the last completed step (None before the first).
 
     Frames drained at a step are stamped with the previous step's time, whether they were
@@ -131,7 +166,7 @@ def _on_target(c, src, m) -> None:
     if not plausible_position(m.x, m.y, m.z, 0.0, 0.0, 0.0) or abs(m.yaw) > MAX_YAW_RAD:
         c.counters.out_of_range += 1
         return
-    c.leader_target = (src, m.x, m.y, m.z, m.yaw)
+    c.ref.leader_broadcast(src, m.x, m.y, m.z, m.yaw)
 
 
 _VEHICLE = {"LOCAL_POSITION_NED": _on_position, "ATTITUDE": _on_attitude, "HEARTBEAT": _on_heartbeat,
@@ -172,13 +207,13 @@ def _arm_disarm(c, m):
         c.counters.nan_dropped += 1
         return mav.MAV_RESULT_DENIED, "ARM_DISARM refused: param1/param2 not finite"
     if m.param1 == 1.0:
-        if c.flight == FS.DISARMED:
-            c.set_flight(FS.ARMED)
+        if c.flight.state == FS.DISARMED:
+            c.flight.set(FS.ARMED)
         return mav.MAV_RESULT_ACCEPTED, None
     if m.param1 == 0.0:
-        if c.flight in (FS.FLYING, FS.LANDING) and _airborne(c) and int(m.param2) != FORCE_DISARM_MAGIC:
+        if c.flight.state in (FS.FLYING, FS.LANDING) and _airborne(c) and int(m.param2) != FORCE_DISARM_MAGIC:
             return mav.MAV_RESULT_DENIED, f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})"
-        c.set_flight(FS.DISARMED)
+        c.flight.set(FS.DISARMED)
         return mav.MAV_RESULT_ACCEPTED, None
     return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)"
 
@@ -190,23 +225,22 @@ def _takeoff(c, m):
         return mav.MAV_RESULT_DENIED, "takeoff refused: param7 (altitude) not finite"
     if not (0.0 <= alt <= MAX_ALTITUDE_M):
         return mav.MAV_RESULT_DENIED, f"takeoff refused: altitude {alt:g} m not in [0, {MAX_ALTITUDE_M:g}] (0: scenario)"
-    if c.flight == FS.DISARMED:
+    if c.flight.state == FS.DISARMED:
         return mav.MAV_RESULT_DENIED, "takeoff refused: disarmed, arm first"
     if alt > 0.0:
-        c.ovr_alt = float(alt)
-    c.set_flight(FS.FLYING)
+        c.ref.set_alt(alt)
+    c.flight.set(FS.FLYING)
     return mav.MAV_RESULT_ACCEPTED, None
 
 
 def _land(c):
-    if c.flight == FS.DISARMED:
+    if c.flight.state == FS.DISARMED:
         return mav.MAV_RESULT_DENIED, "land refused: disarmed (already on the ground)"
-    if c.flight == FS.ARMED:
-        c.set_flight(FS.DISARMED)
-    elif c.flight == FS.FLYING:
+    if c.flight.state == FS.ARMED:
+        c.flight.set(FS.DISARMED)
+    elif c.flight.state == FS.FLYING:
         talt = c.own_target()[2]
-        c.land_alt = min(talt, float(c.state[2])) if c.clock_s is not None else talt
-        c.set_flight(FS.LANDING)
+        c.flight.begin_landing(min(talt, float(c.state[2])) if c.clock_s is not None else talt)
     return mav.MAV_RESULT_ACCEPTED, None
 
 
@@ -256,7 +290,7 @@ def _param_set(c, port, m):
             mav.MAV_SEVERITY_WARNING, f"{params.PARAMS[index].name} refused: {exc}")
     name = params.PARAMS[index].name
     if name == "FORM_ALT":
-        c.ovr_alt = None  # the new formation altitude takes effect
+        c.ref.set_alt(None)  # the new formation altitude takes effect
     log.info("vehicle %d: %s = %g", c.sysid, name, params.value(c.setup, index))
     return [Outgoing(port, _param_value(c, index))]
 
@@ -289,14 +323,8 @@ def _set_position_target(c, port, m):
     if used["z"] and not (0.0 < -m.z <= MAX_ALTITUDE_M):
         return c.status(mav.MAV_SEVERITY_WARNING,
                         f"SET_POSITION_TARGET z={m.z:g} refused: altitude -z must be in (0, {MAX_ALTITUDE_M:g}] m")
-    ref = c.reference()
-    if used["x"] or used["y"]:
-        c.ovr_x = float(m.x) if used["x"] else ref.x
-        c.ovr_y = float(m.y) if used["y"] else ref.y
-    if used["z"]:
-        c.ovr_alt = float(-m.z)
-    if used["yaw"]:
-        c.ovr_yaw = float(m.yaw)
+    c.ref.set_target(c.reference(), x=m.x if used["x"] else None, y=m.y if used["y"] else None,
+                     alt=-m.z if used["z"] else None, yaw=m.yaw if used["yaw"] else None)
     log.info("vehicle %d: reference set to %s", c.sysid, c.reference())
     return c.target_messages()
 
@@ -304,15 +332,14 @@ def _set_position_target(c, port, m):
 def _heartbeat(c, port, m):
     """A ground station's HEARTBEAT (anything else that is not a vehicle is ignored)."""
     if m.type == mav.MAV_TYPE_GCS:
-        c.gcs_heartbeats += 1
+        c.faults.gcs_heartbeats += 1
     else:
         c.counters.ignored += 1
     return []
 
 
 def _stick_input(c, r: float) -> None:
-    c.stick = max(-1.0, min(1.0, r / 1000.0))
-    c.stick_t = c.clock_s if c.clock_s is not None else 0.0
+    c.ref.stick_input(r, c.clock_s if c.clock_s is not None else 0.0)
 
 
 def _manual_control(c, port, m):

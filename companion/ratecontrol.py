@@ -13,7 +13,8 @@ txbuf > 90 and slowdown > 0                 slowdown -= 20, not below 0
 ==========================================  ================================
 
 :class:`BroadcastRate` applies the same rules to the companion's LOCAL_POSITION_NED +
-ATTITUDE broadcast: its interval is ``1000 / BCAST_RATE + slowdown_ms``. :func:`on_radio_status`
+ATTITUDE broadcast: its interval is ``1000 / BCAST_RATE + slowdown_ms``; :class:`BroadcastSchedule`
+owns when each periodic message is due. :func:`on_radio_status`
 is the companion's handler: it updates the slowdown and says so: a log line at every change,
 a STATUSTEXT when the broadcasts become slowed or return to full rate, at most every
 ``REPORT_PERIOD_S`` (10 s of companion clock), so the report itself does not load a
@@ -34,13 +35,9 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from flightcore.companion_settings import SLOTTED, slot_offset_ms  # noqa: F401  (re-exported)
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .vehicle import Companion
 
 log = logging.getLogger("companion")
 
@@ -83,33 +80,79 @@ class BroadcastRate:
         return 1000.0 / self.interval_ms(base_ms)
 
 
-def on_radio_status(c: "Companion", msg) -> list:
-    """RADIO_STATUS from the radio link: adapt the broadcast rate; log every change and send a
-    STATUSTEXT when the state (slowed / full rate) differs from the last one reported, at most
-    every REPORT_PERIOD_S (the first congestion at once)."""
+def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: float | None,
+                    msg) -> list[tuple[int, str]] | None:
+    """RADIO_STATUS from the radio link: adapt the broadcast rate; log every change and
+    return a STATUSTEXT event ``(severity, text)`` when the state (slowed / full rate)
+    differs from the last one reported, at most every REPORT_PERIOD_S (the first congestion
+    at once). None: not a status this vehicle's radio sent, or an unknown txbuf (ignored)."""
     if msg.get_srcSystem() != RADIO_SYSID or msg.get_srcComponent() != MAV_COMP_ID_TELEMETRY_RADIO:
-        c.counters.ignored += 1
-        return []
+        return None
     txbuf = int(msg.txbuf)
     if not 0 <= txbuf <= 100:  # 255 and other values: unknown
-        c.counters.ignored += 1
-        return []
-    rate = c.bcast_rate
+        return None
     before = rate.slowdown_ms
-    base = c._period_ms["bcast"]
     if rate.update(txbuf):
-        log.info("vehicle %d: radio txbuf %d %%: broadcast interval %d -> %d ms (%.1f Hz)", c.sysid, txbuf,
-                 base + before, rate.interval_ms(base), rate.rate_hz(base))
+        log.info("vehicle %d: radio txbuf %d %%: broadcast interval %d -> %d ms (%.1f Hz)", sysid, txbuf,
+                 base_ms + before, rate.interval_ms(base_ms), rate.rate_hz(base_ms))
     slowed = rate.slowdown_ms > 0
-    t = c.clock_s if c.clock_s is not None else 0.0
+    t = clock_s if clock_s is not None else 0.0
     if slowed == rate.reported_slowed:
         return []
     if rate.last_report_s is not None and t - rate.last_report_s < REPORT_PERIOD_S:
         return []
     rate.last_report_s = t
     rate.reported_slowed = slowed
-    hz = rate.rate_hz(base)
+    hz = rate.rate_hz(base_ms)
     if not slowed:  # texts fit one STATUSTEXT (50 characters)
-        return c.status(mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
-    return c.status(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")
+        return [(mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")]
+    return [(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")]
 
+
+class BroadcastSchedule:
+    """When vehicle ``sysid`` of ``n`` sends its periodic messages (``bcast``: LOCAL_POSITION_NED
+    + ATTITUDE, ``hb``, ``target``, ``health``), on the companion clock (ms), with the
+    broadcast slots of :func:`slot_offset_ms` and the RADIO_STATUS slowdown of the broadcast
+    (``rate``). The batch engine's kernel runs the same rule (``sim_bridge.kernel._due``)."""
+
+    def __init__(self, sysid: int, n: int, config):
+        self.sysid = sysid
+        self.rate = BroadcastRate()
+        self.configure(n, config)
+        self._next: dict[str, int | None] = {}
+
+    def configure(self, n: int, config) -> None:
+        """Periods and slots of a (new) Setup; the times already due stand."""
+        self.n = n
+        self.slots = config.broadcast_slots
+        self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
+                          (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
+                           ("target", config.target_rate_hz), ("health", config.health_rate_hz))}
+
+    @property
+    def base_ms(self) -> int:
+        """The nominal broadcast interval, 1000 / BCAST_RATE, ms."""
+        return self.period_ms["bcast"]
+
+    def due(self, name: str, t_ms: int) -> bool:
+        """True if ``name`` goes out at ``t_ms``; schedules the next one."""
+        nxt = self._next.get(name)
+        if nxt is None and self.slots:  # first time: wait for this vehicle's slot
+            off = slot_offset_ms(name, self.sysid, self.n, self.base_ms)
+            if off:
+                self._next[name] = t_ms + off
+                return False
+        if nxt is not None and t_ms < nxt:
+            return False
+        period = self.period_ms[name]
+        if name == "bcast":
+            period = self.rate.interval_ms(period)
+        self._next[name] = nxt + period if nxt is not None and nxt + period > t_ms else t_ms + period
+        return True
+
+    def announce(self) -> None:
+        """Send a HEARTBEAT at the next step (in this vehicle's slot): a state change."""
+        self._next["hb"] = None
+
+    def clear(self) -> None:
+        self._next.clear()

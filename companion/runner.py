@@ -48,7 +48,6 @@ from mavio import guard
 from mavio.link import mavlink2
 from mavio.loop import settle_gc, spin_ready
 
-from . import faults
 from .model import Outgoing, Port
 from .vehicle import Companion
 
@@ -317,14 +316,14 @@ class Runner:
     def _watch_gcs(self, now: float) -> None:
         """Ground-station presence on the wall clock (a GCS times its HEARTBEATs by it)."""
         c = self.companion
-        if c.gcs_heartbeats != self._gcs_count:
-            self._gcs_count = c.gcs_heartbeats
+        if c.faults.gcs_heartbeats != self._gcs_count:
+            self._gcs_count = c.faults.gcs_heartbeats
             self._gcs_last = now
-            if c.gcs_lost_t is not None:
-                self.send(faults.gcs_restored(c))
-        elif (self._gcs_last is not None and c.gcs_lost_t is None
+            if c.faults.gcs_lost_t is not None:
+                self.send(c.gcs_restored())
+        elif (self._gcs_last is not None and c.faults.gcs_lost_t is None
               and now - self._gcs_last >= c.config.gcs_timeout_s):
-            self.send(faults.gcs_lost(c, now - self._gcs_last))
+            self.send(c.gcs_lost(now - self._gcs_last))
             self._gcs_last = now  # declared once per silence; a HEARTBEAT re-arms it
 
     # ------------------------------------------------------------ link health

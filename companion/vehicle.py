@@ -4,12 +4,20 @@
 decoded message with the port it came from; it returns :class:`Outgoing` messages to send.
 Its clock is the ``time_boot_ms`` of the autopilot's states (simulated time in SITL).
 
+It is a pipeline over small states it owns, each with its own module and methods:
+:class:`~companion.neighbours.NeighbourTable` (what was heard),
+:class:`~companion.reference.ReferenceState` (overrides, stick, the leader's target),
+:class:`~companion.flight.FlightControl` (flight state, landing),
+:class:`~companion.faults.FaultMonitor` (the law step's mode, ground-station watch) and
+:class:`~companion.ratecontrol.BroadcastSchedule` (what is due when); the law is the
+per-vehicle step of :mod:`flightcore.step`, the batch engine's too.
+
 Each complete state (ATTITUDE, then LOCAL_POSITION_NED with the same ``time_boot_ms``)
-runs one step: neighbour freshness events, reference update (schedule, ground-station
-overrides, yaw stick), the law (:func:`flightcore.law.vehicle_law` over the consensus error
-of the live neighbours, :func:`flightcore.law.accumulate_pair_error`), the radio broadcasts
-that are due, then ``HIL_ACTUATOR_CONTROLS`` stamped with the state's time. Ground-station
-messages (commands, parameters, targets, sticks) are handled in :mod:`companion.ground`.
+runs one step: neighbour freshness events, the mode (acting leader, hold), the reference
+(schedule, ground-station overrides, yaw stick), the law step, the radio broadcasts that
+are due, then ``HIL_ACTUATOR_CONTROLS`` stamped with the state's time. Ground-station and
+radio messages (commands, parameters, targets, sticks, neighbours) are handled in
+:mod:`companion.ground`.
 """
 
 from __future__ import annotations
@@ -22,18 +30,18 @@ from flightcore import frames, law, step
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
-from . import faults, ground, messages, ratecontrol
+from . import ground, messages, ratecontrol
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
+from .faults import SCHEDULE_MATCH_M, Event, FaultMonitor
+from .flight import FlightControl
 from .model import GROUND_PORTS, Counters, FlightState, LinkHealth, Outgoing, Port, Reference
 from .neighbours import NeighbourTable
+from .reference import ReferenceState
 
 log = logging.getLogger("companion")
 
 CLOCK_JUMP_BACK_MS = 1000  # a state this much older than the clock means the FC restarted
-LAND_FLOOR_M = -0.3  # the landing altitude reference ramps down to this (below the ground)
-ON_GROUND_ALT_M = 0.05
-ON_GROUND_SPEED_MPS = 0.1
 
 
 class Companion:
@@ -46,7 +54,10 @@ class Companion:
         self.index = sysid - 1
         self.counters = Counters()
         self.neighbours = NeighbourTable(sysid, setup.config.neighbour_timeout_s, setup.mission.n)
-        self.flight = FlightState.FLYING if setup.config.autostart else FlightState.DISARMED
+        self.ref = ReferenceState()
+        self.flight = FlightControl(sysid, setup.config.autostart)
+        self.faults = FaultMonitor(sysid, setup.mission.leader + 1)
+        self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
         self.failsafe = False
         self._clock_ms: int | None = None
         self._att = None  # pending ATTITUDE (time_boot_ms, values or None if non-finite)
@@ -57,25 +68,9 @@ class Companion:
         self._nbr = np.zeros(4)
         self._ref = np.zeros(4)
         self._n_row = 0
-        self._next: dict[str, int | None] = {}
         self._chunk_id = 0
-        # ground-station overrides of the reference (None: follow the schedule)
-        self.ovr_x: float | None = None
-        self.ovr_y: float | None = None
-        self.ovr_alt: float | None = None
-        self.ovr_yaw: float | None = None
-        self.stick = 0.0  # yaw stick in [-1, 1]
-        self.stick_t: float | None = None  # companion time of the last stick input, s
-        self.leader_target: tuple[int, float, float, float, float] | None = None  # (sysid, NED x, y, z, yaw)
-        self.land_alt = 0.0
-        self._landed_now = False
-        # faults (companion/faults.py); the acting leader and the hold live in self.mode
-        self.gcs_heartbeats = 0  # GCS HEARTBEATs heard (the runner watches it on the wall clock)
-        self.gcs_lost_t: float | None = None  # companion time the GCS was declared lost
-        self.gcs_landed = False
         self.health = LinkHealth()  # what the links dropped, filled in by the runner
         self.health_source = None  # called to refresh ``health`` before it is reported (runner)
-        self.bcast_rate = ratecontrol.BroadcastRate()  # RADIO_STATUS.txbuf slowdown (ratecontrol.py)
         self._health_sent: dict[str, int] = {}
         self._install(setup)
 
@@ -97,24 +92,18 @@ class Companion:
         self._indptr, self._indices, _ = m.csr()
         cfg = setup.config
         self._fp = step.fleet_params(m, cfg.neighbour_timeout_s, cfg.leader_failover)
-        old = getattr(self, "mode", None)
-        self.mode = step.new_mode(m.leader)  # acting leader, hold, first step (flightcore.step)
-        if old is not None:  # a parameter change keeps the flight's clock and hold
-            self.mode[step.MD_FIRST_T:] = old[step.MD_FIRST_T:]
-            self.mode[step.MD_HOLD:step.MD_FIRST_T] = old[step.MD_HOLD:step.MD_FIRST_T]
+        self.faults.reinstall(self.leader_sysid)
         self._rowbuf = np.zeros(3 * m.n, dtype=np.int64)
         self._n_row = 0
         self.neighbours.timeout_s = cfg.neighbour_timeout_s
         self.neighbours.resize(m.n)
-        self._period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
-                           (("bcast", cfg.broadcast_rate_hz), ("hb", cfg.heartbeat_rate_hz),
-                            ("target", cfg.target_rate_hz), ("health", cfg.health_rate_hz))}
+        self.schedule.configure(m.n, cfg)
 
     def warm_up(self) -> None:
         """Load the compiled law (numba's cache) now rather than on the first state: one
         throw-away call of each law function the step uses, on scratch arrays."""
         nb = self.neighbours
-        mode, table = self.mode.copy(), nb.table.copy()
+        mode, table = self.faults.mode.copy(), nb.table.copy()
         step.update_mode(self.index, 0.0, np.zeros(12), nb.ids, table, 0, nb.n, mode, self._fp)
         step.control_step(self.index, 0.0, np.zeros(12), np.zeros(4), 0.0, 0, self._slots, self._indptr,
                           self._indices, nb.ids, table, 0, nb.n, mode, self._fp, self._p, np.zeros(4),
@@ -138,7 +127,7 @@ class Companion:
     @property
     def acting_leader(self) -> int:
         """Sysid tracking the CM: the leader, or its stand-in on failover (flightcore.step)."""
-        return int(self.mode[step.MD_ACTING]) + 1
+        return self.faults.acting_leader
 
     @property
     def is_leader(self) -> bool:
@@ -148,20 +137,17 @@ class Companion:
     @property
     def first_step_s(self) -> float | None:
         """Companion time of the first step since start or a clock reset, s."""
-        t = float(self.mode[step.MD_FIRST_T])
-        return None if t != t else t
+        return self.faults.first_step_s
 
     @property
     def hold_reason(self) -> str | None:
         """Why the vehicle holds its position (None: it does not)."""
-        return faults.hold_text(self, int(self.mode[step.MD_HOLD]))
+        return self.faults.hold_reason
 
     @property
     def hold_point(self) -> tuple[float, float, float] | None:
         """(x, y, yaw) anchor of the hold, paper frame (None: no hold)."""
-        if int(self.mode[step.MD_HOLD]) == step.HOLD_NONE:
-            return None
-        return tuple(float(v) for v in self.mode[step.MD_HOLD_X:step.MD_HOLD_YAW + 1])
+        return self.faults.hold_point
 
     @property
     def row(self) -> list[int]:
@@ -171,7 +157,7 @@ class Companion:
     @property
     def cm_vehicles(self) -> int:
         """Vehicles in the last step's CM estimate (0 when not tracking the CM)."""
-        return int(self.mode[step.MD_NCM])
+        return self.faults.cm_vehicles
 
     @property
     def hears(self) -> list[int]:
@@ -180,7 +166,7 @@ class Companion:
 
     @property
     def armed(self) -> bool:
-        return self.flight != FlightState.DISARMED
+        return self.flight.armed
 
     @property
     def clock_s(self) -> float | None:
@@ -205,22 +191,14 @@ class Companion:
 
     def reference(self) -> Reference:
         """The formation reference now: overrides > (followers) the leader's broadcast > schedule."""
-        ref = self.schedule_at(self.clock_s or 0.0)
-        lt = self.leader_target  # followers: the leader's last target while it flew the formation
-        if not self.is_leader and lt is not None and lt[0] == self.acting_leader:
-            s = self._slots[self.mission.leader]
-            lx, ly, lz = frames.position_ned_to_paper(lt[1], lt[2], lt[3])
-            return Reference(lx - s[0], ly - s[1], lz - s[2], lt[4] - s[3])
-        return Reference(ref.x if self.ovr_x is None else self.ovr_x,
-                         ref.y if self.ovr_y is None else self.ovr_y,
-                         ref.alt if self.ovr_alt is None else self.ovr_alt,
-                         ref.yaw if self.ovr_yaw is None else self.ovr_yaw)
+        follow = None if self.is_leader else self.acting_leader
+        return self.ref.resolve(self.schedule_at(self.clock_s or 0.0), follow, self._slots[self.mission.leader])
 
     def own_target(self) -> tuple[float, float, float, float]:
         """This vehicle's target: CM reference + its slot; (x, y, altitude up, yaw)."""
         ref = self.reference()
         s = self._slots[self.index]
-        alt = self.land_alt if self.flight == FlightState.LANDING else ref.alt + s[2]
+        alt = self.flight.land_alt if self.flight.state == FlightState.LANDING else ref.alt + s[2]
         return ref.x + s[0], ref.y + s[1], alt, ref.yaw + s[3]
 
     # ------------------------------------------------------------ input
@@ -236,7 +214,12 @@ class Companion:
             self.counters.ignored += 1
             return []
         if port == Port.RADIO and msg.get_type() == "RADIO_STATUS":
-            return ratecontrol.on_radio_status(self, msg)
+            events = ratecontrol.on_radio_status(self.schedule.rate, self.schedule.base_ms, self.sysid,
+                                                 self.clock_s, msg)
+            if events is None:
+                self.counters.ignored += 1
+                return []
+            return self._events(events)
         return ground.handle(self, port, msg)
 
     def _on_attitude(self, m) -> list[Outgoing]:
@@ -273,9 +256,9 @@ class Companion:
         if prev is not None and t_ms + CLOCK_JUMP_BACK_MS < prev:
             self.counters.clock_resets += 1
             self.neighbours.clear()
-            self._next.clear()
-            self.stick_t = None
-            self.mode[:] = step.new_mode(self.mission.leader)
+            self.schedule.clear()
+            self.ref.forget_stick()
+            self.faults.reset()
             out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
             prev = None
         dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0
@@ -283,7 +266,7 @@ class Companion:
         t = t_ms / 1000.0
         if self.failsafe:
             self.failsafe = False
-            self._next["hb"] = None
+            self.schedule.announce()
             out += self.status(mav.MAV_SEVERITY_NOTICE, "autopilot link restored")
         s = self._state
         s[0:3] = frames.position_ned_to_paper(pos[0], pos[1], pos[2])
@@ -292,12 +275,17 @@ class Companion:
         s[9:12] = att[3:6]
         self.counters.steps += 1
         out += self._neighbour_events(t)
-        out += faults.step(self, t)
-        self._integrate_stick(t, dt)
+        out += self._update_mode(t)
+        if self.is_leader:
+            self.ref.integrate_stick(t, dt, self.config.stick_timeout_s, self.config.yaw_stick_rate_radps,
+                                     self.schedule_at(t).yaw)
         self._control(t, dt)
-        if self._landed_now:
-            self._landed_now = False
+        if self.flight.landed:
+            self.flight.landed = False
             out += self.status(mav.MAV_SEVERITY_NOTICE, "landed: disarmed")
+        if self.flight.changed:
+            self.flight.changed = False
+            self.schedule.announce()  # announce the change with the next HEARTBEAT
         out += self._due_broadcasts(t_ms)
         out.append(Outgoing(Port.AUTOPILOT, messages.actuator(t_ms, self._u, self.armed, self.config.lockstep)))
         return out
@@ -314,30 +302,32 @@ class Companion:
                                    f"neighbour {sysid} lost: silent {age:.1f} s, out of the consensus")
         return out
 
-    def _integrate_stick(self, t: float, dt: float) -> None:
-        if not self.is_leader or self.stick_t is None or self.stick == 0.0:
-            return
-        if t - self.stick_t > self.config.stick_timeout_s:
-            self.stick = 0.0
-            return
-        if self.ovr_yaw is None:
-            self.ovr_yaw = self.schedule_at(t).yaw
-        self.ovr_yaw += self.stick * self.config.yaw_stick_rate_radps * dt
+    def _update_mode(self, t: float) -> list[Outgoing]:
+        """The acting leader and the hold (FaultMonitor), and the ground-station landing."""
+        before = self.reference()  # the reference followed so far (a stand-in keeps it)
+        events, took_over = self.faults.update(t, self._state, self.neighbours, self._fp)
+        if took_over is not None:
+            sch = self.schedule_at(self.clock_s or 0.0)
+            if max(abs(before.x - sch.x), abs(before.y - sch.y), abs(before.alt - sch.alt)) > SCHEDULE_MATCH_M:
+                self.ref.hold(before)  # off the schedule: hold the leader's last reference
+        land = self.faults.gcs_land_due(t, self.config.gcs_loss_land_s, self.flight.state == FlightState.FLYING)
+        if land:
+            self.flight.begin_landing(min(self.own_target()[2], float(self._state[2])))
+        return self._events(events + land)
 
     def _control(self, t: float, dt: float) -> None:
         """The per-vehicle law step (:func:`flightcore.step.control_step`: the contracted
         consensus row, the CM estimate, eqs (38), (39), (41), (42), (58)-(60)) into ``self._u``,
         with the mode :func:`flightcore.step.update_mode` set this step."""
         u = self._u
-        if self.flight in (FlightState.DISARMED, FlightState.ARMED):
+        if self.flight.state in (FlightState.DISARMED, FlightState.ARMED):
             u[:] = 0.0
             return
         s, i = self._state, self.index
         ref = self.reference()
         flags = 0
-        if self.flight == FlightState.LANDING:
-            self.land_alt = max(LAND_FLOOR_M, self.land_alt - self.config.land_descent_rate_mps * dt)
-            alt_ref = self.land_alt
+        if self.flight.state == FlightState.LANDING:
+            alt_ref = self.flight.landing_reference(dt, self.config.land_descent_rate_mps)
             flags = step.FLAG_LANDING
         else:
             alt_ref = ref.alt + self._slots[i, 2]
@@ -345,42 +335,25 @@ class Companion:
         r[0], r[1], r[2], r[3] = ref.x, ref.y, ref.alt, ref.yaw
         nb = self.neighbours
         self._n_row = step.control_step(i, t, s, r, alt_ref, flags, self._slots, self._indptr, self._indices,
-                                        nb.ids, nb.table, 0, nb.n, self.mode, self._fp, self._p, u,
+                                        nb.ids, nb.table, 0, nb.n, self.faults.mode, self._fp, self._p, u,
                                         self._rowbuf, self._err, self._own, self._nbr)
-        if (self.flight == FlightState.LANDING and self.land_alt <= 0.0 and s[law.Z] < ON_GROUND_ALT_M
-                and abs(s[law.VZ]) < ON_GROUND_SPEED_MPS):
-            self.set_flight(FlightState.DISARMED)
+        if self.flight.touched_down(s[law.Z], s[law.VZ]):
             u[:] = 0.0
-            self._landed_now = True
 
     # ------------------------------------------------------------ output
 
-    def _due(self, name: str, t_ms: int) -> bool:
-        nxt = self._next.get(name)
-        if nxt is None and self.config.broadcast_slots:  # first time: wait for this vehicle's slot
-            off = ratecontrol.slot_offset_ms(name, self.sysid, self.mission.n, self._period_ms["bcast"])
-            if off:
-                self._next[name] = t_ms + off
-                return False
-        if nxt is not None and t_ms < nxt:
-            return False
-        period = self._period_ms[name]
-        if name == "bcast":
-            period = self.bcast_rate.interval_ms(period)
-        self._next[name] = nxt + period if nxt is not None and nxt + period > t_ms else t_ms + period
-        return True
-
     def _due_broadcasts(self, t_ms: int) -> list[Outgoing]:
         out = []
-        if self._due("hb", t_ms):
+        due = self.schedule.due
+        if due("hb", t_ms):
             out += self.heartbeats()
-        if self._due("bcast", t_ms):
+        if due("bcast", t_ms):
             for port in GROUND_PORTS:
                 out.append(Outgoing(port, messages.local_position(t_ms, self._state)))
                 out.append(Outgoing(port, messages.attitude(t_ms, self._state)))
-        if self._due("target", t_ms):
+        if due("target", t_ms):
             out += self.target_messages()
-        if self._due("health", t_ms):
+        if due("health", t_ms):
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
@@ -412,13 +385,14 @@ class Companion:
             return mav.MAV_STATE_CRITICAL
         if self._clock_ms is None:
             return mav.MAV_STATE_BOOT
-        return mav.MAV_STATE_STANDBY if self.flight == FlightState.DISARMED else mav.MAV_STATE_ACTIVE
+        return mav.MAV_STATE_STANDBY if self.flight.state == FlightState.DISARMED else mav.MAV_STATE_ACTIVE
 
     def heartbeats(self) -> list[Outgoing]:
         """One HEARTBEAT per port."""
         st = self.system_status()
-        return [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, self.flight, self.armed, st))] + [
-            Outgoing(p, messages.heartbeat(True, self.flight, self.armed, st)) for p in GROUND_PORTS]
+        f = self.flight.state
+        return [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, f, self.armed, st))] + [
+            Outgoing(p, messages.heartbeat(True, f, self.armed, st)) for p in GROUND_PORTS]
 
     def status(self, severity: int, text: str) -> list[Outgoing]:
         """STATUSTEXT on the radio and GCS links (and the log)."""
@@ -428,13 +402,24 @@ class Companion:
         msgs = messages.statustext(severity, text, self._chunk_id)
         return [Outgoing(p, m) for p in GROUND_PORTS for m in msgs]
 
-    def set_flight(self, new: FlightState) -> None:
-        if new != self.flight:
-            log.info("vehicle %d: %s -> %s", self.sysid, self.flight.name, new.name)
-            self.flight = new
-            self._next["hb"] = None  # announce the change with the next step
+    def _events(self, events: list[Event]) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        for severity, text in events:
+            out += self.status(severity, text)
+        return out
 
-    # ------------------------------------------------------------ no states
+    # ------------------------------------------------------------ the runner's watches
+
+    def gcs_lost(self, silent_s: float) -> list[Outgoing]:
+        """The runner heard no GCS HEARTBEAT for ``silent_s`` wall seconds (after hearing one):
+        hold the reference, land later (FaultMonitor)."""
+        events = self.faults.gcs_lost(silent_s, self.clock_s, self.config.gcs_loss_land_s)
+        if events:
+            self.ref.hold(self.reference())
+        return self._events(events)
+
+    def gcs_restored(self) -> list[Outgoing]:
+        return self._events(self.faults.gcs_restored())
 
     def autopilot_silent(self, silent_s: float) -> list[Outgoing]:
         """The runner saw no state for ``silent_s`` wall seconds (past the failsafe timeout)."""
@@ -443,4 +428,3 @@ class Companion:
         self.failsafe = True
         return self.status(mav.MAV_SEVERITY_CRITICAL,
                            f"autopilot link silent {silent_s:.1f} s: failsafe, waiting") + self.heartbeats()
-

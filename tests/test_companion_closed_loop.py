@@ -122,7 +122,7 @@ def test_ground_station_takeoff_and_land():
                                         "companion.autostart=false"])
     fleet = Fleet(setup)
     fleet.run(1.0)
-    assert fleet.states[0, 2] == 0.0 and fleet.comps[0].flight == FlightState.DISARMED
+    assert fleet.states[0, 2] == 0.0 and fleet.comps[0].flight.state == FlightState.DISARMED
     arm = mav.MAVLink_command_long_message(1, 191, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     takeoff = mav.MAVLink_command_long_message(1, 191, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 1.5)
     land = mav.MAVLink_command_long_message(1, 191, mav.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -132,7 +132,7 @@ def test_ground_station_takeoff_and_land():
     fleet.run(15.0)
     assert fleet.states[0, 2] == pytest.approx(1.5, abs=0.02)
     fleet.command(1, land)
-    assert fleet.comps[0].flight == FlightState.LANDING
+    assert fleet.comps[0].flight.state == FlightState.LANDING
     fleet.run(12.0)  # 1.5 m at 0.3 m/s: about 5 s to the ground
-    assert fleet.comps[0].flight == FlightState.DISARMED
+    assert fleet.comps[0].flight.state == FlightState.DISARMED
     assert fleet.states[0, 2] == 0.0 and np.all(fleet.u[0] == 0.0)

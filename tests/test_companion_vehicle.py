@@ -145,7 +145,7 @@ def test_neighbour_is_dead_reckoned_from_its_velocity():
 def test_disarmed_companion_commands_zero_thrust():
     b = Bench(sysid=1, overrides=["companion.autostart=false"])
     out = b.state(_state(0.0, 0.0, 0.0))
-    assert b.c.flight == FlightState.DISARMED
+    assert b.c.flight.state == FlightState.DISARMED
     hil = _of(out, "HIL_ACTUATOR_CONTROLS")[0]
     assert list(hil.controls[:4]) == [0.0, 0.0, 0.0, 0.0]
     assert not hil.mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
@@ -301,22 +301,22 @@ def test_commands_are_acknowledged():
     assert (a.command, a.result) == (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_DENIED)  # disarmed
     assert (a.target_system, a.target_component) == (255, 190)
     assert _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=1))).result == mav.MAV_RESULT_ACCEPTED
-    assert b.c.flight == FlightState.ARMED
+    assert b.c.flight.state == FlightState.ARMED
     out = b.state(ground)
     assert _of(out, "HEARTBEAT", Port.RADIO)[0].base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED  # announced at once
     assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_TAKEOFF, p7=2.0))).result == mav.MAV_RESULT_ACCEPTED
-    assert b.c.flight == FlightState.FLYING and b.c.reference().alt == 2.0
+    assert b.c.flight.state == FlightState.FLYING and b.c.reference().alt == 2.0
     b.state(_state(3.0, 2.0, 1.5))
     a = _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0)))
     assert a.result == mav.MAV_RESULT_DENIED  # airborne
     assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_LAND), port=Port.GCS)).result == mav.MAV_RESULT_ACCEPTED
-    assert b.c.flight == FlightState.LANDING
+    assert b.c.flight.state == FlightState.LANDING
     out = b.ground(_cmd(mav.MAV_CMD_DO_SET_MODE))
     assert _ack(out).result == mav.MAV_RESULT_UNSUPPORTED
     assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_TAKEOFF, p7=float("nan")))).result == mav.MAV_RESULT_DENIED
     assert b.ground(_cmd(mav.MAV_CMD_NAV_LAND, target=2)) == []  # not for this vehicle
     forced = _cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196)
-    assert _ack(b.ground(forced)).result == mav.MAV_RESULT_ACCEPTED and b.c.flight == FlightState.DISARMED
+    assert _ack(b.ground(forced)).result == mav.MAV_RESULT_ACCEPTED and b.c.flight.state == FlightState.DISARMED
 
 
 def test_replies_go_back_on_the_port_of_the_request():

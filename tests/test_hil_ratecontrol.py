@@ -79,7 +79,7 @@ def test_a_full_radio_buffer_slows_the_broadcasts_and_says_so():
     n_free, texts = v.fly(5.0, txbuf=100)
     assert n_free == 50 and not texts
     n_busy, texts = v.fly(20.0, txbuf=10)  # +60 ms per RADIO_STATUS
-    assert v.c.bcast_rate.slowdown_ms == 20 * 60
+    assert v.c.schedule.rate.slowdown_ms == 20 * 60
     assert n_busy < 0.5 * 200
     assert texts[0].startswith("radio congested: txbuf 10%, broadcasts ")
     assert len(texts) == 1  # one report: the state did not change again
@@ -88,9 +88,9 @@ def test_a_full_radio_buffer_slows_the_broadcasts_and_says_so():
 def test_the_radio_clearing_is_reported_and_the_rate_recovers():
     v = Vehicle()
     v.fly(5.0, txbuf=30)  # +20 ms each: 100 ms
-    assert v.c.bcast_rate.slowdown_ms == 100
+    assert v.c.schedule.rate.slowdown_ms == 100
     n, texts = v.fly(REPORT_PERIOD_S + 5.0, txbuf=100)
-    assert v.c.bcast_rate.slowdown_ms == 0
+    assert v.c.schedule.rate.slowdown_ms == 0
     assert "radio clear: txbuf 100%, broadcasts 10.0 Hz" in texts
     n_after, _ = v.fly(5.0, txbuf=100)
     assert n_after == 50
@@ -111,7 +111,7 @@ def test_radio_status_from_another_sender_or_unknown_txbuf_is_ignored():
     fake = FrameCodec(3, 191).relay(mav.MAVLink_radio_status_message(254, 254, 0, 0, 0, 0, 0))
     assert v.c.receive(Port.RADIO, fake) == []
     v.radio_status(255)  # 255: unknown
-    assert v.c.bcast_rate.slowdown_ms == 0 and v.c.bcast_rate.updates == 0
+    assert v.c.schedule.rate.slowdown_ms == 0 and v.c.schedule.rate.updates == 0
 
 
 @pytest.mark.parametrize("sysid, first_bcast_ms, first_target_ms", [(1, 0, 300), (2, 33, 333), (3, 67, 367)])

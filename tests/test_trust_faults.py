@@ -11,7 +11,6 @@ import math
 import numpy as np
 import pytest
 
-from companion import faults
 from companion.config import Setup
 from companion.model import FlightState, Port
 from companion.runner import Runner
@@ -93,14 +92,14 @@ def test_ground_station_loss_holds_then_lands_after_the_timeout():
         f.run(1.0)
     for c in f.comps:
         f.events += [(f.t, c.sysid, "runner: gcs lost")]
-        faults.gcs_lost(c, 5.0)
+        c.gcs_lost(5.0)
     cm0 = f.states[:, :2].mean(axis=0)
     f.run(9.0)  # hold: the reference no longer follows the schedule
     assert np.linalg.norm(f.states[:, :2].mean(axis=0) - cm0) < 0.05
-    assert all(c.flight == FlightState.FLYING for c in f.comps)
+    assert all(c.flight.state == FlightState.FLYING for c in f.comps)
     assert any(t.startswith("ground station lost (5.0 s): holding, landing in 10 s") for t in f.texts(1))
     f.run(25.0)  # passes t = 60 s, when the schedule would move the CM to (10, 0)
-    assert all(c.flight == FlightState.DISARMED for c in f.comps)
+    assert all(c.flight.state == FlightState.DISARMED for c in f.comps)
     assert np.all(f.states[:, 2] < 0.05)
     assert np.linalg.norm(f.states[:, :2].mean(axis=0) - cm0) < 0.1
     assert "ground station lost 10 s: landing" in f.texts(2)
@@ -110,11 +109,11 @@ def test_ground_station_back_cancels_the_landing_and_no_gcs_means_no_failsafe():
     f = fleet("companion.gcs_loss_land_s=5")
     f.run(5.0)
     c = f.comps[0]
-    faults.gcs_lost(c, 5.0)
+    c.gcs_lost(5.0)
     f.run(2.0)
-    faults.gcs_restored(c)
+    c.gcs_restored()
     f.run(10.0)
-    assert c.flight == FlightState.FLYING and "ground station back: holding, landing cancelled" in f.texts(1)
+    assert c.flight.state == FlightState.FLYING and "ground station back: holding, landing cancelled" in f.texts(1)
 
 
 def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one():
@@ -124,18 +123,18 @@ def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one()
     for _ in range(100):  # 10 s with no GCS at all: nothing
         now[0] += 0.1
         r._timers()
-    assert c.gcs_lost_t is None
-    c.gcs_heartbeats += 1
+    assert c.faults.gcs_lost_t is None
+    c.faults.gcs_heartbeats += 1
     r._timers()
     now[0] += 2.9
     r._timers()
-    assert c.gcs_lost_t is None
+    assert c.faults.gcs_lost_t is None
     now[0] += 0.2
     r._timers()
-    assert c.gcs_lost_t is not None
-    c.gcs_heartbeats += 1
+    assert c.faults.gcs_lost_t is not None
+    c.faults.gcs_heartbeats += 1
     r._timers()
-    assert c.gcs_lost_t is None
+    assert c.faults.gcs_lost_t is None
 
 
 def test_leader_loss_makes_the_followers_hold():
