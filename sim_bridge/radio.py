@@ -169,7 +169,7 @@ class RadioConfig:
 
 # ---------------------------------------------------------------- airtime
 
-def _check_size(payload_bytes, what: str = "payload_bytes") -> None:
+def check_size(payload_bytes, what: str = "payload_bytes") -> None:
     if (isinstance(payload_bytes, bool) or not isinstance(payload_bytes, numbers.Integral)
             or payload_bytes < 1):
         raise RadioError(f"{what}={payload_bytes!r} must be a positive integer")
@@ -177,7 +177,7 @@ def _check_size(payload_bytes, what: str = "payload_bytes") -> None:
 
 def frames_needed(payload_bytes: int, config: RadioConfig) -> int:
     """Frames a message of ``payload_bytes`` takes when fragmented (1 if it fits)."""
-    _check_size(payload_bytes)
+    check_size(payload_bytes)
     return -(-payload_bytes // config.max_payload_bytes)
 
 
@@ -193,7 +193,7 @@ def airtime_s(payload_bytes: int, config: RadioConfig) -> float:
 
     (phy_overhead_bytes + mac_overhead_bytes + payload_bytes) * 8 / bitrate_bps.
     """
-    _check_size(payload_bytes)
+    check_size(payload_bytes)
     if payload_bytes > config.max_payload_bytes:
         raise RadioError(f"payload_bytes={payload_bytes} exceeds one frame's "
                          f"{config.max_payload_bytes} bytes; use frames_needed/fragment_sizes")
@@ -567,18 +567,3 @@ class RadioMedium:
         self._rx.pop(key, None)
         self._nodes[dst].counts["delivered"] += 1
         self._out.append(Delivery(dst, frame.src, b"".join(parts), frame.t_sent_s, t))
-
-
-# The channel budget lives in sim_bridge/radio_budget.py; its names stay importable from here
-# (looked up on first use, so either module can be imported first).
-_BUDGET_NAMES = frozenset({"MAVLINK2_CRC_BYTES", "MAVLINK2_HEADER_BYTES", "MAVLINK2_PAYLOAD_BYTES",
-                           "MAVLINK2_SIGNATURE_BYTES", "budget_table", "channel_budget",
-                           "frame_channel_time_s", "max_nodes_at_rate", "max_rate_hz", "mavlink2_frame_bytes"})
-
-
-def __getattr__(name: str):
-    if name in _BUDGET_NAMES:
-        from . import radio_budget
-
-        return getattr(radio_budget, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
