@@ -59,7 +59,7 @@ def local_position(t_ms: int, state) -> object:
 
 def attitude(t_ms: int, state) -> object:
     """ATTITUDE of a paper-frame state (angles and rates are shared with NED)."""
-    return mav.MAVLink_attitude_message(int(t_ms), state[ROLL], state[PITCH], state[YAW],
+    return mav.MAVLink_attitude_message(int(t_ms), state[ROLL], state[PITCH], frames.yaw_to_mavlink(state[YAW]),
                                         state[P], state[Q], state[R])
 
 

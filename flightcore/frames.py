@@ -8,6 +8,8 @@ z down. So the conversion only flips z and its rate; angles and body rates are s
 
 from __future__ import annotations
 
+import math
+
 
 def position_paper_to_ned(x: float, y: float, z_up: float) -> tuple[float, float, float]:
     return x, y, -z_up
@@ -23,3 +25,10 @@ def velocity_paper_to_ned(vx: float, vy: float, vz_up: float) -> tuple[float, fl
 
 def velocity_ned_to_paper(vx: float, vy: float, vz_down: float) -> tuple[float, float, float]:
     return vx, vy, -vz_down
+
+
+def yaw_to_mavlink(yaw: float) -> float:
+    """A heading (rad, any winding) as MAVLink sends it: in [-pi, pi] (common.xml, ATTITUDE.yaw).
+    The paper frame and NED share the heading, so this is only the wrap."""
+    return math.remainder(float(yaw), 2.0 * math.pi)
+

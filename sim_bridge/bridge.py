@@ -38,7 +38,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned
+from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
 from mavio.link import Link, mavlink2
 from mavio.loop import settle_gc, spin_ready
 
@@ -458,7 +458,7 @@ class Bridge:
         batch = getattr(v.link, "batch", contextlib.nullcontext)  # serial: one write for both
         with batch():
             # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
-            v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], s[5], s[9], s[10], s[11]))
+            v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], yaw_to_mavlink(s[5]), s[9], s[10], s[11]))
             x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
             vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
             v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))

@@ -401,3 +401,14 @@ def test_sysid_outside_the_fleet_is_refused():
 
     with pytest.raises(ConfigError, match="--sysid 4 must be in 1..3"):
         Companion(4, Setup.load("paper-cyclic"))
+
+
+def test_attitude_yaw_is_sent_in_minus_pi_to_pi():
+    """common.xml: ATTITUDE.yaw is -pi..+pi; a heading that wound past pi is wrapped."""
+    from companion import messages
+
+    s = np.zeros(12)
+    for yaw in (5.8, -4.0, 3 * math.pi + 0.1, 0.3):
+        s[5] = yaw
+        y = messages.attitude(0, s).yaw
+        assert -math.pi <= y <= math.pi and abs(math.remainder(y - yaw, 2 * math.pi)) < 1e-12
