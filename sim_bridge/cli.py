@@ -112,12 +112,11 @@ def cmd_batch(args) -> int:
 def cmd_plot(args) -> int:
     from . import plotting
 
-    if (Path(args.dir) / "sweep.json").is_file():
-        from .sweep_cli import cmd_plot_sweep
-
-        return cmd_plot_sweep(args)
+    plot = plotting.plot_run
+    if (Path(args.dir) / "sweep.json").is_file():  # a sweep directory: metrics against swept keys
+        from .sweep_plot import plot_sweep as plot
     try:
-        paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
+        paths = plot(Path(args.dir), Path(args.out) if args.out else None)
     except plotting.RunDirError as exc:
         print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

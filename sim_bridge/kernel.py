@@ -25,7 +25,6 @@ seed only, not on threads, chunking or which other runs share the call.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -310,11 +309,14 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
 
 
 @jit
-def _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs):
+def _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs):
+    """Time of tick ``gtick`` (s, and ms as the companion stamps it); the reference then into refs."""
+    t = gtick * steps_per_tick * dt
     refs[0] = law.reference_at(t, ref_t, ref_x)
     refs[1] = law.reference_at(t, ref_t, ref_y)
     refs[2] = law.reference_at(t, ref_t, ref_z)
     refs[3] = law.reference_at(t, ref_t, ref_yaw)
+    return t, int(round(t * 1000.0))
 
 
 RUNS_PARALLEL_MIN = 4  # this many runs or more: threads take whole runs (no per-tick barrier)
@@ -359,9 +361,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
             refs = np.zeros(4)
             for tk in range(n_ticks):
                 gtick = tick0 + tk
-                t = gtick * steps_per_tick * dt
-                t_ms = int(round(t * 1000.0))
-                _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
+                t, t_ms = _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
                 for i in range(n_veh):
                     _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms,
                            offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
@@ -374,9 +374,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     refs = np.zeros(4)
     for tk in range(n_ticks):
         gtick = tick0 + tk
-        t = gtick * steps_per_tick * dt
-        t_ms = int(round(t * 1000.0))
-        _refs(t, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
+        t, t_ms = _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
         for idx in prange(total):
             _sense(idx // n_veh, idx % n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on,
                    periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)

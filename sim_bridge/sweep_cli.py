@@ -50,19 +50,6 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def cmd_plot_sweep(args) -> int:
-    from . import plotting, sweep_plot
-
-    try:
-        paths = sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None)
-    except plotting.RunDirError as exc:
-        print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    for p in paths:
-        print(p)
-    return 0
-
-
 def add_sweep_arguments(w) -> None:
     w.add_argument("spec", help="sweep spec (TOML: scenario, seeds, [set], [grid]; docs/sweeps.md)")
     w.add_argument("--out", required=True, help="output directory for runs.csv and sweep.json")
