@@ -5,7 +5,9 @@ on the port it came from (docs/protocol.md):
 
 * other vehicles' LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT -> the neighbour table;
   the leader's POSITION_TARGET_LOCAL_NED -> the followers' copy of the formation reference;
-* COMMAND_LONG ARM_DISARM / NAV_TAKEOFF / NAV_LAND -> COMMAND_ACK (UNSUPPORTED otherwise);
+* COMMAND_LONG / COMMAND_INT ARM_DISARM / NAV_TAKEOFF / NAV_LAND, and the connection
+  sequence of :mod:`companion.gcs_protocol` -> COMMAND_ACK (UNSUPPORTED otherwise);
+* MAVFTP, MISSION_REQUEST_LIST, TIMESYNC -> :mod:`companion.gcs_protocol`;
 * PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused);
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
 
@@ -23,22 +25,14 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Protocol
-
-import numpy as np
-
 from flightcore.errors import FormationError
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
-from . import messages, params
+from . import gcs_protocol, messages, params
 from .checks import plausible_attitude, plausible_position
-from .config import Setup
-from .faults import FaultMonitor
-from .flight import FlightControl
-from .model import Counters, Outgoing, Port, Reference
 from .model import FlightState as FS
-from .neighbours import NeighbourTable
-from .reference import ReferenceState
+from .model import Outgoing, Port
+from .vehicle_api import Vehicle
 
 log = logging.getLogger("companion")
 
@@ -54,34 +48,6 @@ _MASK_X = mav.POSITION_TARGET_TYPEMASK_X_IGNORE
 _MASK_Y = mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
 _MASK_Z = mav.POSITION_TARGET_TYPEMASK_Z_IGNORE
 _MASK_YAW = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-
-
-class Vehicle(Protocol):
-    """What the handlers here use of a companion (``companion.vehicle.Companion``): its
-    owned states and a few queries; nothing else of it is read or written."""
-
-    sysid: int
-    counters: Counters
-    neighbours: NeighbourTable
-    ref: ReferenceState
-    flight: FlightControl
-    faults: FaultMonitor
-    setup: Setup
-    leader_sysid: int
-
-    @property
-    def clock_s(self) -> float | None: ...
-    @property
-    def state(self) -> np.ndarray: ...
-    @property
-    def is_leader(self) -> bool: ...
-    @property
-    def acting_leader(self) -> int: ...
-    def reference(self) -> Reference: ...
-    def own_target(self) -> tuple[float, float, float, float]: ...
-    def install(self, setup: Setup) -> None: ...
-    def status(self, severity: int, text: str) -> list[Outgoing]: ...
-    def target_messages(self) -> list[Outgoing]: ...
 
 
 def _for_me(c: Vehicle, target_system: int, target_component: int | None = None) -> bool:
@@ -181,7 +147,7 @@ def _command_long(c, port, m):
         return []
     c.counters.commands += 1
     out = []
-    result, why = mav.MAV_RESULT_UNSUPPORTED, None
+    result, why, extra = mav.MAV_RESULT_UNSUPPORTED, None, []
     cmd = m.command
     if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
         result, why = _arm_disarm(c, m)
@@ -189,12 +155,32 @@ def _command_long(c, port, m):
         result, why = _takeoff(c, m)
     elif cmd == mav.MAV_CMD_NAV_LAND:
         result, why = _land(c)
-    else:  # only the ACK: ground stations probe many commands, the radio is shared
-        log.debug("vehicle %d: command %d unsupported", c.sysid, cmd)
+    else:
+        known = gcs_protocol.command(c, m)  # the connection sequence (REQUEST_MESSAGE, ...)
+        if known is not None:
+            result, why, extra = known
+        else:  # only the ACK: ground stations probe many commands, the radio is shared
+            log.debug("vehicle %d: command %d unsupported", c.sysid, cmd)
     if why:
         out += c.status(mav.MAV_SEVERITY_WARNING, why)
     out.append(Outgoing(port, messages.command_ack(cmd, result, m.get_srcSystem(), m.get_srcComponent())))
-    return out
+    return out + [Outgoing(port, x) for x in extra]
+
+
+class _IntAsLong:
+    """A COMMAND_INT read as the COMMAND_LONG it stands for (x, y, z -> param5..7)."""
+
+    def __init__(self, m):
+        self._m = m
+        self.param5, self.param6, self.param7 = float(m.x), float(m.y), float(m.z)
+
+    def __getattr__(self, name):
+        return getattr(self._m, name)
+
+
+def _command_int(c, port, m):
+    """COMMAND_INT: the same commands and answers as COMMAND_LONG (every one gets its ACK)."""
+    return _command_long(c, port, _IntAsLong(m))
 
 
 def _airborne(c) -> bool:
@@ -212,7 +198,8 @@ def _arm_disarm(c, m):
         return mav.MAV_RESULT_ACCEPTED, None
     if m.param1 == 0.0:
         if c.flight.state in (FS.FLYING, FS.LANDING) and _airborne(c) and int(m.param2) != FORCE_DISARM_MAGIC:
-            return mav.MAV_RESULT_DENIED, f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})"
+            return (mav.MAV_RESULT_DENIED,
+                    f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})")
         c.flight.set(FS.DISARMED)
         return mav.MAV_RESULT_ACCEPTED, None
     return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)"
@@ -224,7 +211,8 @@ def _takeoff(c, m):
         c.counters.nan_dropped += 1
         return mav.MAV_RESULT_DENIED, "takeoff refused: param7 (altitude) not finite"
     if not (0.0 <= alt <= MAX_ALTITUDE_M):
-        return mav.MAV_RESULT_DENIED, f"takeoff refused: altitude {alt:g} m not in [0, {MAX_ALTITUDE_M:g}] (0: scenario)"
+        return (mav.MAV_RESULT_DENIED,
+                f"takeoff refused: altitude {alt:g} m not in [0, {MAX_ALTITUDE_M:g}] (0: scenario)")
     if c.flight.state == FS.DISARMED:
         return mav.MAV_RESULT_DENIED, "takeoff refused: disarmed, arm first"
     if alt > 0.0:
@@ -247,13 +235,15 @@ def _land(c):
 # ------------------------------------------------------------------ parameters
 
 def _param_value(c, index: int):
-    p = params.PARAMS[index]
-    return messages.param_value(p.name, params.value(c.setup, index), params.count(), index)
+    return params.value_message(c.setup, index)
 
 
 def _param_request_list(c, port, m):
     if not _for_me(c, m.target_system, m.target_component):
         c.counters.ignored += 1
+        return []
+    if port == Port.RADIO and c.clock_s is not None:  # paced by the control steps
+        c.param_stream.request_all(port)
         return []
     return [Outgoing(port, _param_value(c, k)) for k in range(params.count())]
 
@@ -372,4 +362,6 @@ _GROUND = {
     "MANUAL_CONTROL": _manual_control,
     "RC_CHANNELS_OVERRIDE": _rc_override,
     "HEARTBEAT": _heartbeat,
+    "COMMAND_INT": _command_int,
+    **gcs_protocol.HANDLERS,
 }

@@ -10,6 +10,7 @@ is refused with the reason ``resolve`` gives. docs/parameters.md lists them all.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -17,6 +18,7 @@ import numpy as np
 
 from flightcore import graphs, shapes
 
+from . import messages
 from .config import Setup
 
 
@@ -160,6 +162,11 @@ def value(setup: Setup, index: int) -> float:
     return float(np.float32(PARAMS[index].get(setup)))
 
 
+def value_message(setup: Setup, index: int):
+    """PARAM_VALUE of parameter ``index`` in ``setup``."""
+    return messages.param_value(PARAMS[index].name, value(setup, index), count(), index)
+
+
 def real32(v: float) -> float:
     """The shortest decimal that a float32 ``v`` stands for (1.2000000476837158 -> 1.2)."""
     return float(str(np.float32(v)))
@@ -170,3 +177,26 @@ def apply(setup: Setup, index: int, raw_value: float) -> Setup:
     p = PARAMS[index]
     v = p.check(real32(raw_value) if math.isfinite(raw_value) else raw_value)
     return setup.with_value(p.key, p.table_value(setup, v))
+
+
+class ParamStream:
+    """The PARAM_VALUEs of a PARAM_REQUEST_LIST that go out over the shared radio, paced:
+    ``per_step`` each control step (a burst of every parameter would overflow the radio's
+    transmit queue and be lost; docs/parameters.md). Other links get the list at once."""
+
+    def __init__(self, per_step: int = 1):
+        self.per_step = per_step
+        self._todo: deque = deque()
+
+    def request_all(self, port) -> None:
+        """Queue every parameter for ``port`` (a new request restarts the list there)."""
+        self._todo = deque(item for item in self._todo if item[0] != port)
+        self._todo.extend((port, k) for k in range(count()))
+
+    def due(self) -> list[tuple[object, int]]:
+        """(port, parameter index) to send at this step."""
+        return [self._todo.popleft() for _ in range(min(self.per_step, len(self._todo)))]
+
+    def __len__(self) -> int:
+        return len(self._todo)
+

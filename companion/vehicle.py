@@ -30,7 +30,7 @@ from flightcore import frames, law, step
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
-from . import ground, messages, ratecontrol
+from . import ground, messages, params, ratecontrol
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
 from .faults import SCHEDULE_MATCH_M, Event, FaultMonitor
@@ -58,6 +58,7 @@ class Companion:
         self.flight = FlightControl(sysid, setup.config.autostart)
         self.faults = FaultMonitor(sysid, setup.mission.leader + 1)
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
+        self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.failsafe = False
         self._clock_ms: int | None = None
         self._att = None  # pending ATTITUDE (time_boot_ms, values or None if non-finite)
@@ -186,8 +187,10 @@ class Companion:
 
     def schedule_at(self, t_s: float) -> Reference:
         m = self.mission
-        return Reference(float(law.reference_at(t_s, m.ref_t, m.ref_x)), float(law.reference_at(t_s, m.ref_t, m.ref_y)),
-                         float(law.reference_at(t_s, m.ref_t, m.ref_z)), float(law.reference_at(t_s, m.ref_t, m.ref_yaw)))
+        def at(values):
+            return float(law.reference_at(t_s, m.ref_t, values))
+
+        return Reference(at(m.ref_x), at(m.ref_y), at(m.ref_z), at(m.ref_yaw))
 
     def reference(self) -> Reference:
         """The formation reference now: overrides > (followers) the leader's broadcast > schedule."""
@@ -357,6 +360,8 @@ class Companion:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
+        for port, k in self.param_stream.due():
+            out.append(Outgoing(port, params.value_message(self.setup, k)))
         return out
 
     def health_messages(self, t_ms: int) -> list[Outgoing]:

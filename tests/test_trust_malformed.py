@@ -280,7 +280,8 @@ class Bench:
         s[0], s[2] = x, z
         for k, v in kw.items():
             s[{"vx": 6, "yaw": 5, "roll": 3}[k]] = v
-        out = self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.attitude(self.t, s)))
+        att = mav.MAVLink_attitude_message(self.t, *s[3:6], *s[9:12])  # as an FC sends it: no wrap
+        out = self.c.receive(Port.AUTOPILOT, self.fc.relay(att))
         out += self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.local_position(self.t, s)))
         self.t += 10
         return out

@@ -1,0 +1,137 @@
+"""What a ground station asks a vehicle when it connects (QGroundControl, MAVSDK, MAVProxy).
+
+The services here answer the discovery part of MAVLink (docs/protocol.md, Ground-station
+connection), so a ground station nobody here wrote finds out at once what this vehicle
+does and does not do, instead of waiting for timeouts:
+
+* ``FILE_TRANSFER_PROTOCOL`` (MAVFTP): no file system is served. Every request but the
+  session resets is answered with a NAK (``ERR_FileNotFound`` for opens and listings,
+  ``ERR_UnknownCommand`` otherwise), so MAVProxy's ``param fetch`` falls back to
+  PARAM_REQUEST_LIST on the first reply rather than after two timeouts.
+* ``MAV_CMD_REQUEST_MESSAGE`` / ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``: AUTOPILOT_VERSION
+  (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME; other
+  messages (PROTOCOL_VERSION is not in this pymavlink's common dialect) are UNSUPPORTED.
+* ``MAV_CMD_SET_MESSAGE_INTERVAL``: DENIED with the reason: the streams follow the
+  formation's own rates (``BCAST_RATE``), which the radio's channel budget constrains.
+* ``MISSION_REQUEST_LIST`` for the mission, fence and rally lists: MISSION_COUNT 0.
+* ``TIMESYNC`` requests: answered with this vehicle's clock (the autopilot's time, ns).
+
+Handlers take the companion through :class:`companion.vehicle_api.Vehicle` and return the
+replies, addressed to the asking system and component.
+"""
+
+from __future__ import annotations
+
+import struct
+
+from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
+
+from .model import FlightState, Outgoing
+from .vehicle_api import Vehicle
+
+VERSION = (0, 1, 0)  # flight_sw_version of AUTOPILOT_VERSION: the package's major, minor, patch
+
+# MAVFTP (https://mavlink.io/en/services/ftp.html): header of FILE_TRANSFER_PROTOCOL.payload
+FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode, burst_complete, padding, offset
+FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS, FTP_LIST_DIRECTORY, FTP_OPEN_FILE_RO = 1, 2, 3, 4
+FTP_LIST_DIRECTORY_WITH_TIME = 16
+FTP_ACK, FTP_NAK = 128, 129
+FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
+
+CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+
+LANDED = {FlightState.DISARMED: mav.MAV_LANDED_STATE_ON_GROUND, FlightState.ARMED: mav.MAV_LANDED_STATE_ON_GROUND,
+          FlightState.FLYING: mav.MAV_LANDED_STATE_IN_AIR, FlightState.LANDING: mav.MAV_LANDED_STATE_LANDING}
+
+
+def _reply(port, msg) -> list[Outgoing]:
+    return [Outgoing(port, msg)]
+
+
+def file_transfer(c: Vehicle, port, m) -> list[Outgoing]:
+    """A MAVFTP request: NAK (no files are served), ACK for the session resets."""
+    if m.target_system not in (0, c.sysid) or m.target_component not in (0, MAV_COMP_ID_ONBOARD_COMPUTER):
+        c.counters.ignored += 1
+        return []
+    payload = bytes(m.payload)
+    if len(payload) < FTP_HEADER.size:
+        c.counters.ignored += 1
+        return []
+    seq, session, opcode = FTP_HEADER.unpack_from(payload)[:3]
+    if opcode >= FTP_ACK:  # a reply, not a request
+        c.counters.ignored += 1
+        return []
+    if opcode in (FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS):
+        reply, data = FTP_ACK, b""
+    elif opcode in (FTP_OPEN_FILE_RO, FTP_LIST_DIRECTORY, FTP_LIST_DIRECTORY_WITH_TIME):
+        reply, data = FTP_NAK, bytes([FTP_ERR_FILE_NOT_FOUND])
+    else:
+        reply, data = FTP_NAK, bytes([FTP_ERR_UNKNOWN_COMMAND])
+    out = FTP_HEADER.pack((seq + 1) % 65536, session, reply, len(data), opcode, 0, 0, 0) + data
+    msg = mav.MAVLink_file_transfer_protocol_message(0, m.get_srcSystem(), m.get_srcComponent(),
+                                                     list(out.ljust(251, b"\0")))
+    return _reply(port, msg)
+
+
+def autopilot_version(c: Vehicle):
+    major, minor, patch = VERSION
+    sw = (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_DEV
+    return mav.MAVLink_autopilot_version_message(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0, 0, c.sysid, [0] * 18)
+
+
+def extended_sys_state(c: Vehicle):
+    return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, LANDED[c.flight.state])
+
+
+def system_time(c: Vehicle):
+    """SYSTEM_TIME: the autopilot's clock; no UNIX time (a simulated or unsynchronised vehicle: 0)."""
+    t = c.clock_s
+    return mav.MAVLink_system_time_message(0, int(round(t * 1000.0)) if t is not None else 0)
+
+
+REQUESTABLE = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+               mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
+               mav.MAVLINK_MSG_ID_SYSTEM_TIME: system_time}
+
+
+def command(c: Vehicle, m) -> tuple[int, str | None, list] | None:
+    """The connection-sequence commands: (MAV_RESULT, reason or None, messages to send
+    after the ACK), or None for a command this module does not know."""
+    cmd = m.command
+    if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+        build = REQUESTABLE.get(int(m.param1)) if m.param1 == m.param1 else None
+        if build is None:
+            return mav.MAV_RESULT_UNSUPPORTED, None, []
+        return mav.MAV_RESULT_ACCEPTED, None, [build(c)]
+    if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        return mav.MAV_RESULT_ACCEPTED, None, [autopilot_version(c)]
+    if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+        return (mav.MAV_RESULT_DENIED,
+                "stream rates follow the BCAST_RATE parameter", [])
+    return None
+
+
+def mission_request_list(c: Vehicle, port, m) -> list[Outgoing]:
+    """No mission, fence or rally points are stored: MISSION_COUNT 0 of the type asked."""
+    if m.target_system not in (0, c.sysid):
+        c.counters.ignored += 1
+        return []
+    kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
+    return _reply(port, mav.MAVLink_mission_count_message(m.get_srcSystem(), m.get_srcComponent(), 0, kind))
+
+
+def timesync(c: Vehicle, port, m) -> list[Outgoing]:
+    """A TIMESYNC request (tc1 = 0) gets this vehicle's clock in ns and the request's ts1."""
+    if m.tc1 != 0:  # a reply to someone
+        c.counters.ignored += 1
+        return []
+    t = c.clock_s
+    now_ns = int(round(t * 1e9)) if t is not None else 0
+    return _reply(port, mav.MAVLink_timesync_message(now_ns, m.ts1))
+
+
+HANDLERS = {"FILE_TRANSFER_PROTOCOL": file_transfer, "MISSION_REQUEST_LIST": mission_request_list,
+            "TIMESYNC": timesync}

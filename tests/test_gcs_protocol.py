@@ -1,0 +1,116 @@
+"""A ground station's connection sequence against one companion (QGroundControl / MAVSDK /
+MAVProxy order): every request is answered in the same call that receives it, addressed
+to the asker, with what docs/protocol.md promises."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from companion import gcs_protocol
+from companion.model import Port
+from mavio.link import mavlink2 as mav
+
+from test_companion_vehicle import Bench, _state
+
+GCS = (255, 190)
+
+
+def _of(out, kind):
+    return [o.msg for o in out if o.msg.get_type() == kind]
+
+
+@pytest.fixture
+def bench():
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0))
+    return b
+
+
+def _cmd(command, *params, target=(1, 191)):
+    p = list(params) + [0.0] * (7 - len(params))
+    return mav.MAVLink_command_long_message(target[0], target[1], command, 0, *p)
+
+
+def test_request_message_autopilot_version_with_honest_capabilities(bench):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION), Port.GCS)
+    ack, = _of(out, "COMMAND_ACK")
+    assert (ack.command, ack.result) == (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_RESULT_ACCEPTED)
+    assert (ack.target_system, ack.target_component) == GCS
+    v, = _of(out, "AUTOPILOT_VERSION")
+    assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    assert not v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP  # no files are served
+    assert not v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert v.uid == 1 and (v.flight_sw_version >> 16) & 0xFF == gcs_protocol.VERSION[1]
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1.0), Port.GCS)
+    assert _of(out, "AUTOPILOT_VERSION") and _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED
+
+
+@pytest.mark.parametrize("msg_id, kind", [(mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "EXTENDED_SYS_STATE"),
+                                          (mav.MAVLINK_MSG_ID_SYSTEM_TIME, "SYSTEM_TIME")])
+def test_request_message_state_and_time(bench, msg_id, kind):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, msg_id), Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED
+    m, = _of(out, kind)
+    if kind == "EXTENDED_SYS_STATE":
+        assert m.landed_state == mav.MAV_LANDED_STATE_IN_AIR  # autostart: flying
+    else:
+        assert m.time_boot_ms == 0 and m.time_unix_usec == 0  # the first state was at t = 0
+
+
+def test_unsupported_and_denied_commands_are_acknowledged(bench):
+    for command, params, result in ((mav.MAV_CMD_REQUEST_MESSAGE, (300.0,), mav.MAV_RESULT_UNSUPPORTED),
+                                    (mav.MAV_CMD_DO_SET_SERVO, (1.0, 1500.0), mav.MAV_RESULT_UNSUPPORTED),
+                                    (mav.MAV_CMD_SET_MESSAGE_INTERVAL, (30.0, 250000.0), mav.MAV_RESULT_DENIED)):
+        out = bench.ground(_cmd(command, *params), Port.GCS)
+        ack, = _of(out, "COMMAND_ACK")
+        assert (ack.command, ack.result) == (command, result)
+    assert any("BCAST_RATE" in m.text for m in _of(out, "STATUSTEXT"))
+
+
+def test_command_int_is_answered_like_command_long(bench):
+    m = mav.MAVLink_command_int_message(1, 191, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_REQUEST_MESSAGE, 0, 0,
+                                        float(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION), 0, 0, 0, 0, 0, 0.0)
+    out = bench.ground(m, Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED and _of(out, "AUTOPILOT_VERSION")
+
+
+@pytest.mark.parametrize("kind", [mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_FENCE,
+                                  mav.MAV_MISSION_TYPE_RALLY])
+def test_mission_lists_are_empty(bench, kind):
+    out = bench.ground(mav.MAVLink_mission_request_list_message(1, 191, kind), Port.GCS)
+    c, = _of(out, "MISSION_COUNT")
+    assert (c.count, c.mission_type, c.target_system, c.target_component) == (0, kind, *GCS)
+
+
+def test_timesync_answers_with_the_vehicle_clock(bench):
+    for _ in range(25):
+        bench.state(_state(3.0, 2.0, 1.0))
+    out = bench.ground(mav.MAVLink_timesync_message(0, 123456789), Port.GCS)
+    r, = _of(out, "TIMESYNC")
+    assert r.ts1 == 123456789 and r.tc1 == int(round(bench.c.clock_s * 1e9)) == 250_000_000  # 26 states, 10 ms apart
+    assert bench.ground(mav.MAVLink_timesync_message(5, 1), Port.GCS) == []  # a reply, not a request
+
+
+def _ftp(opcode, seq=7, session=0, data=b""):
+    payload = gcs_protocol.FTP_HEADER.pack(seq, session, opcode, len(data), 0, 0, 0, 0) + data
+    return mav.MAVLink_file_transfer_protocol_message(0, 1, 191, list(payload.ljust(251, b"\0")))
+
+
+def test_mavftp_open_is_refused_at_once_so_param_fetch_falls_back(bench):
+    out = bench.ground(_ftp(gcs_protocol.FTP_OPEN_FILE_RO, data=b"@PARAM/param.pck\0"), Port.GCS)
+    r, = _of(out, "FILE_TRANSFER_PROTOCOL")
+    seq, session, opcode, size, req, _, _, _ = struct.unpack_from("<HBBBBBBI", bytes(r.payload))
+    assert (seq, opcode, size, req) == (8, gcs_protocol.FTP_NAK, 1, gcs_protocol.FTP_OPEN_FILE_RO)
+    assert r.payload[12] == gcs_protocol.FTP_ERR_FILE_NOT_FOUND
+    assert (r.target_system, r.target_component) == GCS
+    out = bench.ground(_ftp(gcs_protocol.FTP_TERMINATE_SESSION, seq=9), Port.GCS)
+    assert _of(out, "FILE_TRANSFER_PROTOCOL")[0].payload[3] == gcs_protocol.FTP_ACK  # opcode after seq, session
+    out = bench.ground(_ftp(gcs_protocol.FTP_OPEN_FILE_RO), Port.GCS)
+    assert _of(out, "FILE_TRANSFER_PROTOCOL")  # the radio port too: the same answer
+    other = mav.MAVLink_file_transfer_protocol_message(0, 2, 191, list(bytes(251)))
+    assert bench.ground(other, Port.GCS) == [] and np.isfinite(bench.c.command).all()

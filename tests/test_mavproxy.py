@@ -1,0 +1,106 @@
+"""MAVProxy, a ground station nobody here wrote, against a signed real-time SITL stack.
+
+MAVProxy is started exactly as docs/groundstation.md shows (only ``--master`` and the
+fleet's signing passphrase) on a running stack: it must detect all three vehicles and
+finish its parameter download of the vehicle it targets within 3 s of its start, with no
+MAVFTP timeout (the vehicles
+refuse MAVFTP at once, so MAVProxy falls back to PARAM_REQUEST_LIST on the first reply).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sim_bridge.udp import pick_port_block
+
+from procs import kill_run
+
+MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+pytestmark = [pytest.mark.sitl,
+              pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (pip install MAVProxy)")]
+HOST = "127.0.0.1"
+PASS = "mavproxy-test"
+
+
+def _lines(proc, q):
+    for line in proc.stdout:
+        q.put((time.monotonic(), line.rstrip()))
+    q.put((time.monotonic(), None))
+
+
+def test_mavproxy_detects_the_fleet_and_fetches_parameters_without_ftp_timeouts(tmp_path):
+    base = pick_port_block(HOST, 31000 + (os.getpid() % 100) * 40, range(1, 4))
+    radio = pick_port_block(HOST, base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
+    out = tmp_path / "run"
+    up = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario",
+                           "paper-cyclic", "--realtime", "--duration", "60", "--passphrase", PASS,
+                           "--out", str(out), "--base-port", str(base), "--radio-base-port", str(radio + 1),
+                           "--gcs-url", f"udpout:{HOST}:{radio}"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    mp = None
+    try:
+        ready = time.monotonic() + 60.0  # attach to a running stack, as an operator does
+        while not (out / "endpoints.json").exists() and time.monotonic() < ready and up.poll() is None:
+            time.sleep(0.2)
+        assert (out / "endpoints.json").exists(), "the stack did not start"
+        time.sleep(2.0)
+        mp = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{radio}", "--cmd", f"signing key {PASS}",
+                               "--non-interactive", "--state-basedir", str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                              start_new_session=True)
+        q: queue.Queue = queue.Queue()
+        threading.Thread(target=_lines, args=(mp, q), daemon=True).start()
+        seen: list[tuple[float, str]] = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            try:
+                t, line = q.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            seen.append((t, line))
+            if "Received 25 parameters" in line and sum("Detected vehicle" in s for _, s in seen) >= 3:
+                break
+        text = "\n".join(s for _, s in seen)
+        for sysid in (1, 2, 3):
+            assert f"Detected vehicle {sysid}:191" in text, text
+        assert any("Received 25 parameters" in s for _, s in seen), text
+        assert not [s for _, s in seen if "ftp" in s.lower() and "requested parameter list" not in s.lower()], text
+        # MAVProxy's own tlog: one MAVFTP open, refused at once, then the parameter list,
+        # all 25 values within 3 s of the open (MAVProxy re-checks its download once a second)
+        from pymavlink import mavutil
+
+        log = mavutil.mavlink_connection(str(tmp_path / "mav.tlog"))
+        opens, naks, plist, values = [], [], [], set()
+        while (m := log.recv_match(type=["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST", "PARAM_VALUE"])):
+            if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+                op = bytes(m.payload)[3]
+                (opens if m.get_srcSystem() == 255 and op == 4 else naks if op == 129 else []).append(m._timestamp)
+            elif m.get_type() == "PARAM_REQUEST_LIST":
+                plist.append(m._timestamp)
+            elif m.get_srcSystem() == 1:
+                values.add(m.param_index)
+                last_value = m._timestamp
+        assert naks and opens and min(naks) - opens[0] < 0.5  # answered, not timed out
+        assert plist and values == set(range(25)) and last_value - opens[0] < 3.0, (opens, naks, plist)
+    finally:
+        for p in (mp, up):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(10)
+        kill_run(out)
