@@ -54,6 +54,20 @@ def wait_for(path: Path, timeout_s: float = 20.0) -> None:
         time.sleep(0.05)
 
 
+def wait_for_flight(out: Path, t_s: float = 1.0, timeout_s: float = 60.0) -> None:
+    """Until the streamed trajectory.csv has a sample at or after simulated ``t_s`` (the
+    stack is flying; on a loaded host its start-up can take many seconds)."""
+    end = time.monotonic() + timeout_s
+    path = out / "trajectory.csv"
+    while True:
+        if path.exists():
+            lines = path.read_text().splitlines()
+            if len(lines) > 1 and float(lines[-1].split(",", 1)[0]) >= t_s:
+                return
+        assert time.monotonic() < end, f"no sample at t >= {t_s} s in {path} within {timeout_s} s"
+        time.sleep(0.1)
+
+
 def endpoints(out: Path) -> list[dict]:
     return json.loads((out / "endpoints.json").read_text())
 
@@ -96,7 +110,7 @@ def test_a_crashed_companion_tears_everything_down(tmp_path, launched):
 def test_a_signal_stops_the_bridge_first_then_the_rest(tmp_path, launched, sig):
     p = launched(tmp_path, "--realtime", "--duration", "600")
     wait_for(tmp_path / "endpoints.json")
-    time.sleep(3.0)
+    wait_for_flight(tmp_path, 1.0)
     p.send_signal(sig)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 128 + sig, err
