@@ -9,7 +9,8 @@ does and does not do, instead of waiting for timeouts:
   ``ERR_UnknownCommand`` otherwise), so MAVProxy's ``param fetch`` falls back to
   PARAM_REQUEST_LIST on the first reply rather than after two timeouts.
 * ``MAV_CMD_REQUEST_MESSAGE`` / ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``: AUTOPILOT_VERSION
-  (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME; other
+  (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME,
+  GPS_GLOBAL_ORIGIN and HOME_POSITION (through the scenario's ``[origin]``); other
   messages (PROTOCOL_VERSION is not in this pymavlink's common dialect) are UNSUPPORTED.
 * ``MAV_CMD_SET_MESSAGE_INTERVAL``: DENIED with the reason: the streams follow the
   formation's own rates (``BCAST_RATE``), which the radio's channel budget constrains.
@@ -26,6 +27,7 @@ import struct
 
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
+from . import messages
 from .model import FlightState, Outgoing
 from .vehicle_api import Vehicle
 
@@ -92,7 +94,17 @@ def system_time(c: Vehicle):
     return mav.MAVLink_system_time_message(0, int(round(t * 1000.0)) if t is not None else 0)
 
 
+def gps_global_origin(c: Vehicle):
+    return messages.gps_global_origin(c.origin)
+
+
+def home_position(c: Vehicle):
+    return messages.home_position(c.home, c.origin)
+
+
 REQUESTABLE = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+               mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: gps_global_origin,
+               mav.MAVLINK_MSG_ID_HOME_POSITION: home_position,
                mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
                mav.MAVLINK_MSG_ID_SYSTEM_TIME: system_time}
 

@@ -6,7 +6,9 @@ it with the companion's (sysid, 191).
 
 from __future__ import annotations
 
-from flightcore import frames
+import math
+
+from flightcore import frames, geodesy
 from flightcore.law import PITCH, ROLL, YAW, P, Q, R, X, Y, Z, VX, VY, VZ, wrap_pi
 from mavio.link import mavlink2 as mav
 
@@ -93,3 +95,37 @@ def param_value(name: str, value: float, count: int, index: int) -> object:
 
 def command_ack(command: int, result: int, target_system: int, target_component: int) -> object:
     return mav.MAVLink_command_ack_message(command, result, 0, 0, target_system, target_component)
+
+
+UINT16_MAX = 65535
+
+
+def global_position_int(t_ms: int, state, origin) -> object:
+    """GLOBAL_POSITION_INT of a paper-frame state through the fleet origin
+    (:class:`flightcore.geodesy.Origin`): lat/lon degE7, alt mm above the ellipsoid (MSL is
+    not modelled), relative_alt mm above the origin, velocity cm/s NED, heading cdeg."""
+    n, e, d = frames.position_paper_to_ned(state[X], state[Y], state[Z])
+    lat, lon, alt = geodesy.ned_to_geodetic(n, e, d, origin)
+    vn, ve, vd = frames.velocity_paper_to_ned(state[VX], state[VY], state[VZ])
+    hdg = int(round(math.degrees(state[YAW]) * 100.0)) % 36000
+    return mav.MAVLink_global_position_int_message(
+        int(t_ms), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
+        int(round(-d * 1000.0)), _cm(vn), _cm(ve), _cm(vd), hdg)
+
+
+def _cm(v: float) -> int:
+    return max(-32768, min(32767, int(round(v * 100.0))))
+
+
+def gps_global_origin(origin) -> object:
+    return mav.MAVLink_gps_global_origin_message(int(round(origin.lat_deg * 1e7)), int(round(origin.lon_deg * 1e7)),
+                                                 int(round(origin.alt_m * 1000.0)), 0)
+
+
+def home_position(home_paper, origin) -> object:
+    """HOME_POSITION: where the vehicle started (paper frame, m), geodetic and local NED."""
+    n, e, d = frames.position_paper_to_ned(home_paper[0], home_paper[1], home_paper[2])
+    lat, lon, alt = geodesy.ned_to_geodetic(n, e, d, origin)
+    return mav.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
+                                             float(n), float(e), float(d), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0)
+

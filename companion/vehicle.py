@@ -26,7 +26,7 @@ import logging
 
 import numpy as np
 
-from flightcore import frames, law, step
+from flightcore import frames, geodesy, law, step
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
@@ -99,6 +99,9 @@ class Companion:
         self.neighbours.timeout_s = cfg.neighbour_timeout_s
         self.neighbours.resize(m.n)
         self.schedule.configure(m.n, cfg)
+        o = setup.scenario.origin
+        self.origin = geodesy.Origin(o.lat_deg, o.lon_deg, o.alt_m)  # for maps (GLOBAL_POSITION_INT)
+        self.home = m.initial_states[self.index, 0:3].copy()  # where it started, paper frame, m
 
     def warm_up(self) -> None:
         """Load the compiled law (numba's cache) now rather than on the first state: one
@@ -360,6 +363,8 @@ class Companion:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
+            glob = messages.global_position_int(t_ms, self._state, self.origin)  # a map's position, 1 Hz
+            out += [Outgoing(p, glob) for p in GROUND_PORTS]
         for port, k in self.param_stream.due():
             out.append(Outgoing(port, params.value_message(self.setup, k)))
         return out

@@ -34,6 +34,8 @@ class Vehicle(Protocol):
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int
+    origin: object  # flightcore.geodesy.Origin
+    home: np.ndarray  # where the vehicle started, paper frame, m
 
     @property
     def clock_s(self) -> float | None: ...

@@ -209,6 +209,25 @@ class WindConfig:
     gust_tau_s: float = 2.0
 
 
+@dataclass(frozen=True)
+class OriginConfig:
+    """[origin]: geodetic position of the local frame's origin (WGS-84): where the formation
+    flies on a ground station's map (GLOBAL_POSITION_INT). The default is ArduPilot SITL's
+    home, Canberra Model Aircraft Club, so ground stations show something sensible."""
+
+    lat_deg: float = -35.363261
+    lon_deg: float = 149.165230
+    alt_m: float = 584.0
+
+    def __post_init__(self):
+        if not -90.0 <= self.lat_deg <= 90.0:
+            raise ConfigError(f"origin.lat_deg={self.lat_deg} must be in [-90, 90] degrees")
+        if not -180.0 <= self.lon_deg <= 180.0:
+            raise ConfigError(f"origin.lon_deg={self.lon_deg} must be in [-180, 180] degrees")
+        if not -500.0 <= self.alt_m <= 9000.0:
+            raise ConfigError(f"origin.alt_m={self.alt_m} must be in [-500, 9000] m")
+
+
 FAULT_KINDS = ("companion-lost", "radio-silent", "motor-off")
 
 
@@ -256,6 +275,7 @@ class Scenario:
     radio: dict = field(default_factory=dict)
     companion: CompanionConfig = field(default_factory=CompanionConfig)
     faults: tuple[FaultConfig, ...] = ()
+    origin: OriginConfig = field(default_factory=OriginConfig)
 
     def __post_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):

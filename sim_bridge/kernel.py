@@ -48,7 +48,7 @@ RP_LEN = 6
 BC_POS, BC_HB, BC_TARGET, BC_HEALTH = range(4)
 BC_LEN = 4
 BC_UNSET = -1  # not yet scheduled (before the companion's first step)
-HEALTH_FRAMES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP
+HEALTH_FRAMES = 4  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP, and GLOBAL_POSITION_INT (same slot)
 
 # ---- transmissions of a tick, tx (R, N): bits for the frames receivers read, and the
 # count of the others (POSITION_TARGET, health) from bit TX_OTHER_SHIFT on; those only

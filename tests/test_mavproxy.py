@@ -21,15 +21,18 @@ from pathlib import Path
 
 import pytest
 
+from companion import params
 from sim_bridge.udp import pick_port_block
 
 from procs import kill_run
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 pytestmark = [pytest.mark.sitl,
-              pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy is not installed (pip install MAVProxy)")]
+              pytest.mark.skipif(not Path(MAVPROXY).exists(),
+                                 reason="MAVProxy is not installed (pip install MAVProxy)")]
 HOST = "127.0.0.1"
 PASS = "mavproxy-test"
+N_PARAMS = params.count()
 
 
 def _lines(proc, q):
@@ -70,30 +73,30 @@ def test_mavproxy_detects_the_fleet_and_fetches_parameters_without_ftp_timeouts(
             if line is None:
                 break
             seen.append((t, line))
-            if "Received 25 parameters" in line and sum("Detected vehicle" in s for _, s in seen) >= 3:
+            if f"Received {N_PARAMS} parameters" in line and sum("Detected vehicle" in s for _, s in seen) >= 3:
                 break
         text = "\n".join(s for _, s in seen)
         for sysid in (1, 2, 3):
             assert f"Detected vehicle {sysid}:191" in text, text
-        assert any("Received 25 parameters" in s for _, s in seen), text
+        assert any(f"Received {N_PARAMS} parameters" in s for _, s in seen), text
         assert not [s for _, s in seen if "ftp" in s.lower() and "requested parameter list" not in s.lower()], text
-        # MAVProxy's own tlog: one MAVFTP open, refused at once, then the parameter list,
-        # all 25 values within 3 s of the open (MAVProxy re-checks its download once a second)
+        # MAVProxy's own tlog: MAVFTP opens refused at once, then the parameter list
         from pymavlink import mavutil
 
         log = mavutil.mavlink_connection(str(tmp_path / "mav.tlog"))
-        opens, naks, plist, values = [], [], [], set()
-        while (m := log.recv_match(type=["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST", "PARAM_VALUE"])):
+        opens, naks, plist = [], [], []
+        while (m := log.recv_match(type=["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST"])):
             if m.get_type() == "FILE_TRANSFER_PROTOCOL":
                 op = bytes(m.payload)[3]
                 (opens if m.get_srcSystem() == 255 and op == 4 else naks if op == 129 else []).append(m._timestamp)
-            elif m.get_type() == "PARAM_REQUEST_LIST":
+            else:
                 plist.append(m._timestamp)
-            elif m.get_srcSystem() == 1:
-                values.add(m.param_index)
-                last_value = m._timestamp
-        assert naks and opens and min(naks) - opens[0] < 0.5  # answered, not timed out
-        assert plist and values == set(range(25)) and last_value - opens[0] < 3.0, (opens, naks, plist)
+        # an open is answered at once (one sent before MAVProxy's signing key is set may be
+        # dropped unsigned, and is retried a second later)
+        assert any(0.0 <= n - o < 0.5 for o in opens for n in naks), (opens, naks)
+        # the parameter list follows the refusal at MAVProxy's next once-a-second check
+        # (the log may miss the last values: MAVProxy is stopped as soon as it has them all)
+        assert plist and 0.0 < plist[0] - min(naks) < 1.5, (opens, naks, plist)
     finally:
         for p in (mp, up):
             if p is not None and p.poll() is None:
