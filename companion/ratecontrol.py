@@ -23,7 +23,7 @@ congested radio; a change it held back is reported at the first RADIO_STATUS aft
 :func:`slot_offset_ms` staggers the broadcasts by sysid (``companion.broadcast_slots``):
 with broadcast period P, vehicle i of N sends LOCAL_POSITION_NED + ATTITUDE and HEARTBEAT
 (i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that and the
-health counters 6.5 P later, each then at its own rate. Transparent-mode modems then carry
+health counters 6.5 P later and GLOBAL_POSITION_INT 8 P later, each then at its own rate. Transparent-mode modems then carry
 one vehicle's burst at a time, each burst within one or two RF packets, instead of N
 simultaneous bursts interleaved in every receiver's UART (docs/hardware.md, Measured). A
 HEARTBEAT that announces a state change waits for the vehicle's slot (at most P).
@@ -127,7 +127,8 @@ class BroadcastSchedule:
         self.slots = config.broadcast_slots
         self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                           (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
-                           ("target", config.target_rate_hz), ("health", config.health_rate_hz))}
+                           ("target", config.target_rate_hz), ("health", config.health_rate_hz),
+                           ("global", config.global_rate_hz))}
 
     @property
     def base_ms(self) -> int:

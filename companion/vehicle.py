@@ -363,7 +363,8 @@ class Companion:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
-            glob = messages.global_position_int(t_ms, self._state, self.origin)  # a map's position, 1 Hz
+        if due("global", t_ms):  # a map's position, in its own slot (serial modems' buffers)
+            glob = messages.global_position_int(t_ms, self._state, self.origin)
             out += [Outgoing(p, glob) for p in GROUND_PORTS]
         for port, k in self.param_stream.due():
             out.append(Outgoing(port, params.value_message(self.setup, k)))

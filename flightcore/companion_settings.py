@@ -30,6 +30,7 @@ class CompanionConfig:
     state_pair_window_ms : an ATTITUDE at most this much older than a LOCAL_POSITION_NED
         completes a state with it, ms (0: same time_boot_ms, as the SITL bridge sends them).
     health_rate_hz : rate of the NAMED_VALUE_INT drop counters on the radio, Hz.
+    global_rate_hz : rate of GLOBAL_POSITION_INT (for ground-station maps) on the radio, Hz.
     gcs_timeout_s : wall seconds without a ground-station HEARTBEAT (after one was heard)
         before the ground station counts as lost and the vehicle holds.
     gcs_loss_land_s : seconds of hold (companion clock) after a ground-station loss before
@@ -55,6 +56,7 @@ class CompanionConfig:
     land_descent_rate_mps: float = 0.3
     state_pair_window_ms: int = 0
     health_rate_hz: float = 1.0
+    global_rate_hz: float = 1.0
     gcs_timeout_s: float = 5.0
     gcs_loss_land_s: float = 30.0
     leader_failover: bool = False
@@ -64,7 +66,8 @@ class CompanionConfig:
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),
                              ("target_rate_hz", 0.1, 50.0), ("neighbour_timeout_s", 0.01, 600.0),
                              ("stick_timeout_s", 0.01, 60.0), ("land_descent_rate_mps", 0.01, 10.0),
-                             ("health_rate_hz", 0.01, 50.0), ("gcs_timeout_s", 0.1, 3600.0),
+                             ("health_rate_hz", 0.01, 50.0), ("global_rate_hz", 0.01, 50.0),
+                             ("gcs_timeout_s", 0.1, 3600.0),
                              ("gcs_loss_land_s", 0.0, 36000.0)):
             v = getattr(self, name)
             if not (lo <= v <= hi):
@@ -75,7 +78,7 @@ class CompanionConfig:
             raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
 
 
-SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5}  # name -> extra offset, broadcast periods
+SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5, "global": 8.0}  # name -> extra offset, periods
 
 
 def slot_offset_ms(name: str, sysid: int, n: int, bcast_period_ms: int) -> int:

@@ -43,7 +43,7 @@ from . import channel, dynamics, kernel
 DENSE_WATCH = 64  # fleets up to this size: every vehicle tracks every other one
 PARALLEL_MIN_VEHICLES = 256  # below this (runs x vehicles) the kernel runs on one thread
 BROADCAST_SETTINGS = ("broadcast_rate_hz", "broadcast_slots", "neighbour_timeout_s", "leader_failover",
-                      "heartbeat_rate_hz", "target_rate_hz", "health_rate_hz")
+                      "heartbeat_rate_hz", "target_rate_hz", "health_rate_hz", "global_rate_hz")
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,8 @@ def _run_radio(mission: Mission) -> _RunRadio:
         rp[kernel.RP_LBAD] = cfg.burst_loss_bad
     rp[kernel.RP_RANGE] = cfg.range_m or 0.0
     c = sc.companion
-    budget = channel.node_budget(cfg, c.broadcast_rate_hz, c.heartbeat_rate_hz, c.target_rate_hz, c.health_rate_hz)
+    budget = channel.node_budget(cfg, c.broadcast_rate_hz, c.heartbeat_rate_hz, c.target_rate_hz, c.health_rate_hz,
+                                 c.global_rate_hz)
     return _RunRadio(rp, cfg, budget)
 
 
@@ -217,8 +218,8 @@ def _schedule(mission: Mission) -> tuple[np.ndarray, np.ndarray]:
     """The companion's broadcast periods (BC_LEN,) and first-slot offsets (N, BC_LEN), ms."""
     c = mission.scenario.companion
     per = {"bcast": c.broadcast_rate_hz, "hb": c.heartbeat_rate_hz, "target": c.target_rate_hz,
-           "health": c.health_rate_hz}
-    names = ("bcast", "hb", "target", "health")  # kernel.BC_POS, BC_HB, BC_TARGET, BC_HEALTH
+           "health": c.health_rate_hz, "global": c.global_rate_hz}
+    names = ("bcast", "hb", "target", "health", "global")  # kernel.BC_POS .. BC_GLOBAL
     periods = np.array([max(1, int(round(1000.0 / per[k]))) for k in names], dtype=np.int64)
     offs = np.zeros((mission.n, kernel.BC_LEN), dtype=np.int64)
     if c.broadcast_slots:

@@ -77,12 +77,13 @@ def check_config(radio: dict) -> RadioConfig:
 
 
 def node_budget(cfg: RadioConfig, bcast_rate_hz: float, hb_rate_hz: float = 1.0,
-                target_rate_hz: float = 1.0, health_rate_hz: float = 1.0, signed: bool = True) -> float:
+                target_rate_hz: float = 1.0, health_rate_hz: float = 1.0, global_rate_hz: float = 1.0,
+                signed: bool = True) -> float:
     """Fraction of the channel one companion's broadcasts take (access overheads included)."""
     sizes = {k: mavlink2_frame_bytes(v, signed) for k, v in PAYLOAD_BYTES.items()}
     rates = {"LOCAL_POSITION_NED": bcast_rate_hz, "ATTITUDE": bcast_rate_hz,
              "HEARTBEAT": hb_rate_hz, "POSITION_TARGET_LOCAL_NED": target_rate_hz,
-             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz, "GLOBAL_POSITION_INT": health_rate_hz}
+             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz, "GLOBAL_POSITION_INT": global_rate_hz}
     return channel_budget(sizes, rates, 1, cfg)
 
 
@@ -139,7 +140,7 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
     period = max(1, int(round(1000.0 / rate_hz)))
     plan = (("bcast", period, ("LOCAL_POSITION_NED", "ATTITUDE")), ("hb", 1000, ("HEARTBEAT",)),
             ("target", 1000, ("POSITION_TARGET_LOCAL_NED",)),
-            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES + ("GLOBAL_POSITION_INT",)))
+            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES), ("global", 1000, ("GLOBAL_POSITION_INT",)))
     medium = RadioMedium(cfg, list(range(1, n + 1)), seed)
     nxt: dict[tuple[int, str], int | None] = {}
     for t_ms in range(0, int(duration_s * 1000), tick_ms):

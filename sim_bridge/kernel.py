@@ -45,17 +45,17 @@ RP_LOSS, RP_PGB, RP_PBG, RP_LGOOD, RP_LBAD, RP_RANGE = range(6)
 RP_LEN = 6
 
 # ---- broadcast schedule: message kinds and their state bc (R, N, BC_LEN), next due ms
-BC_POS, BC_HB, BC_TARGET, BC_HEALTH = range(4)
-BC_LEN = 4
+BC_POS, BC_HB, BC_TARGET, BC_HEALTH, BC_GLOBAL = range(5)  # GLOBAL_POSITION_INT: BC_GLOBAL
+BC_LEN = 5
 BC_UNSET = -1  # not yet scheduled (before the companion's first step)
-HEALTH_FRAMES = 4  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP, and GLOBAL_POSITION_INT (same slot)
+HEALTH_FRAMES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP
 
 # ---- transmissions of a tick, tx (R, N): bits for the frames receivers read, and the
 # count of the others (POSITION_TARGET, health) from bit TX_OTHER_SHIFT on; those only
 # step the receivers' loss chains, as they do on the emulated medium
 TX_LPN, TX_ATT, TX_HB = 1, 2, 4
 TX_OTHER_SHIFT = 4
-FRAMES_PER_TICK = 16  # frame ids per sender and tick for the generator keys
+FRAMES_PER_TICK = 32  # frame ids per sender and tick for the generator keys (4 per message kind)
 
 # ---- radio counters (R, N, CNT_LEN)
 CNT_OFFERED, CNT_ON_AIR, CNT_IN_RANGE, CNT_DELIVERED = range(4)
@@ -192,7 +192,7 @@ def _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on,
                 if flags & FAULT_RADIO_SILENT:
                     continue
                 for f in range(n_fr):
-                    if uniform(seed, _S_ACCESS, i, frame0 + 2 * k + f) < pacc[r, i]:
+                    if uniform(seed, _S_ACCESS, i, frame0 + 4 * k + f) < pacc[r, i]:
                         counters[r, i, CNT_ON_AIR] += 1
                         if k == BC_POS:
                             bits |= TX_LPN if f == 0 else TX_ATT
