@@ -206,9 +206,11 @@ async def test_console_heartbeat_is_gcs_255_190_at_1_hz():
     app = make_app(src)
     async with app.run_test(size=SIZE) as pilot:
         await settle(pilot, app, n)
+        n0, t0 = len(src.sent_of("HEARTBEAT")), time.time()
         await pilot.pause(2.2)
         hb = src.sent_of("HEARTBEAT")
-        assert 2 <= len(hb) <= 4
+        elapsed = time.time() - t0  # a loaded host stretches the pause: count against the clock
+        assert abs((len(hb) - n0) - elapsed) <= 1.5, (len(hb) - n0, elapsed)
         assert all(m.type == mav.MAV_TYPE_GCS for m in hb)
         frame = src._mav  # the source packs as the ground station
         assert (frame.srcSystem, frame.srcComponent) == (255, 190)
