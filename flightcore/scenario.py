@@ -189,6 +189,22 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class Timing:
+    """The clocks every runner derives from [sim] and [output] (:attr:`Scenario.timing`): the
+    batch engine and the SITL bridge step, tick and sample on these, so they cannot drift."""
+
+    dt: float  # physics step, s
+    steps_per_tick: int  # physics steps per control period
+    tick_s: float  # control period, s (steps_per_tick * dt)
+    sample_steps: int  # physics steps per output sample (trajectory.csv, inputs.csv)
+    ticks_per_sample: int  # control periods per output sample (the bridge samples at ticks)
+
+    def ticks(self, duration_s: float) -> int:
+        """Control periods in ``duration_s`` seconds, rounded."""
+        return int(round(duration_s / self.tick_s))
+
+
+@dataclass(frozen=True)
 class NoiseConfig:
     """[noise]: white measurement noise on what the controller sees (standard deviations)."""
 
@@ -196,6 +212,11 @@ class NoiseConfig:
     velocity_mps: float = 0.0
     attitude_rad: float = 0.0
     rate_radps: float = 0.0
+
+    def std_vector(self) -> np.ndarray:
+        """Standard deviations (12,) in the state layout: position, attitude, velocity, rates."""
+        return np.array([self.position_m] * 3 + [self.attitude_rad] * 3 + [self.velocity_mps] * 3
+                        + [self.rate_radps] * 3)
 
 
 @dataclass(frozen=True)
@@ -207,6 +228,16 @@ class WindConfig:
     mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gust_tau_s: float = 2.0
+
+    @property
+    def blows(self) -> bool:
+        """A mean wind or gusts (either needs the SI model to act: :attr:`Scenario.wind_acts`)."""
+        return self.gust_std_mps > 0 or any(self.mean_mps)
+
+    def gust_step(self, tick_s: float) -> tuple[float, float]:
+        """(a, b) of the gust update held for one control period: g <- a g + b N(0, 1)."""
+        a = math.exp(-tick_s / self.gust_tau_s)
+        return a, self.gust_std_mps * math.sqrt(1 - a * a)
 
 
 FAULT_KINDS = ("companion-lost", "radio-silent", "motor-off")
@@ -264,6 +295,19 @@ class Scenario:
             if not 1 <= f.vehicle <= self.vehicles.count:
                 raise ConfigError(f"faults[{k}].vehicle={f.vehicle} must be in 1..{self.vehicles.count} "
                                   "(vehicles.count)")
+
+    @property
+    def timing(self) -> Timing:
+        """Physics steps per control period and per output sample (see :class:`Timing`)."""
+        dt = self.sim.dt
+        steps = int(round(1.0 / (self.sim.control_rate_hz * dt)))
+        sample = max(1, int(round(1.0 / (self.output.rate_hz * dt))))
+        return Timing(dt, steps, steps * dt, sample, max(1, int(round(sample / steps))))
+
+    @property
+    def wind_acts(self) -> bool:
+        """Wind is drawn and acts: the SI model (the paper model has no drag) and a wind."""
+        return self.dynamics.model == "si" and self.wind.blows
 
     @property
     def link(self) -> str:

@@ -275,9 +275,31 @@ def simulate_variants(missions: Sequence[Mission], seeds: Sequence[int], duratio
     return _simulate(list(missions), [int(s) for s in seeds], states, duration, progress, chunk_s, record)
 
 
-def _noise_std(mission: Mission) -> np.ndarray:
-    nz = mission.scenario.noise
-    return np.array([nz.position_m] * 3 + [nz.attitude_rad] * 3 + [nz.velocity_mps] * 3 + [nz.rate_radps] * 3)
+class Disturbance:
+    """One run's measurement noise and wind gusts, drawn from the run's own generator: what
+    the batch engine and the SITL bridge (:class:`sim_bridge.fleet.FleetSim`) both draw.
+
+    ``noise(shape)``: standard normals of ``shape`` (..., 12) times the scenario's noise
+    vector; ``next_wind()``: the gusts advanced by one control period (first-order, time
+    constant ``wind.gust_tau_s``) plus the mean wind, (N, 3) m/s."""
+
+    def __init__(self, scenario, n: int, rng: np.random.Generator):
+        self.rng = rng
+        self.noise_std = scenario.noise.std_vector()
+        self.has_noise = bool(np.any(self.noise_std > 0))
+        self.has_wind = scenario.wind_acts
+        self._wind = scenario.wind
+        self._tick_s = scenario.timing.tick_s
+        self._mean = np.asarray(self._wind.mean_mps)
+        self.gust = np.zeros((n, 3))
+
+    def noise(self, shape) -> np.ndarray:
+        return self.rng.normal(size=shape) * self.noise_std
+
+    def next_wind(self) -> np.ndarray:
+        a, b = self._wind.gust_step(self._tick_s)
+        self.gust = a * self.gust + b * self.rng.normal(size=self.gust.shape)
+        return self._mean + self.gust
 
 
 def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, duration, progress,
@@ -286,11 +308,9 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
     sc = mission.scenario
     duration = sc.duration if duration is None else float(duration)
     n_runs, n = states.shape[0], mission.n
-    dt = sc.sim.dt
-    steps_per_tick = int(round(1.0 / (sc.sim.control_rate_hz * dt)))
-    tick_s = steps_per_tick * dt
-    n_ticks = int(round(duration / tick_s))
-    out_every = max(1, int(round(1.0 / (sc.output.rate_hz * dt))))
+    timing = sc.timing
+    dt, steps_per_tick, tick_s, out_every = timing.dt, timing.steps_per_tick, timing.tick_s, timing.sample_steps
+    n_ticks = timing.ticks(duration)
     total_steps = n_ticks * steps_per_tick
     n_samples = total_steps // out_every + 1 if record else 1
     out_states = np.zeros((n_samples if record else 0, n_runs, n, 12))
@@ -324,13 +344,10 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
     counters = np.zeros((n_runs, n, kernel.CNT_LEN), dtype=np.int64)
     seeds_arr = np.array(seeds, dtype=np.int64)
     fptr, ft0, ft1, fkind = fault_arrays(mission)
-    # noise and wind, per run
-    gens = [np.random.default_rng(s) for s in seeds]
-    stds = [_noise_std(m) for m in missions]
-    have_noise = any(bool(np.any(s > 0)) for s in stds)
-    winds = [m.scenario.wind for m in missions]
-    have_wind = model == dynamics.MODEL_SI and any(w.gust_std_mps > 0 or any(w.mean_mps) for w in winds)
-    gust = np.zeros((n_runs, n, 3))
+    # noise and wind, per run (every run draws both if any run has them)
+    dist = [Disturbance(m.scenario, n, np.random.default_rng(s)) for m, s in zip(missions, seeds)]
+    have_noise = any(d.has_noise for d in dist)
+    have_wind = any(d.has_wind for d in dist)
     ticks_per_chunk = max(1, int(round(chunk_s / tick_s)))
     empty_noise = np.zeros((0, n_runs, n, 12))
     empty_wind = np.zeros((0, n_runs, n, 3))
@@ -350,17 +367,12 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
             if have_noise:
                 noise = np.empty((m, n_runs, n, 12))
             wind = np.empty((m, n_runs, n, 3)) if have_wind else empty_wind
-            for r in range(n_runs):
-                g = gens[r]
+            for r, d in enumerate(dist):
                 if have_noise:
-                    noise[:, r] = g.normal(size=(m, n, 12)) * stds[r]
+                    noise[:, r] = d.noise((m, n, 12))
                 if have_wind:
-                    w = winds[r]
-                    a = math.exp(-tick_s / w.gust_tau_s)
-                    b = w.gust_std_mps * math.sqrt(1 - a * a)
                     for k in range(m):
-                        gust[r] = a * gust[r] + b * g.normal(size=(n, 3))
-                        wind[k, r] = np.asarray(w.mean_mps) + gust[r]
+                        wind[k, r] = d.next_wind()
             if ranged and tick > 0:
                 update_access()
             kernel.advance(states, inputs, meas, noise, wind, tick, m, steps_per_tick, dt, model, vp,

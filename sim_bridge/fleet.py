@@ -5,7 +5,8 @@
 at ``sim.dt`` with the inputs held for one control period (1 / ``sim.control_rate_hz``),
 adds the scenario's measurement noise to what the flight controllers report, draws the
 scenario's wind gusts (SI model), and samples states and applied inputs at
-``output.rate_hz`` exactly as the batch engine does, so :func:`result` is a
+``output.rate_hz`` exactly as the batch engine does (the same :attr:`Scenario.timing
+<flightcore.scenario.Scenario.timing>` and :class:`~sim_bridge.batch.Disturbance`), so :func:`result` is a
 :class:`~sim_bridge.batch.BatchResult` that :func:`sim_bridge.output.write_run` writes.
 
 :func:`failsafe_input` (:func:`sim_bridge.dynamics.failsafe_input`) is the bridge's failsafe
@@ -13,8 +14,6 @@ when a companion is lost.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -33,22 +32,15 @@ class FleetSim:
         self.mission = mission
         self.n = mission.n
         self.states = mission.initial_states.astype(float).copy()
-        self.dt = sc.sim.dt
-        self.steps_per_tick = int(round(1.0 / (sc.sim.control_rate_hz * self.dt)))
-        self.tick_s = self.steps_per_tick * self.dt
-        out_every = max(1, int(round(1.0 / (sc.output.rate_hz * self.dt))))
-        self.ticks_per_sample = max(1, int(round(out_every / self.steps_per_tick)))
+        self.timing = sc.timing
+        self.dt = self.timing.dt
+        self.steps_per_tick = self.timing.steps_per_tick
+        self.tick_s = self.timing.tick_s
+        self.ticks_per_sample = self.timing.ticks_per_sample
         self.model = batch.model_id(mission)
         self.vp = batch.vehicle_vector(mission)
         self.tick = 0
-        self._rng = np.random.default_rng(seed)
-        nz = sc.noise
-        self._noise_std = np.array([nz.position_m] * 3 + [nz.attitude_rad] * 3
-                                   + [nz.velocity_mps] * 3 + [nz.rate_radps] * 3)
-        self._have_noise = bool(np.any(self._noise_std > 0))
-        w = sc.wind
-        self._have_wind = self.model == dynamics.MODEL_SI and (w.gust_std_mps > 0 or any(w.mean_mps))
-        self._gust = np.zeros((self.n, 3))
+        self._dist = batch.Disturbance(sc, self.n, np.random.default_rng(seed))
         self.wind = np.zeros((self.n, 3))
         self._t: list[float] = []
         self._s: list[np.ndarray] = []
@@ -68,9 +60,9 @@ class FleetSim:
 
     def measured(self) -> np.ndarray:
         """What the flight controllers report: true states plus the scenario's noise."""
-        if not self._have_noise:
+        if not self._dist.has_noise:
             return self.states.copy()
-        return self.states + self._rng.normal(size=self.states.shape) * self._noise_std
+        return self.states + self._dist.noise(self.states.shape)
 
     def record(self, inputs: np.ndarray) -> bool:
         """Sample (t, states, inputs held over the coming period) if this tick is a sample
@@ -84,12 +76,8 @@ class FleetSim:
 
     def advance(self, inputs: np.ndarray) -> None:
         """Integrate one control period with ``inputs`` (N, 4) held; tick += 1."""
-        if self._have_wind:
-            w = self.mission.scenario.wind
-            a = math.exp(-self.tick_s / w.gust_tau_s)
-            b = w.gust_std_mps * math.sqrt(1 - a * a)
-            self._gust = a * self._gust + b * self._rng.normal(size=self._gust.shape)
-            self.wind = np.asarray(w.mean_mps) + self._gust
+        if self._dist.has_wind:
+            self.wind = self._dist.next_wind()
         u = np.ascontiguousarray(inputs, dtype=float)
         dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
                                  self.vp, self.wind)
