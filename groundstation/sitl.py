@@ -16,7 +16,6 @@ holds the run's key from the first frame (:meth:`SitlStack.key`). ``signing=Fals
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import shlex
@@ -28,24 +27,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sim_bridge.supervise import signal_group, spawn, terminate
+
 HOST = "127.0.0.1"
-DEFAULT_GCS_PORT = 14550
-PR_SET_PDEATHSIG = 1
 STOP_TIMEOUT_S = 20.0  # the launcher stops the bridge (which writes its files) then the companions
-
-
-def udp_port_free(port: int, host: str = HOST) -> bool:
-    """True if a UDP socket can bind ``host:port`` now."""
-    from sim_bridge.udp import udp_port_free as _free
-
-    return _free(host, port)
-
-
-def free_udp_port(preferred: int = DEFAULT_GCS_PORT, host: str = HOST) -> int:
-    """``preferred`` if nobody listens on it, else a port the OS picks."""
-    if preferred and udp_port_free(preferred, host):
-        return preferred
-    return pick_udp_port(host)
+KILL_WAIT_S = 10.0
 
 
 def pick_udp_port(host: str = HOST) -> int:
@@ -60,13 +46,6 @@ def pick_udp_port(host: str = HOST) -> int:
 def default_command() -> list[str]:
     """``sim-bridge up`` run by this interpreter."""
     return [sys.executable, "-m", "sim_bridge.cli", "up"]
-
-
-def _set_pdeathsig() -> None:  # in the child, between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:  # pragma: no cover - not glibc
-        pass
 
 
 def alive(pid: int) -> bool:
@@ -151,16 +130,15 @@ class SitlStack:
         with open(self.log_path, "wb") as log:
             log.write(f"$ {shlex.join(self.argv())}\n".encode())
             log.flush()
-            self.proc = subprocess.Popen(
-                self.argv(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
-                preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+            self.proc = spawn(self.argv(), stdout=log, stderr=subprocess.STDOUT)
         return self
 
     def poll(self) -> int | None:
         return None if self.proc is None else self.proc.poll()
 
     def wait(self, timeout_s: float) -> int | None:
+        if self.proc is None:
+            return None
         try:
             return self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -183,19 +161,13 @@ class SitlStack:
         if self.proc is None:
             return None
         p = self.proc
-        if p.poll() is None:
-            _killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                _killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
+        terminate(p, timeout_s, KILL_WAIT_S)
         deadline = time.monotonic() + 5.0
         for pid in self.recorded_pids():
             while alive(pid) and time.monotonic() < deadline:
                 time.sleep(0.05)
             if alive(pid):
-                _killpg(pid, signal.SIGKILL)
+                signal_group(pid, signal.SIGKILL)
                 try:
                     os.kill(pid, signal.SIGKILL)
                 except ProcessLookupError:
@@ -210,10 +182,3 @@ class SitlStack:
 
     def __exit__(self, *exc) -> None:
         self.stop()
-
-
-def _killpg(pgid: int, sig: int) -> None:
-    try:
-        os.killpg(pgid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass

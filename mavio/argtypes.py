@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Callable
+from typing import Any, Callable
+
+from .loop import MAX_SPIN_S, spin_window_ok
 
 
-def checked(convert: Callable[[str], object], ok: Callable[[object], bool], not_a: str, bad: str):
+def checked(convert: Callable[[str], Any], ok: Callable[[Any], bool], not_a: str, bad: str):
     """An argparse ``type=`` converting with ``convert`` and accepting what ``ok`` accepts."""
 
     def parse(text: str):
@@ -32,3 +34,8 @@ def positive_number(kind: str):
     """A finite float > 0, e.g. ``positive_number("seconds")``."""
     return checked(float, lambda v: v > 0 and math.isfinite(v), f"{{text!r}} is not a number of {kind}",
                    f"{{text!r}} must be a positive number of {kind}")
+
+
+# --spin-wait of the bridge, the launcher and the companion (mavio.loop.spin_window_ok)
+spin_seconds = checked(float, spin_window_ok, "{text!r} is not a number of seconds",
+                       f"{{text!r}} must be in [0, {MAX_SPIN_S:g}] seconds")

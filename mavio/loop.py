@@ -31,6 +31,21 @@ import time
 _yield = getattr(os, "sched_yield", lambda: None)
 
 
+MAX_SPIN_S = 0.1  # the longest polling window a loop accepts, wall seconds
+
+
+def spin_window_ok(spin_s: float) -> bool:
+    """A polling window is 0 (always sleep) to MAX_SPIN_S wall seconds (NaN is not)."""
+    return 0.0 <= spin_s <= MAX_SPIN_S
+
+
+def check_spin_window(spin_s: float, name: str = "spin_s") -> float:
+    """``spin_s`` as a float; ValueError naming ``name`` if it is no polling window."""
+    if not spin_window_ok(spin_s):
+        raise ValueError(f"{name}={spin_s!r} must be in [0, {MAX_SPIN_S:g}] seconds")
+    return float(spin_s)
+
+
 def spin_ready(fds: list[int], spin_s: float) -> list[int]:
     """The readable descriptors among ``fds``, polling for at most ``spin_s`` wall seconds
     (yielding the CPU between looks); an empty list if none became readable in time."""

@@ -40,7 +40,7 @@ import numpy as np
 
 from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned
 from mavio.link import Link, mavlink2
-from mavio.loop import settle_gc, spin_ready
+from mavio.loop import check_spin_window, settle_gc, spin_ready
 
 from . import kernel
 from .batch import fault_arrays
@@ -75,8 +75,7 @@ class BridgeOptions:
             v = getattr(self, name)
             if not v > 0:
                 raise ValueError(f"{name}={v!r} must be a positive number of seconds")
-        if not (0.0 <= self.spin_s <= 0.1):
-            raise ValueError(f"spin_s={self.spin_s!r} must be in [0, 0.1] seconds")
+        check_spin_window(self.spin_s)
 
 
 @dataclass
@@ -122,7 +121,7 @@ class Bridge:
         self.gcs_left_at: float | None = None  # gcs_lockstep: simulated time the GCS left the lockstep
         self.clock = clock
         self.log = log or (lambda msg: None)
-        self.n_ticks = int(round(options.duration_s / fleet.tick_s))
+        self.n_ticks = fleet.timing.ticks(options.duration_s)
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0

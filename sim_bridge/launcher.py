@@ -23,7 +23,6 @@ failsafe) or ``restart`` (start it again after ``RESTART_DELAY_S``; it rejoins).
 from __future__ import annotations
 
 import atexit
-import ctypes
 import json
 import os
 import shlex
@@ -34,20 +33,20 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from flightcore.errors import FormationError
-from mavio.signing import SigningKeyError, fingerprint, key_from_passphrase, keygen, load_key, write_key
+from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
+from mavio.argtypes import spin_seconds
+from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, ptys
-from .radio import RadioConfig, RadioError
-from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, EXIT_FAIL, EXIT_OK,
-                    EXIT_USAGE, UsageError, load_mission)
-from .udp import EndpointError, parse_udp_url, pick_port_block
+from .radio import RadioConfig
+from .serve import DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, load_mission
+from .supervise import spawn, terminate
+from .udp import parse_udp_url, pick_port_block
 
 HOST = "127.0.0.1"
 TERM_TIMEOUT_S = 5.0  # SIGTERM -> SIGKILL
 BRIDGE_STOP_TIMEOUT_S = 15.0  # a stopping bridge writes its files first
 POLL_S = 0.1
-PR_SET_PDEATHSIG = 1
 RESTART_DELAY_S = 1.0
 MAX_RESTARTS = 10  # per companion and run; then the run stops as for `stop`
 COMPANION_EXIT = ("stop", "continue", "restart")
@@ -74,7 +73,7 @@ def add_up_arguments(p) -> None:
                    help="passed to the bridge: the ground station answers TIMESYNC at every tick the radio "
                         "delivers to it and the clock waits for it (lockstep only; docs/sitl.md, Determinism)")
     p.add_argument("--seed", type=int, help="passed to the bridge")
-    p.add_argument("--spin-wait", type=float, metavar="S",
+    p.add_argument("--spin-wait", type=spin_seconds, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
                         "sleeping, wall seconds (default: theirs, 0.002 and 0.001; 0: always sleep)")
     p.add_argument("--companion-command", metavar="CMD",
@@ -114,13 +113,6 @@ class Child:
     proc: subprocess.Popen
     log_fh: object = None
     started_wall: float = 0.0
-
-
-def _set_pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:  # pragma: no cover - not glibc: the launcher's atexit still cleans up
-        pass
 
 
 def companion_command() -> list[str]:
@@ -180,14 +172,11 @@ class Launcher:
         atexit.register(self.stop_all)
 
     def start(self, spec: ProcessSpec, append_log: bool = False) -> Child:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
         fh = None
         if spec.log is not None:
             spec.log.parent.mkdir(parents=True, exist_ok=True)
             fh = open(spec.log, "ab" if append_log else "wb")
-        proc = subprocess.Popen(spec.argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT if fh else None,
-                                env=env, start_new_session=True, pass_fds=spec.pass_fds,
-                                preexec_fn=_set_pdeathsig if sys.platform.startswith("linux") else None)
+        proc = spawn(spec.argv, stdout=fh, stderr=subprocess.STDOUT if fh else None, pass_fds=spec.pass_fds)
         child = Child(spec, proc, fh, time.monotonic())
         self.children.append(child)
         return child
@@ -248,14 +237,8 @@ class Launcher:
 
     def _stop(self, child: Child, timeout_s: float = TERM_TIMEOUT_S) -> None:
         p = child.proc
-        if p.poll() is None:
-            _signal_group(p, signal.SIGTERM)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.log(f"{child.spec.name} (pid {p.pid}) ignored SIGTERM for {timeout_s:g} s; killing it")
-                _signal_group(p, signal.SIGKILL)
-                p.wait(TERM_TIMEOUT_S)
+        terminate(p, timeout_s, TERM_TIMEOUT_S, on_kill=lambda: self.log(
+            f"{child.spec.name} (pid {p.pid}) ignored SIGTERM for {timeout_s:g} s; killing it"))
         if child.log_fh is not None:
             child.log_fh.close()
             child.log_fh = None
@@ -268,16 +251,6 @@ class Launcher:
                 self._stop(c, BRIDGE_STOP_TIMEOUT_S if c.spec.role == "bridge" else TERM_TIMEOUT_S)
             except Exception as exc:  # noqa: BLE001 - keep stopping the others
                 self.log(f"could not stop {c.spec.name} (pid {c.proc.pid}): {exc}")
-
-
-def _signal_group(p: subprocess.Popen, sig: int) -> None:
-    """Signal a running child's process group (start_new_session: its id is the child's pid)."""
-    try:
-        os.killpg(p.pid, sig)
-    except ProcessLookupError:
-        pass
-    except PermissionError:  # pragma: no cover
-        p.send_signal(sig)
 
 
 def _tail(path: Path | None, lines: int = 12) -> str:
@@ -315,34 +288,27 @@ def run_key(args, out: Path) -> Path | None:
 
 
 def cmd_up(args) -> int:
-    try:
-        if args.vehicles is not None and args.vehicles < 1:
-            raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
-        if args.spin_wait is not None and not 0.0 <= args.spin_wait <= 0.1:
-            raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
-        if args.gcs_lockstep and not args.lockstep:
-            raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
-        if args.gcs_lockstep and args.gcs_url.lower() == "none":
-            raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
-        sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
-        RadioConfig.from_dict(sc.radio)
-        if args.gcs_url.lower() != "none":
-            parse_udp_url(args.gcs_url)
-        n = mission.n
-        offsets = range(1, n + 1)
-        fc_base = pick_port_block(HOST, args.base_port, offsets)
-        radio_base = pick_port_block(HOST, args.radio_base_port, offsets,
-                                     avoid={fc_base + i for i in offsets})
-    except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
-        print(f"sim-bridge up: error: {exc}", file=sys.stderr, flush=True)
-        return EXIT_USAGE
+    if args.vehicles is not None and args.vehicles < 1:
+        raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
+    if args.gcs_lockstep and not args.lockstep:
+        raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+    if args.gcs_lockstep and args.gcs_url.lower() == "none":
+        raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
+    sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
+    RadioConfig.from_dict(sc.radio)
+    if args.gcs_url.lower() != "none":
+        parse_udp_url(args.gcs_url)
+    n = mission.n
+    offsets = range(1, n + 1)
+    fc_base = pick_port_block(HOST, args.base_port, offsets)
+    radio_base = pick_port_block(HOST, args.radio_base_port, offsets,
+                                 avoid={fc_base + i for i in offsets})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        key_path = run_key(args, out)
-    except (SigningKeyError, OSError) as exc:
-        print(f"sim-bridge up: error: {exc}", file=sys.stderr, flush=True)
-        return EXIT_USAGE
+        key_path = run_key(args, out)  # a bad key file: SigningKeyError, a UsageError
+    except OSError as exc:  # the run directory takes no key file
+        raise UsageError(str(exc)) from exc
     launcher = Launcher(companion_exit=args.companion_exit,
                         on_restart=lambda: _write_endpoints(out, launcher.children, key_path))
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -1,0 +1,67 @@
+"""Child processes that cannot outlive their parent, and stopping them with their groups.
+
+What ``sim-bridge up`` (:mod:`sim_bridge.launcher`) does with the bridge and the
+companions, and the ground station (:mod:`groundstation.sitl`) with ``sim-bridge up``:
+:func:`spawn` starts a child in its own session (so a terminal's Ctrl-C reaches only the
+parent, and the child's process group can be signalled as a whole) with, on Linux, a
+parent-death signal (so it cannot outlive a killed parent); :func:`terminate` stops it:
+SIGTERM to its group, then SIGKILL after a timeout.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+from typing import IO, Callable
+
+PR_SET_PDEATHSIG = 1
+
+
+def set_pdeathsig() -> None:
+    """SIGTERM this process when its parent dies (runs in the child between fork and exec)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:  # pragma: no cover - not glibc: the parent's own clean-up still runs
+        pass
+
+
+def spawn(argv: list[str], stdout: IO | int | None = None, stderr: IO | int | None = None,
+          pass_fds: tuple = ()) -> subprocess.Popen:
+    """Start ``argv`` in a session of its own, stdin closed, output unbuffered, and a
+    parent-death signal on Linux; ``stdout``/``stderr`` as for ``subprocess.Popen``."""
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
+                            pass_fds=pass_fds, preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
+
+
+def signal_group(pid: int, sig: int) -> None:
+    """Signal the process group ``pid`` leads (a :func:`spawn` child's id is its group's);
+    a group that is gone is no error, one we may not signal gets ``sig`` on ``pid`` alone."""
+    try:
+        os.killpg(pid, sig)
+    except ProcessLookupError:
+        pass
+    except PermissionError:  # pragma: no cover
+        try:
+            os.kill(pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def terminate(p: subprocess.Popen, timeout_s: float, kill_wait_s: float,
+              on_kill: Callable[[], None] | None = None) -> None:
+    """Stop a running child and its group: SIGTERM, ``timeout_s`` to exit, then SIGKILL
+    (``on_kill`` is told first) and ``kill_wait_s`` more. A child that has exited is left."""
+    if p.poll() is not None:
+        return
+    signal_group(p.pid, signal.SIGTERM)
+    try:
+        p.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        if on_kill is not None:
+            on_kill()
+        signal_group(p.pid, signal.SIGKILL)
+        p.wait(kill_wait_s)
