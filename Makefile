@@ -23,7 +23,10 @@ paper: $(STAMP)
 	$(BIN)/sim-bridge batch --scenario paper-cyclic --out runs/paper-cyclic
 	$(BIN)/sim-bridge plot runs/paper-cyclic
 
+# lint and types first (pyproject.toml: [tool.ruff], [tool.mypy]), then the suite
 test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

@@ -2,7 +2,9 @@
 
 Exit status: 0 after SIGINT/SIGTERM or, with ``--exit-after-silent S``, once the autopilot
 link has been silent for S wall seconds; 2 for a bad flag, scenario, value or connection
-string (the message names it).
+string (the message names it); 1 when a well-formed link cannot be opened (its port in
+use, its device absent). One line each (flightcore/errors.py); an internal error exits 1
+with its traceback.
 
 Example, vehicle 2 of the paper's cyclic scenario against a bridge on loopback::
 
@@ -17,28 +19,19 @@ import logging
 import signal
 import sys
 
-from mavio.argtypes import checked, positive_number
+from mavio.argtypes import checked, positive_number, spin_seconds
+from mavio.cli import Parser, run_command
 
-EXIT_USAGE = 2
 LOG_LEVELS = ("debug", "info", "warning", "error")
-DEFAULT_SPIN_S = 0.001  # companion.runner.Runner spin_s
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse exits 2 already; keep its format
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
+DEFAULT_SPIN_S = 0.001  # the companion's polling window; Runner's own default is 0 (always sleep)
 
 _positive_seconds = positive_number("seconds")
-_spin_seconds = checked(float, lambda v: 0.0 <= v <= 0.1, "{text!r} is not a number of seconds",
-                        "{text!r} must be in [0, 0.1] seconds")
 _sysid = checked(int, lambda v: 1 <= v <= 254, "{text!r} is not a whole number 1..254",
                  "{v} must be in 1..254 (255 is the ground station)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="companion", description=__doc__.splitlines()[0],
+    ap = Parser(prog="companion", description=__doc__.splitlines()[0],
                  formatter_class=argparse.RawDescriptionHelpFormatter,
                  epilog="URLs are pymavlink connection strings: udpin:HOST:PORT, udpout:HOST:PORT, "
                         "tcp:HOST:PORT, a serial DEVICE,BAUD (/dev/ttyUSB0,57600) or a pyserial URL "
@@ -56,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--exit-after-silent", type=_positive_seconds, metavar="S",
                     help="exit (status 0) once the autopilot link has been silent for S wall seconds: "
                          "no state since the last one, or since start (default: run until SIGINT/SIGTERM)")
-    ap.add_argument("--spin-wait", type=_spin_seconds, default=DEFAULT_SPIN_S, metavar="S",
+    ap.add_argument("--spin-wait", type=spin_seconds, default=DEFAULT_SPIN_S, metavar="S",
                     help="while states arrive sooner than S wall seconds after each answer (lockstep "
                          "SITL), poll for the next one for up to S instead of sleeping "
                          f"(default {DEFAULT_SPIN_S:g}; 0: always sleep)")
@@ -93,9 +86,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from flightcore.errors import FormationError
-    from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkError, open_link
-    from mavio.signing import SigningKeyError, fingerprint, key_file_warning, resolve_key
+    return run_command("companion", _run, args)
+
+
+def _run(args) -> int:
+    from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
+    from mavio.signing import fingerprint, key_file_warning, resolve_key
 
     from .runner import Runner
     from .vehicle import Companion
@@ -105,35 +101,24 @@ def main(argv=None) -> int:
         overrides.append("companion.autostart=false")
     if args.no_lockstep:
         overrides.append("companion.lockstep=false")
-    try:
-        comp = Companion.from_scenario(args.sysid, args.scenario, overrides)
-    except FormationError as exc:
-        print(f"companion: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        key = resolve_key(args.key, args.passphrase)
-    except SigningKeyError as exc:
-        print(f"companion: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    comp = Companion.from_scenario(args.sysid, args.scenario, overrides)  # FormationError: a usage error
+    key = resolve_key(args.key, args.passphrase)  # SigningKeyError: a usage error
     log = logging.getLogger("companion")
     if key is not None:
         log.info("vehicle %d: MAVLink 2 signing on (key %s)", args.sysid, fingerprint(key))
         warning = key_file_warning(args.key) if args.key else None
         if warning:
             log.warning("vehicle %d: %s", args.sysid, warning)
-    links = []
+    links: dict[str, Link | None] = {}
     try:
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
-            if url is None:
-                links.append(None)
-                continue
             try:
-                links.append(open_link(url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True,
-                                       signer=_signer(key, flag)))
-            except LinkError as exc:
-                print(f"companion: error: {flag}: {exc}", file=sys.stderr)
-                return EXIT_USAGE
-        runner = Runner(comp, *links, failsafe_timeout_s=args.failsafe_timeout, spin_s=args.spin_wait,
+                links[flag] = None if url is None else open_link(
+                    url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True, signer=_signer(key, flag))
+            except LinkError as exc:  # LinkAddressError (usage) or LinkOpenError (run), named by the flag
+                raise type(exc)(f"{flag}: {exc}") from None
+        runner = Runner(comp, links["--autopilot"], links["--radio"], links["--gcs"],
+                        failsafe_timeout_s=args.failsafe_timeout, spin_s=args.spin_wait,
                         exit_after_silent_s=args.exit_after_silent)
 
         def _stop(signum, frame):
@@ -143,7 +128,7 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, _stop)
         return runner.run()
     finally:
-        for link in links:
+        for link in links.values():
             if link is not None:
                 link.close()
 

@@ -7,7 +7,8 @@
     groundstation keygen FILE                      a fresh MAVLink 2 signing key
 
 Exit status: 0 on success, 2 for a bad flag or value (the message names it), 1 when a run
-fails at run time.
+fails at run time (one line each: flightcore/errors.py); an internal error exits 1 with its
+traceback.
 """
 
 from __future__ import annotations
@@ -20,22 +21,13 @@ import sys
 import time
 from pathlib import Path
 
+from flightcore.errors import EXIT_OK, UsageError
 from mavio.argtypes import checked, positive_number
+from mavio.cli import Parser, run_command
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
 DEFAULT_SCENARIO = "paper-cyclic"
 INTERACTIVE_SITL_DURATION_S = 86_400.0  # an interactive SITL runs until the console quits
-
-
-class UsageError(ValueError):
-    """A flag's value is unusable; the message names it."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse exits 2; keep its format
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 _positive = positive_number
@@ -48,7 +40,7 @@ def _timestamp() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="groundstation", description=__doc__.splitlines()[0],
+    ap = Parser(prog="groundstation", description=__doc__.splitlines()[0],
                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog="\n".join(__doc__.splitlines()[2:8]))
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--connect", metavar="URL",
@@ -74,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sim-command", metavar="CMD", help=argparse.SUPPRESS)  # tests: a fake `sim-bridge up`
     ap.add_argument("--headless", action="store_true", help=argparse.SUPPRESS)  # tests: no terminal
     ap.add_argument("--exit-after", type=_positive("seconds"), help=argparse.SUPPRESS)  # tests: quit after S
-    sub = ap.add_subparsers(dest="command", parser_class=_Parser, metavar="{replay,experiment,keygen}")
+    sub = ap.add_subparsers(dest="command", parser_class=Parser, metavar="{replay,experiment,keygen}")
 
     r = sub.add_parser("replay", help="drive the console from a tlog (space pause, left/right seek, +/- speed)")
     r.add_argument("file", metavar="FILE.tlog")
@@ -112,7 +104,7 @@ def _check_scenario(name: str, sets: list[str], vehicles: int | None = None):
     try:
         over = list(sets) + ([f"vehicles.count={vehicles}"] if vehicles else [])
         return scen.load(name, over).resolve()
-    except FormationError as exc:
+    except FormationError as exc:  # named after the flag that chose the scenario
         raise UsageError(f"--scenario {name}: {exc}") from None
 
 
@@ -140,12 +132,9 @@ def _run_app(app, headless: bool, exit_after: float | None) -> int:
 
 
 def _key(args) -> bytes | None:
-    from mavio.signing import SigningKeyError, resolve_key
+    from mavio.signing import resolve_key
 
-    try:
-        return resolve_key(args.key, args.passphrase)
-    except SigningKeyError as exc:
-        raise UsageError(str(exc)) from None
+    return resolve_key(args.key, args.passphrase)  # SigningKeyError: a UsageError
 
 
 def _write_key(path: Path, key: bytes) -> Path:
@@ -207,8 +196,8 @@ def cmd_console(args) -> int:
             key = stack.key()
         try:
             link = open_link(url, GCS_SYSID, GCS_COMPID, whole_datagrams=url.startswith("udp"))
-        except LinkError as exc:
-            raise UsageError(f"--connect: {exc}") from None
+        except LinkError as exc:  # LinkAddressError (usage) or LinkOpenError (run), named by the flag
+            raise type(exc)(f"--connect: {exc}") from None
         sign_link(link, key)
         if stack is not None:
             stack.start()
@@ -245,7 +234,7 @@ def cmd_replay(args) -> int:
     _check_scenario(scenario, sets)
     try:
         src = ReplaySource(path, speed=args.speed)
-    except ValueError as exc:
+    except UsageError as exc:  # a tlog without records
         raise UsageError(f"replay: {exc}") from None
     app = make_app(src, scenario=scenario, overrides=tuple(sets), exit_at_end=args.exit_at_end,
                    stale_s=args.stale)
@@ -258,15 +247,12 @@ def cmd_experiment(args) -> int:
 
     if args.from_tlog and args.profile != "steps":
         raise UsageError(f"--from-tlog {args.from_tlog} and --profile {args.profile} exclude each other")
-    try:
-        if args.from_tlog:
-            profile = prof.from_tlog(args.from_tlog)
-        elif args.profile == "steps":
-            profile = prof.steps(args.exp_duration)
-        else:
-            profile = prof.from_csv(args.profile)
-    except prof.ProfileError as exc:
-        raise UsageError(str(exc)) from None
+    if args.from_tlog:  # ProfileError, a UsageError, names a bad profile
+        profile = prof.from_tlog(args.from_tlog)
+    elif args.profile == "steps":
+        profile = prof.steps(args.exp_duration)
+    else:
+        profile = prof.from_csv(args.profile)
     out = Path(args.exp_out) if args.exp_out else Path("runs") / f"yaw-{_timestamp()}"
     cmd = shlex.split(args.exp_sim_command) if args.exp_sim_command else None
     return run(YawExperiment(out, args.exp_duration, profile, command=cmd, signing=not args.exp_no_signing),
@@ -291,11 +277,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"replay": cmd_replay, "experiment": cmd_experiment, "keygen": cmd_keygen}.get(args.command,
                                                                                                cmd_console)
-    try:
-        return handler(args)
-    except UsageError as exc:
-        print(f"groundstation: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command("groundstation", handler, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

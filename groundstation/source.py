@@ -18,6 +18,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flightcore.errors import UsageError
 from mavio.link import GCS_SYSID, Link, mavlink2
 from mavio.tlog import read_tlog
 
@@ -149,7 +150,7 @@ class ReplaySource:
         self.label = f"replay {self.path.name}"
         self.records = [(t, m) for t, m in read_tlog(self.path)]
         if not self.records:
-            raise ValueError(f"{self.path} holds no MAVLink records")
+            raise UsageError(f"{self.path} holds no MAVLink records")
         self.t_start = self.records[0][0]
         self.t_end = self.records[-1][0]
         self.speed = float(speed)

@@ -24,6 +24,8 @@ os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing everywhere
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from flightcore.errors import QuadformationError, RunError, UsageError  # noqa: E402
+
 from . import guard  # noqa: E402
 from . import serialport  # noqa: E402
 
@@ -36,8 +38,17 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith
 RADIO_SYSID = 51  # SiK-style radios report RADIO_STATUS as sysid '3' (51)
 
 
-class LinkError(OSError):
-    """A connection string could not be opened; the message names it."""
+class LinkError(QuadformationError, OSError):
+    """A connection string could not be opened; the message names it. Raised as one of:"""
+
+
+class LinkAddressError(LinkError, UsageError):
+    """The connection string is malformed (a usage error)."""
+
+
+class LinkOpenError(LinkError, RunError):
+    """The connection string is well formed but cannot be opened now: its port is taken, its
+    device absent or busy (a run failure)."""
 
 
 @dataclass
@@ -313,17 +324,25 @@ def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool 
     ``whole_datagrams``: parse each UDP datagram on its own (see :class:`Link`);
     ``signer``: a :class:`mavio.signing.Signer` to sign and verify with (None: unsigned)."""
     if not isinstance(url, str) or not url:
-        raise LinkError(f"connection string {url!r} is empty")
+        raise LinkAddressError(f"connection string {url!r} is empty")
+    try:
+        serialport.parse_serial_url(url)
+    except serialport.SerialOpenError as exc:  # a malformed serial string
+        raise LinkAddressError(str(exc)) from None
     try:
         # serial devices, pyserial URLs and fd:N (mavio/serialport.py); the rest is pymavlink's
         conn = serialport.mavlink_serial(url, sysid, compid, baud)
         if conn is None:
             conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid,
                                               baud=baud, input=input, autoreconnect=True, dialect="common")
-    except serialport.SerialOpenError as exc:
-        raise LinkError(str(exc)) from None
-    except Exception as exc:  # pymavlink raises many types here
-        raise LinkError(f"cannot open connection string {url!r}: {exc}") from exc
+    except serialport.SerialOpenError as exc:  # well formed, but the port cannot be opened
+        raise LinkOpenError(str(exc)) from None
+    except socket.gaierror as exc:  # a host name that does not resolve
+        raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc
+    except OSError as exc:  # a port in use, a host that refuses
+        raise LinkOpenError(f"cannot open connection string {url!r}: {exc}") from exc
+    except Exception as exc:  # pymavlink raises many types for a malformed string
+        raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc
     conn.mav.robust_parsing = True
     if isinstance(conn, mavutil.mavudp):
         enlarge_receive_buffer(conn.port)

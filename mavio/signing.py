@@ -40,6 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from flightcore.errors import UsageError
+
 KEY_BYTES = 32
 SIGNATURE_BLOCK_BYTES = 13
 EPOCH_2015_S = 1420070400  # MAVLink signing timestamps count from 2015-01-01 00:00 UTC
@@ -58,7 +60,7 @@ FUTURE = "future"
 REASONS = (UNSIGNED, BAD_SIGNATURE, REPLAY, FUTURE)
 
 
-class SigningKeyError(ValueError):
+class SigningKeyError(UsageError):
     """A key file or passphrase cannot be used; the message names it and what is accepted."""
 
 
@@ -210,10 +212,6 @@ class Signer:
         self.counters = SigningCounters()
         self.last_reason: str | None = None
         self._failed_signed = False
-
-    @property
-    def key_id(self) -> str:
-        return fingerprint(self.key)
 
     def now(self) -> int:
         return now_ticks(self.clock)

@@ -26,7 +26,6 @@ them is refused by the batch engine (:data:`UNMODELLED`).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

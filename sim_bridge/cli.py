@@ -1,7 +1,8 @@
 """``sim-bridge``: batch simulation, figures, and (see sub-commands) the SITL bridge.
 
 Exit status: 0 on success, 2 for a bad flag, scenario or value (the message names it),
-1 for a run that failed at run time.
+1 for a run that failed at run time (one line each: flightcore/errors.py); an internal
+error exits 1 with its traceback.
 """
 
 from __future__ import annotations
@@ -11,13 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse already exits 2; keep its format
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+from flightcore.errors import RunError
+from mavio.cli import Parser, run_command
 
 
 def _progress_printer(stream):
@@ -66,33 +62,25 @@ class _ChunkClock:
 
 def cmd_batch(args) -> int:
     from flightcore import scenario as scen
-    from flightcore.errors import FormationError
 
     from . import batch, channel, output
-    from .radio import RadioError
 
     overrides = list(args.set or [])
     if args.duration is not None:
         overrides.append(f"duration={args.duration!r}")
     if args.seed is not None:
         overrides.append(f"sim.seed={args.seed}")
-    try:
-        sc = scen.load(args.scenario, overrides)
-        mission = sc.resolve()
-        link = batch.link_model(mission)
-        if link == "radio":
-            channel.check_config(sc.radio)
-    except (FormationError, RadioError) as exc:
-        print(f"sim-bridge batch: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    sc = scen.load(args.scenario, overrides)
+    mission = sc.resolve()
+    if batch.link_model(mission) == "radio":
+        channel.check_config(sc.radio)
     chunks = _ChunkClock(_progress_printer(sys.stderr))
     result = batch.simulate(mission, progress=chunks)
     extra = {"link": result.radio_summary(),
              "faults": [{"vehicle": f.vehicle, "t": f.t, "kind": f.kind, "until": f.until} for f in sc.faults]}
     summ = output.write_run(Path(args.out), result, extra)
     if not summ["finite"]:
-        print("sim-bridge batch: the simulation diverged (non-finite states)", file=sys.stderr)
-        return 1
+        raise RunError("the simulation diverged (non-finite states)")
     print(f"{sc.name}: {mission.n} vehicles, {summ['duration']:.1f} s simulated in "
           f"{result.wall_s:.2f} s ({chunks.rate_text(result.vehicle_steps)})")
     print(f"  topology: {mission.stability.reason}")
@@ -116,12 +104,7 @@ def cmd_plot(args) -> int:
         from .sweep_cli import cmd_plot_sweep
 
         return cmd_plot_sweep(args)
-    try:
-        paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
-    except plotting.RunDirError as exc:
-        print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    for p in paths:
+    for p in plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None):
         print(p)
     return 0
 
@@ -132,8 +115,8 @@ LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
 
 
 def build_parser(light: bool = False) -> argparse.ArgumentParser:
-    ap = _Parser(prog="sim-bridge", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    ap = Parser(prog="sim-bridge", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     b = sub.add_parser("batch", help="run a scenario in-process and write trajectory.csv, inputs.csv, summary.json")
     b.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, paper-chain, ...) or a .toml file")
@@ -189,7 +172,7 @@ def cmd_scenarios(args) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(light=bool(argv) and argv[0] in LIGHT_COMMANDS).parse_args(argv)
-    return args.func(args)
+    return run_command(f"sim-bridge {args.command}", args.func, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,21 +12,16 @@ the pty transport itself is instantaneous and the FC link is not delayed in simu
 
 from __future__ import annotations
 
-import argparse
-
+from flightcore.errors import UsageError
 from mavio.argtypes import checked
 from mavio.serialport import SerialOpenError, parse_serial_url
 
 from .modemhub import ModemHub, open_serial_endpoint
 from .uart_budget import fc_link_bytes_per_s, fc_min_baud, uart_bytes_per_s
-from .xbee import XBeeConfig, XBeeConfigError
+from .xbee import XBeeConfig
 
 DEFAULT_BAUD = 57600  # radio modem UARTs (XBee BD=6)
 DEFAULT_FC_BAUD = 921600  # companion <-> flight controller UART (e.g. a Pixhawk TELEM2 at 921600)
-
-
-class SerialUsageError(ValueError):
-    """A serial flag the user can fix; the message names it."""
 
 
 _positive_baud = checked(int, lambda v: 300 <= v <= 10_000_000, "{text!r} is not a whole number of bit/s",
@@ -55,12 +50,12 @@ def link_flags(values, n: int, flag: str) -> dict[int, str]:
     for text in values or []:
         sysid, sep, url = text.partition("=")
         if not sep or not sysid.strip().isdigit() or not url:
-            raise SerialUsageError(f"{flag} {text!r} must look like SYSID=URL, e.g. {flag} 1=/dev/ttyUSB0,57600")
+            raise UsageError(f"{flag} {text!r} must look like SYSID=URL, e.g. {flag} 1=/dev/ttyUSB0,57600")
         i = int(sysid)
         if not 1 <= i <= n:
-            raise SerialUsageError(f"{flag} {text!r}: sysid {i} is not a vehicle (1..{n})")
+            raise UsageError(f"{flag} {text!r}: sysid {i} is not a vehicle (1..{n})")
         if i in out:
-            raise SerialUsageError(f"{flag} given twice for vehicle {i}")
+            raise UsageError(f"{flag} given twice for vehicle {i}")
         out[i] = url
     return out
 
@@ -72,9 +67,9 @@ def radio_link_flags(values, n: int) -> dict[int, str]:
         try:
             spec = parse_serial_url(url)
         except SerialOpenError as exc:
-            raise SerialUsageError(f"--radio-link {i}={url}: {exc}") from None
+            raise UsageError(f"--radio-link {i}={url}: {exc}") from None
         if spec is None:
-            raise SerialUsageError(f"--radio-link {i}={url}: not a serial port; use fd:N, DEVICE,BAUD or a "
+            raise UsageError(f"--radio-link {i}={url}: not a serial port; use fd:N, DEVICE,BAUD or a "
                                    "pyserial URL (UDP radio nodes are the default)")
     return links
 
@@ -85,15 +80,12 @@ def modem_config(args) -> XBeeConfig:
     for text in getattr(args, "xbee", []) or []:
         key, sep, value = text.partition("=")
         if not sep:
-            raise SerialUsageError(f"--xbee {text!r} must look like KEY=VALUE, e.g. --xbee ro_chars=3")
+            raise UsageError(f"--xbee {text!r} must look like KEY=VALUE, e.g. --xbee ro_chars=3")
         try:
             table[key.strip()] = int(value)
         except ValueError:
-            raise SerialUsageError(f"--xbee {text!r}: {value!r} is not a whole number") from None
-    try:
-        return XBeeConfig.from_dict(table)
-    except XBeeConfigError as exc:
-        raise SerialUsageError(str(exc)) from None
+            raise UsageError(f"--xbee {text!r}: {value!r} is not a whole number") from None
+    return XBeeConfig.from_dict(table)  # XBeeConfigError (a UsageError) names an unknown key
 
 
 def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, signed: bool) -> None:
@@ -104,7 +96,7 @@ def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, si
     need = fc_min_baud(control_rate_hz, signed)
     if fc_baud < need:
         down, up = fc_link_bytes_per_s(control_rate_hz, signed)
-        raise SerialUsageError(
+        raise UsageError(
             f"--fc-baud {fc_baud}: the FC link at sim.control_rate_hz={control_rate_hz:g} carries "
             f"{down:.0f} B/s down and {up:.0f} B/s up{' (signed)' if signed else ''}, more than the "
             f"{uart_bytes_per_s(fc_baud):.0f} B/s of a {fc_baud}-baud UART (8N1); use --fc-baud >= {need} "
@@ -119,8 +111,8 @@ def _is_serial(url: str) -> bool:
 
 
 def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed: int) -> ModemHub:
-    """Open the serial radio nodes and turn ``hub`` (the UDP nodes) into a ModemHub; on an
-    EndpointError the serial ports opened so far are closed (``hub`` is the caller's)."""
+    """Open the serial radio nodes and turn ``hub`` (the UDP nodes) into a ModemHub; if one
+    cannot be opened the serial ports opened so far are closed (``hub`` is the caller's)."""
     eps = {}
     try:
         for node, url in sorted(radio_links.items()):
@@ -185,6 +177,6 @@ def radio_links_for_nodes(values, nodes) -> dict[int, str]:
     links = radio_link_flags(values, max(nodes))
     stray = sorted(set(links) - set(nodes))
     if stray:
-        raise SerialUsageError(f"--radio-link for node(s) {', '.join(map(str, stray))}, not in --nodes "
+        raise UsageError(f"--radio-link for node(s) {', '.join(map(str, stray))}, not in --nodes "
                                f"{','.join(map(str, nodes))}")
     return links

@@ -25,7 +25,6 @@ seed only, not on threads, chunking or which other runs share the call.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

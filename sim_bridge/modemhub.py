@@ -32,7 +32,7 @@ from mavio.serialport import SerialOpenError, SerialPort, parse_serial_url
 
 from .hub import RadioHub
 from .radio import RadioMedium
-from .udp import EndpointError, MAVLINK1_STX, MAVLINK2_STX, MAVLINK2_IFLAG_SIGNED
+from .udp import MAVLINK1_STX, MAVLINK2_IFLAG_SIGNED, MAVLINK2_STX, EndpointAddressError, EndpointOpenError
 from .xbee import XBeeConfig, XBeeModem
 
 MAX_HOST_BYTES_PER_CYCLE = 65536  # serial bytes buffered per node between two submits
@@ -82,15 +82,19 @@ class SerialEndpoint:
 
 
 def open_serial_endpoint(url: str, baud: int) -> SerialEndpoint:
-    """Open a serial radio node; EndpointError names a bad or unopenable connection string."""
+    """Open a serial radio node: EndpointAddressError names a malformed connection string,
+    EndpointOpenError one whose port cannot be opened."""
     try:
         spec = parse_serial_url(url)
-        if spec is None:
-            raise SerialOpenError(f"{url!r} is not a serial connection string (fd:N, DEVICE,BAUD or a "
-                                  "pyserial URL such as socket://HOST:PORT)")
+    except SerialOpenError as exc:
+        raise EndpointAddressError(str(exc)) from None
+    if spec is None:
+        raise EndpointAddressError(f"{url!r} is not a serial connection string (fd:N, DEVICE,BAUD or a "
+                                   "pyserial URL such as socket://HOST:PORT)")
+    try:
         return SerialEndpoint(SerialPort(spec, default_baud=baud))
     except SerialOpenError as exc:
-        raise EndpointError(str(exc)) from None
+        raise EndpointOpenError(str(exc)) from None
 
 
 class FrameStream:

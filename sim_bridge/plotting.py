@@ -22,6 +22,8 @@ matplotlib.use("Agg")  # headless; selected before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from flightcore.errors import UsageError  # noqa: E402
+
 TRAJECTORY_FILE = "trajectory.csv"
 INPUTS_FILE = "inputs.csv"
 SUMMARY_FILE = "summary.json"
@@ -38,7 +40,7 @@ DPI = 110
 FIGSIZE_IN = (7.0, 4.5)
 
 
-class RunDirError(ValueError):
+class RunDirError(UsageError):
     """A run directory file is missing or malformed. The message names the file."""
 
 

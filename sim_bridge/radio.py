@@ -26,12 +26,15 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-
-class RadioError(ValueError):
-    """A radio setting or a call on the medium is invalid. The message names the bad value."""
+from flightcore.errors import QuadformationError, UsageError
 
 
-class RadioConfigError(RadioError):
+class RadioError(QuadformationError, ValueError):
+    """A radio setting or a call on the medium is invalid. The message names the bad value.
+    A call the code got wrong is a bug (a traceback at the CLI); a setting is a usage error:"""
+
+
+class RadioConfigError(RadioError, UsageError):
     """A radio setting is unknown or out of range."""
 
 

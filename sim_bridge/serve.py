@@ -12,10 +12,11 @@ is also streamed during the run (flushed every second), so a killed bridge leave
 Signing (``--key FILE`` / ``--passphrase``): the FC links sign what they send and take
 only signed frames (HIL_ACTUATOR_CONTROLS, HEARTBEAT); the hosted radio forwards every
 frame as bytes and uses the key only to authenticate which address is a node's peer.
-Exit status: 0 at the end of the duration, 2 for a bad flag/scenario/value, 1 for a run-time
-failure (a port in use, in lockstep a companion that never said HEARTBEAT, diverged
-states),
-128 + signal number when stopped by SIGINT/SIGTERM (after writing the files).
+Exit status: 0 at the end of the duration, 2 for a bad flag/scenario/value
+(:class:`~flightcore.errors.UsageError`), 1 for a run-time failure (a port in use, in
+lockstep a companion that never said HEARTBEAT, diverged states:
+:class:`~flightcore.errors.RunError`), 128 + signal number when stopped by SIGINT/SIGTERM
+(after writing the files). The errors are mapped to statuses by :func:`mavio.cli.run_command`.
 """
 
 from __future__ import annotations
@@ -28,27 +29,23 @@ import time
 from pathlib import Path
 
 from flightcore import scenario as scen
-from flightcore.errors import FormationError
-from mavio.link import (MAV_COMP_ID_AUTOPILOT1, LinkError, open_link)
-from mavio.signing import Signer, SigningKeyError, fingerprint, resolve_key
+from flightcore.errors import EXIT_OK, RunError, UsageError
+from mavio.argtypes import spin_seconds
+from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
+from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
 from . import hil, output
 from .bridge import Bridge, BridgeOptions
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
-from .radio import RadioConfig, RadioError, RadioMedium
-from .udp import EndpointError, open_udp, parse_udp_url, udp_port_free
+from .radio import RadioConfig, RadioMedium
+from .udp import EndpointError, EndpointOpenError, open_udp, parse_udp_url, udp_port_free
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 DEFAULT_FC_TEMPLATE = "udpin:127.0.0.1:{port}"
 DEFAULT_BASE_PORT = 14600
 DEFAULT_RADIO_BASE_PORT = 14700
 DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
-
-
-class UsageError(ValueError):
-    """A flag value the user can fix; the message names it."""
 
 
 # ------------------------------------------------------------------ flags
@@ -76,7 +73,7 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--startup-timeout", type=float, default=30.0,
                    help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
     p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
-    p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
+    p.add_argument("--spin-wait", type=spin_seconds, default=BridgeOptions.spin_s, metavar="S",
                    help="lockstep: wall seconds to poll for the companions' answers before sleeping "
                         f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
     add_gcs_lockstep_argument(p)
@@ -101,11 +98,9 @@ def add_signing_arguments(p) -> None:
 
 
 def signing_key(args) -> bytes | None:
-    """The key of ``--key`` / ``--passphrase``, None without either; UsageError if unusable."""
-    try:
-        return resolve_key(getattr(args, "key", None), getattr(args, "passphrase", None))
-    except SigningKeyError as exc:
-        raise UsageError(str(exc)) from None
+    """The key of ``--key`` / ``--passphrase``, None without either; SigningKeyError (a
+    UsageError) if unusable."""
+    return resolve_key(getattr(args, "key", None), getattr(args, "passphrase", None))
 
 
 def add_radio_socket_arguments(p) -> None:
@@ -237,10 +232,6 @@ class _Stopper:
         signal.signal(signal.SIGTERM, self)
 
 
-def _err(cmd: str, msg: str) -> None:
-    print(f"sim-bridge {cmd}: error: {msg}", file=sys.stderr, flush=True)
-
-
 def _note(cmd: str):
     def log(msg: str) -> None:
         print(f"sim-bridge {cmd}: {msg}", file=sys.stderr, flush=True)
@@ -252,77 +243,67 @@ def _note(cmd: str):
 def cmd_serve(args) -> int:
     stopper = _Stopper()
     stopper.install()
-    try:
-        if args.vehicles is not None and args.vehicles < 1:
-            raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
-        for flag, v in (("--failsafe-timeout", args.failsafe_timeout), ("--startup-timeout", args.startup_timeout)):
-            if not (v > 0 and math.isfinite(v)):
-                raise UsageError(f"{flag} {v:g} must be a positive number of wall seconds")
-        if not (0.0 <= args.spin_wait <= 0.1):
-            raise UsageError(f"--spin-wait {args.spin_wait:g} must be in [0, 0.1] wall seconds")
-        sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
-        seed = sc.sim.seed
-        if args.gcs_lockstep and not args.lockstep:
-            raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
-        if args.gcs_lockstep and (args.no_radio or args.gcs_url.lower() == "none"):
-            raise UsageError("--gcs-lockstep needs the hosted radio and a ground station (--gcs-url)")
-        opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
-                             failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
-                             spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep)
-        radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
-        if sc.sim.link == "ideal":
-            raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
-                             "the radio (leave sim.link out, or set it to 'radio')")
-        silencing = [f.kind for f in sc.faults if f.kind != "motor-off"]
-        if args.no_radio and silencing:
-            raise UsageError(f"faults of kind {silencing[0]} need the bridge's radio to silence the vehicle; "
-                             "--no-radio leaves the radio outside the bridge")
-        fleet = FleetSim(mission, seed)
-        period_ms = fleet.tick_s * 1000.0
-        if args.lockstep and abs(period_ms - round(period_ms)) > 1e-6:
-            raise UsageError(f"sim.control_rate_hz={sc.sim.control_rate_hz} gives a control period of "
-                             f"{period_ms:g} ms; lockstep stamps states in whole milliseconds "
-                             "(time_boot_ms), so use a rate like 50, 100, 200 or 250 Hz")
-        urls = fc_urls(args.fc_url_template, args.base_port, mission.n)
-        urls.update(hil.link_flags(args.fc_link, mission.n, "--fc-link"))
-        radio_links = hil.radio_link_flags(args.radio_link, mission.n)
-        xbee_cfg = hil.modem_config(args)
-        gcs_url = None if args.no_radio else _gcs(args.gcs_url)
-        for port in (args.base_port, args.radio_base_port):
-            if not (0 < port and port + mission.n < 65536):
-                raise UsageError(f"port base {port} leaves no room for {mission.n} vehicles below 65536")
-        key = signing_key(args)
-        hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
-    except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
-        _err("serve", str(exc))
-        return EXIT_USAGE
+    if args.vehicles is not None and args.vehicles < 1:
+        raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
+    for flag, v in (("--failsafe-timeout", args.failsafe_timeout), ("--startup-timeout", args.startup_timeout)):
+        if not (v > 0 and math.isfinite(v)):
+            raise UsageError(f"{flag} {v:g} must be a positive number of wall seconds")
+    sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
+    seed = sc.sim.seed
+    if args.gcs_lockstep and not args.lockstep:
+        raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+    if args.gcs_lockstep and (args.no_radio or args.gcs_url.lower() == "none"):
+        raise UsageError("--gcs-lockstep needs the hosted radio and a ground station (--gcs-url)")
+    opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
+                         failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
+                         spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep)
+    radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
+    if sc.sim.link == "ideal":
+        raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
+                         "the radio (leave sim.link out, or set it to 'radio')")
+    silencing = [f.kind for f in sc.faults if f.kind != "motor-off"]
+    if args.no_radio and silencing:
+        raise UsageError(f"faults of kind {silencing[0]} need the bridge's radio to silence the vehicle; "
+                         "--no-radio leaves the radio outside the bridge")
+    fleet = FleetSim(mission, seed)
+    period_ms = fleet.tick_s * 1000.0
+    if args.lockstep and abs(period_ms - round(period_ms)) > 1e-6:
+        raise UsageError(f"sim.control_rate_hz={sc.sim.control_rate_hz} gives a control period of "
+                         f"{period_ms:g} ms; lockstep stamps states in whole milliseconds "
+                         "(time_boot_ms), so use a rate like 50, 100, 200 or 250 Hz")
+    urls = fc_urls(args.fc_url_template, args.base_port, mission.n)
+    urls.update(hil.link_flags(args.fc_link, mission.n, "--fc-link"))
+    radio_links = hil.radio_link_flags(args.radio_link, mission.n)
+    xbee_cfg = hil.modem_config(args)
+    gcs_url = None if args.no_radio else _gcs(args.gcs_url)
+    for port in (args.base_port, args.radio_base_port):
+        if not (0 < port and port + mission.n < 65536):
+            raise UsageError(f"port base {port} leaves no room for {mission.n} vehicles below 65536")
+    key = signing_key(args)
+    hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     log = _note("serve")
     out = Path(args.out)
     fleet.warm_up()
     links, hub, stream = {}, None, None
     try:
-        try:
-            for i, url in urls.items():
-                if url.startswith(("udpin:", "udp:")):
-                    _, host, port = parse_udp_url(url)
-                    if not udp_port_free(host, port):
-                        raise EndpointError(f"FC link of vehicle {i}: UDP {host}:{port} is in use "
+        for i, url in urls.items():
+            if url.startswith(("udpin:", "udp:")):
+                _, host, port = parse_udp_url(url)
+                if not udp_port_free(host, port):
+                    raise EndpointOpenError(f"FC link of vehicle {i}: UDP {host}:{port} is in use "
                                             "(another bridge? pick another --base-port)")
-                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
-                                     signer=Signer(key, unsigned_ok=()) if key is not None else None)
-                stamped = links[i].enable_rx_timestamps()  # real-time deadlines: the kernel's arrival times
-                if not stamped and not args.lockstep and i == 1:
-                    log("note: no kernel receive times on the FC links; real-time deadlines include "
-                        "the bridge's own reading delay")
-            if radio_cfg is not None:
-                hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
-                                     args.radio_host, args.radio_base_port,
-                                     gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log)
-                if radio_links:  # serial radio nodes behind emulated XBee modems
-                    hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, seed)
-        except (EndpointError, LinkError) as exc:
-            _err("serve", str(exc))
-            return EXIT_FAIL
+            links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
+                                 signer=Signer(key, unsigned_ok=()) if key is not None else None)
+            stamped = links[i].enable_rx_timestamps()  # real-time deadlines: the kernel's arrival times
+            if not stamped and not args.lockstep and i == 1:
+                log("note: no kernel receive times on the FC links; real-time deadlines include "
+                    "the bridge's own reading delay")
+        if radio_cfg is not None:
+            hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
+                                 args.radio_host, args.radio_base_port,
+                                 gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log)
+            if radio_links:  # serial radio nodes behind emulated XBee modems
+                hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, seed)
         bridge = Bridge(fleet, links, hub, opts, log=log)
         stream = bridge.sample_sink = output.TrajectoryStream(out / "trajectory.csv",
                                                               on_error=lambda text: log(f"warning: {text}"))
@@ -343,8 +324,7 @@ def cmd_serve(args) -> int:
             where = (f"no HEARTBEAT from companion(s) {', '.join(map(str, missing))} within "
                      f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)}")
             if opts.lockstep:
-                _err("serve", f"{where}; is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
-                return EXIT_FAIL
+                raise RunError(f"{where}; is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
             log(f"{where}; starting the clock anyway: those vehicles fly the failsafe until they answer")
         reason = bridge.run() if bridge.stop_signal is None else "signal"
         bridge.announce_end()  # the companions take what follows for the end, not a lost autopilot
@@ -352,15 +332,13 @@ def cmd_serve(args) -> int:
         try:
             summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
         except OSError as exc:
-            _err("serve", f"could not write the run files to {out}: {exc.strerror or exc} "
-                          f"(trajectory.csv as streamed during the run is kept)")
-            return EXIT_FAIL
+            raise RunError(f"could not write the run files to {out}: {exc.strerror or exc} "
+                           f"(trajectory.csv as streamed during the run is kept)") from exc
         _print_summary(sc, mission, bridge, summ, mode, out)
         if reason == "signal":
             return 128 + (bridge.stop_signal or signal.SIGTERM)
         if not summ["finite"]:
-            _err("serve", "the simulation diverged (non-finite states)")
-            return EXIT_FAIL
+            raise RunError("the simulation diverged (non-finite states)")
         return EXIT_OK
     finally:
         if stream is not None:
@@ -410,33 +388,24 @@ def parse_nodes(text: str) -> list[int]:
 def cmd_radio(args) -> int:
     stopper = _Stopper()
     stopper.install()
-    try:
-        nodes = parse_nodes(args.nodes)
-        sc = load_scenario(args.scenario, args.set)
-        cfg = RadioConfig.from_dict(sc.radio)
-        gcs_url = _gcs(args.gcs_url)
-        if args.duration is not None and not args.duration > 0:
-            raise UsageError(f"--duration {args.duration} must be positive")
-        key = signing_key(args)
-        radio_links = hil.radio_links_for_nodes(args.radio_link, nodes)
-        xbee_cfg = hil.modem_config(args)
-    except (FormationError, RadioError, UsageError, EndpointError, ValueError) as exc:
-        _err("radio", str(exc))
-        return EXIT_USAGE
-    try:
-        hub = open_radio_hub([n for n in nodes if n not in radio_links], args.radio_host, args.radio_base_port, gcs_url, cfg, args.seed,
-                             Path(args.out) / "radio.tlog" if args.out else None, key=key,
-                             log=_note("radio"))
-    except EndpointError as exc:
-        _err("radio", str(exc))
-        return EXIT_FAIL
+    nodes = parse_nodes(args.nodes)
+    sc = load_scenario(args.scenario, args.set)
+    cfg = RadioConfig.from_dict(sc.radio)
+    gcs_url = _gcs(args.gcs_url)
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration {args.duration} must be positive")
+    key = signing_key(args)
+    radio_links = hil.radio_links_for_nodes(args.radio_link, nodes)
+    xbee_cfg = hil.modem_config(args)
+    hub = open_radio_hub([n for n in nodes if n not in radio_links], args.radio_host, args.radio_base_port,
+                         gcs_url, cfg, args.seed, Path(args.out) / "radio.tlog" if args.out else None, key=key,
+                         log=_note("radio"))
     if radio_links:  # serial nodes behind emulated XBee modems, on the wall clock
         try:
             hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, args.seed)
-        except EndpointError as exc:
+        except EndpointError:
             hub.close()
-            _err("radio", str(exc))
-            return EXIT_FAIL
+            raise
     where = {n: radio_links.get(n, f"udpin:{args.radio_host}:{args.radio_base_port + n}") for n in nodes}
     print(f"sim-bridge radio: nodes {', '.join(f'{n}@{where[n]}' for n in nodes)}"
           f"; ground station {gcs_url}", flush=True)

@@ -1,7 +1,8 @@
 """``sim-bridge sweep`` and ``sim-bridge plot`` of a sweep directory (docs/sweeps.md).
 
-Exit status: 0 on success, 2 for a bad spec or flag (the message names the key), 1 when
-the sweep could not run (scheduler unreachable, a run failed, timeout).
+Exit status: 0 on success, 2 for a bad spec or flag (the message names the key:
+``SpecError``), 1 when the sweep could not run (scheduler unreachable, a run failed,
+timeout: ``SweepRunError``); :func:`mavio.cli.run_command` maps them.
 """
 
 from __future__ import annotations
@@ -11,36 +12,26 @@ import sys
 import time
 from pathlib import Path
 
-EXIT_USAGE = 2
-
 
 def cmd_sweep(args) -> int:
     from . import sweep, sweep_exec, sweep_io
 
     t0 = time.perf_counter()
-    try:
-        if args.workers is not None and args.workers < 0:
-            raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
-        if args.workers is not None and args.scheduler:
-            raise sweep.SpecError("--workers and --scheduler exclude each other")
-        for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
-            if not v > 0:
-                raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
-        spec = sweep.load_spec(args.spec)
-        # tasks per worker: the local count, or a guess for a cluster of unknown size
-        plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))
-    except sweep.SpecError as exc:
-        print(f"sim-bridge sweep: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    if args.workers is not None and args.workers < 0:
+        raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
+    if args.workers is not None and args.scheduler:
+        raise sweep.SpecError("--workers and --scheduler exclude each other")
+    for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
+        if not v > 0:
+            raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
+    spec = sweep.load_spec(args.spec)
+    # tasks per worker: the local count, or a guess for a cluster of unknown size
+    plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))
     print(f"sweep: {len(plan.rows)} runs ({len(plan.points)} grid points x {len(spec.seeds)} seeds) "
           f"in {len(plan.groups)} group(s), {len(plan.tasks)} task(s); every point checked in "
           f"{plan.validate_s:.2f} s", file=sys.stderr, flush=True)
-    try:
-        metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
-                                           timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
-    except sweep_exec.SweepRunError as exc:
-        print(f"sim-bridge sweep: error: {exc}", file=sys.stderr)
-        return 1
+    metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
+                                       timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
     info["timing"]["total_s"] = time.perf_counter() - t0
     sweep_io.write_sweep(Path(args.out), plan, metrics, info, str(args.spec))
     bad = sum(1 for m in metrics if not m.get("finite", True))
@@ -51,14 +42,9 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_plot_sweep(args) -> int:
-    from . import plotting, sweep_plot
+    from . import sweep_plot
 
-    try:
-        paths = sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None)
-    except plotting.RunDirError as exc:
-        print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    for p in paths:
+    for p in sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None):
         print(p)
     return 0
 

@@ -20,12 +20,14 @@ import os
 import sys
 import time
 
+from flightcore.errors import RunError
+
 from . import sweep
 
 CLOSE_TIMEOUT_S = 10.0
 
 
-class SweepRunError(RuntimeError):
+class SweepRunError(RunError):
     """The sweep could not run (scheduler unreachable, a run failed, timeout). Exit 1."""
 
 

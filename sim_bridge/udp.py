@@ -14,6 +14,8 @@ import errno
 import socket
 from dataclasses import dataclass, field
 
+from flightcore.errors import QuadformationError, RunError, UsageError
+
 MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD
 MAVLINK2_IFLAG_SIGNED = 0x01
@@ -21,21 +23,29 @@ UDP_MAX_DATAGRAM = 65535
 RECEIVE_BUFFER_BYTES = 1 << 20
 
 
-class EndpointError(ValueError):
-    """A connection string is malformed or its port cannot be bound; the message names it."""
+class EndpointError(QuadformationError):
+    """An endpoint cannot be opened; the message names it. Raised as one of:"""
+
+
+class EndpointAddressError(EndpointError, UsageError):
+    """A connection string or serial link is malformed, or names no address here (usage)."""
+
+
+class EndpointOpenError(EndpointError, RunError):
+    """A well-formed endpoint cannot be opened now: its port is in use, its device absent (run)."""
 
 
 def parse_udp_url(url: str) -> tuple[str, str, int]:
     """``'udpin:127.0.0.1:14700'`` -> ``('in', '127.0.0.1', 14700)``; ``udp:`` means ``udpin:``."""
     parts = url.split(":") if isinstance(url, str) else []
     if len(parts) != 3 or parts[0] not in ("udp", "udpin", "udpout"):
-        raise EndpointError(f"connection string {url!r} must look like udpin:HOST:PORT or udpout:HOST:PORT")
+        raise EndpointAddressError(f"connection string {url!r} must look like udpin:HOST:PORT or udpout:HOST:PORT")
     try:
         port = int(parts[2])
     except ValueError:
-        raise EndpointError(f"connection string {url!r}: port {parts[2]!r} is not a number") from None
+        raise EndpointAddressError(f"connection string {url!r}: port {parts[2]!r} is not a number") from None
     if not 0 < port < 65536:
-        raise EndpointError(f"connection string {url!r}: port {port} must be in 1..65535")
+        raise EndpointAddressError(f"connection string {url!r}: port {port} must be in 1..65535")
     return ("out" if parts[0] == "udpout" else "in"), parts[1], port
 
 
@@ -55,15 +65,6 @@ class UdpEndpoint:
 
     def fileno(self) -> int:
         return self.sock.fileno()
-
-    def recv_all(self, limit: int = 1000) -> list[bytes]:
-        """Every datagram waiting (non-blocking), at most ``limit``; learns the peer of udpin
-        from every datagram (see :meth:`recv_from_all` to choose)."""
-        out = []
-        for data, addr in self.recv_from_all(limit):
-            self.learn(addr)
-            out.append(data)
-        return out
 
     def recv_from_all(self, limit: int = 1000) -> list[tuple[bytes, tuple]]:
         """Every datagram waiting (non-blocking), at most ``limit``, with its sender; learns
@@ -116,7 +117,9 @@ def open_udp(url: str) -> UdpEndpoint:
             sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
     except OSError as exc:
         sock.close()
-        raise EndpointError(f"cannot open {url!r}: {exc.strerror or exc}") from exc
+        bad_address = isinstance(exc, socket.gaierror) or exc.errno == errno.EADDRNOTAVAIL
+        raise (EndpointAddressError if bad_address else EndpointOpenError)(
+            f"cannot open {url!r}: {exc.strerror or exc}") from exc
     sock.setblocking(False)
     try:  # room for a burst of hostile datagrams next to the genuine ones (capped by rmem_max)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
@@ -170,9 +173,9 @@ def udp_port_free(host: str, port: int) -> bool:
 
 
 def pick_port_block(host: str, base: int, offsets, step: int = 20, tries: int = 200,
-                    avoid: set[int] = frozenset()) -> int:
+                    avoid: frozenset[int] | set[int] = frozenset()) -> int:
     """The first base' = base + m*step (m = 0, 1, ...) with every base' + offset free and not
-    in ``avoid``. Raises EndpointError after ``tries`` blocks."""
+    in ``avoid``. Raises EndpointOpenError after ``tries`` blocks."""
     offsets = list(offsets)
     step = max(step, max(offsets) - min(offsets) + 1)
     for m in range(tries):
@@ -182,4 +185,4 @@ def pick_port_block(host: str, base: int, offsets, step: int = 20, tries: int = 
             break
         if not set(ports) & set(avoid) and all(udp_port_free(host, p) for p in ports):
             return b
-    raise EndpointError(f"no free block of UDP ports near {base} on {host} for offsets {offsets}")
+    raise EndpointOpenError(f"no free block of UDP ports near {base} on {host} for offsets {offsets}")

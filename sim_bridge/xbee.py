@@ -40,10 +40,12 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Mapping
 
+from flightcore.errors import UsageError
+
 EPS = 1e-9  # s: times this close count as equal
 
 
-class XBeeConfigError(ValueError):
+class XBeeConfigError(UsageError):
     """An XBee setting is unknown or out of range; the message names it."""
 
 

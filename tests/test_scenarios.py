@@ -1,7 +1,6 @@
 """Scenarios: schema, overrides, and convergence of every built-in (the paper's checkpoints)."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightcore.errors import UsageError
 from mavio.link import GCS_SYSID
 from mavio.tlog import read_tlog
 
@@ -24,7 +25,7 @@ STICK_TIMEOUT_S = 1.0  # the companion's companion.stick_timeout_s default
 DEFAULT_STICK_RATE_RADPS = 0.5
 
 
-class ProfileError(ValueError):
+class ProfileError(UsageError):
     """A profile file or value is unusable; the message names it."""
 
 

@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flightcore.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE
 from mavio.link import GCS_SYSID, RADIO_SYSID, LinkError, open_link
 from mavio.tlog import TlogWriter
 
@@ -52,7 +53,6 @@ from .analysis import TOLERANCE_RAD, analyse, pair_headings
 from .figure import plot_yaw
 from .profile import Profile
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 SCENARIO = "yaw-experiment"
 RESEND_AFTER_S = 2.5  # simulated seconds without the leader's 1 Hz echo before a resend (one may be lost)
 ECHO_TOL_RAD = 1e-3

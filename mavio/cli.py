@@ -1,0 +1,46 @@
+"""What the command-line programs (``sim-bridge``, ``companion``, ``groundstation``) share:
+the argparse parser and the edge that maps the error taxonomy to exit statuses.
+
+:func:`run_command` calls a command and turns a :class:`~flightcore.errors.UsageError`
+into one line ``PROG: error: MESSAGE`` and exit 2, a :class:`~flightcore.errors.RunError`
+into the same line and exit 1 (flightcore/errors.py lists both families). Nothing else is
+caught: an internal error exits 1 with its traceback, so a bug never passes for a usage
+error. :class:`Parser` is argparse's parser with its own format and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, NoReturn, TypeVar
+
+from flightcore.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, QuadformationError, exit_status
+
+__all__ = ["EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "Parser", "error_line", "run_command"]
+
+T = TypeVar("T")
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse's parser; a bad flag exits 2 with argparse's usage line and message."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def error_line(prog: str, message: object) -> None:
+    """``PROG: error: MESSAGE`` on stderr, flushed (a parent process may be reading it)."""
+    print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
+
+
+def run_command(prog: str, command: Callable[..., int], *args) -> int:
+    """``command(*args)``; our usage errors exit 2 and run failures 1, with one line each."""
+    try:
+        return command(*args)
+    except QuadformationError as exc:
+        status = exit_status(exc)
+        if status is None:  # neither kind: a bug in how the error was declared
+            raise
+        error_line(prog, exc)
+        return status
