@@ -137,14 +137,18 @@ def main() -> None:
         return sweep_timings(args.sweep, args.repeats) if args.sweep else None
     sims, e2e, inside, steps = interleaved(args.n, args.duration, args.repeats_e2e)
     ms, me, mi = statistics.median(sims), statistics.median(e2e), statistics.median(inside)
-    print(f"{args.n:,} vehicles, {args.duration:g} s at 1 kHz ({steps:,} vehicle-steps), {args.repeats_e2e} interleaved runs:")
-    print(f"  simulate() warm:     median {ms:.3f} s  ({steps / ms / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in sims)}")
+    print(f"{args.n:,} vehicles, {args.duration:g} s at 1 kHz ({steps:,} vehicle-steps), "
+          f"{args.repeats_e2e} interleaved runs:")
+    print(f"  simulate() warm:     median {ms:.3f} s  ({steps / ms / 1e6:.2f} M vehicle-steps/s)  "
+          f"runs {', '.join(f'{x:.2f}' for x in sims)}")
     print(f"  simulate() in the command (cold: loads the compiled kernel): median {mi:.3f} s "
           f"({steps / mi / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in inside)}")
-    print(f"  sim-bridge batch:    median {me:.3f} s  ({steps / me / 1e6:.2f} M vehicle-steps/s)  runs {', '.join(f'{x:.2f}' for x in e2e)}")
+    print(f"  sim-bridge batch:    median {me:.3f} s  ({steps / me / 1e6:.2f} M vehicle-steps/s)  "
+          f"runs {', '.join(f'{x:.2f}' for x in e2e)}")
     ratios = [s / e for s, e in zip(sims, e2e)]
     print(f"  end to end / warm simulate() rate: {ms / me:.1%} of medians; per pair median "
-          f"{statistics.median(ratios):.1%}; overhead median {statistics.median(e - s for s, e in zip(sims, e2e)):.3f} s")
+          f"{statistics.median(ratios):.1%}; overhead median "
+          f"{statistics.median(e - s for s, e in zip(sims, e2e)):.3f} s")
     own = [i / e for i, e in zip(inside, e2e)]
     print(f"  end to end / the command's own simulate() rate: per run median {statistics.median(own):.1%}; "
           f"time outside simulate() median {statistics.median(e - i for i, e in zip(inside, e2e)):.3f} s")

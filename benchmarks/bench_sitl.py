@@ -94,7 +94,8 @@ def bench_speed(tmp: Path, repeats: int = 5) -> None:
 
 def bench_loss(tmp: Path) -> None:
     print("\n### Formation against radio loss (paper-cyclic, lockstep, 10 Hz broadcasts)\n")
-    print("| loss model | mean loss | dist. error @60 s | @120 s | max during 2nd leg | settling after t=60 s (0.05 m) |")
+    print("| loss model | mean loss | dist. error @60 s | @120 s | max during 2nd leg "
+          "| settling after t=60 s (0.05 m) |")
     print("|---|---:|---:|---:|---:|---:|")
     for model in ("independent", "bursty"):
         for loss in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5):
@@ -113,7 +114,8 @@ def bench_loss(tmp: Path) -> None:
                 args += ["--set", s_]
             summ = up(args, out)
             f = formation_figures(out, summ)
-            print(f"| {model} | {loss:.0%} | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m | {f['settle2']:.1f} s |")
+            print(f"| {model} | {loss:.0%} | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m "
+                  f"| {f['settle2']:.1f} s |")
 
 
 def bench_rate(tmp: Path) -> None:
@@ -159,7 +161,8 @@ def bench_deadline(tmp: Path, sizes=(3, 5, 10, 15, 20), repeats: int = 3) -> Non
 
 def bench_channel(tmp: Path) -> None:
     print("\n### Measured channel saturation (lockstep, 20 s, no loss configured)\n")
-    print("| vehicles | broadcast rate | frames offered | delivered / (sent x receivers) | dropped: CSMA failure | dropped: queue full |")
+    print("| vehicles | broadcast rate | frames offered | delivered / (sent x receivers) | dropped: CSMA failure "
+          "| dropped: queue full |")
     print("|---:|---:|---:|---:|---:|---:|")
     for rate in (10, 20):
         for n in (3, 6, 9, 12, 15):

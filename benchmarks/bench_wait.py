@@ -115,7 +115,8 @@ def gaps(seconds: float = 10.0, threshold: float = 0.002) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="bench_wait.py", description=__doc__.split("\n\n")[0],
-                                 epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+                                 epilog=__doc__.split("\n\n", 1)[1],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("which", nargs="*", metavar="BENCH", help="pingpong, jitter, gaps (default: all three)")
     which = ap.parse_args(argv).which or ["pingpong", "jitter", "gaps"]
     for w in which:

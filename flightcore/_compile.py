@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+from typing import Any
 
 _ROOT = Path(__file__).resolve().parent.parent
 # every module with compiled code (a test checks the list against the tree)
@@ -36,6 +37,7 @@ def _cache_dir() -> str:
     return str(base / "quadformation" / "numba" / h.hexdigest()[:16])
 
 
+_numba: Any
 try:  # numba is a declared dependency, but the maths must not depend on it
     if os.environ.get("QUADFORMATION_NO_JIT"):
         raise ImportError
@@ -72,10 +74,7 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
     return wrap(fn)
 
 
-if _numba is not None:
-    prange = _numba.prange
-else:  # pragma: no cover
-    prange = range
+prange: Any = _numba.prange if _numba is not None else range
 
 
 class threads:

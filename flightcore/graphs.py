@@ -56,10 +56,6 @@ class Graph:
             a[i, j] = 1.0
         return a
 
-    def in_degree(self) -> np.ndarray:
-        e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
-        return np.bincount(e[:, 0], minlength=self.n).astype(float)
-
     def neighbours(self, i: int) -> list[int]:
         return sorted(j for (a, j) in self.edges if a == i)
 
@@ -91,7 +87,7 @@ class Graph:
             w = w / deg[e[:, 0]]
         return indptr, e[:, 1].copy(), w
 
-    def reaches_all_from(self, root: int) -> list[int]:
+    def unreached_from(self, root: int) -> list[int]:
         """Vehicles that information from ``root`` never reaches (empty when all are reached)."""
         e = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
         order = np.argsort(e[:, 1], kind="stable")  # group listeners i by the vehicle j they hear
@@ -161,9 +157,6 @@ class StabilityReport:
     settling_time_s: float
     unreached: tuple[int, ...]
     reason: str
-
-    def describe(self) -> str:
-        return self.reason
 
 
 def mode_polynomial_roots(lam: complex) -> np.ndarray:
@@ -252,12 +245,12 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
 
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
                      cm_gain_k: float = 1.5, margin: float = 1e-6) -> StabilityReport:
-    """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES).
+    """Stability of the horizontal formation modes in the linear zone (docs/reproduction.md).
 
     Up to ``DENSE_LIMIT`` vehicles (and for custom graphs up to 4x that) the eigenvalues
     of L_w + k b 1^T are computed numerically; larger named topologies use closed forms.
     """
-    unreached = tuple(graph.reaches_all_from(leader))
+    unreached = tuple(graph.unreached_from(leader))
     eig = _named_spectrum(graph, gain, normalise, cm_gain_k) if graph.n > DENSE_LIMIT else None
     if eig is None:
         if graph.n > 4 * DENSE_LIMIT:

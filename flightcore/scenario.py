@@ -336,7 +336,8 @@ def _read_toml(text: str, origin: str) -> dict:
 
 def _raw_builtin(name: str) -> dict:
     if name not in builtin_names():
-        raise ConfigError(f"scenario {name!r} is neither a file nor a built-in; built-ins: {', '.join(builtin_names())}")
+        raise ConfigError(f"scenario {name!r} is neither a file nor a built-in; "
+                          f"built-ins: {', '.join(builtin_names())}")
     text = (resources.files("flightcore") / BUILTIN_DIR / f"{name}.toml").read_text()
     return _read_toml(text, f"built-in scenario {name}")
 
@@ -536,6 +537,7 @@ def resolve(sc: Scenario) -> Mission:
         k = min(n, len(sc.vehicles.initial_yaw))
         yaw[:k] = sc.vehicles.initial_yaw[:k]
         states[:, 5] = yaw
-    sched = _schedule(sc.reference, f.altitude, sc.duration)
+    ref_t, ref_x, ref_y, ref_z, ref_yaw = _schedule(sc.reference, f.altitude, sc.duration)
     scale = graphs.leader_scale(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus)
-    return Mission(sc, n, leader, graph, rep, slots, states, *sched, law=law, lead_scale=scale)
+    return Mission(sc, n, leader, graph, rep, slots, states, ref_t, ref_x, ref_y, ref_z, ref_yaw,
+                   law=law, lead_scale=scale)

@@ -105,7 +105,8 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(f"formation.offsets[{k}]={o!r} needs integer i, j and numbers dx, dy") from exc
         if not (0 <= i < n and 0 <= j < n) or i == j:
-            raise ConfigError(f"formation.offsets[{k}] pairs vehicles {i + 1} and {j + 1}; both must be distinct in 1..{n}")
+            raise ConfigError(f"formation.offsets[{k}] pairs vehicles {i + 1} and {j + 1}; "
+                              f"both must be distinct in 1..{n}")
         if not np.all(np.isfinite(d)):
             raise ConfigError(f"formation.offsets[{k}] has a non-finite offset {d.tolist()}")
         adj[i].append((j, -d))  # p_j = p_i - d
@@ -113,7 +114,7 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
         edges.append((i, j, d))
     # spanning tree by BFS from vehicle 1
     pos = {0: np.zeros(2)}
-    parent = {0: None}
+    parent: dict[int, int | None] = {0: None}
     queue = deque([0])
     while queue:
         v = queue.popleft()
@@ -142,7 +143,8 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
             names = " -> ".join(str(v + 1) for v in cycle + [cycle[0]])
             raise InconsistentFormation(
                 f"formation.offsets are inconsistent around the cycle {names}: offsets along it "
-                f"sum to ({resid[0] + 0.0:+.4f}, {resid[1] + 0.0:+.4f}) m (residual {np.linalg.norm(resid):.4f} m) instead of zero (offset {i + 1}-{j + 1} "
+                f"sum to ({resid[0] + 0.0:+.4f}, {resid[1] + 0.0:+.4f}) m (residual {np.linalg.norm(resid):.4f} m) "
+                f"instead of zero (offset {i + 1}-{j + 1} "
                 f"disagrees with the others); no positions satisfy them")
     xy = np.array([pos[k] for k in range(n)])
     return _centred(xy)

@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=False, help="--sitl in lockstep")
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="--sitl in real time (default)")
-    ap.add_argument("--duration", type=_positive("seconds"), metavar="S", help="--sitl: simulated seconds (default: until quit)")
+    ap.add_argument("--duration", type=_positive("seconds"), metavar="S",
+                    help="--sitl: simulated seconds (default: until quit)")
     ap.add_argument("--out", metavar="DIR", help="--sitl: run directory (default runs/gcs-<time>-sitl)")
     ap.add_argument("--tlog", metavar="PATH", help="record everything to PATH (default runs/gcs-<time>.tlog)")
     sig = ap.add_mutually_exclusive_group()
@@ -62,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "--sitl default: a fresh key in the run directory")
     sig.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
     sig.add_argument("--no-signing", action="store_true", help="--sitl: run the stack without signing")
-    ap.add_argument("--stale", type=_positive("seconds"), default=2.0, metavar="S", help="age at which a vehicle turns red (2)")
+    ap.add_argument("--stale", type=_positive("seconds"), default=2.0, metavar="S",
+                    help="age at which a vehicle turns red (2)")
     ap.add_argument("--sim-command", metavar="CMD", help=argparse.SUPPRESS)  # tests: a fake `sim-bridge up`
     ap.add_argument("--headless", action="store_true", help=argparse.SUPPRESS)  # tests: no terminal
     ap.add_argument("--exit-after", type=_positive("seconds"), help=argparse.SUPPRESS)  # tests: quit after S
@@ -74,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
     r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE",
                    help="scenario of the logged fleet (default: the one the run was flown with when the tlog "
-                        f"is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; else {DEFAULT_SCENARIO})")
+                        "is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; "
+                        f"else {DEFAULT_SCENARIO})")
     r.add_argument("--headless", dest="replay_headless", action="store_true", help=argparse.SUPPRESS)
 
     e = sub.add_parser("experiment", help="headless experiments (yaw: the paper's Fig. 13)")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from . import commands
 from .fleet import FleetModel
@@ -42,7 +43,7 @@ COMMAND_ATTEMPTS = 3
 
 @dataclass
 class PendingCommand:
-    msg: object
+    msg: Any  # a pymavlink COMMAND_LONG
     sent_s: float
     attempts: int = 1
 

@@ -210,10 +210,10 @@ class FleetModel:
         vs = [v for v in self.sorted_vehicles() if v.position is not None]
         if len(vs) < 1:
             return math.nan, math.nan
-        pos = np.array([v.position[:2] for v in vs])
-        with_t = [v for v in vs if v.target is not None]
-        if len(with_t) == len(vs):
-            slots = np.array([v.target[:2] for v in vs])
+        pos = np.array([v.position[:2] for v in vs if v.position is not None])
+        targets = [v.target[:2] for v in vs if v.target is not None]
+        if len(targets) == len(vs):
+            slots = np.array(targets)
             cm_err = float(np.hypot(*(pos.mean(axis=0) - slots.mean(axis=0))))
         elif self.slots_xy is not None and all(v.sysid <= len(self.slots_xy) for v in vs):
             slots = self.slots_xy[[v.sysid - 1 for v in vs]]
@@ -367,6 +367,16 @@ class FleetModel:
                 req.status = "refused"
                 req.reason = req.reason or f"{name} echoed {req.echo:g}, not {req.value:g}"
 
+    def _on_named_value_int(self, v, m, t_s):
+        """Drop counters the companion reports at 1 Hz (running totals); log an increase."""
+        name = m.name.decode("ascii", "replace") if isinstance(m.name, (bytes, bytearray)) else str(m.name)
+        name = name.rstrip("\x00")
+        old = v.counters.get(name)
+        v.counters[name] = int(m.value)
+        if old is not None and m.value > old and name in ("SIG_DROP", "BAD_FRM", "VAL_DROP"):
+            self.log(t_s, f"vehicle {v.sysid} dropped {m.value - old} more frame(s)/value(s): {name} = {m.value}",
+                     v.sysid, "counters", mav.MAV_SEVERITY_WARNING)
+
 
 def _state_name(state: int) -> str:
     e = mav.enums["MAV_STATE"].get(state)
@@ -385,18 +395,6 @@ def _describe_sent(m) -> str:
     return kind
 
 
-def _on_named_value_int(self, v, m, t_s):
-    """Drop counters the companion reports at 1 Hz (running totals); log an increase."""
-    name = m.name.decode("ascii", "replace") if isinstance(m.name, (bytes, bytearray)) else str(m.name)
-    name = name.rstrip("\x00")
-    old = v.counters.get(name)
-    v.counters[name] = int(m.value)
-    if old is not None and m.value > old and name in ("SIG_DROP", "BAD_FRM", "VAL_DROP"):
-        self.log(t_s, f"vehicle {v.sysid} dropped {m.value - old} more frame(s)/value(s): {name} = {m.value}",
-                 v.sysid, "counters", mav.MAV_SEVERITY_WARNING)
-
-
-FleetModel._on_named_value_int = _on_named_value_int
 
 _HANDLERS = {
     "HEARTBEAT": FleetModel._on_heartbeat,

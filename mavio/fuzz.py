@@ -34,7 +34,7 @@ class Fuzzer:
         self.weights = [float((weights or {}).get(k, 1.0 if weights is None else 0.0)) for k in self.kinds]
         self.oversize_bytes = int(oversize_bytes)
         self.last_kind = None
-        self._mavs = {}
+        self._mavs: dict = {}
         self._wrong = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
         self._wrong.signing.secret_key = wrong_key or bytes(range(100, 132))
         self._wrong.signing.sign_outgoing = True
@@ -99,10 +99,10 @@ class Fuzzer:
             f = self.frame()
             return f[:rng.randrange(1, len(f))]
         if kind == "bad_crc":
-            f = bytearray(self.frame())
-            i = rng.randrange(10, len(f))
-            f[i] ^= 1 << rng.randrange(8)
-            return bytes(f)
+            buf = bytearray(self.frame())
+            i = rng.randrange(10, len(buf))
+            buf[i] ^= 1 << rng.randrange(8)
+            return bytes(buf)
         if kind == "unknown_id":
             payload = rng.randbytes(rng.randrange(1, 60))
             msgid = rng.choice((13000, 60000, 2**24 - 1, rng.randrange(2**24)))
@@ -110,13 +110,13 @@ class Fuzzer:
                               191, msgid & 0xFFFF, msgid >> 16)
             return hdr + payload + bytes((rng.randrange(256), rng.randrange(256)))
         if kind == "bad_flags":
-            f = bytearray(self.frame())
-            f[2] |= 1 << rng.randrange(1, 8)
-            return bytes(f)
+            buf = bytearray(self.frame())
+            buf[2] |= 1 << rng.randrange(1, 8)
+            return bytes(buf)
         if kind == "bad_length":
-            f = bytearray(self.frame())
-            f[1] = (f[1] + rng.randrange(1, 200)) % 256
-            return bytes(f)
+            buf = bytearray(self.frame())
+            buf[1] = (buf[1] + rng.randrange(1, 200)) % 256
+            return bytes(buf)
         if kind == "garbage_mix":
             parts = []
             for _ in range(rng.randrange(2, 8)):

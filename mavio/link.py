@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from flightcore.errors import QuadformationError, RunError, UsageError  # noqa: E402
 
 from . import guard  # noqa: E402
+from .signing import Signer  # noqa: E402
 from . import serialport  # noqa: E402
 
 MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -96,7 +97,7 @@ class Link:
         self.counters = LinkCounters()
         self.whole_datagrams = bool(whole_datagrams) and isinstance(conn, mavutil.mavudp)
         self._queue: deque = deque()
-        self.signer = None  # mavio.signing.Signer once enable_signing() is called
+        self.signer: Signer | None = None  # set by enable_signing()
         self._from = None  # sender of the datagram being parsed (udpin)
         self._rx_stamps = False  # enable_rx_timestamps(): recvmsg with SO_TIMESTAMPNS
         self._rx_time: float | None = None  # kernel receive time of the datagram being parsed
@@ -221,7 +222,7 @@ class Link:
         conn = self.conn
         peers = getattr(self, "_peers", None)
         if peers is None:
-            peers = self._peers = OrderedDict()
+            peers = self._peers = OrderedDict[tuple, bool]()
         elif next(reversed(peers), None) == addr:
             # the newest peer again: nothing to reorder. Only its liveness is refreshed, which
             # matters only with a pymavlink udp_timeout (open_link leaves it at 0: no expiry)

@@ -31,7 +31,7 @@ import re
 import select
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -185,12 +185,13 @@ class _PyserialIO:
 
 def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
     """Open the port ``spec`` names; returns an I/O object (read/write/fileno/waiting/close)."""
-    if spec.kind == "fd":
+    fd = spec.fd
+    if fd is not None:
         try:
-            os.fstat(spec.fd)
+            os.fstat(fd)
         except OSError as exc:
-            raise SerialOpenError(f"{spec.url!r}: descriptor {spec.fd} is not open ({exc.strerror})") from None
-        return _FdIO(spec.fd, close_fd=True)
+            raise SerialOpenError(f"{spec.url!r}: descriptor {fd} is not open ({exc.strerror})") from None
+        return _FdIO(fd, close_fd=True)
     baud = spec.baud or default_baud
     try:
         # write_timeout=0 is pyserial's non-blocking write for sockets; loop:// and rfc2217://
@@ -222,7 +223,7 @@ class SerialPort:
         self._pending = bytearray()
         self._quiet_r, self._quiet_w = os.pipe()  # nobody writes: select never fires on it
         self._fd = os.dup(self._quiet_r)
-        self._io = None
+        self._io: Any = None  # the open port's I/O object (open_io), None while the port is down
         self._kept = None  # fd: kind, while down
         self._down_since: float | None = None  # wall time the link went down (None: up)
         self._retry_at = 0.0

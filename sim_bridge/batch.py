@@ -39,6 +39,7 @@ from flightcore.errors import ConfigError
 from flightcore.scenario import Mission
 
 from . import channel, dynamics, kernel
+from .radio import RadioConfig
 
 DENSE_WATCH = 64  # fleets up to this size: every vehicle tracks every other one
 PARALLEL_MIN_VEHICLES = 256  # below this (runs x vehicles) the kernel runs on one thread
@@ -136,7 +137,7 @@ def watch_lists(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[np.ndar
     n, leader = mission.n, mission.leader
     if n <= dense_max:
         ids = np.array([j for i in range(n) for j in range(n) if j != i], dtype=np.int64)
-        return np.arange(0, n * (n - 1) + 1, max(n - 1, 1), dtype=np.int64)[:n + 1], ids
+        return np.arange(n + 1, dtype=np.int64) * (n - 1), ids  # a lone vehicle: [0, 0]
     indptr, indices, _ = mission.csr()
     deg = np.diff(indptr)
     src = np.repeat(np.arange(n, dtype=np.int64), deg)
@@ -193,7 +194,7 @@ def structure_key(mission: Mission) -> tuple:
 @dataclass(frozen=True)
 class _RunRadio:
     rp: np.ndarray  # (RP_LEN,)
-    cfg: object  # RadioConfig
+    cfg: RadioConfig
     budget: float
 
 

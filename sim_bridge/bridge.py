@@ -328,7 +328,7 @@ class Bridge:
                     self._declare_lost(v, self.fleet.t_s, now - since)
                 else:
                     wake = min(wake, since + limit)
-            if gcs:
+            if gcs and hub is not None:
                 limit = self.opt.failsafe_timeout_s if hub.counters.gcs_answers else self.opt.startup_timeout_s
                 if now - start >= limit:
                     hub.gcs_lockstep, hub.gcs_awaiting = False, None
@@ -361,9 +361,10 @@ class Bridge:
             if self.opt.lockstep:
                 ok = not v.lost and v.answered_tick == k
             else:
-                fresh = v.last_answer_wall is not None and now - v.last_answer_wall <= self.opt.failsafe_timeout_s
+                last = v.last_answer_wall
+                fresh = last is not None and now - last <= self.opt.failsafe_timeout_s
                 if not fresh and v.answers and not v.lost:
-                    self._declare_lost(v, t, now - v.last_answer_wall)
+                    self._declare_lost(v, t, now - (last if last is not None else now))
                 elif fresh and v.lost:
                     self._rejoin(v, t)
                 ok = fresh
@@ -502,7 +503,11 @@ class Bridge:
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
                          "bad_frames": v.link.counters.bad_frames, "bad_controls": v.bad_controls,
                          "drops": dict(getattr(v.link.counters, "drops", {})),
-                         "signing": (v.link.signer.counters.as_dict()
-                                     if getattr(v.link, "signer", None) is not None else None)}
+                         "signing": _signing_counters(v.link)}
                 for i, v in self.fc.items()}
 
+
+def _signing_counters(link) -> dict | None:
+    """What a link's signer dropped, by reason (None: the link does not sign)."""
+    signer = getattr(link, "signer", None)
+    return signer.counters.as_dict() if signer is not None else None

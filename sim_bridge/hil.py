@@ -126,7 +126,7 @@ def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed
 
 def serial_report(links: dict, hub, sim_s: float) -> dict | None:
     """Bytes and bytes/s (over simulated time) of every serial FC link and radio UART."""
-    rows = {}
+    rows: dict[str, dict] = {}
     span = sim_s if sim_s > 0 else None
     for i, link in links.items():
         port = getattr(getattr(link, "conn", None), "port", None)

@@ -44,7 +44,7 @@ garbage or forged datagrams cannot redirect a node's deliveries.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Mapping
 
 from mavio import guard
 from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2, pack_datagrams
@@ -124,7 +124,7 @@ class RadioHub:
         self.gcs_lockstep = False
         self.gcs_awaiting: int | None = None  # ts1 (ns) of the TIMESYNC request not answered yet
         self._gcs_sent_mark = 0
-        self._sync_mav = None
+        self._sync_mav: Any = None
 
     # -- sockets
     def fds(self) -> list[int]:

@@ -31,6 +31,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
@@ -111,7 +112,7 @@ class ProcessSpec:
 class Child:
     spec: ProcessSpec
     proc: subprocess.Popen
-    log_fh: object = None
+    log_fh: IO | None = None
     started_wall: float = 0.0
 
 
@@ -309,8 +310,8 @@ def cmd_up(args) -> int:
         key_path = run_key(args, out)  # a bad key file: SigningKeyError, a UsageError
     except OSError as exc:  # the run directory takes no key file
         raise UsageError(str(exc)) from exc
-    launcher = Launcher(companion_exit=args.companion_exit,
-                        on_restart=lambda: _write_endpoints(out, launcher.children, key_path))
+    launcher: Launcher = Launcher(companion_exit=args.companion_exit,
+                                  on_restart=lambda: _write_endpoints(out, launcher.children, key_path))
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     pty_set = None
     try:

@@ -47,7 +47,7 @@ class SerialEndpoint:
     def __init__(self, port: SerialPort):
         self.port = port
         self.url = port.url
-        self.peer = None  # ("serial", url) once bytes arrived: the node is there
+        self.peer: tuple[str, str] | None = None  # ("serial", url) once bytes arrived: the node is there
         self.received = 0  # reads that returned bytes
         self.sent = 0
         self.send_errors = 0
@@ -173,7 +173,7 @@ class ModemHub(RadioHub):
         """Take over ``hub``'s UDP endpoints, tlog and settings and add the ``serial`` nodes
         on a new medium holding all of them (``hub`` must not be used afterwards)."""
         medium = RadioMedium(hub.medium.config, sorted(set(hub.endpoints) | set(serial)), seed)
-        options = {}
+        options: dict = {}
         if getattr(hub, "signer", None) is not None:
             options["signer"] = hub.signer
         if hasattr(hub, "max_pending_per_node"):

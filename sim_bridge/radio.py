@@ -22,7 +22,7 @@ import math
 import numbers
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -67,10 +67,10 @@ def _valid(value, rule: str) -> bool:
     if rule in (_POS_INT, _NONNEG_INT):
         if not isinstance(value, numbers.Integral):
             return False
-        return value > 0 if rule == _POS_INT else value >= 0
-    if not isinstance(value, numbers.Real) or not math.isfinite(value):
+        return int(value) > 0 if rule == _POS_INT else int(value) >= 0
+    if not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
         return False
-    return 0.0 <= value <= 1.0 if rule == _PROB else value > 0
+    return 0.0 <= float(value) <= 1.0 if rule == _PROB else float(value) > 0
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ class RadioConfig:
                 f"radio.max_phy_frame_bytes={self.max_phy_frame_bytes!r}")
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, object]) -> "RadioConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> "RadioConfig":
         """Build from a mapping (e.g. a TOML ``[radio]`` table); unknown keys are refused."""
         names = [f.name for f in dataclasses.fields(cls)]
         for key in d:
@@ -172,7 +172,8 @@ class RadioConfig:
 
 # ---------------------------------------------------------------- airtime
 
-def _check_size(payload_bytes, what: str = "payload_bytes") -> None:
+def check_size(payload_bytes, what: str = "payload_bytes") -> None:
+    """A message size is a positive integer of bytes; RadioError naming ``what`` otherwise."""
     if (isinstance(payload_bytes, bool) or not isinstance(payload_bytes, numbers.Integral)
             or payload_bytes < 1):
         raise RadioError(f"{what}={payload_bytes!r} must be a positive integer")
@@ -180,7 +181,7 @@ def _check_size(payload_bytes, what: str = "payload_bytes") -> None:
 
 def frames_needed(payload_bytes: int, config: RadioConfig) -> int:
     """Frames a message of ``payload_bytes`` takes when fragmented (1 if it fits)."""
-    _check_size(payload_bytes)
+    check_size(payload_bytes)
     return -(-payload_bytes // config.max_payload_bytes)
 
 
@@ -196,7 +197,7 @@ def airtime_s(payload_bytes: int, config: RadioConfig) -> float:
 
     (phy_overhead_bytes + mac_overhead_bytes + payload_bytes) * 8 / bitrate_bps.
     """
-    _check_size(payload_bytes)
+    check_size(payload_bytes)
     if payload_bytes > config.max_payload_bytes:
         raise RadioError(f"payload_bytes={payload_bytes} exceeds one frame's "
                          f"{config.max_payload_bytes} bytes; use frames_needed/fragment_sizes")
@@ -347,7 +348,7 @@ class RadioMedium:
         ids = list(node_ids)
         if not ids or len(set(ids)) != len(ids):
             raise RadioError(f"node_ids={ids!r} must be a non-empty list of distinct ids")
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise RadioError(f"seed={seed!r} must be a non-negative integer (runs are seeded)")
         self.config = config
         self._ids = sorted(ids)
@@ -356,12 +357,12 @@ class RadioMedium:
         self._mac_rng = np.random.default_rng(mac_ss)   # backoff draws
         self._link_rng = np.random.default_rng(link_ss)  # loss draws
         self._bad = {(s, d): False for s in self._ids for d in self._ids if s != d}
-        self._rx = {}  # (dst, src) -> (msg_seq, list of chunks) being reassembled
-        self._events = []  # heap of (t_s, seq, kind, node)
+        self._rx: dict[tuple[int, int], tuple[int, list[bytes]]] = {}  # (dst, src) -> chunks reassembled
+        self._events: list[tuple] = []  # heap of (t_s, seq, kind, node)
         self._seq = 0
-        self._tx = {}  # node -> _Tx on the air (or committed)
-        self._air = []  # recent _Tx, for CCA and collision checks
-        self._out = []
+        self._tx: dict[int, _Tx] = {}  # node -> _Tx on the air (or committed)
+        self._air: list[_Tx] = []  # recent _Tx, for CCA and collision checks
+        self._out: list[Delivery] = []
         self._now_s = 0.0
         self._on_air_s = 0.0
         sym = config.symbol_s
@@ -570,18 +571,3 @@ class RadioMedium:
         self._rx.pop(key, None)
         self._nodes[dst].counts["delivered"] += 1
         self._out.append(Delivery(dst, frame.src, b"".join(parts), frame.t_sent_s, t))
-
-
-# The channel budget lives in sim_bridge/radio_budget.py; its names stay importable from here
-# (looked up on first use, so either module can be imported first).
-_BUDGET_NAMES = frozenset({"MAVLINK2_CRC_BYTES", "MAVLINK2_HEADER_BYTES", "MAVLINK2_PAYLOAD_BYTES",
-                           "MAVLINK2_SIGNATURE_BYTES", "budget_table", "channel_budget",
-                           "frame_channel_time_s", "max_nodes_at_rate", "max_rate_hz", "mavlink2_frame_bytes"})
-
-
-def __getattr__(name: str):
-    if name in _BUDGET_NAMES:
-        from . import radio_budget
-
-        return getattr(radio_budget, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,7 +3,8 @@
 Pure arithmetic over :class:`~sim_bridge.radio.RadioConfig` (no medium, no clock):
 MAVLink 2 frame sizes, the channel time of one frame with its CSMA access and interframe
 space, the fraction of the channel N nodes use, and the table of docs/radio.md (print it
-with ``python -m sim_bridge.radio_budget``). :mod:`sim_bridge.radio` re-exports these names.
+with ``python -m sim_bridge.radio_budget``). It builds on :mod:`sim_bridge.radio`'s public
+names only; the medium does not import it.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import math
 import numbers
 from typing import Mapping, Sequence
 
-from .radio import RadioConfig, RadioError, _check_size, airtime_s, fragment_sizes, ifs_s
+from .radio import RadioConfig, RadioError, airtime_s, check_size, fragment_sizes, ifs_s
 
 MAVLINK2_HEADER_BYTES = 10
 MAVLINK2_CRC_BYTES = 2
@@ -60,7 +61,7 @@ def channel_budget(message_sizes_bytes: Mapping[str, int], rates_hz: Mapping[str
         rate = rates_hz[name]
         if not (isinstance(rate, numbers.Real) and math.isfinite(rate) and rate >= 0):
             raise RadioError(f"rates_hz[{name!r}]={rate!r} must be a non-negative finite number")
-        _check_size(size, f"message_sizes_bytes[{name!r}]")
+        check_size(size, f"message_sizes_bytes[{name!r}]")
         if not config.fragment and size > config.max_payload_bytes:
             raise RadioError(f"message {name!r} of {size} bytes needs fragmentation but "
                              f"radio.fragment is false")

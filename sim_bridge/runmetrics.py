@@ -89,7 +89,7 @@ def checkpoints(mission: Mission, t: np.ndarray, states: np.ndarray, pairs: metr
     for tc in times:
         i = _sample_before(t, tc)
         d = derr[i] if derr is not None else metrics.distance_error(states[i, :, 0:2], mission.slots[:, :2], pairs)
-        out.append(_checkpoint(mission, t, states, i, d))
+        out.append(_checkpoint(mission, t, states, i, float(d)))
     return out
 
 

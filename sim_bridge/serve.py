@@ -188,7 +188,7 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
         def tlog_failed(text: str) -> None:
             if log is not None:
                 log(f"warning: {text}")
-            hub.warn(f"radio.tlog: {tlog.last_error.rsplit(': ', 1)[-1]}"[:50])
+            hub.warn(f"radio.tlog: {(tlog.last_error or text).rsplit(': ', 1)[-1]}"[:50])
         tlog.on_error = tlog_failed
     return hub
 

@@ -19,6 +19,7 @@ import logging
 import os
 import sys
 import time
+from typing import cast
 
 from flightcore.errors import RunError
 
@@ -84,7 +85,7 @@ def _local_cluster(workers: int, connect_timeout_s: float):
                         worker_dashboard_address=None, timeout=connect_timeout_s)
 
 
-def _dask(plan: sweep.Plan, progress: Progress, workers: int | None, scheduler: str | None,
+def _dask(plan: sweep.Plan, progress: Progress, workers: int, scheduler: str | None,
           timeout_s: float, connect_timeout_s: float):
     from distributed import Client, as_completed
 
@@ -150,7 +151,8 @@ def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None 
     except SweepRunError:
         raise
     except Exception as exc:  # a run failed on a worker: one line, the cause kept
-        raise SweepRunError(f"a sweep run failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise SweepRunError(f"a sweep run failed: {type(exc).__name__}: {first}") from exc
     finally:
         progress.close()
     run_s = time.perf_counter() - t0
@@ -158,4 +160,4 @@ def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None 
             "timing": {"validate_s": plan.validate_s, "run_s": run_s, "task_wall_s_total": busy,
                        "runs": len(plan.rows), "runs_per_s": len(plan.rows) / run_s if run_s > 0 else None,
                        "tasks": len(plan.tasks), "groups": len(plan.groups)}}
-    return rows, info
+    return cast(list[dict], rows), info  # every task filled its rows

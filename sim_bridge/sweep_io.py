@@ -28,10 +28,15 @@ SWEEP_FILE = "sweep.json"
 _AT = re.compile(r"^distance_error_at_(.+)s$")
 
 
+def _checkpoint_time(key: str) -> float:
+    m = _AT.match(key)
+    return float(m.group(1)) if m else float("inf")
+
+
 def metric_columns(rows: list[dict]) -> list[str]:
     """Metric names present in ``rows``, in DEFINITIONS order, checkpoints by time."""
     present = {k for r in rows for k in r}
-    at = sorted((k for k in present if _AT.match(k)), key=lambda k: float(_AT.match(k).group(1)))
+    at = sorted((k for k in present if _AT.match(k)), key=_checkpoint_time)
     out = []
     for k in runmetrics.DEFINITIONS:
         if k == "distance_error_at_<T>s":
@@ -64,7 +69,7 @@ def runs_csv(plan: Plan, metrics: list[dict]) -> str:
 
 
 def versions() -> dict:
-    out = {"python": platform.python_version()}
+    out: dict[str, str | None] = {"python": platform.python_version()}
     for dist in ("quadformation", "numpy", "numba", "scipy", "dask", "distributed"):
         try:
             out[dist] = metadata.version(dist)

@@ -13,7 +13,7 @@ modem sends it RADIO_STATUS (21 B) at 1 Hz. With N vehicles each broadcasting at
 * **channel**: every vehicle's RF packets share 802.15.4. The messages of one broadcast step
   leave the companion back to back, so the modem cuts them into packets of at most 100
   bytes: one packet of 80 B per step, 100 + 64 B on the step that also carries the 1 Hz
-  messages. Each packet costs :func:`sim_bridge.radio.frame_channel_time_s` (airtime plus
+  messages. Each packet costs :func:`sim_bridge.radio_budget.frame_channel_time_s` (airtime plus
   mean CSMA access and IFS); the sum over N vehicles must stay within 1.
 
 :func:`max_broadcast_rate_hz` is the largest R meeting all three; ``python -m
@@ -29,7 +29,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .radio import RadioConfig, frame_channel_time_s, mavlink2_frame_bytes
+from .radio import RadioConfig
+from .radio_budget import frame_channel_time_s, mavlink2_frame_bytes
 
 BITS_PER_CHAR = 10  # 8N1
 PAYLOAD_BYTES = {"HEARTBEAT": 9, "ATTITUDE": 28, "LOCAL_POSITION_NED": 28, "POSITION_TARGET_LOCAL_NED": 51,

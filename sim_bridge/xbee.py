@@ -38,7 +38,7 @@ import math
 import numbers
 from collections import deque
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Any, Mapping
 
 from flightcore.errors import UsageError
 
@@ -85,7 +85,7 @@ class XBeeConfig:
                                   f"(max_payload_bytes={self.max_payload_bytes})")
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, object]) -> "XBeeConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> "XBeeConfig":
         """From a mapping (e.g. a TOML ``[xbee]`` table); unknown keys are refused by name."""
         names = [f.name for f in dataclasses.fields(cls)]
         for key in d:
@@ -232,11 +232,6 @@ class XBeeModem:
             arrived += k
         used = min(cfg.di_buffer_bytes, used + arrived)
         return (100 * (cfg.di_buffer_bytes - used)) // cfg.di_buffer_bytes
-
-    @property
-    def host_queue_bytes(self) -> int:
-        """Bytes written by the host and not yet arrived (wire), pending included."""
-        return sum(len(d) - off for _, d, off in self._wire)
 
     def _absorb(self, data: bytes, room: int) -> int:
         take = max(0, min(len(data), room))

@@ -103,7 +103,8 @@ class FakeFleet:
             self.send(i, mav.MAVLink_local_position_ned_message(ms, x, y, -1.0, 0, 0, 0))
             self.send(i, mav.MAVLink_attitude_message(ms, 0.0, 0.0, self.yaw[i - 1], 0, 0, self.rate[i - 1]))
             if full:
-                base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed[i - 1] else 0)
+                armed = mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed[i - 1] else 0
+                base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | armed
                 self.send(i, mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC, base,
                                                            self.mode[i - 1], mav.MAV_STATE_ACTIVE, 3))
                 yaw_t = self.ref if i == 1 else self.yaw[0]

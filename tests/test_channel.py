@@ -49,4 +49,5 @@ def test_batch_delivery_follows_loss_and_channel():
     m = scenario.load("paper-cyclic", ["vehicles.count=12", "formation.shape='polygon'", "sim.link='radio'",
                                        "duration=20", "topology.force=true"]).resolve()
     s = batch.simulate(m, record=False).radio_summary()
-    assert abs(s["channel_access"] - float(channel.access_staggered(12 * channel.node_budget(RadioConfig(), 10.0)))) < 0.02
+    expected = float(channel.access_staggered(12 * channel.node_budget(RadioConfig(), 10.0)))
+    assert abs(s["channel_access"] - expected) < 0.02

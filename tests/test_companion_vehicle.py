@@ -226,7 +226,8 @@ def test_set_position_target_moves_the_reported_target():
     assert (echo.x, echo.y, echo.z, echo.yaw) == pytest.approx((5.0 + s[0], -2.0 + s[1], -2.0, 0.3), abs=1e-6)
     # yaw and z masked: only x, y move
     msg = mav.MAVLink_set_position_target_local_ned_message(
-        0, 1, 0, mav.MAV_FRAME_LOCAL_NED, mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_Z_IGNORE,
+        0, 1, 0, mav.MAV_FRAME_LOCAL_NED,
+        mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_Z_IGNORE,
         6.0, 1.0, float("nan"), 0, 0, 0, 0, 0, 0, float("nan"), 0)
     echo = _target(b.ground(msg))
     assert (echo.x, echo.y, echo.z, echo.yaw) == pytest.approx((6.0 + s[0], 1.0 + s[1], -2.0, 0.3), abs=1e-6)

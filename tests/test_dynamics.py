@@ -156,6 +156,7 @@ def test_closed_form_paper_step_equals_generic_rk4():
     a, b = s.copy(), s.copy()
     trig = np.zeros(4)
     dynamics.paper_trig(b, trig)
-    dynamics.rk4_step(dynamics.MODEL_PAPER, a, np.array([1.0, 0, 0, 0]), np.zeros(9), np.zeros(3), 0.001, *k, np.zeros(4))
+    dynamics.rk4_step(dynamics.MODEL_PAPER, a, np.array([1.0, 0, 0, 0]), np.zeros(9), np.zeros(3), 0.001, *k,
+                      np.zeros(4))
     dynamics.rk4_step_paper(b, np.array([1.0, 0, 0, 0]), 0.001, trig)
     np.testing.assert_allclose(b, a, atol=1e-12)

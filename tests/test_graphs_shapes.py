@@ -46,7 +46,7 @@ def test_mode_polynomial_routh_bound():
 
 @pytest.mark.parametrize("n,expected", [(6, 0.057), (10, 0.225)])
 def test_complete_graph_unit_gains_unstable(n, expected):
-    """PAPER_NOTES: largest real part +0.06 at n = 6 and +0.23 at n = 10."""
+    """docs/reproduction.md, errata 9: largest real part +0.06 at n = 6 and +0.23 at n = 10."""
     rep = graphs.stability_report(graphs.make_topology("complete", n), 0, 1.0, False, 1.5)
     assert not rep.stable
     assert rep.max_real_part == pytest.approx(expected, abs=0.01)
@@ -66,7 +66,7 @@ def test_complete_graph_normalised_is_stable():
 
 @pytest.mark.parametrize("kind,n,expected", [("cyclic", 3, -0.134), ("cyclic", 10, -0.012), ("cyclic", 20, -0.003)])
 def test_long_cycles_settle_slowly(kind, n, expected):
-    """PAPER_NOTES: slowest real part ~ -0.13 (n=3), -0.012 (n=10), -0.003 (n=20)."""
+    """docs/reproduction.md, errata 9: slowest real part ~ -0.13 (n=3), -0.012 (n=10), -0.003 (n=20)."""
     rep = graphs.stability_report(graphs.make_topology(kind, n), 0, 1.0, False, 1.5)
     assert rep.stable
     assert rep.max_real_part == pytest.approx(expected, rel=0.1)

@@ -222,7 +222,8 @@ def test_bridge_and_companion_refuse_a_bad_spin_window():
     with pytest.raises(ValueError, match="spin_s"):
         BridgeOptions(spin_s=float("nan"))
     p = subprocess.run([sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", "udpout:127.0.0.1:9",
-                        "--radio", "udpout:127.0.0.1:9", "--spin-wait", "-1"], capture_output=True, text=True, timeout=60)
+                        "--radio", "udpout:127.0.0.1:9", "--spin-wait", "-1"],
+                       capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "'-1' must be in [0, 0.1] seconds" in p.stderr
 
 

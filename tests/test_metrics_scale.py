@@ -156,8 +156,8 @@ def test_graph_reports_the_first_bad_edge(edges, needle):
 
 def test_reachability_on_a_large_graph():
     g = graphs.Graph(5000, tuple((i + 1, i) for i in range(4998)))  # 5000th vehicle hears nobody
-    assert g.reaches_all_from(0) == [4999]
-    assert graphs.make_topology("chain", 5000).reaches_all_from(17) == []
+    assert g.unreached_from(0) == [4999]
+    assert graphs.make_topology("chain", 5000).unreached_from(17) == []
 
 
 def test_separation_check_on_a_large_fleet_names_the_closest_pair():

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge import radio
-from sim_bridge.radio import (Delivery, RadioConfig, RadioConfigError, RadioError, RadioMedium,
-                              airtime_s, channel_budget, fragment_sizes, frames_needed,
-                              max_nodes_at_rate, mavlink2_frame_bytes, stationary_loss)
+from sim_bridge import radio_budget
+from sim_bridge.radio import (Delivery, RadioConfig, RadioConfigError, RadioError, RadioMedium, airtime_s,
+                              fragment_sizes, frames_needed, stationary_loss)
+from sim_bridge.radio_budget import channel_budget, max_nodes_at_rate, mavlink2_frame_bytes
 
 Z999 = 3.2905  # two-sided 99.9 % normal quantile
 SYM_S = 16e-6
@@ -318,7 +318,7 @@ def test_channel_budget_hand_computation():
         airtime_only, rel=1e-12)
     n = max_nodes_at_rate(sizes, rates, cfg)
     assert n == 12 and n * per_node <= 1.0 < (n + 1) * per_node
-    r10 = radio.max_rate_hz(10, cfg)
+    r10 = radio_budget.max_rate_hz(10, cfg)
     rates10 = {"LOCAL_POSITION_NED": r10, "ATTITUDE": r10, "HEARTBEAT": 1.0}
     assert channel_budget(sizes, rates10, 10, cfg) == pytest.approx(1.0, abs=1e-12)
     # a 300-byte message costs three frames
@@ -331,7 +331,7 @@ def test_channel_budget_hand_computation():
 def test_mavlink_payload_sizes_match_pymavlink():
     from pymavlink.dialects.v20 import common
     by_name = {cls.msgname: cls for cls in common.mavlink_map.values()}
-    for name, size in radio.MAVLINK2_PAYLOAD_BYTES.items():
+    for name, size in radio_budget.MAVLINK2_PAYLOAD_BYTES.items():
         assert by_name[name].unpacker.size == size, name
     mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
     msg = common.MAVLink_local_position_ned_message(1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
@@ -382,7 +382,7 @@ def test_medium_refuses_bad_calls_by_name():
 def test_radio_modules_are_pure():
     """The maths layer: stdlib and numpy only (no sockets, no pymavlink); the medium and its
     channel budget import only each other besides."""
-    from sim_bridge import radio_budget
+    from sim_bridge import radio, radio_budget
 
     allowed = {"__future__", "collections", "dataclasses", "heapq", "math", "numbers", "typing",
                "numpy"}
@@ -405,13 +405,14 @@ def test_delivery_is_frozen():
 
 
 def test_the_budget_module_imports_on_its_own():
-    """sim_bridge.radio_budget imports the medium; the medium re-exports the budget lazily."""
+    """sim_bridge.radio_budget imports the medium, never the other way round."""
     import subprocess
     import sys
 
-    code = ("from sim_bridge.radio_budget import channel_budget, max_rate_hz\n"
+    code = ("import sys\n"
             "from sim_bridge import radio\n"
-            "assert radio.channel_budget is channel_budget\n"
+            "assert 'sim_bridge.radio_budget' not in sys.modules\n"
+            "from sim_bridge.radio_budget import max_rate_hz\n"
             "print(round(max_rate_hz(10), 1))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr

@@ -327,7 +327,8 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
                 if m.get_type() == "TIMESYNC":
                     requests.append(m.ts1)
                     if len(requests) < 3:
-                        gcs.sendto(bytes(enc.timesync_encode(1, m.ts1).pack(enc)), ("127.0.0.1", hub.endpoints[255].local[1]))
+                        gcs.sendto(bytes(enc.timesync_encode(1, m.ts1).pack(enc)),
+                                   ("127.0.0.1", hub.endpoints[255].local[1]))
         tick = bridge.fleet.tick
         time.sleep(0.3)  # the third request is not answered yet: the clock stays at its tick
         assert bridge.fleet.tick == tick and hub.gcs_awaiting == requests[-1]

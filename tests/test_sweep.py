@@ -104,7 +104,8 @@ duration = 120.0
     summ = json.loads((summ_dir / "summary.json").read_text())
     assert float(rows[0]["settling_s"]) == pytest.approx(summ["settling_s"], abs=1e-12)
     assert 40 < float(rows[0]["settling_s"]) < 60  # docs/performance.md: 52.4 s in SITL
-    assert float(rows[0]["distance_error_at_60s"]) == pytest.approx(summ["checkpoints"][0]["distance_error_m"], abs=1e-12)
+    expected = summ["checkpoints"][0]["distance_error_m"]
+    assert float(rows[0]["distance_error_at_60s"]) == pytest.approx(expected, abs=1e-12)
     assert float(rows[0]["min_separation_m"]) == pytest.approx(summ["min_separation_m"], abs=1e-12)
 
 

@@ -223,7 +223,8 @@ def test_companion_process_survives_fuzz_on_both_links_keeps_answering_and_stays
     fc = open_link(f"udpout:{HOST}:{fc_port}", 2, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
                    signer=Signer(KEY, unsigned_ok=()))
     socks = attackers()
-    fz = Fuzzer(seed=21, sysids=(1, 2, 3, 255), weights={k: (0.2 if k == "oversized" else 1.0) for k in Fuzzer(0).kinds})
+    weights = {k: (0.2 if k == "oversized" else 1.0) for k in Fuzzer(0).kinds}
+    fz = Fuzzer(seed=21, sysids=(1, 2, 3, 255), weights=weights)
     try:
         s = np.zeros(12)
         s[2] = 1.0

@@ -86,7 +86,7 @@ def from_csv(path: str | Path) -> Profile:
     try:
         with open(p, newline="") as fh:
             rows = list(csv.DictReader(fh))
-            header = rows and list(rows[0].keys())
+            header = list(rows[0].keys()) if rows else None
     except OSError as exc:
         raise ProfileError(f"profile file {str(p)!r} cannot be read: {exc.strerror}") from None
     if not rows or set(header or []) != {"t", "yaw_ref"}:
@@ -138,7 +138,7 @@ def from_tlog(path: str | Path, leader: int = 1) -> Profile:
             ref = float(m.yaw)
             pts.append((t, ref))
             last_stick_t = None
-        elif kind == "MANUAL_CONTROL" and m.target == leader and sim_t is not None:
+        elif kind == "MANUAL_CONTROL" and m.target == leader and sim_t is not None and last_leader is not None:
             if ref is None:
                 ref = last_leader[2]
             if last_stick_t is not None:  # the previous stick acted until now (or its timeout)
@@ -146,5 +146,6 @@ def from_tlog(path: str | Path, leader: int = 1) -> Profile:
             last_stick_t, last_r = sim_t, float(m.r)
             pts.append((sim_t, ref))
     if not pts:
-        raise ProfileError(f"--from-tlog {str(p)!r} holds no heading command from sysid {GCS_SYSID} to vehicle {leader}")
+        raise ProfileError(f"--from-tlog {str(p)!r} holds no heading command from sysid {GCS_SYSID} "
+                           f"to vehicle {leader}")
     return _dedupe(pts, f"tlog {p.name}")

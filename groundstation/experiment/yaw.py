@@ -51,7 +51,7 @@ from ..sitl import HOST, SitlStack, pick_udp_port
 from ..source import GCS_COMPID, sign_link
 from .analysis import TOLERANCE_RAD, analyse, pair_headings
 from .figure import plot_yaw
-from .profile import Profile
+from .profile import Profile, steps
 
 SCENARIO = "yaw-experiment"
 RESEND_AFTER_S = 2.5  # simulated seconds without the leader's 1 Hz echo before a resend (one may be lost)
@@ -69,7 +69,8 @@ def wrap(a: float) -> float:
 
 @dataclass
 class YawExperiment:
-    """What to run. ``command``: replaces ``sim-bridge up`` (tests pass a fake stack)."""
+    """What to run. ``profile``: the leader's heading profile (None: :func:`steps` over
+    ``duration_s``); ``command``: replaces ``sim-bridge up`` (tests pass a fake stack)."""
 
     out: Path
     duration_s: float = 100.0
@@ -102,6 +103,7 @@ class _Run:
         self.exp, self.link, self.tlog, self.anchor, self.log = exp, link, tlog, anchor_s, log
         self.st = _State()
         self._next_hb = 0.0
+        self.profile: Profile = exp.profile if exp.profile is not None else steps(exp.duration_s)
 
     def stamp(self) -> float:
         return self.anchor + (self.st.sim_s or 0.0)
@@ -144,7 +146,7 @@ class _Run:
         k = bisect.bisect_right([s[0] for s in st.sent], t + 1e-9) - 1
         if k >= 0:
             return st.sent[k][1]
-        v = self.exp.profile.value_at(t)
+        v = self.profile.value_at(t)
         return math.nan if v is None else v
 
     def on_message(self, m) -> None:
@@ -176,24 +178,24 @@ class _Run:
 
     def drive(self) -> None:
         """Send the profile's next change point when the leader's clock reaches it."""
-        st, prof = self.st, self.exp.profile
-        if st.sim_s is None:
+        st, prof = self.st, self.profile
+        sim_s = st.sim_s
+        if sim_s is None:
             return
-        while st.next_k < len(prof.times) and prof.times[st.next_k] <= st.sim_s + 1e-9:
+        while st.next_k < len(prof.times) and prof.times[st.next_k] <= sim_s + 1e-9:
             v = prof.values[st.next_k]
             st.next_k += 1
-            self._send_heading(v)
-        if not st.echoed and st.sim_s - st.last_send_s >= RESEND_AFTER_S and st.sent:
-            self.log(f"no echo of heading {st.sent[-1][1]:+.3f} rad from the leader at t={st.sim_s:.1f} s: resending")
-            self._send_heading(st.sent[-1][1], resend=True)
+            self._send_heading(sim_s, v)
+        if not st.echoed and sim_s - st.last_send_s >= RESEND_AFTER_S and st.sent:
+            self.log(f"no echo of heading {st.sent[-1][1]:+.3f} rad from the leader at t={sim_s:.1f} s: resending")
+            self._send_heading(sim_s, st.sent[-1][1], resend=True)
 
-    def _send_heading(self, v: float, resend: bool = False) -> None:
+    def _send_heading(self, sim_s: float, v: float, resend: bool = False) -> None:
         st = self.st
-        ms = int(round(st.sim_s * 1000))
-        self.send(commands.heading(self.exp.leader, v, ms))
+        self.send(commands.heading(self.exp.leader, v, int(round(sim_s * 1000))))
         if not resend:
-            st.sent.append((st.sim_s, v))
-        st.last_send_s, st.echoed = st.sim_s, False
+            st.sent.append((sim_s, v))
+        st.last_send_s, st.echoed = sim_s, False
 
 
 def run(exp: YawExperiment, log=print) -> int:
@@ -217,7 +219,7 @@ def run(exp: YawExperiment, log=print) -> int:
     rc = None
     try:
         stack.start()
-        log(f"groundstation experiment: yaw, {exp.duration_s:g} s lockstep, profile {exp.profile.source}; "
+        log(f"groundstation experiment: yaw, {exp.duration_s:g} s lockstep, profile {r.profile.source}; "
             f"stack log {stack.log_path}; GCS on udpin:{HOST}:{port}")
         log(f"groundstation experiment: $ {shlex.join(stack.argv())}")
         start = time.monotonic()
@@ -258,18 +260,19 @@ def _write_results(r: _Run, out: Path, log) -> int:
     with open(out / "yaw.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["t", "leader_ref", "leader_yaw", "follower_yaw", "filled"])
-        for t, ref, yl, yf, filled in rows:
-            w.writerow([f"{t:.3f}", repr(float(ref)), repr(float(yl)), repr(float(yf)), filled])
+        for row in rows:
+            w.writerow([f"{row[0]:.3f}", *(repr(float(x)) for x in row[1:4]), row[4]])
     t, ref, yl, yf, filled = (list(c) for c in zip(*rows))
-    holds = exp.profile.holds(t[-1] + 1e-6)
+    holds = r.profile.holds(t[-1] + 1e-6)
     metrics = analyse(t, ref, yl, yf, holds, TOLERANCE_RAD)
-    metrics.update({"duration_s": exp.duration_s, "profile": exp.profile.source,
+    metrics.update({"duration_s": exp.duration_s, "profile": r.profile.source,
                     "commands_sent": len(st.sent), "messages_received": st.received,
                     "follower_filled": sum(f != "none" for f in filled), "timesync_answered": st.syncs})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     plot_yaw(out / "fig13_yaw.png", t, ref, yl, yf, metrics)
     log(f"groundstation experiment: {metrics['samples']} samples to t={t[-1]:.1f} s; RMS follower-leader "
-        f"{metrics.get('rms_follower_leader_rad', math.nan):.4f} rad, lag {metrics.get('lag_follower_behind_leader_s', math.nan):.2f} s")
+        f"{metrics.get('rms_follower_leader_rad', math.nan):.4f} rad, "
+        f"lag {metrics.get('lag_follower_behind_leader_s', math.nan):.2f} s")
     for h in metrics.get("holds", []):
         log(f"  hold {h['start_s']:6.1f}-{h['end_s']:6.1f} s ref {h['ref_rad']:+.3f}: leader-ref "
             f"{h['leader_error_rad']:+.4f}, follower-leader {h['follower_error_rad']:+.4f} rad "

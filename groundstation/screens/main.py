@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 from textual import on
 from textual.app import ComposeResult
 from textual.binding import Binding
@@ -12,6 +14,10 @@ from textual.widgets import Footer
 from ..fleet import FleetModel
 from ..widgets import (ErrorPlot, EventLog, FleetTable, FormationPanel, HeadingEntry, HeadingPlot, MapView,
                        SourceState, StatusBar, WaypointEntry, YawStick)
+
+
+if TYPE_CHECKING:  # pragma: no cover - the app imports this screen
+    from ..app import GroundStationApp
 
 
 class MainScreen(Screen):
@@ -50,10 +56,15 @@ class MainScreen(Screen):
                     yield HeadingPlot(id="headings")
         yield Footer()
 
+    @property
+    def console(self) -> GroundStationApp:
+        """The app this screen drives (its methods are the console's actions)."""
+        return cast("GroundStationApp", self.app)
+
     def on_mount(self) -> None:
         self.query_one("#pilot").border_title = "leader (m, deg)"
         self.query_one(FleetTable).focus()
-        self.app.screen_ready(self)
+        self.console.screen_ready(self)
 
     # ------------------------------------------------------------------ model -> widgets
     def show(self, model: FleetModel, now_s: float, src: SourceState, stick_r: float, stick_rate: float) -> None:
@@ -69,7 +80,7 @@ class MainScreen(Screen):
     # ------------------------------------------------------------------ widgets -> app
     @on(FleetTable.VehicleSelected)
     def _selected(self, event: FleetTable.VehicleSelected) -> None:
-        self.app.select_vehicle(event.sysid)
+        self.console.select_vehicle(event.sysid)
 
     @on(FormationPanel.Changed)
     def _formation_changed(self, event: FormationPanel.Changed) -> None:
@@ -77,23 +88,23 @@ class MainScreen(Screen):
         if event.settings is None:
             panel.show_error(event.error)
         else:
-            panel.show_verdict(self.app.preview_formation(event.settings))
+            panel.show_verdict(self.console.preview_formation(event.settings))
 
     @on(FormationPanel.ApplyRequested)
     def _formation_apply(self, event: FormationPanel.ApplyRequested) -> None:
-        self.query_one(FormationPanel).show_plan(self.app.apply_formation(event.settings))
+        self.query_one(FormationPanel).show_plan(self.console.apply_formation(event.settings))
 
     @on(WaypointEntry.Submitted)
     def _waypoint(self, event: WaypointEntry.Submitted) -> None:
-        self.app.send_waypoint(event.x_m, event.y_m, event.altitude_m)
+        self.console.send_waypoint(event.x_m, event.y_m, event.altitude_m)
 
     @on(HeadingEntry.Submitted)
     def _heading(self, event: HeadingEntry.Submitted) -> None:
-        self.app.send_heading(event.yaw_rad)
+        self.console.send_heading(event.yaw_rad)
 
     @on(WaypointEntry.Invalid)
     def _invalid(self, event: WaypointEntry.Invalid) -> None:
-        self.app.notify(event.error, severity="error")
+        self.console.notify(event.error, severity="error")
 
 
 class ReplayScreen(MainScreen):

@@ -12,10 +12,8 @@ from textual.message import Message
 from textual.widgets import Button, Input, Label
 
 
-def parse_float(text: str, name: str, allow_blank: bool = False) -> float | None:
+def parse_float(text: str, name: str) -> float:
     """A finite number from ``text``; ValueError naming ``name`` otherwise."""
-    if allow_blank and not text.strip():
-        return None
     try:
         v = float(text)
     except ValueError:
@@ -61,7 +59,8 @@ class WaypointEntry(Horizontal):
         try:
             x = parse_float(self.query_one("#wp-x", Input).value, "x")
             y = parse_float(self.query_one("#wp-y", Input).value, "y")
-            alt = parse_float(self.query_one("#wp-alt", Input).value, "altitude", allow_blank=True)
+            alt_text = self.query_one("#wp-alt", Input).value
+            alt = parse_float(alt_text, "altitude") if alt_text.strip() else None
             if alt is not None and alt <= 0:
                 raise ValueError(f"altitude {alt:g} must be positive (metres above ground)")
         except ValueError as exc:
