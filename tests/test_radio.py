@@ -380,12 +380,13 @@ def test_medium_refuses_bad_calls_by_name():
 
 
 def test_radio_modules_are_pure():
-    """The maths layer: stdlib and numpy only (no sockets, no pymavlink); the medium and its
-    channel budget import only each other besides."""
+    """The maths layer: stdlib and numpy only (no sockets, no pymavlink) and the project's
+    error classes (flightcore.errors, stdlib only); the medium and its channel budget import
+    only each other besides."""
     from sim_bridge import radio, radio_budget
 
     allowed = {"__future__", "collections", "dataclasses", "heapq", "math", "numbers", "typing",
-               "numpy"}
+               "numpy", "flightcore"}
     for module in (radio, radio_budget):
         tree = ast.parse(Path(module.__file__).read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
@@ -394,6 +395,9 @@ def test_radio_modules_are_pure():
         local = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level
                  for a in n.names}
         assert mods <= allowed, (module.__name__, mods - allowed)
+        ours = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level
+                and n.module.startswith("flightcore")}
+        assert ours <= {"flightcore.errors"}, (module.__name__, ours)
         assert local <= {"radio", "radio_budget"}, (module.__name__, local)
 
 
