@@ -199,8 +199,9 @@ def test_config_refuses_unknown_keys_and_bad_values_by_name():
 def test_xbee_model_is_pure():
     tree = ast.parse((ROOT / "sim_bridge" / "xbee.py").read_text())
     mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    mods |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert mods <= {"__future__", "dataclasses", "math", "numbers", "collections", "typing"}, mods
+    mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    # stdlib, and the project's error classes (flightcore/errors.py: stdlib only)
+    assert mods <= {"__future__", "dataclasses", "math", "numbers", "collections", "typing", "flightcore.errors"}, mods
 
 
 # ------------------------------------------------------------------ the hub with serial nodes
