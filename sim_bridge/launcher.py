@@ -40,7 +40,7 @@ from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, wr
 
 from . import hil, ptys
 from .radio import RadioConfig
-from .serve import DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, load_mission
+from .serve import DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, load_mission
 from .supervise import spawn, terminate
 from .udp import parse_udp_url, pick_port_block
 
@@ -55,15 +55,8 @@ KEY_FILE = "signing.key"
 
 
 def add_up_arguments(p) -> None:
-    p.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's vehicles.count)")
-    p.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, ...) or a .toml file")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
-                   help="override a scenario key for the bridge and every companion (repeatable)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help="lockstep (default)")
-    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="tick by the wall clock")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--out", default="runs/sitl", help="run directory (default runs/sitl)")
+    add_run_arguments(p, "override a scenario key for the bridge and every companion (repeatable)",
+                      "lockstep (default)")
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
                    help=f"FC links on base + i; a busy block moves up (default {DEFAULT_BASE_PORT})")
     p.add_argument("--radio-base-port", type=int, default=DEFAULT_RADIO_BASE_PORT,

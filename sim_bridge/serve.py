@@ -50,17 +50,21 @@ DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
 
 # ------------------------------------------------------------------ flags
 
-def add_serve_arguments(p) -> None:
+def add_run_arguments(p, set_help: str, lockstep_help: str) -> None:
+    """The flags ``serve`` and ``up`` share: the fleet, the scenario, the clock, the run directory."""
     p.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's vehicles.count)")
     p.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, ...) or a .toml file")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
-                   help="override a scenario key, e.g. radio.loss=0.3 (repeatable)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help=set_help)
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
-                      help="advance only when every live companion has answered (default)")
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help=lockstep_help)
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="tick by the wall clock")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", default="runs/sitl", help="run directory (default runs/sitl)")
+
+
+def add_serve_arguments(p) -> None:
+    add_run_arguments(p, "override a scenario key, e.g. radio.loss=0.3 (repeatable)",
+                      "advance only when every live companion has answered (default)")
     p.add_argument("--fc-url-template", default=DEFAULT_FC_TEMPLATE,
                    help="flight-controller link of vehicle i; {port} = base port + i, {sysid} = i "
                         f"(default {DEFAULT_FC_TEMPLATE})")
