@@ -156,7 +156,7 @@ def run_dir_scenario(tlog: Path) -> tuple[str, list[str], Path] | None:
         try:
             records = json.loads(ep.read_text())
             argv = next(r["argv"] for r in records if r.get("role") == "bridge")
-        except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, StopIteration):
             continue
         scenario, sets = None, []
         for flag, value in zip(argv, argv[1:]):

@@ -104,11 +104,16 @@ class VehicleFC:
 
 
 class Bridge:
-    """Flight controllers of a fleet (see module docstring). ``log`` takes one-line messages."""
+    """Flight controllers of a fleet (see module docstring). ``log`` takes one-line messages.
+
+    Clocks come from the constructor, as the companion's Runner takes its own: ``clock``
+    (monotonic seconds) paces the schedule and the timeouts, ``unix_clock`` is what received
+    frames are stamped on (the kernel's receive times) and anchors the radio's tlog. Only a
+    ``select``'s own wait is measured on the real clock: it waits real time."""
 
     def __init__(self, fleet: FleetSim, links: Mapping[int, Link], hub: RadioHub | None,
                  options: BridgeOptions, clock: Callable[[], float] = time.monotonic,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, unix_clock: Callable[[], float] = time.time):
         if sorted(links) != list(range(1, fleet.n + 1)):
             raise ValueError(f"links for sysids {sorted(links)}; expected 1..{fleet.n}")
         self.fleet = fleet
@@ -119,7 +124,8 @@ class Bridge:
             hub.lockstep = options.lockstep
             hub.gcs_lockstep = options.lockstep and options.gcs_lockstep
         self.gcs_left_at: float | None = None  # gcs_lockstep: simulated time the GCS left the lockstep
-        self.clock = clock
+        self.clock = clock  # the schedule, timeouts and wall_s (monotonic)
+        self.unix_clock = unix_clock  # what frames are stamped with: the tlog anchor, real-time deadlines
         self.log = log or (lambda msg: None)
         self.n_ticks = fleet.timing.ticks(options.duration_s)
         self.inputs = np.zeros((fleet.n, 4))
@@ -185,7 +191,7 @@ class Bridge:
         if self.hub is not None:
             self.hub.read()
             self.hub.drop_pending()  # traffic from before the start is not replayed
-            self.hub.time_anchor_s = time.time()  # tlog stamps: sim time from the wall-clock start
+            self.hub.time_anchor_s = self.unix_clock()  # tlog stamps: sim time from the wall-clock start
         settle_gc()  # no full collection of the start-up objects mid-run (mavio.loop)
         wall0 = self.clock()
         self._next_hb_wall = wall0
@@ -238,7 +244,7 @@ class Bridge:
             if self._cut_off(i):
                 continue
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
-                v.awaiting[ms * 1000] = time.time()
+                v.awaiting[ms * 1000] = self.unix_clock()
             self._send_state(v, meas[i - 1], ms)
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
@@ -283,7 +289,7 @@ class Bridge:
         times are UNIX seconds: the answers carry their kernel receive time
         (:meth:`mavio.link.Link.enable_rx_timestamps`), so a bridge that reads late does
         not count its own delay against the companion."""
-        limit = time.time() - self.fleet.tick_s
+        limit = self.unix_clock() - self.fleet.tick_s
         for v in self.fc.values():
             if v.awaiting and min(v.awaiting.values()) < limit:
                 for stamp in [s for s, sent in v.awaiting.items() if sent < limit]:
@@ -442,7 +448,7 @@ class Bridge:
             v.last_answer_wall = self.clock()
             v.last_stamp_us = int(msg.time_usec)
             if not self.opt.lockstep:
-                self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or time.time())
+                self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or self.unix_clock())
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick

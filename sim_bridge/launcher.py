@@ -35,12 +35,12 @@ from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
-from mavio.argtypes import spin_seconds
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, ptys
 from .radio import RadioConfig
-from .serve import DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, load_mission
+from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
+                    load_mission)
 from .supervise import spawn, terminate
 from .udp import parse_udp_url, pick_port_block
 
@@ -67,7 +67,7 @@ def add_up_arguments(p) -> None:
                    help="passed to the bridge: the ground station answers TIMESYNC at every tick the radio "
                         "delivers to it and the clock waits for it (lockstep only; docs/sitl.md, Determinism)")
     p.add_argument("--seed", type=int, help="passed to the bridge")
-    p.add_argument("--spin-wait", type=spin_seconds, metavar="S",
+    p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
                         "sleeping, wall seconds (default: theirs, 0.002 and 0.001; 0: always sleep)")
     p.add_argument("--companion-command", metavar="CMD",
@@ -284,6 +284,7 @@ def run_key(args, out: Path) -> Path | None:
 def cmd_up(args) -> int:
     if args.vehicles is not None and args.vehicles < 1:
         raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
+    check_spin_wait(args.spin_wait)
     if args.gcs_lockstep and not args.lockstep:
         raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
     if args.gcs_lockstep and args.gcs_url.lower() == "none":

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
-from mavio.argtypes import spin_seconds
+from mavio.loop import MAX_SPIN_S, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
@@ -77,12 +77,18 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--startup-timeout", type=float, default=30.0,
                    help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
     p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
-    p.add_argument("--spin-wait", type=spin_seconds, default=BridgeOptions.spin_s, metavar="S",
+    p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
                    help="lockstep: wall seconds to poll for the companions' answers before sleeping "
                         f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
     add_gcs_lockstep_argument(p)
     add_signing_arguments(p)
     hil.add_serial_arguments(p)  # --fc-link, --fc-baud, --radio-link, --baud, --xbee (sim_bridge/hil.py)
+
+
+def check_spin_wait(spin_s: float | None) -> None:
+    """``--spin-wait`` of ``serve`` and ``up`` (None: not given); UsageError naming it."""
+    if spin_s is not None and not spin_window_ok(spin_s):
+        raise UsageError(f"--spin-wait {spin_s:g} must be in [0, {MAX_SPIN_S:g}] wall seconds")
 
 
 def add_gcs_lockstep_argument(p) -> None:
@@ -252,6 +258,7 @@ def cmd_serve(args) -> int:
     for flag, v in (("--failsafe-timeout", args.failsafe_timeout), ("--startup-timeout", args.startup_timeout)):
         if not (v > 0 and math.isfinite(v)):
             raise UsageError(f"{flag} {v:g} must be a positive number of wall seconds")
+    check_spin_wait(args.spin_wait)
     sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
     seed = sc.sim.seed
     if args.gcs_lockstep and not args.lockstep:

@@ -119,7 +119,8 @@ def test_pty_hang_up_is_survived_and_the_port_recovers_when_reopened(pty_pair):
     """The companion closes its end and opens it again: the bridge's side sees EIO, goes quiet
     (no busy select), and carries bytes again once the other side is back."""
     master, path = pty_pair
-    bridge = SerialPort(parse_serial_url(f"fd:{os.dup(master)}"), retry_s=0.05)
+    now = [0.0]  # the retry period runs on this clock, not the wall's
+    bridge = SerialPort(parse_serial_url(f"fd:{os.dup(master)}"), retry_s=0.5, clock=lambda: now[0])
     os.close(master)
     comp = SerialPort(parse_serial_url(f"{path},57600"))
     try:
@@ -133,10 +134,14 @@ def test_pty_hang_up_is_survived_and_the_port_recovers_when_reopened(pty_pair):
         assert select.select([bridge.fileno()], [], [], 0.05)[0] == []  # quiet while down
         comp = SerialPort(parse_serial_url(f"{path},57600"))
         comp.write(b"two")
+        now[0] += 0.4
+        assert bridge.read() == b"" and not bridge.connected  # within the retry period: no reopen
+        now[0] += 0.2
         end, got = time.monotonic() + 2.0, b""
-        while not got and time.monotonic() < end:
-            time.sleep(0.06)
+        while not got and time.monotonic() < end:  # reopened by this read; the bytes may still be in flight
             got = bridge.read()
+            if not got:
+                select.select([bridge.fileno()], [], [], 0.05)
         assert got == b"two"
         assert bridge.counters.reconnects == 1 and bridge.counters.disconnects == 1
         bridge.write(b"back")
