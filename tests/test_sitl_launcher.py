@@ -54,6 +54,21 @@ def wait_for(path: Path, timeout_s: float = 20.0) -> None:
         time.sleep(0.05)
 
 
+def wait_for_flight(out: Path, t_s: float, timeout_s: float = 60.0) -> None:
+    """Until the bridge's streamed trajectory.csv (flushed every second) has a row past ``t_s``."""
+    end = time.monotonic() + timeout_s
+    path = out / "trajectory.csv"
+    while True:
+        try:
+            rows = path.read_text().splitlines()[1:]
+            if rows and rows[-1].count(",") == 10 and float(rows[-1].split(",")[0]) > t_s:
+                return
+        except (OSError, ValueError):
+            pass
+        assert time.monotonic() < end, f"the run did not reach t = {t_s} s within {timeout_s} s"
+        time.sleep(0.1)
+
+
 def endpoints(out: Path) -> list[dict]:
     return json.loads((out / "endpoints.json").read_text())
 
@@ -96,7 +111,7 @@ def test_a_crashed_companion_tears_everything_down(tmp_path, launched):
 def test_a_signal_stops_the_bridge_first_then_the_rest(tmp_path, launched, sig):
     p = launched(tmp_path, "--realtime", "--duration", "600")
     wait_for(tmp_path / "endpoints.json")
-    time.sleep(3.0)
+    wait_for_flight(tmp_path, 0.6)
     p.send_signal(sig)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 128 + sig, err
