@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from flightcore.companion_settings import CompanionConfig
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
 from mavio.tlog import TlogWriter
 
@@ -21,7 +22,8 @@ COMPID = 191
 class SyntheticFleet:
     """``n`` vehicles, vehicle 1 the leader; ``radius_m`` of their polygon; ``alt_m`` up."""
 
-    def __init__(self, n: int = 3, radius_m: float = 1.0, alt_m: float = 1.0, rate_hz: float = 10.0,
+    def __init__(self, n: int = 3, radius_m: float = 1.0, alt_m: float = 1.0,
+                 rate_hz: float = CompanionConfig.broadcast_rate_hz,
                  cm=(0.0, 0.0), wobble_m: float = 0.05):
         self.n, self.radius_m, self.alt_m, self.rate_hz = n, radius_m, alt_m, rate_hz
         self.cm = cm

@@ -12,14 +12,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Callable, NoReturn, TypeVar
+from typing import Callable, NoReturn
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, QuadformationError, exit_status
 
 __all__ = ["EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "Parser", "error_line", "run_command"]
-
-T = TypeVar("T")
-
 
 class Parser(argparse.ArgumentParser):
     """argparse's parser; a bad flag exits 2 with argparse's usage line and message."""

@@ -29,6 +29,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from flightcore.companion_settings import CompanionConfig
+
 from .radio import RadioConfig
 from .radio_budget import frame_channel_time_s, mavlink2_frame_bytes
 
@@ -146,8 +148,9 @@ def fc_min_baud(control_rate_hz: float, signed: bool = False) -> int:
     return int(math.ceil(max(fc_link_bytes_per_s(control_rate_hz, signed)) * BITS_PER_CHAR))
 
 
-def markdown_tables(vehicles=range(2, 11), bauds=BAUDS, rate_hz: float = 10.0, signed: bool = False) -> str:
-    """The tables of docs/hardware.md."""
+def markdown_tables(vehicles=range(2, 11), bauds=BAUDS, rate_hz: float = CompanionConfig.broadcast_rate_hz,
+                    signed: bool = False) -> str:
+    """The tables of docs/hardware.md (loads at the companion's default broadcast rate)."""
     ns = list(vehicles)
     kind = "signed" if signed else "unsigned"
     lines = [f"Largest broadcast rate R (Hz) for N vehicles, {kind} frames; the binding constraint in "
