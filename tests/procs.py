@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,3 +55,18 @@ def positions_at(out: Path, t: float, n: int | None = None) -> np.ndarray:
     if n is not None:
         assert rows[:, 1].tolist() == list(range(1, n + 1))
     return rows[:, 2:5]
+
+
+def wait_for_flight(out: Path, t_s: float, timeout_s: float = 60.0) -> None:
+    """Until the bridge's streamed trajectory.csv (flushed every second) has a row past ``t_s``."""
+    end = time.monotonic() + timeout_s
+    path = out / "trajectory.csv"
+    while True:
+        try:
+            rows = path.read_text().splitlines()[1:]
+            if rows and rows[-1].count(",") == 10 and float(rows[-1].split(",")[0]) > t_s:
+                return
+        except (OSError, ValueError):
+            pass
+        assert time.monotonic() < end, f"the run did not reach t = {t_s} s within {timeout_s} s"
+        time.sleep(0.1)

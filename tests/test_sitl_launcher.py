@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.udp import pick_port_block
-from procs import alive, kill_run, reap  # noqa: E402
+from procs import alive, kill_run, reap, wait_for_flight  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
@@ -52,21 +52,6 @@ def wait_for(path: Path, timeout_s: float = 20.0) -> None:
     while not path.exists():
         assert time.monotonic() < end, f"{path} did not appear within {timeout_s} s"
         time.sleep(0.05)
-
-
-def wait_for_flight(out: Path, t_s: float, timeout_s: float = 60.0) -> None:
-    """Until the bridge's streamed trajectory.csv (flushed every second) has a row past ``t_s``."""
-    end = time.monotonic() + timeout_s
-    path = out / "trajectory.csv"
-    while True:
-        try:
-            rows = path.read_text().splitlines()[1:]
-            if rows and rows[-1].count(",") == 10 and float(rows[-1].split(",")[0]) > t_s:
-                return
-        except (OSError, ValueError):
-            pass
-        assert time.monotonic() < end, f"the run did not reach t = {t_s} s within {timeout_s} s"
-        time.sleep(0.1)
 
 
 def endpoints(out: Path) -> list[dict]:

@@ -25,7 +25,7 @@ from sim_bridge.output import TRAJECTORY_COLUMNS, TrajectoryStream
 from sim_bridge.radio import RadioConfig
 from sim_bridge.serve import open_radio_hub
 from sim_bridge.udp import pick_port_block
-from procs import alive  # noqa: E402
+from procs import alive, wait_for_flight  # noqa: E402
 
 HOST = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
@@ -170,7 +170,7 @@ def test_trajectory_csv_survives_a_sigkill_of_the_bridge(tmp_path):
             assert time.monotonic() < end
             time.sleep(0.05)
         recs = json.loads(ep.read_text())
-        time.sleep(6.0)
+        wait_for_flight(tmp_path, 3.0)  # and so more than 2 s of trajectory written
         bridge = recs[0]["pid"]
         os.kill(bridge, signal.SIGKILL)
         killed_at = time.time()
