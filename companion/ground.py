@@ -62,7 +62,7 @@ def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
     if src == c.sysid:
         c.counters.ignored += 1  # our own broadcast echoed back
         return []
-    if 1 <= src <= c.mission.n and msg.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
+    if 1 <= src <= c.neighbours.n and msg.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
         if t in _VEHICLE:
             _VEHICLE[t](c, src, msg)
             return []

@@ -20,6 +20,7 @@ from flightcore import graphs, shapes
 
 from . import messages
 from .config import Setup
+from .model import Port
 
 
 class ParamRefused(ValueError):
@@ -199,7 +200,7 @@ class ParamStream:
         self._todo = deque(item for item in self._todo if item[0] != port)
         self._todo.extend((port, k) for k in range(count()))
 
-    def due(self) -> list[tuple[object, int]]:
+    def due(self) -> list[tuple[Port, int]]:
         """(port, parameter index) to send at this step."""
         return [self._todo.popleft() for _ in range(min(self.per_step, len(self._todo)))]
 

@@ -22,9 +22,9 @@ congested radio; a change it held back is reported at the first RADIO_STATUS aft
 
 :func:`slot_offset_ms` staggers the broadcasts by sysid (``companion.broadcast_slots``):
 with broadcast period P, vehicle i of N sends LOCAL_POSITION_NED + ATTITUDE and HEARTBEAT
-(i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that and the
-health counters 6.5 P later and GLOBAL_POSITION_INT 8 P later, each then at its own rate. Transparent-mode modems then carry
-one vehicle's burst at a time, each burst within one or two RF packets, instead of N
+(i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that, the
+health counters 6.5 P later and GLOBAL_POSITION_INT 8 P later, each then at its own rate.
+Transparent-mode modems then carry one vehicle's burst at a time, each burst within one or two RF packets, instead of N
 simultaneous bursts interleaved in every receiver's UART (docs/hardware.md, Measured). A
 HEARTBEAT that announces a state change waits for the vehicle's slot (at most P).
 

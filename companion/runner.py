@@ -46,7 +46,7 @@ from typing import Callable
 
 from mavio import guard
 from mavio.link import mavlink2
-from mavio.loop import settle_gc, spin_ready
+from mavio.loop import check_spin_window, settle_gc, spin_ready
 
 from .model import Outgoing, Port
 from .vehicle import Companion
@@ -67,8 +67,7 @@ class Runner:
                  exit_after_silent_s: float | None = None):
         if not (failsafe_timeout_s > 0 and math.isfinite(failsafe_timeout_s)):
             raise ValueError(f"failsafe_timeout_s={failsafe_timeout_s!r} must be a positive number of seconds")
-        if not (0.0 <= spin_s <= 0.1):
-            raise ValueError(f"spin_s={spin_s!r} must be in [0, 0.1] seconds")
+        check_spin_window(spin_s)
         if exit_after_silent_s is not None and not (exit_after_silent_s > 0 and math.isfinite(exit_after_silent_s)):
             raise ValueError(f"exit_after_silent_s={exit_after_silent_s!r} must be a positive number of seconds")
         self.spin_s = float(spin_s)
@@ -245,7 +244,7 @@ class Runner:
             log.info("vehicle %d: the autopilot is powering off (the end of the run)", self.companion.sysid)
         for link in self.links.values():
             port = getattr(getattr(link, "conn", None), "port", None)
-            if hasattr(port, "expect_hangup"):
+            if port is not None and hasattr(port, "expect_hangup"):
                 port.expect_hangup = off
 
     def _dispatch(self, port: Port, msg) -> None:

@@ -23,6 +23,8 @@ radio messages (commands, parameters, targets, sticks, neighbours) are handled i
 from __future__ import annotations
 
 import logging
+import math
+from typing import Callable
 
 import numpy as np
 
@@ -61,7 +63,7 @@ class Companion:
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.failsafe = False
         self._clock_ms: int | None = None
-        self._att = None  # pending ATTITUDE (time_boot_ms, values or None if non-finite)
+        self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
         self._state = np.zeros(12)
         self._u = np.zeros(4)
         self._err = np.zeros(4)
@@ -71,7 +73,7 @@ class Companion:
         self._n_row = 0
         self._chunk_id = 0
         self.health = LinkHealth()  # what the links dropped, filled in by the runner
-        self.health_source = None  # called to refresh ``health`` before it is reported (runner)
+        self.health_source: Callable[[], None] | None = None  # refreshes ``health`` before a report (runner)
         self._health_sent: dict[str, int] = {}
         self._install(setup)
 
@@ -228,12 +230,19 @@ class Companion:
             return self._events(events)
         return ground.handle(self, port, msg)
 
+    def _implausible(self, values) -> None:
+        """Count an own state dropped for what it is: not finite, or finite but no vehicle's."""
+        if all(math.isfinite(v) for v in values):
+            self.counters.out_of_range += 1
+        else:
+            self.counters.nan_dropped += 1
+
     def _on_attitude(self, m) -> list[Outgoing]:
         vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
-        if not plausible_attitude(*vals):
-            self.counters.nan_dropped += 1
-            vals = None
-        self._att = (m.time_boot_ms, vals)
+        ok = plausible_attitude(*vals)
+        if not ok:
+            self._implausible(vals)
+        self._att = (m.time_boot_ms, vals if ok else None)
         return []
 
     def _on_local_position(self, m) -> list[Outgoing]:
@@ -245,8 +254,8 @@ class Companion:
         pos = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
         ok = plausible_position(*pos)
         if not ok:
-            self.counters.nan_dropped += 1
-        if not ok or att[1] is None:
+            self._implausible(pos)
+        if not ok or att is None or att[1] is None:
             return self._hold(m.time_boot_ms)
         return self._step(m.time_boot_ms, pos, att[1])
 

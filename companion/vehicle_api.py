@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from flightcore.geodesy import Origin
+
 from .config import Setup
 from .faults import FaultMonitor
 from .flight import FlightControl
@@ -34,7 +36,7 @@ class Vehicle(Protocol):
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int
-    origin: object  # flightcore.geodesy.Origin
+    origin: Origin  # for maps
     home: np.ndarray  # where the vehicle started, paper frame, m
 
     @property

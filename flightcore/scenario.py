@@ -189,6 +189,22 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class Timing:
+    """The clocks every runner derives from [sim] and [output] (:attr:`Scenario.timing`): the
+    batch engine and the SITL bridge step, tick and sample on these, so they cannot drift."""
+
+    dt: float  # physics step, s
+    steps_per_tick: int  # physics steps per control period
+    tick_s: float  # control period, s (steps_per_tick * dt)
+    sample_steps: int  # physics steps per output sample (trajectory.csv, inputs.csv)
+    ticks_per_sample: int  # control periods per output sample (the bridge samples at ticks)
+
+    def ticks(self, duration_s: float) -> int:
+        """Control periods in ``duration_s`` seconds, rounded."""
+        return int(round(duration_s / self.tick_s))
+
+
+@dataclass(frozen=True)
 class NoiseConfig:
     """[noise]: white measurement noise on what the controller sees (standard deviations)."""
 
@@ -196,6 +212,11 @@ class NoiseConfig:
     velocity_mps: float = 0.0
     attitude_rad: float = 0.0
     rate_radps: float = 0.0
+
+    def std_vector(self) -> np.ndarray:
+        """Standard deviations (12,) in the state layout: position, attitude, velocity, rates."""
+        return np.array([self.position_m] * 3 + [self.attitude_rad] * 3 + [self.velocity_mps] * 3
+                        + [self.rate_radps] * 3)
 
 
 @dataclass(frozen=True)
@@ -207,6 +228,16 @@ class WindConfig:
     mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gust_tau_s: float = 2.0
+
+    @property
+    def blows(self) -> bool:
+        """A mean wind or gusts (either needs the SI model to act: :attr:`Scenario.wind_acts`)."""
+        return self.gust_std_mps > 0 or any(self.mean_mps)
+
+    def gust_step(self, tick_s: float) -> tuple[float, float]:
+        """(a, b) of the gust update held for one control period: g <- a g + b N(0, 1)."""
+        a = math.exp(-tick_s / self.gust_tau_s)
+        return a, self.gust_std_mps * math.sqrt(1 - a * a)
 
 
 @dataclass(frozen=True)
@@ -286,6 +317,19 @@ class Scenario:
                                   "(vehicles.count)")
 
     @property
+    def timing(self) -> Timing:
+        """Physics steps per control period and per output sample (see :class:`Timing`)."""
+        dt = self.sim.dt
+        steps = int(round(1.0 / (self.sim.control_rate_hz * dt)))
+        sample = max(1, int(round(1.0 / (self.output.rate_hz * dt))))
+        return Timing(dt, steps, steps * dt, sample, max(1, int(round(sample / steps))))
+
+    @property
+    def wind_acts(self) -> bool:
+        """Wind is drawn and acts: the SI model (the paper model has no drag) and a wind."""
+        return self.dynamics.model == "si" and self.wind.blows
+
+    @property
     def link(self) -> str:
         """The batch engine's link model after ``auto`` (see SimConfig): 'ideal' or 'radio'."""
         if self.sim.link != "auto":
@@ -312,7 +356,8 @@ def _read_toml(text: str, origin: str) -> dict:
 
 def _raw_builtin(name: str) -> dict:
     if name not in builtin_names():
-        raise ConfigError(f"scenario {name!r} is neither a file nor a built-in; built-ins: {', '.join(builtin_names())}")
+        raise ConfigError(f"scenario {name!r} is neither a file nor a built-in; "
+                          f"built-ins: {', '.join(builtin_names())}")
     text = (resources.files("flightcore") / BUILTIN_DIR / f"{name}.toml").read_text()
     return _read_toml(text, f"built-in scenario {name}")
 
@@ -512,6 +557,7 @@ def resolve(sc: Scenario) -> Mission:
         k = min(n, len(sc.vehicles.initial_yaw))
         yaw[:k] = sc.vehicles.initial_yaw[:k]
         states[:, 5] = yaw
-    sched = _schedule(sc.reference, f.altitude, sc.duration)
+    ref_t, ref_x, ref_y, ref_z, ref_yaw = _schedule(sc.reference, f.altitude, sc.duration)
     scale = graphs.leader_scale(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus)
-    return Mission(sc, n, leader, graph, rep, slots, states, *sched, law=law, lead_scale=scale)
+    return Mission(sc, n, leader, graph, rep, slots, states, ref_t, ref_x, ref_y, ref_z, ref_yaw,
+                   law=law, lead_scale=scale)

@@ -7,7 +7,8 @@
     groundstation keygen FILE                      a fresh MAVLink 2 signing key
 
 Exit status: 0 on success, 2 for a bad flag or value (the message names it), 1 when a run
-fails at run time.
+fails at run time (one line each: flightcore/errors.py); an internal error exits 1 with its
+traceback.
 """
 
 from __future__ import annotations
@@ -20,22 +21,13 @@ import sys
 import time
 from pathlib import Path
 
+from flightcore.errors import EXIT_OK, UsageError
 from mavio.argtypes import checked, positive_number
+from mavio.cli import Parser, run_command
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
 DEFAULT_SCENARIO = "paper-cyclic"
 INTERACTIVE_SITL_DURATION_S = 86_400.0  # an interactive SITL runs until the console quits
-
-
-class UsageError(ValueError):
-    """A flag's value is unusable; the message names it."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse exits 2; keep its format
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 _positive = positive_number
@@ -48,7 +40,7 @@ def _timestamp() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="groundstation", description=__doc__.splitlines()[0],
+    ap = Parser(prog="groundstation", description=__doc__.splitlines()[0],
                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog="\n".join(__doc__.splitlines()[2:8]))
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--connect", metavar="URL",
@@ -62,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=False, help="--sitl in lockstep")
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="--sitl in real time (default)")
-    ap.add_argument("--duration", type=_positive("seconds"), metavar="S", help="--sitl: simulated seconds (default: until quit)")
+    ap.add_argument("--duration", type=_positive("seconds"), metavar="S",
+                    help="--sitl: simulated seconds (default: until quit)")
     ap.add_argument("--out", metavar="DIR", help="--sitl: run directory (default runs/gcs-<time>-sitl)")
     ap.add_argument("--tlog", metavar="PATH", help="record everything to PATH (default runs/gcs-<time>.tlog)")
     sig = ap.add_mutually_exclusive_group()
@@ -70,11 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "--sitl default: a fresh key in the run directory")
     sig.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
     sig.add_argument("--no-signing", action="store_true", help="--sitl: run the stack without signing")
-    ap.add_argument("--stale", type=_positive("seconds"), default=2.0, metavar="S", help="age at which a vehicle turns red (2)")
+    ap.add_argument("--stale", type=_positive("seconds"), default=2.0, metavar="S",
+                    help="age at which a vehicle turns red (2)")
     ap.add_argument("--sim-command", metavar="CMD", help=argparse.SUPPRESS)  # tests: a fake `sim-bridge up`
     ap.add_argument("--headless", action="store_true", help=argparse.SUPPRESS)  # tests: no terminal
     ap.add_argument("--exit-after", type=_positive("seconds"), help=argparse.SUPPRESS)  # tests: quit after S
-    sub = ap.add_subparsers(dest="command", parser_class=_Parser, metavar="{replay,experiment,keygen}")
+    sub = ap.add_subparsers(dest="command", parser_class=Parser, metavar="{replay,experiment,keygen}")
 
     r = sub.add_parser("replay", help="drive the console from a tlog (space pause, left/right seek, +/- speed)")
     r.add_argument("file", metavar="FILE.tlog")
@@ -82,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
     r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE",
                    help="scenario of the logged fleet (default: the one the run was flown with when the tlog "
-                        f"is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; else {DEFAULT_SCENARIO})")
+                        "is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; "
+                        f"else {DEFAULT_SCENARIO})")
     r.add_argument("--headless", dest="replay_headless", action="store_true", help=argparse.SUPPRESS)
 
     e = sub.add_parser("experiment", help="headless experiments (yaw: the paper's Fig. 13)")
@@ -112,7 +107,7 @@ def _check_scenario(name: str, sets: list[str], vehicles: int | None = None):
     try:
         over = list(sets) + ([f"vehicles.count={vehicles}"] if vehicles else [])
         return scen.load(name, over).resolve()
-    except FormationError as exc:
+    except FormationError as exc:  # named after the flag that chose the scenario
         raise UsageError(f"--scenario {name}: {exc}") from None
 
 
@@ -140,12 +135,9 @@ def _run_app(app, headless: bool, exit_after: float | None) -> int:
 
 
 def _key(args) -> bytes | None:
-    from mavio.signing import SigningKeyError, resolve_key
+    from mavio.signing import resolve_key
 
-    try:
-        return resolve_key(args.key, args.passphrase)
-    except SigningKeyError as exc:
-        raise UsageError(str(exc)) from None
+    return resolve_key(args.key, args.passphrase)  # SigningKeyError: a UsageError
 
 
 def _write_key(path: Path, key: bytes) -> Path:
@@ -164,7 +156,7 @@ def run_dir_scenario(tlog: Path) -> tuple[str, list[str], Path] | None:
         try:
             records = json.loads(ep.read_text())
             argv = next(r["argv"] for r in records if r.get("role") == "bridge")
-        except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, StopIteration):
             continue
         scenario, sets = None, []
         for flag, value in zip(argv, argv[1:]):
@@ -207,8 +199,8 @@ def cmd_console(args) -> int:
             key = stack.key()
         try:
             link = open_link(url, GCS_SYSID, GCS_COMPID, whole_datagrams=url.startswith("udp"))
-        except LinkError as exc:
-            raise UsageError(f"--connect: {exc}") from None
+        except LinkError as exc:  # LinkAddressError (usage) or LinkOpenError (run), named by the flag
+            raise type(exc)(f"--connect: {exc}") from None
         sign_link(link, key)
         if stack is not None:
             stack.start()
@@ -245,7 +237,7 @@ def cmd_replay(args) -> int:
     _check_scenario(scenario, sets)
     try:
         src = ReplaySource(path, speed=args.speed)
-    except ValueError as exc:
+    except UsageError as exc:  # a tlog without records
         raise UsageError(f"replay: {exc}") from None
     app = make_app(src, scenario=scenario, overrides=tuple(sets), exit_at_end=args.exit_at_end,
                    stale_s=args.stale)
@@ -258,15 +250,12 @@ def cmd_experiment(args) -> int:
 
     if args.from_tlog and args.profile != "steps":
         raise UsageError(f"--from-tlog {args.from_tlog} and --profile {args.profile} exclude each other")
-    try:
-        if args.from_tlog:
-            profile = prof.from_tlog(args.from_tlog)
-        elif args.profile == "steps":
-            profile = prof.steps(args.exp_duration)
-        else:
-            profile = prof.from_csv(args.profile)
-    except prof.ProfileError as exc:
-        raise UsageError(str(exc)) from None
+    if args.from_tlog:  # ProfileError, a UsageError, names a bad profile
+        profile = prof.from_tlog(args.from_tlog)
+    elif args.profile == "steps":
+        profile = prof.steps(args.exp_duration)
+    else:
+        profile = prof.from_csv(args.profile)
     out = Path(args.exp_out) if args.exp_out else Path("runs") / f"yaw-{_timestamp()}"
     cmd = shlex.split(args.exp_sim_command) if args.exp_sim_command else None
     return run(YawExperiment(out, args.exp_duration, profile, command=cmd, signing=not args.exp_no_signing),
@@ -291,11 +280,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"replay": cmd_replay, "experiment": cmd_experiment, "keygen": cmd_keygen}.get(args.command,
                                                                                                cmd_console)
-    try:
-        return handler(args)
-    except UsageError as exc:
-        print(f"groundstation: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command("groundstation", handler, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -40,7 +40,7 @@ import numpy as np
 
 from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
 from mavio.link import Link, mavlink2
-from mavio.loop import settle_gc, spin_ready
+from mavio.loop import check_spin_window, settle_gc, spin_ready
 
 from . import kernel
 from .batch import fault_arrays
@@ -75,8 +75,7 @@ class BridgeOptions:
             v = getattr(self, name)
             if not v > 0:
                 raise ValueError(f"{name}={v!r} must be a positive number of seconds")
-        if not (0.0 <= self.spin_s <= 0.1):
-            raise ValueError(f"spin_s={self.spin_s!r} must be in [0, 0.1] seconds")
+        check_spin_window(self.spin_s)
 
 
 @dataclass
@@ -105,11 +104,16 @@ class VehicleFC:
 
 
 class Bridge:
-    """Flight controllers of a fleet (see module docstring). ``log`` takes one-line messages."""
+    """Flight controllers of a fleet (see module docstring). ``log`` takes one-line messages.
+
+    Clocks come from the constructor, as the companion's Runner takes its own: ``clock``
+    (monotonic seconds) paces the schedule and the timeouts, ``unix_clock`` is what received
+    frames are stamped on (the kernel's receive times) and anchors the radio's tlog. Only a
+    ``select``'s own wait is measured on the real clock: it waits real time."""
 
     def __init__(self, fleet: FleetSim, links: Mapping[int, Link], hub: RadioHub | None,
                  options: BridgeOptions, clock: Callable[[], float] = time.monotonic,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, unix_clock: Callable[[], float] = time.time):
         if sorted(links) != list(range(1, fleet.n + 1)):
             raise ValueError(f"links for sysids {sorted(links)}; expected 1..{fleet.n}")
         self.fleet = fleet
@@ -120,9 +124,10 @@ class Bridge:
             hub.lockstep = options.lockstep
             hub.gcs_lockstep = options.lockstep and options.gcs_lockstep
         self.gcs_left_at: float | None = None  # gcs_lockstep: simulated time the GCS left the lockstep
-        self.clock = clock
+        self.clock = clock  # the schedule, timeouts and wall_s (monotonic)
+        self.unix_clock = unix_clock  # what frames are stamped with: the tlog anchor, real-time deadlines
         self.log = log or (lambda msg: None)
-        self.n_ticks = int(round(options.duration_s / fleet.tick_s))
+        self.n_ticks = fleet.timing.ticks(options.duration_s)
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0
@@ -186,7 +191,7 @@ class Bridge:
         if self.hub is not None:
             self.hub.read()
             self.hub.drop_pending()  # traffic from before the start is not replayed
-            self.hub.time_anchor_s = time.time()  # tlog stamps: sim time from the wall-clock start
+            self.hub.time_anchor_s = self.unix_clock()  # tlog stamps: sim time from the wall-clock start
         settle_gc()  # no full collection of the start-up objects mid-run (mavio.loop)
         wall0 = self.clock()
         self._next_hb_wall = wall0
@@ -239,7 +244,7 @@ class Bridge:
             if self._cut_off(i):
                 continue
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
-                v.awaiting[ms * 1000] = time.time()
+                v.awaiting[ms * 1000] = self.unix_clock()
             self._send_state(v, meas[i - 1], ms)
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
@@ -284,7 +289,7 @@ class Bridge:
         times are UNIX seconds: the answers carry their kernel receive time
         (:meth:`mavio.link.Link.enable_rx_timestamps`), so a bridge that reads late does
         not count its own delay against the companion."""
-        limit = time.time() - self.fleet.tick_s
+        limit = self.unix_clock() - self.fleet.tick_s
         for v in self.fc.values():
             if v.awaiting and min(v.awaiting.values()) < limit:
                 for stamp in [s for s, sent in v.awaiting.items() if sent < limit]:
@@ -329,7 +334,7 @@ class Bridge:
                     self._declare_lost(v, self.fleet.t_s, now - since)
                 else:
                     wake = min(wake, since + limit)
-            if gcs:
+            if gcs and hub is not None:
                 limit = self.opt.failsafe_timeout_s if hub.counters.gcs_answers else self.opt.startup_timeout_s
                 if now - start >= limit:
                     hub.gcs_lockstep, hub.gcs_awaiting = False, None
@@ -362,9 +367,10 @@ class Bridge:
             if self.opt.lockstep:
                 ok = not v.lost and v.answered_tick == k
             else:
-                fresh = v.last_answer_wall is not None and now - v.last_answer_wall <= self.opt.failsafe_timeout_s
+                last = v.last_answer_wall
+                fresh = last is not None and now - last <= self.opt.failsafe_timeout_s
                 if not fresh and v.answers and not v.lost:
-                    self._declare_lost(v, t, now - v.last_answer_wall)
+                    self._declare_lost(v, t, now - (last if last is not None else now))
                 elif fresh and v.lost:
                     self._rejoin(v, t)
                 ok = fresh
@@ -442,7 +448,7 @@ class Bridge:
             v.last_answer_wall = self.clock()
             v.last_stamp_us = int(msg.time_usec)
             if not self.opt.lockstep:
-                self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or time.time())
+                self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or self.unix_clock())
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick
@@ -503,7 +509,11 @@ class Bridge:
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
                          "bad_frames": v.link.counters.bad_frames, "bad_controls": v.bad_controls,
                          "drops": dict(getattr(v.link.counters, "drops", {})),
-                         "signing": (v.link.signer.counters.as_dict()
-                                     if getattr(v.link, "signer", None) is not None else None)}
+                         "signing": _signing_counters(v.link)}
                 for i, v in self.fc.items()}
 
+
+def _signing_counters(link) -> dict | None:
+    """What a link's signer dropped, by reason (None: the link does not sign)."""
+    signer = getattr(link, "signer", None)
+    return signer.counters.as_dict() if signer is not None else None

@@ -3,8 +3,8 @@
 Pure arithmetic over :class:`~sim_bridge.radio.RadioConfig` (no medium, no clock):
 MAVLink 2 frame sizes, the channel time of one frame with its CSMA access and interframe
 space, the fraction of the channel N nodes use, and the table of docs/radio.md (print it
-with ``python -m sim_bridge.radio_budget``). It builds on :mod:`sim_bridge.radio`, which
-knows nothing of it.
+with ``python -m sim_bridge.radio_budget``). It builds on :mod:`sim_bridge.radio`'s public
+names only; the medium does not import it.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge import radio, radio_budget
+from sim_bridge import radio_budget
 from sim_bridge.radio import (Delivery, RadioConfig, RadioConfigError, RadioError, RadioMedium,
                               airtime_s, fragment_sizes, frames_needed, stationary_loss)
 from sim_bridge.radio_budget import channel_budget, max_nodes_at_rate, mavlink2_frame_bytes
@@ -380,12 +380,13 @@ def test_medium_refuses_bad_calls_by_name():
 
 
 def test_radio_modules_are_pure():
-    """The maths layer: stdlib and numpy only (no sockets, no pymavlink); the medium and its
-    channel budget import only each other besides."""
-    from sim_bridge import radio_budget
+    """The maths layer: stdlib and numpy only (no sockets, no pymavlink) and the project's
+    error classes (flightcore.errors, stdlib only); the medium and its channel budget import
+    only each other besides."""
+    from sim_bridge import radio, radio_budget
 
     allowed = {"__future__", "collections", "dataclasses", "heapq", "math", "numbers", "typing",
-               "numpy"}
+               "numpy", "flightcore"}
     for module in (radio, radio_budget):
         tree = ast.parse(Path(module.__file__).read_text())
         mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
@@ -394,6 +395,9 @@ def test_radio_modules_are_pure():
         local = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level
                  for a in n.names}
         assert mods <= allowed, (module.__name__, mods - allowed)
+        ours = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level
+                and n.module.startswith("flightcore")}
+        assert ours <= {"flightcore.errors"}, (module.__name__, ours)
         assert local <= {"radio", "radio_budget"}, (module.__name__, local)
 
 
@@ -404,3 +408,16 @@ def test_delivery_is_frozen():
         d.dst = 3
 
 
+def test_the_budget_module_imports_on_its_own():
+    """sim_bridge.radio_budget imports the medium, never the other way round."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from sim_bridge import radio\n"
+            "assert 'sim_bridge.radio_budget' not in sys.modules\n"
+            "from sim_bridge.radio_budget import max_rate_hz\n"
+            "print(round(max_rate_hz(10), 1))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "12.4"

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.udp import pick_port_block
-from procs import alive, kill_run, reap  # noqa: E402
+from procs import alive, kill_run, reap, wait_for_flight  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
@@ -52,20 +52,6 @@ def wait_for(path: Path, timeout_s: float = 20.0) -> None:
     while not path.exists():
         assert time.monotonic() < end, f"{path} did not appear within {timeout_s} s"
         time.sleep(0.05)
-
-
-def wait_for_flight(out: Path, t_s: float = 1.0, timeout_s: float = 60.0) -> None:
-    """Until the streamed trajectory.csv has a sample at or after simulated ``t_s`` (the
-    stack is flying; on a loaded host its start-up can take many seconds)."""
-    end = time.monotonic() + timeout_s
-    path = out / "trajectory.csv"
-    while True:
-        if path.exists():
-            lines = path.read_text().splitlines()
-            if len(lines) > 1 and float(lines[-1].split(",", 1)[0]) >= t_s:
-                return
-        assert time.monotonic() < end, f"no sample at t >= {t_s} s in {path} within {timeout_s} s"
-        time.sleep(0.1)
 
 
 def endpoints(out: Path) -> list[dict]:

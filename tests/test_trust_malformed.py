@@ -223,7 +223,8 @@ def test_companion_process_survives_fuzz_on_both_links_keeps_answering_and_stays
     fc = open_link(f"udpout:{HOST}:{fc_port}", 2, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
                    signer=Signer(KEY, unsigned_ok=()))
     socks = attackers()
-    fz = Fuzzer(seed=21, sysids=(1, 2, 3, 255), weights={k: (0.2 if k == "oversized" else 1.0) for k in Fuzzer(0).kinds})
+    weights = {k: (0.2 if k == "oversized" else 1.0) for k in Fuzzer(0).kinds}
+    fz = Fuzzer(seed=21, sysids=(1, 2, 3, 255), weights=weights)
     try:
         s = np.zeros(12)
         s[2] = 1.0
@@ -302,7 +303,10 @@ def test_bad_own_states_are_answered_with_the_held_command(bad):
         good = _actuators(b.state())[-1]
     held = _actuators(b.state(**bad))
     assert len(held) == 1 and list(held[0].controls[:4]) == list(good.controls[:4])
-    assert b.c.counters.nan_dropped == 1 and b.c.counters.steps == 5
+    finite = all(math.isfinite(v) for v in bad.values())
+    counted = b.c.counters.out_of_range if finite else b.c.counters.nan_dropped
+    assert counted == 1 and b.c.counters.nan_dropped + b.c.counters.out_of_range == 1
+    assert b.c.counters.steps == 5
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e30, -5.0])
