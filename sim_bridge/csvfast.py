@@ -100,17 +100,25 @@ def _put_word(buf, pos, w0, w1, w2):
 
 
 @jit
-def _put_general(buf, pos, x, p, digits):
-    """Python's '%.{p}g' % x (``digits``: scratch of 17 bytes); returns (new position, ok)."""
+def _put_sign(buf, pos, x):
+    """'nan', or the sign of ``x`` and 'inf'; returns (new position, done, |x|)."""
     if x != x:
-        return _put_word(buf, pos, 110, 97, 110), True  # nan
-    neg = math.copysign(1.0, x) < 0
-    a = abs(x)
-    if neg:
+        return _put_word(buf, pos, 110, 97, 110), True, 0.0  # nan
+    if math.copysign(1.0, x) < 0:
         buf[pos] = 45
         pos += 1
+    a = abs(x)
     if a == math.inf:
-        return _put_word(buf, pos, 105, 110, 102), True
+        return _put_word(buf, pos, 105, 110, 102), True, a
+    return pos, False, a
+
+
+@jit
+def _put_general(buf, pos, x, p, digits):
+    """Python's '%.{p}g' % x (``digits``: scratch of 17 bytes); returns (new position, ok)."""
+    pos, done, a = _put_sign(buf, pos, x)
+    if done:
+        return pos, True
     if a == 0.0:
         buf[pos] = 48
         return pos + 1, True
@@ -179,15 +187,9 @@ def _put_general(buf, pos, x, p, digits):
 @jit
 def _put_fixed(buf, pos, x, p):
     """Python's '%.{p}f' % x; returns (new position, ok)."""
-    if x != x:
-        return _put_word(buf, pos, 110, 97, 110), True
-    neg = math.copysign(1.0, x) < 0
-    a = abs(x)
-    if neg:
-        buf[pos] = 45
-        pos += 1
-    if a == math.inf:
-        return _put_word(buf, pos, 105, 110, 102), True
+    pos, done, a = _put_sign(buf, pos, x)
+    if done:
+        return pos, True
     if a >= 1e12:
         return pos, False
     m, ok = _round_scaled(a, p)
