@@ -5,8 +5,11 @@ on the port it came from (docs/protocol.md):
 
 * other vehicles' LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT -> the neighbour table;
   the leader's POSITION_TARGET_LOCAL_NED -> the followers' copy of the formation reference;
+  their NAMED_VALUE_INT CFG_VER / CFG_ID, COMMAND_LONG MAV_CMD_USER_1..3, COMMAND_ACK and
+  PARAM_VALUE -> the fleet agreement (:mod:`companion.agreement`);
 * COMMAND_LONG ARM_DISARM / NAV_TAKEOFF / NAV_LAND -> COMMAND_ACK (UNSUPPORTED otherwise);
 * PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused);
+  a PARAM_SET of a fleet-wide parameter goes to the fleet agreement (a change for all);
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
 
 Non-finite values in a field that would be used drop the message (counted in
@@ -30,7 +33,8 @@ import numpy as np
 from flightcore.errors import FormationError
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
-from . import messages, params
+from . import agreement, messages, params
+from .agreement import FleetAgreement
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
 from .faults import FaultMonitor
@@ -66,6 +70,7 @@ class Vehicle(Protocol):
     ref: ReferenceState
     flight: FlightControl
     faults: FaultMonitor
+    agreement: FleetAgreement
     setup: Setup
     leader_sysid: int
 
@@ -100,6 +105,11 @@ def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
         if t in _VEHICLE:
             _VEHICLE[t](c, src, msg)
             return []
+        fleet = _FLEET.get(t)
+        if fleet is not None:
+            out = fleet(c, src, msg)
+            if out is not None:
+                return out
     fn = _GROUND.get(t)
     if fn is None:
         c.counters.ignored += 1
@@ -171,6 +181,39 @@ def _on_target(c, src, m) -> None:
 
 _VEHICLE = {"LOCAL_POSITION_NED": _on_position, "ATTITUDE": _on_attitude, "HEARTBEAT": _on_heartbeat,
             "POSITION_TARGET_LOCAL_NED": _on_target}
+
+
+# ------------------------------------------------------------------ the fleet agreement (agreement.py)
+
+def _name(m) -> str:
+    name = m.name if isinstance(m.name, str) else bytes(m.name).decode("ascii", "replace")
+    return name.rstrip("\x00")
+
+
+def _on_named_value(c, src, m):
+    name = _name(m)
+    if name in ("CFG_VER", "CFG_ID"):
+        c.agreement.on_report(src, name, m.value, m.time_boot_ms, c.clock_s)
+    return []  # other reports of other vehicles (link health) are the ground station's
+
+
+def _on_fleet_command(c, src, m):
+    if m.command not in agreement.COMMANDS:
+        return None  # handled as any COMMAND_LONG
+    return c.agreement.on_command(c, src, m)
+
+
+def _on_fleet_ack(c, src, m):
+    return c.agreement.on_ack(c, src, m)
+
+
+def _on_fleet_param(c, src, m):
+    c.agreement.on_param_value(src, m)
+    return []
+
+
+_FLEET = {"NAMED_VALUE_INT": _on_named_value, "COMMAND_LONG": _on_fleet_command, "COMMAND_ACK": _on_fleet_ack,
+          "PARAM_VALUE": _on_fleet_param}
 
 
 # ------------------------------------------------------------------ commands
@@ -279,6 +322,8 @@ def _param_set(c, port, m):
         c.counters.params_refused += 1
         return c.status(mav.MAV_SEVERITY_WARNING,
                         f"PARAM_SET {m.param_id!r} refused: unknown parameter")
+    if params.PARAMS[index].fleet:  # one change for the whole fleet, or none
+        return c.agreement.on_param_set(c, port, m, index)
     try:
         new = params.apply(c.setup, index, m.param_value)
         c.install(new)

@@ -9,7 +9,8 @@ per-vehicle law step reads it as it is. A vehicle is
 * **fresh** while both its position and attitude are younger than the timeout;
 * **participating** unless its last HEARTBEAT says it is disarmed or not flying the
   formation (custom_mode other than FLYING): a landing or parked vehicle must not pull
-  the others' altitude or CM estimate;
+  the others' altitude or CM estimate; nor while the fleet agreement
+  (:mod:`companion.agreement`) keeps it out, flying another formation configuration;
 * **live** when fresh and participating: only live vehicles enter the consensus sum and
   the leader's CM estimate.
 
@@ -60,7 +61,16 @@ class NeighbourTable:
         self.n = int(n)
         self.ids = np.arange(self.n, dtype=np.int64)
         self.table = step.new_table(self.n)
+        old_fresh = getattr(self, "_was_fresh", None)
         self._was_fresh = np.zeros(self.n, dtype=bool)
+        if old_fresh is not None:  # a new Setup of the same fleet: no "restored" events
+            self._was_fresh[:min(self.n, old_fresh.shape[0])] = old_fresh[:self.n]
+        old_flying, old_agreed = getattr(self, "_flying", None), getattr(self, "_agreed", None)
+        self._flying = np.ones(self.n, dtype=bool)  # the last HEARTBEAT said FLYING (or none yet)
+        self._agreed = np.ones(self.n, dtype=bool)  # not kept out by the fleet agreement
+        if old_flying is not None:
+            k = min(self.n, old_flying.shape[0])
+            self._flying[:k], self._agreed[:k] = old_flying[:k], old_agreed[:k]
         if old is not None:
             k = min(self.n, old.shape[0])
             self.table[:k] = old[:k]
@@ -89,9 +99,23 @@ class NeighbourTable:
         r[step.NB_TATT] = t
 
     def on_heartbeat(self, sysid: int, participating: bool) -> None:
-        r = self._row(sysid)
-        if r is not None:
-            r[step.NB_PART] = 1.0 if participating else 0.0
+        if self._row(sysid) is not None:
+            self._flying[sysid - 1] = participating
+            self._set_part(sysid)
+
+    def set_agreed(self, sysid: int, agreed: bool) -> None:
+        """Keep ``sysid`` out of the consensus (False) or let it back (True): the fleet
+        agreement's verdict on its formation configuration."""
+        if self._row(sysid) is not None and self._agreed[sysid - 1] != agreed:
+            self._agreed[sysid - 1] = agreed
+            self._set_part(sysid)
+
+    def agreed(self, sysid: int) -> bool:
+        return not (1 <= sysid <= self.n) or bool(self._agreed[sysid - 1])
+
+    def _set_part(self, sysid: int) -> None:
+        k = sysid - 1
+        self.table[k, step.NB_PART] = 1.0 if (self._flying[k] and self._agreed[k]) else 0.0
 
     # -- queries
     def entry(self, sysid: int) -> Heard | None:
@@ -146,6 +170,9 @@ class NeighbourTable:
     def clear(self) -> None:
         self.table = step.new_table(self.n)
         self._was_fresh[:] = False
+        self._flying[:] = True
+        for k in np.flatnonzero(~self._agreed):
+            self.table[k, step.NB_PART] = 0.0
 
     def __contains__(self, sysid: int) -> bool:
         return 1 <= sysid <= self.n and bool(step.entry_heard(self.table, sysid - 1))

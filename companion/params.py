@@ -9,6 +9,7 @@ is refused with the reason ``resolve`` gives. docs/parameters.md lists them all.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -16,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from flightcore import graphs, shapes
+from flightcore.config import set_dotted
 
 from .config import Setup
 
@@ -31,7 +33,9 @@ class Param:
     name : MAVLink param_id (<= 16 characters); key : dotted scenario key it sets;
     kind : 'real', 'int', 'bool' (0/1) or 'enum' (index into ``choices``);
     lo, hi : accepted range (``lo_open``: lo itself excluded); get : current value from a Setup;
-    put : (setup, value) -> the value to store at ``key`` (default: by kind).
+    put : (setup, value) -> the value to store at ``key`` (default: by kind);
+    fleet : part of the fleet configuration (flightcore/fleetconfig.py): changed for the
+    whole fleet at once (companion/agreement.py), never on one vehicle alone.
     """
 
     name: str
@@ -45,6 +49,7 @@ class Param:
     lo_open: bool = False
     choices: tuple[str, ...] = ()
     put: Callable[[Setup, float], Any] | None = None
+    fleet: bool = True
 
     def range_text(self) -> str:
         if self.kind == "enum":
@@ -84,6 +89,9 @@ class Param:
         if self.kind == "int":
             return int(value)
         return float(value)
+
+
+SAT_AXES = ("longitudinal", "lateral")
 
 
 def _sat_param(axis: str, k: int) -> Param:
@@ -134,16 +142,17 @@ PARAMS: tuple[Param, ...] = (
     Param("YAW_KP", "law.yaw_kp", "heading stiffness a4 of eq (8)", "1/s^2", 0.0, 100.0,
           lambda s: s.scenario.law.yaw_kp, lo_open=True),
     Param("BCAST_RATE", "companion.broadcast_rate_hz", "rate of the state broadcasts on the radio", "Hz",
-          0.1, 200.0, lambda s: s.config.broadcast_rate_hz),
+          0.1, 200.0, lambda s: s.config.broadcast_rate_hz, fleet=False),
     Param("NBR_TIMEOUT", "companion.neighbour_timeout_s", "a vehicle unheard this long leaves the consensus",
-          "s", 0.01, 600.0, lambda s: s.config.neighbour_timeout_s),
+          "s", 0.01, 600.0, lambda s: s.config.neighbour_timeout_s, fleet=False),
     Param("YAW_STICK_RATE", "companion.yaw_stick_rate_radps", "leader heading rate at full yaw stick",
-          "rad/s", 0.0, 10.0, lambda s: s.config.yaw_stick_rate_radps),
+          "rad/s", 0.0, 10.0, lambda s: s.config.yaw_stick_rate_radps, fleet=False),
     Param("LEADER_SYSID", "vehicles.leader", "sysid of the leader (1..vehicles.count)", "-", 1, 255,
           lambda s: float(s.scenario.vehicles.leader), kind="int"),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}
+FLEET: tuple[int, ...] = tuple(k for k, p in enumerate(PARAMS) if p.fleet)  # the fleet-wide ones
 
 
 def count() -> int:
@@ -165,8 +174,30 @@ def real32(v: float) -> float:
     return float(str(np.float32(v)))
 
 
+def checked(index: int, raw_value: float) -> float:
+    """The value parameter ``index`` stores for ``raw_value`` (float32, range); raises ParamRefused."""
+    return PARAMS[index].check(real32(raw_value) if math.isfinite(raw_value) else raw_value)
+
+
 def apply(setup: Setup, index: int, raw_value: float) -> Setup:
     """The Setup after setting parameter ``index``; raises ParamRefused or a FormationError."""
     p = PARAMS[index]
-    v = p.check(real32(raw_value) if math.isfinite(raw_value) else raw_value)
-    return setup.with_value(p.key, p.table_value(setup, v))
+    return setup.with_value(p.key, p.table_value(setup, checked(index, raw_value)))
+
+
+def apply_all(setup: Setup, values: dict[int, float]) -> Setup:
+    """The Setup with every parameter of ``values`` (index -> value) set and resolved once
+    (values may be valid together and not one at a time); raises like :func:`apply`."""
+    table = copy.deepcopy(setup.table)
+    levels = {axis: list(getattr(setup.scenario.law, axis).as_tuple()) for axis in SAT_AXES}
+    for index in sorted(values):
+        p = PARAMS[index]
+        v = checked(index, values[index])
+        axis = p.key.split(".", 1)[1] if p.key.split(".", 1)[1] in SAT_AXES else None
+        if axis is not None:  # SAT_*_Mk: one level of a list of four
+            levels[axis][int(p.name[-1]) - 1] = float(v)
+            stored = list(levels[axis])
+        else:
+            stored = p.table_value(setup, v)
+        set_dotted(table, p.key, stored)
+    return Setup.from_table(table)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from flightcore.companion_settings import SLOTTED, slot_offset_ms  # noqa: F401  (re-exported)
+from flightcore.companion_settings import CONFIG_REPORT_HZ, SLOTTED, slot_offset_ms  # noqa: F401  (re-exported)
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
 
 log = logging.getLogger("companion")
@@ -111,7 +111,7 @@ def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: floa
 
 class BroadcastSchedule:
     """When vehicle ``sysid`` of ``n`` sends its periodic messages (``bcast``: LOCAL_POSITION_NED
-    + ATTITUDE, ``hb``, ``target``, ``health``), on the companion clock (ms), with the
+    + ATTITUDE, ``hb``, ``target``, ``health``, ``cfg``), on the companion clock (ms), with the
     broadcast slots of :func:`slot_offset_ms` and the RADIO_STATUS slowdown of the broadcast
     (``rate``). The batch engine's kernel runs the same rule (``sim_bridge.kernel._due``)."""
 
@@ -127,7 +127,8 @@ class BroadcastSchedule:
         self.slots = config.broadcast_slots
         self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                           (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
-                           ("target", config.target_rate_hz), ("health", config.health_rate_hz))}
+                           ("target", config.target_rate_hz), ("health", config.health_rate_hz),
+                           ("cfg", CONFIG_REPORT_HZ))}
 
     @property
     def base_ms(self) -> int:

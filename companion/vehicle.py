@@ -6,6 +6,7 @@ Its clock is the ``time_boot_ms`` of the autopilot's states (simulated time in S
 
 It is a pipeline over small states it owns, each with its own module and methods:
 :class:`~companion.neighbours.NeighbourTable` (what was heard),
+:class:`~companion.agreement.FleetAgreement` (the fleet's formation configuration),
 :class:`~companion.reference.ReferenceState` (overrides, stick, the leader's target),
 :class:`~companion.flight.FlightControl` (flight state, landing),
 :class:`~companion.faults.FaultMonitor` (the law step's mode, ground-station watch) and
@@ -31,6 +32,7 @@ from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
 from . import ground, messages, ratecontrol
+from .agreement import FleetAgreement
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
 from .faults import SCHEDULE_MATCH_M, Event, FaultMonitor
@@ -58,6 +60,7 @@ class Companion:
         self.flight = FlightControl(sysid, setup.config.autostart)
         self.faults = FaultMonitor(sysid, setup.mission.leader + 1)
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
+        self.agreement = FleetAgreement(sysid, setup)  # the fleet's formation configuration
         self.failsafe = False
         self._clock_ms: int | None = None
         self._att = None  # pending ATTITUDE (time_boot_ms, values or None if non-finite)
@@ -259,6 +262,7 @@ class Companion:
             self.schedule.clear()
             self.ref.forget_stick()
             self.faults.reset()
+            self.agreement.reset()
             out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
             prev = None
         dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0
@@ -275,6 +279,7 @@ class Companion:
         s[9:12] = att[3:6]
         self.counters.steps += 1
         out += self._neighbour_events(t)
+        out += self.agreement.step(self, t, t_ms)  # a change due now, the vote on the neighbours' ids
         out += self._update_mode(t)
         if self.is_leader:
             self.ref.integrate_stick(t, dt, self.config.stick_timeout_s, self.config.yaw_stick_rate_radps,
@@ -357,6 +362,8 @@ class Companion:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
+        if due("cfg", t_ms) or self.agreement.announce:
+            out += self.agreement.report(t_ms)
         return out
 
     def health_messages(self, t_ms: int) -> list[Outgoing]:

@@ -75,7 +75,8 @@ class CompanionConfig:
             raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
 
 
-SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5}  # name -> extra offset, broadcast periods
+SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5, "cfg": 8.5}  # name -> extra offset, broadcast periods
+CONFIG_REPORT_HZ = 1.0  # NAMED_VALUE_INT CFG_VER + CFG_ID, the fleet configuration id (companion/agreement.py)
 
 
 def slot_offset_ms(name: str, sysid: int, n: int, bcast_period_ms: int) -> int:

@@ -69,23 +69,42 @@ def test_bad_values_are_refused_with_a_reason(setup, name, value, error):
         params.apply(setup, params.find(name), value)
 
 
-def test_param_set_through_the_companion_rebuilds_the_mission():
-    c = Companion(1, Setup.load("paper-cyclic"))
-    gcs = FrameCodec(255, 190)
-    old_slots = c.mission.slots.copy()
-    out = c.receive(Port.RADIO, gcs.relay(mav.MAVLink_param_set_message(1, 191, b"FORM_RADIUS", 2.0, 9)))
-    pv = [o.msg for o in out if o.msg.get_type() == "PARAM_VALUE"]
-    assert len(pv) == 1 and pv[0].param_value == 2.0 and pv[0].param_index == params.find("FORM_RADIUS")
+def _set(c, name, value, target=1):
+    return c.receive(Port.RADIO, FrameCodec(255, 190).relay(
+        mav.MAVLink_param_set_message(target, 191, name.encode(), value, 9)))
+
+
+def test_param_set_of_a_one_vehicle_fleet_rebuilds_the_mission():
+    c = Companion(1, Setup.load("paper-cyclic", ["vehicles.count=1", "formation.shape='polygon'"]))
+    old_slots, old_id = c.mission.slots.copy(), c.agreement.digest
+    out = _set(c, "FORM_RADIUS", 2.0)
+    pv = [o.msg for o in out if o.msg.get_type() == "PARAM_VALUE" and o.port == Port.RADIO]
+    assert pv[0].param_value == 2.0 and pv[0].param_index == params.find("FORM_RADIUS")
     np.testing.assert_allclose(c.mission.slots, 2.0 * old_slots, atol=1e-12)
-    out = c.receive(Port.RADIO, gcs.relay(mav.MAVLink_param_set_message(1, 191, b"FORM_RADIUS", -3.0, 9)))
+    assert c.agreement.version == 1 and c.agreement.digest != old_id  # a new configuration
+    out = _set(c, "FORM_RADIUS", -3.0)
     assert [o.msg.param_value for o in out if o.msg.get_type() == "PARAM_VALUE"] == [2.0]
     warn = [o.msg for o in out if o.msg.get_type() == "STATUSTEXT" and o.port == Port.RADIO]
     assert warn and warn[0].severity == mav.MAV_SEVERITY_WARNING and "FORM_RADIUS" in warn[0].text
-    assert c.counters.params_refused == 1
-    out = c.receive(Port.RADIO, gcs.relay(mav.MAVLink_param_set_message(1, 191, b"NO_SUCH", 1.0, 9)))
+    assert c.counters.params_refused == 1 and c.agreement.version == 1
+    out = _set(c, "NO_SUCH", 1.0)
     assert [o.msg.get_type() for o in out if o.port == Port.RADIO] == ["STATUSTEXT"]
-    out = c.receive(Port.RADIO, gcs.relay(mav.MAVLink_param_set_message(2, 191, b"FORM_RADIUS", 1.0, 9)))
-    assert out == []  # for vehicle 2
+    assert _set(c, "FORM_RADIUS", 1.0, target=2) == []  # for vehicle 2
+
+
+def test_a_vehicle_alone_refuses_a_fleet_wide_set_and_applies_a_local_one():
+    """A fleet-wide parameter changes for the whole fleet or not at all: a vehicle of 3 that
+    hears no other cannot get the majority a change needs (companion/agreement.py)."""
+    c = Companion(1, Setup.load("paper-cyclic"))
+    out = _set(c, "FORM_RADIUS", 2.0)
+    assert [o.msg.param_value for o in out if o.msg.get_type() == "PARAM_VALUE"] == [1.0]
+    text = "".join(o.msg.text for o in out if o.msg.get_type() == "STATUSTEXT" and o.port == Port.RADIO)
+    assert text.startswith("FORM_RADIUS refused: a fleet-wide change needs a majority of the 3 vehicles"), text
+    assert c.setup.scenario.formation.radius == 1.0 and c.agreement.version == 0
+    out = _set(c, "BCAST_RATE", 5.0)  # per vehicle: at once
+    assert [o.msg.param_value for o in out if o.msg.get_type() == "PARAM_VALUE"] == [5.0]
+    assert c.config.broadcast_rate_hz == 5.0 and c.agreement.version == 0
+    assert not any(o.msg.get_type() == "COMMAND_LONG" for o in out)
 
 
 def test_docs_list_every_parameter_with_its_range():
