@@ -68,9 +68,9 @@ COMMANDS = (CMD_PROPOSE, CMD_COMMIT, CMD_ABORT)
 # companion-clock seconds (docs/companion.md, Fleet configuration)
 PROPOSE_RETRY_S = 0.2  # PROPOSE again while acknowledgements are missing
 ACK_TIMEOUT_S = 2.0  # every live vehicle must have acknowledged by then, else ABORT
-COMMIT_LEAD_S = 1.0  # the commit time is this far after the decision
-COMMIT_RETRY_S = 0.2  # COMMIT again until COMMIT_TAIL_S after the commit time
-COMMIT_TAIL_S = 1.0
+COMMIT_LEAD_S = 2.0  # the commit time is this far after the decision
+COMMIT_RETRY_S = 0.1  # COMMIT again until every vehicle acknowledged it, at most COMMIT_TAIL_S after the commit time
+COMMIT_TAIL_S = 2.0
 ABORT_COPIES = 3
 ABORT_RETRY_S = 0.2
 LOCK_S = ACK_TIMEOUT_S + COMMIT_LEAD_S + 1.0  # an acknowledgement binds for this long after the last PROPOSE
@@ -136,6 +136,7 @@ class Coordination:
     t_start: float
     required: set[int]
     acked: set[int] = field(default_factory=set)
+    commit_acked: set[int] = field(default_factory=set)
     state: str = "proposing"  # committing, aborting
     t_sent: float = -math.inf
     sends: int = 0
@@ -344,9 +345,9 @@ class FleetAgreement:
             return self._on_commit(host, change, (int(m.param6) << 16) | int(m.param7), t)
         return self._on_abort(host, change)
 
-    def _ack(self, change: Change, result: int) -> list[Outgoing]:
+    def _ack(self, change: Change, result: int, command: int = CMD_PROPOSE) -> list[Outgoing]:
         return [Outgoing(Port.RADIO, mav.MAVLink_command_ack_message(
-            CMD_PROPOSE, result, 0, change.digest, change.origin, MAV_COMP_ID_ONBOARD_COMPUTER))]
+            command, result, 0, change.digest, change.origin, MAV_COMP_ID_ONBOARD_COMPUTER))]
 
     def _refuse_proposal(self, host: Host, change: Change, result: int, why: str) -> list[Outgoing]:
         out = self._ack(change, result)
@@ -386,15 +387,18 @@ class FleetAgreement:
         return self._ack(change, mav.MAV_RESULT_ACCEPTED)
 
     def _on_commit(self, host: Host, change: Change, commit_ms: int, t: float) -> list[Outgoing]:
+        """A COMMIT: the change is applied at ``commit_ms`` here (answered COMMAND_ACK, so the
+        coordinator stops repeating it) if this vehicle acknowledged it or gets its hash."""
+        done = self._ack(change, mav.MAV_RESULT_ACCEPTED, CMD_COMMIT)
         if change.digest == self.digest:
             self.version = max(self.version, change.version)
-            return []
+            return done
         self.recent.setdefault(change.key, (change, t))
         pd = self.pending
         if pd is not None and pd.change.key == change.key:
             if pd.commit_ms is None:
                 pd.commit_ms = commit_ms
-            return []
+            return done
         c = self.coord
         if c is not None and c.change.key == change.key and c.state == "proposing":
             c.state, c.commit_ms, c.t_sent = "committing", commit_ms, t  # another coordinator decided it
@@ -405,6 +409,7 @@ class FleetAgreement:
             ok = False
         if ok:
             self.pending = Pending(change, t, commit_ms)  # a committed change wins over one only proposed
+            return done
         return []
 
     def _on_abort(self, host: Host, change: Change) -> list[Outgoing]:
@@ -414,10 +419,14 @@ class FleetAgreement:
         return []
 
     def on_ack(self, host: Host, src: int, m) -> list[Outgoing]:
-        """COMMAND_ACK of a PROPOSE from vehicle ``src``."""
+        """COMMAND_ACK of a PROPOSE or a COMMIT from vehicle ``src``."""
         c = self.coord
-        if (c is None or m.command != CMD_PROPOSE or m.target_system != self.sysid
-                or m.result_param2 != c.change.digest or c.state != "proposing"):
+        if c is None or m.target_system != self.sysid or m.result_param2 != c.change.digest:
+            return []
+        if m.command == CMD_COMMIT and m.result == mav.MAV_RESULT_ACCEPTED:
+            c.commit_acked.add(src)
+            return []
+        if m.command != CMD_PROPOSE or c.state != "proposing":
             return []
         if m.result == mav.MAV_RESULT_ACCEPTED:
             c.acked.add(src)
@@ -476,14 +485,15 @@ class FleetAgreement:
                 out += self._send(CMD_PROPOSE, c.change, t, sends=c.sends - 1)
         if c.state == "committing":
             tail_ms = c.commit_ms + int(round(COMMIT_TAIL_S * 1000))
-            if t - c.t_sent >= COMMIT_RETRY_S and t_ms <= tail_ms:
+            everyone = c.required <= c.commit_acked
+            if t - c.t_sent >= COMMIT_RETRY_S and t_ms <= tail_ms and not everyone:
                 c.t_sent, c.sends = t, c.sends + 1
                 out += self._send(CMD_COMMIT, c.change, t, c.commit_ms, c.sends - 1)
             if not c.applied and t_ms >= c.commit_ms:
                 c.applied = True
                 self.commits += 1
                 out += self._apply(host, c.change, t, "coordinated here")
-            if t_ms > tail_ms:
+            if c.applied and (everyone or t_ms > tail_ms):
                 self.coord = None
         elif c.state == "aborting":
             if c.sends >= ABORT_COPIES:

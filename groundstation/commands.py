@@ -56,9 +56,10 @@ def land(sysid: int):
     return _command(sysid, mav.MAV_CMD_NAV_LAND)
 
 
-def param_set(sysid: int, name: str, value: float):
-    """PARAM_SET of a REAL32 parameter to vehicle ``sysid``'s companion."""
-    return mav.MAVLink_param_set_message(sysid, COMPANION_COMPID, name.encode("ascii"), float(value),
+def param_set(sysid: int, name: str, value: float, target_component: int = COMPANION_COMPID):
+    """PARAM_SET of a REAL32 parameter to vehicle ``sysid``'s companion (sysid 0, component 0:
+    the fleet-wide form, docs/parameters.md)."""
+    return mav.MAVLink_param_set_message(sysid, target_component, name.encode("ascii"), float(value),
                                          mav.MAV_PARAM_TYPE_REAL32)
 
 

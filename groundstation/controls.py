@@ -6,12 +6,18 @@ and noted in the :class:`~groundstation.fleet.FleetModel`'s event log. The Textu
 it from key bindings and widget messages, and :meth:`Controls.tick` every 50 ms; tests call
 it directly.
 
-Bursts (a formation change is one PARAM_SET per parameter per vehicle; the parameter
-requests at first contact are eight per vehicle) go through an outbox drained at
-``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds 16 frames
-(docs/radio.md), so a burst sent at once would be cut. A PARAM_SET not echoed within
-``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so is a
-COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
+A formation change is a sequence of fleet-wide changes, one parameter at a time: each is
+one PARAM_SET to target_system 0 (the fleet-wide form: the leader coordinates it and the
+companions apply it together or not at all, companion/agreement.py), done when every vehicle
+has echoed the new value; the next one is sent then. A change not done within
+``FLEET_RETRY_S`` is sent again (so is one the companions aborted because a vehicle did not
+answer), at most ``FLEET_ATTEMPTS`` times in all; a refusal stops the sequence.
+
+Bursts (the parameter requests at first contact are eight per vehicle) go through an outbox
+drained at ``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds 16 frames
+(docs/radio.md), so a burst sent at once would be cut. A PARAM_SET to one vehicle not
+echoed within ``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so
+is a COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
 counting the retransmissions, as the MAVLink command protocol asks).
 """
 
@@ -38,6 +44,19 @@ PARAM_ATTEMPTS = 3
 REQUEST_RETRY_S = 5.0
 COMMAND_RETRY_S = 1.5
 COMMAND_ATTEMPTS = 3
+FLEET_RETRY_S = 2.0  # a retry of a change under way is harmless (the same hash: no new proposal)
+FLEET_ATTEMPTS = 10
+
+
+@dataclass
+class FleetSet:
+    """One fleet-wide PARAM_SET (target_system 0) under way: done when ``ids`` all echoed it."""
+
+    name: str
+    value: float
+    ids: list
+    sent_s: float
+    attempts: int = 1
 
 
 @dataclass
@@ -76,6 +95,8 @@ class Controls:
         self.outbox: deque = deque()
         self.pending_commands: dict[tuple[int, int], PendingCommand] = {}
         self._requested: dict[int, float] = {}  # sysid -> when its parameters were requested
+        self.fleet_queue: deque = deque()  # (name, value) of the formation change still to send
+        self.fleet_set: FleetSet | None = None
         try:
             self.base_settings = context.base()
         except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
@@ -177,7 +198,10 @@ class Controls:
         sent = int(self.stick_tick())
         now = self.clock()
         self._retry_commands(now)
+        self._fleet_tick(now)
         for req in self.model.params.values() if not self.outbox else ():
+            if req.fleet:
+                continue
             if req.status == "pending" and now - req.sent_s > PARAM_RETRY_S and req.attempts < PARAM_ATTEMPTS:
                 req.attempts += 1
                 req.sent_s = now
@@ -264,10 +288,61 @@ class Controls:
             self.model.log(now, f"formation change not sent: {p.verdict.text if not p.verdict.ok else p.note}")
             return p
         ids = self.vehicle_ids()
-        for name, value in p.sets:  # parameter by parameter: every vehicle passes the same states
+        self.fleet_queue = deque(p.sets)  # parameter by parameter: every vehicle passes the same states
+        self.fleet_set = None
+        for name, value in p.sets:
             for i in ids:
-                self.model.expect_param(i, name, value, now)
-                self.outbox.append(commands.param_set(i, name, value))
+                self.model.expect_param(i, name, value, now, fleet=True)
         self.model.log(now, f"formation change queued for {len(ids)} vehicles: "
                             + ", ".join(f"{k}={v:g}" for k, v in p.sets))
+        self._fleet_next(now)
         return p
+
+    def _fleet_next(self, now: float) -> None:
+        if not self.fleet_queue:
+            self.fleet_set = None
+            return
+        name, value = self.fleet_queue.popleft()
+        ids = self.vehicle_ids()
+        for i in ids:
+            self.model.expect_param(i, name, value, now, fleet=True)
+        self.fleet_set = FleetSet(name, value, ids, now)
+        self.outbox.append(commands.param_set(0, name, value, target_component=0))
+
+    def _fleet_tick(self, now: float) -> None:
+        """The fleet-wide change under way: next one when every vehicle echoed it, again after
+        FLEET_RETRY_S (or an abort for a silence), stop at a refusal or after FLEET_ATTEMPTS."""
+        fs = self.fleet_set
+        if fs is None:
+            return
+        reqs = [self.model.params.get((i, fs.name)) for i in fs.ids]
+        reqs = [r for r in reqs if r is not None]
+        if all(r.status == "accepted" for r in reqs):
+            self.model.log(now, f"{fs.name}={fs.value:g} applied by vehicles {', '.join(str(i) for i in fs.ids)}")
+            self._fleet_next(now)
+            return
+        refused = [r for r in reqs if r.status == "refused"]
+        if refused:
+            self.model.log(now, f"formation change stopped at {fs.name}={fs.value:g}: {refused[0].reason}",
+                           severity=4)
+            self.fleet_queue.clear()
+            self.fleet_set = None
+            return
+        again = any(r.retry for r in reqs) or now - fs.sent_s > FLEET_RETRY_S
+        if not again:
+            return
+        if fs.attempts >= FLEET_ATTEMPTS:
+            missing = ", ".join(str(r.sysid) for r in reqs if r.status != "accepted")
+            self.model.log(now, f"formation change stopped at {fs.name}={fs.value:g}: no echo from vehicle(s) "
+                                f"{missing} after {fs.attempts} attempts", severity=4)
+            for r in reqs:
+                if r.status == "pending":
+                    r.status, r.reason = "refused", "no echo"
+            self.fleet_queue.clear()
+            self.fleet_set = None
+            return
+        for r in reqs:
+            r.retry = False
+        fs.attempts += 1
+        fs.sent_s = now
+        self.outbox.append(commands.param_set(0, fs.name, fs.value, target_component=0))

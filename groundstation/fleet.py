@@ -11,7 +11,10 @@ HEARTBEAT (``custom_mode`` is the companion's flight state, docs/protocol.md), f
 HEARTBEAT ``system_status`` CRITICAL / EMERGENCY, position from LOCAL_POSITION_NED, heading
 and tilt from ATTITUDE, the active target (slot + CM reference) from
 POSITION_TARGET_LOCAL_NED, link quality from sequence-number gaps, parameter echoes from
-PARAM_VALUE. STATUSTEXT (chunks reassembled) and COMMAND_ACK go to the event log; the
+PARAM_VALUE, the formation configuration id from NAMED_VALUE_INT CFG_VER + CFG_ID (a vehicle
+whose hash is not the majority's for ``CONFIG_GRACE_S`` is *odd*: the fleet table marks it and
+the event log says when the fleet splits and agrees again; docs/protocol.md, Fleet
+configuration). STATUSTEXT (chunks reassembled) and COMMAND_ACK go to the event log; the
 radio's RADIO_STATUS (sysid 51) is kept as is. Coordination and CM error are sampled on the
 fleet's simulated clock (``time_boot_ms``) for the plots.
 """
@@ -24,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightcore import frames, metrics
+from flightcore import fleetconfig, frames, metrics
 from mavio.link import GCS_SYSID, RADIO_SYSID, mavlink2 as mav
 
 from .linkstats import LinkStats
@@ -37,6 +40,9 @@ SEVERITY_NAMES = {k: v.name.replace("MAV_SEVERITY_", "") for k, v in mav.enums["
 STATUSTEXT_CHARS = 50
 MAX_VEHICLE_SYSID = 250
 SIM_CLOCK_RESET_S = 5.0  # a simulated clock jumping back this much starts a new run
+CONFIG_GRACE_S = 2.0  # a vehicle's other configuration hash is a disagreement after this long
+CONFIG_STALE_S = 3.5  # a configuration id heard longer ago than this does not count
+CONFIG_COMMANDS = {31010: "proposes", 31011: "commits", 31012: "aborts"}  # MAV_CMD_USER_1..3 (companion/agreement.py)
 
 
 def _result_name(result: int) -> str:
@@ -63,6 +69,14 @@ class Vehicle:
     time_boot_s: float | None = None
     params: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)  # NAMED_VALUE_INT drop counters (docs/protocol.md)
+    config: tuple[int, int] | None = None  # (version, hash) of its formation configuration
+    config_heard_s: float | None = None
+    config_since_s: float | None = None  # when it first reported this hash
+    odd: bool = False  # its configuration is not the fleet's majority one
+
+    @property
+    def config_text(self) -> str:
+        return "-" if self.config is None else fleetconfig.id_text(*self.config)
 
     @property
     def drops(self) -> int | None:
@@ -100,6 +114,8 @@ class ParamRequest:
     attempts: int = 1
     echo: float | None = None
     reason: str = ""
+    fleet: bool = False  # one PARAM_SET to target_system 0: a fleet-wide change (companion/agreement.py)
+    retry: bool = False  # a fleet-wide change the companions aborted for a silence: send it again
 
 
 @dataclass
@@ -171,6 +187,13 @@ class FleetModel:
         self.last_rx_s: float | None = None
         self._next_sample_s: float | None = None
         self._chunks: dict[tuple[int, int], list[str]] = {}
+        self._cfg_ver: dict[int, tuple[int, int]] = {}
+        self.param_names: dict[int, str] = {}  # param_index -> name, from the PARAM_VALUEs heard
+        self.changes: dict[int, tuple[int, float]] = {}  # hash -> (param_index, value) of a change overheard
+        self._cfg_seen: set = set()
+        self.config_majority: int | None = None  # the hash most live vehicles fly
+        self._majority_since: float | None = None
+        self.config_split = False
         self.revision = 0  # bumped by every ingested message: widgets redraw only on change
         self.events_total = 0  # events ever appended (the log shows those it has not yet)
         self.epoch = getattr(self, "epoch", -1) + 1  # bumped by clear()
@@ -224,8 +247,8 @@ class FleetModel:
         return coord, cm_err
 
     # ------------------------------------------------------------------ commands sent
-    def expect_param(self, sysid: int, name: str, value: float, t_s: float) -> None:
-        self.params[(sysid, name)] = ParamRequest(sysid, name, float(value), t_s)
+    def expect_param(self, sysid: int, name: str, value: float, t_s: float, fleet: bool = False) -> None:
+        self.params[(sysid, name)] = ParamRequest(sysid, name, float(value), t_s, fleet=fleet)
 
     def log(self, t_s: float, text: str, sysid: int = GCS_SYSID, kind: str = "gcs",
             severity: int = mav.MAV_SEVERITY_INFO) -> None:
@@ -343,10 +366,19 @@ class FleetModel:
             text = "".join(self._chunks.pop((v.sysid, chunk_id)))
         self._event(Event(t_s, v.sysid, "status", m.severity, text))
         for (sysid, name), req in self.params.items():
-            if sysid == v.sysid and text.startswith(f"{name} refused"):
+            if not text.startswith(f"{name} refused") or req.status != "pending":
+                continue
+            if req.fleet:  # the coordinator speaks for the fleet
+                if fleetconfig.NO_ANSWER in text:
+                    req.retry, req.reason = True, text
+                else:
+                    req.status, req.reason = "refused", text
+            elif sysid == v.sysid:
                 req.status, req.reason = "refused", text
 
     def _on_ack(self, v, m, t_s):
+        if m.target_system != GCS_SYSID and 1 <= m.target_system <= MAX_VEHICLE_SYSID:
+            return  # between vehicles (the fleet agreement's), not an answer to the console
         name = COMMAND_NAMES.get(m.command, str(m.command))
         self.acks[(v.sysid, m.command)] = (m.result, t_s)
         sev = mav.MAV_SEVERITY_INFO if m.result == mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_WARNING
@@ -356,13 +388,16 @@ class FleetModel:
         name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
         v.params[name] = float(m.param_value)
+        self.param_names[m.param_index] = name
         if name == "LEADER_SYSID" and v.sysid == self.leader_sysid and int(m.param_value) != self.leader_sysid:
             self.set_leader(int(m.param_value))
         req = self.params.get((v.sysid, name))
         if req is not None and req.status != "accepted":
             req.echo = float(m.param_value)
             if abs(req.echo - req.value) <= 1e-6 * max(1.0, abs(req.value)):
-                req.status, req.reason = "accepted", ""
+                req.status, req.reason, req.retry = "accepted", "", False
+            elif req.fleet:
+                pass  # the value before the change (a fetch, an echo): the change is still under way
             else:
                 req.status = "refused"
                 req.reason = req.reason or f"{name} echoed {req.echo:g}, not {req.value:g}"
@@ -386,9 +421,18 @@ def _describe_sent(m) -> str:
 
 
 def _on_named_value_int(self, v, m, t_s):
-    """Drop counters the companion reports at 1 Hz (running totals); log an increase."""
+    """Drop counters the companion reports at 1 Hz (running totals); log an increase. The
+    configuration id (CFG_VER, then CFG_ID of the same time_boot_ms)."""
     name = m.name.decode("ascii", "replace") if isinstance(m.name, (bytes, bytearray)) else str(m.name)
     name = name.rstrip("\x00")
+    if name == "CFG_VER":
+        self._cfg_ver[v.sysid] = (m.time_boot_ms, int(m.value))
+        return
+    if name == "CFG_ID":
+        ver = self._cfg_ver.get(v.sysid)
+        if ver is not None and ver[0] == m.time_boot_ms:
+            self._on_config(v, (ver[1], int(m.value)), t_s)
+        return
     old = v.counters.get(name)
     v.counters[name] = int(m.value)
     if old is not None and m.value > old and name in ("SIG_DROP", "BAD_FRM", "VAL_DROP"):
@@ -396,11 +440,76 @@ def _on_named_value_int(self, v, m, t_s):
                  v.sysid, "counters", mav.MAV_SEVERITY_WARNING)
 
 
+def _on_config(self, v, cfg, t_s):
+    if v.config is None or v.config[1] != cfg[1]:
+        v.config_since_s = t_s
+    v.config, v.config_heard_s = cfg, t_s
+    change = self.changes.get(cfg[1])
+    name = None if change is None else self.param_names.get(change[0])
+    req = None if name is None else self.params.get((v.sysid, name))
+    if req is not None and req.fleet and req.status == "pending" and \
+            abs(change[1] - req.value) <= 1e-6 * max(1.0, abs(req.value)):
+        req.status, req.reason, req.retry = "accepted", "", False  # it flies the change (its echo was lost)
+    self.update_config(t_s)
+
+
+def update_config(self, t_s: float) -> None:
+    """The majority hash among the vehicles heard within CONFIG_STALE_S, the odd ones, and
+    an event when the fleet splits or agrees again."""
+    live = [v for v in self.vehicles.values()
+            if v.config is not None and t_s - (v.config_heard_s or -math.inf) <= CONFIG_STALE_S]
+    counts: dict[int, int] = {}
+    for v in live:
+        counts[v.config[1]] = counts.get(v.config[1], 0) + 1
+    major = [h for h, k in counts.items() if 2 * k > len(live)]
+    m = major[0] if major else None
+    if m != self.config_majority:
+        self.config_majority, self._majority_since = m, t_s
+    settled = self._majority_since is not None and t_s - self._majority_since >= CONFIG_GRACE_S
+    for v in self.vehicles.values():
+        v.odd = (v in live and settled and v.config[1] != m
+                 and t_s - (v.config_since_s or t_s) >= CONFIG_GRACE_S) or (m is None and v in live and settled)
+    split = any(v.odd for v in self.vehicles.values())
+    if split != self.config_split:
+        self.config_split = split
+        if split:
+            groups = {}
+            for v in sorted(live, key=lambda v: v.sysid):
+                groups.setdefault(v.config_text, []).append(str(v.sysid))
+            text = "; ".join(f"{', '.join(ids)} {cfg}" for cfg, ids in groups.items())
+            self.log(t_s, f"fleet configuration split: {text}", kind="config", severity=mav.MAV_SEVERITY_WARNING)
+        else:
+            self.log(t_s, f"fleet configuration agreed: {fleetconfig.id_text(live[0].config[0], m) if live else '-'}",
+                     kind="config", severity=mav.MAV_SEVERITY_NOTICE)
+
+
+def _on_command_long(self, v, m, t_s):
+    """A vehicle's PROPOSE / COMMIT / ABORT of a fleet-wide change: one event per change and kind."""
+    what = CONFIG_COMMANDS.get(m.command)
+    h = fleetconfig.join_hash(m.param4, m.param5)
+    if what is None or h is None:
+        return
+    key = (v.sysid, m.command, int(m.param3), h)
+    if what != "aborts":
+        self.changes[h] = (int(m.param1), float(m.param2))
+    if key in self._cfg_seen:
+        return
+    self._cfg_seen.add(key)
+    change = f"{self.param_names.get(int(m.param1), f'parameter {int(m.param1)}')}={m.param2:g}"
+    when = f" at t={((int(m.param6) << 16) | int(m.param7)) / 1000:.2f} s" if what == "commits" else ""
+    self.log(t_s, f"vehicle {v.sysid} {what} {fleetconfig.id_text(int(m.param3), h)} ({change}){when}", v.sysid,
+             "config", mav.MAV_SEVERITY_INFO)
+
+
 FleetModel._on_named_value_int = _on_named_value_int
+FleetModel._on_config = _on_config
+FleetModel.update_config = update_config
+FleetModel._on_command_long = _on_command_long
 
 _HANDLERS = {
     "HEARTBEAT": FleetModel._on_heartbeat,
     "NAMED_VALUE_INT": FleetModel._on_named_value_int,
+    "COMMAND_LONG": FleetModel._on_command_long,
     "LOCAL_POSITION_NED": FleetModel._on_local_position,
     "ATTITUDE": FleetModel._on_attitude,
     "POSITION_TARGET_LOCAL_NED": FleetModel._on_target,

@@ -12,7 +12,8 @@ what the fleet-configuration tests need on top:
 * ``cut`` windows put a vehicle out of range (it neither hears nor is heard), ``drop`` is
   a test's filter on single frames;
 * node ``n`` is the ground station (sysid 255, compid 190): ``gcs_send`` puts a frame on
-  the air, ``on_gcs(t, msg)`` gets what it receives; :meth:`attach_console` runs the
+  the air, ``on_gcs(t, msg)`` gets what it receives; it sends a HEARTBEAT every second
+  (``gcs_heartbeat``), as MAVProxy and the console do, so its links' loss chains move; :meth:`attach_console` runs the
   console's Controls + FleetModel on it, on the fleet's clock (Controls.tick every 50 ms).
 
 ``history`` keeps, per tick after ``record_from``, each companion's configuration hash, so
@@ -63,6 +64,7 @@ class RadioFleet:
         self.drop = None  # callable(src_node, dst_node, msg) -> True to lose that frame
         self.on_gcs = None  # callable(t, msg): what the ground station receives
         self.console = None
+        self.gcs_heartbeat = True
         self.frames = self.lost = 0
         self.history: list[tuple[float, tuple[int, ...]]] = []
         self.record_from: float | None = None
@@ -152,6 +154,8 @@ class RadioFleet:
         if self.on_gcs is not None:
             for msg in inbox[self.n]:
                 self.on_gcs(self.t, msg)
+        if self.gcs_heartbeat and self.k % 100 == 0:
+            self.gcs_send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
         if self.console is not None and self.k % 5 == 0:
             if self.k % 100 == 0:
                 self.console.request_params()
