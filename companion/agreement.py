@@ -280,8 +280,8 @@ class FleetAgreement:
                 return self._refuse(host, port, index, f"{p.name} refused: change {self._text(pd.change)} from "
                                                        f"vehicle {pd.change.origin} in progress, try again")
             return []
-        if digest == self.digest:  # nothing to change (the value is the current one)
-            return self._echo(host, port, index, value)
+        if digest == self.digest and self.verdict == "agreed" and not self.excluded:
+            return self._echo(host, port, index, value)  # nothing to change (the value is the current one)
         if not leads:
             return []  # the coordinator proposes it; this vehicle answers at the commit
         change = Change(index, value, self.version + 1, digest, self.sysid)
