@@ -290,9 +290,6 @@ class Controls:
         ids = self.vehicle_ids()
         self.fleet_queue = deque(p.sets)  # parameter by parameter: every vehicle passes the same states
         self.fleet_set = None
-        for name, value in p.sets:
-            for i in ids:
-                self.model.expect_param(i, name, value, now, fleet=True)
         self.model.log(now, f"formation change queued for {len(ids)} vehicles: "
                             + ", ".join(f"{k}={v:g}" for k, v in p.sets))
         self._fleet_next(now)

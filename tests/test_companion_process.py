@@ -129,9 +129,16 @@ def test_param_list_read_and_set(proc):
     gcs.mav.param_request_read_send(1, 191, b"", params.find("BCAST_RATE"))
     assert _param(gcs, "BCAST_RATE").param_value == pytest.approx(10.0)
 
+    gcs.mav.param_set_send(1, 191, b"BCAST_RATE", 5.0, mav.MAV_PARAM_TYPE_REAL32)  # per vehicle: at once
+    m = _param(gcs, "BCAST_RATE")
+    assert m is not None and m.param_value == pytest.approx(5.0, abs=1e-6)
+    # fleet-wide: a change for the whole fleet, and this vehicle hears none of the other five
     gcs.mav.param_set_send(1, 191, b"FORM_RADIUS", 1.5, mav.MAV_PARAM_TYPE_REAL32)
     m = _param(gcs, "FORM_RADIUS")
-    assert m is not None and m.param_value == pytest.approx(1.5, abs=1e-6)
+    assert m is not None and m.param_value == pytest.approx(1.0, abs=1e-6)
+    texts = _statustexts(gcs, until=lambda t: "FORM_RADIUS" in t)
+    assert any("FORM_RADIUS refused: a fleet-wide change needs a majority of the 6 vehicles" in t
+               for _, t in texts), texts
 
 
 @pytest.mark.sitl

@@ -77,7 +77,10 @@ async def test_formation_panel_refuses_unstable_change_and_sends_nothing():
 
 
 @run_async
-async def test_valid_formation_change_sends_param_set_to_every_vehicle_and_shows_echoes():
+async def test_valid_formation_change_is_one_fleet_wide_param_set_at_a_time_and_shows_echoes():
+    """Apply sends each parameter once, to target_system 0 (the fleet-wide form: the leader
+    proposes it to the fleet, companion/agreement.py), the next one when every vehicle has
+    echoed it; a refusal (the coordinator's STATUSTEXT) stops the sequence."""
     src, fleet, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic")
     async with app.run_test(size=SIZE) as pilot:
@@ -89,28 +92,37 @@ async def test_valid_formation_change_sends_param_set_to_every_vehicle_and_shows
         await pilot.pause(0.1)
         assert "OK: consistent line-y of 3" in str(panel.query_one("#fp-verdict", Static).render())
         await pilot.click("#fp-apply")
-        await wait_until(pilot, lambda: len(_sent(src, "PARAM_SET")) >= 9, what="9 PARAM_SETs")
-        await pilot.pause(0.2)
-        sets = _sent(src, "PARAM_SET")
-        got = sorted((m.param_id, m.target_system, m.target_component, round(m.param_value, 5)) for m in sets)
-        want = sorted((name, i, 191, value) for i in (1, 2, 3)
-                      for name, value in (("FORM_SHAPE", 2.0), ("FORM_SPACING", 1.2), ("TOPO_KIND", 0.0)))
-        assert got == want  # line-y is SHAPES[2], chain is TOPOLOGY_KINDS[0]
-        # vehicles 1 and 2 echo the new values, vehicle 3 refuses TOPO_KIND
-        for m in sets:
-            value = m.param_value
-            if m.target_system == 3 and m.param_id == "TOPO_KIND":
-                src.push(fleet.statustext(3, "TOPO_KIND refused: chain is not allowed here"))
-                value = 1.0
-            src.push(fleet.reply(m.target_system, mav.MAVLink_param_value_message(
-                m.param_id.encode(), value, mav.MAV_PARAM_TYPE_REAL32, 25, 4)))
+        order = [name for name, _ in app.controls.fleet_queue]
+        want = {"FORM_SHAPE": 2.0, "FORM_SPACING": 1.2, "TOPO_KIND": 0.0}  # line-y is SHAPES[2], chain TOPOLOGY_KINDS[0]
+        first = app.controls.fleet_set.name
+        assert sorted([first] + order) == sorted(want)
+        for k, name in enumerate([first] + order):
+            await wait_until(pilot, lambda: len(_sent(src, "PARAM_SET")) >= k + 1, what=f"PARAM_SET {name}")
+            await pilot.pause(0.1)
+            sets = _sent(src, "PARAM_SET")
+            assert len(sets) == k + 1  # one at a time
+            m = sets[-1]
+            assert (m.param_id, m.target_system, m.target_component) == (name, 0, 0)
+            assert round(m.param_value, 5) == want[name]
+            if name == "TOPO_KIND":  # the leader refuses it for the fleet
+                src.push(fleet.statustext(1, "TOPO_KIND refused: chain is not allowed here"))
+                break
+            for i in (1, 2, 3):
+                src.push(fleet.reply(i, mav.MAVLink_param_value_message(
+                    name.encode(), m.param_value, mav.MAV_PARAM_TYPE_REAL32, 25, 4)))
         await wait_until(pilot, lambda: all(r.status != "pending" for r in app.model.params.values()),
                          what="echoes")
+        await pilot.pause(0.2)
         app.refresh_views()
         await pilot.pause()
         echo = str(panel.query_one("#fp-echo", Static).render())
-        assert "FORM_SHAPE 3/3 ok" in echo and "FORM_SPACING 3/3 ok" in echo
-        assert "TOPO_KIND 2/3 ok refused by 3" in echo and "chain is not allowed" in echo
+        done = [name for name in want if name != "TOPO_KIND" and
+                ([first] + order).index(name) < ([first] + order).index("TOPO_KIND")]
+        for name in done:
+            assert f"{name} 3/3 ok" in echo
+        assert "TOPO_KIND 0/3 ok refused by 1,2,3" in echo and "chain is not allowed" in echo
+        assert app.controls.fleet_set is None and not app.controls.fleet_queue
+        assert any("formation change stopped at TOPO_KIND" in e.text for e in app.model.events)
 
 
 @run_async
