@@ -14,7 +14,9 @@ POSITION_TARGET_LOCAL_NED, link quality from sequence-number gaps, parameter ech
 PARAM_VALUE, the formation configuration id from NAMED_VALUE_INT CFG_VER + CFG_ID (a vehicle
 whose hash is not the majority's for ``CONFIG_GRACE_S`` is *odd*: the fleet table marks it and
 the event log says when the fleet splits and agrees again; docs/protocol.md, Fleet
-configuration). STATUSTEXT (chunks reassembled) and COMMAND_ACK go to the event log; the
+configuration; the grace applies only while the hash is that of a change overheard, a PROPOSE
+or COMMIT: a vehicle restarted with other settings is odd at its first report). STATUSTEXT
+(chunks reassembled) and COMMAND_ACK go to the event log; the
 radio's RADIO_STATUS (sysid 51) is kept as is. Coordination and CM error are sampled on the
 fleet's simulated clock (``time_boot_ms``) for the plots.
 """
@@ -40,7 +42,7 @@ SEVERITY_NAMES = {k: v.name.replace("MAV_SEVERITY_", "") for k, v in mav.enums["
 STATUSTEXT_CHARS = 50
 MAX_VEHICLE_SYSID = 250
 SIM_CLOCK_RESET_S = 5.0  # a simulated clock jumping back this much starts a new run
-CONFIG_GRACE_S = 2.0  # a vehicle's other configuration hash is a disagreement after this long
+CONFIG_GRACE_S = 2.0  # fleet seconds a vehicle may differ while a change it or the majority flies is on its way
 CONFIG_STALE_S = 3.5  # a configuration id heard longer ago than this does not count
 CONFIG_COMMANDS = {31010: "proposes", 31011: "commits", 31012: "aborts"}  # MAV_CMD_USER_1..3 (companion/agreement.py)
 
@@ -70,8 +72,9 @@ class Vehicle:
     params: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)  # NAMED_VALUE_INT drop counters (docs/protocol.md)
     config: tuple[int, int] | None = None  # (version, hash) of its formation configuration
-    config_heard_s: float | None = None
-    config_since_s: float | None = None  # when it first reported this hash
+    config_heard_s: float | None = None  # receive time of its last id
+    config_since_t: float | None = None  # fleet time (time_boot_ms) it first reported this hash
+    config_t: float | None = None  # fleet time of its last id
     odd: bool = False  # its configuration is not the fleet's majority one
 
     @property
@@ -431,7 +434,7 @@ def _on_named_value_int(self, v, m, t_s):
     if name == "CFG_ID":
         ver = self._cfg_ver.get(v.sysid)
         if ver is not None and ver[0] == m.time_boot_ms:
-            self._on_config(v, (ver[1], int(m.value)), t_s)
+            self._on_config(v, (ver[1], int(m.value)), t_s, m.time_boot_ms)
         return
     old = v.counters.get(name)
     v.counters[name] = int(m.value)
@@ -440,10 +443,11 @@ def _on_named_value_int(self, v, m, t_s):
                  v.sysid, "counters", mav.MAV_SEVERITY_WARNING)
 
 
-def _on_config(self, v, cfg, t_s):
+def _on_config(self, v, cfg, t_s, t_boot_ms):
+    fleet_t = t_boot_ms / 1000.0
     if v.config is None or v.config[1] != cfg[1]:
-        v.config_since_s = t_s
-    v.config, v.config_heard_s = cfg, t_s
+        v.config_since_t = fleet_t
+    v.config, v.config_heard_s, v.config_t = cfg, t_s, fleet_t
     change = self.changes.get(cfg[1])
     name = None if change is None else self.param_names.get(change[0])
     req = None if name is None else self.params.get((v.sysid, name))
@@ -463,12 +467,18 @@ def update_config(self, t_s: float) -> None:
         counts[v.config[1]] = counts.get(v.config[1], 0) + 1
     major = [h for h, k in counts.items() if 2 * k > len(live)]
     m = major[0] if major else None
+    now = max((v.config_t for v in live), default=0.0)  # the fleet's clock, as its ids are stamped
     if m != self.config_majority:
-        self.config_majority, self._majority_since = m, t_s
-    settled = self._majority_since is not None and t_s - self._majority_since >= CONFIG_GRACE_S
+        self.config_majority, self._majority_since = m, now
+
+    def on_its_way(v) -> bool:
+        """Differing for now because a change overheard is being applied (by it, or by the majority)."""
+        if m in self.changes and now - self._majority_since < CONFIG_GRACE_S:
+            return True
+        return v.config[1] in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
+
     for v in self.vehicles.values():
-        v.odd = (v in live and settled and v.config[1] != m
-                 and t_s - (v.config_since_s or t_s) >= CONFIG_GRACE_S) or (m is None and v in live and settled)
+        v.odd = v in live and v.config[1] != m and not on_its_way(v)
     split = any(v.odd for v in self.vehicles.values())
     if split != self.config_split:
         self.config_split = split
