@@ -2,7 +2,8 @@
 
 :class:`SyntheticFleet` produces, for simulated time t, what each companion broadcasts
 (docs/protocol.md): LOCAL_POSITION_NED + ATTITUDE at ``rate_hz``, HEARTBEAT and
-POSITION_TARGET_LOCAL_NED at 1 Hz, plus the radio's RADIO_STATUS. Vehicles sit on a
+POSITION_TARGET_LOCAL_NED at 1 Hz (and, given ``config``, the configuration id NAMED_VALUE_INT
+CFG_VER + CFG_ID), plus the radio's RADIO_STATUS. Vehicles sit on a
 polygon around the CM reference with a small deterministic wobble, so plots move.
 Messages are packed and decoded again as from (sysid, 191), with real sequence numbers.
 """
@@ -29,6 +30,7 @@ class SyntheticFleet:
         self.yaw = [0.0] * n
         self.system_status = [mav.MAV_STATE_ACTIVE] * n
         self.silent: set[int] = set()  # sysids that send nothing (stale vehicles)
+        self.config: dict[int, tuple[int, int]] = {}  # sysid -> (version, hash) it reports at 1 Hz
         self._enc = {i: mav.MAVLink(None, srcSystem=i, srcComponent=COMPID) for i in range(1, n + 1)}
         self._radio = mav.MAVLink(None, srcSystem=RADIO_SYSID, srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
         self._dec = mav.MAVLink(None)
@@ -76,6 +78,10 @@ class SyntheticFleet:
                     mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC, base, 2, status, 3)))
                 out.append(self.frames(enc, mav.MAVLink_position_target_local_ned_message(
                     ms, mav.MAV_FRAME_LOCAL_NED, 2552, sx, sy, -self.alt_m, 0, 0, 0, 0, 0, 0, yaw, 0)))
+                if i in self.config:
+                    version, h = self.config[i]
+                    out.append(self.frames(enc, mav.MAVLink_named_value_int_message(ms, b"CFG_VER", version)))
+                    out.append(self.frames(enc, mav.MAVLink_named_value_int_message(ms, b"CFG_ID", h)))
         if full:
             out.append(self.frames(self._radio, mav.MAVLink_radio_status_message(230, 240, 98, 30, 40, 0, 0)))
         return out

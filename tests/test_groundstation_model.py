@@ -87,6 +87,68 @@ def test_param_echo_accepts_float32_rounding():
     assert m.params[(1, "FORM_SPACING")].status == "accepted"
 
 
+def _cfg(m, sysid, t_ms, version, h, t_s=None):
+    """A CFG_VER + CFG_ID pair from ``sysid`` (docs/protocol.md, Fleet configuration)."""
+    t_s = t_ms / 1000.0 if t_s is None else t_s
+    m.ingest(stamp(mav.MAVLink_named_value_int_message(t_ms, b"CFG_VER", version), sysid), t_s)
+    m.ingest(stamp(mav.MAVLink_named_value_int_message(t_ms, b"CFG_ID", h), sysid), t_s)
+
+
+def test_configuration_ids_pair_and_the_odd_vehicle_is_marked_at_once():
+    m = FleetModel()
+    for t in (0, 1000):
+        for s in (1, 2):
+            _cfg(m, s, t, 0, 111)
+    m.ingest(stamp(mav.MAVLink_named_value_int_message(1000, b"CFG_VER", 5), 3), 1.0)
+    m.ingest(stamp(mav.MAVLink_named_value_int_message(900, b"CFG_ID", 999), 3), 1.0)  # not its pair: ignored
+    assert m.vehicles[3].config is None and not m.config_split
+    _cfg(m, 3, 1100, 0, 222)  # a restarted companion with other settings: no change of ours explains it
+    assert m.vehicles[3].odd and not m.vehicles[1].odd and m.config_majority == 111
+    assert m.vehicles[3].config_text == "v0 #000000de"
+    ev = [e.text for e in m.events if e.kind == "config"]
+    assert ev == ["fleet configuration split: 1, 2 v0 #0000006f; 3 v0 #000000de"]
+    _cfg(m, 3, 2100, 0, 111)
+    assert not m.vehicles[3].odd and not m.config_split
+    assert [e.text for e in m.events if e.kind == "config"][-1] == "fleet configuration agreed: v0 #0000006f"
+
+
+def test_a_change_overheard_is_not_a_split_while_it_is_applied_and_confirms_the_request():
+    m = FleetModel()
+    for s in (1, 2, 3):
+        m.ingest(stamp(mav.MAVLink_param_value_message(b"FORM_RADIUS", 1.0, 9, 25, 1), s), 0.0)
+        _cfg(m, s, 0, 0, 111)
+        m.expect_param(s, "FORM_RADIUS", 2.0, 0.0, fleet=True)
+    hi, lo = 0x1234 >> 0, 0x5678
+    new = (hi << 16) | lo
+    m.ingest(stamp(mav.MAVLink_command_long_message(0, 0, 31011, 0, 1.0, 2.0, 1.0, float(hi), float(lo),
+                                                    0.0, 3000.0), 1), 1.0)  # vehicle 1 commits it
+    assert any(e.text == "vehicle 1 commits v1 #12345678 (FORM_RADIUS=2) at t=3.00 s" for e in m.events)
+    _cfg(m, 1, 3000, 1, new)
+    _cfg(m, 2, 3000, 1, new)
+    assert not m.config_split  # vehicle 3's id of t = 3 s is on its way
+    m.ingest(stamp(mav.MAVLink_param_value_message(b"FORM_RADIUS", 1.0, 9, 25, 1), 3), 3.0)  # the old value
+    assert m.params[(3, "FORM_RADIUS")].status == "pending"  # a fleet-wide request waits for the change
+    _cfg(m, 3, 3000, 1, new)
+    assert all(m.params[(s, "FORM_RADIUS")].status == "accepted" for s in (1, 2, 3))  # by their ids
+    assert not any(e.kind == "config" and "split" in e.text for e in m.events)
+    _cfg(m, 1, 6000, 1, new)
+    _cfg(m, 2, 6000, 1, new)
+    _cfg(m, 3, 6000, 0, 111)  # back to the old one, long after: odd
+    assert m.vehicles[3].odd
+
+
+def test_a_fleet_wide_refusal_marks_every_vehicle_and_a_silence_asks_for_a_retry():
+    m = FleetModel()
+    for s in (1, 2, 3):
+        m.expect_param(s, "FORM_RADIUS", 2.0, 0.0, fleet=True)
+    m.ingest(stamp(mav.MAVLink_statustext_message(
+        4, b"FORM_RADIUS refused: 3 did not acknowledge in 2 s", 0, 0), 1), 1.0)
+    assert [m.params[(s, "FORM_RADIUS")].status for s in (1, 2, 3)] == ["pending"] * 3
+    assert all(m.params[(s, "FORM_RADIUS")].retry for s in (1, 2, 3))
+    m.ingest(stamp(mav.MAVLink_statustext_message(4, b"FORM_RADIUS refused: out of range", 0, 0), 1), 2.0)
+    assert [m.params[(s, "FORM_RADIUS")].status for s in (1, 2, 3)] == ["refused"] * 3
+
+
 def test_coordination_and_cm_error_from_targets():
     m = FleetModel()
     fleet = SyntheticFleet(3, wobble_m=0.0, cm=(2.0, 1.0))

@@ -43,6 +43,20 @@ def test_stale_vehicle_and_failsafe(snap_compare):
     assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
 
 
+def test_fleet_configuration_split(snap_compare):
+    """Vehicle 3 flies another formation configuration: its config cell is marked, the event
+    log says the fleet split."""
+    fleet = SyntheticFleet(3)
+    fleet.config = {1: (1, -2146808065), 2: (1, -2146808065), 3: (0, 108554328)}
+    src, fleet, n = loaded_source(3, seconds=6.0, fleet=fleet)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
 def test_formation_verdict_refuses_unstable_change(snap_compare):
     src, _, n = loaded_source(6, seconds=4.0, fleet=SyntheticFleet(6, radius_m=1.5))
     app = make_app(src, heartbeat=False, plot_redraw_s=0.0)

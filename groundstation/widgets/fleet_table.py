@@ -1,4 +1,6 @@
-"""FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red."""
+"""FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red; a
+vehicle flying another formation configuration than the fleet's majority has its ``config``
+cell marked (docs/groundstation.md)."""
 
 from __future__ import annotations
 
@@ -9,17 +11,29 @@ from rich.text import Text
 from textual.message import Message
 from textual.widgets import DataTable
 
+from flightcore import fleetconfig
+
 from ..fleet import FleetModel, Vehicle
 
 COLUMNS = (("sysid", "sysid"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
            ("alt", "alt m"), ("hdg", "hdg deg"), ("tilt", "tilt deg"), ("link", "link %"), ("age", "age s"),
-           ("fs", "failsafe"), ("drops", "drops"))
-COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "fs": 8}
+           ("fs", "failsafe"), ("drops", "drops"), ("config", "config"))
+COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "alt": 6, "link": 6, "age": 5, "fs": 8, "drops": 5,
+                 "config": 8}  # 118 characters with the cell padding: the fleet panel at 120 columns
 STALE_STYLE = "bold red"
+ODD_STYLE = "bold white on magenta"
 
 
 def _num(v: float | None, fmt: str = "{:+.2f}") -> str:
     return "-" if v is None or not math.isfinite(v) else fmt.format(v)
+
+
+def _config(v: Vehicle) -> str:
+    """``v1 #800a``: version and the first 4 hex digits of the hash (the STATUSTEXTs give 8);
+    ``v0 !0678`` when it is not the fleet's majority configuration."""
+    if v.config is None:
+        return "-"
+    return f"v{v.config[0]} {'!' if v.odd else '#'}{fleetconfig.hash_text(v.config[1])[:4]}"
 
 
 def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> list[Text]:
@@ -33,13 +47,16 @@ def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> li
               _num(None if v.tilt is None else math.degrees(v.tilt), "{:.1f}"),
               "-" if q is None else f"{100 * q:.0f}", f"{model.age_s(v.sysid, now_s):.1f}",
               "FAILSAFE" if v.failsafe else "ok",
-              "-" if v.drops is None else str(v.drops)]
+              "-" if v.drops is None else str(v.drops),
+              _config(v)]
     base = STALE_STYLE if stale else ("bold" if v.role == "leader" else "")
     cells = [Text(s, style=base) for s in values]
     if v.failsafe:
-        cells[-2] = Text("FAILSAFE", style="bold white on red")
+        cells[-3] = Text("FAILSAFE", style="bold white on red")
     if v.drops:
-        cells[-1] = Text(str(v.drops), style="bold yellow")
+        cells[-2] = Text(str(v.drops), style="bold yellow")
+    if v.odd:
+        cells[-1] = Text(values[-1], style=ODD_STYLE)
     return cells
 
 
