@@ -113,3 +113,4 @@ def test_docs_list_every_parameter_with_its_range():
     assert sorted(rows) == sorted(p.name for p in params.PARAMS)
     for p in params.PARAMS:
         assert f"`{p.key}`" in rows[p.name], p.name
+        assert rows[p.name].endswith(" yes |" if p.fleet else " no |"), p.name  # the "fleet" column

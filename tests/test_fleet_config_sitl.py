@@ -303,33 +303,50 @@ MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or
 
 
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy: the test extras)")
+def _mavproxy(port: int, passphrase: str, command: str, cwd: Path) -> subprocess.Popen:
+    """MAVProxy on the ground-station node, non-interactive, parameters by PARAM_REQUEST_LIST
+    (not MAVLink FTP, which the companions do not serve); it runs --cmd at start, before it
+    has the parameters, so `repeat` tries ``command`` again every 6 s."""
+    return subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", "--non-interactive", "--no-state",
+                             "--cmd", f"set param_ftp 0; signing key {passphrase}; repeat add 6 {command}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
+                            env={**os.environ, "HOME": str(cwd)})
+
+
+def _stop(mp: subprocess.Popen) -> str:
+    mp.terminate()
+    try:
+        return mp.communicate(timeout=20)[0]
+    except subprocess.TimeoutExpired:
+        mp.kill()
+        return mp.communicate(timeout=10)[0]
+
+
 def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tmp_path):
-    """`param set FORM_RADIUS 2.0` from MAVProxy (which addresses vehicle 1 only) on a
-    3-vehicle real-time stack: every pairwise distance ends within 0.05 m of 2 sqrt 3."""
+    """MAVProxy addresses vehicle 1 only. On a 3-vehicle real-time stack: `param set
+    FORM_RADIUS 0.1` (slots too close) prints the refusal and changes nothing; `param set
+    FORM_RADIUS 2.0` ends with every pairwise distance within 0.05 m of 2 sqrt 3."""
     out = tmp_path / "run"
     passphrase = "fleet-config-test"
-    stack = Stack(out, "--realtime", "--duration", "95", "--passphrase", passphrase, "--set", STILL,
+    stack = Stack(out, "--realtime", "--duration", "100", "--passphrase", passphrase, "--set", STILL,
                   port_base=45000)
     mp = None
+    refused_out = mp_out = ""
     try:
         stack.endpoints()
-        time.sleep(33.0)  # the formation closes at radius 1 first
+        time.sleep(30.0)  # the formation closes at radius 1 first
         assert stack.proc.poll() is None, stack.proc.communicate()
-        # MAVProxy runs --cmd at start, before it has the parameters: `repeat` tries again every 6 s
-        mp = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{stack.gcs_port}", "--non-interactive",
-                               "--no-state", "--cmd", f"signing key {passphrase}; repeat add 6 param set FORM_RADIUS 2.0"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-                              env={**os.environ, "HOME": str(tmp_path)})
+        mp = _mavproxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 0.1", tmp_path)
+        time.sleep(16.0)
+        refused_out, mp = _stop(mp), None
+        mp = _mavproxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 2.0", tmp_path)
         assert stack.wait(150) == 0, stack.stderr
     finally:
         if mp is not None:
-            mp.terminate()
-            try:
-                mp_out, _ = mp.communicate(timeout=20)
-            except subprocess.TimeoutExpired:
-                mp.kill()
-                mp_out, _ = mp.communicate(timeout=10)
+            mp_out = _stop(mp)
         stack.close()
+    assert "AP: FORM_RADIUS refused: " in refused_out and "min_separation" in refused_out, refused_out
+    assert "Failed to set FORM_RADIUS to 0.1 (invalid returned value 1.0)" in refused_out, refused_out
     assert "Failed to set FORM_RADIUS" not in mp_out, mp_out
     assert "AP: FORM_RADIUS=2: proposing v1 #" in mp_out, mp_out  # vehicle 1's STATUSTEXTs, as MAVProxy prints them
     reports = config_reports(out / "radio.tlog")
@@ -338,6 +355,7 @@ def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tm
     new = fleetconfig.join_hash(commits[0].param4, commits[0].param5)
     assert_one_switch(reports, reports[1][0][2], new, commit_ms)
     assert commit_ms < 60_000, commit_ms  # early enough to settle by the end
-    p = positions_at(out, 95.0, n=3)
+    assert all(h == reports[1][0][2] for t, _, h in reports[1] if t < commit_ms)  # the refusal changed nothing
+    p = positions_at(out, 100.0, n=3)
     d = distances(p)
     assert np.all(np.abs(np.array(d) - SIDE_2) < 0.05), d
