@@ -77,6 +77,7 @@ LOCK_S = ACK_TIMEOUT_S + COMMIT_LEAD_S + 1.0  # an acknowledgement binds for thi
 RECENT_S = 30.0  # changes seen are remembered this long (a vehicle that missed the COMMIT applies one)
 REPORT_STALE_S = 3.5  # a neighbour's id counts in the vote this long after it was heard
 SWITCH_S = 0.5  # a neighbour's id heard sooner than this after this vehicle's change does not vote
+VOTE_PERIOD_S = 0.1  # the vote runs when an id is heard, after a change, and at least this often
 FETCH_BATCH = 6  # PARAM_REQUEST_READs per round when adopting
 FETCH_RETRY_S = 0.15
 FETCH_TIMEOUT_S = 5.0
@@ -195,6 +196,8 @@ class FleetAgreement:
         self._refused: set[tuple[int, int]] = set()  # proposals refused with a STATUSTEXT
         self.announce = False  # send the id with the next step
         self._started = False
+        self._vote_due = True
+        self._next_vote = -math.inf
         self.commits = 0
         self.aborts = 0
         self.adoptions = 0
@@ -241,6 +244,7 @@ class FleetAgreement:
         ver = self._ver.get(src)
         if ver is None or ver[0] != time_boot_ms:
             return  # the CFG_VER of this report was lost
+        self._vote_due = True
         p = self.peers.get(src)
         if p is None or p.digest != int(value):
             self.peers[src] = Peer(ver[1], int(value), t, t)
@@ -460,9 +464,13 @@ class FleetAgreement:
                 out += self._apply(host, pd.change, t, f"from vehicle {pd.change.origin}")
             elif pd.commit_ms is None and t - pd.t_heard > LOCK_S:
                 self.pending = None
-        for key in [k for k, (_, t0) in self.recent.items() if t - t0 > RECENT_S]:
-            del self.recent[key]
-        out += self._vote(host, t)
+        if self.recent:
+            for key in [k for k, (_, t0) in self.recent.items() if t - t0 > RECENT_S]:
+                del self.recent[key]
+        busy = self.coord is not None or self.pending is not None or self.verdict != "agreed" or self.excluded
+        if busy or self._vote_due or t >= self._next_vote:  # a quiet fleet is counted 10 times a second
+            self._vote_due, self._next_vote = False, t + VOTE_PERIOD_S
+            out += self._vote(host, t)
         if self.fetch is not None:
             out += self._fetch(host, t)
         return out
@@ -538,7 +546,7 @@ class FleetAgreement:
             host.ref.set_alt(None)  # the new formation altitude takes effect
         self.version, self.digest = version, _digest(new)
         self.changed_t = t
-        self.announce = True
+        self.announce = self._vote_due = True
         self.fetch = None
         if self.pending is not None and self.pending.change.digest == self.digest:
             self.pending = None

@@ -97,6 +97,7 @@ class Controls:
         self._requested: dict[int, float] = {}  # sysid -> when its parameters were requested
         self.fleet_queue: deque = deque()  # (name, value) of the formation change still to send
         self.fleet_set: FleetSet | None = None
+        self.fleet_done: list[tuple[FleetSet, str]] = []  # each fleet-wide set sent and how it ended
         try:
             self.base_settings = context.base()
         except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
@@ -315,13 +316,16 @@ class Controls:
         reqs = [self.model.params.get((i, fs.name)) for i in fs.ids]
         reqs = [r for r in reqs if r is not None]
         if all(r.status == "accepted" for r in reqs):
-            self.model.log(now, f"{fs.name}={fs.value:g} applied by vehicles {', '.join(str(i) for i in fs.ids)}")
+            self.model.log(now, f"{fs.name}={fs.value:g} applied by vehicles {', '.join(str(i) for i in fs.ids)} "
+                                f"({fs.attempts} PARAM_SET{'s' if fs.attempts > 1 else ''})")
+            self.fleet_done.append((fs, "applied"))
             self._fleet_next(now)
             return
         refused = [r for r in reqs if r.status == "refused"]
         if refused:
             self.model.log(now, f"formation change stopped at {fs.name}={fs.value:g}: {refused[0].reason}",
                            severity=4)
+            self.fleet_done.append((fs, "refused"))
             self.fleet_queue.clear()
             self.fleet_set = None
             return
@@ -335,6 +339,7 @@ class Controls:
             for r in reqs:
                 if r.status == "pending":
                     r.status, r.reason = "refused", "no echo"
+            self.fleet_done.append((fs, "no echo"))
             self.fleet_queue.clear()
             self.fleet_set = None
             return
