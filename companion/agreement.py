@@ -40,7 +40,6 @@ Pure: the companion clock comes in (seconds, and ms of the step), messages go ou
 
 from __future__ import annotations
 
-import logging
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -57,8 +56,6 @@ from .config import Setup
 from .model import GROUND_PORTS, Counters, Outgoing, Port
 from .neighbours import NeighbourTable
 from .reference import ReferenceState
-
-log = logging.getLogger("companion")
 
 CMD_PROPOSE = mav.MAV_CMD_USER_1  # 31010
 CMD_COMMIT = mav.MAV_CMD_USER_2  # 31011

@@ -20,12 +20,10 @@ import pytest
 from companion import agreement, params
 from companion.config import Setup
 from flightcore import fleetconfig
-from mavio.link import mavlink2 as mav
 
 from fleet_harness import BURSTY_30, RadioFleet, distances, param_set
 
-SIDE_1 = math.sqrt(3.0)  # triangle of circumradius 1
-SIDE_2 = 2.0 * math.sqrt(3.0)
+SIDE_2 = 2.0 * math.sqrt(3.0)  # side of the triangle of circumradius 2
 STILL = "reference.waypoints=[{t = 0.0, x = 3.0, y = 0.0}]"  # the CM stays at (3, 0): no second leg
 
 
