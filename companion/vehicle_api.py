@@ -14,6 +14,7 @@ import numpy as np
 
 from flightcore.geodesy import Origin
 
+from .agreement import FleetAgreement
 from .config import Setup
 from .faults import FaultMonitor
 from .flight import FlightControl
@@ -33,6 +34,7 @@ class Vehicle(Protocol):
     ref: ReferenceState
     flight: FlightControl
     faults: FaultMonitor
+    agreement: FleetAgreement
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int
