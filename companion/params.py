@@ -153,11 +153,11 @@ PARAMS: tuple[Param, ...] = (
     Param("LEADER_SYSID", "vehicles.leader", "sysid of the leader (1..vehicles.count)", "-", 1, 255,
           lambda s: float(s.scenario.vehicles.leader), kind="int"),
     Param("ORIGIN_LAT", "origin.lat_deg", "latitude of the local frame's origin (WGS-84; float32: ~0.4 m)",
-          "deg", -90.0, 90.0, lambda s: s.scenario.origin.lat_deg),
+          "deg", -90.0, 90.0, lambda s: s.scenario.origin.lat_deg, fleet=False),
     Param("ORIGIN_LON", "origin.lon_deg", "longitude of the local frame's origin (WGS-84; float32: ~1.5 m)",
-          "deg", -180.0, 180.0, lambda s: s.scenario.origin.lon_deg),
+          "deg", -180.0, 180.0, lambda s: s.scenario.origin.lon_deg, fleet=False),
     Param("ORIGIN_ALT", "origin.alt_m", "altitude of the local frame's origin above the WGS-84 ellipsoid",
-          "m", -500.0, 9000.0, lambda s: s.scenario.origin.alt_m),
+          "m", -500.0, 9000.0, lambda s: s.scenario.origin.alt_m, fleet=False),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

@@ -1,9 +1,10 @@
 """The fleet-wide part of a scenario: what every vehicle's law must share, and its id.
 
 The formation (shape, sizes, slots, altitude, separation), the topology, every gain and
-saturation level of the law, the fleet size and the leader, and the local frame's geodetic
-origin: a vehicle flying other values of any of these flies another formation than its
-neighbours (or shows it elsewhere on a map). :func:`fleet_values` is that
+saturation level of the law, the fleet size and the leader: a vehicle flying other values
+of any of these flies another formation than its neighbours. The geodetic ``[origin]`` is
+not part of it: it only places the local frame on a map, and a float32 parameter cannot
+carry it exactly enough for a hash. :func:`fleet_values` is that
 part of a typed :class:`~flightcore.scenario.Scenario` as plain JSON values, and
 :func:`config_hash` its SHA-256 truncated to a signed int32, the hash the companions
 broadcast as NAMED_VALUE_INT ``CFG_ID`` (docs/protocol.md, Fleet configuration). Numbers
@@ -19,7 +20,7 @@ import json
 import math
 
 #: scenario sections (whole) and [vehicles] keys that make up the fleet configuration
-FLEET_SECTIONS = ("formation", "topology", "law", "origin")  # origin: one local frame for all maps
+FLEET_SECTIONS = ("formation", "topology", "law")
 FLEET_VEHICLE_KEYS = ("count", "leader")
 
 #: words a companion puts in the STATUSTEXT of a fleet-wide change it aborted because a
