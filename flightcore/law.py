@@ -23,6 +23,29 @@ State layout (12,) per vehicle, paper frame::
     0 x, 1 y, 2 z, 3 roll, 4 pitch, 5 yaw, 6 vx, 7 vy, 8 vz, 9 roll_rate, 10 pitch_rate, 11 yaw_rate
 
 Slot / pose layout (4,): x, y, z, yaw.
+
+Bounded integral action
+-----------------------
+``law.integral_level`` = L > 0 adds to each loop one bounded term, inside the saturation
+that already holds that loop's position term: ``iota_x``, ``iota_y`` inside sigma_1 of
+(26) / (25) (next to ``q = e / g - u1``, the consensus error plus eq (58)'s CM term for the
+leader), ``iota_z`` inside the altitude saturation of (7). Each is clamped to [-L, L] and
+is the sum of
+
+* a disturbance observer's compensation (:func:`observe`, rate ``law.observer_rate``):
+  the acceleration the paper's model (1)-(3) does not explain, measured from the velocity
+  change over each step and filtered, ``d^``; ``6 d^ + 4 d^'`` horizontally (what the
+  linear zone of (25)/(26) needs to cancel an acceleration d), ``d^`` vertically. It
+  integrates the velocity innovation, so a constant wind leaves no steady error in the CM
+  tracking, the consensus or the altitude; and it rejects gusts up to its rate.
+* a saturated integrator of the position term, ``xi' = k_I q`` (:func:`integrate`,
+  ``law.integral_gain`` = k_I, 0 by default), with anti-windup, for what the observer
+  cannot see (e.g. a torque bias).
+
+Every input keeps its bound: the terms only move arguments of saturations whose levels
+bound the output (|tau| <= M1 + M2 + M3 + M4, thrust in [thrust_min, thrust_max]). L must
+be below M1 of both subsystems and the altitude error level, so the position error keeps
+``M1 - L`` of sigma_1 whatever the term holds. L = 0 is the paper's law, bit for bit.
 """
 
 from __future__ import annotations
@@ -43,7 +66,12 @@ THRUST_MIN, THRUST_MAX = 14, 15  # bounds on F_T, units of weight
 ALT_SAT = 16  # saturation on the altitude error term a2*(z - z_d), normalised
 YAW_TAU_MAX = 17  # bound on |tau_psi|, rad/s^2
 G = 18  # gravity of the model being flown, m/s^2 (1.0 for the paper's normalised model)
-N_PACKED = 19
+INT_LEVEL = 19  # bound L on each integral term, normalised (0: the paper's law, no integral)
+INT_GAIN = 20  # integral gain k_I, 1/s
+OBS_RATE = 21  # rate w of the disturbance observer of the integral action, rad/s (0: none)
+N_PACKED = 22
+
+INT_DT_MAX = 1.0  # s; a longer gap between two steps integrates nothing (a stall, a restart)
 
 TWO_PI = 2.0 * math.pi
 
@@ -117,8 +145,38 @@ def leader_input(lead_n, cm_err_m, p):
 
 
 @jit
+def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz):
+    """The law proper: eqs (38), (39), (41), (42), (59), (60) with the integral terms
+    ``ix``, ``iy`` (inside the position saturation sigma_1 of (26) / (25)) and ``iz``
+    (inside the altitude saturation of (7)), normalised; 0, 0, 0 is the paper's law."""
+    inv_g = 1.0 / p[G]
+    # longitudinal, eqs (26)/(41)/(59): x enters with a minus sign since x'' = -pitch
+    out[2] = separated_saturations(
+        state[Q], state[PITCH], -state[VX] * inv_g, -((err[0] * inv_g - u1x) + ix),
+        p[LON0], p[LON0 + 1], p[LON0 + 2], p[LON0 + 3],
+    )
+    # lateral, eqs (25)/(42)/(60)
+    out[1] = separated_saturations(
+        state[P], state[ROLL], state[VY] * inv_g, err[1] * inv_g - u1y + iy,
+        p[LAT0], p[LAT0 + 1], p[LAT0 + 2], p[LAT0 + 3],
+    )
+    # altitude, eqs (7)/(38): absolute altitude slot plus consensus
+    ez = (state[Z] - alt_ref_m + err[2]) * inv_g
+    tilt = math.cos(state[ROLL]) * math.cos(state[PITCH])
+    if tilt < 0.2:
+        tilt = 0.2
+    thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(p[A2] * ez + iz, p[ALT_SAT])) / tilt
+    out[0] = clamp(thrust, p[THRUST_MIN], p[THRUST_MAX])
+    # heading, eqs (8)/(39)
+    tau_yaw = -p[A3] * state[R] - p[A4] * (err[3] + yaw_ref_err)
+    out[3] = sat(tau_yaw, p[YAW_TAU_MAX])
+
+
+@jit
 def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out):
     """Control inputs of one vehicle: eqs (38), (39), (41), (42), and (59), (60) for the leader.
+
+    The paper's law, without integral action (:func:`vehicle_law_integral` adds it).
 
     Parameters
     ----------
@@ -133,29 +191,206 @@ def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, 
     p : packed parameters (``LawParams.packed()``).
     out : (4,) receives thrust (weights), tau_roll, tau_pitch, tau_yaw (rad/s^2).
     """
-    inv_g = 1.0 / p[G]
     u1x = leader_input(lead_n, cm_err_x, p)
     u1y = leader_input(lead_n, cm_err_y, p)
-    # longitudinal, eqs (26)/(41)/(59): x enters with a minus sign since x'' = -pitch
-    out[2] = separated_saturations(
-        state[Q], state[PITCH], -state[VX] * inv_g, -(err[0] * inv_g - u1x),
-        p[LON0], p[LON0 + 1], p[LON0 + 2], p[LON0 + 3],
-    )
-    # lateral, eqs (25)/(42)/(60)
-    out[1] = separated_saturations(
-        state[P], state[ROLL], state[VY] * inv_g, err[1] * inv_g - u1y,
-        p[LAT0], p[LAT0 + 1], p[LAT0 + 2], p[LAT0 + 3],
-    )
-    # altitude, eqs (7)/(38): absolute altitude slot plus consensus
-    ez = (state[Z] - alt_ref_m + err[2]) * inv_g
-    tilt = math.cos(state[ROLL]) * math.cos(state[PITCH])
-    if tilt < 0.2:
-        tilt = 0.2
-    thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(p[A2] * ez, p[ALT_SAT])) / tilt
-    out[0] = clamp(thrust, p[THRUST_MIN], p[THRUST_MAX])
-    # heading, eqs (8)/(39)
-    tau_yaw = -p[A3] * state[R] - p[A4] * (err[3] + yaw_ref_err)
-    out[3] = sat(tau_yaw, p[YAW_TAU_MAX])
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0)
+
+
+# ---- the integral action's state, ``xi[k + ...]`` (flightcore.step keeps it in the mode array)
+IS_XX, IS_XY, IS_XZ = 0, 1, 2  # position-error integrators xi_x, xi_y, xi_z (normalised)
+IS_DX, IS_DY, IS_DZ = 3, 4, 5  # disturbance estimates d^, normalised accelerations (g), paper frame
+IS_RX, IS_RY, IS_RZ = 6, 7, 8  # their rates d^' over the last step, g/s
+IS_VX, IS_VY, IS_VZ = 9, 10, 11  # the previous step's measured velocity, normalised
+IS_U0 = 12  # 6 slots: the previous step's model accelerations per unit thrust (_unit_accel)
+IS_THRUST = 18  # the thrust this law commanded at the previous step (weights; NaN: no step yet)
+IS_LEN = 19
+DIST_MAX = 1.0  # |disturbance estimate| <= one g: beyond, the model is wrong, not the wind
+
+
+@jit
+def _windup(arg, level, push):
+    """Anti-windup: a saturation with argument ``arg`` at its ``level`` that the integrator's
+    next increment (sign of ``push``) would drive further in."""
+    return (arg >= level and push > 0.0) or (arg <= -level and push < 0.0)
+
+
+@jit
+def _unit_accel(roll, pitch, p, q):
+    """The paper's translational model (1)-(3) per unit thrust, normalised: the
+    accelerations are ``f`` times (-sin(pitch), cos(pitch) sin(roll), cos(roll) cos(pitch))
+    (minus 1 vertically) for thrust ``f``; returned with their time derivatives at body
+    rates p, q and the thrust held: (x, y, z, x', y', z')."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    return (-sp, cp * sr, cr * cp, -cp * q, cp * cr * p - sp * sr * q, -(sr * cp * p + cr * sp * q))
+
+
+@jit
+def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain):
+    """One axis of :func:`observe`: the disturbance measured over the step, filtered."""
+    dv_model = 0.5 * dt * (a0 + a1) + dt * dt * (da0 - da1) / 12.0
+    d_meas = (v - xi[kv] - dv_model) / dt
+    d_old = xi[kd]
+    d_new = clamp(d_old + gain * (d_meas - d_old), -DIST_MAX, DIST_MAX)
+    xi[kd] = d_new
+    xi[kr] += gain * ((d_new - d_old) / dt - xi[kr])
+    xi[kv] = v
+
+
+@jit
+def observe(state, p, xi, k, dt, z_on):
+    """Advance the disturbance estimates in ``xi[k:k+IS_LEN]`` by the ``dt`` s since the
+    previous step (rate ``w`` = ``p[OBS_RATE]``; 0: none, the estimates stay 0).
+
+    Over the step the thrust was the one this law commanded (``IS_THRUST``, held by the
+    flight controller) and the attitude moved from the previous step's to the measured
+    one. The velocity change the paper's translational model (1)-(3) predicts from them
+    is the integral of its accelerations (two-point Hermite rule: exact for a constant
+    torque); the rest of the measured change, divided by dt, is the disturbance measured
+    over the step (drag in the wind, gusts, a model error). ``d^`` follows it through a
+    first-order filter, ``d^ += (1 - exp(-w dt)) (d_meas - d^)``, and ``d^'`` (the rate
+    the integral terms feed forward) follows ``d^``'s change / dt through the same filter.
+    The estimate's error obeys the filter alone, whatever the loops do (no saturation acts
+    on it: nothing to wind up), so the closed loop's other modes are the paper's. The
+    first step after a reset (no thrust yet, or ``dt`` = 0) only stores the state. ``z_on``
+    False (landing): the vertical estimate is reset and held at 0 (touching down is no
+    wind). :func:`vehicle_law_integral` stores the model terms of the new step after the
+    law (:func:`remember`)."""
+    w = p[OBS_RATE]
+    if not w > 0.0:
+        return
+    inv_g = 1.0 / p[G]
+    vx = state[VX] * inv_g
+    vy = state[VY] * inv_g
+    vz = state[VZ] * inv_g
+    f = xi[k + IS_THRUST]
+    if dt > 0.0 and f == f:
+        ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
+        u0 = k + IS_U0
+        gain = -math.expm1(-w * dt)
+        _filter_axis(xi, k + IS_DX, k + IS_RX, k + IS_VX, vx, f * xi[u0], f * ux,
+                     f * xi[u0 + 3], f * dux, dt, gain)
+        _filter_axis(xi, k + IS_DY, k + IS_RY, k + IS_VY, vy, f * xi[u0 + 1], f * uy,
+                     f * xi[u0 + 4], f * duy, dt, gain)
+        if z_on:
+            _filter_axis(xi, k + IS_DZ, k + IS_RZ, k + IS_VZ, vz, f * xi[u0 + 2] - 1.0, f * uz - 1.0,
+                         f * xi[u0 + 5], f * duz, dt, gain)
+    xi[k + IS_VX] = vx
+    xi[k + IS_VY] = vy
+    xi[k + IS_VZ] = vz
+    if not z_on:
+        xi[k + IS_DZ] = 0.0
+        xi[k + IS_RZ] = 0.0
+
+
+@jit
+def remember(state, thrust, p, xi, k):
+    """After the law: the thrust it commanded (held until the next step) and the model's
+    accelerations per unit thrust at the measured attitude, for :func:`observe`."""
+    xi[k + IS_THRUST] = thrust
+    if not p[OBS_RATE] > 0.0:
+        return
+    ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
+    u0 = k + IS_U0
+    xi[u0] = ux
+    xi[u0 + 1] = uy
+    xi[u0 + 2] = uz
+    xi[u0 + 3] = dux
+    xi[u0 + 4] = duy
+    xi[u0 + 5] = duz
+
+
+@jit
+def integral_terms(p, xi, k, out3):
+    """The bounded integral term of each loop into ``out3`` (x, y, z), normalised, each
+    clamped to ``[-L, L]`` (``L`` = ``p[INT_LEVEL]``): the position-error integrator plus
+    the observer's compensation, ``6 d^ + 4 d^'`` for x and y (what the linear zone of
+    (25)/(26) needs to cancel an acceleration d: 1 + 2 + 3 on the angle terms, 1 + 1 + 1 + 1
+    on the rate terms) and ``d^`` for the altitude (the thrust acts on the acceleration
+    directly)."""
+    lvl = p[INT_LEVEL]
+    cx = 6.0 * xi[k + IS_DX] + 4.0 * xi[k + IS_RX]
+    cy = 6.0 * xi[k + IS_DY] + 4.0 * xi[k + IS_RY]
+    cz = xi[k + IS_DZ]
+    out3[0] = clamp(xi[k + IS_XX] + cx, -lvl, lvl)
+    out3[1] = clamp(xi[k + IS_XY] + cy, -lvl, lvl)
+    out3[2] = clamp(xi[k + IS_XZ] + cz, -lvl, lvl)
+
+
+@jit
+def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms):
+    """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
+    s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
+
+    Each integrates the position term of its loop, the quantity the paper's law puts in
+    its outermost saturation: ``q_x = e_x / g - u1x`` and ``q_y`` (the consensus error
+    plus, for the leader, eq (58)'s CM term), and ``a2 e_z`` for the altitude:
+    ``xi' = k_I q`` (``k_I`` = ``p[INT_GAIN]``), clamped to [-L, L]. Anti-windup: no
+    increment while the saturation it sits in (sigma_1 of (26) / (25), the altitude error
+    saturation of (7)), or the thrust bound, is saturated in the direction the increment
+    would push. ``z_on`` False (landing): the altitude integrator is reset and held at 0."""
+    lvl = p[INT_LEVEL]
+    inv_g = 1.0 / p[G]
+    kdt = p[INT_GAIN] * dt if dt > 0.0 else 0.0
+    # longitudinal: sigma_1's argument is -(b), b = q_x + term_x - (rate + 3 angle - 3 vel)
+    qx = err[0] * inv_g - u1x
+    bx = qx + terms[0] - (state[Q] + 3.0 * state[PITCH] - 3.0 * state[VX] * inv_g)
+    if kdt > 0.0 and not _windup(bx, p[LON0], qx):
+        xi[k + IS_XX] += kdt * qx
+    xi[k + IS_XX] = clamp(xi[k + IS_XX], -lvl, lvl)
+    # lateral: sigma_1's argument rate + 3 angle + 3 vel + q_y + term_y
+    qy = err[1] * inv_g - u1y
+    ay = state[P] + 3.0 * state[ROLL] + 3.0 * state[VY] * inv_g + qy + terms[1]
+    if kdt > 0.0 and not _windup(ay, p[LAT0], qy):
+        xi[k + IS_XY] += kdt * qy
+    xi[k + IS_XY] = clamp(xi[k + IS_XY], -lvl, lvl)
+    # altitude: thrust = (1 - a1 vz - sat(a2 e_z + term_z)) / tilt, clamped to its bounds
+    if not z_on:
+        xi[k + IS_XZ] = 0.0
+        return
+    qz = p[A2] * (state[Z] - alt_ref_m + err[2]) * inv_g
+    bz = qz + terms[2]
+    if kdt > 0.0 and not _windup(bz, p[ALT_SAT], qz):
+        tilt = math.cos(state[ROLL]) * math.cos(state[PITCH])
+        if tilt < 0.2:
+            tilt = 0.2
+        thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(bz, p[ALT_SAT])) / tilt
+        # a larger xi_z lowers the thrust: none while it is at a bound the increment pushes
+        if not ((thrust >= p[THRUST_MAX] and qz < 0.0) or (thrust <= p[THRUST_MIN] and qz > 0.0)):
+            xi[k + IS_XZ] += kdt * qz
+    xi[k + IS_XZ] = clamp(xi[k + IS_XZ], -lvl, lvl)
+
+
+@jit
+def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out,
+                         xi, k, dt, z_on, terms):
+    """:func:`vehicle_law` with bounded integral action (``p[INT_LEVEL]`` > 0).
+
+    The state ``xi[k:k+IS_LEN]`` is carried from step to step; ``dt`` is the time since
+    the step that last advanced it (0: none). :func:`observe` advances the disturbance
+    observer, :func:`integral_terms` forms each loop's term (the position-error integrator
+    plus the observer's compensation, clamped to [-L, L]), :func:`integrate` advances the
+    integrators, and the law runs with the terms inside sigma_1 of (26)/(25) and inside
+    the altitude saturation of (7), which bound them whatever they hold: every input keeps
+    the paper's bound. ``terms`` (3,) receives them. With L = 0 the state is zeroed and
+    the result is :func:`vehicle_law`'s, bit for bit."""
+    u1x = leader_input(lead_n, cm_err_x, p)
+    u1y = leader_input(lead_n, cm_err_y, p)
+    if not p[INT_LEVEL] > 0.0:
+        for j in range(IS_LEN):
+            xi[k + j] = 0.0
+        xi[k + IS_THRUST] = math.nan
+        terms[0] = 0.0
+        terms[1] = 0.0
+        terms[2] = 0.0
+        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0)
+        return
+    observe(state, p, xi, k, dt, z_on)
+    integral_terms(p, xi, k, terms)
+    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms)
+    integral_terms(p, xi, k, terms)
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2])
+    remember(state, out[0], p, xi, k)
 
 
 @jit

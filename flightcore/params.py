@@ -71,6 +71,14 @@ class LawParams:
     consensus_gain : gain on every graph edge (the paper's unit gains: 1.0).
     normalise_consensus : divide each vehicle's consensus sum by its in-degree.
     gravity_mps2 : g of the model flown; 1.0 is the paper's normalised model.
+    integral_level : bound L on each loop's integral term (x, y, altitude), normalised like
+        the position term it joins inside sigma_1 (length / g) and the altitude error term
+        (weights); 0 is the paper's law (no integral action). Below the position levels M1
+        of both subsystems and ``altitude_error_saturation``.
+    integral_gain : k_I of the position-error integrators in the terms, 1/s
+        (xi' = k_I q; :func:`flightcore.law.integrate`); 0: none.
+    observer_rate : rate w of the disturbance observer in the terms, rad/s
+        (:func:`flightcore.law.observe`); 0: none.
     """
 
     longitudinal: SaturationLevels = field(default_factory=lambda: SaturationLevels.uniform(0.75))
@@ -88,6 +96,9 @@ class LawParams:
     consensus_gain: float = 1.0
     normalise_consensus: bool = False
     gravity_mps2: float = 1.0
+    integral_level: float = 0.4
+    integral_gain: float = 0.0
+    observer_rate: float = 8.0
 
     def __post_init__(self):
         positive = ("cm_gain_k", "cm_saturation", "altitude_kd", "altitude_kp", "yaw_kd",
@@ -100,6 +111,18 @@ class LawParams:
         if not (0 <= self.thrust_min < self.thrust_max):
             raise ConfigError(
                 f"law.thrust_min={self.thrust_min!r} must satisfy 0 <= thrust_min < thrust_max={self.thrust_max!r}")
+        for name, hi in (("integral_level", None), ("integral_gain", None), ("observer_rate", 1000.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 and (hi is None or v <= hi)):
+                raise ConfigError(f"law.{name}={v!r} must be a finite number >= 0"
+                                  + (f" and <= {hi:g}" if hi is not None else "") + " (0: none)")
+        room = (("law.longitudinal M1", self.longitudinal.m1), ("law.lateral M1", self.lateral.m1),
+                ("law.altitude_error_saturation", self.altitude_error_saturation))
+        for what, level in room:
+            if self.integral_level >= level:
+                raise ConfigError(
+                    f"law.integral_level={self.integral_level!r} must be below {what}={level:g}: the integral "
+                    "term shares that saturation with the position error (0: the paper's law, no integral)")
         if self.thrust_max <= 1.0:
             raise ConfigError(f"law.thrust_max={self.thrust_max!r} must exceed 1 (one weight) to hover and climb")
 
@@ -116,7 +139,15 @@ class LawParams:
         p[law.ALT_SAT] = self.altitude_error_saturation
         p[law.YAW_TAU_MAX] = self.yaw_torque_max
         p[law.G] = self.gravity_mps2
+        p[law.INT_LEVEL] = self.integral_level
+        p[law.INT_GAIN] = self.integral_gain
+        p[law.OBS_RATE] = self.observer_rate
         return p
+
+    @property
+    def integral_on(self) -> bool:
+        """True when the law has integral action (``integral_level`` > 0)."""
+        return self.integral_level > 0
 
     def replace(self, **changes) -> "LawParams":
         return dataclasses.replace(self, **changes)

@@ -26,7 +26,8 @@ What one step does, at companion time ``t`` (s):
    vehicle of ``p_j - s_j`` (the formation centre vehicle j stands for) plus the mean
    slot, so a missing vehicle does not bias it; N of eq (58) scaled by the fraction
    included (``lead_scale`` for the configured leader, N for a stand-in).
-7. :func:`flightcore.law.vehicle_law`.
+7. :func:`flightcore.law.vehicle_law_integral`: the law, with its bounded integral terms
+   (``law.integral_level`` > 0) advanced by the time since the previous step.
 
 Array layouts
 -------------
@@ -42,8 +43,22 @@ entry was found fresh (set by the step; the first time a vehicle is heard is no 
 Mode (MD_LEN,) float64, carried from step to step: ``MD_ACTING`` acting leader index,
 ``MD_HOLD`` hold reason (``HOLD_NONE``, ``HOLD_ALONE``, ``HOLD_LEADER``), ``MD_HOLD_X``,
 ``MD_HOLD_Y``, ``MD_HOLD_YAW`` the anchor, ``MD_FIRST_T`` time of the first step (NaN
-before), and two outputs: ``MD_NLIVE`` vehicles in the consensus sum, ``MD_NCM`` vehicles
-in the CM estimate (0 when this vehicle is not tracking the CM).
+before), two outputs: ``MD_NLIVE`` vehicles in the consensus sum, ``MD_NCM`` vehicles
+in the CM estimate (0 when this vehicle is not tracking the CM), and the integral action
+(``flightcore.law``, Bounded integral action): ``law.IS_LEN`` slots from ``MD_INT`` (layout
+``law.IS_*``: the position-error integrators ``MD_INT_X``, ``MD_INT_Y``, ``MD_INT_Z``, the
+disturbance estimates and what the observer keeps of the previous step) and ``MD_INT_T``,
+the time of the step that last advanced them (NaN: none yet).
+
+When the integral action is reset (:func:`reset_integral`: zeroed, and the next step only
+stores the state): at start (:func:`new_mode`), on take-off and on a clock reset (the
+companion). While landing (``FLAG_LANDING``) its altitude part is reset and held at 0
+(touching down is no wind). A hold, a new acting leader, a reference change and a
+formation or parameter change keep it: it holds the force the wind puts on this vehicle,
+which none of them changes (the observer does not wind up; the integrators' anti-windup
+keeps the transient that follows from winding them up); a smaller ``law.integral_level``
+clamps it at the next step, 0 zeroes it. A step more than ``law.INT_DT_MAX`` after the
+previous one (a stall, a lost companion back) only stores the state.
 
 Fleet parameters ``fp`` (FP_LEN,): see :func:`fleet_params`.
 """
@@ -61,7 +76,10 @@ NB_X, NB_Y, NB_Z, NB_YAW, NB_VX, NB_VY, NB_VZ, NB_YAWRATE, NB_TPOS, NB_TATT, NB_
 NB_LEN = 12
 
 MD_ACTING, MD_HOLD, MD_HOLD_X, MD_HOLD_Y, MD_HOLD_YAW, MD_FIRST_T, MD_NLIVE, MD_NCM = range(8)
-MD_LEN = 8
+MD_INT = 8  # the integral action's state, law.IS_LEN slots (flightcore.law, IS_*)
+MD_INT_X, MD_INT_Y, MD_INT_Z = MD_INT + law.IS_XX, MD_INT + law.IS_XY, MD_INT + law.IS_XZ
+MD_INT_T = MD_INT + law.IS_LEN
+MD_LEN = MD_INT_T + 1
 
 HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 
@@ -102,7 +120,15 @@ def new_mode(leader: int) -> np.ndarray:
     m = np.zeros(MD_LEN)
     m[MD_ACTING] = leader
     m[MD_FIRST_T] = np.nan
+    reset_integral(m)
     return m
+
+
+def reset_integral(mode: np.ndarray) -> None:
+    """Zero the integral action's state in ``mode``: the next step starts it afresh."""
+    mode[MD_INT:MD_INT_T + 1] = 0.0
+    mode[MD_INT + law.IS_THRUST] = np.nan
+    mode[MD_INT_T] = np.nan
 
 
 @jit
@@ -381,7 +407,14 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
         cmx = ref[0] - (sx / n_cm + fp[FP_SLOT_MX])
         cmy = ref[1] - (sy / n_cm + fp[FP_SLOT_MY])
         yaw_err = law.wrap_pi(state[law.YAW] - ref[3] - slots[i, 3])
-    law.vehicle_law(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out)
+    t_int = mode[MD_INT_T]
+    dt_int = t - t_int  # NaN before the first step: no increment
+    if not (0.0 < dt_int <= law.INT_DT_MAX):
+        dt_int = 0.0
+    mode[MD_INT_T] = t
+    # own (4,) is free now: it receives the integral terms
+    law.vehicle_law_integral(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,
+                             mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own)
     return n_row
 
 

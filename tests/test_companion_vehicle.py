@@ -95,8 +95,13 @@ def _texts(out):
     return [t if isinstance(t, str) else "".join(chunks[t]) for t in texts]
 
 
+PAPER_LAW = ["law.integral_level=0"]  # the paper's law: its command is vehicle_law's at every step
+
+
 def _expected(bench, own, nbrs, weight, alt=1.0, yaw_ref=0.0, lead=None):
-    """vehicle_law for ``own`` with consensus over ``nbrs`` = [(j0, decoded state)]."""
+    """vehicle_law for ``own`` with consensus over ``nbrs`` = [(j0, decoded state)] (for a
+    companion flying the paper's law, ``PAPER_LAW``; the integral action's state is tested
+    in tests/test_integral.py)."""
     c = bench.c
     slots = c.mission.slots
     i = c.index
@@ -116,7 +121,7 @@ def _expected(bench, own, nbrs, weight, alt=1.0, yaw_ref=0.0, lead=None):
 # ------------------------------------------------------------------ the law
 
 def test_follower_command_equals_vehicle_law():
-    b = Bench(sysid=2)  # cyclic: vehicle 2 hears vehicle 3
+    b = Bench(sysid=2, overrides=PAPER_LAW)  # cyclic: vehicle 2 hears vehicle 3
     own = _state(1.0, 0.5, 0.8, yaw=0.1, vx=0.2, vy=-0.1, vz=0.05, roll=0.02, pitch=-0.03, rates=(0.01, 0.02, 0.03))
     b.state(own)
     nb = b.peer(3, _state(-1.0, -2.0, 0.9, yaw=-0.2))
@@ -132,7 +137,7 @@ def test_follower_command_equals_vehicle_law():
 
 
 def test_neighbour_is_dead_reckoned_from_its_velocity():
-    b = Bench(sysid=2)
+    b = Bench(sysid=2, overrides=PAPER_LAW)
     own = _state(1.0, 0.5, 1.0)
     b.state(own, t_ms=0)
     nb = b.peer(3, _state(-1.0, -2.0, 1.0, vx=0.5, vy=-0.25, vz=0.1))  # stamped t = 0
@@ -154,7 +159,7 @@ def test_disarmed_companion_commands_zero_thrust():
 # ------------------------------------------------------------------ neighbours
 
 def test_neighbour_timeout_drops_and_restores():
-    b = Bench(sysid=2)
+    b = Bench(sysid=2, overrides=PAPER_LAW)
     own = _state(1.0, 0.5, 1.0)
     b.state(own, t_ms=0)
     nb = b.peer(3, _state(-1.0, -2.0, 1.0))
@@ -173,7 +178,7 @@ def test_neighbour_timeout_drops_and_restores():
 
 
 def test_normalised_weights_renormalise_over_live_neighbours():
-    b = Bench(sysid=2, overrides=["topology.kind='complete'", "law.normalise_consensus=true"])
+    b = Bench(sysid=2, overrides=PAPER_LAW + ["topology.kind='complete'", "law.normalise_consensus=true"])
     own = _state(1.0, 0.5, 1.0)
     b.state(own, t_ms=0)
     n1 = b.peer(1, _state(3.0, 2.0, 1.0))
@@ -188,7 +193,7 @@ def test_normalised_weights_renormalise_over_live_neighbours():
 
 
 def test_landing_neighbour_leaves_the_consensus():
-    b = Bench(sysid=2)
+    b = Bench(sysid=2, overrides=PAPER_LAW)
     own = _state(1.0, 0.5, 1.0)
     b.state(own, t_ms=0)
     b.peer(3, _state(-1.0, -2.0, 0.4))

@@ -84,7 +84,8 @@ def test_linear_zone_polynomial_is_s_plus_1_to_the_fourth(axis, levels):
     if levels == "uniform":
         p = LawParams()
     else:
-        p = LawParams(longitudinal=SaturationLevels.halved(0.75), lateral=SaturationLevels.halved(0.5))
+        p = LawParams(longitudinal=SaturationLevels.halved(0.75), lateral=SaturationLevels.halved(0.5),
+                      integral_level=0.0)  # the integral term needs room below M1 (0.033 here)
     a = _closed_loop_matrix(axis, p)
     np.testing.assert_allclose(np.poly(a), [1, 4, 6, 4, 1], atol=1e-6)
 
