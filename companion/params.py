@@ -141,6 +141,12 @@ PARAMS: tuple[Param, ...] = (
           "rad/s", 0.0, 10.0, lambda s: s.config.yaw_stick_rate_radps),
     Param("LEADER_SYSID", "vehicles.leader", "sysid of the leader (1..vehicles.count)", "-", 1, 255,
           lambda s: float(s.scenario.vehicles.leader), kind="int"),
+    Param("INT_LEVEL", "law.integral_level", "bound on each loop's integral term (0: the paper's law)",
+          "normalised", 0.0, 100.0, lambda s: s.scenario.law.integral_level),
+    Param("INT_GAIN", "law.integral_gain", "gain k_I of the position-error integrators (0: none)", "1/s",
+          0.0, 100.0, lambda s: s.scenario.law.integral_gain),
+    Param("INT_OBS_RATE", "law.observer_rate", "rate of the disturbance observer of the integral term (0: none)",
+          "rad/s", 0.0, 1000.0, lambda s: s.scenario.law.observer_rate),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

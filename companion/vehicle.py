@@ -169,6 +169,11 @@ class Companion:
         return [int(j) for j in self._rowbuf[:self._n_row]]
 
     @property
+    def integral_state(self) -> np.ndarray:
+        """The integral action's state (``flightcore.law``, IS_* layout; a copy)."""
+        return self.mode[step.MD_INT:step.MD_INT_T].copy()
+
+    @property
     def cm_vehicles(self) -> int:
         """Vehicles in the last step's CM estimate (0 when not tracking the CM)."""
         return int(self.mode[step.MD_NCM])
@@ -431,6 +436,8 @@ class Companion:
     def set_flight(self, new: FlightState) -> None:
         if new != self.flight:
             log.info("vehicle %d: %s -> %s", self.sysid, self.flight.name, new.name)
+            if new == FlightState.FLYING and self.flight in (FlightState.DISARMED, FlightState.ARMED):
+                step.reset_integral(self.mode)  # take-off: no wind estimate from the ground
             self.flight = new
             self._next["hb"] = None  # announce the change with the next step
 

@@ -184,6 +184,39 @@ def mode_max_real_parts(lams) -> np.ndarray:
     return np.expm1(x) * np.cos(y) - 2.0 * np.sin(0.5 * y) ** 2
 
 
+def _max_real_roots(coeffs) -> np.ndarray:
+    """Largest root real part of each monic polynomial, ``coeffs`` (m, d) the coefficients
+    below the leading 1 (highest power first): eigenvalues of the companion matrices."""
+    c = np.asarray(coeffs, dtype=complex)
+    m, d = c.shape
+    comp = np.zeros((m, d, d), dtype=complex)
+    comp[:, 0, :] = -c
+    comp[:, np.arange(1, d), np.arange(d - 1)] = 1.0
+    return np.linalg.eigvals(comp).real.max(axis=1) if m else np.zeros(0)
+
+
+def integral_mode_max_real_parts(lams, integral_gain: float) -> np.ndarray:
+    """With the position-error integrators (xi' = k_I q inside sigma_1), each mode lambda of
+    the horizontal loop is s^5 + 4s^4 + 6s^3 + 4s^2 + lambda s + k_I lambda: its largest
+    root real part per lambda (the disturbance observer adds only its own stable pole, at
+    -law.observer_rate, whatever the graph: docs/reproduction.md, Wind)."""
+    lams = np.asarray(lams, dtype=complex).ravel()
+    uniq, inv = np.unique(np.round(lams, 12), return_inverse=True)
+    one = np.ones_like(uniq)
+    coeffs = np.stack([4 * one, 6 * one, 4 * one, uniq, integral_gain * uniq], axis=1)
+    return _max_real_roots(coeffs)[inv]
+
+
+def altitude_integral_max_real_parts(lap_eigs, kd: float, kp: float, integral_gain: float) -> np.ndarray:
+    """The altitude loop of eq (7) with its consensus and the integrator xi_z' = k_I a2 e_z:
+    per Laplacian eigenvalue lambda (mu = 1 + lambda, the own slot plus the consensus),
+    s^3 + a1 s^2 + a2 mu s + k_I a2 mu; its largest root real part per lambda."""
+    mu = 1.0 + np.asarray(lap_eigs, dtype=complex).ravel()
+    uniq, inv = np.unique(np.round(mu, 12), return_inverse=True)
+    coeffs = np.stack([kd * np.ones_like(uniq), kp * uniq, integral_gain * kp * uniq], axis=1)
+    return _max_real_roots(coeffs)[inv]
+
+
 def is_balanced_kind(kind: str, normalise: bool) -> bool:
     """Named topologies that are balanced (1^T L = 0) by construction."""
     return kind in ("cyclic", "complete") or (kind in ("chain", "star") and not normalise)
@@ -251,26 +284,42 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
 
 
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
-                     cm_gain_k: float = 1.5, margin: float = 1e-6) -> StabilityReport:
+                     cm_gain_k: float = 1.5, margin: float = 1e-6, integral_gain: float = 0.0,
+                     altitude_gains: tuple[float, float] = (2.0, 1.0)) -> StabilityReport:
     """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES).
 
     Up to ``DENSE_LIMIT`` vehicles (and for custom graphs up to 4x that) the eigenvalues
     of L_w + k b 1^T are computed numerically; larger named topologies use closed forms.
+    With position-error integrators (``integral_gain`` = k_I > 0) each mode gains a state
+    (:func:`integral_mode_max_real_parts`), and the altitude modes, which depend on k_I
+    then (:func:`altitude_integral_max_real_parts`, ``altitude_gains`` = (a1, a2)), are
+    checked too.
     """
     unreached = tuple(graph.reaches_all_from(leader))
     eig = _named_spectrum(graph, gain, normalise, cm_gain_k) if graph.n > DENSE_LIMIT else None
+    dense = eig is None
     if eig is None:
         if graph.n > 4 * DENSE_LIMIT:
             raise UnstableTopology(
                 f"{graph.kind} topology of {graph.n} vehicles{' with normalised gains' if normalise else ''} "
                 f"is too large to check (limit {4 * DENSE_LIMIT}); set topology.force = true to fly it unchecked")
         eig = np.linalg.eigvals(horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k))
-    reals = mode_max_real_parts(eig)
+    ki = float(integral_gain)
+    reals = integral_mode_max_real_parts(eig, ki) if ki > 0 else mode_max_real_parts(eig)
     worst = int(np.argmax(reals))
     worst_re, worst_lam = float(reals[worst]), complex(eig[worst])
-    stable = worst_re < -margin and not unreached
-    settle = 4.0 / abs(worst_re) if worst_re < 0 else float("inf")
+    alt_re = -np.inf
+    if ki > 0:
+        lap = (np.linalg.eigvals(graph.laplacian(gain, normalise)) if dense
+               else np.concatenate([[0.0], eig[1:]]))  # the named spectra: the CM mode is the zero mode
+        alt = altitude_integral_max_real_parts(lap, altitude_gains[0], altitude_gains[1], ki)
+        alt_re = float(alt.max())
+    stable = worst_re < -margin and alt_re < -margin and not unreached
+    slowest = max(worst_re, alt_re)
+    settle = 4.0 / abs(slowest) if slowest < 0 else float("inf")
     norm = "in-degree normalised" if normalise else "unit"
+    poly = ("s^5+4s^4+6s^3+4s^2+lambda s+k_I lambda with the position-error integrators, "
+            f"k_I={ki:g}" if ki > 0 else "s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5")
     if unreached:
         reason = (f"vehicles {', '.join(str(v + 1) for v in unreached)} never hear the leader "
                   f"(vehicle {leader + 1}) through the {graph.kind} graph")
@@ -279,23 +328,32 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
                   f"is only marginally stable: its slowest mode (lambda={worst_lam.real:.3g}"
                   f"{worst_lam.imag:+.3g}j) has real part {worst_re:+.2e} 1/s and would take "
                   f"~{4 / max(abs(worst_re), 1e-300):.2g} s to settle")
+    elif not stable and worst_re < -margin:
+        reason = (f"the altitude loop of {graph.kind} topology of {graph.n} vehicles with the position-error "
+                  f"integrators (law.integral_gain={ki:g}) is unstable in the linear zone: a root with real part "
+                  f"{alt_re:+.3f} 1/s (s^3+a1 s^2+a2 mu s+k_I a2 mu, mu = 1 + a Laplacian eigenvalue); "
+                  f"use a law.integral_gain below law.altitude_kd")
     elif not stable:
         reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
                   f"is unstable in the linear zone: Laplacian mode lambda={worst_lam.real:.3g}"
                   f"{worst_lam.imag:+.3g}j gives a root with real part {worst_re:+.3f} 1/s "
-                  f"(s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5); "
-                  f"use normalised consensus gains or a lower consensus_gain")
+                  f"({poly}); "
+                  + ("use a lower law.integral_gain" if ki > 0 else
+                     "use normalised consensus gains or a lower consensus_gain"))
     else:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}: stable, "
-                  f"slowest mode real part {worst_re:.3f} 1/s, settling ~{settle:.0f} s")
+        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}"
+                  + (f", position-error integrators k_I {ki:g}" if ki > 0 else "")
+                  + f": stable, slowest mode real part {slowest:.3f} 1/s, settling ~{settle:.0f} s")
     return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
                            unreached, reason)
 
 
 def check_stable(graph: Graph, leader: int, gain: float, normalise: bool, cm_gain_k: float,
-                 force: bool = False) -> StabilityReport:
+                 force: bool = False, integral_gain: float = 0.0,
+                 altitude_gains: tuple[float, float] = (2.0, 1.0)) -> StabilityReport:
     """Refuse an unstable combination with :class:`UnstableTopology` unless ``force``."""
-    rep = stability_report(graph, leader, gain, normalise, cm_gain_k)
+    rep = stability_report(graph, leader, gain, normalise, cm_gain_k, integral_gain=integral_gain,
+                           altitude_gains=altitude_gains)
     if not rep.stable and not force:
         raise UnstableTopology(rep.reason + " (set topology.force = true to fly it anyway)")
     return rep

@@ -72,6 +72,7 @@ OBS_RATE = 21  # rate w of the disturbance observer of the integral action, rad/
 N_PACKED = 22
 
 INT_DT_MAX = 1.0  # s; a longer gap between two steps integrates nothing (a stall, a restart)
+INT_DT_MIN = 1e-4  # s; a shorter one neither (the companion's clock counts milliseconds)
 
 TWO_PI = 2.0 * math.pi
 
@@ -260,9 +261,12 @@ def observe(state, p, xi, k, dt, z_on):
     if not w > 0.0:
         return
     inv_g = 1.0 / p[G]
-    vx = state[VX] * inv_g
-    vy = state[VY] * inv_g
-    vz = state[VZ] * inv_g
+    # the velocity as MAVLink carries it (float32, LOCAL_POSITION_NED): differencing it over
+    # one step amplifies its rounding 1 / dt-fold, so the batch engine reads it at the same
+    # precision as the companion and the two paths see the same disturbance
+    vx = float(np.float32(state[VX])) * inv_g
+    vy = float(np.float32(state[VY])) * inv_g
+    vz = float(np.float32(state[VZ])) * inv_g
     f = xi[k + IS_THRUST]
     if dt > 0.0 and f == f:
         ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
@@ -278,6 +282,8 @@ def observe(state, p, xi, k, dt, z_on):
     xi[k + IS_VX] = vx
     xi[k + IS_VY] = vy
     xi[k + IS_VZ] = vz
+    for j in range(3):
+        xi[k + IS_DX + j] = clamp(xi[k + IS_DX + j], -DIST_MAX, DIST_MAX)
     if not z_on:
         xi[k + IS_DZ] = 0.0
         xi[k + IS_RZ] = 0.0
@@ -367,7 +373,8 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
     """:func:`vehicle_law` with bounded integral action (``p[INT_LEVEL]`` > 0).
 
     The state ``xi[k:k+IS_LEN]`` is carried from step to step; ``dt`` is the time since
-    the step that last advanced it (0: none). :func:`observe` advances the disturbance
+    the step that last advanced it (outside [INT_DT_MIN, INT_DT_MAX], e.g. 0 or NaN: the
+    step only stores the state). :func:`observe` advances the disturbance
     observer, :func:`integral_terms` forms each loop's term (the position-error integrator
     plus the observer's compensation, clamped to [-L, L]), :func:`integrate` advances the
     integrators, and the law runs with the terms inside sigma_1 of (26)/(25) and inside
@@ -385,6 +392,8 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
         terms[2] = 0.0
         _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0)
         return
+    if not INT_DT_MIN <= dt <= INT_DT_MAX:
+        dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
     observe(state, p, xi, k, dt, z_on)
     integral_terms(p, xi, k, terms)
     integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms)

@@ -481,7 +481,9 @@ def resolve(sc: Scenario) -> Mission:
     graph = graphs.make_topology(t.kind, n, edges=[list(e) for e in t.edges] if t.edges else None,
                                  undirected=t.undirected, leader=leader)
     rep = graphs.check_stable(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus,
-                              sc.law.cm_gain_k, force=t.force)
+                              sc.law.cm_gain_k, force=t.force,
+                              integral_gain=sc.law.integral_gain if sc.law.integral_on else 0.0,
+                              altitude_gains=(sc.law.altitude_kd, sc.law.altitude_kp))
     law = sc.law
     if sc.dynamics.model == "si":
         law = dataclasses.replace(law, gravity_mps2=sc.dynamics.gravity_mps2)

@@ -407,10 +407,7 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
         cmx = ref[0] - (sx / n_cm + fp[FP_SLOT_MX])
         cmy = ref[1] - (sy / n_cm + fp[FP_SLOT_MY])
         yaw_err = law.wrap_pi(state[law.YAW] - ref[3] - slots[i, 3])
-    t_int = mode[MD_INT_T]
-    dt_int = t - t_int  # NaN before the first step: no increment
-    if not (0.0 < dt_int <= law.INT_DT_MAX):
-        dt_int = 0.0
+    dt_int = t - mode[MD_INT_T]  # NaN before the first step: the law only stores its state
     mode[MD_INT_T] = t
     # own (4,) is free now: it receives the integral terms
     law.vehicle_law_integral(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,

@@ -127,6 +127,24 @@ def test_failover_same_inputs():
     assert worst < ATOL
 
 
+def test_integral_action_in_wind_same_inputs():
+    """The SI model in a 3 m/s wind with 1 m/s gusts, the integral action on (the defaults:
+    the disturbance observer, and the position-error integrators with k_I = 0.1 here), over
+    a lossy radio: the companion carries the same integral state from period to period as
+    the kernel, so its commands stay equal. Checked where the terms matter: by the end the
+    observer holds a wind estimate of the size the drag gives."""
+    ov = ["dynamics.model='si'", "wind.mean_mps=[3.0, 0.0, 0.0]", "wind.gust_std_mps=1.0",
+          "law.integral_gain=0.1", "topology.kind='chain'", "radio.loss=0.2"]
+    worst, c, seen, diffs = _compare(ov, 2, 500)
+    assert len(seen) == 2
+    state = c.integral_state
+    from flightcore import law
+    # drag 0.05 N/(m/s) on 0.5 kg in 3 m/s: 0.3 m/s^2 = 0.031 g along +x, and gusts on top
+    assert 0.01 < state[law.IS_DX] < 0.06
+    assert abs(state[law.IS_XX]) > 0  # the position-error integrator moved too
+    assert worst < ATOL, max(diffs, key=lambda x: x[1])
+
+
 def test_every_module_with_compiled_code_keys_the_compile_cache():
     """flightcore._compile names its cache by a hash of the sources with compiled code, so
     an edit of a callee cannot leave a stale caller in numba's cache."""
