@@ -12,7 +12,9 @@ HEARTBEAT ``system_status`` CRITICAL / EMERGENCY, position from LOCAL_POSITION_N
 and tilt from ATTITUDE, the active target (slot + CM reference) from
 POSITION_TARGET_LOCAL_NED, link quality from sequence-number gaps, parameter echoes from
 PARAM_VALUE. STATUSTEXT (chunks reassembled) and COMMAND_ACK go to the event log; the
-radio's RADIO_STATUS (sysid 51) is kept as is. Coordination and CM error are sampled on the
+radio's RADIO_STATUS (sysid 51) is kept as is, and so is the wind the simulator applies to
+each vehicle (WIND_COV from its simulated flight controller, compid 1, docs/protocol.md),
+which neither counts as hearing the vehicle nor enters its link statistics. Coordination and CM error are sampled on the
 fleet's simulated clock (``time_boot_ms``) for the plots.
 """
 
@@ -102,6 +104,28 @@ class ParamRequest:
     reason: str = ""
 
 
+@dataclass(frozen=True)
+class WindReport:
+    """WIND_COV of one vehicle: the wind the simulator applies to it, m/s, paper frame
+    (x north, y east, z up), its gusts' standard deviation, and when it was received."""
+
+    x: float
+    y: float
+    z: float
+    gust_std: float
+    t_s: float
+
+    @property
+    def speed(self) -> float:
+        """Horizontal speed, m/s."""
+        return math.hypot(self.x, self.y)
+
+    @property
+    def from_deg(self) -> float:
+        """Where it blows from, degrees clockwise from north (0 = from the north)."""
+        return math.degrees(math.atan2(-self.y, -self.x)) % 360.0
+
+
 @dataclass
 class RadioInfo:
     """The ground station's own radio as reported in RADIO_STATUS (docs/radio.md)."""
@@ -165,6 +189,7 @@ class FleetModel:
         self.params: dict[tuple[int, str], ParamRequest] = {}
         self.acks: dict[tuple[int, int], tuple[int, float]] = {}  # (sysid, command) -> (result, t)
         self.radio = RadioInfo()
+        self.wind: dict[int, WindReport] = {}  # sysid -> the simulator's last WIND_COV
         self.series = Series(self.history)
         self.sim_time_s: float | None = None
         self.messages = 0
@@ -188,6 +213,23 @@ class FleetModel:
 
     def link_quality(self, sysid: int) -> float | None:
         return self.links.quality(sysid)
+
+    def wind_summary(self, now_s: float, limit_s: float = 3.0) -> str | None:
+        """One line on the wind the simulator applies (reports at most ``limit_s`` old): the
+        mean over the vehicles, where it blows from, and the spread of the vehicles'
+        speeds; None without recent reports."""
+        ws = [w for w in self.wind.values() if now_s - w.t_s <= limit_s]
+        if not ws:
+            return None
+        mx, my = float(np.mean([w.x for w in ws])), float(np.mean([w.y for w in ws]))
+        mean = WindReport(mx, my, float(np.mean([w.z for w in ws])), ws[0].gust_std, now_s)
+        sp = [w.speed for w in ws]
+        text = f"wind (sim) {mean.speed:.1f} m/s from {mean.from_deg:03.0f}\N{DEGREE SIGN}"
+        if len(ws) > 1:
+            text += f", vehicles {min(sp):.1f}-{max(sp):.1f}"
+        if abs(mean.z) >= 0.05:
+            text += f", vertical {mean.z:+.1f}"
+        return text + f", gusts {mean.gust_std:.1f} (1-sd)"
 
     def leader(self) -> Vehicle | None:
         return self.vehicles.get(self.leader_sysid)
@@ -260,6 +302,11 @@ class FleetModel:
             self.t0_s = t_s
         if sysid == RADIO_SYSID and kind == "RADIO_STATUS":
             self.radio = RadioInfo(msg.rssi, msg.remrssi, msg.txbuf, msg.rxerrors, t_s)
+            return
+        if kind == "WIND_COV" and 1 <= sysid <= MAX_VEHICLE_SYSID:  # the simulator, not the vehicle
+            vals = (msg.wind_x, msg.wind_y, msg.wind_z, msg.var_horiz)
+            if all(math.isfinite(x) and abs(x) < 1000 for x in vals):
+                self.wind[sysid] = WindReport(msg.wind_x, msg.wind_y, -msg.wind_z, msg.var_horiz, t_s)
             return
         if sysid == GCS_SYSID:  # our own commands, seen when replaying a console tlog
             if kind not in ("HEARTBEAT", "MANUAL_CONTROL"):

@@ -18,6 +18,11 @@ tick *k* (t_k = k / control_rate_hz)
     4. radio frames received during the tick go on the air at t_k (node order);
     5. the physics advances one control period.
 
+With wind (the SI model and a ``[wind]`` section; :class:`~sim_bridge.fleet.FleetSim` draws
+the gusts), each vehicle's FC also reports the wind it flies in to the ground station at
+1 Hz of simulated time, as WIND_COV from sysid *i*, compid 1, through the hosted radio's
+ground-station node but not on the air (:meth:`~sim_bridge.hub.RadioHub.send_wind`).
+
 The scenario's ``[[faults]]`` are the bridge's to play, as in the batch engine
 (:mod:`sim_bridge.kernel`): ``companion-lost`` gets no states, is not waited for, flies the
 failsafe and its radio node is silent; ``radio-silent`` only silences the node;
@@ -50,6 +55,7 @@ from .hub import RadioHub
 MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags again
 MAX_ABS_CONTROL = 100.0  # |thrust| (weights) and |tau| (rad/s^2) beyond this are refused
 LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
+WIND_PERIOD_S = 1.0  # simulated seconds between WIND_COV reports
 
 
 @dataclass(frozen=True)
@@ -135,6 +141,7 @@ class Bridge:
             self._poll.register(fd, select.POLLIN)
         self._link_fds = [(v.link.fileno(), v) for v in self.fc.values()]
         self._next_hb_sim = 0.0
+        self._next_wind_sim = 0.0
         self._next_hb_wall = 0.0
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
@@ -232,6 +239,7 @@ class Bridge:
             self.hub.submit(self._radio_time(t))
             for i in self.fc:
                 self.hub.set_position(i, f.states[i - 1, 0:3])
+            self._maybe_wind(t)
             self.hub.deliver(self._radio_time(t))
         meas = f.measured()
         ms = int(round(t * 1000.0))
@@ -462,6 +470,19 @@ class Bridge:
             x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
             vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
             v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))
+
+    def _maybe_wind(self, t: float) -> None:
+        """WIND_COV of every vehicle to the ground station, once per simulated second."""
+        f = self.fleet
+        if not f.have_wind or t + 1e-9 < self._next_wind_sim:
+            return
+        while self._next_wind_sim <= t + 1e-9:
+            self._next_wind_sim += WIND_PERIOD_S
+        std = float(f.mission.scenario.wind.gust_std_mps)
+        w = f.wind
+        self.hub.send_wind(self._radio_time(t), {
+            i: (float(w[i - 1, 0]), float(w[i - 1, 1]), float(-w[i - 1, 2]), std, std, float(f.states[i - 1, 2]))
+            for i in self.fc})
 
     def _maybe_heartbeat(self, t: float) -> None:
         now = self.clock()

@@ -49,11 +49,18 @@ class FleetSim:
         w = sc.wind
         self._have_wind = self.model == dynamics.MODEL_SI and (w.gust_std_mps > 0 or any(w.mean_mps))
         self._gust = np.zeros((self.n, 3))
-        self.wind = np.zeros((self.n, 3))
+        # the wind each vehicle flew in over the last control period, m/s, paper frame (the
+        # mean before the first): what the bridge reports as WIND_COV
+        self.wind = np.zeros((self.n, 3)) + (np.asarray(w.mean_mps, dtype=float) if self._have_wind else 0.0)
         self._t: list[float] = []
         self._s: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self.vehicle_steps = 0
+
+    @property
+    def have_wind(self) -> bool:
+        """The simulator applies a wind: the SI model with a ``[wind]`` mean or gusts."""
+        return self._have_wind
 
     @property
     def t_s(self) -> float:

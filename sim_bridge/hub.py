@@ -28,8 +28,10 @@ they arrived (and shift every random backoff drawn after them):
   what the ground station sends in answer to a tick's deliveries goes on the air at that
   tick. The answer itself is not put on the air.
 
-Every frame put on the air, and every RADIO_STATUS, is appended to the tlog with the
-timestamp ``time_anchor_s + t_s`` (UNIX seconds), so mavlogdump shows wall-clock-like times.
+Every frame put on the air, every RADIO_STATUS and every WIND_COV (:meth:`RadioHub.send_wind`:
+the wind the simulator applies, from each vehicle's simulated flight controller straight to
+the ground station, never on the air) is appended to the tlog with the timestamp
+``time_anchor_s + t_s`` (UNIX seconds), so mavlogdump shows wall-clock-like times.
 
 Hostile input. The hub is the ether: it forwards frames as bytes and needs no key. Like a
 MAVLink-framing radio it puts on the air only whole frames with a common.xml message id and
@@ -47,7 +49,8 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from mavio import guard
-from mavio.link import GCS_SYSID, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2, pack_datagrams
+from mavio.link import (GCS_SYSID, MAV_COMP_ID_AUTOPILOT1, MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2,
+                        pack_datagrams)
 from mavio.tlog import TlogWriter
 
 from .radio import RadioMedium
@@ -94,6 +97,7 @@ class HubCounters:
     boot_heartbeats: int = 0  # lockstep: companions' HEARTBEATs before their first state, not put on the air
     gcs_syncs: int = 0  # gcs_lockstep: TIMESYNC requests sent to the ground station
     gcs_answers: int = 0  # ... and the answers that matched
+    wind_sent: int = 0  # WIND_COV frames sent to the ground station (send_wind)
 
 
 class RadioHub:
@@ -125,6 +129,8 @@ class RadioHub:
         self.gcs_awaiting: int | None = None  # ts1 (ns) of the TIMESYNC request not answered yet
         self._gcs_sent_mark = 0
         self._sync_mav = None
+        self._wind_mav: dict = {}  # sysid -> encoder of that vehicle's simulated FC (send_wind)
+        self._wind_signer = None
 
     # -- sockets
     def fds(self) -> list[int]:
@@ -269,6 +275,38 @@ class RadioHub:
             self.gcs_awaiting = ts1
             self.counters.gcs_syncs += 1
         self._gcs_sent_mark = ep.sent
+
+    def send_wind(self, t_s: float, winds) -> int:
+        """WIND_COV (231) to the ground-station node, one per vehicle, from its simulated
+        flight controller (sysid i, compid 1): the wind the simulator applies to it.
+        ``winds`` maps sysid -> (north, east, down m/s, horizontal and vertical variability
+        m/s (1-STD: the gusts' standard deviation), height m). Not on the air (the medium
+        never sees it); signed with the run's key (link id 51) when the hub has one;
+        logged. Returns the frames sent."""
+        ep = self.endpoints.get(GCS_NODE)
+        if ep is None:
+            return 0
+        if self.signer is not None and self._wind_signer is None:
+            from mavio.signing import Signer
+
+            self._wind_signer = Signer(self.signer.key, link_id=RADIO_SYSID)
+        frames = []
+        for sysid, (wn, we, wd, var_h, var_v, alt) in sorted(winds.items()):
+            mav = self._wind_mav.get(sysid)
+            if mav is None:
+                mav = self._wind_mav[sysid] = mavlink2.MAVLink(None, srcSystem=sysid,
+                                                               srcComponent=MAV_COMP_ID_AUTOPILOT1)
+                if self._wind_signer is not None:
+                    self._wind_signer.attach(mav)
+            if self._wind_signer is not None:
+                self._wind_signer.stamp(mav)
+            msg = mav.wind_cov_encode(int(round(t_s * 1e6)), wn, we, wd, var_h, var_v, alt, 0.0, 0.0)
+            frame = bytes(msg.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            frames.append(frame)
+            self._log(frame, t_s)
+        self.counters.wind_sent += len(frames)
+        return send_frames(ep, frames)
 
     def send_status(self, t_s: float) -> None:
         for node, ep in self.endpoints.items():

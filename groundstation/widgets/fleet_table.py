@@ -1,4 +1,6 @@
-"""FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red."""
+"""FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red.
+The border's subtitle shows the wind the simulator applies, when it reports one (WIND_COV,
+:meth:`groundstation.fleet.FleetModel.wind_summary`)."""
 
 from __future__ import annotations
 
@@ -67,7 +69,10 @@ class FleetTable(DataTable):
         self.border_title = "fleet"
 
     def show(self, model: FleetModel, now_s: float) -> None:
-        """Add rows for new vehicles and update the cells that changed."""
+        """Add rows for new vehicles and update the cells that changed; the wind line."""
+        wind = model.wind_summary(now_s) or ""
+        if self.border_subtitle != wind:
+            self.border_subtitle = wind
         if not model.vehicles and self._shown:
             self.clear()
             self._shown.clear()
