@@ -69,7 +69,8 @@ G = 18  # gravity of the model being flown, m/s^2 (1.0 for the paper's normalise
 INT_LEVEL = 19  # bound L on each integral term, normalised (0: the paper's law, no integral)
 INT_GAIN = 20  # integral gain k_I, 1/s
 OBS_RATE = 21  # rate w of the disturbance observer of the integral action, rad/s (0: none)
-N_PACKED = 22
+OBS_DRAG = 22  # the observer's model of the vehicle's own linear drag, 1/s (acceleration -k v)
+N_PACKED = 23
 
 INT_DT_MAX = 1.0  # s; a longer gap between two steps integrates nothing (a stall, a restart)
 INT_DT_MIN = 1e-4  # s; a shorter one neither (the companion's clock counts milliseconds)
@@ -227,9 +228,9 @@ def _unit_accel(roll, pitch, p, q):
 
 
 @jit
-def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain):
+def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain, drag):
     """One axis of :func:`observe`: the disturbance measured over the step, filtered."""
-    dv_model = 0.5 * dt * (a0 + a1) + dt * dt * (da0 - da1) / 12.0
+    dv_model = 0.5 * dt * (a0 + a1 - drag * (xi[kv] + v)) + dt * dt * (da0 - da1) / 12.0
     d_meas = (v - xi[kv] - dv_model) / dt
     d_old = xi[kd]
     d_new = clamp(d_old + gain * (d_meas - d_old), -DIST_MAX, DIST_MAX)
@@ -273,12 +274,12 @@ def observe(state, p, xi, k, dt, z_on):
         u0 = k + IS_U0
         gain = -math.expm1(-w * dt)
         _filter_axis(xi, k + IS_DX, k + IS_RX, k + IS_VX, vx, f * xi[u0], f * ux,
-                     f * xi[u0 + 3], f * dux, dt, gain)
+                     f * xi[u0 + 3], f * dux, dt, gain, p[OBS_DRAG])
         _filter_axis(xi, k + IS_DY, k + IS_RY, k + IS_VY, vy, f * xi[u0 + 1], f * uy,
-                     f * xi[u0 + 4], f * duy, dt, gain)
+                     f * xi[u0 + 4], f * duy, dt, gain, p[OBS_DRAG])
         if z_on:
             _filter_axis(xi, k + IS_DZ, k + IS_RZ, k + IS_VZ, vz, f * xi[u0 + 2] - 1.0, f * uz - 1.0,
-                         f * xi[u0 + 5], f * duz, dt, gain)
+                         f * xi[u0 + 5], f * duz, dt, gain, p[OBS_DRAG])
     xi[k + IS_VX] = vx
     xi[k + IS_VY] = vy
     xi[k + IS_VZ] = vz

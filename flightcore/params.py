@@ -79,6 +79,10 @@ class LawParams:
         (xi' = k_I q; :func:`flightcore.law.integrate`); 0: none.
     observer_rate : rate w of the disturbance observer in the terms, rad/s
         (:func:`flightcore.law.observe`); 0: none.
+    observer_drag : the observer's model of the vehicle's own linear drag, 1/s (it expects
+        an acceleration -k v besides eqs (1)-(3), so that only the wind's part of the drag
+        counts as a disturbance); None: from the scenario's dynamics (the SI model's
+        ``drag_n_per_mps / mass_kg``, 0 for the paper model), set by ``Scenario.resolve``.
     """
 
     longitudinal: SaturationLevels = field(default_factory=lambda: SaturationLevels.uniform(0.75))
@@ -99,6 +103,7 @@ class LawParams:
     integral_level: float = 0.4
     integral_gain: float = 0.0
     observer_rate: float = 8.0
+    observer_drag: float | None = None
 
     def __post_init__(self):
         positive = ("cm_gain_k", "cm_saturation", "altitude_kd", "altitude_kp", "yaw_kd",
@@ -116,6 +121,10 @@ class LawParams:
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 and (hi is None or v <= hi)):
                 raise ConfigError(f"law.{name}={v!r} must be a finite number >= 0"
                                   + (f" and <= {hi:g}" if hi is not None else "") + " (0: none)")
+        v = self.observer_drag
+        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and 0 <= v <= 100.0):
+            raise ConfigError(f"law.observer_drag={v!r} must be a finite number in [0, 100] 1/s "
+                              "(or unset: the dynamics' drag)")
         room = (("law.longitudinal M1", self.longitudinal.m1), ("law.lateral M1", self.lateral.m1),
                 ("law.altitude_error_saturation", self.altitude_error_saturation))
         for what, level in room:
@@ -142,6 +151,7 @@ class LawParams:
         p[law.INT_LEVEL] = self.integral_level
         p[law.INT_GAIN] = self.integral_gain
         p[law.OBS_RATE] = self.observer_rate
+        p[law.OBS_DRAG] = self.observer_drag or 0.0
         return p
 
     @property

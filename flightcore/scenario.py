@@ -485,8 +485,12 @@ def resolve(sc: Scenario) -> Mission:
                               integral_gain=sc.law.integral_gain if sc.law.integral_on else 0.0,
                               altitude_gains=(sc.law.altitude_kd, sc.law.altitude_kp))
     law = sc.law
+    own_drag = 0.0  # the paper model has no drag
     if sc.dynamics.model == "si":
         law = dataclasses.replace(law, gravity_mps2=sc.dynamics.gravity_mps2)
+        own_drag = sc.dynamics.drag_n_per_mps / sc.dynamics.mass_kg
+    if law.observer_drag is None:
+        law = dataclasses.replace(law, observer_drag=own_drag)
     states = np.zeros((n, 12))
     states[:, 0:3] = _initial_positions(sc.vehicles)
     if sc.vehicles.initial_yaw:

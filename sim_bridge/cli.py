@@ -116,6 +116,10 @@ def cmd_plot(args) -> int:
         from .sweep_cli import cmd_plot_sweep
 
         return cmd_plot_sweep(args)
+    if getattr(args, "by", None):
+        print(f"sim-bridge plot: error: --by needs a sweep directory (sweep.json); {args.dir} is a run",
+              file=sys.stderr)
+        return EXIT_USAGE
     try:
         paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
     except plotting.RunDirError as exc:
@@ -148,6 +152,8 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
                                     "(or each metric against each swept key from a sweep directory)")
     p.add_argument("dir", help="run directory written by batch or up, or a sweep directory (sweep.json)")
     p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
+    p.add_argument("--by", metavar="KEY", help="sweep directory: one curve per value of this swept key, "
+                                               "and a table (table_by_KEY.md)")
     p.set_defaults(func=cmd_plot)
 
     from . import sweep_cli

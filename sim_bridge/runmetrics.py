@@ -32,6 +32,8 @@ DEFINITIONS = {
     "distance_error_max": "m; largest distance error over every sample of the run",
     "distance_error_at_<T>s": "m; distance error at the sample just before the reference change at T s "
                               "(one column per change inside the run)",
+    "cm_error_at_<T>s": "m; CM error at the sample just before the reference change at T s, from the "
+                        "reference it had until then (one column per change inside the run)",
     "settling_s": f"s; time after the last reference change (t = 0 without one) from which the "
                   f"distance error stays below {SETTLING_TOL_M} m to the end; nan if it never does",
     "min_separation_m": "m; closest approach of two vehicles, 3-D centre to centre, over every sample (exact)",
@@ -117,6 +119,8 @@ def evaluate(mission: Mission, t: np.ndarray, states: np.ndarray, inputs: np.nda
     }
     for tc in changes:
         scalars[f"distance_error_at_{tc:g}s"] = float(derr[_sample_before(t, tc)])
+    for tc in changes:
+        scalars[f"cm_error_at_{tc:g}s"] = _checkpoint(mission, t, states, _sample_before(t, tc), 0.0)["cm_error_m"]
     scalars.update({
         "settling_s": settle - t_from if math.isfinite(settle) else math.nan,
         "min_separation_m": sep if math.isfinite(sep) else math.nan,

@@ -54,7 +54,8 @@ def cmd_plot_sweep(args) -> int:
     from . import plotting, sweep_plot
 
     try:
-        paths = sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None)
+        paths = sweep_plot.plot_sweep(Path(args.dir), Path(args.out) if args.out else None,
+                                      by=getattr(args, "by", None))
     except plotting.RunDirError as exc:
         print(f"sim-bridge plot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -2,7 +2,8 @@
 
 runs.csv columns: one per swept key, named by the key (``radio.loss``), then ``seed``,
 then the metrics of :data:`sim_bridge.runmetrics.DEFINITIONS` in that order (a
-``distance_error_at_<T>s`` column per reference change inside the runs). Numbers are
+``distance_error_at_<T>s`` and ``cm_error_at_<T>s`` column per reference change inside the
+runs). Numbers are
 written with ``repr`` (they read back exactly), booleans as true/false, lists and tables
 as JSON, a metric a run does not have as an empty cell.
 """
@@ -25,17 +26,25 @@ from .sweep import Plan
 
 RUNS_FILE = "runs.csv"
 SWEEP_FILE = "sweep.json"
-_AT = re.compile(r"^distance_error_at_(.+)s$")
+_AT = {"distance_error_at_<T>s": re.compile(r"^distance_error_at_(.+)s$"),
+       "cm_error_at_<T>s": re.compile(r"^cm_error_at_(.+)s$")}
+
+
+def _definition(column: str) -> str:
+    for name, rx in _AT.items():
+        if rx.match(column):
+            return runmetrics.DEFINITIONS[name]
+    return runmetrics.DEFINITIONS.get(column, "")
 
 
 def metric_columns(rows: list[dict]) -> list[str]:
     """Metric names present in ``rows``, in DEFINITIONS order, checkpoints by time."""
     present = {k for r in rows for k in r}
-    at = sorted((k for k in present if _AT.match(k)), key=lambda k: float(_AT.match(k).group(1)))
     out = []
     for k in runmetrics.DEFINITIONS:
-        if k == "distance_error_at_<T>s":
-            out.extend(at)
+        if k in _AT:
+            rx = _AT[k]
+            out.extend(sorted((c for c in present if rx.match(c)), key=lambda c: float(rx.match(c).group(1))))
         elif k in present:
             out.append(k)
     return out + sorted(present - set(out))
@@ -94,8 +103,7 @@ def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec
         "n_runs": len(plan.rows),
         "groups": [{"points": len(g), "runs": len(g) * len(plan.spec.seeds)} for g in plan.groups],
         "columns": [*plan.spec.keys, "seed", *cols],
-        "metrics": {c: runmetrics.DEFINITIONS.get(c, runmetrics.DEFINITIONS["distance_error_at_<T>s"])
-                    for c in cols},
+        "metrics": {c: _definition(c) for c in cols},
         "metric_pairs": {"all_pairs_up_to_n": fm.ALL_PAIRS_MAX_N, "above": "graph edges + k nearest slots",
                          "k": fm.KNN_K, "settling_tolerance_m": runmetrics.SETTLING_TOL_M},
         "versions": versions(),

@@ -6,6 +6,11 @@ and the 10-90% band. Numeric keys get a numeric axis and a shaded band, other ke
 position per value and error bars. Runs where M is nan (a formation that never settled)
 are left out of the statistics and counted in the legend. Without swept keys the x axis
 is the seed.
+
+``by=KEY`` (``sim-bridge plot DIR --by KEY``): for every other swept key, one curve per
+value of KEY in each figure (``sweep_<K>__<M>__by_<KEY>.png``), and ``table_by_<KEY>.md``:
+a Markdown table of each metric's median (10-90%) per grid point. A key whose values are
+vectors (``wind.mean_mps``) is drawn against their length.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from .sweep_io import RUNS_FILE, SWEEP_FILE, read_runs  # noqa: E402
 
 PLOT_METRICS = ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m",
                 "max_tilt_rad", "max_abs_tau", "slot_error_end", "distance_error_max")
+AT_PREFIXES = ("distance_error_at_", "cm_error_at_")
 UNITS = {"settling_s": "s", "max_tilt_rad": "rad", "max_abs_tau": "normalised"}
 
 
@@ -41,6 +47,29 @@ def _number(text: str) -> float:
         return float(text)
     except ValueError:
         return {"true": 1.0, "false": 0.0}.get(text, math.nan)
+
+
+def _vector_norm(text: str) -> float:
+    """The length of a JSON list of numbers (a vector-valued key), else nan."""
+    try:
+        v = json.loads(text)
+    except (ValueError, TypeError):
+        return math.nan
+    if isinstance(v, list) and v and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        return float(np.linalg.norm(v))
+    return math.nan
+
+
+def _axis(xs: list[str]) -> tuple[list[str], np.ndarray | None, str]:
+    """Order, numeric positions (None: categorical) and the kind ('', 'norm') of key values."""
+    if all(not math.isnan(_number(x)) and x not in ("true", "false") for x in xs):
+        order = sorted(xs, key=_number)
+        return order, np.array([_number(x) for x in order]), ""
+    norms = [_vector_norm(x) for x in xs]
+    if all(not math.isnan(n) for n in norms) and len(set(norms)) == len(norms):
+        order = sorted(xs, key=_vector_norm)
+        return order, np.array([_vector_norm(x) for x in order]), "norm"
+    return xs, None, ""
 
 
 def _safe(name: str) -> str:
@@ -83,8 +112,60 @@ def _figure(key: str, metric: str, xs: list[str], col: np.ndarray, keycol: list[
     return fig
 
 
-def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Write one PNG per (swept key, metric); return their paths."""
+def _figure_by(key: str, metric: str, by: str, keycol: list[str], bycol: list[str], col: np.ndarray,
+               title: str) -> plt.Figure:
+    """``metric`` against ``key``, one curve (median, 10-90% band) per value of ``by``."""
+    order, pos, kind = _axis(list(dict.fromkeys(keycol)))
+    categorical = pos is None
+    if categorical:
+        pos = np.arange(len(order), dtype=float)
+    border, _, _ = _axis(list(dict.fromkeys(bycol)))
+    fig, ax = plt.subplots(figsize=FIGSIZE_IN)
+    missing = 0
+    for c, bv in enumerate(border):
+        sel = np.array([b == bv for b in bycol])
+        stats = [_stats(col[sel & np.array([k == x for k in keycol])]) for x in order]
+        med, lo, hi = (np.array([s[i] for s in stats]) for i in range(3))
+        missing += sum(s[3] for s in stats)
+        colour = f"C{c % 10}"
+        ax.fill_between(pos, lo, hi, color=colour, alpha=0.2)
+        ax.plot(pos, med, "o-", color=colour, lw=1.5, label=f"{by} = {bv}: median, 10-90% band")
+    if len(pos) <= 12:
+        ax.set_xticks(pos, [f"{p:g}" for p in pos] if kind == "norm" else order)
+    unit = UNITS.get(metric, "m")
+    ax.set_xlabel(f"|{key}| (length)" if kind == "norm" else key)
+    ax.set_ylabel(f"{metric} [{unit}]")
+    ax.set_title(title + (f"; {missing} runs with no value left out" if missing else ""), fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _table_by(keys: list[str], by: str, header: list[str], rows: list[list[str]], metrics: list[str]) -> str:
+    """Markdown: one row per grid point (values of ``keys``), each metric's median (10-90%)."""
+    kc = [header.index(k) for k in keys]
+    points = list(dict.fromkeys(tuple(r[c] for c in kc) for r in rows))
+    order = {k: _axis(list(dict.fromkeys(r[header.index(k)] for r in rows)))[0] for k in keys}
+    points.sort(key=lambda p: [order[k].index(v) for k, v in zip(keys, p)])
+    lines = ["| " + " | ".join(keys + [f"{m}" for m in metrics]) + " |",
+             "|" + "---|" * (len(keys) + len(metrics))]
+    for p in points:
+        sel = [r for r in rows if tuple(r[c] for c in kc) == p]
+        cells = []
+        for m in metrics:
+            med, lo, hi, miss = _stats(np.array([_number(r[header.index(m)]) for r in sel]))
+            if math.isnan(med):
+                cells.append("- (never)" if miss else "-")
+            else:
+                cells.append(f"{med:.3g} ({lo:.3g}-{hi:.3g})" + (f", {miss} never" if miss else ""))
+        lines.append("| " + " | ".join(list(p) + cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str | None = None) -> list[Path]:
+    """Write one PNG per (swept key, metric); return their paths. With ``by`` (a swept key):
+    one curve per value of ``by`` in each figure, and ``table_by_<by>.md`` (module docstring)."""
     sweep_dir = Path(sweep_dir)
     try:
         doc = json.loads((sweep_dir / SWEEP_FILE).read_text())
@@ -98,11 +179,29 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None) -> list
         raise RunDirError(f"{runs}: no runs after the header")
     keys = [k for k in doc.get("grid", {}) if k in header] or ["seed"]
     metrics = [m for m in PLOT_METRICS if m in header] + sorted(
-        h for h in header if h.startswith("distance_error_at_"))
+        h for h in header if h.startswith(AT_PREFIXES))
     out = sweep_dir if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seeds = len(doc.get("seeds", [])) or "?"
     paths = []
+    if by is not None:
+        if by not in keys:
+            raise RunDirError(f"--by {by}: not a swept key of this sweep (swept: {', '.join(keys)})")
+        bycol = [r[header.index(by)] for r in rows]
+        for key in [k for k in keys if k != by] or [by]:
+            keycol = [r[header.index(key)] for r in rows]
+            title = f"{doc.get('scenario', '')}: {len(rows)} runs, {seeds} seeds"
+            for metric in metrics:
+                col = np.array([_number(r[header.index(metric)]) for r in rows])
+                fig = _figure_by(key, metric, by, keycol, bycol, col, title)
+                path = out / f"sweep_{_safe(key)}__{_safe(metric)}__by_{_safe(by)}.png"
+                fig.savefig(path, dpi=DPI)
+                plt.close(fig)
+                paths.append(path)
+        table = out / f"table_by_{_safe(by)}.md"
+        table.write_text(_table_by([k for k in keys if k != by] + [by], by, header, rows, metrics))
+        paths.append(table)
+        return paths
     for key in keys:
         kc = header.index(key)
         keycol = [r[kc] for r in rows]

@@ -250,7 +250,7 @@ def test_take_off_resets_the_integral_action_landing_resets_its_altitude_part():
 
 
 def test_a_parameter_change_keeps_the_wind_estimate_and_a_lower_level_clamps_it():
-    c = _bench(["dynamics.model=si"])
+    c = _bench(["dynamics.model=si", "law.observer_drag=0"])  # no drag expected: all of it is a push
     fc, gcs = FrameCodec(1, mav.MAV_COMP_ID_AUTOPILOT1), FrameCodec(255, 190)
     for k in range(100):
         _feed(c, fc, 10 * k, 1.0, vx=0.003 * k)  # accelerating 0.3 m/s^2 along x, level: a push
