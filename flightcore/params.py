@@ -100,7 +100,7 @@ class LawParams:
     consensus_gain: float = 1.0
     normalise_consensus: bool = False
     gravity_mps2: float = 1.0
-    integral_level: float = 0.4
+    integral_level: float = 0.45
     integral_gain: float = 0.0
     observer_rate: float = 8.0
     observer_drag: float | None = None

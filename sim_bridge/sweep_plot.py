@@ -8,9 +8,11 @@ are left out of the statistics and counted in the legend. Without swept keys the
 is the seed.
 
 ``by=KEY`` (``sim-bridge plot DIR --by KEY``): for every other swept key, one curve per
-value of KEY in each figure (``sweep_<K>__<M>__by_<KEY>.png``), and ``table_by_<KEY>.md``:
-a Markdown table of each metric's median (10-90%) per grid point. A key whose values are
-vectors (``wind.mean_mps``) is drawn against their length.
+value of KEY in each figure (``sweep_<K>__<M>__by_<KEY>.png``), an overview of the CM and
+distance errors at every checkpoint, the settling time and the peak tilt in one figure
+(``sweep_<K>__by_<KEY>.png``), and ``table_by_<KEY>.md``: a Markdown table of each metric's
+median (10-90%) per grid point. A key whose values are vectors (``wind.mean_mps``) is
+drawn against their length.
 """
 
 from __future__ import annotations
@@ -112,15 +114,14 @@ def _figure(key: str, metric: str, xs: list[str], col: np.ndarray, keycol: list[
     return fig
 
 
-def _figure_by(key: str, metric: str, by: str, keycol: list[str], bycol: list[str], col: np.ndarray,
-               title: str) -> plt.Figure:
-    """``metric`` against ``key``, one curve (median, 10-90% band) per value of ``by``."""
+def _curves_by(ax, key: str, metric: str, by: str, keycol: list[str], bycol: list[str],
+               col: np.ndarray) -> int:
+    """Draw ``metric`` against ``key`` on ``ax``, one curve (median, 10-90% band) per value of
+    ``by``; returns the runs without a value (left out)."""
     order, pos, kind = _axis(list(dict.fromkeys(keycol)))
-    categorical = pos is None
-    if categorical:
+    if pos is None:
         pos = np.arange(len(order), dtype=float)
     border, _, _ = _axis(list(dict.fromkeys(bycol)))
-    fig, ax = plt.subplots(figsize=FIGSIZE_IN)
     missing = 0
     for c, bv in enumerate(border):
         sel = np.array([b == bv for b in bycol])
@@ -132,12 +133,38 @@ def _figure_by(key: str, metric: str, by: str, keycol: list[str], bycol: list[st
         ax.plot(pos, med, "o-", color=colour, lw=1.5, label=f"{by} = {bv}: median, 10-90% band")
     if len(pos) <= 12:
         ax.set_xticks(pos, [f"{p:g}" for p in pos] if kind == "norm" else order)
-    unit = UNITS.get(metric, "m")
     ax.set_xlabel(f"|{key}| (length)" if kind == "norm" else key)
-    ax.set_ylabel(f"{metric} [{unit}]")
-    ax.set_title(title + (f"; {missing} runs with no value left out" if missing else ""), fontsize=9)
+    ax.set_ylabel(f"{metric} [{UNITS.get(metric, 'm')}]")
     ax.grid(True, alpha=0.3)
+    return missing
+
+
+def _figure_by(key: str, metric: str, by: str, keycol: list[str], bycol: list[str], col: np.ndarray,
+               title: str) -> plt.Figure:
+    """``metric`` against ``key``, one curve (median, 10-90% band) per value of ``by``."""
+    fig, ax = plt.subplots(figsize=FIGSIZE_IN)
+    missing = _curves_by(ax, key, metric, by, keycol, bycol, col)
+    ax.set_title(title + (f"; {missing} runs with no value left out" if missing else ""), fontsize=9)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _overview_by(key: str, metrics: list[str], by: str, keycol: list[str], bycol: list[str],
+                 cols: dict, title: str) -> plt.Figure:
+    """Several metrics against ``key`` in one figure (2 columns), curves by ``by``."""
+    nrows = (len(metrics) + 1) // 2
+    fig, axes = plt.subplots(nrows, 2, figsize=(FIGSIZE_IN[0] * 1.6, FIGSIZE_IN[1] * 0.75 * nrows), squeeze=False)
+    for ax, metric in zip(axes.flat, metrics):
+        missing = _curves_by(ax, key, metric, by, keycol, bycol, cols[metric])
+        ax.set_title(metric + (f" ({missing} runs: never)" if missing else ""), fontsize=9)
+        if "tilt" not in metric and "settling" not in metric:
+            ax.set_yscale("symlog", linthresh=0.01)  # errors: mm to metres on one axis
+            ax.set_ylim(bottom=0.0)
+    for ax in list(axes.flat)[len(metrics):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -195,6 +222,16 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
                 col = np.array([_number(r[header.index(metric)]) for r in rows])
                 fig = _figure_by(key, metric, by, keycol, bycol, col, title)
                 path = out / f"sweep_{_safe(key)}__{_safe(metric)}__by_{_safe(by)}.png"
+                fig.savefig(path, dpi=DPI)
+                plt.close(fig)
+                paths.append(path)
+            at = sorted((h for h in header if h.startswith(AT_PREFIXES)), key=lambda h: (h.split("_at_")[1], h))
+            over = [m for m in at + ["cm_error_end", "distance_error_end", "settling_s", "max_tilt_rad"]
+                    if m in header]
+            if over:
+                cols = {m: np.array([_number(r[header.index(m)]) for r in rows]) for m in over}
+                fig = _overview_by(key, over, by, keycol, bycol, cols, title)
+                path = out / f"sweep_{_safe(key)}__by_{_safe(by)}.png"
                 fig.savefig(path, dpi=DPI)
                 plt.close(fig)
                 paths.append(path)

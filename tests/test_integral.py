@@ -369,14 +369,14 @@ def test_observer_rejects_gusts_and_a_steady_wind():
     ov = ["dynamics.model=si", "wind.mean_mps=[0.0,3.0,0.0]", "wind.gust_std_mps=1.0", "duration=120",
           "reference.waypoints=[{t=0,x=3,y=0}]"]
     res = {}
-    for lvl in (0.4, 0.0):
+    for lvl in (0.45, 0.0):
         m = scenario.load("paper-cyclic", ov + [f"law.integral_level={lvl}"]).resolve()
         r = batch.simulate(m, seeds=[10, 11, 12, 13])
         keep = r.t >= 40.0
         pos = r.states[keep][..., 0:2]
         de = metrics.pair_distances(pos, metrics.metric_pairs(m.slots[:, :2])) - SQRT3
         res[lvl] = (np.hypot(*(pos.mean(axis=2) - [3.0, 0.0]).transpose(2, 0, 1)), de)
-    cm, de = res[0.4]
+    cm, de = res[0.45]
     assert cm.max() <= 0.1 and np.abs(de).max() <= 0.3
     assert np.sqrt((de ** 2).mean()) <= 0.25 * np.sqrt((res[0.0][1] ** 2).mean())
     assert res[0.0][0].mean() > 0.5  # the paper law's CM sits metres-scale off in that wind
