@@ -105,6 +105,8 @@ duration = 120.0
     assert float(rows[0]["settling_s"]) == pytest.approx(summ["settling_s"], abs=1e-12)
     assert 40 < float(rows[0]["settling_s"]) < 60  # docs/performance.md: 52.4 s in SITL
     assert float(rows[0]["distance_error_at_60s"]) == pytest.approx(summ["checkpoints"][0]["distance_error_m"], abs=1e-12)
+    assert float(rows[0]["cm_error_at_60s"]) == pytest.approx(summ["checkpoints"][0]["cm_error_m"], abs=1e-12)
+    assert header.index("cm_error_at_60s") > header.index("distance_error_at_60s")
     assert float(rows[0]["min_separation_m"]) == pytest.approx(summ["min_separation_m"], abs=1e-12)
 
 
@@ -172,6 +174,40 @@ def test_plot_of_a_sweep_directory(tmp_path):
     (out / "runs.csv").unlink()
     r = run_cli("plot", str(out))
     assert r.returncode == 2 and "runs.csv" in r.stderr
+
+
+def test_plot_by_a_key_draws_one_curve_per_value_and_a_table(tmp_path):
+    """--by: curves per value of the key (vector values drawn by their length) and a table
+    whose cells are the medians of runs.csv."""
+    spec = """
+scenario = "paper-cyclic"
+seeds = 2
+[set]
+duration = 2.0
+"dynamics.model" = "si"
+"wind.gust_std_mps" = 0.5
+[grid]
+"law.integral_level" = [0.0, 0.45]
+"wind.mean_mps" = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
+"""
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(write(tmp_path, spec)), "--out", str(out), "--workers", "0"]) == 0
+    assert cli.main(["plot", str(out), "--by", "law.integral_level", "--out", str(tmp_path / "fig")]) == 0
+    fig = tmp_path / "fig"
+    for name in ("sweep_wind_mean_mps__cm_error_end__by_law_integral_level.png",
+                 "sweep_wind_mean_mps__by_law_integral_level.png"):
+        assert (fig / name).read_bytes()[:4] == b"\x89PNG", name
+    table = (fig / "table_by_law_integral_level.md").read_text().splitlines()
+    head = [c.strip() for c in table[0].strip("|").split("|")]
+    assert head[:2] == ["wind.mean_mps", "law.integral_level"] and len(table) == 2 + 4
+    _, rows = read_rows(out / "runs.csv")
+    want = sorted(float(r["cm_error_end"]) for r in rows
+                  if r["wind.mean_mps"] == "[3.0, 0.0, 0.0]" and r["law.integral_level"] == "0.45")
+    last = [c.strip() for c in table[-1].strip("|").split("|")]
+    assert last[:2] == ["[3.0, 0.0, 0.0]", "0.45"]
+    assert last[head.index("cm_error_end")].startswith(f"{(want[0] + want[1]) / 2:.3g} (")
+    r = run_cli("plot", str(out), "--by", "seed")
+    assert r.returncode == 2 and "not a swept key" in r.stderr
 
 
 def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
