@@ -344,7 +344,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
         reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}"
                   + (f", position-error integrators k_I {ki:g}" if ki > 0 else "")
                   + f": stable, slowest mode real part {slowest:.3f} 1/s, settling ~{settle:.0f} s")
-    return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
+    return StabilityReport(stable, slowest, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
                            unreached, reason)
 
 

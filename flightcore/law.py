@@ -242,7 +242,7 @@ def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain, drag):
 @jit
 def observe(state, p, xi, k, dt, z_on):
     """Advance the disturbance estimates in ``xi[k:k+IS_LEN]`` by the ``dt`` s since the
-    previous step (rate ``w`` = ``p[OBS_RATE]``; 0: none, the estimates stay 0).
+    previous step (rate ``w`` = ``p[OBS_RATE]``; 0: none, the estimates are held at 0).
 
     Over the step the thrust was the one this law commanded (``IS_THRUST``, held by the
     flight controller) and the attitude moved from the previous step's to the measured
@@ -259,8 +259,6 @@ def observe(state, p, xi, k, dt, z_on):
     wind). :func:`vehicle_law_integral` stores the model terms of the new step after the
     law (:func:`remember`)."""
     w = p[OBS_RATE]
-    if not w > 0.0:
-        return
     inv_g = 1.0 / p[G]
     # the velocity as MAVLink carries it (float32, LOCAL_POSITION_NED): differencing it over
     # one step amplifies its rounding 1 / dt-fold, so the batch engine reads it at the same
@@ -269,7 +267,11 @@ def observe(state, p, xi, k, dt, z_on):
     vy = float(np.float32(state[VY])) * inv_g
     vz = float(np.float32(state[VZ])) * inv_g
     f = xi[k + IS_THRUST]
-    if dt > 0.0 and f == f:
+    if not w > 0.0:  # no observer: no estimate, but the state kept for when one is set
+        for j in range(3):
+            xi[k + IS_DX + j] = 0.0
+            xi[k + IS_RX + j] = 0.0
+    elif dt > 0.0 and f == f:
         ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
         u0 = k + IS_U0
         gain = -math.expm1(-w * dt)
@@ -295,8 +297,6 @@ def remember(state, thrust, p, xi, k):
     """After the law: the thrust it commanded (held until the next step) and the model's
     accelerations per unit thrust at the measured attitude, for :func:`observe`."""
     xi[k + IS_THRUST] = thrust
-    if not p[OBS_RATE] > 0.0:
-        return
     ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
     u0 = k + IS_U0
     xi[u0] = ux

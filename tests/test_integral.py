@@ -130,6 +130,21 @@ def test_observer_rate_zero_and_gain_zero_leave_the_law_alone():
         assert np.all(terms == 0.0)
 
 
+def test_an_observer_switched_on_mid_flight_starts_from_the_current_state():
+    """INT_OBS_RATE 0 -> 8 while cruising at 1 m/s: the observer kept the velocity and the
+    model terms, so its first estimate is of the push there is (none), not of a stale step."""
+    s = _hover_state(0.0, 0.0, [1.0, -0.5, 0.0])
+    xi = step.new_mode(0)[step.MD_INT:step.MD_INT_T]
+    off = LawParams(observer_rate=0.0).packed()
+    for k in range(10):
+        _law_step(off, s, np.zeros(4), xi, 0.01 if k else 0.0)
+    assert np.all(xi[law.IS_DX:law.IS_DZ + 1] == 0.0)
+    on = LawParams(observer_rate=8.0).packed()
+    out, terms = _law_step(on, s, np.zeros(4), xi, 0.01)
+    # level, hovering thrust: the model predicts no velocity change, and there was none
+    np.testing.assert_allclose(xi[law.IS_DX:law.IS_DZ + 1], 0.0, atol=1e-9)
+
+
 # ------------------------------------------------------------------ integrators, anti-windup
 
 def test_position_integrator_integrates_q_and_is_clamped_at_the_level():
