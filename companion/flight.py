@@ -8,6 +8,7 @@ the companion reads whether a change is to be announced. Pure: no clock, no link
 from __future__ import annotations
 
 import logging
+from typing import Callable
 
 from .model import FlightState
 
@@ -21,8 +22,9 @@ ON_GROUND_SPEED_MPS = 0.1
 class FlightControl:
     """Flight state of vehicle ``sysid`` (FLYING from the start with ``autostart``)."""
 
-    def __init__(self, sysid: int, autostart: bool):
+    def __init__(self, sysid: int, autostart: bool, on_take_off: Callable[[], None] | None = None):
         self.sysid = sysid
+        self.on_take_off = on_take_off  # called when the vehicle leaves the ground (DISARMED/ARMED -> FLYING)
         self.state = FlightState.FLYING if autostart else FlightState.DISARMED
         self.land_alt = 0.0  # the landing altitude reference, m up
         self.changed = False  # a change the next HEARTBEAT should announce
@@ -32,10 +34,18 @@ class FlightControl:
     def armed(self) -> bool:
         return self.state != FlightState.DISARMED
 
+    @property
+    def airborne(self) -> bool:
+        """FLYING or LANDING (what the control law flies)."""
+        return self.state in (FlightState.FLYING, FlightState.LANDING)
+
     def set(self, new: FlightState) -> None:
         if new != self.state:
             log.info("vehicle %d: %s -> %s", self.sysid, self.state.name, new.name)
+            took_off = new == FlightState.FLYING and not self.airborne
             self.state = new
+            if took_off and self.on_take_off is not None:
+                self.on_take_off()
             self.changed = True
 
     def begin_landing(self, from_alt_m: float) -> None:

@@ -158,6 +158,14 @@ PARAMS: tuple[Param, ...] = (
           "deg", -180.0, 180.0, lambda s: s.scenario.origin.lon_deg, fleet=False),
     Param("ORIGIN_ALT", "origin.alt_m", "altitude of the local frame's origin above the WGS-84 ellipsoid",
           "m", -500.0, 9000.0, lambda s: s.scenario.origin.alt_m, fleet=False),
+    Param("INT_LEVEL", "law.integral_level", "bound on each loop's integral term (0: the paper's law)",
+          "normalised", 0.0, 100.0, lambda s: s.scenario.law.integral_level),
+    Param("INT_GAIN", "law.integral_gain", "gain k_I of the position-error integrators (0: none)", "1/s",
+          0.0, 100.0, lambda s: s.scenario.law.integral_gain),
+    Param("INT_OBS_RATE", "law.observer_rate", "rate of the disturbance observer of the integral term (0: none)",
+          "rad/s", 0.0, 1000.0, lambda s: s.scenario.law.observer_rate),
+    Param("INT_OBS_DRAG", "law.observer_drag", "the observer's model of the vehicle's own drag (acceleration -k v)",
+          "1/s", 0.0, 100.0, lambda s: s.mission.law.observer_drag),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

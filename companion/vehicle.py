@@ -59,7 +59,8 @@ class Companion:
         self.counters = Counters()
         self.neighbours = NeighbourTable(sysid, setup.config.neighbour_timeout_s, setup.mission.n)
         self.ref = ReferenceState()
-        self.flight = FlightControl(sysid, setup.config.autostart)
+        self.flight = FlightControl(sysid, setup.config.autostart,  # take-off: no wind estimate from the ground
+                                    on_take_off=lambda: step.reset_integral(self.faults.mode))
         self.faults = FaultMonitor(sysid, setup.mission.leader + 1)
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
@@ -162,6 +163,11 @@ class Companion:
     def row(self) -> list[int]:
         """0-based vehicles of the last step's consensus row, lost vehicles contracted."""
         return [int(j) for j in self._rowbuf[:self._n_row]]
+
+    @property
+    def integral_state(self) -> np.ndarray:
+        """The integral action's state (``flightcore.law``, IS_* layout; a copy)."""
+        return self.faults.mode[step.MD_INT:step.MD_INT_T].copy()
 
     @property
     def cm_vehicles(self) -> int:

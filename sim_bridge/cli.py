@@ -11,9 +11,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Callable
 
-from flightcore.errors import RunError
+from flightcore.errors import RunError, UsageError
 from mavio.cli import Parser, run_command
 
 
@@ -101,12 +100,15 @@ def cmd_batch(args) -> int:
 def cmd_plot(args) -> int:
     from . import plotting
 
-    plot: Callable[..., list[Path]] = plotting.plot_run
     if (Path(args.dir) / "sweep.json").is_file():  # a sweep directory: metrics against swept keys
         from .sweep_plot import plot_sweep
 
-        plot = plot_sweep
-    for p in plot(Path(args.dir), Path(args.out) if args.out else None):
+        paths = plot_sweep(Path(args.dir), Path(args.out) if args.out else None, by=getattr(args, "by", None))
+    elif getattr(args, "by", None):
+        raise UsageError(f"--by needs a sweep directory (sweep.json); {args.dir} is a run")
+    else:
+        paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)
+    for p in paths:
         print(p)
     return 0
 
@@ -133,6 +135,8 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
                                     "(or each metric against each swept key from a sweep directory)")
     p.add_argument("dir", help="run directory written by batch or up, or a sweep directory (sweep.json)")
     p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
+    p.add_argument("--by", metavar="KEY", help="sweep directory: one curve per value of this swept key, "
+                                               "and a table (table_by_KEY.md)")
     p.set_defaults(func=cmd_plot)
 
     from . import sweep_cli

@@ -41,11 +41,19 @@ class FleetSim:
         self.vp = batch.vehicle_vector(mission)
         self.tick = 0
         self._dist = batch.Disturbance(sc, self.n, np.random.default_rng(seed))
-        self.wind = np.zeros((self.n, 3))
+        # the wind each vehicle flew in over the last control period, m/s, paper frame (the
+        # mean before the first): what the bridge reports as WIND_COV
+        mean = np.asarray(sc.wind.mean_mps, dtype=float) if self._dist.has_wind else np.zeros(3)
+        self.wind = np.zeros((self.n, 3)) + mean
         self._t: list[float] = []
         self._s: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self.vehicle_steps = 0
+
+    @property
+    def have_wind(self) -> bool:
+        """The simulator applies a wind: the SI model with a ``[wind]`` mean or gusts."""
+        return self._dist.has_wind
 
     @property
     def t_s(self) -> float:
