@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 
 from ._compile import jit
 

@@ -480,7 +480,7 @@ class Bridge:
     def _maybe_wind(self, t: float) -> None:
         """WIND_COV of every vehicle to the ground station, once per simulated second."""
         f = self.fleet
-        if not f.have_wind or t + 1e-9 < self._next_wind_sim:
+        if self.hub is None or not f.have_wind or t + 1e-9 < self._next_wind_sim:
             return
         while self._next_wind_sim <= t + 1e-9:
             self._next_wind_sim += WIND_PERIOD_S

@@ -44,7 +44,8 @@ def metric_columns(rows: list[dict]) -> list[str]:
     for k in runmetrics.DEFINITIONS:
         if k in _AT:
             rx = _AT[k]
-            out.extend(sorted((c for c in present if rx.match(c)), key=lambda c: float(rx.match(c).group(1))))
+            at = {c: float(m.group(1)) for c in present if (m := rx.match(c))}
+            out.extend(sorted(at, key=at.__getitem__))
         elif k in present:
             out.append(k)
     return out + sorted(present - set(out))

@@ -11,11 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion import params
 from companion.config import Setup
 from companion.model import FlightState, Port
 from companion.vehicle import Companion
 from flightcore import graphs, law, metrics, scenario, step
-from flightcore.errors import ConfigError, UnstableTopology
+from flightcore.errors import ConfigError, FormationError, UnstableTopology
 from flightcore.params import LawParams
 from mavio.codec import FrameCodec
 from mavio.link import mavlink2 as mav
@@ -272,8 +273,12 @@ def test_a_parameter_change_keeps_the_wind_estimate_and_a_lower_level_clamps_it(
     d0 = c.integral_state[law.IS_DX]
     assert d0 == pytest.approx(0.3 / 9.80665, rel=0.05)
 
-    def param(name, value):
-        return c.receive(Port.RADIO, gcs.relay(mav.MAVLink_param_set_message(1, 191, name, value, 9)))
+    def param(name, value):  # what the fleet agreement installs at the commit of a change of all
+        try:
+            c.install(params.apply(c.setup, params.BY_NAME[name.decode()], value))
+        except (params.ParamRefused, FormationError, ConfigError) as exc:
+            return str(exc)
+        return None
 
     param(b"FORM_RADIUS", 1.5)
     assert c.mission.slots[0, 0] == pytest.approx(1.5)
@@ -285,8 +290,8 @@ def test_a_parameter_change_keeps_the_wind_estimate_and_a_lower_level_clamps_it(
     param(b"INT_LEVEL", 0.0)
     _feed(c, fc, 1010, 1.0, vx=3.0)
     assert np.all(c.integral_state[:law.IS_THRUST] == 0.0)
-    out = param(b"INT_LEVEL", 0.55)  # above SAT_LAT_M1 = 0.5: refused
-    assert any(o.msg.get_type() == "STATUSTEXT" and "integral_level" in o.msg.text for o in out)
+    why = param(b"INT_LEVEL", 0.55)  # above SAT_LAT_M1 = 0.5: refused
+    assert why is not None and "integral_level" in why
     assert c.mission.law.integral_level == 0.0
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 
 import numpy as np
 import pytest
@@ -27,7 +26,7 @@ from sim_bridge.serve import open_radio_hub
 from sim_bridge.udp import pick_port_block
 
 from gcs_support import loaded_source, run_async, settle
-from test_sitl_hub import HOST, recv_messages
+from test_sitl_hub import HOST
 
 WIND = ["dynamics.model=si", "wind.mean_mps=[2.0,0.0,0.0]", "wind.gust_std_mps=1.0"]
 
