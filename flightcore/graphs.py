@@ -7,6 +7,7 @@ user-facing text and scenario files are 1-based (vehicle 1 is the leader by defa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,13 +146,28 @@ def make_topology(kind: str, n: int, edges=None, undirected: bool = False, leade
 
 # ---------------------------------------------------------------- stability verdict
 
+#: The one marginal rule (docs/reproduction.md, "The stability verdict"): a formation whose
+#: slowest closed-loop root has a real part within ``MARGINAL_REAL_PART`` 1/s of zero
+#: (either side) is called marginal and refused like an unstable one. At the margin the
+#: linear-zone envelope e^(Re t) needs 4 / 1e-3 = 4,000 s (over an hour; a mini
+#: rotorcraft's battery lasts 10-20 min) to fall to e^-4 (2 %), so no flight can tell such
+#: a mode from an undamped one. The same number for every fleet size and for both ways of
+#: computing the spectrum (dense eigenvalues, closed forms above DENSE_LIMIT).
+MARGINAL_REAL_PART = 1e-3  # 1/s
+SETTLING_ENVELOPE = 4.0  # the linear-zone settling estimate is SETTLING_ENVELOPE / |Re| (e^-4, 2 %)
+
+
 @dataclass(frozen=True)
 class StabilityReport:
     """Linear-zone verdict for a topology with its gains.
 
     ``max_real_part`` is the largest real part over every closed-loop root (1/s); the
-    formation is stable when it is negative. ``settling_time_s`` ~ 4 / |max_real_part|.
-    ``eigenvalues`` holds (at most the first 64) eigenvalues of L_w + k b 1^T.
+    formation is stable when it is below ``-margin`` (:data:`MARGINAL_REAL_PART`).
+    ``settling_time_s`` = 4 / |max_real_part| is a **linear-zone estimate**: the time the
+    slowest mode's envelope takes to fall to 2 % while no saturation is active. It says
+    nothing about how long the saturated transient before it lasts (the simulated check,
+    :mod:`sim_bridge.verdict`, measures that). ``eigenvalues`` holds (at most the first
+    64) eigenvalues of L_w + k b 1^T.
     """
 
     stable: bool
@@ -161,6 +177,12 @@ class StabilityReport:
     settling_time_s: float
     unreached: tuple[int, ...]
     reason: str
+    margin: float = MARGINAL_REAL_PART
+
+    @property
+    def marginal(self) -> bool:
+        """The slowest root is within the margin of the imaginary axis (either side of it)."""
+        return not self.unreached and abs(self.max_real_part) <= self.margin
 
     def describe(self) -> str:
         return self.reason
@@ -222,6 +244,15 @@ def horizontal_closed_loop_matrix(graph: Graph, leader: int, gain: float, normal
     return m
 
 
+def seconds_text(s: float) -> str:
+    """A duration for messages: ``29.9``, ``117``, ``5,018``, ``1.62e+06``."""
+    if not math.isfinite(s):
+        return "inf"
+    if s < 100:
+        return f"{s:.3g}"
+    return f"{s:,.0f}" if s < 1e5 else f"{s:.3g}"
+
+
 DENSE_LIMIT = 600  # vehicles; above it named topologies use their closed-form spectra
 
 
@@ -251,11 +282,14 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
 
 
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
-                     cm_gain_k: float = 1.5, margin: float = 1e-6) -> StabilityReport:
+                     cm_gain_k: float = 1.5, margin: float = MARGINAL_REAL_PART) -> StabilityReport:
     """Stability of the horizontal formation modes in the linear zone (PAPER_NOTES).
 
     Up to ``DENSE_LIMIT`` vehicles (and for custom graphs up to 4x that) the eigenvalues
     of L_w + k b 1^T are computed numerically; larger named topologies use closed forms.
+    Stable means every root's real part is below ``-margin`` 1/s (:data:`MARGINAL_REAL_PART`,
+    the same for every size); a slowest root within ``margin`` of zero (either side) is
+    called marginal, one further right unstable.
     """
     unreached = tuple(graph.reaches_all_from(leader))
     eig = _named_spectrum(graph, gain, normalise, cm_gain_k) if graph.n > DENSE_LIMIT else None
@@ -269,27 +303,29 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
     worst = int(np.argmax(reals))
     worst_re, worst_lam = float(reals[worst]), complex(eig[worst])
     stable = worst_re < -margin and not unreached
-    settle = 4.0 / abs(worst_re) if worst_re < 0 else float("inf")
+    settle = SETTLING_ENVELOPE / abs(worst_re) if worst_re < 0 else float("inf")
     norm = "in-degree normalised" if normalise else "unit"
+    what = f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g}"
+    lam = f"lambda={worst_lam.real:.3g}{worst_lam.imag:+.3g}j"
     if unreached:
         reason = (f"vehicles {', '.join(str(v + 1) for v in unreached)} never hear the leader "
                   f"(vehicle {leader + 1}) through the {graph.kind} graph")
-    elif -margin <= worst_re <= 0:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
-                  f"is only marginally stable: its slowest mode (lambda={worst_lam.real:.3g}"
-                  f"{worst_lam.imag:+.3g}j) has real part {worst_re:+.2e} 1/s and would take "
-                  f"~{4 / max(abs(worst_re), 1e-300):.2g} s to settle")
+    elif abs(worst_re) <= margin:
+        est = (f"a linear-zone settling estimate of ~{seconds_text(settle)} s" if worst_re < 0
+               else "it does not decay in the linear zone")
+        reason = (f"{what} is only marginally stable: its slowest mode ({lam}) has real part "
+                  f"{worst_re:+.3g} 1/s, within the margin of {margin:g} 1/s of zero ({est}; the rule, "
+                  f"for every fleet size: a slowest real part within +-{margin:g} 1/s of zero is marginal)")
     elif not stable:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
-                  f"is unstable in the linear zone: Laplacian mode lambda={worst_lam.real:.3g}"
-                  f"{worst_lam.imag:+.3g}j gives a root with real part {worst_re:+.3f} 1/s "
-                  f"(s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5); "
+        reason = (f"{what} is unstable in the linear zone: Laplacian mode {lam} gives a root with real "
+                  f"part {worst_re:+.3g} 1/s (s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5); "
                   f"use normalised consensus gains or a lower consensus_gain")
     else:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}: stable, "
-                  f"slowest mode real part {worst_re:.3f} 1/s, settling ~{settle:.0f} s")
+        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}: stable in the "
+                  f"linear zone, slowest mode real part {worst_re:.3g} 1/s (marginal above -{margin:g}), "
+                  f"linear-zone settling estimate ~{seconds_text(settle)} s (4/|Re|, saturation not counted)")
     return StabilityReport(stable, worst_re, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
-                           unreached, reason)
+                           unreached, reason, margin)
 
 
 def check_stable(graph: Graph, leader: int, gain: float, normalise: bool, cm_gain_k: float,

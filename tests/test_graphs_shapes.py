@@ -169,9 +169,47 @@ def test_closed_form_spectra_match_dense(kind, normalise, monkeypatch):
 
 def test_large_chain_verdict_is_fast_and_slow_to_settle():
     rep = graphs.stability_report(graphs.make_topology("chain", 1000), 0, 1.0, False, 1.5)
-    assert rep.stable and rep.settling_time_s > 1e5
+    assert rep.settling_time_s > 1e5 and rep.marginal and not rep.stable  # -2.5e-6 1/s
     rep = graphs.stability_report(graphs.make_topology("chain", 10_000), 0, 1.0, False, 1.5)
     assert not rep.stable and "marginally stable" in rep.reason
+
+
+# The two cases of issue 17: a gain-1.5 graph of 7 at -8.0e-4 1/s was accepted ("-0.000 1/s,
+# settling ~5xxx s") while a 10,000-vehicle chain at -2.5e-8 1/s was refused.
+N7_SLOW_EDGES = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [7, 1], [3, 2], [2, 1]]
+
+
+def test_one_marginal_rule_for_every_size():
+    """Marginal means a slowest real part within MARGINAL_REAL_PART of zero, whatever the size
+    or the way the spectrum is computed; the message names the margin and prints the real
+    part with three significant digits."""
+    assert graphs.MARGINAL_REAL_PART == 1e-3
+    small = graphs.stability_report(graphs.make_topology("custom", 7, edges=N7_SLOW_EDGES), 0, 1.5, False, 1.5)
+    assert small.max_real_part == pytest.approx(-7.97e-4, rel=1e-3)
+    big = graphs.stability_report(graphs.make_topology("chain", 10_000), 0, 1.0, False, 1.5)  # closed form
+    assert big.max_real_part == pytest.approx(-2.47e-8, rel=1e-2)
+    for rep in (small, big):
+        assert rep.marginal and not rep.stable
+        assert "within the margin of 0.001 1/s" in rep.reason
+    assert "real part -0.000797 1/s" in small.reason and "~5,018 s" in small.reason
+    with pytest.raises(UnstableTopology, match="marginally stable"):
+        graphs.check_stable(graphs.make_topology("custom", 7, edges=N7_SLOW_EDGES), 0, 1.5, False, 1.5)
+    # just outside the margin on either side: chain of 50 at -9.9e-4 is marginal, 40 at -1.5e-3 is not
+    assert graphs.stability_report(graphs.make_topology("chain", 50), 0, 1.0, False, 1.5).marginal
+    ok = graphs.stability_report(graphs.make_topology("chain", 40), 0, 1.0, False, 1.5)
+    assert ok.stable and not ok.marginal and ok.max_real_part == pytest.approx(-1.545e-3, rel=1e-3)
+    # a root on the axis (unit gains, complete graph of 5: lambda = 5) is marginal, not unstable
+    k5 = graphs.stability_report(graphs.make_topology("complete", 5), 0, 1.0, False, 1.5)
+    assert k5.marginal and not k5.stable and abs(k5.max_real_part) < 1e-12
+
+
+def test_stable_verdict_says_its_settling_is_a_linear_zone_estimate():
+    g = graphs.make_topology("custom", 7, edges=[[1, 2], [2, 3], [3, 4], [3, 7], [4, 5], [5, 6], [6, 7], [7, 1]])
+    rep = graphs.stability_report(g, 0, 1.0, False, 1.5)
+    assert rep.stable and rep.max_real_part == pytest.approx(-0.0342, abs=5e-5)
+    assert rep.settling_time_s == pytest.approx(4 / 0.03425, rel=1e-3)
+    assert "stable in the linear zone" in rep.reason and "marginal above -0.001" in rep.reason
+    assert "linear-zone settling estimate ~117 s" in rep.reason
 
 
 def test_leader_scale_generalises_n_for_unbalanced_graphs():
@@ -181,7 +219,9 @@ def test_leader_scale_generalises_n_for_unbalanced_graphs():
     star = graphs.make_topology("star", 40)
     assert graphs.leader_scale(star, 0, 1.0, True) == pytest.approx(2.0)
     assert graphs.leader_scale(star, 0, 1.0, False) == pytest.approx(40.0)  # balanced: the paper's N
-    assert graphs.stability_report(star, 0, 1.0, True, 1.5).stable
+    rep = graphs.stability_report(star, 0, 1.0, True, 1.5)
+    assert rep.max_real_part == pytest.approx(-1.34e-4, rel=1e-2) and rep.marginal  # decays, inside the margin
+    assert graphs.stability_report(graphs.make_topology("star", 20), 0, 1.0, True, 1.5).stable  # -0.0081 1/s
     m = star.laplacian(1.0, True).astype(complex)
     m[0, :] += 1.5  # the paper's N k / N
     assert graphs.mode_max_real_parts(np.linalg.eigvals(m)).max() > 0
