@@ -68,7 +68,7 @@ def cmd_batch(args) -> int:
     from flightcore import scenario as scen
     from flightcore.errors import FormationError
 
-    from . import batch, channel, output
+    from . import batch, channel, output, verdict
     from .radio import RadioError
 
     overrides = list(args.set or [])
@@ -85,10 +85,14 @@ def cmd_batch(args) -> int:
     except (FormationError, RadioError) as exc:
         print(f"sim-bridge batch: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)
+    if check.warning:
+        print(f"sim-bridge batch: warning: {check.warning}", file=sys.stderr)
     chunks = _ChunkClock(_progress_printer(sys.stderr))
     result = batch.simulate(mission, progress=chunks)
     extra = {"link": result.radio_summary(),
-             "faults": [{"vehicle": f.vehicle, "t": f.t, "kind": f.kind, "until": f.until} for f in sc.faults]}
+             "faults": [{"vehicle": f.vehicle, "t": f.t, "kind": f.kind, "until": f.until} for f in sc.faults],
+             "simulated_check": check.as_dict()}
     summ = output.write_run(Path(args.out), result, extra)
     if not summ["finite"]:
         print("sim-bridge batch: the simulation diverged (non-finite states)", file=sys.stderr)
@@ -96,6 +100,8 @@ def cmd_batch(args) -> int:
     print(f"{sc.name}: {mission.n} vehicles, {summ['duration']:.1f} s simulated in "
           f"{result.wall_s:.2f} s ({chunks.rate_text(result.vehicle_steps)})")
     print(f"  topology: {mission.stability.reason}")
+    print(f"  {check.text} [{check.wall_s:.2f} s" + (f"; {check.load_s:.2f} s loading the kernels first]"
+                                                   if check.load_s else "]"))
     lk = summ["link"]
     if lk["link"] == "radio":
         print(f"  radio: {lk['channel_access']:.1%} of frames got on the air, {lk['delivered_fraction']:.1%} of "

@@ -158,7 +158,10 @@ def summary(result, extra: dict | None = None) -> dict:
                      "edges": (np.asarray(m.graph.edges, dtype=np.int64).reshape(-1, 2) + 1).tolist(),
                      "normalised": law.normalise_consensus, "consensus_gain": law.consensus_gain,
                      "stable": m.stability.stable, "verdict": m.stability.reason,
-                     "slowest_real_part": m.stability.max_real_part},
+                     "slowest_real_part": m.stability.max_real_part,
+                     "marginal_real_part": m.stability.margin,  # |Re| <= this: marginal (graphs.MARGINAL_REAL_PART)
+                     "settling_linear_s": (m.stability.settling_time_s  # 4/|Re|: a linear-zone estimate
+                                           if math.isfinite(m.stability.settling_time_s) else None)},
         "saturation": {"longitudinal": list(law.longitudinal.as_tuple()),
                        "lateral": list(law.lateral.as_tuple()),
                        "torque_bound_pitch": law.longitudinal.torque_bound,

@@ -33,7 +33,7 @@ from mavio.link import (MAV_COMP_ID_AUTOPILOT1, LinkError, open_link)
 from mavio.signing import Signer, SigningKeyError, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
-from . import hil, output
+from . import hil, output, verdict
 from .bridge import Bridge, BridgeOptions
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
@@ -298,6 +298,10 @@ def cmd_serve(args) -> int:
         return EXIT_USAGE
     log = _note("serve")
     out = Path(args.out)
+    check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)
+    print(f"sim-bridge serve: topology: {mission.stability.reason}\nsim-bridge serve: {check.text}", flush=True)
+    if check.warning:
+        log(f"warning: {check.warning}")
     fleet.warm_up()
     links, hub, stream = {}, None, None
     try:
@@ -350,7 +354,7 @@ def cmd_serve(args) -> int:
         bridge.announce_end()  # the companions take what follows for the end, not a lost autopilot
         stream.close()
         try:
-            summ = _write_outputs(out, fleet, bridge, hub, mode, reason)
+            summ = _write_outputs(out, fleet, bridge, hub, mode, reason, check)
         except OSError as exc:
             _err("serve", f"could not write the run files to {out}: {exc.strerror or exc} "
                           f"(trajectory.csv as streamed during the run is kept)")
@@ -371,7 +375,7 @@ def cmd_serve(args) -> int:
             hub.close()
 
 
-def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dict:
+def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None) -> dict:
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
@@ -379,6 +383,8 @@ def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str) -> dic
                       "gcs_lockstep": bridge.opt.gcs_lockstep, "gcs_left_lockstep_at_s": bridge.gcs_left_at,
                       "vehicles": bridge.report(), "radio": hub.stats() if hub else None,
                       "serial": hil.serial_report({i: v.link for i, v in bridge.fc.items()}, hub, fleet.t_s)}}
+    if check is not None:
+        extra["simulated_check"] = check.as_dict()
     return output.write_run(out, fleet.result(bridge.inputs, bridge.wall_s), extra)
 
 
