@@ -21,9 +21,11 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from mavio.link import mavlink2 as mav
+
 from . import commands
 from .fleet import FleetModel
-from .formation import PARAM_KEYS, FormationContext, FormationSettings, Plan, Verdict, check, plan
+from .formation import PARAM_KEYS, FormationContext, FormationSettings, LiveState, Plan, Verdict, check, plan
 
 STICK_STEP = 0.25  # latch step of [ and ], fraction of full deflection
 STICK_PERIOD_S = 0.1  # MANUAL_CONTROL at 10 Hz while the stick is off centre
@@ -257,8 +259,12 @@ class Controls:
         return check(self.context(), settings)
 
     def apply_formation(self, settings: FormationSettings) -> Plan:
-        """Send the change to every vehicle if the verdict allows; nothing otherwise."""
-        p = plan(self.context(), self.current_settings(), settings)
+        """Send the change to every vehicle if the verdict allows; nothing otherwise. The
+        simulated check starts from the fleet's live states; its warning is logged."""
+        ctx = self.context()
+        n = ctx.vehicles  # the highest sysid heard (None: nobody yet)
+        live = LiveState(self.model.states(n) if n else None, self.model.sim_time_s, self.model.cm_reference())
+        p = plan(ctx, self.current_settings(), settings, live)
         now = self.clock()
         if not p.ok:
             self.model.log(now, f"formation change not sent: {p.verdict.text if not p.verdict.ok else p.note}")
@@ -269,5 +275,7 @@ class Controls:
                 self.model.expect_param(i, name, value, now)
                 self.outbox.append(commands.param_set(i, name, value))
         self.model.log(now, f"formation change queued for {len(ids)} vehicles: "
-                            + ", ".join(f"{k}={v:g}" for k, v in p.sets))
+                            + ", ".join(f"{k}={v:g}" for k, v in p.sets) + f"; {p.verdict.check}")
+        if p.verdict.warning:
+            self.model.log(now, f"warning: {p.verdict.warning}", severity=mav.MAV_SEVERITY_WARNING)
         return p

@@ -57,6 +57,7 @@ class Vehicle:
     velocity: tuple[float, float, float] | None = None
     heading: float | None = None
     tilt: float | None = None
+    attitude: tuple[float, float, float, float, float, float] | None = None  # roll, pitch, yaw, their rates
     target: tuple[float, float, float, float] | None = None  # x, y, alt, yaw
     first_heard_s: float = 0.0
     last_heard_s: float = 0.0
@@ -205,6 +206,20 @@ class FleetModel:
             return None
         return float(np.mean([p[0] for p in ps])), float(np.mean([p[1] for p in ps]))
 
+    def states(self, n: int) -> np.ndarray | None:
+        """(n, 12) paper-frame states of vehicles 1..n as last heard (layout of
+        :mod:`flightcore.law`; body rates taken as Euler rates, attitude 0 until an ATTITUDE),
+        or None unless every one of them has reported its position and velocity."""
+        out = np.zeros((n, 12))
+        for i in range(n):
+            v = self.vehicles.get(i + 1)
+            if v is None or v.position is None or v.velocity is None:
+                return None
+            out[i, 0:3], out[i, 6:9] = v.position, v.velocity
+            if v.attitude is not None:
+                out[i, 3:6], out[i, 9:12] = v.attitude[0:3], v.attitude[3:6]
+        return out if np.all(np.isfinite(out)) else None
+
     def errors(self) -> tuple[float, float]:
         """(coordination error m, CM error m) now; NaN where unknown."""
         vs = [v for v in self.sorted_vehicles() if v.position is not None]
@@ -325,6 +340,7 @@ class FleetModel:
     def _on_attitude(self, v, m, t_s):
         v.heading = m.yaw
         v.tilt = math.acos(max(-1.0, min(1.0, math.cos(m.roll) * math.cos(m.pitch))))
+        v.attitude = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
         self._clock(v, m.time_boot_ms, t_s)
 
     def _on_target(self, v, m, t_s):

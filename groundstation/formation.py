@@ -2,8 +2,12 @@
 
 A change is the six formation parameters of docs/parameters.md. :func:`check` applies them
 to the console's scenario as ``--set`` overrides and resolves it with flightcore (shape
-consistency, slot separation, topology stability); a :class:`~flightcore.errors.FormationError`
-becomes a refusing :class:`Verdict` that names the reason. Each companion refuses any
+consistency, slot separation, topology stability: the linear-zone verdict, fast enough for
+every edit); a :class:`~flightcore.errors.FormationError` becomes a refusing
+:class:`Verdict` that names the reason. At Apply, :func:`plan` also runs the simulated check
+(:func:`sim_bridge.verdict.simulated_check`) on the target from the fleet's live states
+(:class:`LiveState`) over the scenario's duration: a formation that does not settle in it
+is sent with a warning (``Verdict.warning``), as ``sim-bridge batch`` and ``up`` warn. Each companion refuses any
 PARAM_SET after which its own formation would not resolve, and the console sends one
 parameter at a time, so :func:`plan` also finds an order in which every intermediate
 formation resolves (a search over the subsets of changed parameters).
@@ -14,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from flightcore import graphs, scenario as scen, shapes
 from flightcore.errors import (ConfigError, FormationError, InconsistentFormation, SeparationError,
@@ -82,11 +88,27 @@ class FormationSettings:
 
 @dataclass(frozen=True)
 class Verdict:
-    """Whether a formation resolves; ``text`` says why (stability reason or the error)."""
+    """Whether a formation resolves; ``text`` says why (stability reason or the error).
+
+    ``settling_s`` is the linear-zone estimate; ``check`` the simulated check's line (at
+    Apply only) and ``warning`` its warning when the formation does not settle in it."""
 
     ok: bool
     text: str
     settling_s: float = math.inf
+    check: str = ""
+    warning: str = ""
+
+
+@dataclass(frozen=True)
+class LiveState:
+    """What the simulated check starts from at Apply: ``states`` (N, 12) paper frame (None:
+    the scenario's initial states), the fleet's clock ``now_s`` and the CM reference the
+    vehicles track (None: the scenario's at ``now_s``)."""
+
+    states: np.ndarray | None = None
+    now_s: float | None = None
+    cm_reference: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -108,10 +130,29 @@ class FormationContext:
         return FormationSettings.from_scenario(sc)
 
 
+def _mission(ctx: FormationContext, settings: FormationSettings):
+    return scen.load(ctx.scenario, ctx.all_overrides(settings)).resolve()
+
+
+def simulate(ctx: FormationContext, settings: FormationSettings, live: LiveState | None = None):
+    """The simulated check of ``settings`` (:class:`sim_bridge.verdict.SimulatedCheck`):
+    from the live states when every vehicle has been heard, else from the scenario's
+    initial states; the reference held as the fleet tracks it now. Raises FormationError
+    if the settings do not resolve."""
+    from sim_bridge import verdict as simcheck  # numba kernels: loaded at the first Apply only
+
+    mission = _mission(ctx, settings)
+    if live is not None and live.states is not None and np.shape(live.states) == (mission.n, 12):
+        return simcheck.simulated_check(simcheck.live_mission(mission, live.now_s, live.cm_reference),
+                                        live.states, start="from the live states")
+    start = "from the scenario's initial states" + (" (not every vehicle heard yet)" if live is not None else "")
+    return simcheck.simulated_check(mission, start=start)
+
+
 def check(ctx: FormationContext, settings: FormationSettings) -> Verdict:
     """Resolve the scenario with ``settings``; never raises for a user's bad choice."""
     try:
-        mission = scen.load(ctx.scenario, ctx.all_overrides(settings)).resolve()
+        mission = _mission(ctx, settings)
     except FormationError as exc:
         label = next((lab for cls, lab in _ERROR_LABELS if isinstance(exc, cls)), "refused")
         return Verdict(False, f"{label}: {exc}")
@@ -133,9 +174,12 @@ class Plan:
         return self.verdict.ok and bool(self.sets)
 
 
-def plan(ctx: FormationContext, current: FormationSettings, target: FormationSettings) -> Plan:
+def plan(ctx: FormationContext, current: FormationSettings, target: FormationSettings,
+         live: LiveState | None = None, simulated: bool = True) -> Plan:
     """PARAM_SETs taking every vehicle from ``current`` to ``target`` one parameter at a time,
-    each intermediate formation resolving; nothing to send when the verdict refuses."""
+    each intermediate formation resolving; nothing to send when the verdict refuses. With
+    ``simulated``, a change that will be sent also gets the simulated check from ``live``
+    (``Verdict.check``, ``Verdict.warning``): a warning, never a refusal."""
     verdict = check(ctx, target)
     if not verdict.ok:
         return Plan(verdict, (), "nothing sent")
@@ -148,6 +192,9 @@ def plan(ctx: FormationContext, current: FormationSettings, target: FormationSet
         return Plan(Verdict(False, f"{verdict.text}; but no order of single-parameter changes keeps every "
                                    f"intermediate formation valid: change {', '.join(changed)} in smaller steps"),
                     (), "nothing sent")
+    if simulated:
+        chk = simulate(ctx, target, live)
+        verdict = dataclasses.replace(verdict, check=chk.brief, warning=chk.warning or "")
     return Plan(verdict, tuple((k, want[k]) for k in order), f"order {' > '.join(order)}")
 
 
@@ -187,4 +234,5 @@ def _safe_order(ctx, current, target, changed) -> list[str] | None:
     return search(frozenset(), [])
 
 
-__all__ = ["PARAM_KEYS", "FormationSettings", "FormationContext", "Verdict", "Plan", "check", "plan"]
+__all__ = ["PARAM_KEYS", "FormationSettings", "FormationContext", "LiveState", "Verdict", "Plan", "check", "plan",
+           "simulate"]

@@ -179,6 +179,20 @@ class SimulatedCheck:
                 f"(at the end: distance error {self.distance_error_end_m:.3f} m, CM error "
                 f"{self.cm_error_end_m:.3f} m; {lin})")
 
+    @property
+    def brief(self) -> str:
+        """One short line for the console: the outcome without the tolerances."""
+        head = f"simulated check ({self.window_s:g} s, {self.start})"
+        if not self.simulated:
+            return self.text
+        if not self.finite:
+            return f"{head}: diverges"
+        if not self.settled:
+            return (f"{head}: does NOT settle (at the end: distance error {self.distance_error_end_m:.2f} m, "
+                    f"CM error {self.cm_error_end_m:.2f} m; tolerance {SETTLE_DISTANCE_TOL_M:g} m)")
+        origin = "the start" if self.from_s == 0 else f"the reference change at t = {self.from_s:g} s"
+        return f"{head}: settles {self.settling_s:.1f} s after {origin}"
+
     def as_dict(self) -> dict:
         """summary.json's ``simulated_check`` (nan and inf as null)."""
 

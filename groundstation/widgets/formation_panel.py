@@ -42,7 +42,7 @@ class FormationPanel(Vertical):
     FormationPanel #fp-norm { width: 8; }
     FormationPanel Input { width: 7; margin-right: 1; }
     FormationPanel Button { min-width: 8; margin-left: 1; }
-    FormationPanel #fp-verdict { height: auto; max-height: 6; }
+    FormationPanel #fp-verdict { height: auto; max-height: 8; }
     FormationPanel #fp-echo { height: auto; max-height: 2; color: $text-muted; }
     """
 
@@ -133,9 +133,15 @@ class FormationPanel(Vertical):
         self.query_one("#fp-verdict", Static).update(Text(f"invalid: {text}", style="bold red"))
 
     def show_verdict(self, verdict: Verdict, prefix: str = "") -> None:
+        """The linear verdict; after an Apply, the simulated check under it (yellow: it does
+        not settle within the scenario's duration)."""
         style = "green" if verdict.ok else "bold red"
         word = "OK" if verdict.ok else "REFUSED"
-        self.query_one("#fp-verdict", Static).update(Text(f"{prefix}{word}: {verdict.text}", style=style))
+        text = Text(f"{prefix}{word}: {verdict.text}", style=style)
+        if verdict.check:
+            text.append(f"\n{'WARNING: ' if verdict.warning else ''}{verdict.check}",
+                        style="bold yellow" if verdict.warning else style)
+        self.query_one("#fp-verdict", Static).update(text)
 
     def show_plan(self, plan: Plan) -> None:
         if plan.ok:
