@@ -114,6 +114,32 @@ async def test_valid_formation_change_sends_param_set_to_every_vehicle_and_shows
 
 
 @run_async
+async def test_apply_runs_the_simulated_check_from_the_live_states_and_warns_without_refusing():
+    """A 5 s scenario: reshaping into a line cannot settle in it. The change is sent anyway,
+    the panel shows the check's line in yellow and the event log has the warning."""
+    src, _, n = loaded_source(3)
+    app = make_app(src, scenario="paper-cyclic", overrides=("duration=5",))
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        panel = app.screen.query_one(FormationPanel)
+        panel.query_one("#fp-shape", Select).value = "line-y"
+        panel.query_one("#fp-spacing", Input).value = "3"
+        await pilot.pause(0.1)
+        assert "simulated check" not in str(panel.query_one("#fp-verdict", Static).render())  # edits: linear only
+        await pilot.click("#fp-apply")
+        await wait_until(pilot, lambda: len(_sent(src, "PARAM_SET")) >= 6, what="6 PARAM_SETs")
+        shown = panel.query_one("#fp-verdict", Static).render()
+        text = str(shown)
+        assert "linear-zone settling estimate ~29.9 s" in text
+        assert "WARNING: simulated check (5 s, from the live states): does NOT settle" in text
+        assert any("yellow" in str(span.style) for span in shown.spans)
+        warn = [e for e in app.model.events if e.text.startswith("warning: the formation does not settle within the 5 s")]
+        assert len(warn) == 1 and warn[0].severity == mav.MAV_SEVERITY_WARNING
+        assert any("formation change queued for 3 vehicles" in e.text and "does NOT settle" in e.text
+                   for e in app.model.events)
+
+
+@run_async
 async def test_stale_vehicle_turns_red_and_failsafe_is_shown():
     src, fleet, n = loaded_source(3, seconds=6.0, silent_after={3: 3.0})
     fleet.system_status[1] = mav.MAV_STATE_CRITICAL
