@@ -198,7 +198,8 @@ def report(rows: list[dict], duration: float, radio: bool) -> str:
             s += f" {_pct(sum(f(r) == r['radio_settled'] for r in rows), n)} |"
         lines.append(s)
     if radio:
-        lines.append(f"| (flight, ideal link) | - | {_pct(sum(r['flight_settled'] == r['radio_settled'] for r in rows), n)} |")
+        same = sum(r["flight_settled"] == r["radio_settled"] for r in rows)
+        lines.append(f"| (flight, ideal link) | - | {_pct(same, n)} |")
     both = [r for r in rows if r["accepted"] and r["check_s"] is not None]
     ratio = [r["check_s"] / r["linear_s"] for r in both]
     fl = [r for r in rows if r["accepted"] and r["flight_s"] is not None]

@@ -7,10 +7,10 @@ every edit); a :class:`~flightcore.errors.FormationError` becomes a refusing
 :class:`Verdict` that names the reason. At Apply, :func:`plan` also runs the simulated check
 (:func:`sim_bridge.verdict.simulated_check`) on the target from the fleet's live states
 (:class:`LiveState`) over the scenario's duration: a formation that does not settle in it
-is sent with a warning (``Verdict.warning``), as ``sim-bridge batch`` and ``up`` warn. Each companion refuses any
-PARAM_SET after which its own formation would not resolve, and the console sends one
-parameter at a time, so :func:`plan` also finds an order in which every intermediate
-formation resolves (a search over the subsets of changed parameters).
+is sent with a warning (``Verdict.warning``), as ``sim-bridge batch`` and ``up`` warn.
+Each companion refuses any PARAM_SET after which its own formation would not resolve, and
+the console sends one parameter at a time, so :func:`plan` also finds an order in which
+every intermediate formation resolves (a search over the subsets of changed parameters).
 """
 
 from __future__ import annotations

@@ -133,7 +133,8 @@ async def test_apply_runs_the_simulated_check_from_the_live_states_and_warns_wit
         assert "linear-zone settling estimate ~29.9 s" in text
         assert "WARNING: simulated check (5 s, from the live states): does NOT settle" in text
         assert any("yellow" in str(span.style) for span in shown.spans)
-        warn = [e for e in app.model.events if e.text.startswith("warning: the formation does not settle within the 5 s")]
+        warn = [e for e in app.model.events
+                if e.text.startswith("warning: the formation does not settle within the 5 s")]
         assert len(warn) == 1 and warn[0].severity == mav.MAV_SEVERITY_WARNING
         assert any("formation change queued for 3 vehicles" in e.text and "does NOT settle" in e.text
                    for e in app.model.events)

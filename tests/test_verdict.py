@@ -140,7 +140,8 @@ def test_batch_prints_both_numbers_warns_and_writes_them(tmp_path):
     assert summ["topology"]["settling_linear_s"] == pytest.approx(116.8, abs=0.5)
     assert summ["topology"]["marginal_real_part"] == 1e-3
     sc = summ["simulated_check"]
-    assert sc["settled"] is False and sc["window_s"] == 600 and sc["distance_error_end_m"] == pytest.approx(0.49, abs=0.03)
+    assert sc["settled"] is False and sc["window_s"] == 600
+    assert sc["distance_error_end_m"] == pytest.approx(0.49, abs=0.03)
     # and the flight agrees: still off at the end
     assert summ["checkpoints"][-1]["distance_error_m"] == pytest.approx(0.49, abs=0.03) and summ["settling_s"] is None
 
