@@ -7,6 +7,7 @@ user-facing text and scenario files are 1-based (vehicle 1 is the leader by defa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,13 +142,28 @@ def make_topology(kind: str, n: int, edges=None, undirected: bool = False, leade
 
 # ---------------------------------------------------------------- stability verdict
 
+#: The one marginal rule (docs/reproduction.md, "The stability verdict"): a formation whose
+#: slowest closed-loop root has a real part within ``MARGINAL_REAL_PART`` 1/s of zero
+#: (either side) is called marginal and refused like an unstable one. At the margin the
+#: linear-zone envelope e^(Re t) needs 4 / 1e-3 = 4,000 s (over an hour; a mini
+#: rotorcraft's battery lasts 10-20 min) to fall to e^-4 (2 %), so no flight can tell such
+#: a mode from an undamped one. The same number for every fleet size and for both ways of
+#: computing the spectrum (dense eigenvalues, closed forms above DENSE_LIMIT).
+MARGINAL_REAL_PART = 1e-3  # 1/s
+SETTLING_ENVELOPE = 4.0  # the linear-zone settling estimate is SETTLING_ENVELOPE / |Re| (e^-4, 2 %)
+
+
 @dataclass(frozen=True)
 class StabilityReport:
     """Linear-zone verdict for a topology with its gains.
 
     ``max_real_part`` is the largest real part over every closed-loop root (1/s); the
-    formation is stable when it is negative. ``settling_time_s`` ~ 4 / |max_real_part|.
-    ``eigenvalues`` holds (at most the first 64) eigenvalues of L_w + k b 1^T.
+    formation is stable when it is below ``-margin`` (:data:`MARGINAL_REAL_PART`).
+    ``settling_time_s`` = 4 / |max_real_part| is a **linear-zone estimate**: the time the
+    slowest mode's envelope takes to fall to 2 % while no saturation is active. It says
+    nothing about how long the saturated transient before it lasts (the simulated check,
+    :mod:`sim_bridge.verdict`, measures that). ``eigenvalues`` holds (at most the first
+    64) eigenvalues of L_w + k b 1^T.
     """
 
     stable: bool
@@ -157,6 +173,12 @@ class StabilityReport:
     settling_time_s: float
     unreached: tuple[int, ...]
     reason: str
+    margin: float = MARGINAL_REAL_PART
+
+    @property
+    def marginal(self) -> bool:
+        """The slowest root is within the margin of the imaginary axis (either side of it)."""
+        return not self.unreached and abs(self.max_real_part) <= self.margin
 
 
 def mode_polynomial_roots(lam: complex) -> np.ndarray:
@@ -248,6 +270,15 @@ def horizontal_closed_loop_matrix(graph: Graph, leader: int, gain: float, normal
     return m
 
 
+def seconds_text(s: float) -> str:
+    """A duration for messages: ``29.9``, ``117``, ``5,018``, ``1.62e+06``."""
+    if not math.isfinite(s):
+        return "inf"
+    if s < 100:
+        return f"{s:.3g}"
+    return f"{s:,.0f}" if s < 1e5 else f"{s:.3g}"
+
+
 DENSE_LIMIT = 600  # vehicles; above it named topologies use their closed-form spectra
 
 
@@ -277,13 +308,16 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
 
 
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
-                     cm_gain_k: float = 1.5, margin: float = 1e-6, integral_gain: float = 0.0,
+                     cm_gain_k: float = 1.5, margin: float = MARGINAL_REAL_PART, integral_gain: float = 0.0,
                      altitude_gains: tuple[float, float] = (2.0, 1.0)) -> StabilityReport:
-    """Stability of the horizontal formation modes in the linear zone (docs/reproduction.md).
+    """Stability of the formation modes in the linear zone (docs/reproduction.md).
 
     Up to ``DENSE_LIMIT`` vehicles (and for custom graphs up to 4x that) the eigenvalues
     of L_w + k b 1^T are computed numerically; larger named topologies use closed forms.
-    With position-error integrators (``integral_gain`` = k_I > 0) each mode gains a state
+    Stable means every root's real part is below ``-margin`` 1/s (:data:`MARGINAL_REAL_PART`,
+    the same for every size); a slowest root within ``margin`` of zero (either side) is
+    called marginal, one further right unstable. With position-error integrators
+    (``integral_gain`` = k_I > 0) each mode gains a state
     (:func:`integral_mode_max_real_parts`), and the altitude modes, which depend on k_I
     then (:func:`altitude_integral_max_real_parts`, ``altitude_gains`` = (a1, a2)), are
     checked too.
@@ -307,38 +341,42 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
                else np.concatenate([[0.0], eig[1:]]))  # the named spectra: the CM mode is the zero mode
         alt = altitude_integral_max_real_parts(lap, altitude_gains[0], altitude_gains[1], ki)
         alt_re = float(alt.max())
-    stable = worst_re < -margin and alt_re < -margin and not unreached
     slowest = max(worst_re, alt_re)
-    settle = 4.0 / abs(slowest) if slowest < 0 else float("inf")
+    stable = slowest < -margin and not unreached
+    settle = SETTLING_ENVELOPE / abs(slowest) if slowest < 0 else float("inf")
     norm = "in-degree normalised" if normalise else "unit"
+    what = f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g}"
+    lam = f"lambda={worst_lam.real:.3g}{worst_lam.imag:+.3g}j"
     poly = ("s^5+4s^4+6s^3+4s^2+lambda s+k_I lambda with the position-error integrators, "
             f"k_I={ki:g}" if ki > 0 else "s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5")
     if unreached:
         reason = (f"vehicles {', '.join(str(v + 1) for v in unreached)} never hear the leader "
                   f"(vehicle {leader + 1}) through the {graph.kind} graph")
-    elif -margin <= worst_re <= 0:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
-                  f"is only marginally stable: its slowest mode (lambda={worst_lam.real:.3g}"
-                  f"{worst_lam.imag:+.3g}j) has real part {worst_re:+.2e} 1/s and would take "
-                  f"~{4 / max(abs(worst_re), 1e-300):.2g} s to settle")
+    elif abs(slowest) <= margin:
+        est = (f"a linear-zone settling estimate of ~{seconds_text(settle)} s" if slowest < 0
+               else "it does not decay in the linear zone")
+        mode = f"mode ({lam})" if worst_re >= alt_re else "altitude mode (with the position-error integrators)"
+        reason = (f"{what} is only marginally stable: its slowest {mode} has real part "
+                  f"{slowest:+.3g} 1/s, within the margin of {margin:g} 1/s of zero ({est}; the rule, "
+                  f"for every fleet size: a slowest real part within +-{margin:g} 1/s of zero is marginal)")
     elif not stable and worst_re < -margin:
         reason = (f"the altitude loop of {graph.kind} topology of {graph.n} vehicles with the position-error "
                   f"integrators (law.integral_gain={ki:g}) is unstable in the linear zone: a root with real part "
-                  f"{alt_re:+.3f} 1/s (s^3+a1 s^2+a2 mu s+k_I a2 mu, mu = 1 + a Laplacian eigenvalue); "
+                  f"{alt_re:+.3g} 1/s (s^3+a1 s^2+a2 mu s+k_I a2 mu, mu = 1 + a Laplacian eigenvalue); "
                   f"use a law.integral_gain below law.altitude_kd")
     elif not stable:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g} "
-                  f"is unstable in the linear zone: Laplacian mode lambda={worst_lam.real:.3g}"
-                  f"{worst_lam.imag:+.3g}j gives a root with real part {worst_re:+.3f} 1/s "
-                  f"({poly}); "
+        reason = (f"{what} is unstable in the linear zone: Laplacian mode {lam} gives a root with real "
+                  f"part {worst_re:+.3g} 1/s ({poly}); "
                   + ("use a lower law.integral_gain" if ki > 0 else
                      "use normalised consensus gains or a lower consensus_gain"))
     else:
         reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}"
                   + (f", position-error integrators k_I {ki:g}" if ki > 0 else "")
-                  + f": stable, slowest mode real part {slowest:.3f} 1/s, settling ~{settle:.0f} s")
+                  + f": stable in the linear zone, slowest mode real part {slowest:.3g} 1/s (marginal above "
+                  f"-{margin:g}), linear-zone settling estimate ~{seconds_text(settle)} s (4/|Re|, saturation "
+                  f"not counted)")
     return StabilityReport(stable, slowest, tuple(complex(v) for v in eig[:64]), worst_lam, settle,
-                           unreached, reason)
+                           unreached, reason, margin)
 
 
 def check_stable(graph: Graph, leader: int, gain: float, normalise: bool, cm_gain_k: float,
