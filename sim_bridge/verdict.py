@@ -230,9 +230,9 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     lin_s = rep.settling_time_s if rep.stable else math.inf
     cm = check_mission(mission, window)
     csc = cm.scenario
-    common: dict[str, Any] = dict(from_s=0.0, window_s=window, linear_stable=rep.stable, linear_settling_s=lin_s,
-                                  start=start,
-                  dt_s=csc.sim.dt, control_rate_hz=csc.sim.control_rate_hz, output_rate_hz=csc.output.rate_hz)
+    common: dict[str, Any] = dict(
+        from_s=0.0, window_s=window, linear_stable=rep.stable, linear_settling_s=lin_s, start=start,
+        dt_s=csc.sim.dt, control_rate_hz=csc.sim.control_rate_hz, output_rate_hz=csc.output.rate_hz)
     if mission.n > CHECK_MAX_VEHICLES:
         return SimulatedCheck(False, False, math.nan, math.nan, distance_error_end_m=math.nan,
                               cm_error_end_m=math.nan, finite=True, wall_s=0.0,

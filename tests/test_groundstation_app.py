@@ -139,7 +139,8 @@ async def test_apply_runs_the_simulated_check_from_the_live_states_and_warns_wit
         await pilot.pause(0.1)
         assert "simulated check" not in str(panel.query_one("#fp-verdict", Static).render())  # edits: linear only
         await pilot.click("#fp-apply")
-        await wait_until(pilot, lambda: len(_sent(src, "PARAM_SET")) >= 6, what="6 PARAM_SETs")
+        await wait_until(pilot, lambda: len(_sent(src, "PARAM_SET")) >= 1, what="the first fleet-wide PARAM_SET")
+        assert all(m.target_system == 0 for m in _sent(src, "PARAM_SET"))  # sent to the fleet, not refused
         shown = panel.query_one("#fp-verdict", Static).render()
         text = str(shown)
         assert "linear-zone settling estimate ~29.9 s" in text
