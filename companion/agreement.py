@@ -75,6 +75,7 @@ RECENT_S = 30.0  # changes seen are remembered this long (a vehicle that missed 
 REPORT_STALE_S = 3.5  # a neighbour's id counts in the vote this long after it was heard
 SWITCH_S = 0.5  # a neighbour's id heard sooner than this after this vehicle's change does not vote
 VOTE_PERIOD_S = 0.1  # the vote runs when an id is heard, after a change, and at least this often
+STARTUP_S = 1.0  # after the first step, a vehicle not heard yet abstains (its first report is on its way)
 FETCH_BATCH = 6  # PARAM_REQUEST_READs per round when adopting
 FETCH_RETRY_S = 0.15
 FETCH_TIMEOUT_S = 5.0
@@ -193,6 +194,7 @@ class FleetAgreement:
         self._refused: set[tuple[int, int]] = set()  # proposals refused with a STATUSTEXT
         self.announce = False  # send the id with the next step
         self._started = False
+        self._t_start: float | None = None  # companion time of the first step
         self._vote_due = True
         self._next_vote = -math.inf
         self.commits = 0
@@ -452,6 +454,7 @@ class FleetAgreement:
         out: list[Outgoing] = []
         if not self._started:  # the first step: say which configuration this vehicle flies
             self._started = self.announce = True
+            self._t_start = t
         if self.coord is not None:
             out += self._coordinate(host, t, t_ms)
         pd = self.pending
@@ -573,7 +576,8 @@ class FleetAgreement:
 
     def _vote(self, host: Host, t: float) -> list[Outgoing]:
         """Voters: this vehicle and every neighbour whose id was heard within REPORT_STALE_S
-        (and votes); abstaining: the other live neighbours. A hash held by a strict majority
+        (and votes); abstaining: the other live neighbours, and for ``STARTUP_S`` after the
+        first step the vehicles not heard yet (their first reports follow the slots). A hash held by a strict majority
         of voters + abstainers wins; no hash can win even with every abstainer: split;
         otherwise the verdict waits (and stays what it was)."""
         n = host.setup.mission.n
@@ -582,8 +586,10 @@ class FleetAgreement:
         for p in voters.values():
             if p.digest == self.digest:
                 self.version = max(self.version, p.version)  # the same configuration, a later count
+        starting = self._t_start is not None and t - self._t_start < STARTUP_S  # the slots: not all heard yet
         abstain = [s for s in range(1, n + 1)
-                   if s != self.sysid and s not in voters and host.neighbours.fresh(s, t)]
+                   if s != self.sysid and s not in voters
+                   and (host.neighbours.fresh(s, t) or (starting and s not in self.peers))]
         counts = Counter(p.digest for p in voters.values())
         counts[self.digest] += 1
         total = sum(counts.values()) + len(abstain)

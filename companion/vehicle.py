@@ -66,6 +66,7 @@ class Companion:
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.agreement = FleetAgreement(sysid, setup)  # the fleet's formation configuration
         self.failsafe = False
+        self._cfg_next: list[Outgoing] = []  # CFG_ID of the last CFG_VER, for the next state burst
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
         self._state = np.zeros(12)
@@ -373,7 +374,8 @@ class Companion:
         due = self.schedule.due
         if due("hb", t_ms):
             out += self.heartbeats()
-        if due("bcast", t_ms):
+        bcast = due("bcast", t_ms)
+        if bcast:
             for port in GROUND_PORTS:
                 out.append(Outgoing(port, messages.local_position(t_ms, self._state)))
                 out.append(Outgoing(port, messages.attitude(t_ms, self._state)))
@@ -388,8 +390,18 @@ class Companion:
             out += [Outgoing(p, glob) for p in GROUND_PORTS]
         for port, k in self.param_stream.due():
             out.append(Outgoing(port, params.value_message(self.setup, k)))
-        if due("cfg", t_ms) or self.agreement.announce:
-            out += self.agreement.report(t_ms)
+        # The configuration id at 1 Hz, an announcement (start, change) with this vehicle's
+        # next state burst: CFG_VER with one burst, CFG_ID (stamped with CFG_VER's time, as
+        # the receivers pair them) with the next, each in the vehicle's own slot. A 192-byte
+        # burst would outlast the slot at 57600 baud and interleave with the next vehicle's
+        # in transparent-mode modems (docs/hardware.md, Interleaving and broadcast slots).
+        if bcast and self._cfg_next:
+            out += self._cfg_next
+            self._cfg_next = []
+        elif due("cfg", t_ms) or (self.agreement.announce and bcast):
+            report = self.agreement.report(t_ms)
+            out += [o for o in report if o.msg.name != b"CFG_ID"]
+            self._cfg_next = [o for o in report if o.msg.name == b"CFG_ID"]
         return out
 
     def health_messages(self, t_ms: int) -> list[Outgoing]:

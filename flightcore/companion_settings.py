@@ -78,8 +78,9 @@ class CompanionConfig:
             raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
 
 
-SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5, "global": 8.0,
-           "cfg": 8.5}  # name -> extra offset, broadcast periods
+# name -> extra offset, broadcast periods; a whole number sends with the vehicle's own state
+# burst ("cfg": CFG_VER at 1 P, CFG_ID with the burst after it, companion/vehicle.py)
+SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5, "global": 8.0, "cfg": 1.0}
 CONFIG_REPORT_HZ = 1.0  # NAMED_VALUE_INT CFG_VER + CFG_ID, the fleet configuration id (companion/agreement.py)
 
 

@@ -45,7 +45,10 @@ def _canon(v):
 
 def fleet_values(scenario) -> dict:
     """The fleet-wide values of ``scenario`` (a typed Scenario) as JSON-able data."""
+    from .scenario import effective_law  # the law as flown: derived defaults count by value
+
     out = {name: _canon(getattr(scenario, name)) for name in FLEET_SECTIONS}
+    out["law"] = _canon(effective_law(scenario))
     out["vehicles"] = {k: _canon(getattr(scenario.vehicles, k)) for k in FLEET_VEHICLE_KEYS}
     return out
 

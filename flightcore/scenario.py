@@ -532,6 +532,19 @@ def _schedule(ref: ReferenceConfig, altitude: float, duration: float):
     return tuple(np.asarray(a, dtype=float) for a in (times, xs, ys, zs, yaws))
 
 
+def effective_law(sc: Scenario) -> LawParams:
+    """The law a vehicle flies with ``sc``: the SI model's gravity, and the observer's drag
+    from the dynamics when ``law.observer_drag`` is not set (the paper model has none)."""
+    law = sc.law
+    own_drag = 0.0  # the paper model has no drag
+    if sc.dynamics.model == "si":
+        law = dataclasses.replace(law, gravity_mps2=sc.dynamics.gravity_mps2)
+        own_drag = sc.dynamics.drag_n_per_mps / sc.dynamics.mass_kg
+    if law.observer_drag is None:
+        law = dataclasses.replace(law, observer_drag=own_drag)
+    return law
+
+
 def resolve(sc: Scenario) -> Mission:
     """Check formation and topology and build arrays. Raises FormationError subclasses."""
     n = sc.vehicles.count
@@ -549,13 +562,7 @@ def resolve(sc: Scenario) -> Mission:
                               sc.law.cm_gain_k, force=t.force,
                               integral_gain=sc.law.integral_gain if sc.law.integral_on else 0.0,
                               altitude_gains=(sc.law.altitude_kd, sc.law.altitude_kp))
-    law = sc.law
-    own_drag = 0.0  # the paper model has no drag
-    if sc.dynamics.model == "si":
-        law = dataclasses.replace(law, gravity_mps2=sc.dynamics.gravity_mps2)
-        own_drag = sc.dynamics.drag_n_per_mps / sc.dynamics.mass_kg
-    if law.observer_drag is None:
-        law = dataclasses.replace(law, observer_drag=own_drag)
+    law = effective_law(sc)
     states = np.zeros((n, 12))
     states[:, 0:3] = _initial_positions(sc.vehicles)
     if sc.vehicles.initial_yaw:

@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from flightcore.companion_settings import CONFIG_REPORT_HZ
+
 from .radio import RadioConfig
 from .radio_budget import channel_budget, mavlink2_frame_bytes
 
@@ -36,6 +38,7 @@ from .radio_budget import channel_budget, mavlink2_frame_bytes
 PAYLOAD_BYTES = {"LOCAL_POSITION_NED": 28, "ATTITUDE": 28, "HEARTBEAT": 9,
                  "POSITION_TARGET_LOCAL_NED": 51, "NAMED_VALUE_INT": 18, "GLOBAL_POSITION_INT": 28}
 HEALTH_MESSAGES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP per health period
+CONFIG_MESSAGES = 2  # NAMED_VALUE_INT CFG_VER, CFG_ID per configuration report (companion/agreement.py)
 
 # Radio settings the curves below were measured with: the batch engine refuses others.
 UNMODELLED = ("collisions", "mac_min_be", "mac_max_be", "mac_max_csma_backoffs",
@@ -77,12 +80,15 @@ def check_config(radio: dict) -> RadioConfig:
 
 def node_budget(cfg: RadioConfig, bcast_rate_hz: float, hb_rate_hz: float = 1.0,
                 target_rate_hz: float = 1.0, health_rate_hz: float = 1.0, global_rate_hz: float = 1.0,
-                signed: bool = True) -> float:
-    """Fraction of the channel one companion's broadcasts take (access overheads included)."""
+                signed: bool = True, config_rate_hz: float = CONFIG_REPORT_HZ) -> float:
+    """Fraction of the channel one companion's broadcasts take (access overheads included):
+    its states, HEARTBEAT, target, health counters, GLOBAL_POSITION_INT and configuration id
+    (CFG_VER + CFG_ID)."""
     sizes = {k: mavlink2_frame_bytes(v, signed) for k, v in PAYLOAD_BYTES.items()}
     rates = {"LOCAL_POSITION_NED": bcast_rate_hz, "ATTITUDE": bcast_rate_hz,
              "HEARTBEAT": hb_rate_hz, "POSITION_TARGET_LOCAL_NED": target_rate_hz,
-             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz, "GLOBAL_POSITION_INT": global_rate_hz}
+             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz + CONFIG_MESSAGES * config_rate_hz,
+             "GLOBAL_POSITION_INT": global_rate_hz}
     return channel_budget(sizes, rates, 1, cfg)
 
 
@@ -127,8 +133,8 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
               cfg: RadioConfig | None = None, tick_ms: int = 10) -> tuple[float, float]:
     """Run the event-driven medium with ``n`` companions sending their message set
     (LOCAL_POSITION_NED + ATTITUDE at ``rate_hz``, HEARTBEAT, POSITION_TARGET_LOCAL_NED,
-    three NAMED_VALUE_INT and GLOBAL_POSITION_INT at 1 Hz, signed) on a ``tick_ms`` control clock, with the
-    companion's slots, for ``duration_s``; return (offered load, channel-access probability)
+    three NAMED_VALUE_INT, GLOBAL_POSITION_INT and CFG_VER + CFG_ID at 1 Hz, signed) on a
+    ``tick_ms`` control clock, with the companion's slots, for ``duration_s``; return (offered load, channel-access probability)
     as measured on the medium: frames on air / (frames on air + access failures)."""
     from flightcore.companion_settings import slot_offset_ms
 
@@ -139,7 +145,8 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
     period = max(1, int(round(1000.0 / rate_hz)))
     plan = (("bcast", period, ("LOCAL_POSITION_NED", "ATTITUDE")), ("hb", 1000, ("HEARTBEAT",)),
             ("target", 1000, ("POSITION_TARGET_LOCAL_NED",)),
-            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES), ("global", 1000, ("GLOBAL_POSITION_INT",)))
+            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES), ("global", 1000, ("GLOBAL_POSITION_INT",)),
+            ("cfg", 1000, ("NAMED_VALUE_INT",) * CONFIG_MESSAGES))  # the companion splits these over 2 bursts
     medium = RadioMedium(cfg, list(range(1, n + 1)), seed)
     nxt: dict[tuple[int, str], int | None] = {}
     for t_ms in range(0, int(duration_s * 1000), tick_ms):

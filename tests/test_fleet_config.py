@@ -65,18 +65,19 @@ def fleet(*overrides, **kw) -> RadioFleet:
 # ------------------------------------------------------------------ the configuration id
 
 def test_the_id_hashes_the_fleet_part_of_the_scenario_only():
-    base = Setup.load("paper-cyclic")
+    low = "law.integral_level=0.2"  # below half of every M1: each level can be halved alone
+    base = Setup.load("paper-cyclic", [low])
     h = fleetconfig.config_hash(base.scenario)
-    same = [Setup.load("paper-cyclic", ["formation.radius=1.0"]),  # 1 and 1.0 are one value
+    same = [Setup.load("paper-cyclic", [low, "formation.radius=1.0"]),  # 1 and 1.0 are one value
             params.apply(base, params.find("BCAST_RATE"), 5.0),  # per vehicle
             params.apply(base, params.find("NBR_TIMEOUT"), 2.0),
-            Setup.load("paper-cyclic", ["radio.loss=0.3", "duration=30"])]
+            Setup.load("paper-cyclic", [low, "radio.loss=0.3", "duration=30"])]
     assert all(fleetconfig.config_hash(s.scenario) == h for s in same)
-    other = [params.apply(base, params.find(p.name), p.get(base) * 0.5 if p.kind == "real" else
-                          (0.0 if p.get(base) else 1.0))
+    other = [params.apply(base, params.find(p.name), (p.get(base) * 0.5 or 0.05) if p.kind == "real" else
+                          (0.0 if p.get(base) else 1.0))  # 0 (INT_GAIN, INT_OBS_DRAG) -> 0.05
              for p in params.PARAMS if p.fleet and p.name not in ("FORM_SHAPE", "TOPO_KIND", "LEADER_SYSID",
                                                                  "FORM_SPACING")]
-    other += [Setup.load("paper-cyclic", ["formation.min_separation=0.2"]),  # no parameter carries it
+    other += [Setup.load("paper-cyclic", [low, "formation.min_separation=0.2"]),  # no parameter carries it
               params.apply(base, params.find("LEADER_SYSID"), 2.0)]
     hashes = {fleetconfig.config_hash(s.scenario) for s in other}
     assert h not in hashes and len(hashes) == len(other)
@@ -94,20 +95,24 @@ def test_the_id_is_on_the_air_at_1_hz_and_with_every_change():
     f.run(5.0)
     h = f.comps[0].agreement.digest
     for sysid in (1, 2, 3):
+        slot_ms = round((sysid - 1) * 100 / 3)  # its first state burst (10 Hz, staggered by sysid)
         mine = [g for g in got if g[0] == sysid]
-        assert [g[1] for g in mine[:2]] == ["CFG_VER", "CFG_ID"] and mine[0][3] == mine[1][3] == 0  # first step
+        assert [g[1] for g in mine[:2]] == ["CFG_VER", "CFG_ID"]
+        assert abs(mine[0][3] - slot_ms) <= 10 and mine[1][3] == mine[0][3]  # with the first burst, one stamp
         ids = [g for g in mine if g[1] == "CFG_ID"]
         assert all(g[2] == h for g in ids)
-        stamps = [g[3] for g in ids[1:]]  # then at 1 Hz in its slot
-        assert len(stamps) == 5 and np.all(np.diff(stamps) == 1000) and 800 <= stamps[0] <= 950
+        stamps = [g[3] for g in ids[1:]]  # then at 1 Hz in its slot, 1 broadcast period after the first
+        assert len(stamps) == 5 and np.all(np.diff(stamps) == 1000) and abs(stamps[0] - (100 + slot_ms)) <= 10
         assert [g[2] for g in mine if g[1] == "CFG_VER"] == [0] * 6
     got.clear()
     f.gcs_send(param_set(1, "FORM_RADIUS", 2.0))
     f.run(3.0)
     applied_ms = round(f.comps[0].agreement.changed_t * 1000)
     new = f.comps[0].agreement.digest
-    for sysid in (1, 2, 3):  # each says so at the step of the change
-        assert (sysid, "CFG_ID", new, applied_ms) in got and (sysid, "CFG_VER", 1, applied_ms) in got
+    for sysid in (1, 2, 3):  # each says so with its first state burst after the change (within 0.1 s)
+        ver = [g[3] for g in got if g[0] == sysid and g[1] == "CFG_VER" and g[2] == 1]
+        assert ver and applied_ms <= ver[0] <= applied_ms + 100
+        assert (sysid, "CFG_ID", new, ver[0]) in got
 
 
 # ------------------------------------------------------------------ a change for everyone
