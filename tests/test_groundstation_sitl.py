@@ -122,8 +122,9 @@ async def test_console_flies_real_companions(tmp_path):
             panel.query_one("#fp-topo", Select).value = "chain"
             await pilot.pause(0.2)
             await pilot.click("#fp-apply")
-            await wait_until(pilot, lambda: app.model.params and all(
-                r.status == "accepted" for r in app.model.params.values()), timeout_s=20, what="3 x 3 echoes")
+            await wait_until(pilot, lambda: app.controls.fleet_set is None and not app.controls.fleet_queue
+                             and app.model.params and all(r.status == "accepted" for r in app.model.params.values()),
+                             timeout_s=30, what="3 x 3 echoes (the fleet-wide sets one after the other)")
             app.refresh_views()
             await pilot.pause()
             echo = str(panel.query_one("#fp-echo", Static).render())
