@@ -93,6 +93,13 @@ class RadioFleet:
         self.transmit(self.n, msg)
         return True
 
+    def command(self, sysid: int, msg) -> list:
+        """A ground-station message handed to vehicle ``sysid`` now (as if heard on the radio);
+        its replies, which go out as the vehicle's output does."""
+        out = self.comps[sysid - 1].receive(Port.RADIO, self.tx[self.n].relay(msg))
+        self._send_out(sysid - 1, out)
+        return out
+
     def _propagate(self) -> None:
         for s, frame in self.air:
             if self._out_of_range(s):

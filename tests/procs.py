@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -36,6 +37,19 @@ def kill_run(out: Path) -> None:
         for rec in json.loads(ep.read_text()):
             if rec["pid"] and alive(rec["pid"]):
                 os.kill(rec["pid"], signal.SIGKILL)
+
+
+def stop_run(proc, out: Path) -> None:
+    """Stop a ``sim-bridge up`` process: SIGTERM, SIGKILL after 30 s, then every process of
+    ``out/endpoints.json`` still alive (companions it could not reap)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    kill_run(out)
 
 
 def open_fds() -> set[str]:

@@ -14,77 +14,19 @@ import math
 import numpy as np
 import pytest
 
-from companion import messages
 from companion.config import Setup
-from companion.model import FlightState, Port
-from companion.vehicle import Companion
-from mavio.codec import FrameCodec
+from companion.model import FlightState
 from mavio.link import mavlink2 as mav
-from sim_bridge import batch, dynamics
+from sim_bridge import batch
 
-TICK_MS = 10
-SUBSTEPS = 10
+from fleet_harness import RadioFleet
 
 
-class Fleet:
-    """N companions over an ideal broadcast radio; ``mute(sysid, t0, t1)`` silences one."""
-
-    def __init__(self, setup: Setup):
-        self.mission = m = setup.mission
-        self.n = m.n
-        self.comps = [Companion(i + 1, setup) for i in range(self.n)]
-        self.fc = [FrameCodec(i + 1, mav.MAV_COMP_ID_AUTOPILOT1) for i in range(self.n)]
-        self.tx = [FrameCodec(i + 1, mav.MAV_COMP_ID_ONBOARD_COMPUTER) for i in range(self.n)]
-        self.rx = [FrameCodec(0, 0) for _ in range(self.n)]
-        self.gcs = FrameCodec(255, 190)
-        self.inbox = [[] for _ in range(self.n)]
-        self.states = m.initial_states.copy()
-        self.u = np.zeros((self.n, 4))
-        self.k = 0
-        self.muted: list[tuple[int, float, float]] = []
-        self._scratch = [np.zeros(12) for _ in range(5)] + [np.zeros(4)]
-        self._vp = np.zeros(dynamics.N_VEHICLE)
-        self._wind = np.zeros(3)
-
-    @property
-    def t(self) -> float:
-        return self.k * TICK_MS / 1000.0
-
-    def _silent(self, i: int) -> bool:
-        return any(s == i + 1 and t0 <= self.t < t1 for s, t0, t1 in self.muted)
-
-    def command(self, sysid: int, msg) -> list:
-        """A ground-station message to vehicle ``sysid`` over the radio; returns the replies."""
-        return self.comps[sysid - 1].receive(Port.RADIO, self.gcs.relay(msg))
-
-    def run(self, duration_s: float) -> None:
-        for _ in range(int(round(duration_s * 1000 / TICK_MS))):
-            self.tick()
-
-    def tick(self) -> None:
-        t_ms = self.k * TICK_MS
-        for i, c in enumerate(self.comps):
-            for msg in self.inbox[i]:
-                c.receive(Port.RADIO, msg)
-        self.inbox = [[] for _ in range(self.n)]
-        for i, c in enumerate(self.comps):
-            s = self.states[i]
-            out = c.receive(Port.AUTOPILOT, self.fc[i].relay(messages.attitude(t_ms, s)))
-            out += c.receive(Port.AUTOPILOT, self.fc[i].relay(messages.local_position(t_ms, s)))
-            for o in out:
-                if o.port == Port.RADIO and not self._silent(i):
-                    frame = self.tx[i].encode(o.msg)
-                    for j in range(self.n):
-                        if j != i:
-                            self.inbox[j] += self.rx[j].decode(frame)
-                elif o.port == Port.AUTOPILOT and o.msg.get_type() == "HIL_ACTUATOR_CONTROLS":
-                    assert o.msg.time_usec == t_ms * 1000
-                    self.u[i] = o.msg.controls[:4]
-        for i in range(self.n):
-            for _ in range(SUBSTEPS):
-                dynamics.rk4_step(dynamics.MODEL_PAPER, self.states[i], self.u[i], self._vp, self._wind,
-                                  TICK_MS / 1000.0 / SUBSTEPS, *self._scratch)
-        self.k += 1
+def Fleet(setup: Setup) -> RadioFleet:
+    """N companions over an ideal broadcast radio (no ground-station HEARTBEAT)."""
+    f = RadioFleet(setup)
+    f.gcs_heartbeat = False
+    return f
 
 
 def _distances(states):
@@ -110,7 +52,7 @@ def test_paper_cyclic_converges_like_the_batch_simulation():
 
 def test_formation_recovers_after_a_radio_blackout():
     fleet = Fleet(Setup.load("paper-cyclic"))
-    fleet.muted.append((3, 10.0, 13.0))  # vehicle 3 silent for 3 s: vehicle 2 and the leader lose it
+    fleet.cut.append((3, 10.0, 13.0))  # vehicle 3 out of range for 3 s: vehicle 2 and the leader lose it
     fleet.run(60.0)
     s = fleet.states
     assert np.linalg.norm(s[:, :2].mean(axis=0) - [3.0, 0.0]) < 0.05

@@ -31,7 +31,7 @@ from mavio.fuzz import KINDS, Fuzzer
 from mavio.link import mavlink2 as mav
 from mavio.signing import Signer, keygen, load_key
 from sim_bridge.udp import pick_port_block
-from procs import alive, positions_at  # noqa: E402
+from procs import positions_at, stop_run  # noqa: E402
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -87,18 +87,7 @@ class Up:
         return self.proc.returncode
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        ep = self.out / "endpoints.json"
-        if ep.exists():
-            for rec in json.loads(ep.read_text()):
-                if rec["pid"] and alive(rec["pid"]):
-                    os.kill(rec["pid"], signal.SIGKILL)
+        stop_run(self.proc, self.out)
         self.gcs.close()
 
 
