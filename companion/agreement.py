@@ -432,7 +432,7 @@ class FleetAgreement:
         if m.result == mav.MAV_RESULT_ACCEPTED:
             c.acked.add(src)
         elif src in c.required:
-            return self._abort(host, f"refused by vehicle {src}")
+            return self._abort(host, c, f"refused by vehicle {src}")
         return []
 
     def on_param_value(self, src: int, m) -> None:
@@ -452,8 +452,9 @@ class FleetAgreement:
         out: list[Outgoing] = []
         if not self._started:  # the first step: say which configuration this vehicle flies
             self._started = self.announce = True
-        if self.coord is not None:
-            out += self._coordinate(host, t, t_ms)
+        c = self.coord
+        if c is not None:
+            out += self._coordinate(host, c, t, t_ms)
         pd = self.pending
         if pd is not None:
             if pd.commit_ms is not None and t_ms >= pd.commit_ms:
@@ -468,12 +469,13 @@ class FleetAgreement:
         if busy or self._vote_due or t >= self._next_vote:  # a quiet fleet is counted 10 times a second
             self._vote_due, self._next_vote = False, t + VOTE_PERIOD_S
             out += self._vote(host, t)
-        if self.fetch is not None:
-            out += self._fetch(host, t)
+        f = self.fetch
+        if f is not None:
+            out += self._fetch(host, f, t)
         return out
 
-    def _coordinate(self, host: Host, t: float, t_ms: int) -> list[Outgoing]:
-        c = self.coord
+    def _coordinate(self, host: Host, c: Coordination, t: float, t_ms: int) -> list[Outgoing]:
+        """The change this vehicle coordinates (``self.coord``) moves on."""
         out: list[Outgoing] = []
         if c.state == "proposing":
             if c.required <= c.acked:
@@ -484,17 +486,18 @@ class FleetAgreement:
                                                           f"t={c.commit_ms / 1000:.2f} s")
             elif t - c.t_start >= ACK_TIMEOUT_S:
                 missing = ", ".join(str(s) for s in sorted(c.required - c.acked))
-                return self._abort(host, f"vehicle(s) {missing} {fleetconfig.NO_ANSWER} within {ACK_TIMEOUT_S:g} s")
+                return self._abort(host, c, f"vehicle(s) {missing} {fleetconfig.NO_ANSWER} within {ACK_TIMEOUT_S:g} s")
             elif t - c.t_sent >= PROPOSE_RETRY_S:
                 c.t_sent, c.sends = t, c.sends + 1
                 out += self._send(CMD_PROPOSE, c.change, t, sends=c.sends - 1)
-        if c.state == "committing":
-            tail_ms = c.commit_ms + int(round(COMMIT_TAIL_S * 1000))
+        commit_ms = c.commit_ms  # set with the committing state
+        if c.state == "committing" and commit_ms is not None:
+            tail_ms = commit_ms + int(round(COMMIT_TAIL_S * 1000))
             everyone = c.required <= c.commit_acked
             if t - c.t_sent >= COMMIT_RETRY_S and t_ms <= tail_ms and not everyone:
                 c.t_sent, c.sends = t, c.sends + 1
-                out += self._send(CMD_COMMIT, c.change, t, c.commit_ms, c.sends - 1)
-            if not c.applied and t_ms >= c.commit_ms:
+                out += self._send(CMD_COMMIT, c.change, t, commit_ms, c.sends - 1)
+            if not c.applied and t_ms >= commit_ms:
                 c.applied = True
                 self.commits += 1
                 out += self._apply(host, c.change, t, "coordinated here")
@@ -508,8 +511,8 @@ class FleetAgreement:
                 out += self._send(CMD_ABORT, c.change, t, sends=c.sends - 1)
         return out
 
-    def _abort(self, host: Host, reason: str) -> list[Outgoing]:
-        c = self.coord
+    def _abort(self, host: Host, c: Coordination, reason: str) -> list[Outgoing]:
+        """The change this vehicle coordinates (``self.coord``) is not made."""
         c.state = "aborting"
         self.aborts += 1
         name = params.PARAMS[c.change.index].name
@@ -616,7 +619,7 @@ class FleetAgreement:
             self.excluded = set(range(1, n + 1)) - {self.sysid}
             if self.majority is not None:
                 self.verdict = "odd"
-                out += self._adopt(host, voters, t, before)
+                out += self._adopt(host, self.majority, voters, t, before)
             else:
                 self.verdict = "split"
                 if before != "split":
@@ -629,17 +632,17 @@ class FleetAgreement:
                 host.neighbours.set_agreed(s, s not in self.excluded)
         return out
 
-    def _holders(self, digest: int, known: dict) -> list[int]:
-        return sorted([s for s, p in known.items() if p.digest == digest] + ([self.sysid] if digest == self.digest else []))
+    def _holders(self, digest: int, known: dict[int, Peer]) -> list[int]:
+        mine = [self.sysid] if digest == self.digest else []
+        return sorted([s for s, p in known.items() if p.digest == digest] + mine)
 
-    def _id_of(self, digest: int, known: dict) -> str:
+    def _id_of(self, digest: int, known: dict[int, Peer]) -> str:
         if digest == self.digest:
             return self.id_text
         return fleetconfig.id_text(max(p.version for p in known.values() if p.digest == digest), digest)
 
-    def _adopt(self, host: Host, known: dict, t: float, before: str) -> list[Outgoing]:
-        """This vehicle is the odd one: take the majority's configuration."""
-        m = self.majority
+    def _adopt(self, host: Host, m: int, known: dict[int, Peer], t: float, before: str) -> list[Outgoing]:
+        """This vehicle is the odd one: take the majority's configuration (hash ``m``)."""
         holders = [s for s in self._holders(m, known) if s != self.sysid]
         version = max(known[s].version for s in holders)
         out: list[Outgoing] = []
@@ -667,8 +670,8 @@ class FleetAgreement:
             f.version = max(f.version, version)
         return out
 
-    def _fetch(self, host: Host, t: float) -> list[Outgoing]:
-        f = self.fetch
+    def _fetch(self, host: Host, f: Fetch, t: float) -> list[Outgoing]:
+        """The adoption under way (``self.fetch``): read the missing parameters, or install them."""
         missing = [k for k in params.FLEET if k not in f.values]
         if not missing:
             self.fetch = None

@@ -68,7 +68,7 @@ class NeighbourTable:
         old_flying, old_agreed = getattr(self, "_flying", None), getattr(self, "_agreed", None)
         self._flying = np.ones(self.n, dtype=bool)  # the last HEARTBEAT said FLYING (or none yet)
         self._agreed = np.ones(self.n, dtype=bool)  # not kept out by the fleet agreement
-        if old_flying is not None:
+        if old_flying is not None and old_agreed is not None:  # set together, by an earlier resize
             k = min(self.n, old_flying.shape[0])
             self._flying[:k], self._agreed[:k] = old_flying[:k], old_agreed[:k]
         if old is not None:

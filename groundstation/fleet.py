@@ -195,7 +195,7 @@ class FleetModel:
         self.changes: dict[int, tuple[int, float]] = {}  # hash -> (param_index, value) of a change overheard
         self._cfg_seen: set = set()
         self.config_majority: int | None = None  # the hash most live vehicles fly
-        self._majority_since: float | None = None
+        self._majority_since = 0.0  # fleet time config_majority became what it is
         self.config_split = False
         self.revision = 0  # bumped by every ingested message: widgets redraw only on change
         self.events_total = 0  # events ever appended (the log shows those it has not yet)
@@ -442,37 +442,42 @@ class FleetModel:
     def update_config(self, t_s: float) -> None:
         """The majority hash among the vehicles heard within CONFIG_STALE_S, the odd ones, and
         an event when the fleet splits or agrees again."""
-        live = [v for v in self.vehicles.values()
-                if v.config is not None and t_s - (v.config_heard_s or -math.inf) <= CONFIG_STALE_S]
+        live: dict[int, tuple[tuple[int, int], float]] = {}  # sysid -> (config id, fleet time of it)
+        for v in self.vehicles.values():
+            if v.config is not None and v.config_t is not None \
+                    and t_s - (v.config_heard_s or -math.inf) <= CONFIG_STALE_S:
+                live[v.sysid] = (v.config, v.config_t)
         counts: dict[int, int] = {}
-        for v in live:
-            counts[v.config[1]] = counts.get(v.config[1], 0) + 1
+        for cfg, _ in live.values():
+            counts[cfg[1]] = counts.get(cfg[1], 0) + 1
         major = [h for h, k in counts.items() if 2 * k > len(live)]
         m = major[0] if major else None
-        now = max((v.config_t for v in live), default=0.0)  # the fleet's clock, as its ids are stamped
+        now = max((ct for _, ct in live.values()), default=0.0)  # the fleet's clock, as its ids are stamped
         if m != self.config_majority:
             self.config_majority, self._majority_since = m, now
 
-        def on_its_way(v) -> bool:
+        def on_its_way(v: Vehicle, digest: int) -> bool:
             """Differing for now because a change overheard is being applied (by it, or by the majority)."""
             if m in self.changes and now - self._majority_since < CONFIG_GRACE_S:
                 return True
-            return v.config[1] in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
+            return digest in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
 
         for v in self.vehicles.values():
-            v.odd = v in live and v.config[1] != m and not on_its_way(v)
+            heard = live.get(v.sysid)
+            v.odd = heard is not None and heard[0][1] != m and not on_its_way(v, heard[0][1])
         split = any(v.odd for v in self.vehicles.values())
         if split != self.config_split:
             self.config_split = split
             if split:
-                groups = {}
-                for v in sorted(live, key=lambda v: v.sysid):
-                    groups.setdefault(v.config_text, []).append(str(v.sysid))
+                groups: dict[str, list[str]] = {}
+                for sysid in sorted(live):
+                    groups.setdefault(self.vehicles[sysid].config_text, []).append(str(sysid))
                 text = "; ".join(f"{', '.join(ids)} {cfg}" for cfg, ids in groups.items())
                 self.log(t_s, f"fleet configuration split: {text}", kind="config", severity=mav.MAV_SEVERITY_WARNING)
             else:
-                self.log(t_s, f"fleet configuration agreed: {fleetconfig.id_text(live[0].config[0], m) if live else '-'}",
-                         kind="config", severity=mav.MAV_SEVERITY_NOTICE)
+                agreed = "-" if m is None or not live else fleetconfig.id_text(next(iter(live.values()))[0][0], m)
+                self.log(t_s, f"fleet configuration agreed: {agreed}", kind="config",
+                         severity=mav.MAV_SEVERITY_NOTICE)
 
 
     def _on_command_long(self, v, m, t_s):

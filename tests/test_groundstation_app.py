@@ -93,7 +93,8 @@ async def test_valid_formation_change_is_one_fleet_wide_param_set_at_a_time_and_
         assert "OK: consistent line-y of 3" in str(panel.query_one("#fp-verdict", Static).render())
         await pilot.click("#fp-apply")
         order = [name for name, _ in app.controls.fleet_queue]
-        want = {"FORM_SHAPE": 2.0, "FORM_SPACING": 1.2, "TOPO_KIND": 0.0}  # line-y is SHAPES[2], chain TOPOLOGY_KINDS[0]
+        # line-y is SHAPES[2], chain TOPOLOGY_KINDS[0]
+        want = {"FORM_SHAPE": 2.0, "FORM_SPACING": 1.2, "TOPO_KIND": 0.0}
         first = app.controls.fleet_set.name
         assert sorted([first] + order) == sorted(want)
         for k, name in enumerate([first] + order):
