@@ -18,8 +18,12 @@ Fleet configuration; docs/protocol.md, Fleet configuration):
   ACCEPTED (DENIED with a STATUSTEXT if not; TEMPORARILY_REJECTED while bound to another
   change). All acknowledged within ``ACK_TIMEOUT_S``: COMMIT (``MAV_CMD_USER_2``, with the
   change and the commit time ``COMMIT_LEAD_S`` ahead, repeated every ``COMMIT_RETRY_S``
-  until ``COMMIT_TAIL_S`` after it) and every vehicle applies it at the first step at or
-  after that time; the coordinator answers the PARAM_SET with the new value. A refusal or
+  until every other vehicle of the fleet answered it, required or not, at most until
+  ``COMMIT_TAIL_S`` after it) and every vehicle applies it at the first step at or after
+  that time; the coordinator answers the PARAM_SET with the new value. A vehicle that heard
+  none of the COMMITs in time applies the same change late: at the first COMMIT it hears,
+  at the first id it hears of a vehicle flying it (it acknowledged it), or by the vote
+  (docs/companion.md, Fleet configuration: when a change is late). A refusal or
   a silence: ABORT (``MAV_CMD_USER_3``, ``ABORT_COPIES`` times) and the PARAM_SET is
   answered with the unchanged value and a STATUSTEXT ``NAME refused: ...``. A change
   needs a strict majority of ``vehicles.count`` (coordinator included) to acknowledge it.
@@ -132,9 +136,10 @@ class Coordination:
     change: Change
     requester: tuple[Port, int, int] | None  # port, sysid, compid of the PARAM_SET
     t_start: float
-    required: set[int]
+    required: set[int]  # the live vehicles that must acknowledge the PROPOSE
+    others: set[int]  # every other vehicle of the fleet: told of the COMMIT until each has answered it
     acked: set[int] = field(default_factory=set)
-    commit_acked: set[int] = field(default_factory=set)
+    commit_acked: set[int] = field(default_factory=set)  # answered the COMMIT (applies it, or cannot here)
     state: str = "proposing"  # committing, aborting
     t_sent: float = -math.inf
     sends: int = 0
@@ -144,11 +149,13 @@ class Coordination:
 
 @dataclass
 class Pending:
-    """A change this vehicle acknowledged (or heard committed): applied at ``commit_ms``."""
+    """A change this vehicle acknowledged (or heard committed): applied at ``commit_ms``, or
+    at once when a neighbour is heard flying it while no COMMIT was (``flown_by``)."""
 
     change: Change
     t_heard: float
     commit_ms: int | None = None
+    flown_by: int | None = None  # a neighbour that reported the change's id: it was committed
 
 
 @dataclass
@@ -247,6 +254,9 @@ class FleetAgreement:
             self.peers[src] = Peer(ver[1], int(value), t, t)
         else:
             p.version, p.t_heard = ver[1], t
+        pd = self.pending
+        if pd is not None and pd.commit_ms is None and pd.change.key == (ver[1], int(value)):
+            pd.flown_by = src  # a vehicle flies a change only once it is committed: every COMMIT was lost here
 
     # ------------------------------------------------------------ PARAM_SET (ground station)
     def on_param_set(self, host: Host, port: Port, m, index: int) -> list[Outgoing]:
@@ -295,7 +305,8 @@ class FleetAgreement:
             return self._refuse(host, port, index,
                                 f"{p.name} refused: a fleet-wide change needs a majority of the {n} vehicles "
                                 f"and vehicle {self.sysid} hears {len(required)} other(s)")
-        self.coord = Coordination(change, (port, m.get_srcSystem(), m.get_srcComponent()), t, required,
+        others = {s for s in range(1, n + 1) if s != self.sysid}
+        self.coord = Coordination(change, (port, m.get_srcSystem(), m.get_srcComponent()), t, required, others,
                                   t_sent=t, sends=1)
         self.recent[change.key] = (change, t)
         return host.status(mav.MAV_SEVERITY_INFO, f"{change.text()}: proposing {self._text(change)}") + \
@@ -388,8 +399,9 @@ class FleetAgreement:
         return self._ack(change, mav.MAV_RESULT_ACCEPTED)
 
     def _on_commit(self, host: Host, change: Change, commit_ms: int, t: float) -> list[Outgoing]:
-        """A COMMIT: the change is applied at ``commit_ms`` here (answered COMMAND_ACK, so the
-        coordinator stops repeating it) if this vehicle acknowledged it or gets its hash."""
+        """A COMMIT: the change is applied at ``commit_ms`` here if this vehicle acknowledged it
+        or gets its hash. Answered either way (so the coordinator stops repeating it): ACCEPTED,
+        or DENIED when this vehicle flies another configuration (the vote decides then)."""
         done = self._ack(change, mav.MAV_RESULT_ACCEPTED, CMD_COMMIT)
         if change.digest == self.digest:
             self.version = max(self.version, change.version)
@@ -403,7 +415,7 @@ class FleetAgreement:
         c = self.coord
         if c is not None and c.change.key == change.key and c.state == "proposing":
             c.state, c.commit_ms, c.t_sent = "committing", commit_ms, t  # another coordinator decided it
-            return []
+            return done
         try:  # not acknowledged here (not live at the proposal): applied if it gives the same hash here
             ok = _digest(params.apply(host.setup, change.index, change.value)) == change.digest
         except (params.ParamRefused, FormationError):
@@ -411,7 +423,7 @@ class FleetAgreement:
         if ok:
             self.pending = Pending(change, t, commit_ms)  # a committed change wins over one only proposed
             return done
-        return []
+        return self._ack(change, mav.MAV_RESULT_DENIED, CMD_COMMIT)
 
     def _on_abort(self, host: Host, change: Change) -> list[Outgoing]:
         pd = self.pending
@@ -424,7 +436,7 @@ class FleetAgreement:
         c = self.coord
         if c is None or m.target_system != self.sysid or m.result_param2 != c.change.digest:
             return []
-        if m.command == CMD_COMMIT and m.result == mav.MAV_RESULT_ACCEPTED:
+        if m.command == CMD_COMMIT:  # heard: ACCEPTED (applies it) or DENIED (another configuration there)
             c.commit_acked.add(src)
             return []
         if m.command != CMD_PROPOSE or c.state != "proposing":
@@ -460,6 +472,10 @@ class FleetAgreement:
             if pd.commit_ms is not None and t_ms >= pd.commit_ms:
                 self.pending = None
                 out += self._apply(host, pd.change, t, f"from vehicle {pd.change.origin}")
+            elif pd.commit_ms is None and pd.flown_by is not None:  # committed, its COMMITs missed: late
+                self.pending = None
+                out += self._apply(host, pd.change, t, f"from vehicle {pd.change.origin}, committed without "
+                                                       f"vehicle {self.sysid} (vehicle {pd.flown_by} flies it)")
             elif pd.commit_ms is None and t - pd.t_heard > LOCK_S:
                 self.pending = None
         if self.recent:
@@ -493,7 +509,7 @@ class FleetAgreement:
         commit_ms = c.commit_ms  # set with the committing state
         if c.state == "committing" and commit_ms is not None:
             tail_ms = commit_ms + int(round(COMMIT_TAIL_S * 1000))
-            everyone = c.required <= c.commit_acked
+            everyone = c.others <= c.commit_acked  # not only the required: any vehicle may hear and apply it
             if t - c.t_sent >= COMMIT_RETRY_S and t_ms <= tail_ms and not everyone:
                 c.t_sent, c.sends = t, c.sends + 1
                 out += self._send(CMD_COMMIT, c.change, t, commit_ms, c.sends - 1)

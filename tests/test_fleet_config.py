@@ -20,6 +20,7 @@ import pytest
 from companion import agreement, params
 from companion.config import Setup
 from flightcore import fleetconfig
+from mavio.link import mavlink2 as mav
 
 from fleet_harness import BURSTY_30, RadioFleet, distances, param_set
 
@@ -203,6 +204,84 @@ def test_a_change_needs_a_majority_of_the_fleet():
     f.run(1.0)
     assert rec.said(1, "needs a majority of the 3 vehicles and vehicle 1 hears 0 other(s)")
     assert f.radii() == [1.0] * 3
+
+
+def _commits_to(f: RadioFleet, node: int, lose_first: int, also=None) -> list[float]:
+    """f.drop: the first ``lose_first`` COMMITs to radio node ``node`` are lost (and what
+    ``also`` drops); the times of every COMMIT to that node are returned, as they come."""
+    seen: list[float] = []
+
+    def drop(s, d, m) -> bool:
+        if d == node and m.get_type() == "COMMAND_LONG" and m.command == agreement.CMD_COMMIT:
+            seen.append(f.t)
+            return len(seen) <= lose_first
+        return also is not None and also(s, d, m)
+
+    f.drop = drop
+    return seen
+
+
+def test_a_vehicle_not_heard_at_the_proposal_that_acknowledged_is_told_of_the_commit():
+    """Vehicle 1 does not hear vehicle 2 when it proposes (2 is not required), 2 hears the
+    PROPOSE and acknowledges it (bound), and loses the first COMMIT. Vehicle 3 answers the
+    COMMIT at once; the COMMIT goes on until vehicle 2 answered too, so 2 flies the change
+    from the tick the others do (seed 63 of the 100 console changes, without the loss)."""
+    f = fleet()
+    rec = Recorder(f)
+    f.run(8.0)
+    deaf = lambda s, d, m: s == 1 and d == 0 and m.get_type() != "COMMAND_ACK"  # noqa: E731 (1 hears no state of 2)
+    f.drop = deaf
+    f.run(1.5)
+    assert not f.comps[0].neighbours.fresh(2, f.comps[0].clock_s)
+    commits = _commits_to(f, 1, lose_first=1, also=deaf)
+    f.record_from = f.t
+    f.gcs_send(param_set(1, "FORM_RADIUS", 2.0))
+    f.run(0.2)
+    c = f.comps[0].agreement.coord
+    assert c is not None and c.state == "committing" and c.required == {3} and 2 in c.acked
+    f.run(3.0)
+    assert len(commits) >= 2 and 2 in c.commit_acked
+    assert f.radii() == [2.0] * 3 and len(set(f.ids())) == 1 and f.mixed_ticks() == 0
+    assert all(rec.said(s, "FORM_RADIUS=2 from vehicle 1") for s in (2, 3))
+
+
+def test_a_participant_that_hears_no_commit_applies_the_change_when_it_hears_it_flown():
+    """Every COMMIT to vehicle 3 is lost, nothing else: it is bound to the change it
+    acknowledged, and applies it as soon as it hears the id of a vehicle flying it (one tick
+    after the commit time, when 1 and 2 announce their new id), not LOCK_S later."""
+    f = fleet()
+    rec = Recorder(f)
+    f.run(8.0)
+    commits = _commits_to(f, 2, lose_first=10 ** 6)
+    f.record_from = f.t
+    f.gcs_send(param_set(1, "FORM_RADIUS", 2.0))
+    f.run(4.0)
+    assert commits and f.radii() == [2.0] * 3 and len(set(f.ids())) == 1
+    said = rec.said(3, "committed without vehicle 3 (vehicle ")
+    assert said and said[0].endswith("flies it)"), rec.texts
+    assert f.mixed_ticks() == 1  # the tick of the commit: 3 hears the others' ids at the next one
+
+
+def test_a_vehicle_on_another_configuration_answers_the_commit_and_stops_it():
+    """Vehicle 3 cannot fly the fleet's configuration (another min_separation): it answers the
+    COMMIT of a change it cannot apply with DENIED, so the COMMIT is not repeated for it."""
+    f = fleet(setups={3: Setup.load("paper-cyclic", ["formation.min_separation=0.25"])})
+    rec = Recorder(f)
+    f.run(8.0)
+    acks = []
+
+    def heard_by_1(s, d, m) -> bool:  # the answers vehicle 1 gets; nothing is lost
+        if d == 0 and m.get_type() == "COMMAND_ACK":
+            acks.append((s, m.command, m.result))
+        return False
+
+    f.drop = heard_by_1
+    f.gcs_send(param_set(1, "FORM_RADIUS", 2.0))
+    f.run(3.0)
+    assert f.radii() == [2.0, 2.0, 1.0]
+    assert (2, agreement.CMD_COMMIT, mav.MAV_RESULT_DENIED) in acks
+    assert sum(1 for _, s, cmd in rec.commands if cmd == agreement.CMD_COMMIT) == 1
+    assert f.comps[0].agreement.coord is None
 
 
 # ------------------------------------------------------------------ out of range, restarts
