@@ -134,8 +134,9 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
     """Run the event-driven medium with ``n`` companions sending their message set
     (LOCAL_POSITION_NED + ATTITUDE at ``rate_hz``, HEARTBEAT, POSITION_TARGET_LOCAL_NED,
     three NAMED_VALUE_INT, GLOBAL_POSITION_INT and CFG_VER + CFG_ID at 1 Hz, signed) on a
-    ``tick_ms`` control clock, with the companion's slots, for ``duration_s``; return (offered load, channel-access probability)
-    as measured on the medium: frames on air / (frames on air + access failures)."""
+    ``tick_ms`` control clock, with the companion's slots, for ``duration_s``; return
+    (offered load, channel-access probability) as measured on the medium: frames on air /
+    (frames on air + access failures)."""
     from flightcore.companion_settings import slot_offset_ms
 
     from .radio import RadioMedium
