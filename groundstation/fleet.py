@@ -497,9 +497,11 @@ class FleetModel:
         change = self.changes.get(cfg[1])
         name = None if change is None else self.param_names.get(change[0])
         req = None if name is None else self.params.get((v.sysid, name))
-        if req is not None and req.fleet and req.status == "pending" and \
+        unanswered = req is not None and (req.status == "pending" or (req.status, req.reason) == ("refused", "no echo"))
+        if req is not None and req.fleet and unanswered and \
                 abs(change[1] - req.value) <= 1e-6 * max(1.0, abs(req.value)):
-            req.status, req.reason, req.retry = "accepted", "", False  # it flies the change (its echo was lost)
+            # it flies the change: its echo was lost, or came after the console stopped asking
+            req.status, req.reason, req.retry = "accepted", "", False
         self.update_config(t_s)
 
 

@@ -252,8 +252,8 @@ def test_a_vehicle_not_heard_at_the_proposal_that_acknowledged_is_told_of_the_co
 
 def test_a_participant_that_hears_no_commit_applies_the_change_when_it_hears_it_flown():
     """Every COMMIT to vehicle 3 is lost, nothing else: it is bound to the change it
-    acknowledged, and applies it as soon as it hears the id of a vehicle flying it (one tick
-    after the commit time, when 1 and 2 announce their new id), not LOCK_S later."""
+    acknowledged, and applies it as soon as it hears the id of a vehicle flying it (within two
+    broadcast periods of the commit time, when 1 and 2 announce their new id), not LOCK_S later."""
     f = fleet()
     rec = Recorder(f)
     f.run(8.0)
@@ -264,7 +264,9 @@ def test_a_participant_that_hears_no_commit_applies_the_change_when_it_hears_it_
     assert commits and f.radii() == [2.0] * 3 and len(set(f.ids())) == 1
     said = rec.said(3, "committed without vehicle 3 (vehicle ")
     assert said and said[0].endswith("flies it)"), rec.texts
-    assert f.mixed_ticks() == 1  # the tick of the commit: 3 hears the others' ids at the next one
+    # from the commit until 3 hears an id of the others: they announce it with their next state
+    # bursts (CFG_VER, then CFG_ID one broadcast period later), not LOCK_S later
+    assert 1 <= f.mixed_ticks() <= 20
 
 
 def test_a_vehicle_on_another_configuration_answers_the_commit_and_stops_it():
@@ -415,8 +417,14 @@ def _console_change(seed: int):
     start = f.t
     f.run(40.0, until=lambda fl: con.fleet_set is None and not con.fleet_queue)
     done_s = f.t - start
+
+    def radius_echoes():
+        return sorted(r.status for k, r in con.model.params.items() if k[1] == "FORM_RADIUS")
+
     f.run(2.0)
-    echoes = sorted(r.status for k, r in con.model.params.items() if k[1] == "FORM_RADIUS")
+    # a vehicle the console stopped asking ("no echo") is shown accepted once its id is heard
+    f.run(5.0, until=lambda fl: radius_echoes() == ["accepted"] * 3)
+    echoes = radius_echoes()
     return f, done_s, echoes
 
 
