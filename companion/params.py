@@ -165,7 +165,10 @@ PARAMS: tuple[Param, ...] = (
     Param("INT_OBS_RATE", "law.observer_rate", "rate of the disturbance observer of the integral term (0: none)",
           "rad/s", 0.0, 1000.0, lambda s: s.scenario.law.observer_rate),
     Param("INT_OBS_DRAG", "law.observer_drag", "the observer's model of the vehicle's own drag (acceleration -k v)",
-          "1/s", 0.0, 100.0, lambda s: float(s.mission.law.observer_drag or 0.0))  # resolved by the Mission,
+          "1/s", 0.0, 100.0, lambda s: float(s.mission.law.observer_drag or 0.0)),  # resolved by the Mission
+    Param("SAFE_MIN_SEP", "safety.min_separation",
+          "collision avoidance: separation (3-D) it keeps between vehicles (0: off)", "m", 0.0, 100.0,
+          lambda s: s.scenario.safety.min_separation),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

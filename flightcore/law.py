@@ -147,19 +147,27 @@ def leader_input(lead_n, cm_err_m, p):
 
 
 @jit
-def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz):
+def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay):
     """The law proper: eqs (38), (39), (41), (42), (59), (60) with the integral terms
     ``ix``, ``iy`` (inside the position saturation sigma_1 of (26) / (25)) and ``iz``
-    (inside the altitude saturation of (7)), normalised; 0, 0, 0 is the paper's law."""
+    (inside the altitude saturation of (7)), normalised, and the collision-avoidance term:
+    weight ``aw`` in [0, 1] and push ``ax``, ``ay`` (as a position error: a positive ``ax``
+    moves the vehicle to -x), which replace the position term q by ``(1 - aw) q + a``
+    inside sigma_1; 0, 0, 0, 0, 0, 0 is the paper's law."""
     inv_g = 1.0 / p[G]
+    qx = err[0] * inv_g - u1x
+    qy = err[1] * inv_g - u1y
+    if aw > 0.0 or ax != 0.0 or ay != 0.0:  # (else untouched: bit for bit without avoidance)
+        qx = (1.0 - aw) * qx + ax
+        qy = (1.0 - aw) * qy + ay
     # longitudinal, eqs (26)/(41)/(59): x enters with a minus sign since x'' = -pitch
     out[2] = separated_saturations(
-        state[Q], state[PITCH], -state[VX] * inv_g, -((err[0] * inv_g - u1x) + ix),
+        state[Q], state[PITCH], -state[VX] * inv_g, -(qx + ix),
         p[LON0], p[LON0 + 1], p[LON0 + 2], p[LON0 + 3],
     )
     # lateral, eqs (25)/(42)/(60)
     out[1] = separated_saturations(
-        state[P], state[ROLL], state[VY] * inv_g, err[1] * inv_g - u1y + iy,
+        state[P], state[ROLL], state[VY] * inv_g, qy + iy,
         p[LAT0], p[LAT0 + 1], p[LAT0 + 2], p[LAT0 + 3],
     )
     # altitude, eqs (7)/(38): absolute altitude slot plus consensus
@@ -195,7 +203,7 @@ def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, 
     """
     u1x = leader_input(lead_n, cm_err_x, p)
     u1y = leader_input(lead_n, cm_err_y, p)
-    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0)
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 # ---- the integral action's state, ``xi[k + ...]`` (flightcore.step keeps it in the mode array)
@@ -325,7 +333,7 @@ def integral_terms(p, xi, k, out3):
 
 
 @jit
-def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms):
+def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, freeze_xy=False):
     """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
     s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
 
@@ -335,20 +343,22 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms):
     ``xi' = k_I q`` (``k_I`` = ``p[INT_GAIN]``), clamped to [-L, L]. Anti-windup: no
     increment while the saturation it sits in (sigma_1 of (26) / (25), the altitude error
     saturation of (7)), or the thrust bound, is saturated in the direction the increment
-    would push. ``z_on`` False (landing): the altitude integrator is reset and held at 0."""
+    would push. ``z_on`` False (landing): the altitude integrator is reset and held at 0.
+    ``freeze_xy`` (the collision avoidance acts): no increment of the horizontal ones, which
+    would otherwise integrate the consensus error the avoidance holds open."""
     lvl = p[INT_LEVEL]
     inv_g = 1.0 / p[G]
     kdt = p[INT_GAIN] * dt if dt > 0.0 else 0.0
     # longitudinal: sigma_1's argument is -(b), b = q_x + term_x - (rate + 3 angle - 3 vel)
     qx = err[0] * inv_g - u1x
     bx = qx + terms[0] - (state[Q] + 3.0 * state[PITCH] - 3.0 * state[VX] * inv_g)
-    if kdt > 0.0 and not _windup(bx, p[LON0], qx):
+    if kdt > 0.0 and not freeze_xy and not _windup(bx, p[LON0], qx):
         xi[k + IS_XX] += kdt * qx
     xi[k + IS_XX] = clamp(xi[k + IS_XX], -lvl, lvl)
     # lateral: sigma_1's argument rate + 3 angle + 3 vel + q_y + term_y
     qy = err[1] * inv_g - u1y
     ay = state[P] + 3.0 * state[ROLL] + 3.0 * state[VY] * inv_g + qy + terms[1]
-    if kdt > 0.0 and not _windup(ay, p[LAT0], qy):
+    if kdt > 0.0 and not freeze_xy and not _windup(ay, p[LAT0], qy):
         xi[k + IS_XY] += kdt * qy
     xi[k + IS_XY] = clamp(xi[k + IS_XY], -lvl, lvl)
     # altitude: thrust = (1 - a1 vz - sat(a2 e_z + term_z)) / tilt, clamped to its bounds
@@ -381,7 +391,27 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
     integrators, and the law runs with the terms inside sigma_1 of (26)/(25) and inside
     the altitude saturation of (7), which bound them whatever they hold: every input keeps
     the paper's bound. ``terms`` (3,) receives them. With L = 0 the state is zeroed and
-    the result is :func:`vehicle_law`'s, bit for bit."""
+    the result is :func:`vehicle_law`'s, bit for bit. :func:`vehicle_law_avoid` with no
+    avoidance."""
+    vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out,
+                      xi, k, dt, z_on, terms, 0.0, 0.0, 0.0)
+
+
+@jit
+def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out,
+                      xi, k, dt, z_on, terms, aw, ax, ay):
+    """:func:`vehicle_law_integral` with the collision-avoidance term (weight ``aw`` in
+    [0, 1], push ``ax``, ``ay``: :func:`flightcore.step.avoidance`, as a position error).
+
+    Inside sigma_1 of (26) / (25) the position term q becomes ``(1 - aw) q + a``: at
+    ``aw`` = 1 (a neighbour at the minimum separation) the avoidance alone holds it, and
+    sigma_1 bounds it whatever it is, so every input keeps the paper's bound. The integral
+    terms stay (the observer's compensation of a wind is a force balance, not an
+    objective); while ``aw`` > 0 the horizontal position-error integrators are frozen
+    (:func:`integrate`), and the observer, which compares the measured acceleration with
+    the one the commanded thrust and measured attitude explain, sees the avoidance's
+    manoeuvre as commanded: nothing winds up against the push. ``aw = ax = ay = 0``:
+    :func:`vehicle_law_integral` bit for bit."""
     u1x = leader_input(lead_n, cm_err_x, p)
     u1y = leader_input(lead_n, cm_err_y, p)
     if not p[INT_LEVEL] > 0.0:
@@ -391,15 +421,15 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
         terms[0] = 0.0
         terms[1] = 0.0
         terms[2] = 0.0
-        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0)
+        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, aw, ax, ay)
         return
     if not INT_DT_MIN <= dt <= INT_DT_MAX:
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
     observe(state, p, xi, k, dt, z_on)
     integral_terms(p, xi, k, terms)
-    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms)
+    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, aw > 0.0)
     integral_terms(p, xi, k, terms)
-    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2])
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay)
     remember(state, out[0], p, xi, k)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from . import graphs, shapes
 from .companion_settings import CompanionConfig
 from .config import build, deep_merge, parse_value, set_dotted
-from .errors import ConfigError
+from .errors import ConfigError, SeparationError
 from .params import LawParams, SaturationLevels
 
 BUILTIN_DIR = "scenarios"
@@ -73,6 +73,39 @@ class FormationConfig:
             raise ConfigError(f"formation.altitude={self.altitude} must be positive (metres above ground)")
         if self.min_separation < 0:
             raise ConfigError(f"formation.min_separation={self.min_separation} must be >= 0")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """[safety]: collision avoidance inside the bounded law (docs/reproduction.md, Collision
+    avoidance). Every vehicle is pushed away from every vehicle it hears (fresh neighbour
+    table entries, dead-reckoned) closer than ``min_separation + margin`` (m, 3-D centre
+    to centre), by a term inside the position saturation sigma_1 of (25)/(26) that reaches
+    its full level ``level`` (normalised) and takes over the position term entirely at
+    ``min_separation``; ``turn`` adds that share of a push to the left of the line between
+    the two vehicles, so a head-on pair passes instead of stopping nose to nose.
+    ``min_separation = 0``: off, the law of today bit for bit."""
+
+    min_separation: float = 0.6
+    margin: float = 0.3
+    level: float = 1.0
+    turn: float = 0.5
+    horizon: float = 1.5
+
+    def __post_init__(self):
+        for name, lo_open, hi in (("min_separation", False, 100.0), ("margin", True, 100.0),
+                                  ("level", True, 100.0), ("turn", False, 10.0),
+                                  ("horizon", False, 100.0)):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi
+            if not ok:
+                raise ConfigError(f"safety.{name}={v!r} must be a finite number {'>' if lo_open else '>='} 0 "
+                                  f"and <= {hi:g}" + (" (0: no collision avoidance)" if name == "min_separation"
+                                                      else ""))
+
+    @property
+    def on(self) -> bool:
+        return self.min_separation > 0
 
 
 @dataclass(frozen=True)
@@ -296,6 +329,7 @@ class Scenario:
     vehicles: VehiclesConfig = field(default_factory=VehiclesConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     topology: TopologyConfig = field(default_factory=TopologyConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     law: LawParams = field(default_factory=LawParams)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -465,6 +499,8 @@ class Mission:
     ref_yaw: np.ndarray
     law: LawParams
     lead_scale: float  # N of eq (58), generalised (graphs.leader_scale)
+    avoid_range_m: float = 0.0  # distance the avoidance term starts at (m; 0: off): see avoid_range
+
 
     def csr(self):
         return self.graph.csr(self.law.consensus_gain, self.law.normalise_consensus)
@@ -532,6 +568,30 @@ def _schedule(ref: ReferenceConfig, altitude: float, duration: float):
     return tuple(np.asarray(a, dtype=float) for a in (times, xs, ys, zs, yaws))
 
 
+def avoid_range_m(slots: np.ndarray, safety: SafetyConfig) -> float:
+    """The distance (m, 3-D) below which the avoidance term acts: ``min_separation +
+    margin``, or less when two slots are closer than that, so that a formation at its
+    slots never feels the term (it starts a tenth of their clearance inside the closest
+    pair of slots). Slots closer than ``safety.min_separation`` cannot be flown with it and
+    are refused, naming the pair. 0 with the avoidance off. O(N log N) (a k-d tree beyond
+    :data:`flightcore.metrics.ALL_PAIRS_MAX_N` vehicles)."""
+    if not safety.on:
+        return 0.0
+    reach = safety.min_separation + safety.margin
+    if slots.shape[0] < 2:
+        return reach
+    from .metrics import min_separation
+
+    d, a, b = min_separation(np.asarray(slots, dtype=float)[None, :, :3])
+    d_slot = float(d[0])
+    if d_slot < safety.min_separation:
+        raise SeparationError(
+            f"formation slots of vehicles {int(a[0]) + 1} and {int(b[0]) + 1} are {d_slot:.3f} m apart (3-D), "
+            f"closer than safety.min_separation={safety.min_separation:g} m: the collision avoidance would "
+            "keep them apart (set safety.min_separation=0 to fly without it)")
+    return min(reach, safety.min_separation + 0.9 * (d_slot - safety.min_separation))
+
+
 def resolve(sc: Scenario) -> Mission:
     """Check formation and topology and build arrays. Raises FormationError subclasses."""
     n = sc.vehicles.count
@@ -541,6 +601,7 @@ def resolve(sc: Scenario) -> Mission:
         slots=[list(s) for s in f.slots] if f.slots is not None else None,
         offsets=list(f.offsets) if f.offsets is not None else None, angle_deg=f.angle_deg)
     shapes.check_separation(slots, f.min_separation)
+    avoid_range = avoid_range_m(slots, sc.safety)
     leader = sc.vehicles.leader - 1
     t = sc.topology
     graph = graphs.make_topology(t.kind, n, edges=[list(e) for e in t.edges] if t.edges else None,
@@ -566,4 +627,4 @@ def resolve(sc: Scenario) -> Mission:
     ref_t, ref_x, ref_y, ref_z, ref_yaw = _schedule(sc.reference, f.altitude, sc.duration)
     scale = graphs.leader_scale(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus)
     return Mission(sc, n, leader, graph, rep, slots, states, ref_t, ref_x, ref_y, ref_z, ref_yaw,
-                   law=law, lead_scale=scale)
+                   law=law, lead_scale=scale, avoid_range_m=avoid_range)

@@ -79,12 +79,14 @@ MD_ACTING, MD_HOLD, MD_HOLD_X, MD_HOLD_Y, MD_HOLD_YAW, MD_FIRST_T, MD_NLIVE, MD_
 MD_INT = 8  # the integral action's state, law.IS_LEN slots (flightcore.law, IS_*)
 MD_INT_X, MD_INT_Y, MD_INT_Z = MD_INT + law.IS_XX, MD_INT + law.IS_XY, MD_INT + law.IS_XZ
 MD_INT_T = MD_INT + law.IS_LEN
-MD_LEN = MD_INT_T + 1
+MD_AVOID = MD_INT_T + 1  # output: the avoidance weight of the last step (0: nobody within reach)
+MD_LEN = MD_AVOID + 1
 
 HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 
 FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
-FP_LEN = 9
+FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_HORIZON = range(9, 14)  # [safety]; SEP 0: off
+FP_LEN = 14
 
 FLAG_LANDING = 1  # the altitude consensus is off (it would hold a landing vehicle up)
 
@@ -104,6 +106,13 @@ def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray
     fp[FP_LEADER] = mission.leader
     fp[FP_SLOT_MX] = float(mission.slots[:, 0].mean())
     fp[FP_SLOT_MY] = float(mission.slots[:, 1].mean())
+    sf = mission.scenario.safety
+    if sf.on:
+        fp[FP_SAFE_SEP] = sf.min_separation
+        fp[FP_SAFE_RANGE] = mission.avoid_range_m
+        fp[FP_SAFE_LEVEL] = sf.level
+        fp[FP_SAFE_TURN] = sf.turn
+        fp[FP_SAFE_HORIZON] = sf.horizon
     return fp
 
 
@@ -283,6 +292,82 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
 
 
 @jit
+def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
+    """Step 7 of the module docstring: the collision-avoidance term of vehicle ``i`` at
+    ``own`` (x, y, z) into ``res`` (3,): the weight w in [0, 1] and the horizontal push
+    (x, y), normalised, its norm at most ``level`` (``fp[FP_SAFE_*]``).
+
+    Over every *fresh* entry of its table (dead-reckoned; a vehicle that does not fly the
+    formation, or flies another configuration, is an obstacle all the same), at 3-D
+    distance d below the reach R (``FP_SAFE_RANGE``): s = (R - d) / (R - d_min), d_min =
+    ``FP_SAFE_SEP``; the push is ``level`` times the sum of s (n + turn n_left), n the
+    horizontal unit vector away from the neighbour (by index when they are stacked), n_left
+    n turned a quarter left, and w = min(1, max s). O(table): the entries it reads are the
+    ones the CM estimate reads. ``res`` all 0 when nobody is within reach or it is off."""
+    res[0] = 0.0
+    res[1] = 0.0
+    res[2] = 0.0
+    d_min = fp[FP_SAFE_SEP]
+    if not d_min > 0.0:
+        return
+    reach = fp[FP_SAFE_RANGE]
+    span = reach - d_min
+    if span < 1e-6:
+        span = 1e-6
+    timeout = fp[FP_TIMEOUT]
+    n_fleet = int(fp[FP_N])
+    turn = fp[FP_SAFE_TURN]
+    horizon = fp[FP_SAFE_HORIZON]
+    w = 0.0
+    px = 0.0
+    py = 0.0
+    for e in range(lo, hi):
+        j = ids[e]
+        if j == i or j >= n_fleet or not entry_fresh(table, e, t, timeout):
+            continue
+        dead_reckon(table, e, t, pose)
+        dx = own[0] - pose[0]
+        dy = own[1] - pose[1]
+        dz = own[2] - pose[2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        # the distance predicted ``horizon`` s ahead at the speed they close at (never more)
+        closing = 0.0
+        if d > 1e-9:
+            closing = -((vel[0] - table[e, NB_VX]) * dx + (vel[1] - table[e, NB_VY]) * dy
+                        + (vel[2] - table[e, NB_VZ]) * dz) / d
+        d_eff = d - horizon * closing if closing > 0.0 else d
+        if not d_eff < reach:  # NaN too
+            continue
+        s = (reach - d_eff) / span
+        dh = math.sqrt(dx * dx + dy * dy)
+        if dh > 1e-9:
+            nx = dx / dh
+            ny = dy / dh
+        else:  # one above the other: the lower index goes -x, the higher +x
+            nx = 1.0 if i > j else -1.0
+            ny = 0.0
+        px += s * (nx - turn * ny)
+        py += s * (ny + turn * nx)
+        if s > w:
+            w = s
+    if w == 0.0:  # (pose, which res may be, held the neighbours)
+        res[0] = 0.0
+        res[1] = 0.0
+        res[2] = 0.0
+        return
+    lvl = fp[FP_SAFE_LEVEL]
+    px *= lvl
+    py *= lvl
+    norm = math.sqrt(px * px + py * py)
+    if norm > lvl:
+        px *= lvl / norm
+        py *= lvl / norm
+    res[0] = w if w < 1.0 else 1.0
+    res[1] = px
+    res[2] = py
+
+
+@jit
 def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     """The configured leader was heard fresh once and is not live now (never: not lost)."""
     if leader == i:
@@ -407,11 +492,15 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
         cmx = ref[0] - (sx / n_cm + fp[FP_SLOT_MX])
         cmy = ref[1] - (sy / n_cm + fp[FP_SLOT_MY])
         yaw_err = law.wrap_pi(state[law.YAW] - ref[3] - slots[i, 3])
+    # the collision avoidance (own holds the state's pose); pose (4,) is free after it
+    avoidance(i, t, own, state[law.VX:law.VZ + 1], ids, table, lo, hi, fp, pose, pose)
+    aw, ax, ay = pose[0], pose[1], pose[2]
+    mode[MD_AVOID] = aw
     dt_int = t - mode[MD_INT_T]  # NaN before the first step: the law only stores its state
     mode[MD_INT_T] = t
     # own (4,) is free now: it receives the integral terms
-    law.vehicle_law_integral(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,
-                             mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own)
+    law.vehicle_law_avoid(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,
+                          mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own, aw, -ax, -ay)
     return n_row
 
 

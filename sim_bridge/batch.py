@@ -188,7 +188,7 @@ def structure_key(mission: Mission) -> tuple:
             mission.ref_t.tobytes(), mission.ref_x.tobytes(), mission.ref_y.tobytes(),
             mission.ref_z.tobytes(), mission.ref_yaw.tobytes(), sc.duration, sc.sim.dt,
             sc.sim.control_rate_hz, sc.output.rate_hz, sc.dynamics, sc.companion, sc.faults,
-            link_model(mission))
+            sc.safety, mission.avoid_range_m, link_model(mission))
 
 
 @dataclass(frozen=True)
