@@ -87,10 +87,10 @@ class SafetyConfig:
     ``min_separation = 0``: off, the law of today bit for bit."""
 
     min_separation: float = 0.6
-    margin: float = 0.3
-    level: float = 1.0
-    turn: float = 0.5
-    horizon: float = 1.5
+    margin: float = 0.5
+    level: float = 0.75
+    turn: float = 1.0
+    horizon: float = 3.0
 
     def __post_init__(self):
         for name, lo_open, hi in (("min_separation", False, 100.0), ("margin", True, 100.0),

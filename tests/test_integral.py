@@ -346,7 +346,7 @@ def test_verdict_checks_the_altitude_integrator():
 @pytest.fixture(scope="module")
 def wind_runs():
     m = scenario.load("paper-cyclic", WIND).resolve()
-    m0 = scenario.load("paper-cyclic", WIND + ["law.integral_level=0"]).resolve()
+    m0 = scenario.load("paper-cyclic", WIND + ["law.integral_level=0", "safety.min_separation=0"]).resolve()
     return m, batch.simulate(m, seeds=[0, 1, 2, 3]), m0, batch.simulate(m0)
 
 
