@@ -45,9 +45,10 @@ class Replay:
             self.c.receive(Port.RADIO, self.peers[sysid].relay(messages.attitude(t_ms, s)))
 
 
-def _compare(overrides, sysid, ticks, expect=None):
+def _compare(overrides, sysid, ticks, expect=None, avoid=None):
     """Run both, return the per-period largest |companion - kernel| input difference and
-    the companion (for checks on its mode)."""
+    the companion (for checks on its mode). ``avoid`` (a list) receives the companion's
+    avoidance weight at every period."""
     setup = Setup.load("paper-cyclic", overrides)
     m = setup.mission
     rep = Replay(setup, sysid)
@@ -67,6 +68,8 @@ def _compare(overrides, sysid, ticks, expect=None):
         t_ms = int(round(tick * 10))
         # the companion's step at this period, from its table as of the last period
         rep.state(t_ms, states_before[0, i])
+        if avoid is not None:
+            avoid.append(float(rep.c.faults.mode[step.MD_AVOID]))
         r = orig(*a)
         kernel_u = a[1][0, i].copy()
         d = float(np.abs(rep.c.command - kernel_u).max())
@@ -142,6 +145,20 @@ def test_integral_action_in_wind_same_inputs():
     # drag 0.05 N/(m/s) on 0.5 kg in 3 m/s: 0.3 m/s^2 = 0.031 g along +x, and gusts on top
     assert 0.01 < state[law.IS_DX] < 0.06
     assert abs(state[law.IS_XX]) > 0  # the position-error integrator moved too
+    assert worst < ATOL, max(diffs, key=lambda x: x[1])
+
+
+@pytest.mark.parametrize("sysid", [2, 3])
+def test_collision_avoidance_same_inputs(sysid):
+    """paper-cyclic's take-off, where vehicles 2 and 3 cross (the avoidance, on by default,
+    pushes them apart from t ~ 3 s), over a lossy radio: the companion computes the push
+    from what it heard (dead-reckoned broadcasts), the kernel from the same neighbour
+    table, and their commands stay equal while it acts."""
+    weights: list[float] = []
+    worst, c, seen, diffs = _compare(["radio.loss=0.2"], sysid, 800, avoid=weights)
+    assert len(seen) == 2
+    active = [w for w in weights if w > 0.0]
+    assert len(active) > 50 and max(active) > 0.5  # it pushed, hard, for more than 0.5 s
     assert worst < ATOL, max(diffs, key=lambda x: x[1])
 
 
