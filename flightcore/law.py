@@ -46,6 +46,15 @@ Every input keeps its bound: the terms only move arguments of saturations whose 
 bound the output (|tau| <= M1 + M2 + M3 + M4, thrust in [thrust_min, thrust_max]). L must
 be below M1 of both subsystems and the altitude error level, so the position error keeps
 ``M1 - L`` of sigma_1 whatever the term holds. L = 0 is the paper's law, bit for bit.
+
+Collision avoidance
+-------------------
+:func:`vehicle_law_avoid` takes a weight ``aw`` in [0, 1] and a push (``ax``, ``ay``, as a
+position error) that :func:`flightcore.step.avoidance` computes from the neighbour table
+(``[safety]``): inside sigma_1 the position term q becomes ``(1 - aw) q + a``. sigma_1
+bounds it whatever it holds, so the bounds above hold with it; while ``aw`` > 0 the
+horizontal position-error integrators are frozen. ``aw = ax = ay = 0`` leaves the law
+untouched, bit for bit (docs/reproduction.md, Collision avoidance).
 """
 
 from __future__ import annotations

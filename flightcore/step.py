@@ -26,8 +26,12 @@ What one step does, at companion time ``t`` (s):
    vehicle of ``p_j - s_j`` (the formation centre vehicle j stands for) plus the mean
    slot, so a missing vehicle does not bias it; N of eq (58) scaled by the fraction
    included (``lead_scale`` for the configured leader, N for a stand-in).
-7. :func:`flightcore.law.vehicle_law_integral`: the law, with its bounded integral terms
-   (``law.integral_level`` > 0) advanced by the time since the previous step.
+7. **Collision avoidance** (``[safety]``, :func:`avoidance`): over every fresh entry of the
+   table (not only the consensus row), a push away from each vehicle closer than the reach
+   (3-D, the distance predicted over the closing speed), and a weight w in [0, 1].
+8. :func:`flightcore.law.vehicle_law_avoid`: the law, with its bounded integral terms
+   (``law.integral_level`` > 0) advanced by the time since the previous step, and the
+   avoidance term inside sigma_1 (the position term q becomes ``(1 - w) q + push``).
 
 Array layouts
 -------------
@@ -48,7 +52,8 @@ in the CM estimate (0 when this vehicle is not tracking the CM), and the integra
 (``flightcore.law``, Bounded integral action): ``law.IS_LEN`` slots from ``MD_INT`` (layout
 ``law.IS_*``: the position-error integrators ``MD_INT_X``, ``MD_INT_Y``, ``MD_INT_Z``, the
 disturbance estimates and what the observer keeps of the previous step) and ``MD_INT_T``,
-the time of the step that last advanced them (NaN: none yet).
+the time of the step that last advanced them (NaN: none yet); an output ``MD_AVOID``, the
+avoidance weight w of the last step (0: nobody within reach).
 
 When the integral action is reset (:func:`reset_integral`: zeroed, and the next step only
 stores the state): at start (:func:`new_mode`), on take-off and on a clock reset (the
@@ -424,7 +429,7 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
 @jit
 def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
                  ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose):
-    """Steps 2, 5-7 of the module docstring, with the mode of :func:`update_mode`.
+    """Steps 2, 5-8 of the module docstring, with the mode of :func:`update_mode`.
 
     state : (12,) measured state, paper frame; ref : (4,) CM reference x, y (m),
     formation altitude (m), leader heading reference (rad), as this vehicle knows them;
