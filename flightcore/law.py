@@ -52,8 +52,8 @@ Collision avoidance
 :func:`vehicle_law_avoid` takes a weight ``aw`` in [0, 1] and a push (``ax``, ``ay``, as a
 position error) that :func:`flightcore.step.avoidance` computes from the neighbour table
 (``[safety]``): inside sigma_1 the position term q becomes ``(1 - aw) q + a``. sigma_1
-bounds it whatever it holds, so the bounds above hold with it; while ``aw`` > 0 the
-horizontal position-error integrators are frozen. ``aw = ax = ay = 0`` leaves the law
+bounds it whatever it holds, so the bounds above hold with it; while it pushes, the
+horizontal position-error integrators do not integrate against it. ``aw = ax = ay = 0`` leaves the law
 untouched, bit for bit (docs/reproduction.md, Collision avoidance).
 """
 
@@ -325,24 +325,30 @@ def remember(state, thrust, p, xi, k):
 
 
 @jit
-def integral_terms(p, xi, k, out3):
+def integral_terms(p, xi, k, out3, keep_xy=1.0):
     """The bounded integral term of each loop into ``out3`` (x, y, z), normalised, each
     clamped to ``[-L, L]`` (``L`` = ``p[INT_LEVEL]``): the position-error integrator plus
     the observer's compensation, ``6 d^ + 4 d^'`` for x and y (what the linear zone of
     (25)/(26) needs to cancel an acceleration d: 1 + 2 + 3 on the angle terms, 1 + 1 + 1 + 1
     on the rate terms) and ``d^`` for the altitude (the thrust acts on the acceleration
-    directly)."""
+    directly). ``keep_xy`` (1 - the collision avoidance's weight) scales the horizontal
+    integrators' part, as the position term they integrate is scaled; the observer's part,
+    a force balance, stays whole."""
     lvl = p[INT_LEVEL]
     cx = 6.0 * xi[k + IS_DX] + 4.0 * xi[k + IS_RX]
     cy = 6.0 * xi[k + IS_DY] + 4.0 * xi[k + IS_RY]
     cz = xi[k + IS_DZ]
-    out3[0] = clamp(xi[k + IS_XX] + cx, -lvl, lvl)
-    out3[1] = clamp(xi[k + IS_XY] + cy, -lvl, lvl)
+    if keep_xy != 1.0:
+        out3[0] = clamp(keep_xy * xi[k + IS_XX] + cx, -lvl, lvl)
+        out3[1] = clamp(keep_xy * xi[k + IS_XY] + cy, -lvl, lvl)
+    else:
+        out3[0] = clamp(xi[k + IS_XX] + cx, -lvl, lvl)
+        out3[1] = clamp(xi[k + IS_XY] + cy, -lvl, lvl)
     out3[2] = clamp(xi[k + IS_XZ] + cz, -lvl, lvl)
 
 
 @jit
-def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, freeze_xy=False):
+def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0, ay=0.0):
     """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
     s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
 
@@ -353,23 +359,34 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, freeze
     increment while the saturation it sits in (sigma_1 of (26) / (25), the altitude error
     saturation of (7)), or the thrust bound, is saturated in the direction the increment
     would push. ``z_on`` False (landing): the altitude integrator is reset and held at 0.
-    ``freeze_xy`` (the collision avoidance acts): no increment of the horizontal ones, which
-    would otherwise integrate the consensus error the avoidance holds open."""
+    ``ax``, ``ay``: the collision avoidance's push (as a position error; 0, 0: none). While it
+    acts, the part of the horizontal increment against the push (that would move the vehicle
+    back towards the one it avoids: ``(dxi_x, dxi_y) . (ax, ay) < 0``) is dropped: the
+    integrators do not wind up integrating the consensus error the push holds open, and may
+    still unwind or move across it."""
     lvl = p[INT_LEVEL]
     inv_g = 1.0 / p[G]
     kdt = p[INT_GAIN] * dt if dt > 0.0 else 0.0
     # longitudinal: sigma_1's argument is -(b), b = q_x + term_x - (rate + 3 angle - 3 vel)
     qx = err[0] * inv_g - u1x
     bx = qx + terms[0] - (state[Q] + 3.0 * state[PITCH] - 3.0 * state[VX] * inv_g)
-    if kdt > 0.0 and not freeze_xy and not _windup(bx, p[LON0], qx):
-        xi[k + IS_XX] += kdt * qx
-    xi[k + IS_XX] = clamp(xi[k + IS_XX], -lvl, lvl)
+    inc_x = 0.0
+    if kdt > 0.0 and not _windup(bx, p[LON0], qx):
+        inc_x = kdt * qx
     # lateral: sigma_1's argument rate + 3 angle + 3 vel + q_y + term_y
     qy = err[1] * inv_g - u1y
-    ay = state[P] + 3.0 * state[ROLL] + 3.0 * state[VY] * inv_g + qy + terms[1]
-    if kdt > 0.0 and not freeze_xy and not _windup(ay, p[LAT0], qy):
-        xi[k + IS_XY] += kdt * qy
-    xi[k + IS_XY] = clamp(xi[k + IS_XY], -lvl, lvl)
+    arg_y = state[P] + 3.0 * state[ROLL] + 3.0 * state[VY] * inv_g + qy + terms[1]
+    inc_y = 0.0
+    if kdt > 0.0 and not _windup(arg_y, p[LAT0], qy):
+        inc_y = kdt * qy
+    against = inc_x * ax + inc_y * ay
+    push2 = ax * ax + ay * ay
+    if against < 0.0 and push2 > 0.0:  # the collision avoidance pushes: not against it
+        f = against / push2
+        inc_x -= f * ax
+        inc_y -= f * ay
+    xi[k + IS_XX] = clamp(xi[k + IS_XX] + inc_x, -lvl, lvl)
+    xi[k + IS_XY] = clamp(xi[k + IS_XY] + inc_y, -lvl, lvl)
     # altitude: thrust = (1 - a1 vz - sat(a2 e_z + term_z)) / tilt, clamped to its bounds
     if not z_on:
         xi[k + IS_XZ] = 0.0
@@ -416,8 +433,8 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
     ``aw`` = 1 (a neighbour at the minimum separation) the avoidance alone holds it, and
     sigma_1 bounds it whatever it is, so every input keeps the paper's bound. The integral
     terms stay (the observer's compensation of a wind is a force balance, not an
-    objective); while ``aw`` > 0 the horizontal position-error integrators are frozen
-    (:func:`integrate`), and the observer, which compares the measured acceleration with
+    objective); while the push acts the horizontal position-error integrators drop the part
+    of their increment against it (:func:`integrate`), and the observer, which compares the measured acceleration with
     the one the commanded thrust and measured attitude explain, sees the avoidance's
     manoeuvre as commanded: nothing winds up against the push. ``aw = ax = ay = 0``:
     :func:`vehicle_law_integral` bit for bit."""
@@ -436,8 +453,8 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
     observe(state, p, xi, k, dt, z_on)
     integral_terms(p, xi, k, terms)
-    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, aw > 0.0)
-    integral_terms(p, xi, k, terms)
+    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay)
+    integral_terms(p, xi, k, terms, 1.0 - aw)
     _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay)
     remember(state, out[0], p, xi, k)
 

@@ -79,23 +79,25 @@ class FormationConfig:
 class SafetyConfig:
     """[safety]: collision avoidance inside the bounded law (docs/reproduction.md, Collision
     avoidance). Every vehicle is pushed away from every vehicle it hears (fresh neighbour
-    table entries, dead-reckoned) closer than ``min_separation + margin`` (m, 3-D centre
-    to centre), by a term inside the position saturation sigma_1 of (25)/(26) that reaches
-    its full level ``level`` (normalised) and takes over the position term entirely at
-    ``min_separation``; ``turn`` adds that share of a push to the left of the line between
-    the two vehicles, so a head-on pair passes instead of stopping nose to nose.
-    ``min_separation = 0``: off, the law of today bit for bit."""
+    table entries, dead-reckoned) whose distance (m, 3-D centre to centre), less what they
+    close in ``lag`` s and while braking at ``decel`` g, is below the reach
+    ``min_separation + margin``; the push (a length, m, normalised by g like the consensus
+    error) reaches ``level`` and takes over the position term inside sigma_1 of (25)/(26)
+    entirely at ``min_separation``; ``turn`` adds that share of it to the left of the line
+    between the two, so a head-on pair passes instead of stopping nose to nose.
+    ``min_separation = 0``: off, the law without it bit for bit."""
 
     min_separation: float = 0.6
     margin: float = 0.5
     level: float = 0.75
     turn: float = 1.0
-    horizon: float = 3.0
+    lag: float = 2.0
+    decel: float = 0.3
 
     def __post_init__(self):
         for name, lo_open, hi in (("min_separation", False, 100.0), ("margin", True, 100.0),
                                   ("level", True, 100.0), ("turn", False, 10.0),
-                                  ("horizon", False, 100.0)):
+                                  ("lag", False, 100.0), ("decel", True, 10.0)):
             v = getattr(self, name)
             ok = isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi
             if not ok:

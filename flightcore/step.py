@@ -90,8 +90,8 @@ MD_LEN = MD_AVOID + 1
 HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 
 FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
-FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_HORIZON = range(9, 14)  # [safety]; SEP 0: off
-FP_LEN = 14
+FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_LAG, FP_SAFE_DECEL = range(9, 15)  # [safety]
+FP_LEN = 15
 
 FLAG_LANDING = 1  # the altitude consensus is off (it would hold a landing vehicle up)
 
@@ -117,7 +117,8 @@ def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray
         fp[FP_SAFE_RANGE] = mission.avoid_range_m
         fp[FP_SAFE_LEVEL] = sf.level
         fp[FP_SAFE_TURN] = sf.turn
-        fp[FP_SAFE_HORIZON] = sf.horizon
+        fp[FP_SAFE_LAG] = sf.lag
+        fp[FP_SAFE_DECEL] = sf.decel * mission.law.gravity_mps2  # m/s^2 (the paper model: g = 1)
     return fp
 
 
@@ -322,7 +323,8 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     timeout = fp[FP_TIMEOUT]
     n_fleet = int(fp[FP_N])
     turn = fp[FP_SAFE_TURN]
-    horizon = fp[FP_SAFE_HORIZON]
+    lag = fp[FP_SAFE_LAG]
+    inv_2a = 0.5 / fp[FP_SAFE_DECEL]
     w = 0.0
     px = 0.0
     py = 0.0
@@ -335,12 +337,13 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
         dy = own[1] - pose[1]
         dz = own[2] - pose[2]
         d = math.sqrt(dx * dx + dy * dy + dz * dz)
-        # the distance predicted ``horizon`` s ahead at the speed they close at (never more)
+        # the distance left once they have stopped closing: what they close during the lag of
+        # the law's response, and while braking at the pair's deceleration
         closing = 0.0
         if d > 1e-9:
             closing = -((vel[0] - table[e, NB_VX]) * dx + (vel[1] - table[e, NB_VY]) * dy
                         + (vel[2] - table[e, NB_VZ]) * dz) / d
-        d_eff = d - horizon * closing if closing > 0.0 else d
+        d_eff = d - closing * (lag + closing * inv_2a) if closing > 0.0 else d
         if not d_eff < reach:  # NaN too
             continue
         s = (reach - d_eff) / span
@@ -504,8 +507,10 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     dt_int = t - mode[MD_INT_T]  # NaN before the first step: the law only stores its state
     mode[MD_INT_T] = t
     # own (4,) is free now: it receives the integral terms
+    # the push is a length (m), normalised like the consensus error; as a position error
+    inv_g = 1.0 / p[law.G]
     law.vehicle_law_avoid(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,
-                          mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own, aw, -ax, -ay)
+                          mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own, aw, -ax * inv_g, -ay * inv_g)
     return n_row
 
 

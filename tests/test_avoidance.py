@@ -82,7 +82,7 @@ def test_an_avoidance_that_never_acts_changes_nothing():
     is untouched while nobody is within reach."""
     off = batch.simulate(scenario.load("paper-cyclic", ["safety.min_separation=0", "duration=20"]).resolve())
     idle = batch.simulate(scenario.load("paper-cyclic", ["safety.min_separation=0.1", "safety.margin=0.01",
-                                                         "safety.horizon=0", "duration=20"]).resolve())
+                                                         "safety.lag=0", "safety.decel=10", "duration=20"]).resolve())
     np.testing.assert_array_equal(off.states, idle.states)
     np.testing.assert_array_equal(off.inputs, idle.inputs)
 
@@ -147,24 +147,34 @@ def test_full_weight_replaces_the_position_term():
     assert out_push[2] > 0 and out_push[1] < 0
 
 
-def test_integrators_freeze_while_the_avoidance_pushes():
-    """With k_I > 0 the horizontal position-error integrators do not move while the term
-    acts (they would integrate the consensus error the push holds open); the altitude one
-    does; they move again once it is gone."""
+def test_integrators_do_not_wind_up_against_the_push():
+    """With k_I > 0, while the term pushes, the horizontal position-error integrators drop the
+    part of their increment against the push (which would take the vehicle back towards the
+    one it avoids): from 0 they move only across it; an increment along the push, and the
+    altitude integrator, are kept; once the push is gone they integrate as before."""
     lp = LawParams(integral_gain=0.5)
     p = lp.packed()
     s = np.zeros(12)
     s[law.Z] = 0.8
     err = np.array([0.3, -0.2, 0.0, 0.0])
-    xi = step.new_mode(0)[step.MD_INT:step.MD_INT_T]
     out, terms = np.zeros(4), np.zeros(3)
-    for k in range(50):
-        law.vehicle_law_avoid(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01 if k else 0.0, True, terms,
-                              0.4, -0.1, 0.1)
-    assert xi[law.IS_XX] == 0.0 and xi[law.IS_XY] == 0.0 and xi[law.IS_XZ] != 0.0
-    for _ in range(10):
-        law.vehicle_law_avoid(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms, 0.0, 0.0, 0.0)
-    assert xi[law.IS_XX] > 0.0 and xi[law.IS_XY] < 0.0
+
+    def run(push, steps=50, xi=None):
+        xi = step.new_mode(0)[step.MD_INT:step.MD_INT_T] if xi is None else xi
+        for k in range(steps):
+            law.vehicle_law_avoid(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01 if k else 0.0, True,
+                                  terms, 0.4 if any(push) else 0.0, push[0], push[1])
+        return xi
+
+    free = run((0.0, 0.0))
+    against = run((-0.1, 0.1))  # the increment (0.3, -0.2) k dt has a part against (-0.1, 0.1)
+    assert abs(against[law.IS_XX] * -0.1 + against[law.IS_XY] * 0.1) < 1e-12
+    assert against[law.IS_XX] > 0 and against[law.IS_XZ] == free[law.IS_XZ] != 0.0
+    along = run((0.1, -0.1))
+    assert along[law.IS_XX] == free[law.IS_XX] and along[law.IS_XY] == free[law.IS_XY]
+    before = against[law.IS_XY]
+    run((0.0, 0.0), 10, against)
+    assert against[law.IS_XY] < before
 
 
 # ------------------------------------------------------------------ the step's term
