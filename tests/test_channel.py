@@ -47,7 +47,8 @@ def test_batch_delivery_follows_loss_and_channel():
     s = r.radio_summary()
     assert s["channel_access"] > 0.99 and abs(s["delivered_fraction"] - 0.7) < 0.02
     m = scenario.load("paper-cyclic", ["vehicles.count=12", "formation.shape='polygon'", "sim.link='radio'",
-                                       "duration=20", "topology.force=true"]).resolve()
+                                       "duration=20", "topology.force=true",
+                                       "safety.min_separation=0"]).resolve()  # slots 0.52 m apart
     s = batch.simulate(m, record=False).radio_summary()
     expected = float(channel.access_staggered(12 * channel.node_budget(RadioConfig(), 10.0)))
     assert abs(s["channel_access"] - expected) < 0.02
