@@ -14,9 +14,12 @@ from groundstation.formation import FormationContext, FormationSettings, LiveSta
 from sim_bridge import batch, runmetrics, verdict
 
 # The n = 7 case of issue 17: "stable, settling ~117 s" by the linear verdict, 0.49 m off at 600 s.
+# (Measured without the collision avoidance, as docs/reproduction.md's verdict section: with it
+# the same graph settles, 144 s after the start.)
 N7_EDGES = "[[1,2],[2,3],[3,4],[3,7],[4,5],[5,6],[6,7],[7,1]]"
 N7 = ["vehicles.count=7", "formation.shape=polygon", "formation.radius=1.5", "topology.kind=custom",
-      f"topology.edges={N7_EDGES}", "reference.waypoints=[{t=0.0,x=0.0,y=0.0}]", "duration=600"]
+      f"topology.edges={N7_EDGES}", "reference.waypoints=[{t=0.0,x=0.0,y=0.0}]", "duration=600",
+      "safety.min_separation=0"]
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,7 @@ def test_the_n7_case_is_reported_as_not_settling_beside_its_linear_estimate(n7):
 def test_the_check_agrees_with_the_flight_on_the_paper_scenario():
     """The check (one 10 ms RK4 step per control period, 2 Hz samples) settles when the 1 kHz
     flight does, within a sample period."""
-    m = scen.load("paper-cyclic").resolve()
+    m = scen.load("paper-cyclic", ["safety.min_separation=0"]).resolve()  # the figure of docs/performance.md
     c = verdict.simulated_check(m)
     assert c.settled and c.from_s == 60.0 and c.dt_s == 0.01 and c.control_rate_hz == 100 and c.output_rate_hz == 2
     assert c.settling_s == pytest.approx(52.5, abs=1.0)  # docs/performance.md: 52.4 s in SITL
@@ -159,7 +162,7 @@ def test_paper_run_summary_has_a_settled_check_matching_the_flight(tmp_path):
 
 def test_console_apply_warns_from_the_initial_states_and_settles_from_formed_live_states():
     over = ('topology.kind="custom"', f"topology.edges={N7_EDGES}", "reference.waypoints=[{t=0.0,x=0.0,y=0.0}]",
-            "duration=600")
+            "duration=600", "safety.min_separation=0")
     ctx = FormationContext("paper-cyclic", over, 7)
     cur = FormationSettings("polygon", 1.0, 1.0, "custom", False, 1.0)
     target = FormationSettings("polygon", 1.5, 1.0, "custom", False, 1.0)
