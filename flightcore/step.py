@@ -300,16 +300,20 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
 @jit
 def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     """Step 7 of the module docstring: the collision-avoidance term of vehicle ``i`` at
-    ``own`` (x, y, z) into ``res`` (3,): the weight w in [0, 1] and the horizontal push
-    (x, y), normalised, its norm at most ``level`` (``fp[FP_SAFE_*]``).
+    ``own`` (x, y, z, m) moving at ``vel`` (3,, m/s) into ``res`` (3,): the weight w in
+    [0, 1] and the horizontal push (x, y), m, its norm at most ``level`` (``fp[FP_SAFE_*]``;
+    the caller normalises it by g, as the consensus error).
 
     Over every *fresh* entry of its table (dead-reckoned; a vehicle that does not fly the
     formation, or flies another configuration, is an obstacle all the same), at 3-D
-    distance d below the reach R (``FP_SAFE_RANGE``): s = (R - d) / (R - d_min), d_min =
+    distance d and closing at c: d_eff = d - c (lag + c / (2 decel)), the distance left
+    once they have stopped closing; an entry with d_eff below the reach R
+    (``FP_SAFE_RANGE``) pushes with s = (R - d_eff) / (R - d_min), d_min =
     ``FP_SAFE_SEP``; the push is ``level`` times the sum of s (n + turn n_left), n the
     horizontal unit vector away from the neighbour (by index when they are stacked), n_left
     n turned a quarter left, and w = min(1, max s). O(table): the entries it reads are the
-    ones the CM estimate reads. ``res`` all 0 when nobody is within reach or it is off."""
+    ones the CM estimate reads. ``res`` all 0 when nobody is within reach or it is off
+    (``FP_SAFE_SEP`` 0). ``pose`` (4,) is scratch and may be ``res``."""
     res[0] = 0.0
     res[1] = 0.0
     res[2] = 0.0

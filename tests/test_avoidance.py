@@ -214,8 +214,8 @@ def test_the_push_points_away_turns_left_and_counts_every_fresh_entry():
     fp = _fp(4)
     res = np.zeros(3)
     own = np.zeros(4)
-    # a vehicle 0.7 m ahead (+x) at rest: pushed back (-x) and a little to the left of the
-    # line (+y for a push along -x: n = (-1, 0), n_left = (0, -1)... turned a quarter left of n)
+    # a vehicle 0.7 m ahead (+x), both at rest: pushed back along n = (-1, 0), and by `turn`
+    # along n turned a quarter left, (0, -1)
     ids, tab = _table([(1, 0.7, 0.0, 0.0, 0.0, 0.0, 0.0)])
     step.avoidance(0, 0.0, own, np.zeros(3), ids, tab, 0, 1, fp, np.zeros(4), res)
     assert 0 < res[0] < 1 and res[1] < 0 and res[2] < 0

@@ -151,7 +151,7 @@ def test_integral_action_in_wind_same_inputs():
 @pytest.mark.parametrize("sysid", [2, 3])
 def test_collision_avoidance_same_inputs(sysid):
     """paper-cyclic's take-off, where vehicles 2 and 3 cross (the avoidance, on by default,
-    pushes them apart from t ~ 3 s), over a lossy radio: the companion computes the push
+    pushes them apart for seconds), over a lossy radio: the companion computes the push
     from what it heard (dead-reckoned broadcasts), the kernel from the same neighbour
     table, and their commands stay equal while it acts."""
     weights: list[float] = []
