@@ -256,6 +256,8 @@ def _takeoff(c, m):
                 f"takeoff refused: altitude {alt:g} m not in [0, {MAX_ALTITUDE_M:g}] (0: scenario)")
     if c.flight.state == FS.DISARMED:
         return mav.MAV_RESULT_DENIED, "takeoff refused: disarmed, arm first"
+    if c.battery.critical and c.flight.state != FS.FLYING:
+        return mav.MAV_RESULT_DENIED, f"takeoff refused: battery critical ({c.battery.remaining_pct}%)"
     if alt > 0.0:
         c.ref.set_alt(alt)
     c.flight.set(FS.FLYING)

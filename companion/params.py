@@ -165,7 +165,11 @@ PARAMS: tuple[Param, ...] = (
     Param("INT_OBS_RATE", "law.observer_rate", "rate of the disturbance observer of the integral term (0: none)",
           "rad/s", 0.0, 1000.0, lambda s: s.scenario.law.observer_rate),
     Param("INT_OBS_DRAG", "law.observer_drag", "the observer's model of the vehicle's own drag (acceleration -k v)",
-          "1/s", 0.0, 100.0, lambda s: float(s.mission.law.observer_drag or 0.0))  # resolved by the Mission,
+          "1/s", 0.0, 100.0, lambda s: float(s.mission.law.observer_drag or 0.0)),  # resolved by the Mission
+    Param("BATT_LOW_PCT", "battery.low_pct", "battery low threshold: STATUSTEXT WARNING once", "%",
+          0.0, 100.0, lambda s: s.scenario.battery.low_pct, fleet=False),
+    Param("BATT_CRIT_PCT", "battery.critical_pct", "battery critical threshold: STATUSTEXT CRITICAL, the vehicle lands",
+          "%", 0.0, 100.0, lambda s: s.scenario.battery.critical_pct, fleet=False),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

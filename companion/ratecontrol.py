@@ -22,8 +22,9 @@ congested radio; a change it held back is reported at the first RADIO_STATUS aft
 
 :func:`slot_offset_ms` staggers the broadcasts by sysid (``companion.broadcast_slots``):
 with broadcast period P, vehicle i of N sends LOCAL_POSITION_NED + ATTITUDE and HEARTBEAT
-(i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that, the
-health counters 6.5 P later and GLOBAL_POSITION_INT 8 P later, each then at its own rate.
+(i-1)/N P after its first state, POSITION_TARGET_LOCAL_NED 3 P later than that, SYS_STATUS
+(the battery) 5 P later, the health counters 6.5 P later and GLOBAL_POSITION_INT 8 P later,
+each then at its own rate.
 Transparent-mode modems then carry one vehicle's burst at a time, each burst within one or two RF packets, instead of N
 simultaneous bursts interleaved in every receiver's UART (docs/hardware.md, Measured). A
 HEARTBEAT that announces a state change waits for the vehicle's slot (at most P).
@@ -111,7 +112,7 @@ def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: floa
 
 class BroadcastSchedule:
     """When vehicle ``sysid`` of ``n`` sends its periodic messages (``bcast``: LOCAL_POSITION_NED
-    + ATTITUDE, ``hb``, ``target``, ``health``, ``cfg``), on the companion clock (ms), with the
+    + ATTITUDE, ``hb``, ``target``, ``batt``, ``health``, ``cfg``), on the companion clock (ms), with the
     broadcast slots of :func:`slot_offset_ms` and the RADIO_STATUS slowdown of the broadcast
     (``rate``). The batch engine's kernel runs the same rule (``sim_bridge.kernel._due``)."""
 
@@ -128,7 +129,8 @@ class BroadcastSchedule:
         self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                           (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
                            ("target", config.target_rate_hz), ("health", config.health_rate_hz),
-                           ("global", config.global_rate_hz), ("cfg", CONFIG_REPORT_HZ))}
+                           ("global", config.global_rate_hz), ("batt", config.battery_rate_hz),
+                           ("cfg", CONFIG_REPORT_HZ))}
 
     @property
     def base_ms(self) -> int:

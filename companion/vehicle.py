@@ -35,6 +35,7 @@ from mavio.link import mavlink2 as mav
 
 from . import ground, messages, params, ratecontrol
 from .agreement import FleetAgreement
+from .battery import BatteryWatch
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
 from .faults import SCHEDULE_MATCH_M, Event, FaultMonitor
@@ -65,6 +66,7 @@ class Companion:
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.agreement = FleetAgreement(sysid, setup)  # the fleet's formation configuration
+        self.battery = BatteryWatch(sysid)  # the FC's SYS_STATUS / BATTERY_STATUS, the thresholds
         self.failsafe = False
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
@@ -228,6 +230,12 @@ class Companion:
                 return self._on_attitude(msg)
             if t == "LOCAL_POSITION_NED":
                 return self._on_local_position(msg)
+            if t == "SYS_STATUS":
+                self.battery.on_sys_status(msg)
+                return []
+            if t == "BATTERY_STATUS":
+                self.battery.on_battery_status(msg)
+                return []
             self.counters.ignored += 1
             return []
         if port == Port.RADIO and msg.get_type() == "RADIO_STATUS":
@@ -337,9 +345,11 @@ class Companion:
             if max(abs(before.x - sch.x), abs(before.y - sch.y), abs(before.alt - sch.alt)) > SCHEDULE_MATCH_M:
                 self.ref.hold(before)  # off the schedule: hold the leader's last reference
         land = self.faults.gcs_land_due(t, self.config.gcs_loss_land_s, self.flight.state == FlightState.FLYING)
-        if land:
+        b = self.setup.scenario.battery
+        battery, critical = self.battery.update(b.low_pct, b.critical_pct, self.flight.state == FlightState.FLYING)
+        if land or critical:
             self.flight.begin_landing(min(self.own_target()[2], float(self._state[2])))
-        return self._events(events + land)
+        return self._events(events + land + battery)
 
     def _control(self, t: float, dt: float) -> None:
         """The per-vehicle law step (:func:`flightcore.step.control_step`: the contracted
@@ -383,6 +393,9 @@ class Companion:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)
+        if due("batt", t_ms) and self.battery.heard:  # the FC's battery, in its own slot
+            msg = self.battery.sys_status()
+            out += [Outgoing(p, msg) for p in GROUND_PORTS]
         if due("global", t_ms):  # a map's position, in its own slot (serial modems' buffers)
             glob = messages.global_position_int(t_ms, self._state, self.origin)
             out += [Outgoing(p, glob) for p in GROUND_PORTS]

@@ -15,6 +15,7 @@ import numpy as np
 from flightcore.geodesy import Origin
 
 from .agreement import FleetAgreement
+from .battery import BatteryWatch
 from .config import Setup
 from .faults import FaultMonitor
 from .flight import FlightControl
@@ -35,6 +36,7 @@ class Vehicle(Protocol):
     flight: FlightControl
     faults: FaultMonitor
     agreement: FleetAgreement
+    battery: BatteryWatch  # the FC's battery and the thresholds' state
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int

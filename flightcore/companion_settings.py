@@ -31,6 +31,7 @@ class CompanionConfig:
         completes a state with it, ms (0: same time_boot_ms, as the SITL bridge sends them).
     health_rate_hz : rate of the NAMED_VALUE_INT drop counters on the radio, Hz.
     global_rate_hz : rate of GLOBAL_POSITION_INT (for ground-station maps) on the radio, Hz.
+    battery_rate_hz : rate of SYS_STATUS (the battery the flight controller reports) on the radio, Hz.
     gcs_timeout_s : wall seconds without a ground-station HEARTBEAT (after one was heard)
         before the ground station counts as lost and the vehicle holds.
     gcs_loss_land_s : seconds of hold (companion clock) after a ground-station loss before
@@ -57,6 +58,7 @@ class CompanionConfig:
     state_pair_window_ms: int = 0
     health_rate_hz: float = 1.0
     global_rate_hz: float = 1.0
+    battery_rate_hz: float = 1.0
     gcs_timeout_s: float = 5.0
     gcs_loss_land_s: float = 30.0
     leader_failover: bool = False
@@ -67,6 +69,7 @@ class CompanionConfig:
                              ("target_rate_hz", 0.1, 50.0), ("neighbour_timeout_s", 0.01, 600.0),
                              ("stick_timeout_s", 0.01, 60.0), ("land_descent_rate_mps", 0.01, 10.0),
                              ("health_rate_hz", 0.01, 50.0), ("global_rate_hz", 0.01, 50.0),
+                             ("battery_rate_hz", 0.01, 50.0),
                              ("gcs_timeout_s", 0.1, 3600.0),
                              ("gcs_loss_land_s", 0.0, 36000.0)):
             v = getattr(self, name)
@@ -78,8 +81,8 @@ class CompanionConfig:
             raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
 
 
-SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "health": 6.5, "global": 8.0,
-           "cfg": 8.5}  # name -> extra offset, broadcast periods
+SLOTTED = {"bcast": 0.0, "hb": 0.0, "target": 3.0, "batt": 5.0, "health": 6.5, "global": 8.0,
+           "cfg": 8.5}  # name -> extra offset, broadcast periods ("batt": SYS_STATUS)
 CONFIG_REPORT_HZ = 1.0  # NAMED_VALUE_INT CFG_VER + CFG_ID, the fleet configuration id (companion/agreement.py)
 
 

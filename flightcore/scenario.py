@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from . import graphs, shapes
+from .battery import BatteryConfig
 from .companion_settings import CompanionConfig
 from .config import build, deep_merge, parse_value, set_dotted
 from .errors import ConfigError
@@ -307,6 +308,7 @@ class Scenario:
     companion: CompanionConfig = field(default_factory=CompanionConfig)
     faults: tuple[FaultConfig, ...] = ()
     origin: OriginConfig = field(default_factory=OriginConfig)
+    battery: BatteryConfig = field(default_factory=BatteryConfig)
 
     def __post_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
@@ -315,6 +317,9 @@ class Scenario:
             if not 1 <= f.vehicle <= self.vehicles.count:
                 raise ConfigError(f"faults[{k}].vehicle={f.vehicle} must be in 1..{self.vehicles.count} "
                                   "(vehicles.count)")
+        if len(self.battery.vehicle_initial_pct) > self.vehicles.count:
+            raise ConfigError(f"battery.vehicle_initial_pct has {len(self.battery.vehicle_initial_pct)} entries "
+                              f"for {self.vehicles.count} vehicles (vehicles.count)")
 
     @property
     def timing(self) -> Timing:

@@ -23,6 +23,11 @@ the gusts), each vehicle's FC also reports the wind it flies in to the ground st
 1 Hz of simulated time, as WIND_COV from sysid *i*, compid 1, through the hosted radio's
 ground-station node but not on the air (:meth:`~sim_bridge.hub.RadioHub.send_wind`).
 
+Each vehicle's FC also reports its battery (:mod:`flightcore.battery`, drained by
+:class:`~sim_bridge.fleet.FleetSim`) to its companion at 1 Hz of simulated time: SYS_STATUS
+then BATTERY_STATUS (id 0), in the datagram of that tick's state, before ATTITUDE
+(:func:`battery_messages`; docs/protocol.md).
+
 The scenario's ``[[faults]]`` are the bridge's to play, as in the batch engine
 (:mod:`sim_bridge.kernel`): ``companion-lost`` gets no states, is not waited for, flies the
 failsafe and its radio node is silent; ``radio-silent`` only silences the node;
@@ -43,6 +48,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from flightcore.battery import CHARGE_CRITICAL, BatteryState
 from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
 from mavio.link import Link, mavlink2
 from mavio.loop import check_spin_window, settle_gc, spin_ready
@@ -56,6 +62,33 @@ MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags a
 MAX_ABS_CONTROL = 100.0  # |thrust| (weights) and |tau| (rad/s^2) beyond this are refused
 LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
 WIND_PERIOD_S = 1.0  # simulated seconds between WIND_COV reports
+BATTERY_PERIOD_S = 1.0  # simulated seconds between SYS_STATUS + BATTERY_STATUS reports
+UINT16_MAX, INT16_MAX = 65535, 32767
+
+
+def battery_messages(mav, b: BatteryState, k: int) -> tuple:
+    """SYS_STATUS and BATTERY_STATUS (id 0) of vehicle index ``k``'s pack, encoded with
+    ``mav`` (a pymavlink MAVLink): voltage mV, current cA, consumed mAh, energy hJ, remaining
+    percent (rounded), time remaining s, charge state against ``[battery]``'s thresholds; the
+    battery sensor is present and enabled, healthy unless the charge is critical."""
+    v = float(b.voltage_v[k])
+    i = float(b.current_a[k])
+    pct = int(round(float(b.remaining_pct[k])))
+    state = int(b.charge_state()[k])
+    mv = max(0, min(UINT16_MAX - 1, int(round(v * 1000.0))))
+    ca = max(-1, min(INT16_MAX, int(round(i * 100.0))))
+    sensor = mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+    health = sensor if state < CHARGE_CRITICAL else 0
+    sys_status = mav.sys_status_encode(sensor, sensor, health, 0, mv, ca, pct, 0, 0, 0, 0, 0, 0)
+    cells = b.cfg.cells
+    cell_mv = max(0, min(UINT16_MAX - 1, int(round(v * 1000.0 / cells))))
+    voltages = [cell_mv] * min(cells, 10) + [UINT16_MAX] * (10 - min(cells, 10))
+    voltages_ext = [cell_mv] * max(0, min(cells - 10, 4)) + [0] * (4 - max(0, min(cells - 10, 4)))
+    status = mav.battery_status_encode(
+        0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO, INT16_MAX, voltages, ca,
+        int(round(float(b.consumed_mah[k]))), int(round(float(b.energy_j[k]) / 100.0)), pct,
+        int(min(2**31 - 1, round(float(b.time_remaining_s()[k])))), state, voltages_ext, 0, 0)
+    return sys_status, status
 
 
 @dataclass(frozen=True)
@@ -147,6 +180,7 @@ class Bridge:
         self._link_fds = [(v.link.fileno(), v) for v in self.fc.values()]
         self._next_hb_sim = 0.0
         self._next_wind_sim = 0.0
+        self._next_battery_sim = 0.0
         self._next_hb_wall = 0.0
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
@@ -248,12 +282,13 @@ class Bridge:
             self.hub.deliver(self._radio_time(t))
         meas = f.measured()
         ms = int(round(t * 1000.0))
+        battery = self._battery_due(t)
         for i, v in self.fc.items():
             if self._cut_off(i):
                 continue
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
                 v.awaiting[ms * 1000] = self.unix_clock()
-            self._send_state(v, meas[i - 1], ms)
+            self._send_state(v, meas[i - 1], ms, battery)
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
             self._await_answers(k)
@@ -467,10 +502,21 @@ class Bridge:
                 if v.lost:
                     self._rejoin(v, self.fleet.t_s)
 
-    def _send_state(self, v: VehicleFC, s: np.ndarray, time_boot_ms: int) -> None:
+    def _battery_due(self, t: float) -> bool:
+        """The 1 Hz SYS_STATUS + BATTERY_STATUS go out at this tick (simulated time)."""
+        if t + 1e-9 < self._next_battery_sim:
+            return False
+        while self._next_battery_sim <= t + 1e-9:
+            self._next_battery_sim += BATTERY_PERIOD_S
+        return True
+
+    def _send_state(self, v: VehicleFC, s: np.ndarray, time_boot_ms: int, battery: bool = False) -> None:
         mav = v.link.mav
         batch = getattr(v.link, "batch", contextlib.nullcontext)  # serial: one write for both
         with batch():
+            if battery:  # before the state: the companion's step that follows has them
+                for msg in battery_messages(mav, self.fleet.battery, v.sysid - 1):
+                    v.link.send(msg)
             # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
             v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], yaw_to_mavlink(s[5]), s[9], s[10], s[11]))
             x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
@@ -522,7 +568,8 @@ class Bridge:
 
     # ------------------------------------------------------------ report
     def report(self) -> dict:
-        """Per-vehicle link statistics and events for summary.json."""
+        """Per-vehicle link statistics, events and battery for summary.json."""
+        b = self.fleet.battery
         return {str(i): {"answers": v.answers, "stale_answers": v.stale, "foreign_frames": v.foreign,
                          "failsafe_ticks": v.failsafe_ticks, "lost_at_end": v.lost,
                          "deadline_on_time": v.on_time, "deadline_missed": v.missed,
@@ -530,7 +577,10 @@ class Bridge:
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
                          "bad_frames": v.link.counters.bad_frames, "bad_controls": v.bad_controls,
                          "drops": dict(getattr(v.link.counters, "drops", {})),
-                         "signing": _signing_counters(v.link)}
+                         "signing": _signing_counters(v.link),
+                         "battery": {"remaining_pct": round(float(b.remaining_pct[i - 1]), 3),
+                                     "consumed_mah": round(float(b.consumed_mah[i - 1]), 2),
+                                     "voltage_v": round(float(b.voltage_v[i - 1]), 3)}}
                 for i, v in self.fc.items()}
 
 

@@ -11,12 +11,18 @@ scenario's wind gusts (SI model), and samples states and applied inputs at
 
 :func:`failsafe_input` (:func:`sim_bridge.dynamics.failsafe_input`) is the bridge's failsafe
 when a companion is lost.
+
+Each vehicle's battery (:mod:`flightcore.battery`, the scenario's ``[battery]``) is drained
+in :meth:`FleetSim.advance` by the thrust that vehicle flies over the period (the applied
+inputs, failsafe included, clipped to [0, ``dynamics.thrust_to_weight``] weights as the
+rotors are); the bridge reports it as SYS_STATUS and BATTERY_STATUS.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from flightcore.battery import BatteryState
 from flightcore.scenario import Mission
 
 from . import batch, dynamics
@@ -49,6 +55,8 @@ class FleetSim:
         self._s: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self.vehicle_steps = 0
+        self.battery = BatteryState(sc.battery, self.n)
+        self._thrust_max = float(sc.dynamics.thrust_to_weight)
 
     @property
     def have_wind(self) -> bool:
@@ -89,6 +97,7 @@ class FleetSim:
         u = np.ascontiguousarray(inputs, dtype=float)
         dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
                                  self.vp, self.wind)
+        self.battery.drain(np.clip(u[:, 0], 0.0, self._thrust_max), self.tick_s)
         self.tick += 1
         self.vehicle_steps += self.steps_per_tick * self.n
 
