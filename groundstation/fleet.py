@@ -15,7 +15,10 @@ PARAM_VALUE, the formation configuration id from NAMED_VALUE_INT CFG_VER + CFG_I
 whose hash is not the majority's for ``CONFIG_GRACE_S`` is *odd*: the fleet table marks it and
 the event log says when the fleet splits and agrees again; docs/protocol.md, Fleet
 configuration; the grace applies only while the hash is that of a change overheard, a PROPOSE
-or COMMIT: a vehicle restarted with other settings is odd at its first report). STATUSTEXT
+or COMMIT: a vehicle restarted with other settings is odd at its first report). SYS_STATUS (the battery
+the vehicle relays from its flight controller: percent, volts, amps, and whether it counts as
+low or critical against the vehicle's ``BATT_LOW_PCT`` / ``BATT_CRIT_PCT``, as its
+PARAM_VALUEs give them, else the defaults; :meth:`FleetModel.battery_level`). STATUSTEXT
 (chunks reassembled) and COMMAND_ACK go to the event log; the
 radio's RADIO_STATUS (sysid 51) is kept as is, and so is the wind the simulator applies to
 each vehicle (WIND_COV from its simulated flight controller, compid 1, docs/protocol.md),
@@ -33,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightcore import fleetconfig, frames, metrics
+from flightcore.battery import BatteryConfig, level
 from mavio.link import GCS_SYSID, RADIO_SYSID, mavlink2 as mav
 
 from .linkstats import LinkStats
@@ -47,6 +51,7 @@ MAX_VEHICLE_SYSID = 250
 SIM_CLOCK_RESET_S = 5.0  # a simulated clock jumping back this much starts a new run
 CONFIG_GRACE_S = 2.0  # fleet seconds a vehicle may differ while a change it or the majority flies is on its way
 CONFIG_STALE_S = 3.5  # a configuration id heard longer ago than this does not count
+BATTERY_DEFAULTS = BatteryConfig()  # thresholds of a vehicle whose parameters were not read
 CONFIG_COMMANDS = {31010: "proposes", 31011: "commits", 31012: "aborts"}  # MAV_CMD_USER_1..3 (companion/agreement.py)
 
 
@@ -80,6 +85,10 @@ class Vehicle:
     config_since_t: float | None = None  # fleet time (time_boot_ms) it first reported this hash
     config_t: float | None = None  # fleet time of its last id
     odd: bool = False  # its configuration is not the fleet's majority one
+    battery_pct: int | None = None  # SYS_STATUS.battery_remaining (None: unknown)
+    battery_v: float | None = None  # SYS_STATUS.voltage_battery, V
+    battery_a: float | None = None  # SYS_STATUS.current_battery, A
+    battery_unhealthy: bool = False  # the battery sensor present and not healthy (the vehicle says critical)
 
     @property
     def config_text(self) -> str:
@@ -327,6 +336,18 @@ class FleetModel:
         k = min(len(self.events), self.events_total - seen_total)
         return list(self.events)[len(self.events) - k:] if k > 0 else []
 
+    def battery_level(self, v: Vehicle) -> int:
+        """0 ok (or unknown), 1 low, 2 critical: ``v``'s charge against its own thresholds
+        (its PARAM_VALUEs of BATT_LOW_PCT / BATT_CRIT_PCT, else the defaults); critical too
+        when its SYS_STATUS says the battery is unhealthy."""
+        if v.battery_unhealthy:
+            return 2
+        if v.battery_pct is None:
+            return 0
+        low = v.params.get("BATT_LOW_PCT", BATTERY_DEFAULTS.low_pct)
+        crit = v.params.get("BATT_CRIT_PCT", BATTERY_DEFAULTS.critical_pct)
+        return level(float(v.battery_pct), low, crit)
+
     # ------------------------------------------------------------------ ingest
     def ingest_many(self, items) -> None:
         for t_s, msg in items:
@@ -405,6 +426,14 @@ class FleetModel:
                      "info", mav.MAV_SEVERITY_CRITICAL)
         elif was and not v.failsafe:
             self.log(t_s, f"vehicle {v.sysid} left failsafe ({_state_name(m.system_status)})", v.sysid, "info")
+
+    def _on_sys_status(self, v, m, t_s):
+        bit = mav.MAV_SYS_STATUS_SENSOR_BATTERY
+        v.battery_pct = int(m.battery_remaining) if 0 <= m.battery_remaining <= 100 else None
+        v.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else None
+        v.battery_a = m.current_battery / 100.0 if m.current_battery >= 0 else None
+        v.battery_unhealthy = bool(m.onboard_control_sensors_present & bit) and not (
+            m.onboard_control_sensors_health & bit)
 
     def _on_local_position(self, v, m, t_s):
         v.position = frames.position_ned_to_paper(m.x, m.y, m.z)
@@ -583,6 +612,7 @@ _HANDLERS = {
     "ATTITUDE": FleetModel._on_attitude,
     "POSITION_TARGET_LOCAL_NED": FleetModel._on_target,
     "STATUSTEXT": FleetModel._on_statustext,
+    "SYS_STATUS": FleetModel._on_sys_status,
     "COMMAND_ACK": FleetModel._on_ack,
     "PARAM_VALUE": FleetModel._on_param_value,
 }

@@ -3,7 +3,7 @@
 :class:`SyntheticFleet` produces, for simulated time t, what each companion broadcasts
 (docs/protocol.md): LOCAL_POSITION_NED + ATTITUDE at ``rate_hz``, HEARTBEAT and
 POSITION_TARGET_LOCAL_NED at 1 Hz (and, given ``config``, the configuration id NAMED_VALUE_INT
-CFG_VER + CFG_ID), plus the radio's RADIO_STATUS. Vehicles sit on a
+CFG_VER + CFG_ID; given ``battery``, SYS_STATUS), plus the radio's RADIO_STATUS. Vehicles sit on a
 polygon around the CM reference with a small deterministic wobble, so plots move.
 Messages are packed and decoded again as from (sysid, 191), with real sequence numbers.
 """
@@ -33,6 +33,7 @@ class SyntheticFleet:
         self.system_status = [mav.MAV_STATE_ACTIVE] * n
         self.silent: set[int] = set()  # sysids that send nothing (stale vehicles)
         self.config: dict[int, tuple[int, int]] = {}  # sysid -> (version, hash) it reports at 1 Hz
+        self.battery: dict[int, tuple[int, int]] = {}  # sysid -> (percent, mV) it reports in SYS_STATUS at 1 Hz
         self._enc = {i: mav.MAVLink(None, srcSystem=i, srcComponent=COMPID) for i in range(1, n + 1)}
         self._radio = mav.MAVLink(None, srcSystem=RADIO_SYSID, srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
         self._dec = mav.MAVLink(None)
@@ -84,6 +85,12 @@ class SyntheticFleet:
                     version, h = self.config[i]
                     out.append(self.frames(enc, mav.MAVLink_named_value_int_message(ms, b"CFG_VER", version)))
                     out.append(self.frames(enc, mav.MAVLink_named_value_int_message(ms, b"CFG_ID", h)))
+                if i in self.battery:
+                    pct, mv = self.battery[i]
+                    bit = mav.MAV_SYS_STATUS_SENSOR_BATTERY
+                    health = bit if pct > 15 else 0  # the companion's default critical threshold
+                    out.append(self.frames(enc, mav.MAVLink_sys_status_message(
+                        bit, bit, health, 0, mv, 560, pct, 0, 0, 0, 0, 0, 0, 0, 0, 0)))
         if full:
             out.append(self.frames(self._radio, mav.MAVLink_radio_status_message(230, 240, 98, 30, 40, 0, 0)))
         return out

@@ -211,7 +211,7 @@ def _run_radio(mission: Mission) -> _RunRadio:
     rp[kernel.RP_RANGE] = cfg.range_m or 0.0
     c = sc.companion
     budget = channel.node_budget(cfg, c.broadcast_rate_hz, c.heartbeat_rate_hz, c.target_rate_hz, c.health_rate_hz,
-                                 c.global_rate_hz)
+                                 c.global_rate_hz, c.battery_rate_hz)
     return _RunRadio(rp, cfg, budget)
 
 
@@ -219,8 +219,8 @@ def _schedule(mission: Mission) -> tuple[np.ndarray, np.ndarray]:
     """The companion's broadcast periods (BC_LEN,) and first-slot offsets (N, BC_LEN), ms."""
     c = mission.scenario.companion
     per = {"bcast": c.broadcast_rate_hz, "hb": c.heartbeat_rate_hz, "target": c.target_rate_hz,
-           "health": c.health_rate_hz, "global": c.global_rate_hz}
-    names = ("bcast", "hb", "target", "health", "global")  # kernel.BC_POS .. BC_GLOBAL
+           "health": c.health_rate_hz, "global": c.global_rate_hz, "batt": c.battery_rate_hz}
+    names = ("bcast", "hb", "target", "health", "global", "batt")  # kernel.BC_POS .. BC_BATT
     periods = np.array([max(1, int(round(1000.0 / per[k]))) for k in names], dtype=np.int64)
     offs = np.zeros((mission.n, kernel.BC_LEN), dtype=np.int64)
     if c.broadcast_slots:

@@ -34,7 +34,8 @@ from .radio_budget import channel_budget, mavlink2_frame_bytes
 
 # payload bytes of the companion's radio messages (MAVLink 2, pymavlink 2.4.50)
 PAYLOAD_BYTES = {"LOCAL_POSITION_NED": 28, "ATTITUDE": 28, "HEARTBEAT": 9,
-                 "POSITION_TARGET_LOCAL_NED": 51, "NAMED_VALUE_INT": 18, "GLOBAL_POSITION_INT": 28}
+                 "POSITION_TARGET_LOCAL_NED": 51, "NAMED_VALUE_INT": 18, "GLOBAL_POSITION_INT": 28,
+                 "SYS_STATUS": 31}  # SYS_STATUS without its (zero, truncated) extension fields
 HEALTH_MESSAGES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP per health period
 
 # Radio settings the curves below were measured with: the batch engine refuses others.
@@ -77,12 +78,13 @@ def check_config(radio: dict) -> RadioConfig:
 
 def node_budget(cfg: RadioConfig, bcast_rate_hz: float, hb_rate_hz: float = 1.0,
                 target_rate_hz: float = 1.0, health_rate_hz: float = 1.0, global_rate_hz: float = 1.0,
-                signed: bool = True) -> float:
+                battery_rate_hz: float = 1.0, signed: bool = True) -> float:
     """Fraction of the channel one companion's broadcasts take (access overheads included)."""
     sizes = {k: mavlink2_frame_bytes(v, signed) for k, v in PAYLOAD_BYTES.items()}
     rates = {"LOCAL_POSITION_NED": bcast_rate_hz, "ATTITUDE": bcast_rate_hz,
              "HEARTBEAT": hb_rate_hz, "POSITION_TARGET_LOCAL_NED": target_rate_hz,
-             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz, "GLOBAL_POSITION_INT": global_rate_hz}
+             "NAMED_VALUE_INT": HEALTH_MESSAGES * health_rate_hz, "GLOBAL_POSITION_INT": global_rate_hz,
+             "SYS_STATUS": battery_rate_hz}
     return channel_budget(sizes, rates, 1, cfg)
 
 
@@ -127,7 +129,7 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
               cfg: RadioConfig | None = None, tick_ms: int = 10) -> tuple[float, float]:
     """Run the event-driven medium with ``n`` companions sending their message set
     (LOCAL_POSITION_NED + ATTITUDE at ``rate_hz``, HEARTBEAT, POSITION_TARGET_LOCAL_NED,
-    three NAMED_VALUE_INT and GLOBAL_POSITION_INT at 1 Hz, signed) on a ``tick_ms`` control clock, with the
+    three NAMED_VALUE_INT, GLOBAL_POSITION_INT and SYS_STATUS at 1 Hz, signed) on a ``tick_ms`` control clock, with the
     companion's slots, for ``duration_s``; return (offered load, channel-access probability)
     as measured on the medium: frames on air / (frames on air + access failures)."""
     from flightcore.companion_settings import slot_offset_ms
@@ -139,7 +141,8 @@ def calibrate(n: int, rate_hz: float, slots: bool = True, duration_s: float = 20
     period = max(1, int(round(1000.0 / rate_hz)))
     plan = (("bcast", period, ("LOCAL_POSITION_NED", "ATTITUDE")), ("hb", 1000, ("HEARTBEAT",)),
             ("target", 1000, ("POSITION_TARGET_LOCAL_NED",)),
-            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES), ("global", 1000, ("GLOBAL_POSITION_INT",)))
+            ("health", 1000, ("NAMED_VALUE_INT",) * HEALTH_MESSAGES), ("global", 1000, ("GLOBAL_POSITION_INT",)),
+            ("batt", 1000, ("SYS_STATUS",)))
     medium = RadioMedium(cfg, list(range(1, n + 1)), seed)
     nxt: dict[tuple[int, str], int | None] = {}
     for t_ms in range(0, int(duration_s * 1000), tick_ms):

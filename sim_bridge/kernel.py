@@ -11,7 +11,7 @@ One call advances ``n_ticks`` controller periods. Each period:
    replace them (the bridge's failsafe, motors off);
 4. with the radio link, each vehicle's companion broadcasts what is due (the companion's
    schedule: LOCAL_POSITION_NED + ATTITUDE at ``BCAST_RATE`` in its slot, HEARTBEAT,
-   POSITION_TARGET and health at 1 Hz), each frame goes on air with the channel-access
+   POSITION_TARGET, health, GLOBAL_POSITION_INT and SYS_STATUS at 1 Hz), each frame goes on air with the channel-access
    probability of its sender, and reaches each tracking receiver in range unless lost
    (independent and Gilbert-Elliott per link); a delivered broadcast is stamped with the
    receiver's clock as the companion stamps it;
@@ -45,8 +45,8 @@ RP_LOSS, RP_PGB, RP_PBG, RP_LGOOD, RP_LBAD, RP_RANGE = range(6)
 RP_LEN = 6
 
 # ---- broadcast schedule: message kinds and their state bc (R, N, BC_LEN), next due ms
-BC_POS, BC_HB, BC_TARGET, BC_HEALTH, BC_GLOBAL = range(5)  # GLOBAL_POSITION_INT: BC_GLOBAL
-BC_LEN = 5
+BC_POS, BC_HB, BC_TARGET, BC_HEALTH, BC_GLOBAL, BC_BATT = range(6)  # GLOBAL_POSITION_INT, SYS_STATUS
+BC_LEN = 6
 BC_UNSET = -1  # not yet scheduled (before the companion's first step)
 HEALTH_FRAMES = 3  # NAMED_VALUE_INT SIG_DROP, BAD_FRM, VAL_DROP
 

@@ -241,3 +241,40 @@ def test_setup_keeps_the_battery_section():
     s = Setup.load("paper-cyclic", ["battery.critical_pct=12"])
     assert s.scenario.battery.critical_pct == 12.0
     assert messages.heartbeat(True, 2, True, 4).custom_mode == 2
+
+
+# ------------------------------------------------------------------ the console
+
+def _relayed(sysid, pct, mv, healthy=True):
+    enc = FrameCodec(sysid, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+    bit = mav.MAV_SYS_STATUS_SENSOR_BATTERY
+    return enc.relay(mav.MAVLink_sys_status_message(bit, bit, bit if healthy else 0, 0, mv, 560, pct,
+                                                    0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+
+def test_console_reads_the_battery_and_colours_it_by_the_vehicles_thresholds():
+    from groundstation.fleet import FleetModel
+    from groundstation.widgets.fleet_table import COLUMNS, row_cells
+
+    model = FleetModel()
+    model.ingest(_relayed(1, 78, 11900), 1.0)
+    model.ingest(_relayed(2, 30, 10900), 1.0)
+    model.ingest(_relayed(3, 15, 10500), 1.0)
+    v1, v2, v3 = (model.vehicles[i] for i in (1, 2, 3))
+    assert (v1.battery_pct, v1.battery_v, v1.battery_a) == (78, 11.9, 5.6)
+    assert [model.battery_level(v) for v in (v1, v2, v3)] == [0, 1, 2]  # the default 30 / 15 %
+    col = [k for k, _ in COLUMNS].index("batt")
+    cells = [row_cells(model, v, 1.0, 2.0)[col] for v in (v1, v2, v3)]
+    assert [c.plain for c in cells] == ["78/11.9", "30/10.9", "15/10.5"]
+    assert [str(c.style) for c in cells] == ["bold", "bold yellow", "bold white on red"]  # the leader bold
+    # thresholds from the vehicle's own parameters once read
+    model.ingest(FrameCodec(1, 191).relay(messages.param_value("BATT_LOW_PCT", 80.0, 34, 32)), 2.0)
+    assert model.battery_level(v1) == 1
+    # a vehicle that says its battery is unhealthy is critical whatever its percent
+    model.ingest(_relayed(2, 40, 11000, healthy=False), 3.0)
+    assert model.battery_level(v2) == 2
+    model.ingest(mav_unknown := _relayed(4, -1, 65535), 3.0)
+    assert mav_unknown.battery_remaining == -1
+    v4 = model.vehicles[4]
+    assert (v4.battery_pct, v4.battery_v, model.battery_level(v4)) == (None, None, 0)
+    assert row_cells(model, v4, 3.0, 2.0)[col].plain == "-"

@@ -57,6 +57,20 @@ def test_fleet_configuration_split(snap_compare):
     assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
 
 
+def test_battery_low_and_critical(snap_compare):
+    """Vehicle 2's battery is low (yellow), vehicle 3's critical (red), vehicle 1's fine."""
+    fleet = SyntheticFleet(3)
+    fleet.battery = {1: (82, 12050), 2: (27, 10900), 3: (14, 10420)}
+    src, fleet, n = loaded_source(3, seconds=6.0, fleet=fleet)
+    src.push(fleet.statustext(3, "battery critical: 15% 10.5 V: landing", mav.MAV_SEVERITY_CRITICAL))
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n + 1)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
 def test_formation_verdict_refuses_unstable_change(snap_compare):
     src, _, n = loaded_source(6, seconds=4.0, fleet=SyntheticFleet(6, radius_m=1.5))
     app = make_app(src, heartbeat=False, plot_redraw_s=0.0)

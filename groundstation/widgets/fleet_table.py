@@ -1,6 +1,7 @@
 """FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red; a
 vehicle flying another formation configuration than the fleet's majority has its ``config``
-cell marked (docs/groundstation.md). The border's subtitle shows the wind the simulator
+cell marked (docs/groundstation.md); the battery cell (percent / volts, from the vehicle's
+SYS_STATUS) is yellow at its low threshold and red at its critical one. The border's subtitle shows the wind the simulator
 applies, when it reports one (WIND_COV, :meth:`groundstation.fleet.FleetModel.wind_summary`)."""
 
 from __future__ import annotations
@@ -16,11 +17,13 @@ from flightcore import fleetconfig
 
 from ..fleet import FleetModel, Vehicle
 
-COLUMNS = (("sysid", "sysid"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
-           ("alt", "alt m"), ("hdg", "hdg deg"), ("tilt", "tilt deg"), ("link", "link %"), ("age", "age s"),
-           ("fs", "failsafe"), ("drops", "drops"), ("config", "config"))
-COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "alt": 6, "link": 6, "age": 5, "fs": 8, "drops": 5,
-                 "config": 8}  # 118 characters with the cell padding: the fleet panel at 120 columns
+COLUMNS = (("sysid", "sys"), ("role", "role"), ("mode", "armed/mode"), ("x", "x m"), ("y", "y m"),
+           ("alt", "alt m"), ("hdg", "hdg\N{DEGREE SIGN}"), ("tilt", "tilt\N{DEGREE SIGN}"), ("link", "link%"),
+           ("age", "age s"), ("fs", "failsafe"), ("drops", "drop"), ("config", "config"), ("batt", "batt %/V"))
+COLUMN_WIDTHS = {"sysid": 3, "role": 8, "mode": 12, "x": 6, "y": 6, "alt": 6, "hdg": 6, "tilt": 5, "link": 5,
+                 "age": 5, "fs": 8, "drops": 4, "config": 8,
+                 "batt": 8}  # 118 characters with the cell padding: the fleet panel at 120 columns
+BATTERY_STYLES = {1: "bold yellow", 2: "bold white on red"}  # low, critical
 STALE_STYLE = "bold red"
 ODD_STYLE = "bold white on magenta"
 
@@ -37,6 +40,15 @@ def _config(v: Vehicle) -> str:
     return f"v{v.config[0]} {'!' if v.odd else '#'}{fleetconfig.hash_text(v.config[1])[:4]}"
 
 
+def _battery(v: Vehicle) -> str:
+    """``78/11.9``: percent remaining / volts; ``-`` unknown."""
+    if v.battery_pct is None and v.battery_v is None:
+        return "-"
+    pct = "-" if v.battery_pct is None else str(v.battery_pct)
+    volts = "-" if v.battery_v is None else f"{v.battery_v:.1f}"
+    return f"{pct}/{volts}"
+
+
 def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> list[Text]:
     """The row of ``v`` as styled cells, in the order of :data:`COLUMNS`."""
     stale = model.is_stale(v.sysid, now_s, stale_s)
@@ -49,15 +61,18 @@ def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> li
               "-" if q is None else f"{100 * q:.0f}", f"{model.age_s(v.sysid, now_s):.1f}",
               "FAILSAFE" if v.failsafe else "ok",
               "-" if v.drops is None else str(v.drops),
-              _config(v)]
+              _config(v), _battery(v)]
     base = STALE_STYLE if stale else ("bold" if v.role == "leader" else "")
     cells = [Text(s, style=base) for s in values]
     if v.failsafe:
-        cells[-3] = Text("FAILSAFE", style="bold white on red")
+        cells[-4] = Text("FAILSAFE", style="bold white on red")
     if v.drops:
-        cells[-2] = Text(str(v.drops), style="bold yellow")
+        cells[-3] = Text(str(v.drops), style="bold yellow")
     if v.odd:
-        cells[-1] = Text(values[-1], style=ODD_STYLE)
+        cells[-2] = Text(values[-2], style=ODD_STYLE)
+    batt = model.battery_level(v)
+    if batt:
+        cells[-1] = Text(values[-1], style=BATTERY_STYLES[batt])
     return cells
 
 
