@@ -69,8 +69,10 @@ class BatteryWatch:
         self.consumed_mah = int(m.current_consumed)
         self.charge_state = int(getattr(m, "charge_state", 0))
 
-    def update(self, low_pct: float, critical_pct: float, flying: bool) -> tuple[list[Event], bool]:
-        """Once per step: the threshold events and whether the vehicle must land now."""
+    def update(self, low_pct: float, critical_pct: float, flying: bool,
+               airborne: bool | None = None) -> tuple[list[Event], bool]:
+        """Once per step: the threshold events and whether the vehicle must land now (it is
+        ``flying`` the formation; ``airborne``: flying or landing already, default ``flying``)."""
         if not self.heard or self.remaining_pct < 0:
             return [], False
         new = level(float(self.remaining_pct), low_pct, critical_pct)
@@ -81,7 +83,7 @@ class BatteryWatch:
         volts = "" if v is None else f" {v:.1f} V"
         if new == LOW:
             return [(mav.MAV_SEVERITY_WARNING, f"battery low: {self.remaining_pct}%{volts}")], False
-        then = "landing" if flying else "take-off refused"
+        then = "landing" if (flying if airborne is None else airborne) else "take-off refused"
         return [(mav.MAV_SEVERITY_CRITICAL, f"battery critical: {self.remaining_pct}%{volts}: {then}")], flying
 
     def sys_status(self):

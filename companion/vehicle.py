@@ -346,7 +346,8 @@ class Companion:
                 self.ref.hold(before)  # off the schedule: hold the leader's last reference
         land = self.faults.gcs_land_due(t, self.config.gcs_loss_land_s, self.flight.state == FlightState.FLYING)
         b = self.setup.scenario.battery
-        battery, critical = self.battery.update(b.low_pct, b.critical_pct, self.flight.state == FlightState.FLYING)
+        battery, critical = self.battery.update(b.low_pct, b.critical_pct, self.flight.state == FlightState.FLYING,
+                                                self.flight.airborne)
         if land or critical:
             self.flight.begin_landing(min(self.own_target()[2], float(self._state[2])))
         return self._events(events + land + battery)

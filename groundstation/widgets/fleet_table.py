@@ -1,8 +1,9 @@
 """FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red; a
 vehicle flying another formation configuration than the fleet's majority has its ``config``
 cell marked (docs/groundstation.md); the battery cell (percent / volts, from the vehicle's
-SYS_STATUS) is yellow at its low threshold and red at its critical one. The border's subtitle shows the wind the simulator
-applies, when it reports one (WIND_COV, :meth:`groundstation.fleet.FleetModel.wind_summary`)."""
+SYS_STATUS) is yellow at its low threshold and red at its critical one. The border's
+subtitle shows the wind the simulator applies, when it reports one (WIND_COV,
+:meth:`groundstation.fleet.FleetModel.wind_summary`)."""
 
 from __future__ import annotations
 
