@@ -278,3 +278,25 @@ def test_console_reads_the_battery_and_colours_it_by_the_vehicles_thresholds():
     v4 = model.vehicles[4]
     assert (v4.battery_pct, v4.battery_v, model.battery_level(v4)) == (None, None, 0)
     assert row_cells(model, v4, 3.0, 2.0)[col].plain == "-"
+
+
+def test_critical_while_landing_already_keeps_the_landing():
+    b = Bench(sysid=2)
+    b.state(_state(1.0, 0.0, 1.0))
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_NAV_LAND, target=2))).result == mav.MAV_RESULT_ACCEPTED
+    for _ in range(50):  # half a second of descent
+        b.state(_state(1.0, 0.0, 1.0))
+    ramp = b.c.flight.land_alt
+    _fc_battery(b, 12)
+    assert _texts(b.state(_state(1.0, 0.0, 1.0))) == ["battery critical: 12% 11.0 V: landing"]
+    assert b.c.flight.state == FlightState.LANDING and b.c.flight.land_alt < ramp  # the ramp goes on, not restarted
+
+
+def test_only_battery_0_counts_and_empty_is_an_emergency():
+    b = Bench(sysid=1)
+    other = mav.MAVLink_battery_status_message(1, 1, 1, 32767, [65535] * 10, 100, 5, 1, 3, 60, 3, [0] * 4, 0, 0)
+    b.c.receive(Port.AUTOPILOT, b.fc.relay(other))
+    assert not b.c.battery.heard
+    s = BatteryState(BatteryConfig(vehicle_initial_pct=(0.0,)), 1)
+    assert s.charge_state().tolist() == [mav.MAV_BATTERY_CHARGE_STATE_EMERGENCY]
+    assert float(s.voltage_v[0]) == pytest.approx(9.9 - 0.05 * 0.6)  # empty, electronics only
