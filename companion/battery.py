@@ -26,6 +26,7 @@ from mavio.link import mavlink2 as mav
 Event = tuple[int, str]  # (MAV_SEVERITY, text)
 LOW, CRITICAL = 1, 2
 SENSOR_BATTERY = mav.MAV_SYS_STATUS_SENSOR_BATTERY
+NO_ERROR_SENSORS = 0x7FFFFFFF  # every sensor's bit (bit 31 is EXTENSION_USED, not a sensor)
 
 
 class BatteryWatch:
@@ -94,6 +95,7 @@ class BatteryWatch:
         fc_ok = not (present & SENSOR_BATTERY) or bool(health & SENSOR_BATTERY)
         present |= SENSOR_BATTERY
         enabled |= SENSOR_BATTERY
+        health |= NO_ERROR_SENSORS & ~present  # a sensor not present has no error
         health = (health | SENSOR_BATTERY) if fc_ok and not self.critical else (health & ~SENSOR_BATTERY)
         return mav.MAVLink_sys_status_message(present, enabled, health, 0, self.voltage_mv, self.current_ca,
                                               self.remaining_pct, 0, 0, 0, 0, 0, 0, 0, 0, 0)

@@ -64,13 +64,15 @@ LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its sc
 WIND_PERIOD_S = 1.0  # simulated seconds between WIND_COV reports
 BATTERY_PERIOD_S = 1.0  # simulated seconds between SYS_STATUS + BATTERY_STATUS reports
 UINT16_MAX, INT16_MAX = 65535, 32767
+NO_ERROR_SENSORS = 0x7FFFFFFF  # SYS_STATUS health bits of every sensor (bit 31 is EXTENSION_USED, not a sensor)
 
 
 def battery_messages(mav, b: BatteryState, k: int) -> tuple:
     """SYS_STATUS and BATTERY_STATUS (id 0) of vehicle index ``k``'s pack, encoded with
     ``mav`` (a pymavlink MAVLink): voltage mV, current cA, consumed mAh, energy hJ, remaining
     percent (rounded), time remaining s, charge state against ``[battery]``'s thresholds; the
-    battery sensor is present and enabled, healthy unless the charge is critical."""
+    battery sensor is present and enabled, healthy unless the charge is critical; sensors not
+    present are reported healthy (no error: MAVProxy would otherwise announce a fence breach)."""
     v = float(b.voltage_v[k])
     i = float(b.current_a[k])
     pct = int(round(float(b.remaining_pct[k])))
@@ -78,7 +80,7 @@ def battery_messages(mav, b: BatteryState, k: int) -> tuple:
     mv = max(0, min(UINT16_MAX - 1, int(round(v * 1000.0))))
     ca = max(-1, min(INT16_MAX, int(round(i * 100.0))))
     sensor = mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
-    health = sensor if state < CHARGE_CRITICAL else 0
+    health = (NO_ERROR_SENSORS & ~sensor) | (sensor if state < CHARGE_CRITICAL else 0)
     sys_status = mav.sys_status_encode(sensor, sensor, health, 0, mv, ca, pct, 0, 0, 0, 0, 0, 0)
     cells = b.cfg.cells
     cell_mv = max(0, min(UINT16_MAX - 1, int(round(v * 1000.0 / cells))))
