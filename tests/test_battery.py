@@ -300,3 +300,20 @@ def test_only_battery_0_counts_and_empty_is_an_emergency():
     s = BatteryState(BatteryConfig(vehicle_initial_pct=(0.0,)), 1)
     assert s.charge_state().tolist() == [mav.MAV_BATTERY_CHARGE_STATE_EMERGENCY]
     assert float(s.voltage_v[0]) == pytest.approx(9.9 - 0.05 * 0.6)  # empty, electronics only
+
+
+def test_the_batch_radio_offers_the_sys_status_frames_too():
+    """The batch engine's companions put SYS_STATUS on the air in its slot, as SITL's do: one
+    frame a second per vehicle: 10 each in 10 s (from 0.5 s, its slot), against the single
+    first one at 0.01 Hz."""
+    from sim_bridge import batch, channel
+    from sim_bridge.radio import RadioConfig
+
+    def offered(rate):
+        sc = ["duration=10", "sim.link=radio", f"companion.battery_rate_hz={rate}"]
+        return batch.simulate(scenario.load("paper-cyclic", sc).resolve()).radio_summary()["frames_offered"]
+
+    assert offered(1.0) - offered(0.01) == 3 * 9
+    with_batt = channel.node_budget(RadioConfig(), 10.0)
+    without = channel.node_budget(RadioConfig(), 10.0, battery_rate_hz=0.0)
+    assert with_batt > without and (with_batt - without) * 1000 == pytest.approx(4.0, abs=1.0)  # ~4 ms/s of air
