@@ -169,6 +169,10 @@ PARAMS: tuple[Param, ...] = (
     Param("SAFE_MIN_SEP", "safety.min_separation",
           "collision avoidance: separation (3-D) it keeps between vehicles (0: off)", "m", 0.0, 100.0,
           lambda s: s.scenario.safety.min_separation),
+    Param("BATT_LOW_PCT", "battery.low_pct", "battery low threshold: STATUSTEXT WARNING once", "%",
+          0.0, 100.0, lambda s: s.scenario.battery.low_pct, fleet=False),
+    Param("BATT_CRIT_PCT", "battery.critical_pct", "battery critical threshold: STATUSTEXT CRITICAL, the vehicle lands",
+          "%", 0.0, 100.0, lambda s: s.scenario.battery.critical_pct, fleet=False),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}
