@@ -13,7 +13,7 @@ what the fleet-configuration tests need on top:
   a test's filter on single frames;
 * node ``n`` is the ground station (sysid 255, compid 190): ``gcs_send`` puts a frame on
   the air, ``on_gcs(t, msg)`` gets what it receives; it sends a HEARTBEAT every second
-  (``gcs_heartbeat``), as MAVProxy and the console do, so its links' loss chains move; :meth:`attach_console` runs the
+  (``gcs_heartbeats``), as MAVProxy and the console do, so its links' loss chains move; :meth:`attach_console` runs the
   console's Controls + FleetModel on it, on the fleet's clock (Controls.tick every 50 ms).
 
 ``history`` keeps, per tick after ``record_from``, each companion's configuration hash, so
@@ -64,7 +64,9 @@ class RadioFleet:
         self.drop = None  # callable(src_node, dst_node, msg) -> True to lose that frame
         self.on_gcs = None  # callable(t, msg): what the ground station receives
         self.console = None
-        self.gcs_heartbeat = True
+        self.gcs_heartbeats = True  # the ground station's 1 Hz HEARTBEAT on the radio
+        self.gcs = self.tx[n]  # the ground station's codec
+        self.muted: list[tuple[int, float, float]] = []  # (sysid, t0, t1): sends nothing (still hears)
         self.frames = self.lost = 0
         self.history: list[tuple[float, tuple[int, ...]]] = []
         self.record_from: float | None = None
@@ -79,6 +81,9 @@ class RadioFleet:
     # ------------------------------------------------------------ the radio
     def _out_of_range(self, node: int) -> bool:
         return any(s == node + 1 and t0 <= self.t < t1 for s, t0, t1 in self.cut)
+
+    def _muted(self, node: int) -> bool:
+        return any(s == node + 1 and t0 <= self.t < t1 for s, t0, t1 in self.muted)
 
     def _lose(self, s: int, d: int) -> bool:
         u = self.rng.random(2)
@@ -102,7 +107,7 @@ class RadioFleet:
 
     def _propagate(self) -> None:
         for s, frame in self.air:
-            if self._out_of_range(s):
+            if self._out_of_range(s) or self._muted(s):
                 continue
             for d in range(self.n + 1):
                 if d == s or self._out_of_range(d):
@@ -161,7 +166,7 @@ class RadioFleet:
         if self.on_gcs is not None:
             for msg in inbox[self.n]:
                 self.on_gcs(self.t, msg)
-        if self.gcs_heartbeat and self.k % 100 == 0:
+        if self.gcs_heartbeats and self.k % 100 == 0:
             self.gcs_send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
         if self.console is not None and self.k % 5 == 0:
             if self.k % 100 == 0:

@@ -22,11 +22,13 @@ from sim_bridge import batch
 from fleet_harness import RadioFleet
 
 
-def Fleet(setup: Setup) -> RadioFleet:
-    """N companions over an ideal broadcast radio (no ground-station HEARTBEAT)."""
-    f = RadioFleet(setup)
-    f.gcs_heartbeat = False
-    return f
+class Fleet(RadioFleet):
+    """N companions over an ideal broadcast radio (no ground-station HEARTBEAT);
+    ``muted.append((sysid, t0, t1))`` silences one."""
+
+    def __init__(self, setup: Setup):
+        super().__init__(setup)
+        self.gcs_heartbeats = False
 
 
 def _distances(states):
@@ -52,7 +54,7 @@ def test_paper_cyclic_converges_like_the_batch_simulation():
 
 def test_formation_recovers_after_a_radio_blackout():
     fleet = Fleet(Setup.load("paper-cyclic"))
-    fleet.cut.append((3, 10.0, 13.0))  # vehicle 3 out of range for 3 s: vehicle 2 and the leader lose it
+    fleet.muted.append((3, 10.0, 13.0))  # vehicle 3 silent for 3 s: vehicle 2 and the leader lose it
     fleet.run(60.0)
     s = fleet.states
     assert np.linalg.norm(s[:, :2].mean(axis=0) - [3.0, 0.0]) < 0.05
