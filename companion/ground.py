@@ -3,6 +3,8 @@
 ``handle(companion, port, msg)`` dispatches one message and returns the replies, sent back
 on the port it came from (docs/protocol.md):
 
+* a frame with this vehicle's own sysid: an echo of its own, or another source claiming
+  the sysid (:mod:`companion.duplicates`: a STATUSTEXT error); never handled further;
 * other vehicles' LOCAL_POSITION_NED / ATTITUDE / HEARTBEAT -> the neighbour table;
   the leader's POSITION_TARGET_LOCAL_NED -> the followers' copy of the formation reference;
   their NAMED_VALUE_INT CFG_VER / CFG_ID, COMMAND_LONG MAV_CMD_USER_1..3, COMMAND_ACK and
@@ -62,9 +64,10 @@ def _for_me(c: Vehicle, target_system: int, target_component: int | None = None)
 def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
     t = msg.get_type()
     src = msg.get_srcSystem()
-    if src == c.sysid:
-        c.counters.ignored += 1  # our own broadcast echoed back
-        return []
+    if src == c.sysid:  # our own frame echoed back, or another source with our sysid
+        c.counters.ignored += 1
+        report = c.duplicates.check(msg, c.clock_s)
+        return [] if report is None else c.status(mav.MAV_SEVERITY_ERROR, report)
     if 1 <= src <= c.neighbours.n and msg.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
         if t in _VEHICLE:
             _VEHICLE[t](c, src, msg)
@@ -191,7 +194,8 @@ def _command_long(c, port, m):
     result, why, extra = mav.MAV_RESULT_UNSUPPORTED, None, []
     cmd = m.command
     if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-        result, why = _arm_disarm(c, m)
+        result, why, notes = _arm_disarm(c, m)
+        out += notes
     elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
         result, why = _takeoff(c, m)
     elif cmd == mav.MAV_CMD_NAV_LAND:
@@ -230,20 +234,31 @@ def _airborne(c) -> bool:
 
 
 def _arm_disarm(c, m):
+    """ARM_DISARM: (result, why refused, STATUSTEXTs). A disarm while airborne is refused
+    unless forced (param2 = FORCE_DISARM_MAGIC, the kill switch): then the motors stop at
+    once, whatever the flight state, and a CRITICAL STATUSTEXT says so."""
     if not (math.isfinite(m.param1) and math.isfinite(m.param2)):
         c.counters.nan_dropped += 1
-        return mav.MAV_RESULT_DENIED, "ARM_DISARM refused: param1/param2 not finite"
+        return mav.MAV_RESULT_DENIED, "ARM_DISARM refused: param1/param2 not finite", []
     if m.param1 == 1.0:
         if c.flight.state == FS.DISARMED:
             c.flight.set(FS.ARMED)
-        return mav.MAV_RESULT_ACCEPTED, None
+        return mav.MAV_RESULT_ACCEPTED, None, []
     if m.param1 == 0.0:
-        if c.flight.state in (FS.FLYING, FS.LANDING) and _airborne(c) and int(m.param2) != FORCE_DISARM_MAGIC:
+        forced = int(m.param2) == FORCE_DISARM_MAGIC
+        airborne = c.flight.state in (FS.FLYING, FS.LANDING) and _airborne(c)
+        if airborne and not forced:
             return (mav.MAV_RESULT_DENIED,
-                    f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})")
+                    f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})", [])
+        was = c.flight.state
         c.flight.set(FS.DISARMED)
-        return mav.MAV_RESULT_ACCEPTED, None
-    return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)"
+        if not forced or was == FS.DISARMED:  # a kill repeated until the HEARTBEAT shows it: said once
+            return mav.MAV_RESULT_ACCEPTED, None, []
+        alt = f" at {float(c.state[2]):.2f} m" if c.clock_s is not None else ""
+        return mav.MAV_RESULT_ACCEPTED, None, c.status(
+            mav.MAV_SEVERITY_CRITICAL,
+            f"forced disarm by {m.get_srcSystem()}/{m.get_srcComponent()}: motors off{alt} ({was.name})")
+    return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)", []
 
 
 def _takeoff(c, m):

@@ -37,6 +37,7 @@ from . import ground, messages, params, ratecontrol
 from .agreement import FleetAgreement
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
+from .duplicates import DuplicateWatch
 from .faults import SCHEDULE_MATCH_M, Event, FaultMonitor
 from .flight import FlightControl
 from .model import GROUND_PORTS, Counters, FlightState, LinkHealth, Outgoing, Port, Reference
@@ -65,6 +66,7 @@ class Companion:
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.agreement = FleetAgreement(sysid, setup)  # the fleet's formation configuration
+        self.duplicates = DuplicateWatch(sysid)  # another source with this sysid (companion/duplicates.py)
         self.failsafe = False
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
@@ -222,6 +224,12 @@ class Companion:
 
     def receive(self, port: Port, msg) -> list[Outgoing]:
         """Handle one decoded message from ``port``; returns what to send."""
+        out = self._receive(port, msg)
+        if out:
+            self.duplicates.sent(out)  # an echo of these is not another source
+        return out
+
+    def _receive(self, port: Port, msg) -> list[Outgoing]:
         if port == Port.AUTOPILOT:
             t = msg.get_type()
             if t == "ATTITUDE":
@@ -424,8 +432,10 @@ class Companion:
         """One HEARTBEAT per port."""
         st = self.system_status()
         f = self.flight.state
-        return [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, f, self.armed, st))] + [
+        out = [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, f, self.armed, st))] + [
             Outgoing(p, messages.heartbeat(True, f, self.armed, st)) for p in GROUND_PORTS]
+        self.duplicates.sent(out)
+        return out
 
     def status(self, severity: int, text: str) -> list[Outgoing]:
         """STATUSTEXT on the radio and GCS links (and the log)."""
@@ -433,7 +443,9 @@ class Companion:
                 "vehicle %d: %s", self.sysid, text)
         self._chunk_id = self._chunk_id % 65535 + 1
         msgs = messages.statustext(severity, text, self._chunk_id)
-        return [Outgoing(p, m) for p in GROUND_PORTS for m in msgs]
+        out = [Outgoing(p, m) for p in GROUND_PORTS for m in msgs]
+        self.duplicates.sent(out)
+        return out
 
     def _events(self, events: list[Event]) -> list[Outgoing]:
         out: list[Outgoing] = []

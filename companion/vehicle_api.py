@@ -16,6 +16,7 @@ from flightcore.geodesy import Origin
 
 from .agreement import FleetAgreement
 from .config import Setup
+from .duplicates import DuplicateWatch
 from .faults import FaultMonitor
 from .flight import FlightControl
 from .model import Counters, Outgoing, Reference
@@ -35,6 +36,7 @@ class Vehicle(Protocol):
     flight: FlightControl
     faults: FaultMonitor
     agreement: FleetAgreement
+    duplicates: DuplicateWatch
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int

@@ -418,3 +418,80 @@ def test_attitude_yaw_is_sent_in_minus_pi_to_pi():
         s[5] = yaw
         y = messages.attitude(0, s).yaw
         assert -math.pi <= y <= math.pi and abs(math.remainder(y - yaw, 2 * math.pi)) < 1e-12
+
+
+# ------------------------------------------------------------------ the kill switch (forced disarm)
+
+def test_forced_disarm_in_flight_stops_the_motors_at_once():
+    """The unforced disarm stays refused in the air; with param2 = 21196 the vehicle disarms
+    at once: ACK ACCEPTED, a CRITICAL STATUSTEXT, thrust 0 and a disarmed HEARTBEAT at the
+    next step; a repeated kill (the console sends it until the HEARTBEAT shows it) says nothing more."""
+    b = Bench(sysid=2)
+    air = _state(1.0, 0.5, 1.5)
+    b.state(air)
+    b.state(air)
+    assert b.c.flight.state == FlightState.FLYING and b.c.command[0] > 0.3
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, target=2))).result == mav.MAV_RESULT_DENIED
+    assert b.c.flight.state == FlightState.FLYING
+    out = b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196, target=0))  # fleet-wide form
+    a = _ack(out)
+    assert (a.command, a.result, a.target_system) == (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_ACCEPTED, 255)
+    assert b.c.flight.state == FlightState.DISARMED and not b.c.armed
+    assert {m.severity for m in _of(out, "STATUSTEXT")} == {mav.MAV_SEVERITY_CRITICAL}
+    assert _texts(out) == ["forced disarm by 255/190: motors off at 1.50 m (FLYING)"]
+    assert len(_of(out, "STATUSTEXT", Port.GCS)) == len(_of(out, "STATUSTEXT", Port.RADIO))
+    nxt = b.state(_state(1.0, 0.5, 1.45, vz=-0.5))
+    hil = _of(nxt, "HIL_ACTUATOR_CONTROLS")[0]
+    assert list(hil.controls[:4]) == [0.0, 0.0, 0.0, 0.0] and not hil.mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    hb, steps = _of(nxt, "HEARTBEAT", Port.RADIO), 1
+    while not hb and steps < 10:  # the announcing HEARTBEAT goes in the vehicle's slot (33 ms for 2 of 3)
+        hb, steps = _of(b.state(_state(1.0, 0.5, 1.4, vz=-0.9)), "HEARTBEAT", Port.RADIO), steps + 1
+    assert steps * TICK_MS <= 50, f"disarmed HEARTBEAT after {steps} steps"
+    assert hb and not hb[0].base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb[0].custom_mode == FlightState.DISARMED
+    again = b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196, target=2))
+    assert _ack(again).result == mav.MAV_RESULT_ACCEPTED and not _of(again, "STATUSTEXT")
+
+
+def test_forced_disarm_while_landing_and_a_wrong_magic_is_not_forced():
+    b = Bench(sysid=1)
+    air = _state(0.0, 0.0, 2.0)
+    b.state(air)
+    b.ground(_cmd(mav.MAV_CMD_NAV_LAND))
+    assert b.c.flight.state == FlightState.LANDING
+    assert _ack(b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21195))).result == mav.MAV_RESULT_DENIED
+    out = b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196))
+    assert _ack(out).result == mav.MAV_RESULT_ACCEPTED and b.c.flight.state == FlightState.DISARMED
+    assert any("(LANDING)" in t for t in _texts(out))
+
+
+# ------------------------------------------------------------------ duplicate sysids
+
+def test_own_echo_is_ignored_but_another_source_with_our_sysid_is_an_error():
+    """A frame of our own sysid that is one of ours (a reflecting radio) is an echo; one we
+    never sent is another source claiming the sysid: a STATUSTEXT error naming what it sent,
+    at most every 5 s of companion clock."""
+    b = Bench(sysid=2)
+    own = _state(1.0, 0.5, 1.0)
+    out = b.state(own)
+    radio = [o.msg for o in out if o.port == Port.RADIO]
+    assert radio, "the first step broadcasts"
+    echo = FrameCodec(2, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+    for m in radio:
+        assert b.c.receive(Port.RADIO, echo.relay(m)) == []
+    assert b.c.duplicates.echoes == len(radio) and b.c.duplicates.foreign == 0
+    other = FrameCodec(2, mav.MAV_COMP_ID_ONBOARD_COMPUTER)  # a second companion started as --sysid 2
+    other._tx.seq = 77
+    rep = b.c.receive(Port.RADIO, other.relay(messages.local_position(123_450, _state(-3.0, 2.0, 1.2))))
+    errs = [m for m in _of(rep, "STATUSTEXT", Port.RADIO) if m.severity == mav.MAV_SEVERITY_ERROR]
+    text = "".join(_texts(rep))
+    assert errs and "duplicate sysid 2: another source sends as vehicle 2 (LOCAL_POSITION_NED compid 191 seq 77, " \
+        "its time_boot_ms 123.450 s (ours 0.000 s)); 1 frame(s) so far: check --sysid" == text
+    assert b.c.duplicates.foreign == 1
+    hb = other.relay(messages.heartbeat(True, FlightState.ARMED, True, mav.MAV_STATE_ACTIVE))
+    assert b.c.receive(Port.RADIO, hb) == []  # reported less than 5 s ago: counted only
+    assert b.c.duplicates.foreign == 2 and "HEARTBEAT" in b.c.duplicates.last
+    assert not b.c.neighbours.entry(2)  # never taken as a neighbour
+    for k in range(1, 520):
+        b.state(own, t_ms=k * TICK_MS)
+    rep = b.c.receive(Port.RADIO, other.relay(messages.attitude(5_200, own)))
+    assert "3 frame(s) so far" in "".join(_texts(rep))
