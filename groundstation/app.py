@@ -15,13 +15,15 @@ from textual import on
 from textual.app import App
 from textual.binding import Binding
 from textual.css.query import NoMatches
+from textual.screen import ModalScreen
 
 from mavio.tlog import TlogWriter
 
-from .controls import Controls
+from . import commands
+from .controls import KILL_TIMEOUT_S, Controls
 from .fleet import FleetModel
 from .formation import FormationContext, FormationSettings, Plan, Verdict
-from .screens import HelpScreen, MainScreen, ReplayScreen
+from .screens import ConfirmScreen, HelpScreen, MainScreen, ReplayScreen
 from .source import ReplaySource
 from .widgets import ErrorPlot, FleetTable, FormationPanel, HeadingPlot, SourceState
 from .worker import LinkWorker
@@ -38,6 +40,9 @@ class GroundStationApp(App):
         Binding("T", "takeoff(True)", "Take off all", show=False),
         Binding("l", "land(False)", "Land"),
         Binding("L", "land(True)", "Land all", show=False),
+        Binding("k", "kill(False)", "Kill"),
+        Binding("K", "kill(True)", "KILL ALL"),
+        Binding("f8", "kill(True)", "KILL ALL", show=False, priority=True),  # from a text field too
         Binding("left_square_bracket", "stick(-1)", "Yaw <"),
         Binding("right_square_bracket", "stick(1)", "Yaw >"),
         Binding("backslash", "stick_centre", "Centre"),
@@ -160,22 +165,79 @@ class GroundStationApp(App):
         self.controls.heading(yaw_rad)
 
     # ------------------------------------------------------------------ actions
-    def _after_command(self, ids: list[int], what: str) -> None:
+    def _targets(self, all_vehicles: bool, what: str) -> list[int]:
+        """Who a command key addresses; [] (with a notice) when nobody is selected."""
+        ids = self.controls.targets(all_vehicles)
         if not ids:
             self.notify(f"{what}: select a vehicle in the fleet table first", severity="warning")
-        self.refresh_views()
+        return ids
+
+    def _confirm(self, title: str, text: str, send, *, confirm: str = "Send", danger: bool = False) -> None:
+        """``send()`` once the operator confirms (ConfirmScreen); a cancel is logged, nothing sent."""
+        def answered(yes: bool | None) -> None:
+            if yes:
+                send()
+            else:
+                self.model.log(self.source.now(), f"cancelled, nothing sent: {title}")
+            self.refresh_views()
+
+        self.push_screen(ConfirmScreen(title, text, confirm=confirm, danger=danger), answered)
+
+    def _group(self, what: str, detail: str, ids: list[int], send) -> None:
+        """A command to ``ids``: at once for one vehicle, after a confirmation naming them for more."""
+        if not ids:
+            return
+        if len(ids) == 1:
+            send(ids)
+            self.refresh_views()
+            return
+        self._confirm(f"{what} {len(ids)} vehicles: {', '.join(map(str, ids))}?",
+                      f"{detail} to vehicles {self.controls.describe(ids)}.", lambda: send(ids))
+
+    def _modal_open(self) -> bool:
+        return isinstance(self.screen, ModalScreen)
 
     def action_arm(self, all_vehicles: bool) -> None:
-        self._after_command(self.controls.arm(all_vehicles, True), "arm")
+        if not self._modal_open():
+            self._group("Arm", "ARM_DISARM param1 1 (motors idle on the ground)", self._targets(all_vehicles, "arm"),
+                        lambda ids: self.controls.arm(ids=ids, armed=True))
 
     def action_disarm(self, all_vehicles: bool) -> None:
-        self._after_command(self.controls.arm(all_vehicles, False), "disarm")
+        if not self._modal_open():
+            self._group("Disarm", "ARM_DISARM param1 0 (refused by a vehicle in the air: land it, or kill with k / K)",
+                        self._targets(all_vehicles, "disarm"), lambda ids: self.controls.arm(ids=ids, armed=False))
 
     def action_takeoff(self, all_vehicles: bool) -> None:
-        self._after_command(self.controls.takeoff(all_vehicles), "take off")
+        if not self._modal_open():
+            self._group("Take off", "NAV_TAKEOFF to the scenario's altitude", self._targets(all_vehicles, "take off"),
+                        lambda ids: self.controls.takeoff(ids=ids))
 
     def action_land(self, all_vehicles: bool) -> None:
-        self._after_command(self.controls.land(all_vehicles), "land")
+        if not self._modal_open():
+            self._group("Land", "NAV_LAND in place", self._targets(all_vehicles, "land"),
+                        lambda ids: self.controls.land(ids=ids))
+
+    def action_kill(self, all_vehicles: bool) -> None:
+        """The kill switch: a forced disarm of the selected vehicle (k) or of the whole fleet
+        (K, F8), after a confirmation naming what will stop. From any screen: an open
+        confirmation is cancelled first."""
+        if isinstance(self.screen, ConfirmScreen):
+            if self.screen.danger:
+                return  # a kill confirmation is already asking
+            self.screen.dismiss(False)
+        ids = self._targets(all_vehicles, "kill")
+        if not ids:
+            return
+        how = (f"Forced disarm (ARM_DISARM param1 0, param2 {commands.FORCE_DISARM_MAGIC}), sent again until "
+               f"{'each' if len(ids) > 1 else 'its'} HEARTBEAT shows it disarmed ({KILL_TIMEOUT_S:g} s at most).")
+        if all_vehicles:
+            title = f"KILL: disarm ALL {len(ids)} vehicles now: they will fall"
+            text = (f"Motors off at once, in the air too: vehicles {self.controls.describe(ids)}, and every "
+                    f"vehicle through target_system 0. {how}")
+        else:
+            title = f"KILL: disarm vehicle {ids[0]} now: it will fall"
+            text = f"Motors off at once, in the air too: vehicle {self.controls.describe(ids)}. {how}"
+        self._confirm(title, text, lambda: self.controls.kill(all_vehicles, ids=ids), confirm="KILL", danger=True)
 
     def action_stick(self, direction: int) -> None:
         self.controls.stick_step(direction)

@@ -13,6 +13,7 @@ from flightcore import frames
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
 COMPANION_COMPID = MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+FORCE_DISARM_MAGIC = 21196  # ARM_DISARM param2: disarm even in flight (the kill switch)
 STICK_MAX = 1000  # MANUAL_CONTROL axes span [-1000, 1000]
 
 _IGNORE_ALL_BUT_POSITION_YAW = (
@@ -44,6 +45,14 @@ def _command(sysid: int, command: int, p1=0.0, p7=0.0):
 def arm(sysid: int, armed: bool = True):
     """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400): param1 1 arm / 0 disarm."""
     return _command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if armed else 0.0)
+
+
+def kill(sysid: int, confirmation: int = 0):
+    """The kill switch: COMMAND_LONG ARM_DISARM (400), param1 0, param2 21196 (forced: the
+    companion disarms in flight too, motors off). ``sysid`` 0 addresses every vehicle."""
+    return mav.MAVLink_command_long_message(sysid, COMPANION_COMPID, mav.MAV_CMD_COMPONENT_ARM_DISARM,
+                                            confirmation & 0xFF, 0.0, float(FORCE_DISARM_MAGIC),
+                                            0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def takeoff(sysid: int, altitude_m: float = 0.0):

@@ -19,13 +19,23 @@ drained at ``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds
 echoed within ``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so
 is a COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
 counting the retransmissions, as the MAVLink command protocol asks).
+
+The kill switch (:meth:`Controls.kill`) is a forced disarm, COMMAND_LONG ARM_DISARM with
+param1 = 0 and param2 = 21196 (the companions disarm at once, in the air too): it cancels
+every command still being retried to its vehicles (a TAKEOFF resent after a kill would fly
+again), is sent at once, around the outbox, to each vehicle's sysid and, for the whole
+fleet, to target_system 0 as well, and again every ``KILL_REPEAT_S`` to each vehicle whose
+HEARTBEAT has not shown it disarmed since, for at most ``KILL_TIMEOUT_S``. The outbox waits
+while a kill is under way, so the radio's queue carries the kill first. Every outcome is
+logged: each vehicle's disarmed HEARTBEAT and how long after the first send it came, the
+vehicles that never showed one.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from mavio.link import mavlink2 as mav
@@ -49,6 +59,10 @@ COMMAND_RETRY_S = 1.5
 COMMAND_ATTEMPTS = 3
 FLEET_RETRY_S = 2.0  # a retry of a change under way is harmless (the same hash: no new proposal)
 FLEET_ATTEMPTS = 10
+FORCE_DISARM_MAGIC = commands.FORCE_DISARM_MAGIC
+KILL_REPEAT_S = 0.15  # a kill is sent again this often to every vehicle not yet seen disarmed
+KILL_TIMEOUT_S = 3.0  # ... for this long after the first send
+KILL_PER_ROUND = 8  # direct copies per round (with the target-0 one): inside the radio's 16-frame queue
 
 
 @dataclass
@@ -67,6 +81,25 @@ class PendingCommand:
     msg: Any  # a pymavlink COMMAND_LONG
     sent_s: float
     attempts: int = 1
+
+
+@dataclass
+class Kill:
+    """A forced disarm under way: ``pending`` sysid -> copies sent, ``done`` sysid -> seconds
+    from the first send to its disarmed HEARTBEAT."""
+
+    ids: list
+    fleet: bool  # the whole fleet (also sent to target_system 0)
+    started_s: float
+    next_s: float
+    pending: dict = field(default_factory=dict)
+    done: dict = field(default_factory=dict)
+    rounds: int = 0
+    turn: int = 0  # where the next round's direct copies start (fleets beyond KILL_PER_ROUND)
+
+    @property
+    def finished(self) -> bool:
+        return not self.pending
 
 
 @dataclass
@@ -101,6 +134,8 @@ class Controls:
         self.fleet_queue: deque = deque()  # (name, value) of the formation change still to send
         self.fleet_set: FleetSet | None = None
         self.fleet_done: list[tuple[FleetSet, str]] = []  # each fleet-wide set sent and how it ended
+        self.kill_state: Kill | None = None  # the kill under way (or the last one, finished)
+        self.kills: list[Kill] = []  # every kill, finished or not (tests, reports)
         try:
             self.base_settings = context.base()
         except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
@@ -166,23 +201,102 @@ class Controls:
                 pc.sent_s = now
                 self.outbox.append(pc.msg)
 
-    def arm(self, all_vehicles: bool = False, armed: bool = True) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def arm(self, all_vehicles: bool = False, armed: bool = True, ids: list[int] | None = None) -> list[int]:
+        """ARM_DISARM to the selected vehicle, all of them, or ``ids``; returns who."""
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.arm(i, armed), f"{'ARM' if armed else 'DISARM'} -> {i}")
         return ids
 
-    def takeoff(self, all_vehicles: bool = False, altitude_m: float = 0.0) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def takeoff(self, all_vehicles: bool = False, altitude_m: float = 0.0, ids: list[int] | None = None) -> list[int]:
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.takeoff(i, altitude_m), f"TAKEOFF -> {i}")
         return ids
 
-    def land(self, all_vehicles: bool = False) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def land(self, all_vehicles: bool = False, ids: list[int] | None = None) -> list[int]:
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.land(i), f"LAND -> {i}")
         return ids
+
+    def describe(self, ids: list[int]) -> str:
+        """``1 (FLYING), 2 (ARMED), 3 (not heard)``: the vehicles a confirmation names."""
+        out = []
+        for i in ids:
+            v = self.model.vehicles.get(i)
+            out.append(f"{i} ({'not heard' if v is None else v.mode})")
+        return ", ".join(out)
+
+    # ------------------------------------------------------------------ the kill switch
+    def kill(self, all_vehicles: bool = False, ids: list[int] | None = None) -> list[int]:
+        """Forced disarm (module docstring) of the selected vehicle, the whole fleet, or
+        ``ids``; returns who. Sent now; :meth:`tick` repeats it until each is seen disarmed."""
+        ids = self.targets(all_vehicles) if ids is None else list(ids)
+        if not ids:
+            return ids
+        now = self.clock()
+        for key in [k for k in self.pending_commands if all_vehicles or k[0] in ids]:
+            del self.pending_commands[key]  # no retried ARM / TAKEOFF after a kill
+        self.outbox = deque(m for m in self.outbox if not (
+            m.get_type() == "COMMAND_LONG" and (all_vehicles or m.target_system in ids)))
+        k = self.kill_state
+        if k is not None and not k.finished:  # a kill under way takes the new vehicles on
+            k.fleet = k.fleet or all_vehicles
+            for i in ids:
+                if i not in k.pending and i not in k.done:
+                    k.ids.append(i)
+                    k.pending[i] = 0
+            k.next_s = now
+        else:
+            k = self.kill_state = Kill(list(ids), all_vehicles, now, now, pending={i: 0 for i in ids})
+            self.kills.append(k)
+        who = f"ALL {len(ids)} vehicles ({', '.join(map(str, ids))}) and target 0" if all_vehicles else \
+            f"vehicle{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))}"
+        self.model.log(now, f"KILL: forced disarm (param2={FORCE_DISARM_MAGIC}) -> {who}",
+                       severity=mav.MAV_SEVERITY_CRITICAL)
+        self._kill_tick(now)
+        return ids
+
+    def _kill_tick(self, now: float) -> None:
+        k = self.kill_state
+        if k is None or k.finished:
+            return
+        for i in list(k.pending):
+            v = self.model.vehicles.get(i)
+            if v is not None and v.armed is False and v.heartbeat_s is not None and v.heartbeat_s >= k.started_s:
+                k.done[i] = v.heartbeat_s - k.started_s
+                n = k.pending.pop(i)
+                self.model.log(now, f"KILL: vehicle {i} disarmed (HEARTBEAT) {k.done[i]:.2f} s after the kill, "
+                                    f"{n} cop{'y' if n == 1 else 'ies'} sent to it")
+        if k.finished:
+            self.model.log(now, f"KILL: all {len(k.ids)} vehicle(s) disarmed within {max(k.done.values()):.2f} s "
+                                f"({k.rounds} round(s))", severity=mav.MAV_SEVERITY_NOTICE)
+            return
+        if now - k.started_s > KILL_TIMEOUT_S:
+            left = ", ".join(str(i) for i in k.pending)
+            self.model.log(now, f"KILL: no disarmed HEARTBEAT from vehicle(s) {left} {now - k.started_s:.1f} s after "
+                                f"the kill ({k.rounds} rounds sent): may still be armed",
+                           severity=mav.MAV_SEVERITY_CRITICAL)
+            k.pending.clear()
+            return
+        if now < k.next_s:
+            return
+        conf = min(k.rounds, 255)
+        if k.fleet:
+            self._send(commands.kill(0, conf))
+        pending = list(k.pending)
+        start = k.turn % len(pending)
+        for i in (pending[start:] + pending[:start])[:KILL_PER_ROUND]:
+            self._send(commands.kill(i, conf))
+            k.pending[i] += 1
+        k.turn = start + KILL_PER_ROUND
+        k.rounds += 1
+        k.next_s = now + KILL_REPEAT_S
+
+    @property
+    def killing(self) -> bool:
+        return self.kill_state is not None and not self.kill_state.finished
 
     def request_params(self) -> None:
         """Ask each newly heard vehicle for its formation parameters (PARAM_REQUEST_READ),
@@ -201,6 +315,9 @@ class Controls:
         frames. Returns the number of frames sent."""
         sent = int(self.stick_tick())
         now = self.clock()
+        self._kill_tick(now)
+        if self.killing:
+            return sent  # the radio's queue is the kill's
         self._retry_commands(now)
         self._fleet_tick(now)
         for req in self.model.params.values() if not self.outbox else ():

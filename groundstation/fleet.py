@@ -35,7 +35,7 @@ import numpy as np
 from flightcore import fleetconfig, frames, metrics
 from mavio.link import GCS_SYSID, RADIO_SYSID, mavlink2 as mav
 
-from .linkstats import LinkStats
+from .linkstats import LinkStats, SourceWatch
 
 MODE_NAMES = {0: "DISARMED", 1: "ARMED", 2: "FLYING", 3: "LANDING"}  # companion FlightState
 FAILSAFE_STATES = (mav.MAV_STATE_CRITICAL, mav.MAV_STATE_EMERGENCY)
@@ -72,6 +72,8 @@ class Vehicle:
     target: tuple[float, float, float, float] | None = None  # x, y, alt, yaw
     first_heard_s: float = 0.0
     last_heard_s: float = 0.0
+    heartbeat_s: float | None = None  # receive time of its last HEARTBEAT
+    duplicate: str | None = None  # two sources claim this sysid: what tells them apart (linkstats.SourceWatch)
     time_boot_s: float | None = None
     params: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)  # NAMED_VALUE_INT drop counters (docs/protocol.md)
@@ -206,6 +208,7 @@ class FleetModel:
         """Forget everything heard (a replay seeking backwards starts again from here)."""
         self.vehicles: dict[int, Vehicle] = {}
         self.links = LinkStats()
+        self.sources: dict[tuple[int, int], SourceWatch] = {}  # (sysid, compid) -> one sender or two?
         self.events: deque[Event] = deque(maxlen=self.max_events)
         self.params: dict[tuple[int, str], ParamRequest] = {}
         self.acks: dict[tuple[int, int], tuple[int, float]] = {}  # (sysid, command) -> (result, t)
@@ -361,9 +364,35 @@ class FleetModel:
         if v is None:
             v = self.vehicles[sysid] = Vehicle(sysid, role=self._role(sysid), first_heard_s=t_s)
         v.last_heard_s = t_s
+        self._watch_source(v, compid, msg, kind, t_s)
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, v, msg, t_s)
+
+    def _watch_source(self, v: Vehicle, compid: int, msg, kind: str, t_s: float) -> None:
+        """Two senders with one (sysid, compid) (linkstats.SourceWatch): mark the vehicle
+        and log what tells them apart, once when it starts and once when it ends."""
+        w = self.sources.get((v.sysid, compid))
+        if w is None:
+            w = self.sources[(v.sysid, compid)] = SourceWatch()
+        was = w.duplicate
+        stream = w.on_frame(msg.get_seq(), t_s, msg.get_msgbuf())
+        tb = getattr(msg, "time_boot_ms", None)
+        if tb is not None:
+            w.on_clock(stream, msg.get_msgId(), int(tb), t_s)
+        elif kind == "HEARTBEAT":
+            armed = "ARMED" if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED else "safe"
+            stream.mode = f"{armed}/{MODE_NAMES.get(msg.custom_mode, str(msg.custom_mode))}"
+        if w.duplicate and not was:
+            v.duplicate = f"compid {compid}: {w.evidence()}"
+            self.log(t_s, f"vehicle {v.sysid}: DUPLICATE SYSID, two sources send as {v.sysid}/{compid}: "
+                          f"{w.evidence()}", v.sysid, "duplicate", mav.MAV_SEVERITY_ERROR)
+        elif was and not w.duplicate:
+            v.duplicate = None
+            self.log(t_s, f"vehicle {v.sysid}: one source again on {v.sysid}/{compid}", v.sysid, "duplicate",
+                     mav.MAV_SEVERITY_NOTICE)
+        elif w.duplicate:
+            v.duplicate = f"compid {compid}: {w.evidence()}"
 
     def _role(self, sysid: int) -> str:
         return "leader" if sysid == self.leader_sysid else "follower"
@@ -396,6 +425,7 @@ class FleetModel:
 
     # ------------------------------------------------------------------ per message
     def _on_heartbeat(self, v, m, t_s):
+        v.heartbeat_s = t_s
         v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         v.mode = MODE_NAMES.get(m.custom_mode, str(m.custom_mode))
         was = v.failsafe
@@ -535,8 +565,9 @@ class FleetModel:
                 text = "; ".join(f"{', '.join(ids)} {cfg}" for cfg, ids in groups.items())
                 self.log(t_s, f"fleet configuration split: {text}", kind="config", severity=mav.MAV_SEVERITY_WARNING)
             else:
-                self.log(t_s, f"fleet configuration agreed: {fleetconfig.id_text(live[0].config[0], m) if live else '-'}",
-                         kind="config", severity=mav.MAV_SEVERITY_NOTICE)
+                agreed = fleetconfig.id_text(live[0].config[0], m) if live else "-"
+                self.log(t_s, f"fleet configuration agreed: {agreed}", kind="config",
+                         severity=mav.MAV_SEVERITY_NOTICE)
 
 
     def _on_command_long(self, v, m, t_s):

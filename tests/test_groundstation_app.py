@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from groundstation import commands
 from groundstation.app import make_app
-from groundstation.screens import HelpScreen
+from groundstation.screens import ConfirmScreen, HelpScreen
 from groundstation.widgets import EventLog, FleetTable, FormationPanel, YawStick
 from groundstation.widgets.fleet_table import STALE_STYLE
 from textual.widgets import Input, Select, Static
@@ -93,7 +93,8 @@ async def test_valid_formation_change_is_one_fleet_wide_param_set_at_a_time_and_
         assert "OK: consistent line-y of 3" in str(panel.query_one("#fp-verdict", Static).render())
         await pilot.click("#fp-apply")
         order = [name for name, _ in app.controls.fleet_queue]
-        want = {"FORM_SHAPE": 2.0, "FORM_SPACING": 1.2, "TOPO_KIND": 0.0}  # line-y is SHAPES[2], chain TOPOLOGY_KINDS[0]
+        # line-y is SHAPES[2], chain TOPOLOGY_KINDS[0]
+        want = {"FORM_SHAPE": 2.0, "FORM_SPACING": 1.2, "TOPO_KIND": 0.0}
         first = app.controls.fleet_set.name
         assert sorted([first] + order) == sorted(want)
         for k, name in enumerate([first] + order):
@@ -183,10 +184,13 @@ async def test_arm_takeoff_land_keys_and_command_acks():
         await pilot.press("a")
         arm = _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_COMPONENT_ARM_DISARM)
         assert [(m.target_system, m.target_component, m.param1) for m in arm] == [(2, 191, 1.0)]
-        await pilot.press("T")
+        await pilot.press("T")  # three vehicles: asks first
+        assert isinstance(app.screen, ConfirmScreen)
+        assert _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_TAKEOFF) == []
+        await pilot.press("y")
         to = _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_TAKEOFF)
         assert sorted(m.target_system for m in to) == [1, 2, 3]
-        await pilot.press("l", "L")
+        await pilot.press("l", "L", "y")
         land = _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_LAND)
         assert sorted(m.target_system for m in land) == [1, 2, 2, 3]
         src.push(fleet.reply(2, mav.MAVLink_command_ack_message(mav.MAV_CMD_COMPONENT_ARM_DISARM,
@@ -254,3 +258,140 @@ async def test_console_heartbeat_is_gcs_255_190_at_1_hz():
         assert all(m.type == mav.MAV_TYPE_GCS for m in hb)
         frame = src._mav  # the source packs as the ground station
         assert (frame.srcSystem, frame.srcComponent) == (255, 190)
+
+
+# ------------------------------------------------------------------ kill switch and confirmations
+
+def _kills(src):
+    return [m for m in _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_COMPONENT_ARM_DISARM) if m.param1 == 0.0]
+
+
+def _disarmed_heartbeat(fleet, sysid):
+    return fleet.reply(sysid, mav.MAVLink_heartbeat_message(
+        mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+        mav.MAV_STATE_STANDBY, 3))
+
+
+def _confirm_text(app) -> str:
+    return " ".join(str(w.render()) for w in app.screen.query(Static))
+
+
+@run_async
+async def test_kill_key_asks_naming_the_vehicle_cancel_sends_nothing_yes_sends_the_forced_disarm():
+    src, fleet, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        await pilot.press("down")  # vehicle 2
+        await pilot.pause(0.05)
+        await pilot.press("k")
+        assert isinstance(app.screen, ConfirmScreen) and app.screen.danger
+        text = _confirm_text(app)
+        assert "KILL: disarm vehicle 2 now: it will fall" in text and "vehicle 2 (FLYING)" in text
+        await pilot.press("a", "T")  # other command keys do nothing while it asks
+        await pilot.press("n")
+        assert not isinstance(app.screen, ConfirmScreen)
+        await pilot.press("k", "enter")  # the focus is on Cancel: a stray Enter sends nothing
+        await pilot.press("k", "escape")
+        await pilot.pause(0.1)
+        assert _sent(src, "COMMAND_LONG") == []
+        assert sum("cancelled, nothing sent: KILL: disarm vehicle 2" in e.text for e in app.model.events) == 3
+        await pilot.press("k", "y")
+        kills = _kills(src)
+        assert [(m.target_system, m.target_component, m.param2) for m in kills] == [(2, 191, 21196.0)]
+        assert app.controls.killing
+        assert any("KILL: forced disarm (param2=21196) -> vehicle 2" in e.text for e in app.model.events)
+
+
+@run_async
+async def test_kill_all_goes_to_every_sysid_and_target_0_and_repeats_until_each_heartbeat_shows_disarmed():
+    """K asks "disarm ALL 3 vehicles now: they will fall"; yes sends the forced disarm to 1, 2, 3
+    and 0 at once, again every 0.15 s to those still armed, and stops when each HEARTBEAT
+    shows it disarmed or after 3 s, logging which."""
+    src, fleet, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        src.push(fleet.reply(2, mav.MAVLink_command_long_message(2, 191, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0,
+                                                                 0)))  # noise: not a command of ours
+        await pilot.press("down")
+        await pilot.press("t")  # one vehicle: no question, and retried without an ACK ...
+        assert len(_sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_TAKEOFF)) == 1
+        await pilot.press("K")
+        assert isinstance(app.screen, ConfirmScreen)
+        text = _confirm_text(app)
+        assert "KILL: disarm ALL 3 vehicles now: they will fall" in text
+        assert "1 (FLYING), 2 (FLYING), 3 (FLYING)" in text and "target_system 0" in text
+        await pilot.press("y")
+        t0 = src.t
+        first = _kills(src)
+        assert sorted(m.target_system for m in first) == [0, 1, 2, 3]
+        assert all(m.param2 == 21196.0 and m.confirmation == 0 for m in first)
+        assert app.controls.pending_commands == {}  # ... but not after a kill
+        src.t = t0 + 0.2
+        await wait_until(pilot, lambda: len(_kills(src)) >= 8, what="the second round")
+        assert sorted(m.target_system for m in _kills(src)[4:8]) == [0, 1, 2, 3]
+        assert all(m.confirmation == 1 for m in _kills(src)[4:8])
+        src.push(_disarmed_heartbeat(fleet, 1), t0 + 0.25)
+        src.push(_disarmed_heartbeat(fleet, 2), t0 + 0.3)
+        await wait_until(pilot, lambda: len(app.controls.kill_state.done) == 2, what="1 and 2 disarmed")
+        src.t = t0 + 0.4
+        await wait_until(pilot, lambda: len(_kills(src)) >= 10, what="the third round")
+        assert sorted(m.target_system for m in _kills(src)[8:]) == [0, 3]  # only the one still armed
+        src.t = t0 + 3.2
+        await wait_until(pilot, lambda: not app.controls.killing, what="the kill's timeout")
+        assert app.controls.kill_state.done == {1: pytest.approx(0.25), 2: pytest.approx(0.3)}
+        texts = [e.text for e in app.model.events]
+        assert any("KILL: vehicle 1 disarmed (HEARTBEAT) 0.25 s after the kill, 2 copies sent to it" in t
+                   for t in texts)
+        assert any(t.startswith("KILL: no disarmed HEARTBEAT from vehicle(s) 3 3.2 s after the kill") for t in texts)
+        sent = len(_kills(src))
+        src.t = t0 + 4.0
+        await pilot.pause(0.2)
+        assert len(_kills(src)) == sent, "nothing more after the timeout"
+        assert len(_sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_TAKEOFF)) == 1, "the take-off was not retried"
+
+
+@run_async
+async def test_kill_all_ends_when_every_vehicle_showed_disarmed_and_f8_works_from_a_text_field():
+    src, fleet, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        app.screen.query_one("#wp-x", Input).focus()
+        await pilot.press("K")  # typed into the field
+        assert not isinstance(app.screen, ConfirmScreen)
+        await pilot.press("f8")
+        assert isinstance(app.screen, ConfirmScreen) and "ALL 3 vehicles" in _confirm_text(app)
+        await pilot.press("y")
+        t0 = src.t
+        for i in (1, 2, 3):
+            src.push(_disarmed_heartbeat(fleet, i), t0 + 0.1 * i)
+        await wait_until(pilot, lambda: not app.controls.killing, what="every vehicle disarmed")
+        assert any("KILL: all 3 vehicle(s) disarmed within 0.30 s" in e.text for e in app.model.events)
+        assert all(app.model.vehicles[i].armed is False for i in (1, 2, 3))
+
+
+@run_async
+async def test_group_commands_ask_first_naming_the_vehicles_one_vehicle_does_not():
+    src, fleet, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        for key, command in (("A", mav.MAV_CMD_COMPONENT_ARM_DISARM), ("T", mav.MAV_CMD_NAV_TAKEOFF),
+                             ("L", mav.MAV_CMD_NAV_LAND), ("D", mav.MAV_CMD_COMPONENT_ARM_DISARM)):
+            await pilot.press(key)
+            assert isinstance(app.screen, ConfirmScreen), key
+            assert "3 vehicles: 1, 2, 3?" in _confirm_text(app) and "1 (FLYING), 2 (FLYING), 3 (FLYING)" in \
+                _confirm_text(app)
+            await pilot.press("escape")
+            assert _sent(src, "COMMAND_LONG") == [], key
+        await pilot.press("A")
+        await pilot.click("#cf-yes")
+        await pilot.pause(0.05)
+        arm = _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_COMPONENT_ARM_DISARM)
+        assert sorted((m.target_system, m.param1, m.param2) for m in arm) == [(1, 1.0, 0.0), (2, 1.0, 0.0),
+                                                                              (3, 1.0, 0.0)]
+        await pilot.press("l")  # the selected vehicle alone: at once
+        assert not isinstance(app.screen, ConfirmScreen)
+        assert [m.target_system for m in _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_LAND)] == [1]

@@ -1,7 +1,8 @@
 """FleetTable: one row per vehicle; a vehicle unheard for more than ``stale_s`` turns red; a
 vehicle flying another formation configuration than the fleet's majority has its ``config``
-cell marked (docs/groundstation.md). The border's subtitle shows the wind the simulator
-applies, when it reports one (WIND_COV, :meth:`groundstation.fleet.FleetModel.wind_summary`)."""
+cell marked; a sysid two sources send as shows ``DUP ID`` in red (docs/groundstation.md).
+The border's subtitle shows the wind the simulator applies, when it reports one (WIND_COV,
+:meth:`groundstation.fleet.FleetModel.wind_summary`)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ COLUMN_WIDTHS = {"sysid": 5, "role": 8, "mode": 12, "alt": 6, "link": 6, "age": 
                  "config": 8}  # 118 characters with the cell padding: the fleet panel at 120 columns
 STALE_STYLE = "bold red"
 ODD_STYLE = "bold white on magenta"
+DUPLICATE_STYLE = "bold white on red"
 
 
 def _num(v: float | None, fmt: str = "{:+.2f}") -> str:
@@ -51,7 +53,11 @@ def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> li
               "-" if v.drops is None else str(v.drops),
               _config(v)]
     base = STALE_STYLE if stale else ("bold" if v.role == "leader" else "")
+    if v.duplicate:
+        values[1] = "DUP ID"  # two sources claim this sysid (the event log names them)
     cells = [Text(s, style=base) for s in values]
+    if v.duplicate:
+        cells[0], cells[1] = Text(values[0], style=DUPLICATE_STYLE), Text(values[1], style=DUPLICATE_STYLE)
     if v.failsafe:
         cells[-3] = Text("FAILSAFE", style="bold white on red")
     if v.drops:
