@@ -91,6 +91,7 @@ class LinkStats:
 SOURCE_MATCH = 24  # a frame continues a stream when its seq is 0..SOURCE_MATCH past the stream's last
 SOURCE_CONFIRM = 5  # frames each of two streams must get while the other is live: two sources
 SOURCE_STALE_S = 3.0  # a stream unheard this long has ended (a restart, a source switched off)
+SOURCE_RESUME_S = 1.5  # a stream unheard this long is not continued by a small gap (a restart numbering past it)
 CLOCK_BACKS = 3  # time_boot_ms going back this often within CLOCK_WINDOW_S: two clocks interleave
 CLOCK_WINDOW_S = 10.0
 
@@ -135,14 +136,17 @@ class SourceWatch:
 
     def on_frame(self, seq: int, t_s: float, frame: bytes = b"") -> Stream:
         self.streams = [s for s in self.streams if t_s - s.last_s <= SOURCE_STALE_S]
-        best, best_gap = None, SOURCE_MATCH + 1
+        best, best_key = None, (SOURCE_MATCH + 1, 0.0)
         for s in self.streams:
             gap = (seq - s.last_seq) % 256
             if gap == 0 and frame and s.last_frame and frame != s.last_frame:
                 self._collisions.append(t_s)  # another sender's frame with this number
                 continue
-            if gap < best_gap:
-                best, best_gap = s, gap
+            if t_s - s.last_s > SOURCE_RESUME_S:
+                continue
+            key = (gap, -s.last_s)  # the nearest number; on a tie the stream heard last
+            if key < best_key:
+                best, best_key = s, key
         if best is None:
             for s in self.streams:
                 s.with_other = 0

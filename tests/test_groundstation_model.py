@@ -317,3 +317,100 @@ def test_headings_are_paired_by_simulated_time_never_with_a_later_heading_alone(
     # the order in which the broadcasts arrived does not matter
     shuffled = dict(reversed(list(follower.items())))
     assert analysis.pair_headings(dict(reversed(list(leader.items()))), shuffled)[1:] == rows[1:]
+
+
+# ------------------------------------------------------------------ duplicate sysids
+
+class _Sender:
+    """One node sending as (sysid, 191) with its own sequence numbers and clock."""
+
+    def __init__(self, sysid, seq0=0, clock_ms=0, mode=2):
+        self.sysid, self.seq, self.clock_ms, self.mode = sysid, seq0, clock_ms, mode
+
+    def frames(self, x):
+        out = []
+        for m in (mav.MAVLink_attitude_message(self.clock_ms, 0, 0, 0.1, 0, 0, 0),
+                  mav.MAVLink_local_position_ned_message(self.clock_ms, x, 0.0, -1.0, 0, 0, 0)):
+            out.append(stamp(m, self.sysid, seq=self.seq))
+            self.seq += 1
+        self.clock_ms += 100
+        return out
+
+    def heartbeat(self):
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED
+        m = stamp(mav.MAVLink_heartbeat_message(2, 0, base, self.mode, mav.MAV_STATE_ACTIVE, 3), self.sysid,
+                  seq=self.seq)
+        self.seq += 1
+        return m
+
+
+def test_two_sources_with_one_sysid_are_detected_and_named_one_source_restarting_is_not():
+    m = FleetModel()
+    a, b = _Sender(2, seq0=10, clock_ms=50_000), _Sender(2, seq0=200, clock_ms=3_000, mode=1)
+    other = _Sender(1)
+    t = 100.0
+    for k in range(20):  # vehicle 2 alone, then restarted (seq and clock from 0): one source
+        for f in a.frames(1.0) + other.frames(0.0):
+            m.ingest(f, t)
+        t += 0.1
+    a.seq, a.clock_ms = 0, 0
+    for k in range(40):
+        for f in a.frames(1.0) + other.frames(0.0):
+            m.ingest(f, t)
+        t += 0.1
+    assert m.vehicles[2].duplicate is None and not any(e.kind == "duplicate" for e in m.events)
+    m.ingest(a.heartbeat(), t)
+    for k in range(6):  # a second node claims sysid 2: the frames interleave
+        for f in b.frames(-4.0) + a.frames(1.0) + other.frames(0.0):
+            m.ingest(f, t)
+        t += 0.1
+    m.ingest(b.heartbeat(), t)
+    v = m.vehicles[2]
+    assert v.duplicate is not None and m.vehicles[1].duplicate is None
+    dup = [e for e in m.events if e.kind == "duplicate"]
+    assert len(dup) == 1 and dup[0].severity == mav.MAV_SEVERITY_ERROR and dup[0].sysid == 2
+    assert dup[0].text.startswith("vehicle 2: DUPLICATE SYSID, two sources send as 2/191: source A (seq ")
+    assert "time_boot_ms 4.500 s, ARMED/FLYING" in v.duplicate  # a, restarted at 0 and 45 steps on
+    assert "source B (seq 2" in v.duplicate and "time_boot_ms 3.500 s" in v.duplicate
+    assert "time_boot_ms went back" in v.duplicate
+    for k in range(60):  # the second node goes away: one source again after 3 s (and the clock window)
+        for f in a.frames(1.0) + other.frames(0.0):
+            m.ingest(f, t)
+        t += 0.2
+    assert m.vehicles[2].duplicate is None
+    assert [e.text for e in m.events if e.kind == "duplicate"][-1] == "vehicle 2: one source again on 2/191"
+
+
+def test_two_sources_with_nearly_the_same_sequence_numbers_are_told_by_their_content():
+    """Two companions started together number their frames alike: the same seq with other
+    bytes gives them away."""
+    m = FleetModel()
+    a, b = _Sender(3, seq0=5, clock_ms=1_000), _Sender(3, seq0=5, clock_ms=1_000)
+    t = 10.0
+    for k in range(5):
+        for fa, fb in zip(a.frames(1.0), b.frames(2.0)):
+            m.ingest(fa, t)
+            m.ingest(fb, t)
+        t += 0.1
+    assert m.vehicles[3].duplicate is not None and "reused with other content" in m.vehicles[3].duplicate
+
+
+def test_lossy_link_and_repeated_frames_of_one_source_are_not_a_duplicate():
+    import random
+
+    rng = random.Random(4)
+    m = FleetModel()
+    a = _Sender(2)
+    t = 0.0
+    for k in range(3000):
+        for f in a.frames(1.0):
+            if rng.random() < 0.4:
+                continue  # 40 % loss
+            m.ingest(f, t)
+            if rng.random() < 0.05:
+                m.ingest(f, t)  # the same frame twice (a radio retry)
+        if k % 500 == 250:  # a 2 s outage
+            a.seq += 50
+            a.clock_ms += 2000
+        t += 0.1
+    assert m.vehicles[2].duplicate is None and not any(e.kind == "duplicate" for e in m.events)

@@ -104,3 +104,53 @@ def test_replay_screen_after_seek(snap_compare, tmp_path):
         await pilot.pause()
 
     assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_kill_all_confirmation(snap_compare):
+    """K: the modal that names what will stop, before anything is sent."""
+    src, _, n = loaded_source(3, seconds=4.0)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+        await pilot.press("K")
+        await pilot.pause(0.1)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+    assert src.sent_of("COMMAND_LONG") == []
+
+
+def test_group_take_off_confirmation(snap_compare):
+    src, _, n = loaded_source(3, seconds=4.0)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+        await pilot.press("T")
+        await pilot.pause(0.1)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+
+
+def test_duplicate_sysid(snap_compare):
+    """A second node sends as vehicle 2 (its own sequence numbers and clock): the fleet table
+    marks it, the event log names both sources."""
+    src, fleet, n = loaded_source(3, seconds=4.0)
+    enc = mav.MAVLink(None, srcSystem=2, srcComponent=191)
+    enc.seq = 140
+    dec = mav.MAVLink(None)
+    extra = []
+    for k in range(8):
+        for m in (mav.MAVLink_attitude_message(900 + 100 * k, 0, 0, 0.5, 0, 0, 0),
+                  mav.MAVLink_local_position_ned_message(900 + 100 * k, -3.0, 2.0, -1.0, 0, 0, 0)):
+            extra.append((src.t, dec.parse_char(m.pack(enc))))
+            enc.seq += 1
+            extra += [(src.t, m2) for m2 in fleet.messages_at(4.0 + 0.1 * k) if m2.get_srcSystem() == 2][:2]
+    src.push_many(extra)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0)
+
+    async def run_before(pilot):
+        await settle(pilot, app, n + len(extra))
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
+    assert app.model.vehicles[2].duplicate is not None

@@ -14,9 +14,11 @@ HELP = """\
 | key | action |
 |---|---|
 | `a` / `A` | arm the selected vehicle / all vehicles (COMMAND_LONG 400, param1 1) |
-| `d` / `D` | disarm the selected vehicle / all |
+| `d` / `D` | disarm the selected vehicle / all (refused by a vehicle in the air) |
 | `t` / `T` | take off the selected vehicle / all (COMMAND_LONG 22, scenario altitude) |
 | `l` / `L` | land the selected vehicle / all (COMMAND_LONG 21) |
+| `k` | KILL the selected vehicle: forced disarm (param2 21196), motors off in the air too |
+| `K` / `F8` | KILL ALL: every vehicle and target 0, until each shows disarmed (3 s at most); `F8` in a text field too |
 | `[` / `]` | yaw stick one step (0.25) left / right; it stays there (MANUAL_CONTROL r at 10 Hz) |
 | `{` / `}` | yaw stick full left / right while the key is held (auto-repeat) |
 | `\\` | centre the yaw stick |
@@ -26,6 +28,9 @@ HELP = """\
 | replay: `space`, `left` / `right`, `+` / `-` | pause, seek -10 / +10 s, speed x2 / /2 |
 
 The selected vehicle is the fleet table's cursor row (up / down).
+
+Kills, and commands to more than one vehicle (`A`, `D`, `T`, `L`), ask first, naming the
+vehicles: `y` sends, `n` / `Esc` / `Enter` (Cancel has the focus) send nothing.
 
 # Panels
 
@@ -43,7 +48,8 @@ The selected vehicle is the fleet table's cursor row (up / down).
   leader as SET_POSITION_TARGET_LOCAL_NED; the yaw stick state.
 * **plots**: coordination error and CM error (m), heading of every vehicle (rad), against
   the fleet's simulated time.
-* **events**: STATUSTEXT, COMMAND_ACK and what the console sent.
+* **events**: STATUSTEXT, COMMAND_ACK, what the console sent, each kill's outcome, and a
+  sysid two sources send as (`DUP ID` in the fleet table: the event names both streams).
 """
 
 
