@@ -36,7 +36,7 @@ from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 from . import agreement, gcs_protocol, messages, params
 from .checks import plausible_attitude, plausible_position
 from .model import FlightState as FS
-from .model import Outgoing, Port
+from .model import GROUND_PORTS, Outgoing, Port
 from .vehicle_api import Vehicle
 
 log = logging.getLogger("companion")
@@ -236,7 +236,8 @@ def _airborne(c) -> bool:
 def _arm_disarm(c, m):
     """ARM_DISARM: (result, why refused, STATUSTEXTs). A disarm while airborne is refused
     unless forced (param2 = FORCE_DISARM_MAGIC, the kill switch): then the motors stop at
-    once, whatever the flight state, and a CRITICAL STATUSTEXT says so."""
+    once, whatever the flight state, a CRITICAL STATUSTEXT says so (once), and every forced
+    disarm is answered with a HEARTBEAT on the radio and GCS links besides the ACK."""
     if not (math.isfinite(m.param1) and math.isfinite(m.param2)):
         c.counters.nan_dropped += 1
         return mav.MAV_RESULT_DENIED, "ARM_DISARM refused: param1/param2 not finite", []
@@ -252,12 +253,17 @@ def _arm_disarm(c, m):
                     f"disarm refused: airborne; land first or force (param2={FORCE_DISARM_MAGIC})", [])
         was = c.flight.state
         c.flight.set(FS.DISARMED)
-        if not forced or was == FS.DISARMED:  # a kill repeated until the HEARTBEAT shows it: said once
+        if not forced:
             return mav.MAV_RESULT_ACCEPTED, None, []
+        # a kill: the disarmed HEARTBEAT goes at once, with every copy (the console sends it
+        # until a HEARTBEAT shows the vehicle disarmed: one lost on the radio costs a round, not 1 s)
+        beat = [o for o in c.heartbeats() if o.port in GROUND_PORTS]
+        if was == FS.DISARMED:  # said once
+            return mav.MAV_RESULT_ACCEPTED, None, beat
         alt = f" at {float(c.state[2]):.2f} m" if c.clock_s is not None else ""
         return mav.MAV_RESULT_ACCEPTED, None, c.status(
             mav.MAV_SEVERITY_CRITICAL,
-            f"forced disarm by {m.get_srcSystem()}/{m.get_srcComponent()}: motors off{alt} ({was.name})")
+            f"forced disarm by {m.get_srcSystem()}/{m.get_srcComponent()}: motors off{alt} ({was.name})") + beat
     return mav.MAV_RESULT_DENIED, f"ARM_DISARM param1={m.param1:g} must be 1 (arm) or 0 (disarm)", []
 
 

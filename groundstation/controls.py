@@ -264,8 +264,9 @@ class Controls:
             return
         for i in list(k.pending):
             v = self.model.vehicles.get(i)
-            if v is not None and v.armed is False and v.heartbeat_s is not None and v.heartbeat_s >= k.started_s:
-                k.done[i] = v.heartbeat_s - k.started_s
+            seen = None if v is None else next((t for t, armed in v.beats if t >= k.started_s and not armed), None)
+            if seen is not None:  # its first disarmed HEARTBEAT received since the first send
+                k.done[i] = seen - k.started_s
                 n = k.pending.pop(i)
                 self.model.log(now, f"KILL: vehicle {i} disarmed (HEARTBEAT) {k.done[i]:.2f} s after the kill, "
                                     f"{n} cop{'y' if n == 1 else 'ies'} sent to it")

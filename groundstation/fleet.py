@@ -73,6 +73,7 @@ class Vehicle:
     first_heard_s: float = 0.0
     last_heard_s: float = 0.0
     heartbeat_s: float | None = None  # receive time of its last HEARTBEAT
+    beats: deque = field(default_factory=lambda: deque(maxlen=16))  # (receive time, armed) of its last HEARTBEATs
     duplicate: str | None = None  # two sources claim this sysid: what tells them apart (linkstats.SourceWatch)
     time_boot_s: float | None = None
     params: dict = field(default_factory=dict)
@@ -426,6 +427,7 @@ class FleetModel:
     # ------------------------------------------------------------------ per message
     def _on_heartbeat(self, v, m, t_s):
         v.heartbeat_s = t_s
+        v.beats.append((t_s, bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)))
         v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         v.mode = MODE_NAMES.get(m.custom_mode, str(m.custom_mode))
         was = v.failsafe

@@ -424,8 +424,9 @@ def test_attitude_yaw_is_sent_in_minus_pi_to_pi():
 
 def test_forced_disarm_in_flight_stops_the_motors_at_once():
     """The unforced disarm stays refused in the air; with param2 = 21196 the vehicle disarms
-    at once: ACK ACCEPTED, a CRITICAL STATUSTEXT, thrust 0 and a disarmed HEARTBEAT at the
-    next step; a repeated kill (the console sends it until the HEARTBEAT shows it) says nothing more."""
+    at once: ACK ACCEPTED, a CRITICAL STATUSTEXT, a disarmed HEARTBEAT with them, thrust 0 from
+    the next step; a repeated kill (the console sends it until a HEARTBEAT shows it) is answered
+    with a HEARTBEAT again, without the STATUSTEXT."""
     b = Bench(sysid=2)
     air = _state(1.0, 0.5, 1.5)
     b.state(air)
@@ -440,6 +441,9 @@ def test_forced_disarm_in_flight_stops_the_motors_at_once():
     assert {m.severity for m in _of(out, "STATUSTEXT")} == {mav.MAV_SEVERITY_CRITICAL}
     assert _texts(out) == ["forced disarm by 255/190: motors off at 1.50 m (FLYING)"]
     assert len(_of(out, "STATUSTEXT", Port.GCS)) == len(_of(out, "STATUSTEXT", Port.RADIO))
+    beat = _of(out, "HEARTBEAT", Port.RADIO)  # with the ACK: the console need not wait for the 1 Hz one
+    assert len(beat) == 1 and not beat[0].base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert {o.port for o in out if o.msg.get_type() == "HEARTBEAT"} == {Port.RADIO, Port.GCS}
     nxt = b.state(_state(1.0, 0.5, 1.45, vz=-0.5))
     hil = _of(nxt, "HIL_ACTUATOR_CONTROLS")[0]
     assert list(hil.controls[:4]) == [0.0, 0.0, 0.0, 0.0] and not hil.mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
@@ -450,6 +454,9 @@ def test_forced_disarm_in_flight_stops_the_motors_at_once():
     assert hb and not hb[0].base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb[0].custom_mode == FlightState.DISARMED
     again = b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, p2=21196, target=2))
     assert _ack(again).result == mav.MAV_RESULT_ACCEPTED and not _of(again, "STATUSTEXT")
+    assert len(_of(again, "HEARTBEAT", Port.RADIO)) == 1  # every copy of the kill is answered by one
+    plain = b.ground(_cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, p1=0, target=2))
+    assert _ack(plain).result == mav.MAV_RESULT_ACCEPTED and not _of(plain, "HEARTBEAT")
 
 
 def test_forced_disarm_while_landing_and_a_wrong_magic_is_not_forced():

@@ -57,7 +57,7 @@ async def test_console_tlog_holds_received_traffic_and_its_own_commands(tmp_path
     try:
         async with app.run_test(size=(120, 40)) as pilot:
             await wait_until(pilot, lambda: len(app.model.vehicles) == 3, timeout_s=15, what="3 vehicles")
-            await pilot.press("T")  # take off all
+            await pilot.press("T", "y")  # take off all (three vehicles: confirmed)
             await pilot.press("right_square_bracket")
             await wait_until(pilot, lambda: sum(e.kind == "ack" for e in app.model.events) >= 3,
                              timeout_s=10, what="3 COMMAND_ACKs")

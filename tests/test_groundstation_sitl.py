@@ -113,7 +113,7 @@ async def test_console_flies_real_companions(tmp_path):
             await wait_until(pilot, lambda: len(app.model.vehicles) == 3, timeout_s=60, what="3 vehicles")
             await wait_until(pilot, lambda: all("FORM_SHAPE" in v.params for v in app.model.vehicles.values()),
                              timeout_s=20, what="parameter echoes of the initial requests")
-            await pilot.press("T")
+            await pilot.press("T", "y")  # three vehicles: confirmed
             await wait_until(pilot, lambda: sum(e.kind == "ack" for e in app.model.events) >= 3, timeout_s=20,
                              what="take-off acks")
             panel = app.screen.query_one(FormationPanel)
