@@ -57,6 +57,8 @@ from .radio import RadioMedium
 from .udp import MAVLINK2_STX, UdpEndpoint, frame_header, split_frames
 
 GCS_NODE = GCS_SYSID  # the ground station's node id on the medium
+SYSID_WINDOW = 200  # datagrams of one sysid over which its senders' alternations are counted
+SYSID_SWITCHES = 4  # alternations between two senders of one sysid in the window: a duplicate
 MAX_DELIVERY_DATAGRAM = 1400  # bytes: frames due together to one node share datagrams up to this
 MAX_PENDING_PER_NODE = 512  # frames buffered per node between two submits
 FLOOD = "flood"  # frames_dropped reason: over max_pending_per_node
@@ -98,6 +100,42 @@ class HubCounters:
     gcs_syncs: int = 0  # gcs_lockstep: TIMESYNC requests sent to the ground station
     gcs_answers: int = 0  # ... and the answers that matched
     wind_sent: int = 0  # WIND_COV frames sent to the ground station (send_wind)
+    duplicate_sysids: dict = field(default_factory=dict)  # sysid -> the senders seen sending as it (SysidWatch)
+
+
+class SysidWatch:
+    """Which sender (node, address) sends as which vehicle sysid: every node has its own
+    socket and each companion its own address, so one sysid from two senders whose datagrams
+    keep alternating (``SYSID_SWITCHES`` times within its last ``SYSID_WINDOW`` datagrams; a
+    restarted companion, with a new address, switches once) is two nodes claiming one vehicle
+    (docs/protocol.md, Duplicate sysids). Pure: fed by :meth:`RadioHub.read`."""
+
+    def __init__(self):
+        self._last: dict[int, tuple] = {}  # sysid -> the sender of its last datagram
+        self._switches: dict[int, list[int]] = {}  # sysid -> datagram counts at each alternation
+        self._count: dict[int, int] = {}
+        self._senders: dict[int, dict[tuple, int]] = {}  # sysid -> sender -> datagrams
+        self.flagged: dict[int, str] = {}
+
+    def on_datagram(self, sysid: int, sender: tuple) -> str | None:
+        """A datagram holding frames of ``sysid`` from ``sender`` (node, address); returns
+        the description when this makes ``sysid`` a duplicate (once)."""
+        k = self._count[sysid] = self._count.get(sysid, 0) + 1
+        senders = self._senders.setdefault(sysid, {})
+        senders[sender] = senders.get(sender, 0) + 1
+        last = self._last.get(sysid)
+        self._last[sysid] = sender
+        sw = self._switches.setdefault(sysid, [])
+        if last is not None and last != sender:
+            sw.append(k)
+        while sw and k - sw[0] > SYSID_WINDOW:
+            sw.pop(0)
+        if len(sw) >= SYSID_SWITCHES and sysid not in self.flagged:
+            who = [f"node {n} from {a[0]}:{a[1]}" if a else f"node {n}" for (n, a) in
+                   sorted(senders, key=lambda x: -senders[x])[:2]]
+            self.flagged[sysid] = f"duplicate sysid {sysid}: {' and '.join(who)} both send as vehicle {sysid}"
+            return self.flagged[sysid]
+        return None
 
 
 class RadioHub:
@@ -131,6 +169,8 @@ class RadioHub:
         self._sync_mav: Any = None
         self._wind_mav: dict = {}  # sysid -> encoder of that vehicle's simulated FC (send_wind)
         self._wind_signer: Any = None
+        self.sysids = SysidWatch()  # two senders claiming one vehicle
+        self.on_duplicate: Any = None  # called with the text when a sysid gets a second sender (the log)
 
     # -- sockets
     def fds(self) -> list[int]:
@@ -149,11 +189,15 @@ class RadioHub:
                 frames, skipped = split_frames(data)
                 self.counters.garbage_bytes += skipped
                 peer_ok, learns = False, ep.mode == "in"
+                claimed = None
                 for f in frames:
                     problem = guard.frame_problem(f)
                     if problem is not None:
                         guard.count(drops, problem)
                         continue
+                    if claimed is None and node != GCS_NODE:
+                        claimed = frame_header(f)[0]
+                        self._watch_sysid(claimed, node, addr)
                     if self.lockstep and self._held_back(node, f):
                         peer_ok = peer_ok or (learns and self._authentic(node, f))
                         continue
@@ -173,6 +217,16 @@ class RadioHub:
                         self.counters.peers_refused += 1
         self.counters.frames_in += n
         return n
+
+    def _watch_sysid(self, sysid: int, node: int, addr) -> None:
+        if not 1 <= sysid <= 250 or sysid == RADIO_SYSID:
+            return
+        text = self.sysids.on_datagram(sysid, (node, tuple(addr) if addr else None))
+        if text is not None:
+            self.counters.duplicate_sysids[sysid] = text
+            if self.on_duplicate is not None:
+                self.on_duplicate(text)
+            self.warn(text, severity=mavlink2.MAV_SEVERITY_ERROR)
 
     def _held_back(self, node: int, frame: bytes) -> bool:
         """Lockstep: a frame timed by the wall clock that does not go on the air (module
@@ -318,15 +372,23 @@ class RadioHub:
             self._log(frame, t_s)
             self.counters.status_sent += 1
 
-    def warn(self, text: str, t_s: float | None = None) -> None:
+    def warn(self, text: str, t_s: float | None = None, severity: int = mavlink2.MAV_SEVERITY_WARNING) -> None:
         """A STATUSTEXT (WARNING) from the radio to every node and the ground station, e.g.
-        the tlog's disk is full; ``text`` is cut to 50 characters."""
+        the tlog's disk is full; a ``text`` longer than 50 characters goes in chunks."""
+        data = text.encode("ascii", "replace")[:50 * 4]
+        chunks = [data[k:k + 50] for k in range(0, len(data), 50)] or [b""]
+        chunk_id = 0
+        if len(chunks) > 1:
+            chunk_id = self.counters.warnings % 65535 + 1
+            if len(chunks[-1]) == 50:
+                chunks.append(b"")
         for node, ep in self.endpoints.items():
             mav = self._status_mav[node]
-            msg = mav.statustext_encode(mavlink2.MAV_SEVERITY_WARNING, text.encode("ascii", "replace")[:50])
-            frame = bytes(msg.pack(mav))
-            mav.seq = (mav.seq + 1) % 256
-            ep.send(frame)
+            for seq, chunk in enumerate(chunks):
+                msg = mav.statustext_encode(severity, chunk, chunk_id, seq)
+                frame = bytes(msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+                ep.send(frame)
         self.counters.warnings += 1
 
     def set_position(self, node: int, xyz_m, t_s: float | None = None) -> None:

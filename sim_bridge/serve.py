@@ -194,6 +194,8 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
         tlog_path.unlink(missing_ok=True)
         tlog = TlogWriter(tlog_path)
     hub = RadioHub(medium, endpoints, tlog, time.time(), signer=Signer(key) if key is not None else None)
+    if log is not None:
+        hub.on_duplicate = lambda text: log(f"error: {text}")
     if tlog is not None:
         def tlog_failed(text: str) -> None:
             if log is not None:

@@ -316,3 +316,46 @@ def test_gcs_lockstep_timesync_request_after_deliveries_and_the_answer_stays_off
         assert hub.counters.gcs_syncs == 2 and hub.gcs_awaiting == 450_000_000
     finally:
         hub.close()
+
+
+def test_two_senders_claiming_one_sysid_are_named_a_restart_is_not(ports, clients, tmp_path):
+    """Companion 2 on node 2 and a second node sending as sysid 2 (into node 3's socket):
+    their datagrams alternate, so the hub names both senders (log, summary counters, a
+    STATUSTEXT error from the radio to every node); companion 2 restarting on a new address
+    (one switch) is not a duplicate."""
+    from sim_bridge.hub import SysidWatch
+
+    w = SysidWatch()
+    for k in range(50):
+        assert w.on_datagram(2, (2, ("127.0.0.1", 40000))) is None
+    for k in range(300):  # restarted: another address, once
+        assert w.on_datagram(2, (2, ("127.0.0.1", 40001))) is None
+    base, _ = ports
+    logged = []
+    hub = open_radio_hub(NODES, HOST, base, f"udpout:{HOST}:{base}", RadioConfig(), 7, tmp_path / "radio.tlog",
+                         log=logged.append)
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rogue.bind((HOST, 0))
+    try:
+        for k in range(3):
+            for n in NODES:
+                clients[n].sendto(position_frame(n, 100 * k), (HOST, base + n))
+            cycle(hub, 0.2 * k)
+        assert hub.counters.duplicate_sysids == {}
+        for k in range(3, 8):
+            clients[2].sendto(position_frame(2, 100 * k), (HOST, base + 2))
+            cycle(hub, 0.2 * k)
+            rogue.sendto(position_frame(2, 5), (HOST, base + 3))
+            cycle(hub, 0.2 * k + 0.1)
+        c2, r = clients[2].getsockname(), rogue.getsockname()
+        text = f"duplicate sysid 2: node 2 from {c2[0]}:{c2[1]} and node 3 from {r[0]}:{r[1]} both send as vehicle 2"
+        assert hub.counters.duplicate_sysids == {2: text}
+        assert logged == [f"error: {text}"]
+        got = recv_messages(clients[1]) + recv_messages(clients[255])
+        said = [m for m in got if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 51]
+        assert {m.severity for m in said} == {mavlink2.MAV_SEVERITY_ERROR}
+        assert "".join(m.text for m in said[:len(said) // 2]) == text
+        assert hub.stats()["duplicate_sysids"] == {2: text}
+    finally:
+        rogue.close()
+        hub.close()
