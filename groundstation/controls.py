@@ -34,8 +34,9 @@ vehicles that never showed one.
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from mavio.link import mavlink2 as mav
@@ -83,23 +84,76 @@ class PendingCommand:
     attempts: int = 1
 
 
-@dataclass
 class Kill:
-    """A forced disarm under way: ``pending`` sysid -> copies sent, ``done`` sysid -> seconds
-    from the first send to its disarmed HEARTBEAT."""
+    """A forced disarm under way (module docstring). It runs where the frames are: the
+    :class:`~groundstation.worker.LinkWorker`'s thread feeds it every HEARTBEAT as it is
+    received (:meth:`observe`) and sends what :meth:`due` returns, so neither the repeats nor
+    the timing wait for the UI; without a worker, :meth:`Controls.tick` does both.
 
-    ids: list
-    fleet: bool  # the whole fleet (also sent to target_system 0)
-    started_s: float
-    next_s: float
-    pending: dict = field(default_factory=dict)
-    done: dict = field(default_factory=dict)
-    rounds: int = 0
-    turn: int = 0  # where the next round's direct copies start (fleets beyond KILL_PER_ROUND)
+    ``pending`` sysid -> copies sent so far; ``done`` sysid -> seconds from the first send to
+    the receipt of its first disarmed HEARTBEAT; ``timed_out`` the vehicles never seen so."""
+
+    def __init__(self, ids: list[int], fleet: bool, started_s: float):
+        self.ids = list(ids)
+        self.fleet = fleet  # the whole fleet: a target_system 0 copy each round too
+        self.started_s = started_s
+        self.next_s = started_s
+        self.pending: dict[int, int] = {i: 0 for i in ids}
+        self.copies: dict[int, int] = {}  # sysid -> copies sent before it showed disarmed
+        self.done: dict[int, float] = {}
+        self.timed_out: list[int] = []
+        self.rounds = 0
+        self.turn = 0  # where the next round's direct copies start (fleets beyond KILL_PER_ROUND)
+        self.lock = threading.Lock()
 
     @property
     def finished(self) -> bool:
         return not self.pending
+
+    def add(self, ids: list[int], fleet: bool, now_s: float) -> None:
+        """Another kill while this one is under way: its vehicles join, the next round is now."""
+        with self.lock:
+            self.fleet = self.fleet or fleet
+            for i in ids:
+                if i not in self.pending and i not in self.done:
+                    self.ids.append(i)
+                    self.pending[i] = 0
+            self.next_s = now_s
+
+    def observe(self, sysid: int, t_s: float, armed: bool) -> None:
+        """A HEARTBEAT of ``sysid`` received at ``t_s``."""
+        if armed or t_s < self.started_s or sysid not in self.pending:
+            return
+        with self.lock:
+            if sysid in self.pending:
+                self.copies[sysid] = self.pending.pop(sysid)
+                self.done[sysid] = t_s - self.started_s
+
+    def observe_frames(self, items) -> None:
+        for t_s, m in items:
+            if m.get_type() == "HEARTBEAT":
+                self.observe(m.get_srcSystem(), t_s, bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED))
+
+    def due(self, now_s: float) -> list:
+        """The copies to send now: a round every KILL_REPEAT_S until KILL_TIMEOUT_S."""
+        with self.lock:
+            if not self.pending or now_s < self.next_s:
+                return []
+            if now_s - self.started_s > KILL_TIMEOUT_S:
+                self.timed_out = sorted(self.pending)
+                self.pending.clear()
+                return []
+            conf = min(self.rounds, 255)
+            out = [commands.kill(0, conf)] if self.fleet else []
+            pending = list(self.pending)
+            start = self.turn % len(pending)
+            for i in (pending[start:] + pending[:start])[:KILL_PER_ROUND]:
+                out.append(commands.kill(i, conf))
+                self.pending[i] += 1
+            self.turn = start + KILL_PER_ROUND
+            self.rounds += 1
+            self.next_s = now_s + KILL_REPEAT_S
+            return out
 
 
 @dataclass
@@ -136,6 +190,9 @@ class Controls:
         self.fleet_done: list[tuple[FleetSet, str]] = []  # each fleet-wide set sent and how it ended
         self.kill_state: Kill | None = None  # the kill under way (or the last one, finished)
         self.kills: list[Kill] = []  # every kill, finished or not (tests, reports)
+        self._kill_attached = False  # the link worker runs it (else tick does)
+        self._kill_logged: set = set()  # vehicles of the kill under way whose disarm was logged
+        self._kill_reported: Kill | None = None  # the kill whose end was logged
         try:
             self.base_settings = context.base()
         except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
@@ -242,62 +299,59 @@ class Controls:
             m.get_type() == "COMMAND_LONG" and (all_vehicles or m.target_system in ids)))
         k = self.kill_state
         if k is not None and not k.finished:  # a kill under way takes the new vehicles on
-            k.fleet = k.fleet or all_vehicles
-            for i in ids:
-                if i not in k.pending and i not in k.done:
-                    k.ids.append(i)
-                    k.pending[i] = 0
-            k.next_s = now
+            k.add(ids, all_vehicles, now)
         else:
-            k = self.kill_state = Kill(list(ids), all_vehicles, now, now, pending={i: 0 for i in ids})
+            k = self.kill_state = Kill(ids, all_vehicles, now)
+            self._kill_logged = set()
             self.kills.append(k)
+            attach = getattr(self.sender, "run_kill", None)
+            self._kill_attached = attach is not None
+            if attach is not None:
+                attach(k)  # the link worker repeats it and watches the HEARTBEATs
         who = f"ALL {len(ids)} vehicles ({', '.join(map(str, ids))}) and target 0" if all_vehicles else \
             f"vehicle{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))}"
         self.model.log(now, f"KILL: forced disarm (param2={FORCE_DISARM_MAGIC}) -> {who}",
                        severity=mav.MAV_SEVERITY_CRITICAL)
-        self._kill_tick(now)
+        for m in k.due(now):  # the first round at once, from here
+            self._send(m)
         return ids
 
     def _kill_tick(self, now: float) -> None:
+        """Log what the kill under way has come to; without a link worker, run it from here."""
         k = self.kill_state
-        if k is None or k.finished:
+        if k is None or self._kill_reported is k:
             return
-        for i in list(k.pending):
-            v = self.model.vehicles.get(i)
-            seen = None if v is None else next((t for t, armed in v.beats if t >= k.started_s and not armed), None)
-            if seen is not None:  # its first disarmed HEARTBEAT received since the first send
-                k.done[i] = seen - k.started_s
-                n = k.pending.pop(i)
-                self.model.log(now, f"KILL: vehicle {i} disarmed (HEARTBEAT) {k.done[i]:.2f} s after the kill, "
+        if not self._kill_attached:
+            for i in list(k.pending):
+                v = self.model.vehicles.get(i)
+                for t, armed in (v.beats if v is not None else ()):
+                    k.observe(i, t, armed)
+            for m in k.due(now):
+                self._send(m)
+        with k.lock:
+            done = sorted(k.done.items(), key=lambda x: x[1])
+            timed_out, finished = list(k.timed_out), k.finished
+        for i, dt in done:
+            if i not in self._kill_logged:
+                self._kill_logged.add(i)
+                n = k.copies.get(i, 0)
+                self.model.log(now, f"KILL: vehicle {i} disarmed (HEARTBEAT) {dt:.2f} s after the kill, "
                                     f"{n} cop{'y' if n == 1 else 'ies'} sent to it")
-        if k.finished:
+        if not finished:
+            return
+        self._kill_reported = k
+        if timed_out:
+            self.model.log(now, f"KILL: no disarmed HEARTBEAT from vehicle(s) {', '.join(map(str, timed_out))} "
+                                f"{KILL_TIMEOUT_S:g} s after the kill ({k.rounds} rounds sent): may still be armed",
+                           severity=mav.MAV_SEVERITY_CRITICAL)
+        else:
             self.model.log(now, f"KILL: all {len(k.ids)} vehicle(s) disarmed within {max(k.done.values()):.2f} s "
                                 f"({k.rounds} round(s))", severity=mav.MAV_SEVERITY_NOTICE)
-            return
-        if now - k.started_s > KILL_TIMEOUT_S:
-            left = ", ".join(str(i) for i in k.pending)
-            self.model.log(now, f"KILL: no disarmed HEARTBEAT from vehicle(s) {left} {now - k.started_s:.1f} s after "
-                                f"the kill ({k.rounds} rounds sent): may still be armed",
-                           severity=mav.MAV_SEVERITY_CRITICAL)
-            k.pending.clear()
-            return
-        if now < k.next_s:
-            return
-        conf = min(k.rounds, 255)
-        if k.fleet:
-            self._send(commands.kill(0, conf))
-        pending = list(k.pending)
-        start = k.turn % len(pending)
-        for i in (pending[start:] + pending[:start])[:KILL_PER_ROUND]:
-            self._send(commands.kill(i, conf))
-            k.pending[i] += 1
-        k.turn = start + KILL_PER_ROUND
-        k.rounds += 1
-        k.next_s = now + KILL_REPEAT_S
 
     @property
     def killing(self) -> bool:
-        return self.kill_state is not None and not self.kill_state.finished
+        """A kill is under way (until its end is logged)."""
+        return self.kill_state is not None and self._kill_reported is not self.kill_state
 
     def request_params(self) -> None:
         """Ask each newly heard vehicle for its formation parameters (PARAM_REQUEST_READ),

@@ -5,7 +5,9 @@ collects what arrived for up to ``batch_s`` and posts one :class:`LinkWorker.Rec
 to ``target`` (a Textual app; ``post_message`` is thread-safe). Every frame received and
 every frame sent (the console's own commands included) goes to the tlog, flushed at least
 once a second. ``send`` may be called from any thread; sends are serialised by a lock, so
-the MAVLink sequence numbers and the tlog stay in order.
+the MAVLink sequence numbers and the tlog stay in order. A kill (:meth:`LinkWorker.run_kill`)
+is repeated from this thread and sees each HEARTBEAT as it arrives (at most ~100 ms apart,
+poll + batch), so a busy UI does not slow it.
 """
 
 from __future__ import annotations
@@ -51,6 +53,23 @@ class LinkWorker:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._next_heartbeat = 0.0
+        self.kill = None  # a controls.Kill under way: repeated from this thread, fed every HEARTBEAT
+
+    def run_kill(self, kill) -> None:
+        """Run ``kill`` (:class:`groundstation.controls.Kill`) here: every loop feeds it the
+        HEARTBEATs received and sends the copies it says are due, whatever the UI is doing."""
+        self.kill = kill
+
+    def _kill_step(self, items) -> None:
+        k = self.kill
+        if k is None:
+            return
+        if items:
+            k.observe_frames(items)
+        for m in k.due(self.source.now()):
+            self.send(m)
+        if k.finished:
+            self.kill = None
 
     # ------------------------------------------------------------------ sending
     def send(self, msg) -> bool:
@@ -103,6 +122,7 @@ class LinkWorker:
             while not self._stop.is_set():
                 self._heartbeat()
                 items, reset = self.poll()
+                self._kill_step(items)
                 if (items or reset) and self.target is not None:
                     self.target.post_message(self.Received(items, reset))
                 if self.tlog is not None:

@@ -344,7 +344,7 @@ async def test_kill_all_goes_to_every_sysid_and_target_0_and_repeats_until_each_
         texts = [e.text for e in app.model.events]
         assert any("KILL: vehicle 1 disarmed (HEARTBEAT) 0.25 s after the kill, 2 copies sent to it" in t
                    for t in texts)
-        assert any(t.startswith("KILL: no disarmed HEARTBEAT from vehicle(s) 3 3.2 s after the kill") for t in texts)
+        assert any(t.startswith("KILL: no disarmed HEARTBEAT from vehicle(s) 3 3 s after the kill") for t in texts)
         sent = len(_kills(src))
         src.t = t0 + 4.0
         await pilot.pause(0.2)
