@@ -349,6 +349,9 @@ class FleetModel:
         if sysid == RADIO_SYSID and kind == "RADIO_STATUS":
             self.radio = RadioInfo(msg.rssi, msg.remrssi, msg.txbuf, msg.rxerrors, t_s)
             return
+        if sysid == RADIO_SYSID and kind == "STATUSTEXT":  # the radio's own (a duplicate sysid, its tlog): no vehicle
+            self._statustext(sysid, msg, t_s)
+            return
         if kind == "WIND_COV" and 1 <= sysid <= MAX_VEHICLE_SYSID:  # the simulator, not the vehicle
             vals = (msg.wind_x, msg.wind_y, msg.wind_z, msg.var_horiz)
             if all(math.isfinite(x) and abs(x) < 1000 for x in vals):
@@ -453,17 +456,24 @@ class FleetModel:
         x, y, alt = frames.position_ned_to_paper(m.x, m.y, m.z)
         v.target = (x, y, alt, m.yaw)
 
-    def _on_statustext(self, v, m, t_s):
+    def _statustext(self, sysid: int, m, t_s: float) -> str | None:
+        """The text of a STATUSTEXT once complete (chunks joined), logged; None while chunks follow."""
         text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
         text = text.rstrip("\x00")
         chunk_id = getattr(m, "id", 0) or 0
         if chunk_id:
-            parts = self._chunks.setdefault((v.sysid, chunk_id), [])
+            parts = self._chunks.setdefault((sysid, chunk_id), [])
             parts.append(text)
             if len(text) >= STATUSTEXT_CHARS:
-                return  # more chunks follow
-            text = "".join(self._chunks.pop((v.sysid, chunk_id)))
-        self._event(Event(t_s, v.sysid, "status", m.severity, text))
+                return None  # more chunks follow
+            text = "".join(self._chunks.pop((sysid, chunk_id)))
+        self._event(Event(t_s, sysid, "status", m.severity, text))
+        return text
+
+    def _on_statustext(self, v, m, t_s):
+        text = self._statustext(v.sysid, m, t_s)
+        if text is None:
+            return
         for (sysid, name), req in self.params.items():
             if not text.startswith(f"{name} refused") or req.status != "pending":
                 continue

@@ -43,6 +43,25 @@ def _heights(out, t_s) -> np.ndarray:
     return rows[np.argsort(rows[:, 1])][:, 4]
 
 
+def _timeline(path, *starts) -> str:
+    """The kill frames sent and the HEARTBEATs / ACKs received around each kill (console tlog, wall s)."""
+    lines = []
+    for t, m in read_tlog(path):
+        kind, src = m.get_type(), m.get_srcSystem()
+        if kind == "COMMAND_LONG" and src == GCS_SYSID and m.param2 == 21196.0:
+            what = f"sent kill -> {m.target_system} (round {m.confirmation})"
+        elif kind == "HEARTBEAT" and 1 <= src <= 3:
+            what = f"HEARTBEAT {src} {'armed' if m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED else 'DISARMED'}"
+        elif kind == "COMMAND_ACK" and m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            what = f"ACK {src}"
+        else:
+            continue
+        for k, t0 in enumerate(starts):
+            if -1.0 <= t - t0 <= 1.5:
+                lines.append(f"kill {k + 1} {t - t0:+.3f} s {what}")
+    return "\n".join(lines)
+
+
 @run_async
 async def test_kill_one_then_the_fleet_disarms_every_vehicle_within_1_s_on_a_lossy_radio(tmp_path):
     out = tmp_path / "sitl"
@@ -65,7 +84,7 @@ async def test_kill_one_then_the_fleet_disarms_every_vehicle_within_1_s_on_a_los
             await pilot.press("y")
             one = app.controls.kill_state
             await wait_until(pilot, lambda: one.finished, timeout_s=5, what="vehicle 3 killed")
-            assert set(one.done) == {3} and one.done[3] < KILL_BUDGET_S, one.done
+            assert set(one.done) == {3}, one.done
             await pilot.pause(5.0)  # vehicle 3 falls; 1 and 2 fly on without it
             assert _flying(app, (1, 2)), {i: (v.mode, v.position) for i, v in app.model.vehicles.items()}
             v3 = app.model.vehicles[3]
@@ -78,7 +97,6 @@ async def test_kill_one_then_the_fleet_disarms_every_vehicle_within_1_s_on_a_los
             fleet = app.controls.kill_state
             await wait_until(pilot, lambda: fleet.finished, timeout_s=5, what="the fleet killed")
             assert set(fleet.done) == {1, 2, 3}, (fleet.done, [e.text for e in app.model.events][-10:])
-            assert max(fleet.done.values()) < KILL_BUDGET_S, fleet.done
             await pilot.pause(4.0)  # they fall from 1 m: 0.45 s in vacuum
             sim_all = app.model.sim_time_s
             print(f"\nkill of vehicle 3: disarmed HEARTBEAT after {one.done[3]:.3f} s ({one.rounds} rounds); "
@@ -89,6 +107,10 @@ async def test_kill_one_then_the_fleet_disarms_every_vehicle_within_1_s_on_a_los
     for pid in stack.recorded_pids():
         assert not alive(pid)
 
+    timeline = _timeline(tmp_path / "gcs.tlog", one.started_s, fleet.started_s)
+    assert one.done[3] < KILL_BUDGET_S and max(fleet.done.values()) < KILL_BUDGET_S, \
+        f"{one.done} {fleet.done}\n{timeline}"
+    print(timeline)
     # what was on the air (radio.tlog stamps: run start + simulated time)
     kills, disarmed, texts = [], [], []
     for t, m in read_tlog(out / "radio.tlog"):
@@ -113,9 +135,9 @@ async def test_kill_one_then_the_fleet_disarms_every_vehicle_within_1_s_on_a_los
     air = {3: after(3, first_one), 1: after(1, first_all), 2: after(2, first_all)}
     assert all(dt < KILL_BUDGET_S for dt in air.values()), air
     assert sum(t.startswith("forced disarm by 255/190") for t in texts) == 3  # 3, then 1 and 2 (once each)
-    acks = [m for _, m in read_tlog(tmp_path / "gcs.tlog") if m.get_type() == "COMMAND_ACK"
-            and m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and m.result == mav.MAV_RESULT_ACCEPTED]
-    assert {m.get_srcSystem() for m in acks} == {1, 2, 3}
+    acks = [m for _, m in read_tlog(out / "radio.tlog") if m.get_type() == "COMMAND_ACK"  # on the air: sent
+            and m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and m.target_system == GCS_SYSID]
+    assert {m.get_srcSystem() for m in acks} == {1, 2, 3} and {m.result for m in acks} == {mav.MAV_RESULT_ACCEPTED}
     print(f"on the air (simulated clock): first kill frame -> disarmed HEARTBEAT "
           f"{', '.join(f'{i}: {dt:.3f} s' for i, dt in sorted(air.items()))}; {len(kills)} kill frames")
     # the bridge's truth: 3 on the ground after its kill while 1 and 2 fly, then everyone down
