@@ -24,8 +24,9 @@ The kill switch (:meth:`Controls.kill`) is a forced disarm, COMMAND_LONG ARM_DIS
 param1 = 0 and param2 = 21196 (the companions disarm at once, in the air too): it cancels
 every command still being retried to its vehicles (a TAKEOFF resent after a kill would fly
 again), is sent at once, around the outbox, to each vehicle's sysid and, for the whole
-fleet, to target_system 0 as well, and again every ``KILL_REPEAT_S`` to each vehicle whose
-HEARTBEAT has not shown it disarmed since, for at most ``KILL_TIMEOUT_S``. The outbox waits
+fleet, to target_system 0 as well (a kill of some vehicles sends each two copies instead),
+and again every ``KILL_REPEAT_S`` to each vehicle whose HEARTBEAT has not shown it disarmed
+since, for at most ``KILL_TIMEOUT_S``. The outbox waits
 while a kill is under way, so the radio's queue carries the kill first. Every outcome is
 logged: each vehicle's disarmed HEARTBEAT and how long after the first send it came, the
 vehicles that never showed one.
@@ -147,7 +148,9 @@ class Kill:
             out = [commands.kill(0, conf)] if self.fleet else []
             pending = list(self.pending)
             start = self.turn % len(pending)
-            for i in (pending[start:] + pending[:start])[:KILL_PER_ROUND]:
+            chosen = (pending[start:] + pending[:start])[:KILL_PER_ROUND]
+            twice = not self.fleet and 2 * len(chosen) <= KILL_PER_ROUND  # two copies a round each, like 0 + i
+            for i in chosen * (2 if twice else 1):
                 out.append(commands.kill(i, conf))
                 self.pending[i] += 1
             self.turn = start + KILL_PER_ROUND

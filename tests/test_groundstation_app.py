@@ -298,7 +298,7 @@ async def test_kill_key_asks_naming_the_vehicle_cancel_sends_nothing_yes_sends_t
         assert sum("cancelled, nothing sent: KILL: disarm vehicle 2" in e.text for e in app.model.events) == 3
         await pilot.press("k", "y")
         kills = _kills(src)
-        assert [(m.target_system, m.target_component, m.param2) for m in kills] == [(2, 191, 21196.0)]
+        assert [(m.target_system, m.target_component, m.param2) for m in kills] == [(2, 191, 21196.0)] * 2  # 2 a round
         assert app.controls.killing
         assert any("KILL: forced disarm (param2=21196) -> vehicle 2" in e.text for e in app.model.events)
 
