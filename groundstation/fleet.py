@@ -386,7 +386,8 @@ class FleetModel:
             w.on_clock(stream, msg.get_msgId(), int(tb), t_s)
         elif kind == "HEARTBEAT":
             armed = "ARMED" if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED else "safe"
-            stream.mode = f"{armed}/{MODE_NAMES.get(msg.custom_mode, str(msg.custom_mode))}"
+            stream.mode = f"{armed}/{MODE_NAMES.get(msg.custom_mode, str(msg.custom_mode))} " \
+                          f"{_state_name(msg.system_status)}"
         if w.duplicate and not was:
             v.duplicate = f"compid {compid}: {w.evidence()}"
             self.log(t_s, f"vehicle {v.sysid}: DUPLICATE SYSID, two sources send as {v.sysid}/{compid}: "

@@ -307,11 +307,10 @@ class RadioHub:
             self._sync_gcs(t_s)
         return n
 
-    def _sync_gcs(self, t_s: float) -> None:
-        """gcs_lockstep: a TIMESYNC request after whatever this tick sent the ground station."""
-        ep = self.endpoints.get(GCS_NODE)
-        if ep is None or ep.sent == self._gcs_sent_mark:
-            return
+    def _radio_frame(self, build) -> bytes:
+        """One frame from the radio itself (sysid 51, compid 68: TIMESYNC, STATUSTEXT) built by
+        ``build(mav)``, signed with the run's key (link id 51) when the hub has one, so a
+        ground station that checks signatures keeps it. One encoder and signer: one stream."""
         if self._sync_mav is None:
             self._sync_mav = mavlink2.MAVLink(None, srcSystem=RADIO_SYSID, srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
             if self.signer is not None:
@@ -319,12 +318,20 @@ class RadioHub:
 
                 self._sync_signer = Signer(self.signer.key, link_id=RADIO_SYSID)
                 self._sync_signer.attach(self._sync_mav)
-        ts1 = int(round(t_s * 1e9))
         mav = self._sync_mav
         if self.signer is not None:
             self._sync_signer.stamp(mav)  # signature timestamps follow the wall clock, never backwards
-        frame = bytes(mav.timesync_encode(0, ts1).pack(mav))
+        frame = bytes(build(mav).pack(mav))
         mav.seq = (mav.seq + 1) % 256
+        return frame
+
+    def _sync_gcs(self, t_s: float) -> None:
+        """gcs_lockstep: a TIMESYNC request after whatever this tick sent the ground station."""
+        ep = self.endpoints.get(GCS_NODE)
+        if ep is None or ep.sent == self._gcs_sent_mark:
+            return
+        ts1 = int(round(t_s * 1e9))
+        frame = self._radio_frame(lambda mav: mav.timesync_encode(0, ts1))
         if ep.send(frame):
             self.gcs_awaiting = ts1
             self.counters.gcs_syncs += 1
@@ -374,7 +381,8 @@ class RadioHub:
 
     def warn(self, text: str, t_s: float | None = None, severity: int = mavlink2.MAV_SEVERITY_WARNING) -> None:
         """A STATUSTEXT (WARNING) from the radio to every node and the ground station, e.g.
-        the tlog's disk is full; a ``text`` longer than 50 characters goes in chunks."""
+        the tlog's disk is full; a ``text`` longer than 50 characters goes in chunks; signed
+        like the radio's TIMESYNC (:meth:`_radio_frame`)."""
         data = text.encode("ascii", "replace")[:50 * 4]
         chunks = [data[k:k + 50] for k in range(0, len(data), 50)] or [b""]
         chunk_id = 0
@@ -382,12 +390,10 @@ class RadioHub:
             chunk_id = self.counters.warnings % 65535 + 1
             if len(chunks[-1]) == 50:
                 chunks.append(b"")
-        for node, ep in self.endpoints.items():
-            mav = self._status_mav[node]
-            for seq, chunk in enumerate(chunks):
-                msg = mav.statustext_encode(severity, chunk, chunk_id, seq)
-                frame = bytes(msg.pack(mav))
-                mav.seq = (mav.seq + 1) % 256
+        frames = [self._radio_frame(lambda mav, c=c, k=k: mav.statustext_encode(severity, c, chunk_id, k))
+                  for k, c in enumerate(chunks)]
+        for ep in self.endpoints.values():
+            for frame in frames:
                 ep.send(frame)
         self.counters.warnings += 1
 

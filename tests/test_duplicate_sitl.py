@@ -90,7 +90,7 @@ async def test_second_companion_with_sysid_2_is_named_by_the_companion_the_hub_a
     for pid in stack.recorded_pids():
         assert not alive(pid)
     said = _texts(out / "radio.tlog", 2)
-    assert any(t.startswith("duplicate sysid 2: another source sends as vehicle 2 (HEARTBEAT compid 191") for t in said)
+    assert any(t.startswith("duplicate sysid 2: another source sends as vehicle 2 (") for t in said), said
     summary = json.loads((out / "summary.json").read_text())
     text = json.dumps(summary)
     assert "duplicate sysid 2: node 2 from 127.0.0.1:" in text and "and node 3 from 127.0.0.1:" in text

@@ -370,7 +370,7 @@ def test_two_sources_with_one_sysid_are_detected_and_named_one_source_restarting
     dup = [e for e in m.events if e.kind == "duplicate"]
     assert len(dup) == 1 and dup[0].severity == mav.MAV_SEVERITY_ERROR and dup[0].sysid == 2
     assert dup[0].text.startswith("vehicle 2: DUPLICATE SYSID, two sources send as 2/191: source A (seq ")
-    assert "time_boot_ms 4.500 s, ARMED/FLYING" in v.duplicate  # a, restarted at 0 and 45 steps on
+    assert "time_boot_ms 4.500 s, ARMED/FLYING ACTIVE" in v.duplicate  # a, restarted at 0 and 45 steps on
     assert "source B (seq 2" in v.duplicate and "time_boot_ms 3.500 s" in v.duplicate
     assert "time_boot_ms went back" in v.duplicate
     for k in range(60):  # the second node goes away: one source again after 3 s (and the clock window)
