@@ -225,6 +225,9 @@ class GroundStationApp(App):
             if self.screen.danger:
                 return  # a kill confirmation is already asking
             self.screen.dismiss(False)
+        if self.replay:
+            self.notify("replay: nothing is sent", severity="warning")
+            return
         ids = self._targets(all_vehicles, "kill")
         if not ids:
             return

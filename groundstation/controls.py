@@ -26,10 +26,9 @@ every command still being retried to its vehicles (a TAKEOFF resent after a kill
 again), is sent at once, around the outbox, to each vehicle's sysid and, for the whole
 fleet, to target_system 0 as well (a kill of some vehicles sends each two copies instead),
 and again every ``KILL_REPEAT_S`` to each vehicle whose HEARTBEAT has not shown it disarmed
-since, for at most ``KILL_TIMEOUT_S``. The outbox waits
-while a kill is under way, so the radio's queue carries the kill first. Every outcome is
-logged: each vehicle's disarmed HEARTBEAT and how long after the first send it came, the
-vehicles that never showed one.
+since, for at most ``KILL_TIMEOUT_S``. The outbox waits while a kill is under way, so the
+radio's queue carries the kill first. Every outcome is logged: each vehicle's disarmed
+HEARTBEAT and how long after the first send it came, the vehicles that never showed one.
 """
 
 from __future__ import annotations
@@ -300,6 +299,7 @@ class Controls:
             del self.pending_commands[key]  # no retried ARM / TAKEOFF after a kill
         self.outbox = deque(m for m in self.outbox if not (
             m.get_type() == "COMMAND_LONG" and (all_vehicles or m.target_system in ids)))
+        self._kill_tick(now)  # a kill just finished is logged before another starts
         k = self.kill_state
         if k is not None and not k.finished:  # a kill under way takes the new vehicles on
             k.add(ids, all_vehicles, now)
