@@ -497,8 +497,8 @@ class Controls:
         fs = self.fleet_set
         if fs is None:
             return
-        reqs = [self.model.params.get((i, fs.name)) for i in fs.ids]
-        reqs = [r for r in reqs if r is not None]
+        found = [self.model.params.get((i, fs.name)) for i in fs.ids]
+        reqs = [r for r in found if r is not None]
         if all(r.status == "accepted" for r in reqs):
             self.model.log(now, f"{fs.name}={fs.value:g} applied by vehicles {', '.join(str(i) for i in fs.ids)} "
                                 f"({fs.attempts} PARAM_SET{'s' if fs.attempts > 1 else ''})")

@@ -551,34 +551,37 @@ class FleetModel:
         an event when the fleet splits or agrees again."""
         live = [v for v in self.vehicles.values()
                 if v.config is not None and t_s - (v.config_heard_s or -math.inf) <= CONFIG_STALE_S]
+        hashes = {v.sysid: v.config[1] for v in live if v.config is not None}  # every live one has an id
         counts: dict[int, int] = {}
-        for v in live:
-            counts[v.config[1]] = counts.get(v.config[1], 0) + 1
+        for h in hashes.values():
+            counts[h] = counts.get(h, 0) + 1
         major = [h for h, k in counts.items() if 2 * k > len(live)]
         m = major[0] if major else None
-        now = max((v.config_t for v in live), default=0.0)  # the fleet's clock, as its ids are stamped
+        now = max((v.config_t or 0.0 for v in live), default=0.0)  # the fleet's clock, as its ids are stamped
         if m != self.config_majority:
             self.config_majority, self._majority_since = m, now
+        since = now if self._majority_since is None else self._majority_since
 
         def on_its_way(v) -> bool:
             """Differing for now because a change overheard is being applied (by it, or by the majority)."""
-            if m in self.changes and now - self._majority_since < CONFIG_GRACE_S:
+            if m in self.changes and now - since < CONFIG_GRACE_S:
                 return True
-            return v.config[1] in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
+            return hashes[v.sysid] in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
 
         for v in self.vehicles.values():
-            v.odd = v in live and v.config[1] != m and not on_its_way(v)
+            v.odd = v.sysid in hashes and hashes[v.sysid] != m and not on_its_way(v)
         split = any(v.odd for v in self.vehicles.values())
         if split != self.config_split:
             self.config_split = split
             if split:
-                groups = {}
+                groups: dict[str, list[str]] = {}
                 for v in sorted(live, key=lambda v: v.sysid):
                     groups.setdefault(v.config_text, []).append(str(v.sysid))
                 text = "; ".join(f"{', '.join(ids)} {cfg}" for cfg, ids in groups.items())
                 self.log(t_s, f"fleet configuration split: {text}", kind="config", severity=mav.MAV_SEVERITY_WARNING)
             else:
-                agreed = fleetconfig.id_text(live[0].config[0], m) if live else "-"
+                first = live[0].config if live else None
+                agreed = fleetconfig.id_text(first[0], m) if first is not None and m is not None else "-"
                 self.log(t_s, f"fleet configuration agreed: {agreed}", kind="config",
                          severity=mav.MAV_SEVERITY_NOTICE)
 
