@@ -17,6 +17,7 @@ from flightcore.geodesy import Origin
 from .agreement import FleetAgreement
 from .battery import BatteryWatch
 from .config import Setup
+from .duplicates import DuplicateWatch
 from .faults import FaultMonitor
 from .flight import FlightControl
 from .model import Counters, Outgoing, Reference
@@ -37,6 +38,7 @@ class Vehicle(Protocol):
     faults: FaultMonitor
     agreement: FleetAgreement
     battery: BatteryWatch  # the FC's battery and the thresholds' state
+    duplicates: DuplicateWatch
     setup: Setup
     param_stream: ParamStream
     leader_sysid: int
@@ -56,3 +58,4 @@ class Vehicle(Protocol):
     def install(self, setup: Setup) -> None: ...
     def status(self, severity: int, text: str) -> list[Outgoing]: ...
     def target_messages(self) -> list[Outgoing]: ...
+    def heartbeats(self) -> list[Outgoing]: ...

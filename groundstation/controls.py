@@ -19,11 +19,22 @@ drained at ``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds
 echoed within ``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so
 is a COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
 counting the retransmissions, as the MAVLink command protocol asks).
+
+The kill switch (:meth:`Controls.kill`) is a forced disarm, COMMAND_LONG ARM_DISARM with
+param1 = 0 and param2 = 21196 (the companions disarm at once, in the air too): it cancels
+every command still being retried to its vehicles (a TAKEOFF resent after a kill would fly
+again), is sent at once, around the outbox, to each vehicle's sysid and, for the whole
+fleet, to target_system 0 as well (a kill of some vehicles sends each two copies instead),
+and again every ``KILL_REPEAT_S`` to each vehicle whose HEARTBEAT has not shown it disarmed
+since, for at most ``KILL_TIMEOUT_S``. The outbox waits while a kill is under way, so the
+radio's queue carries the kill first. Every outcome is logged: each vehicle's disarmed
+HEARTBEAT and how long after the first send it came, the vehicles that never showed one.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -49,6 +60,10 @@ COMMAND_RETRY_S = 1.5
 COMMAND_ATTEMPTS = 3
 FLEET_RETRY_S = 2.0  # a retry of a change under way is harmless (the same hash: no new proposal)
 FLEET_ATTEMPTS = 10
+FORCE_DISARM_MAGIC = commands.FORCE_DISARM_MAGIC
+KILL_REPEAT_S = 0.15  # a kill is sent again this often to every vehicle not yet seen disarmed
+KILL_TIMEOUT_S = 3.0  # ... for this long after the first send
+KILL_PER_ROUND = 8  # direct copies per round (with the target-0 one): inside the radio's 16-frame queue
 
 
 @dataclass
@@ -67,6 +82,80 @@ class PendingCommand:
     msg: Any  # a pymavlink COMMAND_LONG
     sent_s: float
     attempts: int = 1
+
+
+class Kill:
+    """A forced disarm under way (module docstring). It runs where the frames are: the
+    :class:`~groundstation.worker.LinkWorker`'s thread feeds it every HEARTBEAT as it is
+    received (:meth:`observe`) and sends what :meth:`due` returns, so neither the repeats nor
+    the timing wait for the UI; without a worker, :meth:`Controls.tick` does both.
+
+    ``pending`` sysid -> copies sent so far; ``done`` sysid -> seconds from the first send to
+    the receipt of its first disarmed HEARTBEAT; ``timed_out`` the vehicles never seen so."""
+
+    def __init__(self, ids: list[int], fleet: bool, started_s: float):
+        self.ids = list(ids)
+        self.fleet = fleet  # the whole fleet: a target_system 0 copy each round too
+        self.started_s = started_s
+        self.next_s = started_s
+        self.pending: dict[int, int] = {i: 0 for i in ids}
+        self.copies: dict[int, int] = {}  # sysid -> copies sent before it showed disarmed
+        self.done: dict[int, float] = {}
+        self.timed_out: list[int] = []
+        self.rounds = 0
+        self.turn = 0  # where the next round's direct copies start (fleets beyond KILL_PER_ROUND)
+        self.lock = threading.Lock()
+
+    @property
+    def finished(self) -> bool:
+        return not self.pending
+
+    def add(self, ids: list[int], fleet: bool, now_s: float) -> None:
+        """Another kill while this one is under way: its vehicles join, the next round is now."""
+        with self.lock:
+            self.fleet = self.fleet or fleet
+            for i in ids:
+                if i not in self.pending and i not in self.done:
+                    self.ids.append(i)
+                    self.pending[i] = 0
+            self.next_s = now_s
+
+    def observe(self, sysid: int, t_s: float, armed: bool) -> None:
+        """A HEARTBEAT of ``sysid`` received at ``t_s``."""
+        if armed or t_s < self.started_s or sysid not in self.pending:
+            return
+        with self.lock:
+            if sysid in self.pending:
+                self.copies[sysid] = self.pending.pop(sysid)
+                self.done[sysid] = t_s - self.started_s
+
+    def observe_frames(self, items) -> None:
+        for t_s, m in items:
+            if m.get_type() == "HEARTBEAT":
+                self.observe(m.get_srcSystem(), t_s, bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED))
+
+    def due(self, now_s: float) -> list:
+        """The copies to send now: a round every KILL_REPEAT_S until KILL_TIMEOUT_S."""
+        with self.lock:
+            if not self.pending or now_s < self.next_s:
+                return []
+            if now_s - self.started_s > KILL_TIMEOUT_S:
+                self.timed_out = sorted(self.pending)
+                self.pending.clear()
+                return []
+            conf = min(self.rounds, 255)
+            out = [commands.kill(0, conf)] if self.fleet else []
+            pending = list(self.pending)
+            start = self.turn % len(pending)
+            chosen = (pending[start:] + pending[:start])[:KILL_PER_ROUND]
+            twice = not self.fleet and 2 * len(chosen) <= KILL_PER_ROUND  # two copies a round each, like 0 + i
+            for i in chosen * (2 if twice else 1):
+                out.append(commands.kill(i, conf))
+                self.pending[i] += 1
+            self.turn = start + KILL_PER_ROUND
+            self.rounds += 1
+            self.next_s = now_s + KILL_REPEAT_S
+            return out
 
 
 @dataclass
@@ -101,6 +190,11 @@ class Controls:
         self.fleet_queue: deque = deque()  # (name, value) of the formation change still to send
         self.fleet_set: FleetSet | None = None
         self.fleet_done: list[tuple[FleetSet, str]] = []  # each fleet-wide set sent and how it ended
+        self.kill_state: Kill | None = None  # the kill under way (or the last one, finished)
+        self.kills: list[Kill] = []  # every kill, finished or not (tests, reports)
+        self._kill_attached = False  # the link worker runs it (else tick does)
+        self._kill_logged: set = set()  # vehicles of the kill under way whose disarm was logged
+        self._kill_reported: Kill | None = None  # the kill whose end was logged
         try:
             self.base_settings = context.base()
         except Exception:  # noqa: BLE001 - the CLI checked the scenario; tests may pass none
@@ -166,23 +260,101 @@ class Controls:
                 pc.sent_s = now
                 self.outbox.append(pc.msg)
 
-    def arm(self, all_vehicles: bool = False, armed: bool = True) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def arm(self, all_vehicles: bool = False, armed: bool = True, ids: list[int] | None = None) -> list[int]:
+        """ARM_DISARM to the selected vehicle, all of them, or ``ids``; returns who."""
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.arm(i, armed), f"{'ARM' if armed else 'DISARM'} -> {i}")
         return ids
 
-    def takeoff(self, all_vehicles: bool = False, altitude_m: float = 0.0) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def takeoff(self, all_vehicles: bool = False, altitude_m: float = 0.0, ids: list[int] | None = None) -> list[int]:
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.takeoff(i, altitude_m), f"TAKEOFF -> {i}")
         return ids
 
-    def land(self, all_vehicles: bool = False) -> list[int]:
-        ids = self.targets(all_vehicles)
+    def land(self, all_vehicles: bool = False, ids: list[int] | None = None) -> list[int]:
+        ids = self.targets(all_vehicles) if ids is None else ids
         for i in ids:
             self._command(commands.land(i), f"LAND -> {i}")
         return ids
+
+    def describe(self, ids: list[int]) -> str:
+        """``1 (FLYING), 2 (ARMED), 3 (not heard)``: the vehicles a confirmation names."""
+        out = []
+        for i in ids:
+            v = self.model.vehicles.get(i)
+            out.append(f"{i} ({'not heard' if v is None else v.mode})")
+        return ", ".join(out)
+
+    # ------------------------------------------------------------------ the kill switch
+    def kill(self, all_vehicles: bool = False, ids: list[int] | None = None) -> list[int]:
+        """Forced disarm (module docstring) of the selected vehicle, the whole fleet, or
+        ``ids``; returns who. Sent now; :meth:`tick` repeats it until each is seen disarmed."""
+        ids = self.targets(all_vehicles) if ids is None else list(ids)
+        if not ids:
+            return ids
+        now = self.clock()
+        for key in [k for k in self.pending_commands if all_vehicles or k[0] in ids]:
+            del self.pending_commands[key]  # no retried ARM / TAKEOFF after a kill
+        self.outbox = deque(m for m in self.outbox if not (
+            m.get_type() == "COMMAND_LONG" and (all_vehicles or m.target_system in ids)))
+        self._kill_tick(now)  # a kill just finished is logged before another starts
+        k = self.kill_state
+        if k is not None and not k.finished:  # a kill under way takes the new vehicles on
+            k.add(ids, all_vehicles, now)
+        else:
+            k = self.kill_state = Kill(ids, all_vehicles, now)
+            self._kill_logged = set()
+            self.kills.append(k)
+            attach = getattr(self.sender, "run_kill", None)
+            self._kill_attached = attach is not None
+            if attach is not None:
+                attach(k)  # the link worker repeats it and watches the HEARTBEATs
+        who = f"ALL {len(ids)} vehicles ({', '.join(map(str, ids))}) and target 0" if all_vehicles else \
+            f"vehicle{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))}"
+        self.model.log(now, f"KILL: forced disarm (param2={FORCE_DISARM_MAGIC}) -> {who}",
+                       severity=mav.MAV_SEVERITY_CRITICAL)
+        for m in k.due(now):  # the first round at once, from here
+            self._send(m)
+        return ids
+
+    def _kill_tick(self, now: float) -> None:
+        """Log what the kill under way has come to; without a link worker, run it from here."""
+        k = self.kill_state
+        if k is None or self._kill_reported is k:
+            return
+        if not self._kill_attached:
+            for i in list(k.pending):
+                v = self.model.vehicles.get(i)
+                for t, armed in (v.beats if v is not None else ()):
+                    k.observe(i, t, armed)
+            for m in k.due(now):
+                self._send(m)
+        with k.lock:
+            done = sorted(k.done.items(), key=lambda x: x[1])
+            timed_out, finished = list(k.timed_out), k.finished
+        for i, dt in done:
+            if i not in self._kill_logged:
+                self._kill_logged.add(i)
+                n = k.copies.get(i, 0)
+                self.model.log(now, f"KILL: vehicle {i} disarmed (HEARTBEAT) {dt:.2f} s after the kill, "
+                                    f"{n} cop{'y' if n == 1 else 'ies'} sent to it")
+        if not finished:
+            return
+        self._kill_reported = k
+        if timed_out:
+            self.model.log(now, f"KILL: no disarmed HEARTBEAT from vehicle(s) {', '.join(map(str, timed_out))} "
+                                f"{KILL_TIMEOUT_S:g} s after the kill ({k.rounds} rounds sent): may still be armed",
+                           severity=mav.MAV_SEVERITY_CRITICAL)
+        else:
+            self.model.log(now, f"KILL: all {len(k.ids)} vehicle(s) disarmed within {max(k.done.values()):.2f} s "
+                                f"({k.rounds} round(s))", severity=mav.MAV_SEVERITY_NOTICE)
+
+    @property
+    def killing(self) -> bool:
+        """A kill is under way (until its end is logged)."""
+        return self.kill_state is not None and self._kill_reported is not self.kill_state
 
     def request_params(self) -> None:
         """Ask each newly heard vehicle for its formation parameters (PARAM_REQUEST_READ),
@@ -201,6 +373,9 @@ class Controls:
         frames. Returns the number of frames sent."""
         sent = int(self.stick_tick())
         now = self.clock()
+        self._kill_tick(now)
+        if self.killing:
+            return sent  # the radio's queue is the kill's
         self._retry_commands(now)
         self._fleet_tick(now)
         for req in self.model.params.values() if not self.outbox else ():
@@ -322,7 +497,7 @@ class Controls:
         fs = self.fleet_set
         if fs is None:
             return
-        found = (self.model.params.get((i, fs.name)) for i in fs.ids)
+        found = [self.model.params.get((i, fs.name)) for i in fs.ids]
         reqs = [r for r in found if r is not None]
         if all(r.status == "accepted" for r in reqs):
             self.model.log(now, f"{fs.name}={fs.value:g} applied by vehicles {', '.join(str(i) for i in fs.ids)} "

@@ -39,7 +39,7 @@ from flightcore import fleetconfig, frames, metrics
 from flightcore.battery import BatteryConfig, level
 from mavio.link import GCS_SYSID, RADIO_SYSID, mavlink2 as mav
 
-from .linkstats import LinkStats
+from .linkstats import LinkStats, SourceWatch
 
 MODE_NAMES = {0: "DISARMED", 1: "ARMED", 2: "FLYING", 3: "LANDING"}  # companion FlightState
 FAILSAFE_STATES = (mav.MAV_STATE_CRITICAL, mav.MAV_STATE_EMERGENCY)
@@ -77,6 +77,9 @@ class Vehicle:
     target: tuple[float, float, float, float] | None = None  # x, y, alt, yaw
     first_heard_s: float = 0.0
     last_heard_s: float = 0.0
+    heartbeat_s: float | None = None  # receive time of its last HEARTBEAT
+    beats: deque = field(default_factory=lambda: deque(maxlen=16))  # (receive time, armed) of its last HEARTBEATs
+    duplicate: str | None = None  # two sources claim this sysid: what tells them apart (linkstats.SourceWatch)
     time_boot_s: float | None = None
     params: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)  # NAMED_VALUE_INT drop counters (docs/protocol.md)
@@ -215,6 +218,7 @@ class FleetModel:
         """Forget everything heard (a replay seeking backwards starts again from here)."""
         self.vehicles: dict[int, Vehicle] = {}
         self.links = LinkStats()
+        self.sources: dict[tuple[int, int], SourceWatch] = {}  # (sysid, compid) -> one sender or two?
         self.events: deque[Event] = deque(maxlen=self.max_events)
         self.params: dict[tuple[int, str], ParamRequest] = {}
         self.acks: dict[tuple[int, int], tuple[int, float]] = {}  # (sysid, command) -> (result, t)
@@ -366,6 +370,9 @@ class FleetModel:
         if sysid == RADIO_SYSID and kind == "RADIO_STATUS":
             self.radio = RadioInfo(msg.rssi, msg.remrssi, msg.txbuf, msg.rxerrors, t_s)
             return
+        if sysid == RADIO_SYSID and kind == "STATUSTEXT":  # the radio's own (a duplicate sysid, its tlog): no vehicle
+            self._statustext(sysid, msg, t_s)
+            return
         if kind == "WIND_COV" and 1 <= sysid <= MAX_VEHICLE_SYSID:  # the simulator, not the vehicle
             vals = (msg.wind_x, msg.wind_y, msg.wind_z, msg.var_horiz)
             if all(math.isfinite(x) and abs(x) < 1000 for x in vals):
@@ -382,9 +389,36 @@ class FleetModel:
         if v is None:
             v = self.vehicles[sysid] = Vehicle(sysid, role=self._role(sysid), first_heard_s=t_s)
         v.last_heard_s = t_s
+        self._watch_source(v, compid, msg, kind, t_s)
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, v, msg, t_s)
+
+    def _watch_source(self, v: Vehicle, compid: int, msg, kind: str, t_s: float) -> None:
+        """Two senders with one (sysid, compid) (linkstats.SourceWatch): mark the vehicle
+        and log what tells them apart, once when it starts and once when it ends."""
+        w = self.sources.get((v.sysid, compid))
+        if w is None:
+            w = self.sources[(v.sysid, compid)] = SourceWatch()
+        was = w.duplicate
+        stream = w.on_frame(msg.get_seq(), t_s, msg.get_msgbuf())
+        tb = getattr(msg, "time_boot_ms", None)
+        if tb is not None:
+            w.on_clock(stream, msg.get_msgId(), int(tb), t_s)
+        elif kind == "HEARTBEAT":
+            armed = "ARMED" if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED else "safe"
+            stream.mode = f"{armed}/{MODE_NAMES.get(msg.custom_mode, str(msg.custom_mode))} " \
+                          f"{_state_name(msg.system_status)}"
+        if w.duplicate and not was:
+            v.duplicate = f"compid {compid}: {w.evidence()}"
+            self.log(t_s, f"vehicle {v.sysid}: DUPLICATE SYSID, two sources send as {v.sysid}/{compid}: "
+                          f"{w.evidence()}", v.sysid, "duplicate", mav.MAV_SEVERITY_ERROR)
+        elif was and not w.duplicate:
+            v.duplicate = None
+            self.log(t_s, f"vehicle {v.sysid}: one source again on {v.sysid}/{compid}", v.sysid, "duplicate",
+                     mav.MAV_SEVERITY_NOTICE)
+        elif w.duplicate:
+            v.duplicate = f"compid {compid}: {w.evidence()}"
 
     def _role(self, sysid: int) -> str:
         return "leader" if sysid == self.leader_sysid else "follower"
@@ -417,6 +451,8 @@ class FleetModel:
 
     # ------------------------------------------------------------------ per message
     def _on_heartbeat(self, v, m, t_s):
+        v.heartbeat_s = t_s
+        v.beats.append((t_s, bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)))
         v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         v.mode = MODE_NAMES.get(m.custom_mode, str(m.custom_mode))
         was = v.failsafe
@@ -450,17 +486,24 @@ class FleetModel:
         x, y, alt = frames.position_ned_to_paper(m.x, m.y, m.z)
         v.target = (x, y, alt, m.yaw)
 
-    def _on_statustext(self, v, m, t_s):
+    def _statustext(self, sysid: int, m, t_s: float) -> str | None:
+        """The text of a STATUSTEXT once complete (chunks joined), logged; None while chunks follow."""
         text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
         text = text.rstrip("\x00")
         chunk_id = getattr(m, "id", 0) or 0
         if chunk_id:
-            parts = self._chunks.setdefault((v.sysid, chunk_id), [])
+            parts = self._chunks.setdefault((sysid, chunk_id), [])
             parts.append(text)
             if len(text) >= STATUSTEXT_CHARS:
-                return  # more chunks follow
-            text = "".join(self._chunks.pop((v.sysid, chunk_id)))
-        self._event(Event(t_s, v.sysid, "status", m.severity, text))
+                return None  # more chunks follow
+            text = "".join(self._chunks.pop((sysid, chunk_id)))
+        self._event(Event(t_s, sysid, "status", m.severity, text))
+        return text
+
+    def _on_statustext(self, v, m, t_s):
+        text = self._statustext(v.sysid, m, t_s)
+        if text is None:
+            return
         for (sysid, name), req in self.params.items():
             if not text.startswith(f"{name} refused") or req.status != "pending":
                 continue
@@ -550,10 +593,11 @@ class FleetModel:
         now = max((ct for _, ct in live.values()), default=0.0)  # the fleet's clock, as its ids are stamped
         if m != self.config_majority:
             self.config_majority, self._majority_since = m, now
+        since = now if self._majority_since is None else self._majority_since
 
         def on_its_way(v: Vehicle, digest: int) -> bool:
             """Differing for now because a change overheard is being applied (by it, or by the majority)."""
-            if m in self.changes and now - self._majority_since < CONFIG_GRACE_S:
+            if m in self.changes and now - since < CONFIG_GRACE_S:
                 return True
             return digest in self.changes and now - (v.config_since_t or now) < CONFIG_GRACE_S
 
