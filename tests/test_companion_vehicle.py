@@ -479,9 +479,12 @@ def test_own_echo_is_ignored_but_another_source_with_our_sysid_is_an_error():
     at most every 5 s of companion clock."""
     b = Bench(sysid=2)
     own = _state(1.0, 0.5, 1.0)
-    out = b.state(own)
-    radio = [o.msg for o in out if o.port == Port.RADIO]
-    assert radio, "the first step broadcasts"
+    for k in range(10):  # vehicle 2 of 3 broadcasts in its slot, a third of a period after the first step
+        radio = [o.msg for o in b.state(own, t_ms=k * TICK_MS) if o.port == Port.RADIO]
+        if radio:
+            break
+    assert radio, "the first state burst"
+    ours = k * TICK_MS / 1000.0
     echo = FrameCodec(2, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
     for m in radio:
         assert b.c.receive(Port.RADIO, echo.relay(m)) == []
@@ -492,7 +495,7 @@ def test_own_echo_is_ignored_but_another_source_with_our_sysid_is_an_error():
     errs = [m for m in _of(rep, "STATUSTEXT", Port.RADIO) if m.severity == mav.MAV_SEVERITY_ERROR]
     text = "".join(_texts(rep))
     assert errs and "duplicate sysid 2: another source sends as vehicle 2 (LOCAL_POSITION_NED compid 191 seq 77, " \
-        "its time_boot_ms 123.450 s (ours 0.000 s)); 1 frame(s) so far: check --sysid" == text
+        f"its time_boot_ms 123.450 s (ours {ours:.3f} s)); 1 frame(s) so far: check --sysid" == text
     assert b.c.duplicates.foreign == 1
     hb = other.relay(messages.heartbeat(True, FlightState.ARMED, True, mav.MAV_STATE_ACTIVE))
     assert b.c.receive(Port.RADIO, hb) == []  # reported less than 5 s ago: counted only
