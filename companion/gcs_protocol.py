@@ -14,7 +14,9 @@ does and does not do, instead of waiting for timeouts:
   messages (PROTOCOL_VERSION is not in this pymavlink's common dialect) are UNSUPPORTED.
 * ``MAV_CMD_SET_MESSAGE_INTERVAL``: DENIED with the reason: the streams follow the
   formation's own rates (``BCAST_RATE``), which the radio's channel budget constrains.
-* ``MISSION_REQUEST_LIST`` for the mission, fence and rally lists: MISSION_COUNT 0.
+* ``MISSION_REQUEST_LIST`` for the mission and rally lists: MISSION_COUNT 0; for the fence
+  (``MAV_MISSION_TYPE_FENCE``) the ``[geofence]`` polygon, served item by item on
+  ``MISSION_REQUEST_INT`` as ``MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION`` (docs/protocol.md).
 * ``TIMESYNC`` requests: answered with this vehicle's clock (the autopilot's time, ns).
 
 Handlers take the companion through :class:`companion.vehicle_api.Vehicle` and return the
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import struct
 
+from flightcore import geodesy
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
 from . import messages
@@ -42,7 +45,8 @@ FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
 
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE)
 
 LANDED = {FlightState.DISARMED: mav.MAV_LANDED_STATE_ON_GROUND, FlightState.ARMED: mav.MAV_LANDED_STATE_ON_GROUND,
           FlightState.FLYING: mav.MAV_LANDED_STATE_IN_AIR, FlightState.LANDING: mav.MAV_LANDED_STATE_LANDING}
@@ -126,13 +130,59 @@ def command(c: Vehicle, m) -> tuple[int, str | None, list] | None:
     return None
 
 
+def fence_points(c: Vehicle) -> list[tuple[float, float]]:
+    """The geofence's inclusion polygon as (latitude, longitude) degrees through the
+    scenario's ``[origin]`` (x north, y east), or [] when the fence is off."""
+    fence = c.setup.scenario.geofence
+    if not fence.on:
+        return []
+    out = []
+    for x, y in fence.vertices():
+        lat, lon, _ = geodesy.ned_to_geodetic(x, y, 0.0, c.origin)
+        out.append((lat, lon))
+    return out
+
+
 def mission_request_list(c: Vehicle, port, m) -> list[Outgoing]:
-    """No mission, fence or rally points are stored: MISSION_COUNT 0 of the type asked."""
+    """No mission or rally points are stored: MISSION_COUNT 0 of those types; for the
+    fence, the count of its polygon's vertices (0 with the fence off)."""
     if m.target_system not in (0, c.sysid):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
-    return _reply(port, mav.MAVLink_mission_count_message(m.get_srcSystem(), m.get_srcComponent(), 0, kind))
+    n = len(fence_points(c)) if kind == mav.MAV_MISSION_TYPE_FENCE else 0
+    return _reply(port, mav.MAVLink_mission_count_message(m.get_srcSystem(), m.get_srcComponent(), n, kind))
+
+
+def mission_request(c: Vehicle, port, m) -> list[Outgoing]:
+    """MISSION_REQUEST_INT (or the float MISSION_REQUEST) of a fence item: the vertex
+    ``seq`` as MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, param1 the vertex count, frame
+    MAV_FRAME_GLOBAL, x/y latitude/longitude (degE7 in MISSION_ITEM_INT); a request for
+    an item that does not exist (any mission or rally item, or past the fence's) gets
+    MISSION_ACK MAV_MISSION_INVALID_SEQUENCE."""
+    if m.target_system not in (0, c.sysid):
+        c.counters.ignored += 1
+        return []
+    kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
+    pts = fence_points(c) if kind == mav.MAV_MISSION_TYPE_FENCE else []
+    sysid, compid = m.get_srcSystem(), m.get_srcComponent()
+    if not 0 <= m.seq < len(pts):
+        return _reply(port, mav.MAVLink_mission_ack_message(sysid, compid, mav.MAV_MISSION_INVALID_SEQUENCE, kind))
+    lat, lon = pts[m.seq]
+    cmd, frame = mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, mav.MAV_FRAME_GLOBAL
+    if m.get_type() == "MISSION_REQUEST_INT":
+        item = mav.MAVLink_mission_item_int_message(sysid, compid, m.seq, frame, cmd, 0, 1, float(len(pts)),
+                                                    0.0, 0.0, 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                    0.0, kind)
+    else:
+        item = mav.MAVLink_mission_item_message(sysid, compid, m.seq, frame, cmd, 0, 1, float(len(pts)),
+                                                0.0, 0.0, 0.0, lat, lon, 0.0, kind)
+    return _reply(port, item)
+
+
+def mission_ack(c: Vehicle, port, m) -> list[Outgoing]:
+    """The ground station's MISSION_ACK at the end of a download: nothing to answer."""
+    return []
 
 
 def timesync(c: Vehicle, port, m) -> list[Outgoing]:
@@ -146,4 +196,5 @@ def timesync(c: Vehicle, port, m) -> list[Outgoing]:
 
 
 HANDLERS = {"FILE_TRANSFER_PROTOCOL": file_transfer, "MISSION_REQUEST_LIST": mission_request_list,
+            "MISSION_REQUEST_INT": mission_request, "MISSION_REQUEST": mission_request, "MISSION_ACK": mission_ack,
             "TIMESYNC": timesync}

@@ -61,6 +61,10 @@ class SeparationError(FormationError):
     """Two formation slots are closer than the minimum separation."""
 
 
+class GeofenceError(FormationError):
+    """A reference, or a formation slot about it, is not inside the geofence by its margin."""
+
+
 def exit_status(exc: BaseException) -> int | None:
     """The exit status a CLI gives ``exc`` (2 usage, 1 run failure), None if it is not ours."""
     if isinstance(exc, UsageError):

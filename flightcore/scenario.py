@@ -24,7 +24,7 @@ from . import graphs, shapes
 from .battery import BatteryConfig
 from .companion_settings import CompanionConfig
 from .config import build, deep_merge, parse_value, set_dotted
-from .errors import ConfigError, SeparationError
+from .errors import ConfigError, GeofenceError, SeparationError
 from .params import LawParams, SaturationLevels
 
 BUILTIN_DIR = "scenarios"
@@ -112,6 +112,79 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class GeofenceConfig:
+    """[geofence]: an inclusion fence (docs/scenarios.md). Off unless ``enable``; then
+    ``polygon`` (vertices [x, y], local paper frame, x north y east, m) or the box
+    ``x_min..x_max`` by ``y_min..y_max`` (m), a ceiling ``alt_max`` and a floor ``alt_min``
+    (m, z up; a floor of 0 is the ground: none), and ``margin`` (m): references and slots
+    must lie at least ``margin`` inside; within it a bounded term of the law (``level``, m,
+    like the collision avoidance's, predicted over ``lag`` s and braking at ``decel`` g)
+    holds the vehicle inside. ``action``: what a companion does past a breach, ``hold``
+    (hold where it is, pushed back in) or ``land`` (hold, then land)."""
+
+    enable: bool = False
+    polygon: tuple[tuple[float, float], ...] | None = None
+    x_min: float | None = None
+    x_max: float | None = None
+    y_min: float | None = None
+    y_max: float | None = None
+    alt_max: float = 10.0
+    alt_min: float = 0.0
+    margin: float = 1.0
+    level: float = 0.75
+    lag: float = 2.0
+    decel: float = 0.3
+    action: str = "land"
+
+    def __post_init__(self):
+        from . import geofence as gf
+
+        for name, lo_open, hi in (("margin", True, 100.0), ("level", True, 100.0), ("lag", False, 100.0),
+                                  ("decel", True, 10.0), ("alt_max", True, 10000.0), ("alt_min", False, 10000.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi):
+                raise ConfigError(f"geofence.{name}={v!r} must be a finite number {'>' if lo_open else '>='} 0 "
+                                  f"and <= {hi:g}")
+        if self.action not in GEOFENCE_ACTIONS:
+            raise ConfigError(f"geofence.action={self.action!r} is not one of {', '.join(GEOFENCE_ACTIONS)}")
+        if self.alt_max - self.alt_min <= 2 * self.margin:
+            raise ConfigError(f"geofence.alt_max={self.alt_max:g} m and alt_min={self.alt_min:g} m leave no room "
+                              f"inside the margin {self.margin:g} m")
+        box = (self.x_min, self.x_max, self.y_min, self.y_max)
+        if self.polygon is not None and any(b is not None for b in box):
+            raise ConfigError("geofence: give either polygon or x_min/x_max/y_min/y_max, not both")
+        if not self.enable:
+            return
+        if self.polygon is None:
+            if any(b is None for b in box):
+                raise ConfigError("geofence.enable=true needs a polygon or all four of x_min, x_max, y_min, y_max")
+            if not (self.x_max - self.x_min > 2 * self.margin and self.y_max - self.y_min > 2 * self.margin):
+                raise ConfigError(f"geofence box x {self.x_min:g}..{self.x_max:g}, y {self.y_min:g}..{self.y_max:g} "
+                                  f"m leaves no room inside the margin {self.margin:g} m")
+            return
+        poly = self.polygon
+        if not 3 <= len(poly) <= gf.MAX_VERTICES or any(len(v) != 2 for v in poly):
+            raise ConfigError(f"geofence.polygon must be 3..{gf.MAX_VERTICES} vertices [x, y], got {len(poly)}")
+        if not all(math.isfinite(c) for v in poly for c in v):
+            raise ConfigError("geofence.polygon has a vertex that is not a finite number")
+        if abs(gf.area(poly)) < 1e-6 or not gf.simple(poly):
+            raise ConfigError("geofence.polygon must be a simple polygon (its edges may not cross) with an area")
+
+    def vertices(self) -> list[tuple[float, float]]:
+        """The inclusion polygon (m): ``polygon``, or the box's corners (counter-clockwise)."""
+        if self.polygon is not None:
+            return [(float(x), float(y)) for x, y in self.polygon]
+        if self.x_min is None or self.x_max is None or self.y_min is None or self.y_max is None:
+            return []
+        return [(self.x_min, self.y_min), (self.x_max, self.y_min), (self.x_max, self.y_max),
+                (self.x_min, self.y_max)]
+
+    @property
+    def on(self) -> bool:
+        return bool(self.enable)
+
+
+@dataclass(frozen=True)
 class TopologyConfig:
     """[topology]: kind, custom edges [[i, j], ...] (1-based, i hears j), force flying an unstable one."""
 
@@ -181,6 +254,7 @@ class DynamicsConfig:
 
 
 LINK_MODELS = ("auto", "ideal", "radio")
+GEOFENCE_ACTIONS = ("hold", "land")
 
 
 @dataclass(frozen=True)
@@ -333,6 +407,7 @@ class Scenario:
     formation: FormationConfig = field(default_factory=FormationConfig)
     topology: TopologyConfig = field(default_factory=TopologyConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    geofence: GeofenceConfig = field(default_factory=GeofenceConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     law: LawParams = field(default_factory=LawParams)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -639,6 +714,34 @@ def resolve(sc: Scenario) -> Mission:
         yaw[:k] = sc.vehicles.initial_yaw[:k]
         states[:, 5] = yaw
     ref_t, ref_x, ref_y, ref_z, ref_yaw = _schedule(sc.reference, f.altitude, sc.duration)
+    check_geofence(sc.geofence, slots, ref_t, ref_x, ref_y, ref_z, states[:, 0:3])
     scale = graphs.leader_scale(graph, leader, sc.law.consensus_gain, sc.law.normalise_consensus)
     return Mission(sc, n, leader, graph, rep, slots, states, ref_t, ref_x, ref_y, ref_z, ref_yaw,
                    law=law, lead_scale=scale, avoid_range_m=avoid_range)
+
+
+def check_geofence(fence: GeofenceConfig, slots: np.ndarray, ref_t, ref_x, ref_y, ref_z,
+                   initial=None) -> None:
+    """Refuse (:class:`GeofenceError`, naming the fence) a reference schedule whose CM
+    references, or whose slots about them (reference + slot offset, altitude + slot z),
+    are not ``margin`` inside ``fence``, and initial positions outside it. Nothing when
+    the fence is off."""
+    if not fence.on:
+        return
+    from . import geofence as gf
+
+    for k in range(len(ref_t)):
+        x, y, z = float(ref_x[k]), float(ref_y[k]), float(ref_z[k])
+        why = gf.violation(fence, x, y, z)
+        if why is not None:
+            raise GeofenceError(f"reference at t={float(ref_t[k]):g} s: CM {why}")
+        for i in range(slots.shape[0]):
+            why = gf.violation(fence, x + float(slots[i, 0]), y + float(slots[i, 1]), z + float(slots[i, 2]))
+            if why is not None:
+                raise GeofenceError(f"reference at t={float(ref_t[k]):g} s: the slot of vehicle {i + 1} {why}")
+    if initial is not None:
+        poly = fence.vertices()
+        for i in range(initial.shape[0]):
+            if gf.signed_distance(poly, float(initial[i, 0]), float(initial[i, 1])) < 0:
+                raise GeofenceError(f"vehicle {i + 1} starts at ({initial[i, 0]:g}, {initial[i, 1]:g}) m, "
+                                    "outside the geofence")

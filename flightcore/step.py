@@ -74,7 +74,7 @@ import math
 
 import numpy as np
 
-from . import law
+from . import geofence, law
 from ._compile import jit
 
 NB_X, NB_Y, NB_Z, NB_YAW, NB_VX, NB_VY, NB_VZ, NB_YAWRATE, NB_TPOS, NB_TATT, NB_PART, NB_EVER = range(12)
@@ -85,13 +85,18 @@ MD_INT = 8  # the integral action's state, law.IS_LEN slots (flightcore.law, IS_
 MD_INT_X, MD_INT_Y, MD_INT_Z = MD_INT + law.IS_XX, MD_INT + law.IS_XY, MD_INT + law.IS_XZ
 MD_INT_T = MD_INT + law.IS_LEN
 MD_AVOID = MD_INT_T + 1  # output: the avoidance weight of the last step (0: nobody within reach)
-MD_LEN = MD_AVOID + 1
+MD_FENCE = MD_AVOID + 1  # output: the geofence term's weight of the last step (0: deeper than the margin)
+MD_LEN = MD_FENCE + 1
 
 HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 
 FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
 FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_LAG, FP_SAFE_DECEL = range(9, 15)  # [safety]
-FP_LEN = 15
+# [geofence]: vertex count (0: off), margin, level, lag, decel (m/s^2), ceiling, floor, the vertices
+FP_FENCE_N, FP_FENCE_MARGIN, FP_FENCE_LEVEL, FP_FENCE_LAG, FP_FENCE_DECEL, FP_FENCE_ZMAX, FP_FENCE_ZMIN = range(15, 22)
+FP_FENCE_V = 22  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
+FENCE_MAX_VERTICES = 32  # flightcore.geofence.MAX_VERTICES
+FP_LEN = FP_FENCE_V + 2 * FENCE_MAX_VERTICES
 
 FLAG_LANDING = 1  # the altitude consensus is off (it would hold a landing vehicle up)
 
@@ -119,6 +124,21 @@ def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray
         fp[FP_SAFE_TURN] = sf.turn
         fp[FP_SAFE_LAG] = sf.lag
         fp[FP_SAFE_DECEL] = sf.decel * mission.law.gravity_mps2  # m/s^2 (the paper model: g = 1)
+    gf = mission.scenario.geofence
+    if gf.on:
+        poly = gf.vertices()
+        if geofence.area(poly) < 0:
+            poly = poly[::-1]  # counter-clockwise: the left normal of an edge points inside
+        fp[FP_FENCE_N] = len(poly)
+        fp[FP_FENCE_MARGIN] = gf.margin
+        fp[FP_FENCE_LEVEL] = gf.level
+        fp[FP_FENCE_LAG] = gf.lag
+        fp[FP_FENCE_DECEL] = gf.decel * mission.law.gravity_mps2
+        fp[FP_FENCE_ZMAX] = gf.alt_max
+        fp[FP_FENCE_ZMIN] = gf.alt_min
+        for k, (x, y) in enumerate(poly):
+            fp[FP_FENCE_V + 2 * k] = x
+            fp[FP_FENCE_V + 2 * k + 1] = y
     return fp
 
 
@@ -380,6 +400,89 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
 
 
 @jit
+def fence_distance(fp, x, y, res):
+    """Signed distance (m, positive inside) of (x, y) to the fence polygon of ``fp``, into
+    ``res[0]``, and the unit vector pointing inward (x, y) into ``res[1:3]``. The polygon
+    (``FP_FENCE_N`` > 2 vertices) is simple; inward is away from the nearest boundary point
+    inside, towards it outside."""
+    n = int(fp[FP_FENCE_N])
+    best = math.inf
+    bx = 0.0
+    by = 0.0
+    odd = False
+    for k in range(n):
+        x1 = fp[FP_FENCE_V + 2 * k]
+        y1 = fp[FP_FENCE_V + 2 * k + 1]
+        k2 = k + 1 if k + 1 < n else 0
+        x2 = fp[FP_FENCE_V + 2 * k2]
+        y2 = fp[FP_FENCE_V + 2 * k2 + 1]
+        if (y1 > y) != (y2 > y):
+            if x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+                odd = not odd
+        ex = x2 - x1
+        ey = y2 - y1
+        ll = ex * ex + ey * ey
+        u = 0.0
+        if ll > 0.0:
+            u = ((x - x1) * ex + (y - y1) * ey) / ll
+            u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        qx = x1 + u * ex
+        qy = y1 + u * ey
+        d = math.sqrt((x - qx) * (x - qx) + (y - qy) * (y - qy))
+        if d < best:
+            best = d
+            bx = qx
+            by = qy
+            # on the boundary itself: inward is the edge's normal towards the inside
+            if ll > 0.0:  # counter-clockwise (fleet_params): the left normal
+                res[1] = -ey / math.sqrt(ll)
+                res[2] = ex / math.sqrt(ll)
+    if best > 1e-9:
+        if odd:
+            res[1] = (x - bx) / best
+            res[2] = (y - by) / best
+        else:
+            res[1] = (bx - x) / best
+            res[2] = (by - y) / best
+    res[0] = best if odd else -best
+
+
+@jit
+def fence_push(own, vel, fp, res):
+    """The geofence's term (``[geofence]``), like :func:`avoidance`: into ``res`` (3,) the
+    weight w in [0, 1] and the horizontal push (x, y), m, towards the inside, norm at most
+    ``FP_FENCE_LEVEL``. With d the distance inside the polygon less what the vehicle closes
+    on the boundary in ``lag`` s and while braking at ``decel``, the term acts for d below
+    the margin m: s = (m - d) / m, push = level min(s, 1) n_in, w = min(1, s). All 0 when
+    the fence is off (``FP_FENCE_N`` 0) or the vehicle is deeper inside than the margin."""
+    res[0] = 0.0
+    res[1] = 0.0
+    res[2] = 0.0
+    if fp[FP_FENCE_N] < 2.5:
+        return
+    fence_distance(fp, own[0], own[1], res)
+    d = res[0]
+    nx = res[1]
+    ny = res[2]
+    closing = -(vel[0] * nx + vel[1] * ny)  # speed towards the boundary
+    if closing > 0.0:
+        d -= closing * (fp[FP_FENCE_LAG] + closing * 0.5 / fp[FP_FENCE_DECEL])
+    m = fp[FP_FENCE_MARGIN]
+    res[0] = 0.0
+    res[1] = 0.0
+    res[2] = 0.0
+    if not d < m:  # NaN too
+        return
+    s = (m - d) / m
+    if s > 1.0:
+        s = 1.0
+    lvl = fp[FP_FENCE_LEVEL]
+    res[0] = s
+    res[1] = lvl * s * nx
+    res[2] = lvl * s * ny
+
+
+@jit
 def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     """The configured leader was heard fresh once and is not live now (never: not lost)."""
     if leader == i:
@@ -508,6 +611,19 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     avoidance(i, t, own, state[law.VX:law.VZ + 1], ids, table, lo, hi, fp, pose, pose)
     aw, ax, ay = pose[0], pose[1], pose[2]
     mode[MD_AVOID] = aw
+    if fp[FP_FENCE_N] > 2.5:  # the geofence (pose is free again): its push joins the avoidance's
+        fence_push(own, state[law.VX:law.VZ + 1], fp, pose)
+        mode[MD_FENCE] = pose[0]
+        if pose[0] > aw:
+            aw = pose[0]
+        ax += pose[1]
+        ay += pose[2]
+        zmax = fp[FP_FENCE_ZMAX] - fp[FP_FENCE_MARGIN]
+        if alt_ref_m > zmax:
+            alt_ref_m = zmax
+        zmin = fp[FP_FENCE_ZMIN] + fp[FP_FENCE_MARGIN]
+        if fp[FP_FENCE_ZMIN] > 0.0 and alt_ref_m < zmin and not (flags & FLAG_LANDING):
+            alt_ref_m = zmin
     dt_int = t - mode[MD_INT_T]  # NaN before the first step: the law only stores its state
     mode[MD_INT_T] = t
     # own (4,) is free now: it receives the integral terms
