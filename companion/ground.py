@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import logging
 import math
-from flightcore.errors import FormationError
+
+from flightcore import scenario
+from flightcore.errors import FormationError, GeofenceError
 from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2 as mav
 
 from . import agreement, gcs_protocol, messages, params
@@ -353,6 +355,16 @@ def _param_set(c, port, m):
 
 # ------------------------------------------------------------------ leader inputs
 
+def fence_refusal(c, x: float, y: float, alt: float) -> str | None:
+    """Why a CM reference (x, y) m at altitude ``alt`` m would take the CM or a slot about
+    it out of the geofence (``[geofence]``, with its margin), or None (also with it off)."""
+    try:
+        scenario.check_geofence(c.setup.scenario.geofence, c.setup.mission.slots, [0.0], [x], [y], [alt])
+    except GeofenceError as exc:
+        return str(exc).replace("reference at t=0 s: ", "")
+    return None
+
+
 def _set_position_target(c, port, m):
     if not _for_me(c, m.target_system, m.target_component):
         c.counters.ignored += 1
@@ -379,7 +391,13 @@ def _set_position_target(c, port, m):
     if used["z"] and not (0.0 < -m.z <= MAX_ALTITUDE_M):
         return c.status(mav.MAV_SEVERITY_WARNING,
                         f"SET_POSITION_TARGET z={m.z:g} refused: altitude -z must be in (0, {MAX_ALTITUDE_M:g}] m")
-    c.ref.set_target(c.reference(), x=m.x if used["x"] else None, y=m.y if used["y"] else None,
+    cur = c.reference()
+    why = fence_refusal(c, m.x if used["x"] else cur.x, m.y if used["y"] else cur.y,
+                        -m.z if used["z"] else cur.alt)
+    if why is not None:
+        c.counters.fence_refused += 1
+        return c.status(mav.MAV_SEVERITY_WARNING, f"SET_POSITION_TARGET refused: {why}")
+    c.ref.set_target(cur, x=m.x if used["x"] else None, y=m.y if used["y"] else None,
                      alt=-m.z if used["z"] else None, yaw=m.yaw if used["yaw"] else None)
     log.info("vehicle %d: reference set to %s", c.sysid, c.reference())
     return c.target_messages()

@@ -51,6 +51,7 @@ class Counters:
 
     steps: int = 0
     nan_dropped: int = 0  # states, neighbour states or commands with NaN/inf in a used field
+    fence_refused: int = 0  # CM references refused: they would take the formation out of the geofence
     unpaired_states: int = 0  # LOCAL_POSITION_NED without the ATTITUDE of the same time
     ignored: int = 0  # messages not for this vehicle or of no interest
     params_refused: int = 0

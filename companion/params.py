@@ -19,6 +19,7 @@ import numpy as np
 
 from flightcore import graphs, shapes
 from flightcore.config import set_dotted
+from flightcore.scenario import GEOFENCE_ACTIONS
 
 from . import messages
 from .config import Setup
@@ -173,6 +174,17 @@ PARAMS: tuple[Param, ...] = (
           0.0, 100.0, lambda s: s.scenario.battery.low_pct, fleet=False),
     Param("BATT_CRIT_PCT", "battery.critical_pct", "battery critical threshold: STATUSTEXT CRITICAL, the vehicle lands",
           "%", 0.0, 100.0, lambda s: s.scenario.battery.critical_pct, fleet=False),
+    Param("FENCE_ENABLE", "geofence.enable", "geofence on (needs [geofence] polygon or box in the scenario)", "-",
+          0, 1, lambda s: float(s.scenario.geofence.enable), kind="bool"),
+    Param("FENCE_ALT_MAX", "geofence.alt_max", "geofence ceiling (z up)", "m", 0.0, 10000.0,
+          lambda s: s.scenario.geofence.alt_max, lo_open=True),
+    Param("FENCE_ALT_MIN", "geofence.alt_min", "geofence floor (z up; 0: the ground, none)", "m", 0.0, 10000.0,
+          lambda s: s.scenario.geofence.alt_min),
+    Param("FENCE_MARGIN", "geofence.margin", "geofence margin: references kept inside by it, the push acts within it",
+          "m", 0.0, 100.0, lambda s: s.scenario.geofence.margin, lo_open=True),
+    Param("FENCE_ACTION", "geofence.action", "what a vehicle does past a geofence breach", "-",
+          0, len(GEOFENCE_ACTIONS) - 1, lambda s: float(GEOFENCE_ACTIONS.index(s.scenario.geofence.action)),
+          kind="enum", choices=GEOFENCE_ACTIONS),
 )
 
 BY_NAME: dict[str, int] = {p.name: k for k, p in enumerate(PARAMS)}

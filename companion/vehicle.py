@@ -36,6 +36,7 @@ from mavio.link import mavlink2 as mav
 from . import ground, messages, params, ratecontrol
 from .agreement import FleetAgreement
 from .battery import BatteryWatch
+from .fence import FenceWatch
 from .checks import plausible_attitude, plausible_position
 from .config import Setup
 from .duplicates import DuplicateWatch
@@ -67,6 +68,7 @@ class Companion:
         self.schedule = ratecontrol.BroadcastSchedule(sysid, setup.mission.n, setup.config)
         self.param_stream = params.ParamStream()  # a parameter list paced on the radio
         self.agreement = FleetAgreement(sysid, setup)  # the fleet's formation configuration
+        self.fence = FenceWatch()  # the geofence breach (flightcore.step.fence_push holds it inside)
         self.battery = BatteryWatch(sysid)  # the FC's SYS_STATUS / BATTERY_STATUS, the thresholds
         self.duplicates = DuplicateWatch(sysid)  # another source with this sysid (companion/duplicates.py)
         self.failsafe = False
@@ -357,9 +359,13 @@ class Companion:
         b = self.setup.scenario.battery
         battery, critical = self.battery.update(b.low_pct, b.critical_pct, self.flight.state == FlightState.FLYING,
                                                 self.flight.airborne)
-        if land or critical:
+        s = self._state
+        breach, fence_land = self.fence.update(self.setup.scenario.geofence, float(s[0]), float(s[1]), float(s[2]),
+                                               self.flight.state == FlightState.FLYING)
+        fence_out = [] if breach is None else self.status(mav.MAV_SEVERITY_CRITICAL, breach)
+        if land or critical or fence_land:
             self.flight.begin_landing(min(self.own_target()[2], float(self._state[2])))
-        return self._events(events + land + battery)
+        return self._events(events + land + battery) + fence_out
 
     def _control(self, t: float, dt: float) -> None:
         """The per-vehicle law step (:func:`flightcore.step.control_step`: the contracted

@@ -1,7 +1,8 @@
 """The fleet-wide part of a scenario: what every vehicle's law must share, and its id.
 
 The formation (shape, sizes, slots, altitude, separation), the topology, every gain and
-saturation level of the law, the collision avoidance (``[safety]``), the geofence (``[geofence]``), the fleet size and the
+saturation level of the law, the collision avoidance (``[safety]``), the geofence
+(``[geofence]``), the fleet size and the
 leader: a vehicle flying other values of any of these flies another formation than its
 neighbours. The geodetic ``[origin]`` is
 not part of it: it only places the local frame on a map, and a float32 parameter cannot

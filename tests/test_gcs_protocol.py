@@ -44,7 +44,7 @@ def test_request_message_autopilot_version_with_honest_capabilities(bench):
     assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     assert not v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_FTP  # no files are served
-    assert not v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # the [geofence] download
     assert v.uid == 1 and (v.flight_sw_version >> 16) & 0xFF == gcs_protocol.VERSION[1]
     out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1.0), Port.GCS)
     assert _of(out, "AUTOPILOT_VERSION") and _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED

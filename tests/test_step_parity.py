@@ -45,7 +45,7 @@ class Replay:
             self.c.receive(Port.RADIO, self.peers[sysid].relay(messages.attitude(t_ms, s)))
 
 
-def _compare(overrides, sysid, ticks, expect=None, avoid=None):
+def _compare(overrides, sysid, ticks, expect=None, avoid=None, fence=None):
     """Run both, return the per-period largest |companion - kernel| input difference and
     the companion (for checks on its mode). ``avoid`` (a list) receives the companion's
     avoidance weight at every period."""
@@ -70,6 +70,8 @@ def _compare(overrides, sysid, ticks, expect=None, avoid=None):
         rep.state(t_ms, states_before[0, i])
         if avoid is not None:
             avoid.append(float(rep.c.faults.mode[step.MD_AVOID]))
+        if fence is not None:
+            fence.append(float(rep.c.faults.mode[step.MD_FENCE]))
         r = orig(*a)
         kernel_u = a[1][0, i].copy()
         d = float(np.abs(rep.c.command - kernel_u).max())
@@ -159,6 +161,21 @@ def test_collision_avoidance_same_inputs(sysid):
     assert len(seen) == 2
     active = [w for w in weights if w > 0.0]
     assert len(active) > 50 and max(active) > 0.5  # it pushed, hard, for more than 0.5 s
+    assert worst < ATOL, max(diffs, key=lambda x: x[1])
+
+
+@pytest.mark.parametrize("sysid", [1, 3])
+def test_geofence_same_inputs(sysid):
+    """paper-cyclic's take-off inside a tight box ([geofence], margin 1 m): vehicles 1 and 3
+    start within the margin, and the fence term acts while they climb, over a lossy radio;
+    the companion's commands equal the kernel's while it does."""
+    ov = ["radio.loss=0.2", "geofence.enable=true", "geofence.x_min=-1.6", "geofence.x_max=5.1",
+          "geofence.y_min=-3", "geofence.y_max=3", "geofence.margin=1",
+          "reference.waypoints=[{t=0.0, x=3.0, y=0.0}]"]
+    weights: list[float] = []
+    worst, c, seen, diffs = _compare(ov, sysid, 600, fence=weights)
+    active = [w for w in weights if w > 0.0]
+    assert len(active) > 50 and max(active) > 0.2, (len(active), max(weights))
     assert worst < ATOL, max(diffs, key=lambda x: x[1])
 
 
