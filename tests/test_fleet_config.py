@@ -77,8 +77,13 @@ def test_the_id_hashes_the_fleet_part_of_the_scenario_only():
     other = [params.apply(base, params.find(p.name), (p.get(base) * 0.5 or 0.05) if p.kind == "real" else
                           (0.0 if p.get(base) else 1.0))  # 0 (INT_GAIN, INT_OBS_DRAG) -> 0.05
              for p in params.PARAMS if p.fleet and p.name not in ("FORM_SHAPE", "TOPO_KIND", "LEADER_SYSID",
-                                                                 "FORM_SPACING")]
-    other += [Setup.load("paper-cyclic", [low, "formation.min_separation=0.2"]),  # no parameter carries it
+                                                                 "FORM_SPACING") and not p.name.startswith("FENCE_")]
+    box = [low, "geofence.x_min=-3", "geofence.x_max=12", "geofence.y_min=-4", "geofence.y_max=4"]
+    fenced = Setup.load("paper-cyclic", box + ["geofence.enable=true"])
+    other += [Setup.load("paper-cyclic", box), fenced,  # the polygon has no parameter; FENCE_ENABLE
+              params.apply(fenced, params.find("FENCE_MARGIN"), 0.5),
+              params.apply(fenced, params.find("FENCE_ACTION"), 0.0),
+              Setup.load("paper-cyclic", [low, "formation.min_separation=0.2"]),  # no parameter carries it
               params.apply(base, params.find("LEADER_SYSID"), 2.0)]
     hashes = {fleetconfig.config_hash(s.scenario) for s in other}
     assert h not in hashes and len(hashes) == len(other)
