@@ -29,6 +29,11 @@ What one step does, at companion time ``t`` (s):
 7. **Collision avoidance** (``[safety]``, :func:`avoidance`): over every fresh entry of the
    table (not only the consensus row), a push away from each vehicle closer than the reach
    (3-D, the distance predicted over the closing speed), and a weight w in [0, 1].
+7b. **Geofence** (``[geofence]``, :func:`fence_push`): within the fence's margin of the
+   polygon (the distance predicted over the speed towards it), a push inward with its own
+   weight; the two pushes add and the larger weight counts. The altitude reference is
+   clamped under the ceiling less the margin (and over a floor above 0 plus the margin,
+   except while landing).
 8. :func:`flightcore.law.vehicle_law_avoid`: the law, with its bounded integral terms
    (``law.integral_level`` > 0) advanced by the time since the previous step, and the
    avoidance term inside sigma_1 (the position term q becomes ``(1 - w) q + push``).
@@ -53,7 +58,8 @@ in the CM estimate (0 when this vehicle is not tracking the CM), and the integra
 ``law.IS_*``: the position-error integrators ``MD_INT_X``, ``MD_INT_Y``, ``MD_INT_Z``, the
 disturbance estimates and what the observer keeps of the previous step) and ``MD_INT_T``,
 the time of the step that last advanced them (NaN: none yet); an output ``MD_AVOID``, the
-avoidance weight w of the last step (0: nobody within reach).
+avoidance weight w of the last step (0: nobody within reach), and ``MD_FENCE``, the fence
+term's weight of the last step (0: deeper inside than the margin, or no fence).
 
 When the integral action is reset (:func:`reset_integral`: zeroed, and the next step only
 stores the state): at start (:func:`new_mode`), on take-off and on a clock reset (the

@@ -67,16 +67,18 @@ class GroundStationApp(App):
         self.tlog_path = Path(tlog_path) if tlog_path else None
         self._on_exit = on_exit
         ctx = FormationContext(scenario, tuple(overrides), vehicles)
-        slots = leader = None
+        slots = leader = fence = None
         try:
             from flightcore import scenario as scen
 
             mission = scen.load(scenario, list(overrides)
                                 + ([f"vehicles.count={vehicles}"] if vehicles else [])).resolve()
             slots, leader = mission.slots[:, :2], mission.leader + 1
+            fence = mission.scenario.geofence.vertices() if mission.scenario.geofence.on else None
         except Exception:  # noqa: BLE001 - the CLI reports a bad scenario; the console still runs
             pass
         self.model = FleetModel(leader_sysid=leader or 1, slots_xy=slots)
+        self.model.fence_xy = fence
         tlog = TlogWriter(self.tlog_path, clock=source.now) if self.tlog_path and not self.replay else None
         self.link = LinkWorker(source, target=self, tlog=tlog, heartbeat_period_s=1.0 if heartbeat else None)
         self.controls = Controls(self.model, self.link, ctx, source.now)

@@ -209,6 +209,7 @@ class FleetModel:
                  sample_period_s: float = 0.2, history: int = 600, max_events: int = 500):
         self.leader_sysid = leader_sysid
         self.slots_xy = None if slots_xy is None else np.asarray(slots_xy, dtype=float)
+        self.fence_xy: list[tuple[float, float]] | None = None  # the [geofence] polygon (m) when on, for the map
         self.sample_period_s = sample_period_s
         self.history = history
         self.max_events = max_events

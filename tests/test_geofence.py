@@ -272,3 +272,15 @@ def test_no_fence_no_items():
     b = Bench(sysid=1)
     b.state(_state(3.0, 2.0, 1.0))
     assert _download(b)[0].count == 0
+
+
+def test_the_console_map_draws_the_fence():
+    from groundstation.fleet import FleetModel
+    from groundstation.widgets.map_view import render_map
+
+    model = FleetModel()
+    model.cm_reference = lambda: (0.0, 0.0)  # type: ignore[method-assign]
+    plain = render_map(model, 60, 20, 0.0).plain
+    model.fence_xy = [(-3.0, -4.0), (5.0, -4.0), (5.0, 4.0), (-3.0, 4.0)]
+    fenced = render_map(model, 60, 20, 0.0).plain
+    assert ":" not in plain and fenced.count(":") > 40

@@ -168,3 +168,16 @@ def test_duplicate_sysid(snap_compare):
 
     assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
     assert app.model.vehicles[2].duplicate is not None
+
+
+def test_main_screen_with_a_geofence(snap_compare):
+    """The scenario's [geofence] drawn on the map as red ':' (the legend says so)."""
+    src, fleet, n = loaded_source(3, seconds=8.0)
+    app = make_app(src, heartbeat=False, plot_redraw_s=0.0,
+                   overrides=["geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=12.5",
+                              "geofence.y_min=-4", "geofence.y_max=4"])
+
+    async def run_before(pilot):
+        await settle(pilot, app, n)
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)

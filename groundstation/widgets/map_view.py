@@ -1,7 +1,8 @@
 """MapView: top-down character map, north up, east right (paper frame x, y).
 
 Vehicles are drawn as their sysid (1-9, then a-z, then #), desired slots (each vehicle's
-POSITION_TARGET) as ``o``, the CM reference as ``+`` and the fleet's CM as ``x``. One
+POSITION_TARGET) as ``o``, the CM reference as ``+``, the fleet's CM as ``x`` and the
+geofence's boundary (the scenario's ``[geofence]``, when it is on) as red ``:``. One
 column is half as many metres as one row so the map is not stretched (a terminal cell is
 about twice as tall as it is wide).
 """
@@ -18,6 +19,8 @@ from ..fleet import FleetModel
 MIN_SPAN_M = 2.0
 MARGIN = 0.15
 ROW_TO_COL = 2.0  # columns per row for the same distance
+LEGEND = "digits: vehicles  o: slots  +: CM ref  x: CM"
+LEGEND_FENCE = "digits: vehicles  o: slots  +: ref  x: CM  :: fence"
 
 
 def glyph(sysid: int) -> str:
@@ -48,14 +51,20 @@ def render_map(model: FleetModel, width: int, height: int, now_s: float, stale_s
             marks.append((v.position[0], v.position[1], glyph(v.sysid), style))
     if not marks:
         return Text("\n".join([" " * cols] * (rows // 2) + ["no positions yet".center(cols)]))
-    xs, ys = [m[0] for m in marks], [m[1] for m in marks]
+    fence = list(model.fence_xy or ())
+    xs, ys = [m[0] for m in marks] + [f[0] for f in fence], [m[1] for m in marks] + [f[1] for f in fence]
     xc, yc = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
     span_x = max(max(xs) - min(xs), MIN_SPAN_M) * (1 + 2 * MARGIN)
     span_y = max(max(ys) - min(ys), MIN_SPAN_M) * (1 + 2 * MARGIN)
     m_per_row = max(span_x / rows, span_y / (cols / ROW_TO_COL))
     m_per_col = m_per_row / ROW_TO_COL
     grid = [[(" ", "")] * cols for _ in range(rows)]
-    for x, y, ch, style in marks:
+    edge: list[tuple[float, float, str, str]] = []
+    for k, (x1, y1) in enumerate(fence):  # the boundary, a mark every half cell, under the rest
+        x2, y2 = fence[(k + 1) % len(fence)]
+        steps = max(1, int(2 * max(abs(x2 - x1) / m_per_row, abs(y2 - y1) / m_per_col)))
+        edge += [(x1 + (x2 - x1) * j / steps, y1 + (y2 - y1) * j / steps, ":", "red") for j in range(steps)]
+    for x, y, ch, style in edge + marks:
         r = int(math.floor(rows / 2 - (x - xc) / m_per_row))
         c = int(math.floor(cols / 2 + (y - yc) / m_per_col))
         if 0 <= r < rows and 0 <= c < cols:
@@ -84,12 +93,15 @@ class MapView(Widget):
 
     def on_mount(self) -> None:
         self.border_title = "map"
-        self.border_subtitle = "digits: vehicles  o: slots  +: CM ref  x: CM"
+        self.border_subtitle = LEGEND
 
     def show(self, model: FleetModel, now_s: float) -> None:
         stale = tuple(model.is_stale(s, now_s, self.stale_s) for s in sorted(model.vehicles))
         key = (id(model), model.revision, stale)
         self._model, self._now = model, now_s
+        legend = LEGEND_FENCE if model.fence_xy else LEGEND
+        if self.border_subtitle != legend:
+            self.border_subtitle = legend
         if key != getattr(self, "_shown", None):
             self._shown = key
             self.refresh()
