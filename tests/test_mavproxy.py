@@ -107,3 +107,70 @@ def test_mavproxy_detects_the_fleet_and_fetches_parameters_without_ftp_timeouts(
                     os.killpg(p.pid, signal.SIGKILL)
                     p.wait(10)
         kill_run(out)
+
+
+FENCE = ["geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=12.5", "geofence.y_min=-4",
+         "geofence.y_max=4"]
+
+
+def test_mavproxy_fence_list_downloads_the_geofence(tmp_path):
+    """MAVProxy's ``fence list`` (the mission protocol, MAV_MISSION_TYPE_FENCE) against a
+    stack flying paper-cyclic inside a box: four MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+    items (5001), param1 = 4, at the box's corners through the scenario's [origin]."""
+    from flightcore import geodesy, scenario
+
+    base = pick_port_block(HOST, 33000 + (os.getpid() % 100) * 40, range(1, 4))
+    radio = pick_port_block(HOST, base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
+    out = tmp_path / "run"
+    sets = [a for kv in FENCE for a in ("--set", kv)]
+    up = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario",
+                           "paper-cyclic", "--realtime", "--duration", "60", "--passphrase", PASS,
+                           "--out", str(out), "--base-port", str(base), "--radio-base-port", str(radio + 1),
+                           "--gcs-url", f"udpout:{HOST}:{radio}", *sets],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    mp = None
+    try:
+        ready = time.monotonic() + 60.0
+        while not (out / "endpoints.json").exists() and time.monotonic() < ready and up.poll() is None:
+            time.sleep(0.2)
+        assert (out / "endpoints.json").exists(), "the stack did not start"
+        time.sleep(2.0)
+        mp = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{radio}",
+                               "--cmd", f"signing key {PASS}; repeat add 2 fence list",
+                               "--non-interactive", "--state-basedir", str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                              start_new_session=True)
+        q: queue.Queue = queue.Queue()
+        threading.Thread(target=_lines, args=(mp, q), daemon=True).start()
+        seen: list[str] = []
+        deadline = time.monotonic() + 45.0
+        while time.monotonic() < deadline:
+            try:
+                _, line = q.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            seen.append(line)
+            if sum(s.startswith("5001 ") for s in seen) >= 4:
+                break
+        text = "\n".join(seen)
+        items = [s.split() for s in seen if s.startswith("5001 ")][:4]
+        assert len(items) == 4, text
+        o = scenario.load("paper-cyclic").origin
+        origin = geodesy.Origin(o.lat_deg, o.lon_deg, o.alt_m)
+        corners = scenario.load("paper-cyclic", FENCE).geofence.vertices()
+        for (cmd, frame, lat, lon, _z, p1, *_), (x, y) in zip(items, corners):
+            assert (cmd, frame, p1) == ("5001", "0", "p1=4.0"), text
+            n, e, _ = geodesy.geodetic_to_ned(float(lat), float(lon), o.alt_m, origin)
+            assert abs(n - x) < 0.05 and abs(e - y) < 0.05, (n, e, x, y)
+    finally:
+        for p in (mp, up):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(10)
+        kill_run(out)
