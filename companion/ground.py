@@ -282,6 +282,11 @@ def _takeoff(c, m):
     if c.battery.critical and c.flight.state != FS.FLYING:
         return mav.MAV_RESULT_DENIED, f"takeoff refused: battery critical ({c.battery.remaining_pct}%)"
     if alt > 0.0:
+        cur = c.reference()
+        why = fence_refusal(c, cur.x, cur.y, alt)
+        if why is not None:
+            c.counters.fence_refused += 1
+            return mav.MAV_RESULT_DENIED, f"takeoff refused: {why}"
         c.ref.set_alt(alt)
     c.flight.set(FS.FLYING)
     return mav.MAV_RESULT_ACCEPTED, None

@@ -206,6 +206,19 @@ def test_a_cm_reference_outside_the_fence_is_refused_with_a_statustext():
     assert (b.c.reference().x, b.c.reference().y) == (2.5, 0.5)
 
 
+def test_a_take_off_above_the_ceiling_is_refused():
+    b = Bench(sysid=1, overrides=TIGHT + ["geofence.alt_max=4"])
+    b.state(_state(3.0, 2.0, 1.0))
+    cmd = mav.MAVLink_command_long_message(1, 191, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 3.5)
+    out = b.ground(cmd, Port.GCS)
+    ack, = [o.msg for o in out if o.msg.get_type() == "COMMAND_ACK"]
+    assert ack.result == mav.MAV_RESULT_DENIED
+    assert any("takeoff refused" in t and "geofence ceiling 4 m" in t for t in _statustexts(out)), _statustexts(out)
+    out = b.ground(mav.MAVLink_command_long_message(1, 191, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 2.5),
+                   Port.GCS)
+    assert [o.msg for o in out if o.msg.get_type() == "COMMAND_ACK"][0].result == mav.MAV_RESULT_ACCEPTED
+
+
 @pytest.mark.parametrize("action, lands", [("land", True), ("hold", False)])
 def test_a_breach_is_announced_once_and_lands_when_configured(action, lands):
     b = Bench(sysid=2, overrides=TIGHT + [f"geofence.action={action}"])
