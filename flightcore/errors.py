@@ -15,7 +15,8 @@ catch either.
 
 The families (the class, then where it lives):
 
-* usage: :class:`FormationError` and its subclasses below (scenarios, formations, graphs);
+* usage: :class:`FormationError` and its subclasses below (scenarios, formations, graphs, the
+  geofence);
   ``mavio.signing.SigningKeyError``; ``mavio.link.LinkAddressError``;
   ``sim_bridge.udp.EndpointAddressError``; ``sim_bridge.radio.RadioConfigError``;
   ``sim_bridge.xbee.XBeeConfigError``; ``sim_bridge.plotting.RunDirError``;

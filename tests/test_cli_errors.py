@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from flightcore.errors import (EXIT_FAIL, EXIT_USAGE, ConfigError, FormationError, QuadformationError, RunError,
-                               UsageError)
+from flightcore.errors import (EXIT_FAIL, EXIT_USAGE, ConfigError, FormationError, GeofenceError,
+                               QuadformationError, RunError, UsageError)
 from mavio.cli import run_command
 from mavio.link import LinkAddressError, LinkError, LinkOpenError, open_link
 from mavio.signing import SigningKeyError
@@ -26,8 +26,8 @@ from sim_bridge.udp import EndpointAddressError, EndpointError, EndpointOpenErro
 from sim_bridge.xbee import XBeeConfigError
 
 BIN = Path(sys.executable).parent
-USAGE = (FormationError, ConfigError, SigningKeyError, LinkAddressError, EndpointAddressError, RadioConfigError,
-         XBeeConfigError, RunDirError, SpecError)
+USAGE = (FormationError, ConfigError, GeofenceError, SigningKeyError, LinkAddressError, EndpointAddressError,
+         RadioConfigError, XBeeConfigError, RunDirError, SpecError)
 RUN = (LinkOpenError, EndpointOpenError, SweepRunError)
 
 
