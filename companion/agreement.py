@@ -283,7 +283,7 @@ class FleetAgreement:
                 return self._echo(host, port, index, value) if c.state == "committing" else []
             if leads:
                 return self._refuse(host, port, index, f"{p.name} refused: change {self._text(c.change)} "
-                                                       f"in progress, try again")
+                                                       f"{fleetconfig.BUSY}")
             return []
         pd = self.pending
         if pd is not None and self._bound(pd, t):
@@ -291,7 +291,7 @@ class FleetAgreement:
                 return self._echo(host, port, index, value) if pd.commit_ms is not None else []
             if leads:
                 return self._refuse(host, port, index, f"{p.name} refused: change {self._text(pd.change)} from "
-                                                       f"vehicle {pd.change.origin} in progress, try again")
+                                                       f"vehicle {pd.change.origin} {fleetconfig.BUSY}")
             return []
         if digest == self.digest and self.verdict == "agreed" and not self.excluded:
             return self._echo(host, port, index, value)  # nothing to change (the value is the current one)

@@ -28,6 +28,8 @@ FLEET_VEHICLE_KEYS = ("count", "leader")
 #: words a companion puts in the STATUSTEXT of a fleet-wide change it aborted because a
 #: vehicle did not answer (a ground station may send the PARAM_SET again)
 NO_ANSWER = "did not acknowledge"
+#: ... and because another change is still under way (committing, or bound): send it again
+BUSY = "in progress, try again"
 
 
 def _canon(v):

@@ -509,7 +509,7 @@ class FleetModel:
             if not text.startswith(f"{name} refused") or req.status != "pending":
                 continue
             if req.fleet:  # the coordinator speaks for the fleet
-                if fleetconfig.NO_ANSWER in text:
+                if fleetconfig.NO_ANSWER in text or fleetconfig.BUSY in text:  # the console sends it again
                     req.retry, req.reason = True, text
                 else:
                     req.status, req.reason = "refused", text
