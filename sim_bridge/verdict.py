@@ -44,7 +44,7 @@ import numpy as np
 
 from flightcore import graphs, metrics
 from flightcore.companion_settings import CompanionConfig
-from flightcore.scenario import Mission, NoiseConfig, WindConfig
+from flightcore.scenario import Mission, NoiseConfig, SafetyConfig, WindConfig
 
 from . import batch, runmetrics
 
@@ -54,6 +54,10 @@ CHECK_OUTPUT_RATE_HZ = 2.0  # samples per simulated second kept by the check
 CHECK_MAX_STEP_S = 0.01  # s, longest RK4 step of the check (one per 100 Hz control period)
 CHECK_SAMPLE_BUDGET = 500_000  # vehicle-samples the check keeps (64 MB); fewer samples above it
 CHECK_MAX_VEHICLES = 1000  # larger fleets are not simulated by the check (the verdict says so)
+PREVIEW_OUTPUT_RATE_HZ = 20.0  # samples per simulated second of the preview (min separation, tilt)
+#: the separation a preview is held to when the collision avoidance is off (safety.min_separation = 0):
+#: the avoidance's default, so turning it off does not turn the preview's warning off
+PREVIEW_SEPARATION_OFF_M = SafetyConfig().min_separation
 POLICY = "warn"  # not settling within the run is a warning, never a refusal (module docstring)
 _loaded = False  # a check in this process has loaded the compiled kernels
 
@@ -109,13 +113,15 @@ def settling(mission: Mission, t: np.ndarray, states: np.ndarray, distance_tol_m
     return Settling(t, derr, cmerr, at, t_from, distance_tol_m, cm_tol_m)
 
 
-def check_mission(mission: Mission, window_s: float, n_samples_max: int | None = None) -> Mission:
-    """The nominal copy of ``mission`` the check flies (module docstring)."""
+def check_mission(mission: Mission, window_s: float, n_samples_max: int | None = None,
+                  output_rate_hz: float = CHECK_OUTPUT_RATE_HZ) -> Mission:
+    """The nominal copy of ``mission`` the check flies (module docstring), sampled at
+    ``output_rate_hz`` (fewer samples above the budget)."""
     sc = mission.scenario
     period = 1.0 / sc.sim.control_rate_hz
     dt = max(sc.sim.dt, period / math.ceil(period / CHECK_MAX_STEP_S - 1e-9))
     budget = CHECK_SAMPLE_BUDGET if n_samples_max is None else n_samples_max
-    rate = min(CHECK_OUTPUT_RATE_HZ, budget / max(1.0, mission.n * window_s))
+    rate = min(float(output_rate_hz), budget / max(1.0, mission.n * window_s))
     default = CompanionConfig()
     companion = dataclasses.replace(sc.companion, **{k: getattr(default, k) for k in batch.BROADCAST_SETTINGS
                                                      if k != "leader_failover"})
@@ -166,6 +172,57 @@ class SimulatedCheck:
     wall_s: float
     text: str
     load_s: float = 0.0
+    #: the preview's figures (docs/groundstation.md, "Preview before Apply"): the closest
+    #: approach of two vehicles over the run (m, 3-D centre to centre, on the samples), when
+    #: and which pair (1-based vehicle numbers), the largest tilt of any vehicle (deg), and
+    #: the separation the run is held to (safety.min_separation, PREVIEW_SEPARATION_OFF_M
+    #: when the avoidance is off)
+    min_separation_m: float = math.inf
+    min_separation_at_s: float = math.nan
+    min_separation_pair: tuple[int, int] | None = None
+    peak_tilt_deg: float = math.nan
+    separation_limit_m: float = PREVIEW_SEPARATION_OFF_M
+    #: whether every vehicle stays inside the geofence over the run: None while no fence is
+    #: configured (there is no [geofence] yet; the fence check goes here, see fence_text)
+    fence_ok: bool | None = None
+
+    @property
+    def separation_ok(self) -> bool | None:
+        """Whether the prediction keeps every pair at least ``separation_limit_m`` apart
+        (None: not simulated; False for a run that diverges)."""
+        if not self.simulated:
+            return None
+        return bool(self.finite and self.min_separation_m >= self.separation_limit_m)
+
+    @property
+    def safe(self) -> bool:
+        """Nothing the preview predicts needs a second confirmation: the separation holds
+        (or was not simulated) and the fence holds (or there is none)."""
+        return self.separation_ok is not False and self.fence_ok is not False
+
+    @property
+    def fence_text(self) -> str:
+        return {None: "no fence", True: "holds", False: "BROKEN"}[self.fence_ok]
+
+    def figures(self) -> list[tuple[str, str]]:
+        """The preview's figures as (label, value) lines, for the console and the CLI."""
+        if not self.simulated:
+            return [("simulated", self.text)]
+        if self.min_separation_pair is None:
+            sep = "n/a (fewer than two vehicles)"
+        else:
+            a, b = self.min_separation_pair
+            sep = (f"{self.min_separation_m:.2f} m (vehicles {a} and {b} at t = {self.min_separation_at_s:.1f} s; "
+                   f"limit {self.separation_limit_m:g} m{'' if self.separation_ok else ': BROKEN'})")
+        settle = (f"{self.settling_s:.1f} s" if self.settled else
+                  "diverges" if not self.finite else f"does not settle within {self.window_s:g} s")
+        return [("min separation", sep), ("peak tilt", f"{self.peak_tilt_deg:.1f} deg"),
+                ("settling", settle), ("fence", self.fence_text)]
+
+    @property
+    def figures_line(self) -> str:
+        """The figures on one line (the console's panel and event log)."""
+        return "; ".join(f"{k} {v}" for k, v in self.figures())
 
     @property
     def warning(self) -> str | None:
@@ -209,6 +266,10 @@ class SimulatedCheck:
                 "start": self.start, "link": "ideal", "dt_s": self.dt_s, "control_rate_hz": self.control_rate_hz,
                 "output_rate_hz": self.output_rate_hz, "policy": POLICY, "wall_s": self.wall_s,
                 "kernel_load_s": self.load_s,
+                "min_separation_m": f(self.min_separation_m), "min_separation_at_s": f(self.min_separation_at_s),
+                "min_separation_pair": (list(self.min_separation_pair) if self.min_separation_pair else None),
+                "separation_limit_m": self.separation_limit_m, "separation_ok": self.separation_ok,
+                "peak_tilt_deg": f(self.peak_tilt_deg), "fence_ok": self.fence_ok, "safe": self.safe,
                 "text": self.text, "warning": self.warning}
 
 
@@ -218,19 +279,42 @@ def _linear_text(rep: graphs.StabilityReport) -> str:
     return f"linear-zone estimate ~{graphs.seconds_text(rep.settling_time_s)} s (4/|Re|, saturation not counted)"
 
 
+def separation_limit_m(mission: Mission) -> float:
+    """The separation a preview holds the run to: ``safety.min_separation``, or
+    :data:`PREVIEW_SEPARATION_OFF_M` when the collision avoidance is off."""
+    sf = mission.scenario.safety
+    return float(sf.min_separation) if sf.on else PREVIEW_SEPARATION_OFF_M
+
+
+def _closest_and_tilt(t: np.ndarray, states: np.ndarray):
+    """(min separation m, at s, (i, j) 1-based or None, peak tilt deg) over samples (S, N, 12)."""
+    d, i, j = metrics.min_separation(states[..., 0:3])
+    fin = np.where(np.isfinite(d), d, np.inf)
+    k = int(np.argmin(fin))
+    pair = None if i[k] < 0 else (int(i[k]) + 1, int(j[k]) + 1)
+    cos_tilt = np.cos(states[..., 3]) * np.cos(states[..., 4])
+    tilt = np.degrees(np.arccos(np.clip(cos_tilt, -1.0, 1.0)))
+    peak = float(np.nanmax(tilt)) if np.any(np.isfinite(tilt)) else math.nan
+    return float(fin[k]), float(t[k]), pair, peak
+
+
 def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, window_s: float | None = None,
-                    start: str = "from the initial states") -> SimulatedCheck:
+                    start: str = "from the initial states",
+                    output_rate_hz: float = CHECK_OUTPUT_RATE_HZ) -> SimulatedCheck:
     """Fly the nominal ``mission`` for ``window_s`` (default: its duration) from
-    ``initial_states`` ((N, 12), default the mission's) and compare with its linear verdict.
+    ``initial_states`` ((N, 12), default the mission's) and compare with its linear verdict;
+    the preview's figures (closest approach, peak tilt) on samples at ``output_rate_hz``
+    (the console and ``sim-bridge preview``: :data:`PREVIEW_OUTPUT_RATE_HZ`).
     Never raises for a scenario that resolved; ValueError for states of the wrong shape."""
     rep = mission.stability
     window = float(mission.scenario.duration if window_s is None else window_s)
     if not (window > 0 and math.isfinite(window)):
         raise ValueError(f"window_s={window_s!r} must be a positive number of seconds")
     lin_s = rep.settling_time_s if rep.stable else math.inf
-    cm = check_mission(mission, window)
+    cm = check_mission(mission, window, output_rate_hz=output_rate_hz)
     csc = cm.scenario
     common: dict[str, Any] = dict(
+        separation_limit_m=separation_limit_m(mission),
         from_s=0.0, window_s=window, linear_stable=rep.stable, linear_settling_s=lin_s, start=start,
         dt_s=csc.sim.dt, control_rate_hz=csc.sim.control_rate_hz, output_rate_hz=csc.output.rate_hz)
     if mission.n > CHECK_MAX_VEHICLES:
@@ -254,6 +338,7 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     with np.errstate(all="ignore"):  # a forced unstable topology may diverge: reported, not raised
         res = batch.simulate(cm, duration=window, initial_states=states0, runs=1)
         st = settling(cm, res.t, res.states[:, 0])
+        sep, sep_t, pair, tilt = _closest_and_tilt(res.t, res.states[:, 0])
     wall = time.perf_counter() - wall0
     finite = bool(np.all(np.isfinite(res.states)))
     d_end, c_end = float(st.distance_error_m[-1]), float(st.cm_error_m[-1])
@@ -274,9 +359,13 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
                 f"{SETTLE_CM_TOL_M:g} m); {_linear_text(rep)}")
     common["from_s"] = st.from_s
     return SimulatedCheck(True, st.settled, st.settling_s, st.settled_at_s, distance_error_end_m=d_end,
-                          cm_error_end_m=c_end, finite=finite, wall_s=wall, text=text, load_s=load, **common)
+                          cm_error_end_m=c_end, finite=finite, wall_s=wall, text=text, load_s=load,
+                          min_separation_m=sep, min_separation_at_s=sep_t, min_separation_pair=pair,
+                          peak_tilt_deg=tilt, fence_ok=None, **common)
 
 
 __all__ = ["SETTLE_DISTANCE_TOL_M", "SETTLE_CM_TOL_M", "CHECK_OUTPUT_RATE_HZ", "CHECK_MAX_STEP_S",
-           "CHECK_SAMPLE_BUDGET", "CHECK_MAX_VEHICLES", "POLICY", "Settling", "SimulatedCheck",
-           "check_mission", "horizontal_change_times", "live_mission", "settling", "simulated_check"]
+           "CHECK_SAMPLE_BUDGET", "CHECK_MAX_VEHICLES", "POLICY",
+           "PREVIEW_OUTPUT_RATE_HZ", "PREVIEW_SEPARATION_OFF_M", "Settling", "SimulatedCheck",
+           "check_mission", "horizontal_change_times", "live_mission", "separation_limit_m", "settling",
+           "simulated_check"]

@@ -1,0 +1,70 @@
+"""The preview before a change (issue 11, point 3): the simulated check's figures (closest
+approach, peak tilt, settling, fence) from live states, and ``sim-bridge preview``."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from flightcore import scenario as scen
+from sim_bridge import batch, verdict
+
+
+@functools.lru_cache(maxsize=1)
+def hovering_triangle() -> np.ndarray:
+    """(3, 12) states of paper-cyclic's triangle after 40 s (hovering at its slots)."""
+    tri = scen.load("paper-cyclic", ["safety.min_separation=0"]).resolve()
+    return batch.simulate(tri, duration=40.0, runs=1).states[-1, 0].copy()
+
+
+def preview(shape: str, min_sep: float) -> verdict.SimulatedCheck:
+    m = scen.load("paper-cyclic", [f'formation.shape="{shape}"', f"safety.min_separation={min_sep}"]).resolve()
+    return verdict.simulated_check(verdict.live_mission(m, 40.0, None), hovering_triangle(),
+                                   start="from the live states", output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
+
+
+def test_triangle_to_line_y_without_avoidance_predicts_a_near_collision():
+    c = preview("line-y", 0.0)
+    assert c.simulated and c.finite
+    assert c.min_separation_m < 0.1  # vehicles 1 and 3 cross the line's middle
+    assert c.min_separation_pair == (1, 3) and 2.0 < c.min_separation_at_s < 6.0
+    assert c.separation_limit_m == verdict.PREVIEW_SEPARATION_OFF_M == 0.6  # avoidance off: the default
+    assert c.separation_ok is False and not c.safe
+    assert 5.0 < c.peak_tilt_deg < 30.0
+    assert c.fence_ok is None and c.fence_text == "no fence"
+    labels = [k for k, _ in c.figures()]
+    assert labels == ["min separation", "peak tilt", "settling", "fence"]
+    assert "BROKEN" in dict(c.figures())["min separation"]
+    d = c.as_dict()
+    assert d["separation_ok"] is False and d["safe"] is False and d["fence_ok"] is None
+    assert d["min_separation_pair"] == [1, 3] and d["min_separation_m"] == pytest.approx(c.min_separation_m)
+
+
+def test_the_same_change_with_the_avoidance_on_is_safe():
+    c = preview("line-y", 0.6)
+    assert c.separation_limit_m == 0.6
+    assert c.min_separation_m >= 0.6 and c.separation_ok is True and c.safe
+    assert c.settled and math.isfinite(c.settling_s)
+    assert "BROKEN" not in c.figures_line
+
+
+def test_a_broken_fence_alone_makes_the_preview_unsafe():
+    """The place for [geofence]: fence_ok False needs the confirmation as a broken separation does."""
+    import dataclasses
+
+    c = preview("line-x", 0.6)
+    assert c.safe and c.fence_ok is None
+    bad = dataclasses.replace(c, fence_ok=False)
+    assert not bad.safe and bad.separation_ok is True and dict(bad.figures())["fence"] == "BROKEN"
+    assert dataclasses.replace(c, fence_ok=True).fence_text == "holds"
+
+
+def test_preview_of_20_vehicles_costs_well_under_a_second():
+    m = scen.load("paper-cyclic", ["vehicles.count=20", 'formation.shape="line-y"']).resolve()
+    verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)  # kernels loaded
+    c = verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
+    assert c.simulated and c.window_s == 120.0 and c.output_rate_hz == verdict.PREVIEW_OUTPUT_RATE_HZ
+    assert c.wall_s < 1.0, c.wall_s
