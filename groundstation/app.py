@@ -9,6 +9,7 @@ widget messages here, and a timer redraws the widgets from the model.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from textual import on
@@ -17,6 +18,7 @@ from textual.binding import Binding
 from textual.css.query import NoMatches
 from textual.screen import ModalScreen
 
+from mavio.link import mavlink2 as mav
 from mavio.tlog import TlogWriter
 
 from . import commands
@@ -154,12 +156,57 @@ class GroundStationApp(App):
         return self.controls.preview(settings)
 
     def apply_formation(self, settings: FormationSettings) -> Plan:
+        """Preview the change (the simulated check from the live states); send it at once
+        when the preview is safe, else only after a second confirmation (the returned plan
+        is then ``pending``; the panel shows the outcome when the operator answers)."""
         if self.replay:
             return Plan(Verdict(False, "replay: nothing is sent"))
-        return self.controls.apply_formation(settings)
+        p = self.controls.plan_formation(settings)
+        if not (p.ok and p.verdict.confirm):
+            return self.controls.send_formation(p)
+
+        def show(plan: Plan) -> None:
+            if self.main is not None and self.main.is_attached:
+                self.main.query_one(FormationPanel).show_plan(plan)
+
+        def cancelled() -> None:
+            show(dataclasses.replace(p, sets=(), note="cancelled, nothing sent"))
+
+        self._confirm_preview("formation change", p.verdict, lambda: show(self.controls.send_formation(p)),
+                              cancelled)
+        return dataclasses.replace(p, pending=True)
 
     def send_waypoint(self, x_m: float, y_m: float, altitude_m: float | None) -> None:
+        """The CM waypoint after its preview: at once when safe, else after a confirmation."""
+        if self.replay:
+            self.controls.waypoint(x_m, y_m, altitude_m)
+            return
+        v = self.controls.preview_waypoint(x_m, y_m, altitude_m)
+        where = f"CM waypoint ({x_m:g}, {y_m:g})" + ("" if altitude_m is None else f", alt {altitude_m:g} m")
+        if v.figures:
+            self.model.log(self.source.now(), f"{where} preview: {v.figures}")
+        if v.ok and v.confirm:
+            self._confirm_preview(where, v, lambda: self.controls.waypoint(x_m, y_m, altitude_m))
+            return
         self.controls.waypoint(x_m, y_m, altitude_m)
+
+    def _confirm_preview(self, what: str, verdict: Verdict, send, cancelled=None) -> None:
+        """The second confirmation of a change whose preview is unsafe (``verdict.confirm``)."""
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.model.log(self.source.now(), f"{what} sent despite the preview: {verdict.confirm}",
+                               severity=mav.MAV_SEVERITY_WARNING)
+                send()
+            else:
+                self.model.log(self.source.now(), f"cancelled, nothing sent: {what} ({verdict.confirm})")
+                if cancelled is not None:
+                    cancelled()
+            self.refresh_views()
+
+        text = (f"The preview (the batch engine from the live states) predicts: {verdict.confirm}.\n\n"
+                f"{verdict.figures}\n\nNothing has been sent. Send it anyway?")
+        # not danger=True: that marks a kill confirmation, and the kill switch must still cancel this one
+        self.push_screen(ConfirmScreen(f"UNSAFE {what}: send anyway?", text, confirm="Send anyway"), answered)
 
     def send_heading(self, yaw_rad: float) -> None:
         self.controls.heading(yaw_rad)

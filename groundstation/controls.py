@@ -43,7 +43,8 @@ from mavio.link import mavlink2 as mav
 
 from . import commands
 from .fleet import FleetModel
-from .formation import PARAM_KEYS, FormationContext, FormationSettings, LiveState, Plan, Verdict, check, plan
+from .formation import (PARAM_KEYS, FormationContext, FormationSettings, LiveState, Plan, Verdict, check, plan,
+                        simulate, with_preview)
 
 STICK_STEP = 0.25  # latch step of [ and ], fraction of full deflection
 STICK_PERIOD_S = 0.1  # MANUAL_CONTROL at 10 Hz while the stick is off centre
@@ -459,13 +460,26 @@ class Controls:
     def preview(self, settings: FormationSettings) -> Verdict:
         return check(self.context(), settings)
 
+    def live_state(self, cm_reference: tuple[float, float] | None = None,
+                   altitude_m: float | None = None) -> LiveState:
+        """What a preview starts from: the fleet's live states, clock and CM reference (or
+        a CM waypoint's ``cm_reference`` and ``altitude_m``)."""
+        n = self.context().vehicles  # the highest sysid heard (None: nobody yet)
+        cm = self.model.cm_reference() if cm_reference is None else cm_reference
+        return LiveState(self.model.states(n) if n else None, self.model.sim_time_s, cm, altitude_m)
+
+    def plan_formation(self, settings: FormationSettings) -> Plan:
+        """The verdict, the PARAM_SETs and the preview (the simulated check from the live
+        states) of a change; nothing is sent (:meth:`send_formation` sends it)."""
+        return plan(self.context(), self.current_settings(), settings, self.live_state())
+
     def apply_formation(self, settings: FormationSettings) -> Plan:
-        """Send the change to every vehicle if the verdict allows; nothing otherwise. The
-        simulated check starts from the fleet's live states; its warning is logged."""
-        ctx = self.context()
-        n = ctx.vehicles  # the highest sysid heard (None: nobody yet)
-        live = LiveState(self.model.states(n) if n else None, self.model.sim_time_s, self.model.cm_reference())
-        p = plan(ctx, self.current_settings(), settings, live)
+        """Plan and send at once, without the console's second confirmation (scripts, tests)."""
+        return self.send_formation(self.plan_formation(settings))
+
+    def send_formation(self, p: Plan) -> Plan:
+        """Send a planned change to every vehicle if the verdict allows; nothing otherwise.
+        The simulated check's warning and the preview's figures are logged."""
         now = self.clock()
         if not p.ok:
             self.model.log(now, f"formation change not sent: {p.verdict.text if not p.verdict.ok else p.note}")
@@ -475,10 +489,21 @@ class Controls:
         self.fleet_set = None
         self.model.log(now, f"formation change queued for {len(ids)} vehicles: "
                             + ", ".join(f"{k}={v:g}" for k, v in p.sets) + f"; {p.verdict.check}")
+        if p.verdict.figures:
+            self.model.log(now, f"preview: {p.verdict.figures}")
         if p.verdict.warning:
             self.model.log(now, f"warning: {p.verdict.warning}", severity=mav.MAV_SEVERITY_WARNING)
         self._fleet_next(now)
         return p
+
+    def preview_waypoint(self, x_m: float, y_m: float, altitude_m: float | None = None) -> Verdict:
+        """The preview of a CM waypoint: the current formation flown from the live states to
+        (x, y) and ``altitude_m`` (None: kept). Nothing is sent."""
+        ctx, settings = self.context(), self.current_settings()
+        v = check(ctx, settings)
+        if not v.ok:
+            return v
+        return with_preview(v, simulate(ctx, settings, self.live_state((x_m, y_m), altitude_m)))
 
     def _fleet_next(self, now: float) -> None:
         if not self.fleet_queue:

@@ -91,13 +91,17 @@ class Verdict:
     """Whether a formation resolves; ``text`` says why (stability reason or the error).
 
     ``settling_s`` is the linear-zone estimate; ``check`` the simulated check's line (at
-    Apply only) and ``warning`` its warning when the formation does not settle in it."""
+    Apply only) and ``warning`` its warning when the formation does not settle in it;
+    ``figures`` the preview's figures on one line (min separation, peak tilt, settling,
+    fence) and ``confirm`` why the change needs a second confirmation ("" when it is safe)."""
 
     ok: bool
     text: str
     settling_s: float = math.inf
     check: str = ""
     warning: str = ""
+    figures: str = ""
+    confirm: str = ""
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,7 @@ class LiveState:
     states: np.ndarray | None = None
     now_s: float | None = None
     cm_reference: tuple[float, float] | None = None
+    altitude_m: float | None = None  # a CM waypoint's altitude (None: the schedule's)
 
 
 @dataclass(frozen=True)
@@ -142,11 +147,34 @@ def simulate(ctx: FormationContext, settings: FormationSettings, live: LiveState
     from sim_bridge import verdict as simcheck  # numba kernels: loaded at the first Apply only
 
     mission = _mission(ctx, settings)
+    rate = simcheck.PREVIEW_OUTPUT_RATE_HZ
     if live is not None and live.states is not None and np.shape(live.states) == (mission.n, 12):
-        return simcheck.simulated_check(simcheck.live_mission(mission, live.now_s, live.cm_reference),
-                                        live.states, start="from the live states")
+        held = simcheck.live_mission(mission, live.now_s, live.cm_reference, live.altitude_m)
+        return simcheck.simulated_check(held, live.states, start="from the live states", output_rate_hz=rate)
     start = "from the scenario's initial states" + (" (not every vehicle heard yet)" if live is not None else "")
-    return simcheck.simulated_check(mission, start=start)
+    return simcheck.simulated_check(mission, start=start, output_rate_hz=rate)
+
+
+def confirm_reason(chk) -> str:
+    """Why a preview (:class:`sim_bridge.verdict.SimulatedCheck`) needs a second
+    confirmation before anything is sent; "" when it is safe."""
+    why = []
+    if chk.separation_ok is False:
+        if not chk.finite:
+            why.append("the formation diverges in the preview")
+        else:
+            a, b = chk.min_separation_pair or (0, 0)
+            why.append(f"vehicles {a} and {b} are predicted {chk.min_separation_m:.2f} m apart at "
+                       f"t = {chk.min_separation_at_s:.1f} s, closer than {chk.separation_limit_m:g} m")
+    if chk.fence_ok is False:
+        why.append("a vehicle is predicted outside the geofence")
+    return "; ".join(why)
+
+
+def with_preview(verdict: Verdict, chk) -> Verdict:
+    """``verdict`` with the simulated check's line, warning, figures and confirmation reason."""
+    return dataclasses.replace(verdict, check=chk.brief, warning=chk.warning or "", figures=chk.figures_line,
+                               confirm=confirm_reason(chk))
 
 
 def check(ctx: FormationContext, settings: FormationSettings) -> Verdict:
@@ -168,6 +196,7 @@ class Plan:
     verdict: Verdict
     sets: tuple[tuple[str, float], ...] = ()
     note: str = ""
+    pending: bool = False  # the console waits for the second confirmation of an unsafe preview
 
     @property
     def ok(self) -> bool:
@@ -193,8 +222,7 @@ def plan(ctx: FormationContext, current: FormationSettings, target: FormationSet
                                    f"intermediate formation valid: change {', '.join(changed)} in smaller steps"),
                     (), "nothing sent")
     if simulated:
-        chk = simulate(ctx, target, live)
-        verdict = dataclasses.replace(verdict, check=chk.brief, warning=chk.warning or "")
+        verdict = with_preview(verdict, simulate(ctx, target, live))
     return Plan(verdict, tuple((k, want[k]) for k in order), f"order {' > '.join(order)}")
 
 
@@ -234,5 +262,5 @@ def _safe_order(ctx, current, target, changed) -> list[str] | None:
     return search(frozenset(), [])
 
 
-__all__ = ["PARAM_KEYS", "FormationSettings", "FormationContext", "LiveState", "Verdict", "Plan", "check", "plan",
-           "simulate"]
+__all__ = ["PARAM_KEYS", "FormationSettings", "FormationContext", "LiveState", "Verdict", "Plan", "check",
+           "confirm_reason", "plan", "simulate", "with_preview"]

@@ -131,15 +131,18 @@ def check_mission(mission: Mission, window_s: float, n_samples_max: int | None =
     return dataclasses.replace(mission, scenario=sc2)
 
 
-def live_mission(mission: Mission, now_s: float | None, cm_reference: tuple[float, float] | None) -> Mission:
+def live_mission(mission: Mission, now_s: float | None, cm_reference: tuple[float, float] | None,
+                 altitude_m: float | None = None) -> Mission:
     """``mission`` with its reference held from now on: the CM reference ``cm_reference``
-    (x, y m; None: the schedule's at ``now_s``), altitude and heading the schedule's at
-    ``now_s`` (None: t = 0). The console's check starts from the live states with it."""
+    (x, y m; None: the schedule's at ``now_s``), altitude ``altitude_m`` (m up; None: the
+    schedule's) and heading the schedule's at ``now_s`` (None: t = 0). The console's check
+    (and a CM waypoint's preview) starts from the live states with it."""
     t = 0.0 if now_s is None or not math.isfinite(now_s) else float(now_s)
     k = max(0, int(np.searchsorted(mission.ref_t, t, side="right")) - 1)
     x, y = (float(mission.ref_x[k]), float(mission.ref_y[k])) if cm_reference is None else map(float, cm_reference)
     one = lambda v: np.array([float(v)])  # noqa: E731
-    return dataclasses.replace(mission, ref_t=one(0.0), ref_x=one(x), ref_y=one(y), ref_z=one(mission.ref_z[k]),
+    z = mission.ref_z[k] if altitude_m is None else altitude_m
+    return dataclasses.replace(mission, ref_t=one(0.0), ref_x=one(x), ref_y=one(y), ref_z=one(z),
                                ref_yaw=one(mission.ref_yaw[k]))
 
 

@@ -141,10 +141,16 @@ class FormationPanel(Vertical):
         if verdict.check:
             text.append(f"\n{'WARNING: ' if verdict.warning else ''}{verdict.check}",
                         style="bold yellow" if verdict.warning else style)
+        if verdict.figures:
+            text.append(f"\npreview: {verdict.figures}", style="bold red" if verdict.confirm else style)
+        if verdict.confirm:
+            text.append(f"\nUNSAFE: {verdict.confirm}", style="bold red")
         self.query_one("#fp-verdict", Static).update(text)
 
     def show_plan(self, plan: Plan) -> None:
-        if plan.ok:
+        if plan.pending:
+            self.show_verdict(plan.verdict, prefix="nothing sent yet, confirm or cancel; ")
+        elif plan.ok:
             self.show_verdict(plan.verdict, prefix=f"sent ({plan.note}) ")
         elif plan.verdict.ok:
             self.show_verdict(plan.verdict, prefix=f"{plan.note}; ")
