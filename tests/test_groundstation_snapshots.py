@@ -168,3 +168,39 @@ def test_duplicate_sysid(snap_compare):
 
     assert snap_compare(app, terminal_size=SIZE, run_before=run_before)
     assert app.model.vehicles[2].duplicate is not None
+
+
+def _unsafe_apply_app():
+    """Triangle -> line-y with the avoidance off: the preview predicts vehicles 1 and 3 ~0.1 m apart."""
+    src, _, n = loaded_source(3, seconds=5.0)
+    app = make_app(src, scenario="paper-cyclic", overrides=("safety.min_separation=0",), heartbeat=False,
+                   plot_redraw_s=0.0)
+
+    async def apply(pilot):
+        await settle(pilot, app, n)
+        app.screen.query_one(FormationPanel).query_one("#fp-shape", Select).value = "line-y"
+        await pilot.pause(0.05)
+        await pilot.click("#fp-apply")
+        await pilot.pause(0.1)
+
+    return app, apply
+
+
+def test_unsafe_preview_confirmation(snap_compare):
+    """The second confirmation names the predicted closest pair and the figures; nothing sent yet."""
+    app, apply = _unsafe_apply_app()
+    assert snap_compare(app, terminal_size=SIZE, run_before=apply)
+
+
+def test_unsafe_preview_cancelled(snap_compare):
+    """After a cancel the formation panel keeps the preview's figures: min separation in red."""
+    app, apply = _unsafe_apply_app()
+
+    async def run_before(pilot):
+        await apply(pilot)
+        await pilot.press("n")
+        await pilot.pause(0.1)
+        app.refresh_views()
+        await pilot.pause()
+
+    assert snap_compare(app, terminal_size=SIZE, run_before=run_before)

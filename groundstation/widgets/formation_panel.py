@@ -133,18 +133,19 @@ class FormationPanel(Vertical):
         self.query_one("#fp-verdict", Static).update(Text(f"invalid: {text}", style="bold red"))
 
     def show_verdict(self, verdict: Verdict, prefix: str = "") -> None:
-        """The linear verdict; after an Apply, the simulated check under it (yellow: it does
-        not settle within the scenario's duration)."""
+        """The linear verdict; after an Apply, the preview's figures first (red: they break
+        the separation, the change waits for a second confirmation) and the simulated check
+        under the verdict (yellow: it does not settle within the scenario's duration)."""
         style = "green" if verdict.ok else "bold red"
         word = "OK" if verdict.ok else "REFUSED"
-        text = Text(f"{prefix}{word}: {verdict.text}", style=style)
+        text = Text(prefix, style="bold red" if verdict.confirm else style)
+        if verdict.figures:
+            text.append(f"{'UNSAFE ' if verdict.confirm else ''}preview: {verdict.figures}\n",
+                        style="bold red" if verdict.confirm else style)
+        text.append(f"{word}: {verdict.text}", style=style)
         if verdict.check:
             text.append(f"\n{'WARNING: ' if verdict.warning else ''}{verdict.check}",
                         style="bold yellow" if verdict.warning else style)
-        if verdict.figures:
-            text.append(f"\npreview: {verdict.figures}", style="bold red" if verdict.confirm else style)
-        if verdict.confirm:
-            text.append(f"\nUNSAFE: {verdict.confirm}", style="bold red")
         self.query_one("#fp-verdict", Static).update(text)
 
     def show_plan(self, plan: Plan) -> None:
