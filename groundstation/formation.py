@@ -158,17 +158,7 @@ def simulate(ctx: FormationContext, settings: FormationSettings, live: LiveState
 def confirm_reason(chk) -> str:
     """Why a preview (:class:`sim_bridge.verdict.SimulatedCheck`) needs a second
     confirmation before anything is sent; "" when it is safe."""
-    why = []
-    if chk.separation_ok is False:
-        if not chk.finite:
-            why.append("the formation diverges in the preview")
-        else:
-            a, b = chk.min_separation_pair or (0, 0)
-            why.append(f"vehicles {a} and {b} are predicted {chk.min_separation_m:.2f} m apart at "
-                       f"t = {chk.min_separation_at_s:.1f} s, closer than {chk.separation_limit_m:g} m")
-    if chk.fence_ok is False:
-        why.append("a vehicle is predicted outside the geofence")
-    return "; ".join(why)
+    return chk.unsafe_reason
 
 
 def with_preview(verdict: Verdict, chk) -> Verdict:

@@ -204,6 +204,22 @@ class SimulatedCheck:
         return self.separation_ok is not False and self.fence_ok is not False
 
     @property
+    def unsafe_reason(self) -> str:
+        """Why the prediction needs a second confirmation before the change is sent ("":
+        it is :attr:`safe`)."""
+        why = []
+        if self.separation_ok is False:
+            if not self.finite:
+                why.append("the formation diverges in the preview")
+            else:
+                a, b = self.min_separation_pair or (0, 0)
+                why.append(f"vehicles {a} and {b} are predicted {self.min_separation_m:.2f} m apart at "
+                           f"t = {self.min_separation_at_s:.1f} s, closer than {self.separation_limit_m:g} m")
+        if self.fence_ok is False:
+            why.append("a vehicle is predicted outside the geofence")
+        return "; ".join(why)
+
+    @property
     def fence_text(self) -> str:
         return {None: "no fence", True: "holds", False: "BROKEN"}[self.fence_ok]
 
@@ -273,6 +289,7 @@ class SimulatedCheck:
                 "min_separation_pair": (list(self.min_separation_pair) if self.min_separation_pair else None),
                 "separation_limit_m": self.separation_limit_m, "separation_ok": self.separation_ok,
                 "peak_tilt_deg": f(self.peak_tilt_deg), "fence_ok": self.fence_ok, "safe": self.safe,
+                "unsafe_reason": self.unsafe_reason,
                 "text": self.text, "warning": self.warning}
 
 

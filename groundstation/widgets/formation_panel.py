@@ -138,11 +138,12 @@ class FormationPanel(Vertical):
         under the verdict (yellow: it does not settle within the scenario's duration)."""
         style = "green" if verdict.ok else "bold red"
         word = "OK" if verdict.ok else "REFUSED"
-        text = Text(prefix, style="bold red" if verdict.confirm else style)
         if verdict.figures:
-            text.append(f"{'UNSAFE ' if verdict.confirm else ''}preview: {verdict.figures}\n",
+            text = Text(f"{prefix}{'UNSAFE ' if verdict.confirm else ''}preview: {verdict.figures}\n",
                         style="bold red" if verdict.confirm else style)
-        text.append(f"{word}: {verdict.text}", style=style)
+            text.append(f"{word}: {verdict.text}", style=style)
+        else:
+            text = Text(f"{prefix}{word}: {verdict.text}", style=style)
         if verdict.check:
             text.append(f"\n{'WARNING: ' if verdict.warning else ''}{verdict.check}",
                         style="bold yellow" if verdict.warning else style)
