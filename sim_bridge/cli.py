@@ -2,7 +2,8 @@
 
 Exit status: 0 on success, 2 for a bad flag, scenario or value (the message names it),
 1 for a run that failed at run time (one line each: flightcore/errors.py); an internal
-error exits 1 with its traceback.
+error exits 1 with its traceback. ``preview`` also exits 1 for a change whose prediction
+is unsafe (sim_bridge/preview.py).
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ def cmd_plot(args) -> int:
 
 # Sub-commands that need neither the SITL bridge nor pymavlink: main() leaves serve and
 # launcher out of the parser for them (their imports cost ~0.3 s of a batch run's start).
-LIGHT_COMMANDS = ("batch", "plot", "scenarios", "sweep")
+LIGHT_COMMANDS = ("batch", "plot", "preview", "scenarios", "sweep")
 
 
 def build_parser(light: bool = False) -> argparse.ArgumentParser:
@@ -150,6 +151,13 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="run a grid of scenario keys x seeds (Dask) and write runs.csv, sweep.json")
     sweep_cli.add_sweep_arguments(w)
     w.set_defaults(func=sweep_cli.cmd_sweep)
+
+    from . import preview
+
+    v = sub.add_parser("preview", help="the console's preview of a change from a tlog's last fleet states: "
+                                       "min separation, peak tilt, settling, fence (exit 1: unsafe)")
+    preview.add_preview_arguments(v)
+    v.set_defaults(func=preview.cmd_preview)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
     sc.set_defaults(func=cmd_scenarios)
