@@ -143,7 +143,8 @@ def cmd_preview(args) -> int:
     to_stdout = args.json == "-"
     out = sys.stderr if to_stdout else sys.stdout
     change = ", ".join(args.set or []) or "no change"
-    cm = "the scenario's" if snap.cm_reference is None else f"({snap.cm_reference[0]:g}, {snap.cm_reference[1]:g}) m"
+    ref = snap.cm_reference
+    cm = "the scenario's" if ref is None else f"({ref[0]:.2f}, {ref[1]:.2f}) m"
     print(f"preview of {change} on {sc.name}: {n} vehicles from {args.from_tlog} at t = {snap.now_s:.1f} s "
           f"(tlog +{snap.at_s:.1f} s), CM reference {cm}, {chk.window_s:g} s", file=out)
     for label, value in chk.figures():
