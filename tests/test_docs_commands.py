@@ -205,6 +205,11 @@ FC_BAUD_ERR = ("--fc-baud 57600: the FC link at sim.control_rate_hz=100 carries 
                "than the 5760 B/s of a 57600-baud UART (8N1); use --fc-baud >= 93210 (e.g. 921600) or a lower "
                "control rate")
 
+PREVIEW_UP = "sim-bridge up --vehicles 3 --scenario paper-cyclic --lockstep --duration 20 --out runs/pv"
+PREVIEW = ('sim-bridge preview --from-tlog runs/pv/radio.tlog --set formation.shape="line-y" '
+           "--set safety.min_separation=0")
+PREVIEW_MISSING = "sim-bridge preview: error: --from-tlog runs/missing.tlog: no such file"
+
 RUN = {
     "scenarios": Doc("README.md", "sim-bridge scenarios", "sim-bridge scenarios",
                      out=("paper-cyclic", "paper-chain", "line-x", "line-y", "yaw-experiment")),
@@ -242,6 +247,11 @@ RUN = {
                       rc=2, out=("groundstation: error: --scenario paper-cyclic:", "vehicles.count=3, got 4")),
     "gcs-missing-tlog": Doc("docs/groundstation.md", "a missing tlog", "groundstation replay runs/missing.tlog",
                             rc=2, out=("groundstation: error: replay: 'runs/missing.tlog' does not exist",)),
+    "preview-unsafe": Doc("docs/sitl.md", PREVIEW, PREVIEW, rc=1, before=(PREVIEW_UP,),
+                          out=("3 vehicles from runs/pv/radio.tlog", "limit 0.6 m: BROKEN", "fence: no fence",
+                               "UNSAFE: vehicles")),
+    "preview-missing-tlog": Doc("docs/sitl.md", PREVIEW_MISSING, "sim-bridge preview --from-tlog runs/missing.tlog",
+                                rc=2, out=(PREVIEW_MISSING,), out_in_doc=True),
     "companion-bad-url": Doc("docs/companion.md", "2 for a bad flag, scenario, value or connection string",
                              "companion --sysid 1 --autopilot udpin:127.0.0.1:notaport --radio udpout:127.0.0.1:14701",
                              rc=2, out=("companion: error: --autopilot", "notaport")),

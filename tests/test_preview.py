@@ -68,3 +68,13 @@ def test_preview_of_20_vehicles_costs_well_under_a_second():
     c = verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
     assert c.simulated and c.window_s == 120.0 and c.output_rate_hz == verdict.PREVIEW_OUTPUT_RATE_HZ
     assert c.wall_s < 1.0, c.wall_s
+
+
+def test_preview_samples_are_fine_enough_for_the_closest_approach():
+    """20 Hz samples find the crossing's closest approach to 0.01 m of 100 Hz ones (2 Hz: 0.035 m off)."""
+    m = scen.load("paper-cyclic", ['formation.shape="line-y"', "safety.min_separation=0"]).resolve()
+    held = verdict.live_mission(m, 40.0, None)
+    fine = verdict.simulated_check(held, hovering_triangle(), output_rate_hz=100.0)
+    c = preview("line-y", 0.0)
+    assert abs(c.min_separation_m - fine.min_separation_m) < 0.01
+    assert abs(c.peak_tilt_deg - fine.peak_tilt_deg) < 0.5
