@@ -24,6 +24,13 @@ last change of the horizontal CM reference inside the window (0 without one), an
 settling time is T minus that change. A formation that is not settled at the end of the
 window "does not settle within the run".
 
+**The preview** (the console's Apply and Go, ``sim-bridge preview``; docs/groundstation.md):
+the same run from the live states, sampled at :data:`PREVIEW_OUTPUT_RATE_HZ`, also gives the
+closest approach of two vehicles (3-D), the peak tilt and, once there is a geofence,
+``fence_ok`` (None today). A closest approach below ``safety.min_separation``
+(:data:`PREVIEW_SEPARATION_OFF_M` with the avoidance off) makes it unsafe
+(:attr:`SimulatedCheck.safe`): the console asks a second confirmation, the CLI exits 1.
+
 Policy (:data:`POLICY`): a scenario that does not settle within its duration is **warned
 about**, not refused: both numbers are printed, written to summary.json and shown by the
 console, and the flight goes ahead. Refusal (a :class:`~flightcore.errors.FormationError`

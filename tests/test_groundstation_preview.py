@@ -118,3 +118,19 @@ async def test_safe_cm_waypoint_is_sent_at_once():
         await pilot.pause(0.05)
         assert not isinstance(app.screen, ConfirmScreen)
         assert len(src.sent_of("SET_POSITION_TARGET_LOCAL_NED")) == 1
+
+
+@run_async
+async def test_a_kill_key_cancels_the_preview_confirmation_and_asks_for_the_kill():
+    src, _, n = loaded_source(3)
+    app = make_app(src, scenario="paper-cyclic", overrides=AVOID_OFF)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        await _apply_shape(pilot, app, "line-y")
+        assert isinstance(app.screen, ConfirmScreen) and not app.screen.danger
+        await pilot.press("f8")  # KILL ALL, from any screen
+        await pilot.pause(0.05)
+        assert isinstance(app.screen, ConfirmScreen) and app.screen.danger  # the kill's own confirmation
+        assert src.sent_of("PARAM_SET") == []
+        assert any(e.text.startswith("cancelled, nothing sent: formation change") for e in app.model.events)
+        await pilot.press("n")
