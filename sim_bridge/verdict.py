@@ -26,8 +26,9 @@ window "does not settle within the run".
 
 **The preview** (the console's Apply and Go, ``sim-bridge preview``; docs/groundstation.md):
 the same run from the live states, sampled at :data:`PREVIEW_OUTPUT_RATE_HZ`, also gives the
-closest approach of two vehicles (3-D), the peak tilt and, once there is a geofence,
-``fence_ok`` (None today). A closest approach below ``safety.min_separation``
+closest approach of two vehicles (3-D), the peak tilt and, with a ``[geofence]``,
+``fence_ok``: every sample of every vehicle inside the polygon and under its ceiling
+(:func:`fence_holds`; None without a fence). A closest approach below ``safety.min_separation``
 (:data:`PREVIEW_SEPARATION_OFF_M` with the avoidance off) makes it unsafe
 (:attr:`SimulatedCheck.safe`): the console asks a second confirmation, the CLI exits 1.
 
@@ -313,6 +314,26 @@ def separation_limit_m(mission: Mission) -> float:
     return float(sf.min_separation) if sf.on else PREVIEW_SEPARATION_OFF_M
 
 
+def fence_holds(fence, states: np.ndarray) -> bool | None:
+    """Every sample of every vehicle (``states`` (S, N, 12), paper frame) inside ``fence``'s
+    polygon (the crossing rule, vectorised over the samples) and under its ceiling; None
+    when the fence is off. The margin is the law's business: this asks whether the fence
+    itself holds."""
+    if not fence.on:
+        return None
+    poly = np.asarray(fence.vertices(), dtype=float)
+    x, y, z = states[..., 0].ravel(), states[..., 1].ravel(), states[..., 2].ravel()
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(np.isfinite(z))):
+        return False
+    inside = np.zeros(x.shape, dtype=bool)
+    for (x1, y1), (x2, y2) in zip(poly, np.roll(poly, -1, axis=0)):
+        crosses = (y1 > y) != (y2 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+        inside ^= crosses & (x < xc)
+    return bool(np.all(inside) and np.all(z <= fence.alt_max))
+
+
 def _closest_and_tilt(t: np.ndarray, states: np.ndarray):
     """(min separation m, at s, (i, j) 1-based or None, peak tilt deg) over samples (S, N, 12)."""
     d, i, j = metrics.min_separation(states[..., 0:3])
@@ -388,7 +409,8 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     return SimulatedCheck(True, st.settled, st.settling_s, st.settled_at_s, distance_error_end_m=d_end,
                           cm_error_end_m=c_end, finite=finite, wall_s=wall, text=text, load_s=load,
                           min_separation_m=sep, min_separation_at_s=sep_t, min_separation_pair=pair,
-                          peak_tilt_deg=tilt, fence_ok=None, **common)
+                          peak_tilt_deg=tilt, fence_ok=fence_holds(mission.scenario.geofence, res.states[:, 0]),
+                          **common)
 
 
 __all__ = ["SETTLE_DISTANCE_TOL_M", "SETTLE_CM_TOL_M", "CHECK_OUTPUT_RATE_HZ", "CHECK_MAX_STEP_S",

@@ -78,3 +78,27 @@ def test_preview_samples_are_fine_enough_for_the_closest_approach():
     c = preview("line-y", 0.0)
     assert abs(c.min_separation_m - fine.min_separation_m) < 0.01
     assert abs(c.peak_tilt_deg - fine.peak_tilt_deg) < 0.5
+
+
+def test_fence_holds_checks_every_sample_against_the_polygon_and_the_ceiling():
+    """A box x in [-3, 12.5], y in [-4, 4], ceiling 10 m: the crossing rule over every sample."""
+    fence = scen.load("paper-cyclic", ["geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=12.5",
+                                       "geofence.y_min=-4", "geofence.y_max=4"]).geofence
+    s = np.zeros((5, 3, 12))
+    s[..., 0], s[..., 1], s[..., 2] = 1.0, 0.5, 1.0
+    assert verdict.fence_holds(fence, s) is True
+    out = s.copy()
+    out[3, 2, 0] = 12.6  # one vehicle, one sample, 0.1 m past x_max
+    assert verdict.fence_holds(fence, out) is False
+    high = s.copy()
+    high[1, 0, 2] = 10.5  # above the ceiling
+    assert verdict.fence_holds(fence, high) is False
+    assert verdict.fence_holds(scen.load("paper-cyclic").geofence, out) is None  # no fence
+
+
+def test_a_preview_inside_a_fence_says_it_holds():
+    m = scen.load("paper-cyclic", ['formation.shape="line-y"', "geofence.enable=true", "geofence.x_min=-3",
+                                   "geofence.x_max=12.5", "geofence.y_min=-4", "geofence.y_max=4"]).resolve()
+    c = verdict.simulated_check(verdict.live_mission(m, 40.0, None), hovering_triangle(),
+                                start="from the live states", output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
+    assert c.fence_ok is True and c.fence_text == "holds" and c.safe
