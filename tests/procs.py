@@ -39,6 +39,22 @@ def kill_run(out: Path) -> None:
                 os.kill(rec["pid"], signal.SIGKILL)
 
 
+def stop_groups(popens, wait_s: float = 15.0) -> None:
+    """SIGTERM the process group of every process of ``popens`` still running (each started
+    with ``start_new_session=True``), then SIGKILL the groups not gone within ``wait_s``."""
+    procs = [p for p in popens if p is not None]
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + wait_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
 def stop_run(proc, out: Path) -> None:
     """Stop a ``sim-bridge up`` process: SIGTERM, SIGKILL after 30 s, then every process of
     ``out/endpoints.json`` still alive (companions it could not reap)."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import queue
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -24,7 +23,7 @@ import pytest
 from companion import params
 from sim_bridge.udp import pick_port_block
 
-from procs import kill_run
+from procs import kill_run, stop_groups
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 pytestmark = [pytest.mark.sitl,
@@ -98,14 +97,7 @@ def test_mavproxy_detects_the_fleet_and_fetches_parameters_without_ftp_timeouts(
         # (the log may miss the last values: MAVProxy is stopped as soon as it has them all)
         assert plist and 0.0 < plist[0] - min(naks) < 1.5, (opens, naks, plist)
     finally:
-        for p in (mp, up):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait(10)
+        stop_groups((mp, up))
         kill_run(out)
 
 
@@ -165,12 +157,5 @@ def test_mavproxy_fence_list_downloads_the_geofence(tmp_path):
             n, e, _ = geodesy.geodetic_to_ned(float(lat), float(lon), o.alt_m, origin)
             assert abs(n - x) < 0.05 and abs(e - y) < 0.05, (n, e, x, y)
     finally:
-        for p in (mp, up):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait(10)
+        stop_groups((mp, up))
         kill_run(out)

@@ -3,8 +3,6 @@ subprocesses), a local cluster, and an unreachable scheduler."""
 
 from __future__ import annotations
 
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from procs import stop_groups
 
 pytest.importorskip("distributed")
 
@@ -47,16 +47,7 @@ def run_cli(*args, timeout=300):
 
 def stop(procs) -> None:
     """SIGTERM, then SIGKILL, each process this test started (its own session)."""
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    deadline = time.monotonic() + 15
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
+    stop_groups(procs)
 
 
 @pytest.fixture
