@@ -316,7 +316,8 @@ def separation_limit_m(mission: Mission) -> float:
 
 def fence_holds(fence, states: np.ndarray) -> bool | None:
     """Every sample of every vehicle (``states`` (S, N, 12), paper frame) inside ``fence``'s
-    polygon (the crossing rule, vectorised over the samples) and under its ceiling; None
+    polygon (:func:`flightcore.geofence.inside`'s crossing rule, vectorised over the
+    samples) and under its ceiling; None
     when the fence is off. The margin is the law's business: this asks whether the fence
     itself holds."""
     if not fence.on:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -24,7 +23,7 @@ import pytest
 
 from sim_bridge.udp import pick_port_block
 import procs  # noqa: E402
-from procs import alive, kill_run  # noqa: E402
+from procs import alive  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,14 +53,7 @@ def run_up(out: Path, *args, timeout_s: float = 400.0) -> tuple[subprocess.Compl
     try:
         stdout, stderr = p.communicate(timeout=timeout_s)
     finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
-        kill_run(out)
+        procs.stop_run(p, out)
     return subprocess.CompletedProcess(cmd, p.returncode, stdout, stderr), time.monotonic() - start
 
 
