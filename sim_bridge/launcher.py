@@ -1,5 +1,7 @@
 """``sim-bridge up``: one bridge (``sim-bridge serve`` with the hosted radio) and N companion
-processes on loopback, torn down together.
+processes on loopback (or on ``--host``), torn down together; with ``--netns`` each part in a
+Linux network namespace of its own on a private subnet (:mod:`sim_bridge.netns`), the
+namespaces deleted with the run.
 
 Children run in their own sessions (so a terminal's Ctrl-C reaches only the launcher, which
 then stops them in order: bridge first, so it writes its files, then the companions) and,
@@ -8,7 +10,11 @@ that exits while the bridge is still running is an error: the rest are stopped a
 launcher exits 1 naming it. Every stop is SIGTERM, then SIGKILL after a timeout.
 
 ``DIR/endpoints.json`` lists every process started: role, sysid, pid, command line, the
-endpoints it listens on and the ones it sends to, its log file, and the signing key file.
+endpoints it listens on and the ones it sends to, its log file, the signing key file, and
+the network namespace and address it runs in (``netns`` null on the launcher's own host).
+
+``--gcs-command CMD`` starts a ground station with the run (role ``gcs``; ``{gcs_url}`` in
+CMD becomes the connection string it opens); its exit is logged and the run goes on.
 
 Signing is on by default: a fresh 32-byte key for the run is written to ``DIR/signing.key``
 (mode 0600) and given to the bridge and every companion with ``--key``; ``--key FILE``
@@ -37,12 +43,12 @@ from pathlib import Path
 from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
-from . import hil, ptys
+from . import hil, netns, ptys
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
                     load_mission)
 from .supervise import spawn, terminate
-from .udp import parse_udp_url, pick_port_block
+from .udp import parse_udp_url, pick_port_block, udp_port_free
 
 HOST = "127.0.0.1"
 TERM_TIMEOUT_S = 5.0  # SIGTERM -> SIGKILL
@@ -82,6 +88,17 @@ def add_up_arguments(p) -> None:
     sig.add_argument("--passphrase", metavar="TEXT", help="signing key = SHA-256 of TEXT (MAVProxy convention)")
     sig.add_argument("--no-signing", action="store_true", help="run without MAVLink 2 signing")
     hil.add_up_serial_arguments(p)  # --serial, --baud, --fc-baud, --xbee (sim_bridge/hil.py, ptys.py)
+    p.add_argument("--host", default=HOST, metavar="ADDR",
+                   help="address of this host that the bridge binds its FC and radio sockets to and the "
+                        f"companions send to (default {HOST}; --netns gives every part its own)")
+    p.add_argument("--netns", action="store_true",
+                   help="run the bridge + radio, each companion and the ground station in Linux network "
+                        f"namespaces of their own, joined by veth links on {netns.SUBNET} (needs root; "
+                        "docs/sitl.md, Separate hosts)")
+    p.add_argument("--gcs-command", metavar="CMD",
+                   help="start a ground station with the run (--netns: in the ground station's namespace); "
+                        "{gcs_url} in CMD is replaced by the connection string it should open; its exit "
+                        "is logged and the run goes on")
 
 
 @dataclass
@@ -95,9 +112,13 @@ class ProcessSpec:
     sends_to: list[str] = field(default_factory=list)
     log: Path | None = None  # None: inherit the launcher's stdout/stderr
     pass_fds: tuple = ()  # descriptors the child inherits (--serial: the bridge's pty masters)
+    netns: str | None = None  # the network namespace it runs in (argv starts `ip netns exec NAME`)
+    address: str | None = None  # its address on the run's network
 
     @property
     def name(self) -> str:
+        if self.role == "gcs":
+            return "ground station"
         return self.role if self.sysid is None else f"{self.role} {self.sysid}"
 
 
@@ -117,8 +138,22 @@ def companion_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main())"]
 
 
+def gcs_urls(gcs_url: str, net: netns.NetnsRun | None) -> tuple[str, str]:
+    """(the bridge's ``--gcs-url``, the connection string the ground station opens). Under
+    ``--netns`` the host is the run's: the ground station's address for ``udpout`` (the
+    bridge sends to it), the bridge's for ``udpin`` (the ground station sends to it)."""
+    mode, host, port = parse_udp_url(gcs_url)
+    if net is not None:
+        host = netns.GCS_ADDRESS if mode == "out" else netns.BRIDGE_ADDRESS
+    return f"udp{mode}:{host}:{port}", f"udp{'in' if mode == 'out' else 'out'}:{host}:{port}"
+
+
 def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
-                key_path: Path | None = None) -> list[ProcessSpec]:
+                key_path: Path | None = None, net: netns.NetnsRun | None = None) -> list[ProcessSpec]:
+    """The bridge, the companions and (``--gcs-command``) the ground station, on ``args.host``
+    or, with ``net``, each in its namespace at its address."""
+    host = net.bridge.address if net is not None else getattr(args, "host", HOST)
+    gcs_arg = args.gcs_url if args.gcs_url.lower() == "none" else gcs_urls(args.gcs_url, net)[0]
     common = ["--scenario", args.scenario]
     keys = ["--key", str(key_path)] if key_path is not None else []
     sets = [x for kv in args.set for x in ("--set", kv)]
@@ -127,7 +162,9 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
     bridge = [sys.executable, "-m", "sim_bridge.cli", "serve", "--vehicles", str(n), *common, *sets,
               "--lockstep" if args.lockstep else "--realtime", "--out", str(out),
               "--base-port", str(fc_base), "--radio-base-port", str(radio_base),
-              "--gcs-url", args.gcs_url, "--failsafe-timeout", repr(args.failsafe_timeout), *keys]
+              "--gcs-url", gcs_arg, "--failsafe-timeout", repr(args.failsafe_timeout), *keys]
+    if host != HOST:  # serve's defaults are loopback
+        bridge += ["--fc-url-template", f"udpin:{host}:{{port}}", "--radio-host", host]
     if args.duration is not None:
         bridge += ["--duration", repr(args.duration)]
     if args.seed is not None:
@@ -137,17 +174,31 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
     spin_wait = getattr(args, "spin_wait", None)
     spin = [] if spin_wait is None else ["--spin-wait", repr(spin_wait)]
     bridge += spin
-    gcs = [] if args.gcs_url.lower() == "none" else [args.gcs_url]
+    gcs_in = gcs_arg.lower() != "none" and gcs_arg.startswith("udpin:")
     cmd = shlex.split(args.companion_command) if args.companion_command else companion_command()
     specs = [ProcessSpec("bridge", None, bridge,
-                         listens=[f"udpin:{HOST}:{fc_base + i}" for i in range(1, n + 1)]
-                         + [f"udpin:{HOST}:{radio_base + i}" for i in range(1, n + 1)],
-                         sends_to=gcs)]
+                         listens=[f"udpin:{host}:{fc_base + i}" for i in range(1, n + 1)]
+                         + [f"udpin:{host}:{radio_base + i}" for i in range(1, n + 1)] + ([gcs_arg] if gcs_in else []),
+                         sends_to=[] if gcs_arg.lower() == "none" or gcs_in else [gcs_arg],
+                         netns=net.bridge.netns if net else None, address=host)]
     for i in range(1, n + 1):
-        ap, radio = f"udpout:{HOST}:{fc_base + i}", f"udpout:{HOST}:{radio_base + i}"
+        ap, radio = f"udpout:{host}:{fc_base + i}", f"udpout:{host}:{radio_base + i}"
         specs.append(ProcessSpec("companion", i, cmd + [
             "--sysid", str(i), "--autopilot", ap, "--radio", radio, *common, *companion_sets, *keys, *spin],
-            listens=[], sends_to=[ap, radio], log=out / f"companion-{i}.log"))
+            listens=[], sends_to=[ap, radio], log=out / f"companion-{i}.log",
+            netns=net.companions[i].netns if net else None, address=net.companions[i].address if net else host))
+    gcs_command = getattr(args, "gcs_command", None)
+    if gcs_command:
+        url = gcs_urls(args.gcs_url, net)[1]
+        specs.append(ProcessSpec("gcs", None, shlex.split(gcs_command.replace("{gcs_url}", url)),
+                                 listens=[url] if url.startswith("udpin:") else [],
+                                 sends_to=[url] if url.startswith("udpout:") else [], log=out / "gcs.log",
+                                 netns=net.ground.netns if net and net.ground else None,
+                                 address=net.ground.address if net and net.ground else host))
+    if net is not None:
+        for spec in specs:
+            part = {"bridge": net.bridge, "gcs": net.ground}.get(spec.role) or net.companions[spec.sysid or 0]
+            spec.argv = net.exec_prefix(part) + spec.argv
     return specs
 
 
@@ -192,9 +243,20 @@ class Launcher:
                 self.log(f"the bridge (pid {bridge.proc.pid}) exited with status {rc}; stopping the companions")
                 return EXIT_FAIL
             for c in list(self.children):
-                if c is not bridge and c.proc.poll() is not None and self._companion_exited(c):
+                if c is bridge or c.proc.poll() is None:
+                    continue
+                if c.spec.role == "gcs":
+                    self._gcs_exited(c)
+                elif self._companion_exited(c):
                     return EXIT_FAIL
             time.sleep(POLL_S)
+
+    def _gcs_exited(self, c: Child) -> None:
+        """A ground station that exits does not stop the fleet: logged once."""
+        if (c.spec.name, c.proc.pid, c.proc.returncode) not in self.exits:
+            self.exits.append((c.spec.name, c.proc.pid, c.proc.returncode))
+            self.log(f"{c.spec.name} (pid {c.proc.pid}) exited with status {c.proc.returncode} after "
+                     f"{time.monotonic() - c.started_wall:.1f} s; the run goes on" + _tail(c.spec.log, 4))
 
     def _companion_exited(self, c: Child) -> bool:
         """Handle a companion that exited; True if the run must stop."""
@@ -258,7 +320,8 @@ def _endpoint_record(c: Child, key_path: Path | None = None) -> dict:
     s = c.spec
     return {"role": s.role, "sysid": s.sysid, "pid": c.proc.pid, "argv": s.argv, "command": shlex.join(s.argv),
             "listens": s.listens, "sends_to": s.sends_to, "log": str(s.log) if s.log else None,
-            "signing_key": str(key_path) if key_path is not None else None}
+            "signing_key": str(key_path) if key_path is not None else None,
+            "netns": s.netns, "address": s.address}
 
 
 def _write_endpoints(out: Path, children: list[Child], key_path: Path | None) -> None:
@@ -281,6 +344,41 @@ def run_key(args, out: Path) -> Path | None:
     return keygen(path, force=True)
 
 
+def check_network_flags(args) -> None:
+    """``--host``, ``--netns`` and ``--gcs-command`` against the rest (UsageError naming the flag)."""
+    if args.gcs_command and args.gcs_url.lower() == "none":
+        raise UsageError("--gcs-command needs a ground-station node (--gcs-url none has none)")
+    if args.netns:
+        if args.host != HOST:
+            raise UsageError(f"--host {args.host}: --netns gives every part its own address on {netns.SUBNET}")
+        if args.serial:
+            raise UsageError("--netns puts every link on IP between namespaces, --serial on pseudo-terminals: "
+                             "choose one")
+        if args.gcs_url.lower() != "none":
+            mode, host, _ = parse_udp_url(args.gcs_url)
+            ours = netns.GCS_ADDRESS if mode == "out" else netns.BRIDGE_ADDRESS
+            if host not in (HOST, ours):
+                raise UsageError(f"--gcs-url {args.gcs_url}: with --netns the ground station is in the run's "
+                                 f"namespace (udp{mode}:{ours}:PORT); give udp{mode}:{HOST}:PORT or that")
+        netns.check_allowed()
+        return
+    host = args.host
+    if host in ("0.0.0.0", "", "*"):
+        raise UsageError(f"--host {host!r}: the companions need an address to send to; give one of this "
+                         "host's addresses")
+    if not udp_port_free(host, 0):
+        raise UsageError(f"--host {host}: not an address of this host (cannot bind a UDP socket to it)")
+
+
+def netns_banner(net: netns.NetnsRun) -> str:
+    c1, cn = net.companions[1], net.companions[net.n]
+    comps = c1.netns + (f" .. {cn.netns}" if net.n > 1 else "")
+    addrs = c1.address + (f" .. {cn.address}" if net.n > 1 else "")
+    gcs = f", ground station {net.ground.address} in {net.ground.netns}" if net.ground else ""
+    return (f"network namespaces on {netns.SUBNET} (switch br0 in {net.hub}): bridge and radio "
+            f"{net.bridge.address} in {net.bridge.netns}, companions {addrs} in {comps}{gcs}")
+
+
 def cmd_up(args) -> int:
     if args.vehicles is not None and args.vehicles < 1:
         raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
@@ -293,11 +391,16 @@ def cmd_up(args) -> int:
     RadioConfig.from_dict(sc.radio)
     if args.gcs_url.lower() != "none":
         parse_udp_url(args.gcs_url)
+    check_network_flags(args)
     n = mission.n
     offsets = range(1, n + 1)
-    fc_base = pick_port_block(HOST, args.base_port, offsets)
-    radio_base = pick_port_block(HOST, args.radio_base_port, offsets,
-                                 avoid={fc_base + i for i in offsets})
+    net = netns.NetnsRun(n, gcs=args.gcs_url.lower() != "none") if args.netns else None
+    if net is not None:  # fresh namespaces: every port is free
+        fc_base, radio_base = args.base_port, args.radio_base_port
+    else:
+        fc_base = pick_port_block(args.host, args.base_port, offsets)
+        radio_base = pick_port_block(args.host, args.radio_base_port, offsets,
+                                     avoid={fc_base + i for i in offsets})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -309,7 +412,12 @@ def cmd_up(args) -> int:
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     pty_set = None
     try:
-        specs = build_specs(args, n, fc_base, radio_base, out, key_path)
+        if net is not None:
+            netns.sweep_stale(launcher.log)
+            atexit.register(net.delete)
+            net.create()
+            launcher.log(netns_banner(net))
+        specs = build_specs(args, n, fc_base, radio_base, out, key_path, net)
         if args.serial:  # every companion link over a pseudo-terminal pair (sim_bridge/ptys.py)
             pty_set = ptys.open_ptys(n)
             ptys.apply_serial(specs, pty_set, args.baud, args.fc_baud)
@@ -330,12 +438,12 @@ def cmd_up(args) -> int:
             launcher.log("MAVLink 2 signing off (--no-signing)")
         if fc_base != args.base_port or radio_base != args.radio_base_port:
             launcher.log(f"default ports busy: FC links on {fc_base}+i, radio on {radio_base}+i")
-        gcs = args.gcs_url
-        if gcs.lower() != "none":
-            mode, host, port = parse_udp_url(gcs)
-            hint = (f"connect MAVProxy with mavproxy.py --master udpin:{host}:{port}" if mode == "out"
-                    else f"connect MAVProxy with mavproxy.py --master udpout:{host}:{port}")
-            hint += " (not installed with this project: pip install MAVProxy), or groundstation --connect"
+        if args.gcs_url.lower() != "none":
+            _, gcs_url = gcs_urls(args.gcs_url, net)
+            _, host, port = parse_udp_url(gcs_url)
+            where = f"ip netns exec {net.ground.netns} " if net is not None and net.ground is not None else ""
+            hint = (f"connect MAVProxy with {where}mavproxy.py --master {gcs_url}"
+                    " (not installed with this project: pip install MAVProxy), or groundstation --connect")
             print(f"sim-bridge up: {n} vehicles ({'lockstep' if args.lockstep else 'real time'}); ground station "
                   f"endpoint udp {host}:{port}: {hint}; processes in {out / 'endpoints.json'}"
                   + (f"; signing key {key_path}" if key_path is not None else "; signing off"), flush=True)
@@ -344,6 +452,9 @@ def cmd_up(args) -> int:
         launcher.stop_all()
         if pty_set is not None:
             pty_set.close()
+        if net is not None:
+            for err in net.delete():
+                launcher.log(f"error: {err}")
         for s, h in old.items():
             signal.signal(s, h)
     if rc == EXIT_OK:
