@@ -8,7 +8,7 @@ with its traceback.
 
 Example, vehicle 2 of the paper's cyclic scenario against a bridge on loopback::
 
-    companion --sysid 2 --autopilot udpin:127.0.0.1:14602 --radio udpout:127.0.0.1:15602 \\
+    companion --sysid 2 --autopilot udpout:127.0.0.1:14602 --radio udpout:127.0.0.1:14702 \\
         --scenario paper-cyclic
 """
 
