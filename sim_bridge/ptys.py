@@ -94,6 +94,8 @@ def apply_serial(specs, ptys: PtySet, baud: int, fc_baud: int) -> None:
     bridge.pass_fds = tuple(ptys.masters())
     bridge.listens = [f"pty {p.path} ({p.role} {p.sysid}, bridge holds the master)" for p in ptys.pairs.values()]
     for spec in specs[1:]:
+        if spec.role != "companion":  # the ground station (up --gcs-command) stays on UDP
+            continue
         fc, radio = ptys.pair("fc", spec.sysid), ptys.pair("radio", spec.sysid)
         ap, rd = f"{fc.path},{fc_baud}", f"{radio.path},{baud}"
         _replace_value(spec.argv, "--autopilot", ap)

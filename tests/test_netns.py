@@ -10,7 +10,8 @@ and the ground station must have heard every vehicle from the bridge's address. 
 run, on a companion's death and on Ctrl-C, no namespace, veth or process is left.
 
 Skipped (with the reason) where namespaces cannot be created: not root, no ``ip``, or a
-kernel / container that refuses ``ip netns add``.
+kernel / container that refuses ``ip netns add``. The in-process cases at the end (no
+namespace needed) check the refusals and ``up --host`` / ``--gcs-command``.
 """
 
 from __future__ import annotations
@@ -244,3 +245,17 @@ def test_build_specs_puts_every_part_on_the_given_host(tmp_path):
     assert bridge.argv[:4] == ["ip", "netns", "exec", "qfn4242-bridge"] and "udpout:10.77.0.2:14550" in bridge.argv
     assert c1.netns == "qfn4242-c1" and c1.sends_to == ["udpout:10.77.0.1:14601", "udpout:10.77.0.1:14701"]
     assert gcs.argv == ["ip", "netns", "exec", "qfn4242-gcs", "gcs", "udpin:10.77.0.2:14550"]
+
+
+def test_serial_leaves_the_ground_station_on_udp(tmp_path):
+    from sim_bridge import launcher, ptys
+
+    args = cli.build_parser().parse_args(["up", "--scenario", "paper-cyclic", "--serial",
+                                          "--gcs-command", "gcs {gcs_url}"])
+    specs = launcher.build_specs(args, 2, 14600, 14700, tmp_path)
+    pairs = ptys.open_ptys(2)
+    try:
+        ptys.apply_serial(specs, pairs, 57600, 921600)
+    finally:
+        pairs.close()
+    assert specs[1].sends_to[0].startswith("/dev/pts/") and specs[-1].argv == ["gcs", "udpin:127.0.0.1:14550"]
