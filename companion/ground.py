@@ -109,6 +109,7 @@ def _on_position(c, src, m) -> None:
         c.counters.out_of_range += 1
         return
     c.neighbours.on_position(src, m.x, m.y, m.z, m.vx, m.vy, m.vz, t)
+    c.schedule.heard(src, int(m.time_boot_ms), int(round(t * 1000.0)))  # its slot's phase (ratecontrol.SlotSync)
 
 
 def _on_attitude(c, src, m) -> None:

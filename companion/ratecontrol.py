@@ -29,13 +29,36 @@ Transparent-mode modems then carry one vehicle's burst at a time, each burst wit
 simultaneous bursts interleaved in every receiver's UART (docs/hardware.md, Measured). A
 HEARTBEAT that announces a state change waits for the vehicle's slot (at most P).
 
+:class:`SlotSync` (``companion.slot_sync``) keeps those slots relative to the fleet's, not
+to the vehicle's own first state, so vehicles that boot at different times (each flight
+controller's ``time_boot_ms`` its own) still take turns: it phase-locks the schedule to the
+broadcasts of the lowest sysid heard on the radio, whose slot is known. Each
+LOCAL_POSITION_NED of a lower sysid carries the sender's clock at its broadcast
+(``time_boot_ms``, the state it was due at) and arrives at a step of ours: the median of
+(our clock at that step - its stamp) over the last ``SYNC_WINDOW`` frames is the offset of
+its clock on ours (plus the radio's latency, less our step's quantisation), so its last
+broadcast is placed on our clock and with it the fleet's slot grid. At each of our own
+broadcasts the error (our broadcast time - our slot on that grid, wrapped to half a period)
+is corrected when it is a control step or more: every slotted message's next time moves by
+the error, at most ``SYNC_MAX_STEP`` of a broadcast period per broadcast. A slewed
+schedule, never a stepped one: consecutive broadcasts stay between 0.9 and 1.1 periods (plus
+a step) apart, so none is skipped or doubled. Silence of the reference for the neighbour
+timeout hands the lock to the next lowest sysid heard, or, with none, leaves the schedule
+free-running at the phase it has (today's behaviour); a reference whose clock jumps (it
+rebooted) starts its samples again. The lowest sysid heard has nothing to lock to and is
+the fleet's time base. Not while the RADIO_STATUS slowdown stretches the broadcast
+interval (the slots are then not the fleet's period).
+
 Pure: no clock (the companion clock is passed in), no link.
 """
 
 from __future__ import annotations
 
 import logging
+import statistics
+from collections import deque
 from dataclasses import dataclass
+from typing import Callable
 
 from flightcore.companion_settings import CONFIG_REPORT_HZ, SLOTTED, slot_offset_ms  # noqa: F401  (re-exported)
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
@@ -44,6 +67,9 @@ log = logging.getLogger("companion")
 
 MAX_SLOWDOWN_MS = 2000  # ArduPilot stops slowing down beyond this
 REPORT_PERIOD_S = 10.0  # companion-clock seconds between STATUSTEXTs while the slowdown changes
+SYNC_WINDOW = 15  # the reference's clock-offset samples kept (their median is the offset)
+SYNC_MIN_SAMPLES = 3  # a sender is a reference once this many of its frames were heard
+SYNC_MAX_STEP = 0.1  # largest correction per broadcast, fraction of the broadcast period
 
 
 @dataclass
@@ -110,6 +136,66 @@ def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: floa
     return [(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")]
 
 
+class SlotSync:
+    """Where the fleet's slots are on this vehicle's clock, from the broadcasts of the lowest
+    sysid heard (see the module docstring). ``timeout_ms``: a sender unheard this long is no
+    reference (the neighbour timeout)."""
+
+    def __init__(self, sysid: int, timeout_ms: int):
+        self.sysid = sysid
+        self.timeout_ms = int(timeout_ms)
+        self._offsets: dict[int, deque[int]] = {}  # sysid -> (our clock - its stamp), ms
+        self._last: dict[int, tuple[int, int]] = {}  # sysid -> (its stamp, our clock) of its last frame
+        self.reference: int | None = None  # the sysid locked to at the last broadcast
+        self.corrections = 0  # broadcasts at which the schedule moved
+        self.moved_ms = 0  # sum of |correction|, ms
+        self.last_error_ms: int | None = None
+
+    def heard(self, src: int, stamp_ms: int, local_ms: int) -> None:
+        """A LOCAL_POSITION_NED broadcast of ``src`` stamped ``stamp_ms`` (its clock) handled
+        at our clock ``local_ms``. Only lower sysids can be the reference."""
+        if src >= self.sysid:
+            return
+        d = int(local_ms) - int(stamp_ms)
+        q = self._offsets.get(src)
+        last = self._last.get(src)
+        stale = last is not None and local_ms - last[1] > self.timeout_ms
+        if q is None or stale or (q and abs(d - statistics.median_low(q)) > 1000):  # silent, or its clock jumped
+            q = self._offsets[src] = deque(maxlen=SYNC_WINDOW)
+        q.append(d)
+        self._last[src] = (int(stamp_ms), int(local_ms))
+
+    def source(self, now_ms: int) -> int | None:
+        """The reference now: the lowest sysid heard within the timeout, enough times."""
+        for src in sorted(self._last):
+            if now_ms - self._last[src][1] <= self.timeout_ms and len(self._offsets[src]) >= SYNC_MIN_SAMPLES:
+                return src
+        return None
+
+    def error_ms(self, fire_ms: int, period_ms: int, own_offset_ms: int,
+                 offset_of: Callable[[int], int]) -> int | None:
+        """Our broadcast at ``fire_ms`` less our slot on the reference's grid, wrapped to
+        [-period/2, period/2), ms; None with no reference. ``offset_of(sysid)``: a
+        vehicle's slot offset in the period."""
+        r = self.source(fire_ms)
+        if r != self.reference:
+            log.info("vehicle %d: broadcast slots %s", self.sysid,
+                     f"locked to vehicle {r}'s" if r is not None else "free-running (no lower sysid heard)")
+            self.reference = r
+        if r is None:
+            return None
+        stamp, _ = self._last[r]
+        theta = statistics.median_low(self._offsets[r])
+        target = stamp + theta - offset_of(r) + own_offset_ms
+        half = period_ms // 2
+        return (fire_ms - target + half) % period_ms - half
+
+    def clear(self) -> None:
+        self._offsets.clear()
+        self._last.clear()
+        self.reference = None
+
+
 class BroadcastSchedule:
     """When vehicle ``sysid`` of ``n`` sends its periodic messages (``bcast``: LOCAL_POSITION_NED
     + ATTITUDE, ``hb``, ``target``, ``batt``, ``health``, ``cfg``), on the companion clock (ms), with the
@@ -119,13 +205,18 @@ class BroadcastSchedule:
     def __init__(self, sysid: int, n: int, config):
         self.sysid = sysid
         self.rate = BroadcastRate()
+        self.sync = SlotSync(sysid, int(round(config.neighbour_timeout_s * 1000)))
         self.configure(n, config)
         self._next: dict[str, int | None] = {}
+        self._t_prev: int | None = None
+        self.tick_ms = 0  # the last interval between steps (the companion's control period)
 
     def configure(self, n: int, config) -> None:
         """Periods and slots of a (new) Setup; the times already due stand."""
         self.n = n
         self.slots = config.broadcast_slots
+        self.slot_sync = config.slot_sync
+        self.sync.timeout_ms = int(round(config.neighbour_timeout_s * 1000))
         self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                           (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
                            ("target", config.target_rate_hz), ("health", config.health_rate_hz),
@@ -137,8 +228,20 @@ class BroadcastSchedule:
         """The nominal broadcast interval, 1000 / BCAST_RATE, ms."""
         return self.period_ms["bcast"]
 
+    def slot_ms(self, sysid: int) -> int:
+        """Vehicle ``sysid``'s LOCAL_POSITION_NED + ATTITUDE slot in the period, ms."""
+        return slot_offset_ms("bcast", sysid, self.n, self.base_ms) if self.slots else 0
+
+    def heard(self, src: int, stamp_ms: int, local_ms: int | None) -> None:
+        """Vehicle ``src``'s LOCAL_POSITION_NED stamped ``stamp_ms``, handled at ``local_ms``."""
+        if local_ms is not None:
+            self.sync.heard(src, stamp_ms, local_ms)
+
     def due(self, name: str, t_ms: int) -> bool:
         """True if ``name`` goes out at ``t_ms``; schedules the next one."""
+        if self._t_prev is not None and t_ms > self._t_prev:
+            self.tick_ms = t_ms - self._t_prev
+        self._t_prev = t_ms
         nxt = self._next.get(name)
         if nxt is None and self.slots:  # first time: wait for this vehicle's slot
             off = slot_offset_ms(name, self.sysid, self.n, self.base_ms)
@@ -151,7 +254,27 @@ class BroadcastSchedule:
         if name == "bcast":
             period = self.rate.interval_ms(period)
         self._next[name] = nxt + period if nxt is not None and nxt + period > t_ms else t_ms + period
+        if name == "bcast" and self.slot_sync:
+            self._phase_lock(t_ms)
         return True
+
+    def _phase_lock(self, t_ms: int) -> None:
+        """At a broadcast sent at ``t_ms``: move every slotted message's next time by the
+        error to the reference's grid (:class:`SlotSync`), bounded; nothing within a step."""
+        if self.rate.slowdown_ms:
+            return
+        p = self.base_ms
+        e = self.sync.error_ms(t_ms, p, self.slot_ms(self.sysid), self.slot_ms)
+        self.sync.last_error_ms = e
+        if e is None or abs(e) < max(1, self.tick_ms):
+            return
+        limit = max(1, int(p * SYNC_MAX_STEP))
+        move = max(-limit, min(limit, e))
+        for name, nxt in self._next.items():
+            if nxt is not None:
+                self._next[name] = nxt - move
+        self.sync.corrections += 1
+        self.sync.moved_ms += abs(move)
 
     def announce(self) -> None:
         """Send a HEARTBEAT at the next step (in this vehicle's slot): a state change."""
@@ -159,3 +282,5 @@ class BroadcastSchedule:
 
     def clear(self) -> None:
         self._next.clear()
+        self.sync.clear()
+        self._t_prev = None

@@ -23,6 +23,7 @@ from .flight import FlightControl
 from .model import Counters, Outgoing, Reference
 from .neighbours import NeighbourTable
 from .params import ParamStream
+from .ratecontrol import BroadcastSchedule
 from .reference import ReferenceState
 
 
@@ -41,6 +42,7 @@ class Vehicle(Protocol):
     duplicates: DuplicateWatch
     setup: Setup
     param_stream: ParamStream
+    schedule: BroadcastSchedule  # its broadcast slots (the slot sync hears other vehicles' broadcasts)
     leader_sysid: int
     origin: Origin  # for maps
     home: np.ndarray  # where the vehicle started, paper frame, m

@@ -44,6 +44,10 @@ class CompanionConfig:
         companions share one clock, and unstaggered they would all contend for the channel
         at the same instant (docs/radio.md); transparent-mode modems would also interleave
         their packets (docs/hardware.md). false: every vehicle broadcasts from its first state.
+    slot_sync : phase-lock the broadcast slots to the lowest sysid heard on the radio
+        (companion/ratecontrol.py, ``SlotSync``): vehicles that boot at different times
+        keep their slots relative to one another; false: each vehicle's slots stay relative
+        to its own first state (docs/radio.md, Slot synchronisation).
     """
 
     autostart: bool = True
@@ -63,6 +67,7 @@ class CompanionConfig:
     gcs_loss_land_s: float = 30.0
     leader_failover: bool = False
     broadcast_slots: bool = True
+    slot_sync: bool = True
 
     def __post_init__(self):
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),

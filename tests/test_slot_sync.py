@@ -1,0 +1,182 @@
+"""Broadcast slots phase-locked to the lowest sysid heard (companion/ratecontrol.py, SlotSync).
+
+A small pure fleet: each vehicle's clock is its own (``time_boot_ms`` = wall + boot offset),
+each steps every 10 ms at its own sub-step phase from its own start, and a broadcast sent at
+a step reaches the others ``latency`` ms later (air time, CSMA) and is handled before
+their next step, stamped with the clock of their last one (as the companion's runner hands
+radio frames over: companion/ground.py, ``_stamp``)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from companion.config import Setup
+from companion.ratecontrol import SYNC_MAX_STEP, BroadcastSchedule
+from flightcore.companion_settings import CompanionConfig
+from flightcore.errors import FormationError
+
+P = 100  # ms, the broadcast period at 10 Hz
+TICK = 10  # ms, the companions' control period
+NAMES = ("hb", "bcast", "target", "health", "batt", "global", "cfg")
+
+
+class Fleet:
+    """``starts[i]``: wall ms of vehicle i+1's first step; ``boots[i]``: its clock's offset
+    on the wall clock (time_boot_ms = wall + boot). ``silent``: sysid -> wall ms from which
+    its broadcasts are no longer heard."""
+
+    def __init__(self, starts, boots=None, sync=True, slots=True, silent=None, latency=3):
+        self.n = len(starts)
+        cfg = replace(CompanionConfig(), slot_sync=sync, broadcast_slots=slots)
+        self.s = [BroadcastSchedule(i + 1, self.n, cfg) for i in range(self.n)]
+        self.starts = list(starts)
+        self.boots = list(boots) if boots is not None else [0] * self.n
+        self.silent = silent or {}
+        self.fires: dict[int, list[int]] = {i + 1: [] for i in range(self.n)}  # wall ms of bcast
+        self.local: dict[int, list[int]] = {i + 1: [] for i in range(self.n)}  # own clock ms of bcast
+        self.latency = latency
+        self.inbox: list[list[tuple[int, int, int]]] = [[] for _ in range(self.n)]
+        self.last_clock: list[int | None] = [None] * self.n
+
+    def run(self, until_ms: int) -> "Fleet":
+        for w in range(0, until_ms, 1):  # 1 ms resolution of the wall clock
+            for i in range(self.n):
+                if w < self.starts[i] or (w - self.starts[i]) % TICK:
+                    continue
+                sched = self.s[i]
+                for src, stamp, _ in (m for m in self.inbox[i] if m[2] <= w):  # delivered by now
+                    sched.heard(src, stamp, self.last_clock[i])
+                self.inbox[i] = [m for m in self.inbox[i] if m[2] > w]
+                t = w + self.boots[i]
+                self.last_clock[i] = t
+                for name in NAMES:
+                    if sched.due(name, t) and name == "bcast":
+                        self.fires[i + 1].append(w)
+                        self.local[i + 1].append(t)
+                        if w < self.silent.get(i + 1, 10 ** 9):
+                            for j in range(self.n):
+                                if j != i:
+                                    self.inbox[j].append((i + 1, t, w + self.latency))
+        return self
+
+    def phase_error(self, sysid: int, after_ms: int) -> list[int]:
+        """Each broadcast of ``sysid`` after ``after_ms`` less its slot on vehicle 1's grid,
+        wrapped to +-P/2, ms (wall clock: the truth the vehicles cannot see)."""
+        ref = [w for w in self.fires[1]]
+        slot = self.s[sysid - 1].slot_ms(sysid)
+        out = []
+        for w in self.fires[sysid]:
+            if w < after_ms:
+                continue
+            r = max(x for x in ref if x <= w)  # vehicle 1's broadcast before it
+            out.append((w - r - slot + P // 2) % P - P // 2)
+        return out
+
+
+def test_converges_from_an_arbitrary_phase_within_eight_periods_and_stays():
+    # vehicle 2 of 3 boots 1.247 s after vehicle 1: 47 ms of phase (its slot: 33 ms after 1's)
+    f = Fleet([0, 1250, 2000], boots=[5000, 123, 77_777]).run(8000)
+    start2 = 1250
+    errs = f.phase_error(2, after_ms=start2)
+    assert abs(errs[0]) > 20  # the problem: a late boot lands in another slot
+    settled = f.phase_error(2, after_ms=start2 + 8 * P + 3 * P)  # 3 frames to learn, 8 to converge
+    assert settled and all(abs(e) < TICK for e in settled), settled
+    assert all(abs(e) < TICK for e in f.phase_error(3, after_ms=2000 + 11 * P))
+    assert f.s[1].sync.reference == 1 and f.s[2].sync.reference == 1
+
+
+@pytest.mark.parametrize("start2", [1220, 1240, 1260])  # 27, 47, -33 ms off its slot
+def test_bounded_step_never_skips_or_doubles_a_broadcast(start2):
+    f = Fleet([0, start2]).run(6000)
+    fires = f.local[2]
+    gaps = [b - a for a, b in zip(fires, fires[1:])]
+    limit = int(P * SYNC_MAX_STEP)
+    assert min(gaps) >= P - limit - TICK and max(gaps) <= P + limit + TICK, gaps
+    span = fires[-1] - fires[0]
+    assert len(fires) - 1 == pytest.approx(span / P, abs=1)  # one broadcast a period, give or take the slew
+    assert f.s[1].sync.corrections >= 2  # it did have to move (more than one bounded step)
+    # every slotted message moved with the broadcasts: the 1 Hz ones stay 1 s apart, +-the slew
+    assert f.s[1].sync.moved_ms <= P // 2 + TICK
+
+
+def test_without_sync_a_late_boot_keeps_its_arbitrary_phase():
+    f = Fleet([0, 1250], sync=False).run(4000)
+    errs = f.phase_error(2, after_ms=2500)
+    assert errs and set(errs) == {-P // 2}  # slot 50 of 2 vehicles: 1250 + 50 is half a period off, for good
+    assert f.s[1].sync.corrections == 0
+
+
+def test_falls_back_to_free_running_when_the_reference_goes_silent():
+    f = Fleet([0, 1250], silent={1: 4000}).run(9000)
+    s2 = f.s[1]
+    fires = f.fires[2]
+    after = [w for w in fires if w >= 4000 + 1000 + P]  # past the neighbour timeout (1 s)
+    gaps = {b - a for a, b in zip(after, after[1:])}
+    assert gaps == {P}  # free-running at the nominal period
+    assert s2.sync.reference is None
+    # the phase it had when the reference went silent is kept (no jump back)
+    assert all(abs(e) < TICK for e in f.phase_error(2, after_ms=3000) if e is not None)
+
+
+def test_hands_the_lock_to_the_next_lowest_sysid():
+    # vehicle 1 goes silent; vehicle 3 then locks to vehicle 2 (slot 33 ms -> its own 67 ms)
+    f = Fleet([0, 1250, 1630], silent={1: 3000}).run(9000)
+    assert f.s[2].sync.reference == 2
+    f2, f3 = f.fires[2], f.fires[3]
+    late = [w for w in f3 if w >= 6000]
+    for w in late:
+        r = max(x for x in f2 if x <= w)
+        assert abs(((w - r) - 34 + P // 2) % P - P // 2) < TICK  # 67 - 33
+
+
+def test_aligned_start_makes_no_correction_and_matches_the_free_schedule():
+    """Lockstep and the batch engine: one clock, one first step: the slots are aligned by
+    construction, so the sync never moves them (sim_bridge/kernel.py ``_due`` has no sync)."""
+    for n in (3, 7, 10):
+        on = Fleet([0] * n).run(5000)
+        off = Fleet([0] * n, sync=False).run(5000)
+        assert on.local == off.local
+        assert all(s.sync.corrections == 0 for s in on.s)
+    # slots off: every vehicle at the same instant, with or without the sync
+    on, off = Fleet([0] * 4, slots=False).run(3000), Fleet([0] * 4, slots=False, sync=False).run(3000)
+    assert on.local == off.local
+
+
+def test_ten_vehicles_booted_at_random_times_take_distinct_slots():
+    starts = [0, 370, 760, 1110, 1490, 1850, 2230, 2610, 2980, 3330]
+    boots = [17 * i * i for i in range(10)]
+    on = Fleet(starts, boots=boots).run(12_000)
+    for sysid in range(2, 11):
+        errs = on.phase_error(sysid, after_ms=9000)
+        assert errs and all(abs(e) < TICK for e in errs), (sysid, errs)
+    phases = {w % P for v in range(1, 11) for w in on.fires[v] if 11_000 <= w < 11_100}
+    assert len(phases) == 10  # one vehicle per 10 ms step of the period
+    off = Fleet(starts, boots=boots, sync=False).run(12_000)
+    phases_off = [w % P for v in range(1, 11) for w in off.fires[v] if 11_000 <= w < 11_100]
+    assert len(set(phases_off)) < 10  # unsynchronised, some share a step
+
+
+def test_reference_clock_jump_restarts_its_samples():
+    s = BroadcastSchedule(2, 3, CompanionConfig())
+    for k in range(10):
+        s.heard(1, 5000 + 100 * k, 200 + 100 * k)
+    assert s.sync.source(1200) == 1
+    s.heard(1, 10, 1300)  # vehicle 1 rebooted: its clock went back
+    assert s.sync.source(1300) is None  # one sample of the new clock: not a reference yet
+    s.heard(1, 110, 1400), s.heard(1, 210, 1500)
+    assert s.sync.source(1500) == 1
+    # the new offset 1290 ms: its broadcast at 210 is at our 1500, our slot 33 ms later
+    assert s.sync.error_ms(1523, P, 33, s.slot_ms) == -10
+    higher = BroadcastSchedule(1, 3, CompanionConfig())
+    for k in range(10):
+        higher.heard(2, 100 * k, 100 * k)
+    assert higher.sync.source(1000) is None  # vehicle 1 locks to nobody: it is the time base
+
+
+def test_slot_sync_is_a_scenario_setting_refused_when_misspelt():
+    assert CompanionConfig().slot_sync is True
+    assert Setup.load("paper-cyclic", ["companion.slot_sync=false"]).config.slot_sync is False
+    with pytest.raises(FormationError, match="slot_synk"):
+        Setup.load("paper-cyclic", ["companion.slot_synk=false"])
