@@ -101,7 +101,9 @@ class BridgeOptions:
     first answer (its law may still be compiling); heartbeat_period_s: FC HEARTBEAT period;
     spin_s: lockstep: wall seconds to poll for the companions' answers before sleeping
     (:mod:`mavio.loop`; 0: always sleep); gcs_lockstep: lockstep: the ground station
-    answers every tick at which the radio delivers to it (:mod:`sim_bridge.hub`)."""
+    answers every tick at which the radio delivers to it (:mod:`sim_bridge.hub`);
+    stagger_start_s: real time: vehicle i's flight controller boots (i-1) x this after the
+    start (no state before; its ``time_boot_ms`` counts from its boot; motors off)."""
 
     lockstep: bool = True
     duration_s: float = 60.0
@@ -110,6 +112,7 @@ class BridgeOptions:
     heartbeat_period_s: float = 1.0
     spin_s: float = 0.002
     gcs_lockstep: bool = False
+    stagger_start_s: float = 0.0
 
     def __post_init__(self):
         for name in ("duration_s", "failsafe_timeout_s", "startup_timeout_s", "heartbeat_period_s"):
@@ -117,6 +120,10 @@ class BridgeOptions:
             if not v > 0:
                 raise ValueError(f"{name}={v!r} must be a positive number of seconds")
         check_spin_window(self.spin_s)
+        if not (math.isfinite(self.stagger_start_s) and self.stagger_start_s >= 0):
+            raise ValueError(f"stagger_start_s={self.stagger_start_s!r} must be a number of seconds >= 0")
+        if self.stagger_start_s > 0 and self.lockstep:
+            raise ValueError(f"stagger_start_s={self.stagger_start_s!r} needs real time (lockstep=False)")
 
 
 @dataclass
@@ -169,6 +176,8 @@ class Bridge:
         self.unix_clock = unix_clock  # what frames are stamped with: the tlog anchor, real-time deadlines
         self.log = log or (lambda msg: None)
         self.n_ticks = fleet.timing.ticks(options.duration_s)
+        # the simulated ms at which each flight controller boots (stagger_start_s)
+        self.boot_ms = {i: int(round((i - 1) * options.stagger_start_s * 1000.0)) for i in self.fc}
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0
@@ -286,11 +295,12 @@ class Bridge:
         ms = int(round(t * 1000.0))
         battery = self._battery_due(t)
         for i, v in self.fc.items():
-            if self._cut_off(i):
+            if self._cut_off(i) or ms < self.boot_ms[i]:  # lost by a fault, or not booted yet
                 continue
+            own_ms = ms - self.boot_ms[i]  # its flight controller's time_boot_ms
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
-                v.awaiting[ms * 1000] = self.unix_clock()
-            self._send_state(v, meas[i - 1], ms, battery)
+                v.awaiting[own_ms * 1000] = self.unix_clock()
+            self._send_state(v, meas[i - 1], own_ms, battery)
         self._maybe_heartbeat(t)
         if self.opt.lockstep:
             self._await_answers(k)
@@ -406,7 +416,7 @@ class Bridge:
                 failsafe_input(self.fleet.states[i - 1], row)
                 v.failsafe_ticks += 1
                 continue
-            if bits & kernel.FAULT_MOTOR_OFF:
+            if bits & kernel.FAULT_MOTOR_OFF or t * 1000.0 < self.boot_ms[i] - 0.5:  # motors off, or not booted
                 row[:] = 0.0
                 continue
             if self.opt.lockstep:

@@ -40,7 +40,7 @@ from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, wr
 from . import hil, ptys
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
-                    load_mission)
+                    check_stagger, load_mission)
 from .supervise import spawn, terminate
 from .udp import parse_udp_url, pick_port_block
 
@@ -130,6 +130,8 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
               "--gcs-url", args.gcs_url, "--failsafe-timeout", repr(args.failsafe_timeout), *keys]
     if args.duration is not None:
         bridge += ["--duration", repr(args.duration)]
+    if getattr(args, "stagger_start", 0.0):
+        bridge += ["--stagger-start", repr(args.stagger_start)]
     if args.seed is not None:
         bridge += ["--seed", str(args.seed)]
     if getattr(args, "gcs_lockstep", False):
@@ -285,6 +287,7 @@ def cmd_up(args) -> int:
     if args.vehicles is not None and args.vehicles < 1:
         raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
     check_spin_wait(args.spin_wait)
+    check_stagger(args.stagger_start, args.lockstep)
     if args.gcs_lockstep and not args.lockstep:
         raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
     if args.gcs_lockstep and args.gcs_url.lower() == "none":

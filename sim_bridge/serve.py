@@ -60,6 +60,19 @@ def add_run_arguments(p, set_help: str, lockstep_help: str) -> None:
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="tick by the wall clock")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", default="runs/sitl", help="run directory (default runs/sitl)")
+    p.add_argument("--stagger-start", type=float, default=0.0, metavar="S",
+                   help="real time: vehicle i's flight controller boots (i-1) x S wall seconds after the run "
+                        "starts: no state before, then its own time_boot_ms from 0, as vehicles powered on "
+                        "one after another (default 0: all at once; docs/radio.md, Slot synchronisation)")
+
+
+def check_stagger(stagger_s: float, lockstep: bool) -> None:
+    """``--stagger-start``: a finite number of seconds >= 0, and only in real time."""
+    if not (math.isfinite(stagger_s) and stagger_s >= 0):
+        raise UsageError(f"--stagger-start {stagger_s:g} must be a number of wall seconds >= 0")
+    if stagger_s > 0 and lockstep:
+        raise UsageError(f"--stagger-start {stagger_s:g} needs --realtime (a lockstep run starts every "
+                         "flight controller at its first tick)")
 
 
 def add_serve_arguments(p) -> None:
@@ -265,11 +278,13 @@ def cmd_serve(args) -> int:
     seed = sc.sim.seed
     if args.gcs_lockstep and not args.lockstep:
         raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
+    check_stagger(args.stagger_start, args.lockstep)
     if args.gcs_lockstep and (args.no_radio or args.gcs_url.lower() == "none"):
         raise UsageError("--gcs-lockstep needs the hosted radio and a ground station (--gcs-url)")
     opts = BridgeOptions(lockstep=args.lockstep, duration_s=sc.duration,
                          failsafe_timeout_s=args.failsafe_timeout, startup_timeout_s=args.startup_timeout,
-                         spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep)
+                         spin_s=args.spin_wait, gcs_lockstep=args.gcs_lockstep,
+                         stagger_start_s=args.stagger_start)
     radio_cfg = None if args.no_radio else RadioConfig.from_dict(sc.radio)
     if sc.sim.link == "ideal":
         raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
