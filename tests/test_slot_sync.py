@@ -180,3 +180,39 @@ def test_slot_sync_is_a_scenario_setting_refused_when_misspelt():
     assert Setup.load("paper-cyclic", ["companion.slot_sync=false"]).config.slot_sync is False
     with pytest.raises(FormationError, match="slot_synk"):
         Setup.load("paper-cyclic", ["companion.slot_synk=false"])
+
+
+# ------------------------------------------------------------------ real time, real companions
+
+@pytest.mark.sitl
+def test_realtime_staggered_start_slots_align(tmp_path):
+    """3 companions whose flight controllers boot 0.37 s apart (their own time_boot_ms,
+    first states in arbitrary slots): from 3 s on, every broadcast of vehicles 2 and 3 is
+    in its slot of vehicle 1's grid (radio.tlog times): median |error| under one control
+    step (10 ms), 90% within 16 ms (half of a 33 ms slot)."""
+    import os
+    import subprocess
+    import sys
+
+    from procs import stop_run
+    from sim_bridge import slotphase
+    from sim_bridge.udp import pick_port_block
+
+    base = pick_port_block("127.0.0.1", 26000 + (os.getpid() % 200) * 40, range(1, 4))
+    radio = pick_port_block("127.0.0.1", base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
+    cmd = [sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario", "paper-cyclic",
+           "--realtime", "--duration", "6", "--stagger-start", "0.37", "--out", str(tmp_path),
+           "--base-port", str(base), "--radio-base-port", str(radio + 1), "--gcs-url", f"udpout:127.0.0.1:{radio}"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = p.communicate(timeout=120)
+    finally:
+        stop_run(p, tmp_path)
+    assert p.returncode == 0, err[-2000:]
+    times = slotphase.broadcast_times(tmp_path / "radio.tlog", after_s=3.0)
+    errs = slotphase.phase_errors(times, 3, 100)
+    assert all(len(errs[s]) >= 20 for s in (2, 3)), {s: len(e) for s, e in errs.items()}
+    for sysid, (median, p90) in slotphase.summarise(errs).items():
+        assert median < 10.0 and p90 < 16.0, (sysid, median, p90, errs[sysid][:20])
+    for sysid in (2, 3):
+        assert "broadcast slots locked to vehicle 1's" in (tmp_path / f"companion-{sysid}.log").read_text()
