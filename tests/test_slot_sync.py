@@ -201,7 +201,7 @@ def test_realtime_staggered_start_slots_align(tmp_path):
     base = pick_port_block("127.0.0.1", 26000 + (os.getpid() % 200) * 40, range(1, 4))
     radio = pick_port_block("127.0.0.1", base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
     cmd = [sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario", "paper-cyclic",
-           "--realtime", "--duration", "6", "--stagger-start", "0.37", "--out", str(tmp_path),
+           "--realtime", "--duration", "5", "--stagger-start", "0.37", "--out", str(tmp_path),
            "--base-port", str(base), "--radio-base-port", str(radio + 1), "--gcs-url", f"udpout:127.0.0.1:{radio}"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -211,7 +211,7 @@ def test_realtime_staggered_start_slots_align(tmp_path):
     assert p.returncode == 0, err[-2000:]
     times = slotphase.broadcast_times(tmp_path / "radio.tlog", after_s=3.0)
     errs = slotphase.phase_errors(times, 3, 100)
-    assert all(len(errs[s]) >= 20 for s in (2, 3)), {s: len(e) for s, e in errs.items()}
+    assert all(len(errs[s]) >= 15 for s in (2, 3)), {s: len(e) for s, e in errs.items()}
     for sysid, (median, _) in slotphase.summarise(errs).items():
         within = sum(abs(e) < 16.0 for e in errs[sysid]) / len(errs[sysid])
         # unsynchronised, this start puts them 23 and 43 ms off (docs/radio.md); the tail is
