@@ -1,16 +1,27 @@
-"""MAVProxy, a ground station nobody here wrote, against a signed real-time SITL stack.
+"""MAVProxy, a ground station nobody here wrote, against one signed real-time SITL stack.
 
-MAVProxy is started exactly as docs/groundstation.md shows (only ``--master`` and the
-fleet's signing passphrase) on a running stack: it must detect all three vehicles and
-finish its parameter download of the vehicle it targets within 3 s of its start, with no
-MAVFTP timeout (the vehicles
-refuse MAVFTP at once, so MAVProxy falls back to PARAM_REQUEST_LIST on the first reply).
+One ``sim-bridge up`` (3 vehicles, paper-cyclic inside a geofence box it does not reach)
+serves two MAVProxy sessions in turn, each driven on its stdin as an operator types
+(``--non-interactive`` would ignore stdin), with the command lines docs/groundstation.md
+gives:
+
+* started with only ``--master`` and ``signing key``: it detects all three vehicles, its
+  parameter download of the vehicle it targets ends within 3 s of MAVProxy connecting and
+  that of each other vehicle within 3 s of ``vehicle N:191``, with no MAVFTP timeout (the
+  vehicles refuse MAVFTP at once, so MAVProxy falls back to PARAM_REQUEST_LIST);
+* with ``--target-system 1 --target-component 191`` (the leader): ``param set CONS_GAIN
+  2.0`` is refused by the stability verdict and MAVProxy prints the STATUSTEXT; ``rc 4
+  1800`` turns the leader's heading; ``fence list`` reads the fence; ``disarm`` is refused
+  in flight, ``disarm force`` and ``arm throttle`` are accepted, with the HEARTBEAT armed
+  bit following (MAVProxy's own mav.tlog).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import queue
+import re
 import shutil
 import subprocess
 import sys
@@ -21,9 +32,10 @@ from pathlib import Path
 import pytest
 
 from companion import params
+from flightcore.companion_settings import CompanionConfig
 from sim_bridge.udp import pick_port_block
 
-from procs import kill_run, stop_groups
+from procs import kill_run, stop_groups, wait_for_flight
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 pytestmark = [pytest.mark.sitl,
@@ -32,130 +44,232 @@ pytestmark = [pytest.mark.sitl,
 HOST = "127.0.0.1"
 PASS = "mavproxy-test"
 N_PARAMS = params.count()
-
-
-def _lines(proc, q):
-    for line in proc.stdout:
-        q.put((time.monotonic(), line.rstrip()))
-    q.put((time.monotonic(), None))
-
-
-def test_mavproxy_detects_the_fleet_and_fetches_parameters_without_ftp_timeouts(tmp_path):
-    base = pick_port_block(HOST, 31000 + (os.getpid() % 100) * 40, range(1, 4))
-    radio = pick_port_block(HOST, base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
-    out = tmp_path / "run"
-    up = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario",
-                           "paper-cyclic", "--realtime", "--duration", "60", "--passphrase", PASS,
-                           "--out", str(out), "--base-port", str(base), "--radio-base-port", str(radio + 1),
-                           "--gcs-url", f"udpout:{HOST}:{radio}"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    mp = None
-    try:
-        ready = time.monotonic() + 60.0  # attach to a running stack, as an operator does
-        while not (out / "endpoints.json").exists() and time.monotonic() < ready and up.poll() is None:
-            time.sleep(0.2)
-        assert (out / "endpoints.json").exists(), "the stack did not start"
-        time.sleep(2.0)
-        mp = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{radio}", "--cmd", f"signing key {PASS}",
-                               "--non-interactive", "--state-basedir", str(tmp_path)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-                              start_new_session=True)
-        q: queue.Queue = queue.Queue()
-        threading.Thread(target=_lines, args=(mp, q), daemon=True).start()
-        seen: list[tuple[float, str]] = []
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline:
-            try:
-                t, line = q.get(timeout=1.0)
-            except queue.Empty:
-                continue
-            if line is None:
-                break
-            seen.append((t, line))
-            if f"Received {N_PARAMS} parameters" in line and sum("Detected vehicle" in s for _, s in seen) >= 3:
-                break
-        text = "\n".join(s for _, s in seen)
-        for sysid in (1, 2, 3):
-            assert f"Detected vehicle {sysid}:191" in text, text
-        assert any(f"Received {N_PARAMS} parameters" in s for _, s in seen), text
-        assert not [s for _, s in seen if "ftp" in s.lower() and "requested parameter list" not in s.lower()], text
-        # MAVProxy's own tlog: MAVFTP opens refused at once, then the parameter list
-        from pymavlink import mavutil
-
-        log = mavutil.mavlink_connection(str(tmp_path / "mav.tlog"))
-        opens, naks, plist = [], [], []
-        while (m := log.recv_match(type=["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST"])):
-            if m.get_type() == "FILE_TRANSFER_PROTOCOL":
-                op = bytes(m.payload)[3]
-                (opens if m.get_srcSystem() == 255 and op == 4 else naks if op == 129 else []).append(m._timestamp)
-            else:
-                plist.append(m._timestamp)
-        # an open is answered at once (one sent before MAVProxy's signing key is set may be
-        # dropped unsigned, and is retried a second later)
-        assert any(0.0 <= n - o < 0.5 for o in opens for n in naks), (opens, naks)
-        # the parameter list follows the refusal at MAVProxy's next once-a-second check
-        # (the log may miss the last values: MAVProxy is stopped as soon as it has them all)
-        assert plist and 0.0 < plist[0] - min(naks) < 1.5, (opens, naks, plist)
-    finally:
-        stop_groups((mp, up))
-        kill_run(out)
-
-
+RECEIVED = f"Received {N_PARAMS} parameters"
 FENCE = ["geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=12.5", "geofence.y_min=-4",
          "geofence.y_max=4"]
+ARM_DISARM, DENIED, ACCEPTED, ARMED_BIT = 400, 2, 0, 128
 
 
-def test_mavproxy_fence_list_downloads_the_geofence(tmp_path):
-    """MAVProxy's ``fence list`` (the mission protocol, MAV_MISSION_TYPE_FENCE) against a
-    stack flying paper-cyclic inside a box: four MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
-    items (5001), param1 = 4, at the box's corners through the scenario's [origin]."""
-    from flightcore import geodesy, scenario
+class Stack:
+    def __init__(self, tmp: Path):
+        base = pick_port_block(HOST, 31000 + (os.getpid() % 100) * 40, range(1, 4))
+        self.port = pick_port_block(HOST, base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
+        self.out = tmp / "run"
+        sets = [a for kv in FENCE for a in ("--set", kv)]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario", "paper-cyclic",
+             "--realtime", "--duration", "120", "--passphrase", PASS, "--out", str(self.out),
+             "--base-port", str(base), "--radio-base-port", str(self.port + 1),
+             "--gcs-url", f"udpout:{HOST}:{self.port}", *sets],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
-    base = pick_port_block(HOST, 33000 + (os.getpid() % 100) * 40, range(1, 4))
-    radio = pick_port_block(HOST, base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
-    out = tmp_path / "run"
-    sets = [a for kv in FENCE for a in ("--set", kv)]
-    up = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario",
-                           "paper-cyclic", "--realtime", "--duration", "60", "--passphrase", PASS,
-                           "--out", str(out), "--base-port", str(base), "--radio-base-port", str(radio + 1),
-                           "--gcs-url", f"udpout:{HOST}:{radio}", *sets],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    mp = None
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("mavproxy"))
     try:
-        ready = time.monotonic() + 60.0
-        while not (out / "endpoints.json").exists() and time.monotonic() < ready and up.poll() is None:
-            time.sleep(0.2)
-        assert (out / "endpoints.json").exists(), "the stack did not start"
-        time.sleep(2.0)
-        mp = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{radio}",
-                               "--cmd", f"signing key {PASS}; repeat add 2 fence list",
-                               "--non-interactive", "--state-basedir", str(tmp_path)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-                              start_new_session=True)
-        q: queue.Queue = queue.Queue()
-        threading.Thread(target=_lines, args=(mp, q), daemon=True).start()
-        seen: list[str] = []
-        deadline = time.monotonic() + 45.0
-        while time.monotonic() < deadline:
+        wait_for_flight(s.out, 1.0, timeout_s=90.0)  # attach to a flying stack, as an operator does
+        yield s
+    finally:
+        stop_groups((s.proc,))
+        kill_run(s.out)
+
+
+class MavProxy:
+    """``mavproxy.py --master udpin:HOST:PORT ARGS``, its output read on a thread, its stdin
+    ours: ``type`` a command line, ``wait_for`` a line of its output."""
+
+    def __init__(self, port: int, workdir: Path, *args: str):
+        workdir.mkdir()
+        self.dir = workdir
+        self.proc = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", *args,
+                                      "--state-basedir", str(workdir)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, cwd=workdir, start_new_session=True)
+        self.lines: list[tuple[float, str]] = []
+        self._q: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._q.put((time.monotonic(), line.rstrip()))
+        self._q.put((time.monotonic(), None))
+
+    @property
+    def text(self) -> str:
+        return "\n".join(s for _, s in self.lines)
+
+    def type(self, command: str) -> float:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        return time.monotonic()
+
+    def wait_for(self, text: str, timeout_s: float, count: int = 1) -> float:
+        """Until the ``count``-th line containing ``text``; its time (monotonic)."""
+        end = time.monotonic() + timeout_s
+        while True:
+            hits = [t for t, s in self.lines if text in s]
+            if len(hits) >= count:
+                return hits[count - 1]
+            left = end - time.monotonic()
+            assert left > 0, f"no {text!r} (x{count}) within {timeout_s} s:\n{self.text}"
             try:
-                _, line = q.get(timeout=1.0)
+                t, line = self._q.get(timeout=min(left, 0.2))
             except queue.Empty:
                 continue
-            if line is None:
-                break
-            seen.append(line)
-            if sum(s.startswith("5001 ") for s in seen) >= 4:
-                break
-        text = "\n".join(seen)
-        items = [s.split() for s in seen if s.startswith("5001 ")][:4]
-        assert len(items) == 4, text
-        o = scenario.load("paper-cyclic").origin
-        origin = geodesy.Origin(o.lat_deg, o.lon_deg, o.alt_m)
-        corners = scenario.load("paper-cyclic", FENCE).geofence.vertices()
-        for (cmd, frame, lat, lon, _z, p1, *_), (x, y) in zip(items, corners):
-            assert (cmd, frame, p1) == ("5001", "0", "p1=4.0"), text
-            n, e, _ = geodesy.geodetic_to_ned(float(lat), float(lon), o.alt_m, origin)
-            assert abs(n - x) < 0.05 and abs(e - y) < 0.05, (n, e, x, y)
+            assert line is not None, f"MAVProxy exited ({self.proc.poll()}) waiting for {text!r}:\n{self.text}"
+            self.lines.append((t, line))
+
+    def close(self) -> None:
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            self.proc.stdin.close()  # end of input: MAVProxy stops
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            pass
+        stop_groups((self.proc,))
+
+    def tlog(self, types: list[str]) -> list:
+        from pymavlink import mavutil
+
+        log = mavutil.mavlink_connection(str(self.dir / "mav.tlog"))
+        out = []
+        while (m := log.recv_match(type=types)) is not None:
+            out.append(m)
+        return out
+
+
+def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_without_ftp_timeouts(stack, tmp_path):
+    mp = MavProxy(stack.port, tmp_path / "mp", "--cmd", f"signing key {PASS}")
+    try:
+        connected = mp.wait_for("Connect udpin:", 30.0)
+        for sysid in (1, 2, 3):
+            mp.wait_for(f"Detected vehicle {sysid}:191", 10.0)
+        first = mp.wait_for(RECEIVED, 10.0)
+        mp.wait_for("_191.parm", 5.0)  # "Saved 40 parameters to DIR/mav_1_191.parm": whose they are
+        target = int(re.findall(r"mav_(\d)_191\.parm", mp.text)[0])
+        fetch = {target: first - connected}
+        for k, sysid in enumerate(s for s in (1, 2, 3) if s != target):
+            typed = mp.type(f"vehicle {sysid}:191")
+            fetch[sysid] = mp.wait_for(RECEIVED, 10.0, count=k + 2) - typed
+            mp.wait_for("_191.parm", 5.0, count=k + 2)
+        before_exit = mp.text
     finally:
-        stop_groups((mp, up))
-        kill_run(out)
+        mp.close()
+    ftp = [s for s in before_exit.splitlines() if "ftp" in s.lower() and "requested parameter list" not in s.lower()]
+    assert not ftp, before_exit
+    for sysid in (1, 2, 3):
+        assert f"mav_{sysid}_191.parm" in before_exit, before_exit
+    # MAVProxy's own tlog: each vehicle's MAVFTP open refused at once, then the parameter list
+    opens: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    naks: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    plist: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    reads: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    for m in mp.tlog(["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ"]):
+        if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+            op = bytes(m.payload)[3]
+            if m.get_srcSystem() == 255 and op == 4:
+                opens[m.target_system].append(m._timestamp)
+            elif m.get_srcSystem() in naks and op == 129:
+                naks[m.get_srcSystem()].append(m._timestamp)
+        elif m.get_srcSystem() == 255 and m.target_system in plist:
+            (plist if m.get_type() == "PARAM_REQUEST_LIST" else reads)[m.target_system].append(m._timestamp)
+    for sysid in (1, 2, 3):
+        o, n, p = opens[sysid], naks[sysid], plist[sysid]
+        # an open is answered at once (one may be lost on the air: MAVProxy sends it again a second later)
+        assert any(0.0 <= b - a < 0.5 for a in o for b in n), (sysid, o, n)
+        # the parameter list follows the refusal at one of MAVProxy's once-a-second checks
+        assert p and 0.0 < p[0] - min(n) < 2.5, (sysid, o, n, p)
+    # under 3 s each, plus at most 2 s for every round MAVProxy had to repeat because a frame
+    # was lost on the shared air (an FTP open sent again; missing values asked one by one)
+    rounds = {s: len(opens[s]) - 1 + sum(1 for a, b in zip([0.0] + reads[s], reads[s]) if b - a > 0.5)
+              for s in (1, 2, 3)}
+    print(f"parameter downloads (s): {fetch}; repeated rounds: {rounds}")
+    assert all(0.0 < fetch[s] < 3.0 + 2.0 * rounds[s] for s in (1, 2, 3)), (fetch, rounds, before_exit)
+
+
+def test_mavproxy_commands_the_leader(stack, tmp_path):
+    """The leader's session: a verdict refusal, the yaw stick, the fence, disarm / arm."""
+    from flightcore import geodesy, scenario
+
+    mp = MavProxy(stack.port, tmp_path / "mp", "--target-system", "1", "--target-component", "191",
+                  "--cmd", f"signing key {PASS}")
+    try:
+        mp.wait_for(RECEIVED, 30.0)  # MAVProxy sets only parameters it has
+        mp.type("param set CONS_GAIN 2.0")  # cyclic of 3 with gain 2 leaves the Hurwitz region
+        stick_on = mp.type("rc 4 1800")  # held while the refusal runs its three attempts
+        mp.wait_for("Failed to set CONS_GAIN to 2.0 (invalid returned value 1.0)", 15.0)
+        time.sleep(max(0.0, stick_on + 3.0 - time.monotonic()))
+        mp.type("rc 4 1500")
+        mp.type("fence list")
+        mp.wait_for("Saved fence items", 10.0)
+        mp.type("rc 4 0")  # released
+        time.sleep(max(0.0, stick_on + 6.5 - time.monotonic()))  # the heading settles towards the new one
+        mp.type("disarm")
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: DENIED", 10.0)
+        mp.type("disarm force")
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0)
+        mp.wait_for("DISARMED", 10.0)
+        mp.type("arm throttle")
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0, count=2)
+        time.sleep(1.5)  # a 1 Hz HEARTBEAT after the arm
+        text = mp.text
+    finally:
+        mp.close()
+    # the verdict's refusal, as MAVProxy prints the leader's STATUSTEXT (chunks joined)
+    refusal = [s for s in text.splitlines() if "AP: CONS_GAIN refused: " in s]
+    assert refusal and "cyclic topology of 3 vehicles" in refusal[0] and "is unstable" in refusal[0], text
+    # the fence: four inclusion vertices (5001, param1 = 4) at the box's corners
+    items = [m.group(1, 2) for s in text.splitlines() if (m := re.search(r"5001 0 (\S+) (\S+) \S+ p1=4\.0", s))]
+    assert len(items) == 4, text
+    o = scenario.load("paper-cyclic").origin
+    origin = geodesy.Origin(o.lat_deg, o.lon_deg, o.alt_m)
+    corners = scenario.load("paper-cyclic", FENCE).geofence.vertices()
+    for (lat, lon), (x, y) in zip(items, corners):
+        n, e, _ = geodesy.geodetic_to_ned(float(lat), float(lon), o.alt_m, origin)
+        assert abs(n - x) < 0.05 and abs(e - y) < 0.05, (n, e, x, y)
+    assert "AP: disarm refused: airborne" in text, text
+    assert "AP: forced disarm by 255/" in text, text
+
+    log = mp.tlog(["RC_CHANNELS_OVERRIDE", "POSITION_TARGET_LOCAL_NED", "ATTITUDE", "COMMAND_LONG",
+                   "COMMAND_ACK", "HEARTBEAT"])
+    rc = [(m._timestamp, m.chan4_raw) for m in log if m.get_type() == "RC_CHANNELS_OVERRIDE"
+          and m.get_srcSystem() == 255 and (m.target_system, m.target_component) == (1, 191)]
+    t_on = min(t for t, ch in rc if ch == 1800)
+    t_off = min(t for t, ch in rc if ch == 1500)
+    commands = [m for m in log if m.get_type() == "COMMAND_LONG" and m.get_srcSystem() == 255
+                and m.command == ARM_DISARM]
+    t_disarm = commands[0]._timestamp
+    # the leader's heading reference (POSITION_TARGET_LOCAL_NED.yaw, 1 Hz) turns at
+    # stick x YAW_STICK_RATE for as long as the stick was held
+    ref = [(m._timestamp, m.yaw) for m in log if m.get_type() == "POSITION_TARGET_LOCAL_NED"
+           and m.get_srcSystem() == 1]
+    ref0 = [y for t, y in ref if t < t_on][-1]
+    ref1 = [y for t, y in ref if t_off + 1.0 < t < t_disarm][-1]
+    turn = 0.6 * CompanionConfig().yaw_stick_rate_radps * (t_off - t_on)
+    assert abs(math.remainder(ref1 - ref0, 2 * math.pi) - turn) < 0.1, (ref0, ref1, turn, t_off - t_on)
+    # and the leader turns towards it (ATTITUDE, NED yaw: 1800 us is right, clockwise)
+    att = [(m._timestamp, m.yaw) for m in log if m.get_type() == "ATTITUDE" and m.get_srcSystem() == 1]
+    yaw0 = [y for t, y in att if t < t_on][-1]
+    yaw1 = [y for t, y in att if t < t_disarm][-1]
+    turned = math.remainder(yaw1 - yaw0, 2 * math.pi)
+    assert abs(math.remainder(yaw0 - ref0, 2 * math.pi)) < 0.05, (yaw0, ref0)
+    assert 0.4 * turn < turned < turn + 0.05, (turned, turn)
+    # disarm (refused in flight), disarm force, arm throttle: the ACKs in order, and the
+    # HEARTBEAT armed bit cleared by the forced disarm and set again by the arm
+    assert [(c.param1, c.param2) for c in commands] == [(0.0, 0.0), (0.0, 21196.0), (1.0, 0.0)], commands
+    acks = [m for m in log if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 1 and m.command == ARM_DISARM]
+    assert [a.result for a in acks] == [DENIED, ACCEPTED, ACCEPTED], acks
+    # (a HEARTBEAT the leader sent before it took a command may arrive after the command left)
+    t_force, t_arm = commands[1]._timestamp, commands[2]._timestamp
+    t_forced, t_armed = acks[1]._timestamp, acks[2]._timestamp
+    beats = [(m._timestamp, bool(m.base_mode & ARMED_BIT)) for m in log if m.get_type() == "HEARTBEAT"
+             and (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)]
+    before = [a for t, a in beats if t < t_force]
+    between = [a for t, a in beats if t_forced < t < t_arm]
+    after = [a for t, a in beats if t > t_armed]
+    assert before and all(before), beats
+    assert between and not any(between), beats
+    assert after and all(after), beats
