@@ -3,7 +3,9 @@ formation error / settling time against radio loss and broadcast rate.
 
 Run: ``.venv/bin/python benchmarks/bench_sitl.py [speed|deadline|loss|rate|channel ...]``
 (all five without an argument). Prints Markdown tables that docs/performance.md and
-docs/radio.md quote. Not a test.
+docs/radio.md quote. Not a test. ``deadline`` runs ``benchmarks/bench_wait.py probe`` (the
+bare 100 Hz loop) beside each real-time flight, so the stack's missed deadlines are judged
+against what the host allowed a loop doing nothing during that same flight.
 
 Every run sends its ground-station traffic to a UDP port nobody listens on (not 14550,
 where another stack's console on this host may be listening and answering: a ground
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -130,33 +133,99 @@ def bench_rate(tmp: Path) -> None:
         print(f"| {rate} Hz | {f['d60']:.4f} m | {f['d120']:.4f} m | {f['max2']:.2f} m | {f['settle2']:.1f} s |")
 
 
-def bench_deadline(tmp: Path, sizes=(3, 5, 10, 15, 20), repeats: int = 3) -> None:
-    print("\n### Real-time control deadline (100 Hz controller, 20 s flights)\n")
+def _fleet_args(n: int) -> list[str]:
+    """The deadline scenario: paper-cyclic for 3 vehicles; a polygon on a complete,
+    normalised graph for more."""
+    if n == 3:
+        return []
+    return ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
+            "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
+
+
+def _flight_start(out: Path, proc: subprocess.Popen, timeout_s: float) -> float:
+    """Monotonic time the real-time flight started: the first streamed rows of
+    trajectory.csv (flushed every second) minus the simulated time of the last of them."""
+    end = time.monotonic() + timeout_s
+    path = out / "trajectory.csv"
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            rows = path.read_text().splitlines()[1:]
+        except OSError:
+            rows = []
+        now = time.monotonic()
+        if rows and rows[-1].count(",") == 10:
+            return now - float(rows[-1].split(",")[0])
+        time.sleep(0.02)
+    raise RuntimeError(f"{out}: no trajectory row within {timeout_s:g} s (exit {proc.poll()})")
+
+
+def up_with_probe(args: list[str], out: Path, timeout_s: float = 900) -> tuple[dict, np.ndarray]:
+    """``up`` as :func:`up`, with ``bench_wait.py probe`` (the bare 100 Hz loop) running in its
+    own process meanwhile; returns the summary and the probe's (deadline, lateness) rows of
+    the flight's wall-clock window (from the first trajectory row back to t = 0, for
+    ``sitl.wall_s``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    probe_file = out / "probe.npy"
+    probe = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "bench_wait.py"), "probe",
+                              "--out", str(probe_file)], start_new_session=True)
+    exe = Path(sys.executable).with_name("sim-bridge")
+    cmd = [str(exe), "up", "--out", str(out), "--gcs-url", quiet_gcs_url(), *own_ports(), *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t0 = time.perf_counter()
+        start = _flight_start(out, proc, timeout_s)
+        _, err = proc.communicate(timeout=max(1.0, timeout_s - (time.perf_counter() - t0)))
+    finally:
+        for p in (proc, probe):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{err[-2000:]}")
+    summ = json.loads((out / "summary.json").read_text())
+    rows = np.load(probe_file)
+    inside = (rows[:, 0] >= start) & (rows[:, 0] <= start + summ["sitl"]["wall_s"])
+    return summ, rows[inside]
+
+
+def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: float = 60.0) -> None:
+    print(f"\n### Real-time control deadline beside the host's jitter (100 Hz controller, {duration_s:g} s flights)\n")
     print("A state's deadline is met when its answer reaches the bridge (kernel receive time)")
-    print(f"within one control period of the state being sent. {repeats} runs per size; the")
-    print("median run is shown, with the range of the fleet figure.\n")
-    print("| vehicles | states answered in time (all vehicles) | range over runs | worst vehicle "
-          "| bridge ticks started > 1 period late | latest tick start |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("within one control period of the state being sent. The probe, a bare 100 Hz loop")
+    print("(`bench_wait.py probe`) in its own process during the same flight, counts its")
+    print("wake-ups more than one period late. Ratio = stack's missed fraction / probe's late")
+    print(f"fraction. {repeats} runs per size; the run of median ratio is shown, with the ranges.")
+    print(f"Distance error at t = {duration_s:g} s (the sample before the reference change) in real")
+    print("time (median, range) and in lockstep (the same scenario, deterministic: one run).\n")
+    print("| vehicles | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
+          "| bridge ticks > 1 period late | dist. error, real time | range | lockstep | real time / lockstep |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in sizes:
         rows = []
+        base = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--duration", f"{duration_s:g}", *_fleet_args(n)]
         for r in range(repeats):
-            out = tmp / f"rt-{n}-{r}"
-            args = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--realtime", "--duration", "20"]
-            if n != 3:
-                args += ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
-                         "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
-            summ = up(args, out, timeout_s=300)
+            summ, probe = up_with_probe([*base, "--realtime"], tmp / f"rt-{n}-{r}", timeout_s=duration_s + 300)
             vs = summ["sitl"]["vehicles"].values()
             on = sum(v["deadline_on_time"] for v in vs)
             miss = sum(v["deadline_missed"] for v in vs)
-            worst = min(v["deadline_on_time"] / max(1, v["deadline_on_time"] + v["deadline_missed"]) for v in vs)
-            rows.append((on / max(1, on + miss), worst, summ["sitl"]["schedule_late_ticks"],
-                         summ["sitl"]["schedule_max_late_s"]))
-        rows.sort()
-        frac, worst, late, max_late = rows[len(rows) // 2]
-        print(f"| {n} | {frac:.2%} | {rows[0][0]:.2%} - {rows[-1][0]:.2%} | {worst:.2%} | {late} "
-              f"| {max_late * 1e3:.0f} ms |")
+            stack = miss / max(1, on + miss)
+            late = float(np.mean(probe[:, 1] > 0.01)) if len(probe) else float("nan")
+            rows.append({"ratio": stack / late if late > 0 else float("inf"), "stack": stack, "probe": late,
+                         "wakeups": len(probe), "ticks": summ["sitl"]["schedule_late_ticks"],
+                         "d": summ["checkpoints"][0]["distance_error_m"]})
+        lock = up([*base, "--lockstep"], tmp / f"ls-{n}", timeout_s=duration_s * 10 + 300)
+        d_lock = lock["checkpoints"][0]["distance_error_m"]
+        rows.sort(key=lambda x: x["ratio"])
+        m = rows[len(rows) // 2]
+        ds = sorted(x["d"] for x in rows)
+        d_med = ds[len(ds) // 2]
+        print(f"| {n} | {m['stack']:.2%} | {m['probe']:.2%} ({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
+              f"| {rows[0]['ratio']:.2f} - {rows[-1]['ratio']:.2f} | {m['ticks']} | {d_med:.4f} m "
+              f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} |", flush=True)
 
 
 def bench_channel(tmp: Path) -> None:

@@ -1,7 +1,9 @@
 """What the machine allows a loop on it: wake-up cost and scheduling jitter.
 
 Run: ``.venv/bin/python benchmarks/bench_wait.py [pingpong] [jitter] [gaps]``. Prints the
-Markdown that docs/performance.md quotes. Not a test.
+Markdown that docs/performance.md quotes. Not a test. ``bench_wait.py probe --out FILE`` runs
+the jitter loop until SIGTERM / SIGINT and saves every wake-up (``benchmarks/bench_sitl.py
+deadline`` runs it beside each real-time flight).
 
 pingpong
     A loopback UDP round trip between two processes, 3,000 times, with the waiter asleep in
@@ -16,6 +18,10 @@ gaps
     A busy loop for 10 s, recording every jump of the monotonic clock longer than 2 ms
     between two iterations: time the process did not get the CPU although it never slept
     (on a virtual machine, mostly the hypervisor running something else).
+probe
+    The jitter loop until SIGTERM or SIGINT, then ``--out FILE`` (.npy) gets one row per
+    wake-up: its deadline (``time.monotonic()``, the system-wide CLOCK_MONOTONIC, so another
+    process can cut out a window) and how late it woke, s.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import os
 import select
+import signal
 import socket
 import sys
 import time
@@ -79,22 +86,45 @@ def pingpong(n: int = 3000) -> None:
             print(f"| {where} | {mode} | {rtt[n // 2] * 1e6:.0f} us | {rtt[int(n * 0.9)] * 1e6:.0f} us |")
 
 
+def wake_ups(period: float, stop) -> list[tuple[float, float]]:
+    """The bare loop: wait (``select`` timeouts) for each deadline ``period`` apart until
+    ``stop(wake-ups so far)``; (deadline, lateness) of every wake-up, monotonic seconds."""
+    t0 = time.monotonic()
+    out: list[tuple[float, float]] = []
+    while not stop(len(out)):
+        target = t0 + (len(out) + 1) * period
+        while (now := time.monotonic()) < target:
+            select.select([], [], [], target - now)
+        out.append((target, time.monotonic() - target))
+    return out
+
+
+def late_fraction(late, period: float = 0.01) -> float:
+    """Share of the wake-ups more than one period late."""
+    return sum(x > period for x in late) / max(1, len(late))
+
+
 def jitter(seconds: float = 20.0, period: float = 0.01) -> None:
     print(f"\n### A bare {1 / period:.0f} Hz loop for {seconds:g} s (select to each deadline)\n")
     n = int(seconds / period)
-    t0 = time.monotonic()
-    late = []
-    for k in range(1, n + 1):
-        target = t0 + k * period
-        while (now := time.monotonic()) < target:
-            select.select([], [], [], target - now)
-        late.append(time.monotonic() - target)
-    late.sort()
+    late = sorted(x for _, x in wake_ups(period, lambda k: k >= n))
     over = sum(x > period for x in late)
     print("| wake-ups | median lateness | p99 | max | later than one period |")
     print("|---:|---:|---:|---:|---:|")
     print(f"| {n} | {late[n // 2] * 1e3:.2f} ms | {late[int(n * 0.99)] * 1e3:.1f} ms | {late[-1] * 1e3:.1f} ms "
           f"| {over} ({over / n:.1%}) |")
+
+
+def probe(out: Path, period: float = 0.01) -> None:
+    """The jitter loop until SIGTERM / SIGINT; every wake-up saved to ``out`` (.npy, rows of
+    deadline, lateness)."""
+    import numpy as np
+
+    stopped: list[int] = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: stopped.append(signum))
+    rows = wake_ups(period, lambda _k: bool(stopped))
+    np.save(out, np.array(rows, dtype=float).reshape(-1, 2))
 
 
 def gaps(seconds: float = 10.0, threshold: float = 0.002) -> None:
@@ -117,11 +147,22 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="bench_wait.py", description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("which", nargs="*", metavar="BENCH", help="pingpong, jitter, gaps (default: all three)")
-    which = ap.parse_args(argv).which or ["pingpong", "jitter", "gaps"]
+    ap.add_argument("which", nargs="*", metavar="BENCH", help="pingpong, jitter, gaps (default: all three), or probe")
+    ap.add_argument("--out", type=Path, metavar="FILE", help="probe only: where the wake-ups go (.npy)")
+    a = ap.parse_args(argv)
+    which = a.which or ["pingpong", "jitter", "gaps"]
     for w in which:
-        if w not in ("pingpong", "jitter", "gaps"):
-            ap.error(f"unknown benchmark {w!r}; choose from pingpong, jitter, gaps")
+        if w not in ("pingpong", "jitter", "gaps", "probe"):
+            ap.error(f"unknown benchmark {w!r}; choose from pingpong, jitter, gaps, probe")
+    if "probe" in which:
+        if which != ["probe"]:
+            ap.error(f"probe runs alone (until SIGTERM), not with {', '.join(w for w in which if w != 'probe')}")
+        if a.out is None:
+            ap.error("probe needs --out FILE")
+        probe(a.out)
+        return
+    if a.out is not None:
+        ap.error(f"--out {a.out} is for probe only; {', '.join(which)} print their tables")
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start")
     for name in which:
         {"pingpong": pingpong, "jitter": jitter, "gaps": gaps}[name]()
