@@ -52,7 +52,8 @@ Collision avoidance
 :func:`vehicle_law_avoid` takes a weight ``aw`` in [0, 1] and a push (``ax``, ``ay``, as a
 position error) that :func:`flightcore.step.avoidance` computes from the neighbour table
 (``[safety]``): inside sigma_1 the position term q becomes ``(1 - aw) q + a``. sigma_1
-bounds it whatever it holds, so the bounds above hold with it; while it pushes, the
+bounds it whatever it holds, so the bounds above hold with it (the part of the pull
+``(1 - aw) q`` against the push is bounded by ``(1 - aw) pull_max / aw`` while it acts); while it pushes, the
 horizontal position-error integrators do not integrate against it. ``aw = ax = ay = 0`` leaves the law
 untouched, bit for bit (docs/reproduction.md, Collision avoidance).
 """
@@ -156,19 +157,37 @@ def leader_input(lead_n, cm_err_m, p):
 
 
 @jit
-def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay):
+def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay, pull_max=0.0):
     """The law proper: eqs (38), (39), (41), (42), (59), (60) with the integral terms
     ``ix``, ``iy`` (inside the position saturation sigma_1 of (26) / (25)) and ``iz``
     (inside the altitude saturation of (7)), normalised, and the collision-avoidance term:
     weight ``aw`` in [0, 1] and push ``ax``, ``ay`` (as a position error: a positive ``ax``
     moves the vehicle to -x), which replace the position term q by ``(1 - aw) q + a``
-    inside sigma_1; 0, 0, 0, 0, 0, 0 is the paper's law."""
+    inside sigma_1; 0, 0, 0, 0, 0, 0 is the paper's law. ``pull_max`` > 0 (the push's own
+    bound, normalised) bounds the pull against the push while it acts: q's component
+    against the push's direction is clipped to ``pull_max / aw``, so that part of the pull
+    ``(1 - aw) q`` is no longer than ``(1 - aw) pull_max / aw`` (continuous at ``aw`` = 0,
+    where q is whole); the rest of q (back to the slot, across the push) is kept. A
+    vehicle metres from its slot, whose pull towards the one it avoids is many times the
+    push's bound, then no longer outweighs the push until ``aw`` is nearly 1
+    (:mod:`flightcore.step` passes twice the push's bound; docs/reproduction.md, Collision
+    avoidance). 0: no bound."""
     inv_g = 1.0 / p[G]
     qx = err[0] * inv_g - u1x
     qy = err[1] * inv_g - u1y
     if aw > 0.0 or ax != 0.0 or ay != 0.0:  # (else untouched: bit for bit without avoidance)
-        qx = (1.0 - aw) * qx + ax
-        qy = (1.0 - aw) * qy + ay
+        keep = 1.0 - aw
+        a2 = ax * ax + ay * ay
+        if pull_max > 0.0 and aw > 0.0 and a2 > 0.0:
+            # the part of the pull against the push (towards the vehicles it avoids): aw times
+            # it no longer than pull_max; the rest (back to the slot, across) whole
+            along = (qx * ax + qy * ay) / math.sqrt(a2)  # q's component along the push
+            if aw * -along > pull_max:
+                cut = (-along - pull_max / aw) / math.sqrt(a2)  # remove this much of -a's direction
+                qx += cut * ax
+                qy += cut * ay
+        qx = keep * qx + ax
+        qy = keep * qy + ay
     # longitudinal, eqs (26)/(41)/(59): x enters with a minus sign since x'' = -pitch
     out[2] = separated_saturations(
         state[Q], state[PITCH], -state[VX] * inv_g, -(qx + ix),
@@ -425,7 +444,7 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
 
 @jit
 def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out,
-                      xi, k, dt, z_on, terms, aw, ax, ay):
+                      xi, k, dt, z_on, terms, aw, ax, ay, pull_max=0.0):
     """:func:`vehicle_law_integral` with the collision-avoidance term (weight ``aw`` in
     [0, 1], push ``ax``, ``ay``: :func:`flightcore.step.avoidance`, as a position error).
 
@@ -436,7 +455,8 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
     objective); while the push acts the horizontal position-error integrators drop the part
     of their increment against it (:func:`integrate`), and the observer, which compares the measured acceleration with
     the one the commanded thrust and measured attitude explain, sees the avoidance's
-    manoeuvre as commanded: nothing winds up against the push. ``aw = ax = ay = 0``:
+    manoeuvre as commanded: nothing winds up against the push. ``pull_max``: the bound on
+    the pull while the push acts (:func:`_inputs`; 0: none). ``aw = ax = ay = 0``:
     :func:`vehicle_law_integral` bit for bit."""
     u1x = leader_input(lead_n, cm_err_x, p)
     u1y = leader_input(lead_n, cm_err_y, p)
@@ -447,7 +467,7 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
         terms[0] = 0.0
         terms[1] = 0.0
         terms[2] = 0.0
-        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, aw, ax, ay)
+        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, aw, ax, ay, pull_max)
         return
     if not INT_DT_MIN <= dt <= INT_DT_MAX:
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
@@ -455,7 +475,7 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
     integral_terms(p, xi, k, terms)
     integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay)
     integral_terms(p, xi, k, terms, 1.0 - aw)
-    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay)
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay, pull_max)
     remember(state, out[0], p, xi, k)
 
 

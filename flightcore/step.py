@@ -36,7 +36,9 @@ What one step does, at companion time ``t`` (s):
    except while landing).
 8. :func:`flightcore.law.vehicle_law_avoid`: the law, with its bounded integral terms
    (``law.integral_level`` > 0) advanced by the time since the previous step, and the
-   avoidance term inside sigma_1 (the position term q becomes ``(1 - w) q + push``).
+   avoidance term inside sigma_1 (the position term q becomes ``(1 - w) q + push``, the
+   part of the pull ``(1 - w) q`` against the push no longer than ``(1 - w) 2 level / (w g)``
+   while the collision avoidance acts).
 
 Array layouts
 -------------
@@ -103,6 +105,12 @@ FP_FENCE_N, FP_FENCE_MARGIN, FP_FENCE_LEVEL, FP_FENCE_LAG, FP_FENCE_DECEL, FP_FE
 FP_FENCE_V = 22  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
 FENCE_MAX_VERTICES = 32  # flightcore.geofence.MAX_VERTICES
 FP_LEN = FP_FENCE_V + 2 * FENCE_MAX_VERTICES
+
+# while the collision avoidance acts, the part of the formation's pull against its push is at
+# most PULL_BOUND times the push's bound (level) over its weight w (flightcore.law._inputs, pull_max;
+# docs/reproduction.md, Collision avoidance): 1 held the decagon but kept a hexagon with slots 1 m
+# apart from forming in 120 s, 3 left the decagon 0.063 m of margin; 2 is between
+PULL_BOUND = 2.0
 
 FLAG_LANDING = 1  # the altitude consensus is off (it would hold a landing vehicle up)
 
@@ -633,10 +641,13 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     dt_int = t - mode[MD_INT_T]  # NaN before the first step: the law only stores its state
     mode[MD_INT_T] = t
     # own (4,) is free now: it receives the integral terms
-    # the push is a length (m), normalised like the consensus error; as a position error
+    # the push is a length (m), normalised like the consensus error; as a position error. While
+    # the collision avoidance acts, twice its bound (level / g) bounds the formation's pull against it
     inv_g = 1.0 / p[law.G]
+    pull_max = PULL_BOUND * fp[FP_SAFE_LEVEL] * inv_g if mode[MD_AVOID] > 0.0 else 0.0
     law.vehicle_law_avoid(state, err, alt_ref_m, yaw_err, lead_n, cmx, cmy, p, out,
-                          mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own, aw, -ax * inv_g, -ay * inv_g)
+                          mode, MD_INT, dt_int, not (flags & FLAG_LANDING), own, aw, -ax * inv_g, -ay * inv_g,
+                          pull_max)
     return n_row
 
 

@@ -61,6 +61,25 @@ def test_paper_runs_keep_every_pair_apart_and_meet_the_checkpoints(paper_runs, n
     assert lp.thrust_min - 1e-12 <= r.inputs[..., 0].min() and r.inputs[..., 0].max() <= lp.thrust_max + 1e-12
 
 
+def test_the_decagon_from_a_random_start_keeps_the_separation():
+    """benchmarks/avoidance/polygon10-random.toml (10 vehicles, complete graph, from a seeded
+    random start to a decagon): every pair at least 0.6 m apart in every sample (measured
+    0.681 m; 0.587 m before the pull against the push was bounded, 0.539 m without the
+    avoidance), and the decagon formed at the end."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "avoidance" / "polygon10-random.toml"
+    r = batch.simulate(scenario.load(str(path)).resolve())
+    sep = float(metrics.min_separation(r.states[:, 0, :, 0:3])[0].min())
+    assert sep >= SEP, sep
+    end = r.states[-1, 0]
+    d = metrics.pairwise_distances(end[:, 0:2])
+    side = 2 * 2.0 * math.sin(math.pi / 10)  # circumradius 2 m
+    ring = [d[k, (k + 1) % 10] for k in range(10)]
+    np.testing.assert_allclose(ring, side, atol=0.01)
+    assert np.abs(r.states[..., 3:5]).max() < 0.45  # the start's tilt (measured 0.386 rad)
+
+
 @pytest.mark.parametrize("name,today", [("paper-chain", 0.30527), ("paper-cyclic", 0.5438)])
 def test_off_reproduces_todays_closest_approach(paper_runs, name, today):
     assert abs(_min_sep(paper_runs[name, False]) - today) < 5e-5
@@ -93,16 +112,18 @@ def test_an_avoidance_that_never_acts_changes_nothing():
 @given(state=st.lists(finite, min_size=12, max_size=12), err=st.lists(finite, min_size=4, max_size=4),
        xi=st.lists(small, min_size=law.IS_LEN, max_size=law.IS_LEN), cm=st.tuples(finite, finite),
        dt=st.floats(min_value=0.0, max_value=1.0), lead=st.booleans(), integral=st.booleans(),
-       aw=st.floats(min_value=0.0, max_value=1.0), push=st.tuples(finite, finite))
-def test_inputs_stay_bounded_with_the_avoidance_term_anywhere(state, err, xi, cm, dt, lead, integral, aw, push):
-    """Whatever the avoidance term holds (any weight, any push, with or without the integral
-    terms), every input keeps the paper's bound: |tau| <= M1 + M2 + M3 + M4, thrust in its
-    bounds."""
+       aw=st.floats(min_value=0.0, max_value=1.0), push=st.tuples(finite, finite),
+       pull_max=st.floats(min_value=0.0, max_value=10.0))
+def test_inputs_stay_bounded_with_the_avoidance_term_anywhere(state, err, xi, cm, dt, lead, integral, aw, push,
+                                                              pull_max):
+    """Whatever the avoidance term holds (any weight, any push, any bound on the pull, with or
+    without the integral terms), every input keeps the paper's bound: |tau| <= M1 + M2 + M3 +
+    M4, thrust in its bounds."""
     lp = LawParams(integral_gain=0.5) if integral else LawParams(integral_level=0.0)
     out = np.zeros(4)
     terms = np.zeros(3)
     law.vehicle_law_avoid(np.array(state), np.array(err), 1.0, 0.0, 3.0 if lead else 0.0, cm[0], cm[1],
-                          lp.packed(), out, np.array(xi), 0, dt, True, terms, aw, push[0], push[1])
+                          lp.packed(), out, np.array(xi), 0, dt, True, terms, aw, push[0], push[1], pull_max)
     assert np.all(np.isfinite(out))
     assert abs(out[2]) <= lp.longitudinal.torque_bound + 1e-12
     assert abs(out[1]) <= lp.lateral.torque_bound + 1e-12
@@ -145,6 +166,31 @@ def test_full_weight_replaces_the_position_term():
     law.vehicle_law_avoid(s, np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out_push, xi.copy(), 0, 0.0, True,
                           terms, 1.0, 0.2, 0.2)
     assert out_push[2] > 0 and out_push[1] < 0
+
+
+def _lon_lat(err, aw, push, pull_max):
+    p = LawParams(integral_level=0.0).packed()
+    s = np.zeros(12)
+    s[law.Z] = 1.0
+    out = np.zeros(4)
+    xi, terms = step.new_mode(0)[step.MD_INT:step.MD_INT_T], np.zeros(3)
+    law.vehicle_law_avoid(s, np.array([err[0], err[1], 0.0, 0.0]), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.0,
+                          True, terms, aw, push[0], push[1], pull_max)
+    return out[1], out[2]
+
+
+def test_the_pull_against_the_push_is_bounded_while_it_acts():
+    """pull_max bounds w times q's component against the push: a consensus error of 8 against
+    a push along +x (a vehicle far from its slot, beyond the one it avoids) at w = 0.5 pulls
+    like one of 1.5 (0.5 x 1.5 = 0.75, the bound), its part across the push (3) kept; an
+    error along the push, one within the bound, w = 0 or pull_max = 0 change nothing (bit
+    for bit)."""
+    push = (0.5, 0.0)
+    far = _lon_lat((-8.0, 3.0), 0.5, push, 0.75)
+    assert far == _lon_lat((-1.5, 3.0), 0.5, push, 0.0)
+    assert far != _lon_lat((-8.0, 3.0), 0.5, push, 0.0)
+    for err, aw in (((8.0, 3.0), 0.5), ((-1.0, 3.0), 0.5), ((-8.0, 3.0), 0.0)):
+        assert _lon_lat(err, aw, push, 0.75) == _lon_lat(err, aw, push, 0.0), (err, aw)
 
 
 def test_integrators_do_not_wind_up_against_the_push():
