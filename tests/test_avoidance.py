@@ -49,7 +49,7 @@ def test_paper_runs_keep_every_pair_apart_and_meet_the_checkpoints(paper_runs, n
     r = paper_runs[name, True]
     lp = r.mission.law
     assert r.mission.scenario.safety.min_separation == SEP  # on by default
-    assert _min_sep(r) >= SEP  # in every sample (measured: 1.101 m chain, 1.191 m cyclic)
+    assert _min_sep(r) >= SEP  # in every sample (measured: 1.082 m chain, 1.142 m cyclic)
     for t_check, cm_ref in ((59.95, (3.0, 0.0)), (None, (10.0, 0.0))):
         s = r.states[int(np.argmin(np.abs(r.t - t_check))), 0] if t_check else r.states[-1, 0]
         assert np.hypot(*(s[:, 0:2].mean(axis=0) - cm_ref)) < 0.05
