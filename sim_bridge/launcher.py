@@ -47,7 +47,7 @@ from . import hil, netns, ptys
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
                     check_stagger, load_mission)
-from .supervise import spawn, terminate
+from .supervise import spawn, terminate, terminate_all
 from .udp import parse_udp_url, pick_port_block, udp_port_free
 
 HOST = "127.0.0.1"
@@ -302,13 +302,24 @@ class Launcher:
             child.log_fh = None
 
     def stop_all(self) -> None:
-        """Stop every child still running: the bridge first (it writes its files), then the rest."""
-        order = sorted(self.children, key=lambda c: c.spec.role != "bridge")
-        for c in order:
+        """Stop every child still running: the bridge first (it writes its files), then the
+        rest together (signalled at once, so the stop takes the slowest one's time)."""
+        for c in [c for c in self.children if c.spec.role == "bridge"]:
             try:
-                self._stop(c, BRIDGE_STOP_TIMEOUT_S if c.spec.role == "bridge" else TERM_TIMEOUT_S)
+                self._stop(c, BRIDGE_STOP_TIMEOUT_S)
             except Exception as exc:  # noqa: BLE001 - keep stopping the others
                 self.log(f"could not stop {c.spec.name} (pid {c.proc.pid}): {exc}")
+        rest = [c for c in self.children if c.spec.role != "bridge"]
+        names = {c.proc.pid: c.spec.name for c in rest}
+        try:
+            terminate_all([c.proc for c in rest], TERM_TIMEOUT_S, TERM_TIMEOUT_S, on_kill=lambda p: self.log(
+                f"{names[p.pid]} (pid {p.pid}) ignored SIGTERM for {TERM_TIMEOUT_S:g} s; killing it"))
+        except Exception as exc:  # noqa: BLE001 - close the logs anyway
+            self.log(f"could not stop {', '.join(names.values())}: {exc}")
+        for c in rest:
+            if c.log_fh is not None:
+                c.log_fh.close()
+                c.log_fh = None
 
 
 def _tail(path: Path | None, lines: int = 12) -> str:

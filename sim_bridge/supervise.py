@@ -5,7 +5,9 @@ companions, and the ground station (:mod:`groundstation.sitl`) with ``sim-bridge
 :func:`spawn` starts a child in its own session (so a terminal's Ctrl-C reaches only the
 parent, and the child's process group can be signalled as a whole) with, on Linux, a
 parent-death signal (so it cannot outlive a killed parent); :func:`terminate` stops it:
-SIGTERM to its group, then SIGKILL after a timeout.
+SIGTERM to its group, then SIGKILL after a timeout; :func:`terminate_all` stops several at
+once (each signalled first, then waited for: the stop takes the slowest child's time, not
+the sum).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from typing import IO, Callable
 
 PR_SET_PDEATHSIG = 1
@@ -64,4 +67,27 @@ def terminate(p: subprocess.Popen, timeout_s: float, kill_wait_s: float,
         if on_kill is not None:
             on_kill()
         signal_group(p.pid, signal.SIGKILL)
+        p.wait(kill_wait_s)
+
+
+def terminate_all(procs: list[subprocess.Popen], timeout_s: float, kill_wait_s: float,
+                  on_kill: Callable[[subprocess.Popen], None] | None = None) -> None:
+    """:func:`terminate` for several children at once: SIGTERM to every running group, then
+    up to ``timeout_s`` in all for them to exit; any still running is told to ``on_kill`` and
+    gets SIGKILL, with ``kill_wait_s`` more."""
+    running = [p for p in procs if p.poll() is None]
+    for p in running:
+        signal_group(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    stuck = []
+    for p in running:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            stuck.append(p)
+    for p in stuck:
+        if on_kill is not None:
+            on_kill(p)
+        signal_group(p.pid, signal.SIGKILL)
+    for p in stuck:
         p.wait(kill_wait_s)

@@ -23,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from mavio.signing import Signer, keygen, load_key
 from mavio.tlog import read_tlog
 from sim_bridge.udp import pick_port_block
 
-from procs import positions_at, stop_run
+from procs import positions_at, stop_groups, stop_run
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -291,48 +292,71 @@ def test_a_companion_restarted_with_another_radius_rejoins_at_the_fleets(tmp_pat
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
 
 
-@pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy: the test extras)")
-def _mavproxy(port: int, passphrase: str, command: str, cwd: Path) -> subprocess.Popen:
+AT_SLOTS = "vehicles.initial_positions=[[4.0, 0.0, 0.0], [2.5, -0.866, 0.0], [2.5, 0.866, 0.0]]"
+
+
+class MavProxy:
     """MAVProxy on the ground-station node, non-interactive, parameters by PARAM_REQUEST_LIST
-    (not MAVLink FTP, which the companions do not serve); it runs --cmd at start, before it
-    has the parameters, so `repeat` tries ``command`` again every 6 s."""
-    return subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", "--non-interactive", "--no-state",
-                             "--cmd", f"set param_ftp 0; signing key {passphrase}; repeat add 6 {command}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
-                            env={**os.environ, "HOME": str(cwd)})
+    (its MAVFTP request is refused at once); it runs --cmd at start, before it has the
+    parameters, so `repeat` tries ``command`` again every 5 s (a set expires after its three
+    attempts, 1 s apart, so it is not reset before MAVProxy reports it). Output is read as it comes."""
+
+    def __init__(self, port: int, passphrase: str, command: str, cwd: Path):
+        self.proc = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", "--non-interactive",
+                                      "--no-state", "--cmd", f"signing key {passphrase}; repeat add 5 {command}"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
+                                     env={**os.environ, "HOME": str(cwd)}, start_new_session=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    @property
+    def text(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for(self, *needles: str, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and self.proc.poll() is None:
+            if all(n in self.text for n in needles):
+                return True
+            time.sleep(0.1)
+        return all(n in self.text for n in needles)
+
+    def stop(self) -> str:
+        stop_groups((self.proc,))
+        self._reader.join(timeout=5.0)
+        return self.text
 
 
-def _stop(mp: subprocess.Popen) -> str:
-    mp.terminate()
-    try:
-        return mp.communicate(timeout=20)[0]
-    except subprocess.TimeoutExpired:
-        mp.kill()
-        return mp.communicate(timeout=10)[0]
-
-
+@pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy: the test extras)")
 def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tmp_path):
-    """MAVProxy addresses vehicle 1 only. On a 3-vehicle real-time stack: `param set
-    FORM_RADIUS 0.1` (slots too close) prints the refusal and changes nothing; `param set
-    FORM_RADIUS 2.0` ends with every pairwise distance within 0.05 m of 2 sqrt 3."""
+    """MAVProxy addresses vehicle 1 only. On a 3-vehicle real-time stack (starting under its
+    radius-1 slots): `param set FORM_RADIUS 0.1` (slots too close) prints the refusal and
+    changes nothing; `param set FORM_RADIUS 2.0` ends with every pairwise distance within
+    0.05 m of 2 sqrt 3."""
     out = tmp_path / "run"
     passphrase = "fleet-config-test"
-    stack = Stack(out, "--realtime", "--duration", "100", "--passphrase", passphrase, "--set", STILL,
-                  port_base=45000)
+    stack = Stack(out, "--realtime", "--duration", "60", "--passphrase", passphrase, "--set", STILL,
+                  "--set", AT_SLOTS, port_base=45000)
     mp = None
     refused_out = mp_out = ""
     try:
         stack.endpoints()
-        time.sleep(30.0)  # the formation closes at radius 1 first
+        mp = MavProxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 0.1", tmp_path)
+        mp.wait_for("AP: FORM_RADIUS refused: ", "Failed to set FORM_RADIUS to 0.1", timeout_s=30.0)
+        refused_out, mp = mp.stop(), None
         assert stack.proc.poll() is None, stack.proc.communicate()
-        mp = _mavproxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 0.1", tmp_path)
-        time.sleep(16.0)
-        refused_out, mp = _stop(mp), None
-        mp = _mavproxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 2.0", tmp_path)
-        assert stack.wait(150) == 0, stack.stderr
+        mp = MavProxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 2.0", tmp_path)
+        mp.wait_for("AP: FORM_RADIUS=2: proposing v1 #", timeout_s=30.0)
+        assert stack.wait(90) == 0, stack.stderr
     finally:
         if mp is not None:
-            mp_out = _stop(mp)
+            mp_out = mp.stop()
         stack.close()
     assert "AP: FORM_RADIUS refused: " in refused_out and "min_separation" in refused_out, refused_out
     assert "Failed to set FORM_RADIUS to 0.1 (invalid returned value 1.0)" in refused_out, refused_out
@@ -343,8 +367,8 @@ def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tm
     commit_ms = (int(commits[0].param6) << 16) | int(commits[0].param7)
     new = fleetconfig.join_hash(commits[0].param4, commits[0].param5)
     assert_one_switch(reports, reports[1][0][2], new, commit_ms)
-    assert commit_ms < 60_000, commit_ms  # early enough to settle by the end
+    assert commit_ms < 25_000, commit_ms  # early enough to settle by the end
     assert all(h == reports[1][0][2] for t, _, h in reports[1] if t < commit_ms)  # the refusal changed nothing
-    p = positions_at(out, 100.0, n=3)
+    p = positions_at(out, 60.0, n=3)
     d = distances(p)
     assert np.all(np.abs(np.array(d) - SIDE_2) < 0.05), d
