@@ -4,6 +4,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# pytest-xdist workers for the in-process tests (the sitl and timing ones run one at a time)
+JOBS   ?= 2
 
 .PHONY: run paper test bench clean
 
@@ -27,7 +29,8 @@ paper: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
+	$(BIN)/python -m pytest -q -m "sitl or timing"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py

@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from flightcore import metrics  # noqa: E402
+from flightcore import metrics, scenario  # noqa: E402
 
 SQRT3 = 3 ** 0.5
 
@@ -134,12 +134,22 @@ def bench_rate(tmp: Path) -> None:
 
 
 def _fleet_args(n: int) -> list[str]:
-    """The deadline scenario: paper-cyclic for 3 vehicles; a polygon on a complete,
-    normalised graph for more."""
+    """The deadline scenario: paper-cyclic for 3 vehicles (its own start and waypoints); for
+    more, a polygon of radius n/4 on a complete, normalised graph, every vehicle starting on
+    the ground under its slot about the origin and the CM reference 1 m away, at (1, 0), so
+    the fleet has settled by t = 60 s in lockstep and the distance error then measures how
+    well it holds its shape. (From paper-cyclic's grid start and its (3, 0) waypoint, 20
+    vehicles are still 8 m off their shape at 60 s with an ideal link: the leader, eq (58)
+    with N = 20, runs 18 m ahead of followers whose normalised pull towards it is 1/19.)"""
     if n == 3:
         return []
-    return ["--set", "formation.shape=polygon", "--set", f"formation.radius={max(1.0, n / 4):.2f}",
-            "--set", "topology.kind=complete", "--set", "law.normalise_consensus=true"]
+    sets = ["formation.shape=polygon", f"formation.radius={max(1.0, n / 4):.2f}",
+            "topology.kind=complete", "law.normalise_consensus=true",
+            "reference.waypoints=[{t = 0.0, x = 1.0, y = 0.0}]"]
+    m = scenario.load("paper-cyclic", [*sets, f"vehicles.count={n}"]).resolve()
+    starts = ", ".join(f"[{sx:.4f}, {sy:.4f}, 0.0]" for sx, sy in m.slots[:, :2])
+    sets.append(f"vehicles.initial_positions=[{starts}]")
+    return [a for kv in sets for a in ("--set", kv)]
 
 
 def _flight_start(out: Path, proc: subprocess.Popen, timeout_s: float) -> float:
@@ -199,7 +209,7 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print("(`bench_wait.py probe`) in its own process during the same flight, counts its")
     print("wake-ups more than one period late. Ratio = stack's missed fraction / probe's late")
     print(f"fraction. {repeats} runs per size; the run of median ratio is shown, with the ranges.")
-    print(f"Distance error at t = {duration_s:g} s (the sample before the reference change) in real")
+    print(f"Distance error at the end of the flight ({duration_s:g} s) in real")
     print("time (median, range) and in lockstep (the same scenario, deterministic: one run).\n")
     print("| vehicles | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
           "| bridge ticks > 1 period late | dist. error, real time | range | lockstep | real time / lockstep |")

@@ -91,6 +91,7 @@ def main(argv=None) -> int:
 
 def _run(args) -> int:
     from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
+    from mavio.serialport import parse_serial_url
     from mavio.signing import fingerprint, key_file_warning, resolve_key
 
     from .runner import Runner
@@ -109,6 +110,10 @@ def _run(args) -> int:
         warning = key_file_warning(args.key) if args.key else None
         if warning:
             log.warning("vehicle %d: %s", args.sysid, warning)
+    if comp.config.slot_sync and args.radio is not None and parse_serial_url(args.radio) is not None:
+        log.warning("vehicle %d: companion.slot_sync is on with a serial radio (%s): the lock takes a "
+                    "broadcast's arrival for its send time, so it lags by the modem's latency and bursts "
+                    "can interleave (docs/radio.md, Slot synchronisation)", args.sysid, args.radio)
     links: dict[str, Link | None] = {}
     try:
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):

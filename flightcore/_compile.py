@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +27,37 @@ _SOURCES = sorted((_ROOT / "flightcore").glob("*.py")) + [
     _ROOT / "sim_bridge" / name for name in ("csvfast.py", "dynamics.py", "kernel.py")]
 
 
+def _writable(d: Path) -> bool:
+    """Can this process create ``d`` and write a file in it?"""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=d):
+            return True
+    except OSError:
+        return False
+
+
 def _cache_dir() -> str:
+    """The cache directory for this tree's sources: under ``$XDG_CACHE_HOME`` (or
+    ``~/.cache``), else under the temporary directory when that cannot be written (a
+    service user without a home); "" (no disk cache: compiled in every process) when
+    neither can."""
     h = hashlib.sha256()
     for p in _SOURCES:
         try:
             h.update(p.name.encode() + p.read_bytes())
         except OSError:  # pragma: no cover - a partial install: numba's default cache
             return ""
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return str(base / "quadformation" / "numba" / h.hexdigest()[:16])
+    tail = Path("quadformation") / "numba" / h.hexdigest()[:16]
+    try:
+        home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:  # no home directory to expand
+        home = None
+    tmp = Path(tempfile.gettempdir()) / f"quadformation-{os.getuid() if hasattr(os, 'getuid') else 0}"
+    for base in ([home] if home is not None else []) + [tmp]:
+        if _writable(base / tail):
+            return str(base / tail)
+    return ""
 
 
 _numba: Any
@@ -67,7 +90,8 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
     def wrap(f):
         if _numba is None:
             return f
-        return _numba.njit(cache=True, parallel=parallel, nogil=True, _nrt=use_nrt, fastmath=fastmath)(f)
+        return _numba.njit(cache=bool(CACHE_DIR), parallel=parallel, nogil=True, _nrt=use_nrt,
+                           fastmath=fastmath)(f)
 
     if fn is None:
         return wrap

@@ -46,8 +46,11 @@ class CompanionConfig:
         their packets (docs/hardware.md). false: every vehicle broadcasts from its first state.
     slot_sync : phase-lock the broadcast slots to the lowest sysid heard on the radio
         (companion/ratecontrol.py, ``SlotSync``): vehicles that boot at different times
-        keep their slots relative to one another; false: each vehicle's slots stay relative
-        to its own first state (docs/radio.md, Slot synchronisation).
+        keep their slots relative to one another; false (the default): each vehicle's slots
+        stay relative to its own first state. The lock takes the reference's arrival time
+        for its send time, so it is for links whose latency is well under a control step
+        (UDP, Wi-Fi); through transparent serial modems it lags by the modem latency and
+        makes bursts interleave (docs/radio.md, Slot synchronisation).
     """
 
     autostart: bool = True
@@ -67,7 +70,7 @@ class CompanionConfig:
     gcs_loss_land_s: float = 30.0
     leader_failover: bool = False
     broadcast_slots: bool = True
-    slot_sync: bool = True
+    slot_sync: bool = False
 
     def __post_init__(self):
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),

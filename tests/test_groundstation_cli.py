@@ -67,6 +67,7 @@ def test_replay_exit_at_end_exits_0(tmp_path):
     assert time.monotonic() - start < 30
 
 
+@pytest.mark.timing
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
 def test_real_terminal_smoke_under_tmux(tmp_path):
     """The console in a real 120x40 terminal: it draws the panels and quits on q."""
@@ -116,6 +117,7 @@ def _experiment_dir(tmp_path: Path) -> Path:
     return d
 
 
+@pytest.mark.sitl
 def test_replay_takes_the_scenario_from_the_run_directory(tmp_path, monkeypatch, capsys):
     from groundstation import app as app_module
     from groundstation.cli import run_dir_scenario

@@ -25,6 +25,8 @@ from mavio.signing import Signer
 
 from gcs_support import run_async, wait_until
 
+pytestmark = pytest.mark.timing  # console processes started, killed and timed: run alone
+
 ROOT = Path(__file__).resolve().parents[1]
 FAKE = [sys.executable, str(ROOT / "tests" / "gcs_fakes.py")]
 FAKE_CMD = " ".join(FAKE)

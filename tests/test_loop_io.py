@@ -19,6 +19,8 @@ from mavio.link import open_link
 from mavio.link import mavlink2
 from mavio.loop import settle_gc, spin_ready
 
+pytestmark = pytest.mark.timing  # spin windows and kernel receive times: run alone
+
 
 def _udp_pair():
     a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

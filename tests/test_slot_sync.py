@@ -176,8 +176,8 @@ def test_reference_clock_jump_restarts_its_samples():
 
 
 def test_slot_sync_is_a_scenario_setting_refused_when_misspelt():
-    assert CompanionConfig().slot_sync is True
-    assert Setup.load("paper-cyclic", ["companion.slot_sync=false"]).config.slot_sync is False
+    assert CompanionConfig().slot_sync is False  # opt-in: docs/radio.md, Slot synchronisation
+    assert Setup.load("paper-cyclic", ["companion.slot_sync=true"]).config.slot_sync is True
     with pytest.raises(FormationError, match="slot_synk"):
         Setup.load("paper-cyclic", ["companion.slot_synk=false"])
 
@@ -201,7 +201,8 @@ def test_realtime_staggered_start_slots_align(tmp_path):
     base = pick_port_block("127.0.0.1", 26000 + (os.getpid() % 200) * 40, range(1, 4))
     radio = pick_port_block("127.0.0.1", base + 10, range(0, 4), avoid={base + 1, base + 2, base + 3})
     cmd = [sys.executable, "-m", "sim_bridge.cli", "up", "--vehicles", "3", "--scenario", "paper-cyclic",
-           "--realtime", "--duration", "5", "--stagger-start", "0.37", "--out", str(tmp_path),
+           "--realtime", "--duration", "5", "--stagger-start", "0.37", "--set", "companion.slot_sync=true",
+           "--out", str(tmp_path),
            "--base-port", str(base), "--radio-base-port", str(radio + 1), "--gcs-url", f"udpout:127.0.0.1:{radio}"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

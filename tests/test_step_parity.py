@@ -196,3 +196,56 @@ def test_every_module_with_compiled_code_keys_the_compile_cache():
                        and any(a.name == "jit" for a in n.names) for n in ast.walk(tree))
             if uses:
                 assert path.resolve() in listed, f"{path} compiles with jit but is not in _compile._SOURCES"
+
+
+
+CACHE_PROBE = """
+from flightcore import _compile, law
+print(repr(_compile.CACHE_DIR), law.wrap_pi(7.0))
+"""
+
+
+def test_an_unwritable_cache_home_falls_back_to_the_temporary_directory(tmp_path):
+    """A user whose cache home cannot be written (a service account without a home: here
+    XDG_CACHE_HOME names a file, in which no one, root included, can make a directory)
+    gets the compile cache under the temporary directory instead of failing at import."""
+    import math
+    import os
+    import subprocess
+    import sys
+
+    from flightcore._compile import JIT_ENABLED
+
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("")
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "QUADFORMATION_NO_JIT")}
+    env.update(XDG_CACHE_HOME=str(blocker), TMPDIR=str(tmp))
+    p = subprocess.run([sys.executable, "-c", CACHE_PROBE], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    cache, value = p.stdout.split()
+    assert abs(float(value) - (7.0 - 2 * math.pi)) < 1e-12
+    if JIT_ENABLED:
+        assert cache.strip("'").startswith(str(tmp / "quadformation-")), (cache, tmp)
+        assert any((tmp).rglob("*.nbi")), "nothing was cached there"
+
+
+def test_no_writable_cache_directory_means_no_disk_cache(monkeypatch):
+    """Neither the cache home nor the temporary directory writable: no cache directory, and
+    jit compiles without a disk cache (numba would refuse ``cache=True`` with nowhere to write)."""
+    from flightcore import _compile
+
+    monkeypatch.setattr(_compile, "_writable", lambda d: False)
+    assert _compile._cache_dir() == ""
+    if _compile.JIT_ENABLED:
+        monkeypatch.setattr(_compile, "CACHE_DIR", "")
+        from numba.core.caching import NullCache
+
+        f = _compile.jit(_twice)
+        assert isinstance(f._cache, NullCache)  # compiled in this process only
+        assert f(1.5) == 3.0
+
+
+def _twice(x):
+    return 2.0 * x

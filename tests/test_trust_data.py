@@ -27,6 +27,7 @@ from sim_bridge.serve import open_radio_hub
 from sim_bridge.udp import pick_port_block
 from procs import alive, wait_for_flight  # noqa: E402
 
+pytestmark = pytest.mark.timing  # writers killed mid-run, losses bounded in seconds: run alone
 HOST = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]
 FAKE = Path(__file__).with_name("sitl_fakes.py")

@@ -96,6 +96,7 @@ def test_frame_problem_names_every_defect():
 
 # ------------------------------------------------------------------ links
 
+@pytest.mark.timing
 @pytest.mark.parametrize("signed", [True, False])
 def test_udpin_link_survives_fuzz_is_not_hijacked_and_stays_bounded(base, signed):
     signer = (lambda: Signer(KEY, unsigned_ok=())) if signed else (lambda: None)
@@ -147,6 +148,7 @@ def test_udpin_link_survives_fuzz_is_not_hijacked_and_stays_bounded(base, signed
 
 # ------------------------------------------------------------------ radio hub
 
+@pytest.mark.timing
 def test_radio_hub_forwards_only_valid_frames_keeps_its_peers_and_bounds_floods(base, tmp_path):
     hub = open_radio_hub((1, 2, 3), HOST, base, f"udpout:{HOST}:{base}", RadioConfig(), 3,
                          tmp_path / "radio.tlog", key=KEY)
@@ -211,6 +213,7 @@ def test_radio_hub_forwards_only_valid_frames_keeps_its_peers_and_bounds_floods(
 
 # ------------------------------------------------------------------ companion process
 
+@pytest.mark.timing
 def test_companion_process_survives_fuzz_on_both_links_keeps_answering_and_stays_bounded(base, tmp_path):
     key_file = tmp_path / "k"
     key_file.write_bytes(KEY)
