@@ -4,7 +4,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# pytest-xdist workers for the in-process tests (the sitl and timing ones run one at a time)
+# pytest-xdist workers for the in-process tests; then the real-time flights two at a time
+# (each file on one worker: they share stacks), then the other sitl and timing tests alone
 JOBS   ?= 2
 
 .PHONY: run paper test bench clean
@@ -30,7 +31,8 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
-	$(BIN)/python -m pytest -q -m "sitl or timing"
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
+	$(BIN)/python -m pytest -q -m "(sitl or timing) and not realtime"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py

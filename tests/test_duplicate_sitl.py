@@ -20,7 +20,7 @@ from mavio.tlog import read_tlog
 
 from gcs_support import run_async, wait_until
 
-pytestmark = [pytest.mark.slow, pytest.mark.sitl]
+pytestmark = [pytest.mark.slow, pytest.mark.sitl, pytest.mark.realtime]
 
 
 def _radio_base(out) -> int:

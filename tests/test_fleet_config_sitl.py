@@ -333,6 +333,7 @@ class MavProxy:
         return self.text
 
 
+@pytest.mark.realtime
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy: the test extras)")
 def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tmp_path):
     """MAVProxy addresses vehicle 1 only. On a 3-vehicle real-time stack (starting under its

@@ -100,6 +100,7 @@ def test_yaw_experiment_is_repeatable_and_pairs_headings_by_simulated_time(tmp_p
     assert checked >= 240
 
 
+@pytest.mark.realtime
 @run_async
 async def test_console_flies_real_companions(tmp_path):
     port = pick_udp_port()

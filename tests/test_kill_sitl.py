@@ -22,7 +22,7 @@ from mavio.tlog import read_tlog
 
 from gcs_support import run_async, wait_until
 
-pytestmark = [pytest.mark.slow, pytest.mark.sitl]
+pytestmark = [pytest.mark.slow, pytest.mark.sitl, pytest.mark.realtime]
 
 LOSS = 0.3
 KILL_BUDGET_S = 1.0

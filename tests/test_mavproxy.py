@@ -38,7 +38,7 @@ from sim_bridge.udp import pick_port_block
 from procs import kill_run, stop_groups, wait_for_flight
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
-pytestmark = [pytest.mark.sitl,
+pytestmark = [pytest.mark.sitl, pytest.mark.realtime,
               pytest.mark.skipif(not Path(MAVPROXY).exists(),
                                  reason="MAVProxy is not installed (pip install MAVProxy)")]
 HOST = "127.0.0.1"
