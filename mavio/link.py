@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from flightcore.errors import QuadformationError, RunError, UsageError  # noqa: E402
 
-from . import guard  # noqa: E402
+from . import fastpath, guard  # noqa: E402
 from .signing import Signer  # noqa: E402
 from . import serialport  # noqa: E402
 
@@ -127,6 +127,21 @@ class Link:
 
     # -- sending
     def send(self, msg) -> None:
+        mav = self.mav
+        if fastpath.covers(msg) and mav.send_callback is None and self.conn.mav is mav:
+            # the hot messages of a lockstep tick: pymavlink's frame, packed without pymavlink
+            # (mavio/fastpath.py); what MAVLink.send and the signer's stamping do around it
+            signer = getattr(mav, "_mavio_signer", None)
+            if signer is not None:
+                signer.stamp(mav)
+            buf = fastpath.pack(mav, msg)
+            if buf is not None:
+                mav.file.write(buf)
+                mav.seq = (mav.seq + 1) % 256
+                mav.total_packets_sent += 1
+                mav.total_bytes_sent += len(buf)
+                self.counters.sent += 1
+                return
         self.conn.mav.send(msg)
         self.counters.sent += 1
 
@@ -237,7 +252,7 @@ class Link:
 
     def _parse_datagram(self, data) -> None:
         mav = self.conn.mav
-        msgs = mav.parse_buffer(data) or []
+        msgs = self._parse_frames(mav, data) if mav.callback is None else mav.parse_buffer(data) or []
         if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
             self.counters.bad_frames += 1
             guard.count(self.counters.drops, guard.TRUNCATED)
@@ -259,6 +274,31 @@ class Link:
                 self.counters.peers_refused += 1
             self._from = None
         self._rx_time = None
+
+    @staticmethod
+    def _parse_frames(mav, data) -> list:
+        """``mav.parse_buffer(data)``, frame by frame: the hot messages through
+        :func:`mavio.fastpath.decode_frame`, every other whole frame through pymavlink on its
+        own (it reads a frame's length from its header as we do), and from the first byte
+        that does not start a whole MAVLink 2 frame on, the rest through pymavlink."""
+        out: list = []
+        i, n = 0, len(data)
+        while i < n:
+            size = fastpath.frame_length(data, i)
+            if size == 0 or i + size > n:
+                out.extend(mav.parse_buffer(data[i:]) or [])
+                break
+            frame = data[i:i + size]
+            i += size
+            m = fastpath.decode_frame(mav, frame)
+            if m is not None:
+                out.append(m)
+                continue
+            out.extend(mav.parse_buffer(frame) or [])
+            if mav.buf_len() > 0:  # pymavlink read the frame otherwise: let it read the rest too
+                out.extend(mav.parse_buffer(data[i:]) or [])
+                break
+        return out
 
     def _pending(self) -> bool:
         if self._queue:

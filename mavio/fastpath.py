@@ -1,0 +1,211 @@
+"""A fast path for the few messages every lockstep tick carries; pymavlink for the rest.
+
+Each tick of a lockstep run moves, per vehicle, ATTITUDE + LOCAL_POSITION_NED (bridge ->
+companion, and each companion's broadcast on the radio) and HIL_ACTUATOR_CONTROLS
+(companion -> bridge). pymavlink packs and parses them in general Python code (a
+``MAVLink_header`` and CRC object per frame, a byte-at-a-time parser buffer, a loop over
+the fields); this module does the same work for those message types with precomputed
+``struct.Struct`` objects, the messages' own CRC extras and one SHA-256 state per key.
+
+The output is pymavlink's, byte for byte and object for object:
+
+* :func:`pack` returns the frame ``msg.pack(mav)`` would (MAVLink 2, trailing zeros of the
+  payload cut, the SIGNED flag and a signature block when ``mav.signing.sign_outgoing``),
+  and moves ``mav.signing.timestamp`` on by one as pymavlink's ``sign_packet`` does;
+* :func:`decode_frame` returns the message pymavlink's parser would return for one whole
+  frame (the same class, fields, ``_header``, ``_msgbuf``, ``_payload``, ``_crc``,
+  ``_signed``, ``_link_id``), with the same signing check and counters
+  (``mav.check_signature``: :class:`mavio.signing.Signer` when attached), or ``None`` for
+  any frame it does not cover, which the caller then hands to pymavlink unchanged.
+
+``tests/test_fastpath.py`` checks both against pymavlink for random field values, signed
+and unsigned, and hostile frames; :mod:`mavio.link` uses them (``Link.send``,
+``Link._parse_datagram``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+HOT_MESSAGES = (mavlink2.MAVLink_attitude_message, mavlink2.MAVLink_local_position_ned_message,
+                mavlink2.MAVLink_hil_actuator_controls_message)
+PROTOCOL_MARKER_V2 = 0xFD
+HEADER_LEN = 10
+SIGNATURE_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
+IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink_header.pack, MAVLink 2
+_HEADER_IN = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIGN_HEAD = struct.Struct("<BQ")  # link id + 48-bit timestamp (the first 7 bytes)
+
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)
+
+
+def _crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX as pymavlink's ``x25crc`` computes it (fastcrc when installed)."""
+    if _mcrf4xx is not None:
+        return _mcrf4xx(data, 0xFFFF)
+    return mavlink2.x25crc(data).crc  # pragma: no cover - pymavlink's pure-Python fallback
+
+
+class _Spec:
+    """What packing and decoding one message type needs, computed once."""
+
+    __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size")
+
+    def __init__(self, cls):
+        if any(t == "char" for t in cls.fieldtypes):
+            raise ValueError(f"{cls.msgname}: char fields are not on the fast path")
+        self.cls = cls
+        self.msgid = cls.id
+        self.crc_extra = cls.crc_extra
+        self.crc_extra_byte = bytes([cls.crc_extra])
+        self.st = cls.unpacker  # the wire layout (fields sorted by size), as pymavlink packs it
+        self.size = cls.unpacker.size
+        # pack: the ordered fields and their array lengths (0: a scalar)
+        self.ordered = tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+        # decode: per declared field, where it sits in the unpacked tuple (start, length)
+        starts = [sum(cls.lengths[:o]) for o in range(len(cls.lengths))]
+        self.declared = tuple((starts[o], cls.lengths[o], cls.array_lengths[o] > 0) for o in cls.orders)
+
+    def wire_values(self, msg) -> list:
+        out: list = []
+        for name, n in self.ordered:
+            v = getattr(msg, name)
+            if n:
+                out.extend(v[:n])
+            else:
+                out.append(v)
+        return out
+
+    def fields(self, t: tuple) -> list:
+        return [list(t[s:s + n]) if arr else t[s] for s, n, arr in self.declared]
+
+
+_SPECS = {cls: _Spec(cls) for cls in HOT_MESSAGES}
+_SPECS_BY_ID = {s.msgid: s for s in _SPECS.values()}
+_KEY_STATES: dict[bytes, Any] = {}  # secret key -> SHA-256 state after the key
+
+
+def _keyed(key: bytes):
+    h = _KEY_STATES.get(key)
+    if h is None:
+        if len(_KEY_STATES) > 64:
+            _KEY_STATES.clear()
+        h = _KEY_STATES[key] = hashlib.sha256(key)
+    return h.copy()
+
+
+def covers(msg) -> bool:
+    """True if :func:`pack` packs this message (its exact type is a hot message)."""
+    return type(msg) in _SPECS
+
+
+def pack(mav, msg) -> bytes | None:
+    """``msg.pack(mav)`` for a hot message (None for any other type): the same bytes, the
+    same fields set on ``msg`` and the same step of ``mav.signing.timestamp``. Like
+    pymavlink's own ``pack``, it neither counts the frame nor moves ``mav.seq``."""
+    spec = _SPECS.get(type(msg))
+    if spec is None:
+        return None
+    payload = spec.st.pack(*spec.wire_values(msg))
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 cuts trailing zeros
+        plen -= 1
+    if plen != len(payload):
+        payload = payload[:plen]
+    signing = mav.signing
+    signed = bool(signing.sign_outgoing)
+    flags = IFLAG_SIGNED if signed else 0
+    msgid = spec.msgid
+    header = _HEADER.pack(PROTOCOL_MARKER_V2, plen, flags, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                          msgid & 0xFFFF, msgid >> 16)
+    body = header + payload
+    crc = _crc16(body[1:] + spec.crc_extra_byte)
+    frame = body + _CRC.pack(crc)
+    if signed:
+        frame += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+        h = _keyed(signing.secret_key)
+        h.update(frame)
+        frame += h.digest()[:6]
+        signing.timestamp += 1
+    msg._payload = payload
+    msg._header = mavlink2.MAVLink_header(msgid, incompat_flags=flags, compat_flags=0, mlen=plen, seq=mav.seq,
+                                          srcSystem=mav.srcSystem, srcComponent=mav.srcComponent)
+    msg._msgbuf = bytearray(frame)
+    msg._crc = crc
+    return frame
+
+
+def frame_length(data, i: int) -> int:
+    """The length of the MAVLink 2 frame starting at ``data[i]`` as pymavlink's parser
+    reads it from the header (0 if ``data[i]`` is not a MAVLink 2 start byte or fewer than
+    3 bytes are left); it may run past the end of ``data``."""
+    if len(data) - i < 3 or data[i] != PROTOCOL_MARKER_V2:
+        return 0
+    return HEADER_LEN + 2 + data[i + 1] + (SIGNATURE_LEN if data[i + 2] & IFLAG_SIGNED else 0)
+
+
+def decode_frame(mav, frame: bytes):
+    """The message pymavlink's parser ``mav`` returns for the whole MAVLink 2 ``frame``
+    (``BAD_DATA`` "Invalid signature" for a signed frame its signing refuses), with
+    pymavlink's counters moved as it would move them; None if the frame is not a hot
+    message or anything about it (flags, CRC, signing set-up) is for pymavlink to judge:
+    nothing has been counted or checked then."""
+    n = len(frame)
+    if n < HEADER_LEN + 2 or frame[0] != PROTOCOL_MARKER_V2:
+        return None
+    _, mlen, iflags, cflags, seq, src, comp, lo, hi = _HEADER_IN.unpack_from(frame)
+    spec = _SPECS_BY_ID.get(lo | hi << 16)
+    if spec is None or iflags & ~IFLAG_SIGNED:
+        return None
+    signed = bool(iflags & IFLAG_SIGNED)
+    siglen = SIGNATURE_LEN if signed else 0
+    if n != HEADER_LEN + mlen + 2 + siglen:
+        return None
+    signing = mav.signing
+    if signed != (signing.secret_key is not None):
+        return None  # unsigned frames on a signing link, signed ones on a plain link: pymavlink's
+    end = HEADER_LEN + mlen
+    crc = frame[end] | frame[end + 1] << 8
+    if crc != _crc16(frame[1:end] + spec.crc_extra_byte):
+        return None
+    msgbuf = bytearray(frame)
+    mav.total_bytes_received += n
+    mav.total_packets_received += 1
+    sig_ok = False
+    if signed:
+        signing.sig_count += 1
+        sig_ok = mav.check_signature(msgbuf, src, comp)
+        if sig_ok:
+            signing.goodsig_count += 1
+        else:
+            signing.badsig_count += 1
+            accept = False
+            if signing.allow_unsigned_callback is not None:
+                accept = signing.allow_unsigned_callback(mav, spec.msgid)
+                if accept:
+                    signing.unsigned_count += 1
+                else:
+                    signing.reject_count += 1
+            if not accept:
+                mav.total_receive_errors += 1
+                return mavlink2.MAVLink_bad_data(msgbuf, "Invalid signature")
+    payload = frame[HEADER_LEN:end]
+    if mlen < spec.size:
+        payload += bytes(spec.size - mlen)
+    elif mlen > spec.size:
+        payload = payload[:spec.size]
+    m = spec.cls(*spec.fields(spec.st.unpack(payload)))
+    m._signed = sig_ok
+    if sig_ok:
+        m._link_id = frame[-13]
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:end]  # pymavlink's slice (from byte 6, as for MAVLink 1)
+    m._crc = crc
+    m._header = mavlink2.MAVLink_header(spec.msgid, iflags, cflags, mlen, seq, src, comp)
+    return m

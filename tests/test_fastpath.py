@@ -1,0 +1,213 @@
+"""mavio.fastpath against pymavlink: the same frames, the same decoded messages, the same
+counters, signed and unsigned; and mavio.link's use of it over a real loopback socket."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from mavio import fastpath  # noqa: E402
+from mavio.link import open_link  # noqa: E402
+from mavio.signing import Signer  # noqa: E402
+
+KEY = bytes(range(32))
+F32 = st.floats(width=32, allow_nan=False)
+U32 = st.integers(0, 2**32 - 1)
+U64 = st.integers(0, 2**64 - 1)
+ZEROISH = st.one_of(st.just(0.0), F32)  # zeros at the end exercise the payload cut
+
+
+_ENC = mavlink2.MAVLink(None)
+
+
+def _msg(kind: str, fields: list):
+    return getattr(_ENC, kind.lower() + "_encode")(*fields)
+
+
+def _pair(sysid=7, compid=191, signed=False, seq=0, stamp=123456789):
+    """Two packers in the same state: one for pymavlink, one for the fast path."""
+    out = []
+    for _ in range(2):
+        mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        mav.seq = seq
+        if signed:
+            mav.signing.secret_key = KEY
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = 3
+            mav.signing.timestamp = stamp
+        out.append(mav)
+    return out
+
+
+MSGS = st.one_of(
+    st.tuples(st.just("ATTITUDE"), st.tuples(U32, *[ZEROISH] * 6)),
+    st.tuples(st.just("LOCAL_POSITION_NED"), st.tuples(U32, *[ZEROISH] * 6)),
+    st.tuples(st.just("HIL_ACTUATOR_CONTROLS"),
+              st.tuples(U64, st.lists(ZEROISH, min_size=16, max_size=16), st.integers(0, 255), U64)),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(MSGS, st.booleans(), st.integers(0, 255), st.integers(1, 255), st.integers(0, 255))
+def test_a_fast_frame_is_pymavlinks_frame(kind_fields, signed, seq, sysid, compid):
+    kind, fields = kind_fields
+    ref_mav, fast_mav = _pair(sysid, compid, signed, seq)
+    ref_msg, fast_msg = _msg(kind, list(fields)), _msg(kind, list(fields))
+    ref = ref_msg.pack(ref_mav)
+    fast = fastpath.pack(fast_mav, fast_msg)
+    assert fast == ref
+    assert fast_mav.signing.timestamp == ref_mav.signing.timestamp  # one step per signed frame
+    assert fast_msg._msgbuf == ref_msg._msgbuf and fast_msg._payload == ref_msg._payload
+    assert fast_msg._crc == ref_msg._crc
+    assert vars(fast_msg._header) == vars(ref_msg._header)
+
+
+def _decoder(signed: bool, signer: Signer | None = None):
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    if signer is not None:
+        signer.attach(mav)
+    elif signed:
+        mav.signing.secret_key = KEY
+    return mav
+
+
+def _same_message(a, b) -> None:
+    assert type(a) is type(b)
+    assert a.to_dict() == b.to_dict()
+    for attr in ("_signed", "_link_id", "_msgbuf", "_payload", "_crc", "_type", "_fieldnames"):
+        assert getattr(a, attr) == getattr(b, attr), attr
+    assert vars(a._header) == vars(b._header)
+
+
+PARSER_COUNTERS = ("total_bytes_received", "total_packets_received", "total_receive_errors")
+SIGNING_COUNTERS = ("sig_count", "goodsig_count", "badsig_count", "unsigned_count", "reject_count")
+
+
+def _counters(mav) -> tuple:
+    return (tuple(getattr(mav, c) for c in PARSER_COUNTERS), tuple(getattr(mav.signing, c) for c in SIGNING_COUNTERS))
+
+
+@settings(max_examples=300, deadline=None)
+@given(MSGS, st.booleans(), st.integers(0, 255))
+def test_pymavlink_decodes_a_fast_frame_and_the_fast_decoder_agrees(kind_fields, signed, seq):
+    kind, fields = kind_fields
+    _, tx = _pair(9, 1, signed, seq, stamp=Signer(KEY).now())
+    frame = fastpath.pack(tx, _msg(kind, list(fields)))
+    ref_mav = _decoder(signed, Signer(KEY) if signed else None)
+    fast_mav = _decoder(signed, Signer(KEY) if signed else None)
+    got = ref_mav.parse_buffer(frame)
+    assert got is not None and len(got) == 1 and got[0].get_type() == kind
+    fast = fastpath.decode_frame(fast_mav, frame)
+    assert fast is not None
+    _same_message(fast, got[0])
+    assert fast.get_signed() is signed
+    assert _counters(fast_mav) == _counters(ref_mav)
+
+
+def _signed_frame(kind="ATTITUDE", stamp=None, key=KEY, sysid=4):
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = Signer(KEY).now() if stamp is None else stamp
+    fields = {"ATTITUDE": [10, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+              "LOCAL_POSITION_NED": [10, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3],
+              "HIL_ACTUATOR_CONTROLS": [10_000, [1.0, 0.1, 0.2, 0.3] + [0.0] * 12, 128, 0]}[kind]
+    return _msg(kind, fields).pack(mav)
+
+
+@pytest.mark.parametrize("case", ["wrong_key", "replay", "future", "unsigned_on_signed_link", "bad_crc",
+                                  "bad_flags", "short", "long"])
+def test_a_refused_or_odd_frame_is_refused_the_same_way_or_left_to_pymavlink(case):
+    now = Signer(KEY).now()
+    frame = bytearray(_signed_frame())
+    if case == "wrong_key":
+        frame = bytearray(_signed_frame(key=bytes(32)))
+    elif case == "future":
+        frame = bytearray(_signed_frame(stamp=now + 3600 * 100_000))
+    elif case == "unsigned_on_signed_link":
+        mav = mavlink2.MAVLink(None, srcSystem=4, srcComponent=1)
+        frame = bytearray(_msg("ATTITUDE", [10, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]).pack(mav))
+    elif case == "bad_crc":
+        frame[12] ^= 0xFF
+    elif case == "bad_flags":
+        frame[2] |= 0x02
+    elif case == "short":
+        frame = frame[:-1]
+    elif case == "long":
+        frame += b"\x00"
+    results = []
+    for fast in (False, True):
+        signer = Signer(KEY)
+        mav = _decoder(True, signer)
+        if case == "replay":  # the stream has seen this stamp already
+            assert mav.parse_buffer(bytes(frame))[0].get_type() == "ATTITUDE"
+        if fast:
+            m = fastpath.decode_frame(mav, bytes(frame))
+            if m is None:  # not for the fast path: nothing was checked or counted
+                assert signer.counters.as_dict() == Signer(KEY).counters.as_dict() or case == "replay"
+                assert case in ("unsigned_on_signed_link", "bad_crc", "bad_flags", "short", "long")
+                m = (mav.parse_buffer(bytes(frame)) or [None])[0]
+        else:
+            m = (mav.parse_buffer(bytes(frame)) or [None])[0]
+        results.append((None if m is None else (m.get_type(), getattr(m, "reason", None)),
+                        _counters(mav), signer.counters.as_dict()))
+    assert results[0] == results[1]
+    if case in ("wrong_key", "replay", "future"):
+        assert results[1][0] == ("BAD_DATA", "Invalid signature")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_link_sends_fast_frames_a_pymavlink_parser_reads_and_reads_a_mixed_datagram_in_order():
+    port = _free_port()
+    rx = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    tx = open_link(f"udpout:127.0.0.1:{port}", 2, 191, signer=Signer(KEY))
+    try:
+        with tx.batch():  # one datagram: a hot frame, a pymavlink one, hot ones again
+            tx.send(tx.mav.attitude_encode(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+            tx.send(tx.mav.heartbeat_encode(2, 0, 0, 0, 0))
+            tx.send(tx.mav.local_position_ned_encode(5, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))
+            tx.send(tx.mav.hil_actuator_controls_encode(5000, [1.0, 0.0, 0.0, 0.0] + [0.0] * 12, 128, 0))
+        assert tx.counters.sent == 4 and tx.mav.seq == 4 and tx.mav.total_packets_sent == 4
+        got = [rx.recv(2.0)] + rx.drain()
+        assert [m.get_type() for m in got] == ["ATTITUDE", "HEARTBEAT", "LOCAL_POSITION_NED",
+                                               "HIL_ACTUATOR_CONTROLS"]
+        assert [m.get_seq() for m in got] == [0, 1, 2, 3]
+        assert all(m.get_signed() for m in got)
+        assert got[2].z == pytest.approx(-3.0, abs=1e-6) and got[3].controls[0] == pytest.approx(1.0, abs=1e-6)
+        assert rx.signer.counters.accepted == 4 and rx.counters.bad_frames == 0
+        assert "LOCAL_POSITION_NED" in rx.conn.messages and rx.conn.mav_loss == 0  # post_message ran
+        # a pymavlink parser with the key reads the same frames from their bytes
+        ref = _decoder(True, Signer(KEY))
+        again = ref.parse_buffer(b"".join(bytes(m._msgbuf) for m in got))
+        assert [m.to_dict() for m in again] == [m.to_dict() for m in got]
+    finally:
+        tx.close()
+        rx.close()
+
+
+def test_a_datagram_with_garbage_after_a_hot_frame_keeps_the_frame_and_counts_the_garbage():
+    port = _free_port()
+    rx = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        good = _signed_frame("LOCAL_POSITION_NED", sysid=2)
+        s.sendto(good + b"\x01\x02\x03" + good[:20], ("127.0.0.1", port))
+        got = [rx.recv(2.0)] + rx.drain()
+        assert [m.get_type() for m in got if m is not None] == ["LOCAL_POSITION_NED"]
+        assert rx.counters.drops.get("bad_prefix", 0) >= 1 and rx.counters.drops.get("truncated") == 1
+    finally:
+        s.close()
+        rx.close()
