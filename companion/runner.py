@@ -91,6 +91,8 @@ class Runner:
         self.handler_errors = 0
         self.send_errors = 0
         self.autopilot_off = False  # the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (the run ended)
+        self.step_cpu_s: float | None = None  # CPU seconds of this process from the first state to the last
+        self._cpu_first: float | None = None
         self._gcs_count = 0
         self._gcs_last: float | None = None
         self._next_report = self._start + REPORT_PERIOD_S
@@ -120,8 +122,9 @@ class Runner:
             gc.unfreeze()  # what settle_gc froze is collectable again (in-process runs, tests)
         c = self.companion
         log.info("vehicle %d: stopping after %d steps (nan dropped %d, out of range %d, decode errors %d, "
-                 "handler errors %d); links %s", c.sysid, c.counters.steps, c.counters.nan_dropped,
-                 c.counters.out_of_range, self.decode_errors, self.handler_errors, self.link_report())
+                 "handler errors %d, CPU %.3f s from the first state to the last); links %s", c.sysid,
+                 c.counters.steps, c.counters.nan_dropped, c.counters.out_of_range, self.decode_errors,
+                 self.handler_errors, self.step_cpu_s or 0.0, self.link_report())
         return 0
 
     def run_once(self) -> None:
@@ -232,6 +235,10 @@ class Runner:
             self._dispatch(Port.AUTOPILOT, msg)
         if stepped:
             self._answered = self._clock()
+            cpu = time.process_time()
+            if self._cpu_first is None:
+                self._cpu_first = cpu
+            self.step_cpu_s = cpu - self._cpu_first
 
     def _powering_off(self, off: bool) -> None:
         """The autopilot announced its end (HEARTBEAT system_status MAV_STATE_POWEROFF: the

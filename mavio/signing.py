@@ -203,6 +203,7 @@ class Signer:
         if not 0 <= link_id <= 255:
             raise ValueError(f"link_id={link_id} must be in 0..255")
         self.key = bytes(key)
+        self._keyed = hashlib.sha256(self.key)  # SHA-256 state after the key, copied per frame
         self.link_id = int(link_id)
         self.clock = clock
         self.future_ticks = int(future_limit_s * TICKS_PER_S)
@@ -219,12 +220,14 @@ class Signer:
     # -- bytes level
     def signature(self, frame_without_signature: bytes) -> bytes:
         """The 6-byte signature of a frame up to and including its link id and timestamp."""
-        return hashlib.sha256(self.key + bytes(frame_without_signature)).digest()[:6]
+        h = self._keyed.copy()
+        h.update(frame_without_signature)
+        return h.digest()[:6]
 
     def check(self, frame: bytes, src_system: int, src_component: int) -> str | None:
         """None if the signed ``frame`` is genuine and new (its stream is then advanced),
         else the reason (:data:`BAD_SIGNATURE`, :data:`REPLAY`, :data:`FUTURE`), counted."""
-        reason = self._check(bytes(frame), src_system, src_component)
+        reason = self._check(frame if isinstance(frame, bytes) else bytes(frame), src_system, src_component)
         self.last_reason = reason
         if reason is None:
             self.counters.accepted += 1

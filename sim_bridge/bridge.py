@@ -181,6 +181,7 @@ class Bridge:
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0
+        self.cpu_s = 0.0  # CPU seconds (user + system) of this process during the last run
         self.slips = 0
         self.late_ticks = 0  # real time: ticks that started more than one control period late
         self.max_late_s = 0.0  # real time: the latest a tick started, wall s behind the schedule
@@ -246,6 +247,7 @@ class Bridge:
             self.hub.time_anchor_s = self.unix_clock()  # tlog stamps: sim time from the wall-clock start
         settle_gc()  # no full collection of the start-up objects mid-run (mavio.loop)
         wall0 = self.clock()
+        cpu0 = time.process_time()
         self._next_hb_wall = wall0
         self._rt_wall0 = wall0
         self._running = True
@@ -256,6 +258,7 @@ class Bridge:
             self._running = False
             gc.unfreeze()  # what settle_gc froze is collectable again (in-process runs, tests)
             self.wall_s = self.clock() - wall0
+            self.cpu_s = time.process_time() - cpu0
             if self.hub is not None:
                 self.hub.flush()
         return "duration" if self.fleet.tick >= self.n_ticks else "signal"

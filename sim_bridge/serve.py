@@ -383,6 +383,7 @@ def cmd_serve(args) -> int:
 
 def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None) -> dict:
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
+                      "bridge_cpu_s": bridge.cpu_s,
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
                       "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,

@@ -94,6 +94,14 @@ def test_short_lockstep_flight_takes_off_and_talks_over_the_radio(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["sitl"]["mode"] == "lockstep" and summary["sitl"]["stop"] == "duration"
     assert all(v["failsafe_ticks"] == 0 for v in summary["sitl"]["vehicles"].values())
+    # the CPU the run cost, the shared-host figure of docs/performance.md: the bridge's over its
+    # run (one thread: at most its wall time, plus a clock tick), each companion's over its steps
+    sitl = summary["sitl"]
+    assert 0 < sitl["bridge_cpu_s"] <= sitl["wall_s"] + 0.05, sitl
+    for i in (1, 2, 3):
+        line = [ln for ln in (tmp_path / f"companion-{i}.log").read_text().splitlines() if "stopping after" in ln]
+        cpu = float(line[-1].split("CPU ", 1)[1].split(" s", 1)[0])
+        assert 0 < cpu <= wall, (i, line[-1])
 
 
 @pytest.mark.slow
