@@ -80,19 +80,38 @@ def formation_figures(out: Path, summ: dict) -> dict:
     }
 
 
+def run_cpu(out: Path, summ: dict) -> tuple[float, float]:
+    """CPU seconds per simulated second of a run: the bridge's (summary.json
+    ``sitl.bridge_cpu_s``) and the companions' together (each one's last log line), the
+    figure that survives a shared host (the wall time also measures the other tenants)."""
+    t = summ["sitl"]["ticks"] / summ["control_rate_hz"]  # simulated seconds flown
+    comp = 0.0
+    for i in range(1, summ["n_vehicles"] + 1):
+        lines = [ln for ln in (out / f"companion-{i}.log").read_text().splitlines() if "stopping after" in ln]
+        comp += float(lines[-1].split("CPU ", 1)[1].split(" s", 1)[0])
+    return summ["sitl"]["bridge_cpu_s"] / t, comp / t
+
+
 def bench_speed(tmp: Path, repeats: int = 5) -> None:
     print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s, signed links)\n")
-    print("| waiting | sim speed, median | runs | `up` wall time, median (incl. process start) |")
-    print("|---|---:|---|---:|")
+    print(f"load average at the start: {os.getloadavg()[0]:.2f}\n")
+    print("| waiting | sim speed, median | runs | `up` wall time, median (incl. process start) "
+          "| CPU s per simulated s: bridge | companions (3) | total, median (range) |")
+    print("|---|---:|---|---:|---:|---:|---:|")
     for label, extra in (("poll, then sleep (default)", []), ("always sleep (`--spin-wait 0`)", ["--spin-wait", "0"])):
         walls = []
         for k in range(repeats):
-            s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120", *extra],
-                   tmp / f"speed{len(extra)}-{k}")
-            walls.append((s["sitl"]["sim_speed"], s["_wall_s"]))
+            out = tmp / f"speed{len(extra)}-{k}"
+            s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120", *extra], out)
+            walls.append((s["sitl"]["sim_speed"], s["_wall_s"], *run_cpu(out, s)))
         speeds = sorted(w[0] for w in walls)
-        print(f"| {label} | {speeds[len(speeds) // 2]:.1f}x | {', '.join(f'{x:.1f}' for x in speeds)} "
-              f"| {sorted(w[1] for w in walls)[len(walls) // 2]:.1f} s |")
+        med = len(walls) // 2
+        bridge, comp, total = (sorted(w[2] for w in walls)[med], sorted(w[3] for w in walls)[med],
+                               sorted(w[2] + w[3] for w in walls))
+        print(f"| {label} | {speeds[med]:.1f}x | {', '.join(f'{x:.1f}' for x in speeds)} "
+              f"| {sorted(w[1] for w in walls)[med]:.1f} s | {bridge:.3f} | {comp:.3f} "
+              f"| {total[med]:.3f} ({total[0]:.3f} - {total[-1]:.3f}) |")
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
 def bench_loss(tmp: Path) -> None:
