@@ -6,7 +6,8 @@ mavio.link.Link reads a ``mavudp``'s socket and peer table (``port``, ``udp_serv
 (``parse_buffer``, ``buf``, ``buf_index``, ``buf_len``, ``expected_length``) and posts
 messages (``post_message``), swaps the writer's ``file`` for one batch; mavio.guard wraps
 ``decode`` and reads ``mavlink_map``, ``x25crc``, ``crc_extra``; mavio.signing replaces
-``check_signature`` and ``send`` and sets the ``signing`` fields.
+``check_signature`` and ``send`` and sets the ``signing`` fields; mavio.fastpath reads the hot
+message classes' layout (``unpacker``, ``orders``, ``lengths``, ...) and moves the parser's counters.
 """
 
 from __future__ import annotations
@@ -77,3 +78,27 @@ def test_a_udpin_link_has_the_internals_link_reads_and_parses_by_hand():
     finally:
         tx.close()
         link.close()
+
+
+def test_the_internals_the_fast_path_reads_are_there():
+    """mavio.fastpath packs and decodes the hot messages from the message classes' own
+    layout and moves the parser's and the signing's counters as pymavlink does."""
+    from mavio import fastpath
+
+    for cls in fastpath.HOT_MESSAGES:
+        for name in ("id", "msgname", "crc_extra", "unpacker", "ordered_fieldnames", "array_lengths", "lengths",
+                     "orders", "fieldtypes", "fieldnames"):
+            assert hasattr(cls, name), (cls.__name__, name)
+        assert len(cls.orders) == len(cls.fieldnames) == len(cls.lengths)
+        assert cls.unpacker.size == sum(
+            {"float": 4, "uint32_t": 4, "uint64_t": 8, "uint8_t": 1}[t] * max(1, n)
+            for t, n in zip([cls.fieldtypes[cls.fieldnames.index(f)] for f in cls.ordered_fieldnames],
+                            cls.array_lengths))
+    mav = mavlink2.MAVLink(None)
+    for name in ("total_bytes_received", "total_packets_received", "total_receive_errors", "total_packets_sent",
+                 "total_bytes_sent", "callback", "send_callback", "srcSystem", "srcComponent"):
+        assert hasattr(mav, name), name
+    for name in ("sig_count", "goodsig_count", "badsig_count", "unsigned_count", "reject_count"):
+        assert isinstance(getattr(mav.signing, name), int), name
+    assert callable(mavlink2.MAVLink_header) and callable(mavlink2.MAVLink_bad_data)
+    assert mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN == 13 and mavlink2.MAVLINK_IFLAG_SIGNED == 1
