@@ -26,6 +26,7 @@ and unsigned, and hostile frames; :mod:`mavio.link` uses them (``Link.send``,
 from __future__ import annotations
 
 import hashlib
+import operator
 import struct
 from typing import Any
 
@@ -55,7 +56,8 @@ def _crc16(data: bytes) -> int:
 class _Spec:
     """What packing and decoding one message type needs, computed once."""
 
-    __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size")
+    __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size", "getter",
+                 "has_arrays")
 
     def __init__(self, cls):
         if any(t == "char" for t in cls.fieldtypes):
@@ -68,14 +70,18 @@ class _Spec:
         self.size = cls.unpacker.size
         # pack: the ordered fields and their array lengths (0: a scalar)
         self.ordered = tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
+        self.getter = operator.attrgetter(*cls.ordered_fieldnames)
+        self.has_arrays = any(cls.array_lengths)
         # decode: per declared field, where it sits in the unpacked tuple (start, length)
         starts = [sum(cls.lengths[:o]) for o in range(len(cls.lengths))]
         self.declared = tuple((starts[o], cls.lengths[o], cls.array_lengths[o] > 0) for o in cls.orders)
 
-    def wire_values(self, msg) -> list:
+    def wire_values(self, msg):
+        values = self.getter(msg)
+        if not self.has_arrays:
+            return values
         out: list = []
-        for name, n in self.ordered:
-            v = getattr(msg, name)
+        for v, (_, n) in zip(values, self.ordered):
             if n:
                 out.extend(v[:n])
             else:
