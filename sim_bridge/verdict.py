@@ -61,6 +61,7 @@ SETTLE_CM_TOL_M = 0.05  # m, CM distance from its reference
 CHECK_OUTPUT_RATE_HZ = 2.0  # samples per simulated second kept by the check
 CHECK_MAX_STEP_S = 0.01  # s, longest RK4 step of the check (one per 100 Hz control period)
 CHECK_SAMPLE_BUDGET = 500_000  # vehicle-samples the check keeps (64 MB); fewer samples above it
+CHECK_MAX_WINDOW_S = 600.0  # s past the last CM reference change that the check flies by default
 CHECK_MAX_VEHICLES = 1000  # larger fleets are not simulated by the check (the verdict says so)
 PREVIEW_OUTPUT_RATE_HZ = 20.0  # samples per simulated second of the preview (min separation, tilt)
 #: the separation a preview is held to when the collision avoidance is off (safety.min_separation = 0):
@@ -196,6 +197,8 @@ class SimulatedCheck:
     #: whether every vehicle stays inside the geofence over the run: None while no fence is
     #: configured (there is no [geofence] yet; the fence check goes here, see fence_text)
     fence_ok: bool | None = None
+    #: the run's duration when the check flew less of it (check_window_s); nan: all of it
+    run_s: float = math.nan
 
     @property
     def separation_ok(self) -> bool | None:
@@ -260,7 +263,9 @@ class SimulatedCheck:
                else "linear verdict: refused, flown with topology.force")
         if not self.finite:
             return f"the formation diverges in the simulated check ({lin})"
-        return (f"the formation does not settle within the {self.window_s:g} s run in the simulated check "
+        span = (f"the first {self.window_s:g} s of the {self.run_s:g} s run" if self.run_s > self.window_s
+                else f"the {self.window_s:g} s run")
+        return (f"the formation does not settle within {span} in the simulated check "
                 f"(at the end: distance error {self.distance_error_end_m:.3f} m, CM error "
                 f"{self.cm_error_end_m:.3f} m; {lin})")
 
@@ -347,6 +352,15 @@ def _closest_and_tilt(t: np.ndarray, states: np.ndarray):
     return float(fin[k]), float(t[k]), pair, peak
 
 
+def check_window_s(mission: Mission) -> float:
+    """How much of the run the simulated check flies by default: all of it, up to
+    :data:`CHECK_MAX_WINDOW_S` past the last change of the CM reference (a day-long console
+    session, ``--duration 86400``, is checked over its first 600 s, not flown for a day
+    before its clock starts)."""
+    last_change = float(np.max(mission.ref_t)) if len(mission.ref_t) else 0.0
+    return min(float(mission.scenario.duration), max(last_change, 0.0) + CHECK_MAX_WINDOW_S)
+
+
 def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, window_s: float | None = None,
                     start: str = "from the initial states",
                     output_rate_hz: float = CHECK_OUTPUT_RATE_HZ) -> SimulatedCheck:
@@ -356,7 +370,8 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     (the console and ``sim-bridge preview``: :data:`PREVIEW_OUTPUT_RATE_HZ`).
     Never raises for a scenario that resolved; ValueError for states of the wrong shape."""
     rep = mission.stability
-    window = float(mission.scenario.duration if window_s is None else window_s)
+    run_s = float(mission.scenario.duration)
+    window = float(check_window_s(mission) if window_s is None else window_s)
     if not (window > 0 and math.isfinite(window)):
         raise ValueError(f"window_s={window_s!r} must be a positive number of seconds")
     lin_s = rep.settling_time_s if rep.stable else math.inf
@@ -364,7 +379,8 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     csc = cm.scenario
     common: dict[str, Any] = dict(
         separation_limit_m=separation_limit_m(mission),
-        from_s=0.0, window_s=window, linear_stable=rep.stable, linear_settling_s=lin_s, start=start,
+        from_s=0.0, window_s=window, run_s=run_s if run_s > window else math.nan, linear_stable=rep.stable,
+        linear_settling_s=lin_s, start=start,
         dt_s=csc.sim.dt, control_rate_hz=csc.sim.control_rate_hz, output_rate_hz=csc.output.rate_hz)
     if mission.n > CHECK_MAX_VEHICLES:
         return SimulatedCheck(False, False, math.nan, math.nan, distance_error_end_m=math.nan,
@@ -391,7 +407,8 @@ def simulated_check(mission: Mission, initial_states: np.ndarray | None = None, 
     wall = time.perf_counter() - wall0
     finite = bool(np.all(np.isfinite(res.states)))
     d_end, c_end = float(st.distance_error_m[-1]), float(st.cm_error_m[-1])
-    head = f"simulated check (nonlinear, ideal link, {start}, {window:g} s)"
+    span = f"{window:g} s" if window >= run_s else f"the first {window:g} s of the {run_s:g} s run"
+    head = f"simulated check (nonlinear, ideal link, {start}, {span})"
     origin = "the start" if st.from_s == 0 else f"the reference change at t = {st.from_s:g} s"
     tols = f"distance error < {SETTLE_DISTANCE_TOL_M:g} m and CM error < {SETTLE_CM_TOL_M:g} m"
     if st.settled and st.settling_s == 0:

@@ -180,3 +180,20 @@ def test_console_apply_warns_from_the_initial_states_and_settles_from_formed_liv
     assert "linear-zone settling estimate ~117 s" in warm.verdict.text
     quick = plan(ctx, cur, target, simulated=False)
     assert quick.ok and quick.verdict.check == ""
+
+
+def test_a_long_run_is_checked_up_to_600_s_past_its_last_reference_change():
+    """A day-long console session (``--duration 86400``, as groundstation --sitl starts) is
+    checked over its first 660 s (the paper's last waypoint at 60 s + 600 s), not flown for
+    a day before the bridge's clock starts; the text says how much of the run it flew."""
+    from flightcore import scenario
+
+    m = scenario.load("paper-cyclic", ["duration=86400"]).resolve()
+    assert verdict.check_window_s(m) == 660.0
+    assert verdict.check_window_s(scenario.load("paper-cyclic", ["duration=120"]).resolve()) == 120.0
+    c = verdict.simulated_check(m)
+    assert c.window_s == 660.0 and c.run_s == 86400.0 and c.settled
+    assert "the first 660 s of the 86400 s run" in c.text
+    short = verdict.simulated_check(scenario.load("paper-cyclic", ["duration=30"]).resolve())
+    assert short.window_s == 30.0 and math.isnan(short.run_s)
+    assert "does not settle within the 30 s run" in short.warning
