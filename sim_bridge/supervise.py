@@ -58,16 +58,7 @@ def terminate(p: subprocess.Popen, timeout_s: float, kill_wait_s: float,
               on_kill: Callable[[], None] | None = None) -> None:
     """Stop a running child and its group: SIGTERM, ``timeout_s`` to exit, then SIGKILL
     (``on_kill`` is told first) and ``kill_wait_s`` more. A child that has exited is left."""
-    if p.poll() is not None:
-        return
-    signal_group(p.pid, signal.SIGTERM)
-    try:
-        p.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        if on_kill is not None:
-            on_kill()
-        signal_group(p.pid, signal.SIGKILL)
-        p.wait(kill_wait_s)
+    terminate_all([p], timeout_s, kill_wait_s, on_kill=None if on_kill is None else lambda _p: on_kill())
 
 
 def terminate_all(procs: list[subprocess.Popen], timeout_s: float, kill_wait_s: float,

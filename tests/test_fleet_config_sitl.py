@@ -18,12 +18,10 @@ import json
 import math
 import os
 import shlex
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -39,7 +37,8 @@ from mavio.signing import Signer, keygen, load_key
 from mavio.tlog import read_tlog
 from sim_bridge.udp import pick_port_block
 
-from procs import positions_at, stop_groups, stop_run
+from mavproxy_peer import MAVPROXY, MavProxy
+from procs import positions_at, stop_run
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -289,52 +288,13 @@ def test_a_companion_restarted_with_another_radius_rejoins_at_the_fleets(tmp_pat
 
 # ------------------------------------------------------------------ MAVProxy, real time
 
-MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
 
 
 AT_SLOTS = "vehicles.initial_positions=[[4.0, 0.0, 0.0], [2.5, -0.866, 0.0], [2.5, 0.866, 0.0]]"
 
 
-class MavProxy:
-    """MAVProxy on the ground-station node, non-interactive, parameters by PARAM_REQUEST_LIST
-    (its MAVFTP request is refused at once); it runs --cmd at start, before it has the
-    parameters, so `repeat` tries ``command`` again every 5 s (a set expires after its three
-    attempts, 1 s apart, so it is not reset before MAVProxy reports it). Output is read as it comes."""
-
-    def __init__(self, port: int, passphrase: str, command: str, cwd: Path):
-        self.proc = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", "--non-interactive",
-                                      "--no-state", "--cmd", f"signing key {passphrase}; repeat add 5 {command}"],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
-                                     env={**os.environ, "HOME": str(cwd)}, start_new_session=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    @property
-    def text(self) -> str:
-        return "\n".join(self.lines)
-
-    def wait_for(self, *needles: str, timeout_s: float) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end and self.proc.poll() is None:
-            if all(n in self.text for n in needles):
-                return True
-            time.sleep(0.1)
-        return all(n in self.text for n in needles)
-
-    def stop(self) -> str:
-        stop_groups((self.proc,))
-        self._reader.join(timeout=5.0)
-        return self.text
-
-
 @pytest.mark.realtime
-@pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy: the test extras)")
+@pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed (the test extras)")
 def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tmp_path):
     """MAVProxy addresses vehicle 1 only. On a 3-vehicle real-time stack (starting under its
     radius-1 slots): `param set FORM_RADIUS 0.1` (slots too close) prints the refusal and
@@ -348,12 +308,18 @@ def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tm
     refused_out = mp_out = ""
     try:
         stack.endpoints()
-        mp = MavProxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 0.1", tmp_path)
-        mp.wait_for("AP: FORM_RADIUS refused: ", "Failed to set FORM_RADIUS to 0.1", timeout_s=30.0)
+        # MAVProxy runs --cmd at start, before it has the parameters, so `repeat` tries the set
+        # again every 5 s (a set expires after its three attempts, 1 s apart, so it is not reset
+        # before MAVProxy reports it); its MAVFTP request is refused at once
+        mp = MavProxy(stack.gcs_port, tmp_path / "mp-refused", "--non-interactive", "--no-state", "--cmd",
+                      f"signing key {passphrase}; repeat add 5 param set FORM_RADIUS 0.1")
+        mp.wait_for("AP: FORM_RADIUS refused: ", 30.0)
+        mp.wait_for("Failed to set FORM_RADIUS to 0.1", 30.0)
         refused_out, mp = mp.stop(), None
         assert stack.proc.poll() is None, stack.proc.communicate()
-        mp = MavProxy(stack.gcs_port, passphrase, "param set FORM_RADIUS 2.0", tmp_path)
-        mp.wait_for("AP: FORM_RADIUS=2: proposing v1 #", timeout_s=30.0)
+        mp = MavProxy(stack.gcs_port, tmp_path / "mp-set", "--non-interactive", "--no-state", "--cmd",
+                      f"signing key {passphrase}; repeat add 5 param set FORM_RADIUS 2.0")
+        mp.wait_for("AP: FORM_RADIUS=2: proposing v1 #", 30.0)
         assert stack.wait(90) == 0, stack.stderr
     finally:
         if mp is not None:

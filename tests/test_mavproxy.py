@@ -20,12 +20,9 @@ from __future__ import annotations
 
 import math
 import os
-import queue
 import re
-import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -35,9 +32,9 @@ from companion import params
 from flightcore.companion_settings import CompanionConfig
 from sim_bridge.udp import pick_port_block
 
+from mavproxy_peer import MAVPROXY, MavProxy
 from procs import kill_run, stop_groups, wait_for_flight
 
-MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 pytestmark = [pytest.mark.sitl, pytest.mark.realtime,
               pytest.mark.skipif(not Path(MAVPROXY).exists(),
                                  reason="MAVProxy is not installed (pip install MAVProxy)")]
@@ -73,72 +70,6 @@ def stack(tmp_path_factory):
     finally:
         stop_groups((s.proc,))
         kill_run(s.out)
-
-
-class MavProxy:
-    """``mavproxy.py --master udpin:HOST:PORT ARGS``, its output read on a thread, its stdin
-    ours: ``type`` a command line, ``wait_for`` a line of its output."""
-
-    def __init__(self, port: int, workdir: Path, *args: str):
-        workdir.mkdir()
-        self.dir = workdir
-        self.proc = subprocess.Popen([MAVPROXY, "--master", f"udpin:{HOST}:{port}", *args,
-                                      "--state-basedir", str(workdir)],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, cwd=workdir, start_new_session=True)
-        self.lines: list[tuple[float, str]] = []
-        self._q: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self._q.put((time.monotonic(), line.rstrip()))
-        self._q.put((time.monotonic(), None))
-
-    @property
-    def text(self) -> str:
-        return "\n".join(s for _, s in self.lines)
-
-    def type(self, command: str) -> float:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(command + "\n")
-        self.proc.stdin.flush()
-        return time.monotonic()
-
-    def wait_for(self, text: str, timeout_s: float, count: int = 1) -> float:
-        """Until the ``count``-th line containing ``text``; its time (monotonic)."""
-        end = time.monotonic() + timeout_s
-        while True:
-            hits = [t for t, s in self.lines if text in s]
-            if len(hits) >= count:
-                return hits[count - 1]
-            left = end - time.monotonic()
-            assert left > 0, f"no {text!r} (x{count}) within {timeout_s} s:\n{self.text}"
-            try:
-                t, line = self._q.get(timeout=min(left, 0.2))
-            except queue.Empty:
-                continue
-            assert line is not None, f"MAVProxy exited ({self.proc.poll()}) waiting for {text!r}:\n{self.text}"
-            self.lines.append((t, line))
-
-    def close(self) -> None:
-        if self.proc.stdin is not None and not self.proc.stdin.closed:
-            self.proc.stdin.close()  # end of input: MAVProxy stops
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            pass
-        stop_groups((self.proc,))
-
-    def tlog(self, types: list[str]) -> list:
-        from pymavlink import mavutil
-
-        log = mavutil.mavlink_connection(str(self.dir / "mav.tlog"))
-        out = []
-        while (m := log.recv_match(type=types)) is not None:
-            out.append(m)
-        return out
 
 
 def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_without_ftp_timeouts(stack, tmp_path):
