@@ -162,10 +162,9 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
         n, e, _ = geodesy.geodetic_to_ned(float(lat), float(lon), o.alt_m, origin)
         assert abs(n - x) < 0.05 and abs(e - y) < 0.05, (n, e, x, y)
     assert "AP: disarm refused: airborne" in text, text
-    assert "AP: forced disarm by 255/" in text, text
 
     log = mp.tlog(["RC_CHANNELS_OVERRIDE", "POSITION_TARGET_LOCAL_NED", "ATTITUDE", "COMMAND_LONG",
-                   "COMMAND_ACK", "HEARTBEAT"])
+                   "COMMAND_ACK", "HEARTBEAT", "STATUSTEXT", "RADIO_STATUS"])
     rc = [(m._timestamp, m.chan4_raw) for m in log if m.get_type() == "RC_CHANNELS_OVERRIDE"
           and m.get_srcSystem() == 255 and (m.target_system, m.target_component) == (1, 191)]
     t_on = min(t for t, ch in rc if ch == 1800)
@@ -173,6 +172,19 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
     commands = [m for m in log if m.get_type() == "COMMAND_LONG" and m.get_srcSystem() == 255
                 and m.command == ARM_DISARM]
     t_disarm = commands[0]._timestamp
+    # the kill's CRITICAL STATUSTEXT is sent once, on the shared air like everything else:
+    # MAVProxy prints it, unless the air lost it, which the ground station's radio then
+    # counts (RADIO_STATUS.rxerrors, 1 Hz) after the forced disarm
+    forced = [m for m in log if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 1
+              and m.text.startswith("forced disarm by 255/")]
+    if forced:
+        assert "AP: forced disarm by 255/" in text, text
+    else:
+        t_force_cmd = commands[1]._timestamp
+        errs = [(m._timestamp, m.rxerrors) for m in log if m.get_type() == "RADIO_STATUS"]
+        before = [e for t, e in errs if t < t_force_cmd]
+        assert before and errs[-1][1] > before[-1], ("forced-disarm STATUSTEXT neither received nor "
+                                                     "counted lost", errs, text)
     # the leader's heading reference (POSITION_TARGET_LOCAL_NED.yaw, 1 Hz) turns at
     # stick x YAW_STICK_RATE for as long as the stick was held
     ref = [(m._timestamp, m.yaw) for m in log if m.get_type() == "POSITION_TARGET_LOCAL_NED"
