@@ -72,6 +72,16 @@ def coerce(value: Any, tp, key: str):
     raise ConfigError(f"{key}: unsupported setting type {_type_name(tp)}")  # pragma: no cover
 
 
+def refuse_unknown_keys(cls, table: Any, section: str, noun: str, error: type[Exception]) -> None:
+    """Raise ``error`` naming the first key of ``table`` that is not a field of dataclass
+    ``cls`` ("radio.foo is not a radio setting; accepted: ..."), for the ``from_dict`` of
+    a setting table that checks its own values in ``__post_init__``."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key in table:
+        if key not in names:
+            raise error(f"{section}.{key} is not {noun}; accepted: {', '.join(names)}")
+
+
 def build(cls, table: Any, prefix: str):
     """Instantiate dataclass ``cls`` from dict ``table``; unknown keys are refused by name."""
     if isinstance(table, cls):

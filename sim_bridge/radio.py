@@ -16,7 +16,6 @@ message with any fragment lost is lost.
 
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import math
 import numbers
@@ -26,6 +25,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from flightcore.config import refuse_unknown_keys
 from flightcore.errors import QuadformationError, UsageError
 
 
@@ -152,11 +152,7 @@ class RadioConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RadioConfig":
         """Build from a mapping (e.g. a TOML ``[radio]`` table); unknown keys are refused."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key in d:
-            if key not in names:
-                raise RadioConfigError(
-                    f"radio.{key} is not a radio setting; accepted: {', '.join(names)}")
+        refuse_unknown_keys(cls, d, "radio", "a radio setting", RadioConfigError)
         return cls(**d)
 
     @property

@@ -33,13 +33,13 @@ packet and lost, as with real transparent-mode modems.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from flightcore.config import refuse_unknown_keys
 from flightcore.errors import UsageError
 
 EPS = 1e-9  # s: times this close count as equal
@@ -87,10 +87,7 @@ class XBeeConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "XBeeConfig":
         """From a mapping (e.g. a TOML ``[xbee]`` table); unknown keys are refused by name."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key in d:
-            if key not in names:
-                raise XBeeConfigError(f"xbee.{key} is not an XBee setting; accepted: {', '.join(names)}")
+        refuse_unknown_keys(cls, d, "xbee", "an XBee setting", XBeeConfigError)
         return cls(**d)
 
     @property
