@@ -200,8 +200,10 @@ def test_xbee_model_is_pure():
     tree = ast.parse((ROOT / "sim_bridge" / "xbee.py").read_text())
     mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    # stdlib, and the project's error classes (flightcore/errors.py: stdlib only)
-    assert mods <= {"__future__", "dataclasses", "math", "numbers", "collections", "typing", "flightcore.errors"}, mods
+    # stdlib, and the project's error classes and setting-table helpers (flightcore/errors.py,
+    # flightcore/config.py: stdlib only)
+    assert mods <= {"__future__", "dataclasses", "math", "numbers", "collections", "typing", "flightcore.errors",
+                    "flightcore.config"}, mods
 
 
 # ------------------------------------------------------------------ the hub with serial nodes

@@ -397,7 +397,8 @@ def test_radio_modules_are_pure():
         assert mods <= allowed, (module.__name__, mods - allowed)
         ours = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level
                 and n.module.startswith("flightcore")}
-        assert ours <= {"flightcore.errors"}, (module.__name__, ours)
+        # the error classes and the setting-table helpers (both stdlib only)
+        assert ours <= {"flightcore.errors", "flightcore.config"}, (module.__name__, ours)
         assert local <= {"radio", "radio_budget"}, (module.__name__, local)
 
 
