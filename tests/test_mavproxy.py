@@ -98,8 +98,12 @@ def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_withou
     naks: dict[int, list[float]] = {1: [], 2: [], 3: []}
     plist: dict[int, list[float]] = {1: [], 2: [], 3: []}
     reads: dict[int, list[float]] = {1: [], 2: [], 3: []}
-    for m in mp.tlog(["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ"]):
-        if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+    values: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    for m in mp.tlog(["FILE_TRANSFER_PROTOCOL", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_VALUE"]):
+        if m.get_type() == "PARAM_VALUE":
+            if m.get_srcSystem() in values:
+                values[m.get_srcSystem()].append(m._timestamp)
+        elif m.get_type() == "FILE_TRANSFER_PROTOCOL":
             op = bytes(m.payload)[3]
             if m.get_srcSystem() == 255 and op == 4:
                 opens[m.target_system].append(m._timestamp)
@@ -113,12 +117,27 @@ def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_withou
         assert any(0.0 <= b - a < 0.5 for a in o for b in n), (sysid, o, n)
         # the parameter list follows the refusal at one of MAVProxy's once-a-second checks
         assert p and 0.0 < p[0] - min(n) < 2.5, (sysid, o, n, p)
-    # under 3 s each, plus at most 2 s for every round MAVProxy had to repeat because a frame
-    # was lost on the shared air (an FTP open sent again; missing values asked one by one)
+    # rounds MAVProxy had to repeat because a frame was lost on the shared air (an FTP open
+    # sent again; missing values asked one by one)
     rounds = {s: len(opens[s]) - 1 + sum(1 for a, b in zip([0.0] + reads[s], reads[s]) if b - a > 0.5)
               for s in (1, 2, 3)}
-    print(f"parameter downloads (s): {fetch}; repeated rounds: {rounds}")
-    assert all(0.0 < fetch[s] < 3.0 + 2.0 * rounds[s] for s in (1, 2, 3)), (fetch, rounds, before_exit)
+    # where each download's time went (MAVProxy's tlog, s from its first FTP open)
+    phases = {s: {"opens": [round(t - opens[s][0], 2) for t in opens[s]],
+                  "naks": [round(t - opens[s][0], 2) for t in naks[s]],
+                  "list": [round(t - opens[s][0], 2) for t in plist[s]],
+                  "values": (round(min(values[s]) - opens[s][0], 2), round(max(values[s]) - opens[s][0], 2),
+                             len(values[s])) if values[s] else None,
+                  "reads": [round(t - opens[s][0], 2) for t in reads[s]]} for s in (1, 2, 3)}
+    print(f"parameter downloads (s): {fetch}; repeated rounds: {rounds}; phases: {phases}")
+    for s in (1, 2, 3):
+        # ours: the 40 values stream out within 1 s of MAVProxy's request (0.3-0.4 s measured)
+        assert values[s] and max(values[s]) - plist[s][0] < 1.0 + 2.0 * rounds[s], (s, phases, rounds)
+        # the whole download (~2.5 s measured): up to a second before MAVProxy sends its first
+        # open and after the last value before it prints (its once-a-second checks), its wait
+        # between our refusal and its request (at most 2.5 s, asserted above), our stream, and
+        # 2 s for every round it had to repeat; only the stream and the refusal are ours
+        asked = plist[s][0] - opens[s][0]
+        assert 0.0 < fetch[s] < asked + 3.0 + 2.0 * rounds[s], (s, fetch, asked, rounds, phases, before_exit)
 
 
 def test_mavproxy_commands_the_leader(stack, tmp_path):
