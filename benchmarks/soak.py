@@ -145,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sample", type=float, default=2.0, help="wall seconds between samples")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--json", help="write the report here as JSON")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an extra scenario override for the run (sim-bridge up --set), repeatable")
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -162,7 +164,7 @@ def main(argv=None) -> int:
            "--radio-base-port", str(radio + 1), "--gcs-url", f"udpout:{HOST}:{radio}",
            "--set", f"radio.burst_p_good_to_bad={p_gb}", "--set", f"radio.burst_p_bad_to_good={p_bg}",
            "--set", f"radio.burst_loss_good={loss_good:.4f}", "--set", f"radio.burst_loss_bad={loss_bad}",
-           "--seed", str(args.seed)]
+           "--seed", str(args.seed), *[a for kv in args.set for a in ("--set", kv)]]
     print("$", " ".join(cmd), flush=True)
     t0 = time.monotonic()
     up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
