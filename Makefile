@@ -5,7 +5,9 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # pytest-xdist workers for the in-process tests; then the real-time flights two at a time
-# (each file on one worker: they share stacks), then the other sitl and timing tests alone
+# (each file on one worker: they share stacks), the lockstep flights judged from their files
+# two at a time (a shared stack's tests on one worker: xdist_group), then the other sitl and
+# timing tests alone
 JOBS   ?= 2
 
 .PHONY: run paper test bench clean
@@ -32,7 +34,8 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
-	$(BIN)/python -m pytest -q -m "(sitl or timing) and not realtime"
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"
+	$(BIN)/python -m pytest -q -m "(sitl or timing) and not realtime and not lockstep"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py

@@ -18,7 +18,7 @@ from sim_bridge import batch
 
 from test_sitl_e2e import _check_clean_exit, pairwise, positions_at, run_up
 
-pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+pytestmark = [pytest.mark.sitl, pytest.mark.lockstep, pytest.mark.slow]
 SIDE = math.sqrt(3.0)
 
 

@@ -30,12 +30,7 @@ from gcs_support import run_async, wait_until
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _stack_ready() -> bool:
-    return (ROOT / "sim_bridge" / "launcher.py").exists() and (ROOT / "companion" / "cli.py").exists()
-
-
-pytestmark = [pytest.mark.slow, pytest.mark.sitl,
-              pytest.mark.skipif(not _stack_ready(), reason="the SITL stack (launcher, companion) is not there")]
+pytestmark = [pytest.mark.slow, pytest.mark.sitl]
 
 
 def test_yaw_experiment_fig13_acceptance(tmp_path):

@@ -32,7 +32,7 @@ from sim_bridge import batch
 
 import procs
 
-pytestmark = [pytest.mark.slow, pytest.mark.sitl]
+pytestmark = [pytest.mark.slow, pytest.mark.sitl, pytest.mark.lockstep]
 
 BOX = ("geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=4.6", "geofence.y_min=-3",
        "geofence.y_max=3", "geofence.margin=0.5")

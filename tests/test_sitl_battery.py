@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mav
 from flightcore import scenario
 from test_sitl_e2e import _check_clean_exit, run_up
 
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.lockstep, pytest.mark.xdist_group("battery")]  # one stack for the module
 SIDE = math.sqrt(3.0)
 DURATION_S = 40.0
 

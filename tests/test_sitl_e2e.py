@@ -28,13 +28,7 @@ from procs import alive  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _companion_ready() -> bool:
-    cli = ROOT / "companion" / "cli.py"
-    return cli.exists() and "def main" in cli.read_text()
-
-
-pytestmark = [pytest.mark.sitl,
-              pytest.mark.skipif(not _companion_ready(), reason="companion/cli.py has no main yet")]
+pytestmark = [pytest.mark.sitl, pytest.mark.lockstep]
 HOST = "127.0.0.1"
 SIDE = math.sqrt(3.0)  # triangle of circumradius 1 m
 
@@ -105,6 +99,7 @@ def test_short_lockstep_flight_takes_off_and_talks_over_the_radio(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("paper-cyclic-acceptance")  # one stack for the class (make test: --dist loadgroup)
 class TestPaperCyclicAcceptance:
     """The acceptance command, run once for the class."""
 

@@ -121,6 +121,7 @@ async def test_fleet_view_shows_the_wind():
 
 
 @pytest.mark.sitl
+@pytest.mark.lockstep
 def test_up_flies_the_wind_section_and_reports_it(tmp_path):
     """``sim-bridge up`` in 2 m/s with 1 m/s gusts (SI model), 60 s: the formation holds with
     the integral action (CM within 0.1 m of (3, 0), sides within 0.2 m of sqrt 3), as the

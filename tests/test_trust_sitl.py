@@ -33,7 +33,7 @@ from mavio.signing import Signer, keygen, load_key
 from sim_bridge.udp import pick_port_block
 from procs import positions_at, stop_run  # noqa: E402
 
-pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+pytestmark = [pytest.mark.sitl, pytest.mark.lockstep, pytest.mark.slow]
 HOST = "127.0.0.1"
 SIDE = math.sqrt(3.0)
 ROOT = Path(__file__).resolve().parents[1]
