@@ -178,26 +178,33 @@ def test_console_changes_the_radius_mid_flight_in_lockstep_under_30_percent_burs
     key_file = tmp_path / "signing.key"
     keygen(key_file)
     out = tmp_path / "run"
-    stack = Stack(out, "--lockstep", "--duration", "85", "--key", str(key_file), "--set", STILL, *BURSTY_30,
+    stack = Stack(out, "--lockstep", "--duration", "100", "--key", str(key_file), "--set", STILL, *BURSTY_30,
                   port_base=41000)
     con = Console(stack.gcs_port, load_key(key_file))
+    applies = 0
     try:
         stack.endpoints()
         end = time.monotonic() + 300
         plan = None
         while stack.proc.poll() is None and time.monotonic() < end:
             con.poll(0.05)
-            if plan is None and (con.model.sim_time_s or 0.0) >= 25.0:
+            gave_up = any(status == "no echo" for _, status in con.controls.fleet_done)
+            if (con.model.sim_time_s or 0.0) >= 20.0 and (plan is None or gave_up) and applies < 3:
+                # An operator applies again when the console reports no echo: the Gilbert-Elliott
+                # chain of a link steps per frame, so on the console's sparse link to the leader
+                # (a frame every 2 s) one bad burst can swallow all ten PARAM_SETs of an apply
+                con.controls.fleet_done.clear()
                 plan = con.controls.apply_formation(dataclasses.replace(con.controls.current_settings(),
                                                                         radius_m=2.0))
+                applies += 1
                 assert plan.ok, plan
         assert stack.wait(60) == 0, stack.stderr
     finally:
         con.close()
         stack.close()
     assert plan is not None
-    reqs = {k: r.status for k, r in con.model.params.items() if k[1] == "FORM_RADIUS"}
-    assert reqs == {(i, "FORM_RADIUS"): "accepted" for i in (1, 2, 3)}, reqs
+    reqs = {k: (r.status, r.reason) for k, r in con.model.params.items() if k[1] == "FORM_RADIUS"}
+    assert {k: v[0] for k, v in reqs.items()} == {(i, "FORM_RADIUS"): "accepted" for i in (1, 2, 3)}, (reqs, applies)
     nodes = json.loads((out / "summary.json").read_text())["sitl"]["radio"]["nodes"].values()
     lost = sum(n["lost_burst"] for n in nodes)
     assert 0.25 < lost / (lost + sum(n["delivered"] for n in nodes)) < 0.35  # the channel is what it says
@@ -208,14 +215,14 @@ def test_console_changes_the_radius_mid_flight_in_lockstep_under_30_percent_burs
     commit_ms = (int(commits[0].param6) << 16) | int(commits[0].param7)
     new = fleetconfig.join_hash(commits[0].param4, commits[0].param5)
     old = reports[1][0][2]
-    assert new != old and 25_000 <= commit_ms <= 45_000
+    assert new != old and 20_000 <= commit_ms <= 20_000 + 22_000 * applies
     assert_one_switch(reports, old, new, commit_ms)
     for sysid in (1, 2, 3):
         log = (out / f"companion-{sysid}.log").read_text()
         assert f"configuration {fleetconfig.id_text(1, new)} applied: FORM_RADIUS=2" in log
-    p = positions_at(out, 85.0, n=3)
+    p = positions_at(out, 100.0, n=3)
     d = distances(p)
-    assert np.all(np.abs(np.array(d) - SIDE_2) < 0.05), d
+    assert np.all(np.abs(np.array(d) - SIDE_2) < 0.05), (d, commit_ms, applies)
 
 
 # ------------------------------------------------------------------ a companion restarted with other settings
