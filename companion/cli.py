@@ -89,11 +89,21 @@ def main(argv=None) -> int:
     return run_command("companion", _run, args)
 
 
+def radio_baud(url: str | None) -> int | None:
+    """The bit rate of a serial radio connection string (the link's default when it gives
+    none), or None for a network link (UDP, TCP) or no radio."""
+    from mavio.link import DEFAULT_BAUD
+    from mavio.serialport import parse_serial_url
+
+    spec = parse_serial_url(url) if url is not None else None
+    return None if spec is None else (spec.baud or DEFAULT_BAUD)
+
+
 def _run(args) -> int:
     from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
-    from mavio.serialport import parse_serial_url
     from mavio.signing import fingerprint, key_file_warning, resolve_key
 
+    from .ratecontrol import state_burst_latency_ms
     from .runner import Runner
     from .vehicle import Companion
 
@@ -110,10 +120,15 @@ def _run(args) -> int:
         warning = key_file_warning(args.key) if args.key else None
         if warning:
             log.warning("vehicle %d: %s", args.sysid, warning)
-    if comp.config.slot_sync and args.radio is not None and parse_serial_url(args.radio) is not None:
-        log.warning("vehicle %d: companion.slot_sync is on with a serial radio (%s): the lock takes a "
-                    "broadcast's arrival for its send time, so it lags by the modem's latency and bursts "
-                    "can interleave (docs/radio.md, Slot synchronisation)", args.sysid, args.radio)
+    baud = radio_baud(args.radio)
+    if baud is not None:  # the slot lock takes the modems' latency off each arrival
+        comp.schedule.set_radio_latency(state_burst_latency_ms(baud, signed=key is not None))
+        if comp.config.slot_sync:
+            lat = comp.config.slot_sync_latency_ms
+            log.info("vehicle %d: broadcast slots locked with %s", args.sysid,
+                     f"a radio latency of {lat:g} ms (companion.slot_sync_latency_ms)" if lat >= 0 else
+                     f"an estimated radio latency of {comp.schedule.radio_latency_ms:.1f} ms (two transparent "
+                     f"modems at {baud} baud; companion.slot_sync_latency_ms sets another)")
     links: dict[str, Link | None] = {}
     try:
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):

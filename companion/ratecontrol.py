@@ -35,9 +35,13 @@ controller's ``time_boot_ms`` its own) still take turns: it phase-locks the sche
 broadcasts of the lowest sysid heard on the radio, whose slot is known. Each
 LOCAL_POSITION_NED of a lower sysid carries the sender's clock at its broadcast
 (``time_boot_ms``, the state it was due at) and arrives at a step of ours: the median of
-(our clock at that step - its stamp) over the last ``SYNC_WINDOW`` frames is the offset of
-its clock on ours (plus the radio's latency, less our step's quantisation), so its last
-broadcast is placed on our clock and with it the fleet's slot grid. At each of our own
+(our clock at that step - its stamp - the radio's latency) over the last ``SYNC_WINDOW``
+frames is the offset of its clock on ours (plus our step's quantisation), so its last
+broadcast is placed on our clock and with it the fleet's slot grid. The latency is
+``companion.slot_sync_latency_ms``, or by default the link's estimate: 0 over UDP, and on a
+serial radio the time a state burst takes through two transparent-mode modems at its baud
+(:func:`modem_latency_ms`; taken for the send time, it would put every follower late by it
+and the last one's burst into the leader's next). At each of our own
 broadcasts the error (our broadcast time - our slot on that grid, wrapped to half a period)
 is corrected when it is a control step or more: every slotted message's next time moves by
 the error, at most ``SYNC_MAX_STEP`` of a broadcast period per broadcast. A slewed
@@ -70,6 +74,38 @@ REPORT_PERIOD_S = 10.0  # companion-clock seconds between STATUSTEXTs while the 
 SYNC_WINDOW = 15  # the reference's clock-offset samples kept (their median is the offset)
 SYNC_MIN_SAMPLES = 3  # a sender is a reference once this many of its frames were heard
 SYNC_MAX_STEP = 0.1  # largest correction per broadcast, fraction of the broadcast period
+
+# A state burst as a companion sends it (LOCAL_POSITION_NED then ATTITUDE): MAVLink 2 frames of
+# a 28-byte payload, 12 bytes of header and checksum, and 13 of signature when signed
+STATE_FRAME_BYTES = 28 + 12
+SIGNATURE_BYTES = 13
+
+
+def modem_latency_ms(baud: int, first_frame_bytes: int, burst_bytes: int, *, bits_per_char: int = 10,
+                     ro_chars: int = 3, rf_payload_bytes: int = 100) -> float:
+    """One-way latency of a broadcast's first frame through two transparent-mode 802.15.4
+    modems (XBee AP=0, the emulation of ``sim_bridge/xbee.py``) at ``baud``, ms.
+
+    The burst is written at once at the sender's step: its first RF packet (``rf_payload_bytes``,
+    or the whole burst followed by ``ro_chars`` character times of silence) crosses the
+    sender's UART, waits for CSMA-CA (the mean first backoff of 802.15.4, 3.5 unit periods of
+    20 symbols, plus CCA and turnaround), goes on the air at 250 kb/s with 17 bytes of PHY
+    and MAC overhead, and the first frame crosses the receiver's UART."""
+    char_s = bits_per_char / float(baud)
+    packet = min(burst_bytes, rf_payload_bytes)
+    t = packet * char_s + (ro_chars * char_s if burst_bytes < rf_payload_bytes else 0.0)
+    t += (3.5 * 20 + 8 + 12) * 16e-6 + (packet + 17) * 8 / 250e3
+    t += first_frame_bytes * char_s
+    return 1000.0 * t
+
+
+def state_burst_latency_ms(baud: int | None, signed: bool) -> float:
+    """:func:`modem_latency_ms` of a state burst (two state frames) at ``baud``; 0 without a
+    serial radio (``baud`` None: UDP, whose latency is well under a control step)."""
+    if baud is None:
+        return 0.0
+    frame = STATE_FRAME_BYTES + (SIGNATURE_BYTES if signed else 0)
+    return modem_latency_ms(baud, frame, 2 * frame)
 
 
 @dataclass
@@ -141,9 +177,10 @@ class SlotSync:
     sysid heard (see the module docstring). ``timeout_ms``: a sender unheard this long is no
     reference (the neighbour timeout)."""
 
-    def __init__(self, sysid: int, timeout_ms: int):
+    def __init__(self, sysid: int, timeout_ms: int, latency_ms: int = 0):
         self.sysid = sysid
         self.timeout_ms = int(timeout_ms)
+        self.latency_ms = int(latency_ms)  # the radio's one-way latency, taken off each arrival
         self._offsets: dict[int, deque[int]] = {}  # sysid -> (our clock - its stamp), ms
         self._last: dict[int, tuple[int, int]] = {}  # sysid -> (its stamp, our clock) of its last frame
         self.reference: int | None = None  # the sysid locked to at the last broadcast
@@ -156,7 +193,7 @@ class SlotSync:
         at our clock ``local_ms``. Only lower sysids can be the reference."""
         if src >= self.sysid:
             return
-        d = int(local_ms) - int(stamp_ms)
+        d = int(local_ms) - int(stamp_ms) - self.latency_ms
         q = self._offsets.get(src)
         last = self._last.get(src)
         stale = last is not None and local_ms - last[1] > self.timeout_ms
@@ -206,6 +243,7 @@ class BroadcastSchedule:
         self.sysid = sysid
         self.rate = BroadcastRate()
         self.sync = SlotSync(sysid, int(round(config.neighbour_timeout_s * 1000)))
+        self.radio_latency_ms = 0.0  # the estimate for the radio link (set_radio_latency)
         self.configure(n, config)
         self._next: dict[str, int | None] = {}
         self._t_prev: int | None = None
@@ -217,11 +255,23 @@ class BroadcastSchedule:
         self.slots = config.broadcast_slots
         self.slot_sync = config.slot_sync
         self.sync.timeout_ms = int(round(config.neighbour_timeout_s * 1000))
+        self._latency_setting = config.slot_sync_latency_ms
+        self._set_latency()
         self.period_ms = {name: max(1, int(round(1000.0 / rate))) for name, rate in
                           (("bcast", config.broadcast_rate_hz), ("hb", config.heartbeat_rate_hz),
                            ("target", config.target_rate_hz), ("health", config.health_rate_hz),
                            ("global", config.global_rate_hz), ("batt", config.battery_rate_hz),
                            ("cfg", CONFIG_REPORT_HZ))}
+
+    def set_radio_latency(self, estimate_ms: float) -> None:
+        """The radio link's estimated one-way latency (:func:`state_burst_latency_ms`), used
+        by the slot lock unless ``companion.slot_sync_latency_ms`` sets one."""
+        self.radio_latency_ms = float(estimate_ms)
+        self._set_latency()
+
+    def _set_latency(self) -> None:
+        s = self._latency_setting
+        self.sync.latency_ms = int(round(self.radio_latency_ms if s < 0 else s))
 
     @property
     def base_ms(self) -> int:

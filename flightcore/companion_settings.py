@@ -48,9 +48,13 @@ class CompanionConfig:
         (companion/ratecontrol.py, ``SlotSync``): vehicles that boot at different times
         keep their slots relative to one another; false (the default): each vehicle's slots
         stay relative to its own first state. The lock takes the reference's arrival time
-        for its send time, so it is for links whose latency is well under a control step
-        (UDP, Wi-Fi); through transparent serial modems it lags by the modem latency and
-        makes bursts interleave (docs/radio.md, Slot synchronisation).
+        for its send time less ``slot_sync_latency_ms`` (docs/radio.md, Slot synchronisation).
+    slot_sync_latency_ms : the radio's one-way latency of a broadcast's first frame, ms, that
+        the slot lock subtracts from each arrival; -1 (the default): estimated from the radio
+        link the companion was started with, 0 over UDP and, on a serial radio, two
+        transparent-mode 802.15.4 modems at its baud (``companion.ratecontrol.modem_latency_ms``:
+        ~32 ms for a signed state burst at 57600 baud). Set it where a modem differs (a
+        measured figure).
     """
 
     autostart: bool = True
@@ -71,6 +75,7 @@ class CompanionConfig:
     leader_failover: bool = False
     broadcast_slots: bool = True
     slot_sync: bool = False
+    slot_sync_latency_ms: float = -1.0
 
     def __post_init__(self):
         for name, lo, hi in (("broadcast_rate_hz", 0.1, 200.0), ("heartbeat_rate_hz", 0.1, 50.0),
@@ -85,6 +90,9 @@ class CompanionConfig:
                 raise ConfigError(f"companion.{name}={v!r} must be in [{lo:g}, {hi:g}]")
         if not (0 <= self.state_pair_window_ms <= 1000):
             raise ConfigError(f"companion.state_pair_window_ms={self.state_pair_window_ms!r} must be in 0..1000")
+        if not (self.slot_sync_latency_ms == -1.0 or 0.0 <= self.slot_sync_latency_ms <= 1000.0):
+            raise ConfigError(f"companion.slot_sync_latency_ms={self.slot_sync_latency_ms!r} must be -1 (estimated "
+                              "from the radio link) or in [0, 1000]")
         if not (0.0 <= self.yaw_stick_rate_radps <= 10.0):
             raise ConfigError(f"companion.yaw_stick_rate_radps={self.yaw_stick_rate_radps!r} must be in [0, 10]")
 

@@ -36,6 +36,7 @@ MAV_COMP_ID_TELEMETRY_RADIO = mavlink2.MAV_COMP_ID_TELEMETRY_RADIO
 GCS_SYSID = 255
 # the kernel's receive time of a datagram (struct timespec, CLOCK_REALTIME); Linux only
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+DEFAULT_BAUD = 57600  # bit/s of a serial connection string that gives none (DEVICE without ,BAUD)
 RADIO_SYSID = 51  # SiK-style radios report RADIO_STATUS as sysid '3' (51)
 
 
@@ -358,7 +359,7 @@ def _kernel_time(ancillary) -> float | None:
     return None
 
 
-def open_link(url: str, sysid: int, compid: int, baud: int = 57600, input: bool = True,
+def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input: bool = True,
               whole_datagrams: bool = False, signer=None) -> Link:
     """Open ``url`` as a MAVLink 2 link sending as (sysid, compid).
 

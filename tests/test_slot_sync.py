@@ -13,6 +13,7 @@ from dataclasses import replace
 import pytest
 
 from companion.config import Setup
+from companion import ratecontrol
 from companion.ratecontrol import SYNC_MAX_STEP, BroadcastSchedule
 from flightcore.companion_settings import CompanionConfig
 from flightcore.errors import FormationError
@@ -27,10 +28,14 @@ class Fleet:
     on the wall clock (time_boot_ms = wall + boot). ``silent``: sysid -> wall ms from which
     its broadcasts are no longer heard."""
 
-    def __init__(self, starts, boots=None, sync=True, slots=True, silent=None, latency=3):
+    def __init__(self, starts, boots=None, sync=True, slots=True, silent=None, latency=3, estimate=None,
+                 setting=-1.0):
         self.n = len(starts)
-        cfg = replace(CompanionConfig(), slot_sync=sync, broadcast_slots=slots)
+        cfg = replace(CompanionConfig(), slot_sync=sync, broadcast_slots=slots, slot_sync_latency_ms=setting)
         self.s = [BroadcastSchedule(i + 1, self.n, cfg) for i in range(self.n)]
+        if estimate is not None:  # the radio link's latency estimate (companion/cli.py)
+            for sched in self.s:
+                sched.set_radio_latency(estimate)
         self.starts = list(starts)
         self.boots = list(boots) if boots is not None else [0] * self.n
         self.silent = silent or {}
@@ -156,6 +161,51 @@ def test_ten_vehicles_booted_at_random_times_take_distinct_slots():
     off = Fleet(starts, boots=boots, sync=False).run(12_000)
     phases_off = [w % P for v in range(1, 11) for w in off.fires[v] if 11_000 <= w < 11_100]
     assert len(set(phases_off)) < 10  # unsynchronised, some share a step
+
+
+def test_a_serial_modems_latency_is_taken_off_each_arrival():
+    """Through two transparent modems a broadcast arrives ~32 ms after it was sent (57600
+    baud, a signed state burst): taken for its send time, every follower would sit that much
+    late in its slot, and the third of 3 vehicles (slot 67 ms) would run into the leader's
+    next burst. With the link's estimate (or a setting) the slots are where they belong."""
+    lat = 32
+    starts, boots = [0, 1250, 2030], [5000, 123, 77_777]
+    late = Fleet(starts, boots=boots, latency=lat).run(8000)  # no estimate: the lag stays
+    for sysid in (2, 3):
+        errs = late.phase_error(sysid, after_ms=6000)
+        assert errs and all(abs(e - lat) <= TICK for e in errs), (sysid, errs)
+    for kw in ({"estimate": ratecontrol.state_burst_latency_ms(57600, signed=True)}, {"setting": float(lat)}):
+        on = Fleet(starts, boots=boots, latency=lat, **kw).run(8000)
+        for sysid in (2, 3):
+            errs = on.phase_error(sysid, after_ms=6000)
+            assert errs and all(abs(e) < TICK for e in errs), (kw, sysid, errs)
+    # a setting wins over the estimate; -1 leaves the estimate
+    both = Fleet(starts, boots=boots, latency=lat, estimate=80.0, setting=float(lat)).run(8000)
+    assert all(abs(e) < TICK for e in both.phase_error(3, after_ms=6000))
+    assert both.s[2].sync.latency_ms == lat
+
+
+def test_modem_latency_estimate_at_57600_baud():
+    # a signed state burst: two 53-byte frames; the first 100-byte RF packet crosses the
+    # sender's UART (17.4 ms), CSMA-CA + CCA + turnaround (1.44 ms), 117 bytes on air at
+    # 250 kb/s (3.74 ms), the first frame out of the receiver's UART (9.2 ms)
+    assert ratecontrol.state_burst_latency_ms(57600, signed=True) == pytest.approx(31.75, abs=0.01)
+    # unsigned: an 80-byte burst is one packet sent after RO (3 chars) of silence
+    assert ratecontrol.state_burst_latency_ms(57600, signed=False) == pytest.approx(
+        (80 + 3 + 40) * 10 / 57600 * 1e3 + 1.44 + 97 * 8 / 250e3 * 1e3, abs=0.01)
+    assert ratecontrol.state_burst_latency_ms(None, signed=True) == 0.0  # UDP
+    # twice the baud halves the UART parts only
+    assert ratecontrol.state_burst_latency_ms(115200, signed=True) == pytest.approx(
+        (100 + 53) * 10 / 115200 * 1e3 + 1.44 + 3.744, abs=0.01)
+    with pytest.raises(Exception, match="slot_sync_latency_ms=-2"):
+        CompanionConfig(slot_sync_latency_ms=-2.0)
+
+
+def test_the_companion_takes_the_baud_of_its_serial_radio():
+    from companion.cli import radio_baud
+    assert radio_baud("/dev/ttyUSB0,115200") == 115200
+    assert radio_baud("/dev/ttyUSB0") == 57600  # the serial link's default
+    assert radio_baud("udpout:127.0.0.1:14701") is None and radio_baud(None) is None
 
 
 def test_reference_clock_jump_restarts_its_samples():
