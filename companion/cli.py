@@ -91,11 +91,15 @@ def main(argv=None) -> int:
 
 def radio_baud(url: str | None) -> int | None:
     """The bit rate of a serial radio connection string (the link's default when it gives
-    none), or None for a network link (UDP, TCP) or no radio."""
+    none), or None for a network link (UDP, TCP), no radio, or a malformed serial string
+    (opening the link reports that one, naming the flag)."""
     from mavio.link import DEFAULT_BAUD
-    from mavio.serialport import parse_serial_url
+    from mavio.serialport import SerialOpenError, parse_serial_url
 
-    spec = parse_serial_url(url) if url is not None else None
+    try:
+        spec = parse_serial_url(url) if url is not None else None
+    except SerialOpenError:
+        return None
     return None if spec is None else (spec.baud or DEFAULT_BAUD)
 
 

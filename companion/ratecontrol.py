@@ -101,7 +101,9 @@ def modem_latency_ms(baud: int, first_frame_bytes: int, burst_bytes: int, *, bit
 
 def state_burst_latency_ms(baud: int | None, signed: bool) -> float:
     """:func:`modem_latency_ms` of a state burst (two state frames) at ``baud``; 0 without a
-    serial radio (``baud`` None: UDP, whose latency is well under a control step)."""
+    serial radio (``baud`` None: a network link, whose own latency is taken as nil; the
+    emulated radio of a large real-time SITL fleet adds about a tick, docs/radio.md, Slot
+    synchronisation)."""
     if baud is None:
         return 0.0
     frame = STATE_FRAME_BYTES + (SIGNATURE_BYTES if signed else 0)
@@ -271,7 +273,10 @@ class BroadcastSchedule:
 
     def _set_latency(self) -> None:
         s = self._latency_setting
-        self.sync.latency_ms = int(round(self.radio_latency_ms if s < 0 else s))
+        latency = int(round(self.radio_latency_ms if s < 0 else s))
+        if latency != self.sync.latency_ms:  # offsets measured with the old latency are off by the change
+            self.sync.clear()
+            self.sync.latency_ms = latency
 
     @property
     def base_ms(self) -> int:

@@ -206,6 +206,19 @@ def test_the_companion_takes_the_baud_of_its_serial_radio():
     assert radio_baud("/dev/ttyUSB0,115200") == 115200
     assert radio_baud("/dev/ttyUSB0") == 57600  # the serial link's default
     assert radio_baud("udpout:127.0.0.1:14701") is None and radio_baud(None) is None
+    assert radio_baud("/dev/ttyUSB0,fast") is None  # opening the link names the bad baud (exit 2)
+
+
+def test_the_latency_survives_a_parameter_change_and_a_new_one_restarts_the_samples():
+    s = BroadcastSchedule(2, 3, CompanionConfig())
+    s.set_radio_latency(31.7)
+    for k in range(5):
+        s.heard(1, 100 * k, 232 + 100 * k)
+    assert s.sync.latency_ms == 32 and s.sync.source(700) == 1
+    s.configure(3, replace(CompanionConfig(), broadcast_rate_hz=5.0))  # Companion.install: a new Setup
+    assert s.sync.latency_ms == 32 and s.sync.source(700) == 1  # kept, and so are the samples
+    s.configure(3, replace(CompanionConfig(), slot_sync_latency_ms=10.0))
+    assert s.sync.latency_ms == 10 and s.sync.source(700) is None  # measured with 32 ms: dropped
 
 
 def test_reference_clock_jump_restarts_its_samples():
