@@ -230,8 +230,11 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
     beats = [(m._timestamp, bool(m.base_mode & ARMED_BIT)) for m in log if m.get_type() == "HEARTBEAT"
              and (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)]
     before = [a for t, a in beats if t < t_force]
-    between = [a for t, a in beats if t_forced < t < t_arm]
+    # between the force and the arm: the disarmed HEARTBEAT (the one MAVProxy printed
+    # DISARMED for; announced at once, so it may reach MAVProxy before the COMMAND_ACK of
+    # the same step) and, from it on, no armed one
+    between = [a for t, a in beats if t_force < t < t_arm]
     after = [a for t, a in beats if t > t_armed]
     assert before and all(before), beats
-    assert between and not any(between), beats
+    assert False in between and not any(between[between.index(False):]), (beats, t_force, t_forced, t_arm)
     assert after and all(after), beats
