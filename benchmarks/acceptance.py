@@ -20,36 +20,32 @@ the settling time. ``--json FILE`` writes them too. The soak is benchmarks/soak.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
+import math
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from flightcore import metrics
+from sim_bridge.plotting import load_run
+
 CM_TOL_M = 0.05
 
 
-def cm_entry_times(traj: Path, refs: list[dict]) -> list[float | None]:
-    """For each reference leg: the first sample time from which the CM stays within
-    CM_TOL_M of that leg's (x, y) until the leg ends (None: never)."""
-    rows: dict[float, list[tuple[float, float]]] = {}
-    with traj.open() as f:
-        for r in csv.DictReader(f):
-            rows.setdefault(float(r["t"]), []).append((float(r["x"]), float(r["y"])))
-    times = sorted(rows)
+def cm_entry_times(run: Path) -> list[float | None]:
+    """For each reference leg of ``run``: the first sample time from which the CM stays
+    within CM_TOL_M of that leg's (x, y) until the leg ends (None: never)."""
+    d = load_run(run)
+    refs = d.summary["references"]
+    cx, cy = d.states["x"].mean(axis=1), d.states["y"].mean(axis=1)
     out: list[float | None] = []
     for k, ref in enumerate(refs):
-        t0, t1 = ref["t"], refs[k + 1]["t"] if k + 1 < len(refs) else float("inf")
-        inside_from = None
-        for t in times:
-            if not t0 <= t < t1:
-                continue
-            xy = rows[t]
-            cx, cy = sum(p[0] for p in xy) / len(xy), sum(p[1] for p in xy) / len(xy)
-            ok = ((cx - ref["x"]) ** 2 + (cy - ref["y"]) ** 2) ** 0.5 < CM_TOL_M
-            inside_from = (inside_from if inside_from is not None else t) if ok else None
-        out.append(inside_from)
+        t_end = refs[k + 1]["t"] if k + 1 < len(refs) else None
+        t_in = metrics.settling_time(d.t, np.hypot(cx - ref["x"], cy - ref["y"]), CM_TOL_M, ref["t"], t_end)
+        out.append(None if math.isnan(t_in) else t_in)
     return out
 
 
@@ -61,8 +57,7 @@ def figures(run: Path) -> dict:
         c = cps.get(t)
         out[f"cm_error_{t}"] = None if c is None else c["cm_error_m"]
         out[f"distance_error_{t}"] = None if c is None else c["distance_error_m"]
-    refs = [r for r in s["references"]]
-    out["cm_within_0.05_from_s"] = cm_entry_times(run / "trajectory.csv", refs)
+    out["cm_within_0.05_from_s"] = cm_entry_times(run)
     for k in ("max_abs_roll_rad", "max_abs_pitch_rad", "max_abs_tau_roll", "max_abs_tau_pitch",
               "min_separation_m", "settling_s", "max_tilt_rad"):
         out[k] = s.get(k)
