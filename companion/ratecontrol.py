@@ -179,10 +179,10 @@ class SlotSync:
     sysid heard (see the module docstring). ``timeout_ms``: a sender unheard this long is no
     reference (the neighbour timeout)."""
 
-    def __init__(self, sysid: int, timeout_ms: int, latency_ms: int = 0):
+    def __init__(self, sysid: int, timeout_ms: int):
         self.sysid = sysid
         self.timeout_ms = int(timeout_ms)
-        self.latency_ms = int(latency_ms)  # the radio's one-way latency, taken off each arrival
+        self.latency_ms = 0  # the radio's one-way latency, taken off each arrival (BroadcastSchedule sets it)
         self._offsets: dict[int, deque[int]] = {}  # sysid -> (our clock - its stamp), ms
         self._last: dict[int, tuple[int, int]] = {}  # sysid -> (its stamp, our clock) of its last frame
         self.reference: int | None = None  # the sysid locked to at the last broadcast
