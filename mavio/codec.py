@@ -3,13 +3,15 @@
 Tests and in-process harnesses use a :class:`FrameCodec` where a real process would use a
 :class:`mavio.link.Link`: a message handed from one in-process endpoint to another goes
 through :func:`FrameCodec.encode` / :func:`FrameCodec.decode`, so the receiver sees the
-sender's ids, float32 rounding and every quirk of the wire format.
+sender's ids, float32 rounding and every quirk of the wire format. The hot messages of a
+tick take :mod:`mavio.fastpath` as on a real link (the same bytes and messages as
+pymavlink's, ``tests/test_fastpath.py``).
 """
 
 from __future__ import annotations
 
-from . import guard
-from .link import mavlink2
+from . import fastpath, guard
+from .link import Link, mavlink2
 
 
 class FrameCodec:
@@ -37,14 +39,16 @@ class FrameCodec:
         """One MAVLink 2 frame of ``msg`` stamped with this codec's ids and next sequence."""
         if self.signer is not None:
             self.signer.stamp(self._tx)
-        frame = msg.pack(self._tx)
+        frame = fastpath.pack(self._tx, msg) if fastpath.covers(msg) else None
+        if frame is None:
+            frame = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         return frame
 
     def decode(self, data: bytes) -> list:
         """Every message in ``data``; malformed frames are counted in ``bad_frames`` and skipped."""
         out = []
-        for m in self._rx.parse_buffer(data) or []:
+        for m in Link._parse_frames(self._rx, data):
             if m.get_type() == "BAD_DATA":
                 reason = guard.classify(m)
                 guard.count(self.drops, reason)
