@@ -434,20 +434,21 @@ def _console_change(seed: int):
 
 
 @pytest.mark.slow
-def test_100_console_changes_under_30_percent_bursty_loss_end_with_one_radius():
+@pytest.mark.parametrize("first_seed", [0, 25, 50, 75])  # 100 seeds in four parts (two test workers)
+def test_100_console_changes_under_30_percent_bursty_loss_end_with_one_radius(first_seed):
     """The console's Apply (PARAM_SET to target 0, retried until every vehicle echoes it) of
     radius 2 at t = 6 s, 100 seeds of 30 % mean loss in bursts of 5 frames (Gilbert-Elliott
     per link, as sim_bridge/radio.py): every run ends with radius 2 on every vehicle, the same
     configuration id, not one tick of a mix, and every echo seen by the console."""
     outcomes, done, lost = [], [], []
-    for seed in range(100):
+    for seed in range(first_seed, first_seed + 25):
         f, done_s, echoes = _console_change(seed)
         outcomes.append((tuple(f.radii()), len(set(f.ids())), f.mixed_ticks(), tuple(echoes)))
         done.append(done_s)
         lost.append(f.lost / f.frames)
     assert 0.27 < float(np.mean(lost)) < 0.33  # the channel is what it says
     want = ((2.0, 2.0, 2.0), 1, 0, ("accepted",) * 3)
-    assert [k for k, o in enumerate(outcomes) if o != want] == [], [o for o in outcomes if o != want]
+    assert [first_seed + k for k, o in enumerate(outcomes) if o != want] == [], [o for o in outcomes if o != want]
     assert float(np.median(done)) < 6.0 and max(done) < 40.0
 
 
