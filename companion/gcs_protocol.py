@@ -17,6 +17,8 @@ does and does not do, instead of waiting for timeouts:
 * ``MISSION_REQUEST_LIST`` for the mission and rally lists: MISSION_COUNT 0; for the fence
   (``MAV_MISSION_TYPE_FENCE``) the ``[geofence]`` polygon, served item by item on
   ``MISSION_REQUEST_INT`` as ``MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION`` (docs/protocol.md).
+  Uploads and clears (``MISSION_COUNT``, ``MISSION_CLEAR_ALL``, unrequested items) get an
+  immediate ``MISSION_ACK`` refusal and a STATUSTEXT saying why.
 * ``TIMESYNC`` requests: answered with this vehicle's clock (the autopilot's time, ns).
 
 Handlers take the companion through :class:`companion.vehicle_api.Vehicle` and return the
@@ -180,6 +182,34 @@ def mission_request(c: Vehicle, port, m) -> list[Outgoing]:
     return _reply(port, item)
 
 
+_UPLOAD_REFUSALS = {
+    mav.MAV_MISSION_TYPE_FENCE: (mav.MAV_MISSION_DENIED,
+                                 "fence upload refused: the fence is the fleet's [geofence] (scenario), "
+                                 "FENCE_* parameters for its limits"),
+    mav.MAV_MISSION_TYPE_MISSION: (mav.MAV_MISSION_UNSUPPORTED,
+                                   "mission upload refused: no mission is stored; CM waypoints go to the "
+                                   "leader as SET_POSITION_TARGET_LOCAL_NED"),
+    mav.MAV_MISSION_TYPE_RALLY: (mav.MAV_MISSION_UNSUPPORTED, "rally upload refused: no rally points are stored"),
+}
+
+
+def mission_upload(c: Vehicle, port, m) -> list[Outgoing]:
+    """MISSION_COUNT (an upload), MISSION_CLEAR_ALL, or a MISSION_ITEM(_INT) nobody asked
+    for: nothing is stored from a ground station, so the answer is MISSION_ACK at once
+    (DENIED for the fence, which the fleet's configuration owns; UNSUPPORTED for mission
+    and rally items) and a STATUSTEXT with the reason, instead of the ground station's
+    retries and timeout. MISSION_TYPE_ALL clears nothing either (DENIED)."""
+    if m.target_system not in (0, c.sysid):
+        c.counters.ignored += 1
+        return []
+    kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
+    result, why = _UPLOAD_REFUSALS.get(kind, (mav.MAV_MISSION_DENIED, "mission upload refused: nothing is stored"))
+    if m.get_type() == "MISSION_CLEAR_ALL":
+        why = why.replace("upload refused", "clear refused")
+    ack = mav.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(), result, kind)
+    return _reply(port, ack) + c.status(mav.MAV_SEVERITY_WARNING, why)
+
+
 def mission_ack(c: Vehicle, port, m) -> list[Outgoing]:
     """The ground station's MISSION_ACK at the end of a download: nothing to answer."""
     return []
@@ -197,4 +227,5 @@ def timesync(c: Vehicle, port, m) -> list[Outgoing]:
 
 HANDLERS = {"FILE_TRANSFER_PROTOCOL": file_transfer, "MISSION_REQUEST_LIST": mission_request_list,
             "MISSION_REQUEST_INT": mission_request, "MISSION_REQUEST": mission_request, "MISSION_ACK": mission_ack,
-            "TIMESYNC": timesync}
+            "MISSION_COUNT": mission_upload, "MISSION_CLEAR_ALL": mission_upload, "MISSION_ITEM_INT": mission_upload,
+            "MISSION_ITEM": mission_upload, "TIMESYNC": timesync}

@@ -87,6 +87,30 @@ def test_mission_lists_are_empty(bench, kind):
     assert (c.count, c.mission_type, c.target_system, c.target_component) == (0, kind, *GCS)
 
 
+@pytest.mark.parametrize("kind, result, words", [
+    (mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_DENIED, "fence upload refused: the fence is the fleet's [geofence]"),
+    (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_UNSUPPORTED, "mission upload refused"),
+    (mav.MAV_MISSION_TYPE_RALLY, mav.MAV_MISSION_UNSUPPORTED, "rally upload refused")])
+def test_uploads_and_clears_are_refused_at_once_with_the_reason(bench, kind, result, words):
+    """A ground station's upload (MISSION_COUNT, then items it was never asked for) and a
+    MISSION_CLEAR_ALL get MISSION_ACK with the refusal in the same call and a STATUSTEXT
+    saying why, instead of its retries and timeout; nothing the vehicle serves changes."""
+    for msg in (mav.MAVLink_mission_count_message(1, 191, 3, kind),
+                mav.MAVLink_mission_item_int_message(1, 191, 0, mav.MAV_FRAME_GLOBAL,
+                                                     mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, 3.0, 0, 0,
+                                                     0, 473977420, 85455940, 0, kind),
+                mav.MAVLink_mission_clear_all_message(0, 0, kind)):
+        out = bench.ground(msg, Port.GCS)
+        ack, = _of(out, "MISSION_ACK")
+        assert (ack.type, ack.mission_type, ack.target_system, ack.target_component) == (result, kind, *GCS)
+        texts = [t.text for t in _of(out, "STATUSTEXT")]
+        want = words.replace("upload", "clear") if msg.get_type() == "MISSION_CLEAR_ALL" else words
+        assert texts and texts[0].startswith(want[:50]), texts
+    c, = _of(bench.ground(mav.MAVLink_mission_request_list_message(1, 191, kind), Port.GCS), "MISSION_COUNT")
+    assert c.count == 0
+    assert bench.ground(mav.MAVLink_mission_count_message(7, 191, 3, kind), Port.GCS) == []  # another vehicle's
+
+
 def test_timesync_answers_with_the_vehicle_clock(bench):
     for _ in range(25):
         bench.state(_state(3.0, 2.0, 1.0))

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow, pytest.mark.sitl]
 
 
+@pytest.mark.lockstep
 def test_yaw_experiment_fig13_acceptance(tmp_path):
     out = tmp_path / "yaw"
     assert main(["experiment", "yaw", "--duration", "100", "--out", str(out)]) == 0
@@ -58,6 +59,7 @@ FIGURES = ("rms_follower_leader_rad", "rms_leader_ref_rad", "max_abs_follower_le
            "lag_follower_behind_leader_s", "lag_leader_behind_ref_s", "samples", "commands_sent")
 
 
+@pytest.mark.lockstep
 def test_yaw_experiment_is_repeatable_and_pairs_headings_by_simulated_time(tmp_path):
     """Two lockstep runs give the same figures (to 1e-6, as docs/groundstation.md promises) and
     the same yaw.csv; each row's follower heading is the follower's heading at that

@@ -83,6 +83,8 @@ def pty_paths(out: Path) -> set[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.lockstep
+@pytest.mark.xdist_group("hil-paper-cyclic")  # one stack for the class (make test: --dist loadgroup)
 class TestPaperCyclicOverSerial:
     """The acceptance command over pseudo-terminals, run once for the class."""
 
