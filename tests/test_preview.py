@@ -62,12 +62,14 @@ def test_a_broken_fence_alone_makes_the_preview_unsafe():
     assert dataclasses.replace(c, fence_ok=True).fence_text == "holds"
 
 
-def test_preview_of_20_vehicles_costs_well_under_a_second():
+def test_preview_of_20_vehicles_simulates_the_whole_window_at_the_preview_rate():
+    """What it costs is benchmarks/bench_preview.py's (docs/performance.md); here, what it is."""
     m = scen.load("paper-cyclic", ["vehicles.count=20", 'formation.shape="line-y"']).resolve()
-    verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)  # kernels loaded
     c = verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
     assert c.simulated and c.window_s == 120.0 and c.output_rate_hz == verdict.PREVIEW_OUTPUT_RATE_HZ
-    assert c.wall_s < 1.0, c.wall_s
+    assert c.wall_s > 0.0 and math.isfinite(c.min_separation_m) and math.isfinite(c.peak_tilt_deg)
+    i, j = c.min_separation_pair
+    assert 1 <= i < j <= 20
 
 
 def test_preview_samples_are_fine_enough_for_the_closest_approach():
