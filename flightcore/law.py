@@ -54,8 +54,10 @@ position error) that :func:`flightcore.step.avoidance` computes from the neighbo
 (``[safety]``): inside sigma_1 the position term q becomes ``(1 - aw) q + a``. sigma_1
 bounds it whatever it holds, so the bounds above hold with it (the part of the pull
 ``(1 - aw) q`` against the push is bounded by ``(1 - aw) pull_max / aw`` while it acts); while it pushes, the
-horizontal position-error integrators do not integrate against it. ``aw = ax = ay = 0`` leaves the law
-untouched, bit for bit (docs/reproduction.md, Collision avoidance).
+horizontal position-error integrators do not integrate against it, and while it pushes and for a while
+after (its recent weight m, ``IS_AW``) they integrate ``1 - m`` of their increment and leak at
+``m INT_LEAK``. ``aw = ax = ay = 0`` at every step leaves the law untouched, bit for bit
+(docs/reproduction.md, Collision avoidance).
 """
 
 from __future__ import annotations
@@ -241,8 +243,16 @@ IS_RX, IS_RY, IS_RZ = 6, 7, 8  # their rates d^' over the last step, g/s
 IS_VX, IS_VY, IS_VZ = 9, 10, 11  # the previous step's measured velocity, normalised
 IS_U0 = 12  # 6 slots: the previous step's model accelerations per unit thrust (_unit_accel)
 IS_THRUST = 18  # the thrust this law commanded at the previous step (weights; NaN: no step yet)
-IS_LEN = 19
+IS_AW = 19  # the collision avoidance's recent weight m: its weight w, released at AVOID_MEMORY_S (integrate)
+IS_LEN = 20
 DIST_MAX = 1.0  # |disturbance estimate| <= one g: beyond, the model is wrong, not the wind
+# while the collision avoidance acts and for a while after (its recent weight m, which follows its
+# weight w up at once and decays at AVOID_MEMORY_S when it drops), the horizontal position-error
+# integrators integrate (1 - m) of their increment and leak at m INT_LEAK (docs/reproduction.md,
+# Collision avoidance, The integral action)
+AVOID_MEMORY_S = 30.0  # s; about twice the integrators' slowest mode (1 / 0.058 s on paper-cyclic at k_I = 0.1)
+AVOID_MEMORY_MIN = 0.01  # below, m is 0 (about 140 s after w = 1)
+INT_LEAK = 2.0  # 1/s; at m = 1 the integrators empty in about 0.5 s, faster than the law's response (lag 2 s)
 
 
 @jit
@@ -367,7 +377,7 @@ def integral_terms(p, xi, k, out3, keep_xy=1.0):
 
 
 @jit
-def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0, ay=0.0):
+def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0, ay=0.0, recent=0.0):
     """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
     s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
 
@@ -382,7 +392,12 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0
     acts, the part of the horizontal increment against the push (that would move the vehicle
     back towards the one it avoids: ``(dxi_x, dxi_y) . (ax, ay) < 0``) is dropped: the
     integrators do not wind up integrating the consensus error the push holds open, and may
-    still unwind or move across it."""
+    still unwind or move across it. ``recent``: the avoidance's recent weight m in [0, 1]
+    (``IS_AW``, :func:`vehicle_law_avoid`; 0: none). While it is above 0 the horizontal
+    integrators take ``1 - m`` of their increment and leak at ``m INT_LEAK``: what they hold
+    through a manoeuvre around a neighbour (and the transient that brought them there) is a
+    consensus error held open, not a bias, and released whole it drives the slow integral
+    mode (docs/reproduction.md, Collision avoidance). They stay in [-L, L]."""
     lvl = p[INT_LEVEL]
     inv_g = 1.0 / p[G]
     kdt = p[INT_GAIN] * dt if dt > 0.0 else 0.0
@@ -404,8 +419,14 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0
         f = against / push2
         inc_x -= f * ax
         inc_y -= f * ay
-    xi[k + IS_XX] = clamp(xi[k + IS_XX] + inc_x, -lvl, lvl)
-    xi[k + IS_XY] = clamp(xi[k + IS_XY] + inc_y, -lvl, lvl)
+    if recent > 0.0 and kdt > 0.0:  # (else untouched: bit for bit without avoidance)
+        leak = math.exp(-INT_LEAK * recent * dt)
+        keep = 1.0 - recent
+        xi[k + IS_XX] = clamp(leak * xi[k + IS_XX] + keep * inc_x, -lvl, lvl)
+        xi[k + IS_XY] = clamp(leak * xi[k + IS_XY] + keep * inc_y, -lvl, lvl)
+    else:
+        xi[k + IS_XX] = clamp(xi[k + IS_XX] + inc_x, -lvl, lvl)
+        xi[k + IS_XY] = clamp(xi[k + IS_XY] + inc_y, -lvl, lvl)
     # altitude: thrust = (1 - a1 vz - sat(a2 e_z + term_z)) / tilt, clamped to its bounds
     if not z_on:
         xi[k + IS_XZ] = 0.0
@@ -472,8 +493,17 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
     if not INT_DT_MIN <= dt <= INT_DT_MAX:
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
     observe(state, p, xi, k, dt, z_on)
+    # the avoidance's recent weight: up with w at once, released at AVOID_MEMORY_S
+    recent = xi[k + IS_AW]
+    if recent > 0.0 and dt > 0.0:
+        recent *= math.exp(-dt / AVOID_MEMORY_S)
+        if recent < AVOID_MEMORY_MIN:  # (then the integrators are the rule's again, bit for bit)
+            recent = 0.0
+    if aw > recent:
+        recent = aw
+    xi[k + IS_AW] = recent
     integral_terms(p, xi, k, terms)
-    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay)
+    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent)
     integral_terms(p, xi, k, terms, 1.0 - aw)
     _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay, pull_max)
     remember(state, out[0], p, xi, k)

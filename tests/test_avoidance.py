@@ -196,8 +196,9 @@ def test_the_pull_against_the_push_is_bounded_while_it_acts():
 def test_integrators_do_not_wind_up_against_the_push():
     """With k_I > 0, while the term pushes, the horizontal position-error integrators drop the
     part of their increment against the push (which would take the vehicle back towards the
-    one it avoids): from 0 they move only across it; an increment along the push, and the
-    altitude integrator, are kept; once the push is gone they integrate as before."""
+    one it avoids): from 0 they move only across it; an increment along the push keeps its
+    direction, (1 - m) of it (m the push's recent weight) and leaking, and the altitude
+    integrator is kept whole; once the push is gone they still integrate."""
     lp = LawParams(integral_gain=0.5)
     p = lp.packed()
     s = np.zeros(12)
@@ -213,14 +214,46 @@ def test_integrators_do_not_wind_up_against_the_push():
         return xi
 
     free = run((0.0, 0.0))
+    assert free[law.IS_AW] == 0.0
     against = run((-0.1, 0.1))  # the increment (0.3, -0.2) k dt has a part against (-0.1, 0.1)
     assert abs(against[law.IS_XX] * -0.1 + against[law.IS_XY] * 0.1) < 1e-12
     assert against[law.IS_XX] > 0 and against[law.IS_XZ] == free[law.IS_XZ] != 0.0
     along = run((0.1, -0.1))
-    assert along[law.IS_XX] == free[law.IS_XX] and along[law.IS_XY] == free[law.IS_XY]
+    assert along[law.IS_AW] == 0.4
+    assert along[law.IS_XX] * free[law.IS_XY] == pytest.approx(along[law.IS_XY] * free[law.IS_XX], abs=1e-15)
+    assert 0.0 < along[law.IS_XX] < 0.6 * free[law.IS_XX] and along[law.IS_XZ] == free[law.IS_XZ]
     before = against[law.IS_XY]
     run((0.0, 0.0), 10, against)
     assert against[law.IS_XY] < before
+
+
+def test_integrators_leak_after_the_push_and_then_integrate_as_before():
+    """The push's recent weight m follows its weight up at once and decays at
+    ``AVOID_MEMORY_S`` once it is gone (0 below ``AVOID_MEMORY_MIN``); while it is above 0 the
+    horizontal integrators leak at ``m INT_LEAK``; at 0 they integrate as if no push had
+    been, bit for bit."""
+    p = LawParams(integral_gain=0.1).packed()
+    s = np.zeros(12)
+    s[law.Z] = 1.0
+    out, terms = np.zeros(4), np.zeros(3)
+    zero = np.zeros(4)
+    xi = step.new_mode(0)[step.MD_INT:step.MD_INT_T]
+    law.vehicle_law_avoid(s, zero, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.0, True, terms, 1.0, 0.05, 0.0)
+    assert xi[law.IS_AW] == 1.0
+    xi[law.IS_XX] = 0.2  # held through the manoeuvre; no position error now (q = 0)
+    law.vehicle_law_avoid(s, zero, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.5, True, terms, 0.0, 0.0, 0.0)
+    m = math.exp(-0.5 / law.AVOID_MEMORY_S)
+    assert xi[law.IS_AW] == pytest.approx(m, rel=1e-12)
+    assert xi[law.IS_XX] == pytest.approx(0.2 * math.exp(-law.INT_LEAK * m * 0.5), rel=1e-12)
+    for _ in range(int(law.AVOID_MEMORY_S * math.log(1.0 / law.AVOID_MEMORY_MIN)) + 1):
+        law.vehicle_law_avoid(s, zero, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 1.0, True, terms, 0.0, 0.0, 0.0)
+    assert xi[law.IS_AW] == 0.0
+    err = np.array([0.3, -0.2, 0.0, 0.0])
+    mine, fresh = xi.copy(), xi.copy()
+    law.vehicle_law_avoid(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, mine, 0, 0.01, True, terms, 0.0, 0.0, 0.0)
+    law.vehicle_law_integral(s, err, 1.0, 0.0, 0.0, 0.0, 0.0, p, out, fresh, 0, 0.01, True, terms)
+    assert np.array_equal(mine, fresh)
+    assert mine[law.IS_XX] - xi[law.IS_XX] == pytest.approx(0.1 * 0.01 * 0.3, rel=1e-9)  # k_I dt q_x, whole
 
 
 # ------------------------------------------------------------------ the step's term
