@@ -46,8 +46,12 @@ def run_cli(*args, timeout=300):
 
 
 def stop(procs) -> None:
-    """SIGTERM, then SIGKILL, each process this test started (its own session)."""
-    stop_groups(procs)
+    """SIGTERM, then SIGKILL after 5 s, each process this test started (its own session):
+    the workers first, then the scheduler (procs[0]). A worker told to stop while the
+    scheduler closes can hang in distributed's own close (CancelledError in
+    ``Worker.close``, seen in its log) until the SIGKILL."""
+    stop_groups(procs[1:], wait_s=5.0)
+    stop_groups(procs[:1], wait_s=5.0)
 
 
 @pytest.fixture
