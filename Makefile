@@ -6,8 +6,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # pytest-xdist workers for the in-process tests; then the real-time flights two at a time
 # (each file on one worker: they share stacks), the lockstep flights judged from their files
-# two at a time (a shared stack's tests on one worker: xdist_group), then the other sitl and
-# timing tests alone
+# two at a time (a shared stack's tests on one worker: xdist_group), the other multi-process
+# tests two at a time (each file on one worker), and the tests that time the wall clock alone
 JOBS   ?= 2
 
 .PHONY: run paper test bench clean
@@ -35,7 +35,8 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"
-	$(BIN)/python -m pytest -q -m "(sitl or timing) and not realtime and not lockstep"
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "sitl and not timing and not realtime and not lockstep"
+	$(BIN)/python -m pytest -q -m "timing and not realtime and not lockstep"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_batch.py

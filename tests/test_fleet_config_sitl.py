@@ -211,7 +211,17 @@ def test_console_changes_the_radius_mid_flight_in_lockstep_under_30_percent_burs
     reports = config_reports(out / "radio.tlog")
     commits = tlog_messages(out / "radio.tlog", {"COMMAND_LONG"})
     commits = [m for m in commits if m.command == 31011]
-    assert commits and {m.get_srcSystem() for m in commits} == {1}  # the leader coordinated the fleet-wide form
+    # one vehicle coordinated the change: the leader, or the lowest live sysid while the leader
+    # was not heard (companion/agreement.py; under bursty loss vehicle 2 can lose the leader
+    # just as the PARAM_SET arrives, seen in a run with another test beside it)
+    coordinators = {m.get_srcSystem() for m in commits}
+    assert commits and len(coordinators) == 1, coordinators
+    coordinator, = coordinators
+    if coordinator != 1:
+        lines = (out / f"companion-{coordinator}.log").read_text().splitlines()
+        k = next(n for n, line in enumerate(lines) if ": proposing v1 #" in line)
+        leader_events = [line for line in lines[:k] if "leader 1 lost" in line]
+        assert coordinator == 2 and leader_events and "lost no more" not in leader_events[-1], lines[:k][-5:]
     commit_ms = (int(commits[0].param6) << 16) | int(commits[0].param7)
     new = fleetconfig.join_hash(commits[0].param4, commits[0].param5)
     old = reports[1][0][2]
