@@ -311,11 +311,6 @@ def cmd_serve(args) -> int:
     hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     log = _note("serve")
     out = Path(args.out)
-    check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)
-    print(f"sim-bridge serve: topology: {mission.stability.reason}\nsim-bridge serve: {check.text}", flush=True)
-    if check.warning:
-        log(f"warning: {check.warning}")
-    fleet.warm_up()
     links, hub, stream = {}, None, None
     try:
         for i, url in urls.items():
@@ -336,6 +331,13 @@ def cmd_serve(args) -> int:
                                  gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log)
             if radio_links:  # serial radio nodes behind emulated XBee modems
                 hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, seed)
+        # the links are open first, so a companion's first HEARTBEAT (it may be up before this
+        # check ends) is kept, not lost to a closed port until its next one a second later
+        check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)
+        print(f"sim-bridge serve: topology: {mission.stability.reason}\nsim-bridge serve: {check.text}", flush=True)
+        if check.warning:
+            log(f"warning: {check.warning}")
+        fleet.warm_up()
         bridge = Bridge(fleet, links, hub, opts, log=log)
         stream = bridge.sample_sink = output.TrajectoryStream(out / "trajectory.csv",
                                                               on_error=lambda text: log(f"warning: {text}"))
