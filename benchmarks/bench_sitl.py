@@ -98,7 +98,8 @@ def bench_speed(tmp: Path, repeats: int = 5) -> None:
     print("| waiting | sim speed, median | runs | `up` wall time, median (incl. process start) "
           "| CPU s per simulated s: bridge | companions (3) | total, median (range) |")
     print("|---|---:|---|---:|---:|---:|---:|")
-    for label, extra in (("poll, then sleep (default)", []), ("always sleep (`--spin-wait 0`)", ["--spin-wait", "0"])):
+    for label, extra in (("always sleep (default)", []),
+                         ("poll, then sleep (`--spin-wait 0.002`)", ["--spin-wait", "0.002"])):
         walls = []
         for k in range(repeats):
             out = tmp / f"speed{len(extra)}-{k}"

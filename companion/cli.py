@@ -23,7 +23,7 @@ from mavio.argtypes import checked, positive_number, spin_seconds
 from mavio.cli import Parser, run_command
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
-DEFAULT_SPIN_S = 0.001  # the companion's polling window; Runner's own default is 0 (always sleep)
+DEFAULT_SPIN_S = 0.0  # the companion's polling window: always sleep (docs/performance.md, Lockstep speed)
 
 _positive_seconds = positive_number("seconds")
 _sysid = checked(int, lambda v: 1 <= v <= 254, "{text!r} is not a whole number 1..254",

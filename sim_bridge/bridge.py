@@ -110,7 +110,7 @@ class BridgeOptions:
     failsafe_timeout_s: float = 2.0
     startup_timeout_s: float = 30.0
     heartbeat_period_s: float = 1.0
-    spin_s: float = 0.002
+    spin_s: float = 0.0  # always sleep: polling cost CPU and gained no speed (docs/performance.md)
     gcs_lockstep: bool = False
     stagger_start_s: float = 0.0
 

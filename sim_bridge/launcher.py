@@ -75,7 +75,7 @@ def add_up_arguments(p) -> None:
     p.add_argument("--seed", type=int, help="passed to the bridge")
     p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
-                        "sleeping, wall seconds (default: theirs, 0.002 and 0.001; 0: always sleep)")
+                        "sleeping, wall seconds (default: theirs, 0: always sleep; e.g. 0.002)")
     p.add_argument("--companion-command", metavar="CMD",
                    help="command that starts a companion, before its --sysid ... flags "
                         "(default: the `companion` console script)")
