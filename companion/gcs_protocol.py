@@ -198,15 +198,22 @@ def mission_upload(c: Vehicle, port, m) -> list[Outgoing]:
     for: nothing is stored from a ground station, so the answer is MISSION_ACK at once
     (DENIED for the fence, which the fleet's configuration owns; UNSUPPORTED for mission
     and rally items) and a STATUSTEXT with the reason, instead of the ground station's
-    retries and timeout. MISSION_TYPE_ALL clears nothing either (DENIED)."""
+    retries and timeout. Clearing the (empty) mission or rally list, or uploading 0 items
+    to it, is ACCEPTED; MISSION_TYPE_ALL would clear the fence too and is DENIED."""
     if m.target_system not in (0, c.sysid):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
-    result, why = _UPLOAD_REFUSALS.get(kind, (mav.MAV_MISSION_DENIED, "mission upload refused: nothing is stored"))
-    if m.get_type() == "MISSION_CLEAR_ALL":
+    kind_of = m.get_type()
+    sysid, compid = m.get_srcSystem(), m.get_srcComponent()
+    if kind in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_RALLY) and (
+            kind_of == "MISSION_CLEAR_ALL" or (kind_of == "MISSION_COUNT" and m.count == 0)):
+        return _reply(port, mav.MAVLink_mission_ack_message(sysid, compid, mav.MAV_MISSION_ACCEPTED, kind))
+    result, why = _UPLOAD_REFUSALS.get(kind if kind != mav.MAV_MISSION_TYPE_ALL else mav.MAV_MISSION_TYPE_FENCE,
+                                       (mav.MAV_MISSION_DENIED, "mission upload refused: nothing is stored"))
+    if kind_of == "MISSION_CLEAR_ALL":
         why = why.replace("upload refused", "clear refused")
-    ack = mav.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(), result, kind)
+    ack = mav.MAVLink_mission_ack_message(sysid, compid, result, kind)
     return _reply(port, ack) + c.status(mav.MAV_SEVERITY_WARNING, why)
 
 

@@ -11,7 +11,8 @@ on the port it came from (docs/protocol.md):
   PARAM_VALUE -> the fleet agreement (:mod:`companion.agreement`);
 * COMMAND_LONG / COMMAND_INT ARM_DISARM / NAV_TAKEOFF / NAV_LAND, and the connection
   sequence of :mod:`companion.gcs_protocol` -> COMMAND_ACK (UNSUPPORTED otherwise);
-* MAVFTP, MISSION_REQUEST_LIST, TIMESYNC -> :mod:`companion.gcs_protocol`;
+* MAVFTP, the mission protocol (downloads; uploads and clears refused), TIMESYNC ->
+  :mod:`companion.gcs_protocol`;
 * PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused);
   a PARAM_SET of a fleet-wide parameter goes to the fleet agreement (a change for all);
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.

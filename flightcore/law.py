@@ -243,7 +243,7 @@ IS_RX, IS_RY, IS_RZ = 6, 7, 8  # their rates d^' over the last step, g/s
 IS_VX, IS_VY, IS_VZ = 9, 10, 11  # the previous step's measured velocity, normalised
 IS_U0 = 12  # 6 slots: the previous step's model accelerations per unit thrust (_unit_accel)
 IS_THRUST = 18  # the thrust this law commanded at the previous step (weights; NaN: no step yet)
-IS_AW = 19  # the collision avoidance's recent weight m: its weight w, released at AVOID_MEMORY_S (integrate)
+IS_AW = 19  # the push's recent weight m (w: the avoidance's or geofence's, the larger), released at AVOID_MEMORY_S
 IS_LEN = 20
 DIST_MAX = 1.0  # |disturbance estimate| <= one g: beyond, the model is wrong, not the wind
 # while the collision avoidance acts and for a while after (its recent weight m, which follows its

@@ -48,7 +48,10 @@ class FrameCodec:
     def decode(self, data: bytes) -> list:
         """Every message in ``data``; malformed frames are counted in ``bad_frames`` and skipped."""
         out = []
-        for m in Link._parse_frames(self._rx, data):
+        # whole frames frame by frame (the hot ones through mavio.fastpath); bytes left over
+        # from a cut frame before: pymavlink's parser, which holds them, as it did
+        parse = self._rx.parse_buffer if self._rx.buf_len() > 0 else lambda d: Link._parse_frames(self._rx, d)
+        for m in parse(data) or []:
             if m.get_type() == "BAD_DATA":
                 reason = guard.classify(m)
                 guard.count(self.drops, reason)

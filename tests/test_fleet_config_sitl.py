@@ -219,9 +219,10 @@ def test_console_changes_the_radius_mid_flight_in_lockstep_under_30_percent_burs
     coordinator, = coordinators
     if coordinator != 1:
         lines = (out / f"companion-{coordinator}.log").read_text().splitlines()
-        k = next(n for n, line in enumerate(lines) if ": proposing v1 #" in line)
-        leader_events = [line for line in lines[:k] if "leader 1 lost" in line]
-        assert coordinator == 2 and leader_events and "lost no more" not in leader_events[-1], lines[:k][-5:]
+        proposed = [n for n, line in enumerate(lines) if ": proposing v1 #" in line]
+        assert coordinator == 2 and proposed, lines[-20:]
+        leader_events = [line for line in lines[:proposed[0]] if "leader 1 lost" in line or "leader 1 back" in line]
+        assert leader_events and "lost:" in leader_events[-1], leader_events[-5:]  # lost, not back yet
     commit_ms = (int(commits[0].param6) << 16) | int(commits[0].param7)
     new = fleetconfig.join_hash(commits[0].param4, commits[0].param5)
     old = reports[1][0][2]

@@ -11,6 +11,7 @@ import pytest
 
 from companion import gcs_protocol
 from companion.model import Port
+from mavio.codec import FrameCodec
 from mavio.link import mavlink2 as mav
 
 from test_companion_vehicle import Bench, _state
@@ -95,13 +96,16 @@ def test_uploads_and_clears_are_refused_at_once_with_the_reason(bench, kind, res
     """A ground station's upload (MISSION_COUNT, then items it was never asked for) and a
     MISSION_CLEAR_ALL get MISSION_ACK with the refusal in the same call and a STATUSTEXT
     saying why, instead of its retries and timeout; nothing the vehicle serves changes."""
-    for msg in (mav.MAVLink_mission_count_message(1, 191, 3, kind),
-                mav.MAVLink_mission_item_int_message(1, 191, 0, mav.MAV_FRAME_GLOBAL,
-                                                     mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, 3.0, 0, 0,
-                                                     0, 473977420, 85455940, 0, kind),
-                mav.MAVLink_mission_clear_all_message(0, 0, kind)):
+    item = mav.MAVLink_mission_item_int_message(1, 191, 0, mav.MAV_FRAME_GLOBAL,
+                                                mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, 3.0, 0, 0,
+                                                0, 473977420, 85455940, 0, kind)
+    clear = mav.MAVLink_mission_clear_all_message(0, 0, kind)
+    for msg in (mav.MAVLink_mission_count_message(1, 191, 3, kind), item, clear):
         out = bench.ground(msg, Port.GCS)
         ack, = _of(out, "MISSION_ACK")
+        if kind != mav.MAV_MISSION_TYPE_FENCE and msg.get_type() == "MISSION_CLEAR_ALL":
+            assert ack.type == mav.MAV_MISSION_ACCEPTED and not _of(out, "STATUSTEXT")  # the list is empty
+            continue
         assert (ack.type, ack.mission_type, ack.target_system, ack.target_component) == (result, kind, *GCS)
         texts = [t.text for t in _of(out, "STATUSTEXT")]
         want = words.replace("upload", "clear") if msg.get_type() == "MISSION_CLEAR_ALL" else words
@@ -109,6 +113,21 @@ def test_uploads_and_clears_are_refused_at_once_with_the_reason(bench, kind, res
     c, = _of(bench.ground(mav.MAVLink_mission_request_list_message(1, 191, kind), Port.GCS), "MISSION_COUNT")
     assert c.count == 0
     assert bench.ground(mav.MAVLink_mission_count_message(7, 191, 3, kind), Port.GCS) == []  # another vehicle's
+    # vehicle 2's answers to a ground station's download, heard on the shared radio: not for us
+    for theirs in (mav.MAVLink_mission_count_message(255, 190, 4, kind), mav.MAVLink_mission_item_int_message(
+            255, 190, 0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, 4.0, 0, 0, 0,
+            473977420, 85455940, 0, kind), mav.MAVLink_mission_ack_message(255, 190, 0, kind)):
+        assert bench.c.receive(Port.RADIO, FrameCodec(2, 191).relay(theirs)) == []
+
+
+def test_an_empty_upload_clears_the_empty_lists_and_clearing_all_is_refused_for_the_fence(bench):
+    for kind in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_RALLY):
+        ack, = _of(bench.ground(mav.MAVLink_mission_count_message(1, 191, 0, kind), Port.GCS), "MISSION_ACK")
+        assert (ack.type, ack.mission_type) == (mav.MAV_MISSION_ACCEPTED, kind)
+    out = bench.ground(mav.MAVLink_mission_clear_all_message(1, 191, mav.MAV_MISSION_TYPE_ALL), Port.GCS)
+    ack, = _of(out, "MISSION_ACK")
+    assert (ack.type, ack.mission_type) == (mav.MAV_MISSION_DENIED, mav.MAV_MISSION_TYPE_ALL)
+    assert _of(out, "STATUSTEXT")[0].text.startswith("fence clear refused")
 
 
 def test_timesync_answers_with_the_vehicle_clock(bench):

@@ -62,7 +62,7 @@ def test_a_broken_fence_alone_makes_the_preview_unsafe():
     assert dataclasses.replace(c, fence_ok=True).fence_text == "holds"
 
 
-def test_preview_of_20_vehicles_simulates_the_whole_window_at_the_preview_rate():
+def test_preview_of_20_vehicles_runs_at_the_preview_rate_and_names_its_closest_pair():
     """What it costs is benchmarks/bench_preview.py's (docs/performance.md); here, what it is."""
     m = scen.load("paper-cyclic", ["vehicles.count=20", 'formation.shape="line-y"']).resolve()
     c = verdict.simulated_check(m, output_rate_hz=verdict.PREVIEW_OUTPUT_RATE_HZ)
