@@ -139,11 +139,12 @@ class TestPaperCyclicAcceptance:
 
 @pytest.mark.slow
 def test_lockstep_runs_are_deterministic_even_with_frame_loss(tmp_path):
-    """Same scenario and seed: the same trajectory, bit for bit (docs/protocol.md, Lockstep)."""
+    """Same scenario and seed: the same trajectory, bit for bit (docs/protocol.md, Lockstep),
+    whether the processes sleep between frames (the default) or poll (``--spin-wait``)."""
     runs = []
-    for k in range(2):
+    for k, waiting in enumerate(([], ["--spin-wait", "0.002"])):
         out = tmp_path / f"run{k}"
-        proc, _ = run_up(out, "--duration", "30", "--set", "radio.loss=0.3")
+        proc, _ = run_up(out, "--duration", "30", "--set", "radio.loss=0.3", *waiting)
         _check_clean_exit(out, proc)
         runs.append((out / "trajectory.csv").read_bytes())
     assert runs[0] == runs[1]
