@@ -243,7 +243,7 @@ IS_RX, IS_RY, IS_RZ = 6, 7, 8  # their rates d^' over the last step, g/s
 IS_VX, IS_VY, IS_VZ = 9, 10, 11  # the previous step's measured velocity, normalised
 IS_U0 = 12  # 6 slots: the previous step's model accelerations per unit thrust (_unit_accel)
 IS_THRUST = 18  # the thrust this law commanded at the previous step (weights; NaN: no step yet)
-IS_AW = 19  # the push's recent weight m (w: the avoidance's or geofence's, the larger), released at AVOID_MEMORY_S
+IS_AW = 19  # the push's recent weight m (w: the avoidance's or geofence's, the larger; kept while k_I > 0)
 IS_LEN = 20
 DIST_MAX = 1.0  # |disturbance estimate| <= one g: beyond, the model is wrong, not the wind
 # while the collision avoidance acts and for a while after (its recent weight m, which follows its
@@ -493,15 +493,17 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
     if not INT_DT_MIN <= dt <= INT_DT_MAX:
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
     observe(state, p, xi, k, dt, z_on)
-    # the avoidance's recent weight: up with w at once, released at AVOID_MEMORY_S
+    # the push's recent weight: up with w at once, released at AVOID_MEMORY_S; only the
+    # position-error integrators read it, so it is kept only while they are on (k_I > 0)
     recent = xi[k + IS_AW]
-    if recent > 0.0 and dt > 0.0:
-        recent *= math.exp(-dt / AVOID_MEMORY_S)
-        if recent < AVOID_MEMORY_MIN:  # (then the integrators are the rule's again, bit for bit)
-            recent = 0.0
-    if aw > recent:
-        recent = aw
-    xi[k + IS_AW] = recent
+    if p[INT_GAIN] > 0.0:
+        if recent > 0.0 and dt > 0.0:
+            recent *= math.exp(-dt / AVOID_MEMORY_S)
+            if recent < AVOID_MEMORY_MIN:  # (then the integrators are the rule's again, bit for bit)
+                recent = 0.0
+        if aw > recent:
+            recent = aw
+        xi[k + IS_AW] = recent
     integral_terms(p, xi, k, terms)
     integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent)
     integral_terms(p, xi, k, terms, 1.0 - aw)
