@@ -204,14 +204,14 @@ def mission_upload(c: Vehicle, port, m) -> list[Outgoing]:
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
-    kind_of = m.get_type()
+    msg_type = m.get_type()
     sysid, compid = m.get_srcSystem(), m.get_srcComponent()
     if kind in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_RALLY) and (
-            kind_of == "MISSION_CLEAR_ALL" or (kind_of == "MISSION_COUNT" and m.count == 0)):
+            msg_type == "MISSION_CLEAR_ALL" or (msg_type == "MISSION_COUNT" and m.count == 0)):
         return _reply(port, mav.MAVLink_mission_ack_message(sysid, compid, mav.MAV_MISSION_ACCEPTED, kind))
     result, why = _UPLOAD_REFUSALS.get(kind if kind != mav.MAV_MISSION_TYPE_ALL else mav.MAV_MISSION_TYPE_FENCE,
                                        (mav.MAV_MISSION_DENIED, "mission upload refused: nothing is stored"))
-    if kind_of == "MISSION_CLEAR_ALL":
+    if msg_type == "MISSION_CLEAR_ALL":
         why = why.replace("upload refused", "clear refused")
     ack = mav.MAVLink_mission_ack_message(sysid, compid, result, kind)
     return _reply(port, ack) + c.status(mav.MAV_SEVERITY_WARNING, why)
