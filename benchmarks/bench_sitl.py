@@ -92,25 +92,30 @@ def run_cpu(out: Path, summ: dict) -> tuple[float, float]:
     return summ["sitl"]["bridge_cpu_s"] / t, comp / t
 
 
+SPEED_VARIANTS = (("sleep, SCHED_BATCH (the defaults)", []),
+                  ("sleep, `--sched normal`", ["--sched", "normal"]),
+                  ("poll, then sleep (`--spin-wait 0.002`), SCHED_BATCH", ["--spin-wait", "0.002"]))
+
+
 def bench_speed(tmp: Path, repeats: int = 5) -> None:
     print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s, signed links)\n")
-    print(f"load average at the start: {os.getloadavg()[0]:.2f}\n")
-    print("| waiting | sim speed, median | runs | `up` wall time, median (incl. process start) "
+    print(f"load average at the start: {os.getloadavg()[0]:.2f}; the variants alternate run by run\n")
+    print("| waiting, scheduling | sim speed, median | runs | `up` wall time, median (incl. process start) "
           "| CPU s per simulated s: bridge | companions (3) | total, median (range) |")
     print("|---|---:|---|---:|---:|---:|---:|")
-    for label, extra in (("always sleep (default)", []),
-                         ("poll, then sleep (`--spin-wait 0.002`)", ["--spin-wait", "0.002"])):
-        walls = []
-        for k in range(repeats):
-            out = tmp / f"speed{len(extra)}-{k}"
+    walls: list[list] = [[] for _ in SPEED_VARIANTS]
+    for k in range(repeats):
+        for v, (_, extra) in enumerate(SPEED_VARIANTS):
+            out = tmp / f"speed{v}-{k}"
             s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120", *extra], out)
-            walls.append((s["sitl"]["sim_speed"], s["_wall_s"], *run_cpu(out, s)))
-        speeds = sorted(w[0] for w in walls)
-        med = len(walls) // 2
-        bridge, comp, total = (sorted(w[2] for w in walls)[med], sorted(w[3] for w in walls)[med],
-                               sorted(w[2] + w[3] for w in walls))
+            walls[v].append((s["sitl"]["sim_speed"], s["_wall_s"], *run_cpu(out, s)))
+    for (label, _), runs in zip(SPEED_VARIANTS, walls):
+        speeds = sorted(w[0] for w in runs)
+        med = len(runs) // 2
+        bridge, comp, total = (sorted(w[2] for w in runs)[med], sorted(w[3] for w in runs)[med],
+                               sorted(w[2] + w[3] for w in runs))
         print(f"| {label} | {speeds[med]:.1f}x | {', '.join(f'{x:.1f}' for x in speeds)} "
-              f"| {sorted(w[1] for w in walls)[med]:.1f} s | {bridge:.3f} | {comp:.3f} "
+              f"| {sorted(w[1] for w in runs)[med]:.1f} s | {bridge:.3f} | {comp:.3f} "
               f"| {total[med]:.3f} ({total[0]:.3f} - {total[-1]:.3f}) |")
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 

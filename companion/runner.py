@@ -46,7 +46,7 @@ from typing import Callable
 
 from mavio import guard
 from mavio.link import mavlink2
-from mavio.loop import check_spin_window, settle_gc, spin_ready
+from mavio.loop import check_spin_window, scheduling_policy, settle_gc, spin_ready
 
 from .model import Outgoing, Port
 from .vehicle import Companion
@@ -106,8 +106,9 @@ class Runner:
 
     def run(self) -> int:
         """Loop until :meth:`stop`; returns the exit status (0)."""
-        log.info("vehicle %d: companion running (%s)", self.companion.sysid,
-                 ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()))
+        log.info("vehicle %d: companion running (%s; scheduling %s)", self.companion.sysid,
+                 ", ".join(f"{p.name.lower()}={getattr(link, 'url', '?')}" for p, link in self.links.items()),
+                 scheduling_policy())
         try:
             self.companion.warm_up()
         except Exception:  # noqa: BLE001 - the first state loads the law instead

@@ -19,6 +19,10 @@ CPU to any runnable process between looks (``sched_yield``), before the caller f
 a sleeping ``select``. A waiter that has nothing due soon should not spin: the callers spin
 only in lockstep (the bridge) or while states arrive sooner than the spin window (the
 companion), so real-time runs sleep as before.
+
+:func:`set_batch_policy`: ``SCHED_BATCH`` for a lockstep run's processes (``sim-bridge up``
+sets it for everything it starts in lockstep): a woken process then waits for the running
+one to block instead of preempting it at each send.
 """
 
 from __future__ import annotations
@@ -61,3 +65,32 @@ def settle_gc() -> None:
     """Collect, then move every object alive now to the collector's permanent generation."""
     gc.collect()
     gc.freeze()
+
+
+def batch_policy_available() -> bool:
+    """Can a process here put itself under ``SCHED_BATCH`` (Linux; no privilege needed)?"""
+    return hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH")
+
+
+def set_batch_policy() -> None:
+    """This process (and what it execs and forks) under ``SCHED_BATCH``: the scheduler no
+    longer lets a process it wakes preempt the one running. In a lockstep run, where every
+    step is a message to another process that wakes it, a sender then finishes its step
+    before the receiver runs instead of being switched out at each send (docs/performance.md,
+    Scheduling). A refusal (a sandbox) leaves the policy as it was: the run's summary says
+    which one it ran under."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:  # pragma: no cover - a seccomp filter or a platform without the call
+        pass
+
+
+def scheduling_policy() -> str:
+    """This process's scheduling policy: "batch", "normal" or what else it is."""
+    if not hasattr(os, "sched_getscheduler"):  # pragma: no cover - not Linux
+        return "unknown"
+    policy = os.sched_getscheduler(0)
+    names = {getattr(os, k): k[6:].lower() for k in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE",
+                                                       "SCHED_FIFO", "SCHED_RR") if hasattr(os, k)}
+    name = names.get(policy, str(policy))
+    return "normal" if name == "other" else name

@@ -41,6 +41,7 @@ from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
+from mavio.loop import batch_policy_available
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
@@ -57,6 +58,7 @@ POLL_S = 0.1
 RESTART_DELAY_S = 1.0
 MAX_RESTARTS = 10  # per companion and run; then the run stops as for `stop`
 COMPANION_EXIT = ("stop", "continue", "restart")
+SCHED_CHOICES = ("batch", "normal")
 KEY_FILE = "signing.key"
 
 
@@ -76,6 +78,11 @@ def add_up_arguments(p) -> None:
     p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
                         "sleeping, wall seconds (default: theirs, 0: always sleep; e.g. 0.002)")
+    p.add_argument("--sched", choices=SCHED_CHOICES,
+                   help="scheduling policy of every process the run starts: batch (SCHED_BATCH: a woken "
+                        "process does not preempt the running one; the default with --lockstep, where it "
+                        "runs faster) or normal (the default in real time, where a companion must run as "
+                        "soon as its state arrives; docs/performance.md, Scheduling)")
     p.add_argument("--companion-command", metavar="CMD",
                    help="command that starts a companion, before its --sysid ... flags "
                         "(default: the `companion` console script)")
@@ -207,8 +214,9 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
 class Launcher:
     """Starts processes, watches them, and always stops every one it started."""
 
-    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None):
+    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None, batch_policy: bool = False):
         self.children: list[Child] = []
+        self.batch_policy = batch_policy  # children under SCHED_BATCH (supervise.set_batch_policy)
         self.log = log or (lambda msg: print(f"sim-bridge up: {msg}", file=sys.stderr, flush=True))
         self.stop_signal: int | None = None
         self.companion_exit = companion_exit
@@ -223,7 +231,8 @@ class Launcher:
         if spec.log is not None:
             spec.log.parent.mkdir(parents=True, exist_ok=True)
             fh = open(spec.log, "ab" if append_log else "wb")
-        proc = spawn(spec.argv, stdout=fh, stderr=subprocess.STDOUT if fh else None, pass_fds=spec.pass_fds)
+        proc = spawn(spec.argv, stdout=fh, stderr=subprocess.STDOUT if fh else None, pass_fds=spec.pass_fds,
+                     batch_policy=self.batch_policy)
         child = Child(spec, proc, fh, time.monotonic())
         self.children.append(child)
         return child
@@ -392,6 +401,17 @@ def netns_banner(net: netns.NetnsRun) -> str:
             f"{net.bridge.address} in {net.bridge.netns}, companions {addrs} in {comps}{gcs}")
 
 
+def sched_batch(sched: str | None, lockstep: bool) -> bool:
+    """``--sched``: run the children under SCHED_BATCH? By default in lockstep, where it is
+    available; asked for where it is not, a usage error."""
+    if sched is None:
+        return lockstep and batch_policy_available()
+    if sched == "batch" and not batch_policy_available():
+        raise UsageError("--sched batch: this platform has no SCHED_BATCH scheduling policy (Linux only); "
+                         "use --sched normal")
+    return sched == "batch"
+
+
 def cmd_up(args) -> int:
     if args.vehicles is not None and args.vehicles < 1:
         raise UsageError(f"--vehicles {args.vehicles} must be at least 1")
@@ -401,6 +421,7 @@ def cmd_up(args) -> int:
         raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
     if args.gcs_lockstep and args.gcs_url.lower() == "none":
         raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
+    batch_policy = sched_batch(args.sched, args.lockstep)
     sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
     RadioConfig.from_dict(sc.radio)
     if args.gcs_url.lower() != "none":
@@ -422,7 +443,8 @@ def cmd_up(args) -> int:
     except OSError as exc:  # the run directory takes no key file
         raise UsageError(str(exc)) from exc
     launcher: Launcher = Launcher(companion_exit=args.companion_exit,
-                                  on_restart=lambda: _write_endpoints(out, launcher.children, key_path))
+                                  on_restart=lambda: _write_endpoints(out, launcher.children, key_path),
+                                  batch_policy=batch_policy)
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     pty_set = None
     try:
@@ -450,6 +472,9 @@ def cmd_up(args) -> int:
                          "a ground station needs it (endpoints.json: signing_key)")
         else:
             launcher.log("MAVLink 2 signing off (--no-signing)")
+        if batch_policy:
+            launcher.log("every process under SCHED_BATCH (lockstep: no wake-up preemption; --sched normal "
+                         "turns it off)")
         if fc_base != args.base_port or radio_base != args.radio_base_port:
             launcher.log(f"default ports busy: FC links on {fc_base}+i, radio on {radio_base}+i")
         if args.gcs_url.lower() != "none":

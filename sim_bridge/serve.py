@@ -30,7 +30,7 @@ from pathlib import Path
 
 from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
-from mavio.loop import MAX_SPIN_S, spin_window_ok
+from mavio.loop import MAX_SPIN_S, scheduling_policy, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
@@ -385,7 +385,7 @@ def cmd_serve(args) -> int:
 
 def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None) -> dict:
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
-                      "bridge_cpu_s": bridge.cpu_s,
+                      "bridge_cpu_s": bridge.cpu_s, "scheduling": scheduling_policy(),
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
                       "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,

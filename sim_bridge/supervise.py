@@ -13,12 +13,15 @@ the sum).
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import signal
 import subprocess
 import sys
 import time
 from typing import IO, Callable
+
+from mavio.loop import set_batch_policy
 
 PR_SET_PDEATHSIG = 1
 
@@ -31,13 +34,23 @@ def set_pdeathsig() -> None:
         pass
 
 
+def _child_setup(batch: bool) -> None:
+    """What runs in a :func:`spawn` child between fork and exec."""
+    if sys.platform.startswith("linux"):
+        set_pdeathsig()
+    if batch:
+        set_batch_policy()
+
+
 def spawn(argv: list[str], stdout: IO | int | None = None, stderr: IO | int | None = None,
-          pass_fds: tuple = ()) -> subprocess.Popen:
+          pass_fds: tuple = (), batch_policy: bool = False) -> subprocess.Popen:
     """Start ``argv`` in a session of its own, stdin closed, output unbuffered, and a
-    parent-death signal on Linux; ``stdout``/``stderr`` as for ``subprocess.Popen``."""
+    parent-death signal on Linux; ``stdout``/``stderr`` as for ``subprocess.Popen``;
+    ``batch_policy``: under ``SCHED_BATCH`` (:func:`set_batch_policy`)."""
+    setup = functools.partial(_child_setup, batch_policy) if sys.platform.startswith("linux") or batch_policy else None
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
-                            pass_fds=pass_fds, preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
+                            pass_fds=pass_fds, preexec_fn=setup)
 
 
 def signal_group(pid: int, sig: int) -> None:

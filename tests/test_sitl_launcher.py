@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from mavio.loop import scheduling_policy
 from sim_bridge.udp import pick_port_block
 from procs import alive, kill_run, reap, wait_for_flight  # noqa: E402
 
@@ -103,3 +104,4 @@ def test_a_signal_stops_the_bridge_first_then_the_rest(tmp_path, launched, sig):
     assert not [r["pid"] for r in endpoints(tmp_path) if alive(r["pid"])]
     summary = json.loads((tmp_path / "summary.json").read_text())  # the bridge wrote its files
     assert summary["sitl"]["stop"] == "signal" and summary["duration"] > 0.5
+    assert summary["sitl"]["scheduling"] == scheduling_policy()  # real time: the launcher's (no --sched)
