@@ -20,9 +20,9 @@ a sleeping ``select``. A waiter that has nothing due soon should not spin: the c
 only in lockstep (the bridge) or while states arrive sooner than the spin window (the
 companion), so real-time runs sleep as before.
 
-:func:`set_batch_policy`: ``SCHED_BATCH`` for a lockstep run's processes (``sim-bridge up``
-sets it for everything it starts in lockstep): a woken process then waits for the running
-one to block instead of preempting it at each send.
+:func:`set_policy`: ``SCHED_BATCH`` for a lockstep run's processes (``sim-bridge up``
+sets it for everything it starts in lockstep, ``SCHED_OTHER`` in real time): a woken
+process then waits for the running one to block instead of preempting it at each send.
 """
 
 from __future__ import annotations
@@ -67,29 +67,36 @@ def settle_gc() -> None:
     gc.freeze()
 
 
+POLICIES = ("batch", "normal")  # the scheduling policies a run's processes may be put under
+
+
 def batch_policy_available() -> bool:
-    """Can a process here put itself under ``SCHED_BATCH`` (Linux; no privilege needed)?"""
+    """Does this platform have ``SCHED_BATCH`` for a process to put itself under (Linux; no
+    privilege needed)? A sandbox may still refuse the call: :func:`scheduling_policy` of the
+    process tells what it got."""
     return hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH")
 
 
-def set_batch_policy() -> None:
-    """This process (and what it execs and forks) under ``SCHED_BATCH``: the scheduler no
-    longer lets a process it wakes preempt the one running. In a lockstep run, where every
-    step is a message to another process that wakes it, a sender then finishes its step
-    before the receiver runs instead of being switched out at each send (docs/performance.md,
-    Scheduling). A refusal (a sandbox) leaves the policy as it was: the run's summary says
-    which one it ran under."""
+def set_policy(name: str) -> None:
+    """Put this process (and what it execs and forks) under ``name``: "batch"
+    (``SCHED_BATCH``: the scheduler no longer lets a process it wakes preempt this one; in a
+    lockstep run, where every step is a message that wakes another process, a sender then
+    finishes its step before the receiver runs instead of being switched out at each send;
+    docs/performance.md, Scheduling) or "normal" (``SCHED_OTHER``). Runs between fork and
+    exec, so it never raises: a refusal (a sandbox) leaves the policy as it was, and the
+    caller checks :func:`scheduling_policy` of the child."""
     try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except OSError:  # pragma: no cover - a seccomp filter or a platform without the call
+        os.sched_setscheduler(0, os.SCHED_BATCH if name == "batch" else os.SCHED_OTHER, os.sched_param(0))
+    except OSError:  # pragma: no cover - a seccomp filter
         pass
 
 
-def scheduling_policy() -> str:
-    """This process's scheduling policy: "batch", "normal" or what else it is."""
+def scheduling_policy(pid: int = 0) -> str:
+    """The scheduling policy of process ``pid`` (0: this one): "batch", "normal", "idle",
+    "fifo", "rr", or "unknown" where the platform cannot tell."""
     if not hasattr(os, "sched_getscheduler"):  # pragma: no cover - not Linux
         return "unknown"
-    policy = os.sched_getscheduler(0)
+    policy = os.sched_getscheduler(pid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
     names = {getattr(os, k): k[6:].lower() for k in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE",
                                                        "SCHED_FIFO", "SCHED_RR") if hasattr(os, k)}
     name = names.get(policy, str(policy))

@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 from typing import IO
 from pathlib import Path
 
-from flightcore.errors import EXIT_FAIL, EXIT_OK, UsageError
-from mavio.loop import batch_policy_available
+from flightcore.errors import EXIT_FAIL, EXIT_OK, RunError, UsageError
+from mavio.loop import POLICIES, batch_policy_available, scheduling_policy
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
@@ -58,7 +58,6 @@ POLL_S = 0.1
 RESTART_DELAY_S = 1.0
 MAX_RESTARTS = 10  # per companion and run; then the run stops as for `stop`
 COMPANION_EXIT = ("stop", "continue", "restart")
-SCHED_CHOICES = ("batch", "normal")
 KEY_FILE = "signing.key"
 
 
@@ -78,11 +77,12 @@ def add_up_arguments(p) -> None:
     p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
                         "sleeping, wall seconds (default: theirs, 0: always sleep; e.g. 0.002)")
-    p.add_argument("--sched", choices=SCHED_CHOICES,
-                   help="scheduling policy of every process the run starts: batch (SCHED_BATCH: a woken "
-                        "process does not preempt the running one; the default with --lockstep, where it "
-                        "runs faster) or normal (the default in real time, where a companion must run as "
-                        "soon as its state arrives; docs/performance.md, Scheduling)")
+    p.add_argument("--sched", choices=POLICIES,
+                   help="Linux scheduling policy of every process the run starts: batch (SCHED_BATCH: a "
+                        "woken process does not preempt the running one; default in lockstep, which it "
+                        "runs faster) or normal (SCHED_OTHER; default with --realtime, where a companion "
+                        "must run as soon as its state arrives). Elsewhere than Linux the processes keep "
+                        "this one's and --sched is refused (docs/sitl.md, Scheduling)")
     p.add_argument("--companion-command", metavar="CMD",
                    help="command that starts a companion, before its --sysid ... flags "
                         "(default: the `companion` console script)")
@@ -135,6 +135,7 @@ class Child:
     proc: subprocess.Popen
     log_fh: IO | None = None
     started_wall: float = 0.0
+    policy: str | None = None  # its scheduling policy just after the start (Launcher.policy set)
 
 
 def companion_command() -> list[str]:
@@ -214,9 +215,9 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
 class Launcher:
     """Starts processes, watches them, and always stops every one it started."""
 
-    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None, batch_policy: bool = False):
+    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None, policy: str | None = None):
         self.children: list[Child] = []
-        self.batch_policy = batch_policy  # children under SCHED_BATCH (supervise.set_batch_policy)
+        self.policy = policy  # the children's scheduling policy (mavio.loop.set_policy; None: this one's)
         self.log = log or (lambda msg: print(f"sim-bridge up: {msg}", file=sys.stderr, flush=True))
         self.stop_signal: int | None = None
         self.companion_exit = companion_exit
@@ -232,8 +233,13 @@ class Launcher:
             spec.log.parent.mkdir(parents=True, exist_ok=True)
             fh = open(spec.log, "ab" if append_log else "wb")
         proc = spawn(spec.argv, stdout=fh, stderr=subprocess.STDOUT if fh else None, pass_fds=spec.pass_fds,
-                     batch_policy=self.batch_policy)
+                     policy=self.policy)
         child = Child(spec, proc, fh, time.monotonic())
+        if self.policy is not None:  # what it got (Popen returns once it has exec'd): a sandbox may refuse
+            try:
+                child.policy = scheduling_policy(proc.pid)
+            except OSError:  # it has exited already: its exit is reported as such
+                child.policy = "unknown"
         self.children.append(child)
         return child
 
@@ -401,15 +407,29 @@ def netns_banner(net: netns.NetnsRun) -> str:
             f"{net.bridge.address} in {net.bridge.netns}, companions {addrs} in {comps}{gcs}")
 
 
-def sched_batch(sched: str | None, lockstep: bool) -> bool:
-    """``--sched``: run the children under SCHED_BATCH? By default in lockstep, where it is
-    available; asked for where it is not, a usage error."""
-    if sched is None:
-        return lockstep and batch_policy_available()
-    if sched == "batch" and not batch_policy_available():
-        raise UsageError("--sched batch: this platform has no SCHED_BATCH scheduling policy (Linux only); "
-                         "use --sched normal")
-    return sched == "batch"
+def sched_policy(sched: str | None, lockstep: bool) -> str | None:
+    """``--sched``: the children's scheduling policy, "batch" by default in lockstep and
+    "normal" in real time; None (they keep this process's) where the platform has none, and
+    a usage error if one was asked for there."""
+    if not batch_policy_available():
+        if sched is not None:
+            raise UsageError(f"--sched {sched}: this platform has no SCHED_BATCH / SCHED_OTHER policies to "
+                             "choose from (Linux only); leave --sched out")
+        return None
+    return sched if sched is not None else ("batch" if lockstep else "normal")
+
+
+def check_policy(child: Child, policy: str | None, asked: bool, log) -> bool:
+    """The run's first child got ``policy``? If not (a sandbox refused the call), a run error
+    when ``--sched`` asked for it, else a log line; True when it did."""
+    if policy is None or child.policy == policy:
+        return True
+    msg = (f"the kernel refused the {policy} scheduling policy: {child.spec.name} runs under "
+           f"{child.policy}")
+    if asked:
+        raise RunError(f"--sched {policy}: {msg}")
+    log(f"{msg}; the run goes on")
+    return False
 
 
 def cmd_up(args) -> int:
@@ -421,7 +441,7 @@ def cmd_up(args) -> int:
         raise UsageError("--gcs-lockstep needs --lockstep (a real-time run has no ticks to wait at)")
     if args.gcs_lockstep and args.gcs_url.lower() == "none":
         raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
-    batch_policy = sched_batch(args.sched, args.lockstep)
+    policy = sched_policy(args.sched, args.lockstep)
     sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
     RadioConfig.from_dict(sc.radio)
     if args.gcs_url.lower() != "none":
@@ -444,7 +464,7 @@ def cmd_up(args) -> int:
         raise UsageError(str(exc)) from exc
     launcher: Launcher = Launcher(companion_exit=args.companion_exit,
                                   on_restart=lambda: _write_endpoints(out, launcher.children, key_path),
-                                  batch_policy=batch_policy)
+                                  policy=policy)
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     pty_set = None
     try:
@@ -464,6 +484,7 @@ def cmd_up(args) -> int:
         # stopped, so the bridge's exit at the end of a run is not a hang-up ("link lost")
         # on every companion's ports (sim_bridge/ptys.py)
         bridge = launcher.start(specs[0])
+        policy_ok = check_policy(bridge, policy, args.sched is not None, launcher.log)
         for spec in specs[1:]:
             launcher.start(spec)
         _write_endpoints(out, launcher.children, key_path)
@@ -472,9 +493,8 @@ def cmd_up(args) -> int:
                          "a ground station needs it (endpoints.json: signing_key)")
         else:
             launcher.log("MAVLink 2 signing off (--no-signing)")
-        if batch_policy:
-            launcher.log("every process under SCHED_BATCH (lockstep: no wake-up preemption; --sched normal "
-                         "turns it off)")
+        if policy == "batch" and policy_ok:
+            launcher.log("every process under SCHED_BATCH (no wake-up preemption; --sched normal turns it off)")
         if fc_base != args.base_port or radio_base != args.radio_base_port:
             launcher.log(f"default ports busy: FC links on {fc_base}+i, radio on {radio_base}+i")
         if args.gcs_url.lower() != "none":

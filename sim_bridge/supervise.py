@@ -21,7 +21,7 @@ import sys
 import time
 from typing import IO, Callable
 
-from mavio.loop import set_batch_policy
+from mavio.loop import POLICIES, batch_policy_available, set_policy
 
 PR_SET_PDEATHSIG = 1
 
@@ -34,20 +34,25 @@ def set_pdeathsig() -> None:
         pass
 
 
-def _child_setup(batch: bool) -> None:
+def _child_setup(policy: str | None) -> None:
     """What runs in a :func:`spawn` child between fork and exec."""
     if sys.platform.startswith("linux"):
         set_pdeathsig()
-    if batch:
-        set_batch_policy()
+    if policy is not None:
+        set_policy(policy)
 
 
 def spawn(argv: list[str], stdout: IO | int | None = None, stderr: IO | int | None = None,
-          pass_fds: tuple = (), batch_policy: bool = False) -> subprocess.Popen:
+          pass_fds: tuple = (), policy: str | None = None) -> subprocess.Popen:
     """Start ``argv`` in a session of its own, stdin closed, output unbuffered, and a
     parent-death signal on Linux; ``stdout``/``stderr`` as for ``subprocess.Popen``;
-    ``batch_policy``: under ``SCHED_BATCH`` (:func:`set_batch_policy`)."""
-    setup = functools.partial(_child_setup, batch_policy) if sys.platform.startswith("linux") or batch_policy else None
+    ``policy``: its scheduling policy, "batch" or "normal" (:func:`mavio.loop.set_policy`;
+    None: this process's)."""
+    if policy is not None and (policy not in POLICIES or not batch_policy_available()):
+        raise ValueError(f"scheduling policy {policy!r}: " + (
+            f"one of {', '.join(POLICIES)}" if policy not in POLICIES else "not on this platform (Linux only)"))
+    linux = sys.platform.startswith("linux")
+    setup = functools.partial(_child_setup, policy) if linux or policy is not None else None
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
                             pass_fds=pass_fds, preexec_fn=setup)

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from mavio.loop import batch_policy_available
 
 
 def alive(pid: int) -> bool:
@@ -100,3 +104,32 @@ def wait_for_flight(out: Path, t_s: float, timeout_s: float = 60.0) -> None:
             pass
         assert time.monotonic() < end, f"the run did not reach t = {t_s} s within {timeout_s} s"
         time.sleep(0.1)
+
+
+@contextlib.contextmanager
+def under_policy(name: str):
+    """This process under the scheduling policy ``name`` ("batch" or "normal") inside the
+    block (what it starts there inherits it), its own policy again after. Skips the test
+    where the platform or a sandbox does not allow it."""
+    import pytest
+
+    if not batch_policy_available():
+        pytest.skip("SCHED_BATCH is Linux's")
+    saved = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH if name == "batch" else os.SCHED_OTHER, os.sched_param(0))
+    except OSError as exc:
+        pytest.skip(f"this host refuses sched_setscheduler: {exc}")
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, *saved)
+
+
+def batch_allowed() -> bool:
+    """Can a process here put itself under SCHED_BATCH (platform and sandbox)? Probed in a
+    child, so this process keeps its policy."""
+    if not batch_policy_available():
+        return False
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=30).returncode == 0

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mavio.loop import batch_policy_available, scheduling_policy
+from mavio.loop import scheduling_policy
 from sim_bridge.udp import pick_port_block
 import procs  # noqa: E402
 from procs import alive  # noqa: E402
@@ -94,7 +94,7 @@ def test_short_lockstep_flight_takes_off_and_talks_over_the_radio(tmp_path):
     sitl = summary["sitl"]
     assert 0 < sitl["bridge_cpu_s"] <= sitl["wall_s"] + 0.05, sitl
     # lockstep: every process under SCHED_BATCH where there is one (sim-bridge up --sched)
-    want = "batch" if batch_policy_available() else scheduling_policy()
+    want = "batch" if procs.batch_allowed() else scheduling_policy()
     assert sitl["scheduling"] == want
     for i in (1, 2, 3):
         assert f"scheduling {want})" in (tmp_path / f"companion-{i}.log").read_text()

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from mavio.loop import scheduling_policy
 from sim_bridge.udp import pick_port_block
-from procs import alive, kill_run, reap, wait_for_flight  # noqa: E402
+from procs import alive, batch_allowed, kill_run, reap, under_policy, wait_for_flight  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
@@ -104,4 +103,17 @@ def test_a_signal_stops_the_bridge_first_then_the_rest(tmp_path, launched, sig):
     assert not [r["pid"] for r in endpoints(tmp_path) if alive(r["pid"])]
     summary = json.loads((tmp_path / "summary.json").read_text())  # the bridge wrote its files
     assert summary["sitl"]["stop"] == "signal" and summary["duration"] > 0.5
-    assert summary["sitl"]["scheduling"] == scheduling_policy()  # real time: the launcher's (no --sched)
+
+
+@pytest.mark.parametrize("mode, sched, want", [("--lockstep", [], "batch"), ("--realtime", [], "normal"),
+                                               ("--lockstep", ["--sched", "normal"], "normal")])
+def test_every_process_runs_under_the_policy_of_its_mode_or_of_sched(tmp_path, launched, mode, sched, want):
+    """Started from a parent under the other policy: the policy is set, not inherited."""
+    if not batch_allowed():
+        pytest.skip("this host allows no SCHED_BATCH")
+    with under_policy("normal" if want == "batch" else "batch"):
+        p = launched(tmp_path, mode, "--duration", "1", *sched)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert json.loads((tmp_path / "summary.json").read_text())["sitl"]["scheduling"] == want
+    assert ("every process under SCHED_BATCH" in err) is (want == "batch")

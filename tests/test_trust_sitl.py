@@ -31,7 +31,7 @@ from mavio.fuzz import KINDS, Fuzzer
 from mavio.link import mavlink2 as mav
 from mavio.signing import Signer, keygen, load_key
 from sim_bridge.udp import pick_port_block
-from procs import positions_at, stop_run  # noqa: E402
+from procs import batch_allowed, positions_at, stop_run  # noqa: E402
 
 pytestmark = [pytest.mark.sitl, pytest.mark.lockstep, pytest.mark.slow]
 HOST = "127.0.0.1"
@@ -285,6 +285,8 @@ def test_a_killed_and_restarted_follower_rejoins_the_formation(up, tmp_path):
     assert np.all(np.abs(pairwise(p) - SIDE) < 0.1), pairwise(p)
     assert np.hypot(*(p[:, :2].mean(axis=0) - (10.0, 0.0))) < 0.1
     assert np.all(np.abs(p[:, 2] - 1.0) < 0.1)
+    if batch_allowed():  # the restarted companion runs under the lockstep's policy too
+        assert (out / "companion-3.log").read_text().count("; scheduling batch)") == 2
 
 
 # ------------------------------------------------------------------ bursty loss
