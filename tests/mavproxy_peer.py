@@ -4,6 +4,7 @@ tests/test_fleet_config_sitl.py)."""
 
 from __future__ import annotations
 
+import math
 import queue
 import shutil
 import subprocess
@@ -51,13 +52,23 @@ class MavProxy:
 
     def wait_for(self, text: str, timeout_s: float, count: int = 1) -> float:
         """Until the ``count``-th line containing ``text``; its time (monotonic)."""
+        t = self._hit(text, timeout_s, count)
+        assert t is not None, f"no {text!r} (x{count}) within {timeout_s} s:\n{self.text}"
+        return t
+
+    def seen(self, text: str, timeout_s: float, since: float = -math.inf) -> bool:
+        """Does a line containing ``text`` come (after monotonic time ``since``) within ``timeout_s``?"""
+        return self._hit(text, timeout_s, 1, since) is not None
+
+    def _hit(self, text: str, timeout_s: float, count: int = 1, since: float = -math.inf) -> float | None:
         end = time.monotonic() + timeout_s
         while True:
-            hits = [t for t, s in self.lines if text in s]
+            hits = [t for t, s in self.lines if text in s and t >= since]
             if len(hits) >= count:
                 return hits[count - 1]
             left = end - time.monotonic()
-            assert left > 0, f"no {text!r} (x{count}) within {timeout_s} s:\n{self.text}"
+            if left <= 0:
+                return None
             try:
                 t, line = self._q.get(timeout=min(left, 0.2))
             except queue.Empty:

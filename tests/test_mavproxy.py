@@ -153,7 +153,12 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
         mp.wait_for("Failed to set CONS_GAIN to 2.0 (invalid returned value 1.0)", 15.0)
         time.sleep(max(0.0, stick_on + 3.0 - time.monotonic()))
         mp.type("rc 4 1500")
-        mp.type("fence list")
+        # MAVProxy sends MISSION_REQUEST_LIST once and re-requests only missing items: a request
+        # or a MISSION_COUNT lost on the air leaves it silent, and an operator types it again
+        for _ in range(3):
+            asked = mp.type("fence list")
+            if mp.seen("Requesting ", 4.0, since=asked):
+                break
         mp.wait_for("Saved fence items", 10.0)
         mp.type("rc 4 0")  # released
         time.sleep(max(0.0, stick_on + 6.5 - time.monotonic()))  # the heading settles towards the new one
