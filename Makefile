@@ -28,10 +28,12 @@ paper: $(STAMP)
 	$(BIN)/sim-bridge batch --scenario paper-cyclic --out runs/paper-cyclic
 	$(BIN)/sim-bridge plot runs/paper-cyclic
 
-# lint and types first (pyproject.toml: [tool.ruff], [tool.mypy]), then the suite
+# lint and types first (pyproject.toml: [tool.ruff], [tool.mypy]), beside the compile of the
+# numba kernels into their disk cache (tests/warm_jit.py: the test workers then load them), then the suite
 test: $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/mypy
+	$(BIN)/python tests/warm_jit.py & warm=$$!; \
+	$(BIN)/ruff check . && $(BIN)/mypy; lint=$$?; \
+	wait $$warm; jit=$$?; [ $$lint -eq 0 ] && [ $$jit -eq 0 ]
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"

@@ -25,16 +25,7 @@ def warm_jit_cache():
     numba caches compiled code on disk (flightcore._compile.CACHE_DIR), so companions and bridges started by the
     tests load it instead of each compiling for several seconds on a fresh clone (which
     would eat into their start-up timeouts)."""
-    import numpy as np
+    from warm_jit import warm
 
-    from flightcore import law, scenario
-    from flightcore.params import LawParams
-    from sim_bridge import batch, dynamics
-
-    out = np.zeros(4)
-    law.vehicle_law(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, LawParams().packed(), out)
-    law.accumulate_pair_error(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), 1.0, np.zeros(4))
-    dynamics.integrate_fleet(np.zeros((1, 12)), np.zeros((1, 4)), 1, 0.001, dynamics.MODEL_PAPER,
-                             np.zeros(dynamics.N_VEHICLE), np.zeros((1, 3)))
-    batch.simulate(scenario.load("paper-cyclic", ["duration=0.05"]).resolve())
+    warm()
     yield
