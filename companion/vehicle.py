@@ -30,6 +30,7 @@ from typing import Callable
 import numpy as np
 
 from flightcore import frames, geodesy, law, step
+from flightcore._compile import JIT_ENABLED
 from flightcore.errors import ConfigError
 from mavio.link import mavlink2 as mav
 
@@ -118,7 +119,10 @@ class Companion:
 
     def warm_up(self) -> None:
         """Load the compiled law (numba's cache) now rather than on the first state: one
-        throw-away call of each law function the step uses, on scratch arrays."""
+        throw-away call of each law function the step uses, on scratch arrays. Nothing to
+        load when the maths runs as plain Python (``QUADFORMATION_NO_JIT``)."""
+        if not JIT_ENABLED:
+            return
         nb = self.neighbours
         mode, table = self.faults.mode.copy(), nb.table.copy()
         step.update_mode(self.index, 0.0, np.zeros(12), nb.ids, table, 0, nb.n, mode, self._fp)

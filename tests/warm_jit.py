@@ -16,6 +16,11 @@ if str(ROOT) not in sys.path:
 
 
 def warm() -> None:
+    """Compile (or load) every kernel below; nothing when the maths runs as plain Python."""
+    from flightcore._compile import JIT_ENABLED
+
+    if not JIT_ENABLED:
+        return
     import numpy as np
 
     from flightcore import law, scenario
