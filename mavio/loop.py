@@ -97,7 +97,8 @@ def scheduling_policy(pid: int = 0) -> str:
     if not hasattr(os, "sched_getscheduler"):  # pragma: no cover - not Linux
         return "unknown"
     policy = os.sched_getscheduler(pid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
-    names = {getattr(os, k): k[6:].lower() for k in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE",
-                                                       "SCHED_FIFO", "SCHED_RR") if hasattr(os, k)}
-    name = names.get(policy, str(policy))
-    return "normal" if name == "other" else name
+    return _POLICY_NAMES.get(policy, str(policy))
+
+
+_POLICY_NAMES = {getattr(os, k): ("normal" if k == "SCHED_OTHER" else k[6:].lower())
+                 for k in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE", "SCHED_FIFO", "SCHED_RR") if hasattr(os, k)}

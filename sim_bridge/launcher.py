@@ -135,7 +135,6 @@ class Child:
     proc: subprocess.Popen
     log_fh: IO | None = None
     started_wall: float = 0.0
-    policy: str | None = None  # its scheduling policy just after the start (Launcher.policy set)
 
 
 def companion_command() -> list[str]:
@@ -235,11 +234,6 @@ class Launcher:
         proc = spawn(spec.argv, stdout=fh, stderr=subprocess.STDOUT if fh else None, pass_fds=spec.pass_fds,
                      policy=self.policy)
         child = Child(spec, proc, fh, time.monotonic())
-        if self.policy is not None:  # what it got (Popen returns once it has exec'd): a sandbox may refuse
-            try:
-                child.policy = scheduling_policy(proc.pid)
-            except OSError:  # it has exited already: its exit is reported as such
-                child.policy = "unknown"
         self.children.append(child)
         return child
 
@@ -420,12 +414,18 @@ def sched_policy(sched: str | None, lockstep: bool) -> str | None:
 
 
 def check_policy(child: Child, policy: str | None, asked: bool, log) -> bool:
-    """The run's first child got ``policy``? If not (a sandbox refused the call), a run error
-    when ``--sched`` asked for it, else a log line; True when it did."""
-    if policy is None or child.policy == policy:
+    """The run's first child, just started (``Popen`` returns once it has exec'd), got
+    ``policy``? If not (a sandbox refused the call), a run error when ``--sched`` asked for
+    it, else a log line; True when it did."""
+    if policy is None:
         return True
-    msg = (f"the kernel refused the {policy} scheduling policy: {child.spec.name} runs under "
-           f"{child.policy}")
+    try:
+        got = scheduling_policy(child.proc.pid)
+    except OSError:  # it has exited already: the watch reports its exit
+        got = "unknown"
+    if got == policy:
+        return True
+    msg = f"the kernel refused the {policy} scheduling policy: {child.spec.name} runs under {got}"
     if asked:
         raise RunError(f"--sched {policy}: {msg}")
     log(f"{msg}; the run goes on")

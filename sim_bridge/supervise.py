@@ -35,9 +35,8 @@ def set_pdeathsig() -> None:
 
 
 def _child_setup(policy: str | None) -> None:
-    """What runs in a :func:`spawn` child between fork and exec."""
-    if sys.platform.startswith("linux"):
-        set_pdeathsig()
+    """What runs in a Linux :func:`spawn` child between fork and exec."""
+    set_pdeathsig()
     if policy is not None:
         set_policy(policy)
 
@@ -51,8 +50,8 @@ def spawn(argv: list[str], stdout: IO | int | None = None, stderr: IO | int | No
     if policy is not None and (policy not in POLICIES or not batch_policy_available()):
         raise ValueError(f"scheduling policy {policy!r}: " + (
             f"one of {', '.join(POLICIES)}" if policy not in POLICIES else "not on this platform (Linux only)"))
-    linux = sys.platform.startswith("linux")
-    setup = functools.partial(_child_setup, policy) if linux or policy is not None else None
+    # (a policy implies Linux: refused above elsewhere)
+    setup = functools.partial(_child_setup, policy) if sys.platform.startswith("linux") else None
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
                             pass_fds=pass_fds, preexec_fn=setup)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mavio.loop import batch_policy_available
+from mavio.loop import batch_policy_available, scheduling_policy, set_policy
 
 
 def alive(pid: int) -> bool:
@@ -116,10 +116,10 @@ def under_policy(name: str):
     if not batch_policy_available():
         pytest.skip("SCHED_BATCH is Linux's")
     saved = (os.sched_getscheduler(0), os.sched_getparam(0))
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH if name == "batch" else os.SCHED_OTHER, os.sched_param(0))
-    except OSError as exc:
-        pytest.skip(f"this host refuses sched_setscheduler: {exc}")
+    set_policy(name)
+    if scheduling_policy() != name:
+        os.sched_setscheduler(0, *saved)
+        pytest.skip(f"this host refuses the {name} scheduling policy")
     try:
         yield
     finally:
@@ -131,5 +131,6 @@ def batch_allowed() -> bool:
     child, so this process keeps its policy."""
     if not batch_policy_available():
         return False
-    probe = "import os; os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))"
+    probe = ("from mavio.loop import scheduling_policy, set_policy; set_policy('batch'); "
+             "raise SystemExit(scheduling_policy() != 'batch')")
     return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=30).returncode == 0

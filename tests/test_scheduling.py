@@ -47,15 +47,18 @@ def test_an_unknown_policy_is_refused_naming_it():
         spawn(PROBE, policy="fifo")
 
 
-def test_a_refused_policy_stops_a_run_that_asked_for_it_and_is_logged_otherwise():
+def test_a_refused_policy_stops_a_run_that_asked_for_it_and_is_logged_otherwise(monkeypatch):
     spec = launcher.ProcessSpec("bridge", None, ["true"])
-    child = launcher.Child(spec, proc=None, policy="normal")  # type: ignore[arg-type]  # what a sandbox left
+    child = launcher.Child(spec, proc=subprocess.Popen(["true"]))
+    child.proc.wait()
+    got = {"policy": "normal"}  # what a sandbox left
+    monkeypatch.setattr(launcher, "scheduling_policy", lambda pid: got["policy"])
     with pytest.raises(RunError, match="--sched batch: the kernel refused the batch scheduling policy: "
                                        "bridge runs under normal"):
         launcher.check_policy(child, "batch", asked=True, log=print)
     logged: list[str] = []
     assert launcher.check_policy(child, "batch", asked=False, log=logged.append) is False
     assert logged == ["the kernel refused the batch scheduling policy: bridge runs under normal; the run goes on"]
-    child.policy = "batch"
+    got["policy"] = "batch"
     assert launcher.check_policy(child, "batch", asked=True, log=print) is True
     assert launcher.check_policy(child, None, asked=False, log=print) is True
