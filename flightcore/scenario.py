@@ -86,6 +86,10 @@ class SafetyConfig:
     error) reaches ``level`` and takes over the position term inside sigma_1 of (25)/(26)
     entirely at ``min_separation``; ``turn`` adds that share of it to the left of the line
     between the two, so a head-on pair passes instead of stopping nose to nose.
+    ``authority`` (normalised, as the law's saturation levels) is the push's least bound
+    once a breach is predicted: the push rises to ``authority`` g (m) when ``level`` is
+    less, as on the SI model (g = 9.81: ``level`` m is 0.076 normalised against the
+    formation's pull of up to M1); on the paper model ``level`` is the larger.
     ``min_separation = 0``: off, the law without it bit for bit."""
 
     min_separation: float = 0.6
@@ -94,11 +98,13 @@ class SafetyConfig:
     turn: float = 1.0
     lag: float = 2.0
     decel: float = 0.3
+    authority: float = 0.3
 
     def __post_init__(self):
         for name, lo_open, hi in (("min_separation", False, 100.0), ("margin", True, 100.0),
                                   ("level", True, 100.0), ("turn", False, 10.0),
-                                  ("lag", False, 100.0), ("decel", True, 10.0)):
+                                  ("lag", False, 100.0), ("decel", True, 10.0),
+                                  ("authority", False, 10.0)):
             v = getattr(self, name)
             ok = isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi
             if not ok:

@@ -100,9 +100,10 @@ HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 
 FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
 FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_LAG, FP_SAFE_DECEL = range(9, 15)  # [safety]
+FP_SAFE_AUTH = 15  # safety.authority times g: the push's least bound (m) once a breach is predicted
 # [geofence]: vertex count (0: off), margin, level, lag, decel (m/s^2), ceiling, floor, the vertices
-FP_FENCE_N, FP_FENCE_MARGIN, FP_FENCE_LEVEL, FP_FENCE_LAG, FP_FENCE_DECEL, FP_FENCE_ZMAX, FP_FENCE_ZMIN = range(15, 22)
-FP_FENCE_V = 22  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
+FP_FENCE_N, FP_FENCE_MARGIN, FP_FENCE_LEVEL, FP_FENCE_LAG, FP_FENCE_DECEL, FP_FENCE_ZMAX, FP_FENCE_ZMIN = range(16, 23)
+FP_FENCE_V = 23  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
 FENCE_MAX_VERTICES = 32  # flightcore.geofence.MAX_VERTICES
 FP_LEN = FP_FENCE_V + 2 * FENCE_MAX_VERTICES
 
@@ -138,6 +139,7 @@ def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray
         fp[FP_SAFE_TURN] = sf.turn
         fp[FP_SAFE_LAG] = sf.lag
         fp[FP_SAFE_DECEL] = sf.decel * mission.law.gravity_mps2  # m/s^2 (the paper model: g = 1)
+        fp[FP_SAFE_AUTH] = sf.authority * mission.law.gravity_mps2  # normalised -> m
     gf = mission.scenario.geofence
     if gf.on:
         poly = gf.vertices()
@@ -335,8 +337,9 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
 def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     """Step 7 of the module docstring: the collision-avoidance term of vehicle ``i`` at
     ``own`` (x, y, z, m) moving at ``vel`` (3,, m/s) into ``res`` (3,): the weight w in
-    [0, 1] and the horizontal push (x, y), m, its norm at most ``level`` (``fp[FP_SAFE_*]``;
-    the caller normalises it by g, as the consensus error).
+    [0, 1] and the horizontal push (x, y), m, its norm at most the larger of ``level`` and
+    ``authority`` g (``fp[FP_SAFE_*]``; the caller normalises it by g, as the consensus
+    error).
 
     Over every *fresh* entry of its table (dead-reckoned; a vehicle that does not fly the
     formation, or flies another configuration, is an obstacle all the same), at 3-D
@@ -345,7 +348,12 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     (``FP_SAFE_RANGE``) pushes with s = (R - d_eff) / (R - d_min), d_min =
     ``FP_SAFE_SEP``; the push is ``level`` times the sum of s (n + turn n_left), n the
     horizontal unit vector away from the neighbour (by index when they are stacked), n_left
-    n turned a quarter left, and w = min(1, max s). O(table): the entries it reads are the
+    n turned a quarter left, its norm clipped to ``level``, and w = min(1, max s). Once a
+    breach is predicted (max s > 1: d_eff below d_min) a norm below ``authority`` g
+    (``FP_SAFE_AUTH``) rises to it linearly as max s goes from 1 to 2: the push's least
+    authority is normalised, as the law's saturation levels and the formation's pull are
+    (on the SI model a push of ``level`` m is g times weaker against them; on the paper
+    model, g = 1, ``level`` is the larger and this never acts). O(table): the entries it reads are the
     ones the CM estimate reads. ``res`` all 0 when nobody is within reach or it is off
     (``FP_SAFE_SEP`` 0). ``pose`` (4,) is scratch and may be ``res``."""
     res[0] = 0.0
@@ -408,6 +416,15 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     if norm > lvl:
         px *= lvl / norm
         py *= lvl / norm
+        norm = lvl
+    floor = fp[FP_SAFE_AUTH]
+    if w > 1.0 and norm < floor and norm > 1e-12:
+        # a breach is predicted (d_eff below d_min): the push's norm rises from where it is
+        # to the authority over the next span (w - 1 from 0 to 1), whatever the model's g
+        f = w - 1.0 if w < 2.0 else 1.0
+        k = (norm + (floor - norm) * f) / norm
+        px *= k
+        py *= k
     res[0] = w if w < 1.0 else 1.0
     res[1] = px
     res[2] = py

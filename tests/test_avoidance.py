@@ -80,6 +80,24 @@ def test_the_decagon_from_a_random_start_keeps_the_separation():
     assert np.abs(r.states[..., 3:5]).max() < 0.45  # the start's tilt (measured 0.386 rad)
 
 
+@pytest.mark.parametrize("name", ["paper-chain", "paper-cyclic"])
+def test_the_si_model_keeps_every_pair_apart_and_meets_the_checkpoints(name):
+    """The SI model (g = 9.81): the push's normalised authority holds the separation where a
+    push of `level` m alone (safety.authority=0) let paper-cyclic's vehicles 1 and 3 close
+    to 0.525 m after the reference change (measured with it: 1.378 m chain, 0.757 m cyclic)."""
+    r = batch.simulate(scenario.load(name, ["dynamics.model=si"]).resolve())
+    assert _min_sep(r) >= SEP
+    for t_check, cm_ref in ((59.95, (3.0, 0.0)), (None, (10.0, 0.0))):
+        s = r.states[int(np.argmin(np.abs(r.t - t_check))), 0] if t_check else r.states[-1, 0]
+        assert np.hypot(*(s[:, 0:2].mean(axis=0) - cm_ref)) < 0.05
+        d = metrics.pairwise_distances(s[:, 0:2])[np.triu_indices(3, 1)]
+        np.testing.assert_allclose(d, SQRT3, atol=0.05)
+    assert np.abs(r.states[..., 3:5]).max() < math.pi / 10
+    if name == "paper-cyclic":
+        weak = batch.simulate(scenario.load(name, ["dynamics.model=si", "safety.authority=0"]).resolve())
+        assert _min_sep(weak) == pytest.approx(0.525, abs=0.005)
+
+
 @pytest.mark.parametrize("name,today", [("paper-chain", 0.30527), ("paper-cyclic", 0.5438)])
 def test_off_reproduces_todays_closest_approach(paper_runs, name, today):
     assert abs(_min_sep(paper_runs[name, False]) - today) < 5e-5
@@ -268,25 +286,57 @@ def _table(rows):
     return ids, tab
 
 
-def _fp(n=3, **safety):
+def _fp(n=3, model="paper", **safety):
     ov = [f"vehicles.count={n}", "formation.shape=polygon", "formation.radius=3", "topology.kind=complete",
-          "law.normalise_consensus=true"] + [f"safety.{k}={v}" for k, v in safety.items()]
+          "law.normalise_consensus=true", f"dynamics.model={model}"] + [f"safety.{k}={v}" for k, v in safety.items()]
     m = scenario.load("paper-cyclic", ov).resolve()
     return step.fleet_params(m, 1.0, False)
 
 
 @settings(max_examples=200, deadline=None)
 @given(pts=st.lists(st.tuples(*[st.floats(-1.5, 1.5)] * 6), min_size=1, max_size=6),
-       own_v=st.tuples(*[st.floats(-2, 2)] * 3))
-def test_the_push_is_bounded_and_its_weight_in_0_1(pts, own_v):
-    fp = _fp(8)
+       own_v=st.tuples(*[st.floats(-2, 2)] * 3), model=st.sampled_from(["paper", "si"]))
+def test_the_push_is_bounded_and_its_weight_in_0_1(pts, own_v, model):
+    fp = _fp(8, model)
     ids, tab = _table([(k + 1, *p) for k, p in enumerate(pts)])
     res = np.zeros(3)
     step.avoidance(0, 0.0, np.zeros(4), np.array(own_v), ids, tab, 0, len(pts), fp, np.zeros(4), res)
     assert 0.0 <= res[0] <= 1.0
-    assert math.hypot(res[1], res[2]) <= fp[step.FP_SAFE_LEVEL] * (1 + 1e-12)
+    bound = max(fp[step.FP_SAFE_LEVEL], fp[step.FP_SAFE_AUTH])  # authority g: 0.3 m paper, 2.94 m SI
+    assert math.hypot(res[1], res[2]) <= bound * (1 + 1e-12)
     if res[0] == 0.0:
         assert res[1] == 0.0 and res[2] == 0.0
+
+
+def test_a_predicted_breach_raises_the_push_to_its_normalised_authority():
+    """On the SI model (g = 9.81) the push of `level` m is 0.076 normalised; once d_eff is
+    below min_separation it rises to `authority` (0.3 normalised: 2.94 m) over one span
+    (0.5 m here: reach 1.1 m); on the paper model `level` is the larger and nothing changes."""
+    si, paper = _fp(4, "si"), _fp(4, "paper")
+    g = 9.80665  # the SI model's gravity
+    assert si[step.FP_SAFE_AUTH] == pytest.approx(0.3 * g) and paper[step.FP_SAFE_AUTH] == pytest.approx(0.3)
+    lvl = si[step.FP_SAFE_LEVEL]
+    res = np.zeros(3)
+    own = np.zeros(4)
+
+    def push(fp, d):  # a neighbour d m ahead (+x), both at rest: d_eff = d
+        ids, tab = _table([(1, d, 0.0, 0.0, 0.0, 0.0, 0.0)])
+        step.avoidance(0, 0.0, own, np.zeros(3), ids, tab, 0, 1, fp, np.zeros(4), res)
+        return res[0], math.hypot(res[1], res[2])
+
+    # d = 0.75 m: s = 0.7, no breach predicted: level times s |n + n_left| on both models
+    for fp in (si, paper):
+        w, a = push(fp, 0.75)
+        assert w == pytest.approx(0.7) and a == pytest.approx(lvl * 0.7 * math.sqrt(2))
+    # d = 0.35 m: s = 1.5, halfway through the ramp: level (clipped) + half the way to authority g
+    w, a = push(si, 0.35)
+    assert w == 1.0 and a == pytest.approx(lvl + 0.5 * (0.3 * g - lvl), rel=1e-9)
+    assert push(paper, 0.35)[1] == pytest.approx(lvl, rel=1e-12)  # clipped to level, no more
+    # d = 0.05 m: s = 2.1, past the ramp: the whole authority, in the push's direction
+    w, a = push(si, 0.05)
+    assert a == pytest.approx(0.3 * g, rel=1e-9) and res[1] < 0 and res[2] < 0
+    # authority 0: the push stays at level
+    assert push(_fp(4, "si", authority=0), 0.05)[1] == pytest.approx(lvl, rel=1e-12)
 
 
 def test_the_push_points_away_turns_left_and_counts_every_fresh_entry():
