@@ -124,9 +124,11 @@ class GeofenceConfig:
     ``x_min..x_max`` by ``y_min..y_max`` (m), a ceiling ``alt_max`` and a floor ``alt_min``
     (m, z up; a floor of 0 is the ground: none), and ``margin`` (m): references and slots
     must lie at least ``margin`` inside; within it a bounded term of the law (``level``, m,
-    like the collision avoidance's, predicted over ``lag`` s and braking at ``decel`` g)
-    holds the vehicle inside. ``action``: what a companion does past a breach, ``hold``
-    (hold where it is, pushed back in) or ``land`` (hold, then land)."""
+    like the collision avoidance's, predicted over ``lag`` s and braking at ``decel`` g,
+    rising to ``authority`` g once a breach is predicted when that is more: ``authority``
+    is normalised, as :class:`SafetyConfig`'s) holds the vehicle inside. ``action``: what a
+    companion does past a breach, ``hold`` (hold where it is, pushed back in) or ``land``
+    (hold, then land)."""
 
     enable: bool = False
     polygon: tuple[tuple[float, float], ...] | None = None
@@ -140,13 +142,15 @@ class GeofenceConfig:
     level: float = 0.75
     lag: float = 2.0
     decel: float = 0.3
+    authority: float = 0.75
     action: str = "land"
 
     def __post_init__(self):
         from . import geofence as gf
 
         for name, lo_open, hi in (("margin", True, 100.0), ("level", True, 100.0), ("lag", False, 100.0),
-                                  ("decel", True, 10.0), ("alt_max", True, 10000.0), ("alt_min", False, 10000.0)):
+                                  ("decel", True, 10.0), ("alt_max", True, 10000.0), ("alt_min", False, 10000.0),
+                                  ("authority", False, 10.0)):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi):
                 raise ConfigError(f"geofence.{name}={v!r} must be a finite number {'>' if lo_open else '>='} 0 "

@@ -101,9 +101,11 @@ HOLD_NONE, HOLD_ALONE, HOLD_LEADER = 0, 1, 2
 FP_GAIN, FP_NORM, FP_TIMEOUT, FP_FAILOVER, FP_LEAD_SCALE, FP_N, FP_LEADER, FP_SLOT_MX, FP_SLOT_MY = range(9)
 FP_SAFE_SEP, FP_SAFE_RANGE, FP_SAFE_LEVEL, FP_SAFE_TURN, FP_SAFE_LAG, FP_SAFE_DECEL = range(9, 15)  # [safety]
 FP_SAFE_AUTH = 15  # safety.authority times g: the push's least bound (m) once a breach is predicted
-# [geofence]: vertex count (0: off), margin, level, lag, decel (m/s^2), ceiling, floor, the vertices
+# [geofence]: vertex count (0: off), margin, level, lag, decel (m/s^2), ceiling, floor, authority
+# times g (m), the vertices
 FP_FENCE_N, FP_FENCE_MARGIN, FP_FENCE_LEVEL, FP_FENCE_LAG, FP_FENCE_DECEL, FP_FENCE_ZMAX, FP_FENCE_ZMIN = range(16, 23)
-FP_FENCE_V = 23  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
+FP_FENCE_AUTH = 23
+FP_FENCE_V = 24  # x0, y0, x1, y1, ... (FENCE_MAX_VERTICES pairs)
 FENCE_MAX_VERTICES = 32  # flightcore.geofence.MAX_VERTICES
 FP_LEN = FP_FENCE_V + 2 * FENCE_MAX_VERTICES
 
@@ -152,6 +154,7 @@ def fleet_params(mission, timeout_s: float, leader_failover: bool) -> np.ndarray
         fp[FP_FENCE_DECEL] = gf.decel * mission.law.gravity_mps2
         fp[FP_FENCE_ZMAX] = gf.alt_max
         fp[FP_FENCE_ZMIN] = gf.alt_min
+        fp[FP_FENCE_AUTH] = gf.authority * mission.law.gravity_mps2  # normalised -> m
         for k, (x, y) in enumerate(poly):
             fp[FP_FENCE_V + 2 * k] = x
             fp[FP_FENCE_V + 2 * k + 1] = y
@@ -482,9 +485,13 @@ def fence_distance(fp, x, y, res):
 def fence_push(own, vel, fp, res):
     """The geofence's term (``[geofence]``), like :func:`avoidance`: into ``res`` (3,) the
     weight w in [0, 1] and the horizontal push (x, y), m, towards the inside, norm at most
-    ``FP_FENCE_LEVEL``. With d the distance inside the polygon less what the vehicle closes
-    on the boundary in ``lag`` s and while braking at ``decel``, the term acts for d below
-    the margin m: s = (m - d) / m, push = level min(s, 1) n_in, w = min(1, s). All 0 when
+    the larger of ``FP_FENCE_LEVEL`` and ``FP_FENCE_AUTH``. With d the smaller of the
+    distance inside the polygon less what the vehicle closes on the nearest boundary in
+    ``lag`` s and while braking at ``decel``, and the distance inside of the point where it
+    stops on its course (its velocity times ``lag`` + speed / (2 ``decel``); the inward
+    normal is then that point's), the term acts for d below the margin m: s = (m - d) / m, push = level
+    min(s, 1) n_in, w = min(1, s); once a breach is predicted (s > 1) a level below the
+    authority (``geofence.authority`` g) rises to it as s goes from 1 to 2. All 0 when
     the fence is off (``FP_FENCE_N`` 0) or the vehicle is deeper inside than the margin."""
     res[0] = 0.0
     res[1] = 0.0
@@ -495,9 +502,21 @@ def fence_push(own, vel, fp, res):
     d = res[0]
     nx = res[1]
     ny = res[2]
-    closing = -(vel[0] * nx + vel[1] * ny)  # speed towards the boundary
+    lag = fp[FP_FENCE_LAG]
+    inv_2a = 0.5 / fp[FP_FENCE_DECEL]
+    closing = -(vel[0] * nx + vel[1] * ny)  # speed towards the nearest boundary
     if closing > 0.0:
-        d -= closing * (fp[FP_FENCE_LAG] + closing * 0.5 / fp[FP_FENCE_DECEL])
+        d -= closing * (lag + closing * inv_2a)
+    # and where it would stop, on its course (the boundary it heads for need not be the
+    # nearest: a vehicle running along a long box towards its far end)
+    speed = math.sqrt(vel[0] * vel[0] + vel[1] * vel[1])
+    if speed > 1e-9:
+        reach = lag + speed * inv_2a
+        fence_distance(fp, own[0] + vel[0] * reach, own[1] + vel[1] * reach, res)
+        if res[0] < d:
+            d = res[0]
+            nx = res[1]
+            ny = res[2]
     m = fp[FP_FENCE_MARGIN]
     res[0] = 0.0
     res[1] = 0.0
@@ -505,9 +524,14 @@ def fence_push(own, vel, fp, res):
     if not d < m:  # NaN too
         return
     s = (m - d) / m
-    if s > 1.0:
-        s = 1.0
     lvl = fp[FP_FENCE_LEVEL]
+    if s > 1.0:
+        # a breach is predicted (d below 0): as the avoidance's push, a level below the
+        # authority (normalised, times g: FP_FENCE_AUTH) rises to it as s goes from 1 to 2
+        floor = fp[FP_FENCE_AUTH]
+        if floor > lvl:
+            lvl += (floor - lvl) * (s - 1.0 if s < 2.0 else 1.0)
+        s = 1.0
     res[0] = s
     res[1] = lvl * s * nx
     res[2] = lvl * s * ny

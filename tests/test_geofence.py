@@ -136,8 +136,9 @@ def test_wind_towards_the_fence():
     (x_min = -1.2 m, margin 0.5 m), a 3 m/s wind towards it with 1.5 m/s gusts: inside
     throughout (measured 0.425 m at the closest). A wind beyond the term's authority (4 m/s,
     3 m/s gusts, slots 0.35 m from the fence, margin 0.3 m) pushes a vehicle out all the
-    same, less far than without it (measured 0.83 m out against 1.22 m): what the companion's
-    breach action (docs/companion.md, Geofence) is for."""
+    same, less far than without it (measured 0.076 m out against 1.22 m; 0.83 m before the
+    push's normalised authority): what the companion's breach action (docs/companion.md,
+    Geofence) is for."""
     assert _hover_in_wind("true", -1.2, 0.5, (-3.0, 1.5)) > 0.4
     strong_on = _hover_in_wind("true", -0.85, 0.3, (-4.0, 3.0))
     strong_off = _hover_in_wind("false", -0.85, 0.3, (-4.0, 3.0))
@@ -157,10 +158,41 @@ def test_fence_push_is_bounded_and_points_inside():
     for x, expect_w in ((11.35, 0.5), (11.6, 1.0), (12.5, 1.0)):
         step.fence_push(np.array([x, 0.0, 1.0, 0.0]), np.zeros(3), fp, res)
         assert res[0] == pytest.approx(expect_w)
-        assert res[1] < 0 and abs(res[2]) < 1e-12 and np.hypot(res[1], res[2]) <= fp[step.FP_FENCE_LEVEL] + 1e-12
+        bound = max(fp[step.FP_FENCE_LEVEL], fp[step.FP_FENCE_AUTH])  # 0.75, 0.75 on the paper model
+        assert res[1] < 0 and abs(res[2]) < 1e-12 and np.hypot(res[1], res[2]) <= bound + 1e-12
     # moving towards the boundary it acts earlier (the distance predicted over lag and braking)
     step.fence_push(np.array([10.0, 0.0, 1.0, 0.0]), np.array([0.5, 0.0, 0.0]), fp, res)
     assert 0.0 < res[0] <= 1.0 and res[1] < 0
+
+
+def test_the_fence_term_reads_the_boundary_the_vehicle_heads_for():
+    """At (5, 3) in the box (x up to 11.6, y up to 4) the nearest boundary is y = 4, 1 m
+    away; running north at 2.5 m/s the vehicle stops (lag 2 s + braking at 0.3 g: 15.4 m on)
+    beyond x_max: the term acts, pushing south, though the boundary it nears is east."""
+    fp = step.fleet_params(scenario.load("paper-cyclic", BOX).resolve(), 1.0, False)
+    res = np.zeros(3)
+    step.fence_push(np.array([5.0, 3.0, 1.0, 0.0]), np.zeros(3), fp, res)
+    assert res[0] == 0.0  # at rest 1 m inside, beyond the 0.5 m margin
+    step.fence_push(np.array([5.0, 3.0, 1.0, 0.0]), np.array([2.5, 0.0, 0.0]), fp, res)
+    assert res[0] == 1.0 and res[1] < 0 and abs(res[2]) < 1e-12
+    # moving along the east boundary, no breach ahead: nothing
+    step.fence_push(np.array([2.0, 3.0, 1.0, 0.0]), np.array([0.2, 0.0, 0.0]), fp, res)
+    assert res[0] == 0.0
+
+
+def test_the_si_model_driven_at_the_fence_stays_inside():
+    """The SI model (g = 9.81) on paper-cyclic's second leg: the leader runs ahead to
+    x = 18.4 m at 4.3 m/s. A fence 1.5 m past its slot (x_max = 12.5 m, margin 1 m) holds it
+    inside at every sample with the push's normalised authority (measured 0.092 m inside);
+    a push of `level` m alone (geofence.authority=0, 0.076 normalised) lets it out (0.235 m)."""
+    box = ["dynamics.model=si", "geofence.enable=true", "geofence.x_min=-3", "geofence.x_max=12.5",
+           "geofence.y_min=-4", "geofence.y_max=4", "geofence.margin=1"]
+    fenced = scenario.load("paper-cyclic", box)
+    r = batch.simulate(fenced.resolve())
+    assert _inside(fenced, r.states[:, 0]).min() > 0.05
+    np.testing.assert_allclose(r.states[-1, 0, :, :2].mean(axis=0), [10.0, 0.0], atol=0.01)
+    weak = scenario.load("paper-cyclic", box + ["geofence.authority=0"])
+    assert _inside(weak, batch.simulate(weak.resolve()).states[:, 0]).min() < -0.1
 
 
 # ------------------------------------------------------------------ the companion
