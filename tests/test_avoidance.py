@@ -31,6 +31,17 @@ def _min_sep(r):
     return float(metrics.min_separation(r.states[:, 0, :, 0:3])[0].min())
 
 
+def _assert_paper_checkpoints(r):
+    """The paper's checkpoints (CM within 0.05 m of (3, 0) at 59.95 s and (10, 0) at the
+    end, every side within 0.05 m of sqrt 3) and |roll|, |pitch| < pi/10 throughout."""
+    for t_check, cm_ref in ((59.95, (3.0, 0.0)), (None, (10.0, 0.0))):
+        s = r.states[int(np.argmin(np.abs(r.t - t_check))), 0] if t_check else r.states[-1, 0]
+        assert np.hypot(*(s[:, 0:2].mean(axis=0) - cm_ref)) < 0.05
+        d = metrics.pairwise_distances(s[:, 0:2])[np.triu_indices(3, 1)]
+        np.testing.assert_allclose(d, SQRT3, atol=0.05)
+    assert np.abs(r.states[..., 3:5]).max() < math.pi / 10
+
+
 @pytest.fixture(scope="module")
 def paper_runs():
     """paper-chain and paper-cyclic with the avoidance (the default) and without."""
@@ -50,12 +61,7 @@ def test_paper_runs_keep_every_pair_apart_and_meet_the_checkpoints(paper_runs, n
     lp = r.mission.law
     assert r.mission.scenario.safety.min_separation == SEP  # on by default
     assert _min_sep(r) >= SEP  # in every sample (measured: 1.082 m chain, 1.142 m cyclic)
-    for t_check, cm_ref in ((59.95, (3.0, 0.0)), (None, (10.0, 0.0))):
-        s = r.states[int(np.argmin(np.abs(r.t - t_check))), 0] if t_check else r.states[-1, 0]
-        assert np.hypot(*(s[:, 0:2].mean(axis=0) - cm_ref)) < 0.05
-        d = metrics.pairwise_distances(s[:, 0:2])[np.triu_indices(3, 1)]
-        np.testing.assert_allclose(d, SQRT3, atol=0.05)
-    assert np.abs(r.states[..., 3:5]).max() < math.pi / 10
+    _assert_paper_checkpoints(r)
     assert np.abs(r.inputs[..., 2]).max() <= lp.longitudinal.torque_bound + 1e-12
     assert np.abs(r.inputs[..., 1]).max() <= lp.lateral.torque_bound + 1e-12
     assert lp.thrust_min - 1e-12 <= r.inputs[..., 0].min() and r.inputs[..., 0].max() <= lp.thrust_max + 1e-12
@@ -87,12 +93,7 @@ def test_the_si_model_keeps_every_pair_apart_and_meets_the_checkpoints(name):
     to 0.525 m after the reference change (measured with it: 1.378 m chain, 0.757 m cyclic)."""
     r = batch.simulate(scenario.load(name, ["dynamics.model=si"]).resolve())
     assert _min_sep(r) >= SEP
-    for t_check, cm_ref in ((59.95, (3.0, 0.0)), (None, (10.0, 0.0))):
-        s = r.states[int(np.argmin(np.abs(r.t - t_check))), 0] if t_check else r.states[-1, 0]
-        assert np.hypot(*(s[:, 0:2].mean(axis=0) - cm_ref)) < 0.05
-        d = metrics.pairwise_distances(s[:, 0:2])[np.triu_indices(3, 1)]
-        np.testing.assert_allclose(d, SQRT3, atol=0.05)
-    assert np.abs(r.states[..., 3:5]).max() < math.pi / 10
+    _assert_paper_checkpoints(r)
     if name == "paper-cyclic":
         weak = batch.simulate(scenario.load(name, ["dynamics.model=si", "safety.authority=0"]).resolve())
         assert _min_sep(weak) == pytest.approx(0.525, abs=0.005)
