@@ -89,7 +89,8 @@ class SafetyConfig:
     ``authority`` (normalised, as the law's saturation levels) is the push's least bound
     once a breach is predicted: the push rises to ``authority`` g (m) when ``level`` is
     less, as on the SI model (g = 9.81: ``level`` m is 0.076 normalised against the
-    formation's pull of up to M1); on the paper model ``level`` is the larger.
+    formation's pull of up to M1); on the paper model ``level`` is the larger (it acts
+    only where pushes from several sides cancel below ``authority``).
     ``min_separation = 0``: off, the law without it bit for bit."""
 
     min_separation: float = 0.6

@@ -356,8 +356,9 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     (``FP_SAFE_AUTH``) rises to it linearly as max s goes from 1 to 2: the push's least
     authority is normalised, as the law's saturation levels and the formation's pull are
     (on the SI model a push of ``level`` m is g times weaker against them; on the paper
-    model, g = 1, ``level`` is the larger and this never acts). O(table): the entries it reads are the
-    ones the CM estimate reads. ``res`` all 0 when nobody is within reach or it is off
+    model, g = 1, ``level`` is the larger and this acts only where pushes from several
+    sides cancel below ``authority``). O(table): the entries it reads are the ones the CM
+    estimate reads. ``res`` all 0 when nobody is within reach or it is off
     (``FP_SAFE_SEP`` 0). ``pose`` (4,) is scratch and may be ``res``."""
     res[0] = 0.0
     res[1] = 0.0
