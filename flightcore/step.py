@@ -337,6 +337,17 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
 
 
 @jit
+def with_authority(norm, authority, s):
+    """The bound of a push of norm ``norm`` (m) at weight argument ``s`` (> 1: a breach is
+    predicted) for :func:`avoidance` and :func:`fence_push`: below ``authority`` (m, the
+    normalised authority times g) it rises from ``norm`` to it linearly as s goes from 1 to
+    2, whatever the model's g; else ``norm``."""
+    if s > 1.0 and authority > norm:
+        return norm + (authority - norm) * (s - 1.0 if s < 2.0 else 1.0)
+    return norm
+
+
+@jit
 def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     """Step 7 of the module docstring: the collision-avoidance term of vehicle ``i`` at
     ``own`` (x, y, z, m) moving at ``vel`` (3,, m/s) into ``res`` (3,): the weight w in
@@ -421,14 +432,10 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
         px *= lvl / norm
         py *= lvl / norm
         norm = lvl
-    floor = fp[FP_SAFE_AUTH]
-    if w > 1.0 and norm < floor and norm > 1e-12:
-        # a breach is predicted (d_eff below d_min): the push's norm rises from where it is
-        # to the authority over the next span (w - 1 from 0 to 1), whatever the model's g
-        f = w - 1.0 if w < 2.0 else 1.0
-        k = (norm + (floor - norm) * f) / norm
-        px *= k
-        py *= k
+    raised = with_authority(norm, fp[FP_SAFE_AUTH], w)
+    if raised != norm and norm > 1e-12:
+        px *= raised / norm
+        py *= raised / norm
     res[0] = w if w < 1.0 else 1.0
     res[1] = px
     res[2] = py
@@ -525,13 +532,8 @@ def fence_push(own, vel, fp, res):
     if not d < m:  # NaN too
         return
     s = (m - d) / m
-    lvl = fp[FP_FENCE_LEVEL]
+    lvl = with_authority(fp[FP_FENCE_LEVEL], fp[FP_FENCE_AUTH], s)  # d below 0: a breach predicted
     if s > 1.0:
-        # a breach is predicted (d below 0): as the avoidance's push, a level below the
-        # authority (normalised, times g: FP_FENCE_AUTH) rises to it as s goes from 1 to 2
-        floor = fp[FP_FENCE_AUTH]
-        if floor > lvl:
-            lvl += (floor - lvl) * (s - 1.0 if s < 2.0 else 1.0)
         s = 1.0
     res[0] = s
     res[1] = lvl * s * nx
