@@ -63,6 +63,7 @@ class NeighbourTable:
         self.table = step.new_table(self.n)
         old_fresh = getattr(self, "_was_fresh", None)
         self._was_fresh = np.zeros(self.n, dtype=bool)
+        self._events = np.zeros(self.n, dtype=np.int64)  # refresh's scratch
         if old_fresh is not None:  # a new Setup of the same fleet: no "restored" events
             self._was_fresh[:min(self.n, old_fresh.shape[0])] = old_fresh[:self.n]
         old_flying, old_agreed = getattr(self, "_flying", None), getattr(self, "_agreed", None)
@@ -146,26 +147,26 @@ class NeighbourTable:
         step.dead_reckon(self.table, sysid - 1, t, out)
 
     def refresh(self, t: float, watched) -> list[tuple[int, bool, float]]:
-        """Freshness transitions since the last call among ``watched`` sysids.
+        """Freshness transitions since the last call among ``watched`` sysids (a sequence,
+        or an int64 array of 0-based rows: :meth:`watch_rows`).
 
         Returns ``(sysid, fresh_now, age_s)`` for every vehicle that went from fresh to
         silent (lost) or back (restored); being heard for the first time is no event.
         """
+        rows = watched if isinstance(watched, np.ndarray) else self.watch_rows(watched)
+        n_ev = step.fresh_transitions(self.table, self._was_fresh, rows, t, self.timeout_s, self._events)
         events = []
-        for s in watched:
-            r = self._row(s)
-            if r is None or s not in self:
-                continue
-            now = self.fresh(s, t)
-            if now != self._was_fresh[s - 1]:
-                self._was_fresh[s - 1] = now
-                if r[step.NB_EVER] > 0.5:
-                    age = max(t - np.nan_to_num(r[step.NB_TPOS], nan=-math.inf),
-                              t - np.nan_to_num(r[step.NB_TATT], nan=-math.inf), 0.0)
-                    events.append((s, now, float(age)))
-                if now:
-                    r[step.NB_EVER] = 1.0
+        for e in self._events[:n_ev]:
+            r = self.table[e]
+            age = max(t - np.nan_to_num(r[step.NB_TPOS], nan=-math.inf),
+                      t - np.nan_to_num(r[step.NB_TATT], nan=-math.inf), 0.0)
+            events.append((int(e) + 1, bool(self._was_fresh[e]), float(age)))
         return events
+
+    @staticmethod
+    def watch_rows(sysids) -> np.ndarray:
+        """Sysids -> the int64 array of 0-based rows :meth:`refresh` reads."""
+        return np.fromiter((int(s) - 1 for s in sysids), dtype=np.int64)
 
     def clear(self) -> None:
         self.table = step.new_table(self.n)

@@ -104,6 +104,7 @@ class Companion:
         self._p = m.law.packed()
         self._slots = m.slots
         self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
+        self._watch_key: bool | None = None  # _neighbour_events' cache of the rows it watches
         self._indptr, self._indices, _ = m.csr()
         cfg = setup.config
         self._fp = step.fleet_params(m, cfg.neighbour_timeout_s, cfg.leader_failover)
@@ -132,6 +133,8 @@ class Companion:
         # the neighbour table's own queries (events, console)
         step.entry_fresh(table, 0, 0.0, 1.0), step.entry_live(table, 0, 0.0, 1.0), step.entry_heard(table, 0)
         step.dead_reckon(table, 0, 0.0, np.zeros(4))
+        step.fresh_transitions(table, np.zeros(nb.n, dtype=bool), np.zeros(1, dtype=np.int64), 0.0, 1.0,
+                               np.zeros(nb.n, dtype=np.int64))
         law.wrap_pi(0.0)
         self.schedule_at(0.0)
 
@@ -340,10 +343,14 @@ class Companion:
         return out
 
     def _neighbour_events(self, t: float) -> list[Outgoing]:
-        watched = (range(1, self.mission.n + 1) if self.is_leader
-                   else sorted({j + 1 for j in self._hears} | {self.leader_sysid}))
+        key = self.is_leader
+        if self._watch_key != key:  # who is watched changes with the acting leader (and the setup: None)
+            watched = (range(1, self.mission.n + 1) if self.is_leader
+                       else sorted({j + 1 for j in self._hears} | {self.leader_sysid}))
+            self._watch_rows = self.neighbours.watch_rows(w for w in watched if w != self.sysid)
+            self._watch_key = key
         out = []
-        for sysid, fresh, age in self.neighbours.refresh(t, [w for w in watched if w != self.sysid]):
+        for sysid, fresh, age in self.neighbours.refresh(t, self._watch_rows):
             if fresh:
                 out += self.status(mav.MAV_SEVERITY_INFO, f"neighbour {sysid} restored")
             else:

@@ -231,6 +231,30 @@ def entry_heard(table, e):
 
 
 @jit
+def fresh_transitions(table, was_fresh, rows, t, timeout, events):
+    """Freshness transitions of the entries ``rows`` (0-based; rows outside the table and
+    entries never heard are skipped) since the last call: ``was_fresh`` is updated, an
+    entry that turns fresh is stamped ``NB_EVER``, and the rows whose entry had been fresh
+    before (a lost or restored neighbour; being heard the first time is no event) go into
+    ``events``, in the order of ``rows``. Returns how many. One compiled pass: the
+    companion calls it every step over every vehicle it watches."""
+    n_ev = 0
+    for k in range(rows.shape[0]):
+        e = rows[k]
+        if e < 0 or e >= table.shape[0] or not entry_heard(table, e):
+            continue
+        now = entry_fresh(table, e, t, timeout)
+        if now != was_fresh[e]:
+            was_fresh[e] = now
+            if table[e, NB_EVER] > 0.5:
+                events[n_ev] = e
+                n_ev += 1
+            if now:
+                table[e, NB_EVER] = 1.0
+    return n_ev
+
+
+@jit
 def dead_reckon(table, e, t, pose):
     """Pose (x, y, z up, yaw) of entry ``e`` dead-reckoned to ``t`` into ``pose`` (4,)."""
     dtp = t - table[e, NB_TPOS]

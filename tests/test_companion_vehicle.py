@@ -505,3 +505,30 @@ def test_own_echo_is_ignored_but_another_source_with_our_sysid_is_an_error():
         b.state(own, t_ms=k * TICK_MS)
     rep = b.c.receive(Port.RADIO, other.relay(messages.attitude(5_200, own)))
     assert "3 frame(s) so far" in "".join(_texts(rep))
+
+
+def test_neighbour_table_reports_each_lost_and_restored_transition_once():
+    """The table's freshness transitions: a first hearing is no event, a silence past the
+    timeout is one "lost" with its age, hearing again one "restored"; sysids outside the
+    fleet and never-heard ones are skipped; the same answers from a list or watch_rows."""
+    from companion.neighbours import NeighbourTable
+    from flightcore import step
+
+    nb = NeighbourTable(own_sysid=1, timeout_s=0.5, n=4)
+    rows = nb.watch_rows([2, 3, 4, 9])  # 9 is no vehicle of this fleet
+    for s in (2, 3):
+        nb.on_position(s, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.0)
+        nb.on_attitude(s, 0.1, 0.0, t=0.0)
+    assert nb.refresh(0.1, rows) == []  # first heard: no event, but marked heard-fresh
+    assert nb.table[1, step.NB_EVER] == 1.0 and nb.table[2, step.NB_EVER] == 1.0
+    assert nb.table[3, step.NB_EVER] == 0.0  # 4: never heard
+    nb.on_position(3, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.4)
+    nb.on_attitude(3, 0.1, 0.0, t=0.4)
+    ev = nb.refresh(0.7, rows)  # 2 silent 0.7 s > 0.5 s; 3 heard 0.3 s ago
+    assert [(s, f) for s, f, _ in ev] == [(2, False)] and ev[0][2] == pytest.approx(0.7, abs=1e-12)
+    assert nb.refresh(0.8, [2, 3, 4, 9]) == []  # once per transition
+    nb.on_position(2, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.9)
+    nb.on_attitude(2, 0.1, 0.0, t=0.9)
+    ev = nb.refresh(1.0, [2, 3, 4, 9])  # 2 back; 3 now silent 0.6 s
+    assert [(s, f) for s, f, _ in ev] == [(2, True), (3, False)]
+    assert ev[1][2] == pytest.approx(0.6, abs=1e-12)

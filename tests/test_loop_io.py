@@ -169,7 +169,7 @@ from flightcore import law, step
 from mavio.codec import FrameCodec
 names = ("law.vehicle_law", "law.accumulate_pair_error", "law.reference_at", "law.wrap_pi",
          "step.update_mode", "step.control_step", "step.entry_live", "step.entry_fresh", "step.entry_heard",
-         "step.dead_reckon")
+         "step.dead_reckon", "step.fresh_transitions")
 mods = {"law": law, "step": step}
 def fn(n):
     m, f = n.split(".")
@@ -198,7 +198,7 @@ def test_warm_up_loads_every_law_signature_a_flight_uses():
 
     p = subprocess.run([sys.executable, "-c", WARM_FLIGHT], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.split() == ["ok", "8"]
+    assert p.stdout.split() == ["ok", "9"]
 
 
 def test_the_companion_spins_only_while_states_come_back_within_its_window():
