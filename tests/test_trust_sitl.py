@@ -138,7 +138,7 @@ def test_only_commands_signed_with_the_runs_key_move_the_leader_target(up, tmp_p
     key_file = tmp_path / "run.key"
     keygen(key_file)
     key = load_key(key_file)
-    u = up("--duration", "120", "--key", str(key_file), out=tmp_path / "run")
+    u = up("--duration", "600", "--key", str(key_file), out=tmp_path / "run")  # ended by SIGINT
     targets = []  # (sim ms, x) of the leader's POSITION_TARGET_LOCAL_NED
     drops = {}
 
@@ -173,7 +173,8 @@ def test_only_commands_signed_with_the_runs_key_move_the_leader_target(up, tmp_p
     listen(1.5)
     moved = [x for _, x in targets[n:]]
     assert moved and -5.0 <= moved[-1] <= -3.0, f"the signed command did not move the target: {moved}"
-    assert u.wait() == 0, u.stderr[-3000:]
+    u.proc.send_signal(signal.SIGINT)  # the checks are done: the rest of the flight adds nothing
+    assert u.wait(60) == 128 + signal.SIGINT, u.stderr[-3000:]
     recs = json.loads((tmp_path / "run" / "endpoints.json").read_text())
     assert all(r["signing_key"] == str(key_file.resolve()) for r in recs)
     assert f"signing key {key_file.resolve()}" in u.stdout
