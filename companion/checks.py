@@ -14,19 +14,21 @@ MAX_ANGLE_RAD = 2 * math.pi + 0.01
 MAX_RATE_RADPS = 100.0
 
 
-def finite(*values) -> bool:
-    return all(math.isfinite(v) for v in values)
-
-
 def plausible_position(x, y, z, vx, vy, vz) -> bool:
-    """Finite, within MAX_POSITION_M (m, each axis) and MAX_SPEED_MPS (m/s, each axis)."""
-    return (finite(x, y, z, vx, vy, vz) and max(abs(x), abs(y), abs(z)) <= MAX_POSITION_M
-            and max(abs(vx), abs(vy), abs(vz)) <= MAX_SPEED_MPS)
+    """Finite, within MAX_POSITION_M (m, each axis) and MAX_SPEED_MPS (m/s, each axis).
+    (NaN and infinities fail the bounds: every comparison with NaN is False.)"""
+    p, v = MAX_POSITION_M, MAX_SPEED_MPS
+    return abs(x) <= p and abs(y) <= p and abs(z) <= p and abs(vx) <= v and abs(vy) <= v and abs(vz) <= v
 
 
 def plausible_attitude(*angles_then_rates) -> bool:
     """Finite; the first half (angles, rad) within 2 pi, the second (rates, rad/s) within
-    MAX_RATE_RADPS."""
+    MAX_RATE_RADPS (NaN and infinities fail the bounds)."""
     k = len(angles_then_rates) // 2
-    return (finite(*angles_then_rates) and all(abs(a) <= MAX_ANGLE_RAD for a in angles_then_rates[:k])
-            and all(abs(r) <= MAX_RATE_RADPS for r in angles_then_rates[k:]))
+    for a in angles_then_rates[:k]:
+        if not abs(a) <= MAX_ANGLE_RAD:
+            return False
+    for r in angles_then_rates[k:]:
+        if not abs(r) <= MAX_RATE_RADPS:
+            return False
+    return True

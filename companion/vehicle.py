@@ -105,6 +105,7 @@ class Companion:
         self._slots = m.slots
         self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
         self._watch_key: bool | None = None  # _neighbour_events' cache of the rows it watches
+        self._schedule_last: tuple[float, Reference] | None = None  # schedule_at's last (t, answer)
         self._indptr, self._indices, _ = m.csr()
         cfg = setup.config
         self._fp = step.fleet_params(m, cfg.neighbour_timeout_s, cfg.leader_failover)
@@ -214,11 +215,18 @@ class Companion:
     # ------------------------------------------------------------ reference
 
     def schedule_at(self, t_s: float) -> Reference:
+        """The mission's reference schedule at ``t_s`` (companion time, s); a step asks for
+        it several times at one time, so the last answer is kept (Reference is frozen)."""
+        last = self._schedule_last
+        if last is not None and last[0] == t_s:
+            return last[1]
         m = self.mission
         def at(values):
             return float(law.reference_at(t_s, m.ref_t, values))
 
-        return Reference(at(m.ref_x), at(m.ref_y), at(m.ref_z), at(m.ref_yaw))
+        ref = Reference(at(m.ref_x), at(m.ref_y), at(m.ref_z), at(m.ref_yaw))
+        self._schedule_last = (t_s, ref)
+        return ref
 
     def reference(self) -> Reference:
         """The formation reference now: overrides > (followers) the leader's broadcast > schedule."""

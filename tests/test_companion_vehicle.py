@@ -532,3 +532,21 @@ def test_neighbour_table_reports_each_lost_and_restored_transition_once():
     ev = nb.refresh(1.0, [2, 3, 4, 9])  # 2 back; 3 now silent 0.6 s
     assert [(s, f) for s, f, _ in ev] == [(2, True), (3, False)]
     assert ev[1][2] == pytest.approx(0.6, abs=1e-12)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e30])
+def test_implausible_values_from_the_wire_are_refused_in_every_position(bad):
+    from companion.checks import MAX_POSITION_M, MAX_SPEED_MPS, plausible_attitude, plausible_position
+
+    good = [MAX_POSITION_M, -MAX_POSITION_M, 0.0, MAX_SPEED_MPS, -MAX_SPEED_MPS, 0.0]  # the bounds are allowed
+    assert plausible_position(*good) and plausible_attitude(0.1, -6.29, 3.0, -100.0)
+    for k in range(6):
+        v = list(good)
+        v[k] = bad
+        assert not plausible_position(*v), (k, v)
+    for k in range(4):
+        v = [0.1, -6.29, 3.0, -100.0]
+        v[k] = bad
+        assert not plausible_attitude(*v), (k, v)
+    assert not plausible_position(MAX_POSITION_M + 1e-9, 0, 0, 0, 0, 0)
+    assert not plausible_attitude(0.0, 0.0, 0.0, 100.0 + 1e-9)
