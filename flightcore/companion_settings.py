@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from .errors import ConfigError
 
 
@@ -103,9 +105,13 @@ SLOTTED = {"bcast": 0.0, "hb": 0.0, "cfg": 1.0, "target": 3.0, "batt": 5.0, "hea
 CONFIG_REPORT_HZ = 1.0  # NAMED_VALUE_INT CFG_VER + CFG_ID, the fleet configuration id (companion/agreement.py)
 
 
-def slot_offset_ms(name: str, sysid: int, n: int, bcast_period_ms: int) -> int:
-    """Delay of the first ``name`` broadcast of vehicle ``sysid`` of ``n``, ms (0: not slotted)."""
+def slot_offset_ms(name: str, sysid, n: int, bcast_period_ms: int):
+    """Delay of the first ``name`` broadcast of vehicle ``sysid`` of ``n``, ms (0: not slotted).
+    ``sysid`` an int (an int back), or an integer array (an int64 array back, the same values:
+    the same float operations, and ``np.rint`` rounds half to even as ``round`` does)."""
     if name not in SLOTTED or n < 1:
-        return 0
+        return 0 * sysid
     frac = ((sysid - 1) % n) / n + SLOTTED[name]
+    if isinstance(frac, np.ndarray):
+        return np.rint(frac * bcast_period_ms).astype(np.int64)
     return int(round(frac * bcast_period_ms))

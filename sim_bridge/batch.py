@@ -224,9 +224,9 @@ def _schedule(mission: Mission) -> tuple[np.ndarray, np.ndarray]:
     periods = np.array([max(1, int(round(1000.0 / per[k]))) for k in names], dtype=np.int64)
     offs = np.zeros((mission.n, kernel.BC_LEN), dtype=np.int64)
     if c.broadcast_slots:
-        for i in range(mission.n):
-            for k, name in enumerate(names):
-                offs[i, k] = slot_offset_ms(name, i + 1, mission.n, int(periods[0]))
+        sysids = np.arange(1, mission.n + 1, dtype=np.int64)
+        for k, name in enumerate(names):
+            offs[:, k] = slot_offset_ms(name, sysids, mission.n, int(periods[0]))
     return periods, offs
 
 

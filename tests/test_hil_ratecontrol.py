@@ -136,5 +136,17 @@ def test_slots_on_by_default_and_off_on_request():
     assert radio_lpn(Vehicle(2, ["companion.broadcast_slots=false"]).step())
 
 
+@pytest.mark.parametrize("n, period_ms", [(3, 100), (7, 33), (20, 100), (10_000, 100), (101, 37)])
+def test_slot_offsets_of_a_whole_fleet_at_once_equal_each_vehicles(n, period_ms):
+    """The batch engine asks for every vehicle's offsets in one array call: the values the
+    companion computes for itself (round half to even in both), for every message kind."""
+    sysids = np.arange(1, n + 1)
+    for name in (*ratecontrol.SLOTTED, "not-slotted"):
+        fleet = ratecontrol.slot_offset_ms(name, sysids, n, period_ms)
+        own = [ratecontrol.slot_offset_ms(name, s, n, period_ms) for s in range(1, n + 1)]
+        assert fleet.dtype == np.int64 and fleet.tolist() == own, name
+        assert all(type(v) is int for v in own[:3])
+
+
 def test_max_slowdown_constant_is_ardupilots():
     assert MAX_SLOWDOWN_MS == 2000
