@@ -147,13 +147,16 @@ class NeighbourTable:
         step.dead_reckon(self.table, sysid - 1, t, out)
 
     def refresh(self, t: float, watched) -> list[tuple[int, bool, float]]:
-        """Freshness transitions since the last call among ``watched`` sysids (a sequence,
-        or an int64 array of 0-based rows: :meth:`watch_rows`).
+        """Freshness transitions since the last call among ``watched`` sysids.
 
         Returns ``(sysid, fresh_now, age_s)`` for every vehicle that went from fresh to
         silent (lost) or back (restored); being heard for the first time is no event.
         """
-        rows = watched if isinstance(watched, np.ndarray) else self.watch_rows(watched)
+        return self.refresh_rows(t, self.watch_rows(watched))
+
+    def refresh_rows(self, t: float, rows: np.ndarray) -> list[tuple[int, bool, float]]:
+        """:meth:`refresh` over 0-based rows (an int64 array: :meth:`watch_rows`), which a
+        caller that watches the same vehicles every step keeps."""
         n_ev = step.fresh_transitions(self.table, self._was_fresh, rows, t, self.timeout_s, self._events)
         events = []
         for e in self._events[:n_ev]:

@@ -216,7 +216,7 @@ class Companion:
 
     def schedule_at(self, t_s: float) -> Reference:
         """The mission's reference schedule at ``t_s`` (companion time, s); a step asks for
-        it several times at one time, so the last answer is kept (Reference is frozen)."""
+        it at one time 2-5 times, so the last answer is kept (Reference is frozen)."""
         last = self._schedule_last
         if last is not None and last[0] == t_s:
             return last[1]
@@ -358,7 +358,7 @@ class Companion:
             self._watch_rows = self.neighbours.watch_rows(w for w in watched if w != self.sysid)
             self._watch_key = key
         out = []
-        for sysid, fresh, age in self.neighbours.refresh(t, self._watch_rows):
+        for sysid, fresh, age in self.neighbours.refresh_rows(t, self._watch_rows):
             if fresh:
                 out += self.status(mav.MAV_SEVERITY_INFO, f"neighbour {sysid} restored")
             else:

@@ -510,7 +510,7 @@ def test_own_echo_is_ignored_but_another_source_with_our_sysid_is_an_error():
 def test_neighbour_table_reports_each_lost_and_restored_transition_once():
     """The table's freshness transitions: a first hearing is no event, a silence past the
     timeout is one "lost" with its age, hearing again one "restored"; sysids outside the
-    fleet and never-heard ones are skipped; the same answers from a list or watch_rows."""
+    fleet and never-heard ones are skipped; the same answers from sysids or watch_rows."""
     from companion.neighbours import NeighbourTable
     from flightcore import step
 
@@ -519,12 +519,12 @@ def test_neighbour_table_reports_each_lost_and_restored_transition_once():
     for s in (2, 3):
         nb.on_position(s, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.0)
         nb.on_attitude(s, 0.1, 0.0, t=0.0)
-    assert nb.refresh(0.1, rows) == []  # first heard: no event, but marked heard-fresh
+    assert nb.refresh_rows(0.1, rows) == []  # first heard: no event, but marked heard-fresh
     assert nb.table[1, step.NB_EVER] == 1.0 and nb.table[2, step.NB_EVER] == 1.0
     assert nb.table[3, step.NB_EVER] == 0.0  # 4: never heard
     nb.on_position(3, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.4)
     nb.on_attitude(3, 0.1, 0.0, t=0.4)
-    ev = nb.refresh(0.7, rows)  # 2 silent 0.7 s > 0.5 s; 3 heard 0.3 s ago
+    ev = nb.refresh_rows(0.7, rows)  # 2 silent 0.7 s > 0.5 s; 3 heard 0.3 s ago
     assert [(s, f) for s, f, _ in ev] == [(2, False)] and ev[0][2] == pytest.approx(0.7, abs=1e-12)
     assert nb.refresh(0.8, [2, 3, 4, 9]) == []  # once per transition
     nb.on_position(2, 1.0, 2.0, -1.0, 0.0, 0.0, 0.0, t=0.9)
