@@ -20,6 +20,7 @@ from textual.widgets import Input, Select, Static
 
 from groundstation.app import make_app
 from groundstation.cli import main
+from groundstation.screens.confirm import ConfirmScreen
 from groundstation.sitl import SitlStack, alive, pick_udp_port
 from groundstation.source import GCS_COMPID, LinkSource, sign_link
 from groundstation.widgets import FormationPanel
@@ -120,6 +121,13 @@ async def test_console_flies_real_companions(tmp_path):
             panel.query_one("#fp-topo", Select).value = "chain"
             await pilot.pause(0.2)
             await pilot.click("#fp-apply")
+            # the preview runs from the live states: when the click comes at a moment of the
+            # climb from which it predicts vehicles too close (the timing of a loaded host), the
+            # console asks a second time before it sends anything; the operator says yes
+            await wait_until(pilot, lambda: app.model.params or isinstance(app.screen, ConfirmScreen),
+                             timeout_s=10, what="the change sent, or the console asking to confirm it")
+            if isinstance(app.screen, ConfirmScreen):
+                await pilot.press("y")
             await wait_until(pilot, lambda: app.controls.fleet_set is None and not app.controls.fleet_queue
                              and app.model.params and all(r.status == "accepted" for r in app.model.params.values()),
                              timeout_s=30, what="3 x 3 echoes (the fleet-wide sets one after the other)")
