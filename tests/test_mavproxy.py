@@ -167,8 +167,14 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
         mp.type("disarm force")
         mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0)
         mp.wait_for("DISARMED", 10.0)
-        mp.type("arm throttle")
-        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0, count=2)
+        # MAVProxy sends a command once; one that never gets on the air (the emulated channel
+        # stayed busy through its CSMA back-offs: the medium's dropped_channel_access, seen once
+        # in CI) gets no ACK, and an operator types it again
+        for _ in range(3):
+            asked = mp.type("arm throttle")
+            if mp.seen("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 5.0, since=asked):
+                break
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 1.0, count=2)
         time.sleep(1.5)  # a 1 Hz HEARTBEAT after the arm
         text = mp.text
     finally:
@@ -226,9 +232,12 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
     assert 0.4 * turn < turned < turn + 0.05, (turned, turn)
     # disarm (refused in flight), disarm force, arm throttle: the ACKs in order, and the
     # HEARTBEAT armed bit cleared by the forced disarm and set again by the arm
-    assert [(c.param1, c.param2) for c in commands] == [(0.0, 0.0), (0.0, 21196.0), (1.0, 0.0)], commands
+    # (the arm typed again if it got no ACK: every later command is the arm too)
+    sent = [(c.param1, c.param2) for c in commands]
+    assert sent[:3] == [(0.0, 0.0), (0.0, 21196.0), (1.0, 0.0)] and set(sent[3:]) <= {(1.0, 0.0)}, commands
     acks = [m for m in log if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 1 and m.command == ARM_DISARM]
-    assert [a.result for a in acks] == [DENIED, ACCEPTED, ACCEPTED], acks
+    results = [a.result for a in acks]
+    assert results[:3] == [DENIED, ACCEPTED, ACCEPTED] and set(results[3:]) <= {ACCEPTED}, acks
     # (a HEARTBEAT the leader sent before it took a command may arrive after the command left)
     t_force, t_arm = commands[1]._timestamp, commands[2]._timestamp
     t_forced, t_armed = acks[1]._timestamp, acks[2]._timestamp
