@@ -30,10 +30,8 @@ from fleet_harness import RadioFleet  # noqa: E402
 
 
 def setup_for(n: int) -> Setup:
-    if n == 3:
-        return Setup.load("paper-cyclic")
-    args = bench_sitl._fleet_args(n)
-    return Setup.load("paper-cyclic", [args[k + 1] for k in range(0, len(args), 2)] + [f"vehicles.count={n}"])
+    """The deadline benchmark's scenario for ``n`` vehicles (paper-cyclic itself for 3)."""
+    return Setup.load("paper-cyclic", bench_sitl.fleet_overrides(n) + ([f"vehicles.count={n}"] if n != 3 else []))
 
 
 def per_state_us(n: int, warm_s: float = 2.0, timed_s: float = 5.0) -> float:

@@ -159,7 +159,13 @@ def bench_rate(tmp: Path) -> None:
 
 
 def _fleet_args(n: int) -> list[str]:
-    """The deadline scenario: paper-cyclic for 3 vehicles (its own start and waypoints); for
+    """:func:`fleet_overrides` as ``--set`` flags of ``sim-bridge up``."""
+    return [a for kv in fleet_overrides(n) for a in ("--set", kv)]
+
+
+def fleet_overrides(n: int) -> list[str]:
+    """The scenario overrides of the deadline scenario (without ``vehicles.count``, which
+    ``up`` takes from ``--vehicles``): paper-cyclic for 3 vehicles (its own start and waypoints); for
     more, a polygon of radius n/4 on a complete, normalised graph, every vehicle starting on
     the ground under its slot about the origin and the CM reference 1 m away, at (1, 0), so
     the fleet has settled by t = 60 s in lockstep and the distance error then measures how
@@ -174,7 +180,7 @@ def _fleet_args(n: int) -> list[str]:
     m = scenario.load("paper-cyclic", [*sets, f"vehicles.count={n}"]).resolve()
     starts = ", ".join(f"[{sx:.4f}, {sy:.4f}, 0.0]" for sx, sy in m.slots[:, :2])
     sets.append(f"vehicles.initial_positions=[{starts}]")
-    return [a for kv in sets for a in ("--set", kv)]
+    return sets
 
 
 def _flight_start(out: Path, proc: subprocess.Popen, timeout_s: float) -> float:

@@ -351,12 +351,12 @@ class Companion:
         return out
 
     def _neighbour_events(self, t: float) -> list[Outgoing]:
-        key = self.is_leader
-        if self._watch_key != key:  # who is watched changes with the acting leader (and the setup: None)
-            watched = (range(1, self.mission.n + 1) if self.is_leader
+        leading = self.is_leader
+        if self._watch_key != leading:  # who is watched changes with the acting leader (and the setup: None)
+            watched = (range(1, self.mission.n + 1) if leading
                        else sorted({j + 1 for j in self._hears} | {self.leader_sysid}))
             self._watch_rows = self.neighbours.watch_rows(w for w in watched if w != self.sysid)
-            self._watch_key = key
+            self._watch_key = leading
         out = []
         for sysid, fresh, age in self.neighbours.refresh_rows(t, self._watch_rows):
             if fresh:
