@@ -56,14 +56,24 @@ class MavProxy:
         assert t is not None, f"no {text!r} (x{count}) within {timeout_s} s:\n{self.text}"
         return t
 
+    def wait_for_any(self, texts: tuple[str, ...], timeout_s: float) -> str:
+        """Until a line containing one of ``texts``; returns the line. For a STATUSTEXT of
+        several in a sequence: each crosses the emulated air once, and a frame the channel
+        access gives up on (dropped_channel_access) is lost, as on a real radio."""
+        t = self._hit(texts, timeout_s)
+        assert t is not None, f"none of {texts!r} within {timeout_s} s:\n{self.text}"
+        return next(s for u, s in self.lines if u == t and any(x in s for x in texts))
+
     def seen(self, text: str, timeout_s: float, since: float = -math.inf) -> bool:
         """Does a line containing ``text`` come (after monotonic time ``since``) within ``timeout_s``?"""
         return self._hit(text, timeout_s, 1, since) is not None
 
-    def _hit(self, text: str, timeout_s: float, count: int = 1, since: float = -math.inf) -> float | None:
+    def _hit(self, text: str | tuple[str, ...], timeout_s: float, count: int = 1,
+             since: float = -math.inf) -> float | None:
+        texts = (text,) if isinstance(text, str) else text
         end = time.monotonic() + timeout_s
         while True:
-            hits = [t for t, s in self.lines if text in s and t >= since]
+            hits = [t for t, s in self.lines if t >= since and any(x in s for x in texts)]
             if len(hits) >= count:
                 return hits[count - 1]
             left = end - time.monotonic()

@@ -311,6 +311,9 @@ def test_a_companion_restarted_with_another_radius_rejoins_at_the_fleets(tmp_pat
 AT_SLOTS = "vehicles.initial_positions=[[4.0, 0.0, 0.0], [2.5, -0.866, 0.0], [2.5, 0.866, 0.0]]"
 
 
+V1_RADIUS_2 = ("AP: FORM_RADIUS=2: proposing v1 #", "acknowledged: commit at t=", "applied: FORM_RADIUS=2")
+
+
 @pytest.mark.realtime
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed (the test extras)")
 def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tmp_path):
@@ -337,7 +340,7 @@ def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tm
         assert stack.proc.poll() is None, stack.proc.communicate()
         mp = MavProxy(stack.gcs_port, tmp_path / "mp-set", "--non-interactive", "--no-state", "--cmd",
                       f"signing key {passphrase}; repeat add 5 param set FORM_RADIUS 2.0")
-        mp.wait_for("AP: FORM_RADIUS=2: proposing v1 #", 30.0)
+        mp.wait_for_any(V1_RADIUS_2, 30.0)
         assert stack.wait(90) == 0, stack.stderr
     finally:
         if mp is not None:
@@ -346,7 +349,9 @@ def test_mavproxy_param_set_on_vehicle_1_resizes_the_whole_fleet_in_real_time(tm
     assert "AP: FORM_RADIUS refused: " in refused_out and "min_separation" in refused_out, refused_out
     assert "Failed to set FORM_RADIUS to 0.1 (invalid returned value 1.0)" in refused_out, refused_out
     assert "Failed to set FORM_RADIUS" not in mp_out, mp_out
-    assert "AP: FORM_RADIUS=2: proposing v1 #" in mp_out, mp_out  # vehicle 1's STATUSTEXTs, as MAVProxy prints them
+    # vehicle 1's STATUSTEXTs of the change, as MAVProxy prints them (each crosses the emulated
+    # air once: one may be lost to the channel access, as on a real radio)
+    assert any(x in mp_out for x in V1_RADIUS_2), mp_out
     reports = config_reports(out / "radio.tlog")
     commits = [m for m in tlog_messages(out / "radio.tlog", {"COMMAND_LONG"}) if m.command == 31011]
     commit_ms = (int(commits[0].param6) << 16) | int(commits[0].param7)
