@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,32 @@ try:  # numba is a declared dependency, but the maths must not depend on it
     import numba as _numba
 except ImportError:  # pragma: no cover - exercised with QUADFORMATION_NO_JIT=1
     _numba = None
+
+
+
+def _skip_blas_probe() -> None:
+    """Spare this process numba's BLAS probe (0.25-0.3 s of CPU at start-up).
+
+    A process's first compile or cache load imports ``numba.np.arraymath``, whose probe
+    for a BLAS imports ``scipy.linalg`` whole: about a fifth of a companion's start-up CPU,
+    paid by every process of a fleet. No compiled function here calls BLAS (no ``np.dot``,
+    ``np.linalg``), so arraymath is imported now with ``scipy.linalg`` hidden: the probe
+    finds no BLAS (``np.dot`` of two 1-d arrays in compiled code would use numba's own
+    loop), and ``scipy.linalg`` is visible again right after, so whoever imports it
+    (scipy.spatial) gets it as usual, and numba's linear algebra imports it itself when a
+    function that uses it compiles (tests/test_no_jit.py checks both)."""
+    if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
+        return  # already paid, or already probed
+    sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # "import scipy.linalg" raises ImportError
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        if "scipy.linalg" in sys.modules and sys.modules["scipy.linalg"] is None:
+            del sys.modules["scipy.linalg"]
+
+
+if _numba is not None:
+    _skip_blas_probe()
 
 CACHE_DIR = os.environ.get("NUMBA_CACHE_DIR") or _cache_dir()
 if _numba is not None and CACHE_DIR and not os.environ.get("NUMBA_CACHE_DIR"):

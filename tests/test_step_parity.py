@@ -199,6 +199,46 @@ def test_every_module_with_compiled_code_keys_the_compile_cache():
 
 
 
+BLAS_PROBE = """
+import sys
+import numpy as np
+from flightcore import law
+print(law.wrap_pi(7.0), "scipy.linalg" in sys.modules)  # the compiled law, loaded
+import numba
+import scipy.linalg
+
+@numba.njit
+def solve(a, b):  # numba's linear algebra (BLAS/LAPACK through scipy) still compiles
+    return np.linalg.solve(a, b)
+
+x = solve(np.array([[2.0, 0.0], [0.0, 4.0]]), np.array([2.0, 2.0]))
+print(x[0], x[1], scipy.linalg.det(2.0 * np.eye(2)))
+"""
+
+
+def test_loading_the_compiled_law_does_not_import_scipy_linalg_and_linalg_still_works():
+    """flightcore._compile spares each process numba's BLAS probe (the import of
+    scipy.linalg, 0.25-0.3 s of CPU at every companion's start): after the compiled law is
+    loaded scipy.linalg is not imported; it imports as usual afterwards, and a compiled
+    np.linalg.solve still gives the right answer."""
+    import os
+    import subprocess
+    import sys
+
+    from flightcore._compile import JIT_ENABLED
+
+    if not JIT_ENABLED:
+        pytest.skip("numba is off here (QUADFORMATION_NO_JIT)")
+    env = {k: v for k, v in os.environ.items() if k != "QUADFORMATION_NO_JIT"}
+    p = subprocess.run([sys.executable, "-c", BLAS_PROBE], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    first, second = p.stdout.splitlines()
+    wrapped, linalg_loaded = first.split()
+    assert abs(float(wrapped) - (7.0 - 2 * np.pi)) < 1e-12 and linalg_loaded == "False", first
+    x0, x1, det = (float(v) for v in second.split())
+    assert abs(x0 - 1.0) < 1e-12 and abs(x1 - 0.5) < 1e-12 and abs(det - 4.0) < 1e-12, second
+
+
 CACHE_PROBE = """
 from flightcore import _compile, law
 print(repr(_compile.CACHE_DIR), law.wrap_pi(7.0))
