@@ -4,8 +4,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# pytest-xdist workers for the in-process tests; then the real-time flights two at a time
-# (each file on one worker: they share stacks), the lockstep flights judged from their files
+# pytest-xdist workers for the in-process tests; then the real-time flights three at a time
+# (each file on one worker: they share stacks; a real-time stack of 3 needs about a quarter
+# of a core, and its tests wait on the wall clock), the lockstep flights judged from their files
 # two at a time (a shared stack's tests on one worker: xdist_group), the other multi-process
 # tests two at a time (each file on one worker), and the tests that time the wall clock alone
 JOBS   ?= 2
@@ -35,7 +36,7 @@ test: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/mypy; lint=$$?; \
 	wait $$warm; jit=$$?; [ $$lint -eq 0 ] && [ $$jit -eq 0 ]
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
+	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m "realtime"
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "sitl and not timing and not realtime and not lockstep"
 	$(BIN)/python -m pytest -q -m "timing and not realtime and not lockstep"
