@@ -19,6 +19,7 @@ import hashlib
 import os
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,6 @@ except ImportError:  # pragma: no cover - exercised with QUADFORMATION_NO_JIT=1
     _numba = None
 
 
-
 def _skip_blas_probe() -> None:
     """Spare this process numba's BLAS probe (0.25-0.3 s of CPU at start-up).
 
@@ -81,9 +81,13 @@ def _skip_blas_probe() -> None:
     finds no BLAS (``np.dot`` of two 1-d arrays in compiled code would use numba's own
     loop), and ``scipy.linalg`` is visible again right after, so whoever imports it
     (scipy.spatial) gets it as usual, and numba's linear algebra imports it itself when a
-    function that uses it compiles (tests/test_no_jit.py checks both)."""
+    function that uses it compiles (tests/test_step_parity.py checks both). Only while this
+    is the process's one thread: another one could be importing scipy.linalg meanwhile
+    (a Dask worker's task threads), and would be refused."""
     if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
         return  # already paid, or already probed
+    if threading.active_count() > 1:
+        return
     sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # "import scipy.linalg" raises ImportError
     try:
         import numba.np.arraymath  # noqa: F401
