@@ -18,9 +18,10 @@ import argparse
 import logging
 import signal
 import sys
+from typing import NoReturn
 
 from mavio.argtypes import checked, positive_number, spin_seconds
-from mavio.cli import Parser, run_command
+from mavio.cli import Parser, leave, run_command
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 DEFAULT_SPIN_S = 0.0  # the companion's polling window: always sleep (docs/performance.md, Lockstep speed)
@@ -87,6 +88,12 @@ def main(argv=None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return run_command("companion", _run, args)
+
+
+def entry() -> NoReturn:
+    """The ``companion`` program: :func:`main`, then out without the interpreter's teardown
+    (:func:`mavio.cli.leave`: a fleet's companions stop together)."""
+    leave(main())
 
 
 def radio_baud(url: str | None) -> int | None:
@@ -158,4 +165,4 @@ def _run(args) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -11,12 +11,14 @@ error. :class:`Parser` is argparse's parser with its own format and exit 2.
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from typing import Callable, NoReturn
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, EXIT_USAGE, QuadformationError, exit_status
 
-__all__ = ["EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "Parser", "error_line", "run_command"]
+__all__ = ["EXIT_FAIL", "EXIT_OK", "EXIT_USAGE", "Parser", "error_line", "leave", "run_command"]
 
 class Parser(argparse.ArgumentParser):
     """argparse's parser; a bad flag exits 2 with argparse's usage line and message."""
@@ -41,3 +43,23 @@ def run_command(prog: str, command: Callable[..., int], *args) -> int:
             raise
         error_line(prog, exc)
         return status
+
+
+def leave(status: int | None) -> NoReturn:
+    """End this process with ``status`` now: flush the logs and the standard streams, then
+    ``os._exit``, without Python's teardown of the interpreter.
+
+    That teardown costs a process that has loaded the compiled law 0.2-0.3 s of CPU
+    (destroying numba's and llvmlite's objects, module by module), and a fleet's processes
+    pay it together when a run stops (20 companions: about 3 s of the stop on two cores).
+    Only for the entry points of processes that close their files and links themselves and
+    register no exit handler: the companion, the bridge (``sim-bridge serve``) and
+    ``sim-bridge batch``. ``sim-bridge up`` stops its children from an exit handler, and
+    ``sweep`` may hold a Dask cluster: they end the normal way."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more to say on it
+            pass
+    os._exit(EXIT_OK if status is None else int(status))

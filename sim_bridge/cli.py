@@ -12,9 +12,10 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 from flightcore.errors import RunError, UsageError
-from mavio.cli import Parser, run_command
+from mavio.cli import Parser, leave, run_command
 
 
 def _progress_printer(stream):
@@ -195,5 +196,20 @@ def main(argv=None) -> int:
     return run_command(f"sim-bridge {args.command}", args.func, args)
 
 
+# Sub-commands whose process ends without the interpreter's teardown (mavio.cli.leave):
+# they close their files and links themselves and register no exit handler.
+LEAVE_COMMANDS = ("batch", "serve")
+
+
+def entry() -> NoReturn:
+    """The ``sim-bridge`` program (and ``python -m sim_bridge.cli``): :func:`main`; ``batch``
+    and ``serve`` then leave at once (:func:`mavio.cli.leave`), the others the normal way."""
+    argv = sys.argv[1:]
+    status = main(argv)
+    if argv and argv[0] in LEAVE_COMMANDS:
+        leave(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

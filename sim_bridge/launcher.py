@@ -142,7 +142,7 @@ def companion_command() -> list[str]:
     script = Path(sys.executable).with_name("companion")
     if script.is_file() and os.access(script, os.X_OK):
         return [str(script)]
-    return [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main())"]
+    return [sys.executable, "-c", "from companion.cli import entry; entry()"]
 
 
 def gcs_urls(gcs_url: str, net: netns.NetnsRun | None) -> tuple[str, str]:
