@@ -97,3 +97,40 @@ def test_a_port_in_use_exits_1_with_one_line(tmp_path):
     assert p.returncode == EXIT_FAIL, p.stderr
     assert p.stderr.strip().splitlines() == [f"sim-bridge radio: error: cannot open 'udpin:127.0.0.1:{port}': "
                                              "Address already in use"]
+
+
+LEAVE_PROBE = """
+import logging, sys
+from mavio.cli import leave
+logging.basicConfig(stream=sys.stderr, format="%(levelname)s %(message)s")
+print("x" * 100_000)  # a pipe: block-buffered, nothing written yet
+logging.getLogger("probe").warning("last words")
+leave({status})
+"""
+
+
+@pytest.mark.parametrize("status", [0, 1, 3])
+def test_leave_flushes_the_streams_and_the_log_then_exits_with_the_status(status):
+    """mavio.cli.leave (the companion's, serve's and batch's way out, without the
+    interpreter's teardown) loses nothing buffered on a pipe and keeps the exit status."""
+    p = subprocess.run([sys.executable, "-c", LEAVE_PROBE.format(status=status)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == status, p.stderr
+    assert p.stdout == "x" * 100_000 + "\n"
+    assert p.stderr == "WARNING last words\n"
+
+
+def test_the_programs_leave_with_every_file_written(tmp_path):
+    """sim-bridge batch through its console script (which leaves without the teardown):
+    exit 0, its last line printed, and the run files whole."""
+    import json
+
+    out = tmp_path / "run"
+    p = subprocess.run([str(BIN / "sim-bridge"), "batch", "--scenario", "paper-cyclic", "--duration", "2",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.rstrip().endswith(f"wrote {out}/trajectory.csv, inputs.csv, summary.json"), p.stdout
+    summ = json.loads((out / "summary.json").read_text())
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert summ["duration"] == pytest.approx(2.0) and len(rows) > 3 * 20
+    assert rows[-1].count(",") == rows[0].count(",")  # the last row whole
