@@ -76,14 +76,15 @@ def _skip_blas_probe() -> None:
 
     A process's first compile or cache load imports ``numba.np.arraymath``, whose probe
     for a BLAS imports ``scipy.linalg`` whole: about a fifth of a companion's start-up CPU,
-    paid by every process of a fleet. No compiled function here calls BLAS (no ``np.dot``,
-    ``np.linalg``), so arraymath is imported now with ``scipy.linalg`` hidden: the probe
-    finds no BLAS (``np.dot`` of two 1-d arrays in compiled code would use numba's own
-    loop), and ``scipy.linalg`` is visible again right after, so whoever imports it
-    (scipy.spatial) gets it as usual, and numba's linear algebra imports it itself when a
-    function that uses it compiles (tests/test_step_parity.py checks both). Only while this
-    is the process's one thread: another one could be importing scipy.linalg meanwhile
-    (a Dask worker's task threads), and would be refused."""
+    paid by every process of a fleet. Its answer only chooses the inner product of compiled
+    ``np.correlate`` / ``np.convolve`` (BLAS or numba's own loop), which nothing here calls
+    (tests/test_step_parity.py checks the sources); compiled ``np.dot`` and ``np.linalg``
+    ask for BLAS themselves when they compile. So arraymath is imported now with
+    ``scipy.linalg`` hidden, and ``scipy.linalg`` is visible again right after: whoever
+    imports it (scipy.spatial) gets it as usual, and compiled linear algebra still works
+    (tests/test_step_parity.py). Only while this is the process's one thread: another one
+    could be importing scipy.linalg meanwhile (a Dask worker's task threads, a test
+    runner's), and would be refused; such processes run numba's probe as usual."""
     if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
         return  # already paid, or already probed
     if threading.active_count() > 1:

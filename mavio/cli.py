@@ -55,7 +55,11 @@ def leave(status: int | None) -> NoReturn:
     Only for the entry points of processes that close their files and links themselves and
     register no exit handler: the companion, the bridge (``sim-bridge serve``) and
     ``sim-bridge batch``. ``sim-bridge up`` stops its children from an exit handler, and
-    ``sweep`` may hold a Dask cluster: they end the normal way."""
+    ``sweep`` may hold a Dask cluster: they end the normal way. So does a process run under
+    a profiler or a tracer (``python -m cProfile -o ...``, coverage), which writes its
+    results at the interpreter's exit."""
+    if sys.getprofile() is not None or sys.gettrace() is not None:
+        sys.exit(status)
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         try:

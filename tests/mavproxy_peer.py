@@ -57,9 +57,9 @@ class MavProxy:
         return t
 
     def wait_for_any(self, texts: tuple[str, ...], timeout_s: float) -> str:
-        """Until a line containing one of ``texts``; returns the line. For a STATUSTEXT of
-        several in a sequence: each crosses the emulated air once, and a frame the channel
-        access gives up on (dropped_channel_access) is lost, as on a real radio."""
+        """Until a line containing one of ``texts``; returns the line. For one STATUSTEXT of
+        several a vehicle sends in a sequence: each crosses the emulated air once, and a frame
+        the channel access gives up on (dropped_channel_access) is lost, as on a real radio."""
         t = self._hit(texts, timeout_s)
         assert t is not None, f"none of {texts!r} within {timeout_s} s:\n{self.text}"
         return next(s for u, s in self.lines if u == t and any(x in s for x in texts))

@@ -103,7 +103,7 @@ LEAVE_PROBE = """
 import logging, sys
 from mavio.cli import leave
 logging.basicConfig(stream=sys.stderr, format="%(levelname)s %(message)s")
-print("x" * 100_000)  # a pipe: block-buffered, nothing written yet
+print("x" * 100_000)  # a pipe: block-buffered, its last bytes still in the buffer
 logging.getLogger("probe").warning("last words")
 leave({status})
 """
@@ -134,3 +134,13 @@ def test_the_programs_leave_with_every_file_written(tmp_path):
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert summ["duration"] == pytest.approx(2.0) and len(rows) > 3 * 20
     assert rows[-1].count(",") == rows[0].count(",")  # the last row whole
+
+
+def test_a_profiled_program_ends_the_normal_way_and_the_profile_is_written(tmp_path):
+    """Under a profiler (which writes at the interpreter's exit) leave() exits the normal way."""
+    prof = tmp_path / "batch.prof"
+    p = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "sim_bridge.cli", "batch",
+                        "--scenario", "paper-cyclic", "--duration", "0.5", "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert prof.is_file() and prof.stat().st_size > 10_000

@@ -311,7 +311,7 @@ def test_a_companion_restarted_with_another_radius_rejoins_at_the_fleets(tmp_pat
 AT_SLOTS = "vehicles.initial_positions=[[4.0, 0.0, 0.0], [2.5, -0.866, 0.0], [2.5, 0.866, 0.0]]"
 
 
-V1_RADIUS_2 = ("AP: FORM_RADIUS=2: proposing v1 #", "acknowledged: commit at t=", "applied: FORM_RADIUS=2")
+V1_RADIUS_2 = ("AP: FORM_RADIUS=2: proposing v1 #", "acknowledged: commit at t=")  # vehicle 1's alone
 
 
 @pytest.mark.realtime

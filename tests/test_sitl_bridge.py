@@ -341,6 +341,8 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
     finally:
         bridge.request_stop(15)
         th.join(5.0)
+        if serving.ident is not None:
+            serving.join(5.0)  # it stops once the bridge has: not mid-read of a fake we close
         for f in fakes.values():
             f.close()
         for link in links.values():

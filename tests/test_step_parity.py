@@ -198,6 +198,17 @@ def test_every_module_with_compiled_code_keys_the_compile_cache():
                 assert path.resolve() in listed, f"{path} compiles with jit but is not in _compile._SOURCES"
 
 
+def test_no_compiled_source_uses_what_numbas_blas_probe_chooses():
+    """flightcore._compile spares numba's BLAS probe, whose answer chooses the inner product
+    of compiled np.correlate / np.convolve (BLAS or numba's loop: the last bits may differ
+    between processes that ran the probe and those that did not): nothing compiled uses them."""
+    from flightcore import _compile
+
+    for path in _compile._SOURCES:
+        text = path.read_text()
+        assert "correlate(" not in text and "convolve(" not in text, path
+
+
 
 BLAS_PROBE = """
 import sys
