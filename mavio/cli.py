@@ -52,10 +52,11 @@ def leave(status: int | None) -> NoReturn:
     That teardown costs a process that has loaded the compiled law 0.2-0.3 s of CPU
     (destroying numba's and llvmlite's objects, module by module), and a fleet's processes
     pay it together when a run stops (20 companions: about 3 s of the stop on two cores).
-    Only for the entry points of processes that close their files and links themselves and
-    register no exit handler: the companion, the bridge (``sim-bridge serve``) and
-    ``sim-bridge batch``. ``sim-bridge up`` stops its children from an exit handler, and
-    ``sweep`` may hold a Dask cluster: they end the normal way. So does a process run under
+    Only for the entry points of processes that have closed their files and links and
+    stopped what they started when their command returns: the companion, the bridge
+    (``sim-bridge serve``), ``sim-bridge batch`` and ``sim-bridge up`` (its exit handlers
+    only back up its own stop, for a return that never comes). ``sweep`` may hold a Dask
+    cluster and the others need no speed here: they end the normal way. So does a process run under
     a profiler or a tracer (``python -m cProfile -o ...``, coverage), which writes its
     results at the interpreter's exit."""
     if sys.getprofile() is not None or sys.gettrace() is not None:

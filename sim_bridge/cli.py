@@ -197,13 +197,15 @@ def main(argv=None) -> int:
 
 
 # Sub-commands whose process ends without the interpreter's teardown (mavio.cli.leave):
-# they close their files and links themselves and register no exit handler.
-LEAVE_COMMANDS = ("batch", "serve")
+# they close their files and links themselves; up stops its children and deletes its
+# namespaces before it returns (its exit handlers are for a return that never comes).
+LEAVE_COMMANDS = ("batch", "serve", "up")
 
 
 def entry() -> NoReturn:
-    """The ``sim-bridge`` program (and ``python -m sim_bridge.cli``): :func:`main`; ``batch``
-    and ``serve`` then leave at once (:func:`mavio.cli.leave`), the others the normal way."""
+    """The ``sim-bridge`` program (and ``python -m sim_bridge.cli``): :func:`main`; ``batch``,
+    ``serve`` and ``up`` then leave at once (:func:`mavio.cli.leave`), the others the normal
+    way (an exception leaves the normal way too: ``up``'s exit handlers stop what it started)."""
     argv = sys.argv[1:]
     status = main(argv)
     if argv and argv[0] in LEAVE_COMMANDS:
