@@ -107,7 +107,7 @@ if _numba is not None and CACHE_DIR and not os.environ.get("NUMBA_CACHE_DIR"):
 JIT_ENABLED = _numba is not None
 
 
-def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool = False):
+def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool = False, inline: bool = False):
     """Compile ``fn`` with ``numba.njit(cache=True)`` if available.
 
     Functions that allocate no array are compiled without numba's reference counting
@@ -115,7 +115,10 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
     a pair of atomic counter updates per call, about 15 ns (measured), more than most of
     the step's helpers do. A function that allocates (or returns) an array needs
     ``nrt=True``. ``fma=True`` lets LLVM fuse multiply-adds (``fastmath={"contract"}``:
-    one rounding instead of two, never less accurate) for the physics' arithmetic."""
+    one rounding instead of two, never less accurate) for the physics' arithmetic.
+    ``inline=True`` inlines ``fn`` into its compiled callers (numba's ``inline="always"``):
+    for a function on scalars whose callers need it in their loop for the compiler to
+    vectorise it (LLVM leaves a large callee a call)."""
     use_nrt = parallel if nrt is None else nrt
     fastmath = {"contract"} if fma else False
 
@@ -123,7 +126,7 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
         if _numba is None:
             return f
         return _numba.njit(cache=bool(CACHE_DIR), parallel=parallel, nogil=True, _nrt=use_nrt,
-                           fastmath=fastmath)(f)
+                           fastmath=fastmath, inline="always" if inline else "never")(f)
 
     if fn is None:
         return wrap

@@ -159,7 +159,7 @@ def leader_input(lead_n, cm_err_m, p):
 
 
 @jit
-def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay, pull_max=0.0):
+def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay, pull_max, tilt):
     """The law proper: eqs (38), (39), (41), (42), (59), (60) with the integral terms
     ``ix``, ``iy`` (inside the position saturation sigma_1 of (26) / (25)) and ``iz``
     (inside the altitude saturation of (7)), normalised, and the collision-avoidance term:
@@ -173,7 +173,8 @@ def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw
     vehicle metres from its slot, whose pull towards the one it avoids is many times the
     push's bound, then no longer outweighs the push until ``aw`` is nearly 1
     (:mod:`flightcore.step` passes twice the push's bound; docs/reproduction.md, Collision
-    avoidance). 0: no bound."""
+    avoidance). 0: no bound. ``tilt``: cos(roll) cos(pitch) of the state (the caller has
+    them)."""
     inv_g = 1.0 / p[G]
     qx = err[0] * inv_g - u1x
     qy = err[1] * inv_g - u1y
@@ -202,7 +203,6 @@ def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw
     )
     # altitude, eqs (7)/(38): absolute altitude slot plus consensus
     ez = (state[Z] - alt_ref_m + err[2]) * inv_g
-    tilt = math.cos(state[ROLL]) * math.cos(state[PITCH])
     if tilt < 0.2:
         tilt = 0.2
     thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(p[A2] * ez + iz, p[ALT_SAT])) / tilt
@@ -233,7 +233,8 @@ def vehicle_law(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, 
     """
     u1x = leader_input(lead_n, cm_err_x, p)
     u1y = leader_input(lead_n, cm_err_y, p)
-    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            math.cos(state[ROLL]) * math.cos(state[PITCH]))
 
 
 # ---- the integral action's state, ``xi[k + ...]`` (flightcore.step keeps it in the mode array)
@@ -263,13 +264,12 @@ def _windup(arg, level, push):
 
 
 @jit
-def _unit_accel(roll, pitch, p, q):
+def _unit_accel(sr, cr, sp, cp, p, q):
     """The paper's translational model (1)-(3) per unit thrust, normalised: the
     accelerations are ``f`` times (-sin(pitch), cos(pitch) sin(roll), cos(roll) cos(pitch))
     (minus 1 vertically) for thrust ``f``; returned with their time derivatives at body
-    rates p, q and the thrust held: (x, y, z, x', y', z')."""
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
+    rates p, q and the thrust held: (x, y, z, x', y', z'). (sr, cr, sp, cp): the sines
+    and cosines of roll and pitch."""
     return (-sp, cp * sr, cr * cp, -cp * q, cp * cr * p - sp * sr * q, -(sr * cp * p + cr * sp * q))
 
 
@@ -286,7 +286,7 @@ def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain, drag):
 
 
 @jit
-def observe(state, p, xi, k, dt, z_on):
+def observe(state, p, xi, k, dt, z_on, sr, cr, sp, cp):
     """Advance the disturbance estimates in ``xi[k:k+IS_LEN]`` by the ``dt`` s since the
     previous step (rate ``w`` = ``p[OBS_RATE]``; 0: none, the estimates are held at 0).
 
@@ -303,7 +303,8 @@ def observe(state, p, xi, k, dt, z_on):
     first step after a reset (no thrust yet, or ``dt`` = 0) only stores the state. ``z_on``
     False (landing): the vertical estimate is reset and held at 0 (touching down is no
     wind). :func:`vehicle_law_integral` stores the model terms of the new step after the
-    law (:func:`remember`)."""
+    law (:func:`remember`). (sr, cr, sp, cp): the sines and cosines of the state's roll
+    and pitch."""
     w = p[OBS_RATE]
     inv_g = 1.0 / p[G]
     # the velocity as MAVLink carries it (float32, LOCAL_POSITION_NED): differencing it over
@@ -318,7 +319,7 @@ def observe(state, p, xi, k, dt, z_on):
             xi[k + IS_DX + j] = 0.0
             xi[k + IS_RX + j] = 0.0
     elif dt > 0.0 and f == f:
-        ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
+        ux, uy, uz, dux, duy, duz = _unit_accel(sr, cr, sp, cp, state[P], state[Q])
         u0 = k + IS_U0
         gain = -math.expm1(-w * dt)
         _filter_axis(xi, k + IS_DX, k + IS_RX, k + IS_VX, vx, f * xi[u0], f * ux,
@@ -339,11 +340,12 @@ def observe(state, p, xi, k, dt, z_on):
 
 
 @jit
-def remember(state, thrust, p, xi, k):
+def remember(state, thrust, p, xi, k, sr, cr, sp, cp):
     """After the law: the thrust it commanded (held until the next step) and the model's
-    accelerations per unit thrust at the measured attitude, for :func:`observe`."""
+    accelerations per unit thrust at the measured attitude (sines and cosines of roll and
+    pitch sr, cr, sp, cp), for :func:`observe`."""
     xi[k + IS_THRUST] = thrust
-    ux, uy, uz, dux, duy, duz = _unit_accel(state[ROLL], state[PITCH], state[P], state[Q])
+    ux, uy, uz, dux, duy, duz = _unit_accel(sr, cr, sp, cp, state[P], state[Q])
     u0 = k + IS_U0
     xi[u0] = ux
     xi[u0 + 1] = uy
@@ -377,7 +379,7 @@ def integral_terms(p, xi, k, out3, keep_xy=1.0):
 
 
 @jit
-def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0, ay=0.0, recent=0.0):
+def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent, tilt):
     """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
     s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
 
@@ -397,7 +399,8 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0
     integrators take ``1 - m`` of their increment and leak at ``m INT_LEAK``: what they hold
     through a manoeuvre around a neighbour (and the transient that brought them there) is a
     consensus error held open, not a bias, and released whole it drives the slow integral
-    mode (docs/reproduction.md, Collision avoidance). They stay in [-L, L]."""
+    mode (docs/reproduction.md, Collision avoidance). They stay in [-L, L]. ``tilt``:
+    cos(roll) cos(pitch) of the state."""
     lvl = p[INT_LEVEL]
     inv_g = 1.0 / p[G]
     kdt = p[INT_GAIN] * dt if dt > 0.0 else 0.0
@@ -434,7 +437,6 @@ def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax=0.0
     qz = p[A2] * (state[Z] - alt_ref_m + err[2]) * inv_g
     bz = qz + terms[2]
     if kdt > 0.0 and not _windup(bz, p[ALT_SAT], qz):
-        tilt = math.cos(state[ROLL]) * math.cos(state[PITCH])
         if tilt < 0.2:
             tilt = 0.2
         thrust = (1.0 - p[A1] * state[VZ] * inv_g - sat(bz, p[ALT_SAT])) / tilt
@@ -488,11 +490,16 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
         terms[0] = 0.0
         terms[1] = 0.0
         terms[2] = 0.0
-        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, aw, ax, ay, pull_max)
+        _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, 0.0, 0.0, 0.0, aw, ax, ay, pull_max,
+                math.cos(state[ROLL]) * math.cos(state[PITCH]))
         return
     if not INT_DT_MIN <= dt <= INT_DT_MAX:
         dt = 0.0  # no step yet, a stall, or a clock glitch: only store the state
-    observe(state, p, xi, k, dt, z_on)
+    # the attitude's sines and cosines, once for the observer, the law and what it remembers
+    sr, cr = math.sin(state[ROLL]), math.cos(state[ROLL])
+    sp, cp = math.sin(state[PITCH]), math.cos(state[PITCH])
+    tilt = cr * cp
+    observe(state, p, xi, k, dt, z_on, sr, cr, sp, cp)
     # the push's recent weight: up with w at once, released at AVOID_MEMORY_S; only the
     # position-error integrators read it, so it is kept only while they are on (k_I > 0)
     recent = xi[k + IS_AW]
@@ -505,10 +512,11 @@ def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_e
             recent = aw
         xi[k + IS_AW] = recent
     integral_terms(p, xi, k, terms)
-    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent)
+    integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent, tilt)
     integral_terms(p, xi, k, terms, 1.0 - aw)
-    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay, pull_max)
-    remember(state, out[0], p, xi, k)
+    _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, terms[0], terms[1], terms[2], aw, ax, ay, pull_max,
+            tilt)
+    remember(state, out[0], p, xi, k, sr, cr, sp, cp)
 
 
 @jit

@@ -175,6 +175,16 @@ def rk4_step(model, s, u, vp, wind, dt, k1, k2, k3, k4, tmp, w):
 
 
 @jit(fma=True)
+def _sincos_series(d):
+    """(sin d, cos d) by their Taylor series to the sixth term: truncation below 1e-16 for
+    |d| <= 0.25."""
+    d2 = d * d
+    s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
+    c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+    return s, c
+
+
+@jit(fma=True)
 def _sincos_small(d):
     """(sin d, cos d) by Taylor series: three terms for |d| <= 0.01 (truncation below 1e-18,
     the usual case: d is a rate times a 1 ms step), six for |d| <= 0.25 (below 1e-16),
@@ -184,8 +194,7 @@ def _sincos_small(d):
         s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0))
         c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0))
     elif d2 <= 0.0625:
-        s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
-        c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+        s, c = _sincos_series(d)
     else:
         s = math.sin(d)
         c = math.cos(d)
@@ -201,61 +210,200 @@ def paper_trig(s, trig):
     trig[3] = math.cos(s[4])
 
 
-@jit(fma=True)
-def rk4_step_paper(s, u, dt, trig):
-    """One classical RK4 step of eqs (1)-(6), in closed form; ``trig`` carries the sines and
-    cosines of roll and pitch from step to step (refresh with :func:`paper_trig`).
+@jit(fma=True, inline=True)
+def _paper_rk4_lane(h, f, tr, tp, ty, x, y, z, roll, pitch, yaw, vx, vy, vz, wr, wp, wy, sr, cr, sp, cp,
+                    series_only):
+    """One classical RK4 step of eqs (1)-(6) in closed form, on scalars: the one source of
+    :func:`rk4_step_paper` (one vehicle) and :func:`paper_rk4_blocks` (lanes of vehicles).
 
-    With the input held, the attitude is a double integrator: RK4 is exact on it, and the
-    stage angles are phi + d_k with small d_k (d2 = h w / 2, d3 = h w / 2 + h^2 tau / 4,
-    d4 = h w + h^2 tau / 2). Their sines and cosines come from the angle-addition formulas
-    with a short series for the small d_k, so a step needs no libm call. The
-    translational stages depend only on the stage attitude, so
-    v' = v + h/6 (a1 + 2 a2 + 2 a3 + a4) and p' = p + h v + h^2/6 (a1 + a2 + a3): the same
-    numbers as :func:`rk4_step` up to rounding (tests check 1e-12).
-    Returns False when the ground plane altered the attitude (refresh ``trig``).
-    """
-    f = u[0]
-    h = dt
-    sr, cr, sp, cp = trig[0], trig[1], trig[2], trig[3]
-    wr, wp = s[9], s[10]
-    tr, tp = u[1], u[2]
-    # stage 1
+    Input (f, tr, tp, ty) held; state x .. wy; (sr, cr, sp, cp) the sines and cosines of
+    roll and pitch. Returns the new state (12 values, state order) and the new
+    (sr, cr, sp, cp). With the input held, the attitude is a double integrator: RK4 is
+    exact on it, and the stage angles are phi + d_k with small d_k (d2 = h w / 2,
+    d3 = h w / 2 + h^2 tau / 4, d4 = h w + h^2 tau / 2). Their sines and cosines come
+    from the angle-addition formulas with a short series for the small d_k, so a step
+    needs no libm call. The translational stages depend only on the stage attitude, so
+    v' = v + h/6 (a1 + 2 a2 + 2 a3 + a4) and p' = p + h v + h^2/6 (a1 + a2 + a3).
+    ``series_only`` (a constant where the lanes are vectorised): the six-term series for
+    every d_k, valid while |d_k| <= 0.25 (:func:`series_fits`); else :func:`_sincos_small`
+    picks the series or libm."""
+    d2r = 0.5 * h * wr
+    d2p = 0.5 * h * wp
+    d3r = 0.5 * h * wr + 0.25 * h * h * tr
+    d3p = 0.5 * h * wp + 0.25 * h * h * tp
+    d4r = h * wr + 0.5 * h * h * tr
+    d4p = h * wp + 0.5 * h * h * tp
+    if series_only:
+        s2r, c2r = _sincos_series(d2r)
+        s2p, c2p = _sincos_series(d2p)
+        s3r, c3r = _sincos_series(d3r)
+        s3p, c3p = _sincos_series(d3p)
+        s4r, c4r = _sincos_series(d4r)
+        s4p, c4p = _sincos_series(d4p)
+    else:
+        s2r, c2r = _sincos_small(d2r)
+        s2p, c2p = _sincos_small(d2p)
+        s3r, c3r = _sincos_small(d3r)
+        s3p, c3p = _sincos_small(d3p)
+        s4r, c4r = _sincos_small(d4r)
+        s4p, c4p = _sincos_small(d4p)
+    # stage 1, and stages 2..4 via angle addition
     a1x = -f * sp
     a1y = f * cp * sr
     a1z = f * cp * cr - 1.0
-    # stages 2..4 via angle addition
-    ds, dc = _sincos_small(0.5 * h * wr)
-    sr2, cr2 = sr * dc + cr * ds, cr * dc - sr * ds
-    ds, dc = _sincos_small(0.5 * h * wp)
-    sp2, cp2 = sp * dc + cp * ds, cp * dc - sp * ds
-    ds, dc = _sincos_small(0.5 * h * wr + 0.25 * h * h * tr)
-    sr3, cr3 = sr * dc + cr * ds, cr * dc - sr * ds
-    ds, dc = _sincos_small(0.5 * h * wp + 0.25 * h * h * tp)
-    sp3, cp3 = sp * dc + cp * ds, cp * dc - sp * ds
-    ds, dc = _sincos_small(h * wr + 0.5 * h * h * tr)
-    sr4, cr4 = sr * dc + cr * ds, cr * dc - sr * ds
-    ds, dc = _sincos_small(h * wp + 0.5 * h * h * tp)
-    sp4, cp4 = sp * dc + cp * ds, cp * dc - sp * ds
+    sr2, cr2 = sr * c2r + cr * s2r, cr * c2r - sr * s2r
+    sp2, cp2 = sp * c2p + cp * s2p, cp * c2p - sp * s2p
+    sr3, cr3 = sr * c3r + cr * s3r, cr * c3r - sr * s3r
+    sp3, cp3 = sp * c3p + cp * s3p, cp * c3p - sp * s3p
+    sr4, cr4 = sr * c4r + cr * s4r, cr * c4r - sr * s4r
+    sp4, cp4 = sp * c4p + cp * s4p, cp * c4p - sp * s4p
     a2x, a2y, a2z = -f * sp2, f * cp2 * sr2, f * cp2 * cr2 - 1.0
     a3x, a3y, a3z = -f * sp3, f * cp3 * sr3, f * cp3 * cr3 - 1.0
     a4x, a4y, a4z = -f * sp4, f * cp4 * sr4, f * cp4 * cr4 - 1.0
     hh6 = h * h / 6.0
-    s[0] += h * s[6] + hh6 * (a1x + a2x + a3x)
-    s[1] += h * s[7] + hh6 * (a1y + a2y + a3y)
-    s[2] += h * s[8] + hh6 * (a1z + a2z + a3z)
-    s[6] += h / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x)
-    s[7] += h / 6.0 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y)
-    s[8] += h / 6.0 * (a1z + 2.0 * a2z + 2.0 * a3z + a4z)
-    for k in range(3):
-        s[3 + k] += h * s[9 + k] + 0.5 * h * h * u[1 + k]
-        s[9 + k] += h * u[1 + k]
-    trig[0], trig[1], trig[2], trig[3] = sr4, cr4, sp4, cp4
-    lift = f * cr * cp
+    hh2 = 0.5 * h * h
+    return (x + (h * vx + hh6 * (a1x + a2x + a3x)),
+            y + (h * vy + hh6 * (a1y + a2y + a3y)),
+            z + (h * vz + hh6 * (a1z + a2z + a3z)),
+            roll + (h * wr + hh2 * tr),
+            pitch + (h * wp + hh2 * tp),
+            yaw + (h * wy + hh2 * ty),
+            vx + h / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x),
+            vy + h / 6.0 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y),
+            vz + h / 6.0 * (a1z + 2.0 * a2z + 2.0 * a3z + a4z),
+            wr + h * tr, wp + h * tp, wy + h * ty,
+            sr4, cr4, sp4, cp4)
+
+
+@jit
+def series_fits(h, wr, wp, tr, tp):
+    """Every stage angle increment d_k of a step of ``h`` s at rates wr, wp and angular
+    accelerations tr, tp (roll, pitch) is within the six-term series' range (|d| <= 0.25;
+    NaN: no)."""
+    hh2 = 0.5 * h * h
+    return abs(h * wr) + hh2 * abs(tr) <= 0.25 and abs(h * wp) + hh2 * abs(tp) <= 0.25
+
+
+@jit(fma=True)
+def rk4_step_paper(s, u, dt, trig):
+    """One classical RK4 step of eqs (1)-(6), in closed form (:func:`_paper_rk4_lane`);
+    ``trig`` carries the sines and cosines of roll and pitch from step to step (refresh
+    with :func:`paper_trig`). The same numbers as :func:`rk4_step` up to rounding (tests
+    check 1e-12). Returns False when the ground plane altered the attitude (refresh ``trig``).
+    """
+    lift = u[0] * trig[1] * trig[3]
+    r = _paper_rk4_lane(dt, u[0], u[1], u[2], u[3], s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8],
+                        s[9], s[10], s[11], trig[0], trig[1], trig[2], trig[3], False)
+    s[0], s[1], s[2], s[3], s[4], s[5] = r[0], r[1], r[2], r[3], r[4], r[5]
+    s[6], s[7], s[8], s[9], s[10], s[11] = r[6], r[7], r[8], r[9], r[10], r[11]
+    trig[0], trig[1], trig[2], trig[3] = r[12], r[13], r[14], r[15]
     if s[2] <= 0.0:
         ground_contact(s, lift, 1.0)
         return False
     return True
+
+
+LANES = 4  # vehicles a step of paper_rk4_blocks advances together (one AVX2 vector of float64)
+_Z_U = 12  # rows of the lanes' block: 12 states, 4 inputs, 4 trig, the lift
+_Z_TRIG = 16
+_Z_LIFT = 20
+_Z_LEN = 21
+
+
+@jit(fma=True, nrt=True)
+def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0, out_states, out_inputs):
+    """Advance vehicles ``lo:hi`` of ``states`` (R, N, 12), flattened (index r N + i), by
+    ``n_steps`` RK4 steps of the paper model with their ``inputs`` (R, N, 4) held: what
+    :func:`rk4_step_paper` does to each, :data:`LANES` vehicles at a time.
+
+    The lanes' states live in one local block, columns per vehicle, whose layout the
+    compiler knows, so a step of the lanes compiles to vector instructions (2.4x a vehicle
+    at a time, measured). A step whose stage angles leave the series' range
+    (:func:`series_fits`), e.g. a fast tumble, runs :func:`rk4_step_paper` on each lane
+    instead; a lane on the ground plane gets :func:`ground_contact` and exact sines and
+    cosines. Samples as the kernel records them: before global step ``g0 + st`` when it is
+    a multiple of ``out_every``, into ``out_states[step // out_every - sample0]`` (S, R, N,
+    12) and ``out_inputs`` (S, R, N, 4) if within them."""
+    n_veh = states.shape[1]
+    zb = np.empty((_Z_LEN, LANES))
+    s1 = np.empty(12)
+    t1 = np.empty(4)
+    u1 = np.empty(4)
+    n_samples = out_states.shape[0]
+    for b0 in range(lo, hi, LANES):
+        nl = hi - b0 if hi - b0 < LANES else LANES
+        for ln in range(LANES):  # a short block repeats its first vehicle in the spare lanes
+            idx = b0 + ln if ln < nl else b0
+            r = idx // n_veh
+            i = idx - r * n_veh
+            for k in range(12):
+                zb[k, ln] = states[r, i, k]
+            for k in range(4):
+                zb[_Z_U + k, ln] = inputs[r, i, k]
+            zb[_Z_TRIG, ln] = math.sin(zb[3, ln])
+            zb[_Z_TRIG + 1, ln] = math.cos(zb[3, ln])
+            zb[_Z_TRIG + 2, ln] = math.sin(zb[4, ln])
+            zb[_Z_TRIG + 3, ln] = math.cos(zb[4, ln])
+        nxt = ((g0 + out_every - 1) // out_every) * out_every  # next sampled step
+        for st in range(n_steps):
+            if g0 + st == nxt:
+                nxt += out_every
+                smp = (g0 + st) // out_every - sample0
+                if 0 <= smp < n_samples:
+                    for ln in range(nl):
+                        idx = b0 + ln
+                        r = idx // n_veh
+                        i = idx - r * n_veh
+                        for k in range(12):
+                            out_states[smp, r, i, k] = zb[k, ln]
+                        for k in range(4):
+                            out_inputs[smp, r, i, k] = zb[_Z_U + k, ln]
+            fits = True
+            for ln in range(LANES):
+                if not series_fits(dt, zb[9, ln], zb[10, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln]):
+                    fits = False
+            if fits:
+                for ln in range(LANES):
+                    zb[_Z_LIFT, ln] = zb[_Z_U, ln] * zb[_Z_TRIG + 1, ln] * zb[_Z_TRIG + 3, ln]
+                    r = _paper_rk4_lane(dt, zb[_Z_U, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln], zb[_Z_U + 3, ln],
+                                        zb[0, ln], zb[1, ln], zb[2, ln], zb[3, ln], zb[4, ln], zb[5, ln],
+                                        zb[6, ln], zb[7, ln], zb[8, ln], zb[9, ln], zb[10, ln], zb[11, ln],
+                                        zb[_Z_TRIG, ln], zb[_Z_TRIG + 1, ln], zb[_Z_TRIG + 2, ln],
+                                        zb[_Z_TRIG + 3, ln], True)
+                    for k in range(12):
+                        zb[k, ln] = r[k]
+                    for k in range(4):
+                        zb[_Z_TRIG + k, ln] = r[12 + k]
+                for ln in range(nl):
+                    if zb[2, ln] <= 0.0:
+                        for k in range(12):
+                            s1[k] = zb[k, ln]
+                        ground_contact(s1, zb[_Z_LIFT, ln], 1.0)
+                        for k in range(12):
+                            zb[k, ln] = s1[k]
+                        zb[_Z_TRIG, ln] = math.sin(s1[3])
+                        zb[_Z_TRIG + 1, ln] = math.cos(s1[3])
+                        zb[_Z_TRIG + 2, ln] = math.sin(s1[4])
+                        zb[_Z_TRIG + 3, ln] = math.cos(s1[4])
+            else:
+                for ln in range(nl):
+                    for k in range(12):
+                        s1[k] = zb[k, ln]
+                    for k in range(4):
+                        t1[k] = zb[_Z_TRIG + k, ln]
+                        u1[k] = zb[_Z_U + k, ln]
+                    if not rk4_step_paper(s1, u1, dt, t1):
+                        paper_trig(s1, t1)
+                    for k in range(12):
+                        zb[k, ln] = s1[k]
+                    for k in range(4):
+                        zb[_Z_TRIG + k, ln] = t1[k]
+        for ln in range(nl):
+            idx = b0 + ln
+            r = idx // n_veh
+            i = idx - r * n_veh
+            for k in range(12):
+                states[r, i, k] = zb[k, ln]
 
 
 FAILSAFE_THRUST_WEIGHTS = 0.9

@@ -249,7 +249,9 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
          fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, scratch, small, wd_all):
     """Phase 2 of a tick for vehicle ``i`` of run ``r`` (every vehicle's phase 1 is done):
     the ideal link's deliveries, the law from its table (or a fault's inputs), the radio's
-    deliveries of this tick, then the physics of one control period."""
+    deliveries of this tick, then, for the SI model, the physics of one control period
+    (the paper model's is :func:`sim_bridge.dynamics.paper_rk4_blocks`, lanes of vehicles
+    at a time, once their phase 2 is done)."""
     u = inputs[r, i]
     flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
     if radio_on == 0:
@@ -272,6 +274,8 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
         u[1] = 0.0
         u[2] = 0.0
         u[3] = 0.0
+    if model == dynamics.MODEL_PAPER:
+        return
     # physics: steps_per_tick RK4 steps with u held, sampling on the way
     k1 = scratch[idx, 0]
     k2 = scratch[idx, 1]
@@ -285,9 +289,6 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
         wd[1] = wind[tk, r, i, 1]
         wd[2] = wind[tk, r, i, 2]
     s = states[r, i]
-    trig = small[idx, 4]  # (sin, cos) of roll and pitch for the paper fast path
-    if model == dynamics.MODEL_PAPER:
-        dynamics.paper_trig(s, trig)
     n_samples = out_states.shape[0]
     g0 = gtick * steps_per_tick
     nxt = ((g0 + out_every - 1) // out_every) * out_every  # next sampled step
@@ -301,11 +302,7 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
                     out_states[smp, r, i, k] = s[k]
                 for k in range(4):
                     out_inputs[smp, r, i, k] = u[k]
-        if model == dynamics.MODEL_PAPER:
-            if not dynamics.rk4_step_paper(s, u, dt, trig):
-                dynamics.paper_trig(s, trig)
-        else:
-            dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
+        dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
 
 
 @jit
@@ -320,6 +317,7 @@ def _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, 
 
 
 RUNS_PARALLEL_MIN = 4  # this many runs or more: threads take whole runs (no per-tick barrier)
+CHUNK = 64  # vehicles whose phase 2 runs together: their law steps, then their physics in lanes
 
 
 @jit(parallel=True)
@@ -356,6 +354,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     wd_all = np.zeros((total, 3))
     tx = np.zeros((n_runs, n_veh), dtype=np.int64)
     pos0 = np.zeros((n_runs, n_veh, 3))
+    n_chunks = (total + CHUNK - 1) // CHUNK
     if n_runs >= RUNS_PARALLEL_MIN:
         for r in prange(n_runs):
             refs = np.zeros(4)
@@ -365,11 +364,17 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                 for i in range(n_veh):
                     _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms,
                            offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
-                for i in range(n_veh):
-                    _act(r, i, r * n_veh + i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
-                         steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
-                         rowbuf, radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
-                         out_every, sample0, out_states, out_inputs, scratch, small, wd_all)
+                for c0 in range(0, n_veh, CHUNK):
+                    c1 = min(c0 + CHUNK, n_veh)
+                    for i in range(c0, c1):
+                        _act(r, i, r * n_veh + i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                             steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
+                             rowbuf, radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
+                             out_every, sample0, out_states, out_inputs, scratch, small, wd_all)
+                    if model == dynamics.MODEL_PAPER:
+                        dynamics.paper_rk4_blocks(states, inputs, r * n_veh + c0, r * n_veh + c1, steps_per_tick,
+                                                  dt, gtick * steps_per_tick, out_every, sample0, out_states,
+                                                  out_inputs)
         return
     refs = np.zeros(4)
     for tk in range(n_ticks):
@@ -378,8 +383,14 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
         for idx in prange(total):
             _sense(idx // n_veh, idx % n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on,
                    periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
-        for idx in prange(total):
-            _act(idx // n_veh, idx % n_veh, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
-                 steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode, rowbuf,
-                 radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
-                 out_states, out_inputs, scratch, small, wd_all)
+        for c in prange(n_chunks):
+            lo = c * CHUNK
+            hi = min(lo + CHUNK, total)
+            for idx in range(lo, hi):
+                _act(idx // n_veh, idx % n_veh, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                     steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode, rowbuf,
+                     radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
+                     out_states, out_inputs, scratch, small, wd_all)
+            if model == dynamics.MODEL_PAPER:
+                dynamics.paper_rk4_blocks(states, inputs, lo, hi, steps_per_tick, dt, gtick * steps_per_tick,
+                                          out_every, sample0, out_states, out_inputs)
