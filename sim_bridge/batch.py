@@ -332,7 +332,7 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
     n_e = wids.shape[0]
     table = np.repeat(step.new_table(n_e)[None], n_runs, axis=0)
     mode = np.repeat(step.new_mode(mission.leader)[None, None], n_runs, axis=0).repeat(n, axis=1)
-    rowbuf = np.zeros((n_runs * n, 3 * _row_cap(mission)), dtype=np.int64)
+    rowbuf = np.zeros(3 * _row_cap(mission), dtype=np.int64)  # a contracted row's scratch (per thread)
     # the radio, per run
     periods, offs = _schedule(mission)
     periods_r = np.repeat(periods[None], n_runs, axis=0)

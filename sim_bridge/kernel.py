@@ -244,14 +244,15 @@ def _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, count
 
 
 @jit
-def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
+def _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
          slots, indptr, indices, wptr, wids, table, mode, rowbuf, radio_on, rp, ge, seeds, counters, tx,
-         fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, scratch, small, wd_all):
+         fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, buf, scratch, small, wd):
     """Phase 2 of a tick for vehicle ``i`` of run ``r`` (every vehicle's phase 1 is done):
     the ideal link's deliveries, the law from its table (or a fault's inputs), the radio's
     deliveries of this tick, then, for the SI model, the physics of one control period
     (the paper model's is :func:`sim_bridge.dynamics.paper_rk4_blocks`, lanes of vehicles
-    at a time, once their phase 2 is done)."""
+    at a time, once their phase 2 is done). ``buf`` (3 cap,) int64, ``scratch`` (5, 12),
+    ``small`` (6, 4), ``wd`` (3,): the calling thread's scratch."""
     u = inputs[r, i]
     flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
     if radio_on == 0:
@@ -265,8 +266,7 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
     else:
         step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
                           indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
-                          mode[r, i], fp, p, u, rowbuf[idx],
-                          small[idx, 0], small[idx, 1], small[idx, 2])
+                          mode[r, i], fp, p, u, buf, small[0], small[1], small[2])
         if radio_on != 0:
             _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx)
     if flags & FAULT_MOTOR_OFF:
@@ -277,13 +277,12 @@ def _act(r, i, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_
     if model == dynamics.MODEL_PAPER:
         return
     # physics: steps_per_tick RK4 steps with u held, sampling on the way
-    k1 = scratch[idx, 0]
-    k2 = scratch[idx, 1]
-    k3 = scratch[idx, 2]
-    k4 = scratch[idx, 3]
-    tmp = scratch[idx, 4]
-    w = small[idx, 3]
-    wd = wd_all[idx]
+    k1 = scratch[0]
+    k2 = scratch[1]
+    k3 = scratch[2]
+    k4 = scratch[3]
+    tmp = scratch[4]
+    w = small[3]
     if wind.shape[0] > 0:
         wd[0] = wind[tk, r, i, 0]
         wd[1] = wind[tk, r, i, 1]
@@ -333,15 +332,16 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     first tick. slots (N, 4), (indptr, indices) : the mission's slots and graph CSR.
     Neighbour tables (:mod:`flightcore.step`): ``wptr`` (N+1,) / ``wids`` (E,) the vehicles
     each vehicle tracks (ascending per vehicle), ``table`` (R, E, NB_LEN), ``mode`` (R, N,
-    MD_LEN); ``rowbuf`` (R N, 3 cap) int64 scratch. radio_on : 0 ideal link, 1 radio;
-    slots_on : broadcast slots; periods_ms, offsets_ms : (R, BC_LEN) / (R, N, BC_LEN) the
-    schedule; bc : (R, N, BC_LEN) next due ms; rp : (R, RP_LEN) loss settings; pacc :
-    (R, N) each sender's channel-access probability; ge : (R, E) int8 link states; seeds :
-    (R,) int64; counters : (R, N, CNT_LEN). Faults: CSR by vehicle ``fptr`` with windows
-    [ft0, ft1) and kinds. ref_* : reference schedule; p : packed law; fp :
-    :func:`flightcore.step.fleet_params`; out_every : physics steps between samples;
-    sample0 : global index of out_states[0]; out_states (S, R, N, 12) / out_inputs
-    (S, R, N, 4) receive samples.
+    MD_LEN); ``rowbuf`` (3 cap,) int64: the length of a contracted row's scratch (each
+    thread has its own copy, as it has its own small scratch arrays: they stay in its
+    cache). radio_on : 0 ideal link, 1 radio; slots_on : broadcast slots; periods_ms,
+    offsets_ms : (R, BC_LEN) / (R, N, BC_LEN) the schedule; bc : (R, N, BC_LEN) next due ms;
+    rp : (R, RP_LEN) loss settings; pacc : (R, N) each sender's channel-access probability;
+    ge : (R, E) int8 link states; seeds : (R,) int64; counters : (R, N, CNT_LEN). Faults:
+    CSR by vehicle ``fptr`` with windows [ft0, ft1) and kinds. ref_* : reference schedule; p
+    : packed law; fp : :func:`flightcore.step.fleet_params`; out_every : physics steps
+    between samples; sample0 : global index of out_states[0]; out_states (S, R, N, 12) /
+    out_inputs (S, R, N, 4) receive samples.
 
     Many runs (``RUNS_PARALLEL_MIN`` or more) are spread over the threads whole, each run
     advancing all its ticks on one thread; otherwise the vehicles of every tick are, with
@@ -349,15 +349,16 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     """
     n_runs, n_veh = states.shape[0], states.shape[1]
     total = n_runs * n_veh
-    scratch = np.zeros((total, 5, 12))
-    small = np.zeros((total, 6, 4))
-    wd_all = np.zeros((total, 3))
     tx = np.zeros((n_runs, n_veh), dtype=np.int64)
     pos0 = np.zeros((n_runs, n_veh, 3))
     n_chunks = (total + CHUNK - 1) // CHUNK
     if n_runs >= RUNS_PARALLEL_MIN:
         for r in prange(n_runs):
             refs = np.zeros(4)
+            buf = np.zeros_like(rowbuf)
+            scratch = np.zeros((5, 12))
+            small = np.zeros((6, 4))
+            wd = np.zeros(3)
             for tk in range(n_ticks):
                 gtick = tick0 + tk
                 t, t_ms = _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
@@ -367,10 +368,10 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                 for c0 in range(0, n_veh, CHUNK):
                     c1 = min(c0 + CHUNK, n_veh)
                     for i in range(c0, c1):
-                        _act(r, i, r * n_veh + i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                        _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
                              steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
                              rowbuf, radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
-                             out_every, sample0, out_states, out_inputs, scratch, small, wd_all)
+                             out_every, sample0, out_states, out_inputs, buf, scratch, small, wd)
                     if model == dynamics.MODEL_PAPER:
                         dynamics.paper_rk4_blocks(states, inputs, r * n_veh + c0, r * n_veh + c1, steps_per_tick,
                                                   dt, gtick * steps_per_tick, out_every, sample0, out_states,
@@ -386,11 +387,15 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
         for c in prange(n_chunks):
             lo = c * CHUNK
             hi = min(lo + CHUNK, total)
+            buf = np.zeros_like(rowbuf)
+            scratch = np.zeros((5, 12))
+            small = np.zeros((6, 4))
+            wd = np.zeros(3)
             for idx in range(lo, hi):
-                _act(idx // n_veh, idx % n_veh, idx, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                _act(idx // n_veh, idx % n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
                      steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode, rowbuf,
                      radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
-                     out_states, out_inputs, scratch, small, wd_all)
+                     out_states, out_inputs, buf, scratch, small, wd)
             if model == dynamics.MODEL_PAPER:
                 dynamics.paper_rk4_blocks(states, inputs, lo, hi, steps_per_tick, dt, gtick * steps_per_tick,
                                           out_every, sample0, out_states, out_inputs)
