@@ -270,10 +270,27 @@ def dead_reckon(table, e, t, pose):
 
 
 @jit
+def dead_reckon_xyz(table, e, t, pose):
+    """The position (x, y, z up) of entry ``e`` dead-reckoned to ``t`` into ``pose[0:3]``:
+    :func:`dead_reckon` without the heading, for what reads positions only."""
+    dtp = t - table[e, NB_TPOS]
+    if dtp < 0.0:
+        dtp = 0.0
+    pose[0] = table[e, NB_X] + table[e, NB_VX] * dtp
+    pose[1] = table[e, NB_Y] + table[e, NB_VY] * dtp
+    pose[2] = table[e, NB_Z] + table[e, NB_VZ] * dtp
+
+
+@jit
 def _lost(ids, table, lo, hi, j, t, timeout, flown_s):
     """Vehicle ``j`` is lost: tracked, not live, and heard before or overdue. A vehicle
     this one does not track is unknown, not lost (the contraction stops there)."""
-    e = find_entry(ids, lo, hi, j)
+    return _lost_entry(table, find_entry(ids, lo, hi, j), t, timeout, flown_s)
+
+
+@jit
+def _lost_entry(table, e, t, timeout, flown_s):
+    """:func:`_lost` of the vehicle at table row ``e`` (-1: not tracked, not lost)."""
     if e < 0:
         return False
     if entry_live(table, e, t, timeout):
@@ -304,56 +321,59 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
     any_lost = False
     for k in range(indptr[i], indptr[i + 1]):
         j = indices[k]
+        e = find_entry(ids, lo, hi, j)
         if n < cap:
             buf[n] = j
+            buf[cap + n] = e
             n += 1
-        if not any_lost and _lost(ids, table, lo, hi, j, t, timeout, flown_s):
+        if not any_lost and _lost_entry(table, e, t, timeout, flown_s):
             any_lost = True
-    if any_lost:
-        seen0 = cap
-        n_seen = 0
-        todo0 = 2 * cap
-        n_todo = 0
-        for k in range(n):
-            j = buf[k]
-            if _lost(ids, table, lo, hi, j, t, timeout, flown_s) and n_todo < cap:
-                buf[todo0 + n_todo] = j
-                n_todo += 1
-        while n_todo > 0:
-            n_todo -= 1
-            j = buf[todo0 + n_todo]
-            if _contains(buf, seen0, seen0 + n_seen, j):
+    if not any_lost:
+        return n  # the graph's row whole; its members' table rows are in place
+    seen0 = cap
+    n_seen = 0
+    todo0 = 2 * cap
+    n_todo = 0
+    for k in range(n):
+        j = buf[k]
+        if _lost(ids, table, lo, hi, j, t, timeout, flown_s) and n_todo < cap:
+            buf[todo0 + n_todo] = j
+            n_todo += 1
+    while n_todo > 0:
+        n_todo -= 1
+        j = buf[todo0 + n_todo]
+        if _contains(buf, seen0, seen0 + n_seen, j):
+            continue
+        if n_seen == cap:
+            break  # bounded work: at most cap lost vehicles are contracted
+        buf[seen0 + n_seen] = j
+        n_seen += 1
+        for k in range(indptr[j], indptr[j + 1]):
+            v = indices[k]
+            if v == i or _contains(buf, 0, n, v) or _contains(buf, seen0, seen0 + n_seen, v):
                 continue
-            if n_seen == cap:
-                break  # bounded work: at most cap lost vehicles are contracted
-            buf[seen0 + n_seen] = j
-            n_seen += 1
-            for k in range(indptr[j], indptr[j + 1]):
-                v = indices[k]
-                if v == i or _contains(buf, 0, n, v) or _contains(buf, seen0, seen0 + n_seen, v):
-                    continue
-                if n < cap:
-                    buf[n] = v
-                    n += 1
-                if _lost(ids, table, lo, hi, v, t, timeout, flown_s) and n_todo < cap:
-                    buf[todo0 + n_todo] = v
-                    n_todo += 1
-        # drop the lost vehicles from the row
-        m = 0
-        for k in range(n):
-            v = buf[k]
-            if not _contains(buf, seen0, seen0 + n_seen, v):
-                buf[m] = v
-                m += 1
-        n = m
-        # ascending (insertion sort: rows are short); a graph row is sorted already
-        for a in range(1, n):
-            v = buf[a]
-            b = a - 1
-            while b >= 0 and buf[b] > v:
-                buf[b + 1] = buf[b]
-                b -= 1
-            buf[b + 1] = v
+            if n < cap:
+                buf[n] = v
+                n += 1
+            if _lost(ids, table, lo, hi, v, t, timeout, flown_s) and n_todo < cap:
+                buf[todo0 + n_todo] = v
+                n_todo += 1
+    # drop the lost vehicles from the row
+    m = 0
+    for k in range(n):
+        v = buf[k]
+        if not _contains(buf, seen0, seen0 + n_seen, v):
+            buf[m] = v
+            m += 1
+    n = m
+    # ascending (insertion sort: rows are short); a graph row is sorted already
+    for a in range(1, n):
+        v = buf[a]
+        b = a - 1
+        while b >= 0 and buf[b] > v:
+            buf[b + 1] = buf[b]
+            b -= 1
+        buf[b + 1] = v
     # the table rows of the members, for the caller
     for k in range(n):
         buf[cap + k] = find_entry(ids, lo, hi, buf[k])
@@ -402,6 +422,7 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     if not d_min > 0.0:
         return
     reach = fp[FP_SAFE_RANGE]
+    reach2 = reach * reach
     span = reach - d_min
     if span < 1e-6:
         span = 1e-6
@@ -417,17 +438,22 @@ def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
         j = ids[e]
         if j == i or j >= n_fleet or not entry_fresh(table, e, t, timeout):
             continue
-        dead_reckon(table, e, t, pose)
+        dead_reckon_xyz(table, e, t, pose)
         dx = own[0] - pose[0]
         dy = own[1] - pose[1]
         dz = own[2] - pose[2]
-        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        d2 = dx * dx + dy * dy + dz * dz
+        # (the relative velocity along the line between them: >= 0, they do not close)
+        along = ((vel[0] - table[e, NB_VX]) * dx + (vel[1] - table[e, NB_VY]) * dy
+                 + (vel[2] - table[e, NB_VZ]) * dz)
+        if along >= 0.0 and d2 >= reach2:  # out of reach and not closing (most entries)
+            continue
+        d = math.sqrt(d2)
         # the distance left once they have stopped closing: what they close during the lag of
         # the law's response, and while braking at the pair's deceleration
         closing = 0.0
         if d > 1e-9:
-            closing = -((vel[0] - table[e, NB_VX]) * dx + (vel[1] - table[e, NB_VY]) * dy
-                        + (vel[2] - table[e, NB_VZ]) * dz) / d
+            closing = -along / d
         d_eff = d - closing * (lag + closing * inv_2a) if closing > 0.0 else d
         if not d_eff < reach:  # NaN too
             continue
@@ -587,9 +613,14 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
     if math.isnan(mode[MD_FIRST_T]):
         mode[MD_FIRST_T] = t
     flown_s = t - mode[MD_FIRST_T]
+    alone = True  # nobody else live in the table (one pass with the stamping)
     for e in range(lo, hi):
-        if table[e, NB_EVER] < 0.5 and entry_fresh(table, e, t, timeout):
+        if table[e, NB_EVER] > 0.5 and not alone:
+            continue
+        if entry_fresh(table, e, t, timeout):
             table[e, NB_EVER] = 1.0
+            if alone and ids[e] != i and table[e, NB_PART] > 0.5:
+                alone = False
     leader_lost = _leader_lost(i, leader, ids, table, lo, hi, t, timeout)
     acting = leader
     if fp[FP_FAILOVER] > 0.5 and leader_lost:
@@ -601,11 +632,6 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
     mode[MD_ACTING] = acting
     reason = HOLD_NONE
     if flown_s > timeout:
-        alone = True
-        for e in range(lo, hi):
-            if ids[e] != i and entry_live(table, e, t, timeout):
-                alone = False
-                break
         if alone and int(fp[FP_N]) > 1:
             reason = HOLD_ALONE
         elif acting != i and leader_lost and acting == leader:
@@ -679,7 +705,7 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
         for e in range(lo, hi):
             j = ids[e]
             if j != i and j < n_fleet and entry_live(table, e, t, timeout):
-                dead_reckon(table, e, t, pose)
+                dead_reckon_xyz(table, e, t, pose)
                 sx += pose[0] - slots[j, 0]
                 sy += pose[1] - slots[j, 1]
                 n_cm += 1
