@@ -1,4 +1,4 @@
-"""Formation metrics on sampled trajectories (numpy; scipy.spatial's k-d tree for large fleets).
+"""Formation metrics on sampled trajectories (numpy; a cell list or scipy.spatial's k-d tree for large fleets).
 
 positions are (..., N, 2) horizontal positions in metres (``...`` = samples, runs),
 slots (N, 2) formation slots. Every metric costs O(N) or O(N log N) time and O(N) memory
@@ -11,8 +11,11 @@ per sample, so a 10^5-vehicle fleet is measured as fast as it is simulated:
 - the **slot error** and the **coordination error** (RMS over every pair, through the
   closed form sum_{i<j} |e_i - e_j|^2 = N sum_i |e_i - mean e|^2) are exact at any N;
 - the **minimum separation** (3-D, centre to centre) is exact at any N: brute force over
-  every pair up to ``ALL_PAIRS_MAX_N`` vehicles, else each vehicle's nearest neighbour in
-  a k-d tree.
+  every pair up to ``ALL_PAIRS_MAX_N`` vehicles, else each vehicle's nearest neighbour.
+
+Nearest neighbours of large fleets come from a cell list (:mod:`flightcore.cells`: exact,
+O(N) for a fleet spread over its area, and no ``scipy.spatial`` import, 0.3-0.45 s of a
+process's start-up), else (a fleet bunched in a few cells of its box) from scipy's k-d tree.
 
 Large temporaries are built in chunks of about ``CHUNK_VALUES`` numbers; nothing here
 builds an N x N array above ``ALL_PAIRS_MAX_N`` vehicles (``pairwise_distances`` is the
@@ -55,6 +58,20 @@ def _kdtree(points: np.ndarray):
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
+def _query(p: np.ndarray, own: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(dist (Q, k), idx (Q, k)): the ``k`` nearest points of ``p`` (N, D, finite) to each
+    ``p[own]``, ascending, the point itself included (``cKDTree(p).query(p[own], k)``): the
+    cell list where the points spread over their box, else the k-d tree."""
+    from . import cells
+
+    own = np.asarray(own, dtype=np.int64)
+    res = cells.knn(p, own, k) if p.shape[1] >= 2 else None
+    if res is None:
+        dist, idx = _kdtree(p).query(p[own], k=k)
+        return np.asarray(dist).reshape(own.size, k), np.asarray(idx).reshape(own.size, k)
+    return res
+
+
 def _unique_pairs(a: np.ndarray, b: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Sorted unique undirected pairs (lo < hi) of the 0-based index arrays a, b."""
     a, b = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
@@ -66,11 +83,10 @@ def _unique_pairs(a: np.ndarray, b: np.ndarray, n: int) -> tuple[np.ndarray, np.
 
 
 def knn_pairs(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unique pairs (i < j) joining each point to its ``k`` nearest others (k-d tree)."""
+    """Unique pairs (i < j) joining each point to its ``k`` nearest others (:func:`_query`)."""
     n = len(points)
     kk = min(k + 1, n)  # the point itself comes back as its own nearest
-    _, idx = _kdtree(points).query(points, k=kk)
-    idx = np.asarray(idx).reshape(n, kk)
+    _, idx = _query(np.asarray(points, dtype=float), np.arange(n), kk)
     rows = np.repeat(np.arange(n), kk)
     return _unique_pairs(rows, idx.ravel(), n)
 
@@ -172,10 +188,11 @@ def _nearest_brute(p: np.ndarray):
     return dist, np.minimum(i, j), np.maximum(i, j)
 
 
-def _neighbours(tree, points: np.ndarray, own: np.ndarray):
-    """Nearest other point of each of ``points`` (indices ``own`` in the tree):
-    (distance, index). The point itself comes back first, unless a duplicate does."""
-    dist, idx = tree.query(points, k=2)
+def _neighbours(p: np.ndarray, own: np.ndarray):
+    """Nearest other point of each of ``p[own]``: (distance, index). The point itself
+    comes back first, unless a duplicate does."""
+    own = np.asarray(own, dtype=np.int64)
+    dist, idx = _query(p, own, 2)
     first_is_self = idx[:, 0] == own
     return np.where(first_is_self, dist[:, 1], dist[:, 0]), np.where(first_is_self, idx[:, 1], idx[:, 0])
 
@@ -186,7 +203,7 @@ def _nearest_tree(p: np.ndarray):
     if ok.size < 2:
         return np.inf, -1, -1
     q = p[ok]
-    dist, idx = _neighbours(_kdtree(q), q, np.arange(ok.size))
+    dist, idx = _neighbours(q, np.arange(ok.size))
     a = int(np.argmin(dist))
     i, j = int(ok[a]), int(ok[idx[a]])
     return float(dist[a]), min(i, j), max(i, j)
@@ -248,7 +265,7 @@ def closest_approach(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
             active = np.nonzero((moved > tau) | ~(clearance - moved - tau >= best[0]))[0]  # nan: query
             if active.size <= n // 8:
                 if active.size:
-                    d, j = _neighbours(_kdtree(p), p[active], active)
+                    d, j = _neighbours(p, active)
                     a = int(np.argmin(d))
                     if d[a] < best[0]:
                         i, jj = int(active[a]), int(j[a])
@@ -258,7 +275,7 @@ def closest_approach(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
             d, i, j = _nearest_tree(p)
             anchor = None
         else:
-            clearance, nn = _neighbours(_kdtree(p), p, np.arange(n))
+            clearance, nn = _neighbours(p, np.arange(n))
             anchor = p.copy()
             a = int(np.argmin(clearance))
             d, i, j = float(clearance[a]), min(a, int(nn[a])), max(a, int(nn[a]))

@@ -220,3 +220,67 @@ def test_closest_approach_over_samples_equals_brute_force(case):
     assert np.linalg.norm(p[sample, i] - p[sample, j]) == pytest.approx(d, rel=1e-12, abs=1e-15)
     assert i < j
     assert metrics.closest_approach(p)[0] == pytest.approx(d, rel=1e-12, abs=1e-15)  # all-pairs path
+
+
+def _spread_sets():
+    rng = np.random.default_rng(11)
+    grid = shapes.make_shape("grid", 900, spacing_m=2.0)[:, :2]
+    jitter = grid + rng.normal(scale=0.3, size=grid.shape)
+    flying = np.column_stack([jitter, 1.0 + rng.normal(scale=0.2, size=len(jitter))])  # 3-D
+    line = np.column_stack([np.arange(500.0) * 1.5, np.zeros(500)])
+    dup = np.vstack([grid[:400], grid[:5]])  # coincident vehicles
+    uniform = rng.uniform(-50, 50, size=(2000, 2))
+    return {"grid": grid, "jittered": jitter, "flying 3-D": flying, "line": line, "duplicates": dup,
+            "uniform": uniform}
+
+
+@pytest.mark.parametrize("name", list(_spread_sets()))
+@pytest.mark.parametrize("k", [1, 2, 9])
+def test_cell_list_finds_what_the_k_d_tree_finds(name, k):
+    """The cell list's k nearest (the point itself included) are the k-d tree's: the same
+    distances to 1e-12 for every query, on grids, jittered and 3-D fleets, a line, coincident
+    vehicles and uniform points; each index it names is at the distance it says."""
+    from scipy.spatial import cKDTree
+
+    from flightcore import cells
+
+    p = _spread_sets()[name]
+    own = np.arange(0, len(p), 3)
+    res = cells.knn(p, own, k)
+    assert res is not None, "these fleets spread over their box"
+    dist, idx = res
+    ref, _ = cKDTree(p).query(p[own], k=k)
+    np.testing.assert_allclose(dist, np.asarray(ref).reshape(len(own), k), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.sqrt(((p[idx] - p[own][:, None, :]) ** 2).sum(-1)), dist, rtol=0, atol=1e-12)
+
+
+def test_cell_list_declines_a_bunched_fleet_and_the_metrics_still_use_the_tree():
+    """A far outlier stretches the box until the fleet shares a few cells: the cell list
+    declines (None) and the metrics fall back to the k-d tree with the same answer."""
+    from flightcore import cells
+
+    p = shapes.make_shape("grid", 400, spacing_m=1.0)[:, :2].copy()
+    p[17] = (1e6, 1e6)
+    assert cells.knn(p, np.arange(len(p)), 2) is None
+    d, i, j = metrics.min_separation(p[None], threshold_n=10)
+    bd, _, _ = brute_min_separation(p)
+    assert d[0] == pytest.approx(bd, abs=1e-12)
+    assert np.hypot(*(p[int(i[0])] - p[int(j[0])])) == pytest.approx(bd, abs=1e-12)  # a pair at that distance
+
+
+def test_a_batch_run_of_a_large_spread_fleet_does_not_import_scipy_spatial(tmp_path):
+    """resolve, the run and its metrics at 1,000 vehicles on a grid need no k-d tree (the
+    import is 0.3-0.45 s of a process's start-up): checked in a fresh process."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from pathlib import Path; from flightcore import scenario; "
+            "from sim_bridge import batch, output; "
+            "m = scenario.load('paper-cyclic', ['vehicles.count=1000', \"formation.shape='grid'\", "
+            "'formation.spacing=2.0', \"topology.kind='chain'\", 'topology.force=true', 'duration=0.05']).resolve(); "
+            f"output.write_run(Path({str(tmp_path)!r}), batch.simulate(m), {{}}); "
+            "print('scipy.spatial' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"
+    assert (tmp_path / "summary.json").is_file()
