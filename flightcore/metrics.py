@@ -214,8 +214,8 @@ def min_separation(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
 
     positions : (..., N, D) (D = 3 for the 3-D separation). Returns (distance (...),
     i (...), j (...)) with i < j 0-based (inf, -1, -1 where fewer than two vehicles are
-    finite). Exact: every pair up to ``threshold_n`` vehicles, else a k-d tree's nearest
-    neighbour per vehicle (O(N log N))."""
+    finite). Exact: every pair up to ``threshold_n`` vehicles, else each vehicle's nearest
+    neighbour (:func:`_query`: a cell list, or a k-d tree; O(N) to O(N log N))."""
     positions = np.asarray(positions, dtype=float)
     n, dim = positions.shape[-2:]
     lead = positions.shape[:-2]
@@ -238,7 +238,7 @@ def closest_approach(positions: np.ndarray, threshold_n: int = ALL_PAIRS_MAX_N):
     """Closest approach of two vehicles over every sample: (distance, sample, i, j), exact
     (inf, -1, -1, -1 without two finite vehicles). positions : (S, N, D).
 
-    Above ``threshold_n`` vehicles, a full nearest-neighbour pass (k-d tree) at an anchor
+    Above ``threshold_n`` vehicles, a full nearest-neighbour pass (:func:`_query`) at an anchor
     sample gives each vehicle's clearance r_i. Distances do not change under a common
     translation c, so with m_i = |moved_i - c| no pair (i, j) is closer than
     r_i - m_i - m_j later on. With tau the 99th percentile of m, a vehicle is queried when

@@ -679,7 +679,8 @@ def avoid_range_m(slots: np.ndarray, safety: SafetyConfig) -> float:
     margin``, or less when two slots are closer than that, so that a formation at its
     slots never feels the term (it starts a tenth of their clearance inside the closest
     pair of slots). Slots closer than ``safety.min_separation`` cannot be flown with it and
-    are refused, naming the pair. 0 with the avoidance off. O(N log N) (a k-d tree beyond
+    are refused, naming the pair. 0 with the avoidance off. O(N) to O(N log N) (nearest
+    neighbours, :func:`flightcore.metrics.min_separation`, beyond
     :data:`flightcore.metrics.ALL_PAIRS_MAX_N` vehicles)."""
     if not safety.on:
         return 0.0

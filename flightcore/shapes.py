@@ -152,8 +152,8 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
 
 def check_separation(slots: np.ndarray, min_separation_m: float) -> None:
     """Refuse slots closer than ``min_separation_m`` in the horizontal plane, naming the
-    closest pair: every pair for small fleets, else a k-d tree's nearest neighbours
-    (:func:`flightcore.metrics.min_separation`), O(N log N)."""
+    closest pair: every pair for small fleets, else each slot's nearest neighbour
+    (:func:`flightcore.metrics.min_separation`), O(N) to O(N log N)."""
     n = slots.shape[0]
     if n < 2 or min_separation_m <= 0:
         return
