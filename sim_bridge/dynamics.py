@@ -211,6 +211,15 @@ def paper_trig(s, trig):
 
 
 @jit(fma=True, inline=True)
+def _sincos_stage(d, series_only):
+    """(sin d, cos d) of a stage angle increment: the six-term series (``series_only``),
+    else :func:`_sincos_small`."""
+    if series_only:
+        return _sincos_series(d)
+    return _sincos_small(d)
+
+
+@jit(fma=True, inline=True)
 def _paper_rk4_lane(h, f, tr, tp, ty, x, y, z, roll, pitch, yaw, vx, vy, vz, wr, wp, wy, sr, cr, sp, cp,
                     series_only):
     """One classical RK4 step of eqs (1)-(6) in closed form, on scalars: the one source of
@@ -233,20 +242,12 @@ def _paper_rk4_lane(h, f, tr, tp, ty, x, y, z, roll, pitch, yaw, vx, vy, vz, wr,
     d3p = 0.5 * h * wp + 0.25 * h * h * tp
     d4r = h * wr + 0.5 * h * h * tr
     d4p = h * wp + 0.5 * h * h * tp
-    if series_only:
-        s2r, c2r = _sincos_series(d2r)
-        s2p, c2p = _sincos_series(d2p)
-        s3r, c3r = _sincos_series(d3r)
-        s3p, c3p = _sincos_series(d3p)
-        s4r, c4r = _sincos_series(d4r)
-        s4p, c4p = _sincos_series(d4p)
-    else:
-        s2r, c2r = _sincos_small(d2r)
-        s2p, c2p = _sincos_small(d2p)
-        s3r, c3r = _sincos_small(d3r)
-        s3p, c3p = _sincos_small(d3p)
-        s4r, c4r = _sincos_small(d4r)
-        s4p, c4p = _sincos_small(d4p)
+    s2r, c2r = _sincos_stage(d2r, series_only)
+    s2p, c2p = _sincos_stage(d2p, series_only)
+    s3r, c3r = _sincos_stage(d3r, series_only)
+    s3p, c3p = _sincos_stage(d3p, series_only)
+    s4r, c4r = _sincos_stage(d4r, series_only)
+    s4p, c4p = _sincos_stage(d4p, series_only)
     # stage 1, and stages 2..4 via angle addition
     a1x = -f * sp
     a1y = f * cp * sr
