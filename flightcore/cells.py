@@ -105,11 +105,12 @@ def _search(p, own, start, order, x0, y0, h, nx, ny, dist, idx):
 def knn(points: np.ndarray, own: np.ndarray, k: int):
     """(dist (Q, k), idx (Q, k)) of the ``k`` nearest of ``points`` (N, D >= 2, finite) to
     each ``points[own]``, ascending, the point itself included (as ``cKDTree.query(points[own],
-    k)``; inf and -1 past N), or None when the points do not spread over their box."""
+    k)``; past N: inf and index -1, where cKDTree says N), or None when the points do not
+    spread over their box or are not all finite (the caller's k-d tree decides then)."""
     p = np.ascontiguousarray(points, dtype=float)
     own = np.ascontiguousarray(own, dtype=np.int64)
     n = p.shape[0]
-    if n == 0 or k < 1:
+    if n == 0 or k < 1 or p.ndim != 2 or p.shape[1] < 2 or not np.isfinite(p).all():
         return None
     lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
     w, ll = float(hi[0] - lo[0]), float(hi[1] - lo[1])

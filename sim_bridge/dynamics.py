@@ -319,9 +319,10 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
 
     The lanes' states live in one local block, columns per vehicle, whose layout the
     compiler knows, so a step of the lanes compiles to vector instructions (2.4x a vehicle
-    at a time, measured). A step whose stage angles leave the series' range
-    (:func:`series_fits`), e.g. a fast tumble, runs :func:`rk4_step_paper` on each lane
-    instead; a lane on the ground plane gets :func:`ground_contact` and exact sines and
+    at a time, measured). A vehicle whose stage angles leave the series' range
+    (:func:`series_fits`), e.g. a fast tumble, takes that step with :func:`rk4_step_paper`
+    instead (its lane's vector result is discarded: no vehicle's numbers depend on the
+    vehicles beside it in its block); a lane on the ground plane gets :func:`ground_contact` and exact sines and
     cosines. Samples as the kernel records them: before global step ``g0 + st`` when it is
     a multiple of ``out_every``, into ``out_states[step // out_every - sample0]`` (S, R, N,
     12) and ``out_inputs`` (S, R, N, 4) if within them."""
@@ -330,6 +331,8 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
     s1 = np.empty(12)
     t1 = np.empty(4)
     u1 = np.empty(4)
+    zs = np.empty((16, LANES))  # the lanes stepped alone: state and trig
+    fit = np.zeros(LANES, dtype=np.int64)
     n_samples = out_states.shape[0]
     for b0 in range(lo, hi, LANES):
         nl = hi - b0 if hi - b0 < LANES else LANES
@@ -359,35 +362,11 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
                             out_states[smp, r, i, k] = zb[k, ln]
                         for k in range(4):
                             out_inputs[smp, r, i, k] = zb[_Z_U + k, ln]
-            fits = True
-            for ln in range(LANES):
-                if not series_fits(dt, zb[9, ln], zb[10, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln]):
-                    fits = False
-            if fits:
-                for ln in range(LANES):
-                    zb[_Z_LIFT, ln] = zb[_Z_U, ln] * zb[_Z_TRIG + 1, ln] * zb[_Z_TRIG + 3, ln]
-                    r = _paper_rk4_lane(dt, zb[_Z_U, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln], zb[_Z_U + 3, ln],
-                                        zb[0, ln], zb[1, ln], zb[2, ln], zb[3, ln], zb[4, ln], zb[5, ln],
-                                        zb[6, ln], zb[7, ln], zb[8, ln], zb[9, ln], zb[10, ln], zb[11, ln],
-                                        zb[_Z_TRIG, ln], zb[_Z_TRIG + 1, ln], zb[_Z_TRIG + 2, ln],
-                                        zb[_Z_TRIG + 3, ln], True)
-                    for k in range(12):
-                        zb[k, ln] = r[k]
-                    for k in range(4):
-                        zb[_Z_TRIG + k, ln] = r[12 + k]
-                for ln in range(nl):
-                    if zb[2, ln] <= 0.0:
-                        for k in range(12):
-                            s1[k] = zb[k, ln]
-                        ground_contact(s1, zb[_Z_LIFT, ln], 1.0)
-                        for k in range(12):
-                            zb[k, ln] = s1[k]
-                        zb[_Z_TRIG, ln] = math.sin(s1[3])
-                        zb[_Z_TRIG + 1, ln] = math.cos(s1[3])
-                        zb[_Z_TRIG + 2, ln] = math.sin(s1[4])
-                        zb[_Z_TRIG + 3, ln] = math.cos(s1[4])
-            else:
-                for ln in range(nl):
+            # a lane whose stage angles leave the series' range steps alone (first, into zs),
+            # so that no vehicle's numbers depend on the vehicles beside it in its block
+            for ln in range(nl):
+                fit[ln] = 1 if series_fits(dt, zb[9, ln], zb[10, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln]) else 0
+                if fit[ln] == 0:
                     for k in range(12):
                         s1[k] = zb[k, ln]
                     for k in range(4):
@@ -396,9 +375,36 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
                     if not rk4_step_paper(s1, u1, dt, t1):
                         paper_trig(s1, t1)
                     for k in range(12):
-                        zb[k, ln] = s1[k]
+                        zs[k, ln] = s1[k]
                     for k in range(4):
-                        zb[_Z_TRIG + k, ln] = t1[k]
+                        zs[12 + k, ln] = t1[k]
+            for ln in range(LANES):  # the lanes' step (vector instructions); spare lanes too
+                zb[_Z_LIFT, ln] = zb[_Z_U, ln] * zb[_Z_TRIG + 1, ln] * zb[_Z_TRIG + 3, ln]
+                r = _paper_rk4_lane(dt, zb[_Z_U, ln], zb[_Z_U + 1, ln], zb[_Z_U + 2, ln], zb[_Z_U + 3, ln],
+                                    zb[0, ln], zb[1, ln], zb[2, ln], zb[3, ln], zb[4, ln], zb[5, ln],
+                                    zb[6, ln], zb[7, ln], zb[8, ln], zb[9, ln], zb[10, ln], zb[11, ln],
+                                    zb[_Z_TRIG, ln], zb[_Z_TRIG + 1, ln], zb[_Z_TRIG + 2, ln],
+                                    zb[_Z_TRIG + 3, ln], True)
+                for k in range(12):
+                    zb[k, ln] = r[k]
+                for k in range(4):
+                    zb[_Z_TRIG + k, ln] = r[12 + k]
+            for ln in range(nl):
+                if fit[ln] == 0:
+                    for k in range(12):
+                        zb[k, ln] = zs[k, ln]
+                    for k in range(4):
+                        zb[_Z_TRIG + k, ln] = zs[12 + k, ln]
+                elif zb[2, ln] <= 0.0:
+                    for k in range(12):
+                        s1[k] = zb[k, ln]
+                    ground_contact(s1, zb[_Z_LIFT, ln], 1.0)
+                    for k in range(12):
+                        zb[k, ln] = s1[k]
+                    zb[_Z_TRIG, ln] = math.sin(s1[3])
+                    zb[_Z_TRIG + 1, ln] = math.cos(s1[3])
+                    zb[_Z_TRIG + 2, ln] = math.sin(s1[4])
+                    zb[_Z_TRIG + 3, ln] = math.cos(s1[4])
         for ln in range(nl):
             idx = b0 + ln
             r = idx // n_veh

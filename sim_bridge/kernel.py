@@ -245,7 +245,7 @@ def _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, count
 
 @jit
 def _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
-         slots, indptr, indices, wptr, wids, table, mode, rowbuf, radio_on, rp, ge, seeds, counters, tx,
+         slots, indptr, indices, wptr, wids, table, mode, radio_on, rp, ge, seeds, counters, tx,
          fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, buf, scratch, small, wd):
     """Phase 2 of a tick for vehicle ``i`` of run ``r`` (every vehicle's phase 1 is done):
     the ideal link's deliveries, the law from its table (or a fault's inputs), the radio's
@@ -370,7 +370,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
                     for i in range(c0, c1):
                         _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
                              steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
-                             rowbuf, radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
+                             radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
                              out_every, sample0, out_states, out_inputs, buf, scratch, small, wd)
                     if model == dynamics.MODEL_PAPER:
                         dynamics.paper_rk4_blocks(states, inputs, r * n_veh + c0, r * n_veh + c1, steps_per_tick,
@@ -393,7 +393,7 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
             wd = np.zeros(3)
             for idx in range(lo, hi):
                 _act(idx // n_veh, idx % n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
-                     steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode, rowbuf,
+                     steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
                      radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
                      out_states, out_inputs, buf, scratch, small, wd)
             if model == dynamics.MODEL_PAPER:

@@ -162,53 +162,84 @@ def test_closed_form_paper_step_equals_generic_rk4():
     np.testing.assert_allclose(b, a, atol=1e-12)
 
 
-def _one_at_a_time(states, inputs, n_steps, dt, out_every):
-    """rk4_step_paper on each vehicle of (R, N, 12) in turn, with the kernel's sampling."""
+def _one_at_a_time(states, inputs, n_steps, dt, out_every, g0=0, sample0=0, n_samples=None):
+    """rk4_step_paper on each vehicle of (R, N, 12) in turn, with the kernel's sampling
+    (before global step g0 + st when it is a multiple of out_every, into sample
+    (g0 + st) // out_every - sample0 if within the n_samples)."""
     s = states.copy()
-    samples = np.full((n_steps // out_every + 1, *states.shape), np.nan)
-    u_samples = np.full((n_steps // out_every + 1, *inputs.shape), np.nan)
+    n_samples = n_steps // out_every + 1 if n_samples is None else n_samples
+    samples = np.full((n_samples, *states.shape), np.nan)
+    u_samples = np.full((n_samples, *inputs.shape), np.nan)
     for r in range(s.shape[0]):
         for i in range(s.shape[1]):
             trig = np.zeros(4)
             dynamics.paper_trig(s[r, i], trig)
             for st in range(n_steps):
-                if st % out_every == 0:
-                    samples[st // out_every, r, i] = s[r, i]
-                    u_samples[st // out_every, r, i] = inputs[r, i]
+                g = g0 + st
+                if g % out_every == 0 and 0 <= g // out_every - sample0 < n_samples:
+                    samples[g // out_every - sample0, r, i] = s[r, i]
+                    u_samples[g // out_every - sample0, r, i] = inputs[r, i]
                 if not dynamics.rk4_step_paper(s[r, i], inputs[r, i], dt, trig):
                     dynamics.paper_trig(s[r, i], trig)
     return s, samples, u_samples
 
 
-@pytest.mark.parametrize("n", [1, 3, 4, 9])
-def test_paper_rk4_blocks_equal_one_vehicle_at_a_time(n):
-    """The lanes' integrator (vector instructions, lanes of LANES vehicles) gives
-    rk4_step_paper's numbers vehicle by vehicle, with short blocks, a landing vehicle on the
-    ground plane, a fast spin outside the series' range, and the samples where the kernel
-    records them."""
-    rng = np.random.default_rng(7)
-    runs = 2
+def _fleet(runs, n, seed=7):
+    rng = np.random.default_rng(seed)
     s = rng.normal(size=(runs, n, 12)) * np.array([3, 3, 0.5, 0.4, 0.4, 2, 1, 1, 1, 2, 2, 2])
     s[..., 2] = np.abs(s[..., 2]) + 0.02
     u = np.concatenate([rng.uniform(0.5, 2.0, size=(runs, n, 1)), rng.normal(size=(runs, n, 3))], axis=-1)
+    return s, u
+
+
+@pytest.mark.parametrize("n", [1, 3, 4, 9])
+@pytest.mark.parametrize("g0, sample0, n_samples", [(0, 0, None), (3, 1, 4)])
+def test_paper_rk4_blocks_equal_one_vehicle_at_a_time(n, g0, sample0, n_samples):
+    """The lanes' integrator (vector instructions, lanes of LANES vehicles) gives
+    rk4_step_paper's numbers vehicle by vehicle, with short blocks, a landing vehicle on the
+    ground plane, a fast spin outside the series' range, and the samples where the kernel
+    records them (a later first step, a record that starts later and ends sooner)."""
+    runs = 2
+    s, u = _fleet(runs, n)
     s[0, 0, 2], s[0, 0, 8] = 0.05, -3.0  # falls through the ground plane within the steps
     u[0, 0, 0] = 0.2
-    if n > 2:
-        s[1, 2, 9] = 400.0  # a stage angle beyond the series: that block runs one vehicle at a time
     n_steps, dt, out_every = 50, 0.001, 7
-    ref, ref_smp, ref_u = _one_at_a_time(s, u, n_steps, dt, out_every)
+    fits = [dynamics.series_fits(dt, float(a), float(b), float(c), float(d))
+            for a, b, c, d in zip(s[..., 9].ravel(), s[..., 10].ravel(), u[..., 1].ravel(), u[..., 2].ravel())]
+    assert all(fits), "the normal lanes take the vector step"
+    if n > 2:
+        s[1, 2, 9] = 400.0  # a stage angle beyond the series: that vehicle steps alone
+        assert not dynamics.series_fits(dt, float(s[1, 2, 9]), float(s[1, 2, 10]), float(u[1, 2, 1]),
+                                        float(u[1, 2, 2]))
+    ref, ref_smp, ref_u = _one_at_a_time(s, u, n_steps, dt, out_every, g0, sample0, n_samples)
     got = s.copy()
     smp = np.full_like(ref_smp, np.nan)
     smp_u = np.full_like(ref_u, np.nan)
-    dynamics.paper_rk4_blocks(got, u, 0, runs * n, n_steps, dt, 0, out_every, 0, smp, smp_u)
+    dynamics.paper_rk4_blocks(got, u, 0, runs * n, n_steps, dt, g0, out_every, sample0, smp, smp_u)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(smp, ref_smp, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(smp, ref_smp, rtol=0, atol=1e-13)  # NaN where neither records
     np.testing.assert_array_equal(smp_u, ref_u)
     assert got[0, 0, 2] == 0.0 and got[0, 0, 8] == 0.0  # it sits on the ground
     # a sub-range leaves the other vehicles alone
     part = s.copy()
-    dynamics.paper_rk4_blocks(part, u, 1, runs * n - 1, n_steps, dt, 0, out_every, 0, smp[:0], smp_u[:0])
+    dynamics.paper_rk4_blocks(part, u, 1, runs * n - 1, n_steps, dt, g0, out_every, sample0, smp[:0], smp_u[:0])
     np.testing.assert_array_equal(part[0, 0], s[0, 0])
     np.testing.assert_array_equal(part[-1, -1], s[-1, -1])
     if runs * n > 2:
         np.testing.assert_allclose(part.reshape(-1, 12)[1:-1], ref.reshape(-1, 12)[1:-1], rtol=0, atol=1e-13)
+
+
+def test_a_vehicles_numbers_do_not_depend_on_the_vehicles_beside_it_in_its_block():
+    """A vehicle flown in a block beside one that spins outside the series' range (which
+    steps alone) gets bit for bit what it gets in a block of its own: a run's numbers do not
+    depend on how the kernel packs vehicles into lanes."""
+    s, u = _fleet(1, 4, seed=3)
+    s[0, 1, 9] = 400.0
+    empty, empty_u = np.zeros((0, 1, 4, 12)), np.zeros((0, 1, 4, 4))
+    together = s.copy()
+    dynamics.paper_rk4_blocks(together, u, 0, 4, 30, 0.001, 0, 10, 0, empty, empty_u)
+    for i in (0, 2, 3):
+        alone = s[:, i:i + 1].copy()
+        dynamics.paper_rk4_blocks(alone, u[:, i:i + 1], 0, 1, 30, 0.001, 0, 10, 0, empty[:, :, :1],
+                                  empty_u[:, :, :1])
+        np.testing.assert_array_equal(together[0, i], alone[0, 0])

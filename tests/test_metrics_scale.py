@@ -256,12 +256,17 @@ def test_cell_list_finds_what_the_k_d_tree_finds(name, k):
 
 def test_cell_list_declines_a_bunched_fleet_and_the_metrics_still_use_the_tree():
     """A far outlier stretches the box until the fleet shares a few cells: the cell list
-    declines (None) and the metrics fall back to the k-d tree with the same answer."""
+    declines (None) and the metrics fall back to the k-d tree with the same answer; it
+    declines points that are not finite too."""
     from flightcore import cells
 
     p = shapes.make_shape("grid", 400, spacing_m=1.0)[:, :2].copy()
     p[17] = (1e6, 1e6)
     assert cells.knn(p, np.arange(len(p)), 2) is None
+    for bad in (np.nan, np.inf):  # not finite: left to the tree (which refuses it by name)
+        q = shapes.make_shape("grid", 400, spacing_m=1.0)[:, :2].copy()
+        q[5, 1] = bad
+        assert cells.knn(q, np.arange(len(q)), 2) is None
     d, i, j = metrics.min_separation(p[None], threshold_n=10)
     bd, _, _ = brute_min_separation(p)
     assert d[0] == pytest.approx(bd, abs=1e-12)
