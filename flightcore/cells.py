@@ -26,19 +26,22 @@ CELL_FILL = 2.0  # points per cell on average
 MAX_FILL = 64    # points in the fullest cell beyond which the caller's k-d tree is used
 
 
+@jit
+def _column(v, v0, h, n):
+    """The cell column (or row) 0..n-1 of coordinate ``v`` on a grid from ``v0`` of side ``h``."""
+    c = int((v - v0) / h)
+    return 0 if c < 0 else (n - 1 if c >= n else c)
+
+
 @jit(nrt=True)
-def _bin(px, py, x0, y0, h, nx, ny, start, order, cell):
+def _bin(p, x0, y0, h, nx, ny, start, order, cell):
     """Counting sort of the points into cells: ``order[start[c]:start[c + 1]]`` are the
     points of cell c = cx ny + cy. Returns the fullest cell's count."""
-    n = px.shape[0]
+    n = p.shape[0]
     for c in range(start.shape[0]):
         start[c] = 0
     for i in range(n):
-        cx = int((px[i] - x0) / h)
-        cy = int((py[i] - y0) / h)
-        cx = 0 if cx < 0 else (nx - 1 if cx >= nx else cx)
-        cy = 0 if cy < 0 else (ny - 1 if cy >= ny else cy)
-        c = cx * ny + cy
+        c = _column(p[i, 0], x0, h, nx) * ny + _column(p[i, 1], y0, h, ny)
         cell[i] = c
         start[c + 1] += 1
     fullest = 0
@@ -62,10 +65,8 @@ def _search(p, own, start, order, x0, y0, h, nx, ny, dist, idx):
     dim = p.shape[1]
     for q in range(own.shape[0]):
         a = own[q]
-        cx = int((p[a, 0] - x0) / h)
-        cy = int((p[a, 1] - y0) / h)
-        cx = 0 if cx < 0 else (nx - 1 if cx >= nx else cx)
-        cy = 0 if cy < 0 else (ny - 1 if cy >= ny else cy)
+        cx = _column(p[a, 0], x0, h, nx)
+        cy = _column(p[a, 1], y0, h, ny)
         found = 0
         r_max = nx if nx > ny else ny
         for r in range(r_max + 1):
@@ -123,7 +124,7 @@ def knn(points: np.ndarray, own: np.ndarray, k: int):
     start = np.zeros(nx * ny + 1, dtype=np.int64)
     order = np.empty(n, dtype=np.int64)
     cell = np.empty(n, dtype=np.int64)
-    if _bin(p[:, 0].copy(), p[:, 1].copy(), float(lo[0]), float(lo[1]), h, nx, ny, start, order, cell) > MAX_FILL:
+    if _bin(p, float(lo[0]), float(lo[1]), h, nx, ny, start, order, cell) > MAX_FILL:
         return None
     dist = np.full((own.size, k), np.inf)
     idx = np.full((own.size, k), -1, dtype=np.int64)

@@ -65,7 +65,7 @@ def _query(p: np.ndarray, own: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarr
     from . import cells
 
     own = np.asarray(own, dtype=np.int64)
-    res = cells.knn(p, own, k) if p.shape[1] >= 2 else None
+    res = cells.knn(p, own, k)
     if res is None:
         dist, idx = _kdtree(p).query(p[own], k=k)
         return np.asarray(dist).reshape(own.size, k), np.asarray(idx).reshape(own.size, k)

@@ -334,10 +334,9 @@ def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, 
     n_seen = 0
     todo0 = 2 * cap
     n_todo = 0
-    for k in range(n):
-        j = buf[k]
-        if _lost(ids, table, lo, hi, j, t, timeout, flown_s) and n_todo < cap:
-            buf[todo0 + n_todo] = j
+    for k in range(n):  # (buf[cap + k]: the first pass's table rows, not yet overwritten)
+        if _lost_entry(table, buf[cap + k], t, timeout, flown_s) and n_todo < cap:
+            buf[todo0 + n_todo] = buf[k]
             n_todo += 1
     while n_todo > 0:
         n_todo -= 1

@@ -322,8 +322,8 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
     at a time, measured). A vehicle whose stage angles leave the series' range
     (:func:`series_fits`), e.g. a fast tumble, takes that step with :func:`rk4_step_paper`
     instead (its lane's vector result is discarded: no vehicle's numbers depend on the
-    vehicles beside it in its block); a lane on the ground plane gets :func:`ground_contact` and exact sines and
-    cosines. Samples as the kernel records them: before global step ``g0 + st`` when it is
+    vehicles beside it in its block); a lane on the ground plane gets :func:`ground_contact`
+    and exact sines and cosines. Samples as the kernel records them: before global step ``g0 + st`` when it is
     a multiple of ``out_every``, into ``out_states[step // out_every - sample0]`` (S, R, N,
     12) and ``out_inputs`` (S, R, N, 4) if within them."""
     n_veh = states.shape[1]
@@ -395,16 +395,15 @@ def paper_rk4_blocks(states, inputs, lo, hi, n_steps, dt, g0, out_every, sample0
                         zb[k, ln] = zs[k, ln]
                     for k in range(4):
                         zb[_Z_TRIG + k, ln] = zs[12 + k, ln]
-                elif zb[2, ln] <= 0.0:
+                elif zb[2, ln] <= 0.0:  # on the ground plane, as rk4_step_paper
                     for k in range(12):
                         s1[k] = zb[k, ln]
                     ground_contact(s1, zb[_Z_LIFT, ln], 1.0)
+                    paper_trig(s1, t1)
                     for k in range(12):
                         zb[k, ln] = s1[k]
-                    zb[_Z_TRIG, ln] = math.sin(s1[3])
-                    zb[_Z_TRIG + 1, ln] = math.cos(s1[3])
-                    zb[_Z_TRIG + 2, ln] = math.sin(s1[4])
-                    zb[_Z_TRIG + 3, ln] = math.cos(s1[4])
+                    for k in range(4):
+                        zb[_Z_TRIG + k, ln] = t1[k]
         for ln in range(nl):
             idx = b0 + ln
             r = idx // n_veh
