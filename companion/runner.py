@@ -79,6 +79,9 @@ class Runner:
         companion.health_source = self.sync_health  # the drop totals, when they are reported
         self.links = {p: link for p, link in ((Port.AUTOPILOT, autopilot), (Port.RADIO, radio), (Port.GCS, gcs))
                       if link is not None}
+        # each link's "more buffered?" check, looked up once (a link without one never holds any)
+        self._pending_of = {p: f for p, f in ((p, getattr(link, "pending", None)) for p, link in self.links.items())
+                            if f is not None}
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock
@@ -183,11 +186,14 @@ class Runner:
         return self.spin_s > 0 and self._state_gap_s is not None and self._state_gap_s <= self.spin_s
 
     def _pending(self, port: Port) -> bool:
-        link = self.links.get(port)
-        return link is not None and bool(getattr(link, "pending", lambda: False)())
+        f = self._pending_of.get(port)
+        return f is not None and bool(f())
 
     def _any_pending(self) -> bool:
-        return any(self._pending(p) for p in self.links)
+        for f in self._pending_of.values():
+            if f():
+                return True
+        return False
 
     # ------------------------------------------------------------ reading
 

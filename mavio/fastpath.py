@@ -57,7 +57,7 @@ class _Spec:
     """What packing and decoding one message type needs, computed once."""
 
     __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size", "getter",
-                 "has_arrays")
+                 "has_arrays", "wire_order")
 
     def __init__(self, cls):
         if any(t == "char" for t in cls.fieldtypes):
@@ -75,6 +75,10 @@ class _Spec:
         # decode: per declared field, where it sits in the unpacked tuple (start, length)
         starts = [sum(cls.lengths[:o]) for o in range(len(cls.lengths))]
         self.declared = tuple((starts[o], cls.lengths[o], cls.array_lengths[o] > 0) for o in cls.orders)
+        # pack_fields: the declared position of each wire field (None: already in wire order)
+        names = list(cls.fieldnames)
+        order = tuple(names.index(f) for f in cls.ordered_fieldnames)
+        self.wire_order = None if order == tuple(range(len(order))) else order
 
     def wire_values(self, msg):
         values = self.getter(msg)
@@ -111,6 +115,12 @@ def covers(msg) -> bool:
     return type(msg) in _SPECS
 
 
+def covers_fields(cls) -> bool:
+    """True if :func:`pack_fields` packs messages of class ``cls``."""
+    spec = _SPECS.get(cls)
+    return spec is not None and not spec.has_arrays
+
+
 def pack(mav, msg) -> bytes | None:
     """``msg.pack(mav)`` for a hot message (None for any other type): the same bytes, the
     same fields set on ``msg`` and the same step of ``mav.signing.timestamp``. Like
@@ -118,7 +128,31 @@ def pack(mav, msg) -> bytes | None:
     spec = _SPECS.get(type(msg))
     if spec is None:
         return None
-    payload = spec.st.pack(*spec.wire_values(msg))
+    frame, payload, flags, crc = _frame(mav, spec, spec.st.pack(*spec.wire_values(msg)))
+    msg._payload = payload
+    msg._header = mavlink2.MAVLink_header(spec.msgid, incompat_flags=flags, compat_flags=0, mlen=len(payload),
+                                          seq=mav.seq, srcSystem=mav.srcSystem, srcComponent=mav.srcComponent)
+    msg._msgbuf = bytearray(frame)
+    msg._crc = crc
+    return frame
+
+
+def pack_fields(mav, cls, fields) -> bytes:
+    """``cls(*fields).pack(mav)`` for a hot message class (``fields`` in the order of
+    ``cls.fieldnames``, as its ``*_encode`` takes them) without building the message: the
+    same bytes and the same step of ``mav.signing.timestamp``. Scalar fields only (ATTITUDE,
+    LOCAL_POSITION_NED); KeyError for any other class, ValueError for one with arrays."""
+    spec = _SPECS[cls]
+    if spec.has_arrays:
+        raise ValueError(f"{cls.msgname}: pack_fields takes messages without array fields")
+    if spec.wire_order is not None:
+        fields = [fields[j] for j in spec.wire_order]
+    return _frame(mav, spec, spec.st.pack(*fields))[0]
+
+
+def _frame(mav, spec: _Spec, payload: bytes) -> tuple[bytes, bytes, int, int]:
+    """The MAVLink 2 frame of ``payload`` (trailing zeros cut, signed when ``mav`` signs) and
+    the cut payload, incompat flags and CRC."""
     plen = len(payload)
     while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 cuts trailing zeros
         plen -= 1
@@ -139,12 +173,7 @@ def pack(mav, msg) -> bytes | None:
         h.update(frame)
         frame += h.digest()[:6]
         signing.timestamp += 1
-    msg._payload = payload
-    msg._header = mavlink2.MAVLink_header(msgid, incompat_flags=flags, compat_flags=0, mlen=plen, seq=mav.seq,
-                                          srcSystem=mav.srcSystem, srcComponent=mav.srcComponent)
-    msg._msgbuf = bytearray(frame)
-    msg._crc = crc
-    return frame
+    return frame, payload, flags, crc
 
 
 def frame_length(data, i: int) -> int:

@@ -146,6 +146,38 @@ class Link:
         self.conn.mav.send(msg)
         self.counters.sent += 1
 
+    def send_fields(self, items) -> None:
+        """Send ``items`` (``(message class, field values in the order its *_encode takes
+        them)``, ...) as :meth:`batch` would send ``cls(*fields)`` of each: the same frames,
+        sequence numbers, counters and writes. For the hot scalar messages
+        (:func:`mavio.fastpath.covers_fields`: ATTITUDE, LOCAL_POSITION_NED) no message
+        object is built; any other class goes through :meth:`send`."""
+        mav = self.mav
+        if not (mav.send_callback is None and self.conn.mav is mav
+                and all(fastpath.covers_fields(cls) for cls, _ in items)):
+            with self.batch():
+                for cls, fields in items:
+                    self.send(cls(*fields))
+            return
+        signer = getattr(mav, "_mavio_signer", None)
+        frames = []
+        for cls, fields in items:
+            if signer is not None:
+                signer.stamp(mav)
+            buf = fastpath.pack_fields(mav, cls, fields)
+            frames.append(buf)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
+            self.counters.sent += 1
+        if isinstance(self.conn, mavutil.mavudp) and not isinstance(mav.file, _Gather):
+            for group in pack_datagrams(frames, self.MAX_BATCH_DATAGRAM):
+                self.conn.write(b"".join(group))
+            return
+        with self.batch():  # serial (one write), inside a caller's batch, or another link
+            for buf in frames:
+                mav.file.write(buf)
+
     @contextlib.contextmanager
     def batch(self):
         """Messages sent inside go out in one write: one datagram on a UDP link (a receiver
@@ -304,6 +336,8 @@ class Link:
     def _pending(self) -> bool:
         if self._queue:
             return True
+        if self.whole_datagrams:  # each datagram is parsed whole: pymavlink holds no bytes after it
+            return False
         stream = getattr(self.conn, "stream_pending", None)  # serial: a whole frame buffered?
         if stream is not None:
             return stream()

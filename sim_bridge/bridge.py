@@ -38,7 +38,6 @@ Every wait is a ``select`` with a timeout, so the loop never hangs.
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import math
 import select
@@ -197,6 +196,7 @@ class Bridge:
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
         self.sample_sink: Callable[[float, np.ndarray], None] | None = None  # (t_s, states (N, 12))
+        self._unsunk: tuple[float, np.ndarray] | None = None  # the last sample, not yet given to sample_sink
         self._faults = fault_arrays(fleet.mission)
         self._faulty = [i for i in self.fc if self._faults[0][i] > self._faults[0][i - 1]]
         self.fault_bits: dict[int, int] = {}  # sysid -> kernel.FAULT_* bits active this tick
@@ -256,6 +256,7 @@ class Bridge:
                 self._tick()
         finally:
             self._running = False
+            self._bookkeeping()
             gc.unfreeze()  # what settle_gc froze is collectable again (in-process runs, tests)
             self.wall_s = self.clock() - wall0
             self.cpu_s = time.process_time() - cpu0
@@ -290,8 +291,9 @@ class Bridge:
         self._update_faults(t)
         if self.hub is not None:
             self.hub.submit(self._radio_time(t))
+            xyz = f.states[:, 0:3].tolist()
             for i in self.fc:
-                self.hub.set_position(i, f.states[i - 1, 0:3])
+                self.hub.set_position(i, xyz[i - 1])
             self._maybe_wind(t)
             self.hub.deliver(self._radio_time(t))
         meas = f.measured()
@@ -305,6 +307,7 @@ class Bridge:
                 v.awaiting[own_ms * 1000] = self.unix_clock()
             self._send_state(v, meas[i - 1], own_ms, battery)
         self._maybe_heartbeat(t)
+        self._bookkeeping()  # while the companions compute
         if self.opt.lockstep:
             self._await_answers(k)
             if self.hub is not None:
@@ -314,8 +317,17 @@ class Bridge:
         if self.hub is not None:
             self.hub.maybe_flush()
         if f.record(self.inputs) and self.sample_sink is not None:
-            self.sample_sink(t, f.states)
+            self._unsunk = (t, f.last_sample)
         f.advance(self.inputs)
+
+    def _bookkeeping(self) -> None:
+        """What no message of the tick waits for, done once its states are sent: the last
+        period's battery drain (a battery report reads it settled) and its trajectory sample."""
+        self.fleet.settle()
+        if self._unsunk is not None and self.sample_sink is not None:
+            t_s, states = self._unsunk
+            self._unsunk = None
+            self.sample_sink(t_s, states)
 
     def _cut_off(self, sysid: int) -> bool:
         """The vehicle's companion is lost by a [[faults]] entry now."""
@@ -526,17 +538,21 @@ class Bridge:
         return True
 
     def _send_state(self, v: VehicleFC, s: np.ndarray, time_boot_ms: int, battery: bool = False) -> None:
-        mav = v.link.mav
-        batch = getattr(v.link, "batch", contextlib.nullcontext)  # serial: one write for both
-        with batch():
-            if battery:  # before the state: the companion's step that follows has them
-                for msg in battery_messages(mav, self.fleet.battery, v.sysid - 1):
-                    v.link.send(msg)
-            # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
-            v.link.send(mav.attitude_encode(time_boot_ms, s[3], s[4], yaw_to_mavlink(s[5]), s[9], s[10], s[11]))
-            x, y, z_ned = position_paper_to_ned(float(s[0]), float(s[1]), float(s[2]))
-            vx, vy, vz_ned = velocity_paper_to_ned(float(s[6]), float(s[7]), float(s[8]))
-            v.link.send(mav.local_position_ned_encode(time_boot_ms, x, y, z_ned, vx, vy, vz_ned))
+        """ATTITUDE + LOCAL_POSITION_NED of state ``s`` (paper frame) in one write, after the
+        battery reports when they are due (the companion's step that follows has them)."""
+        r = s.tolist()
+        # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
+        x, y, z_ned = position_paper_to_ned(r[0], r[1], r[2])
+        vx, vy, vz_ned = velocity_paper_to_ned(r[6], r[7], r[8])
+        state = ((mavlink2.MAVLink_attitude_message, (time_boot_ms, r[3], r[4], yaw_to_mavlink(r[5]), r[9], r[10], r[11])),
+                 (mavlink2.MAVLink_local_position_ned_message, (time_boot_ms, x, y, z_ned, vx, vy, vz_ned)))
+        if not battery:
+            v.link.send_fields(state)
+            return
+        with v.link.batch():  # serial: one write for all
+            for msg in battery_messages(v.link.mav, self.fleet.battery, v.sysid - 1):
+                v.link.send(msg)
+            v.link.send_fields(state)
 
     def _maybe_wind(self, t: float) -> None:
         """WIND_COV of every vehicle to the ground station, once per simulated second."""

@@ -13,9 +13,11 @@ scenario's wind gusts (SI model), and samples states and applied inputs at
 when a companion is lost.
 
 Each vehicle's battery (:mod:`flightcore.battery`, the scenario's ``[battery]``) is drained
-in :meth:`FleetSim.advance` by the thrust that vehicle flies over the period (the applied
-inputs, failsafe included, clipped to [0, ``dynamics.thrust_to_weight``] weights as the
-rotors are); the bridge reports it as SYS_STATUS and BATTERY_STATUS.
+by the thrust that vehicle flies over each period (the applied inputs, failsafe included,
+clipped to [0, ``dynamics.thrust_to_weight``] weights as the rotors are); the bridge reports
+it as SYS_STATUS and BATTERY_STATUS. :meth:`FleetSim.advance` leaves the drain of its period
+to :meth:`FleetSim.settle`, which the bridge calls while its companions compute; reading
+:attr:`FleetSim.battery` settles first, so no reader sees a pack a period behind.
 """
 
 from __future__ import annotations
@@ -55,8 +57,23 @@ class FleetSim:
         self._s: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self.vehicle_steps = 0
-        self.battery = BatteryState(sc.battery, self.n)
+        self._battery = BatteryState(sc.battery, self.n)
+        self._undrained: np.ndarray | None = None  # the last period's thrust, not yet drained
         self._thrust_max = float(sc.dynamics.thrust_to_weight)
+
+    @property
+    def battery(self) -> BatteryState:
+        """The packs, drained by every period advanced so far (:meth:`settle` first)."""
+        self.settle()
+        return self._battery
+
+    def settle(self) -> None:
+        """Drain the packs by the last period flown, if :meth:`advance` left it undone (the
+        bridge calls this while its companions compute, off the tick's critical path)."""
+        u = self._undrained
+        if u is not None:
+            self._undrained = None
+            self._battery.drain(np.clip(u, 0.0, self._thrust_max), self.tick_s)
 
     @property
     def have_wind(self) -> bool:
@@ -90,6 +107,11 @@ class FleetSim:
             return True
         return False
 
+    @property
+    def last_sample(self) -> np.ndarray:
+        """The states (N, 12) of the last sample :meth:`record` took (a copy it keeps)."""
+        return self._s[-1]
+
     def advance(self, inputs: np.ndarray) -> None:
         """Integrate one control period with ``inputs`` (N, 4) held; tick += 1."""
         if self._dist.has_wind:
@@ -97,7 +119,8 @@ class FleetSim:
         u = np.ascontiguousarray(inputs, dtype=float)
         dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
                                  self.vp, self.wind)
-        self.battery.drain(np.clip(u[:, 0], 0.0, self._thrust_max), self.tick_s)
+        self.settle()  # the period before, if nobody drained it yet
+        self._undrained = u[:, 0].copy()  # drained by settle() or the next read of battery
         self.tick += 1
         self.vehicle_steps += self.steps_per_tick * self.n
 

@@ -416,7 +416,10 @@ class RadioMedium:
         """Place ``node`` at ``xyz_m`` (3 floats, metres, any fixed frame). With ``t_s`` the
         medium first advances to it, so frames ending before ``t_s`` use the old position."""
         n = self._node(node)
-        xyz = tuple(float(v) for v in np.asarray(xyz_m, dtype=float).reshape(-1))
+        if type(xyz_m) in (list, tuple) and len(xyz_m) == 3 and all(type(v) is float for v in xyz_m):
+            xyz = tuple(xyz_m)  # the bridge's three floats per tick, without numpy
+        else:
+            xyz = tuple(float(v) for v in np.asarray(xyz_m, dtype=float).reshape(-1))
         if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
             raise RadioError(f"position of node {node!r}={xyz_m!r} must be 3 finite numbers")
         if t_s is not None:

@@ -4,6 +4,8 @@ console's battery column."""
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 
 import numpy as np
@@ -123,6 +125,13 @@ class _Recorder:
 
     def send(self, msg):
         self.sent.append(msg)
+
+    def send_fields(self, items):  # as mavio.link.Link.send_fields: cls(*fields) of each, in order
+        for cls, fields in items:
+            self.send(cls(*fields))
+
+    def batch(self):
+        return contextlib.nullcontext()
 
 
 def test_bridge_sends_both_at_one_hertz_of_simulated_time_before_the_state():

@@ -69,6 +69,34 @@ def test_a_fast_frame_is_pymavlinks_frame(kind_fields, signed, seq, sysid, compi
     assert vars(fast_msg._header) == vars(ref_msg._header)
 
 
+SCALAR_MSGS = st.one_of(
+    st.tuples(st.just("ATTITUDE"), st.tuples(U32, *[ZEROISH] * 6)),
+    st.tuples(st.just("LOCAL_POSITION_NED"), st.tuples(U32, *[ZEROISH] * 6)),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(SCALAR_MSGS, st.booleans(), st.integers(0, 255))
+def test_packing_fields_without_a_message_gives_pymavlinks_frame(kind_fields, signed, seq):
+    kind, fields = kind_fields
+    ref_mav, fast_mav = _pair(9, 1, signed, seq)
+    ref = _msg(kind, list(fields)).pack(ref_mav)
+    cls = type(_msg(kind, list(fields)))
+    assert fastpath.covers_fields(cls)
+    assert fastpath.pack_fields(fast_mav, cls, fields) == ref
+    assert fast_mav.signing.timestamp == ref_mav.signing.timestamp
+
+
+def test_pack_fields_takes_only_scalar_hot_messages():
+    mav = mavlink2.MAVLink(None)
+    assert not fastpath.covers_fields(mavlink2.MAVLink_hil_actuator_controls_message)
+    assert not fastpath.covers_fields(mavlink2.MAVLink_heartbeat_message)
+    with pytest.raises(ValueError, match="HIL_ACTUATOR_CONTROLS"):
+        fastpath.pack_fields(mav, mavlink2.MAVLink_hil_actuator_controls_message, (0, [0.0] * 16, 0, 0))
+    with pytest.raises(KeyError):
+        fastpath.pack_fields(mav, mavlink2.MAVLink_heartbeat_message, (2, 0, 0, 0, 0))
+
+
 def _decoder(signed: bool, signer: Signer | None = None):
     mav = mavlink2.MAVLink(None)
     mav.robust_parsing = True
@@ -211,3 +239,46 @@ def test_a_datagram_with_garbage_after_a_hot_frame_keeps_the_frame_and_counts_th
     finally:
         s.close()
         rx.close()
+
+
+
+def test_send_fields_sends_what_a_batch_of_sends_sends():
+    """Link.send_fields against Link.batch + send on two links in the same state: the same
+    datagrams byte for byte, the same sequence numbers and counters; a class it does not
+    pack goes through send; inside a batch its frames join the batch's datagram."""
+    att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.01, 0.0))
+    lpn = (mavlink2.MAVLink_local_position_ned_message, (5, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0))
+    hil = (mavlink2.MAVLink_hil_actuator_controls_message, (5000, [1.0, 0.0, 0.0, 0.0] + [0.0] * 12, 128, 0))
+    hb = (mavlink2.MAVLink_heartbeat_message, (2, 0, 0, 0, 0, 2))
+
+    def by_sends(tx):
+        for group in ((att, lpn), (lpn, hil), (hb, att)):
+            with tx.batch():
+                for cls, fields in group:
+                    tx.send(cls(*fields))
+
+    def by_fields(tx):
+        tx.send_fields((att, lpn))
+        tx.send_fields((lpn, hil))
+        with tx.batch():
+            tx.send(hb[0](*hb[1]))
+            tx.send_fields((att,))
+
+    got = []
+    for how in (by_sends, by_fields):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+            rx.bind(("127.0.0.1", 0))
+            rx.settimeout(2.0)
+            tx = open_link(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 2, 191)
+            try:
+                how(tx)
+                got.append(([rx.recv(4096) for _ in range(3)], tx.counters.sent, tx.mav.seq,
+                            tx.mav.total_packets_sent, tx.mav.total_bytes_sent))
+            finally:
+                tx.close()
+    assert got[1] == got[0]
+    assert got[0][1:4] == (6, 6, 6)
+    frames = _decoder(False).parse_buffer(b"".join(got[1][0]))
+    assert [m.get_type() for m in frames] == ["ATTITUDE", "LOCAL_POSITION_NED", "LOCAL_POSITION_NED",
+                                              "HIL_ACTUATOR_CONTROLS", "HEARTBEAT", "ATTITUDE"]
+    assert frames[1].z == pytest.approx(-3.0, abs=1e-6) and frames[0].yaw == pytest.approx(3.0, abs=1e-6)
