@@ -5,7 +5,11 @@ companion, and each companion's broadcast on the radio) and HIL_ACTUATOR_CONTROL
 (companion -> bridge). pymavlink packs and parses them in general Python code (a
 ``MAVLink_header`` and CRC object per frame, a byte-at-a-time parser buffer, a loop over
 the fields); this module does the same work for those message types with precomputed
-``struct.Struct`` objects, the messages' own CRC extras and one SHA-256 state per key.
+``struct.Struct`` objects, the messages' own CRC extras and one SHA-256 state per key. It
+also decodes (not packs) what else a run carries every second (:data:`DECODED_MESSAGES`:
+each vehicle's HEARTBEAT, SYS_STATUS, GLOBAL_POSITION_INT, POSITION_TARGET_LOCAL_NED and
+NAMED_VALUE_INT broadcasts, the bridge's BATTERY_STATUS, the radio's RADIO_STATUS,
+TIMESYNC): at 20 vehicles a companion hears about two of these per state.
 
 The output is pymavlink's, byte for byte and object for object:
 
@@ -34,6 +38,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 HOT_MESSAGES = (mavlink2.MAVLink_attitude_message, mavlink2.MAVLink_local_position_ned_message,
                 mavlink2.MAVLink_hil_actuator_controls_message)
+DECODED_MESSAGES = (mavlink2.MAVLink_heartbeat_message, mavlink2.MAVLink_sys_status_message,
+                    mavlink2.MAVLink_battery_status_message, mavlink2.MAVLink_global_position_int_message,
+                    mavlink2.MAVLink_position_target_local_ned_message, mavlink2.MAVLink_named_value_int_message,
+                    mavlink2.MAVLink_radio_status_message, mavlink2.MAVLink_timesync_message)
+_VALUE, _LIST, _TEXT = 0, 1, 2  # how decode makes a field from the unpacked tuple
 PROTOCOL_MARKER_V2 = 0xFD
 HEADER_LEN = 10
 SIGNATURE_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
@@ -57,11 +66,11 @@ class _Spec:
     """What packing and decoding one message type needs, computed once."""
 
     __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size", "getter",
-                 "has_arrays", "wire_order")
+                 "has_arrays", "wire_order", "plain")
 
-    def __init__(self, cls):
-        if any(t == "char" for t in cls.fieldtypes):
-            raise ValueError(f"{cls.msgname}: char fields are not on the fast path")
+    def __init__(self, cls, pack: bool = True):
+        if pack and any(t == "char" for t in cls.fieldtypes):
+            raise ValueError(f"{cls.msgname}: char fields are not on the packing fast path")
         self.cls = cls
         self.msgid = cls.id
         self.crc_extra = cls.crc_extra
@@ -72,9 +81,14 @@ class _Spec:
         self.ordered = tuple(zip(cls.ordered_fieldnames, cls.array_lengths))
         self.getter = operator.attrgetter(*cls.ordered_fieldnames)
         self.has_arrays = any(cls.array_lengths)
-        # decode: per declared field, where it sits in the unpacked tuple (start, length)
+        # decode: per declared field, where it sits in the unpacked tuple (start, length) and
+        # what pymavlink's decode makes of it: a list (length > 1), a string's bytes without
+        # their trailing NULs (char[N] unpacks to one bytes item), or the value itself
         starts = [sum(cls.lengths[:o]) for o in range(len(cls.lengths))]
-        self.declared = tuple((starts[o], cls.lengths[o], cls.array_lengths[o] > 0) for o in cls.orders)
+        self.declared = tuple((starts[o], cls.lengths[o], _LIST if cls.lengths[o] > 1 else
+                               _TEXT if cls.fieldtypes[i] == "char" else _VALUE)
+                              for i, o in enumerate(cls.orders))
+        self.plain = all(kind == _VALUE for _, _, kind in self.declared)
         # pack_fields: the declared position of each wire field (None: already in wire order)
         names = list(cls.fieldnames)
         order = tuple(names.index(f) for f in cls.ordered_fieldnames)
@@ -93,11 +107,16 @@ class _Spec:
         return out
 
     def fields(self, t: tuple) -> list:
-        return [list(t[s:s + n]) if arr else t[s] for s, n, arr in self.declared]
+        if self.plain:
+            return [t[s] for s, _, _ in self.declared]
+        return [list(t[s:s + n]) if kind == _LIST else t[s].rstrip(b"\x00") if kind == _TEXT else t[s]
+                for s, n, kind in self.declared]
 
 
 _SPECS = {cls: _Spec(cls) for cls in HOT_MESSAGES}
-_SPECS_BY_ID = {s.msgid: s for s in _SPECS.values()}
+# decoded without pymavlink's parser: the hot messages and what else a lockstep run carries
+# every second (each vehicle's broadcasts, the bridge's battery reports, the radio's status)
+_SPECS_BY_ID = {s.msgid: s for s in [*_SPECS.values(), *(_Spec(cls, pack=False) for cls in DECODED_MESSAGES)]}
 _KEY_STATES: dict[bytes, Any] = {}  # secret key -> SHA-256 state after the key
 
 
@@ -188,9 +207,9 @@ def frame_length(data, i: int) -> int:
 def decode_frame(mav, frame: bytes):
     """The message pymavlink's parser ``mav`` returns for the whole MAVLink 2 ``frame``
     (``BAD_DATA`` "Invalid signature" for a signed frame its signing refuses), with
-    pymavlink's counters moved as it would move them; None if the frame is not a hot
-    message or anything about it (flags, CRC, signing set-up) is for pymavlink to judge:
-    nothing has been counted or checked then."""
+    pymavlink's counters moved as it would move them; None if the frame is not of a hot or
+    decoded message type or anything about it (flags, CRC, signing set-up) is for pymavlink
+    to judge: nothing has been counted or checked then."""
     n = len(frame)
     if n < HEADER_LEN + 2 or frame[0] != PROTOCOL_MARKER_V2:
         return None

@@ -544,7 +544,8 @@ class Bridge:
         # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
         x, y, z_ned = position_paper_to_ned(r[0], r[1], r[2])
         vx, vy, vz_ned = velocity_paper_to_ned(r[6], r[7], r[8])
-        state = ((mavlink2.MAVLink_attitude_message, (time_boot_ms, r[3], r[4], yaw_to_mavlink(r[5]), r[9], r[10], r[11])),
+        att = (time_boot_ms, r[3], r[4], yaw_to_mavlink(r[5]), r[9], r[10], r[11])
+        state = ((mavlink2.MAVLink_attitude_message, att),
                  (mavlink2.MAVLink_local_position_ned_message, (time_boot_ms, x, y, z_ned, vx, vy, vz_ned)))
         if not battery:
             v.link.send_fields(state)

@@ -113,6 +113,8 @@ def _same_message(a, b) -> None:
     for attr in ("_signed", "_link_id", "_msgbuf", "_payload", "_crc", "_type", "_fieldnames"):
         assert getattr(a, attr) == getattr(b, attr), attr
     assert vars(a._header) == vars(b._header)
+    # every other attribute too (a string's raw bytes, extension fields)
+    assert {k: v for k, v in vars(a).items() if k != "_header"} == {k: v for k, v in vars(b).items() if k != "_header"}
 
 
 PARSER_COUNTERS = ("total_bytes_received", "total_packets_received", "total_receive_errors")
@@ -137,6 +139,45 @@ def test_pymavlink_decodes_a_fast_frame_and_the_fast_decoder_agrees(kind_fields,
     assert fast is not None
     _same_message(fast, got[0])
     assert fast.get_signed() is signed
+    assert _counters(fast_mav) == _counters(ref_mav)
+
+
+_INTS = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 2**16 - 1), "int16_t": (-2**15, 2**15 - 1),
+         "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1), "uint64_t": (0, 2**64 - 1),
+         "int64_t": (-2**63, 2**63 - 1)}
+
+
+def _field(kind: str, n: int):
+    """Random values of one declared field of type ``kind`` (array length ``n``, 0: scalar)."""
+    if kind == "char":
+        return st.binary(max_size=n)  # NULs and bytes outside ASCII included
+    base = ZEROISH if kind == "float" else st.floats(allow_nan=False) if kind == "double" else st.integers(*_INTS[kind])
+    return st.lists(base, min_size=n, max_size=n) if n else base
+
+
+def _fields_of(cls):
+    length = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+    return st.tuples(*[_field(kind, length[name]) for name, kind in zip(cls.fieldnames, cls.fieldtypes)])
+
+
+DECODED = st.sampled_from(fastpath.DECODED_MESSAGES).flatmap(lambda cls: st.tuples(st.just(cls), _fields_of(cls)))
+
+
+@settings(max_examples=400, deadline=None)
+@given(DECODED, st.booleans(), st.integers(0, 255))
+def test_the_fast_decoder_reads_pymavlinks_frames_of_the_other_decoded_messages(cls_fields, signed, seq):
+    """HEARTBEAT, SYS_STATUS, BATTERY_STATUS, ... (strings, arrays, extensions): packed by
+    pymavlink, decoded by pymavlink's parser and by decode_frame into the same message."""
+    cls, fields = cls_fields
+    _, tx = _pair(9, 1, signed, seq, stamp=Signer(KEY).now())
+    frame = bytes(cls(*fields).pack(tx))
+    ref_mav = _decoder(signed, Signer(KEY) if signed else None)
+    fast_mav = _decoder(signed, Signer(KEY) if signed else None)
+    got = ref_mav.parse_buffer(frame)
+    assert got is not None and len(got) == 1 and type(got[0]) is cls
+    fast = fastpath.decode_frame(fast_mav, frame)
+    assert fast is not None
+    _same_message(fast, got[0])
     assert _counters(fast_mav) == _counters(ref_mav)
 
 
