@@ -522,13 +522,13 @@ class RadioMedium:
         self._on_air_s += tx.end_s - tx.start_s
         overlapping = ([o for o in self._air if o is not tx and o.start_s < tx.end_s
                         and o.end_s > tx.start_s] if cfg.collisions else [])
-        heard = in_range = 0
-        for dst in self._ids:
-            if dst == src or not self._in_range(src, dst):
-                continue
-            in_range += 1
+        heard = 0
+        receivers = [dst for dst in self._ids if dst != src and self._in_range(src, dst)]
+        in_range = len(receivers)
+        # three draws per receiver, in receiver order: one call draws what a call per receiver would
+        draws = self._link_rng.random((in_range, 3)).tolist() if in_range else []
+        for dst, u in zip(receivers, draws):
             d = self._nodes[dst]
-            u = self._link_rng.random(3)
             bad = self._bad[(src, dst)]
             if bad:
                 bad = bool(u[0] >= cfg.burst_p_bad_to_good)
