@@ -527,19 +527,18 @@ class RadioMedium:
         in_range = len(receivers)
         # three draws per receiver, in receiver order: one call draws what a call per receiver would
         draws = self._link_rng.random((in_range, 3)).tolist() if in_range else []
+        p_bg, p_gb, loss = cfg.burst_p_bad_to_good, cfg.burst_p_good_to_bad, cfg.loss
+        loss_bad, loss_good = cfg.burst_loss_bad, cfg.burst_loss_good
         for dst, u in zip(receivers, draws):
             d = self._nodes[dst]
-            bad = self._bad[(src, dst)]
-            if bad:
-                bad = bool(u[0] >= cfg.burst_p_bad_to_good)
-            else:
-                bad = bool(u[0] < cfg.burst_p_good_to_bad)
-            self._bad[(src, dst)] = bad
-            if any(o.src == dst or self._in_range(o.src, dst) for o in overlapping):
+            link = (src, dst)
+            bad = u[0] >= p_bg if self._bad[link] else u[0] < p_gb
+            self._bad[link] = bad
+            if overlapping and any(o.src == dst or self._in_range(o.src, dst) for o in overlapping):
                 d.counts["lost_collision"] += 1
-            elif u[1] < cfg.loss:
+            elif u[1] < loss:
                 d.counts["lost_independent"] += 1
-            elif u[2] < (cfg.burst_loss_bad if bad else cfg.burst_loss_good):
+            elif u[2] < (loss_bad if bad else loss_good):
                 d.counts["lost_burst"] += 1
             else:
                 heard += 1
@@ -554,6 +553,12 @@ class RadioMedium:
         self._start_access(src, t)
 
     def _reassemble(self, dst: int, frame: _Frame, t: float) -> None:
+        if frame.count == 1:  # a whole message (the usual case): it replaces any partial one
+            if self._rx:
+                self._rx.pop((dst, frame.src), None)
+            self._nodes[dst].counts["delivered"] += 1
+            self._out.append(Delivery(dst, frame.src, frame.chunk, frame.t_sent_s, t))
+            return
         key = (dst, frame.src)
         st = self._rx.get(key)
         if frame.index == 0:
