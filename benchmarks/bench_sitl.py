@@ -300,19 +300,25 @@ def main(argv=None) -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("which", nargs="*", metavar="BENCH", help=f"which tables: {', '.join(BENCHES)} (default: all)")
     ap.add_argument("--keep", metavar="DIR", help="keep the run directories in DIR (default: a temporary one)")
+    ap.add_argument("--sizes", type=int, nargs="+", metavar="N", default=[3, 10, 20],
+                    help="deadline: fleet sizes (default 3 10 20)")
+    ap.add_argument("--repeats", type=int, default=3, metavar="R", help="deadline: runs per size (default 3)")
     a = ap.parse_args(argv)
     for w in a.which:
         if w not in BENCHES:
             ap.error(f"unknown benchmark {w!r}; choose from {', '.join(BENCHES)}")
+    if any(n < 1 for n in a.sizes) or a.repeats < 1:
+        ap.error(f"--sizes {a.sizes} and --repeats {a.repeats} must be positive")
     which = a.which or list(BENCHES)
+    benches = dict(BENCHES, deadline=lambda tmp: bench_deadline(tmp, sizes=tuple(a.sizes), repeats=a.repeats))
     if a.keep:
         Path(a.keep).mkdir(parents=True, exist_ok=True)
         for w in which:
-            BENCHES[w](Path(a.keep))
+            benches[w](Path(a.keep))
         return
     with tempfile.TemporaryDirectory() as d:
         for w in which:
-            BENCHES[w](Path(d))
+            benches[w](Path(d))
 
 
 if __name__ == "__main__":
