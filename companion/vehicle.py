@@ -518,9 +518,18 @@ class Companion:
         return self._events(self.faults.gcs_restored())
 
     def autopilot_silent(self, silent_s: float) -> list[Outgoing]:
-        """The runner saw no state for ``silent_s`` wall seconds (past the failsafe timeout)."""
+        """The runner saw no state for ``silent_s`` wall seconds (past the failsafe timeout).
+
+        Before its first state the vehicle is not flying yet: the notice goes to the log and a
+        directly attached ground station, not on the radio, where its BOOT HEARTBEATs already
+        say it waits (a notice timed by the wall clock that raced a lockstep run's start went
+        on the air at t = 0 in one run and not in the next: docs/sitl.md, Determinism)."""
         if self._clock_ms is None:
-            return self.status(mav.MAV_SEVERITY_NOTICE, f"waiting for the autopilot: no state for {silent_s:.1f} s")
+            text = f"waiting for the autopilot: no state for {silent_s:.1f} s"
+            log.info("vehicle %d: %s", self.sysid, text)
+            out = [Outgoing(Port.GCS, m) for m in messages.statustext(mav.MAV_SEVERITY_NOTICE, text, 0)]
+            self.duplicates.sent(out)
+            return out
         self.failsafe = True
         return self.status(mav.MAV_SEVERITY_CRITICAL,
                            f"autopilot link silent {silent_s:.1f} s: failsafe, waiting") + self.heartbeats()

@@ -390,6 +390,17 @@ def test_long_statustext_is_chunked():
     assert len(messages.statustext(mav.MAV_SEVERITY_WARNING, "short", 8)) == 1
 
 
+def test_waiting_for_a_first_state_is_told_to_the_ground_station_link_not_the_radio():
+    """Before its first state a companion's silence notice is wall-clock traffic: on the GCS
+    link (and the log) only, so it never lands on a lockstep run's air; chunk ids untouched."""
+    b = Bench(sysid=2)
+    chunk = b.c._chunk_id
+    out = b.c.autopilot_silent(2.0)
+    assert [(o.port, o.msg.get_type()) for o in out] == [(Port.GCS, "STATUSTEXT")]
+    assert out[0].msg.text == "waiting for the autopilot: no state for 2.0 s" and out[0].msg.id == 0
+    assert b.c._chunk_id == chunk and not b.c.failsafe
+
+
 def test_autopilot_silence_reports_failsafe_then_recovery():
     b = Bench(sysid=1)
     b.state(_state(3.0, 2.0, 1.0), t_ms=0)
