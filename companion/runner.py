@@ -82,6 +82,12 @@ class Runner:
         # each link's "more buffered?" check, looked up once (a link without one never holds any)
         self._pending_of = {p: f for p, f in ((p, getattr(link, "pending", None)) for p, link in self.links.items())
                             if f is not None}
+        # an autopilot link that parses whole datagrams: a pass reads one datagram (a state and
+        # what comes with it), the next readiness check finds the next. The radio and ground
+        # links are read until empty: in lockstep every radio frame sent before a state is
+        # handled before its step (_drain_autopilot)
+        ap = self.links.get(Port.AUTOPILOT)
+        self._datagrams = {Port.AUTOPILOT} if getattr(ap, "whole_datagrams", False) is True else set()
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock
@@ -208,6 +214,7 @@ class Runner:
     def _messages(self, port: Port):
         if port not in self.links:
             return
+        whole = port in self._datagrams
         for _ in range(DRAIN_LIMIT):
             msg = self._recv(port)
             if msg is None:
@@ -215,6 +222,8 @@ class Runner:
                     return
                 continue
             yield msg
+            if whole and not self._pending(port):
+                return  # its datagram is read: another one waiting is for the next readiness check
 
     def _drain(self, port: Port) -> None:
         for msg in self._messages(port):

@@ -224,10 +224,17 @@ class Link:
         self.counters.by_type[t] = self.counters.by_type.get(t, 0) + 1
         return msg
 
-    def drain(self, limit: int = 10_000) -> list:
-        """Every message already waiting (non-blocking), at most ``limit``."""
+    def drain(self, limit: int = 10_000, reads: int | None = None) -> list:
+        """Every message already waiting (non-blocking), at most ``limit``. ``reads``: on a link
+        that parses whole datagrams, read at most that many datagrams from the socket and leave
+        the rest to the caller's next readiness check (reading until the socket has none ends
+        with a failed read: a system call and an exception per drain)."""
         out = []
         for _ in range(limit):
+            if reads is not None and self.whole_datagrams and not self._queue:
+                if reads <= 0:
+                    break
+                reads -= 1
             m = self.recv(0.0)
             if m is None:
                 # pymavlink may hold more parsed frames from the same datagram

@@ -494,7 +494,7 @@ class Bridge:
         ready = {fd for fd, _ in self._poll.poll(0)}
         for fd, v in self._link_fds:
             if fd in ready or v.link.pending():
-                for msg in v.link.drain():
+                for msg in v.link.drain(reads=1):  # a further datagram: the next pass's poll
                     self._handle(v, msg)
         if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:
             t = self._radio_time(self.clock() - self._rt_wall0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -323,3 +324,90 @@ def test_send_fields_sends_what_a_batch_of_sends_sends():
     assert [m.get_type() for m in frames] == ["ATTITUDE", "LOCAL_POSITION_NED", "LOCAL_POSITION_NED",
                                               "HIL_ACTUATOR_CONTROLS", "HEARTBEAT", "ATTITUDE"]
     assert frames[1].z == pytest.approx(-3.0, abs=1e-6) and frames[0].yaw == pytest.approx(3.0, abs=1e-6)
+
+
+def test_drain_reads_at_most_the_datagrams_it_is_told_and_no_failed_read():
+    """A whole-datagram link drained with reads=1 returns one datagram's messages and reads the
+    socket once (no failed read after it); the rest wait, in order, for the next drain."""
+    port = _free_port()
+    rx = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True)
+    tx = open_link(f"udpout:127.0.0.1:{port}", 2, 191)
+    att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.01, 0.0))
+    lpn = (mavlink2.MAVLink_local_position_ned_message, (5, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0))
+    reads = []
+    read = rx._read_datagram
+
+    def counted():
+        data = read()
+        reads.append(len(data))
+        return data
+
+    rx._read_datagram = counted  # type: ignore[method-assign]
+    try:
+        tx.send_fields((att, lpn))
+        tx.send_fields((lpn,))
+        tx.send_fields((att, lpn))
+        select_readable(rx, 2.0)
+        time.sleep(0.05)  # all three datagrams in the socket
+        first = rx.drain(reads=1)
+        assert [m.get_type() for m in first] == ["ATTITUDE", "LOCAL_POSITION_NED"]
+        assert len(reads) == 1 and reads[0] > 0 and not rx.pending()
+        assert rx.drain(reads=0) == [] and len(reads) == 1
+        assert [m.get_type() for m in rx.drain(reads=1)] == ["LOCAL_POSITION_NED"]
+        rest = rx.drain()  # until the socket has none: one more read finds nothing
+        assert [m.get_type() for m in rest] == ["ATTITUDE", "LOCAL_POSITION_NED"]
+        assert [n > 0 for n in reads] == [True, True, True, False]
+        assert [m.get_seq() for m in first + rest] == [0, 1, 3, 4]
+    finally:
+        tx.close()
+        rx.close()
+
+
+def select_readable(link, timeout_s: float) -> None:
+    import select
+
+    r, _, _ = select.select([link.fileno()], [], [], timeout_s)
+    assert r, "nothing arrived"
+
+
+
+def test_the_companion_loop_reads_its_autopilot_a_datagram_per_pass_and_the_radio_until_empty():
+    """companion.runner: a pass over the autopilot link reads one datagram (no failed read
+    after it), the next pass the next, each message once and in order; the radio link is read
+    until it is empty (in lockstep every frame sent before a state is handled before its step)."""
+    from companion.model import Port
+    from companion.runner import Runner
+    from companion.vehicle import Companion
+
+    att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.0, 0.0))
+    hb = (mavlink2.MAVLink_heartbeat_message, (2, 0, 0, 0, 0, 2))
+    links, peers = {}, {}
+    for name in ("ap", "radio"):
+        port = _free_port()
+        links[name] = open_link(f"udpin:127.0.0.1:{port}", 1, 191, whole_datagrams=True)
+        peers[name] = open_link(f"udpout:127.0.0.1:{port}", 2, 1)
+    c = Companion.from_scenario(1, "paper-cyclic")
+    runner = Runner(c, links["ap"], links["radio"])
+    seen = []
+    c.receive = lambda p, msg: seen.append((p, msg.get_seq())) or []  # type: ignore[method-assign]
+    reads = {name: 0 for name in links}
+    for name, link in links.items():
+        def counted(read=link._read_datagram, name=name):
+            reads[name] += 1
+            return read()
+        link._read_datagram = counted  # type: ignore[method-assign]
+    try:
+        for name in ("ap", "radio"):
+            peers[name].send_fields((att, att))
+            peers[name].send_fields((hb,))
+            select_readable(links[name], 2.0)
+        time.sleep(0.05)
+        runner._drain(Port.AUTOPILOT)
+        assert seen == [(Port.AUTOPILOT, 0), (Port.AUTOPILOT, 1)] and reads["ap"] == 1
+        runner._drain(Port.AUTOPILOT)
+        assert seen[2:] == [(Port.AUTOPILOT, 2)] and reads["ap"] == 2
+        runner._drain(Port.RADIO)  # both datagrams, then the read that finds nothing
+        assert seen[3:] == [(Port.RADIO, 0), (Port.RADIO, 1), (Port.RADIO, 2)] and reads["radio"] == 3
+    finally:
+        for link in (*links.values(), *peers.values()):
+            link.close()
