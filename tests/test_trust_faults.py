@@ -244,12 +244,24 @@ def test_an_autopilot_powering_off_is_the_end_of_the_run_not_a_lost_link(caplog)
     assert not [m for m in radio.sent if m.get_type() == "STATUSTEXT"]
     assert "powering off (the end of the run)" in caplog.text and "since the autopilot powered off" in caplog.text
     assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
-    # without the announcement, the same silence is a lost autopilot, as before
-    c2, radio2 = Companion(1, Setup.load("paper-cyclic")), _Feed()
-    r2 = Runner(c2, _Feed(), radio2, clock=lambda: now[0], failsafe_timeout_s=2.0)
+    # without the announcement, the same silence is reported: before a first state to the log
+    # and a ground-station link (not the radio: docs/sitl.md, Determinism), in flight on the radio
+    c2, ap2, radio2, gcs2 = Companion(1, Setup.load("paper-cyclic")), _Feed(), _Feed(), _Feed()
+    r2 = Runner(c2, ap2, radio2, gcs2, clock=lambda: now[0], failsafe_timeout_s=2.0)
     now[0] += 5.0
     r2._timers()
-    assert [m for m in radio2.sent if m.get_type() == "STATUSTEXT"]
+    assert [m.text for m in gcs2.sent if m.get_type() == "STATUSTEXT"] == [
+        "waiting for the autopilot: no state for 5.0 s"]
+    assert not [m for m in radio2.sent if m.get_type() == "STATUSTEXT"]
+    c3, ap3, radio3 = Companion(1, Setup.load("paper-cyclic")), _Feed(), _Feed()
+    r3 = Runner(c3, ap3, radio3, clock=lambda: now[0], failsafe_timeout_s=2.0)
+    ap3.queue += [mavlink2.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                  mavlink2.MAVLink_local_position_ned_message(0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0)]
+    r3._drain_autopilot()
+    assert c3.counters.steps == 1
+    now[0] += 5.0
+    r3._timers()
+    assert any("autopilot link silent" in m.text for m in radio3.sent if m.get_type() == "STATUSTEXT")
 
 
 def test_a_serial_hang_up_announced_is_logged_at_info(caplog):
