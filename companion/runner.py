@@ -86,8 +86,7 @@ class Runner:
         # what comes with it), the next readiness check finds the next. The radio and ground
         # links are read until empty: in lockstep every radio frame sent before a state is
         # handled before its step (_drain_autopilot)
-        ap = self.links.get(Port.AUTOPILOT)
-        self._datagrams = {Port.AUTOPILOT} if getattr(ap, "whole_datagrams", False) is True else set()
+        self._ap_datagrams = getattr(self.links.get(Port.AUTOPILOT), "whole_datagrams", False) is True
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock
@@ -214,7 +213,7 @@ class Runner:
     def _messages(self, port: Port):
         if port not in self.links:
             return
-        whole = port in self._datagrams
+        whole = port == Port.AUTOPILOT and self._ap_datagrams
         for _ in range(DRAIN_LIMIT):
             msg = self._recv(port)
             if msg is None:

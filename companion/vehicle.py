@@ -488,13 +488,15 @@ class Companion:
         self.duplicates.sent(out)
         return out
 
-    def status(self, severity: int, text: str) -> list[Outgoing]:
-        """STATUSTEXT on the radio and GCS links (and the log)."""
+    def status(self, severity: int, text: str, ports=GROUND_PORTS, chunk_id: int | None = None) -> list[Outgoing]:
+        """STATUSTEXT on ``ports`` (the radio and GCS links) and the log; a text of more than
+        one chunk takes the next chunk id unless ``chunk_id`` is given."""
         log.log(logging.WARNING if severity <= mav.MAV_SEVERITY_WARNING else logging.INFO,
                 "vehicle %d: %s", self.sysid, text)
-        self._chunk_id = self._chunk_id % 65535 + 1
-        msgs = messages.statustext(severity, text, self._chunk_id)
-        out = [Outgoing(p, m) for p in GROUND_PORTS for m in msgs]
+        if chunk_id is None:
+            self._chunk_id = chunk_id = self._chunk_id % 65535 + 1
+        msgs = messages.statustext(severity, text, chunk_id)
+        out = [Outgoing(p, m) for p in ports for m in msgs]
         self.duplicates.sent(out)
         return out
 
@@ -524,12 +526,9 @@ class Companion:
         directly attached ground station, not on the radio, where its BOOT HEARTBEATs already
         say it waits (a notice timed by the wall clock that raced a lockstep run's start went
         on the air at t = 0 in one run and not in the next: docs/sitl.md, Determinism)."""
-        if self._clock_ms is None:
-            text = f"waiting for the autopilot: no state for {silent_s:.1f} s"
-            log.info("vehicle %d: %s", self.sysid, text)
-            out = [Outgoing(Port.GCS, m) for m in messages.statustext(mav.MAV_SEVERITY_NOTICE, text, 0)]
-            self.duplicates.sent(out)
-            return out
+        if self._clock_ms is None:  # one chunk, taking no chunk id: later texts' ids do not depend on it
+            return self.status(mav.MAV_SEVERITY_NOTICE, f"waiting for the autopilot: no state for {silent_s:.1f} s",
+                               ports=(Port.GCS,), chunk_id=0)
         self.failsafe = True
         return self.status(mav.MAV_SEVERITY_CRITICAL,
                            f"autopilot link silent {silent_s:.1f} s: failsafe, waiting") + self.heartbeats()

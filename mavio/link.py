@@ -138,12 +138,17 @@ class Link:
             buf = fastpath.pack(mav, msg)
             if buf is not None:
                 mav.file.write(buf)
-                mav.seq = (mav.seq + 1) % 256
-                mav.total_packets_sent += 1
-                mav.total_bytes_sent += len(buf)
-                self.counters.sent += 1
+                self._count_sent(buf)
                 return
         self.conn.mav.send(msg)
+        self.counters.sent += 1
+
+    def _count_sent(self, buf: bytes) -> None:
+        """What pymavlink's ``MAVLink.send`` counts after a frame (the fast paths write their own)."""
+        mav = self.mav
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
         self.counters.sent += 1
 
     def send_fields(self, items) -> None:
@@ -166,10 +171,7 @@ class Link:
                 signer.stamp(mav)
             buf = fastpath.pack_fields(mav, cls, fields)
             frames.append(buf)
-            mav.seq = (mav.seq + 1) % 256
-            mav.total_packets_sent += 1
-            mav.total_bytes_sent += len(buf)
-            self.counters.sent += 1
+            self._count_sent(buf)
         if isinstance(self.conn, mavutil.mavudp) and not isinstance(mav.file, _Gather):
             for group in pack_datagrams(frames, self.MAX_BATCH_DATAGRAM):
                 self.conn.write(b"".join(group))

@@ -553,25 +553,23 @@ class RadioMedium:
         self._start_access(src, t)
 
     def _reassemble(self, dst: int, frame: _Frame, t: float) -> None:
-        if frame.count == 1:  # a whole message (the usual case): it replaces any partial one
-            if self._rx:
-                self._rx.pop((dst, frame.src), None)
-            self._nodes[dst].counts["delivered"] += 1
-            self._out.append(Delivery(dst, frame.src, frame.chunk, frame.t_sent_s, t))
-            return
         key = (dst, frame.src)
-        st = self._rx.get(key)
-        if frame.index == 0:
-            parts = [frame.chunk]
-        elif st is not None and st[0] == frame.msg_seq and len(st[1]) == frame.index:
-            parts = st[1]
-            parts.append(frame.chunk)
-        else:  # a fragment before this one was lost: the message is lost
-            self._rx.pop(key, None)
-            return
-        if len(parts) < frame.count:
-            self._rx[key] = (frame.msg_seq, parts)
-            return
-        self._rx.pop(key, None)
+        if frame.count == 1:  # a whole message (the usual case): no table to consult
+            payload = frame.chunk
+        else:
+            st = self._rx.get(key)
+            if frame.index == 0:
+                parts = [frame.chunk]
+            elif st is not None and st[0] == frame.msg_seq and len(st[1]) == frame.index:
+                parts = st[1]
+                parts.append(frame.chunk)
+            else:  # a fragment before this one was lost: the message is lost
+                self._rx.pop(key, None)
+                return
+            if len(parts) < frame.count:
+                self._rx[key] = (frame.msg_seq, parts)
+                return
+            payload = b"".join(parts)
+        self._rx.pop(key, None)  # a whole message replaces any partial one
         self._nodes[dst].counts["delivered"] += 1
-        self._out.append(Delivery(dst, frame.src, b"".join(parts), frame.t_sent_s, t))
+        self._out.append(Delivery(dst, frame.src, payload, frame.t_sent_s, t))
