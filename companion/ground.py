@@ -157,8 +157,7 @@ _VEHICLE = {"LOCAL_POSITION_NED": _on_position, "ATTITUDE": _on_attitude, "HEART
 # ------------------------------------------------------------------ the fleet agreement (agreement.py)
 
 def _name(m) -> str:
-    name = m.name if isinstance(m.name, str) else bytes(m.name).decode("ascii", "replace")
-    return name.rstrip("\x00")
+    return messages.text_field(m.name)
 
 
 def _on_named_value(c, src, m):

@@ -82,6 +82,14 @@ def actuator(t_ms: int, u, armed: bool, lockstep: bool) -> object:
     return mav.MAVLink_hil_actuator_controls_message(int(t_ms) * 1000, controls, mode, flags)
 
 
+def text_field(value) -> str:
+    """A char[] field as text, whichever form pymavlink gives it (str since 2.4.4x's typed
+    messages, bytes with NULs before; both can arrive)."""
+    if isinstance(value, str):
+        return value.rstrip("\x00")
+    return bytes(value).split(b"\x00", 1)[0].decode("ascii", "replace")
+
+
 def named_value_int(t_ms: int, name: str, value: int) -> object:
     """NAMED_VALUE_INT ``name`` (<= 10 characters) = ``value`` (clamped to int32)."""
     v = max(-2**31, min(2**31 - 1, int(value)))

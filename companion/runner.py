@@ -53,6 +53,9 @@ from .vehicle import Companion
 
 log = logging.getLogger("companion")
 
+# what the autopilot and radio links decode as mavio.fastpath.LeanMessage: the two halves of a
+# state (and of a neighbour's broadcast)
+LEAN_MESSAGES = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
 DRAIN_LIMIT = 1000  # messages per link per pass, so no link can starve the others
 REPORT_PERIOD_S = 10.0  # wall seconds between link-health log lines (when something changed)
 SIGNING_NAMES = {"unsigned": "SIG_UNSGN", "bad_signature": "SIG_BADSIG", "replay": "SIG_REPLAY",
@@ -87,6 +90,12 @@ class Runner:
         # links are read until empty: in lockstep every radio frame sent before a state is
         # handled before its step (_drain_autopilot)
         self._ap_datagrams = getattr(self.links.get(Port.AUTOPILOT), "whole_datagrams", False) is True
+        # the states of every step and the neighbours' broadcasts: no pymavlink objects
+        # (mavio.fastpath.LeanMessage)
+        for port in (Port.AUTOPILOT, Port.RADIO):
+            set_lean = getattr(self.links.get(port), "set_lean", None)
+            if set_lean is not None:
+                set_lean(LEAN_MESSAGES)
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock
@@ -297,9 +306,13 @@ class Runner:
             if link is None:
                 continue
             try:
-                with getattr(link, "batch", contextlib.nullcontext)():
-                    for msg in msgs:
-                        link.send(msg)
+                send_batch = getattr(link, "send_batch", None)
+                if send_batch is not None:
+                    send_batch(msgs)
+                else:
+                    with getattr(link, "batch", contextlib.nullcontext)():
+                        for msg in msgs:
+                            link.send(msg)
             except OSError as exc:
                 self.send_errors += 1
                 log.debug("%s link: send failed: %s", port.name.lower(), exc)

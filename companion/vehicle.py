@@ -74,6 +74,7 @@ class Companion:
         self.duplicates = DuplicateWatch(sysid)  # another source with this sysid (companion/duplicates.py)
         self.failsafe = False
         self._cfg_next: list[Outgoing] = []  # CFG_ID of the last CFG_VER, for the next state burst
+        self._cfg_deferred = False  # a report came due while a CFG_ID waited: it goes with the next burst
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
         self._state = np.zeros(12)
@@ -106,6 +107,10 @@ class Companion:
         self._hears = [j for j in m.graph.neighbours(self.index)]  # 0-based j's of row i
         self._watch_key: bool | None = None  # _neighbour_events' cache of the rows it watches
         self._schedule_last: tuple[float, Reference] | None = None  # schedule_at's last (t, answer)
+        # the schedule's entries as References; law.reference_at over their indices picks one
+        self._schedule_rows = [Reference(float(x), float(y), float(z), float(w))
+                               for x, y, z, w in zip(m.ref_x, m.ref_y, m.ref_z, m.ref_yaw)]
+        self._schedule_k = np.arange(len(self._schedule_rows), dtype=np.float64)
         self._indptr, self._indices, _ = m.csr()
         cfg = setup.config
         self._fp = step.fleet_params(m, cfg.neighbour_timeout_s, cfg.leader_failover)
@@ -220,11 +225,8 @@ class Companion:
         last = self._schedule_last
         if last is not None and last[0] == t_s:
             return last[1]
-        m = self.mission
-        def at(values):
-            return float(law.reference_at(t_s, m.ref_t, values))
-
-        ref = Reference(at(m.ref_x), at(m.ref_y), at(m.ref_z), at(m.ref_yaw))
+        # one lookup for the four values (reference_at of the entries' indices)
+        ref = self._schedule_rows[int(law.reference_at(t_s, self.mission.ref_t, self._schedule_k))]
         self._schedule_last = (t_s, ref)
         return ref
 
@@ -368,10 +370,10 @@ class Companion:
 
     def _update_mode(self, t: float) -> list[Outgoing]:
         """The acting leader and the hold (FaultMonitor), and the ground-station landing."""
-        before = self.reference()  # the reference followed so far (a stand-in keeps it)
         events, took_over = self.faults.update(t, self._state, self.neighbours, self._fp)
-        if took_over is not None:
+        if took_over is not None:  # it followed vehicle took_over so far (a stand-in keeps that reference)
             sch = self.schedule_at(self.clock_s or 0.0)
+            before = self.ref.resolve(sch, took_over, self._slots[self.mission.leader])
             if max(abs(before.x - sch.x), abs(before.y - sch.y), abs(before.alt - sch.alt)) > SCHEDULE_MATCH_M:
                 self.ref.hold(before)  # off the schedule: hold the leader's last reference
         land = self.faults.gcs_land_due(t, self.config.gcs_loss_land_s, self.flight.state == FlightState.FLYING)
@@ -442,13 +444,20 @@ class Companion:
         # the receivers pair them) with the next, each in the vehicle's own slot. A 192-byte
         # burst would outlast the slot at 57600 baud and interleave with the next vehicle's
         # in transparent-mode modems (docs/hardware.md, Interleaving and broadcast slots).
-        if bcast and self._cfg_next:
-            out += self._cfg_next
-            self._cfg_next = []
-        elif due("cfg", t_ms) or (self.agreement.announce and bcast):
+        # A report due while a CFG_ID waits (an announcement just before the 1 Hz one) goes
+        # with the burst after that CFG_ID's: one report's frame per burst.
+        cfg_due = due("cfg", t_ms)
+        if self._cfg_next:
+            if bcast:
+                out += self._cfg_next
+                self._cfg_next = []
+            self._cfg_deferred = self._cfg_deferred or cfg_due
+        elif cfg_due or (bcast and (self._cfg_deferred or self.agreement.announce)):
+            self._cfg_deferred = False
             report = self.agreement.report(t_ms)
-            out += [o for o in report if o.msg.name != b"CFG_ID"]
-            self._cfg_next = [o for o in report if o.msg.name == b"CFG_ID"]
+            ids = [messages.text_field(o.msg.name) == "CFG_ID" for o in report]
+            out += [o for o, is_id in zip(report, ids) if not is_id]
+            self._cfg_next = [o for o, is_id in zip(report, ids) if is_id]
         return out
 
     def health_messages(self, t_ms: int) -> list[Outgoing]:

@@ -66,7 +66,7 @@ class _Spec:
     """What packing and decoding one message type needs, computed once."""
 
     __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_byte", "st", "ordered", "declared", "size", "getter",
-                 "has_arrays", "wire_order", "plain")
+                 "has_arrays", "wire_order", "plain", "pick")
 
     def __init__(self, cls, pack: bool = True):
         if pack and any(t == "char" for t in cls.fieldtypes):
@@ -89,6 +89,11 @@ class _Spec:
                                _TEXT if cls.fieldtypes[i] == "char" else _VALUE)
                               for i, o in enumerate(cls.orders))
         self.plain = all(kind == _VALUE for _, _, kind in self.declared)
+        # a plain message's declared values from the unpacked tuple: as they are (None: the
+        # wire order is the declared order), or picked in one call
+        at = tuple(s for s, _, _ in self.declared)
+        self.pick = (None if at == tuple(range(len(at))) else operator.itemgetter(*at) if len(at) > 1
+                     else (lambda t, k=at[0]: (t[k],)))
         # pack_fields: the declared position of each wire field (None: already in wire order)
         names = list(cls.fieldnames)
         order = tuple(names.index(f) for f in cls.ordered_fieldnames)
@@ -106,9 +111,11 @@ class _Spec:
                 out.append(v)
         return out
 
-    def fields(self, t: tuple) -> list:
+    def fields(self, t: tuple):
+        """The declared fields' values (a tuple or list) from the unpacked wire tuple ``t``."""
         if self.plain:
-            return [t[s] for s, _, _ in self.declared]
+            pick = self.pick
+            return t if pick is None else pick(t)
         return [list(t[s:s + n]) if kind == _LIST else t[s].rstrip(b"\x00") if kind == _TEXT else t[s]
                 for s, n, kind in self.declared]
 
@@ -153,6 +160,18 @@ def pack(mav, msg) -> bytes | None:
                                           seq=mav.seq, srcSystem=mav.srcSystem, srcComponent=mav.srcComponent)
     msg._msgbuf = bytearray(frame)
     msg._crc = crc
+    return frame
+
+
+def pack_frame(mav, msg) -> bytes | None:
+    """:func:`pack`'s frame and step of ``mav.signing.timestamp``, without setting pymavlink's
+    attributes on ``msg`` (``_header``, ``_payload``, ``_crc``; ``_msgbuf`` is the frame, as
+    bytes): for a sender that never reads them back (None for a type :func:`pack` does not take)."""
+    spec = _SPECS.get(type(msg))
+    if spec is None:
+        return None
+    frame = _frame(mav, spec, spec.st.pack(*spec.wire_values(msg)))[0]
+    msg._msgbuf = frame
     return frame
 
 
@@ -204,22 +223,21 @@ def frame_length(data, i: int) -> int:
     return HEADER_LEN + 2 + data[i + 1] + (SIGNATURE_LEN if data[i + 2] & IFLAG_SIGNED else 0)
 
 
-def decode_frame(mav, frame: bytes):
-    """The message pymavlink's parser ``mav`` returns for the whole MAVLink 2 ``frame``
-    (``BAD_DATA`` "Invalid signature" for a signed frame its signing refuses), with
-    pymavlink's counters moved as it would move them; None if the frame is not of a hot or
-    decoded message type or anything about it (flags, CRC, signing set-up) is for pymavlink
-    to judge: nothing has been counted or checked then."""
+def _accept(mav, frame, msgbuf):
+    """The checks and counters of :func:`decode_frame` (``msgbuf``: what the signature check
+    is given): ``(spec, header fields, end of the payload, crc, signature ok)``, None for a
+    frame left to pymavlink (nothing counted), or False for a signed frame its signing
+    refuses (counted as pymavlink counts it)."""
     n = len(frame)
     if n < HEADER_LEN + 2 or frame[0] != PROTOCOL_MARKER_V2:
         return None
-    _, mlen, iflags, cflags, seq, src, comp, lo, hi = _HEADER_IN.unpack_from(frame)
+    head = _HEADER_IN.unpack_from(frame)
+    _, mlen, iflags, _, _, src, comp, lo, hi = head
     spec = _SPECS_BY_ID.get(lo | hi << 16)
     if spec is None or iflags & ~IFLAG_SIGNED:
         return None
     signed = bool(iflags & IFLAG_SIGNED)
-    siglen = SIGNATURE_LEN if signed else 0
-    if n != HEADER_LEN + mlen + 2 + siglen:
+    if n != HEADER_LEN + mlen + 2 + (SIGNATURE_LEN if signed else 0):
         return None
     signing = mav.signing
     if signed != (signing.secret_key is not None):
@@ -228,7 +246,6 @@ def decode_frame(mav, frame: bytes):
     crc = frame[end] | frame[end + 1] << 8
     if crc != _crc16(frame[1:end] + spec.crc_extra_byte):
         return None
-    msgbuf = bytearray(frame)
     mav.total_bytes_received += n
     mav.total_packets_received += 1
     sig_ok = False
@@ -248,13 +265,31 @@ def decode_frame(mav, frame: bytes):
                     signing.reject_count += 1
             if not accept:
                 mav.total_receive_errors += 1
-                return mavlink2.MAVLink_bad_data(msgbuf, "Invalid signature")
+                return False
+    return spec, head, end, crc, sig_ok
+
+
+def _values(spec: _Spec, frame, mlen: int, end: int) -> list:
     payload = frame[HEADER_LEN:end]
     if mlen < spec.size:
         payload += bytes(spec.size - mlen)
     elif mlen > spec.size:
         payload = payload[:spec.size]
-    m = spec.cls(*spec.fields(spec.st.unpack(payload)))
+    return spec.fields(spec.st.unpack(payload))
+
+
+def decode_frame(mav, frame: bytes):
+    """The message pymavlink's parser ``mav`` returns for the whole MAVLink 2 ``frame``
+    (``BAD_DATA`` "Invalid signature" for a signed frame its signing refuses), with
+    pymavlink's counters moved as it would move them; None if the frame is not of a hot or
+    decoded message type or anything about it (flags, CRC, signing set-up) is for pymavlink
+    to judge: nothing has been counted or checked then."""
+    msgbuf = bytearray(frame)
+    got = _accept(mav, frame, msgbuf)
+    if not got:
+        return None if got is None else mavlink2.MAVLink_bad_data(msgbuf, "Invalid signature")
+    spec, (_, mlen, iflags, cflags, seq, src, comp, _, _), end, crc, sig_ok = got
+    m = spec.cls(*_values(spec, frame, mlen, end))
     m._signed = sig_ok
     if sig_ok:
         m._link_id = frame[-13]
@@ -263,3 +298,85 @@ def decode_frame(mav, frame: bytes):
     m._crc = crc
     m._header = mavlink2.MAVLink_header(spec.msgid, iflags, cflags, mlen, seq, src, comp)
     return m
+
+
+class LeanMessage(tuple):
+    """A decoded message without pymavlink's object: a tuple of its declared fields (as
+    pymavlink's message holds them: lists for arrays; no char fields), then its source system, component, sequence number, whether its signature was
+    good, its link id (None when not signed) and the frame. It answers what our code asks
+    of a pymavlink message: the fields by name, ``get_type``, ``get_srcSystem``,
+    ``get_srcComponent``, ``get_seq``, ``get_signed``, ``get_link_id``, ``get_msgbuf``,
+    ``get_msgId``; :meth:`to_message` builds pymavlink's. :func:`decode_lean` makes one
+    class per message type (``lean_class``)."""
+
+    _n = 0
+    _type = "UNKNOWN"
+    _msgid = -1
+    _cls: Any = None
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:
+        return self._msgid
+
+    def get_srcSystem(self) -> int:
+        return self[self._n]
+
+    def get_srcComponent(self) -> int:
+        return self[self._n + 1]
+
+    def get_seq(self) -> int:
+        return self[self._n + 2]
+
+    def get_signed(self) -> bool:
+        return self[self._n + 3]
+
+    def get_link_id(self):
+        return self[self._n + 4]
+
+    def get_msgbuf(self) -> bytearray:
+        return bytearray(self[self._n + 5])
+
+    def to_message(self):
+        """pymavlink's message with these fields (no header: ``decode_frame`` gives that)."""
+        return self._cls(*self[:self._n])
+
+    def to_dict(self) -> dict:
+        return self.to_message().to_dict()
+
+    def __repr__(self) -> str:
+        return f"{self._type} {{{', '.join(f'{k} : {v}' for k, v in zip(self._cls.fieldnames, self))}}}"
+
+
+_LEAN: dict[int, type] = {}
+
+
+def lean_class(msgid: int) -> type:
+    """The :class:`LeanMessage` class of a hot or decoded message id (KeyError for others;
+    ValueError for one with char fields, which pymavlink's classes turn into text in a way
+    that has changed between its versions)."""
+    c = _LEAN.get(msgid)
+    if c is None:
+        cls = _SPECS_BY_ID[msgid].cls
+        if any(t == "char" for t in cls.fieldtypes):
+            raise ValueError(f"{cls.msgname}: messages with char fields are not decoded lean")
+        ns: dict[str, Any] = {"_n": len(cls.fieldnames), "_type": cls.msgname, "_msgid": cls.id, "_cls": cls,
+                              "msgname": cls.msgname, "fieldnames": cls.fieldnames}
+        # (the fields last: a field may be called like a class attribute, BATTERY_STATUS.id)
+        ns.update({name: property(operator.itemgetter(k)) for k, name in enumerate(cls.fieldnames)})
+        c = _LEAN[msgid] = type(f"Lean_{cls.msgname}", (LeanMessage,), ns)
+    return c
+
+
+def decode_lean(mav, frame: bytes):
+    """:func:`decode_frame` as a :class:`LeanMessage`: the same checks, counters and field
+    values, the same None for a frame left to pymavlink and ``BAD_DATA`` for a refused
+    signature, without building pymavlink's message and header objects."""
+    got = _accept(mav, frame, frame)
+    if not got:
+        return None if got is None else mavlink2.MAVLink_bad_data(bytearray(frame), "Invalid signature")
+    spec, head, end, _, sig_ok = got
+    values = _values(spec, frame, head[1], end)
+    values += (head[5], head[6], head[4], sig_ok, frame[-13] if sig_ok else None, frame)
+    return lean_class(spec.msgid)(values)

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import os
 import select
@@ -75,6 +74,40 @@ class _Gather:
         self.parts.append(bytes(buf))
 
 
+class _Batch:
+    """:meth:`Link.batch`: a serial connection is corked, a UDP one writes to a
+    :class:`_Gather` whose frames go out, in datagrams of at most ``MAX_BATCH_DATAGRAM``
+    bytes, when the block ends (frames sent before an exception inside go out too)."""
+
+    __slots__ = ("link", "cork", "saved", "gather")
+
+    def __init__(self, link: "Link"):
+        self.link = link
+        self.cork = None
+        self.gather: _Gather | None = None
+
+    def __enter__(self) -> None:
+        link = self.link
+        cork = getattr(link.conn, "cork", None)
+        if cork is not None:
+            cork(True)
+            self.cork = cork
+        elif isinstance(link.conn, mavutil.mavudp) and not isinstance(link.mav.file, _Gather):
+            self.saved = link.mav.file
+            self.gather = link.mav.file = _Gather()
+        # else: not UDP, or already inside a batch
+
+    def __exit__(self, *exc) -> bool:
+        if self.cork is not None:
+            self.cork(False)
+        elif self.gather is not None:
+            link = self.link
+            link.mav.file = self.saved
+            for group in pack_datagrams(self.gather.parts, link.MAX_BATCH_DATAGRAM):
+                link.conn.write(b"".join(group))
+        return False
+
+
 class Link:
     """A MAVLink 2 endpoint: ``send(msg)``, ``recv(timeout_s)`` and raw-frame access.
 
@@ -102,6 +135,7 @@ class Link:
         self._from = None  # sender of the datagram being parsed (udpin)
         self._rx_stamps = False  # enable_rx_timestamps(): recvmsg with SO_TIMESTAMPNS
         self._rx_time: float | None = None  # kernel receive time of the datagram being parsed
+        self._lean: frozenset = frozenset()  # message ids decoded as LeanMessage (set_lean)
         guard.harden(conn.mav)
         conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
 
@@ -126,6 +160,18 @@ class Link:
         self._rx_stamps = True
         return True
 
+    def set_lean(self, msgids) -> None:
+        """Decode the messages of these ids (hot or decoded ones of :mod:`mavio.fastpath`) as
+        :class:`mavio.fastpath.LeanMessage` tuples instead of pymavlink messages: the same
+        fields, checks and counters, none of pymavlink's per-message objects, and no
+        ``post_message`` bookkeeping for them (the connection's ``messages`` table and loss
+        count do not see them). For a reader's hot loop (the bridge's answers, a companion's
+        states); its ``_timestamp`` is set as pymavlink sets it."""
+        ids = frozenset(int(i) for i in msgids)
+        for i in ids:
+            fastpath.lean_class(i)  # KeyError: not decoded by the fast path; ValueError: char fields
+        self._lean = ids
+
     # -- sending
     def send(self, msg) -> None:
         mav = self.mav
@@ -135,7 +181,7 @@ class Link:
             signer = getattr(mav, "_mavio_signer", None)
             if signer is not None:
                 signer.stamp(mav)
-            buf = fastpath.pack(mav, msg)
+            buf = fastpath.pack_frame(mav, msg)  # (msg keeps its frame as _msgbuf, not pymavlink's header)
             if buf is not None:
                 mav.file.write(buf)
                 self._count_sent(buf)
@@ -180,31 +226,23 @@ class Link:
             for buf in frames:
                 mav.file.write(buf)
 
-    @contextlib.contextmanager
-    def batch(self):
-        """Messages sent inside go out in one write: one datagram on a UDP link (a receiver
-        wakes once for them all; pymavlink and MAVProxy parse several frames per datagram,
-        as ArduPilot sends them), one write on a serial link (a pseudo-terminal write costs
-        far more than a UDP send). Other links send each message as it comes."""
-        cork = getattr(self.conn, "cork", None)
-        if cork is not None:
-            cork(True)
-            try:
-                yield
-            finally:
-                cork(False)
+    def batch(self) -> "_Batch":
+        """Messages sent inside (``with link.batch(): ...``) go out in one write: one datagram
+        on a UDP link (a receiver wakes once for them all; pymavlink and MAVProxy parse
+        several frames per datagram, as ArduPilot sends them), one write on a serial link (a
+        pseudo-terminal write costs far more than a UDP send). Other links send each message
+        as it comes; a batch inside a batch joins the outer one."""
+        return _Batch(self)
+
+    def send_batch(self, msgs) -> None:
+        """:meth:`send` each of ``msgs`` inside one :meth:`batch` (a lone message is one write
+        anyway, and goes without one)."""
+        if len(msgs) == 1:
+            self.send(msgs[0])
             return
-        if not isinstance(self.conn, mavutil.mavudp) or isinstance(self.mav.file, _Gather):
-            yield  # not UDP, or already inside a batch
-            return
-        gather, saved = _Gather(), self.mav.file
-        self.mav.file = gather
-        try:
-            yield  # frames sent before an exception inside still go out
-        finally:
-            self.mav.file = saved
-            for group in pack_datagrams(gather.parts, self.MAX_BATCH_DATAGRAM):
-                self.conn.write(b"".join(group))
+        with _Batch(self):
+            for msg in msgs:
+                self.send(msg)
 
     # -- receiving
     def recv(self, timeout_s: float = 0.0):
@@ -294,7 +332,7 @@ class Link:
 
     def _parse_datagram(self, data) -> None:
         mav = self.conn.mav
-        msgs = self._parse_frames(mav, data) if mav.callback is None else mav.parse_buffer(data) or []
+        msgs = self._parse_frames(mav, data, self._lean) if mav.callback is None else mav.parse_buffer(data) or []
         if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
             self.counters.bad_frames += 1
             guard.count(self.counters.drops, guard.TRUNCATED)
@@ -303,7 +341,10 @@ class Link:
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         good = False
         for m in msgs:
-            if m.get_type() != "BAD_DATA":
+            if isinstance(m, fastpath.LeanMessage):
+                m._timestamp = self._rx_time if self._rx_time is not None else time.time()
+                good = good or self.signer is None or m.get_signed()
+            elif m.get_type() != "BAD_DATA":
                 self.conn.post_message(m)
                 if self._rx_time is not None:
                     m._timestamp = self._rx_time
@@ -318,11 +359,12 @@ class Link:
         self._rx_time = None
 
     @staticmethod
-    def _parse_frames(mav, data) -> list:
+    def _parse_frames(mav, data, lean: frozenset = frozenset()) -> list:
         """``mav.parse_buffer(data)``, frame by frame: the hot messages through
-        :func:`mavio.fastpath.decode_frame`, every other whole frame through pymavlink on its
-        own (it reads a frame's length from its header as we do), and from the first byte
-        that does not start a whole MAVLink 2 frame on, the rest through pymavlink."""
+        :func:`mavio.fastpath.decode_frame` (:func:`~mavio.fastpath.decode_lean` for the ids
+        of :meth:`set_lean`), every other whole frame through pymavlink on its own (it reads
+        a frame's length from its header as we do), and from the first byte that does not
+        start a whole MAVLink 2 frame on, the rest through pymavlink."""
         out: list = []
         i, n = 0, len(data)
         while i < n:
@@ -332,7 +374,10 @@ class Link:
                 break
             frame = data[i:i + size]
             i += size
-            m = fastpath.decode_frame(mav, frame)
+            if lean and (frame[7] | frame[8] << 8 | frame[9] << 16) in lean:
+                m = fastpath.decode_lean(mav, frame)
+            else:
+                m = fastpath.decode_frame(mav, frame)
             if m is not None:
                 out.append(m)
                 continue

@@ -47,6 +47,7 @@ SIGNATURE_BLOCK_BYTES = 13
 EPOCH_2015_S = 1420070400  # MAVLink signing timestamps count from 2015-01-01 00:00 UTC
 TICKS_PER_S = 100_000  # timestamp unit: 10 us
 NEW_STREAM_MAX_AGE_S = 60.0  # a stream first heard with a stamp older than this is a replay (spec)
+NEW_STREAM_MAX_AGE_TICKS = int(NEW_STREAM_MAX_AGE_S * TICKS_PER_S)
 FUTURE_LIMIT_S = 60.0  # a stamp further ahead of our clock than this is refused
 MAX_STREAMS = 1024  # streams remembered (only frames with a valid signature create one)
 MSG_ID_RADIO_STATUS = 109
@@ -227,7 +228,7 @@ class Signer:
     def check(self, frame: bytes, src_system: int, src_component: int) -> str | None:
         """None if the signed ``frame`` is genuine and new (its stream is then advanced),
         else the reason (:data:`BAD_SIGNATURE`, :data:`REPLAY`, :data:`FUTURE`), counted."""
-        reason = self._check(frame if isinstance(frame, bytes) else bytes(frame), src_system, src_component)
+        reason = self._check(frame, src_system, src_component)
         self.last_reason = reason
         if reason is None:
             self.counters.accepted += 1
@@ -235,27 +236,34 @@ class Signer:
             setattr(self.counters, reason, getattr(self.counters, reason) + 1)
         return reason
 
-    def _check(self, frame: bytes, src_system: int, src_component: int) -> str | None:
+    def _check(self, frame, src_system: int, src_component: int) -> str | None:
+        # (every received frame comes here: signature() and now() written out)
         if len(frame) < 12 + SIGNATURE_BLOCK_BYTES:
             return BAD_SIGNATURE
-        if not hmac.compare_digest(self.signature(frame[:-6]), frame[-6:]):
+        h = self._keyed.copy()
+        h.update(frame[:-6])
+        if not hmac.compare_digest(h.digest()[:6], frame[-6:]):
             return BAD_SIGNATURE  # nothing is recorded for a frame that is not genuine
         link_id = frame[-13]
         stamp = int.from_bytes(frame[-12:-6], "little")
-        now = self.now()
+        now = max(0, int((self.clock() - EPOCH_2015_S) * TICKS_PER_S))
         if stamp > now + self.future_ticks:
             return FUTURE
         stream = (link_id, src_system, src_component)
-        last = self.streams.get(stream)
+        streams = self.streams
+        last = streams.get(stream)
         if last is not None:
             if stamp <= last:
                 return REPLAY
-        elif stamp + int(NEW_STREAM_MAX_AGE_S * TICKS_PER_S) < now:
+            streams[stream] = stamp
+            if len(streams) > 1:
+                streams.move_to_end(stream)
+            return None
+        if stamp + NEW_STREAM_MAX_AGE_TICKS < now:
             return REPLAY
-        self.streams[stream] = stamp
-        self.streams.move_to_end(stream)
-        while len(self.streams) > self.max_streams:
-            self.streams.popitem(last=False)
+        streams[stream] = stamp
+        while len(streams) > self.max_streams:
+            streams.popitem(last=False)
         return None
 
     def check_frame(self, frame: bytes) -> str | None:
@@ -310,7 +318,10 @@ class Signer:
 
     def stamp(self, mav) -> None:
         """Bring ``mav``'s next outgoing timestamp up to the clock (never backwards)."""
-        mav.signing.timestamp = max(mav.signing.timestamp, self.now())
+        now = int((self.clock() - EPOCH_2015_S) * TICKS_PER_S)  # now() written out: once per frame sent
+        signing = mav.signing
+        if now > signing.timestamp:
+            signing.timestamp = now
 
     def _pymavlink_check(self, msgbuf, src_system: int, src_component: int) -> bool:
         ok = self.check(msgbuf, src_system, src_component) is None

@@ -58,6 +58,8 @@ from .fleet import FleetSim, failsafe_input
 from .hub import RadioHub
 
 MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags again
+# what the flight-controller links decode as mavio.fastpath.LeanMessage: the answer of every tick
+LEAN_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,)
 MAX_ABS_CONTROL = 100.0  # |thrust| (weights) and |tau| (rad/s^2) beyond this are refused
 LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
 WIND_PERIOD_S = 1.0  # simulated seconds between WIND_COV reports
@@ -165,6 +167,10 @@ class Bridge:
             raise ValueError(f"links for sysids {sorted(links)}; expected 1..{fleet.n}")
         self.fleet = fleet
         self.fc = {i: VehicleFC(i, links[i]) for i in sorted(links)}
+        for v in self.fc.values():  # the answers of every tick: no pymavlink objects (mavio.fastpath.LeanMessage)
+            set_lean = getattr(v.link, "set_lean", None)
+            if set_lean is not None:
+                set_lean(LEAN_MESSAGES)
         self.hub = hub
         self.opt = options
         if hub is not None:  # wall-clock traffic stays off the simulated air (sim_bridge/hub.py)
@@ -311,7 +317,9 @@ class Bridge:
         if self.opt.lockstep:
             self._await_answers(k)
             if self.hub is not None:
-                self.hub.read()
+                # what the companions sent before their answers (one readiness check, not a
+                # failed read on every idle radio socket)
+                self.hub.read({fd for fd, _ in self._poll.poll(0)})
                 self.hub.submit(t)
         self._choose_inputs(k, t)
         if self.hub is not None:

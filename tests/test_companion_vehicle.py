@@ -383,6 +383,27 @@ def test_broadcast_rates_follow_the_companion_clock():
     assert counts == {"HEARTBEAT": 3, "LOCAL_POSITION_NED": 60, "ATTITUDE": 60, "POSITION_TARGET_LOCAL_NED": 3}
 
 
+def test_the_configuration_id_goes_in_two_successive_state_bursts():
+    """CFG_VER goes out on the radio first and CFG_ID (stamped with CFG_VER's time) with the
+    next state burst, never both in one step: with one burst they outlast a slot on a
+    57600-baud modem (docs/protocol.md, Fleet configuration)."""
+    b = Bench(sysid=1)
+    steps = []  # (t_ms, a state burst?, [(name, time_boot_ms) of the CFG reports])
+    for k in range(300):  # 3 s
+        out = b.state(_state(3.0, 2.0, 1.0), t_ms=10 * k)
+        cfg = [(m.name, m.time_boot_ms) for m in _of(out, "NAMED_VALUE_INT", Port.RADIO) if m.name.startswith("CFG")]
+        steps.append((10 * k, bool(_of(out, "LOCAL_POSITION_NED", Port.RADIO)), cfg))
+    vers = [k for k, (_, _, cfg) in enumerate(steps) if any(n == "CFG_VER" for n, _ in cfg)]
+    assert len(vers) >= 3  # at the start, then at 1 Hz
+    assert steps[vers[0]][1]  # the announcement at the start rides on the first burst
+    for k in vers:
+        t_ver = steps[k][2][0][1]
+        assert steps[k][2] == [("CFG_VER", t_ver)]
+        nxt = next(j for j in range(k + 1, len(steps)) if steps[j][1])  # the next state burst
+        assert steps[nxt][2] == [("CFG_ID", t_ver)] and steps[nxt][0] - steps[k][0] <= 100
+        assert all(not steps[j][2] for j in range(k + 1, nxt))
+
+
 def test_long_statustext_is_chunked():
     msgs = messages.statustext(mav.MAV_SEVERITY_WARNING, "x" * 120, 7)
     assert [len(m.text) for m in msgs] == [50, 50, 20]

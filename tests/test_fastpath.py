@@ -411,3 +411,144 @@ def test_the_companion_loop_reads_its_autopilot_a_datagram_per_pass_and_the_radi
     finally:
         for link in (*links.values(), *peers.values()):
             link.close()
+
+
+def _same_lean(lean, msg, same_frame: bool = True) -> None:
+    """A LeanMessage against the pymavlink message decode_frame gives for the same frame (or,
+    ``same_frame`` False, for the same message sent by another link: another signature)."""
+    assert isinstance(lean, fastpath.LeanMessage) and lean.get_type() == msg.get_type()
+    assert lean.get_msgId() == msg.get_msgId()
+    for name in msg.fieldnames:
+        assert getattr(lean, name) == getattr(msg, name), name
+    assert (lean.get_srcSystem(), lean.get_srcComponent(), lean.get_seq(), lean.get_signed()) == (
+        msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq(), msg.get_signed())
+    assert lean.get_link_id() == (msg.get_link_id() if msg.get_signed() else None)
+    assert lean.to_dict() == msg.to_dict()
+    if same_frame:
+        assert lean.get_msgbuf() == msg.get_msgbuf()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(MSGS.map(lambda kf: (type(_msg(*kf)), tuple(kf[1]))), DECODED), st.booleans(),
+       st.integers(0, 255))
+def test_a_lean_message_holds_what_the_fast_decoder_decodes(cls_fields, signed, seq):
+    """decode_lean against decode_frame, every hot and decoded type without char fields
+    (arrays, extensions), signed and not: the same fields, header, frame, dict and counters;
+    a type with char fields is refused."""
+    cls, fields = cls_fields
+    if "char" in cls.fieldtypes:
+        with pytest.raises(ValueError):
+            fastpath.lean_class(cls.id)
+        return
+    _, tx = _pair(9, 1, signed, seq, stamp=Signer(KEY).now())
+    frame = bytes(cls(*fields).pack(tx))
+    ref_mav = _decoder(signed, Signer(KEY) if signed else None)
+    lean_mav = _decoder(signed, Signer(KEY) if signed else None)
+    msg = fastpath.decode_frame(ref_mav, frame)
+    lean = fastpath.decode_lean(lean_mav, frame)
+    assert msg is not None and lean is not None
+    _same_lean(lean, msg)
+    assert _counters(lean_mav) == _counters(ref_mav)
+    assert type(lean) is fastpath.lean_class(cls.id)
+
+
+@pytest.mark.parametrize("case", ["wrong_key", "replay", "unsigned_on_signed_link", "bad_crc", "short"])
+def test_a_lean_decode_refuses_or_leaves_to_pymavlink_what_decode_frame_does(case):
+    frame = bytearray(_signed_frame())
+    if case == "wrong_key":
+        frame = bytearray(_signed_frame(key=bytes(32)))
+    elif case == "unsigned_on_signed_link":
+        frame = bytearray(_msg("ATTITUDE", [10, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]).pack(
+            mavlink2.MAVLink(None, srcSystem=4, srcComponent=1)))
+    elif case == "bad_crc":
+        frame[12] ^= 0xFF
+    elif case == "short":
+        frame = frame[:-1]
+    results = []
+    for decode in (fastpath.decode_frame, fastpath.decode_lean):
+        signer = Signer(KEY)
+        mav = _decoder(True, signer)
+        if case == "replay":
+            assert fastpath.decode_frame(mav, bytes(frame)) is not None
+        m = decode(mav, bytes(frame))
+        results.append((None if m is None else (m.get_type(), getattr(m, "reason", None)), _counters(mav),
+                        signer.counters.as_dict()))
+    assert results[0] == results[1]
+    assert (results[1][0] is None) == (case in ("unsigned_on_signed_link", "bad_crc", "short"))
+
+
+def test_a_lean_link_gives_lean_messages_of_its_ids_in_order_with_the_same_counters():
+    """Link.set_lean: the ids given decode as LeanMessage (others as pymavlink's), in the
+    datagram's order, with the link's, parser's and signer's counters of a plain link, no
+    post_message for them, a receive time; an id the fast path does not decode is refused."""
+    port, port2 = _free_port(), _free_port()
+    plain = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    lean = open_link(f"udpin:127.0.0.1:{port2}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    with pytest.raises(KeyError):
+        lean.set_lean([mavlink2.MAVLINK_MSG_ID_COMMAND_LONG])
+    lean.set_lean([mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS])
+    tx = open_link(f"udpout:127.0.0.1:{port}", 2, 191, signer=Signer(KEY))
+    tx2 = open_link(f"udpout:127.0.0.1:{port2}", 2, 191, signer=Signer(KEY))
+    try:
+        for link in (tx, tx2):
+            with link.batch():
+                link.send(link.mav.attitude_encode(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+                link.send(link.mav.heartbeat_encode(2, 0, 0, 0, 0))
+                link.send(link.mav.hil_actuator_controls_encode(5000, [1.0, 0.5] + [0.0] * 14, 128, 0))
+        t0 = time.time()
+        a = [plain.recv(2.0)] + plain.drain()
+        b = [lean.recv(2.0)] + lean.drain()
+        assert [m.get_type() for m in b] == [m.get_type() for m in a] == ["ATTITUDE", "HEARTBEAT",
+                                                                          "HIL_ACTUATOR_CONTROLS"]
+        assert [isinstance(m, fastpath.LeanMessage) for m in b] == [True, False, True]
+        _same_lean(b[0], a[0], same_frame=False)
+        _same_lean(b[2], a[2], same_frame=False)
+        assert fastpath.decode_frame(_decoder(True, Signer(KEY)), bytes(b[2].get_msgbuf())).to_dict() == b[2].to_dict()
+        assert b[2].controls[:2] == pytest.approx([1.0, 0.5])
+        assert vars(plain.counters) == vars(lean.counters)
+        assert _counters(plain.mav) == _counters(lean.mav)
+        assert plain.signer.counters.as_dict() == lean.signer.counters.as_dict()
+        assert "ATTITUDE" in plain.conn.messages and "ATTITUDE" not in lean.conn.messages  # no post_message
+        assert "HEARTBEAT" in lean.conn.messages
+        assert all(abs(m._timestamp - t0) < 5.0 for m in b)
+    finally:
+        for link in (plain, lean, tx, tx2):
+            link.close()
+
+
+@settings(max_examples=100, deadline=None)
+@given(MSGS, st.booleans(), st.integers(0, 255))
+def test_pack_frame_packs_packs_frame_without_pymavlinks_attributes(kind_fields, signed, seq):
+    kind, fields = kind_fields
+    a, b = _pair(3, 191, signed, seq)
+    ma, mb = _msg(kind, list(fields)), _msg(kind, list(fields))
+    fa = fastpath.pack(a, ma)
+    fb = fastpath.pack_frame(b, mb)
+    assert fb == fa and mb._msgbuf == fa
+    assert a.signing.timestamp == b.signing.timestamp and a.seq == b.seq
+    assert fastpath.pack_frame(b, mavlink2.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 2)) is None
+
+
+def test_send_batch_sends_what_a_batch_sends_and_a_lone_message_alone():
+    port, port2 = _free_port(), _free_port()
+    rxs = [open_link(f"udpin:127.0.0.1:{p}", 1, 1, whole_datagrams=True) for p in (port, port2)]
+    txs = [open_link(f"udpout:127.0.0.1:{p}", 2, 191) for p in (port, port2)]
+    socks = [rx.conn.port for rx in rxs]
+    try:
+        def msgs(tx):
+            return [tx.mav.attitude_encode(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0), tx.mav.heartbeat_encode(2, 0, 0, 0, 0)]
+        with txs[0].batch():
+            for m in msgs(txs[0]):
+                txs[0].send(m)
+        txs[1].send_batch(msgs(txs[1]))
+        txs[0].send(msgs(txs[0])[1])
+        txs[1].send_batch(msgs(txs[1])[1:])
+        got = []
+        for s in socks:
+            s.settimeout(2.0)
+            got.append([s.recvfrom(65536)[0] for _ in range(2)])
+        assert got[0] == got[1] and len(got[0][0]) > len(got[0][1])  # two frames in one datagram, then one
+        assert vars(txs[0].counters) == vars(txs[1].counters)
+    finally:
+        for link in rxs + txs:
+            link.close()

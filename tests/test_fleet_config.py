@@ -107,8 +107,11 @@ def test_the_id_is_on_the_air_at_1_hz_and_with_every_change():
         assert abs(mine[0][3] - slot_ms) <= 10 and mine[1][3] == mine[0][3]  # with the first burst, one stamp
         ids = [g for g in mine if g[1] == "CFG_ID"]
         assert all(g[2] == h for g in ids)
-        stamps = [g[3] for g in ids[1:]]  # then at 1 Hz in its slot, 1 broadcast period after the first
-        assert len(stamps) == 5 and np.all(np.diff(stamps) == 1000) and abs(stamps[0] - (100 + slot_ms)) <= 10
+        # then at 1 Hz in its slot, 1 broadcast period after the first: the first of them waits
+        # for the burst after the announcement's CFG_ID (one report's frame per burst)
+        stamps = [g[3] for g in ids[1:]]
+        assert len(stamps) == 5 and np.all(np.diff(stamps[1:]) == 1000)
+        assert abs(stamps[0] - (200 + slot_ms)) <= 10 and abs(stamps[1] - (1100 + slot_ms)) <= 10
         assert [g[2] for g in mine if g[1] == "CFG_VER"] == [0] * 6
     got.clear()
     f.gcs_send(param_set(1, "FORM_RADIUS", 2.0))
