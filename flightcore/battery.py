@@ -143,6 +143,30 @@ class BatteryState:
         self.energy_j = self.energy_j + v * i * dt_s
         self.voltage_v = cfg.voltage_v(self.remaining_pct, i)
 
+    def drain_periods(self, thrust, dt_s: float) -> None:
+        """:meth:`drain` of each row of ``thrust`` (K, n) in turn, in one pass over the K
+        periods: the same numbers bit for bit (the running sums are numpy's sequential
+        ``cumsum``, the rest elementwise as in :meth:`drain`)."""
+        thrust = np.asarray(thrust, dtype=float)
+        k = thrust.shape[0]
+        if k == 0:
+            return
+        cfg = self.cfg
+        i = cfg.current_a(thrust)
+        steps = np.empty((k + 1, self.n))
+        steps[0] = self.consumed_mah
+        steps[1:] = i * dt_s * MAH_PER_AS
+        consumed = np.cumsum(steps, axis=0)  # row j: after j periods
+        remaining = np.maximum(self.initial_pct - 100.0 * consumed / cfg.capacity_mah, 0.0)
+        v = cfg.voltage_v(remaining[:-1], i)
+        steps[0] = self.energy_j
+        steps[1:] = v * i * dt_s
+        energy = np.cumsum(steps, axis=0)
+        self.current_a = i[-1].copy()
+        self.consumed_mah = consumed[-1].copy()
+        self.energy_j = energy[-1].copy()
+        self.voltage_v = cfg.voltage_v(remaining[-1], i[-1])
+
     def time_remaining_s(self) -> np.ndarray:
         """Seconds to empty at the present current (n,)."""
         left_mah = self.remaining_pct / 100.0 * self.cfg.capacity_mah

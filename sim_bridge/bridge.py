@@ -54,7 +54,7 @@ from mavio.loop import check_spin_window, settle_gc, spin_ready
 
 from . import kernel
 from .batch import fault_arrays
-from .fleet import FleetSim, failsafe_input
+from .fleet import SETTLE_PERIODS, FleetSim, failsafe_input
 from .hub import RadioHub
 
 MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags again
@@ -329,9 +329,10 @@ class Bridge:
         f.advance(self.inputs)
 
     def _bookkeeping(self) -> None:
-        """What no message of the tick waits for, done once its states are sent: the last
-        period's battery drain (a battery report reads it settled) and its trajectory sample."""
-        self.fleet.settle()
+        """What no message of the tick waits for, done once its states are sent: the battery
+        drain of the periods flown since the last (every ``SETTLE_PERIODS``; a battery report
+        reads it settled) and the last period's trajectory sample."""
+        self.fleet.settle(at_least=SETTLE_PERIODS)
         if self._unsunk is not None and self.sample_sink is not None:
             t_s, states = self._unsunk
             self._unsunk = None

@@ -16,8 +16,10 @@ Each vehicle's battery (:mod:`flightcore.battery`, the scenario's ``[battery]``)
 by the thrust that vehicle flies over each period (the applied inputs, failsafe included,
 clipped to [0, ``dynamics.thrust_to_weight``] weights as the rotors are); the bridge reports
 it as SYS_STATUS and BATTERY_STATUS. :meth:`FleetSim.advance` leaves the drain of its period
-to :meth:`FleetSim.settle`, which the bridge calls while its companions compute; reading
-:attr:`FleetSim.battery` settles first, so no reader sees a pack a period behind.
+to :meth:`FleetSim.settle`, which drains the periods left so far in one pass (the same
+numbers as one drain per period) and which the bridge calls every ``SETTLE_PERIODS`` while
+its companions compute; reading :attr:`FleetSim.battery` settles first, so no reader sees a
+pack a period behind.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ from flightcore.battery import BatteryState
 from flightcore.scenario import Mission
 
 from . import batch, dynamics
+
+SETTLE_PERIODS = 25  # the bridge drains the batteries every this many periods (FleetSim.settle)
+MAX_UNDRAINED = 1000  # advance() drains them itself once this many periods are left
 
 failsafe_input = dynamics.failsafe_input  # the bridge's failsafe (kernel and bridge share it)
 
@@ -58,7 +63,7 @@ class FleetSim:
         self._u: list[np.ndarray] = []
         self.vehicle_steps = 0
         self._battery = BatteryState(sc.battery, self.n)
-        self._undrained: np.ndarray | None = None  # the last period's thrust, not yet drained
+        self._undrained: list[np.ndarray] = []  # the thrust (n,) of each period not yet drained
         self._thrust_max = float(sc.dynamics.thrust_to_weight)
 
     @property
@@ -67,13 +72,14 @@ class FleetSim:
         self.settle()
         return self._battery
 
-    def settle(self) -> None:
-        """Drain the packs by the last period flown, if :meth:`advance` left it undone (the
-        bridge calls this while its companions compute, off the tick's critical path)."""
-        u = self._undrained
-        if u is not None:
-            self._undrained = None
-            self._battery.drain(np.clip(u, 0.0, self._thrust_max), self.tick_s)
+    def settle(self, at_least: int = 1) -> None:
+        """Drain the packs by the periods flown that :meth:`advance` left undone, if there
+        are ``at_least`` of them (the bridge calls this while its companions compute, off
+        the tick's critical path)."""
+        rows = self._undrained
+        if rows and len(rows) >= at_least:
+            self._undrained = []
+            self._battery.drain_periods(np.clip(np.array(rows), 0.0, self._thrust_max), self.tick_s)
 
     @property
     def have_wind(self) -> bool:
@@ -119,8 +125,9 @@ class FleetSim:
         u = np.ascontiguousarray(inputs, dtype=float)
         dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
                                  self.vp, self.wind)
-        self.settle()  # the period before, if nobody drained it yet
-        self._undrained = u[:, 0].copy()  # drained by settle() or the next read of battery
+        self._undrained.append(u[:, 0].copy())  # drained by settle() or the next read of battery
+        if len(self._undrained) >= MAX_UNDRAINED:
+            self.settle()
         self.tick += 1
         self.vehicle_steps += self.steps_per_tick * self.n
 

@@ -321,7 +321,8 @@ def cmd_serve(args) -> int:
                                             "(another bridge? pick another --base-port)")
             links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
                                  signer=Signer(key, unsigned_ok=()) if key is not None else None)
-            stamped = links[i].enable_rx_timestamps()  # real-time deadlines: the kernel's arrival times
+            # real-time deadlines: the kernel's arrival times (lockstep has none to score)
+            stamped = not args.lockstep and links[i].enable_rx_timestamps()
             if not stamped and not args.lockstep and i == 1:
                 log("note: no kernel receive times on the FC links; real-time deadlines include "
                     "the bridge's own reading delay")

@@ -93,6 +93,40 @@ def test_fleetsim_drains_each_battery_by_its_thrust():
 
 # ------------------------------------------------------------------ the FC's messages
 
+def test_draining_many_periods_at_once_gives_the_numbers_of_one_drain_per_period():
+    """BatteryState.drain_periods against drain() per period, bit for bit (the bridge drains
+    25 periods at a time, FleetSim.settle), through empty packs and with several vehicles."""
+    cfg = scenario.load("paper-cyclic", ["battery.capacity_mah=20", "battery.vehicle_initial_pct=[100, 40, 3]"]
+                        ).battery
+    rng = np.random.default_rng(7)
+    thrust = rng.uniform(0.0, 2.0, size=(400, 3))
+    one, many = BatteryState(cfg, 3), BatteryState(cfg, 3)
+    for row in thrust:
+        one.drain(row, 0.01)
+    for k in range(0, 400, 37):  # uneven batches, a last short one
+        many.drain_periods(thrust[k:k + 37], 0.01)
+    many.drain_periods(thrust[:0], 0.01)  # none: nothing changes
+    for name in ("consumed_mah", "energy_j", "current_a", "voltage_v", "remaining_pct"):
+        assert np.array_equal(getattr(one, name), getattr(many, name)), name
+    assert one.remaining_pct[2] == 0.0 and 0.0 < one.remaining_pct[0] < 100.0  # emptied and not
+
+
+def test_fleetsim_settles_the_periods_it_left_before_any_read():
+    m = scenario.load("paper-cyclic", []).resolve()
+    f, g = FleetSim(m), FleetSim(m)
+    u = np.array([[1.0, 0.0, 0.0, 0.0], [1.3, 0.0, 0.0, 0.0], [0.4, 0.0, 0.0, 0.0]])
+    ref = BatteryState(m.scenario.battery, 3)
+    for k in range(60):
+        f.advance(u)
+        g.advance(u)
+        ref.drain(np.clip(u[:, 0], 0.0, m.scenario.dynamics.thrust_to_weight), f.tick_s)
+        if k % 7 == 0:
+            g.settle(at_least=5)  # as the bridge does: only once enough periods are left
+    for fleet in (f, g):
+        assert np.array_equal(fleet.battery.consumed_mah, ref.consumed_mah)
+        assert np.array_equal(fleet.battery.energy_j, ref.energy_j)
+
+
 def test_flight_controller_messages_carry_the_pack_in_mavlink_units():
     cfg = BatteryConfig(vehicle_initial_pct=(100.0, 14.0))
     b = BatteryState(cfg, 2)
