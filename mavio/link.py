@@ -74,6 +74,9 @@ class _Gather:
         self.parts.append(bytes(buf))
 
 
+_FIELD_CLASSES = frozenset(c for c in fastpath.HOT_MESSAGES if fastpath.covers_fields(c))  # send_fields' fast ones
+
+
 class _Batch:
     """:meth:`Link.batch`: a serial connection is corked, a UDP one writes to a
     :class:`_Gather` whose frames go out, in datagrams of at most ``MAX_BATCH_DATAGRAM``
@@ -205,7 +208,7 @@ class Link:
         object is built; any other class goes through :meth:`send`."""
         mav = self.mav
         if not (mav.send_callback is None and self.conn.mav is mav
-                and all(fastpath.covers_fields(cls) for cls, _ in items)):
+                and all(cls in _FIELD_CLASSES or fastpath.covers_fields(cls) for cls, _ in items)):
             with self.batch():
                 for cls, fields in items:
                     self.send(cls(*fields))

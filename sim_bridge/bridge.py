@@ -519,7 +519,10 @@ class Bridge:
             v.heard = True
         elif kind == "HIL_ACTUATOR_CONTROLS":
             controls = msg.controls[0:4]
-            if not all(math.isfinite(c) and abs(c) <= MAX_ABS_CONTROL for c in controls):
+            c0, c1, c2, c3 = controls
+            # (NaN and infinities fail the bound too)
+            if not (abs(c0) <= MAX_ABS_CONTROL and abs(c1) <= MAX_ABS_CONTROL and abs(c2) <= MAX_ABS_CONTROL
+                    and abs(c3) <= MAX_ABS_CONTROL):
                 v.bad_controls += 1  # refused: the vehicle keeps waiting / flies the failsafe
                 return
             v.controls[:] = controls
