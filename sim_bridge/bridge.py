@@ -15,7 +15,9 @@ tick *k* (t_k = k / control_rate_hz)
        silent for ``failsafe_timeout_s``: it leaves the lockstep); real time: take each vehicle's latest command,
        the failsafe if it is older than ``failsafe_timeout_s``, and score the control
        deadline: a state answered within one control period of being sent is on time;
-    4. radio frames received during the tick go on the air at t_k (node order);
+    4. radio frames received during the tick go on the air at t_k (node order); in real
+       time they go on the air as they arrive, and what the radio delivers by then waits
+       for step 1 of the next tick (one datagram per node per tick, before its state);
     5. the physics advances one control period.
 
 With wind (the SI model and a ``[wind]`` section; :class:`~sim_bridge.fleet.FleetSim` draws
@@ -506,9 +508,10 @@ class Bridge:
                 for msg in v.link.drain(reads=1):  # a further datagram: the next pass's poll
                     self._handle(v, msg)
         if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:
-            t = self._radio_time(self.clock() - self._rt_wall0)
-            self.hub.submit(t)
-            self.hub.deliver(t)
+            # real time: on the air as they arrive; delivered at the next tick, before its
+            # states (as in lockstep): a companion wakes once per period for both, not once
+            # per neighbour's burst (it stamps what it hears with its last step's time anyway)
+            self.hub.submit(self._radio_time(self.clock() - self._rt_wall0))
 
     def _handle(self, v: VehicleFC, msg) -> None:
         if msg.get_srcSystem() != v.sysid:
