@@ -349,3 +349,77 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
             link.close()
         hub.close()
         gcs.close()
+
+
+def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_base, tmp_path):
+    """Real time: a neighbour's frames go on the air as they arrive, but what the radio
+    delivers reaches a node at the next tick, together: 5 frames sent 4 ms apart (over 2-3
+    ticks) arrive in at most 3 datagrams, not one per frame as the bridge wakes for each
+    arrival, and none is lost."""
+    import select
+    import socket
+
+    from mavio.link import mavlink2
+    from sim_bridge.radio import RadioConfig
+    from sim_bridge.serve import open_radio_hub
+    from sim_bridge.udp import split_frames, frame_header
+
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
+    sc, mission = load_mission("paper-cyclic", [], duration=4.0)
+    fleet = FleetSim(mission)
+    fleet.warm_up()
+    links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1) for i in range(1, N + 1)}
+    hub = open_radio_hub(range(1, N + 1), "127.0.0.1", radio_base, "udpout:127.0.0.1:9", RadioConfig(), 0,
+                         tmp_path / "radio.tlog")
+    bridge = Bridge(fleet, links, hub, BridgeOptions(lockstep=False, duration_s=4.0, failsafe_timeout_s=1.0,
+                                                     startup_timeout_s=10.0))
+    fakes = {i: FakeCompanion(i, fc_base + i, radio_base + i) for i in range(1, N + 1)}
+    out = {}
+
+    def body():
+        out["missing"] = bridge.wait_for_companions()
+        out["reason"] = bridge.run()
+
+    th = threading.Thread(target=body, daemon=True)
+    serving = threading.Thread(target=_serve_fakes, args=(fakes, bridge, th, lambda i, ms, a, p: hover(a, p)),
+                               daemon=True)
+    got: list[int] = []  # per datagram node 2 receives: the frames of vehicle 1 in it
+    sock = fakes[2].radio.port
+
+    def listen():
+        while th.is_alive():
+            if select.select([sock], [], [], 0.05)[0]:
+                frames, _ = split_frames(sock.recvfrom(65535)[0])
+                got.append(sum(1 for f in frames if frame_header(f)[0] == 1
+                               and frame_header(f)[2] == mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT))
+
+    listener = threading.Thread(target=listen, daemon=True)
+    try:
+        for f in fakes.values():
+            f.heartbeat()
+        th.start()
+        serving.start()
+        listener.start()
+        time.sleep(1.0)  # running
+        bursts = 20
+        for b in range(bursts):
+            for k in range(5):  # five datagrams, 4 ms apart: each on the air before the next comes
+                fakes[1].radio.mav.named_value_int_send(b, b"N", k)
+                time.sleep(0.004)
+            time.sleep(0.05)
+        th.join(20.0)
+        assert out == {"missing": [], "reason": "duration"}
+        with_frames = [n for n in got if n]
+        assert sum(with_frames) == 5 * bursts  # none lost (no loss, one sender: no collision)
+        assert len(with_frames) <= 3 * bursts, with_frames  # delivered as the bridge woke: ~5 per burst
+    finally:
+        bridge.request_stop(15)
+        th.join(5.0)
+        for t in (serving, listener):
+            if t.ident is not None:
+                t.join(5.0)
+        for f in fakes.values():
+            f.close()
+        for link in links.values():
+            link.close()
+        hub.close()
