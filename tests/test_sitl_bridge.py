@@ -281,6 +281,54 @@ def test_a_late_bridge_scores_answers_by_their_arrival_not_by_when_it_reads_them
         link.close()
 
 
+class HubRig:
+    """A bridge with the radio hub and a fake companion on each FC and radio link; its run
+    and the fakes' answers (hover) in threads, started by :meth:`start`; :meth:`close` stops
+    and closes everything."""
+
+    def __init__(self, fc_base, tmp_path, radio_base, gcs_url, duration_s, **opts):
+        from sim_bridge.radio import RadioConfig
+        from sim_bridge.serve import open_radio_hub
+
+        sc, mission = load_mission("paper-cyclic", [], duration=duration_s)
+        fleet = FleetSim(mission)
+        fleet.warm_up()
+        self.links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1)
+                      for i in range(1, N + 1)}
+        self.hub = open_radio_hub(range(1, N + 1), "127.0.0.1", radio_base, gcs_url, RadioConfig(), 0,
+                                  tmp_path / "radio.tlog")
+        self.logs: list[str] = []
+        self.bridge = Bridge(fleet, self.links, self.hub, BridgeOptions(duration_s=duration_s, **opts),
+                             log=self.logs.append)
+        self.fakes = {i: FakeCompanion(i, fc_base + i, radio_base + i) for i in range(1, N + 1)}
+        self.out: dict = {}
+        self.th = threading.Thread(target=self._body, daemon=True)
+        self.serving = threading.Thread(target=_serve_fakes, daemon=True,
+                                        args=(self.fakes, self.bridge, self.th, lambda i, ms, a, p: hover(a, p)))
+
+    def _body(self):
+        self.out["missing"] = self.bridge.wait_for_companions()
+        self.out["reason"] = self.bridge.run()
+
+    def start(self) -> None:
+        for f in self.fakes.values():
+            f.heartbeat()  # FC and radio: the hub learns every companion's address
+        self.th.start()
+        self.serving.start()
+
+    def close(self, *threads) -> None:
+        self.bridge.request_stop(15)
+        self.th.join(5.0)
+        for t in (self.serving, *threads):
+            if t.ident is not None:
+                t.join(5.0)  # it stops once the bridge has: not mid-read of a fake we close
+        for f in self.fakes.values():
+            f.close()
+        for link in self.links.values():
+            link.close()
+        self.hub.close()
+
+
 def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_base, tmp_path):
     """--gcs-lockstep: the clock waits at a tick until the ground station has answered the
     radio's TIMESYNC request; a ground station silent for failsafe_timeout_s leaves the
@@ -288,37 +336,16 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
     import socket
 
     from mavio.link import mavlink2
-    from sim_bridge.radio import RadioConfig
-    from sim_bridge.serve import open_radio_hub
 
     radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", radio_base))
     gcs.settimeout(5.0)
-    sc, mission = load_mission("paper-cyclic", [], duration=3.0)
-    fleet = FleetSim(mission)
-    fleet.warm_up()
-    links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1) for i in range(1, N + 1)}
-    hub = open_radio_hub(range(1, N + 1), "127.0.0.1", radio_base, f"udpout:127.0.0.1:{radio_base}",
-                         RadioConfig(), 0, tmp_path / "radio.tlog")
-    logs = []
-    bridge = Bridge(fleet, links, hub, BridgeOptions(lockstep=True, duration_s=3.0, failsafe_timeout_s=0.5,
-                                                     startup_timeout_s=10.0, gcs_lockstep=True), log=logs.append)
-    fakes = {i: FakeCompanion(i, fc_base + i, radio_base + i) for i in range(1, N + 1)}
-    out = {}
-
-    def body():
-        out["missing"] = bridge.wait_for_companions()
-        out["reason"] = bridge.run()
-
-    th = threading.Thread(target=body, daemon=True)
-    serving = threading.Thread(target=_serve_fakes, args=(fakes, bridge, th, lambda i, ms, a, p: hover(a, p)),
-                               daemon=True)
+    rig = HubRig(fc_base, tmp_path, radio_base, f"udpout:127.0.0.1:{radio_base}", 3.0, lockstep=True,
+                 failsafe_timeout_s=0.5, startup_timeout_s=10.0, gcs_lockstep=True)
+    bridge, hub, th, out, logs = rig.bridge, rig.hub, rig.th, rig.out, rig.logs
     try:
-        for f in fakes.values():
-            f.heartbeat()  # FC and radio: the hub learns every companion's address
-        th.start()
-        serving.start()
+        rig.start()
         parser = mavlink2.MAVLink(None)
         enc = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
         requests = []
@@ -339,15 +366,7 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
         assert any("leaves the lockstep" in line for line in logs), logs
         assert all(v.failsafe_ticks == 0 for v in bridge.fc.values())
     finally:
-        bridge.request_stop(15)
-        th.join(5.0)
-        if serving.ident is not None:
-            serving.join(5.0)  # it stops once the bridge has: not mid-read of a fake we close
-        for f in fakes.values():
-            f.close()
-        for link in links.values():
-            link.close()
-        hub.close()
+        rig.close()
         gcs.close()
 
 
@@ -357,32 +376,14 @@ def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_bas
     ticks) arrive in at most 3 datagrams, not one per frame as the bridge wakes for each
     arrival, and none is lost."""
     import select
-    import socket
 
     from mavio.link import mavlink2
-    from sim_bridge.radio import RadioConfig
-    from sim_bridge.serve import open_radio_hub
-    from sim_bridge.udp import split_frames, frame_header
+    from sim_bridge.udp import frame_header, split_frames
 
     radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
-    sc, mission = load_mission("paper-cyclic", [], duration=4.0)
-    fleet = FleetSim(mission)
-    fleet.warm_up()
-    links = {i: open_link(f"udpin:127.0.0.1:{fc_base + i}", i, MAV_COMP_ID_AUTOPILOT1) for i in range(1, N + 1)}
-    hub = open_radio_hub(range(1, N + 1), "127.0.0.1", radio_base, "udpout:127.0.0.1:9", RadioConfig(), 0,
-                         tmp_path / "radio.tlog")
-    bridge = Bridge(fleet, links, hub, BridgeOptions(lockstep=False, duration_s=4.0, failsafe_timeout_s=1.0,
-                                                     startup_timeout_s=10.0))
-    fakes = {i: FakeCompanion(i, fc_base + i, radio_base + i) for i in range(1, N + 1)}
-    out = {}
-
-    def body():
-        out["missing"] = bridge.wait_for_companions()
-        out["reason"] = bridge.run()
-
-    th = threading.Thread(target=body, daemon=True)
-    serving = threading.Thread(target=_serve_fakes, args=(fakes, bridge, th, lambda i, ms, a, p: hover(a, p)),
-                               daemon=True)
+    rig = HubRig(fc_base, tmp_path, radio_base, "udpout:127.0.0.1:9", 4.0, lockstep=False, failsafe_timeout_s=1.0,
+                 startup_timeout_s=10.0)
+    fakes, th, out = rig.fakes, rig.th, rig.out
     got: list[int] = []  # per datagram node 2 receives: the frames of vehicle 1 in it
     sock = fakes[2].radio.port
 
@@ -395,10 +396,7 @@ def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_bas
 
     listener = threading.Thread(target=listen, daemon=True)
     try:
-        for f in fakes.values():
-            f.heartbeat()
-        th.start()
-        serving.start()
+        rig.start()
         listener.start()
         time.sleep(1.0)  # running
         bursts = 20
@@ -413,13 +411,4 @@ def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_bas
         assert sum(with_frames) == 5 * bursts  # none lost (no loss, one sender: no collision)
         assert len(with_frames) <= 3 * bursts, with_frames  # delivered as the bridge woke: ~5 per burst
     finally:
-        bridge.request_stop(15)
-        th.join(5.0)
-        for t in (serving, listener):
-            if t.ident is not None:
-                t.join(5.0)
-        for f in fakes.values():
-            f.close()
-        for link in links.values():
-            link.close()
-        hub.close()
+        rig.close(listener)
