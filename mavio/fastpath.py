@@ -302,13 +302,16 @@ def decode_frame(mav, frame: bytes):
 
 class LeanMessage(tuple):
     """A decoded message without pymavlink's object: a tuple of its declared fields (as
-    pymavlink's message holds them: lists for arrays; no char fields), then its source system, component, sequence number, whether its signature was
-    good, its link id (None when not signed) and the frame. It answers what our code asks
+    pymavlink's message holds them: lists for arrays; no char fields), then its source
+    system, component, sequence number, whether its signature was good, its link id (None
+    when not signed) and the frame; ``_timestamp`` is set by the link that received it
+    (UNIX seconds, as pymavlink's ``post_message`` sets it). It answers what our code asks
     of a pymavlink message: the fields by name, ``get_type``, ``get_srcSystem``,
     ``get_srcComponent``, ``get_seq``, ``get_signed``, ``get_link_id``, ``get_msgbuf``,
     ``get_msgId``; :meth:`to_message` builds pymavlink's. :func:`decode_lean` makes one
     class per message type (``lean_class``)."""
 
+    _timestamp: float  # (an instance attribute: the tuple subclass has a __dict__)
     _n = 0
     _type = "UNKNOWN"
     _msgid = -1

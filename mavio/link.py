@@ -100,7 +100,7 @@ class _Batch:
             self.gather = link.mav.file = _Gather()
         # else: not UDP, or already inside a batch
 
-    def __exit__(self, *exc) -> bool:
+    def __exit__(self, *exc) -> None:
         if self.cork is not None:
             self.cork(False)
         elif self.gather is not None:
@@ -108,7 +108,6 @@ class _Batch:
             link.mav.file = self.saved
             for group in pack_datagrams(self.gather.parts, link.MAX_BATCH_DATAGRAM):
                 link.conn.write(b"".join(group))
-        return False
 
 
 class Link:
