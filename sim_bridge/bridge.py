@@ -197,6 +197,10 @@ class Bridge:
         for fd in self._fds:
             self._poll.register(fd, select.POLLIN)
         self._link_fds = [(v.link.fileno(), v) for v in self.fc.values()]
+        # the links that may hold parsed frames after a read: not those parsing whole datagrams,
+        # whose drain(reads=1) leaves nothing behind (at 20 vehicles a look at each costs)
+        self._buffering = [v for v in self.fc.values() if not getattr(v.link, "whole_datagrams", False)]
+        self._buffering_ids = {v.sysid for v in self._buffering}
         self._next_hb_sim = 0.0
         self._next_wind_sim = 0.0
         self._next_battery_sim = 0.0
@@ -477,7 +481,7 @@ class Bridge:
     def _select(self, timeout_s: float, spin_s: float = 0.0) -> None:
         """Wait until a link or radio socket is readable, at most ``timeout_s``; poll for
         the first ``spin_s`` of it instead of sleeping (:func:`mavio.loop.spin_ready`)."""
-        for v in self.fc.values():  # frames pymavlink already holds need no wait
+        for v in self._buffering:  # frames pymavlink already holds need no wait
             if v.link.pending():
                 return
         if spin_s > 0 and timeout_s > 0:
@@ -503,8 +507,9 @@ class Bridge:
         if timeout_s > 0:
             self._select(timeout_s)
         ready = {fd for fd, _ in self._poll.poll(0)}
+        buffering = self._buffering_ids
         for fd, v in self._link_fds:
-            if fd in ready or v.link.pending():
+            if fd in ready or (buffering and v.sysid in buffering and v.link.pending()):
                 for msg in v.link.drain(reads=1):  # a further datagram: the next pass's poll
                     self._handle(v, msg)
         if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:

@@ -147,6 +147,7 @@ class RadioHub:
                  signer=None, max_pending_per_node: int = MAX_PENDING_PER_NODE):
         self.medium = medium
         self.endpoints = dict(endpoints)
+        self._fds = {node: ep.fileno() for node, ep in self.endpoints.items()}  # (a socket's is fixed)
         self.tlog = tlog
         self.time_anchor_s = float(time_anchor_s)
         self.status_period_s = float(status_period_s)
@@ -183,7 +184,7 @@ class RadioHub:
         n = 0
         drops = self.counters.frames_dropped
         for node, ep in self.endpoints.items():
-            if ready is not None and ep.fileno() not in ready:
+            if ready is not None and self._fds[node] not in ready:
                 continue
             for data, addr in ep.recv_from_all():
                 frames, skipped = split_frames(data)
