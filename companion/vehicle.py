@@ -320,6 +320,7 @@ class Companion:
             self.ref.forget_stick()
             self.faults.reset()
             self.agreement.reset()
+            self._cfg_next, self._cfg_deferred = [], False  # a CFG_ID of the old clock pairs with nothing
             out += self.status(mav.MAV_SEVERITY_WARNING, f"autopilot clock went back {prev} -> {t_ms} ms: reset")
             prev = None
         dt = 0.0 if prev is None else max(0, t_ms - prev) / 1000.0

@@ -376,10 +376,14 @@ def decode_lean(mav, frame: bytes):
     """:func:`decode_frame` as a :class:`LeanMessage`: the same checks, counters and field
     values, the same None for a frame left to pymavlink and ``BAD_DATA`` for a refused
     signature, without building pymavlink's message and header objects."""
+    if len(frame) >= HEADER_LEN:  # (a type with char fields raises before anything is counted)
+        msgid = frame[7] | frame[8] << 8 | frame[9] << 16
+        if msgid in _SPECS_BY_ID:
+            lean_class(msgid)
     got = _accept(mav, frame, frame)
     if not got:
         return None if got is None else mavlink2.MAVLink_bad_data(bytearray(frame), "Invalid signature")
     spec, head, end, _, sig_ok = got
     values = _values(spec, frame, head[1], end)
     values += (head[5], head[6], head[4], sig_ok, frame[-13] if sig_ok else None, frame)
-    return lean_class(spec.msgid)(values)
+    return _LEAN[spec.msgid](values)

@@ -404,6 +404,21 @@ def test_the_configuration_id_goes_in_two_successive_state_bursts():
         assert all(not steps[j][2] for j in range(k + 1, nxt))
 
 
+def test_a_clock_reset_drops_a_waiting_cfg_id_of_the_old_clock():
+    """The autopilot's clock went back while a CFG_ID waited for its burst: it is not sent
+    (no CFG_VER of the new clock pairs with it); the next report pairs anew."""
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0), t_ms=5000)  # the first step: CFG_VER (announcement), CFG_ID waits
+    assert b.c._cfg_next
+    sent = []
+    for k in range(200):  # the clock went back to 0 (a reset): 2 s
+        out = b.state(_state(3.0, 2.0, 1.0), t_ms=10 * k)
+        sent += [(m.name, m.time_boot_ms) for m in _of(out, "NAMED_VALUE_INT", Port.RADIO) if m.name.startswith("CFG")]
+    assert sent and ("CFG_ID", 5000) not in sent
+    vers = {t for n, t in sent if n == "CFG_VER"}
+    assert all(t in vers for n, t in sent if n == "CFG_ID")  # every CFG_ID pairs with a CFG_VER sent
+
+
 def test_long_statustext_is_chunked():
     msgs = messages.statustext(mav.MAV_SEVERITY_WARNING, "x" * 120, 7)
     assert [len(m.text) for m in msgs] == [50, 50, 20]

@@ -436,12 +436,16 @@ def test_a_lean_message_holds_what_the_fast_decoder_decodes(cls_fields, signed, 
     (arrays, extensions), signed and not: the same fields, header, frame, dict and counters;
     a type with char fields is refused."""
     cls, fields = cls_fields
+    _, tx = _pair(9, 1, signed, seq, stamp=Signer(KEY).now())
+    frame = bytes(cls(*fields).pack(tx))
     if "char" in cls.fieldtypes:
         with pytest.raises(ValueError):
             fastpath.lean_class(cls.id)
+        mav = _decoder(signed, Signer(KEY) if signed else None)
+        with pytest.raises(ValueError):
+            fastpath.decode_lean(mav, frame)
+        assert _counters(mav) == _counters(_decoder(signed))  # refused before anything is counted
         return
-    _, tx = _pair(9, 1, signed, seq, stamp=Signer(KEY).now())
-    frame = bytes(cls(*fields).pack(tx))
     ref_mav = _decoder(signed, Signer(KEY) if signed else None)
     lean_mav = _decoder(signed, Signer(KEY) if signed else None)
     msg = fastpath.decode_frame(ref_mav, frame)

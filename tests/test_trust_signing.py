@@ -206,6 +206,23 @@ def test_stream_table_is_bounded():
     assert len(rx.streams) == 8
 
 
+def test_the_stream_table_forgets_the_stream_heard_longest_ago():
+    """LRU: a stream heard again moves to the newest end, so the one heard longest ago is
+    forgotten when a new one comes (and a replay of the kept one is still refused)."""
+    clock = Clock()
+    rx = Signer(KEY, clock=clock, max_streams=3)
+    codecs = {s: FrameCodec(s, 191, Signer(KEY, clock=clock)) for s in (1, 2, 3, 4)}
+    first = {}
+    for s in (1, 2, 3):
+        first[s] = codecs[s].encode(heartbeat())
+        assert rx.check(first[s], s, 191) is None
+    clock.t += 0.01
+    assert rx.check(codecs[1].encode(heartbeat()), 1, 191) is None  # 1 heard again: now the newest
+    assert rx.check(codecs[4].encode(heartbeat()), 4, 191) is None  # a new one: 2 is forgotten
+    assert [k[1] for k in rx.streams] == [3, 1, 4]
+    assert rx.check(first[1], 1, 191) == "replay"
+
+
 # ------------------------------------------------------------------ links over UDP
 
 @pytest.fixture
