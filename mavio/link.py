@@ -74,7 +74,7 @@ class _Gather:
         self.parts.append(bytes(buf))
 
 
-_FIELD_CLASSES = frozenset(c for c in fastpath.HOT_MESSAGES if fastpath.covers_fields(c))  # send_fields' fast ones
+_FIELD_CLASSES = frozenset(c for c in fastpath.HOT_MESSAGES if fastpath.covers_fields(c))  # what send_fields packs
 
 
 class _Batch:
@@ -207,7 +207,7 @@ class Link:
         object is built; any other class goes through :meth:`send`."""
         mav = self.mav
         if not (mav.send_callback is None and self.conn.mav is mav
-                and all(cls in _FIELD_CLASSES or fastpath.covers_fields(cls) for cls, _ in items)):
+                and all(cls in _FIELD_CLASSES for cls, _ in items)):
             with self.batch():
                 for cls, fields in items:
                     self.send(cls(*fields))
@@ -343,15 +343,16 @@ class Link:
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         good = False
         for m in msgs:
-            if isinstance(m, fastpath.LeanMessage):
+            self._queue.append(m)
+            if isinstance(m, fastpath.LeanMessage):  # (no post_message: it sets only the time)
                 m._timestamp = self._rx_time if self._rx_time is not None else time.time()
-                good = good or self.signer is None or m.get_signed()
-            elif m.get_type() != "BAD_DATA":
+            elif m.get_type() == "BAD_DATA":
+                continue
+            else:
                 self.conn.post_message(m)
                 if self._rx_time is not None:
                     m._timestamp = self._rx_time
-                good = good or self.signer is None or m.get_signed()
-            self._queue.append(m)
+            good = good or self.signer is None or m.get_signed()
         if self._from is not None:
             if good:
                 self._learn_peer(self._from)

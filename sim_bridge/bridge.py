@@ -196,11 +196,12 @@ class Bridge:
         self._poll = select.poll()  # readiness without a read attempt on every idle socket
         for fd in self._fds:
             self._poll.register(fd, select.POLLIN)
-        self._link_fds = [(v.link.fileno(), v) for v in self.fc.values()]
-        # the links that may hold parsed frames after a read: not those parsing whole datagrams,
-        # whose drain(reads=1) leaves nothing behind (at 20 vehicles a look at each costs)
-        self._buffering = [v for v in self.fc.values() if not getattr(v.link, "whole_datagrams", False)]
-        self._buffering_ids = {v.sysid for v in self._buffering}
+        # (descriptor, vehicle, whether its link may hold parsed frames after a read: not one
+        # parsing whole datagrams, whose drain(reads=1) leaves nothing behind; at 20 vehicles a
+        # look at each costs)
+        self._link_fds = [(v.link.fileno(), v, not getattr(v.link, "whole_datagrams", False))
+                          for v in self.fc.values()]
+        self._buffering = [v for _, v, buffers in self._link_fds if buffers]
         self._next_hb_sim = 0.0
         self._next_wind_sim = 0.0
         self._next_battery_sim = 0.0
@@ -507,9 +508,8 @@ class Bridge:
         if timeout_s > 0:
             self._select(timeout_s)
         ready = {fd for fd, _ in self._poll.poll(0)}
-        buffering = self._buffering_ids
-        for fd, v in self._link_fds:
-            if fd in ready or (buffering and v.sysid in buffering and v.link.pending()):
+        for fd, v, buffers in self._link_fds:
+            if fd in ready or (buffers and v.link.pending()):
                 for msg in v.link.drain(reads=1):  # a further datagram: the next pass's poll
                     self._handle(v, msg)
         if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:
