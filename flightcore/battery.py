@@ -135,18 +135,14 @@ class BatteryState:
 
     def drain(self, thrust, dt_s: float) -> None:
         """One period of ``dt_s`` seconds flown at ``thrust`` (n,) weights, held."""
-        cfg = self.cfg
-        i = cfg.current_a(thrust)
-        v = cfg.voltage_v(self.remaining_pct, i)
-        self.current_a = i
-        self.consumed_mah = self.consumed_mah + i * dt_s * MAH_PER_AS
-        self.energy_j = self.energy_j + v * i * dt_s
-        self.voltage_v = cfg.voltage_v(self.remaining_pct, i)
+        self.drain_periods(np.asarray(thrust, dtype=float)[None, :], dt_s)
 
     def drain_periods(self, thrust, dt_s: float) -> None:
-        """:meth:`drain` of each row of ``thrust`` (K, n) in turn, in one pass over the K
-        periods: the same numbers bit for bit (the running sums are numpy's sequential
-        ``cumsum``, the rest elementwise as in :meth:`drain`)."""
+        """Periods of ``dt_s`` seconds flown at each row of ``thrust`` (K, n) weights in turn,
+        in one pass: the current at each period's thrust, the charge it takes (coulomb
+        counting), the energy at the voltage under that load from the charge left before it,
+        and the voltage after the last. Bit for bit what K calls of one period give (the
+        running sums are numpy's sequential ``cumsum``, the rest elementwise)."""
         thrust = np.asarray(thrust, dtype=float)
         k = thrust.shape[0]
         if k == 0:
