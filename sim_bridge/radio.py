@@ -451,9 +451,9 @@ class RadioMedium:
             raise RadioError(f"node {node!r} is not on this medium; nodes: {self._ids}") from None
 
     def _advance(self, t_s: float) -> None:
-        if type(t_s) is not float and (isinstance(t_s, bool) or not isinstance(t_s, numbers.Real)):
-            raise RadioError(f"t_s={t_s!r} must be a finite number of seconds")
-        if not math.isfinite(t_s):
+        # (a float, the usual case, skips the ABC check)
+        if (type(t_s) is not float and (isinstance(t_s, bool) or not isinstance(t_s, numbers.Real))
+                or not math.isfinite(t_s)):
             raise RadioError(f"t_s={t_s!r} must be a finite number of seconds")
         if t_s < self._now_s:
             raise RadioError(f"t_s={t_s!r} is earlier than the medium's time {self._now_s!r} s; "
