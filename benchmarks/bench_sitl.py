@@ -233,7 +233,8 @@ def up_with_probe(args: list[str], out: Path, timeout_s: float = 900) -> tuple[d
     return summ, rows[inside]
 
 
-def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: float = 60.0) -> None:
+def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: float = 60.0,
+                   scheds=(None,)) -> None:
     print(f"\n### Real-time control deadline beside the host's jitter (100 Hz controller, {duration_s:g} s flights)\n")
     print("A state's deadline is met when its answer reaches the bridge (kernel receive time)")
     print("within one control period of the state being sent. The probe, a bare 100 Hz loop")
@@ -241,32 +242,43 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print("wake-ups more than one period late. Ratio = stack's missed fraction / probe's late")
     print(f"fraction. {repeats} runs per size; the run of median ratio is shown, with the ranges.")
     print(f"Distance error at the end of the flight ({duration_s:g} s) in real")
-    print("time (median, range) and in lockstep (the same scenario, deterministic: one run).\n")
-    print("| vehicles | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
+    print("time (median, range) and in lockstep (the same scenario, deterministic: one run).")
+    if len(scheds) > 1:
+        print("The `--sched` variants alternate run by run.")
+    print(f"\nload average at the start: {os.getloadavg()[0]:.2f}\n")
+    print("| vehicles | `--sched` | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
           "| bridge ticks > 1 period late | dist. error, real time | range | lockstep | real time / lockstep |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in sizes:
-        rows = []
+        rows: dict = {sched: [] for sched in scheds}
         base = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--duration", f"{duration_s:g}", *_fleet_args(n)]
         for r in range(repeats):
-            summ, probe = up_with_probe([*base, "--realtime"], tmp / f"rt-{n}-{r}", timeout_s=duration_s + 300)
-            vs = summ["sitl"]["vehicles"].values()
-            on = sum(v["deadline_on_time"] for v in vs)
-            miss = sum(v["deadline_missed"] for v in vs)
-            stack = miss / max(1, on + miss)
-            late = float(np.mean(probe[:, 1] > 0.01)) if len(probe) else float("nan")
-            rows.append({"ratio": stack / late if late > 0 else float("inf"), "stack": stack, "probe": late,
-                         "wakeups": len(probe), "ticks": summ["sitl"]["schedule_late_ticks"],
-                         "d": summ["checkpoints"][0]["distance_error_m"]})
+            for sched in scheds:
+                flags = [] if sched is None else ["--sched", sched]
+                summ, probe = up_with_probe([*base, "--realtime", *flags], tmp / f"rt-{n}-{sched}-{r}",
+                                            timeout_s=duration_s + 300)
+                vs = summ["sitl"]["vehicles"].values()
+                on = sum(v["deadline_on_time"] for v in vs)
+                miss = sum(v["deadline_missed"] for v in vs)
+                stack = miss / max(1, on + miss)
+                late = float(np.mean(probe[:, 1] > 0.01)) if len(probe) else float("nan")
+                rows[sched].append({"ratio": stack / late if late > 0 else float("inf"), "stack": stack,
+                                    "probe": late, "wakeups": len(probe),
+                                    "ticks": summ["sitl"]["schedule_late_ticks"],
+                                    "d": summ["checkpoints"][0]["distance_error_m"]})
         lock = up([*base, "--lockstep"], tmp / f"ls-{n}", timeout_s=duration_s * 10 + 300)
         d_lock = lock["checkpoints"][0]["distance_error_m"]
-        rows.sort(key=lambda x: x["ratio"])
-        m = rows[len(rows) // 2]
-        ds = sorted(x["d"] for x in rows)
-        d_med = ds[len(ds) // 2]
-        print(f"| {n} | {m['stack']:.2%} | {m['probe']:.2%} ({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
-              f"| {rows[0]['ratio']:.2f} - {rows[-1]['ratio']:.2f} | {m['ticks']} | {d_med:.4f} m "
-              f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} |", flush=True)
+        for sched in scheds:
+            rs = sorted(rows[sched], key=lambda x: x["ratio"])
+            m = rs[len(rs) // 2]
+            ds = sorted(x["d"] for x in rs)
+            d_med = ds[len(ds) // 2]
+            runs = ", ".join(f"{x['stack']:.2%}" for x in rows[sched])
+            print(f"| {n} | {sched or 'default'} | {m['stack']:.2%} (runs {runs}) | {m['probe']:.2%} "
+                  f"({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
+                  f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {d_med:.4f} m "
+                  f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} |", flush=True)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
 def bench_channel(tmp: Path) -> None:
@@ -303,14 +315,20 @@ def main(argv=None) -> None:
     ap.add_argument("--sizes", type=int, nargs="+", metavar="N", default=[3, 10, 20],
                     help="deadline: fleet sizes (default 3 10 20)")
     ap.add_argument("--repeats", type=int, default=3, metavar="R", help="deadline: runs per size (default 3)")
+    ap.add_argument("--sched", nargs="+", metavar="POLICY", choices=("default", "batch", "normal"),
+                    default=["default"], help="deadline: `sim-bridge up --sched` variants, alternated run by run "
+                                              "(default: up's own default)")
+    ap.add_argument("--duration", type=float, default=60.0, metavar="S", help="deadline: flight length (default 60)")
     a = ap.parse_args(argv)
     for w in a.which:
         if w not in BENCHES:
             ap.error(f"unknown benchmark {w!r}; choose from {', '.join(BENCHES)}")
-    if any(n < 1 for n in a.sizes) or a.repeats < 1:
-        ap.error(f"--sizes {a.sizes} and --repeats {a.repeats} must be positive")
+    if any(n < 1 for n in a.sizes) or a.repeats < 1 or not a.duration > 0:
+        ap.error(f"--sizes {a.sizes}, --repeats {a.repeats} and --duration {a.duration} must be positive")
     which = a.which or list(BENCHES)
-    benches = dict(BENCHES, deadline=lambda tmp: bench_deadline(tmp, sizes=tuple(a.sizes), repeats=a.repeats))
+    scheds = tuple(None if x == "default" else x for x in a.sched)
+    benches = dict(BENCHES, deadline=lambda tmp: bench_deadline(tmp, sizes=tuple(a.sizes), repeats=a.repeats,
+                                                                duration_s=a.duration, scheds=scheds))
     if a.keep:
         Path(a.keep).mkdir(parents=True, exist_ok=True)
         for w in which:

@@ -18,11 +18,14 @@ class FrameCodec:
     """Packs as ``(sysid, compid)`` with its own sequence counter; parses robustly.
 
     With a ``signer`` (:class:`mavio.signing.Signer`) it signs what it encodes and decodes
-    only frames signed with the same key; ``drops`` counts rejected frames by reason."""
+    only frames signed with the same key; ``drops`` counts rejected frames by reason.
+    ``lean``: message ids decoded as :class:`mavio.fastpath.LeanMessage`, as a
+    :class:`mavio.link.Link` given them by ``set_lean`` does."""
 
-    def __init__(self, sysid: int, compid: int, signer=None):
+    def __init__(self, sysid: int, compid: int, signer=None, lean=()):
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
+        self._lean = fastpath.lean_ids(lean)  # KeyError, ValueError: an id it cannot decode lean
         guard.harden(self._rx)
         self.bad_frames = 0
         self.drops: dict = {}
@@ -50,7 +53,8 @@ class FrameCodec:
         out = []
         # whole frames frame by frame (the hot ones through mavio.fastpath); bytes left over
         # from a cut frame before: pymavlink's parser, which holds them, as it did
-        parse = self._rx.parse_buffer if self._rx.buf_len() > 0 else lambda d: Link._parse_frames(self._rx, d)
+        parse = (self._rx.parse_buffer if self._rx.buf_len() > 0
+                 else lambda d: Link._parse_frames(self._rx, d, self._lean))
         for m in parse(data) or []:
             if m.get_type() == "BAD_DATA":
                 reason = guard.classify(m)

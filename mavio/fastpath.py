@@ -355,6 +355,16 @@ class LeanMessage(tuple):
 _LEAN: dict[int, type] = {}
 
 
+def lean_ids(msgids) -> frozenset:
+    """``msgids`` as the set a reader decodes lean (:class:`mavio.link.Link`'s ``set_lean``,
+    :class:`mavio.codec.FrameCodec`'s ``lean``): KeyError for an id the fast path does not
+    decode, ValueError for one with char fields (:func:`lean_class`)."""
+    ids = frozenset(int(i) for i in msgids)
+    for i in ids:
+        lean_class(i)
+    return ids
+
+
 def lean_class(msgid: int) -> type:
     """The :class:`LeanMessage` class of a hot or decoded message id (KeyError for others;
     ValueError for one with char fields, which pymavlink's classes turn into text in a way

@@ -169,10 +169,7 @@ class Link:
         ``post_message`` bookkeeping for them (the connection's ``messages`` table and loss
         count do not see them). For a reader's hot loop (the bridge's answers, a companion's
         states); its ``_timestamp`` is set as pymavlink sets it."""
-        ids = frozenset(int(i) for i in msgids)
-        for i in ids:
-            fastpath.lean_class(i)  # KeyError: not decoded by the fast path; ValueError: char fields
-        self._lean = ids
+        self._lean = fastpath.lean_ids(msgids)  # KeyError: not decoded by the fast path; ValueError: char fields
 
     # -- sending
     def send(self, msg) -> None:

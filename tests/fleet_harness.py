@@ -27,6 +27,7 @@ import numpy as np
 from companion import messages, params
 from companion.config import Setup
 from companion.model import Port
+from companion.runner import LEAN_MESSAGES
 from companion.vehicle import Companion
 from mavio.codec import FrameCodec
 from mavio.link import mavlink2 as mav
@@ -48,10 +49,11 @@ class RadioFleet:
         self.n = n = m.n
         setups = setups or {}
         self.comps = [Companion(i + 1, setups.get(i + 1, setup)) for i in range(n)]
-        self.fc = [FrameCodec(i + 1, mav.MAV_COMP_ID_AUTOPILOT1) for i in range(n)]
+        # the companions' autopilot and radio links decode their states as the SITL's do (lean)
+        self.fc = [FrameCodec(i + 1, mav.MAV_COMP_ID_AUTOPILOT1, lean=LEAN_MESSAGES) for i in range(n)]
         self.tx = [FrameCodec(i + 1, mav.MAV_COMP_ID_ONBOARD_COMPUTER) for i in range(n)] + [
             FrameCodec(GCS_SYSID, GCS_COMPID)]
-        self.rx = [FrameCodec(0, 0) for _ in range(n + 1)]
+        self.rx = [FrameCodec(0, 0, lean=LEAN_MESSAGES) for _ in range(n)] + [FrameCodec(0, 0)]
         self.p_gb, self.p_bg, self.loss_good, self.loss_bad = p_gb, p_bg, loss_good, loss_bad
         self.rng = np.random.default_rng(seed)
         self.bad = np.zeros((n + 1, n + 1), dtype=bool)
@@ -148,7 +150,7 @@ class RadioFleet:
         """A new companion process for vehicle ``sysid`` (a restart, maybe with other settings)."""
         c = Companion(sysid, setup)
         self.comps[sysid - 1] = c
-        self.rx[sysid - 1] = FrameCodec(0, 0)
+        self.rx[sysid - 1] = FrameCodec(0, 0, lean=LEAN_MESSAGES)
         return c
 
     def run(self, duration_s: float, until=None) -> None:

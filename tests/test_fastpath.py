@@ -556,3 +556,24 @@ def test_send_batch_sends_what_a_batch_sends_and_a_lone_message_alone():
     finally:
         for link in rxs + txs:
             link.close()
+
+
+def test_a_lean_codec_decodes_its_ids_as_a_lean_link_does():
+    """FrameCodec(lean=...): the ids given decode as LeanMessage with the fields of the plain
+    decode, others as pymavlink's; ids the fast path cannot take lean are refused."""
+    from mavio.codec import FrameCodec
+
+    for bad, err in ((mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, KeyError),
+                     (mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT, ValueError)):
+        with pytest.raises(err):
+            FrameCodec(0, 0, lean=[bad])
+    tx = FrameCodec(2, 191, signer=Signer(KEY))
+    plain = FrameCodec(0, 0, signer=Signer(KEY))
+    lean = FrameCodec(0, 0, signer=Signer(KEY), lean=[mavlink2.MAVLINK_MSG_ID_ATTITUDE])
+    frames = [tx.encode(mavlink2.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.5)),
+              tx.encode(mavlink2.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 3))]
+    a = [m for f in frames for m in plain.decode(f)]
+    b = [m for f in frames for m in lean.decode(f)]
+    assert [m.get_type() for m in b] == [m.get_type() for m in a] == ["ATTITUDE", "HEARTBEAT"]
+    assert [isinstance(m, fastpath.LeanMessage) for m in b] == [True, False]
+    assert b[0].to_dict() == a[0].to_dict() and b[0].get_srcSystem() == 2 and b[0].get_signed()
