@@ -246,9 +246,13 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     if len(scheds) > 1:
         print("The `--sched` variants alternate run by run.")
     print(f"\nload average at the start: {os.getloadavg()[0]:.2f}\n")
+    print("CPU: cores the stack used (bridge + companions, CPU s per simulated s). Worst second: the")
+    print("fraction of the fleet's states missed in its worst second of the run, and in how many")
+    print("seconds any was missed (summary.json `deadline_missed_by_s`).\n")
     print("| vehicles | `--sched` | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
-          "| bridge ticks > 1 period late | dist. error, real time | range | lockstep | real time / lockstep |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| bridge ticks > 1 period late | CPU (cores) | worst second (seconds with misses) "
+          "| dist. error, real time | range | lockstep | real time / lockstep |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in sizes:
         rows: dict = {sched: [] for sched in scheds}
         base = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--duration", f"{duration_s:g}", *_fleet_args(n)]
@@ -262,10 +266,17 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                 miss = sum(v["deadline_missed"] for v in vs)
                 stack = miss / max(1, on + miss)
                 late = float(np.mean(probe[:, 1] > 0.01)) if len(probe) else float("nan")
+                by_s: dict = {}  # the fleet's misses by second of the run
+                for v in vs:
+                    for k, m in v.get("deadline_missed_by_s", []):
+                        by_s[k] = by_s.get(k, 0) + m
                 rows[sched].append({"ratio": stack / late if late > 0 else float("inf"), "stack": stack,
                                     "probe": late, "wakeups": len(probe),
                                     "ticks": summ["sitl"]["schedule_late_ticks"],
-                                    "d": summ["checkpoints"][0]["distance_error_m"]})
+                                    "d": summ["checkpoints"][0]["distance_error_m"],
+                                    "cpu": sum(run_cpu(tmp / f"rt-{n}-{sched}-{r}", summ)),
+                                    "worst": max(by_s.values(), default=0) / (n * summ["control_rate_hz"]),
+                                    "seconds": len(by_s)})
         lock = up([*base, "--lockstep"], tmp / f"ls-{n}", timeout_s=duration_s * 10 + 300)
         d_lock = lock["checkpoints"][0]["distance_error_m"]
         for sched in scheds:
@@ -276,7 +287,8 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
             runs = ", ".join(f"{x['stack']:.2%}" for x in rows[sched])
             print(f"| {n} | {sched or 'default'} | {m['stack']:.2%} (runs {runs}) | {m['probe']:.2%} "
                   f"({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
-                  f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {d_med:.4f} m "
+                  f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {m['cpu']:.2f} "
+                  f"| {m['worst']:.0%} ({m['seconds']}) | {d_med:.4f} m "
                   f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} |", flush=True)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 

@@ -152,6 +152,8 @@ class VehicleFC:
     on_time: int = 0  # real time: states answered within one control period of being sent
     missed: int = 0  # real time: states answered later than that, or never (deadline missed)
     awaiting: dict = field(default_factory=dict)  # real time: time_usec -> wall time the state was sent
+    missed_by_s: dict = field(default_factory=dict)  # real time: second of the run -> deadlines missed in it
+    boot_ms: int = 0  # the run's time (ms) at which its flight controller's clock started
 
 
 class Bridge:
@@ -185,6 +187,8 @@ class Bridge:
         self.n_ticks = fleet.timing.ticks(options.duration_s)
         # the simulated ms at which each flight controller boots (stagger_start_s)
         self.boot_ms = {i: int(round((i - 1) * options.stagger_start_s * 1000.0)) for i in self.fc}
+        for i, v in self.fc.items():
+            v.boot_ms = self.boot_ms[i]
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0
@@ -381,7 +385,7 @@ class Bridge:
                 for stamp in [s for s, sent in v.awaiting.items() if sent < limit]:
                     del v.awaiting[stamp]
                     if v.answers and not v.lost:
-                        v.missed += 1
+                        _missed(v, stamp)
 
     def _score_answer(self, v: VehicleFC, stamp_us: int, arrived_s: float) -> None:
         """Real time: the control deadline of one state is met when its answer arrives
@@ -393,7 +397,7 @@ class Bridge:
         if arrived_s - sent <= self.fleet.tick_s:
             v.on_time += 1
         else:
-            v.missed += 1
+            _missed(v, stamp_us)
 
     def _radio_time(self, t: float) -> float:
         """Real time: the medium runs on the wall clock, never behind itself."""
@@ -625,6 +629,7 @@ class Bridge:
         return {str(i): {"answers": v.answers, "stale_answers": v.stale, "foreign_frames": v.foreign,
                          "failsafe_ticks": v.failsafe_ticks, "lost_at_end": v.lost,
                          "deadline_on_time": v.on_time, "deadline_missed": v.missed,
+                         "deadline_missed_by_s": [[k, n] for k, n in sorted(v.missed_by_s.items())],
                          "events": [{"t": t, "event": e} for t, e in v.events],
                          "link_received": v.link.counters.received, "link_sent": v.link.counters.sent,
                          "bad_frames": v.link.counters.bad_frames, "bad_controls": v.bad_controls,
@@ -634,6 +639,14 @@ class Bridge:
                                      "consumed_mah": round(float(b.consumed_mah[i - 1]), 2),
                                      "voltage_v": round(float(b.voltage_v[i - 1]), 3)}}
                 for i, v in self.fc.items()}
+
+
+def _missed(v: VehicleFC, stamp_us: int) -> None:
+    """A missed deadline of ``v``'s state stamped ``stamp_us`` (its own clock), counted in
+    the run's second it was flown at."""
+    v.missed += 1
+    k = (stamp_us // 1000 + v.boot_ms) // 1000
+    v.missed_by_s[k] = v.missed_by_s.get(k, 0) + 1
 
 
 def _signing_counters(link) -> dict | None:

@@ -250,6 +250,23 @@ def test_realtime_scores_each_answer_against_one_control_period(rig):
     on3, miss3 = score[3]
     assert 0.3 <= on3 / (on3 + miss3) <= 0.6, score
     assert all(not v.awaiting or max(v.awaiting) >= 1_400_000 for v in bridge.fc.values())  # nothing piles up
+    # summary.json: the misses of each vehicle by the run's second (of a 1.5 s run: 0 and 1)
+    report = bridge.report()
+    for i, v in bridge.fc.items():
+        by_s = report[str(i)]["deadline_missed_by_s"]
+        assert sum(n for _, n in by_s) == v.missed and all(k in (0, 1) for k, _ in by_s), (i, by_s)
+    assert [k for k, _ in report["2"]["deadline_missed_by_s"]] == [0, 1]  # vehicle 2 misses all along
+
+
+def test_a_missed_deadline_is_counted_in_the_runs_second_of_its_state():
+    """A vehicle whose clock started 1.5 s into the run (``--stagger-start``): its state
+    stamped 0.6 s of its own time was flown at 2.1 s of the run."""
+    from sim_bridge import bridge as bridge_mod
+
+    v = bridge_mod.VehicleFC(3, link=None, boot_ms=1500)  # type: ignore[arg-type]
+    for stamp_us in (600_000, 400_000, 499_999, 2_600_000):
+        bridge_mod._missed(v, stamp_us)
+    assert v.missed == 4 and v.missed_by_s == {2: 1, 1: 2, 4: 1}
 
 
 def test_a_late_bridge_scores_answers_by_their_arrival_not_by_when_it_reads_them(fc_base):
