@@ -240,7 +240,8 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print("within one control period of the state being sent. The probe, a bare 100 Hz loop")
     print("(`bench_wait.py probe`) in its own process during the same flight, counts its")
     print("wake-ups more than one period late. Ratio = stack's missed fraction / probe's late")
-    print(f"fraction. {repeats} runs per size; the run of median ratio is shown, with the ranges.")
+    print(f"fraction (0 for a run that missed nothing). {repeats} runs per size; the run of median ratio is")
+    print("shown (of an even number, the upper middle one), with the ranges.")
     print(f"Distance error at the end of the flight ({duration_s:g} s) in real")
     print("time (median, range) and in lockstep (the same scenario, deterministic: one run).")
     if len(scheds) > 1:
@@ -270,7 +271,9 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                 for v in vs:
                     for k, m in v.get("deadline_missed_by_s", []):
                         by_s[k] = by_s.get(k, 0) + m
-                rows[sched].append({"ratio": stack / late if late > 0 else float("inf"), "stack": stack,
+                # a stack that missed nothing meets any multiple of the probe (0 / 0 is 0, not inf)
+                ratio = 0.0 if stack == 0 else stack / late if late > 0 else float("inf")
+                rows[sched].append({"ratio": ratio, "stack": stack,
                                     "probe": late, "wakeups": len(probe),
                                     "ticks": summ["sitl"]["schedule_late_ticks"],
                                     "d": summ["checkpoints"][0]["distance_error_m"],
@@ -338,7 +341,7 @@ def main(argv=None) -> None:
     if any(n < 1 for n in a.sizes) or a.repeats < 1 or not a.duration > 0:
         ap.error(f"--sizes {a.sizes}, --repeats {a.repeats} and --duration {a.duration} must be positive")
     which = a.which or list(BENCHES)
-    scheds = tuple(None if x == "default" else x for x in a.sched)
+    scheds = tuple(dict.fromkeys(None if x == "default" else x for x in a.sched))  # each variant once
     benches = dict(BENCHES, deadline=lambda tmp: bench_deadline(tmp, sizes=tuple(a.sizes), repeats=a.repeats,
                                                                 duration_s=a.duration, scheds=scheds))
     if a.keep:

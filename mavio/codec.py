@@ -20,7 +20,8 @@ class FrameCodec:
     With a ``signer`` (:class:`mavio.signing.Signer`) it signs what it encodes and decodes
     only frames signed with the same key; ``drops`` counts rejected frames by reason.
     ``lean``: message ids decoded as :class:`mavio.fastpath.LeanMessage`, as a
-    :class:`mavio.link.Link` given them by ``set_lean`` does."""
+    :class:`mavio.link.Link` given them by ``set_lean`` does (but for the rest of a datagram
+    after a frame cut short, which pymavlink's parser reads into its own messages)."""
 
     def __init__(self, sysid: int, compid: int, signer=None, lean=()):
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)

@@ -250,12 +250,11 @@ def test_realtime_scores_each_answer_against_one_control_period(rig):
     on3, miss3 = score[3]
     assert 0.3 <= on3 / (on3 + miss3) <= 0.6, score
     assert all(not v.awaiting or max(v.awaiting) >= 1_400_000 for v in bridge.fc.values())  # nothing piles up
-    # summary.json: the misses of each vehicle by the run's second (of a 1.5 s run: 0 and 1)
-    report = bridge.report()
-    for i, v in bridge.fc.items():
-        by_s = report[str(i)]["deadline_missed_by_s"]
-        assert sum(n for _, n in by_s) == v.missed and all(k in (0, 1) for k, _ in by_s), (i, by_s)
-    assert [k for k, _ in report["2"]["deadline_missed_by_s"]] == [0, 1]  # vehicle 2 misses all along
+    # summary.json: the misses of each vehicle by the run's second (of a 1.5 s run: 0 and 1);
+    # vehicle 2 misses every state of the second half second, vehicle 3 every other one
+    by_s = {i: dict(r["deadline_missed_by_s"]) for i, r in ((int(k), r) for k, r in bridge.report().items())}
+    assert set(by_s[2]) == {0, 1} and by_s[2][1] >= 40, by_s
+    assert by_s[3].get(1, 0) >= 15, by_s
 
 
 def test_a_missed_deadline_is_counted_in_the_runs_second_of_its_state():
