@@ -185,10 +185,8 @@ class Bridge:
         self.unix_clock = unix_clock  # what frames are stamped with: the tlog anchor, real-time deadlines
         self.log = log or (lambda msg: None)
         self.n_ticks = fleet.timing.ticks(options.duration_s)
-        # the simulated ms at which each flight controller boots (stagger_start_s)
-        self.boot_ms = {i: int(round((i - 1) * options.stagger_start_s * 1000.0)) for i in self.fc}
-        for i, v in self.fc.items():
-            v.boot_ms = self.boot_ms[i]
+        for i, v in self.fc.items():  # the simulated ms at which each flight controller boots (stagger_start_s)
+            v.boot_ms = int(round((i - 1) * options.stagger_start_s * 1000.0))
         self.inputs = np.zeros((fleet.n, 4))
         self.stop_signal: int | None = None
         self.wall_s = 0.0
@@ -317,9 +315,9 @@ class Bridge:
         ms = int(round(t * 1000.0))
         battery = self._battery_due(t)
         for i, v in self.fc.items():
-            if self._cut_off(i) or ms < self.boot_ms[i]:  # lost by a fault, or not booted yet
+            if self._cut_off(i) or ms < v.boot_ms:  # lost by a fault, or not booted yet
                 continue
-            own_ms = ms - self.boot_ms[i]  # its flight controller's time_boot_ms
+            own_ms = ms - v.boot_ms  # its flight controller's time_boot_ms
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
                 v.awaiting[own_ms * 1000] = self.unix_clock()
             self._send_state(v, meas[i - 1], own_ms, battery)
@@ -451,7 +449,7 @@ class Bridge:
                 failsafe_input(self.fleet.states[i - 1], row)
                 v.failsafe_ticks += 1
                 continue
-            if bits & kernel.FAULT_MOTOR_OFF or t * 1000.0 < self.boot_ms[i] - 0.5:  # motors off, or not booted
+            if bits & kernel.FAULT_MOTOR_OFF or t * 1000.0 < v.boot_ms - 0.5:  # motors off, or not booted
                 row[:] = 0.0
                 continue
             if self.opt.lockstep:
