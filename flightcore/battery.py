@@ -131,7 +131,11 @@ class BatteryState:
     @property
     def remaining_pct(self) -> np.ndarray:
         """Charge left, percent of the capacity (n,), not below 0."""
-        return np.maximum(self.initial_pct - 100.0 * self.consumed_mah / self.cfg.capacity_mah, 0.0)
+        return self._remaining(self.consumed_mah)
+
+    def _remaining(self, consumed_mah: np.ndarray) -> np.ndarray:
+        """:attr:`remaining_pct` after ``consumed_mah`` (n,) or rows of it (K, n)."""
+        return np.maximum(self.initial_pct - 100.0 * consumed_mah / self.cfg.capacity_mah, 0.0)
 
     def drain(self, thrust, dt_s: float) -> None:
         """One period of ``dt_s`` seconds flown at ``thrust`` (n,) weights, held."""
@@ -153,7 +157,7 @@ class BatteryState:
         steps[0] = self.consumed_mah
         steps[1:] = i * dt_s * MAH_PER_AS
         consumed = np.cumsum(steps, axis=0)  # row j: after j periods
-        remaining = np.maximum(self.initial_pct - 100.0 * consumed / cfg.capacity_mah, 0.0)
+        remaining = self._remaining(consumed)
         v = cfg.voltage_v(remaining[:-1], i)
         steps[0] = self.energy_j
         steps[1:] = v * i * dt_s

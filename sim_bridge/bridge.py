@@ -328,7 +328,7 @@ class Bridge:
             if self.hub is not None:
                 # what the companions sent before their answers (one readiness check, not a
                 # failed read on every idle radio socket)
-                self.hub.read({fd for fd, _ in self._poll.poll(0)})
+                self.hub.read(self._readable())
                 self.hub.submit(t)
         self._choose_inputs(k, t)
         if self.hub is not None:
@@ -481,6 +481,10 @@ class Bridge:
         self.log(f"vehicle {v.sysid}: companion answered again at t={t:.2f} s; rejoined")
 
     # ------------------------------------------------------------ links
+    def _readable(self) -> set:
+        """The link and radio descriptors readable now (one poll, no read attempt)."""
+        return {fd for fd, _ in self._poll.poll(0)}
+
     def _select(self, timeout_s: float, spin_s: float = 0.0) -> None:
         """Wait until a link or radio socket is readable, at most ``timeout_s``; poll for
         the first ``spin_s`` of it instead of sleeping (:func:`mavio.loop.spin_ready`)."""
@@ -509,7 +513,7 @@ class Bridge:
         """Read every link and radio socket with data waiting (waiting at most ``timeout_s``)."""
         if timeout_s > 0:
             self._select(timeout_s)
-        ready = {fd for fd, _ in self._poll.poll(0)}
+        ready = self._readable()
         for fd, v, buffers in self._link_fds:
             if fd in ready or (buffers and v.link.pending()):
                 for msg in v.link.drain(reads=1):  # a further datagram: the next pass's poll
