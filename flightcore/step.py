@@ -744,7 +744,7 @@ def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
     return n_row
 
 
-@jit
+@jit(inline=True)
 def vehicle_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
                  ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose):
     """:func:`update_mode` then :func:`control_step` (same arguments); returns the

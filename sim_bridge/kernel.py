@@ -96,7 +96,7 @@ def _uniform_nb(seed, stream, a, b):  # pragma: no cover - compiled
 uniform = jit(_uniform_nb) if JIT_ENABLED else _uniform_py
 
 
-@jit
+@jit(inline=True)
 def fault_flags(i, t, fptr, ft0, ft1, fkind):
     """Bits of the faults active on vehicle ``i`` at ``t`` (CSR of faults by vehicle)."""
     f = 0
@@ -161,47 +161,50 @@ def _frame_lost(rp, seed, ge, e, frame):
 
 
 @jit
-def _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms, offsets_ms,
+def _sense(lo, hi, n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms, offsets_ms,
            bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t):
-    """Phase 1 of a tick for vehicle ``i`` of run ``r``: its measured state, its true
-    position (the radio's range), and what its companion puts on the air this tick."""
-    for k in range(12):
-        meas[r, i, k] = states[r, i, k]
-        if noise.shape[0] > 0:
-            meas[r, i, k] += noise[tk, r, i, k]
-    for k in range(3):
-        pos0[r, i, k] = states[r, i, k]
-    if radio_on == 0:
-        return
-    bits = 0
-    flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
-    if not (flags & FAULT_COMPANION_LOST):
-        b = bc[r, i]
-        frame0 = gtick * FRAMES_PER_TICK
-        seed = seeds[r]
-        n_other = 0
-        for k in range(BC_LEN):
-            if _due(b, k, t_ms, periods_ms[r, k], offsets_ms[r, i, k], slots_on):
-                if k == BC_POS:
-                    n_fr = 2
-                elif k == BC_HEALTH:
-                    n_fr = HEALTH_FRAMES
-                else:
-                    n_fr = 1
-                counters[r, i, CNT_OFFERED] += n_fr
-                if flags & FAULT_RADIO_SILENT:
-                    continue
-                for f in range(n_fr):
-                    if uniform(seed, _S_ACCESS, i, frame0 + 4 * k + f) < pacc[r, i]:
-                        counters[r, i, CNT_ON_AIR] += 1
-                        if k == BC_POS:
-                            bits |= TX_LPN if f == 0 else TX_ATT
-                        elif k == BC_HB:
-                            bits |= TX_HB
-                        else:
-                            n_other += 1
-        bits |= n_other << TX_OTHER_SHIFT
-    tx[r, i] = bits
+    """Phase 1 of a tick for vehicles ``lo:hi`` of the flattened index ``r * n_veh + i``
+    (:func:`_act`)."""
+    for idx in range(lo, hi):
+        r = idx // n_veh
+        i = idx % n_veh
+        for k in range(12):
+            meas[r, i, k] = states[r, i, k]
+            if noise.shape[0] > 0:
+                meas[r, i, k] += noise[tk, r, i, k]
+        for k in range(3):
+            pos0[r, i, k] = states[r, i, k]
+        if radio_on == 0:
+            continue
+        bits = 0
+        flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
+        if not (flags & FAULT_COMPANION_LOST):
+            b = bc[r, i]
+            frame0 = gtick * FRAMES_PER_TICK
+            seed = seeds[r]
+            n_other = 0
+            for k in range(BC_LEN):
+                if _due(b, k, t_ms, periods_ms[r, k], offsets_ms[r, i, k], slots_on):
+                    if k == BC_POS:
+                        n_fr = 2
+                    elif k == BC_HEALTH:
+                        n_fr = HEALTH_FRAMES
+                    else:
+                        n_fr = 1
+                    counters[r, i, CNT_OFFERED] += n_fr
+                    if flags & FAULT_RADIO_SILENT:
+                        continue
+                    for f in range(n_fr):
+                        if uniform(seed, _S_ACCESS, i, frame0 + 4 * k + f) < pacc[r, i]:
+                            counters[r, i, CNT_ON_AIR] += 1
+                            if k == BC_POS:
+                                bits |= TX_LPN if f == 0 else TX_ATT
+                            elif k == BC_HB:
+                                bits |= TX_HB
+                            else:
+                                n_other += 1
+            bits |= n_other << TX_OTHER_SHIFT
+        tx[r, i] = bits
 
 
 @jit
@@ -244,64 +247,70 @@ def _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, count
 
 
 @jit
-def _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
+def _act(lo, hi, n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind, steps_per_tick, dt, model, vp,
          slots, indptr, indices, wptr, wids, table, mode, radio_on, rp, ge, seeds, counters, tx,
          fptr, ft0, ft1, fkind, p, fp, out_every, sample0, out_states, out_inputs, buf, scratch, small, wd):
-    """Phase 2 of a tick for vehicle ``i`` of run ``r`` (every vehicle's phase 1 is done):
-    the ideal link's deliveries, the law from its table (or a fault's inputs), the radio's
-    deliveries of this tick, then, for the SI model, the physics of one control period
-    (the paper model's is :func:`sim_bridge.dynamics.paper_rk4_blocks`, lanes of vehicles
-    at a time, once their phase 2 is done). ``buf`` (3 cap,) int64, ``scratch`` (5, 12),
-    ``small`` (6, 4), ``wd`` (3,): the calling thread's scratch."""
-    u = inputs[r, i]
-    flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
-    if radio_on == 0:
-        for e in range(wptr[i], wptr[i + 1]):
-            j = wids[e]
-            if fault_flags(j, t, fptr, ft0, ft1, fkind) & (FAULT_COMPANION_LOST | FAULT_RADIO_SILENT):
-                continue
-            _write_pose(table, r, e, meas, j, t, True, True)
-    if flags & FAULT_COMPANION_LOST:
-        dynamics.failsafe_input(states[r, i], u)
-    else:
-        step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
-                          indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
-                          mode[r, i], fp, p, u, buf, small[0], small[1], small[2])
-        if radio_on != 0:
-            _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx)
-    if flags & FAULT_MOTOR_OFF:
-        u[0] = 0.0
-        u[1] = 0.0
-        u[2] = 0.0
-        u[3] = 0.0
-    if model == dynamics.MODEL_PAPER:
-        return
-    # physics: steps_per_tick RK4 steps with u held, sampling on the way
-    k1 = scratch[0]
-    k2 = scratch[1]
-    k3 = scratch[2]
-    k4 = scratch[3]
-    tmp = scratch[4]
-    w = small[3]
-    if wind.shape[0] > 0:
-        wd[0] = wind[tk, r, i, 0]
-        wd[1] = wind[tk, r, i, 1]
-        wd[2] = wind[tk, r, i, 2]
-    s = states[r, i]
-    n_samples = out_states.shape[0]
-    g0 = gtick * steps_per_tick
-    nxt = ((g0 + out_every - 1) // out_every) * out_every  # next sampled step
-    for st in range(steps_per_tick):
-        gstep = g0 + st
-        if gstep == nxt:
-            nxt += out_every
-            smp = gstep // out_every - sample0
-            if 0 <= smp < n_samples:
-                for k in range(12):
-                    out_states[smp, r, i, k] = s[k]
-                for k in range(4):
-                    out_inputs[smp, r, i, k] = u[k]
-        dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
+    """Phase 2 of a tick for vehicles ``lo:hi`` of the flattened (run, vehicle) index
+    ``r * n_veh + i`` (every vehicle's phase 1 is done): for each, the ideal link's
+    deliveries, the law from its table (or a fault's inputs), the radio's deliveries of
+    this tick, then, for the SI model, the physics of one control period (the paper
+    model's is :func:`sim_bridge.dynamics.paper_rk4_blocks`, lanes of vehicles at a time,
+    once their phase 2 is done). ``buf`` (3 cap,) int64, ``scratch`` (5, 12), ``small``
+    (6, 4), ``wd`` (3,): the calling thread's scratch. (A range per call, not a vehicle:
+    a call passes some 300 words of array arguments, which cost more than a vehicle's
+    deliveries.)"""
+    for idx in range(lo, hi):
+        r = idx // n_veh
+        i = idx % n_veh
+        u = inputs[r, i]
+        flags = fault_flags(i, t, fptr, ft0, ft1, fkind)
+        if radio_on == 0:
+            for e in range(wptr[i], wptr[i + 1]):
+                j = wids[e]
+                if fault_flags(j, t, fptr, ft0, ft1, fkind) & (FAULT_COMPANION_LOST | FAULT_RADIO_SILENT):
+                    continue
+                _write_pose(table, r, e, meas, j, t, True, True)
+        if flags & FAULT_COMPANION_LOST:
+            dynamics.failsafe_input(states[r, i], u)
+        else:
+            step.vehicle_step(i, t, meas[r, i], refs, refs[2] + slots[i, 2], 0, slots,
+                              indptr, indices, wids, table[r], wptr[i], wptr[i + 1],
+                              mode[r, i], fp, p, u, buf, small[0], small[1], small[2])
+            if radio_on != 0:
+                _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx)
+        if flags & FAULT_MOTOR_OFF:
+            u[0] = 0.0
+            u[1] = 0.0
+            u[2] = 0.0
+            u[3] = 0.0
+        if model == dynamics.MODEL_PAPER:
+            continue
+        # physics: steps_per_tick RK4 steps with u held, sampling on the way
+        k1 = scratch[0]
+        k2 = scratch[1]
+        k3 = scratch[2]
+        k4 = scratch[3]
+        tmp = scratch[4]
+        w = small[3]
+        if wind.shape[0] > 0:
+            wd[0] = wind[tk, r, i, 0]
+            wd[1] = wind[tk, r, i, 1]
+            wd[2] = wind[tk, r, i, 2]
+        s = states[r, i]
+        n_samples = out_states.shape[0]
+        g0 = gtick * steps_per_tick
+        nxt = ((g0 + out_every - 1) // out_every) * out_every  # next sampled step
+        for st in range(steps_per_tick):
+            gstep = g0 + st
+            if gstep == nxt:
+                nxt += out_every
+                smp = gstep // out_every - sample0
+                if 0 <= smp < n_samples:
+                    for k in range(12):
+                        out_states[smp, r, i, k] = s[k]
+                    for k in range(4):
+                        out_inputs[smp, r, i, k] = u[k]
+            dynamics.rk4_step(model, s, u, vp, wd, dt, k1, k2, k3, k4, tmp, w)
 
 
 @jit
@@ -362,16 +371,14 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
             for tk in range(n_ticks):
                 gtick = tick0 + tk
                 t, t_ms = _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
-                for i in range(n_veh):
-                    _sense(r, i, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms,
-                           offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
+                _sense(r * n_veh, (r + 1) * n_veh, n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on,
+                       slots_on, periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
                 for c0 in range(0, n_veh, CHUNK):
                     c1 = min(c0 + CHUNK, n_veh)
-                    for i in range(c0, c1):
-                        _act(r, i, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
-                             steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
-                             radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
-                             out_every, sample0, out_states, out_inputs, buf, scratch, small, wd)
+                    _act(r * n_veh + c0, r * n_veh + c1, n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                         steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
+                         radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp,
+                         out_every, sample0, out_states, out_inputs, buf, scratch, small, wd)
                     if model == dynamics.MODEL_PAPER:
                         dynamics.paper_rk4_blocks(states, inputs, r * n_veh + c0, r * n_veh + c1, steps_per_tick,
                                                   dt, gtick * steps_per_tick, out_every, sample0, out_states,
@@ -381,9 +388,10 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
     for tk in range(n_ticks):
         gtick = tick0 + tk
         t, t_ms = _tick_clock(gtick, steps_per_tick, dt, ref_t, ref_x, ref_y, ref_z, ref_yaw, refs)
-        for idx in prange(total):
-            _sense(idx // n_veh, idx % n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on,
-                   periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t)
+        for c in prange(n_chunks):
+            _sense(c * CHUNK, min(c * CHUNK + CHUNK, total), n_veh, tk, gtick, t_ms, states, meas, pos0, noise,
+                   radio_on, slots_on, periods_ms, offsets_ms, bc, pacc, seeds, counters, tx, fptr, ft0, ft1,
+                   fkind, t)
         for c in prange(n_chunks):
             lo = c * CHUNK
             hi = min(lo + CHUNK, total)
@@ -391,11 +399,10 @@ def advance(states, inputs, meas, noise, wind, tick0, n_ticks, steps_per_tick, d
             scratch = np.zeros((5, 12))
             small = np.zeros((6, 4))
             wd = np.zeros(3)
-            for idx in range(lo, hi):
-                _act(idx // n_veh, idx % n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
-                     steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
-                     radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
-                     out_states, out_inputs, buf, scratch, small, wd)
+            _act(lo, hi, n_veh, tk, gtick, t, refs, states, inputs, meas, pos0, wind,
+                 steps_per_tick, dt, model, vp, slots, indptr, indices, wptr, wids, table, mode,
+                 radio_on, rp, ge, seeds, counters, tx, fptr, ft0, ft1, fkind, p, fp, out_every, sample0,
+                 out_states, out_inputs, buf, scratch, small, wd)
             if model == dynamics.MODEL_PAPER:
                 dynamics.paper_rk4_blocks(states, inputs, lo, hi, steps_per_tick, dt, gtick * steps_per_tick,
                                           out_every, sample0, out_states, out_inputs)
