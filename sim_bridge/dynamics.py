@@ -174,13 +174,19 @@ def rk4_step(model, s, u, vp, wind, dt, k1, k2, k3, k4, tmp, w):
     ground_contact(s, lift, weight)
 
 
+# the Taylor coefficients of sine and cosine (Horner form: a multiply-add per term, no division)
+_S3, _S5, _S7, _S9, _S11 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0, -1.0 / 39916800.0
+_C2, _C4, _C6, _C8, _C10 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0, -1.0 / 3628800.0
+
+
 @jit(fma=True)
 def _sincos_series(d):
     """(sin d, cos d) by their Taylor series to the sixth term: truncation below 1e-16 for
-    |d| <= 0.25."""
+    |d| <= 0.25. (Coefficients, not divisions: a division costs several multiplications,
+    and the lanes' step takes twelve of these series.)"""
     d2 = d * d
-    s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
-    c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+    s = d + d * d2 * (_S3 + d2 * (_S5 + d2 * (_S7 + d2 * (_S9 + d2 * _S11))))
+    c = 1.0 + d2 * (_C2 + d2 * (_C4 + d2 * (_C6 + d2 * (_C8 + d2 * _C10))))
     return s, c
 
 
@@ -191,8 +197,8 @@ def _sincos_small(d):
     else libm."""
     d2 = d * d
     if d2 <= 1e-4:
-        s = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0))
-        c = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0))
+        s = d + d * d2 * (_S3 + d2 * _S5)
+        c = 1.0 + d2 * (_C2 + d2 * (_C4 + d2 * _C6))
     elif d2 <= 0.0625:
         s, c = _sincos_series(d)
     else:
