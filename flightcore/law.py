@@ -158,7 +158,7 @@ def leader_input(lead_n, cm_err_m, p):
     return lead_n * p[K_CM] * sat(cm_err_m / p[G], p[CM_SAT])
 
 
-@jit
+@jit(inline=True)
 def _inputs(state, err, alt_ref_m, yaw_ref_err, u1x, u1y, p, out, ix, iy, iz, aw, ax, ay, pull_max, tilt):
     """The law proper: eqs (38), (39), (41), (42), (59), (60) with the integral terms
     ``ix``, ``iy`` (inside the position saturation sigma_1 of (26) / (25)) and ``iz``
@@ -285,7 +285,7 @@ def _filter_axis(xi, kd, kr, kv, v, a0, a1, da0, da1, dt, gain, drag):
     xi[kv] = v
 
 
-@jit
+@jit(inline=True)
 def observe(state, p, xi, k, dt, z_on, sr, cr, sp, cp):
     """Advance the disturbance estimates in ``xi[k:k+IS_LEN]`` by the ``dt`` s since the
     previous step (rate ``w`` = ``p[OBS_RATE]``; 0: none, the estimates are held at 0).
@@ -378,7 +378,7 @@ def integral_terms(p, xi, k, out3, keep_xy=1.0):
     out3[2] = clamp(xi[k + IS_XZ] + cz, -lvl, lvl)
 
 
-@jit
+@jit(inline=True)
 def integrate(state, err, alt_ref_m, u1x, u1y, p, xi, k, dt, z_on, terms, ax, ay, recent, tilt):
     """Advance the position-error integrators ``xi[k:k+3]`` (x, y, z; normalised) by ``dt``
     s, with the loops' current integral terms ``terms`` (3,) (:func:`integral_terms`).
@@ -465,7 +465,7 @@ def vehicle_law_integral(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, c
                       xi, k, dt, z_on, terms, 0.0, 0.0, 0.0)
 
 
-@jit
+@jit(inline=True)
 def vehicle_law_avoid(state, err, alt_ref_m, yaw_ref_err, lead_n, cm_err_x, cm_err_y, p, out,
                       xi, k, dt, z_on, terms, aw, ax, ay, pull_max=0.0):
     """:func:`vehicle_law_integral` with the collision-avoidance term (weight ``aw`` in

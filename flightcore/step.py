@@ -306,7 +306,7 @@ def _contains(buf, a, b, v):
     return False
 
 
-@jit
+@jit(inline=True)
 def contracted_row(i, t, indptr, indices, ids, table, lo, hi, timeout, flown_s, buf):
     """The vehicles ``i``'s consensus sums over at ``t``, into ``buf[0:n]``; returns n.
 
@@ -390,7 +390,7 @@ def with_authority(norm, authority, s):
     return norm
 
 
-@jit
+@jit(inline=True)
 def avoidance(i, t, own, vel, ids, table, lo, hi, fp, pose, res):
     """Step 7 of the module docstring: the collision-avoidance term of vehicle ``i`` at
     ``own`` (x, y, z, m) moving at ``vel`` (3,, m/s) into ``res`` (3,): the weight w in
@@ -600,7 +600,7 @@ def _leader_lost(i, leader, ids, table, lo, hi, t, timeout):
     return table[e, NB_EVER] > 0.5 and not entry_live(table, e, t, timeout)
 
 
-@jit
+@jit(inline=True)
 def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
     """Steps 3-4 of the module docstring: the acting leader and the hold, into ``mode``.
 
@@ -643,7 +643,7 @@ def update_mode(i, t, state, ids, table, lo, hi, mode, fp):
         mode[MD_HOLD] = reason
 
 
-@jit
+@jit(inline=True)
 def control_step(i, t, state, ref, alt_ref_m, flags, slots, indptr, indices,
                  ids, table, lo, hi, mode, fp, p, out, buf, err, own, pose):
     """Steps 2, 5-8 of the module docstring, with the mode of :func:`update_mode`.
