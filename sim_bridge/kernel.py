@@ -207,7 +207,7 @@ def _sense(lo, hi, n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, 
         tx[r, i] = bits
 
 
-@jit
+@jit(inline=True)
 def _receive(r, i, gtick, t, meas, pos0, wptr, wids, table, rp, ge, seeds, counters, tx):
     """Radio deliveries of this tick to vehicle ``i`` of run ``r``, stamped ``t``."""
     seed = seeds[r]
