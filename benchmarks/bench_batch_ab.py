@@ -66,7 +66,8 @@ def main() -> None:
         ap.error(f"--before {a.before}: no checkout of this project there (no sim_bridge/kernel.py)")
     rows = []
     for case in a.cases:
-        b_rates, a_rates = [], []
+        b_rates: list[float] = []
+        a_rates: list[float] = []
         for k in range(a.pairs):
             order = [(before, b_rates), (ROOT, a_rates)]
             if k % 2:
