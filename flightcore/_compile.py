@@ -116,9 +116,13 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
     the step's helpers do. A function that allocates (or returns) an array needs
     ``nrt=True``. ``fma=True`` lets LLVM fuse multiply-adds (``fastmath={"contract"}``:
     one rounding instead of two, never less accurate) for the physics' arithmetic.
-    ``inline=True`` inlines ``fn`` into its compiled callers (numba's ``inline="always"``):
-    for a function on scalars whose callers need it in their loop for the compiler to
-    vectorise it (LLVM leaves a large callee a call)."""
+    ``inline=True`` inlines ``fn`` into its compiled callers (numba's ``inline="always"``;
+    LLVM leaves a large callee a call): for a function on scalars whose callers need it in
+    their loop for the compiler to vectorise it, and for the law step's functions, which a
+    kernel calls per vehicle: a call copies every array argument's pointer, shape and
+    strides, and those copies cost the batch kernel more than the law's arithmetic
+    (docs/performance.md, Batch engine). Called from Python, such a function is compiled on
+    its own as any other."""
     use_nrt = parallel if nrt is None else nrt
     fastmath = {"contract"} if fma else False
 
