@@ -1,11 +1,12 @@
-"""Batch kernel throughput of this tree against another checkout, alternated run by run.
+"""Batch ``simulate()`` throughput of this tree against another checkout, alternated run by run.
 
 Run: ``.venv/bin/python benchmarks/bench_batch_ab.py --before DIR [--pairs 3] [--cases
 chain10k paper ...]``, where DIR is another checkout of the project (``git worktree add DIR
 REV``). Each pair runs a fresh process from each tree (the other tree's modules first on
 ``PYTHONPATH``; numba's cache is keyed by the compiled sources, so each tree loads its own),
 which loads the kernel with a short ``simulate()`` and then takes the best of two timed
-``simulate()`` calls of the case (``record=False``: no trajectory kept). Prints vehicle-steps
+``simulate()`` calls of the case (``record=False``: no trajectory kept; its set-up included,
+some 40 ms at 10,000 vehicles). Prints vehicle-steps
 per second per run, then per case the medians and the median of the per-pair ratios. On a
 shared host only alternated pairs compare (docs/performance.md). Not a test.
 """
@@ -49,7 +50,7 @@ print(r.vehicle_steps / best)
 def rate(tree: Path, case: str) -> float:
     """Vehicle-steps per second of one case in a fresh process running ``tree``'s code."""
     overrides, runs = CASES[case]
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(tree), os.environ.get("PYTHONPATH")])))
     out = subprocess.run([sys.executable, "-c", CHILD, str(runs), *overrides], cwd=tree, env=env,
                          capture_output=True, text=True, check=True, timeout=900)
     return float(out.stdout.split()[-1])
@@ -61,6 +62,8 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     a = ap.parse_args()
+    if a.pairs < 1:
+        ap.error(f"--pairs {a.pairs}: at least 1")
     before = a.before.resolve()
     if not (before / "sim_bridge" / "kernel.py").is_file():
         ap.error(f"--before {a.before}: no checkout of this project there (no sim_bridge/kernel.py)")

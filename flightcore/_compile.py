@@ -118,7 +118,8 @@ def jit(fn=None, *, parallel: bool = False, nrt: bool | None = None, fma: bool =
     one rounding instead of two, never less accurate) for the physics' arithmetic.
     ``inline=True`` inlines ``fn`` into its compiled callers (numba's ``inline="always"``;
     LLVM leaves a large callee a call): for a function on scalars whose callers need it in
-    their loop for the compiler to vectorise it, and for the law step's functions, which a
+    their loop for the compiler to vectorise it, and for the law step's functions and the
+    batch kernel's per-vehicle helpers (``fault_flags``, the radio's deliveries), which a
     kernel calls per vehicle: a call copies every array argument's pointer, shape and
     strides, and those copies cost the batch kernel more than the law's arithmetic
     (docs/performance.md, Batch engine). Called from Python, such a function is compiled on

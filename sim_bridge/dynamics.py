@@ -181,8 +181,8 @@ _C2, _C4, _C6, _C8, _C10 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0, -1.0 /
 
 @jit(fma=True)
 def _sincos_series(d):
-    """(sin d, cos d) by their Taylor series to the sixth term: truncation below 1e-16 for
-    |d| <= 0.25. (Coefficients, not divisions: a division costs several multiplications,
+    """(sin d, cos d) by their Taylor series to the sixth term: truncation below 1.3e-16 for
+    |d| <= 0.25 (within 2 ulp of libm there). (Coefficients, not divisions: a division costs several multiplications,
     and the lanes' step takes twelve of these series.)"""
     d2 = d * d
     s = d + d * d2 * (_S3 + d2 * (_S5 + d2 * (_S7 + d2 * (_S9 + d2 * _S11))))
@@ -192,8 +192,8 @@ def _sincos_series(d):
 
 @jit(fma=True)
 def _sincos_small(d):
-    """(sin d, cos d) by Taylor series: three terms for |d| <= 0.01 (truncation below 1e-18,
-    the usual case: d is a rate times a 1 ms step), six for |d| <= 0.25 (below 1e-16),
+    """(sin d, cos d) by Taylor series: three terms for |d| <= 0.01 (truncation below 2e-18,
+    the usual case: d is a rate times a 1 ms step), six for |d| <= 0.25 (below 1.3e-16),
     else libm."""
     d2 = d * d
     if d2 <= 1e-4:

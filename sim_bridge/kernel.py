@@ -164,7 +164,8 @@ def _frame_lost(rp, seed, ge, e, frame):
 def _sense(lo, hi, n_veh, tk, gtick, t_ms, states, meas, pos0, noise, radio_on, slots_on, periods_ms, offsets_ms,
            bc, pacc, seeds, counters, tx, fptr, ft0, ft1, fkind, t):
     """Phase 1 of a tick for vehicles ``lo:hi`` of the flattened index ``r * n_veh + i``
-    (:func:`_act`)."""
+    (:func:`_act`): each one's measured state, its true position (the radio's range), and
+    what its companion puts on the air this tick."""
     for idx in range(lo, hi):
         r = idx // n_veh
         i = idx % n_veh
