@@ -30,11 +30,14 @@ paper: $(STAMP)
 	$(BIN)/sim-bridge plot runs/paper-cyclic
 
 # lint and types first (pyproject.toml: [tool.ruff], [tool.mypy]), beside the compile of the
-# numba kernels into their disk cache (tests/warm_jit.py: the test workers then load them), then the suite
+# numba kernels into their disk cache (tests/warm_jit.py, its two halves side by side: the test
+# workers then load them), then the suite
 test: $(STAMP)
-	$(BIN)/python tests/warm_jit.py & warm=$$!; \
+	$(BIN)/python tests/warm_jit.py batch & warm1=$$!; \
+	$(BIN)/python tests/warm_jit.py rest & warm2=$$!; \
 	$(BIN)/ruff check . && $(BIN)/mypy; lint=$$?; \
-	wait $$warm; jit=$$?; [ $$lint -eq 0 ] && [ $$jit -eq 0 ]
+	wait $$warm1; jit1=$$?; wait $$warm2; jit2=$$?; \
+	[ $$lint -eq 0 ] && [ $$jit1 -eq 0 ] && [ $$jit2 -eq 0 ]
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
 	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m "realtime"
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"

@@ -2,7 +2,10 @@
 
 ``make test`` runs this beside ruff and mypy, so the test workers load the kernels instead
 of each compiling them at once; the tests' session fixture calls :func:`warm` too (a cache
-load when this ran first). Run: ``python tests/warm_jit.py``."""
+load when this ran first). Run: ``python tests/warm_jit.py [batch|rest]``: the batch
+kernel and its CSV writers, or everything else (the law, the SI fleet step, the companion's
+step), or (no argument) both; ``make test`` runs the two halves side by side, one per core
+(they compile nothing in common but a few small helpers)."""
 
 from __future__ import annotations
 
@@ -15,8 +18,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def warm() -> None:
-    """Compile (or load) every kernel below; nothing when the maths runs as plain Python."""
+PARTS = ("batch", "rest")
+
+
+def warm(parts: tuple[str, ...] = PARTS) -> None:
+    """Compile (or load) the kernels of ``parts`` (:data:`PARTS`); nothing when the maths runs
+    as plain Python."""
     from flightcore._compile import JIT_ENABLED
 
     if not JIT_ENABLED:
@@ -29,16 +36,21 @@ def warm() -> None:
     from companion.vehicle import Companion
     from sim_bridge import batch, dynamics, output
 
-    out = np.zeros(4)
-    law.vehicle_law(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, LawParams().packed(), out)
-    law.accumulate_pair_error(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), 1.0, np.zeros(4))
-    dynamics.integrate_fleet(np.zeros((1, 12)), np.zeros((1, 4)), 1, 0.001, dynamics.MODEL_PAPER,
-                             np.zeros(dynamics.N_VEHICLE), np.zeros((1, 3)))
-    result = batch.simulate(scenario.load("paper-cyclic", ["duration=0.05"]).resolve())
-    with tempfile.TemporaryDirectory() as d:  # the CSV formatters (sim_bridge/csvfast.py)
-        output.write_run(Path(d), result)
-    Companion(1, Setup.load("paper-cyclic")).warm_up()  # the companion's step, as its process loads it
+    if "batch" in parts:
+        result = batch.simulate(scenario.load("paper-cyclic", ["duration=0.05"]).resolve())
+        with tempfile.TemporaryDirectory() as d:  # the CSV formatters (sim_bridge/csvfast.py)
+            output.write_run(Path(d), result)
+    if "rest" in parts:
+        out = np.zeros(4)
+        law.vehicle_law(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, LawParams().packed(), out)
+        law.accumulate_pair_error(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), 1.0, np.zeros(4))
+        dynamics.integrate_fleet(np.zeros((1, 12)), np.zeros((1, 4)), 1, 0.001, dynamics.MODEL_PAPER,
+                                 np.zeros(dynamics.N_VEHICLE), np.zeros((1, 3)))
+        Companion(1, Setup.load("paper-cyclic")).warm_up()  # the companion's step, as its process loads it
 
 
 if __name__ == "__main__":
-    warm()
+    args = sys.argv[1:]
+    if len(args) > 1 or (args and args[0] not in PARTS):
+        sys.exit(f"usage: python tests/warm_jit.py [{'|'.join(PARTS)}] (got {' '.join(args)!r})")
+    warm(tuple(args) or PARTS)
