@@ -30,7 +30,7 @@ def warm(parts: tuple[str, ...] = PARTS) -> None:
         return
     import numpy as np
 
-    from flightcore import law, scenario
+    from flightcore import law, scenario, step
     from flightcore.params import LawParams
     from companion.config import Setup
     from companion.vehicle import Companion
@@ -47,6 +47,22 @@ def warm(parts: tuple[str, ...] = PARTS) -> None:
         dynamics.integrate_fleet(np.zeros((1, 12)), np.zeros((1, 4)), 1, 0.001, dynamics.MODEL_PAPER,
                                  np.zeros(dynamics.N_VEHICLE), np.zeros((1, 3)))
         Companion(1, Setup.load("paper-cyclic")).warm_up()  # the companion's step, as its process loads it
+        # the law step's functions as tests call them from Python (tests/test_avoidance.py,
+        # tests/test_integral.py): inlined into the kernel and the companion's step, each
+        # compiles whole on its own when called so (this half has the time; the batch one is longer)
+        p, xi, terms = LawParams().packed(), np.zeros(law.IS_LEN), np.zeros(3)
+        law.vehicle_law_integral(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms)
+        law.vehicle_law_avoid(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms,
+                              0.0, 0.0, 0.0)
+        law.vehicle_law_avoid(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms,
+                              0.0, 0.0, 0.0, 0.0)
+        m = scenario.load("paper-cyclic").resolve()
+        fp, ids, table = step.fleet_params(m, 1.0, False), np.array([1, 2], dtype=np.int64), step.new_table(2)
+        step.avoidance(0, 0.0, np.zeros(4), np.zeros(3), ids, table, 0, 2, fp, np.zeros(4), np.zeros(3))
+        indptr, indices, _ = m.csr()
+        step.vehicle_step(0, 0.0, m.initial_states[0].copy(), np.zeros(4), 1.0, 0, m.slots, indptr, indices, ids,
+                          table, 0, 2, step.new_mode(0), fp, m.law.packed(), np.zeros(4),
+                          np.zeros(3 * m.n, dtype=np.int64), np.zeros(4), np.zeros(4), np.zeros(4))
 
 
 if __name__ == "__main__":
