@@ -50,12 +50,11 @@ def warm(parts: tuple[str, ...] = PARTS) -> None:
         # the law step's functions as tests call them from Python (tests/test_avoidance.py,
         # tests/test_integral.py): inlined into the kernel and the companion's step, each
         # compiles whole on its own when called so (this half has the time; the batch one is longer)
-        p, xi, terms = LawParams().packed(), np.zeros(law.IS_LEN), np.zeros(3)
-        law.vehicle_law_integral(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms)
-        law.vehicle_law_avoid(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms,
-                              0.0, 0.0, 0.0)
-        law.vehicle_law_avoid(np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, p, out, xi, 0, 0.01, True, terms,
-                              0.0, 0.0, 0.0, 0.0)
+        integral = (np.zeros(12), np.zeros(4), 1.0, 0.0, 0.0, 0.0, 0.0, LawParams().packed(), out,
+                    np.zeros(law.IS_LEN), 0, 0.01, True, np.zeros(3))
+        law.vehicle_law_integral(*integral)
+        law.vehicle_law_avoid(*integral, 0.0, 0.0, 0.0)  # pull_max left out, and given: two signatures
+        law.vehicle_law_avoid(*integral, 0.0, 0.0, 0.0, 0.0)
         m = scenario.load("paper-cyclic").resolve()
         fp, ids, table = step.fleet_params(m, 1.0, False), np.array([1, 2], dtype=np.int64), step.new_table(2)
         step.avoidance(0, 0.0, np.zeros(4), np.zeros(3), ids, table, 0, 2, fp, np.zeros(4), np.zeros(3))
