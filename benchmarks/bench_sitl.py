@@ -249,11 +249,14 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print(f"\nload average at the start: {os.getloadavg()[0]:.2f}\n")
     print("CPU: cores the stack used (bridge + companions, CPU s per simulated s). Worst second: the")
     print("fraction of the fleet's states missed in its worst second of the run, and in how many")
-    print("seconds any was missed (summary.json `deadline_missed_by_s`).\n")
+    print("seconds any was missed (summary.json `deadline_missed_by_s`). Pooled: the misses and late")
+    print("wake-ups of all the runs of a size added up, and their ratio: a probe of one 60 s flight has")
+    print("6,000 wake-ups, so one late wake-up more or less moves a run's ratio a long way.\n")
     print("| vehicles | `--sched` | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
           "| bridge ticks > 1 period late | CPU (cores) | worst second (seconds with misses) "
-          "| dist. error, real time | range | lockstep | real time / lockstep |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| dist. error, real time | range | lockstep | real time / lockstep "
+          "| pooled: stack missed, probe late, ratio |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in sizes:
         rows: dict = {sched: [] for sched in scheds}
         base = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--duration", f"{duration_s:g}", *_fleet_args(n)]
@@ -273,7 +276,8 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                         by_s[k] = by_s.get(k, 0) + m
                 # a stack that missed nothing meets any multiple of the probe (0 / 0 is 0, not inf)
                 ratio = 0.0 if stack == 0 else stack / late if late > 0 else float("inf")
-                rows[sched].append({"ratio": ratio, "stack": stack,
+                rows[sched].append({"ratio": ratio, "stack": stack, "missed": miss, "states": on + miss,
+                                    "late": int(np.sum(probe[:, 1] > 0.01)) if len(probe) else 0,
                                     "probe": late, "wakeups": len(probe),
                                     "ticks": summ["sitl"]["schedule_late_ticks"],
                                     "d": summ["checkpoints"][0]["distance_error_m"],
@@ -288,11 +292,17 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
             ds = sorted(x["d"] for x in rs)
             d_med = ds[len(ds) // 2]
             runs = ", ".join(f"{x['stack']:.2%}" for x in rows[sched])
+            missed, states = sum(x["missed"] for x in rs), sum(x["states"] for x in rs)
+            late, wakeups = sum(x["late"] for x in rs), sum(x["wakeups"] for x in rs)
+            p_stack, p_probe = missed / max(1, states), late / max(1, wakeups)
+            p_ratio = 0.0 if missed == 0 else p_stack / p_probe if late else float("inf")
+            pooled = (f"{missed} of {states} ({p_stack:.3%}), {late} of {wakeups} ({p_probe:.3%}), "
+                      f"{p_ratio:.2f}")
             print(f"| {n} | {sched or 'default'} | {m['stack']:.2%} (runs {runs}) | {m['probe']:.2%} "
                   f"({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
                   f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {m['cpu']:.2f} "
                   f"| {m['worst']:.0%} ({m['seconds']}) | {d_med:.4f} m "
-                  f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} |", flush=True)
+                  f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} | {pooled} |", flush=True)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
