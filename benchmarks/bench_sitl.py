@@ -30,8 +30,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from flightcore import metrics, scenario  # noqa: E402
+from hostspeed import index_text  # noqa: E402
 
 SQRT3 = 3 ** 0.5
 
@@ -99,7 +101,7 @@ SPEED_VARIANTS = (("sleep, SCHED_BATCH (the defaults)", []),
 
 def bench_speed(tmp: Path, repeats: int = 5) -> None:
     print("\n### Lockstep speed (paper-cyclic, 3 vehicles, 120 s, signed links)\n")
-    print(f"load average at the start: {os.getloadavg()[0]:.2f}; the variants alternate run by run\n")
+    print(f"load average at the start: {os.getloadavg()[0]:.2f}; {index_text()}; the variants alternate run by run\n")
     print("| waiting, scheduling | sim speed, median | runs | `up` wall time, median (incl. process start) "
           "| CPU s per simulated s: bridge | companions (3) | total, median (range) |")
     print("|---|---:|---|---:|---:|---:|---:|")
@@ -117,7 +119,7 @@ def bench_speed(tmp: Path, repeats: int = 5) -> None:
         print(f"| {label} | {speeds[med]:.1f}x | {', '.join(f'{x:.1f}' for x in speeds)} "
               f"| {sorted(w[1] for w in runs)[med]:.1f} s | {bridge:.3f} | {comp:.3f} "
               f"| {total[med]:.3f} ({total[0]:.3f} - {total[-1]:.3f}) |")
-    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}; {index_text()}")
 
 
 def bench_loss(tmp: Path) -> None:
@@ -246,7 +248,7 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print("time (median, range) and in lockstep (the same scenario, deterministic: one run).")
     if len(scheds) > 1:
         print("The `--sched` variants alternate run by run.")
-    print(f"\nload average at the start: {os.getloadavg()[0]:.2f}\n")
+    print(f"\nload average at the start: {os.getloadavg()[0]:.2f}; {index_text()}\n")
     print("CPU: cores the stack used (bridge + companions, CPU s per simulated s). Worst second: the")
     print("fraction of the fleet's states missed in its worst second of the run, and in how many")
     print("seconds any was missed (summary.json `deadline_missed_by_s`). Pooled: the misses and late")
@@ -303,7 +305,7 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                   f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {m['cpu']:.2f} "
                   f"| {m['worst']:.0%} ({m['seconds']}) | {d_med:.4f} m "
                   f"| {ds[0]:.4f} - {ds[-1]:.4f} m | {d_lock:.4f} m | {d_med / d_lock:.2f} | {pooled} |", flush=True)
-    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}; {index_text()}")
 
 
 def bench_channel(tmp: Path) -> None:

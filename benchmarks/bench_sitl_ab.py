@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_sitl  # noqa: E402
+from hostspeed import index_text  # noqa: E402
 
 
 def fly(tree: Path | None, out: Path, n: int, duration_s: float, cache: Path) -> tuple[float, float, float, float]:
@@ -72,6 +73,7 @@ def main(argv=None) -> int:
     if not Path(probe.stdout.strip()).resolve().is_relative_to(args.before.resolve()):
         ap.error(f"--before {args.before}: its modules are not the ones imported (got {probe.stdout.strip()!r})")
     res: dict[str, list] = {"before": [], "after": []}
+    print(f"at the start: {index_text()}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache-before"
         fly(args.before, Path(tmp) / "warm", args.vehicles, 1.0, cache)  # compiles its kernels; not counted
@@ -82,6 +84,7 @@ def main(argv=None) -> int:
                 res[tag].append(row)
                 print(f"{tag:6s} speed {row[0]:.2f}x  bridge {row[1]:.0f} us/tick  companion {row[2]:.0f} us/state"
                       f"  wall {row[3]:.1f} s", flush=True)
+    print(f"at the end: {index_text()}")
     print(f"\n{args.vehicles} vehicles, {args.duration:g} s lockstep, {args.pairs} pairs alternated\n")
     print("| tree | sim speed, median (range) | bridge CPU per tick | companion CPU per state | `up` wall time |")
     print("|---|---:|---:|---:|---:|")

@@ -47,7 +47,47 @@ def _echo(sock: socket.socket) -> None:
         if not r:
             os._exit(0)
         data, src = sock.recvfrom(2048)
+        if not data:  # the waiter is done
+            os._exit(0)
         sock.sendto(data, src)
+
+
+def round_trips(n: int, cpu_a: int | None = None, cpu_b: int | None = None, poll: bool = False) -> list[float]:
+    """``n`` loopback UDP round trips (s, sorted) between this process and a forked echo,
+    each pinned to its CPU if given (else where the scheduler puts them), the waiter asleep
+    in ``select`` or first polling (:func:`mavio.loop.spin_ready`, 2 ms)."""
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    b.bind(("127.0.0.1", 0))
+    cpus = sorted(os.sched_getaffinity(0))
+    pid = os.fork()
+    if pid == 0:
+        if cpu_b is not None:
+            os.sched_setaffinity(0, {cpu_b})
+        a.close()
+        _echo(b)
+    if cpu_a is not None:
+        os.sched_setaffinity(0, {cpu_a})
+    b_addr = b.getsockname()
+    b.close()
+    rtt = []
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            a.sendto(b"x" * 64, b_addr)
+            if poll:
+                spin_ready([a.fileno()], 0.002)
+            if not select.select([a], [], [], 1.0)[0]:
+                raise RuntimeError("the echo process did not answer within 1 s")
+            a.recv(2048)
+            rtt.append(time.perf_counter() - t0)
+    finally:
+        a.sendto(b"", b_addr)  # the echo exits on an empty datagram, or after 1 s without one
+        a.close()
+        os.waitpid(pid, 0)
+        os.sched_setaffinity(0, set(cpus))
+    return sorted(rtt)
 
 
 def pingpong(n: int = 3000) -> None:
@@ -58,31 +98,7 @@ def pingpong(n: int = 3000) -> None:
     placements = [("different CPUs", cpus[0], cpus[-1]), ("the same CPU", cpus[0], cpus[0])]
     for where, cpu_a, cpu_b in (placements if len(cpus) > 1 else placements[1:]):
         for mode in ("sleeps in select", "polls (spin_ready, 2 ms)"):
-            a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            a.bind(("127.0.0.1", 0))
-            b.bind(("127.0.0.1", 0))
-            pid = os.fork()
-            if pid == 0:
-                os.sched_setaffinity(0, {cpu_b})
-                a.close()
-                _echo(b)
-            os.sched_setaffinity(0, {cpu_a})
-            b_addr = b.getsockname()
-            b.close()
-            rtt = []
-            for _ in range(n):
-                t0 = time.perf_counter()
-                a.sendto(b"x" * 64, b_addr)
-                if mode.startswith("polls"):
-                    spin_ready([a.fileno()], 0.002)
-                select.select([a], [], [], 1.0)
-                a.recv(2048)
-                rtt.append(time.perf_counter() - t0)
-            a.close()
-            os.waitpid(pid, 0)
-            os.sched_setaffinity(0, set(cpus))
-            rtt.sort()
+            rtt = round_trips(n, cpu_a, cpu_b, poll=mode.startswith("polls"))
             print(f"| {where} | {mode} | {rtt[n // 2] * 1e6:.0f} us | {rtt[int(n * 0.9)] * 1e6:.0f} us |")
 
 
