@@ -2,7 +2,7 @@
 
 The SITL's cost is Python per state and per tick, and a shared guest's speed for it can
 move by 2x within an hour with nothing else of ours running (2026-12-24: a 3-vehicle
-lockstep flight cost 0.062 CPU s per simulated s at 16:25 UTC and 0.132 at 17:20; the
+lockstep flight cost 0.062 CPU s per simulated s at 16:33 UTC and 0.132 at 17:21; the
 guest's steal time stayed near zero, so neither the load average nor ``/proc/stat`` showed
 it). The SITL benchmarks print these figures at the start and the end of a table, so that a
 table from one hour or host can be set beside another's with what the host was doing.
