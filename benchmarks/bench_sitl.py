@@ -271,7 +271,8 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                 on = sum(v["deadline_on_time"] for v in vs)
                 miss = sum(v["deadline_missed"] for v in vs)
                 stack = miss / max(1, on + miss)
-                late = float(np.mean(probe[:, 1] > 0.01)) if len(probe) else float("nan")
+                n_late = int(np.sum(probe[:, 1] > 0.01))  # the probe's wake-ups > 1 period late
+                late = n_late / len(probe) if len(probe) else float("nan")
                 by_s: dict = {}  # the fleet's misses by second of the run
                 for v in vs:
                     for k, m in v.get("deadline_missed_by_s", []):
@@ -279,7 +280,7 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                 # a stack that missed nothing meets any multiple of the probe (0 / 0 is 0, not inf)
                 ratio = 0.0 if stack == 0 else stack / late if late > 0 else float("inf")
                 rows[sched].append({"ratio": ratio, "stack": stack, "missed": miss, "states": on + miss,
-                                    "late": int(np.sum(probe[:, 1] > 0.01)) if len(probe) else 0,
+                                    "late": n_late,
                                     "probe": late, "wakeups": len(probe),
                                     "ticks": summ["sitl"]["schedule_late_ticks"],
                                     "d": summ["checkpoints"][0]["distance_error_m"],
