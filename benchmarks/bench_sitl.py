@@ -96,7 +96,8 @@ def run_cpu(out: Path, summ: dict) -> tuple[float, float]:
 
 SPEED_VARIANTS = (("sleep, SCHED_BATCH (the defaults)", []),
                   ("sleep, `--sched normal`", ["--sched", "normal"]),
-                  ("poll, then sleep (`--spin-wait 0.002`), SCHED_BATCH", ["--spin-wait", "0.002"]))
+                  ("poll, then sleep (`--spin-wait 0.002`), SCHED_BATCH", ["--spin-wait", "0.002"]),
+                  ("sleep, SCHED_BATCH, `--cpu-latency 0`", ["--cpu-latency", "0"]))
 
 
 def bench_speed(tmp: Path, repeats: int = 5) -> None:
@@ -235,8 +236,20 @@ def up_with_probe(args: list[str], out: Path, timeout_s: float = 900) -> tuple[d
     return summ, rows[inside]
 
 
+def deadline_variants(scheds=("default",), latencies=("off",)) -> tuple:
+    """The ``sim-bridge up`` variants of the deadline table, (label, flags): every ``--sched``
+    policy ("default": up's own) with every ``--cpu-latency`` ("off": none held)."""
+    out = []
+    for sched in dict.fromkeys(scheds):
+        for lat in dict.fromkeys(latencies):
+            flags = [*([] if sched == "default" else ["--sched", sched]),
+                     *([] if lat == "off" else ["--cpu-latency", lat])]
+            out.append((f"`{' '.join(flags)}`" if flags else "default", flags))
+    return tuple(out)
+
+
 def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: float = 60.0,
-                   scheds=(None,)) -> None:
+                   variants=(("default", []),)) -> None:
     print(f"\n### Real-time control deadline beside the host's jitter (100 Hz controller, {duration_s:g} s flights)\n")
     print("A state's deadline is met when its answer reaches the bridge (kernel receive time)")
     print("within one control period of the state being sent. The probe, a bare 100 Hz loop")
@@ -246,27 +259,26 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
     print("shown (of an even number, the upper middle one), with the ranges.")
     print(f"Distance error at the end of the flight ({duration_s:g} s) in real")
     print("time (median, range) and in lockstep (the same scenario, deterministic: one run).")
-    if len(scheds) > 1:
-        print("The `--sched` variants alternate run by run.")
+    if len(variants) > 1:
+        print("The variants (flags of `sim-bridge up`) alternate run by run.")
     print(f"\nload average at the start: {os.getloadavg()[0]:.2f}; {index_text()}\n")
     print("CPU: cores the stack used (bridge + companions, CPU s per simulated s). Worst second: the")
     print("fraction of the fleet's states missed in its worst second of the run, and in how many")
     print("seconds any was missed (summary.json `deadline_missed_by_s`). Pooled: the misses and late")
     print("wake-ups of all the runs of a size added up, and their ratio: a probe of one 60 s flight has")
     print("6,000 wake-ups, so one late wake-up more or less moves a run's ratio a long way.\n")
-    print("| vehicles | `--sched` | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
+    print("| vehicles | variant | stack: states missed | probe: wake-ups > 1 period late | ratio | ratio range "
           "| bridge ticks > 1 period late | CPU (cores) | worst second (seconds with misses) "
           "| dist. error, real time | range | lockstep | real time / lockstep "
           "| pooled: stack missed, probe late, ratio |")
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in sizes:
-        rows: dict = {sched: [] for sched in scheds}
+        rows: dict = {label: [] for label, _ in variants}
         base = ["--vehicles", str(n), "--scenario", "paper-cyclic", "--duration", f"{duration_s:g}", *_fleet_args(n)]
         for r in range(repeats):
-            for sched in scheds:
-                flags = [] if sched is None else ["--sched", sched]
-                summ, probe = up_with_probe([*base, "--realtime", *flags], tmp / f"rt-{n}-{sched}-{r}",
-                                            timeout_s=duration_s + 300)
+            for v_i, (label, flags) in enumerate(variants):
+                run_dir = tmp / f"rt-{n}-v{v_i}-{r}"
+                summ, probe = up_with_probe([*base, "--realtime", *flags], run_dir, timeout_s=duration_s + 300)
                 vs = summ["sitl"]["vehicles"].values()
                 on = sum(v["deadline_on_time"] for v in vs)
                 miss = sum(v["deadline_missed"] for v in vs)
@@ -279,29 +291,29 @@ def bench_deadline(tmp: Path, sizes=(3, 10, 20), repeats: int = 3, duration_s: f
                         by_s[k] = by_s.get(k, 0) + m
                 # a stack that missed nothing meets any multiple of the probe (0 / 0 is 0, not inf)
                 ratio = 0.0 if stack == 0 else stack / late if late > 0 else float("inf")
-                rows[sched].append({"ratio": ratio, "stack": stack, "missed": miss, "states": on + miss,
+                rows[label].append({"ratio": ratio, "stack": stack, "missed": miss, "states": on + miss,
                                     "late": n_late,
                                     "probe": late, "wakeups": len(probe),
                                     "ticks": summ["sitl"]["schedule_late_ticks"],
                                     "d": summ["checkpoints"][0]["distance_error_m"],
-                                    "cpu": sum(run_cpu(tmp / f"rt-{n}-{sched}-{r}", summ)),
+                                    "cpu": sum(run_cpu(run_dir, summ)),
                                     "worst": max(by_s.values(), default=0) / (n * summ["control_rate_hz"]),
                                     "seconds": len(by_s)})
         lock = up([*base, "--lockstep"], tmp / f"ls-{n}", timeout_s=duration_s * 10 + 300)
         d_lock = lock["checkpoints"][0]["distance_error_m"]
-        for sched in scheds:
-            rs = sorted(rows[sched], key=lambda x: x["ratio"])
+        for label, _ in variants:
+            rs = sorted(rows[label], key=lambda x: x["ratio"])
             m = rs[len(rs) // 2]
             ds = sorted(x["d"] for x in rs)
             d_med = ds[len(ds) // 2]
-            runs = ", ".join(f"{x['stack']:.2%}" for x in rows[sched])
+            runs = ", ".join(f"{x['stack']:.2%}" for x in rows[label])
             missed, states = sum(x["missed"] for x in rs), sum(x["states"] for x in rs)
             late, wakeups = sum(x["late"] for x in rs), sum(x["wakeups"] for x in rs)
             p_stack, p_probe = missed / max(1, states), late / max(1, wakeups)
             p_ratio = 0.0 if missed == 0 else p_stack / p_probe if late else float("inf")
             pooled = (f"{missed} of {states} ({p_stack:.3%}), {late} of {wakeups} ({p_probe:.3%}), "
                       f"{p_ratio:.2f}")
-            print(f"| {n} | {sched or 'default'} | {m['stack']:.2%} (runs {runs}) | {m['probe']:.2%} "
+            print(f"| {n} | {label} | {m['stack']:.2%} (runs {runs}) | {m['probe']:.2%} "
                   f"({m['wakeups']} wake-ups) | {m['ratio']:.2f} "
                   f"| {rs[0]['ratio']:.2f} - {rs[-1]['ratio']:.2f} | {m['ticks']} | {m['cpu']:.2f} "
                   f"| {m['worst']:.0%} ({m['seconds']}) | {d_med:.4f} m "
@@ -335,6 +347,12 @@ BENCHES = {"speed": bench_speed, "deadline": bench_deadline, "loss": bench_loss,
            "channel": bench_channel}
 
 
+def _latency_variant(text: str) -> str:
+    if text != "off" and not (text.isdigit() and int(text) <= 2_000_000_000):
+        raise argparse.ArgumentTypeError(f"{text!r} is neither off nor a whole number of microseconds")
+    return text
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="bench_sitl.py", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -346,6 +364,9 @@ def main(argv=None) -> None:
     ap.add_argument("--sched", nargs="+", metavar="POLICY", choices=("default", "batch", "normal"),
                     default=["default"], help="deadline: `sim-bridge up --sched` variants, alternated run by run "
                                               "(default: up's own default)")
+    ap.add_argument("--cpu-latency", nargs="+", metavar="US", type=_latency_variant, default=["off"],
+                    help="deadline: `sim-bridge up --cpu-latency` variants (a number of microseconds, or off: "
+                         "none held), alternated run by run with every --sched one (default: off)")
     ap.add_argument("--duration", type=float, default=60.0, metavar="S", help="deadline: flight length (default 60)")
     a = ap.parse_args(argv)
     for w in a.which:
@@ -354,9 +375,9 @@ def main(argv=None) -> None:
     if any(n < 1 for n in a.sizes) or a.repeats < 1 or not a.duration > 0:
         ap.error(f"--sizes {a.sizes}, --repeats {a.repeats} and --duration {a.duration} must be positive")
     which = a.which or list(BENCHES)
-    scheds = tuple(dict.fromkeys(None if x == "default" else x for x in a.sched))  # each variant once
     benches = dict(BENCHES, deadline=lambda tmp: bench_deadline(tmp, sizes=tuple(a.sizes), repeats=a.repeats,
-                                                                duration_s=a.duration, scheds=scheds))
+                                                                duration_s=a.duration,
+                                                                variants=deadline_variants(a.sched, a.cpu_latency)))
     if a.keep:
         Path(a.keep).mkdir(parents=True, exist_ok=True)
         for w in which:

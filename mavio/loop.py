@@ -23,6 +23,15 @@ companion), so real-time runs sleep as before.
 :func:`set_policy`: ``SCHED_BATCH`` for a lockstep run's processes (``sim-bridge up``
 sets it for everything it starts in lockstep, ``SCHED_OTHER`` in real time): a woken
 process then waits for the running one to block instead of preempting it at each send.
+
+:class:`CpuLatencyRequest`: a Linux PM QoS request on the CPU wake-up latency
+(``/dev/cpu_dma_latency``), held while the request is open, the tuning real-time Linux
+uses (cyclictest holds 0 us by default). With 0 us an idle CPU polls instead of halting, so
+a process woken at the next control period finds its CPU running, and on a virtual machine
+the host sees a busy vCPU rather than a halted one. It costs a polling CPU's power (the
+host's cycles on a VM) while it is held; the kernel drops the request when the holder's
+descriptor closes, however the process ends. ``sim-bridge serve`` and ``up`` hold one for a
+run with ``--cpu-latency US``; docs/performance.md has what it changes on our 2-vCPU guest.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from __future__ import annotations
 import gc
 import os
 import select
+import struct
 import time
 
 _yield = getattr(os, "sched_yield", lambda: None)
@@ -102,3 +112,66 @@ def scheduling_policy(pid: int = 0) -> str:
 
 _POLICY_NAMES = {getattr(os, k): ("normal" if k == "SCHED_OTHER" else k[6:].lower())
                  for k in ("SCHED_OTHER", "SCHED_BATCH", "SCHED_IDLE", "SCHED_FIFO", "SCHED_RR") if hasattr(os, k)}
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux PM QoS: the CPU wake-up latency a process asks for
+MAX_CPU_LATENCY_US = 2_000_000_000  # the largest request the kernel takes (a signed 32-bit number of us)
+
+
+def check_cpu_latency(max_us, name: str = "--cpu-latency") -> int:
+    """``max_us`` as an int number of microseconds in [0, MAX_CPU_LATENCY_US]; ValueError
+    naming ``name`` otherwise (a bool, a fraction, a negative or too large number)."""
+    if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us <= MAX_CPU_LATENCY_US:
+        raise ValueError(f"{name} {max_us!r} must be a whole number of microseconds in [0, {MAX_CPU_LATENCY_US}]")
+    return max_us
+
+
+class CpuLatencyRequest:
+    """A PM QoS request that no CPU take longer than ``max_us`` microseconds to wake up,
+    held from :meth:`open` until :meth:`close` (or the end of the process). ``path`` is
+    the kernel's device; tests pass a plain file. OSError from :meth:`open` names the path:
+    on Linux the device is writable by root only, elsewhere it does not exist."""
+
+    def __init__(self, max_us: int, path: str = CPU_LATENCY_DEVICE) -> None:
+        self.max_us = check_cpu_latency(max_us)
+        self.path = path
+        self._fd: int | None = None
+
+    @staticmethod
+    def available(path: str = CPU_LATENCY_DEVICE) -> str | None:
+        """None if this process may hold a request at ``path``, else why not (opening the
+        device and closing it again adds no constraint)."""
+        try:
+            os.close(os.open(path, os.O_WRONLY))
+        except OSError as exc:
+            return f"{path}: {exc.strerror or exc}"
+        return None
+
+    def open(self) -> "CpuLatencyRequest":
+        if self._fd is None:
+            try:
+                fd = os.open(self.path, os.O_WRONLY)
+            except OSError as exc:
+                raise OSError(exc.errno, f"{self.path}: {exc.strerror or exc}") from exc
+            try:
+                os.write(fd, struct.pack("=i", self.max_us))  # the kernel takes a binary s32
+            except OSError as exc:
+                os.close(fd)
+                raise OSError(exc.errno, f"{self.path}: {exc.strerror or exc}") from exc
+            self._fd = fd
+        return self
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "CpuLatencyRequest":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -41,13 +41,13 @@ from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, RunError, UsageError
-from mavio.loop import POLICIES, batch_policy_available, scheduling_policy
+from mavio.loop import POLICIES, CpuLatencyRequest, batch_policy_available, scheduling_policy
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
-                    check_stagger, load_mission)
+                    check_stagger, cpu_latency_refused, load_mission)
 from .supervise import spawn, terminate, terminate_all
 from .udp import parse_udp_url, pick_port_block, udp_port_free
 
@@ -180,6 +180,8 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
         bridge += ["--seed", str(args.seed)]
     if getattr(args, "gcs_lockstep", False):
         bridge += ["--gcs-lockstep"]
+    if getattr(args, "cpu_latency", None) is not None:  # the bridge holds it for the whole host
+        bridge += ["--cpu-latency", str(args.cpu_latency)]
     spin_wait = getattr(args, "spin_wait", None)
     spin = [] if spin_wait is None else ["--spin-wait", repr(spin_wait)]
     bridge += spin
@@ -442,6 +444,10 @@ def cmd_up(args) -> int:
     if args.gcs_lockstep and args.gcs_url.lower() == "none":
         raise UsageError("--gcs-lockstep needs a ground station (--gcs-url)")
     policy = sched_policy(args.sched, args.lockstep)
+    if args.cpu_latency is not None:  # refused before anything starts (the bridge holds it)
+        why = CpuLatencyRequest.available()
+        if why is not None:
+            raise cpu_latency_refused(args.cpu_latency, why)
     sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
     RadioConfig.from_dict(sc.radio)
     if args.gcs_url.lower() != "none":

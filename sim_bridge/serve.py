@@ -30,7 +30,8 @@ from pathlib import Path
 
 from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
-from mavio.loop import MAX_SPIN_S, scheduling_policy, spin_window_ok
+from mavio import argtypes
+from mavio.loop import MAX_SPIN_S, CpuLatencyRequest, scheduling_policy, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
@@ -64,6 +65,11 @@ def add_run_arguments(p, set_help: str, lockstep_help: str) -> None:
                    help="real time: vehicle i's flight controller boots (i-1) x S wall seconds after the run "
                         "starts: no state before, then its own time_boot_ms from 0, as vehicles powered on "
                         "one after another (default 0: all at once; docs/radio.md, Slot synchronisation)")
+    p.add_argument("--cpu-latency", type=argtypes.cpu_latency_us, metavar="US",
+                   help="hold a Linux PM QoS request that no CPU take longer than US microseconds to wake "
+                        "(/dev/cpu_dma_latency, root only) for the whole run: 0 makes idle CPUs poll "
+                        "instead of halting, so the processes woken every control period find them running "
+                        "(default: no request; refused where it cannot be held; docs/sitl.md, Scheduling)")
 
 
 def check_stagger(stagger_s: float, lockstep: bool) -> None:
@@ -312,7 +318,11 @@ def cmd_serve(args) -> int:
     log = _note("serve")
     out = Path(args.out)
     links, hub, stream = {}, None, None
+    qos = None if args.cpu_latency is None else CpuLatencyRequest(args.cpu_latency)
     try:
+        if qos is not None:
+            hold_cpu_latency(qos)
+            log(f"holding a CPU wake-up latency request of {qos.max_us} us for the run ({qos.path})")
         for i, url in urls.items():
             if url.startswith(("udpin:", "udp:")):
                 _, host, port = parse_udp_url(url)
@@ -365,7 +375,8 @@ def cmd_serve(args) -> int:
         bridge.announce_end()  # the companions take what follows for the end, not a lost autopilot
         stream.close()
         try:
-            summ = _write_outputs(out, fleet, bridge, hub, mode, reason, check)
+            summ = _write_outputs(out, fleet, bridge, hub, mode, reason, check,
+                                  None if qos is None else qos.max_us)
         except OSError as exc:
             raise RunError(f"could not write the run files to {out}: {exc.strerror or exc} "
                            f"(trajectory.csv as streamed during the run is kept)") from exc
@@ -382,11 +393,29 @@ def cmd_serve(args) -> int:
             link.close()
         if hub is not None:
             hub.close()
+        if qos is not None:
+            qos.close()
 
 
-def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None) -> dict:
+def cpu_latency_refused(max_us: int, why: str) -> RunError:
+    """``--cpu-latency`` refused by name, with the reason the request cannot be held."""
+    return RunError(f"--cpu-latency {max_us}: cannot hold a CPU wake-up latency request: {why} "
+                    "(Linux, root only; leave --cpu-latency out)")
+
+
+def hold_cpu_latency(qos: CpuLatencyRequest) -> None:
+    """Open ``qos`` (``--cpu-latency``), or refuse the flag by name with the kernel's reason."""
+    try:
+        qos.open()
+    except OSError as exc:
+        raise cpu_latency_refused(qos.max_us, str(exc.strerror)) from exc
+
+
+def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None,
+                   cpu_latency_us: int | None = None) -> dict:
     extra = {"sitl": {"mode": mode, "stop": reason, "ticks": fleet.tick, "wall_s": bridge.wall_s,
                       "bridge_cpu_s": bridge.cpu_s, "scheduling": scheduling_policy(),
+                      "cpu_latency_us": cpu_latency_us,
                       "sim_speed": bridge.sim_speed if math.isfinite(bridge.sim_speed) else None,
                       "failsafe_timeout_s": bridge.opt.failsafe_timeout_s, "schedule_slips": bridge.slips,
                       "schedule_late_ticks": bridge.late_ticks, "schedule_max_late_s": bridge.max_late_s,

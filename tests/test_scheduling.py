@@ -1,14 +1,16 @@
 """The scheduling policy of a run's processes: SCHED_BATCH in lockstep, SCHED_OTHER in real
 time (sim-bridge up --sched)."""
 
+import struct
 import subprocess
 import sys
 
 import pytest
 
 from flightcore.errors import RunError, UsageError
-from mavio.loop import batch_policy_available
+from mavio.loop import CPU_LATENCY_DEVICE, CpuLatencyRequest, batch_policy_available
 from sim_bridge import launcher
+from sim_bridge.cli import build_parser
 from sim_bridge.supervise import spawn
 from procs import under_policy
 
@@ -62,3 +64,67 @@ def test_a_refused_policy_stops_a_run_that_asked_for_it_and_is_logged_otherwise(
     got["policy"] = "batch"
     assert launcher.check_policy(child, "batch", asked=True, log=print) is True
     assert launcher.check_policy(child, None, asked=False, log=print) is True
+
+
+# ------------------------------------------------------------ --cpu-latency (PM QoS)
+
+def _device_writable() -> bool:
+    return CpuLatencyRequest.available() is None
+
+
+def test_a_cpu_latency_request_writes_its_bound_and_holds_it_until_closed(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"  # a plain file stands in for the kernel's device
+    dev.write_bytes(b"")
+    req = CpuLatencyRequest(25, str(dev))
+    assert not req.held
+    with req as held:
+        assert held is req and req.held
+        assert struct.unpack("=i", dev.read_bytes()) == (25,)  # the binary s32 the kernel takes
+    assert not req.held
+    req.close()  # closing twice is harmless
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, 2_000_000_001, "0"])
+def test_a_cpu_latency_that_is_no_whole_number_of_microseconds_is_refused_naming_it(bad):
+    with pytest.raises(ValueError, match=rf"--cpu-latency {bad!r} must be a whole number of microseconds"):
+        CpuLatencyRequest(bad)
+
+
+def test_a_cpu_latency_request_that_cannot_be_held_names_the_device(tmp_path):
+    missing = str(tmp_path / "no-such-device")
+    assert CpuLatencyRequest.available(missing) == f"{missing}: No such file or directory"
+    with pytest.raises(OSError, match=f"{missing}: No such file or directory"):
+        CpuLatencyRequest(0, missing).open()
+
+
+@pytest.mark.parametrize("text, why", [("-1", "'-1' must be in"), ("0.5", "'0.5' is not a whole number")])
+def test_serve_and_up_refuse_a_bad_cpu_latency_flag_naming_it(capsys, text, why):
+    parser = build_parser()
+    for cmd in ("serve", "up"):
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args([cmd, "--scenario", "paper-cyclic", "--cpu-latency", text])
+        assert exc.value.code == 2
+        assert f"argument --cpu-latency: {why}" in capsys.readouterr().err
+
+
+def test_up_refuses_a_cpu_latency_it_cannot_hold_before_it_starts_anything(tmp_path, monkeypatch):
+    monkeypatch.setattr(launcher.CpuLatencyRequest, "available", staticmethod(lambda: "/dev/x: Permission denied"))
+    monkeypatch.setattr(launcher, "Launcher", None)  # nothing may be started
+    args = build_parser().parse_args(["up", "--scenario", "paper-cyclic", "--cpu-latency", "0",
+                                      "--out", str(tmp_path / "run")])
+    with pytest.raises(RunError, match=r"--cpu-latency 0: cannot hold a CPU wake-up latency request: "
+                                       r"/dev/x: Permission denied \(Linux, root only"):
+        launcher.cmd_up(args)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.skipif(not _device_writable(), reason="this host lets us hold no PM QoS request "
+                                                    "(/dev/cpu_dma_latency: Linux, root)")
+def test_the_kernel_takes_the_request_while_it_is_held_and_drops_it_after():
+    with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
+        before = struct.unpack("=i", f.read(4))[0]  # the host's effective bound now
+    with CpuLatencyRequest(0):
+        with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
+            assert struct.unpack("=i", f.read(4))[0] == 0
+    with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
+        assert struct.unpack("=i", f.read(4))[0] == before

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from mavio.loop import CpuLatencyRequest
 from sim_bridge.udp import pick_port_block
 from procs import alive, batch_allowed, kill_run, reap, under_policy, wait_for_flight  # noqa: E402
 
@@ -117,3 +118,18 @@ def test_every_process_runs_under_the_policy_of_its_mode_or_of_sched(tmp_path, l
     assert p.returncode == 0, err
     assert json.loads((tmp_path / "summary.json").read_text())["sitl"]["scheduling"] == want
     assert ("every process under SCHED_BATCH" in err) is (want == "batch")
+
+
+@pytest.mark.skipif(CpuLatencyRequest.available() is not None,
+                    reason="this host lets us hold no PM QoS request (/dev/cpu_dma_latency: Linux, root)")
+def test_a_run_holds_the_cpu_latency_asked_for_and_records_it(tmp_path, launched):
+    p = launched(tmp_path, "--lockstep", "--duration", "1", "--cpu-latency", "0")
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert "holding a CPU wake-up latency request of 0 us for the run" in err
+    assert json.loads((tmp_path / "summary.json").read_text())["sitl"]["cpu_latency_us"] == 0
+    p = launched(tmp_path / "none", "--lockstep", "--duration", "1")
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert "CPU wake-up latency" not in err
+    assert json.loads((tmp_path / "none" / "summary.json").read_text())["sitl"]["cpu_latency_us"] is None
