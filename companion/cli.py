@@ -20,7 +20,7 @@ import signal
 import sys
 from typing import NoReturn
 
-from mavio.argtypes import checked, positive_number, spin_seconds
+from mavio.argtypes import checked, cpu_latency_us, positive_number, spin_seconds
 from mavio.cli import Parser, leave, run_command
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="while states arrive sooner than S wall seconds after each answer (lockstep "
                          "SITL), poll for the next one for up to S instead of sleeping "
                          f"(default {DEFAULT_SPIN_S:g}; 0: always sleep)")
+    ap.add_argument("--cpu-latency", type=cpu_latency_us, metavar="US",
+                    help="hold a Linux PM QoS request that no CPU of this host take longer than US "
+                         "microseconds to wake (/dev/cpu_dma_latency, root only) while the companion runs: "
+                         "0 keeps idle CPUs polling, so each state finds one running (a companion computer "
+                         "of its own; `sim-bridge up` holds it for the host with its own --cpu-latency). "
+                         "Default: no request; refused where it cannot be held")
     ap.add_argument("--no-autostart", action="store_true",
                     help="start disarmed and wait for ARM + TAKEOFF (default: companion.autostart)")
     ap.add_argument("--no-lockstep", action="store_true",
@@ -112,6 +118,7 @@ def radio_baud(url: str | None) -> int | None:
 
 def _run(args) -> int:
     from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
+    from mavio.loop import CpuLatencyRequest
     from mavio.signing import fingerprint, key_file_warning, resolve_key
 
     from .ratecontrol import state_burst_latency_ms
@@ -141,7 +148,12 @@ def _run(args) -> int:
                      f"an estimated radio latency of {comp.schedule.radio_latency_ms:.1f} ms (two transparent "
                      f"modems at {baud} baud; companion.slot_sync_latency_ms sets another)")
     links: dict[str, Link | None] = {}
+    qos = None if args.cpu_latency is None else CpuLatencyRequest(args.cpu_latency)
     try:
+        if qos is not None:
+            qos.hold()
+            log.info("vehicle %d: holding a CPU wake-up latency request of %d us (%s)", args.sysid, qos.max_us,
+                     qos.path)
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
             try:
                 links[flag] = None if url is None else open_link(
@@ -162,6 +174,8 @@ def _run(args) -> int:
         for link in links.values():
             if link is not None:
                 link.close()
+        if qos is not None:
+            qos.close()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -42,6 +42,8 @@ import select
 import struct
 import time
 
+from flightcore.errors import RunError
+
 _yield = getattr(os, "sched_yield", lambda: None)
 
 
@@ -170,8 +172,21 @@ class CpuLatencyRequest:
             os.close(self._fd)
             self._fd = None
 
+    def hold(self, flag: str = "--cpu-latency") -> "CpuLatencyRequest":
+        """:meth:`open`, or RunError refusing ``flag`` by name with the reason."""
+        try:
+            return self.open()
+        except OSError as exc:
+            raise cpu_latency_refused(self.max_us, str(exc.strerror), flag) from exc
+
     def __enter__(self) -> "CpuLatencyRequest":
         return self.open()
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def cpu_latency_refused(max_us: int, why: str, flag: str = "--cpu-latency") -> RunError:
+    """``flag`` refused by name, with the reason its request cannot be held."""
+    return RunError(f"{flag} {max_us}: cannot hold a CPU wake-up latency request: {why} "
+                    f"(Linux, root only; leave {flag} out)")

@@ -41,13 +41,13 @@ from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, RunError, UsageError
-from mavio.loop import POLICIES, CpuLatencyRequest, batch_policy_available, scheduling_policy
+from mavio.loop import POLICIES, CpuLatencyRequest, batch_policy_available, cpu_latency_refused, scheduling_policy
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
-                    check_stagger, cpu_latency_refused, load_mission)
+                    check_stagger, load_mission)
 from .supervise import spawn, terminate, terminate_all
 from .udp import parse_udp_url, pick_port_block, udp_port_free
 

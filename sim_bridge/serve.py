@@ -321,7 +321,7 @@ def cmd_serve(args) -> int:
     qos = None if args.cpu_latency is None else CpuLatencyRequest(args.cpu_latency)
     try:
         if qos is not None:
-            hold_cpu_latency(qos)
+            qos.hold()
             log(f"holding a CPU wake-up latency request of {qos.max_us} us for the run ({qos.path})")
         for i, url in urls.items():
             if url.startswith(("udpin:", "udp:")):
@@ -395,20 +395,6 @@ def cmd_serve(args) -> int:
             hub.close()
         if qos is not None:
             qos.close()
-
-
-def cpu_latency_refused(max_us: int, why: str) -> RunError:
-    """``--cpu-latency`` refused by name, with the reason the request cannot be held."""
-    return RunError(f"--cpu-latency {max_us}: cannot hold a CPU wake-up latency request: {why} "
-                    "(Linux, root only; leave --cpu-latency out)")
-
-
-def hold_cpu_latency(qos: CpuLatencyRequest) -> None:
-    """Open ``qos`` (``--cpu-latency``), or refuse the flag by name with the kernel's reason."""
-    try:
-        qos.open()
-    except OSError as exc:
-        raise cpu_latency_refused(qos.max_us, str(exc.strerror)) from exc
 
 
 def _write_outputs(out: Path, fleet, bridge, hub, mode: str, reason: str, check=None,

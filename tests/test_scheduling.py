@@ -128,3 +128,31 @@ def test_the_kernel_takes_the_request_while_it_is_held_and_drops_it_after():
             assert struct.unpack("=i", f.read(4))[0] == 0
     with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
         assert struct.unpack("=i", f.read(4))[0] == before
+
+
+def test_a_companion_refuses_a_cpu_latency_it_cannot_hold_naming_the_flag(monkeypatch, capsys):
+    from companion import cli as companion_cli
+
+    def refuse(self):
+        raise OSError(13, f"{self.path}: Permission denied")
+
+    monkeypatch.setattr(CpuLatencyRequest, "open", refuse)
+    rc = companion_cli.main(["--sysid", "1", "--autopilot", "udpout:127.0.0.1:9", "--radio", "udpout:127.0.0.1:9",
+                             "--cpu-latency", "0"])
+    assert rc == 1
+    assert (f"companion: error: --cpu-latency 0: cannot hold a CPU wake-up latency request: {CPU_LATENCY_DEVICE}: "
+            "Permission denied (Linux, root only; leave --cpu-latency out)") in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        companion_cli.build_parser().parse_args(["--sysid", "1", "--autopilot", "x", "--radio", "y",
+                                                 "--cpu-latency", "-5"])
+    assert "argument --cpu-latency: '-5' must be in [0, 2000000000] microseconds" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not _device_writable(), reason="this host lets us hold no PM QoS request "
+                                                    "(/dev/cpu_dma_latency: Linux, root)")
+def test_a_companion_holds_the_cpu_latency_while_it_runs():
+    p = subprocess.run([sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", "udpout:127.0.0.1:9",
+                        "--radio", "udpout:127.0.0.1:9", "--cpu-latency", "0", "--exit-after-silent", "0.3"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert f"vehicle 1: holding a CPU wake-up latency request of 0 us ({CPU_LATENCY_DEVICE})" in p.stderr
