@@ -12,7 +12,7 @@ import argparse
 import math
 from typing import Any, Callable
 
-from .loop import MAX_CPU_LATENCY_US, MAX_SPIN_S, spin_window_ok
+from .loop import MAX_CPU_LATENCY_US, MAX_SPIN_S, cpu_latency_ok, spin_window_ok
 
 
 def checked(convert: Callable[[str], Any], ok: Callable[[Any], bool], not_a: str, bad: str):
@@ -40,6 +40,6 @@ def positive_number(kind: str):
 spin_seconds = checked(float, spin_window_ok, "{text!r} is not a number of seconds",
                        f"{{text!r}} must be in [0, {MAX_SPIN_S:g}] seconds")
 
-# --cpu-latency of the bridge and the launcher (mavio.loop.CpuLatencyRequest)
-cpu_latency_us = checked(int, lambda v: 0 <= v <= MAX_CPU_LATENCY_US, "{text!r} is not a whole number of microseconds",
+# --cpu-latency of the bridge, the launcher and the companion (mavio.loop.CpuLatencyRequest)
+cpu_latency_us = checked(int, cpu_latency_ok, "{text!r} is not a whole number of microseconds",
                          f"{{text!r}} must be in [0, {MAX_CPU_LATENCY_US}] microseconds")

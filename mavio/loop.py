@@ -120,10 +120,15 @@ CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux PM QoS: the CPU wake-up lat
 MAX_CPU_LATENCY_US = 2_000_000_000  # the largest request the kernel takes (a signed 32-bit number of us)
 
 
+def cpu_latency_ok(max_us) -> bool:
+    """A CPU latency request is a whole number of microseconds in [0, MAX_CPU_LATENCY_US]."""
+    return not isinstance(max_us, bool) and isinstance(max_us, int) and 0 <= max_us <= MAX_CPU_LATENCY_US
+
+
 def check_cpu_latency(max_us, name: str = "--cpu-latency") -> int:
-    """``max_us`` as an int number of microseconds in [0, MAX_CPU_LATENCY_US]; ValueError
-    naming ``name`` otherwise (a bool, a fraction, a negative or too large number)."""
-    if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us <= MAX_CPU_LATENCY_US:
+    """``max_us`` if :func:`cpu_latency_ok`; ValueError naming ``name`` otherwise (a bool, a
+    fraction, a negative or too large number)."""
+    if not cpu_latency_ok(max_us):
         raise ValueError(f"{name} {max_us!r} must be a whole number of microseconds in [0, {MAX_CPU_LATENCY_US}]")
     return max_us
 

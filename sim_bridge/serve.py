@@ -69,7 +69,7 @@ def add_run_arguments(p, set_help: str, lockstep_help: str) -> None:
                    help="hold a Linux PM QoS request that no CPU take longer than US microseconds to wake "
                         "(/dev/cpu_dma_latency, root only) for the whole run: 0 makes idle CPUs poll "
                         "instead of halting, so the processes woken every control period find them running "
-                        "(default: no request; refused where it cannot be held; docs/sitl.md, Scheduling)")
+                        "(default: no request; refused where it cannot be held; docs/sitl.md, CPU wake-up latency)")
 
 
 def check_stagger(stagger_s: float, lockstep: bool) -> None:
