@@ -118,9 +118,10 @@ def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_withou
         # the parameter list follows the refusal at one of MAVProxy's once-a-second checks
         assert p and 0.0 < p[0] - min(n) < 2.5, (sysid, o, n, p)
     # rounds MAVProxy had to repeat because a frame was lost on the shared air (an FTP open
-    # sent again; missing values asked one by one)
-    rounds = {s: len(opens[s]) - 1 + sum(1 for a, b in zip([0.0] + reads[s], reads[s]) if b - a > 0.5)
-              for s in (1, 2, 3)}
+    # sent again; the whole list asked again, 2 s after a request nothing answered; missing
+    # values asked one by one)
+    rounds = {s: len(opens[s]) - 1 + len(plist[s]) - 1
+              + sum(1 for a, b in zip([0.0] + reads[s], reads[s]) if b - a > 0.5) for s in (1, 2, 3)}
     # where each download's time went (MAVProxy's tlog, s from its first FTP open)
     phases = {s: {"opens": [round(t - opens[s][0], 2) for t in opens[s]],
                   "naks": [round(t - opens[s][0], 2) for t in naks[s]],
