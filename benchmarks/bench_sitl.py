@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from flightcore import metrics, scenario  # noqa: E402
+from mavio.argtypes import cpu_latency_us  # noqa: E402
 from hostspeed import index_text  # noqa: E402
 
 SQRT3 = 3 ** 0.5
@@ -348,9 +349,8 @@ BENCHES = {"speed": bench_speed, "deadline": bench_deadline, "loss": bench_loss,
 
 
 def _latency_variant(text: str) -> str:
-    if text != "off" and not (text.isdigit() and int(text) <= 2_000_000_000):
-        raise argparse.ArgumentTypeError(f"{text!r} is neither off nor a whole number of microseconds")
-    return text
+    """``off``, or a value ``sim-bridge up --cpu-latency`` takes (mavio.argtypes.cpu_latency_us)."""
+    return text if text == "off" else str(cpu_latency_us(text))
 
 
 def main(argv=None) -> None:

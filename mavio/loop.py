@@ -149,17 +149,14 @@ class CpuLatencyRequest:
         """None if this process may hold a request at ``path``, else why not (opening the
         device and closing it again adds no constraint)."""
         try:
-            os.close(os.open(path, os.O_WRONLY))
+            os.close(_open_device(path))
         except OSError as exc:
-            return f"{path}: {exc.strerror or exc}"
+            return str(exc.strerror)
         return None
 
     def open(self) -> "CpuLatencyRequest":
         if self._fd is None:
-            try:
-                fd = os.open(self.path, os.O_WRONLY)
-            except OSError as exc:
-                raise OSError(exc.errno, f"{self.path}: {exc.strerror or exc}") from exc
+            fd = _open_device(self.path)
             try:
                 os.write(fd, struct.pack("=i", self.max_us))  # the kernel takes a binary s32
             except OSError as exc:
@@ -189,6 +186,14 @@ class CpuLatencyRequest:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _open_device(path: str) -> int:
+    """``path`` opened for writing; OSError whose text names the path."""
+    try:
+        return os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        raise OSError(exc.errno, f"{path}: {exc.strerror or exc}") from exc
 
 
 def cpu_latency_refused(max_us: int, why: str, flag: str = "--cpu-latency") -> RunError:

@@ -12,8 +12,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from mavio.loop import batch_policy_available, scheduling_policy, set_policy
+from mavio.loop import CpuLatencyRequest, batch_policy_available, scheduling_policy, set_policy
 
 
 def alive(pid: int) -> bool:
@@ -134,3 +135,12 @@ def batch_allowed() -> bool:
     probe = ("from mavio.loop import scheduling_policy, set_policy; set_policy('batch'); "
              "raise SystemExit(scheduling_policy() != 'batch')")
     return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=30).returncode == 0
+
+
+def cpu_latency_allowed() -> bool:
+    """May this process hold a PM QoS CPU latency request (Linux, root)?"""
+    return CpuLatencyRequest.available() is None
+
+
+needs_cpu_latency = pytest.mark.skipif(not cpu_latency_allowed(), reason="this host lets us hold no PM QoS request "
+                                                                        "(/dev/cpu_dma_latency: Linux, root)")

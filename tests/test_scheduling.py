@@ -12,7 +12,7 @@ from mavio.loop import CPU_LATENCY_DEVICE, CpuLatencyRequest, batch_policy_avail
 from sim_bridge import launcher
 from sim_bridge.cli import build_parser
 from sim_bridge.supervise import spawn
-from procs import under_policy
+from procs import needs_cpu_latency, under_policy
 
 linux_only = pytest.mark.skipif(not batch_policy_available(), reason="SCHED_BATCH is Linux's")
 PROBE = [sys.executable, "-c", "from mavio.loop import scheduling_policy; print(scheduling_policy())"]
@@ -68,8 +68,10 @@ def test_a_refused_policy_stops_a_run_that_asked_for_it_and_is_logged_otherwise(
 
 # ------------------------------------------------------------ --cpu-latency (PM QoS)
 
-def _device_writable() -> bool:
-    return CpuLatencyRequest.available() is None
+def _bound() -> int:
+    """The host's effective CPU latency bound now, as the kernel reads it back (us)."""
+    with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
+        return struct.unpack("=i", f.read(4))[0]
 
 
 def test_a_cpu_latency_request_writes_its_bound_and_holds_it_until_closed(tmp_path):
@@ -118,16 +120,12 @@ def test_up_refuses_a_cpu_latency_it_cannot_hold_before_it_starts_anything(tmp_p
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.skipif(not _device_writable(), reason="this host lets us hold no PM QoS request "
-                                                    "(/dev/cpu_dma_latency: Linux, root)")
+@needs_cpu_latency
 def test_the_kernel_takes_the_request_while_it_is_held_and_drops_it_after():
-    with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
-        before = struct.unpack("=i", f.read(4))[0]  # the host's effective bound now
+    before = _bound()
     with CpuLatencyRequest(0):
-        with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
-            assert struct.unpack("=i", f.read(4))[0] == 0
-    with open(CPU_LATENCY_DEVICE, "rb", buffering=0) as f:
-        assert struct.unpack("=i", f.read(4))[0] == before
+        assert _bound() == 0
+    assert _bound() == before
 
 
 def test_a_companion_refuses_a_cpu_latency_it_cannot_hold_naming_the_flag(monkeypatch, capsys):
@@ -148,8 +146,7 @@ def test_a_companion_refuses_a_cpu_latency_it_cannot_hold_naming_the_flag(monkey
     assert "argument --cpu-latency: '-5' must be in [0, 2000000000] microseconds" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not _device_writable(), reason="this host lets us hold no PM QoS request "
-                                                    "(/dev/cpu_dma_latency: Linux, root)")
+@needs_cpu_latency
 def test_a_companion_holds_the_cpu_latency_while_it_runs():
     p = subprocess.run([sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", "udpout:127.0.0.1:9",
                         "--radio", "udpout:127.0.0.1:9", "--cpu-latency", "0", "--exit-after-silent", "0.3"],

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from mavio.loop import CpuLatencyRequest
 from sim_bridge.udp import pick_port_block
-from procs import alive, batch_allowed, kill_run, reap, under_policy, wait_for_flight  # noqa: E402
+from procs import alive, batch_allowed, kill_run, needs_cpu_latency, reap, under_policy, wait_for_flight  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 FAKE = Path(__file__).with_name("sitl_fakes.py")
@@ -120,8 +119,7 @@ def test_every_process_runs_under_the_policy_of_its_mode_or_of_sched(tmp_path, l
     assert ("every process under SCHED_BATCH" in err) is (want == "batch")
 
 
-@pytest.mark.skipif(CpuLatencyRequest.available() is not None,
-                    reason="this host lets us hold no PM QoS request (/dev/cpu_dma_latency: Linux, root)")
+@needs_cpu_latency
 def test_a_run_holds_the_cpu_latency_asked_for_and_records_it(tmp_path, launched):
     p = launched(tmp_path, "--lockstep", "--duration", "1", "--cpu-latency", "0")
     out, err = p.communicate(timeout=120)
