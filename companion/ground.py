@@ -103,13 +103,11 @@ def _on_position(c, src, m) -> None:
     if t is None:
         c.counters.ignored += 1
         return
-    if not all(math.isfinite(v) for v in (m.x, m.y, m.z, m.vx, m.vy, m.vz)):
-        c.counters.nan_dropped += 1
+    x, y, z, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
+    if not plausible_position(x, y, z, vx, vy, vz):  # (NaN and infinities fail it: count_implausible tells them apart)
+        c.count_implausible((x, y, z, vx, vy, vz))
         return
-    if not plausible_position(m.x, m.y, m.z, m.vx, m.vy, m.vz):
-        c.counters.out_of_range += 1
-        return
-    c.neighbours.on_position(src, m.x, m.y, m.z, m.vx, m.vy, m.vz, t)
+    c.neighbours.on_position(src, x, y, z, vx, vy, vz, t)
     c.schedule.heard(src, int(m.time_boot_ms), int(round(t * 1000.0)))  # its slot's phase (ratecontrol.SlotSync)
 
 
@@ -118,13 +116,11 @@ def _on_attitude(c, src, m) -> None:
     if t is None:
         c.counters.ignored += 1
         return
-    if not (math.isfinite(m.yaw) and math.isfinite(m.yawspeed)):
-        c.counters.nan_dropped += 1
+    yaw, rate = m.yaw, m.yawspeed
+    if not plausible_attitude(yaw, rate):
+        c.count_implausible((yaw, rate))
         return
-    if not plausible_attitude(m.yaw, m.yawspeed):
-        c.counters.out_of_range += 1
-        return
-    c.neighbours.on_attitude(src, m.yaw, m.yawspeed, t)
+    c.neighbours.on_attitude(src, yaw, rate, t)
 
 
 def _on_heartbeat(c, src, m) -> None:

@@ -148,11 +148,14 @@ class Runner:
     def run_once(self) -> None:
         """One pass of the loop (see the module docstring); waits at most ``max_wait_s``."""
         ready = self._wait(0.0 if self._any_pending() else self._wait_s())
+        emptied = True
         for port in (Port.RADIO, Port.GCS):
             if port in ready or self._pending(port):
-                self._drain(port)
+                emptied = self._drain(port) and emptied
         if Port.AUTOPILOT in ready or self._pending(Port.AUTOPILOT):
-            self._drain_autopilot()
+            # the ground links read to the end after a readiness check that found the state's
+            # datagram already there: whatever was sent before that state has been handled
+            self._drain_autopilot(seen=emptied and Port.AUTOPILOT in ready and self._ap_datagrams)
         self._timers()
 
     # ------------------------------------------------------------ waiting
@@ -219,7 +222,9 @@ class Runner:
             log.debug("%s link: undecodable input dropped: %s", port.name.lower(), exc)
             return None
 
-    def _messages(self, port: Port):
+    def _messages(self, port: Port, done: list | None = None):
+        """The messages waiting on ``port``'s link; ``done[0]`` is set True when the link is
+        read to its end (not stopped by DRAIN_LIMIT, or after one datagram of the autopilot's)."""
         if port not in self.links:
             return
         whole = port == Port.AUTOPILOT and self._ap_datagrams
@@ -227,17 +232,25 @@ class Runner:
             msg = self._recv(port)
             if msg is None:
                 if not self._pending(port):
+                    if done is not None:
+                        done[0] = True
                     return
                 continue
             yield msg
             if whole and not self._pending(port):
                 return  # its datagram is read: another one waiting is for the next readiness check
 
-    def _drain(self, port: Port) -> None:
-        for msg in self._messages(port):
+    def _drain(self, port: Port) -> bool:
+        """Handle what waits on ``port``; True if its link was read to the end."""
+        done = [False]
+        for msg in self._messages(port, done):
             self._dispatch(port, msg)
+        return done[0]
 
-    def _drain_autopilot(self) -> None:
+    def _drain_autopilot(self, seen: bool = False) -> None:
+        """Handle one pass of the autopilot link. Before a state's step the ground links are
+        read (in lockstep the neighbours' frames sent before a state are in its step), unless
+        ``seen``: the caller read them to the end after finding this datagram ready."""
         stepped = False
         for msg in self._messages(Port.AUTOPILOT):
             t = msg.get_type()
@@ -245,10 +258,12 @@ class Runner:
                 stepped = True
                 if self._answered is not None:
                     self._state_gap_s = self._clock() - self._answered
-                ready = self._wait(0.0)  # one readiness check, not a read attempt per idle link
-                for port in (Port.RADIO, Port.GCS):
-                    if port in ready or self._pending(port):
-                        self._drain(port)
+                if not seen:
+                    ready = self._wait(0.0)  # one readiness check, not a read attempt per idle link
+                    for port in (Port.RADIO, Port.GCS):
+                        if port in ready or self._pending(port):
+                            self._drain(port)
+                seen = False  # a second state of the pass (a stream link): check again
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
                 self._silence_reported = False

@@ -275,8 +275,9 @@ class Companion:
             return self._events(events)
         return ground.handle(self, port, msg)
 
-    def _implausible(self, values) -> None:
-        """Count an own state dropped for what it is: not finite, or finite but no vehicle's."""
+    def count_implausible(self, values) -> None:
+        """Count values from the wire (an own state, a neighbour's broadcast) that failed their
+        plausibility check for what they are: not finite, or finite but no vehicle's."""
         if all(math.isfinite(v) for v in values):
             self.counters.out_of_range += 1
         else:
@@ -286,7 +287,7 @@ class Companion:
         vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
         ok = plausible_attitude(*vals)
         if not ok:
-            self._implausible(vals)
+            self.count_implausible(vals)
         self._att = (m.time_boot_ms, vals if ok else None)
         return []
 
@@ -299,7 +300,7 @@ class Companion:
         pos = (m.x, m.y, m.z, m.vx, m.vy, m.vz)
         ok = plausible_position(*pos)
         if not ok:
-            self._implausible(pos)
+            self.count_implausible(pos)
         if not ok or att is None or att[1] is None:
             return self._hold(m.time_boot_ms)
         return self._step(m.time_boot_ms, pos, att[1])

@@ -388,7 +388,7 @@ def decode_lean(mav, frame: bytes):
     signature, without building pymavlink's message and header objects."""
     if len(frame) >= HEADER_LEN:  # (a type with char fields raises before anything is counted)
         msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-        if msgid in _SPECS_BY_ID:
+        if msgid not in _LEAN and msgid in _SPECS_BY_ID:
             lean_class(msgid)
     got = _accept(mav, frame, frame)
     if not got:

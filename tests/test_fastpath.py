@@ -413,6 +413,50 @@ def test_the_companion_loop_reads_its_autopilot_a_datagram_per_pass_and_the_radi
             link.close()
 
 
+@pytest.mark.parametrize("drain_limit", [1000, 1])
+def test_a_pass_that_finds_the_state_ready_reads_the_radio_first_with_no_second_readiness_check(
+        drain_limit, monkeypatch):
+    """companion.runner: when one readiness check finds both the radio and the state's
+    datagram waiting, the radio is read to its end before the state is stepped and the step
+    adds no readiness check of its own (a system call per state); a radio read cut short
+    (DRAIN_LIMIT 1: one message per read) leaves the step its check, which reads the rest
+    before the step."""
+    from companion import runner as runner_mod
+    from companion.model import Port
+    from companion.runner import Runner
+    from companion.vehicle import Companion
+
+    monkeypatch.setattr(runner_mod, "DRAIN_LIMIT", drain_limit)
+    att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.0, 0.0))
+    pos = (mavlink2.MAVLink_local_position_ned_message, (5, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0))
+    links, peers = {}, {}
+    for name in ("ap", "radio"):
+        port = _free_port()
+        links[name] = open_link(f"udpin:127.0.0.1:{port}", 1, 191, whole_datagrams=True)
+        peers[name] = open_link(f"udpout:127.0.0.1:{port}", 2, 191)
+    c = Companion.from_scenario(1, "paper-cyclic")
+    runner = Runner(c, links["ap"], links["radio"])
+    seen = []
+    c.receive = lambda p, msg: seen.append((p, msg.get_type())) or []  # type: ignore[method-assign]
+    waits = []
+    wait = runner._wait
+    runner._wait = lambda timeout_s: waits.append(timeout_s) or wait(timeout_s)  # type: ignore[method-assign]
+    try:
+        peers["radio"].send_fields((pos,))  # two datagrams, one message each
+        peers["radio"].send_fields((att,))
+        peers["ap"].send_fields((pos,))
+        for name in ("radio", "ap"):
+            select_readable(links[name], 2.0)
+        time.sleep(0.05)
+        runner.run_once()
+        assert seen == [(Port.RADIO, "LOCAL_POSITION_NED"), (Port.RADIO, "ATTITUDE"),
+                        (Port.AUTOPILOT, "LOCAL_POSITION_NED")]
+        assert len(waits) == (1 if drain_limit > 1 else 2)
+    finally:
+        for link in (*links.values(), *peers.values()):
+            link.close()
+
+
 def _same_lean(lean, msg, same_frame: bool = True) -> None:
     """A LeanMessage against the pymavlink message decode_frame gives for the same frame (or,
     ``same_frame`` False, for the same message sent by another link: another signature)."""
