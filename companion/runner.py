@@ -11,7 +11,9 @@ Each pass:
 3. read the autopilot link message by message; before a LOCAL_POSITION_NED (the message
    that completes a state) drain the radio and ground-station links again if they are
    readable, so the step sees every radio frame delivered before the state (lockstep
-   order, docs/protocol.md); what a step sends goes out as one write per link;
+   order, docs/protocol.md), unless step 2 read them to their end after a readiness check
+   that already found the state's datagram waiting (no second ``select`` then); what a
+   step sends goes out as one write per link;
 4. wall-clock timers: while no state arrives, HEARTBEATs at the heartbeat rate on every
    link (presence, and a udpout peer learns our address); after ``failsafe_timeout_s``
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
