@@ -5,7 +5,9 @@ vehicle (sysid *i*, compid 1), an optional :class:`~sim_bridge.hub.RadioHub` and
 :class:`~sim_bridge.fleet.FleetSim`, and runs the protocol of docs/protocol.md:
 
 tick *k* (t_k = k / control_rate_hz)
-    1. the radio delivers every frame due by t_k (and RADIO_STATUS at 1 Hz);
+    1. the radio delivers every frame due by t_k (and RADIO_STATUS at 1 Hz): each
+       vehicle's in one datagram right before its state of step 2, so its companion wakes
+       once for both (:attr:`~sim_bridge.hub.RadioHub.hold_nodes`);
     2. each vehicle's FC sends ATTITUDE then LOCAL_POSITION_NED stamped t_k (NED);
        HEARTBEAT at 1 Hz;
     3. lockstep: wait until every live companion has answered HIL_ACTUATOR_CONTROLS with
@@ -260,6 +262,7 @@ class Bridge:
             self.hub.read()
             self.hub.drop_pending()  # traffic from before the start is not replayed
             self.hub.time_anchor_s = self.unix_clock()  # tlog stamps: sim time from the wall-clock start
+            self.hub.hold_nodes = frozenset(self.fc)  # each vehicle's radio datagram goes with its state
         settle_gc()  # no full collection of the start-up objects mid-run (mavio.loop)
         wall0 = self.clock()
         cpu0 = time.process_time()
@@ -276,6 +279,8 @@ class Bridge:
             self.wall_s = self.clock() - wall0
             self.cpu_s = time.process_time() - cpu0
             if self.hub is not None:
+                self.hub.release_all()
+                self.hub.hold_nodes = frozenset()
                 self.hub.flush()
         return "duration" if self.fleet.tick >= self.n_ticks else "signal"
 
@@ -318,9 +323,13 @@ class Bridge:
             if self._cut_off(i) or ms < v.boot_ms:  # lost by a fault, or not booted yet
                 continue
             own_ms = ms - v.boot_ms  # its flight controller's time_boot_ms
+            if self.hub is not None:
+                self.hub.release(i)  # its neighbours' frames due by now, right before its state
             if not self.opt.lockstep:  # before the send: the answer may come before it returns
                 v.awaiting[own_ms * 1000] = self.unix_clock()
             self._send_state(v, meas[i - 1], own_ms, battery)
+        if self.hub is not None:
+            self.hub.release_all()  # the nodes that got no state this tick (lost, not booted)
         self._maybe_heartbeat(t)
         self._bookkeeping()  # while the companions compute
         if self.opt.lockstep:

@@ -164,6 +164,10 @@ class RadioHub:
                                                 srcComponent=MAV_COMP_ID_TELEMETRY_RADIO)
                             for n in self.endpoints}
         self.lockstep = False  # see the module docstring
+        # nodes whose deliveries wait for release() (the bridge's vehicles: each node's radio
+        # datagram goes out right before its state, so its companion wakes once for both)
+        self.hold_nodes: frozenset = frozenset()
+        self._held_out: dict[int, list[bytes]] = {}  # node -> frames delivered, not yet released
         self.gcs_lockstep = False
         self.gcs_awaiting: int | None = None  # ts1 (ns) of the TIMESYNC request not answered yet
         self._gcs_sent_mark = 0
@@ -290,12 +294,17 @@ class RadioHub:
     def deliver(self, t_s: float) -> int:
         """Write the deliveries due by ``t_s``; send RADIO_STATUS to every node when due.
         The frames due to one node go out together, in time order, as few datagrams as
-        ``MAX_DELIVERY_DATAGRAM`` allows: one wake-up of the receiver, not one per frame."""
+        ``MAX_DELIVERY_DATAGRAM`` allows: one wake-up of the receiver, not one per frame.
+        Those due to a node of :attr:`hold_nodes` wait for :meth:`release` instead (they
+        are counted when released). Returns the frames written."""
         n = 0
         by_dst: dict[int, list[bytes]] = {}
         for d in self.medium.poll(t_s):
             by_dst.setdefault(d.dst, []).append(d.payload)
         for dst, frames in by_dst.items():
+            if dst in self.hold_nodes:
+                self._held_out.setdefault(dst, []).extend(frames)
+                continue
             ep = self.endpoints.get(dst)
             if ep is not None:
                 n += send_frames(ep, frames)
@@ -307,6 +316,21 @@ class RadioHub:
         if self.gcs_lockstep:
             self._sync_gcs(t_s)
         return n
+
+    def release(self, node: int) -> int:
+        """Write what :meth:`deliver` held for ``node`` (as deliver would have); returns the
+        frames written."""
+        frames = self._held_out.pop(node, None)
+        ep = self.endpoints.get(node)
+        if not frames or ep is None:
+            return 0
+        n = send_frames(ep, frames)
+        self.counters.deliveries += n
+        return n
+
+    def release_all(self) -> int:
+        """:meth:`release` every node that has something held, in node order."""
+        return sum(self.release(node) for node in sorted(self._held_out))
 
     def _radio_frame(self, build) -> bytes:
         """One frame from the radio itself (sysid 51, compid 68: TIMESYNC, STATUSTEXT) built by

@@ -428,3 +428,36 @@ def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_bas
         assert len(with_frames) <= 3.5 * bursts, with_frames  # delivered as the bridge woke: ~5 per burst
     finally:
         rig.close(listener)
+
+
+def test_each_vehicles_radio_datagram_goes_out_right_before_its_state(fc_base, tmp_path):
+    """Every tick the bridge writes each vehicle's radio deliveries right before that
+    vehicle's state (so its companion wakes once for both), in vehicle order, and holds
+    nothing after the tick."""
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
+    rig = HubRig(fc_base, tmp_path, radio_base, "udpout:127.0.0.1:9", 1.0, lockstep=True, failsafe_timeout_s=2.0,
+                 startup_timeout_s=10.0)
+    events: list[tuple] = []
+    release, send_state, release_all = rig.hub.release, rig.bridge._send_state, rig.hub.release_all
+    rig.hub.release = lambda node: events.append(("radio", node)) or release(node)  # type: ignore[method-assign]
+    rig.hub.release_all = lambda: events.append(("rest",)) or release_all()  # type: ignore[method-assign]
+    rig.bridge._send_state = (  # type: ignore[method-assign]
+        lambda v, *a, **k: events.append(("state", v.sysid)) or send_state(v, *a, **k))
+    try:
+        def policy(i, ms, att, pos):
+            if i == 1 and ms in (200, 300, 400):  # vehicle 1 broadcasts, for nodes 2, 3 and the ground station
+                rig.fakes[1].radio.mav.named_value_int_send(ms, b"N", ms)
+            return hover(att, pos)
+
+        rig.serving = threading.Thread(target=_serve_fakes, daemon=True, args=(rig.fakes, rig.bridge, rig.th, policy))
+        rig.start()
+        rig.th.join(30.0)
+        assert rig.out == {"missing": [], "reason": "duration"}
+        assert rig.hub.hold_nodes == frozenset() and rig.hub._held_out == {}
+        tick = [e for i in range(1, N + 1) for e in (("radio", i), ("state", i))] + [("rest",)]
+        ticks = len(events) // len(tick)
+        assert ticks >= 99 and events[:ticks * len(tick)] == tick * ticks
+        c = rig.hub.counters  # what went on the air reached both neighbours and the ground station
+        assert c.frames_on_air == 3 and c.deliveries == 3 * 3
+    finally:
+        rig.close()

@@ -223,6 +223,36 @@ def test_frames_due_together_reach_a_node_in_one_datagram_in_order(ports, client
         hub.close()
 
 
+def test_held_deliveries_wait_for_their_release_and_are_counted_then(ports, clients, tmp_path):
+    """hold_nodes (the bridge's vehicles): what the radio delivers to such a node waits for
+    release(node), which writes it as deliver would have (one datagram, in order) and counts
+    it; the other nodes' go out at once; release_all writes the rest."""
+    base, _ = ports
+    hub = make_hub(ports, tmp_path)
+    try:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        for sock in clients.values():  # first contact and RADIO_STATUS
+            recv_datagrams(sock)
+        hub.hold_nodes = frozenset({2, 3})
+        before = hub.counters.deliveries
+        for ms in (10, 20):
+            clients[1].sendto(position_frame(1, ms), (HOST, base + 1))
+        assert cycle(hub, 0.2) == 2  # the ground station's, now
+        assert hub.counters.deliveries == before + 2
+        assert len(recv_datagrams(clients[255])) == 1
+        assert recv_datagrams(clients[2], 0.1) == [] and recv_datagrams(clients[3], 0.1) == []
+        assert hub.release(2) == 2 and hub.release(2) == 0  # released once
+        grams = recv_datagrams(clients[2])
+        assert len(grams) == 1 and [m.time_boot_ms for m in mavlink2.MAVLink(None).parse_buffer(grams[0])] == [10, 20]
+        assert recv_datagrams(clients[3], 0.1) == []
+        assert hub.release_all() == 2 and len(recv_datagrams(clients[3])) == 1
+        assert hub.counters.deliveries == before + 6
+    finally:
+        hub.close()
+
+
 class _Endpoint:
     def __init__(self, ok=True):
         self.grams, self.ok = [], ok
