@@ -371,23 +371,30 @@ def select_readable(link, timeout_s: float) -> None:
 
 
 
+def _runner_on_udp(peer_compid: int):
+    """Paper-cyclic vehicle 1's runner on an autopilot and a radio link (udpin, whole
+    datagrams), and a sender (sysid 2, ``peer_compid``) towards each."""
+    from companion.runner import Runner
+    from companion.vehicle import Companion
+
+    links, peers = {}, {}
+    for name in ("ap", "radio"):
+        port = _free_port()
+        links[name] = open_link(f"udpin:127.0.0.1:{port}", 1, 191, whole_datagrams=True)
+        peers[name] = open_link(f"udpout:127.0.0.1:{port}", 2, peer_compid)
+    c = Companion.from_scenario(1, "paper-cyclic")
+    return c, Runner(c, links["ap"], links["radio"]), links, peers
+
+
 def test_the_companion_loop_reads_its_autopilot_a_datagram_per_pass_and_the_radio_until_empty():
     """companion.runner: a pass over the autopilot link reads one datagram (no failed read
     after it), the next pass the next, each message once and in order; the radio link is read
     until it is empty (in lockstep every frame sent before a state is handled before its step)."""
     from companion.model import Port
-    from companion.runner import Runner
-    from companion.vehicle import Companion
 
     att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.0, 0.0))
     hb = (mavlink2.MAVLink_heartbeat_message, (2, 0, 0, 0, 0, 2))
-    links, peers = {}, {}
-    for name in ("ap", "radio"):
-        port = _free_port()
-        links[name] = open_link(f"udpin:127.0.0.1:{port}", 1, 191, whole_datagrams=True)
-        peers[name] = open_link(f"udpout:127.0.0.1:{port}", 2, 1)
-    c = Companion.from_scenario(1, "paper-cyclic")
-    runner = Runner(c, links["ap"], links["radio"])
+    c, runner, links, peers = _runner_on_udp(peer_compid=1)
     seen = []
     c.receive = lambda p, msg: seen.append((p, msg.get_seq())) or []  # type: ignore[method-assign]
     reads = {name: 0 for name in links}
@@ -423,19 +430,11 @@ def test_a_pass_that_finds_the_state_ready_reads_the_radio_first_with_no_second_
     before the step."""
     from companion import runner as runner_mod
     from companion.model import Port
-    from companion.runner import Runner
-    from companion.vehicle import Companion
 
     monkeypatch.setattr(runner_mod, "DRAIN_LIMIT", drain_limit)
     att = (mavlink2.MAVLink_attitude_message, (5, 0.1, -0.2, 3.0, 0.0, 0.0, 0.0))
     pos = (mavlink2.MAVLink_local_position_ned_message, (5, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0))
-    links, peers = {}, {}
-    for name in ("ap", "radio"):
-        port = _free_port()
-        links[name] = open_link(f"udpin:127.0.0.1:{port}", 1, 191, whole_datagrams=True)
-        peers[name] = open_link(f"udpout:127.0.0.1:{port}", 2, 191)
-    c = Companion.from_scenario(1, "paper-cyclic")
-    runner = Runner(c, links["ap"], links["radio"])
+    c, runner, links, peers = _runner_on_udp(peer_compid=191)
     seen = []
     c.receive = lambda p, msg: seen.append((p, msg.get_type())) or []  # type: ignore[method-assign]
     waits = []

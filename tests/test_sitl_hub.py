@@ -202,15 +202,23 @@ def recv_datagrams(sock, timeout_s=0.3) -> list[bytes]:
     return out
 
 
-def test_frames_due_together_reach_a_node_in_one_datagram_in_order(ports, clients, tmp_path):
+def hub_in_contact(ports, clients, tmp_path):
+    """A hub that has heard every node once (it knows their addresses), the nodes' sockets
+    drained of that cycle's RADIO_STATUS."""
     base, _ = ports
     hub = make_hub(ports, tmp_path)
+    for n in NODES:
+        clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+    cycle(hub, 0.0)
+    for sock in clients.values():  # first contact and RADIO_STATUS
+        recv_datagrams(sock)
+    return hub
+
+
+def test_frames_due_together_reach_a_node_in_one_datagram_in_order(ports, clients, tmp_path):
+    base, _ = ports
+    hub = hub_in_contact(ports, clients, tmp_path)
     try:
-        for n in NODES:
-            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
-        cycle(hub, 0.0)
-        for sock in clients.values():  # first contact and RADIO_STATUS
-            recv_datagrams(sock)
         for ms in (10, 20, 30):  # three datagrams from node 1 within one cycle
             clients[1].sendto(position_frame(1, ms), (HOST, base + 1))
         assert cycle(hub, 0.2) == 3 * 3  # to nodes 2, 3 and the ground station
@@ -228,13 +236,8 @@ def test_held_deliveries_wait_for_their_release_and_are_counted_then(ports, clie
     release(node), which writes it as deliver would have (one datagram, in order) and counts
     it; the other nodes' go out at once; release_all writes the rest."""
     base, _ = ports
-    hub = make_hub(ports, tmp_path)
+    hub = hub_in_contact(ports, clients, tmp_path)
     try:
-        for n in NODES:
-            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
-        cycle(hub, 0.0)
-        for sock in clients.values():  # first contact and RADIO_STATUS
-            recv_datagrams(sock)
         hub.hold_nodes = frozenset({2, 3})
         before = hub.counters.deliveries
         for ms in (10, 20):
