@@ -225,8 +225,9 @@ class Runner:
             return None
 
     def _messages(self, port: Port, done: list | None = None):
-        """The messages waiting on ``port``'s link; ``done[0]`` is set True when the link is
-        read to its end (not stopped by DRAIN_LIMIT, or after one datagram of the autopilot's)."""
+        """The messages waiting on ``port``'s link; ``done[0]`` is set True only when a read
+        found the link empty (not when DRAIN_LIMIT, or the autopilot's one datagram per pass,
+        stopped the reading)."""
         if port not in self.links:
             return
         whole = port == Port.AUTOPILOT and self._ap_datagrams
