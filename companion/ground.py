@@ -103,12 +103,16 @@ def _on_position(c, src, m) -> None:
     if t is None:
         c.counters.ignored += 1
         return
-    x, y, z, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
+    _position(c, src, t, m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
+
+
+def _position(c, src, t, time_boot_ms, x, y, z, vx, vy, vz) -> None:
+    """Vehicle ``src``'s LOCAL_POSITION_NED, handled at companion time ``t``."""
     if not plausible_position(x, y, z, vx, vy, vz):  # (NaN and infinities fail it: count_implausible tells them apart)
         c.count_implausible((x, y, z, vx, vy, vz))
         return
     c.neighbours.on_position(src, x, y, z, vx, vy, vz, t)
-    c.schedule.heard(src, int(m.time_boot_ms), int(round(t * 1000.0)))  # its slot's phase (ratecontrol.SlotSync)
+    c.schedule.heard(src, int(time_boot_ms), int(round(t * 1000.0)))  # its slot's phase (ratecontrol.SlotSync)
 
 
 def _on_attitude(c, src, m) -> None:
@@ -116,11 +120,41 @@ def _on_attitude(c, src, m) -> None:
     if t is None:
         c.counters.ignored += 1
         return
-    yaw, rate = m.yaw, m.yawspeed
+    _attitude(c, src, t, m.yaw, m.yawspeed)
+
+
+def _attitude(c, src, t, yaw, rate) -> None:
+    """Vehicle ``src``'s ATTITUDE yaw and yaw rate, handled at companion time ``t``."""
     if not plausible_attitude(yaw, rate):
         c.count_implausible((yaw, rate))
         return
     c.neighbours.on_attitude(src, yaw, rate, t)
+
+
+# the broadcasts a companion hears most (every neighbour's, at the broadcast rate), as
+# mavio.link.Link.set_direct hands them over: message id -> the fields' values in order
+NEIGHBOUR_STATE_IDS = (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE)
+_ATT_YAW, _ATT_YAWSPEED = (mav.MAVLink_attitude_message.fieldnames.index(f) for f in ("yaw", "yawspeed"))
+
+
+def take_neighbour_state(c: Vehicle, msgid: int, src: int, comp: int, v) -> bool:
+    """What :func:`handle` does with another vehicle's LOCAL_POSITION_NED or ATTITUDE,
+    from its fields' values ``v`` (declared order), without a message object; False (not
+    handled: give :func:`handle` the message) for anything else it would do: a frame with
+    this vehicle's sysid, a source that is no vehicle of the fleet's companions, or one
+    heard before the first step."""
+    if src == c.sysid or comp != MAV_COMP_ID_ONBOARD_COMPUTER or not 1 <= src <= c.neighbours.n:
+        return False
+    t = _stamp(c)
+    if t is None:
+        return False
+    if msgid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        _position(c, src, t, *v)
+    elif msgid == mav.MAVLINK_MSG_ID_ATTITUDE:
+        _attitude(c, src, t, v[_ATT_YAW], v[_ATT_YAWSPEED])
+    else:
+        return False
+    return True
 
 
 def _on_heartbeat(c, src, m) -> None:

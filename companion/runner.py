@@ -50,6 +50,7 @@ from mavio import guard
 from mavio.link import mavlink2
 from mavio.loop import check_spin_window, scheduling_policy, settle_gc, spin_ready
 
+from . import ground
 from .model import Outgoing, Port
 from .vehicle import Companion
 
@@ -98,6 +99,11 @@ class Runner:
             set_lean = getattr(self.links.get(port), "set_lean", None)
             if set_lean is not None:
                 set_lean(LEAN_MESSAGES)
+        # the neighbours' state broadcasts go into the companion's table as the radio's
+        # datagram is parsed, with no message object, queue or dispatch each
+        radio = self.links.get(Port.RADIO)
+        if getattr(radio, "whole_datagrams", False) is True and hasattr(radio, "set_direct"):
+            radio.set_direct(ground.NEIGHBOUR_STATE_IDS, self._take_neighbour_state)
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock
@@ -295,6 +301,17 @@ class Runner:
             port = getattr(getattr(link, "conn", None), "port", None)
             if port is not None and hasattr(port, "expect_hangup"):
                 port.expect_hangup = off
+
+    def _take_neighbour_state(self, msgid: int, src: int, comp: int, values) -> bool:
+        """:func:`companion.ground.take_neighbour_state` for the radio link's parser; an
+        error is logged and counted as :meth:`_dispatch` does (the message is then handled)."""
+        try:
+            return ground.take_neighbour_state(self.companion, msgid, src, comp, values)
+        except Exception:  # noqa: BLE001 - logged with traceback and counted, never silent
+            self.handler_errors += 1
+            log.exception("vehicle %d: error handling message %d of vehicle %d from the radio link",
+                          self.companion.sysid, msgid, src)
+            return True
 
     def _dispatch(self, port: Port, msg) -> None:
         try:

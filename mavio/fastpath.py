@@ -390,10 +390,29 @@ def decode_lean(mav, frame: bytes):
         msgid = frame[7] | frame[8] << 8 | frame[9] << 16
         if msgid not in _LEAN and msgid in _SPECS_BY_ID:
             lean_class(msgid)
-    got = _accept(mav, frame, frame)
+    got = decode_fields(mav, frame)
     if not got:
         return None if got is None else mavlink2.MAVLink_bad_data(bytearray(frame), "Invalid signature")
+    return lean_message(frame, *got)
+
+
+def decode_fields(mav, frame: bytes):
+    """:func:`decode_lean`'s checks and counters, without the message: ``(msgid, declared
+    field values, header fields (as :data:`_HEADER_IN` unpacks them), signature good)``;
+    None for a frame left to pymavlink, False for a signed frame its signing refuses
+    (counted). :func:`lean_message` makes the :class:`LeanMessage` of it."""
+    got = _accept(mav, frame, frame)
+    if not got:
+        return got
     spec, head, end, _, sig_ok = got
-    values = _values(spec, frame, head[1], end)
-    values += (head[5], head[6], head[4], sig_ok, frame[-13] if sig_ok else None, frame)
-    return _LEAN[spec.msgid](values)
+    return spec.msgid, _values(spec, frame, head[1], end), head, sig_ok
+
+
+def message_name(msgid: int) -> str:
+    """The MAVLink name of a hot or decoded message id (KeyError for others)."""
+    return _SPECS_BY_ID[msgid].cls.msgname
+
+
+def lean_message(frame: bytes, msgid: int, values, head, sig_ok: bool):
+    """The :class:`LeanMessage` of :func:`decode_fields`' answer for ``frame``."""
+    return _LEAN[msgid](tuple(values) + (head[5], head[6], head[4], sig_ok, frame[-13] if sig_ok else None, frame))

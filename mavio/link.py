@@ -17,6 +17,7 @@ import sys
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing everywhere
 
@@ -138,6 +139,9 @@ class Link:
         self._rx_stamps = False  # enable_rx_timestamps(): recvmsg with SO_TIMESTAMPNS
         self._rx_time: float | None = None  # kernel receive time of the datagram being parsed
         self._lean: frozenset = frozenset()  # message ids decoded as LeanMessage (set_lean)
+        self._direct: frozenset = frozenset()  # message ids handed to _take as they are parsed (set_direct)
+        self._take: Callable[[int, int, int, Any], bool] | None = None
+        self._took_good = False  # a frame of the datagram being parsed went to _take, genuine
         guard.harden(conn.mav)
         conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
 
@@ -170,6 +174,25 @@ class Link:
         count do not see them). For a reader's hot loop (the bridge's answers, a companion's
         states); its ``_timestamp`` is set as pymavlink sets it."""
         self._lean = fastpath.lean_ids(msgids)  # KeyError: not decoded by the fast path; ValueError: char fields
+
+    def set_direct(self, msgids, take: Callable[[int, int, int, Any], bool] | None) -> None:
+        """Hand each message of these ids (:meth:`set_lean` ones; None: none) to
+        ``take(msgid, src_system, src_component, fields)`` as its datagram is parsed, with
+        the checks and counters :meth:`recv` would apply (``fields``: its declared values in
+        order, as :func:`mavio.fastpath.decode_fields` gives them). A message ``take``
+        returns True for is handled: it is counted in ``counters`` as received, and never
+        queued. For False it is queued as a :class:`mavio.fastpath.LeanMessage`, after the
+        messages before it in its datagram. For a reader that files many small messages
+        (a companion's neighbour broadcasts) without a message object, a queue and a read
+        call each. Whole-datagram links only (ValueError otherwise); what ``take`` raises
+        goes out of :meth:`recv`, so it should catch what it can."""
+        if take is None:
+            self._direct, self._take = frozenset(), None
+            return
+        if not self.whole_datagrams:
+            raise ValueError(f"{self.url}: set_direct needs a link that parses whole datagrams")
+        self._direct = fastpath.lean_ids(msgids)
+        self._take = take
 
     # -- sending
     def send(self, msg) -> None:
@@ -331,14 +354,20 @@ class Link:
 
     def _parse_datagram(self, data) -> None:
         mav = self.conn.mav
-        msgs = self._parse_frames(mav, data, self._lean) if mav.callback is None else mav.parse_buffer(data) or []
+        if mav.callback is not None:
+            msgs = mav.parse_buffer(data) or []
+        elif self._take is not None:
+            self._took_good = False
+            msgs = self._parse_frames(mav, data, self._lean, self._direct, self._taken)
+        else:
+            msgs = self._parse_frames(mav, data, self._lean)
         if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
             self.counters.bad_frames += 1
             guard.count(self.counters.drops, guard.TRUNCATED)
             mav.buf = bytearray()
             mav.buf_index = 0
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        good = False
+        good = self._took_good
         for m in msgs:
             self._queue.append(m)
             if isinstance(m, fastpath.LeanMessage):  # (no post_message: it sets only the time)
@@ -358,13 +387,30 @@ class Link:
             self._from = None
         self._rx_time = None
 
+    def _taken(self, frame, got) -> bool:
+        """Offer :func:`mavio.fastpath.decode_fields`' answer ``got`` for ``frame`` to the
+        :meth:`set_direct` reader; True if it took it (counted as :meth:`recv` counts)."""
+        msgid, values, head, sig_ok = got
+        if not self._take(msgid, head[5], head[6], values):  # type: ignore[misc]
+            return False
+        c = self.counters
+        c.received += 1
+        name = fastpath.message_name(msgid)
+        c.by_type[name] = c.by_type.get(name, 0) + 1
+        if sig_ok or self.signer is None:
+            self._took_good = True
+        return True
+
     @staticmethod
-    def _parse_frames(mav, data, lean: frozenset = frozenset()) -> list:
+    def _parse_frames(mav, data, lean: frozenset = frozenset(), direct: frozenset = frozenset(),
+                      taken: Callable[[bytes, Any], bool] | None = None) -> list:
         """``mav.parse_buffer(data)``, frame by frame: the hot messages through
         :func:`mavio.fastpath.decode_frame` (:func:`~mavio.fastpath.decode_lean` for the ids
-        of :meth:`set_lean`), every other whole frame through pymavlink on its own (it reads
-        a frame's length from its header as we do), and from the first byte that does not
-        start a whole MAVLink 2 frame on, the rest through pymavlink."""
+        of :meth:`set_lean`; those of ``direct`` through :func:`~mavio.fastpath.decode_fields`
+        to ``taken(frame, fields)``, and kept only if it returns False), every other whole
+        frame through pymavlink on its own (it reads a frame's length from its header as we
+        do), and from the first byte that does not start a whole MAVLink 2 frame on, the
+        rest through pymavlink."""
         out: list = []
         i, n = 0, len(data)
         while i < n:
@@ -374,7 +420,16 @@ class Link:
                 break
             frame = data[i:i + size]
             i += size
-            if lean and (frame[7] | frame[8] << 8 | frame[9] << 16) in lean:
+            msgid = frame[7] | frame[8] << 8 | frame[9] << 16  # (a whole frame: at least 12 bytes)
+            if msgid in direct:
+                got = fastpath.decode_fields(mav, frame)
+                if got:
+                    if taken(frame, got):  # type: ignore[misc]
+                        continue
+                    m = fastpath.lean_message(frame, *got)
+                else:
+                    m = None if got is None else mavlink2.MAVLink_bad_data(bytearray(frame), "Invalid signature")
+            elif msgid in lean:
                 m = fastpath.decode_lean(mav, frame)
             else:
                 m = fastpath.decode_frame(mav, frame)

@@ -597,3 +597,44 @@ def test_implausible_values_from_the_wire_are_refused_in_every_position(bad):
         assert not plausible_attitude(*v), (k, v)
     assert not plausible_position(MAX_POSITION_M + 1e-9, 0, 0, 0, 0, 0)
     assert not plausible_attitude(0.0, 0.0, 0.0, 100.0 + 1e-9)
+
+
+def test_a_neighbour_state_taken_from_its_fields_does_what_its_message_does():
+    """companion.ground.take_neighbour_state (the radio link's direct reader) leaves the
+    neighbour table, slot phases and counters as handing the same LOCAL_POSITION_NED and
+    ATTITUDE to Companion.receive does, for plausible and implausible values, and declines
+    (False, nothing changed) what receive must judge: this vehicle's own sysid, another
+    component, a sysid outside the fleet, a frame before the first step."""
+    from companion import ground
+
+    rng = np.random.default_rng(7)
+    by_message, by_fields = Bench(sysid=3), Bench(sysid=3)
+    codec = FrameCodec(3, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+    pos, att = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE
+    for b in (by_message, by_fields):
+        assert not ground.take_neighbour_state(b.c, pos, 1, mav.MAV_COMP_ID_ONBOARD_COMPUTER, (0,) + (0.0,) * 6)
+        b.state(_state(0.0, 0.0, 1.0))
+    for k in range(40):
+        src = 1 + k % 2
+        s = _state(*rng.uniform(-5, 5, 3), yaw=rng.uniform(-3, 3), vx=rng.uniform(-1, 1))
+        if k == 17:
+            s[0] = 1e6  # no vehicle is 1000 km away: refused and counted both ways
+        codec = by_message.peers.setdefault(src, FrameCodec(src, mav.MAV_COMP_ID_ONBOARD_COMPUTER))
+        t_ms = 10 * k
+        for msg in (codec.relay(messages.local_position(t_ms, s)), codec.relay(messages.attitude(t_ms, s))):
+            assert by_message.c.receive(Port.RADIO, msg) == []
+            fields = tuple(getattr(msg, f) for f in msg.fieldnames)
+            assert ground.take_neighbour_state(by_fields.c, msg.get_msgId(), src, mav.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                               fields)
+        if k % 10 == 9:
+            for b in (by_message, by_fields):
+                b.state(_state(0.0, 0.0, 1.0))
+    np.testing.assert_array_equal(by_fields.c.neighbours.table, by_message.c.neighbours.table)
+    assert by_fields.c.counters == by_message.c.counters and by_fields.c.counters.out_of_range == 1
+    assert by_fields.c.schedule.sync._offsets == by_message.c.schedule.sync._offsets
+    table = by_fields.c.neighbours.table.copy()
+    for src, comp in ((3, mav.MAV_COMP_ID_ONBOARD_COMPUTER), (1, mav.MAV_COMP_ID_AUTOPILOT1),
+                      (by_fields.c.neighbours.n + 1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)):
+        for msgid in (pos, att):
+            assert not ground.take_neighbour_state(by_fields.c, msgid, src, comp, (0,) + (1.0,) * 6)
+    np.testing.assert_array_equal(by_fields.c.neighbours.table, table)

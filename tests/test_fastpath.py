@@ -284,6 +284,61 @@ def test_a_datagram_with_garbage_after_a_hot_frame_keeps_the_frame_and_counts_th
 
 
 
+def test_a_direct_reader_takes_its_messages_as_they_are_parsed_and_leaves_the_rest_queued_in_order():
+    """Link.set_direct: each frame of a direct id goes to the reader with its sender and
+    declared fields (checked and counted as recv counts it); one it declines is queued, as
+    a LeanMessage, in its datagram's order with the other messages; a frame whose signature
+    fails never reaches it (counted as before); and the udpin link learns its peer from a
+    datagram whose only valid frames were taken."""
+    port = _free_port()
+    rx = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    tx = open_link(f"udpout:127.0.0.1:{port}", 2, 191, signer=Signer(KEY))
+    ids = (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
+    rx.set_lean(ids)
+    taken: list = []
+
+    def take(msgid, src, comp, fields):
+        taken.append((msgid, src, comp, tuple(fields)))
+        return msgid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED and fields[0] < 100
+
+    rx.set_direct(ids, take)
+    try:
+        with tx.batch():  # one datagram: taken, pymavlink's, taken, declined
+            tx.send(tx.mav.local_position_ned_encode(5, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0))
+            tx.send(tx.mav.heartbeat_encode(2, 0, 0, 0, 0))
+            tx.send(tx.mav.local_position_ned_encode(6, 1.5, 2.5, -3.5, 0.0, 0.0, 0.0))
+            tx.send(tx.mav.attitude_encode(7, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+        got = [rx.recv(2.0)] + rx.drain()
+        assert [m.get_type() for m in got] == ["HEARTBEAT", "ATTITUDE"]
+        assert isinstance(got[1], fastpath.LeanMessage) and got[1].get_seq() == 3 and got[1].get_signed()
+        assert [t[:3] for t in taken] == [(32, 2, 191), (32, 2, 191), (30, 2, 191)]
+        assert taken[1][3] == pytest.approx((6, 1.5, 2.5, -3.5, 0.0, 0.0, 0.0), abs=1e-6)
+        assert rx.counters.received == 4 and rx.counters.by_type == {"LOCAL_POSITION_NED": 2, "HEARTBEAT": 1,
+                                                                     "ATTITUDE": 1}
+        assert rx.signer.counters.accepted == 4 and rx.mav.total_packets_received == 4
+        assert len(rx.conn.clients) == 1  # the peer was learnt
+        # a peer learnt from a datagram of taken frames only
+        rx.conn.clients, rx._peers = set(), None
+        tx.send(tx.mav.local_position_ned_encode(8, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0))
+        assert rx.recv(2.0) is None and taken[-1][3][0] == 8 and len(rx.conn.clients) == 1
+        # a forged signature: dropped and counted, never offered
+        bad = bytearray(_signed_frame("LOCAL_POSITION_NED", sysid=2))
+        bad[-1] ^= 0xFF
+        n = len(taken)
+        tx.conn.write(bytes(bad))
+        assert rx.recv(2.0) is None and len(taken) == n
+        assert rx.signer.counters.bad_signature == 1 and rx.counters.drops.get("signature") == 1
+        rx.set_direct(ids, None)  # off again: every message queued
+        tx.send(tx.mav.local_position_ned_encode(9, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0))
+        m = rx.recv(2.0)
+        assert m is not None and m.get_type() == "LOCAL_POSITION_NED" and len(taken) == n
+        with pytest.raises(ValueError, match="whole datagrams"):
+            tx.set_direct(ids, take)
+    finally:
+        tx.close()
+        rx.close()
+
+
 def test_send_fields_sends_what_a_batch_of_sends_sends():
     """Link.send_fields against Link.batch + send on two links in the same state: the same
     datagrams byte for byte, the same sequence numbers and counters; a class it does not
