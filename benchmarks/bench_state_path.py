@@ -10,7 +10,9 @@ answer before the next state. With ``--vehicles N`` the companion is vehicle 2 o
 deadline benchmark's N-vehicle fleet (``bench_sitl.fleet_overrides``) and a fake radio
 plays its N - 1 neighbours as the hub delivers them: before each state, one datagram with
 the signed LOCAL_POSITION_NED + ATTITUDE broadcasts of the neighbours whose 10 Hz slot it
-is (and a HEARTBEAT from each once a second), every neighbour holding its slot.
+is, every neighbour holding its slot, and once a second what else each broadcasts, each
+with its own burst: HEARTBEAT, POSITION_TARGET_LOCAL_NED, the three link-health
+NAMED_VALUE_INT, GLOBAL_POSITION_INT, SYS_STATUS, and the fleet's CFG_VER then CFG_ID.
 
 Prints microseconds per state (median of the repeats): the wall time from the state's send
 to its answer, of which inside every ``Companion.receive`` (wall: a CPU clock read per
@@ -37,10 +39,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from companion import messages  # noqa: E402
+from companion.model import FlightState  # noqa: E402
 from companion.runner import Runner  # noqa: E402
 from companion.vehicle import Companion  # noqa: E402
 from mavio.codec import FrameCodec  # noqa: E402
-from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, open_link  # noqa: E402
+
+from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink2, open_link  # noqa: E402
 from mavio.loop import CpuLatencyRequest  # noqa: E402
 from mavio.signing import Signer  # noqa: E402
 
@@ -87,7 +91,25 @@ def main() -> None:
     neighbours = [(j, FrameCodec(j, MAV_COMP_ID_ONBOARD_COMPUTER, signer=Signer(KEY)),
                    [float(m.slots[j - 1, 0]), float(m.slots[j - 1, 1]), 1.0 + float(m.slots[j - 1, 2])] + [0.0] * 9)
                   for j in range(1, a.vehicles + 1) if j != 2]
-    neighbour_hb = messages.heartbeat(True, 0, True, 4)  # MAV_STATE_ACTIVE
+    neighbour_hb = messages.heartbeat(True, FlightState.FLYING, True, mavlink2.MAV_STATE_ACTIVE)  # in the consensus
+    cfg = [o.msg for o in c.agreement.report(0)]  # the fleet's configuration id: every neighbour agrees
+
+    def once_a_second(k: int, j: int, t_ms: int, st) -> list:
+        """A neighbour's 1 Hz broadcasts, each with its own state burst (in its 10 Hz slot)."""
+        slot = (k - j) % 100
+        if slot == 0:
+            return [neighbour_hb]
+        if slot == 10:
+            return [messages.position_target(t_ms, st[0], st[1], st[2], 0.0)]
+        if slot == 20:
+            return [messages.named_value_int(t_ms, name, 0) for name in ("SIG_DROP", "BAD_FRM", "VAL_DROP")]
+        if slot == 30:
+            return [messages.global_position_int(t_ms, st, c.origin)]
+        if slot == 40:
+            return [mavlink2.MAVLink_sys_status_message(0, 0, 0, 500, 11800, 900, 60, 0, 0, 0, 0, 0, 0)]
+        if slot in (50, 60):
+            return [m for m in cfg if (messages.text_field(m.name) == "CFG_ID") == (slot == 60)]
+        return []
     spent = [0.0]  # wall seconds inside Companion.receive (perf_counter: a CPU clock costs a system call)
     receive = c.receive
 
@@ -106,7 +128,7 @@ def main() -> None:
         k += 1
         t_ms = 1000 + 10 * k
         burst = b"".join(codec.encode(messages.local_position(t_ms, st)) + codec.encode(messages.attitude(t_ms, st))
-                         + (codec.encode(neighbour_hb) if k % 100 == j else b"")
+                         + b"".join(codec.encode(m) for m in once_a_second(k, j, t_ms, st))
                          for j, codec, st in neighbours if j % 10 == k % 10)
         if burst:
             radio_peer.sendto(burst, radio_addr)

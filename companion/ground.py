@@ -137,6 +137,30 @@ NEIGHBOUR_STATE_IDS = (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID
 _ATT_YAW, _ATT_YAWSPEED = (mav.MAVLink_attitude_message.fieldnames.index(f) for f in ("yaw", "yawspeed"))
 
 
+# what the neighbours broadcast that a companion has no use for: their map positions and
+# battery (for the ground station) and their link-health reports (NAMED_VALUE_INT other than
+# the fleet agreement's CFG_VER / CFG_ID), about a sixth of what it hears
+SCREENED_IDS = (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_SYS_STATUS,
+                mav.MAVLINK_MSG_ID_NAMED_VALUE_INT)
+_NAME_AT = 10 + 8  # a NAMED_VALUE_INT frame's name: after the header, time_boot_ms and value
+_AGREEMENT_PREFIX = b"CFG_"
+
+
+def wanted_from_radio(c: Vehicle, frame: bytes) -> bool:
+    """Is this radio frame of :data:`SCREENED_IDS` worth its checks? Not one from a
+    neighbour's companion that :func:`handle` would only count as ignored (a map position, a
+    battery) or pass over (a link-health report): it is dropped unchecked, counted as
+    :func:`handle` would count it. The rest (another source, this vehicle's own sysid, the
+    fleet agreement's reports) is checked and handled as any frame."""
+    src = frame[5]
+    if src == c.sysid or frame[6] != MAV_COMP_ID_ONBOARD_COMPUTER or not 1 <= src <= c.neighbours.n:
+        return True
+    if frame[7] == mav.MAVLINK_MSG_ID_NAMED_VALUE_INT and not frame[8] and not frame[9]:
+        return frame[_NAME_AT:_NAME_AT + len(_AGREEMENT_PREFIX)] == _AGREEMENT_PREFIX
+    c.counters.ignored += 1
+    return False
+
+
 def take_neighbour_state(c: Vehicle, msgid: int, src: int, comp: int, v) -> bool:
     """What :func:`handle` does with another vehicle's LOCAL_POSITION_NED or ATTITUDE,
     from its fields' values ``v`` (declared order), without a message object; False (not

@@ -100,10 +100,12 @@ class Runner:
             if set_lean is not None:
                 set_lean(LEAN_MESSAGES)
         # the neighbours' state broadcasts go into the companion's table as the radio's
-        # datagram is parsed, with no message object, queue or dispatch each
+        # datagram is parsed, with no message object, queue or dispatch each; what they
+        # broadcast for the ground station only is dropped before its checks
         radio = self.links.get(Port.RADIO)
         if getattr(radio, "whole_datagrams", False) is True and hasattr(radio, "set_direct"):
             radio.set_direct(ground.NEIGHBOUR_STATE_IDS, self._take_neighbour_state)
+            radio.set_screen(ground.SCREENED_IDS, lambda frame: ground.wanted_from_radio(companion, frame))
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_wait_s = float(max_wait_s)
         self._clock = clock

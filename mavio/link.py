@@ -61,6 +61,7 @@ class LinkCounters:
     by_type: dict = field(default_factory=dict)
     drops: dict = field(default_factory=dict)  # reason (mavio.guard.REASONS) -> frames dropped
     peers_refused: int = 0  # udpin datagrams without a valid frame: their sender was not learnt
+    screened: int = 0  # frames dropped unchecked: their reader had no use for them (Link.set_screen)
 
 
 class _Gather:
@@ -142,6 +143,8 @@ class Link:
         self._direct: frozenset = frozenset()  # message ids handed to _take as they are parsed (set_direct)
         self._take: Callable[[int, int, int, Any], bool] | None = None
         self._took_good = False  # a frame of the datagram being parsed went to _take, genuine
+        self._screened: frozenset = frozenset()  # message ids shown to _wanted before any check (set_screen)
+        self._wanted: Callable[[bytes], bool] | None = None
         guard.harden(conn.mav)
         conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
 
@@ -193,6 +196,22 @@ class Link:
             raise ValueError(f"{self.url}: set_direct needs a link that parses whole datagrams")
         self._direct = fastpath.lean_ids(msgids)
         self._take = take
+
+    def set_screen(self, msgids, wanted: Callable[[bytes], bool] | None) -> None:
+        """Show each frame of these message ids (None: none) to ``wanted(frame)`` before
+        anything else is done with it: one it returns False for is dropped unchecked (no
+        CRC, no signature check, no decode; counted in ``counters.screened`` only). For a
+        reader that has no use for some messages it hears all the time (a companion, for
+        its neighbours' map positions and link-health reports), so they cost it nothing;
+        ``wanted`` reads only the header (and payload bytes) of a frame that may be forged.
+        Whole-datagram links only (ValueError otherwise)."""
+        if wanted is None:
+            self._screened, self._wanted = frozenset(), None
+            return
+        if not self.whole_datagrams:
+            raise ValueError(f"{self.url}: set_screen needs a link that parses whole datagrams")
+        self._screened = frozenset(int(i) for i in msgids)
+        self._wanted = wanted
 
     # -- sending
     def send(self, msg) -> None:
@@ -356,9 +375,9 @@ class Link:
         mav = self.conn.mav
         if mav.callback is not None:
             msgs = mav.parse_buffer(data) or []
-        elif self._take is not None:
+        elif self._take is not None or self._wanted is not None:
             self._took_good = False
-            msgs = self._parse_frames(mav, data, self._lean, self._direct, self._taken)
+            msgs = self._parse_frames(mav, data, self._lean, self._direct, self._taken, self._screened, self._wants)
         else:
             msgs = self._parse_frames(mav, data, self._lean)
         if mav.buf_len() > 0:  # a frame cut at the datagram's end can never complete
@@ -401,13 +420,22 @@ class Link:
             self._took_good = True
         return True
 
+    def _wants(self, frame: bytes) -> bool:
+        """The :meth:`set_screen` reader's verdict on ``frame`` (a dropped one is counted)."""
+        if self._wanted(frame):  # type: ignore[misc]
+            return True
+        self.counters.screened += 1
+        return False
+
     @staticmethod
     def _parse_frames(mav, data, lean: frozenset = frozenset(), direct: frozenset = frozenset(),
-                      taken: Callable[[bytes, Any], bool] | None = None) -> list:
+                      taken: Callable[[bytes, Any], bool] | None = None, screened: frozenset = frozenset(),
+                      wants: Callable[[bytes], bool] | None = None) -> list:
         """``mav.parse_buffer(data)``, frame by frame: the hot messages through
         :func:`mavio.fastpath.decode_frame` (:func:`~mavio.fastpath.decode_lean` for the ids
         of :meth:`set_lean`; those of ``direct`` through :func:`~mavio.fastpath.decode_fields`
-        to ``taken(frame, fields)``, and kept only if it returns False), every other whole
+        to ``taken(frame, fields)``, and kept only if it returns False; those of ``screened``
+        only if ``wants(frame)``, before anything is checked), every other whole
         frame through pymavlink on its own (it reads a frame's length from its header as we
         do), and from the first byte that does not start a whole MAVLink 2 frame on, the
         rest through pymavlink."""
@@ -421,6 +449,8 @@ class Link:
             frame = data[i:i + size]
             i += size
             msgid = frame[7] | frame[8] << 8 | frame[9] << 16  # (a whole frame: at least 12 bytes)
+            if msgid in screened and not wants(frame):  # type: ignore[misc]
+                continue
             if msgid in direct:
                 got = fastpath.decode_fields(mav, frame)
                 if got:

@@ -638,3 +638,38 @@ def test_a_neighbour_state_taken_from_its_fields_does_what_its_message_does():
         for msgid in (pos, att):
             assert not ground.take_neighbour_state(by_fields.c, msgid, src, comp, (0,) + (1.0,) * 6)
     np.testing.assert_array_equal(by_fields.c.neighbours.table, table)
+
+
+_ONBOARD = mav.MAV_COMP_ID_ONBOARD_COMPUTER
+
+
+@pytest.mark.parametrize("src, comp", [(2, _ONBOARD), (3, _ONBOARD), (2, mav.MAV_COMP_ID_AUTOPILOT1), (255, 190),
+                                       (9, _ONBOARD)])
+def test_radio_frames_screened_out_unchecked_are_those_handle_does_nothing_with(src, comp):
+    """companion.ground.wanted_from_radio drops (False) only frames Companion.receive would
+    answer with nothing and only count as ignored or pass over: a neighbour's map position,
+    battery and link-health reports; its fleet-agreement reports, this vehicle's own sysid
+    (the duplicate-source check) and any other source are wanted. The counters move as
+    receive moves them."""
+    from companion import ground
+
+    b = Bench(sysid=3)
+    b.state(_state(0.0, 0.0, 1.0))
+    codec = FrameCodec(src, comp)
+    msgs = [messages.global_position_int(100, _state(1.0, 2.0, 1.0), b.c.origin),
+            mav.MAVLink_sys_status_message(0, 0, 0, 500, 11800, 900, 60, 0, 0, 0, 0, 0, 0),
+            messages.named_value_int(100, "SIG_DROP", 4), messages.named_value_int(100, "VAL_DROP", 0),
+            messages.named_value_int(100, "CFG_VER", 1), messages.named_value_int(100, "CFG_ID", 1234)]
+    for msg in msgs:
+        frame = codec.encode(msg)
+        assert frame[7] | frame[8] << 8 | frame[9] << 16 in ground.SCREENED_IDS
+        before = b.c.counters.ignored
+        wanted = ground.wanted_from_radio(b.c, frame)
+        screened = b.c.counters.ignored - before
+        b.c.counters.ignored = before
+        out = b.c.receive(Port.RADIO, codec.relay(msg))
+        name = messages.text_field(getattr(msg, "name", b""))
+        expect_wanted = src in (3, 9, 255) or comp != mav.MAV_COMP_ID_ONBOARD_COMPUTER or name.startswith("CFG_")
+        assert wanted == expect_wanted, (msg.get_type(), name)
+        if not wanted:
+            assert out == [] and screened == b.c.counters.ignored - before

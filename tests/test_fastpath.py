@@ -339,6 +339,36 @@ def test_a_direct_reader_takes_its_messages_as_they_are_parsed_and_leaves_the_re
         rx.close()
 
 
+def test_a_screen_drops_unwanted_frames_before_any_check_and_counts_them():
+    """Link.set_screen: a frame of a screened id that its reader does not want is dropped
+    unchecked (no signature check, no decode: the signer counts nothing for it, a forged one
+    included) and counted in counters.screened; a wanted one is checked and read as before."""
+    port = _free_port()
+    rx = open_link(f"udpin:127.0.0.1:{port}", 1, 1, whole_datagrams=True, signer=Signer(KEY))
+    tx = open_link(f"udpout:127.0.0.1:{port}", 2, 191, signer=Signer(KEY))
+    shown: list = []
+    rx.set_screen([mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT],
+                  lambda frame: shown.append(bytes(frame)) or frame[18:22] == b"CFG_")
+    try:
+        with tx.batch():
+            tx.send(tx.mav.named_value_int_encode(5, b"SIG_DROP", 3))
+            tx.send(tx.mav.named_value_int_encode(5, b"CFG_VER", 2))
+            tx.send(tx.mav.heartbeat_encode(2, 0, 0, 0, 0))
+        got = [rx.recv(2.0)] + rx.drain()
+        assert [m.get_type() for m in got] == ["NAMED_VALUE_INT", "HEARTBEAT"] and got[0].value == 2
+        assert len(shown) == 2 and rx.counters.screened == 1 and rx.counters.received == 2
+        assert rx.signer.counters.accepted == 2 and rx.mav.total_packets_received == 2
+        forged = bytearray(bytes(shown[0]))
+        forged[-1] ^= 0xFF  # a bad signature nobody checks: screened out all the same
+        tx.conn.write(bytes(forged))
+        assert rx.recv(2.0) is None and rx.counters.screened == 2 and rx.signer.counters.bad_signature == 0
+        with pytest.raises(ValueError, match="whole datagrams"):
+            tx.set_screen([mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT], lambda frame: True)
+    finally:
+        tx.close()
+        rx.close()
+
+
 def test_send_fields_sends_what_a_batch_of_sends_sends():
     """Link.send_fields against Link.batch + send on two links in the same state: the same
     datagrams byte for byte, the same sequence numbers and counters; a class it does not
