@@ -57,8 +57,9 @@ from .vehicle import Companion
 log = logging.getLogger("companion")
 
 # what the autopilot and radio links decode as mavio.fastpath.LeanMessage: the two halves of a
-# state (and of a neighbour's broadcast)
-LEAN_MESSAGES = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+# state (and of a neighbour's broadcast), and what else every neighbour broadcasts once a second
+LEAN_MESSAGES = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                 mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
 DRAIN_LIMIT = 1000  # messages per link per pass, so no link can starve the others
 REPORT_PERIOD_S = 10.0  # wall seconds between link-health log lines (when something changed)
 SIGNING_NAMES = {"unsigned": "SIG_UNSGN", "bad_signature": "SIG_BADSIG", "replay": "SIG_REPLAY",
