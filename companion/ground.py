@@ -64,6 +64,11 @@ def _for_me(c: Vehicle, target_system: int, target_component: int | None = None)
     return target_component is None or target_component in (0, MAV_COMP_ID_ONBOARD_COMPUTER)
 
 
+def _neighbour_companion(c: Vehicle, src: int, comp: int) -> bool:
+    """Is (``src``, ``comp``) another vehicle's companion of this fleet?"""
+    return src != c.sysid and comp == MAV_COMP_ID_ONBOARD_COMPUTER and 1 <= src <= c.neighbours.n
+
+
 def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
     t = msg.get_type()
     src = msg.get_srcSystem()
@@ -71,7 +76,7 @@ def handle(c: Vehicle, port: Port, msg) -> list[Outgoing]:
         c.counters.ignored += 1
         report = c.duplicates.check(msg, c.clock_s)
         return [] if report is None else c.status(mav.MAV_SEVERITY_ERROR, report)
-    if 1 <= src <= c.neighbours.n and msg.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
+    if _neighbour_companion(c, src, msg.get_srcComponent()):
         if t in _VEHICLE:
             _VEHICLE[t](c, src, msg)
             return []
@@ -152,8 +157,7 @@ def wanted_from_radio(c: Vehicle, frame: bytes) -> bool:
     battery) or pass over (a link-health report): it is dropped unchecked, counted as
     :func:`handle` would count it. The rest (another source, this vehicle's own sysid, the
     fleet agreement's reports) is checked and handled as any frame."""
-    src = frame[5]
-    if src == c.sysid or frame[6] != MAV_COMP_ID_ONBOARD_COMPUTER or not 1 <= src <= c.neighbours.n:
+    if not _neighbour_companion(c, frame[5], frame[6]):
         return True
     if frame[7] == mav.MAVLINK_MSG_ID_NAMED_VALUE_INT and not frame[8] and not frame[9]:
         return frame[_NAME_AT:_NAME_AT + len(_AGREEMENT_PREFIX)] == _AGREEMENT_PREFIX
@@ -167,7 +171,7 @@ def take_neighbour_state(c: Vehicle, msgid: int, src: int, comp: int, v) -> bool
     handled: give :func:`handle` the message) for anything else it would do: a frame with
     this vehicle's sysid, a source that is no vehicle of the fleet's companions, or one
     heard before the first step."""
-    if src == c.sysid or comp != MAV_COMP_ID_ONBOARD_COMPUTER or not 1 <= src <= c.neighbours.n:
+    if not _neighbour_companion(c, src, comp):
         return False
     t = _stamp(c)
     if t is None:
