@@ -118,7 +118,7 @@ def radio_baud(url: str | None) -> int | None:
 
 def _run(args) -> int:
     from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
-    from mavio.loop import CpuLatencyRequest
+    from mavio.loop import hold_cpu_latency
     from mavio.signing import fingerprint, key_file_warning, resolve_key
 
     from .ratecontrol import state_burst_latency_ms
@@ -148,12 +148,10 @@ def _run(args) -> int:
                      f"an estimated radio latency of {comp.schedule.radio_latency_ms:.1f} ms (two transparent "
                      f"modems at {baud} baud; companion.slot_sync_latency_ms sets another)")
     links: dict[str, Link | None] = {}
-    qos = None if args.cpu_latency is None else CpuLatencyRequest(args.cpu_latency)
+    qos = None
     try:
-        if qos is not None:
-            qos.hold()
-            log.info("vehicle %d: holding a CPU wake-up latency request of %d us (%s)", args.sysid, qos.max_us,
-                     qos.path)
+        qos = hold_cpu_latency(args.cpu_latency, lambda us, path: log.info(
+            "vehicle %d: holding a CPU wake-up latency request of %d us (%s)", args.sysid, us, path))
         for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
             try:
                 links[flag] = None if url is None else open_link(

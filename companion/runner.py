@@ -311,20 +311,21 @@ class Runner:
         try:
             return ground.take_neighbour_state(self.companion, msgid, src, comp, values)
         except Exception:  # noqa: BLE001 - logged with traceback and counted, never silent
-            self.handler_errors += 1
-            log.exception("vehicle %d: error handling message %d of vehicle %d from the radio link",
-                          self.companion.sysid, msgid, src)
+            self._handler_failed(f"message {msgid} of vehicle {src} from the radio link")
             return True
 
     def _dispatch(self, port: Port, msg) -> None:
         try:
             out = self.companion.receive(port, msg)
         except Exception:  # noqa: BLE001 - logged with traceback and counted, never silent
-            self.handler_errors += 1
-            log.exception("vehicle %d: error handling %s from the %s link", self.companion.sysid,
-                          msg.get_type(), port.name.lower())
+            self._handler_failed(f"{msg.get_type()} from the {port.name.lower()} link")
             return
         self.send(out)
+
+    def _handler_failed(self, what: str) -> None:
+        """Count a handler's error and log it with its traceback (called from its ``except``)."""
+        self.handler_errors += 1
+        log.exception("vehicle %d: error handling %s", self.companion.sysid, what)
 
     # ------------------------------------------------------------ writing
 

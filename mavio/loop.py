@@ -41,6 +41,7 @@ import os
 import select
 import struct
 import time
+from collections.abc import Callable
 
 from flightcore.errors import RunError
 
@@ -186,6 +187,17 @@ class CpuLatencyRequest:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def hold_cpu_latency(max_us: int | None, note: Callable[[int, str], object]) -> CpuLatencyRequest | None:
+    """The request of a process's ``--cpu-latency``, held (None when none was asked for);
+    ``note(max_us, path)`` reports it. RunError refusing the flag by name when it cannot
+    be held. The caller closes it at the end of its run."""
+    if max_us is None:
+        return None
+    qos = CpuLatencyRequest(max_us).hold()
+    note(qos.max_us, qos.path)
+    return qos
 
 
 def _open_device(path: str) -> int:

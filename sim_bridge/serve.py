@@ -31,7 +31,7 @@ from pathlib import Path
 from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
 from mavio import argtypes
-from mavio.loop import MAX_SPIN_S, CpuLatencyRequest, scheduling_policy, spin_window_ok
+from mavio.loop import MAX_SPIN_S, hold_cpu_latency, scheduling_policy, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
@@ -318,11 +318,10 @@ def cmd_serve(args) -> int:
     log = _note("serve")
     out = Path(args.out)
     links, hub, stream = {}, None, None
-    qos = None if args.cpu_latency is None else CpuLatencyRequest(args.cpu_latency)
+    qos = None
     try:
-        if qos is not None:
-            qos.hold()
-            log(f"holding a CPU wake-up latency request of {qos.max_us} us for the run ({qos.path})")
+        qos = hold_cpu_latency(args.cpu_latency, lambda us, path: log(
+            f"holding a CPU wake-up latency request of {us} us for the run ({path})"))
         for i, url in urls.items():
             if url.startswith(("udpin:", "udp:")):
                 _, host, port = parse_udp_url(url)
