@@ -5,9 +5,10 @@ connection), so a ground station nobody here wrote finds out at once what this v
 does and does not do, instead of waiting for timeouts:
 
 * ``FILE_TRANSFER_PROTOCOL`` (MAVFTP): no file system is served. Every request but the
-  session resets is answered with a NAK (``ERR_FileNotFound`` for opens and listings,
-  ``ERR_UnknownCommand`` otherwise), so MAVProxy's ``param fetch`` falls back to
-  PARAM_REQUEST_LIST on the first reply rather than after two timeouts.
+  session resets (and the ACK / NAK replies, which are ignored) is answered with a NAK
+  (``ERR_FileNotFound`` for opens and listings, ``ERR_UnknownCommand`` otherwise), so
+  MAVProxy's ``param fetch`` falls back to PARAM_REQUEST_LIST on the first reply rather
+  than after two timeouts.
 * ``MAV_CMD_REQUEST_MESSAGE`` / ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``: AUTOPILOT_VERSION
   (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME,
   GPS_GLOBAL_ORIGIN and HOME_POSITION (through the scenario's ``[origin]``); other
@@ -18,7 +19,9 @@ does and does not do, instead of waiting for timeouts:
   (``MAV_MISSION_TYPE_FENCE``) the ``[geofence]`` polygon, served item by item on
   ``MISSION_REQUEST_INT`` as ``MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION`` (docs/protocol.md).
   Uploads and clears (``MISSION_COUNT``, ``MISSION_CLEAR_ALL``, unrequested items) get an
-  immediate ``MISSION_ACK`` refusal and a STATUSTEXT saying why.
+  immediate ``MISSION_ACK`` refusal and a STATUSTEXT saying why; a mission_type that names no
+  list (``MAV_MISSION_TYPE_ALL`` outside a clear, or no MAV_MISSION_TYPE at all) gets
+  ``MAV_MISSION_UNSUPPORTED``. ``MISSION_SET_CURRENT`` gets MISSION_CURRENT (no mission).
 * ``TIMESYNC`` requests: answered with this vehicle's clock (the autopilot's time, ns).
 
 Handlers take the companion through :class:`companion.vehicle_api.Vehicle` and return the
@@ -27,6 +30,7 @@ replies, addressed to the asking system and component.
 
 from __future__ import annotations
 
+import math
 import struct
 
 from flightcore import geodesy
@@ -68,7 +72,7 @@ def file_transfer(c: Vehicle, port, m) -> list[Outgoing]:
         c.counters.ignored += 1
         return []
     seq, session, opcode = FTP_HEADER.unpack_from(payload)[:3]
-    if opcode >= FTP_ACK:  # a reply, not a request
+    if opcode in (FTP_ACK, FTP_NAK):  # a reply, not a request
         c.counters.ignored += 1
         return []
     if opcode in (FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS):
@@ -120,7 +124,9 @@ def command(c: Vehicle, m) -> tuple[int, str | None, list] | None:
     after the ACK), or None for a command this module does not know."""
     cmd = m.command
     if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
-        build = REQUESTABLE.get(int(m.param1)) if m.param1 == m.param1 else None
+        if not math.isfinite(m.param1):
+            return mav.MAV_RESULT_DENIED, "REQUEST_MESSAGE refused: param1 (message id) not finite", []
+        build = REQUESTABLE.get(int(m.param1))
         if build is None:
             return mav.MAV_RESULT_UNSUPPORTED, None, []
         return mav.MAV_RESULT_ACCEPTED, None, [build(c)]
@@ -145,13 +151,34 @@ def fence_points(c: Vehicle) -> list[tuple[float, float]]:
     return out
 
 
+LISTS = (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_RALLY)
+
+
+def _unsupported_list(c: Vehicle, port, m, kind: int, what: str) -> list[Outgoing]:
+    """MISSION_ACK MAV_MISSION_UNSUPPORTED for a request naming no list this vehicle has
+    (``MAV_MISSION_TYPE_ALL`` outside MISSION_CLEAR_ALL, or a number that is no
+    MAV_MISSION_TYPE), and a STATUSTEXT naming it. The ACK's mission_type is the
+    request's when that is a value of the enum, else MAV_MISSION_TYPE_ALL: what we send
+    stays inside common.xml whatever a ground station asks."""
+    if kind == mav.MAV_MISSION_TYPE_ALL:
+        why = f"{what} refused: type ALL is for clears only"  # (one STATUSTEXT: <= 50 characters)
+    else:
+        why = f"{what} refused: mission_type {kind} is no list"
+    echo = kind if kind in LISTS else mav.MAV_MISSION_TYPE_ALL
+    ack = mav.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(), mav.MAV_MISSION_UNSUPPORTED, echo)
+    return _reply(port, ack) + c.status(mav.MAV_SEVERITY_WARNING, why)
+
+
 def mission_request_list(c: Vehicle, port, m) -> list[Outgoing]:
     """No mission or rally points are stored: MISSION_COUNT 0 of those types; for the
-    fence, the count of its polygon's vertices (0 with the fence off)."""
+    fence, the count of its polygon's vertices (0 with the fence off); any other
+    mission_type: MISSION_ACK UNSUPPORTED (:func:`_unsupported_list`)."""
     if m.target_system not in (0, c.sysid):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
+    if kind not in LISTS:
+        return _unsupported_list(c, port, m, kind, "download")
     n = len(fence_points(c)) if kind == mav.MAV_MISSION_TYPE_FENCE else 0
     return _reply(port, mav.MAVLink_mission_count_message(m.get_srcSystem(), m.get_srcComponent(), n, kind))
 
@@ -166,6 +193,8 @@ def mission_request(c: Vehicle, port, m) -> list[Outgoing]:
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
+    if kind not in LISTS:
+        return _unsupported_list(c, port, m, kind, "item request")
     pts = fence_points(c) if kind == mav.MAV_MISSION_TYPE_FENCE else []
     sysid, compid = m.get_srcSystem(), m.get_srcComponent()
     if not 0 <= m.seq < len(pts):
@@ -199,22 +228,42 @@ def mission_upload(c: Vehicle, port, m) -> list[Outgoing]:
     (DENIED for the fence, which the fleet's configuration owns; UNSUPPORTED for mission
     and rally items) and a STATUSTEXT with the reason, instead of the ground station's
     retries and timeout. Clearing the (empty) mission or rally list, or uploading 0 items
-    to it, is ACCEPTED; MISSION_TYPE_ALL would clear the fence too and is DENIED."""
+    to it, is ACCEPTED; MISSION_CLEAR_ALL of MAV_MISSION_TYPE_ALL would clear the fence too
+    and is DENIED; any other mission_type (ALL outside a clear, or no MAV_MISSION_TYPE) is
+    UNSUPPORTED (:func:`_unsupported_list`)."""
     if m.target_system not in (0, c.sysid):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
     msg_type = m.get_type()
+    clear = msg_type == "MISSION_CLEAR_ALL"
+    if kind not in LISTS and not (clear and kind == mav.MAV_MISSION_TYPE_ALL):
+        return _unsupported_list(c, port, m, kind, "clear" if clear else "upload")
     sysid, compid = m.get_srcSystem(), m.get_srcComponent()
     if kind in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_RALLY) and (
             msg_type == "MISSION_CLEAR_ALL" or (msg_type == "MISSION_COUNT" and m.count == 0)):
         return _reply(port, mav.MAVLink_mission_ack_message(sysid, compid, mav.MAV_MISSION_ACCEPTED, kind))
-    result, why = _UPLOAD_REFUSALS.get(kind if kind != mav.MAV_MISSION_TYPE_ALL else mav.MAV_MISSION_TYPE_FENCE,
-                                       (mav.MAV_MISSION_DENIED, "mission upload refused: nothing is stored"))
-    if msg_type == "MISSION_CLEAR_ALL":
-        why = why.replace("upload refused", "clear refused")
+    if kind == mav.MAV_MISSION_TYPE_ALL:  # a clear of every list, the fence's included
+        result, why = mav.MAV_MISSION_DENIED, ("fence clear refused: MAV_MISSION_TYPE_ALL would clear the "
+                                               "fence too, which is the fleet's [geofence] (scenario)")
+    else:
+        result, why = _UPLOAD_REFUSALS[kind]
+        if clear:
+            why = why.replace("upload refused", "clear refused")
     ack = mav.MAVLink_mission_ack_message(sysid, compid, result, kind)
     return _reply(port, ack) + c.status(mav.MAV_SEVERITY_WARNING, why)
+
+
+def mission_set_current(c: Vehicle, port, m) -> list[Outgoing]:
+    """MISSION_SET_CURRENT: no mission is stored, so the answer is MISSION_CURRENT with
+    seq 0 of 0 items and MISSION_STATE_NO_MISSION (what the message's sender waits for),
+    and a STATUSTEXT saying why nothing changed."""
+    if m.target_system not in (0, c.sysid):
+        c.counters.ignored += 1
+        return []
+    current = mav.MAVLink_mission_current_message(0, 0, mav.MISSION_STATE_NO_MISSION, 0)
+    return _reply(port, current) + c.status(mav.MAV_SEVERITY_WARNING,
+                                            f"set current item {m.seq} refused: no mission is stored")
 
 
 def mission_ack(c: Vehicle, port, m) -> list[Outgoing]:
@@ -235,4 +284,4 @@ def timesync(c: Vehicle, port, m) -> list[Outgoing]:
 HANDLERS = {"FILE_TRANSFER_PROTOCOL": file_transfer, "MISSION_REQUEST_LIST": mission_request_list,
             "MISSION_REQUEST_INT": mission_request, "MISSION_REQUEST": mission_request, "MISSION_ACK": mission_ack,
             "MISSION_COUNT": mission_upload, "MISSION_CLEAR_ALL": mission_upload, "MISSION_ITEM_INT": mission_upload,
-            "MISSION_ITEM": mission_upload, "TIMESYNC": timesync}
+            "MISSION_ITEM": mission_upload, "MISSION_SET_CURRENT": mission_set_current, "TIMESYNC": timesync}

@@ -157,3 +157,54 @@ def test_mavftp_open_is_refused_at_once_so_param_fetch_falls_back(bench):
     assert _of(out, "FILE_TRANSFER_PROTOCOL")  # the radio port too: the same answer
     other = mav.MAVLink_file_transfer_protocol_message(0, 2, 191, list(bytes(251)))
     assert bench.ground(other, Port.GCS) == [] and np.isfinite(bench.c.command).all()
+
+
+@pytest.mark.parametrize("kind", [mav.MAV_MISSION_TYPE_ALL, 3, 7, 200])
+def test_a_mission_type_that_names_no_list_is_unsupported_and_every_answer_stays_in_common_xml(bench, kind):
+    """MAV_MISSION_TYPE_ALL outside MISSION_CLEAR_ALL, or a number that is no
+    MAV_MISSION_TYPE: MISSION_ACK UNSUPPORTED with a STATUSTEXT naming it, never a
+    MISSION_COUNT or a refusal meant for another list; the ACK's mission_type is a value of
+    the enum (the request's, or ALL)."""
+    valid = {mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_RALLY,
+             mav.MAV_MISSION_TYPE_ALL}
+    for msg, what in ((mav.MAVLink_mission_request_list_message(1, 191, kind), "download refused"),
+                      (mav.MAVLink_mission_request_int_message(1, 191, 0, kind), "item request refused"),
+                      (mav.MAVLink_mission_count_message(1, 191, 3, kind), "upload refused")):
+        out = bench.ground(msg, Port.GCS)
+        assert not _of(out, "MISSION_COUNT") and not _of(out, "MISSION_ITEM_INT")
+        ack, = _of(out, "MISSION_ACK")
+        assert ack.type == mav.MAV_MISSION_UNSUPPORTED and (ack.target_system, ack.target_component) == GCS
+        assert ack.mission_type == (kind if kind in valid else mav.MAV_MISSION_TYPE_ALL)
+        texts = {t.text for t in _of(out, "STATUSTEXT")}
+        assert len(texts) == 1, texts
+        text, = texts
+        assert text.startswith(what)
+        assert text.endswith("type ALL is for clears only" if kind == 255 else f"mission_type {kind} is no list")
+    if kind != mav.MAV_MISSION_TYPE_ALL:  # a clear of a list that does not exist
+        ack, = _of(bench.ground(mav.MAVLink_mission_clear_all_message(1, 191, kind), Port.GCS), "MISSION_ACK")
+        assert (ack.type, ack.mission_type) == (mav.MAV_MISSION_UNSUPPORTED, mav.MAV_MISSION_TYPE_ALL)
+
+
+def test_mission_set_current_is_answered_with_mission_current_of_no_mission(bench):
+    out = bench.ground(mav.MAVLink_mission_set_current_message(1, 191, 3), Port.GCS)
+    cur, = _of(out, "MISSION_CURRENT")
+    assert (cur.seq, cur.total, cur.mission_state) == (0, 0, mav.MISSION_STATE_NO_MISSION)
+    assert _of(out, "STATUSTEXT")[0].text == "set current item 3 refused: no mission is stored"
+    assert bench.ground(mav.MAVLink_mission_set_current_message(2, 191, 3), Port.GCS) == []  # another vehicle's
+
+
+def test_an_unknown_mavftp_opcode_is_nakked_and_a_reply_is_not_answered(bench):
+    out = bench.ground(_ftp(200, seq=3), Port.GCS)
+    r, = _of(out, "FILE_TRANSFER_PROTOCOL")
+    seq, _, opcode, size, req = struct.unpack_from("<HBBBB", bytes(r.payload))
+    assert (seq, opcode, size, req, r.payload[12]) == (4, gcs_protocol.FTP_NAK, 1, 200,
+                                                       gcs_protocol.FTP_ERR_UNKNOWN_COMMAND)
+    for reply in (gcs_protocol.FTP_ACK, gcs_protocol.FTP_NAK):
+        assert bench.ground(_ftp(reply), Port.GCS) == []
+
+
+def test_request_message_with_a_non_finite_message_id_is_denied(bench):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float("nan")), Port.GCS)
+    ack, = _of(out, "COMMAND_ACK")
+    assert ack.result == mav.MAV_RESULT_DENIED
+    assert "param1" in _of(out, "STATUSTEXT")[0].text
