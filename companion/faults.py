@@ -53,6 +53,7 @@ class FaultMonitor:
         self.mode = fstep.new_mode(leader_sysid - 1)
         self.gcs_heartbeats = 0  # GCS HEARTBEATs heard (the runner watches it on the wall clock)
         self.gcs_lost_t: float | None = None  # companion time the GCS was declared lost
+        self.gcs_lost_flying = False  # whether it was airborne then
         self.gcs_landed = False
 
     # ------------------------------------------------------------ views of the mode
@@ -130,12 +131,17 @@ class FaultMonitor:
         return out, took_over
 
     # ------------------------------------------------------------ ground station
-    def gcs_lost(self, silent_s: float, clock_s: float | None, land_s: float) -> list[Event]:
+    def gcs_lost(self, silent_s: float, clock_s: float | None, land_s: float, flying: bool = True) -> list[Event]:
         """No GCS HEARTBEAT for ``silent_s`` wall seconds (after one): the caller holds the
-        reference when this returns events."""
+        reference when this returns events. On the ground (``flying`` False) there is
+        nothing to hold or land: the notice says so (a take-off later still lands after
+        ``land_s`` of the loss, :meth:`gcs_land_due`)."""
         if self.gcs_lost_t is not None:
             return []
         self.gcs_lost_t = clock_s if clock_s is not None else 0.0
+        self.gcs_lost_flying = flying
+        if not flying:
+            return [(mav.MAV_SEVERITY_WARNING, f"ground station lost ({silent_s:.1f} s): on the ground")]
         then = f"landing in {land_s:g} s" if land_s > 0 else "no landing (gcs_loss_land_s = 0)"
         return [(mav.MAV_SEVERITY_CRITICAL, f"ground station lost ({silent_s:.1f} s): holding, {then}")]
 
@@ -143,6 +149,8 @@ class FaultMonitor:
         if self.gcs_lost_t is None:
             return []
         self.gcs_lost_t = None
+        if not self.gcs_lost_flying:
+            return [(mav.MAV_SEVERITY_NOTICE, "ground station back")]
         return [(mav.MAV_SEVERITY_NOTICE, "ground station back: holding, landing cancelled")]
 
     def gcs_land_due(self, t: float, land_s: float, flying: bool) -> list[Event]:

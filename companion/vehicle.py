@@ -522,7 +522,8 @@ class Companion:
     def gcs_lost(self, silent_s: float) -> list[Outgoing]:
         """The runner heard no GCS HEARTBEAT for ``silent_s`` wall seconds (after hearing one):
         hold the reference, land later (FaultMonitor)."""
-        events = self.faults.gcs_lost(silent_s, self.clock_s, self.config.gcs_loss_land_s)
+        events = self.faults.gcs_lost(silent_s, self.clock_s, self.config.gcs_loss_land_s,
+                                      flying=self.flight.state in (FlightState.FLYING, FlightState.LANDING))
         if events:
             self.ref.hold(self.reference())
         return self._events(events)

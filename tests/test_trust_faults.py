@@ -288,3 +288,15 @@ def test_a_serial_hang_up_announced_is_logged_at_info(caplog):
         assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
     finally:
         port.close()
+
+
+def test_ground_station_loss_on_the_ground_announces_no_hold_or_landing():
+    f = fleet("companion.gcs_loss_land_s=30")
+    f.run(2.0)
+    c = f.comps[0]
+    c.flight.state = FlightState.DISARMED  # landed and disarmed (as after a landing)
+    c.gcs_lost(5.0)
+    assert "ground station lost (5.0 s): on the ground" in f.texts(1)
+    assert not any("landing in" in t for t in f.texts(1))
+    c.gcs_restored()
+    assert "ground station back" in f.texts(1) and not any("landing cancelled" in t for t in f.texts(1))
