@@ -45,6 +45,7 @@ from mavio.loop import POLICIES, CpuLatencyRequest, batch_policy_available, cpu_
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
+from .output import dumps_summary
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
                     check_stagger, load_mission)
@@ -225,6 +226,7 @@ class Launcher:
         self.on_restart = on_restart  # called after a companion was restarted (endpoints.json)
         self.restarts: dict[str, int] = {}
         self.exits: list[tuple[str, int, int]] = []  # (name, pid, status) of companions that exited
+        self.stopped_by: str | None = None  # why the launcher stopped the run (None: the bridge ended it)
         self._restart_at: dict[int, float] = {}  # id(child) -> monotonic time to restart it
         atexit.register(self.stop_all)
 
@@ -247,6 +249,7 @@ class Launcher:
         while True:
             if self.stop_signal is not None:
                 self.log(f"stopping on signal {signal.Signals(self.stop_signal).name}")
+                self.stopped_by = f"{signal.Signals(self.stop_signal).name} to sim-bridge up"
                 self._stop(bridge, BRIDGE_STOP_TIMEOUT_S)
                 return 128 + self.stop_signal
             rc = bridge.proc.poll()
@@ -279,6 +282,7 @@ class Launcher:
             policy = self.companion_exit
             if policy == "restart" and n >= MAX_RESTARTS:
                 self.log(f"{c.spec.name} exited {n + 1} times; stopping the rest")
+                self.stopped_by = f"{c.spec.name} exited {n + 1} times (last status {c.proc.returncode})"
                 return True
             what = {"stop": "stopping the rest", "continue": "going on without it (its vehicle flies the failsafe)",
                     "restart": f"restarting it in {RESTART_DELAY_S:g} s"}[policy]
@@ -286,6 +290,7 @@ class Launcher:
                      f"after {time.monotonic() - c.started_wall:.1f} s; {what}"
                      + (_tail(c.spec.log) if policy == "stop" else ""))
             if policy == "stop":
+                self.stopped_by = f"{c.spec.name} (pid {c.proc.pid}) exited with status {c.proc.returncode}"
                 return True
             if policy == "restart":
                 self._restart_at[id(c)] = time.monotonic() + RESTART_DELAY_S
@@ -346,6 +351,20 @@ def _endpoint_record(c: Child, key_path: Path | None = None) -> dict:
             "listens": s.listens, "sends_to": s.sends_to, "log": str(s.log) if s.log else None,
             "signing_key": str(key_path) if key_path is not None else None,
             "netns": s.netns, "address": s.address}
+
+
+def _note_stop(out: Path, why: str, log) -> None:
+    """Add why the launcher stopped the run to the bridge's summary.json (``sitl.stopped_by``:
+    the bridge itself only saw a signal), rewritten whole through a temporary file."""
+    path = out / "summary.json"
+    try:
+        summ = json.loads(path.read_text())
+        summ.setdefault("sitl", {})["stopped_by"] = why
+        tmp = path.with_name(path.name + ".part")
+        tmp.write_text(dumps_summary(summ))
+        tmp.replace(path)
+    except (OSError, ValueError, AttributeError) as exc:  # no summary (the bridge died first), or not ours
+        log(f"summary.json not amended with the stop's cause ({why}): {exc}")
 
 
 def _write_endpoints(out: Path, children: list[Child], key_path: Path | None) -> None:
@@ -515,6 +534,8 @@ def cmd_up(args) -> int:
         rc = launcher.watch(bridge)
     finally:
         launcher.stop_all()
+        if launcher.stopped_by is not None:
+            _note_stop(out, launcher.stopped_by, launcher.log)
         if pty_set is not None:
             pty_set.close()
         if net is not None:

@@ -90,6 +90,9 @@ def test_a_crashed_companion_tears_everything_down(tmp_path, launched):
     assert "companion 2 (pid" in err and "exited with status 3" in err
     assert "crashing on purpose" in err  # the tail of its log
     assert not [r["pid"] for r in endpoints(tmp_path) if alive(r["pid"])]
+    sitl = json.loads((tmp_path / "summary.json").read_text())["sitl"]
+    assert sitl["stop"] == "signal" and sitl["stopped_by"].startswith("companion 2 (pid")
+    assert sitl["stopped_by"].endswith("exited with status 3")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -103,6 +106,7 @@ def test_a_signal_stops_the_bridge_first_then_the_rest(tmp_path, launched, sig):
     assert not [r["pid"] for r in endpoints(tmp_path) if alive(r["pid"])]
     summary = json.loads((tmp_path / "summary.json").read_text())  # the bridge wrote its files
     assert summary["sitl"]["stop"] == "signal" and summary["duration"] > 0.5
+    assert summary["sitl"]["stopped_by"] == f"{signal.Signals(sig).name} to sim-bridge up"
 
 
 @pytest.mark.parametrize("mode, sched, want", [("--lockstep", [], "batch"), ("--realtime", [], "normal"),
