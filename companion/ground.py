@@ -399,6 +399,10 @@ def _param_set(c, port, m):
         c.counters.params_refused += 1
         return c.status(mav.MAV_SEVERITY_WARNING,
                         f"PARAM_SET {m.param_id!r} refused: unknown parameter")
+    if m.param_type != mav.MAV_PARAM_TYPE_REAL32:  # every parameter is a float (the PARAM_VALUEs say so)
+        c.counters.params_refused += 1
+        return [Outgoing(port, _param_value(c, index))] + c.status(
+            mav.MAV_SEVERITY_WARNING, f"{params.PARAMS[index].name} refused: param_type {m.param_type} is not REAL32")
     if params.PARAMS[index].fleet:  # one change for the whole fleet, or none
         return c.agreement.on_param_set(c, port, m, index)
     try:

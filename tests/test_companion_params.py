@@ -69,9 +69,21 @@ def test_bad_values_are_refused_with_a_reason(setup, name, value, error):
         params.apply(setup, params.find(name), value)
 
 
-def _set(c, name, value, target=1):
+def _set(c, name, value, target=1, param_type=mav.MAV_PARAM_TYPE_REAL32):
     return c.receive(Port.RADIO, FrameCodec(255, 190).relay(
-        mav.MAVLink_param_set_message(target, 191, name.encode(), value, 9)))
+        mav.MAVLink_param_set_message(target, 191, name.encode(), value, param_type)))
+
+
+@pytest.mark.parametrize("param_type", [0, mav.MAV_PARAM_TYPE_UINT8, mav.MAV_PARAM_TYPE_INT32, 200])
+def test_a_param_set_of_another_type_than_real32_is_refused_naming_it(param_type):
+    """Every parameter is a REAL32 (as its PARAM_VALUEs say): a PARAM_SET of another type
+    changes nothing and is answered with the unchanged value and a STATUSTEXT naming the type."""
+    c = Companion(1, Setup.load("paper-cyclic"))
+    out = _set(c, "BCAST_RATE", 5.0, param_type=param_type)
+    assert [o.msg.param_value for o in out if o.msg.get_type() == "PARAM_VALUE"] == [c.config.broadcast_rate_hz]
+    assert c.config.broadcast_rate_hz != 5.0 and c.counters.params_refused == 1
+    text = "".join(o.msg.text for o in out if o.msg.get_type() == "STATUSTEXT" and o.port == Port.RADIO)
+    assert text == f"BCAST_RATE refused: param_type {param_type} is not REAL32", text
 
 
 def test_param_set_of_a_one_vehicle_fleet_rebuilds_the_mission():
