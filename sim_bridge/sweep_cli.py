@@ -21,6 +21,8 @@ def cmd_sweep(args) -> int:
         raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
     if args.workers is not None and args.scheduler:
         raise sweep.SpecError("--workers and --scheduler exclude each other")
+    if args.scheduler:
+        _check_scheduler(args.scheduler, sweep.SpecError)
     for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
         if not v > 0:
             raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
@@ -39,6 +41,22 @@ def cmd_sweep(args) -> int:
     print(f"{len(metrics)} runs in {t['run_s']:.1f} s ({info['executor']['kind']}); "
           f"wrote {args.out}/runs.csv, sweep.json" + (f"; {bad} run(s) diverged" if bad else ""))
     return 0
+
+
+def _check_scheduler(address: str, error) -> None:
+    """``error`` naming ``--scheduler`` unless ``address`` is a Dask address with a host and
+    a port (``tcp://HOST:PORT``, or another of Dask's protocols)."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        protocol, loc = parse_address(address)
+        if protocol in ("tcp", "tls"):
+            _, port = parse_host_port(loc)
+            if not 0 < int(port) < 65536:
+                raise ValueError(f"port {port} is out of range")
+    except (ValueError, TypeError) as exc:
+        raise error(f"--scheduler {address!r} is not a Dask scheduler address such as "
+                    f"tcp://127.0.0.1:8786 ({exc})") from None
 
 
 def add_sweep_arguments(w) -> None:

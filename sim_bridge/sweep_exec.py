@@ -19,6 +19,7 @@ import logging
 import os
 import sys
 import time
+import traceback
 from typing import cast
 
 from flightcore.errors import RunError
@@ -152,6 +153,8 @@ def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None 
         raise
     except Exception as exc:  # a run failed on a worker: one line, the cause kept
         first = str(exc).splitlines()[0] if str(exc) else ""
+        if kind == "in-process":  # --workers 0 is for debugging: the run's own traceback too
+            traceback.print_exception(exc, file=stream if stream is not None else sys.stderr)
         raise SweepRunError(f"a sweep run failed: {type(exc).__name__}: {first}") from exc
     finally:
         progress.close()

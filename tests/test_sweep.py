@@ -220,7 +220,17 @@ def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "sim-bridge sweep: error: a sweep run failed: FloatingPointError: kernel blew up"
+    assert "Traceback (most recent call last):" in err and "in boom" in "\n".join(err)  # --workers 0: the run's own
     assert not (tmp_path / "o" / "runs.csv").exists()
+
+
+@pytest.mark.parametrize("address", ["notaurl", "tcp://127.0.0.1", "tcp://127.0.0.1:x", "tcp://127.0.0.1:70000"])
+def test_a_scheduler_address_that_is_none_is_refused_before_anything_runs(tmp_path, capsys, address):
+    rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(tmp_path / "o"), "--scheduler", address])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"sim-bridge sweep: error: --scheduler {address!r} is not a Dask scheduler address")
+    assert not (tmp_path / "o").exists()
 
 
 def test_progress_lines_and_math():
