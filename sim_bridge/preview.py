@@ -51,6 +51,9 @@ class FleetSnapshot:
     records: int
 
 
+AT_SLACK_S = 1.0  # an --at up to this far past the tlog's last record reads its end
+
+
 def read_fleet(path: str | Path, at_s: float | None = None) -> FleetSnapshot:
     """The fleet's last states in the tlog ``path`` up to ``at_s`` s after its first record
     (None: the end). UsageError naming the file for a missing, empty or incomplete log."""
@@ -89,6 +92,8 @@ def read_fleet(path: str | Path, at_s: float | None = None) -> FleetSnapshot:
                 tgt[sysid] = (float(m.x), float(m.y))
     except (OSError, ValueError, struct.error) as exc:
         raise UsageError(f"--from-tlog {path}: cannot be read as a tlog ({exc})") from None
+    if at_s is not None and t_first is not None and at_s > last + AT_SLACK_S:
+        raise UsageError(f"--at {at_s:g}: the tlog {path} ends {last:.1f} s after its first record")
     if not pos:
         where = "" if at_s is None else f" in its first {at_s:g} s"
         raise UsageError(f"--from-tlog {path}: no LOCAL_POSITION_NED from any vehicle{where} "

@@ -46,6 +46,7 @@ def test_states_are_those_the_console_hears(tlog):
     assert snap.cm_reference == pytest.approx((0.0, 0.0), abs=1e-6)
     early = read_fleet(tlog, at_s=2.0)
     assert early.now_s == pytest.approx(2.0) and early.at_s == pytest.approx(2.0)
+    assert read_fleet(tlog, at_s=5.5).at_s == pytest.approx(5.0)  # within AT_SLACK_S of the end: the end
 
 
 def test_crossing_change_without_avoidance_is_unsafe_and_exits_1(tlog, tmp_path, capsys):
@@ -101,6 +102,7 @@ def bad_files(tmp_path_factory):
     (["--from-tlog", "{d}/no2.tlog"], "vehicle(s) 2 of 1..3 sent no LOCAL_POSITION_NED"),
     (["--from-tlog", "{t}", "--at", "-1"], "--at -1.0: must be a time >= 0"),
     (["--from-tlog", "{t}", "--at", "soon"], "invalid float value: 'soon'"),
+    (["--from-tlog", "{t}", "--at", "500"], "--at 500: the tlog"),  # the log spans 5 s: not silently its end
     (["--from-tlog", "{t}", "--set", "formation.shape=hexagon"], "formation.shape='hexagon'"),
     (["--from-tlog", "{t}", "--set", "noequals"], "KEY=VALUE"),
     (["--from-tlog", "{t}", "--set", "vehicles.count=5"], "vehicles.count=5: the tlog holds 3 vehicles"),
