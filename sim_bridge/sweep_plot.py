@@ -204,6 +204,14 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     header, rows = read_runs(runs)
     if not rows:
         raise RunDirError(f"{runs}: no runs after the header")
+    ragged = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
+    if ragged is not None:
+        raise RunDirError(f"{runs}: row {ragged + 1} has {len(rows[ragged])} fields where the header has "
+                          f"{len(header)} (a truncated or edited file?)")
+    n_runs = doc.get("n_runs")
+    if isinstance(n_runs, int) and len(rows) != n_runs:
+        raise RunDirError(f"{runs}: {len(rows)} runs where {SWEEP_FILE} says {n_runs} (a truncated or "
+                          "edited file?)")
     keys = [k for k in doc.get("grid", {}) if k in header] or ["seed"]
     metrics = [m for m in PLOT_METRICS if m in header] + sorted(
         h for h in header if h.startswith(AT_PREFIXES))

@@ -172,6 +172,14 @@ def test_plot_of_a_sweep_directory(tmp_path):
         for metric in ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m", "max_tilt_rad"):
             png = out / f"sweep_{key}__{metric}.png"
             assert png.read_bytes()[:4] == b"\x89PNG", png
+    text = (out / "runs.csv").read_text()
+    lines = text.splitlines(keepends=True)
+    (out / "runs.csv").write_text("".join(lines[:3]))  # cut short at a row's end: fewer runs than sweep.json's
+    r = run_cli("plot", str(out))
+    assert r.returncode == 2 and f"runs.csv: 2 runs where sweep.json says {len(lines) - 1}" in r.stderr, r.stderr
+    (out / "runs.csv").write_text("".join(lines[:3]) + lines[3][:20])  # cut short inside a row
+    r = run_cli("plot", str(out))
+    assert r.returncode == 2 and "runs.csv: row 3 has" in r.stderr and "Traceback" not in r.stderr, r.stderr
     (out / "runs.csv").unlink()
     r = run_cli("plot", str(out))
     assert r.returncode == 2 and "runs.csv" in r.stderr
