@@ -307,6 +307,9 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
     return np.concatenate([[cm_gain_k], gain * np.asarray(lam, dtype=complex)])
 
 
+CM_GAIN_REFERENCE = 1.5  # law.cm_gain_k's default: the gain an unstable verdict is retried with to name k
+
+
 def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise: bool = False,
                      cm_gain_k: float = 1.5, margin: float = MARGINAL_REAL_PART, integral_gain: float = 0.0,
                      altitude_gains: tuple[float, float] = (2.0, 1.0)) -> StabilityReport:
@@ -365,10 +368,14 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
                   f"{alt_re:+.3g} 1/s (s^3+a1 s^2+a2 mu s+k_I a2 mu, mu = 1 + a Laplacian eigenvalue); "
                   f"use a law.integral_gain below law.altitude_kd")
     elif not stable:
-        reason = (f"{what} is unstable in the linear zone: Laplacian mode {lam} gives a root with real "
-                  f"part {worst_re:+.3g} 1/s ({poly}); "
-                  + ("use a lower law.integral_gain" if ki > 0 else
-                     "use normalised consensus gains or a lower consensus_gain"))
+        # the CM gain k is in the leader's row: if a moderate k would be stable, it is k's doing
+        cm_fault = cm_gain_k > CM_GAIN_REFERENCE and stability_report(
+            graph, leader, gain, normalise, CM_GAIN_REFERENCE, margin, integral_gain, altitude_gains).stable
+        hint = (f"use a lower law.cm_gain_k (with {CM_GAIN_REFERENCE:g} it is stable)" if cm_fault
+                else "use a lower law.integral_gain" if ki > 0
+                else "use normalised consensus gains or a lower consensus_gain")
+        reason = (f"{what}{f' and law.cm_gain_k={cm_gain_k:g}' if cm_fault else ''} is unstable in the linear "
+                  f"zone: Laplacian mode {lam} gives a root with real part {worst_re:+.3g} 1/s ({poly}); {hint}")
     else:
         reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}"
                   + (f", position-error integrators k_I {ki:g}" if ki > 0 else "")

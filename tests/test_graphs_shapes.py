@@ -227,3 +227,14 @@ def test_leader_scale_generalises_n_for_unbalanced_graphs():
     assert graphs.mode_max_real_parts(np.linalg.eigvals(m)).max() > 0
     lead_only = graphs.make_topology("custom", 2, edges=[[2, 1]])  # the leader hears nobody
     assert graphs.leader_scale(lead_only, 0) == pytest.approx(1.0)
+
+
+def test_an_unstable_verdict_names_the_cm_gain_when_it_alone_leaves_the_hurwitz_region():
+    g = graphs.make_topology("cyclic", 3)
+    rep = graphs.stability_report(g, 0, 1.0, False, cm_gain_k=500.0)
+    assert not rep.stable
+    assert "law.cm_gain_k=500 is unstable" in rep.reason and rep.reason.endswith(
+        "use a lower law.cm_gain_k (with 1.5 it is stable)")
+    rep = graphs.stability_report(g, 0, 2.0, False, cm_gain_k=500.0)  # gain 2 is unstable with any k: the graph's
+    assert not rep.stable and "cm_gain_k" not in rep.reason
+    assert rep.reason.endswith("use normalised consensus gains or a lower consensus_gain")
