@@ -307,6 +307,10 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
     return np.concatenate([[cm_gain_k], gain * np.asarray(lam, dtype=complex)])
 
 
+def _vehicles(n: int) -> str:
+    return "1 vehicle" if n == 1 else f"{n} vehicles"
+
+
 CM_GAIN_REFERENCE = 1.5  # law.cm_gain_k's default: the gain an unstable verdict is retried with to name k
 
 
@@ -331,7 +335,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
     if eig is None:
         if graph.n > 4 * DENSE_LIMIT:
             raise UnstableTopology(
-                f"{graph.kind} topology of {graph.n} vehicles{' with normalised gains' if normalise else ''} "
+                f"{graph.kind} topology of {_vehicles(graph.n)}{' with normalised gains' if normalise else ''} "
                 f"is too large to check (limit {4 * DENSE_LIMIT}); set topology.force = true to fly it unchecked")
         eig = np.linalg.eigvals(horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k))
     ki = float(integral_gain)
@@ -348,7 +352,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
     stable = slowest < -margin and not unreached
     settle = SETTLING_ENVELOPE / abs(slowest) if slowest < 0 else float("inf")
     norm = "in-degree normalised" if normalise else "unit"
-    what = f"{graph.kind} topology of {graph.n} vehicles with {norm} consensus gain {gain:g}"
+    what = f"{graph.kind} topology of {_vehicles(graph.n)} with {norm} consensus gain {gain:g}"
     lam = f"lambda={worst_lam.real:.3g}{worst_lam.imag:+.3g}j"
     poly = ("s^5+4s^4+6s^3+4s^2+lambda s+k_I lambda with the position-error integrators, "
             f"k_I={ki:g}" if ki > 0 else "s^4+4s^3+6s^2+4s+lambda is Hurwitz only for real 0<lambda<5")
@@ -363,7 +367,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
                   f"{slowest:+.3g} 1/s, within the margin of {margin:g} 1/s of zero ({est}; the rule, "
                   f"for every fleet size: a slowest real part within +-{margin:g} 1/s of zero is marginal)")
     elif not stable and worst_re < -margin:
-        reason = (f"the altitude loop of {graph.kind} topology of {graph.n} vehicles with the position-error "
+        reason = (f"the altitude loop of {graph.kind} topology of {_vehicles(graph.n)} with the position-error "
                   f"integrators (law.integral_gain={ki:g}) is unstable in the linear zone: a root with real part "
                   f"{alt_re:+.3g} 1/s (s^3+a1 s^2+a2 mu s+k_I a2 mu, mu = 1 + a Laplacian eigenvalue); "
                   f"use a law.integral_gain below law.altitude_kd")
@@ -377,7 +381,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
         reason = (f"{what}{f' and law.cm_gain_k={cm_gain_k:g}' if cm_fault else ''} is unstable in the linear "
                   f"zone: Laplacian mode {lam} gives a root with real part {worst_re:+.3g} 1/s ({poly}); {hint}")
     else:
-        reason = (f"{graph.kind} topology of {graph.n} vehicles, {norm} gain {gain:g}"
+        reason = (f"{graph.kind} topology of {_vehicles(graph.n)}, {norm} gain {gain:g}"
                   + (f", position-error integrators k_I {ki:g}" if ki > 0 else "")
                   + f": stable in the linear zone, slowest mode real part {slowest:.3g} 1/s (marginal above "
                   f"-{margin:g}), linear-zone settling estimate ~{seconds_text(settle)} s (4/|Re|, saturation "
