@@ -20,7 +20,7 @@ import signal
 import sys
 from typing import NoReturn
 
-from mavio.argtypes import checked, cpu_latency_us, positive_number, spin_seconds
+from mavio.argtypes import checked, cpu_latency_us, positive_number, scenario_ref, spin_seconds
 from mavio.cli import Parser, leave, run_command
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--autopilot", required=True, metavar="URL", help="link to the flight controller / bridge")
     ap.add_argument("--radio", required=True, metavar="URL", help="link to the broadcast radio")
     ap.add_argument("--gcs", metavar="URL", help="optional direct link to a ground station")
-    ap.add_argument("--scenario", default="paper-cyclic", metavar="NAME|FILE",
+    ap.add_argument("--scenario", default="paper-cyclic", metavar="NAME|FILE", type=scenario_ref,
                     help="built-in scenario name or a .toml file (default: paper-cyclic)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key, e.g. formation.radius=2 (repeatable)")

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from flightcore.errors import EXIT_OK, UsageError
-from mavio.argtypes import checked, positive_number
+from mavio.argtypes import checked, output_dir, output_file, positive_number, scenario_ref
 from mavio.cli import Parser, run_command
 
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--connect", metavar="URL",
                        help=f"pymavlink connection string to listen on (default {DEFAULT_CONNECT})")
     where.add_argument("--sitl", type=_vehicles, metavar="N", help="start `sim-bridge up` with N vehicles and attach")
-    ap.add_argument("--scenario", metavar="NAME|FILE",
+    ap.add_argument("--scenario", metavar="NAME|FILE", type=scenario_ref,
                     help=f"scenario of the fleet (verdicts, leader; --sitl runs it) (default {DEFAULT_SCENARIO}; "
                          "replay: the run directory's, see replay --help)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -56,8 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="--sitl in real time (default)")
     ap.add_argument("--duration", type=_positive("seconds"), metavar="S",
                     help="--sitl: simulated seconds (default: until quit)")
-    ap.add_argument("--out", metavar="DIR", help="--sitl: run directory (default runs/gcs-<time>-sitl)")
-    ap.add_argument("--tlog", metavar="PATH", help="record everything to PATH (default runs/gcs-<time>.tlog)")
+    ap.add_argument("--out", metavar="DIR", type=output_dir,
+                    help="--sitl: run directory (default runs/gcs-<time>-sitl)")
+    ap.add_argument("--tlog", metavar="PATH", type=output_file,
+                    help="record everything to PATH (default runs/gcs-<time>.tlog)")
     sig = ap.add_mutually_exclusive_group()
     sig.add_argument("--key", metavar="FILE", help="MAVLink 2 signing key file (32 bytes or 64 hex); "
                                                    "--sitl default: a fresh key in the run directory")
@@ -74,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("file", metavar="FILE.tlog")
     r.add_argument("--speed", type=_positive("x real time"), default=1.0, metavar="X", help="replay speed factor (1)")
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
-    r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE",
+    r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE", type=scenario_ref,
                    help="scenario of the logged fleet (default: the one the run was flown with when the tlog "
                         "is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; "
                         f"else {DEFAULT_SCENARIO})")
@@ -87,13 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--profile", default="steps", metavar="steps|FILE",
                    help="leader heading profile: 'steps' (+-0.5 rad held 20 s) or a CSV t,yaw_ref")
     e.add_argument("--from-tlog", metavar="FILE", help="replay the heading commands a GCS sent in FILE")
-    e.add_argument("--out", dest="exp_out", metavar="DIR", help="output directory (default runs/yaw-<time>)")
+    e.add_argument("--out", dest="exp_out", metavar="DIR", type=output_dir,
+                   help="output directory (default runs/yaw-<time>)")
     e.add_argument("--no-signing", dest="exp_no_signing", action="store_true",
                    help="run the stack without MAVLink 2 signing (default: a fresh key for the run)")
     e.add_argument("--sim-command", dest="exp_sim_command", metavar="CMD", help=argparse.SUPPRESS)
 
     k = sub.add_parser("keygen", help="write a fresh MAVLink 2 signing key (64 hex characters, mode 0600)")
-    k.add_argument("file", metavar="FILE")
+    k.add_argument("file", metavar="FILE", type=output_file)
     k.add_argument("--force", action="store_true", help="replace an existing file")
     return ap
 
@@ -222,6 +225,8 @@ def cmd_replay(args) -> int:
     from .source import ReplaySource
 
     path = Path(args.file)
+    if path.is_dir():
+        raise UsageError(f"replay: {str(path)!r} is a directory, not a tlog")
     if not path.is_file():
         raise UsageError(f"replay: {str(path)!r} does not exist")
     scenario, sets = args.replay_scenario or args.scenario, list(args.set)
@@ -266,6 +271,7 @@ def cmd_keygen(args) -> int:
     from mavio.signing import fingerprint, keygen, load_key
 
     try:
+        Path(args.file).parent.mkdir(parents=True, exist_ok=True)  # checked when parsed (argtypes.output_file)
         path = keygen(args.file, force=args.force)
     except FileExistsError as exc:
         raise UsageError(str(exc)) from None

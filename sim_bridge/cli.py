@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from flightcore.errors import RunError, UsageError
+from mavio import argtypes
 from mavio.cli import Parser, leave, run_command
 
 
@@ -131,10 +132,11 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     b = sub.add_parser("batch", help="run a scenario in-process and write trajectory.csv, inputs.csv, summary.json")
-    b.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, paper-chain, ...) or a .toml file")
-    b.add_argument("--out", required=True, help="output directory")
+    b.add_argument("--scenario", required=True, type=argtypes.scenario_ref,
+                   help="built-in name (paper-cyclic, paper-chain, ...) or a .toml file")
+    b.add_argument("--out", required=True, type=argtypes.output_dir, help="output directory")
     b.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
-    b.add_argument("--seed", type=int, help="random seed for noise and gusts")
+    b.add_argument("--seed", type=argtypes.seed_number, help="random seed for noise and gusts")
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key, e.g. formation.radius=2 (repeatable)")
     b.set_defaults(func=cmd_batch)
@@ -142,7 +144,7 @@ def build_parser(light: bool = False) -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="write the paper's Figs. 4-12 as PNGs from a run directory "
                                     "(or each metric against each swept key from a sweep directory)")
     p.add_argument("dir", help="run directory written by batch or up, or a sweep directory (sweep.json)")
-    p.add_argument("--out", help="directory for the PNGs (default: the run directory)")
+    p.add_argument("--out", type=argtypes.output_dir, help="directory for the PNGs (default: the run directory)")
     p.add_argument("--by", metavar="KEY", help="sweep directory: one curve per value of this swept key, "
                                                "and a table (table_by_KEY.md)")
     p.set_defaults(func=cmd_plot)

@@ -152,12 +152,28 @@ def add_up_serial_arguments(p) -> None:
     p.add_argument("--serial", action="store_true",
                    help="run every companion link over pseudo-terminals: FC links at --fc-baud, radio links "
                         "through emulated XBee modems at --baud (docs/hardware.md)")
-    p.add_argument("--baud", type=_positive_baud, default=DEFAULT_BAUD,
+    p.add_argument("--baud", type=_positive_baud,
                    help=f"with --serial: UART baud of the radio modems (default {DEFAULT_BAUD})")
-    p.add_argument("--fc-baud", type=_positive_baud, default=DEFAULT_FC_BAUD,
+    p.add_argument("--fc-baud", type=_positive_baud,
                    help=f"with --serial: baud of the FC links (default {DEFAULT_FC_BAUD})")
     p.add_argument("--xbee", action="append", default=[], metavar="KEY=VALUE",
                    help="with --serial: an XBee modem setting for the bridge, e.g. ro_chars=3 (repeatable)")
+
+
+def check_up_serial(args, control_rate_hz: float, signed: bool) -> None:
+    """``sim-bridge up``'s serial flags before anything starts: ``--baud``, ``--fc-baud`` and
+    ``--xbee`` only with ``--serial`` (refused by name otherwise: the run would not honour
+    them), then their defaults filled in, the modem settings and the FC links' UART checked."""
+    if not args.serial:
+        given = [f for f, v in (("--baud", args.baud), ("--fc-baud", args.fc_baud)) if v is not None]
+        given += [f"--xbee {kv}" for kv in args.xbee or []]
+        if given:
+            raise UsageError(f"{given[0]} needs --serial (without it every link is UDP and has no UART)")
+        return
+    args.baud = DEFAULT_BAUD if args.baud is None else args.baud
+    args.fc_baud = DEFAULT_FC_BAUD if args.fc_baud is None else args.fc_baud
+    modem_config(args)  # XBeeConfigError (a UsageError) names a bad --xbee
+    check_fc_baud({1: "fd:0"}, args.fc_baud, control_rate_hz, signed)  # every FC link is a pty
 
 
 def budget_note(n: int, baud: int, rate_hz: float, signed: bool) -> str:

@@ -32,6 +32,7 @@ import atexit
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -41,14 +42,15 @@ from typing import IO
 from pathlib import Path
 
 from flightcore.errors import EXIT_FAIL, EXIT_OK, RunError, UsageError
+from mavio import argtypes
 from mavio.loop import POLICIES, CpuLatencyRequest, batch_policy_available, cpu_latency_refused, scheduling_policy
 from mavio.signing import fingerprint, key_from_passphrase, keygen, load_key, write_key
 
 from . import hil, netns, ptys
 from .output import dumps_summary
 from .radio import RadioConfig
-from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_spin_wait,
-                    check_stagger, load_mission)
+from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_gcs_url,
+                    check_port_block, check_spin_wait, check_stagger, load_mission)
 from .supervise import spawn, terminate, terminate_all
 from .udp import parse_udp_url, pick_port_block, udp_port_free
 
@@ -65,16 +67,17 @@ KEY_FILE = "signing.key"
 def add_up_arguments(p) -> None:
     add_run_arguments(p, "override a scenario key for the bridge and every companion (repeatable)",
                       "lockstep (default)")
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+    p.add_argument("--base-port", type=argtypes.port_number, default=DEFAULT_BASE_PORT,
                    help=f"FC links on base + i; a busy block moves up (default {DEFAULT_BASE_PORT})")
-    p.add_argument("--radio-base-port", type=int, default=DEFAULT_RADIO_BASE_PORT,
+    p.add_argument("--radio-base-port", type=argtypes.port_number, default=DEFAULT_RADIO_BASE_PORT,
                    help=f"radio links on base + i; a busy block moves up (default {DEFAULT_RADIO_BASE_PORT})")
     p.add_argument("--gcs-url", default=DEFAULT_GCS_URL, help=f"ground-station node (default {DEFAULT_GCS_URL})")
-    p.add_argument("--failsafe-timeout", type=float, default=2.0, help="passed to the bridge (default 2 s)")
+    p.add_argument("--failsafe-timeout", type=argtypes.positive_number("wall seconds"), default=2.0,
+                   help="passed to the bridge (default 2 s)")
     p.add_argument("--gcs-lockstep", action="store_true",
                    help="passed to the bridge: the ground station answers TIMESYNC at every tick the radio "
                         "delivers to it and the clock waits for it (lockstep only; docs/sitl.md, Determinism)")
-    p.add_argument("--seed", type=int, help="passed to the bridge")
+    p.add_argument("--seed", type=argtypes.seed_number, help="passed to the bridge")
     p.add_argument("--spin-wait", type=float, metavar="S",
                    help="passed to the bridge and every companion: lockstep polling window before "
                         "sleeping, wall seconds (default: theirs, 0: always sleep; e.g. 0.002)")
@@ -413,6 +416,37 @@ def check_network_flags(args) -> None:
         raise UsageError(f"--host {host}: not an address of this host (cannot bind a UDP socket to it)")
 
 
+def command_argv(flag: str, text: str) -> list[str]:
+    """The argv of ``--companion-command`` / ``--gcs-command`` TEXT, its program checked to
+    exist and be executable (UsageError naming it), so a bad one is refused before anything
+    starts rather than as a failed start among running processes."""
+    try:
+        argv = shlex.split(text)
+    except ValueError as exc:
+        raise UsageError(f"{flag} {text!r}: {exc}") from None
+    if not argv:
+        raise UsageError(f"{flag} {text!r}: no command")
+    prog = argv[0]
+    if os.sep in prog:
+        if os.path.isdir(prog):
+            raise UsageError(f"{flag} {text!r}: {prog} is a directory, not a program")
+        if not os.path.isfile(prog):
+            raise UsageError(f"{flag} {text!r}: {prog} does not exist")
+        if not os.access(prog, os.X_OK):
+            raise UsageError(f"{flag} {text!r}: {prog} is not executable")
+    elif shutil.which(prog) is None:
+        raise UsageError(f"{flag} {text!r}: no program {prog!r} on PATH")
+    return argv
+
+
+def check_commands(args) -> None:
+    """``--companion-command`` and ``--gcs-command``, when given (:func:`command_argv`)."""
+    if args.companion_command:  # (empty: the default companion)
+        command_argv("--companion-command", args.companion_command)
+    if getattr(args, "gcs_command", None):
+        command_argv("--gcs-command", args.gcs_command.replace("{gcs_url}", "udpin:127.0.0.1:1"))
+
+
 def netns_banner(net: netns.NetnsRun) -> str:
     c1, cn = net.companions[1], net.companions[net.n]
     comps = c1.netns + (f" .. {cn.netns}" if net.n > 1 else "")
@@ -469,10 +503,17 @@ def cmd_up(args) -> int:
             raise cpu_latency_refused(args.cpu_latency, why)
     sc, mission = load_mission(args.scenario, args.set, args.vehicles, args.duration, args.seed)
     RadioConfig.from_dict(sc.radio)
+    if sc.sim.link == "ideal":  # what the bridge refuses, refused before it is started
+        raise UsageError("sim.link='ideal' is the batch engine's perfect link; the SITL always flies "
+                         "the radio (leave sim.link out, or set it to 'radio')")
     if args.gcs_url.lower() != "none":
-        parse_udp_url(args.gcs_url)
+        check_gcs_url(args.gcs_url)
     check_network_flags(args)
     n = mission.n
+    check_port_block("--base-port", args.base_port, n)
+    check_port_block("--radio-base-port", args.radio_base_port, n)
+    hil.check_up_serial(args, sc.sim.control_rate_hz, signed=not args.no_signing)
+    check_commands(args)
     offsets = range(1, n + 1)
     net = netns.NetnsRun(n, gcs=args.gcs_url.lower() != "none") if args.netns else None
     if net is not None:  # fresh namespaces: every port is free

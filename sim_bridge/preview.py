@@ -33,6 +33,7 @@ import numpy as np
 
 from flightcore import frames
 from flightcore.errors import UsageError
+from mavio import argtypes
 
 _KINDS = ("LOCAL_POSITION_NED", "ATTITUDE", "POSITION_TARGET_LOCAL_NED")
 MAX_SYSID = 250  # 251..255: ground stations, radios
@@ -122,11 +123,12 @@ def add_preview_arguments(p) -> None:
                    help="tlog holding the fleet's states (the console's gcs tlog, up's radio.tlog)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help='the change to preview, a scenario key, e.g. formation.shape="line-y" (repeatable)')
-    p.add_argument("--scenario", default="paper-cyclic",
+    p.add_argument("--scenario", default="paper-cyclic", type=argtypes.scenario_ref,
                    help="built-in name or .toml file the fleet flies (default paper-cyclic)")
     p.add_argument("--at", type=float, metavar="T",
                    help="the states T s after the tlog's first record (default: its end)")
-    p.add_argument("--json", metavar="FILE", help="write the figures as JSON to FILE ('-': stdout)")
+    p.add_argument("--json", metavar="FILE", type=argtypes.output_file_or_stdout,
+                   help="write the figures as JSON to FILE ('-': stdout)")
 
 
 def cmd_preview(args) -> int:
@@ -164,8 +166,12 @@ def cmd_preview(args) -> int:
         text = json.dumps(doc, indent=2, allow_nan=False)
         if to_stdout:
             print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        else:  # the path was checked when parsed (argtypes.output_file); written whole or not at all
+            path = Path(args.json)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".part")
+            tmp.write_text(text + "\n")
+            tmp.replace(path)
     return status
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import select
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -41,7 +42,7 @@ from .bridge import Bridge, BridgeOptions
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
 from .radio import RadioConfig, RadioMedium
-from .udp import EndpointError, EndpointOpenError, open_udp, parse_udp_url, udp_port_free
+from .udp import EndpointAddressError, EndpointError, EndpointOpenError, open_udp, parse_udp_url, udp_port_free
 
 DEFAULT_FC_TEMPLATE = "udpin:127.0.0.1:{port}"
 DEFAULT_BASE_PORT = 14600
@@ -54,13 +55,14 @@ DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
 def add_run_arguments(p, set_help: str, lockstep_help: str) -> None:
     """The flags ``serve`` and ``up`` share: the fleet, the scenario, the clock, the run directory."""
     p.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's vehicles.count)")
-    p.add_argument("--scenario", required=True, help="built-in name (paper-cyclic, ...) or a .toml file")
+    p.add_argument("--scenario", required=True, type=argtypes.scenario_ref,
+                   help="built-in name (paper-cyclic, ...) or a .toml file")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help=set_help)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True, help=lockstep_help)
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="tick by the wall clock")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--out", default="runs/sitl", help="run directory (default runs/sitl)")
+    p.add_argument("--out", default="runs/sitl", type=argtypes.output_dir, help="run directory (default runs/sitl)")
     p.add_argument("--stagger-start", type=float, default=0.0, metavar="S",
                    help="real time: vehicle i's flight controller boots (i-1) x S wall seconds after the run "
                         "starts: no state before, then its own time_boot_ms from 0, as vehicles powered on "
@@ -87,15 +89,15 @@ def add_serve_arguments(p) -> None:
     p.add_argument("--fc-url-template", default=DEFAULT_FC_TEMPLATE,
                    help="flight-controller link of vehicle i; {port} = base port + i, {sysid} = i "
                         f"(default {DEFAULT_FC_TEMPLATE})")
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+    p.add_argument("--base-port", type=argtypes.port_number, default=DEFAULT_BASE_PORT,
                    help=f"vehicle i's FC link is on base + i (default {DEFAULT_BASE_PORT})")
     add_radio_socket_arguments(p)
     p.add_argument("--no-radio", action="store_true", help="do not host the radio (run `sim-bridge radio` instead)")
-    p.add_argument("--failsafe-timeout", type=float, default=2.0,
+    p.add_argument("--failsafe-timeout", type=argtypes.positive_number("wall seconds"), default=2.0,
                    help="wall seconds of companion silence before its vehicle flies the failsafe (default 2)")
     p.add_argument("--startup-timeout", type=float, default=30.0,
                    help="wall seconds to wait for every companion's first HEARTBEAT and first answer (default 30)")
-    p.add_argument("--seed", type=int, help="seed of the radio medium and noise (default: sim.seed)")
+    p.add_argument("--seed", type=argtypes.seed_number, help="seed of the radio medium and noise (default: sim.seed)")
     p.add_argument("--spin-wait", type=float, default=BridgeOptions.spin_s, metavar="S",
                    help="lockstep: wall seconds to poll for the companions' answers before sleeping "
                         f"(default {BridgeOptions.spin_s:g}; 0: always sleep; docs/performance.md)")
@@ -133,7 +135,7 @@ def signing_key(args) -> bytes | None:
 
 
 def add_radio_socket_arguments(p) -> None:
-    p.add_argument("--radio-base-port", type=int, default=DEFAULT_RADIO_BASE_PORT,
+    p.add_argument("--radio-base-port", type=argtypes.port_number, default=DEFAULT_RADIO_BASE_PORT,
                    help=f"companion i's radio link is udpin on base + i (default {DEFAULT_RADIO_BASE_PORT})")
     p.add_argument("--radio-host", default="127.0.0.1", help="address the radio sockets bind (default 127.0.0.1)")
     p.add_argument("--gcs-url", default=DEFAULT_GCS_URL,
@@ -143,13 +145,14 @@ def add_radio_socket_arguments(p) -> None:
 
 def add_radio_arguments(p) -> None:
     p.add_argument("--nodes", required=True, help="comma-separated companion sysids, e.g. 1,2,3")
-    p.add_argument("--scenario", help="take the [radio] table of this scenario (default: radio defaults)")
+    p.add_argument("--scenario", type=argtypes.scenario_ref,
+                   help="take the [radio] table of this scenario (default: radio defaults)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                    help="override a scenario key, e.g. radio.loss=0.3 (repeatable)")
     add_radio_socket_arguments(p)
     p.add_argument("--duration", type=float, help="wall seconds to run (default: until Ctrl-C)")
-    p.add_argument("--out", help="directory for radio.tlog (default: no log)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the radio medium (default 0)")
+    p.add_argument("--out", type=argtypes.output_dir, help="directory for radio.tlog (default: no log)")
+    p.add_argument("--seed", type=argtypes.seed_number, default=0, help="seed of the radio medium (default 0)")
     add_signing_arguments(p)
     hil.add_serial_arguments(p, fc=False)  # --radio-link, --baud, --xbee (sim_bridge/hil.py)
 
@@ -242,8 +245,26 @@ def radio_banner(n: int, host: str, base_port: int, serial_links: dict[int, str]
 def _gcs(url: str) -> str | None:
     if url.lower() == "none":
         return None
-    parse_udp_url(url)
+    check_gcs_url(url)
     return url
+
+
+def check_gcs_url(url: str) -> None:
+    """``--gcs-url`` (not ``none``): well formed and its host resolves (EndpointAddressError
+    naming it), so a bad one is refused before any link or process is opened."""
+    _, host, port = parse_udp_url(url)
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise EndpointAddressError(f"--gcs-url {url}: host {host!r} does not resolve "
+                                   f"({getattr(exc, 'strerror', None) or exc})") from None
+
+
+def check_port_block(flag: str, base: int, n: int) -> None:
+    """``--base-port`` / ``--radio-base-port``: vehicle i's port base + i must exist for 1..n."""
+    if not (0 < base and base + n <= 65535):
+        raise UsageError(f"{flag} {base} leaves no room for {n} vehicles' ports (base + 1 .. base + {n}) "
+                         "below 65536")
 
 
 class _Stopper:
@@ -310,9 +331,8 @@ def cmd_serve(args) -> int:
     radio_links = hil.radio_link_flags(args.radio_link, mission.n)
     xbee_cfg = hil.modem_config(args)
     gcs_url = None if args.no_radio else _gcs(args.gcs_url)
-    for port in (args.base_port, args.radio_base_port):
-        if not (0 < port and port + mission.n < 65536):
-            raise UsageError(f"port base {port} leaves no room for {mission.n} vehicles below 65536")
+    check_port_block("--base-port", args.base_port, mission.n)
+    check_port_block("--radio-base-port", args.radio_base_port, mission.n)
     key = signing_key(args)
     hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     log = _note("serve")

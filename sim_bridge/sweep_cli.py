@@ -60,8 +60,10 @@ def _check_scheduler(address: str, error) -> None:
 
 
 def add_sweep_arguments(w) -> None:
+    from mavio.argtypes import output_dir
+
     w.add_argument("spec", help="sweep spec (TOML: scenario, seeds, [set], [grid]; docs/sweeps.md)")
-    w.add_argument("--out", required=True, help="output directory for runs.csv and sweep.json")
+    w.add_argument("--out", required=True, type=output_dir, help="output directory for runs.csv and sweep.json")
     w.add_argument("--workers", type=int, help="local Dask worker processes (default: the CPU count); "
                                                "0 runs everything in this process without Dask")
     w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster")
