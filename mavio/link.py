@@ -532,6 +532,74 @@ def _kernel_time(ancillary) -> float | None:
     return None
 
 
+# pymavlink's socket connection strings, SCHEME:HOST:PORT; the lowest port each takes (0: any free one)
+_SOCKET_SCHEMES = {"udpin:": 0, "udp:": 0, "udpout:": 1, "udpbcast:": 1, "tcp:": 1, "tcpin:": 0}
+# pymavlink's other connection strings (left to it)
+_OTHER_SCHEMES = ("uds:", "unix:", "wsserver:", "ws:", "wss:", "mcast:", "csv:")
+_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, a serial DEVICE[,BAUD] or a pyserial URL"
+
+
+def check_url(url: str) -> tuple[str, str, int] | None:
+    """Refuse (LinkAddressError naming it) a connection string ``open_link`` cannot open as
+    written: a socket one whose port is not a number or out of range (pymavlink's udpout
+    would only fail at its first send), or a string that is neither a connection string nor
+    an existing serial device or file. Returns (scheme, host, port) of a socket string
+    (scheme ``""`` for pymavlink's bare ``HOST:PORT``, a udpin), else None."""
+    scheme = next((s for s in _SOCKET_SCHEMES if url.startswith(s)), None)
+    if scheme is None:
+        if url.startswith(_OTHER_SCHEMES) or serialport.parse_serial_url(url) is not None:
+            return None
+        head = url.split(",")[0]
+        if os.path.isdir(head):
+            raise LinkAddressError(f"connection string {url!r}: {head} is a directory, not a serial device")
+        if os.path.exists(head):
+            return None
+        if ":" not in url or url.rsplit(".", 1)[-1].lower() in ("mavlink", "log", "raw", "tlog"):
+            raise LinkAddressError(f"connection string {url!r} is not one: give {_FORMS} "
+                                   f"(no device or file {head!r} exists)")
+        scheme = ""  # pymavlink reads HOST:PORT as udpin
+    host, sep, port_text = url[len(scheme):].rpartition(":")
+    form = f"{scheme or 'udpin:'}HOST:PORT"
+    if not sep or not host:
+        raise LinkAddressError(f"connection string {url!r} must look like {form}")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise LinkAddressError(f"connection string {url!r}: port {port_text!r} is not a number") from None
+    low = _SOCKET_SCHEMES.get(scheme, 0)
+    if not low <= port <= 65535:
+        raise LinkAddressError(f"connection string {url!r}: port {port} must be in {low}..65535")
+    return scheme, host, port
+
+
+def _in_use(url: str, host: str, port: int) -> LinkOpenError:
+    return LinkOpenError(f"cannot open connection string {url!r}: UDP port {port} on {host} is in use "
+                         "(another process listens there)")
+
+
+def _bind_exclusive(conn, url: str, host: str, port: int) -> None:
+    """Give a pymavlink ``udpin`` connection a socket bound without SO_REUSEADDR.
+
+    pymavlink sets SO_REUSEADDR on its udpin socket, so a second process listening on the
+    same port (another companion, or one started while the bridge holds the port) binds it
+    too and takes some of the datagrams meant for the first. Its socket is closed and one
+    bound to the same address without the option takes its place: that bind fails while
+    anyone else holds the port (LinkOpenError "in use"), and with it bound, so does anyone
+    else's. (Of two such opens at the same moment, one wins.)"""
+    conn.port.close()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, port))  # port 0: a free one, as pymavlink's was
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise _in_use(url, host, port) from None
+        raise LinkOpenError(f"cannot open connection string {url!r}: {exc.strerror or exc}") from None
+    sock.setblocking(False)
+    conn.port = sock
+    conn.fd = sock.fileno()
+
+
 def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input: bool = True,
               whole_datagrams: bool = False, signer=None) -> Link:
     """Open ``url`` as a MAVLink 2 link sending as (sysid, compid).
@@ -541,7 +609,7 @@ def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input
     if not isinstance(url, str) or not url:
         raise LinkAddressError(f"connection string {url!r} is empty")
     try:
-        serialport.parse_serial_url(url)
+        address = check_url(url)
     except serialport.SerialOpenError as exc:  # a malformed serial string
         raise LinkAddressError(str(exc)) from None
     try:
@@ -555,11 +623,15 @@ def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input
     except socket.gaierror as exc:  # a host name that does not resolve
         raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc
     except OSError as exc:  # a port in use, a host that refuses
+        if exc.errno == errno.EADDRINUSE and address is not None:
+            raise _in_use(url, address[1], address[2]) from None
         raise LinkOpenError(f"cannot open connection string {url!r}: {exc}") from exc
     except Exception as exc:  # pymavlink raises many types for a malformed string
         raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc
     conn.mav.robust_parsing = True
     if isinstance(conn, mavutil.mavudp):
+        if conn.udp_server and address is not None:
+            _bind_exclusive(conn, url, address[1], address[2])
         enlarge_receive_buffer(conn.port)
     link = Link(conn, url, whole_datagrams=whole_datagrams)
     if signer is not None:
