@@ -117,7 +117,8 @@ def radio_baud(url: str | None) -> int | None:
 
 
 def _run(args) -> int:
-    from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, open_link
+    from mavio.link import MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkAddressError, LinkError, check_url, open_link
+    from mavio.serialport import SerialOpenError
     from mavio.loop import hold_cpu_latency
     from mavio.signing import fingerprint, key_file_warning, resolve_key
 
@@ -125,6 +126,13 @@ def _run(args) -> int:
     from .runner import Runner
     from .vehicle import Companion
 
+    links_given = (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs))
+    for flag, url in links_given:  # a malformed one is refused before the scenario is loaded
+        try:
+            if url is not None:
+                check_url(url)
+        except (LinkAddressError, SerialOpenError) as exc:
+            raise LinkAddressError(f"{flag}: {exc}") from None
     overrides = list(args.set)
     if args.no_autostart:
         overrides.append("companion.autostart=false")
@@ -152,7 +160,7 @@ def _run(args) -> int:
     try:
         qos = hold_cpu_latency(args.cpu_latency, lambda us, path: log.info(
             "vehicle %d: holding a CPU wake-up latency request of %d us (%s)", args.sysid, us, path))
-        for flag, url in (("--autopilot", args.autopilot), ("--radio", args.radio), ("--gcs", args.gcs)):
+        for flag, url in links_given:
             try:
                 links[flag] = None if url is None else open_link(
                     url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True, signer=_signer(key, flag))

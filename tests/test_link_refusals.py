@@ -132,3 +132,14 @@ def test_groundstation_refuses_a_bad_connection_string_and_writes_no_tlog(tmp_pa
     last = p.stderr.strip().splitlines()[-1]
     assert "--connect" in last and needle in last and "Traceback" not in p.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("flag, url, needle", [("--radio", "garbage", "'garbage' is not one"),
+                                               ("--radio", "/dev/ttyUSB0,fast", "baud 'fast'"),
+                                               ("--autopilot", "tcp:127.0.0.1:0", "port 0")])
+def test_a_companion_refuses_a_bad_link_by_its_flag(flag, url, needle):
+    links = {"--autopilot": f"udpout:{HOST}:15400", "--radio": f"udpout:{HOST}:15401", flag: url}
+    p = _companion(links["--autopilot"], links["--radio"])
+    assert p.returncode == 2, p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"companion: error: {flag}: ") and needle in last and "Traceback" not in p.stderr
