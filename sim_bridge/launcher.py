@@ -514,6 +514,8 @@ def cmd_up(args) -> int:
     check_port_block("--radio-base-port", args.radio_base_port, n)
     hil.check_up_serial(args, sc.sim.control_rate_hz, signed=not args.no_signing)
     check_commands(args)
+    if args.key:  # a bad key file is refused before the run directory is made
+        load_key(args.key)
     offsets = range(1, n + 1)
     net = netns.NetnsRun(n, gcs=args.gcs_url.lower() != "none") if args.netns else None
     if net is not None:  # fresh namespaces: every port is free

@@ -200,3 +200,9 @@ def test_the_programs_print_no_traceback(place):
         assert p.returncode == USAGE, p.stderr
         assert "Traceback" not in p.stderr and name in p.stderr.strip().splitlines()[-1], p.stderr
     _untouched(place)
+
+
+def test_up_refuses_a_bad_key_file_before_making_its_run_directory(place, capsys):
+    (place / "afile").write_text("keep me\n")
+    _refused(sb_cli.main, ["up", "--scenario", "paper-chain", "--out", "o", "--key", "afile"], capsys, "afile")
+    _untouched(place)
