@@ -193,11 +193,14 @@ def radio_node_urls(nodes, host: str, base_port: int) -> dict[int, str]:
 
 
 def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config: RadioConfig,
-                   seed: int, tlog_path: Path | None, key: bytes | None = None, log=None) -> RadioHub:
+                   seed: int, tlog_path: Path | None, key: bytes | None = None, log=None,
+                   serial_nodes=()) -> RadioHub:
     """Open one udpin socket per node on base_port + node, the ground-station socket, the
     tlog (truncated), and the medium; returns the hub (anchored at now). ``key``: signing
     key that authenticates the nodes' peers (frames are forwarded either way); ``log``
-    takes one-line warnings (a tlog write error, also sent as STATUSTEXT by the radio)."""
+    takes one-line warnings (a tlog write error, also sent as STATUSTEXT by the radio).
+    ``serial_nodes``: the nodes :func:`sim_bridge.hil.open_serial_radio` adds next (on the
+    medium already, so a radio of serial nodes only, ``up --serial --gcs-url none``, has one)."""
     urls = radio_node_urls(nodes, host, base_port)
     if gcs_url:
         urls[GCS_NODE] = gcs_url
@@ -209,7 +212,7 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
         for ep in endpoints.values():
             ep.close()
         raise
-    medium = RadioMedium(config, list(endpoints), seed)
+    medium = RadioMedium(config, sorted(set(endpoints) | set(serial_nodes)), seed)
     tlog = None
     if tlog_path is not None:
         tlog_path.parent.mkdir(parents=True, exist_ok=True)
@@ -358,7 +361,8 @@ def cmd_serve(args) -> int:
         if radio_cfg is not None:
             hub = open_radio_hub([i for i in range(1, mission.n + 1) if i not in radio_links],
                                  args.radio_host, args.radio_base_port,
-                                 gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log)
+                                 gcs_url, radio_cfg, seed, out / "radio.tlog", key=key, log=log,
+                                 serial_nodes=radio_links)
             if radio_links:  # serial radio nodes behind emulated XBee modems
                 hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, seed)
         # the links are open first, so a companion's first HEARTBEAT (it may be up before this
@@ -471,7 +475,7 @@ def cmd_radio(args) -> int:
     xbee_cfg = hil.modem_config(args)
     hub = open_radio_hub([n for n in nodes if n not in radio_links], args.radio_host, args.radio_base_port,
                          gcs_url, cfg, args.seed, Path(args.out) / "radio.tlog" if args.out else None, key=key,
-                         log=_note("radio"))
+                         log=_note("radio"), serial_nodes=radio_links)
     if radio_links:  # serial nodes behind emulated XBee modems, on the wall clock
         try:
             hub = hil.open_serial_radio(hub, radio_links, xbee_cfg, args.seed)
