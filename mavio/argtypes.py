@@ -140,4 +140,14 @@ def not_a_directory(kind: str):
     return parse
 
 
-scenario_ref = not_a_directory("scenario (a built-in name or a .toml file)")
+def scenario_ref(text: str) -> str:
+    """A ``--scenario``: a built-in name (whatever the working directory holds of that
+    name), else not a directory (the scenario loader names a missing file)."""
+    from flightcore.scenario import builtin_names
+
+    if text in builtin_names():
+        return text
+    return _not_a_scenario_dir(text)
+
+
+_not_a_scenario_dir = not_a_directory("scenario (a built-in name or a .toml file)")
