@@ -439,6 +439,10 @@ class Scenario:
             if not 1 <= f.vehicle <= self.vehicles.count:
                 raise ConfigError(f"faults[{k}].vehicle={f.vehicle} must be in 1..{self.vehicles.count} "
                                   "(vehicles.count)")
+        physics_hz = 1.0 / self.sim.dt
+        if self.output.rate_hz > physics_hz * (1 + 1e-9):
+            raise ConfigError(f"output.rate_hz={self.output.rate_hz:g} is faster than the physics rate 1/sim.dt="
+                              f"{physics_hz:g} Hz: there is no state between two physics steps to sample")
         if len(self.battery.vehicle_initial_pct) > self.vehicles.count:
             raise ConfigError(f"battery.vehicle_initial_pct has {len(self.battery.vehicle_initial_pct)} entries "
                               f"for {self.vehicles.count} vehicles (vehicles.count)")

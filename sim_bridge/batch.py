@@ -314,7 +314,9 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
     dt, steps_per_tick, tick_s, out_every = timing.dt, timing.steps_per_tick, timing.tick_s, timing.sample_steps
     n_ticks = timing.ticks(duration)
     total_steps = n_ticks * steps_per_tick
-    n_samples = total_steps // out_every + 1 if record else 1
+    # samples at every out_every-th step from step 0, and the final state at total_steps
+    # (its own row when the duration is not a whole number of output intervals)
+    n_samples = (total_steps // out_every + 1 + (1 if total_steps % out_every else 0)) if record else 1
     out_states = np.zeros((n_samples if record else 0, n_runs, n, 12))
     out_inputs = np.zeros((n_samples if record else 0, n_runs, n, 4))
     inputs = np.zeros((n_runs, n, 4))
@@ -388,10 +390,12 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
                 progress(tick * tick_s, n_ticks * tick_s)
     wall = time.perf_counter() - wall0
     if record:
-        # the kernel records before each step; the final state closes the record
+        # the kernel records before each step; the final state closes the record at the
+        # time flown (t = duration), after the last whole output interval when it is not one
         out_states[-1] = states
         out_inputs[-1] = inputs
         t = np.arange(n_samples) * out_every * dt
+        t[-1] = total_steps * dt
     else:
         out_states = states[None].copy()
         out_inputs = inputs[None].copy()
