@@ -50,6 +50,9 @@ class VehiclesConfig:
         for k, p in enumerate(self.initial_positions):
             if len(p) not in (2, 3):
                 raise ConfigError(f"vehicles.initial_positions[{k}]={list(p)} must be [x, y] or [x, y, z]")
+            if len(p) == 3 and p[2] < 0:
+                raise ConfigError(f"vehicles.initial_positions[{k}]={list(p)} starts below the ground plane z = 0 "
+                                  "(paper frame, z up)")
         if self.grid_spacing <= 0:
             raise ConfigError(f"vehicles.grid_spacing={self.grid_spacing} must be positive")
 
@@ -294,6 +297,8 @@ class SimConfig:
                 f"{1 / self.dt:g} Hz into a whole number of steps")
         if self.runs < 1:
             raise ConfigError(f"sim.runs={self.runs} must be at least 1")
+        if not 0 <= self.seed < 2**63:
+            raise ConfigError(f"sim.seed={self.seed} must be a whole number in 0 .. 2**63 - 1")
         if self.link not in LINK_MODELS:
             raise ConfigError(f"sim.link={self.link!r} is not one of {', '.join(LINK_MODELS)}")
 
@@ -334,6 +339,12 @@ class NoiseConfig:
     attitude_rad: float = 0.0
     rate_radps: float = 0.0
 
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if v < 0:
+                raise ConfigError(f"noise.{f.name}={v} must be >= 0 (a standard deviation)")
+
     def std_vector(self) -> np.ndarray:
         """Standard deviations (12,) in the state layout: position, attitude, velocity, rates."""
         return np.array([self.position_m] * 3 + [self.attitude_rad] * 3 + [self.velocity_mps] * 3
@@ -349,6 +360,13 @@ class WindConfig:
     mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gust_tau_s: float = 2.0
+
+    def __post_init__(self):
+        if self.gust_std_mps < 0:
+            raise ConfigError(f"wind.gust_std_mps={self.gust_std_mps} must be >= 0 (a standard deviation)")
+        if self.gust_std_mps > 0 and not self.gust_tau_s > 0:
+            raise ConfigError(f"wind.gust_tau_s={self.gust_tau_s} must be positive (the gusts' time constant, s) "
+                              f"with wind.gust_std_mps={self.gust_std_mps}")
 
     @property
     def blows(self) -> bool:
@@ -435,6 +453,10 @@ class Scenario:
     def __post_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
             raise ConfigError(f"duration={self.duration} must be a positive number of seconds")
+        tick_s = 1.0 / self.sim.control_rate_hz
+        if self.duration < tick_s * (1 - 1e-9):
+            raise ConfigError(f"duration={self.duration:g} s is shorter than one control period "
+                              f"(1/sim.control_rate_hz = {tick_s:g} s)")
         for k, f in enumerate(self.faults):
             if not 1 <= f.vehicle <= self.vehicles.count:
                 raise ConfigError(f"faults[{k}].vehicle={f.vehicle} must be in 1..{self.vehicles.count} "
@@ -443,9 +465,39 @@ class Scenario:
         if self.output.rate_hz > physics_hz * (1 + 1e-9):
             raise ConfigError(f"output.rate_hz={self.output.rate_hz:g} is faster than the physics rate 1/sim.dt="
                               f"{physics_hz:g} Hz: there is no state between two physics steps to sample")
+        self._refuse_ineffective()
         if len(self.battery.vehicle_initial_pct) > self.vehicles.count:
             raise ConfigError(f"battery.vehicle_initial_pct has {len(self.battery.vehicle_initial_pct)} entries "
                               f"for {self.vehicles.count} vehicles (vehicles.count)")
+
+    def _refuse_ineffective(self) -> None:
+        """Refuse, by name, a setting this scenario sets and cannot honour (exit 2, not ignored)."""
+        f, t = self.formation, self.topology
+        if t.kind != "custom":
+            if t.edges is not None:
+                raise ConfigError(f"topology.edges is only used with topology.kind='custom' (got {t.kind!r})")
+            if t.undirected:
+                raise ConfigError(f"topology.undirected=true is only used with topology.kind='custom' "
+                                  f"(got {t.kind!r}: its graph is fixed)")
+        if f.slots is not None and f.shape != "custom":
+            raise ConfigError(f"formation.slots is only used with formation.shape='custom' (got {f.shape!r})")
+        if f.offsets is not None and f.shape != "pairwise":
+            raise ConfigError(f"formation.offsets is only used with formation.shape='pairwise' (got {f.shape!r})")
+        default = FormationConfig()
+        if f.radius != default.radius and f.shape not in ("triangle", "polygon"):
+            raise ConfigError(f"formation.radius={f.radius:g} is only used with formation.shape='triangle' or "
+                              f"'polygon' (got {f.shape!r})")
+        if f.angle_deg != default.angle_deg and f.shape != "v":
+            raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
+                              f"(got {f.shape!r})")
+        for k, fault in enumerate(self.faults):
+            if fault.t >= self.duration:
+                raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
+                                  f"(duration={self.duration:g} s)")
+        times = sorted(w.t for w in self.reference.waypoints)
+        for a, b in zip(times, times[1:]):
+            if a == b:
+                raise ConfigError(f"reference.waypoints has two waypoints at t={a:g} s (only one could apply)")
 
     @property
     def timing(self) -> Timing:
@@ -470,6 +522,13 @@ class Scenario:
     def resolve(self) -> "Mission":
         return resolve(self)
 
+    def check_one_run(self, command: str) -> None:
+        """Refuse ``sim.runs`` > 1 for ``command``, which writes one run (``sim-bridge batch``
+        and the SITL fly one): the seeds of many runs are a sweep's ``seeds`` (docs/sweeps.md)."""
+        if self.sim.runs != 1:
+            raise ConfigError(f"sim.runs={self.sim.runs}: {command} flies and writes one run; for runs over "
+                              f"several seeds use `sim-bridge sweep` with seeds = {self.sim.runs} (docs/sweeps.md)")
+
 
 # ------------------------------------------------------------------ loading
 
@@ -493,23 +552,32 @@ def _raw_builtin(name: str) -> dict:
     return _read_toml(text, f"built-in scenario {name}")
 
 
-def raw_table(name_or_path: str, _depth: int = 0) -> dict:
-    """The merged raw table of a built-in name or a file path, following ``base``."""
+def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -> dict:
+    """The merged raw table of a built-in name or a file path, following ``base``.
+
+    A name ending ``.toml`` or naming a regular file is a file (a directory of that name
+    does not hide a built-in); a relative ``base`` of a scenario file is looked up in that
+    file's directory (``_beside``), not the current one."""
     if _depth > 8:
         raise ConfigError(f"scenario base chain is too deep at {name_or_path!r} (a cycle?)")
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if _beside is not None and not p.is_absolute():
+        p = _beside / p
+    if p.suffix == ".toml" or p.is_file():
         if not p.is_file():
-            raise ConfigError(f"scenario file {name_or_path!r} does not exist")
-        table = _read_toml(p.read_text(), f"scenario file {name_or_path}")
+            raise ConfigError(f"scenario file {str(p)!r} does not exist"
+                              + (f" (base of a scenario file in {str(_beside)!r})" if _beside is not None else ""))
+        table = _read_toml(p.read_text(), f"scenario file {p}")
         table.setdefault("name", p.stem)
+        beside: Path | None = p.parent
     else:
         table = _raw_builtin(name_or_path)
+        beside = None  # a built-in's base is a built-in
     base = table.pop("base", None)
     if base is not None:
         if not isinstance(base, str):
             raise ConfigError(f"base={base!r} must be the name of a built-in scenario or a file")
-        table = deep_merge(raw_table(base, _depth + 1), table)
+        table = deep_merge(raw_table(base, _depth + 1, beside), table)
     return table
 
 
@@ -565,10 +633,38 @@ def apply_overrides(table: dict, overrides: list[str]) -> dict:
     return out
 
 
+def _own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
+    """The dotted keys the user gave: the ``--set`` keys and, for a scenario file, its own
+    table's (not its base's)."""
+    keys = {item.split("=", 1)[0].strip() for item in overrides if "=" in item}
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.is_file():
+        def walk(t: dict, prefix: str) -> None:
+            for k, v in t.items():
+                keys.add(prefix + k)
+                if isinstance(v, dict):
+                    walk(v, prefix + k + ".")
+        walk(_read_toml(p.read_text(), f"scenario file {name_or_path}"), "")
+    return keys
+
+
+def refuse_extra_entries(sc: Scenario, own: set[str]) -> None:
+    """Refuse ``vehicles.initial_positions`` / ``initial_yaw`` with more entries than
+    vehicles when the user gave them (``own``: the ``--set`` keys and the file's own): the
+    extra ones would be ignored. A base's or built-in's list cut short by a smaller
+    ``vehicles.count`` is the first entries (docs/scenarios.md)."""
+    v = sc.vehicles
+    for key, given in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
+        if len(given) > v.count and f"vehicles.{key}" in own:
+            raise ConfigError(f"vehicles.{key} has {len(given)} entries for {v.count} vehicles (vehicles.count)")
+
+
 def load(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
     """Load a built-in scenario or a file, apply ``--set`` overrides, return the typed Scenario."""
     table = apply_overrides(raw_table(name_or_path), overrides or [])
-    return from_table(table)
+    sc = from_table(table)
+    refuse_extra_entries(sc, _own_keys(name_or_path, overrides or []))
+    return sc
 
 
 # ------------------------------------------------------------------ resolution

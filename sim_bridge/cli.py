@@ -74,6 +74,7 @@ def cmd_batch(args) -> int:
     if args.seed is not None:
         overrides.append(f"sim.seed={args.seed}")
     sc = scen.load(args.scenario, overrides)
+    sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()
     if batch.link_model(mission) == "radio":
         channel.check_config(sc.radio)

@@ -183,7 +183,10 @@ def summary(result, extra: dict | None = None) -> dict:
 
 
 def write_run(out_dir: Path, result, extra: dict | None = None) -> dict:
-    """Write the three files of a run directory (run 0 of the batch) and return the summary."""
+    """Write the three files of a run directory of a one-run result and return the summary
+    (a result of several runs is refused: their files would be run 0's alone)."""
+    if result.states.shape[1] != 1:
+        raise ValueError(f"write_run writes one run; this result has {result.states.shape[1]} runs")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     m = result.mission

@@ -170,6 +170,7 @@ def load_mission(name: str, overrides: list[str], vehicles: int | None = None,
     if seed is not None:
         extra.append(f"sim.seed={seed}")
     sc = load_scenario(name, list(overrides) + extra)
+    sc.check_one_run("the SITL")
     return sc, sc.resolve()
 
 

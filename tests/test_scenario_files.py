@@ -1,0 +1,68 @@
+"""Where a scenario name is looked up: a relative ``base`` beside the file that names it
+(also for a sweep's scenario), and a directory never hides a built-in."""
+
+import pytest
+
+from flightcore import scenario as scen
+from flightcore.errors import ConfigError
+from sim_bridge import sweep
+
+
+def _family(tmp_path):
+    d = tmp_path / "scen"
+    (d / "more").mkdir(parents=True)
+    (d / "parent.toml").write_text('base = "paper-chain"\nduration = 7.0\n[formation]\nradius = 1.5\n')
+    (d / "child.toml").write_text('base = "parent.toml"\n[formation]\naltitude = 2.0\n')
+    (d / "more" / "grandchild.toml").write_text('base = "../child.toml"\n[vehicles]\nleader = 2\n')
+    return d
+
+
+def test_a_relative_base_is_looked_up_beside_the_file_that_names_it(tmp_path, monkeypatch):
+    d = _family(tmp_path)
+    monkeypatch.chdir(tmp_path)  # not scen/
+    sc = scen.load("scen/child.toml")
+    assert (sc.duration, sc.formation.radius, sc.formation.altitude) == (7.0, 1.5, 2.0)
+    assert sc.topology.kind == scen.load("paper-chain").topology.kind
+    g = scen.load(str(d / "more" / "grandchild.toml"))
+    assert (g.duration, g.formation.altitude, g.vehicles.leader) == (7.0, 2.0, 2)
+
+
+def test_a_missing_base_names_where_it_was_looked_for(tmp_path, monkeypatch):
+    d = tmp_path / "scen"
+    d.mkdir()
+    (d / "child.toml").write_text('base = "nowhere.toml"\n')
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "nowhere.toml").write_text("duration = 3.0\n")  # in the cwd: not the child's base
+    with pytest.raises(ConfigError, match=r"scen/nowhere.toml' does not exist \(base of a scenario file in"):
+        scen.load("scen/child.toml")
+
+
+def test_a_sweep_scenario_beside_the_spec_finds_its_own_base(tmp_path, monkeypatch):
+    d = _family(tmp_path)
+    (d / "spec.toml").write_text('scenario = "child.toml"\nseeds = 1\n[grid]\n"formation.radius" = [1.5, 2.0]\n')
+    monkeypatch.chdir(tmp_path)
+    spec = sweep.load_spec(d / "spec.toml")
+    p = sweep.plan(spec)
+    assert p.raw["duration"] == 7.0 and p.raw["formation"]["altitude"] == 2.0
+
+
+def test_a_directory_does_not_hide_a_built_in(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper-chain").mkdir()
+    (tmp_path / "paper-chain" / "trajectory.csv").write_text("t\n")
+    assert scen.raw_table("paper-chain") == scen._raw_builtin("paper-chain")
+    assert scen.load("paper-chain").name == scen._raw_builtin("paper-chain")["name"]
+    # a regular file of that name does shadow it, and so does any name ending .toml
+    (tmp_path / "paper-cyclic").write_text('name = "mine"\nduration = 4.0\n')
+    assert scen.load("paper-cyclic").duration == 4.0
+    with pytest.raises(ConfigError, match="scenario file 'paper-chain.toml' does not exist"):
+        scen.load("paper-chain.toml")
+
+
+def test_batch_twice_into_a_directory_named_like_the_built_in(tmp_path, monkeypatch):
+    from sim_bridge import cli
+
+    monkeypatch.chdir(tmp_path)
+    for _ in range(2):
+        assert cli.main(["batch", "--scenario", "paper-chain", "--out", "paper-chain", "--duration", "0.5"]) == 0
+    assert (tmp_path / "paper-chain" / "summary.json").is_file()

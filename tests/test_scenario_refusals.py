@@ -1,0 +1,137 @@
+"""Scenario values and settings that are refused by name (ConfigError, exit 2) instead of
+failing mid-flight or being silently ignored."""
+
+import numpy as np
+import pytest
+
+from flightcore import scenario as scen
+from flightcore.errors import ConfigError
+from sim_bridge import cli
+
+
+def refused(overrides, needle, name="paper-cyclic"):
+    with pytest.raises(ConfigError) as exc:
+        scen.load(name, overrides).resolve()
+    assert needle in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize("overrides,needle", [
+    (["sim.seed=-1"], "sim.seed=-1 must be a whole number in 0 .. 2**63 - 1"),
+    (["sim.seed=99999999999999999999"], "sim.seed=99999999999999999999 must be"),
+    (["sim.seed=9223372036854775808"], "sim.seed=9223372036854775808 must be"),
+    (["sim.seed=1.5"], "sim.seed=1.5 must be a whole number"),
+    (["dynamics.model=si", "wind.gust_std_mps=1", "wind.gust_tau_s=0"], "wind.gust_tau_s=0.0 must be positive"),
+    (["dynamics.model=si", "wind.gust_std_mps=1", "wind.gust_tau_s=-2"], "wind.gust_tau_s=-2.0 must be positive"),
+    (["noise.position_m=-0.01"], "noise.position_m=-0.01 must be >= 0"),
+    (["noise.velocity_mps=-1"], "noise.velocity_mps=-1.0 must be >= 0"),
+    (["noise.attitude_rad=-1"], "noise.attitude_rad=-1.0 must be >= 0"),
+    (["noise.rate_radps=-1"], "noise.rate_radps=-1.0 must be >= 0"),
+    (["dynamics.model=si", "wind.gust_std_mps=-0.5"], "wind.gust_std_mps=-0.5 must be >= 0"),
+    (["duration=0.004"], "duration=0.004 s is shorter than one control period (1/sim.control_rate_hz = 0.01 s)"),
+    (["vehicles.initial_positions=[[0,0,-0.5],[1,1,0],[2,2,0]]"],
+     "vehicles.initial_positions[0]=[0.0, 0.0, -0.5] starts below the ground plane z = 0"),
+    (["output.rate_hz=5000"], "output.rate_hz=5000 is faster than the physics rate 1/sim.dt=1000 Hz"),
+])
+def test_bad_values_are_refused_by_name(overrides, needle):
+    refused(overrides, needle)
+
+
+def test_edge_values_still_load():
+    assert scen.load("paper-cyclic", ["sim.seed=9223372036854775807"]).sim.seed == 2**63 - 1
+    assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
+    scen.load("paper-cyclic", ["wind.gust_tau_s=0"])  # no gusts: the time constant is unused
+    scen.load("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0.5],[2,2]]"]).resolve()
+
+
+def test_batch_refuses_several_runs_it_would_not_write(tmp_path, capsys):
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--set", "sim.runs=3",
+                   "--set", "noise.position_m=0.01", "--set", "duration=1"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "sim.runs=3" in err and "sim-bridge sweep" in err, err
+    assert not out.exists()
+
+
+def test_the_sitl_refuses_several_runs():
+    from sim_bridge import serve
+
+    with pytest.raises(ConfigError, match=r"sim.runs=2: the SITL flies and writes one run"):
+        serve.load_mission("paper-cyclic", ["sim.runs=2"])
+
+
+def test_write_run_refuses_a_result_of_several_runs(tmp_path):
+    from sim_bridge import batch, output
+
+    r = batch.simulate(scen.load("paper-cyclic", ["duration=0.05"]).resolve(), runs=2)
+    with pytest.raises(ValueError, match="this result has 2 runs"):
+        output.write_run(tmp_path / "r", r)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name,overrides,needle", [
+    ("paper-cyclic", ["topology.edges=[[1,2],[2,3]]"],
+     "topology.edges is only used with topology.kind='custom' (got 'cyclic')"),
+    ("paper-cyclic", ["topology.undirected=true"], "topology.undirected=true is only used with topology.kind='custom'"),
+    ("paper-cyclic", ["formation.slots=[[0,0],[1,0],[2,0]]"],
+     "formation.slots is only used with formation.shape='custom' (got 'triangle')"),
+    ("paper-cyclic", ["formation.offsets=[{i=1,j=2,dx=1.0,dy=0.0}]"],
+     "formation.offsets is only used with formation.shape='pairwise' (got 'triangle')"),
+    ("line-x", ["formation.radius=2"], "formation.radius=2 is only used with formation.shape='triangle' or 'polygon' "
+                                       "(got 'line-x')"),
+    ("paper-cyclic", ["formation.angle_deg=20"], "formation.angle_deg=20 is only used with formation.shape='v'"),
+    ("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0],[2,2,0],[3,3,0]]"],
+     "vehicles.initial_positions has 4 entries for 3 vehicles"),
+    ("paper-cyclic", ["vehicles.initial_yaw=[0.0,0.1,0.2,0.3]"], "vehicles.initial_yaw has 4 entries for 3 vehicles"),
+    ("paper-cyclic", ["duration=10", "faults=[{vehicle=2,t=12.0,kind='companion-lost'}]"],
+     "faults[0].t=12 starts at or after the end of the run (duration=10 s)"),
+    ("fault-companion-lost", ["duration=30"], "faults[0].t=38 starts at or after the end of the run"),
+    ("paper-cyclic", ["reference.waypoints=[{t=0.0,x=0.0,y=0.0},{t=5.0,x=1.0},{t=5.0,x=2.0}]"],
+     "reference.waypoints has two waypoints at t=5 s"),
+])
+def test_settings_that_cannot_take_effect_are_refused_by_name(name, overrides, needle):
+    refused(overrides, needle, name)
+
+
+def test_settings_that_take_effect_still_load():
+    scen.load("yaw-experiment").resolve()  # custom edges
+    scen.load("paper-cyclic", ["topology.kind=custom", "topology.edges=[[1,2],[2,3],[3,1]]",
+                               "topology.undirected=true"]).resolve()
+    scen.load("paper-cyclic", ["vehicles.count=5", "formation.shape=polygon", "formation.radius=2",
+                               "topology.kind=chain"]).resolve()
+    scen.load("paper-cyclic", ["vehicles.count=5", "formation.shape=v", "formation.angle_deg=20",
+                               "topology.kind=chain"]).resolve()
+    # a base that sets formation.radius to its default, switched to a line (line-x on paper-chain)
+    scen.load("paper-chain", ["formation.shape=line-x"]).resolve()
+    scen.load("paper-cyclic", ["duration=10", "faults=[{vehicle=2,t=9.0,kind='companion-lost'}]"]).resolve()
+    # a built-in's initial positions cut short by a smaller fleet: its first entries
+    one = scen.load("paper-cyclic", ["vehicles.count=1", "formation.shape=custom", "formation.slots=[[0.0, 0.0]]"])
+    assert one.resolve().initial_states.shape == (1, 12)
+
+
+def test_extra_initial_positions_in_a_file_are_refused(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('base = "paper-cyclic"\n[vehicles]\ncount = 3\n'
+                 'initial_positions = [[0,0,0],[1,1,0],[2,2,0],[3,3,0]]\n')
+    with pytest.raises(ConfigError, match="vehicles.initial_positions has 4 entries for 3 vehicles"):
+        scen.load(str(f))
+
+
+def test_every_built_in_scenario_and_shipped_sweep_still_loads_and_runs():
+    import glob
+
+    from sim_bridge import batch, sweep
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    assert cli.main(["scenarios"]) == 0
+    for name in scen.builtin_names():
+        r = batch.simulate(scen.load(name).resolve(), duration=0.2)
+        assert r.states.shape[0] >= 2 and np.all(np.isfinite(r.states)), name
+    specs = sorted(glob.glob(str(root / "benchmarks/sweeps/*.toml")) + glob.glob(str(root / "docs/sweeps/*.toml")))
+    specs = [s for s in specs if not s.endswith("fleet-base.toml")]  # a scenario, not a spec
+    assert len(specs) >= 7
+    for s in specs:
+        assert sweep.plan(sweep.load_spec(s)).rows, s
+    for f in sorted(glob.glob(str(root / "benchmarks/avoidance/*.toml"))) + [str(root / "benchmarks/sweeps/"
+                                                                                    "fleet-base.toml")]:
+        scen.load(f).resolve()
