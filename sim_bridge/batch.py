@@ -132,24 +132,74 @@ def link_model(mission: Mission) -> str:
     return sc.link
 
 
+MAX_WATCH_ENTRIES = 8_000_000  # neighbour-table rows of one run (NB_LEN floats each: ~0.8 GB); more is refused
+
+
+def _watch_everyone(mission: Mission, indptr: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """(N,) bool: the vehicles that track every other one (beyond DENSE_WATCH): the leader,
+    a vehicle whose graph row is everyone, and one with such a neighbour (its two hops are
+    everyone), so their rows need no two-hop expansion."""
+    n = mission.n
+    deg = np.diff(indptr)
+    full = deg >= n - 1
+    src = np.repeat(np.arange(n, dtype=np.int64), deg)
+    every = full.copy()
+    every[src[full[indices]]] = True
+    every[mission.leader] = True
+    return every
+
+
+def watch_size(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[int, int]:
+    """(entries bound, two-hop candidates): an upper bound on the neighbour-table rows of one
+    run and the pairs :func:`watch_lists` expands to find them; refused (ConfigError, naming
+    both and the limit) above :data:`MAX_WATCH_ENTRIES`, before anything is allocated."""
+    n = mission.n
+    if n <= dense_max:
+        return n * (n - 1), 0
+    indptr, indices, _ = mission.csr()
+    deg = np.diff(indptr)
+    every = _watch_everyone(mission, indptr, indices)
+    src = np.repeat(np.arange(n, dtype=np.int64), deg)
+    sparse = ~every[src]
+    two = int(deg[indices[sparse]].sum())
+    bound = int(every.sum()) * (n - 1) + int(sparse.sum()) + two + 2 * n
+    if min(bound, n * (n - 1)) > MAX_WATCH_ENTRIES or two > MAX_WATCH_ENTRIES:
+        raise ConfigError(
+            f"vehicles.count={n} over topology.kind={mission.graph.kind!r}: the neighbour tables would hold up to "
+            f"{min(bound, n * (n - 1)):,} entries per run ({int(every.sum()):,} vehicles tracking every other one; "
+            f"{two:,} two-hop pairs to expand), more than the batch engine's limit of {MAX_WATCH_ENTRIES:,}: "
+            "use a sparser topology (chain, cyclic, star, custom) or fewer vehicles")
+    return bound, two
+
+
 def watch_lists(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[np.ndarray, np.ndarray]:
-    """(wptr (N+1,), wids (E,)): the vehicles each vehicle tracks, ascending (module docstring)."""
+    """(wptr (N+1,), wids (E,)): the vehicles each vehicle tracks, ascending (module docstring).
+    Memory is about the size of the result: the rows of vehicles that track everyone are not
+    expanded through their neighbours' rows (:func:`watch_size` bounds and refuses it)."""
     n, leader = mission.n, mission.leader
     if n <= dense_max:
         ids = np.array([j for i in range(n) for j in range(n) if j != i], dtype=np.int64)
         return np.arange(n + 1, dtype=np.int64) * (n - 1), ids  # a lone vehicle: [0, 0]
+    watch_size(mission, dense_max)
     indptr, indices, _ = mission.csr()
+    every = _watch_everyone(mission, indptr, indices)
     deg = np.diff(indptr)
-    src = np.repeat(np.arange(n, dtype=np.int64), deg)
-    dst = indices.astype(np.int64)
+    src_all = np.repeat(np.arange(n, dtype=np.int64), deg)
+    keep_e = ~every[src_all]
+    src = src_all[keep_e]
+    dst = indices[keep_e].astype(np.int64)
     lens = deg[dst]
     starts = indptr[dst]
     offs = np.repeat(starts - np.concatenate(([0], np.cumsum(lens)[:-1])), lens)
     two_k = indices[offs + np.arange(lens.sum())].astype(np.int64)
     two_i = np.repeat(src, lens)
-    every = np.arange(n, dtype=np.int64)
-    i_all = np.concatenate([src, two_i, every, np.full(n, leader, dtype=np.int64)])
-    k_all = np.concatenate([dst, two_k, np.full(n, leader, dtype=np.int64), every])
+    all_ids = np.arange(n, dtype=np.int64)
+    rest = all_ids[~every]  # every one of these tracks the leader
+    ev = all_ids[every]
+    ev_i = np.repeat(ev, n)
+    ev_k = np.tile(all_ids, ev.shape[0])
+    i_all = np.concatenate([src, two_i, rest, ev_i])
+    k_all = np.concatenate([dst, two_k, np.full(rest.shape[0], leader, dtype=np.int64), ev_k])
     keep = i_all != k_all
     key = np.unique(i_all[keep] * n + k_all[keep])
     wi, wk = key // n, key % n

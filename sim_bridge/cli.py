@@ -76,6 +76,7 @@ def cmd_batch(args) -> int:
     sc = scen.load(args.scenario, overrides)
     sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()
+    batch.watch_size(mission)  # refuses neighbour tables beyond the engine's limit, before any work
     if batch.link_model(mission) == "radio":
         channel.check_config(sc.radio)
     check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)

@@ -165,9 +165,10 @@ def point_scenario(raw: dict, spec: SweepSpec, values: tuple):
 
 def check_scenario(sc) -> None:
     """What ``sim-bridge batch`` and ``up`` refuse: the scenario checks, the radio section."""
+    from . import batch
     from .radio import RadioConfig, RadioError
 
-    sc.resolve()
+    batch.watch_size(sc.resolve())
     try:
         RadioConfig.from_dict(sc.radio)
     except (RadioError, TypeError) as exc:

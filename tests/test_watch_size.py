@@ -1,0 +1,42 @@
+"""The batch engine's watch lists (sim_bridge.batch.watch_lists) of a large dense fleet are
+built in memory about their own size (not the two-hop O(N^3) expansion), and a fleet whose
+tables exceed the limit is refused by name before anything is allocated."""
+
+import tracemalloc
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from flightcore.errors import ConfigError
+from sim_bridge import batch
+
+
+def complete(n, leader=0):
+    """A stand-in Mission of ``n`` vehicles on the complete graph (only what watch_lists reads)."""
+    indptr = np.arange(n + 1, dtype=np.int64) * (n - 1)
+    indices = np.array([j for i in range(n) for j in range(n) if j != i], dtype=np.int32) if n < 200 else \
+        np.concatenate([np.delete(np.arange(n, dtype=np.int32), i) for i in range(n)])
+    return SimpleNamespace(n=n, leader=leader, graph=SimpleNamespace(kind="complete"),
+                           csr=lambda: (indptr, indices, np.ones(indices.shape[0])))
+
+
+def test_a_complete_fleet_of_2000_tracks_everyone_without_the_two_hop_blow_up():
+    m = complete(2000, leader=3)
+    tracemalloc.start()
+    wptr, wids = batch.watch_lists(m)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    n = m.n
+    assert wids.shape == (n * (n - 1),)
+    np.testing.assert_array_equal(np.diff(wptr), n - 1)
+    np.testing.assert_array_equal(wids[:n - 1], np.arange(1, n))
+    np.testing.assert_array_equal(wids[-(n - 1):], np.arange(n - 1))
+    # the old expansion held n^3 = 8e9 int64 (59.6 GiB); this holds a few arrays of n^2
+    assert peak < 1.5e9, f"peak {peak / 1e9:.2f} GB"
+
+
+def test_a_fleet_beyond_the_limit_is_refused_naming_the_size():
+    with pytest.raises(ConfigError, match=r"vehicles.count=3000 over topology.kind='complete': the neighbour tables "
+                                          r"would hold up to 8,997,000 entries per run .* limit of 8,000,000"):
+        batch.watch_size(complete(3000))
