@@ -471,25 +471,9 @@ class Scenario:
                               f"for {self.vehicles.count} vehicles (vehicles.count)")
 
     def _refuse_ineffective(self) -> None:
-        """Refuse, by name, a setting this scenario sets and cannot honour (exit 2, not ignored)."""
-        f, t = self.formation, self.topology
-        if t.kind != "custom":
-            if t.edges is not None:
-                raise ConfigError(f"topology.edges is only used with topology.kind='custom' (got {t.kind!r})")
-            if t.undirected:
-                raise ConfigError(f"topology.undirected=true is only used with topology.kind='custom' "
-                                  f"(got {t.kind!r}: its graph is fixed)")
-        if f.slots is not None and f.shape != "custom":
-            raise ConfigError(f"formation.slots is only used with formation.shape='custom' (got {f.shape!r})")
-        if f.offsets is not None and f.shape != "pairwise":
-            raise ConfigError(f"formation.offsets is only used with formation.shape='pairwise' (got {f.shape!r})")
-        default = FormationConfig()
-        if f.radius != default.radius and f.shape not in ("triangle", "polygon"):
-            raise ConfigError(f"formation.radius={f.radius:g} is only used with formation.shape='triangle' or "
-                              f"'polygon' (got {f.shape!r})")
-        if f.angle_deg != default.angle_deg and f.shape != "v":
-            raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
-                              f"(got {f.shape!r})")
+        """Refuse a fault that starts after the run and two waypoints at one time (exit 2,
+        not ignored); the settings that a resolved scenario ignores are
+        :func:`refuse_ignored`'s."""
         for k, fault in enumerate(self.faults):
             if fault.t >= self.duration:
                 raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
@@ -633,10 +617,13 @@ def apply_overrides(table: dict, overrides: list[str]) -> dict:
     return out
 
 
-def _own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
-    """The dotted keys the user gave: the ``--set`` keys and, for a scenario file, its own
-    table's (not its base's)."""
+def own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
+    """The dotted keys the user gave: the ``--set`` keys (and their parents) and, for a
+    scenario file, its own table's (not its base's)."""
     keys = {item.split("=", 1)[0].strip() for item in overrides if "=" in item}
+    for k in list(keys):  # --set vehicles={...}: a table, its keys given
+        parts = k.split(".")
+        keys.update(".".join(parts[:i]) for i in range(1, len(parts)))
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.is_file():
         def walk(t: dict, prefix: str) -> None:
@@ -648,23 +635,50 @@ def _own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
     return keys
 
 
-def refuse_extra_entries(sc: Scenario, own: set[str]) -> None:
-    """Refuse ``vehicles.initial_positions`` / ``initial_yaw`` with more entries than
-    vehicles when the user gave them (``own``: the ``--set`` keys and the file's own): the
-    extra ones would be ignored. A base's or built-in's list cut short by a smaller
-    ``vehicles.count`` is the first entries (docs/scenarios.md)."""
-    v = sc.vehicles
-    for key, given in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
-        if len(given) > v.count and f"vehicles.{key}" in own:
-            raise ConfigError(f"vehicles.{key} has {len(given)} entries for {v.count} vehicles (vehicles.count)")
+def refuse_ignored(sc: Scenario, own: set[str]) -> None:
+    """Refuse, by name, a setting the user gave (``own``: the ``--set`` keys and a scenario
+    file's own table, :func:`own_keys`) that ``sc`` cannot honour: ``sim-bridge batch`` and
+    the SITL call it. Values inherited from a base or a built-in are not refused (a base's
+    ``formation.radius`` under a shape switched by ``--set`` is the base's), nor are the
+    ground station's and the companion's parameter changes (they always carry every
+    formation setting)."""
+    f, t, v = sc.formation, sc.topology, sc.vehicles
+
+    def given(key: str) -> bool:
+        return key in own
+
+    if t.kind != "custom":
+        if t.edges is not None and given("topology.edges"):
+            raise ConfigError(f"topology.edges is only used with topology.kind='custom' (got {t.kind!r})")
+        if t.undirected and given("topology.undirected"):
+            raise ConfigError(f"topology.undirected=true is only used with topology.kind='custom' "
+                              f"(got {t.kind!r}: its graph is fixed)")
+    if f.slots is not None and f.shape != "custom" and given("formation.slots"):
+        raise ConfigError(f"formation.slots is only used with formation.shape='custom' (got {f.shape!r})")
+    if f.offsets is not None and f.shape != "pairwise" and given("formation.offsets"):
+        raise ConfigError(f"formation.offsets is only used with formation.shape='pairwise' (got {f.shape!r})")
+    if f.shape not in ("triangle", "polygon") and given("formation.radius"):
+        raise ConfigError(f"formation.radius={f.radius:g} is only used with formation.shape='triangle' or "
+                          f"'polygon' (got {f.shape!r})")
+    if f.shape != "v" and given("formation.angle_deg"):
+        raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
+                          f"(got {f.shape!r})")
+    for key, entries in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
+        if len(entries) > v.count and given(f"vehicles.{key}"):
+            raise ConfigError(f"vehicles.{key} has {len(entries)} entries for {v.count} vehicles (vehicles.count)")
+
+
+def load_checked(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
+    """:func:`load`, then :func:`refuse_ignored` on the keys the user gave."""
+    sc = load(name_or_path, overrides)
+    refuse_ignored(sc, own_keys(name_or_path, overrides or []))
+    return sc
 
 
 def load(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
     """Load a built-in scenario or a file, apply ``--set`` overrides, return the typed Scenario."""
     table = apply_overrides(raw_table(name_or_path), overrides or [])
-    sc = from_table(table)
-    refuse_extra_entries(sc, _own_keys(name_or_path, overrides or []))
-    return sc
+    return from_table(table)
 
 
 # ------------------------------------------------------------------ resolution

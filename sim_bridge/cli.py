@@ -73,7 +73,7 @@ def cmd_batch(args) -> int:
         overrides.append(f"duration={args.duration!r}")
     if args.seed is not None:
         overrides.append(f"sim.seed={args.seed}")
-    sc = scen.load(args.scenario, overrides)
+    sc = scen.load_checked(args.scenario, overrides)  # refuses the keys given that it cannot honour
     sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()
     batch.watch_size(mission)  # refuses neighbour tables beyond the engine's limit, before any work

@@ -177,8 +177,10 @@ def load_mission(name: str, overrides: list[str], vehicles: int | None = None,
 def load_scenario(name: str | None, overrides: list[str]):
     """:func:`flightcore.scenario.load`, or the defaults with ``overrides`` when ``name`` is None."""
     if name is None:
-        return scen.from_table(scen.apply_overrides({}, overrides))
-    return scen.load(name, overrides)
+        sc = scen.from_table(scen.apply_overrides({}, overrides))
+        scen.refuse_ignored(sc, scen.own_keys("", overrides))
+        return sc
+    return scen.load_checked(name, overrides)
 
 
 def fc_urls(template: str, base_port: int, n: int) -> dict[int, str]:

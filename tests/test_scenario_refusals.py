@@ -9,9 +9,9 @@ from flightcore.errors import ConfigError
 from sim_bridge import cli
 
 
-def refused(overrides, needle, name="paper-cyclic"):
+def refused(overrides, needle, name="paper-cyclic", load=scen.load):
     with pytest.raises(ConfigError) as exc:
-        scen.load(name, overrides).resolve()
+        load(name, overrides).resolve()
     assert needle in str(exc.value), str(exc.value)
 
 
@@ -83,14 +83,36 @@ def test_write_run_refuses_a_result_of_several_runs(tmp_path):
     ("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0],[2,2,0],[3,3,0]]"],
      "vehicles.initial_positions has 4 entries for 3 vehicles"),
     ("paper-cyclic", ["vehicles.initial_yaw=[0.0,0.1,0.2,0.3]"], "vehicles.initial_yaw has 4 entries for 3 vehicles"),
+])
+def test_settings_given_that_cannot_take_effect_are_refused_by_name(name, overrides, needle):
+    refused(overrides, needle, name, load=scen.load_checked)
+    scen.load(name, overrides)  # the ground station's and companion's loads carry every setting: not refused
+
+
+@pytest.mark.parametrize("name,overrides,needle", [
     ("paper-cyclic", ["duration=10", "faults=[{vehicle=2,t=12.0,kind='companion-lost'}]"],
      "faults[0].t=12 starts at or after the end of the run (duration=10 s)"),
     ("fault-companion-lost", ["duration=30"], "faults[0].t=38 starts at or after the end of the run"),
     ("paper-cyclic", ["reference.waypoints=[{t=0.0,x=0.0,y=0.0},{t=5.0,x=1.0},{t=5.0,x=2.0}]"],
      "reference.waypoints has two waypoints at t=5 s"),
 ])
-def test_settings_that_cannot_take_effect_are_refused_by_name(name, overrides, needle):
+def test_faults_after_the_end_and_waypoints_at_one_time_are_refused(name, overrides, needle):
     refused(overrides, needle, name)
+
+
+def test_inherited_settings_under_a_switched_shape_or_topology_are_not_refused():
+    """A base's or built-in's value that an override makes irrelevant is the base's."""
+    scen.load_checked("yaw-experiment", ["topology.kind=chain"]).resolve()  # its custom edges
+    scen.load_checked("paper-chain", ["formation.shape=line-x"]).resolve()  # its radius = 1.0
+    scen.load_checked("paper-cyclic", ["vehicles.count=1", "formation.shape=custom",
+                                       "formation.slots=[[0.0, 0.0]]"]).resolve()  # its 3 initial positions
+
+
+def test_batch_refuses_a_radius_for_a_line(tmp_path, capsys):
+    rc = cli.main(["batch", "--scenario", "line-x", "--out", str(tmp_path / "x"), "--set", "formation.radius=2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "formation.radius=2 is only used with formation.shape='triangle' or 'polygon'" in err, err
+    assert not (tmp_path / "x").exists()
 
 
 def test_settings_that_take_effect_still_load():
@@ -114,7 +136,7 @@ def test_extra_initial_positions_in_a_file_are_refused(tmp_path):
     f.write_text('base = "paper-cyclic"\n[vehicles]\ncount = 3\n'
                  'initial_positions = [[0,0,0],[1,1,0],[2,2,0],[3,3,0]]\n')
     with pytest.raises(ConfigError, match="vehicles.initial_positions has 4 entries for 3 vehicles"):
-        scen.load(str(f))
+        scen.load_checked(str(f))
 
 
 def test_every_built_in_scenario_and_shipped_sweep_still_loads_and_runs():
