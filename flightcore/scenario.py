@@ -635,6 +635,10 @@ def own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
     return keys
 
 
+SI_ONLY_KEYS = ("wind.mean_mps", "wind.gust_std_mps", "wind.gust_tau_s", "dynamics.mass_kg", "dynamics.inertia_kgm2",
+                "dynamics.gravity_mps2", "dynamics.arm_m", "dynamics.yaw_moment_coeff_m", "dynamics.drag_n_per_mps")
+
+
 def refuse_ignored(sc: Scenario, own: set[str]) -> None:
     """Refuse, by name, a setting the user gave (``own``: the ``--set`` keys and a scenario
     file's own table, :func:`own_keys`) that ``sc`` cannot honour: ``sim-bridge batch`` and
@@ -663,6 +667,11 @@ def refuse_ignored(sc: Scenario, own: set[str]) -> None:
     if f.shape != "v" and given("formation.angle_deg"):
         raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
                           f"(got {f.shape!r})")
+    if sc.dynamics.model == "paper":
+        for key in SI_ONLY_KEYS:
+            if given(key):
+                raise ConfigError(f"{key} is only used with dynamics.model='si' (the paper model is normalised, "
+                                  "without mass, drag or wind)")
     for key, entries in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
         if len(entries) > v.count and given(f"vehicles.{key}"):
             raise ConfigError(f"vehicles.{key} has {len(entries)} entries for {v.count} vehicles (vehicles.count)")

@@ -83,6 +83,10 @@ def test_write_run_refuses_a_result_of_several_runs(tmp_path):
     ("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0],[2,2,0],[3,3,0]]"],
      "vehicles.initial_positions has 4 entries for 3 vehicles"),
     ("paper-cyclic", ["vehicles.initial_yaw=[0.0,0.1,0.2,0.3]"], "vehicles.initial_yaw has 4 entries for 3 vehicles"),
+    ("paper-cyclic", ["wind.mean_mps=[2.0,0.0,0.0]"], "wind.mean_mps is only used with dynamics.model='si'"),
+    ("paper-cyclic", ["wind.gust_std_mps=1.0"], "wind.gust_std_mps is only used with dynamics.model='si'"),
+    ("paper-cyclic", ["dynamics.mass_kg=1.0"], "dynamics.mass_kg is only used with dynamics.model='si'"),
+    ("paper-cyclic", ["dynamics.drag_n_per_mps=0.1"], "dynamics.drag_n_per_mps is only used with dynamics.model='si'"),
 ])
 def test_settings_given_that_cannot_take_effect_are_refused_by_name(name, overrides, needle):
     refused(overrides, needle, name, load=scen.load_checked)
@@ -106,6 +110,12 @@ def test_inherited_settings_under_a_switched_shape_or_topology_are_not_refused()
     scen.load_checked("paper-chain", ["formation.shape=line-x"]).resolve()  # its radius = 1.0
     scen.load_checked("paper-cyclic", ["vehicles.count=1", "formation.shape=custom",
                                        "formation.slots=[[0.0, 0.0]]"]).resolve()  # its 3 initial positions
+
+
+def test_si_keys_on_the_si_model_are_not_refused():
+    scen.load_checked("paper-cyclic", ["dynamics.model=si", "wind.mean_mps=[2.0,0.0,0.0]", "wind.gust_std_mps=1.0",
+                                       "dynamics.mass_kg=0.6", "dynamics.drag_n_per_mps=0.1"]).resolve()
+    scen.load_checked("paper-cyclic", ["dynamics.thrust_to_weight=2.5"]).resolve()  # clips the battery's thrust
 
 
 def test_batch_refuses_a_radius_for_a_line(tmp_path, capsys):
