@@ -33,7 +33,8 @@ from .plotting import DPI, FIGSIZE_IN, RunDirError  # noqa: E402
 from .sweep_io import RUNS_FILE, SWEEP_FILE, read_runs  # noqa: E402
 
 PLOT_METRICS = ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m",
-                "max_tilt_rad", "max_abs_tau", "slot_error_end", "distance_error_max")
+                "max_tilt_rad", "max_abs_tau", "slot_error_end", "distance_error_max", "coordination_error_end",
+                "altitude_error_end")
 AT_PREFIXES = ("distance_error_at_", "cm_error_at_")
 UNITS = {"settling_s": "s", "max_tilt_rad": "rad", "max_abs_tau": "normalised"}
 
