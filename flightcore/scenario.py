@@ -471,13 +471,8 @@ class Scenario:
                               f"for {self.vehicles.count} vehicles (vehicles.count)")
 
     def _refuse_ineffective(self) -> None:
-        """Refuse a fault that starts after the run and two waypoints at one time (exit 2,
-        not ignored); the settings that a resolved scenario ignores are
-        :func:`refuse_ignored`'s."""
-        for k, fault in enumerate(self.faults):
-            if fault.t >= self.duration:
-                raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
-                                  f"(duration={self.duration:g} s)")
+        """Refuse two waypoints at one time (exit 2: only one could apply); the settings that
+        a resolved scenario ignores are :func:`refuse_ignored`'s."""
         times = sorted(w.t for w in self.reference.waypoints)
         for a, b in zip(times, times[1:]):
             if a == b:
@@ -672,6 +667,11 @@ def refuse_ignored(sc: Scenario, own: set[str]) -> None:
             if given(key):
                 raise ConfigError(f"{key} is only used with dynamics.model='si' (the paper model is normalised, "
                                   "without mass, drag or wind)")
+    if given("faults"):  # (a built-in's faults under a shorter --set duration are the built-in's)
+        for k, fault in enumerate(sc.faults):
+            if fault.t >= sc.duration:
+                raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
+                                  f"(duration={sc.duration:g} s)")
     for key, entries in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
         if len(entries) > v.count and given(f"vehicles.{key}"):
             raise ConfigError(f"vehicles.{key} has {len(entries)} entries for {v.count} vehicles (vehicles.count)")

@@ -93,15 +93,19 @@ def test_settings_given_that_cannot_take_effect_are_refused_by_name(name, overri
     scen.load(name, overrides)  # the ground station's and companion's loads carry every setting: not refused
 
 
-@pytest.mark.parametrize("name,overrides,needle", [
+@pytest.mark.parametrize("name,overrides,needle,load", [
     ("paper-cyclic", ["duration=10", "faults=[{vehicle=2,t=12.0,kind='companion-lost'}]"],
-     "faults[0].t=12 starts at or after the end of the run (duration=10 s)"),
-    ("fault-companion-lost", ["duration=30"], "faults[0].t=38 starts at or after the end of the run"),
+     "faults[0].t=12 starts at or after the end of the run (duration=10 s)", scen.load_checked),
     ("paper-cyclic", ["reference.waypoints=[{t=0.0,x=0.0,y=0.0},{t=5.0,x=1.0},{t=5.0,x=2.0}]"],
-     "reference.waypoints has two waypoints at t=5 s"),
+     "reference.waypoints has two waypoints at t=5 s", scen.load),
 ])
-def test_faults_after_the_end_and_waypoints_at_one_time_are_refused(name, overrides, needle):
-    refused(overrides, needle, name)
+def test_faults_given_after_the_end_and_waypoints_at_one_time_are_refused(name, overrides, needle, load):
+    refused(overrides, needle, name, load=load)
+
+
+def test_a_built_ins_fault_after_a_shorter_duration_is_the_built_ins():
+    """fault-companion-lost flown for 30 s (a smoke test): its fault at 38 s is inherited, not given."""
+    assert scen.load_checked("fault-companion-lost", ["duration=30"]).faults[0].t == 38.0
 
 
 def test_inherited_settings_under_a_switched_shape_or_topology_are_not_refused():
