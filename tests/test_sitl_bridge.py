@@ -211,7 +211,7 @@ def test_serve_exits_1_naming_companions_that_never_said_heartbeat(tmp_path, fc_
     (["--vehicles", "0"], "--vehicles 0"),
     (["--fc-url-template", "udpin:127.0.0.1:{nope}"], "--fc-url-template"),
     (["--gcs-url", "tcp:1.2.3.4"], "tcp:1.2.3.4"),
-    (["--failsafe-timeout", "0"], "--failsafe-timeout 0"),
+    (["--failsafe-timeout", "0"], "argument --failsafe-timeout: '0' must be a positive number"),
     (["--spin-wait", "0.5"], "--spin-wait 0.5"),
     (["--set", "sim.control_rate_hz=300", "--set", "sim.dt=0.0003333333333333333"], "whole milliseconds"),
 ])
