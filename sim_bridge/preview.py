@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from flightcore import frames
-from flightcore.errors import UsageError
+from flightcore.errors import RunError, UsageError
 from mavio import argtypes
 
 _KINDS = ("LOCAL_POSITION_NED", "ATTITUDE", "POSITION_TARGET_LOCAL_NED")
@@ -71,6 +71,7 @@ def read_fleet(path: str | Path, at_s: float | None = None) -> FleetSnapshot:
     t_first = None
     last = 0.0
     records = 0
+    reached = False  # a record after --at: the log goes on past it
     try:
         for ts, m in read_tlog(path):
             if m.get_type() == "BAD_DATA":
@@ -78,6 +79,7 @@ def read_fleet(path: str | Path, at_s: float | None = None) -> FleetSnapshot:
             if t_first is None:
                 t_first = ts
             if at_s is not None and ts - t_first > at_s:
+                reached = True
                 break
             records += 1
             last = ts - t_first
@@ -93,7 +95,7 @@ def read_fleet(path: str | Path, at_s: float | None = None) -> FleetSnapshot:
                 tgt[sysid] = (float(m.x), float(m.y))
     except (OSError, ValueError, struct.error) as exc:
         raise UsageError(f"--from-tlog {path}: cannot be read as a tlog ({exc})") from None
-    if at_s is not None and t_first is not None and at_s > last + AT_SLACK_S:
+    if at_s is not None and t_first is not None and not reached and at_s > last + AT_SLACK_S:
         raise UsageError(f"--at {at_s:g}: the tlog {path} ends {last:.1f} s after its first record")
     if not pos:
         where = "" if at_s is None else f" in its first {at_s:g} s"
@@ -166,13 +168,29 @@ def cmd_preview(args) -> int:
         text = json.dumps(doc, indent=2, allow_nan=False)
         if to_stdout:
             print(text)
-        else:  # the path was checked when parsed (argtypes.output_file); written whole or not at all
-            path = Path(args.json)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + ".part")
-            tmp.write_text(text + "\n")
-            tmp.replace(path)
+        else:  # the path was checked when parsed (argtypes.output_file)
+            _write_json(Path(args.json), text + "\n")
     return status
+
+
+def _write_json(path: Path, text: str) -> None:
+    """A regular file (or a new one) written whole or not at all (a temporary file, then a
+    rename); anything else (a device such as /dev/stdout, a pipe, a symlink's target) written
+    directly, the link left as it is. RunError naming the path when it cannot be written."""
+    try:
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            with open(path, "w") as fh:
+                fh.write(text)
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        try:
+            tmp.write_text(text)
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
+    except OSError as exc:
+        raise RunError(f"--json {path}: cannot write it ({exc.strerror or exc})") from None
 
 
 __all__ = ["FleetSnapshot", "add_preview_arguments", "cmd_preview", "read_fleet"]

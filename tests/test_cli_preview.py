@@ -14,6 +14,7 @@ from groundstation.fleet import FleetModel
 from groundstation.synthetic import SyntheticFleet, write_tlog
 from mavio.tlog import read_tlog
 from sim_bridge import cli
+from flightcore.errors import UsageError
 from sim_bridge.preview import read_fleet
 
 LINE_Y = 'formation.shape="line-y"'
@@ -47,6 +48,24 @@ def test_states_are_those_the_console_hears(tlog):
     early = read_fleet(tlog, at_s=2.0)
     assert early.now_s == pytest.approx(2.0) and early.at_s == pytest.approx(2.0)
     assert read_fleet(tlog, at_s=5.5).at_s == pytest.approx(5.0)  # within AT_SLACK_S of the end: the end
+
+
+def test_an_at_inside_a_gap_of_the_log_is_not_past_its_end(tmp_path):
+    """Records at 0, 0.5, 5 and 10 s: --at 3 is inside the log (a link drop), not after it."""
+    from mavio.link import mavlink2 as mav
+    from mavio.tlog import TlogWriter
+
+    path = tmp_path / "gap.tlog"
+    w = TlogWriter(path, flush_s=3600.0)
+    packers = {i: mav.MAVLink(None, srcSystem=i, srcComponent=1) for i in (1, 2, 3)}
+    for t in (0.0, 0.5, 5.0, 10.0):
+        for sysid, p in packers.items():
+            m = mav.MAVLink_local_position_ned_message(int(t * 1000), float(sysid), 0.0, -1.0, 0.0, 0.0, 0.0)
+            w.write(m.pack(p), 1000.0 + t)
+    w.close()
+    assert read_fleet(path, at_s=3.0).at_s == pytest.approx(0.5)
+    with pytest.raises(UsageError, match="ends 10.0 s after its first record"):
+        read_fleet(path, at_s=12.0)
 
 
 def test_crossing_change_without_avoidance_is_unsafe_and_exits_1(tlog, tmp_path, capsys):
@@ -121,3 +140,13 @@ def test_bad_input_exits_2_with_one_line_naming_it(tlog, bad_files, capsys, args
     assert "Traceback" not in err
     if "usage:" not in err:
         assert len(err.strip().splitlines()) == 1, err
+
+
+def test_json_through_a_symlink_writes_its_target_and_leaves_the_link(tlog, tmp_path, capsys):
+    real, link = tmp_path / "real.json", tmp_path / "link.json"
+    real.write_text("old\n")
+    link.symlink_to(real)
+    rc, _, _ = preview(capsys, "--from-tlog", str(tlog), "--set", LINE_Y, "--json", str(link))
+    assert rc in (0, 1) and link.is_symlink()
+    assert json.loads(real.read_text())["tlog"] == str(tlog)
+    assert not list(tmp_path.glob("*.part"))
