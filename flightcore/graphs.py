@@ -307,6 +307,10 @@ def _named_spectrum(graph: Graph, gain: float, normalise: bool, cm_gain_k: float
     return np.concatenate([[cm_gain_k], gain * np.asarray(lam, dtype=complex)])
 
 
+class TooLargeToCheck(UnstableTopology):
+    """A graph with no closed-form spectrum beyond the size the numerical check takes."""
+
+
 def _vehicles(n: int) -> str:
     return "1 vehicle" if n == 1 else f"{n} vehicles"
 
@@ -334,7 +338,7 @@ def stability_report(graph: Graph, leader: int = 0, gain: float = 1.0, normalise
     dense = eig is None
     if eig is None:
         if graph.n > 4 * DENSE_LIMIT:
-            raise UnstableTopology(
+            raise TooLargeToCheck(
                 f"{graph.kind} topology of {_vehicles(graph.n)}{' with normalised gains' if normalise else ''} "
                 f"is too large to check (limit {4 * DENSE_LIMIT}); set topology.force = true to fly it unchecked")
         eig = np.linalg.eigvals(horizontal_closed_loop_matrix(graph, leader, gain, normalise, cm_gain_k))
@@ -394,8 +398,14 @@ def check_stable(graph: Graph, leader: int, gain: float, normalise: bool, cm_gai
                  force: bool = False, integral_gain: float = 0.0,
                  altitude_gains: tuple[float, float] = (2.0, 1.0)) -> StabilityReport:
     """Refuse an unstable combination with :class:`UnstableTopology` unless ``force``."""
-    rep = stability_report(graph, leader, gain, normalise, cm_gain_k, integral_gain=integral_gain,
-                           altitude_gains=altitude_gains)
+    try:
+        rep = stability_report(graph, leader, gain, normalise, cm_gain_k, integral_gain=integral_gain,
+                               altitude_gains=altitude_gains)
+    except TooLargeToCheck as exc:
+        if not force:
+            raise
+        why = str(exc).split(";")[0] + "; flown unchecked (topology.force = true)"
+        return StabilityReport(False, float("nan"), (), complex("nan"), float("inf"), (), why, MARGINAL_REAL_PART)
     if not rep.stable and not force:
         raise UnstableTopology(rep.reason + " (set topology.force = true to fly it anyway)")
     return rep

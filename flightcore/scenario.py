@@ -612,29 +612,58 @@ def apply_overrides(table: dict, overrides: list[str]) -> dict:
     return out
 
 
-def own_keys(name_or_path: str, overrides: list[str]) -> set[str]:
-    """The dotted keys the user gave: the ``--set`` keys (and their parents) and, for a
-    scenario file, its own table's (not its base's)."""
-    keys = {item.split("=", 1)[0].strip() for item in overrides if "=" in item}
-    for k in list(keys):  # --set vehicles={...}: a table, its keys given
-        parts = k.split(".")
-        keys.update(".".join(parts[:i]) for i in range(1, len(parts)))
+@dataclass(frozen=True)
+class GivenKeys:
+    """The dotted keys the user gave, by layer: ``set_keys`` on the command line (``--set``,
+    with their parents and the keys of an inline table), ``file_keys`` in a scenario file's
+    own table (not its base's)."""
+
+    set_keys: frozenset = frozenset()
+    file_keys: frozenset = frozenset()
+
+    def given(self, key: str, decided_by: str) -> bool:
+        """``key`` was given where the key ``decided_by`` (the shape, the graph kind, the
+        count that makes it useless) could not have overruled it: on the command line, or in
+        the file when ``decided_by`` was not changed on the command line (a file's radius under
+        a ``--set formation.shape=line-y`` is the file's, as a base's would be)."""
+        return key in self.set_keys or (key in self.file_keys and decided_by not in self.set_keys)
+
+
+def _walk_keys(t: dict, prefix: str, keys: set) -> None:
+    for k, v in t.items():
+        keys.add(prefix + k)
+        if isinstance(v, dict):
+            _walk_keys(v, prefix + k + ".", keys)
+
+
+def own_keys(name_or_path: str, overrides: list[str]) -> GivenKeys:
+    """The keys the user gave (:class:`GivenKeys`): the ``--set`` keys, their parents and the
+    keys inside an inline-table value, and for a scenario file its own table's."""
+    set_keys: set[str] = set()
+    for item in overrides:
+        if "=" not in item:
+            continue
+        key, value = (x.strip() for x in item.split("=", 1))
+        parts = key.split(".")
+        set_keys.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+        try:
+            parsed = parse_value(value)
+        except ConfigError:
+            parsed = None
+        if isinstance(parsed, dict):  # --set formation={shape="v", radius=2}: its keys given
+            _walk_keys(parsed, key + ".", set_keys)
+    file_keys: set[str] = set()
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.is_file():
-        def walk(t: dict, prefix: str) -> None:
-            for k, v in t.items():
-                keys.add(prefix + k)
-                if isinstance(v, dict):
-                    walk(v, prefix + k + ".")
-        walk(_read_toml(p.read_text(), f"scenario file {name_or_path}"), "")
-    return keys
+    if name_or_path and (p.suffix == ".toml" or p.is_file()):
+        _walk_keys(_read_toml(p.read_text(), f"scenario file {name_or_path}"), "", file_keys)
+    return GivenKeys(frozenset(set_keys), frozenset(file_keys))
 
 
 SI_ONLY_KEYS = ("wind.mean_mps", "wind.gust_std_mps", "wind.gust_tau_s", "dynamics.mass_kg", "dynamics.inertia_kgm2",
                 "dynamics.gravity_mps2", "dynamics.arm_m", "dynamics.yaw_moment_coeff_m", "dynamics.drag_n_per_mps")
 
 
-def refuse_ignored(sc: Scenario, own: set[str]) -> None:
+def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
     """Refuse, by name, a setting the user gave (``own``: the ``--set`` keys and a scenario
     file's own table, :func:`own_keys`) that ``sc`` cannot honour: ``sim-bridge batch`` and
     the SITL call it. Values inherited from a base or a built-in are not refused (a base's
@@ -643,37 +672,37 @@ def refuse_ignored(sc: Scenario, own: set[str]) -> None:
     formation setting)."""
     f, t, v = sc.formation, sc.topology, sc.vehicles
 
-    def given(key: str) -> bool:
-        return key in own
+    def given(key: str, decided_by: str) -> bool:
+        return own.given(key, decided_by)
 
     if t.kind != "custom":
-        if t.edges is not None and given("topology.edges"):
+        if t.edges is not None and given("topology.edges", "topology.kind"):
             raise ConfigError(f"topology.edges is only used with topology.kind='custom' (got {t.kind!r})")
-        if t.undirected and given("topology.undirected"):
+        if t.undirected and given("topology.undirected", "topology.kind"):
             raise ConfigError(f"topology.undirected=true is only used with topology.kind='custom' "
                               f"(got {t.kind!r}: its graph is fixed)")
-    if f.slots is not None and f.shape != "custom" and given("formation.slots"):
+    if f.slots is not None and f.shape != "custom" and given("formation.slots", "formation.shape"):
         raise ConfigError(f"formation.slots is only used with formation.shape='custom' (got {f.shape!r})")
-    if f.offsets is not None and f.shape != "pairwise" and given("formation.offsets"):
+    if f.offsets is not None and f.shape != "pairwise" and given("formation.offsets", "formation.shape"):
         raise ConfigError(f"formation.offsets is only used with formation.shape='pairwise' (got {f.shape!r})")
-    if f.shape not in ("triangle", "polygon") and given("formation.radius"):
+    if f.shape not in ("triangle", "polygon") and given("formation.radius", "formation.shape"):
         raise ConfigError(f"formation.radius={f.radius:g} is only used with formation.shape='triangle' or "
                           f"'polygon' (got {f.shape!r})")
-    if f.shape != "v" and given("formation.angle_deg"):
+    if f.shape != "v" and given("formation.angle_deg", "formation.shape"):
         raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
                           f"(got {f.shape!r})")
     if sc.dynamics.model == "paper":
         for key in SI_ONLY_KEYS:
-            if given(key):
+            if given(key, "dynamics.model"):
                 raise ConfigError(f"{key} is only used with dynamics.model='si' (the paper model is normalised, "
                                   "without mass, drag or wind)")
-    if given("faults"):  # (a built-in's faults under a shorter --set duration are the built-in's)
+    if given("faults", "duration"):  # (a built-in's faults under a shorter --set duration are the built-in's)
         for k, fault in enumerate(sc.faults):
             if fault.t >= sc.duration:
                 raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
                                   f"(duration={sc.duration:g} s)")
     for key, entries in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
-        if len(entries) > v.count and given(f"vehicles.{key}"):
+        if len(entries) > v.count and given(f"vehicles.{key}", "vehicles.count"):
             raise ConfigError(f"vehicles.{key} has {len(entries)} entries for {v.count} vehicles (vehicles.count)")
 
 

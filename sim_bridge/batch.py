@@ -168,7 +168,8 @@ def watch_size(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[int, int
             f"vehicles.count={n} over topology.kind={mission.graph.kind!r}: the neighbour tables would hold up to "
             f"{min(bound, n * (n - 1)):,} entries per run ({int(every.sum()):,} vehicles tracking every other one; "
             f"{two:,} two-hop pairs to expand), more than the batch engine's limit of {MAX_WATCH_ENTRIES:,}: "
-            "use a sparser topology (chain, cyclic, star, custom) or fewer vehicles")
+            "use a sparser topology (chain, cyclic, a sparse custom graph; a star's hub hears everyone) or fewer "
+            "vehicles")
     return bound, two
 
 

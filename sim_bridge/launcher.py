@@ -356,11 +356,16 @@ def _endpoint_record(c: Child, key_path: Path | None = None) -> dict:
             "netns": s.netns, "address": s.address}
 
 
-def _note_stop(out: Path, why: str, log) -> None:
+def _note_stop(out: Path, why: str, log, since: float) -> None:
     """Add why the launcher stopped the run to the bridge's summary.json (``sitl.stopped_by``:
-    the bridge itself only saw a signal), rewritten whole through a temporary file."""
+    the bridge itself only saw a signal), rewritten whole through a temporary file; only a
+    summary written since ``since`` (UNIX time: this run's, not a reused --out's older one)."""
     path = out / "summary.json"
     try:
+        if path.stat().st_mtime < since:
+            log(f"summary.json is an earlier run's (the bridge wrote none): not amended with the stop's cause "
+                f"({why})")
+            return
         summ = json.loads(path.read_text())
         summ.setdefault("sitl", {})["stopped_by"] = why
         tmp = path.with_name(path.name + ".part")
@@ -551,6 +556,7 @@ def cmd_up(args) -> int:
         # --serial: the launcher keeps its copies of the pty masters until the companions are
         # stopped, so the bridge's exit at the end of a run is not a hang-up ("link lost")
         # on every companion's ports (sim_bridge/ptys.py)
+        started = time.time()  # (a summary.json older than this is a reused --out's)
         bridge = launcher.start(specs[0])
         policy_ok = check_policy(bridge, policy, args.sched is not None, launcher.log)
         for spec in specs[1:]:
@@ -578,7 +584,7 @@ def cmd_up(args) -> int:
     finally:
         launcher.stop_all()
         if launcher.stopped_by is not None:
-            _note_stop(out, launcher.stopped_by, launcher.log)
+            _note_stop(out, launcher.stopped_by, launcher.log, started)
         if pty_set is not None:
             pty_set.close()
         if net is not None:

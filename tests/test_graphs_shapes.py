@@ -238,3 +238,11 @@ def test_an_unstable_verdict_names_the_cm_gain_when_it_alone_leaves_the_hurwitz_
     rep = graphs.stability_report(g, 0, 2.0, False, cm_gain_k=500.0)  # gain 2 is unstable with any k: the graph's
     assert not rep.stable and "cm_gain_k" not in rep.reason
     assert rep.reason.endswith("use normalised consensus gains or a lower consensus_gain")
+
+
+def test_a_graph_too_large_to_check_is_refused_unless_forced_and_then_flown_unchecked():
+    g = graphs.make_topology("star", 4 * graphs.DENSE_LIMIT + 1)
+    with pytest.raises(UnstableTopology, match="too large to check .*set topology.force = true"):
+        graphs.check_stable(g, 0, 1.0, True, 1.5)
+    rep = graphs.check_stable(g, 0, 1.0, True, 1.5, force=True)
+    assert not rep.stable and rep.reason.endswith("flown unchecked (topology.force = true)")

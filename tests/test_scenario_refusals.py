@@ -1,6 +1,8 @@
 """Scenario values and settings that are refused by name (ConfigError, exit 2) instead of
 failing mid-flight or being silently ignored."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -171,3 +173,19 @@ def test_every_built_in_scenario_and_shipped_sweep_still_loads_and_runs():
     for f in sorted(glob.glob(str(root / "benchmarks/avoidance/*.toml"))) + [str(root / "benchmarks/sweeps/"
                                                                                     "fleet-base.toml")]:
         scen.load(f).resolve()
+
+
+def test_a_files_value_under_a_command_line_switch_is_the_files_as_a_bases_would_be(tmp_path):
+    """A copy of a built-in behaves as the built-in: its radius under --set formation.shape
+    is not refused (the shape was changed where the radius was not); the same radius given
+    on the command line is, and so is one inside an inline table."""
+    copy = tmp_path / "copy.toml"
+    copy.write_text((Path(scen.__file__).parent / "scenarios" / "paper-cyclic.toml").read_text())
+    scen.load_checked(str(copy), ["formation.shape=line-y"]).resolve()
+    scen.load_checked("paper-cyclic", ["formation.shape=line-y"]).resolve()
+    refused(["formation.shape=line-y", "formation.radius=2"], "formation.radius=2 is only used with",
+            str(copy), load=scen.load_checked)
+    refused(['formation={shape="v", radius=2.0}'], "formation.radius=2 is only used with", load=scen.load_checked)
+    own = tmp_path / "own.toml"  # the file itself gives both: its own radius cannot take effect
+    own.write_text('base = "paper-cyclic"\n[formation]\nshape = "line-y"\nradius = 2.0\n')
+    refused([], "formation.radius=2 is only used with", str(own), load=scen.load_checked)
