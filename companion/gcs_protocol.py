@@ -11,7 +11,9 @@ does and does not do, instead of waiting for timeouts:
   than after two timeouts.
 * ``MAV_CMD_REQUEST_MESSAGE`` / ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``: AUTOPILOT_VERSION
   (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME,
-  GPS_GLOBAL_ORIGIN and HOME_POSITION (through the scenario's ``[origin]``); other
+  GPS_GLOBAL_ORIGIN and HOME_POSITION (through the scenario's ``[origin]``), and once more
+  what it streams: LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT,
+  POSITION_TARGET_LOCAL_NED, SYS_STATUS (TEMPORARILY_REJECTED before there is one); other
   messages (PROTOCOL_VERSION is not in this pymavlink's common dialect) are UNSUPPORTED.
 * ``MAV_CMD_SET_MESSAGE_INTERVAL``: DENIED with the reason: the streams follow the
   formation's own rates (``BCAST_RATE``), which the radio's channel budget constrains.
@@ -112,6 +114,38 @@ def home_position(c: Vehicle):
     return messages.home_position(c.home, c.origin)
 
 
+def _clock_ms(c: Vehicle) -> int:
+    t = c.clock_s
+    return int(round(t * 1000.0)) if t is not None else 0
+
+
+def local_position_ned(c: Vehicle):
+    return messages.local_position(_clock_ms(c), c.state)
+
+
+def attitude(c: Vehicle):
+    return messages.attitude(_clock_ms(c), c.state)
+
+
+def global_position_int(c: Vehicle):
+    return messages.global_position_int(_clock_ms(c), c.state, c.origin)
+
+
+def position_target_local_ned(c: Vehicle):
+    return messages.position_target(_clock_ms(c), *c.own_target())
+
+
+def sys_status(c: Vehicle):
+    return c.battery.sys_status() if c.battery.heard else None
+
+
+# what the vehicle streams anyway, sent once more on request; None from a builder: nothing to
+# send yet (no state, no battery heard): TEMPORARILY_REJECTED
+STREAMED = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: local_position_ned, mav.MAVLINK_MSG_ID_ATTITUDE: attitude,
+            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
+            mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: position_target_local_ned,
+            mav.MAVLINK_MSG_ID_SYS_STATUS: sys_status}
+
 REQUESTABLE = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
                mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: gps_global_origin,
                mav.MAVLINK_MSG_ID_HOME_POSITION: home_position,
@@ -126,10 +160,17 @@ def command(c: Vehicle, m) -> tuple[int, str | None, list] | None:
     if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
         if not math.isfinite(m.param1):
             return mav.MAV_RESULT_DENIED, "REQUEST_MESSAGE refused: param1 (message id) not finite", []
-        build = REQUESTABLE.get(int(m.param1))
-        if build is None:
+        msg_id = int(m.param1)
+        build = REQUESTABLE.get(msg_id)
+        if build is not None:
+            return mav.MAV_RESULT_ACCEPTED, None, [build(c)]
+        stream = STREAMED.get(msg_id)
+        if stream is None:
             return mav.MAV_RESULT_UNSUPPORTED, None, []
-        return mav.MAV_RESULT_ACCEPTED, None, [build(c)]
+        msg = stream(c) if c.clock_s is not None else None
+        if msg is None:
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED, "REQUEST_MESSAGE: nothing to send yet", []
+        return mav.MAV_RESULT_ACCEPTED, None, [msg]
     if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
         return mav.MAV_RESULT_ACCEPTED, None, [autopilot_version(c)]
     if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:

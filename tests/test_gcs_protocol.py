@@ -208,3 +208,30 @@ def test_request_message_with_a_non_finite_message_id_is_denied(bench):
     ack, = _of(out, "COMMAND_ACK")
     assert ack.result == mav.MAV_RESULT_DENIED
     assert "param1" in _of(out, "STATUSTEXT")[0].text
+
+
+@pytest.mark.parametrize("msg_id, kind", [(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
+                                          (mav.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE"),
+                                          (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT"),
+                                          (mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, "POSITION_TARGET_LOCAL_NED")])
+def test_request_message_of_a_streamed_message_sends_it_once_more(bench, msg_id, kind):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float(msg_id)), Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED
+    m, = _of(out, kind)
+    if kind == "LOCAL_POSITION_NED":  # the state of the bench: (3, 2, 1) m paper frame, z up -> NED
+        assert (m.x, m.y, m.z) == pytest.approx((3.0, 2.0, -1.0))
+    if kind == "ATTITUDE":
+        assert -np.pi <= m.yaw <= np.pi
+
+
+def test_request_message_of_sys_status_waits_for_the_autopilots_battery(bench):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float(mav.MAVLINK_MSG_ID_SYS_STATUS)), Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    assert not _of(out, "SYS_STATUS")
+
+
+def test_request_message_of_a_state_before_the_first_state_is_temporarily_rejected():
+    b = Bench(sysid=1)  # no state from the autopilot yet
+    out = b.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED)), Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    assert not _of(out, "LOCAL_POSITION_NED")
