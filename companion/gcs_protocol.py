@@ -100,10 +100,15 @@ def extended_sys_state(c: Vehicle):
     return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, LANDED[c.flight.state])
 
 
+def _clock_ms(c: Vehicle) -> int:
+    """The autopilot's clock, ms (0 before its first state)."""
+    t = c.clock_s
+    return int(round(t * 1000.0)) if t is not None else 0
+
+
 def system_time(c: Vehicle):
     """SYSTEM_TIME: the autopilot's clock; no UNIX time (a simulated or unsynchronised vehicle: 0)."""
-    t = c.clock_s
-    return mav.MAVLink_system_time_message(0, int(round(t * 1000.0)) if t is not None else 0)
+    return mav.MAVLink_system_time_message(0, _clock_ms(c))
 
 
 def gps_global_origin(c: Vehicle):
@@ -112,11 +117,6 @@ def gps_global_origin(c: Vehicle):
 
 def home_position(c: Vehicle):
     return messages.home_position(c.home, c.origin)
-
-
-def _clock_ms(c: Vehicle) -> int:
-    t = c.clock_s
-    return int(round(t * 1000.0)) if t is not None else 0
 
 
 def local_position_ned(c: Vehicle):

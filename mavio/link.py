@@ -562,14 +562,19 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     form = f"{scheme or 'udpin:'}HOST:PORT"
     if not sep or not host:
         raise LinkAddressError(f"connection string {url!r} must look like {form}")
+    return scheme, host, url_port(url, port_text, _SOCKET_SCHEMES.get(scheme, 0), LinkAddressError)
+
+
+def url_port(url: str, text: str, low: int, error: type[Exception]) -> int:
+    """The port ``text`` of connection string ``url``: a whole number in ``low``..65535, else
+    ``error`` naming both (``check_url`` here, ``sim_bridge.udp.parse_udp_url``)."""
     try:
-        port = int(port_text)
+        port = int(text)
     except ValueError:
-        raise LinkAddressError(f"connection string {url!r}: port {port_text!r} is not a number") from None
-    low = _SOCKET_SCHEMES.get(scheme, 0)
+        raise error(f"connection string {url!r}: port {text!r} is not a number") from None
     if not low <= port <= 65535:
-        raise LinkAddressError(f"connection string {url!r}: port {port} must be in {low}..65535")
-    return scheme, host, port
+        raise error(f"connection string {url!r}: port {port} must be in {low}..65535")
+    return port
 
 
 def _in_use(url: str, host: str, port: int) -> LinkOpenError:

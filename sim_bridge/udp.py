@@ -15,6 +15,7 @@ import socket
 from dataclasses import dataclass, field
 
 from flightcore.errors import QuadformationError, RunError, UsageError
+from mavio.link import url_port
 
 MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD
@@ -40,12 +41,7 @@ def parse_udp_url(url: str) -> tuple[str, str, int]:
     parts = url.split(":") if isinstance(url, str) else []
     if len(parts) != 3 or parts[0] not in ("udp", "udpin", "udpout"):
         raise EndpointAddressError(f"connection string {url!r} must look like udpin:HOST:PORT or udpout:HOST:PORT")
-    try:
-        port = int(parts[2])
-    except ValueError:
-        raise EndpointAddressError(f"connection string {url!r}: port {parts[2]!r} is not a number") from None
-    if not 0 < port < 65536:
-        raise EndpointAddressError(f"connection string {url!r}: port {port} must be in 1..65535")
+    port = url_port(url, parts[2], 1, EndpointAddressError)
     return ("out" if parts[0] == "udpout" else "in"), parts[1], port
 
 
