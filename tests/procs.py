@@ -144,3 +144,54 @@ def cpu_latency_allowed() -> bool:
 
 needs_cpu_latency = pytest.mark.skipif(not cpu_latency_allowed(), reason="this host lets us hold no PM QoS request "
                                                                         "(/dev/cpu_dma_latency: Linux, root)")
+
+
+_PROBE_LOOP = """
+import select, sys, time
+period, threshold = float(sys.argv[1]), float(sys.argv[2])
+print("ready", flush=True)
+t0 = time.time()
+k = 0
+while True:
+    k += 1
+    target = t0 + k * period
+    while (now := time.time()) < target:
+        select.select([], [], [], target - now)
+    late = time.time() - target
+    if late > threshold:
+        print(f"{target!r} {late!r}", flush=True)
+        k = int((time.time() - t0) / period)  # the next deadline after the stall, not a burst of late ones
+"""
+
+
+class HostProbe:
+    """A bare loop in its own process waking every ``period_s``: a wake-up later than
+    ``threshold_s`` is time the host gave no process here (a descheduled vCPU, a saturated
+    machine), not something the code under test did. Use as a context manager; then
+    :meth:`longest_stall` is the longest lateness of a wake-up due in a wall-clock window."""
+
+    def __init__(self, period_s: float = 0.01, threshold_s: float = 0.05):
+        self.period_s, self.threshold_s = period_s, threshold_s
+        self.stalls: list[tuple[float, float]] = []  # (deadline wall s, lateness s)
+        self._proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> HostProbe:
+        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE_LOOP, repr(self.period_s), repr(self.threshold_s)],
+                                      stdout=subprocess.PIPE, text=True)
+        assert self._proc.stdout is not None and self._proc.stdout.readline().strip() == "ready"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        proc.terminate()
+        out, _ = proc.communicate(timeout=10)
+        for line in out.splitlines():
+            deadline, late = line.split()
+            self.stalls.append((float(deadline), float(late)))
+
+    def longest_stall(self, t0: float, t1: float) -> float:
+        """The longest lateness (s) of a wake-up due in [t0, t1) or late into it; 0 if none
+        passed ``threshold_s``. Read after the context has exited."""
+        return max((late for deadline, late in self.stalls if deadline < t1 and deadline + late > t0), default=0.0)
