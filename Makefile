@@ -4,9 +4,10 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# pytest-xdist workers for the in-process tests; then the real-time flights three at a time
+# pytest-xdist workers for the in-process tests; then the real-time flights two at a time
 # (each file on one worker: they share stacks; a real-time stack of 3 needs about a quarter
-# of a core, and its tests wait on the wall clock), the lockstep flights judged from their files
+# of a core, and its tests hold wall-clock budgets: three at a time stalled a console ~1 s
+# on a 2-vCPU guest), the lockstep flights judged from their files
 # two at a time (a shared stack's tests on one worker: xdist_group), the other multi-process
 # tests two at a time (each file on one worker), and the tests that time the wall clock alone
 JOBS   ?= 2
@@ -39,7 +40,7 @@ test: $(STAMP)
 	wait $$warm1; jit1=$$?; wait $$warm2; jit2=$$?; \
 	[ $$lint -eq 0 ] && [ $$jit1 -eq 0 ] && [ $$jit2 -eq 0 ]
 	$(BIN)/python -m pytest -q -n $(JOBS) -m "not sitl and not timing"
-	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m "realtime"
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "realtime"
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "lockstep"
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "sitl and not timing and not realtime and not lockstep"
 	$(BIN)/python -m pytest -q -m "timing and not realtime and not lockstep"
