@@ -10,7 +10,7 @@ does and does not do, instead of waiting for timeouts:
   MAVProxy's ``param fetch`` falls back to PARAM_REQUEST_LIST on the first reply rather
   than after two timeouts.
 * ``MAV_CMD_REQUEST_MESSAGE`` / ``MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES``: AUTOPILOT_VERSION
-  (honest capability bits), EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME,
+  (honest capability bits), HEARTBEAT, EXTENDED_SYS_STATE (the landed state), SYSTEM_TIME,
   GPS_GLOBAL_ORIGIN and HOME_POSITION (through the scenario's ``[origin]``), and once more
   what it streams: LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT,
   POSITION_TARGET_LOCAL_NED, SYS_STATUS (TEMPORARILY_REJECTED before there is one); other
@@ -146,7 +146,11 @@ STREAMED = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: local_position_ned, mav.MAVLI
             mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: position_target_local_ned,
             mav.MAVLINK_MSG_ID_SYS_STATUS: sys_status}
 
-REQUESTABLE = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+def heartbeat(c: Vehicle):
+    return c.heartbeat_message()
+
+
+REQUESTABLE = {mav.MAVLINK_MSG_ID_HEARTBEAT: heartbeat, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
                mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: gps_global_origin,
                mav.MAVLINK_MSG_ID_HOME_POSITION: home_position,
                mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,

@@ -490,12 +490,15 @@ class Companion:
             return mav.MAV_STATE_BOOT
         return mav.MAV_STATE_STANDBY if self.flight.state == FlightState.DISARMED else mav.MAV_STATE_ACTIVE
 
+    def heartbeat_message(self, vehicle_side: bool = True):
+        """This vehicle's HEARTBEAT as the radio and ground stations get it (``vehicle_side``)
+        or as its autopilot does."""
+        return messages.heartbeat(vehicle_side, self.flight.state, self.armed, self.system_status())
+
     def heartbeats(self) -> list[Outgoing]:
         """One HEARTBEAT per port."""
-        st = self.system_status()
-        f = self.flight.state
-        out = [Outgoing(Port.AUTOPILOT, messages.heartbeat(False, f, self.armed, st))] + [
-            Outgoing(p, messages.heartbeat(True, f, self.armed, st)) for p in GROUND_PORTS]
+        out = [Outgoing(Port.AUTOPILOT, self.heartbeat_message(False))] + [
+            Outgoing(p, self.heartbeat_message()) for p in GROUND_PORTS]
         self.duplicates.sent(out)
         return out
 

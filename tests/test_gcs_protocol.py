@@ -235,3 +235,14 @@ def test_request_message_of_a_state_before_the_first_state_is_temporarily_reject
     out = b.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED)), Port.GCS)
     assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_TEMPORARILY_REJECTED
     assert not _of(out, "LOCAL_POSITION_NED")
+
+
+def test_request_message_of_heartbeat_sends_the_vehicles_heartbeat(bench):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, float(mav.MAVLINK_MSG_ID_HEARTBEAT)), Port.GCS)
+    assert _of(out, "COMMAND_ACK")[0].result == mav.MAV_RESULT_ACCEPTED
+    hb, = _of(out, "HEARTBEAT")
+    assert (hb.type, hb.autopilot) == (mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_GENERIC)
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == mav.MAV_STATE_ACTIVE  # autostart
+    b = Bench(sysid=1)  # before the autopilot's first state: still a HEARTBEAT, booting
+    hb, = _of(b.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, 0.0), Port.GCS), "HEARTBEAT")
+    assert hb.system_status == mav.MAV_STATE_BOOT
