@@ -16,6 +16,19 @@ from typing import Any
 from .errors import ConfigError
 
 
+def toml_text(value: Any) -> str:
+    """``value`` as TOML writes it (``true``, ``"abc"``, ``[1, 2]``), for error messages."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {toml_text(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -34,38 +47,38 @@ def coerce(value: Any, tp, key: str):
                 return coerce(value, a, key)
             except ConfigError as exc:
                 last = exc
-        raise last if last else ConfigError(f"{key}={value!r} has the wrong type")
+        raise last if last else ConfigError(f"{key}={toml_text(value)} has the wrong type")
     if tp is Any:
         return value
     if tp is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{key} must be a table, got {value!r}")
+            raise ConfigError(f"{key} must be a table, got {toml_text(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}={value!r} must be a number")
+            raise ConfigError(f"{key}={toml_text(value)} must be a number")
         if not math.isfinite(value):
-            raise ConfigError(f"{key}={value!r} must be finite")
+            raise ConfigError(f"{key}={toml_text(value)} must be finite")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}={value!r} must be a whole number")
+            raise ConfigError(f"{key}={toml_text(value)} must be a whole number")
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}={value!r} must be true or false")
+            raise ConfigError(f"{key}={toml_text(value)} must be true or false")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}={value!r} must be a string")
+            raise ConfigError(f"{key}={toml_text(value)} must be a string")
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}={value!r} must be a list")
+            raise ConfigError(f"{key}={toml_text(value)} must be a list")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(coerce(v, args[0], f"{key}[{k}]") for k, v in enumerate(value))
         if len(value) != len(args):
-            raise ConfigError(f"{key}={value!r} must have {len(args)} entries")
+            raise ConfigError(f"{key}={toml_text(value)} must have {len(args)} entries")
         return tuple(coerce(v, a, f"{key}[{k}]") for k, (v, a) in enumerate(zip(value, args)))
     if dataclasses.is_dataclass(tp):
         return build(tp, value, key)
@@ -87,7 +100,7 @@ def build(cls, table: Any, prefix: str):
     if isinstance(table, cls):
         return table
     if not isinstance(table, dict):
-        raise ConfigError(f"{prefix} must be a table, got {table!r}")
+        raise ConfigError(f"{prefix} must be a table, got {toml_text(table)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     def dotted(k):

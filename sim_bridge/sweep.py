@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flightcore.config import deep_merge, set_dotted
+from flightcore.config import deep_merge, set_dotted, toml_text
 from flightcore.errors import ConfigError, FormationError
 
 SPEC_KEYS = ("scenario", "seeds", "set", "grid")
@@ -99,22 +99,23 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
         raise SpecError(f"unknown sweep spec key(s) {', '.join(unknown)}; accepted: {', '.join(SPEC_KEYS)}")
     scen = table.get("scenario")
     if not isinstance(scen, str) or not scen:
-        raise SpecError(f"scenario={scen!r} must name a built-in scenario or a scenario file")
+        raise SpecError("the spec has no scenario (scenario = \"paper-cyclic\" or a file)" if scen is None else
+                        f"scenario={toml_text(scen)} must name a built-in scenario or a scenario file")
     if base_dir is not None and (base_dir / scen).is_file():
         scen = str(base_dir / scen)
     seeds = table.get("seeds", 1)
     if isinstance(seeds, bool) or not isinstance(seeds, (int, list)):
-        raise SpecError(f"seeds={seeds!r} must be a number of seeds or a list of seeds")
+        raise SpecError(f"seeds={toml_text(seeds)} must be a number of seeds or a list of seeds")
     if isinstance(seeds, int):
         if not 1 <= seeds <= MAX_SEEDS:
             raise SpecError(f"seeds={seeds} must be in 1..{MAX_SEEDS}")
         seeds = list(range(seeds))
     if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds) \
             or len(set(seeds)) != len(seeds):
-        raise SpecError(f"seeds={seeds!r} must be a non-empty list of distinct non-negative integers")
+        raise SpecError(f"seeds={toml_text(seeds)} must be a non-empty list of distinct non-negative integers")
     for section in ("set", "grid"):
         if not isinstance(table.get(section, {}), dict):
-            raise SpecError(f"[{section}] must be a table of dotted keys, got {table[section]!r}")
+            raise SpecError(f"[{section}] must be a table of dotted keys, got {toml_text(table[section])}")
     fixed = _flatten(table.get("set", {}))
     grid = _flatten(table.get("grid", {}))
     for k, _ in fixed:
@@ -122,11 +123,11 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
     for k, v in grid:
         _check_key("grid", k)
         if not isinstance(v, list):
-            raise SpecError(f"[grid] {k} = {v!r} must be a list of values, e.g. {k} = [{v!r}]")
+            raise SpecError(f"[grid] {k} = {toml_text(v)} must be a list of values, e.g. {k} = [{toml_text(v)}]")
         if not v:
             raise SpecError(f"[grid] {k} is an empty list; give at least one value")
         if len({json.dumps(x, sort_keys=True) for x in v}) != len(v):
-            raise SpecError(f"[grid] {k} = {v!r} lists a value twice")
+            raise SpecError(f"[grid] {k} = {toml_text(v)} lists a value twice")
     both = sorted({k for k, _ in fixed} & {k for k, _ in grid})
     if both:
         raise SpecError(f"key(s) {', '.join(both)} are both in [set] and in [grid]")

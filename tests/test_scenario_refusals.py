@@ -33,6 +33,11 @@ def refused(overrides, needle, name="paper-cyclic", load=scen.load):
     (["vehicles.initial_positions=[[0,0,-0.5],[1,1,0],[2,2,0]]"],
      "vehicles.initial_positions[0]=[0.0, 0.0, -0.5] starts below the ground plane z = 0"),
     (["output.rate_hz=5000"], "output.rate_hz=5000 is faster than the physics rate 1/sim.dt=1000 Hz"),
+    # a value of the wrong type is quoted as TOML writes it, not as Python's repr
+    (["vehicles.count=true"], "vehicles.count=true must be a whole number"),
+    (["law.cm_gain_k=abc"], 'law.cm_gain_k="abc" must be a number'),
+    (["formation.radius=[1, false]"], "formation.radius=[1, false] must be a number"),
+    (["formation.shape={a = 1}"], "formation.shape={a = 1} must be a string"),
 ])
 def test_bad_values_are_refused_by_name(overrides, needle):
     refused(overrides, needle)
