@@ -639,19 +639,28 @@ def _walk_keys(t: dict, prefix: str, keys: set) -> None:
 def own_keys(name_or_path: str, overrides: list[str]) -> GivenKeys:
     """The keys the user gave (:class:`GivenKeys`): the ``--set`` keys, their parents and the
     keys inside an inline-table value, and for a scenario file its own table's."""
-    set_keys: set[str] = set()
+    pairs = []
     for item in overrides:
         if "=" not in item:
             continue
         key, value = (x.strip() for x in item.split("=", 1))
-        parts = key.split(".")
-        set_keys.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
         try:
             parsed = parse_value(value)
         except ConfigError:
             parsed = None
-        if isinstance(parsed, dict):  # --set formation={shape="v", radius=2}: its keys given
-            _walk_keys(parsed, key + ".", set_keys)
+        pairs.append((key, parsed))
+    return given_keys(name_or_path, pairs)
+
+
+def given_keys(name_or_path: str, settings) -> GivenKeys:
+    """:func:`own_keys` of settings given as (dotted key, value) pairs (a sweep spec's
+    ``[set]`` and ``[grid]``): each key, its parents and the keys inside a table value."""
+    set_keys: set[str] = set()
+    for key, value in settings:
+        parts = key.split(".")
+        set_keys.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+        if isinstance(value, dict):  # --set formation={shape="v", radius=2}: its keys given
+            _walk_keys(value, key + ".", set_keys)
     file_keys: set[str] = set()
     p = Path(name_or_path)
     if name_or_path and (p.suffix == ".toml" or p.is_file()):

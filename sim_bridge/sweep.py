@@ -221,11 +221,15 @@ def plan(spec: SweepSpec, workers: int = 1) -> Plan:
     except ConfigError as exc:
         raise SpecError(f"scenario: {exc}") from exc
     points = spec.points()
+    # what sim-bridge batch refuses too: a setting given ([set], [grid], the scenario file's
+    # own table) that a point's scenario cannot honour (wind on the paper model, ...)
+    given = scen.given_keys(spec.scenario, list(spec.fixed) + [(k, v) for k, vs in spec.grid for v in vs])
     keys: dict[str, int] = {}
     point_group = []
     for p, values in enumerate(points):
         try:
             sc = point_scenario(raw, spec, values)
+            scen.refuse_ignored(sc, given)
             check_scenario(sc)
         except (ConfigError, FormationError) as exc:
             raise SpecError(f"grid point {_label(spec.keys, values)}: {exc}") from exc

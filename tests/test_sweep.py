@@ -146,6 +146,11 @@ def test_tasks_split_groups_and_cover_every_run_once():
     ('scenario = "nope"\n', "scenario: scenario 'nope' is neither a file nor a built-in"),
     ('scenario = "paper-cyclic"\n[set]\nduration = 5.0\n[grid]\nduration = [1.0]\n', "both in [set] and in [grid]"),
     ('scenario = "paper-cyclic"\n[grid\n', "is not valid TOML"),
+    # what a point cannot honour, as sim-bridge batch refuses it
+    ('scenario = "paper-cyclic"\n[set]\n"wind.mean_mps" = [1.0, 0.0, 0.0]\n[grid]\n"dynamics.model" = ["si", "paper"]\n',
+     "grid point dynamics.model=\"paper\": wind.mean_mps is only used with dynamics.model='si'"),
+    ('scenario = "paper-cyclic"\n[grid]\n"formation.shape" = ["triangle", "line-y"]\n"formation.radius" = [1.0]\n',
+     "grid point formation.shape=\"line-y\", formation.radius=1.0: formation.radius=1 is only used with"),
 ])
 def test_bad_specs_exit_2_naming_the_key(tmp_path, text, needle):
     r = run_cli("sweep", str(write(tmp_path, text)), "--out", str(tmp_path / "o"), "--workers", "0")
