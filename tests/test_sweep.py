@@ -147,7 +147,8 @@ def test_tasks_split_groups_and_cover_every_run_once():
     ('scenario = "paper-cyclic"\n[set]\nduration = 5.0\n[grid]\nduration = [1.0]\n', "both in [set] and in [grid]"),
     ('scenario = "paper-cyclic"\n[grid\n', "is not valid TOML"),
     # what a point cannot honour, as sim-bridge batch refuses it
-    ('scenario = "paper-cyclic"\n[set]\n"wind.mean_mps" = [1.0, 0.0, 0.0]\n[grid]\n"dynamics.model" = ["si", "paper"]\n',
+    ('scenario = "paper-cyclic"\n[set]\n"wind.mean_mps" = [1.0, 0.0, 0.0]\n'
+     '[grid]\n"dynamics.model" = ["si", "paper"]\n',
      "grid point dynamics.model=\"paper\": wind.mean_mps is only used with dynamics.model='si'"),
     ('scenario = "paper-cyclic"\n[grid]\n"formation.shape" = ["triangle", "line-y"]\n"formation.radius" = [1.0]\n',
      "grid point formation.shape=\"line-y\", formation.radius=1.0: formation.radius=1 is only used with"),
