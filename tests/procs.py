@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -148,7 +149,7 @@ needs_cpu_latency = pytest.mark.skipif(not cpu_latency_allowed(), reason="this h
 
 _PROBE_LOOP = """
 import select, sys, time
-period, threshold = float(sys.argv[1]), float(sys.argv[2])
+period, threshold, out = float(sys.argv[1]), float(sys.argv[2]), open(sys.argv[3], "a", buffering=1)
 print("ready", flush=True)
 t0 = time.time()
 k = 0
@@ -159,7 +160,7 @@ while True:
         select.select([], [], [], target - now)
     late = time.time() - target
     if late > threshold:
-        print(f"{target!r} {late!r}", flush=True)
+        out.write(f"{target!r} {late!r}\\n")
         k = int((time.time() - t0) / period)  # the next deadline after the stall, not a burst of late ones
 """
 
@@ -167,31 +168,51 @@ while True:
 class HostProbe:
     """A bare loop in its own process waking every ``period_s``: a wake-up later than
     ``threshold_s`` is time the host gave no process here (a descheduled vCPU, a saturated
-    machine), not something the code under test did. Use as a context manager; then
-    :meth:`longest_stall` is the longest lateness of a wake-up due in a wall-clock window."""
+    machine), not something the code under test did. Use as a context manager (or
+    :meth:`start` / :meth:`stop`); :meth:`longest_stall` is the longest lateness of a
+    wake-up due in a wall-clock window, read while it runs or after."""
 
     def __init__(self, period_s: float = 0.01, threshold_s: float = 0.05):
         self.period_s, self.threshold_s = period_s, threshold_s
-        self.stalls: list[tuple[float, float]] = []  # (deadline wall s, lateness s)
+        fd, name = tempfile.mkstemp(prefix="host-probe-", suffix=".txt")
+        os.close(fd)
+        self.path = Path(name)
         self._proc: subprocess.Popen | None = None
+        self._kept: list[tuple[float, float]] | None = None  # what the file had when stopped
 
-    def __enter__(self) -> HostProbe:
-        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE_LOOP, repr(self.period_s), repr(self.threshold_s)],
-                                      stdout=subprocess.PIPE, text=True)
+    def start(self) -> HostProbe:
+        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE_LOOP, repr(self.period_s), repr(self.threshold_s),
+                                       str(self.path)], stdout=subprocess.PIPE, text=True)
         assert self._proc.stdout is not None and self._proc.stdout.readline().strip() == "ready"
         return self
 
-    def __exit__(self, *exc) -> None:
+    def stop(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        proc.terminate()
-        out, _ = proc.communicate(timeout=10)
-        for line in out.splitlines():
-            deadline, late = line.split()
-            self.stalls.append((float(deadline), float(late)))
+        if proc is not None:
+            proc.terminate()
+            proc.communicate(timeout=10)
+            self._kept = self.stalls
+            self.path.unlink(missing_ok=True)
+
+    def __enter__(self) -> HostProbe:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def stalls(self) -> list[tuple[float, float]]:
+        """(deadline wall s, lateness s) of every wake-up later than ``threshold_s`` so far."""
+        if self._kept is not None:
+            return list(self._kept)
+        rows = []
+        for line in self.path.read_text().splitlines():
+            parts = line.split()
+            if len(parts) == 2:  # (a line being written is skipped)
+                rows.append((float(parts[0]), float(parts[1])))
+        return rows
 
     def longest_stall(self, t0: float, t1: float) -> float:
         """The longest lateness (s) of a wake-up due in [t0, t1) or late into it; 0 if none
-        passed ``threshold_s``. Read after the context has exited."""
+        passed ``threshold_s``."""
         return max((late for deadline, late in self.stalls if deadline < t1 and deadline + late > t0), default=0.0)

@@ -33,7 +33,7 @@ from flightcore.companion_settings import CompanionConfig
 from sim_bridge.udp import pick_port_block
 
 from mavproxy_peer import MAVPROXY, MavProxy
-from procs import kill_run, stop_groups, wait_for_flight
+from procs import HostProbe, kill_run, stop_groups, wait_for_flight
 
 pytestmark = [pytest.mark.sitl, pytest.mark.realtime,
               pytest.mark.skipif(not Path(MAVPROXY).exists(),
@@ -59,14 +59,21 @@ class Stack:
              "--base-port", str(base), "--radio-base-port", str(self.port + 1),
              "--gcs-url", f"udpout:{HOST}:{self.port}", *sets],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        # the budgets below are the stack's and MAVProxy's: a stall of the host inside one
+        # (this bare loop in its own process woke late) is not charged to them
+        self.probe = HostProbe()
+
+    def stalled(self, t0_wall: float, t1_wall: float) -> float:
+        return self.probe.longest_stall(t0_wall, t1_wall)
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     s = Stack(tmp_path_factory.mktemp("mavproxy"))
     try:
-        wait_for_flight(s.out, 1.0, timeout_s=90.0)  # attach to a flying stack, as an operator does
-        yield s
+        with s.probe:
+            wait_for_flight(s.out, 1.0, timeout_s=90.0)  # attach to a flying stack, as an operator does
+            yield s
     finally:
         stop_groups((s.proc,))
         kill_run(s.out)
@@ -114,9 +121,9 @@ def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_withou
     for sysid in (1, 2, 3):
         o, n, p = opens[sysid], naks[sysid], plist[sysid]
         # an open is answered at once (one may be lost on the air: MAVProxy sends it again a second later)
-        assert any(0.0 <= b - a < 0.5 for a in o for b in n), (sysid, o, n)
+        assert any(0.0 <= b - a < 0.5 + stack.stalled(a, b) for a in o for b in n), (sysid, o, n, stack.probe.stalls)
         # the parameter list follows the refusal at one of MAVProxy's once-a-second checks
-        assert p and 0.0 < p[0] - min(n) < 2.5, (sysid, o, n, p)
+        assert p and 0.0 < p[0] - min(n) < 2.5 + stack.stalled(min(n), p[0]), (sysid, o, n, p, stack.probe.stalls)
     # rounds MAVProxy had to repeat because a frame was lost on the shared air (an FTP open
     # sent again; the whole list asked again, 2 s after a request nothing answered; missing
     # values asked one by one)
@@ -132,13 +139,16 @@ def test_mavproxy_detects_the_fleet_and_fetches_every_vehicles_parameters_withou
     print(f"parameter downloads (s): {fetch}; repeated rounds: {rounds}; phases: {phases}")
     for s in (1, 2, 3):
         # ours: the 40 values stream out within 1 s of MAVProxy's request (0.3-0.4 s measured)
-        assert values[s] and max(values[s]) - plist[s][0] < 1.0 + 2.0 * rounds[s], (s, phases, rounds)
+        assert values[s] and max(values[s]) - plist[s][0] < 1.0 + 2.0 * rounds[s] + stack.stalled(
+            plist[s][0], max(values[s])), (s, phases, rounds, stack.probe.stalls)
         # the whole download (~2.5 s measured): up to a second before MAVProxy sends its first
         # open and after the last value before it prints (its once-a-second checks), its wait
         # between our refusal and its request (at most 2.5 s, asserted above), our stream, and
         # 2 s for every round it had to repeat; only the stream and the refusal are ours
         asked = plist[s][0] - opens[s][0]
-        assert 0.0 < fetch[s] < asked + 3.0 + 2.0 * rounds[s], (s, fetch, asked, rounds, phases, before_exit)
+        stalled = stack.stalled(opens[s][0] - 1.0, max(values[s]) + 1.0)
+        assert 0.0 < fetch[s] < asked + 3.0 + 2.0 * rounds[s] + stalled, \
+            (s, fetch, asked, rounds, phases, stack.probe.stalls, before_exit)
 
 
 def test_mavproxy_commands_the_leader(stack, tmp_path):
