@@ -308,7 +308,7 @@ def test_headings_are_paired_by_simulated_time_never_with_a_later_heading_alone(
     assert yf[2] == pytest.approx(2.0 + 1.0 * 50 / 200, abs=1e-12)  # across the lost frame
     assert yf[3] == pytest.approx(2.0 + 1.0 * 150 / 200, abs=1e-12)
     assert yf[4] == 3.0  # after the last broadcast: held, never extrapolated
-    assert filled == ("follower",) * 5
+    assert filled == ("missing",) + ("follower",) * 4  # the nan row is no interpolation
     # broadcasts at the same instants need no filling; the interpolation takes the short way round
     same = analysis.pair_headings({0: 0.1, 100: 0.2}, {0: -0.1, 100: -0.2})
     assert same == [(0.0, 0.1, -0.1, "none"), (0.1, 0.2, -0.2, "none")]

@@ -88,6 +88,7 @@ def test_yaw_experiment_is_repeatable_and_pairs_headings_by_simulated_time(tmp_p
     for r in csv.DictReader(open(runs[0] / "sitl" / "trajectory.csv")):  # true states at 20 Hz
         truth[(round(float(r["t"]) * 1000), int(r["vehicle"]))] = float(r["yaw"])
     checked = 0
+    assert (rows[0][0]["t"], rows[0][0]["follower_yaw"], rows[0][0]["filled"]) == ("0.000", "nan", "missing")
     for r in rows[0][1:]:
         ms = round(float(r["t"]) * 1000)
         assert r["filled"] == "follower"  # slotted: the follower broadcasts 50 ms after the leader

@@ -22,7 +22,7 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-FILLED_NONE, FILLED_FOLLOWER = "none", "follower"
+FILLED_NONE, FILLED_FOLLOWER, FILLED_MISSING = "none", "follower", "missing"  # yaw.csv's filled column
 
 
 def _wrap1(a: float) -> float:
@@ -53,13 +53,15 @@ def pair_headings(leader: Mapping[int, float], follower: Mapping[int, float]) ->
     """Rows (t s, leader yaw, follower yaw, filled) at every time the leader broadcast its
     ATTITUDE (``time_boot_ms`` -> yaw, rad). The follower's heading is its broadcast at that
     simulated time or, when it broadcast at other times (broadcast slots, a lost frame), the
-    :func:`heading_at` value; ``filled`` says which (``none`` / ``follower``). Only simulated
+    :func:`heading_at` value; ``filled`` says which (``none`` / ``follower``; ``missing`` for
+    the nan of a time before its first broadcast). Only simulated
     times are used, so the rows do not depend on when the frames arrived."""
     f_times = sorted(follower)
     rows = []
     for ms in sorted(leader):
         yf, filled = heading_at(follower, f_times, ms)
-        rows.append((ms / 1000.0, float(leader[ms]), yf, FILLED_FOLLOWER if filled else FILLED_NONE))
+        kind = FILLED_NONE if not filled else FILLED_FOLLOWER if math.isfinite(yf) else FILLED_MISSING
+        rows.append((ms / 1000.0, float(leader[ms]), yf, kind))
     return rows
 
 

@@ -49,7 +49,7 @@ from mavio.tlog import TlogWriter
 from .. import commands
 from ..sitl import HOST, SitlStack, pick_udp_port
 from ..source import GCS_COMPID, sign_link
-from .analysis import TOLERANCE_RAD, analyse, pair_headings
+from .analysis import FILLED_FOLLOWER, TOLERANCE_RAD, analyse, pair_headings
 from .figure import plot_yaw
 from .profile import Profile, steps
 
@@ -267,7 +267,7 @@ def _write_results(r: _Run, out: Path, log) -> int:
     metrics = analyse(t, ref, yl, yf, holds, TOLERANCE_RAD)
     metrics.update({"duration_s": exp.duration_s, "profile": r.profile.source,
                     "commands_sent": len(st.sent), "messages_received": st.received,
-                    "follower_filled": sum(f != "none" for f in filled), "timesync_answered": st.syncs})
+                    "follower_filled": sum(f == FILLED_FOLLOWER for f in filled), "timesync_answered": st.syncs})
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     plot_yaw(out / "fig13_yaw.png", t, ref, yl, yf, metrics)
     log(f"groundstation experiment: {metrics['samples']} samples to t={t[-1]:.1f} s; RMS follower-leader "
