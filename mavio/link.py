@@ -53,6 +53,10 @@ class LinkOpenError(LinkError, RunError):
     device absent or busy (a run failure)."""
 
 
+class LinkInUseError(LinkOpenError):
+    """A UDP port this link would listen on is held by another process."""
+
+
 @dataclass
 class LinkCounters:
     received: int = 0
@@ -577,8 +581,8 @@ def url_port(url: str, text: str, low: int, error: type[Exception]) -> int:
     return port
 
 
-def _in_use(url: str, host: str, port: int) -> LinkOpenError:
-    return LinkOpenError(f"cannot open connection string {url!r}: UDP port {port} on {host} is in use "
+def _in_use(url: str, host: str, port: int) -> LinkInUseError:
+    return LinkInUseError(f"cannot open connection string {url!r}: UDP port {port} on {host} is in use "
                          "(another process listens there)")
 
 

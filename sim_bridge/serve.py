@@ -33,7 +33,7 @@ from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
 from mavio import argtypes
 from mavio.loop import MAX_SPIN_S, hold_cpu_latency, scheduling_policy, spin_window_ok
-from mavio.link import MAV_COMP_ID_AUTOPILOT1, open_link
+from mavio.link import MAV_COMP_ID_AUTOPILOT1, LinkInUseError, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
@@ -42,7 +42,7 @@ from .bridge import Bridge, BridgeOptions
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
 from .radio import RadioConfig, RadioMedium
-from .udp import EndpointAddressError, EndpointError, EndpointOpenError, open_udp, parse_udp_url, udp_port_free
+from .udp import EndpointAddressError, EndpointError, EndpointOpenError, open_udp, parse_udp_url
 
 DEFAULT_FC_TEMPLATE = "udpin:127.0.0.1:{port}"
 DEFAULT_BASE_PORT = 14600
@@ -349,13 +349,12 @@ def cmd_serve(args) -> int:
         qos = hold_cpu_latency(args.cpu_latency, lambda us, path: log(
             f"holding a CPU wake-up latency request of {us} us for the run ({path})"))
         for i, url in urls.items():
-            if url.startswith(("udpin:", "udp:")):
-                _, host, port = parse_udp_url(url)
-                if not udp_port_free(host, port):
-                    raise EndpointOpenError(f"FC link of vehicle {i}: UDP {host}:{port} is in use "
-                                            "(another bridge? pick another --base-port)")
-            links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
-                                 signer=Signer(key, unsigned_ok=()) if key is not None else None)
+            try:
+                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
+                                     signer=Signer(key, unsigned_ok=()) if key is not None else None)
+            except LinkInUseError as exc:
+                raise EndpointOpenError(f"FC link of vehicle {i}: {exc}; another bridge? pick another "
+                                        "--base-port") from None
             # real-time deadlines: the kernel's arrival times (lockstep has none to score)
             stamped = not args.lockstep and links[i].enable_rx_timestamps()
             if not stamped and not args.lockstep and i == 1:

@@ -143,3 +143,14 @@ def test_a_companion_refuses_a_bad_link_by_its_flag(flag, url, needle):
     assert p.returncode == 2, p.stderr
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith(f"companion: error: {flag}: ") and needle in last and "Traceback" not in p.stderr
+
+
+def test_a_bridge_whose_fc_port_is_taken_exits_1_naming_the_vehicle_and_the_flag(held, tmp_path):
+    _, port = held  # vehicle 2's FC port of --base-port port - 2
+    p = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic",
+                        "--base-port", str(port - 2), "--no-radio", "--out", str(tmp_path / "run"),
+                        "--startup-timeout", "5"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1, p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert "FC link of vehicle 2" in last and f"UDP port {port}" in last and "in use" in last, last
+    assert "--base-port" in last and "Traceback" not in p.stderr
