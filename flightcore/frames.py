@@ -27,8 +27,14 @@ def velocity_ned_to_paper(vx: float, vy: float, vz_down: float) -> tuple[float, 
     return vx, vy, -vz_down
 
 
+def angle_to_mavlink(angle: float) -> float:
+    """An attitude angle (rad, any winding) as MAVLink sends it: in [-pi, pi] (common.xml,
+    ATTITUDE.roll / pitch / yaw); exact (the same float) inside that range."""
+    return math.remainder(float(angle), 2.0 * math.pi)
+
+
 def yaw_to_mavlink(yaw: float) -> float:
     """A heading (rad, any winding) as MAVLink sends it: in [-pi, pi] (common.xml, ATTITUDE.yaw).
     The paper frame and NED share the heading, so this is only the wrap."""
-    return math.remainder(float(yaw), 2.0 * math.pi)
+    return angle_to_mavlink(yaw)
 

@@ -52,7 +52,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from flightcore.battery import CHARGE_CRITICAL, BatteryState
-from flightcore.frames import position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
+from flightcore.frames import angle_to_mavlink, position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
 from mavio.link import Link, mavlink2
 from mavio.loop import check_spin_window, settle_gc, spin_ready
 
@@ -295,18 +295,22 @@ class Bridge:
         k = f.tick
         t = f.t_s
         if not self.opt.lockstep:
-            self._sleep_until(self._rt_wall0 + t)
-            self._service(0.0)  # answers already waiting are scored by their arrival, not missed
-            self._score_deadlines()
-            late = self.clock() - (self._rt_wall0 + t)
-            self.max_late_s = max(self.max_late_s, late)
-            if late > f.tick_s:
-                self.late_ticks += 1
-            if late > LATE_SLIP_S:
+            due = self._rt_wall0 + t
+            self._sleep_until(due)
+            if self.clock() - due > LATE_SLIP_S:
+                # restarted before anything is read: what arrived during the stall goes on the
+                # air at this tick's time, not at the stall's wall time (which would run the
+                # radio ahead of the simulated clock by the stall and silence it as long again)
                 self._rt_wall0 = self.clock() - t
                 self.slips += 1
                 self.log(f"real time: the loop fell more than {LATE_SLIP_S} s behind at t={t:.2f} s; "
                          "restarting the schedule")
+            self._service(0.0)  # answers already waiting are scored by their arrival, not missed
+            self._score_deadlines()
+            late = self.clock() - due
+            self.max_late_s = max(self.max_late_s, late)
+            if late > f.tick_s:
+                self.late_ticks += 1
         self._service(0.0)
         self._update_faults(t)
         if self.hub is not None:
@@ -530,8 +534,10 @@ class Bridge:
         if self.hub is not None and self.hub.read(ready) and self._running and not self.opt.lockstep:
             # real time: on the air as they arrive; delivered at the next tick, before its
             # states (as in lockstep): a companion wakes once per period for both, not once
-            # per neighbour's burst (it stamps what it hears with its last step's time anyway)
-            self.hub.submit(self._radio_time(self.clock() - self._rt_wall0))
+            # per neighbour's burst (it stamps what it hears with its last step's time anyway);
+            # never past the tick being waited for (after a stall the wall clock is ahead of
+            # it until the schedule restarts: the medium would run ahead, silent as long again)
+            self.hub.submit(self._radio_time(min(self.clock() - self._rt_wall0, self.fleet.t_s)))
 
     def _handle(self, v: VehicleFC, msg) -> None:
         if msg.get_srcSystem() != v.sysid:
@@ -576,10 +582,11 @@ class Bridge:
         """ATTITUDE + LOCAL_POSITION_NED of state ``s`` (paper frame) in one write, after the
         battery reports when they are due (the companion's step that follows has them)."""
         r = s.tolist()
-        # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames)
+        # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames);
+        # every angle in [-pi, pi] as common.xml has it, a flipped vehicle's roll too
         x, y, z_ned = position_paper_to_ned(r[0], r[1], r[2])
         vx, vy, vz_ned = velocity_paper_to_ned(r[6], r[7], r[8])
-        att = (time_boot_ms, r[3], r[4], yaw_to_mavlink(r[5]), r[9], r[10], r[11])
+        att = (time_boot_ms, angle_to_mavlink(r[3]), angle_to_mavlink(r[4]), yaw_to_mavlink(r[5]), r[9], r[10], r[11])
         state = ((mavlink2.MAVLink_attitude_message, att),
                  (mavlink2.MAVLink_local_position_ned_message, (time_boot_ms, x, y, z_ned, vx, vy, vz_ned)))
         if not battery:

@@ -461,3 +461,93 @@ def test_each_vehicles_radio_datagram_goes_out_right_before_its_state(fc_base, t
         assert c.frames_on_air == 3 and c.deliveries == 3 * 3
     finally:
         rig.close()
+
+
+@pytest.mark.parametrize("where", ["_select", "_sleep_until"])
+def test_realtime_radio_delivers_again_at_once_after_the_bridge_stalls(fc_base, tmp_path, where):
+    """Real time: a bridge that stalls (here 2.5 s in one tick, as a descheduled process:
+    inside its wait for the tick, or once the wait is over) restarts its schedule; the radio
+    restarts with it: what a node broadcasts after the stall reaches its neighbours within a
+    few ticks, not once the simulated clock has caught up with the wall clock of the stall
+    (what arrived during it went on the air at the stall's wall time, the medium ran ahead of
+    the simulated clock by the stall's length and delivered nothing as long again)."""
+    import select
+
+    from mavio.link import mavlink2
+    from sim_bridge.udp import frame_header, split_frames
+
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
+    rig = HubRig(fc_base, tmp_path, radio_base, "udpout:127.0.0.1:9", 6.0, lockstep=False, failsafe_timeout_s=5.0,
+                 startup_timeout_s=10.0)
+    fakes, th, out, bridge = rig.fakes, rig.th, rig.out, rig.bridge
+    original, stalled = getattr(bridge, where), []
+
+    def stall_once(arg):  # the first tick at t >= 1 s is 2.5 s late
+        original(arg)
+        if not stalled and bridge.fleet.t_s >= 1.0:
+            stalled.append(time.monotonic())
+            time.sleep(2.5)
+    setattr(bridge, where, stall_once)
+    sent: dict[int, float] = {}  # frame value -> wall time sent by vehicle 1
+    heard: dict[int, float] = {}  # ... -> wall time node 2 received it
+    sock = fakes[2].radio.port
+
+    def listen():
+        while th.is_alive():
+            if select.select([sock], [], [], 0.05)[0]:
+                now = time.monotonic()
+                frames, _ = split_frames(sock.recvfrom(65535)[0])
+                for f in frames:
+                    if frame_header(f)[0] == 1 and frame_header(f)[2] == mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_INT:
+                        m = mavlink2.MAVLink(None).parse_char(f)
+                        heard.setdefault(m.value, now)
+
+    listener = threading.Thread(target=listen, daemon=True)
+    try:
+        rig.start()
+        listener.start()
+        time.sleep(0.5)
+        k = 0
+        while th.is_alive() and k < 200:
+            k += 1
+            sent[k] = time.monotonic()
+            fakes[1].radio.mav.named_value_int_send(k, b"N", k)
+            time.sleep(0.05)
+        th.join(20.0)
+        assert out == {"missing": [], "reason": "duration"}
+        assert stalled and bridge.slips == 1, (stalled, rig.logs)
+        end = max(sent.values())  # about when the run ended: what was sent in its last ticks may not be delivered
+        after = {v: t for v, t in sent.items() if stalled[0] + 2.6 < t < end - 0.3}  # once the bridge runs again
+        assert len(after) >= 10, (sent, stalled)
+        delays = sorted(heard[v] - t for v, t in after.items() if v in heard)
+        assert len(delays) == len(after), (sorted(after), sorted(heard))  # none lost (no loss configured)
+        assert delays[-1] < 0.3, delays  # a tick or two, not the stall's 2.5 s
+    finally:
+        rig.close(listener)
+
+
+def test_a_flipped_vehicles_attitude_is_sent_inside_common_xml_ranges():
+    """ATTITUDE roll, pitch and yaw in [-pi, pi] whatever the simulated angles' winding (a
+    vehicle that flipped has a roll of hundreds of rad); inside the range the very floats."""
+    import math
+
+    from mavio.link import mavlink2
+    from sim_bridge.bridge import VehicleFC
+
+    class Capture:
+        def send_fields(self, msgs):
+            self.msgs = msgs
+
+    link = Capture()
+    v = VehicleFC(2, link)  # type: ignore[arg-type]
+    s = np.zeros(12)
+    s[3:6] = (450.0, -7.5, 20.0)  # roll, pitch, yaw (rad)
+    Bridge._send_state(None, v, s, 1234)  # type: ignore[arg-type]  (no battery: self unused)
+    (att_cls, att), (pos_cls, _) = link.msgs
+    assert att_cls is mavlink2.MAVLink_attitude_message and att[0] == 1234
+    for got, sim in zip(att[1:4], (450.0, -7.5, 20.0)):
+        assert -math.pi <= got <= math.pi and math.isclose(math.cos(got), math.cos(sim), abs_tol=1e-9)
+        assert math.isclose(math.sin(got), math.sin(sim), abs_tol=1e-9)
+    s[3:6] = (0.3, -0.2, 3.0)
+    Bridge._send_state(None, v, s, 1244)  # type: ignore[arg-type]
+    assert link.msgs[0][1][1:4] == (0.3, -0.2, 3.0)  # unchanged inside the range
