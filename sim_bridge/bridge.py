@@ -66,6 +66,7 @@ MAX_SELECT_S = 0.05  # the longest the loop sleeps before looking at its flags a
 LEAN_MESSAGES = (mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,)
 MAX_ABS_CONTROL = 100.0  # |thrust| (weights) and |tau| (rad/s^2) beyond this are refused
 LATE_SLIP_S = 1.0  # real time: a loop this far behind the clock restarts its schedule
+GCS_SYNC_REPEAT_S = 0.5  # gcs_lockstep: an unanswered TIMESYNC request is sent again this often (wall s)
 WIND_PERIOD_S = 1.0  # simulated seconds between WIND_COV reports
 BATTERY_PERIOD_S = 1.0  # simulated seconds between SYS_STATUS + BATTERY_STATUS reports
 UINT16_MAX, INT16_MAX = 65535, 32767
@@ -417,8 +418,11 @@ class Bridge:
         return max(t, self.hub.medium.now_s)
 
     def _await_answers(self, k: int) -> None:
-        """Lockstep: service the links until every live companion has answered tick k."""
+        """Lockstep: service the links until every live companion has answered tick k (and,
+        with gcs_lockstep, the ground station its TIMESYNC request, sent again every
+        GCS_SYNC_REPEAT_S while unanswered)."""
         start = self.clock()
+        next_sync_repeat = start + GCS_SYNC_REPEAT_S
         hub = self.hub
         while self.stop_signal is None:
             pending = [v for v in self.fc.values()
@@ -437,6 +441,10 @@ class Bridge:
                     wake = min(wake, since + limit)
             if gcs and hub is not None:
                 limit = self.opt.failsafe_timeout_s if hub.counters.gcs_answers else self.opt.startup_timeout_s
+                if now >= next_sync_repeat:
+                    hub.repeat_gcs_sync()
+                    next_sync_repeat = now + GCS_SYNC_REPEAT_S
+                wake = min(wake, next_sync_repeat)
                 if now - start >= limit:
                     hub.gcs_lockstep, hub.gcs_awaiting = False, None
                     self.gcs_left_at = self.fleet.t_s

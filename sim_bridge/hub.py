@@ -98,6 +98,7 @@ class HubCounters:
     warnings: int = 0  # STATUSTEXT warnings the radio sent (e.g. radio.tlog write failed)
     boot_heartbeats: int = 0  # lockstep: companions' HEARTBEATs before their first state, not put on the air
     gcs_syncs: int = 0  # gcs_lockstep: TIMESYNC requests sent to the ground station
+    gcs_sync_repeats: int = 0  # ... of them sent again: unanswered for GCS_SYNC_REPEAT_S
     gcs_answers: int = 0  # ... and the answers that matched
     wind_sent: int = 0  # WIND_COV frames sent to the ground station (send_wind)
     duplicate_sysids: dict = field(default_factory=dict)  # sysid -> the senders seen sending as it (SysidWatch)
@@ -360,6 +361,17 @@ class RadioHub:
         if ep.send(frame):
             self.gcs_awaiting = ts1
             self.counters.gcs_syncs += 1
+        self._gcs_sent_mark = ep.sent
+
+    def repeat_gcs_sync(self) -> None:
+        """gcs_lockstep: the unanswered TIMESYNC request once more (the same ts1): a ground
+        station that was not listening yet when it went out, or lost it, can still answer."""
+        ep = self.endpoints.get(GCS_NODE)
+        ts1 = self.gcs_awaiting
+        if ep is None or ts1 is None:
+            return
+        if ep.send(self._radio_frame(lambda mav: mav.timesync_encode(0, ts1))):
+            self.counters.gcs_sync_repeats += 1
         self._gcs_sent_mark = ep.sent
 
     def send_wind(self, t_s: float, winds) -> int:

@@ -386,6 +386,49 @@ def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_ba
         gcs.close()
 
 
+def test_gcs_lockstep_sends_an_unanswered_request_again_so_a_late_ground_station_joins(fc_base, tmp_path):
+    """--gcs-lockstep: a ground station that missed the first TIMESYNC request (it was not
+    listening yet) gets it again every 0.5 s; answering the repeat, it joins within a second
+    instead of holding the clock for the startup timeout and leaving the lockstep."""
+    import socket
+
+    from mavio.link import mavlink2
+    from sim_bridge.bridge import GCS_SYNC_REPEAT_S
+
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", radio_base))
+    gcs.settimeout(5.0)
+    rig = HubRig(fc_base, tmp_path, radio_base, f"udpout:127.0.0.1:{radio_base}", 2.0, lockstep=True,
+                 failsafe_timeout_s=2.0, startup_timeout_s=10.0, gcs_lockstep=True)
+    bridge, hub, th, out, logs = rig.bridge, rig.hub, rig.th, rig.out, rig.logs
+    try:
+        rig.start()
+        parser = mavlink2.MAVLink(None)
+        enc = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        seen: list[tuple[int, float]] = []  # (ts1, wall) of every request received
+        while th.is_alive():
+            try:
+                data = gcs.recvfrom(65535)[0]
+            except TimeoutError:
+                break
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "TIMESYNC":
+                    seen.append((m.ts1, time.monotonic()))
+                    if len(seen) > 1:  # the first copy is missed; every later one answered
+                        gcs.sendto(bytes(enc.timesync_encode(1, m.ts1).pack(enc)),
+                                   ("127.0.0.1", hub.endpoints[255].local[1]))
+        th.join(20.0)
+        assert out == {"missing": [], "reason": "duration"}
+        assert seen[0][0] == seen[1][0] == 0  # t = 0's request, twice
+        assert seen[1][1] - seen[0][1] == pytest.approx(GCS_SYNC_REPEAT_S, abs=0.25)
+        assert hub.counters.gcs_sync_repeats >= 1 and hub.counters.gcs_answers >= 2
+        assert bridge.gcs_left_at is None and not any("leaves the lockstep" in line for line in logs), logs
+    finally:
+        rig.close()
+        gcs.close()
+
+
 def test_realtime_radio_deliveries_go_out_once_per_tick_before_the_states(fc_base, tmp_path):
     """Real time: a neighbour's frames go on the air as they arrive, but what the radio
     delivers reaches a node at the next tick, together: 5 frames sent 4 ms apart (over 2-3
