@@ -83,8 +83,8 @@ def _fly(out):
                 m = link.recv(0.0)
             while plan and sim_s >= plan[0][0]:
                 link.send(plan.pop(0)[1])
-        assert stack.poll() is not None, f"the stack did not end within {WALL_TIMEOUT_S:.0f} s wall"
-        assert not plan, f"the run ended at t = {sim_s:.1f} s before every command went out"
+        assert stack.poll() is not None, f"the stack did not end within {WALL_TIMEOUT_S:.0f} s wall\n{stack.tail()}"
+        assert not plan, f"the run ended at t = {sim_s:.1f} s before every command went out\n{stack.tail(40)}"
     finally:
         rc = stack.stop()
         link.close()
