@@ -151,7 +151,7 @@ class FaultMonitor:
         self.gcs_lost_t = None
         if not self.gcs_lost_flying:
             return [(mav.MAV_SEVERITY_NOTICE, "ground station back")]
-        return [(mav.MAV_SEVERITY_NOTICE, "ground station back: holding, landing cancelled")]
+        return [(mav.MAV_SEVERITY_NOTICE, "ground station back: holding until commanded, landing cancelled")]
 
     def gcs_land_due(self, t: float, land_s: float, flying: bool) -> list[Event]:
         """The landing after ``land_s`` of ground-station loss; events when it is due now

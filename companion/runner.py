@@ -19,6 +19,10 @@ Each pass:
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
+   a silence is judged only on what has been read: before the autopilot-silence notice the
+   autopilot link must have nothing waiting, and before the GCS is declared lost the radio
+   and ground-station links are read to their end, so a companion that was not scheduled
+   (SIGSTOP, a host stall) does not declare lost a peer whose messages wait in its sockets;
    every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed;
    after the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (a bridge at the end of its
    run) its silence is logged at INFO and not reported, and a serial hang-up is no lost link;
@@ -366,7 +370,7 @@ class Runner:
         if (self._last_state is None or silent >= hb) and now - self._last_idle_hb >= hb:
             self._last_idle_hb = now
             self.send(self.companion.heartbeats())
-        if silent >= self.failsafe_timeout_s and not self._silence_reported:
+        if silent >= self.failsafe_timeout_s and not self._silence_reported and not self._buffered(Port.AUTOPILOT):
             self._silence_reported = True
             if self.autopilot_off:
                 log.info("vehicle %d: no state for %.1f s since the autopilot powered off", self.companion.sysid,
@@ -396,8 +400,25 @@ class Runner:
                 self.send(c.gcs_restored())
         elif (self._gcs_last is not None and c.faults.gcs_lost_t is None
               and now - self._gcs_last >= c.config.gcs_timeout_s):
+            # silence is judged on what has been read: a process that was not scheduled
+            # (SIGSTOP, a host stall) first reads the HEARTBEATs waiting in its sockets
+            self._drain_ground()
+            if c.faults.gcs_heartbeats != self._gcs_count:
+                self._gcs_count = c.faults.gcs_heartbeats
+                self._gcs_last = now
+                return
             self.send(c.gcs_lost(now - self._gcs_last))
             self._gcs_last = now  # declared once per silence; a HEARTBEAT re-arms it
+
+    def _buffered(self, port: Port) -> bool:
+        """Does ``port``'s link hold input not read yet (parsed bytes, or a readable descriptor)?"""
+        return port in self.links and (self._pending(port) or port in self._wait(0.0))
+
+    def _drain_ground(self) -> None:
+        """Read the radio and ground-station links to their end (at most DRAIN_LIMIT each)."""
+        for port in (Port.RADIO, Port.GCS):
+            if self._buffered(port):
+                self._drain(port)
 
     # ------------------------------------------------------------ link health
 

@@ -337,6 +337,7 @@ class Companion:
         s[3:6] = att[0:3]
         s[9:12] = att[3:6]
         self.counters.steps += 1
+        self.neighbours.mark_step(t, gap=dt > self.neighbours.timeout_s)
         out += self._neighbour_events(t)
         out += self.agreement.step(self, t, t_ms)  # a change due now, the vote on the neighbours' ids
         out += self._update_mode(t)

@@ -177,6 +177,24 @@ def test_neighbour_timeout_drops_and_restores():
     assert_allclose(b.c.command, with_nbr, atol=1e-12)
 
 
+def test_neighbours_heard_during_a_gap_in_the_states_are_not_declared_lost():
+    # the companion was not scheduled for 6.5 s: the neighbours' frames waited in its
+    # radio socket and are read just before the next state
+    b = Bench(sysid=2, overrides=PAPER_LAW)
+    own = _state(1.0, 0.5, 1.0)
+    for k in range(10):
+        b.peer(3, _state(-1.0, -2.0, 1.0))
+        b.state(own, t_ms=10 * k)
+    nb = b.peer(3, _state(-1.0, -2.0, 1.0))
+    out = b.state(own, t_ms=6590)
+    out += b.state(own, t_ms=6600)
+    assert not any("neighbour 3" in t for t in _texts(out)), _texts(out)
+    assert b.c.neighbours.fresh(3, b.c.clock_s)
+    assert_allclose(b.c.command, _expected(b, _own_decoded(b, own), [(2, nb)], 1.0), atol=1e-12)
+    out = b.state(own, t_ms=13100)  # a gap with nothing heard: lost, as always
+    assert any(t.startswith("neighbour 3 lost: silent 6.5 s") for t in _texts(out)), _texts(out)
+
+
 def test_normalised_weights_renormalise_over_live_neighbours():
     b = Bench(sysid=2, overrides=PAPER_LAW + ["topology.kind='complete'", "law.normalise_consensus=true"])
     own = _state(1.0, 0.5, 1.0)

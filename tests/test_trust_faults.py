@@ -113,7 +113,8 @@ def test_ground_station_back_cancels_the_landing_and_no_gcs_means_no_failsafe():
     f.run(2.0)
     c.gcs_restored()
     f.run(10.0)
-    assert c.flight.state == FlightState.FLYING and "ground station back: holding, landing cancelled" in f.texts(1)
+    assert c.flight.state == FlightState.FLYING
+    assert "ground station back: holding until commanded, landing cancelled" in f.texts(1)
 
 
 def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one():
@@ -135,6 +136,63 @@ def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one()
     c.faults.gcs_heartbeats += 1
     r._timers()
     assert c.faults.gcs_lost_t is None
+
+
+class QueuedLink(QuietLink):
+    """A link with messages waiting in it (its socket's backlog), read one by one."""
+
+    def __init__(self):
+        super().__init__()
+        self.queue = []
+
+    def recv(self, timeout_s=0.0):
+        return self.queue.pop(0) if self.queue else None
+
+    def pending(self):
+        return bool(self.queue)
+
+
+def _gcs_hb():
+    from mavio.codec import FrameCodec
+    return FrameCodec(255, 190).relay(
+        mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+
+
+def test_a_stalled_runner_reads_the_waiting_heartbeats_before_declaring_the_gcs_lost():
+    # SIGSTOP for 6.5 s, then SIGCONT: the pass's select returned nothing (CPython returns
+    # empty once its deadline passed) and the timers run with the GCS's HEARTBEATs unread
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic", ["companion.gcs_timeout_s=5"]))
+    gcs = QueuedLink()
+    r = Runner(c, QuietLink(), QuietLink(), gcs=gcs, clock=lambda: now[0], failsafe_timeout_s=100)
+    gcs.queue.append(_gcs_hb())
+    r._drain(Port.GCS)
+    r._timers()
+    assert c.faults.gcs_heartbeats == 1
+    now[0] += 7.4
+    gcs.queue += [_gcs_hb() for _ in range(6)]  # sent at 1 Hz while the process was stopped
+    r._timers()
+    assert c.faults.gcs_lost_t is None and not gcs.queue and c.faults.gcs_heartbeats == 7
+    assert not [m for m in gcs.sent if m.get_type() == "STATUSTEXT"]
+    now[0] += 5.1  # a genuine silence is still declared, once
+    r._timers()
+    lost = "".join(m.text for m in gcs.sent if m.get_type() == "STATUSTEXT")  # one text, in chunks
+    assert c.faults.gcs_lost_t is not None and lost == "ground station lost (5.1 s): holding, landing in 30 s"
+
+
+def test_a_stalled_runner_does_not_call_a_waiting_autopilot_state_a_silence():
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic"))
+    ap, gcs = QueuedLink(), QueuedLink()
+    r = Runner(c, ap, QuietLink(), gcs=gcs, clock=lambda: now[0], failsafe_timeout_s=2.0)
+    r._last_state = 0.0
+    now[0] += 6.5
+    ap.queue.append(object())  # a state waiting in the socket
+    r._timers()
+    assert not r._silence_reported and not c.failsafe
+    ap.queue.clear()
+    r._timers()  # nothing waiting: a silence
+    assert r._silence_reported
 
 
 def test_leader_loss_makes_the_followers_hold():
