@@ -11,7 +11,7 @@ which the companion sends as STATUSTEXT (docs/companion.md, Faults):
   (companion clock; 0: never) it lands (:meth:`FaultMonitor.gcs_land_due`). Nothing happens
   if no GCS was ever heard, so a run without a ground station flies its scenario.
   :meth:`FaultMonitor.gcs_restored` cancels a pending landing (the hold stays until the
-  operator sends a new target).
+  operator sends a new target); a landing that has begun continues to the ground.
 * **a vehicle lost** (heard before and silent for ``NBR_TIMEOUT`` now, or never heard
   after the first ``NBR_TIMEOUT`` of flight) leaves the consensus and is *contracted* out
   of the graph: who listened to it listens to the vehicles it listened to, so the
@@ -145,11 +145,17 @@ class FaultMonitor:
         then = f"landing in {land_s:g} s" if land_s > 0 else "no landing (gcs_loss_land_s = 0)"
         return [(mav.MAV_SEVERITY_CRITICAL, f"ground station lost ({silent_s:.1f} s): holding, {then}")]
 
-    def gcs_restored(self) -> list[Event]:
+    def gcs_restored(self, landing: bool = False) -> list[Event]:
+        """A GCS HEARTBEAT after the loss. A landing not begun yet is cancelled (the hold
+        stays); one that has begun (``landing``: the vehicle is LANDING) goes on to the
+        ground: the text says which."""
         if self.gcs_lost_t is None:
             return []
         self.gcs_lost_t = None
-        if not self.gcs_lost_flying:
+        began, self.gcs_landed = self.gcs_landed, False  # a later loss lands again
+        if began and landing:
+            return [(mav.MAV_SEVERITY_NOTICE, "ground station back: landing continues")]
+        if began or not self.gcs_lost_flying:
             return [(mav.MAV_SEVERITY_NOTICE, "ground station back")]
         return [(mav.MAV_SEVERITY_NOTICE, "ground station back: holding until commanded, landing cancelled")]
 

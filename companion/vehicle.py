@@ -533,7 +533,7 @@ class Companion:
         return self._events(events)
 
     def gcs_restored(self) -> list[Outgoing]:
-        return self._events(self.faults.gcs_restored())
+        return self._events(self.faults.gcs_restored(landing=self.flight.state == FlightState.LANDING))
 
     def autopilot_silent(self, silent_s: float) -> list[Outgoing]:
         """The runner saw no state for ``silent_s`` wall seconds (past the failsafe timeout).

@@ -117,6 +117,21 @@ def test_ground_station_back_cancels_the_landing_and_no_gcs_means_no_failsafe():
     assert "ground station back: holding until commanded, landing cancelled" in f.texts(1)
 
 
+def test_ground_station_back_after_the_landing_began_says_the_landing_continues():
+    f = fleet("companion.gcs_loss_land_s=2")
+    f.run(5.0)
+    c = f.comps[0]
+    c.gcs_lost(5.0)
+    f.run(2.5)
+    assert c.flight.state == FlightState.LANDING and "ground station lost 2 s: landing" in f.texts(1)
+    c.gcs_restored()
+    assert "ground station back: landing continues" in f.texts(1)
+    assert not any("landing cancelled" in t for t in f.texts(1))
+    f.run(15.0)  # it goes on to the ground, as the text says
+    assert c.flight.state == FlightState.DISARMED and f.states[0, 2] < 0.05
+    assert not c.faults.gcs_landed  # a later loss lands again
+
+
 def test_runner_declares_the_gcs_lost_on_the_wall_clock_only_after_hearing_one():
     now = [0.0]
     c = Companion(1, Setup.load("paper-cyclic", ["companion.gcs_timeout_s=3"]))
