@@ -18,7 +18,9 @@ on the port it came from (docs/protocol.md):
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
 
 Non-finite values in a field that would be used drop the message (counted in
-``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED. Finite
+``companion.counters.nan_dropped``); a dropped COMMAND_LONG is answered DENIED, a dropped
+SET_POSITION_TARGET_LOCAL_NED gets a STATUSTEXT naming the field (at most one a second per
+reason: ``Companion.status_limited``). Finite
 values no vehicle can have (a neighbour 10 km away or at 100 m/s, a target beyond
 ``MAX_RANGE_M``) are refused too (``counters.out_of_range``). A ground station's HEARTBEAT
 (MAV_TYPE_GCS) is counted in ``companion.faults.gcs_heartbeats`` for the loss watch (faults.py).
@@ -448,9 +450,11 @@ def _set_position_target(c, port, m):
                         f"SET_POSITION_TARGET frame {m.coordinate_frame} refused: only LOCAL_NED (1)")
     mask = m.type_mask
     used = {"x": not mask & _MASK_X, "y": not mask & _MASK_Y, "z": not mask & _MASK_Z, "yaw": not mask & _MASK_YAW}
-    if not all(math.isfinite(getattr(m, k)) for k, on in used.items() if on):
+    bad = [k for k, on in used.items() if on and not math.isfinite(getattr(m, k))]
+    if bad:
         c.counters.nan_dropped += 1
-        return []
+        return c.status_limited(f"target-{bad[0]}-nonfinite", mav.MAV_SEVERITY_WARNING,
+                                f"SET_POSITION_TARGET {bad[0]}={getattr(m, bad[0])} not finite: refused")
     far = [k for k in ("x", "y") if used[k] and abs(getattr(m, k)) > MAX_RANGE_M]
     if far or (used["yaw"] and abs(m.yaw) > MAX_YAW_RAD):
         c.counters.out_of_range += 1

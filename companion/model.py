@@ -58,6 +58,7 @@ class Counters:
     commands: int = 0
     clock_resets: int = 0
     out_of_range: int = 0  # finite values outside what a vehicle can do (positions, speeds, targets)
+    status_suppressed: int = 0  # refusal STATUSTEXTs held back by the one-a-second limit (status_limited)
 
 
 @dataclass

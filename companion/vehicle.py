@@ -50,6 +50,7 @@ from .reference import ReferenceState
 log = logging.getLogger("companion")
 
 CLOCK_JUMP_BACK_MS = 1000  # a state this much older than the clock means the FC restarted
+STATUS_LIMIT_S = 1.0  # status_limited: one STATUSTEXT per reason per second (companion clock)
 
 
 class Companion:
@@ -88,6 +89,7 @@ class Companion:
         self.health = LinkHealth()  # what the links dropped, filled in by the runner
         self.health_source: Callable[[], None] | None = None  # refreshes ``health`` before a report (runner)
         self._health_sent: dict[str, int] = {}
+        self._limited: dict[str, tuple[float, int]] = {}  # status_limited: reason -> (time sent, held back since)
         self._install(setup)
 
     @classmethod
@@ -514,6 +516,22 @@ class Companion:
         out = [Outgoing(p, m) for p in ports for m in msgs]
         self.duplicates.sent(out)
         return out
+
+    def status_limited(self, reason: str, severity: int, text: str) -> list[Outgoing]:
+        """:meth:`status`, at most once per ``STATUS_LIMIT_S`` of the companion clock per
+        ``reason`` (a flood of one bad request is one STATUSTEXT a second, not one a frame);
+        the texts held back are counted (``counters.status_suppressed``) and the next one
+        sent says how many there were. Before the first state (no clock) every one is sent."""
+        t = self.clock_s
+        last = self._limited.get(reason)
+        if t is not None and last is not None and 0.0 <= t - last[0] < STATUS_LIMIT_S:
+            self._limited[reason] = (last[0], last[1] + 1)
+            self.counters.status_suppressed += 1
+            return []
+        held = 0 if last is None else last[1]
+        if t is not None:
+            self._limited[reason] = (t, 0)
+        return self.status(severity, text + (f" ({held} more like it not reported)" if held else ""))
 
     def _events(self, events: list[Event]) -> list[Outgoing]:
         out: list[Outgoing] = []

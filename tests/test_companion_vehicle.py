@@ -259,13 +259,41 @@ def test_set_position_target_moves_the_reported_target():
         if _of(out, "POSITION_TARGET_LOCAL_NED"):
             break
     assert (_target(out).x, _target(out).y) == pytest.approx((6.0 + s[0], 1.0 + s[1]), abs=1e-6)
-    # a NaN in a used field drops the message
+    # a NaN in a used field drops the message, with a STATUSTEXT naming it
     before = b.c.counters.nan_dropped
     msg = mav.MAVLink_set_position_target_local_ned_message(
         0, 1, 0, mav.MAV_FRAME_LOCAL_NED, 0, float("nan"), 1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
-    assert b.ground(msg) == []
+    out = b.ground(msg)
+    assert _texts(out) == ["SET_POSITION_TARGET x=nan not finite: refused"]
+    assert not _of(out, "POSITION_TARGET_LOCAL_NED")
     assert b.c.counters.nan_dropped == before + 1
     assert b.c.reference().x == pytest.approx(6.0)
+
+
+def test_a_non_finite_set_position_target_is_refused_with_a_statustext_once_a_second():
+    b = Bench(sysid=1)
+    b.state(_state(3.0, 2.0, 1.0), t_ms=0)
+    ref0 = b.c.reference()
+
+    def target(x, y=0.0):
+        return mav.MAVLink_set_position_target_local_ned_message(
+            0, 1, 191, mav.MAV_FRAME_LOCAL_NED, messages.TARGET_MASK_POSITION_YAW, x, y, -1.0,
+            0, 0, 0, 0, 0, 0, 0.0, 0)
+
+    out = b.ground(target(math.nan))
+    assert _texts(out) == ["SET_POSITION_TARGET x=nan not finite: refused"]
+    assert not _of(out, "POSITION_TARGET_LOCAL_NED") and b.c.reference() == ref0
+    assert b.c.counters.nan_dropped == 1
+    assert _texts(b.ground(target(0.0, math.inf))) == ["SET_POSITION_TARGET y=inf not finite: refused"]
+    texts = []
+    for k in range(50):  # a flood: one text per reason per second, the rest counted
+        texts += _texts(b.ground(target(math.nan)))
+        b.state(_state(3.0, 2.0, 1.0), t_ms=10 * (k + 1))
+    assert texts == [] and b.c.counters.status_suppressed == 50 and b.c.counters.nan_dropped == 52
+    b.state(_state(3.0, 2.0, 1.0), t_ms=1000)  # one second after the first text
+    assert _texts(b.ground(target(math.nan))) == [
+        "SET_POSITION_TARGET x=nan not finite: refused (50 more like it not reported)"]
+    assert b.c.reference() == ref0
 
 
 def test_set_position_target_to_a_follower_is_refused():
