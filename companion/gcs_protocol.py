@@ -27,7 +27,9 @@ does and does not do, instead of waiting for timeouts:
 * ``TIMESYNC`` requests: answered with this vehicle's clock (the autopilot's time, ns).
 
 Handlers take the companion through :class:`companion.vehicle_api.Vehicle` and return the
-replies, addressed to the asking system and component.
+replies, addressed to the asking system and component. A request is answered only when it
+is addressed to this companion (:func:`for_us`: target_system ours or 0, target_component
+191 or 0): one for the flight controller (component 1) is not ours to answer.
 """
 
 from __future__ import annotations
@@ -60,13 +62,22 @@ LANDED = {FlightState.DISARMED: mav.MAV_LANDED_STATE_ON_GROUND, FlightState.ARME
           FlightState.FLYING: mav.MAV_LANDED_STATE_IN_AIR, FlightState.LANDING: mav.MAV_LANDED_STATE_LANDING}
 
 
+def for_us(c: Vehicle, m) -> bool:
+    """Is ``m`` addressed to this companion: target_system ours or 0 (broadcast) and
+    target_component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) or 0, the rule of the COMMAND
+    handlers (companion.ground); a message without target fields (TIMESYNC in this
+    pymavlink's common dialect) is for everyone."""
+    return (getattr(m, "target_system", 0) in (0, c.sysid)
+            and getattr(m, "target_component", 0) in (0, MAV_COMP_ID_ONBOARD_COMPUTER))
+
+
 def _reply(port, msg) -> list[Outgoing]:
     return [Outgoing(port, msg)]
 
 
 def file_transfer(c: Vehicle, port, m) -> list[Outgoing]:
     """A MAVFTP request: NAK (no files are served), ACK for the session resets."""
-    if m.target_system not in (0, c.sysid) or m.target_component not in (0, MAV_COMP_ID_ONBOARD_COMPUTER):
+    if not for_us(c, m):
         c.counters.ignored += 1
         return []
     payload = bytes(m.payload)
@@ -164,6 +175,9 @@ def command(c: Vehicle, m) -> tuple[int, str | None, list] | None:
     if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
         if not math.isfinite(m.param1):
             return mav.MAV_RESULT_DENIED, "REQUEST_MESSAGE refused: param1 (message id) not finite", []
+        if m.param1 != int(m.param1):  # a message id is a whole number: 148.9 is no request for 148
+            return (mav.MAV_RESULT_DENIED,
+                    f"REQUEST_MESSAGE refused: param1={m.param1:g} is no message id (not a whole number)", [])
         msg_id = int(m.param1)
         build = REQUESTABLE.get(msg_id)
         if build is not None:
@@ -218,7 +232,7 @@ def mission_request_list(c: Vehicle, port, m) -> list[Outgoing]:
     """No mission or rally points are stored: MISSION_COUNT 0 of those types; for the
     fence, the count of its polygon's vertices (0 with the fence off); any other
     mission_type: MISSION_ACK UNSUPPORTED (:func:`_unsupported_list`)."""
-    if m.target_system not in (0, c.sysid):
+    if not for_us(c, m):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
@@ -234,7 +248,7 @@ def mission_request(c: Vehicle, port, m) -> list[Outgoing]:
     MAV_FRAME_GLOBAL, x/y latitude/longitude (degE7 in MISSION_ITEM_INT); a request for
     an item that does not exist (any mission or rally item, or past the fence's) gets
     MISSION_ACK MAV_MISSION_INVALID_SEQUENCE."""
-    if m.target_system not in (0, c.sysid):
+    if not for_us(c, m):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
@@ -276,7 +290,7 @@ def mission_upload(c: Vehicle, port, m) -> list[Outgoing]:
     to it, is ACCEPTED; MISSION_CLEAR_ALL of MAV_MISSION_TYPE_ALL would clear the fence too
     and is DENIED; any other mission_type (ALL outside a clear, or no MAV_MISSION_TYPE) is
     UNSUPPORTED (:func:`_unsupported_list`)."""
-    if m.target_system not in (0, c.sysid):
+    if not for_us(c, m):
         c.counters.ignored += 1
         return []
     kind = getattr(m, "mission_type", mav.MAV_MISSION_TYPE_MISSION)
@@ -303,7 +317,7 @@ def mission_set_current(c: Vehicle, port, m) -> list[Outgoing]:
     """MISSION_SET_CURRENT: no mission is stored, so the answer is MISSION_CURRENT with
     seq 0 of 0 items and MISSION_STATE_NO_MISSION (what the message's sender waits for),
     and a STATUSTEXT saying why nothing changed."""
-    if m.target_system not in (0, c.sysid):
+    if not for_us(c, m):
         c.counters.ignored += 1
         return []
     current = mav.MAVLink_mission_current_message(0, 0, mav.MISSION_STATE_NO_MISSION, 0)
@@ -318,7 +332,7 @@ def mission_ack(c: Vehicle, port, m) -> list[Outgoing]:
 
 def timesync(c: Vehicle, port, m) -> list[Outgoing]:
     """A TIMESYNC request (tc1 = 0) gets this vehicle's clock in ns and the request's ts1."""
-    if m.tc1 != 0:  # a reply to someone
+    if m.tc1 != 0 or not for_us(c, m):  # a reply to someone; or (newer dialects) another's request
         c.counters.ignored += 1
         return []
     t = c.clock_s

@@ -13,7 +13,9 @@ on the port it came from (docs/protocol.md):
   sequence of :mod:`companion.gcs_protocol` -> COMMAND_ACK (UNSUPPORTED otherwise);
 * MAVFTP, the mission protocol (downloads; uploads and clears refused), TIMESYNC ->
   :mod:`companion.gcs_protocol`;
-* PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused);
+* PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (+ STATUSTEXT if refused;
+  a read of an index out of range, or of an unknown name with index -1, gets only a
+  STATUSTEXT naming it, at most one a second per reason);
   a PARAM_SET of a fleet-wide parameter goes to the fleet agreement (a change for all);
 * to the leader: SET_POSITION_TARGET_LOCAL_NED, MANUAL_CONTROL, RC_CHANNELS_OVERRIDE.
 
@@ -384,11 +386,20 @@ def _param_request_read(c, port, m):
     if not _for_me(c, m.target_system, m.target_component):
         c.counters.ignored += 1
         return []
-    index = m.param_index if 0 <= m.param_index < params.count() else params.find(m.param_id)
+    # the parameter protocol: param_index -1 reads by name, any other index by index (the name ignored)
+    n = params.count()
+    if m.param_index != -1:
+        if 0 <= m.param_index < n:
+            return [Outgoing(port, _param_value(c, m.param_index))]
+        c.counters.params_refused += 1
+        return c.status_limited("param-read-index", mav.MAV_SEVERITY_WARNING,
+                                f"PARAM_REQUEST_READ index {m.param_index} refused: not in 0..{n - 1}")
+    name = messages.text_field(m.param_id)
+    index = params.find(name)
     if index is None:
-        log.info("vehicle %d: PARAM_REQUEST_READ of unknown %r / index %d", c.sysid, m.param_id, m.param_index)
-        c.counters.ignored += 1
-        return []
+        c.counters.params_refused += 1
+        return c.status_limited("param-read-name", mav.MAV_SEVERITY_WARNING,
+                                f"PARAM_REQUEST_READ {name!r} refused: unknown parameter")
     return [Outgoing(port, _param_value(c, index))]
 
 
@@ -399,8 +410,8 @@ def _param_set(c, port, m):
     index = params.find(m.param_id)
     if index is None:
         c.counters.params_refused += 1
-        return c.status(mav.MAV_SEVERITY_WARNING,
-                        f"PARAM_SET {m.param_id!r} refused: unknown parameter")
+        return c.status_limited("param-set-name", mav.MAV_SEVERITY_WARNING,
+                                f"PARAM_SET {m.param_id!r} refused: unknown parameter")
     if m.param_type != mav.MAV_PARAM_TYPE_REAL32:  # every parameter is a float (the PARAM_VALUEs say so)
         c.counters.params_refused += 1
         return [Outgoing(port, _param_value(c, index))] + c.status(

@@ -246,3 +246,65 @@ def test_request_message_of_heartbeat_sends_the_vehicles_heartbeat(bench):
     b = Bench(sysid=1)  # before the autopilot's first state: still a HEARTBEAT, booting
     hb, = _of(b.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, 0.0), Port.GCS), "HEARTBEAT")
     assert hb.system_status == mav.MAV_STATE_BOOT
+
+
+def _texts_of(out):
+    """The STATUSTEXTs as the ground-station link got them (the radio gets each too)."""
+    return [o.msg.text for o in out if o.msg.get_type() == "STATUSTEXT" and o.port == Port.GCS]
+
+
+def test_mission_requests_for_another_component_are_not_answered(bench):
+    # addressed to the flight controller (component 1) of vehicle 1: not the companion's to answer
+    fence = mav.MAV_MISSION_TYPE_FENCE
+    for comp in (mav.MAV_COMP_ID_AUTOPILOT1, 42):
+        for msg in (mav.MAVLink_mission_request_list_message(1, comp, fence),
+                    mav.MAVLink_mission_request_int_message(1, comp, 0, fence),
+                    mav.MAVLink_mission_count_message(1, comp, 3, fence),
+                    mav.MAVLink_mission_clear_all_message(1, comp, fence),
+                    mav.MAVLink_mission_set_current_message(1, comp, 3)):
+            before = bench.c.counters.ignored
+            assert bench.ground(msg, Port.GCS) == [], (msg.get_type(), comp)
+            assert bench.c.counters.ignored == before + 1
+    for comp in (191, 0):  # ours, or broadcast: answered
+        out = bench.ground(mav.MAVLink_mission_request_list_message(1, comp, fence), Port.GCS)
+        assert len(_of(out, "MISSION_COUNT")) == 1
+        assert len(_of(bench.ground(mav.MAVLink_mission_set_current_message(1, comp, 3), Port.GCS),
+                       "MISSION_CURRENT")) == 1
+    # TIMESYNC has no target fields in this pymavlink's common dialect (tc1, ts1 only): answered
+    assert mav.MAVLink_timesync_message.fieldnames == ["tc1", "ts1"]
+    assert len(_of(bench.ground(mav.MAVLink_timesync_message(0, 1), Port.GCS), "TIMESYNC")) == 1
+
+
+def test_request_message_with_a_fractional_message_id_is_denied_naming_it(bench):
+    out = bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, 148.9), Port.GCS)
+    ack, = _of(out, "COMMAND_ACK")
+    assert ack.result == mav.MAV_RESULT_DENIED and not _of(out, "AUTOPILOT_VERSION")
+    assert "".join(_texts_of(out)) == "REQUEST_MESSAGE refused: param1=148.9 is no message id (not a whole number)"
+    ack, = _of(bench.ground(_cmd(mav.MAV_CMD_REQUEST_MESSAGE, 148.0), Port.GCS), "COMMAND_ACK")
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+
+
+def test_param_request_read_by_index_ignores_the_name_and_refuses_an_index_out_of_range(bench):
+    from companion import params
+
+    n = params.count()
+    k = params.find("BCAST_RATE")
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"FORM_ALT", k), Port.GCS)
+    v, = _of(out, "PARAM_VALUE")
+    assert v.param_id == "BCAST_RATE" and v.param_index == k  # the index, not the name
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"FORM_ALT", n), Port.GCS)
+    assert not _of(out, "PARAM_VALUE")
+    assert "".join(_texts_of(out)) == f"PARAM_REQUEST_READ index {n} refused: not in 0..{n - 1}"
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"FORM_ALT", -2), Port.GCS)
+    assert not _of(out, "PARAM_VALUE") and not _texts_of(out)  # the same reason within 1 s: counted
+    assert bench.c.counters.status_suppressed == 1
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"FORM_ALT", -1), Port.GCS)
+    assert _of(out, "PARAM_VALUE")[0].param_id == "FORM_ALT"  # -1: by name
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"NO_SUCH", -1), Port.GCS)
+    assert not _of(out, "PARAM_VALUE")
+    assert "".join(_texts_of(out)) == "PARAM_REQUEST_READ 'NO_SUCH' refused: unknown parameter"
+    for _ in range(100):  # one second later the index refusal is said again, with the count
+        bench.state(_state(3.0, 2.0, 1.0))
+    out = bench.ground(mav.MAVLink_param_request_read_message(1, 191, b"", 500), Port.GCS)
+    assert "".join(_texts_of(out)) == (f"PARAM_REQUEST_READ index 500 refused: not in 0..{n - 1} "
+                                       "(1 more like it not reported)")
