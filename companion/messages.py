@@ -60,8 +60,10 @@ def local_position(t_ms: int, state) -> object:
 
 
 def attitude(t_ms: int, state) -> object:
-    """ATTITUDE of a paper-frame state (angles and rates are shared with NED)."""
-    return mav.MAVLink_attitude_message(int(t_ms), state[ROLL], state[PITCH], frames.yaw_to_mavlink(state[YAW]),
+    """ATTITUDE of a paper-frame state (angles and rates are shared with NED); every angle
+    in [-pi, pi] as common.xml has it (a state may carry any winding: roll 5.16 is -1.12)."""
+    return mav.MAVLink_attitude_message(int(t_ms), wrap_pi(state[ROLL]), wrap_pi(state[PITCH]),
+                                        frames.yaw_to_mavlink(state[YAW]),
                                         state[P], state[Q], state[R])
 
 

@@ -50,6 +50,25 @@ from .reference import ReferenceState
 log = logging.getLogger("companion")
 
 CLOCK_JUMP_BACK_MS = 1000  # a state this much older than the clock means the FC restarted
+REFUSED_FAILSAFE_S = 2.0  # own states refused this long (their clock): failsafe (= --failsafe-timeout's default)
+_ATT_FIELDS = ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")
+_POS_FIELDS = ("x", "y", "z", "vx", "vy", "vz")
+
+
+def _first_bad(names, vals, check) -> str:
+    """The first value of a refused state that its check refuses, as ``roll=450 rad implausible``
+    (each value checked alone, the others zero: both checks bound each value on its own)."""
+    k = len(vals) // 2
+    for i, (name, v) in enumerate(zip(names, vals)):
+        alone = [0.0] * len(vals)
+        alone[i] = v
+        if not check(*alone):
+            angles = check is plausible_attitude
+            unit = ("rad" if i < k else "rad/s") if angles else ("m" if i < k else "m/s")
+            return f"{name}={v:g} {unit} " + ("implausible" if math.isfinite(v) else "not finite")
+    return "implausible"
+
+
 STATUS_LIMIT_S = 1.0  # status_limited: one STATUSTEXT per reason per second (companion clock)
 
 
@@ -78,6 +97,8 @@ class Companion:
         self._cfg_deferred = False  # a report came due while a CFG_ID waited: it goes with the next burst
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
+        self._att_why = ""  # what the last refused ATTITUDE had wrong
+        self._refused_since_ms: int | None = None  # time of the first of the own states refused in a row
         self._state = np.zeros(12)
         self._u = np.zeros(4)
         self._err = np.zeros(4)
@@ -290,8 +311,24 @@ class Companion:
         ok = plausible_attitude(*vals)
         if not ok:
             self.count_implausible(vals)
+            self._att_why = _first_bad(_ATT_FIELDS, vals, plausible_attitude)
         self._att = (m.time_boot_ms, vals if ok else None)
         return []
+
+    def _refused(self, t_ms: int, why: str) -> list[Outgoing]:
+        """An own state refused (``why`` names the value): the held command, and once states
+        have been refused for ``REFUSED_FAILSAFE_S`` the failsafe, as for a silent autopilot
+        link (said once; a valid state ends it: "autopilot link restored")."""
+        out = self._hold(t_ms)
+        since = self._refused_since_ms
+        if since is None or t_ms < since:
+            self._refused_since_ms = since = t_ms
+        if not self.failsafe and t_ms - since >= REFUSED_FAILSAFE_S * 1000:
+            self.failsafe = True
+            out += self.status(mav.MAV_SEVERITY_CRITICAL,
+                               f"autopilot states refused for {(t_ms - since) / 1000:.1f} s ({why}): failsafe")
+            out += self.heartbeats()
+        return out
 
     def _on_local_position(self, m) -> list[Outgoing]:
         att, self._att = self._att, None
@@ -303,8 +340,10 @@ class Companion:
         ok = plausible_position(*pos)
         if not ok:
             self.count_implausible(pos)
-        if not ok or att is None or att[1] is None:
-            return self._hold(m.time_boot_ms)
+            return self._refused(m.time_boot_ms, _first_bad(_POS_FIELDS, pos, plausible_position))
+        if att is None or att[1] is None:
+            return self._refused(m.time_boot_ms, self._att_why)
+        self._refused_since_ms = None
         return self._step(m.time_boot_ms, pos, att[1])
 
     def _hold(self, t_ms: int) -> list[Outgoing]:

@@ -719,3 +719,36 @@ def test_radio_frames_screened_out_unchecked_are_those_handle_does_nothing_with(
         assert wanted == expect_wanted, (msg.get_type(), name)
         if not wanted:
             assert out == [] and screened == b.c.counters.ignored - before
+
+
+def test_own_states_refused_for_two_seconds_enter_the_failsafe_said_once_and_recover():
+    b = Bench(sysid=1)
+    good = _state(3.0, 2.0, 1.0)
+    for k in range(10):
+        b.state(good, t_ms=10 * k)
+    def flipped(t_ms):  # roll 450 rad: the simulator's vehicle flipped over and over
+        out = b.c.receive(Port.AUTOPILOT, b.fc.relay(mav.MAVLink_attitude_message(t_ms, 450.0, 0, 0, 0, 0, 0)))
+        return out + b.c.receive(Port.AUTOPILOT, b.fc.relay(messages.local_position(t_ms, good)))
+
+    texts, beats = [], []
+    for k in range(10, 400):  # 3.9 s of refused states
+        out = flipped(10 * k)
+        assert len(_of(out, "HIL_ACTUATOR_CONTROLS")) == 1  # the held command: lockstep goes on
+        texts += _texts(out)
+        beats += _of(out, "HEARTBEAT", Port.RADIO)
+    assert texts == ["autopilot states refused for 2.0 s (roll=450 rad implausible): failsafe"]
+    assert b.c.failsafe and beats and beats[0].system_status == mav.MAV_STATE_CRITICAL
+    assert b.c.counters.out_of_range == 390 and b.c.counters.steps == 10
+    out = b.state(good, t_ms=4000)
+    assert "autopilot link restored" in _texts(out) and not b.c.failsafe
+    # a refusal shorter than the threshold is no failsafe
+    for k in range(401, 580):
+        assert not _texts(flipped(10 * k))
+    assert not b.c.failsafe
+
+
+def test_attitude_broadcast_angles_stay_in_minus_pi_to_pi():
+    s = _state(0.0, 0.0, 1.0, roll=5.16, pitch=-4.0)
+    m = messages.attitude(0, s)
+    assert abs(m.roll - (5.16 - 2 * math.pi)) < 1e-9 and abs(m.pitch - (-4.0 + 2 * math.pi)) < 1e-9
+    assert -math.pi <= m.roll <= math.pi and -math.pi <= m.pitch <= math.pi
