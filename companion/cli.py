@@ -80,8 +80,9 @@ LINK_IDS = {"--autopilot": 0, "--radio": 1, "--gcs": 2}
 
 
 def _signer(key: bytes | None, flag: str):
-    """The signer of one link: RADIO_STATUS may come unsigned from a radio modem on the radio
-    and GCS links; the autopilot link accepts only signed frames."""
+    """The signer of one link: RADIO_STATUS may come unsigned from the radio modem the radio
+    or GCS link is wired to (and from nowhere else: :meth:`mavio.link.Link.restrict_unsigned_to_modem`);
+    the autopilot link accepts only signed frames."""
     if key is None:
         return None
     from mavio.signing import DEFAULT_UNSIGNED_OK, Signer
@@ -162,8 +163,10 @@ def _run(args) -> int:
             "vehicle %d: holding a CPU wake-up latency request of %d us (%s)", args.sysid, us, path))
         for flag, url in links_given:
             try:
-                links[flag] = None if url is None else open_link(
+                link = links[flag] = None if url is None else open_link(
                     url, args.sysid, MAV_COMP_ID_ONBOARD_COMPUTER, whole_datagrams=True, signer=_signer(key, flag))
+                if link is not None and link.signer is not None and link.signer.unsigned_ok:
+                    link.restrict_unsigned_to_modem()  # an unsigned RADIO_STATUS: its own modem's only
             except LinkError as exc:  # LinkAddressError (usage) or LinkOpenError (run), named by the flag
                 raise type(exc)(f"{flag}: {exc}") from None
         runner = Runner(comp, links["--autopilot"], links["--radio"], links["--gcs"],

@@ -149,6 +149,9 @@ class Link:
         self._took_good = False  # a frame of the datagram being parsed went to _take, genuine
         self._screened: frozenset = frozenset()  # message ids shown to _wanted before any check (set_screen)
         self._wanted: Callable[[bytes], bool] | None = None
+        self._modem_only = False  # restrict_unsigned_to_modem()
+        self._modem_addr: tuple | None = None  # udpout: the address the link sends to (the modem's)
+        self._sender = None  # udpout with _modem_only: sender of the datagram being parsed
         guard.harden(conn.mav)
         conn.first_byte = False  # we speak MAVLink 2 only: no protocol switch on a stray byte
 
@@ -157,6 +160,35 @@ class Link:
         (:class:`mavio.signing.Signer`; its counters say what was dropped and why)."""
         self.signer = signer
         signer.attach(self.conn.mav)
+
+    def restrict_unsigned_to_modem(self) -> None:
+        """Accept the signer's unsigned message ids (RADIO_STATUS: a modem cannot sign) only
+        from the modem this link is wired to, never from anywhere else (docs/protocol.md,
+        Signing). A serial or TCP link has one peer, its modem: all of its frames are. On a
+        UDP link (the emulated radio, whose hub sends each node its own modem's RADIO_STATUS
+        from that node's socket and never puts one on the air) only a datagram from the
+        address a ``udpout`` link sends to, or from a peer a ``udpin`` link learnt from a
+        signed frame; an unsigned RADIO_STATUS in any other datagram is dropped as unsigned
+        (``signer.counters.unsigned_not_modem``). Needs :meth:`enable_signing` first, and on
+        UDP ``whole_datagrams`` (each datagram's sender is known); ValueError otherwise."""
+        if self.signer is None:
+            raise ValueError(f"{self.url}: restrict_unsigned_to_modem needs signing on")
+        conn = self.conn
+        if isinstance(conn, mavutil.mavudp):
+            if not self.whole_datagrams:
+                raise ValueError(f"{self.url}: restrict_unsigned_to_modem needs a link that parses whole datagrams")
+            if not conn.udp_server:
+                host, port = conn.destination_addr
+                self._modem_addr = (socket.gethostbyname(host), int(port))
+            self.signer.from_modem = False  # until a datagram is known to be the modem's
+        self._modem_only = True
+
+    def _from_modem(self) -> bool:
+        """Did the datagram about to be parsed come from this link's modem? (UDP, modem-only)"""
+        if self.conn.udp_server:
+            peers = getattr(self, "_peers", None)
+            return peers is not None and self._from in peers
+        return self._sender is not None and self._sender == self._modem_addr
 
     def enable_rx_timestamps(self) -> bool:
         """Stamp every message's ``_timestamp`` (pymavlink's receive time, UNIX seconds)
@@ -335,6 +367,8 @@ class Link:
                 select.select([self.fileno()], [], [], timeout_s)
             data = self._read_datagram()
             if data:
+                if self._modem_only:
+                    self.signer.from_modem = self._from_modem()  # type: ignore[union-attr]
                 self._parse_datagram(data)
         return self._queue.popleft() if self._queue else None
 
@@ -342,14 +376,17 @@ class Link:
         """One datagram; a udpin link notes its sender but does not learn it yet (pymavlink
         would add every sender, garbage included, to the peers it writes to)."""
         conn = self.conn
-        if not conn.udp_server:
+        if not conn.udp_server and not self._modem_only:
             return conn.recv()
+        self._sender = None
         try:
             if self._rx_stamps:
                 data, anc, _, self._from = conn.port.recvmsg(mavutil.UDP_MAX_PACKET_LEN, 64)
                 self._rx_time = _kernel_time(anc)
-            else:
+            elif conn.udp_server:
                 data, self._from = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            else:  # udpout, restrict_unsigned_to_modem: who sent it matters, it teaches nothing
+                data, self._sender = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError as exc:  # ICMP errors of earlier sends are reported here

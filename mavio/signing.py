@@ -51,7 +51,7 @@ NEW_STREAM_MAX_AGE_TICKS = int(NEW_STREAM_MAX_AGE_S * TICKS_PER_S)
 FUTURE_LIMIT_S = 60.0  # a stamp further ahead of our clock than this is refused
 MAX_STREAMS = 1024  # streams remembered (only frames with a valid signature create one)
 MSG_ID_RADIO_STATUS = 109
-DEFAULT_UNSIGNED_OK = frozenset({MSG_ID_RADIO_STATUS})  # a radio modem cannot sign (SiK, XBee)
+DEFAULT_UNSIGNED_OK = frozenset({MSG_ID_RADIO_STATUS})  # a radio modem cannot sign (SiK, XBee): its own only
 
 # drop reasons
 UNSIGNED = "unsigned"
@@ -174,6 +174,7 @@ class SigningCounters:
     accepted: int = 0
     unsigned_allowed: int = 0  # unsigned frames of an allowed id (RADIO_STATUS)
     unsigned: int = 0
+    unsigned_not_modem: int = 0  # of those: an allowed id, but not from the link's own modem (from_modem)
     bad_signature: int = 0
     replay: int = 0  # timestamp not newer than the stream's last, or a new stream older than 60 s
     future: int = 0  # timestamp more than future_limit_s ahead of our clock
@@ -184,7 +185,7 @@ class SigningCounters:
 
     def as_dict(self) -> dict:
         return {"accepted": self.accepted, "unsigned_allowed": self.unsigned_allowed,
-                **{r: getattr(self, r) for r in REASONS}}
+                **{r: getattr(self, r) for r in REASONS}, "unsigned_not_modem": self.unsigned_not_modem}
 
 
 class Signer:
@@ -193,7 +194,11 @@ class Signer:
     ``link_id``: the link id stamped in outgoing signatures; ``clock``: UNIX seconds
     (wall clock); ``future_limit_s``: how far ahead of ``clock`` a timestamp may be;
     ``unsigned_ok``: message ids accepted without a signature (RADIO_STATUS: a radio
-    modem cannot sign). Every rejected frame is counted in :attr:`counters` by reason.
+    modem cannot sign), and only while :attr:`from_modem` is true: the link that owns the
+    signer sets it per datagram (:meth:`mavio.link.Link.restrict_unsigned_to_modem`: only
+    the modem the host is wired to reports RADIO_STATUS, never a frame from elsewhere);
+    one refused for that is counted as ``unsigned`` and in ``unsigned_not_modem``. Every
+    rejected frame is counted in :attr:`counters` by reason.
     """
 
     def __init__(self, key: bytes, link_id: int = 0, clock: Callable[[], float] = time.time,
@@ -214,6 +219,7 @@ class Signer:
         self.counters = SigningCounters()
         self.last_reason: str | None = None
         self._failed_signed = False
+        self.from_modem = True  # the frame being checked came from this link's own modem
 
     def now(self) -> int:
         return now_ticks(self.clock)
@@ -276,9 +282,11 @@ class Signer:
         if not frame[2] & 0x01:
             msgid = frame[7] | frame[8] << 8 | frame[9] << 16
             if msgid in self.unsigned_ok:
-                self.counters.unsigned_allowed += 1
-                self.last_reason = None
-                return None
+                if self.from_modem:
+                    self.counters.unsigned_allowed += 1
+                    self.last_reason = None
+                    return None
+                self.counters.unsigned_not_modem += 1
             self.counters.unsigned += 1
             self.last_reason = UNSIGNED
             return UNSIGNED
@@ -334,8 +342,10 @@ class Signer:
             self._failed_signed = False
             return False
         if msg_id in self.unsigned_ok:
-            self.counters.unsigned_allowed += 1
-            return True
+            if self.from_modem:
+                self.counters.unsigned_allowed += 1
+                return True
+            self.counters.unsigned_not_modem += 1
         self.counters.unsigned += 1
         self.last_reason = UNSIGNED
         return False

@@ -41,6 +41,14 @@ node between two submits (a flood cannot grow memory). A ``udpin`` socket learns
 (where deliveries go) only from a datagram holding a valid frame from that node's sysid
 (any sysid on the ground-station socket) and, with a ``signer``, a correctly signed one, so
 garbage or forged datagrams cannot redirect a node's deliveries.
+
+RADIO_STATUS is the modem's report to the host it is wired to: it never goes on the air.
+The hub emits each node's own (:meth:`RadioHub.send_status`, straight to that node's socket)
+and drops every RADIO_STATUS that arrives from a node or the ground station, whatever its
+ids or signature (``counters.frames_dropped["radio_status"]``). So a RADIO_STATUS that
+reaches a node from its hub socket is that node's own modem's, and a companion accepts an
+unsigned one from there only (:meth:`mavio.link.Link.restrict_unsigned_to_modem`): nobody
+without the key can slow a signed fleet's broadcasts (docs/protocol.md, Signing).
 """
 
 from __future__ import annotations
@@ -62,7 +70,10 @@ SYSID_SWITCHES = 4  # alternations between two senders of one sysid in the windo
 MAX_DELIVERY_DATAGRAM = 1400  # bytes: frames due together to one node share datagrams up to this
 MAX_PENDING_PER_NODE = 512  # frames buffered per node between two submits
 FLOOD = "flood"  # frames_dropped reason: over max_pending_per_node
-MSG_HEARTBEAT, MSG_TIMESYNC = 0, 111
+# frames_dropped reason: a RADIO_STATUS from a node or the ground station. It describes the
+# modem its sender is wired to and never goes on the air (docs/protocol.md, Signing)
+MODEM_ONLY = "radio_status"
+MSG_HEARTBEAT, MSG_RADIO_STATUS, MSG_TIMESYNC = 0, 109, 111
 
 
 def is_boot_heartbeat(frame: bytes) -> bool:
@@ -93,7 +104,7 @@ class HubCounters:
     garbage_bytes: int = 0  # bytes outside any MAVLink frame
     deliveries: int = 0  # frames written to a destination socket
     status_sent: int = 0
-    frames_dropped: dict = field(default_factory=dict)  # reason (mavio.guard, "flood") -> frames
+    frames_dropped: dict = field(default_factory=dict)  # reason (mavio.guard, "flood", "radio_status") -> frames
     peers_refused: int = 0  # udpin datagrams whose sender was not learnt as the node's peer
     warnings: int = 0  # STATUSTEXT warnings the radio sent (e.g. radio.tlog write failed)
     boot_heartbeats: int = 0  # lockstep: companions' HEARTBEATs before their first state, not put on the air
@@ -200,6 +211,9 @@ class RadioHub:
                     problem = guard.frame_problem(f)
                     if problem is not None:
                         guard.count(drops, problem)
+                        continue
+                    if frame_header(f)[2] == MSG_RADIO_STATUS:  # the modem's own, never on the air
+                        guard.count(drops, MODEM_ONLY)
                         continue
                     if claimed is None and node != GCS_NODE:
                         claimed = frame_header(f)[0]

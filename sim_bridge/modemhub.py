@@ -12,7 +12,9 @@ UDP) work exactly as before. Per cycle (the same calls as RadioHub)::
     submit(t)   packets the modems formed by t go on the air at their own times, then the
                 bytes read are written into each modem's UART at t; UDP frames go on at t
     deliver(t)  deliveries to a serial node enter its modem's DO buffer; to a UDP node from
-                a serial sender, the sender's byte stream is cut back into whole frames;
+                a serial sender, the sender's byte stream is cut back into whole frames (a
+                RADIO_STATUS among them is dropped, ``frames_dropped["radio_status"]``: a
+                UDP node's RADIO_STATUS is the hub's own, RadioHub);
                 bytes whose UART time has come are written to each serial port; RADIO_STATUS
                 (txbuf from the modem's DI buffer) goes into each modem's DO buffer at 1 Hz
 
@@ -30,9 +32,10 @@ from mavio import guard
 from mavio.link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2
 from mavio.serialport import SerialOpenError, SerialPort, parse_serial_url
 
-from .hub import RadioHub
+from .hub import MODEM_ONLY, MSG_RADIO_STATUS, RadioHub
 from .radio import RadioMedium
-from .udp import MAVLINK1_STX, MAVLINK2_IFLAG_SIGNED, MAVLINK2_STX, EndpointAddressError, EndpointOpenError
+from .udp import (MAVLINK1_STX, MAVLINK2_IFLAG_SIGNED, MAVLINK2_STX, EndpointAddressError, EndpointOpenError,
+                  frame_header)
 from .xbee import XBeeConfig, XBeeModem
 
 MAX_HOST_BYTES_PER_CYCLE = 65536  # serial bytes buffered per node between two submits
@@ -285,7 +288,13 @@ class ModemHub(RadioHub):
         stream = self._streams.get((d.dst, d.src))
         if stream is None:
             stream = self._streams[(d.dst, d.src)] = FrameStream()
-        return sum(int(ep.send(f)) for f in stream.feed(d.payload))
+        sent = 0
+        for f in stream.feed(d.payload):
+            if frame_header(f)[2] == MSG_RADIO_STATUS:  # another modem's report: not this node's
+                guard.count(self.counters.frames_dropped, MODEM_ONLY)
+                continue
+            sent += int(ep.send(f))
+        return sent
 
     def _modem_status(self, t_s: float) -> None:
         self._refresh_mac()

@@ -314,6 +314,22 @@ def test_radio_status_reaches_a_serial_node_with_the_modem_txbuf():
     assert stats["modem"]["local_frames"] >= 1 and stats["serial"]["last_txbuf"] == 100
 
 
+def test_a_radio_status_on_the_air_never_reaches_a_udp_node():
+    """A UDP node's RADIO_STATUS is the hub's own: one a serial node put on the air (its host
+    wrote it into a transparent modem) is cut out of what the ground station gets, counted;
+    the frames around it still arrive. (Another serial node's modem passes it on as bytes,
+    as a real transparent-mode modem would: docs/protocol.md, Signing.)"""
+    hub, eps, udp = _hub(2, gcs=True)
+    enc, radio = _encoder(1), mav.MAVLink(None, srcSystem=51, srcComponent=68)
+    forged = bytes(mav.MAVLink_radio_status_message(200, 200, 0, 50, 50, 0, 0).pack(radio))
+    hb = bytes(mav.MAVLink_heartbeat_message(2, 0, 0, 0, 4, 3).pack(enc))
+    _run(hub, eps, lambda k, t: {1: hb + forged + hb} if k == 10 else {}, 0.5)
+    gcs = _parse(b"".join(udp[255].out))
+    assert [m.get_srcSystem() for m in gcs if m.get_type() == "HEARTBEAT"] == [1, 1]
+    assert [m.txbuf for m in gcs if m.get_type() == "RADIO_STATUS"] == [100, 100]  # the hub's own, t = 0 and 1.5 s
+    assert hub.counters.frames_dropped == {"radio_status": 1}
+
+
 def _broadcasts(n, signed, stagger, duration_s=5.0):
     hub, eps, _ = _hub(n)
     enc = {i: _encoder(i, signed) for i in eps}

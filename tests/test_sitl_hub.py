@@ -131,6 +131,42 @@ def test_frames_from_one_node_reach_every_other_node_and_the_ground_station(port
     assert all(anchor - 1e-3 <= ts <= anchor + 2.0 for _, _, ts in seen)
 
 
+def test_a_radio_status_from_a_node_or_the_ground_station_never_goes_on_the_air(ports, clients, tmp_path):
+    """RADIO_STATUS describes the modem its receiver is wired to: the hub sends each node its
+    own and drops every one it receives (unsigned or signed, the modem's ids or others),
+    named in frames_dropped; a node's other frames in the same datagram go on."""
+    base, _ = ports
+    hub = make_hub(ports, tmp_path)
+    radio = encoder(51, 68)
+    forged = bytes(radio.radio_status_encode(200, 200, 0, 50, 50, 0, 0).pack(radio))
+    mine = encoder(2, 191)
+    relabelled = bytes(mine.radio_status_encode(200, 200, 0, 50, 50, 0, 0).pack(mine))
+    try:
+        for n in NODES:
+            clients[n].sendto(heartbeat_frame(n), (HOST, base + n))
+        cycle(hub, 0.0)
+        for s in clients.values():
+            recv_messages(s, 0.1)
+        clients[255].sendto(forged, (HOST, hub.endpoints[255].local[1]))
+        clients[1].sendto(forged + position_frame(1, 10), (HOST, base + 1))
+        clients[2].sendto(relabelled, (HOST, base + 2))
+        cycle(hub, 1.0)
+        for n, s in clients.items():
+            msgs = recv_messages(s)
+            assert [m.txbuf for m in msgs if m.get_type() == "RADIO_STATUS"] == [100], n  # the hub's own
+            if n != 1:
+                assert [m.time_boot_ms for m in msgs if m.get_type() == "LOCAL_POSITION_NED"] == [10]
+        assert hub.counters.frames_dropped == {"radio_status": 3}
+    finally:
+        hub.close()
+    log = __import__("pymavlink.mavutil", fromlist=["mavutil"]).mavlink_connection(str(tmp_path / "radio.tlog"))
+    txbufs = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() == "RADIO_STATUS":
+            txbufs.append(m.txbuf)
+    assert txbufs == [100] * 8  # 4 nodes' own at t = 0.05 and 1.05 s, nothing forged
+
+
 def test_a_lossy_medium_drops_frames(ports, clients, tmp_path):
     base, _ = ports
     hub = make_hub(ports, tmp_path, loss=1.0)

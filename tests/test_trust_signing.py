@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import select
+import socket
 import stat
 import subprocess
 import sys
@@ -254,6 +256,140 @@ def test_signed_udp_links_drop_unsigned_and_foreign_keys_and_count_per_reason(po
         assert plain.recv(0.2) is None and foreign.recv(0.2) is None
     finally:
         for link in (server, good, plain, foreign):
+            link.close()
+
+
+def radio_status_attack():
+    """The reviewer's frame: an unsigned RADIO_STATUS (txbuf 0 %) with the radio modem's ids."""
+    return FrameCodec(51, 68).encode(mav.MAVLink_radio_status_message(200, 200, 0, 50, 50, 0, 0))
+
+
+def _drain(link, want: int, timeout_s: float = 2.0) -> list:
+    """Messages of ``link`` until ``want`` frames were received or dropped by signing."""
+    got: list = []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and len(got) + link.signer.counters.dropped < want:
+        m = link.recv(0.05)
+        if m is not None:
+            got.append(m)
+    return got
+
+
+def test_an_unsigned_radio_status_is_accepted_only_from_the_udpout_links_own_modem(port):
+    """udpout (a companion's radio link to the hub): only a datagram from the address it
+    sends to is its modem's; the same frame from any other socket is dropped as unsigned."""
+    modem, attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    modem.bind(("127.0.0.1", port))
+    link = open_link(f"udpout:127.0.0.1:{port}", 2, 191, whole_datagrams=True, signer=Signer(KEY, link_id=1))
+    link.restrict_unsigned_to_modem()
+    try:
+        link.send(heartbeat())
+        modem.settimeout(2.0)
+        _, addr = modem.recvfrom(65535)
+        for sender in (attacker, modem, attacker):
+            sender.sendto(radio_status_attack(), addr)
+        got = _drain(link, 3)
+        c = link.signer.counters
+        assert [m.get_type() for m in got] == ["RADIO_STATUS"]
+        assert (c.unsigned_allowed, c.unsigned, c.unsigned_not_modem) == (1, 2, 2)
+    finally:
+        link.close()
+        modem.close()
+        attacker.close()
+
+
+def test_an_unsigned_radio_status_is_accepted_only_from_a_udpin_links_signed_peer(port):
+    """udpin: the modem is a peer learnt from a signed frame; before that, and from any
+    other sender, an unsigned RADIO_STATUS is dropped."""
+    link = open_link(f"udpin:127.0.0.1:{port}", 2, 191, whole_datagrams=True, signer=Signer(KEY, link_id=1))
+    link.restrict_unsigned_to_modem()
+    modem, attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dst = ("127.0.0.1", port)
+    try:
+        modem.sendto(radio_status_attack(), dst)  # no peer yet: not known to be the modem
+        assert _drain(link, 1) == []
+        modem.sendto(FrameCodec(1, 191, Signer(KEY, link_id=4)).encode(heartbeat()), dst)
+        assert [m.get_type() for m in _drain(link, 2)] == ["HEARTBEAT"]
+        modem.sendto(radio_status_attack(), dst)
+        attacker.sendto(radio_status_attack(), dst)
+        got = _drain(link, 3)
+        c = link.signer.counters
+        assert [m.get_type() for m in got] == ["RADIO_STATUS"]
+        assert (c.accepted, c.unsigned_allowed, c.unsigned, c.unsigned_not_modem) == (1, 1, 2, 2)
+    finally:
+        link.close()
+        modem.close()
+        attacker.close()
+
+
+def test_restricting_unsigned_frames_to_the_modem_needs_signing_and_whole_datagrams(port):
+    plain = open_link(f"udpout:127.0.0.1:{port}", 2, 191, whole_datagrams=True)
+    stream = open_link(f"udpout:127.0.0.1:{port}", 2, 191, signer=Signer(KEY))
+    try:
+        with pytest.raises(ValueError, match="signing"):
+            plain.restrict_unsigned_to_modem()
+        with pytest.raises(ValueError, match="whole datagrams"):
+            stream.restrict_unsigned_to_modem()
+    finally:
+        plain.close()
+        stream.close()
+
+
+def test_an_unsigned_radio_status_injected_by_anyone_changes_no_companions_broadcast_interval():
+    """The reviewer's attack on a signed fleet, in-process: the emulated radio hub (real
+    sockets) and three companions on signed udpout radio links, as `sim-bridge up` wires
+    them. 240 unsigned RADIO_STATUS (txbuf 0 %, sysid 51 / compid 68) go to the hub's
+    ground-station socket and 240 straight to each companion's radio socket (20 Hz for 12 s,
+    sent in 3 s of hub time). None goes on the air, every companion drops the ones sent to
+    it, and each keeps its 100 ms broadcast interval while its own modem's statuses (the
+    hub's, txbuf 100 %) still reach it."""
+    from sim_bridge.radio import RadioConfig
+    from sim_bridge.serve import open_radio_hub
+
+    host, nodes, cycles, per_cycle = "127.0.0.1", (1, 2, 3), 60, 4
+    base = pick_port_block(host, 35000 + (os.getpid() % 100) * 8, range(0, 4))
+    hub = open_radio_hub(nodes, host, base, f"udpout:{host}:{base}", RadioConfig(), 7, None, key=KEY)
+    links = {i: open_link(f"udpout:{host}:{base + i}", i, 191, whole_datagrams=True, signer=Signer(KEY, link_id=1))
+             for i in nodes}
+    comps = {i: Companion(i, Setup.load("paper-cyclic")) for i in nodes}
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    statuses = dict.fromkeys(nodes, 0)
+    try:
+        for i, link in links.items():
+            link.restrict_unsigned_to_modem()
+            link.send(heartbeat())  # the hub learns each companion's address
+        gcs_socket = (host, hub.endpoints[255].local[1])
+        companion_sockets = {i: link.conn.port.getsockname() for i, link in links.items()}
+        for k in range(cycles):
+            for _ in range(per_cycle):
+                attacker.sendto(radio_status_attack(), gcs_socket)
+                for addr in companion_sockets.values():
+                    attacker.sendto(radio_status_attack(), addr)
+            time.sleep(0.02)  # loopback datagrams have landed
+            t = 0.05 * k
+            hub.read()
+            hub.submit(t)
+            hub.deliver(t)
+            time.sleep(0.005)
+            for i, link in links.items():
+                while select.select([link.fileno()], [], [], 0.0)[0]:  # (a dropped datagram ends a drain)
+                    for m in link.drain():
+                        if m.get_type() == "RADIO_STATUS":
+                            statuses[i] += 1
+                            comps[i].receive(Port.RADIO, m)
+        total = cycles * per_cycle
+        assert hub.counters.frames_dropped.get("radio_status") == total  # none on the air
+        for i in nodes:
+            sched, c = comps[i].schedule, links[i].signer.counters
+            assert sched.base_ms == 100
+            assert sched.rate.interval_ms(sched.base_ms) == 100 and sched.rate.slowdown_ms == 0
+            assert statuses[i] == 3 and sched.rate.updates == 3  # the hub's own at t = 0, 1, 2 s
+            assert sched.rate.last_txbuf == 100
+            assert c.unsigned_not_modem == total and c.unsigned == total
+    finally:
+        hub.close()
+        attacker.close()
+        for link in links.values():
             link.close()
 
 
