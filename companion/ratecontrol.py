@@ -16,7 +16,7 @@ txbuf > 90 and slowdown > 0                 slowdown -= 20, not below 0
 ATTITUDE broadcast: its interval is ``1000 / BCAST_RATE + slowdown_ms``; :class:`BroadcastSchedule`
 owns when each periodic message is due. :func:`on_radio_status`
 is the companion's handler: it updates the slowdown and says so: a log line at every change,
-a STATUSTEXT when the broadcasts become slowed or return to full rate, at most every
+a STATUSTEXT (:func:`status_text`) when the broadcasts become slowed or return to full rate, at most every
 ``REPORT_PERIOD_S`` (10 s of companion clock), so the report itself does not load a
 congested radio; a change it held back is reported at the first RADIO_STATUS after that.
 
@@ -158,7 +158,7 @@ def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: floa
         return None
     before = rate.slowdown_ms
     if rate.update(txbuf):
-        log.info("vehicle %d: radio txbuf %d %%: broadcast interval %d -> %d ms (%.1f Hz)", sysid, txbuf,
+        log.info("vehicle %d: radio txbuf %d %% free: broadcast interval %d -> %d ms (%.1f Hz)", sysid, txbuf,
                  base_ms + before, rate.interval_ms(base_ms), rate.rate_hz(base_ms))
     slowed = rate.slowdown_ms > 0
     t = clock_s if clock_s is not None else 0.0
@@ -168,10 +168,24 @@ def on_radio_status(rate: BroadcastRate, base_ms: int, sysid: int, clock_s: floa
         return []
     rate.last_report_s = t
     rate.reported_slowed = slowed
-    hz = rate.rate_hz(base_ms)
-    if not slowed:  # texts fit one STATUSTEXT (50 characters)
-        return [(mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")]
-    return [(mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz")]
+    return [status_text(txbuf, slowed, rate.rate_hz(base_ms))]
+
+
+def status_text(txbuf: int, slowed: bool, hz: float) -> tuple[int, str]:
+    """The STATUSTEXT ``(severity, text)`` announcing the broadcast state at a RADIO_STATUS
+    whose ``txbuf`` is the modem's free buffer, percent (SiK, XBee, ArduPilot: 100 = empty).
+    Still slowed with room in the buffer (a report held back by REPORT_PERIOD_S, or the
+    slowdown wearing off, 20 or 40 ms per status above 90 % free) is not congestion: it says
+    the buffer is free (the rate is coming back), or (50-90 % free, where the slowdown holds)
+    how free it is.
+    Every text fits one STATUSTEXT (50 characters): a slowed rate is below 50 Hz."""
+    if not slowed:
+        return mav.MAV_SEVERITY_INFO, f"radio clear: txbuf {txbuf}%, broadcasts {hz:.1f} Hz"
+    if txbuf < 50:  # the buffer is filling: what slows the broadcasts down
+        return mav.MAV_SEVERITY_WARNING, f"radio congested: txbuf {txbuf}%, broadcasts {hz:.1f} Hz"
+    if txbuf > 90:  # the slowdown wears off
+        return mav.MAV_SEVERITY_INFO, f"radio buffer free (txbuf {txbuf}%): broadcasts {hz:.1f} Hz"
+    return mav.MAV_SEVERITY_NOTICE, f"radio buffer {txbuf}% free: broadcasts held at {hz:.1f} Hz"
 
 
 class SlotSync:

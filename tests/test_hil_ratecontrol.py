@@ -96,6 +96,39 @@ def test_the_radio_clearing_is_reported_and_the_rate_recovers():
     assert n_after == 50
 
 
+def test_a_slowed_rate_reported_with_a_free_buffer_does_not_say_congested():
+    """txbuf is the free part of the modem's buffer (100 %: empty). A congestion held back by
+    the report period and announced only once the buffer is free again says so, not
+    "radio congested: txbuf 100%"."""
+    v = Vehicle()
+    assert v.fly(1.0, txbuf=10)[1] == ["radio congested: txbuf 10%, broadcasts 6.2 Hz"]  # 100 + 60 ms
+    assert v.fly(REPORT_PERIOD_S, txbuf=100)[1] == ["radio clear: txbuf 100%, broadcasts 10.0 Hz"]  # at t = 10 s
+    assert v.fly(5.0, txbuf=10)[1] == []  # slowed to 100 + 300 ms at t = 11..15 s: held back until t = 20 s
+    _, texts = v.fly(5.0, txbuf=100)  # 300 -> 260, 220, 180, 160, 140 ms at t = 16..20 s
+    assert v.c.schedule.rate.slowdown_ms == 140
+    assert texts == ["radio buffer free (txbuf 100%): broadcasts 4.2 Hz"]  # 1000 / 240 ms
+
+
+@pytest.mark.parametrize("txbuf, slowed, hz, severity, text", [
+    (10, True, 6.25, mav.MAV_SEVERITY_WARNING, "radio congested: txbuf 10%, broadcasts 6.2 Hz"),
+    (49, True, 8.3, mav.MAV_SEVERITY_WARNING, "radio congested: txbuf 49%, broadcasts 8.3 Hz"),
+    (50, True, 8.3, mav.MAV_SEVERITY_NOTICE, "radio buffer 50% free: broadcasts held at 8.3 Hz"),
+    (90, True, 8.3, mav.MAV_SEVERITY_NOTICE, "radio buffer 90% free: broadcasts held at 8.3 Hz"),
+    (91, True, 7.1, mav.MAV_SEVERITY_INFO, "radio buffer free (txbuf 91%): broadcasts 7.1 Hz"),
+    (100, True, 7.1, mav.MAV_SEVERITY_INFO, "radio buffer free (txbuf 100%): broadcasts 7.1 Hz"),
+    (100, False, 10.0, mav.MAV_SEVERITY_INFO, "radio clear: txbuf 100%, broadcasts 10.0 Hz"),
+])
+def test_status_texts_say_what_txbuf_means(txbuf, slowed, hz, severity, text):
+    assert ratecontrol.status_text(txbuf, slowed, hz) == (severity, text)
+
+
+def test_every_status_text_fits_one_statustext():
+    fastest_slowed = 1000.0 / (1 + 20)  # a 1 ms nominal interval slowed by the least step
+    for txbuf in range(101):
+        for slowed, hz in ((True, fastest_slowed), (True, 0.48), (False, 1000.0)):
+            assert len(ratecontrol.status_text(txbuf, slowed, hz)[1]) <= 50
+
+
 def test_reports_are_rate_limited_when_the_buffer_flaps():
     v = Vehicle()
     texts = []
