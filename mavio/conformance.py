@@ -2,8 +2,14 @@
 
     python -m mavio.conformance FILE.tlog [...]      # prints the problems, exit 1 if any
 
+Every record of the log is read, to the end; every problem is counted, the first
+``MAX_PROBLEMS`` of each log are listed and the summary line says how many more there
+were (e.g. ``46889 messages, 5120 problem(s): the first 200 listed, 4920 more not shown``).
+
 For every message of every source (system, component): each float field finite; each
-enum field a value of its enum (for a bitmask enum, only its flags); headings in [-pi, pi]
+enum field a value of its enum (for a bitmask enum, only its flags), except a field that
+echoes the request it answers (:data:`ECHOED`: COMMAND_ACK.command is the id of the command
+acknowledged, whatever it was, an unknown one answered UNSUPPORTED included); headings in [-pi, pi]
 and pitch in [-pi/2, pi/2] where common.xml gives radians of those ranges (ATTITUDE,
 POSITION_TARGET_LOCAL_NED.yaw, ...); ``time_boot_ms`` never going back per source and
 message; and each source's sequence numbers moving forward (mod 256, gaps allowed: a
@@ -17,13 +23,54 @@ from __future__ import annotations
 import math
 import sys
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .link import MAV_COMP_ID_TELEMETRY_RADIO, RADIO_SYSID, mavlink2 as mav
 
 ANGLE_PI = {"yaw", "roll", "heading_rad"}  # radians in [-pi, pi]
 ANGLE_HALF_PI = {"pitch"}  # radians in [-pi/2, pi/2]
-MAX_PROBLEMS = 200
+MAX_PROBLEMS = 200  # problems listed per log (all of them are counted)
+# enum fields that echo the request they answer, held to no enum: the spec has COMMAND_ACK
+# carry the command id of the COMMAND_LONG/COMMAND_INT it acknowledges (an unknown command
+# is answered MAV_RESULT_UNSUPPORTED with its own id), MISSION_ACK the mission type of the
+# transaction, PARAM_EXT_ACK the type of the PARAM_EXT_SET
+ECHOED = frozenset({("COMMAND_ACK", "command"), ("MISSION_ACK", "mission_type"), ("PARAM_EXT_ACK", "param_type")})
+
+
+@dataclass
+class Problems:
+    """Problems of one log: ``total`` counted, the first ``limit`` of them in ``listed``."""
+
+    limit: int = MAX_PROBLEMS
+    total: int = 0
+    listed: list[str] = field(default_factory=list)
+
+    def append(self, text: str) -> None:
+        self.total += 1
+        if len(self.listed) < self.limit:
+            self.listed.append(text)
+
+    @property
+    def unlisted(self) -> int:
+        return self.total - len(self.listed)
+
+
+@dataclass
+class TlogCheck:
+    """What :func:`check_tlog` found: ``messages`` decoded (every record to the end),
+    ``bad_data`` records that did not decode, and the problems (each of those is one)."""
+
+    messages: int
+    bad_data: int
+    problems: Problems
+
+    def summary(self) -> str:
+        p = self.problems
+        text = f"{self.messages} messages, {p.total} problem(s)"
+        if p.unlisted:
+            text += f": the first {len(p.listed)} listed, {p.unlisted} more not shown"
+        return text
 
 
 def _enum_ok(name: str, value: int) -> bool:
@@ -42,8 +89,8 @@ def _enum_ok(name: str, value: int) -> bool:
     return False
 
 
-def check_message(m, problems: list[str], where: str) -> None:
-    """Field-by-field checks of one decoded message."""
+def check_message(m, problems: list[str] | Problems, where: str) -> None:
+    """Field-by-field checks of one decoded message (appended to ``problems``)."""
     cls = type(m)
     units = getattr(cls, "fieldunits_by_name", {})
     enums = getattr(cls, "fieldenums_by_name", {})
@@ -53,7 +100,7 @@ def check_message(m, problems: list[str], where: str) -> None:
         for x in values:
             if isinstance(x, float) and not math.isfinite(x):
                 problems.append(f"{where} {m.get_type()}.{f}={x} is not finite")
-        if f in enums and isinstance(v, int) and not _enum_ok(enums[f], v):
+        if f in enums and isinstance(v, int) and (m.get_type(), f) not in ECHOED and not _enum_ok(enums[f], v):
             problems.append(f"{where} {m.get_type()}.{f}={v} is not a value of {enums[f]}")
         if units.get(f) == "rad" and isinstance(v, float) and math.isfinite(v):
             if f in ANGLE_PI and not -math.pi <= v <= math.pi:
@@ -62,19 +109,21 @@ def check_message(m, problems: list[str], where: str) -> None:
                 problems.append(f"{where} {m.get_type()}.{f}={v:.4f} rad is outside [-pi/2, pi/2]")
 
 
-def check_tlog(path: str | Path) -> tuple[int, list[str]]:
-    """(messages read, problems) of a tlog; stops listing after MAX_PROBLEMS."""
+def check_tlog(path: str | Path, limit: int = MAX_PROBLEMS) -> TlogCheck:
+    """Check every record of a tlog, to the end; every problem is counted, the first
+    ``limit`` are listed."""
     from pymavlink import mavutil
 
     log = mavutil.mavlink_connection(str(path), dialect="common")
-    problems: list[str] = []
+    problems = Problems(limit)
     last_time: dict[tuple, int] = {}
     last_seq: dict[tuple, int] = {}
-    n = 0
+    n = bad = 0
     counts: dict[tuple, int] = defaultdict(int)
     while (m := log.recv_match()) is not None:
         if m.get_type() == "BAD_DATA":
-            problems.append(f"message {n}: BAD_DATA")
+            bad += 1
+            problems.append(f"after message {n}: BAD_DATA")
             continue
         n += 1
         src = (m.get_srcSystem(), m.get_srcComponent())
@@ -95,9 +144,7 @@ def check_tlog(path: str | Path) -> tuple[int, list[str]]:
                 problems.append(f"{where} sequence {seq} after {last_seq[src]}: not forward")
         last_seq[src] = seq
         counts[src] += 1
-        if len(problems) >= MAX_PROBLEMS:
-            break
-    return n, problems
+    return TlogCheck(n, bad, problems)
 
 
 def main(argv=None) -> int:
@@ -108,11 +155,11 @@ def main(argv=None) -> int:
         return 0 if args else 2
     bad = 0
     for path in args:
-        n, problems = check_tlog(path)
-        for p in problems:
+        check = check_tlog(path)
+        for p in check.problems.listed:
             print(f"{path}: {p}")
-        print(f"{path}: {n} messages, {len(problems)} problem(s)")
-        bad += len(problems)
+        print(f"{path}: {check.summary()}")
+        bad += check.problems.total
     return 1 if bad else 0
 
 
