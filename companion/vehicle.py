@@ -95,6 +95,7 @@ class Companion:
         self.failsafe = False
         self._cfg_next: list[Outgoing] = []  # CFG_ID of the last CFG_VER, for the next state burst
         self._cfg_deferred = False  # a report came due while a CFG_ID waited: it goes with the next burst
+        self._health_deferred = False  # the link-health report came due while a CFG_ID waited
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
         self._att_why = ""  # what the last refused ATTITUDE had wrong
@@ -471,7 +472,12 @@ class Companion:
                 out.append(Outgoing(port, messages.attitude(t_ms, self._state)))
         if due("target", t_ms):
             out += self.target_messages()
-        if due("health", t_ms):
+        # the link-health report (NAMED_VALUE_INT, like CFG_VER / CFG_ID) waits while a CFG_ID
+        # does: that one carries its CFG_VER's earlier time, and a source's time_boot_ms never
+        # goes back (a CFG_ID held through a gap in the states went out after a later report)
+        health = due("health", t_ms) or self._health_deferred
+        self._health_deferred = health and bool(self._cfg_next)
+        if health and not self._health_deferred:
             if self.health_source is not None:
                 self.health_source()
             out += self.health_messages(t_ms)

@@ -450,6 +450,30 @@ def test_the_configuration_id_goes_in_two_successive_state_bursts():
         assert all(not steps[j][2] for j in range(k + 1, nxt))
 
 
+def test_named_value_int_times_never_go_back_across_a_gap_in_the_states():
+    """A CFG_ID waiting for its burst carries its CFG_VER's time; when the states stop while
+    it waits (refused, a stalled link) and come back 13 s later, the link-health report due
+    then waits for it: the vehicle's NAMED_VALUE_INT time_boot_ms never goes back (it went
+    from the health report's 13 s later time back to the CFG_ID's)."""
+    b = Bench(sysid=1)
+    stamps: list[tuple[int, str]] = []
+    t = 0
+    gap_done = False
+    while t < 20000:
+        out = b.state(_state(3.0, 2.0, 1.0), t_ms=t)
+        stamps += [(m.time_boot_ms, m.name) for m in _of(out, "NAMED_VALUE_INT", Port.RADIO)]
+        if not gap_done and t > 1500 and b.c._cfg_next:  # a CFG_ID waits: the states stop for 13 s
+            t += 13000
+            gap_done = True
+        else:
+            t += 10
+    assert gap_done
+    assert all(a[0] <= b_[0] for a, b_ in zip(stamps, stamps[1:])), \
+        [(a, b_) for a, b_ in zip(stamps, stamps[1:]) if a[0] > b_[0]]
+    names = {n for _, n in stamps}
+    assert {"CFG_VER", "CFG_ID", "SIG_DROP"} <= names  # the health reports still go out
+
+
 def test_a_clock_reset_drops_a_waiting_cfg_id_of_the_old_clock():
     """The autopilot's clock went back while a CFG_ID waited for its burst: it is not sent
     (no CFG_VER of the new clock pairs with it); the next report pairs anew."""
