@@ -345,20 +345,28 @@ class HubRig:
         self.hub.close()
 
 
-def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_base, tmp_path):
-    """--gcs-lockstep: the clock waits at a tick until the ground station has answered the
-    radio's TIMESYNC request; a ground station silent for failsafe_timeout_s leaves the
-    lockstep and the run goes on."""
+def _gcs_lockstep_rig(fc_base, tmp_path, duration_s: float, failsafe_timeout_s: float):
+    """A --gcs-lockstep HubRig whose ground station is a plain UDP socket (5 s receive
+    timeout) on the rig's GCS port: (socket, rig)."""
     import socket
-
-    from mavio.link import mavlink2
 
     radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", radio_base))
     gcs.settimeout(5.0)
-    rig = HubRig(fc_base, tmp_path, radio_base, f"udpout:127.0.0.1:{radio_base}", 3.0, lockstep=True,
-                 failsafe_timeout_s=0.5, startup_timeout_s=10.0, gcs_lockstep=True)
+    rig = HubRig(fc_base, tmp_path, radio_base, f"udpout:127.0.0.1:{radio_base}", duration_s, lockstep=True,
+                 failsafe_timeout_s=failsafe_timeout_s, startup_timeout_s=10.0, gcs_lockstep=True)
+    return gcs, rig
+
+
+def test_gcs_lockstep_waits_for_the_ground_station_then_drops_a_silent_one(fc_base, tmp_path):
+    """--gcs-lockstep: the clock waits at a tick until the ground station has answered the
+    radio's TIMESYNC request; a ground station silent for failsafe_timeout_s leaves the
+    lockstep and the run goes on."""
+
+    from mavio.link import mavlink2
+
+    gcs, rig = _gcs_lockstep_rig(fc_base, tmp_path, 3.0, failsafe_timeout_s=0.5)
     bridge, hub, th, out, logs = rig.bridge, rig.hub, rig.th, rig.out, rig.logs
     try:
         rig.start()
@@ -390,17 +398,11 @@ def test_gcs_lockstep_sends_an_unanswered_request_again_so_a_late_ground_station
     """--gcs-lockstep: a ground station that missed the first TIMESYNC request (it was not
     listening yet) gets it again every 0.5 s; answering the repeat, it joins within a second
     instead of holding the clock for the startup timeout and leaving the lockstep."""
-    import socket
 
     from mavio.link import mavlink2
     from sim_bridge.bridge import GCS_SYNC_REPEAT_S
 
-    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(0, N + 1))
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    gcs.bind(("127.0.0.1", radio_base))
-    gcs.settimeout(5.0)
-    rig = HubRig(fc_base, tmp_path, radio_base, f"udpout:127.0.0.1:{radio_base}", 2.0, lockstep=True,
-                 failsafe_timeout_s=2.0, startup_timeout_s=10.0, gcs_lockstep=True)
+    gcs, rig = _gcs_lockstep_rig(fc_base, tmp_path, 2.0, failsafe_timeout_s=2.0)
     bridge, hub, th, out, logs = rig.bridge, rig.hub, rig.th, rig.out, rig.logs
     try:
         rig.start()
