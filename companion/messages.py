@@ -61,10 +61,9 @@ def local_position(t_ms: int, state) -> object:
 
 def attitude(t_ms: int, state) -> object:
     """ATTITUDE of a paper-frame state (angles and rates are shared with NED); every angle
-    in [-pi, pi] as common.xml has it (a state may carry any winding: roll 5.16 is -1.12)."""
-    return mav.MAVLink_attitude_message(int(t_ms), wrap_pi(state[ROLL]), wrap_pi(state[PITCH]),
-                                        frames.yaw_to_mavlink(state[YAW]),
-                                        state[P], state[Q], state[R])
+    as common.xml and a ground station have it (frames.attitude_to_mavlink: roll 5.16 is -1.12)."""
+    roll, pitch, yaw = frames.attitude_to_mavlink(state[ROLL], state[PITCH], state[YAW])
+    return mav.MAVLink_attitude_message(int(t_ms), roll, pitch, yaw, state[P], state[Q], state[R])
 
 
 def position_target(t_ms: int, x: float, y: float, alt_m: float, yaw: float) -> object:

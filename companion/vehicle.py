@@ -317,19 +317,25 @@ class Companion:
         return []
 
     def _refused(self, t_ms: int, why: str) -> list[Outgoing]:
-        """An own state refused (``why`` names the value): the held command, and once states
-        have been refused for ``REFUSED_FAILSAFE_S`` the failsafe, as for a silent autopilot
-        link (said once; a valid state ends it: "autopilot link restored")."""
-        out = self._hold(t_ms)
+        """An own state refused (``why`` names the value): the held command; once states have
+        been refused for ``REFUSED_FAILSAFE_S`` the failsafe, as for a silent autopilot link
+        (said once; a valid state ends it: "autopilot link restored"): no command answers the
+        states any more, so the autopilot flies its own failsafe (the bridge's, docs/companion.md),
+        and the HEARTBEATs (MAV_STATE_CRITICAL) go on at their rate."""
         since = self._refused_since_ms
         if since is None or t_ms < since:
             self._refused_since_ms = since = t_ms
+        out: list[Outgoing] = []
         if not self.failsafe and t_ms - since >= REFUSED_FAILSAFE_S * 1000:
             self.failsafe = True
             out += self.status(mav.MAV_SEVERITY_CRITICAL,
                                f"autopilot states refused for {(t_ms - since) / 1000:.1f} s ({why}): failsafe")
             out += self.heartbeats()
-        return out
+        elif self.schedule.due("hb", t_ms):  # no step runs: its broadcasts do not
+            out += self.heartbeats()
+        if self.failsafe:
+            return out
+        return self._hold(t_ms) + out
 
     def _on_local_position(self, m) -> list[Outgoing]:
         att, self._att = self._att, None

@@ -33,6 +33,18 @@ def angle_to_mavlink(angle: float) -> float:
     return math.remainder(float(angle), 2.0 * math.pi)
 
 
+def attitude_to_mavlink(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
+    """ZYX Euler angles (rad, any winding) as MAVLink's ATTITUDE carries them: roll and yaw in
+    [-pi, pi], pitch in [-pi/2, pi/2], the same rotation (a pitch past the vertical is
+    pi - pitch with roll and yaw turned by pi: a vehicle over on its back); exact (the same
+    floats) when they are inside those ranges already."""
+    r, p, y = angle_to_mavlink(roll), angle_to_mavlink(pitch), angle_to_mavlink(yaw)
+    if abs(p) > math.pi / 2:
+        p = math.copysign(math.pi, p) - p
+        r, y = angle_to_mavlink(r + math.pi), angle_to_mavlink(y + math.pi)
+    return r, p, y
+
+
 def yaw_to_mavlink(yaw: float) -> float:
     """A heading (rad, any winding) as MAVLink sends it: in [-pi, pi] (common.xml, ATTITUDE.yaw).
     The paper frame and NED share the heading, so this is only the wrap."""

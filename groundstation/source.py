@@ -29,11 +29,16 @@ GCS_LINK_ID = 0  # the link id in the console's signatures (streams are also key
 def sign_link(link: Link, key: bytes | None) -> None:
     """MAVLink 2 signing on ``link`` with ``key`` (None: leave it unsigned): every frame
     sent is signed, frames not signed with the key are dropped (RADIO_STATUS excepted, a
-    radio modem cannot sign)."""
+    radio modem cannot sign, and only from the link's own modem: a serial radio, or over UDP
+    the peer that sends signed frames, :meth:`mavio.link.Link.restrict_unsigned_to_modem`)."""
     if key is not None:
         from mavio.signing import Signer
 
         link.enable_signing(Signer(key, GCS_LINK_ID))
+        try:
+            link.restrict_unsigned_to_modem()
+        except ValueError:  # a UDP link parsed as one stream cannot tell its senders apart
+            pass
 
 
 @dataclass

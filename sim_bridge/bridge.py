@@ -52,7 +52,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from flightcore.battery import CHARGE_CRITICAL, BatteryState
-from flightcore.frames import angle_to_mavlink, position_paper_to_ned, velocity_paper_to_ned, yaw_to_mavlink
+from flightcore.frames import attitude_to_mavlink, position_paper_to_ned, velocity_paper_to_ned
 from mavio.link import Link, mavlink2
 from mavio.loop import check_spin_window, settle_gc, spin_ready
 
@@ -591,10 +591,10 @@ class Bridge:
         battery reports when they are due (the companion's step that follows has them)."""
         r = s.tolist()
         # ATTITUDE: angles and rates are shared by the paper and NED frames (flightcore.frames);
-        # every angle in [-pi, pi] as common.xml has it, a flipped vehicle's roll too
+        # its angles in common.xml's ranges, a flipped vehicle's too (the same rotation)
         x, y, z_ned = position_paper_to_ned(r[0], r[1], r[2])
         vx, vy, vz_ned = velocity_paper_to_ned(r[6], r[7], r[8])
-        att = (time_boot_ms, angle_to_mavlink(r[3]), angle_to_mavlink(r[4]), yaw_to_mavlink(r[5]), r[9], r[10], r[11])
+        att = (time_boot_ms, *attitude_to_mavlink(r[3], r[4], r[5]), r[9], r[10], r[11])
         state = ((mavlink2.MAVLink_attitude_message, att),
                  (mavlink2.MAVLink_local_position_ned_message, (time_boot_ms, x, y, z_ned, vx, vy, vz_ned)))
         if not battery:

@@ -212,11 +212,12 @@ class RadioHub:
                     if problem is not None:
                         guard.count(drops, problem)
                         continue
-                    if frame_header(f)[2] == MSG_RADIO_STATUS:  # the modem's own, never on the air
+                    sysid, _, msgid = frame_header(f)
+                    if msgid == MSG_RADIO_STATUS:  # the modem's own, never on the air
                         guard.count(drops, MODEM_ONLY)
                         continue
                     if claimed is None and node != GCS_NODE:
-                        claimed = frame_header(f)[0]
+                        claimed = sysid
                         self._watch_sysid(claimed, node, addr)
                     if self.lockstep and self._held_back(node, f):
                         peer_ok = peer_ok or (learns and self._authentic(node, f))

@@ -754,14 +754,18 @@ def test_own_states_refused_for_two_seconds_enter_the_failsafe_said_once_and_rec
         out = b.c.receive(Port.AUTOPILOT, b.fc.relay(mav.MAVLink_attitude_message(t_ms, 450.0, 0, 0, 0, 0, 0)))
         return out + b.c.receive(Port.AUTOPILOT, b.fc.relay(messages.local_position(t_ms, good)))
 
-    texts, beats = [], []
+    texts, beats, answered = [], [], []
     for k in range(10, 400):  # 3.9 s of refused states
         out = flipped(10 * k)
-        assert len(_of(out, "HIL_ACTUATOR_CONTROLS")) == 1  # the held command: lockstep goes on
+        answered.append(len(_of(out, "HIL_ACTUATOR_CONTROLS")))
         texts += _texts(out)
-        beats += _of(out, "HEARTBEAT", Port.RADIO)
+        beats += [(10 * k, m) for m in _of(out, "HEARTBEAT", Port.RADIO)]
     assert texts == ["autopilot states refused for 2.0 s (roll=450 rad implausible): failsafe"]
-    assert b.c.failsafe and beats and beats[0].system_status == mav.MAV_STATE_CRITICAL
+    # the held command for 2 s (a lockstep bridge goes on), then none: the autopilot's failsafe flies
+    assert answered == [1] * 200 + [0] * 190, answered
+    critical = [t for t, m in beats if m.system_status == mav.MAV_STATE_CRITICAL]
+    assert b.c.failsafe and critical[0] == 2100 and len(critical) >= 2  # the entry's, then at 1 Hz
+    assert all(b_ - a <= 1000 for a, b_ in zip(critical, critical[1:]))
     assert b.c.counters.out_of_range == 390 and b.c.counters.steps == 10
     out = b.state(good, t_ms=4000)
     assert "autopilot link restored" in _texts(out) and not b.c.failsafe
@@ -771,8 +775,12 @@ def test_own_states_refused_for_two_seconds_enter_the_failsafe_said_once_and_rec
     assert not b.c.failsafe
 
 
-def test_attitude_broadcast_angles_stay_in_minus_pi_to_pi():
+def test_attitude_broadcast_angles_stay_in_common_xml_ranges():
     s = _state(0.0, 0.0, 1.0, roll=5.16, pitch=-4.0)
     m = messages.attitude(0, s)
-    assert abs(m.roll - (5.16 - 2 * math.pi)) < 1e-9 and abs(m.pitch - (-4.0 + 2 * math.pi)) < 1e-9
-    assert -math.pi <= m.roll <= math.pi and -math.pi <= m.pitch <= math.pi
+    # pitch -4.0 is 2.28 rad wound once: past the vertical, so pi - 2.28 with roll and yaw turned by pi
+    assert abs(m.pitch - (math.pi - (2 * math.pi - 4.0))) < 1e-9
+    assert abs(m.roll - math.remainder(5.16 + math.pi, 2 * math.pi)) < 1e-9
+    assert -math.pi <= m.roll <= math.pi and -math.pi / 2 <= m.pitch <= math.pi / 2 and -math.pi <= m.yaw <= math.pi
+    m = messages.attitude(0, _state(0.0, 0.0, 1.0, roll=0.1, pitch=-0.2))
+    assert (m.roll, m.pitch) == pytest.approx((0.1, -0.2), abs=1e-7)  # (float32 on the wire)

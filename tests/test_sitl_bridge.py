@@ -571,12 +571,23 @@ def test_realtime_radio_delivers_again_at_once_after_the_bridge_stalls(fc_base, 
         rig.close(listener)
 
 
-def test_a_flipped_vehicles_attitude_is_sent_inside_common_xml_ranges():
-    """ATTITUDE roll, pitch and yaw in [-pi, pi] whatever the simulated angles' winding (a
-    vehicle that flipped has a roll of hundreds of rad); inside the range the very floats."""
+def _rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """ZYX Euler angles -> rotation matrix."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+@pytest.mark.parametrize("angles", [(450.0, -7.5, 20.0), (0.3, 2.0, -1.0), (-3.0, -1.9, 3.1), (0.3, -0.2, 3.0)])
+def test_a_flipped_vehicles_attitude_is_sent_inside_common_xml_ranges(angles):
+    """ATTITUDE roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2] (as the conformance check
+    holds them), whatever the simulated angles' winding (a vehicle that flipped has a roll of
+    hundreds of rad) and the same rotation; inside the ranges the very floats."""
     import math
 
     from mavio.link import mavlink2
+    from mavio.conformance import check_message
     from sim_bridge.bridge import VehicleFC
 
     class Capture:
@@ -586,13 +597,15 @@ def test_a_flipped_vehicles_attitude_is_sent_inside_common_xml_ranges():
     link = Capture()
     v = VehicleFC(2, link)  # type: ignore[arg-type]
     s = np.zeros(12)
-    s[3:6] = (450.0, -7.5, 20.0)  # roll, pitch, yaw (rad)
+    s[3:6] = angles  # roll, pitch, yaw (rad)
     Bridge._send_state(None, v, s, 1234)  # type: ignore[arg-type]  (no battery: self unused)
     (att_cls, att), (pos_cls, _) = link.msgs
     assert att_cls is mavlink2.MAVLink_attitude_message and att[0] == 1234
-    for got, sim in zip(att[1:4], (450.0, -7.5, 20.0)):
-        assert -math.pi <= got <= math.pi and math.isclose(math.cos(got), math.cos(sim), abs_tol=1e-9)
-        assert math.isclose(math.sin(got), math.sin(sim), abs_tol=1e-9)
-    s[3:6] = (0.3, -0.2, 3.0)
-    Bridge._send_state(None, v, s, 1244)  # type: ignore[arg-type]
-    assert link.msgs[0][1][1:4] == (0.3, -0.2, 3.0)  # unchanged inside the range
+    roll, pitch, yaw = att[1:4]
+    assert -math.pi <= roll <= math.pi and -math.pi / 2 <= pitch <= math.pi / 2 and -math.pi <= yaw <= math.pi
+    assert np.allclose(_rotation(roll, pitch, yaw), _rotation(*angles), atol=1e-9)
+    problems: list[str] = []
+    check_message(att_cls(*att), problems, "ATTITUDE")
+    assert problems == []
+    if angles == (0.3, -0.2, 3.0):
+        assert (roll, pitch, yaw) == angles  # unchanged inside the ranges
