@@ -370,7 +370,17 @@ class Runner:
         if (self._last_state is None or silent >= hb) and now - self._last_idle_hb >= hb:
             self._last_idle_hb = now
             self.send(self.companion.heartbeats())
-        if silent >= self.failsafe_timeout_s and not self._silence_reported and not self._buffered(Port.AUTOPILOT):
+        if silent >= self.failsafe_timeout_s and not self._silence_reported:
+            # judged on what has been read: what waits on the autopilot link (a process that
+            # was not scheduled) is read first, at most DRAIN_LIMIT datagrams (a flood of
+            # garbage cannot put the notice off)
+            for _ in range(DRAIN_LIMIT):
+                if not self._buffered(Port.AUTOPILOT):
+                    break
+                self._drain_autopilot()
+            if self._last_state is not None:  # a state was waiting: no silence
+                silent = min(silent, max(0.0, self._clock() - self._last_state))
+        if silent >= self.failsafe_timeout_s and not self._silence_reported:
             self._silence_reported = True
             if self.autopilot_off:
                 log.info("vehicle %d: no state for %.1f s since the autopilot powered off", self.companion.sysid,

@@ -195,6 +195,14 @@ def test_a_stalled_runner_reads_the_waiting_heartbeats_before_declaring_the_gcs_
     assert c.faults.gcs_lost_t is not None and lost == "ground station lost (5.1 s): holding, landing in 30 s"
 
 
+def _fc_state(t_ms: int) -> list:
+    """An autopilot state (ATTITUDE, LOCAL_POSITION_NED at t_ms, hovering at 1 m) as received."""
+    from mavio.codec import FrameCodec
+    fc = FrameCodec(1, 1)
+    return [fc.relay(mav.MAVLink_attitude_message(t_ms, 0, 0, 0, 0, 0, 0)),
+            fc.relay(mav.MAVLink_local_position_ned_message(t_ms, 0, 0, -1.0, 0, 0, 0))]
+
+
 def test_a_stalled_runner_does_not_call_a_waiting_autopilot_state_a_silence():
     now = [0.0]
     c = Companion(1, Setup.load("paper-cyclic"))
@@ -202,12 +210,24 @@ def test_a_stalled_runner_does_not_call_a_waiting_autopilot_state_a_silence():
     r = Runner(c, ap, QuietLink(), gcs=gcs, clock=lambda: now[0], failsafe_timeout_s=2.0)
     r._last_state = 0.0
     now[0] += 6.5
-    ap.queue.append(object())  # a state waiting in the socket
+    ap.queue += _fc_state(6500)  # a state waiting in the socket: read before the silence is judged
     r._timers()
-    assert not r._silence_reported and not c.failsafe
-    ap.queue.clear()
+    assert not r._silence_reported and not c.failsafe and not ap.queue and r._last_state == 6.5
+    now[0] += 2.5
     r._timers()  # nothing waiting: a silence
     assert r._silence_reported
+
+
+def test_a_flood_of_other_frames_on_the_autopilot_link_does_not_put_off_the_silence_notice():
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic"))
+    ap = QueuedLink()
+    r = Runner(c, ap, QuietLink(), clock=lambda: now[0], failsafe_timeout_s=2.0)
+    r._last_state = 0.0
+    now[0] += 3.0
+    ap.queue += [_gcs_hb() for _ in range(5000)]  # always something waiting, never a state
+    r._timers()
+    assert r._silence_reported and len(ap.queue) < 5000
 
 
 def test_leader_loss_makes_the_followers_hold():
