@@ -17,8 +17,9 @@ per-vehicle law step reads it as it is. A vehicle is
 Poses are dead-reckoned to the query time: ``p + v * age`` and ``yaw + yaw_rate * age``.
 
 Frames are stamped with the time of the last completed step (lockstep order). After a gap
-in the state stream longer than the timeout (:meth:`NeighbourTable.mark_step`), what was
-heard during the gap is stamped with the step that ends it instead.
+in the state stream longer than the timeout during which the process itself was not run
+(:meth:`NeighbourTable.mark_step`), what it read since is stamped with the step that ends
+the gap instead: it waited in the socket.
 """
 
 from __future__ import annotations
@@ -108,12 +109,12 @@ class NeighbourTable:
         self._new_att[sysid - 1] = True
 
     def mark_step(self, t: float, gap: bool) -> None:
-        """A step at companion time ``t``. With ``gap`` (the clock advanced by more than
-        the timeout since the last step: the state stream stopped, or this process was not
-        scheduled while its input queued up), what was heard since the last step waited in
-        the socket during the gap: it is stamped ``t``, not the last step's time, so a
-        vehicle that was talking all along is not declared lost and restored a step later.
-        A vehicle silent through the gap is heard of nothing and is judged as always."""
+        """A step at companion time ``t``. With ``gap`` (the clock advanced by more than the
+        timeout since the last step while this process was not scheduled and its input queued
+        up: the caller knows), what was heard since the last step waited in the socket: it is
+        stamped ``t``, not the last step's time, so a vehicle that was talking all along is
+        not declared lost and restored a step later. A vehicle silent through the gap is
+        heard of nothing and is judged as always."""
         if gap:
             self.table[self._new_pos, step.NB_TPOS] = t
             self.table[self._new_att, step.NB_TATT] = t

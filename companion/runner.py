@@ -118,6 +118,7 @@ class Runner:
         self._start = clock()
         self._last_state: float | None = None  # wall time of the last state message
         self._last_idle_hb = -math.inf
+        self._pass_end: float | None = None  # when the last pass ended (a stall is time between passes)
         self._silence_reported = False
         self.decode_errors = 0
         self.handler_errors = 0
@@ -162,7 +163,16 @@ class Runner:
 
     def run_once(self) -> None:
         """One pass of the loop (see the module docstring); waits at most ``max_wait_s``."""
-        ready = self._wait(0.0 if self._any_pending() else self._wait_s())
+        timeout = 0.0 if self._any_pending() else self._wait_s()
+        asleep = self._clock()
+        ready = self._wait(timeout)
+        woke = self._clock()
+        # this process was not run for longer than a neighbour's timeout (SIGSTOP, a host
+        # stall): before the wait, or beyond the wait's own timeout
+        ended, self._pass_end = self._pass_end, None
+        stalled = max(0.0, woke - asleep - timeout) + (asleep - ended if ended is not None else 0.0)
+        if stalled > self.companion.neighbours.timeout_s:
+            self.companion.note_stall()
         emptied = True
         for port in (Port.RADIO, Port.GCS):
             if port in ready or self._pending(port):
@@ -172,6 +182,7 @@ class Runner:
             # datagram already there: whatever was sent before that state has been handled
             self._drain_autopilot(seen=emptied and Port.AUTOPILOT in ready and self._ap_datagrams)
         self._timers()
+        self._pass_end = self._clock()
 
     # ------------------------------------------------------------ waiting
 

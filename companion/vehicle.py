@@ -96,6 +96,7 @@ class Companion:
         self._cfg_next: list[Outgoing] = []  # CFG_ID of the last CFG_VER, for the next state burst
         self._cfg_deferred = False  # a report came due while a CFG_ID waited: it goes with the next burst
         self._health_deferred = False  # the link-health report came due while a CFG_ID waited
+        self._stalled = False  # note_stall(): the runner was not scheduled for a neighbour's timeout
         self._clock_ms: int | None = None
         self._att: tuple[int, tuple | None] | None = None  # pending ATTITUDE (time_boot_ms, values or None)
         self._att_why = ""  # what the last refused ATTITUDE had wrong
@@ -385,7 +386,10 @@ class Companion:
         s[3:6] = att[0:3]
         s[9:12] = att[3:6]
         self.counters.steps += 1
-        self.neighbours.mark_step(t, gap=dt > self.neighbours.timeout_s)
+        # the process was not run while the states stopped: what it read since waited in its
+        # sockets (a neighbour frame read while it ran through a gap keeps its stamp)
+        self.neighbours.mark_step(t, gap=self._stalled and dt > self.neighbours.timeout_s)
+        self._stalled = False
         out += self._neighbour_events(t)
         out += self.agreement.step(self, t, t_ms)  # a change due now, the vote on the neighbours' ids
         out += self._update_mode(t)
@@ -600,6 +604,11 @@ class Companion:
         if events:
             self.ref.hold(self.reference())
         return self._events(events)
+
+    def note_stall(self) -> None:
+        """The runner was not run for longer than a neighbour's timeout (SIGSTOP, a host
+        stall): what it reads next waited in its sockets (NeighbourTable.mark_step)."""
+        self._stalled = True
 
     def gcs_restored(self) -> list[Outgoing]:
         return self._events(self.faults.gcs_restored(landing=self.flight.state == FlightState.LANDING))

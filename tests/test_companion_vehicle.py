@@ -185,6 +185,7 @@ def test_neighbours_heard_during_a_gap_in_the_states_are_not_declared_lost():
     for k in range(10):
         b.peer(3, _state(-1.0, -2.0, 1.0))
         b.state(own, t_ms=10 * k)
+    b.c.note_stall()  # the runner woke 6.5 s late (companion/runner.py run_once)
     nb = b.peer(3, _state(-1.0, -2.0, 1.0))
     out = b.state(own, t_ms=6590)
     out += b.state(own, t_ms=6600)
@@ -193,6 +194,13 @@ def test_neighbours_heard_during_a_gap_in_the_states_are_not_declared_lost():
     assert_allclose(b.c.command, _expected(b, _own_decoded(b, own), [(2, nb)], 1.0), atol=1e-12)
     out = b.state(own, t_ms=13100)  # a gap with nothing heard: lost, as always
     assert any(t.startswith("neighbour 3 lost: silent 6.5 s") for t in _texts(out)), _texts(out)
+    # the states stopped while the process ran: a frame read during the gap (the neighbour fell
+    # silent soon after it began) keeps its stamp, the last step's: lost at the next step
+    b.peer(3, _state(-1.0, -2.0, 1.0))
+    b.state(own, t_ms=13110)
+    b.peer(3, _state(-1.0, -2.0, 1.0))
+    out = b.state(own, t_ms=19600)
+    assert any(t.startswith("neighbour 3 lost") for t in _texts(out)), _texts(out)
 
 
 def test_normalised_weights_renormalise_over_live_neighbours():

@@ -393,3 +393,16 @@ def test_ground_station_loss_on_the_ground_announces_no_hold_or_landing():
     assert not any("landing in" in t for t in f.texts(1))
     c.gcs_restored()
     assert "ground station back" in f.texts(1) and not any("landing cancelled" in t for t in f.texts(1))
+
+
+def test_a_runner_that_was_not_run_for_a_neighbours_timeout_tells_the_companion():
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic"))
+    r = Runner(c, QueuedLink(), QuietLink(), clock=lambda: now[0], failsafe_timeout_s=2.0, max_wait_s=0.0)
+    r.run_once()
+    now[0] += 0.5  # between passes, as a busy host allows: no stall
+    r.run_once()
+    assert not c._stalled
+    now[0] += 6.5  # SIGSTOP / SIGCONT between two passes
+    r.run_once()
+    assert c._stalled
