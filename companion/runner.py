@@ -119,6 +119,8 @@ class Runner:
         self._last_state: float | None = None  # wall time of the last state message
         self._last_idle_hb = -math.inf
         self._pass_end: float | None = None  # when the last pass ended (a stall is time between passes)
+        self._catching_up = False  # after a stall (real time): step only the newest of the queued states
+        self.skipped_states = 0  # ... the older ones, not stepped
         self._silence_reported = False
         self.decode_errors = 0
         self.handler_errors = 0
@@ -172,7 +174,14 @@ class Runner:
         ended, self._pass_end = self._pass_end, None
         stalled = max(0.0, woke - asleep - timeout) + (asleep - ended if ended is not None else 0.0)
         if stalled > self.companion.neighbours.timeout_s:
+            log.warning("vehicle %d: this loop was not run for %.1f s (a stalled host or process)",
+                        self.companion.sysid, stalled)
             self.companion.note_stall()
+            # the states that queued up meanwhile (real time; a lockstep bridge waits for each
+            # answer, so none) are stepped newest only, not one by one through the stall with
+            # the neighbours' frames all read at the first (they would age out and come back
+            # within the catch-up)
+            self._catching_up = True
         emptied = True
         for port in (Port.RADIO, Port.GCS):
             if port in ready or self._pending(port):
@@ -281,6 +290,12 @@ class Runner:
         stepped = False
         for msg in self._messages(Port.AUTOPILOT):
             t = msg.get_type()
+            if t == "LOCAL_POSITION_NED" and self._catching_up:
+                if self._buffered(Port.AUTOPILOT):  # a newer state waits: this one's deadline is long past
+                    self.skipped_states += 1
+                    self._last_state = self._clock()
+                    continue
+                self._catching_up = False
             if t == "LOCAL_POSITION_NED":
                 stepped = True
                 if self._answered is not None:

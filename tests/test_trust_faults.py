@@ -406,3 +406,24 @@ def test_a_runner_that_was_not_run_for_a_neighbours_timeout_tells_the_companion(
     now[0] += 6.5  # SIGSTOP / SIGCONT between two passes
     r.run_once()
     assert c._stalled
+
+
+def test_after_a_stall_in_real_time_only_the_newest_queued_state_is_stepped():
+    now = [0.0]
+    c = Companion(1, Setup.load("paper-cyclic"))
+    ap = QueuedLink()
+    r = Runner(c, ap, QuietLink(), clock=lambda: now[0], failsafe_timeout_s=2.0, max_wait_s=0.0)
+    ap.queue += _fc_state(0)
+    r.run_once()
+    r.run_once()
+    assert c.counters.steps == 1
+    now[0] += 6.5  # not run for 6.5 s: 650 states queued (5 here)
+    for k in range(1, 6):
+        ap.queue += _fc_state(1000 * k)
+    for _ in range(12):
+        r.run_once()
+    assert c.counters.steps == 2 and r.skipped_states == 4 and c.clock_s == 5.0
+    ap.queue += _fc_state(5010) + _fc_state(5020)  # caught up: one state per pass again, each stepped
+    for _ in range(6):
+        r.run_once()
+    assert c.counters.steps == 4 and r.skipped_states == 4
