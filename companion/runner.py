@@ -19,10 +19,12 @@ Each pass:
    without a state the companion is told once (STATUSTEXT, log) and goes on waiting;
    once a ground station's HEARTBEAT has been heard, ``companion.gcs_timeout_s`` without
    one tells the companion the GCS is lost (faults.py), and its return that it is back;
-   a silence is judged only on what has been read: before the autopilot-silence notice the
-   autopilot link must have nothing waiting, and before the GCS is declared lost the radio
-   and ground-station links are read to their end, so a companion that was not scheduled
-   (SIGSTOP, a host stall) does not declare lost a peer whose messages wait in its sockets;
+   a silence is judged only on what has been read: before the autopilot-silence notice what
+   waits on the autopilot link is read (at most DRAIN_LIMIT datagrams), and before the GCS is
+   declared lost the radio and ground-station links are read to their end, so a companion
+   that was not scheduled (SIGSTOP, a host stall) does not declare lost a peer whose messages
+   wait in its sockets; after such a stall of the loop (longer than a neighbour's timeout)
+   only the newest of the states that queued up is stepped;
    every ``REPORT_PERIOD_S`` a log line with the links' drop counters, if they changed;
    after the autopilot's HEARTBEAT said MAV_STATE_POWEROFF (a bridge at the end of its
    run) its silence is logged at INFO and not reported, and a serial hang-up is no lost link;
