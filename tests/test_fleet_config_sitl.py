@@ -211,13 +211,17 @@ def test_console_changes_the_radius_mid_flight_in_lockstep_under_30_percent_burs
     reports = config_reports(out / "radio.tlog")
     commits = tlog_messages(out / "radio.tlog", {"COMMAND_LONG"})
     commits = [m for m in commits if m.command == 31011]
-    # one vehicle coordinated the change: the leader, or the lowest live sysid while the leader
-    # was not heard (companion/agreement.py; under bursty loss vehicle 2 can lose the leader
-    # just as the PARAM_SET arrives, seen in a run with another test beside it)
+    # one change with one commit time: coordinated by the leader, or the lowest live sysid
+    # while the leader was not heard (companion/agreement.py; under bursty loss vehicle 2 can
+    # lose the leader just as the PARAM_SET arrives, seen in a run with another test beside
+    # it), or both at once, each committing the very same change (hash and time: seen once)
     coordinators = {m.get_srcSystem() for m in commits}
-    assert commits and len(coordinators) == 1, coordinators
-    coordinator, = coordinators
-    if coordinator != 1:
+    assert commits and coordinators <= {1, 2}, coordinators
+    first = {}  # each coordinator's first commit: (hash halves, commit time halves)
+    for m in commits:
+        first.setdefault(m.get_srcSystem(), (m.param4, m.param5, m.param6, m.param7))
+    assert len(set(first.values())) == 1, first
+    for coordinator in sorted(coordinators - {1}):
         lines = (out / f"companion-{coordinator}.log").read_text().splitlines()
         proposed = [n for n, line in enumerate(lines) if ": proposing v1 #" in line]
         assert coordinator == 2 and proposed, lines[-20:]
