@@ -18,7 +18,7 @@ Poses are dead-reckoned to the query time: ``p + v * age`` and ``yaw + yaw_rate 
 
 Frames are stamped with the time of the last completed step (lockstep order). After a gap
 in the state stream longer than the timeout during which the process itself was not run
-(:meth:`NeighbourTable.mark_step`), what it read since is stamped with the step that ends
+(:meth:`NeighbourTable.restamp`), what it read since is stamped with the step that ends
 the gap instead: it waited in the socket.
 """
 
@@ -69,8 +69,6 @@ class NeighbourTable:
         old_fresh = getattr(self, "_was_fresh", None)
         self._was_fresh = np.zeros(self.n, dtype=bool)
         self._events = np.zeros(self.n, dtype=np.int64)  # refresh's scratch
-        self._new_pos = np.zeros(self.n, dtype=bool)  # a position / attitude heard since mark_step
-        self._new_att = np.zeros(self.n, dtype=bool)
         if old_fresh is not None:  # a new Setup of the same fleet: no "restored" events
             self._was_fresh[:min(self.n, old_fresh.shape[0])] = old_fresh[:self.n]
         old_flying, old_agreed = getattr(self, "_flying", None), getattr(self, "_agreed", None)
@@ -96,7 +94,6 @@ class NeighbourTable:
         r[step.NB_X], r[step.NB_Y], r[step.NB_Z] = frames.position_ned_to_paper(x, y, z_ned)
         r[step.NB_VX], r[step.NB_VY], r[step.NB_VZ] = frames.velocity_ned_to_paper(vx, vy, vz_ned)
         r[step.NB_TPOS] = t
-        self._new_pos[sysid - 1] = True
 
     def on_attitude(self, sysid: int, yaw: float, yaw_rate: float, t: float) -> None:
         """ATTITUDE heard at companion time ``t`` (s)."""
@@ -106,20 +103,16 @@ class NeighbourTable:
         r[step.NB_YAW] = yaw
         r[step.NB_YAWRATE] = yaw_rate
         r[step.NB_TATT] = t
-        self._new_att[sysid - 1] = True
 
-    def mark_step(self, t: float, gap: bool) -> None:
-        """A step at companion time ``t``. With ``gap`` (the clock advanced by more than the
-        timeout since the last step while this process was not scheduled and its input queued
-        up: the caller knows), what was heard since the last step waited in the socket: it is
-        stamped ``t``, not the last step's time, so a vehicle that was talking all along is
-        not declared lost and restored a step later. A vehicle silent through the gap is
-        heard of nothing and is judged as always."""
-        if gap:
-            self.table[self._new_pos, step.NB_TPOS] = t
-            self.table[self._new_att, step.NB_TATT] = t
-        self._new_pos[:] = False
-        self._new_att[:] = False
+    def restamp(self, since: float, t: float) -> None:
+        """What was heard since the step at ``since`` (stamped with that step's time) is
+        stamped ``t``: after a gap in the states while this process was not scheduled (the
+        caller knows) it waited in the socket, so a vehicle that was talking all along is not
+        declared lost and restored a step later. A vehicle silent through the gap was heard
+        of nothing since and is judged as always."""
+        for col in (step.NB_TPOS, step.NB_TATT):
+            heard = self.table[:, col] == since
+            self.table[heard, col] = t
 
     def on_heartbeat(self, sysid: int, participating: bool) -> None:
         if self._row(sysid) is not None:
@@ -195,8 +188,6 @@ class NeighbourTable:
 
     def clear(self) -> None:
         self.table = step.new_table(self.n)
-        self._new_pos[:] = False
-        self._new_att[:] = False
         self._was_fresh[:] = False
         self._flying[:] = True
         for k in np.flatnonzero(~self._agreed):

@@ -388,7 +388,8 @@ class Companion:
         self.counters.steps += 1
         # the process was not run while the states stopped: what it read since waited in its
         # sockets (a neighbour frame read while it ran through a gap keeps its stamp)
-        self.neighbours.mark_step(t, gap=self._stalled and dt > self.neighbours.timeout_s)
+        if self._stalled and prev is not None and dt > self.neighbours.timeout_s:
+            self.neighbours.restamp(prev / 1000.0, t)
         self._stalled = False
         out += self._neighbour_events(t)
         out += self.agreement.step(self, t, t_ms)  # a change due now, the vote on the neighbours' ids
@@ -607,7 +608,7 @@ class Companion:
 
     def note_stall(self) -> None:
         """The runner was not run for longer than a neighbour's timeout (SIGSTOP, a host
-        stall): what it reads next waited in its sockets (NeighbourTable.mark_step)."""
+        stall): what it reads next waited in its sockets (NeighbourTable.restamp)."""
         self._stalled = True
 
     def gcs_restored(self) -> list[Outgoing]:
