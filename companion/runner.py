@@ -303,10 +303,7 @@ class Runner:
                 if self._answered is not None:
                     self._state_gap_s = self._clock() - self._answered
                 if not seen:
-                    ready = self._wait(0.0)  # one readiness check, not a read attempt per idle link
-                    for port in (Port.RADIO, Port.GCS):
-                        if port in ready or self._pending(port):
-                            self._drain(port)
+                    self._drain_ground()
                 seen = False  # a second state of the pass (a stream link): check again
             if t in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 self._last_state = self._clock()
@@ -454,8 +451,9 @@ class Runner:
 
     def _drain_ground(self) -> None:
         """Read the radio and ground-station links to their end (at most DRAIN_LIMIT each)."""
+        ready = self._wait(0.0)  # one readiness check, not a read attempt per idle link
         for port in (Port.RADIO, Port.GCS):
-            if self._buffered(port):
+            if port in ready or self._pending(port):
                 self._drain(port)
 
     # ------------------------------------------------------------ link health
