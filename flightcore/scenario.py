@@ -680,9 +680,7 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
     ground station's and the companion's parameter changes (they always carry every
     formation setting)."""
     f, t, v = sc.formation, sc.topology, sc.vehicles
-
-    def given(key: str, decided_by: str) -> bool:
-        return own.given(key, decided_by)
+    given = own.given
 
     if t.kind != "custom":
         if t.edges is not None and given("topology.edges", "topology.kind"):
