@@ -175,17 +175,23 @@ def test_mavproxy_commands_the_leader(stack, tmp_path):
         time.sleep(max(0.0, stick_on + 6.5 - time.monotonic()))  # the heading settles towards the new one
         mp.type("disarm")
         mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: DENIED", 10.0)
-        mp.type("disarm force")
-        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0)
-        mp.wait_for("DISARMED", 10.0)
         # MAVProxy sends a command once; one that never gets on the air (the emulated channel
         # stayed busy through its CSMA back-offs: the medium's dropped_channel_access, seen once
-        # in CI) gets no ACK, and an operator types it again
+        # in CI), or whose ACK MAVProxy never logs (seen once in CI: the ACK on the air and sent
+        # to its port, none in its tlog), gets no ACK, and an operator types it again (a forced
+        # disarm of a disarmed vehicle is ACCEPTED too)
+        for _ in range(3):
+            asked = mp.type("disarm force")
+            if mp.seen("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 5.0, since=asked):
+                break
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 1.0)
+        mp.wait_for("DISARMED", 10.0)
+        acks = mp.text.count("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")  # the disarm's
         for _ in range(3):
             asked = mp.type("arm throttle")
             if mp.seen("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 5.0, since=asked):
                 break
-        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 1.0, count=2)
+        mp.wait_for("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 1.0, count=acks + 1)
         time.sleep(1.5)  # a 1 Hz HEARTBEAT after the arm
         text = mp.text
     finally:
