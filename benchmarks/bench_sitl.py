@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from flightcore import metrics, scenario  # noqa: E402
 from mavio.argtypes import cpu_latency_us  # noqa: E402
-from hostspeed import index_text  # noqa: E402
+from hostspeed import index_text, python_index  # noqa: E402
 
 SQRT3 = 3 ** 0.5
 
@@ -108,11 +108,14 @@ def bench_speed(tmp: Path, repeats: int = 5) -> None:
           "| CPU s per simulated s: bridge | companions (3) | total, median (range) |")
     print("|---|---:|---|---:|---:|---:|---:|")
     walls: list[list] = [[] for _ in SPEED_VARIANTS]
+    levels: list[list] = [[] for _ in SPEED_VARIANTS]  # (Python index before, after, speed) per run
     for k in range(repeats):
         for v, (_, extra) in enumerate(SPEED_VARIANTS):
             out = tmp / f"speed{v}-{k}"
+            before = python_index(3)[0]
             s = up(["--vehicles", "3", "--scenario", "paper-cyclic", "--lockstep", "--duration", "120", *extra], out)
             walls[v].append((s["sitl"]["sim_speed"], s["_wall_s"], *run_cpu(out, s)))
+            levels[v].append((before, python_index(3)[0], s["sitl"]["sim_speed"]))
     for (label, _), runs in zip(SPEED_VARIANTS, walls):
         speeds = sorted(w[0] for w in runs)
         med = len(runs) // 2
@@ -122,6 +125,28 @@ def bench_speed(tmp: Path, repeats: int = 5) -> None:
               f"| {sorted(w[1] for w in runs)[med]:.1f} s | {bridge:.3f} | {comp:.3f} "
               f"| {total[med]:.3f} ({total[0]:.3f} - {total[-1]:.3f}) |")
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}; {index_text()}")
+    print_levels(levels)
+
+
+FAST_INDEX = 2.2  # M steps/s: between this guest's two speed levels (~1.5 and ~3.0)
+
+
+def print_levels(levels: list[list]) -> None:
+    """The runs by the host's speed level around each (the Python index just before and just
+    after it): a shared guest's speed moves within minutes (benchmarks/hostspeed.py), and a run
+    whose two readings disagree straddled a change."""
+    print(f"\nBy the host's level around each run (Python index before and after; fast: both >= {FAST_INDEX}, "
+          f"slow: both below):\n")
+    print("| waiting, scheduling | fast: runs, median | slow: runs, median | straddled |")
+    print("|---|---|---|---:|")
+    for (label, _), runs in zip(SPEED_VARIANTS, levels):
+        fast = sorted(x for a, b, x in runs if a >= FAST_INDEX and b >= FAST_INDEX)
+        slow = sorted(x for a, b, x in runs if a < FAST_INDEX and b < FAST_INDEX)
+
+        def cell(xs: list) -> str:
+            return f"{len(xs)}, {xs[len(xs) // 2]:.1f}x" if xs else "0"
+
+        print(f"| {label} | {cell(fast)} | {cell(slow)} | {len(runs) - len(fast) - len(slow)} |")
 
 
 def bench_loss(tmp: Path) -> None:
