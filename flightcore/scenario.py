@@ -322,8 +322,7 @@ class Timing:
     dt: float  # physics step, s
     steps_per_tick: int  # physics steps per control period
     tick_s: float  # control period, s (steps_per_tick * dt)
-    sample_steps: int  # physics steps per output sample (trajectory.csv, inputs.csv)
-    ticks_per_sample: int  # control periods per output sample (the bridge samples at ticks)
+    sample_steps: int  # physics steps per output sample (trajectory.csv, inputs.csv), from step 0
 
     def ticks(self, duration_s: float) -> int:
         """Control periods in ``duration_s`` seconds, rounded."""
@@ -484,7 +483,7 @@ class Scenario:
         dt = self.sim.dt
         steps = int(round(1.0 / (self.sim.control_rate_hz * dt)))
         sample = max(1, int(round(1.0 / (self.output.rate_hz * dt))))
-        return Timing(dt, steps, steps * dt, sample, max(1, int(round(sample / steps))))
+        return Timing(dt, steps, steps * dt, sample)
 
     @property
     def wind_acts(self) -> bool:

@@ -214,7 +214,7 @@ class Bridge:
         self._rt_wall0 = 0.0
         self._running = False  # real time: radio frames go on the air as they arrive once running
         self.sample_sink: Callable[[float, np.ndarray], None] | None = None  # (t_s, states (N, 12))
-        self._unsunk: tuple[float, np.ndarray] | None = None  # the last sample, not yet given to sample_sink
+        self._sunk = 0  # the fleet's samples given to sample_sink so far
         self._faults = fault_arrays(fleet.mission)
         self._faulty = [i for i in self.fc if self._faults[0][i] > self._faults[0][i - 1]]
         self.fault_bits: dict[int, int] = {}  # sysid -> kernel.FAULT_* bits active this tick
@@ -347,19 +347,17 @@ class Bridge:
         self._choose_inputs(k, t)
         if self.hub is not None:
             self.hub.maybe_flush()
-        if f.record(self.inputs) and self.sample_sink is not None:
-            self._unsunk = (t, f.last_sample)
-        f.advance(self.inputs)
+        f.advance(self.inputs)  # (samples on the way: given to sample_sink while the companions compute)
 
     def _bookkeeping(self) -> None:
         """What no message of the tick waits for, done once its states are sent: the battery
         drain of the periods flown since the last (every ``SETTLE_PERIODS``; a battery report
-        reads it settled) and the last period's trajectory sample."""
-        self.fleet.settle(at_least=SETTLE_PERIODS)
-        if self._unsunk is not None and self.sample_sink is not None:
-            t_s, states = self._unsunk
-            self._unsunk = None
-            self.sample_sink(t_s, states)
+        reads it settled) and the trajectory samples the last period took."""
+        f = self.fleet
+        f.settle(at_least=SETTLE_PERIODS)
+        while self.sample_sink is not None and self._sunk < f.samples_taken:
+            self.sample_sink(*f.sample(self._sunk))
+            self._sunk += 1
 
     def _cut_off(self, sysid: int) -> bool:
         """The vehicle's companion is lost by a [[faults]] entry now."""

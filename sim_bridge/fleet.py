@@ -49,7 +49,7 @@ class FleetSim:
         self.dt = self.timing.dt
         self.steps_per_tick = self.timing.steps_per_tick
         self.tick_s = self.timing.tick_s
-        self.ticks_per_sample = self.timing.ticks_per_sample
+        self.sample_steps = self.timing.sample_steps
         self.model = batch.model_id(mission)
         self.vp = batch.vehicle_vector(mission)
         self.tick = 0
@@ -103,33 +103,42 @@ class FleetSim:
             return self.states.copy()
         return self.states + self._dist.noise(self.states.shape)
 
-    def record(self, inputs: np.ndarray) -> bool:
-        """Sample (t, states, inputs held over the coming period) if this tick is a sample
-        tick; True if it was."""
-        if self.tick % self.ticks_per_sample == 0:
-            self._t.append(self.t_s)
-            self._s.append(self.states.copy())
-            self._u.append(np.array(inputs, dtype=float))
-            return True
-        return False
-
     @property
-    def last_sample(self) -> np.ndarray:
-        """The states (N, 12) of the last sample :meth:`record` took (a copy it keeps)."""
-        return self._s[-1]
+    def samples_taken(self) -> int:
+        """How many output samples :meth:`advance` has taken so far."""
+        return len(self._t)
+
+    def sample(self, k: int) -> tuple[float, np.ndarray]:
+        """Output sample ``k``: (t s, states (N, 12), a copy it keeps)."""
+        return self._t[k], self._s[k]
 
     def advance(self, inputs: np.ndarray) -> None:
-        """Integrate one control period with ``inputs`` (N, 4) held; tick += 1."""
+        """Integrate one control period with ``inputs`` (N, 4) held; tick += 1. On the way it
+        samples (t, states, the inputs held) at every physics step of the period that is an
+        output sample step (every ``sample_steps`` from step 0), as the batch engine does: the
+        same sample times for any ``output.rate_hz``, mid-period ones included."""
         if self._dist.has_wind:
             self.wind = self._dist.next_wind()
         u = np.ascontiguousarray(inputs, dtype=float)
-        dynamics.integrate_fleet(self.states, u, self.steps_per_tick, self.dt, self.model,
-                                 self.vp, self.wind)
+        steps, every = self.steps_per_tick, self.sample_steps
+        g0 = self.tick * steps
+        done = 0
+        nxt = -(-g0 // every) * every  # the first sample step at or after g0
+        while nxt < g0 + steps:
+            if nxt - g0 > done:
+                dynamics.integrate_fleet(self.states, u, nxt - g0 - done, self.dt, self.model, self.vp, self.wind)
+                done = nxt - g0
+            self._t.append(nxt * self.dt)  # (the batch's sample times: step index x dt)
+            self._s.append(self.states.copy())
+            self._u.append(u.copy())
+            nxt += every
+        if steps > done:
+            dynamics.integrate_fleet(self.states, u, steps - done, self.dt, self.model, self.vp, self.wind)
         self._undrained.append(u[:, 0].copy())  # drained by settle() or the next read of battery
         if len(self._undrained) >= MAX_UNDRAINED:
             self.settle()
         self.tick += 1
-        self.vehicle_steps += self.steps_per_tick * self.n
+        self.vehicle_steps += steps * self.n
 
     def result(self, last_inputs: np.ndarray, wall_s: float) -> batch.BatchResult:
         """The record so far closed by the current state, as a one-run BatchResult."""

@@ -1,6 +1,6 @@
 """The rows of trajectory.csv: the first is the initial state at t = 0, the last the final
 state at t = duration, also when the duration is not a whole number of output intervals
-(batch engine and the SITL bridge's FleetSim record alike)."""
+(batch engine and the SITL bridge's FleetSim record alike, at the same sample times)."""
 
 import json
 import subprocess
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from flightcore import scenario as scen
-from sim_bridge import batch, cli
+from sim_bridge import batch, cli, dynamics
 from sim_bridge.fleet import FleetSim
 
 
@@ -55,22 +55,51 @@ def test_one_interval_longer_than_the_run_keeps_the_initial_and_the_final_state(
     assert summ["duration"] == pytest.approx(1.0, abs=1e-9)
 
 
-@pytest.mark.parametrize("duration,rate,expect", [(1.0, 0.1, [0.0, 1.0]), (10.0, 0.7, [0.0, 1.43 * 6, 10.0]),
-                                                  (1.0, 20.0, list(np.arange(21) * 0.05))])
-def test_fleetsim_record_ends_at_the_duration_from_the_initial_state(duration, rate, expect):
+@pytest.mark.parametrize("duration,rate,expect", [(1.0, 0.1, [0.0, 1.0]),
+                                                  (10.0, 0.7, list(np.arange(7) * 1.429) + [10.0]),
+                                                  (1.0, 20.0, list(np.arange(21) * 0.05)),
+                                                  (0.1, 30.0, [0.0, 0.033, 0.066, 0.099, 0.1]),
+                                                  (0.02, 200.0, list(np.arange(5) * 0.005))])
+def test_fleetsim_samples_at_the_batch_times_from_the_initial_state_to_the_duration(duration, rate, expect):
+    """The bridge's record has the batch engine's sample times for any output rate: every
+    round(1 / (rate dt)) physics steps from t = 0, mid-period ones too (30 Hz: 33 ms apart at
+    1 ms steps and 10 ms periods; 200 Hz: two a period), then the final state."""
     m = scen.load("paper-cyclic", [f"duration={duration}", f"output.rate_hz={rate}"]).resolve()
     fs = FleetSim(m)
     u = np.zeros((m.n, 4))
     u[:, 0] = 1.0  # hover thrust (weights)
     for _ in range(m.scenario.timing.ticks(duration)):
-        fs.record(u)
         fs.advance(u)
     r = fs.result(u, 0.0)
-    if len(expect) == 3:  # every 143 control periods (1.43 s): 0 .. 8.58, then 10
-        expect = list(np.arange(7) * 1.43) + [10.0]
     np.testing.assert_allclose(r.t, expect, atol=1e-9)
     np.testing.assert_allclose(r.states[0, 0], m.initial_states, atol=1e-12)
     np.testing.assert_allclose(r.states[-1, 0], fs.states, atol=1e-12)
+    n_batch = batch.simulate(m).t.shape[0]
+    assert r.t.shape[0] == n_batch, (r.t, n_batch)
+
+
+def test_fleetsim_mid_period_sample_is_the_state_at_that_step():
+    """A sample inside a control period is the state after that many physics steps with the
+    period's inputs held (the period is integrated in two pieces, bit for bit as in one)."""
+    m = scen.load("paper-cyclic", ["duration=0.1", "output.rate_hz=30"]).resolve()
+    fs, ref = FleetSim(m), FleetSim(m)
+    u = np.zeros((m.n, 4))
+    u[:, 0] = 1.3
+    u[:, 1] = 0.2  # a roll torque: the state moves within the period
+    fs.advance(u)
+    fs.advance(u)
+    fs.advance(u)  # steps 20-29, then 30-39 with the sample at step 33
+    fs.advance(u)
+    for _ in range(3):
+        ref.advance(u)
+    t, s = fs.sample(1)
+    assert t == pytest.approx(0.033, abs=1e-12)
+    mid = ref.states.copy()
+    dynamics.integrate_fleet(mid, u, 3, m.scenario.sim.dt, ref.model, ref.vp, ref.wind)
+    np.testing.assert_array_equal(s, mid)
+    ref.advance(u)
+    np.testing.assert_array_equal(fs.states, ref.states)
+    assert np.abs(s - fs.states).max() > 1e-6  # the sample is not the period's end
 
 
 def test_output_rate_above_the_physics_rate_is_refused(tmp_path):
