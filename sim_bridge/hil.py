@@ -81,6 +81,8 @@ def modem_config(args) -> XBeeConfig:
         key, sep, value = text.partition("=")
         if not sep:
             raise UsageError(f"--xbee {text!r} must look like KEY=VALUE, e.g. --xbee ro_chars=3")
+        if key.strip() == "baud":  # it would override --baud for the modems alone, not the report or the ptys
+            raise UsageError(f"--xbee {text!r}: the modems' UART rate is --baud, e.g. --baud 9600")
         try:
             table[key.strip()] = int(value)
         except ValueError:

@@ -161,6 +161,7 @@ UP = ["up", "--scenario", "paper-chain", "--out", "o", "--no-signing"]
     (["--fc-baud", "921600"], ["--fc-baud", "--serial"]),
     (["--serial", "--xbee", "bogus"], ["--xbee 'bogus'"]),
     (["--serial", "--xbee", "nosuchkey=3"], ["nosuchkey"]),
+    (["--serial", "--xbee", "baud=9600"], ["--xbee 'baud=9600'", "--baud"]),
     (["--scenario", "."], ["--scenario", "is a directory"]),
 ])
 def test_up_refuses_before_anything_is_started_or_written(place, capsys, extra, names):
