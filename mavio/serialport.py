@@ -2,7 +2,8 @@
 
 Connection strings (:func:`parse_serial_url`):
 
-``DEVICE[,BAUD]``  a serial device: ``/dev/ttyUSB0,57600``, ``/dev/pts/3,921600``, ``COM3,57600``
+``DEVICE[,BAUD]``  a serial device: ``/dev/ttyUSB0,57600``, ``/dev/pts/3,921600``, ``COM3,57600``, or
+                   any character device elsewhere (socat's ``/tmp/ttyV0`` link to a pty)
 ``URL[,BAUD]``     a pyserial URL: ``loop://``, ``socket://HOST:PORT``, ``rfc2217://HOST:PORT``,
                    ``spy://DEVICE`` (``serial.serial_for_url``)
 ``fd:N``           an already-open, inherited descriptor (the master side of a pseudo-terminal
@@ -29,6 +30,7 @@ import logging
 import os
 import re
 import select
+import stat
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -78,10 +80,19 @@ def parse_serial_url(url: str) -> SerialSpec | None:
     if "://" in url:
         body, baud = _split_baud(url, url)
         return SerialSpec(url, "url", body, baud)
-    if url.startswith("/dev/") or _COM.match(url.split(",")[0]):
+    head = url.split(",")[0]
+    if url.startswith("/dev/") or _COM.match(head) or _is_char_device(head):
         body, baud = _split_baud(url, url)
         return SerialSpec(url, "device", body, baud)
     return None
+
+
+def _is_char_device(path: str) -> bool:
+    """A character device outside /dev, e.g. the link socat makes to a pty (``pty,link=/tmp/ttyV0``)."""
+    try:
+        return stat.S_ISCHR(os.stat(path).st_mode)
+    except (OSError, ValueError):
+        return False
 
 
 def _split_baud(url: str, body: str) -> tuple[str, int | None]:

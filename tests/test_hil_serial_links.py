@@ -59,6 +59,25 @@ def test_bad_serial_strings_name_the_bad_part(url, words):
         parse_serial_url(url)
 
 
+def test_a_tty_outside_dev_is_a_serial_device(pty_pair, tmp_path):
+    """A socat-style link to a pty (``/tmp/ttyV0``) opens as a reconnecting SerialPort, not as
+    pymavlink's serial port (which spun and printed "Device ... is dead" at the hang-up)."""
+    master, path = pty_pair
+    link_path = tmp_path / "ttyV0"
+    link_path.symlink_to(path)
+    spec = parse_serial_url(f"{link_path},57600")
+    assert spec is not None and (spec.kind, spec.port, spec.baud) == ("device", str(link_path), 57600)
+    assert parse_serial_url(str(tmp_path)) is None  # a directory or plain file is no device
+    link = open_link(f"{link_path},57600", 1, 191)
+    try:
+        assert isinstance(link.conn.port, SerialPort)
+        os.close(master)  # the other side hangs up: the port goes quiet and waits to reconnect
+        assert link.drain() == []
+        assert not link.conn.port.connected and link.conn.port.counters.disconnects == 1
+    finally:
+        link.close()
+
+
 def test_open_link_reports_a_missing_device():
     with pytest.raises(LinkError, match="/dev/does-not-exist"):
         open_link("/dev/does-not-exist,57600", 1, 191)
