@@ -111,7 +111,7 @@ def budget(baud: int, vehicles: int, rate_hz: float, radio: RadioConfig | None =
                          "vehicles >= 1, rate_hz >= 0")
     cap = uart_bytes_per_s(baud)
     tx = vehicle_bytes_per_s(rate_hz, signed)
-    rx = (vehicles - 1) * tx + frame_bytes("RADIO_STATUS", signed)
+    rx = (vehicles - 1) * tx + frame_bytes("RADIO_STATUS")  # the modem's own report is never signed
     ch = vehicles * vehicle_channel_s_per_s(rate_hz, radio, signed)
     return Budget(baud, vehicles, rate_hz, cap, tx, rx, tx / cap, rx / cap, ch)
 

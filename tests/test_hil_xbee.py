@@ -391,6 +391,13 @@ def test_budget_at_57600_baud():
     assert uart_budget.budget(57600, 3, r + 0.02).worst[1] > 1.0
 
 
+def test_signed_budget_counts_the_modems_radio_status_unsigned():
+    """The modem's RADIO_STATUS is never signed (docs/hardware.md): 21 bytes, not 34."""
+    b = uart_budget.budget(57600, 3, 10.0, signed=True)
+    assert b.tx_bytes_per_s == 106 * 10 + 34 + 76
+    assert b.rx_bytes_per_s == 2 * 1170 + 21
+
+
 def test_channel_binds_when_the_uart_is_fast():
     r, why = uart_budget.max_broadcast_rate_hz(115200, 2)
     assert why == "channel"
