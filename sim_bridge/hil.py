@@ -35,7 +35,8 @@ def add_serial_arguments(p, fc: bool = True) -> None:
                        help="vehicle SYSID's FC link instead of the template: fd:N, DEVICE,BAUD or a "
                             "pyserial URL (repeatable)")
         p.add_argument("--fc-baud", type=_positive_baud, default=DEFAULT_FC_BAUD,
-                       help=f"baud of serial FC links; the FC traffic must fit it (default {DEFAULT_FC_BAUD})")
+                       help=f"baud of serial FC links whose string gives none; the FC traffic must fit every link's "
+                            f"(default {DEFAULT_FC_BAUD})")
     p.add_argument("--radio-link", action="append", default=[], metavar="SYSID=URL",
                    help="radio node SYSID on a serial port behind an emulated XBee modem (repeatable)")
     p.add_argument("--baud", type=_positive_baud, default=DEFAULT_BAUD,
@@ -91,25 +92,34 @@ def modem_config(args) -> XBeeConfig:
 
 
 def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, signed: bool) -> None:
-    """Refuse serial FC links whose UART cannot carry one control period's traffic."""
-    serial = [i for i, u in urls.items() if _is_serial(u)]
-    if not serial:
-        return
+    """Refuse serial FC links whose UART cannot carry one control period's traffic, at the
+    baud each one's string gives (``/dev/ttyUSB0,57600``), else at ``fc_baud``."""
     need = fc_min_baud(control_rate_hz, signed)
-    if fc_baud < need:
+    for i, url in sorted(urls.items()):
+        given, baud = _serial_baud(url, fc_baud)
+        if baud is None or baud >= need:
+            continue
         down, up = fc_link_bytes_per_s(control_rate_hz, signed)
-        raise UsageError(
-            f"--fc-baud {fc_baud}: the FC link at sim.control_rate_hz={control_rate_hz:g} carries "
-            f"{down:.0f} B/s down and {up:.0f} B/s up{' (signed)' if signed else ''}, more than the "
-            f"{uart_bytes_per_s(fc_baud):.0f} B/s of a {fc_baud}-baud UART (8N1); use --fc-baud >= {need} "
-            "(e.g. 921600) or a lower control rate")
+        traffic = (f"the FC link at sim.control_rate_hz={control_rate_hz:g} carries {down:.0f} B/s down and "
+                   f"{up:.0f} B/s up{' (signed)' if signed else ''}, more than the {uart_bytes_per_s(baud):.0f} B/s "
+                   f"of a {baud}-baud UART (8N1)")
+        if given is None:
+            raise UsageError(f"--fc-baud {fc_baud}: {traffic}; use --fc-baud >= {need} (e.g. 921600) or a lower "
+                             "control rate")
+        raise UsageError(f"FC link of vehicle {i} {url!r}: {traffic}; give it a baud >= {need} "
+                         f"(e.g. {url.rsplit(',', 1)[0]},921600) or a lower control rate")
 
 
-def _is_serial(url: str) -> bool:
+def _serial_baud(url: str, fc_baud: int) -> tuple[int | None, int | None]:
+    """(the baud a serial FC link's string gives, or None; the baud it runs at), or
+    (None, None) for a network link or a malformed string (opening it names the fault)."""
     try:
-        return parse_serial_url(url) is not None
+        spec = parse_serial_url(url)
     except SerialOpenError:
-        return True
+        return None, None
+    if spec is None:
+        return None, None
+    return spec.baud, spec.baud or fc_baud
 
 
 def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed: int) -> ModemHub:

@@ -350,7 +350,7 @@ def cmd_serve(args) -> int:
             f"holding a CPU wake-up latency request of {us} us for the run ({path})"))
         for i, url in urls.items():
             try:
-                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
+                links[i] = open_link(url, i, MAV_COMP_ID_AUTOPILOT1, baud=args.fc_baud, whole_datagrams=True,
                                      signer=Signer(key, unsigned_ok=()) if key is not None else None)
             except LinkInUseError as exc:
                 raise EndpointOpenError(f"FC link of vehicle {i}: {exc}; another bridge? pick another "

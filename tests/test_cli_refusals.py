@@ -207,3 +207,34 @@ def test_up_refuses_a_bad_key_file_before_making_its_run_directory(place, capsys
     (place / "afile").write_text("keep me\n")
     _refused(sb_cli.main, ["up", "--scenario", "paper-chain", "--out", "o", "--key", "afile"], capsys, "afile")
     _untouched(place)
+
+
+SERVE = ["serve", "--scenario", "paper-cyclic", "--out", "o"]
+
+
+@pytest.mark.parametrize("extra, names", [
+    (["--fc-link", "1=/dev/ttyUSB0,57600"], ["FC link of vehicle 1 '/dev/ttyUSB0,57600'", "a 57600-baud UART",
+                                             "/dev/ttyUSB0,921600"]),
+    (["--fc-url-template", "/dev/ttyUSB{sysid},57600"], ["FC link of vehicle 1 '/dev/ttyUSB1,57600'"]),
+    (["--fc-link", "1=loop://", "--fc-baud", "57600"], ["--fc-baud 57600", "use --fc-baud >= 93210"]),
+])
+def test_serve_refuses_a_serial_fc_link_too_slow_for_its_traffic(place, capsys, extra, names):
+    """At the baud the link's own string gives (it was only --fc-baud that was checked), else --fc-baud."""
+    _refused(sb_cli.main, SERVE + extra, capsys, *names)
+    _untouched(place)
+
+
+def test_serve_opens_a_serial_fc_link_without_a_baud_at_fc_baud(place, capsys, monkeypatch):
+    from mavio.link import LinkOpenError
+    from sim_bridge import serve
+
+    opened = []
+
+    def open_link(url, sysid, compid, baud=None, **kw):
+        opened.append((url, baud))
+        raise LinkOpenError(f"{url}: not opened in this test")
+
+    monkeypatch.setattr(serve, "open_link", open_link)
+    rc, err = _run(sb_cli.main, SERVE + ["--fc-link", "1=/dev/ttyUSB0", "--fc-baud", "460800"], capsys)
+    assert rc == 1 and "not opened in this test" in err, err
+    assert opened == [("/dev/ttyUSB0", 460800)]  # was opened at the 57600 default whatever --fc-baud said

@@ -355,7 +355,7 @@ def test_a_serial_radio_link_that_drops_and_comes_back(tmp_path, procs):
 
 def test_serve_refuses_an_fc_baud_too_slow_for_the_control_rate(tmp_path):
     p = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic",
-                        "--out", str(tmp_path), "--fc-link", "1=/dev/ttyUSB0,57600", "--fc-baud", "57600"],
+                        "--out", str(tmp_path), "--fc-link", "1=/dev/ttyUSB0", "--fc-baud", "57600"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     assert "--fc-baud 57600" in p.stderr and "use --fc-baud >= 93210" in p.stderr, p.stderr
