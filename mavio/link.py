@@ -586,10 +586,10 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     would only fail at its first send), or a string that is neither a connection string nor
     an existing serial device or file. Returns (scheme, host, port) of a socket string
     (scheme ``""`` for pymavlink's bare ``HOST:PORT``, a udpin), else None."""
+    if url.startswith(_OTHER_SCHEMES) or serialport.parse_serial_url(url) is not None:
+        return None  # parse_serial_url raises SerialOpenError for a malformed one (tcp://HOST:PORT)
     scheme = next((s for s in _SOCKET_SCHEMES if url.startswith(s)), None)
     if scheme is None:
-        if url.startswith(_OTHER_SCHEMES) or serialport.parse_serial_url(url) is not None:
-            return None
         head = url.split(",")[0]
         if os.path.isdir(head):
             raise LinkAddressError(f"connection string {url!r}: {head} is a directory, not a serial device")

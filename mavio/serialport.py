@@ -26,6 +26,7 @@ parser, ``mav.send`` and :class:`mavio.link.Link` work on it unchanged.
 from __future__ import annotations
 
 import errno
+import importlib.util
 import logging
 import os
 import re
@@ -79,12 +80,30 @@ def parse_serial_url(url: str) -> SerialSpec | None:
         return SerialSpec(url, "fd", body, baud)
     if "://" in url:
         body, baud = _split_baud(url, url)
+        scheme = body.split("://", 1)[0]
+        if not _pyserial_scheme(scheme):
+            raise SerialOpenError(f"serial connection string {url!r}: {scheme}:// is not a pyserial URL "
+                                  "(socket://, rfc2217://, loop://, spy://...; pymavlink's own are "
+                                  "udpin:HOST:PORT, tcp:HOST:PORT)")
         return SerialSpec(url, "url", body, baud)
     head = url.split(",")[0]
     if url.startswith("/dev/") or _COM.match(head) or _is_char_device(head):
         body, baud = _split_baud(url, url)
         return SerialSpec(url, "device", body, baud)
     return None
+
+
+def _pyserial_scheme(scheme: str) -> bool:
+    """Does ``serial.serial_for_url`` know ``scheme`` (a module serial.urlhandler.protocol_SCHEME)?"""
+    if not scheme.isidentifier():
+        return False
+    for package in serial.protocol_handler_packages:
+        try:
+            if importlib.util.find_spec(f"{package}.protocol_{scheme}") is not None:
+                return True
+        except ImportError:
+            continue
+    return False
 
 
 def _is_char_device(path: str) -> bool:

@@ -12,7 +12,7 @@ import tty
 
 import pytest
 
-from mavio.link import LinkError, open_link
+from mavio.link import LinkAddressError, LinkError, open_link
 from mavio.serialport import SerialOpenError, SerialPort, parse_serial_url
 
 from procs import open_fds  # tests/ is on sys.path (pytest rootdir-relative import)
@@ -53,7 +53,9 @@ def test_other_strings_are_left_to_pymavlink(url):
     assert parse_serial_url(url) is None
 
 
-@pytest.mark.parametrize("url, words", [("/dev/ttyUSB0,fast", "baud 'fast'"), ("fd:x", "descriptor number")])
+@pytest.mark.parametrize("url, words", [("/dev/ttyUSB0,fast", "baud 'fast'"), ("fd:x", "descriptor number"),
+                                        ("tcp://127.0.0.1:5760", "tcp:// is not a pyserial URL"),
+                                        ("foo://x,57600", "foo:// is not a pyserial URL")])
 def test_bad_serial_strings_name_the_bad_part(url, words):
     with pytest.raises(SerialOpenError, match=words):
         parse_serial_url(url)
@@ -76,6 +78,14 @@ def test_a_tty_outside_dev_is_a_serial_device(pty_pair, tmp_path):
         assert not link.conn.port.connected and link.conn.port.counters.disconnects == 1
     finally:
         link.close()
+
+
+@pytest.mark.parametrize("url", ["tcp://127.0.0.1:5760", "foo://x"])
+def test_an_unknown_url_scheme_is_a_malformed_string_not_an_unopenable_port(url):
+    """A usage error (exit 2), as docs/companion.md says of a bad connection string: it was
+    LinkOpenError (exit 1), "protocol 'foo' not known" from pyserial."""
+    with pytest.raises(LinkAddressError, match="is not a pyserial URL"):
+        open_link(url, 1, 191)
 
 
 def test_open_link_reports_a_missing_device():
