@@ -577,6 +577,8 @@ def _kernel_time(ancillary) -> float | None:
 _SOCKET_SCHEMES = {"udpin:": 0, "udp:": 0, "udpout:": 1, "udpbcast:": 1, "tcp:": 1, "tcpin:": 0}
 # pymavlink's other connection strings (left to it)
 _OTHER_SCHEMES = ("uds:", "unix:", "wsserver:", "ws:", "wss:", "mcast:", "csv:")
+# files pymavlink opens as logs (any other path it opens as a serial port)
+_LOG_SUFFIXES = ("tlog", "log", "mavlink", "raw", "bin", "px4log")
 _FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, a serial DEVICE[,BAUD] or a pyserial URL"
 
 
@@ -593,6 +595,9 @@ def check_url(url: str) -> tuple[str, str, int] | None:
         head = url.split(",")[0]
         if os.path.isdir(head):
             raise LinkAddressError(f"connection string {url!r}: {head} is a directory, not a serial device")
+        if os.path.isfile(head) and head.rsplit(".", 1)[-1].lower() not in _LOG_SUFFIXES:
+            raise LinkAddressError(f"connection string {url!r}: {head} is a regular file, not a serial device "
+                                   "(a log to read ends in .tlog, .log, .mavlink, .raw, .bin or .px4log)")
         if os.path.exists(head):
             return None
         if ":" not in url or url.rsplit(".", 1)[-1].lower() in ("mavlink", "log", "raw", "tlog"):

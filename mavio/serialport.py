@@ -106,6 +106,17 @@ def _pyserial_scheme(scheme: str) -> bool:
     return False
 
 
+def _is_tty(path: str) -> bool:
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    except OSError:
+        return True  # cannot tell: pyserial's own error stands
+    try:
+        return os.isatty(fd)
+    finally:
+        os.close(fd)
+
+
 def _is_char_device(path: str) -> bool:
     """A character device outside /dev, e.g. the link socat makes to a pty (``pty,link=/tmp/ttyV0``)."""
     try:
@@ -230,6 +241,9 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
         port = serial.serial_for_url(spec.port, baudrate=baud, timeout=0, write_timeout=wt,
                                      rtscts=rtscts, dsrdtr=False, xonxoff=False)
     except (serial.SerialException, OSError, ValueError) as exc:
+        if spec.kind == "device" and os.path.exists(spec.port) and not _is_tty(spec.port):
+            raise SerialOpenError(f"cannot open serial port {spec.url!r}: {spec.port} is not a terminal "
+                                  "(tty) device, so it has no baud or line settings") from None
         raise SerialOpenError(f"cannot open serial port {spec.url!r}: {exc}") from None
     if isinstance(port, serial.Serial) and getattr(port, "fd", None) is not None:
         return _FdIO(port.fd, owner=port)

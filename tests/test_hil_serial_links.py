@@ -88,6 +88,16 @@ def test_an_unknown_url_scheme_is_a_malformed_string_not_an_unopenable_port(url)
         open_link(url, 1, 191)
 
 
+def test_a_device_that_is_not_a_tty_is_named_as_such(tmp_path):
+    """It was pyserial's "Could not configure port: (25, 'Inappropriate ioctl for device')"."""
+    with pytest.raises(LinkError, match="/dev/null is not a terminal \\(tty\\) device"):
+        open_link("/dev/null,57600", 1, 191)
+    plain = tmp_path / "ttyS0"
+    plain.write_text("")
+    with pytest.raises(LinkAddressError, match="ttyS0 is a regular file, not a serial device"):
+        open_link(f"{plain},57600", 1, 191)
+
+
 def test_open_link_reports_a_missing_device():
     with pytest.raises(LinkError, match="/dev/does-not-exist"):
         open_link("/dev/does-not-exist,57600", 1, 191)
