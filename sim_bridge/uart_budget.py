@@ -104,12 +104,13 @@ class Budget:
 
 
 def budget(baud: int, vehicles: int, rate_hz: float, radio: RadioConfig | None = None,
-           signed: bool = False) -> Budget:
-    """Loads of ``vehicles`` companions broadcasting at ``rate_hz`` over modems at ``baud``."""
+           signed: bool = False, bits_per_char: int = BITS_PER_CHAR) -> Budget:
+    """Loads of ``vehicles`` companions broadcasting at ``rate_hz`` over modems at ``baud``
+    (``bits_per_char`` on their UARTs: 10 for 8N1, the modems' ``--xbee bits_per_char``)."""
     if vehicles < 1 or baud <= 0 or rate_hz < 0:
         raise ValueError(f"budget(baud={baud}, vehicles={vehicles}, rate_hz={rate_hz}): need baud > 0, "
                          "vehicles >= 1, rate_hz >= 0")
-    cap = uart_bytes_per_s(baud)
+    cap = uart_bytes_per_s(baud, bits_per_char)
     tx = vehicle_bytes_per_s(rate_hz, signed)
     rx = (vehicles - 1) * tx + frame_bytes("RADIO_STATUS")  # the modem's own report is never signed
     ch = vehicles * vehicle_channel_s_per_s(rate_hz, radio, signed)
@@ -117,22 +118,22 @@ def budget(baud: int, vehicles: int, rate_hz: float, radio: RadioConfig | None =
 
 
 def max_broadcast_rate_hz(baud: int, vehicles: int, radio: RadioConfig | None = None, signed: bool = False,
-                          limit: float = 1.0) -> tuple[float, str]:
+                          limit: float = 1.0, bits_per_char: int = BITS_PER_CHAR) -> tuple[float, str]:
     """Largest broadcast rate (Hz, to 0.01) with every load within ``limit``, and the name of
     the constraint that binds ("tx UART", "rx UART", "channel"); (0.0, name) if even the
     1 Hz messages do not fit."""
     def ok(r: float) -> bool:
-        return budget(baud, vehicles, r, radio, signed).worst[1] <= limit
+        return budget(baud, vehicles, r, radio, signed, bits_per_char).worst[1] <= limit
 
     if not ok(0.0):
-        return 0.0, budget(baud, vehicles, 0.0, radio, signed).worst[0]
+        return 0.0, budget(baud, vehicles, 0.0, radio, signed, bits_per_char).worst[0]
     lo, hi = 0.0, 1.0
     while ok(hi) and hi < 1e4:
         lo, hi = hi, hi * 2
     while hi - lo > 0.005:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return math.floor(lo * 100) / 100, budget(baud, vehicles, hi, radio, signed).worst[0]
+    return math.floor(lo * 100) / 100, budget(baud, vehicles, hi, radio, signed, bits_per_char).worst[0]
 
 
 def fc_link_bytes_per_s(control_rate_hz: float, signed: bool = False) -> tuple[float, float]:

@@ -398,6 +398,15 @@ def test_signed_budget_counts_the_modems_radio_status_unsigned():
     assert b.rx_bytes_per_s == 2 * 1170 + 21
 
 
+def test_up_budget_line_uses_the_modems_bits_per_char():
+    """``up --serial --xbee bits_per_char=11`` (8N2): 57600 / 11 B/s per UART, not 8N1's 5760."""
+    from sim_bridge import hil
+
+    assert "(5760 B/s per UART)" in hil.budget_note(3, 57600, 10.0, signed=True)
+    line = hil.budget_note(3, 57600, 10.0, signed=True, bits_per_char=11)
+    assert "(5236 B/s per UART)" in line and "receives 2361 B/s (45%)" in line, line
+
+
 def test_channel_binds_when_the_uart_is_fast():
     r, why = uart_budget.max_broadcast_rate_hz(115200, 2)
     assert why == "channel"
