@@ -233,6 +233,14 @@ def open_radio_hub(nodes, host: str, base_port: int, gcs_url: str | None, config
     return hub
 
 
+def fc_banner(urls: dict[int, str], overridden: bool) -> str:
+    """The FC links 1..n: first .. last from the template, each one when ``--fc-link`` replaced some."""
+    n = max(urls)
+    if not overridden:
+        return f"FC links {urls[1]} .. {urls[n]}"
+    return "FC links " + ", ".join(f"{i}={urls[i]}" for i in sorted(urls))
+
+
 def radio_banner(n: int, host: str, base_port: int, serial_links: dict[int, str], baud: int) -> str:
     """Where the radio nodes 1..n are: the UDP ones by port, the serial ones by URL (only the
     links in use: under ``up --serial`` every node is serial and no UDP radio port is open)."""
@@ -382,9 +390,9 @@ def cmd_serve(args) -> int:
             bridge.request_stop(stopper.signum)
         mode = "lockstep" if opts.lockstep else "real time"
         print(f"sim-bridge serve: {sc.name}, {mission.n} vehicles, {mode}, {sc.duration:g} s; "
-              f"FC links {urls[1]} .. {urls[mission.n]}"
+              f"{fc_banner(urls, bool(args.fc_link))}"
               + (f"; {radio_banner(mission.n, args.radio_host, args.radio_base_port, radio_links, args.baud)}"
-                 f", ground station {gcs_url}" if hub else "; no radio")
+                 + (f", ground station {gcs_url}" if gcs_url else ", no ground station") if hub else "; no radio")
               + (f"; signing on (key {fingerprint(key)})" if key is not None else "; signing off"),
               flush=True)
         # both clocks start once every companion is there (real time: no vehicle flies its
@@ -486,7 +494,7 @@ def cmd_radio(args) -> int:
             raise
     where = {n: radio_links.get(n, f"udpin:{args.radio_host}:{args.radio_base_port + n}") for n in nodes}
     print(f"sim-bridge radio: nodes {', '.join(f'{n}@{where[n]}' for n in nodes)}"
-          f"; ground station {gcs_url}", flush=True)
+          + (f"; ground station {gcs_url}" if gcs_url else "; no ground station"), flush=True)
     try:
         run_hub_realtime(hub, args.duration, lambda: stopper.signum is not None)
         st = hub.stats()

@@ -293,6 +293,16 @@ def test_closing_ports_leaves_no_descriptor(pty_pair):
     assert open_fds() == before
 
 
+def test_serve_banner_names_every_fc_link_when_some_are_replaced():
+    """``--fc-link 2=/dev/pts/6,921600`` is listed; "udpin:...:14601 .. udpin:...:14603" hid it."""
+    from sim_bridge.serve import fc_banner
+
+    template = {i: f"udpin:127.0.0.1:{14600 + i}" for i in (1, 2, 3)}
+    assert fc_banner(template, False) == "FC links udpin:127.0.0.1:14601 .. udpin:127.0.0.1:14603"
+    assert fc_banner({**template, 2: "/dev/pts/6,921600"}, True) == (
+        "FC links 1=udpin:127.0.0.1:14601, 2=/dev/pts/6,921600, 3=udpin:127.0.0.1:14603")
+
+
 def test_serve_banner_names_the_radio_links_in_use():
     """Under `up --serial` every radio node is a pty: the banner lists no UDP radio port."""
     from sim_bridge.serve import radio_banner
