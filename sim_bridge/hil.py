@@ -203,7 +203,7 @@ def budget_note(n: int, baud: int, rate_hz: float, signed: bool, bits_per_char: 
 
 def radio_links_for_nodes(values, nodes) -> dict[int, str]:
     """``sim-bridge radio --radio-link``: like :func:`radio_link_flags`, for the listed nodes."""
-    links = radio_link_flags(values, max(nodes))
+    links = radio_link_flags(values, 255)  # any sysid; one not in --nodes is named as such below
     stray = sorted(set(links) - set(nodes))
     if stray:
         raise UsageError(f"--radio-link for node(s) {', '.join(map(str, stray))}, not in --nodes "

@@ -238,3 +238,11 @@ def test_serve_opens_a_serial_fc_link_without_a_baud_at_fc_baud(place, capsys, m
     rc, err = _run(sb_cli.main, SERVE + ["--fc-link", "1=/dev/ttyUSB0", "--fc-baud", "460800"], capsys)
     assert rc == 1 and "not opened in this test" in err, err
     assert opened == [("/dev/ttyUSB0", 460800)]  # was opened at the 57600 default whatever --fc-baud said
+
+
+def test_radio_names_a_serial_node_not_in_its_nodes(place, capsys):
+    """It said "sysid 3 is not a vehicle (1..2)" for a node above the highest of --nodes."""
+    last = _refused(sb_cli.main, ["radio", "--nodes", "1,2", "--radio-link", "3=loop://"], capsys,
+                    "--radio-link for node(s) 3, not in --nodes 1,2")
+    assert "not a vehicle" not in last
+    _untouched(place)
