@@ -191,8 +191,11 @@ class _PyserialIO:
     """Read/write through a pyserial object without a usable descriptor of its own
     (``socket://``, ``rfc2217://``, ``loop://``)."""
 
-    def __init__(self, port):
+    def __init__(self, port, raw_socket: bool = False):
         self.port = port
+        # socket://: send on the socket ourselves; pyserial's non-blocking write retries EAGAIN
+        # without end, so a peer that stops reading would hang the process in it
+        self.raw_socket = raw_socket
 
     def fileno(self) -> int | None:
         for obj in (self.port, getattr(self.port, "_socket", None)):
@@ -206,6 +209,13 @@ class _PyserialIO:
         return self.port.read(n)
 
     def write(self, data: bytes) -> int:
+        if self.raw_socket:
+            try:
+                return self.port._socket.send(data)
+            except (BlockingIOError, InterruptedError):
+                return 0  # the peer is not reading: the bytes wait in SerialPort's queue
+            except OSError as exc:
+                raise serial.SerialException(f"write failed: {exc}") from None
         n = self.port.write(data)
         return len(data) if n is None else n
 
@@ -247,7 +257,7 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
         raise SerialOpenError(f"cannot open serial port {spec.url!r}: {exc}") from None
     if isinstance(port, serial.Serial) and getattr(port, "fd", None) is not None:
         return _FdIO(port.fd, owner=port)
-    return _PyserialIO(port)
+    return _PyserialIO(port, raw_socket=spec.port.startswith("socket://"))
 
 
 class SerialPort:

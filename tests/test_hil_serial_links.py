@@ -280,6 +280,38 @@ def test_socket_url_reconnects_after_the_server_drops_and_comes_back():
     assert open_fds() == before, left
 
 
+def test_socket_url_whose_peer_stops_reading_does_not_hang_the_writer():
+    """A socket:// peer that is connected but reads nothing: once the kernel's buffers are
+    full the writes queue and then drop, counted. pyserial's own non-blocking write retried
+    EAGAIN forever (the companion or bridge hung in it at full CPU)."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    accepted = []
+    threading.Thread(target=lambda: accepted.append(srv.accept()[0]), daemon=True).start()
+    port = SerialPort(parse_serial_url(f"socket://127.0.0.1:{srv.getsockname()[1]}"))
+    done = threading.Event()
+
+    def flood():
+        for _ in range(4000):  # 16 MB: more than any loopback socket buffers hold
+            port.write(b"x" * 4096)
+        done.set()
+
+    writer = threading.Thread(target=flood, daemon=True)
+    writer.start()
+    writer.join(60.0)  # a guard against the hang, not a measurement
+    try:
+        assert done.is_set(), "SerialPort.write hung on a socket:// peer that does not read"
+        assert port.connected and port.counters.disconnects == 0
+        assert port.counters.dropped_out > 0
+        assert port.counters.bytes_out + port.counters.dropped_out <= 4000 * 4096
+    finally:
+        port.close()
+        for c in accepted:
+            c.close()
+        srv.close()
+
+
 def test_closing_ports_leaves_no_descriptor(pty_pair):
     master, path = pty_pair
     before = open_fds()
