@@ -45,6 +45,7 @@ log = logging.getLogger("mavio")
 
 DEFAULT_RETRY_S = 0.5
 READ_CHUNK_BYTES = 4096
+GATED_WRITE_BYTES = 512  # rfc2217:// bytes per write to a writable socket (at most 1 KB escaped): never blocks
 MAX_PENDING_BYTES = 65536  # bytes a port keeps for a reader that is not reading (then it drops)
 _COM = re.compile(r"^COM\d+$", re.IGNORECASE)
 
@@ -191,11 +192,14 @@ class _PyserialIO:
     """Read/write through a pyserial object without a usable descriptor of its own
     (``socket://``, ``rfc2217://``, ``loop://``)."""
 
-    def __init__(self, port, raw_socket: bool = False):
+    def __init__(self, port, raw_socket: bool = False, gated: bool = False):
         self.port = port
         # socket://: send on the socket ourselves; pyserial's non-blocking write retries EAGAIN
         # without end, so a peer that stops reading would hang the process in it
         self.raw_socket = raw_socket
+        # rfc2217://: pyserial's sendall blocks (up to its 5 s socket timeout, then a "lost"
+        # link) on a peer that stops reading: write only what a writable socket takes at once
+        self.gated = gated
 
     def fileno(self) -> int | None:
         for obj in (self.port, getattr(self.port, "_socket", None)):
@@ -216,6 +220,11 @@ class _PyserialIO:
                 return 0  # the peer is not reading: the bytes wait in SerialPort's queue
             except OSError as exc:
                 raise serial.SerialException(f"write failed: {exc}") from None
+        if self.gated:
+            sock = getattr(self.port, "_socket", None)
+            if sock is not None and not select.select([], [sock], [], 0)[1]:
+                return 0
+            data = data[:GATED_WRITE_BYTES]
         n = self.port.write(data)
         return len(data) if n is None else n
 
@@ -257,7 +266,7 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
         raise SerialOpenError(f"cannot open serial port {spec.url!r}: {exc}") from None
     if isinstance(port, serial.Serial) and getattr(port, "fd", None) is not None:
         return _FdIO(port.fd, owner=port)
-    return _PyserialIO(port, raw_socket=spec.port.startswith("socket://"))
+    return _PyserialIO(port, raw_socket=spec.port.startswith("socket://"), gated=spec.port.startswith("rfc2217://"))
 
 
 class SerialPort:

@@ -312,6 +312,61 @@ def test_socket_url_whose_peer_stops_reading_does_not_hang_the_writer():
         srv.close()
 
 
+def test_rfc2217_url_whose_peer_stops_reading_does_not_stall_the_writer():
+    """The same for rfc2217://, whose pyserial write is a blocking sendall: it stalled the
+    caller for its 5 s socket timeout and then took the link for lost."""
+    import serial.rfc2217
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    reading = threading.Event()
+    reading.set()
+    held = []
+
+    def rfc2217_server():  # answers the option negotiation, then stops reading
+        conn, _ = srv.accept()
+        held.append(conn)
+
+        class Out:
+            write = staticmethod(conn.sendall)
+
+        manager = serial.rfc2217.PortManager(serial.serial_for_url("loop://"), Out())
+        conn.settimeout(0.05)
+        while reading.is_set():
+            try:
+                data = conn.recv(1024)
+            except socket.timeout:
+                continue
+            if not data:
+                return
+            for _ in manager.filter(data):
+                pass
+
+    threading.Thread(target=rfc2217_server, daemon=True).start()
+    port = SerialPort(parse_serial_url(f"rfc2217://127.0.0.1:{srv.getsockname()[1]}"))
+    reading.clear()
+    done = threading.Event()
+
+    def flood():
+        for _ in range(4000):
+            port.write(b"x" * 4096)
+        done.set()
+
+    writer = threading.Thread(target=flood, daemon=True)
+    writer.start()
+    writer.join(60.0)  # a guard against the hang, not a measurement
+    try:
+        assert done.is_set(), "SerialPort.write hung on an rfc2217:// peer that does not read"
+        assert port.connected and port.counters.disconnects == 0, port.counters
+        assert port.counters.dropped_out > 0
+    finally:
+        port.close()
+        for c in held:
+            c.close()
+        srv.close()
+
+
 def test_closing_ports_leaves_no_descriptor(pty_pair):
     master, path = pty_pair
     before = open_fds()
