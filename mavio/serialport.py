@@ -255,7 +255,7 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
     baud = spec.baud or default_baud
     try:
         # write_timeout=0 is pyserial's non-blocking write for sockets; loop:// and rfc2217://
-        # treat 0 as "already timed out", so they block (they only ever write to memory / TCP)
+        # treat 0 as "already timed out", so they block (loop:// writes to memory; rfc2217:// is gated, _PyserialIO)
         wt = 0 if spec.port.startswith("socket://") else None
         port = serial.serial_for_url(spec.port, baudrate=baud, timeout=0, write_timeout=wt,
                                      rtscts=rtscts, dsrdtr=False, xonxoff=False)
