@@ -12,7 +12,8 @@ Connection strings (:func:`parse_serial_url`):
 :class:`SerialPort` is non-blocking and reconnects: when a read or write fails (the device
 was unplugged, the TCP server behind ``socket://`` went away, the pty's other side hung up)
 it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the next read or
-write on. Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
+write on (``socket://``: a non-blocking connect, so a server that does not answer never
+blocks the caller). Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
 ``dup2`` points at the open port, or at the read end of a pipe nobody writes while the port
 is down, so a ``select`` list built once stays valid and does not spin on a dead port.
 A loss is logged as a WARNING (``link lost``), unless the owner set ``expect_hangup``
@@ -31,6 +32,7 @@ import logging
 import os
 import re
 import select
+import socket
 import stat
 import time
 from dataclasses import dataclass
@@ -105,6 +107,24 @@ def _pyserial_scheme(scheme: str) -> bool:
         except ImportError:
             continue
     return False
+
+
+def _tcp_address(port: str) -> tuple[str, int] | None:
+    """(HOST, PORT) of a ``socket://`` URL (options after ``?`` dropped), else None."""
+    if not port.startswith("socket://"):
+        return None
+    host, _, number = port[len("socket://"):].split("?", 1)[0].rpartition(":")
+    return (host.strip("[]"), int(number)) if host and number.isdigit() else None
+
+
+def _socket_io(spec: SerialSpec, baud: int, sock: socket.socket) -> _PyserialIO:
+    """A ``socket://`` port on a socket already connected (SerialPort's reconnect): pyserial's
+    object, unopened, given the socket as its own open() would have."""
+    port = serial.serial_for_url(spec.port, baudrate=baud, timeout=0, write_timeout=0, do_not_open=True)
+    sock.setblocking(False)
+    port._socket = sock
+    port.is_open = True
+    return _PyserialIO(port, raw_socket=True)
 
 
 def _is_tty(path: str) -> bool:
@@ -293,6 +313,7 @@ class SerialPort:
         self._closed = False
         self._corked = False
         self.expect_hangup = False  # the other side said it is ending: a hang-up is logged at INFO
+        self._probe: socket.socket | None = None  # a non-blocking connect while a TCP port is down
         try:
             self._attach(self._opener(spec, self.baud))
         except BaseException:
@@ -414,6 +435,8 @@ class SerialPort:
         self._retry_at = self._clock() + self.retry_s
         if self.spec.kind == "fd":
             io, self._kept = self._kept, None  # a pty master still hung up fails the next read again
+        elif self._opener is open_io and _tcp_address(self.spec.port) is not None:
+            io = self._connect_socket()  # socket://: a non-blocking connect, looked at each retry
         else:
             try:
                 io = self._opener(self.spec, self.baud)
@@ -422,8 +445,41 @@ class SerialPort:
         if io is not None:
             self._attach(io)
 
+    def _connect_socket(self):
+        """socket://: reconnect without blocking. pyserial's connect blocks (5 s) on a server
+        that does not complete the handshake (a full backlog, a host gone from the network),
+        so the port starts a non-blocking connect at one retry and, once it has connected at a
+        later one, becomes that socket; None until then."""
+        if self._probe is None:
+            try:
+                host, number = _tcp_address(self.spec.port) or ("", 0)
+                family, kind, proto, _, where = socket.getaddrinfo(host, number, type=socket.SOCK_STREAM)[0]
+                self._probe = socket.socket(family, kind, proto)
+                self._probe.setblocking(False)
+                self._probe.connect_ex(where)
+            except OSError:
+                self._close_probe()
+                return None
+        if not select.select([], [self._probe], [], 0)[1]:
+            return None  # still connecting
+        if self._probe.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR):
+            self._close_probe()  # refused: a new try at the next retry
+            return None
+        sock, self._probe = self._probe, None
+        try:
+            return _socket_io(self.spec, self.baud, sock)
+        except (serial.SerialException, ValueError):
+            sock.close()
+            return None
+
+    def _close_probe(self) -> None:
+        if self._probe is not None:
+            self._probe.close()
+            self._probe = None
+
     def close(self) -> None:
         self._closed = True
+        self._close_probe()
         for io in (self._io, self._kept):
             if io is not None:
                 try:

@@ -367,6 +367,75 @@ def test_rfc2217_url_whose_peer_stops_reading_does_not_stall_the_writer():
         srv.close()
 
 
+def test_socket_url_reconnect_does_not_block_on_a_server_that_does_not_answer(monkeypatch):
+    """A server that does not complete the TCP handshake (its backlog is full, or the host left
+    the network): the reconnect is a non-blocking connect looked at once per retry, not
+    pyserial's blocking open (5 s each try, twice per read + write); once the handshake
+    completes the port is that socket."""
+    import serial
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(0)
+    address = srv.getsockname()
+    first = []
+    threading.Thread(target=lambda: first.append(srv.accept()[0]), daemon=True).start()
+    now = [0.0]
+    port = SerialPort(parse_serial_url(f"socket://{address[0]}:{address[1]}"), clock=lambda: now[0])
+    fillers = []
+    blocking_opens = []
+    real_for_url = serial.serial_for_url
+
+    def for_url(url, *args, **kw):
+        if not kw.get("do_not_open"):
+            blocking_opens.append(url)
+            raise serial.SerialException(f"{url}: a blocking open, refused by this test")
+        return real_for_url(url, *args, **kw)
+
+    try:
+        end = time.monotonic() + 10.0
+        while not first and time.monotonic() < end:
+            time.sleep(0.01)
+        for _ in range(3):  # fill the backlog: the kernel drops further SYNs
+            f = socket.socket()
+            f.setblocking(False)
+            f.connect_ex(address)
+            fillers.append(f)
+        first[0].close()
+        end = time.monotonic() + 10.0
+        while port.connected and time.monotonic() < end:
+            port.read()
+            time.sleep(0.01)
+        assert not port.connected
+        monkeypatch.setattr(serial, "serial_for_url", for_url)
+        for _ in range(20):  # 20 retry periods with the server not answering
+            now[0] += 1.0
+            port.read()
+            port.write(b"x")
+        assert blocking_opens == [] and not port.connected
+        for f in fillers:
+            f.close()
+        srv.settimeout(0.5)
+        try:  # the one filler the backlog held: room for the port's connect (the kernel retries its SYN)
+            first.append(srv.accept()[0])
+        except OSError:
+            pass
+        end = time.monotonic() + 30.0
+        while not port.connected and time.monotonic() < end:
+            now[0] += 1.0
+            port.read()
+            time.sleep(0.05)
+        assert port.connected
+        port.write(b"y")
+        assert port.counters.reconnects == 1 and port.counters.disconnects == 1
+        assert blocking_opens == []
+    finally:
+        port.close()
+        for f in fillers + first:
+            f.close()
+        srv.close()
+
+
 def test_closing_ports_leaves_no_descriptor(pty_pair):
     master, path = pty_pair
     before = open_fds()
