@@ -12,6 +12,8 @@ the pty transport itself is instantaneous and the FC link is not delayed in simu
 
 from __future__ import annotations
 
+import dataclasses
+
 from flightcore.errors import UsageError
 from mavio.argtypes import checked
 from mavio.serialport import SerialOpenError, parse_serial_url
@@ -21,6 +23,7 @@ from .uart_budget import fc_link_bytes_per_s, fc_min_baud, uart_bytes_per_s
 from .xbee import XBeeConfig
 
 DEFAULT_BAUD = 57600  # radio modem UARTs (XBee BD=6)
+XBEE_KEYS = tuple(f.name for f in dataclasses.fields(XBeeConfig) if f.name != "baud")  # --xbee KEY=VALUE
 DEFAULT_FC_BAUD = 921600  # companion <-> flight controller UART (e.g. a Pixhawk TELEM2 at 921600)
 
 
@@ -84,6 +87,9 @@ def modem_config(args) -> XBeeConfig:
             raise UsageError(f"--xbee {text!r} must look like KEY=VALUE, e.g. --xbee ro_chars=3")
         if key.strip() == "baud":  # it would override --baud for the modems alone, not the report or the ptys
             raise UsageError(f"--xbee {text!r}: the modems' UART rate is --baud, e.g. --baud 9600")
+        if key.strip() not in XBEE_KEYS:
+            raise UsageError(f"--xbee {text!r}: {key.strip()!r} is not an XBee setting; accepted: "
+                             f"{', '.join(XBEE_KEYS)} (the UART rate is --baud)")
         try:
             table[key.strip()] = int(value)
         except ValueError:

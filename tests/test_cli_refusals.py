@@ -160,7 +160,7 @@ UP = ["up", "--scenario", "paper-chain", "--out", "o", "--no-signing"]
     (["--baud", "9600"], ["--baud", "--serial"]),
     (["--fc-baud", "921600"], ["--fc-baud", "--serial"]),
     (["--serial", "--xbee", "bogus"], ["--xbee 'bogus'"]),
-    (["--serial", "--xbee", "nosuchkey=3"], ["nosuchkey"]),
+    (["--serial", "--xbee", "nosuchkey=3"], ["nosuchkey", "accepted: bits_per_char, ro_chars,", "is --baud"]),
     (["--serial", "--xbee", "baud=9600"], ["--xbee 'baud=9600'", "--baud"]),
     (["--scenario", "."], ["--scenario", "is a directory"]),
 ])
