@@ -19,6 +19,7 @@ from mavio.argtypes import checked
 from mavio.serialport import SerialOpenError, parse_serial_url
 
 from .modemhub import ModemHub, open_serial_endpoint
+from .udp import EndpointError
 from .uart_budget import fc_link_bytes_per_s, fc_min_baud, uart_bytes_per_s
 from .xbee import XBeeConfig
 
@@ -134,7 +135,10 @@ def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed
     eps = {}
     try:
         for node, url in sorted(radio_links.items()):
-            eps[node] = open_serial_endpoint(url, config.baud)
+            try:
+                eps[node] = open_serial_endpoint(url, config.baud)
+            except EndpointError as exc:  # EndpointAddressError (usage) or EndpointOpenError (run)
+                raise type(exc)(f"--radio-link {node}={url}: {exc}") from None
         return ModemHub.from_hub(hub, eps, config, seed)
     except Exception:
         for ep in eps.values():

@@ -33,7 +33,7 @@ from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
 from mavio import argtypes
 from mavio.loop import MAX_SPIN_S, hold_cpu_latency, scheduling_policy, spin_window_ok
-from mavio.link import MAV_COMP_ID_AUTOPILOT1, LinkInUseError, open_link
+from mavio.link import MAV_COMP_ID_AUTOPILOT1, LinkError, LinkInUseError, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
@@ -363,6 +363,8 @@ def cmd_serve(args) -> int:
             except LinkInUseError as exc:
                 raise EndpointOpenError(f"FC link of vehicle {i}: {exc}; another bridge? pick another "
                                         "--base-port") from None
+            except LinkError as exc:  # LinkAddressError (usage) or LinkOpenError (run): which vehicle's
+                raise type(exc)(f"FC link of vehicle {i}: {exc}") from None
             # real-time deadlines: the kernel's arrival times (lockstep has none to score)
             stamped = not args.lockstep and links[i].enable_rx_timestamps()
             if not stamped and not args.lockstep and i == 1:

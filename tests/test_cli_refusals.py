@@ -246,3 +246,17 @@ def test_radio_names_a_serial_node_not_in_its_nodes(place, capsys):
                     "--radio-link for node(s) 3, not in --nodes 1,2")
     assert "not a vehicle" not in last
     _untouched(place)
+
+
+@pytest.mark.parametrize("extra, names", [
+    (["--fc-link", "2=/dev/does-not-exist,921600"], ["FC link of vehicle 2:", "/dev/does-not-exist"]),
+    (["--radio-link", "3=/dev/does-not-exist,57600"], ["--radio-link 3=/dev/does-not-exist,57600:"]),
+])
+def test_serve_names_the_link_that_cannot_be_opened(place, capsys, extra, names):
+    """It said only "cannot open serial port '/dev/does-not-exist,...'": which vehicle, which flag?"""
+    rc, err = _run(sb_cli.main, SERVE + ["--base-port", "27600", "--radio-base-port", "27700", "--gcs-url", "none",
+                                         *extra], capsys)
+    last = err.strip().splitlines()[-1]
+    assert rc == 1 and "error:" in last, err
+    for name in names:
+        assert name in last, (name, last)
