@@ -38,12 +38,12 @@ def add_serial_arguments(p, fc: bool = True) -> None:
         p.add_argument("--fc-link", action="append", default=[], metavar="SYSID=URL",
                        help="vehicle SYSID's FC link instead of the template: fd:N, DEVICE,BAUD or a "
                             "pyserial URL (repeatable)")
-        p.add_argument("--fc-baud", type=_positive_baud, default=DEFAULT_FC_BAUD,
+        p.add_argument("--fc-baud", type=_positive_baud, default=None,
                        help=f"baud of serial FC links whose string gives none; the FC traffic must fit every link's "
                             f"(default {DEFAULT_FC_BAUD})")
     p.add_argument("--radio-link", action="append", default=[], metavar="SYSID=URL",
                    help="radio node SYSID on a serial port behind an emulated XBee modem (repeatable)")
-    p.add_argument("--baud", type=_positive_baud, default=DEFAULT_BAUD,
+    p.add_argument("--baud", type=_positive_baud, default=None,
                    help=f"UART baud of the emulated XBee modems (default {DEFAULT_BAUD}, 8N1)")
     p.add_argument("--xbee", action="append", default=[], metavar="KEY=VALUE",
                    help="an XBee modem setting, e.g. ro_chars=3, di_buffer_bytes=202 (repeatable)")
@@ -77,6 +77,33 @@ def radio_link_flags(values, n: int) -> dict[int, str]:
             raise UsageError(f"--radio-link {i}={url}: not a serial port; use fd:N, DEVICE,BAUD or a "
                                    "pyserial URL (UDP radio nodes are the default)")
     return links
+
+
+def check_serial_flags(args, radio_links: dict[int, str], fc_urls: dict[int, str] | None = None) -> None:
+    """``serve`` and ``radio``: ``--baud`` and ``--xbee`` only with a serial ``--radio-link``,
+    ``--fc-baud`` only with a serial FC link whose string gives no baud of its own (refused by
+    name otherwise: the run would not honour them); a radio link whose string gives a baud
+    other than the modems' ``--baud`` is refused (the model would run the UART at one rate
+    and the port at another). Then the defaults are filled in."""
+    if not radio_links:
+        given = ([f"--baud {args.baud}"] if args.baud is not None else []) + [f"--xbee {kv}" for kv in args.xbee or []]
+        if given:
+            raise UsageError(f"{given[0]}: no --radio-link takes it (the emulated XBee modems sit on serial radio "
+                             "links; every radio node here is UDP)")
+    baud = DEFAULT_BAUD if args.baud is None else args.baud
+    for i, url in sorted(radio_links.items()):
+        spec = parse_serial_url(url)  # (radio_link_flags checked that it is one)
+        if spec is not None and spec.baud is not None and spec.baud != baud:
+            raise UsageError(f"--radio-link {i}={url}: the port at {spec.baud} baud, the emulated modem at "
+                             f"{'--baud ' if args.baud is not None else 'the default --baud '}{baud}: give one rate "
+                             f"(leave it out of the link, {url.rsplit(',', 1)[0]}, to use --baud)")
+    args.baud = baud
+    if fc_urls is not None:
+        takers = [u for u in fc_urls.values() if _serial_baud(u, 0) == (None, 0)]  # serial, no baud given
+        if args.fc_baud is not None and not takers:
+            raise UsageError(f"--fc-baud {args.fc_baud}: no FC link takes it (it is the baud of serial FC links "
+                             "whose string gives none; these are network links or give their own)")
+        args.fc_baud = DEFAULT_FC_BAUD if args.fc_baud is None else args.fc_baud
 
 
 def modem_config(args) -> XBeeConfig:

@@ -343,6 +343,7 @@ def cmd_serve(args) -> int:
     urls = fc_urls(args.fc_url_template, args.base_port, mission.n)
     urls.update(hil.link_flags(args.fc_link, mission.n, "--fc-link"))
     radio_links = hil.radio_link_flags(args.radio_link, mission.n)
+    hil.check_serial_flags(args, radio_links, urls)
     xbee_cfg = hil.modem_config(args)
     gcs_url = None if args.no_radio else _gcs(args.gcs_url)
     check_port_block("--base-port", args.base_port, mission.n)
@@ -484,6 +485,7 @@ def cmd_radio(args) -> int:
         raise UsageError(f"--duration {args.duration} must be positive")
     key = signing_key(args)
     radio_links = hil.radio_links_for_nodes(args.radio_link, nodes)
+    hil.check_serial_flags(args, radio_links)
     xbee_cfg = hil.modem_config(args)
     hub = open_radio_hub([n for n in nodes if n not in radio_links], args.radio_host, args.radio_base_port,
                          gcs_url, cfg, args.seed, Path(args.out) / "radio.tlog" if args.out else None, key=key,

@@ -260,3 +260,22 @@ def test_serve_names_the_link_that_cannot_be_opened(place, capsys, extra, names)
     assert rc == 1 and "error:" in last, err
     for name in names:
         assert name in last, (name, last)
+
+
+@pytest.mark.parametrize("argv, names", [
+    (SERVE + ["--baud", "9600"], ["--baud 9600: no --radio-link takes it"]),
+    (SERVE + ["--xbee", "ro_chars=3"], ["--xbee ro_chars=3: no --radio-link takes it"]),
+    (SERVE + ["--fc-baud", "921600"], ["--fc-baud 921600: no FC link takes it"]),
+    (SERVE + ["--fc-link", "1=/dev/ttyUSB0,921600", "--fc-baud", "460800"], ["--fc-baud 460800: no FC link takes it"]),
+    (["radio", "--nodes", "1,2", "--baud", "115200"], ["--baud 115200: no --radio-link takes it"]),
+    (SERVE + ["--radio-link", "2=/dev/ttyUSB0,9600", "--baud", "57600"],
+     ["--radio-link 2=/dev/ttyUSB0,9600: the port at 9600 baud, the emulated modem at --baud 57600",
+      "/dev/ttyUSB0"]),
+    (SERVE + ["--radio-link", "2=/dev/ttyUSB0,9600"],
+     ["--radio-link 2=/dev/ttyUSB0,9600: the port at 9600 baud, the emulated modem at the default --baud 57600"]),
+])
+def test_serve_and_radio_refuse_serial_flags_nothing_takes(place, capsys, argv, names):
+    """A serial flag the run would not honour is refused by name (it was accepted and ignored:
+    every link UDP; a radio port opened at 9600 while its modem was modelled at 57600)."""
+    _refused(sb_cli.main, argv, capsys, *names)
+    _untouched(place)
