@@ -44,13 +44,6 @@ class PtySet:
     def masters(self) -> list[int]:
         return [p.master for p in self.pairs.values() if p.master >= 0]
 
-    def close_masters(self) -> None:
-        """The bridge holds them now."""
-        for p in self.pairs.values():
-            if p.master >= 0:
-                os.close(p.master)
-                p.master = -1
-
     def close(self) -> None:
         for p in self.pairs.values():
             for name in ("master", "slave"):
