@@ -153,7 +153,9 @@ class ReplaySource:
     def __init__(self, path: str | Path, speed: float = 1.0, wall=time.monotonic):
         self.path = Path(path)
         self.label = f"replay {self.path.name}"
-        self.records = [(t, m) for t, m in read_tlog(self.path)]
+        # BAD_DATA is not a record: the 8 bytes before it are no timestamp (any file that is
+        # not a tlog yields only these, stamped centuries apart; the model skips them anyway)
+        self.records = [(t, m) for t, m in read_tlog(self.path) if m.get_type() != "BAD_DATA"]
         if not self.records:
             raise UsageError(f"{self.path} holds no MAVLink records")
         self.t_start = self.records[0][0]

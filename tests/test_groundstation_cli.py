@@ -48,6 +48,13 @@ def test_bad_profile_csv_names_the_line(tmp_path, capsys):
     assert "line 3" in capsys.readouterr().err
 
 
+def test_replay_of_a_file_that_is_not_a_tlog_exits_2_naming_it(tmp_path, capsys):
+    f = tmp_path / "notes.txt"  # pymavlink reads text as BAD_DATA with garbage timestamps: a replay of years
+    f.write_text("".join(f"line {i}: some text that is not MAVLink at all\n" for i in range(200)))
+    assert main(["replay", str(f), "--exit-at-end", "--headless"]) == 2
+    assert f"{f} holds no MAVLink records" in capsys.readouterr().err
+
+
 def test_keygen_writes_a_private_key_and_refuses_to_overwrite(tmp_path, capsys):
     key = tmp_path / "gcs.key"
     assert main(["keygen", str(key)]) == 0
