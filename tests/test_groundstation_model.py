@@ -49,6 +49,19 @@ def test_heartbeat_mode_armed_failsafe_and_age():
     assert any("FAILSAFE (EMERGENCY)" in e.text for e in m.events)
 
 
+@pytest.mark.parametrize("base_mode, state, cell", [
+    (mav.MAV_MODE_FLAG_SAFETY_ARMED, 2, "ARMED/FLYING"), (mav.MAV_MODE_FLAG_SAFETY_ARMED, 1, "ARMED/ARMED"),
+    (0, 0, "DISARMED"), (mav.MAV_MODE_FLAG_SAFETY_ARMED, 3, "LANDING"),  # "safe/DISARMED", "ARMED/LANDING": 13
+    (0, 3, "safe/LANDING"), (mav.MAV_MODE_FLAG_SAFETY_ARMED, 0, "ARMED/DISARM")])  # a flag the state contradicts
+def test_the_fleet_tables_mode_cell_fits_its_column(base_mode, state, cell):
+    from groundstation.widgets.fleet_table import COLUMN_WIDTHS, COLUMNS, row_cells
+
+    m = FleetModel()
+    m.ingest(stamp(mav.MAVLink_heartbeat_message(2, 0, base_mode, state, mav.MAV_STATE_ACTIVE, 3), 1), 100.0)
+    text = row_cells(m, m.vehicles[1], 100.0, 2.0)[[k for k, _ in COLUMNS].index("mode")].plain
+    assert text[:COLUMN_WIDTHS["mode"]] == cell  # what the column shows
+
+
 @pytest.mark.parametrize("seqs, lost", [([0, 1, 2, 3], 0), ([0, 2, 3], 1), ([250, 255, 0, 4], 7),
                                         ([10, 9, 11], 0)])
 def test_sequence_gaps_count_lost_frames_across_the_wrap(seqs, lost):

@@ -25,6 +25,7 @@ COLUMNS = (("sysid", "sys"), ("role", "role"), ("mode", "armed/mode"), ("x", "x 
 COLUMN_WIDTHS = {"sysid": 3, "role": 8, "mode": 12, "x": 6, "y": 6, "alt": 6, "hdg": 6, "tilt": 5, "link": 5,
                  "age": 5, "fs": 8, "drops": 4, "config": 8,
                  "batt": 8}  # 118 characters with the cell padding: the fleet panel at 120 columns
+ARMED_BY_MODE = {"DISARMED": False, "ARMED": True, "FLYING": True, "LANDING": True}  # what each flight state implies
 BATTERY_STYLES = {1: "bold yellow", 2: "bold white on red"}  # low, critical
 STALE_STYLE = "bold red"
 ODD_STYLE = "bold white on magenta"
@@ -58,7 +59,10 @@ def row_cells(model: FleetModel, v: Vehicle, now_s: float, stale_s: float) -> li
     pos = v.position or (None, None, None)
     armed = "-" if v.armed is None else ("ARMED" if v.armed else "safe")
     q = model.link_quality(v.sysid)
-    values = [str(v.sysid), v.role, f"{armed}/{v.mode}", _num(pos[0]), _num(pos[1]), _num(pos[2]),
+    mode = f"{armed}/{v.mode}"
+    if len(mode) > COLUMN_WIDTHS["mode"] and ARMED_BY_MODE.get(v.mode) == v.armed:
+        mode = v.mode  # "safe/DISARMED", "ARMED/LANDING" would be cut; the state says the flag
+    values = [str(v.sysid), v.role, mode, _num(pos[0]), _num(pos[1]), _num(pos[2]),
               _num(None if v.heading is None else math.degrees(v.heading), "{:+.1f}"),
               _num(None if v.tilt is None else math.degrees(v.tilt), "{:.1f}"),
               "-" if q is None else f"{100 * q:.0f}", f"{model.age_s(v.sysid, now_s):.1f}",
