@@ -206,6 +206,23 @@ async def test_arm_takeoff_land_keys_and_command_acks():
 
 
 @run_async
+async def test_a_long_event_is_wrapped_at_the_panels_width_with_nothing_cut():
+    src, _, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        text = "cancelled, nothing sent: Take off 3 vehicles: 1, 2, 3? and a tail that goes on to the end"
+        app.model.log(app.model.t0_s or 0.0, text)
+        app.refresh_views()
+        await pilot.pause()
+        log = app.screen.query_one(EventLog)
+        width = log.scrollable_content_region.width
+        lines = [line.text for line in log.lines]
+        assert max(len(line.rstrip()) for line in lines) <= width, (width, lines)
+        assert text in " ".join(line.strip() for line in lines)
+
+
+@run_async
 async def test_waypoint_and_heading_entries_send_targets_to_the_leader_in_ned():
     src, _, n = loaded_source(3)
     app = make_app(src)

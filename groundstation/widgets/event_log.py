@@ -28,7 +28,9 @@ class EventLog(RichLog):
     """
 
     def __init__(self, **kw):
-        super().__init__(max_lines=1000, wrap=True, markup=False, highlight=False, **kw)
+        # min_width=1: wrap at the panel's width (RichLog's default 78 is wider than the panel,
+        # whose right edge then cut the middle of every long event)
+        super().__init__(max_lines=1000, wrap=True, min_width=1, markup=False, highlight=False, **kw)
         self._seen = 0
         self._epoch = None
 
