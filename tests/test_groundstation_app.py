@@ -223,6 +223,30 @@ async def test_a_long_event_is_wrapped_at_the_panels_width_with_nothing_cut():
 
 
 @run_async
+async def test_a_value_too_large_for_a_mavlink_float_is_refused_naming_it_and_the_console_runs_on():
+    src, _, n = loaded_source(3)
+    app = make_app(src)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        for field, value in (("#wp-x", "1e300"), ("#wp-alt", "1e39"), ("#hd-deg", "-1e300")):
+            for f, v in (("#wp-x", "1"), ("#wp-y", "0"), ("#wp-alt", ""), ("#hd-deg", "")):
+                app.screen.query_one(f, Input).value = v
+            app.screen.query_one(field, Input).value = value
+            app.screen.query_one(field, Input).focus()
+            await pilot.press("enter")
+            await pilot.pause()
+            assert f"{value!r} is too large for a MAVLink float" in str(list(app._notifications)[-1].message)
+        panel = app.screen.query_one(FormationPanel)
+        panel.query_one("#fp-radius", Input).value = "1e300"  # its PARAM_SET could not be packed
+        panel.query_one("#fp-radius", Input).focus()
+        await pilot.press("enter")
+        await pilot.pause(0.5)
+        assert "radius '1e300' is too large for a MAVLink float" in str(panel.query_one("#fp-verdict", Static).render())
+        assert app.is_running
+        assert src.sent_of("SET_POSITION_TARGET_LOCAL_NED") == [] and src.sent_of("PARAM_SET") == []
+
+
+@run_async
 async def test_waypoint_and_heading_entries_send_targets_to_the_leader_in_ned():
     src, _, n = loaded_source(3)
     app = make_app(src)

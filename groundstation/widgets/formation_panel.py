@@ -21,6 +21,7 @@ from flightcore.shapes import SHAPES
 
 from ..fleet import FleetModel
 from ..formation import PARAM_KEYS, FormationSettings, Plan, Verdict
+from .waypoint_entry import FLOAT32_MAX
 
 
 def _number(text: str, name: str) -> float:
@@ -30,6 +31,8 @@ def _number(text: str, name: str) -> float:
         raise ValueError(f"{name} {text!r} is not a number") from None
     if not math.isfinite(v) or v <= 0:
         raise ValueError(f"{name} {text!r} must be a positive number")
+    if v > FLOAT32_MAX:  # its PARAM_SET could not be packed
+        raise ValueError(f"{name} {text!r} is too large for a MAVLink float ({name} <= {FLOAT32_MAX:.3g})")
     return v
 
 

@@ -12,14 +12,19 @@ from textual.message import Message
 from textual.widgets import Button, Input, Label
 
 
+FLOAT32_MAX = 3.4028234663852886e38  # a MAVLink float field: a larger value cannot be packed
+
+
 def parse_float(text: str, name: str) -> float:
-    """A finite number from ``text``; ValueError naming ``name`` otherwise."""
+    """A finite number that a MAVLink float can carry from ``text``; ValueError naming ``name`` otherwise."""
     try:
         v = float(text)
     except ValueError:
         raise ValueError(f"{name} {text!r} is not a number") from None
     if not math.isfinite(v):
         raise ValueError(f"{name} {text!r} must be finite")
+    if abs(v) > FLOAT32_MAX:
+        raise ValueError(f"{name} {text!r} is too large for a MAVLink float (|{name}| <= {FLOAT32_MAX:.3g})")
     return v
 
 
