@@ -238,6 +238,12 @@ def test_csv_profile_errors_name_the_file(tmp_path):
         profile.from_csv(f)
     with pytest.raises(profile.ProfileError, match="nope.csv"):
         profile.from_csv(tmp_path / "nope.csv")
+    f.write_text("t,yaw_ref\n0,0.3\n10,-0.3\n5,0.1\n")  # was flown sorted: 0.3, 0.1 at 5 s, -0.3 at 10 s
+    with pytest.raises(profile.ProfileError, match=r"p.csv' line 4: t 5 s is before the line above's 10 s"):
+        profile.from_csv(f)
+    f.write_text("t,yaw_ref\n0,0.3\n10,nan\n")
+    with pytest.raises(profile.ProfileError, match=r"p.csv' line 3: t '10', yaw_ref 'nan' must be finite"):
+        profile.from_csv(f)
 
 
 def test_profile_from_a_console_tlog_integrates_the_yaw_stick(tmp_path):

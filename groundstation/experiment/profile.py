@@ -91,12 +91,19 @@ def from_csv(path: str | Path) -> Profile:
         raise ProfileError(f"profile file {str(p)!r} cannot be read: {exc.strerror}") from None
     if not rows or set(header or []) != {"t", "yaw_ref"}:
         raise ProfileError(f"profile file {str(p)!r} must be a CSV with the header t,yaw_ref and at least one row")
-    pts = []
+    pts: list[tuple[float, float]] = []
     for k, r in enumerate(rows, start=2):
         try:
-            pts.append((float(r["t"]), float(r["yaw_ref"])))
+            t_s, yaw_rad = float(r["t"]), float(r["yaw_ref"])
         except (TypeError, ValueError):
             raise ProfileError(f"profile file {str(p)!r} line {k}: {r!r} is not two numbers t,yaw_ref") from None
+        if not (math.isfinite(t_s) and math.isfinite(yaw_rad)):
+            raise ProfileError(f"profile file {str(p)!r} line {k}: t {r['t']!r}, yaw_ref {r['yaw_ref']!r} "
+                               "must be finite")
+        if pts and t_s < pts[-1][0]:  # _dedupe would sort it silently among the others
+            raise ProfileError(f"profile file {str(p)!r} line {k}: t {t_s:g} s is before the line above's "
+                               f"{pts[-1][0]:g} s (times must not decrease)")
+        pts.append((t_s, yaw_rad))
     return _dedupe(pts, str(p))
 
 
