@@ -261,6 +261,10 @@ def cmd_experiment(args) -> int:
         profile = prof.steps(args.exp_duration)
     else:
         profile = prof.from_csv(args.profile)
+    if profile.times[0] >= args.exp_duration:  # no heading would be sent: every row's reference nan, 0 samples
+        flag = f"--from-tlog {args.from_tlog}" if args.from_tlog else f"--profile {args.profile}"
+        raise UsageError(f"{flag}: its first heading is at t = {profile.times[0]:g} s, not before the end of the "
+                         f"run (--duration {args.exp_duration:g} s)")
     out = Path(args.exp_out) if args.exp_out else Path("runs") / f"yaw-{_timestamp()}"
     cmd = shlex.split(args.exp_sim_command) if args.exp_sim_command else None
     return run(YawExperiment(out, args.exp_duration, profile, command=cmd, signing=not args.exp_no_signing),

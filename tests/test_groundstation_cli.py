@@ -55,6 +55,15 @@ def test_replay_of_a_file_that_is_not_a_tlog_exits_2_naming_it(tmp_path, capsys)
     assert f"{f} holds no MAVLink records" in capsys.readouterr().err
 
 
+def test_a_profile_that_starts_after_the_run_exits_2_naming_it(tmp_path, capsys):
+    f = tmp_path / "late.csv"
+    f.write_text("t,yaw_ref\n50,0.5\n")
+    assert main(["experiment", "yaw", "--duration", "10", "--profile", str(f), "--out", str(tmp_path / "run")]) == 2
+    assert f"--profile {f}: its first heading is at t = 50 s, not before the end of the run (--duration 10 s)" \
+        in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # refused before the stack starts
+
+
 def test_keygen_writes_a_private_key_and_refuses_to_overwrite(tmp_path, capsys):
     key = tmp_path / "gcs.key"
     assert main(["keygen", str(key)]) == 0
