@@ -116,6 +116,8 @@ def from_tlog(path: str | Path, leader: int = 1) -> Profile:
     (r / 1000 x YAW_STICK_RATE rad/s, from the last absolute heading or the leader's heading)
     into one point per stick message."""
     p = Path(path)
+    if p.is_dir():
+        raise ProfileError(f"--from-tlog {str(p)!r} is a directory, not a tlog")
     if not p.is_file():
         raise ProfileError(f"--from-tlog {str(p)!r} does not exist")
     pts: list[tuple[float, float]] = []
