@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -28,6 +30,7 @@ from mavio.cli import Parser, run_command
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
 DEFAULT_SCENARIO = "paper-cyclic"
 INTERACTIVE_SITL_DURATION_S = 86_400.0  # an interactive SITL runs until the console quits
+QUIT_GRACE_S = 10.0  # after SIGTERM / SIGHUP, a console still not out of Textual is ended (_run_app)
 
 
 _positive = positive_number
@@ -120,10 +123,19 @@ def _tlog_path(args) -> Path:
 
 # ---------------------------------------------------------------------- commands
 
-def _run_app(app, headless: bool, exit_after: float | None) -> int:
-    """Run ``app``; SIGTERM / SIGHUP quit it like ``q`` so every finally runs."""
+def _run_app(app, headless: bool, exit_after: float | None, on_stuck=None) -> int:
+    """Run ``app``; SIGTERM / SIGHUP quit it like ``q`` so every finally runs. If ``app.run``
+    has not returned ``QUIT_GRACE_S`` after the signal, ``on_stuck(128 + signum)`` is called
+    on a timer thread to end the process: when the terminal hangs up, Textual's output thread
+    dies on the failed write (EIO) and its shutdown then waits for it forever."""
+    stuck: list[threading.Timer] = []
+
     def _quit(signum, frame):
         app.call_later(app.exit, 128 + signum)
+        if on_stuck is not None and not stuck:
+            stuck.append(threading.Timer(QUIT_GRACE_S, on_stuck, (128 + signum,)))
+            stuck[0].daemon = True
+            stuck[0].start()
 
     old = {s: signal.signal(s, _quit) for s in (signal.SIGTERM, signal.SIGHUP)}
     try:
@@ -131,6 +143,8 @@ def _run_app(app, headless: bool, exit_after: float | None) -> int:
             app.call_after_refresh(lambda: app.set_timer(exit_after, lambda: app.exit(0)))
         app.run(headless=headless)
     finally:
+        for t in stuck:
+            t.cancel()
         for s, h in old.items():
             signal.signal(s, h)
     rc = app.return_code
@@ -210,7 +224,15 @@ def cmd_console(args) -> int:
         tlog = _tlog_path(args)
         app = make_app(LinkSource(link), scenario=args.scenario, overrides=tuple(args.set),
                        vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale)
-        rc = _run_app(app, args.headless, args.exit_after)
+
+        def stuck(status: int) -> None:  # the terminal is gone: stop the stack and end here
+            try:
+                if stack is not None:
+                    stack.stop()
+            finally:
+                os._exit(status)
+
+        rc = _run_app(app, args.headless, args.exit_after, on_stuck=stuck)
         print(f"groundstation: {app.model.messages} messages from {len(app.model.vehicles)} vehicles; "
               f"tlog {tlog} ({app.link.sent} frames sent)")
         return rc
@@ -246,7 +268,7 @@ def cmd_replay(args) -> int:
         raise UsageError(f"replay: {exc}") from None
     app = make_app(src, scenario=scenario, overrides=tuple(sets), exit_at_end=args.exit_at_end,
                    stale_s=args.stale)
-    return _run_app(app, args.replay_headless or args.headless, args.exit_after)
+    return _run_app(app, args.replay_headless or args.headless, args.exit_after, on_stuck=os._exit)
 
 
 def cmd_experiment(args) -> int:

@@ -65,6 +65,35 @@ def test_a_profile_that_starts_after_the_run_exits_2_naming_it(tmp_path, capsys)
     assert not (tmp_path / "run").exists()  # refused before the stack starts
 
 
+def test_a_console_stuck_after_sighup_is_ended_by_its_on_stuck(monkeypatch):
+    """A hung-up terminal: Textual's output thread died on EIO and its shutdown never returns
+    (seen 2 of 3 times with the tmux server SIGKILLed under `--sitl 3`: console and stack ran on)."""
+    import os
+    import signal
+    import threading
+
+    from groundstation import cli
+
+    class WedgedApp:  # app.exit is never run, app.run never returns by itself
+        return_code = None
+        released = threading.Event()
+
+        def call_later(self, fn, *args):
+            pass
+
+        def exit(self, status):
+            pass
+
+        def run(self, headless):
+            os.kill(os.getpid(), signal.SIGHUP)
+            assert self.released.wait(60), "on_stuck was not called"
+
+    monkeypatch.setattr(cli, "QUIT_GRACE_S", 0.05)
+    app, got = WedgedApp(), []
+    cli._run_app(app, True, None, on_stuck=lambda status: (got.append(status), app.released.set()))
+    assert got == [128 + signal.SIGHUP]
+
+
 def test_keygen_writes_a_private_key_and_refuses_to_overwrite(tmp_path, capsys):
     key = tmp_path / "gcs.key"
     assert main(["keygen", str(key)]) == 0
