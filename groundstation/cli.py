@@ -34,6 +34,8 @@ QUIT_GRACE_S = 10.0  # after SIGTERM / SIGHUP, a console still not out of Textua
 
 
 _positive = positive_number
+_replay_speed = checked(float, lambda v: 1 / 64 <= v <= 1024, "{text!r} is not a speed factor",
+                        "{text!r} must be in 1/64 .. 1024 (x real time)")  # source.MIN_SPEED, MAX_SPEED
 _vehicles = checked(int, lambda v: 1 <= v <= 250, "{text!r} is not a whole number of vehicles",
                     "{v} vehicles: must be in 1..250")
 
@@ -77,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="drive the console from a tlog (space pause, left/right seek, +/- speed)")
     r.add_argument("file", metavar="FILE.tlog")
-    r.add_argument("--speed", type=_positive("x real time"), default=1.0, metavar="X", help="replay speed factor (1)")
+    r.add_argument("--speed", type=_replay_speed, default=1.0, metavar="X", help="replay speed factor (1)")
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
     r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE", type=scenario_ref,
                    help="scenario of the logged fleet (default: the one the run was flown with when the tlog "

@@ -141,6 +141,9 @@ def stamp(msg, sysid: int, compid: int = 191, seq: int = 0):
     return dec.parse_char(frame)
 
 
+MIN_SPEED, MAX_SPEED = 1 / 64, 1024.0  # the replay's speed factors (--speed, the + / - keys)
+
+
 class ReplaySource:
     """Plays a .tlog on its own time line: ``speed`` x real time, pause, seek.
 
@@ -185,7 +188,7 @@ class ReplaySource:
     def set_speed(self, speed: float) -> None:
         with self._lock:
             self._reanchor(self.position())
-            self.speed = max(1 / 64, min(1024.0, float(speed)))
+            self.speed = max(MIN_SPEED, min(MAX_SPEED, float(speed)))
 
     def toggle_pause(self) -> None:
         with self._lock:

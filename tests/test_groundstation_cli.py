@@ -25,6 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
     (["--sitl", "4"], "vehicles.count=3, got 4"),
     (["replay", "/no/such.tlog"], "/no/such.tlog"),
     (["replay", "x.tlog", "--speed", "-2"], "'-2'"),
+    (["replay", "x.tlog", "--speed", "1e9"], "'1e9' must be in 1/64 .. 1024"),  # what the + / - keys allow
+    (["replay", "x.tlog", "--speed", "0.001"], "'0.001' must be in 1/64 .. 1024"),
     (["experiment", "yaw", "--duration", "abc"], "'abc'"),
     (["experiment", "yaw", "--profile", "/no/profile.csv"], "/no/profile.csv"),
     (["experiment", "yaw", "--from-tlog", "/no/run.tlog"], "'/no/run.tlog' does not exist"),
