@@ -12,6 +12,7 @@ Every source has the same small interface, used only by :class:`~groundstation.w
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -141,6 +142,18 @@ def stamp(msg, sysid: int, compid: int = 191, seq: int = 0):
     return dec.parse_char(frame)
 
 
+def _in_order(records: list) -> list:
+    """``records`` with each timestamp clamped between its neighbours' (the previous one as
+    clamped): a stamp corrupted in the file (a flipped byte: year 500 000) would otherwise hold
+    every later record back for ever. An ordered log is unchanged."""
+    out, prev_s = [], -math.inf
+    for k, (t_s, msg) in enumerate(records):
+        next_s = records[k + 1][0] if k + 1 < len(records) else math.inf
+        prev_s = max(prev_s, min(t_s, next_s))
+        out.append((prev_s, msg))
+    return out
+
+
 MIN_SPEED, MAX_SPEED = 1 / 64, 1024.0  # the replay's speed factors (--speed, the + / - keys)
 
 
@@ -158,7 +171,7 @@ class ReplaySource:
         self.label = f"replay {self.path.name}"
         # BAD_DATA is not a record: the 8 bytes before it are no timestamp (any file that is
         # not a tlog yields only these, stamped centuries apart; the model skips them anyway)
-        self.records = [(t, m) for t, m in read_tlog(self.path) if m.get_type() != "BAD_DATA"]
+        self.records = _in_order([(t, m) for t, m in read_tlog(self.path) if m.get_type() != "BAD_DATA"])
         if not self.records:
             raise UsageError(f"{self.path} holds no MAVLink records")
         self.t_start = self.records[0][0]

@@ -62,6 +62,28 @@ def test_the_fleet_tables_mode_cell_fits_its_column(base_mode, state, cell):
     assert text[:COLUMN_WIDTHS["mode"]] == cell  # what the column shows
 
 
+@pytest.mark.parametrize("bad_s", [1.6e7 * 86_400, 1.0])  # a stamp's byte flipped: year ~45 000, or 1970
+def test_replay_plays_past_a_corrupted_record_stamp(tmp_path, bad_s):
+    from groundstation.source import ReplaySource
+
+    path = tmp_path / "flipped.tlog"
+    w = TlogWriter(path)
+    for i in range(50):
+        hb = stamp(mav.MAVLink_heartbeat_message(2, 0, 0, 0, mav.MAV_STATE_ACTIVE, 3), 1, seq=i)
+        w.write(hb.get_msgbuf(), bad_s if i == 20 else 1000.0 + 0.1 * i)
+    w.close()
+    wall = [0.0]
+    src = ReplaySource(path, speed=1.0, wall=lambda: wall[0])
+    times = [t for t, _ in src.records]
+    assert len(times) == 50 and times == sorted(times)
+    assert (src.t_start, src.t_end) == (pytest.approx(1000.0), pytest.approx(1004.9))
+    assert 1001.8 - 1e-6 <= times[20] <= 1002.1 + 1e-6  # between its neighbours
+    kept = [i for i in range(50) if i not in (19, 20)]  # 19 may take 18's stamp (a stamp back in 1970)
+    assert [times[i] for i in kept] == pytest.approx([1000.0 + 0.1 * i for i in kept], abs=1e-6)
+    wall[0] = 10.0  # 10 s of replay at x1: the whole 4.9 s log
+    assert len(src.recv(0.0).items) == 50 and src.finished
+
+
 @pytest.mark.parametrize("seqs, lost", [([0, 1, 2, 3], 0), ([0, 2, 3], 1), ([250, 255, 0, 4], 7),
                                         ([10, 9, 11], 0)])
 def test_sequence_gaps_count_lost_frames_across_the_wrap(seqs, lost):
