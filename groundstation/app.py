@@ -137,7 +137,9 @@ class GroundStationApp(App):
         tlog = self.tlog_path.name if self.tlog_path and not self.replay else None
         if self.replay:
             return SourceState(src.label, None, src.elapsed_s, src.duration_s, src.speed, src.paused, src.finished)
-        return SourceState(getattr(src, "label", "link"), tlog)
+        signer = getattr(getattr(src, "link", None), "signer", None)
+        dropped = 0 if signer is None else signer.counters.unsigned + signer.counters.bad_signature
+        return SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped)
 
     def refresh_views(self) -> None:
         if self.main is None or not self.main.is_attached:

@@ -84,6 +84,24 @@ def test_replay_plays_past_a_corrupted_record_stamp(tmp_path, bad_s):
     assert len(src.recv(0.0).items) == 50 and src.finished
 
 
+def test_the_status_line_says_when_frames_are_not_signed_with_the_consoles_key():
+    """--connect with a --key that is not the run's: every frame dropped, no vehicle, and it said nothing."""
+    from types import SimpleNamespace
+
+    from groundstation.app import make_app
+    from groundstation.source import MemorySource
+    from groundstation.widgets.status_bar import SourceState, status_text
+    from mavio.signing import SigningCounters
+
+    src = MemorySource()
+    src.link = SimpleNamespace(signer=SimpleNamespace(counters=SigningCounters(
+        accepted=4, unsigned=2, bad_signature=795, replay=7)))  # a replayed frame is no key mismatch
+    state = make_app(src).source_state()
+    assert state.sig_dropped == 797
+    assert "797 frames dropped: not signed with the console's key" in status_text(FleetModel(), state).plain
+    assert "dropped" not in status_text(FleetModel(), SourceState("udpin:127.0.0.1:14550")).plain
+
+
 @pytest.mark.parametrize("seqs, lost", [([0, 1, 2, 3], 0), ([0, 2, 3], 1), ([250, 255, 0, 4], 7),
                                         ([10, 9, 11], 0)])
 def test_sequence_gaps_count_lost_frames_across_the_wrap(seqs, lost):

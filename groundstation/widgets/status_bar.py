@@ -21,6 +21,7 @@ class SourceState:
     speed: float | None = None
     paused: bool = False
     ended: bool = False
+    sig_dropped: int = 0  # frames the console's signing dropped as unsigned or signed with another key
 
 
 def status_text(model: FleetModel, src: SourceState) -> Text:
@@ -34,6 +35,8 @@ def status_text(model: FleetModel, src: SourceState) -> Text:
     r = model.radio
     if r.t_s is not None:
         t.append(f"  radio rssi {r.rssi} rem {r.remrssi} txbuf {r.txbuf}% rxerr {r.rxerrors}")
+    if src.sig_dropped:  # with no vehicle heard, the likely cause: --key is not the run's signing.key
+        t.append(f"  {src.sig_dropped} frames dropped: not signed with the console's key", style="bold white on red")
     if src.tlog:
         t.append(f"  tlog {src.tlog}", style="dim")
     return t
