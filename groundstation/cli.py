@@ -202,6 +202,10 @@ def cmd_console(args) -> int:
     _check_scenario(args.scenario, args.set, args.sitl)
     if args.no_signing and not args.sitl:
         raise UsageError("--no-signing applies to --sitl only (without --key the console does not sign)")
+    given = [f for f, on in (("--lockstep", args.lockstep), ("--duration", args.duration is not None),
+                             ("--out", args.out is not None)) if on]
+    if given and not args.sitl:  # they set up the stack --sitl starts: without it they would be ignored
+        raise UsageError(f"{given[0]} applies to --sitl only")
     key = _key(args)
     url = args.connect or DEFAULT_CONNECT
     try:

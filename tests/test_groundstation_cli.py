@@ -34,6 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
     (["experiment", "roll"], "'roll'"),
     (["--key", "/no/key.file"], "/no/key.file"),
     (["--no-signing"], "--no-signing"),
+    (["--duration", "30"], "--duration applies to --sitl only"),
+    (["--connect", "udpin:127.0.0.1:14550", "--lockstep"], "--lockstep applies to --sitl only"),
+    (["--out", "runs/x"], "--out applies to --sitl only"),
 ])
 def test_bad_flags_exit_2_naming_the_value(argv, needle, capsys):
     try:
