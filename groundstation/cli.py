@@ -233,6 +233,10 @@ def cmd_console(args) -> int:
 
         def stuck(status: int) -> None:  # the terminal is gone: stop the stack and end here
             try:
+                app.link.close()  # the tlog's last second too (it is flushed once a second)
+            except Exception:  # noqa: BLE001 - ending matters more
+                pass
+            try:
                 if stack is not None:
                     stack.stop()
             finally:
