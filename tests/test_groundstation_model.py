@@ -321,6 +321,26 @@ def test_lag_by_cross_correlation_finds_a_known_delay():
     assert analysis.xcorr_lag(t, a, b) == pytest.approx(1.3, abs=0.06)
 
 
+def test_lag_of_a_two_pole_response_does_not_shrink_with_the_record():
+    """The heading loops are critically damped, (s + 1)^2: a 30 s record of the experiment's
+    20 s holds (one and a half of them) reads the lag of a 100 s one. The plain correlation
+    sum read 1.18 s against 1.68 s here (0.58 s against 1.76 s on the experiment)."""
+    dt, h = 0.1, 0.001
+    t = np.arange(0, 100, dt)
+    a = np.where((t // 20) % 2 == 0, 0.5, -0.5)
+    b = np.zeros_like(a)
+    m = y = 0.0
+    for i in range(1, t.size):  # two first-order lags of 1 s, the input held over each sample
+        for _ in range(int(round(dt / h))):
+            m += h * (a[i - 1] - m)
+            y += h * (m - y)
+        b[i] = y
+    long = analysis.xcorr_lag(t, a, b)
+    short = analysis.xcorr_lag(t[t < 30], a[t < 30], b[t < 30])
+    assert 1.6 < long < 2.1, long
+    assert short == pytest.approx(long, abs=0.1), (short, long)
+
+
 def test_analysis_checks_every_hold_end():
     t = np.arange(0, 40, 0.1)
     ref = np.where(t < 20, 0.5, -0.5)

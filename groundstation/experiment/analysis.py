@@ -66,24 +66,35 @@ def pair_headings(leader: Mapping[int, float], follower: Mapping[int, float]) ->
 
 
 def xcorr_lag(t: np.ndarray, a: np.ndarray, b: np.ndarray, max_lag_s: float = MAX_LAG_S) -> float:
-    """Delay (s) of ``b`` behind ``a`` maximising their cross-correlation (resampled on a
-    uniform grid, means removed, parabolic refinement); nan without variation."""
+    """Delay (s) of ``b`` behind ``a``: the lag (0 .. ``max_lag_s``) whose normalised
+    cross-correlation is largest, the correlation coefficient of the two over the samples
+    they share at that lag (each overlap's means removed: resampled on a uniform grid,
+    parabolic refinement); nan without variation. Normalising per overlap keeps the estimate
+    from shrinking with the record: the plain sum over an overlap that shortens with the lag
+    favours short lags (a 30 s yaw experiment read 0.58 s where its 100 s run read 1.76 s)."""
     if t.size < 4:
         return math.nan
     dt = float(np.median(np.diff(t)))
     if not dt > 0:
         return math.nan
     grid = np.arange(t[0], t[-1], dt)
-    x = np.interp(grid, t, a) - np.mean(np.interp(grid, t, a))
-    y = np.interp(grid, t, b) - np.mean(np.interp(grid, t, b))
-    if not (np.any(x) and np.any(y)):
+    x = np.interp(grid, t, a)
+    y = np.interp(grid, t, b)
+    if not (np.ptp(x) > 0 and np.ptp(y) > 0):
         return math.nan
     kmax = min(int(max_lag_s / dt), grid.size - 2)
-    lags = np.arange(0, kmax + 1)
-    c = np.array([np.dot(x[: x.size - k], y[k:]) for k in lags])
+    c = np.full(kmax + 1, -np.inf)
+    for k in range(kmax + 1):
+        xs = x[: x.size - k] - np.mean(x[: x.size - k])
+        ys = y[k:] - np.mean(y[k:])
+        den = math.sqrt(float(np.dot(xs, xs)) * float(np.dot(ys, ys)))
+        if den > 0:
+            c[k] = float(np.dot(xs, ys)) / den
     k = int(np.argmax(c))
+    if not np.isfinite(c[k]):
+        return math.nan
     frac = 0.0
-    if 0 < k < lags.size - 1:
+    if 0 < k < kmax and np.isfinite(c[k - 1]) and np.isfinite(c[k + 1]):
         den = c[k - 1] - 2 * c[k] + c[k + 1]
         if den != 0:
             frac = 0.5 * (c[k - 1] - c[k + 1]) / den
