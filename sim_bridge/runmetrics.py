@@ -82,11 +82,13 @@ def _sample_before(t: np.ndarray, tc: float) -> int:
 
 def checkpoints(mission: Mission, t: np.ndarray, states: np.ndarray, pairs: metrics.PairSet,
                 derr: np.ndarray | None = None) -> list[dict]:
-    """Formation and CM errors at the sample just before each reference change and just
-    before the end (summary.json's ``checkpoints``).
+    """Formation and CM errors at the sample just before each reference change inside the
+    run and just before the end (summary.json's ``checkpoints``, in time order); a change at
+    or after the end (a run shorter than its schedule) has none: its sample would be the
+    last one, a second end checkpoint.
 
     states : (S, N, 12) of one run; derr : the distance error at every sample, if known."""
-    times = [float(x) for x in mission.ref_t[1:]] + [float(t[-1])]
+    times = [float(x) for x in mission.ref_t[1:] if float(x) < float(t[-1])] + [float(t[-1])]
     out = []
     for tc in times:
         i = _sample_before(t, tc)

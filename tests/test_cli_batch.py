@@ -38,9 +38,10 @@ def test_batch_writes_the_three_files(tmp_path):
 
 
 def test_batch_prints_checkpoints_in_time_order_and_a_rate_without_the_kernel_load(tmp_path):
-    """A run shorter than the scenario's reference change: its checkpoints (the change at
-    60 s falls on the last sample) still print in time order; the rate leaves out the first
-    chunk, which loads the compiled kernels in a fresh process."""
+    """A run shorter than the scenario's reference change: the change at 60 s is not flown,
+    so the one checkpoint is the end's (it was also printed as a second checkpoint on the last
+    sample); the rate leaves out the first chunk, which loads the compiled kernels in a fresh
+    process."""
     p = run_cli("batch", "--scenario", "paper-chain", "--out", str(tmp_path / "r"), "--duration", "10")
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
@@ -49,10 +50,26 @@ def test_batch_prints_checkpoints_in_time_order_and_a_rate_without_the_kernel_lo
     rate = float(head.split("(")[1].split(" M vehicle-steps/s")[0])
     assert rate > 0.05  # the old figure counted the kernel load: 0.0 M
     times = [float(x.split("t=")[1].split(" s")[0]) for x in lines if x.strip().startswith("t=")]
-    assert len(times) == 2 and times == sorted(times)
+    assert times == [9.95]
     one = run_cli("batch", "--scenario", "paper-chain", "--out", str(tmp_path / "s"), "--duration", "1")
     assert one.returncode == 0 and "one chunk, which includes loading or compiling the kernels: no rate measured" \
         in one.stdout.splitlines()[0]
+
+
+def test_checkpoints_are_the_changes_inside_the_run_and_the_end(tmp_path):
+    """A run ending at the reference change (paper-cyclic, 60 s): one checkpoint at 59.95 s,
+    not the same sample twice (once for the change at 60 s, once for the end); the full run
+    keeps both."""
+    out = tmp_path / "r60"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "60"]) == 0
+    cps = json.loads((out / "summary.json").read_text())["checkpoints"]
+    assert [c["t"] for c in cps] == [pytest.approx(59.95, abs=1e-9)]
+    assert cps[0]["cm_reference"] == [3.0, 0.0]
+    out = tmp_path / "r61"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "61"]) == 0
+    cps = json.loads((out / "summary.json").read_text())["checkpoints"]
+    assert [c["t"] for c in cps] == [pytest.approx(59.95, abs=1e-9), pytest.approx(60.95, abs=1e-9)]
+    assert [c["cm_reference"] for c in cps] == [[3.0, 0.0], [10.0, 0.0]]
 
 
 def test_set_vehicle_count_and_sample_rate(tmp_path):
