@@ -10,6 +10,7 @@ numpy arrays that every runner (batch, companion, bridge) uses.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import tomllib
@@ -232,6 +233,12 @@ class YawSteps:
     amplitude: float = 0.5
     hold_s: float = 20.0
     start_s: float = 0.0
+
+    def __post_init__(self):
+        if not self.hold_s > 0:
+            raise ConfigError(f"reference.yaw_steps.hold_s={self.hold_s} must be positive")
+        if self.start_s < 0:
+            raise ConfigError(f"reference.yaw_steps.start_s={self.start_s} must be >= 0 seconds")
 
 
 @dataclass(frozen=True)
@@ -464,6 +471,10 @@ class Scenario:
         if self.output.rate_hz > physics_hz * (1 + 1e-9):
             raise ConfigError(f"output.rate_hz={self.output.rate_hz:g} is faster than the physics rate 1/sim.dt="
                               f"{physics_hz:g} Hz: there is no state between two physics steps to sample")
+        steps = self.reference.yaw_steps
+        if steps is not None and steps.hold_s < tick_s * (1 - 1e-9):
+            raise ConfigError(f"reference.yaw_steps.hold_s={steps.hold_s:g} s is shorter than one control period "
+                              f"(1/sim.control_rate_hz = {tick_s:g} s): the controller could not fly its steps")
         self._refuse_ineffective()
         if len(self.battery.vehicle_initial_pct) > self.vehicles.count:
             raise ConfigError(f"battery.vehicle_initial_pct has {len(self.battery.vehicle_initial_pct)} entries "
@@ -797,22 +808,21 @@ def _schedule(ref: ReferenceConfig, altitude: float, duration: float):
         yaws.append(yaw)
     if ref.yaw_steps is not None:
         s = ref.yaw_steps
-        if s.hold_s <= 0:
-            raise ConfigError(f"reference.yaw_steps.hold_s={s.hold_s} must be positive")
         # merge the step profile into the schedule (positions carry over)
-        t = s.start_s
-        sign = 1.0
         step_times = []
-        while t < duration:
-            step_times.append((t, sign * s.amplitude))
-            t += s.hold_s
-            sign = -sign
+        k = 0
+        t = s.start_s
+        while t < duration - 1e-9:  # (k hold_s, not a running sum: no step at the end from rounding)
+            step_times.append((t, (1.0 if k % 2 == 0 else -1.0) * s.amplitude))
+            k += 1
+            t = s.start_s + k * s.hold_s
         merged = sorted(set(times) | {st for st, _ in step_times})
+        step_t = [st for st, _ in step_times]
         out = []
-        for tm in merged:
-            k = max(i for i, tt in enumerate(times) if tt <= tm) if any(tt <= tm for tt in times) else 0
-            yv = [v for st, v in step_times if st <= tm]
-            out.append((tm, xs[k], ys[k], zs[k], yv[-1] if yv else yaws[k]))
+        for tm in merged:  # the last waypoint and the last step at or before tm (bisect: O(n log n))
+            k = max(0, bisect.bisect_right(times, tm) - 1)
+            j = bisect.bisect_right(step_t, tm) - 1
+            out.append((tm, xs[k], ys[k], zs[k], step_times[j][1] if j >= 0 else yaws[k]))
         times, xs, ys, zs, yaws = map(list, zip(*out))
     if min(zs) <= 0:
         raise ConfigError(f"reference altitude z={min(zs)} must be positive")

@@ -33,6 +33,11 @@ def refused(overrides, needle, name="paper-cyclic", load=scen.load):
     (["vehicles.initial_positions=[[0,0,-0.5],[1,1,0],[2,2,0]]"],
      "vehicles.initial_positions[0]=[0.0, 0.0, -0.5] starts below the ground plane z = 0"),
     (["output.rate_hz=5000"], "output.rate_hz=5000 is faster than the physics rate 1/sim.dt=1000 Hz"),
+    # a yaw profile that starts before the run or steps faster than the controller runs
+    (["reference.yaw_steps.start_s=-5"], "reference.yaw_steps.start_s=-5.0 must be >= 0 seconds"),
+    (["reference.yaw_steps.hold_s=0"], "reference.yaw_steps.hold_s=0.0 must be positive"),
+    (["reference.yaw_steps.hold_s=0.001"],
+     "reference.yaw_steps.hold_s=0.001 s is shorter than one control period (1/sim.control_rate_hz = 0.01 s)"),
     # a value of the wrong type is quoted as TOML writes it, not as Python's repr
     (["vehicles.count=true"], "vehicles.count=true must be a whole number"),
     (["law.cm_gain_k=abc"], 'law.cm_gain_k="abc" must be a number'),
@@ -48,6 +53,18 @@ def test_edge_values_still_load():
     assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
     scen.load("paper-cyclic", ["wind.gust_tau_s=0"])  # no gusts: the time constant is unused
     scen.load("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0.5],[2,2]]"]).resolve()
+
+
+def test_yaw_steps_of_one_control_period_merge_with_the_waypoints():
+    """The shortest hold accepted (one control period) steps every period; the waypoints'
+    positions carry over between the steps (the merge is by bisection, not a scan per step)."""
+    m = scen.load("yaw-experiment", ["reference.yaw_steps.hold_s=0.01", "duration=0.05",
+                                     "reference.waypoints=[{t=0.0,x=1.0},{t=0.025,x=2.0}]"]).resolve()
+    np.testing.assert_allclose(m.ref_t, [0.0, 0.01, 0.02, 0.025, 0.03, 0.04], atol=1e-12)
+    np.testing.assert_allclose(m.ref_x, [1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+    np.testing.assert_allclose(m.ref_yaw, [0.5, -0.5, 0.5, 0.5, -0.5, 0.5])
+    long = scen.load("yaw-experiment", ["reference.yaw_steps.hold_s=0.01", "duration=600"]).resolve()
+    assert len(long.ref_t) == 60_000 and long.ref_yaw[-1] == -0.5
 
 
 def test_batch_refuses_several_runs_it_would_not_write(tmp_path, capsys):
