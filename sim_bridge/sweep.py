@@ -85,6 +85,18 @@ def _flatten(table: dict, prefix: str = "") -> list[tuple[str, Any]]:
     return out
 
 
+def _same_number(value: Any) -> Any:
+    """``value`` with every whole number as a float (not booleans), so that a grid's 0 and
+    0.0, the same setting, compare equal."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, list):
+        return [_same_number(x) for x in value]
+    if isinstance(value, dict):
+        return {k: _same_number(x) for k, x in value.items()}
+    return value
+
+
 def _check_key(section: str, key: str) -> None:
     if key in RESERVED_KEYS:
         raise SpecError(f"[{section}] {key}: not allowed in a sweep ({RESERVED_KEYS[key]})")
@@ -126,7 +138,7 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
             raise SpecError(f"[grid] {k} = {toml_text(v)} must be a list of values, e.g. {k} = [{toml_text(v)}]")
         if not v:
             raise SpecError(f"[grid] {k} is an empty list; give at least one value")
-        if len({json.dumps(x, sort_keys=True) for x in v}) != len(v):
+        if len({json.dumps(_same_number(x), sort_keys=True) for x in v}) != len(v):
             raise SpecError(f"[grid] {k} = {toml_text(v)} lists a value twice")
     both = sorted({k for k, _ in fixed} & {k for k, _ in grid})
     if both:

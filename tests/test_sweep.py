@@ -135,6 +135,11 @@ def test_tasks_split_groups_and_cover_every_run_once():
     ('scenario = "paper-cyclic"\nseed = 3\n', "unknown sweep spec key(s) seed"),
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = 0.3\n', "[grid] radio.loss = 0.3 must be a list"),
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = []\n', "[grid] radio.loss is an empty list"),
+    # 0 and 0.0 are one setting: two identical points, their rows twice
+    ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = [0, 0.0]\n',
+     "[grid] radio.loss = [0, 0.0] lists a value twice"),
+    ('scenario = "paper-cyclic"\n[grid]\n"wind.mean_mps" = [[1, 0, 0], [1.0, 0.0, 0.0]]\n',
+     "[grid] wind.mean_mps = [[1, 0, 0], [1.0, 0.0, 0.0]] lists a value twice"),
     ('scenario = "paper-cyclic"\n[grid]\n"formation.radiuss" = [1.0, 2.0]\n',
      "grid point formation.radiuss=1.0: unknown key(s) formation.radiuss"),
     ('scenario = "paper-cyclic"\n[grid]\n"vehicles.count" = [3, 5]\n',
