@@ -718,6 +718,15 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
             if fault.t >= sc.duration:
                 raise ConfigError(f"faults[{k}].t={fault.t:g} starts at or after the end of the run "
                                   f"(duration={sc.duration:g} s)")
+    if given("reference.waypoints", "duration"):  # (as faults: a built-in's second leg under a shorter run is its own)
+        for k, w in enumerate(sc.reference.waypoints):
+            if w.t >= sc.duration:
+                raise ConfigError(f"reference.waypoints[{k}].t={w.t:g} starts at or after the end of the run "
+                                  f"(duration={sc.duration:g} s): it would never apply")
+    steps = sc.reference.yaw_steps
+    if steps is not None and steps.start_s >= sc.duration and given("reference.yaw_steps", "duration"):
+        raise ConfigError(f"reference.yaw_steps.start_s={steps.start_s:g} starts at or after the end of the run "
+                          f"(duration={sc.duration:g} s): no step would be flown")
     for key, entries in (("initial_positions", v.initial_positions), ("initial_yaw", v.initial_yaw)):
         if len(entries) > v.count and given(f"vehicles.{key}", "vehicles.count"):
             raise ConfigError(f"vehicles.{key} has {len(entries)} entries for {v.count} vehicles (vehicles.count)")

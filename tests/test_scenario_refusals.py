@@ -122,6 +122,11 @@ def test_settings_given_that_cannot_take_effect_are_refused_by_name(name, overri
      "faults[0].t=12 starts at or after the end of the run (duration=10 s)", scen.load_checked),
     ("paper-cyclic", ["reference.waypoints=[{t=0.0,x=0.0,y=0.0},{t=5.0,x=1.0},{t=5.0,x=2.0}]"],
      "reference.waypoints has two waypoints at t=5 s", scen.load),
+    # a reference given that the run ends before: never flown
+    ("paper-cyclic", ["duration=50", "reference.waypoints=[{t=0.0,x=3.0},{t=50.0,x=10.0}]"],
+     "reference.waypoints[1].t=50 starts at or after the end of the run (duration=50 s)", scen.load_checked),
+    ("yaw-experiment", ["reference.yaw_steps.start_s=100"],
+     "reference.yaw_steps.start_s=100 starts at or after the end of the run (duration=100 s)", scen.load_checked),
 ])
 def test_faults_given_after_the_end_and_waypoints_at_one_time_are_refused(name, overrides, needle, load):
     refused(overrides, needle, name, load=load)
@@ -130,6 +135,25 @@ def test_faults_given_after_the_end_and_waypoints_at_one_time_are_refused(name, 
 def test_a_built_ins_fault_after_a_shorter_duration_is_the_built_ins():
     """fault-companion-lost flown for 30 s (a smoke test): its fault at 38 s is inherited, not given."""
     assert scen.load_checked("fault-companion-lost", ["duration=30"]).faults[0].t == 38.0
+
+
+def test_a_files_waypoint_after_its_own_end_is_refused_and_a_bases_is_not(tmp_path, capsys):
+    """A scenario file whose own waypoint comes after its own duration is refused (exit 2,
+    nothing written); paper-cyclic's second leg under a shorter --duration or a file's
+    duration is the built-in's, as its faults are."""
+    f = tmp_path / "short.toml"
+    f.write_text('base = "paper-cyclic"\nduration = 50.0\n[[reference.waypoints]]\nt = 0.0\nx = 3.0\n'
+                 '[[reference.waypoints]]\nt = 80.0\nx = 10.0\n')
+    out = tmp_path / "x"
+    assert cli.main(["batch", "--scenario", str(f), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "reference.waypoints[1].t=80 starts at or after the end of the run (duration=50 s)" in err, err
+    assert not out.exists()
+    assert scen.load_checked(str(f), ["duration=30"]).duration == 30.0  # a shorter run asked for: flown, never reached
+    assert scen.load_checked("paper-cyclic", ["duration=30"]).reference.waypoints[1].t == 60.0
+    g = tmp_path / "base.toml"
+    g.write_text('base = "paper-cyclic"\nduration = 50.0\n')
+    assert scen.load_checked(str(g)).reference.waypoints[1].t == 60.0
 
 
 def test_inherited_settings_under_a_switched_shape_or_topology_are_not_refused():
