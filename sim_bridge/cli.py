@@ -67,7 +67,11 @@ def cmd_batch(args) -> int:
     from flightcore import scenario as scen
 
     from . import batch, channel, output, verdict
+    from .sweep_io import SWEEP_FILE
 
+    if (Path(args.out) / SWEEP_FILE).is_file():  # sim-bridge plot would draw the sweep, never this run
+        raise UsageError(f"--out {args.out} holds a sweep ({SWEEP_FILE}): `sim-bridge plot {args.out}` would draw "
+                         "the sweep, not this run; give the run a directory of its own")
     overrides = list(args.set or [])
     if args.duration is not None:
         overrides.append(f"duration={args.duration!r}")

@@ -17,6 +17,10 @@ def cmd_sweep(args) -> int:
     from . import sweep, sweep_exec, sweep_io
 
     t0 = time.perf_counter()
+    if (Path(args.out) / "summary.json").is_file():  # a run's directory: plot would draw the sweep, not the run
+        raise sweep.SpecError(f"--out {args.out} holds a run (summary.json): its figures would no longer be drawn "
+                              f"by `sim-bridge plot {args.out}`, which would draw the sweep; give the sweep a "
+                              "directory of its own")
     if args.workers is not None and args.workers < 0:
         raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
     if args.workers is not None and args.scheduler:

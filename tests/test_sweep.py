@@ -258,3 +258,22 @@ def test_progress_lines_and_math():
     p.advance(2)
     p.advance(2)
     assert buf.getvalue().startswith("sweep: 4/4 runs (100%)")
+
+
+def test_a_run_and_a_sweep_do_not_share_a_directory(tmp_path, capsys):
+    """`sim-bridge plot DIR` draws the sweep when DIR holds sweep.json: a batch run written
+    beside one (or a sweep beside a run) would be silently left out. Both are refused (exit 2)
+    before anything is written, and the directory keeps what it had."""
+    spec = write(tmp_path, 'scenario = "paper-cyclic"\nseeds = 1\n[set]\nduration = 1.0\n')
+    swept, run = tmp_path / "sweep", tmp_path / "run"
+    assert cli.main(["sweep", str(spec), "--out", str(swept), "--workers", "0"]) == 0
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(run), "--duration", "1"]) == 0
+    capsys.readouterr()
+    before = {p: p.read_bytes() for d in (swept, run) for p in d.iterdir()}
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(swept), "--duration", "1"]) == 2
+    assert f"--out {swept} holds a sweep (sweep.json)" in capsys.readouterr().err
+    assert cli.main(["sweep", str(spec), "--out", str(run), "--workers", "0"]) == 2
+    assert f"--out {run} holds a run (summary.json)" in capsys.readouterr().err
+    assert {p: p.read_bytes() for d in (swept, run) for p in d.iterdir()} == before
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(run), "--duration", "1"]) == 0  # a rerun
+    assert cli.main(["sweep", str(spec), "--out", str(swept), "--workers", "0"]) == 0
