@@ -175,6 +175,18 @@ def test_scenario_file_is_found_beside_the_spec(tmp_path):
     assert len(rows) == 1 and rows[0]["finite"]
 
 
+@pytest.mark.parametrize("key,value", [("runs", 4), ("seed", 7)])
+def test_a_scenario_file_setting_the_seed_or_the_runs_is_refused(tmp_path, key, value):
+    """A sweep's runs are one each, seeded from ``seeds``: the scenario file's own sim.runs
+    or sim.seed would be silently ignored (as the spec's are refused)."""
+    (tmp_path / "s.toml").write_text(f'base = "paper-cyclic"\n[sim]\n{key} = {value}\n')
+    r = run_cli("sweep", str(write(tmp_path, 'scenario = "s.toml"\nseeds = 2\n')), "--out", str(tmp_path / "o"),
+                "--workers", "0")
+    assert r.returncode == 2, r.stderr
+    assert f"s.toml sets sim.{key}, which a sweep cannot honour" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
 def test_plot_of_a_sweep_directory(tmp_path):
     out = tmp_path / "out"
     assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 0
