@@ -173,6 +173,33 @@ def watch_size(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[int, int
     return bound, two
 
 
+MAX_RECORD_VALUES = 250_000_000  # floats of one run's samples (16 per vehicle and sample: 2 GB); more is refused
+
+
+def n_samples(timing, duration_s: float) -> int:
+    """Samples of a recorded run: every ``sample_steps``-th physics step from step 0, and the
+    final state (its own sample when the duration is not a whole number of intervals)."""
+    total_steps = timing.ticks(duration_s) * timing.steps_per_tick
+    return total_steps // timing.sample_steps + 1 + (1 if total_steps % timing.sample_steps else 0)
+
+
+def record_size(mission: Mission) -> int:
+    """Floats of one run's record (states and inputs at every sample, trajectory.csv and
+    inputs.csv); refused (ConfigError, naming the count, the duration and the rate) above
+    :data:`MAX_RECORD_VALUES`, before anything is allocated: such a record, and the rows
+    written from it, would not fit in memory at the end of the run."""
+    sc = mission.scenario
+    samples = n_samples(sc.timing, sc.duration)
+    values = samples * mission.n * 16
+    if values > MAX_RECORD_VALUES:
+        raise ConfigError(
+            f"vehicles.count={mission.n} for duration={sc.duration:g} s at output.rate_hz={sc.output.rate_hz:g}: "
+            f"{samples:,} samples of every vehicle would hold {values:,} values per run, more than the batch "
+            f"engine's limit of {MAX_RECORD_VALUES:,} (about {MAX_RECORD_VALUES * 8 / 1e9:.0f} GB): lower "
+            "output.rate_hz, the duration or the count")
+    return values
+
+
 def watch_lists(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[np.ndarray, np.ndarray]:
     """(wptr (N+1,), wids (E,)): the vehicles each vehicle tracks, ascending (module docstring).
     Memory is about the size of the result: the rows of vehicles that track everyone are not
@@ -367,9 +394,9 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
     total_steps = n_ticks * steps_per_tick
     # samples at every out_every-th step from step 0, and the final state at total_steps
     # (its own row when the duration is not a whole number of output intervals)
-    n_samples = (total_steps // out_every + 1 + (1 if total_steps % out_every else 0)) if record else 1
-    out_states = np.zeros((n_samples if record else 0, n_runs, n, 12))
-    out_inputs = np.zeros((n_samples if record else 0, n_runs, n, 4))
+    n_rec = n_samples(timing, duration) if record else 1
+    out_states = np.zeros((n_rec if record else 0, n_runs, n, 12))
+    out_inputs = np.zeros((n_rec if record else 0, n_runs, n, 4))
     inputs = np.zeros((n_runs, n, 4))
     meas = np.zeros_like(states)
     indptr, indices, _ = mission.csr()
@@ -445,7 +472,7 @@ def _simulate(missions: list[Mission], seeds: list[int], states: np.ndarray, dur
         # time flown (t = duration), after the last whole output interval when it is not one
         out_states[-1] = states
         out_inputs[-1] = inputs
-        t = np.arange(n_samples) * out_every * dt
+        t = np.arange(n_rec) * out_every * dt
         t[-1] = total_steps * dt
     else:
         out_states = states[None].copy()

@@ -81,6 +81,7 @@ def cmd_batch(args) -> int:
     sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()
     batch.watch_size(mission)  # refuses neighbour tables beyond the engine's limit, before any work
+    batch.record_size(mission)  # and a record of samples beyond it
     if batch.link_model(mission) == "radio":
         channel.check_config(sc.radio)
     check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)

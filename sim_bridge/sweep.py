@@ -181,7 +181,9 @@ def check_scenario(sc) -> None:
     from . import batch
     from .radio import RadioConfig, RadioError
 
-    batch.watch_size(sc.resolve())
+    mission = sc.resolve()
+    batch.watch_size(mission)
+    batch.record_size(mission)
     try:
         RadioConfig.from_dict(sc.radio)
     except (RadioError, TypeError) as exc:

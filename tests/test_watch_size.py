@@ -40,3 +40,26 @@ def test_a_fleet_beyond_the_limit_is_refused_naming_the_size():
     with pytest.raises(ConfigError, match=r"vehicles.count=3000 over topology.kind='complete': the neighbour tables "
                                           r"would hold up to 8,997,000 entries per run .* limit of 8,000,000"):
         batch.watch_size(complete(3000))
+
+
+def test_a_record_beyond_the_limit_is_refused_before_anything_runs(tmp_path, capsys):
+    """1,001 vehicles sampled at the physics rate for 800 s: 800,001 samples, 12.8e9 values
+    (a 72 GiB allocation that failed with a traceback, or a smaller one that fills the memory
+    and is killed writing its rows). Refused by name, exit 2, nothing written; the 100,000
+    vehicles for 1 s of docs/performance.md stay inside the limit."""
+    from flightcore import scenario
+    from sim_bridge import cli
+
+    big = ["vehicles.count=1001", "formation.shape=grid", "topology.kind=complete", "law.normalise_consensus=true",
+           "output.rate_hz=1000", "duration=800", "safety.min_separation=0"]
+    with pytest.raises(ConfigError, match=r"vehicles.count=1001 for duration=800 s at output.rate_hz=1000: 800,001 "
+                                          r"samples of every vehicle would hold 12,812,816,016 values per run, more "
+                                          r"than the batch engine's limit of 250,000,000"):
+        batch.record_size(scenario.load("paper-cyclic", big).resolve())
+    out = tmp_path / "x"
+    sets = [a for kv in big for a in ("--set", kv)]
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), *sets]) == 2
+    assert "more than the batch engine's limit of 250,000,000" in capsys.readouterr().err
+    assert not out.exists()
+    fleet = SimpleNamespace(n=100_000, scenario=scenario.load("paper-cyclic", ["duration=1"]))
+    assert batch.record_size(fleet) == 21 * 100_000 * 16
