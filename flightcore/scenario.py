@@ -678,6 +678,7 @@ def given_keys(name_or_path: str, settings) -> GivenKeys:
     return GivenKeys(frozenset(set_keys), frozenset(file_keys))
 
 
+SPACED_SHAPES = ("line-x", "line-y", "v", "grid")  # the shapes formation.spacing sizes (flightcore.shapes)
 SI_ONLY_KEYS = ("wind.mean_mps", "wind.gust_std_mps", "wind.gust_tau_s", "dynamics.mass_kg", "dynamics.inertia_kgm2",
                 "dynamics.gravity_mps2", "dynamics.arm_m", "dynamics.yaw_moment_coeff_m", "dynamics.drag_n_per_mps")
 
@@ -705,6 +706,9 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
     if f.shape not in ("triangle", "polygon") and given("formation.radius", "formation.shape"):
         raise ConfigError(f"formation.radius={f.radius:g} is only used with formation.shape='triangle' or "
                           f"'polygon' (got {f.shape!r})")
+    if f.shape not in SPACED_SHAPES and given("formation.spacing", "formation.shape"):
+        raise ConfigError(f"formation.spacing={f.spacing:g} is only used with formation.shape="
+                          f"{', '.join(repr(x) for x in SPACED_SHAPES)} (got {f.shape!r})")
     if f.shape != "v" and given("formation.angle_deg", "formation.shape"):
         raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
                           f"(got {f.shape!r})")

@@ -104,6 +104,10 @@ def test_write_run_refuses_a_result_of_several_runs(tmp_path):
     ("line-x", ["formation.radius=2"], "formation.radius=2 is only used with formation.shape='triangle' or 'polygon' "
                                        "(got 'line-x')"),
     ("paper-cyclic", ["formation.angle_deg=20"], "formation.angle_deg=20 is only used with formation.shape='v'"),
+    ("paper-cyclic", ["formation.spacing=2"], "formation.spacing=2 is only used with formation.shape='line-x', "
+                                              "'line-y', 'v', 'grid' (got 'triangle')"),
+    ("line-x", ["formation.shape=polygon", "formation.spacing=2"],
+     "formation.spacing=2 is only used with formation.shape='line-x', 'line-y', 'v', 'grid' (got 'polygon')"),
     ("paper-cyclic", ["vehicles.initial_positions=[[0,0,0],[1,1,0],[2,2,0],[3,3,0]]"],
      "vehicles.initial_positions has 4 entries for 3 vehicles"),
     ("paper-cyclic", ["vehicles.initial_yaw=[0.0,0.1,0.2,0.3]"], "vehicles.initial_yaw has 4 entries for 3 vehicles"),
