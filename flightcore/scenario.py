@@ -712,6 +712,11 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
     if f.shape != "v" and given("formation.angle_deg", "formation.shape"):
         raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
                           f"(got {f.shape!r})")
+    if not sc.geofence.enable:  # a fence drawn but not switched on is no fence: not refused, not flown
+        for fld in dataclasses.fields(GeofenceConfig):
+            if fld.name != "enable" and given(f"geofence.{fld.name}", "geofence.enable"):
+                raise ConfigError(f"geofence.{fld.name} is only used with geofence.enable=true (the fence is off: "
+                                  "its references are not checked and the law has no fence term)")
     if sc.dynamics.model == "paper":
         for key in SI_ONLY_KEYS:
             if given(key, "dynamics.model"):

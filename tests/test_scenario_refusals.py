@@ -104,6 +104,10 @@ def test_write_run_refuses_a_result_of_several_runs(tmp_path):
     ("line-x", ["formation.radius=2"], "formation.radius=2 is only used with formation.shape='triangle' or 'polygon' "
                                        "(got 'line-x')"),
     ("paper-cyclic", ["formation.angle_deg=20"], "formation.angle_deg=20 is only used with formation.shape='v'"),
+    ("paper-cyclic", ["geofence.x_min=-3", "geofence.x_max=8", "geofence.y_min=-4", "geofence.y_max=4"],
+     "geofence.x_min is only used with geofence.enable=true (the fence is off"),
+    ("paper-cyclic", ["geofence.polygon=[[-3,-4],[12,-4],[12,4]]", "geofence.enable=false"],
+     "geofence.polygon is only used with geofence.enable=true"),
     ("paper-cyclic", ["formation.spacing=2"], "formation.spacing=2 is only used with formation.shape='line-x', "
                                               "'line-y', 'v', 'grid' (got 'triangle')"),
     ("line-x", ["formation.shape=polygon", "formation.spacing=2"],
@@ -239,3 +243,13 @@ def test_a_files_value_under_a_command_line_switch_is_the_files_as_a_bases_would
     own = tmp_path / "own.toml"  # the file itself gives both: its own radius cannot take effect
     own.write_text('base = "paper-cyclic"\n[formation]\nshape = "line-y"\nradius = 2.0\n')
     refused([], "formation.radius=2 is only used with", str(own), load=scen.load_checked)
+
+
+def test_a_files_fence_switched_off_on_the_command_line_is_not_refused(tmp_path):
+    """A scenario file's fence under --set geofence.enable=false is the file's (off for this
+    run), as a file's radius under a --set shape is; the fence given on its own is refused."""
+    f = tmp_path / "fenced.toml"
+    f.write_text('base = "paper-cyclic"\n[geofence]\nenable = true\nx_min = -3.0\nx_max = 12.5\ny_min = -4.0\n'
+                 'y_max = 4.0\n')
+    assert scen.load_checked(str(f), ["geofence.enable=false"]).geofence.x_max == 12.5
+    assert scen.load_checked(str(f)).geofence.on
