@@ -712,6 +712,11 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
     if f.shape != "v" and given("formation.angle_deg", "formation.shape"):
         raise ConfigError(f"formation.angle_deg={f.angle_deg:g} is only used with formation.shape='v' "
                           f"(got {f.shape!r})")
+    if not sc.safety.on:  # safety.min_separation = 0: the law without the avoidance, its shape unused
+        for fld in dataclasses.fields(SafetyConfig):
+            if fld.name != "min_separation" and given(f"safety.{fld.name}", "safety.min_separation"):
+                raise ConfigError(f"safety.{fld.name} is only used with the collision avoidance on "
+                                  "(safety.min_separation > 0; 0 turns it off)")
     if not sc.geofence.enable:  # a fence drawn but not switched on is no fence: not refused, not flown
         for fld in dataclasses.fields(GeofenceConfig):
             if fld.name != "enable" and given(f"geofence.{fld.name}", "geofence.enable"):

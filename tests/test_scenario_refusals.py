@@ -104,6 +104,8 @@ def test_write_run_refuses_a_result_of_several_runs(tmp_path):
     ("line-x", ["formation.radius=2"], "formation.radius=2 is only used with formation.shape='triangle' or 'polygon' "
                                        "(got 'line-x')"),
     ("paper-cyclic", ["formation.angle_deg=20"], "formation.angle_deg=20 is only used with formation.shape='v'"),
+    ("paper-cyclic", ["safety.min_separation=0", "safety.margin=1.0"],
+     "safety.margin is only used with the collision avoidance on (safety.min_separation > 0; 0 turns it off)"),
     ("paper-cyclic", ["geofence.x_min=-3", "geofence.x_max=8", "geofence.y_min=-4", "geofence.y_max=4"],
      "geofence.x_min is only used with geofence.enable=true (the fence is off"),
     ("paper-cyclic", ["geofence.polygon=[[-3,-4],[12,-4],[12,4]]", "geofence.enable=false"],
