@@ -176,18 +176,20 @@ def point_scenario(raw: dict, spec: SweepSpec, values: tuple):
     return scen.from_table(point_table(raw, spec, values))
 
 
-def check_scenario(sc) -> None:
-    """What ``sim-bridge batch`` and ``up`` refuse: the scenario checks, the radio section."""
+def check_scenario(sc) -> int:
+    """What ``sim-bridge batch`` and ``up`` refuse: the scenario checks, the radio section.
+    Returns the values of one run's record (:func:`sim_bridge.batch.record_size`)."""
     from . import batch
     from .radio import RadioConfig, RadioError
 
     mission = sc.resolve()
     batch.watch_size(mission)
-    batch.record_size(mission)
+    values = batch.record_size(mission)
     try:
         RadioConfig.from_dict(sc.radio)
     except (RadioError, TypeError) as exc:
         raise ConfigError(str(exc)) from exc
+    return values
 
 
 def group_key(sc) -> str:
@@ -242,24 +244,30 @@ def plan(spec: SweepSpec, workers: int = 1) -> Plan:
         if key in given.file_keys:
             raise SpecError(f"scenario: {spec.scenario} sets {key}, which a sweep cannot honour ({why}): "
                             "remove it from the file")
+    from . import batch
+
     keys: dict[str, int] = {}
     point_group = []
+    record: dict[int, int] = {}  # values of one run's record, per group (the same for every run of one structure)
     for p, values in enumerate(points):
         try:
             sc = point_scenario(raw, spec, values)
             scen.refuse_ignored(sc, given)
-            check_scenario(sc)
+            run_values = check_scenario(sc)
         except (ConfigError, FormationError) as exc:
             raise SpecError(f"grid point {_label(spec.keys, values)}: {exc}") from exc
         point_group.append(keys.setdefault(group_key(sc), len(keys)))
+        record[point_group[-1]] = max(run_values, record.get(point_group[-1], 0))
     groups = [[p for p, g in enumerate(point_group) if g == k] for k in range(len(keys))]
     rows = [(p, s) for p in range(len(points)) for s in spec.seeds]
     per_group: list[list[tuple[int, int, int]]] = [[] for _ in groups]
     for r, (p, s) in enumerate(rows):
         per_group[point_group[p]].append((r, p, s))
     size = max(1, min(MAX_TASK_RUNS, math.ceil(len(rows) / max(1, 2 * workers))))
-    tasks = [Task(g, tuple(runs[a:a + size])) for g, runs in enumerate(per_group)
-             for a in range(0, len(runs), size)]
+    # a task's runs share one kernel call and its record: at most batch.MAX_RECORD_VALUES of them
+    sizes = [max(1, min(size, batch.MAX_RECORD_VALUES // max(1, record[g]))) for g in range(len(groups))]
+    tasks = [Task(g, tuple(runs[a:a + sizes[g]])) for g, runs in enumerate(per_group)
+             for a in range(0, len(runs), sizes[g])]
     return Plan(spec, raw, points, rows, groups, tasks, time.perf_counter() - t0)
 
 

@@ -131,6 +131,18 @@ def test_tasks_split_groups_and_cover_every_run_once():
     assert runs == list(range(30))
 
 
+def test_a_task_holds_no_more_runs_than_one_record_allows(monkeypatch):
+    """A task's runs share one kernel call, whose record is every run's: a task holds at
+    most batch.MAX_RECORD_VALUES of them (up to 64 runs of 2 GB each were one allocation)."""
+    spec = sweep.spec_from_table({"scenario": "paper-cyclic", "seeds": 10, "set": {"duration": 1.0}})
+    per_run = 21 * 3 * 16  # 21 samples (1 s at 20 Hz, both ends) of 3 vehicles
+    assert max(len(t.runs) for t in sweep.plan(spec, workers=1).tasks) == 5
+    monkeypatch.setattr(batch, "MAX_RECORD_VALUES", 2 * per_run + 1)
+    p = sweep.plan(spec, workers=1)
+    assert [len(t.runs) for t in p.tasks] == [2] * 5
+    assert sorted(r for t in p.tasks for r, _, _ in t.runs) == list(range(10))
+
+
 @pytest.mark.parametrize("text,needle", [
     ('scenario = "paper-cyclic"\nseed = 3\n', "unknown sweep spec key(s) seed"),
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = 0.3\n', "[grid] radio.loss = 0.3 must be a list"),
