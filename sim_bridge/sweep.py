@@ -18,10 +18,10 @@ task (locally or on a Dask worker, :mod:`sim_bridge.sweep_exec`), and
 **Groups.** Runs whose resolved Missions differ only in their seed, ``[radio]``,
 ``[noise]`` and ``[wind]`` settings (:func:`group_key`) share a mission structure: the same
 fleet, slots, graph, law, dynamics, time steps, duration and references. A task holds runs
-of one group, and :func:`simulate_group` simulates them together: today one
-``batch.simulate`` per run; a batched kernel can replace its body, one call for the
-whole group, under the contract that each run's randomness depends only on its own seed
-(so rows do not depend on how runs are split into tasks or which worker runs them).
+of one group, and :func:`simulate_group` simulates them together: one
+``batch.simulate_variants`` call per kernel structure, under the contract that each run's
+randomness depends only on its own seed (so rows do not depend on how runs are split into
+tasks or which worker runs them).
 """
 
 from __future__ import annotations
