@@ -141,6 +141,19 @@ def test_no_process_left_when_the_console_is_killed(tmp_path, sig):
         p.communicate()
 
 
+def test_a_failed_yaw_verdict_exits_1_with_its_files(tmp_path, capsys):
+    """Holds of 2 s are too short for the heading loops to settle within 0.02 rad: FAIL, and
+    a script sees it in the exit status (it was 0), with every file written."""
+    prof = tmp_path / "short.csv"
+    prof.write_text("t,yaw_ref\n0,0.5\n2,-0.5\n4,0.5\n")
+    out = tmp_path / "exp"
+    assert main(["experiment", "yaw", "--duration", "6", "--profile", str(prof), "--out", str(out),
+                 "--sim-command", FAKE_CMD]) == 1
+    assert "FAIL" in capsys.readouterr().out
+    assert not json.loads((out / "metrics.json").read_text())["pass"]
+    assert (out / "yaw.csv").exists() and (out / "fig13_yaw.png").exists()
+
+
 def test_yaw_experiment_against_the_fake_stack_and_replay_from_its_tlog(tmp_path, capsys):
     out = tmp_path / "exp"
     assert main(["experiment", "yaw", "--duration", "60", "--out", str(out), "--sim-command", FAKE_CMD]) == 0

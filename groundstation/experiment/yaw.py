@@ -279,4 +279,4 @@ def _write_results(r: _Run, out: Path, log) -> int:
             f"{'ok' if h['ok'] else 'OUT OF TOLERANCE'}")
     log(f"groundstation experiment: {'PASS' if metrics['pass'] else 'FAIL'} (tolerance {TOLERANCE_RAD} rad); "
         f"wrote {out}/yaw.csv, metrics.json, fig13_yaw.png, experiment.tlog")
-    return EXIT_OK
+    return EXIT_OK if metrics["pass"] else EXIT_FAIL  # a script can tell a failed verdict (files written)
