@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exit-at-end", action="store_true", help="quit (status 0) when the log ends")
     r.add_argument("--scenario", dest="replay_scenario", metavar="NAME|FILE", type=scenario_ref,
                    help="scenario of the logged fleet (default: the one the run was flown with when the tlog "
-                        "is in a run directory: DIR/endpoints.json or DIR/sitl/endpoints.json; "
+                        "is in a run directory: DIR/endpoints.json, DIR/sitl/endpoints.json, or "
+                        "NAME-sitl/endpoints.json beside NAME.tlog; "
                         f"else {DEFAULT_SCENARIO})")
     r.add_argument("--headless", dest="replay_headless", action="store_true", help=argparse.SUPPRESS)
 
@@ -119,8 +120,9 @@ def _check_scenario(name: str, sets: list[str], vehicles: int | None = None):
         raise UsageError(f"--scenario {name}: {exc}") from None
 
 
-def _tlog_path(args) -> Path:
-    return Path(args.tlog) if args.tlog else Path("runs") / f"gcs-{_timestamp()}.tlog"
+def _tlog_path(args, stamp: str | None = None) -> Path:
+    """``--tlog``, else ``runs/gcs-<stamp>.tlog`` (beside ``--sitl``'s ``runs/gcs-<stamp>-sitl``)."""
+    return Path(args.tlog) if args.tlog else Path("runs") / f"gcs-{stamp or _timestamp()}.tlog"
 
 
 # ---------------------------------------------------------------------- commands
@@ -169,9 +171,11 @@ def _write_key(path: Path, key: bytes) -> Path:
 def run_dir_scenario(tlog: Path) -> tuple[str, list[str], Path] | None:
     """(scenario, overrides, endpoints.json) of the run a tlog was recorded in: ``radio.tlog``
     of a SITL run sits beside its ``endpoints.json``, ``experiment.tlog`` of the yaw
-    experiment beside ``sitl/endpoints.json``. The bridge's command line there names the
+    experiment beside ``sitl/endpoints.json``, the console's own ``gcs-<time>.tlog`` beside
+    its ``--sitl`` run directory ``gcs-<time>-sitl``. The bridge's command line there names the
     scenario, its ``--set`` overrides and ``--vehicles``. None if there is no run directory."""
-    for ep in (tlog.parent / "endpoints.json", tlog.parent / "sitl" / "endpoints.json"):
+    for ep in (tlog.parent / "endpoints.json", tlog.parent / "sitl" / "endpoints.json",
+               tlog.with_name(f"{tlog.stem}-sitl") / "endpoints.json"):
         try:
             records = json.loads(ep.read_text())
             argv = next(r["argv"] for r in records if r.get("role") == "bridge")
@@ -208,10 +212,11 @@ def cmd_console(args) -> int:
         raise UsageError(f"{given[0]} applies to --sitl only")
     key = _key(args)
     url = args.connect or DEFAULT_CONNECT
+    stamp = _timestamp()  # one for the tlog and the run directory: replay finds one from the other
     try:
         if args.sitl:
             port = pick_udp_port()  # never 14550: other stacks on this host may send there
-            out = Path(args.out) if args.out else Path("runs") / f"gcs-{_timestamp()}-sitl"
+            out = Path(args.out) if args.out else Path("runs") / f"gcs-{stamp}-sitl"
             key_path = Path(args.key).resolve() if args.key else (
                 _write_key(out / "signing.key", key) if key is not None else None)
             stack = SitlStack(args.sitl, args.scenario, out, port, lockstep=args.lockstep,
@@ -227,7 +232,7 @@ def cmd_console(args) -> int:
         sign_link(link, key)
         if stack is not None:
             stack.start()
-        tlog = _tlog_path(args)
+        tlog = _tlog_path(args, stamp)
         app = make_app(LinkSource(link), scenario=args.scenario, overrides=tuple(args.set),
                        vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale)
 

@@ -179,6 +179,14 @@ def test_replay_takes_the_scenario_from_the_run_directory(tmp_path, monkeypatch,
     lone = tmp_path / "lone.tlog"
     write_tlog(lone, SyntheticFleet(2), 1.0)
     assert run_dir_scenario(lone) is None
+    # the console's own default tlog, runs/gcs-<time>.tlog, beside its --sitl runs/gcs-<time>-sitl
+    own = tmp_path / "gcs-20261225-081500.tlog"
+    write_tlog(own, SyntheticFleet(2), 1.0)
+    (tmp_path / "gcs-20261225-081500-sitl").mkdir()
+    (d / "sitl" / "endpoints.json").rename(tmp_path / "gcs-20261225-081500-sitl" / "endpoints.json")
+    assert run_dir_scenario(own) == ("yaw-experiment", ["vehicles.count=2", "reference.yaw_steps.amplitude=0.0"],
+                                     tmp_path / "gcs-20261225-081500-sitl" / "endpoints.json")
+    (tmp_path / "gcs-20261225-081500-sitl" / "endpoints.json").rename(d / "sitl" / "endpoints.json")
     seen = []
 
     class _App:  # stands in for the console: records what replay built it with
