@@ -182,13 +182,33 @@ def summary(result, extra: dict | None = None) -> dict:
     }
 
 
+# what ``sim-bridge plot`` draws from a run directory (sim_bridge/plotting.py: plot_run)
+RUN_FIGURES = ("fig04_paths.png", "fig05_x.png", "fig06_y.png", "fig07_cm.png", "fig08_coordination.png",
+               "fig09_u1x.png", "fig10_u1y.png", "fig11_tau_pitch.png", "fig12_tau_roll.png",
+               "altitude_attitude.png")
+
+
+def remove_stale(out_dir: Path, names=(), patterns=()) -> list[str]:
+    """Remove the files of ``out_dir`` named in ``names`` or matching a glob of ``patterns``
+    (what was drawn from files about to be replaced: left there, they would show another
+    run beside the new files); returns the names removed."""
+    gone = []
+    for path in [out_dir / n for n in names] + [q for pat in patterns for q in sorted(out_dir.glob(pat))]:
+        if path.is_file():
+            path.unlink()
+            gone.append(path.name)
+    return gone
+
+
 def write_run(out_dir: Path, result, extra: dict | None = None) -> dict:
     """Write the three files of a run directory of a one-run result and return the summary
-    (a result of several runs is refused: their files would be run 0's alone)."""
+    (a result of several runs is refused: their files would be run 0's alone). The figures a
+    ``plot`` drew from files written there before are removed first."""
     if result.states.shape[1] != 1:
         raise ValueError(f"write_run writes one run; this result has {result.states.shape[1]} runs")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale(out_dir, RUN_FIGURES)
     m = result.mission
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(result.t, result.states[:, 0]))
     _write_csv(out_dir / "inputs.csv", INPUT_COLUMNS,

@@ -22,10 +22,12 @@ from pathlib import Path
 from flightcore import metrics as fm
 
 from . import runmetrics
+from .output import remove_stale
 from .sweep import Plan
 
 RUNS_FILE = "runs.csv"
 SWEEP_FILE = "sweep.json"
+SWEEP_FIGURES = ("sweep_*.png", "table_by_*.md")  # what ``sim-bridge plot`` writes in a sweep directory
 _AT = {"distance_error_at_<T>s": re.compile(r"^distance_error_at_(.+)s$"),
        "cm_error_at_<T>s": re.compile(r"^cm_error_at_(.+)s$")}
 
@@ -110,6 +112,7 @@ def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec
         "versions": versions(),
         **info,
     }
+    remove_stale(out_dir, patterns=SWEEP_FIGURES)  # drawn from the runs.csv about to be replaced
     _atomic(out_dir / RUNS_FILE, runs_csv(plan, metrics))
     _atomic(out_dir / SWEEP_FILE, json.dumps(doc, indent=2))
     return doc

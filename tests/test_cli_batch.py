@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from sim_bridge import cli
+from sim_bridge import cli, output
 
 
 def run_cli(*args):
@@ -107,6 +107,11 @@ def test_plot_writes_figures(tmp_path):
         assert p.read_bytes()[:4] == b"\x89PNG"
     r = run_cli("plot", str(tmp_path / "missing"))
     assert r.returncode == 2 and "missing" in r.stderr
+    # every figure plot draws is one a later run written here removes (its data replaced)
+    assert sorted(p.name for p in out.glob("*.png")) == sorted(output.RUN_FIGURES)
+    (out / "notes.png").write_bytes(b"mine")
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "3"]) == 0
+    assert sorted(p.name for p in out.glob("*.png")) == ["notes.png"]  # the user's own file stays
 
 
 def test_flightcore_imports_no_adapters():

@@ -218,6 +218,10 @@ def test_plot_of_a_sweep_directory(tmp_path):
     (out / "runs.csv").unlink()
     r = run_cli("plot", str(out))
     assert r.returncode == 2 and "runs.csv" in r.stderr
+    # a sweep written again there removes the figures drawn from the runs.csv it replaces
+    (out / "table_by_radio_loss.md").write_text("| old |\n")
+    assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 0
+    assert not list(out.glob("sweep_*.png")) and not (out / "table_by_radio_loss.md").exists()
 
 
 def test_plot_by_a_key_draws_one_curve_per_value_and_a_table(tmp_path):
