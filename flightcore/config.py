@@ -115,7 +115,9 @@ def build(cls, table: Any, prefix: str):
     kwargs = {k: coerce(v, hints[k], dotted(k)) for k, v in table.items()}
     try:
         return cls(**kwargs)
-    except ConfigError:
+    except ConfigError as exc:
+        if prefix.endswith("]"):  # an entry of a list of tables: which one ("faults[1]: faults.until=...")
+            raise ConfigError(f"{prefix}: {exc}") from None
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"[{prefix or 'scenario'}]: {exc}") from exc

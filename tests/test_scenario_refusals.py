@@ -255,3 +255,9 @@ def test_a_files_fence_switched_off_on_the_command_line_is_not_refused(tmp_path)
                  'y_max = 4.0\n')
     assert scen.load_checked(str(f), ["geofence.enable=false"]).geofence.x_max == 12.5
     assert scen.load_checked(str(f)).geofence.on
+
+
+def test_a_bad_entry_of_a_list_of_tables_is_named_by_its_index():
+    """faults.until=3.0 must be later than faults.t=5.0: of which [[faults]] entry?"""
+    with pytest.raises(ConfigError, match=r"^faults\[1\]: faults.until=3.0 must be later than faults.t=5.0"):
+        scen.load("fault-companion-lost", ["faults=[{vehicle=2, t=1.0}, {vehicle=3, t=5.0, until=3.0}]"])
