@@ -370,9 +370,10 @@ class WindConfig:
     def __post_init__(self):
         if self.gust_std_mps < 0:
             raise ConfigError(f"wind.gust_std_mps={self.gust_std_mps} must be >= 0 (a standard deviation)")
-        if self.gust_std_mps > 0 and not self.gust_tau_s > 0:
-            raise ConfigError(f"wind.gust_tau_s={self.gust_tau_s} must be positive (the gusts' time constant, s) "
-                              f"with wind.gust_std_mps={self.gust_std_mps}")
+        if self.gust_tau_s < 0 or (self.gust_std_mps > 0 and not self.gust_tau_s > 0):
+            raise ConfigError(f"wind.gust_tau_s={self.gust_tau_s} must be positive (the gusts' time constant, s)"
+                              + (f" with wind.gust_std_mps={self.gust_std_mps}" if self.gust_std_mps > 0
+                                 else "; 0 stands for none when there are no gusts"))
 
     @property
     def blows(self) -> bool:

@@ -218,7 +218,8 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
         h for h in header if h.startswith(AT_PREFIXES))
     out = sweep_dir if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = len(doc.get("seeds", [])) or "?"
+    n_seeds = len(doc.get("seeds", []))
+    seeds = f"{n_seeds} seed{'s' if n_seeds != 1 else ''}" if n_seeds else "? seeds"
     paths = []
     if by is not None:
         if by not in keys:
@@ -226,7 +227,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
         bycol = [r[header.index(by)] for r in rows]
         for key in [k for k in keys if k != by] or [by]:
             keycol = [r[header.index(key)] for r in rows]
-            title = f"{doc.get('scenario', '')}: {len(rows)} runs, {seeds} seeds"
+            title = f"{doc.get('scenario', '')}: {len(rows)} runs, {seeds}"
             for metric in metrics:
                 col = np.array([_number(r[header.index(metric)]) for r in rows])
                 fig = _figure_by(key, metric, by, keycol, bycol, col, title)
@@ -253,7 +254,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
         keycol = [r[kc] for r in rows]
         xs = list(dict.fromkeys(keycol))
         others = [k for k in keys if k != key and k != "seed"]
-        title = (f"{doc.get('scenario', '')}: {len(rows)} runs, {seeds} seeds"
+        title = (f"{doc.get('scenario', '')}: {len(rows)} runs, {seeds}"
                  + (f", over {', '.join(others)}" if others else ""))
         for metric in metrics:
             col = np.array([_number(r[header.index(metric)]) for r in rows])

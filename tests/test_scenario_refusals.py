@@ -24,6 +24,7 @@ def refused(overrides, needle, name="paper-cyclic", load=scen.load):
     (["sim.seed=1.5"], "sim.seed=1.5 must be a whole number"),
     (["dynamics.model=si", "wind.gust_std_mps=1", "wind.gust_tau_s=0"], "wind.gust_tau_s=0.0 must be positive"),
     (["dynamics.model=si", "wind.gust_std_mps=1", "wind.gust_tau_s=-2"], "wind.gust_tau_s=-2.0 must be positive"),
+    (["dynamics.model=si", "wind.gust_tau_s=-1"], "wind.gust_tau_s=-1.0 must be positive"),  # no gusts: still refused
     (["noise.position_m=-0.01"], "noise.position_m=-0.01 must be >= 0"),
     (["noise.velocity_mps=-1"], "noise.velocity_mps=-1.0 must be >= 0"),
     (["noise.attitude_rad=-1"], "noise.attitude_rad=-1.0 must be >= 0"),
