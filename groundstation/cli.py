@@ -248,13 +248,22 @@ def cmd_console(args) -> int:
                 os._exit(status)
 
         rc = _run_app(app, args.headless, args.exit_after, on_stuck=stuck)
-        print(f"groundstation: {app.model.messages} messages from {len(app.model.vehicles)} vehicles; "
-              f"tlog {tlog} ({app.link.sent} frames sent)")
+        _say(f"groundstation: {app.model.messages} messages from {len(app.model.vehicles)} vehicles; "
+             f"tlog {tlog} ({app.link.sent} frames sent)")
         return rc
     finally:
         if stack is not None:
             src = stack.stop()
-            print(f"groundstation: SITL stack stopped (status {src}); its files are in {stack.out}")
+            _say(f"groundstation: SITL stack stopped (status {src}); its files are in {stack.out}")
+
+
+def _say(text: str) -> None:
+    """A closing line on stdout; a terminal that has gone (SIGHUP, EIO) does not turn the
+    end of a run that went well into a traceback."""
+    try:
+        print(text, flush=True)
+    except OSError:
+        pass
 
 
 def cmd_replay(args) -> int:

@@ -238,3 +238,19 @@ def test_replay_of_an_experiment_tlog_shows_no_refusal(tmp_path):
     ok = verdict(scenario, tuple(sets))
     assert ok.startswith("OK") and "REFUSED" not in ok, ok
     assert "REFUSED" in verdict("paper-cyclic", ())
+
+
+def test_closing_lines_to_a_terminal_that_has_gone_raise_nothing(monkeypatch):
+    """After SIGHUP the terminal is gone: the console's last lines must not turn a clean
+    stop into a traceback and status 1 (print raised OSError EIO)."""
+    import errno
+    import io
+
+    from groundstation import cli as gcli
+
+    class Gone(io.TextIOBase):
+        def write(self, s):
+            raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(sys, "stdout", Gone())
+    gcli._say("groundstation: SITL stack stopped (status 0)")  # no exception
