@@ -631,12 +631,17 @@ class GivenKeys:
 
     set_keys: frozenset = frozenset()
     file_keys: frozenset = frozenset()
+    varied: frozenset = frozenset()  # the FEATURE_SWITCHES a sweep's [grid] turns on and off
 
     def given(self, key: str, decided_by: str) -> bool:
         """``key`` was given where the key ``decided_by`` (the shape, the graph kind, the
         count that makes it useless) could not have overruled it: on the command line, or in
         the file when ``decided_by`` was not changed on the command line (a file's radius under
-        a ``--set formation.shape=line-y`` is the file's, as a base's would be)."""
+        a ``--set formation.shape=line-y`` is the file's, as a base's would be). Never when a
+        sweep turns ``decided_by`` on and off (:data:`FEATURE_SWITCHES`): a margin for the
+        points where the avoidance is on is not ignored because another point turns it off."""
+        if decided_by in self.varied:
+            return False
         return key in self.set_keys or (key in self.file_keys and decided_by not in self.set_keys)
 
 
@@ -663,20 +668,34 @@ def own_keys(name_or_path: str, overrides: list[str]) -> GivenKeys:
     return given_keys(name_or_path, pairs)
 
 
-def given_keys(name_or_path: str, settings) -> GivenKeys:
-    """:func:`own_keys` of settings given as (dotted key, value) pairs (a sweep spec's
-    ``[set]`` and ``[grid]``): each key, its parents and the keys inside a table value."""
-    set_keys: set[str] = set()
+def _setting_keys(settings) -> set[str]:
+    """The dotted keys of (key, value) pairs, their parents and the keys inside a table value."""
+    keys: set[str] = set()
     for key, value in settings:
         parts = key.split(".")
-        set_keys.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+        keys.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
         if isinstance(value, dict):  # --set formation={shape="v", radius=2}: its keys given
-            _walk_keys(value, key + ".", set_keys)
+            _walk_keys(value, key + ".", keys)
+    return keys
+
+
+# keys whose one value turns a feature off, with every setting of it moot there (not a model
+# that would fly a setting otherwise, as dynamics.model=paper does wind): a sweep may turn them
+# on and off with the feature's settings in [set] (GivenKeys.varied)
+FEATURE_SWITCHES = ("safety.min_separation", "geofence.enable")
+
+
+def given_keys(name_or_path: str, settings, varied=()) -> GivenKeys:
+    """:func:`own_keys` of settings given as (dotted key, value) pairs (a sweep spec's
+    ``[set]`` and ``[grid]``): each key, its parents and the keys inside a table value;
+    ``varied``: a sweep's ``[grid]`` pairs (of them, :data:`FEATURE_SWITCHES` are
+    :attr:`GivenKeys.varied`)."""
     file_keys: set[str] = set()
     p = Path(name_or_path)
     if name_or_path and (p.suffix == ".toml" or p.is_file()):
         _walk_keys(_read_toml(p.read_text(), f"scenario file {name_or_path}"), "", file_keys)
-    return GivenKeys(frozenset(set_keys), frozenset(file_keys))
+    return GivenKeys(frozenset(_setting_keys(settings)), frozenset(file_keys),
+                     frozenset(k for k in _setting_keys(varied) if k in FEATURE_SWITCHES))
 
 
 SPACED_SHAPES = ("line-x", "line-y", "v", "grid")  # the shapes formation.spacing sizes (flightcore.shapes)

@@ -142,13 +142,27 @@ def stamp(msg, sysid: int, compid: int = 191, seq: int = 0):
     return dec.parse_char(frame)
 
 
+END_GAP_LIMIT_S = 60.0  # a first or last record further than this from its one neighbour has a corrupted stamp
+
+
 def _in_order(records: list) -> list:
     """``records`` with each timestamp clamped between its neighbours' (the previous one as
     clamped): a stamp corrupted in the file (a flipped byte: year 500 000) would otherwise hold
-    every later record back for ever. An ordered log is unchanged."""
+    every later record back for ever. The first and the last record have one neighbour: a
+    stamp more than ``END_GAP_LIMIT_S`` from it takes the neighbour's. An ordered log whose
+    ends follow their neighbours within that is unchanged."""
+    n = len(records)
+    if n > 1:
+        records = list(records)
+        (t0, m0), (t1, _) = records[0], records[1]
+        if not t1 - END_GAP_LIMIT_S <= t0:
+            records[0] = (t1, m0)
+        (tp, _), (tl, ml) = records[-2], records[-1]
+        if not tl <= tp + END_GAP_LIMIT_S:
+            records[-1] = (tp, ml)
     out, prev_s = [], -math.inf
     for k, (t_s, msg) in enumerate(records):
-        next_s = records[k + 1][0] if k + 1 < len(records) else math.inf
+        next_s = records[k + 1][0] if k + 1 < n else math.inf
         prev_s = max(prev_s, min(t_s, next_s))
         out.append((prev_s, msg))
     return out

@@ -99,8 +99,7 @@ def check_serial_flags(args, radio_links: dict[int, str], fc_urls: dict[int, str
                              f"(leave it out of the link, {url.rsplit(',', 1)[0]}, to use --baud)")
     args.baud = baud
     if fc_urls is not None:
-        takers = [u for u in fc_urls.values() if _serial_baud(u, 0) == (None, 0)]  # serial, no baud given
-        if args.fc_baud is not None and not takers:
+        if args.fc_baud is not None and not any(_takes_fc_baud(u) for u in fc_urls.values()):
             raise UsageError(f"--fc-baud {args.fc_baud}: no FC link takes it (it is the baud of serial FC links "
                              "whose string gives none; these are network links or give their own)")
         args.fc_baud = DEFAULT_FC_BAUD if args.fc_baud is None else args.fc_baud
@@ -142,6 +141,15 @@ def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, si
                              "control rate")
         raise UsageError(f"FC link of vehicle {i} {url!r}: {traffic}; give it a baud >= {need} "
                          f"(e.g. {url.rsplit(',', 1)[0]},921600) or a lower control rate")
+
+
+def _takes_fc_baud(url: str) -> bool:
+    """A serial FC link whose string gives no baud (or a malformed one: opening it names the fault)."""
+    try:
+        spec = parse_serial_url(url)
+    except SerialOpenError:
+        return True
+    return spec is not None and spec.baud is None
 
 
 def _serial_baud(url: str, fc_baud: int) -> tuple[int | None, int | None]:

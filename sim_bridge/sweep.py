@@ -239,7 +239,8 @@ def plan(spec: SweepSpec, workers: int = 1) -> Plan:
     points = spec.points()
     # what sim-bridge batch refuses too: a setting given ([set], [grid], the scenario file's
     # own table) that a point's scenario cannot honour (wind on the paper model, ...)
-    given = scen.given_keys(spec.scenario, list(spec.fixed) + [(k, v) for k, vs in spec.grid for v in vs])
+    grid = [(k, v) for k, vs in spec.grid for v in vs]
+    given = scen.given_keys(spec.scenario, list(spec.fixed) + grid, varied=grid)
     for key, why in RESERVED_KEYS.items():  # the scenario file's own: a sweep would fly each run without it
         if key in given.file_keys:
             raise SpecError(f"scenario: {spec.scenario} sets {key}, which a sweep cannot honour ({why}): "

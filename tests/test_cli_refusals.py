@@ -279,3 +279,10 @@ def test_serve_and_radio_refuse_serial_flags_nothing_takes(place, capsys, argv, 
     every link UDP; a radio port opened at 9600 while its modem was modelled at 57600)."""
     _refused(sb_cli.main, argv, capsys, *names)
     _untouched(place)
+
+
+def test_a_malformed_fc_link_is_named_not_fc_baud(place, capsys):
+    """--fc-link 1=/dev/ttyUSB0,fast --fc-baud 921600: the link is the fault, not the flag."""
+    last = _refused(sb_cli.main, SERVE + ["--fc-link", "1=/dev/ttyUSB0,fast", "--fc-baud", "921600"], capsys, "fast")
+    assert "no FC link takes it" not in last
+    _untouched(place)

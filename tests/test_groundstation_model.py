@@ -63,22 +63,26 @@ def test_the_fleet_tables_mode_cell_fits_its_column(base_mode, state, cell):
 
 
 @pytest.mark.parametrize("bad_s", [1.6e7 * 86_400, 1.0])  # a stamp's byte flipped: year ~45 000, or 1970
-def test_replay_plays_past_a_corrupted_record_stamp(tmp_path, bad_s):
+@pytest.mark.parametrize("bad_at", [0, 20, 49])  # the first record, one in the middle, the last
+def test_replay_plays_past_a_corrupted_record_stamp(tmp_path, bad_s, bad_at):
     from groundstation.source import ReplaySource
 
     path = tmp_path / "flipped.tlog"
     w = TlogWriter(path)
     for i in range(50):
         hb = stamp(mav.MAVLink_heartbeat_message(2, 0, 0, 0, mav.MAV_STATE_ACTIVE, 3), 1, seq=i)
-        w.write(hb.get_msgbuf(), bad_s if i == 20 else 1000.0 + 0.1 * i)
+        w.write(hb.get_msgbuf(), bad_s if i == bad_at else 1000.0 + 0.1 * i)
     w.close()
     wall = [0.0]
     src = ReplaySource(path, speed=1.0, wall=lambda: wall[0])
     times = [t for t, _ in src.records]
     assert len(times) == 50 and times == sorted(times)
-    assert (src.t_start, src.t_end) == (pytest.approx(1000.0), pytest.approx(1004.9))
-    assert 1001.8 - 1e-6 <= times[20] <= 1002.1 + 1e-6  # between its neighbours
-    kept = [i for i in range(50) if i not in (19, 20)]  # 19 may take 18's stamp (a stamp back in 1970)
+    good = [1000.0 + 0.1 * i for i in range(50) if i != bad_at]
+    assert good[0] - 1e-6 <= src.t_start and src.t_end <= good[-1] + 1e-6, (src.t_start, src.t_end)
+    if 0 < bad_at < 49:
+        # between its neighbours (the one before it may have taken the stamp before that)
+        assert 1000.0 + 0.1 * (bad_at - 2) - 1e-6 <= times[bad_at] <= 1000.0 + 0.1 * (bad_at + 1) + 1e-6
+    kept = [i for i in range(50) if i not in (bad_at - 1, bad_at)]  # the one before may take an earlier stamp
     assert [times[i] for i in kept] == pytest.approx([1000.0 + 0.1 * i for i in kept], abs=1e-6)
     wall[0] = 10.0  # 10 s of replay at x1: the whole 4.9 s log
     assert len(src.recv(0.0).items) == 50 and src.finished
@@ -339,6 +343,17 @@ def test_lag_of_a_two_pole_response_does_not_shrink_with_the_record():
     short = analysis.xcorr_lag(t[t < 30], a[t < 30], b[t < 30])
     assert 1.6 < long < 2.1, long
     assert short == pytest.approx(long, abs=0.1), (short, long)
+
+
+def test_lag_of_a_short_record_is_not_its_length():
+    """Over a few seconds the last lags share a handful of samples, whose correlation is +-1:
+    a 4 s record of noisy sines delayed 0.5 s read 3.85 s."""
+    t = np.arange(0, 4, 0.05)
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        a = np.sin(2 * np.pi * t / 2.0) + 0.05 * rng.standard_normal(t.size)
+        b = np.sin(2 * np.pi * (t - 0.5) / 2.0) + 0.05 * rng.standard_normal(t.size)
+        assert analysis.xcorr_lag(t, a, b) == pytest.approx(0.5, abs=0.1), seed
 
 
 def test_analysis_checks_every_hold_end():

@@ -31,7 +31,9 @@ from gcs_support import run_async, wait_until
 ROOT = Path(__file__).resolve().parents[1]
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.sitl]
+# one worker for the module (make test: --dist loadgroup): each experiment starts `up` on its
+# default ports, which two started at once could both find free and then race for
+pytestmark = [pytest.mark.slow, pytest.mark.sitl, pytest.mark.xdist_group("yaw-experiment")]
 
 
 @pytest.mark.lockstep
@@ -69,9 +71,11 @@ def test_yaw_experiment_is_repeatable_and_pairs_headings_by_simulated_time(tmp_p
     runs = []
     for k in range(2):
         out = tmp_path / f"yaw{k}"
-        assert main(["experiment", "yaw", "--duration", "25", "--out", str(out)]) == 0
+        # the second hold is cut at 4.9 s, before it settles: the verdict is FAIL (exit 1), files written
+        assert main(["experiment", "yaw", "--duration", "25", "--out", str(out)]) == 1
         runs.append(out)
     m = [json.loads((out / "metrics.json").read_text()) for out in runs]
+    assert m[0]["holds"][0]["ok"] and not m[0]["holds"][1]["ok"] and not m[0]["pass"]
     for key in FIGURES:
         assert m[1][key] == pytest.approx(m[0][key], abs=1e-6), key
     assert len(m[0]["holds"]) == len(m[1]["holds"]) == 2

@@ -143,6 +143,25 @@ def test_a_task_holds_no_more_runs_than_one_record_allows(monkeypatch):
     assert sorted(r for t in p.tasks for r, _, _ in t.runs) == list(range(10))
 
 
+def test_a_sweep_may_turn_a_feature_on_and_off_with_its_settings_fixed(tmp_path):
+    """[grid] safety.min_separation = [0, 0.6] with [set] safety.margin: the margin is moot at
+    the point that turns the avoidance off, not ignored (the whole sweep was refused); the
+    fence likewise. A model that would fly a setting otherwise (wind on dynamics.model=paper)
+    is still refused (test_bad_specs_exit_2_naming_the_key)."""
+    from sim_bridge import sweep
+
+    for text in ('scenario = "paper-cyclic"\n[set]\nduration = 1.0\n"safety.margin" = 0.8\n'
+                 '[grid]\n"safety.min_separation" = [0.0, 0.6]\n',
+                 'scenario = "paper-cyclic"\n[set]\nduration = 1.0\n"geofence.x_min" = -20.0\n"geofence.x_max" = 20.0\n'
+                 '"geofence.y_min" = -20.0\n"geofence.y_max" = 20.0\n[grid]\n"geofence.enable" = [false, true]\n'):
+        plan = sweep.plan(sweep.load_spec(write(tmp_path, text)))
+        assert len(plan.points) == 2
+    r = run_cli("sweep", str(write(tmp_path, 'scenario = "paper-cyclic"\n[set]\n"safety.margin" = 0.8\n'
+                                             '"safety.min_separation" = 0.0\n')), "--out", str(tmp_path / "o"),
+                "--workers", "0")
+    assert r.returncode == 2 and "safety.margin" in r.stderr, r.stderr  # off at every point: refused
+
+
 @pytest.mark.parametrize("text,needle", [
     ('scenario = "paper-cyclic"\nseed = 3\n', "unknown sweep spec key(s) seed"),
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = 0.3\n', "[grid] radio.loss = 0.3 must be a list"),

@@ -66,7 +66,8 @@ def pair_headings(leader: Mapping[int, float], follower: Mapping[int, float]) ->
 
 
 def xcorr_lag(t: np.ndarray, a: np.ndarray, b: np.ndarray, max_lag_s: float = MAX_LAG_S) -> float:
-    """Delay (s) of ``b`` behind ``a``: the lag (0 .. ``max_lag_s``) whose normalised
+    """Delay (s) of ``b`` behind ``a``: the lag (0 .. ``max_lag_s``, and at most half the
+    record) whose normalised
     cross-correlation is largest, the correlation coefficient of the two over the samples
     they share at that lag (each overlap's means removed: resampled on a uniform grid,
     parabolic refinement); nan without variation. Normalising per overlap keeps the estimate
@@ -82,7 +83,9 @@ def xcorr_lag(t: np.ndarray, a: np.ndarray, b: np.ndarray, max_lag_s: float = MA
     y = np.interp(grid, t, b)
     if not (np.ptp(x) > 0 and np.ptp(y) > 0):
         return math.nan
-    kmax = min(int(max_lag_s / dt), grid.size - 2)
+    # every lag keeps at least half the record in common: the coefficient of a short overlap is
+    # noise (of two samples, exactly +-1) and would win
+    kmax = min(int(max_lag_s / dt), grid.size // 2)
     c = np.full(kmax + 1, -np.inf)
     for k in range(kmax + 1):
         xs = x[: x.size - k] - np.mean(x[: x.size - k])
