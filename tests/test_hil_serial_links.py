@@ -280,6 +280,23 @@ def test_socket_url_reconnects_after_the_server_drops_and_comes_back():
     assert open_fds() == before, left
 
 
+
+def _flood(port, writes: int = 4000, size: int = 4096) -> bool:
+    """Write ``writes`` x ``size`` bytes (16 MB: more than any loopback socket buffers hold)
+    from a thread; True if the writes ended within 60 s (a guard against a hang, not a
+    measurement)."""
+    done = threading.Event()
+
+    def flood():
+        for _ in range(writes):
+            port.write(b"x" * size)
+        done.set()
+
+    writer = threading.Thread(target=flood, daemon=True)
+    writer.start()
+    writer.join(60.0)
+    return done.is_set()
+
 def test_socket_url_whose_peer_stops_reading_does_not_hang_the_writer():
     """A socket:// peer that is connected but reads nothing: once the kernel's buffers are
     full the writes queue and then drop, counted. pyserial's own non-blocking write retried
@@ -290,18 +307,9 @@ def test_socket_url_whose_peer_stops_reading_does_not_hang_the_writer():
     accepted = []
     threading.Thread(target=lambda: accepted.append(srv.accept()[0]), daemon=True).start()
     port = SerialPort(parse_serial_url(f"socket://127.0.0.1:{srv.getsockname()[1]}"))
-    done = threading.Event()
-
-    def flood():
-        for _ in range(4000):  # 16 MB: more than any loopback socket buffers hold
-            port.write(b"x" * 4096)
-        done.set()
-
-    writer = threading.Thread(target=flood, daemon=True)
-    writer.start()
-    writer.join(60.0)  # a guard against the hang, not a measurement
+    ended = _flood(port)
     try:
-        assert done.is_set(), "SerialPort.write hung on a socket:// peer that does not read"
+        assert ended, "SerialPort.write hung on a socket:// peer that does not read"
         assert port.connected and port.counters.disconnects == 0
         assert port.counters.dropped_out > 0
         assert port.counters.bytes_out + port.counters.dropped_out <= 4000 * 4096
@@ -346,18 +354,9 @@ def test_rfc2217_url_whose_peer_stops_reading_does_not_stall_the_writer():
     threading.Thread(target=rfc2217_server, daemon=True).start()
     port = SerialPort(parse_serial_url(f"rfc2217://127.0.0.1:{srv.getsockname()[1]}"))
     reading.clear()
-    done = threading.Event()
-
-    def flood():
-        for _ in range(4000):
-            port.write(b"x" * 4096)
-        done.set()
-
-    writer = threading.Thread(target=flood, daemon=True)
-    writer.start()
-    writer.join(60.0)  # a guard against the hang, not a measurement
+    ended = _flood(port)
     try:
-        assert done.is_set(), "SerialPort.write hung on an rfc2217:// peer that does not read"
+        assert ended, "SerialPort.write hung on an rfc2217:// peer that does not read"
         assert port.connected and port.counters.disconnects == 0, port.counters
         assert port.counters.dropped_out > 0
     finally:
