@@ -138,7 +138,10 @@ class GroundStationApp(App):
         if self.replay:
             return SourceState(src.label, None, src.elapsed_s, src.duration_s, src.speed, src.paused, src.finished)
         signer = getattr(getattr(src, "link", None), "signer", None)
-        dropped = 0 if signer is None else signer.counters.unsigned + signer.counters.bad_signature
+        c = None if signer is None else signer.counters
+        # (not a RADIO_STATUS from another sender than the modem: the hub's first one comes before
+        # a signed frame has taught the console who its modem is, in every run)
+        dropped = 0 if c is None else c.unsigned - c.unsigned_not_modem + c.bad_signature
         return SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped)
 
     def refresh_views(self) -> None:

@@ -104,6 +104,10 @@ def test_the_status_line_says_when_frames_are_not_signed_with_the_consoles_key()
     assert state.sig_dropped == 797
     assert "797 frames dropped: not signed with the console's key" in status_text(FleetModel(), state).plain
     assert "dropped" not in status_text(FleetModel(), SourceState("udpin:127.0.0.1:14550")).plain
+    # a normal signed run: the hub's first RADIO_STATUS, before the console knows its modem, is no alarm
+    src.link = SimpleNamespace(signer=SimpleNamespace(counters=SigningCounters(
+        accepted=2000, unsigned=1, unsigned_not_modem=1)))
+    assert make_app(src).source_state().sig_dropped == 0
 
 
 @pytest.mark.parametrize("seqs, lost", [([0, 1, 2, 3], 0), ([0, 2, 3], 1), ([250, 255, 0, 4], 7),
