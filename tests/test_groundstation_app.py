@@ -242,6 +242,12 @@ async def test_a_value_too_large_for_a_mavlink_float_is_refused_naming_it_and_th
         await pilot.press("enter")
         await pilot.pause(0.5)
         assert "radius '1e300' is too large for a MAVLink float" in str(panel.query_one("#fp-verdict", Static).render())
+        for value in ("1e30", "-361", "360.5"):  # a MAVLink float, but no heading: refused, nothing sent
+            app.screen.query_one("#hd-deg", Input).value = value
+            app.screen.query_one("#hd-deg", Input).focus()
+            await pilot.press("enter")
+            await pilot.pause()
+            assert f"heading {value!r} deg is beyond a turn" in str(list(app._notifications)[-1].message)
         assert app.is_running
         assert src.sent_of("SET_POSITION_TARGET_LOCAL_NED") == [] and src.sent_of("PARAM_SET") == []
 

@@ -13,6 +13,8 @@ from textual.widgets import Button, Input, Label
 
 from .waypoint_entry import WaypointEntry, parse_float
 
+MAX_HEADING_DEG = 360.0  # beyond a turn a typed heading is a slip (1e30 deg wraps to noise)
+
 
 class HeadingEntry(Horizontal):
     DEFAULT_CSS = """
@@ -38,7 +40,11 @@ class HeadingEntry(Horizontal):
     def _submit(self, event) -> None:
         event.stop()
         try:
-            deg = parse_float(self.query_one("#hd-deg", Input).value, "heading")
+            text = self.query_one("#hd-deg", Input).value
+            deg = parse_float(text, "heading")
+            if abs(deg) > MAX_HEADING_DEG:
+                raise ValueError(f"heading {text.strip()!r} deg is beyond a turn: give -{MAX_HEADING_DEG:g} .. "
+                                 f"{MAX_HEADING_DEG:g} degrees")
         except ValueError as exc:
             self.post_message(self.Invalid(str(exc)))
             return
