@@ -200,6 +200,16 @@ def hold_cpu_latency(max_us: int | None, note: Callable[[int, str], object]) -> 
     return qos
 
 
+def cpu_latency_hint(lockstep: bool, held_us: int | None, path: str = CPU_LATENCY_DEVICE) -> str | None:
+    """The line that tells the user of a lockstep run held without a CPU latency request
+    that this host would let it hold one (None otherwise: real time, a request held, or
+    one that could not be held here)."""
+    if not lockstep or held_us is not None or CpuLatencyRequest.available(path) is not None:
+        return None
+    return ("on this host `--cpu-latency 0` may run lockstep faster: every tick waits on wake-ups (idle CPUs "
+            "poll while it is held; docs/sitl.md, CPU wake-up latency)")
+
+
 def _open_device(path: str) -> int:
     """``path`` opened for writing; OSError whose text names the path."""
     try:

@@ -32,7 +32,7 @@ from pathlib import Path
 from flightcore import scenario as scen
 from flightcore.errors import EXIT_OK, RunError, UsageError
 from mavio import argtypes
-from mavio.loop import MAX_SPIN_S, hold_cpu_latency, scheduling_policy, spin_window_ok
+from mavio.loop import MAX_SPIN_S, cpu_latency_hint, hold_cpu_latency, scheduling_policy, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, LinkError, LinkInUseError, open_link
 from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
@@ -417,6 +417,9 @@ def cmd_serve(args) -> int:
             raise RunError(f"could not write the run files to {out}: {exc.strerror or exc} "
                            f"(trajectory.csv as streamed during the run is kept)") from exc
         _print_summary(sc, mission, bridge, summ, mode, out)
+        hint = cpu_latency_hint(args.lockstep, None if qos is None else qos.max_us)
+        if hint is not None and reason == "duration":
+            print(f"  {hint}", flush=True)
         if reason == "signal":
             return 128 + (bridge.stop_signal or signal.SIGTERM)
         if not summ["finite"]:

@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from flightcore.errors import RunError, UsageError
-from mavio.loop import CPU_LATENCY_DEVICE, CpuLatencyRequest, batch_policy_available
+from mavio.loop import CPU_LATENCY_DEVICE, CpuLatencyRequest, batch_policy_available, cpu_latency_hint
 from sim_bridge import launcher
 from sim_bridge.cli import build_parser
 from sim_bridge.supervise import spawn
@@ -97,6 +97,16 @@ def test_a_cpu_latency_request_that_cannot_be_held_names_the_device(tmp_path):
     assert CpuLatencyRequest.available(missing) == f"{missing}: No such file or directory"
     with pytest.raises(OSError, match=f"{missing}: No such file or directory"):
         CpuLatencyRequest(0, missing).open()
+
+
+def test_a_lockstep_run_without_a_cpu_latency_request_is_told_of_one_only_where_it_could_hold_it(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")  # a writable "device": the request could be held
+    hint = cpu_latency_hint(True, None, str(dev))
+    assert hint is not None and "`--cpu-latency 0` may run lockstep faster" in hint
+    assert cpu_latency_hint(True, 0, str(dev)) is None  # held already
+    assert cpu_latency_hint(False, None, str(dev)) is None  # real time: its own choice (docs/sitl.md)
+    assert cpu_latency_hint(True, None, str(tmp_path / "missing")) is None  # not here: no advice to act on
 
 
 @pytest.mark.parametrize("text, why", [("-1", "'-1' must be in"), ("0.5", "'0.5' is not a whole number")])
