@@ -27,6 +27,8 @@ from flightcore.errors import EXIT_OK, UsageError
 from mavio.argtypes import checked, output_dir, output_file, positive_number, scenario_ref
 from mavio.cli import Parser, run_command
 
+from .replay_speed import MAX_SPEED, MIN_SPEED
+
 DEFAULT_CONNECT = "udpin:127.0.0.1:14550"
 DEFAULT_SCENARIO = "paper-cyclic"
 INTERACTIVE_SITL_DURATION_S = 86_400.0  # an interactive SITL runs until the console quits
@@ -34,8 +36,8 @@ QUIT_GRACE_S = 10.0  # after SIGTERM / SIGHUP, a console still not out of Textua
 
 
 _positive = positive_number
-_replay_speed = checked(float, lambda v: 1 / 64 <= v <= 1024, "{text!r} is not a speed factor",
-                        "{text!r} must be in 1/64 .. 1024 (x real time)")  # source.MIN_SPEED, MAX_SPEED
+_replay_speed = checked(float, lambda v: MIN_SPEED <= v <= MAX_SPEED, "{text!r} is not a speed factor",
+                        f"{{text!r}} must be in 1/{1 / MIN_SPEED:g} .. {MAX_SPEED:g} (x real time)")
 _vehicles = checked(int, lambda v: 1 <= v <= 250, "{text!r} is not a whole number of vehicles",
                     "{v} vehicles: must be in 1..250")
 

@@ -23,6 +23,8 @@ from flightcore.errors import UsageError
 from mavio.link import GCS_SYSID, Link, mavlink2
 from mavio.tlog import read_tlog
 
+from .replay_speed import MAX_SPEED, MIN_SPEED
+
 GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER  # 190
 GCS_LINK_ID = 0  # the link id in the console's signatures (streams are also keyed by sysid, compid)
 
@@ -166,9 +168,6 @@ def _in_order(records: list) -> list:
         prev_s = max(prev_s, min(t_s, next_s))
         out.append((prev_s, msg))
     return out
-
-
-MIN_SPEED, MAX_SPEED = 1 / 64, 1024.0  # the replay's speed factors (--speed, the + / - keys)
 
 
 class ReplaySource:

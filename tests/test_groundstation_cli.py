@@ -47,6 +47,33 @@ def test_bad_flags_exit_2_naming_the_value(argv, needle, capsys):
     assert needle in capsys.readouterr().err
 
 
+def test_replay_speed_flag_and_keys_share_one_range(tmp_path):
+    """--speed accepts the factors the + / - keys stay within, its ends included (one pair of
+    limits, groundstation/replay_speed.py)."""
+    from groundstation.cli import build_parser
+    from groundstation.replay_speed import MAX_SPEED, MIN_SPEED
+    from groundstation.source import ReplaySource
+
+    for text, speed in (("0.015625", MIN_SPEED), ("1024", MAX_SPEED)):
+        assert build_parser().parse_args(["replay", "x.tlog", "--speed", text]).speed == speed
+    path = tmp_path / "run.tlog"
+    write_tlog(path, SyntheticFleet(3), 1.0)
+    src = ReplaySource(path, wall=lambda: 0.0)
+    src.set_speed(MAX_SPEED * 2)
+    assert src.speed == MAX_SPEED
+    src.set_speed(MIN_SPEED / 2)
+    assert src.speed == MIN_SPEED
+
+
+def test_the_command_line_imports_no_pymavlink_or_textual():
+    """groundstation/cli.py parses the flags before the heavy modules are imported."""
+    code = ("import sys, groundstation.cli; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('pymavlink', 'textual')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_bad_profile_csv_names_the_line(tmp_path, capsys):
     f = tmp_path / "bad.csv"
     f.write_text("t,yaw_ref\n0,0.5\n20,half\n")
