@@ -200,6 +200,26 @@ def record_size(mission: Mission) -> int:
     return values
 
 
+def check_run(mission: Mission, link_checks: bool = True) -> int:
+    """What the batch engine refuses of a run before any work, by name: neighbour tables
+    beyond its limit (:func:`watch_size`), a record beyond it (:func:`record_size`), and
+    the ``[radio]`` table. With ``link_checks`` (``sim-bridge batch``) the table as the run
+    would fly it: what :func:`link_model` refuses (a radio setting on ``sim.link='ideal'``)
+    and, on the radio, the keys, values and settings the batch channel does not model
+    (:func:`sim_bridge.channel.check_config`). Without (a sweep's grid points,
+    :func:`sim_bridge.sweep.check_scenario`) only the table's keys and values, on any link
+    (:meth:`RadioConfig.from_dict`; the other two are refused when the run starts).
+    Returns the values of one run's record."""
+    watch_size(mission)
+    values = record_size(mission)
+    radio = mission.scenario.radio
+    if not link_checks:
+        RadioConfig.from_dict(radio)
+    elif link_model(mission) == "radio":
+        channel.check_config(radio)
+    return values
+
+
 def watch_lists(mission: Mission, dense_max: int = DENSE_WATCH) -> tuple[np.ndarray, np.ndarray]:
     """(wptr (N+1,), wids (E,)): the vehicles each vehicle tracks, ascending (module docstring).
     Memory is about the size of the result: the rows of vehicles that track everyone are not

@@ -66,7 +66,7 @@ class _ChunkClock:
 def cmd_batch(args) -> int:
     from flightcore import scenario as scen
 
-    from . import batch, channel, output, verdict
+    from . import batch, output, verdict
     from .sweep_io import SWEEP_FILE
 
     if (Path(args.out) / SWEEP_FILE).is_file():  # sim-bridge plot would draw the sweep, never this run
@@ -80,10 +80,7 @@ def cmd_batch(args) -> int:
     sc = scen.load_checked(args.scenario, overrides)  # refuses the keys given that it cannot honour
     sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()
-    batch.watch_size(mission)  # refuses neighbour tables beyond the engine's limit, before any work
-    batch.record_size(mission)  # and a record of samples beyond it
-    if batch.link_model(mission) == "radio":
-        channel.check_config(sc.radio)
+    batch.check_run(mission)  # refuses what the engine cannot run (tables, record, radio), before any work
     check = verdict.simulated_check(mission)  # warns, never refuses (sim_bridge/verdict.py)
     if check.warning:
         print(f"sim-bridge batch: warning: {check.warning}", file=sys.stderr)

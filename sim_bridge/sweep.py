@@ -177,19 +177,17 @@ def point_scenario(raw: dict, spec: SweepSpec, values: tuple):
 
 
 def check_scenario(sc) -> int:
-    """What ``sim-bridge batch`` and ``up`` refuse: the scenario checks, the radio section.
-    Returns the values of one run's record (:func:`sim_bridge.batch.record_size`)."""
+    """A grid point's checks before anything runs: what the batch engine refuses of one run
+    (:func:`sim_bridge.batch.check_run`; of the ``[radio]`` table, its keys and values), as
+    a ConfigError. Returns the values of one run's record (:func:`sim_bridge.batch.record_size`)."""
     from . import batch
-    from .radio import RadioConfig, RadioError
+    from .radio import RadioError
 
     mission = sc.resolve()
-    batch.watch_size(mission)
-    values = batch.record_size(mission)
     try:
-        RadioConfig.from_dict(sc.radio)
+        return batch.check_run(mission, link_checks=False)
     except (RadioError, TypeError) as exc:
         raise ConfigError(str(exc)) from exc
-    return values
 
 
 def group_key(sc) -> str:

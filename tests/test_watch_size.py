@@ -63,3 +63,42 @@ def test_a_record_beyond_the_limit_is_refused_before_anything_runs(tmp_path, cap
     assert not out.exists()
     fleet = SimpleNamespace(n=100_000, scenario=scenario.load("paper-cyclic", ["duration=1"]))
     assert batch.record_size(fleet) == 21 * 100_000 * 16
+
+
+BIG_DENSE = ["vehicles.count=100", "formation.shape=grid", "topology.kind=complete", "law.normalise_consensus=true",
+             "safety.min_separation=0", "duration=1"]
+
+
+@pytest.mark.parametrize("sets, needle", [
+    (BIG_DENSE, "vehicles.count=100 over topology.kind='complete': the neighbour tables would hold up to 9,900 "
+                "entries per run"),
+    (["sim.link=radio", "radio.collisions=true"], "radio.collisions=true is not modelled by the batch engine"),
+    (["sim.link=ideal", "radio.loss=0.1"], "radio.loss is set but sim.link='ideal' has no radio"),
+    (["sim.link=radio", "radio.losss=0.1"], "radio.losss is not a radio setting"),
+])
+def test_batch_refuses_what_the_engine_cannot_run_before_anything_runs(tmp_path, capsys, monkeypatch, sets, needle):
+    """sim-bridge batch: neighbour tables beyond the limit (lowered here), a radio setting the
+    batch channel does not model or the ideal link has no use for, exit 2 naming it, nothing written."""
+    from sim_bridge import cli
+
+    monkeypatch.setattr(batch, "MAX_WATCH_ENTRIES", 5_000)
+    out = tmp_path / "x"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out),
+                     *[a for kv in sets for a in ("--set", kv)]]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_a_sweep_point_beyond_the_table_limit_is_refused_when_planned(monkeypatch):
+    from sim_bridge import sweep
+
+    monkeypatch.setattr(batch, "MAX_WATCH_ENTRIES", 5_000)
+    spec = sweep.spec_from_table({"scenario": "paper-cyclic", "seeds": 1,
+                                  "set": {"formation.shape": "grid", "topology.kind": "complete",
+                                          "law.normalise_consensus": True, "safety.min_separation": 0.0,
+                                          "duration": 1.0},
+                                  "grid": {"vehicles.count": [50, 100]}})
+    with pytest.raises(sweep.SpecError, match=r"grid point vehicles.count=100: vehicles.count=100 over "
+                                              r"topology.kind='complete': the neighbour tables .* limit of 5,000"):
+        sweep.plan(spec)
