@@ -13,6 +13,7 @@ the pty transport itself is instantaneous and the FC link is not delayed in simu
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 from flightcore.errors import UsageError
 from mavio.argtypes import checked
@@ -143,25 +144,31 @@ def check_fc_baud(urls: dict[int, str], fc_baud: int, control_rate_hz: float, si
                          f"(e.g. {url.rsplit(',', 1)[0]},921600) or a lower control rate")
 
 
-def _takes_fc_baud(url: str) -> bool:
-    """A serial FC link whose string gives no baud (or a malformed one: opening it names the fault)."""
+def _fc_link(url: str) -> tuple[Literal["serial", "network", "malformed"], int | None]:
+    """What an FC link string is: ("serial", the baud it gives or None), ("network", None),
+    or ("malformed", None) for a serial string that does not parse (opening it names the fault)."""
     try:
         spec = parse_serial_url(url)
     except SerialOpenError:
-        return True
-    return spec is not None and spec.baud is None
+        return "malformed", None
+    if spec is None:
+        return "network", None
+    return "serial", spec.baud
+
+
+def _takes_fc_baud(url: str) -> bool:
+    """A serial FC link whose string gives no baud (or a malformed one: opening it names the fault)."""
+    kind, given = _fc_link(url)
+    return kind == "malformed" or (kind == "serial" and given is None)
 
 
 def _serial_baud(url: str, fc_baud: int) -> tuple[int | None, int | None]:
     """(the baud a serial FC link's string gives, or None; the baud it runs at), or
     (None, None) for a network link or a malformed string (opening it names the fault)."""
-    try:
-        spec = parse_serial_url(url)
-    except SerialOpenError:
+    kind, given = _fc_link(url)
+    if kind != "serial":
         return None, None
-    if spec is None:
-        return None, None
-    return spec.baud, spec.baud or fc_baud
+    return given, given or fc_baud
 
 
 def open_serial_radio(hub, radio_links: dict[int, str], config: XBeeConfig, seed: int) -> ModemHub:
