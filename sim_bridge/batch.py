@@ -200,23 +200,17 @@ def record_size(mission: Mission) -> int:
     return values
 
 
-def check_run(mission: Mission, link_checks: bool = True) -> int:
-    """What the batch engine refuses of a run before any work, by name: neighbour tables
-    beyond its limit (:func:`watch_size`), a record beyond it (:func:`record_size`), and
-    the ``[radio]`` table. With ``link_checks`` (``sim-bridge batch``) the table as the run
-    would fly it: what :func:`link_model` refuses (a radio setting on ``sim.link='ideal'``)
-    and, on the radio, the keys, values and settings the batch channel does not model
-    (:func:`sim_bridge.channel.check_config`). Without (a sweep's grid points,
-    :func:`sim_bridge.sweep.check_scenario`) only the table's keys and values, on any link
-    (:meth:`RadioConfig.from_dict`; the other two are refused when the run starts).
-    Returns the values of one run's record."""
+def check_run(mission: Mission) -> int:
+    """What the batch engine refuses of a run before any work, by name (``sim-bridge batch``
+    and each of a sweep's grid points, :func:`sim_bridge.sweep.check_scenario`): neighbour
+    tables beyond its limit (:func:`watch_size`), a record beyond it (:func:`record_size`),
+    a radio setting on ``sim.link='ideal'`` (:func:`link_model`) and, on the radio, the
+    ``[radio]`` keys, values and settings the batch channel does not model
+    (:func:`sim_bridge.channel.check_config`). Returns the values of one run's record."""
     watch_size(mission)
     values = record_size(mission)
-    radio = mission.scenario.radio
-    if not link_checks:
-        RadioConfig.from_dict(radio)
-    elif link_model(mission) == "radio":
-        channel.check_config(radio)
+    if link_model(mission) == "radio":
+        channel.check_config(mission.scenario.radio)
     return values
 
 

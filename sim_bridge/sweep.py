@@ -178,14 +178,15 @@ def point_scenario(raw: dict, spec: SweepSpec, values: tuple):
 
 def check_scenario(sc) -> int:
     """A grid point's checks before anything runs: what the batch engine refuses of one run
-    (:func:`sim_bridge.batch.check_run`; of the ``[radio]`` table, its keys and values), as
-    a ConfigError. Returns the values of one run's record (:func:`sim_bridge.batch.record_size`)."""
+    (:func:`sim_bridge.batch.check_run`: a point that would fail once its run started is
+    refused while the sweep is planned), as a ConfigError. Returns the values of one run's
+    record (:func:`sim_bridge.batch.record_size`)."""
     from . import batch
     from .radio import RadioError
 
     mission = sc.resolve()
     try:
-        return batch.check_run(mission, link_checks=False)
+        return batch.check_run(mission)
     except (RadioError, TypeError) as exc:
         raise ConfigError(str(exc)) from exc
 

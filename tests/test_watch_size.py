@@ -102,3 +102,22 @@ def test_a_sweep_point_beyond_the_table_limit_is_refused_when_planned(monkeypatc
     with pytest.raises(sweep.SpecError, match=r"grid point vehicles.count=100: vehicles.count=100 over "
                                               r"topology.kind='complete': the neighbour tables .* limit of 5,000"):
         sweep.plan(spec)
+
+
+@pytest.mark.parametrize("sets, grid, needle", [
+    ({"sim.link": "radio"}, {"radio.collisions": [False, True]},
+     "grid point radio.collisions=true: radio.collisions=true is not modelled by the batch engine"),
+    ({"radio.loss": 0.1}, {"sim.link": ["radio", "ideal"]},
+     "grid point sim.link=\"ideal\": radio.loss is set but sim.link='ideal' has no radio"),
+])
+def test_a_sweep_point_its_run_would_refuse_is_refused_when_planned(sets, grid, needle):
+    """What a point's run refuses once it starts (an unmodelled radio setting, a radio setting on
+    the ideal link) is refused while the sweep is planned, naming the point: it was a traceback
+    from the run and exit 1."""
+    from sim_bridge import sweep
+
+    spec = sweep.spec_from_table({"scenario": "paper-cyclic", "seeds": 1, "set": {"duration": 1.0, **sets},
+                                  "grid": grid})
+    with pytest.raises(sweep.SpecError) as exc:
+        sweep.plan(spec)
+    assert needle in str(exc.value)
