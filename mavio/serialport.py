@@ -12,8 +12,15 @@ Connection strings (:func:`parse_serial_url`):
 :class:`SerialPort` is non-blocking and reconnects: when a read or write fails (the device
 was unplugged, the TCP server behind ``socket://`` went away, the pty's other side hung up)
 it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the next read or
-write on (``socket://``: a non-blocking connect, so a server that does not answer never
-blocks the caller). Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
+write on. No reopen blocks the caller: ``socket://`` is a non-blocking connect, looked at
+once per retry, so a server that does not answer costs nothing; ``rfc2217://`` (pyserial's
+open is a blocking connect and an option negotiation that waits up to 3 s for its answers,
+its close a 0.3 s sleep) opens on a thread of its own, one attempt in flight at a time, and
+the read or write after it has opened picks the port up; the lost port is closed on a thread
+too, and the next attempt waits for that. :meth:`~SerialPort.close` abandons an attempt in
+flight (its connection is ended at once; the thread, a daemon, closes what it opened and
+ends within pyserial's timeouts: :meth:`~SerialPort.wait_closed`). Its
+:meth:`~SerialPort.fileno` never changes: it is a private descriptor that
 ``dup2`` points at the open port, or at the read end of a pipe nobody writes while the port
 is down, so a ``select`` list built once stays valid and does not spin on a dead port.
 A loss is logged as a WARNING (``link lost``), unless the owner set ``expect_hangup``
@@ -34,6 +41,7 @@ import re
 import select
 import socket
 import stat
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -263,8 +271,11 @@ class _PyserialIO:
                 sock.close()
 
 
-def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
-    """Open the port ``spec`` names; returns an I/O object (read/write/fileno/waiting/close)."""
+def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False,
+            created: Callable[[Any], None] | None = None):
+    """Open the port ``spec`` names; returns an I/O object (read/write/fileno/waiting/close).
+    ``created``, if given, is called with pyserial's object before it opens (SerialPort's
+    background open of an ``rfc2217://`` port, to end a connection it abandons)."""
     fd = spec.fd
     if fd is not None:
         try:
@@ -278,7 +289,10 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
         # treat 0 as "already timed out", so they block (loop:// writes to memory; rfc2217:// is gated, _PyserialIO)
         wt = 0 if spec.port.startswith("socket://") else None
         port = serial.serial_for_url(spec.port, baudrate=baud, timeout=0, write_timeout=wt,
-                                     rtscts=rtscts, dsrdtr=False, xonxoff=False)
+                                     rtscts=rtscts, dsrdtr=False, xonxoff=False, do_not_open=True)
+        if created is not None:
+            created(port)
+        port.open()
     except (serial.SerialException, OSError, ValueError) as exc:
         if spec.kind == "device" and os.path.exists(spec.port) and not _is_tty(spec.port):
             raise SerialOpenError(f"cannot open serial port {spec.url!r}: {spec.port} is not a terminal "
@@ -287,6 +301,107 @@ def open_io(spec: SerialSpec, default_baud: int, rtscts: bool = False):
     if isinstance(port, serial.Serial) and getattr(port, "fd", None) is not None:
         return _FdIO(port.fd, owner=port)
     return _PyserialIO(port, raw_socket=spec.port.startswith("socket://"), gated=spec.port.startswith("rfc2217://"))
+
+
+def _opens_in_background(spec: SerialSpec) -> bool:
+    """Is ``spec``'s open too slow for the caller's loop? ``rfc2217://``: pyserial's open is a
+    blocking TCP connect (5 s timeout) and then the option negotiation (up to 3 s for the
+    answers, and two 50 ms sleeps when they come at once), its close a 0.3 s sleep."""
+    return spec.port.startswith("rfc2217://")
+
+
+def _shut(io) -> None:
+    """End the connection under ``io`` now (the peer sees it, a reader thread's recv returns),
+    without waiting for anything; closing it is left to whoever owns it."""
+    port = io.port if isinstance(io, _PyserialIO) else io  # (pyserial's own .port is its name)
+    sock = getattr(port, "_socket", None)
+    if sock is not None:
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+
+def _close_quietly(io) -> None:
+    try:
+        io.close()
+    except Exception:  # noqa: BLE001 - a dead port may fail to close
+        pass
+
+
+def _close_in_background(io) -> threading.Thread:
+    """Close ``io`` (an ``rfc2217://`` port: pyserial's close joins its reader thread and then
+    sleeps 0.3 s) on a thread, its connection ended first, here, so the peer sees it at once."""
+    _shut(io)
+    thread = threading.Thread(target=_close_quietly, args=(io,), name="serialport close", daemon=True)
+    thread.start()
+    return thread
+
+
+class _OpenAttempt:
+    """One open of a port on a thread of its own (:func:`_opens_in_background`), so the
+    caller's loop never waits for it: :meth:`take` only looks (its lock is held by either side
+    just long enough to hand a reference over). The thread first waits for ``after`` (the
+    close of the port it replaces: a server may take one client at a time).
+
+    :meth:`abandon` (SerialPort.close) ends the attempt's connection if it has one (the open
+    then fails at its next step, or waits out pyserial's timeout: the thread ends by itself
+    within seconds) and leaves the thread to close whatever it opened."""
+
+    def __init__(self, open_fn: Callable[..., Any], name: str, after: threading.Thread | None = None):
+        self._open = open_fn  # open_fn(created): created(pyserial object) before it opens
+        self._after = after
+        self._lock = threading.Lock()
+        self._io: Any = None
+        self._port: Any = None  # pyserial's object while it opens
+        self._done = False
+        self._abandoned = False
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.thread.start()
+
+    def _created(self, port) -> None:
+        with self._lock:
+            self._port = port
+            abandoned = self._abandoned
+        if abandoned:
+            raise SerialOpenError("abandoned: the port was closed")
+
+    def _run(self) -> None:
+        if self._after is not None:
+            self._after.join()
+        io = None
+        try:
+            io = self._open(self._created)
+        except Exception:  # noqa: BLE001 - an open that fails is re-tried, whatever the reason
+            pass
+        with self._lock:
+            self._port = None
+            self._done = True
+            if not self._abandoned:
+                self._io = io
+                return
+        if io is not None:
+            _close_quietly(io)
+
+    def take(self) -> tuple[bool, Any]:
+        """(finished, the open port's I/O object or None), never waiting for the open."""
+        with self._lock:
+            if not self._done:
+                return False, None
+            io, self._io = self._io, None
+            return True, io
+
+    def abandon(self) -> threading.Thread | None:
+        """Give the attempt up; returns the thread that closes what it had opened, if any."""
+        with self._lock:
+            self._abandoned = True
+            io, self._io = self._io, None
+            port = self._port
+        if io is not None:  # opened, not taken yet: its close may sleep, so not here
+            return _close_in_background(io)
+        if port is not None:
+            _shut(port)
+        return None
 
 
 class SerialPort:
@@ -314,6 +429,9 @@ class SerialPort:
         self._corked = False
         self.expect_hangup = False  # the other side said it is ending: a hang-up is logged at INFO
         self._probe: socket.socket | None = None  # a non-blocking connect while a TCP port is down
+        self._attempt: _OpenAttempt | None = None  # rfc2217://: the open in flight on its thread
+        self._closer: threading.Thread | None = None  # rfc2217://: the lost port's close, on its thread
+        self._workers: list[threading.Thread] = []  # every thread started (wait_closed)
         try:
             self._attach(self._opener(spec, self.baud))
         except BaseException:
@@ -407,11 +525,10 @@ class SerialPort:
         os.dup2(self._quiet_r, self._fd, inheritable=False)
         if self.spec.kind == "fd":
             self._kept = io  # an inherited descriptor cannot be reopened: it is re-tried as it is
+        elif io is not None and _opens_in_background(self.spec):
+            self._closer = self._worker(_close_in_background(io))  # the next open waits for it
         elif io is not None:
-            try:
-                io.close()
-            except Exception:  # noqa: BLE001 - a dead port may fail to close
-                pass
+            _close_quietly(io)
         self._retry_at = self._clock() + self.retry_s
         if self._down_since is None:  # a re-try that fails again is not a new disconnection
             self._down_since = self._clock()
@@ -430,9 +547,30 @@ class SerialPort:
                         self.counters.reconnects)
 
     def _maybe_reconnect(self) -> None:
-        if self._io is not None or self._closed or self._clock() < self._retry_at:
+        if self._io is not None or self._closed:
+            return
+        if self._attempt is not None:  # rfc2217://: an open on its thread, looked at, never waited for
+            finished, io = self._attempt.take()
+            if not finished:
+                return
+            self._attempt = None
+            if io is not None:
+                self._attach(io)
+                return
+        if self._clock() < self._retry_at:
             return
         self._retry_at = self._clock() + self.retry_s
+        if _opens_in_background(self.spec) and self.spec.kind != "fd":
+            spec, baud, opener = self.spec, self.baud, self._opener
+            if opener is open_io:
+                def open_fn(created):
+                    return open_io(spec, baud, created=created)
+            else:
+                def open_fn(created):
+                    return opener(spec, baud)
+            self._attempt = _OpenAttempt(open_fn, f"serialport open {self.url}", after=self._closer)
+            self._worker(self._attempt.thread)
+            return
         if self.spec.kind == "fd":
             io, self._kept = self._kept, None  # a pty master still hung up fails the next read again
         elif self._opener is open_io and _tcp_address(self.spec.port) is not None:
@@ -477,9 +615,29 @@ class SerialPort:
             self._probe.close()
             self._probe = None
 
+    def _worker(self, thread: threading.Thread) -> threading.Thread:
+        self._workers = [t for t in self._workers if t.is_alive()] + [thread]
+        return thread
+
+    def wait_closed(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the threads an ``rfc2217://`` port left behind (the open
+        in flight that :meth:`close` abandoned, the close of a lost port: pyserial's timeouts
+        bound them, a few seconds); True when none is left. For tests and an orderly exit:
+        the threads are daemons, so a process that ends does not wait for them."""
+        end = time.monotonic() + timeout_s
+        for thread in self._workers:
+            thread.join(max(0.0, end - time.monotonic()))
+        self._workers = [t for t in self._workers if t.is_alive()]
+        return not self._workers
+
     def close(self) -> None:
         self._closed = True
         self._close_probe()
+        if self._attempt is not None:
+            closer = self._attempt.abandon()  # ends its connection; its thread closes what it opened
+            if closer is not None:
+                self._worker(closer)
+            self._attempt = None
         for io in (self._io, self._kept):
             if io is not None:
                 try:

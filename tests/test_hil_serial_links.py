@@ -469,3 +469,157 @@ def test_serve_banner_names_the_radio_links_in_use():
     mixed = radio_banner(3, "0.0.0.0", 14700, {2: "socket://10.0.0.7:4001"}, 57600)
     assert mixed == ("radio 1=udpin:0.0.0.0:14701, 3=udpin:0.0.0.0:14703, "
                      "XBee-emulated serial 2=socket://10.0.0.7:4001 (57600 baud)")
+
+
+class Rfc2217Server:
+    """A local RFC 2217 server: each client it accepts is answered as pyserial's PortManager
+    answers (over a loop:// port, so it echoes), or, with ``negotiate`` cleared, held open and
+    never answered (a TCP port that accepts but speaks no RFC 2217: the client's option
+    negotiation waits out its timeout). ``drop()`` closes the clients it holds."""
+
+    def __init__(self):
+        self.srv = socket.socket()
+        self.srv.bind(("127.0.0.1", 0))
+        self.srv.listen(4)
+        self.srv.settimeout(0.02)
+        self.port = self.srv.getsockname()[1]
+        self.negotiate = threading.Event()
+        self.negotiate.set()
+        self.accepted = 0
+        self.conns: list[socket.socket] = []
+        self.ended: list[socket.socket] = []  # clients whose end was seen (EOF)
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._accept, daemon=True)]
+        self._threads[0].start()
+
+    def _accept(self):
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.srv.accept()
+            except (OSError, socket.timeout):
+                continue
+            self.conns.append(conn)
+            self.accepted += 1
+            t = threading.Thread(target=self._serve, args=(conn, self.negotiate.is_set()), daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    def _serve(self, conn, negotiate):
+        import serial.rfc2217
+
+        class Out:
+            write = staticmethod(conn.sendall)
+
+        manager = serial.rfc2217.PortManager(serial.serial_for_url("loop://"), Out()) if negotiate else None
+        conn.settimeout(0.02)
+        while not self._stop.is_set():
+            try:
+                data = conn.recv(1024)
+                if manager is not None:
+                    for b in manager.filter(data):
+                        conn.sendall(b)
+                    echo = manager.serial.read(manager.serial.in_waiting)
+                    if echo:
+                        conn.sendall(echo)
+            except socket.timeout:
+                continue
+            except OSError:
+                data = b""
+            if not data:
+                self.ended.append(conn)
+                return
+
+    def drop(self):
+        for c in self.conns:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        self.conns = []
+
+    def close(self):
+        self._stop.set()
+        for t in self._threads:
+            t.join(2)
+        self.drop()
+        for c in self.ended:
+            c.close()
+        self.srv.close()
+
+
+def _timed(call, *args) -> float:
+    t0 = time.monotonic()
+    call(*args)
+    return time.monotonic() - t0
+
+
+def test_rfc2217_reconnect_does_not_block_on_a_server_that_does_not_negotiate():
+    """pyserial's rfc2217:// open is a blocking TCP connect and then an option negotiation that
+    waits up to 3 s for the answers: run in the caller's read(), it stalled a 100 Hz loop for
+    ~3.3 s per try. The open runs on a thread of its own; every read and write while it is in
+    flight returns within 50 ms, one attempt at a time; close() abandons it (its connection is
+    ended at once) and wait_closed() sees its thread end."""
+    before_fds, before_threads = open_fds(), set(threading.enumerate())
+    server = Rfc2217Server()
+    port = SerialPort(parse_serial_url(f"rfc2217://127.0.0.1:{server.port}"), retry_s=0.05)
+    try:
+        assert port.connected and server.accepted == 1
+        server.negotiate.clear()  # from now on it accepts and never answers
+        server.drop()
+        worst, end = 0.0, time.monotonic() + 10.0
+        while port.connected and time.monotonic() < end:
+            worst = max(worst, _timed(port.read), _timed(port.write, b"x"))
+            time.sleep(0.01)
+        assert not port.connected and port.counters.disconnects == 1
+        end = time.monotonic() + 1.0  # 20 retry periods, an attempt in flight the whole time
+        while time.monotonic() < end:
+            worst = max(worst, _timed(port.read), _timed(port.write, b"x"))
+            time.sleep(0.01)
+        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert server.accepted == 2, "one attempt in flight at a time (it waits 3 s for an answer)"
+        assert not port.connected and port.counters.reconnects == 0
+        held = server.conns[-1]
+        assert _timed(port.close) < 0.05
+        end = time.monotonic() + 2.0
+        while held not in server.ended and time.monotonic() < end:
+            time.sleep(0.01)
+        assert held in server.ended, "close() left the abandoned attempt's connection open"
+        assert port.wait_closed(15.0)
+    finally:
+        port.close()
+        port.wait_closed(15.0)
+        server.close()
+    assert open_fds() == before_fds
+    assert {t for t in threading.enumerate() if t.is_alive()} <= before_threads
+
+
+def test_rfc2217_reconnect_hands_the_port_over_from_its_thread(caplog):
+    """The server drops its client and takes the next one: the port reopens on its thread
+    (closing the dead port there too: pyserial's close sleeps 0.3 s), the caller's loop picks
+    the open port up, bytes flow again and the recovery is logged, as for any other port."""
+    before_fds = open_fds()
+    server = Rfc2217Server()
+    port = SerialPort(parse_serial_url(f"rfc2217://127.0.0.1:{server.port}"), retry_s=0.05)
+    fd = port.fileno()
+    try:
+        server.drop()
+        worst, got, end = 0.0, b"", time.monotonic() + 15.0
+        with caplog.at_level("WARNING", logger="mavio"):
+            while got != b"back" and time.monotonic() < end:
+                worst = max(worst, _timed(port.write, b"back" if port.connected else b"-"))
+                select.select([port.fileno()], [], [], 0.01)
+                t0 = time.monotonic()
+                got += port.read()
+                worst = max(worst, time.monotonic() - t0)
+                if got and got != b"back"[:len(got)]:
+                    got = b""  # bytes of the first connection's echo, or of a write before the port was up
+        assert got == b"back"
+        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert port.connected and port.fileno() == fd
+        assert port.counters.disconnects == 1 and port.counters.reconnects == 1
+        assert any("link recovered after" in r.getMessage() for r in caplog.records)
+    finally:
+        port.close()
+        port.wait_closed(15.0)
+        server.close()
+    assert open_fds() == before_fds
