@@ -13,7 +13,8 @@ Connection strings (:func:`parse_serial_url`):
 was unplugged, the TCP server behind ``socket://`` went away, the pty's other side hung up)
 it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the next read or
 write on. No reopen blocks the caller: ``socket://`` is a non-blocking connect, looked at
-once per retry, so a server that does not answer costs nothing; ``rfc2217://`` (pyserial's
+once per retry, so a server that does not answer costs nothing (and the lost port's socket
+is closed by the port itself: pyserial's close sleeps 0.3 s); ``rfc2217://`` (pyserial's
 open is a blocking connect and an option negotiation that waits up to 3 s for its answers,
 its close a 0.3 s sleep) opens on a thread of its own, one attempt in flight at a time, and
 the read or write after it has opened picks the port up; the lost port is closed on a thread
@@ -264,6 +265,15 @@ class _PyserialIO:
 
     def close(self) -> None:
         sock = getattr(self.port, "_socket", None)
+        if self.raw_socket:  # socket://: pyserial's close sleeps 0.3 s after it, in the caller's loop
+            self.port._socket, self.port.is_open = None, False
+            if sock is not None:
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                sock.close()
+            return
         try:
             self.port.close()
         finally:  # pyserial skips close() when shutdown() fails on a socket its peer has closed

@@ -195,8 +195,9 @@ class DroppingServer:
     """A TCP server for ``socket://`` that echoes bytes back, and can drop its client and stop
     listening for a while (a serial-over-IP adapter rebooting)."""
 
-    def __init__(self):
-        self.port = self._free_port()
+    def __init__(self, host: str = "127.0.0.1", port: int | None = None):
+        self.host = host
+        self.port = port or self._free_port(host)
         self.sock = None
         self.conn = None
         self._stop = False
@@ -205,15 +206,15 @@ class DroppingServer:
         self.thread.start()
 
     @staticmethod
-    def _free_port() -> int:
+    def _free_port(host: str) -> int:
         with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
+            s.bind((host, 0))
             return s.getsockname()[1]
 
     def listen(self):
         s = socket.socket()
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind(("127.0.0.1", self.port))
+        s.bind((self.host, self.port))
         s.listen(1)
         s.settimeout(0.02)
         self.sock = s
@@ -623,3 +624,40 @@ def test_rfc2217_reconnect_hands_the_port_over_from_its_thread(caplog):
         port.wait_closed(15.0)
         server.close()
     assert open_fds() == before_fds
+
+
+def _echoed(port, data: bytes, now: list[float], timeout_s: float = 5.0) -> bool:
+    """Write ``data`` (advancing the port's clock a retry period at a time) until it comes back."""
+    got, end = b"", time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        now[0] += 1.0
+        if not got:
+            port.write(data)
+        select.select([port.fileno()], [], [], 0.02)
+        got += port.read()
+        if data in got:
+            return True
+    return False
+
+
+def test_socket_url_link_loss_does_not_stall_the_caller():
+    """The read that finds a socket:// server gone closes the port: pyserial's close sleeps
+    0.3 s after it ("for quick reconnects"), 30 periods of a 100 Hz loop; the port closes its
+    socket itself and that read returns within 50 ms."""
+    before = open_fds()
+    server = DroppingServer()
+    now = [0.0]
+    port = SerialPort(parse_serial_url(f"socket://127.0.0.1:{server.port}"), clock=lambda: now[0])
+    try:
+        assert _echoed(port, b"one", now)
+        server.drop()
+        worst, end = 0.0, time.monotonic() + 5.0
+        while port.connected and time.monotonic() < end:
+            worst = max(worst, _timed(port.read))
+            time.sleep(0.01)
+        assert not port.connected and port.counters.disconnects == 1
+        assert worst < 0.05, f"the read that found the link lost took {worst * 1000:.0f} ms"
+    finally:
+        port.close()
+        server.close()
+    assert open_fds() == before
