@@ -12,16 +12,24 @@ Connection strings (:func:`parse_serial_url`):
 :class:`SerialPort` is non-blocking and reconnects: when a read or write fails (the device
 was unplugged, the TCP server behind ``socket://`` went away, the pty's other side hung up)
 it closes the port and tries to reopen it every ``retry_s`` (0.5 s) from the next read or
-write on. No reopen blocks the caller: ``socket://`` is a non-blocking connect, looked at
-once per retry, so a server that does not answer costs nothing (and the lost port's socket
-is closed by the port itself: pyserial's close sleeps 0.3 s); ``rfc2217://`` (pyserial's
-open is a blocking connect and an option negotiation that waits up to 3 s for its answers,
-its close a 0.3 s sleep) opens on a thread of its own, one attempt in flight at a time, and
-the read or write after it has opened picks the port up; the lost port is closed on a thread
-too, and the next attempt waits for that. :meth:`~SerialPort.close` abandons an attempt in
-flight (its connection is ended at once; the thread, a daemon, closes what it opened and
-ends within pyserial's timeouts: :meth:`~SerialPort.wait_closed`). Its
-:meth:`~SerialPort.fileno` never changes: it is a private descriptor that
+write on. Neither the close nor a reopen blocks the caller (a control loop at 100 Hz):
+
+- ``socket://``: the lost socket is closed by the port itself (pyserial's close sleeps
+  0.3 s); a reconnect is a non-blocking connect, looked at once per retry, to the address
+  the first open reached, so a server that does not answer costs nothing and no retry does
+  a DNS lookup (``getaddrinfo`` blocks). The host name is looked up again, on a thread whose
+  answer a later retry takes, only when that address looks stale: a connect to it failed as
+  unreachable or timed out, or ``LOOKUP_AFTER_MISSES`` (10) connects in a row failed,
+  refused ones included.
+- ``rfc2217://``: pyserial's open is a blocking connect and an option negotiation that
+  waits up to 3 s for the server's answers, its close a 0.3 s sleep; the lost port is
+  closed, and the new one opened, on threads of their own, one attempt in flight at a time,
+  and the first read or write after the open has finished takes the port over.
+  :meth:`~SerialPort.close` abandons an attempt in flight: its connection is ended at once
+  and the thread (a daemon) closes what it opened within pyserial's timeouts
+  (:meth:`~SerialPort.wait_closed` waits for it).
+
+Its :meth:`~SerialPort.fileno` never changes: it is a private descriptor that
 ``dup2`` points at the open port, or at the read end of a pipe nobody writes while the port
 is down, so a ``select`` list built once stays valid and does not spin on a dead port.
 A loss is logged as a WARNING (``link lost``), unless the owner set ``expect_hangup``
@@ -58,6 +66,11 @@ DEFAULT_RETRY_S = 0.5
 READ_CHUNK_BYTES = 4096
 GATED_WRITE_BYTES = 512  # rfc2217:// bytes per write to a writable socket (at most 1 KB escaped): never blocks
 MAX_PENDING_BYTES = 65536  # bytes a port keeps for a reader that is not reading (then it drops)
+# connect errors that suggest a socket:// host's address is stale (it left that address):
+# its name is looked up again at once; any other failure only after LOOKUP_AFTER_MISSES in a row
+_STALE_ERRNOS = frozenset(getattr(errno, name) for name in (
+    "EHOSTUNREACH", "ENETUNREACH", "ETIMEDOUT", "EADDRNOTAVAIL", "EHOSTDOWN", "ENETDOWN") if hasattr(errno, name))
+LOOKUP_AFTER_MISSES = 10  # failed reconnects to the known addresses before the name is looked up again
 _COM = re.compile(r"^COM\d+$", re.IGNORECASE)
 
 
@@ -134,6 +147,22 @@ def _socket_io(spec: SerialSpec, baud: int, sock: socket.socket) -> _PyserialIO:
     port._socket = sock
     port.is_open = True
     return _PyserialIO(port, raw_socket=True)
+
+
+def _peer_targets(io) -> list[tuple[Any, ...]]:
+    """[(family, type, proto, address)] of the peer a ``socket://`` port is connected to: the
+    address its host name resolved to and was reached at ([] if it does not say)."""
+    sock = getattr(getattr(io, "port", None), "_socket", None)
+    try:
+        return [(sock.family, sock.type, sock.proto, sock.getpeername())] if sock is not None else []
+    except OSError:
+        return []
+
+
+def _look_up(host: str, number: int) -> list[tuple[Any, ...]]:
+    """[(family, type, proto, address)] that ``host`` resolves to (a blocking DNS lookup)."""
+    return [(family, kind, proto, where)
+            for family, kind, proto, _, where in socket.getaddrinfo(host, number, type=socket.SOCK_STREAM)]
 
 
 def _is_tty(path: str) -> bool:
@@ -348,11 +377,12 @@ def _close_in_background(io) -> threading.Thread:
     return thread
 
 
-class _OpenAttempt:
-    """One open of a port on a thread of its own (:func:`_opens_in_background`), so the
-    caller's loop never waits for it: :meth:`take` only looks (its lock is held by either side
-    just long enough to hand a reference over). The thread first waits for ``after`` (the
-    close of the port it replaces: a server may take one client at a time).
+class _Background:
+    """One blocking call on a daemon thread of its own, so the caller's loop never waits for
+    it: the open of a port (:func:`_opens_in_background`), a host name lookup. :meth:`take`
+    only looks (its lock is held by either side just long enough to hand a reference over).
+    The thread first waits for ``after`` (the close of the port it replaces: a server may take
+    one client at a time). A call that raises gives None.
 
     :meth:`abandon` (SerialPort.close) ends the attempt's connection if it has one (the open
     then fails at its next step, or waits out pyserial's timeout: the thread ends by itself
@@ -382,7 +412,7 @@ class _OpenAttempt:
         io = None
         try:
             io = self._open(self._created)
-        except Exception:  # noqa: BLE001 - an open that fails is re-tried, whatever the reason
+        except Exception:  # noqa: BLE001 - a call that fails is re-tried, whatever the reason
             pass
         with self._lock:
             self._port = None
@@ -390,11 +420,11 @@ class _OpenAttempt:
             if not self._abandoned:
                 self._io = io
                 return
-        if io is not None:
+        if io is not None and hasattr(io, "close"):
             _close_quietly(io)
 
     def take(self) -> tuple[bool, Any]:
-        """(finished, the open port's I/O object or None), never waiting for the open."""
+        """(finished, what the call returned or None), never waiting for the call."""
         with self._lock:
             if not self._done:
                 return False, None
@@ -407,7 +437,7 @@ class _OpenAttempt:
             self._abandoned = True
             io, self._io = self._io, None
             port = self._port
-        if io is not None:  # opened, not taken yet: its close may sleep, so not here
+        if io is not None and hasattr(io, "close"):  # opened, not taken yet: its close may sleep, so not here
             return _close_in_background(io)
         if port is not None:
             _shut(port)
@@ -439,14 +469,23 @@ class SerialPort:
         self._corked = False
         self.expect_hangup = False  # the other side said it is ending: a hang-up is logged at INFO
         self._probe: socket.socket | None = None  # a non-blocking connect while a TCP port is down
-        self._attempt: _OpenAttempt | None = None  # rfc2217://: the open in flight on its thread
+        self._attempt: _Background | None = None  # rfc2217://: the open in flight on its thread
         self._closer: threading.Thread | None = None  # rfc2217://: the lost port's close, on its thread
         self._workers: list[threading.Thread] = []  # every thread started (wait_closed)
+        # socket://: where reconnects go (the address the first open reached), the next one to
+        # try, the failed connects in a row since they were learnt, and a lookup of the name on
+        # its thread when they look stale
+        self._targets: list[tuple[Any, ...]] = []
+        self._target_i = 0
+        self._misses = 0
+        self._lookup: _Background | None = None
         try:
             self._attach(self._opener(spec, self.baud))
         except BaseException:
             self.close()
             raise
+        if _tcp_address(spec.port) is not None:
+            self._targets = _peer_targets(self._io)
 
     # -- state
     @property
@@ -578,7 +617,7 @@ class SerialPort:
             else:
                 def open_fn(created):
                     return opener(spec, baud)
-            self._attempt = _OpenAttempt(open_fn, f"serialport open {self.url}", after=self._closer)
+            self._attempt = _Background(open_fn, f"serialport open {self.url}", after=self._closer)
             self._worker(self._attempt.thread)
             return
         if self.spec.kind == "fd":
@@ -597,28 +636,74 @@ class SerialPort:
         """socket://: reconnect without blocking. pyserial's connect blocks (5 s) on a server
         that does not complete the handshake (a full backlog, a host gone from the network),
         so the port starts a non-blocking connect at one retry and, once it has connected at a
-        later one, becomes that socket; None until then."""
+        later one, becomes that socket; None until then. The connect goes to an address known
+        already (the one the first open reached; no DNS lookup, which blocks, in the loop);
+        the name is looked up again, on a thread, when connects to it fail (_missed)."""
         if self._probe is None:
+            target = self._next_target()
+            if target is None:
+                return None  # no address known yet: the lookup is on its thread
+            family, kind, proto, where = target
             try:
-                host, number = _tcp_address(self.spec.port) or ("", 0)
-                family, kind, proto, _, where = socket.getaddrinfo(host, number, type=socket.SOCK_STREAM)[0]
                 self._probe = socket.socket(family, kind, proto)
                 self._probe.setblocking(False)
-                self._probe.connect_ex(where)
-            except OSError:
+                err = self._probe.connect_ex(where)
+            except OSError as exc:
                 self._close_probe()
+                self._missed(exc.errno)
+                return None
+            if err not in (0, errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK, errno.EINTR):
+                self._close_probe()
+                self._missed(err)
                 return None
         if not select.select([], [self._probe], [], 0)[1]:
             return None  # still connecting
-        if self._probe.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR):
+        err = self._probe.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err:
             self._close_probe()  # refused: a new try at the next retry
+            self._missed(err)
             return None
         sock, self._probe = self._probe, None
+        self._misses = 0
         try:
             return _socket_io(self.spec, self.baud, sock)
         except (serial.SerialException, ValueError):
             sock.close()
             return None
+
+    def _next_target(self) -> tuple[Any, ...] | None:
+        """The address the next socket:// connect goes to (taking a finished lookup's), or None
+        while none is known (then a lookup is started, on its thread)."""
+        if self._lookup is not None:
+            finished, found = self._lookup.take()
+            if finished:
+                self._lookup = None
+                if found:  # a lookup that failed leaves the addresses known as they were
+                    self._targets, self._target_i = list(found), 0
+        if not self._targets:
+            self._start_lookup()
+            return None
+        return self._targets[self._target_i % len(self._targets)]
+
+    def _missed(self, err: int | None) -> None:
+        """A socket:// connect failed with ``err``: the next one goes to the next address known;
+        the name is looked up again (on a thread) when every known address has failed with an
+        error that says it is stale (the host is not there: unreachable, timed out), or after
+        LOOKUP_AFTER_MISSES failures of any kind in a row (refused: the host there may no longer
+        be the adapter)."""
+        self._misses += 1
+        self._target_i += 1
+        stale = err in _STALE_ERRNOS and self._misses >= len(self._targets)
+        if stale or self._misses >= LOOKUP_AFTER_MISSES:
+            self._start_lookup()
+
+    def _start_lookup(self) -> None:
+        if self._lookup is not None:
+            return  # one at a time
+        host, number = _tcp_address(self.spec.port) or ("", 0)
+        self._misses = 0
+        self._lookup = _Background(lambda created: _look_up(host, number), f"serialport lookup {host}")
+        self._worker(self._lookup.thread)
 
     def _close_probe(self) -> None:
         if self._probe is not None:
@@ -648,6 +733,9 @@ class SerialPort:
             if closer is not None:
                 self._worker(closer)
             self._attempt = None
+        if self._lookup is not None:
+            self._lookup.abandon()
+            self._lookup = None
         for io in (self._io, self._kept):
             if io is not None:
                 try:

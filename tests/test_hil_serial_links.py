@@ -640,6 +640,116 @@ def _echoed(port, data: bytes, now: list[float], timeout_s: float = 5.0) -> bool
     return False
 
 
+def test_socket_url_reconnect_does_not_look_the_host_name_up_again(monkeypatch):
+    """socket://localhost:PORT: the name is resolved once, by the first open; reconnects go to
+    the address that open reached, with no getaddrinfo (a DNS lookup, blocking on a slow or
+    absent resolver) in the caller's loop at each retry."""
+    before = open_fds()
+    server = DroppingServer()
+    now = [0.0]
+    port = SerialPort(parse_serial_url(f"socket://localhost:{server.port}"), clock=lambda: now[0])
+    lookups = []
+    real_getaddrinfo = socket.getaddrinfo
+
+    def counting(host, *args, **kw):
+        lookups.append(host)
+        return real_getaddrinfo(host, *args, **kw)
+
+    monkeypatch.setattr(socket, "getaddrinfo", counting)
+    try:
+        assert _echoed(port, b"one", now)
+        server.drop()
+        end = time.monotonic() + 5.0
+        while port.connected and time.monotonic() < end:
+            port.read()
+            time.sleep(0.01)
+        assert not port.connected
+        for _ in range(5):  # five retries, each refused
+            now[0] += 1.0
+            port.read()
+            port.write(b"x")
+            time.sleep(0.01)
+        assert not port.connected
+        server.listen()
+        assert _echoed(port, b"two", now)
+        assert port.counters.disconnects == 1 and port.counters.reconnects == 1
+        assert lookups == []
+    finally:
+        port.close()
+        server.close()
+    assert open_fds() == before
+
+
+@pytest.mark.parametrize("gone", ["refused", "unreachable"])
+def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_answering(monkeypatch, gone):
+    """The adapter is back at another address (a new DHCP lease; here 127.0.0.2): connects to
+    the address the name had fail, so the name is looked up again, on a thread: the resolver
+    takes 0.3 s a lookup here and no read or write waits for it (each returns within 50 ms);
+    the port reconnects at the new address. An unreachable address (the host left it) is
+    looked up again at the first failure; a refused one (a host is there, perhaps another)
+    after LOOKUP_AFTER_MISSES of them in a row."""
+    import errno
+
+    from mavio.serialport import LOOKUP_AFTER_MISSES
+
+    before = open_fds()
+    server = DroppingServer()
+    number = server.port
+    where = ["127.0.0.1"]
+    lookups: list[bool] = []  # per lookup of the adapter's name: made on the caller's thread?
+    real_getaddrinfo = socket.getaddrinfo
+
+    def slow_resolver(host, *args, **kw):
+        if host == "adapter.test":
+            lookups.append(threading.current_thread() is threading.main_thread())
+            time.sleep(0.3)
+            host = where[0]
+        return real_getaddrinfo(host, *args, **kw)
+
+    monkeypatch.setattr(socket, "getaddrinfo", slow_resolver)
+    now = [0.0]
+    port = SerialPort(parse_serial_url(f"socket://adapter.test:{number}"), clock=lambda: now[0])
+    moved = None
+    try:
+        assert lookups == [True]  # the first open resolves the name (the program is starting)
+        assert _echoed(port, b"one", now)
+        real_connect_ex = socket.socket.connect_ex
+
+        def connect_ex(sock, address):  # the kernel's answer for a host gone from the network
+            if gone == "unreachable" and address == ("127.0.0.1", number):
+                return errno.EHOSTUNREACH
+            return real_connect_ex(sock, address)
+
+        monkeypatch.setattr(socket.socket, "connect_ex", connect_ex)
+        server.close()
+        moved = DroppingServer("127.0.0.2", number)
+        where[0] = "127.0.0.2"
+        worst, end, retries, retries_to_lookup = 0.0, time.monotonic() + 20.0, 0, None
+        while port.counters.reconnects == 0 and time.monotonic() < end:
+            now[0] += 0.5  # a retry period
+            worst = max(worst, _timed(port.read), _timed(port.write, b"ping"))
+            time.sleep(0.01)
+            retries += not port.connected
+            if retries_to_lookup is None and len(lookups) > 1:
+                retries_to_lookup = retries
+        assert port.counters.disconnects == 1 and port.counters.reconnects == 1
+        assert retries_to_lookup is not None
+        if gone == "unreachable":
+            assert retries_to_lookup <= 2
+        else:
+            assert LOOKUP_AFTER_MISSES <= retries_to_lookup <= LOOKUP_AFTER_MISSES + 2
+        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert len(lookups) >= 2 and not any(lookups[1:]), lookups  # looked up again, never in the loop
+        assert _echoed(port, b"two", now) and moved.conn is not None
+    finally:
+        port.close()
+        port.wait_closed(5.0)
+        server.close()
+        if moved is not None:
+            moved.close()
+    assert open_fds() == before
+
+
 def test_socket_url_link_loss_does_not_stall_the_caller():
     """The read that finds a socket:// server gone closes the port: pyserial's close sleeps
     0.3 s after it ("for quick reconnects"), 30 periods of a 100 Hz loop; the port closes its
