@@ -306,6 +306,16 @@ class BroadcastSchedule:
         if local_ms is not None:
             self.sync.heard(src, stamp_ms, local_ms)
 
+    def quiet(self, t_ms: int) -> bool:
+        """True if :meth:`due` would answer False for every message at ``t_ms`` (each has its
+        next time scheduled and none has come): the step's caller may skip asking. It moves
+        the step interval on as the first :meth:`due` of a step does."""
+        if self._t_prev is not None and t_ms > self._t_prev:
+            self.tick_ms = t_ms - self._t_prev
+        self._t_prev = t_ms
+        times = [t for t in self._next.values() if t is not None]
+        return len(times) == len(self.period_ms) and t_ms < min(times)
+
     def due(self, name: str, t_ms: int) -> bool:
         """True if ``name`` goes out at ``t_ms``; schedules the next one."""
         if self._t_prev is not None and t_ms > self._t_prev:

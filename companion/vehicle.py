@@ -472,6 +472,8 @@ class Companion:
     # ------------------------------------------------------------ output
 
     def _due_broadcasts(self, t_ms: int) -> list[Outgoing]:
+        if not self._health_deferred and not self.param_stream and self.schedule.quiet(t_ms):
+            return []  # most steps: nothing due (a report held back or a parameter to stream is)
         out = []
         due = self.schedule.due
         if due("hb", t_ms):
