@@ -144,6 +144,7 @@ class VehicleFC:
     answers: int = 0
     stale: int = 0  # answers for a tick other than the current one
     foreign: int = 0  # frames from another sysid on this link
+    foreign_sysid: int | None = None  # the last such frame's sysid (a companion started with another --sysid)
     bad_controls: int = 0  # HIL_ACTUATOR_CONTROLS with non-finite or absurd controls: not an answer
     controls: np.ndarray = field(default_factory=lambda: np.zeros(4))
     last_answer_wall: float | None = None
@@ -548,6 +549,7 @@ class Bridge:
     def _handle(self, v: VehicleFC, msg) -> None:
         if msg.get_srcSystem() != v.sysid:
             v.foreign += 1
+            v.foreign_sysid = msg.get_srcSystem()
             return
         kind = msg.get_type()
         if kind == "HEARTBEAT":
@@ -671,6 +673,35 @@ def _missed(v: VehicleFC, stamp_us: int) -> None:
     v.missed += 1
     k = (stamp_us // 1000 + v.boot_ms) // 1000
     v.missed_by_s[k] = v.missed_by_s.get(k, 0) + 1
+
+
+def silence_reason(v: VehicleFC) -> str:
+    """Why no HEARTBEAT of ``v``'s companion was heard, from what its FC link did receive: the
+    datagrams never arrived (a wrong address, a firewall, no companion), or they arrived and
+    were dropped (another signing key, none, another --sysid, not MAVLink 2)."""
+    signer = getattr(v.link, "signer", None)
+    sc = signer.counters if signer is not None else None
+    why = []
+    if sc is not None and sc.bad_signature:
+        why.append(f"{sc.bad_signature} frame(s) signed with another key (copy this bridge's key file to the "
+                   "companion: --key)")
+    if sc is not None and sc.unsigned:
+        why.append(f"{sc.unsigned} unsigned frame(s) (a companion started without --key; this bridge signs)")
+    if sc is not None and (sc.replay or sc.future):
+        why.append(f"{sc.replay + sc.future} frame(s) with a signing timestamp out of range (is that "
+                   "machine's clock set? signing timestamps are wall clock)")
+    if v.foreign:
+        why.append(f"{v.foreign} frame(s) from sysid {v.foreign_sysid} (a companion started with "
+                   f"--sysid {v.foreign_sysid} sends to vehicle {v.sysid}'s port)")
+    bad = v.link.counters.bad_frames
+    if bad:
+        why.append(f"{bad} malformed frame(s) (not MAVLink 2?)")
+    if why:
+        return f"vehicle {v.sysid}: dropped " + ", ".join(why)
+    if v.link.counters.received:
+        return f"vehicle {v.sysid}: {v.link.counters.received} frame(s), none a HEARTBEAT"
+    return (f"vehicle {v.sysid}: nothing received (no companion sends there: check its --autopilot address "
+            "and that the port is open to it)")
 
 
 def _signing_counters(link) -> dict | None:

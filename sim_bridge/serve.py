@@ -38,7 +38,7 @@ from mavio.signing import Signer, fingerprint, resolve_key
 from mavio.tlog import TlogWriter
 
 from . import hil, output, verdict
-from .bridge import Bridge, BridgeOptions
+from .bridge import Bridge, BridgeOptions, silence_reason
 from .fleet import FleetSim
 from .hub import GCS_NODE, RadioHub
 from .radio import RadioConfig, RadioMedium
@@ -403,7 +403,8 @@ def cmd_serve(args) -> int:
         missing = bridge.wait_for_companions()
         if missing and bridge.stop_signal is None:
             where = (f"no HEARTBEAT from companion(s) {', '.join(map(str, missing))} within "
-                     f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)}")
+                     f"{opts.startup_timeout_s:g} s on {', '.join(urls[i] for i in missing)} "
+                     f"({'; '.join(silence_reason(bridge.fc[i]) for i in missing)})")
             if opts.lockstep:
                 raise RunError(f"{where}; is `companion --sysid N --autopilot udpout:HOST:PORT` running?")
             log(f"{where}; starting the clock anyway: those vehicles fly the failsafe until they answer")

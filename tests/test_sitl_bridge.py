@@ -203,6 +203,7 @@ def test_serve_exits_1_naming_companions_that_never_said_heartbeat(tmp_path, fc_
                                    "--out", str(tmp_path)), capture_output=True, text=True, timeout=60)
     assert p.returncode == 1, p.stderr
     assert "no HEARTBEAT from companion(s) 1, 2, 3" in p.stderr
+    assert "vehicle 1: nothing received" in p.stderr  # the datagrams never came (not: came and were refused)
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -609,3 +610,40 @@ def test_a_flipped_vehicles_attitude_is_sent_inside_common_xml_ranges(angles):
     assert problems == []
     if angles == (0.3, -0.2, 3.0):
         assert (roll, pitch, yaw) == angles  # unchanged inside the ranges
+
+
+def test_a_companion_that_is_heard_but_refused_is_named_with_the_reason(fc_base):
+    """On separate machines the usual start-up failures are a key not copied, another key, a
+    machine whose clock is off (signing timestamps are wall clock), a companion given the
+    wrong --sysid or port, and datagrams that never arrive: each is named, not only 'no
+    HEARTBEAT' (the companion is running)."""
+    from mavio.signing import Signer
+    from sim_bridge.bridge import silence_reason
+
+    key, other = bytes(range(32)), bytes(range(1, 33))
+    n = 6
+    sc, mission = load_mission("paper-cyclic", ["formation.shape=polygon"], vehicles=n, duration=1.0)
+    fleet = FleetSim(mission)
+    base = pick_port_block("127.0.0.1", fc_base + 300, range(1, n + 1))
+    links = {i: open_link(f"udpin:127.0.0.1:{base + i}", i, MAV_COMP_ID_AUTOPILOT1, whole_datagrams=True,
+                          signer=Signer(key)) for i in range(1, n + 1)}
+    fakes = [FakeCompanion(1, base + 1, key=other), FakeCompanion(2, base + 2),
+             FakeCompanion(1, base + 3, key=key), FakeCompanion(4, base + 4)]
+    Signer(key, clock=lambda: time.time() - 3600.0).attach(fakes[3].fc.mav)  # its machine's clock is 1 h slow
+    fakes.append(FakeCompanion(6, base + 6, key=key))  # vehicle 5: nobody sends to it
+    try:
+        bridge = Bridge(fleet, links, None, BridgeOptions(lockstep=True, duration_s=1.0))
+        for f in fakes:
+            f.heartbeat()
+        assert bridge.wait_for_companions(timeout_s=1.0, settle_s=0.05) == [1, 2, 3, 4, 5]
+        why = {i: silence_reason(bridge.fc[i]) for i in range(1, 6)}
+        assert "signed with another key" in why[1] and "--key" in why[1]
+        assert "unsigned" in why[2] and "without --key" in why[2]
+        assert "from sysid 1" in why[3] and "--sysid 1" in why[3]
+        assert "signing timestamp out of range" in why[4] and "clock" in why[4]
+        assert "nothing received" in why[5] and "--autopilot" in why[5]
+    finally:
+        for f in fakes:
+            f.close()
+        for link in links.values():
+            link.close()
