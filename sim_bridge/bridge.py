@@ -158,6 +158,7 @@ class VehicleFC:
     awaiting: dict = field(default_factory=dict)  # real time: time_usec -> wall time the state was sent
     missed_by_s: dict = field(default_factory=dict)  # real time: second of the run -> deadlines missed in it
     boot_ms: int = 0  # the run's time (ms) at which its flight controller's clock started
+    first_answer_t: float | None = None  # simulated time (s) of its first answer (a late companion's is > 0)
 
 
 class Bridge:
@@ -568,6 +569,11 @@ class Bridge:
             v.last_stamp_us = int(msg.time_usec)
             if not self.opt.lockstep:
                 self._score_answer(v, v.last_stamp_us, getattr(msg, "_timestamp", None) or self.unix_clock())
+            if not v.answers:
+                v.first_answer_t = round(self.fleet.t_s, 6)
+                if self._running and not self.opt.lockstep and self.fleet.t_s * 1000.0 > v.boot_ms + 1000.0:
+                    self.log(f"vehicle {v.sysid}: first answer from its companion at t={self.fleet.t_s:.2f} s "
+                             "(it started after the clock); it flew the failsafe until now")
             v.answers += 1
             if self.opt.lockstep:
                 k = self.fleet.tick
@@ -652,7 +658,8 @@ class Bridge:
     def report(self) -> dict:
         """Per-vehicle link statistics, events and battery for summary.json."""
         b = self.fleet.battery
-        return {str(i): {"answers": v.answers, "stale_answers": v.stale, "foreign_frames": v.foreign,
+        return {str(i): {"answers": v.answers, "first_answer_t": v.first_answer_t,
+                         "stale_answers": v.stale, "foreign_frames": v.foreign,
                          "failsafe_ticks": v.failsafe_ticks, "lost_at_end": v.lost,
                          "deadline_on_time": v.on_time, "deadline_missed": v.missed,
                          "deadline_missed_by_s": [[k, n] for k, n in sorted(v.missed_by_s.items())],

@@ -181,6 +181,28 @@ def test_realtime_uses_the_latest_command_and_fails_safe_when_stale(rig):
     assert res.states[-1, 0, 2, 2] == 0.0  # vehicle 3 never left the ground
 
 
+def test_realtime_a_companion_that_answers_late_is_logged_and_its_first_answer_time_reported(rig):
+    """A companion booted after the clock started (another machine, powered on late) flies
+    the failsafe until its first answer: the bridge says when it joined, summary.json has it."""
+    bridge, fakes, th, out = rig(lockstep=False, duration_s=2.0, failsafe_timeout_s=0.3, startup_timeout_s=5.0)
+    logs: list[str] = []
+    bridge.log = logs.append
+
+    def policy(i, ms, att, pos):
+        return None if i == 3 and ms < 1300 else (1.2, 0.0, 0.0, 0.0)
+
+    _serve_fakes(fakes, bridge, th, policy)
+    th.join(2.0)
+    assert out["reason"] == "duration"
+    rep = bridge.report()
+    assert rep["1"]["first_answer_t"] <= 0.05 and rep["2"]["first_answer_t"] <= 0.05  # the first tick or the next
+    assert rep["3"]["first_answer_t"] == pytest.approx(1.3, abs=0.1)
+    assert bridge.fc[3].events == []  # not "lost": it had never answered
+    joined = [m for m in logs if m.startswith("vehicle 3: first answer")]
+    assert len(joined) == 1 and "failsafe" in joined[0], logs
+    assert not any(m.startswith(("vehicle 1: first", "vehicle 2: first")) for m in logs)
+
+
 def test_failsafe_levels_and_stops_rotation():
     s = np.zeros(12)
     s[3], s[4], s[11] = 0.3, -0.2, 0.5
