@@ -6,12 +6,17 @@ vehicle sees). A vehicle's slot phase error is that time less vehicle 1's last s
 before it, less its slot (``flightcore.companion_settings.slot_offset_ms``), wrapped to
 half a broadcast period: 0 when it sends in its slot of vehicle 1's grid
 (docs/radio.md, Slot synchronisation).
+
+From the shell: ``python -m sim_bridge.slotphase RUN/radio.tlog [--after S] [--period-ms MS]``
+prints each follower's median and 90th-percentile |error| (:func:`main`).
 """
 
 from __future__ import annotations
 
+import argparse
 import bisect
 import statistics
+import sys
 from pathlib import Path
 
 from flightcore.companion_settings import slot_offset_ms
@@ -60,3 +65,45 @@ def summarise(errors: dict[int, list[float]]) -> dict[int, tuple[float, float]]:
         if a:
             res[sysid] = (statistics.median(a), a[min(len(a) - 1, int(0.9 * len(a)))])
     return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim_bridge.slotphase TLOG``: one line per vehicle 2..N; exit 2 on a bad file or flag."""
+    ap = argparse.ArgumentParser(prog="python -m sim_bridge.slotphase",
+                                 description="slot phase error of each vehicle's broadcasts on a run's radio.tlog")
+    ap.add_argument("tlog", help="a run's radio.tlog (sim-bridge up / serve --out DIR)")
+    ap.add_argument("--after", type=float, default=0.0, metavar="S",
+                    help="only broadcasts from S s after the tlog's first record (e.g. past the last boot)")
+    ap.add_argument("--period-ms", type=int, default=100, metavar="MS",
+                    help="broadcast period: 1000 / companion.broadcast_rate_hz (default 100)")
+    ap.add_argument("--vehicles", type=int, metavar="N", help="fleet size (default: the highest sysid heard)")
+    args = ap.parse_args(argv)
+    if args.period_ms < 1:
+        ap.error(f"--period-ms {args.period_ms} must be at least 1")
+    path = Path(args.tlog)
+    if not path.is_file():
+        ap.error(f"{path}: no such file")
+    try:
+        times = broadcast_times(path, args.after)
+    except (OSError, ValueError) as exc:
+        ap.error(f"{path}: not a readable tlog ({exc})")
+    n = args.vehicles or max(times, default=0)
+    if 1 not in times or n < 2:
+        after = f" after {args.after:g} s" if args.after else ""
+        print(f"{path}: no broadcasts of vehicle 1 and a follower{after} (LOCAL_POSITION_NED from compid 191): "
+              "nothing to measure", file=sys.stderr)
+        return 1
+    stats = summarise(phase_errors(times, n, args.period_ms))
+    print(f"slot phase error on {path} (from {args.after:g} s, period {args.period_ms} ms, "
+          f"{n} vehicles; |error|, ms):")
+    for sysid in range(2, n + 1):
+        if sysid in stats:
+            med, p90 = stats[sysid]
+            print(f"  vehicle {sysid}: median {med:.1f}, p90 {p90:.1f} ({len(times.get(sysid, []))} broadcasts)")
+        else:
+            print(f"  vehicle {sysid}: no broadcasts")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

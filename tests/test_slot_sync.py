@@ -283,3 +283,29 @@ def test_realtime_staggered_start_slots_align(tmp_path):
         assert median < 10.0 and within >= 0.75, (sysid, median, within, errs[sysid][:20])
     for sysid in (2, 3):
         assert "broadcast slots locked to vehicle 1's" in (tmp_path / f"companion-{sysid}.log").read_text()
+
+
+def test_slotphase_from_the_shell_prints_each_followers_error(tmp_path, capsys):
+    """``python -m sim_bridge.slotphase RADIO.TLOG``: vehicle 2 in its slot (33 ms after
+    vehicle 1 at 3 vehicles, 10 Hz), vehicle 3 27 ms late; a missing file is exit 2."""
+    from pymavlink.dialects.v20 import common as mav2
+
+    from mavio.tlog import TlogWriter
+    from sim_bridge import slotphase
+
+    w = TlogWriter(tmp_path / "radio.tlog")
+    encoders = {i: mav2.MAVLink(None, srcSystem=i, srcComponent=slotphase.COMPANION_COMPID) for i in (1, 2, 3)}
+    for k in range(20):
+        for sysid, late in ((1, 0.0), (2, 0.0), (3, 0.027)):
+            at = slotphase.slot_offset_ms("bcast", sysid, 3, 100) / 1000.0 + late
+            msg = mav2.MAVLink_local_position_ned_message(100 * k, 0, 0, 0, 0, 0, 0)
+            w.write(msg.pack(encoders[sysid]), t_s=1000.0 + 0.1 * k + at)
+    w.close()
+    assert slotphase.main([str(tmp_path / "radio.tlog"), "--after", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "vehicle 2: median 0.0, p90 0.0 (15 broadcasts)" in out
+    assert "vehicle 3: median 27.0" in out
+    with pytest.raises(SystemExit) as exc:
+        slotphase.main([str(tmp_path / "missing.tlog")])
+    assert exc.value.code == 2
+    assert "missing.tlog: no such file" in capsys.readouterr().err
