@@ -585,9 +585,11 @@ _FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, a serial DEVICE[,BAU
 def check_url(url: str) -> tuple[str, str, int] | None:
     """Refuse (LinkAddressError naming it) a connection string ``open_link`` cannot open as
     written: a socket one whose port is not a number or out of range (pymavlink's udpout
-    would only fail at its first send), or a string that is neither a connection string nor
-    an existing serial device or file. Returns (scheme, host, port) of a socket string
-    (scheme ``""`` for pymavlink's bare ``HOST:PORT``, a udpin), else None."""
+    would only fail at its first send), a ``udpout`` / ``udpbcast`` one whose host does not
+    resolve (its every send would fail, and a companion would wait for ever), or a string
+    that is neither a connection string nor an existing serial device or file. Returns
+    (scheme, host, port) of a socket string (scheme ``""`` for pymavlink's bare
+    ``HOST:PORT``, a udpin), else None."""
     if url.startswith(_OTHER_SCHEMES) or serialport.parse_serial_url(url) is not None:
         return None  # parse_serial_url raises SerialOpenError for a malformed one (tcp://HOST:PORT)
     scheme = next((s for s in _SOCKET_SCHEMES if url.startswith(s)), None)
@@ -608,7 +610,14 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     form = f"{scheme or 'udpin:'}HOST:PORT"
     if not sep or not host:
         raise LinkAddressError(f"connection string {url!r} must look like {form}")
-    return scheme, host, url_port(url, port_text, _SOCKET_SCHEMES.get(scheme, 0), LinkAddressError)
+    port = url_port(url, port_text, _SOCKET_SCHEMES.get(scheme, 0), LinkAddressError)
+    if scheme in ("udpout:", "udpbcast:"):  # pymavlink resolves it only at each send, which then fails silently
+        try:
+            socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise LinkAddressError(f"connection string {url!r}: host {host!r} does not resolve "
+                                   f"({getattr(exc, 'strerror', None) or exc})") from None
+    return scheme, host, port
 
 
 def url_port(url: str, text: str, low: int, error: type[Exception]) -> int:

@@ -136,7 +136,13 @@ def test_groundstation_refuses_a_bad_connection_string_and_writes_no_tlog(tmp_pa
 
 @pytest.mark.parametrize("flag, url, needle", [("--radio", "garbage", "'garbage' is not one"),
                                                ("--radio", "/dev/ttyUSB0,fast", "baud 'fast'"),
-                                               ("--autopilot", "tcp:127.0.0.1:0", "port 0")])
+                                               ("--autopilot", "tcp:127.0.0.1:0", "port 0"),
+                                               # a mistyped bridge host (separate machines): every send
+                                               # failed at debug level and it waited for ever
+                                               ("--autopilot", "udpout:bridge-host.invalid:14601",
+                                                "host 'bridge-host.invalid' does not resolve"),
+                                               ("--radio", "udpout:bridge-host.invalid:14701",
+                                                "host 'bridge-host.invalid' does not resolve")])
 def test_a_companion_refuses_a_bad_link_by_its_flag(flag, url, needle):
     links = {"--autopilot": f"udpout:{HOST}:15400", "--radio": f"udpout:{HOST}:15401", flag: url}
     p = _companion(links["--autopilot"], links["--radio"])
