@@ -61,6 +61,8 @@ from .model import Outgoing, Port
 from .vehicle import Companion
 
 log = logging.getLogger("companion")
+NOTHING_HEARD_HINT_S = 10.0  # wall s with nothing on the autopilot link before the log says what to check
+# (longer than a bridge's start-up on this machine: it opens its links, then loads its kernels)
 
 # what the autopilot and radio links decode as mavio.fastpath.LeanMessage: the two halves of a
 # state (and of a neighbour's broadcast), and what else every neighbour broadcasts once a second
@@ -124,6 +126,7 @@ class Runner:
         self._catching_up = False  # after a stall (real time): step only the newest of the queued states
         self.skipped_states = 0  # ... the older ones, not stepped
         self._silence_reported = False
+        self._hinted = False  # the nothing-heard hint was logged (_nothing_heard_hint)
         self.decode_errors = 0
         self.handler_errors = 0
         self.send_errors = 0
@@ -412,6 +415,10 @@ class Runner:
                          silent)
             else:
                 self.send(self.companion.autopilot_silent(silent))
+        if (self._last_state is None and not self._hinted
+                and silent >= max(NOTHING_HEARD_HINT_S, self.failsafe_timeout_s)):
+            self._hinted = True
+            self._nothing_heard_hint(silent)
         if self.exit_after_silent_s is not None and silent >= self.exit_after_silent_s and not self._stop:
             log.warning("vehicle %d: autopilot link silent for %.1f s (--exit-after-silent %g): exiting",
                         self.companion.sysid, silent, self.exit_after_silent_s)
@@ -424,6 +431,20 @@ class Runner:
             if rep != self._reported:
                 self._reported = rep
                 log.info("vehicle %d: link health %s", self.companion.sysid, rep)
+
+    def _nothing_heard_hint(self, silent_s: float) -> None:
+        """No state yet and nothing at all came on the autopilot link: say where it sends, and
+        what a bridge that never answers usually means (on separate machines: the wrong host or
+        port, a firewall, the bridge not started yet, or a bridge that cannot verify this
+        companion's frames, since it learns where to send from a signed frame)."""
+        link = self.links.get(Port.AUTOPILOT)
+        counters = getattr(link, "counters", None)
+        if link is None or counters is None or counters.received or counters.bad_frames:
+            return
+        log.warning("vehicle %d: nothing received on the autopilot link %s in %.1f s: is the bridge "
+                    "(sim-bridge serve) running there, the port open to this machine, and its signing key "
+                    "this companion's (--key)? A signing bridge sends only where a frame it verified came from",
+                    self.companion.sysid, getattr(link, "url", "?"), silent_s)
 
     def _watch_gcs(self, now: float) -> None:
         """Ground-station presence on the wall clock (a GCS times its HEARTBEATs by it)."""

@@ -102,9 +102,9 @@ def test_a_closed_udpin_port_can_be_opened_again(held):
     again.close()
 
 
-def _companion(autopilot: str, radio: str) -> subprocess.CompletedProcess:
+def _companion(autopilot: str, radio: str, silent_s: float = 3.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "companion.cli", "--sysid", "1", "--autopilot", autopilot,
-                           "--radio", radio, "--exit-after-silent", "3"],
+                           "--radio", radio, "--exit-after-silent", str(silent_s)],
                           capture_output=True, text=True, timeout=60)
 
 
@@ -114,6 +114,16 @@ def test_a_companion_on_a_taken_udpin_port_exits_1_naming_it(held):
     assert p.returncode == 1, p.stderr
     last = p.stderr.strip().splitlines()[-1]
     assert "--autopilot" in last and f"UDP port {port}" in last and "in use" in last and "Traceback" not in p.stderr
+
+
+def test_a_companion_that_hears_nothing_from_its_bridge_says_where_it_sends():
+    """A bridge on another machine that never answers (not started, another port or host, a
+    firewall, another key): the companion's log names the link and what to check, once."""
+    p = _companion(f"udpout:{HOST}:15402", f"udpout:{HOST}:15403", silent_s=11.0)
+    assert p.returncode == 0, p.stderr
+    hint = [line for line in p.stderr.splitlines() if "nothing received on the autopilot link" in line]
+    assert len(hint) == 1, p.stderr
+    assert f"udpout:{HOST}:15402" in hint[0] and "--key" in hint[0]
 
 
 def test_a_companion_with_an_out_of_range_udpout_port_exits_2():
