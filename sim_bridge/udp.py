@@ -114,8 +114,9 @@ def open_udp(url: str) -> UdpEndpoint:
     except OSError as exc:
         sock.close()
         bad_address = isinstance(exc, socket.gaierror) or exc.errno == errno.EADDRNOTAVAIL
-        raise (EndpointAddressError if bad_address else EndpointOpenError)(
-            f"cannot open {url!r}: {exc.strerror or exc}") from exc
+        why = (f"{host} is not an address of this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all"
+               if mode == "in" and exc.errno == errno.EADDRNOTAVAIL else exc.strerror or exc)
+        raise (EndpointAddressError if bad_address else EndpointOpenError)(f"cannot open {url!r}: {why}") from exc
     sock.setblocking(False)
     try:  # room for a burst of hostile datagrams next to the genuine ones (capped by rmem_max)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)

@@ -428,3 +428,18 @@ def test_two_senders_claiming_one_sysid_are_named_a_restart_is_not(ports, client
     finally:
         rogue.close()
         hub.close()
+
+
+def test_a_radio_host_that_is_not_this_hosts_is_refused_as_a_usage_error_naming_it(tmp_path):
+    """``--radio-host`` copied from another machine's address (separate hosts): exit 2 with
+    the address named, not a bare 'Cannot assign requested address'."""
+    from flightcore.errors import UsageError
+    from sim_bridge.udp import open_udp
+
+    with pytest.raises(UsageError, match=r"192\.0\.2\.1 is not an address of this host .*0\.0\.0\.0"):
+        open_udp("udpin:192.0.2.1:14701")
+    p = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic",
+                        "--radio-host", "192.0.2.1", "--gcs-url", "none", "--startup-timeout", "1",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "192.0.2.1 is not an address of this host" in p.stderr.strip().splitlines()[-1]
