@@ -685,6 +685,9 @@ def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input
     except OSError as exc:  # a port in use, a host that refuses
         if exc.errno == errno.EADDRINUSE and address is not None:
             raise _in_use(url, address[1], address[2]) from None
+        if exc.errno == errno.EADDRNOTAVAIL and address is not None:  # udpin on another machine's address
+            raise LinkAddressError(f"cannot open connection string {url!r}: {address[1]} is not an address of "
+                                   f"this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all") from None
         raise LinkOpenError(f"cannot open connection string {url!r}: {exc}") from exc
     except Exception as exc:  # pymavlink raises many types for a malformed string
         raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc

@@ -438,8 +438,15 @@ def test_a_radio_host_that_is_not_this_hosts_is_refused_as_a_usage_error_naming_
 
     with pytest.raises(UsageError, match=r"192\.0\.2\.1 is not an address of this host .*0\.0\.0\.0"):
         open_udp("udpin:192.0.2.1:14701")
+    base = pick_port_block("127.0.0.1", 27000 + (os.getpid() % 200) * 40, range(1, 4))
     p = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic",
-                        "--radio-host", "192.0.2.1", "--gcs-url", "none", "--startup-timeout", "1",
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+                        "--base-port", str(base), "--radio-host", "192.0.2.1", "--gcs-url", "none",
+                        "--startup-timeout", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     assert "192.0.2.1 is not an address of this host" in p.stderr.strip().splitlines()[-1]
+    p = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "serve", "--scenario", "paper-cyclic",
+                        "--fc-url-template", "udpin:192.0.2.1:{port}", "--gcs-url", "none", "--startup-timeout", "1",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert "FC link of vehicle 1" in last and "192.0.2.1 is not an address of this host" in last, last
