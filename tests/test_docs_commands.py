@@ -70,7 +70,8 @@ def _options(p: argparse.ArgumentParser) -> set[str]:
 
 
 PYTHON_MODULES = {"sim_bridge.cli": "sim-bridge", "companion.cli": "companion", "groundstation.cli": "groundstation"}
-TOOLS = {"mavio.signing", "sim_bridge.uart_budget", "sim_bridge.radio_budget"}  # python -m, flags from --help
+# python -m, flags from --help
+TOOLS = {"mavio.signing", "sim_bridge.uart_budget", "sim_bridge.radio_budget", "sim_bridge.slotphase"}
 NO_ARGS = {"sim_bridge.radio_budget"}  # takes no argument (stdlib + numpy only: no argparse); prints its tables
 TOOL_SUBCOMMANDS = {"mavio.signing": ("keygen", "id")}
 
@@ -210,7 +211,14 @@ PREVIEW = ('sim-bridge preview --from-tlog runs/pv/radio.tlog --set formation.sh
            "--set safety.min_separation=0")
 PREVIEW_MISSING = "sim-bridge preview: error: --from-tlog runs/missing.tlog: no such file"
 
+NOT_THIS_HOST = ("sim-bridge serve --vehicles 3 --scenario paper-cyclic --lockstep --fc-url-template "
+                 "'udpin:10.0.0.9:{port}' --radio-host 10.0.0.9 --gcs-url none --out runs/x")
+NOT_THIS_HOST_ERR = ("FC link of vehicle 1: cannot open connection string 'udpin:10.0.0.9:14601': 10.0.0.9 is not an "
+                     "address of this host (Cannot assign requested address); bind one of its own, or 0.0.0.0 for all")
+
 RUN = {
+    "not-this-host": Doc("docs/sitl.md", "another machine's is refused, exit 2", NOT_THIS_HOST, rc=2,
+                         out=(NOT_THIS_HOST_ERR,), out_in_doc=True),
     "scenarios": Doc("README.md", "sim-bridge scenarios", "sim-bridge scenarios",
                      out=("paper-cyclic", "paper-chain", "line-x", "line-y", "yaw-experiment")),
     "batch-chain": Doc("README.md", "sim-bridge batch --scenario paper-chain --out runs/chain",
