@@ -461,6 +461,16 @@ def netns_banner(net: netns.NetnsRun) -> str:
             f"{net.bridge.address} in {net.bridge.netns}, companions {addrs} in {comps}{gcs}")
 
 
+def gcs_hint(gcs_url: str, net: netns.NetnsRun | None, key_path: Path | None) -> str:
+    """What ``up`` prints for the ground station: the MAVProxy and console command lines to
+    paste, in the ground station's namespace under ``--netns``, the console's with the key."""
+    where = f"ip netns exec {net.ground.netns} " if net is not None and net.ground is not None else ""
+    key = f" --key {shlex.quote(str(key_path))}" if key_path is not None else ""
+    return (f"connect MAVProxy with {where}mavproxy.py --master {gcs_url}"
+            f" (not installed with this project: pip install MAVProxy), or the console with "
+            f"{where}groundstation --connect {gcs_url}{key}")
+
+
 def sched_policy(sched: str | None, lockstep: bool) -> str | None:
     """``--sched``: the children's scheduling policy, "batch" by default in lockstep and
     "normal" in real time; None (they keep this process's) where the platform has none, and
@@ -574,9 +584,7 @@ def cmd_up(args) -> int:
         if args.gcs_url.lower() != "none":
             _, gcs_url = gcs_urls(args.gcs_url, net)
             _, host, port = parse_udp_url(gcs_url)
-            where = f"ip netns exec {net.ground.netns} " if net is not None and net.ground is not None else ""
-            hint = (f"connect MAVProxy with {where}mavproxy.py --master {gcs_url}"
-                    " (not installed with this project: pip install MAVProxy), or groundstation --connect")
+            hint = gcs_hint(gcs_url, net, key_path)
             print(f"sim-bridge up: {n} vehicles ({'lockstep' if args.lockstep else 'real time'}); ground station "
                   f"endpoint udp {host}:{port}: {hint}; processes in {out / 'endpoints.json'}"
                   + (f"; signing key {key_path}" if key_path is not None else "; signing off"), flush=True)

@@ -259,3 +259,17 @@ def test_serial_leaves_the_ground_station_on_udp(tmp_path):
     finally:
         pairs.close()
     assert specs[1].sends_to[0].startswith("/dev/pts/") and specs[-1].argv == ["gcs", "udpin:127.0.0.1:14550"]
+
+
+def test_the_printed_ground_station_commands_can_be_pasted(tmp_path):
+    """What `up` prints names the console's whole command, as docs/sitl.md gives it: in the
+    ground station's namespace under --netns, with the run's key."""
+    from sim_bridge import launcher
+
+    net = netns.NetnsRun(3, pid=4242)
+    key = tmp_path / "signing.key"
+    hint = launcher.gcs_hint("udpin:10.77.0.2:14550", net, key)
+    assert "ip netns exec qfn4242-gcs mavproxy.py --master udpin:10.77.0.2:14550" in hint
+    assert f"ip netns exec qfn4242-gcs groundstation --connect udpin:10.77.0.2:14550 --key {key}" in hint
+    hint = launcher.gcs_hint("udpin:127.0.0.1:14550", None, None)
+    assert hint.endswith("or the console with groundstation --connect udpin:127.0.0.1:14550")
