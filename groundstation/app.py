@@ -26,7 +26,7 @@ from .controls import KILL_TIMEOUT_S, Controls
 from .fleet import FleetModel
 from .formation import FormationContext, FormationSettings, Plan, Verdict
 from .screens import ConfirmScreen, HelpScreen, MainScreen, ReplayScreen
-from .source import ReplaySource
+from .source import LinkSource, ReplaySource
 from .widgets import ErrorPlot, FleetTable, FormationPanel, HeadingPlot, SourceState
 from .worker import LinkWorker
 
@@ -86,6 +86,7 @@ class GroundStationApp(App):
         self.controls = Controls(self.model, self.link, ctx, source.now)
         self.main: MainScreen | None = None
         self.updates = 0  # redraws done (benchmarks)
+        self._opened_s = source.now()  # when the link was opened: "nothing heard for S s" counts from here
         self.replayed = 0  # records of a replay ingested so far
 
     # ------------------------------------------------------------------ lifecycle
@@ -142,7 +143,8 @@ class GroundStationApp(App):
         # (not a RADIO_STATUS from another sender than the modem: the hub's first one comes before
         # a signed frame has taught the console who its modem is, in every run)
         dropped = 0 if c is None else c.unsigned - c.unsigned_not_modem + c.bad_signature
-        return SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped)
+        silent = (src.now() - self._opened_s) if isinstance(src, LinkSource) and not self.model.messages else None
+        return SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped, silent_s=silent)
 
     def refresh_views(self) -> None:
         if self.main is None or not self.main.is_attached:

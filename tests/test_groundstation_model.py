@@ -512,3 +512,27 @@ def test_lossy_link_and_repeated_frames_of_one_source_are_not_a_duplicate():
             a.clock_ms += 2000
         t += 0.1
     assert m.vehicles[2].duplicate is None and not any(e.kind == "duplicate" for e in m.events)
+
+
+def test_the_status_line_says_when_a_live_link_has_heard_nothing():
+    """--connect on an address or port the bridge does not send to (another machine's
+    --gcs-url, a firewall): after 5 s with no frame at all the status line says what to check;
+    a key mismatch keeps its own message, and the first frame ends it."""
+    from types import SimpleNamespace
+
+    from groundstation.app import make_app
+    from groundstation.source import LinkSource
+    from groundstation.widgets.status_bar import SourceState, status_text
+
+    now = [100.0]
+    link = SimpleNamespace(url="udpin:0.0.0.0:14550", signer=None)
+    app = make_app(LinkSource(link, clock=lambda: now[0]))
+    assert app.source_state().silent_s == 0.0
+    assert "nothing heard" not in status_text(app.model, app.source_state()).plain
+    now[0] += 6.0
+    line = status_text(app.model, app.source_state()).plain
+    assert "nothing heard on udpin:0.0.0.0:14550 for 6 s: does the bridge's --gcs-url send to this machine" in line
+    keyed = SourceState("udpin:0.0.0.0:14550", sig_dropped=12, silent_s=6.0)
+    assert "nothing heard" not in status_text(app.model, keyed).plain  # the key message says it
+    app.model.messages = 1
+    assert app.source_state().silent_s is None
