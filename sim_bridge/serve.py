@@ -34,7 +34,7 @@ from flightcore.errors import EXIT_OK, RunError, UsageError
 from mavio import argtypes
 from mavio.loop import MAX_SPIN_S, cpu_latency_hint, hold_cpu_latency, scheduling_policy, spin_window_ok
 from mavio.link import MAV_COMP_ID_AUTOPILOT1, LinkError, LinkInUseError, open_link
-from mavio.signing import Signer, fingerprint, resolve_key
+from mavio.signing import Signer, fingerprint, key_file_warning, resolve_key
 from mavio.tlog import TlogWriter
 
 from . import hil, output, verdict
@@ -351,6 +351,9 @@ def cmd_serve(args) -> int:
     key = signing_key(args)
     hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     log = _note("serve")
+    warning = key_file_warning(args.key) if getattr(args, "key", None) else None
+    if warning:  # a key copied to this machine without its mode (as the companion warns)
+        log(f"warning: {warning}")
     out = Path(args.out)
     links, hub, stream = {}, None, None
     qos = None

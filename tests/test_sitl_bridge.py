@@ -228,6 +228,20 @@ def test_serve_exits_1_naming_companions_that_never_said_heartbeat(tmp_path, fc_
     assert "vehicle 1: nothing received" in p.stderr  # the datagrams never came (not: came and were refused)
 
 
+def test_serve_warns_of_a_key_file_others_can_read(tmp_path, fc_base):
+    """A key copied to the bridge's machine without its mode: warned, as a companion does."""
+    from mavio.signing import keygen
+
+    key = keygen(tmp_path / "signing.key")
+    key.chmod(0o644)
+    radio_base = pick_port_block("127.0.0.1", fc_base + 100, range(1, N + 1))
+    p = subprocess.run(_bridge_cmd("--startup-timeout", "1", "--base-port", str(fc_base), "--key", str(key),
+                                   "--radio-base-port", str(radio_base), "--gcs-url", "none",
+                                   "--out", str(tmp_path / "run")), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1, p.stderr
+    assert "readable by others (mode 644); chmod 600 it" in p.stderr
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--set", "radio.bogus=1"], "radio.bogus"),
     (["--set", "radio.loss=2"], "radio.loss=2"),
