@@ -58,8 +58,10 @@ class GroundStationApp(App):
 
     def __init__(self, source, *, scenario: str = "paper-cyclic", overrides=(), vehicles: int | None = None,
                  tlog_path: str | Path | None = None, exit_at_end: bool = False, refresh_hz: float = 5.0,
-                 stale_s: float = 2.0, heartbeat: bool = True, on_exit=None, plot_redraw_s: float = 1.0):
+                 stale_s: float = 2.0, heartbeat: bool = True, on_exit=None, plot_redraw_s: float = 1.0,
+                 warnings: tuple[str, ...] = ()):
         super().__init__()
+        self.start_warnings = tuple(warnings)  # shown as notifications once the screen is up
         self.source = source
         self.replay = isinstance(source, ReplaySource)
         self.exit_at_end = exit_at_end
@@ -95,6 +97,8 @@ class GroundStationApp(App):
         self.run_worker(self.link.run, thread=True, name="link", exit_on_error=True)
         self.set_interval(1.0 / self.refresh_hz, self.refresh_views)
         self.set_interval(0.05, self._tick)
+        for text in self.start_warnings:
+            self.notify(text, title="warning", severity="warning", timeout=20)
 
     def screen_ready(self, screen: MainScreen) -> None:
         self.main = screen
@@ -338,5 +342,6 @@ def make_app(source, **kw) -> GroundStationApp:
     ``scenario``, ``overrides``, ``vehicles`` (formation verdicts and the leader),
     ``tlog_path`` (record everything; None: no tlog), ``exit_at_end`` (replay),
     ``refresh_hz``, ``stale_s``, ``heartbeat``, ``on_exit`` (called when the app ends),
-    ``plot_redraw_s`` (shortest time between two redraws of a plot; 0 in snapshot tests)."""
+    ``plot_redraw_s`` (shortest time between two redraws of a plot; 0 in snapshot tests),
+    ``warnings`` (texts shown as notifications at the start: a key file others may read)."""
     return GroundStationApp(source, **kw)

@@ -163,6 +163,14 @@ def _key(args) -> bytes | None:
     return resolve_key(args.key, args.passphrase)  # SigningKeyError: a UsageError
 
 
+def _key_warnings(args) -> tuple[str, ...]:
+    """A ``--key`` file other users may read (as the bridge and the companions warn of it)."""
+    from mavio.signing import key_file_warning
+
+    warning = key_file_warning(args.key) if getattr(args, "key", None) else None
+    return (warning,) if warning else ()
+
+
 def _write_key(path: Path, key: bytes) -> Path:
     from mavio.signing import write_key
 
@@ -235,8 +243,11 @@ def cmd_console(args) -> int:
         if stack is not None:
             stack.start()
         tlog = _tlog_path(args, stamp)
+        warnings = _key_warnings(args)
+        for text in warnings:  # (also after the screen is gone: the terminal keeps it)
+            print(f"groundstation: warning: {text}", file=sys.stderr)
         app = make_app(LinkSource(link), scenario=args.scenario, overrides=tuple(args.set),
-                       vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale)
+                       vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale, warnings=warnings)
 
         def stuck(status: int) -> None:  # the terminal is gone: stop the stack and end here
             try:

@@ -442,3 +442,24 @@ async def test_group_commands_ask_first_naming_the_vehicles_one_vehicle_does_not
         await pilot.press("l")  # the selected vehicle alone: at once
         assert not isinstance(app.screen, ConfirmScreen)
         assert [m.target_system for m in _sent(src, "COMMAND_LONG", command=mav.MAV_CMD_NAV_LAND)] == [1]
+
+
+@run_async
+async def test_a_key_file_others_may_read_is_warned_of_at_the_start(tmp_path):
+    from argparse import Namespace
+
+    from groundstation.cli import _key_warnings
+    from mavio.signing import keygen
+
+    key = keygen(tmp_path / "fleet.key")
+    assert _key_warnings(Namespace(key=str(key))) == ()  # 0600: nothing to say
+    key.chmod(0o644)  # copied to this machine without its mode
+    warnings = _key_warnings(Namespace(key=str(key)))
+    assert len(warnings) == 1 and "is readable by others (mode 644); chmod 600 it" in warnings[0]
+    assert _key_warnings(Namespace(key=None)) == ()
+    src, _, n = loaded_source(3)
+    app = make_app(src, warnings=warnings)
+    async with app.run_test(size=SIZE) as pilot:
+        await settle(pilot, app, n)
+        shown = [str(note.message) for note in app._notifications]
+        assert any("readable by others" in text for text in shown), shown
