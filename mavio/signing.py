@@ -364,6 +364,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         if args.cmd == "keygen":
+            Path(args.file).parent.mkdir(parents=True, exist_ok=True)  # as `groundstation keygen` does
             p = keygen(args.file, force=args.force)
             print(f"wrote signing key {fingerprint(load_key(p))} to {p} (mode 0600)")
         else:

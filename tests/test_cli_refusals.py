@@ -111,9 +111,14 @@ def test_groundstation_output_paths_refused_when_parsed(place, capsys, argv, nam
 
 
 def test_keygen_makes_the_missing_directory_of_its_file(place, capsys):
+    from mavio import signing
+
     rc, err = _run(gcs_cli.main, ["keygen", "keys/run.key"], capsys)
     assert rc == 0, err
     assert (place / "keys" / "run.key").stat().st_mode & 0o777 == 0o600
+    # python -m mavio.signing keygen too (it named its temporary 'run.key.part' as missing)
+    assert signing.main(["keygen", "more/keys/run.key"]) == 0
+    assert (place / "more" / "keys" / "run.key").stat().st_mode & 0o777 == 0o600
 
 
 @pytest.mark.parametrize("flag", ["--base-port", "--radio-base-port"])
