@@ -582,11 +582,18 @@ _LOG_SUFFIXES = ("tlog", "log", "mavlink", "raw", "bin", "px4log")
 _FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, a serial DEVICE[,BAUD] or a pyserial URL"
 
 
+# getaddrinfo failures that say nothing about the name: the resolver could not be asked or
+# did not answer (EAI_AGAIN: "Temporary failure in name resolution", no network yet)
+_RESOLVER_NOT_READY = frozenset(getattr(socket, name) for name in ("EAI_AGAIN", "EAI_SYSTEM")
+                                if hasattr(socket, name))
+
+
 def check_url(url: str) -> tuple[str, str, int] | None:
     """Refuse (LinkAddressError naming it) a connection string ``open_link`` cannot open as
     written: a socket one whose port is not a number or out of range (pymavlink's udpout
     would only fail at its first send), a ``udpout`` / ``udpbcast`` one whose host does not
-    resolve (its every send would fail, and a companion would wait for ever), or a string
+    resolve (its every send would fail, and a companion would wait for ever; a resolver that
+    cannot answer yet, EAI_AGAIN, is not a refusal), or a string
     that is neither a connection string nor an existing serial device or file. Returns
     (scheme, host, port) of a socket string (scheme ``""`` for pymavlink's bare
     ``HOST:PORT``, a udpin), else None."""
@@ -614,7 +621,13 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     if scheme in ("udpout:", "udpbcast:"):  # pymavlink resolves it only at each send, which then fails silently
         try:
             socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
-        except (socket.gaierror, UnicodeError) as exc:
+        except socket.gaierror as exc:
+            # no answer yet (a companion started at boot, before the network or its DNS is up)
+            # is not a name that does not resolve: pymavlink resolves it again at each send
+            if exc.errno not in _RESOLVER_NOT_READY:
+                raise LinkAddressError(f"connection string {url!r}: host {host!r} does not resolve "
+                                       f"({exc.strerror or exc})") from None
+        except UnicodeError as exc:  # a label the IDNA codec refuses (too long, empty)
             raise LinkAddressError(f"connection string {url!r}: host {host!r} does not resolve "
                                    f"({getattr(exc, 'strerror', None) or exc})") from None
     return scheme, host, port

@@ -170,3 +170,22 @@ def test_a_bridge_whose_fc_port_is_taken_exits_1_naming_the_vehicle_and_the_flag
     last = p.stderr.strip().splitlines()[-1]
     assert "FC link of vehicle 2" in last and f"UDP port {port}" in last and "in use" in last, last
     assert "--base-port" in last and "Traceback" not in p.stderr
+
+
+def test_a_udpout_host_is_not_refused_while_the_resolver_cannot_answer_yet(monkeypatch):
+    """A companion started at boot, before its network or DNS is up: getaddrinfo fails with
+    EAI_AGAIN ("Temporary failure in name resolution"), which says nothing about the name;
+    the link opens (pymavlink resolves the host at each send) instead of exit 2. A name the
+    resolver says does not exist (EAI_NONAME) is still refused."""
+    from mavio.link import check_url
+
+    def resolver(error):
+        def getaddrinfo(host, *args, **kw):
+            raise socket.gaierror(error, "resolver says no")
+        return getaddrinfo
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolver(socket.EAI_AGAIN))
+    assert check_url("udpout:bridge.local:14601") == ("udpout:", "bridge.local", 14601)
+    monkeypatch.setattr(socket, "getaddrinfo", resolver(socket.EAI_NONAME))
+    with pytest.raises(LinkAddressError, match="host 'bridge.local' does not resolve"):
+        check_url("udpout:bridge.local:14601")
