@@ -548,6 +548,13 @@ class Rfc2217Server:
         self.srv.close()
 
 
+# a read, write or close that does not wait for a blocking call returns well within this on a
+# loaded 2-CPU host (a descheduled process or a busy GIL costs tens of ms); each blocking call
+# these tests guard against takes at least 0.3 s (pyserial's close sleep, the slow resolver
+# below, the rfc2217 negotiation's 3 s), so a regression still fails every time
+NO_STALL_S = 0.25
+
+
 def _timed(call, *args) -> float:
     t0 = time.monotonic()
     call(*args)
@@ -558,7 +565,7 @@ def test_rfc2217_reconnect_does_not_block_on_a_server_that_does_not_negotiate():
     """pyserial's rfc2217:// open is a blocking TCP connect and then an option negotiation that
     waits up to 3 s for the answers: run in the caller's read(), it stalled a 100 Hz loop for
     ~3.3 s per try. The open runs on a thread of its own; every read and write while it is in
-    flight returns within 50 ms, one attempt at a time; close() abandons it (its connection is
+    flight returns at once (NO_STALL_S), one attempt at a time; close() abandons it (its connection is
     ended at once) and wait_closed() sees its thread end."""
     before_fds, before_threads = open_fds(), set(threading.enumerate())
     server = Rfc2217Server()
@@ -576,11 +583,11 @@ def test_rfc2217_reconnect_does_not_block_on_a_server_that_does_not_negotiate():
         while time.monotonic() < end:
             worst = max(worst, _timed(port.read), _timed(port.write, b"x"))
             time.sleep(0.01)
-        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert worst < NO_STALL_S, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
         assert server.accepted == 2, "one attempt in flight at a time (it waits 3 s for an answer)"
         assert not port.connected and port.counters.reconnects == 0
         held = server.conns[-1]
-        assert _timed(port.close) < 0.05
+        assert _timed(port.close) < NO_STALL_S
         end = time.monotonic() + 2.0
         while held not in server.ended and time.monotonic() < end:
             time.sleep(0.01)
@@ -615,7 +622,7 @@ def test_rfc2217_reconnect_hands_the_port_over_from_its_thread(caplog):
                 if got and got != b"back"[:len(got)]:
                     got = b""  # bytes of the first connection's echo, or of a write before the port was up
         assert got == b"back"
-        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert worst < NO_STALL_S, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
         assert port.connected and port.fileno() == fd
         assert port.counters.disconnects == 1 and port.counters.reconnects == 1
         assert any("link recovered after" in r.getMessage() for r in caplog.records)
@@ -684,7 +691,7 @@ def test_socket_url_reconnect_does_not_look_the_host_name_up_again(monkeypatch):
 def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_answering(monkeypatch, gone):
     """The adapter is back at another address (a new DHCP lease; here 127.0.0.2): connects to
     the address the name had fail, so the name is looked up again, on a thread: the resolver
-    takes 0.3 s a lookup here and no read or write waits for it (each returns within 50 ms);
+    takes 0.3 s a lookup here and no read or write waits for it (each returns within NO_STALL_S);
     the port reconnects at the new address. An unreachable address (the host left it) is
     looked up again at the first failure; a refused one (a host is there, perhaps another)
     after LOOKUP_AFTER_MISSES of them in a row."""
@@ -730,7 +737,8 @@ def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_
             worst = max(worst, _timed(port.read), _timed(port.write, b"ping"))
             time.sleep(0.01)
             retries += not port.connected
-            if retries_to_lookup is None and len(lookups) > 1:
+            # the lookup started (its thread may not have run yet on a loaded host)
+            if retries_to_lookup is None and (port._lookup is not None or len(lookups) > 1):
                 retries_to_lookup = retries
         assert port.counters.disconnects == 1 and port.counters.reconnects == 1
         assert retries_to_lookup is not None
@@ -738,7 +746,7 @@ def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_
             assert retries_to_lookup <= 2
         else:
             assert LOOKUP_AFTER_MISSES <= retries_to_lookup <= LOOKUP_AFTER_MISSES + 2
-        assert worst < 0.05, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
+        assert worst < NO_STALL_S, f"a read or write took {worst * 1000:.0f} ms during the reconnect"
         assert len(lookups) >= 2 and not any(lookups[1:]), lookups  # looked up again, never in the loop
         assert _echoed(port, b"two", now) and moved.conn is not None
     finally:
@@ -753,7 +761,7 @@ def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_
 def test_socket_url_link_loss_does_not_stall_the_caller():
     """The read that finds a socket:// server gone closes the port: pyserial's close sleeps
     0.3 s after it ("for quick reconnects"), 30 periods of a 100 Hz loop; the port closes its
-    socket itself and that read returns within 50 ms."""
+    socket itself and that read returns at once (NO_STALL_S)."""
     before = open_fds()
     server = DroppingServer()
     now = [0.0]
@@ -766,7 +774,7 @@ def test_socket_url_link_loss_does_not_stall_the_caller():
             worst = max(worst, _timed(port.read))
             time.sleep(0.01)
         assert not port.connected and port.counters.disconnects == 1
-        assert worst < 0.05, f"the read that found the link lost took {worst * 1000:.0f} ms"
+        assert worst < NO_STALL_S, f"the read that found the link lost took {worst * 1000:.0f} ms"
     finally:
         port.close()
         server.close()
