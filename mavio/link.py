@@ -673,6 +673,12 @@ def _bind_exclusive(conn, url: str, host: str, port: int) -> None:
     conn.fd = sock.fileno()
 
 
+def _binds(scheme: str, input: bool) -> bool:
+    """Does pymavlink bind the address of a ``scheme`` string (a udpin: the host must be this
+    host's) rather than send or connect to it? (``udp:`` is a udpout with ``input`` False.)"""
+    return scheme in ("udpin:", "", "tcpin:") or (scheme == "udp:" and input)
+
+
 def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input: bool = True,
               whole_datagrams: bool = False, signer=None) -> Link:
     """Open ``url`` as a MAVLink 2 link sending as (sysid, compid).
@@ -698,7 +704,9 @@ def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input
     except OSError as exc:  # a port in use, a host that refuses
         if exc.errno == errno.EADDRINUSE and address is not None:
             raise _in_use(url, address[1], address[2]) from None
-        if exc.errno == errno.EADDRNOTAVAIL and address is not None:  # udpin on another machine's address
+        if exc.errno == errno.EADDRNOTAVAIL and address is not None and _binds(address[0], input):
+            # udpin on another machine's address (a tcp: connect's EADDRNOTAVAIL is this host's
+            # own trouble, no local ports left: a run failure with the system's words)
             raise LinkAddressError(f"cannot open connection string {url!r}: {address[1]} is not an address of "
                                    f"this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all") from None
         raise LinkOpenError(f"cannot open connection string {url!r}: {exc}") from exc

@@ -189,3 +189,23 @@ def test_a_udpout_host_is_not_refused_while_the_resolver_cannot_answer_yet(monke
     monkeypatch.setattr(socket, "getaddrinfo", resolver(socket.EAI_NONAME))
     with pytest.raises(LinkAddressError, match="host 'bridge.local' does not resolve"):
         check_url("udpout:bridge.local:14601")
+
+
+def test_an_address_not_available_is_named_as_not_this_hosts_only_for_an_address_it_binds(monkeypatch):
+    """EADDRNOTAVAIL from a udpin bind: another machine's address (usage error, exit 2). From
+    a tcp: client's connect (no local port left) it says nothing about the address given: a
+    run failure with the system's words, not 'not an address of this host'."""
+    import errno
+
+    from pymavlink import mavutil
+
+    def unavailable(url, **kw):
+        raise OSError(errno.EADDRNOTAVAIL, "Cannot assign requested address")
+
+    monkeypatch.setattr(mavutil, "mavlink_connection", unavailable)
+    with pytest.raises(LinkAddressError, match="10.0.0.9 is not an address of this host"):
+        open_link("udpin:10.0.0.9:14601", 1, 1)
+    with pytest.raises(LinkOpenError) as exc:
+        open_link("tcp:10.0.0.9:5760", 1, 1)
+    assert "not an address of this host" not in str(exc.value)
+    assert "Cannot assign requested address" in str(exc.value)
