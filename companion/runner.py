@@ -441,6 +441,8 @@ class Runner:
         counters = getattr(link, "counters", None)
         if link is None or counters is None or counters.received or counters.bad_frames:
             return
+        if any(getattr(counters, "drops", {}).values()):  # frames came, dropped (another key: not counted above)
+            return
         log.warning("vehicle %d: nothing received on the autopilot link %s in %.1f s: is the bridge "
                     "(sim-bridge serve) running there, the port open to this machine, and its signing key "
                     "this companion's (--key)? A signing bridge sends only where a frame it verified came from",

@@ -243,3 +243,24 @@ def test_a_long_udp_batch_is_split_into_datagrams_of_whole_frames():
     finally:
         link.close()
         rx.close()
+
+
+def test_the_nothing_heard_hint_is_not_logged_when_frames_came_and_were_dropped(caplog):
+    """'nothing received on the autopilot link' is for a link on which not a frame arrived,
+    good or bad (docs/companion.md): frames dropped for their signature (another key) count
+    in the link's drops, not in bad_frames, and are something received."""
+    from types import SimpleNamespace
+
+    from mavio.link import LinkCounters
+
+    c = Companion.from_scenario(1, "paper-cyclic")
+    link = SimpleNamespace(url="udpout:10.0.0.1:14601", counters=LinkCounters())
+    runner = Runner(c, link, None)
+    with caplog.at_level("WARNING", logger="companion"):
+        link.counters.drops["signature"] = 4
+        runner._nothing_heard_hint(10.0)
+        assert not any("nothing received" in r.getMessage() for r in caplog.records)
+        link.counters.drops.clear()
+        runner._nothing_heard_hint(10.0)
+        assert any("nothing received on the autopilot link udpout:10.0.0.1:14601" in r.getMessage()
+                   for r in caplog.records)
