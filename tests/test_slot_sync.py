@@ -309,3 +309,43 @@ def test_slotphase_from_the_shell_prints_each_followers_error(tmp_path, capsys):
         slotphase.main([str(tmp_path / "missing.tlog")])
     assert exc.value.code == 2
     assert "missing.tlog: no such file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_quiet_answers_exactly_what_the_seven_due_calls_would(seed):
+    """BroadcastSchedule.quiet (a step that skips asking, Companion._due_broadcasts) is True
+    only where every due() of the step would be False, and leaves the schedule as those calls
+    would: steps with jitter, a clock that goes back, announcements, a RADIO_STATUS slowdown,
+    a new Setup, slot locking to a heard vehicle 1."""
+    import random
+
+    rng = random.Random(seed)
+    cfg = replace(CompanionConfig(), slot_sync=True)
+    asked, skipped = BroadcastSchedule(2, 3, cfg), BroadcastSchedule(2, 3, cfg)
+    t = 1000
+    quiet_steps = 0
+    for step in range(3000):
+        t += rng.choice((10, 10, 10, 9, 11, 20, 0)) if rng.random() > 0.002 else -500
+        if rng.random() < 0.1:  # vehicle 1's broadcast, heard at our last step
+            for s in (asked, skipped):
+                s.heard(1, t - 3 + 1234, t)
+        if rng.random() < 0.005:
+            for s in (asked, skipped):
+                s.announce()
+        if rng.random() < 0.01:
+            txbuf = rng.choice((10, 60, 95))
+            for s in (asked, skipped):
+                s.rate.update(txbuf)
+        if rng.random() < 0.002:
+            new = replace(cfg, broadcast_rate_hz=rng.choice((5.0, 10.0)))
+            for s in (asked, skipped):
+                s.configure(3, new)
+        want = [asked.due(name, t) for name in NAMES]
+        if skipped.quiet(t):
+            quiet_steps += 1
+            got = [False] * len(NAMES)
+        else:
+            got = [skipped.due(name, t) for name in NAMES]
+        assert got == want, (step, t)
+        assert skipped._next == asked._next and skipped.tick_ms == asked.tick_ms, (step, t)
+    assert quiet_steps > 1000  # most steps have nothing due
