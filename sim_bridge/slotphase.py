@@ -76,10 +76,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="only broadcasts from S s after the tlog's first record (e.g. past the last boot)")
     ap.add_argument("--period-ms", type=int, default=100, metavar="MS",
                     help="broadcast period: 1000 / companion.broadcast_rate_hz (default 100)")
-    ap.add_argument("--vehicles", type=int, metavar="N", help="fleet size (default: the highest sysid heard)")
+    ap.add_argument("--vehicles", type=int, metavar="N",
+                    help="fleet size, at least 2 (default: the highest sysid heard)")
     args = ap.parse_args(argv)
     if args.period_ms < 1:
         ap.error(f"--period-ms {args.period_ms} must be at least 1")
+    if args.vehicles is not None and args.vehicles < 2:  # (0 read as "not given", -1 as "nothing to measure")
+        ap.error(f"--vehicles {args.vehicles} must be at least 2 (vehicle 1 and a follower)")
     path = Path(args.tlog)
     if not path.is_file():
         ap.error(f"{path}: no such file")

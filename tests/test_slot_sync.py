@@ -349,3 +349,17 @@ def test_quiet_answers_exactly_what_the_seven_due_calls_would(seed):
         assert got == want, (step, t)
         assert skipped._next == asked._next and skipped.tick_ms == asked.tick_ms, (step, t)
     assert quiet_steps > 1000  # most steps have nothing due
+
+
+@pytest.mark.parametrize("flag", ["0", "-1", "1"])
+def test_slotphase_refuses_a_fleet_without_a_follower_as_a_bad_flag(tmp_path, capsys, flag):
+    """``--vehicles`` below 2 is a bad flag, exit 2 naming it (0 was read as not given, a
+    negative count as a log with nothing to measure, exit 1)."""
+    from sim_bridge import slotphase
+
+    tlog = tmp_path / "radio.tlog"
+    tlog.write_bytes(b"")
+    with pytest.raises(SystemExit) as exc:
+        slotphase.main([str(tlog), "--vehicles", flag])
+    assert exc.value.code == 2
+    assert f"--vehicles {flag} must be at least 2" in capsys.readouterr().err
