@@ -19,7 +19,8 @@ write on. Neither the close nor a reopen blocks the caller (a control loop at 10
   the first open reached, so a server that does not answer costs nothing and no retry does
   a DNS lookup (``getaddrinfo`` blocks). The host name is looked up again, on a thread whose
   answer a later retry takes, only when that address looks stale: a connect to it failed as
-  unreachable or timed out, or ``LOOKUP_AFTER_MISSES`` (10) connects in a row failed,
+  unreachable or timed out (not answered within ``CONNECT_TIMEOUT_S``, 5 s), or
+  ``LOOKUP_AFTER_MISSES`` (10) connects in a row failed,
   refused ones included.
 - ``rfc2217://``: pyserial's open is a blocking connect and an option negotiation that
   waits up to 3 s for the server's answers, its close a 0.3 s sleep; the lost port is
@@ -70,6 +71,9 @@ MAX_PENDING_BYTES = 65536  # bytes a port keeps for a reader that is not reading
 # its name is looked up again at once; any other failure only after LOOKUP_AFTER_MISSES in a row
 _STALE_ERRNOS = frozenset(getattr(errno, name) for name in (
     "EHOSTUNREACH", "ENETUNREACH", "ETIMEDOUT", "EADDRNOTAVAIL", "EHOSTDOWN", "ENETDOWN") if hasattr(errno, name))
+# a socket:// reconnect still not answered after this long (a host gone from the network, a
+# full backlog) is given up and counted as a timed-out connect (pyserial's own connect waits 5 s)
+CONNECT_TIMEOUT_S = 5.0
 LOOKUP_AFTER_MISSES = 10  # failed reconnects to the known addresses before the name is looked up again
 _COM = re.compile(r"^COM\d+$", re.IGNORECASE)
 
@@ -469,6 +473,7 @@ class SerialPort:
         self._corked = False
         self.expect_hangup = False  # the other side said it is ending: a hang-up is logged at INFO
         self._probe: socket.socket | None = None  # a non-blocking connect while a TCP port is down
+        self._probe_at = 0.0  # when it was started (given up after CONNECT_TIMEOUT_S)
         self._attempt: _Background | None = None  # rfc2217://: the open in flight on its thread
         self._closer: threading.Thread | None = None  # rfc2217://: the lost port's close, on its thread
         self._workers: list[threading.Thread] = []  # every thread started (wait_closed)
@@ -647,6 +652,7 @@ class SerialPort:
             try:
                 self._probe = socket.socket(family, kind, proto)
                 self._probe.setblocking(False)
+                self._probe_at = self._clock()
                 err = self._probe.connect_ex(where)
             except OSError as exc:
                 self._close_probe()
@@ -657,6 +663,9 @@ class SerialPort:
                 self._missed(err)
                 return None
         if not select.select([], [self._probe], [], 0)[1]:
+            if self._clock() - self._probe_at >= CONNECT_TIMEOUT_S:  # a SYN nobody answers: the kernel
+                self._close_probe()  # would retry it for about 2 minutes; a miss, as a timed-out connect
+                self._missed(errno.ETIMEDOUT)
             return None  # still connecting
         err = self._probe.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
         if err:

@@ -779,3 +779,54 @@ def test_socket_url_link_loss_does_not_stall_the_caller():
         port.close()
         server.close()
     assert open_fds() == before
+
+
+def test_socket_url_reconnect_that_is_never_answered_times_out_and_looks_the_name_up_again():
+    """The adapter's old address no longer answers at all (a host gone from the network, or
+    here a listener whose backlog is full: the SYN is dropped): the kernel would retry that
+    connect for about 2 minutes, each retry only looking at it. After CONNECT_TIMEOUT_S it is
+    given up as a timed-out connect, so the address counts as stale and the name is looked
+    up again (on its thread)."""
+    from mavio import serialport
+
+    timeout_s = getattr(serialport, "CONNECT_TIMEOUT_S", 5.0)
+    before = open_fds()
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    number = srv.getsockname()[1]
+    now = [0.0]
+    port = SerialPort(parse_serial_url(f"socket://127.0.0.1:{number}"), clock=lambda: now[0])
+    conn, _ = srv.accept()
+    full = socket.socket()
+    try:
+        conn.close()
+        srv.close()
+        end = time.monotonic() + 5.0
+        while port.connected and time.monotonic() < end:
+            port.read()
+            time.sleep(0.01)
+        assert not port.connected
+        srv = socket.socket()  # back on the port, never accepting, its one backlog place taken
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind(("127.0.0.1", number))
+        srv.listen(0)
+        full.connect(("127.0.0.1", number))
+        started = None
+        for _ in range(int(4 * timeout_s / 0.5)):  # retry periods on the port's clock
+            now[0] += 0.5
+            port.read()
+            time.sleep(0.005)
+            if port._lookup is not None:  # started (now, or at the latest by this retry)
+                started = now[0]
+                break
+        assert not port.connected
+        assert started is not None, "a connect nobody answers was waited on for ever"
+        assert timeout_s <= started <= timeout_s + 2.0
+    finally:
+        port.close()
+        port.wait_closed(5.0)
+        full.close()
+        srv.close()
+    assert open_fds() == before
