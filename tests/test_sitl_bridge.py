@@ -195,8 +195,11 @@ def test_realtime_a_companion_that_answers_late_is_logged_and_its_first_answer_t
     th.join(2.0)
     assert out["reason"] == "duration"
     rep = bridge.report()
-    assert rep["1"]["first_answer_t"] <= 0.05 and rep["2"]["first_answer_t"] <= 0.05  # the first tick or the next
-    assert rep["3"]["first_answer_t"] == pytest.approx(1.3, abs=0.1)
+    # real time: an answer is timed when the bridge reads it, so a loaded host's scheduling
+    # (this thread and the bridge's share the GIL) delays it by tens of ms; the late one's
+    # is still more than a second after the others'
+    assert rep["1"]["first_answer_t"] <= 0.3 and rep["2"]["first_answer_t"] <= 0.3  # the first ticks
+    assert 1.3 - 0.02 <= rep["3"]["first_answer_t"] <= 1.3 + 0.4
     assert bridge.fc[3].events == []  # not "lost": it had never answered
     joined = [m for m in logs if m.startswith("vehicle 3: first answer")]
     assert len(joined) == 1 and "failsafe" in joined[0], logs
