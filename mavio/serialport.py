@@ -26,7 +26,8 @@ write on. Neither the close nor a reopen blocks the caller (a control loop at 10
   waits up to 3 s for the server's answers, its close a 0.3 s sleep; the lost port is
   closed, and the new one opened, on threads of their own, one attempt in flight at a time,
   and the first read or write after the open has finished takes the port over.
-  :meth:`~SerialPort.close` abandons an attempt in flight: its connection is ended at once
+  :meth:`~SerialPort.close` abandons an attempt in flight: a connection it has made is ended
+  at once (one still connecting cannot be: pyserial's blocking connect gives up after 5 s),
   and the thread (a daemon) closes what it opened within pyserial's timeouts
   (:meth:`~SerialPort.wait_closed` waits for it).
 
