@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.vehicles is not None and args.vehicles < 2:  # (0 read as "not given", -1 as "nothing to measure")
         ap.error(f"--vehicles {args.vehicles} must be at least 2 (vehicle 1 and a follower)")
     path = Path(args.tlog)
+    if path.is_dir():
+        ap.error(f"{path} is a directory: give the run's radio.tlog in it")
     if not path.is_file():
         ap.error(f"{path}: no such file")
     try:

@@ -363,3 +363,15 @@ def test_slotphase_refuses_a_fleet_without_a_follower_as_a_bad_flag(tmp_path, ca
         slotphase.main([str(tlog), "--vehicles", flag])
     assert exc.value.code == 2
     assert f"--vehicles {flag} must be at least 2" in capsys.readouterr().err
+
+
+def test_slotphase_names_a_directory_as_one_not_as_a_missing_file(tmp_path, capsys):
+    """A run directory given for its radio.tlog: exit 2 saying it is a directory (it said
+    'no such file' of a directory that exists)."""
+    from sim_bridge import slotphase
+
+    with pytest.raises(SystemExit) as exc:
+        slotphase.main([str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path} is a directory: give the run's radio.tlog in it" in err and "no such file" not in err
