@@ -75,6 +75,9 @@ _STALE_ERRNOS = frozenset(getattr(errno, name) for name in (
 # a socket:// reconnect still not answered after this long (a host gone from the network, a
 # full backlog) is given up and counted as a timed-out connect (pyserial's own connect waits 5 s)
 CONNECT_TIMEOUT_S = 5.0
+# how long a reopen waits for the lost port's close on its thread (pyserial's rfc2217 close
+# joins its reader for up to 7 s, then sleeps 0.3 s); then it opens anyway
+CLOSE_WAIT_S = 10.0
 LOOKUP_AFTER_MISSES = 10  # failed reconnects to the known addresses before the name is looked up again
 _COM = re.compile(r"^COM\d+$", re.IGNORECASE)
 
@@ -387,7 +390,7 @@ class _Background:
     it: the open of a port (:func:`_opens_in_background`), a host name lookup. :meth:`take`
     only looks (its lock is held by either side just long enough to hand a reference over).
     The thread first waits for ``after`` (the close of the port it replaces: a server may take
-    one client at a time). A call that raises gives None.
+    one client at a time), at most ``CLOSE_WAIT_S``. A call that raises gives None.
 
     :meth:`abandon` (SerialPort.close) ends the attempt's connection if it has one (the open
     then fails at its next step, or waits out pyserial's timeout: the thread ends by itself
@@ -412,8 +415,8 @@ class _Background:
             raise SerialOpenError("abandoned: the port was closed")
 
     def _run(self) -> None:
-        if self._after is not None:
-            self._after.join()
+        if self._after is not None:  # bounded: a close that hangs (a driver, a server) stops no reopen
+            self._after.join(CLOSE_WAIT_S)
         io = None
         try:
             io = self._open(self._created)

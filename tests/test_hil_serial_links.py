@@ -830,3 +830,55 @@ def test_socket_url_reconnect_that_is_never_answered_times_out_and_looks_the_nam
         full.close()
         srv.close()
     assert open_fds() == before
+
+
+def test_rfc2217_reopen_waits_for_the_lost_ports_close_only_so_long(monkeypatch):
+    """The reopen waits for the lost port's close (a server may take one client at a time),
+    but not for ever: a close that hangs delays the reopen by CLOSE_WAIT_S, no more."""
+    from mavio import serialport
+
+    monkeypatch.setattr(serialport, "CLOSE_WAIT_S", 0.2, raising=False)
+    hang = threading.Event()
+    opened = []
+
+    class IO:
+        def __init__(self, first):
+            self.first = first
+
+        def fileno(self):
+            return None
+
+        def read(self, n):
+            if self.first:
+                raise OSError("connection reset")
+            return b"up"
+
+        def write(self, data):
+            return len(data)
+
+        def waiting(self):
+            return 0
+
+        def close(self):
+            if self.first:
+                hang.wait(30.0)  # a close that never returns (released at the end)
+
+    def opener(spec, baud):
+        opened.append(len(opened))
+        return IO(first=len(opened) == 1)
+
+    now = [0.0]
+    port = SerialPort(parse_serial_url("rfc2217://127.0.0.1:1"), opener=opener, clock=lambda: now[0])
+    try:
+        assert port.read() == b"" and not port.connected  # lost; its close hangs on its thread
+        got, end = b"", time.monotonic() + 5.0
+        while not got and time.monotonic() < end:
+            now[0] += 1.0
+            got = port.read()
+            time.sleep(0.02)
+        assert got == b"up", "the reopen waited for a close that hangs"
+        assert len(opened) == 2
+    finally:
+        hang.set()
+        port.close()
+        port.wait_closed(5.0)
