@@ -126,7 +126,7 @@ def test_mavlink_both_ways_over_a_pseudo_terminal(pty_pair):
     finally:
         bridge.close()
         companion.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 def test_a_partial_frame_is_not_pending(pty_pair):
@@ -278,7 +278,7 @@ def test_socket_url_reconnects_after_the_server_drops_and_comes_back():
         link.close()
         server.close()
     left = {f: os.readlink(f"/proc/self/fd/{f}") for f in open_fds() - before}
-    assert open_fds() == before, left
+    assert not open_fds() - before, left
 
 
 
@@ -443,10 +443,10 @@ def test_closing_ports_leaves_no_descriptor(pty_pair):
         p = SerialPort(parse_serial_url(f"{path},57600"))
         p.write(b"x")
         p.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
     with pytest.raises(SerialOpenError):
         SerialPort(parse_serial_url("/dev/does-not-exist,57600"))
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 def test_serve_banner_names_every_fc_link_when_some_are_replaced():
@@ -597,7 +597,7 @@ def test_rfc2217_reconnect_does_not_block_on_a_server_that_does_not_negotiate():
         port.close()
         port.wait_closed(15.0)
         server.close()
-    assert open_fds() == before_fds
+    assert not open_fds() - before_fds, "descriptors left open"  # (others' may close meanwhile: GC)
     assert {t for t in threading.enumerate() if t.is_alive()} <= before_threads
 
 
@@ -630,7 +630,7 @@ def test_rfc2217_reconnect_hands_the_port_over_from_its_thread(caplog):
         port.close()
         port.wait_closed(15.0)
         server.close()
-    assert open_fds() == before_fds
+    assert not open_fds() - before_fds, "descriptors left open"  # (others' may close meanwhile: GC)
 
 
 def _echoed(port, data: bytes, now: list[float], timeout_s: float = 5.0) -> bool:
@@ -684,7 +684,7 @@ def test_socket_url_reconnect_does_not_look_the_host_name_up_again(monkeypatch):
     finally:
         port.close()
         server.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 @pytest.mark.parametrize("gone", ["refused", "unreachable"])
@@ -755,7 +755,7 @@ def test_socket_url_looks_the_name_up_again_off_the_loop_when_the_address_stops_
         server.close()
         if moved is not None:
             moved.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 def test_socket_url_link_loss_does_not_stall_the_caller():
@@ -778,7 +778,7 @@ def test_socket_url_link_loss_does_not_stall_the_caller():
     finally:
         port.close()
         server.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 def test_socket_url_reconnect_that_is_never_answered_times_out_and_looks_the_name_up_again():
@@ -829,7 +829,7 @@ def test_socket_url_reconnect_that_is_never_answered_times_out_and_looks_the_nam
         port.wait_closed(5.0)
         full.close()
         srv.close()
-    assert open_fds() == before
+    assert not open_fds() - before, "descriptors left open"
 
 
 def test_rfc2217_reopen_waits_for_the_lost_ports_close_only_so_long(monkeypatch):
