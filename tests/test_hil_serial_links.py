@@ -402,11 +402,7 @@ def test_socket_url_reconnect_does_not_block_on_a_server_that_does_not_answer(mo
             f.connect_ex(address)
             fillers.append(f)
         first[0].close()
-        end = time.monotonic() + 10.0
-        while port.connected and time.monotonic() < end:
-            port.read()
-            time.sleep(0.01)
-        assert not port.connected
+        _until_lost(port, 10.0)
         monkeypatch.setattr(serial, "serial_for_url", for_url)
         for _ in range(20):  # 20 retry periods with the server not answering
             now[0] += 1.0
@@ -555,6 +551,15 @@ class Rfc2217Server:
 NO_STALL_S = 0.25
 
 
+def _until_lost(port, timeout_s: float) -> None:
+    """Read ``port`` until it has noticed that its peer went (at most ``timeout_s``)."""
+    end = time.monotonic() + timeout_s
+    while port.connected and time.monotonic() < end:
+        port.read()
+        time.sleep(0.01)
+    assert not port.connected, f"the port did not notice the lost peer within {timeout_s:g} s"
+
+
 def _timed(call, *args) -> float:
     t0 = time.monotonic()
     call(*args)
@@ -666,11 +671,7 @@ def test_socket_url_reconnect_does_not_look_the_host_name_up_again(monkeypatch):
     try:
         assert _echoed(port, b"one", now)
         server.drop()
-        end = time.monotonic() + 5.0
-        while port.connected and time.monotonic() < end:
-            port.read()
-            time.sleep(0.01)
-        assert not port.connected
+        _until_lost(port, 5.0)
         for _ in range(5):  # five retries, each refused
             now[0] += 1.0
             port.read()
@@ -803,11 +804,7 @@ def test_socket_url_reconnect_that_is_never_answered_times_out_and_looks_the_nam
     try:
         conn.close()
         srv.close()
-        end = time.monotonic() + 5.0
-        while port.connected and time.monotonic() < end:
-            port.read()
-            time.sleep(0.01)
-        assert not port.connected
+        _until_lost(port, 5.0)
         srv = socket.socket()  # back on the port, never accepting, its one backlog place taken
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind(("127.0.0.1", number))
