@@ -59,8 +59,9 @@ class GroundStationApp(App):
     def __init__(self, source, *, scenario: str = "paper-cyclic", overrides=(), vehicles: int | None = None,
                  tlog_path: str | Path | None = None, exit_at_end: bool = False, refresh_hz: float = 5.0,
                  stale_s: float = 2.0, heartbeat: bool = True, on_exit=None, plot_redraw_s: float = 1.0,
-                 warnings: tuple[str, ...] = ()):
+                 warnings: tuple[str, ...] = (), nothing_heard: tuple[float, str] | None = None):
         super().__init__()
+        self.nothing_heard = nothing_heard  # (s, what to check) of a silent link; None: --connect's
         self.start_warnings = tuple(warnings)  # shown as notifications once the screen is up
         self.source = source
         self.replay = isinstance(source, ReplaySource)
@@ -148,7 +149,11 @@ class GroundStationApp(App):
         # a signed frame has taught the console who its modem is, in every run)
         dropped = 0 if c is None else c.unsigned - c.unsigned_not_modem + c.bad_signature
         silent = (src.now() - self._opened_s) if isinstance(src, LinkSource) and not self.model.messages else None
-        return SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped, silent_s=silent)
+        state = SourceState(getattr(src, "label", "link"), tlog, sig_dropped=dropped, silent_s=silent)
+        if self.nothing_heard is None:
+            return state
+        limit_s, hint = self.nothing_heard
+        return dataclasses.replace(state, silent_limit_s=limit_s, silent_hint=hint)
 
     def refresh_views(self) -> None:
         if self.main is None or not self.main.is_attached:
@@ -343,5 +348,7 @@ def make_app(source, **kw) -> GroundStationApp:
     ``tlog_path`` (record everything; None: no tlog), ``exit_at_end`` (replay),
     ``refresh_hz``, ``stale_s``, ``heartbeat``, ``on_exit`` (called when the app ends),
     ``plot_redraw_s`` (shortest time between two redraws of a plot; 0 in snapshot tests),
-    ``warnings`` (texts shown as notifications at the start: a key file others may read)."""
+    ``warnings`` (texts shown as notifications at the start: a key file others may read),
+    ``nothing_heard`` ((seconds, what to check) before the status line says a live link heard
+    nothing; default 5 s and the bridge's ``--gcs-url``)."""
     return GroundStationApp(source, **kw)

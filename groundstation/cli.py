@@ -209,6 +209,7 @@ def cmd_console(args) -> int:
 
     from .app import make_app
     from .sitl import SitlStack, pick_udp_port
+    from .widgets.status_bar import SITL_NOTHING_HEARD_S
     from .source import GCS_COMPID, LinkSource, sign_link
 
     stack = None
@@ -246,8 +247,13 @@ def cmd_console(args) -> int:
         warnings = _key_warnings(args)
         for text in warnings:  # (also after the screen is gone: the terminal keeps it)
             print(f"groundstation: warning: {text}", file=sys.stderr)
+        # --sitl: the stack is the console's own and takes a few seconds to start (longer on a
+        # slow host): its silence is said later, pointing at its logs, not at an address
+        quiet = None if stack is None else (SITL_NOTHING_HEARD_S, f"the SITL stack sends nothing: see its logs "
+                                                                  f"in {stack.out}")
         app = make_app(LinkSource(link), scenario=args.scenario, overrides=tuple(args.set),
-                       vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale, warnings=warnings)
+                       vehicles=args.sitl or None, tlog_path=tlog, stale_s=args.stale, warnings=warnings,
+                       nothing_heard=quiet)
 
         def stuck(status: int) -> None:  # the terminal is gone: stop the stack and end here
             try:

@@ -536,3 +536,9 @@ def test_the_status_line_says_when_a_live_link_has_heard_nothing():
     assert "nothing heard" not in status_text(app.model, keyed).plain  # the key message says it
     app.model.messages = 1
     assert app.source_state().silent_s is None
+    # --sitl: the console's own stack is given its start-up time, and its logs are what to check
+    sitl = make_app(LinkSource(link, clock=lambda: now[0]), nothing_heard=(30.0, "the SITL stack sends nothing"))
+    now[0] += 29.0
+    assert "nothing heard" not in status_text(sitl.model, sitl.source_state()).plain
+    now[0] += 1.0
+    assert "for 30 s: the SITL stack sends nothing" in status_text(sitl.model, sitl.source_state()).plain

@@ -23,9 +23,12 @@ class SourceState:
     ended: bool = False
     sig_dropped: int = 0  # frames the console's signing dropped as unsigned or signed with another key
     silent_s: float | None = None  # a live link with nothing heard yet: seconds since it was opened
+    silent_limit_s: float = 5.0  # ... from how long that is said (NOTHING_HEARD_S; longer under --sitl)
+    silent_hint: str = "does the bridge's --gcs-url send to this machine and port?"  # ... and what to check
 
 
-NOTHING_HEARD_S = 5.0  # a link silent this long from its start says what to check
+NOTHING_HEARD_S = 5.0  # a --connect link silent this long from its start says what to check
+SITL_NOTHING_HEARD_S = 30.0  # --sitl: the console's own stack starts first (the bridge's startup timeout)
 
 
 def status_text(model: FleetModel, src: SourceState) -> Text:
@@ -41,9 +44,9 @@ def status_text(model: FleetModel, src: SourceState) -> Text:
         t.append(f"  radio rssi {r.rssi} rem {r.remrssi} txbuf {r.txbuf}% rxerr {r.rxerrors}")
     if src.sig_dropped:  # with no vehicle heard, the likely cause: --key is not the run's signing.key
         t.append(f"  {src.sig_dropped} frames dropped: not signed with the console's key", style="bold white on red")
-    elif src.silent_s is not None and src.silent_s >= NOTHING_HEARD_S:  # the wrong address or port, a firewall
-        t.append(f"  nothing heard on {src.label} for {src.silent_s:.0f} s: does the bridge's --gcs-url "
-                 "send to this machine and port?", style="bold white on red")
+    elif src.silent_s is not None and src.silent_s >= src.silent_limit_s:  # the wrong address or port, a firewall
+        t.append(f"  nothing heard on {src.label} for {src.silent_s:.0f} s: {src.silent_hint}",
+                 style="bold white on red")
     if src.tlog:
         t.append(f"  tlog {src.tlog}", style="dim")
     return t
