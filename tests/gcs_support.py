@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 from groundstation.source import MemorySource
@@ -43,6 +44,15 @@ async def settle(pilot, app, messages: int) -> None:
     app.refresh_views()
     await pilot.pause()
     await asyncio.sleep(0)
+
+
+@contextlib.asynccontextmanager
+async def settled(app, messages: int, size: tuple[int, int]):
+    """``app`` running headless at ``size`` with its first ``messages`` ingested and drawn
+    (:func:`settle`); yields its Pilot."""
+    async with app.run_test(size=size) as pilot:
+        await settle(pilot, app, messages)
+        yield pilot
 
 
 def run_async(fn):

@@ -16,7 +16,7 @@ from groundstation.widgets import EventLog, FleetTable, FormationPanel, YawStick
 from groundstation.widgets.fleet_table import STALE_STYLE
 from textual.widgets import Input, Select, Static
 
-from gcs_support import loaded_source, run_async, settle, wait_until
+from gcs_support import loaded_source, run_async, settled, wait_until
 
 SIZE = (120, 40)
 
@@ -29,8 +29,7 @@ def _sent(src, kind, **fields):
 async def test_yaw_stick_keys_send_manual_control_at_10_hz():
     src, _, n = loaded_source(3, clock=time.time)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await pilot.press("right_square_bracket", "right_square_bracket")
         assert app.controls.stick.latched == pytest.approx(0.5)
         assert "r=+0.50" in str(app.screen.query_one(YawStick).render())
@@ -57,8 +56,7 @@ async def test_yaw_stick_keys_send_manual_control_at_10_hz():
 async def test_formation_panel_refuses_unstable_change_and_sends_nothing():
     src, _, n = loaded_source(6)
     app = make_app(src, scenario="paper-cyclic")
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         panel = app.screen.query_one(FormationPanel)
         panel.query_one("#fp-shape", Select).value = "polygon"
         panel.query_one("#fp-topo", Select).value = "complete"
@@ -83,8 +81,7 @@ async def test_valid_formation_change_is_one_fleet_wide_param_set_at_a_time_and_
     echoed it; a refusal (the coordinator's STATUSTEXT) stops the sequence."""
     src, fleet, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic")
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         panel = app.screen.query_one(FormationPanel)
         panel.query_one("#fp-shape", Select).value = "line-y"
         panel.query_one("#fp-spacing", Input).value = "1.2"
@@ -132,8 +129,7 @@ async def test_apply_runs_the_simulated_check_from_the_live_states_and_warns_wit
     the panel shows the check's line in yellow and the event log has the warning."""
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic", overrides=("duration=5",))
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         panel = app.screen.query_one(FormationPanel)
         panel.query_one("#fp-shape", Select).value = "line-y"
         panel.query_one("#fp-spacing", Input).value = "3"
@@ -160,8 +156,7 @@ async def test_stale_vehicle_turns_red_and_failsafe_is_shown():
     fleet.system_status[1] = mav.MAV_STATE_CRITICAL
     src.push_many([(src.t, m) for m in fleet.messages_at(6.0, full=True) if m.get_srcSystem() == 2])
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE):
         table = app.screen.query_one(FleetTable)
         row3 = table.get_row("3")
         row1 = table.get_row("1")
@@ -177,8 +172,7 @@ async def test_stale_vehicle_turns_red_and_failsafe_is_shown():
 async def test_arm_takeoff_land_keys_and_command_acks():
     src, fleet, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await pilot.press("down")  # cursor to vehicle 2
         await pilot.pause(0.05)
         await pilot.press("a")
@@ -209,8 +203,7 @@ async def test_arm_takeoff_land_keys_and_command_acks():
 async def test_a_long_event_is_wrapped_at_the_panels_width_with_nothing_cut():
     src, _, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         text = "cancelled, nothing sent: Take off 3 vehicles: 1, 2, 3? and a tail that goes on to the end"
         app.model.log(app.model.t0_s or 0.0, text)
         app.refresh_views()
@@ -226,8 +219,7 @@ async def test_a_long_event_is_wrapped_at_the_panels_width_with_nothing_cut():
 async def test_a_value_too_large_for_a_mavlink_float_is_refused_naming_it_and_the_console_runs_on():
     src, _, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         for field, value in (("#wp-x", "1e300"), ("#wp-alt", "1e39"), ("#hd-deg", "-1e300")):
             for f, v in (("#wp-x", "1"), ("#wp-y", "0"), ("#wp-alt", ""), ("#hd-deg", "")):
                 app.screen.query_one(f, Input).value = v
@@ -256,8 +248,7 @@ async def test_a_value_too_large_for_a_mavlink_float_is_refused_naming_it_and_th
 async def test_waypoint_and_heading_entries_send_targets_to_the_leader_in_ned():
     src, _, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         app.screen.query_one("#wp-x", Input).value = "3"
         app.screen.query_one("#wp-y", Input).value = "-2"
         app.screen.query_one("#wp-alt", Input).value = "1.5"
@@ -281,8 +272,7 @@ async def test_waypoint_and_heading_entries_send_targets_to_the_leader_in_ned():
 async def test_help_screen_opens_with_f1_and_question_mark():
     src, _, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await pilot.press("f1")
         assert isinstance(app.screen, HelpScreen)
         await pilot.press("escape")
@@ -295,8 +285,7 @@ async def test_help_screen_opens_with_f1_and_question_mark():
 async def test_console_heartbeat_is_gcs_255_190_at_1_hz():
     src, _, n = loaded_source(3, clock=time.time)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         n0, t0 = len(src.sent_of("HEARTBEAT")), time.time()
         await pilot.pause(2.2)
         hb = src.sent_of("HEARTBEAT")
@@ -327,8 +316,7 @@ def _confirm_text(app) -> str:
 async def test_kill_key_asks_naming_the_vehicle_cancel_sends_nothing_yes_sends_the_forced_disarm():
     src, fleet, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await pilot.press("down")  # vehicle 2
         await pilot.pause(0.05)
         await pilot.press("k")
@@ -357,8 +345,7 @@ async def test_kill_all_goes_to_every_sysid_and_target_0_and_repeats_until_each_
     shows it disarmed or after 3 s, logging which."""
     src, fleet, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         src.push(fleet.reply(2, mav.MAVLink_command_long_message(2, 191, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0,
                                                                  0)))  # noise: not a command of ours
         await pilot.press("down")
@@ -403,8 +390,7 @@ async def test_kill_all_goes_to_every_sysid_and_target_0_and_repeats_until_each_
 async def test_kill_all_ends_when_every_vehicle_showed_disarmed_and_f8_works_from_a_text_field():
     src, fleet, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         app.screen.query_one("#wp-x", Input).focus()
         await pilot.press("K")  # typed into the field
         assert not isinstance(app.screen, ConfirmScreen)
@@ -423,8 +409,7 @@ async def test_kill_all_ends_when_every_vehicle_showed_disarmed_and_f8_works_fro
 async def test_group_commands_ask_first_naming_the_vehicles_one_vehicle_does_not():
     src, fleet, n = loaded_source(3)
     app = make_app(src)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         for key, command in (("A", mav.MAV_CMD_COMPONENT_ARM_DISARM), ("T", mav.MAV_CMD_NAV_TAKEOFF),
                              ("L", mav.MAV_CMD_NAV_LAND), ("D", mav.MAV_CMD_COMPONENT_ARM_DISARM)):
             await pilot.press(key)
@@ -459,7 +444,6 @@ async def test_a_key_file_others_may_read_is_warned_of_at_the_start(tmp_path):
     assert _key_warnings(Namespace(key=None)) == ()
     src, _, n = loaded_source(3)
     app = make_app(src, warnings=warnings)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE):
         shown = [str(note.message) for note in app._notifications]
         assert any("readable by others" in text for text in shown), shown

@@ -9,7 +9,7 @@ from groundstation.screens import ConfirmScreen
 from groundstation.widgets import FormationPanel
 from textual.widgets import Input, Select, Static
 
-from gcs_support import loaded_source, run_async, settle, wait_until
+from gcs_support import loaded_source, run_async, settled, wait_until
 
 SIZE = (120, 40)
 AVOID_OFF = ("safety.min_separation=0",)  # the paper's law: vehicles may cross
@@ -37,8 +37,7 @@ async def test_unsafe_formation_change_waits_for_a_second_confirmation():
     apart. The panel shows the figures; nothing is sent until the operator confirms."""
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic", overrides=AVOID_OFF)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await _apply_shape(pilot, app, "line-y")
         assert isinstance(app.screen, ConfirmScreen)
         modal = _modal_text(app)
@@ -68,8 +67,7 @@ async def test_safe_formation_change_is_sent_at_once_with_its_figures():
     """The same change with the avoidance on (0.6 m): predicted 0.66 m apart, sent as before."""
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic")
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await _apply_shape(pilot, app, "line-y")
         assert not isinstance(app.screen, ConfirmScreen)
         await wait_until(pilot, lambda: len(src.sent_of("PARAM_SET")) >= 1, what="the fleet-wide PARAM_SET")
@@ -85,8 +83,7 @@ async def test_unsafe_cm_waypoint_waits_for_a_second_confirmation():
     triangle to the waypoint crosses vehicles: asked first; cancel sends nothing."""
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic", overrides=AVOID_OFF + ('formation.shape="line-y"',))
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         app.screen.query_one("#wp-x", Input).value = "1"
         app.screen.query_one("#wp-y", Input).value = "0"
         await pilot.click("#wp-go")
@@ -110,8 +107,7 @@ async def test_unsafe_cm_waypoint_waits_for_a_second_confirmation():
 async def test_safe_cm_waypoint_is_sent_at_once():
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic")
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         app.screen.query_one("#wp-x", Input).value = "2"
         app.screen.query_one("#wp-y", Input).value = "1"
         await pilot.click("#wp-go")
@@ -124,8 +120,7 @@ async def test_safe_cm_waypoint_is_sent_at_once():
 async def test_a_kill_key_cancels_the_preview_confirmation_and_asks_for_the_kill():
     src, _, n = loaded_source(3)
     app = make_app(src, scenario="paper-cyclic", overrides=AVOID_OFF)
-    async with app.run_test(size=SIZE) as pilot:
-        await settle(pilot, app, n)
+    async with settled(app, n, SIZE) as pilot:
         await _apply_shape(pilot, app, "line-y")
         assert isinstance(app.screen, ConfirmScreen) and not app.screen.danger
         await pilot.press("f8")  # KILL ALL, from any screen
