@@ -633,6 +633,12 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     return scheme, host, port
 
 
+def not_this_host(host: str, exc: OSError) -> str:
+    """Why binding ``host`` failed with EADDRNOTAVAIL, for a user who gave another machine's
+    address (a link's ``udpin``, the radio's ``--radio-host``)."""
+    return f"{host} is not an address of this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all"
+
+
 def url_port(url: str, text: str, low: int, error: type[Exception]) -> int:
     """The port ``text`` of connection string ``url``: a whole number in ``low``..65535, else
     ``error`` naming both (``check_url`` here, ``sim_bridge.udp.parse_udp_url``)."""
@@ -707,8 +713,7 @@ def open_link(url: str, sysid: int, compid: int, baud: int = DEFAULT_BAUD, input
         if exc.errno == errno.EADDRNOTAVAIL and address is not None and _binds(address[0], input):
             # udpin on another machine's address (a tcp: connect's EADDRNOTAVAIL is this host's
             # own trouble, no local ports left: a run failure with the system's words)
-            raise LinkAddressError(f"cannot open connection string {url!r}: {address[1]} is not an address of "
-                                   f"this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all") from None
+            raise LinkAddressError(f"cannot open connection string {url!r}: {not_this_host(address[1], exc)}") from None
         raise LinkOpenError(f"cannot open connection string {url!r}: {exc}") from exc
     except Exception as exc:  # pymavlink raises many types for a malformed string
         raise LinkAddressError(f"cannot open connection string {url!r}: {exc}") from exc

@@ -15,7 +15,7 @@ import socket
 from dataclasses import dataclass, field
 
 from flightcore.errors import QuadformationError, RunError, UsageError
-from mavio.link import url_port
+from mavio.link import not_this_host, url_port
 
 MAVLINK1_STX = 0xFE
 MAVLINK2_STX = 0xFD
@@ -114,8 +114,7 @@ def open_udp(url: str) -> UdpEndpoint:
     except OSError as exc:
         sock.close()
         bad_address = isinstance(exc, socket.gaierror) or exc.errno == errno.EADDRNOTAVAIL
-        why = (f"{host} is not an address of this host ({exc.strerror}); bind one of its own, or 0.0.0.0 for all"
-               if mode == "in" and exc.errno == errno.EADDRNOTAVAIL else exc.strerror or exc)
+        why = not_this_host(host, exc) if mode == "in" and exc.errno == errno.EADDRNOTAVAIL else exc.strerror or exc
         raise (EndpointAddressError if bad_address else EndpointOpenError)(f"cannot open {url!r}: {why}") from exc
     sock.setblocking(False)
     try:  # room for a burst of hostile datagrams next to the genuine ones (capped by rmem_max)
