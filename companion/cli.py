@@ -144,7 +144,7 @@ def _run(args) -> int:
     log = logging.getLogger("companion")
     if key is not None:
         log.info("vehicle %d: MAVLink 2 signing on (key %s)", args.sysid, fingerprint(key))
-        warning = key_file_warning(args.key) if args.key else None
+        warning = key_file_warning(args.key)
         if warning:
             log.warning("vehicle %d: %s", args.sysid, warning)
     baud = radio_baud(args.radio)

@@ -167,7 +167,7 @@ def _key_warnings(args) -> tuple[str, ...]:
     """A ``--key`` file other users may read (as the bridge and the companions warn of it)."""
     from mavio.signing import key_file_warning
 
-    warning = key_file_warning(args.key) if getattr(args, "key", None) else None
+    warning = key_file_warning(getattr(args, "key", None))
     return (warning,) if warning else ()
 
 

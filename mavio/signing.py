@@ -99,8 +99,11 @@ def load_key(path: str | Path) -> bytes:
     return parse_key(data, f"signing key file {str(p)!r}")
 
 
-def key_file_warning(path: str | Path) -> str | None:
-    """A warning if other users may read the key file (mode not 0600 or stricter), else None."""
+def key_file_warning(path: str | Path | None) -> str | None:
+    """A warning if other users may read the key file (mode not 0600 or stricter), else None
+    (None too for no file: a ``--key`` not given)."""
+    if not path:
+        return None
     try:
         mode = Path(path).stat().st_mode & 0o777
     except OSError:

@@ -351,7 +351,7 @@ def cmd_serve(args) -> int:
     key = signing_key(args)
     hil.check_fc_baud(urls, args.fc_baud, sc.sim.control_rate_hz, signed=key is not None)
     log = _note("serve")
-    warning = key_file_warning(args.key) if getattr(args, "key", None) else None
+    warning = key_file_warning(getattr(args, "key", None))
     if warning:  # a key copied to this machine without its mode (as the companion warns)
         log(f"warning: {warning}")
     out = Path(args.out)
