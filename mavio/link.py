@@ -621,15 +621,12 @@ def check_url(url: str) -> tuple[str, str, int] | None:
     if scheme in ("udpout:", "udpbcast:"):  # pymavlink resolves it only at each send, which then fails silently
         try:
             socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
+        except (socket.gaierror, UnicodeError) as exc:  # (UnicodeError: a label IDNA refuses, too long, empty)
             # no answer yet (a companion started at boot, before the network or its DNS is up)
             # is not a name that does not resolve: pymavlink resolves it again at each send
-            if exc.errno not in _RESOLVER_NOT_READY:
+            if not (isinstance(exc, socket.gaierror) and exc.errno in _RESOLVER_NOT_READY):
                 raise LinkAddressError(f"connection string {url!r}: host {host!r} does not resolve "
-                                       f"({exc.strerror or exc})") from None
-        except UnicodeError as exc:  # a label the IDNA codec refuses (too long, empty)
-            raise LinkAddressError(f"connection string {url!r}: host {host!r} does not resolve "
-                                   f"({getattr(exc, 'strerror', None) or exc})") from None
+                                       f"({getattr(exc, 'strerror', None) or exc})") from None
     return scheme, host, port
 
 
