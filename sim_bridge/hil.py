@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from flightcore.companion_settings import CompanionConfig
 from flightcore.errors import UsageError
 from mavio.argtypes import checked
 from mavio.serialport import SerialOpenError, parse_serial_url
@@ -240,14 +241,18 @@ def check_up_serial(args, control_rate_hz: float, signed: bool) -> None:
     check_fc_baud({1: "fd:0"}, args.fc_baud, control_rate_hz, signed)  # every FC link is a pty
 
 
-def budget_note(n: int, baud: int, rate_hz: float, signed: bool, bits_per_char: int = 10) -> str:
-    """One line: the radio UART and channel loads of this run (docs/hardware.md, Budget);
-    ``bits_per_char``: the modems' (``--xbee bits_per_char``, 10 for 8N1)."""
+def budget_note(n: int, modem: XBeeConfig, companion: CompanionConfig, signed: bool) -> str:
+    """One line: the radio UART and channel loads of this run (docs/hardware.md, Budget), for
+    the modems' settings (``--baud``, ``--xbee``: bits per character, packet size and
+    packetization timeout) and the companions' broadcast rates."""
     from .uart_budget import budget, max_broadcast_rate_hz
 
-    b = budget(baud, n, rate_hz, signed=signed, bits_per_char=bits_per_char)
-    rmax, why = max_broadcast_rate_hz(baud, n, signed=signed, bits_per_char=bits_per_char)
-    return (f"radio modems at {baud} baud ({b.uart_bytes_per_s:.0f} B/s per UART): each companion sends "
+    rate_hz = companion.broadcast_rate_hz
+    b = budget(modem.baud, n, rate_hz, signed=signed, bits_per_char=modem.bits_per_char,
+               packet_bytes=modem.packet_bytes, companion=companion)
+    rmax, why = max_broadcast_rate_hz(modem.baud, n, signed=signed, bits_per_char=modem.bits_per_char,
+                                      packet_bytes=modem.packet_bytes, companion=companion)
+    return (f"radio modems at {modem.baud} baud ({b.uart_bytes_per_s:.0f} B/s per UART): each companion sends "
             f"{b.tx_bytes_per_s:.0f} B/s ({b.tx_load:.0%}) and receives {b.rx_bytes_per_s:.0f} B/s "
             f"({b.rx_load:.0%}); 802.15.4 channel {b.channel_load:.0%}; broadcasts at {rate_hz:g} Hz "
             f"(at most {rmax:.1f} Hz for {n} vehicles, {why}{', signed' if signed else ''})")

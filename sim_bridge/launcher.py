@@ -561,8 +561,7 @@ def cmd_up(args) -> int:
             pty_set = ptys.open_ptys(n)
             ptys.apply_serial(specs, pty_set, args.baud, args.fc_baud)
             specs[0].argv += [x for kv in args.xbee for x in ("--xbee", kv)]
-            launcher.log(hil.budget_note(n, args.baud, sc.companion.broadcast_rate_hz, signed=key_path is not None,
-                                         bits_per_char=hil.modem_config(args).bits_per_char))
+            launcher.log(hil.budget_note(n, hil.modem_config(args), sc.companion, signed=key_path is not None))
         # --serial: the launcher keeps its copies of the pty masters until the companions are
         # stopped, so the bridge's exit at the end of a run is not a hang-up ("link lost")
         # on every companion's ports (sim_bridge/ptys.py)

@@ -1,27 +1,40 @@
 """Bandwidth budget of the serial links: radio-modem UARTs, the shared 802.15.4 channel, the FC UART.
 
-Pure arithmetic (stdlib + :mod:`sim_bridge.radio`). Frame sizes are the full (untruncated)
-MAVLink 2 frames of docs/protocol.md, unsigned unless ``signed``; MAVLink 2 trims trailing
-zero bytes, so real frames may be shorter and these budgets are on the safe side.
+Pure arithmetic (stdlib + :mod:`sim_bridge.radio` + the companion's settings). Frame sizes
+are the full (untruncated) MAVLink 2 frames of docs/protocol.md, unsigned unless ``signed``;
+MAVLink 2 trims trailing zero bytes, so real frames may be shorter and these budgets are on
+the safe side.
 
-Radio, per vehicle (docs/protocol.md, Radio): LOCAL_POSITION_NED (40 B) + ATTITUDE (40 B)
-at the broadcast rate R, HEARTBEAT (21 B) + POSITION_TARGET_LOCAL_NED (63 B) at 1 Hz; its
-modem sends it RADIO_STATUS (21 B) at 1 Hz. With N vehicles each broadcasting at R:
+Radio, per vehicle (docs/protocol.md, Radio), at the companion's rates
+(:class:`~flightcore.companion_settings.CompanionConfig`; the defaults unless given):
+LOCAL_POSITION_NED (40 B) + ATTITUDE (40 B) at the broadcast rate R, and the slower messages
+of :func:`slow_messages`: HEARTBEAT (21 B), POSITION_TARGET_LOCAL_NED (63 B), the three
+link-health NAMED_VALUE_INT (30 B each), GLOBAL_POSITION_INT (40 B), the battery's SYS_STATUS
+(55 B) and the configuration id's CFG_VER + CFG_ID (NAMED_VALUE_INT), each at 1 Hz by default:
+329 B/s unsigned. Its modem sends it RADIO_STATUS (21 B) at 1 Hz. With N vehicles each
+broadcasting at R:
 
-* **tx UART** (companion -> modem): ``80 R + 84`` B/s must fit ``baud / 10`` (8N1);
-* **rx UART** (modem -> companion): ``(N - 1)(80 R + 84) + 21`` B/s, the same capacity;
+* **tx UART** (companion -> modem): ``80 R + 329`` B/s must fit ``baud / bits_per_char``;
+* **rx UART** (modem -> companion): ``(N - 1)(80 R + 329) + 21`` B/s, the same capacity;
 * **channel**: every vehicle's RF packets share 802.15.4. The messages of one broadcast step
-  leave the companion back to back, so the modem cuts them into packets of at most 100
-  bytes: one packet of 80 B per step, 100 + 64 B on the step that also carries the 1 Hz
-  messages. Each packet costs :func:`sim_bridge.radio_budget.frame_channel_time_s` (airtime plus
-  mean CSMA access and IFS); the sum over N vehicles must stay within 1.
+  leave the companion back to back, so the modem cuts them into packets of at most
+  ``max_payload_bytes`` (100); a slow message sent with a state burst (its broadcast slot is
+  a whole number of periods after the state's, ``SLOTTED``) lengthens that burst, one sent
+  between bursts (the link-health counters) is a burst of its own. With a packetization
+  timeout of 0 (XBee RO=0) every byte is a packet. Each packet costs
+  :func:`sim_bridge.radio_budget.frame_channel_time_s` (airtime plus mean CSMA access and
+  IFS); the sum over N vehicles must stay within 1.
+
+Not counted: the per-reason signing counters (sent only when they change), STATUSTEXT,
+parameter streams and what a ground station sends over the radio.
 
 :func:`max_broadcast_rate_hz` is the largest R meeting all three; ``python -m
 sim_bridge.uart_budget [--signed]`` prints the tables of docs/hardware.md.
 
 Flight-controller link (docs/protocol.md, FC link), per control period: ATTITUDE +
-LOCAL_POSITION_NED down (80 B), HIL_ACTUATOR_CONTROLS up (93 B), HEARTBEAT (21 B) each way at
-1 Hz: :func:`fc_link_bytes_per_s`, :func:`fc_min_baud`.
+LOCAL_POSITION_NED down (80 B), HIL_ACTUATOR_CONTROLS up (93 B); HEARTBEAT (21 B) each way
+and the battery's SYS_STATUS + BATTERY_STATUS down at 1 Hz: :func:`fc_link_bytes_per_s`,
+:func:`fc_min_baud`.
 """
 
 from __future__ import annotations
@@ -29,16 +42,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from flightcore.companion_settings import CompanionConfig
+from flightcore.companion_settings import CONFIG_REPORT_HZ, SLOTTED, CompanionConfig
 
 from .radio import RadioConfig
 from .radio_budget import frame_channel_time_s, mavlink2_frame_bytes
 
 BITS_PER_CHAR = 10  # 8N1
 PAYLOAD_BYTES = {"HEARTBEAT": 9, "ATTITUDE": 28, "LOCAL_POSITION_NED": 28, "POSITION_TARGET_LOCAL_NED": 51,
-                 "RADIO_STATUS": 9, "HIL_ACTUATOR_CONTROLS": 81}
+                 "RADIO_STATUS": 9, "HIL_ACTUATOR_CONTROLS": 81, "NAMED_VALUE_INT": 18,
+                 "GLOBAL_POSITION_INT": 28, "SYS_STATUS": 43, "BATTERY_STATUS": 54}
 BAUDS = (9600, 19200, 38400, 57600, 115200)
 XBEE_PACKET_BYTES = 100
+HEALTH_COUNTERS = 3  # SIG_DROP, BAD_FRM, VAL_DROP in every link-health report (companion/vehicle.py)
 
 
 def frame_bytes(name: str, signed: bool = False) -> int:
@@ -51,17 +66,52 @@ def uart_bytes_per_s(baud: int, bits_per_char: int = BITS_PER_CHAR) -> float:
     return baud / bits_per_char
 
 
-def broadcast_bytes(signed: bool = False) -> tuple[int, int]:
-    """(bytes of one broadcast step, bytes of the 1 Hz messages): (80, 84) unsigned."""
-    step = frame_bytes("LOCAL_POSITION_NED", signed) + frame_bytes("ATTITUDE", signed)
-    once = frame_bytes("HEARTBEAT", signed) + frame_bytes("POSITION_TARGET_LOCAL_NED", signed)
-    return step, once
+@dataclass(frozen=True)
+class SlowMessage:
+    """One of a companion's radio messages slower than its state broadcasts: ``nbytes`` per
+    sending, ``rate_hz`` sendings per second; ``with_burst``: sent with a state burst (its
+    broadcast slot a whole number of broadcast periods after the state's) or on its own."""
+
+    what: str
+    nbytes: int
+    rate_hz: float
+    with_burst: bool
 
 
-def vehicle_bytes_per_s(rate_hz: float, signed: bool = False) -> float:
+def slow_messages(companion: CompanionConfig | None = None, signed: bool = False) -> tuple[SlowMessage, ...]:
+    """What a companion sends on its radio besides LOCAL_POSITION_NED + ATTITUDE, at the
+    rates of ``companion`` (the defaults: each at 1 Hz), in the slots its broadcast schedule
+    gives them (:data:`flightcore.companion_settings.SLOTTED`)."""
+    c = companion or CompanionConfig()
+    nvi = frame_bytes("NAMED_VALUE_INT", signed)
+
+    def slow(what: str, slot: str, nbytes: int, rate_hz: float) -> SlowMessage:
+        return SlowMessage(what, nbytes, rate_hz, float(SLOTTED[slot]).is_integer())
+
+    return (slow("HEARTBEAT", "hb", frame_bytes("HEARTBEAT", signed), c.heartbeat_rate_hz),
+            slow("POSITION_TARGET_LOCAL_NED", "target", frame_bytes("POSITION_TARGET_LOCAL_NED", signed),
+                 c.target_rate_hz),
+            slow("link health (NAMED_VALUE_INT x 3)", "health", HEALTH_COUNTERS * nvi, c.health_rate_hz),
+            slow("GLOBAL_POSITION_INT", "global", frame_bytes("GLOBAL_POSITION_INT", signed), c.global_rate_hz),
+            slow("SYS_STATUS (battery)", "batt", frame_bytes("SYS_STATUS", signed), c.battery_rate_hz),
+            slow("CFG_VER (NAMED_VALUE_INT)", "cfg", nvi, CONFIG_REPORT_HZ),
+            slow("CFG_ID (NAMED_VALUE_INT)", "cfg", nvi, CONFIG_REPORT_HZ))
+
+
+def state_burst_bytes(signed: bool = False) -> int:
+    """One broadcast step's LOCAL_POSITION_NED + ATTITUDE, bytes (80 unsigned)."""
+    return frame_bytes("LOCAL_POSITION_NED", signed) + frame_bytes("ATTITUDE", signed)
+
+
+def broadcast_bytes(signed: bool = False, companion: CompanionConfig | None = None) -> tuple[int, float]:
+    """(bytes of one broadcast step, bytes per second of the slower messages): (80, 329) unsigned."""
+    return state_burst_bytes(signed), sum(m.nbytes * m.rate_hz for m in slow_messages(companion, signed))
+
+
+def vehicle_bytes_per_s(rate_hz: float, signed: bool = False, companion: CompanionConfig | None = None) -> float:
     """What one companion writes to its modem, bytes/s, broadcasting at ``rate_hz``."""
-    step, once = broadcast_bytes(signed)
-    return step * rate_hz + once
+    step, slow = broadcast_bytes(signed, companion)
+    return step * rate_hz + slow
 
 
 def _packets(nbytes: int, packet_bytes: int = XBEE_PACKET_BYTES) -> list[int]:
@@ -70,17 +120,25 @@ def _packets(nbytes: int, packet_bytes: int = XBEE_PACKET_BYTES) -> list[int]:
 
 
 def vehicle_channel_s_per_s(rate_hz: float, radio: RadioConfig | None = None, signed: bool = False,
-                            packet_bytes: int = XBEE_PACKET_BYTES) -> float:
+                            packet_bytes: int = XBEE_PACKET_BYTES,
+                            companion: CompanionConfig | None = None) -> float:
     """802.15.4 channel time one vehicle's packets take per second (access included)."""
     radio = radio or RadioConfig()
-    step, once = broadcast_bytes(signed)
+    step = state_burst_bytes(signed)
+    costs: dict[int, float] = {}
 
     def cost(n: int) -> float:
-        return sum(frame_channel_time_s(p, radio) for p in _packets(n, packet_bytes))
+        if n not in costs:
+            costs[n] = sum(frame_channel_time_s(p, radio) for p in _packets(n, packet_bytes))
+        return costs[n]
 
-    if rate_hz >= 1.0:  # the 1 Hz messages ride on one of the steps
-        return rate_hz * cost(step) + cost(step + once) - cost(step)
-    return rate_hz * cost(step) + cost(once)
+    total = rate_hz * cost(step)
+    for m in slow_messages(companion, signed):
+        if m.with_burst and rate_hz >= m.rate_hz:  # it lengthens a state burst
+            total += m.rate_hz * (cost(step + m.nbytes) - cost(step))
+        else:  # a burst of its own
+            total += m.rate_hz * cost(m.nbytes)
+    return total
 
 
 @dataclass(frozen=True)
@@ -104,42 +162,54 @@ class Budget:
 
 
 def budget(baud: int, vehicles: int, rate_hz: float, radio: RadioConfig | None = None,
-           signed: bool = False, bits_per_char: int = BITS_PER_CHAR) -> Budget:
+           signed: bool = False, bits_per_char: int = BITS_PER_CHAR, packet_bytes: int = XBEE_PACKET_BYTES,
+           companion: CompanionConfig | None = None) -> Budget:
     """Loads of ``vehicles`` companions broadcasting at ``rate_hz`` over modems at ``baud``
-    (``bits_per_char`` on their UARTs: 10 for 8N1, the modems' ``--xbee bits_per_char``)."""
-    if vehicles < 1 or baud <= 0 or rate_hz < 0:
-        raise ValueError(f"budget(baud={baud}, vehicles={vehicles}, rate_hz={rate_hz}): need baud > 0, "
-                         "vehicles >= 1, rate_hz >= 0")
+    (``bits_per_char`` on their UARTs: 10 for 8N1, the modems' ``--xbee bits_per_char``;
+    ``packet_bytes``: their RF packets, ``XBeeConfig.packet_bytes``), the slower messages at
+    ``companion``'s rates (the defaults when None)."""
+    if vehicles < 1 or baud <= 0 or rate_hz < 0 or packet_bytes < 1:
+        raise ValueError(f"budget(baud={baud}, vehicles={vehicles}, rate_hz={rate_hz}, packet_bytes={packet_bytes}): "
+                         "need baud > 0, vehicles >= 1, rate_hz >= 0, packet_bytes >= 1")
     cap = uart_bytes_per_s(baud, bits_per_char)
-    tx = vehicle_bytes_per_s(rate_hz, signed)
+    tx = vehicle_bytes_per_s(rate_hz, signed, companion)
     rx = (vehicles - 1) * tx + frame_bytes("RADIO_STATUS")  # the modem's own report is never signed
-    ch = vehicles * vehicle_channel_s_per_s(rate_hz, radio, signed)
+    ch = vehicles * vehicle_channel_s_per_s(rate_hz, radio, signed, packet_bytes, companion)
     return Budget(baud, vehicles, rate_hz, cap, tx, rx, tx / cap, rx / cap, ch)
 
 
 def max_broadcast_rate_hz(baud: int, vehicles: int, radio: RadioConfig | None = None, signed: bool = False,
-                          limit: float = 1.0, bits_per_char: int = BITS_PER_CHAR) -> tuple[float, str]:
+                          limit: float = 1.0, bits_per_char: int = BITS_PER_CHAR,
+                          packet_bytes: int = XBEE_PACKET_BYTES,
+                          companion: CompanionConfig | None = None) -> tuple[float, str]:
     """Largest broadcast rate (Hz, to 0.01) with every load within ``limit``, and the name of
     the constraint that binds ("tx UART", "rx UART", "channel"); (0.0, name) if even the
-    1 Hz messages do not fit."""
+    slower messages alone do not fit."""
+    def load(r: float) -> Budget:
+        return budget(baud, vehicles, r, radio, signed, bits_per_char, packet_bytes, companion)
+
     def ok(r: float) -> bool:
-        return budget(baud, vehicles, r, radio, signed, bits_per_char).worst[1] <= limit
+        return load(r).worst[1] <= limit
 
     if not ok(0.0):
-        return 0.0, budget(baud, vehicles, 0.0, radio, signed, bits_per_char).worst[0]
+        return 0.0, load(0.0).worst[0]
     lo, hi = 0.0, 1.0
     while ok(hi) and hi < 1e4:
         lo, hi = hi, hi * 2
     while hi - lo > 0.005:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return math.floor(lo * 100) / 100, budget(baud, vehicles, hi, radio, signed, bits_per_char).worst[0]
+    return math.floor(lo * 100) / 100, load(hi).worst[0]
 
 
 def fc_link_bytes_per_s(control_rate_hz: float, signed: bool = False) -> tuple[float, float]:
-    """(FC -> companion, companion -> FC) bytes/s of the flight-controller link."""
+    """(FC -> companion, companion -> FC) bytes/s of the flight-controller link: the state
+    and the answer every control period, HEARTBEAT each way and the battery's SYS_STATUS +
+    BATTERY_STATUS down at 1 Hz."""
     hb = frame_bytes("HEARTBEAT", signed)
-    down = (frame_bytes("ATTITUDE", signed) + frame_bytes("LOCAL_POSITION_NED", signed)) * control_rate_hz + hb
+    battery = frame_bytes("SYS_STATUS", signed) + frame_bytes("BATTERY_STATUS", signed)
+    state = frame_bytes("ATTITUDE", signed) + frame_bytes("LOCAL_POSITION_NED", signed)
+    down = state * control_rate_hz + hb + battery
     up = frame_bytes("HIL_ACTUATOR_CONTROLS", signed) * control_rate_hz + hb
     return down, up
 

@@ -105,6 +105,12 @@ class XBeeConfig:
         """Packetization timeout, s."""
         return self.ro_chars * self.char_s
 
+    @property
+    def packet_bytes(self) -> int:
+        """Most bytes of one RF packet: ``max_payload_bytes``, or 1 with RO=0 (every byte goes
+        at once)."""
+        return self.max_payload_bytes if self.ro_chars > 0 else 1
+
 
 @dataclass
 class ModemCounters:
@@ -240,7 +246,7 @@ class XBeeModem:
     def _plan(self) -> _Plan | None:
         cfg, c = self.config, self.config.char_s
         tau = cfg.ro_s
-        limit = cfg.max_payload_bytes if cfg.ro_chars > 0 else 1  # RO=0: every byte goes at once
+        limit = cfg.packet_bytes
         pend = len(self._pend)
         last = self._last_rx
         room = cfg.di_buffer_bytes - self._mac_bytes - pend

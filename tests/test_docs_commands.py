@@ -202,7 +202,7 @@ SIX = ("sim-bridge batch --scenario paper-cyclic --out runs/six --set vehicles.c
 RADIUSS = "sim-bridge batch --scenario paper-cyclic --out runs/x --set formation.radiuss=2"
 RADIUSS_ERR = ("sim-bridge batch: error: unknown key(s) formation.radiuss; accepted [formation]: altitude, angle_deg, "
                "min_separation, offsets, radius, shape, slots, spacing")
-FC_BAUD_ERR = ("--fc-baud 57600: the FC link at sim.control_rate_hz=100 carries 8021 B/s down and 9321 B/s up, more "
+FC_BAUD_ERR = ("--fc-baud 57600: the FC link at sim.control_rate_hz=100 carries 8142 B/s down and 9321 B/s up, more "
                "than the 5760 B/s of a 57600-baud UART (8N1); use --fc-baud >= 93210 (e.g. 921600) or a lower "
                "control rate")
 

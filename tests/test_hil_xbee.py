@@ -382,29 +382,94 @@ def test_payload_sizes_match_pymavlink():
 
 def test_budget_at_57600_baud():
     b = uart_budget.budget(57600, 3, 10.0)
+    # per second: the state burst at 10 Hz, and at 1 Hz HEARTBEAT, POSITION_TARGET_LOCAL_NED, the
+    # three link-health counters, GLOBAL_POSITION_INT, SYS_STATUS and CFG_VER + CFG_ID
+    slow = 21 + 63 + 3 * 30 + 40 + 55 + 2 * 30
     assert b.uart_bytes_per_s == 5760.0
-    assert b.tx_bytes_per_s == 80 * 10 + 21 + 63
-    assert b.rx_bytes_per_s == 2 * 884 + 21
-    assert b.tx_load == pytest.approx(884 / 5760)
+    assert b.tx_bytes_per_s == 80 * 10 + slow == 1129
+    assert b.rx_bytes_per_s == 2 * 1129 + 21
+    assert b.tx_load == pytest.approx(1129 / 5760)
     r, why = uart_budget.max_broadcast_rate_hz(57600, 3)
-    assert why == "rx UART" and r == pytest.approx(((5760 - 21) / 2 - 84) / 80, abs=0.01)
+    assert why == "rx UART" and r == pytest.approx(((5760 - 21) / 2 - slow) / 80, abs=0.01)
     assert uart_budget.budget(57600, 3, r + 0.02).worst[1] > 1.0
 
 
 def test_signed_budget_counts_the_modems_radio_status_unsigned():
     """The modem's RADIO_STATUS is never signed (docs/hardware.md): 21 bytes, not 34."""
     b = uart_budget.budget(57600, 3, 10.0, signed=True)
-    assert b.tx_bytes_per_s == 106 * 10 + 34 + 76
-    assert b.rx_bytes_per_s == 2 * 1170 + 21
+    assert b.tx_bytes_per_s == 106 * 10 + 34 + 76 + 3 * 43 + 53 + 68 + 2 * 43 == 1506
+    assert b.rx_bytes_per_s == 2 * 1506 + 21
 
 
-def test_up_budget_line_uses_the_modems_bits_per_char():
-    """``up --serial --xbee bits_per_char=11`` (8N2): 57600 / 11 B/s per UART, not 8N1's 5760."""
+def test_budget_follows_the_companions_rates():
+    """The slower messages at the scenario's rates: the link-health counters at 2 Hz add one
+    more report of three NAMED_VALUE_INT (90 B) a second; GLOBAL_POSITION_INT at 0.1 Hz
+    takes 36 B/s off."""
+    from flightcore.companion_settings import CompanionConfig
+
+    base = uart_budget.budget(57600, 3, 10.0).tx_bytes_per_s
+    assert uart_budget.budget(57600, 3, 10.0, companion=CompanionConfig(health_rate_hz=2.0)).tx_bytes_per_s \
+        == pytest.approx(base + 90)
+    assert uart_budget.budget(57600, 3, 10.0, companion=CompanionConfig(global_rate_hz=0.1)).tx_bytes_per_s \
+        == pytest.approx(base - 36)
+
+
+def test_budget_counts_what_a_companion_puts_on_the_radio():
+    """Three companions of paper-cyclic flown in process (tests/fleet_harness.py), their FC
+    reporting a battery: what each writes on its radio over 10 s of steady flight is within
+    the budget's full frames and not more than 8% under them (MAVLink 2 trims trailing zeros)."""
+    from companion.config import Setup
+    from companion.model import Port
+    from fleet_harness import RadioFleet
+    from mavio.link import mavlink2
+
+    f = RadioFleet(Setup.load("paper-cyclic"))
+    battery = mavlink2.MAVLink_sys_status_message(0, 0, 0, 0, 11100, 500, 90, 0, 0, 0, 0, 0, 0)
+    for c in f.comps:
+        c.receive(Port.AUTOPILOT, battery)
+    sent = [0] * (f.n + 1)
+    transmit = f.transmit
+
+    def counted(node, msg):
+        transmit(node, msg)
+        if f.t >= 5.0:
+            sent[node] += len(f.air[-1][1])
+
+    f.transmit = counted
+    f.run(15.0)
+    budget = uart_budget.vehicle_bytes_per_s(10.0)
+    for i in range(f.n):
+        per_s = sent[i] / 10.0
+        assert 0.92 * budget <= per_s <= budget, (i + 1, per_s, budget)
+
+
+def test_up_budget_line_uses_the_modems_settings():
+    """``up --serial --xbee bits_per_char=11`` (8N2): 57600 / 11 B/s per UART, not 8N1's 5760;
+    ``--xbee ro_chars=0`` (every byte an RF packet) fills the channel many times over."""
+    from flightcore.companion_settings import CompanionConfig
     from sim_bridge import hil
+    from sim_bridge.xbee import XBeeConfig
 
-    assert "(5760 B/s per UART)" in hil.budget_note(3, 57600, 10.0, signed=True)
-    line = hil.budget_note(3, 57600, 10.0, signed=True, bits_per_char=11)
-    assert "(5236 B/s per UART)" in line and "receives 2361 B/s (45%)" in line, line
+    companion = CompanionConfig()
+    line = hil.budget_note(3, XBeeConfig(), companion, signed=True)
+    assert "(5760 B/s per UART)" in line and "sends 1506 B/s (26%)" in line, line
+    line = hil.budget_note(3, XBeeConfig(bits_per_char=11), companion, signed=True)
+    assert "(5236 B/s per UART)" in line and "receives 3033 B/s (58%)" in line, line
+    packets = uart_budget.budget(57600, 3, 10.0, signed=True).channel_load
+    assert f"channel {packets:.0%};" in hil.budget_note(3, XBeeConfig(), companion, signed=True)
+    bytewise = uart_budget.budget(57600, 3, 10.0, signed=True, packet_bytes=1).channel_load
+    assert bytewise > 10 * packets
+    line = hil.budget_note(3, XBeeConfig(ro_chars=0), companion, signed=True)
+    assert f"channel {bytewise:.0%};" in line and "at most 0.0 Hz" in line and "channel, signed" in line, line
+    slower = hil.budget_note(3, XBeeConfig(), CompanionConfig(broadcast_rate_hz=5.0), signed=True)
+    assert "broadcasts at 5 Hz" in slower and "sends 976 B/s" in slower, slower
+
+
+def test_smaller_rf_packets_cost_more_channel():
+    """Each packet pays its header, CSMA access and IFS: 40-byte packets (``--xbee
+    max_payload_bytes=40``) take more of the channel than 100-byte ones for the same bytes."""
+    assert uart_budget.budget(57600, 3, 10.0, packet_bytes=40).channel_load \
+        > 1.2 * uart_budget.budget(57600, 3, 10.0).channel_load
 
 
 def test_channel_binds_when_the_uart_is_fast():
@@ -415,7 +480,7 @@ def test_channel_binds_when_the_uart_is_fast():
 
 def test_fc_link_needs_more_than_57600_baud_at_100_hz():
     down, up = uart_budget.fc_link_bytes_per_s(100.0)
-    assert down == 80 * 100 + 21 and up == 93 * 100 + 21
+    assert down == 80 * 100 + 21 + 55 + 66 and up == 93 * 100 + 21  # + the battery's SYS_STATUS, BATTERY_STATUS
     assert uart_budget.fc_min_baud(100.0) == 93210
     assert uart_budget.fc_min_baud(100.0, signed=True) > 115200 * 0.9
 
