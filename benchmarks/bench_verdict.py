@@ -10,8 +10,10 @@ Each case is a ring (vehicle i hears i + 1, the last hears vehicle 1) plus 0-3 r
 directed chords on 4-10 vehicles, a consensus gain of 0.5, 1, 1.5 or 2, normalised or not
 (every draw uniform), flown as the issue's n = 7 case was: base ``paper-cyclic`` (its three
 initial positions, the others on its grid), ``formation.shape = "polygon"``, radius 1.5 m,
-CM reference (0, 0), 600 s, ``topology.force = true`` so that refused topologies fly too.
-For each case:
+CM reference (0, 0), 600 s, ``topology.force = true`` so that refused topologies fly too,
+and ``safety.min_separation = 0``: the law without the collision avoidance, as the n = 7
+case and the tables of docs/reproduction.md were measured (the avoidance came later and is
+on by default; :func:`last_saturated_s` mirrors the law without its term). For each case:
 
 * the **linear verdict** (``mission.stability``): accepted or refused, and its linear-zone
   estimate 4 / |Re|; it *promises* settling within the run when accepted with an estimate
@@ -81,7 +83,8 @@ def overrides(case: dict, duration: float) -> list[str]:
             "topology.kind=custom", f"topology.edges={json.dumps(case['edges'])}",
             f"law.consensus_gain={case['gain']!r}",
             f"law.normalise_consensus={'true' if case['normalise'] else 'false'}",
-            "reference.waypoints=[{t=0.0,x=0.0,y=0.0}]", f"duration={duration!r}", "topology.force=true"]
+            "reference.waypoints=[{t=0.0,x=0.0,y=0.0}]", f"duration={duration!r}", "topology.force=true",
+            "safety.min_separation=0"]
 
 
 def last_saturated_s(m, t: np.ndarray, states: np.ndarray) -> float:

@@ -197,3 +197,24 @@ def test_a_long_run_is_checked_up_to_600_s_past_its_last_reference_change():
     short = verdict.simulated_check(scenario.load("paper-cyclic", ["duration=30"]).resolve())
     assert short.window_s == 30.0 and math.isnan(short.run_s)
     assert "does not settle within the 30 s run" in short.warning
+
+
+def test_the_random_digraph_benchmark_flies_the_law_without_the_avoidance():
+    """benchmarks/bench_verdict.py flies its cases as the n = 7 case and docs/reproduction.md's
+    300-digraph tables were measured: without the collision avoidance (on by default since it
+    came). Its case 2 (ring of 4 plus 1>3, 4>3, unit gain) is the doc's row: 0.608 m off at
+    600 s in the flight, not settled."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_verdict.py"
+    spec = importlib.util.spec_from_file_location("bench_verdict", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    case = bench.draw_cases(3, 17)[2]
+    assert case["n"] == 4 and case["chords"] == [[1, 3], [4, 3]] and case["gain"] == 1.0
+    m = scen.load("paper-cyclic", bench.overrides(case, bench.DURATION_S)).resolve()
+    assert m.scenario.safety.min_separation == 0.0
+    fl = batch.simulate(m)
+    st = verdict.settling(m, fl.t, fl.states[:, 0])
+    assert not st.settled and st.distance_error_m[-1] == pytest.approx(0.608, abs=0.001)
