@@ -102,6 +102,7 @@ def test_plot_run_writes_every_png(run_dir: Path, tmp_path: Path) -> None:
 
 def test_plot_run_defaults_to_run_dir(run_dir: Path) -> None:
     paths = plot_run(run_dir)
+    assert [p.name for p in paths] == EXPECTED_PNGS  # every figure, not none (all() of [] is True)
     assert all(p.parent == run_dir and p.is_file() for p in paths)
 
 
