@@ -359,4 +359,8 @@ def test_the_batch_radio_offers_the_sys_status_frames_too():
     assert offered(1.0) - offered(0.01) == 3 * 9
     with_batt = channel.node_budget(RadioConfig(), 10.0)
     without = channel.node_budget(RadioConfig(), 10.0, battery_rate_hz=0.0)
-    assert with_batt > without and (with_batt - without) * 1000 == pytest.approx(4.0, abs=1.0)  # ~4 ms/s of air
+    # one signed SYS_STATUS a second: 31 + 25 = 56 bytes, (6 + 11 + 56) * 8 / 250 kb/s = 2.336 ms
+    # on air, + the mean backoff 3.5 * 20 symbols (1.12 ms), CCA 8 (0.128 ms), turnaround 12
+    # (0.192 ms) and an LIFS of 40 (0.64 ms) at 16 us a symbol: 4.416 ms of channel a second
+    sys_status_s = (6 + 11 + 56) * 8 / 250e3 + (3.5 * 20 + 8 + 12 + 40) * 16e-6
+    assert (with_batt - without) == pytest.approx(sys_status_s, rel=1e-9)
