@@ -42,7 +42,9 @@ def test_unmodelled_radio_settings_are_refused_by_name():
 
 def test_batch_delivery_follows_loss_and_channel():
     """30% independent loss on 3 vehicles: about 70% of in-range frames arrive, nearly all
-    get on the air; 12 vehicles at 10 Hz fill the channel: access near the measured 0.86."""
+    get on the air; 12 vehicles at 10 Hz fill the channel: access near the 0.81 measured on
+    the event-driven medium (the batch draws from the model's curve, so the model alone
+    would be the batch engine checked against itself)."""
     r = batch.simulate(scenario.load("paper-cyclic", ["radio.loss=0.3", "duration=20"]).resolve(), record=False)
     s = r.radio_summary()
     assert s["channel_access"] > 0.99 and abs(s["delivered_fraction"] - 0.7) < 0.02
@@ -52,3 +54,5 @@ def test_batch_delivery_follows_loss_and_channel():
     s = batch.simulate(m, record=False).radio_summary()
     expected = float(channel.access_staggered(12 * channel.node_budget(RadioConfig(), 10.0)))
     assert abs(s["channel_access"] - expected) < 0.02
+    _, measured = channel.calibrate(12, 10.0, True, duration_s=20.0, seed=1)  # the medium itself: 0.816
+    assert abs(s["channel_access"] - measured) < 0.03, (s["channel_access"], measured)
