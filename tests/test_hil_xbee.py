@@ -369,7 +369,7 @@ def test_frame_stream_skips_garbage_and_mangled_frames():
     s = FrameStream()
     assert s.feed(b"\x00\x01" + bytes(bad) + good[:5]) == []
     assert s.feed(good[5:]) == [good]
-    assert s.skipped_bytes >= 2
+    assert s.skipped_bytes == 2 + len(bad)  # the garbage and every byte of the mangled frame, none of good
 
 
 # ------------------------------------------------------------------ budget
