@@ -47,8 +47,14 @@ def test_batch_prints_checkpoints_in_time_order_and_a_rate_without_the_kernel_lo
     lines = p.stdout.splitlines()
     head = lines[0]
     assert " M vehicle-steps/s after the first chunk; " in head and "loading or compiling the kernels" in head
-    rate = float(head.split("(")[1].split(" M vehicle-steps/s")[0])
-    assert rate > 0.05  # the old figure counted the kernel load: 0.0 M
+    float(head.split("(")[1].split(" M vehicle-steps/s")[0])  # a number, whatever this host's speed
+    # the arithmetic, on a clock whose first chunk (1 of 10 simulated s) took 5 s of loading:
+    # 3e7 vehicle-steps, the last 9/10 of them in 0.9 s: 30 M/s; the first chunk's 3e6 steps
+    # take 0.1 s of its 5 s, 4.90 s the load (counting it, the old figure: 3e7 / 5.9 s = 5.1 M)
+    clock = cli._ChunkClock()
+    clock.marks = [(1.0, 5.0), (4.0, 5.3), (10.0, 5.9)]
+    assert clock.rate_text(30_000_000) == ("30.0 M vehicle-steps/s after the first chunk; "
+                                           "4.90 s loading or compiling the kernels")
     times = [float(x.split("t=")[1].split(" s")[0]) for x in lines if x.strip().startswith("t=")]
     assert times == [9.95]
     one = run_cli("batch", "--scenario", "paper-chain", "--out", str(tmp_path / "s"), "--duration", "1")
