@@ -332,11 +332,16 @@ def test_set_position_target_with_a_bad_value_changes_nothing(field, value):
     before = b.c.reference()
     vals = dict(x=2.0, y=1.0, z=-1.0, yaw=0.0)
     vals[field] = value
-    b.ground(mav.MAVLink_set_position_target_local_ned_message(
+    out = b.ground(mav.MAVLink_set_position_target_local_ned_message(
         0, 1, 191, mav.MAV_FRAME_LOCAL_NED, 0b0000_1001_1111_1000, vals["x"], vals["y"], vals["z"],
         0, 0, 0, 0, 0, 0, vals["yaw"], 0))
     assert b.c.reference() == before
-    assert b.c.counters.nan_dropped + b.c.counters.out_of_range >= (0 if field == "z" and value == 5.0 else 1)
+    # a non-finite value is a NaN drop, one past the wire's bounds out of range; z = 5 (NED: 5 m
+    # below the ground) is a plausible number refused as an altitude: neither counter
+    want = (1, 0) if not math.isfinite(value) else (0, 0) if field == "z" else (0, 1)
+    assert (b.c.counters.nan_dropped, b.c.counters.out_of_range) == want
+    texts = [str(o.msg.text) for o in out if o.msg.get_type() == "STATUSTEXT"]
+    assert any(t.startswith(f"SET_POSITION_TARGET {field}=") and "refuse" in t for t in texts), texts
 
 
 @pytest.mark.parametrize("x, vx", [(math.nan, 0.0), (1e30, 0.0), (0.0, 1e4)])
