@@ -44,12 +44,16 @@ def _closure(graph, start):
 
 def test_no_collaborator_of_the_companion_imports_it():
     g = _imports("companion")
+    # the graph holds vehicle.py's collaborators (an empty one would pass vacuously)
+    assert {"ground", "messages", "neighbours", "params", "ratecontrol"} <= _closure(g, "vehicle"), g
     for dep in _closure(g, "vehicle"):
         assert "vehicle" not in _closure(g, dep), f"companion/{dep}.py imports companion/vehicle.py back"
 
 
 def test_no_import_cycle():
+    assert "a" in _closure({"a": {"b"}, "b": {"c"}, "c": {"a"}}, "a")  # a cycle is found
     for pkg in ("companion", "sim_bridge"):
         g = _imports(pkg)
+        assert len(g) >= 10 and sum(map(len, g.values())) >= 20, (pkg, g)  # the imports were read
         for mod in g:
             assert mod not in _closure(g, mod), f"{pkg}/{mod}.py imports itself through a cycle"
