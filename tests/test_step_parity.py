@@ -189,13 +189,18 @@ def test_every_module_with_compiled_code_keys_the_compile_cache():
 
     root = Path(_compile.__file__).resolve().parent.parent
     listed = {p.resolve() for p in _compile._SOURCES}
+    users = []
     for pkg in ("flightcore", "sim_bridge", "companion", "mavio", "groundstation"):
         for path in (root / pkg).rglob("*.py"):
             tree = ast.parse(path.read_text())
             uses = any(isinstance(n, ast.ImportFrom) and n.module and n.module.endswith("_compile")
                        and any(a.name == "jit" for a in n.names) for n in ast.walk(tree))
             if uses:
+                users.append(path)
                 assert path.resolve() in listed, f"{path} compiles with jit but is not in _compile._SOURCES"
+    # the search finds the compiled modules it is about (none found would check nothing)
+    assert {"flightcore/law.py", "flightcore/step.py", "sim_bridge/dynamics.py", "sim_bridge/kernel.py"} <= {
+        p.relative_to(root).as_posix() for p in users}, users
 
 
 def test_no_compiled_source_uses_what_numbas_blas_probe_chooses():
