@@ -286,10 +286,14 @@ def test_status_fields():
     m.poll(1.0)
     s1, s2 = m.status(1), m.status(2)
     assert (s2.rssi, s1.remrssi, s1.txbuf, s2.delivered) == (254, 254, 100, 4)
-    assert 0 <= s1.noise <= 254
+    # alone on the channel, node 1's four CCAs all found it idle; node 2 never sensed it
+    assert (s1.noise, s1.remnoise) == (0, 255)
     from pymavlink.dialects.v20 import common
     mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
-    assert len(common.MAVLink_radio_status_message(**s1.mavlink_fields()).pack(mav)) > 0
+    frame = common.MAVLink_radio_status_message(**s1.mavlink_fields()).pack(mav)
+    back, = common.MAVLink(None).parse_buffer(frame)
+    assert back.get_type() == "RADIO_STATUS" and {k: getattr(back, k) for k in s1.mavlink_fields()} == {
+        "rssi": 255, "remrssi": 254, "txbuf": 100, "noise": 0, "remnoise": 255, "rxerrors": 0, "fixed": 0}
 
 
 def test_rssi_tracks_loss_over_window():
