@@ -121,6 +121,10 @@ def test_an_avoidance_that_never_acts_changes_nothing():
     off = batch.simulate(scenario.load("paper-cyclic", ["safety.min_separation=0", "duration=20"]).resolve())
     idle = batch.simulate(scenario.load("paper-cyclic", ["safety.min_separation=0.1", "safety.margin=0.01",
                                                          "safety.lag=0", "safety.decel=10", "duration=20"]).resolve())
+    # the term is on (reach min_separation + margin = 0.11 m, no lag) where the other run has none,
+    # and never within reach: equal runs are then the term idle, not the term missing
+    assert idle.mission.avoid_range_m == pytest.approx(0.1 + 0.01, abs=1e-12) and off.mission.avoid_range_m == 0.0
+    assert _min_sep(off) > 0.5
     np.testing.assert_array_equal(off.states, idle.states)
     np.testing.assert_array_equal(off.inputs, idle.inputs)
 
