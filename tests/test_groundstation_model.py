@@ -220,7 +220,8 @@ def test_coordination_and_cm_error_from_targets():
     m.vehicles[1].position = (m.vehicles[1].position[0] + 0.3, m.vehicles[1].position[1], 1.0)
     coord, cm = m.errors()
     assert cm == pytest.approx(0.1, abs=1e-6)
-    assert coord > 0.1
+    # RMS over the 3 pairs of the relative error: 0.3 m in the two pairs with vehicle 1, 0 in (2, 3)
+    assert coord == pytest.approx(math.sqrt((0.3 ** 2 + 0.3 ** 2 + 0.0) / 3), abs=1e-6)
     assert m.cm_reference() == pytest.approx((2.0, 1.0), abs=1e-6)
 
 
