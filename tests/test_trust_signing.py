@@ -196,7 +196,10 @@ def test_outgoing_stamps_follow_the_clock_and_never_go_back():
         f = tx.encode(heartbeat())
         stamps.append(int.from_bytes(f[-12:-6], "little"))
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
-    assert stamps[2] - stamps[0] >= 5 * TICKS_PER_S
+    # MAVLink 2 signing: 10 us units since 2015-01-01 00:00 UTC (1420070400 s); a stamp is the
+    # clock's, or one more than the last when the clock stood still or went back
+    s0 = (1_700_000_000 - 1_420_070_400) * 100_000
+    assert stamps == [s0, s0 + 1, s0 + 500_000, s0 + 500_001, s0 + 500_002]  # 5 s later, then +1, +1
 
 
 def test_stream_table_is_bounded():
