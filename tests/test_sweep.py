@@ -6,6 +6,7 @@ import csv
 import io
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -302,9 +303,16 @@ def test_a_scheduler_address_that_is_none_is_refused_before_anything_runs(tmp_pa
 def test_progress_lines_and_math():
     buf = io.StringIO()
     p = sweep_exec.Progress(4, buf, every_s=math.inf)
-    p.advance(2)
-    p.advance(2)
-    assert buf.getvalue().startswith("sweep: 4/4 runs (100%)")
+    p.advance(2)  # half done, no line due (every_s is inf): nothing yet
+    assert buf.getvalue() == ""
+    p.advance(2)  # done: the one closing line
+    assert re.fullmatch(r"sweep: 4/4 runs \(100%\) in \d+\.\d s\n", buf.getvalue()), buf.getvalue()
+    third = io.StringIO()
+    q = sweep_exec.Progress(3, third, every_s=0.0)  # a line at every advance
+    q.advance(1)
+    q.advance(1)
+    assert [line.split(" in ")[0] for line in third.getvalue().splitlines()] == [
+        "sweep: 1/3 runs (33%)", "sweep: 2/3 runs (67%)"]
 
 
 def test_a_run_and_a_sweep_do_not_share_a_directory(tmp_path, capsys):
