@@ -37,6 +37,9 @@ def test_slowdown_is_bounded_and_returns_to_zero():
     assert r.slowdown_ms == 0 and r.rate_hz(100) == pytest.approx(10.0)
 
 
+TICK_MS = 10  # the companion's step (its autopilot's state period)
+
+
 def _state():
     s = np.zeros(12)
     s[2] = 1.0
@@ -54,7 +57,7 @@ class Vehicle:
         s = _state()
         out = self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.attitude(self.t_ms, s)))
         out += self.c.receive(Port.AUTOPILOT, self.fc.relay(messages.local_position(self.t_ms, s)))
-        self.t_ms += 10
+        self.t_ms += TICK_MS
         return out
 
     def radio_status(self, txbuf):
@@ -80,7 +83,15 @@ def test_a_full_radio_buffer_slows_the_broadcasts_and_says_so():
     assert n_free == 50 and not texts
     n_busy, texts = v.fly(20.0, txbuf=10)  # +60 ms per RADIO_STATUS
     assert v.c.schedule.rate.slowdown_ms == 20 * 60
-    assert n_busy < 0.5 * 200
+    # each broadcast is due one interval (100 ms + the slowdown then) after the last, the
+    # slowdown growing 60 ms a second from the first RADIO_STATUS (at 5 s): 40 in the 20 s
+    due, slowdown, want = 5000 + 30, 0, 0  # vehicle 2's slot: 33 ms on the 10 ms step grid
+    for t_ms in range(5000, 25000, TICK_MS):
+        if t_ms >= due:
+            want, due = want + 1, t_ms + 100 + slowdown
+        if t_ms % 1000 == 0:
+            slowdown += 60
+    assert want == 40 and abs(n_busy - want) <= 1, (n_busy, want)  # +-1: where the slot falls on the grid
     assert texts[0].startswith("radio congested: txbuf 10%, broadcasts ")
     assert len(texts) == 1  # one report: the state did not change again
 
