@@ -145,8 +145,11 @@ def test_reports_are_rate_limited_when_the_buffer_flaps():
     texts = []
     for k in range(30):  # congested / clear every other second
         out = v.fly(1.0, txbuf=30 if k % 2 == 0 else 100)[1]
-        texts += out
-    assert 1 <= len(texts) <= 30 / REPORT_PERIOD_S + 1
+        texts += [(k, t.split(":")[0]) for t in out]
+    assert len(texts) <= 30 / REPORT_PERIOD_S + 1
+    # a report at the first change, then at the first change of the other way at least
+    # REPORT_PERIOD_S (10 s) after the last: congested at 0 s, clear at 11 s, congested at 22 s
+    assert texts == [(0, "radio congested"), (11, "radio clear"), (22, "radio congested")]
 
 
 def test_radio_status_from_another_sender_or_unknown_txbuf_is_ignored():
