@@ -427,10 +427,15 @@ class Runner:
         self._watch_gcs(now)
         if now >= self._next_report:
             self._next_report = now + REPORT_PERIOD_S
-            rep = self.link_report()
-            if rep != self._reported:
-                self._reported = rep
-                log.info("vehicle %d: link health %s", self.companion.sysid, rep)
+            self._report_links()
+
+    def _report_links(self) -> None:
+        """The ``link health`` log line, when the links' drops changed since the last one
+        (none at all yet is no change: the first line comes with the first drop)."""
+        rep = self.link_report()
+        if rep != self._reported and (self._reported is not None or any(rep.values())):
+            self._reported = rep
+            log.info("vehicle %d: link health %s", self.companion.sysid, rep)
 
     def _nothing_heard_hint(self, silent_s: float) -> None:
         """No state yet and nothing at all came on the autopilot link: say where it sends, and

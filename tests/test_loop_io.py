@@ -264,3 +264,26 @@ def test_the_nothing_heard_hint_is_not_logged_when_frames_came_and_were_dropped(
         runner._nothing_heard_hint(10.0)
         assert any("nothing received on the autopilot link udpout:10.0.0.1:14601" in r.getMessage()
                    for r in caplog.records)
+
+
+def test_the_link_health_line_is_logged_only_when_the_drops_changed(caplog):
+    """``link health {...}`` every 10 s when the counters changed (docs/companion.md): a
+    companion whose links dropped nothing logs none (it logged an empty report at 10 s)."""
+    from types import SimpleNamespace
+
+    from mavio.link import LinkCounters
+
+    c = Companion.from_scenario(1, "paper-cyclic")
+    link = SimpleNamespace(url="udpout:127.0.0.1:9", counters=LinkCounters())
+    runner = Runner(c, link, None)
+
+    def lines():
+        return [r.getMessage() for r in caplog.records if "link health" in r.getMessage()]
+
+    with caplog.at_level("INFO", logger="companion"):
+        runner._report_links()
+        assert lines() == []
+        link.counters.drops["bad_crc"] = 3
+        runner._report_links()
+        runner._report_links()  # unchanged: no second line
+        assert lines() == ["vehicle 1: link health {'autopilot': {'bad_crc': 3}}"]
