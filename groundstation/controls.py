@@ -15,10 +15,9 @@ answer), at most ``FLEET_ATTEMPTS`` times in all; a refusal stops the sequence.
 
 Bursts (the parameter requests at first contact are eight per vehicle) go through an outbox
 drained at ``OUTBOX_PER_TICK`` frames per tick: the radio's transmit queue holds 16 frames
-(docs/radio.md), so a burst sent at once would be cut. A PARAM_SET to one vehicle not
-echoed within ``PARAM_RETRY_S`` is sent again, at most ``PARAM_ATTEMPTS`` times in all; so
-is a COMMAND_LONG without its COMMAND_ACK after ``COMMAND_RETRY_S`` (with ``confirmation``
-counting the retransmissions, as the MAVLink command protocol asks).
+(docs/radio.md), so a burst sent at once would be cut. A COMMAND_LONG without its
+COMMAND_ACK after ``COMMAND_RETRY_S`` is sent again (with ``confirmation`` counting the
+retransmissions, as the MAVLink command protocol asks).
 
 The kill switch (:meth:`Controls.kill`) is a forced disarm, COMMAND_LONG ARM_DISARM with
 param1 = 0 and param2 = 21196 (the companions disarm at once, in the air too): it cancels
@@ -54,8 +53,6 @@ DEFAULT_STICK_RATE_RADPS = 0.5  # YAW_STICK_RATE until the leader echoes its own
 REQUESTED_PARAMS = tuple(PARAM_KEYS) + ("YAW_STICK_RATE", "LEADER_SYSID")
 OUTBOX_PER_TICK = 3  # frames per 50 ms tick: 60 frames/s, well inside the radio's budget
 OUTBOX_PER_TICK_LOW_TXBUF = 1  # when the radio reports txbuf below 50 %
-PARAM_RETRY_S = 2.0
-PARAM_ATTEMPTS = 3
 REQUEST_RETRY_S = 5.0
 COMMAND_RETRY_S = 1.5
 COMMAND_ATTEMPTS = 3
@@ -370,8 +367,8 @@ class Controls:
                         self.outbox.append(commands.param_request_read(sysid, name))
 
     def tick(self) -> int:
-        """Every 50 ms: the yaw stick, parameter retries, then up to OUTBOX_PER_TICK queued
-        frames. Returns the number of frames sent."""
+        """Every 50 ms: the yaw stick, the kill, command retries, the fleet-wide parameter
+        sequence, then up to OUTBOX_PER_TICK queued frames. Returns the number of frames sent."""
         sent = int(self.stick_tick())
         now = self.clock()
         self._kill_tick(now)
@@ -379,13 +376,6 @@ class Controls:
             return sent  # the radio's queue is the kill's
         self._retry_commands(now)
         self._fleet_tick(now)
-        for req in self.model.params.values() if not self.outbox else ():
-            if req.fleet:
-                continue
-            if req.status == "pending" and now - req.sent_s > PARAM_RETRY_S and req.attempts < PARAM_ATTEMPTS:
-                req.attempts += 1
-                req.sent_s = now
-                self.outbox.append(commands.param_set(req.sysid, req.name, req.value))
         budget = OUTBOX_PER_TICK if self.model.radio.txbuf >= 50 else OUTBOX_PER_TICK_LOW_TXBUF
         while self.outbox and budget > 0:
             self._send(self.outbox.popleft())

@@ -130,7 +130,6 @@ class ParamRequest:
     value: float
     sent_s: float
     status: str = "pending"  # pending, accepted, refused
-    attempts: int = 1
     echo: float | None = None
     reason: str = ""
     fleet: bool = False  # one PARAM_SET to target_system 0: a fleet-wide change (companion/agreement.py)
