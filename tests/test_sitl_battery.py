@@ -72,7 +72,7 @@ def test_vehicle_3_goes_critical_and_lands_the_others_keep_their_slots(run):
     assert np.all(np.abs(pos[late, 0:2, 2] - 1.0) < 0.05), "vehicles 1 and 2 keep the formation altitude"
     # measured (collision avoidance on, the default): 0.078 m from t = 20 s (the pair still
     # closing in from the scenario's initial positions, 2.5 m apart), 0.024 m from 22 s,
-    # 0.018 m from 25 s, 0.004 m from 30 s, 0.0001 m at the end
+    # 0.018 m from 25 s, 0.004 m from 30 s, 4.8e-5 m at the end (39.95 s)
     assert np.all(np.abs(d12[ts >= 22.0] - SIDE) < 0.05)
     assert abs(d12[-1] - SIDE) < 0.01
     # their own slots: the pair's centre less their slots' is the CM reference (3, 0)
