@@ -27,10 +27,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_bridge.supervise import signal_group, spawn, terminate
+from sim_bridge.supervise import WRITING_MAX_S, output_progress, signal_group, spawn, terminate
 
 HOST = "127.0.0.1"
-STOP_TIMEOUT_S = 20.0  # the launcher stops the bridge (which writes its files) then the companions
+STOP_TIMEOUT_S = 20.0  # the launcher stops the bridge (which writes its files) then the companions: killed
+# once the run directory's files stood still this long (sim_bridge.supervise.output_progress)
 KILL_WAIT_S = 10.0
 
 
@@ -161,7 +162,8 @@ class SitlStack:
         if self.proc is None:
             return None
         p = self.proc
-        terminate(p, timeout_s, KILL_WAIT_S)
+        out = self.out  # a long run's files take their time: the wait lasts while they are written
+        terminate(p, timeout_s, KILL_WAIT_S, progress=lambda: output_progress(out), max_s=WRITING_MAX_S + timeout_s)
         deadline = time.monotonic() + 5.0
         for pid in self.recorded_pids():
             while alive(pid) and time.monotonic() < deadline:

@@ -51,12 +51,12 @@ from .output import dumps_summary
 from .radio import RadioConfig
 from .serve import (DEFAULT_BASE_PORT, DEFAULT_GCS_URL, DEFAULT_RADIO_BASE_PORT, add_run_arguments, check_gcs_url,
                     check_port_block, check_spin_wait, check_stagger, load_mission)
-from .supervise import spawn, terminate, terminate_all
+from .supervise import WRITING_MAX_S, output_progress, spawn, terminate, terminate_all
 from .udp import parse_udp_url, pick_port_block, udp_port_free
 
 HOST = "127.0.0.1"
 TERM_TIMEOUT_S = 5.0  # SIGTERM -> SIGKILL
-BRIDGE_STOP_TIMEOUT_S = 15.0  # a stopping bridge writes its files first
+BRIDGE_STOP_TIMEOUT_S = 15.0  # a stopping bridge writes its files first: killed once it wrote nothing this long
 POLL_S = 0.1
 RESTART_DELAY_S = 1.0
 MAX_RESTARTS = 10  # per companion and run; then the run stops as for `stop`
@@ -220,8 +220,10 @@ def build_specs(args, n: int, fc_base: int, radio_base: int, out: Path,
 class Launcher:
     """Starts processes, watches them, and always stops every one it started."""
 
-    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None, policy: str | None = None):
+    def __init__(self, log=None, companion_exit: str = "stop", on_restart=None, policy: str | None = None,
+                 run_dir: Path | None = None):
         self.children: list[Child] = []
+        self.run_dir = run_dir  # where the bridge writes its files as it stops (its stop waits while it does)
         self.policy = policy  # the children's scheduling policy (mavio.loop.set_policy; None: this one's)
         self.log = log or (lambda msg: print(f"sim-bridge up: {msg}", file=sys.stderr, flush=True))
         self.stop_signal: int | None = None
@@ -253,7 +255,7 @@ class Launcher:
             if self.stop_signal is not None:
                 self.log(f"stopping on signal {signal.Signals(self.stop_signal).name}")
                 self.stopped_by = f"{signal.Signals(self.stop_signal).name} to sim-bridge up"
-                self._stop(bridge, BRIDGE_STOP_TIMEOUT_S)
+                self._stop_bridge(bridge)
                 return 128 + self.stop_signal
             rc = bridge.proc.poll()
             if rc is not None:
@@ -316,6 +318,30 @@ class Launcher:
         p = child.proc
         terminate(p, timeout_s, TERM_TIMEOUT_S, on_kill=lambda: self.log(
             f"{child.spec.name} (pid {p.pid}) ignored SIGTERM for {timeout_s:g} s; killing it"))
+        self._close_log(child)
+
+    def _stop_bridge(self, child: Child) -> None:
+        """SIGTERM, then wait while the bridge writes its run files (``run_dir``): killed
+        once nothing moved there for BRIDGE_STOP_TIMEOUT_S, or WRITING_MAX_S after the signal
+        (a 20-vehicle hour's files take ~11 s); without a run directory, BRIDGE_STOP_TIMEOUT_S in all."""
+        p, run_dir = child.proc, self.run_dir
+        if run_dir is None:
+            self._stop(child, BRIDGE_STOP_TIMEOUT_S)
+            return
+        start = time.monotonic()
+
+        def killing() -> None:
+            after = time.monotonic() - start
+            why = (f"still running {after:.0f} s after SIGTERM" if after >= WRITING_MAX_S else
+                   f"wrote nothing in {run_dir} for {BRIDGE_STOP_TIMEOUT_S:g} s ({after:.0f} s after SIGTERM)")
+            self.log(f"{child.spec.name} (pid {p.pid}) {why}; killing it")
+
+        terminate(p, BRIDGE_STOP_TIMEOUT_S, TERM_TIMEOUT_S, progress=lambda: output_progress(run_dir),
+                  on_kill=killing)
+        self._close_log(child)
+
+    @staticmethod
+    def _close_log(child: Child) -> None:
         if child.log_fh is not None:
             child.log_fh.close()
             child.log_fh = None
@@ -325,7 +351,7 @@ class Launcher:
         rest together (signalled at once, so the stop takes the slowest one's time)."""
         for c in [c for c in self.children if c.spec.role == "bridge"]:
             try:
-                self._stop(c, BRIDGE_STOP_TIMEOUT_S)
+                self._stop_bridge(c)
             except Exception as exc:  # noqa: BLE001 - keep stopping the others
                 self.log(f"could not stop {c.spec.name} (pid {c.proc.pid}): {exc}")
         rest = [c for c in self.children if c.spec.role != "bridge"]
@@ -547,7 +573,7 @@ def cmd_up(args) -> int:
         raise UsageError(str(exc)) from exc
     launcher: Launcher = Launcher(companion_exit=args.companion_exit,
                                   on_restart=lambda: _write_endpoints(out, launcher.children, key_path),
-                                  policy=policy)
+                                  policy=policy, run_dir=out)
     old = {s: signal.signal(s, launcher.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     pty_set = None
     try:

@@ -72,10 +72,65 @@ def signal_group(pid: int, sig: int) -> None:
 
 
 def terminate(p: subprocess.Popen, timeout_s: float, kill_wait_s: float,
-              on_kill: Callable[[], None] | None = None) -> None:
+              on_kill: Callable[[], None] | None = None, progress: Callable[[], object] | None = None,
+              max_s: float | None = None) -> None:
     """Stop a running child and its group: SIGTERM, ``timeout_s`` to exit, then SIGKILL
-    (``on_kill`` is told first) and ``kill_wait_s`` more. A child that has exited is left."""
-    terminate_all([p], timeout_s, kill_wait_s, on_kill=None if on_kill is None else lambda _p: on_kill())
+    (``on_kill`` is told first) and ``kill_wait_s`` more. A child that has exited is left.
+
+    ``progress``: a value that changes while the stopping child is still doing its work (for
+    a bridge, :func:`output_progress` of its run directory: the files it writes on its way
+    out). Each change gives it ``timeout_s`` more, at most ``max_s`` in all (default
+    :data:`WRITING_MAX_S`): a long run's files are not cut short, a hung child is still killed
+    ``timeout_s`` after it last moved."""
+    if progress is None:
+        terminate_all([p], timeout_s, kill_wait_s, on_kill=None if on_kill is None else lambda _p: on_kill())
+        return
+    if p.poll() is not None:
+        return
+    max_s = WRITING_MAX_S if max_s is None else max_s
+    signal_group(p.pid, signal.SIGTERM)
+    start = quiet_since = time.monotonic()
+    last = progress()
+    while True:
+        try:
+            p.wait(PROGRESS_POLL_S)
+            return
+        except subprocess.TimeoutExpired:
+            pass
+        now = time.monotonic()
+        seen = progress()
+        if seen != last:
+            last, quiet_since = seen, now
+        if now - quiet_since >= timeout_s or now - start >= max_s:
+            break
+    if on_kill is not None:
+        on_kill()
+    signal_group(p.pid, signal.SIGKILL)
+    p.wait(kill_wait_s)
+
+
+PROGRESS_POLL_S = 0.25
+WRITING_MAX_S = 600.0  # a stopping child that keeps writing is killed this long after SIGTERM all the same
+RUN_OUTPUTS = ("trajectory.csv", "inputs.csv", "summary.json")  # what a bridge writes as it ends (sim_bridge.output)
+
+
+def output_progress(run_dir) -> tuple:
+    """What changes while a stopping bridge writes its run directory: the size and
+    modification time of its run files and of every ``*.part`` file there (the files being
+    written); the companions' logs beside them do not count. () when it cannot be read."""
+    try:
+        with os.scandir(run_dir) as it:
+            found = []
+            for e in it:
+                if e.name in RUN_OUTPUTS or e.name.endswith(".part"):
+                    try:
+                        st = e.stat(follow_symlinks=False)
+                    except OSError:  # replaced meanwhile (.part -> final): the next look sees it
+                        continue
+                    found.append((e.name, st.st_size, st.st_mtime_ns))
+            return tuple(sorted(found))
+    except OSError:
+        return ()
 
 
 def terminate_all(procs: list[subprocess.Popen], timeout_s: float, kill_wait_s: float,
