@@ -527,6 +527,18 @@ def builtin_names() -> list[str]:
     return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
 
 
+def read_text(path: Path, origin: str) -> str:
+    """The text of ``path`` (``origin`` names it in the error): a file that is not UTF-8
+    text or cannot be read is a ConfigError naming it, not a traceback."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{origin} is not UTF-8 text (byte {exc.start}: {exc.reason}); "
+                          "a TOML file is expected") from None
+    except OSError as exc:
+        raise ConfigError(f"{origin}: cannot read it ({exc.strerror or exc})") from None
+
+
 def _read_toml(text: str, origin: str) -> dict:
     try:
         return tomllib.loads(text)
@@ -555,9 +567,9 @@ def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -
         p = _beside / p
     if p.suffix == ".toml" or p.is_file():
         if not p.is_file():
-            raise ConfigError(f"scenario file {str(p)!r} does not exist"
+            raise ConfigError(f"scenario file {str(p)!r} " + ("is a directory" if p.is_dir() else "does not exist")
                               + (f" (base of a scenario file in {str(_beside)!r})" if _beside is not None else ""))
-        table = _read_toml(p.read_text(), f"scenario file {p}")
+        table = _read_toml(read_text(p, f"scenario file {p}"), f"scenario file {p}")
         table.setdefault("name", p.stem)
         beside: Path | None = p.parent
     else:
@@ -693,7 +705,8 @@ def given_keys(name_or_path: str, settings, varied=()) -> GivenKeys:
     file_keys: set[str] = set()
     p = Path(name_or_path)
     if name_or_path and (p.suffix == ".toml" or p.is_file()):
-        _walk_keys(_read_toml(p.read_text(), f"scenario file {name_or_path}"), "", file_keys)
+        origin = f"scenario file {name_or_path}"
+        _walk_keys(_read_toml(read_text(p, origin), origin), "", file_keys)
     return GivenKeys(frozenset(_setting_keys(settings)), frozenset(file_keys),
                      frozenset(k for k in _setting_keys(varied) if k in FEATURE_SWITCHES))
 

@@ -66,3 +66,23 @@ def test_batch_twice_into_a_directory_named_like_the_built_in(tmp_path, monkeypa
     for _ in range(2):
         assert cli.main(["batch", "--scenario", "paper-chain", "--out", "paper-chain", "--duration", "0.5"]) == 0
     assert (tmp_path / "paper-chain" / "summary.json").is_file()
+
+
+@pytest.mark.parametrize("where", ["file", "base"])
+def test_a_scenario_file_that_is_not_text_exits_2_naming_it(tmp_path, capsys, where):
+    from sim_bridge import cli
+
+    (tmp_path / "bin.toml").write_bytes(b"\xff\xfe\x00duration = 1\n")
+    (tmp_path / "child.toml").write_text('base = "bin.toml"\n')
+    (tmp_path / "dir.toml").mkdir()
+    (tmp_path / "basedir.toml").write_text('base = "dir.toml"\n')
+    name = "bin.toml" if where == "file" else "child.toml"
+    out = tmp_path / "out"
+    rc = cli.main(["batch", "--scenario", str(tmp_path / name), "--out", str(out), "--duration", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{tmp_path / 'bin.toml'}" in err and "not UTF-8 text" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    rc = cli.main(["batch", "--scenario", str(tmp_path / "basedir.toml"), "--out", str(out), "--duration", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{tmp_path / 'dir.toml'}' is a directory" in err, err
