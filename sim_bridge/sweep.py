@@ -150,11 +150,15 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
 
 
 def load_spec(path: str | Path) -> SweepSpec:
+    from flightcore.scenario import read_text
+
     path = Path(path)
     if not path.is_file():
-        raise SpecError(f"sweep spec {str(path)!r} does not exist")
+        raise SpecError(f"sweep spec {str(path)!r} " + ("is a directory" if path.is_dir() else "does not exist"))
     try:
-        table = tomllib.loads(path.read_text())
+        table = tomllib.loads(read_text(path, f"sweep spec {str(path)!r}"))
+    except ConfigError as exc:
+        raise SpecError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"sweep spec {path} is not valid TOML: {exc}") from exc
     return spec_from_table(table, path.parent)

@@ -198,6 +198,20 @@ def test_bad_specs_exit_2_naming_the_key(tmp_path, text, needle):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("kind,needle", [("binary", "is not UTF-8 text"), ("directory", "is a directory")])
+def test_a_spec_that_is_not_a_text_file_exits_2_naming_it(tmp_path, kind, needle):
+    spec = tmp_path / "spec.toml"
+    if kind == "binary":
+        spec.write_bytes(b"\xff\xfe\x00scenario = 1\n")
+    else:
+        spec.mkdir()
+    r = run_cli("sweep", str(spec), "--out", str(tmp_path / "o"), "--workers", "0")
+    assert r.returncode == 2, r.stderr
+    assert f"sweep spec {str(spec)!r} {needle}" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
 def test_scenario_file_is_found_beside_the_spec(tmp_path):
     (tmp_path / "five.toml").write_text('base = "paper-cyclic"\n[vehicles]\ncount = 5\n[formation]\nshape = "polygon"\n'
                                         '[law]\nnormalise_consensus = true\n')
