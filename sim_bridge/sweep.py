@@ -43,6 +43,7 @@ SPEC_KEYS = ("scenario", "seeds", "set", "grid")
 RESERVED_KEYS = {"sim.seed": "each run's seed comes from the spec's seeds",
                  "sim.runs": "a sweep run is one run; use seeds for repeats"}
 MAX_SEEDS = 100_000
+MAX_SEED = 2**63 - 1  # sim.seed's largest (flightcore.scenario.SimConfig): the runs keep 64-bit seeds
 MAX_RUNS = 1_000_000
 MAX_TASK_RUNS = 64  # runs of one group per task (a batched kernel may want more)
 
@@ -122,9 +123,10 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
         if not 1 <= seeds <= MAX_SEEDS:
             raise SpecError(f"seeds={seeds} must be in 1..{MAX_SEEDS}")
         seeds = list(range(seeds))
-    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds) \
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED for s in seeds) \
             or len(set(seeds)) != len(seeds):
-        raise SpecError(f"seeds={toml_text(seeds)} must be a non-empty list of distinct non-negative integers")
+        raise SpecError(f"seeds={toml_text(seeds)} must be a non-empty list of distinct whole numbers "
+                        "in 0 .. 2**63 - 1 (sim.seed's range)")
     for section in ("set", "grid"):
         if not isinstance(table.get(section, {}), dict):
             raise SpecError(f"[{section}] must be a table of dotted keys, got {toml_text(table[section])}")
