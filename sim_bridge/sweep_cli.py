@@ -7,6 +7,7 @@ timeout: ``SweepRunError``); :func:`mavio.cli.run_command` maps them.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -28,8 +29,8 @@ def cmd_sweep(args) -> int:
     if args.scheduler:
         _check_scheduler(args.scheduler, sweep.SpecError)
     for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
-        if not v > 0:
-            raise sweep.SpecError(f"{flag} {v:g} must be a positive number of seconds")
+        if not (v > 0 and math.isfinite(v)):  # (Dask refuses an infinite timeout once the sweep is under way)
+            raise sweep.SpecError(f"{flag} {v:g} must be a positive finite number of seconds")
     spec = sweep.load_spec(args.spec)
     # tasks per worker: the local count, or a guess for a cluster of unknown size
     plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))

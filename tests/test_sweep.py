@@ -317,6 +317,17 @@ def test_a_scheduler_address_that_is_none_is_refused_before_anything_runs(tmp_pa
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("flag,value", [("--timeout", "inf"), ("--connect-timeout", "inf"), ("--timeout", "nan"),
+                                        ("--connect-timeout", "-1"), ("--timeout", "0")])
+def test_a_timeout_that_is_no_number_of_seconds_is_refused_before_anything_runs(tmp_path, capsys, flag, value):
+    # inf passed the check and reached Dask, which fails on it (KeyError 'Invalid time unit: inf')
+    rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(tmp_path / "o"), flag, value])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, err
+    assert err == [f"sim-bridge sweep: error: {flag} {float(value):g} must be a positive finite number of seconds"]
+    assert not (tmp_path / "o").exists()
+
+
 def test_progress_lines_and_math():
     buf = io.StringIO()
     p = sweep_exec.Progress(4, buf, every_s=math.inf)
