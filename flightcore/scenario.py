@@ -434,6 +434,9 @@ class FaultConfig:
             raise ConfigError(f"faults.until={self.until} must be later than faults.t={self.t}")
 
 
+MAX_STEPS = 2**53  # physics steps of a run, or of an output interval: counted exactly in floats and 64-bit ints
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str = "custom"
@@ -472,6 +475,13 @@ class Scenario:
         if self.output.rate_hz > physics_hz * (1 + 1e-9):
             raise ConfigError(f"output.rate_hz={self.output.rate_hz:g} is faster than the physics rate 1/sim.dt="
                               f"{physics_hz:g} Hz: there is no state between two physics steps to sample")
+        if self.duration / self.sim.dt > MAX_STEPS:  # (the runners count steps in 64-bit integers)
+            raise ConfigError(f"duration={self.duration:g} s is {self.duration / self.sim.dt:.3g} physics steps of "
+                              f"sim.dt={self.sim.dt:g} s, more than a run can count ({MAX_STEPS:.3g})")
+        if 1.0 / (self.output.rate_hz * self.sim.dt) > MAX_STEPS:
+            raise ConfigError(f"output.rate_hz={self.output.rate_hz:g} is a sample every "
+                              f"{1.0 / (self.output.rate_hz * self.sim.dt):.3g} physics steps, more than a run can "
+                              f"count ({MAX_STEPS:.3g}); a rate below 1/duration samples t = 0 and the end")
         steps = self.reference.yaw_steps
         if steps is not None and steps.hold_s < tick_s * (1 - 1e-9):
             raise ConfigError(f"reference.yaw_steps.hold_s={steps.hold_s:g} s is shorter than one control period "

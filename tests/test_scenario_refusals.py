@@ -49,6 +49,23 @@ def test_bad_values_are_refused_by_name(overrides, needle):
     refused(overrides, needle)
 
 
+@pytest.mark.parametrize("overrides,needle", [
+    # steps and sample intervals beyond a 64-bit count: an OverflowError traceback once the run started
+    (["duration=1", "output.rate_hz=1e-300"], "output.rate_hz=1e-300 is a sample every 1e+303 physics steps"),
+    (["duration=1", "sim.dt=1e-300"], "duration=1 s is 1e+300 physics steps of sim.dt=1e-300 s"),
+    (["duration=1e17", "output.rate_hz=1e-20"], "duration=1e+17 s is 1e+20 physics steps of sim.dt=0.001 s"),
+])
+def test_a_run_too_long_to_count_in_steps_exits_2_naming_the_value(tmp_path, capsys, overrides, needle):
+    refused(overrides, needle)
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out)]
+                  + [a for o in overrides for a in ("--set", o)])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    scen.load("paper-cyclic", ["output.rate_hz=1e-6"]).resolve()  # a sample interval longer than the run: t = 0, end
+
+
 def test_edge_values_still_load():
     assert scen.load("paper-cyclic", ["sim.seed=9223372036854775807"]).sim.seed == 2**63 - 1
     assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
