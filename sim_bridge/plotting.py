@@ -74,8 +74,11 @@ class RunData:
 def _read_header(path: Path) -> list[str]:
     if not path.is_file():
         raise RunDirError(f"{path}: file not found (a run directory needs {path.name})")
-    with path.open(newline="") as fh:
-        header = next(csv.reader(fh), None)
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), None)
+    except UnicodeDecodeError as exc:
+        raise RunDirError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected a CSV file") from None
     if not header:
         raise RunDirError(f"{path}: empty file, expected a CSV header line")
     return [h.strip() for h in header]
@@ -105,11 +108,17 @@ def _read_table(path: Path, header: list[str], n_veh: int) -> tuple[np.ndarray, 
     return times[:, 0].copy(), data
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _read_summary(path: Path) -> dict:
     if not path.is_file():
         raise RunDirError(f"{path}: file not found (a run directory needs {path.name})")
     try:
-        summary = json.loads(path.read_text())
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RunDirError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected JSON") from None
     except json.JSONDecodeError as exc:
         raise RunDirError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(summary, dict):
@@ -122,15 +131,20 @@ def _read_summary(path: Path) -> dict:
     missing = [k for k in SATURATION_KEYS if not isinstance(sat, dict) or k not in sat]
     if missing:
         raise RunDirError(f"{path}: 'saturation' lacks {missing}")
+    for k in SATURATION_KEYS + ("cm_gain_k", "cm_saturation"):
+        if k in sat and not _is_number(sat[k]):
+            raise RunDirError(f"{path}: 'saturation' {k!r} = {sat[k]!r}, expected a number")
     n_veh = summary["n_vehicles"]
     if not isinstance(n_veh, int) or n_veh < 1:
         raise RunDirError(f"{path}: 'n_vehicles' = {n_veh!r}, expected a positive integer")
     if not isinstance(summary["leader"], int) or not 1 <= summary["leader"] <= n_veh:
         raise RunDirError(f"{path}: 'leader' = {summary['leader']!r}, expected 1..{n_veh}")
-    if len(summary["slots"]) != n_veh or any(len(s) < 2 for s in summary["slots"]):
+    slots, refs = summary["slots"], summary["references"]
+    if not isinstance(slots, list) or len(slots) != n_veh or any(
+            not isinstance(s, list) or len(s) < 2 or not all(_is_number(c) for c in s) for s in slots):
         raise RunDirError(f"{path}: 'slots' must hold {n_veh} entries [x, y, z, yaw]")
-    if not summary["references"] or any(
-            not {"t", "x", "y"} <= set(r) for r in summary["references"]):
+    if not isinstance(refs, list) or not refs or any(
+            not isinstance(r, dict) or not all(_is_number(r.get(k)) for k in ("t", "x", "y")) for r in refs):
         raise RunDirError(f"{path}: 'references' must be a non-empty list of "
                           "{t, x, y, z, yaw} entries")
     return summary

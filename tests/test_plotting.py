@@ -157,3 +157,41 @@ def test_plotting_imports_no_link_or_ui_packages() -> None:
             "bad = [m for m in ('pymavlink', 'textual') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("name", ["trajectory.csv", "inputs.csv", "summary.json"])
+def test_a_file_that_is_not_text_exits_2_naming_it(run_dir: Path, capsys, name: str) -> None:
+    from sim_bridge import cli
+
+    (run_dir / name).write_bytes(b"\xff\xfe\x00\x9d" * 50)
+    rc = cli.main(["plot", str(run_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{run_dir / name}: not UTF-8 text" in err and len(err.strip().splitlines()) == 1, err
+    assert not list(run_dir.glob("*.png"))
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("slots", 5, "'slots' must hold 3 entries [x, y, z, yaw]"),
+    ("slots", [[0, 0], [1, "a"], [2, 0]], "'slots' must hold 3 entries [x, y, z, yaw]"),
+    ("references", [1, 2], "'references' must be a non-empty list of {t, x, y, z, yaw} entries"),
+    ("references", [{"t": 0, "x": "a", "y": 0}], "'references' must be a non-empty list of {t, x, y, z, yaw}"),
+    ("saturation", {"torque_bound_pitch": "abc", "torque_bound_roll": 2.0},
+     "'saturation' 'torque_bound_pitch' = 'abc', expected a number"),
+    ("saturation", {"torque_bound_pitch": 3.0, "torque_bound_roll": 2.0, "cm_gain_k": [1]},
+     "'saturation' 'cm_gain_k' = [1], expected a number"),
+])
+def test_a_summary_value_of_the_wrong_type_exits_2_naming_it(run_dir: Path, capsys, key, value, needle) -> None:
+    """A summary.json edited by hand: named before any figure is drawn (each was a TypeError
+    or ValueError traceback, some after half the figures had been written)."""
+    from sim_bridge import cli
+
+    path = run_dir / "summary.json"
+    summary = json.loads(path.read_text())
+    summary[key] = value
+    path.write_text(json.dumps(summary))
+    rc = cli.main(["plot", str(run_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{path}: {needle}" in err and len(err.strip().splitlines()) == 1, err
+    assert not list(run_dir.glob("*.png"))
