@@ -196,13 +196,27 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     one curve per value of ``by`` in each figure, and ``table_by_<by>.md`` (module docstring)."""
     sweep_dir = Path(sweep_dir)
     try:
-        doc = json.loads((sweep_dir / SWEEP_FILE).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        doc = json.loads((sweep_dir / SWEEP_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:  # (not JSON, or not UTF-8 text)
         raise RunDirError(f"{sweep_dir / SWEEP_FILE}: cannot read the sweep description ({exc})") from None
+    if not isinstance(doc, dict):
+        raise RunDirError(f"{sweep_dir / SWEEP_FILE}: expected a JSON object, got {type(doc).__name__}")
+    for name, kind, noun in (("grid", dict, "object"), ("seeds", list, "list")):
+        if name in doc and not isinstance(doc[name], kind):
+            raise RunDirError(f"{sweep_dir / SWEEP_FILE}: {name!r} = {doc[name]!r}, expected a JSON {noun}")
     runs = sweep_dir / RUNS_FILE
     if not runs.is_file():
         raise RunDirError(f"{runs}: file not found (a sweep directory needs {RUNS_FILE})")
-    header, rows = read_runs(runs)
+    try:
+        header, rows = read_runs(runs)
+    except UnicodeDecodeError as exc:
+        raise RunDirError(f"{runs}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected a CSV file") from None
+    if not header:
+        raise RunDirError(f"{runs}: empty file, expected a CSV header line")
+    absent = [k for k in [*doc.get("grid", {}), "seed"] if k not in header]
+    if absent:  # (a swept key's column missing: its figures would silently not be drawn)
+        raise RunDirError(f"{runs}: no column {', '.join(absent)} (header {','.join(header)}): "
+                          f"{RUNS_FILE} has a column per swept key of {SWEEP_FILE} and the seed")
     if not rows:
         raise RunDirError(f"{runs}: no runs after the header")
     ragged = next((k for k, r in enumerate(rows) if len(r) != len(header)), None)
@@ -216,14 +230,14 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     keys = [k for k in doc.get("grid", {}) if k in header] or ["seed"]
     metrics = [m for m in PLOT_METRICS if m in header] + sorted(
         h for h in header if h.startswith(AT_PREFIXES))
+    if by is not None and by not in keys:
+        raise RunDirError(f"--by {by}: not a swept key of this sweep (swept: {', '.join(keys)})")
     out = sweep_dir if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n_seeds = len(doc.get("seeds", []))
     seeds = f"{n_seeds} seed{'s' if n_seeds != 1 else ''}" if n_seeds else "? seeds"
     paths = []
     if by is not None:
-        if by not in keys:
-            raise RunDirError(f"--by {by}: not a swept key of this sweep (swept: {', '.join(keys)})")
         bycol = [r[header.index(by)] for r in rows]
         for key in [k for k in keys if k != by] or [by]:
             keycol = [r[header.index(key)] for r in rows]

@@ -261,6 +261,45 @@ def test_plot_of_a_sweep_directory(tmp_path):
     assert not list(out.glob("sweep_*.png")) and not (out / "table_by_radio_loss.md").exists()
 
 
+def _sweep_dir(d: Path) -> Path:
+    """A small sweep directory as write_sweep leaves one (two points, one seed)."""
+    d.mkdir()
+    (d / "sweep.json").write_text(json.dumps({"scenario": "paper-cyclic", "grid": {"radio.loss": [0.0, 0.3]},
+                                              "seeds": [0], "n_runs": 2}))
+    (d / "runs.csv").write_text("radio.loss,seed,distance_error_end,cm_error_end\n0.0,0,0.1,0.2\n0.3,0,0.3,0.4\n")
+    return d
+
+
+@pytest.mark.parametrize("name,content,needle", [
+    ("sweep.json", b"\xff\xfe\x00\x9d" * 20, "sweep.json: cannot read the sweep description"),
+    ("sweep.json", b"[1, 2]", "sweep.json: expected a JSON object, got list"),
+    ("sweep.json", b'{"grid": 5, "seeds": [0]}', "sweep.json: 'grid' = 5, expected a JSON object"),
+    ("sweep.json", b'{"grid": {}, "seeds": 5}', "sweep.json: 'seeds' = 5, expected a JSON list"),
+    ("runs.csv", b"\xff\xfe\x00\x9d" * 20, "runs.csv: not UTF-8 text"),
+    ("runs.csv", b"radio.loss,sd,distance_error_end\n0.0,0,0.1\n0.3,0,0.3\n",
+     "runs.csv: no column seed (header radio.loss,sd,distance_error_end)"),
+    ("runs.csv", b"sd,distance_error_end\n0,0.1\n0,0.3\n", "runs.csv: no column radio.loss, seed"),
+])
+def test_plot_of_a_damaged_sweep_directory_exits_2_naming_the_file(tmp_path, capsys, name, content, needle):
+    d = _sweep_dir(tmp_path / "sw")
+    (d / name).write_bytes(content)
+    rc = cli.main(["plot", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{d / name.split(':')[0]}" in err and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not list(d.glob("sweep_*.png"))
+
+
+def test_plot_by_an_unknown_key_creates_no_out_directory(tmp_path, capsys):
+    d = _sweep_dir(tmp_path / "sw")
+    rc = cli.main(["plot", str(d), "--by", "nokey", "--out", str(tmp_path / "figs")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--by nokey: not a swept key of this sweep (swept: radio.loss)" in err, err
+    assert not (tmp_path / "figs").exists()
+    assert cli.main(["plot", str(d), "--out", str(tmp_path / "figs")]) == 0  # the directory is good
+    assert (tmp_path / "figs" / "sweep_radio_loss__cm_error_end.png").is_file()
+
+
 def test_plot_by_a_key_draws_one_curve_per_value_and_a_table(tmp_path):
     """--by: curves per value of the key (vector values drawn by their length) and a table
     whose cells are the medians of runs.csv."""
