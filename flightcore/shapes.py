@@ -14,6 +14,7 @@ from collections import deque
 
 import numpy as np
 
+from .config import toml_text
 from .errors import ConfigError, InconsistentFormation, SeparationError
 
 SHAPES = ("triangle", "line-x", "line-y", "polygon", "v", "grid", "custom", "pairwise")
@@ -99,11 +100,13 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
         unknown = set(o) - {"i", "j", "dx", "dy"}
         if unknown:
             raise ConfigError(f"formation.offsets[{k}] has unknown key(s) {sorted(unknown)}; accepted: i, j, dx, dy")
-        try:
-            i, j = int(o["i"]) - 1, int(o["j"]) - 1
-            d = np.array([float(o.get("dx", 0.0)), float(o.get("dy", 0.0))])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"formation.offsets[{k}]={o!r} needs integer i, j and numbers dx, dy") from exc
+        ij, dxy = (o.get("i"), o.get("j")), (o.get("dx", 0.0), o.get("dy", 0.0))
+        if not (all(isinstance(v, int) and not isinstance(v, bool) for v in ij)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in dxy)):
+            raise ConfigError(f"formation.offsets[{k}]={toml_text(o)} needs whole numbers i, j and numbers dx, dy "
+                              "(m)")
+        i, j = int(o["i"]) - 1, int(o["j"]) - 1
+        d = np.array([float(dxy[0]), float(dxy[1])])
         if not (0 <= i < n and 0 <= j < n) or i == j:
             raise ConfigError(f"formation.offsets[{k}] pairs vehicles {i + 1} and {j + 1}; "
                               f"both must be distinct in 1..{n}")

@@ -66,6 +66,28 @@ def test_a_run_too_long_to_count_in_steps_exits_2_naming_the_value(tmp_path, cap
     scen.load("paper-cyclic", ["output.rate_hz=1e-6"]).resolve()  # a sample interval longer than the run: t = 0, end
 
 
+PAIRWISE = ["formation.shape=pairwise"]
+
+
+@pytest.mark.parametrize("offset,needle", [
+    # each was read with int() / float(): 2.9 flew as vehicle 2, "2" as 2, "1" as 1 m, true as 1 m
+    ("{i=1,j=2.9,dx=1,dy=0}", "formation.offsets[0]={i = 1, j = 2.9, dx = 1, dy = 0} needs whole numbers i, j"),
+    ('{i="1",j=2,dx=1,dy=0}', 'formation.offsets[0]={i = "1", j = 2, dx = 1, dy = 0} needs whole numbers i, j'),
+    ('{i=1,j=2,dx="1",dy=0}', 'formation.offsets[0]={i = 1, j = 2, dx = "1", dy = 0} needs whole numbers i, j'),
+    ("{i=1,j=2,dx=1,dy=true}", "formation.offsets[0]={i = 1, j = 2, dx = 1, dy = true} needs whole numbers i, j"),
+    ("{i=true,j=2,dx=1,dy=0}", "formation.offsets[0]={i = true, j = 2, dx = 1, dy = 0} needs whole numbers i, j"),
+])
+def test_a_pairwise_offset_of_the_wrong_type_exits_2_naming_it(tmp_path, capsys, offset, needle):
+    overrides = PAIRWISE + [f"formation.offsets=[{offset},{{i=2,j=3,dx=1,dy=0}}]"]
+    refused(overrides, needle)
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1"]
+                  + [a for o in overrides for a in ("--set", o)])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
 def test_edge_values_still_load():
     assert scen.load("paper-cyclic", ["sim.seed=9223372036854775807"]).sim.seed == 2**63 - 1
     assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
