@@ -24,7 +24,7 @@ import numpy as np
 from . import graphs, shapes
 from .battery import BatteryConfig
 from .companion_settings import CompanionConfig
-from .config import build, deep_merge, parse_value, set_dotted
+from .config import build, deep_merge, parse_value, set_dotted, toml_text
 from .errors import ConfigError, GeofenceError, SeparationError
 from .params import LawParams, SaturationLevels
 
@@ -595,6 +595,9 @@ def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -
 
 def _law_from_table(t: dict) -> LawParams:
     t = dict(t)
+    if "gravity_mps2" in t:  # (a LawParams field, set from the dynamics by effective_law)
+        raise ConfigError(f"law.gravity_mps2={toml_text(t['gravity_mps2'])} is not a setting: the law's g is the "
+                          "model's (1 on the paper model, dynamics.gravity_mps2 on the SI model)")
     profile = t.pop("saturation_profile", "uniform")
     if profile not in ("uniform", "halved"):
         raise ConfigError(f"law.saturation_profile={profile!r} must be 'uniform' or 'halved'")

@@ -88,6 +88,21 @@ def test_a_pairwise_offset_of_the_wrong_type_exits_2_naming_it(tmp_path, capsys,
     assert not out.exists()
 
 
+@pytest.mark.parametrize("model", ["si", "paper"])
+def test_the_laws_gravity_is_the_models_and_refused_as_a_setting(tmp_path, capsys, model):
+    # law.gravity_mps2 was accepted: replaced by dynamics.gravity_mps2 on the SI model without
+    # a word, and on the paper model (g = 1) it flew a law normalised by another g
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1",
+                   "--set", f"dynamics.model={model}", "--set", "law.gravity_mps2=5"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "law.gravity_mps2=5 is not a setting: the law's g is the model's" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    si = scen.load("paper-cyclic", ["dynamics.model=si", "dynamics.gravity_mps2=9.7"]).resolve()
+    assert si.law.gravity_mps2 == 9.7
+
+
 def test_edge_values_still_load():
     assert scen.load("paper-cyclic", ["sim.seed=9223372036854775807"]).sim.seed == 2**63 - 1
     assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
