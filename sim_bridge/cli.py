@@ -73,6 +73,10 @@ def cmd_batch(args) -> int:
         raise UsageError(f"--out {args.out} holds a sweep ({SWEEP_FILE}): `sim-bridge plot {args.out}` would draw "
                          "the sweep, not this run; give the run a directory of its own")
     overrides = list(args.set or [])
+    set_keys = scen.own_keys("", overrides).set_keys
+    for flag, value, key in (("--duration", args.duration, "duration"), ("--seed", args.seed, "sim.seed")):
+        if value is not None and key in set_keys:  # (the flag would win: the --set not flown, unsaid)
+            raise UsageError(f"{flag} {value} and --set {key} both set {key}; give one of them")
     if args.duration is not None:
         overrides.append(f"duration={args.duration!r}")
     if args.seed is not None:

@@ -104,6 +104,20 @@ def test_bad_input_exits_2_naming_the_problem(tmp_path, args, needle):
     assert not (tmp_path / "x" / "trajectory.csv").exists()
 
 
+@pytest.mark.parametrize("flags,needle", [
+    (["--duration", "1", "--set", "duration=5"], "--duration 1.0 and --set duration both set duration"),
+    (["--seed", "3", "--set", "sim.seed=4"], "--seed 3 and --set sim.seed both set sim.seed"),
+    (["--seed", "3", "--set", "sim={seed=4}"], "--seed 3 and --set sim.seed both set sim.seed"),
+])
+def test_a_flag_and_a_set_of_the_same_key_exit_2_naming_both(tmp_path, capsys, flags, needle):
+    # the flag won and the --set was silently not flown
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), *flags])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
 def test_plot_writes_figures(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "5"]) == 0
