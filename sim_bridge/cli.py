@@ -81,6 +81,7 @@ def cmd_batch(args) -> int:
         overrides.append(f"duration={args.duration!r}")
     if args.seed is not None:
         overrides.append(f"sim.seed={args.seed}")
+    output.refuse_non_files(Path(args.out), output.RUN_FILES)  # (a directory named summary.json: before any work)
     sc = scen.load_checked(args.scenario, overrides)  # refuses the keys given that it cannot honour
     sc.check_one_run("sim-bridge batch")
     mission = sc.resolve()

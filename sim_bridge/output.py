@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
+from flightcore.errors import UsageError
 from flightcore.scenario import Mission
 
 from . import csvfast, runmetrics
 
+RUN_FILES = ("trajectory.csv", "inputs.csv", "summary.json")  # what write_run writes
 TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz")
 INPUT_COLUMNS = ("t", "vehicle", "thrust", "tau_roll", "tau_pitch", "tau_yaw", "u1x", "u1y")
 
@@ -186,6 +189,20 @@ def summary(result, extra: dict | None = None) -> dict:
 RUN_FIGURES = ("fig04_paths.png", "fig05_x.png", "fig06_y.png", "fig07_cm.png", "fig08_coordination.png",
                "fig09_u1x.png", "fig10_u1y.png", "fig11_tau_pitch.png", "fig12_tau_roll.png",
                "altitude_attitude.png")
+
+
+def refuse_non_files(out_dir: Path, names=(), patterns=()) -> None:
+    """Refuse (UsageError naming it) an output directory holding a directory, or anything but
+    a regular file, by the name of a file about to be written there (``names``, or its
+    ``.part``; or matching a glob of ``patterns``): writing it would fail once the work is
+    done, half-way through the files. Before the work, so nothing is written."""
+    out_dir = Path(out_dir)
+    paths = [q for n in names for q in (out_dir / n, out_dir / f"{n}.part")]
+    for p in paths + [q for pat in patterns for q in sorted(out_dir.glob(pat))]:
+        if os.path.lexists(p) and not p.is_file():
+            name = p.name.removesuffix(".part") if p in paths else p.name
+            raise UsageError(f"{p} is {'a directory' if p.is_dir() else 'not a regular file'}: {name} cannot be "
+                             "written there (remove it, or write elsewhere with --out)")
 
 
 def remove_stale(out_dir: Path, names=(), patterns=()) -> list[str]:

@@ -355,8 +355,11 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
     fig08_coordination, fig09_u1x, fig10_u1y, fig11_tau_pitch, fig12_tau_roll,
     altitude_attitude (all ``.png``). Raises :class:`RunDirError` on a bad run directory.
     """
+    from .output import RUN_FIGURES, refuse_non_files
+
     run = load_run(run_dir)
     out = Path(run_dir) if out_dir is None else Path(out_dir)
+    refuse_non_files(out, RUN_FIGURES)  # (before any figure: not half of them drawn)
     out.mkdir(parents=True, exist_ok=True)
     return [
         _fig_paths(run, out / "fig04_paths.png"),

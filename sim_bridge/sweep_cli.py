@@ -31,6 +31,9 @@ def cmd_sweep(args) -> int:
     for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
         if not (v > 0 and math.isfinite(v)):  # (Dask refuses an infinite timeout once the sweep is under way)
             raise sweep.SpecError(f"{flag} {v:g} must be a positive finite number of seconds")
+    from .output import refuse_non_files
+
+    refuse_non_files(Path(args.out), (sweep_io.RUNS_FILE, sweep_io.SWEEP_FILE))  # (before the work: nothing lost)
     spec = sweep.load_spec(args.spec)
     # tasks per worker: the local count, or a guess for a cluster of unknown size
     plan = sweep.plan(spec, workers=16 if args.scheduler else (args.workers or os.cpu_count() or 1))

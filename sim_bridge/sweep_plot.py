@@ -29,8 +29,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .output import refuse_non_files  # noqa: E402
 from .plotting import DPI, FIGSIZE_IN, RunDirError  # noqa: E402
-from .sweep_io import RUNS_FILE, SWEEP_FILE, read_runs  # noqa: E402
+from .sweep_io import RUNS_FILE, SWEEP_FIGURES, SWEEP_FILE, read_runs  # noqa: E402
 
 PLOT_METRICS = ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m",
                 "max_tilt_rad", "max_abs_tau", "slot_error_end", "distance_error_max", "coordination_error_end",
@@ -233,6 +234,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     if by is not None and by not in keys:
         raise RunDirError(f"--by {by}: not a swept key of this sweep (swept: {', '.join(keys)})")
     out = sweep_dir if out_dir is None else Path(out_dir)
+    refuse_non_files(out, patterns=SWEEP_FIGURES)  # (before any figure: not half of them drawn)
     out.mkdir(parents=True, exist_ok=True)
     n_seeds = len(doc.get("seeds", []))
     seeds = f"{n_seeds} seed{'s' if n_seeds != 1 else ''}" if n_seeds else "? seeds"

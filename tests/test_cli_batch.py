@@ -118,6 +118,30 @@ def test_a_flag_and_a_set_of_the_same_key_exit_2_naming_both(tmp_path, capsys, f
     assert not out.exists()
 
 
+@pytest.mark.parametrize("name", ["trajectory.csv", "inputs.csv", "summary.json", "inputs.csv.part"])
+def test_an_out_directory_holding_a_directory_by_a_files_name_exits_2_before_the_run(tmp_path, capsys, name):
+    # the run was flown, then writing failed (IsADirectoryError traceback) with trajectory.csv
+    # written and inputs.csv.part left: half a run directory
+    out = tmp_path / "x"
+    (out / name).mkdir(parents=True)
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{out / name} is a directory: {name.removesuffix('.part')} cannot be written there" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in out.iterdir()) == [name]
+
+
+def test_plot_into_a_directory_holding_a_directory_by_a_figures_name_exits_2_drawing_nothing(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(run), "--duration", "1"]) == 0
+    (run / "fig05_x.png").mkdir()
+    rc = cli.main(["plot", str(run)])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{run / 'fig05_x.png'} is a directory: fig05_x.png cannot be written there" in err, err
+    assert not list(run.glob("*.png.part")) and sorted(p.name for p in run.glob("*.png")) == ["fig05_x.png"]
+
+
 def test_plot_writes_figures(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "5"]) == 0

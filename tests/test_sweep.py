@@ -290,6 +290,29 @@ def test_plot_of_a_damaged_sweep_directory_exits_2_naming_the_file(tmp_path, cap
     assert not list(d.glob("sweep_*.png"))
 
 
+@pytest.mark.parametrize("name", ["runs.csv", "sweep.json", "runs.csv.part"])
+def test_a_sweep_into_a_directory_holding_a_directory_by_a_files_name_exits_2_before_any_run(tmp_path, capsys,
+                                                                                            name):
+    # every run was flown, then writing runs.csv failed (IsADirectoryError traceback): the sweep lost
+    out = tmp_path / "o"
+    (out / name).mkdir(parents=True)
+    rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{out / name} is a directory: {name.removesuffix('.part')} cannot be written there" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in out.iterdir()) == [name]
+
+
+def test_plot_of_a_sweep_into_a_directory_holding_a_directory_by_a_figures_name_exits_2(tmp_path, capsys):
+    d = _sweep_dir(tmp_path / "sw")
+    (d / "sweep_radio_loss__cm_error_end.png").mkdir()
+    rc = cli.main(["plot", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{d / 'sweep_radio_loss__cm_error_end.png'} is a directory" in err, err
+    assert not [p for p in d.glob("sweep_*.png") if p.is_file()]
+
+
 def test_plot_by_an_unknown_key_creates_no_out_directory(tmp_path, capsys):
     d = _sweep_dir(tmp_path / "sw")
     rc = cli.main(["plot", str(d), "--by", "nokey", "--out", str(tmp_path / "figs")])
