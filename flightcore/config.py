@@ -8,6 +8,7 @@ lists of numbers, nested dataclasses accept tables. Every error names the dotted
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 import tomllib
 import typing
@@ -26,6 +27,8 @@ def toml_text(value: Any) -> str:
         return "[" + ", ".join(toml_text(v) for v in value) + "]"
     if isinstance(value, dict):
         return "{" + ", ".join(f"{k} = {toml_text(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (datetime.date, datetime.time)):  # TOML's dates and times (datetime is a date)
+        return value.isoformat()
     return repr(value)
 
 

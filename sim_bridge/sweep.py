@@ -140,7 +140,7 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
             raise SpecError(f"[grid] {k} = {toml_text(v)} must be a list of values, e.g. {k} = [{toml_text(v)}]")
         if not v:
             raise SpecError(f"[grid] {k} is an empty list; give at least one value")
-        if len({json.dumps(_same_number(x), sort_keys=True) for x in v}) != len(v):
+        if len({json.dumps(_same_number(x), sort_keys=True, default=toml_text) for x in v}) != len(v):
             raise SpecError(f"[grid] {k} = {toml_text(v)} lists a value twice")
     both = sorted({k for k, _ in fixed} & {k for k, _ in grid})
     if both:
@@ -208,7 +208,7 @@ def group_key(sc) -> str:
 
 
 def _label(keys, values) -> str:
-    return ", ".join(f"{k}={json.dumps(v)}" for k, v in zip(keys, values)) or "(no grid)"
+    return ", ".join(f"{k}={json.dumps(v, default=toml_text)}" for k, v in zip(keys, values)) or "(no grid)"
 
 
 @dataclass(frozen=True)

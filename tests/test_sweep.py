@@ -180,6 +180,10 @@ def test_a_sweep_may_turn_a_feature_on_and_off_with_its_settings_fixed(tmp_path)
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = [0.1, 2.0]\n', "grid point radio.loss=2.0: radio.loss"),
     ('scenario = "paper-cyclic"\n[set]\n"sim.seed" = 3\n', "[set] sim.seed: not allowed"),
     ('scenario = "paper-cyclic"\nseeds = 0\n', "seeds=0 must be in 1.."),
+    # a TOML date in a grid list (a TypeError traceback: not JSON), named as TOML writes it
+    ('scenario = "paper-cyclic"\n[grid]\n"formation.radius" = [1979-05-27, 1.0]\n',
+     "formation.radius=1979-05-27 must be a number"),
+    ('scenario = "paper-cyclic"\n[set]\n"formation.radius" = 07:32:00\n', "formation.radius=07:32:00 must be a number"),
     # a seed sim.seed could not hold (it failed once the runs were under way, exit 1)
     ('scenario = "paper-cyclic"\nseeds = [1, 9223372036854775808]\n',
      "seeds=[1, 9223372036854775808] must be a non-empty list of distinct whole numbers in 0 .. 2**63 - 1"),
