@@ -32,6 +32,14 @@ def toml_text(value: Any) -> str:
     return repr(value)
 
 
+def finite(value) -> bool:
+    """``math.isfinite``, False (not OverflowError) for an integer too large for a float."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -60,7 +68,7 @@ def coerce(value: Any, tp, key: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}={toml_text(value)} must be a number")
-        if not math.isfinite(value):
+        if not finite(value):
             raise ConfigError(f"{key}={toml_text(value)} must be finite")
         return float(value)
     if tp is int:
@@ -126,12 +134,14 @@ def build(cls, table: Any, prefix: str):
         raise ConfigError(f"[{prefix or 'scenario'}]: {exc}") from exc
 
 
-def parse_value(text: str):
+def parse_value(text: str, key: str = "KEY"):
     """Parse a ``--set`` value as a TOML value; bare words become strings."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+    except ValueError as exc:  # (tomllib's own: an integer beyond Python's 4300-digit conversion limit)
+        raise ConfigError(f"--set {key}: the value is not a usable TOML value ({exc})") from None
 
 
 def set_dotted(table: dict, dotted: str, value) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 from . import graphs, shapes
 from .battery import BatteryConfig
 from .companion_settings import CompanionConfig
-from .config import build, deep_merge, parse_value, set_dotted, toml_text
+from .config import build, coerce, deep_merge, parse_value, set_dotted, toml_text
 from .errors import ConfigError, GeofenceError, SeparationError
 from .params import LawParams, SaturationLevels
 
@@ -552,7 +552,7 @@ def read_text(path: Path, origin: str) -> str:
 def _read_toml(text: str, origin: str) -> dict:
     try:
         return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer beyond Python's 4300-digit conversion limit
         raise ConfigError(f"{origin} is not valid TOML: {exc}") from exc
 
 
@@ -605,6 +605,7 @@ def _law_from_table(t: dict) -> LawParams:
     for axis, default in (("longitudinal", 0.75), ("lateral", 0.5)):
         v = t.pop(axis, default)
         if isinstance(v, (int, float)) and not isinstance(v, bool):
+            v = coerce(v, float, f"law.{axis}")  # (finite: an integer too large for a float is named)
             if v <= 0:
                 raise ConfigError(f"law.{axis}={v!r} must be positive")
             levels[axis] = (SaturationLevels.uniform(float(v)) if profile == "uniform"
@@ -644,7 +645,7 @@ def apply_overrides(table: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {item!r} must look like KEY=VALUE, e.g. formation.radius=2")
         key, value = item.split("=", 1)
         key = key.strip()
-        set_dotted(out, key, parse_value(value.strip()))
+        set_dotted(out, key, parse_value(value.strip(), key))
     return out
 
 

@@ -14,7 +14,7 @@ from collections import deque
 
 import numpy as np
 
-from .config import toml_text
+from .config import finite, toml_text
 from .errors import ConfigError, InconsistentFormation, SeparationError
 
 SHAPES = ("triangle", "line-x", "line-y", "polygon", "v", "grid", "custom", "pairwise")
@@ -106,6 +106,8 @@ def pairwise(n: int, offsets, tol_m: float = 1e-6) -> np.ndarray:
             raise ConfigError(f"formation.offsets[{k}]={toml_text(o)} needs whole numbers i, j and numbers dx, dy "
                               "(m)")
         i, j = int(o["i"]) - 1, int(o["j"]) - 1
+        if not all(finite(v) for v in dxy):  # (an integer too large for a float included)
+            raise ConfigError(f"formation.offsets[{k}] has a non-finite offset {toml_text(list(dxy))}")
         d = np.array([float(dxy[0]), float(dxy[1])])
         if not (0 <= i < n and 0 <= j < n) or i == j:
             raise ConfigError(f"formation.offsets[{k}] pairs vehicles {i + 1} and {j + 1}; "

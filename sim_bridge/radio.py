@@ -25,7 +25,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from flightcore.config import refuse_unknown_keys
+from flightcore.config import finite, refuse_unknown_keys
 from flightcore.errors import QuadformationError, UsageError
 
 
@@ -68,7 +68,7 @@ def _valid(value, rule: str) -> bool:
         if not isinstance(value, numbers.Integral):
             return False
         return int(value) > 0 if rule == _POS_INT else int(value) >= 0
-    if not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+    if not isinstance(value, numbers.Real) or not finite(value):  # (an integer too large for a float: not)
         return False
     return 0.0 <= float(value) <= 1.0 if rule == _PROB else float(value) > 0
 

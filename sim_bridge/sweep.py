@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flightcore.config import deep_merge, set_dotted, toml_text
+from flightcore.config import deep_merge, finite, set_dotted, toml_text
 from flightcore.errors import ConfigError, FormationError
 
 SPEC_KEYS = ("scenario", "seeds", "set", "grid")
@@ -90,7 +90,7 @@ def _same_number(value: Any) -> Any:
     """``value`` with every whole number as a float (not booleans), so that a grid's 0 and
     0.0, the same setting, compare equal."""
     if isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
+        return float(value) if finite(value) else value  # (an integer no float holds: itself, refused at its point)
     if isinstance(value, list):
         return [_same_number(x) for x in value]
     if isinstance(value, dict):
@@ -161,7 +161,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         table = tomllib.loads(read_text(path, f"sweep spec {str(path)!r}"))
     except ConfigError as exc:
         raise SpecError(str(exc)) from None
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer beyond Python's 4300-digit conversion limit
         raise SpecError(f"sweep spec {path} is not valid TOML: {exc}") from exc
     return spec_from_table(table, path.parent)
 

@@ -66,6 +66,37 @@ def test_a_run_too_long_to_count_in_steps_exits_2_naming_the_value(tmp_path, cap
     scen.load("paper-cyclic", ["output.rate_hz=1e-6"]).resolve()  # a sample interval longer than the run: t = 0, end
 
 
+BIG = "1" + "0" * 400  # an integer no float holds: float() raises OverflowError
+HUGE = "1" + "0" * 5000  # beyond Python's 4300-digit int conversion: tomllib raises a bare ValueError
+
+
+@pytest.mark.parametrize("overrides,needle", [
+    ([f"formation.radius={BIG}"], f"formation.radius={BIG} must be finite"),
+    ([f"vehicles.initial_yaw=[{BIG}]"], f"vehicles.initial_yaw[0]={BIG} must be finite"),
+    ([f"law.longitudinal={BIG}"], f"law.longitudinal={BIG} must be finite"),
+    ([f"radio.loss={BIG}"], f"radio.loss={BIG} must be a probability in [0, 1]"),
+    (["formation.shape=pairwise", f"formation.offsets=[{{i=1,j=2,dx={BIG},dy=0}},{{i=2,j=3,dx=1,dy=0}}]"],
+     "formation.offsets[0] has a non-finite offset"),
+    ([f"formation.radius={HUGE}"], "--set formation.radius: the value is not a usable TOML value (Exceeds the limit"),
+])
+def test_an_integer_too_large_for_a_number_exits_2_naming_the_key(tmp_path, capsys, overrides, needle):
+    if not overrides[0].startswith("radio."):  # (the radio table is checked by the runner: batch.check_run)
+        refused(overrides, needle)
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1"]
+                  + [a for o in overrides for a in ("--set", o)])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err[:300]
+    assert not out.exists()
+
+
+def test_a_scenario_file_with_an_integer_beyond_conversion_exits_2_naming_it(tmp_path, capsys):
+    (tmp_path / "big.toml").write_text(f"duration = {HUGE}\n")
+    rc = cli.main(["batch", "--scenario", str(tmp_path / "big.toml"), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"scenario file {tmp_path / 'big.toml'} is not valid TOML" in err, err[:300]
+
+
 PAIRWISE = ["formation.shape=pairwise"]
 
 

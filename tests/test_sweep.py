@@ -219,6 +219,18 @@ def test_a_spec_that_is_not_a_text_file_exits_2_naming_it(tmp_path, kind, needle
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("text,needle", [
+    (f'[grid]\n"formation.radius" = [1{"0" * 400}, 1.0]\n', f"formation.radius=1{'0' * 400} must be finite"),
+    (f'[set]\nduration = 1{"0" * 5000}\n', "is not valid TOML: Exceeds the limit"),
+], ids=["no-float-holds-it", "beyond-int-conversion"])
+def test_a_spec_with_an_integer_too_large_for_a_number_exits_2_naming_it(tmp_path, text, needle):
+    # an OverflowError traceback (the grid's 0 / 0.0 check) and a ValueError traceback (tomllib's own)
+    r = run_cli("sweep", str(write(tmp_path, 'scenario = "paper-cyclic"\n' + text)), "--out", str(tmp_path / "o"),
+                "--workers", "0")
+    assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr[-500:]
+    assert not (tmp_path / "o").exists()
+
+
 def test_scenario_file_is_found_beside_the_spec(tmp_path):
     (tmp_path / "five.toml").write_text('base = "paper-cyclic"\n[vehicles]\ncount = 5\n[formation]\nshape = "polygon"\n'
                                         '[law]\nnormalise_consensus = true\n')
