@@ -141,7 +141,8 @@ def _read_summary(path: Path) -> dict:
         raise RunDirError(f"{path}: 'leader' = {summary['leader']!r}, expected 1..{n_veh}")
     slots, refs = summary["slots"], summary["references"]
     if not isinstance(slots, list) or len(slots) != n_veh or any(
-            not isinstance(s, list) or len(s) < 2 or not all(_is_number(c) for c in s) for s in slots):
+            not isinstance(s, list) or len(s) < 2 or len(s) != len(slots[0]) or not all(_is_number(c) for c in s)
+            for s in slots):
         raise RunDirError(f"{path}: 'slots' must hold {n_veh} entries [x, y, z, yaw]")
     if not isinstance(refs, list) or not refs or any(
             not isinstance(r, dict) or not all(_is_number(r.get(k)) for k in ("t", "x", "y")) for r in refs):

@@ -174,6 +174,7 @@ def test_a_file_that_is_not_text_exits_2_naming_it(run_dir: Path, capsys, name: 
 @pytest.mark.parametrize("key,value,needle", [
     ("slots", 5, "'slots' must hold 3 entries [x, y, z, yaw]"),
     ("slots", [[0, 0], [1, "a"], [2, 0]], "'slots' must hold 3 entries [x, y, z, yaw]"),
+    ("slots", [[0, 0], [1, 0, 0, 0], [2, 0]], "'slots' must hold 3 entries [x, y, z, yaw]"),  # ragged
     ("references", [1, 2], "'references' must be a non-empty list of {t, x, y, z, yaw} entries"),
     ("references", [{"t": 0, "x": "a", "y": 0}], "'references' must be a non-empty list of {t, x, y, z, yaw}"),
     ("saturation", {"torque_bound_pitch": "abc", "torque_bound_roll": 2.0},
