@@ -145,6 +145,14 @@ def spec_from_table(table: dict, base_dir: Path | None = None) -> SweepSpec:
     both = sorted({k for k, _ in fixed} & {k for k, _ in grid})
     if both:
         raise SpecError(f"key(s) {', '.join(both)} are both in [set] and in [grid]")
+    # a key inside a [grid] key's table that is set before it: the table replaces it at every point
+    grid_keys = [k for k, _ in grid]
+    for section, inner, later in ([("set", k, grid_keys) for k, _ in fixed]
+                                  + [("grid", k, grid_keys[i + 1:]) for i, k in enumerate(grid_keys)]):
+        outer = next((g for g in later if inner.startswith(g + ".")), None)
+        if outer is not None:
+            raise SpecError(f"[{section}] {inner} is inside [grid] {outer}, which replaces it at every point: "
+                            f"give {inner} in the {outer} values or after it in [grid]")
     n_runs = len(seeds) * math.prod(len(v) for _, v in grid)
     if n_runs > MAX_RUNS:
         raise SpecError(f"the grid x seeds is {n_runs} runs, more than {MAX_RUNS}")

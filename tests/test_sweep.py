@@ -189,6 +189,11 @@ def test_a_sweep_may_turn_a_feature_on_and_off_with_its_settings_fixed(tmp_path)
      "seeds=[1, 9223372036854775808] must be a non-empty list of distinct whole numbers in 0 .. 2**63 - 1"),
     ('scenario = "nope"\n', "scenario: scenario 'nope' is neither a file nor a built-in"),
     ('scenario = "paper-cyclic"\n[set]\nduration = 5.0\n[grid]\nduration = [1.0]\n', "both in [set] and in [grid]"),
+    # a [grid] table replaced the [set] key inside it at every point: formation.radius = 3 not flown
+    ('scenario = "paper-cyclic"\n[set]\n"formation.radius" = 3.0\n[grid]\nformation = [{shape = "polygon"}]\n',
+     "[set] formation.radius is inside [grid] formation, which replaces it at every point"),
+    ('scenario = "paper-cyclic"\n[grid]\n"formation.radius" = [1.0, 2.0]\nformation = [{shape = "polygon"}]\n',
+     "[grid] formation.radius is inside [grid] formation, which replaces it at every point"),
     ('scenario = "paper-cyclic"\n[grid\n', "is not valid TOML"),
     # what a point cannot honour, as sim-bridge batch refuses it
     ('scenario = "paper-cyclic"\n[set]\n"wind.mean_mps" = [1.0, 0.0, 0.0]\n'
