@@ -73,6 +73,11 @@ def cmd_batch(args) -> int:
         raise UsageError(f"--out {args.out} holds a sweep ({SWEEP_FILE}): `sim-bridge plot {args.out}` would draw "
                          "the sweep, not this run; give the run a directory of its own")
     overrides = list(args.set or [])
+    keys = [item.split("=", 1)[0].strip() for item in overrides if "=" in item]  # (the others: load names them)
+    for k, key in enumerate(keys):  # (a later --set of it or of its table replaces it: not flown, unsaid)
+        later = next((o for o in keys[k + 1:] if key == o or key.startswith(o + ".")), None)
+        if later is not None:
+            raise UsageError(f"--set {key} is replaced by a later --set {later}; give each key once")
     set_keys = scen.own_keys("", overrides).set_keys
     for flag, value, key in (("--duration", args.duration, "duration"), ("--seed", args.seed, "sim.seed")):
         if value is not None and key in set_keys:  # (the flag would win: the --set not flown, unsaid)

@@ -142,6 +142,26 @@ def test_plot_into_a_directory_holding_a_directory_by_a_figures_name_exits_2_dra
     assert not list(run.glob("*.png.part")) and sorted(p.name for p in run.glob("*.png")) == ["fig05_x.png"]
 
 
+@pytest.mark.parametrize("sets,needle", [
+    (["formation.radius=2", "formation.radius=3"],
+     "--set formation.radius is replaced by a later --set formation.radius"),
+    (["formation.radius=3", 'formation={shape="polygon"}'],
+     "--set formation.radius is replaced by a later --set formation"),
+])
+def test_a_set_replaced_by_a_later_set_exits_2_naming_both(tmp_path, capsys, sets, needle):
+    # the earlier one was silently not flown (radius 1 m under the later formation table)
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1",
+                   *[a for s in sets for a in ("--set", s)]])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    # a later key inside an earlier table sets it there: both flown
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "0.5",
+                     "--set", 'formation={shape="polygon"}', "--set", "formation.radius=2"]) == 0
+    assert json.loads((out / "summary.json").read_text())["slots"][0][0] == pytest.approx(2.0)
+
+
 def test_plot_writes_figures(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "5"]) == 0
