@@ -35,6 +35,7 @@ SUMMARY_KEYS = ("scenario", "n_vehicles", "leader", "slots", "references", "satu
                 "topology", "duration")
 SATURATION_KEYS = ("torque_bound_pitch", "torque_bound_roll")
 
+DURATION_TOL_S = 1e-3  # the last sample's t (written %.4f) against summary.json's duration
 ATTITUDE_LIMIT_RAD = np.pi / 10.0
 DPI = 110
 FIGSIZE_IN = (7.0, 4.5)
@@ -175,6 +176,10 @@ def load_run(run_dir: str | Path) -> RunData:
                           f"{', '.join(INPUTS_REQUIRED_EXTRA)}")
 
     t, traj = _read_table(traj_path, traj_header, n_veh)
+    duration = summary["duration"]
+    if _is_number(duration) and abs(float(t[-1]) - duration) > DURATION_TOL_S:
+        raise RunDirError(f"{traj_path}: the last sample is at t = {t[-1]:g} s, {SUMMARY_FILE}'s duration is "
+                          f"{duration:g} s (a truncated file?)")
     t_in, inp = _read_table(inp_path, inp_header, n_veh)
     if t_in.shape != t.shape or not np.allclose(t_in, t):
         raise RunDirError(f"{inp_path}: sample times differ from {TRAJECTORY_FILE} "

@@ -196,3 +196,19 @@ def test_a_summary_value_of_the_wrong_type_exits_2_naming_it(run_dir: Path, caps
     assert rc == 2, err
     assert f"{path}: {needle}" in err and len(err.strip().splitlines()) == 1, err
     assert not list(run_dir.glob("*.png"))
+
+
+def test_both_files_cut_short_at_a_sample_exit_2_naming_the_duration(run_dir: Path, capsys) -> None:
+    """trajectory.csv and inputs.csv both cut at the same sample (a copy interrupted, a hand
+    edit): every row check passes, and a shorter run was drawn as if it were the whole one."""
+    from sim_bridge import cli
+
+    for name in ("trajectory.csv", "inputs.csv"):
+        lines = (run_dir / name).read_text().splitlines(keepends=True)
+        (run_dir / name).write_text("".join(lines[:1 + 20 * N_VEH]))  # 20 of the 50 samples
+    rc = cli.main(["plot", str(run_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{run_dir / 'trajectory.csv'}: the last sample is at t = 1.9 s, summary.json's duration is 4.9 s" \
+        in err, err
+    assert not list(run_dir.glob("*.png"))
