@@ -564,7 +564,7 @@ def _raw_builtin(name: str) -> dict:
     return _read_toml(text, f"built-in scenario {name}")
 
 
-def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -> dict:
+def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None, _builtin: bool = False) -> dict:
     """The merged raw table of a built-in name or a file path, following ``base``.
 
     A name ending ``.toml`` or naming a regular file is a file (a directory of that name
@@ -575,7 +575,7 @@ def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -
     p = Path(name_or_path)
     if _beside is not None and not p.is_absolute():
         p = _beside / p
-    if p.suffix == ".toml" or p.is_file():
+    if not _builtin and (p.suffix == ".toml" or p.is_file()):
         if not p.is_file():
             raise ConfigError(f"scenario file {str(p)!r} " + ("is a directory" if p.is_dir() else "does not exist")
                               + (f" (base of a scenario file in {str(_beside)!r})" if _beside is not None else ""))
@@ -584,13 +584,18 @@ def raw_table(name_or_path: str, _depth: int = 0, _beside: Path | None = None) -
         beside: Path | None = p.parent
     else:
         table = _raw_builtin(name_or_path)
-        beside = None  # a built-in's base is a built-in
+        beside = None  # a built-in's base is a built-in (not a file of that name in the working directory)
     base = table.pop("base", None)
     if base is not None:
         if not isinstance(base, str):
             raise ConfigError(f"base={base!r} must be the name of a built-in scenario or a file")
-        table = deep_merge(raw_table(base, _depth + 1, beside), table)
+        table = deep_merge(raw_table(base, _depth + 1, beside, _builtin=beside is None), table)
     return table
+
+
+def builtin(name: str) -> Scenario:
+    """The built-in scenario ``name`` (and its base), whatever the working directory holds."""
+    return from_table(raw_table(name, _builtin=True))
 
 
 def _law_from_table(t: dict) -> LawParams:

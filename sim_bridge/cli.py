@@ -202,7 +202,7 @@ def cmd_scenarios(args) -> int:
     from flightcore import scenario as scen
 
     for name in scen.builtin_names():
-        print(f"{name:16s} {scen.load(name).description}")
+        print(f"{name:16s} {scen.builtin(name).description}")  # (not a file of that name here)
     return 0
 
 

@@ -86,3 +86,20 @@ def test_a_scenario_file_that_is_not_text_exits_2_naming_it(tmp_path, capsys, wh
     rc = cli.main(["batch", "--scenario", str(tmp_path / "basedir.toml"), "--out", str(out), "--duration", "0.5"])
     err = capsys.readouterr().err
     assert rc == 2 and f"{tmp_path / 'dir.toml'}' is a directory" in err, err
+
+
+def test_a_built_ins_base_is_the_built_in_whatever_the_directory_holds(tmp_path, monkeypatch, capsys):
+    """fault-companion-lost has base = "paper-cyclic": a file of that name in the working
+    directory was read as its base (its duration flown), and `sim-bridge scenarios` failed
+    (exit 2) on a file there named like a built-in."""
+    from sim_bridge import cli
+
+    monkeypatch.chdir(tmp_path)
+    want = scen.load("fault-companion-lost")
+    (tmp_path / "paper-cyclic").write_text('duration = 7.0\n')
+    (tmp_path / "line-x").write_text("not, toml\n")
+    assert scen.load("fault-companion-lost") == want
+    assert cli.main(["scenarios"]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert f"{'line-x':16s} {scen.builtin('line-x').description}" in out
+    assert scen.load("paper-cyclic").duration == 7.0  # a name on the command line is the file (docs/scenarios.md)
