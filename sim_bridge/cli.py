@@ -127,7 +127,7 @@ def cmd_plot(args) -> int:
         from .sweep_plot import plot_sweep
 
         paths = plot_sweep(Path(args.dir), Path(args.out) if args.out else None, by=getattr(args, "by", None))
-    elif getattr(args, "by", None):
+    elif getattr(args, "by", None) is not None:  # (--by "" too: a run has no swept key)
         raise UsageError(f"--by needs a sweep directory (sweep.json); {args.dir} is a run")
     else:
         paths = plotting.plot_run(Path(args.dir), Path(args.out) if args.out else None)

@@ -24,9 +24,9 @@ def cmd_sweep(args) -> int:
                               "directory of its own")
     if args.workers is not None and args.workers < 0:
         raise sweep.SpecError(f"--workers {args.workers} must be 0 (in this process) or more")
-    if args.workers is not None and args.scheduler:
+    if args.workers is not None and args.scheduler is not None:
         raise sweep.SpecError("--workers and --scheduler exclude each other")
-    if args.scheduler:
+    if args.scheduler is not None:  # ("" too: no address, not no --scheduler)
         _check_scheduler(args.scheduler, sweep.SpecError)
     for flag, v in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout)):
         if not (v > 0 and math.isfinite(v)):  # (Dask refuses an infinite timeout once the sweep is under way)

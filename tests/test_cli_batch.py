@@ -162,6 +162,16 @@ def test_a_set_replaced_by_a_later_set_exits_2_naming_both(tmp_path, capsys, set
     assert json.loads((out / "summary.json").read_text())["slots"][0][0] == pytest.approx(2.0)
 
 
+def test_plot_of_a_run_with_an_empty_by_exits_2(tmp_path, capsys):
+    # --by "" was read as no --by: the run's figures drawn, the flag ignored
+    run = tmp_path / "run"
+    assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(run), "--duration", "0.5"]) == 0
+    capsys.readouterr()
+    assert cli.main(["plot", str(run), "--by", ""]) == 2
+    assert f"--by needs a sweep directory (sweep.json); {run} is a run" in capsys.readouterr().err
+    assert not list(run.glob("*.png"))
+
+
 def test_plot_writes_figures(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "5"]) == 0

@@ -391,7 +391,8 @@ def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "o" / "runs.csv").exists()
 
 
-@pytest.mark.parametrize("address", ["notaurl", "tcp://127.0.0.1", "tcp://127.0.0.1:x", "tcp://127.0.0.1:70000"])
+@pytest.mark.parametrize("address", ["notaurl", "tcp://127.0.0.1", "tcp://127.0.0.1:x", "tcp://127.0.0.1:70000",
+                                     ""])  # "" was read as no --scheduler: a local cluster, unsaid
 def test_a_scheduler_address_that_is_none_is_refused_before_anything_runs(tmp_path, capsys, address):
     rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(tmp_path / "o"), "--scheduler", address])
     assert rc == 2
