@@ -713,7 +713,8 @@ def _setting_keys(settings) -> set[str]:
 # keys whose one value turns a feature off, with every setting of it moot there (not a model
 # that would fly a setting otherwise, as dynamics.model=paper does wind): a sweep may turn them
 # on and off with the feature's settings in [set] (GivenKeys.varied)
-FEATURE_SWITCHES = ("safety.min_separation", "geofence.enable")
+FEATURE_SWITCHES = ("safety.min_separation", "geofence.enable", "law.integral_level")
+INTEGRAL_KEYS = ("integral_gain", "observer_rate", "observer_drag")  # the law's, moot at law.integral_level = 0
 
 
 def given_keys(name_or_path: str, settings, varied=()) -> GivenKeys:
@@ -769,6 +770,11 @@ def refuse_ignored(sc: Scenario, own: GivenKeys) -> None:
             if fld.name != "min_separation" and given(f"safety.{fld.name}", "safety.min_separation"):
                 raise ConfigError(f"safety.{fld.name} is only used with the collision avoidance on "
                                   "(safety.min_separation > 0; 0 turns it off)")
+    if not sc.law.integral_on:  # law.integral_level = 0: the paper's law, no integral term to shape
+        for key in INTEGRAL_KEYS:
+            if given(f"law.{key}", "law.integral_level"):
+                raise ConfigError(f"law.{key} is only used with the integral action on (law.integral_level > 0; "
+                                  "0 is the paper's law, without it)")
     if not sc.geofence.enable:  # a fence drawn but not switched on is no fence: not refused, not flown
         for fld in dataclasses.fields(GeofenceConfig):
             if fld.name != "enable" and given(f"geofence.{fld.name}", "geofence.enable"):

@@ -134,6 +134,27 @@ def test_the_laws_gravity_is_the_models_and_refused_as_a_setting(tmp_path, capsy
     assert si.law.gravity_mps2 == 9.7
 
 
+@pytest.mark.parametrize("key", ["integral_gain=0.1", "observer_rate=4", "observer_drag=0.2"])
+def test_an_integral_setting_with_the_integral_off_exits_2_naming_it(tmp_path, capsys, key):
+    # law.integral_level = 0 is the paper's law: these were accepted and had no effect
+    out = tmp_path / "x"
+    rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1",
+                   "--set", "law.integral_level=0", "--set", f"law.{key}"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"law.{key.split('=')[0]} is only used with the integral action on (law.integral_level > 0" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_a_sweep_turning_the_integral_off_and_on_may_fix_its_settings(tmp_path):
+    from sim_bridge import sweep
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text('scenario = "paper-cyclic"\n[set]\nduration = 1.0\n"law.observer_rate" = 4.0\n'
+                    '[grid]\n"law.integral_level" = [0.0, 0.45]\n')
+    assert len(sweep.plan(sweep.load_spec(spec)).points) == 2
+
+
 def test_edge_values_still_load():
     assert scen.load("paper-cyclic", ["sim.seed=9223372036854775807"]).sim.seed == 2**63 - 1
     assert scen.load("paper-cyclic", ["duration=0.01"]).resolve().scenario.duration == 0.01
