@@ -40,12 +40,32 @@ def cmd_sweep(args) -> int:
     print(f"sweep: {len(plan.rows)} runs ({len(plan.points)} grid points x {len(spec.seeds)} seeds) "
           f"in {len(plan.groups)} group(s), {len(plan.tasks)} task(s); every point checked in "
           f"{plan.validate_s:.2f} s", file=sys.stderr, flush=True)
-    metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
-                                       timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
+    import signal
+
+    def stop(signum, _frame):
+        raise sweep_exec.SweepStopped(signum)
+
+    old_term = signal.signal(signal.SIGTERM, stop)  # (SIGINT: KeyboardInterrupt, caught alike)
+    try:
+        metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
+                                           timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     info["timing"]["total_s"] = time.perf_counter() - t0
+    stopped = info.get("stopped")
+    if stopped is not None and not stopped["runs_done"]:
+        print(f"sweep: stopped by {stopped['signal']} before any run finished; nothing written",
+              file=sys.stderr, flush=True)
+        return 128 + signal.Signals[stopped["signal"]].value
     sweep_io.write_sweep(Path(args.out), plan, metrics, info, str(args.spec))
-    bad = sum(1 for m in metrics if not m.get("finite", True))
+    done = [m for m in metrics if m is not None]
+    bad = sum(1 for m in done if not m.get("finite", True))
     t = info["timing"]
+    if stopped is not None:
+        print(f"sweep: stopped by {stopped['signal']} after {len(done)} of {len(metrics)} runs; wrote "
+              f"{args.out}/runs.csv (the finished runs), sweep.json (complete: false)"
+              + (f"; {bad} run(s) diverged" if bad else ""), file=sys.stderr, flush=True)
+        return 128 + signal.Signals[stopped["signal"]].value
     print(f"{len(metrics)} runs in {t['run_s']:.1f} s ({info['executor']['kind']}); "
           f"wrote {args.out}/runs.csv, sweep.json" + (f"; {bad} run(s) diverged" if bad else ""))
     return 0

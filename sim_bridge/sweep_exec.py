@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from typing import cast
@@ -31,6 +33,15 @@ CLOSE_TIMEOUT_S = 10.0
 
 class SweepRunError(RunError):
     """The sweep could not run (scheduler unreachable, a run failed, timeout). Exit 1."""
+
+
+class SweepStopped(Exception):
+    """A stop signal during the sweep (SIGTERM; SIGINT arrives as KeyboardInterrupt): the
+    runs finished so far are kept (:func:`execute`)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
 class Progress:
@@ -74,16 +85,29 @@ def _in_process(plan: sweep.Plan, progress: Progress, timeout_s: float):
         if time.perf_counter() > t_end:
             raise SweepRunError(f"the sweep did not finish within --timeout {timeout_s:g} s")
         out = sweep.run_task(plan.raw, plan.spec, plan.points, task)
-        progress.advance(len(task.runs))
         yield out
+        progress.advance(len(task.runs))  # (once its rows are kept: a stop keeps every run it counted)
 
 
 def _local_cluster(workers: int, connect_timeout_s: float):
+    """A local cluster whose processes ignore SIGINT: a terminal's Ctrl-C reaches the whole
+    process group, and the sweep (this process) stops them itself, keeping the runs done
+    (:func:`execute`), where each worker would otherwise die printing its traceback. They
+    inherit the ignored signal (Python keeps an ignored SIGINT at start-up); a Ctrl-C while
+    they start is ignored here too. Their logs say only what is critical: a worker still in a
+    cancelled task when the cluster closes logs a lost scheduler as an error with its
+    traceback, and a run that fails reaches this process as the task's exception anyway."""
     from distributed import LocalCluster
 
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        dashboard_address=None, silence_logs=logging.ERROR,
-                        worker_dashboard_address=None, timeout=connect_timeout_s)
+    in_main = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+    try:
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address=None, silence_logs=logging.CRITICAL,
+                            worker_dashboard_address=None, timeout=connect_timeout_s)
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, before)
 
 
 def _dask(plan: sweep.Plan, progress: Progress, workers: int, scheduler: str | None,
@@ -121,8 +145,8 @@ def _dask(plan: sweep.Plan, progress: Progress, workers: int, scheduler: str | N
         try:
             for fut in as_completed(futs, timeout=timeout_s):
                 out = fut.result(timeout=timeout_s)
-                progress.advance(len(out[0]))
                 yield out
+                progress.advance(len(out[0]))  # (once its rows are kept: a stop keeps every run it counted)
         except TimeoutError as exc:
             raise SweepRunError(f"the sweep did not finish within --timeout {timeout_s:g} s") from exc
         finally:
@@ -135,20 +159,30 @@ def _dask(plan: sweep.Plan, progress: Progress, workers: int, scheduler: str | N
 
 def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None = None,
             timeout_s: float = 24 * 3600.0, connect_timeout_s: float = 10.0, stream=None) -> tuple[list[dict], dict]:
-    """Run every task; return (metrics per row, in plan.rows order; timing/executor info)."""
+    """Run every task; return (metrics per row, in plan.rows order; timing/executor info).
+
+    Stopped by SIGINT (KeyboardInterrupt) or :class:`SweepStopped`: the tasks still out are
+    cancelled and the cluster closed, and the rows of the runs not finished are None;
+    ``info["stopped"]`` names the signal and counts the runs done (absent otherwise)."""
     workers = (os.cpu_count() or 1) if workers is None else workers
     kind = "scheduler" if scheduler else ("in-process" if workers == 0 else "local-dask")
     progress = Progress(len(plan.rows), stream)
     rows: list[dict | None] = [None] * len(plan.rows)
     busy = 0.0
+    stopped: int | None = None
     t0 = time.perf_counter()
+    source = (_in_process(plan, progress, timeout_s) if kind == "in-process"
+              else _dask(plan, progress, workers, scheduler, timeout_s, connect_timeout_s))
     try:
-        source = (_in_process(plan, progress, timeout_s) if kind == "in-process"
-                  else _dask(plan, progress, workers, scheduler, timeout_s, connect_timeout_s))
-        for results, wall in source:
-            busy += wall
-            for r, m in results:
-                rows[r] = m
+        try:
+            for results, wall in source:
+                busy += wall
+                for r, m in results:
+                    rows[r] = m
+        except (KeyboardInterrupt, SweepStopped) as exc:
+            stopped = exc.signum if isinstance(exc, SweepStopped) else signal.SIGINT
+        finally:
+            source.close()  # (a stop between two results: its cancel and close run now)
     except SweepRunError:
         raise
     except Exception as exc:  # a run failed on a worker: one line, the cause kept
@@ -163,4 +197,8 @@ def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None 
             "timing": {"validate_s": plan.validate_s, "run_s": run_s, "task_wall_s_total": busy,
                        "runs": len(plan.rows), "runs_per_s": len(plan.rows) / run_s if run_s > 0 else None,
                        "tasks": len(plan.tasks), "groups": len(plan.groups)}}
+    if stopped is not None:
+        info["stopped"] = {"signal": signal.Signals(stopped).name,
+                           "runs_done": sum(r is not None for r in rows)}
+        return cast(list[dict], rows), info  # (None where a run did not finish)
     return cast(list[dict], rows), info  # every task filled its rows

@@ -18,6 +18,7 @@ import platform
 import re
 from importlib import metadata
 from pathlib import Path
+from typing import Sequence
 
 from flightcore import metrics as fm
 
@@ -65,13 +66,16 @@ def cell(v) -> str:
     return json.dumps(v)
 
 
-def runs_csv(plan: Plan, metrics: list[dict]) -> str:
-    cols = metric_columns(metrics)
+def runs_csv(plan: Plan, metrics: Sequence[dict | None]) -> str:
+    """The header and a row per finished run (a None in ``metrics``: a run a stopped sweep
+    did not finish, left out)."""
+    cols = metric_columns([m for m in metrics if m is not None])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([*plan.spec.keys, "seed", *cols])
     for (p, seed), m in zip(plan.rows, metrics):
-        w.writerow([*(cell(v) for v in plan.points[p]), seed, *(cell(m.get(c)) for c in cols)])
+        if m is not None:
+            w.writerow([*(cell(v) for v in plan.points[p]), seed, *(cell(m.get(c)) for c in cols)])
     return buf.getvalue()
 
 
@@ -91,11 +95,15 @@ def _atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec_path: str | None) -> dict:
-    """Write runs.csv and sweep.json into ``out_dir``; return the sweep.json content."""
+def write_sweep(out_dir: Path, plan: Plan, metrics: Sequence[dict | None], info: dict,
+                spec_path: str | None) -> dict:
+    """Write runs.csv and sweep.json into ``out_dir``; return the sweep.json content. A
+    stopped sweep (None for the runs it did not finish, ``info["stopped"]``) writes the runs
+    it finished; sweep.json's ``complete`` is false and ``n_runs_done`` counts them."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cols = metric_columns(metrics)
+    done = [m for m in metrics if m is not None]
+    cols = metric_columns(done)
     doc = {
         "spec_file": spec_path,
         "spec": plan.spec.as_dict(),
@@ -104,6 +112,8 @@ def write_sweep(out_dir: Path, plan: Plan, metrics: list[dict], info: dict, spec
         "seeds": list(plan.spec.seeds),
         "n_points": len(plan.points),
         "n_runs": len(plan.rows),
+        "n_runs_done": len(done),
+        "complete": len(done) == len(plan.rows),
         "groups": [{"points": len(g), "runs": len(g) * len(plan.spec.seeds)} for g in plan.groups],
         "columns": [*plan.spec.keys, "seed", *cols],
         "metrics": {c: _definition(c) for c in cols},

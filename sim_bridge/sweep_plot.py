@@ -224,7 +224,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     if ragged is not None:
         raise RunDirError(f"{runs}: row {ragged + 1} has {len(rows[ragged])} fields where the header has "
                           f"{len(header)} (a truncated or edited file?)")
-    n_runs = doc.get("n_runs")
+    n_runs = doc.get("n_runs_done", doc.get("n_runs"))  # (a stopped sweep wrote the runs it finished)
     if isinstance(n_runs, int) and len(rows) != n_runs:
         raise RunDirError(f"{runs}: {len(rows)} runs where {SWEEP_FILE} says {n_runs} (a truncated or "
                           "edited file?)")

@@ -444,3 +444,57 @@ def test_a_run_and_a_sweep_do_not_share_a_directory(tmp_path, capsys):
     assert {p: p.read_bytes() for d in (swept, run) for p in d.iterdir()} == before
     assert cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(run), "--duration", "1"]) == 0  # a rerun
     assert cli.main(["sweep", str(spec), "--out", str(swept), "--workers", "0"]) == 0
+
+
+@pytest.mark.parametrize("signum", [2, 15])  # SIGINT (Ctrl-C: KeyboardInterrupt), SIGTERM
+def test_a_stopped_sweep_writes_the_runs_it_finished_and_says_so(tmp_path, monkeypatch, capsys, signum):
+    """A stop after the first task: runs.csv holds that task's rows (as a whole sweep writes
+    them), sweep.json says complete false with the runs done and the signal, the exit
+    status is 128 + the signal, and the partial sweep plots."""
+    import signal as sig
+
+    spec = write(tmp_path, SPEC)
+    whole = tmp_path / "whole"
+    assert cli.main(["sweep", str(spec), "--out", str(whole), "--workers", "0"]) == 0
+    real, calls = sweep.run_task, []
+
+    def stops_second(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            if signum == sig.SIGINT:
+                raise KeyboardInterrupt
+            raise sweep_exec.SweepStopped(signum)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sweep, "run_task", stops_second)
+    monkeypatch.setattr(sweep, "MAX_TASK_RUNS", 2)  # several tasks in this small sweep
+    out = tmp_path / "o"
+    rc = cli.main(["sweep", str(spec), "--out", str(out), "--workers", "0"])
+    name = sig.Signals(signum).name
+    err = capsys.readouterr().err
+    assert rc == 128 + signum, err
+    plan = sweep.plan(sweep.load_spec(spec), workers=1)
+    first = len(plan.tasks[0].runs)
+    assert 0 < first < len(plan.rows)
+    assert f"sweep: stopped by {name} after {first} of {len(plan.rows)} runs" in err, err
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["complete"] is False and doc["n_runs"] == len(plan.rows) and doc["n_runs_done"] == first
+    assert doc["stopped"] == {"signal": name, "runs_done": first}
+    _, rows = read_rows(out / "runs.csv")
+    _, all_rows = read_rows(whole / "runs.csv")
+    key = [(r["radio.loss"], r["vehicles.count"], r["seed"]) for r in rows]
+    expected = {(r["radio.loss"], r["vehicles.count"], r["seed"]): r for r in all_rows}
+    assert len(rows) == first and all(r == expected[k] for r, k in zip(rows, key))
+    assert json.loads((whole / "sweep.json").read_text())["complete"] is True
+    assert cli.main(["plot", str(out)]) == 0
+
+
+def test_a_sweep_stopped_before_any_run_finished_writes_nothing(tmp_path, monkeypatch, capsys):
+    def stops(*a, **kw):
+        raise sweep_exec.SweepStopped(15)
+
+    monkeypatch.setattr(sweep, "run_task", stops)
+    out = tmp_path / "o"
+    assert cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"]) == 143
+    assert "stopped by SIGTERM before any run finished; nothing written" in capsys.readouterr().err
+    assert not (out / "runs.csv").exists() and not (out / "sweep.json").exists()

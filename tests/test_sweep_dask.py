@@ -135,3 +135,62 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_1_within_seconds(tmp_path
     assert not any("Traceback" in line for line in err)
     assert took < 20, took
     assert not (tmp_path / "o" / "runs.csv").exists()
+
+
+LONG_SPEC = """
+scenario = "paper-cyclic"
+seeds = 400
+[set]
+"sim.link" = "radio"
+[grid]
+"radio.loss" = [0.0, 0.3, 0.6]
+"""
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_a_local_cluster_keeps_the_finished_runs_with_no_worker_traceback(tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the sweep's whole process group, its Dask workers too)
+    once some runs are done: exit 130, the finished runs written with sweep.json's complete
+    false, one line about it, no worker's KeyboardInterrupt traceback, no process left."""
+    import json
+    import os
+    import signal
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(LONG_SPEC)
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "sweep", str(spec), "--out", str(out),
+                          "--workers", "2", "--connect-timeout", "60"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        lines = []
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:  # until the first progress line: some runs are done
+            line = p.stderr.readline()
+            lines.append(line)
+            if not line or line.startswith("sweep: ") and "/1200 runs" in line:
+                break
+        assert any("/1200 runs" in ln for ln in lines), "".join(lines)
+        os.killpg(p.pid, signal.SIGINT)
+        _, rest = p.communicate(timeout=60)
+    finally:
+        stop_groups([p])
+    err = "".join(lines) + rest
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["complete"] is False and doc["stopped"]["signal"] == "SIGINT"
+    done = doc["n_runs_done"]
+    assert 0 < done < 1200 and f"stopped by SIGINT after {done} of 1200 runs" in err, err
+    assert len((out / "runs.csv").read_text().splitlines()) == 1 + done
+    left = deadline = time.monotonic() + 15  # nothing of the sweep's group left (its Dask workers neither)
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            left = None
+            break
+        time.sleep(0.1)
+    assert left is None, subprocess.run(["ps", "-o", "pid,pgid,args", "-g", str(p.pid)], capture_output=True,
+                                        text=True).stdout
