@@ -125,7 +125,11 @@ def test_an_out_directory_holding_a_directory_by_a_files_name_exits_2_before_the
     out = tmp_path / "x"
     (out / name).mkdir(parents=True)
     rc = cli.main(["batch", "--scenario", "paper-cyclic", "--out", str(out), "--duration", "1"])
-    err = capsys.readouterr().err
+    refused_for_a_directory(rc, capsys.readouterr().err, out, name)
+
+
+def refused_for_a_directory(rc: int, err: str, out, name: str) -> None:
+    """Exit 2 with one line naming ``out / name`` as a directory, and nothing else written in ``out``."""
     assert rc == 2, err
     assert f"{out / name} is a directory: {name.removesuffix('.part')} cannot be written there" in err, err
     assert len(err.strip().splitlines()) == 1, err

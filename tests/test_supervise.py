@@ -55,36 +55,35 @@ def test_run_outputs_and_part_files_move_the_progress_and_logs_do_not(tmp_path):
     assert [name for name, _, _ in output_progress(tmp_path)] == ["inputs.csv"]
 
 
-@pytest.mark.timing
-def test_a_child_still_writing_is_waited_for_past_the_timeout(tmp_path):
-    p = _child(tmp_path, write_s=3.0)
+def _stopped(tmp_path, write_s: float, **kw) -> tuple:
+    """A :func:`_child` writing for ``write_s`` after SIGTERM, stopped with a 1 s quiet limit:
+    (its exit status, whether on_kill was told, seconds the stop took)."""
+    p = _child(tmp_path, write_s)
     killed = []
     t0 = time.monotonic()
-    terminate(p, 1.0, 5.0, on_kill=lambda: killed.append(True), progress=lambda: output_progress(tmp_path))
-    took = time.monotonic() - t0
-    assert p.returncode == 0 and not killed, (p.returncode, killed)
+    terminate(p, 1.0, 5.0, on_kill=lambda: killed.append(True), progress=lambda: output_progress(tmp_path), **kw)
+    return p.returncode, bool(killed), time.monotonic() - t0
+
+
+@pytest.mark.timing
+def test_a_child_still_writing_is_waited_for_past_the_timeout(tmp_path):
+    rc, killed, took = _stopped(tmp_path, write_s=3.0)
+    assert rc == 0 and not killed, (rc, killed)
     assert 2.8 <= took < 15.0, took
     assert os.path.getsize(tmp_path / "trajectory.csv.part") >= 20 * 1000  # it wrote throughout
 
 
 @pytest.mark.timing
 def test_a_child_that_writes_nothing_is_killed_after_the_timeout(tmp_path):
-    p = _child(tmp_path, write_s=0.0)
-    killed = []
-    t0 = time.monotonic()
-    terminate(p, 1.0, 5.0, on_kill=lambda: killed.append(True), progress=lambda: output_progress(tmp_path))
-    took = time.monotonic() - t0
-    assert killed == [True] and p.returncode == -signal.SIGKILL
+    rc, killed, took = _stopped(tmp_path, write_s=0.0)
+    assert killed and rc == -signal.SIGKILL
     assert 0.9 <= took < 10.0, took
 
 
 @pytest.mark.timing
 def test_a_child_that_writes_for_ever_is_killed_at_max_s(tmp_path):
-    p = _child(tmp_path, write_s=60.0)
-    t0 = time.monotonic()
-    terminate(p, 1.0, 5.0, progress=lambda: output_progress(tmp_path), max_s=2.0)
-    took = time.monotonic() - t0
-    assert p.returncode == -signal.SIGKILL
+    rc, killed, took = _stopped(tmp_path, write_s=60.0, max_s=2.0)
+    assert killed and rc == -signal.SIGKILL
     assert 1.9 <= took < 10.0, took
 
 

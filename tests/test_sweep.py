@@ -15,6 +15,7 @@ import pytest
 
 from flightcore import scenario
 from sim_bridge import batch, cli, runmetrics, sweep, sweep_exec
+from test_cli_batch import refused_for_a_directory
 
 SPEC = """
 scenario = "paper-cyclic"
@@ -318,11 +319,7 @@ def test_a_sweep_into_a_directory_holding_a_directory_by_a_files_name_exits_2_be
     out = tmp_path / "o"
     (out / name).mkdir(parents=True)
     rc = cli.main(["sweep", str(write(tmp_path, SPEC)), "--out", str(out), "--workers", "0"])
-    err = capsys.readouterr().err
-    assert rc == 2, err
-    assert f"{out / name} is a directory: {name.removesuffix('.part')} cannot be written there" in err, err
-    assert len(err.strip().splitlines()) == 1, err
-    assert sorted(p.name for p in out.iterdir()) == [name]
+    refused_for_a_directory(rc, capsys.readouterr().err, out, name)
 
 
 def test_plot_of_a_sweep_into_a_directory_holding_a_directory_by_a_figures_name_exits_2(tmp_path, capsys):
