@@ -111,21 +111,22 @@ def terminate(p: subprocess.Popen, timeout_s: float, kill_wait_s: float,
 
 PROGRESS_POLL_S = 0.25
 WRITING_MAX_S = 600.0  # a stopping child that keeps writing is killed this long after SIGTERM all the same
-RUN_OUTPUTS = ("trajectory.csv", "inputs.csv", "summary.json")  # what a bridge writes as it ends (sim_bridge.output)
 
 
 def output_progress(run_dir) -> tuple:
-    """What changes while a stopping bridge writes its run directory: the size and
-    modification time of its run files and of every ``*.part`` file there (the files being
-    written); the companions' logs beside them do not count. () when it cannot be read."""
+    """What changes while a stopping bridge writes its run files: the name, size and
+    modification time of every ``*.part`` file in ``run_dir`` (each file is written as one and
+    renamed when whole, so the end of each shows too). Not the files themselves: a bridge that
+    missed the signal and flies on appends to trajectory.csv every second, and would look busy.
+    The companions' logs beside them do not count either. () when it cannot be read."""
     try:
         with os.scandir(run_dir) as it:
             found = []
             for e in it:
-                if e.name in RUN_OUTPUTS or e.name.endswith(".part"):
+                if e.name.endswith(".part"):
                     try:
                         st = e.stat(follow_symlinks=False)
-                    except OSError:  # replaced meanwhile (.part -> final): the next look sees it
+                    except OSError:  # renamed meanwhile (.part -> final): the next look sees it gone
                         continue
                     found.append((e.name, st.st_size, st.st_mtime_ns))
             return tuple(sorted(found))

@@ -45,12 +45,16 @@ def cmd_sweep(args) -> int:
     def stop(signum, _frame):
         raise sweep_exec.SweepStopped(signum)
 
-    old_term = signal.signal(signal.SIGTERM, stop)  # (SIGINT: KeyboardInterrupt, caught alike)
+    import threading
+
+    main_thread = threading.current_thread() is threading.main_thread()  # (signals: the main thread's)
+    old_term = signal.signal(signal.SIGTERM, stop) if main_thread else None  # (SIGINT: KeyboardInterrupt)
     try:
         metrics, info = sweep_exec.execute(plan, workers=args.workers, scheduler=args.scheduler,
                                            timeout_s=args.timeout, connect_timeout_s=args.connect_timeout)
     finally:
-        signal.signal(signal.SIGTERM, old_term)
+        if main_thread:
+            signal.signal(signal.SIGTERM, old_term)
     info["timing"]["total_s"] = time.perf_counter() - t0
     stopped = info.get("stopped")
     if stopped is not None and not stopped["runs_done"]:

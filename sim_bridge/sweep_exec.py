@@ -193,12 +193,12 @@ def execute(plan: sweep.Plan, workers: int | None = None, scheduler: str | None 
     finally:
         progress.close()
     run_s = time.perf_counter() - t0
-    info = {"executor": {"kind": kind, "workers": None if scheduler else workers, "scheduler": scheduler},
-            "timing": {"validate_s": plan.validate_s, "run_s": run_s, "task_wall_s_total": busy,
-                       "runs": len(plan.rows), "runs_per_s": len(plan.rows) / run_s if run_s > 0 else None,
-                       "tasks": len(plan.tasks), "groups": len(plan.groups)}}
+    done = sum(r is not None for r in rows)  # (every run but for a stopped sweep)
+    info: dict = {"executor": {"kind": kind, "workers": None if scheduler else workers, "scheduler": scheduler},
+                  "timing": {"validate_s": plan.validate_s, "run_s": run_s, "task_wall_s_total": busy,
+                             "runs": done, "runs_per_s": done / run_s if run_s > 0 else None,
+                             "tasks": len(plan.tasks), "groups": len(plan.groups)}}
     if stopped is not None:
-        info["stopped"] = {"signal": signal.Signals(stopped).name,
-                           "runs_done": sum(r is not None for r in rows)}
+        info["stopped"] = {"signal": signal.Signals(stopped).name, "runs_done": done}
         return cast(list[dict], rows), info  # (None where a run did not finish)
     return cast(list[dict], rows), info  # every task filled its rows

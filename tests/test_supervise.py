@@ -41,18 +41,20 @@ def _child(tmp_path, write_s: float):
     return p
 
 
-def test_run_outputs_and_part_files_move_the_progress_and_logs_do_not(tmp_path):
+def test_part_files_move_the_progress_and_logs_and_finished_files_do_not(tmp_path):
     assert output_progress(tmp_path / "missing") == ()
     (tmp_path / "companion-1.log").write_text("a line")
+    (tmp_path / "trajectory.csv").write_text("t,vehicle\n")  # a flying bridge appends here every second
     base = output_progress(tmp_path)
     assert base == ()
     (tmp_path / "companion-1.log").write_text("a line\nanother")
+    (tmp_path / "trajectory.csv").write_text("t,vehicle\n0.0,1\n")
     assert output_progress(tmp_path) == base
     (tmp_path / "inputs.csv.part").write_bytes(b"t,vehicle\n")
     grown = output_progress(tmp_path)
     assert [name for name, _, _ in grown] == ["inputs.csv.part"] and grown[0][1] == 10
     (tmp_path / "inputs.csv.part").replace(tmp_path / "inputs.csv")
-    assert [name for name, _, _ in output_progress(tmp_path)] == ["inputs.csv"]
+    assert output_progress(tmp_path) == () != grown  # the file done: a change too
 
 
 def _stopped(tmp_path, write_s: float, **kw) -> tuple:

@@ -164,6 +164,22 @@ def test_a_sweep_may_turn_a_feature_on_and_off_with_its_settings_fixed(tmp_path)
     assert r.returncode == 2 and "safety.margin" in r.stderr, r.stderr  # off at every point: refused
 
 
+@pytest.mark.parametrize("grid,key", [('"law.integral_level" = [0.0]', "law.integral_gain"),
+                                      ('"safety.min_separation" = [0.0]', "safety.margin"),
+                                      ('"geofence.enable" = [false]', "geofence.x_max")])
+def test_a_grid_of_a_switch_off_only_turns_nothing_on_and_its_settings_are_refused(tmp_path, grid, key):
+    """A [grid] listing a feature switch with its off value alone flies the setting at no
+    point: the [set] setting is refused as batch refuses it (a grid with an on value too
+    keeps it: the test above)."""
+    from sim_bridge import sweep
+
+    sets = {"law.integral_gain": '"law.integral_gain" = 0.2', "safety.margin": '"safety.margin" = 0.8',
+            "geofence.x_max": '"geofence.x_max" = 20.0'}[key]
+    text = f'scenario = "paper-cyclic"\n[set]\nduration = 1.0\n{sets}\n[grid]\n{grid}\n'
+    with pytest.raises(sweep.SpecError, match=key.replace(".", r"\.")):
+        sweep.plan(sweep.load_spec(write(tmp_path, text)))
+
+
 @pytest.mark.parametrize("text,needle", [
     ('scenario = "paper-cyclic"\nseed = 3\n', "unknown sweep spec key(s) seed"),
     ('scenario = "paper-cyclic"\n[grid]\n"radio.loss" = 0.3\n', "[grid] radio.loss = 0.3 must be a list"),
@@ -476,7 +492,7 @@ def test_a_stopped_sweep_writes_the_runs_it_finished_and_says_so(tmp_path, monke
     assert f"sweep: stopped by {name} after {first} of {len(plan.rows)} runs" in err, err
     doc = json.loads((out / "sweep.json").read_text())
     assert doc["complete"] is False and doc["n_runs"] == len(plan.rows) and doc["n_runs_done"] == first
-    assert doc["stopped"] == {"signal": name, "runs_done": first}
+    assert doc["stopped"] == {"signal": name, "runs_done": first} and doc["timing"]["runs"] == first
     _, rows = read_rows(out / "runs.csv")
     _, all_rows = read_rows(whole / "runs.csv")
     key = [(r["radio.loss"], r["vehicles.count"], r["seed"]) for r in rows]

@@ -163,19 +163,33 @@ def test_ctrl_c_on_a_local_cluster_keeps_the_finished_runs_with_no_worker_traceb
                           "--workers", "2", "--connect-timeout", "60"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    import queue
+    import threading
+
+    got: queue.Queue = queue.Queue()
     try:
+        reader = threading.Thread(target=lambda: [got.put(ln) for ln in iter(p.stderr.readline, "")] + [got.put("")],
+                                  daemon=True)
+        reader.start()
         lines = []
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:  # until the first progress line: some runs are done
-            line = p.stderr.readline()
+            try:
+                line = got.get(timeout=max(0.1, deadline - time.monotonic()))
+            except queue.Empty:
+                break
             lines.append(line)
             if not line or line.startswith("sweep: ") and "/1200 runs" in line:
                 break
         assert any("/1200 runs" in ln for ln in lines), "".join(lines)
         os.killpg(p.pid, signal.SIGINT)
-        _, rest = p.communicate(timeout=60)
+        p.wait(60)
+        reader.join(10)
     finally:
         stop_groups([p])
+    rest = ""
+    while not got.empty():
+        rest += got.get()
     err = "".join(lines) + rest
     assert p.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
