@@ -714,21 +714,39 @@ def _setting_keys(settings) -> set[str]:
 # that would fly a setting otherwise, as dynamics.model=paper does wind): a sweep may turn them
 # on and off with the feature's settings in [set] (GivenKeys.varied)
 FEATURE_SWITCHES = ("safety.min_separation", "geofence.enable", "law.integral_level")
+FEATURE_OFF = {"safety.min_separation": 0.0, "geofence.enable": False, "law.integral_level": 0.0}  # each one's off
+
+
+def _switched(pairs) -> frozenset:
+    """The :data:`FEATURE_SWITCHES` that (key, value) pairs (a sweep's [grid] values) set both
+    off and on: a grid of only the off value (or only on ones) turns nothing on and off."""
+    seen: dict[str, set] = {}
+    for key, value in pairs:
+        for switch in FEATURE_SWITCHES:
+            v = value
+            if key != switch:  # the switch inside a table value: [grid] law = [{integral_level = 0, ...}]
+                if not (switch.startswith(key + ".") and isinstance(value, dict)):
+                    continue
+                for part in switch[len(key) + 1:].split("."):
+                    v = v.get(part) if isinstance(v, dict) else None
+                if v is None:
+                    continue
+            seen.setdefault(switch, set()).add(v == FEATURE_OFF[switch] and not isinstance(v, str))
+    return frozenset(k for k, offs in seen.items() if offs == {True, False})
 INTEGRAL_KEYS = ("integral_gain", "observer_rate", "observer_drag")  # the law's, moot at law.integral_level = 0
 
 
 def given_keys(name_or_path: str, settings, varied=()) -> GivenKeys:
     """:func:`own_keys` of settings given as (dotted key, value) pairs (a sweep spec's
     ``[set]`` and ``[grid]``): each key, its parents and the keys inside a table value;
-    ``varied``: a sweep's ``[grid]`` pairs (of them, :data:`FEATURE_SWITCHES` are
-    :attr:`GivenKeys.varied`)."""
+    ``varied``: a sweep's ``[grid]`` pairs (the :data:`FEATURE_SWITCHES` they set both off and
+    on are :attr:`GivenKeys.varied`)."""
     file_keys: set[str] = set()
     p = Path(name_or_path)
     if name_or_path and (p.suffix == ".toml" or p.is_file()):
         origin = f"scenario file {name_or_path}"
         _walk_keys(_read_toml(read_text(p, origin), origin), "", file_keys)
-    return GivenKeys(frozenset(_setting_keys(settings)), frozenset(file_keys),
-                     frozenset(k for k in _setting_keys(varied) if k in FEATURE_SWITCHES))
+    return GivenKeys(frozenset(_setting_keys(settings)), frozenset(file_keys), _switched(varied))
 
 
 SPACED_SHAPES = ("line-x", "line-y", "v", "grid")  # the shapes formation.spacing sizes (flightcore.shapes)
