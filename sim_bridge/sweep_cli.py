@@ -41,11 +41,10 @@ def cmd_sweep(args) -> int:
           f"in {len(plan.groups)} group(s), {len(plan.tasks)} task(s); every point checked in "
           f"{plan.validate_s:.2f} s", file=sys.stderr, flush=True)
     import signal
+    import threading
 
     def stop(signum, _frame):
         raise sweep_exec.SweepStopped(signum)
-
-    import threading
 
     main_thread = threading.current_thread() is threading.main_thread()  # (signals: the main thread's)
     old_term = signal.signal(signal.SIGTERM, stop) if main_thread else None  # (SIGINT: KeyboardInterrupt)
