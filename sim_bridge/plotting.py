@@ -10,6 +10,7 @@ lateral one tau_y (here ``tau_roll``, tau_phi).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 from dataclasses import dataclass
@@ -45,6 +46,16 @@ class RunDirError(UsageError):
     """A run directory file is missing or malformed. The message names the file."""
 
 
+@contextlib.contextmanager
+def utf8_text(path: Path, expected: str):
+    """Read ``path`` inside it: a file that is not UTF-8 text is a RunDirError naming the
+    file, where it stopped and what was ``expected`` ("a CSV file", "JSON")."""
+    try:
+        yield
+    except UnicodeDecodeError as exc:
+        raise RunDirError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected {expected}") from None
+
+
 @dataclass(frozen=True)
 class RunData:
     """One run, reshaped by vehicle.
@@ -75,11 +86,8 @@ class RunData:
 def _read_header(path: Path) -> list[str]:
     if not path.is_file():
         raise RunDirError(f"{path}: file not found (a run directory needs {path.name})")
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            header = next(csv.reader(fh), None)
-    except UnicodeDecodeError as exc:
-        raise RunDirError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected a CSV file") from None
+    with utf8_text(path, "a CSV file"), path.open(newline="", encoding="utf-8") as fh:
+        header = next(csv.reader(fh), None)
     if not header:
         raise RunDirError(f"{path}: empty file, expected a CSV header line")
     return [h.strip() for h in header]
@@ -117,9 +125,8 @@ def _read_summary(path: Path) -> dict:
     if not path.is_file():
         raise RunDirError(f"{path}: file not found (a run directory needs {path.name})")
     try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise RunDirError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected JSON") from None
+        with utf8_text(path, "JSON"):
+            summary = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise RunDirError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(summary, dict):

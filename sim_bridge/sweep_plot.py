@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .output import refuse_non_files  # noqa: E402
-from .plotting import DPI, FIGSIZE_IN, RunDirError  # noqa: E402
+from .plotting import DPI, FIGSIZE_IN, RunDirError, utf8_text  # noqa: E402
 from .sweep_io import RUNS_FILE, SWEEP_FIGURES, SWEEP_FILE, read_runs  # noqa: E402
 
 PLOT_METRICS = ("distance_error_end", "cm_error_end", "settling_s", "min_separation_m",
@@ -208,10 +208,8 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None, by: str
     runs = sweep_dir / RUNS_FILE
     if not runs.is_file():
         raise RunDirError(f"{runs}: file not found (a sweep directory needs {RUNS_FILE})")
-    try:
+    with utf8_text(runs, "a CSV file"):
         header, rows = read_runs(runs)
-    except UnicodeDecodeError as exc:
-        raise RunDirError(f"{runs}: not UTF-8 text ({exc.reason} at byte {exc.start}), expected a CSV file") from None
     if not header:
         raise RunDirError(f"{runs}: empty file, expected a CSV header line")
     absent = [k for k in [*doc.get("grid", {}), "seed"] if k not in header]
